@@ -71,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--mode", default="continuous", help="continuous (adaptive stiff ODE solver, the paper's reading; default) or sampled (the live loop: zero-order hold at --rate)")
     r.add_argument("--rate", type=_positive_float, default=100.0, metavar="HZ", help="controller rate of the sampled mode (default 100)")
     r.add_argument("--saturate", action="store_true", help="saturate inputs to a Kobuki/QBot 3 base (0.7 m/s, pi rad/s, 20 rad/s per wheel)")
-    r.add_argument("--params", metavar="FILE", help="TOML file overriding gains: [adp] and [bc] tables (see docs/reproduce.md)")
+    r.add_argument("--params", metavar="FILE", help="TOML file overriding gains: [adp], [bc] and [nh] (the variant) tables, as in the README")
     r.add_argument("--json", metavar="PATH", help="write the results as JSON to PATH")
     r.add_argument("--out", metavar="DIR", help="folder for the PNG panels and the .rrd (default: out/<scenario>-<mode>)")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG panels and the .rrd")
@@ -99,6 +99,13 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--horizon", type=_positive_float, default=30.0, metavar="S", help="simulated seconds per run (default 30)")
     f.add_argument("--seed", type=int, default=0, help="seed of the initial poses (default 0)")
     f.add_argument("--controllers", default=",".join(("bc", "adp_uub", "adp_fxt", "adp_fxt_nh")), help="comma-separated (default: all four)")
+    f.add_argument("--search-rounds", type=int, default=4, metavar="N",
+                   help="rounds of the worst-case search per bin, for controllers that always settled "
+                        "(sampled mode; default 4, 0: off)")
+    f.add_argument("--min-time", type=int, default=0, metavar="K",
+                   help="also estimate, for the first K starts, the shortest time any controller within the base's "
+                        "limits needs to reach |z| < 0.05 (optimal control, about 1 s per start and core; "
+                        "needs --saturate; default 0: off)")
     f.add_argument("--json", metavar="PATH", help="write the results as JSON (also on Ctrl-C, with what was done)")
     f.add_argument("--out", metavar="DIR", help="folder for the settle-time plot (default out/study-<scenario>)")
     g = ss.add_parser("gains", help="Table III style sweep of gains from a TOML grid")
@@ -108,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     ra = ss.add_parser("rate", help="lowest loop rate that stays stable and within 5%% of continuous time")
     ra.add_argument("--scenario", default="paper-exp", help="paper-sim or paper-exp (default paper-exp)")
     ra.add_argument("--saturate", action="store_true", help="saturate inputs to a Kobuki/QBot 3 base")
-    ra.add_argument("--params", metavar="FILE", help="gains TOML ([adp], [bc]) as for reproduce")
+    ra.add_argument("--params", metavar="FILE", help="gains TOML ([adp], [bc], [nh]) as for reproduce")
     ra.add_argument("--json", metavar="PATH", help="write the results as JSON")
     return p
 
@@ -254,12 +261,28 @@ def cmd_study(a) -> int:
             raise UsageError(f"unknown controller(s) {', '.join(bad)}; expected {', '.join(sd.STUDY_LAWS)}")
         json_path = _check_writable_file(a.json, "--json") if a.json else None
         out = _make_dir(a.out or f"out/study-{sc.name}", "--out folder")
+        if a.search_rounds < 0:
+            raise UsageError("--search-rounds must be 0 or more")
+        if a.min_time < 0:
+            raise UsageError("--min-time must be 0 or more")
+        if a.min_time and not a.saturate:
+            raise UsageError("--min-time needs --saturate: without the base's limits any time can be beaten")
         res = sd.run_fixed_time(sc, a.samples, a.max_offset, a.max_heading, a.mode, a.rate, a.saturate, a.seed,
                                 a.horizon, names, progress=_Progress("fixed-time"))
-        d = sd.summarize_fixed_time(res, sc)
+        searched, minimum = {}, {}
+        try:
+            if res.complete and a.search_rounds:
+                searched = sd.search_worst(res, sc, a.search_rounds, progress=_Progress("worst-case search"))
+            if res.complete and a.min_time:
+                minimum = sd.physical_minimum(res, sc, a.min_time, progress=_Progress("minimum time"))
+        except KeyboardInterrupt:  # the Monte Carlo is whole: write it with what was added so far
+            print("adp-service: interrupted after the Monte Carlo; reporting it "
+                  f"{'with' if searched else 'without'} the worst-case search", file=sys.stderr)
+            res = res._replace(complete=False)
+        d = sd.summarize_fixed_time(res, sc, searched, minimum)
         print(sd.format_fixed_time(d))
         if any(z.size for z in res.z0.values()):
-            sd.plot_fixed_time(res, out / "settle_vs_initial_error.png")
+            sd.plot_fixed_time(res, out / "settle_vs_initial_error.png", searched)
             print(f"\nwrote {out / 'settle_vs_initial_error.png'}")
         if json_path:
             _write_json(json_path, d)

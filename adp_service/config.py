@@ -16,7 +16,7 @@ from typing import Annotated, Literal
 
 import msgspec
 
-from .core.gains import ADPGains, BCGains
+from .core.gains import ADPGains, BCGains, NHGains
 from .core.plant import DiffDrive, Limits
 from .core.scenarios import SCENARIOS, ParamsError, merge_gains
 
@@ -143,6 +143,7 @@ class ControllerConfig(_Base):
     gains, reference and start pose are the defaults.  ``trajectory``: the
     reference to track (a scenario name, ``figure-eight``, or ``csv`` with
     ``trajectory_file``).  ``adp``/``bc``: gain overrides, checked whole.
+    ``nh``: gains of the variant adp_fxt_nh (used only by it).
     ``pose_timeout``: a pose older than this stops the robot and freezes the
     weights (s).  ``max_pose_age``: older poses are rejected outright (s).
     ``rate_hz``: the nominal pose rate the gains are checked against.
@@ -161,6 +162,7 @@ class ControllerConfig(_Base):
     duration: Pos | None = None
     adp: dict = {}
     bc: dict = {}
+    nh: NHGains = msgspec.field(default_factory=NHGains)
     pose_timeout: Pos = 0.2
     max_pose_age: Pos = 1.0
     rate_hz: Pos = 120.0
@@ -387,11 +389,10 @@ def config_reference() -> str:
     """Markdown reference of every config table and field, generated from the Structs themselves."""
     import inspect
 
-    from .core.gains import ADPGains, BCGains
-
     tables = [
         ("(top level)", Config), ("[zenoh]", ZenohConfig), ("[controller]", ControllerConfig),
-        ("[controller.adp]", ADPGains), ("[controller.bc]", BCGains), ("[bridge]", BridgeConfig),
+        ("[controller.adp]", ADPGains), ("[controller.bc]", BCGains), ("[controller.nh]", NHGains),
+        ("[bridge]", BridgeConfig),
         ("[sim]", SimConfig), ("[mirror]", MirrorConfig), ("[mocap]", MocapConfig), ("[agent]", AgentConfig),
         ("[[robots]]", RobotConfig), ("[robots.link]", LinkConfig), ("[robots.limits]", Limits),
         ("[robots.drive]", DiffDrive),
@@ -399,7 +400,8 @@ def config_reference() -> str:
     out = ["# Configuration reference", "",
            "Generated from `adp_service/config.py` by `python -m adp_service.config`; the tests check it is current.",
            "Every field is optional unless marked required; unknown fields are refused. `[controller.adp]` and",
-           "`[controller.bc]` override the gains of `controller.scenario` field by field.", ""]
+           "`[controller.bc]` override the gains of `controller.scenario` field by field; `[controller.nh]` sets",
+           "the variant's (the same for both scenarios).", ""]
     for title, cls in tables:
         out += [f"## {title}", "", inspect.cleandoc(cls.__doc__ or ""), "", "| field | type | default |", "|---|---|---|"]
         info = msgspec.inspect.type_info(cls)

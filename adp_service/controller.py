@@ -208,7 +208,7 @@ def run_controller(cfg: Config, run_dir: Path, stop: threading.Event, duration: 
     from .transport import open_session
 
     adp, bc = cfg.gains()
-    law = make_law(cfg.controller.law, adp, bc)
+    law = make_law(cfg.controller.law, adp, bc, cfg.controller.nh)
     reference = make_reference(cfg)
     duration = duration if duration is not None else cfg.duration()
     keys = Keys(cfg.prefix)
@@ -387,7 +387,7 @@ def _startup_rate_check(cfg: Config, law_name: str, log: EventLog) -> None:
     adp, bc = cfg.gains()
     import msgspec
 
-    sc = msgspec.structs.replace(sc, adp=adp, bc=bc)
+    sc = msgspec.structs.replace(sc, adp=adp, bc=bc, nh=cfg.controller.nh)
     import warnings
 
     with warnings.catch_warnings():

@@ -64,7 +64,7 @@ def run_reproduction(
     limits = Limits() if saturate else None
     results = {}
     for name in controllers:
-        law = make_law(name, scenario.adp, scenario.bc)
+        law = make_law(name, scenario.adp, scenario.bc, scenario.nh)
         common = dict(R=scenario.adp.R, Q=scenario.adp.Q, limits=limits)
         ref = scenario.make_reference()
         if mode == "continuous":

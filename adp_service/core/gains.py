@@ -87,15 +87,28 @@ class BCGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=T
 
 
 class NHGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
-    """Gains of the nonholonomic completion of the variant ``adp_fxt_nh`` (docs/variant.md).
+    """Gains of the variant ``adp_fxt_nh`` (docs/variant.md).
 
     Attributes
     ----------
+    kx : float
+        Along-track injection into v: ``kx z_x`` (1/s), Kanayama's ``-kx z_x^2``.
     ky : float
-        Lateral-error injection into w: ``ky v_r z_y`` (1/m^2 times m/s times m = rad/s).
+        Lateral-error injection into w, ``v_r ktheta tanh(ky z_y / ktheta)``:
+        ``ky v_r z_y`` near the path (1/m^2), at most ``ktheta v_r`` far from
+        it, so the heading that balances it stays within pi/2 of the path's.
     ktheta : float
-        Heading injection into w: ``ktheta v_r sin(z_theta)`` (1/m).
+        Heading injection into w: ``ktheta v_r sin(z_theta)`` (1/m).  The
+        default ``2 sqrt(ky)`` damps the lateral mode on a straight segment
+        critically (``s^2 + v_r ktheta s + v_r^2 ky``).
+    w_bound : float
+        Bound, rad/s, on the faithful law's angular feedback, applied as
+        ``w_bound tanh(w_o / w_bound)``: exact near the path, and far from it
+        it leaves the nonholonomic terms the authority over the turn
+        direction.  About the base's largest turn rate.
     """
 
-    ky: Positive = 8.0
-    ktheta: Positive = 3.0
+    kx: Positive = 2.0
+    ky: Positive = 100.0
+    ktheta: Positive = 20.0
+    w_bound: Positive = 3.0

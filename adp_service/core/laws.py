@@ -207,21 +207,32 @@ class ADPUUB(_ADP):
 
 
 class ADPFixedTimeNH:
-    """Variant ``adp_fxt_nh``: the proposed law (17)-(18) plus a nonholonomic completion.
+    """Variant ``adp_fxt_nh``: the proposed law (17)-(18) with its turn bounded, plus a nonholonomic completion.
 
-    Not the paper's law, and never used in its place.  The faithful law
-    applies its robust term through B^+, and ``B B^+`` projects out the
-    direction n = (0, 1, -z_x) that B cannot reach, so the lateral error
-    only moves through the drift ``v_r sin(z_theta)``; with z_x = z_theta = 0
-    the faithful law gives no feedback at all.  The variant adds to w the
-    terms that make Kanayama's Lyapunov function
-    ``V = (z_x^2 + z_y^2)/2 + (1 - cos z_theta)/ky`` decrease through that
-    drift::
+    Not the paper's law, and never used in its place.  Three things stop the
+    faithful law on a saturated base (docs/variant.md derives each):
 
-        w = w_faithful + ky v_r z_y + ktheta v_r sin(z_theta)
+    * it applies its robust term through B^+, and ``B B^+`` projects out the
+      direction n = (0, 1, -z_x) that B cannot reach, so a pure lateral
+      offset gets no feedback at all;
+    * its angular feedback ``w_o = (z_x h_y + h_theta) / (1 + z_x^2)`` carries
+      ``beta z_y^3`` times a small ``z_x``: thousands of rad/s whose sign,
+      after saturation, is the sign of that small ``z_x``;
+    * (of the completion) a lateral term linear in ``z_y`` asks, beyond
+      ``|z_y| = ktheta / ky``, for more turn than any heading balances, and
+      the robot turns past the path to ``z_theta = pi`` and reverses.
 
-    and keeps the critic, its update (17) and the fixed-time terms unchanged.
-    docs/variant.md derives it and measures what it costs.
+    The variant keeps Kanayama's completion of ``V = (z_x^2 + z_y^2)/2 + (1 - cos z_theta)/ky``
+    (it cancels the drift term ``z_y v_r sin z_theta`` that B^+ loses), with
+    the lateral term bounded so the approach angle stays below pi/2, and
+    bounds the faithful turn smoothly::
+
+        v = v_faithful + kx z_x
+        w = w_r + w_bound tanh(w_o / w_bound) + v_r ktheta (sin z_theta + tanh(ky z_y / ktheta))
+
+    The critic, its update (17) and the fixed-time terms are unchanged.  Near
+    the path both tanh are the identity to third order: the variant is the
+    faithful law plus Kanayama's ``kx z_x`` and ``v_r (ky z_y + ktheta sin z_theta)``.
     """
 
     name = "adp_fxt_nh"
@@ -231,8 +242,11 @@ class ADPFixedTimeNH:
         self.gains = gains
         self.nh = nh or NHGains()
         self._base = ADPFixedTime(gains)
-        self._ky = self.nh.ky
+        self._kx = self.nh.kx
         self._kt = self.nh.ktheta
+        self._ky_kt = self.nh.ky / self.nh.ktheta
+        self._c = self.nh.w_bound
+        self._ic = 1.0 / self.nh.w_bound
 
     def initial_weights(self) -> tuple[float, ...]:
         return self._base.initial_weights()
@@ -242,7 +256,9 @@ class ADPFixedTimeNH:
 
     def __call__(self, zx, zy, zt, v_r, w_r, W, ops: Ops = SCALAR) -> LawOutput:
         v, w, dW = self._base(zx, zy, zt, v_r, w_r, W, ops)
-        return LawOutput(v, w + v_r * (self._ky * zy + self._kt * ops.sin(zt)), dW)
+        w_o = self._c * ops.tanh((w - w_r) * self._ic)
+        nh = v_r * self._kt * (ops.sin(zt) + ops.tanh(self._ky_kt * zy))
+        return LawOutput(v + self._kx * zx, w_r + w_o + nh, dW)
 
 
 class Backstepping:

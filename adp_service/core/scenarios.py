@@ -1,6 +1,6 @@
 """The paper's two scenarios (Section IV) as data, and the gains file they take.
 
-A gains file is TOML with optional ``[adp]`` and ``[bc]`` tables whose fields
+A gains file is TOML with optional ``[adp]``, ``[bc]`` and ``[nh]`` (the variant's) tables whose fields
 override the scenario's values; :func:`apply_params` validates the merged
 result whole, so a misspelt field or a non-positive gain is refused with the
 path to the field.
@@ -13,7 +13,7 @@ from typing import Callable
 
 import msgspec
 
-from .gains import ADPGains, BCGains
+from .gains import ADPGains, BCGains, NHGains
 from .metrics import PAPER_PERIODS
 from .reference import Reference, paper_exp_reference, paper_sim_reference
 
@@ -31,6 +31,8 @@ class Scenario(msgspec.Struct, frozen=True, kw_only=True):
     bc: BCGains
     make_reference: Callable[[], Reference]
     periods: dict = msgspec.field(default_factory=lambda: dict(PAPER_PERIODS))
+    nh: NHGains = msgspec.field(default_factory=NHGains)
+    """Gains of the variant adp_fxt_nh (not the paper's; the same in both scenarios)."""
 
 
 SCENARIOS: dict[str, Scenario] = {
@@ -74,6 +76,7 @@ class ParamsError(ValueError):
 class _Params(msgspec.Struct, forbid_unknown_fields=True):
     adp: dict = {}
     bc: dict = {}
+    nh: dict = {}
 
 
 def merge_gains(base, override: dict, cls, table: str):
@@ -101,4 +104,5 @@ def apply_params(scenario: Scenario, toml_text: bytes | str) -> Scenario:
         raise ParamsError(f"not valid TOML: {e}") from None
     adp = merge_gains(scenario.adp, p.adp, ADPGains, "adp")
     bc = merge_gains(scenario.bc, p.bc, BCGains, "bc")
-    return msgspec.structs.replace(scenario, adp=adp, bc=bc)
+    nh = merge_gains(scenario.nh, p.nh, NHGains, "nh")
+    return msgspec.structs.replace(scenario, adp=adp, bc=bc, nh=nh)

@@ -38,6 +38,8 @@ def test_default_gains_are_the_experiment_scenario():
         (b'[zenoh]\nendpoints = { controller = "nowhere" }', "$.zenoh.endpoints"),
         (b'[[robots]]\nid = "a b"', "$.robots[0].id"),
         (b"[sim]\ndropout = 1.5", "$.sim.dropout"),
+        (b"[controller.nh]\nky = -1", "$.controller.nh.ky"),
+        (b"[controller.nh]\nk_y = 5", "k_y"),
         (b"prefix = ", "not valid TOML"),
     ],
 )
@@ -45,6 +47,16 @@ def test_bad_fields_are_named(text, where):
     with pytest.raises(ConfigError) as e:
         decode_config(text, "test.toml")
     assert where in str(e.value) and str(e.value).startswith("test.toml:")
+
+
+def test_variant_gains_reach_the_law():
+    from adp_service.core import make_law
+
+    cfg = decode_config(b'[controller]\nlaw = "adp_fxt_nh"\n[controller.nh]\nky = 16\nktheta = 8\n')
+    adp, bc = cfg.gains()
+    law = make_law(cfg.controller.law, adp, bc, cfg.controller.nh)
+    assert law.nh.ky == 16 and law.nh.ktheta == 8 and law.nh.w_bound == 3.0
+    assert load_config(None).controller.nh.ky == 100.0
 
 
 def test_duplicate_robot_ids_refused():

@@ -36,6 +36,10 @@ def test_overrides_apply_and_the_rest_is_kept():
     assert base.adp.lam == (1.0, 1.0, 0.4)  # the scenario itself is untouched
     assert apply_params(base, b"") == base
     assert apply_params(base, "[adp]\np = 3\nq = 5\n").adp.p == 3
+    nh = apply_params(base, "[nh]\nky = 16\n").nh
+    assert nh.ky == 16 and nh.ktheta == base.nh.ktheta == 20.0
+    with pytest.raises(ParamsError, match=r"\$\.nh\.w_bound"):
+        apply_params(base, "[nh]\nw_bound = 0\n")
 
 
 @pytest.mark.parametrize(

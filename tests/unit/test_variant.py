@@ -2,11 +2,13 @@
 
 import math
 
+import numpy as np
 import pytest
 
 from adp_service.core import (
     LAW_NAMES,
     Limits,
+    NHGains,
     PiecewiseReference,
     Segment,
     get_scenario,
@@ -35,16 +37,49 @@ def test_bc_and_the_variant_correct_it(name):
     assert r.settle_time() is not None and r.err_norm[-1] < 1e-3
 
 
-def test_variant_adds_nothing_when_the_reference_stands_still():
+def test_variant_is_the_faithful_law_bounded_in_w_plus_the_completion():
     sc = get_scenario("paper-exp")
     faithful = make_law("adp_fxt", sc.adp, sc.bc)
-    variant = make_law("adp_fxt_nh", sc.adp, sc.bc)
+    nh = NHGains()
+    variant = make_law("adp_fxt_nh", sc.adp, sc.bc, nh)
     W = (0.1, -0.2, 0.3, 0.05, 0.0, -0.1)
-    for z in ((0.1, 0.3, -0.2), (-0.4, 0.2, 1.0)):
-        assert variant(*z, 0.0, 0.4, W) == faithful(*z, 0.0, 0.4, W)
-    a, b = faithful(0.0, 0.2, 0.1, 0.3, 0.0, W), variant(0.0, 0.2, 0.1, 0.3, 0.0, W)
-    assert b.v == a.v and b.dW == a.dW
-    assert b.w - a.w == pytest.approx(0.3 * (8.0 * 0.2 + 3.0 * math.sin(0.1)))
+    for z in ((0.1, 0.3, -0.2), (-0.4, 0.2, 1.0), (-0.05, 0.99, 1.4)):
+        for v_r, w_r in ((0.0, 0.4), (0.3, 0.4), (0.3, 0.0)):
+            a, b = faithful(*z, v_r, w_r, W), variant(*z, v_r, w_r, W)
+            assert b.v == pytest.approx(a.v + nh.kx * z[0]) and b.dW == a.dW
+            bounded = nh.w_bound * math.tanh((a.w - w_r) / nh.w_bound)
+            lateral = nh.ktheta * math.tanh(nh.ky * z[1] / nh.ktheta)
+            assert b.w - w_r - bounded == pytest.approx(v_r * (lateral + nh.ktheta * math.sin(z[2])))
+    # Near the path both bounds are the identity to third order: variant = faithful + Kanayama's terms.
+    a, b = faithful(0.001, 0.0002, 0.001, 0.3, 0.0, W), variant(0.001, 0.0002, 0.001, 0.3, 0.0, W)
+    assert b.w - a.w == pytest.approx(0.3 * (nh.ky * 0.0002 + nh.ktheta * math.sin(0.001)), rel=1e-4)
+    assert b.v - a.v == pytest.approx(nh.kx * 0.001)
+
+
+def test_bounding_the_faithful_turn_removes_the_backwards_run():
+    """The start that took the first design 8.7 s: the faithful w_o's sign (that of z_x = -0.05) turned
+    the robot away, to z_theta = pi, where it reversed for 5 s.  Bounded, it settles in under 5 s.
+    (The first design's lateral term was linear; with ky = 8, ktheta = 3 and |z_y| < 1 the tanh form
+    differs from it by under 3 % here.)"""
+    sc = get_scenario("paper-sim")
+    r0 = sc.make_reference().sample(0.0)
+    zx, zy, zt = -0.05, 0.99, 1.40
+    th = r0.theta - zt
+    x0 = (r0.x - (math.cos(th) * zx - math.sin(th) * zy), r0.y - (math.sin(th) * zx + math.cos(th) * zy), th)
+    runs = {}
+    first = NHGains(kx=1e-12, ky=8.0, ktheta=3.0, w_bound=1e12)  # the first design: no kx, w_o unbounded
+    for label, nh in (("bounded", NHGains()), ("unbounded", first)):
+        r = simulate_sampled(make_law("adp_fxt_nh", sc.adp, sc.bc, nh), sc.make_reference(), x0, 30.0, 100.0,
+                             R=sc.adp.R, Q=sc.adp.Q, limits=Limits())
+        assert r.z[0] == pytest.approx([zx, zy, zt], abs=1e-9)
+        runs[label] = r
+    unb = runs["unbounded"]
+    k0 = int(0.5 / 0.01)
+    assert unb.settle_time() is not None and unb.settle_time() > 8.0
+    assert np.min(np.abs(np.abs(unb.z[k0 : 4 * k0, 2]) - math.pi)) < 0.1  # the heading error reaches pi
+    assert (unb.u[k0 : 5 * k0, 0] < 0).all()  # and it drives backwards
+    assert runs["bounded"].settle_time() < 5.0
+    assert (runs["bounded"].u[:, 1] != unb.u[:, 1]).any()
 
 
 @pytest.mark.parametrize("scn", ["paper-sim", "paper-exp"])
@@ -60,3 +95,18 @@ def test_variant_error_cost_no_worse_than_faithful_on_the_nominal_run(scn):
 
 def test_variant_is_not_one_of_the_paper_laws():
     assert "adp_fxt_nh" not in LAW_NAMES and make_law("adp_fxt", get_scenario("paper-sim").adp, None).name == "adp_fxt"
+
+
+def test_bounded_lateral_term_keeps_the_robot_from_turning_around():
+    """paper-exp start found by the worst-case search: with a lateral term linear in z_y (ky = 100) no
+    heading balances it beyond |z_y| = ktheta/ky = 0.2 m, and that design turned to z_theta = pi and
+    reversed (6.8 s).  Bounded by ktheta tanh, the heading error stays well short of pi."""
+    sc = get_scenario("paper-exp")
+    r0 = sc.make_reference().sample(0.0)
+    zx, zy, zt = -0.186, -0.914, 0.814
+    th = r0.theta - zt
+    x0 = (r0.x - (math.cos(th) * zx - math.sin(th) * zy), r0.y - (math.sin(th) * zx + math.cos(th) * zy), th)
+    r = simulate_sampled(make_law("adp_fxt_nh", sc.adp, sc.bc), sc.make_reference(), x0, 30.0, 100.0,
+                         R=sc.adp.R, Q=sc.adp.Q, limits=Limits())
+    assert np.max(np.abs(r.z[:, 2])) < 2.0
+    assert r.settle_time() < 4.0
