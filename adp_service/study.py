@@ -26,6 +26,7 @@ from .core import (
     make_law,
     simulate_continuous,
     simulate_sampled,
+    tracking_error,
 )
 from .core.batch import simulate_batch
 from .core.scenarios import ParamsError, merge_gains
@@ -38,6 +39,11 @@ __all__ = [
     "run_fixed_time",
     "summarize_fixed_time",
     "format_fixed_time",
+    "envelope",
+    "ENVELOPE_TOL",
+    "bin_edges",
+    "search_worst",
+    "physical_minimum",
     "plot_fixed_time",
     "GridSpec",
     "parse_grid",
@@ -50,6 +56,10 @@ __all__ = [
 
 STUDY_LAWS = (*LAW_NAMES, VARIANT)
 N_BINS = 5
+ENVELOPE_TOL = 0.05
+"""How much the largest settle time of the two largest-error bins may exceed that of the
+bins below them (relative) and still count as a flat bound: about the spread of a bin's
+maximum between seeds (docs/variant.md)."""
 
 
 def sample_initial_poses(scenario: Scenario, n: int, max_offset: float, max_heading: float, seed: int) -> np.ndarray:
@@ -81,7 +91,7 @@ def t_max_bound(g: ADPGains, eps: float = 0.5) -> float:
 
 
 def _law(name: str, sc: Scenario):
-    return make_law(name, sc.adp, sc.bc)
+    return make_law(name, sc.adp, sc.bc, sc.nh)
 
 
 def _worker_init() -> None:
@@ -196,10 +206,195 @@ def _stats(s: np.ndarray) -> dict:
     return {"median": float(np.median(ok)), "p95": float(np.percentile(ok, 95)), "max": float(np.max(ok))}
 
 
-def summarize_fixed_time(st: FixedTimeStudy, sc: Scenario) -> dict:
-    """The study's JSON document: per controller and per bin of |z(0)|."""
+def envelope(bins: list[dict], tol: float = ENVELOPE_TOL, key: str = "max") -> dict:
+    """Does the settle-time upper bound grow with the initial error?
+
+    Compares the largest settle time (``key``: the sampled ``max`` or the
+    searched ``max_searched``) of the two largest-error bins with the
+    largest of the bins below them.  ``flat`` is None when some run never
+    settled (the bound is then the horizon, not a measurement) or a side is
+    empty; otherwise True when the upper maximum exceeds the lower one by at
+    most ``tol`` of it.
+    """
+    lower = [b[key] for b in bins[:-2] if b["n"]]
+    upper = [b[key] for b in bins[-2:] if b["n"]]
+    never = any(b["never"] for b in bins if b["n"])
+    basis = "searched" if key == "max_searched" else "sampled"
+    if never or not lower or not upper or None in lower or None in upper:
+        return {"basis": basis, "lower_max_s": None, "upper_max_s": None, "growth_s": None, "flat": None}
+    lo, up = max(lower), max(upper)
+    return {"basis": basis, "lower_max_s": lo, "upper_max_s": up, "growth_s": up - lo,
+            "flat": bool(up <= (1.0 + tol) * lo)}
+
+
+def bin_edges(st: FixedTimeStudy) -> np.ndarray:
+    """The N_BINS + 1 edges of the |z(0)| bins: equal widths from 0 to the largest |z(0)| of any controller."""
     allz = np.concatenate([z for z in st.z0.values() if z.size]) if st.z0 else np.zeros(0)
-    edges = np.linspace(0.0, float(allz.max()) if allz.size else 1.0, N_BINS + 1)
+    return np.linspace(0.0, float(allz.max()) if allz.size else 1.0, N_BINS + 1)
+
+
+def search_worst(
+    st: FixedTimeStudy,
+    sc: Scenario,
+    rounds: int = 4,
+    keep: int = 6,
+    per: int = 30,
+    workers: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
+    """Per controller and |z(0)| bin, the largest settle time found by a local search from the worst samples.
+
+    Returns ``{name: [{"max": seconds, "x0": [x, y, theta]}, ...]}``, one entry
+    per bin, ``x0`` the start pose that took longest (None: an empty bin).
+
+    A bin's maximum over 200-400 random poses is a noisy estimate of its
+    upper bound: the worst starts are rare.  Each round perturbs the
+    ``keep`` worst poses of every bin ``per`` times (steps shrinking by 0.6
+    a round), keeps the perturbed poses that stay inside the sampled set and
+    inside their bin, and keeps the worst.  The result is a lower bound on
+    each bin's supremum, and at least the sampled maximum.  Only for
+    controllers that settled from every sample of a complete sampled-mode
+    study (otherwise the bound is the horizon).  Deterministic for a seed.
+    """
+    names = [n for n in st.z0 if st.z0[n].size and not np.isnan(st.settle[n]).any()]
+    if st.mode != "sampled" or not st.complete or not names or rounds < 1:
+        return {}
+    edges = bin_edges(st)
+    x0 = sample_initial_poses(sc, st.samples, st.max_offset, st.max_heading, st.seed)
+    r0 = sc.make_reference().sample(0.0)
+    rng = np.random.default_rng([st.seed, 1])
+    workers = workers or min(2, os.cpu_count() or 1)
+    ex = ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) if workers > 1 else None
+    out = {}
+    try:
+        for ni, name in enumerate(names):
+            z0, settle = st.z0[name], st.settle[name]
+            which = np.clip(np.searchsorted(edges, z0, side="right") - 1, 0, N_BINS - 1)
+            best = []
+            for j in range(N_BINS):
+                idx = np.flatnonzero(which == j)
+                top = idx[np.argsort(-settle[idx], kind="stable")][:keep]
+                best.append((x0[top], settle[top]))
+            step = np.array([0.1 * st.max_offset, 0.1 * st.max_offset, 0.1 * st.max_heading])
+            for r in range(rounds):
+                P = np.concatenate([np.repeat(b[0], per, axis=0) for b in best])
+                B = np.concatenate([np.full(len(b[0]) * per, j) for j, b in enumerate(best)])
+                P = P + rng.normal(size=P.shape) * step
+                inside = (np.hypot(P[:, 0] - r0.x, P[:, 1] - r0.y) <= st.max_offset) & (
+                    np.abs(P[:, 2] - r0.theta) <= st.max_heading)
+                P, B = P[inside], B[inside]
+                parts = np.array_split(np.arange(len(P)), workers)
+                args = [(name, sc, P[i], st.horizon, st.mode, st.rate, st.saturate) for i in parts if i.size]
+                res = list(ex.map(_run_chunk, args) if ex else map(_run_chunk, args))
+                z = np.concatenate([a for a, _ in res])
+                s = np.concatenate([b for _, b in res])
+                s = np.where(np.isnan(s), np.inf, s)  # a start that never settles is the worst there is
+                ok = (z >= edges[B]) & ((z < edges[B + 1]) | ((B == N_BINS - 1) & (z <= edges[-1])))
+                for j in range(N_BINS):
+                    m = ok & (B == j)
+                    X, S = np.concatenate([best[j][0], P[m]]), np.concatenate([best[j][1], s[m]])
+                    o = np.argsort(-S, kind="stable")[:keep]
+                    best[j] = (X[o], S[o])
+                step = step * 0.6
+                if progress:
+                    progress(ni * rounds + r + 1, len(names) * rounds)
+            out[name] = [
+                {"max": None, "x0": None} if not b[1].size
+                else {"max": None if math.isinf(b[1][0]) else float(b[1][0]), "x0": [float(v) for v in b[0][0]]}
+                for b in best
+            ]
+    except KeyboardInterrupt:
+        if ex:
+            procs = list(getattr(ex, "_processes", {}).values())
+            ex.shutdown(wait=False, cancel_futures=True)
+            for p in procs:
+                p.terminate()
+            ex = None
+        raise
+    finally:
+        if ex:
+            ex.shutdown()
+    return out
+
+
+def _min_time_one(args):
+    sc, x0, horizon = args
+    from .core.min_time import guess_from_run, min_reach_time
+
+    limits = Limits()
+    guesses = []
+    for name in (VARIANT, "bc"):  # real laws' first entries are feasible, good starting points
+        r = simulate_sampled(_law(name, sc), sc.make_reference(), tuple(x0), horizon, 100.0, R=sc.adp.R, Q=sc.adp.Q,
+                             limits=limits)
+        inside = np.flatnonzero(r.err_norm < 0.05)
+        if inside.size:
+            guesses.append(guess_from_run(r.t, r.u, max(float(r.t[inside[0]]), 0.05), 40, limits))
+    return min_reach_time(sc.make_reference(), tuple(x0), guesses, limits) if guesses else None
+
+
+def physical_minimum(
+    st: FixedTimeStudy,
+    sc: Scenario,
+    k: int,
+    workers: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
+    """Per |z(0)| bin, the shortest time any controller within the base's limits needs to first reach |z| < 0.05.
+
+    Computed by direct optimal control (:mod:`adp_service.core.min_time`)
+    for the first ``k`` starts of the Monte Carlo; no settle time can be
+    shorter than a start's reach time.  Only for saturated studies (without
+    limits the time is as short as one likes).  About a second per start
+    and core.
+    """
+    if not st.saturate or k < 1:
+        return {}
+    k = min(k, st.samples)
+    x0 = sample_initial_poses(sc, st.samples, st.max_offset, st.max_heading, st.seed)[:k]
+    r0 = sc.make_reference().sample(0.0)
+    z0 = np.array([math.sqrt(sum(c * c for c in tracking_error(*p, r0.x, r0.y, r0.theta))) for p in x0])
+    T = np.full(k, np.nan)
+    workers = workers or min(2, os.cpu_count() or 1)
+    args = [(sc, p, st.horizon) for p in x0]
+    ex = ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) if workers > 1 else None
+    try:
+        for i, t in enumerate(ex.map(_min_time_one, args) if ex else map(_min_time_one, args)):
+            T[i] = np.nan if t is None else t
+            if progress:
+                progress(i + 1, k)
+    except KeyboardInterrupt:
+        if ex:
+            procs = list(getattr(ex, "_processes", {}).values())
+            ex.shutdown(wait=False, cancel_futures=True)
+            for p in procs:
+                p.terminate()
+            ex = None
+        raise
+    finally:
+        if ex:
+            ex.shutdown()
+    edges = bin_edges(st)
+    bins = []
+    for j, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
+        m = (z0 >= a) & ((z0 < b) if j < N_BINS - 1 else (z0 <= b))
+        ok = T[m][~np.isnan(T[m])]
+        bins.append({"n": int(m.sum()), "never": 0.0,
+                     "max": float(ok.max()) if ok.size else None,
+                     "median": float(np.median(ok)) if ok.size else None})
+    return {"samples": k, "unsolved": int(np.isnan(T).sum()), "steps": 40, "bins": bins, "envelope": envelope(bins),
+            "starts": [{"z0_norm": float(z), "time_s": None if np.isnan(t) else float(t)} for z, t in zip(z0, T)]}
+
+
+def summarize_fixed_time(st: FixedTimeStudy, sc: Scenario, searched: dict | None = None,
+                         minimum: dict | None = None) -> dict:
+    """The study's JSON document: per controller and per bin of |z(0)|.
+
+    ``searched`` (from :func:`search_worst`) adds each bin's ``max_searched``,
+    and the envelope is then judged on it; ``minimum`` (from
+    :func:`physical_minimum`) is stored as ``minimum_time``.
+    """
+    edges = bin_edges(st)
+    searched = searched or {}
     out = {
         "scenario": st.scenario,
         "variant": VARIANT,
@@ -213,6 +408,7 @@ def summarize_fixed_time(st: FixedTimeStudy, sc: Scenario) -> dict:
         "seed": st.seed,
         "complete": st.complete,
         "settle_threshold": 0.05,
+        "envelope_tol": ENVELOPE_TOL,
         "T_max_bound_s": t_max_bound(sc.adp),
         "bins": [[float(a), float(b)] for a, b in zip(edges[:-1], edges[1:])],
         "controllers": {},
@@ -223,12 +419,18 @@ def summarize_fixed_time(st: FixedTimeStudy, sc: Scenario) -> dict:
         for j, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
             m = (z0 >= a) & ((z0 < b) if j < N_BINS - 1 else (z0 <= b))
             bins.append({"n": int(m.sum()), "never": float(np.mean(np.isnan(s[m]))) if m.any() else None, **_stats(s[m])})
+            if name in searched:
+                bins[-1]["max_searched"] = searched[name][j]["max"]
+                bins[-1]["worst_x0"] = searched[name][j]["x0"]
         out["controllers"][name] = {
             "runs": int(z0.size),
             "settled_fraction": float(np.mean(~np.isnan(s))) if s.size else 0.0,
             "settle_s": _stats(s),
             "bins": bins,
+            "envelope": envelope(bins, key="max_searched" if name in searched else "max"),
         }
+    if minimum:
+        out["minimum_time"] = minimum
     return out
 
 
@@ -249,24 +451,45 @@ def format_fixed_time(d: dict) -> str:
         f"settle: |z| < {d['settle_threshold']} to the end of the horizon.  Bound (27), optimistic: "
         f"T_max >= {d['T_max_bound_s']:.1f} s",
         "",
-        f"{'controller':<22}{'runs':>6}{'settled':>9}{'median':>8}{'p95':>8}{'max':>8}   per |z(0)| bin: max settle (never %)",
+        f"bound: the largest settle time of the two largest-|z(0)| bins against the bins below "
+        f"(flat: at most {100 * d['envelope_tol']:g} % more), on the worst-case search where it ran",
+        "",
+        f"{'controller':<22}{'runs':>6}{'settled':>9}{'median':>8}{'p95':>8}{'max':>8}  {'bound':<14}"
+        "   per |z(0)| bin: max settle (never %)",
     ]
     bins = "  ".join(f"[{a:.2f},{b:.2f})" for a, b in d["bins"])
-    lines.append(" " * 69 + bins)
+    lines.append(" " * 85 + bins)
     for name, c in d["controllers"].items():
         s = c["settle_s"]
         per = "  ".join(
             (f"{_n(b['max'], 5)} ({100 * b['never']:.0f}%)" if b["n"] else "   n/a    ").ljust(13) for b in c["bins"]
         )
+        env = c["envelope"]
+        bound = ("n/a (never)" if env["flat"] is None
+                 else f"{'flat' if env['flat'] else 'grows'} {env['growth_s']:+.2f} s")
         lines.append(
             f"{labels.get(name, name):<22}{c['runs']:>6}{100 * c['settled_fraction']:>8.1f}%"
-            f"{_n(s['median'], 8)}{_n(s['p95'], 8)}{_n(s['max'], 8)}   {per}"
+            f"{_n(s['median'], 8)}{_n(s['p95'], 8)}{_n(s['max'], 8)}  {bound:<14}   {per}"
         )
+        if c["bins"] and "max_searched" in c["bins"][0]:
+            per = "  ".join(_n(b.get("max_searched"), 5).ljust(13) for b in c["bins"])
+            lines.append(f"{'  worst-case search':<85}{per}")
+    m = d.get("minimum_time")
+    if m:
+        env = m["envelope"]
+        bound = "n/a" if env["flat"] is None else f"{'flat' if env['flat'] else 'grows'} {env['growth_s']:+.2f} s"
+        per = "  ".join(_n(b["max"], 5).ljust(13) for b in m["bins"])
+        lines.append(f"{'any law (minimum)':<22}{m['samples']:>6}{'':>9}{'':>24}  {bound:<14}   {per}")
+        lines.append(f"  the shortest time to first reach |z| < 0.05 within the base's limits, by optimal control, "
+                     f"for the first {m['samples']} starts ({m['unsolved']} unsolved)")
     return "\n".join(lines)
 
 
-def plot_fixed_time(st: FixedTimeStudy, path) -> None:
-    """Settle time against |z(0)|, one panel per controller; never-settled runs drawn at the horizon."""
+def plot_fixed_time(st: FixedTimeStudy, path, searched: dict | None = None) -> None:
+    """Settle time against |z(0)|, one panel per controller; never-settled runs drawn at the horizon.
+
+    With ``searched``, each bin's worst case found by :func:`search_worst` is drawn as a step.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -283,6 +506,9 @@ def plot_fixed_time(st: FixedTimeStudy, path) -> None:
         ax.scatter(z0[ok], s[ok], s=4, alpha=0.5, label="settled")
         ax.scatter(z0[~ok], np.full((~ok).sum(), st.horizon), s=8, marker="x", color="tab:red", label="never")
         ax.axhline(st.horizon, color="0.6", lw=0.8, ls=":")
+        top = [b["max"] for b in (searched or {}).get(n, [])]
+        if top and None not in top:
+            ax.stairs(top, bin_edges(st), color="black", lw=1.0, label="worst found, per bin")
         ax.set_title(labels.get(n, n), fontsize=10)
         ax.set_xlabel("|z(0)|")
         ax.grid(alpha=0.3)

@@ -10,15 +10,16 @@ in the same run, so the ratio does not depend on the machine.
 Rows
 ----
 1. ``control_step``: one ADP fixed-time step for one robot with the paper-sim
-   gains (tracking error + law + forward-Euler weight update), us.
+   gains (tracking error + law + forward-Euler weight update), us; and the
+   same for the variant adp_fxt_nh, with its ratio to the faithful step.
 2. The naive numpy version of the same step (tracking error with numpy
    arrays, ``matrix_form.adp_matrix``, numpy weight update), us, and the
    ratio naive / fast.
 3. ``batch_step`` over N = 1000 robots, us per robot, against a scalar loop of
    ``control_step`` over the same 1000 robots.
 4. ``simulate_sampled`` of the 60 s paper-sim scenario at 100 Hz for BC,
-   ADP-UUB and ADP fixed-time (with ``Limits()``: unsaturated it diverges at
-   100 Hz), s per run.
+   ADP-UUB, ADP fixed-time and the variant (both with ``Limits()``:
+   unsaturated the fixed-time law diverges at 100 Hz), s per run.
 5. ``simulate_continuous`` of paper-sim and paper-exp, three controllers each,
    default tolerances, total s.
 """
@@ -36,6 +37,7 @@ import numpy as np
 
 from adp_service.core import (
     LAW_NAMES,
+    VARIANT,
     ADPFixedTime,
     Limits,
     batch_step,
@@ -148,11 +150,20 @@ def bench_single(batches: int, per_batch: int) -> list[Row]:
         for _ in range(per_batch):
             naive_step(gains, pose, ref, W, DT)
 
+    variant = make_law(VARIANT, gains, None)
+
+    def variant_batch():
+        for _ in range(per_batch):
+            control_step(variant, pose, ref, W, DT)
+
     f = _timed(fast_batch, batches) / per_batch / 1e3
+    nh = _timed(variant_batch, batches) / per_batch / 1e3
     n = _timed(naive_batch, max(batches // 2, 5)) / per_batch / 1e3
     ratio = float(np.median(n) / np.median(f))
     return [
         _row("1 control_step, 1 robot (adp_fxt)", f, "us", 15.0),
+        _row(f"  control_step, 1 robot ({VARIANT})", nh, "us", 15.0,
+             f"variant/faithful = {np.median(nh) / np.median(f):.2f}x"),
         _row("2 naive numpy step (baseline)", n, "us", None, f"naive/fast = {ratio:.1f}x"),
     ]
 
@@ -183,9 +194,9 @@ def bench_batch(batches: int, n_robots: int = 1000) -> list[Row]:
 def bench_sampled(repeats: int) -> list[Row]:
     sc = get_scenario("paper-sim")
     rows = []
-    for name in LAW_NAMES:
+    for name in (*LAW_NAMES, VARIANT):
         law = make_law(name, sc.adp, sc.bc)
-        limits = Limits() if name == "adp_fxt" else None
+        limits = Limits() if name in ("adp_fxt", VARIANT) else None
 
         def run():
             return simulate_sampled(law, sc.make_reference(), sc.x0, sc.duration, 100.0, R=sc.adp.R, Q=sc.adp.Q, limits=limits)

@@ -14,6 +14,10 @@ from adp_service.study import (
     sample_initial_poses,
     summarize_fixed_time,
     t_max_bound,
+    envelope,
+    FixedTimeStudy,
+    search_worst,
+    physical_minimum,
 )
 from adp_service.core.scenarios import ParamsError
 
@@ -71,6 +75,66 @@ def test_variant_beats_baselines_on_a_sample():
     assert d["adp_fxt_nh"]["settle_s"]["p95"] < min(d["bc"]["settle_s"]["p95"], d["adp_fxt"]["settle_s"]["p95"])
 
 
+def _synthetic(z0, settle):
+    z0, settle = np.asarray(z0, float), np.asarray(settle, float)
+    return FixedTimeStudy("paper-exp", "sampled", 100.0, True, 30.0, z0.size, 1.0, math.pi / 2, 0,
+                          {"x": z0}, {"x": settle}, True)
+
+
+def test_envelope_tells_a_plateau_from_a_growing_bound():
+    z0 = np.linspace(0.01, 1.8, 400)
+    growing = summarize_fixed_time(_synthetic(z0, 1.0 + 3.0 * z0), SC)["controllers"]["x"]["envelope"]
+    assert growing["flat"] is False and growing["growth_s"] == pytest.approx(3.0 * (1.8 - 1.08), abs=0.05)
+    plateau = summarize_fixed_time(_synthetic(z0, np.minimum(4.0 * z0, 4.0)), SC)["controllers"]["x"]["envelope"]
+    assert plateau["flat"] is True and plateau["growth_s"] == pytest.approx(0.0)
+    never = 1.0 + 0.0 * z0
+    never[-1] = np.nan
+    assert summarize_fixed_time(_synthetic(z0, never), SC)["controllers"]["x"]["envelope"]["flat"] is None
+    # the tolerance: 5 % above the lower bins is still flat, 6 % is not
+    b = [{"n": 1, "never": 0.0, "max": m} for m in (1.0, 2.0, 4.0)]
+    assert envelope(b + [{"n": 1, "never": 0.0, "max": 4.2}] * 2)["flat"] is True
+    assert envelope(b + [{"n": 1, "never": 0.0, "max": 4.24}] * 2)["flat"] is False
+
+
+def test_worst_case_search_only_raises_bin_maxima_and_is_deterministic():
+    st = study(["bc", "feedforward"], n=80, seed=4)
+    a = search_worst(st, SC, rounds=2, keep=3, per=8, workers=1)
+    assert set(a) == {"bc"}  # feed-forward never settles: its bound is the horizon, nothing to search
+    d = summarize_fixed_time(st, SC, a)["controllers"]["bc"]
+    sampled = [b["max"] for b in d["bins"] if b["n"]]
+    found = [b["max_searched"] for b in d["bins"] if b["n"]]
+    assert all(f >= m for f, m in zip(found, sampled)) and any(f > m for f, m in zip(found, sampled))
+    assert d["envelope"]["basis"] == "searched"
+    assert search_worst(st, SC, rounds=2, keep=3, per=8, workers=1) == a
+
+
+@pytest.mark.parametrize("scn", ["paper-sim", "paper-exp"])
+def test_variant_worst_case_found_is_under_five_seconds(scn):
+    """The first design's worst cases were 8.7 s (sim) and 7.9 s (exp); searched, the variant's stay under 5 s."""
+    sc = get_scenario(scn)
+    st = run_fixed_time(sc, 300, 1.0, math.pi / 2, "sampled", 100.0, True, 5, controllers=["adp_fxt_nh"], workers=2)
+    c = summarize_fixed_time(st, sc, search_worst(st, sc, rounds=3, keep=4, per=20))["controllers"]["adp_fxt_nh"]
+    assert c["settled_fraction"] == 1.0
+    assert max(b["max_searched"] for b in c["bins"]) < 5.0, c["bins"]
+
+
+def test_no_law_settles_before_the_physical_minimum():
+    st = study(["bc", "adp_fxt_nh"], n=40, seed=2)
+    m = physical_minimum(st, SC, 3, workers=1)
+    assert m["samples"] == 3 and m["unsolved"] == 0 and sum(b["n"] for b in m["bins"]) == 3
+    for i, start in enumerate(m["starts"]):
+        assert start["z0_norm"] == pytest.approx(st.z0["bc"][i])
+        assert 0 < start["time_s"] <= min(st.settle["bc"][i], st.settle["adp_fxt_nh"][i])
+    assert physical_minimum(st._replace(saturate=False), SC, 3, workers=1) == {}
+
+
+def test_bc_bound_grows_on_the_experiment():
+    """The envelope test can say no: BC's worst case rises bin after bin on paper-exp."""
+    st = run_fixed_time(SC, 300, 1.0, math.pi / 2, "sampled", 100.0, True, 5, controllers=["bc"], workers=2)
+    c = summarize_fixed_time(st, SC, search_worst(st, SC, rounds=3, keep=4, per=20))["controllers"]["bc"]
+    assert c["envelope"]["flat"] is False and c["envelope"]["growth_s"] > 0.5
+
+
 def test_t_max_bound_formula():
     g = SC.adp  # alpha_min = 0.1, beta_min = 0.3, p/q = 17/19
     delta = 2 ** (36 / 38) * 0.1
@@ -124,6 +188,41 @@ def test_ctrl_c_leaves_partial_results_written(tmp_path):
     d = json.loads(out.read_text())
     assert d["complete"] is False and d["samples"] == 4000
     assert sum(c["runs"] for c in d["controllers"].values()) < 4 * 4000
+    time.sleep(0.5)
+    alive = subprocess.run(["pgrep", "-g", str(p.pid)], capture_output=True, text=True).stdout.split()
+    assert alive == []
+
+
+def test_ctrl_c_in_the_worst_case_search_keeps_the_monte_carlo(tmp_path):
+    """Interrupted after the Monte Carlo, during the search: exit 130, every sample reported, no searched maxima."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "part.json"
+    p = subprocess.Popen([sys.executable, "-m", "adp_service.cli", "study", "fixed-time", "--samples", "200",
+                          "--saturate", "--controllers", "bc", "--search-rounds", "50", "--json", str(out),
+                          "--out", str(tmp_path)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, text=True)
+    try:
+        for line in p.stderr:
+            if "worst-case search [" in line:
+                break
+        assert p.poll() is None, "the study finished before it could be interrupted"
+        os.killpg(p.pid, signal.SIGINT)
+        _, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 130, err
+    assert "interrupted after the Monte Carlo" in err
+    d = json.loads(out.read_text())
+    c = d["controllers"]["bc"]
+    assert d["complete"] is False and c["runs"] == 200 and c["settled_fraction"] == 1.0
+    assert all("max_searched" not in b for b in c["bins"]) and c["envelope"]["basis"] == "sampled"
     time.sleep(0.5)
     alive = subprocess.run(["pgrep", "-g", str(p.pid)], capture_output=True, text=True).stdout.split()
     assert alive == []
