@@ -282,7 +282,7 @@ def cmd_study(a) -> int:
         d = sd.summarize_fixed_time(res, sc, searched, minimum)
         print(sd.format_fixed_time(d))
         if any(z.size for z in res.z0.values()):
-            sd.plot_fixed_time(res, out / "settle_vs_initial_error.png", searched)
+            sd.plot_fixed_time(res, out / "settle_vs_initial_error.png", searched, minimum)
             print(f"\nwrote {out / 'settle_vs_initial_error.png'}")
         if json_path:
             _write_json(json_path, d)

@@ -58,8 +58,8 @@ STUDY_LAWS = (*LAW_NAMES, VARIANT)
 N_BINS = 5
 ENVELOPE_TOL = 0.05
 """How much the largest settle time of the two largest-error bins may exceed that of the
-bins below them (relative) and still count as a flat bound: about the spread of a bin's
-maximum between seeds (docs/variant.md)."""
+bins below them (relative) and still count as a flat bound: a margin for what is left of
+the sampling noise after the worst-case search (docs/variant.md)."""
 
 
 def sample_initial_poses(scenario: Scenario, n: int, max_offset: float, max_heading: float, seed: int) -> np.ndarray:
@@ -218,7 +218,7 @@ def envelope(bins: list[dict], tol: float = ENVELOPE_TOL, key: str = "max") -> d
     """
     lower = [b[key] for b in bins[:-2] if b["n"]]
     upper = [b[key] for b in bins[-2:] if b["n"]]
-    never = any(b["never"] for b in bins if b["n"])
+    never = any(b["never"] or b.get("searched_never") for b in bins if b["n"])
     basis = "searched" if key == "max_searched" else "sampled"
     if never or not lower or not upper or None in lower or None in upper:
         return {"basis": basis, "lower_max_s": None, "upper_max_s": None, "growth_s": None, "flat": None}
@@ -244,8 +244,10 @@ def search_worst(
 ) -> dict:
     """Per controller and |z(0)| bin, the largest settle time found by a local search from the worst samples.
 
-    Returns ``{name: [{"max": seconds, "x0": [x, y, theta]}, ...]}``, one entry
-    per bin, ``x0`` the start pose that took longest (None: an empty bin).
+    Returns ``{name: [{"max": seconds, "never": bool, "x0": [x, y, theta]}, ...]}``,
+    one entry per bin, ``x0`` the start pose that took longest (None: an
+    empty bin); ``never``: the search found a start that does not settle
+    within the horizon (``max`` is then None).
 
     A bin's maximum over 200-400 random poses is a noisy estimate of its
     upper bound: the worst starts are rare.  Each round perturbs the
@@ -299,8 +301,9 @@ def search_worst(
                 if progress:
                     progress(ni * rounds + r + 1, len(names) * rounds)
             out[name] = [
-                {"max": None, "x0": None} if not b[1].size
-                else {"max": None if math.isinf(b[1][0]) else float(b[1][0]), "x0": [float(v) for v in b[0][0]]}
+                {"max": None, "never": False, "x0": None} if not b[1].size
+                else {"max": None if math.isinf(b[1][0]) else float(b[1][0]), "never": bool(math.isinf(b[1][0])),
+                      "x0": [float(v) for v in b[0][0]]}
                 for b in best
             ]
     except KeyboardInterrupt:
@@ -421,6 +424,7 @@ def summarize_fixed_time(st: FixedTimeStudy, sc: Scenario, searched: dict | None
             bins.append({"n": int(m.sum()), "never": float(np.mean(np.isnan(s[m]))) if m.any() else None, **_stats(s[m])})
             if name in searched:
                 bins[-1]["max_searched"] = searched[name][j]["max"]
+                bins[-1]["searched_never"] = searched[name][j]["never"]
                 bins[-1]["worst_x0"] = searched[name][j]["x0"]
         out["controllers"][name] = {
             "runs": int(z0.size),
@@ -472,7 +476,8 @@ def format_fixed_time(d: dict) -> str:
             f"{_n(s['median'], 8)}{_n(s['p95'], 8)}{_n(s['max'], 8)}  {bound:<14}   {per}"
         )
         if c["bins"] and "max_searched" in c["bins"][0]:
-            per = "  ".join(_n(b.get("max_searched"), 5).ljust(13) for b in c["bins"])
+            per = "  ".join(("never" if b.get("searched_never") else _n(b.get("max_searched"), 5)).rjust(5).ljust(13)
+                            for b in c["bins"])
             lines.append(f"{'  worst-case search':<85}{per}")
     m = d.get("minimum_time")
     if m:
@@ -485,10 +490,11 @@ def format_fixed_time(d: dict) -> str:
     return "\n".join(lines)
 
 
-def plot_fixed_time(st: FixedTimeStudy, path, searched: dict | None = None) -> None:
+def plot_fixed_time(st: FixedTimeStudy, path, searched: dict | None = None, minimum: dict | None = None) -> None:
     """Settle time against |z(0)|, one panel per controller; never-settled runs drawn at the horizon.
 
-    With ``searched``, each bin's worst case found by :func:`search_worst` is drawn as a step.
+    With ``searched``, each bin's worst case found by :func:`search_worst` is drawn as a step;
+    with ``minimum`` (:func:`physical_minimum`), the shortest possible worst case per bin, dashed.
     """
     import matplotlib
 
@@ -509,6 +515,9 @@ def plot_fixed_time(st: FixedTimeStudy, path, searched: dict | None = None) -> N
         top = [b["max"] for b in (searched or {}).get(n, [])]
         if top and None not in top:
             ax.stairs(top, bin_edges(st), color="black", lw=1.0, label="worst found, per bin")
+        low = [b["max"] for b in (minimum or {}).get("bins", [])]
+        if low and None not in low:
+            ax.stairs(low, bin_edges(st), color="tab:red", lw=1.0, ls="--", label="fastest possible worst, per bin")
         ax.set_title(labels.get(n, n), fontsize=10)
         ax.set_xlabel("|z(0)|")
         ax.grid(alpha=0.3)

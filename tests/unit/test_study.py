@@ -94,6 +94,11 @@ def test_envelope_tells_a_plateau_from_a_growing_bound():
     b = [{"n": 1, "never": 0.0, "max": m} for m in (1.0, 2.0, 4.0)]
     assert envelope(b + [{"n": 1, "never": 0.0, "max": 4.2}] * 2)["flat"] is True
     assert envelope(b + [{"n": 1, "never": 0.0, "max": 4.24}] * 2)["flat"] is False
+    # a start the worst-case search found that never settles: no bound to judge
+    s = [{**x, "max_searched": x["max"], "searched_never": False} for x in b + [{"n": 1, "never": 0.0, "max": 4.0}] * 2]
+    assert envelope(s, key="max_searched")["flat"] is True
+    s[1] = {**s[1], "max_searched": None, "searched_never": True}
+    assert envelope(s, key="max_searched")["flat"] is None
 
 
 def test_worst_case_search_only_raises_bin_maxima_and_is_deterministic():

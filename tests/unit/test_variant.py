@@ -59,8 +59,8 @@ def test_variant_is_the_faithful_law_bounded_in_w_plus_the_completion():
 def test_bounding_the_faithful_turn_removes_the_backwards_run():
     """The start that took the first design 8.7 s: the faithful w_o's sign (that of z_x = -0.05) turned
     the robot away, to z_theta = pi, where it reversed for 5 s.  Bounded, it settles in under 5 s.
-    (The first design's lateral term was linear; with ky = 8, ktheta = 3 and |z_y| < 1 the tanh form
-    differs from it by under 3 % here.)"""
+    (The first design's lateral term was linear, 8 z_y; the 3 tanh(8 z_y / 3) here is smaller far from
+    the path, and the unbounded faithful turn still takes the robot round on its own.)"""
     sc = get_scenario("paper-sim")
     r0 = sc.make_reference().sample(0.0)
     zx, zy, zt = -0.05, 0.99, 1.40
