@@ -50,7 +50,7 @@ NonNeg = Annotated[float, Meta(ge=0.0, le=1e12)]
 Text = Annotated[str, Meta(max_length=512)]
 
 
-class _Header(msgspec.Struct, array_like=True, frozen=True, gc=False, tag_field="type"):
+class _Header(msgspec.Struct, array_like=True, frozen=True, gc=False, tag_field="type", forbid_unknown_fields=True):
     schema: Annotated[int, Meta(ge=0, le=255)]
     robot: RobotId
     seq: Seq

@@ -172,8 +172,7 @@ def defects(draw, kind: str, robot_key: bool, event_key: bool = False, typed: bo
         bad = draw(st.sampled_from(["x", None, [1.0], {"a": 1}] if pos in FLOATS[kind] else [None, [1.0], {"a": 1}, 1.5]))
         return name, _set(kind, pos, bad), both("invalid")
     if name == "tag":
-        # (not an extra trailing field: msgspec ignores those in array-like structs, by design)
-        how = draw(st.sampled_from(["unknown", "missing", "map", "no_tag"]))
+        how = draw(st.sampled_from(["unknown", "missing", "map", "no_tag", "extra"]))
 
         def build(now, how=how):
             a = as_list(valid(kind, now))
@@ -183,6 +182,8 @@ def defects(draw, kind: str, robot_key: bool, event_key: bool = False, typed: bo
                 a = a[:5]
             elif how == "no_tag":
                 a = a[1:]
+            elif how == "extra":
+                a = a + [0.0]
             else:
                 return raw(dict(zip(map(str, range(len(a))), a)))
             return raw(a)

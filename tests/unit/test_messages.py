@@ -53,6 +53,8 @@ def raw(*fields):
         (raw("pose", 1, "bad id!", 1, 1.0, 0.0, 0.0, 0.0, 1.0), "invalid"),
         (raw("nope", 1, "qbot1", 1, 1.0, 0.0, 0.0, 0.0, 1.0), "invalid"),
         (raw("pose", 1, "qbot1", -1, 1.0, 0.0, 0.0, 0.0, 1.0), "invalid"),
+        (raw("pose", 1, "qbot1", 1, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0), "invalid"),  # an extra trailing field
+        (raw("pose", 1, "qbot1", 1, 1.0, 0.0, 0.0, 0.0), "invalid"),  # one missing
     ],
 )
 def test_bad_payloads_rejected_with_reason(payload, reason):
