@@ -10,6 +10,7 @@ from __future__ import annotations
 import itertools
 import math
 import os
+from contextlib import contextmanager
 from concurrent.futures import ProcessPoolExecutor
 from typing import Callable, Iterable, NamedTuple
 
@@ -101,6 +102,25 @@ def _worker_init() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+@contextmanager
+def _pool(workers: int):
+    """A process pool (None for one worker) whose workers are ended, not waited for, on KeyboardInterrupt."""
+    ex = ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) if workers > 1 else None
+    try:
+        yield ex
+    except KeyboardInterrupt:
+        if ex:
+            procs = list(getattr(ex, "_processes", {}).values())
+            ex.shutdown(wait=False, cancel_futures=True)
+            for p in procs:  # do not leave a chunk computing for nobody
+                p.terminate()
+            ex = None
+        raise
+    finally:
+        if ex:
+            ex.shutdown()
+
+
 def _run_chunk(args):
     name, sc, x0, horizon, mode, rate, saturate = args
     law = _law(name, sc)
@@ -170,28 +190,19 @@ def run_fixed_time(
     complete = True
     total = len(jobs) * c
     finished = 0
-    ex = ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) if workers > 1 else None
+    args = [(n, sc, x0[i : i + c], horizon, mode, rate, saturate) for n, i in jobs]
     try:
-        args = [(n, sc, x0[i : i + c], horizon, mode, rate, saturate) for n, i in jobs]
-        results = ex.map(_run_chunk, args) if ex else map(_run_chunk, args)
-        for (name, i), (zz, ss) in zip(jobs, results):
-            z0[name][i : i + c] = zz
-            settle[name][i : i + c] = ss
-            done_mask[name][i : i + c] = True
-            finished += c
-            if progress:
-                progress(min(finished, total), total)
+        with _pool(workers) as ex:
+            results = ex.map(_run_chunk, args) if ex else map(_run_chunk, args)
+            for (name, i), (zz, ss) in zip(jobs, results):
+                z0[name][i : i + c] = zz
+                settle[name][i : i + c] = ss
+                done_mask[name][i : i + c] = True
+                finished += c
+                if progress:
+                    progress(min(finished, total), total)
     except KeyboardInterrupt:
         complete = False
-        if ex:
-            procs = list(getattr(ex, "_processes", {}).values())
-            ex.shutdown(wait=False, cancel_futures=True)
-            for p in procs:  # do not leave a chunk computing for nobody
-                p.terminate()
-            ex = None
-    finally:
-        if ex:
-            ex.shutdown()
     for n in controllers:
         m = done_mask[n]
         z0[n], settle[n] = z0[n][m], settle[n][m]
@@ -266,9 +277,8 @@ def search_worst(
     r0 = sc.make_reference().sample(0.0)
     rng = np.random.default_rng([st.seed, 1])
     workers = workers or min(2, os.cpu_count() or 1)
-    ex = ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) if workers > 1 else None
     out = {}
-    try:
+    with _pool(workers) as ex:
         for ni, name in enumerate(names):
             z0, settle = st.z0[name], st.settle[name]
             which = np.clip(np.searchsorted(edges, z0, side="right") - 1, 0, N_BINS - 1)
@@ -306,17 +316,6 @@ def search_worst(
                       "x0": [float(v) for v in b[0][0]]}
                 for b in best
             ]
-    except KeyboardInterrupt:
-        if ex:
-            procs = list(getattr(ex, "_processes", {}).values())
-            ex.shutdown(wait=False, cancel_futures=True)
-            for p in procs:
-                p.terminate()
-            ex = None
-        raise
-    finally:
-        if ex:
-            ex.shutdown()
     return out
 
 
@@ -359,23 +358,11 @@ def physical_minimum(
     T = np.full(k, np.nan)
     workers = workers or min(2, os.cpu_count() or 1)
     args = [(sc, p, st.horizon) for p in x0]
-    ex = ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) if workers > 1 else None
-    try:
+    with _pool(workers) as ex:
         for i, t in enumerate(ex.map(_min_time_one, args) if ex else map(_min_time_one, args)):
             T[i] = np.nan if t is None else t
             if progress:
                 progress(i + 1, k)
-    except KeyboardInterrupt:
-        if ex:
-            procs = list(getattr(ex, "_processes", {}).values())
-            ex.shutdown(wait=False, cancel_futures=True)
-            for p in procs:
-                p.terminate()
-            ex = None
-        raise
-    finally:
-        if ex:
-            ex.shutdown()
     edges = bin_edges(st)
     bins = []
     for j, (a, b) in enumerate(zip(edges[:-1], edges[1:])):

@@ -168,8 +168,11 @@ def test_rate_check_flags_the_stiff_faithful_law_and_passes_bc():
     assert ok, msg
 
 
-def test_ctrl_c_leaves_partial_results_written(tmp_path):
-    """SIGINT to the whole process group mid-study: exit 130, partial JSON marked incomplete, no worker left."""
+def _interrupted_study(tmp_path, args, wait):
+    """Run ``study fixed-time ARGS``, SIGINT its whole process group once ``wait(p)`` returns.
+
+    Returns (exit code, stderr, the JSON written); asserts that no process of the group is left.
+    """
     import json
     import os
     import signal
@@ -178,56 +181,46 @@ def test_ctrl_c_leaves_partial_results_written(tmp_path):
     import time
 
     out = tmp_path / "part.json"
-    p = subprocess.Popen([sys.executable, "-m", "adp_service.cli", "study", "fixed-time", "--samples", "4000",
-                          "--saturate", "--json", str(out), "--out", str(tmp_path)],
+    p = subprocess.Popen([sys.executable, "-m", "adp_service.cli", "study", "fixed-time", *args, "--json", str(out),
+                          "--out", str(tmp_path)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, text=True)
     try:
-        time.sleep(5.0)  # start-up and the first chunks; the whole study takes far longer
+        wait(p)
         assert p.poll() is None, "the study finished before it could be interrupted"
         os.killpg(p.pid, signal.SIGINT)
         _, err = p.communicate(timeout=30)
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
-    assert p.returncode == 130, err
-    d = json.loads(out.read_text())
-    assert d["complete"] is False and d["samples"] == 4000
-    assert sum(c["runs"] for c in d["controllers"].values()) < 4 * 4000
     time.sleep(0.5)
     alive = subprocess.run(["pgrep", "-g", str(p.pid)], capture_output=True, text=True).stdout.split()
     assert alive == []
+    return p.returncode, err, json.loads(out.read_text())
+
+
+def test_ctrl_c_leaves_partial_results_written(tmp_path):
+    """SIGINT to the whole process group mid-study: exit 130, partial JSON marked incomplete, no worker left."""
+    import time
+
+    # start-up and the first chunks; the whole study takes far longer
+    rc, err, d = _interrupted_study(tmp_path, ["--samples", "4000", "--saturate"], lambda p: time.sleep(5.0))
+    assert rc == 130, err
+    assert d["complete"] is False and d["samples"] == 4000
+    assert sum(c["runs"] for c in d["controllers"].values()) < 4 * 4000
 
 
 def test_ctrl_c_in_the_worst_case_search_keeps_the_monte_carlo(tmp_path):
     """Interrupted after the Monte Carlo, during the search: exit 130, every sample reported, no searched maxima."""
-    import json
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
 
-    out = tmp_path / "part.json"
-    p = subprocess.Popen([sys.executable, "-m", "adp_service.cli", "study", "fixed-time", "--samples", "200",
-                          "--saturate", "--controllers", "bc", "--search-rounds", "50", "--json", str(out),
-                          "--out", str(tmp_path)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, text=True)
-    try:
+    def in_search(p):
         for line in p.stderr:
             if "worst-case search [" in line:
-                break
-        assert p.poll() is None, "the study finished before it could be interrupted"
-        os.killpg(p.pid, signal.SIGINT)
-        _, err = p.communicate(timeout=30)
-    finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-    assert p.returncode == 130, err
+                return
+
+    rc, err, d = _interrupted_study(
+        tmp_path, ["--samples", "200", "--saturate", "--controllers", "bc", "--search-rounds", "50"], in_search)
+    assert rc == 130, err
     assert "interrupted after the Monte Carlo" in err
-    d = json.loads(out.read_text())
     c = d["controllers"]["bc"]
     assert d["complete"] is False and c["runs"] == 200 and c["settled_fraction"] == 1.0
     assert all("max_searched" not in b for b in c["bins"]) and c["envelope"]["basis"] == "sampled"
-    time.sleep(0.5)
-    alive = subprocess.run(["pgrep", "-g", str(p.pid)], capture_output=True, text=True).stdout.split()
-    assert alive == []
