@@ -104,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(sampled mode; default 4, 0: off)")
     f.add_argument("--min-time", type=int, default=0, metavar="K",
                    help="also estimate, for the first K starts, the shortest time any controller within the base's "
-                        "limits needs to reach |z| < 0.05 (optimal control, about 1 s per start and core; "
+                        "limits needs to reach |z| < 0.05 (optimal control, 3-4 s per start and core; "
                         "needs --saturate; default 0: off)")
     f.add_argument("--json", metavar="PATH", help="write the results as JSON (also on Ctrl-C, with what was done)")
     f.add_argument("--out", metavar="DIR", help="folder for the settle-time plot (default out/study-<scenario>)")

@@ -346,8 +346,7 @@ def physical_minimum(
     Computed by direct optimal control (:mod:`adp_service.core.min_time`)
     for the first ``k`` starts of the Monte Carlo; no settle time can be
     shorter than a start's reach time.  Only for saturated studies (without
-    limits the time is as short as one likes).  About a second per start
-    and core.
+    limits the time is as short as one likes).  3-4 s per start and core.
     """
     if not st.saturate or k < 1:
         return {}
