@@ -14,13 +14,15 @@ from typing import Annotated, Literal
 
 import msgspec
 
-__all__ = ["Positive", "Finite", "Diag2", "Diag3", "Diag6", "ADPGains", "BCGains", "NHGains"]
+__all__ = ["Positive", "NonNegative", "Finite", "Diag2", "Diag3", "Diag6", "ADPGains", "BCGains", "NHGains"]
 
 _BIG = 1e12
 Finite = Annotated[float, msgspec.Meta(ge=-sys.float_info.max, le=sys.float_info.max)]
 """A float that rejects NaN and infinities."""
 Positive = Annotated[float, msgspec.Meta(gt=0.0, le=_BIG)]
 """A strictly positive, finite float (a diagonal entry of a positive definite matrix)."""
+NonNegative = Annotated[float, msgspec.Meta(ge=0.0, le=_BIG)]
+"""A finite float >= 0 (a gain that 0 switches off)."""
 Diag2 = tuple[Positive, Positive]
 Diag3 = tuple[Positive, Positive, Positive]
 Diag6 = tuple[Positive, Positive, Positive, Positive, Positive, Positive]
@@ -92,7 +94,7 @@ class NHGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=T
     Attributes
     ----------
     kx : float
-        Along-track injection into v: ``kx z_x`` (1/s), Kanayama's ``-kx z_x^2``.
+        Along-track injection into v: ``kx z_x`` (1/s), Kanayama's ``-kx z_x^2``; 0 switches it off.
     ky : float
         Lateral-error injection into w, ``v_r ktheta tanh(ky z_y / ktheta)``:
         ``ky v_r z_y`` near the path (1/m^2), at most ``ktheta v_r`` far from
@@ -108,7 +110,7 @@ class NHGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=T
         direction.  About the base's largest turn rate.
     """
 
-    kx: Positive = 2.0
+    kx: NonNegative = 2.0
     ky: Positive = 100.0
     ktheta: Positive = 20.0
     w_bound: Positive = 3.0

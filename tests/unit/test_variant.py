@@ -67,7 +67,7 @@ def test_bounding_the_faithful_turn_removes_the_backwards_run():
     th = r0.theta - zt
     x0 = (r0.x - (math.cos(th) * zx - math.sin(th) * zy), r0.y - (math.sin(th) * zx + math.cos(th) * zy), th)
     runs = {}
-    first = NHGains(kx=1e-12, ky=8.0, ktheta=3.0, w_bound=1e12)  # the first design: no kx, w_o unbounded
+    first = NHGains(kx=0.0, ky=8.0, ktheta=3.0, w_bound=1e12)  # the first design: no kx, w_o unbounded
     for label, nh in (("bounded", NHGains()), ("unbounded", first)):
         r = simulate_sampled(make_law("adp_fxt_nh", sc.adp, sc.bc, nh), sc.make_reference(), x0, 30.0, 100.0,
                              R=sc.adp.R, Q=sc.adp.Q, limits=Limits())
