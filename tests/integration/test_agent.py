@@ -61,8 +61,16 @@ def test_agent_drives_the_kobuki_replies_with_encoder_odometry_and_stops_on_its_
         assert rate(mid, lambda p: p.theta) == pytest.approx(0.5, rel=0.03)
         still = ctl.latest()
         ctl.wait_still()
-        # the replies carry the Kobuki's encoder odometry (start pose 0, 0, 0: the same frame as the poses)
-        wait_for(lambda: ctl.links[-1].stamp > still.capture_time + 0.3, 5, "fresh LinkStats")
+        # the replies carry the Kobuki's encoder odometry (start pose 0, 0, 0: the same frame as the poses).
+        # Compare once two LinkStats in a row carry the same odometry: a LinkStats published while the
+        # base was still finishing the turn (5 Hz stats) can be 0.01 rad short, the tolerance itself.
+        def odometry_settled():
+            last = ctl.links[-2:]
+            return (len(last) == 2 and last[-1].stamp > still.capture_time + 0.3
+                    and (last[0].odom_x, last[0].odom_y, last[0].odom_theta)
+                    == (last[1].odom_x, last[1].odom_y, last[1].odom_theta))
+
+        wait_for(odometry_settled, 5, "LinkStats with settled odometry")
         link = ctl.links[-1]
         end = ctl.latest()
         assert (link.odom_x, link.odom_y, link.odom_theta) == pytest.approx((end.x, end.y, end.theta), abs=0.01)
