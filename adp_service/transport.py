@@ -39,6 +39,7 @@ from .config import Config, ConfigError
 __all__ = [
     "zenoh_config",
     "open_session",
+    "undeclare_all",
     "node_config_file",
     "router_config",
     "open_router",
@@ -118,6 +119,15 @@ def _endpoints(cfg: Config, node: str) -> tuple[list[str], list[str]]:
     if z.mode == "client":
         return [], list(z.connect) or others
     return ([own] if own else []), others + list(z.connect)
+
+
+def undeclare_all(*handles) -> None:
+    """Undeclare Zenoh subscribers, publishers and tokens, best effort: the session may be closing already."""
+    for h in handles:
+        try:
+            h.undeclare()
+        except Exception:
+            pass
 
 
 def open_session(cfg: Config, node: str):

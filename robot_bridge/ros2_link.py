@@ -30,6 +30,7 @@ import threading
 import time
 
 from adp_service.config import RobotConfig
+from adp_service.transport import undeclare_all
 
 from . import ros2
 from .adapter import Frame, RobotLink
@@ -135,8 +136,4 @@ class Ros2Link(RobotLink):
                 "watchdog": False, "stopped": stopped, "stamp": o.stamp, "v": o.v, "w": o.w}
 
     def close(self) -> None:
-        for h in (self.sub, self.pub):
-            try:
-                h.undeclare()
-            except Exception:
-                pass
+        undeclare_all(self.sub, self.pub)

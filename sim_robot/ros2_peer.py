@@ -28,6 +28,7 @@ import threading
 import time
 from collections import Counter
 
+from adp_service.transport import undeclare_all
 from robot_bridge import ros2
 
 from .base import BaseParams, SimBase
@@ -170,11 +171,7 @@ class Ros2Peer:
 
     def close(self) -> None:
         """Undeclare the subscriber and publisher."""
-        for h in (self.sub, self.pub):
-            try:
-                h.undeclare()
-            except Exception:
-                pass
+        undeclare_all(self.sub, self.pub)
 
 
 def main(argv: list[str] | None = None) -> int:

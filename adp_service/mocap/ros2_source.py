@@ -16,6 +16,7 @@ from __future__ import annotations
 import re
 
 from adp_service.config import ConfigError, RobotConfig
+from adp_service.transport import undeclare_all
 
 from .frames import Rejected, UpAxis, floor_pose
 from .ros2_pose import decode_pose_stamped
@@ -80,11 +81,7 @@ class Ros2Source:
             self._subs.append(self.session.declare_subscriber(key, lambda s, r=robot, k=key: self._on_sample(s, r, k)))
 
     def stop(self) -> None:
-        for s in self._subs:
-            try:
-                s.undeclare()
-            except Exception:  # the session may be closing already
-                pass
+        undeclare_all(*self._subs)
         self._subs.clear()
 
     def _on_sample(self, sample, robot: str, key: str) -> None:
