@@ -29,6 +29,31 @@ def free_ports(n: int, kind: int = socket.SOCK_STREAM) -> list[int]:
             s.close()
 
 
+def end(p: subprocess.Popen, timeout: float = 10.0) -> int:
+    """SIGTERM ``p`` and wait; SIGKILL its process group after ``timeout`` s.  Its exit code."""
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+        try:
+            return p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            return p.wait(5)
+    return p.returncode
+
+
+def wait_for(pred, timeout: float, what: str, step: float = 0.05):
+    """Poll ``pred`` every ``step`` s until it returns something true (returned); fail the test after ``timeout``."""
+    import pytest
+
+    end_t = time.time() + timeout
+    while time.time() < end_t:
+        v = pred()
+        if v:
+            return v
+        time.sleep(step)
+    pytest.fail(f"{what} not within {timeout} s")
+
+
 def write_config(tmp: Path, extra: str = "", law: str = "adp_fxt", robots=("qbot1",), mirror: str = "record",
                  controller: str = "") -> Path:
     """A lab config on fresh loopback ports under ``tmp``; ``extra`` is appended verbatim, ``controller``
@@ -369,15 +394,7 @@ class Nodes:
 
     def stop(self, node: str, timeout: float = 10.0) -> int:
         """SIGTERM ``node`` and wait; its exit code (after SIGKILL if it would not stop)."""
-        p = self.procs[node]
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                return p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                return p.wait(5)
-        return p.returncode
+        return end(self.procs[node], timeout)
 
     def close(self) -> dict[str, int]:
         codes = {}

@@ -11,8 +11,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -25,7 +23,7 @@ from adp_service.config import load_config
 from adp_service.keys import Keys
 from adp_service.messages import SCHEMA_VERSION, LinkStats, Pose, WheelCommand, decode, encode
 from adp_service.transport import open_session
-from .labkit import free_ports
+from .labkit import end, free_ports, wait_for  # noqa: F401  (wait_for: also for test_agent, test_check, test_ros2_link)
 
 ROBOT = "qbot1"
 NODES = ("controller", "bridge", "sim", "mirror")
@@ -83,30 +81,13 @@ class Procs:
 
     def stop(self, name: str, timeout: float = 10.0) -> int:
         """SIGTERM, wait; SIGKILL after ``timeout`` s.  Returns the exit code."""
-        p = self.procs[name]
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-        try:
-            return p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(5.0)
-            return -9
+        return end(self.procs[name], timeout)
 
     def close(self) -> None:
         for name, p in self.procs.items():
             if p.poll() is None:
                 self.stop(name)
 
-
-def wait_for(pred, timeout: float, what: str, step: float = 0.05):
-    end = time.time() + timeout
-    while time.time() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(step)
-    pytest.fail(f"{what} not within {timeout} s")
 
 
 def events(run_dir: Path) -> list[dict]:

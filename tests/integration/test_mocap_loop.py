@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 import pytest
-from .labkit import free_ports
+from .labkit import end, free_ports
 
 DURATION = 15.0
 
@@ -75,15 +75,7 @@ class Procs:
         return (self.tmp / f"{name}.log").read_text(errors="replace")
 
     def stop(self, name: str, timeout: float = 10.0) -> int:
-        p = self.procs[name]
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait(5)
-        return p.returncode
+        return end(self.procs[name], timeout)
 
     def close(self) -> None:
         for name in reversed(list(self.procs)):

@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -25,7 +24,7 @@ from adp_service.messages import Pose, decode_as
 from adp_service.mocap import natnet as nn
 from adp_service.mocap.frames import body_quaternion, world_position
 from adp_service.mocap.natnet_emulator import NatNetEmulator
-from .labkit import free_ports
+from .labkit import end, free_ports, wait_for
 
 
 def config(tmp: Path, mocap: str, robots: str = '[[robots]]\nid = "qbot1"\n') -> tuple[Path, str]:
@@ -43,17 +42,6 @@ def start(*argv, log: Path) -> subprocess.Popen:
         return subprocess.Popen([sys.executable, "-m", *argv], stdout=out, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"},
                                 start_new_session=True)
-
-
-def end(p: subprocess.Popen, timeout: float = 10.0) -> int:
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-        try:
-            return p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(5)
-    return p.returncode
 
 
 class Poses:
@@ -79,15 +67,6 @@ class Poses:
 
     def close(self):
         self.session.close()
-
-
-def wait_for(cond, timeout: float, what: str) -> None:
-    end_t = time.time() + timeout
-    while time.time() < end_t:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise TimeoutError(what)
 
 
 def rb(rid, x, y, theta, tracked=True):
