@@ -119,8 +119,8 @@ def _fmt_s(s: float) -> str:
 def claims(rep: Reproduction) -> list[Claim]:
     """Judge the paper's prose claims for this scenario by the numbers of this run.
 
-    The tables of the paper were images and are lost; SPEC.md lists the
-    claims its text makes, and each is turned into a test on the indexes:
+    The tables of the paper were images and are lost; docs/paper.md lists
+    the claims its text makes, and each is turned into a test on the indexes:
     "faster" is an earlier settle time (|z| < 0.05 for good), "more
     accurately" a smaller mean |z| over the last 10 s, "converge to
     constants" a weight drift below 1 % of |W| over the last 10 s.
