@@ -1,5 +1,9 @@
-"""Helpers for end-to-end tests: a config on free loopback ports, the launcher as a real process,
-and a Zenoh peer in the test that watches poses and injects messages."""
+"""The integration tests' kit: one process harness (:class:`Nodes`), one config writer
+(:func:`write_config`), the test's own Zenoh peers (:class:`Watcher`, :class:`Driver`) and the
+helpers around them (free ports, waiting, ending a process).  ``conftest.py`` exposes the harness
+as the ``nodes`` fixture; every integration module takes what it needs from here, never from
+another test module.
+"""
 
 from __future__ import annotations
 
@@ -15,6 +19,11 @@ import time
 from pathlib import Path
 
 NODES = ("controller", "bridge", "sim", "mirror")
+ROBOT = "qbot1"
+LIMITS = "{ v_max = 0.7, w_max = 3.14159, wheel_max = 20.0 }"  # the base's limits in the link tests
+# write_config's options for the link tests (kobuki, ros2, agent, check: the test as controller)
+LINK_TESTS = dict(prefix="kit", bridge="cmd_timeout = 0.5\nstats_rate_hz = 5.0",
+                  sim="mocap_rate_hz = 120.0\ncmd_timeout = 0.5", limits=LIMITS)
 
 
 def free_ports(n: int, kind: int = socket.SOCK_STREAM) -> list[int]:
@@ -29,10 +38,14 @@ def free_ports(n: int, kind: int = socket.SOCK_STREAM) -> list[int]:
             s.close()
 
 
-def end(p: subprocess.Popen, timeout: float = 10.0) -> int:
-    """SIGTERM ``p`` and wait; SIGKILL its process group after ``timeout`` s.  Its exit code."""
+def end(p: subprocess.Popen, timeout: float = 10.0, group: bool = False) -> int:
+    """SIGTERM ``p`` (its whole process group if ``group``) and wait; SIGKILL its process group
+    after ``timeout`` s.  Its exit code."""
     if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
+        if group:
+            os.killpg(p.pid, signal.SIGTERM)
+        else:
+            p.send_signal(signal.SIGTERM)
         try:
             return p.wait(timeout)
         except subprocess.TimeoutExpired:
@@ -54,24 +67,65 @@ def wait_for(pred, timeout: float, what: str, step: float = 0.05):
     pytest.fail(f"{what} not within {timeout} s")
 
 
-def write_config(tmp: Path, extra: str = "", law: str = "adp_fxt", robots=("qbot1",), mirror: str = "record",
-                 controller: str = "") -> Path:
-    """A lab config on fresh loopback ports under ``tmp``; ``extra`` is appended verbatim, ``controller``
-    (lines of ``key = value``) goes into the ``[controller]`` table."""
-    tcp = free_ports(4, socket.SOCK_STREAM)
-    udp = free_ports(len(robots), socket.SOCK_DGRAM)
-    eps = ", ".join(f'{n} = "tcp/127.0.0.1:{p}"' for n, p in zip(NODES, tcp))
-    robot_tables = "".join(
-        f'\n[[robots]]\nid = "{r}"\nlink = {{ kind = "udp", host = "127.0.0.1", port = {p} }}\n' for r, p in zip(robots, udp)
-    )
-    path = tmp / "lab.toml"
-    path.write_text(
-        f'prefix = "e2e"\nrun_dir = "{tmp / "runs"}"\n'
-        f'[zenoh]\nmode = "peer"\nendpoints = {{ {eps} }}\n'
-        f'[controller]\nlaw = "{law}"\n{controller}\n'
-        f'[mirror]\nmode = "{mirror}"\n'
-        f"{extra}\n{robot_tables}"
-    )
+def _toml(v) -> str:
+    """A TOML value: bool, number, string, list or inline table."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml(x)}" for k, x in v.items()) + " }"
+    return "[" + ", ".join(_toml(x) for x in v) + "]"
+
+
+def _table(body) -> str:
+    """A table's body: ``key = value`` lines as given, or from a dict."""
+    if isinstance(body, dict):
+        return "".join(f"{k} = {_toml(v)}\n" for k, v in body.items())
+    return f"{body}\n"
+
+
+def write_config(tmp: Path, extra: str = "", law: str | None = "adp_fxt", robots=("qbot1",),
+                 mirror: str | dict | None = "record", controller: str | dict = "", *,
+                 prefix: str = "e2e", nodes=NODES, endpoints: dict[str, str] | None = None,
+                 zenoh: dict | None = None, bridge: str | dict = "", sim: str | dict = "",
+                 link: str | None = None, x0: str = "", limits: str = "",
+                 name: str = "lab.toml") -> Path:
+    """A lab config ``{tmp}/{name}`` on fresh loopback ports; returns its path.
+
+    Zenoh: peers, one TCP endpoint per name in ``nodes`` (or the given ``endpoints``, to share
+    another config's mesh); ``zenoh`` adds or overrides keys of that table.  Tables:
+    ``[controller]`` (``law``, then ``controller``), ``[bridge]``, ``[sim]``, ``[mirror]``
+    (``mirror``: its mode, or the whole table), each body given as ``key = value`` lines or a
+    dict, and written only when it has something (``law=None``, ``mirror=None``: none).
+    ``extra`` is appended verbatim, before the robots.  One ``[[robots]]`` table per id in
+    ``robots``: its ``x0`` and ``limits`` lines if given, and ``link``: the inline table given,
+    none if ``""``, or by default a UDP link to 127.0.0.1 on a free port of its own.
+    """
+    if endpoints is None:
+        tcp = free_ports(len(nodes), socket.SOCK_STREAM)
+        endpoints = {n: f"tcp/127.0.0.1:{p}" for n, p in zip(nodes, tcp)}
+    udp = free_ports(len(robots), socket.SOCK_DGRAM) if link is None else [None] * len(robots)
+    z = {"mode": "peer", "endpoints": endpoints, **(zenoh or {})}
+    ctl = (f'law = "{law}"\n' if law is not None else "") + _table(controller).strip("\n")
+    if isinstance(mirror, str):
+        mirror = {"mode": mirror}
+    tables = [("zenoh", z), ("controller", ctl), ("bridge", bridge), ("sim", sim),
+              ("mirror", mirror or "")]
+    text = f'prefix = "{prefix}"\nrun_dir = "{tmp / "runs"}"\n'
+    for t, body in tables:
+        body = _table(body).strip("\n")
+        if body:
+            text += f"[{t}]\n{body}\n"
+    text += f"{extra}\n"
+    for r, port in zip(robots, udp):
+        ln = link if port is None else f'{{ kind = "udp", host = "127.0.0.1", port = {port} }}'
+        text += (f'\n[[robots]]\nid = "{r}"\n' + (f"{x0}\n" if x0 else "")
+                 + (f"link = {ln}\n" if ln else "") + (f"limits = {limits}\n" if limits else ""))
+    path = tmp / name
+    path.write_text(text)
     return path
 
 
@@ -82,26 +136,25 @@ def endpoints(config: Path) -> list[str]:
 
 
 class Lab:
-    """``adp-service --config ...`` as a real process; stopped (SIGTERM, then SIGKILL) on close."""
+    """``adp-service --config ...`` as a real process, started by the harness ``nodes`` (its own if
+    none is given) under the name ``launcher``; stopped on close with SIGTERM to its process group
+    (the launcher and the nodes it started), then SIGKILL."""
 
-    def __init__(self, config: Path, run_dir: Path, duration: float, summary: Path | None = None):
+    def __init__(self, config: Path, run_dir: Path, duration: float, summary: Path | None = None,
+                 nodes: "Nodes | None" = None):
         self.run_dir = run_dir
         self.summary_path = summary or run_dir.parent / "summary.json"
-        self.log = open(run_dir.parent / "launcher.out", "wb")
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "CI": os.environ.get("CI", "1")}
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "adp_service.cli", "--config", str(config), "--duration", str(duration),
-             "--run-dir", str(run_dir), "--summary-json", str(self.summary_path)],
-            stdout=self.log, stderr=subprocess.STDOUT, env=env, start_new_session=True,
-        )
+        self.nodes = nodes if nodes is not None else Nodes(run_dir, logs=run_dir.parent)
+        self._own = nodes is None
+        self.proc = self.nodes.spawn(
+            "launcher", "adp_service.cli", "--config", str(config), "--duration", str(duration),
+            "--run-dir", str(run_dir), "--summary-json", str(self.summary_path), group=True)
 
     def wait(self, timeout: float) -> int:
         return self.proc.wait(timeout)
 
     def output(self) -> str:
-        if not self.log.closed:
-            self.log.flush()
-        return (self.run_dir.parent / "launcher.out").read_text(errors="replace")
+        return self.nodes.output("launcher")
 
     def summary(self) -> dict:
         return json.loads(self.summary_path.read_text())
@@ -122,36 +175,37 @@ class Lab:
         raise TimeoutError(f"no {node} started")
 
     def close(self) -> None:
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGTERM)
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(5)
+        if self._own:
+            self.nodes.close()
         else:
-            try:  # children of a launcher that died must not outlive the test
-                os.killpg(self.proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-        self.log.close()
+            self.nodes.stop("launcher", timeout=15.0)
+
+
+def open_peer(connect: list[str], retry_ms: int | None = None):
+    """A Zenoh peer session of the test's own that listens nowhere and links to ``connect`` only
+    (multicast scouting off); with ``retry_ms``, it retries a node that is not up yet (or
+    restarted) this often, not Zenoh's 1-4 s."""
+    import zenoh
+
+    conn: dict = {"endpoints": list(connect)}
+    if retry_ms is not None:
+        conn["retry"] = {"period_init_ms": retry_ms, "period_max_ms": 2 * retry_ms,
+                         "period_increase_factor": 1.5}
+    return zenoh.open(zenoh.Config.from_json5(json.dumps({
+        "mode": "peer", "scouting": {"multicast": {"enabled": False}},
+        "listen": {"endpoints": []}, "connect": conn,
+    })))
 
 
 class Watcher:
     """A Zenoh peer in the test process: records poses and states, and can publish anything."""
 
-    def __init__(self, config: Path, prefix: str = "e2e", retry_ms: int | None = None):
+    def __init__(self, config: Path, prefix: str = "e2e", retry_ms: int | None = None,
+                 connect: list[str] | None = None):
         import zenoh
 
         self.zenoh = zenoh
-        connect = {"endpoints": endpoints(config)}
-        if retry_ms is not None:  # retry a node that is not up yet (or restarted) this often, not Zenoh's 1-4 s
-            connect["retry"] = {"period_init_ms": retry_ms, "period_max_ms": 2 * retry_ms, "period_increase_factor": 1.5}
-        conf = zenoh.Config.from_json5(json.dumps({
-            "mode": "peer", "scouting": {"multicast": {"enabled": False}},
-            "listen": {"endpoints": []}, "connect": connect,
-        }))
-        self.session = zenoh.open(conf)
+        self.session = open_peer(endpoints(config) if connect is None else connect, retry_ms)
         self.prefix = prefix
         self.poses: list[tuple[float, float, float, float]] = []  # (capture wall time, x, y, theta)
         self.lock = threading.Lock()
@@ -362,48 +416,224 @@ def query_state(watcher: "Watcher", key: str, timeout: float = 2.0) -> list:
     return out
 
 
-class Nodes:
-    """Lab nodes started by the test itself, without the launcher: each node its own process (and
-    process group), with its own config if need be, all sharing one run folder.
+def child_env() -> dict:
+    """The environment of every process a test starts: unbuffered output, no Rerun analytics
+    (``CI``), and no ``RERUN`` switch inherited from the shell."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "CI": os.environ.get("CI", "1")}
+    env.pop("RERUN", None)
+    return env
 
-    ``close()`` stops what is still running (SIGTERM in the launcher's order, then SIGKILL), so a
-    fixture's ``finally`` leaves nothing behind.
+
+class Nodes:
+    """The one process harness: every process a test starts, each ``python -m ...`` in its own
+    process group, its stdout and stderr in ``{logs}/{name}.stderr.log`` (``logs``: the run folder
+    unless given); lab nodes by name (:meth:`start`), anything else by module (:meth:`spawn`).
+
+    :meth:`close` (or leaving ``with``, or the ``nodes`` fixture's teardown) ends what is still
+    running: SIGCONT first (a node the test froze must be able to exit), then SIGTERM, the lab's
+    nodes in the launcher's order and the others newest first, SIGKILL to the process group of any
+    that would not stop, and SIGKILL to every process group left behind, so nothing outlives the
+    test.
     """
 
-    MODULES = {"controller": "adp_service.controller", "bridge": "robot_bridge", "sim": "sim_robot",
-               "mirror": "adp_service.mirror"}
+    MODULES = {"controller": ("adp_service.controller",), "bridge": ("robot_bridge",),
+               "sim": ("sim_robot",), "mirror": ("adp_service.mirror",),
+               "mocap": ("adp_service.mocap",), "agent": ("robot_bridge", "agent")}
     ORDER = ("controller", "bridge", "sim", "mirror")
 
-    def __init__(self, run_dir: Path):
-        self.run_dir = run_dir
-        run_dir.mkdir(parents=True, exist_ok=True)
+    def __init__(self, run_dir: Path, logs: Path | None = None):
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.logs = Path(logs) if logs is not None else self.run_dir
+        self.logs.mkdir(parents=True, exist_ok=True)
         self.procs: dict[str, subprocess.Popen] = {}
+        self._how: dict[str, tuple[bool, float]] = {}  # name -> (SIGTERM the group, timeout s)
+        self._all: list[subprocess.Popen] = []  # every process started, restarted ones too
 
-    def start(self, node: str, config: Path, *extra: str) -> subprocess.Popen:
-        err = open(self.run_dir / f"{node}.stderr.log", "ab")
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "CI": os.environ.get("CI", "1")}
+    def __enter__(self) -> "Nodes":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def log(self, name: str, stream: str = "stderr") -> Path:
+        return self.logs / f"{name}.{stream}.log"
+
+    def spawn(self, name: str, module: str, *args: str, split: bool = False, group: bool = False,
+              timeout: float = 10.0, cwd: Path | None = None) -> subprocess.Popen:
+        """``python -m module *args`` as ``name`` (a name started again is the new process).
+        ``split``: stdout to ``{name}.stdout.log``, stderr alone in ``{name}.stderr.log``;
+        ``group``, ``timeout``: how :meth:`stop` ends it (SIGTERM to the whole group, SIGKILL after
+        ``timeout`` s)."""
+        err = open(self.log(name), "ab")
+        out = open(self.log(name, "stdout"), "ab") if split else err
         try:
-            p = subprocess.Popen([sys.executable, "-m", self.MODULES[node], "--config", str(config),
-                                  "--run-dir", str(self.run_dir), *extra],
-                                 stdout=err, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+            p = subprocess.Popen([sys.executable, "-m", module, *args], stdout=out,
+                                 stderr=err if split else subprocess.STDOUT,
+                                 stdin=subprocess.DEVNULL, env=child_env(), cwd=cwd,
                                  start_new_session=True)
         finally:
             err.close()
-        self.procs[node] = p
+            out.close()
+        self.procs[name] = p
+        self._how[name] = (group, timeout)
+        self._all.append(p)
         return p
 
-    def stop(self, node: str, timeout: float = 10.0) -> int:
-        """SIGTERM ``node`` and wait; its exit code (after SIGKILL if it would not stop)."""
-        return end(self.procs[node], timeout)
+    def start(self, node: str, config: Path, *extra: str, run_dir: Path | None = None,
+              name: str | None = None, **how) -> subprocess.Popen:
+        """Lab node ``node`` (a key of :attr:`MODULES`) with ``--config config --run-dir run_dir``
+        (the harness's run folder unless given), then ``extra``."""
+        module, *sub = self.MODULES[node]
+        return self.spawn(name or node, module, *sub, "--config", str(config), "--run-dir",
+                          str(run_dir or self.run_dir), *extra, **how)
+
+    def output(self, name: str, stream: str = "stderr") -> str:
+        """What ``name`` wrote so far (stdout and stderr, or one of them if started ``split``)."""
+        p = self.log(name, stream)
+        return p.read_text(errors="replace") if p.exists() else ""
+
+    def wait_output(self, name: str, text: str, timeout: float = 15.0,
+                    stream: str = "stderr") -> str:
+        """Until ``name`` has written ``text``; fails the test if it exits first or after
+        ``timeout`` s.  The output so far."""
+        import pytest
+
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            out = self.output(name, stream)
+            if text in out:
+                return out
+            p = self.procs[name]
+            assert p.poll() is None, f"{name} exited {p.returncode}: {self.output(name)}"
+            time.sleep(0.05)
+        pytest.fail(f"{name} did not print {text!r} in {timeout} s: {self.output(name)}")
+
+    def stop(self, name: str, timeout: float | None = None) -> int:
+        """SIGTERM ``name`` and wait; its exit code (after SIGKILL if it would not stop)."""
+        group, t = self._how[name]
+        return end(self.procs[name], t if timeout is None else timeout, group=group)
+
+    def stop_all(self, names, timeout: float | None = None) -> dict[str, int]:
+        """SIGTERM to all of ``names`` at once, then :meth:`stop` each; their exit codes."""
+        for n in names:
+            if self.procs[n].poll() is None:
+                self.procs[n].send_signal(signal.SIGTERM)
+        return {n: self.stop(n, timeout) for n in names}
 
     def close(self) -> dict[str, int]:
-        codes = {}
-        for n in self.ORDER:
-            if n in self.procs:
-                p = self.procs[n]
-                try:
-                    os.killpg(p.pid, signal.SIGCONT)  # a node the test froze must be able to exit
-                except ProcessLookupError:
-                    pass
-                codes[n] = self.stop(n)
+        for p in self._all:
+            _killpg(p, signal.SIGCONT)
+        lab = [n for n in self.ORDER if n in self.procs]
+        codes = {n: self.stop(n) for n in lab + [n for n in reversed(self.procs) if n not in lab]}
+        for p in self._all:  # restarted ones, and children of any that died
+            if p.poll() is None:
+                end(p)
+            _killpg(p, signal.SIGKILL)
         return codes
+
+
+def _killpg(p: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(p.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def run_controller(nodes: Nodes, config: Path, duration: float = 15.0) -> dict:
+    """The real controller for ``duration`` s of trajectory; its controller-stats.json."""
+    p = nodes.start("controller", config, "--duration", str(duration))
+    rc = p.wait(duration + 40)
+    assert rc == 0, nodes.output("controller")
+    return json.loads((nodes.run_dir / "controller-stats.json").read_text())
+
+
+def rate(samples, value):
+    """Least-squares slope of value(pose) over capture time."""
+    t = [p.capture_time for p in samples]
+    y = [value(p) for p in samples]
+    tm, ym = sum(t) / len(t), sum(y) / len(y)
+    return sum((a - tm) * (b - ym) for a, b in zip(t, y)) / sum((a - tm) ** 2 for a in t)
+
+
+class Driver:
+    """The test as the controller, on a session opened as the controller node: publishes
+    WheelCommands for the config's first robot; records its poses and LinkStats and every node's
+    events (``bad``: anything on those keys that would not decode).
+
+    ``pose_time``: each command names the newest pose (as the controller's do), else 0.
+    """
+
+    def __init__(self, cfg, session, pose_time: bool = False):
+        from adp_service.keys import Keys
+
+        self.cfg, self.session, self.pose_time = cfg, session, pose_time
+        self.keys = Keys(cfg.prefix)
+        self.robot = cfg.robots[0]
+        self.lock = threading.Lock()
+        self.poses: list = []
+        self.links: list = []
+        self.events: list = []
+        self.bad: list[str] = []
+        self.seq = 0
+        session.declare_subscriber(self.keys.pose(self.robot.id), self._on)
+        session.declare_subscriber(self.keys.link(self.robot.id), self._on)
+        session.declare_subscriber(self.keys.event("*"), self._on)
+        self.pub = session.declare_publisher(self.keys.cmd(self.robot.id))
+
+    def _on(self, sample):
+        from adp_service.messages import Event, LinkStats, Pose, decode
+
+        try:
+            msg = decode(sample.payload.to_bytes())
+        except Exception as e:  # every message on our keys must decode
+            with self.lock:
+                self.bad.append(f"{sample.key_expr}: {e}")
+            return
+        with self.lock:
+            {Pose: self.poses, LinkStats: self.links, Event: self.events}[type(msg)].append(msg)
+
+    def latest(self):
+        with self.lock:
+            return self.poses[-1] if self.poses else None
+
+    def poses_between(self, t0: float, t1: float = math.inf) -> list:
+        with self.lock:
+            return [p for p in self.poses if t0 <= p.capture_time <= t1]
+
+    def drive(self, v: float, w: float, duration: float, rate: float = 50.0) -> tuple[float, float]:
+        """Publish (v, w) as wheel commands for ``duration`` s; (first, last) publish wall times."""
+        from adp_service.messages import SCHEMA_VERSION, WheelCommand, encode
+
+        wl, wr = self.robot.drive.to_wheels(v, w)
+        first = time.time()
+        while True:
+            now = time.time()
+            p = self.latest() if self.pose_time else None
+            self.seq += 1
+            self.pub.put(encode(WheelCommand(
+                schema=SCHEMA_VERSION, robot=self.robot.id, seq=self.seq, stamp=now, w_left=wl,
+                w_right=wr, v=v, w=w, stop=False, pose_time=p.capture_time if p else 0.0)))
+            if now >= first + duration:
+                return first, now
+            time.sleep(1.0 / rate)
+
+    def wait_still(self, timeout: float = 3.0):
+        """Until the robot has not moved for 0.2 s; the latest pose."""
+        import pytest
+
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            time.sleep(0.05)
+            recent = self.poses_between(time.time() - 0.2)
+            first = (recent[0].x, recent[0].y, recent[0].theta) if recent else None
+            if len(recent) > 10 and all((p.x, p.y, p.theta) == first for p in recent):
+                return recent[-1]
+        pytest.fail("robot did not come to rest")
+
+    def stop_time(self, t_last: float) -> float:
+        """Capture time of the first pose after ``t_last`` from which the robot never moved
+        again."""
+        still = self.wait_still()
+        return next(p.capture_time for p in self.poses_between(t_last)
+                    if (p.x, p.y, p.theta) == (still.x, still.y, still.theta))
