@@ -15,34 +15,32 @@ from adp_service.config import load_config
 from adp_service.transport import open_session
 from robot_bridge import ros2
 
-from .test_kobuki_link import ROBOT, Controller, Procs, events, rate, run_controller, stop_time, wait_for, write_config
+from .labkit import (LINK_TESTS, ROBOT, Driver, events_of, rate, run_controller, wait_for,
+                     write_config)
 
 
 @pytest.fixture(params=["bridge", "rmw_zenoh"])
-def ros2_lab(tmp_path, request):
+def ros2_lab(tmp_path, request, nodes):
     style = request.param
-    config = write_config(tmp_path, f'{{ kind = "ros2", namespace = "/bot1", key_style = "{style}" }}',
-                          x0="x0 = [0.0, 0.0, 0.0]")
-    run_dir = tmp_path / "run"
-    run_dir.mkdir()
-    procs = Procs(tmp_path)
-    try:
-        procs.start("peer", "-m", "sim_robot.ros2_peer", "--config", str(config), "--stats", str(tmp_path / "peer.json"))
-        procs.wait_output("peer", "ros2-peer: qbot1 on")
-        yield style, config, run_dir, procs
-    finally:
-        procs.close()
+    link = f'{{ kind = "ros2", namespace = "/bot1", key_style = "{style}" }}'
+    config = write_config(tmp_path, link=link, x0="x0 = [0.0, 0.0, 0.0]", **LINK_TESTS)
+    nodes.spawn("peer", "sim_robot.ros2_peer", "--config", str(config), "--stats",
+                str(tmp_path / "peer.json"))
+    nodes.wait_output("peer", "ros2-peer: qbot1 on")
+    return style, config, nodes
 
 
-def test_bridge_drives_the_ros2_peer_and_reads_its_odometry(ros2_lab):
-    style, config, run_dir, procs = ros2_lab
+def test_bridge_drives_the_ros2_peer_and_reads_its_odometry(ros2_lab, tmp_path):
+    style, config, nodes = ros2_lab
+    run_dir = nodes.run_dir
     cfg = load_config(config)
     cmd_key = ros2.topic_key("/bot1", "cmd_vel", style)
     odom_key = ros2.topic_key("/bot1", "odom", style, ros2.ODOMETRY)
-    assert procs.output("peer").startswith(f"ros2-peer: {ROBOT} on {cmd_key}, odometry on {odom_key}")
-    procs.start("bridge", "-m", "robot_bridge", "--config", str(config), "--run-dir", str(run_dir))
+    assert nodes.output("peer").startswith(
+        f"ros2-peer: {ROBOT} on {cmd_key}, odometry on {odom_key}")
+    nodes.start("bridge", config)
     with open_session(cfg, "controller") as session:
-        ctl = Controller(cfg, session)
+        ctl = Driver(cfg, session)
         wait_for(lambda: ctl.latest() and any(m.acked > 0 for m in ctl.links), 20, "poses and odometry feedback")
         ctl.wait_still()
         t0, t1 = ctl.drive(0.2, -0.5, 1.2)
@@ -50,7 +48,7 @@ def test_bridge_drives_the_ros2_peer_and_reads_its_odometry(ros2_lab):
         assert math.hypot(rate(mid, lambda p: p.x), rate(mid, lambda p: p.y)) == pytest.approx(0.2, rel=0.03)
         assert rate(mid, lambda p: p.theta) == pytest.approx(-0.5, rel=0.03)
         # the bridge's stop comes first (0.5 s); the peer's own cmd_vel timeout is the same 0.5 s
-        assert stop_time(ctl, t1) - t1 <= 0.5 + 0.15
+        assert ctl.stop_time(t1) - t1 <= 0.5 + 0.15
         # truncated and garbled Odometry samples on the odom key are refused and counted by the bridge
         good = ros2.encode_odometry(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         for bad in (good[:40], good[:3], b"\x07\x07" + good[2:]):
@@ -63,7 +61,7 @@ def test_bridge_drives_the_ros2_peer_and_reads_its_odometry(ros2_lab):
         still = ctl.latest()  # odometry frame = world frame here (start pose 0, 0, 0)
         assert link.acked > 50 and (link.odom_x, link.odom_y, link.odom_theta) == pytest.approx(
             (still.x, still.y, still.theta), abs=0.01)
-    assert procs.stop("bridge") == 0, procs.output("bridge")
+    assert nodes.stop("bridge") == 0, nodes.output("bridge")
     stats = json.loads((run_dir / "bridge-stats.json").read_text())
     r = stats["robots"][ROBOT]
     assert r["kind"] == "ros2" and r["address"] == f"ros2 {cmd_key}"
@@ -72,50 +70,44 @@ def test_bridge_drives_the_ros2_peer_and_reads_its_odometry(ros2_lab):
     assert r["odometry"]["stopped"] is True and r["frames"]["stop_frames"] >= 3
     assert stats["counters"][f"ros2/{ros2.topic_key('/bot1', 'odom', style, ros2.ODOMETRY, type_hash='*')}"][
         "rejected"] == 3
-    assert ("bridge", "reject") in {(e["node"], e["kind"]) for e in events(run_dir)}
-    assert procs.stop("peer") == 0
-    peer = json.loads((procs.dir / "peer.json").read_text())
+    assert ("bridge", "reject") in {(e["node"], e["kind"]) for e in events_of(run_dir)}
+    assert nodes.stop("peer") == 0
+    peer = json.loads((tmp_path / "peer.json").read_text())
     assert peer["twists"] > 50 and peer["rejected"] == 0
 
 
-def test_the_peer_refuses_truncated_twists_and_rmw_samples_without_attachment(tmp_path):
-    config = write_config(tmp_path, '{ kind = "ros2", key_style = "rmw_zenoh" }', x0="x0 = [0.0, 0.0, 0.0]")
+def test_the_peer_refuses_truncated_twists_and_rmw_samples_without_attachment(tmp_path, nodes):
+    config = write_config(tmp_path, link='{ kind = "ros2", key_style = "rmw_zenoh" }',
+                          x0="x0 = [0.0, 0.0, 0.0]", **LINK_TESTS)
     cfg = load_config(config)
-    procs = Procs(tmp_path)
-    try:
-        procs.start("peer", "-m", "sim_robot.ros2_peer", "--config", str(config), "--stats", str(tmp_path / "p.json"))
-        procs.wait_output("peer", "ros2-peer:")
-        key = ros2.topic_key("", "cmd_vel", "rmw_zenoh")
-        att = ros2.rmw_attachment(1, 0, bytes(16))
-        with open_session(cfg, "controller") as session:
-            pub = session.declare_publisher(key)
-            wait_for(lambda: pub.matching_status.matching, 10, "the peer's subscriber")
-            pub.put(ros2.encode_twist(0.3, 0.0)[:30], attachment=att)  # truncated
-            pub.put(ros2.encode_twist(0.3, 0.0))  # no attachment: rmw_zenoh drops it
-            pub.put(ros2.encode_twist(0.0, 0.0), attachment=att)  # a valid stop
-            time.sleep(0.5)
-        assert procs.stop("peer") == 0
-    finally:
-        procs.close()
+    nodes.spawn("peer", "sim_robot.ros2_peer", "--config", str(config), "--stats",
+                str(tmp_path / "p.json"))
+    nodes.wait_output("peer", "ros2-peer:")
+    key = ros2.topic_key("", "cmd_vel", "rmw_zenoh")
+    att = ros2.rmw_attachment(1, 0, bytes(16))
+    with open_session(cfg, "controller") as session:
+        pub = session.declare_publisher(key)
+        wait_for(lambda: pub.matching_status.matching, 10, "the peer's subscriber")
+        pub.put(ros2.encode_twist(0.3, 0.0)[:30], attachment=att)  # truncated
+        pub.put(ros2.encode_twist(0.3, 0.0))  # no attachment: rmw_zenoh drops it
+        pub.put(ros2.encode_twist(0.0, 0.0), attachment=att)  # a valid stop
+        time.sleep(0.5)
+    assert nodes.stop("peer") == 0
     peer = json.loads((tmp_path / "p.json").read_text())
     assert peer["rejected_by_reason"] == {"truncated": 1, "no_attachment": 1} and peer["twists"] == 1
     assert peer["final_pose"]["x"] == pytest.approx(0.0, abs=1e-9)  # nothing moved it
 
 
-def test_controller_settles_through_the_ros2_link(tmp_path):
-    config = write_config(tmp_path, '{ kind = "ros2", namespace = "/bot1" }')
-    run_dir = tmp_path / "run"
-    run_dir.mkdir()
-    procs = Procs(tmp_path)
-    try:
-        procs.start("peer", "-m", "sim_robot.ros2_peer", "--config", str(config))
-        procs.wait_output("peer", "ros2-peer:")
-        procs.start("bridge", "-m", "robot_bridge", "--config", str(config), "--run-dir", str(run_dir))
-        wait_for(lambda: any(e["kind"] == "start" for e in events(run_dir)), 20, "the bridge's start")
-        stats = run_controller(procs, config, run_dir, 15.0)
-        assert procs.stop("bridge") == 0, procs.output("bridge")
-    finally:
-        procs.close()
+def test_controller_settles_through_the_ros2_link(tmp_path, nodes):
+    config = write_config(tmp_path, link='{ kind = "ros2", namespace = "/bot1" }', **LINK_TESTS)
+    run_dir = nodes.run_dir
+    nodes.spawn("peer", "sim_robot.ros2_peer", "--config", str(config))
+    nodes.wait_output("peer", "ros2-peer:")
+    nodes.start("bridge", config)
+    wait_for(lambda: any(e["kind"] == "start" for e in events_of(run_dir)), 20,
+             "the bridge's start")
+    stats = run_controller(nodes, config, 15.0)
+    assert nodes.stop("bridge") == 0, nodes.output("bridge")
     s = stats["robots"][ROBOT]
     assert s["settle_s"] is not None and s["settle_s"] < 12, s
     assert s["final_err"] < 0.05
