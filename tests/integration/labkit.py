@@ -38,13 +38,15 @@ def free_ports(n: int, kind: int = socket.SOCK_STREAM) -> list[int]:
             s.close()
 
 
-def end(p: subprocess.Popen, timeout: float = 10.0, group: bool = False) -> int:
-    """SIGTERM ``p`` (its whole process group if ``group``) and wait; SIGKILL its process group
-    after ``timeout`` s.  Its exit code."""
+def end(p: subprocess.Popen, timeout: float = 10.0, group: bool = False,
+        signalled: bool = False) -> int:
+    """SIGTERM ``p`` (its whole process group if ``group``; not again if ``signalled``: a node
+    may not survive a second one while it shuts down) and wait; SIGKILL its process group after
+    ``timeout`` s.  Its exit code."""
     if p.poll() is None:
-        if group:
+        if group and not signalled:
             os.killpg(p.pid, signal.SIGTERM)
-        else:
+        elif not signalled:
             p.send_signal(signal.SIGTERM)
         try:
             return p.wait(timeout)
@@ -459,17 +461,19 @@ class Nodes:
     def log(self, name: str, stream: str = "stderr") -> Path:
         return self.logs / f"{name}.{stream}.log"
 
-    def spawn(self, name: str, module: str, *args: str, split: bool = False, group: bool = False,
+    def spawn(self, name: str, module: str, *args: str, **how) -> subprocess.Popen:
+        """``python -m module *args`` as ``name``: see :meth:`popen`."""
+        return self.popen(name, [sys.executable, "-m", module, *args], **how)
+
+    def popen(self, name: str, argv: list[str], split: bool = False, group: bool = False,
               timeout: float = 10.0, cwd: Path | None = None) -> subprocess.Popen:
-        """``python -m module *args`` as ``name`` (a name started again is the new process).
-        ``split``: stdout to ``{name}.stdout.log``, stderr alone in ``{name}.stderr.log``;
-        ``group``, ``timeout``: how :meth:`stop` ends it (SIGTERM to the whole group, SIGKILL after
-        ``timeout`` s)."""
+        """``argv`` as ``name`` (a name started again is the new process).  ``split``: stdout to
+        ``{name}.stdout.log``, stderr alone in ``{name}.stderr.log``; ``group``, ``timeout``: how
+        :meth:`stop` ends it (SIGTERM to the whole group, SIGKILL after ``timeout`` s)."""
         err = open(self.log(name), "ab")
         out = open(self.log(name, "stdout"), "ab") if split else err
         try:
-            p = subprocess.Popen([sys.executable, "-m", module, *args], stdout=out,
-                                 stderr=err if split else subprocess.STDOUT,
+            p = subprocess.Popen(argv, stdout=out, stderr=err if split else subprocess.STDOUT,
                                  stdin=subprocess.DEVNULL, env=child_env(), cwd=cwd,
                                  start_new_session=True)
         finally:
@@ -509,17 +513,20 @@ class Nodes:
             time.sleep(0.05)
         pytest.fail(f"{name} did not print {text!r} in {timeout} s: {self.output(name)}")
 
-    def stop(self, name: str, timeout: float | None = None) -> int:
-        """SIGTERM ``name`` and wait; its exit code (after SIGKILL if it would not stop)."""
+    def stop(self, name: str, timeout: float | None = None, signalled: bool = False) -> int:
+        """SIGTERM ``name`` (unless ``signalled`` already) and wait; its exit code (after SIGKILL
+        if it would not stop)."""
         group, t = self._how[name]
-        return end(self.procs[name], t if timeout is None else timeout, group=group)
+        return end(self.procs[name], t if timeout is None else timeout, group=group,
+                   signalled=signalled)
 
     def stop_all(self, names, timeout: float | None = None) -> dict[str, int]:
-        """SIGTERM to all of ``names`` at once, then :meth:`stop` each; their exit codes."""
+        """SIGTERM to all of ``names`` at once, then wait for each as :meth:`stop` does; their
+        exit codes."""
         for n in names:
             if self.procs[n].poll() is None:
                 self.procs[n].send_signal(signal.SIGTERM)
-        return {n: self.stop(n, timeout) for n in names}
+        return {n: self.stop(n, timeout, signalled=True) for n in names}
 
     def close(self) -> dict[str, int]:
         for p in self._all:

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -21,171 +20,55 @@ from pathlib import Path
 import pytest
 
 from adp_service.config import load_config
-from adp_service.keys import Keys
-from adp_service.messages import SCHEMA_VERSION, Event, LinkStats, Pose, WheelCommand, decode, encode
+from adp_service.messages import SCHEMA_VERSION, Pose, WheelCommand, encode
 from adp_service.transport import open_session
 from robot_bridge.link import Command, encode_command
-from .labkit import free_ports
+from .labkit import LIMITS, ROBOT, Driver, Nodes, rate, write_config
 
-ROBOT = "qbot1"
 CMD_TIMEOUT = 0.5
+# write_config's options for this module's lab
+LAB = dict(prefix="itest", x0="x0 = [0.0, 0.0, 0.0]", limits=LIMITS,
+           bridge={"cmd_timeout": CMD_TIMEOUT, "send_rate_hz": 100.0, "keepalive_hz": 20.0,
+                   "stats_rate_hz": 5.0},
+           sim="mocap_rate_hz = 120.0\nphysics_rate_hz = 500.0\ncmd_timeout = 0.5")
 
 
-def write_config(tmp: Path) -> Path:
-    tcp = free_ports(4, socket.SOCK_STREAM)
-    (udp,) = free_ports(1, socket.SOCK_DGRAM)
-    eps = ", ".join(f'{n} = "tcp/127.0.0.1:{p}"' for n, p in zip(("controller", "bridge", "sim", "mirror"), tcp))
-    path = tmp / "lab.toml"
-    path.write_text(f"""
-prefix = "itest"
-run_dir = "{tmp / 'runs'}"
-[zenoh]
-mode = "peer"
-endpoints = {{ {eps} }}
-[bridge]
-cmd_timeout = {CMD_TIMEOUT}
-send_rate_hz = 100.0
-keepalive_hz = 20.0
-stats_rate_hz = 5.0
-[sim]
-mocap_rate_hz = 120.0
-physics_rate_hz = 500.0
-cmd_timeout = 0.5
-[[robots]]
-id = "{ROBOT}"
-x0 = [0.0, 0.0, 0.0]
-link = {{ kind = "udp", host = "127.0.0.1", port = {udp} }}
-limits = {{ v_max = 0.7, w_max = 3.14159, wheel_max = 20.0 }}
-""")
-    return path
+class Bench(Driver):
+    """The controller's view (commands name the newest pose) over the module's processes, and what
+    the earlier tests leave for the last one to check in the stats files."""
 
-
-def start(module: str, config: Path, run_dir: Path, tag: str) -> subprocess.Popen:
-    out = open(run_dir / f"{tag}.out", "wb")
-    try:
-        return subprocess.Popen([sys.executable, "-m", module, "--config", str(config), "--run-dir", str(run_dir)],
-                                stdout=out, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    finally:
-        out.close()
-
-
-def finish(proc: subprocess.Popen, timeout: float = 5.0, signalled: bool = False) -> int:
-    """SIGTERM (unless already sent) and wait; SIGKILL after ``timeout`` s.  Returns the exit code."""
-    if not signalled and proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        return proc.wait(timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(5.0)
-        return -9
-
-
-class Lab:
-    """The controller's view: publish commands, watch poses, link stats and events."""
-
-    def __init__(self, cfg, session, run_dir: Path, procs: dict):
-        self.cfg, self.session, self.run_dir, self.procs = cfg, session, run_dir, procs
-        self.keys = Keys(cfg.prefix)
-        self.robot = cfg.robots[0]
-        self.lock = threading.Lock()
-        self.poses: list[Pose] = []
-        self.links: list[LinkStats] = []
-        self.events: list[Event] = []
-        self.bad: list[str] = []
+    def __init__(self, cfg, session, nodes: Nodes, config: Path):
+        super().__init__(cfg, session, pose_time=True)
+        self.nodes, self.config, self.run_dir = nodes, config, nodes.run_dir
         self.forged = 0
         self.bad_commands = 0
         self.restarted = False
-        self.config: Path | None = None
-        self.seq = 0
-        session.declare_subscriber(self.keys.pose(ROBOT), self._on)
-        session.declare_subscriber(self.keys.link(ROBOT), self._on)
-        session.declare_subscriber(self.keys.event("*"), self._on)
-        self.pub = session.declare_publisher(self.keys.cmd(ROBOT))
-
-    def _on(self, sample):
-        try:
-            msg = decode(sample.payload.to_bytes())
-        except Exception as e:  # every message on our keys must decode
-            with self.lock:
-                self.bad.append(f"{sample.key_expr}: {e}")
-            return
-        with self.lock:
-            {Pose: self.poses, LinkStats: self.links, Event: self.events}[type(msg)].append(msg)
-
-    def latest(self) -> Pose | None:
-        with self.lock:
-            return self.poses[-1] if self.poses else None
-
-    def poses_between(self, t0: float, t1: float = math.inf) -> list[Pose]:
-        with self.lock:
-            return [p for p in self.poses if t0 <= p.capture_time <= t1]
-
-    def drive(self, v: float, w: float, duration: float, rate: float = 50.0) -> tuple[float, float]:
-        """Publish (v, w) as wheel commands for ``duration`` s; returns (first, last) publish wall times."""
-        wl, wr = self.robot.drive.to_wheels(v, w)
-        first = time.time()
-        end = first + duration
-        while True:
-            now = time.time()
-            p = self.latest()
-            self.seq += 1
-            self.pub.put(encode(WheelCommand(schema=SCHEMA_VERSION, robot=ROBOT, seq=self.seq, stamp=now,
-                                             w_left=wl, w_right=wr, v=v, w=w, stop=False,
-                                             pose_time=p.capture_time if p else 0.0)))
-            if now >= end:
-                return first, now
-            time.sleep(1.0 / rate)
-
-    def wait_still(self, timeout: float = 3.0) -> Pose:
-        """Wait until the robot has not moved for 0.2 s; returns the latest pose."""
-        end = time.time() + timeout
-        while time.time() < end:
-            time.sleep(0.05)
-            recent = self.poses_between(time.time() - 0.2)
-            if len(recent) > 10 and all((p.x, p.y, p.theta) == (recent[0].x, recent[0].y, recent[0].theta)
-                                        for p in recent):
-                return recent[-1]
-        pytest.fail("robot did not come to rest")
 
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("lab")
-    config = write_config(tmp)
+    config = write_config(tmp, **LAB)
     cfg = load_config(config)
     run_dir = tmp / "run"
     (run_dir / "keys").mkdir(parents=True)
     (run_dir / "keys" / f"{ROBOT}.key").write_text(os.urandom(32).hex())
-    procs = {}
-    try:
-        procs["sim"] = start("sim_robot", config, run_dir, "sim")
-        procs["bridge"] = start("robot_bridge", config, run_dir, "bridge")
+    with Nodes(run_dir) as nodes:
+        nodes.start("sim", config, timeout=5.0)
+        nodes.start("bridge", config, timeout=5.0)
         with open_session(cfg, "controller") as session:
-            lab = Lab(cfg, session, run_dir, procs)
-            lab.config = config
+            lab = Bench(cfg, session, nodes, config)
             end = time.time() + 15.0
             alive = set()
             while time.time() < end and not (alive >= {"bridge", "sim"} and lab.latest() and lab.links):
-                for name, p in procs.items():
-                    assert p.poll() is None, f"{name} exited {p.returncode}: {(run_dir / f'{name}.out').read_text()}"
+                for name, p in nodes.procs.items():
+                    assert p.poll() is None, f"{name} exited {p.returncode}: {nodes.output(name)}"
                 alive = {str(r.ok.key_expr).rsplit("/", 1)[-1]
                          for r in session.liveliness().get(lab.keys.all_alive, timeout=1.0) if r.ok}
                 time.sleep(0.1)
             assert alive >= {"bridge", "sim"}, f"liveliness tokens seen: {alive}"
             assert lab.latest() is not None, "no pose from the sim robot"
             yield lab
-    finally:
-        for p in procs.values():
-            finish(p)
-
-
-def rate(samples, value):
-    """Least-squares slope of value(pose) over capture time."""
-    t = [p.capture_time for p in samples]
-    y = [value(p) for p in samples]
-    tm, ym = sum(t) / len(t), sum(y) / len(y)
-    return sum((a - tm) * (b - ym) for a, b in zip(t, y)) / sum((a - tm) ** 2 for a in t)
 
 
 def test_robot_moves_as_commanded(lab):
@@ -245,9 +128,9 @@ def test_robot_stops_itself_when_the_bridge_dies_and_a_new_bridge_is_accepted(la
     driver.start()
     try:
         time.sleep(0.4)
-        lab.procs["bridge"].kill()  # no stop frames: only the robot's own watchdog can stop it
+        lab.nodes.procs["bridge"].kill()  # no stop frames: only the robot's watchdog can stop it
         t_kill = time.time()
-        lab.procs["bridge"].wait(5.0)
+        lab.nodes.procs["bridge"].wait(5.0)
     finally:
         driver.join()
     still = lab.wait_still()
@@ -255,7 +138,7 @@ def test_robot_stops_itself_when_the_bridge_dies_and_a_new_bridge_is_accepted(la
                   if (p.x, p.y, p.theta) == (still.x, still.y, still.theta))
     assert t_stop - t_kill <= lab.cfg.sim.cmd_timeout + 0.1
 
-    lab.procs["bridge"] = start("robot_bridge", lab.config, lab.run_dir, "bridge")
+    lab.nodes.start("bridge", lab.config, timeout=5.0)
     t_start = time.time()
     end = t_start + 15.0
     while time.time() < end:
@@ -293,10 +176,8 @@ def test_bad_commands_are_rejected_and_fast_ones_clipped(lab):
 
 
 def test_sigterm_stops_both_and_writes_stats(lab):
-    for name in ("bridge", "sim"):
-        lab.procs[name].send_signal(signal.SIGTERM)
-    codes = {name: finish(p, signalled=True) for name, p in lab.procs.items()}
-    logs = {name: (lab.run_dir / f"{name}.out").read_text() for name in lab.procs}
+    codes = lab.nodes.stop_all(("bridge", "sim"))
+    logs = {name: lab.nodes.output(name) for name in lab.nodes.procs}
     assert codes == {"bridge": 0, "sim": 0}, logs
     assert not any("Traceback" in text for text in logs.values()), logs
     assert not lab.bad
@@ -339,14 +220,14 @@ def run_cli(module: str, *args: str) -> subprocess.CompletedProcess:
 def test_missing_config_and_key_exit_2(tmp_path, module, prog):
     r = run_cli(module, "--config", str(tmp_path / "nope.toml"), "--run-dir", str(tmp_path))
     assert r.returncode == 2 and r.stderr.strip() == f"{prog}: error: config file not found: {tmp_path / 'nope.toml'}"
-    config = write_config(tmp_path)
+    config = write_config(tmp_path, **LAB)
     r = run_cli(module, "--config", str(config), "--run-dir", str(tmp_path / "run"))
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.count("\n") == 1 and f"{prog}: error: robot {ROBOT}: link key file not found" in r.stderr
 
 
 def test_sim_link_port_in_use_exits_2(tmp_path):
-    config = write_config(tmp_path)
+    config = write_config(tmp_path, **LAB)
     cfg = load_config(config)
     (tmp_path / "keys").mkdir()
     (tmp_path / "keys" / f"{ROBOT}.key").write_text(os.urandom(16).hex())

@@ -15,21 +15,21 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import socket
 import struct
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
-from .labkit import end, free_ports
+
+from adp_service.config import load_config
+
+from .labkit import NODES, Nodes, free_ports, open_peer, write_config
 
 DURATION = 15.0
 
 
-def write_configs(tmp: Path, mocap: str, nodes=("controller", "bridge", "sim", "mirror")) -> tuple[Path, Path, list[str]]:
+def write_configs(tmp: Path, mocap: str, nodes=NODES) -> tuple[Path, Path, list[str]]:
     """(real config, truth config, Zenoh endpoints): one mesh, two prefixes, one robot link.
 
     Peers link only to the endpoints they are given, and forward nothing: a
@@ -37,59 +37,16 @@ def write_configs(tmp: Path, mocap: str, nodes=("controller", "bridge", "sim", "
     zenoh-bridge-ros2dds that only connects) reaches the mocap node only if
     the mocap node has an endpoint of its own (``nodes`` with ``mocap``).
     """
-    tcp = free_ports(len(nodes), socket.SOCK_STREAM)
-    (link,) = free_ports(1, socket.SOCK_DGRAM)
-    eps = [f"tcp/127.0.0.1:{p}" for p in tcp]
-    table = ", ".join(f'{n} = "{ep}"' for n, ep in zip(nodes, eps))
+    (port,) = free_ports(1, socket.SOCK_DGRAM)
     key = tmp / "qbot1.key"
     key.write_text(os.urandom(32).hex() + "\n")
-    robot = (f'[[robots]]\nid = "qbot1"\n'
-             f'link = {{ kind = "udp", host = "127.0.0.1", port = {link}, key_file = "{key}" }}\n')
-    common = f'run_dir = "{tmp / "runs"}"\n[zenoh]\nmode = "peer"\nendpoints = {{ {table} }}\n[mirror]\nmode = "off"\n'
-    real = tmp / "lab.toml"
-    real.write_text(f'prefix = "e2e"\n{common}[controller]\nlaw = "adp_fxt"\nrate_check = false\n[sim]\nenabled = false\n{mocap}\n{robot}')
-    truth = tmp / "truth.toml"
-    truth.write_text(f'prefix = "truth"\n{common}[sim]\nenabled = true\n{robot}')
-    return real, truth, eps
-
-
-class Procs:
-    """Child processes of one test, each in its own session; all ended on close."""
-
-    def __init__(self, tmp: Path):
-        self.tmp = tmp
-        self.procs: dict[str, subprocess.Popen] = {}
-        self.logs = {}
-
-    def start(self, name: str, *argv: str) -> subprocess.Popen:
-        log = open(self.tmp / f"{name}.log", "wb")
-        self.logs[name] = log
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        p = subprocess.Popen([sys.executable, "-m", *argv], stdout=log, stderr=subprocess.STDOUT,
-                             stdin=subprocess.DEVNULL, env=env, start_new_session=True)
-        self.procs[name] = p
-        return p
-
-    def output(self, name: str) -> str:
-        self.logs[name].flush()
-        return (self.tmp / f"{name}.log").read_text(errors="replace")
-
-    def stop(self, name: str, timeout: float = 10.0) -> int:
-        return end(self.procs[name], timeout)
-
-    def close(self) -> None:
-        for name in reversed(list(self.procs)):
-            self.stop(name)
-        for log in self.logs.values():
-            log.close()
-
-
-def zenoh_peer(endpoints: list[str]):
-    import zenoh
-
-    return zenoh.open(zenoh.Config.from_json5(json.dumps({
-        "mode": "peer", "scouting": {"multicast": {"enabled": False}},
-        "listen": {"endpoints": []}, "connect": {"endpoints": endpoints}})))
+    link = f'{{ kind = "udp", host = "127.0.0.1", port = {port}, key_file = "{key}" }}'
+    real = write_config(tmp, extra=mocap, controller="rate_check = false", mirror="off",
+                        sim="enabled = false", link=link, nodes=nodes)
+    eps = load_config(real).zenoh.endpoints
+    truth = write_config(tmp, law=None, prefix="truth", mirror="off", sim="enabled = true",
+                         link=link, endpoints=eps, name="truth.toml")
+    return real, truth, list(eps.values())
 
 
 def run_loop(tmp: Path, kind: str, emulator: str, inject) -> tuple[dict, dict]:
@@ -103,26 +60,21 @@ def run_loop(tmp: Path, kind: str, emulator: str, inject) -> tuple[dict, dict]:
         mocap = '[mocap]\nkind = "ros2"\ntopic = "vrpn_client_node/{body}/pose"\n'
         real, truth, eps = write_configs(tmp, mocap, ("controller", "bridge", "sim", "mirror", "mocap"))
     run = tmp / "run"
-    run.mkdir()
-    procs = Procs(tmp)
-    try:
-        procs.start("sim", "sim_robot", "--config", str(truth), "--run-dir", str(run))
-        procs.start("emulator", f"adp_service.mocap.{emulator}", "--config", str(real), "--follow", "truth")
-        procs.start("mocap", "adp_service.mocap", "--config", str(real), "--run-dir", str(run))
-        procs.start("bridge", "robot_bridge", "--config", str(real), "--run-dir", str(run))
-        ctl = procs.start("controller", "adp_service.controller", "--config", str(real), "--run-dir", str(run),
-                          "--duration", str(DURATION))
+    with Nodes(run, logs=tmp) as nodes:
+        nodes.start("sim", truth)
+        nodes.spawn("emulator", f"adp_service.mocap.{emulator}", "--config", str(real),
+                    "--follow", "truth")
+        nodes.start("mocap", real)
+        nodes.start("bridge", real)
+        ctl = nodes.start("controller", real, "--duration", str(DURATION))
         time.sleep(4.0)  # started, tracking
         injected = inject(real, eps)
-        assert ctl.wait(DURATION + 30) == 0, procs.output("controller")
-        names = ("bridge", "mocap", "emulator", "sim")
-        for name in names:  # all at once: each stops its own part within a second
-            procs.procs[name].send_signal(signal.SIGTERM)
-        codes = {name: procs.stop(name) for name in names}
+        assert ctl.wait(DURATION + 30) == 0, nodes.output("controller")
+        # all at once: each stops its own part within a second
+        codes = nodes.stop_all(("bridge", "mocap", "emulator", "sim"))
         # the plant and the bridge have tests of their own; this one answers for the mocap pieces
-        assert codes["mocap"] == 0 and codes["emulator"] == 0, (codes, procs.output("mocap"), procs.output("emulator"))
-    finally:
-        procs.close()
+        assert codes["mocap"] == 0 and codes["emulator"] == 0, (
+            codes, nodes.output("mocap"), nodes.output("emulator"))
     ctl_stats = json.loads((run / "controller-stats.json").read_text())
     mocap_stats = json.loads((run / "mocap-stats.json").read_text())
     mocap_stats["_injected"] = injected
@@ -190,7 +142,7 @@ def test_loop_closes_through_ros2_posestamped(tmp_path):
         good = encode_pose_stamped(time.time(), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
         bad = [(good[:40], "truncated"), (good[:3], "truncated"), (b"\x00\x07\x00\x00" + good[4:], "encoding")]
         counts: dict[str, int] = {}
-        with zenoh_peer(eps[-1:]) as z:  # the mocap node's endpoint
+        with open_peer(eps[-1:]) as z:  # the mocap node's endpoint
             time.sleep(1.0)  # let the declarations reach the mocap node
             for _ in range(3):
                 for data, reason in bad:
