@@ -3,7 +3,8 @@
 Each test starts ``python -m adp_service.mirror`` on free ports, publishes
 from this process as the "controller" node, stops the mirror with SIGTERM
 and reads back the ``.rrd`` with ``rerun.chunk.RrdReader`` and
-``rerun rrd verify``.  Every subprocess is killed in a fixture finalizer.
+``rerun rrd verify``.  Every subprocess is started by the ``nodes`` fixture,
+which ends it.
 """
 
 from __future__ import annotations
@@ -11,9 +12,7 @@ from __future__ import annotations
 import collections
 import json
 import math
-import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -29,7 +28,7 @@ from adp_service.config import load_config
 from adp_service.keys import Keys
 from adp_service.mirror import check_key
 from adp_service.transport import open_session
-from .labkit import free_ports
+from .labkit import NODES, Nodes, child_env, free_ports, write_config
 
 rerun_chunk = pytest.importorskip("rerun.chunk")
 zenoh = pytest.importorskip("zenoh")
@@ -42,26 +41,13 @@ EXIT_TIMEOUT = 30.0
 # --- helpers ----------------------------------------------------------------------------------
 
 
-def write_config(tmp_path: Path, mode: str = "record") -> Path:
+def mirror_config(tmp_path: Path, mode: str = "record") -> Path:
+    """The lab config for the mirror alone: its gRPC and web ports free too."""
     zp = free_ports(6)
-    eps = ", ".join(f'{n} = "tcp/127.0.0.1:{p}"' for n, p in zip(("controller", "bridge", "sim", "mirror"), zp))
-    text = (
-        'prefix = "adp"\n'
-        f'run_dir = "{tmp_path / "runs"}"\n'
-        f"[zenoh]\nmode = \"peer\"\nendpoints = {{ {eps} }}\n"
-        f'[mirror]\nmode = "{mode}"\npath = "recording.rrd"\nbind = "127.0.0.1"\n'
-        f"grpc_port = {zp[4]}\nweb_port = {zp[5]}\n"
-        f'[[robots]]\nid = "{ROBOT}"\n'
-    )
-    path = tmp_path / "lab.toml"
-    path.write_text(text)
-    return path
-
-
-def child_env() -> dict:
-    env = dict(os.environ, CI="1", PYTHONUNBUFFERED="1")  # CI: no Rerun analytics
-    env.pop("RERUN", None)
-    return env
+    return write_config(tmp_path, prefix="adp", law=None, link="",
+                        endpoints={n: f"tcp/127.0.0.1:{p}" for n, p in zip(NODES, zp)},
+                        mirror={"mode": mode, "path": "recording.rrd", "bind": "127.0.0.1",
+                                "grpc_port": zp[4], "web_port": zp[5]})
 
 
 def rerun_cli() -> str:
@@ -72,22 +58,19 @@ def rerun_cli() -> str:
     return found
 
 
-class MirrorProc:
-    """A running mirror subprocess whose stdout lines are collected by a thread."""
+class Mirror:
+    """A mirror process started by the harness, its stdout and stderr apart."""
 
-    def __init__(self, config: Path, run_dir: Path):
-        self.run_dir = run_dir
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "adp_service.mirror", "--config", str(config), "--run-dir", str(run_dir)],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_env(),
-        )
-        self.lines: list[str] = []
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
+    def __init__(self, nodes: Nodes, config: Path, run_dir: Path):
+        self.nodes = nodes
+        self.proc = nodes.start("mirror", config, run_dir=run_dir, split=True, timeout=EXIT_TIMEOUT)
 
-    def _read(self) -> None:
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip("\n"))
+    @property
+    def lines(self) -> list[str]:
+        return self.nodes.output("mirror", "stdout").splitlines()
+
+    def stderr(self) -> str:
+        return self.nodes.output("mirror")
 
     def wait_line(self, prefix: str, timeout: float = START_TIMEOUT) -> str:
         deadline = time.monotonic() + timeout
@@ -102,32 +85,13 @@ class MirrorProc:
 
     def terminate(self) -> tuple[int, str]:
         """SIGTERM, wait, return (exit code, stderr)."""
-        self.proc.send_signal(signal.SIGTERM)
-        rc = self.proc.wait(timeout=EXIT_TIMEOUT)
-        self._reader.join(5)
-        return rc, self.proc.stderr.read()
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.wait(timeout=10)
-        for f in (self.proc.stdout, self.proc.stderr):
-            f.close()
+        return self.nodes.stop("mirror"), self.stderr()
 
 
 @pytest.fixture
-def spawn():
-    """Start mirrors; any still running at the end of the test are killed."""
-    procs: list[MirrorProc] = []
-
-    def _spawn(config: Path, run_dir: Path) -> MirrorProc:
-        p = MirrorProc(config, run_dir)
-        procs.append(p)
-        return p
-
-    yield _spawn
-    for p in procs:
-        p.kill()
+def spawn(nodes):
+    """Start mirrors; the ``nodes`` fixture ends any still running at the end of the test."""
+    return lambda config, run_dir: Mirror(nodes, config, run_dir)
 
 
 def wait_mirror_alive(session, keys: Keys, timeout: float = START_TIMEOUT) -> None:
@@ -265,7 +229,7 @@ N_REJECTS = len(GARBAGE) + 2
 
 
 def test_record_mode_logs_every_message_on_its_own_clock(tmp_path, spawn):
-    config = write_config(tmp_path)
+    config = mirror_config(tmp_path)
     cfg = load_config(config)
     keys = Keys(cfg.prefix)
     run_dir = tmp_path / "runs" / "run-0001"
@@ -337,7 +301,7 @@ def test_record_mode_logs_every_message_on_its_own_clock(tmp_path, spawn):
 
 
 def test_sigterm_mid_stream_leaves_a_complete_recording(tmp_path, spawn):
-    config = write_config(tmp_path)
+    config = mirror_config(tmp_path)
     cfg = load_config(config)
     keys = Keys(cfg.prefix)
     run_dir = tmp_path / "runs" / "mid"
@@ -378,8 +342,8 @@ def test_sigterm_mid_stream_leaves_a_complete_recording(tmp_path, spawn):
 # --- live mode --------------------------------------------------------------------------------
 
 
-def test_live_mode_serves_viewer_and_grpc_and_still_records(tmp_path, spawn):
-    config = write_config(tmp_path, mode="live")
+def test_live_mode_serves_viewer_and_grpc_and_still_records(tmp_path, spawn, nodes):
+    config = mirror_config(tmp_path, mode="live")
     cfg = load_config(config)
     keys = Keys(cfg.prefix)
     run_dir = tmp_path / "runs" / "live"
@@ -393,22 +357,17 @@ def test_live_mode_serves_viewer_and_grpc_and_still_records(tmp_path, spawn):
 
     # a gRPC client: downloads everything the server holds until the mirror closes it
     dl_dir = tmp_path / "dl"
-    dl = subprocess.Popen([rerun_cli(), "download", grpc, "-o", str(dl_dir)], env=child_env(),
-                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
-        with open_session(cfg, "controller") as session:
-            wait_mirror_alive(session, keys)
-            watch = RejectWatch(session, keys)
-            time.sleep(0.5)
-            publish_known(session, keys, time.time(), {"pose": 30, "state": 10})
-            watch.wait(N_REJECTS)
-            rc, err = mirror.terminate()
-        assert rc == 0, err
-        dl_err = dl.communicate(timeout=30)[1]
-    finally:
-        if dl.poll() is None:
-            dl.kill()
-            dl.communicate()
+    dl = nodes.popen("download", [rerun_cli(), "download", grpc, "-o", str(dl_dir)], split=True)
+    with open_session(cfg, "controller") as session:
+        wait_mirror_alive(session, keys)
+        watch = RejectWatch(session, keys)
+        time.sleep(0.5)
+        publish_known(session, keys, time.time(), {"pose": 30, "state": 10})
+        watch.wait(N_REJECTS)
+        rc, err = mirror.terminate()
+    assert rc == 0, err
+    dl.wait(timeout=30)
+    dl_err = nodes.output("download")
     rrd = run_dir / "recording.rrd"
     verify(rrd)
     rows = read_rows(rrd)
@@ -420,14 +379,14 @@ def test_live_mode_serves_viewer_and_grpc_and_still_records(tmp_path, spawn):
 
 
 def test_busy_grpc_port_is_a_clear_error(tmp_path, spawn):
-    config = write_config(tmp_path, mode="live")
+    config = mirror_config(tmp_path, mode="live")
     cfg = load_config(config)
     with socket.socket() as s:
         s.bind(("127.0.0.1", cfg.mirror.grpc_port))
         s.listen()
         mirror = spawn(config, tmp_path / "runs" / "busy")
         rc = mirror.proc.wait(timeout=EXIT_TIMEOUT)
-        err = mirror.proc.stderr.read()
+        err = mirror.stderr()
     assert rc == 2
     assert err.startswith("adp-service mirror: error: cannot serve the gRPC stream on 127.0.0.1:")
     assert len(err.strip().splitlines()) == 1
@@ -438,14 +397,14 @@ def test_bad_config_is_one_line_and_exit_2(tmp_path, spawn):
     bad.write_text('[mirror]\nmode = "loud"\n')
     mirror = spawn(bad, tmp_path / "runs" / "bad")
     rc = mirror.proc.wait(timeout=EXIT_TIMEOUT)
-    err = mirror.proc.stderr.read()
+    err = mirror.stderr()
     assert rc == 2
     assert err.startswith("adp-service mirror: error: ") and "$.mirror.mode" in err
     assert len(err.strip().splitlines()) == 1
 
 
 def test_unwritable_recording_path_is_a_clear_error(tmp_path, spawn):
-    config = write_config(tmp_path)
+    config = mirror_config(tmp_path)
     text = config.read_text().replace('path = "recording.rrd"', 'path = "blocked/recording.rrd"')
     config.write_text(text)
     run_dir = tmp_path / "runs" / "blocked"
@@ -453,6 +412,6 @@ def test_unwritable_recording_path_is_a_clear_error(tmp_path, spawn):
     (run_dir / "blocked").write_text("a file where the folder should be")
     mirror = spawn(config, run_dir)
     rc = mirror.proc.wait(timeout=EXIT_TIMEOUT)
-    err = mirror.proc.stderr.read()
+    err = mirror.stderr()
     assert rc == 2, err
     assert err.startswith("adp-service mirror: error: ") and len(err.strip().splitlines()) == 1
