@@ -15,23 +15,15 @@ import pytest
 
 from adp_service.mocap import natnet as nn
 from adp_service.mocap.natnet_emulator import NatNetEmulator
+from .labkit import free_ports
 
 natnet = pytest.importorskip("natnet")
-
-
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-    finally:
-        s.close()
 
 
 @pytest.mark.parametrize("version, multicast", [((3, 0), None), ((3, 1), None), ((4, 0), None), ((4, 1), None),
                                                 ((4, 1), "239.255.42.99")])
 def test_natnet_package_reads_the_emulator(version, multicast):
-    data_port = free_udp_port()
+    (data_port,) = free_ports(1, socket.SOCK_DGRAM)
     frames = []
     with NatNetEmulator([(3, "qbot1")], data_port=data_port, multicast=multicast, version=version) as emu:
         host, port = emu.command_address

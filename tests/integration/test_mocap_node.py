@@ -10,81 +10,47 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import pytest
 
-from adp_service.messages import Pose, decode_as
+from adp_service.messages import Pose
 from adp_service.mocap import natnet as nn
 from adp_service.mocap.frames import body_quaternion, world_position
 from adp_service.mocap.natnet_emulator import NatNetEmulator
-from .labkit import end, free_ports, wait_for
+from .labkit import NODES, Watcher, free_ports, record, wait_for, write_config
 
 
 def config(tmp: Path, mocap: str, robots: str = '[[robots]]\nid = "qbot1"\n') -> tuple[Path, str]:
     """A config whose mocap node listens on its own endpoint (returned), so the test's peer can reach it."""
-    eps = [f"tcp/127.0.0.1:{p}" for p in free_ports(5, socket.SOCK_STREAM)]
-    table = ", ".join(f'{n} = "{ep}"' for n, ep in zip(("controller", "bridge", "sim", "mirror", "mocap"), eps))
-    path = tmp / "lab.toml"
-    path.write_text(f'prefix = "mnode"\nrun_dir = "{tmp / "runs"}"\n[zenoh]\nmode = "peer"\nendpoints = {{ {table} }}\n'
-                    f'[sim]\nenabled = false\n{mocap}\n{robots}')
-    return path, eps[-1]
-
-
-def start(*argv, log: Path) -> subprocess.Popen:
-    with open(log, "wb") as out:  # the child keeps its own descriptor
-        return subprocess.Popen([sys.executable, "-m", *argv], stdout=out, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-                                start_new_session=True)
-
-
-class Poses:
-    """A Zenoh peer that records the poses of ``prefix``."""
-
-    def __init__(self, endpoint: str, prefix: str = "mnode"):
-        import zenoh
-
-        self.session = zenoh.open(zenoh.Config.from_json5(json.dumps({
-            "mode": "peer", "scouting": {"multicast": {"enabled": False}},
-            "listen": {"endpoints": []}, "connect": {"endpoints": [endpoint]}})))
-        self.prefix = prefix
-        self.got: list[Pose] = []
-        self.lock = threading.Lock()
-        self.session.declare_subscriber(f"{prefix}/robots/*/pose", self._on)
-
-    def _on(self, sample):
-        with self.lock:
-            self.got.append(decode_as(Pose, sample.payload.to_bytes()))
-
-    def alive(self, node: str) -> bool:
-        return any(r.ok is not None for r in self.session.liveliness().get(f"{self.prefix}/alive/{node}", timeout=2.0))
-
-    def close(self):
-        self.session.close()
+    names = NODES + ("mocap",)
+    eps = {n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, free_ports(5, socket.SOCK_STREAM))}
+    path = write_config(tmp, prefix="mnode", law=None, mirror=None, endpoints=eps,
+                        sim="enabled = false", robots=(), extra=f"{mocap}\n{robots}")
+    return path, eps["mocap"]
 
 
 def rb(rid, x, y, theta, tracked=True):
     return nn.RigidBody(rid, *world_position(x, y, "y", 0.08), *body_quaternion(theta, "y"), tracked=tracked)
 
 
-def test_unicast_node_publishes_skips_and_refuses(tmp_path):
+def test_unicast_node_publishes_skips_and_refuses(tmp_path, nodes):
     (cmd,) = free_ports(1, socket.SOCK_DGRAM)
     with NatNetEmulator([(3, "qbot1"), (5, "wand")], command_port=cmd, version=(3, 1)) as emu:
         path, ep = config(tmp_path, f'[mocap]\nkind = "natnet"\nserver = "127.0.0.1"\nlocal = "127.0.0.1"\n'
                                     f'multicast = ""\ncommand_port = {cmd}\n',
                           '[[robots]]\nid = "qbot1"\n[[robots]]\nid = "qbot2"\nmocap_body = "9"\nlink = { port = 9101 }\n')
-        run = tmp_path / "run"
-        node = start("adp_service.mocap", "--config", str(path), "--run-dir", str(run), log=tmp_path / "mocap.log")
-        poses = Poses(ep)
+        run = nodes.run_dir
+        nodes.start("mocap", path)
+        w = Watcher(path, prefix="mnode", connect=[ep])
+        poses = record(w, "mnode/robots/*/pose", Pose)
         try:
             wait_for(lambda: emu.clients and emu.stats["modeldef_requests"], 20, "the node never connected")
-            wait_for(lambda: poses.alive("mocap"), 10, "no liveliness token")
+            w.wait_for_node("mocap", timeout=10)
             time.sleep(0.3)  # the model definitions are on their way back
             sent = []
             for i in range(100):
@@ -102,11 +68,11 @@ def test_unicast_node_publishes_skips_and_refuses(tmp_path):
             emu.send_raw(struct_frame_cut())
             wait_for(lambda: emu.stats["keepalives"] > 5, 5, "no keep-alives")
             time.sleep(0.3)
-            assert end(node) == 0, (tmp_path / "mocap.log").read_text()
+            assert nodes.stop("mocap") == 0, nodes.output("mocap")
         finally:
-            poses.close()
-            end(node)
-    got = [p for p in poses.got if p.robot == "qbot1"]
+            w.close()
+            nodes.stop("mocap")
+    got = [p for _, p in poses.all() if p.robot == "qbot1"]
     assert len(got) == 100, len(got)
     assert [p.seq for p in got] == list(range(1, 101))
     for i, (p, cap) in enumerate(zip(got, sent)):
@@ -160,19 +126,16 @@ def test_missing_config_file(tmp_path):
     assert r.returncode == 2 and r.stderr.strip() == f"adp-service mocap: error: config file not found: {tmp_path / 'nope.toml'}"
 
 
-def test_check_mode_against_the_emulator_command(tmp_path):
+def test_check_mode_against_the_emulator_command(tmp_path, nodes):
     cmd, data = free_ports(2, socket.SOCK_DGRAM)
     path, _ = config(tmp_path, f'[mocap]\nkind = "natnet"\nserver = "127.0.0.1"\nlocal = "127.0.0.1"\n'
                                f'multicast = "239.255.42.99"\ncommand_port = {cmd}\ndata_port = {data}\n')
-    emu = start("adp_service.mocap.natnet_emulator", "--config", str(path), log=tmp_path / "emulator.log")
-    try:
-        wait_for(lambda: b"natnet-emulator: NatNet 4.1" in (tmp_path / "emulator.log").read_bytes(), 20,
-                 "emulator did not start")
-        r = run_node("--config", str(path), "--run-dir", str(tmp_path / "run"), "--check", "2")
-        assert r.returncode == 0, r.stdout + r.stderr
-        assert "mocap check (natnet, 2 s)" in r.stdout and "qbot1 (qbot1):" in r.stdout and "NO POSES" not in r.stdout
-        assert end(emu) == 0, (tmp_path / "emulator.log").read_text()
-    finally:
-        end(emu)
+    nodes.spawn("emulator", "adp_service.mocap.natnet_emulator", "--config", str(path))
+    nodes.wait_output("emulator", "natnet-emulator: NatNet 4.1", 20)
+    r = run_node("--config", str(path), "--run-dir", str(tmp_path / "run"), "--check", "2")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "mocap check (natnet, 2 s)" in r.stdout and "qbot1 (qbot1):" in r.stdout
+    assert "NO POSES" not in r.stdout
+    assert nodes.stop("emulator") == 0, nodes.output("emulator")
     r = run_node("--config", str(path), "--run-dir", str(tmp_path / "run2"), "--check", "1")
     assert r.returncode == 1 and "NO POSES" in r.stdout and "server: no answer" in r.stdout, r.stdout

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import re
 import signal
 import socket
@@ -40,7 +39,7 @@ from adp_service.transport import TransportError, open_router, open_session, rou
 from robot_bridge.link import LinkError, decode_command
 
 from .certs import make_ca, make_cert, make_server_certs
-from .labkit import free_ports
+from .labkit import free_ports, wait_for, write_config
 
 REPO = Path(__file__).resolve().parents[2]
 ROUTER_JSON5 = REPO / "deploy" / "zenoh" / "router.json5"
@@ -49,16 +48,6 @@ ROBOT = "qbot1"
 CMD_KEY = f"adp/robots/{ROBOT}/wheels/cmd"
 CTL_TAG, ATTACK_TAG = 2222.0, 1111.0  # pose_time of the controller's / the intruders' commands: the bridge copies it into its frames
 LINK_KEY = bytes(range(32))
-
-
-def wait_until(pred, timeout: float, what: str, step: float = 0.02):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(step)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def command(tag: float) -> bytes:
@@ -125,49 +114,12 @@ def write_lab(tmp: Path, secrets: Path, router_ep: str, udp_port: int, config_fi
     """A lab TOML whose nodes are clients of the router, each with secrets/{node}.json5."""
     key = tmp / "qbot1.key"
     key.write_text(LINK_KEY.hex())
-    eps = ", ".join(f'{n} = "tcp/127.0.0.1:{p}"' for n, p in
-                    zip(("controller", "bridge", "sim", "mirror"), free_ports(4, socket.SOCK_STREAM)))
-    path = tmp / "lab.toml"
-    path.write_text(f"""
-prefix = "adp"
-run_dir = "{tmp / 'runs'}"
-[zenoh]
-mode = "client"
-endpoints = {{ {eps} }}
-connect = ["{router_ep}"]
-config_file = "{config_file or secrets / '{node}.json5'}"
-[bridge]
-cmd_timeout = 0.5
-keepalive_hz = 20.0
-stats_rate_hz = 5.0
-[sim]
-enabled = false
-[mirror]
-mode = "off"
-[[robots]]
-id = "{ROBOT}"
-link = {{ kind = "udp", host = "127.0.0.1", port = {udp_port}, key_file = "{key}" }}
-""")
-    return path
-
-
-@contextlib.contextmanager
-def bridge_process(config: Path, run_dir: Path):
-    """``python -m robot_bridge`` as a real process; SIGTERM (then SIGKILL) on exit."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    with open(run_dir / "bridge.out", "wb") as out:
-        p = subprocess.Popen([sys.executable, "-m", "robot_bridge", "--config", str(config), "--run-dir", str(run_dir)],
-                             stdout=out, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    try:
-        yield p
-    finally:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
+    zenoh_table = {"mode": "client", "connect": [router_ep],
+                   "config_file": str(config_file or secrets / "{node}.json5")}
+    return write_config(tmp, prefix="adp", law=None, mirror="off", zenoh=zenoh_table,
+                        bridge={"cmd_timeout": 0.5, "keepalive_hz": 20.0, "stats_rate_hz": 5.0},
+                        sim="enabled = false", link=f'{{ kind = "udp", host = "127.0.0.1", '
+                                                    f'port = {udp_port}, key_file = "{key}" }}')
 
 
 # Router mode: the shipped setup -------------------------------------------------
@@ -220,7 +172,8 @@ def test_open_session_says_why_a_client_was_refused(secrets, router, tmp_path):
     assert "user and password" in str(e.value) and "guess" not in str(e.value)
 
 
-def test_only_the_controllers_session_gets_a_command_to_the_bridge(secrets, router, tmp_path):
+def test_only_the_controllers_session_gets_a_command_to_the_bridge(secrets, router, tmp_path,
+                                                                    nodes):
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     udp.bind(("127.0.0.1", 0))
     udp.setblocking(False)
@@ -233,13 +186,14 @@ def test_only_the_controllers_session_gets_a_command_to_the_bridge(secrets, rout
         stack.callback(udp.close)
         watch = stack.enter_context(open_session(cfg, "mirror"))
         watch.declare_subscriber("adp/**", lambda s: seen.append((str(s.key_expr), s.payload.to_bytes())))
-        bridge = stack.enter_context(bridge_process(config, tmp_path / "run"))
+        bridge = nodes.start("bridge", config)
 
         def started():
-            assert bridge.poll() is None, (tmp_path / "run" / "bridge.out").read_text()
+            assert bridge.poll() is None, nodes.output("bridge")
             return any(k == "adp/events/bridge" and decode(p).kind == "start" for k, p in list(seen))
 
-        wait_until(started, 15.0, "the bridge's start event")  # published after its subscribers are declared
+        # published after its subscribers are declared
+        wait_for(started, 15.0, "the bridge's start event", step=0.02)
 
         # Intruders. Clients without a valid user and password cannot open (test_router_refuses_the_session);
         # peers can (they retry), with no link at all: one with no user, one with the controller's name.
@@ -253,7 +207,8 @@ def test_only_the_controllers_session_gets_a_command_to_the_bridge(secrets, rout
         mocap = stack.enter_context(open_session(cfg, "mocap"))
         mocap_peer = stack.enter_context(zenoh.open(zconf("peer", connect=[router], tls=ca,
                                                           usrpwd={"user": "mocap", "password": pw["mocap"]})))
-        wait_until(lambda: list(mocap_peer.info.routers_zid()), 5.0, "the mocap peer's link to the router")
+        wait_for(lambda: list(mocap_peer.info.routers_zid()), 5.0,
+                 "the mocap peer's link to the router", step=0.02)
         intruders = [(s, s.declare_publisher(CMD_KEY, priority=zenoh.Priority.REAL_TIME, express=True))
                      for s in (anon, lost, mocap, mocap_peer)]
 
@@ -286,7 +241,8 @@ def test_only_the_controllers_session_gets_a_command_to_the_bridge(secrets, rout
             pub.put(command(CTL_TAG))
             return drain()
 
-        wait_until(controller_reached, 5.0, "the controller's command on the robot's UDP link")
+        wait_for(controller_reached, 5.0, "the controller's command on the robot's UDP link",
+                 step=0.02)
         intrude()  # again, now that the path to the bridge demonstrably works
         time.sleep(0.3)  # anything still in flight
         drain()
@@ -313,21 +269,19 @@ def test_only_the_controllers_session_gets_a_command_to_the_bridge(secrets, rout
     assert any(k == "adp/events/bridge" and isinstance(decode(p), Event) for k, p in seen)
 
 
-def test_router_entry_point_runs_until_sigterm(secrets, tmp_path):
+def test_router_entry_point_runs_until_sigterm(secrets, tmp_path, nodes):
     (port,) = free_ports(1, socket.SOCK_STREAM)
     path = shipped_router(secrets, port, tmp_path / "router.json5")
-    with subprocess.Popen([sys.executable, "-m", "adp_service.transport", str(path)], stdout=subprocess.PIPE,
-                          stderr=subprocess.PIPE, text=True) as p:
-        try:
-            line = p.stdout.readline()
-            assert re.fullmatch(rf"adp-service router: [0-9a-f]+ listening on tls/127\.0\.0\.1:{port} \({re.escape(str(path))}\)\n",
-                                line), line
-            zenoh.open(zconf("client", connect=[f"tls/localhost:{port}"], tls={"root_ca_certificate": str(secrets / "ca.pem")},
-                             usrpwd={"user": "controller", "password": passwords(secrets)["controller"]})).close()
-        finally:
-            p.send_signal(signal.SIGTERM)
-            out, err = p.communicate(timeout=10)
-    assert p.returncode == 0, err
+    nodes.spawn("router", "adp_service.transport", str(path), split=True)
+    out = nodes.wait_output("router", "\n", timeout=30, stream="stdout")
+    line = out.splitlines(keepends=True)[0]
+    assert re.fullmatch(rf"adp-service router: [0-9a-f]+ listening on tls/127\.0\.0\.1:{port} "
+                        rf"\({re.escape(str(path))}\)\n", line), line
+    ca = {"root_ca_certificate": str(secrets / "ca.pem")}
+    zenoh.open(zconf("client", connect=[f"tls/localhost:{port}"], tls=ca,
+                     usrpwd={"user": "controller",
+                             "password": passwords(secrets)["controller"]})).close()
+    assert nodes.stop("router") == 0, nodes.output("router")
     bad = shipped_router(secrets, port, tmp_path / "bad.json5", edits=[('default_permission: "deny"', 'default_permission: "allow"')])
     r = subprocess.run([sys.executable, "-m", "adp_service.transport", str(bad)], capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and r.stderr.startswith("adp-service router: error: router config ") and r.stderr.count("\n") == 1
@@ -394,7 +348,8 @@ def delivered(receiver, senders: dict, linked: int, expect: set[str]) -> set[str
     """
     got = set()
     receiver.declare_subscriber(CMD_KEY, lambda s: got.add(s.payload.to_bytes().decode()))
-    wait_until(lambda: len(list(receiver.info.peers_zid())) >= linked, 5.0, f"{linked} peer link(s)")
+    wait_for(lambda: len(list(receiver.info.peers_zid())) >= linked, 5.0, f"{linked} peer link(s)",
+             step=0.02)
     now = time.monotonic()
     quiet, deadline = now + 0.6, now + 5.0
     while time.monotonic() < deadline and not (got >= expect and time.monotonic() >= quiet):
@@ -497,6 +452,6 @@ def test_default_allow_list_with_a_deny_rule_lets_a_wildcard_put_through(secrets
         time.sleep(0.3)
         for key in (CMD_KEY, f"adp/robots/{ROBOT}/wheels/*", "adp/**"):
             mocap.put(key, key.encode())
-        wait_until(lambda: len(got) >= 2, 3.0, "the wildcard puts")
+        wait_for(lambda: len(got) >= 2, 3.0, "the wildcard puts", step=0.02)
         time.sleep(0.2)
         assert sorted(got) == [("adp/**", b"adp/**"), (f"adp/robots/{ROBOT}/wheels/*", f"adp/robots/{ROBOT}/wheels/*".encode())]
