@@ -30,11 +30,7 @@ import collections
 import hashlib
 import hmac
 import math
-import os
-import signal
 import struct
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -221,6 +217,9 @@ def _set(kind: str, pos: int, value, fn=None):
 
 
 class Ledger:
+    """What the fuzzing tests sent on Zenoh, per reader and key (``add``), the queries they made
+    (``queries``) and which of them ran (``ran``, filled by each as it sends)."""
+
     def __init__(self):
         self.expected: dict[tuple[str, str], collections.Counter] = collections.defaultdict(collections.Counter)
         self.accepted: dict[tuple[str, str], int] = collections.Counter()
@@ -230,6 +229,8 @@ class Ledger:
         self.times: dict[str, list[float]] = {}  # key -> [first, last] send time
         self.t_first: float | None = None
         self.t_last: float | None = None
+        self.queries: collections.Counter = collections.Counter()
+        self.ran: set[str] = set()
 
     def add(self, key: str, readers: dict[str, str], expected: dict, defect: str) -> None:
         self.sent[key] += 1
@@ -248,7 +249,11 @@ class Ledger:
                 self.expected[(node, key)][reason] += 1
 
 
-LEDGER = Ledger()
+@pytest.fixture(scope="module")
+def ledger():
+    """The module's ledger: filled by the fuzzing tests, checked by the tests after them, which take
+    it through ``fuzzed`` (it fills what is missing)."""
+    return Ledger()
 
 
 # --- the shared lab ----------------------------------------------------------------------------
@@ -302,17 +307,18 @@ def _cmd_key():
 
 @FUZZ
 @given(d=defects("pose", robot_key=True))
-def test_fuzz_pose_key(fuzz_lab, d):
+def test_fuzz_pose_key(fuzz_lab, ledger, d):
     """Bad payloads on the pose key, read by the controller and the mirror."""
     name, build, expected = d
     fuzz_lab["inject"].put(_pose_key(), build(time.time()))
-    LEDGER.add(_pose_key(), {"typed": "controller", "mirror": "mirror"}, expected, name)
+    ledger.ran.add("pose")
+    ledger.add(_pose_key(), {"typed": "controller", "mirror": "mirror"}, expected, name)
     time.sleep(0.002)
 
 
 @FUZZ
 @given(d=defects("cmd", robot_key=True))
-def test_fuzz_wheel_command_key(fuzz_lab, d):
+def test_fuzz_wheel_command_key(fuzz_lab, ledger, d):
     """Bad payloads on the wheel-command key, read by the bridge and the mirror.
 
     The bridge keeps only the newest command (a RingChannel of one), so a
@@ -330,19 +336,21 @@ def test_fuzz_wheel_command_key(fuzz_lab, d):
             break
         time.sleep(0.0003)
     fuzz_lab["inject"].put(_cmd_key(), build(time.time()))
-    LEDGER.add(_cmd_key(), {"typed": "bridge", "mirror": "mirror"}, expected, name)
+    ledger.ran.add("cmd")
+    ledger.add(_cmd_key(), {"typed": "bridge", "mirror": "mirror"}, expected, name)
 
 
 @settings(FUZZ, max_examples=1)
 @given(batch=st.lists(defects("cmd", robot_key=True), min_size=EXAMPLES, max_size=EXAMPLES))
-def test_fuzz_wheel_command_key_burst(fuzz_lab, batch):
+def test_fuzz_wheel_command_key_burst(fuzz_lab, ledger, batch):
     """The same kind of bad commands, 200 back to back, as a flooding publisher sends them."""
     now = time.time()
     payloads = [(build(now), name, expected) for name, build, expected in batch]
     for data, name, expected in payloads:
         fuzz_lab["inject"].put(_cmd_key(), data)
-        LEDGER.add(_cmd_key(), {"typed": "bridge", "mirror": "mirror"}, expected, name)
-    LEDGER.burst += len(payloads)
+        ledger.add(_cmd_key(), {"typed": "bridge", "mirror": "mirror"}, expected, name)
+    ledger.burst += len(payloads)
+    ledger.ran.add("burst")
 
 
 MIRROR_KEYS = {
@@ -354,7 +362,7 @@ MIRROR_KEYS = {
 
 
 @pytest.mark.parametrize("kind", list(MIRROR_KEYS))
-def test_fuzz_keys_only_the_mirror_reads(fuzz_lab, kind):
+def test_fuzz_keys_only_the_mirror_reads(fuzz_lab, ledger, kind):
     """Bad payloads on the reference, state, link and event keys (the mirror reads them all)."""
     key, robot_key, event_key = MIRROR_KEYS[kind]
 
@@ -363,10 +371,11 @@ def test_fuzz_keys_only_the_mirror_reads(fuzz_lab, kind):
     def run(d):
         name, build, expected = d
         fuzz_lab["inject"].put(key, build(time.time()))
-        LEDGER.add(key, {"mirror": "mirror"}, expected, name)
+        ledger.add(key, {"mirror": "mirror"}, expected, name)
         time.sleep(0.001)
 
     run()
+    ledger.ran.add(f"mirror:{kind}")
 
 
 CHUNK = st.from_regex(r"[a-z0-9_-]{1,16}", fullmatch=True)
@@ -374,21 +383,19 @@ CHUNK = st.from_regex(r"[a-z0-9_-]{1,16}", fullmatch=True)
 
 @FUZZ
 @given(chunk=CHUNK, d=defects("pose", robot_key=False, typed=False))
-def test_fuzz_any_key_under_the_prefix(fuzz_lab, chunk, d):
+def test_fuzz_any_key_under_the_prefix(fuzz_lab, ledger, chunk, d):
     """Bad payloads on keys outside the key layout (the mirror subscribes to the whole prefix)."""
     name, build, expected = d
     key = f"{PREFIX}/fuzz/{chunk}"
     fuzz_lab["inject"].put(key, build(time.time()))
-    LEDGER.add("(other keys)", {"mirror": "mirror"}, expected, name)
+    ledger.ran.add("other keys")
+    ledger.add("(other keys)", {"mirror": "mirror"}, expected, name)
     time.sleep(0.001)
-
-
-QUERIES = collections.Counter()
 
 
 @FUZZ
 @given(chunk=st.one_of(st.just(ROBOT), st.just("*"), st.just("**"), CHUNK), payload=st.one_of(st.none(), st.binary(max_size=64)))
-def test_fuzz_state_queryable(fuzz_lab, chunk, payload):
+def test_fuzz_state_queryable(fuzz_lab, ledger, chunk, payload):
     """Queries on the controller's state queryable, for any robot, with any payload.
 
     A query for this robot, ``*`` or ``**`` gets exactly one reply, this
@@ -396,26 +403,55 @@ def test_fuzz_state_queryable(fuzz_lab, chunk, payload):
     controller does not serve gets none.
     """
     w = fuzz_lab["watcher"]
+    ledger.ran.add("queries")
     key = f"{PREFIX}/robots/{chunk}/state" if chunk != "**" else f"{PREFIX}/robots/**"
     got = []
     for r in w.session.get(key, payload=payload, timeout=2.0):
         assert r.ok is not None, r.err.payload.to_bytes()
         got.append((str(r.ok.key_expr), msgspec.msgpack.Decoder(ControllerState).decode(r.ok.payload.to_bytes())))
     if chunk in (ROBOT, "*", "**"):
-        QUERIES["served"] += 1
+        ledger.queries["served"] += 1
         assert len(got) == 1 and got[0][0] == f"{PREFIX}/robots/{ROBOT}/state" and got[0][1].robot == ROBOT, got
     else:
-        QUERIES["unknown robot"] += 1
+        ledger.queries["unknown robot"] += 1
         assert got == [], got
+
+
+# Each part of the ledger and the fuzzing test that fills it.
+FILLERS = {
+    "pose": lambda lab, led: test_fuzz_pose_key(fuzz_lab=lab, ledger=led),
+    "cmd": lambda lab, led: test_fuzz_wheel_command_key(fuzz_lab=lab, ledger=led),
+    "burst": lambda lab, led: test_fuzz_wheel_command_key_burst(fuzz_lab=lab, ledger=led),
+    **{f"mirror:{kind}": (lambda lab, led, kind=kind: test_fuzz_keys_only_the_mirror_reads(
+        fuzz_lab=lab, ledger=led, kind=kind)) for kind in MIRROR_KEYS},
+    "other keys": lambda lab, led: test_fuzz_any_key_under_the_prefix(fuzz_lab=lab, ledger=led),
+    "queries": lambda lab, led: test_fuzz_state_queryable(fuzz_lab=lab, ledger=led),
+}
+
+
+@pytest.fixture(scope="module")
+def fuzzed(fuzz_lab, ledger):
+    """The ledger, full, once the lab has finished its run.  A fuzzing test that did not run before
+    (a check run alone, or picked with ``-k``) runs here first, so no check passes on an empty
+    ledger; one whose part is still empty fails here."""
+    for part, fill in FILLERS.items():
+        if part not in ledger.ran:
+            fill(fuzz_lab, ledger)
+    empty = [p for p in FILLERS if p not in ledger.ran]
+    if empty or not ledger.sent or not ledger.expected:
+        pytest.fail(f"the fuzz ledger is empty for {empty or 'every key'}: nothing to check")
+    fuzz_lab["lab"].wait(FUZZ_DURATION + 60)
+    return ledger
 
 
 def _reject_events(ev, node):
     return [e for e in ev if e["node"] == node and e["kind"] == "reject"]
 
 
-def test_every_bad_payload_was_rejected_counted_and_logged_and_the_loop_kept_tracking(fuzz_lab):
+def test_every_bad_payload_was_rejected_counted_and_logged_and_the_loop_kept_tracking(
+        fuzz_lab, fuzzed):
     """The lab ran to the end of its trajectory; compare the stats files with the ledger."""
-    lab, run = fuzz_lab["lab"], fuzz_lab["run"]
+    lab, run, ledger = fuzz_lab["lab"], fuzz_lab["run"], fuzzed
     assert lab.wait(FUZZ_DURATION + 60) == 0, lab.output()[-3000:]
     s = lab.summary()
     stats = {"controller": read_json(run / "controller-stats.json")["counters"],
@@ -426,7 +462,7 @@ def test_every_bad_payload_was_rejected_counted_and_logged_and_the_loop_kept_tra
     for k in other_keys:
         mirror_other.update(stats["mirror"][k]["rejected_by_reason"])
     table = {}
-    for (node, key), want in sorted(LEDGER.expected.items()):
+    for (node, key), want in sorted(ledger.expected.items()):
         got = collections.Counter(mirror_other if key == "(other keys)" else
                                   stats[node].get(key, {}).get("rejected_by_reason", {}))
         got_grouped = collections.Counter(got)
@@ -434,13 +470,15 @@ def test_every_bad_payload_was_rejected_counted_and_logged_and_the_loop_kept_tra
         want_grouped = collections.Counter(want)
         want_grouped[ANY_BAD] += want_grouped.pop("malformed", 0) + want_grouped.pop("invalid", 0)
         table[f"{node} {key}"] = {"sent_rejectable": sum(want.values()), "expected": dict(want_grouped),
-                                  "counted": dict(got), "accepted_by_design": LEDGER.accepted.get((node, key), 0)}
+                                  "counted": dict(got),
+                                  "accepted_by_design": ledger.accepted.get((node, key), 0)}
         if node == "bridge":
             # Newest-only intake: it cannot read a command superseded before it looked (see the
             # test below); what it read it rejected for the reason it had.
             assert all(got_grouped[r] <= n for r, n in want_grouped.items()), (key, got, want)
             assert set(got_grouped) <= set(want_grouped)
-            assert sum(got.values()) >= sum(want.values()) - LEDGER.burst - 0.05 * (sum(want.values()) - LEDGER.burst)
+            n_want = sum(want.values())
+            assert sum(got.values()) >= n_want - ledger.burst - 0.05 * (n_want - ledger.burst)
         else:
             assert +got_grouped == +want_grouped, (node, key, dict(got), dict(want))
             # and random bytes aside, the exact reason too
@@ -448,7 +486,7 @@ def test_every_bad_payload_was_rejected_counted_and_logged_and_the_loop_kept_tra
     ev = events_of(run)
     # Logged, and throttled: every node that rejected something on a key says so in the event log, and
     # never with one event per reject: at most its first 20 in detail plus one per reason per second.
-    span = max(1.0, LEDGER.t_last - LEDGER.t_first)
+    span = max(1.0, ledger.t_last - ledger.t_first)
     logged = {}
     for node in ("controller", "bridge", "mirror"):
         events = _reject_events(ev, node)
@@ -457,20 +495,21 @@ def test_every_bad_payload_was_rejected_counted_and_logged_and_the_loop_kept_tra
             if not n:
                 continue
             m = len([e for e in events if e.get("key") == key or e["text"].startswith(key + ":") or f" on {key}:" in e["text"]])
-            t0, t1 = LEDGER.times.get(key, LEDGER.times.get("(other keys)"))
+            t0, t1 = ledger.times.get(key, ledger.times.get("(other keys)"))
             logged[f"{node} {key}"] = (n, m)
             assert m >= 1, (node, key, n)
             assert m <= 21 + len(by["rejected_by_reason"]) * (t1 - t0 + 2), (node, key, n, m, t1 - t0)
-    report("fuzz_zenoh", examples_per_key=EXAMPLES, sent=dict(LEDGER.sent),
-           defects={k: dict(v) for k, v in LEDGER.defects.items()}, readers=table, logged_events=logged,
-           queries=dict(QUERIES), settle_s=s["settle_s"], final_err=s["robots"][ROBOT]["final_err"],
+    report("fuzz_zenoh", examples_per_key=EXAMPLES, sent=dict(ledger.sent),
+           defects={k: dict(v) for k, v in ledger.defects.items()}, readers=table,
+           logged_events=logged, queries=dict(ledger.queries), settle_s=s["settle_s"],
+           final_err=s["robots"][ROBOT]["final_err"],
            fuzz_span_s=round(span, 2))
     # And the loop kept tracking through all of it.
     assert s["stopped_by"] == "trajectory finished"
     assert s["settle_s"] is not None and s["robots"][ROBOT]["final_err"] < 0.05, s["robots"][ROBOT]
 
 
-def test_state_queries_for_unknown_robots_leave_no_errors_behind(fuzz_lab):
+def test_state_queries_for_unknown_robots_leave_no_errors_behind(fuzz_lab, fuzzed):
     """A query for a robot the controller does not serve is refused quietly: no callback traceback.
 
     (Runs after the lab has stopped, so the controller's stderr is complete.)
@@ -478,13 +517,13 @@ def test_state_queries_for_unknown_robots_leave_no_errors_behind(fuzz_lab):
     assert fuzz_lab["lab"].proc.poll() is not None
     err = (fuzz_lab["run"] / "controller.stderr.log").read_text(errors="replace")
     tracebacks = err.count("Traceback")
-    report("fuzz_queryable", queries=dict(QUERIES), controller_stderr_tracebacks=tracebacks,
+    report("fuzz_queryable", queries=dict(fuzzed.queries), controller_stderr_tracebacks=tracebacks,
            sample=[ln for ln in err.splitlines() if "Error" in ln][:1])
-    assert QUERIES["unknown robot"] > 0
+    assert fuzzed.queries["unknown robot"] > 0
     assert tracebacks == 0, err[-1500:]
 
 
-def test_the_bridge_accounts_for_every_command_it_did_not_forward(fuzz_lab):
+def test_the_bridge_accounts_for_every_command_it_did_not_forward(fuzz_lab, fuzzed):
     """Every bad command sent on the command key is counted by the bridge: rejected, or dropped
     unread (superseded before its intake read it, as the burst of 200 makes it).  The controller's own
     commands are never rejected, but one of them can be superseded (dropped) too, so:
@@ -494,8 +533,9 @@ def test_the_bridge_accounts_for_every_command_it_did_not_forward(fuzz_lab):
     """
     assert fuzz_lab["lab"].proc.poll() is not None
     c = read_json(fuzz_lab["run"] / "bridge-stats.json")["counters"].get(_cmd_key(), {})
-    sent = LEDGER.sent[_cmd_key()]
-    report("fuzz_bridge_accounting", sent=sent, burst=LEDGER.burst, rejected=c.get("rejected"), dropped=c.get("dropped"))
+    sent = fuzzed.sent[_cmd_key()]
+    report("fuzz_bridge_accounting", sent=sent, burst=fuzzed.burst, rejected=c.get("rejected"),
+           dropped=c.get("dropped"))
     assert c.get("rejected", 0) <= sent <= c.get("rejected", 0) + c.get("dropped", 0), (sent, c)
 
 
@@ -631,7 +671,11 @@ def forged(draw, key: bytes, s0: int):
     return name, (lambda now: frame(key, newer, now + skew)), "stale_time"
 
 
-UDP = {"sent": collections.Counter(), "defects": collections.Counter()}
+@pytest.fixture(scope="module")
+def udp_ledger():
+    """The frames the UDP fuzzing test sent (``sent``: by expected reason, ``defects``: by kind,
+    ``ran``), checked by the test after it, which takes it through ``udp_fuzzed``."""
+    return {"sent": collections.Counter(), "defects": collections.Counter(), "ran": False}
 
 
 @pytest.fixture(scope="module")
@@ -669,18 +713,30 @@ def robot_alone(tmp_path_factory):
 
 @settings(FUZZ, max_examples=2 * EXAMPLES)
 @given(data=st.data())
-def test_fuzz_udp_frames_at_the_robot(robot_alone, data):
+def test_fuzz_udp_frames_at_the_robot(robot_alone, udp_ledger, data):
     """Garbage, truncated, over-long, unsigned, tampered, foreign, non-finite, replayed and stale frames."""
-    o = robot_alone
+    o, UDP = robot_alone, udp_ledger
     name, build, reason = data.draw(forged(o["key"], o["s0"]))
     o["sock"].sendto(o["first"] if build is None else build(time.time()), o["addr"])
     UDP["sent"][reason] += 1
     UDP["defects"][name] += 1
+    UDP["ran"] = True
     time.sleep(0.001)
 
 
-def test_no_forged_frame_moved_the_robot_and_each_was_counted_by_reason(robot_alone):
-    o = robot_alone
+@pytest.fixture(scope="module")
+def udp_fuzzed(robot_alone, udp_ledger):
+    """The UDP ledger, full: the fuzzing test runs here first if it did not run before (this check
+    run alone); an empty ledger fails here."""
+    if not udp_ledger["ran"]:
+        test_fuzz_udp_frames_at_the_robot(robot_alone=robot_alone, udp_ledger=udp_ledger)
+    if not udp_ledger["ran"] or not udp_ledger["sent"]:
+        pytest.fail("the UDP fuzz ledger is empty: nothing to check")
+    return udp_ledger
+
+
+def test_no_forged_frame_moved_the_robot_and_each_was_counted_by_reason(robot_alone, udp_fuzzed):
+    o, UDP = robot_alone, udp_fuzzed
     time.sleep(0.3)
     still = o["poses"].track(o["t0"])
     x0, y0 = still[0][1], still[0][2]
@@ -750,24 +806,16 @@ def _bad_config(tmp: Path, case: str) -> Path:
 @pytest.fixture(scope="module")
 def bad_config_runs(tmp_path_factory):
     """``adp-service --config BAD --duration 5`` for every case, all at once."""
-    procs = {}
-    for case in BAD_CONFIGS:
-        tmp = tmp_path_factory.mktemp(f"cfg-{case}")
-        path = _bad_config(tmp, case)
-        procs[case] = (tmp, subprocess.Popen(
-            [sys.executable, "-m", "adp_service.cli", "--config", str(path), "--duration", "5",
-             "--run-dir", str(tmp / "run")], cwd=tmp, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-            env={**os.environ, "CI": "1"}, start_new_session=True))
-    out = {}
-    try:
-        for case, (tmp, p) in procs.items():
-            so, se = p.communicate(timeout=90)
-            out[case] = (p.returncode, so, se)
-    finally:
-        for _, p in procs.values():
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
+    with Nodes(tmp_path_factory.mktemp("cfg-runs")) as nodes:
+        for case in BAD_CONFIGS:
+            tmp = tmp_path_factory.mktemp(f"cfg-{case}")
+            path = _bad_config(tmp, case)
+            nodes.spawn(case, "adp_service.cli", "--config", str(path), "--duration", "5",
+                        "--run-dir", str(tmp / "run"), split=True, cwd=tmp)
+        out = {}
+        for case in BAD_CONFIGS:
+            rc = nodes.procs[case].wait(timeout=90)
+            out[case] = (rc, nodes.output(case, "stdout"), nodes.output(case))
     return out
 
 
