@@ -150,7 +150,8 @@ class Lab:
         self._own = nodes is None
         self.proc = self.nodes.spawn(
             "launcher", "adp_service.cli", "--config", str(config), "--duration", str(duration),
-            "--run-dir", str(run_dir), "--summary-json", str(self.summary_path), group=True)
+            "--run-dir", str(run_dir), "--summary-json", str(self.summary_path), group=True,
+            timeout=15.0)
 
     def wait(self, timeout: float) -> int:
         return self.proc.wait(timeout)
@@ -180,7 +181,7 @@ class Lab:
         if self._own:
             self.nodes.close()
         else:
-            self.nodes.stop("launcher", timeout=15.0)
+            self.nodes.stop("launcher")
 
 
 def open_peer(connect: list[str], retry_ms: int | None = None):
@@ -424,6 +425,13 @@ def child_env() -> dict:
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "CI": os.environ.get("CI", "1")}
     env.pop("RERUN", None)
     return env
+
+
+def run_module(module: str, *args: str, timeout: float = 30.0, **kw) -> subprocess.CompletedProcess:
+    """``python -m module *args`` run to its end (killed after ``timeout`` s), its output as text:
+    for a command that exits by itself (an error, a check)."""
+    return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True,
+                          timeout=timeout, env=child_env(), **kw)
 
 
 class Nodes:

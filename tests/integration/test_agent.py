@@ -6,8 +6,6 @@ from __future__ import annotations
 import json
 import os
 import socket
-import subprocess
-import sys
 import threading
 import time
 
@@ -16,7 +14,8 @@ import pytest
 from adp_service.config import load_config
 from adp_service.transport import open_session
 
-from .labkit import LINK_TESTS, ROBOT, Driver, events_of, free_ports, rate, wait_for, write_config
+from .labkit import (LINK_TESTS, ROBOT, Driver, events_of, free_ports, rate, run_module, wait_for,
+                     write_config)
 
 
 def agent_config(tmp_path, base: str, emu_port: int | None = None, extra_agent: str = ""):
@@ -124,8 +123,8 @@ def test_agent_config_faults_are_one_line_exit_2(tmp_path, agent, needle):
     port = free_ports(1, socket.SOCK_DGRAM)[0]
     config = write_config(tmp_path, link=f'{{ kind = "udp", port = {port}, key_file = "{key}" }}',
                           extra=agent, **LINK_TESTS)
-    r = subprocess.run([sys.executable, "-m", "robot_bridge", "agent", "--config", str(config), "--run-dir",
-                        str(tmp_path / "a")], capture_output=True, text=True, timeout=30)
+    r = run_module("robot_bridge", "agent", "--config", str(config), "--run-dir",
+                   str(tmp_path / "a"))
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
     assert r.stderr.startswith("robot-bridge agent: error: ") and needle in r.stderr, r.stderr
 
@@ -134,6 +133,6 @@ def test_agent_port_in_use_exits_2(tmp_path):
     config, udp = agent_config(tmp_path, "sim")
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
         busy.bind(("127.0.0.1", udp))
-        r = subprocess.run([sys.executable, "-m", "robot_bridge", "agent", "--config", str(config), "--run-dir",
-                            str(tmp_path / "a")], capture_output=True, text=True, timeout=30)
+        r = run_module("robot_bridge", "agent", "--config", str(config), "--run-dir",
+                       str(tmp_path / "a"))
     assert r.returncode == 2 and r.stderr.startswith(f"robot-bridge agent: error: robot {ROBOT}: cannot bind UDP")

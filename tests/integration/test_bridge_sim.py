@@ -12,7 +12,6 @@ import math
 import os
 import socket
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -23,7 +22,7 @@ from adp_service.config import load_config
 from adp_service.messages import SCHEMA_VERSION, Pose, WheelCommand, encode
 from adp_service.transport import open_session
 from robot_bridge.link import Command, encode_command
-from .labkit import LIMITS, ROBOT, Driver, Nodes, rate, write_config
+from .labkit import LIMITS, ROBOT, Driver, Nodes, rate, run_module, write_config
 
 CMD_TIMEOUT = 0.5
 # write_config's options for this module's lab
@@ -213,7 +212,7 @@ def test_sigterm_stops_both_and_writes_stats(lab):
 # command-line errors: one line, exit 2 -------------------------------------
 
 def run_cli(module: str, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, timeout=20)
+    return run_module(module, *args, timeout=20)
 
 
 @pytest.mark.parametrize("module,prog", [("robot_bridge", "robot-bridge"), ("sim_robot", "sim-robot")])

@@ -8,17 +8,15 @@ import os
 import re
 import socket
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-from .labkit import LINK_TESTS, ROBOT, events_of, free_ports, wait_for, write_config
+from .labkit import LINK_TESTS, ROBOT, events_of, free_ports, run_module, wait_for, write_config
 
 
 def check(config: Path, *extra: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "robot_bridge", "check", "--config", str(config), *extra],
-                          capture_output=True, text=True, timeout=60)
+    return run_module("robot_bridge", "check", "--config", str(config), *extra, timeout=60)
 
 
 def udp_config(tmp_path: Path, port: int | None = None) -> Path:

@@ -56,6 +56,7 @@ from .labkit import (
     write_config,
     write_key,
 )
+from .labkit import wait_for as wait_until
 from .relay import Relay
 
 ROBOTS = ("qbot1", "qbot2")
@@ -67,16 +68,6 @@ FOREIGN_W = 5.0  # every weight of the foreign checkpoint
 MIN_GAPS, MAX_GAPS = 2, 4  # pose gaps per run: at least 2; more until the sim robot misbehaves in one (it is a race)
 SPIKE_FLOOR = 0.02  # m/s or rad/s, see test_pose_gap_resumes_without_a_command_spike
 JITTER_M = 0.035  # what 50 ms of scheduling delay between stamping and sampling a capture adds at v_max
-
-
-def wait_until(pred, timeout: float, what: str, step: float = 0.05):
-    end = time.time() + timeout
-    while time.time() < end:
-        got = pred()
-        if got:
-            return got
-        time.sleep(step)
-    raise TimeoutError(f"{what}: not within {timeout} s")
 
 
 def moving(track_of, robot: str, window: float = 0.3, above: float = 0.05) -> bool:

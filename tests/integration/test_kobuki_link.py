@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 
 import pytest
 
@@ -16,7 +14,7 @@ from adp_service.config import load_config
 from adp_service.transport import open_session
 
 from .labkit import (LINK_TESTS, ROBOT, Driver, events_of, free_ports, rate, run_controller,
-                     wait_for, write_config)
+                     run_module, wait_for, write_config)
 
 
 # tests --------------------------------------------------------------------------------------------
@@ -86,8 +84,7 @@ def test_bridge_drives_the_emulated_kobuki_stops_it_and_counts_bad_packets(kobuk
 def test_unreachable_kobuki_is_one_line_and_exit_2(tmp_path, link, needle):
     (port,) = free_ports(1)
     config = write_config(tmp_path, link=link.replace("PORT", str(port)), **LINK_TESTS)
-    r = subprocess.run([sys.executable, "-m", "robot_bridge", "--config", str(config), "--run-dir",
-                        str(tmp_path / "run")], capture_output=True, text=True, timeout=30)
+    r = run_module("robot_bridge", "--config", str(config), "--run-dir", str(tmp_path / "run"))
     assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
     assert r.stderr.startswith(f"robot-bridge: error: robot {ROBOT}: cannot open the Kobuki on ") and needle in r.stderr
 

@@ -8,8 +8,6 @@ import math
 import os
 import signal
 import socket
-import subprocess
-import sys
 import time
 
 import msgspec
@@ -17,7 +15,7 @@ import pytest
 
 from adp_service.messages import SCHEMA_VERSION, Pose, encode
 
-from .labkit import Lab, Watcher, stopped_at, write_config
+from .labkit import Lab, Watcher, run_module, stopped_at, write_config
 
 
 
@@ -148,8 +146,7 @@ def test_port_taken_is_one_line_exit_2(lab_dir):
     s.bind(("127.0.0.1", port))
     s.listen()
     try:
-        r = subprocess.run([sys.executable, "-m", "adp_service.cli", "--config", str(cfg), "--duration", "5"],
-                           capture_output=True, text=True, timeout=60)
+        r = run_module("adp_service.cli", "--config", str(cfg), "--duration", "5", timeout=60)
     finally:
         s.close()
     assert r.returncode == 2

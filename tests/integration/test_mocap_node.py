@@ -11,8 +11,6 @@ from __future__ import annotations
 import json
 import math
 import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -22,7 +20,7 @@ from adp_service.messages import Pose
 from adp_service.mocap import natnet as nn
 from adp_service.mocap.frames import body_quaternion, world_position
 from adp_service.mocap.natnet_emulator import NatNetEmulator
-from .labkit import NODES, Watcher, free_ports, record, wait_for, write_config
+from .labkit import NODES, Watcher, free_ports, record, run_module, wait_for, write_config
 
 
 def config(tmp: Path, mocap: str, robots: str = '[[robots]]\nid = "qbot1"\n') -> tuple[Path, str]:
@@ -99,8 +97,7 @@ def struct_frame_cut() -> bytes:
 
 
 def run_node(*args, timeout=60):
-    return subprocess.run([sys.executable, "-m", "adp_service.mocap", *args], capture_output=True, text=True,
-                          timeout=timeout)
+    return run_module("adp_service.mocap", *args, timeout=timeout)
 
 
 @pytest.mark.parametrize("mocap, robots, needle", [

@@ -26,7 +26,6 @@ import re
 import signal
 import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -39,7 +38,7 @@ from adp_service.transport import TransportError, open_router, open_session, rou
 from robot_bridge.link import LinkError, decode_command
 
 from .certs import make_ca, make_cert, make_server_certs
-from .labkit import free_ports, wait_for, write_config
+from .labkit import free_ports, run_module, wait_for, write_config
 
 REPO = Path(__file__).resolve().parents[2]
 ROUTER_JSON5 = REPO / "deploy" / "zenoh" / "router.json5"
@@ -283,7 +282,7 @@ def test_router_entry_point_runs_until_sigterm(secrets, tmp_path, nodes):
                              "password": passwords(secrets)["controller"]})).close()
     assert nodes.stop("router") == 0, nodes.output("router")
     bad = shipped_router(secrets, port, tmp_path / "bad.json5", edits=[('default_permission: "deny"', 'default_permission: "allow"')])
-    r = subprocess.run([sys.executable, "-m", "adp_service.transport", str(bad)], capture_output=True, text=True, timeout=30)
+    r = run_module("adp_service.transport", str(bad))
     assert r.returncode == 2 and r.stderr.startswith("adp-service router: error: router config ") and r.stderr.count("\n") == 1
 
 
