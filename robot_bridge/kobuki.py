@@ -166,11 +166,18 @@ def speed_radius(v: float, w: float, bias: float = BIAS) -> tuple[int, int]:
     ``DiffDrive::velocityCommands(vx, wz)`` then ``bound`` [driver diff_drive.cpp]:
 
     * ``|w| < 1e-4``: straight line, radius 0, speed ``1000 v``;
-    * else radius ``1000 v / w``; when ``|v| < 1e-4`` or ``|radius| <= 1``:
+    * else radius ``1000 v / w``; when ``|v| < 1e-4`` or ``|radius| < 2``:
       pure rotation, radius 1, speed ``1000 b w / 2`` (its sign is the turn's);
     * else speed ``(radius + 1000 b / 2) w`` for radius > 0 and
       ``(radius - 1000 b / 2) w`` for radius < 0: the speed of the outer wheel,
       not of the centre.
+
+    One departure from the driver: it takes ``|radius| <= 1`` as pure
+    rotation, so a radius between 1 and 2 mm is truncated to 1 (read as
+    pure rotation) or to -1, which the protocol does not define (it defines
+    radius 1 as pure rotation and arcs only for ``|radius| > 1``).  Here
+    every radius that would truncate to 1 or -1 is sent as pure rotation, so
+    no packet carries radius -1.
 
     Parameters
     ----------
@@ -190,7 +197,7 @@ def speed_radius(v: float, w: float, bias: float = BIAS) -> tuple[int, int]:
     if abs(w) < eps:
         return _bound(1000.0 * v), 0
     radius = v * 1000.0 / w
-    if abs(v) < eps or abs(radius) <= 1.0:
+    if abs(v) < eps or abs(radius) < 2.0:  # truncated, 1 < |radius| < 2 would be sent as 1 or -1
         return _bound(1000.0 * bias * w / 2.0), 1
     if radius > 0.0:
         speed = (radius + 1000.0 * bias / 2.0) * w
@@ -202,16 +209,18 @@ def speed_radius(v: float, w: float, bias: float = BIAS) -> tuple[int, int]:
 def velocity_of(speed: int, radius: int, bias: float = BIAS) -> tuple[float, float]:
     """Body velocities (m/s, rad/s) a base executes for Base Control ``speed`` (mm/s), ``radius`` (mm).
 
-    The inverse of :func:`speed_radius`, as the base (and the emulator) reads
-    the fields [spec, "Base Control"]: radius 0 is a straight line at
-    ``speed``; radius 1 (or -1) a turn on the spot with ``speed = w b / 2``;
-    any other radius R an arc whose outer wheel runs at ``speed``:
-    ``w = speed / (R + sign(R) b / 2)``, ``v = R w``.
+    The inverse of :func:`speed_radius`, as the protocol defines the fields
+    [spec, "Base Control"]: radius 0 is a straight line at ``speed``; radius
+    1 a turn on the spot with ``speed = w b / 2``; any other radius R an arc
+    whose outer wheel runs at ``speed``: ``w = speed / (R + sign(R) b / 2)``,
+    ``v = R w``.  Radius -1, which the protocol leaves undefined, is read by
+    the arc formula too (a tight arc turning the way its sign says), so a
+    sender that relies on it being pure rotation is caught.
     """
     s = speed / 1000.0
     if radius == 0:
         return s, 0.0
-    if abs(radius) == 1:
+    if radius == 1:
         return 0.0, 2.0 * s / bias
     r = radius / 1000.0
     w = s / (r + math.copysign(bias / 2.0, r))

@@ -10,8 +10,9 @@ specification, "Feedback Packets"].  Both directions use the codec of
 emulator refuses too (counted by reason).
 
 How the emulator reads Base Control: :func:`robot_bridge.kobuki.velocity_of`
-(radius 0 straight, radius 1 on the spot, else an arc whose outer wheel runs
-at ``speed``).  The wheels are clipped to the robot's ``wheel_max``.
+(radius 0 straight, radius 1 on the spot, every other radius, -1 included,
+an arc by the protocol's formula, its outer wheel at ``speed``).  The wheels
+are clipped to the robot's ``wheel_max``.
 
 Watchdog: the real firmware documents none (the base keeps its last
 command), and so by default the emulator has none either.  ``watchdog=S``
