@@ -182,8 +182,8 @@ def check_ros2(robot: RobotConfig, session, duration: float = 1.0) -> Health:
     from . import ros2
 
     lk = robot.link
-    cmd_key = ros2.topic_key(lk.namespace, lk.topic, lk.key_style, ros2.TWIST)
-    odom_key = ros2.topic_key(lk.namespace, ros2.ODOM_TOPIC, lk.key_style, ros2.ODOMETRY, type_hash="*")
+    keys = ros2.link_keys(lk)
+    cmd_key, odom_key = keys.cmd, keys.odom_any
     got: list = []
     bad: Counter[str] = Counter()
 

@@ -46,6 +46,9 @@ __all__ = [
     "decode_odometry",
     "ros_name",
     "topic_key",
+    "type_hash_chunk",
+    "LinkKeys",
+    "link_keys",
     "rmw_attachment",
     "decode_rmw_attachment",
 ]
@@ -211,6 +214,49 @@ def topic_key(namespace: str, topic: str, style: str, msg_type: _Type = TWIST, d
     if style == "rmw_zenoh":
         return f"{domain}/{name}/{msg_type.dds}/{type_hash or msg_type.rihs}"
     raise ValueError(f"unknown key style {style!r}")
+
+
+def type_hash_chunk(msg_type: _Type, setting: str) -> str:
+    """The type-hash chunk of an rmw_zenoh key for ``robots.link.type_hash``.
+
+    ``rihs01``: the type's REP-2011 hash (Jazzy and later); ``unsupported``:
+    ``TypeHashNotSupported`` (Humble's rmw_zenoh).
+    """
+    if setting == "rihs01":
+        return msg_type.rihs
+    if setting == "unsupported":
+        return "TypeHashNotSupported"
+    raise ValueError(f"unknown type_hash setting {setting!r} (rihs01 or unsupported)")
+
+
+class LinkKeys(NamedTuple):
+    """The Zenoh keys of one robot's ``ros2`` link.
+
+    ``cmd``: the Twist key (the host publishes, the base subscribes);
+    ``odom``: the Odometry key the base publishes on; ``odom_any``: the
+    Odometry key the host subscribes to (any type hash with ``rmw_zenoh``,
+    so a base of another ROS 2 release is still heard).
+    """
+
+    cmd: str
+    odom: str
+    odom_any: str
+
+
+def link_keys(link) -> LinkKeys:
+    """The keys of a ``ros2`` link from its config (``robots.link``).
+
+    Reads ``namespace``, ``topic``, ``odom_topic``, ``key_style``,
+    ``domain_id`` and ``type_hash``; the bridge's link, the simulated base
+    and ``robot-bridge check`` all take their keys from here.
+    """
+    def key(topic: str, msg_type: _Type, hash_: str) -> str:
+        return topic_key(link.namespace, topic, link.key_style, msg_type, domain=link.domain_id,
+                         type_hash=hash_)
+
+    return LinkKeys(cmd=key(link.topic, TWIST, type_hash_chunk(TWIST, link.type_hash)),
+                    odom=key(link.odom_topic, ODOMETRY, type_hash_chunk(ODOMETRY, link.type_hash)),
+                    odom_any=key(link.odom_topic, ODOMETRY, "*"))
 
 
 def rmw_attachment(seq: int, stamp_ns: int, gid: bytes) -> bytes:

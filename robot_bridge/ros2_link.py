@@ -13,8 +13,8 @@ commands.  The robot's ROS 2 base driver owns the wheels and its own
 ``cmd_vel`` timeout; the channel's keepalives repeat the last Twist so that
 timeout does not trip while commands flow.
 
-What comes back: ``nav_msgs/msg/Odometry`` on the ``odom`` topic next to the
-command topic (:data:`robot_bridge.ros2.ODOM_TOPIC`): ``acked`` counts its
+What comes back: ``nav_msgs/msg/Odometry`` on ``link.odom_topic`` (``odom``)
+under the same namespace (keys: :func:`robot_bridge.ros2.link_keys`): ``acked`` counts its
 samples and ``rtt_ms_*`` hold its period (``measure: feedback_period``); a
 ROS topic has no sequence numbers, so nothing is counted lost.  A sample
 that does not deserialise (truncated, wrong header, NaN) is rejected and
@@ -45,7 +45,7 @@ class Ros2Link(RobotLink):
     Parameters
     ----------
     robot : RobotConfig
-        Id and ``link.namespace``/``link.topic``/``link.key_style``.
+        Id and ``link``: namespace, topic, odom_topic, key_style, domain_id, type_hash.
     session : zenoh.Session
         The bridge's session (the publisher and subscriber are declared on it).
     rejects : RejectLog
@@ -60,10 +60,9 @@ class Ros2Link(RobotLink):
         lk = robot.link
         self.id = robot.id
         self.style = lk.key_style
-        hash_ = None if lk.type_hash == "rihs01" else "TypeHashNotSupported"
-        self.cmd_key = ros2.topic_key(lk.namespace, lk.topic, lk.key_style, ros2.TWIST, domain=lk.domain_id, type_hash=hash_)
-        self.odom_key = ros2.topic_key(lk.namespace, lk.odom_topic, lk.key_style, ros2.ODOMETRY,
-                                       domain=lk.domain_id, type_hash="*")
+        keys = ros2.link_keys(lk)
+        self.cmd_key = keys.cmd
+        self.odom_key = keys.odom_any
         self.key = f"ros2/{self.odom_key}"
         self.rejects = rejects
         self.lock = threading.Lock()

@@ -6,7 +6,10 @@ to the robot's command key, decodes each ``geometry_msgs/msg/Twist`` from
 CDR with :mod:`robot_bridge.ros2` (a truncated or malformed sample is
 rejected and counted, never applied), drives the simulated base of
 :mod:`sim_robot.base` at (``linear.x``, ``angular.z``), and publishes
-``nav_msgs/msg/Odometry`` in CDR on the ``odom`` key at 50 Hz.  Like a ROS 2
+``nav_msgs/msg/Odometry`` in CDR on the ``odom_topic`` key at 50 Hz (with
+rmw_zenoh's attachment under ``rmw_zenoh`` keys).  The keys honour every
+setting of the link (namespace, topics, key style, ``domain_id``,
+``type_hash``), so the peer sits where a base configured like the link would.  Like a ROS 2
 base driver (kobuki_ros: ``cmd_vel_timeout_sec: 0.6``; ros2_controllers'
 diff_drive_controller: ``cmd_vel_timeout``) it stops the base when no
 Twist came for ``cmd_timeout`` seconds.  With ``rmw_zenoh`` keys, Twists
@@ -42,7 +45,9 @@ class Ros2Peer:
     Parameters
     ----------
     robot : RobotConfig
-        ``link.namespace``, ``link.topic``, ``link.key_style``; geometry.
+        ``link.namespace``, ``link.topic``, ``link.odom_topic``,
+        ``link.key_style``, ``link.domain_id``, ``link.type_hash`` (the keys
+        of :func:`robot_bridge.ros2.link_keys`); geometry.
     params : BaseParams
         The simulated base (geometry, wheel limit, slip).
     x0 : (float, float, float)
@@ -63,8 +68,9 @@ class Ros2Peer:
         self.id = robot.id
         self.params = params
         self.style = lk.key_style
-        self.cmd_key = ros2.topic_key(lk.namespace, lk.topic, lk.key_style, ros2.TWIST)
-        self.odom_key = ros2.topic_key(lk.namespace, ros2.ODOM_TOPIC, lk.key_style, ros2.ODOMETRY)
+        keys = ros2.link_keys(lk)
+        self.cmd_key = keys.cmd
+        self.odom_key = keys.odom
         self.log = log
         self.cmd_timeout = cmd_timeout
         self.period = 1.0 / odom_hz
@@ -135,8 +141,13 @@ class Ros2Peer:
                 v, w = self.params.drive.from_wheels(*self.base.wheels)
             # the odometry frame starts at the start pose, as a base driver's does
             x, y, th = self._odom_frame(s.odom_x, s.odom_y, s.odom_theta)
-            self.pub.put(ros2.encode_odometry(time.time(), x, y, th, v, w))
+            stamp_ns = time.time_ns()
+            odom = ros2.encode_odometry(stamp_ns * 1e-9, x, y, th, v, w)
             self.odom_sent += 1
+            if self.style == "rmw_zenoh":  # as an rmw_zenoh publisher sends every sample
+                self.pub.put(odom, attachment=ros2.rmw_attachment(self.odom_sent, stamp_ns, self._gid))
+            else:
+                self.pub.put(odom)
             next_t += self.period
             if next_t <= mono:
                 next_t = mono + self.period

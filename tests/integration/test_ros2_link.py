@@ -78,6 +78,55 @@ def test_bridge_drives_the_ros2_peer_and_reads_its_odometry(ros2_lab):
     assert peer["twists"] > 50 and peer["rejected"] == 0
 
 
+# Non-default link settings, and the keys they give, written by hand from rmw_zenoh's design.md
+# (<domain_id>/<fully_qualified_name>/<type_name>/<type_hash>) and zenoh-bridge-ros2dds's naming.
+ODD_LINKS = [
+    ('{ kind = "ros2", namespace = "/bot1", key_style = "rmw_zenoh", domain_id = 2, '
+     'type_hash = "unsupported", odom_topic = "wheel_odom" }',
+     "2/bot1/cmd_vel/geometry_msgs::msg::dds_::Twist_/TypeHashNotSupported",
+     "2/bot1/wheel_odom/nav_msgs::msg::dds_::Odometry_/TypeHashNotSupported"),
+    ('{ kind = "ros2", namespace = "/bot1", topic = "base/cmd", odom_topic = "base/odom" }',
+     "bot1/base/cmd", "bot1/base/odom"),
+]
+
+
+@pytest.mark.parametrize("link,cmd_key,odom_key", ODD_LINKS)
+def test_peer_and_link_meet_on_the_keys_of_non_default_settings(tmp_path, link, cmd_key, odom_key):
+    config = write_config(tmp_path, link, x0="x0 = [0.0, 0.0, 0.0]")
+    cfg = load_config(config)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    procs = Procs(tmp_path)
+    try:
+        procs.start("peer", "-m", "sim_robot.ros2_peer", "--config", str(config), "--stats",
+                    str(tmp_path / "peer.json"))
+        procs.wait_output("peer", "ros2-peer: qbot1 on")
+        assert procs.output("peer").startswith(f"ros2-peer: {ROBOT} on {cmd_key}, odometry on {odom_key}")
+        procs.start("bridge", "-m", "robot_bridge", "--config", str(config), "--run-dir", str(run_dir))
+        with open_session(cfg, "controller") as session:
+            seen = {"cmd": 0, "odom": 0}
+            session.declare_subscriber(cmd_key, lambda s: seen.__setitem__("cmd", seen["cmd"] + 1))
+            session.declare_subscriber(odom_key, lambda s: seen.__setitem__("odom", seen["odom"] + 1))
+            ctl = Controller(cfg, session)
+            wait_for(lambda: ctl.latest() and any(m.acked > 0 for m in ctl.links), 20,
+                     "poses and odometry feedback")
+            ctl.wait_still()
+            t0, t1 = ctl.drive(0.2, 0.0, 0.8)
+            moved = ctl.wait_still()
+            with ctl.lock:
+                link_stats = ctl.links[-1]
+        # the peer got the Twists: driven for t1 - t0, then the bridge's keepalives until its 0.5 s timeout
+        assert 0.2 * (t1 - t0) - 0.02 <= moved.x <= 0.2 * (t1 - t0 + 0.5 + 0.15)
+        assert seen["cmd"] > 20 and seen["odom"] > 20  # both on the hand-written keys
+        assert link_stats.odom_x == pytest.approx(moved.x, abs=0.01)  # and the odometry came back
+        assert procs.stop("bridge") == 0, procs.output("bridge")
+        assert procs.stop("peer") == 0
+    finally:
+        procs.close()
+    peer = json.loads((tmp_path / "peer.json").read_text())
+    assert peer["cmd_key"] == cmd_key and peer["odom_key"] == odom_key and peer["rejected"] == 0
+
+
 def test_the_peer_refuses_truncated_twists_and_rmw_samples_without_attachment(tmp_path):
     config = write_config(tmp_path, '{ kind = "ros2", key_style = "rmw_zenoh" }', x0="x0 = [0.0, 0.0, 0.0]")
     cfg = load_config(config)

@@ -69,6 +69,34 @@ def test_rmw_zenoh_keys_follow_its_design_doc():
         ros2.topic_key("", "cmd_vel", "dds")
 
 
+class _Link:
+    """The ros2 fields of ``robots.link``, as the config holds them."""
+
+    def __init__(self, **kw):
+        self.namespace, self.topic, self.odom_topic = "/bot1", "cmd_vel", "odom"
+        self.key_style, self.domain_id, self.type_hash = "bridge", 0, "rihs01"
+        self.__dict__.update(kw)
+
+
+def test_link_keys_honour_domain_type_hash_and_odom_topic():
+    # written from rmw_zenoh's design.md: <domain_id>/<fully_qualified_name>/<type_name>/<type_hash>
+    k = ros2.link_keys(_Link(key_style="rmw_zenoh", domain_id=2, type_hash="unsupported",
+                             odom_topic="wheel/odom"))
+    assert k.cmd == "2/bot1/cmd_vel/geometry_msgs::msg::dds_::Twist_/TypeHashNotSupported"
+    assert k.odom == "2/bot1/wheel/odom/nav_msgs::msg::dds_::Odometry_/TypeHashNotSupported"
+    assert k.odom_any == "2/bot1/wheel/odom/nav_msgs::msg::dds_::Odometry_/*"
+    k = ros2.link_keys(_Link(key_style="rmw_zenoh", domain_id=7))
+    assert k.cmd == ("7/bot1/cmd_vel/geometry_msgs::msg::dds_::Twist_/"
+                     "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a")
+    assert k.odom == ("7/bot1/odom/nav_msgs::msg::dds_::Odometry_/"
+                      "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0")
+    # zenoh-bridge-ros2dds keys carry neither domain nor type: only the topics count
+    k = ros2.link_keys(_Link(domain_id=2, type_hash="unsupported", odom_topic="wheel_odom"))
+    assert k == ("bot1/cmd_vel", "bot1/wheel_odom", "bot1/wheel_odom")
+    with pytest.raises(ValueError, match="type_hash"):
+        ros2.link_keys(_Link(key_style="rmw_zenoh", type_hash="rihs02"))
+
+
 def test_rmw_attachment_layout():
     gid = bytes(range(16))
     att = ros2.rmw_attachment(7, 1_700_000_000_123_456_789, gid)
