@@ -35,6 +35,7 @@ __all__ = [
     "CDR_LE",
     "TWIST",
     "ODOMETRY",
+    "POSE_STAMPED",
     "TWIST_SIZE",
     "DOMAIN_ID",
     "ODOM_TOPIC",
@@ -51,6 +52,16 @@ __all__ = [
     "link_keys",
     "rmw_attachment",
     "decode_rmw_attachment",
+    "GRAPH_PREFIX",
+    "NODE",
+    "PUBLISHER",
+    "SUBSCRIPTION",
+    "QOS_DEFAULT",
+    "QOS_BEST_EFFORT",
+    "mangle",
+    "node_name",
+    "node_token",
+    "entity_token",
 ]
 
 CDR_LE = b"\x00\x01\x00\x00"
@@ -73,6 +84,9 @@ TWIST = _Type("geometry_msgs/msg/Twist", "geometry_msgs::msg::dds_::Twist_",
               "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a")
 ODOMETRY = _Type("nav_msgs/msg/Odometry", "nav_msgs::msg::dds_::Odometry_",
                  "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0")
+POSE_STAMPED = _Type("geometry_msgs/msg/PoseStamped", "geometry_msgs::msg::dds_::PoseStamped_",
+                     "RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8")
+"""What a motion-capture driver (vrpn_mocap) publishes; read by the ``ros2`` mocap source."""
 
 _ATTACHMENT = struct.Struct("<qqB16s")
 
@@ -278,3 +292,70 @@ def decode_rmw_attachment(data: bytes) -> tuple[int, int, bytes]:
     if n != 16:
         raise CdrError("bad_header", f"rmw attachment GID length {n}, expected 16")
     return seq, stamp, gid
+
+
+# rmw_zenoh's graph: liveliness tokens ------------------------------------------------------------
+#
+# rmw_zenoh learns the ROS graph (``ros2 topic info``, matched-publisher events, QoS adaptation)
+# from liveliness tokens, one per node and one per publisher or subscription [ros2/rmw_zenoh
+# ``docs/design.md``, "Graph Cache"; ``rmw_zenoh_cpp/src/detail/liveliness_utils.cpp``]:
+#
+#   @ros2_lv/<domain>/<zid>/<node id>/<entity id>/<kind>/<enclave>/<namespace>/<node name>
+#       [/<topic>/<type name>/<type hash>/<qos>]          (the four last for MP and MS only)
+#
+# ``/`` inside enclave, namespace and topic is written ``%`` (so ``/`` is ``%``); the QoS chunk is
+# ``<reliability>:<durability>:<history>,<depth>:<deadline s>,<ns>:<lifespan s>,<ns>:<liveliness>,
+# <lease s>,<ns>``, each policy left empty when it is ROS 2's default and the depth always written.
+
+GRAPH_PREFIX = "@ros2_lv"
+"""First chunk of every rmw_zenoh graph token."""
+NODE, PUBLISHER, SUBSCRIPTION = "NN", "MP", "MS"
+"""Entity kinds of rmw_zenoh graph tokens."""
+QOS_DEFAULT = "::,10:,:,:,,"
+"""ROS 2's default QoS (reliable, volatile, keep last 10) as a token's QoS chunk."""
+QOS_BEST_EFFORT = "2::,10:,:,:,,"
+"""The default QoS with best-effort reliability (``RMW_QOS_POLICY_RELIABILITY_BEST_EFFORT`` = 2)."""
+
+
+def mangle(name: str) -> str:
+    """A ROS name as one key chunk: every ``/`` becomes ``%`` (``/bot1/odom`` -> ``%bot1%odom``)."""
+    return name.replace("/", "%")
+
+
+def node_name(prefix: str, robot_id: str) -> str:
+    """A valid ROS 2 node name for one robot: ``prefix_<id>`` with ``-`` written ``_``."""
+    return f"{prefix}_{robot_id}".replace("-", "_")
+
+
+def node_token(domain: int, zid: str, node_id: int, namespace: str, name: str,
+               enclave: str = "/") -> str:
+    """The liveliness key announcing a node.
+
+    ``@ros2_lv/<domain>/<zid>/<id>/<id>/NN/<enclave>/<namespace>/<name>``.
+
+    ``namespace`` may be given with or without its leading ``/`` (empty: ``/``).
+    """
+    return _token(domain, zid, node_id, node_id, NODE, enclave, namespace, name)
+
+
+def _token(domain: int, zid: str, node_id: int, entity_id: int, kind: str, enclave: str,
+           namespace: str, name: str) -> str:
+    ns, enc = mangle("/" + namespace.strip("/")), mangle(enclave)
+    return f"{GRAPH_PREFIX}/{domain}/{zid}/{node_id}/{entity_id}/{kind}/{enc}/{ns}/{name}"
+
+
+def entity_token(domain: int, zid: str, node_id: int, entity_id: int, kind: str, namespace: str,
+                 name: str, topic: str, msg_type: _Type, type_hash: str, qos: str = QOS_DEFAULT,
+                 enclave: str = "/") -> str:
+    """The liveliness key announcing a publisher (``MP``) or subscription (``MS``) of node ``name``.
+
+    ``topic`` is relative to the node's ``namespace`` (or absolute with a
+    leading ``/``); ``type_hash`` is the key's hash chunk
+    (:func:`type_hash_chunk`); ``qos`` the QoS chunk.
+    """
+    if kind not in (PUBLISHER, SUBSCRIPTION):
+        raise ValueError(f"entity kind {kind!r} is neither {PUBLISHER} nor {SUBSCRIPTION}")
+    fqn = "/" + (topic.strip("/") if topic.startswith("/") else ros_name(namespace, topic))
+    node = _token(domain, zid, node_id, entity_id, kind, enclave, namespace, name)
+    return f"{node}/{mangle(fqn)}/{msg_type.dds}/{type_hash}/{qos}"
+

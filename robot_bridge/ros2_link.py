@@ -4,7 +4,10 @@
 ``key_style`` asks for (:func:`robot_bridge.ros2.topic_key`): ``bridge``
 for a robot whose ROS 2 graph is bridged by zenoh-bridge-ros2dds, or
 ``rmw_zenoh`` for ROS 2 nodes on rmw_zenoh_cpp (each sample then carries
-rmw_zenoh's attachment: sequence number, time stamp, this link's random GID).
+rmw_zenoh's attachment: sequence number, time stamp, this link's random GID,
+and the link is in the ROS graph as node ``adp_bridge_<id>`` in the link's
+namespace, with a publisher on the command topic and a best-effort
+subscription on the odometry topic: :class:`robot_bridge.ros2_graph.RmwGraph`).
 
 Each frame is one Twist (``linear.x = v``, ``angular.z = w``, the limited
 body velocity; zeros for a stop), put with ``priority=REAL_TIME``,
@@ -35,6 +38,7 @@ from adp_service.transport import undeclare_all
 from . import ros2
 from .adapter import Frame, RobotLink
 from .meter import FeedbackMeter
+from .ros2_graph import RmwGraph
 
 __all__ = ["Ros2Link"]
 
@@ -77,6 +81,12 @@ class Ros2Link(RobotLink):
         self.pub = session.declare_publisher(self.cmd_key, priority=zenoh.Priority.REAL_TIME, express=True,
                                              congestion_control=zenoh.CongestionControl.DROP)
         self.sub = session.declare_subscriber(self.odom_key, self._on_odom)
+        self.graph = None
+        if self.style == "rmw_zenoh":  # in the ROS graph: node adp_bridge_<id>, MP cmd, MS odom
+            self.graph = RmwGraph(session, lk.domain_id, lk.namespace,
+                                  ros2.node_name("adp_bridge", robot.id), lk.type_hash)
+            self.graph.entity(ros2.PUBLISHER, lk.topic, ros2.TWIST)
+            self.graph.entity(ros2.SUBSCRIPTION, lk.odom_topic, ros2.ODOMETRY, ros2.QOS_BEST_EFFORT)
 
     def describe(self) -> str:
         return f"ros2 {self.cmd_key}"
@@ -135,4 +145,6 @@ class Ros2Link(RobotLink):
                 "watchdog": False, "stopped": stopped, "stamp": o.stamp, "v": o.v, "w": o.w}
 
     def close(self) -> None:
+        if self.graph is not None:
+            self.graph.close()
         undeclare_all(self.sub, self.pub)

@@ -13,7 +13,9 @@ setting of the link (namespace, topics, key style, ``domain_id``,
 base driver (kobuki_ros: ``cmd_vel_timeout_sec: 0.6``; ros2_controllers'
 diff_drive_controller: ``cmd_vel_timeout``) it stops the base when no
 Twist came for ``cmd_timeout`` seconds.  With ``rmw_zenoh`` keys, Twists
-without rmw_zenoh's attachment are dropped, as rmw_zenoh_cpp drops them.
+without rmw_zenoh's attachment are dropped, as rmw_zenoh_cpp drops them, and
+the peer is in the ROS graph as node ``adp_sim_base_<id>`` (its subscription
+and publisher declared by liveliness tokens).
 
 Command line (true poses published as Pose on ``{prefix}/robots/{id}/pose``
 at ``sim.mocap_rate_hz``, from the ``sim`` node's Zenoh endpoint)::
@@ -33,6 +35,7 @@ from collections import Counter
 
 from adp_service.transport import undeclare_all
 from robot_bridge import ros2
+from robot_bridge.ros2_graph import RmwGraph
 
 from .base import BaseParams, SimBase
 
@@ -88,6 +91,12 @@ class Ros2Peer:
         ros2.encode_twist(0.0, 0.0)  # load the type store before the first sample
         self.pub = session.declare_publisher(self.odom_key)
         self.sub = session.declare_subscriber(self.cmd_key, self._on_twist)
+        self.graph = None
+        if self.style == "rmw_zenoh":  # in the ROS graph as a base driver is: MS on cmd, MP on odom
+            self.graph = RmwGraph(session, lk.domain_id, lk.namespace,
+                                  ros2.node_name("adp_sim_base", robot.id), lk.type_hash)
+            self.graph.entity(ros2.SUBSCRIPTION, lk.topic, ros2.TWIST)
+            self.graph.entity(ros2.PUBLISHER, lk.odom_topic, ros2.ODOMETRY)
 
     def _reject(self, reason: str, detail: str) -> None:
         with self.lock:
@@ -145,7 +154,8 @@ class Ros2Peer:
             odom = ros2.encode_odometry(stamp_ns * 1e-9, x, y, th, v, w)
             self.odom_sent += 1
             if self.style == "rmw_zenoh":  # as an rmw_zenoh publisher sends every sample
-                self.pub.put(odom, attachment=ros2.rmw_attachment(self.odom_sent, stamp_ns, self._gid))
+                att = ros2.rmw_attachment(self.odom_sent, stamp_ns, self._gid)
+                self.pub.put(odom, attachment=att)
             else:
                 self.pub.put(odom)
             next_t += self.period
@@ -181,7 +191,9 @@ class Ros2Peer:
                     "final_pose": {"x": s.x, "y": s.y, "theta": s.theta}, "sim_time": self.base.time}
 
     def close(self) -> None:
-        """Undeclare the subscriber and publisher."""
+        """Undeclare the subscriber, the publisher and the graph tokens."""
+        if self.graph is not None:
+            self.graph.close()
         undeclare_all(self.sub, self.pub)
 
 

@@ -150,8 +150,8 @@ def test_ros2_check_needs_a_subscriber_and_reports_odometry(tmp_path):
 
 
 def test_ros2_check_against_the_sim_base_on_domain_2_is_healthy(tmp_path):
-    config = write_config(tmp_path, '{ kind = "ros2", namespace = "/bot1", key_style = "rmw_zenoh", '
-                          'domain_id = 2 }', x0="x0 = [0.0, 0.0, 0.0]")
+    link = '{ kind = "ros2", namespace = "/bot1", key_style = "rmw_zenoh", domain_id = 2 }'
+    config = write_config(tmp_path, link, x0="x0 = [0.0, 0.0, 0.0]")
     procs = Procs(tmp_path)
     try:
         procs.start("peer", "-m", "sim_robot.ros2_peer", "--config", str(config))
@@ -160,11 +160,12 @@ def test_ros2_check_against_the_sim_base_on_domain_2_is_healthy(tmp_path):
         assert r.returncode == 0, r.stdout + r.stderr
         lines = r.stdout.splitlines()
         # the keys of rmw_zenoh's design.md on domain 2, written by hand
-        assert lines[0] == (f"{ROBOT}: ros2 2/bot1/cmd_vel/geometry_msgs::msg::dds_::Twist_/RIHS01_9c45bf16fe0983d8"
-                            "0e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a: a subscriber is there (nothing "
-                            "published)")
-        assert re.match(rf"{ROBOT}: odometry on 2/bot1/odom/nav_msgs::msg::dds_::Odometry_/\*: \d+ samples "
-                        r"\((4\d|5\d) Hz\), x=0.000 m", lines[1]), lines
+        assert lines[0] == (
+            f"{ROBOT}: ros2 2/bot1/cmd_vel/geometry_msgs::msg::dds_::Twist_/"
+            "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a: "
+            "a subscriber is there (nothing published)")
+        assert re.match(rf"{ROBOT}: odometry on 2/bot1/odom/nav_msgs::msg::dds_::Odometry_/\*: "
+                        r"\d+ samples \((4\d|5\d) Hz\), x=0.000 m", lines[1]), lines
         assert lines[-1] == "check: 1 robot(s) healthy" and r.stderr == ""
         assert procs.stop("peer") == 0
     finally:

@@ -80,18 +80,49 @@ def test_bridge_drives_the_ros2_peer_and_reads_its_odometry(ros2_lab):
 
 # Non-default link settings, and the keys they give, written by hand from rmw_zenoh's design.md
 # (<domain_id>/<fully_qualified_name>/<type_name>/<type_hash>) and zenoh-bridge-ros2dds's naming.
+# With rmw_zenoh keys both ends are in the ROS graph: the liveliness tokens of design.md's
+# "Graph Cache", @ros2_lv/<domain>/<zid>/<node id>/<entity id>/ and then these chunks
+# (enclave, namespace, node, topic, type, hash, QoS).
+_TW, _OD = "geometry_msgs::msg::dds_::Twist_", "nav_msgs::msg::dds_::Odometry_"
+_NH = "TypeHashNotSupported"
+RMW_TOKENS = {
+    "bridge": {"NN/%/%bot1/adp_bridge_qbot1",
+               f"MP/%/%bot1/adp_bridge_qbot1/%bot1%cmd_vel/{_TW}/{_NH}/::,10:,:,:,,",
+               f"MS/%/%bot1/adp_bridge_qbot1/%bot1%wheel_odom/{_OD}/{_NH}/2::,10:,:,:,,"},
+    "peer": {"NN/%/%bot1/adp_sim_base_qbot1",
+             f"MS/%/%bot1/adp_sim_base_qbot1/%bot1%cmd_vel/{_TW}/{_NH}/::,10:,:,:,,",
+             f"MP/%/%bot1/adp_sim_base_qbot1/%bot1%wheel_odom/{_OD}/{_NH}/::,10:,:,:,,"},
+}
 ODD_LINKS = [
     ('{ kind = "ros2", namespace = "/bot1", key_style = "rmw_zenoh", domain_id = 2, '
      'type_hash = "unsupported", odom_topic = "wheel_odom" }',
      "2/bot1/cmd_vel/geometry_msgs::msg::dds_::Twist_/TypeHashNotSupported",
-     "2/bot1/wheel_odom/nav_msgs::msg::dds_::Odometry_/TypeHashNotSupported"),
+     "2/bot1/wheel_odom/nav_msgs::msg::dds_::Odometry_/TypeHashNotSupported", RMW_TOKENS),
     ('{ kind = "ros2", namespace = "/bot1", topic = "base/cmd", odom_topic = "base/odom" }',
-     "bot1/base/cmd", "bot1/base/odom"),
+     "bot1/base/cmd", "bot1/base/odom", {}),  # zenoh-bridge-ros2dds makes its own DDS entities
 ]
 
 
-@pytest.mark.parametrize("link,cmd_key,odom_key", ODD_LINKS)
-def test_peer_and_link_meet_on_the_keys_of_non_default_settings(tmp_path, link, cmd_key, odom_key):
+def graph(session) -> list[set[str]]:
+    """The rmw_zenoh graph tokens on domain 2, one set per node: the chunks after the ids."""
+    nodes: dict[tuple[str, str], set[str]] = {}
+    entities: set[tuple[str, str]] = set()
+    for r in session.liveliness().get("@ros2_lv/2/**", timeout=1.0):
+        if r.ok is None:
+            continue
+        key = str(r.ok.key_expr)
+        prefix, domain, zid, node, entity, rest = key.split("/", 5)
+        assert (prefix, domain, len(zid)) == ("@ros2_lv", "2", 32) and int(zid, 16) >= 0, key
+        assert (zid, entity) not in entities, key  # entity ids are unique in a session
+        entities.add((zid, entity))
+        assert (entity == node) == rest.startswith("NN/"), key  # a node's token: its id twice
+        nodes.setdefault((zid, node), set()).add(rest)
+    return sorted(nodes.values(), key=sorted)
+
+
+@pytest.mark.parametrize("link,cmd_key,odom_key,tokens", ODD_LINKS)
+def test_peer_and_link_meet_on_the_keys_of_non_default_settings(tmp_path, link, cmd_key, odom_key,
+                                                                 tokens):
     config = write_config(tmp_path, link, x0="x0 = [0.0, 0.0, 0.0]")
     cfg = load_config(config)
     run_dir = tmp_path / "run"
@@ -101,12 +132,14 @@ def test_peer_and_link_meet_on_the_keys_of_non_default_settings(tmp_path, link, 
         procs.start("peer", "-m", "sim_robot.ros2_peer", "--config", str(config), "--stats",
                     str(tmp_path / "peer.json"))
         procs.wait_output("peer", "ros2-peer: qbot1 on")
-        assert procs.output("peer").startswith(f"ros2-peer: {ROBOT} on {cmd_key}, odometry on {odom_key}")
-        procs.start("bridge", "-m", "robot_bridge", "--config", str(config), "--run-dir", str(run_dir))
+        out = procs.output("peer")
+        assert out.startswith(f"ros2-peer: {ROBOT} on {cmd_key}, odometry on {odom_key}"), out
+        procs.start("bridge", "-m", "robot_bridge", "--config", str(config), "--run-dir",
+                    str(run_dir))
         with open_session(cfg, "controller") as session:
             seen = {"cmd": 0, "odom": 0}
-            session.declare_subscriber(cmd_key, lambda s: seen.__setitem__("cmd", seen["cmd"] + 1))
-            session.declare_subscriber(odom_key, lambda s: seen.__setitem__("odom", seen["odom"] + 1))
+            for what, key in (("cmd", cmd_key), ("odom", odom_key)):
+                session.declare_subscriber(key, lambda s, w=what: seen.__setitem__(w, seen[w] + 1))
             ctl = Controller(cfg, session)
             wait_for(lambda: ctl.latest() and any(m.acked > 0 for m in ctl.links), 20,
                      "poses and odometry feedback")
@@ -115,11 +148,14 @@ def test_peer_and_link_meet_on_the_keys_of_non_default_settings(tmp_path, link, 
             moved = ctl.wait_still()
             with ctl.lock:
                 link_stats = ctl.links[-1]
-        # the peer got the Twists: driven for t1 - t0, then the bridge's keepalives until its 0.5 s timeout
+            assert graph(session) == sorted(tokens.values(), key=sorted)
+            assert procs.stop("bridge") == 0, procs.output("bridge")
+            time.sleep(0.3)  # the bridge's tokens go with it
+            assert graph(session) == ([tokens["peer"]] if tokens else [])
+        # the peer got the Twists: driven t1 - t0, then keepalives up to the bridge's 0.5 s timeout
         assert 0.2 * (t1 - t0) - 0.02 <= moved.x <= 0.2 * (t1 - t0 + 0.5 + 0.15)
         assert seen["cmd"] > 20 and seen["odom"] > 20  # both on the hand-written keys
         assert link_stats.odom_x == pytest.approx(moved.x, abs=0.01)  # and the odometry came back
-        assert procs.stop("bridge") == 0, procs.output("bridge")
         assert procs.stop("peer") == 0
     finally:
         procs.close()

@@ -34,9 +34,9 @@ SPIN_1 = bytes.fromhex("AA55 06 0104 7300 0100 71")
 ARC_LEFT = bytes.fromhex("AA55 06 0104 0101 9001 92")
 # v = -0.2, w = 0.5: radius -400 (0xFE70), speed (-400 - 115) * 0.5 = -257.5 -> -257 (0xFEFF), cs 8C
 ARC_BACK = bytes.fromhex("AA55 06 0104 FFFE 70FE 8C")
-# v = 0.0015, w = -1.0 (a near-spin against the turn): 1000 v / w = -1.5 mm, which kobuki_core truncates to
-# the undefined radius -1; sent as pure rotation instead: speed 1000*0.23*(-1)/2 = -115 (0xFF8D), radius 1,
-# checksum 06^01^04^8D^FF^01^00 = 70
+# v = 0.0015, w = -1.0 (a near-spin against the turn): 1000 v / w = -1.5 mm, which kobuki_core
+# truncates to the undefined radius -1; sent as pure rotation instead: speed 1000*0.23*(-1)/2 = -115
+# (0xFF8D), radius 1, checksum 06^01^04^8D^FF^01^00 = 70
 SPIN_BACK_1 = bytes.fromhex("AA55 06 0104 8DFF 0100 70")
 # Basic Sensor Data: timestamp 0x1234, no bumper/drop/cliff, encoders 0x0102 and 0xFFFE, PWM +5 and -5,
 # buttons 0, charger 0 (discharging), battery 167 (16.7 V), no overcurrent; length 17; checksum 62.
@@ -83,7 +83,7 @@ def test_a_near_spin_is_sent_as_pure_rotation_never_as_radius_minus_one():
     assert base_control_packet(*speed_radius(0.0015, -1.0)) == SPIN_BACK_1
     # the mirror case: radius 1.5 mm is sent as the spin's own speed, not the arc's 116
     assert base_control_packet(*speed_radius(0.0015, 1.0)) == SPIN_1
-    # across the band where 1000 v / w truncates to -1 or 1, the radius bytes are always 01 00 (radius 1)
+    # across the band where 1000 v / w truncates to -1 or 1, the radius bytes are always 01 00
     for r_mm in (-1.999, -1.5, -1.0001, 1.0001, 1.5, 1.999):
         for w in (-3.0, -1.0, -0.2, 0.2, 1.0, 3.0):
             frame = base_control_packet(*speed_radius(r_mm * w / 1000.0, w))
@@ -94,8 +94,8 @@ def test_a_near_spin_is_sent_as_pure_rotation_never_as_radius_minus_one():
 
 def test_velocity_of_reads_every_radius_but_0_and_1_as_the_protocols_arc():
     b = 0.23
-    assert velocity_of(115, 1) == (0.0, pytest.approx(1.0))  # radius 1: on the spot, speed = w b / 2
-    # radius -1 is no spin: the arc formula w = speed / (R - b/2) = 0.116 / (-0.001 - 0.115) = -1 rad/s
+    assert velocity_of(115, 1) == (0.0, pytest.approx(1.0))  # radius 1: a spin, speed = w b / 2
+    # radius -1 is no spin: the arc formula w = speed / (R - b/2) = 0.116 / (-0.001 - 0.115) = -1
     v, w = velocity_of(116, -1)
     assert w == pytest.approx(-1.0) and v == pytest.approx(0.001)
     # radius -2 mm, speed 100 mm/s: w = 0.1 / (-0.002 - 0.115)

@@ -121,15 +121,16 @@ def test_the_emulator_refuses_bad_commands_and_its_optional_watchdog_stops_the_b
     assert emu2.base.wheels != (0.0, 0.0) and emu2.base.state.x == pytest.approx(1.0, rel=1e-3)
 
 
-# Base Control frames built by hand from the specification's table (speed mm/s, radius mm, little-endian;
-# checksum the XOR of length and payload), with the body velocity the protocol's formulas give for each:
-# radius 0 straight at speed; radius 1 on the spot, w = 2 speed / b; any other radius R an arc whose outer
-# wheel runs at speed, w = speed / (R + sign(R) b / 2), v = R w (b = 0.23 m).
+# Base Control frames built by hand from the specification's table (speed mm/s, radius mm,
+# little-endian; checksum the XOR of length and payload), with the body velocity the protocol's
+# formulas give for each: radius 0 straight at speed; radius 1 on the spot, w = 2 speed / b; any
+# other radius R an arc whose outer wheel runs at speed, w = speed / (R + sign(R) b / 2), v = R w
+# (b = 0.23 m).
 EMULATOR_FRAMES = [
     ("AA55 06 0104 6400 0000 67", 0.1, 0.0),  # 100 mm/s, radius 0
     ("AA55 06 0104 7300 0100 71", 0.0, 0.115 * 2 / 0.23),  # 115 mm/s, radius 1: 1 rad/s
     ("AA55 06 0104 0101 9001 92", 0.4 * 0.257 / 0.515, 0.257 / 0.515),  # 257 mm/s, radius 400
-    ("AA55 06 0104 FFFE 70FE 8C", -0.4 * -0.257 / -0.515, -0.257 / -0.515),  # -257 mm/s, radius -400
+    ("AA55 06 0104 FFFE 70FE 8C", -0.4 * -0.257 / -0.515, -0.257 / -0.515),  # -257, radius -400
     # 116 mm/s, radius -1, the form kobuki_core sends for (0.0015 m/s, -1 rad/s): an arc, clockwise
     ("AA55 06 0104 7400 FFFF 77", -0.001 * 0.116 / -0.116, 0.116 / -0.116),
     ("AA55 06 0104 6400 FEFF 66", -0.002 * 0.1 / -0.117, 0.1 / -0.117),  # 100 mm/s, radius -2
@@ -145,7 +146,7 @@ def test_the_emulator_executes_each_radius_by_the_protocols_formula(frame, v, w)
     vv, ww = emu.params.drive.from_wheels(*emu.base.wheels)
     assert vv == pytest.approx(v, abs=1e-9) and ww == pytest.approx(w, abs=1e-9)
     emu.advance(t0 + 1.0)
-    assert emu.base.state.theta == pytest.approx(w, abs=1e-9)  # one second of the turn, its sign included
+    assert emu.base.state.theta == pytest.approx(w, abs=1e-9)  # 1 s of the turn, its sign included
 
 
 def test_encoders_wrap_in_the_feedback_and_the_odometry_unwraps_them():

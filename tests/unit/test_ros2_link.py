@@ -105,3 +105,86 @@ def test_rmw_attachment_layout():
     assert ros2.decode_rmw_attachment(att) == (7, 1_700_000_000_123_456_789, gid)
     with pytest.raises(ros2.CdrError):
         ros2.decode_rmw_attachment(att[:32])
+
+
+# rmw_zenoh graph tokens, written by hand from ros2/rmw_zenoh docs/design.md ("Graph Cache"):
+# @ros2_lv/<domain>/<zid>/<node id>/<entity id>/<kind>/<enclave>/<namespace>/<node name>
+#     [/<topic>/<type name>/<type hash>/<qos>], '/' in names written '%', the QoS chunk
+# <reliability>:<durability>:<history>,<depth>:<deadline>:<lifespan>:<liveliness>, defaults empty
+ZID = "aac3178e146ba6f1fc6e6a4085e77f21"
+
+
+def test_node_token_follows_rmw_zenohs_design_doc():
+    assert ros2.node_token(0, ZID, 0, "", "talker") == f"@ros2_lv/0/{ZID}/0/0/NN/%/%/talker"
+    assert ros2.node_token(2, ZID, 5, "/bot1", "adp_bridge_qbot1") == (
+        f"@ros2_lv/2/{ZID}/5/5/NN/%/%bot1/adp_bridge_qbot1")
+    assert ros2.node_token(0, ZID, 1, "lab/bot1/", "n") == f"@ros2_lv/0/{ZID}/1/1/NN/%/%lab%bot1/n"
+
+
+def test_publisher_and_subscription_tokens_follow_rmw_zenohs_design_doc():
+    twist = "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a"
+    assert ros2.entity_token(0, ZID, 0, 10, "MP", "/bot1", "adp_bridge_qbot1", "cmd_vel",
+                             ros2.TWIST, twist) == (
+        f"@ros2_lv/0/{ZID}/0/10/MP/%/%bot1/adp_bridge_qbot1/%bot1%cmd_vel/"
+        f"geometry_msgs::msg::dds_::Twist_/{twist}/::,10:,:,:,,")
+    assert ros2.entity_token(2, ZID, 3, 4, "MS", "", "adp_bridge_r2", "odom", ros2.ODOMETRY,
+                             "TypeHashNotSupported", ros2.QOS_BEST_EFFORT) == (
+        f"@ros2_lv/2/{ZID}/3/4/MS/%/%/adp_bridge_r2/%odom/nav_msgs::msg::dds_::Odometry_/"
+        "TypeHashNotSupported/2::,10:,:,:,,")
+    # an absolute topic ignores the node's namespace, as ROS resolves names
+    assert "/%tf/" in ros2.entity_token(0, ZID, 0, 1, "MS", "/bot1", "n", "/tf", ros2.TWIST, "h")
+    with pytest.raises(ValueError, match="entity kind"):
+        ros2.entity_token(0, ZID, 0, 1, "NN", "", "n", "odom", ros2.ODOMETRY, "h")
+    assert ros2.node_name("adp_bridge", "bot-1") == "adp_bridge_bot_1"  # no '-' in ROS names
+
+
+def _rihs01(name: str, types: dict) -> str:
+    """REP-2011's RIHS01: SHA-256 of the type description (itself, its references sorted by name)
+    as compact JSON with ', ' and ': ' separators and no default values
+    (rosidl_generator_type_description ``calculate_type_hash``)."""
+    import hashlib
+    import json
+
+    def refs(n, out):
+        for f in types[n]:
+            if f["type"]["nested_type_name"] and f["type"]["nested_type_name"] not in out:
+                out.add(f["type"]["nested_type_name"])
+                refs(f["type"]["nested_type_name"], out)
+        return out
+
+    d = {"type_description": {"type_name": name, "fields": types[name]},
+         "referenced_type_descriptions": [{"type_name": r, "fields": types[r]}
+                                          for r in sorted(refs(name, set()))]}
+    text = json.dumps(d, ensure_ascii=True, allow_nan=False, separators=(", ", ": "))
+    return "RIHS01_" + hashlib.sha256(text.encode()).hexdigest()
+
+
+def test_type_hashes_are_rep_2011s_of_the_message_definitions():
+    # FieldType ids: NESTED_TYPE 1, INT32 6, UINT32 7, FLOAT64 11, STRING 17, a fixed array + 48
+    def f(name, tid, nested="", cap=0):
+        return {"name": name, "type": {"type_id": tid, "capacity": cap, "string_capacity": 0,
+                                       "nested_type_name": nested}}
+
+    xyz = [f("x", 11), f("y", 11), f("z", 11)]
+    types = {
+        "builtin_interfaces/msg/Time": [f("sec", 6), f("nanosec", 7)],
+        "std_msgs/msg/Header": [f("stamp", 1, "builtin_interfaces/msg/Time"), f("frame_id", 17)],
+        "geometry_msgs/msg/Vector3": xyz, "geometry_msgs/msg/Point": xyz,
+        "geometry_msgs/msg/Quaternion": xyz + [f("w", 11)],
+        "geometry_msgs/msg/Pose": [f("position", 1, "geometry_msgs/msg/Point"),
+                                   f("orientation", 1, "geometry_msgs/msg/Quaternion")],
+        "geometry_msgs/msg/PoseStamped": [f("header", 1, "std_msgs/msg/Header"),
+                                          f("pose", 1, "geometry_msgs/msg/Pose")],
+        "geometry_msgs/msg/Twist": [f("linear", 1, "geometry_msgs/msg/Vector3"),
+                                    f("angular", 1, "geometry_msgs/msg/Vector3")],
+        "geometry_msgs/msg/PoseWithCovariance": [f("pose", 1, "geometry_msgs/msg/Pose"),
+                                                 f("covariance", 11 + 48, cap=36)],
+        "geometry_msgs/msg/TwistWithCovariance": [f("twist", 1, "geometry_msgs/msg/Twist"),
+                                                  f("covariance", 11 + 48, cap=36)],
+        "nav_msgs/msg/Odometry": [f("header", 1, "std_msgs/msg/Header"), f("child_frame_id", 17),
+                                  f("pose", 1, "geometry_msgs/msg/PoseWithCovariance"),
+                                  f("twist", 1, "geometry_msgs/msg/TwistWithCovariance")],
+    }
+    for t in (ros2.TWIST, ros2.ODOMETRY, ros2.POSE_STAMPED):
+        assert ros2.type_hash_chunk(t, "rihs01") == _rihs01(t.name, types), t.name
+    assert ros2.POSE_STAMPED.dds == "geometry_msgs::msg::dds_::PoseStamped_"
