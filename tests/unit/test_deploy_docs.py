@@ -16,7 +16,8 @@ LAWS = set(typing.get_args(typing.get_type_hints(ControllerConfig)["law"]))
 
 @pytest.mark.parametrize("name", ["lab.toml", "lab-ros2.toml", "sim.toml"])
 def test_the_law_comment_of_each_deploy_config_lists_every_law(name):
-    line = next(ln for ln in (ROOT / "deploy" / name).read_text().splitlines() if ln.startswith("law ="))
+    lines = (ROOT / "deploy" / name).read_text().splitlines()
+    line = next(ln for ln in lines if ln.startswith("law ="))
     comment = line.split("#", 1)[1]
     assert set(re.findall(r"\b(?:bc|adp_\w+)\b", comment)) == LAWS, line
 
