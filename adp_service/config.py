@@ -61,6 +61,20 @@ class _Base(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=Tru
     pass
 
 
+def _port_of(address: str) -> int:
+    """The port number at the end of an endpoint or ``host:port`` string (the patterns ensure digits)."""
+    return int(address.rsplit(":", 1)[1])
+
+
+def _check_ports(addresses, field: str) -> None:
+    """Refuse a port outside 1..65535 (the patterns let five digits through), naming the field.
+
+    msgspec adds the table's path (``- at `$.zenoh```) to the message."""
+    for a in addresses:
+        if a is not None and not 1 <= _port_of(a) <= 65535:
+            raise ValueError(f"{field}: port {_port_of(a)} of {a!r} is not in 1..65535")
+
+
 class ZenohConfig(_Base):
     """How the processes find each other.
 
@@ -81,6 +95,10 @@ class ZenohConfig(_Base):
     )
     connect: list[Endpoint] = []
     config_file: str | None = None
+
+    def __post_init__(self):
+        _check_ports(self.endpoints.values(), "endpoints")
+        _check_ports(self.connect, "connect")
 
 
 class LinkConfig(_Base):
@@ -117,6 +135,7 @@ class LinkConfig(_Base):
     odom_topic: Annotated[str, Meta(pattern=r"^[A-Za-z][A-Za-z0-9_/]*$")] = "odom"
 
     def __post_init__(self):
+        _check_ports([self.tcp], "tcp")
         if self.kind == "kobuki" and (self.device is None) == (self.tcp is None):
             raise ValueError("a kobuki link needs exactly one of device (serial port) or tcp (host:port)")
 
@@ -252,6 +271,9 @@ class AgentConfig(_Base):
     tcp: HostPort | None = None
     baud: Annotated[int, Meta(ge=1200, le=4_000_000)] = 115200
     cmd_timeout: Pos = 0.5
+
+    def __post_init__(self):
+        _check_ports([self.tcp], "tcp")
 
 
 class MirrorConfig(_Base):

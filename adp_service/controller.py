@@ -79,9 +79,12 @@ def make_reference(cfg: Config):
     if c.trajectory == "figure-eight":
         return FigureEight()
     try:
-        text = Path(c.trajectory_file).read_text()
+        text = Path(c.trajectory_file).read_text(encoding="utf-8")
     except OSError as e:
         raise ConfigError(f"trajectory_file {c.trajectory_file}: {e.strerror}") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"trajectory_file {c.trajectory_file}: not UTF-8 text (byte {e.start}): "
+                          "expected a CSV with header t,x,y") from None
     try:
         return parse_profile_csv(text)
     except ValueError as e:

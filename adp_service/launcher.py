@@ -74,6 +74,8 @@ def _check_port_free(host: str, port: int, kind: int, what: str) -> None:
         s.bind((host, port))
     except OSError as e:
         raise LaunchError(f"{what}: {host}:{port} is not available ({e.strerror})") from None
+    except OverflowError:  # the config refuses such ports; this keeps the check one line whatever its caller
+        raise LaunchError(f"{what}: port {port} is not in 1..65535") from None
     finally:
         s.close()
 
