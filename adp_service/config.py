@@ -3,7 +3,7 @@
 One file configures every process: the controller, the bridge, the sim
 robot and the Rerun mirror each read their own table and the shared ones.
 Unknown fields, wrong types and out-of-range values are refused at load with
-the path to the field (``Expected `float` > 0.0 - at `$.bridge.cmd_timeout```).
+the path to the field (``Expected `float` >= 0.01 - at `$.bridge.cmd_timeout```).
 
 ``deploy/sim.toml`` is the embedded default (:data:`DEFAULT_CONFIG_TOML`);
 ``deploy/lab.toml`` is the starting point for real equipment.
@@ -12,7 +12,7 @@ the path to the field (``Expected `float` > 0.0 - at `$.bridge.cmd_timeout```).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, ClassVar, Literal, Union
 
 import msgspec
 
@@ -24,6 +24,9 @@ __all__ = [
     "ConfigError",
     "ZenohConfig",
     "LinkConfig",
+    "UdpLinkConfig",
+    "KobukiLinkConfig",
+    "Ros2LinkConfig",
     "RobotConfig",
     "ControllerConfig",
     "BridgeConfig",
@@ -75,225 +78,282 @@ def _check_ports(addresses, field: str) -> None:
             raise ValueError(f"{field}: port {_port_of(a)} of {a!r} is not in 1..65535")
 
 
+def _m(unit: str, description: str, **bounds) -> msgspec.Meta:
+    """A field's Meta: bounds, ``description`` and ``unit`` (shown by :func:`config_reference`)."""
+    return Meta(description=description, extra={"unit": unit}, **bounds)
+
+
+# Bounds a lab robot has: a rate from a slow dashboard to a fast motion-capture system, a
+# timeout from one loop period to a few seconds, a coordinate within a large hall.  Absurd but
+# legal floats (1e-300 Hz, 1e6 Hz, 1e-9 s, 1e300 m) are refused at load with the field named.
+MAX_COORD = 1000.0  # m: |x|, |y| of a start pose or a trajectory point
+MAX_HEADING = 1000.0  # rad: |theta| (unwrapped headings of a long path)
+MAX_SPEED = 10.0  # m/s: |v| of a reference or a disturbance
+MAX_TURN = 100.0  # rad/s: |w| of a reference or a disturbance
+MAX_DURATION = 86400.0  # s: one day
+
+
 class ZenohConfig(_Base):
     """How the processes find each other.
 
     In ``peer`` mode each node listens on its own endpoint from ``endpoints``
     and connects to every other node's, with multicast scouting off: a full
-    mesh on explicit addresses, no router.  ``connect`` adds endpoints
-    (a router, a motion-capture bridge).  In ``client`` mode a node listens
-    on nothing and connects to ``connect`` (the router; see docs/security.md).
-    ``config_file`` names a Zenoh JSON5 file (TLS, authentication, access
-    control) whose settings are applied first and then completed with these;
-    ``{node}`` in it is replaced by the node's name, so that each node loads
-    its own credentials.
+    mesh on explicit addresses, no router.  In ``client`` mode a node
+    listens on nothing and connects to ``connect`` (the TLS router; see
+    docs/security.md).  ``{node}`` in ``config_file`` is replaced by the
+    node's name, so that each node loads its own credentials.
     """
 
-    mode: Literal["peer", "client"] = "peer"
-    endpoints: dict[NodeName, Endpoint] = msgspec.field(
-        default_factory=lambda: {n: f"tcp/127.0.0.1:{7447 + i}" for i, n in enumerate(NODES[:4])}
-    )
-    connect: list[Endpoint] = []
-    config_file: str | None = None
+    mode: Annotated[Literal["peer", "client"], _m(
+        "", "peer: a full mesh on `endpoints`; client: every node a client of the router in "
+            "`connect`")] = "peer"
+    endpoints: Annotated[dict[NodeName, Endpoint], _m("", "each node's listening endpoint (peer "
+        "mode)")] = (
+        msgspec.field(default_factory=lambda: {
+            n: f"tcp/127.0.0.1:{7447 + i}" for i, n in enumerate(NODES[:4])}))
+    connect: Annotated[list[Endpoint], _m(
+        "", "endpoints every node also connects to: the router (client mode), a motion-capture "
+            "bridge")] = []
+    config_file: Annotated[str | None, _m(
+        "", "Zenoh JSON5 file applied first (TLS, user and password); "
+            "`{node}`: the node's name")] = None
 
     def __post_init__(self):
         _check_ports(self.endpoints.values(), "endpoints")
         _check_ports(self.connect, "connect")
 
 
-class LinkConfig(_Base):
-    """The robot's link, as the bridge sees it; ``kind`` picks the adapter.
+_KEY_FILE = _m("", "file holding the robot's HMAC-SHA256 key (hex or raw, >= 16 bytes); unset in a "
+    "sim run: "
+                   "a fresh key per run in {run_dir}/keys/{id}.key")
+_TOPIC = Annotated[str, Meta(pattern=r"^[A-Za-z][A-Za-z0-9_/]*$")]
 
-    ``udp`` (our authenticated frames to ``robot-bridge agent`` on the robot,
-    or to the sim robot): ``host``/``port`` of the robot end, ``key_file`` a
-    file holding the robot's HMAC-SHA256 key (hex or raw, at least 16 bytes);
-    left unset in a sim run, the launcher makes a fresh key for the run.
 
-    ``kobuki`` (the base's own serial protocol, from the host): ``device`` a
-    serial port (115200 8N1) or ``tcp`` a ``host:port`` serial-over-TCP bridge.
+class _Link(_Base, tag_field="kind"):
+    pass
 
-    ``ros2`` (geometry_msgs/Twist in CDR on Zenoh, as zenoh-bridge-ros2dds
-    exposes a ROS 2 topic): ``topic`` under ``namespace``; ``key_style``
-    ``bridge`` (zenoh-bridge-ros2dds keys) or ``rmw_zenoh`` (keys
-    ``<domain_id>/<topic>/<type>/<hash>``; ``type_hash`` ``rihs01`` for Jazzy
-    and later, ``unsupported`` for Humble's ``TypeHashNotSupported``);
-    ``odom_topic`` the nav_msgs/Odometry topic read back for LinkStats.
-    """
 
-    kind: Literal["udp", "kobuki", "ros2"] = "udp"
-    host: str = "127.0.0.1"
-    port: Port = 9100
-    key_file: str | None = None
-    device: str | None = None
-    tcp: HostPort | None = None
-    baud: Annotated[int, Meta(ge=1200, le=4_000_000)] = 115200
-    namespace: Namespace = ""
-    topic: Annotated[str, Meta(pattern=r"^[A-Za-z][A-Za-z0-9_/]*$")] = "cmd_vel"
-    key_style: Literal["bridge", "rmw_zenoh"] = "bridge"
-    domain_id: Annotated[int, Meta(ge=0, le=232)] = 0
-    type_hash: Literal["rihs01", "unsupported"] = "rihs01"
-    odom_topic: Annotated[str, Meta(pattern=r"^[A-Za-z][A-Za-z0-9_/]*$")] = "odom"
+class UdpLinkConfig(_Link, tag="udp"):
+    """``kind = "udp"``: our authenticated frames to ``robot-bridge agent`` on the robot, or to
+    the sim robot."""
+
+    kind: ClassVar[str] = "udp"
+    host: Annotated[str, _m("", "address of the robot end (robot-bridge agent, or the sim "
+        "robot)")] = "127.0.0.1"
+    port: Annotated[Port, _m("", "UDP port of the robot end")] = 9100
+    key_file: Annotated[str | None, _KEY_FILE] = None
+
+
+class KobukiLinkConfig(_Link, tag="kobuki"):
+    """``kind = "kobuki"``: the base's own serial protocol, from the host; exactly one of
+    ``device`` and ``tcp``."""
+
+    kind: ClassVar[str] = "kobuki"
+    device: Annotated[str | None, _m("", "serial port of the base (115200 8N1)")] = None
+    tcp: Annotated[HostPort | None, _m("", "host:port of a serial-over-TCP bridge")] = None
+    baud: Annotated[int, _m("baud", "serial line rate", ge=1200, le=4_000_000)] = 115200
 
     def __post_init__(self):
         _check_ports([self.tcp], "tcp")
-        if self.kind == "kobuki" and (self.device is None) == (self.tcp is None):
-            raise ValueError("a kobuki link needs exactly one of device (serial port) or tcp (host:port)")
+        if (self.device is None) == (self.tcp is None):
+            raise ValueError("a kobuki link needs exactly one of device (serial port) or tcp "
+                "(host:port)")
+
+
+class Ros2LinkConfig(_Link, tag="ros2"):
+    """``kind = "ros2"``: geometry_msgs/Twist in CDR on Zenoh, as zenoh-bridge-ros2dds or
+    rmw_zenoh expose a ROS 2 topic; nav_msgs/Odometry read back for LinkStats."""
+
+    kind: ClassVar[str] = "ros2"
+    namespace: Annotated[Namespace, _m("", "ROS 2 namespace of the robot's topics")] = ""
+    topic: Annotated[_TOPIC, _m("", "the Twist command topic")] = "cmd_vel"
+    key_style: Annotated[Literal["bridge", "rmw_zenoh"], _m(
+        "", "bridge: zenoh-bridge-ros2dds keys; rmw_zenoh: "
+            "<domain_id>/<topic>/<type>/<hash>")] = "bridge"
+    domain_id: Annotated[int, _m("", "ROS_DOMAIN_ID (rmw_zenoh keys)", ge=0, le=232)] = 0
+    type_hash: Annotated[Literal["rihs01", "unsupported"], _m(
+        "", "rihs01: Jazzy and later; unsupported: Humble's TypeHashNotSupported "
+            "(rmw_zenoh)")] = "rihs01"
+    odom_topic: Annotated[_TOPIC, _m("", "the nav_msgs/Odometry topic read back")] = "odom"
+
+
+LinkConfig = Union[UdpLinkConfig, KobukiLinkConfig, Ros2LinkConfig]
+"""The robot's link, as the bridge sees it: ``kind`` (udp, the default; kobuki; ros2) picks
+the struct, and each kind has only its own fields."""
+
+_XY = Annotated[float, _m("m", "position", ge=-MAX_COORD, le=MAX_COORD)]
+_HEADING = Annotated[float, _m("rad", "heading", ge=-MAX_HEADING, le=MAX_HEADING)]
 
 
 class RobotConfig(_Base):
-    """One robot: its id (the key chunk), link, limits and geometry.
+    """One robot: its id (the key chunk), link, limits and geometry."""
 
-    ``x0``: where the sim robot starts (m, m, rad); ignored on hardware.
-    """
-
-    id: RobotId
-    x0: tuple[FiniteF, FiniteF, FiniteF] | None = None
-    mocap_body: Annotated[str, Meta(min_length=1, max_length=64)] | None = None
-    link: LinkConfig = msgspec.field(default_factory=LinkConfig)
+    id: Annotated[RobotId, _m("", "the robot's id, a chunk of its keys")]
+    x0: Annotated[tuple[_XY, _XY, _HEADING] | None, _m(
+        "m, m, rad", "where the sim robot starts; ignored on hardware; default: the "
+            "scenario's")] = None
+    mocap_body: Annotated[Annotated[str, Meta(min_length=1, max_length=64)] | None, _m(
+        "", "its motion-capture body (NatNet rigid-body name or id); default: the id")] = None
+    link: Annotated[LinkConfig, _m("", "the robot's link: see [robots.link]")] = msgspec.field(
+        default_factory=UdpLinkConfig)
     limits: Limits = msgspec.field(default_factory=Limits)
     drive: DiffDrive = msgspec.field(default_factory=DiffDrive)
 
 
-class ControllerConfig(_Base):
-    """The controller node.
+def _timeout(description: str, lo: float = 0.01, hi: float = 10.0):
+    return _m("s", description, ge=lo, le=hi)
 
-    ``law``: bc, adp_uub, adp_fxt (the paper's law) or adp_fxt_nh (the named
-    variant, docs/variant.md).  ``scenario``: the paper scenario whose
-    gains, reference and start pose are the defaults.  ``trajectory``: the
-    reference to track (a scenario name, ``figure-eight``, or ``csv`` with
-    ``trajectory_file``).  ``adp``/``bc``: gain overrides, checked whole.
-    ``nh``: gains of the variant adp_fxt_nh (used only by it).
-    ``pose_timeout``: a pose older than this stops the robot and freezes the
-    weights (s).  ``max_pose_age``: older poses are rejected outright (s).
-    ``rate_hz``: the nominal pose rate the gains are checked against.
-    ``checkpoint_interval``: seconds between weight checkpoints;
-    ``resume``: start from a valid checkpoint in ``checkpoint_dir`` rather
-    than the configured initial weights (default folder: the run folder, so
-    a restarted controller resumes within a run; name a fixed folder to carry
-    learning from run to run).  ``rate_check``: at start-up, simulate the law
-    at ``rate_hz`` and at 4x that, and warn when they disagree by more than 5 %.
+
+def _rate(description: str, lo: float, hi: float):
+    return _m("Hz", description, ge=lo, le=hi)
+
+
+class ControllerConfig(_Base):
+    """The controller node: the law, the reference, and how it treats poses.
+
+    ``adp``/``bc`` override the scenario's gains, checked whole; ``nh`` sets
+    the gains of the variant adp_fxt_nh (docs/variant.md).
     """
 
-    law: Literal["bc", "adp_uub", "adp_fxt", "adp_fxt_nh"] = "adp_fxt"
-    scenario: Literal["paper-sim", "paper-exp"] = "paper-exp"
-    trajectory: Literal["paper-sim", "paper-exp", "figure-eight", "csv"] = "paper-exp"
-    trajectory_file: str | None = None
-    duration: Pos | None = None
-    adp: dict = {}
-    bc: dict = {}
+    law: Annotated[Literal["bc", "adp_uub", "adp_fxt", "adp_fxt_nh"], _m(
+        "", "bc, adp_uub, adp_fxt (the paper's law) or adp_fxt_nh (the named variant)")] = "adp_fxt"
+    scenario: Annotated[Literal["paper-sim", "paper-exp"], _m(
+        "", "the paper scenario whose gains, reference and start pose are the "
+            "defaults")] = "paper-exp"
+    trajectory: Annotated[Literal["paper-sim", "paper-exp", "figure-eight", "csv"], _m(
+        "", "the reference to track: a scenario's, figure-eight, or csv "
+            "(trajectory_file)")] = "paper-exp"
+    trajectory_file: Annotated[str | None, _m(
+        "", "CSV with header t,x,y[,theta,v,w] (s, m, m, rad, m/s, rad/s), UTF-8")] = None
+    duration: Annotated[Annotated[float, Meta(ge=0.1, le=MAX_DURATION)] | None, _m(
+        "s", "trajectory length; default: the scenario's (60 s)")] = None
+    adp: Annotated[dict, _m("", "overrides of the scenario's ADP gains: see [controller.adp]")] = {}
+    bc: Annotated[dict, _m("", "overrides of the scenario's BC gains: see [controller.bc]")] = {}
     nh: NHGains = msgspec.field(default_factory=NHGains)
-    pose_timeout: Pos = 0.2
-    max_pose_age: Pos = 1.0
-    rate_hz: Pos = 120.0
-    state_rate_hz: Pos = 50.0
-    checkpoint_interval: Pos = 5.0
-    checkpoint_dir: str | None = None
-    resume: bool = True
-    rate_check: bool = True
+    pose_timeout: Annotated[float, _timeout("a pose older than this stops the robot and freezes "
+        "the weights")] = 0.2
+    max_pose_age: Annotated[float, _timeout("older poses are rejected outright")] = 1.0
+    rate_hz: Annotated[float, _rate("the nominal pose rate the gains are checked "
+        "against", 1.0, 1000.0)] = 120.0
+    state_rate_hz: Annotated[float, _rate("ControllerState messages per robot", 0.1, 1000.0)] = 50.0
+    checkpoint_interval: Annotated[float, _timeout("time between weight "
+        "checkpoints", 0.1, 3600.0)] = 5.0
+    checkpoint_dir: Annotated[str | None, _m(
+        "", "where checkpoints go; default: the run folder (name a fixed folder to carry learning "
+            "from run to "
+            "run)")] = None
+    resume: Annotated[bool, _m("", "start from a valid checkpoint rather than the initial "
+        "weights")] = True
+    rate_check: Annotated[bool, _m(
+        "", "at start-up, simulate the law at rate_hz and 4x that; warn when they differ by more "
+            "than 5 %")] = True
 
 
 class BridgeConfig(_Base):
-    """The bridge node: ``cmd_timeout`` (s) without a command sends stop frames;
-    ``send_rate_hz`` caps frames per second per robot; ``reply_timeout`` (s)
-    after which an unanswered frame counts as lost; ``stats_rate_hz`` for LinkStats."""
+    """The bridge node: commands in, frames to each robot's link out."""
 
-    cmd_timeout: Pos = 0.5
-    send_rate_hz: Pos = 250.0
-    reply_timeout: Pos = 0.25
-    stats_rate_hz: Pos = 2.0
-    keepalive_hz: Pos = 20.0
+    cmd_timeout: Annotated[float, _timeout("without a command for this long, stop frames are "
+        "sent")] = 0.5
+    send_rate_hz: Annotated[float, _rate("cap on frames per second per "
+        "robot", 1.0, 10000.0)] = 250.0
+    reply_timeout: Annotated[float, _timeout("an unanswered frame counts as lost after "
+        "this", 0.001)] = 0.25
+    stats_rate_hz: Annotated[float, _rate("LinkStats messages per robot", 0.1, 100.0)] = 2.0
+    keepalive_hz: Annotated[float, _rate("keepalive frames per second while "
+        "idle", 0.1, 1000.0)] = 20.0
+
+
+_NOISE = Annotated[float, _m("m or rad", "standard deviation", ge=0.0, le=1.0)]
 
 
 class SimConfig(_Base):
-    """The simulated robot and motion-capture feed.
+    """The simulated robot and its motion-capture feed."""
 
-    ``physics_rate_hz``: plant integration rate.  ``mocap_rate_hz``, ``noise``
-    (x m, y m, theta rad standard deviations), ``latency`` (s) and ``dropout``
-    (probability a frame is not published) shape the pose feed.  ``slip``:
-    fraction of wheel speed lost; ``disturbance``: a constant extra (v m/s,
-    w rad/s).  ``cmd_timeout``: the robot stops itself after this long
-    without a valid frame (s).  ``seed`` for the noise.
-    """
-
-    enabled: bool = True
-    physics_rate_hz: Pos = 500.0
-    mocap_rate_hz: Pos = 120.0
-    noise: tuple[NonNeg, NonNeg, NonNeg] = (0.0, 0.0, 0.0)
-    latency: NonNeg = 0.0
-    dropout: Prob = 0.0
-    slip: Annotated[float, Meta(ge=0.0, lt=1.0)] = 0.0
-    disturbance: tuple[FiniteF, FiniteF] = (0.0, 0.0)
-    cmd_timeout: Pos = 0.5
-    seed: Annotated[int, Meta(ge=0, le=2**32 - 1)] = 0
+    enabled: Annotated[bool, _m("", "run the sim robot (false on real equipment)")] = True
+    physics_rate_hz: Annotated[float, _rate("plant integration rate", 10.0, 2000.0)] = 500.0
+    mocap_rate_hz: Annotated[float, _rate("poses per second per robot", 1.0, 1000.0)] = 120.0
+    noise: Annotated[tuple[_NOISE, _NOISE, _NOISE], _m(
+        "m, m, rad", "standard deviations of the pose noise in x, y, theta")] = (0.0, 0.0, 0.0)
+    latency: Annotated[float, _m("s", "capture-to-publish delay of the "
+        "poses", ge=0.0, le=1.0)] = 0.0
+    dropout: Annotated[float, _m("", "probability a pose is not published", ge=0.0, le=1.0)] = 0.0
+    slip: Annotated[float, _m("", "fraction of wheel speed lost", ge=0.0, lt=1.0)] = 0.0
+    disturbance: Annotated[tuple[
+        Annotated[float, Meta(ge=-MAX_SPEED, le=MAX_SPEED)],
+        Annotated[float, Meta(ge=-MAX_TURN, le=MAX_TURN)],
+    ], _m("m/s, rad/s", "a constant extra (v, w)")] = (0.0, 0.0)
+    cmd_timeout: Annotated[float, _timeout("without a valid frame for this long the robot stops "
+        "itself")] = 0.5
+    seed: Annotated[int, _m("", "seed of the noise and dropout", ge=0, le=2**32 - 1)] = 0
 
 
 class MocapConfig(_Base):
     """Where poses come from when there is no sim robot.
 
-    ``none``: something else publishes Pose messages on the pose keys.
-    ``natnet``: an OptiTrack Motive server at ``server`` (command port
-    ``command_port``, data on ``data_port``, multicast group ``multicast`` or
-    unicast when empty), ``local`` the host's interface address.
-    ``ros2``: geometry_msgs/PoseStamped in CDR on the Zenoh key ``topic``
-    (``{body}`` is replaced by the robot's ``mocap_body``, default its id).
     Bodies are matched to robots by ``mocap_body`` (a NatNet rigid-body name
-    or numeric id).  ``up_axis``: which world axis of the source points up:
-    ``y`` (Motive's default), ``z`` (Motive set to Z-up; ROS REP 103), or
-    ``auto`` (y for natnet, z for ros2); a wrong choice gives wrong headings
-    or "tilt" rejects (docs/mocap.md).  The ``topic`` default follows
-    vrpn_client_ros; vrpn_mocap publishes ``vrpn_mocap/{body}/pose``.
+    or numeric id).  A wrong ``up_axis`` gives wrong headings or "tilt"
+    rejects (docs/mocap.md).  The ``topic`` default follows vrpn_client_ros;
+    vrpn_mocap publishes ``vrpn_mocap/{body}/pose``.
     """
 
-    kind: Literal["none", "natnet", "ros2"] = "none"
-    up_axis: Literal["auto", "y", "z"] = "auto"
-    server: str = "127.0.0.1"
-    local: str = "0.0.0.0"
-    multicast: str = "239.255.42.99"
-    command_port: Port = 1510
-    data_port: Port = 1511
-    topic: Annotated[str, Meta(pattern=r"^[A-Za-z0-9_/{}]+$")] = "vrpn_client_node/{body}/pose"
+    kind: Annotated[Literal["none", "natnet", "ros2"], _m(
+        "", "none: something else publishes the poses; natnet: OptiTrack Motive; ros2: PoseStamped "
+            "on Zenoh")
+    ] = "none"
+    up_axis: Annotated[Literal["auto", "y", "z"], _m(
+        "", "the source's up axis: y (Motive's default), z (Z-up; ROS REP 103), auto (y natnet, z "
+            "ros2)")
+    ] = "auto"
+    server: Annotated[str, _m("", "the Motive server's address (natnet)")] = "127.0.0.1"
+    local: Annotated[str, _m("", "this host's interface address (natnet)")] = "0.0.0.0"
+    multicast: Annotated[str, _m("", "NatNet multicast group; empty for unicast")] = "239.255.42.99"
+    command_port: Annotated[Port, _m("", "NatNet command port")] = 1510
+    data_port: Annotated[Port, _m("", "NatNet data port")] = 1511
+    topic: Annotated[str, _m(
+        "", "Zenoh key of the PoseStamped (ros2); {body}: the robot's mocap_body",
+        pattern=r"^[A-Za-z0-9_/{}]+$")] = "vrpn_client_node/{body}/pose"
 
 
 class AgentConfig(_Base):
-    """``robot-bridge agent``, on the robot's onboard computer.
+    """``robot-bridge agent``, on the robot's onboard computer: it listens on
+    ``listen`` with the port of ``robot``'s link, checks every frame with the
+    robot's key, and drives ``base``."""
 
-    ``robot``: the robot id it serves (one of ``[[robots]]``); it listens on
-    ``listen`` with the port of that robot's link, checks every frame with
-    the robot's key, and drives ``base``: ``kobuki`` over ``device`` or
-    ``tcp`` (serial-over-TCP), or ``sim`` (a simulated base, as sim-robot
-    runs).  ``cmd_timeout``: stop the base after this long without a valid frame.
-    """
-
-    robot: RobotId | None = None
-    listen: str = "0.0.0.0"
-    base: Literal["kobuki", "sim"] = "kobuki"
-    device: str | None = None
-    tcp: HostPort | None = None
-    baud: Annotated[int, Meta(ge=1200, le=4_000_000)] = 115200
-    cmd_timeout: Pos = 0.5
+    robot: Annotated[RobotId | None, _m("", "the robot it serves (one of [[robots]], with a udp "
+        "link)")] = None
+    listen: Annotated[str, _m("", "address to listen on")] = "0.0.0.0"
+    base: Annotated[Literal["kobuki", "sim"], _m(
+        "", "kobuki over device or tcp, or sim (a simulated base)")] = "kobuki"
+    device: Annotated[str | None, _m("", "the Kobuki's serial port")] = None
+    tcp: Annotated[HostPort | None, _m("", "host:port of a serial-over-TCP bridge to the "
+        "Kobuki")] = None
+    baud: Annotated[int, _m("baud", "serial line rate", ge=1200, le=4_000_000)] = 115200
+    cmd_timeout: Annotated[float, _timeout("without a valid frame for this long the base is "
+        "stopped")] = 0.5
 
     def __post_init__(self):
         _check_ports([self.tcp], "tcp")
 
 
 class MirrorConfig(_Base):
-    """The Rerun mirror: ``record`` writes ``path`` (relative to the run directory),
-    ``live`` serves a gRPC stream and a web viewer on the given ports and records too,
-    ``off`` runs no mirror."""
+    """The Rerun mirror."""
 
-    mode: Literal["record", "live", "off"] = "record"
-    path: str = "recording.rrd"
-    bind: str = "127.0.0.1"
-    grpc_port: Port = 9876
-    web_port: Port = 9090
+    mode: Annotated[Literal["record", "live", "off"], _m(
+        "", "record: write path; live: serve gRPC and a web viewer, and record; off: no "
+            "mirror")] = "record"
+    path: Annotated[str, _m("", "the recording, relative to the run folder")] = "recording.rrd"
+    bind: Annotated[str, _m("", "address the live viewer serves on")] = "127.0.0.1"
+    grpc_port: Annotated[Port, _m("", "gRPC port of the live stream")] = 9876
+    web_port: Annotated[Port, _m("", "port of the web viewer")] = 9090
 
 
 class Config(_Base):
-    """The whole lab.  ``prefix``: first chunks of every key.  ``run_dir``: where
-    recordings, checkpoints, event logs and summaries go (a fresh sub-folder per run)."""
+    """The whole lab."""
 
-    prefix: Prefix = "adp"
-    run_dir: str = "runs"
+    prefix: Annotated[Prefix, _m("", "first chunks of every key")] = "adp"
+    run_dir: Annotated[str, _m(
+        "", "where recordings, checkpoints, event logs and summaries go (a fresh sub-folder per "
+            "run)")] = "runs"
     zenoh: ZenohConfig = msgspec.field(default_factory=ZenohConfig)
     controller: ControllerConfig = msgspec.field(default_factory=ControllerConfig)
     bridge: BridgeConfig = msgspec.field(default_factory=BridgeConfig)
@@ -301,9 +361,10 @@ class Config(_Base):
     mirror: MirrorConfig = msgspec.field(default_factory=MirrorConfig)
     mocap: MocapConfig = msgspec.field(default_factory=MocapConfig)
     agent: AgentConfig = msgspec.field(default_factory=AgentConfig)
-    robots: Annotated[list[RobotConfig], Meta(min_length=1, max_length=64)] = msgspec.field(
-        default_factory=lambda: [RobotConfig(id="qbot1")]
-    )
+    robots: Annotated[list[RobotConfig], _m("", "the robots: see "
+        "[[robots]]", min_length=1, max_length=64)] = (
+        msgspec.field(
+        default_factory=lambda: [RobotConfig(id="qbot1")]))
 
     def __post_init__(self):
         ids = [r.id for r in self.robots]
@@ -315,9 +376,11 @@ class Config(_Base):
         if self.controller.trajectory == "csv" and not self.controller.trajectory_file:
             raise ValueError("trajectory = 'csv' needs trajectory_file - at `$.controller`")
         if self.sim.enabled and self.mocap.kind != "none":
-            raise ValueError("the sim robot publishes the poses: set sim.enabled = false to use mocap - at `$.mocap`")
+            raise ValueError("the sim robot publishes the poses: set sim.enabled = false to use "
+                "mocap - at `$.mocap`")
         if self.agent.robot is not None and self.agent.robot not in ids:
-            raise ValueError(f"agent.robot {self.agent.robot!r} is not one of the robots {ids} - at `$.agent`")
+            raise ValueError(f"agent.robot {self.agent.robot!r} is not one of the robots {ids} - "
+                f"at `$.agent`")
 
     # Derived, validated pieces -------------------------------------------------
 
@@ -343,14 +406,46 @@ class Config(_Base):
         return SCENARIOS[self.controller.scenario].duration
 
 
+_LINK_KINDS = {"udp": UdpLinkConfig, "kobuki": KobukiLinkConfig, "ros2": Ros2LinkConfig}
+
+
+def _check_links(raw) -> None:
+    """Give a link without ``kind`` the default ``udp``; refuse a field of another kind, naming
+    both.
+
+    ``raw`` is the decoded TOML (plain dicts and lists), changed in place.
+    """
+    robots = raw.get("robots") if isinstance(raw, dict) else None
+    for i, r in enumerate(robots if isinstance(robots, list) else ()):
+        link = r.get("link") if isinstance(r, dict) else None
+        if not isinstance(link, dict):
+            continue
+        link.setdefault("kind", "udp")
+        own = _LINK_KINDS.get(link["kind"]) if isinstance(link["kind"], str) else None
+        if own is None:
+            continue  # msgspec names the bad kind
+        for f in link:
+            if f == "kind" or f in own.__struct_fields__:
+                continue
+            other = [k for k, c in _LINK_KINDS.items() if f in c.__struct_fields__]
+            if other:
+                raise msgspec.ValidationError(
+                    f"`{f}` is a field of a {' or '.join(other)} link, not of a {link['kind']} "
+                        f"link "
+                    f"- at `$.robots[{i}].link`")
+
+
 def decode_config(text: bytes | str, source: str = "<config>") -> Config:
     """Decode and validate a config; ConfigError names ``source`` and the field."""
     try:
-        cfg = msgspec.toml.decode(text, type=Config)
-    except msgspec.ValidationError as e:
-        raise ConfigError(f"{source}: {e}") from None
+        raw = msgspec.toml.decode(text)
     except msgspec.DecodeError as e:
         raise ConfigError(f"{source}: not valid TOML: {e}") from None
+    try:
+        _check_links(raw)
+        cfg = msgspec.convert(raw, type=Config)
+    except msgspec.ValidationError as e:
+        raise ConfigError(f"{source}: {e}") from None
     try:
         cfg.gains()
     except ConfigError as e:
@@ -376,6 +471,21 @@ def load_config(path: str | Path | None) -> Config:
 
 
 
+def _metas(t) -> list:
+    """Every msgspec.Meta on ``t``, outer ones first, through ``| None``."""
+    import typing
+
+    out = []
+    if typing.get_origin(t) is typing.Annotated:
+        base, *meta = typing.get_args(t)
+        out += [m for m in meta if isinstance(m, msgspec.Meta)]
+        out += _metas(base)
+    elif typing.get_origin(t) is Union or str(typing.get_origin(t)) == "<class 'types.UnionType'>":
+        for a in typing.get_args(t):
+            out += _metas(a)
+    return out
+
+
 def _type_name(t) -> str:
     import typing
 
@@ -386,8 +496,8 @@ def _type_name(t) -> str:
         bounds = []
         for m in meta:
             if isinstance(m, msgspec.Meta):
-                for attr, sym in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<="), ("min_length", "len >="),
-                                  ("max_length", "len <=")):
+                for attr, sym in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<="),
+                                  ("min_length", "len >="), ("max_length", "len <=")):
                     v = getattr(m, attr)
                     if v is not None:
                         bounds.append(f"{sym} {v:g}" if isinstance(v, float) else f"{sym} {v}")
@@ -397,7 +507,10 @@ def _type_name(t) -> str:
     if origin is Literal:
         return " \\| ".join(repr(a).replace("'", '"') for a in typing.get_args(t))
     if origin in (typing.Union,) or str(origin) == "<class 'types.UnionType'>":
-        return " or ".join(_type_name(a) for a in typing.get_args(t))
+        args = typing.get_args(t)
+        if all(isinstance(a, type) and issubclass(a, _Link) for a in args):
+            return "one of " + ", ".join(a.__name__ for a in args)
+        return " or ".join(_type_name(a) for a in args)
     if origin is tuple:
         return "[" + ", ".join(_type_name(a) for a in typing.get_args(t)) + "]"
     if origin in (list, dict):
@@ -407,27 +520,51 @@ def _type_name(t) -> str:
     return getattr(t, "__name__", str(t))
 
 
+def _unit_and_description(t) -> tuple[str, str]:
+    """The field's unit and description from the outermost Meta that has them."""
+    unit = next((m.extra["unit"] for m in _metas(t) if m.extra and m.extra.get("unit")), "")
+    desc = next((m.description for m in _metas(t) if m.description), "")
+    return unit, desc.replace("|", "\\|")
+
+
 def config_reference() -> str:
-    """Markdown reference of every config table and field, generated from the Structs themselves."""
+    """Markdown reference of every config table and field, generated from the Structs themselves.
+
+    Units and descriptions come from each field's ``Meta(description=..., extra={"unit": ...})``;
+    the tables from the core (gains, limits, geometry) keep theirs in the docstring above the table.
+    """
     import inspect
+    import typing
 
     tables = [
         ("(top level)", Config), ("[zenoh]", ZenohConfig), ("[controller]", ControllerConfig),
         ("[controller.adp]", ADPGains), ("[controller.bc]", BCGains), ("[controller.nh]", NHGains),
         ("[bridge]", BridgeConfig),
         ("[sim]", SimConfig), ("[mirror]", MirrorConfig), ("[mocap]", MocapConfig), ("[agent]", AgentConfig),
-        ("[[robots]]", RobotConfig), ("[robots.link]", LinkConfig), ("[robots.limits]", Limits),
-        ("[robots.drive]", DiffDrive),
+        ("[[robots]]", RobotConfig), ('[robots.link] kind = "udp"', UdpLinkConfig),
+        ('[robots.link] kind = "kobuki"', KobukiLinkConfig), ('[robots.link] kind = "ros2"', Ros2LinkConfig),
+        ("[robots.limits]", Limits), ("[robots.drive]", DiffDrive),
     ]
     out = ["# Configuration reference", "",
-           "Generated from `adp_service/config.py` by `python -m adp_service.config`; the tests check it is current.",
-           "Every field is optional unless marked required; unknown fields are refused. `[controller.adp]` and",
-           "`[controller.bc]` override the gains of `controller.scenario` field by field; `[controller.nh]` sets",
-           "the variant's (the same for both scenarios).", ""]
+           "Generated from `adp_service/config.py` by `python -m adp_service.config`; "
+           "the tests check it is current.",
+           "Every field is optional unless marked required; unknown fields are refused, and so is "
+               "a number "
+           "outside its bounds.",
+           "`[controller.adp]` and `[controller.bc]` override the gains of `controller.scenario` "
+               "field by "
+           "field; `[controller.nh]` sets",
+           "the variant's (the same for both scenarios). `[robots.link]` has the fields of its "
+               "`kind` only "
+           "(default `udp`).", ""]
     for title, cls in tables:
-        out += [f"## {title}", "", inspect.cleandoc(cls.__doc__ or ""), "", "| field | type | default |", "|---|---|---|"]
+        out += [f"## {title}", "", inspect.cleandoc(cls.__doc__ or ""), "",
+                "| field | type | unit | default | description |", "|---|---|---|---|---|"]
         info = msgspec.inspect.type_info(cls)
-        hints = __import__("typing").get_type_hints(cls, include_extras=True)
+        hints = typing.get_type_hints(cls, include_extras=True)
+        if issubclass(cls, _Link):
+            default = '`"udp"`' if info.tag == "udp" else "**required**"
+            out.append(f"| `kind` | \"{info.tag}\" |  | {default} | the tag: picks this table |")
         for f in info.fields:
             if f.name in ("adp", "bc") and cls is ControllerConfig:
                 default = "the scenario's gains"
@@ -437,9 +574,11 @@ def config_reference() -> str:
                 default = f"`{json_default(f.default)}`"
             else:
                 default = f"`{json_default(f.default_factory())}`"
-            if isinstance(hints.get(f.name), type) and issubclass(hints[f.name], msgspec.Struct):
+            h = hints[f.name]
+            if isinstance(h, type) and issubclass(h, msgspec.Struct):
                 default = "see its table"
-            out.append(f"| `{f.name}` | {_type_name(hints[f.name])} | {default} |")
+            unit, desc = _unit_and_description(h)
+            out.append(f"| `{f.name}` | {_type_name(h)} | {unit} | {default} | {desc} |")
         out.append("")
     return "\n".join(out)
 

@@ -130,7 +130,7 @@ def _make_run_dir(cfg: Config, run_dir: str | None) -> Path:
 def _write_keys(cfg: Config, run_dir: Path) -> None:
     """A fresh per-run HMAC key for every robot whose link names no key file."""
     for r in cfg.robots:
-        if r.link.key_file is None:
+        if r.link.kind == "udp" and r.link.key_file is None:
             path = run_dir / "keys" / f"{r.id}.key"
             fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
             with os.fdopen(fd, "w") as f:

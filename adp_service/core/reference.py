@@ -189,12 +189,18 @@ class ProfileReference:
         return RefSample(*(float(np.interp(t, self.t, c)) for c in self._cols))
 
 
+PROFILE_BOUNDS = {"t": 86400.0, "x": 1000.0, "y": 1000.0, "theta": 1000.0, "v": 10.0, "w": 100.0}
+"""Largest magnitude of each profile column a lab robot can follow: s, m, m, rad, m/s, rad/s."""
+_UNITS = {"t": "s", "x": "m", "y": "m", "theta": "rad", "v": "m/s", "w": "rad/s"}
+
+
 def parse_profile_csv(text: str) -> ProfileReference:
     """Parse a CSV profile with header ``t,x,y`` and optional ``theta,v,w`` columns.
 
     Times in seconds, strictly increasing; positions in metres; theta in rad;
     v in m/s; w in rad/s.  Missing columns are derived from the path by
-    finite differences.  Raises :class:`ProfileError` naming the bad line.
+    finite differences.  Every value is bounded by :data:`PROFILE_BOUNDS`.
+    Raises :class:`ProfileError` naming the bad line (and column).
     """
     reader = csv.reader(io.StringIO(text))
     numbered = [(reader.line_num, r) for r in reader]  # line numbers of the file, comments included
@@ -219,6 +225,10 @@ def parse_profile_csv(text: str) -> ProfileReference:
             raise ProfileError(f"line {n}: not a number in {','.join(r)}") from None
         if not all(math.isfinite(c) for c in vals):
             raise ProfileError(f"line {n}: non-finite value")
+        for h, c in zip(header, vals):
+            if abs(c) > PROFILE_BOUNDS[h]:
+                raise ProfileError(f"line {n}: {h} = {c:g} is beyond ±{PROFILE_BOUNDS[h]:g} "
+                    f"{_UNITS[h]}")
         data.append(vals)
         line_of.append(n)
     if len(data) < 2:
@@ -242,4 +252,12 @@ def parse_profile_csv(text: str) -> ProfileReference:
         w = col["w"]
     else:
         w = np.append(np.diff(np.unwrap(theta)) / dt, 0.0)
+    # v and w derived from the path when not given: the rows must be followable
+    for h, c in (("v", v), ("w", w)):
+        fast = np.nonzero(np.abs(c) > PROFILE_BOUNDS[h])[0]
+        if fast.size:
+            i = min(int(fast[0]) + 1, len(line_of) - 1)
+            raise ProfileError(f"line {line_of[i]}: the path needs {h} = {c[fast[0]]:g} "
+                f"{_UNITS[h]}, beyond "
+                               f"±{PROFILE_BOUNDS[h]:g} {_UNITS[h]}")
     return ProfileReference(t, x, y, theta, v, w)

@@ -74,3 +74,34 @@ def test_configuration_reference_is_current():
 
     assert (ROOT / "docs" / "configuration.md").read_text() == config_reference() + "\n", (
         "docs/configuration.md is stale: run python -m adp_service.config > docs/configuration.md")
+
+
+def test_link_kinds_decode_to_their_own_structs():
+    from adp_service.config import KobukiLinkConfig, Ros2LinkConfig, UdpLinkConfig
+
+    cfg = decode_config(b'[[robots]]\nid = "a"\nlink = { port = 9101 }\n'
+                        b'[[robots]]\nid = "b"\n'
+                        b'link = { kind = "kobuki", tcp = "127.0.0.1:9200" }\n'
+                        b'[[robots]]\nid = "c"\nlink = { kind = "ros2", topic = "cmd" }\n')
+    a, b, c = (r.link for r in cfg.robots)
+    assert isinstance(a, UdpLinkConfig) and a.kind == "udp" and a.port == 9101
+    assert isinstance(b, KobukiLinkConfig) and b.kind == "kobuki" and not hasattr(b, "host")
+    assert isinstance(c, Ros2LinkConfig) and c.kind == "ros2" and c.topic == "cmd"
+
+
+def test_every_config_field_has_a_description_and_numbers_a_unit():
+    import typing
+
+    from adp_service import config as c
+
+    for cls in (c.Config, c.ZenohConfig, c.ControllerConfig, c.BridgeConfig, c.SimConfig,
+                c.MirrorConfig, c.MocapConfig, c.AgentConfig, c.RobotConfig, c.UdpLinkConfig, c.KobukiLinkConfig,
+                c.Ros2LinkConfig):
+        for name, t in typing.get_type_hints(cls, include_extras=True).items():
+            if name == "kind" or (isinstance(t, type) and issubclass(t, c.msgspec.Struct)):
+                continue
+            unit, desc = c._unit_and_description(t)
+            assert desc, f"{cls.__name__}.{name} has no description"
+            if name.endswith(("_hz", "timeout", "interval", "latency", "age")):
+                assert unit, f"{cls.__name__}.{name} has no unit"
+

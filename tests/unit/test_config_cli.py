@@ -51,3 +51,61 @@ def test_launcher_port_check_is_one_line_whatever_the_port():
 
     with pytest.raises(LaunchError, match="port 99999 is not in 1..65535"):
         _check_port_free("127.0.0.1", 99999, socket.SOCK_STREAM, "zenoh endpoint of controller")
+
+
+# Item 5 of issue 11: legal but absurd values are refused with the field named.
+ABSURD = [
+    ("[controller]\nrate_hz = 1e-300\n", "$.controller.rate_hz"),
+    ("[controller]\nrate_hz = 1e6\n", "$.controller.rate_hz"),
+    ("[controller]\npose_timeout = 1e-9\n", "$.controller.pose_timeout"),
+    ("[controller]\nmax_pose_age = 1e9\n", "$.controller.max_pose_age"),
+    ("[controller]\ncheckpoint_interval = 1e-6\n", "$.controller.checkpoint_interval"),
+    ("[controller]\nduration = 1e12\n", "$.controller.duration"),
+    ("[sim]\nphysics_rate_hz = 1e6\n", "$.sim.physics_rate_hz"),
+    ("[sim]\nmocap_rate_hz = 1e-3\n", "$.sim.mocap_rate_hz"),
+    ("[sim]\ncmd_timeout = 1e-9\n", "$.sim.cmd_timeout"),
+    ("[sim]\nlatency = 100.0\n", "$.sim.latency"),
+    ("[sim]\nnoise = [1e300, 0, 0]\n", "$.sim.noise[0]"),
+    ("[sim]\ndisturbance = [0, 1e300]\n", "$.sim.disturbance[1]"),
+    ("[bridge]\ncmd_timeout = 1e-9\n", "$.bridge.cmd_timeout"),
+    ("[bridge]\nsend_rate_hz = 1e9\n", "$.bridge.send_rate_hz"),
+    ("[bridge]\nreply_timeout = 1e9\n", "$.bridge.reply_timeout"),
+    ("[bridge]\nkeepalive_hz = 1e-300\n", "$.bridge.keepalive_hz"),
+    ("[agent]\ncmd_timeout = 1e-9\n", "$.agent.cmd_timeout"),
+    ('[[robots]]\nid = "r1"\nx0 = [1e300, 0.0, 0.0]\n', "$.robots[0].x0[0]"),
+    ('[[robots]]\nid = "r1"\nx0 = [0.0, 0.0, 1e300]\n', "$.robots[0].x0[2]"),
+]
+
+
+@pytest.mark.parametrize("toml, where", ABSURD, ids=[w for _, w in ABSURD])
+def test_absurd_values_refused(tmp_path, toml, where):
+    assert_one_line(run_lab(tmp_path, toml), tmp_path, where)
+
+
+@pytest.mark.parametrize("rows, needle", [
+    ("0,0,0\n1,1e300,0\n", "line 3: x = 1e+300"),
+    ("0,0,0\n1,0,-5000\n", "line 3: y = -5000"),
+    ("0,0,0\n1e12,1,0\n", "line 3: t = 1e+12"),
+    ("0,0,0\n0.000001,1,0\n", "line 3: the path needs v"),
+], ids=["x", "y", "t", "derived-v"])
+def test_absurd_trajectory_csv_refused(tmp_path, rows, needle):
+    csv = tmp_path / "path.csv"
+    csv.write_text("t,x,y\n" + rows)
+    r = run_lab(tmp_path, f'[controller]\ntrajectory = "csv"\ntrajectory_file = "{csv}"\n')
+    assert_one_line(r, tmp_path, "trajectory_file", needle)
+
+
+# Issue 12 item 3, config part: a link has the fields of its kind only.
+@pytest.mark.parametrize("link, needle", [
+    ('{ kind = "udp", device = "/dev/ttyUSB0" }', "`device` is a field of a kobuki link, not of a "
+        "udp link"),
+    ('{ port = 9101, topic = "cmd_vel" }', "`topic` is a field of a ros2 link, not of a udp link"),
+    ('{ kind = "ros2", host = "10.0.0.1" }', "`host` is a field of a udp link, not of a ros2 link"),
+    ('{ kind = "kobuki", tcp = "127.0.0.1:9200", key_file = "k" }', "`key_file` is a field of a "
+        "udp link"),
+    ('{ kind = "serial" }', "$.robots[0].link.kind"),
+], ids=["udp-device", "default-udp-topic", "ros2-host", "kobuki-key_file", "unknown-kind"])
+def test_link_field_of_another_kind_refused(tmp_path, link, needle):
+    r = run_lab(tmp_path, f'[[robots]]\nid = "r1"\nlink = {link}\n')
+    assert_one_line(r, tmp_path, needle, "$.robots[0].link")
+

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from adp_service.config import ConfigError, LinkConfig, RobotConfig
+from adp_service.config import ConfigError, RobotConfig, UdpLinkConfig
 from robot_bridge import link
 from robot_bridge.link import (
     COMMAND_SIZE,
@@ -250,7 +250,8 @@ def test_resolve_key_default_path_and_key_file(tmp_path):
     assert resolve_key(robot, tmp_path) == KEY
     other = tmp_path / "elsewhere.key"
     other.write_bytes(OTHER)
-    assert resolve_key(RobotConfig(id="qbot1", link=LinkConfig(key_file=str(other))), tmp_path) == OTHER
+    robot = RobotConfig(id="qbot1", link=UdpLinkConfig(key_file=str(other)))
+    assert resolve_key(robot, tmp_path) == OTHER
 
 
 def test_key_never_in_error_text(tmp_path):
@@ -258,5 +259,5 @@ def test_key_never_in_error_text(tmp_path):
     p = tmp_path / "k.key"
     p.write_text(secret)
     with pytest.raises(ConfigError) as ei:
-        resolve_key(RobotConfig(id="qbot1", link=LinkConfig(key_file=str(p))), tmp_path)
+        resolve_key(RobotConfig(id="qbot1", link=UdpLinkConfig(key_file=str(p))), tmp_path)
     assert secret not in str(ei.value)
