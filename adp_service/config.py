@@ -98,7 +98,8 @@ class ZenohConfig(_Base):
 
     In ``peer`` mode each node listens on its own endpoint from ``endpoints``
     and connects to every other node's, with multicast scouting off: a full
-    mesh on explicit addresses, no router.  In ``client`` mode a node
+    mesh on explicit addresses, no router; an endpoint beyond loopback is
+    refused unless ``open_peer`` is true.  In ``client`` mode a node
     listens on nothing and connects to ``connect`` (the TLS router; see
     docs/security.md).  ``{node}`` in ``config_file`` is replaced by the
     node's name, so that each node loads its own credentials.
@@ -117,10 +118,41 @@ class ZenohConfig(_Base):
     config_file: Annotated[str | None, _m(
         "", "Zenoh JSON5 file applied first (TLS, user and password); "
             "`{node}`: the node's name")] = None
+    open_peer: Annotated[bool, _m(
+        "", "allow a peer endpoint on a non-loopback address: anyone on that network can then "
+            "join the mesh and put poses and commands (docs/security.md); every node warns at start")
+    ] = False
 
     def __post_init__(self):
         _check_ports(self.endpoints.values(), "endpoints")
         _check_ports(self.connect, "connect")
+        if self.mode == "peer" and not self.open_peer and self.open_endpoints():
+            n, ep = next(iter(self.open_endpoints().items()))
+            raise ValueError(
+                f"endpoints: {n} listens on {ep}, open to the network: use the secure router "
+                "(mode = \"client\", docs/security.md) or set open_peer = true to accept it")
+
+    def open_endpoints(self) -> dict[str, str]:
+        """The peer endpoints that listen beyond loopback (none in client mode)."""
+        if self.mode != "peer":
+            return {}
+        return {n: ep for n, ep in self.endpoints.items() if not _is_loopback_endpoint(ep)}
+
+
+def _is_loopback_endpoint(ep: str) -> bool:
+    """Whether a Zenoh endpoint listens on loopback only: localhost or a loopback address.
+
+    Any other host name counts as open (it is not resolved: a config loads without DNS).
+    """
+    import ipaddress
+
+    host = ep.split("/", 1)[1].rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 _KEY_FILE = _m("", "file holding the robot's HMAC-SHA256 key (hex or raw, >= 16 bytes); unset in a "

@@ -29,7 +29,7 @@ from pathlib import Path
 from .config import Config
 from .runtime import EventLog, write_json_atomic
 
-__all__ = ["run_lab", "LaunchError", "build_summary", "format_summary"]
+__all__ = ["run_lab", "lab_nodes", "LaunchError", "build_summary", "format_summary"]
 
 MAX_RESTARTS = 3
 MODULES = {
@@ -164,8 +164,8 @@ def _stop(child: Child, timeout: float = 8.0) -> int | None:
         return p.wait()
 
 
-def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run_dir=None) -> int:
-    """Run the lab described by ``cfg``; returns the process exit code."""
+def lab_nodes(cfg: Config) -> list[str]:
+    """The nodes ``cfg`` runs, in start order."""
     nodes = []
     if cfg.mirror.mode != "off":
         nodes.append("mirror")
@@ -173,7 +173,12 @@ def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run
         nodes.append("sim")
     if cfg.mocap.kind != "none":
         nodes.append("mocap")
-    nodes += ["bridge", "controller"]
+    return nodes + ["bridge", "controller"]
+
+
+def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run_dir=None) -> int:
+    """Run the lab described by ``cfg``; returns the process exit code."""
+    nodes = lab_nodes(cfg)
     _preflight(cfg, nodes)
     _check_files(cfg, nodes)
     rd = _make_run_dir(cfg, run_dir)
@@ -198,6 +203,12 @@ def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run
     print(f"adp-service: run folder {rd}", flush=True)
     print(f"adp-service: starting {', '.join(nodes)}; law {cfg.controller.law}, trajectory "
           f"{cfg.controller.trajectory} for {traj:g} s", flush=True)
+    for n, ep in cfg.zenoh.open_endpoints().items():
+        if n in nodes:
+            text = (f"{n} listens on {ep} (zenoh.open_peer = true): anyone on that network can join "
+                    "and put poses and commands; the lab's default is the secure router (docs/security.md)")
+            print(f"adp-service: warning: {text}", file=sys.stderr, flush=True)
+            log.log("open_peer", text, level="warn")
     code = 0
     fatal = None
     try:

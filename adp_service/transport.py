@@ -39,6 +39,7 @@ from .config import Config, ConfigError
 __all__ = [
     "zenoh_config",
     "open_session",
+    "warn_open_peer",
     "undeclare_all",
     "node_config_file",
     "router_config",
@@ -130,6 +131,21 @@ def undeclare_all(*handles) -> None:
             pass
 
 
+def warn_open_peer(cfg: Config, node: str, out=None) -> str | None:
+    """Print (to stderr) and return the warning for a node listening beyond loopback, if it does.
+
+    Only a config with ``zenoh.open_peer = true`` gets this far with such an endpoint.
+    """
+    ep = cfg.zenoh.open_endpoints().get(node)
+    if ep is None:
+        return None
+    line = (f"{node}: warning: zenoh listens on {ep} (open_peer = true): anyone on that network "
+            "can join and put poses and commands; the lab's default is the secure router "
+            "(docs/security.md)")
+    print(line, file=out if out is not None else sys.stderr, flush=True)
+    return line
+
+
 def open_session(cfg: Config, node: str):
     """Open the node's Zenoh session; TransportError with one clear line if it cannot.
 
@@ -139,6 +155,7 @@ def open_session(cfg: Config, node: str):
     """
     import zenoh
 
+    warn_open_peer(cfg, node)
     try:
         return zenoh.open(zenoh_config(cfg, node))
     except zenoh.ZError as e:

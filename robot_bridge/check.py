@@ -12,6 +12,10 @@ Per robot, for about ``--time`` seconds:
   command key (the ROS 2 base driver, through zenoh-bridge-ros2dds or
   rmw_zenoh) and the odometry topic's rate and last pose.
 
+Before the robots: when ``zenoh.config_file`` is set (the secure router), whether
+every node's client file and the certificates it names exist (else one line
+naming the missing files and ``deploy/zenoh/mksecrets.sh``, and exit 2).
+
 A healthy robot gets a few lines on stdout; a faulty one exactly one line on
 stderr naming the fault.  Exit 0 when every robot is healthy, 2 otherwise
 (and for a bad config or key).
@@ -37,7 +41,7 @@ from adp_service.config import Config, ConfigError, RobotConfig, load_config
 from .link import Command, LinkError, SequenceCounter, decode_reply, encode_command, resolve_key
 from .meter import LinkMeter
 
-__all__ = ["Health", "check_udp", "check_kobuki", "check_ros2", "run_check", "main"]
+__all__ = ["Health", "check_secrets", "check_udp", "check_kobuki", "check_ros2", "run_check", "main"]
 
 
 class Health(NamedTuple):
@@ -222,6 +226,39 @@ def check_ros2(robot: RobotConfig, session, duration: float = 1.0) -> Health:
     return Health(True, lines)
 
 
+MKSECRETS = "deploy/zenoh/mksecrets.sh"
+
+
+def check_secrets(cfg: Config) -> Health | None:
+    """Do the Zenoh files the lab's nodes load exist, and the certificates they name? None without any.
+
+    ``zenoh.config_file`` (with ``{node}``) names one client file per node the
+    launcher starts (:func:`adp_service.launcher.lab_nodes`); each must exist,
+    and so must every certificate and dictionary it names.  The fault names
+    the missing files and the command that makes them.
+    """
+    from adp_service.launcher import lab_nodes
+    from adp_service.transport import node_config_file, zenoh_config
+
+    if cfg.zenoh.config_file is None:
+        return None
+    nodes = lab_nodes(cfg)
+    files = {n: node_config_file(cfg, n) for n in nodes}
+    missing = [f for f in files.values() if not Path(f).is_file()]
+    if missing:
+        return Health(False, [f"zenoh: secrets missing: {', '.join(missing)}; make them with {MKSECRETS} "
+                              "(docs/security.md)"])
+    for n in nodes:
+        try:
+            zenoh_config(cfg, n)
+        except ConfigError as e:
+            return Health(False, [f"zenoh: {e}; {MKSECRETS} makes what is missing"])
+    folder = Path(cfg.zenoh.config_file).parent
+    router = [f for f in ("server.pem", "server.key", "users.txt") if (folder / f).is_file()]
+    return Health(True, [f"zenoh: secrets present: {', '.join(files.values())} and the files they name; "
+                         f"router files in {folder}: {', '.join(router) or 'none (the router runs elsewhere?)'}"])
+
+
 def run_check(cfg: Config, run_dir: Path | None, duration: float = 1.0, out=sys.stdout, err=sys.stderr) -> int:
     """Check every robot of ``cfg``; write the report to ``out``/``err``; returns 0 if all are healthy, else 2.
 
@@ -232,6 +269,13 @@ def run_check(cfg: Config, run_dir: Path | None, duration: float = 1.0, out=sys.
     TransportError
         A ros2 robot's Zenoh session cannot be opened.
     """
+    secrets = check_secrets(cfg)
+    if secrets is not None:
+        for line in secrets.lines:
+            print(line, file=out if secrets.ok else err, flush=True)
+    for n, ep in cfg.zenoh.open_endpoints().items():
+        print(f"zenoh: warning: {n} listens on {ep} (open_peer = true): anyone on that network can put "
+              "poses and commands", file=err, flush=True)
     keys = {}
     for r in cfg.robots:
         if r.link.kind == "udp":
@@ -243,7 +287,8 @@ def run_check(cfg: Config, run_dir: Path | None, duration: float = 1.0, out=sys.
     if any(r.link.kind == "ros2" for r in cfg.robots):
         from adp_service.transport import open_session
 
-        session = open_session(cfg, "check")
+        # a client uses the bridge's credentials (check runs before the bridge); a peer only connects
+        session = open_session(cfg, "bridge" if cfg.zenoh.mode == "client" else "check")
     healthy = 0
     try:
         for r in cfg.robots:
@@ -259,7 +304,7 @@ def run_check(cfg: Config, run_dir: Path | None, duration: float = 1.0, out=sys.
     finally:
         if session is not None:
             session.close()
-    if healthy == len(cfg.robots):
+    if healthy == len(cfg.robots) and (secrets is None or secrets.ok):
         print(f"check: {healthy} robot(s) healthy", file=out, flush=True)
         return 0
     return 2
@@ -271,7 +316,9 @@ def main(argv: list[str] | None = None) -> int:
         "Look at every robot's link before driving, moving nothing: udp robots get stop frames only (replies, "
         "RTT, authentication, odometry), kobuki robots zero speed only (feedback rate, battery, bumper/cliff/"
         "wheel-drop flags, encoders), ros2 robots nothing at all (a subscriber on the command key, odometry). "
-        "Exit 0 when every robot is healthy; 2 with the fault in one line otherwise.  Run it before starting "
+        "With zenoh.config_file set (the secure router), first whether every node's client file and the "
+        "certificates it names exist (made by deploy/zenoh/mksecrets.sh).  "
+        "Exit 0 when every robot is healthy and the secrets exist; 2 with the fault in one line otherwise.  Run it before starting "
         "the bridge: a udp robot would refuse a running bridge's frames afterwards."))
     p.add_argument("--config", metavar="FILE", required=True, help="lab config TOML")
     p.add_argument("--run-dir", metavar="DIR", help="folder holding keys/{id}.key for udp robots without key_file")

@@ -105,3 +105,31 @@ def test_every_config_field_has_a_description_and_numbers_a_unit():
             if name.endswith(("_hz", "timeout", "interval", "latency", "age")):
                 assert unit, f"{cls.__name__}.{name} has no unit"
 
+
+@pytest.mark.parametrize("name", ["lab.toml", "lab-ros2.toml"])
+def test_lab_configs_default_to_the_secure_router(name):
+    text = (ROOT / "deploy" / name).read_text()
+    z = load_config(ROOT / "deploy" / name).zenoh
+    assert z.mode == "client" and z.connect == ["tls/localhost:7446"], z
+    assert z.config_file == "deploy/zenoh/secrets/{node}.json5" and not z.open_peer
+    assert z.open_endpoints() == {}
+    for needle in ("deploy/zenoh/mksecrets.sh", "adp-service router deploy/zenoh/router.json5",
+                   "robot-bridge check"):
+        assert needle in text, needle
+
+
+def test_open_peer_endpoints_are_opt_in():
+    wide = b'[zenoh]\nendpoints = { controller = "tcp/0.0.0.0:7447" }\n'
+    with pytest.raises(ConfigError, match=r"controller listens on tcp/0.0.0.0:7447, open to the network.*"
+                                          r"open_peer = true"):
+        decode_config(wide, "x.toml")
+    for host in ("192.0.2.1", "[::]", "labhost"):  # a name is not resolved: it counts as open
+        with pytest.raises(ConfigError, match="open_peer"):
+            decode_config(f'[zenoh]\nendpoints = {{ bridge = "tcp/{host}:7448" }}\n'.encode())
+    cfg = decode_config(wide.replace(b"[zenoh]\n", b"[zenoh]\nopen_peer = true\n"))
+    assert cfg.zenoh.open_endpoints() == {"controller": "tcp/0.0.0.0:7447"}
+    for host in ("127.0.0.1", "127.0.0.2", "localhost", "[::1]"):
+        cfg = decode_config(f'[zenoh]\nendpoints = {{ bridge = "tcp/{host}:7448" }}\n'.encode())
+        assert cfg.zenoh.open_endpoints() == {}
+    client = decode_config(b'[zenoh]\nmode = "client"\nendpoints = { controller = "tcp/0.0.0.0:7447" }\n')
+    assert client.zenoh.open_endpoints() == {}  # a client listens on nothing

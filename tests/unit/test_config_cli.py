@@ -109,3 +109,7 @@ def test_link_field_of_another_kind_refused(tmp_path, link, needle):
     r = run_lab(tmp_path, f'[[robots]]\nid = "r1"\nlink = {link}\n')
     assert_one_line(r, tmp_path, needle, "$.robots[0].link")
 
+
+def test_open_peer_endpoint_needs_the_explicit_field(tmp_path):
+    r = run_lab(tmp_path, '[zenoh]\nendpoints = { controller = "tcp/0.0.0.0:7447" }\n')
+    assert_one_line(r, tmp_path, "controller listens on tcp/0.0.0.0:7447", "open_peer = true", "$.zenoh")
