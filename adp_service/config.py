@@ -298,6 +298,18 @@ class BridgeConfig(_Base):
 _NOISE = Annotated[float, _m("m or rad", "standard deviation", ge=0.0, le=1.0)]
 
 
+_FRAME_WINDOW = ("a udp frame sent further than this from the robot's clock is refused "
+                 "(stale_time); at most cmd_timeout, unset: cmd_timeout")
+
+
+def _check_frame_window(table: str, window: float | None, cmd_timeout: float) -> None:
+    """A frame older than the watchdog would restart the wheels it stopped: refuse the config."""
+    if window is not None and window > cmd_timeout:
+        raise ValueError(f"{table}.frame_window ({window:g} s) exceeds {table}.cmd_timeout "
+                         f"({cmd_timeout:g} s): a frame held back longer than the watchdog would "
+                         "restart the wheels it stopped")
+
+
 class SimConfig(_Base):
     """The simulated robot and its motion-capture feed."""
 
@@ -316,7 +328,11 @@ class SimConfig(_Base):
     ], _m("m/s, rad/s", "a constant extra (v, w)")] = (0.0, 0.0)
     cmd_timeout: Annotated[float, _timeout("without a valid frame for this long the robot stops "
         "itself")] = 0.5
+    frame_window: Annotated[float, _timeout(_FRAME_WINDOW)] | None = None
     seed: Annotated[int, _m("", "seed of the noise and dropout", ge=0, le=2**32 - 1)] = 0
+
+    def __post_init__(self):
+        _check_frame_window("sim", self.frame_window, self.cmd_timeout)
 
 
 class MocapConfig(_Base):
@@ -362,9 +378,11 @@ class AgentConfig(_Base):
     baud: Annotated[int, _m("baud", "serial line rate", ge=1200, le=4_000_000)] = 115200
     cmd_timeout: Annotated[float, _timeout("without a valid frame for this long the base is "
         "stopped")] = 0.5
+    frame_window: Annotated[float, _timeout(_FRAME_WINDOW)] | None = None
 
     def __post_init__(self):
         _check_ports([self.tcp], "tcp")
+        _check_frame_window("agent", self.frame_window, self.cmd_timeout)
 
 
 class MirrorConfig(_Base):

@@ -54,6 +54,9 @@ class RobotEnd:
         Its link key.
     cmd_timeout : float
         The watchdog: no valid frame for this long (s) and the base is halted.
+    window : float, optional
+        Frames sent further than this (s) from the robot's clock are refused;
+        at most ``cmd_timeout``, which it is when None (see :class:`Agent`).
     base
         What is driven: ``state()`` (odometry fields, see
         :mod:`robot_bridge.agent_link`), ``apply(Command)``, ``halt()``,
@@ -65,9 +68,9 @@ class RobotEnd:
     """
 
     def __init__(self, robot_id: str, key: bytes, cmd_timeout: float, base, link_key: str, log: EventLog,
-                 counters: Counters, rejects: RejectLog):
+                 counters: Counters, rejects: RejectLog, window: float | None = None):
         self.id = robot_id
-        self.agent = Agent(robot_id, key, cmd_timeout)
+        self.agent = Agent(robot_id, key, cmd_timeout, window)
         self.base = base
         self.link_key = link_key
         self.log, self.counters, self.rejects = log, counters, rejects
@@ -248,7 +251,8 @@ def run_agent(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
             stack.callback(base.driver.close)
         sock = bind_link_socket(robot.id, cfg.agent.listen, robot.link.port)
         stack.callback(sock.close)
-        end = RobotEnd(robot.id, key, cfg.agent.cmd_timeout, base, link_key, log, counters, rejects)
+        end = RobotEnd(robot.id, key, cfg.agent.cmd_timeout, base, link_key, log, counters, rejects,
+                       cfg.agent.frame_window)
         threads = []
         try:
             threads.append(spawn("base", base.run, log, fault, stop, halt))

@@ -93,11 +93,23 @@ class Agent:
         Its link key.
     cmd_timeout : float
         Without a valid frame for this long (s) the robot stops itself.
-    window : float
-        Replay window: largest |send time - robot clock|, s.
+    window : float, optional
+        Replay window: largest |send time - robot clock| of an accepted
+        frame, s; ``cmd_timeout`` when None.  It may not exceed
+        ``cmd_timeout``: a frame held back longer than the watchdog (by a
+        relay on the path) would restart the wheels the watchdog stopped.
+
+    Raises
+    ------
+    ValueError
+        ``window`` exceeds ``cmd_timeout``.
     """
 
-    def __init__(self, robot_id: str, key: bytes, cmd_timeout: float, window: float = 1.0):
+    def __init__(self, robot_id: str, key: bytes, cmd_timeout: float, window: float | None = None):
+        window = cmd_timeout if window is None else window
+        if window > cmd_timeout:
+            raise ValueError(f"robot {robot_id}: frame window {window:g} s exceeds the watchdog's "
+                             f"cmd_timeout {cmd_timeout:g} s")
         self.id = robot_id
         self._key = key
         self.cmd_timeout = cmd_timeout

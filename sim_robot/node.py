@@ -156,7 +156,7 @@ def run_sim(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
     fault, halt = threading.Event(), threading.Event()
     sims = [SimulatedRobot(cfg, r, i) for i, r in udp]
     ends = [RobotEnd(r.id, link_keys[r.id], cfg.sim.cmd_timeout, s, f"udp/{r.link.host}:{r.link.port}", log,
-                     counters, rejects) for s, (_, r) in zip(sims, udp)]
+                     counters, rejects, cfg.sim.frame_window) for s, (_, r) in zip(sims, udp)]
     physics = Physics(sims, cfg.sim.physics_rate_hz, ends)
     started = time.time()
     with contextlib.ExitStack() as stack:

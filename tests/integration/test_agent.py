@@ -118,6 +118,50 @@ def test_agent_with_the_simulated_base_answers_the_bridge(tmp_path):
     assert r["frames_accepted"] > 20 and r["final_odometry"]["x"] > 0.25 and "sim_time" in r
 
 
+def test_a_frame_held_back_past_the_watchdog_is_refused_and_the_wheels_stay_stopped(tmp_path):
+    """Issue 11 item 6, over real UDP: the test is the relay that holds a command 0.8 s, past the
+    agent's 0.4 s watchdog; the agent refuses it (stale_time) and the base does not move again."""
+    from robot_bridge.link import Command, decode_reply, encode_command, load_key
+
+    config, udp = agent_config(tmp_path, "sim")
+    cfg = load_config(config)
+    key = load_key(cfg.robots[0].link.key_file)
+    wl, wr = cfg.robots[0].drive.to_wheels(0.3, 0.0)
+    procs = Procs(tmp_path)
+    try:
+        procs.start("agent", "-m", "robot_bridge", "agent", "--config", str(config), "--run-dir",
+                    str(tmp_path / "agent"))
+        wait_for(lambda: any(e["kind"] == "start" for e in events(tmp_path / "agent")), 20,
+                 "the agent's start")
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.settimeout(0.3)
+
+            def send(seq, sent, stop=False):
+                sock.sendto(encode_command(Command(ROBOT, seq, sent, 0.0, 0.0 if stop else wl,
+                                                   0.0 if stop else wr, stop=stop), key),
+                            ("127.0.0.1", udp))
+                try:
+                    return decode_reply(sock.recv(2048), key, ROBOT)
+                except TimeoutError:
+                    return None
+
+            t0 = time.time()
+            assert send(1, t0) is not None  # drive at 0.3 m/s
+            held = t0  # the second frame, sent now, reaches the robot 0.8 s later
+            time.sleep(0.8)  # the watchdog stops the base after 0.4 s
+            assert send(2, held) is None  # refused: no reply
+            time.sleep(0.3)  # had it been accepted, the base would be driving now
+            stopped = send(3, time.time(), stop=True)
+        assert stopped is not None and stopped.x == pytest.approx(0.3 * 0.4, abs=0.02), stopped
+        assert procs.stop("agent") == 0, procs.output("agent")
+    finally:
+        procs.close()
+    r = json.loads((tmp_path / "agent" / "agent-stats.json").read_text())["robots"][ROBOT]
+    assert r["rejected_by_reason"] == {"stale_time": 1} and r["frames_accepted"] == 2
+    assert r["watchdog_stops"] == 1
+    assert r["final_odometry"]["x"] == pytest.approx(stopped.x, abs=1e-9)
+
+
 @pytest.mark.parametrize("agent,needle", [
     ("", "agent.robot is not set"),
     ('[agent]\nrobot = "qbot1"\nbase = "kobuki"\n', "needs exactly one of agent.device"),

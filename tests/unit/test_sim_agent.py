@@ -46,6 +46,37 @@ def test_rejects_are_counted_by_reason():
     assert a.summary()["frames_accepted"] == 1
 
 
+def test_frames_older_than_the_watchdog_are_refused():
+    # issue 11 item 6: a frame held back 0.8 s by a relay must not restart wheels stopped at 0.5 s
+    a = Agent("qbot1", KEY, cmd_timeout=0.5)
+    inside = a.handle(frame(1), STATE, NOW + 0.45, 0.0)
+    assert not isinstance(inside, LinkError)
+    late = a.handle(frame(2), STATE, NOW + 0.8, 0.35)
+    assert isinstance(late, LinkError) and late.reason == "stale_time"
+    ahead = a.handle(frame(3, t=NOW + 1.4), STATE, NOW + 0.8, 0.35)  # the window is both ways
+    assert isinstance(ahead, LinkError) and ahead.reason == "stale_time"
+    assert a.summary()["rejected_by_reason"] == {"stale_time": 2}
+    # a narrower window holds; a wider one than the watchdog is refused, naming both
+    narrow = Agent("qbot1", KEY, cmd_timeout=0.5, window=0.2)
+    assert isinstance(narrow.handle(frame(1), STATE, NOW + 0.3, 0.0), LinkError)
+    with pytest.raises(ValueError, match=r"window 0.8 s exceeds the watchdog's cmd_timeout 0.5 s"):
+        Agent("qbot1", KEY, cmd_timeout=0.5, window=0.8)
+
+
+@pytest.mark.parametrize("table", ["agent", "sim"])
+def test_a_frame_window_wider_than_the_watchdog_is_refused_at_load(tmp_path, table):
+    from adp_service.config import ConfigError, load_config
+
+    path = tmp_path / "lab.toml"
+    base = '[[robots]]\nid = "qbot1"\n'
+    path.write_text(f"[{table}]\ncmd_timeout = 0.4\nframe_window = 0.8\n" + base)
+    with pytest.raises(ConfigError, match=rf"{table}\.frame_window \(0.8 s\) exceeds "
+                                          rf"{table}\.cmd_timeout \(0.4 s\)"):
+        load_config(path)
+    path.write_text(f"[{table}]\ncmd_timeout = 0.4\nframe_window = 0.4\n" + base)
+    assert getattr(load_config(path), table).frame_window == 0.4
+
+
 def test_watchdog_counts_transitions_only():
     a = Agent("qbot1", KEY, cmd_timeout=0.5)
     assert not a.watchdog(10.0)  # never commanded: stopped already, not a watchdog stop
