@@ -565,8 +565,9 @@ def test_bridge_sigkill_robot_stops_itself_and_the_restarted_bridge_takes_over(c
         wd = [e for e in ev if e["node"] == "sim" and e["kind"] == "watchdog" and e["robot"] == r and e["t"] > k["t_kill"]]
         assert wd, r
         rs = sim["robots"][r]
-        # No replay: the new bridge's sequence numbers start above the old one's.  (Frames that sat in the
-        # robot's socket through the pose-gap stall past the frame window may be refused as stale_time.)
+        # No replay: the new bridge's sequence numbers start above the old one's.  (Frames that sat
+        # in the robot's socket through the pose-gap stall past the frame window may be refused as
+        # stale_time.)
         assert rs["rejected_by_reason"].get("replay", 0) == 0, rs["rejected_by_reason"]
         assert set(rs["rejected_by_reason"]) <= {"stale_time"}, rs["rejected_by_reason"]
         assert rs["watchdog_stops"] >= 1
