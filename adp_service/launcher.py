@@ -102,7 +102,7 @@ def _check_files(cfg: Config, nodes: list[str]) -> None:
         make_reference(cfg)
         for n in nodes:
             zenoh_config(cfg, n)  # checks a config_file and the certificates and dictionaries it names
-        from robot_bridge.link import load_key
+        from robot_bridge.links.udp.keys import load_key
 
         for r in cfg.robots:
             if r.link.kind == "udp" and r.link.key_file is not None:

@@ -18,7 +18,7 @@ v/w limits, then the wheel limit (both wheels scaled, curvature kept); see
 :func:`adp_service.core.plant.saturate`.  Stop frames are never delayed by
 the rate cap or the acceleration limits.
 
-The frames go to a :class:`~robot_bridge.adapter.RobotLink`: UDP frames,
+The frames go to a :class:`~robot_bridge.links.base.RobotLink`: UDP frames,
 Kobuki Base Control packets or ROS 2 Twists.  The keepalive period is the
 shorter of ``1 / bridge.keepalive_hz`` and the link's own ``max_silence``.
 """
@@ -43,9 +43,9 @@ from adp_service.messages import (
 )
 from adp_service.runtime import Counters, EventLog
 
-from .adapter import Frame, RobotLink
+from .links.base import Frame, RobotLink
 from .common import RejectLog, wrap_pi
-from .udp_link import open_link_socket
+from .links.udp.host import open_link_socket
 
 __all__ = ["Target", "STOP", "Mailbox", "RobotChannel", "open_link_socket"]
 

@@ -38,7 +38,8 @@ from typing import NamedTuple
 
 from adp_service.config import Config, ConfigError, RobotConfig, load_config
 
-from .link import Command, LinkError, SequenceCounter, decode_reply, encode_command, resolve_key
+from .links.udp.codec import Command, LinkError, SequenceCounter, decode_reply, encode_command
+from .links.udp.keys import resolve_key
 from .meter import LinkMeter
 
 __all__ = ["Health", "check_secrets", "check_udp", "check_kobuki", "check_ros2", "run_check", "main"]
@@ -57,7 +58,7 @@ def _fault(robot: RobotConfig, where: str, why: str) -> Health:
 
 def check_udp(robot: RobotConfig, key: bytes, duration: float = 1.0, frames: int = 5) -> Health:
     """Send ``frames`` stop+keepalive frames over ``duration`` s to the robot's agent and judge the replies."""
-    from .udp_link import open_link_socket
+    from .links.udp.host import open_link_socket
 
     where = f"udp {robot.link.host}:{robot.link.port}"
     try:
@@ -127,9 +128,9 @@ def check_udp(robot: RobotConfig, key: bytes, duration: float = 1.0, frames: int
 
 def check_kobuki(robot: RobotConfig, duration: float = 1.0) -> Health:
     """Open the Kobuki's port or bridge, send zero speed, and judge ``duration`` s of its feedback."""
-    from .byte_stream import describe
-    from .kobuki import FEEDBACK_HZ
-    from .kobuki_link import kobuki_driver_for
+    from .links.kobuki.byte_stream import describe
+    from .links.kobuki.codec import FEEDBACK_HZ
+    from .links.kobuki.driver import kobuki_driver_for
 
     lk = robot.link
     where = f"kobuki {describe(lk.device, lk.tcp)}"
@@ -183,7 +184,7 @@ def check_kobuki(robot: RobotConfig, duration: float = 1.0) -> Health:
 
 def check_ros2(robot: RobotConfig, session, duration: float = 1.0) -> Health:
     """Without publishing: is anything subscribed to the command key, and is odometry flowing?"""
-    from . import ros2
+    from .links.ros2 import codec as ros2
 
     lk = robot.link
     keys = ros2.link_keys(lk)

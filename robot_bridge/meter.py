@@ -24,7 +24,7 @@ from collections import defaultdict, deque
 
 import numpy as np
 
-from .link import LinkError
+from .links.udp.codec import LinkError
 
 __all__ = ["LinkMeter", "FeedbackMeter"]
 

@@ -2,7 +2,7 @@
 
 For every robot of the config: a subscriber on its WheelCommand key
 (newest command only; replaced ones are counted ``dropped``), the link adapter its ``robots.link.kind`` asks for (see
-:mod:`robot_bridge.adapter`: authenticated UDP frames, Kobuki serial
+:mod:`robot_bridge.links`: authenticated UDP frames, Kobuki serial
 packets, or ROS 2 Twists on Zenoh) and a
 :class:`~robot_bridge.channel.RobotChannel` with its two threads.  The node
 declares the liveliness token ``{prefix}/alive/bridge``, mirrors its events
@@ -25,10 +25,10 @@ from adp_service.keys import Keys
 from adp_service.runtime import Counters, EventLog, write_json_atomic
 from adp_service.transport import open_session
 
-from .adapter import open_link
+from .links.base import open_link
 from .channel import RobotChannel
 from .common import RejectLog, event_publisher, spawn
-from .link import resolve_key
+from .links.udp.keys import resolve_key
 
 __all__ = ["run_bridge", "STATS_FILE"]
 

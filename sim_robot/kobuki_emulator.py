@@ -6,10 +6,10 @@ base of :mod:`sim_robot.base`, and streams feedback packets at 50 Hz, each
 holding Basic Sensor Data (timestamp, encoders, PWM, battery ...), Inertial
 Sensor and Current sub-payloads, as the firmware does [Kobuki protocol
 specification, "Feedback Packets"].  Both directions use the codec of
-:mod:`robot_bridge.kobuki`, so a packet the bridge would refuse, the
+:mod:`robot_bridge.links.kobuki.codec`, so a packet the bridge would refuse, the
 emulator refuses too (counted by reason).
 
-How the emulator reads Base Control: :func:`robot_bridge.kobuki.velocity_of`
+How the emulator reads Base Control: :func:`robot_bridge.links.kobuki.codec.velocity_of`
 (radius 0 straight, radius 1 on the spot, every other radius, -1 included,
 an arc by the protocol's formula, its outer wheel at ``speed``).  The wheels
 are clipped to the robot's ``wheel_max``.
@@ -49,7 +49,7 @@ import time
 import tty
 from collections import Counter
 
-from robot_bridge.kobuki import (
+from robot_bridge.links.kobuki.codec import (
     BASE_CONTROL,
     BASE_CONTROL_LEN,
     FEEDBACK_HZ,

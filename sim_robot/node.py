@@ -31,10 +31,9 @@ from adp_service.config import Config, ConfigError
 from adp_service.keys import Keys
 from adp_service.runtime import Counters, EventLog, write_json_atomic
 from adp_service.transport import open_session
-from robot_bridge.agent import RobotEnd
-from robot_bridge.agent_link import bind_link_socket
 from robot_bridge.common import RejectLog, event_publisher, spawn
-from robot_bridge.link import resolve_key
+from robot_bridge.links.udp.keys import resolve_key
+from robot_bridge.links.udp.robot import RobotEnd, bind_link_socket
 
 from .base import BaseParams
 from .mocap import MocapModel, MocapTrack, run_mocap

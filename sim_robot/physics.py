@@ -147,7 +147,7 @@ class Physics:
                 end.watchdog(now)
             for i, r in enumerate(self.robots):
                 end = self.ends[i] if self.ends else None
-                stalled = end is not None and k > 1 and end.agent.watchdog_since(now, self._seen[i])
+                stalled = end is not None and k > 1 and end.gate.watchdog_since(now, self._seen[i])
                 with r.lock:  # the stop and the catch-up in one piece: a frame read meanwhile waits
                     if stalled:
                         r.base.set_wheels(0.0, 0.0)
@@ -155,7 +155,7 @@ class Physics:
                         r.base.step(period)
                     r.step_mono = next_t + (k - 1) * period
                 if stalled:
-                    end.log.log("watchdog", f"no valid frame for {end.agent.cmd_timeout} s across a stall of this "
+                    end.log.log("watchdog", f"no valid frame for {end.gate.cmd_timeout} s across a stall of this "
                                             "process: robot stopped itself", level="warn", robot=end.id)
                 if end is not None:
                     self._seen[i] = end.last_valid()

@@ -3,7 +3,7 @@
 :class:`Ros2Peer` stands where a ROS 2 base driver sits behind
 zenoh-bridge-ros2dds (``key_style = "bridge"``) or rmw_zenoh: it subscribes
 to the robot's command key, decodes each ``geometry_msgs/msg/Twist`` from
-CDR with :mod:`robot_bridge.ros2` (a truncated or malformed sample is
+CDR with :mod:`robot_bridge.links.ros2.codec` (a truncated or malformed sample is
 rejected and counted, never applied), drives the simulated base of
 :mod:`sim_robot.base` at (``linear.x``, ``angular.z``), and publishes
 ``nav_msgs/msg/Odometry`` in CDR on the ``odom_topic`` key at 50 Hz (with
@@ -34,8 +34,8 @@ import time
 from collections import Counter
 
 from adp_service.transport import undeclare_all
-from robot_bridge import ros2
-from robot_bridge.ros2_graph import RmwGraph
+from robot_bridge.links.ros2 import codec as ros2
+from robot_bridge.links.ros2.graph import RmwGraph
 
 from .base import BaseParams, SimBase
 
@@ -50,7 +50,7 @@ class Ros2Peer:
     robot : RobotConfig
         ``link.namespace``, ``link.topic``, ``link.odom_topic``,
         ``link.key_style``, ``link.domain_id``, ``link.type_hash`` (the keys
-        of :func:`robot_bridge.ros2.link_keys`); geometry.
+        of :func:`robot_bridge.links.ros2.codec.link_keys`); geometry.
     params : BaseParams
         The simulated base (geometry, wheel limit, slip).
     x0 : (float, float, float)

@@ -121,7 +121,8 @@ def test_agent_with_the_simulated_base_answers_the_bridge(tmp_path):
 def test_a_frame_held_back_past_the_watchdog_is_refused_and_the_wheels_stay_stopped(tmp_path):
     """Issue 11 item 6, over real UDP: the test is the relay that holds a command 0.8 s, past the
     agent's 0.4 s watchdog; the agent refuses it (stale_time) and the base does not move again."""
-    from robot_bridge.link import Command, decode_reply, encode_command, load_key
+    from robot_bridge.links.udp.codec import Command, decode_reply, encode_command
+    from robot_bridge.links.udp.keys import load_key
 
     config, udp = agent_config(tmp_path, "sim")
     cfg = load_config(config)

@@ -24,7 +24,7 @@ from adp_service.config import load_config
 from adp_service.keys import Keys
 from adp_service.messages import SCHEMA_VERSION, Event, LinkStats, Pose, WheelCommand, decode, encode
 from adp_service.transport import open_session
-from robot_bridge.link import Command, encode_command
+from robot_bridge.links.udp.codec import Command, encode_command
 from .labkit import free_ports
 
 ROBOT = "qbot1"

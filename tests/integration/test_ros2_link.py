@@ -7,13 +7,14 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import time
 
 import pytest
 
 from adp_service.config import load_config
 from adp_service.transport import open_session
-from robot_bridge import ros2
+from robot_bridge.links.ros2 import codec as ros2
 
 from .test_kobuki_link import ROBOT, Controller, Procs, events, rate, run_controller, stop_time, wait_for, write_config
 
@@ -112,7 +113,8 @@ def graph(session) -> list[set[str]]:
             continue
         key = str(r.ok.key_expr)
         prefix, domain, zid, node, entity, rest = key.split("/", 5)
-        assert (prefix, domain, len(zid)) == ("@ros2_lv", "2", 32) and int(zid, 16) >= 0, key
+        # the session id as Zenoh prints it: up to 32 hex digits (no leading zeros)
+        assert (prefix, domain) == ("@ros2_lv", "2") and re.fullmatch("[0-9a-f]{1,32}", zid), key
         assert (zid, entity) not in entities, key  # entity ids are unique in a session
         entities.add((zid, entity))
         assert (entity == node) == rest.startswith("NN/"), key  # a node's token: its id twice

@@ -37,7 +37,7 @@ import zenoh
 from adp_service.config import ConfigError, load_config
 from adp_service.messages import SCHEMA_VERSION, Event, LinkStats, MessageRejected, WheelCommand, decode, encode
 from adp_service.transport import TransportError, open_router, open_session, router_config, zenoh_config
-from robot_bridge.link import LinkError, decode_command
+from robot_bridge.links.udp.codec import LinkError, decode_command
 
 from .certs import make_ca, make_cert, make_server_certs
 from .labkit import free_ports

@@ -12,8 +12,8 @@ import math
 
 import pytest
 
-from robot_bridge import kobuki
-from robot_bridge.kobuki import (
+from robot_bridge.links.kobuki import codec as kobuki
+from robot_bridge.links.kobuki.codec import (
     BasicSensorData,
     EncoderOdometry,
     FrameReject,

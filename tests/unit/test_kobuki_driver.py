@@ -10,9 +10,9 @@ import time
 
 import pytest
 
-from robot_bridge.byte_stream import open_stream
-from robot_bridge.kobuki import TICK_TO_RAD, base_control_packet
-from robot_bridge.kobuki_driver import KobukiDriver, clip_to_base
+from robot_bridge.links.kobuki.byte_stream import open_stream
+from robot_bridge.links.kobuki.codec import TICK_TO_RAD, base_control_packet
+from robot_bridge.links.kobuki.driver import KobukiDriver, clip_to_base
 from robot_bridge.meter import FeedbackMeter
 from sim_robot.base import BaseParams
 from sim_robot.kobuki_emulator import KobukiEmulator, PtyPort, serve
@@ -153,7 +153,8 @@ def test_encoders_wrap_in_the_feedback_and_the_odometry_unwraps_them():
     emu = KobukiEmulator(BaseParams(wheel_max=20.0))
     t0 = time.monotonic()
     emu.receive(base_control_packet(700, 0), t0)  # 0.7 m/s: 20 rad/s per wheel, 8200 ticks/s
-    from robot_bridge.kobuki import EncoderOdometry, PacketParser, decode_basic_sensor_data
+    from robot_bridge.links.kobuki.codec import (EncoderOdometry, PacketParser,
+                                                 decode_basic_sensor_data)
 
     odo = EncoderOdometry()
     parser = PacketParser()

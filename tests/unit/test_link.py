@@ -12,8 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from adp_service.config import ConfigError, RobotConfig, UdpLinkConfig
-from robot_bridge import link
-from robot_bridge.link import (
+from robot_bridge.links.udp import codec as link
+from robot_bridge.links.udp.codec import (
     COMMAND_SIZE,
     REASONS,
     REPLY_SIZE,
@@ -26,9 +26,8 @@ from robot_bridge.link import (
     decode_reply,
     encode_command,
     encode_reply,
-    load_key,
-    resolve_key,
 )
+from robot_bridge.links.udp.keys import load_key, resolve_key
 
 KEY = bytes(range(32))
 OTHER = bytes(range(1, 33))
@@ -54,7 +53,7 @@ def signed(body: bytes, key: bytes = KEY) -> bytes:
 
 def test_public_names():
     assert set(link.__all__) >= {"Command", "Reply", "LinkError", "ReplayGuard", "encode_command",
-                                 "decode_command", "encode_reply", "decode_reply", "load_key", "resolve_key"}
+                                 "decode_command", "encode_reply", "decode_reply"}
 
 
 def test_sizes_match_the_documented_layout():

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from robot_bridge.link import LinkError
+from robot_bridge.links.udp.codec import LinkError
 from robot_bridge.meter import LinkMeter
 
 

@@ -7,7 +7,7 @@ import struct
 
 import pytest
 
-from robot_bridge import ros2
+from robot_bridge.links.ros2 import codec as ros2
 
 # geometry_msgs/msg/Twist{linear: {x: 0.5}, angular: {z: -1.0}} by hand: the encapsulation header
 # 00 01 00 00 (CDR, little-endian), then six float64 little-endian with no padding (the first double

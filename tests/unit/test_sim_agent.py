@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from adp_service.config import SimConfig
-from robot_bridge.link import Command, LinkError, decode_reply, encode_command
-from sim_robot.agent import Agent, LatencyStats
+from robot_bridge.links.udp.codec import Command, LinkError, decode_reply, encode_command
+from robot_bridge.links.udp.robot import CommandGate, LatencyStats
 from sim_robot.base import BaseState
 from sim_robot.mocap import MocapModel
 
@@ -23,7 +23,7 @@ def frame(seq, t=NOW, key=KEY, **kw):
 
 
 def test_accepts_replies_and_records_latency():
-    a = Agent("qbot1", KEY, cmd_timeout=0.5)
+    a = CommandGate("qbot1", KEY, cmd_timeout=0.5)
     res = a.handle(frame(1), STATE, NOW + 0.005, 100.0)
     assert res.command.w_right == 2.0
     rep = decode_reply(res.reply, KEY, "qbot1")
@@ -36,7 +36,7 @@ def test_accepts_replies_and_records_latency():
 
 
 def test_rejects_are_counted_by_reason():
-    a = Agent("qbot1", KEY, cmd_timeout=0.5)
+    a = CommandGate("qbot1", KEY, cmd_timeout=0.5)
     assert isinstance(a.handle(frame(5, key=b"x" * 32), STATE, NOW, 0.0), LinkError)
     assert isinstance(a.handle(frame(5)[:50], STATE, NOW, 0.0), LinkError)
     a.handle(frame(5), STATE, NOW, 0.0)
@@ -48,7 +48,7 @@ def test_rejects_are_counted_by_reason():
 
 def test_frames_older_than_the_watchdog_are_refused():
     # issue 11 item 6: a frame held back 0.8 s by a relay must not restart wheels stopped at 0.5 s
-    a = Agent("qbot1", KEY, cmd_timeout=0.5)
+    a = CommandGate("qbot1", KEY, cmd_timeout=0.5)
     inside = a.handle(frame(1), STATE, NOW + 0.45, 0.0)
     assert not isinstance(inside, LinkError)
     late = a.handle(frame(2), STATE, NOW + 0.8, 0.35)
@@ -57,10 +57,10 @@ def test_frames_older_than_the_watchdog_are_refused():
     assert isinstance(ahead, LinkError) and ahead.reason == "stale_time"
     assert a.summary()["rejected_by_reason"] == {"stale_time": 2}
     # a narrower window holds; a wider one than the watchdog is refused, naming both
-    narrow = Agent("qbot1", KEY, cmd_timeout=0.5, window=0.2)
+    narrow = CommandGate("qbot1", KEY, cmd_timeout=0.5, window=0.2)
     assert isinstance(narrow.handle(frame(1), STATE, NOW + 0.3, 0.0), LinkError)
     with pytest.raises(ValueError, match=r"window 0.8 s exceeds the watchdog's cmd_timeout 0.5 s"):
-        Agent("qbot1", KEY, cmd_timeout=0.5, window=0.8)
+        CommandGate("qbot1", KEY, cmd_timeout=0.5, window=0.8)
 
 
 @pytest.mark.parametrize("table", ["agent", "sim"])
@@ -78,7 +78,7 @@ def test_a_frame_window_wider_than_the_watchdog_is_refused_at_load(tmp_path, tab
 
 
 def test_watchdog_counts_transitions_only():
-    a = Agent("qbot1", KEY, cmd_timeout=0.5)
+    a = CommandGate("qbot1", KEY, cmd_timeout=0.5)
     assert not a.watchdog(10.0)  # never commanded: stopped already, not a watchdog stop
     a.handle(frame(1), STATE, NOW, 10.0)
     assert not a.watchdog(10.5)

@@ -1,4 +1,4 @@
-"""The robot link codec: authenticated UDP frames, no sockets.
+"""The ``udp`` link's codec: authenticated UDP frames, no sockets, no files.
 
 Two fixed-size frames, big-endian (network order), documented byte by byte
 in ``docs/link-protocol.md``:
@@ -19,9 +19,8 @@ a window of the receiver's clock.  :class:`SequenceCounter` starts at the
 wall clock in nanoseconds, so a restarted bridge continues above every
 sequence number its previous run used (see ``docs/link-protocol.md``).
 
-Keys are bytes of at least :data:`MIN_KEY_BYTES`; :func:`load_key` reads a
-key file and :func:`resolve_key` finds a robot's.  Neither ever puts the key
-into a message.
+Keys are bytes of at least :data:`MIN_KEY_BYTES`, never put into a message;
+the key files are read by :mod:`robot_bridge.links.udp.keys`.
 """
 
 from __future__ import annotations
@@ -29,14 +28,10 @@ from __future__ import annotations
 import hashlib
 import hmac
 import math
-import re
 import struct
 import threading
 import time
-from pathlib import Path
 from typing import NamedTuple
-
-from adp_service.config import ConfigError, RobotConfig
 
 __all__ = [
     "VERSION",
@@ -60,8 +55,6 @@ __all__ = [
     "decode_command",
     "encode_reply",
     "decode_reply",
-    "load_key",
-    "resolve_key",
 ]
 
 VERSION = 1
@@ -397,63 +390,3 @@ class SequenceCounter:
         """The last number handed out, or None before the first."""
         with self._lock:
             return self._next - 1 if self._next > self.start else None
-
-
-_HEX = re.compile(rb"[0-9A-Fa-f]+")
-
-
-def load_key(path: str | Path) -> bytes:
-    """Read a link key file.
-
-    A file holding only hex digits (and whitespace) is hex text; anything
-    else is the raw key.  Either way the key must be at least 16 bytes.
-
-    Parameters
-    ----------
-    path : str or Path
-        The key file.
-
-    Returns
-    -------
-    bytes
-        The key.
-
-    Raises
-    ------
-    ConfigError
-        The file is missing or unreadable, odd-length hex, or the key is short.
-        The message names the file, never its contents.
-    """
-    p = Path(path)
-    try:
-        data = p.read_bytes()
-    except FileNotFoundError:
-        raise ConfigError(f"link key file not found: {p}") from None
-    except OSError as e:
-        raise ConfigError(f"cannot read link key file {p}: {e.strerror}") from None
-    compact = re.sub(rb"\s+", b"", data)
-    if compact and _HEX.fullmatch(compact):
-        if len(compact) % 2:
-            raise ConfigError(f"link key file {p}: odd number of hex digits")
-        key = bytes.fromhex(compact.decode("ascii"))
-    else:
-        key = data
-    if len(key) < MIN_KEY_BYTES:
-        raise ConfigError(f"link key file {p}: key is {len(key)} bytes, need at least {MIN_KEY_BYTES}")
-    return key
-
-
-def resolve_key(robot: RobotConfig, run_dir: str | Path) -> bytes:
-    """The robot's link key: ``robot.link.key_file`` if set, else ``{run_dir}/keys/{robot.id}.key``.
-
-    Raises
-    ------
-    ConfigError
-        One line naming the robot and the file.
-    """
-    path = Path(robot.link.key_file) if robot.link.key_file else Path(run_dir) / "keys" / f"{robot.id}.key"
-    try:
-        return load_key(path)
-    except ConfigError as e:
-        hint = "" if robot.link.key_file else " (set robots.link.key_file or create the run's key)"
-        raise ConfigError(f"robot {robot.id}: {e}{hint}") from None

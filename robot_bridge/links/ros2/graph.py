@@ -1,8 +1,10 @@
 """Presence in rmw_zenoh's ROS graph: the liveliness tokens of one node of ours and its topics.
 
-rmw_zenoh builds the ROS graph from liveliness tokens (:func:`robot_bridge.ros2.node_token`,
-:func:`robot_bridge.ros2.entity_token`): without them ``ros2 topic info`` lists no publisher,
-and matched-publisher events and QoS adaptation never see ours, although the data flows.
+rmw_zenoh builds the ROS graph from liveliness tokens
+(:func:`robot_bridge.links.ros2.codec.node_token`,
+:func:`robot_bridge.links.ros2.codec.entity_token`): without them ``ros2 topic info`` lists
+no publisher, and matched-publisher events and QoS adaptation never see ours, although the
+data flows.
 :class:`RmwGraph` declares a node's token and one per publisher or subscription on a session
 and undeclares them on :meth:`RmwGraph.close`.  Only for links with ``key_style = "rmw_zenoh"``:
 zenoh-bridge-ros2dds makes DDS entities of its own.
@@ -15,7 +17,7 @@ import threading
 
 from adp_service.transport import undeclare_all
 
-from . import ros2
+from . import codec as ros2
 
 __all__ = ["RmwGraph"]
 
@@ -40,7 +42,7 @@ class RmwGraph:
     namespace : str
         The node's namespace (``/bot1``; empty for ``/``).
     name : str
-        The node's name (:func:`robot_bridge.ros2.node_name`).
+        The node's name (:func:`robot_bridge.links.ros2.codec.node_name`).
     type_hash : str
         The link's ``type_hash`` setting (``rihs01`` or ``unsupported``).
     """

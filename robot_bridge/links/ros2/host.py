@@ -1,13 +1,13 @@
-"""The ``ros2`` link adapter: geometry_msgs/Twist in CDR on the robot's ROS 2 command topic, over Zenoh.
+"""The ``ros2`` link's host side: geometry_msgs/Twist in CDR on the robot's command topic.
 
 ``robots.link``: ``topic`` (``cmd_vel``) under ``namespace``, on the key
-``key_style`` asks for (:func:`robot_bridge.ros2.topic_key`): ``bridge``
+``key_style`` asks for (:func:`robot_bridge.links.ros2.codec.topic_key`): ``bridge``
 for a robot whose ROS 2 graph is bridged by zenoh-bridge-ros2dds, or
 ``rmw_zenoh`` for ROS 2 nodes on rmw_zenoh_cpp (each sample then carries
 rmw_zenoh's attachment: sequence number, time stamp, this link's random GID,
 and the link is in the ROS graph as node ``adp_bridge_<id>`` in the link's
 namespace, with a publisher on the command topic and a best-effort
-subscription on the odometry topic: :class:`robot_bridge.ros2_graph.RmwGraph`).
+subscription on the odometry topic: :class:`robot_bridge.links.ros2.graph.RmwGraph`).
 
 Each frame is one Twist (``linear.x = v``, ``angular.z = w``, the limited
 body velocity; zeros for a stop), put with ``priority=REAL_TIME``,
@@ -17,8 +17,8 @@ commands.  The robot's ROS 2 base driver owns the wheels and its own
 timeout does not trip while commands flow.
 
 What comes back: ``nav_msgs/msg/Odometry`` on ``link.odom_topic`` (``odom``)
-under the same namespace (keys: :func:`robot_bridge.ros2.link_keys`): ``acked`` counts its
-samples and ``rtt_ms_*`` hold its period (``measure: feedback_period``); a
+under the same namespace (keys: :func:`~robot_bridge.links.ros2.codec.link_keys`):
+``acked`` counts its samples and ``rtt_ms_*`` hold its period (``measure: feedback_period``); a
 ROS topic has no sequence numbers, so nothing is counted lost.  A sample
 that does not deserialise (truncated, wrong header, NaN) is rejected and
 counted under ``ros2/{odom key}``.  ``subscribers`` in the snapshot says
@@ -35,12 +35,12 @@ import time
 from adp_service.config import RobotConfig
 from adp_service.transport import undeclare_all
 
-from . import ros2
-from .adapter import Frame, RobotLink
-from .meter import FeedbackMeter
-from .ros2_graph import RmwGraph
+from ...meter import FeedbackMeter
+from ..base import Frame, RobotLink
+from . import codec as ros2
+from .graph import RmwGraph
 
-__all__ = ["Ros2Link"]
+__all__ = ["Ros2Link", "open_link"]
 
 
 class Ros2Link(RobotLink):
@@ -148,3 +148,18 @@ class Ros2Link(RobotLink):
         if self.graph is not None:
             self.graph.close()
         undeclare_all(self.sub, self.pub)
+
+
+def open_link(robot: RobotConfig, bridge, run_dir, rejects, session=None) -> Ros2Link:
+    """The registry's opener (:data:`robot_bridge.links.base.KINDS`); a ros2 link needs the session.
+
+    Raises
+    ------
+    ConfigError
+        No session.
+    """
+    if session is None:
+        from adp_service.config import ConfigError
+
+        raise ConfigError(f"robot {robot.id}: a ros2 link needs the bridge's Zenoh session")
+    return Ros2Link(robot, session, rejects)

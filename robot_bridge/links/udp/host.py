@@ -1,8 +1,8 @@
-"""The ``udp`` link adapter: authenticated command frames to the robot's agent, replies back.
+"""The ``udp`` link's host side: authenticated command frames to the robot's agent, replies back.
 
-Frames and replies are :mod:`robot_bridge.link`'s (``docs/link-protocol.md``);
+Frames and replies are :mod:`robot_bridge.links.udp.codec`'s (``docs/link-protocol.md``);
 loss and RTT are :class:`~robot_bridge.meter.LinkMeter`'s.  Every frame gets
-a fresh sequence number from a :class:`~robot_bridge.link.SequenceCounter`
+a fresh sequence number from a :class:`~robot_bridge.links.udp.codec.SequenceCounter`
 (wall clock in nanoseconds at start, then +1), so a restarted bridge is
 accepted by a robot that remembers the old run's numbers.
 """
@@ -16,11 +16,12 @@ import time
 
 from adp_service.config import RobotConfig
 
-from .adapter import Frame, RobotLink
-from .link import Command, LinkError, Reply, SequenceCounter, decode_reply, encode_command
-from .meter import LinkMeter
+from ...meter import LinkMeter
+from ..base import Frame, RobotLink
+from .codec import Command, LinkError, Reply, SequenceCounter, decode_reply, encode_command
+from .keys import resolve_key
 
-__all__ = ["UdpLink", "open_link_socket"]
+__all__ = ["UdpLink", "open_link_socket", "open_link"]
 
 _NOTE_INTERVAL = 10.0  # s between link-error events of one kind: a robot switched off must not flood the log
 
@@ -138,3 +139,8 @@ class UdpLink(RobotLink):
 
     def close(self) -> None:
         self.sock.close()
+
+
+def open_link(robot: RobotConfig, bridge, run_dir, rejects, session=None) -> UdpLink:
+    """The registry's opener (:data:`robot_bridge.links.base.KINDS`): key, then link."""
+    return UdpLink(robot, resolve_key(robot, run_dir), bridge.reply_timeout, rejects)

@@ -1,4 +1,4 @@
-"""The Kobuki base's serial protocol: packets, Base Control, Basic Sensor Data, encoder odometry.
+"""The ``kobuki`` link's codec: packets, Base Control, Basic Sensor Data, encoder odometry.
 
 Pure: no clock, no I/O.  Sources (checked against the stored copies of the
 public repositories; see ``docs/robot-links.md``):
@@ -24,7 +24,7 @@ The spec documents no firmware command timeout (firmware 1.1.2's changelog
 even reads "Disabling firmware safety controller"): the official stack stops
 a silent base on the host (``kobuki_ros``: ``cmd_vel_timeout_sec: 0.6``).
 The host must therefore send zero speed itself; see
-:class:`robot_bridge.kobuki_driver.KobukiDriver`.
+:class:`robot_bridge.links.kobuki.driver.KobukiDriver`.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
-"""The ``kobuki`` link adapter: the bridge drives a Kobuki base over its own serial protocol.
+"""The ``kobuki`` link's host side: the bridge drives a Kobuki base over its own serial protocol.
 
 ``robots.link``: ``device`` (a serial port, ``baud`` 115200 8N1) or ``tcp``
 (``host:port`` of a serial-over-TCP bridge).  Each frame becomes one Base
-Control packet (:mod:`robot_bridge.kobuki`); the channel's keepalive and
+Control packet (:mod:`robot_bridge.links.kobuki.codec`); the channel's keepalive and
 this link's :attr:`max_silence` keep a packet going out at least every
 0.1 s, and the driver repeats the current one on its own too.  After
 ``bridge.cmd_timeout`` the channel's frames are zero-speed stops, repeated.
@@ -20,39 +20,13 @@ from __future__ import annotations
 
 from adp_service.config import RobotConfig
 
-from .adapter import Frame, RobotLink
-from .byte_stream import describe, open_stream
-from .kobuki_driver import KobukiDriver
+from ..base import Frame, RobotLink
+from .byte_stream import describe
+from .driver import kobuki_driver_for
 
-__all__ = ["KobukiLink", "kobuki_driver_for"]
+__all__ = ["KobukiLink", "open_link"]
 
 _NOTE_INTERVAL = 10.0
-
-
-def kobuki_driver_for(name: str, device: str | None, tcp: str | None, baud: int, drive, limits=None,
-                      on_reject=None, on_event=None) -> KobukiDriver:
-    """A connected :class:`KobukiDriver` for a serial ``device`` or a ``tcp`` serial bridge.
-
-    ``drive`` gives the geometry; ``limits`` (optional) lowers the base's
-    own 0.7 m/s and pi rad/s.  ``name`` prefixes the error message.
-
-    Raises
-    ------
-    OSError
-        ``{name}: cannot open the Kobuki on {address}: {why}``.
-    """
-    from .kobuki import V_MAX, W_MAX
-
-    addr = describe(device, tcp)
-    v_max = min(V_MAX, limits.v_max) if limits is not None else V_MAX
-    w_max = min(W_MAX, limits.w_max) if limits is not None else W_MAX
-    drv = KobukiDriver(lambda: open_stream(device=device, tcp=tcp, baud=baud), addr, drive.track_width,
-                       drive.wheel_radius, v_max, w_max, on_reject=on_reject, on_event=on_event)
-    try:
-        drv.connect()
-    except OSError as e:
-        raise OSError(f"{name}: cannot open the Kobuki on {e}") from None
-    return drv
 
 
 class KobukiLink(RobotLink):
@@ -131,3 +105,8 @@ class KobukiLink(RobotLink):
 
     def close(self) -> None:
         self.driver.close()
+
+
+def open_link(robot: RobotConfig, bridge, run_dir, rejects, session=None) -> KobukiLink:
+    """The registry's opener (:data:`robot_bridge.links.base.KINDS`)."""
+    return KobukiLink(robot, rejects)

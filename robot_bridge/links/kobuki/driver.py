@@ -1,6 +1,6 @@
 """The host end of a Kobuki base's serial link: velocity commands out, sensor feedback in.
 
-:class:`KobukiDriver` owns one :class:`~robot_bridge.byte_stream.ByteStream`
+:class:`KobukiDriver` owns one :class:`~robot_bridge.links.kobuki.byte_stream.ByteStream`
 (serial port or serial-over-TCP).  It is used by the bridge's ``kobuki``
 link (the host drives the base directly) and by ``robot-bridge agent`` (the
 robot's own computer drives it).  Two threads meet here, under one lock:
@@ -29,8 +29,9 @@ import threading
 import time
 from typing import Callable, NamedTuple
 
-from .byte_stream import ByteStream
-from .kobuki import (
+from ...meter import FeedbackMeter
+from .byte_stream import ByteStream, describe, open_stream
+from .codec import (
     BASIC_SENSOR_DATA,
     BIAS,
     FEEDBACK_HZ,
@@ -45,9 +46,8 @@ from .kobuki import (
     decode_basic_sensor_data,
     speed_radius,
 )
-from .meter import FeedbackMeter
 
-__all__ = ["KobukiDriver", "KobukiOdometry", "clip_to_base"]
+__all__ = ["KobukiDriver", "KobukiOdometry", "clip_to_base", "kobuki_driver_for"]
 
 _RECONNECT_PERIOD = 1.0  # s between reconnection attempts
 ALIVE_TIMEOUT = 0.1
@@ -312,3 +312,27 @@ class KobukiDriver:
                 "left_encoder": s.left_encoder, "right_encoder": s.right_encoder, "left_pwm": s.left_pwm,
                 "right_pwm": s.right_pwm, "buttons": s.buttons, "charger": s.charger, "battery_v": s.battery_v,
                 "overcurrent": s.overcurrent}
+
+
+def kobuki_driver_for(name: str, device: str | None, tcp: str | None, baud: int, drive, limits=None,
+                      on_reject=None, on_event=None) -> KobukiDriver:
+    """A connected :class:`KobukiDriver` for a serial ``device`` or a ``tcp`` serial bridge.
+
+    ``drive`` gives the geometry; ``limits`` (optional) lowers the base's
+    own 0.7 m/s and pi rad/s.  ``name`` prefixes the error message.
+
+    Raises
+    ------
+    OSError
+        ``{name}: cannot open the Kobuki on {address}: {why}``.
+    """
+    addr = describe(device, tcp)
+    v_max = min(V_MAX, limits.v_max) if limits is not None else V_MAX
+    w_max = min(W_MAX, limits.w_max) if limits is not None else W_MAX
+    drv = KobukiDriver(lambda: open_stream(device=device, tcp=tcp, baud=baud), addr, drive.track_width,
+                       drive.wheel_radius, v_max, w_max, on_reject=on_reject, on_event=on_event)
+    try:
+        drv.connect()
+    except OSError as e:
+        raise OSError(f"{name}: cannot open the Kobuki on {e}") from None
+    return drv

@@ -1,17 +1,20 @@
-"""The robot end of the UDP link: verify frames, drive the wheels, reply, self-stop.
+"""The ``udp`` link's robot side: verify frames, drive the base, reply, self-stop.
 
 The same code runs in ``robot-bridge agent`` on a robot's onboard computer
-and in the sim robot (:mod:`sim_robot.node`).
+and in the sim robot (:mod:`sim_robot.node`).  Two layers, named apart:
 
-:class:`Agent` is the link logic without sockets: :meth:`Agent.handle`
-verifies a datagram (tag, robot id, replay window) and returns the accepted
-command and its reply frame, counting rejects by reason.  :meth:`Agent.watchdog`
-decides the self-stop.  :func:`serve` is the UDP loop around it.
+* :class:`CommandGate`: the link logic without sockets or base.
+  :meth:`CommandGate.handle` verifies a datagram (tag, robot id, replay
+  window) and returns the accepted command and its reply frame, counting
+  rejects by reason; :meth:`CommandGate.watchdog` decides the self-stop.
+* :class:`RobotEnd`: one robot's end of the link, a gate in front of a base,
+  served on a socket (:func:`serve`), with its log and counters;
+  :func:`run_watchdog` checks the ends' watchdogs.
 
 The base's state (for the reply's odometry) is any object with the fields
 ``odom_x``, ``odom_y`` (m), ``odom_theta``, ``pos_left``, ``pos_right``
 (rad): a :class:`sim_robot.base.BaseState`, or the Kobuki's
-:class:`robot_bridge.kobuki_driver.KobukiOdometry`.
+:class:`robot_bridge.links.kobuki.driver.KobukiOdometry`.
 
 Latency: for every accepted command frame that is not a keepalive and has
 ``pose_time > 0``, ``arrival wall time - pose_time`` (ms) is recorded: the
@@ -29,9 +32,14 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from .link import Command, LinkError, ReplayGuard, Reply, decode_command, encode_reply
+from adp_service.runtime import Counters, EventLog, RejectLog
 
-__all__ = ["LatencyStats", "Accepted", "Agent", "bind_link_socket", "serve"]
+from .codec import Command, LinkError, ReplayGuard, Reply, decode_command, encode_reply
+
+__all__ = ["LatencyStats", "Accepted", "CommandGate", "RobotEnd", "bind_link_socket", "serve",
+           "run_watchdog"]
+
+_WATCHDOG_PERIOD = 0.01  # s between watchdog checks
 
 
 class LatencyStats:
@@ -82,8 +90,10 @@ class Accepted(NamedTuple):
     reply: bytes
 
 
-class Agent:
-    """Link state of one robot's end of the UDP link.  Thread-safe.
+class CommandGate:
+    """What one robot's end of the UDP link lets through: verified frames, counted rejects.
+
+    Thread-safe; no socket, no base.
 
     Parameters
     ----------
@@ -195,6 +205,78 @@ class Agent:
             }
 
 
+class RobotEnd:
+    """One robot's end of the UDP link: a :class:`CommandGate` in front of a base.
+
+    Parameters
+    ----------
+    robot_id : str
+        The robot this end answers for.
+    key : bytes
+        Its link key.
+    cmd_timeout : float
+        The watchdog: no valid frame for this long (s) and the base is halted.
+    window : float, optional
+        Frames sent further than this (s) from the robot's clock are refused;
+        at most ``cmd_timeout``, which it is when None (see :class:`CommandGate`).
+    base
+        What is driven: ``state()`` (odometry fields, see the module
+        docstring), ``apply(Command)``, ``halt()``,
+        ``summary() -> dict``.
+    link_key : str
+        Counter key of the frames received (``udp/{host}:{port}``).
+    log, counters, rejects
+        The node's event log, counters and throttled reject log.
+    """
+
+    def __init__(self, robot_id: str, key: bytes, cmd_timeout: float, base, link_key: str, log: EventLog,
+                 counters: Counters, rejects: RejectLog, window: float | None = None):
+        self.id = robot_id
+        self.gate = CommandGate(robot_id, key, cmd_timeout, window)
+        self.base = base
+        self.link_key = link_key
+        self.log, self.counters, self.rejects = log, counters, rejects
+
+    def _apply(self, cmd: Command) -> None:
+        self.counters.ok(self.link_key)
+        self.base.apply(cmd)
+
+    def _on_reject(self, e, addr) -> None:
+        self.rejects.reject(self.link_key, e.reason, f"{e.detail} (from {addr[0]}:{addr[1]})", robot=self.id)
+
+    def serve(self, sock, halt: threading.Event) -> None:
+        """Thread body: frames from ``sock`` to the base, replies back, until ``halt``."""
+        serve(self.gate, sock, self.base.state, self._apply, halt, self._on_reject)
+
+    def watchdog(self, mono: float) -> bool:
+        """Halt the base once when no valid frame came within the timeout at monotonic ``mono`` (s)."""
+        if not self.gate.watchdog(mono):
+            return False
+        self.base.halt()
+        self.log.log("watchdog", f"no valid frame for {self.gate.cmd_timeout} s: robot stopped itself",
+                     level="warn", robot=self.id)
+        return True
+
+    def last_valid(self) -> float | None:
+        """Monotonic arrival of the last accepted frame (s), or None."""
+        with self.gate.lock:
+            return self.gate.last_valid_mono
+
+    def summary(self) -> dict:
+        """The gate's counts and latency with the base's own summary, JSON-ready."""
+        out = self.gate.summary()
+        out.update(self.base.summary())
+        return out
+
+
+def run_watchdog(ends: list[RobotEnd], halt: threading.Event, period: float = _WATCHDOG_PERIOD) -> None:
+    """Thread body: check every end's watchdog each ``period`` s until ``halt``."""
+    while not halt.wait(period):
+        now = time.monotonic()
+        for e in ends:
+            e.watchdog(now)
+
+
 def bind_link_socket(robot_id: str, host: str, port: int) -> socket.socket:
     """A UDP socket bound to the robot's link address, with a 0.1 s receive timeout.
 
@@ -217,14 +299,14 @@ def bind_link_socket(robot_id: str, host: str, port: int) -> socket.socket:
     return sock
 
 
-def serve(agent: Agent, sock: socket.socket, read_state: Callable[[], object],
+def serve(gate: CommandGate, sock: socket.socket, read_state: Callable[[], object],
           apply: Callable[[Command], None], stop: threading.Event,
           on_reject: Callable[[LinkError, tuple], None] | None = None) -> None:
     """Thread body: receive frames on ``sock`` until ``stop``; apply accepted ones and reply.
 
     Parameters
     ----------
-    agent : Agent
+    gate : CommandGate
         Verifies and counts.
     sock : socket.socket
         From :func:`bind_link_socket`.
@@ -248,7 +330,7 @@ def serve(agent: Agent, sock: socket.socket, read_state: Callable[[], object],
             time.sleep(0.01)  # a transient socket error: do not spin
             continue
         now, mono = time.time(), time.monotonic()
-        res = agent.handle(data, read_state(), now, mono)
+        res = gate.handle(data, read_state(), now, mono)
         if isinstance(res, LinkError):
             if on_reject is not None:
                 on_reject(res, addr)

@@ -1,28 +1,40 @@
-"""What the bridge needs from a robot link, whatever its kind.
+"""What the bridge needs from a robot link, whatever its kind, and the kinds by name.
 
 A :class:`RobotChannel <robot_bridge.channel.RobotChannel>` turns the
 controller's WheelCommands into :class:`Frame` s (limited, rate-capped, kept
 alive, stopped on silence) and hands each to its link adapter, a
-:class:`RobotLink`:
+:class:`RobotLink`.  The kinds, each a folder of :mod:`robot_bridge.links`
+with its codec, its host side and its robot side:
 
-* ``udp`` (:mod:`robot_bridge.udp_link`): our authenticated frames to
+* ``udp`` (:mod:`robot_bridge.links.udp`): our authenticated frames to
   ``robot-bridge agent`` on the robot, or to the sim robot;
-* ``kobuki`` (:mod:`robot_bridge.kobuki_link`): the Kobuki base's own
+* ``kobuki`` (:mod:`robot_bridge.links.kobuki`): the Kobuki base's own
   serial protocol, over a serial port or a serial-over-TCP bridge;
-* ``ros2`` (:mod:`robot_bridge.ros2_link`): geometry_msgs/Twist in CDR on a
+* ``ros2`` (:mod:`robot_bridge.links.ros2`): geometry_msgs/Twist in CDR on a
   Zenoh key, as zenoh-bridge-ros2dds or rmw_zenoh carry ROS 2 topics.
 
-:func:`open_link` builds the adapter a robot's config asks for.
+:func:`open_link` builds the adapter a robot's config asks for, from the
+registry :data:`KINDS`: each kind's host module is imported by name when a
+robot needs it, so this module imports none of them (they import it).
 """
 
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
 from typing import NamedTuple
 
 from adp_service.config import BridgeConfig, RobotConfig
 
-__all__ = ["Frame", "RobotLink", "open_link"]
+__all__ = ["Frame", "RobotLink", "KINDS", "open_link"]
+
+KINDS = {
+    "udp": "robot_bridge.links.udp.host",
+    "kobuki": "robot_bridge.links.kobuki.host",
+    "ros2": "robot_bridge.links.ros2.host",
+}
+"""``robots.link.kind`` -> the module whose ``open_link(robot, bridge, run_dir, rejects, session)``
+opens that kind's :class:`RobotLink`."""
 
 
 class Frame(NamedTuple):
@@ -116,21 +128,6 @@ def open_link(robot: RobotConfig, bridge: BridgeConfig, run_dir: str | Path, rej
         The socket or serial port cannot be opened (one line, naming the robot and address).
     """
     kind = robot.link.kind
-    if kind == "udp":
-        from .link import resolve_key
-        from .udp_link import UdpLink
-
-        return UdpLink(robot, resolve_key(robot, run_dir), bridge.reply_timeout, rejects)
-    if kind == "kobuki":
-        from .kobuki_link import KobukiLink
-
-        return KobukiLink(robot, rejects)
-    if kind == "ros2":
-        from adp_service.config import ConfigError
-
-        from .ros2_link import Ros2Link
-
-        if session is None:
-            raise ConfigError(f"robot {robot.id}: a ros2 link needs the bridge's Zenoh session")
-        return Ros2Link(robot, session, rejects)
-    raise ValueError(f"robot {robot.id}: unknown link kind {kind!r}")
+    if kind not in KINDS:
+        raise ValueError(f"robot {robot.id}: unknown link kind {kind!r}")
+    return importlib.import_module(KINDS[kind]).open_link(robot, bridge, run_dir, rejects, session)
