@@ -9,7 +9,9 @@ base:
   or a serial-over-TCP bridge ``agent.tcp`` (:mod:`robot_bridge.links.kobuki.robot`);
   wheel speeds become Base Control packets, repeated at least every 0.1 s;
   replies carry the odometry of the base's encoders;
-* ``agent.base = "sim"``: the sim robot's simulated base (no motion capture).
+* ``agent.base = "sim"``: the sim robot's simulated base (no motion capture),
+  run by ``python -m sim_robot.agent``: :func:`run_agent` takes the base as an
+  argument, so this package never imports the sim's.
 
 The agent stops the base itself when no valid frame arrived for
 ``agent.cmd_timeout`` seconds (its own watchdog; replies then carry the
@@ -17,7 +19,8 @@ watchdog flag until frames return), and on SIGINT/SIGTERM, before writing
 ``{run_dir}/agent-stats.json``.  It needs no Zenoh: its events go to
 ``{run_dir}/events.jsonl`` and, for warnings, stderr.
 
-The sim robot (:mod:`sim_robot.node`) runs the same :class:`RobotEnd` and
+The sim robot (:mod:`sim_robot.node`) runs the same
+:class:`~robot_bridge.links.udp.robot.RobotEnd` and
 watchdog with a simulated base behind them, plus a motion-capture feed.
 """
 
@@ -27,16 +30,17 @@ import contextlib
 import threading
 import time
 from pathlib import Path
+from typing import Callable
 
 from adp_service.config import Config, ConfigError, RobotConfig
 from adp_service.runtime import Counters, EventLog, write_json_atomic
 
 from .common import RejectLog, spawn
-from .links.kobuki.robot import KobukiBase, open_kobuki_base
+from .links.kobuki.robot import open_kobuki_base
 from .links.udp.keys import resolve_key
 from .links.udp.robot import RobotEnd, bind_link_socket, run_watchdog
 
-__all__ = ["agent_robot", "run_agent", "STATS_FILE"]
+__all__ = ["agent_robot", "run_agent", "run_kobuki_agent", "BaseOpener", "STATS_FILE"]
 
 STATS_FILE = "agent-stats.json"
 
@@ -64,16 +68,29 @@ def agent_robot(cfg: Config) -> RobotConfig:
     return robot
 
 
-def _open_base(cfg: Config, robot: RobotConfig, log: EventLog, rejects: RejectLog):
-    if cfg.agent.base == "sim":
-        from sim_robot.physics import SimulatedRobot
-
-        return SimulatedRobot(cfg, robot, 0)
-    return open_kobuki_base(cfg, robot, log, rejects)
+BaseOpener = Callable[[Config, RobotConfig, EventLog, RejectLog], object]
+"""``open_base(cfg, robot, log, rejects)``: the base the agent drives, ready.  A base has ``name``,
+``state()``, ``apply(Command)``, ``halt()``, ``run(halt)`` (its own thread), ``summary()``, and
+optionally ``where`` (for the start line) and ``close()`` (called last)."""
 
 
-def run_agent(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
-    """Serve ``agent.robot``'s UDP link and drive its base until ``stop`` is set.
+def run_kobuki_agent(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
+    """``robot-bridge agent``: :func:`run_agent` with the Kobuki of ``agent.device``/``agent.tcp``.
+
+    Raises
+    ------
+    ConfigError
+        ``agent.base`` is ``sim``: that agent is the sim package's (``python -m sim_robot.agent``).
+    """
+    if cfg.agent.base != "kobuki":
+        raise ConfigError(f"agent.base = {cfg.agent.base!r}: robot-bridge agent drives a Kobuki; "
+                          "the simulated base's agent is python -m sim_robot.agent "
+                          "- at `$.agent.base`")
+    return run_agent(cfg, run_dir, stop, open_kobuki_base)
+
+
+def run_agent(cfg: Config, run_dir: Path, stop: threading.Event, open_base: BaseOpener) -> int:
+    """Serve ``agent.robot``'s UDP link and drive the base of ``open_base`` until ``stop`` is set.
 
     Parameters
     ----------
@@ -83,6 +100,10 @@ def run_agent(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
         ``keys/{id}.key`` (unless the link names ``key_file``), ``events.jsonl``, ``agent-stats.json``.
     stop : threading.Event
         Set it (SIGINT/SIGTERM) to stop the base and return.
+    open_base : callable
+        Opens the base (:data:`BaseOpener`):
+        :func:`~robot_bridge.links.kobuki.robot.open_kobuki_base` here, the simulated base in
+        :mod:`sim_robot.agent`.
 
     Returns
     -------
@@ -107,9 +128,9 @@ def run_agent(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
     link_key = f"udp/{cfg.agent.listen}:{robot.link.port}"
     with contextlib.ExitStack() as stack:
         stack.callback(log.close)
-        base = _open_base(cfg, robot, log, rejects)
-        if isinstance(base, KobukiBase):
-            stack.callback(base.driver.close)
+        base = open_base(cfg, robot, log, rejects)
+        if hasattr(base, "close"):
+            stack.callback(base.close)
         sock = bind_link_socket(robot.id, cfg.agent.listen, robot.link.port)
         stack.callback(sock.close)
         end = RobotEnd(robot.id, key, cfg.agent.cmd_timeout, base, link_key, log, counters, rejects,
@@ -119,7 +140,7 @@ def run_agent(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
             threads.append(spawn("base", base.run, log, fault, stop, halt))
             threads.append(spawn("link", end.serve, log, fault, stop, sock, halt))
             threads.append(spawn("watchdog", run_watchdog, log, fault, stop, [end], halt))
-            where = base.driver.name if isinstance(base, KobukiBase) else "simulated"
+            where = getattr(base, "where", "simulated")
             log.log("start", f"agent up: {robot.id} on udp {cfg.agent.listen}:{robot.link.port}, "
                              f"base {base.name} ({where}), watchdog {cfg.agent.cmd_timeout} s", run_dir=str(run_dir))
             while not stop.wait(0.2):

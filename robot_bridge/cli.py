@@ -34,7 +34,8 @@ DESCRIPTION = (
 AGENT_DESCRIPTION = (
     "The robot end of the UDP link, on the robot's onboard computer: serve agent.robot's link on "
     "agent.listen:<robots.link.port>, check every frame with the robot's key (robots.link.key_file or "
-    "{run_dir}/keys/{id}.key), drive the base (agent.base: kobuki over agent.device or agent.tcp, or sim), "
+    "{run_dir}/keys/{id}.key), drive the Kobuki (agent.base = kobuki, over agent.device or "
+    "agent.tcp; a simulated base is python -m sim_robot.agent's), "
     "stop it after agent.cmd_timeout without a valid frame, and reply with its odometry.  SIGINT/SIGTERM stop "
     "the base and write {run_dir}/agent-stats.json."
 )
@@ -44,9 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     """Run the bridge, the agent or the check from the command line; returns the exit code."""
     args = list(sys.argv[1:] if argv is None else argv)
     if args and args[0] == "agent":
-        from .agent import run_agent
+        from .agent import run_kobuki_agent
 
-        return run_cli("robot-bridge agent", "agent", AGENT_DESCRIPTION, run_agent, args[1:])
+        return run_cli("robot-bridge agent", "agent", AGENT_DESCRIPTION, run_kobuki_agent, args[1:])
     if args and args[0] == "check":
         from .check import main as check_main
 

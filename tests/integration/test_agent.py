@@ -102,7 +102,7 @@ def test_agent_with_the_simulated_base_answers_the_bridge(tmp_path):
     cfg = load_config(config)
     procs = Procs(tmp_path)
     try:
-        procs.start("agent", "-m", "robot_bridge", "agent", "--config", str(config), "--run-dir",
+        procs.start("agent", "-m", "sim_robot.agent", "--config", str(config), "--run-dir",
                     str(tmp_path / "agent"))
         wait_for(lambda: any(e["kind"] == "start" for e in events(tmp_path / "agent")), 20, "the agent's start")
         procs.start("bridge", "-m", "robot_bridge", "--config", str(config), "--run-dir", str(tmp_path / "bridge"))
@@ -130,7 +130,7 @@ def test_a_frame_held_back_past_the_watchdog_is_refused_and_the_wheels_stay_stop
     wl, wr = cfg.robots[0].drive.to_wheels(0.3, 0.0)
     procs = Procs(tmp_path)
     try:
-        procs.start("agent", "-m", "robot_bridge", "agent", "--config", str(config), "--run-dir",
+        procs.start("agent", "-m", "sim_robot.agent", "--config", str(config), "--run-dir",
                     str(tmp_path / "agent"))
         wait_for(lambda: any(e["kind"] == "start" for e in events(tmp_path / "agent")), 20,
                  "the agent's start")
@@ -184,6 +184,20 @@ def test_agent_port_in_use_exits_2(tmp_path):
     config, udp = agent_config(tmp_path, "sim")
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
         busy.bind(("127.0.0.1", udp))
-        r = subprocess.run([sys.executable, "-m", "robot_bridge", "agent", "--config", str(config), "--run-dir",
-                            str(tmp_path / "a")], capture_output=True, text=True, timeout=30)
-    assert r.returncode == 2 and r.stderr.startswith(f"robot-bridge agent: error: robot {ROBOT}: cannot bind UDP")
+        r = subprocess.run([sys.executable, "-m", "sim_robot.agent", "--config", str(config),
+                            "--run-dir", str(tmp_path / "a")], capture_output=True, text=True,
+                           timeout=30)
+    assert r.returncode == 2 and r.stderr.startswith(
+        f"python -m sim_robot.agent: error: robot {ROBOT}: cannot bind UDP"), r.stderr
+
+
+@pytest.mark.parametrize("argv,base,needle", [
+    (["-m", "robot_bridge", "agent"], "sim", "simulated base's agent is python -m sim_robot.agent"),
+    (["-m", "sim_robot.agent"], "kobuki", "a Kobuki is robot-bridge agent's"),
+])
+def test_each_agent_refuses_the_other_base_in_one_line(tmp_path, argv, base, needle):
+    config, _ = agent_config(tmp_path, base, emu_port=1 if base == "kobuki" else None)
+    r = subprocess.run([sys.executable, *argv, "--config", str(config), "--run-dir",
+                        str(tmp_path / "a")], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and needle in r.stderr, r.stderr
+    assert "`$.agent.base`" in r.stderr and not (tmp_path / "a" / "agent-stats.json").exists()

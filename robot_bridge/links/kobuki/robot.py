@@ -43,6 +43,15 @@ class KobukiBase:
         self.log = log
         self.write_errors = 0
 
+    @property
+    def where(self) -> str:
+        """The driver's address (``serial /dev/kobuki``, ``tcp host:port``)."""
+        return self.driver.name
+
+    def close(self) -> None:
+        """Close the driver's stream (after :meth:`halt`)."""
+        self.driver.close()
+
     def state(self):
         return self.driver.state()
 
