@@ -9,8 +9,9 @@ Modules: :mod:`.frames` (floor projection and heading, the up axis),
 format), :mod:`.natnet_source` (the UDP client), :mod:`.ros2_pose` (CDR
 PoseStamped via rosbags), :mod:`.ros2_source` (the Zenoh subscriber),
 :mod:`.sink` (ordering, publication, counters), :mod:`.node` and
-:mod:`.cli` (the process); :mod:`.natnet_emulator` and
-:mod:`.ros2_emulator` stand in for Motive and for a ROS 2 tracker.
+:mod:`.cli` (the process).  The stand-ins for Motive and for a ROS 2
+tracker are the sim's: :mod:`sim_robot.natnet_emulator`,
+:mod:`sim_robot.ros2_pose_emulator`.
 """
 
 from .clock import ServerClock

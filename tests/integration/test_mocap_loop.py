@@ -107,7 +107,7 @@ def run_loop(tmp: Path, kind: str, emulator: str, inject) -> tuple[dict, dict]:
     procs = Procs(tmp)
     try:
         procs.start("sim", "sim_robot", "--config", str(truth), "--run-dir", str(run))
-        procs.start("emulator", f"adp_service.mocap.{emulator}", "--config", str(real), "--follow", "truth")
+        procs.start("emulator", f"sim_robot.{emulator}", "--config", str(real), "--follow", "truth")
         procs.start("mocap", "adp_service.mocap", "--config", str(real), "--run-dir", str(run))
         procs.start("bridge", "robot_bridge", "--config", str(real), "--run-dir", str(run))
         ctl = procs.start("controller", "adp_service.controller", "--config", str(real), "--run-dir", str(run),
@@ -200,7 +200,7 @@ def test_loop_closes_through_ros2_posestamped(tmp_path):
             time.sleep(0.5)
         return counts
 
-    ctl, mocap = run_loop(tmp_path, "ros2", "ros2_emulator", inject)
+    ctl, mocap = run_loop(tmp_path, "ros2", "ros2_pose_emulator", inject)
     r = ctl["robots"]["qbot1"]
     assert r["settle_s"] is not None and r["final_err"] < 0.05, r
     assert mocap["kind"] == "ros2" and mocap["up_axis"] == "z"

@@ -14,7 +14,7 @@ import time
 import pytest
 
 from adp_service.mocap import natnet as nn
-from adp_service.mocap.natnet_emulator import NatNetEmulator
+from sim_robot.natnet_emulator import NatNetEmulator
 
 natnet = pytest.importorskip("natnet")
 

@@ -23,7 +23,7 @@ import pytest
 from adp_service.messages import Pose, decode_as
 from adp_service.mocap import natnet as nn
 from adp_service.mocap.frames import body_quaternion, world_position
-from adp_service.mocap.natnet_emulator import NatNetEmulator
+from sim_robot.natnet_emulator import NatNetEmulator
 from .labkit import end, free_ports, wait_for
 
 
@@ -164,7 +164,7 @@ def test_check_mode_against_the_emulator_command(tmp_path):
     cmd, data = free_ports(2, socket.SOCK_DGRAM)
     path, _ = config(tmp_path, f'[mocap]\nkind = "natnet"\nserver = "127.0.0.1"\nlocal = "127.0.0.1"\n'
                                f'multicast = "239.255.42.99"\ncommand_port = {cmd}\ndata_port = {data}\n')
-    emu = start("adp_service.mocap.natnet_emulator", "--config", str(path), log=tmp_path / "emulator.log")
+    emu = start("sim_robot.natnet_emulator", "--config", str(path), log=tmp_path / "emulator.log")
     try:
         wait_for(lambda: b"natnet-emulator: NatNet 4.1" in (tmp_path / "emulator.log").read_bytes(), 20,
                  "emulator did not start")

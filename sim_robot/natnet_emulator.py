@@ -21,7 +21,7 @@ origin, like ``QueryPerformanceCounter`` on the Motive PC: a frame's
 it is sent, and ``fTimestamp`` the mid-exposure time in seconds since the
 emulator started.
 
-Run as ``python -m adp_service.mocap.natnet_emulator --config F`` it binds
+Run as ``python -m sim_robot.natnet_emulator --config F`` it binds
 ``mocap.server:command_port`` (so the server must be a local address),
 streams the config's robots as rigid bodies (``robots.mocap_body``:
 digits are the streaming ID, anything else the name) moving on circles,
@@ -38,7 +38,7 @@ import threading
 import time
 from typing import Sequence
 
-from . import natnet as nn
+from adp_service.mocap import natnet as nn
 
 __all__ = ["NatNetEmulator", "main"]
 
@@ -233,7 +233,7 @@ class NatNetEmulator:
 
 
 def _parse(argv):
-    from ._feed import add_motion_args
+    from ._mocap_feed import add_motion_args
 
     p = argparse.ArgumentParser(prog="natnet-emulator", description=(
         "Stand in for an OptiTrack Motive server: answer NatNet connect and model-definition requests on "
@@ -251,8 +251,9 @@ def main(argv: list[str] | None = None) -> int:
     from adp_service.runtime import stop_on_signals
     from adp_service.transport import TransportError, open_session
 
-    from ._feed import emulator_bodies, follow, run_synthetic
-    from .frames import body_quaternion, world_position
+    from adp_service.mocap.frames import body_quaternion, world_position
+
+    from ._mocap_feed import emulator_bodies, follow, run_synthetic
 
     try:
         try:

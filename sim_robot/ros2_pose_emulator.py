@@ -6,7 +6,7 @@ on the robot's key from ``mocap.topic``, stamped with the capture time and
 ``frame_id`` ``world``, its orientation a rotation about the up axis (z,
 REP 103, by default).
 
-Run as ``python -m adp_service.mocap.ros2_emulator --config F`` it
+Run as ``python -m sim_robot.ros2_pose_emulator --config F`` it
 publishes the config's robots moving on circles, or with ``--follow
 PREFIX`` the poses published under ``PREFIX`` (a sim robot run with another
 prefix), until SIGINT/SIGTERM.
@@ -17,8 +17,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .frames import UpAxis, body_quaternion, world_position
-from .ros2_pose import encode_pose_stamped
+from adp_service.mocap.frames import UpAxis, body_quaternion, world_position
+from adp_service.mocap.ros2_pose import encode_pose_stamped
 
 __all__ = ["Ros2Emulator", "main"]
 
@@ -56,7 +56,7 @@ class Ros2Emulator:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the emulator from the command line; returns the exit code."""
-    from ._feed import add_motion_args, follow, run_synthetic
+    from ._mocap_feed import add_motion_args, follow, run_synthetic
 
     p = argparse.ArgumentParser(prog="ros2-emulator", description=(
         "Publish geometry_msgs/PoseStamped (CDR) for the config's robots on the Zenoh keys of mocap.topic, "
@@ -67,8 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     from adp_service.runtime import stop_on_signals
     from adp_service.transport import TransportError, open_session
 
-    from .ros2_pose import RosbagsMissing
-    from .ros2_source import topic_keys
+    from adp_service.mocap.ros2_pose import RosbagsMissing
+    from adp_service.mocap.ros2_source import topic_keys
 
     try:
         if not 0 < args.rate <= 1000:
