@@ -2,7 +2,7 @@
 
 The sim robot is what a lab deploys, with the hardware simulated:
 
-* a ``udp`` robot gets the very :class:`robot_bridge.agent.RobotEnd` and
+* a ``udp`` robot gets the very :class:`robot_bridge.links.udp.robot.RobotEnd` and
   watchdog that ``robot-bridge agent`` runs on a robot, in front of a
   :class:`~sim_robot.physics.SimulatedRobot` instead of a Kobuki;
 * a ``kobuki`` robot with ``link.tcp`` gets the Kobuki emulator

@@ -2,7 +2,7 @@
 
 :class:`SimulatedRobot` is a base as the robot end of a link drives it
 (``state``, ``apply``, ``halt``, ``summary``: see
-:class:`robot_bridge.agent.RobotEnd`), plus ``true_pose`` for the mocap
+:class:`robot_bridge.links.udp.robot.RobotEnd`), plus ``true_pose`` for the mocap
 feed.  :class:`Physics` integrates any number of them at
 ``sim.physics_rate_hz`` on absolute monotonic deadlines; late ticks are
 caught up (so simulated time follows the wall clock) and counted.
@@ -105,7 +105,8 @@ class Physics:
         Integration rate, Hz.
     ends : list of RobotEnd, optional
         One per robot, in the same order: the robot ends whose watchdogs are
-        checked each tick, before the robots are stepped (:meth:`robot_bridge.agent.RobotEnd.watchdog`).
+        checked each tick, before the robots are stepped
+        (:meth:`robot_bridge.links.udp.robot.RobotEnd.watchdog`).
         After a stall of the process (ticks to catch up), each is judged on
         the last valid frame seen *before* the stall, so frames read after it
         cannot make up for the time the robot could not read them: a robot
@@ -155,8 +156,9 @@ class Physics:
                         r.base.step(period)
                     r.step_mono = next_t + (k - 1) * period
                 if stalled:
-                    end.log.log("watchdog", f"no valid frame for {end.gate.cmd_timeout} s across a stall of this "
-                                            "process: robot stopped itself", level="warn", robot=end.id)
+                    end.log.log("watchdog", f"no valid frame for {end.gate.cmd_timeout} s across a "
+                                "stall of this process: robot stopped itself", level="warn",
+                                robot=end.id)
                 if end is not None:
                     self._seen[i] = end.last_valid()
             self.ticks += k
