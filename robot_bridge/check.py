@@ -12,6 +12,10 @@ Per robot, for about ``--time`` seconds:
   command key (the ROS 2 base driver, through zenoh-bridge-ros2dds or
   rmw_zenoh) and the odometry topic's rate and last pose.
 
+Before the robots: when ``zenoh.config_file`` is set (the secure router), whether
+every node's client file and the certificates it names exist (else one line
+naming the missing files and ``deploy/zenoh/mksecrets.sh``, and exit 2).
+
 A healthy robot gets a few lines on stdout; a faulty one exactly one line on
 stderr naming the fault.  Exit 0 when every robot is healthy, 2 otherwise
 (and for a bad config or key).
@@ -34,10 +38,11 @@ from typing import NamedTuple
 
 from adp_service.config import Config, ConfigError, RobotConfig, load_config
 
-from .link import Command, LinkError, SequenceCounter, decode_reply, encode_command, resolve_key
+from .links.udp.codec import Command, LinkError, SequenceCounter, decode_reply, encode_command
+from .links.udp.keys import resolve_key
 from .meter import LinkMeter
 
-__all__ = ["Health", "check_udp", "check_kobuki", "check_ros2", "run_check", "main"]
+__all__ = ["Health", "check_secrets", "check_udp", "check_kobuki", "check_ros2", "run_check", "main"]
 
 
 class Health(NamedTuple):
@@ -53,7 +58,7 @@ def _fault(robot: RobotConfig, where: str, why: str) -> Health:
 
 def check_udp(robot: RobotConfig, key: bytes, duration: float = 1.0, frames: int = 5) -> Health:
     """Send ``frames`` stop+keepalive frames over ``duration`` s to the robot's agent and judge the replies."""
-    from .udp_link import open_link_socket
+    from .links.udp.host import open_link_socket
 
     where = f"udp {robot.link.host}:{robot.link.port}"
     try:
@@ -123,9 +128,9 @@ def check_udp(robot: RobotConfig, key: bytes, duration: float = 1.0, frames: int
 
 def check_kobuki(robot: RobotConfig, duration: float = 1.0) -> Health:
     """Open the Kobuki's port or bridge, send zero speed, and judge ``duration`` s of its feedback."""
-    from .byte_stream import describe
-    from .kobuki import FEEDBACK_HZ
-    from .kobuki_link import kobuki_driver_for
+    from .links.kobuki.byte_stream import describe
+    from .links.kobuki.codec import FEEDBACK_HZ
+    from .links.kobuki.driver import kobuki_driver_for
 
     lk = robot.link
     where = f"kobuki {describe(lk.device, lk.tcp)}"
@@ -179,11 +184,11 @@ def check_kobuki(robot: RobotConfig, duration: float = 1.0) -> Health:
 
 def check_ros2(robot: RobotConfig, session, duration: float = 1.0) -> Health:
     """Without publishing: is anything subscribed to the command key, and is odometry flowing?"""
-    from . import ros2
+    from .links.ros2 import codec as ros2
 
     lk = robot.link
-    cmd_key = ros2.topic_key(lk.namespace, lk.topic, lk.key_style, ros2.TWIST)
-    odom_key = ros2.topic_key(lk.namespace, ros2.ODOM_TOPIC, lk.key_style, ros2.ODOMETRY, type_hash="*")
+    keys = ros2.link_keys(lk)
+    cmd_key, odom_key = keys.cmd, keys.odom_any
     got: list = []
     bad: Counter[str] = Counter()
 
@@ -222,6 +227,39 @@ def check_ros2(robot: RobotConfig, session, duration: float = 1.0) -> Health:
     return Health(True, lines)
 
 
+MKSECRETS = "deploy/zenoh/mksecrets.sh"
+
+
+def check_secrets(cfg: Config) -> Health | None:
+    """Do the Zenoh files the lab's nodes load exist, and the certificates they name? None without any.
+
+    ``zenoh.config_file`` (with ``{node}``) names one client file per node the
+    launcher starts (:func:`adp_service.launcher.lab_nodes`); each must exist,
+    and so must every certificate and dictionary it names.  The fault names
+    the missing files and the command that makes them.
+    """
+    from adp_service.launcher import lab_nodes
+    from adp_service.transport import node_config_file, zenoh_config
+
+    if cfg.zenoh.config_file is None:
+        return None
+    nodes = lab_nodes(cfg)
+    files = {n: node_config_file(cfg, n) for n in nodes}
+    missing = [f for f in files.values() if not Path(f).is_file()]
+    if missing:
+        return Health(False, [f"zenoh: secrets missing: {', '.join(missing)}; make them with {MKSECRETS} "
+                              "(docs/security.md)"])
+    for n in nodes:
+        try:
+            zenoh_config(cfg, n)
+        except ConfigError as e:
+            return Health(False, [f"zenoh: {e}; {MKSECRETS} makes what is missing"])
+    folder = Path(cfg.zenoh.config_file).parent
+    router = [f for f in ("server.pem", "server.key", "users.txt") if (folder / f).is_file()]
+    return Health(True, [f"zenoh: secrets present: {', '.join(files.values())} and the files they name; "
+                         f"router files in {folder}: {', '.join(router) or 'none (the router runs elsewhere?)'}"])
+
+
 def run_check(cfg: Config, run_dir: Path | None, duration: float = 1.0, out=sys.stdout, err=sys.stderr) -> int:
     """Check every robot of ``cfg``; write the report to ``out``/``err``; returns 0 if all are healthy, else 2.
 
@@ -232,6 +270,13 @@ def run_check(cfg: Config, run_dir: Path | None, duration: float = 1.0, out=sys.
     TransportError
         A ros2 robot's Zenoh session cannot be opened.
     """
+    secrets = check_secrets(cfg)
+    if secrets is not None:
+        for line in secrets.lines:
+            print(line, file=out if secrets.ok else err, flush=True)
+    for n, ep in cfg.zenoh.open_endpoints().items():
+        print(f"zenoh: warning: {n} listens on {ep} (open_peer = true): anyone on that network can put "
+              "poses and commands", file=err, flush=True)
     keys = {}
     for r in cfg.robots:
         if r.link.kind == "udp":
@@ -243,7 +288,8 @@ def run_check(cfg: Config, run_dir: Path | None, duration: float = 1.0, out=sys.
     if any(r.link.kind == "ros2" for r in cfg.robots):
         from adp_service.transport import open_session
 
-        session = open_session(cfg, "check")
+        # a client uses the bridge's credentials (check runs before the bridge); a peer only connects
+        session = open_session(cfg, "bridge" if cfg.zenoh.mode == "client" else "check")
     healthy = 0
     try:
         for r in cfg.robots:
@@ -259,7 +305,7 @@ def run_check(cfg: Config, run_dir: Path | None, duration: float = 1.0, out=sys.
     finally:
         if session is not None:
             session.close()
-    if healthy == len(cfg.robots):
+    if healthy == len(cfg.robots) and (secrets is None or secrets.ok):
         print(f"check: {healthy} robot(s) healthy", file=out, flush=True)
         return 0
     return 2
@@ -271,7 +317,9 @@ def main(argv: list[str] | None = None) -> int:
         "Look at every robot's link before driving, moving nothing: udp robots get stop frames only (replies, "
         "RTT, authentication, odometry), kobuki robots zero speed only (feedback rate, battery, bumper/cliff/"
         "wheel-drop flags, encoders), ros2 robots nothing at all (a subscriber on the command key, odometry). "
-        "Exit 0 when every robot is healthy; 2 with the fault in one line otherwise.  Run it before starting "
+        "With zenoh.config_file set (the secure router), first whether every node's client file and the "
+        "certificates it names exist (made by deploy/zenoh/mksecrets.sh).  "
+        "Exit 0 when every robot is healthy and the secrets exist; 2 with the fault in one line otherwise.  Run it before starting "
         "the bridge: a udp robot would refuse a running bridge's frames afterwards."))
     p.add_argument("--config", metavar="FILE", required=True, help="lab config TOML")
     p.add_argument("--run-dir", metavar="DIR", help="folder holding keys/{id}.key for udp robots without key_file")

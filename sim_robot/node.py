@@ -2,7 +2,7 @@
 
 The sim robot is what a lab deploys, with the hardware simulated:
 
-* a ``udp`` robot gets the very :class:`robot_bridge.agent.RobotEnd` and
+* a ``udp`` robot gets the very :class:`robot_bridge.links.udp.robot.RobotEnd` and
   watchdog that ``robot-bridge agent`` runs on a robot, in front of a
   :class:`~sim_robot.physics.SimulatedRobot` instead of a Kobuki;
 * a ``kobuki`` robot with ``link.tcp`` gets the Kobuki emulator
@@ -31,10 +31,9 @@ from adp_service.config import Config, ConfigError
 from adp_service.keys import Keys
 from adp_service.runtime import Counters, EventLog, write_json_atomic
 from adp_service.transport import open_session
-from robot_bridge.agent import RobotEnd
-from robot_bridge.agent_link import bind_link_socket
 from robot_bridge.common import RejectLog, event_publisher, spawn
-from robot_bridge.link import resolve_key
+from robot_bridge.links.udp.keys import resolve_key
+from robot_bridge.links.udp.robot import RobotEnd, bind_link_socket
 
 from .base import BaseParams
 from .mocap import MocapModel, MocapTrack, run_mocap
@@ -156,7 +155,7 @@ def run_sim(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
     fault, halt = threading.Event(), threading.Event()
     sims = [SimulatedRobot(cfg, r, i) for i, r in udp]
     ends = [RobotEnd(r.id, link_keys[r.id], cfg.sim.cmd_timeout, s, f"udp/{r.link.host}:{r.link.port}", log,
-                     counters, rejects) for s, (_, r) in zip(sims, udp)]
+                     counters, rejects, cfg.sim.frame_window) for s, (_, r) in zip(sims, udp)]
     physics = Physics(sims, cfg.sim.physics_rate_hz, ends)
     started = time.time()
     with contextlib.ExitStack() as stack:

@@ -448,7 +448,8 @@ class Nodes:
 
     MODULES = {"controller": ("adp_service.controller",), "bridge": ("robot_bridge",),
                "sim": ("sim_robot",), "mirror": ("adp_service.mirror",),
-               "mocap": ("adp_service.mocap",), "agent": ("robot_bridge", "agent")}
+               "mocap": ("adp_service.mocap",), "agent": ("robot_bridge", "agent"),
+               "sim_agent": ("sim_robot.agent",)}
     ORDER = ("controller", "bridge", "sim", "mirror")
 
     def __init__(self, run_dir: Path, logs: Path | None = None):

@@ -21,7 +21,7 @@ import pytest
 from adp_service.config import load_config
 from adp_service.messages import SCHEMA_VERSION, Pose, WheelCommand, encode
 from adp_service.transport import open_session
-from robot_bridge.link import Command, encode_command
+from robot_bridge.links.udp.codec import Command, encode_command
 from .labkit import LIMITS, ROBOT, Driver, Nodes, rate, run_module, write_config
 
 CMD_TIMEOUT = 0.5

@@ -19,7 +19,7 @@ import pytest
 from adp_service.messages import Pose
 from adp_service.mocap import natnet as nn
 from adp_service.mocap.frames import body_quaternion, world_position
-from adp_service.mocap.natnet_emulator import NatNetEmulator
+from sim_robot.natnet_emulator import NatNetEmulator
 from .labkit import NODES, Watcher, free_ports, record, run_module, wait_for, write_config
 
 
@@ -127,7 +127,7 @@ def test_check_mode_against_the_emulator_command(tmp_path, nodes):
     cmd, data = free_ports(2, socket.SOCK_DGRAM)
     path, _ = config(tmp_path, f'[mocap]\nkind = "natnet"\nserver = "127.0.0.1"\nlocal = "127.0.0.1"\n'
                                f'multicast = "239.255.42.99"\ncommand_port = {cmd}\ndata_port = {data}\n')
-    nodes.spawn("emulator", "adp_service.mocap.natnet_emulator", "--config", str(path))
+    nodes.spawn("emulator", "sim_robot.natnet_emulator", "--config", str(path))
     nodes.wait_output("emulator", "natnet-emulator: NatNet 4.1", 20)
     r = run_node("--config", str(path), "--run-dir", str(tmp_path / "run"), "--check", "2")
     assert r.returncode == 0, r.stdout + r.stderr

@@ -11,9 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from adp_service.config import ConfigError, LinkConfig, RobotConfig
-from robot_bridge import link
-from robot_bridge.link import (
+from adp_service.config import ConfigError, RobotConfig, UdpLinkConfig
+from robot_bridge.links.udp import codec as link
+from robot_bridge.links.udp.codec import (
     COMMAND_SIZE,
     REASONS,
     REPLY_SIZE,
@@ -26,9 +26,8 @@ from robot_bridge.link import (
     decode_reply,
     encode_command,
     encode_reply,
-    load_key,
-    resolve_key,
 )
+from robot_bridge.links.udp.keys import load_key, resolve_key
 
 KEY = bytes(range(32))
 OTHER = bytes(range(1, 33))
@@ -54,7 +53,7 @@ def signed(body: bytes, key: bytes = KEY) -> bytes:
 
 def test_public_names():
     assert set(link.__all__) >= {"Command", "Reply", "LinkError", "ReplayGuard", "encode_command",
-                                 "decode_command", "encode_reply", "decode_reply", "load_key", "resolve_key"}
+                                 "decode_command", "encode_reply", "decode_reply"}
 
 
 def test_sizes_match_the_documented_layout():
@@ -250,7 +249,8 @@ def test_resolve_key_default_path_and_key_file(tmp_path):
     assert resolve_key(robot, tmp_path) == KEY
     other = tmp_path / "elsewhere.key"
     other.write_bytes(OTHER)
-    assert resolve_key(RobotConfig(id="qbot1", link=LinkConfig(key_file=str(other))), tmp_path) == OTHER
+    robot = RobotConfig(id="qbot1", link=UdpLinkConfig(key_file=str(other)))
+    assert resolve_key(robot, tmp_path) == OTHER
 
 
 def test_key_never_in_error_text(tmp_path):
@@ -258,5 +258,5 @@ def test_key_never_in_error_text(tmp_path):
     p = tmp_path / "k.key"
     p.write_text(secret)
     with pytest.raises(ConfigError) as ei:
-        resolve_key(RobotConfig(id="qbot1", link=LinkConfig(key_file=str(p))), tmp_path)
+        resolve_key(RobotConfig(id="qbot1", link=UdpLinkConfig(key_file=str(p))), tmp_path)
     assert secret not in str(ei.value)

@@ -1,10 +1,13 @@
-"""The ``ros2`` link adapter: geometry_msgs/Twist in CDR on the robot's ROS 2 command topic, over Zenoh.
+"""The ``ros2`` link's host side: geometry_msgs/Twist in CDR on the robot's command topic.
 
 ``robots.link``: ``topic`` (``cmd_vel``) under ``namespace``, on the key
-``key_style`` asks for (:func:`robot_bridge.ros2.topic_key`): ``bridge``
+``key_style`` asks for (:func:`robot_bridge.links.ros2.codec.topic_key`): ``bridge``
 for a robot whose ROS 2 graph is bridged by zenoh-bridge-ros2dds, or
 ``rmw_zenoh`` for ROS 2 nodes on rmw_zenoh_cpp (each sample then carries
-rmw_zenoh's attachment: sequence number, time stamp, this link's random GID).
+rmw_zenoh's attachment: sequence number, time stamp, this link's random GID,
+and the link is in the ROS graph as node ``adp_bridge_<id>`` in the link's
+namespace, with a publisher on the command topic and a best-effort
+subscription on the odometry topic: :class:`robot_bridge.links.ros2.graph.RmwGraph`).
 
 Each frame is one Twist (``linear.x = v``, ``angular.z = w``, the limited
 body velocity; zeros for a stop), put with ``priority=REAL_TIME``,
@@ -13,9 +16,9 @@ commands.  The robot's ROS 2 base driver owns the wheels and its own
 ``cmd_vel`` timeout; the channel's keepalives repeat the last Twist so that
 timeout does not trip while commands flow.
 
-What comes back: ``nav_msgs/msg/Odometry`` on the ``odom`` topic next to the
-command topic (:data:`robot_bridge.ros2.ODOM_TOPIC`): ``acked`` counts its
-samples and ``rtt_ms_*`` hold its period (``measure: feedback_period``); a
+What comes back: ``nav_msgs/msg/Odometry`` on ``link.odom_topic`` (``odom``)
+under the same namespace (keys: :func:`~robot_bridge.links.ros2.codec.link_keys`):
+``acked`` counts its samples and ``rtt_ms_*`` hold its period (``measure: feedback_period``); a
 ROS topic has no sequence numbers, so nothing is counted lost.  A sample
 that does not deserialise (truncated, wrong header, NaN) is rejected and
 counted under ``ros2/{odom key}``.  ``subscribers`` in the snapshot says
@@ -32,11 +35,12 @@ import time
 from adp_service.config import RobotConfig
 from adp_service.transport import undeclare_all
 
-from . import ros2
-from .adapter import Frame, RobotLink
-from .meter import FeedbackMeter
+from ...meter import FeedbackMeter
+from ..base import Frame, RobotLink
+from . import codec as ros2
+from .graph import RmwGraph
 
-__all__ = ["Ros2Link"]
+__all__ = ["Ros2Link", "open_link"]
 
 
 class Ros2Link(RobotLink):
@@ -45,7 +49,7 @@ class Ros2Link(RobotLink):
     Parameters
     ----------
     robot : RobotConfig
-        Id and ``link.namespace``/``link.topic``/``link.key_style``.
+        Id and ``link``: namespace, topic, odom_topic, key_style, domain_id, type_hash.
     session : zenoh.Session
         The bridge's session (the publisher and subscriber are declared on it).
     rejects : RejectLog
@@ -60,10 +64,9 @@ class Ros2Link(RobotLink):
         lk = robot.link
         self.id = robot.id
         self.style = lk.key_style
-        hash_ = None if lk.type_hash == "rihs01" else "TypeHashNotSupported"
-        self.cmd_key = ros2.topic_key(lk.namespace, lk.topic, lk.key_style, ros2.TWIST, domain=lk.domain_id, type_hash=hash_)
-        self.odom_key = ros2.topic_key(lk.namespace, lk.odom_topic, lk.key_style, ros2.ODOMETRY,
-                                       domain=lk.domain_id, type_hash="*")
+        keys = ros2.link_keys(lk)
+        self.cmd_key = keys.cmd
+        self.odom_key = keys.odom_any
         self.key = f"ros2/{self.odom_key}"
         self.rejects = rejects
         self.lock = threading.Lock()
@@ -78,6 +81,12 @@ class Ros2Link(RobotLink):
         self.pub = session.declare_publisher(self.cmd_key, priority=zenoh.Priority.REAL_TIME, express=True,
                                              congestion_control=zenoh.CongestionControl.DROP)
         self.sub = session.declare_subscriber(self.odom_key, self._on_odom)
+        self.graph = None
+        if self.style == "rmw_zenoh":  # in the ROS graph: node adp_bridge_<id>, MP cmd, MS odom
+            self.graph = RmwGraph(session, lk.domain_id, lk.namespace,
+                                  ros2.node_name("adp_bridge", robot.id), lk.type_hash)
+            self.graph.entity(ros2.PUBLISHER, lk.topic, ros2.TWIST)
+            self.graph.entity(ros2.SUBSCRIPTION, lk.odom_topic, ros2.ODOMETRY, ros2.QOS_BEST_EFFORT)
 
     def describe(self) -> str:
         return f"ros2 {self.cmd_key}"
@@ -136,4 +145,21 @@ class Ros2Link(RobotLink):
                 "watchdog": False, "stopped": stopped, "stamp": o.stamp, "v": o.v, "w": o.w}
 
     def close(self) -> None:
+        if self.graph is not None:
+            self.graph.close()
         undeclare_all(self.sub, self.pub)
+
+
+def open_link(robot: RobotConfig, bridge, run_dir, rejects, session=None) -> Ros2Link:
+    """The registry's opener (:data:`robot_bridge.links.base.KINDS`); a ros2 link needs the session.
+
+    Raises
+    ------
+    ConfigError
+        No session.
+    """
+    if session is None:
+        from adp_service.config import ConfigError
+
+        raise ConfigError(f"robot {robot.id}: a ros2 link needs the bridge's Zenoh session")
+    return Ros2Link(robot, session, rejects)
