@@ -29,6 +29,8 @@ import threading
 import time
 from typing import Callable, NamedTuple
 
+from adp_service.core.plant import DiffDrive, Limits, saturate
+
 from .byte_stream import ByteStream
 from .kobuki import (
     BASIC_SENSOR_DATA,
@@ -47,7 +49,7 @@ from .kobuki import (
 )
 from .meter import FeedbackMeter
 
-__all__ = ["KobukiDriver", "KobukiOdometry", "clip_to_base"]
+__all__ = ["KobukiDriver", "KobukiOdometry"]
 
 _RECONNECT_PERIOD = 1.0  # s between reconnection attempts
 ALIVE_TIMEOUT = 0.1
@@ -67,21 +69,6 @@ class KobukiOdometry(NamedTuple):
     odom_theta: float
     pos_left: float
     pos_right: float
-
-
-def clip_to_base(v: float, w: float, v_max: float = V_MAX, w_max: float = W_MAX) -> tuple[float, float, bool]:
-    """Scale (v m/s, w rad/s) down together until ``|v| <= v_max`` and ``|w| <= w_max``; NaN becomes a stop.
-
-    Returns ``(v, w, clipped)``.
-    """
-    if not (math.isfinite(v) and math.isfinite(w)):
-        return 0.0, 0.0, True
-    k = 1.0
-    if abs(v) > v_max:
-        k = min(k, v_max / abs(v))
-    if abs(w) > w_max:
-        k = min(k, w_max / abs(w))
-    return v * k, w * k, k < 1.0
 
 
 class KobukiDriver:
@@ -187,7 +174,8 @@ class KobukiDriver:
             Not connected, or the write failed (the connection is then
             dropped and re-opened by :meth:`poll`); the command is still kept.
         """
-        v, w, clipped = clip_to_base(v, w, self.v_max, self.w_max)
+        lim = Limits(v_max=self.v_max, w_max=self.w_max, wheel_max=None)
+        v, w, _, _, clipped = saturate(v, w, lim, DiffDrive(), keep_arc=True)
         sr = speed_radius(v, w, self.bias)
         with self.lock:
             self.target = sr

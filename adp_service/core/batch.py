@@ -1,8 +1,8 @@
 """Many closed loops at once: the sampled simulation vectorised over robots.
 
 :func:`simulate_batch` runs N independent robots against the same reference
-with :func:`~adp_service.core.step.batch_step`, array saturation and the
-exact unicycle step, and keeps only what studies need per robot: settle time,
+with :func:`~adp_service.core.step.batch_step`,
+:func:`~adp_service.core.plant.saturate` on arrays and the exact unicycle step, and keeps only what studies need per robot: settle time,
 cost indexes per period, final error, divergence.  It is what the Monte
 Carlo studies and the batch benchmark call.
 """
@@ -16,35 +16,14 @@ from typing import Mapping
 import numpy as np
 
 from .geometry import tracking_error
-from .laws import NUMPY, Law
+from .laws import Law
 from .metrics import PAPER_PERIODS
-from .plant import DiffDrive, Limits, unicycle_step
+from .ops import NUMPY
+from .plant import DiffDrive, Limits, saturate, unicycle_step
 from .reference import Reference, hold_sample
+from .step import batch_step
 
-__all__ = ["BatchResult", "saturate_array", "simulate_batch"]
-
-
-def saturate_array(v, w, limits: Limits, drive: DiffDrive, prev=None, dt: float | None = None):
-    """Array version of :func:`~adp_service.core.plant.saturate` (same order and rules).
-
-    Non-finite entries become a stop.  Returns (v, w) arrays.
-    """
-    bad = ~(np.isfinite(v) & np.isfinite(w))
-    v = np.where(bad, 0.0, v)
-    w = np.where(bad, 0.0, w)
-    if prev is not None and dt is not None and dt > 0:
-        if limits.a_max is not None:
-            v = prev[0] + np.clip(v - prev[0], -limits.a_max * dt, limits.a_max * dt)
-        if limits.alpha_max is not None:
-            w = prev[1] + np.clip(w - prev[1], -limits.alpha_max * dt, limits.alpha_max * dt)
-    v = np.clip(v, -limits.v_max, limits.v_max)
-    w = np.clip(w, -limits.w_max, limits.w_max)
-    if limits.wheel_max is not None:
-        wl, wr = drive.to_wheels(v, w)
-        peak = np.maximum(np.abs(wl), np.abs(wr))
-        k = np.where(peak > limits.wheel_max, limits.wheel_max / np.maximum(peak, 1e-300), 1.0)
-        v, w = v * k, w * k
-    return v, w
+__all__ = ["BatchResult", "simulate_batch"]
 
 
 @dataclass
@@ -113,7 +92,11 @@ def simulate_batch(
     for k in range(steps + 1):
         t = k * dt
         r = hold_sample(reference, t)
-        z = tracking_error(x, y, th, r.x, r.y, r.theta)
+        last = k == steps
+        if last:
+            z = tracking_error(x, y, th, r.x, r.y, r.theta)
+        else:  # the step computes the error the costs need
+            v, w, W_next, z = batch_step(law, (x, y, th), r, W, dt)
         err = np.sqrt(z[0] ** 2 + z[1] ** 2 + z[2] ** 2)
         if z0 is None:
             z0 = err.copy()
@@ -125,15 +108,12 @@ def simulate_batch(
         last_e = e
         above = ~(err < threshold) | diverged
         last_above = np.where(above, t, last_above)
-        if k == steps:
+        if last:
             break
-        v, w, dW = law(z[0], z[1], z[2], r.v, r.w, W, ops=NUMPY)
-        v = np.broadcast_to(v, (n,))
-        w = np.broadcast_to(w, (n,))
         if limits is not None:
-            v, w = saturate_array(v, w, limits, drive, prev, dt)
-        if dW:
-            W = W + dt * np.stack([np.broadcast_to(d, (n,)) for d in dW])
+            sat = saturate(v, w, limits, drive, prev, dt, ops=NUMPY)
+            v, w = sat.v, sat.w
+        W = W_next
         bad = ~(np.abs(v) < 1e6) | ~(np.abs(w) < 1e6)
         if W.size:
             bad |= ~np.all(np.abs(W) < 1e6, axis=0)

@@ -47,6 +47,9 @@ class Error(NamedTuple):
     theta: float
 
 
+_new = tuple.__new__  # builds a NamedTuple without its generated __new__ (faster, same object)
+
+
 def wrap_angle(a):
     """Wrap an angle (radians, float or array) to the half-open interval (-pi, pi].
 
@@ -98,7 +101,7 @@ def tracking_error(x, y, theta, x_r, y_r, theta_r) -> Error:
         a = theta_r - theta
         if not -math.pi < a <= math.pi:
             a = wrap_angle(a)
-        return Error(c * dx + s * dy, -s * dx + c * dy, a)
+        return _new(Error, (c * dx + s * dy, -s * dx + c * dy, a))
     if isinstance(theta, np.ndarray) or isinstance(theta_r, np.ndarray):
         c, s = np.cos(theta), np.sin(theta)
     else:

@@ -19,12 +19,10 @@ transcribes the same laws with literal matrices; the tests hold the two equal.
 
 from __future__ import annotations
 
-import math
 from typing import Any, NamedTuple, Protocol
 
-import numpy as np
-
 from .gains import ADPGains, BCGains, NHGains
+from .ops import NUMPY, SCALAR, Ops
 
 __all__ = [
     "LawOutput",
@@ -61,25 +59,9 @@ class LawOutput(NamedTuple):
     dW: tuple
 
 
-class Ops(NamedTuple):
-    """The handful of elementary functions a law needs, for floats or arrays."""
-
-    sin: Any
-    cos: Any
-    tanh: Any
-    sroot: Any  # sroot(x, e) = sign(x) |x|^e
+_new = tuple.__new__  # builds a NamedTuple without its generated __new__ (faster, same object)
 
 
-def _sroot_scalar(x: float, e: float) -> float:
-    return math.copysign(abs(x) ** e, x)
-
-
-def _sroot_array(x, e: float):
-    return np.sign(x) * np.abs(x) ** e
-
-
-SCALAR = Ops(math.sin, math.cos, math.tanh, _sroot_scalar)
-NUMPY = Ops(np.sin, np.cos, np.tanh, _sroot_array)
 
 
 class Law(Protocol):
@@ -189,7 +171,7 @@ class _ADP:
                 G[4] * (e4 - (k1 + k2 * W4 * W4) * W4),
                 G[5] * (e5 - (k1 + k2 * W5 * W5) * W5),
             )
-        return LawOutput(v, w, dW)
+        return _new(LawOutput, (v, w, dW))
 
 
 class ADPFixedTime(_ADP):
@@ -258,7 +240,7 @@ class ADPFixedTimeNH:
         v, w, dW = self._base(zx, zy, zt, v_r, w_r, W, ops)
         w_o = self._c * ops.tanh((w - w_r) * self._ic)
         nh = v_r * self._kt * (ops.sin(zt) + ops.tanh(self._ky_kt * zy))
-        return LawOutput(v + self._kx * zx, w_r + w_o + nh, dW)
+        return _new(LawOutput, (v + self._kx * zx, w_r + w_o + nh, dW))
 
 
 class Backstepping:
@@ -279,11 +261,11 @@ class Backstepping:
 
     def __call__(self, zx, zy, zt, v_r, w_r, W=(), ops: Ops = SCALAR) -> LawOutput:
         xi1, xi2, xi3 = self._xi
-        return LawOutput(
+        return _new(LawOutput, (
             xi1 * zx + v_r * ops.cos(zt),
             w_r + xi2 * v_r * zy + xi3 * v_r * ops.sin(zt),
             (),
-        )
+        ))
 
 
 class FeedForward:
@@ -301,7 +283,7 @@ class FeedForward:
         return ()
 
     def __call__(self, zx, zy, zt, v_r, w_r, W=(), ops: Ops = SCALAR) -> LawOutput:
-        return LawOutput(v_r * ops.cos(zt), w_r + 0.0 * zt, ())
+        return _new(LawOutput, (v_r * ops.cos(zt), w_r + 0.0 * zt, ()))
 
 
 LAW_NAMES = ("bc", "adp_uub", "adp_fxt")

@@ -7,12 +7,13 @@ wheel speeds in rad/s.
 from __future__ import annotations
 
 import math
-from typing import Annotated, NamedTuple
+from typing import Annotated, Any, NamedTuple
 
 import msgspec
 import numpy as np
 
 from .gains import Positive
+from .ops import SCALAR, Ops
 
 __all__ = [
     "Pose",
@@ -111,53 +112,98 @@ class Limits(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=Tr
 
 
 class Saturated(NamedTuple):
-    """A limited command: body velocities, wheel speeds, and whether anything was cut."""
+    """A limited command: body velocities, wheel speeds, and whether anything was cut.
 
-    v: float
-    w: float
-    w_left: float
-    w_right: float
-    clipped: bool
+    Floats from a scalar call, arrays of the input's shape from ``ops=NUMPY``.
+    """
+
+    v: Any
+    w: Any
+    w_left: Any
+    w_right: Any
+    clipped: Any
 
 
-def _clip(a: float, lim: float) -> float:
-    return lim if a > lim else (-lim if a < -lim else a)
+_new = tuple.__new__  # builds a NamedTuple without its generated __new__ (faster, same object)
 
 
 def saturate(
-    v: float,
-    w: float,
+    v: Any,
+    w: Any,
     limits: Limits,
     drive: DiffDrive,
-    prev: tuple[float, float] | None = None,
+    prev: tuple[Any, Any] | None = None,
     dt: float | None = None,
+    *,
+    keep_arc: bool = False,
+    ops: Ops = SCALAR,
 ) -> Saturated:
     """Limit a body-velocity command, in the order acceleration, value, wheel speed.
 
-    Acceleration limits apply only when ``prev`` (the last command sent) and
-    ``dt`` (seconds since it) are given.  Wheel-speed saturation scales both
-    wheels by the same factor, so the commanded curvature is kept.
-    A non-finite input becomes a stop (0, 0), flagged as clipped.
+    The one limiter of the tree: the live loop, both simulators, the batch,
+    the bridge's channel and the Kobuki driver all call it.
+
+    Parameters
+    ----------
+    v, w : float, or arrays with ``ops=NUMPY``
+        The command, m/s and rad/s.
+    limits, drive : Limits, DiffDrive
+        The base's limits and geometry (the wheel speeds are reported for ``drive``).
+    prev : (v, w) or None
+        The last command sent; with ``dt`` (seconds since it) the acceleration
+        limits apply, otherwise they are skipped.
+    keep_arc : bool
+        False (default): ``v`` and ``w`` are clipped to ``v_max`` and
+        ``w_max`` each on its own.  True: both are scaled down by one factor
+        until both fit, which keeps the commanded curvature ``w / v``.
+        Wheel-speed saturation always scales both wheels by one factor.
+    ops : Ops
+        :data:`~adp_service.core.ops.SCALAR` for floats,
+        :data:`~adp_service.core.ops.NUMPY` for arrays (element-wise).
+
+    A non-finite entry becomes a stop (0, 0), flagged as clipped, whatever
+    ``prev`` was.
     """
-    if not (math.isfinite(v) and math.isfinite(w)):
-        return Saturated(0.0, 0.0, 0.0, 0.0, True)
+    ok = ops.isfinite(v) & ops.isfinite(w)
+    stop = None
+    if ok is not True and not ops.all(ok):  # (``is True``: the scalar case, without a call)
+        if ops is SCALAR:
+            return _new(Saturated, (0.0, 0.0, 0.0, 0.0, True))
+        stop = ops.where(ok, False, True)
+        v = ops.where(ok, v, 0.0)
+        w = ops.where(ok, w, 0.0)
     v0, w0 = v, w
     if prev is not None and dt is not None and dt > 0.0:
         if limits.a_max is not None:
-            v = prev[0] + _clip(v - prev[0], limits.a_max * dt)
+            c = limits.a_max * dt
+            v = prev[0] + ops.clip(v - prev[0], -c, c)
         if limits.alpha_max is not None:
-            w = prev[1] + _clip(w - prev[1], limits.alpha_max * dt)
+            c = limits.alpha_max * dt
+            w = prev[1] + ops.clip(w - prev[1], -c, c)
     vm, wm = limits.v_max, limits.w_max
-    v = vm if v > vm else (-vm if v < -vm else v)
-    w = wm if w > wm else (-wm if w < -wm else w)
+    if keep_arc:
+        av, aw = abs(v), abs(w)
+        k = ops.where(av > vm, vm / ops.maximum(av, 1e-300), 1.0)
+        over = aw > wm
+        if ops.any(over):
+            k = ops.where(over & (wm / ops.maximum(aw, 1e-300) < k), wm / ops.maximum(aw, 1e-300), k)
+        v, w = v * k, w * k
+    else:
+        v = ops.clip(v, -vm, vm)
+        w = ops.clip(w, -wm, wm)
     half = 0.5 * w * drive.track_width
     ir = 1.0 / drive.wheel_radius
     wl, wr = (v - half) * ir, (v + half) * ir
     lim = limits.wheel_max
     if lim is not None:
-        peak = abs(wl) if abs(wl) > abs(wr) else abs(wr)
-        if peak > lim:
-            k = lim / peak
+        peak = ops.maximum(abs(wl), abs(wr))
+        over = peak > lim
+        if over is not False and ops.any(over):
+            k = ops.where(over, lim / ops.maximum(peak, 1e-300), 1.0)
             wl, wr = wl * k, wr * k
             v, w = v * k, w * k
-    return Saturated(v, w, wl, wr, v != v0 or w != w0)
+    clipped = (v != v0) | (w != w0)
+    if stop is not None:
+        v, w, wl, wr = (ops.where(stop, 0.0, a) for a in (v, w, wl, wr))
+        clipped = clipped | stop
+    return _new(Saturated, (v, w, wl, wr, clipped))

@@ -43,6 +43,9 @@ class RefSample(NamedTuple):
     w: float
 
 
+_new = tuple.__new__  # builds a NamedTuple without its generated __new__ (faster, same object)
+
+
 class Reference(Protocol):
     """What every reference offers.
 
@@ -102,7 +105,9 @@ class PiecewiseReference:
         half = 0.5 * s.w * tau
         ds = s.v * tau * (math.sin(half) / half if abs(half) > 1e-4 else 1.0 - half * half / 6.0)
         mid = th0 + half
-        return RefSample(x0 + ds * math.cos(mid), y0 + ds * math.sin(mid), th0 + s.w * tau, s.v, s.w)
+        return _new(
+            RefSample, (x0 + ds * math.cos(mid), y0 + ds * math.sin(mid), th0 + s.w * tau, s.v, s.w)
+        )
 
 
 def hold_sample(reference: "Reference", t: float) -> RefSample:

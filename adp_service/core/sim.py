@@ -6,7 +6,8 @@
   BDF where the loop is stiff), stopping at every
   jump of the reference and every period boundary.
 * :func:`simulate_sampled` is the live loop: the controller runs at a fixed
-  rate with zero-order hold, the weights are integrated at that rate, the
+  rate with zero-order hold (one :func:`~adp_service.core.step.control_step`
+  and one :func:`~adp_service.core.plant.saturate` a tick, as in the node), the weights are integrated at that rate, the
   plant is integrated exactly between ticks, and saturation, pose noise and
   latency are options.
 
@@ -26,7 +27,7 @@ from .laws import Law
 from .metrics import PAPER_PERIODS, error_cost_rate, period_integral, settle_time
 from .plant import DiffDrive, Limits, saturate, unicycle_step
 from .reference import Reference, hold_sample
-from .step import euler
+from .step import control_step
 
 __all__ = ["SimResult", "simulate_sampled", "simulate_continuous", "SimulationDiverged"]
 
@@ -181,10 +182,23 @@ def simulate_sampled(
     sample = reference.sample
     for k in range(n):
         tk = k * dt
-        poses.append((x, y, th))
+        p = (x, y, th)
+        poses.append(p)
         r = hold_sample(reference, tk) if k in jumps else sample(tk)
-        refs.append((r[0], r[1], r[2]))
-        zx, zy, zt = tracking_error(x, y, th, r[0], r[1], r[2])
+        refs.append((r[0], r[1], r[2]))  # plain tuples: numpy converts them 3x faster
+        last = k == n - 1
+        if last:
+            z = tracking_error(x, y, th, r[0], r[1], r[2])
+        elif delay or noisy:
+            z = tracking_error(x, y, th, r[0], r[1], r[2])
+            mx, my, mt = poses[max(k - delay, 0)]
+            if noisy:
+                nx, ny, nt = noise_rows[k]
+                mx, my, mt = mx + nx, my + ny, mt + nt
+            v, w, W_next, _ = control_step(law, (mx, my, mt), r, W, dt)
+        else:  # the pose measured is the true one: the step's error is the true error
+            v, w, W_next, z = control_step(law, p, r, W, dt)
+        zx, zy, zt = z
         zs.append((zx, zy, zt))
         Ws.append(W)
         e = Q0 * zx * zx + Q1 * zy * zy + Q2 * zt * zt
@@ -193,23 +207,17 @@ def simulate_sampled(
         last_e = e
         Jcs.append(jc)
         Jes.append(je)
-        if k == n - 1:
+        if last:
             us.append(prev)
             break
-        if delay or noisy:
-            mx, my, mt = poses[max(k - delay, 0)]
-            if noisy:
-                nx, ny, nt = noise_rows[k]
-                mx, my, mt = mx + nx, my + ny, mt + nt
-            zx, zy, zt = tracking_error(mx, my, mt, r[0], r[1], r[2])
-        v, w, dW = law(zx, zy, zt, r[3], r[4], W)
+        W = W_next
         if limits is not None:
             sat = saturate(v, w, limits, drive, prev, dt)
             v, w = sat.v, sat.w
-        if dW:
-            W = euler(W, dW, dt)
         # v and w each tick; the weights (which feed v and w) every 32 ticks.
-        if not (abs(v) < _HUGE and abs(w) < _HUGE) or (k & 31 == 0 and W and not max(map(abs, W)) < _HUGE):
+        if not (abs(v) < _HUGE and abs(w) < _HUGE) or (
+            k & 31 == 0 and W and not max(map(abs, W)) < _HUGE
+        ):
             diverged = True
             us.append((v, w))
             break

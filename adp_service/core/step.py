@@ -45,6 +45,9 @@ class StepResult(NamedTuple):
     z: Error
 
 
+_new = tuple.__new__  # builds a NamedTuple without its generated __new__ (faster, same object)
+
+
 def control_step(law: Law, pose, ref, W, dt: float, learn: bool = True) -> StepResult:
     """Run ``law`` once for robot ``pose`` (x, y, theta) and reference ``ref``.
 
@@ -64,11 +67,14 @@ def control_step(law: Law, pose, ref, W, dt: float, learn: bool = True) -> StepR
     learn : bool
         False freezes the weights (used while a pose is stale).
     """
-    z = tracking_error(pose[0], pose[1], pose[2], ref[0], ref[1], ref[2])
-    v, w, dW = law(z[0], z[1], z[2], ref[3], ref[4], W)
+    x, y, th = pose
+    xr, yr, thr, v_r, w_r = ref
+    z = tracking_error(x, y, th, xr, yr, thr)
+    zx, zy, zt = z
+    v, w, dW = law(zx, zy, zt, v_r, w_r, W)
     if learn and dW:
         W = euler(W, dW, dt)
-    return StepResult(v, w, W, z)
+    return _new(StepResult, (v, w, W, z))
 
 
 def batch_step(law: Law, pose: np.ndarray, ref: np.ndarray, W: np.ndarray, dt: float):
@@ -76,9 +82,9 @@ def batch_step(law: Law, pose: np.ndarray, ref: np.ndarray, W: np.ndarray, dt: f
 
     Parameters
     ----------
-    pose : array (3, N)
+    pose : array (3, N), or three arrays (N,)
         Robot poses, rows x, y, theta.
-    ref : array (5, N)
+    ref : array (5, N), or five rows (arrays (N,) or floats shared by all)
         References, rows x_r, y_r, theta_r, v_r, w_r.
     W : array (n_weights, N)
         Critic weights, one column per robot (shape (0, N) for BC).
@@ -89,6 +95,9 @@ def batch_step(law: Law, pose: np.ndarray, ref: np.ndarray, W: np.ndarray, dt: f
     """
     z = tracking_error(pose[0], pose[1], pose[2], ref[0], ref[1], ref[2])
     v, w, dW = law(z[0], z[1], z[2], ref[3], ref[4], W, ops=NUMPY)
+    n = W.shape[1]
+    v = np.broadcast_to(v, (n,))  # a law may return a scalar where its input was one
+    w = np.broadcast_to(w, (n,))
     if dW:
-        W = W + dt * np.stack(dW)
+        W = W + dt * np.stack([np.broadcast_to(d, (n,)) for d in dW])
     return v, w, W, np.stack(z)

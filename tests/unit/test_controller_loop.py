@@ -98,3 +98,43 @@ def test_capture_time_window():
         with pytest.raises(MessageRejected) as e:
             check_capture_time(pose(0, 0, 0, t), now, 1.0)
         assert e.value.reason == why
+
+
+@pytest.mark.parametrize("law", ["bc", "adp_fxt", "adp_fxt_nh"])
+@pytest.mark.parametrize("accel", [False, True])
+def test_loop_under_an_exact_unicycle_is_simulate_sampled(law, accel):
+    # The node's per-pose loop and the sampled simulator run the same step: with poses
+    # every 1/128 s (a power of two, so capture-time differences are exactly dt) and the
+    # plant integrated exactly, they produce the same commands and weights.
+    import msgspec
+
+    from adp_service.core import Limits, paper_sim_reference, simulate_sampled
+
+    rate = 128.0
+    cfg = load_config(None)
+    cfg = msgspec.structs.replace(cfg, controller=msgspec.structs.replace(cfg.controller, rate_hz=rate))
+    robot = cfg.robots[0]
+    if accel:
+        robot = msgspec.structs.replace(robot, limits=Limits(a_max=2.0, alpha_max=8.0))
+    adp, bc = cfg.gains()
+    law_ = make_law(law, adp, bc, cfg.controller.nh)
+    duration = 20.0  # on paper-sim's reference: the start, its jump at 15 s
+    loop = RobotLoop(robot, law_, paper_sim_reference(), duration, cfg, adp.R, adp.Q)
+    x0 = (-2.1, -1.6, math.pi / 20)
+    sim = simulate_sampled(law_, paper_sim_reference(), x0, duration, rate, R=adp.R, Q=adp.Q,
+                           limits=robot.limits, drive=robot.drive)
+    assert not sim.diverged
+    x, y, th = x0
+    dt = 1.0 / rate
+    worst_u = worst_W = 0.0
+    for k in range(len(sim.t) - 1):
+        v, w, _, _, stop = loop.on_pose(pose(x, y, th, k * dt), k * dt)
+        assert not stop
+        worst_u = max(worst_u, abs(v - sim.u[k, 0]), abs(w - sim.u[k, 1]))
+        if law != "bc":
+            worst_W = max(worst_W, max(abs(a - b) for a, b in zip(loop.W, sim.W[k + 1])))
+        assert loop.last_z == pytest.approx(tuple(sim.z[k]), abs=1e-12)
+        x, y, th = unicycle_step(x, y, th, v, w, dt)
+    assert worst_u <= 1e-12 and worst_W <= 1e-12
+    assert (x, y, th) == pytest.approx(tuple(sim.pose[-1]), abs=1e-12)
+    assert max(abs(sim.u[-64:, 1])) > 0.15  # past the jump at 15 s: the comparison covers the turn

@@ -12,7 +12,7 @@ import pytest
 
 from robot_bridge.byte_stream import open_stream
 from robot_bridge.kobuki import TICK_TO_RAD, base_control_packet
-from robot_bridge.kobuki_driver import KobukiDriver, clip_to_base
+from robot_bridge.kobuki_driver import KobukiDriver
 from robot_bridge.meter import FeedbackMeter
 from sim_robot.base import BaseParams
 from sim_robot.kobuki_emulator import KobukiEmulator, PtyPort, serve
@@ -141,14 +141,6 @@ def test_encoders_wrap_in_the_feedback_and_the_odometry_unwraps_them():
 def test_a_missing_device_is_one_clear_line():
     with pytest.raises(OSError, match=r"^serial /dev/nonexistent-kobuki: No such file or directory$"):
         open_stream(device="/dev/nonexistent-kobuki")
-
-
-def test_clip_to_base_keeps_the_arc():
-    v, w, clipped = clip_to_base(1.4, 1.0)
-    assert clipped and v == pytest.approx(0.7) and w == pytest.approx(0.5)
-    v, w, clipped = clip_to_base(0.1, -2 * math.pi)
-    assert clipped and w == pytest.approx(-math.pi) and v == pytest.approx(0.05)
-    assert clip_to_base(float("nan"), 0.0) == (0.0, 0.0, True)
 
 
 def test_feedback_meter_counts_gaps_from_the_senders_stamps():

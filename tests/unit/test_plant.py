@@ -163,3 +163,39 @@ def test_saturate_acceleration_limits():
 def test_saturate_nonfinite_becomes_stop(v, w):
     s = saturate(v, w, Limits(), DRIVE, prev=(0.3, 0.2), dt=0.01)
     assert tuple(s) == (0.0, 0.0, 0.0, 0.0, True)
+
+
+def test_saturate_keep_arc_scales_both_down_together():
+    # Kobuki driver's limiter: one factor for v and w, so the arc w / v is kept.
+    s = saturate(1.4, 1.0, NO_WHEEL, DRIVE, keep_arc=True)
+    assert s.clipped and s.v == pytest.approx(0.7) and s.w == pytest.approx(0.5)
+    s = saturate(0.1, -2 * PI, NO_WHEEL, DRIVE, keep_arc=True)
+    assert s.clipped and s.w == pytest.approx(-PI) and s.v == pytest.approx(0.05)
+    s = saturate(2.8, 4 * PI, NO_WHEEL, DRIVE, keep_arc=True)  # w is the tighter limit: 1/4
+    assert (s.v, s.w) == pytest.approx((0.7, PI)) and s.clipped
+    s = saturate(0.3, 1.0, NO_WHEEL, DRIVE, keep_arc=True)
+    assert (s.v, s.w, s.clipped) == (0.3, 1.0, False)
+    assert tuple(saturate(math.nan, 0.0, NO_WHEEL, DRIVE, keep_arc=True)) == (0.0, 0.0, 0.0, 0.0, True)
+
+
+@pytest.mark.parametrize("keep_arc", [False, True])
+@pytest.mark.parametrize(
+    "lim", [Limits(), NO_WHEEL, Limits(a_max=1.0, alpha_max=4.0), Limits(a_max=0.5, wheel_max=None)]
+)
+def test_saturate_on_arrays_is_the_scalar_element_wise(lim, keep_arc):
+    from adp_service.core.ops import NUMPY
+
+    rng = np.random.default_rng(3)
+    v = rng.uniform(-2, 2, 400) * rng.choice([0.1, 1.0, 10.0], 400)
+    w = rng.uniform(-8, 8, 400) * rng.choice([0.1, 1.0, 10.0], 400)
+    v[:4] = (math.nan, math.inf, 0.2, -math.inf)
+    w[:4] = (0.1, 0.0, math.nan, 0.3)
+    prev = (rng.uniform(-0.7, 0.7, 400), rng.uniform(-3, 3, 400))
+    prev[0][200:], prev[1][200:] = v[200:], w[200:]  # no change asked: no acceleration limit bites
+    a = saturate(v, w, lim, DRIVE, prev, 0.01, keep_arc=keep_arc, ops=NUMPY)
+    for k in range(400):
+        s = saturate(float(v[k]), float(w[k]), lim, DRIVE, (float(prev[0][k]), float(prev[1][k])), 0.01,
+                     keep_arc=keep_arc)
+        assert tuple(s) == (a.v[k], a.w[k], a.w_left[k], a.w_right[k], a.clipped[k]), k
+    assert a.clipped[:4].all() and not a.v[:4].any()
+    assert 0 < a.clipped.sum() < 400  # the sample has commands inside and outside the limits

@@ -260,3 +260,51 @@ def test_simulators_reject_bad_arguments():
         simulate_sampled(FeedForward(), paper_exp_reference(), (0, 0, 0), -1.0)
     assert isinstance(_law("paper-sim", "adp_fxt"), ADPFixedTime)
     assert isinstance(_law("paper-sim", "adp_uub"), ADPUUB)
+
+
+# --------------------------------------------------------------------------- batch = sampled
+
+BATCH_CASES = [
+    ("paper-exp", "bc", False),
+    ("paper-exp", "adp_uub", True),
+    ("paper-exp", "adp_fxt", True),
+    ("paper-exp", "adp_fxt_nh", True),
+    ("paper-sim", "adp_fxt", True),
+    ("paper-sim", "bc", False),
+]
+
+
+@pytest.mark.parametrize("scn, name, sat", BATCH_CASES)
+def test_simulate_batch_with_one_robot_is_simulate_sampled(scn, name, sat):
+    # Every Monte Carlo figure comes from simulate_batch: it must be simulate_sampled, vectorised.
+    from adp_service.core.batch import simulate_batch
+
+    sc = get_scenario(scn)
+    law = make_law(name, sc.adp, sc.bc, sc.nh)
+    limits = Limits() if sat else None
+    s = simulate_sampled(law, sc.make_reference(), sc.x0, sc.duration, R=sc.adp.R, Q=sc.adp.Q,
+                         limits=limits)
+    b = simulate_batch(law, sc.make_reference(), np.array([sc.x0]), sc.duration, R=sc.adp.R,
+                       Q=sc.adp.Q, limits=limits, periods=sc.periods)
+    assert not s.diverged and not b.diverged[0]
+    ix = s.indexes(sc.periods)
+    tiny = 1e-12 * max(s.Jc[-1], s.Je[-1])  # a period's index is a difference of running sums
+    for j, p in enumerate(sc.periods):
+        assert b.Jc[0, j] == pytest.approx(ix[p][0], rel=1e-12, abs=tiny), p
+        assert b.Je[0, j] == pytest.approx(ix[p][1], rel=1e-12, abs=tiny), p
+    assert b.final_err[0] == pytest.approx(s.err_norm[-1], rel=1e-12, abs=1e-15)
+    assert b.z0[0] == pytest.approx(s.err_norm[0], rel=1e-15)
+    assert b.settle_s[0] == pytest.approx(s.settle_time(), abs=1e-9)
+
+
+def test_simulate_batch_robots_are_independent():
+    from adp_service.core.batch import simulate_batch
+
+    sc = get_scenario("paper-exp")
+    law = make_law("adp_fxt", sc.adp, sc.bc)
+    x0 = np.array([sc.x0, (1.0, 0.4, 2.0), (0.2, -0.5, 0.3)])
+    b = simulate_batch(law, sc.make_reference(), x0, 20.0, limits=Limits(), periods={"all": (0, 20)})
+    for i in range(3):
+        s = simulate_sampled(law, sc.make_reference(), tuple(x0[i]), 20.0, limits=Limits())
+        assert b.Je[i, 0] == pytest.approx(s.Je[-1], rel=1e-12), i
+        assert b.final_err[i] == pytest.approx(s.err_norm[-1], rel=1e-12, abs=1e-15), i
