@@ -8,14 +8,14 @@ from .gains import ADPGains, BCGains, NHGains
 from .geometry import B_matrix, B_pinv, Error, basis, basis_jacobian, sroot, tracking_error, wrap_angle
 from .laws import LAW_NAMES, NUMPY, SCALAR, VARIANT, ADPFixedTime, ADPFixedTimeNH, ADPUUB, Backstepping, FeedForward, Law, LawOutput, make_law
 from .metrics import PAPER_PERIODS, CostAccumulator, period_integral, settle_time
-from .plant import DiffDrive, Limits, Pose, Saturated, saturate, unicycle_step
+from .plant import DiffDrive, Limits, Pose2D, Saturated, saturate, unicycle_step
 from .reference import (
     FigureEight,
     PiecewiseReference,
     ProfileError,
     ProfileReference,
     RefSample,
-    Reference,
+    Trajectory,
     Segment,
     paper_exp_reference,
     hold_sample,
@@ -32,8 +32,8 @@ __all__ = [
     "LAW_NAMES", "NUMPY", "SCALAR", "ADPFixedTime", "ADPUUB", "Backstepping", "FeedForward", "Law",
     "LawOutput", "make_law",
     "PAPER_PERIODS", "CostAccumulator", "period_integral", "settle_time",
-    "DiffDrive", "Limits", "Pose", "Saturated", "saturate", "unicycle_step",
-    "FigureEight", "PiecewiseReference", "ProfileError", "ProfileReference", "RefSample", "Reference",
+    "DiffDrive", "Limits", "Pose2D", "Saturated", "saturate", "unicycle_step",
+    "FigureEight", "PiecewiseReference", "ProfileError", "ProfileReference", "RefSample", "Trajectory",
     "Segment", "hold_sample", "paper_exp_reference", "paper_sim_reference", "parse_profile_csv",
     "SCENARIOS", "ParamsError", "Scenario", "apply_params", "get_scenario",
     "SimResult", "SimulationDiverged", "simulate_continuous", "simulate_sampled",

@@ -20,7 +20,7 @@ from .laws import Law
 from .metrics import PAPER_PERIODS
 from .ops import NUMPY
 from .plant import DiffDrive, Limits, saturate, unicycle_step
-from .reference import Reference, hold_sample
+from .reference import Trajectory, hold_sample
 from .step import batch_step
 
 __all__ = ["BatchResult", "simulate_batch"]
@@ -52,7 +52,7 @@ class BatchResult:
 
 def simulate_batch(
     law: Law,
-    reference: Reference,
+    reference: Trajectory,
     x0: np.ndarray,
     duration: float,
     rate: float = 100.0,

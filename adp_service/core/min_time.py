@@ -23,7 +23,7 @@ import math
 import numpy as np
 
 from .plant import DiffDrive, Limits, unicycle_step
-from .reference import Reference
+from .reference import Trajectory
 
 __all__ = ["min_reach_time", "guess_from_run"]
 
@@ -54,7 +54,7 @@ def _final_error(P: np.ndarray, x0, ref_at, steps: int) -> np.ndarray:
 
 
 def min_reach_time(
-    reference: Reference,
+    reference: Trajectory,
     x0,
     guesses,
     limits: Limits | None = None,

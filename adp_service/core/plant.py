@@ -16,7 +16,7 @@ from .gains import Positive
 from .ops import SCALAR, Ops
 
 __all__ = [
-    "Pose",
+    "Pose2D",
     "unicycle_step",
     "DiffDrive",
     "Limits",
@@ -25,8 +25,8 @@ __all__ = [
 ]
 
 
-class Pose(NamedTuple):
-    """Planar pose: x, y in metres, theta in radians (not wrapped)."""
+class Pose2D(NamedTuple):
+    """Planar pose: x, y in metres, theta in radians (not wrapped); not the ``Pose`` message."""
 
     x: float
     y: float

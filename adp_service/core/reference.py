@@ -20,7 +20,7 @@ from .plant import unicycle_step
 
 __all__ = [
     "RefSample",
-    "Reference",
+    "Trajectory",
     "Segment",
     "PiecewiseReference",
     "FigureEight",
@@ -46,8 +46,8 @@ class RefSample(NamedTuple):
 _new = tuple.__new__  # builds a NamedTuple without its generated __new__ (faster, same object)
 
 
-class Reference(Protocol):
-    """What every reference offers.
+class Trajectory(Protocol):
+    """What every reference trajectory offers (not the ``Reference`` message, one sample of it).
 
     ``sample(t)`` at a jump of the velocities returns the value before the
     jump (0 <= t <= 15 has w_r = 0 in (34)); a loop that holds the reference
@@ -110,7 +110,7 @@ class PiecewiseReference:
         )
 
 
-def hold_sample(reference: "Reference", t: float) -> RefSample:
+def hold_sample(reference: "Trajectory", t: float) -> RefSample:
     """The reference to hold over [t, t + dt): pose at t, velocities just after t.
 
     Identical to ``sample(t)`` except at a jump of the velocities, where it

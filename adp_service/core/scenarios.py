@@ -15,7 +15,7 @@ import msgspec
 
 from .gains import ADPGains, BCGains, NHGains
 from .metrics import PAPER_PERIODS
-from .reference import Reference, paper_exp_reference, paper_sim_reference
+from .reference import Trajectory, paper_exp_reference, paper_sim_reference
 
 __all__ = ["Scenario", "SCENARIOS", "get_scenario", "ParamsError", "apply_params", "merge_gains"]
 
@@ -29,7 +29,7 @@ class Scenario(msgspec.Struct, frozen=True, kw_only=True):
     duration: float
     adp: ADPGains
     bc: BCGains
-    make_reference: Callable[[], Reference]
+    make_reference: Callable[[], Trajectory]
     periods: dict = msgspec.field(default_factory=lambda: dict(PAPER_PERIODS))
     nh: NHGains = msgspec.field(default_factory=NHGains)
     """Gains of the variant adp_fxt_nh (not the paper's; the same in both scenarios)."""

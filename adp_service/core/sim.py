@@ -26,7 +26,7 @@ from .geometry import tracking_error
 from .laws import Law
 from .metrics import PAPER_PERIODS, error_cost_rate, period_integral, settle_time
 from .plant import DiffDrive, Limits, saturate, unicycle_step
-from .reference import Reference, hold_sample
+from .reference import Trajectory, hold_sample
 from .step import control_step
 
 __all__ = ["SimResult", "simulate_sampled", "simulate_continuous", "SimulationDiverged"]
@@ -109,7 +109,7 @@ _HUGE = 1e6
 
 def simulate_sampled(
     law: Law,
-    reference: Reference,
+    reference: Trajectory,
     x0,
     duration: float,
     rate: float = 100.0,
@@ -255,7 +255,7 @@ def simulate_sampled(
 
 def simulate_continuous(
     law: Law,
-    reference: Reference,
+    reference: Trajectory,
     x0,
     duration: float,
     *,
