@@ -11,7 +11,7 @@ Use :func:`encode` and :func:`decode`; the encoder and decoder are built once.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal, Union
+from typing import Annotated, Any, Literal, TypeVar, Union
 
 import msgspec
 
@@ -57,7 +57,7 @@ class _Header(msgspec.Struct, array_like=True, frozen=True, gc=False, tag_field=
     stamp: Stamp
 
 
-class Pose(_Header, tag="pose"):
+class Pose(_Header, tag="pose", frozen=True):
     """A measured robot pose, as a motion-capture system reports it.
 
     ``capture_time`` is when the source captured it (Unix s); ``stamp`` when
@@ -70,7 +70,7 @@ class Pose(_Header, tag="pose"):
     capture_time: Stamp
 
 
-class Reference(_Header, tag="reference"):
+class Reference(_Header, tag="reference", frozen=True):
     """The reference the controller tracks, at trajectory time ``t`` (s since start)."""
 
     t: NonNeg
@@ -81,7 +81,7 @@ class Reference(_Header, tag="reference"):
     w: Speed
 
 
-class WheelCommand(_Header, tag="cmd"):
+class WheelCommand(_Header, tag="cmd", frozen=True):
     """A wheel-speed command: left and right wheel in rad/s, and the (v m/s, w rad/s) it came from.
 
     ``stop`` asks for zero speed whatever the wheel fields say.
@@ -97,7 +97,7 @@ class WheelCommand(_Header, tag="cmd"):
     pose_time: Stamp
 
 
-class ControllerState(_Header, tag="state"):
+class ControllerState(_Header, tag="state", frozen=True):
     """The controller's view of one robot after a step.
 
     ``z`` tracking error (m, m, rad); ``u`` command (v, w) after limits;
@@ -117,7 +117,7 @@ class ControllerState(_Header, tag="state"):
     latency_ms: NonNeg
 
 
-class LinkStats(_Header, tag="link"):
+class LinkStats(_Header, tag="link", frozen=True):
     """What the bridge saw on the robot's wireless link since it started.
 
     Frames sent and acknowledged, frames lost (no reply within the
@@ -137,7 +137,7 @@ class LinkStats(_Header, tag="link"):
     odom_theta: Angle = 0.0
 
 
-class Event(_Header, tag="event"):
+class Event(_Header, tag="event", frozen=True):
     """Something a person watching should know: a stale pose, a stop, a reject, a restart."""
 
     node: Annotated[str, Meta(max_length=32)]
@@ -150,24 +150,28 @@ Message = Union[Pose, Reference, WheelCommand, ControllerState, LinkStats, Event
 
 _enc = msgspec.msgpack.Encoder()
 _dec = msgspec.msgpack.Decoder(Message)
-_typed = {cls: msgspec.msgpack.Decoder(cls) for cls in (Pose, Reference, WheelCommand, ControllerState, LinkStats, Event)}
+_typed: dict[type, msgspec.msgpack.Decoder[Any]] = {
+    cls: msgspec.msgpack.Decoder(cls)
+    for cls in (Pose, Reference, WheelCommand, ControllerState, LinkStats, Event)
+}
+_M = TypeVar("_M", bound=_Header)
 
 
 class MessageRejected(ValueError):
     """A payload that is not a valid message; ``reason`` is a short category for counters."""
 
-    def __init__(self, reason: str, detail: str):
+    def __init__(self, reason: str, detail: str) -> None:
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
         self.detail = detail
 
 
-def encode(msg) -> bytes:
+def encode(msg: Message) -> bytes:
     """Encode a message to msgpack bytes."""
     return _enc.encode(msg)
 
 
-def _check_schema(msg):
+def _check_schema(msg: _M) -> _M:
     if msg.schema != SCHEMA_VERSION:
         raise MessageRejected("schema", f"schema version {msg.schema}, expected {SCHEMA_VERSION}")
     return msg
@@ -176,7 +180,7 @@ def _check_schema(msg):
 def decode(data: bytes) -> Message:
     """Decode any message; raises :class:`MessageRejected` with the reason and msgspec's located detail."""
     try:
-        msg = _dec.decode(data)
+        msg: Message = _dec.decode(data)
     except msgspec.ValidationError as e:
         raise MessageRejected("invalid", str(e)) from None
     except msgspec.DecodeError as e:
@@ -184,10 +188,10 @@ def decode(data: bytes) -> Message:
     return _check_schema(msg)
 
 
-def decode_as(cls, data: bytes):
+def decode_as(cls: type[_M], data: bytes) -> _M:
     """Decode a message that must be of type ``cls`` (a wrong type is rejected)."""
     try:
-        msg = _typed[cls].decode(data)
+        msg: _M = _typed[cls].decode(data)
     except msgspec.ValidationError as e:
         raise MessageRejected("invalid", str(e)) from None
     except msgspec.DecodeError as e:
@@ -195,7 +199,9 @@ def decode_as(cls, data: bytes):
     return _check_schema(msg)
 
 
-def check_header(msg, robot: str, now: float, max_age: float, max_future: float = 0.5) -> None:
+def check_header(
+    msg: Message, robot: str, now: float, max_age: float, max_future: float = 0.5
+) -> None:
     """Reject a message for another robot, or stamped too far in the past or future.
 
     ``now`` and the stamp are Unix seconds; ``max_age`` and ``max_future`` in seconds.

@@ -2,8 +2,9 @@
 
 :func:`simulate_batch` runs N independent robots against the same reference
 with :func:`~adp_service.core.step.batch_step`,
-:func:`~adp_service.core.plant.saturate` on arrays and the exact unicycle step, and keeps only what studies need per robot: settle time,
-cost indexes per period, final error, divergence.  It is what the Monte
+:func:`~adp_service.core.plant.saturate` on arrays and the exact unicycle
+step, and keeps only what studies need per robot: settle time, cost indexes
+per period, final error, divergence.  It is what the Monte
 Carlo studies and the batch benchmark call.
 """
 
@@ -11,9 +12,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .geometry import tracking_error
 from .laws import Law
@@ -47,18 +49,18 @@ class BatchResult:
     z0: np.ndarray
     final_err: np.ndarray
     diverged: np.ndarray
-    periods: tuple
+    periods: tuple[str, ...]
 
 
 def simulate_batch(
     law: Law,
     reference: Trajectory,
-    x0: np.ndarray,
+    x0: ArrayLike,
     duration: float,
     rate: float = 100.0,
     *,
-    R=(2.0, 2.0),
-    Q=(10.0, 10.0, 10.0),
+    R: Sequence[float] = (2.0, 2.0),
+    Q: Sequence[float] = (10.0, 10.0, 10.0),
     limits: Limits | None = None,
     drive: DiffDrive | None = None,
     periods: Mapping[str, tuple[float, float]] = PAPER_PERIODS,
@@ -72,7 +74,7 @@ def simulate_batch(
     whose state leaves 1e6 is marked diverged and frozen.
     """
     x0 = np.asarray(x0, float)
-    n = x0.shape[0]
+    n = int(x0.shape[0])
     dt = 1.0 / rate
     steps = int(round(duration * rate))
     drive = drive or DiffDrive()
@@ -87,18 +89,17 @@ def simulate_batch(
     last_above = np.full(n, -math.inf)
     diverged = np.zeros(n, bool)
     last_e = None
-    z0 = None
-    err = None
+    z0 = err = np.full(n, np.nan)
     for k in range(steps + 1):
         t = k * dt
         r = hold_sample(reference, t)
         last = k == steps
         if last:
-            z = tracking_error(x, y, th, r.x, r.y, r.theta)
+            z = np.stack(tracking_error(x, y, th, r.x, r.y, r.theta))
         else:  # the step computes the error the costs need
             v, w, W_next, z = batch_step(law, (x, y, th), r, W, dt)
         err = np.sqrt(z[0] ** 2 + z[1] ** 2 + z[2] ** 2)
-        if z0 is None:
+        if k == 0:
             z0 = err.copy()
         e = Q[0] * z[0] ** 2 + Q[1] * z[1] ** 2 + Q[2] * z[2] ** 2
         if last_e is not None:

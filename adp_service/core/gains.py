@@ -73,7 +73,7 @@ class ADPGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=
     cube: Literal["norm", "elementwise"] = "norm"
     W0: tuple[Finite, Finite, Finite, Finite, Finite, Finite] = (0.0,) * 6
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.p % 2 == 0 or self.q % 2 == 0:
             raise ValueError(f"p and q must be positive odd integers, got p={self.p}, q={self.q}")
         if not self.p < self.q:

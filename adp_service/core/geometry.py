@@ -11,9 +11,11 @@ Units: positions in metres, angles in radians, velocities in m/s and rad/s.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import NamedTuple, Sequence, Union
 
 import numpy as np
+
+from .ops import FloatArray, Num
 
 __all__ = [
     "TWO_PI",
@@ -29,6 +31,8 @@ __all__ = [
 ]
 
 TWO_PI = 2.0 * math.pi
+ZLike = Union[Sequence[float], FloatArray]
+"""A tracking error (z_x, z_y, z_theta) as a sequence of floats or an array of 3."""
 
 
 class Error(NamedTuple):
@@ -42,15 +46,15 @@ class Error(NamedTuple):
         Heading error ``theta_r - theta`` wrapped to (-pi, pi], radians.
     """
 
-    x: float
-    y: float
-    theta: float
+    x: Num
+    y: Num
+    theta: Num
 
 
 _new = tuple.__new__  # builds a NamedTuple without its generated __new__ (faster, same object)
 
 
-def wrap_angle(a):
+def wrap_angle(a: Num) -> Num:
     """Wrap an angle (radians, float or array) to the half-open interval (-pi, pi].
 
     An angle already in range comes back unchanged (tiny values included);
@@ -67,7 +71,7 @@ def wrap_angle(a):
     return r + TWO_PI if r <= -math.pi else r
 
 
-def sroot(x, p: int, q: int):
+def sroot(x: Num, p: int, q: int) -> Num:
     """Sign-preserving real power ``sign(x) |x|**(p/q)``.
 
     For odd positive p and q this is the real branch of ``x**(p/q)`` that the
@@ -80,7 +84,7 @@ def sroot(x, p: int, q: int):
     return math.copysign(abs(x) ** e, x) if x != 0.0 else 0.0
 
 
-def tracking_error(x, y, theta, x_r, y_r, theta_r) -> Error:
+def tracking_error(x: Num, y: Num, theta: Num, x_r: Num, y_r: Num, theta_r: Num) -> Error:
     """Tracking error (3): the reference pose seen from the robot's body frame.
 
     Parameters
@@ -110,19 +114,19 @@ def tracking_error(x, y, theta, x_r, y_r, theta_r) -> Error:
     return Error(c * dx + s * dy, -s * dx + c * dy, wrap_angle(theta_r - theta))
 
 
-def A_matrix(z, v_r: float, w_r: float) -> np.ndarray:
+def A_matrix(z: ZLike, v_r: float, w_r: float) -> FloatArray:
     """Drift term A(z) of the error system (5b), a 3-vector."""
     zx, zy, zt = z
     return np.array([w_r * zy, v_r * math.sin(zt) - w_r * zx, 0.0])
 
 
-def B_matrix(z) -> np.ndarray:
+def B_matrix(z: ZLike) -> FloatArray:
     """Input matrix B(z) of the error system (5c), 3 x 2."""
     zx, zy, _ = z
     return np.array([[-1.0, zy], [0.0, -zx], [0.0, -1.0]])
 
 
-def B_pinv(z) -> np.ndarray:
+def B_pinv(z: ZLike) -> FloatArray:
     """Closed-form Moore-Penrose pseudo-inverse of B(z), 2 x 3.
 
     ``B^+ = 1/(1+z_x^2) [[-(1+z_x^2), -z_x z_y, -z_y], [0, -z_x, -1]]``.
@@ -134,13 +138,13 @@ def B_pinv(z) -> np.ndarray:
     return np.array([[-1.0, -zx * zy / d, -zy / d], [0.0, -zx / d, -1.0 / d]])
 
 
-def basis(z) -> np.ndarray:
+def basis(z: ZLike) -> FloatArray:
     """Critic basis phi(z) of (14), l = 6: [zx^2, zy^2, zt^2, zx zy, zy zt, zx zt]."""
     zx, zy, zt = z
     return np.array([zx * zx, zy * zy, zt * zt, zx * zy, zy * zt, zx * zt])
 
 
-def basis_jacobian(z) -> np.ndarray:
+def basis_jacobian(z: ZLike) -> FloatArray:
     """Jacobian d phi / d z of the basis, 6 x 3 (its transpose is the paper's nabla phi^T)."""
     zx, zy, zt = z
     return np.array(

@@ -22,7 +22,7 @@ from __future__ import annotations
 from typing import Any, NamedTuple, Protocol
 
 from .gains import ADPGains, BCGains, NHGains
-from .ops import NUMPY, SCALAR, Ops
+from .ops import NUMPY, SCALAR, Num, Ops, Weights
 
 __all__ = [
     "LawOutput",
@@ -54,9 +54,9 @@ class LawOutput(NamedTuple):
         Time derivative of each critic weight, 1/s (empty for laws without a critic).
     """
 
-    v: Any
-    w: Any
-    dW: tuple
+    v: Num
+    w: Num
+    dW: tuple[Num, ...]
 
 
 _new = tuple.__new__  # builds a NamedTuple without its generated __new__ (faster, same object)
@@ -74,7 +74,9 @@ class Law(Protocol):
         """Initial critic weights (empty for laws without a critic)."""
         ...
 
-    def __call__(self, zx, zy, zt, v_r, w_r, W, ops: Ops = SCALAR) -> LawOutput:
+    def __call__(
+        self, zx: Num, zy: Num, zt: Num, v_r: Num, w_r: Num, W: Weights, ops: Ops = SCALAR
+    ) -> LawOutput:
         """Input and weight derivative for error z, reference velocities and weights W."""
         ...
 
@@ -86,7 +88,7 @@ class _ADP:
     fixed_time: bool
     name: str
 
-    def __init__(self, gains: ADPGains):
+    def __init__(self, gains: ADPGains) -> None:
         self.gains = gains
         self._ir1 = 1.0 / gains.R[0]
         self._ir2 = 1.0 / gains.R[1]
@@ -107,7 +109,9 @@ class _ADP:
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.gains!r})"
 
-    def __call__(self, zx, zy, zt, v_r, w_r, W, ops: Ops = SCALAR) -> LawOutput:
+    def __call__(
+        self, zx: Num, zy: Num, zt: Num, v_r: Num, w_r: Num, W: Weights, ops: Ops = SCALAR
+    ) -> LawOutput:
         W0, W1, W2, W3, W4, W5 = W
         ir1, ir2 = self._ir1, self._ir2
         # Critic gradient g = nabla phi^T W (3-vector), then u_hat = -1/2 R^-1 B^T g  (16).
@@ -220,7 +224,7 @@ class ADPFixedTimeNH:
     name = "adp_fxt_nh"
     n_weights = 6
 
-    def __init__(self, gains: ADPGains, nh: NHGains | None = None):
+    def __init__(self, gains: ADPGains, nh: NHGains | None = None) -> None:
         self.gains = gains
         self.nh = nh or NHGains()
         self._base = ADPFixedTime(gains)
@@ -236,7 +240,9 @@ class ADPFixedTimeNH:
     def __repr__(self) -> str:
         return f"ADPFixedTimeNH({self.gains!r}, {self.nh!r})"
 
-    def __call__(self, zx, zy, zt, v_r, w_r, W, ops: Ops = SCALAR) -> LawOutput:
+    def __call__(
+        self, zx: Num, zy: Num, zt: Num, v_r: Num, w_r: Num, W: Weights, ops: Ops = SCALAR
+    ) -> LawOutput:
         v, w, dW = self._base(zx, zy, zt, v_r, w_r, W, ops)
         w_o = self._c * ops.tanh((w - w_r) * self._ic)
         nh = v_r * self._kt * (ops.sin(zt) + ops.tanh(self._ky_kt * zy))
@@ -249,7 +255,7 @@ class Backstepping:
     name = "bc"
     n_weights = 0
 
-    def __init__(self, gains: BCGains):
+    def __init__(self, gains: BCGains) -> None:
         self.gains = gains
         self._xi = (gains.xi1, gains.xi2, gains.xi3)
 
@@ -259,7 +265,9 @@ class Backstepping:
     def __repr__(self) -> str:
         return f"Backstepping({self.gains!r})"
 
-    def __call__(self, zx, zy, zt, v_r, w_r, W=(), ops: Ops = SCALAR) -> LawOutput:
+    def __call__(
+        self, zx: Num, zy: Num, zt: Num, v_r: Num, w_r: Num, W: Weights = (), ops: Ops = SCALAR
+    ) -> LawOutput:
         xi1, xi2, xi3 = self._xi
         return _new(LawOutput, (
             xi1 * zx + v_r * ops.cos(zt),
@@ -282,7 +290,9 @@ class FeedForward:
     def initial_weights(self) -> tuple[float, ...]:
         return ()
 
-    def __call__(self, zx, zy, zt, v_r, w_r, W=(), ops: Ops = SCALAR) -> LawOutput:
+    def __call__(
+        self, zx: Num, zy: Num, zt: Num, v_r: Num, w_r: Num, W: Weights = (), ops: Ops = SCALAR
+    ) -> LawOutput:
         return _new(LawOutput, (v_r * ops.cos(zt), w_r + 0.0 * zt, ()))
 
 

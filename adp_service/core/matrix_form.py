@@ -8,15 +8,21 @@ which ``bench/control_step.py`` prints as its baseline.
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .gains import ADPGains, BCGains
 from .geometry import B_matrix, B_pinv, basis_jacobian
+from .ops import FloatArray
 
 __all__ = ["adp_matrix", "bc_matrix"]
 
 
-def adp_matrix(gains: ADPGains, z, v_r: float, w_r: float, W, *, fixed_time: bool = True):
+def adp_matrix(
+    gains: ADPGains, z: ArrayLike, v_r: float, w_r: float, W: ArrayLike, *, fixed_time: bool = True
+) -> tuple[FloatArray, FloatArray]:
     """ADP fixed-time (17)-(18), or ADP-UUB (32)-(33) with ``fixed_time=False``.
 
     Returns ``(u, dW)``: the full input [v, w] and the weight derivative, as arrays.
@@ -46,7 +52,7 @@ def adp_matrix(gains: ADPGains, z, v_r: float, w_r: float, W, *, fixed_time: boo
     return u_f + u_o, dW
 
 
-def bc_matrix(gains: BCGains, z, v_r: float, w_r: float):
+def bc_matrix(gains: BCGains, z: Sequence[float], v_r: float, w_r: float) -> FloatArray:
     """Backstepping (31), returning the input [v, w] as an array."""
     zx, zy, zt = z
     return np.array(

@@ -10,9 +10,12 @@ same incrementally for the live loop.
 from __future__ import annotations
 
 import math
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
+
+from .ops import FloatArray, Num
 
 __all__ = [
     "PAPER_PERIODS",
@@ -27,17 +30,17 @@ PAPER_PERIODS: Mapping[str, tuple[float, float]] = {"0-30s": (0.0, 30.0), "30-60
 """The two periods of the paper's Tables I and II, seconds."""
 
 
-def control_cost_rate(v, w, R) -> float:
+def control_cost_rate(v: Num, w: Num, R: Sequence[float]) -> Num:
     """Integrand of J_c: u^T R u for diagonal R = (R[0], R[1])."""
     return R[0] * v * v + R[1] * w * w
 
 
-def error_cost_rate(zx, zy, zt, Q) -> float:
+def error_cost_rate(zx: Num, zy: Num, zt: Num, Q: Sequence[float]) -> Num:
     """Integrand of J_e: z^T Q z for diagonal Q."""
     return Q[0] * zx * zx + Q[1] * zy * zy + Q[2] * zt * zt
 
 
-def period_integral(t, cumulative, period: tuple[float, float]) -> float:
+def period_integral(t: ArrayLike, cumulative: ArrayLike, period: tuple[float, float]) -> float:
     """Integral over ``period = (t0, t1)`` from a cumulative integral sampled at ``t``.
 
     Linear interpolation between samples; the period is clipped to the span
@@ -51,7 +54,9 @@ def period_integral(t, cumulative, period: tuple[float, float]) -> float:
     return float(np.interp(t1, t, c) - np.interp(t0, t, c))
 
 
-def settle_time(t, err_norm, threshold: float = 0.05) -> float | None:
+def settle_time(
+    t: Sequence[float] | FloatArray, err_norm: ArrayLike, threshold: float = 0.05
+) -> float | None:
     """First time after which ``err_norm`` stays below ``threshold`` to the end.
 
     Returns ``None`` if the last sample is not below the threshold (never
@@ -80,13 +85,13 @@ class CostAccumulator:
 
     __slots__ = ("R", "Q", "Jc", "Je", "_last_e")
 
-    def __init__(self, R, Q):
+    def __init__(self, R: Sequence[float], Q: Sequence[float]) -> None:
         self.R, self.Q = tuple(R), tuple(Q)
         self.Jc = 0.0
         self.Je = 0.0
         self._last_e: float | None = None
 
-    def add(self, dt: float, v: float, w: float, z) -> None:
+    def add(self, dt: float, v: float, w: float, z: Sequence[float]) -> None:
         """Account for ``dt`` seconds (must be finite and non-negative)."""
         if not (dt >= 0.0 and math.isfinite(dt)):
             raise ValueError(f"dt must be finite and non-negative, got {dt}")

@@ -20,8 +20,12 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
+from typing import Callable, Iterable, Sequence
 
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .ops import FloatArray
 from .plant import DiffDrive, Limits, unicycle_step
 from .reference import Trajectory
 
@@ -33,10 +37,14 @@ def guess_from_run(t: np.ndarray, u: np.ndarray, T: float, steps: int, limits: L
     limits = limits or Limits()
     ts = np.linspace(0.0, T, steps, endpoint=False)
     k = np.clip(np.searchsorted(t, ts, side="right") - 1, 0, len(u) - 1)
-    return np.r_[T, np.clip(u[k, 0], -limits.v_max, limits.v_max), np.clip(u[k, 1], -limits.w_max, limits.w_max)]
+    p: FloatArray = np.r_[T, np.clip(u[k, 0], -limits.v_max, limits.v_max),
+                          np.clip(u[k, 1], -limits.w_max, limits.w_max)]
+    return p
 
 
-def _final_error(P: np.ndarray, x0, ref_at, steps: int) -> np.ndarray:
+def _final_error(
+    P: FloatArray, x0: Sequence[float], ref_at: Callable[[FloatArray], FloatArray], steps: int
+) -> FloatArray:
     """Tracking error at the horizon for each row of parameters P (m, 2 steps + 1): (m, 3)."""
     T = P[:, 0]
     v, w = P[:, 1 : steps + 1], P[:, steps + 1 :]
@@ -55,8 +63,8 @@ def _final_error(P: np.ndarray, x0, ref_at, steps: int) -> np.ndarray:
 
 def min_reach_time(
     reference: Trajectory,
-    x0,
-    guesses,
+    x0: Sequence[float],
+    guesses: Iterable[ArrayLike],
     limits: Limits | None = None,
     drive: DiffDrive | None = None,
     tol: float = 0.05,
@@ -72,7 +80,7 @@ def min_reach_time(
     limits = limits or Limits()
     drive = drive or DiffDrive()
 
-    def ref_at(T):
+    def ref_at(T: FloatArray) -> FloatArray:
         out = np.empty((len(T), 3))
         for i, t in enumerate(T):
             s = reference.sample(float(t))
@@ -82,16 +90,19 @@ def min_reach_time(
     n = 2 * steps + 1
     h = 1e-6
 
-    def g(p):  # terminal constraint, >= 0 when inside the tolerance (with 2 % margin)
+    def g(p: FloatArray) -> float:
+        # terminal constraint, >= 0 when inside the tolerance (with 2 % margin)
         z = _final_error(p[None, :], x0, ref_at, steps)[0]
         return 0.98 * tol * tol - float(z @ z)
 
-    def g_jac(p):  # forward differences, all 2 steps + 1 perturbations in one vectorised pass
+    def g_jac(p: FloatArray) -> FloatArray:
+        # forward differences, all 2 steps + 1 perturbations in one vectorised pass
         P = np.repeat(p[None, :], n + 1, axis=0)
         P[1:] += np.eye(n) * h
         z = _final_error(P, x0, ref_at, steps)
         f = -np.sum(z * z, axis=1)
-        return (f[1:] - f[0]) / h
+        d: FloatArray = (f[1:] - f[0]) / h
+        return d
 
     cons = [{"type": "ineq", "fun": g, "jac": g_jac}]
     if limits.wheel_max is not None:  # wheel_max r - (+-v +- w b/2) >= 0 for each step and sign pair

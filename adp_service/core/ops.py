@@ -10,11 +10,22 @@ flow, and they skip work that would change nothing.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Union
 
 import numpy as np
+from numpy.typing import NDArray
 
-__all__ = ["Ops", "SCALAR", "NUMPY"]
+__all__ = ["Ops", "SCALAR", "NUMPY", "FloatArray", "Num", "Weights"]
+
+FloatArray = NDArray[np.float64]
+"""An array of float64: one entry per robot in the batch."""
+Num = Any
+"""A float, or (with ``ops=NUMPY``) a :data:`FloatArray`: the core's arithmetic runs on both.
+
+Typed ``Any`` because a union would make every ``+`` and ``math.cos`` an error; the
+tests hold the scalar and the array paths equal."""
+Weights = Union[tuple[float, ...], FloatArray]
+"""Critic weights: a tuple of floats for one robot, an array (n_weights, N) for a batch."""
 
 
 class Ops(NamedTuple):

@@ -7,13 +7,13 @@ wheel speeds in rad/s.
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, NamedTuple
+from typing import Annotated, NamedTuple
 
 import msgspec
 import numpy as np
 
 from .gains import Positive
-from .ops import SCALAR, Ops
+from .ops import SCALAR, Num, Ops
 
 __all__ = [
     "Pose2D",
@@ -33,7 +33,7 @@ class Pose2D(NamedTuple):
     theta: float
 
 
-def _sinc(a):
+def _sinc(a: Num) -> Num:
     if isinstance(a, np.ndarray):
         return np.sinc(a / math.pi)
     if abs(a) < 1e-4:
@@ -41,7 +41,7 @@ def _sinc(a):
     return math.sin(a) / a
 
 
-def unicycle_step(x, y, theta, v, w, dt):
+def unicycle_step(x: Num, y: Num, theta: Num, v: Num, w: Num, dt: Num) -> tuple[Num, Num, Num]:
     """Exact zero-order-hold step of the unicycle (1) over ``dt`` seconds.
 
     With v and w held constant the robot moves on an arc:
@@ -76,12 +76,12 @@ class DiffDrive(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only
     track_width: Positive = 0.230
     wheel_radius: Positive = 0.035
 
-    def to_wheels(self, v, w):
+    def to_wheels(self, v: Num, w: Num) -> tuple[Num, Num]:
         """Wheel speeds (left, right) in rad/s for body velocities v (m/s), w (rad/s)."""
         half = 0.5 * w * self.track_width
         return (v - half) / self.wheel_radius, (v + half) / self.wheel_radius
 
-    def from_wheels(self, w_left, w_right):
+    def from_wheels(self, w_left: Num, w_right: Num) -> tuple[Num, Num]:
         """Body velocities (v, w) for wheel speeds in rad/s."""
         r = self.wheel_radius
         return 0.5 * r * (w_right + w_left), r * (w_right - w_left) / self.track_width
@@ -117,22 +117,22 @@ class Saturated(NamedTuple):
     Floats from a scalar call, arrays of the input's shape from ``ops=NUMPY``.
     """
 
-    v: Any
-    w: Any
-    w_left: Any
-    w_right: Any
-    clipped: Any
+    v: Num
+    w: Num
+    w_left: Num
+    w_right: Num
+    clipped: Num
 
 
 _new = tuple.__new__  # builds a NamedTuple without its generated __new__ (faster, same object)
 
 
 def saturate(
-    v: Any,
-    w: Any,
+    v: Num,
+    w: Num,
     limits: Limits,
     drive: DiffDrive,
-    prev: tuple[Any, Any] | None = None,
+    prev: tuple[Num, Num] | None = None,
     dt: float | None = None,
     *,
     keep_arc: bool = False,
@@ -186,7 +186,8 @@ def saturate(
         k = ops.where(av > vm, vm / ops.maximum(av, 1e-300), 1.0)
         over = aw > wm
         if ops.any(over):
-            k = ops.where(over & (wm / ops.maximum(aw, 1e-300) < k), wm / ops.maximum(aw, 1e-300), k)
+            kw = wm / ops.maximum(aw, 1e-300)
+            k = ops.where(over & (kw < k), kw, k)
         v, w = v * k, w * k
     else:
         v = ops.clip(v, -vm, vm)

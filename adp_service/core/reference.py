@@ -15,6 +15,7 @@ import math
 from typing import NamedTuple, Protocol, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .plant import unicycle_step
 
@@ -83,7 +84,8 @@ class PiecewiseReference:
             raise ValueError("segment end times must be positive and increasing")
         self.segments = tuple(Segment(*s) for s in segments)
         self.breakpoints = tuple(ends[:-1])
-        starts = [tuple(float(c) for c in x0)]
+        x, y, th = (float(c) for c in x0)
+        starts: list[tuple[float, float, float]] = [(x, y, th)]
         t0 = 0.0
         for s in self.segments[:-1]:
             starts.append(unicycle_step(*starts[-1], s.v, s.w, s.t_end - t0))
@@ -183,9 +185,12 @@ class ProfileReference:
 
     breakpoints: tuple[float, ...] = ()
 
-    def __init__(self, t, x, y, theta, v, w):
+    def __init__(
+        self, t: ArrayLike, x: ArrayLike, y: ArrayLike, theta: ArrayLike, v: ArrayLike, w: ArrayLike
+    ) -> None:
         self.t = np.asarray(t, float)
-        self._cols = [np.asarray(c, float) for c in (x, y, np.unwrap(theta), v, w)]
+        th = np.unwrap(np.asarray(theta, float))
+        self._cols = [np.asarray(c, float) for c in (x, y, th, v, w)]
 
     def sample(self, t: float) -> RefSample:
         if t >= self.t[-1]:

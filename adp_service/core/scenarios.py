@@ -9,7 +9,7 @@ path to the field.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import Any, Callable, TypeVar
 
 import msgspec
 
@@ -18,6 +18,8 @@ from .metrics import PAPER_PERIODS
 from .reference import Trajectory, paper_exp_reference, paper_sim_reference
 
 __all__ = ["Scenario", "SCENARIOS", "get_scenario", "ParamsError", "apply_params", "merge_gains"]
+
+_G = TypeVar("_G", bound=msgspec.Struct)
 
 
 class Scenario(msgspec.Struct, frozen=True, kw_only=True):
@@ -30,7 +32,9 @@ class Scenario(msgspec.Struct, frozen=True, kw_only=True):
     adp: ADPGains
     bc: BCGains
     make_reference: Callable[[], Trajectory]
-    periods: dict = msgspec.field(default_factory=lambda: dict(PAPER_PERIODS))
+    periods: dict[str, tuple[float, float]] = msgspec.field(
+        default_factory=lambda: dict(PAPER_PERIODS)
+    )
     nh: NHGains = msgspec.field(default_factory=NHGains)
     """Gains of the variant adp_fxt_nh (not the paper's; the same in both scenarios)."""
 
@@ -74,12 +78,12 @@ class ParamsError(ValueError):
 
 
 class _Params(msgspec.Struct, forbid_unknown_fields=True):
-    adp: dict = {}
-    bc: dict = {}
-    nh: dict = {}
+    adp: dict[str, Any] = {}
+    bc: dict[str, Any] = {}
+    nh: dict[str, Any] = {}
 
 
-def merge_gains(base, override: dict, cls, table: str):
+def merge_gains(base: msgspec.Struct, override: dict[str, Any], cls: type[_G], table: str) -> _G:
     """``base`` with the fields of ``override`` replaced, validated whole as ``cls``."""
     try:
         return msgspec.convert({**msgspec.to_builtins(base), **override}, cls)

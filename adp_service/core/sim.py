@@ -7,9 +7,9 @@
   jump of the reference and every period boundary.
 * :func:`simulate_sampled` is the live loop: the controller runs at a fixed
   rate with zero-order hold (one :func:`~adp_service.core.step.control_step`
-  and one :func:`~adp_service.core.plant.saturate` a tick, as in the node), the weights are integrated at that rate, the
-  plant is integrated exactly between ticks, and saturation, pose noise and
-  latency are options.
+  and one :func:`~adp_service.core.plant.saturate` a tick, as in the node),
+  the weights are integrated at that rate, the plant is integrated exactly
+  between ticks, and saturation, pose noise and latency are options.
 
 Both return a :class:`SimResult`.  Pure computation, no I/O.
 """
@@ -18,15 +18,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .geometry import tracking_error
+from .geometry import Error, tracking_error
 from .laws import Law
 from .metrics import PAPER_PERIODS, error_cost_rate, period_integral, settle_time
 from .plant import DiffDrive, Limits, saturate, unicycle_step
-from .reference import Trajectory, hold_sample
+from .ops import FloatArray
+from .reference import RefSample, Trajectory, hold_sample
 from .step import control_step
 
 __all__ = ["SimResult", "simulate_sampled", "simulate_continuous", "SimulationDiverged"]
@@ -72,17 +73,20 @@ class SimResult:
     W: np.ndarray
     Jc: np.ndarray
     Je: np.ndarray
-    R: tuple
-    Q: tuple
+    R: tuple[float, ...]
+    Q: tuple[float, ...]
     diverged: bool = False
-    info: dict = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
 
     @property
-    def err_norm(self) -> np.ndarray:
+    def err_norm(self) -> FloatArray:
         """Euclidean norm of z at every sample (mixes metres and radians, as the paper's |z|)."""
-        return np.linalg.norm(self.z, axis=1)
+        n: FloatArray = np.linalg.norm(self.z, axis=1)
+        return n
 
-    def indexes(self, periods: Mapping[str, tuple[float, float]] = PAPER_PERIODS) -> dict:
+    def indexes(
+        self, periods: Mapping[str, tuple[float, float]] = PAPER_PERIODS
+    ) -> dict[str, tuple[float, float]]:
         """``{period: (J_c, J_e)}`` over the named periods."""
         return {
             k: (period_integral(self.t, self.Jc, p), period_integral(self.t, self.Je, p))
@@ -110,16 +114,16 @@ _HUGE = 1e6
 def simulate_sampled(
     law: Law,
     reference: Trajectory,
-    x0,
+    x0: Sequence[float],
     duration: float,
     rate: float = 100.0,
     *,
-    R=(2.0, 2.0),
-    Q=(10.0, 10.0, 10.0),
-    W0=None,
+    R: Sequence[float] = (2.0, 2.0),
+    Q: Sequence[float] = (10.0, 10.0, 10.0),
+    W0: Sequence[float] | None = None,
     limits: Limits | None = None,
     drive: DiffDrive | None = None,
-    noise_std=(0.0, 0.0, 0.0),
+    noise_std: Sequence[float] = (0.0, 0.0, 0.0),
     latency: float = 0.0,
     seed: int = 0,
 ) -> SimResult:
@@ -156,18 +160,19 @@ def simulate_sampled(
     drive = drive or DiffDrive()
     rng = np.random.default_rng(seed)
     noisy = any(s > 0 for s in noise_std)
-    noise = rng.normal(0.0, 1.0, size=(n, 3)) * np.asarray(noise_std) if noisy else None
+    noise_rows: list[list[float]] = (
+        (rng.normal(0.0, 1.0, size=(n, 3)) * np.asarray(noise_std)).tolist() if noisy else []
+    )
     W = tuple(law.initial_weights() if W0 is None else W0)
     nw = len(W)
 
-    noise_rows = noise.tolist() if noisy else None
     # History as Python lists of floats (the law then runs on floats, not
     # numpy scalars, which is twice as fast); arrays are built once at the end.
-    poses: list[tuple] = []
-    refs: list[tuple] = []
-    zs: list[tuple] = []
-    us: list[tuple] = []
-    Ws: list[tuple] = []
+    poses: list[tuple[float, float, float]] = []
+    refs: list[tuple[float, float, float]] = []
+    zs: list[tuple[float, float, float]] = []
+    us: list[tuple[float, float]] = []
+    Ws: list[tuple[float, ...]] = []
     Jcs: list[float] = []
     Jes: list[float] = []
     x, y, th = (float(c) for c in x0)
@@ -256,12 +261,12 @@ def simulate_sampled(
 def simulate_continuous(
     law: Law,
     reference: Trajectory,
-    x0,
+    x0: Sequence[float],
     duration: float,
     *,
-    R=(2.0, 2.0),
-    Q=(10.0, 10.0, 10.0),
-    W0=None,
+    R: Sequence[float] = (2.0, 2.0),
+    Q: Sequence[float] = (10.0, 10.0, 10.0),
+    W0: Sequence[float] | None = None,
     limits: Limits | None = None,
     drive: DiffDrive | None = None,
     periods: Mapping[str, tuple[float, float]] = PAPER_PERIODS,
@@ -293,7 +298,9 @@ def simulate_continuous(
     R0, R1 = R
     iw = slice(6, 6 + nw)
 
-    def control(s, tt):
+    def control(
+        s: FloatArray, tt: float
+    ) -> tuple[RefSample, Error, float, float, tuple[float, ...]]:
         x, y, th, xr, yr, thr = s[:6]
         r = reference.sample(tt)
         z = tracking_error(x, y, th, xr, yr, thr)
@@ -303,7 +310,7 @@ def simulate_continuous(
             v, w = sat.v, sat.w
         return r, z, v, w, dW
 
-    def rhs(tt, s):
+    def rhs(tt: float, s: FloatArray) -> FloatArray:
         r, z, v, w, dW = control(s, tt)
         th, thr = s[2], s[5]
         out = np.empty_like(s)

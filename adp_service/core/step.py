@@ -7,17 +7,18 @@ and the new weights come out.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
 from .geometry import Error, tracking_error
 from .laws import NUMPY, Law
+from .ops import FloatArray, Num
 
 __all__ = ["StepResult", "control_step", "batch_step", "euler"]
 
 
-def euler(W: tuple, dW: tuple, dt: float) -> tuple:
+def euler(W: tuple[float, ...], dW: tuple[float, ...], dt: float) -> tuple[float, ...]:
     """Forward-Euler step of the weights, ``W + dt dW`` (unrolled for the paper's six)."""
     if len(W) == 6:
         a, b, c, d, e, f = W
@@ -41,14 +42,21 @@ class StepResult(NamedTuple):
 
     v: float
     w: float
-    W: tuple
+    W: tuple[float, ...]
     z: Error
 
 
 _new = tuple.__new__  # builds a NamedTuple without its generated __new__ (faster, same object)
 
 
-def control_step(law: Law, pose, ref, W, dt: float, learn: bool = True) -> StepResult:
+def control_step(
+    law: Law,
+    pose: Sequence[float],
+    ref: Sequence[float],
+    W: tuple[float, ...],
+    dt: float,
+    learn: bool = True,
+) -> StepResult:
     """Run ``law`` once for robot ``pose`` (x, y, theta) and reference ``ref``.
 
     Parameters
@@ -77,7 +85,9 @@ def control_step(law: Law, pose, ref, W, dt: float, learn: bool = True) -> StepR
     return _new(StepResult, (v, w, W, z))
 
 
-def batch_step(law: Law, pose: np.ndarray, ref: np.ndarray, W: np.ndarray, dt: float):
+def batch_step(
+    law: Law, pose: Sequence[Num], ref: Sequence[Num], W: FloatArray, dt: float
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """The same step for N robots at once.
 
     Parameters

@@ -112,7 +112,8 @@ def test_loop_under_an_exact_unicycle_is_simulate_sampled(law, accel):
 
     rate = 128.0
     cfg = load_config(None)
-    cfg = msgspec.structs.replace(cfg, controller=msgspec.structs.replace(cfg.controller, rate_hz=rate))
+    ctl = msgspec.structs.replace(cfg.controller, rate_hz=rate)
+    cfg = msgspec.structs.replace(cfg, controller=ctl)
     robot = cfg.robots[0]
     if accel:
         robot = msgspec.structs.replace(robot, limits=Limits(a_max=2.0, alpha_max=8.0))

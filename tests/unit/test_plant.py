@@ -175,7 +175,8 @@ def test_saturate_keep_arc_scales_both_down_together():
     assert (s.v, s.w) == pytest.approx((0.7, PI)) and s.clipped
     s = saturate(0.3, 1.0, NO_WHEEL, DRIVE, keep_arc=True)
     assert (s.v, s.w, s.clipped) == (0.3, 1.0, False)
-    assert tuple(saturate(math.nan, 0.0, NO_WHEEL, DRIVE, keep_arc=True)) == (0.0, 0.0, 0.0, 0.0, True)
+    s = saturate(math.nan, 0.0, NO_WHEEL, DRIVE, keep_arc=True)
+    assert tuple(s) == (0.0, 0.0, 0.0, 0.0, True)
 
 
 @pytest.mark.parametrize("keep_arc", [False, True])
@@ -194,8 +195,8 @@ def test_saturate_on_arrays_is_the_scalar_element_wise(lim, keep_arc):
     prev[0][200:], prev[1][200:] = v[200:], w[200:]  # no change asked: no acceleration limit bites
     a = saturate(v, w, lim, DRIVE, prev, 0.01, keep_arc=keep_arc, ops=NUMPY)
     for k in range(400):
-        s = saturate(float(v[k]), float(w[k]), lim, DRIVE, (float(prev[0][k]), float(prev[1][k])), 0.01,
-                     keep_arc=keep_arc)
+        pk = (float(prev[0][k]), float(prev[1][k]))
+        s = saturate(float(v[k]), float(w[k]), lim, DRIVE, pk, 0.01, keep_arc=keep_arc)
         assert tuple(s) == (a.v[k], a.w[k], a.w_left[k], a.w_right[k], a.clipped[k]), k
     assert a.clipped[:4].all() and not a.v[:4].any()
     assert 0 < a.clipped.sum() < 400  # the sample has commands inside and outside the limits

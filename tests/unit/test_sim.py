@@ -303,7 +303,8 @@ def test_simulate_batch_robots_are_independent():
     sc = get_scenario("paper-exp")
     law = make_law("adp_fxt", sc.adp, sc.bc)
     x0 = np.array([sc.x0, (1.0, 0.4, 2.0), (0.2, -0.5, 0.3)])
-    b = simulate_batch(law, sc.make_reference(), x0, 20.0, limits=Limits(), periods={"all": (0, 20)})
+    b = simulate_batch(law, sc.make_reference(), x0, 20.0, limits=Limits(),
+                       periods={"all": (0, 20)})
     for i in range(3):
         s = simulate_sampled(law, sc.make_reference(), tuple(x0[i]), 20.0, limits=Limits())
         assert b.Je[i, 0] == pytest.approx(s.Je[-1], rel=1e-12), i
