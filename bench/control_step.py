@@ -11,12 +11,15 @@ Rows
 ----
 1. ``control_step``: one ADP fixed-time step for one robot with the paper-sim
    gains (tracking error + law + forward-Euler weight update), us; and the
-   same for the variant adp_fxt_nh, with its ratio to the faithful step.
+   same for the variant adp_fxt_nh, with its ratio to the faithful step;
+   and with the HJB critic (``critic = "hjb"``), alone and with its probing
+   signal (the step given the time), with their ratios to the paper's critic.
 2. The naive numpy version of the same step (tracking error with numpy
    arrays, ``matrix_form.adp_matrix``, numpy weight update), us, and the
    ratio naive / fast.
 3. ``batch_step`` over N = 1000 robots, us per robot, against a scalar loop of
-   ``control_step`` over the same 1000 robots.
+   ``control_step`` over the same 1000 robots; and the batch step with the HJB
+   critic and probing.
 4. ``simulate_sampled`` of the 60 s paper-sim scenario at 100 Hz for BC,
    ADP-UUB, ADP fixed-time and the variant (both with ``Limits()``:
    unsaturated the fixed-time law diverges at 100 Hz), s per run.
@@ -33,6 +36,7 @@ import sys
 import time
 from typing import Callable, NamedTuple
 
+import msgspec
 import numpy as np
 
 from adp_service.core import (
@@ -156,14 +160,32 @@ def bench_single(batches: int, per_batch: int) -> list[Row]:
         for _ in range(per_batch):
             control_step(variant, pose, ref, W, DT)
 
+    hjb_g = msgspec.structs.replace(gains, critic="hjb")
+    hjb = ADPFixedTime(hjb_g)
+    probed = ADPFixedTime(msgspec.structs.replace(hjb_g, probe_amp=(0.03, 0.06)))
+
+    def hjb_batch():
+        for _ in range(per_batch):
+            control_step(hjb, pose, ref, W, DT)
+
+    def probed_batch():
+        for _ in range(per_batch):
+            control_step(probed, pose, ref, W, DT, t=1.0)
+
     f = _timed(fast_batch, batches) / per_batch / 1e3
     nh = _timed(variant_batch, batches) / per_batch / 1e3
+    hj = _timed(hjb_batch, batches) / per_batch / 1e3
+    pr = _timed(probed_batch, batches) / per_batch / 1e3
     n = _timed(naive_batch, max(batches // 2, 5)) / per_batch / 1e3
     ratio = float(np.median(n) / np.median(f))
     return [
         _row("1 control_step, 1 robot (adp_fxt)", f, "us", 15.0),
         _row(f"  control_step, 1 robot ({VARIANT})", nh, "us", 15.0,
              f"variant/faithful = {np.median(nh) / np.median(f):.2f}x"),
+        _row("  control_step, 1 robot (adp_fxt, critic hjb)", hj, "us", 15.0,
+             f"hjb/paper critic = {np.median(hj) / np.median(f):.2f}x"),
+        _row("  control_step, 1 robot (critic hjb + probe)", pr, "us", 15.0,
+             f"hjb+probe/paper critic = {np.median(pr) / np.median(f):.2f}x"),
         _row("2 naive numpy step (baseline)", n, "us", None, f"naive/fast = {ratio:.1f}x"),
     ]
 
@@ -182,11 +204,16 @@ def bench_batch(batches: int, n_robots: int = 1000) -> list[Row]:
         for k in range(n_robots):
             control_step(law, poses[k], refs[k], Ws[k], DT)
 
+    g = msgspec.structs.replace(get_scenario("paper-sim").adp, critic="hjb", probe_amp=(0.03, 0.06))
+    hjb = ADPFixedTime(g)
     b = _timed(lambda: batch_step(law, pose, ref, W, DT), batches * 4) / n_robots / 1e3
+    bh = _timed(lambda: batch_step(hjb, pose, ref, W, DT, t=1.0), batches * 4) / n_robots / 1e3
     sc = _timed(scalar_loop, max(batches // 2, 5)) / n_robots / 1e3
     ratio = float(np.median(sc) / np.median(b))
     return [
         _row(f"3 batch_step, N={n_robots} (per robot)", b, "us", 1.0),
+        _row(f"  batch_step, N={n_robots}, critic hjb + probe", bh, "us", 1.0,
+             f"hjb+probe/paper = {np.median(bh) / np.median(b):.2f}x"),
         _row(f"  scalar loop, N={n_robots} (baseline)", sc, "us", None, f"loop/batch = {ratio:.1f}x"),
     ]
 

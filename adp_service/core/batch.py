@@ -97,7 +97,7 @@ def simulate_batch(
         if last:
             z = np.stack(tracking_error(x, y, th, r.x, r.y, r.theta))
         else:  # the step computes the error the costs need
-            v, w, W_next, z = batch_step(law, (x, y, th), r, W, dt)
+            v, w, W_next, z = batch_step(law, (x, y, th), r, W, dt, t=t)
         err = np.sqrt(z[0] ** 2 + z[1] ** 2 + z[2] ** 2)
         if k == 0:
             z0 = err.copy()

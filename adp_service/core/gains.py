@@ -56,6 +56,24 @@ class ADPGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=
         or ``W_i^3`` as the appendix's proof manipulates it ("elementwise").
     W0 : six floats
         Initial critic weights.
+    critic : "paper" or "hjb"
+        The critic's tuning law: the paper's (17) / (32) ("paper", default), or
+        normalised gradient descent on the HJB residual in the manner of
+        Vamvoudakis and Lewis (2010) ("hjb", not the paper's):
+        ``W' = -a sigma e / (nu + sigma^T sigma)^2`` with ``sigma = dphi (A + B u_hat)``
+        and ``e = sigma^T W + z^T Q z + u_hat^T R u_hat`` (Gamma, k1, k2 unused).
+    critic_rate : float
+        ``a`` of the "hjb" critic, 1/s.
+    critic_nu : float
+        ``nu`` of the "hjb" critic's normaliser (Vamvoudakis and Lewis: 1).
+    probe_amp : (float, float)
+        Amplitude of each sinusoid of the probing signal added to v (m/s) and
+        w (rad/s) for persistent excitation; (0, 0), the default, is no probing.
+        Applied by the core step when it is given the time (the simulators).
+    probe_freqs_v, probe_freqs_w : four floats each
+        Angular frequencies of the four probing sinusoids on v and on w, rad/s.
+    probe_until : float
+        The probing stops at this time, s.
     """
 
     R: Diag2 = (2.0, 2.0)
@@ -72,6 +90,13 @@ class ADPGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=
     q: OddInt = 19
     cube: Literal["norm", "elementwise"] = "norm"
     W0: tuple[Finite, Finite, Finite, Finite, Finite, Finite] = (0.0,) * 6
+    critic: Literal["paper", "hjb"] = "paper"
+    critic_rate: Positive = 100.0
+    critic_nu: Positive = 1.0
+    probe_amp: tuple[NonNegative, NonNegative] = (0.0, 0.0)
+    probe_freqs_v: tuple[Positive, Positive, Positive, Positive] = (1.0, 2.3, 4.1, 7.3)
+    probe_freqs_w: tuple[Positive, Positive, Positive, Positive] = (1.3, 3.1, 5.3, 8.9)
+    probe_until: NonNegative = 40.0
 
     def __post_init__(self) -> None:
         if self.p % 2 == 0 or self.q % 2 == 0:

@@ -19,12 +19,14 @@ transcribes the same laws with literal matrices; the tests hold the two equal.
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple, Protocol
 
 from .gains import ADPGains, BCGains, NHGains
 from .ops import NUMPY, SCALAR, Num, Ops, Weights
 
 __all__ = [
+    "Probe",
     "LawOutput",
     "Ops",
     "SCALAR",
@@ -64,11 +66,44 @@ _new = tuple.__new__  # builds a NamedTuple without its generated __new__ (faste
 
 
 
+class Probe:
+    """A probing signal for persistent excitation: sums of sinusoids added to v and w.
+
+    ``probe(t) = (a_v sum_k sin(f_k t), a_w sum_k sin(g_k t))`` for ``t < until``
+    (s), zero after; amplitudes in m/s and rad/s, frequencies in rad/s.  Pure.
+    """
+
+    __slots__ = ("amp", "freqs_v", "freqs_w", "until")
+
+    def __init__(self, amp: tuple[float, float], freqs_v: tuple[float, ...],
+                 freqs_w: tuple[float, ...], until: float) -> None:
+        self.amp, self.freqs_v, self.freqs_w, self.until = amp, freqs_v, freqs_w, until
+
+    @classmethod
+    def from_gains(cls, g: ADPGains) -> Probe | None:
+        """The probe the gains ask for, or None when both amplitudes are zero."""
+        if g.probe_amp[0] == 0.0 and g.probe_amp[1] == 0.0:
+            return None
+        return cls(g.probe_amp, g.probe_freqs_v, g.probe_freqs_w, g.probe_until)
+
+    def __call__(self, t: float) -> tuple[float, float]:
+        if not t < self.until:
+            return 0.0, 0.0
+        sin = math.sin
+        return (self.amp[0] * sum([sin(f * t) for f in self.freqs_v]),
+                self.amp[1] * sum([sin(f * t) for f in self.freqs_w]))
+
+    def __repr__(self) -> str:
+        return f"Probe({self.amp!r}, {self.freqs_v!r}, {self.freqs_w!r}, {self.until!r})"
+
+
 class Law(Protocol):
     """The common interface of every tracking law."""
 
     name: str
     n_weights: int
+    probe: Probe | None
+    """Probing signal the step adds to the command when it knows the time (None: none)."""
 
     def initial_weights(self) -> tuple[float, ...]:
         """Initial critic weights (empty for laws without a critic)."""
@@ -102,6 +137,12 @@ class _ADP:
         self._k1 = gains.k1
         self._k2 = gains.k2
         self._norm_cube = gains.cube == "norm"
+        self._hjb = gains.critic == "hjb"
+        self._a = gains.critic_rate
+        self._nu = gains.critic_nu
+        self._Q = gains.Q
+        self._R = gains.R
+        self.probe = Probe.from_gains(gains)
 
     def initial_weights(self) -> tuple[float, ...]:
         return tuple(self.gains.W0)
@@ -136,6 +177,8 @@ class _ADP:
         d = 1.0 / (1.0 + zx * zx)
         v = v_r * ops.cos(zt) + v_hat + h0 + (zx * zy * h1 + zy * h2) * d
         w = w_r + w_hat + (zx * h1 + h2) * d
+        if self._hjb:
+            return _new(LawOutput, (v, w, self._hjb_update(zx, zy, zt, v_r, w_r, W, v_hat, w_hat, ops)))
         # Weight update: s = B R^-1 B^T z = (zx/r1 - zy zt/r2, zx zt/r2, zt/r2), e = dphi s.
         s0 = zx * ir1 - zy * zt * ir2
         s1 = zx * zt * ir2
@@ -176,6 +219,38 @@ class _ADP:
                 G[5] * (e5 - (k1 + k2 * W5 * W5) * W5),
             )
         return _new(LawOutput, (v, w, dW))
+
+    def _hjb_update(
+        self, zx: Num, zy: Num, zt: Num, v_r: Num, w_r: Num, W: Weights, v_hat: Num, w_hat: Num,
+        ops: Ops,
+    ) -> tuple[Num, ...]:
+        """Critic "hjb": normalised gradient descent on the HJB residual (Vamvoudakis-Lewis 2010).
+
+        With the critic's greedy input u_hat = (v_hat, w_hat) of (16), the
+        error system (5) moves at ``zdot = A(z) + B(z) u_hat``; ``sigma = dphi
+        zdot`` and the HJB residual ``e = sigma^T W + z^T Q z + u_hat^T R u_hat``
+        (zero for the optimal value).  ``W' = -a sigma e / (nu + sigma^T sigma)^2``
+        is the gradient of ``e^2 / 2`` (u_hat minimises the Hamiltonian, so
+        ``de/dW = sigma``), normalised.  It does not see the input applied,
+        which only chooses the states the critic learns from.
+        """
+        W0, W1, W2, W3, W4, W5 = W
+        dx = w_r * zy - v_hat + zy * w_hat
+        dy = v_r * ops.sin(zt) - w_r * zx - zx * w_hat
+        dt = -w_hat
+        s0 = 2.0 * zx * dx
+        s1 = 2.0 * zy * dy
+        s2 = 2.0 * zt * dt
+        s3 = zy * dx + zx * dy
+        s4 = zt * dy + zy * dt
+        s5 = zt * dx + zx * dt
+        Q, R = self._Q, self._R
+        e = (s0 * W0 + s1 * W1 + s2 * W2 + s3 * W3 + s4 * W4 + s5 * W5
+             + Q[0] * zx * zx + Q[1] * zy * zy + Q[2] * zt * zt
+             + R[0] * v_hat * v_hat + R[1] * w_hat * w_hat)
+        m = self._nu + s0 * s0 + s1 * s1 + s2 * s2 + s3 * s3 + s4 * s4 + s5 * s5
+        c = -self._a * e / (m * m)
+        return (c * s0, c * s1, c * s2, c * s3, c * s4, c * s5)
 
 
 class ADPFixedTime(_ADP):
@@ -228,6 +303,7 @@ class ADPFixedTimeNH:
         self.gains = gains
         self.nh = nh or NHGains()
         self._base = ADPFixedTime(gains)
+        self.probe = self._base.probe
         self._kx = self.nh.kx
         self._kt = self.nh.ktheta
         self._ky_kt = self.nh.ky / self.nh.ktheta
@@ -254,6 +330,7 @@ class Backstepping:
 
     name = "bc"
     n_weights = 0
+    probe: Probe | None = None
 
     def __init__(self, gains: BCGains) -> None:
         self.gains = gains
@@ -286,6 +363,7 @@ class FeedForward:
 
     name = "feedforward"
     n_weights = 0
+    probe: Probe | None = None
 
     def initial_weights(self) -> tuple[float, ...]:
         return ()

@@ -200,9 +200,9 @@ def simulate_sampled(
             if noisy:
                 nx, ny, nt = noise_rows[k]
                 mx, my, mt = mx + nx, my + ny, mt + nt
-            v, w, W_next, _ = control_step(law, (mx, my, mt), r, W, dt)
+            v, w, W_next, _ = control_step(law, (mx, my, mt), r, W, dt, t=tk)
         else:  # the pose measured is the true one: the step's error is the true error
-            v, w, W_next, z = control_step(law, p, r, W, dt)
+            v, w, W_next, z = control_step(law, p, r, W, dt, t=tk)
         zx, zy, zt = z
         zs.append((zx, zy, zt))
         Ws.append(W)
@@ -305,6 +305,9 @@ def simulate_continuous(
         r = reference.sample(tt)
         z = tracking_error(x, y, th, xr, yr, thr)
         v, w, dW = law(z[0], z[1], z[2], r.v, r.w, tuple(s[iw]))
+        if law.probe is not None:
+            dv, dw = law.probe(tt)
+            v, w = v + dv, w + dw
         if limits is not None:
             sat = saturate(v, w, limits, drive)
             v, w = sat.v, sat.w
@@ -329,6 +332,7 @@ def simulate_continuous(
         {0.0, duration}
         | {b for b in reference.breakpoints if 0 < b < duration}
         | {p for per in periods.values() for p in per if 0 < p < duration}
+        | ({law.probe.until} if law.probe is not None and 0 < law.probe.until < duration else set())
     )
     n = int(round(duration * out_rate)) + 1
     t_grid = np.linspace(0.0, duration, n)

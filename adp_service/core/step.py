@@ -56,6 +56,7 @@ def control_step(
     W: tuple[float, ...],
     dt: float,
     learn: bool = True,
+    t: float | None = None,
 ) -> StepResult:
     """Run ``law`` once for robot ``pose`` (x, y, theta) and reference ``ref``.
 
@@ -74,19 +75,28 @@ def control_step(
         forward Euler, at the controller's own rate.
     learn : bool
         False freezes the weights (used while a pose is stale).
+    t : float or None
+        Trajectory time, s: with it, the law's probing signal (if any) is
+        added to the command; without it, no probing.
     """
     x, y, th = pose
     xr, yr, thr, v_r, w_r = ref
     z = tracking_error(x, y, th, xr, yr, thr)
     zx, zy, zt = z
     v, w, dW = law(zx, zy, zt, v_r, w_r, W)
+    if t is not None:
+        probe = law.probe
+        if probe is not None:
+            dv, dw = probe(t)
+            v, w = v + dv, w + dw
     if learn and dW:
         W = euler(W, dW, dt)
     return _new(StepResult, (v, w, W, z))
 
 
 def batch_step(
-    law: Law, pose: Sequence[Num], ref: Sequence[Num], W: FloatArray, dt: float
+    law: Law, pose: Sequence[Num], ref: Sequence[Num], W: FloatArray, dt: float,
+    t: float | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """The same step for N robots at once.
 
@@ -105,6 +115,9 @@ def batch_step(
     """
     z = tracking_error(pose[0], pose[1], pose[2], ref[0], ref[1], ref[2])
     v, w, dW = law(z[0], z[1], z[2], ref[3], ref[4], W, ops=NUMPY)
+    if t is not None and law.probe is not None:  # one probing signal for every robot
+        dv, dw = law.probe(t)
+        v, w = v + dv, w + dw
     n = W.shape[1]
     v = np.broadcast_to(v, (n,))  # a law may return a scalar where its input was one
     w = np.broadcast_to(w, (n,))

@@ -224,3 +224,29 @@ def test_ctrl_c_in_the_worst_case_search_keeps_the_monte_carlo(tmp_path):
     c = d["controllers"]["bc"]
     assert d["complete"] is False and c["runs"] == 200 and c["settled_fraction"] == 1.0
     assert all("max_searched" not in b for b in c["bins"]) and c["envelope"]["basis"] == "sampled"
+
+
+def test_critic_study_json_has_exactly_the_issues_keys(tmp_path):
+    from adp_service import study as sd
+    from adp_service.core.lqr import lqr_benchmark
+
+    sc = get_scenario("paper-exp")
+    assert sd.critic_reference(sc, "line") == (0.3, 0.0)
+    assert sd.critic_reference(sc, "circle") == (0.3, 0.4)
+    st = sd.run_critic(sc, "circle", starts=2, radius=0.05, duration=3.0)
+    d = sd.summarize_critic(st, cost_horizon=5.0)
+    j = sd.critic_json(d)
+    assert set(j) == {"reference", "W_star", "runs"} and j["reference"] == "circle"
+    assert j["W_star"] == pytest.approx(list(lqr_benchmark(0.3, 0.4, sc.adp.Q, sc.adp.R).W_star))
+    assert list(j["runs"]) == ["paper", "paper_probe", "hjb", "hjb_probe"]
+    for r in j["runs"].values():
+        assert set(r) == {"W_final", "rel_error_final", "residual_final", "cost_ratio"}
+        assert len(r["W_final"]) == 6 and r["cost_ratio"] > 0
+    # the starts have the asked error: the first tracking error of every run is z0
+    assert np.allclose(np.linalg.norm(st.z0, axis=1), 0.05)
+    assert st.gains["paper"].critic == "paper" and st.gains["hjb_probe"].critic == "hjb"
+    assert st.gains["hjb"].probe_amp == (0.0, 0.0) and st.gains["hjb_probe"].probe_amp == sd.CRITIC_PROBE
+    text = sd.format_critic(d)
+    assert all(n in text for n in j["runs"]) and "W*" in text
+    sd.plot_critic(st, d, tmp_path / "w.png")
+    assert (tmp_path / "w.png").stat().st_size > 1000
