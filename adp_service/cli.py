@@ -83,7 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
                                     "See docs/security.md.")
     ro.add_argument("router_config", metavar="FILE", help="router JSON5 file")
 
-    st = sub.add_parser("study", help="studies of the fixed-time claim and the critic: fixed-time, gains, rate, critic",
+    st = sub.add_parser("study",
+                        help="studies of the fixed-time claim and of the critic: "
+                        "fixed-time, gains, rate, critic",
                         description="Monte Carlo, gain and loop-rate studies of the three laws and the variant adp_fxt_nh.")
     ss = st.add_subparsers(dest="study", metavar="STUDY", required=True)
     f = ss.add_parser("fixed-time", help="settle time over random initial poses, per bin of initial error",
@@ -112,21 +114,32 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--grid", required=True, metavar="FILE", help="TOML: scenario, controller, mode, rate, saturate, and [grid] name = [values]")
     g.add_argument("--json", metavar="PATH", help="write the results as JSON")
     g.add_argument("--out", metavar="DIR", help="folder for the heat map (default out/gains)")
-    c = ss.add_parser("critic", help="what the critic learns: the paper's update and the HJB law against the "
-                      "Riccati solution W*")
-    c.add_argument("--scenario", default="paper-exp", help="whose gains: paper-sim or paper-exp (default paper-exp)")
-    c.add_argument("--reference", default="line", help="line (w_r = 0) or circle (the scenario's turn rate)")
+    c = ss.add_parser("critic", help="what the critic learns: the paper's update and the HJB law "
+                      "against the Riccati solution W*")
+    c.add_argument("--scenario", default="paper-exp",
+                   help="whose gains: paper-sim or paper-exp (default paper-exp)")
+    c.add_argument("--reference", default="line",
+                   help="line (w_r = 0) or circle (the scenario's turn rate)")
     c.add_argument("--starts", type=int, default=8, metavar="N", help="initial errors (default 8)")
     c.add_argument("--radius", type=_positive_float, default=0.05, metavar="R",
                    help="|z(0)| of every start, m and rad (default 0.05)")
-    c.add_argument("--duration", type=_positive_float, default=60.0, metavar="S", help="simulated s (default 60)")
-    c.add_argument("--rate", type=_positive_float, default=100.0, metavar="HZ", help="loop rate (default 100)")
-    c.add_argument("--saturate", action="store_true", help="saturate inputs to a Kobuki/QBot 3 base")
+    c.add_argument("--duration", type=_positive_float, default=60.0, metavar="S",
+                   help="simulated s (default 60)")
+    c.add_argument("--rate", type=_positive_float, default=100.0, metavar="HZ",
+                   help="loop rate (default 100)")
+    c.add_argument("--saturate", action="store_true",
+                   help="saturate inputs to a Kobuki/QBot 3 base")
     c.add_argument("--seed", type=int, default=0, help="seed of the initial errors (default 0)")
-    c.add_argument("--params", metavar="FILE", help="gains TOML ([adp] critic_rate, critic_nu, probe_*) as for "
-                   "reproduce")
+    c.add_argument("--params", metavar="FILE",
+                   help="gains TOML ([adp] critic_rate, vi_rate, probe_*) as for reproduce")
+    c.add_argument("--probe-until", type=float, metavar="S",
+                   help="switch the probing off at S s (default: the gains' probe_until, 40 s)")
+    c.add_argument("--with-improvement", action="store_true",
+                   help="also run the named improvement hjb_vi (value iteration): "
+                   "hjb_vi and hjb_vi_probe")
     c.add_argument("--json", metavar="PATH", help="write reference, W_star and runs as JSON")
-    c.add_argument("--out", metavar="DIR", help="folder for the weights plot (default out/critic-<reference>)")
+    c.add_argument("--out", metavar="DIR",
+                   help="folder for the weights plot (default out/critic-<reference>)")
     ra = ss.add_parser("rate", help="lowest loop rate that stays stable and within 5%% of continuous time")
     ra.add_argument("--scenario", default="paper-exp", help="paper-sim or paper-exp (default paper-exp)")
     ra.add_argument("--saturate", action="store_true", help="saturate inputs to a Kobuki/QBot 3 base")
@@ -335,8 +348,10 @@ def cmd_study(a) -> int:
             raise UsageError("--starts must be at least 1")
         json_path = _check_writable_file(a.json, "--json") if a.json else None
         out = _make_dir(a.out or f"out/critic-{a.reference}", "--out folder")
-        st = sd.run_critic(sc, a.reference, a.starts, a.radius, a.duration, a.rate, a.saturate, a.seed,
-                           progress=_Progress("critic"))
+        runs = sd.CRITIC_RUNS + (sd.CRITIC_IMPROVED if a.with_improvement else ())
+        st = sd.run_critic(sc, a.reference, a.starts, a.radius, a.duration, a.rate, a.saturate,
+                           a.seed, progress=_Progress("critic"), runs=runs,
+                           probe_until=a.probe_until)
         d = sd.summarize_critic(st)
         print(sd.format_critic(d))
         sd.plot_critic(st, d, out / "critic_weights.png")

@@ -701,6 +701,8 @@ def rate_check(name: str, sc: Scenario, rate: float, limits: Limits | None, tol:
 
 CRITIC_RUNS = ("paper", "paper_probe", "hjb", "hjb_probe")
 """The four runs of the critic study: each critic tuning law, without and with probing."""
+CRITIC_IMPROVED = ("hjb_vi", "hjb_vi_probe")
+"""The named improvement's runs (``--with-improvement``): value iteration on the HJB residual."""
 CRITIC_PROBE = (0.03, 0.06)
 """Probing amplitude per sinusoid (m/s on v, rad/s on w) when the gains set none."""
 
@@ -723,7 +725,7 @@ class CriticStudy(NamedTuple):
 
 
 def critic_reference(sc: Scenario, kind: str) -> tuple[float, float]:
-    """(v_r, w_r) of the study's reference: ``line`` (w_r = 0) or ``circle`` (the scenario's turn rate)."""
+    """(v_r, w_r) of the study's reference: ``line`` (w_r = 0) or ``circle`` (the scenario's)."""
     segs = sc.make_reference().segments
     v_r = segs[0].v
     if kind == "line":
@@ -758,6 +760,8 @@ def run_critic(
     seed: int = 0,
     probe_amp: tuple[float, float] | None = None,
     progress: Callable[[int, int], None] | None = None,
+    runs: Iterable[str] = CRITIC_RUNS,
+    probe_until: float | None = None,
 ) -> CriticStudy:
     """The proposed law (adp_fxt) with each critic, with and without probing, from small errors.
 
@@ -777,21 +781,29 @@ def run_critic(
     t = np.arange(n) / rate
     W, div, gains = {}, {}, {}
     done = 0
-    for name in CRITIC_RUNS:
-        critic, probed = name.split("_")[0], name.endswith("_probe")
-        g = msgspec.structs.replace(sc.adp, critic=critic, probe_amp=amp if probed else (0.0, 0.0))
+    runs = list(runs)
+    for name in runs:
+        critic, probed = name.removesuffix("_probe"), name.endswith("_probe")
+        g = msgspec.structs.replace(
+            sc.adp,
+            critic=critic,
+            probe_amp=amp if probed else (0.0, 0.0),
+            probe_until=sc.adp.probe_until if probe_until is None else probe_until,
+        )
         gains[name] = g
         law = make_law("adp_fxt", g, sc.bc)
         W[name] = np.full((starts, n, 6), np.nan)
         div[name] = np.zeros(starts, bool)
         for i, z in enumerate(z0):
             ref = PiecewiseReference((0.0, 0.0, 0.0), [Segment(duration, v_r, w_r)])
-            r = simulate_sampled(law, ref, _pose_for_error(z), duration, rate, R=g.R, Q=g.Q, limits=limits)
+            r = simulate_sampled(
+                law, ref, _pose_for_error(z), duration, rate, R=g.R, Q=g.Q, limits=limits
+            )
             W[name][i, : len(r.t)] = r.W
             div[name][i] = r.diverged
             done += 1
             if progress:
-                progress(done, starts * len(CRITIC_RUNS))
+                progress(done, starts * len(runs))
     return CriticStudy(sc.name, reference, v_r, w_r, rate, duration, saturate, z0, t, W, div, gains)
 
 
@@ -821,37 +833,82 @@ def summarize_critic(st: CriticStudy, every: float = 1.0, cost_horizon: float = 
     idx = np.arange(0, len(st.t), max(1, int(round(every * st.rate))))
     if idx[-1] != len(st.t) - 1:
         idx = np.append(idx, len(st.t) - 1)
-    lqr = sum(policy_cost("lqr", z, st.v_r, st.w_r, g0.Q, g0.R, K=sol.K, horizon=cost_horizon) for z in st.z0)
+    lqr = sum(
+        policy_cost("lqr", z, st.v_r, st.w_r, g0.Q, g0.R, K=sol.K, horizon=cost_horizon)
+        for z in st.z0
+    )
     runs, series = {}, {}
     for name, Wn in st.W.items():
-        rel = np.linalg.norm(Wn[:, idx] - Ws, axis=2) / nW  # (starts, len(idx)), NaN after divergence
-        res = np.array([[relative_hjb_residual(Wn[i, k], st.v_r, st.w_r, g0.Q, g0.R, 0.01)
-                         if np.all(np.isfinite(Wn[i, k])) else math.nan for k in idx]
-                        for i in range(len(st.z0))])
+        rel = (
+            np.linalg.norm(Wn[:, idx] - Ws, axis=2) / nW
+        )  # (starts, len(idx)), NaN after divergence
+        res = np.array(
+            [
+                [
+                    relative_hjb_residual(Wn[i, k], st.v_r, st.w_r, g0.Q, g0.R, 0.01)
+                    if np.all(np.isfinite(Wn[i, k]))
+                    else math.nan
+                    for k in idx
+                ]
+                for i in range(len(st.z0))
+            ]
+        )
         final = Wn[:, -1]
         bad = st.diverged[name] | ~np.all(np.isfinite(final), axis=1)
-        cost = (math.inf if bad.any() else
-                sum(policy_cost("critic", z, st.v_r, st.w_r, g0.Q, g0.R, W=final[i], horizon=cost_horizon)
-                    for i, z in enumerate(st.z0)))
+        cost = (
+            math.inf
+            if bad.any()
+            else sum(
+                policy_cost(
+                    "critic", z, st.v_r, st.w_r, g0.Q, g0.R, W=final[i], horizon=cost_horizon
+                )
+                for i, z in enumerate(st.z0)
+            )
+        )
         runs[name] = {
-            "W_final": [_finite_or_none(x) for x in np.nanmean(final, axis=0)] if not bad.all() else None,
+            "W_final": [_finite_or_none(x) for x in np.nanmean(final, axis=0)]
+            if not bad.all()
+            else None,
             "rel_error_final": None if bad.any() else float(np.max(rel[:, -1])),
             "residual_final": None if bad.any() else float(np.max(res[:, -1])),
             "cost_ratio": _finite_or_none(cost / lqr),
         }
-        series[name] = {"t": st.t[idx].tolist(), "rel_error_mean": np.nanmean(rel, axis=0).tolist(),
-                        "rel_error_max": np.max(rel, axis=0).tolist(),
-                        "residual_mean": np.nanmean(res, axis=0).tolist(),
-                        "diverged": int(st.diverged[name].sum())}
-    return {"reference": st.reference, "W_star": [float(x) for x in Ws], "runs": runs,
-            "_series": series, "_lqr": {"P": sol.P.tolist(), "K": sol.K.tolist(), "poles": [
-                [float(p.real), float(p.imag)] for p in sol.poles], "cost": lqr},
-            "_setup": {"scenario": st.scenario, "v_r": st.v_r, "w_r": st.w_r, "rate_hz": st.rate,
-                       "duration_s": st.duration, "saturate": st.saturate, "starts": len(st.z0),
-                       "radius": float(np.linalg.norm(st.z0[0])), "cost_horizon_s": cost_horizon,
-                       "probe_amp": list(st.gains["hjb_probe"].probe_amp),
-                       "probe_until_s": st.gains["hjb_probe"].probe_until,
-                       "critic_rate": st.gains["hjb"].critic_rate, "critic_nu": st.gains["hjb"].critic_nu}}
+        series[name] = {
+            "t": st.t[idx].tolist(),
+            "rel_error_mean": np.nanmean(rel, axis=0).tolist(),
+            "rel_error_max": np.max(rel, axis=0).tolist(),
+            "residual_mean": np.nanmean(res, axis=0).tolist(),
+            "diverged": int(st.diverged[name].sum()),
+        }
+    return {
+        "reference": st.reference,
+        "W_star": [float(x) for x in Ws],
+        "runs": runs,
+        "_series": series,
+        "_lqr": {
+            "P": sol.P.tolist(),
+            "K": sol.K.tolist(),
+            "poles": [[float(p.real), float(p.imag)] for p in sol.poles],
+            "cost": lqr,
+        },
+        "_setup": {
+            "scenario": st.scenario,
+            "v_r": st.v_r,
+            "w_r": st.w_r,
+            "rate_hz": st.rate,
+            "duration_s": st.duration,
+            "saturate": st.saturate,
+            "starts": len(st.z0),
+            "radius": float(np.linalg.norm(st.z0[0])),
+            "cost_horizon_s": cost_horizon,
+            "probe_amp": list(max((g.probe_amp for g in st.gains.values()), key=sum)),
+            "probe_until_s": g0.probe_until,
+            "critic_rate": g0.critic_rate,
+            "critic_nu": g0.critic_nu,
+            "vi_rate": g0.vi_rate,
+            "vi_nu": g0.vi_nu,
+        },
+    }
 
 
 def critic_json(d: dict) -> dict:
@@ -860,28 +917,35 @@ def critic_json(d: dict) -> dict:
 
 
 def format_critic(d: dict) -> str:
-    """Table: W*, and per run the weight error and residual over time, the final weights and costs."""
+    """Table: W*, and per run the weight error and residual over time, final weights and costs."""
     s, ser = d["_setup"], d["_series"]
 
     def f(x, w=9, p=3):
         return ("-" if x is None else (f"{x:.{p}g}" if abs(x) < 1e4 else f"{x:.2e}")).rjust(w)
 
+    poles = ", ".join(f"{a:.3g}{b:+.3g}j" if b else f"{a:.3g}" for a, b in d["_lqr"]["poles"])
     lines = [
         f"{s['scenario']} gains, {d['reference']} (v_r {s['v_r']:g} m/s, w_r {s['w_r']:g} rad/s), "
-        f"{s['starts']} starts |z(0)| = {s['radius']:g}, {s['duration_s']:g} s at {s['rate_hz']:g} Hz"
-        f"{', saturated' if s['saturate'] else ''}",
-        f"probing: {s['probe_amp'][0]:g} m/s and {s['probe_amp'][1]:g} rad/s per sinusoid, off after "
-        f"{s['probe_until_s']:g} s; hjb critic a = {s['critic_rate']:g}, nu = {s['critic_nu']:g}",
+        f"{s['starts']} starts |z(0)| = {s['radius']:g}, {s['duration_s']:g} s at "
+        f"{s['rate_hz']:g} Hz{', saturated' if s['saturate'] else ''}",
+        f"probing: {s['probe_amp'][0]:g} m/s and {s['probe_amp'][1]:g} rad/s per sinusoid, off "
+        f"after {s['probe_until_s']:g} s; hjb critic a = {s['critic_rate']:g}, "
+        f"nu = {s['critic_nu']:g}"
+        + (f"; hjb_vi a = {s['vi_rate']:g}, nu = {s['vi_nu']:g}" if "hjb_vi" in d["runs"] else ""),
         "W* (LQR of the linearised error system, Q, R of the gains): "
         + ", ".join(f"{w:.4g}" for w in d["W_star"]),
-        f"closed-loop LQR poles: {', '.join(f'{a:.3g}{b:+.3g}j' if b else f'{a:.3g}' for a, b in d['_lqr']['poles'])}"
-        f" 1/s; policy cost over {s['cost_horizon_s']:g} s, summed over the starts: LQR {d['_lqr']['cost']:.4g}",
+        f"closed-loop LQR poles: {poles} 1/s; policy cost over {s['cost_horizon_s']:g} s, "
+        f"summed over the starts: LQR {d['_lqr']['cost']:.4g}",
         "",
-        "rel error |W - W*| / |W*|, worst start, at t (s); residual: relative HJB residual, worst start",
+        "rel error |W - W*| / |W*|, worst start, at t (s); residual: relative HJB residual, "
+        "worst start",
     ]
     marks = [10.0, 20.0, 30.0, 45.0, s["duration_s"]]
-    head = f"{'run':<12}" + "".join(f"{'t=' + format(m, 'g'):>9}" for m in marks) + \
-        f"{'residual':>10}{'cost/LQR':>11}  W_final (mean over starts)"
+    head = (
+        f"{'run':<12}"
+        + "".join(f"{'t=' + format(m, 'g'):>9}" for m in marks)
+        + f"{'residual':>10}{'cost/LQR':>11}  W_final (mean over starts)"
+    )
     lines += [head, "-" * len(head)]
     for name, r in d["runs"].items():
         t = np.array(ser[name]["t"])
@@ -889,9 +953,14 @@ def format_critic(d: dict) -> str:
         row = [rel[int(np.argmin(np.abs(t - m)))] for m in marks]
         Wf = r["W_final"]
         lines.append(
-            f"{name:<12}" + "".join(f(x) for x in row) + f(r["residual_final"], 10) + f(r["cost_ratio"], 11)
-            + "  " + ("-" if Wf is None else "[" + ", ".join(f"{w:.3g}" for w in Wf) + "]")
-            + (f"  DIVERGED {ser[name]['diverged']}/{s['starts']}" if ser[name]["diverged"] else ""))
+            f"{name:<12}"
+            + "".join(f(x) for x in row)
+            + f(r["residual_final"], 10)
+            + f(r["cost_ratio"], 11)
+            + "  "
+            + ("-" if Wf is None else "[" + ", ".join(f"{w:.3g}" for w in Wf) + "]")
+            + (f"  DIVERGED {ser[name]['diverged']}/{s['starts']}" if ser[name]["diverged"] else "")
+        )
     return "\n".join(lines)
 
 
@@ -902,7 +971,14 @@ def plot_critic(st: CriticStudy, d: dict, path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = ["W1 (z_x^2)", "W2 (z_y^2)", "W3 (z_th^2)", "W4 (z_x z_y)", "W5 (z_y z_th)", "W6 (z_x z_th)"]
+    names = [
+        "W1 (z_x^2)",
+        "W2 (z_y^2)",
+        "W3 (z_th^2)",
+        "W4 (z_x z_y)",
+        "W5 (z_y z_th)",
+        "W6 (z_x z_th)",
+    ]
     fig, axs = plt.subplots(2, 3, figsize=(12, 6), sharex=True)
     for j, ax in enumerate(axs.flat):
         for name, Wn in st.W.items():
@@ -913,8 +989,11 @@ def plot_critic(st: CriticStudy, d: dict, path) -> None:
     for ax in axs[1]:
         ax.set_xlabel("t (s)")
     axs[0, 0].legend(fontsize=7)
-    fig.suptitle(f"{st.scenario} gains, {st.reference}: critic weights (mean over {len(st.z0)} starts) "
-                 f"against W*", fontsize=10)
+    fig.suptitle(
+        f"{st.scenario} gains, {st.reference}: critic weights (mean over {len(st.z0)} starts) "
+        f"against W*",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -56,16 +56,23 @@ class ADPGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=
         or ``W_i^3`` as the appendix's proof manipulates it ("elementwise").
     W0 : six floats
         Initial critic weights.
-    critic : "paper" or "hjb"
+    critic : "paper", "hjb" or "hjb_vi"
         The critic's tuning law: the paper's (17) / (32) ("paper", default), or
         normalised gradient descent on the HJB residual in the manner of
         Vamvoudakis and Lewis (2010) ("hjb", not the paper's):
         ``W' = -a sigma e / (nu + sigma^T sigma)^2`` with ``sigma = dphi (A + B u_hat)``
-        and ``e = sigma^T W + z^T Q z + u_hat^T R u_hat`` (Gamma, k1, k2 unused).
+        and ``e = sigma^T W + z^T Q z + u_hat^T R u_hat`` (Gamma, k1, k2 unused);
+        or ("hjb_vi", a named improvement on "hjb") value iteration on the
+        same residual, ``W' = a phi e / (nu + phi^T phi)`` with ``a = vi_rate``,
+        ``nu = vi_nu``: near z = 0 this is the Riccati differential equation
+        seen through the basis, which climbs from W = 0 to the stabilising
+        solution (while the probing keeps every direction excited).
     critic_rate : float
         ``a`` of the "hjb" critic, 1/s.
     critic_nu : float
-        ``nu`` of the "hjb" critic's normaliser (Vamvoudakis and Lewis: 1).
+        ``nu`` of its normaliser (Vamvoudakis and Lewis: 1).
+    vi_rate, vi_nu : float
+        ``a`` (1/s) and ``nu`` of the "hjb_vi" critic.
     probe_amp : (float, float)
         Amplitude of each sinusoid of the probing signal added to v (m/s) and
         w (rad/s) for persistent excitation; (0, 0), the default, is no probing.
@@ -90,9 +97,11 @@ class ADPGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=
     q: OddInt = 19
     cube: Literal["norm", "elementwise"] = "norm"
     W0: tuple[Finite, Finite, Finite, Finite, Finite, Finite] = (0.0,) * 6
-    critic: Literal["paper", "hjb"] = "paper"
+    critic: Literal["paper", "hjb", "hjb_vi"] = "paper"
     critic_rate: Positive = 100.0
     critic_nu: Positive = 1.0
+    vi_rate: Positive = 1.0
+    vi_nu: Positive = 1e-12
     probe_amp: tuple[NonNegative, NonNegative] = (0.0, 0.0)
     probe_freqs_v: tuple[Positive, Positive, Positive, Positive] = (1.0, 2.3, 4.1, 7.3)
     probe_freqs_w: tuple[Positive, Positive, Positive, Positive] = (1.3, 3.1, 5.3, 8.9)

@@ -137,9 +137,10 @@ class _ADP:
         self._k1 = gains.k1
         self._k2 = gains.k2
         self._norm_cube = gains.cube == "norm"
-        self._hjb = gains.critic == "hjb"
-        self._a = gains.critic_rate
-        self._nu = gains.critic_nu
+        self._hjb = gains.critic != "paper"
+        self._vi = gains.critic == "hjb_vi"
+        self._a = gains.vi_rate if self._vi else gains.critic_rate
+        self._nu = gains.vi_nu if self._vi else gains.critic_nu
         self._Q = gains.Q
         self._R = gains.R
         self.probe = Probe.from_gains(gains)
@@ -178,7 +179,8 @@ class _ADP:
         v = v_r * ops.cos(zt) + v_hat + h0 + (zx * zy * h1 + zy * h2) * d
         w = w_r + w_hat + (zx * h1 + h2) * d
         if self._hjb:
-            return _new(LawOutput, (v, w, self._hjb_update(zx, zy, zt, v_r, w_r, W, v_hat, w_hat, ops)))
+            dW_hjb = self._hjb_update(zx, zy, zt, v_r, w_r, W, v_hat, w_hat, ops)
+            return _new(LawOutput, (v, w, dW_hjb))
         # Weight update: s = B R^-1 B^T z = (zx/r1 - zy zt/r2, zx zt/r2, zt/r2), e = dphi s.
         s0 = zx * ir1 - zy * zt * ir2
         s1 = zx * zt * ir2
@@ -248,6 +250,10 @@ class _ADP:
         e = (s0 * W0 + s1 * W1 + s2 * W2 + s3 * W3 + s4 * W4 + s5 * W5
              + Q[0] * zx * zx + Q[1] * zy * zy + Q[2] * zt * zt
              + R[0] * v_hat * v_hat + R[1] * w_hat * w_hat)
+        if self._vi:  # "hjb_vi": W' = a phi e / (nu + |phi|^2)
+            p0, p1, p2, p3, p4, p5 = zx * zx, zy * zy, zt * zt, zx * zy, zy * zt, zx * zt
+            c = self._a * e / (self._nu + p0 * p0 + p1 * p1 + p2 * p2 + p3 * p3 + p4 * p4 + p5 * p5)
+            return (c * p0, c * p1, c * p2, c * p3, c * p4, c * p5)
         m = self._nu + s0 * s0 + s1 * s1 + s2 * s2 + s3 * s3 + s4 * s4 + s5 * s5
         c = -self._a * e / (m * m)
         return (c * s0, c * s1, c * s2, c * s3, c * s4, c * s5)

@@ -106,7 +106,10 @@ def linearise(v_r: float, w_r: float) -> tuple[FloatArray, FloatArray]:
 
 
 def w_star(P: FloatArray) -> FloatArray:
-    """Critic weights of ``z^T P z`` in the basis order of (14): (P11, P22, P33, 2P12, 2P23, 2P13)."""
+    """Critic weights of ``z^T P z`` in the basis order of (14).
+
+    ``(P11, P22, P33, 2 P12, 2 P23, 2 P13)``.
+    """
     return np.array([P[0, 0], P[1, 1], P[2, 2], 2 * P[0, 1], 2 * P[1, 2], 2 * P[0, 2]])
 
 
@@ -135,17 +138,19 @@ def lqr_benchmark(
     A, B = linearise(v_r, w_r)
     bad = [s for s in _uncontrollable_modes(A, B) if s.real >= -1e-12]
     if bad:
+        modes = ", ".join(f"{s.real:g}" for s in bad)
         raise NotStabilisable(
             f"the error system linearised for v_r={v_r:g} m/s, w_r={w_r:g} rad/s has the "
-            f"uncontrollable mode(s) {', '.join(f'{s.real:g}' for s in bad)}: B cannot reach z_y and "
-            "the drift that would (v_r z_theta, w_r z_x) is zero; no LQR solution exists"
+            f"uncontrollable mode(s) {modes}: B cannot reach z_y and the drift that would "
+            "(v_r z_theta, w_r z_x) is zero; no LQR solution exists"
         )
     Qm, Rm = np.diag(np.asarray(Q, float)), np.diag(np.asarray(R, float))
     P = np.asarray(solve_continuous_are(A, B, Qm, Rm), float)
     P = 0.5 * (P + P.T)
     K = np.linalg.solve(Rm, B.T @ P)
-    return LQRSolution(float(v_r), float(w_r), A, B, Qm, Rm, P, K, w_star(P),
-                       np.linalg.eigvals(A - B @ K))
+    return LQRSolution(
+        float(v_r), float(w_r), A, B, Qm, Rm, P, K, w_star(P), np.linalg.eigvals(A - B @ K)
+    )
 
 
 def critic_input(z: ZLike, W: ZLike, R: ZLike) -> FloatArray:
@@ -180,9 +185,12 @@ def residual_states(radius: float = 0.05) -> FloatArray:
     return out
 
 
-
 def relative_hjb_residual(
-    W: Sequence[float], v_r: float, w_r: float, Q: Sequence[float], R: Sequence[float],
+    W: Sequence[float],
+    v_r: float,
+    w_r: float,
+    Q: Sequence[float],
+    R: Sequence[float],
     radius: float = 0.05,
 ) -> float:
     """RMS HJB residual over :func:`residual_states` relative to the RMS of ``z^T Q z`` there.
@@ -243,8 +251,14 @@ def policy_cost(
         out[3] = float(Qa @ (z * z) + Ra @ (u * u))
         return out
 
-    sol = solve_ivp(rhs, (0.0, horizon), np.r_[np.asarray(z0, float), 0.0], method="LSODA",
-                    rtol=1e-9, atol=1e-12)
+    sol = solve_ivp(
+        rhs,
+        (0.0, horizon),
+        np.r_[np.asarray(z0, float), 0.0],
+        method="LSODA",
+        rtol=1e-9,
+        atol=1e-12,
+    )
     if sol.status < 0 or not np.all(np.isfinite(sol.y[:, -1])):
         return math.inf
     return float(sol.y[3, -1])

@@ -1,4 +1,4 @@
-"""The benchmark of truth for the critic: linearisation, Riccati solution, W*, and the HJB critic."""
+"""The benchmark of truth for the critic: linearisation, Riccati solution, W*, the HJB critic."""
 
 import math
 
@@ -6,7 +6,15 @@ import msgspec
 import numpy as np
 import pytest
 
-from adp_service.core import ADPFixedTime, ADPGains, NUMPY, SCALAR, batch_step, control_step, make_law
+from adp_service.core import (
+    ADPFixedTime,
+    ADPGains,
+    NUMPY,
+    SCALAR,
+    batch_step,
+    control_step,
+    make_law,
+)
 from adp_service.core.geometry import A_matrix, B_matrix, basis, basis_jacobian
 from adp_service.core.laws import Probe
 from adp_service.core.lqr import (
@@ -30,11 +38,15 @@ def test_linearisation_is_the_jacobian_of_the_nonlinear_error_dynamics(v_r, w_r)
     z0, u0 = np.zeros(3), np.zeros(2)
     for j in range(3):
         dz = np.eye(3)[j] * h
-        col = (error_dynamics(z0 + dz, u0, v_r, w_r) - error_dynamics(z0 - dz, u0, v_r, w_r)) / (2 * h)
+        col = (error_dynamics(z0 + dz, u0, v_r, w_r) - error_dynamics(z0 - dz, u0, v_r, w_r)) / (
+            2 * h
+        )
         assert col == pytest.approx(A[:, j], abs=1e-9), j
     for j in range(2):
         du = np.eye(2)[j] * h
-        col = (error_dynamics(z0, u0 + du, v_r, w_r) - error_dynamics(z0, u0 - du, v_r, w_r)) / (2 * h)
+        col = (error_dynamics(z0, u0 + du, v_r, w_r) - error_dynamics(z0, u0 - du, v_r, w_r)) / (
+            2 * h
+        )
         assert col == pytest.approx(B[:, j], abs=1e-9), j
     # error_dynamics is (5) as geometry.py transcribes it, away from zero too
     rng = np.random.default_rng(1)
@@ -111,10 +123,19 @@ def test_the_hjb_residual_of_w_star_vanishes_faster_than_the_cost():
     assert relative_hjb_residual(0.5 * s.W_star, 0.3, 0.4, Q, R, 0.001) > 0.1
 
 
-# --------------------------------------------------------------------------- the HJB critic in the law
+# ---------------------------------------------------------------------- the HJB critic in the law
 
-HJB = ADPGains(R=(1.7, 2.9), Q=(3.0, 5.0, 7.0), critic="hjb", critic_rate=7.0, critic_nu=0.3,
-               lam=(0.3, 0.7, 1.1), mu=(1.3, 0.2, 0.9), alpha=(0.4, 0.8, 0.6), beta=(2.0, 3.0, 5.0))
+HJB = ADPGains(
+    R=(1.7, 2.9),
+    Q=(3.0, 5.0, 7.0),
+    critic="hjb",
+    critic_rate=7.0,
+    critic_nu=0.3,
+    lam=(0.3, 0.7, 1.1),
+    mu=(1.3, 0.2, 0.9),
+    alpha=(0.4, 0.8, 0.6),
+    beta=(2.0, 3.0, 5.0),
+)
 
 
 def _hjb_oracle(g, z, v_r, w_r, W):
@@ -201,10 +222,16 @@ def test_the_step_adds_the_probe_only_when_it_knows_the_time():
 
 
 def test_critic_and_probe_come_from_an_adp_gains_file():
-    sc = apply_params(get_scenario("paper-exp"),
-                      '[adp]\ncritic = "hjb"\ncritic_rate = 50.0\nprobe_amp = [0.02, 0.04]\nprobe_until = 20.0\n')
+    sc = apply_params(
+        get_scenario("paper-exp"),
+        '[adp]\ncritic = "hjb"\ncritic_rate = 50.0\nprobe_amp = [0.02, 0.04]\nprobe_until = 20.0\n',
+    )
     assert (sc.adp.critic, sc.adp.critic_rate, sc.adp.probe_amp, sc.adp.probe_until) == (
-        "hjb", 50.0, (0.02, 0.04), 20.0)
+        "hjb",
+        50.0,
+        (0.02, 0.04),
+        20.0,
+    )
     assert sc.adp.lam == get_scenario("paper-exp").adp.lam
     law = make_law("adp_fxt", sc.adp, sc.bc)
     assert law.probe is not None and law.probe.until == 20.0
@@ -213,3 +240,30 @@ def test_critic_and_probe_come_from_an_adp_gains_file():
     with pytest.raises(ParamsError, match=r"\$\.adp\.probe_amp"):
         apply_params(get_scenario("paper-exp"), "[adp]\nprobe_amp = [-0.1, 0.0]\n")
     assert ADPGains().critic == "paper" and SCALAR is not None
+
+
+def test_hjb_vi_critic_is_value_iteration_along_the_basis():
+    g = msgspec.structs.replace(HJB, critic="hjb_vi", vi_rate=3.0, vi_nu=1e-9)
+    law = ADPFixedTime(g)
+    rng = np.random.default_rng(6)
+    for _ in range(10):
+        z, W = rng.normal(0, 0.3, 3), rng.normal(0, 2.0, 6)
+        e = hjb_residual(W, z, 0.3, 0.2, g.Q, g.R)
+        phi = basis(z)
+        want = g.vi_rate * phi * e / (g.vi_nu + phi @ phi)
+        assert law(*z, 0.3, 0.2, tuple(W)).dW == pytest.approx(want, rel=1e-10, abs=1e-15)
+        arr = law(*(np.array([c]) for c in z), 0.3, 0.2, W[:, None], ops=NUMPY)
+        assert [float(d[0]) for d in arr.dW] == pytest.approx(want, rel=1e-10, abs=1e-15)
+
+
+def test_hjb_vi_mean_flow_near_zero_is_the_riccati_ode():
+    # For a linear error e = z^T Ric(P) z, the update averaged over isotropic directions moves
+    # the weights along Ric(P) in the basis: from W = 0 it climbs towards W*, never away.
+    s = lqr_benchmark(0.3, 0.0)
+    g = msgspec.structs.replace(get_scenario("paper-exp").adp, critic="hjb_vi")
+    law = ADPFixedTime(g)
+    rng = np.random.default_rng(7)
+    Z = rng.normal(size=(4000, 3)) * 1e-4
+    mean = np.mean([law(*z, 0.3, 0.0, (0.0,) * 6).dW for z in Z], axis=0)
+    assert mean[0] > 0 and mean[1] > 0 and mean[2] > 0  # W = 0: Ric = Q > 0 on the diagonal
+    assert np.dot(mean, s.W_star) > 0

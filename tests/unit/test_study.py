@@ -245,7 +245,8 @@ def test_critic_study_json_has_exactly_the_issues_keys(tmp_path):
     # the starts have the asked error: the first tracking error of every run is z0
     assert np.allclose(np.linalg.norm(st.z0, axis=1), 0.05)
     assert st.gains["paper"].critic == "paper" and st.gains["hjb_probe"].critic == "hjb"
-    assert st.gains["hjb"].probe_amp == (0.0, 0.0) and st.gains["hjb_probe"].probe_amp == sd.CRITIC_PROBE
+    assert st.gains["hjb"].probe_amp == (0.0, 0.0)
+    assert st.gains["hjb_probe"].probe_amp == sd.CRITIC_PROBE
     text = sd.format_critic(d)
     assert all(n in text for n in j["runs"]) and "W*" in text
     sd.plot_critic(st, d, tmp_path / "w.png")
