@@ -240,7 +240,8 @@ def envelope(bins: list[dict], tol: float = ENVELOPE_TOL, key: str = "max") -> d
 
 def bin_edges(st: FixedTimeStudy) -> np.ndarray:
     """The N_BINS + 1 edges of the |z(0)| bins: equal widths from 0 to the largest |z(0)| of any controller."""
-    allz = np.concatenate([z for z in st.z0.values() if z.size]) if st.z0 else np.zeros(0)
+    done = [z for z in st.z0.values() if z.size]  # none when interrupted before the first chunk
+    allz = np.concatenate(done) if done else np.zeros(0)
     return np.linspace(0.0, float(allz.max()) if allz.size else 1.0, N_BINS + 1)
 
 

@@ -251,3 +251,15 @@ def test_critic_study_json_has_exactly_the_issues_keys(tmp_path):
     assert all(n in text for n in j["runs"]) and "W*" in text
     sd.plot_critic(st, d, tmp_path / "w.png")
     assert (tmp_path / "w.png").stat().st_size > 1000
+
+
+def test_a_study_interrupted_before_its_first_chunk_still_summarizes():
+    # Under load a Ctrl-C can land before any chunk is back: every controller has 0 runs.
+    from adp_service.study import bin_edges
+
+    empty = {"bc": np.zeros(0), "adp_fxt": np.zeros(0)}
+    st = FixedTimeStudy("paper-exp", "sampled", 100.0, True, 30.0, 10, 1.0, 1.0, 0, empty,
+                        dict(empty), False)
+    assert list(bin_edges(st)) == pytest.approx(list(np.linspace(0.0, 1.0, 6)))
+    d = summarize_fixed_time(st, SC)
+    assert d["complete"] is False and all(c["runs"] == 0 for c in d["controllers"].values())
