@@ -263,11 +263,10 @@ def parse_profile_csv(text: str) -> ProfileReference:
     else:
         w = np.append(np.diff(np.unwrap(theta)) / dt, 0.0)
     # v and w derived from the path when not given: the rows must be followable
-    for h, c in (("v", v), ("w", w)):
-        fast = np.nonzero(np.abs(c) > PROFILE_BOUNDS[h])[0]
+    for h, series in (("v", v), ("w", w)):
+        fast = np.nonzero(np.abs(series) > PROFILE_BOUNDS[h])[0]
         if fast.size:
             i = min(int(fast[0]) + 1, len(line_of) - 1)
-            raise ProfileError(f"line {line_of[i]}: the path needs {h} = {c[fast[0]]:g} "
-                f"{_UNITS[h]}, beyond "
-                               f"±{PROFILE_BOUNDS[h]:g} {_UNITS[h]}")
+            raise ProfileError(f"line {line_of[i]}: the path needs {h} = {series[fast[0]]:g} "
+                               f"{_UNITS[h]}, beyond ±{PROFILE_BOUNDS[h]:g} {_UNITS[h]}")
     return ProfileReference(t, x, y, theta, v, w)
