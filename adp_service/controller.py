@@ -43,11 +43,9 @@ from .core import (
     paper_sim_reference,
     hold_sample,
     parse_profile_csv,
-    period_integral,
     saturate,
-    settle_time,
 )
-from .core.metrics import PAPER_PERIODS
+from .core.metrics import PAPER_PERIODS, RunningSummary
 from .core.step import control_step
 from .keys import Keys, robot_of
 from .messages import (
@@ -62,11 +60,23 @@ from .messages import (
     encode,
 )
 from . import checkpoint
+from .pose_streams import TOLERANCE_FRAMES, CaptureStreams
 from .runtime import Counters, EventLog, RejectLog, event_publisher, stop_on_signals, write_json_atomic
 
-__all__ = ["RobotLoop", "make_reference", "run_controller", "main"]
+__all__ = ["RobotLoop", "StreamConflict", "intake_pose", "check_capture_time", "make_reference",
+           "run_controller", "main"]
 
 NODE = "controller"
+SETTLE_THRESHOLD = 0.05
+"""Error norm (m) below which the summary counts the robot as settled."""
+
+
+class StreamConflict(MessageRejected):
+    """Two pose streams claim one robot (reason ``conflict``); ``stopped``: this pose stopped it."""
+
+    def __init__(self, stopped: bool):
+        super().__init__("conflict", "two pose streams claim this robot: stopped until one is left")
+        self.stopped = stopped
 
 
 def make_reference(cfg: Config):
@@ -116,18 +126,39 @@ class RobotLoop:
         self.last_z = (0.0, 0.0, 0.0)
         self.t = 0.0
         self.seq = 0
-        # Per-step history for the summary (t, Jc, Je, |z|): 60 s at 120 Hz is 7200 rows.
-        self.hist: list[tuple[float, float, float, float]] = []
+        # The summary's figures, kept running (no per-pose history: memory stays flat however long the run).
+        self.metrics = RunningSummary(PAPER_PERIODS, SETTLE_THRESHOLD)
         self.stale_events = 0
+        self.streams = CaptureStreams(TOLERANCE_FRAMES / cfg.controller.rate_hz)
+        self.conflicts = 0  # times two pose streams claimed this robot and it was stopped
 
     def next_seq(self) -> int:
         self.seq += 1
         return self.seq
 
     def on_pose(self, p: Pose, now: float):
-        """Run one step for an accepted pose; returns (v, w, w_left, w_right, stop)."""
-        if self.last_capture is not None and p.capture_time <= self.last_capture:
+        """Run one step for a pose received at ``now`` (monotonic s); returns (v, w, w_left, w_right, stop).
+
+        Raises :class:`MessageRejected` (nothing changes) for a pose not after the last one
+        (``order``) or outside the robot's pose stream (``outlier``, see
+        :mod:`adp_service.pose_streams`), and :class:`StreamConflict` when two streams claim
+        the robot (``stopped`` tells whether this pose stopped it).
+        """
+        verdict = self.streams.judge(p.capture_time, now)
+        if (self.last_capture is not None and p.capture_time <= self.last_capture
+                and verdict.last_in_main):
             raise MessageRejected("order", f"capture time {p.capture_time:.6f} not after the last one")
+        if verdict.conflict:
+            stopped = self.hold(now) if self.mode == "tracking" else False
+            self.conflicts += stopped
+            raise StreamConflict(stopped)
+        if not verdict.main:
+            raise MessageRejected("outlier", f"capture time {verdict.ahead_s:+.3f} s off the robot's "
+                                             "pose stream")
+        self.streams.taken(p.capture_time, now)
+        if self.last_capture is not None and p.capture_time <= self.last_capture:
+            # the last pose taken was an outlier (taken while the window filled): start again from here
+            self.stale_since = self.stale_since if self.stale_since is not None else now
         if self.mode == "done":
             self.last_capture, self.last_rx = p.capture_time, now
             return (0.0, 0.0, 0.0, 0.0, True)
@@ -157,31 +188,32 @@ class RobotLoop:
         self.last_cmd = (sat.v, sat.w)
         self.last_z = tuple(step.z)
         self.ref = ref
-        self.hist.append((self.t, self.cost.Jc, self.cost.Je, math.sqrt(sum(c * c for c in step.z))))
+        self.metrics.add(self.t, self.cost.Jc, self.cost.Je, math.sqrt(sum(c * c for c in step.z)))
         return (sat.v, sat.w, sat.w_left, sat.w_right, False)
 
     def check_stale(self, now: float) -> bool:
-        """True once when the pose goes stale (the caller publishes a stop)."""
+        """True once when the pose goes stale (the caller publishes a stop); ``now`` monotonic s."""
         if self.mode == "tracking" and self.last_rx is not None and now - self.last_rx > self.pose_timeout:
-            self.mode = "stale"
-            self.stale_since = now
-            self.last_cmd = (0.0, 0.0)
             self.stale_events += 1
-            return True
+            return self.hold(now)
         return False
 
-    def summary(self, periods=PAPER_PERIODS, threshold: float = 0.05) -> dict:
-        h = np.array(self.hist) if self.hist else np.zeros((0, 4))
-        out = {"mode": self.mode, "steps": len(self.hist), "W_final": list(self.W), "stale_events": self.stale_events}
-        if len(h) >= 2:
-            out["Jc"] = [period_integral(h[:, 0], h[:, 1], p) for p in periods.values()]
-            out["Je"] = [period_integral(h[:, 0], h[:, 2], p) for p in periods.values()]
-            out["settle_s"] = settle_time(h[:, 0], h[:, 3], threshold)
-            out["final_err"] = float(h[-1, 3])
-            out["t_end"] = float(h[-1, 0])
-        else:
-            out.update(Jc=[0.0] * len(periods), Je=[0.0] * len(periods), settle_s=None, final_err=None, t_end=0.0)
-        out["periods"] = list(periods)
+    def hold(self, now: float) -> bool:
+        """Stop the robot: mode ``stale``, weights frozen, the trajectory clock paused until poses return."""
+        self.mode = "stale"
+        self.stale_since = now
+        self.last_cmd = (0.0, 0.0)
+        return True
+
+    @property
+    def steps(self) -> int:
+        """Control steps taken."""
+        return self.metrics.n
+
+    def summary(self) -> dict:
+        out = {"mode": self.mode, "steps": self.metrics.n, "W_final": list(self.W),
+               "stale_events": self.stale_events, "stream_conflicts": self.conflicts}
+        out.update(self.metrics.summary())
         return out
 
 
@@ -189,7 +221,9 @@ def check_capture_time(p: Pose, now: float, max_age: float, max_future: float = 
     """Reject a pose whose capture time is in the future or older than ``max_age`` (s).
 
     The header's ``stamp`` is checked by :func:`check_header`; the capture
-    time drives the trajectory clock, so it gets the same window.
+    time drives the trajectory clock, so it gets the same coarse window
+    (``now`` is wall time).  The fine check is the robot's own pose stream
+    (:mod:`adp_service.pose_streams`), in :meth:`RobotLoop.on_pose`.
     """
     if p.capture_time > now + max_future:
         raise MessageRejected("future", f"captured {p.capture_time - now:.3f} s in the future")
@@ -197,8 +231,48 @@ def check_capture_time(p: Pose, now: float, max_age: float, max_future: float = 
         raise MessageRejected("stale", f"captured {now - p.capture_time:.3f} s ago (limit {max_age} s)")
 
 
+def intake_pose(loop: RobotLoop, data: bytes, robot: str, wall: float, mono: float, max_age: float):
+    """Decode, check and step one pose payload for ``robot``; returns (pose, loop.on_pose's tuple).
+
+    ``wall`` (Unix s) judges the stamps' coarse window; ``mono`` (monotonic s) is the receive
+    time every timeout runs on.  Raises :class:`MessageRejected`; a rejected pose changes nothing.
+    """
+    p = decode_as(Pose, data)
+    check_header(p, robot, wall, max_age)
+    check_capture_time(p, wall, max_age)
+    return p, loop.on_pose(p, mono)
+
+
 def _pct(a, q):
     return float(np.percentile(a, q)) if len(a) else None
+
+
+class LatencyStats:
+    """Pose-to-command latencies (ms) of one robot: exact max and count, percentiles over a sample.
+
+    The sample is the first :attr:`KEEP` values and then every ``2**k``-th one
+    (halved whenever full), so memory stays fixed however long the run.
+    """
+
+    KEEP = 8192
+
+    def __init__(self):
+        self.n = 0
+        self.max: float | None = None
+        self._kept: list[float] = []
+        self._every = 1
+
+    def add(self, ms: float) -> None:
+        self.n += 1
+        self.max = ms if self.max is None or ms > self.max else self.max
+        if (self.n - 1) % self._every == 0:
+            self._kept.append(ms)
+            if len(self._kept) >= self.KEEP:
+                self._kept = self._kept[::2]
+                self._every *= 2
+
+    def summary(self) -> dict:
+        return {"p50": _pct(self._kept, 50), "p99": _pct(self._kept, 99), "max": self.max, "n": self.n}
 
 
 def run_controller(cfg: Config, run_dir: Path, stop: threading.Event, duration: float | None = None) -> int:
@@ -216,7 +290,7 @@ def run_controller(cfg: Config, run_dir: Path, stop: threading.Event, duration: 
     run_dir.mkdir(parents=True, exist_ok=True)
     loops = {r.id: RobotLoop(r, law, reference, duration, cfg, adp.R, adp.Q) for r in cfg.robots}
     locks = {r: threading.Lock() for r in loops}
-    latencies: dict[str, list[float]] = {r: [] for r in loops}
+    latencies = {r: LatencyStats() for r in loops}
     done = threading.Event()
 
     with open_session(cfg, NODE) as session:
@@ -260,7 +334,7 @@ def run_controller(cfg: Config, run_dir: Path, stop: threading.Event, duration: 
             for r in loops
         }
         state_period = 1.0 / cfg.controller.state_rate_hz
-        last_state = {r: 0.0 for r in loops}
+        last_state = {r: -math.inf for r in loops}  # monotonic s of the last state published
 
         def cmd_msg(loop: RobotLoop, v, w, wl, wr, stop_flag, pose_time):
             return encode(WheelCommand(schema=SCHEMA_VERSION, robot=loop.robot.id, seq=loop.next_seq(), stamp=time.time(),
@@ -275,8 +349,12 @@ def run_controller(cfg: Config, run_dir: Path, stop: threading.Event, duration: 
             # counted every time; logged at most once a second per key and reason
             rejects.reject(key, e.reason, e.detail, robot=robot)
 
+        def publish_stop(r: str, loop: RobotLoop) -> None:
+            pubs[r][0].put(cmd_msg(loop, 0.0, 0.0, 0.0, 0.0, True, 0.0))
+            pubs[r][1].put(encode(state_msg(loop, 0.0)))
+
         def on_pose(sample):
-            rx = time.time()
+            rx, rx_mono = time.time(), time.monotonic()
             key = str(sample.key_expr)
             parts = robot_of(key, cfg.prefix)
             robot = parts[0] if parts else ""
@@ -285,20 +363,25 @@ def run_controller(cfg: Config, run_dir: Path, stop: threading.Event, duration: 
                 reject(key, robot, MessageRejected("robot", f"no robot {robot!r} in the config"))
                 return
             try:
-                p = decode_as(Pose, sample.payload.to_bytes())
-                check_header(p, robot, rx, cfg.controller.max_pose_age)
-                check_capture_time(p, rx, cfg.controller.max_pose_age)
                 with locks[robot]:
                     was_stale = loop.mode == "stale"
-                    v, w, wl, wr, stop_flag = loop.on_pose(p, rx)
+                    try:
+                        p, (v, w, wl, wr, stop_flag) = intake_pose(loop, sample.payload.to_bytes(), robot, rx,
+                                                                   rx_mono, cfg.controller.max_pose_age)
+                    except StreamConflict as e:
+                        if e.stopped:
+                            publish_stop(robot, loop)
+                            log.log("two_streams", "two pose streams claim this robot: stopped, weights "
+                                    "frozen, until one is left", level="warn", robot=robot)
+                        raise
                     cmd_pub, state_pub, ref_pub = pubs[robot]
                     cmd_pub.put(cmd_msg(loop, v, w, wl, wr, stop_flag, p.capture_time))
-                    lat = (time.time() - rx) * 1e3
-                    latencies[robot].append(lat)
+                    lat = (time.monotonic() - rx_mono) * 1e3
+                    latencies[robot].add(lat)
                     if was_stale:
                         log.log("resume", "poses are back: tracking resumes", robot=robot)
-                    if rx - last_state[robot] >= state_period:
-                        last_state[robot] = rx
+                    if rx_mono - last_state[robot] >= state_period:
+                        last_state[robot] = rx_mono
                         state_pub.put(encode(state_msg(loop, lat)))
                         if loop.mode == "tracking":
                             r = loop.ref
@@ -341,12 +424,11 @@ def run_controller(cfg: Config, run_dir: Path, stop: threading.Event, duration: 
                 if time.monotonic() >= next_ckpt:
                     save_checkpoints()
                     next_ckpt = time.monotonic() + cfg.controller.checkpoint_interval
-                now = time.time()
+                now = time.monotonic()  # never the wall clock: a clock step must not fake or delay a stop
                 for r, loop in loops.items():
                     with locks[r]:
                         if loop.check_stale(now):
-                            pubs[r][0].put(cmd_msg(loop, 0.0, 0.0, 0.0, 0.0, True, 0.0))
-                            pubs[r][1].put(encode(state_msg(loop, 0.0)))
+                            publish_stop(r, loop)
                             log.log("stale_pose", f"no pose for {now - loop.last_rx:.3f} s: robot stopped, weights frozen",
                                     level="warn", robot=r)
             why = "trajectory finished" if done.is_set() else "stop signal"
@@ -369,9 +451,8 @@ def run_controller(cfg: Config, run_dir: Path, stop: threading.Event, duration: 
             token.undeclare()
             stats = {"law": law.name, "duration": duration, "robots": {}, "counters": counters.snapshot()}
             for r, loop in loops.items():
-                lat = latencies[r]
                 s = loop.summary()
-                s["latency_ms"] = {"p50": _pct(lat, 50), "p99": _pct(lat, 99), "max": max(lat) if lat else None, "n": len(lat)}
+                s["latency_ms"] = latencies[r].summary()
                 stats["robots"][r] = s
             write_json_atomic(run_dir / "controller-stats.json", stats)
             log.close()

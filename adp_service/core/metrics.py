@@ -21,6 +21,7 @@ __all__ = [
     "period_integral",
     "settle_time",
     "CostAccumulator",
+    "RunningSummary",
 ]
 
 PAPER_PERIODS: Mapping[str, tuple[float, float]] = {"0-30s": (0.0, 30.0), "30-60s": (30.0, 60.0)}
@@ -95,3 +96,85 @@ class CostAccumulator:
         if self._last_e is not None:
             self.Je += 0.5 * (self._last_e + e) * dt
         self._last_e = e
+
+
+class RunningSummary:
+    """The live loop's summary figures, kept as it runs, with no history.
+
+    ``add(t, Jc, Je, err)`` takes one step: trajectory time ``t`` (s,
+    non-decreasing), the cumulative costs and the error norm (m).
+    :meth:`summary` gives, for every period, exactly what
+    :func:`period_integral` gives over the whole history (the same linear
+    interpolation, done when the samples around a period boundary are seen),
+    and exactly :func:`settle_time`: memory is constant whatever the length
+    of the run.
+    """
+
+    def __init__(self, periods: Mapping[str, tuple[float, float]], threshold: float = 0.05):
+        self.periods = dict(periods)
+        self.threshold = threshold
+        self.n = 0
+        self._first: tuple[float, float, float] | None = None  # t, Jc, Je of the first sample
+        self._prev: tuple[float, float, float] | None = None
+        self._err = math.nan
+        # cumulative (Jc, Je) at each boundary time, once the samples around it were seen
+        self._at: dict[float, tuple[float, float]] = {}
+        self._bounds = sorted({b for p in self.periods.values() for b in p})
+        self._never_above = True
+        self._pending = False  # the last sample was not below the threshold
+        self._settle: float | None = None
+
+    def add(self, t: float, jc: float, je: float, err: float) -> None:
+        """Account for one step."""
+        cur = (t, jc, je)
+        if self._first is None:
+            self._first = cur
+        prev = self._prev
+        if prev is not None:
+            for b in self._bounds:
+                if b not in self._at and prev[0] <= b < t:  # np.interp's segment for b
+                    self._at[b] = tuple((c1 - c0) / (t - prev[0]) * (b - prev[0]) + c0
+                                        for c0, c1 in zip(prev[1:], cur[1:]))
+        self._prev = cur
+        self._err = err
+        self.n += 1
+        if not err < self.threshold:
+            self._never_above = False
+            self._pending = True
+        elif self._pending:
+            self._pending = False
+            self._settle = t
+
+    def _value(self, b: float) -> tuple[float, float]:
+        first, last = self._first, self._prev
+        if b <= first[0]:
+            return first[1:]
+        if b >= last[0]:
+            return last[1:]
+        return self._at[b]
+
+    def summary(self) -> dict:
+        """``Jc``, ``Je`` (one per period), ``settle_s``, ``final_err``, ``t_end``, ``periods``."""
+        k = len(self.periods)
+        if self.n < 2:
+            return {"Jc": [0.0] * k, "Je": [0.0] * k, "settle_s": None, "final_err": None, "t_end": 0.0,
+                    "periods": list(self.periods)}
+        t_first, t_last = self._first[0], self._prev[0]
+        jc, je = [], []
+        for t0, t1 in self.periods.values():
+            a, b = max(t0, t_first), min(t1, t_last)
+            if b <= a:
+                jc.append(0.0)
+                je.append(0.0)
+                continue
+            va, vb = self._value(a), self._value(b)
+            jc.append(float(vb[0] - va[0]))
+            je.append(float(vb[1] - va[1]))
+        if self._never_above:
+            settle = float(t_first)
+        elif self._pending:
+            settle = None
+        else:
+            settle = float(self._settle)
+        return {"Jc": jc, "Je": je, "settle_s": settle, "final_err": float(self._err), "t_end": float(t_last),
+                "periods": list(self.periods)}

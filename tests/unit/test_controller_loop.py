@@ -7,7 +7,7 @@ import pytest
 from adp_service.config import load_config
 from adp_service.controller import RobotLoop, make_reference
 from adp_service.core import DiffDrive, make_law, unicycle_step
-from adp_service.messages import MessageRejected, Pose
+from adp_service.messages import MessageRejected, Pose, encode
 
 T0 = 1_700_000_000.0
 
@@ -55,11 +55,11 @@ def test_wheel_speeds_match_body_command():
 def test_out_of_order_pose_rejected_and_changes_nothing():
     loop, cfg = make_loop()
     loop.on_pose(pose(0.5, 0.0, math.pi / 2, T0 + 0.1), T0 + 0.1)
-    W, cmd, n = loop.W, loop.last_cmd, len(loop.hist)
+    W, cmd, n = loop.W, loop.last_cmd, loop.steps
     with pytest.raises(MessageRejected) as e:
         loop.on_pose(pose(0.6, 0.0, math.pi / 2, T0), T0 + 0.11)
     assert e.value.reason == "order"
-    assert (loop.W, loop.last_cmd, len(loop.hist)) == (W, cmd, n)
+    assert (loop.W, loop.last_cmd, loop.steps) == (W, cmd, n)
 
 
 def test_stale_pose_stops_freezes_and_pauses_trajectory():
@@ -98,3 +98,126 @@ def test_capture_time_window():
         with pytest.raises(MessageRejected) as e:
             check_capture_time(pose(0, 0, 0, t), now, 1.0)
         assert e.value.reason == why
+
+
+class Clocks:
+    """The controller host's two clocks, set by the test: wall (Unix s) and monotonic (s)."""
+
+    def __init__(self, wall=T0, mono=5000.0):
+        self.wall, self.mono = wall, mono
+
+    def tick(self, dt):
+        self.wall += dt
+        self.mono += dt
+
+
+def feed(loop, clocks, seconds, source, rate=120.0, cfg=None):
+    """Poses at ``rate`` captured by ``source()`` (a clock), received now; counts what was taken."""
+    from adp_service.controller import intake_pose
+
+    taken = 0
+    for _ in range(int(seconds * rate)):
+        clocks.tick(1 / rate)
+        c = source()
+        data = encode(Pose(schema=1, robot="qbot1", seq=1, stamp=c, x=0.5, y=0.0, theta=1.5, capture_time=c))
+        try:
+            intake_pose(loop, data, "qbot1", clocks.wall, clocks.mono, 1.0)
+            taken += 1
+        except MessageRejected:
+            pass
+        assert not loop.check_stale(clocks.mono)
+    return taken
+
+
+@pytest.mark.parametrize("step", [-3600.0, +3600.0])
+def test_a_wall_clock_step_neither_fakes_nor_delays_the_stop(step):
+    loop, cfg = make_loop("bc")
+    clocks = Clocks()
+    assert feed(loop, clocks, 1.0, lambda: clocks.wall) == 120
+    clocks.wall += step  # NTP, a laptop resuming: the poses stop at the same moment
+    assert not loop.check_stale(clocks.mono + cfg.controller.pose_timeout - 0.01)  # not faked
+    assert loop.check_stale(clocks.mono + cfg.controller.pose_timeout + 0.01)  # not delayed
+    assert loop.mode == "stale"
+
+
+def test_a_wall_clock_step_with_poses_flowing_does_not_stop_the_robot():
+    # the source shares the host's clock, so its capture times step with it; the watchdog does not notice
+    loop, cfg = make_loop("bc")
+    clocks = Clocks()
+    feed(loop, clocks, 1.0, lambda: clocks.wall)
+    clocks.wall += 3600.0
+    clocks.tick(1 / 120)
+    assert not loop.check_stale(clocks.mono)
+
+
+def test_a_burst_of_future_stamps_does_not_lock_out_the_real_poses():
+    loop, cfg = make_loop("bc")
+    clocks = Clocks()
+    from adp_service.controller import intake_pose
+
+    real_taken = fake_taken = 0
+    for k in range(600):
+        clocks.tick(1 / 120)
+        for fake in ((False, True) if k % 6 == 3 else (False,)):
+            c = clocks.wall + (0.45 if fake else -0.002)
+            data = encode(Pose(schema=1, robot="qbot1", seq=1, stamp=clocks.wall, x=0.5 + 0.3 * fake, y=0.0,
+                               theta=1.5, capture_time=c))
+            try:
+                intake_pose(loop, data, "qbot1", clocks.wall, clocks.mono, 1.0)
+                fake_taken += fake
+                real_taken += not fake
+            except MessageRejected as e:
+                assert fake and e.reason == "outlier", (k, fake, e)
+    assert (real_taken, fake_taken) == (600, 0)
+    assert loop.mode == "tracking" and loop.conflicts == 0
+
+
+def test_two_streams_claiming_the_robot_stop_it_until_one_is_left():
+    from adp_service.controller import StreamConflict, intake_pose
+
+    loop, cfg = make_loop("bc")
+    clocks = Clocks()
+    feed(loop, clocks, 1.0, lambda: clocks.wall)
+    stops = []
+    for k in range(240):  # a second source 0.3 s ahead at the same rate, for 2 s
+        clocks.tick(1 / 120)
+        for c in (clocks.wall, clocks.wall + 0.3):
+            data = encode(Pose(schema=1, robot="qbot1", seq=1, stamp=clocks.wall, x=0.5, y=0.0, theta=1.5,
+                               capture_time=c))
+            try:
+                intake_pose(loop, data, "qbot1", clocks.wall, clocks.mono, 1.0)
+            except StreamConflict as e:
+                stops.append(e.stopped)
+            except MessageRejected:
+                pass
+    assert stops.count(True) == 1 and len(stops) > 100
+    assert loop.mode == "stale" and loop.last_cmd == (0.0, 0.0) and loop.conflicts == 1
+    feed(loop, clocks, 1.5, lambda: clocks.wall)  # the second source went away
+    assert loop.mode == "tracking"
+
+
+def test_running_summary_equals_the_figures_from_the_whole_history():
+    import random
+
+    from adp_service.core.metrics import PAPER_PERIODS, RunningSummary, period_integral, settle_time
+
+    rng = random.Random(7)
+    for trial in range(20):
+        rs = RunningSummary(PAPER_PERIODS, 0.05)
+        t, jc, je, hist = rng.uniform(-1, 5), 0.0, 0.0, []
+        for _ in range(rng.choice([1, 2, 50, 4000, 9000])):
+            t += rng.choice([1 / 120, 1 / 60, 0.3, 1.0])
+            jc += rng.uniform(0, 0.01)
+            je += rng.uniform(0, 0.02)
+            e = rng.choice([0.01, 0.04, 0.06, 0.5]) if rng.random() < 0.3 else 0.01
+            hist.append((t, jc, je, e))
+            rs.add(t, jc, je, e)
+        s = rs.summary()
+        if len(hist) < 2:
+            assert s["settle_s"] is None and s["Jc"] == [0.0, 0.0]
+            continue
+        h = list(zip(*hist))
+        assert s["Jc"] == [period_integral(h[0], h[1], p) for p in PAPER_PERIODS.values()], trial
+        assert s["Je"] == [period_integral(h[0], h[2], p) for p in PAPER_PERIODS.values()], trial
+        assert s["settle_s"] == settle_time(h[0], h[3], 0.05), trial
+        assert (s["final_err"], s["t_end"]) == (hist[-1][3], hist[-1][0])
