@@ -11,9 +11,13 @@ A queryable on ``{prefix}/robots/*/state`` answers with the current state.
 Safety, owned here and not in the core:
 
 * a pose that does not decode, is for another robot, is stamped too far in
-  the past or future, or is older than the last one is rejected, counted and
-  logged, and changes nothing;
-* when the newest pose is older than ``pose_timeout`` the robot is stopped
+  the past or future, is older than the last one, or is captured ahead of
+  the robot's own pose stream (:mod:`adp_service.pose_streams`) is
+  rejected, counted and logged, and changes nothing;
+* when two pose streams claim one robot it is stopped (``two_streams``
+  event) until one is left;
+* when the newest pose is older than ``pose_timeout`` (on the monotonic
+  clock: a wall-clock step neither fakes nor delays it) the robot is stopped
   (stop command), its weights are frozen and the trajectory clock pauses, so
   tracking resumes where it left off when poses return;
 * at the end of the trajectory, on SIGINT/SIGTERM, or on an exception, stop
@@ -146,14 +150,14 @@ class RobotLoop:
         """
         verdict = self.streams.judge(p.capture_time, now)
         if (self.last_capture is not None and p.capture_time <= self.last_capture
-                and verdict.last_in_main):
+                and verdict.last_ok):
             raise MessageRejected("order", f"capture time {p.capture_time:.6f} not after the last one")
         if verdict.conflict:
             stopped = self.hold(now) if self.mode == "tracking" else False
             self.conflicts += stopped
             raise StreamConflict(stopped)
-        if not verdict.main:
-            raise MessageRejected("outlier", f"capture time {verdict.ahead_s:+.3f} s off the robot's "
+        if not verdict.take:
+            raise MessageRejected("outlier", f"capture time {verdict.ahead_s:+.3f} s ahead of the robot's "
                                              "pose stream")
         self.streams.taken(p.capture_time, now)
         if self.last_capture is not None and p.capture_time <= self.last_capture:

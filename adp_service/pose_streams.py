@@ -3,32 +3,31 @@
 A motion-capture source stamps each pose with its capture time on its own
 clock.  Between that clock and the controller's monotonic clock lies an
 offset that is constant for one source (up to drift), minus the delivery
-latency: ``offset = capture_time - t_receive``.  :class:`CaptureStreams`
-keeps the offsets of the last :data:`WINDOW` seconds of poses for one robot
-(at most :data:`MAX_SAMPLES`) and splits them into *streams*: sorted, a gap
-wider than the tolerance (a few frames) starts a new stream.  A late pose
-only lowers its offset, and the late poses of one source fill the range
-below its freshest ones densely, so one source is one stream even under
-load; a pose whose capture time runs ahead of its source's clock (a forged
-or glitched stamp) stands apart.
+latency: ``offset = capture_time - t_receive``.  Latency only ever lowers
+the offset, so the highest offset the source has shown, its *envelope*, is
+its clock's offset at the least latency seen.  :class:`CaptureStreams` keeps
+that envelope for one robot and judges every pose against it:
 
-:meth:`CaptureStreams.judge` adds the pose's offset and returns a
-:class:`Verdict`:
+* a pose more than the tolerance (a few frames) **above** the envelope claims
+  a capture time ahead of its source's own clock: an outlier, refused, and
+  it changes nothing (a forged or glitched stamp);
+* a pose below it is late (the latency's side) and left to the caller's age
+  limit, so a stall or a backlog never refuses the true source;
+* when outliers make up :data:`CONFLICT_SHARE` of the poses of the last
+  :data:`GONE` seconds (at least :data:`MIN_SAMPLES`, received over at least
+  half of that time) while the source is live, two sources claim the robot and
+  nothing tells which is true: every pose's verdict says ``conflict``, and
+  the caller stops the robot and takes none until the outliers fall below
+  that share.
 
-* ``main``: the pose is not ahead of the largest *live* stream (one with a
-  pose in the last :data:`GONE` seconds): take it.  Late poses lie below
-  the stream and are left to the caller's age limit; a pose more than the
-  tolerance above it is an outlier.  A source whose clock steps
-  becomes a new stream, which takes over once the old one is gone;
-* ``conflict``: two streams each hold at least :data:`CONFLICT_SHARE` of the
-  window (and :data:`MIN_SAMPLES` poses), both live and each received over
-  at least half of :data:`GONE` (a backlog that a stall delivers at once is
-  not a source): two sources claim the robot and
-  nothing tells which is true, so the caller stops the robot until one is
-  left;
-* ``last_in_main``: whether the last taken pose is still in the largest
-  stream; when it is not (it was an outlier taken while the window was
-  filling), the caller may take a pose captured before it.
+The envelope is learned from the largest stream of the window (offsets
+sorted, a gap wider than the tolerance starts a new stream) once
+:data:`MIN_SAMPLES` poses are in it, and learned again when no pose was taken
+for :data:`GONE` seconds without a conflict (the source stopped, restarted or
+its clock stepped).
+Before it is learned every pose is taken; ``last_ok`` in the verdict tells the
+caller whether the last pose taken still fits the envelope, so a pose
+captured before an outlier taken then is not refused as out of order.
 
 No clock, I/O or logging here: the caller passes the receive time.
 """
@@ -46,40 +45,42 @@ __all__ = ["CaptureStreams", "Verdict", "WINDOW", "GONE", "MAX_SAMPLES", "MIN_SA
 WINDOW = 1.0
 """Seconds of receive time over which a robot's poses are judged."""
 GONE = 0.5
-"""Seconds without a pose after which a stream no longer counts (a source that stopped or stepped)."""
+"""Seconds with no pose taken after which the envelope is learned again."""
 MAX_SAMPLES = 512
-"""Offsets kept per robot at most (a flood keeps only the newest)."""
+"""Poses kept per robot at most (a flood keeps only the newest)."""
 MIN_SAMPLES = 5
 """Poses in the window before anything is refused as an outlier."""
 CONFLICT_SHARE = 0.25
-"""Share of the window a second stream needs to count as a second source."""
+"""Share of the window the outliers need to count as a second source."""
 TOLERANCE_FRAMES = 4
-"""Gap between streams, in frames of the nominal pose rate."""
+"""How far above the envelope a pose may lie, in frames of the nominal pose rate."""
 
 
 class Verdict(NamedTuple):
-    main: bool
-    """Not ahead of the largest live stream: take it."""
+    take: bool
+    """Not ahead of the source's envelope: the caller may take it."""
     conflict: bool
-    last_in_main: bool
+    """Two sources claim the robot: stop it."""
+    last_ok: bool
+    """The last pose taken fits the envelope (False: it was an outlier taken before it was learned)."""
     ahead_s: float
-    """How far (s) the pose's offset lies above the largest stream's freshest one (<= 0 inside it)."""
+    """How far (s) the pose lies above the envelope (<= 0: not ahead)."""
 
 
 class CaptureStreams:
-    """The recent capture-time offsets of one robot's poses, split into streams.
+    """The capture-time envelope of one robot's pose source and the recent outliers.
 
     Parameters
     ----------
     tolerance : float
-        Seconds: offsets further apart than this belong to different streams
-        (a few frames: 4 / 120 Hz = 33 ms by default in the controller).
-    window : float
-        Seconds of receive time kept.
+        Seconds a pose may lie above the envelope (a few frames: 4 / 120 Hz
+        = 33 ms in the controller); also the gap that separates streams.
+    window, gone, max_samples
+        See :data:`WINDOW`, :data:`GONE`, :data:`MAX_SAMPLES`.
     """
 
-    def __init__(self, tolerance: float, window: float = WINDOW, max_samples: int = MAX_SAMPLES,
-                 gone: float = GONE):
+    def __init__(self, tolerance: float, window: float = WINDOW, gone: float = GONE,
+                 max_samples: int = MAX_SAMPLES):
         if not tolerance > 0.0:
             raise ValueError(f"tolerance must be > 0 s, got {tolerance}")
         self.tolerance = tolerance
@@ -87,7 +88,11 @@ class CaptureStreams:
         self.gone = gone
         self._rx: deque[float] = deque(maxlen=max_samples)
         self._off: deque[float] = deque(maxlen=max_samples)
+        self._ahead: deque[bool] = deque(maxlen=max_samples)
+        self.envelope: float | None = None
         self.last_taken: float | None = None  # offset of the last pose the caller took
+        self._last_taken_rx = -np.inf
+        self._last_inside_rx = -np.inf  # last pose not ahead of the envelope: the source is live
 
     def __len__(self) -> int:
         return len(self._off)
@@ -97,34 +102,61 @@ class CaptureStreams:
         while self._rx and self._rx[0] < t_receive - self.window:
             self._rx.popleft()
             self._off.popleft()
+            self._ahead.popleft()
         off = capture_time - t_receive
         self._rx.append(t_receive)
         self._off.append(off)
-        n = len(self._off)
-        if n < MIN_SAMPLES:
-            return Verdict(True, False, True, 0.0)
-        offs = np.fromiter(self._off, float, n)
-        order = np.argsort(offs, kind="stable")
-        s = offs[order]
-        newest = np.fromiter(self._rx, float, n)[order]
-        cuts = np.flatnonzero(np.diff(s) > self.tolerance) + 1
-        starts = np.concatenate(([0], cuts))
-        ends = np.concatenate((cuts, [n]))
-        sizes = ends - starts
-        last_rx = np.maximum.reduceat(newest, starts)
-        live = last_rx >= t_receive - self.gone  # the new pose's own stream is live
-        big = int(np.argmax(np.where(live, sizes, -1)))
-        lo, hi = s[starts[big]], s[ends[big] - 1]
-        need = max(MIN_SAMPLES, CONFLICT_SHARE * n)
-        # a source sends over time; a backlog delivered at once (a stall) spans no time
-        spread = last_rx - np.minimum.reduceat(newest, starts) >= 0.5 * self.gone
-        conflict = int(np.count_nonzero(live & spread & (sizes >= need))) >= 2
+        self._ahead.append(False)
+        env = self.envelope
+        if env is None or self._relearn(t_receive):
+            env = self._learn(t_receive)
+            if env is None:  # too few poses to judge by: take it
+                return Verdict(True, False, True, 0.0)
+            self._ahead = deque((o - env > self.tolerance for o in self._off), maxlen=self._ahead.maxlen)
+        ahead = off - env
+        is_out = ahead > self.tolerance
+        self._ahead[-1] = is_out
+        if not is_out:
+            self._last_inside_rx = t_receive
         last = self.last_taken
-        last_in = last is None or lo - self.tolerance <= last <= hi + self.tolerance
-        # Below the stream is late (the latency's side, judged by the age limit); above it is ahead of
-        # the source's own clock: an outlier.
-        return Verdict(bool(off <= hi), conflict, bool(last_in), float(off - hi))
+        last_ok = last is None or last <= env + self.tolerance
+        return Verdict(not is_out, self._conflict(t_receive), last_ok, float(ahead))
 
     def taken(self, capture_time: float, t_receive: float) -> None:
-        """The caller took this pose (it is the new reference for ``last_in_main``)."""
-        self.last_taken = capture_time - t_receive
+        """The caller took this pose: it may raise the envelope."""
+        off = capture_time - t_receive
+        if self.envelope is None or self._relearn(t_receive):
+            self.envelope = self._learn(t_receive)
+        self.last_taken = off
+        self._last_taken_rx = t_receive
+        if self.envelope is not None and off > self.envelope:
+            self.envelope = off
+
+    def _relearn(self, t_receive: float) -> bool:
+        """No pose taken for ``gone`` s (the source stopped or its clock stepped), and no conflict."""
+        return t_receive - self._last_taken_rx > self.gone and not self._conflict(t_receive)
+
+    def _learn(self, t_receive: float) -> float | None:
+        """The top of the largest stream received in the last ``gone`` s, or None with too few poses."""
+        rx = np.fromiter(self._rx, float, len(self._rx))
+        offs = np.fromiter(self._off, float, len(self._off))[rx >= t_receive - self.gone]
+        if offs.size < MIN_SAMPLES:
+            return None
+        s = np.sort(offs)
+        cuts = np.flatnonzero(np.diff(s) > self.tolerance) + 1
+        starts = np.concatenate(([0], cuts))
+        ends = np.concatenate((cuts, [s.size]))
+        big = int(np.argmax(ends - starts))
+        return float(s[ends[big] - 1])
+
+    def _conflict(self, t_receive: float) -> bool:
+        if t_receive - self._last_inside_rx > self.gone:  # the true source is not live: nothing to conflict with
+            return False
+        rx = np.fromiter(self._rx, float, len(self._rx))
+        recent = rx >= t_receive - self.gone  # a source that stopped is no claim
+        ahead = np.fromiter(self._ahead, bool, len(self._ahead)) & recent
+        k = int(np.count_nonzero(ahead))
+        if k < max(MIN_SAMPLES, CONFLICT_SHARE * int(np.count_nonzero(recent))):
+            return False
+        rx = rx[ahead]
+        return bool(rx[-1] - rx[0] >= 0.5 * self.gone)

@@ -111,7 +111,7 @@ class Clocks:
         self.mono += dt
 
 
-def feed(loop, clocks, seconds, source, rate=120.0, cfg=None):
+def feed(loop, clocks, seconds, source, rate=120.0, may_stop=False):
     """Poses at ``rate`` captured by ``source()`` (a clock), received now; counts what was taken."""
     from adp_service.controller import intake_pose
 
@@ -125,7 +125,7 @@ def feed(loop, clocks, seconds, source, rate=120.0, cfg=None):
             taken += 1
         except MessageRejected:
             pass
-        assert not loop.check_stale(clocks.mono)
+        assert not loop.check_stale(clocks.mono) or may_stop
     return taken
 
 
@@ -140,14 +140,29 @@ def test_a_wall_clock_step_neither_fakes_nor_delays_the_stop(step):
     assert loop.mode == "stale"
 
 
-def test_a_wall_clock_step_with_poses_flowing_does_not_stop_the_robot():
-    # the source shares the host's clock, so its capture times step with it; the watchdog does not notice
+def test_a_wall_clock_step_with_poses_flowing_does_not_fake_a_stop():
+    # the watchdog runs on the monotonic clock: a step of the wall clock between two poses is no gap
     loop, cfg = make_loop("bc")
     clocks = Clocks()
     feed(loop, clocks, 1.0, lambda: clocks.wall)
     clocks.wall += 3600.0
     clocks.tick(1 / 120)
     assert not loop.check_stale(clocks.mono)
+
+
+@pytest.mark.parametrize("step", [-3600.0, +3600.0])
+def test_a_step_of_the_sources_clock_stops_the_robot_at_most_briefly(step):
+    # the source shares the host's clock, so its capture times step too: a new stream, taken once
+    # the old one is gone (GONE = 0.5 s); the robot may stop meanwhile, and tracks again after
+    from adp_service.pose_streams import GONE
+
+    loop, cfg = make_loop("bc")
+    clocks = Clocks()
+    feed(loop, clocks, 1.0, lambda: clocks.wall)
+    clocks.wall += step
+    taken = feed(loop, clocks, 1.5, lambda: clocks.wall, may_stop=True)
+    assert loop.mode == "tracking"
+    assert taken >= (1.5 - GONE - 0.05) * 120
 
 
 def test_a_burst_of_future_stamps_does_not_lock_out_the_real_poses():

@@ -4,7 +4,7 @@ import random
 
 import pytest
 
-from adp_service.pose_streams import CaptureStreams
+from adp_service.pose_streams import GONE, CaptureStreams
 
 RATE = 120.0
 TOL = 4 / RATE
@@ -17,85 +17,87 @@ def real(k, rng, latency=0.001):
     return rx + OFFSET - latency - rng.uniform(0.0005, 0.003), rx
 
 
+def run(cs, frames):
+    """Judge (capture, receive) pairs, taking what may be taken; the verdicts."""
+    out = []
+    for c, rx in frames:
+        v = cs.judge(c, rx)
+        if v.take:
+            cs.taken(c, rx)
+        out.append(v)
+    return out
+
+
 def test_a_burst_of_future_stamps_is_refused_and_real_poses_are_taken():
     rng = random.Random(1)
     cs = CaptureStreams(TOL)
-    taken, refused = 0, 0
+    real_v, fake_v = [], []
     for k in range(600):  # 5 s at 120 Hz, with a fake every 6th frame (20/s), 0.45 s ahead
-        c, rx = real(k, rng)
-        v = cs.judge(c, rx)
-        assert v.main and not v.conflict, k
-        cs.taken(c, rx)
-        taken += 1
+        real_v += run(cs, [real(k, rng)])
         if k % 6 == 3:
-            v = cs.judge(rx + OFFSET + 0.45, rx + 0.0001)
-            refused += not v.main
-            assert not v.conflict
-            assert k < 5 or (not v.main and v.ahead_s == pytest.approx(0.45, abs=0.01))
-    assert taken == 600 and refused >= 99
+            rx = 100.0 + k / RATE + 0.0001
+            fake_v += run(cs, [(rx + OFFSET + 0.45, rx)])
+    assert all(v.take and not v.conflict for v in real_v)
+    assert [v.take for v in fake_v[1:]] == [False] * (len(fake_v) - 1)  # the first came before 5 poses
+    assert not any(v.conflict for v in fake_v)
+    assert fake_v[-1].ahead_s == pytest.approx(0.45, abs=0.005)
 
 
-def test_late_poses_of_one_source_stay_in_its_stream():
-    # a 300 ms stall of the receiver: 36 frames delivered at once, late by up to 0.3 s
+def test_late_poses_and_a_recovery_from_lag_stay_with_the_source():
     rng = random.Random(2)
     cs = CaptureStreams(TOL)
-    for k in range(240):
-        c, rx = real(k, rng)
-        assert cs.judge(c, rx).main
+    assert all(v.take for v in run(cs, [real(k, rng) for k in range(240)]))
+    # a 300 ms stall of the receiver: 36 frames delivered at once, late by up to 0.3 s
     stall_end = 100.0 + 276 / RATE
-    for k in range(240, 276):
-        c, _ = real(k, rng)
-        v = cs.judge(c, stall_end)
-        assert v.main and not v.conflict, k
+    assert all(v.take and not v.conflict for v in run(cs, [(real(k, rng)[0], stall_end) for k in range(240, 276)]))
+    # then 1.5 s of every pose 60 ms late, then back to 1 ms
+    lagged = run(cs, [real(k, rng, latency=0.06) for k in range(276, 456)])
+    back = run(cs, [real(k, rng) for k in range(456, 600)])
+    assert all(v.take and not v.conflict for v in lagged + back)
 
 
-def test_two_sources_of_like_rate_are_a_conflict():
+def test_a_second_source_ahead_at_a_like_rate_is_a_conflict():
     rng = random.Random(3)
     cs = CaptureStreams(TOL)
-    verdicts = []
+    out = []
     for k in range(240):
         c, rx = real(k, rng)
-        verdicts.append(cs.judge(c, rx).conflict)
+        out += [(False, v) for v in run(cs, [(c, rx)])]
         if k >= 120:  # a second source, 0.3 s ahead, at the same rate, from 1 s on
-            verdicts.append(cs.judge(c + 0.3, rx).conflict)
-    assert not any(verdicts[:121])
-    assert all(verdicts[-40:])
+            out += [(True, v) for v in run(cs, [(c + 0.3, rx)])]
+    assert not any(v.conflict for _, v in out[:121])
+    assert all(v.conflict for _, v in out[-80:])  # every pose, either source's, while both send
+    assert not any(v.take for second, v in out[1:] if second)
+    rest = run(cs, [real(k, rng) for k in range(240, 480)])  # the second source stopped
+    assert not any(v.conflict for v in rest[int(0.8 * RATE):])
 
 
-def test_a_step_of_the_sources_clock_is_taken_once_the_old_stream_is_gone():
+def test_a_forward_step_of_the_sources_clock_is_taken_once_the_old_envelope_is_gone():
     rng = random.Random(4)
     cs = CaptureStreams(TOL)
-    for k in range(240):
-        c, rx = real(k, rng)
-        cs.judge(c, rx)
-    refused = 0
-    for k in range(240, 480):  # the source's clock stepped back by 1 h
-        c, rx = real(k, rng)
-        v = cs.judge(c - 3600.0, rx)
-        refused += not v.main
-        if k >= 240 + 0.6 * RATE:
-            assert v.main and not v.conflict, k
-    assert refused <= 0.5 * RATE + 1  # the old stream counts for 0.5 s after its last pose
+    run(cs, [real(k, rng) for k in range(240)])
+    after = run(cs, [(real(k, rng)[0] + 3600.0, real(k, rng)[1]) for k in range(240, 480)])
+    first = next(i for i, v in enumerate(after) if v.take)
+    assert GONE * RATE <= first <= GONE * RATE + 2
+    assert all(v.take and not v.conflict for v in after[first:])
 
 
 def test_the_first_pose_an_outlier_is_let_go_in_hindsight():
     rng = random.Random(5)
     cs = CaptureStreams(TOL)
     c0, rx0 = real(0, rng)
-    assert cs.judge(c0 + 0.45, rx0).main  # nothing to judge it against yet: taken
+    assert cs.judge(c0 + 0.45, rx0).take  # nothing to judge it against yet: taken
     cs.taken(c0 + 0.45, rx0)
-    for k in range(1, 10):
+    last, taken = c0 + 0.45, []
+    for k in range(1, 9):  # the caller's order check: not before the last pose taken, unless that one misfit
         c, rx = real(k, rng)
         v = cs.judge(c, rx)
-        cs.taken(c, rx) if v.main else None
-    assert v.main and v.last_in_main
-    cs2 = CaptureStreams(TOL)
-    cs2.judge(c0 + 0.45, rx0)
-    cs2.taken(c0 + 0.45, rx0)
-    for k in range(1, 6):
-        c, rx = real(k, rng)
-        v = cs2.judge(c, rx)
-    assert v.main and not v.last_in_main  # so the caller may take a pose captured before that one
+        if v.take and (c > last or not v.last_ok):
+            cs.taken(c, rx)
+            last = c
+            taken.append(k)
+    # refused as out of order until the source is learned (5 poses), then taken
+    assert taken == [4, 5, 6, 7, 8]
 
 
 def test_memory_is_bounded_by_the_window_and_the_cap():
