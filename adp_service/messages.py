@@ -29,6 +29,8 @@ __all__ = [
     "decode",
     "decode_as",
     "check_header",
+    "check_times",
+    "MAX_FUTURE",
 ]
 
 SCHEMA_VERSION = 1
@@ -193,6 +195,25 @@ def decode_as(cls, data: bytes):
     except msgspec.DecodeError as e:
         raise MessageRejected("malformed", str(e)) from None
     return _check_schema(msg)
+
+
+MAX_FUTURE = 0.5
+"""Seconds a stamp may lie ahead of the receiver's clock (clock skew between hosts)."""
+
+
+def check_times(msg, now: float, max_age: float, max_future: float = MAX_FUTURE) -> None:
+    """Reject a message stamped, or (a Pose) captured, outside ``[now - max_age, now + max_future]``.
+
+    The window the controller applies (``max_pose_age``), for a reader of any message type;
+    ``now`` and the stamps are Unix seconds.  Reasons ``future`` and ``stale``.
+    """
+    for what, t in (("stamped", msg.stamp), ("captured", getattr(msg, "capture_time", None))):
+        if t is None:
+            continue
+        if t > now + max_future:
+            raise MessageRejected("future", f"{what} {t - now:.3f} s in the future")
+        if t < now - max_age:
+            raise MessageRejected("stale", f"{what} {now - t:.3f} s ago (limit {max_age} s)")
 
 
 def check_header(msg, robot: str, now: float, max_age: float, max_future: float = 0.5) -> None:

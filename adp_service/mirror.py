@@ -15,7 +15,10 @@ counted, never waited for.  The worker gathers rows for
 
 Liveliness tokens appearing and vanishing become text-log lines
 ("bridge joined", "controller left") stamped with the mirror's clock.  A
-payload that is not a valid message, or a message on the wrong key, is
+payload that is not a valid message, a message on the wrong key, or one
+stamped (a pose: captured) outside the controller's time window
+(:func:`messages.check_times` with ``max_pose_age``: reasons ``stale`` and
+``future``, so nothing lands far away on the timelines) is
 counted by reason and logged as a text-log warning (the first
 :data:`REJECT_WARNINGS_PER_KEY` per key in detail); the mirror never stops
 for one.  The mirror's own events (started, rejects, stopped) go to
@@ -313,6 +316,7 @@ class _Mirror:
 
     def __init__(self, cfg: Config, rec, events: EventLog):
         self.keys = Keys(cfg.prefix)
+        self.max_age = cfg.controller.max_pose_age
         self.rec = rec
         self.events = events
         self.counters = Counters()
@@ -338,6 +342,7 @@ class _Mirror:
         try:
             msg = m.decode(sample.payload.to_bytes())
             check_key(self.keys, key, msg)
+            m.check_times(msg, now, self.max_age)
         except m.MessageRejected as e:
             self.counters.reject(key, e.reason)
             self._warn_reject(key, e, now)

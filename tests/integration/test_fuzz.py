@@ -120,7 +120,8 @@ def as_list(msg) -> list:
 # A defect: (name, payload function of now) and the reasons each kind of reader gives.
 # Readers: "typed" (the controller on the pose key, the bridge on the command key: the key's type
 # and the header's robot and time), "mirror" (any message type, checked against the key).
-# A reason of None means the reader accepts the message (the mirror does not judge times).
+# A reason of None means the reader accepts the message.  The mirror applies the controller's time
+# window too (docs/protocol.md), but not its order: a pose captured before the last one is recorded.
 
 
 @st.composite
@@ -197,11 +198,11 @@ def defects(draw, kind: str, robot_key: bool, event_key: bool = False, typed: bo
         return name, (lambda now: encode(msgspec.structs.replace(valid("event", now), node=node))), {"mirror": "node"}
     age = draw(st.floats(10.0, 1e6))
     if name == "stale":
-        return name, _set(kind, 4, None, lambda now: now - age), {"typed": "stale", "mirror": None}
+        return name, _set(kind, 4, None, lambda now: now - age), both("stale")
     if name == "future":
-        return name, _set(kind, 4, None, lambda now: now + age), {"typed": "future", "mirror": None}
+        return name, _set(kind, 4, None, lambda now: now + age), both("future")
     if name == "capture_past":  # stamped now, captured long ago: the capture time gets the stamp's window
-        return name, _set(kind, 8, None, lambda now: now - age), {"typed": "stale", "mirror": None}
+        return name, _set(kind, 8, None, lambda now: now - age), both("stale")
     # capture_reordered: stamped now, captured within the window but before the last pose taken (the
     # sim's poses come every 8 ms): out of order
     back = draw(st.floats(0.1, 0.8))

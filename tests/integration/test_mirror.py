@@ -270,12 +270,12 @@ def test_record_mode_logs_every_message_on_its_own_clock(tmp_path, spawn):
     keys = Keys(cfg.prefix)
     run_dir = tmp_path / "runs" / "run-0001"
     mirror = spawn(config, run_dir)
-    t0 = time.time() - 10.0
     with open_session(cfg, "controller") as session:
         wait_mirror_alive(session, keys)
         watch = RejectWatch(session, keys)
         token = session.liveliness().declare_token(keys.alive("controller"))
         time.sleep(0.3)
+        t0 = time.time() - 0.3  # within the time window the mirror applies (max_pose_age, 1 s)
         publish_known(session, keys, t0, COUNTS)
         watch.wait(N_REJECTS)
         token.undeclare()
@@ -349,9 +349,8 @@ def test_sigterm_mid_stream_leaves_a_complete_recording(tmp_path, spawn):
         pub = publisher(session, keys.pose(ROBOT))
 
         def stream():
-            t0 = time.time()
             while not stop.is_set():
-                pub.put(m.encode(pose(sent[0], t0)))
+                pub.put(m.encode(pose(sent[0], time.time() - 0.01 * sent[0])))  # stamped now
                 sent[0] += 1
                 if sent[0] % 20 == 0:
                     time.sleep(0.002)
@@ -456,3 +455,64 @@ def test_unwritable_recording_path_is_a_clear_error(tmp_path, spawn):
     err = mirror.proc.stderr.read()
     assert rc == 2, err
     assert err.startswith("adp-service mirror: error: ") and len(err.strip().splitlines()) == 1
+
+
+def test_messages_wrong_only_in_time_are_refused_counted_and_never_recorded(tmp_path, spawn):
+    """The controller's window (max_pose_age 1 s back, 0.5 s ahead) on every message's stamp and a
+    pose's capture time: far-past and future ones are counted as stale/future, and the recording's
+    timelines hold only times within the window of when they were sent."""
+    config = write_config(tmp_path)
+    cfg = load_config(config)
+    keys = Keys(cfg.prefix)
+    run_dir = tmp_path / "runs" / "run-time"
+    mirror = spawn(config, run_dir)
+    with open_session(cfg, "controller") as session:
+        wait_mirror_alive(session, keys)
+        pubs = {k: publisher(session, key) for k, key in (("pose", keys.pose(ROBOT)), ("cmd", keys.cmd(ROBOT)),
+                                                           ("event", keys.event("controller")))}
+        t_first = time.time()
+        sent = collections.Counter()
+
+        def put(kind, msg, why=None):
+            pubs[kind].put(m.encode(msg))
+            sent[(kind, why)] += 1
+
+        for i in range(10):
+            now = time.time()
+            put("pose", pose(i, now - 0.01 * i))  # fine: stamped now
+            put("pose", m.Pose(**{**msgspec_fields(pose(i, now)), "stamp": now - 3600.0 * (i + 1)}), "stale")
+            put("pose", m.Pose(**{**msgspec_fields(pose(i, now)), "stamp": now + 2.0 + 86400.0 * i}), "future")
+            put("pose", m.Pose(**{**msgspec_fields(pose(i, now)), "capture_time": now - 30.0}), "stale")
+            put("cmd", m.WheelCommand(**{**msgspec_fields(cmd(i, now)), "stamp": now + 5.0}), "future")
+            put("event", m.Event(**{**msgspec_fields(event(0, now)), "stamp": now - 7200.0}), "stale")
+            put("event", event(0, now))
+            time.sleep(0.01)
+        t_last = time.time()
+        time.sleep(1.0)
+        rc, err = mirror.terminate()
+    assert rc == 0, err
+    stats = json.loads((run_dir / "mirror-stats.json").read_text())["keys"]
+    for kind, key in (("pose", keys.pose(ROBOT)), ("cmd", keys.cmd(ROBOT)), ("event", keys.event("controller"))):
+        want = {why: n for (k, why), n in sent.items() if k == kind and why}
+        assert stats[key]["rejected_by_reason"] == want, (key, stats[key])
+        assert stats[key]["logged"] == sent[(kind, None)], (key, stats[key])
+    rrd = run_dir / "recording.rrd"
+    verify(rrd)
+    lo, hi = (t_first - 1.0) * 1e9, (t_last + 0.5) * 1e9
+    n_rows = 0
+    for ch in rerun_chunk.RrdReader(rrd).stream():
+        if ch.is_static:
+            continue
+        rb = ch.to_record_batch()
+        for tl in ("stamp", "capture_time"):
+            if tl in ch.timeline_names:
+                ts = [v for v in rb.column(tl).cast("int64").to_pylist() if v is not None]
+                assert all(lo <= v <= hi for v in ts), (ch.entity_path, tl, min(ts), max(ts))
+                n_rows += len(ts)
+    assert read_rows(rrd)[f"/world/{ROBOT}/robot"] == 10
+    assert n_rows > 0
+
+
+def msgspec_fields(msg) -> dict:
+    """A message's fields as a dict (to build one with a field changed)."""
+    return {f: getattr(msg, f) for f in msg.__struct_fields__}
