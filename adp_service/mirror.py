@@ -19,8 +19,12 @@ payload that is not a valid message, a message on the wrong key, or one
 stamped (a pose: captured) outside the controller's time window
 (:func:`messages.check_times` with ``max_pose_age``: reasons ``stale`` and
 ``future``, so nothing lands far away on the timelines) is
-counted by reason and logged as a text-log warning (the first
-:data:`REJECT_WARNINGS_PER_KEY` per key in detail); the mirror never stops
+counted by reason (on its own key for the lab's robots and nodes and the
+first :data:`MAX_KEYS` other keys, then all other keys together under
+``(other keys)``; messages of more than :data:`MAX_EXTRA` robots or nodes
+beyond the config's are refused as ``too_many``, so a flood of new keys
+grows neither memory nor files) and logged as a text-log warning (the first
+:data:`REJECT_WARNINGS_PER_KEY` per key and :data:`REJECT_WARNINGS` in all in detail); the mirror never stops
 for one.  The mirror's own events (started, rejects, stopped) go to
 ``{run_dir}/events.jsonl`` and out on ``{prefix}/events/mirror``; its
 subscriber takes remote samples only, so it never mirrors itself.
@@ -77,6 +81,9 @@ __all__ = [
     "QUEUE_SIZE",
     "FLUSH_INTERVAL",
     "REJECT_WARNINGS_PER_KEY",
+    "REJECT_WARNINGS",
+    "MAX_KEYS",
+    "MAX_EXTRA",
     "STATS_FILE",
     "run_mirror",
     "main",
@@ -89,6 +96,13 @@ FLUSH_INTERVAL = 0.05
 """Seconds of rows gathered before they are sent to Rerun."""
 REJECT_WARNINGS_PER_KEY = 20
 """Rejects logged in detail per key; later ones are only counted."""
+REJECT_WARNINGS = 400
+"""Rejects logged in detail per run, all keys together; later ones are only counted."""
+MAX_KEYS = 64
+"""Keys counted on their own besides the lab's own (its robots' and nodes'); the rest under one counter."""
+MAX_EXTRA = 8
+"""Robots (and nodes) not in the config the mirror still records; messages of further ones are refused."""
+NODES = ("controller", "bridge", "sim", "mirror", "mocap", "launcher")
 STATS_FILE = "mirror-stats.json"
 NODE = "mirror"
 
@@ -319,7 +333,15 @@ class _Mirror:
         self.max_age = cfg.controller.max_pose_age
         self.rec = rec
         self.events = events
-        self.counters = Counters()
+        self.counters = Counters(max_keys=MAX_KEYS)
+        self.counters.reserve([*(f(r.id) for r in cfg.robots for f in (self.keys.pose, self.keys.cmd,
+                                                                         self.keys.reference, self.keys.state,
+                                                                         self.keys.link)),
+                               *(self.keys.event(n) for n in NODES), _TEXT_KEY])
+        self._robots = {r.id for r in cfg.robots}  # whose messages are recorded (plus MAX_EXTRA others)
+        self._nodes = set(NODES)
+        self._robot_cap, self._node_cap = len(self._robots) + MAX_EXTRA, len(self._nodes) + MAX_EXTRA
+        self._warnings = 0
         self.logger = _Logger(rec, [r.id for r in cfg.robots])
         self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_SIZE)
         self.presence: dict[str, str] = {}
@@ -343,12 +365,25 @@ class _Mirror:
             msg = m.decode(sample.payload.to_bytes())
             check_key(self.keys, key, msg)
             m.check_times(msg, now, self.max_age)
+            self._check_owner(msg)
         except m.MessageRejected as e:
             self.counters.reject(key, e.reason)
             self._warn_reject(key, e, now)
             return
         self.counters.ok(key)
-        self._put(("msg", key, msg, now), key)
+        self._put(("msg", self.counters.fold(key), msg, now), key)
+
+    def _check_owner(self, msg) -> None:
+        """Refuse a message of one robot (an event: one node) too many: entities stay bounded."""
+        if isinstance(msg, m.Event):
+            known, name, what, cap = self._nodes, msg.node, "node", self._node_cap
+        else:
+            known, name, what, cap = self._robots, msg.robot, "robot", self._robot_cap
+        if name in known:
+            return
+        if len(known) >= cap:
+            raise m.MessageRejected("too_many", f"{what} {name!r}: already {len(known)} {what}s recorded")
+        known.add(name)
 
     def on_liveliness(self, sample) -> None:
         """A token appeared or vanished: a text-log line (Zenoh callback)."""
@@ -356,8 +391,8 @@ class _Mirror:
 
         key, head = str(sample.key_expr), self.keys.alive("")
         node = key[len(head):] if key.startswith(head) else key
-        if node == NODE:
-            return
+        if node == NODE or (node not in self.presence and len(self.presence) >= MAX_KEYS):
+            return  # presence of at most MAX_KEYS names is kept
         joined = sample.kind == zenoh.SampleKind.PUT
         self.presence[node] = "alive" if joined else "gone"
         text = f"{node} {'joined' if joined else 'left'}"
@@ -373,15 +408,22 @@ class _Mirror:
                 self.events.log("dropped", f"Rerun queue full ({QUEUE_SIZE}): dropping samples", level="warn")
 
     def _warn_reject(self, key: str, err: m.MessageRejected, now: float) -> None:
-        n = self._reject_warnings[key] = self._reject_warnings[key] + 1
-        if n > REJECT_WARNINGS_PER_KEY + 1:
+        folded = self.counters.fold(key)
+        n = self._reject_warnings[folded] = self._reject_warnings[folded] + 1
+        if n > REJECT_WARNINGS_PER_KEY + 1 or self._warnings > REJECT_WARNINGS:
+            return
+        self._warnings += 1
+        if self._warnings > REJECT_WARNINGS:
+            text = f"more than {REJECT_WARNINGS} rejects logged: further ones are only counted"
+            self.logger_text(text, "WARN", now)
+            self.events.log("reject", text, level="warn", key=folded, reason=err.reason)
             return
         if n <= REJECT_WARNINGS_PER_KEY:
             text = f"rejected {err.reason} on {key}: {err.detail}"
         else:
-            text = f"more than {REJECT_WARNINGS_PER_KEY} rejects on {key}: further ones are only counted"
+            text = f"more than {REJECT_WARNINGS_PER_KEY} rejects on {folded}: further ones are only counted"
         self.logger_text(text, "WARN", now)
-        self.events.log("reject", text[:512], level="warn", key=key, reason=err.reason)
+        self.events.log("reject", text[:512], level="warn", key=folded, reason=err.reason)
 
     def logger_text(self, text: str, level: str = "INFO", t: float | None = None) -> None:
         """Queue one line of the mirror's own text log (``/log/mirror``), stamped ``t`` (default now)."""

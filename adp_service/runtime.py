@@ -27,8 +27,8 @@ from typing import Callable
 
 from .messages import SCHEMA_VERSION, Event, encode
 
-__all__ = ["stop_on_signals", "EventLog", "Counters", "write_json_atomic", "NO_ROBOT", "event_publisher", "RejectLog",
-           "spawn"]
+__all__ = ["stop_on_signals", "EventLog", "Counters", "OTHER_KEYS", "write_json_atomic", "NO_ROBOT",
+           "event_publisher", "RejectLog", "spawn"]
 
 
 def stop_on_signals() -> threading.Event:
@@ -85,27 +85,60 @@ class EventLog:
                 self._fd = None
 
 
-class Counters:
-    """Per-key message counters: received, rejected by reason, dropped."""
+OTHER_KEYS = "(other keys)"
+"""The counter of every key past :attr:`Counters.max_keys`."""
 
-    def __init__(self):
+
+class Counters:
+    """Per-key message counters: received, rejected by reason, dropped.
+
+    At most ``max_keys`` keys are counted on their own, besides those passed
+    to :meth:`reserve` (the keys a node expects); messages on any further key
+    are counted together under :data:`OTHER_KEYS`, so a flood of new keys
+    cannot grow a node's memory or its stats file.  Reasons are short
+    category names from a fixed set.
+    """
+
+    def __init__(self, max_keys: int = 64):
         self._lock = threading.Lock()
+        self.max_keys = max_keys
+        self._reserved: set[str] = set()
+        self._own: set[str] = set()
         self.received: dict[str, int] = defaultdict(int)
         self.rejected: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
         self.dropped: dict[str, int] = defaultdict(int)
 
+    def reserve(self, keys) -> None:
+        """Count these keys on their own whatever else arrives."""
+        with self._lock:
+            self._reserved.update(keys)
+
+    def fold(self, key: str) -> str:
+        """The key a message on ``key`` is counted (and throttled) under: itself, or :data:`OTHER_KEYS`."""
+        with self._lock:
+            return self._fold(key)
+
+    def _fold(self, key: str) -> str:
+        if key in self._reserved or key in self._own:
+            return key
+        if len(self._own) < self.max_keys:
+            self._own.add(key)
+            return key
+        return OTHER_KEYS
+
     def ok(self, key: str) -> None:
         with self._lock:
-            self.received[key] += 1
+            self.received[self._fold(key)] += 1
 
     def reject(self, key: str, reason: str) -> None:
         with self._lock:
+            key = self._fold(key)
             self.received[key] += 1
             self.rejected[key][reason] += 1
 
     def drop(self, key: str, n: int = 1) -> None:
         with self._lock:
-            self.dropped[key] += n
+            self.dropped[self._fold(key)] += n
 
     def snapshot(self) -> dict:
         with self._lock:
@@ -184,10 +217,12 @@ class RejectLog:
              interval: float | None = None) -> None:
         """Log a ``kind`` event (level ``warn``) about ``key``, throttled per (key, reason); counts nothing.
 
+        Keys are throttled as :meth:`Counters.fold` folds them: past its ``max_keys``, all together.
+
         ``interval`` (s) overrides the log's own for this note.
         """
         now = time.monotonic()
-        k = (key, reason)
+        k = (self.counters.fold(key), reason)  # bounded as the counters are: a flood of keys shares one
         gap = self.interval if interval is None else interval
         with self._lock:
             if now - self._last.get(k, -1e9) < gap:

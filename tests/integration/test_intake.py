@@ -92,3 +92,72 @@ def test_a_burst_of_future_stamped_poses_neither_locks_out_nor_slows_the_robot(t
     s_hit = hit["ctl"]["robots"][ROBOT]["settle_s"]
     assert abs(s_hit - s_clean) <= 0.05 * s_clean, (s_clean, s_hit)
     assert not [e for e in hit["events"] if e["kind"] == "two_streams"]
+
+
+def _rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    raise AssertionError(f"no VmRSS for {pid}")
+
+
+FLOOD_RATE = 5000  # new keys per second
+FLOOD_S = 4.0
+NODES = ("controller", "bridge", "sim", "mirror")
+
+
+def test_a_flood_of_new_keys_leaves_memory_and_files_within_fixed_bounds(tmp_path):
+    from adp_service.messages import Event
+
+    run = tmp_path / "run"
+    run.mkdir()
+    cfg = write_config(tmp_path)  # the mirror records
+    lab = Lab(cfg, run, duration=DURATION)
+    w = Watcher(cfg, retry_ms=100)
+    try:
+        w.wait_for_node("mirror")
+        w.wait_for_node("controller")
+        pids = {n: lab.pid_of(n) for n in NODES}
+        time.sleep(1.5)
+        before = {n: _rss_mb(p) for n, p in pids.items()}
+        sent, t0 = 0, time.monotonic()
+        while time.monotonic() - t0 < FLOOD_S:
+            for _ in range(FLOOD_RATE // 100):  # 50 every 10 ms
+                i, now = sent, time.time()
+                if i % 3 == 0:  # a valid pose of a robot nobody knows
+                    w.put(f"{PREFIX}/robots/r{i}/pose", encode(Pose(schema=SCHEMA_VERSION, robot=f"r{i}", seq=1,
+                                                                    stamp=now, x=0.1, y=0.2, theta=0.0,
+                                                                    capture_time=now)))
+                elif i % 3 == 1:  # a valid event of a node nobody knows
+                    w.put(f"{PREFIX}/events/n{i}", encode(Event(schema=SCHEMA_VERSION, robot=ROBOT, seq=1,
+                                                                stamp=now, node=f"n{i}", level="warn", kind="x",
+                                                                text="flood")))
+                else:  # garbage
+                    w.put(f"{PREFIX}/junk/{i}", b"\xc1")
+                sent += 1
+            time.sleep(max(0.0, t0 + sent / FLOOD_RATE - time.monotonic()))
+        rate = sent / (time.monotonic() - t0)
+        time.sleep(1.5)  # let the mirror's queue drain
+        after = {n: _rss_mb(p) for n, p in pids.items()}
+        rc = lab.wait(DURATION + 60)
+    finally:
+        w.close()
+        lab.close()
+    files = {f.name: f.stat().st_size for f in run.rglob("*") if f.is_file()}
+    mstats = read_json(run / "mirror-stats.json")
+    summary_lines = (tmp_path / "launcher.out").read_text().count("\n")
+    report("new_key_flood", keys_sent=sent, rate_per_s=round(rate), rss_mb_before=before, rss_mb_after=after,
+           files_bytes=files, mirror_keys=len(mstats["keys"]), mirror_totals=mstats["totals"],
+           launcher_out_lines=summary_lines)
+    assert rc == 0
+    assert sent >= 0.9 * FLOOD_RATE * FLOOD_S and rate >= 0.9 * FLOOD_RATE
+    # every key's message was counted, the unknown ones together
+    assert mstats["totals"]["received"] >= sent and len(mstats["keys"]) <= 64 + 5 + 6 + 2, len(mstats["keys"])
+    # bounds a regression breaks: unbounded, 20 000 keys grew the mirror by tens of MB and the event log
+    # by megabytes (issue 11: 155 -> 203 MB and 2.9 KB -> 10.8 MB for 50 000 keys)
+    for n in NODES:
+        assert after[n] - before[n] <= 15.0, (n, before[n], after[n])
+    assert files["events.jsonl"] <= 300_000, files["events.jsonl"]
+    assert files["mirror-stats.json"] <= 60_000, files["mirror-stats.json"]
+    assert files["controller-stats.json"] <= 20_000 and summary_lines <= 200
