@@ -1,5 +1,6 @@
-"""The lab's secure default (issue 11 item 7): ``robot-bridge check`` says whether the secrets exist;
-an open peer endpoint, opted into with ``zenoh.open_peer``, warns at start in the launcher and the node."""
+"""The lab's secure default (issue 11 item 7): ``robot-bridge check`` says whether the secrets
+exist; an open peer endpoint, opted into with ``zenoh.open_peer``, warns at start in the launcher
+and in the node."""
 
 from __future__ import annotations
 
@@ -17,8 +18,8 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def check(config: Path, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "robot_bridge", "check", "--config", str(config), "--time", "0.3"],
-                          capture_output=True, text=True, timeout=60, cwd=cwd)
+    argv = [sys.executable, "-m", "robot_bridge", "check", "--config", str(config), "--time", "0.3"]
+    return subprocess.run(argv, capture_output=True, text=True, timeout=60, cwd=cwd)
 
 
 def secure_config(tmp_path: Path, secrets: Path) -> Path:
@@ -28,7 +29,8 @@ def secure_config(tmp_path: Path, secrets: Path) -> Path:
     cfg = tmp_path / "secure.toml"
     cfg.write_text(f'[zenoh]\nmode = "client"\nconnect = ["tls/localhost:7446"]\n'
                    f'config_file = "{secrets}/{{node}}.json5"\n[mirror]\nmode = "off"\n'
-                   f'[[robots]]\nid = "qbot1"\nlink = {{ host = "127.0.0.1", port = {udp}, key_file = "{key}" }}\n')
+                   f'[[robots]]\nid = "qbot1"\n'
+                   f'link = {{ host = "127.0.0.1", port = {udp}, key_file = "{key}" }}\n')
     return cfg
 
 
@@ -40,14 +42,15 @@ def test_check_names_missing_secrets_and_the_command_that_makes_them(tmp_path):
     assert "controller.json5" in first, first
     assert "make them with deploy/zenoh/mksecrets.sh" in first, first
     r = check(secure_config(tmp_path, tmp_path / "secrets"), tmp_path)
-    assert r.returncode == 2 and "zenoh: secrets missing:" in r.stderr and "sim.json5" in r.stderr, r.stderr
+    assert r.returncode == 2 and "zenoh: secrets missing:" in r.stderr, r.stderr
+    assert "sim.json5" in r.stderr, r.stderr
 
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="mksecrets.sh needs openssl")
 def test_check_reports_secrets_made_by_mksecrets(tmp_path):
     secrets = tmp_path / "secrets"
-    subprocess.run(["bash", str(ROOT / "deploy" / "zenoh" / "mksecrets.sh"), "-d", str(secrets)], check=True,
-                   capture_output=True, timeout=60, cwd=ROOT)
+    subprocess.run(["bash", str(ROOT / "deploy" / "zenoh" / "mksecrets.sh"), "-d", str(secrets)],
+                   check=True, capture_output=True, timeout=60, cwd=ROOT)
     cfg = secure_config(tmp_path, secrets)
     r = check(cfg, tmp_path)
     assert r.stdout.startswith(f"zenoh: secrets present: {secrets}/sim.json5, "
@@ -59,7 +62,8 @@ def test_check_reports_secrets_made_by_mksecrets(tmp_path):
     assert r.returncode == 2 and "connection refused" in r.stderr
     (secrets / "ca.pem").unlink()  # a client file naming a CA that is gone
     r = check(cfg, tmp_path)
-    assert r.returncode == 2 and "root_ca_certificate" in r.stderr and "mksecrets.sh" in r.stderr, r.stderr
+    assert r.returncode == 2 and "root_ca_certificate" in r.stderr, r.stderr
+    assert "mksecrets.sh" in r.stderr, r.stderr
 
 
 def test_open_peer_endpoint_warns_at_start(tmp_path):
@@ -67,7 +71,8 @@ def test_open_peer_endpoint_warns_at_start(tmp_path):
     text = cfg.read_text()
     port = text.split('controller = "tcp/127.0.0.1:')[1].split('"')[0]
     cfg.write_text(text.replace('mode = "peer"\n', 'mode = "peer"\nopen_peer = true\n', 1)
-                   .replace(f'controller = "tcp/127.0.0.1:{port}"', f'controller = "tcp/0.0.0.0:{port}"'))
+                   .replace(f'controller = "tcp/127.0.0.1:{port}"',
+                            f'controller = "tcp/0.0.0.0:{port}"'))
     run = tmp_path / "run"
     lab = Lab(cfg, run, duration=1.0)
     try:
@@ -78,6 +83,7 @@ def test_open_peer_endpoint_warns_at_start(tmp_path):
     assert (f"adp-service: warning: controller listens on tcp/0.0.0.0:{port} (zenoh.open_peer = "
         f"true): "
             "anyone on that network can join") in out, out
-    assert f"controller: warning: zenoh listens on tcp/0.0.0.0:{port}" in (run / "controller.stderr.log").read_text()
+    ctl = (run / "controller.stderr.log").read_text()
+    assert f"controller: warning: zenoh listens on tcp/0.0.0.0:{port}" in ctl, ctl
     assert "warning" not in (run / "bridge.stderr.log").read_text()  # on loopback: no warning
     assert any(e["kind"] == "open_peer" and e["level"] == "warn" for e in lab.events())
