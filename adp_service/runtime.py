@@ -1,7 +1,15 @@
-"""What every node process shares: stop signals, the event log, counters.
+"""What every node process shares: the node shell, stop signals, the event log, counters.
 
-* :func:`stop_on_signals` turns SIGINT and SIGTERM into a ``threading.Event``
-  so the node's loop can stop the robot and flush before it exits 0.
+* :class:`Node` is the shell every node runs in (bridge, sim robot, agent,
+  motion capture, mirror, controller): counters, event and reject logs,
+  Zenoh session, liveliness token, worker threads, the wait loop, ordered
+  shutdown and the stats file.  :func:`run_cli` is the command-line entry
+  that starts one: ``--config``/``--run-dir``, the stop signals, the
+  launcher watch, one-line errors with exit code 2.
+* :func:`stop_on_signals` turns SIGINT, SIGTERM and SIGHUP into a
+  :class:`Stop` event so the node's loop can stop the robot and flush
+  before it exits 0; :func:`watch_parent` sets it too when the launcher
+  that started the node dies, however it died.
 * :class:`EventLog` appends one JSON object per line to
   ``{run_dir}/events.jsonl`` (every process of a run appends to the same
   file; each line is written with one ``write`` on an O_APPEND descriptor and
@@ -13,6 +21,8 @@
 
 from __future__ import annotations
 
+import argparse
+import contextlib
 import itertools
 import json
 import os
@@ -28,19 +38,87 @@ from typing import Callable
 from .messages import SCHEMA_VERSION, Event, encode
 
 __all__ = ["stop_on_signals", "EventLog", "Counters", "write_json_atomic", "NO_ROBOT", "event_publisher", "RejectLog",
-           "spawn"]
+           "spawn", "Stop", "STOP_SIGNALS", "PARENT_FD_ENV", "watch_parent", "new_run_dir", "run_cli",
+           "Node"]
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+"""Signals that stop a node or the launcher cleanly (robots stopped, stats written, exit 0)."""
+
+PARENT_FD_ENV = "ADP_PARENT_FD"
+"""Environment variable naming the read end of the launcher's lifeline pipe in a node
+(see :func:`watch_parent`)."""
 
 
-def stop_on_signals() -> threading.Event:
-    """An Event set by SIGINT or SIGTERM (installed in the main thread)."""
-    ev = threading.Event()
+class Stop(threading.Event):
+    """A stop request: a ``threading.Event`` that also says why (``why``: ``"SIGTERM"``,
+    ``"launcher gone"``...).
+
+    The first reason given wins; ``set()`` without one keeps ``why`` None.
+    """
+
+    def __init__(self):
+        super().__init__()
+        self.why: str | None = None
+
+    def set(self, why: str | None = None) -> None:  # noqa: A003 - threading.Event's name
+        if why is not None and self.why is None:
+            self.why = why
+        super().set()
+
+
+def stop_on_signals(stop: Stop | None = None) -> Stop:
+    """A :class:`Stop` set by SIGINT, SIGTERM or SIGHUP (installed in the main thread).
+
+    A repeated signal sets it again and does nothing else: the node finishes
+    its ordered shutdown (a second Ctrl-C does not cut it short).
+    """
+    ev = stop if stop is not None else Stop()
 
     def _handler(signum, frame):
-        ev.set()
+        ev.set(signal.Signals(signum).name)
 
-    signal.signal(signal.SIGINT, _handler)
-    signal.signal(signal.SIGTERM, _handler)
+    for s in STOP_SIGNALS:
+        signal.signal(s, _handler)
     return ev
+
+
+def watch_parent(stop: Stop, fd: int | None = None) -> threading.Thread | None:
+    """Set ``stop`` (why ``"launcher gone"``) when the launcher that started this process dies.
+
+    The launcher holds the write end of a pipe and gives each node the read
+    end (its number in :data:`PARENT_FD_ENV`, or ``fd``).  Nothing is ever
+    written: when the launcher exits, by any means including SIGKILL, the
+    kernel closes the write end and the read here returns end-of-file.  A
+    pipe rather than ``prctl(PR_SET_PDEATHSIG)``: it fires on the death of
+    the launcher process, not of the thread that forked; it has no window
+    between fork and ``prctl`` in which the death is missed; it is not
+    Linux-only; and it cannot fire for a parent that is not the launcher (a
+    node started by hand or by a test has no pipe and is not watched).
+
+    The variable is removed from the environment, so that a process the node
+    starts does not watch a descriptor it does not have.  Returns the
+    watching thread, or None when there is no pipe to watch.
+    """
+    if fd is None:
+        raw = os.environ.pop(PARENT_FD_ENV, None)
+        if not raw:
+            return None
+        try:
+            fd = int(raw)
+        except ValueError:
+            return None
+
+    def run():
+        try:
+            while os.read(fd, 64):
+                pass
+        except OSError:
+            pass
+        stop.set("launcher gone")
+
+    t = threading.Thread(target=run, name="launcher-watch", daemon=True)
+    t.start()
+    return t
 
 
 class EventLog:
@@ -220,3 +298,224 @@ def spawn(name: str, target: Callable, log: EventLog, fault: threading.Event, st
     t = threading.Thread(target=run, name=name, daemon=True)
     t.start()
     return t
+
+
+def new_run_dir(base: str | Path, node: str) -> Path:
+    """Create and return a fresh ``{base}/{YYYYmmdd-HHMMSS}-{node}[-n]`` folder."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    for n in itertools.count():
+        p = Path(base) / (f"{stamp}-{node}" + (f"-{n}" if n else ""))
+        try:
+            p.mkdir(parents=True, exist_ok=False)
+            return p
+        except FileExistsError:
+            continue
+    raise AssertionError("unreachable")
+
+
+def run_cli(prog: str, node: str, description: str, runner: Callable[..., int], argv: list[str] | None, *,
+            add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+            errors: tuple[type[BaseException], ...] = (), run_dir_required: bool = False) -> int:
+    """The command-line entry of a node: parse, install the stops, call the runner, map errors to exit 2.
+
+    Parses ``--config`` and ``--run-dir`` (plus what ``add_arguments`` adds),
+    installs :func:`stop_on_signals` and :func:`watch_parent`, and calls
+    ``runner(cfg, run_dir, stop, **extra)``, where ``extra`` holds the added
+    arguments by their ``dest``.  ConfigError, TransportError, OSError and
+    ``errors`` become one line on stderr (``{prog}: error: ...``) and exit
+    code 2.  Returns the runner's exit code.
+    """
+    from .config import ConfigError, load_config
+    from .transport import TransportError
+
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    p.add_argument("--config", metavar="FILE",
+                   help="config TOML (default: the embedded simulated-lab config, deploy/sim.toml)")
+    if run_dir_required:
+        p.add_argument("--run-dir", metavar="DIR", required=True, help="folder of this run")
+    else:
+        p.add_argument("--run-dir", metavar="DIR",
+                       help="run folder for keys/, events.jsonl and the stats file "
+                            f"(default: a new {{run_dir}}/<time>-{node} folder, run_dir from the config; "
+                            "it holds no keys, so each robot then needs robots.link.key_file)")
+    if add_arguments is not None:
+        add_arguments(p)
+    args = p.parse_args(argv)
+    extra = {k: v for k, v in vars(args).items() if k not in ("config", "run_dir")}
+    import zenoh
+
+    zenoh.init_log_from_env_or("error")
+    sys.setswitchinterval(5e-4)  # keep the GIL hand-off short: latency of the blocking threads
+    stop = stop_on_signals()
+    watch_parent(stop)
+    try:
+        cfg = load_config(args.config)
+        run_dir = Path(args.run_dir) if args.run_dir else new_run_dir(cfg.run_dir, node)
+        return runner(cfg, run_dir, stop, **extra)
+    except (ConfigError, TransportError, OSError, *errors) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr, flush=True)
+        return 2
+
+
+class Node:
+    """The shell of one node process: what every node repeats, so that its body only does its own work.
+
+    Use it as a context manager around the node's body::
+
+        def run_bridge(cfg, run_dir, stop) -> int:
+            with Node("bridge", cfg, run_dir, stop) as node:
+                links = ...                           # open what can fail first (one line, exit 2)
+                node.on_close(link.close)             # undone in reverse order on the way out
+                session = node.open_session()         # Zenoh, events mirrored, token alive/bridge
+                node.spawn("link-qbot1", channel.service, node.halt)
+                node.log.log("start", "bridge up: ...")
+                try:
+                    node.wait()                       # until SIGINT/SIGTERM/SIGHUP, launcher gone, fault
+                finally:
+                    node.join()                       # halt set, workers joined
+                    ...stop the robots...
+                node.write_stats(robots=...)          # {run_dir}/bridge-stats.json
+            return node.exit_code                     # 0, or 1 after a worker fault
+
+    Attributes
+    ----------
+    name : str
+        The node's name: its liveliness token ``{prefix}/alive/{name}``,
+        event key ``{prefix}/events/{name}``, Zenoh credentials and stats file.
+    cfg, run_dir, stop
+        The config, the run folder (created) and the :class:`Stop` event
+        (from :func:`run_cli`, or any ``threading.Event``).
+    keys : Keys
+        The lab's key names for ``cfg.prefix``.
+    counters : Counters
+        Received, rejected and dropped messages per key.
+    log : EventLog
+        ``{run_dir}/events.jsonl``, and ``{prefix}/events/{name}`` once the session is open.
+    rejects : RejectLog
+        Counts rejects in ``counters`` and logs them throttled.
+    fault : threading.Event
+        Set when a worker thread failed (:meth:`spawn`); the node then exits 1.
+    halt : threading.Event
+        Set by :meth:`join` (and on close): worker threads return when they see it.
+    session
+        The Zenoh session after :meth:`open_session`, else None.
+    started : float
+        Unix time the node started (s).
+
+    Shutdown order, whatever happens in the body (each step once, in
+    reverse order of set-up): the body's ``finally`` (stop the robots),
+    then the liveliness token, the event mirror, the Zenoh session, what
+    was given to :meth:`on_close` (links, sockets), and last the event log
+    (fsynced).  Nothing recorded before is lost on a clean or signalled exit.
+    """
+
+    def __init__(self, name: str, cfg, run_dir: str | Path, stop: threading.Event):
+        from .keys import Keys
+
+        self.name = name
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.stop = stop
+        self.keys = Keys(cfg.prefix)
+        self.counters = Counters()
+        self.log = EventLog(self.run_dir, name)
+        self.rejects = RejectLog(self.log, self.counters)
+        self.fault = threading.Event()
+        self.halt = threading.Event()
+        self.session = None
+        self.started = time.time()
+        self.threads: list[threading.Thread] = []
+        self._stack = contextlib.ExitStack()
+        self._stack.callback(self.log.close)
+
+    def __enter__(self) -> "Node":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def on_close(self, fn: Callable, *args) -> None:
+        """Call ``fn(*args)`` on the way out, before what was registered earlier."""
+        self._stack.callback(fn, *args)
+
+    def enter(self, cm):
+        """Enter the context manager ``cm`` now and exit it on the way out (like :meth:`on_close`)."""
+        return self._stack.enter_context(cm)
+
+    def open_session(self, token: bool = True):
+        """Open the node's Zenoh session, mirror its events on it, and declare its liveliness token.
+
+        Raises TransportError (exit 2 through :func:`run_cli`) when the session cannot be opened.
+        """
+        from .transport import open_session
+
+        self.session = self.enter(open_session(self.cfg, self.name))
+        self.log.publish = event_publisher(self.session, self.keys.event(self.name), self.name)
+        self.on_close(self._unpublish)
+        if token:
+            tok = self.session.liveliness().declare_token(self.keys.alive(self.name))
+            self.on_close(_undeclare, tok)
+        return self.session
+
+    def _unpublish(self) -> None:
+        self.log.publish = None  # the session closes next
+
+    def spawn(self, name: str, target: Callable, *args) -> threading.Thread:
+        """Start a worker thread running ``target(*args)``; an exception in it sets ``fault`` and ``stop``."""
+        t = spawn(name, target, self.log, self.fault, self.stop, *args)
+        self.threads.append(t)
+        return t
+
+    def wait(self, period: float = 0.2, until: Callable[[], bool] | None = None,
+             every: Callable[[], None] | None = None) -> str:
+        """Block until ``stop`` is set or ``until()`` is true, calling ``every()`` each ``period`` s.
+
+        Returns why it returned (``stop.why``, ``"stop"`` without one, or ``"until"``) and logs
+        a ``stopping`` event naming it.
+        """
+        while not self.stop.wait(period):
+            if every is not None:
+                every()
+            if until is not None and until():
+                why = "until"
+                break
+        else:
+            why = getattr(self.stop, "why", None) or ("fault" if self.fault.is_set() else "stop")
+        if why != "until":
+            self.log.log("stopping", f"{self.name} stopping: {why}", why=why)
+        return why
+
+    def join(self, timeout: float = 2.0) -> None:
+        """Set ``halt`` and wait up to ``timeout`` s for each worker thread."""
+        self.halt.set()
+        for t in self.threads:
+            t.join(timeout=timeout)
+
+    @property
+    def stats_file(self) -> str:
+        return f"{self.name}-stats.json"
+
+    def write_stats(self, **fields) -> dict:
+        """Write ``{run_dir}/{name}-stats.json`` atomically: node, times, exit, counters and ``fields``."""
+        stats = {"node": self.name, "started": self.started, "stopped": time.time(),
+                 "exit": "fault" if self.fault.is_set() else "ok", "counters": self.counters.snapshot()}
+        stats.update(fields)
+        write_json_atomic(self.run_dir / self.stats_file, stats)
+        return stats
+
+    @property
+    def exit_code(self) -> int:
+        """0 after a clean stop, 1 if a worker thread failed."""
+        return 1 if self.fault.is_set() else 0
+
+    def close(self) -> None:
+        """Undo the set-up in reverse order (token, event mirror, session, on_close callbacks, log)."""
+        self.halt.set()
+        self._stack.close()
+
+
+def _undeclare(handle) -> None:
+    try:
+        handle.undeclare()
+    except Exception:  # a closing session: nothing left to undeclare
+        pass
