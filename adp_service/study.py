@@ -688,10 +688,8 @@ def rate_check(name: str, sc: Scenario, rate: float, limits: Limits | None, tol:
     ``rate`` (with ``limits`` as the live loop saturates); about a second.
     Returns (ok, one line with the numbers).
     """
-    r = min_stable_rate(name, sc, saturate=limits is not None, tol=tol, rates=(rate,), limits=limits)
-    row, cont = r["rates"][0], r["continuous"]
-    if row["diverged"]:
-        return False, f"{name} at {rate:g} Hz diverges on {sc.name}; raise the rate or lower the gains"
-    msg = (f"{name} at {rate:g} Hz on {sc.name}: J_e {row['Je']:.4g} vs {cont['Je']:.4g} in continuous time, "
-           f"J_c {row['Jc']:.4g} vs {cont['Jc']:.4g} (tolerance {100 * tol:g} %)")
-    return row["ok"], msg
+    from .core.sim import rate_check as _rate_check
+
+    r = _rate_check(_law(name, sc), sc.make_reference(), sc.x0, sc.duration, rate, R=sc.adp.R, Q=sc.adp.Q,
+                    limits=limits, tol=tol)
+    return r.ok, r.describe(name, sc.name)

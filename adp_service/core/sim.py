@@ -28,7 +28,7 @@ from .plant import DiffDrive, Limits, saturate, unicycle_step
 from .reference import Reference, hold_sample
 from .step import euler
 
-__all__ = ["SimResult", "simulate_sampled", "simulate_continuous", "SimulationDiverged"]
+__all__ = ["SimResult", "simulate_sampled", "simulate_continuous", "SimulationDiverged", "RateCheck", "rate_check"]
 
 
 class SimulationDiverged(RuntimeError):
@@ -361,3 +361,64 @@ def simulate_continuous(
         diverged,
         {"method": method, "rtol": rtol, "atol": atol, "nfev": nfev},
     )
+
+
+# --- the start-up rate check (kept self-contained at the end of the module) ----------------------
+
+
+@dataclass(frozen=True)
+class RateCheck:
+    """The sampled loop at one rate against continuous time, from :func:`rate_check`.
+
+    Attributes
+    ----------
+    ok : bool
+        Not diverged, and both costs within ``tol`` of continuous time.
+    diverged : bool
+        The sampled loop blew up.
+    rate_hz, tol : float
+        The rate checked (Hz) and the relative tolerance.
+    Jc, Je : float
+        The sampled loop's costs over the horizon.
+    Jc_continuous, Je_continuous : float
+        The same in continuous time.
+    """
+
+    ok: bool
+    diverged: bool
+    rate_hz: float
+    tol: float
+    Jc: float
+    Je: float
+    Jc_continuous: float
+    Je_continuous: float
+
+    def describe(self, law_name: str, scenario: str) -> str:
+        """One line with the numbers, for a person."""
+        if self.diverged:
+            return f"{law_name} at {self.rate_hz:g} Hz diverges on {scenario}; raise the rate or lower the gains"
+        return (f"{law_name} at {self.rate_hz:g} Hz on {scenario}: J_e {self.Je:.4g} vs {self.Je_continuous:.4g} "
+                f"in continuous time, J_c {self.Jc:.4g} vs {self.Jc_continuous:.4g} "
+                f"(tolerance {100 * self.tol:g} %)")
+
+
+def rate_check(law: Law, reference: Reference, x0, duration: float, rate_hz: float, *, R, Q,
+               limits: Limits | None = None, tol: float = 0.05) -> RateCheck:
+    """Does the loop sampled at ``rate_hz`` (Hz) stay within ``tol`` of continuous time?
+
+    Simulates the start from ``x0`` over ``duration`` s once in continuous
+    time and once sampled at ``rate_hz`` with zero-order hold, both with
+    ``limits`` (None: unsaturated), and compares J_c and J_e over the whole
+    horizon (relative, ``tol``).  A pure function: the live node warns with
+    the numbers; the study tool's ``rate_check`` is this one.
+    """
+
+    def close(a: float, b: float) -> bool:
+        return abs(a - b) <= tol * max(abs(b), 1e-9)
+
+    cont = simulate_continuous(law, reference, x0, duration, R=R, Q=Q, limits=limits)
+    samp = simulate_sampled(law, reference, x0, duration, rate_hz, R=R, Q=Q, limits=limits)
+    jc, je = float(samp.Jc[-1]), float(samp.Je[-1])
+    jc0, je0 = float(cont.Jc[-1]), float(cont.Je[-1])
+    ok = (not samp.diverged) and close(jc, jc0) and close(je, je0)
+    return RateCheck(ok, bool(samp.diverged), float(rate_hz), float(tol), jc, je, jc0, je0)
