@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import Config, ConfigError, RobotConfig, load_config
+from .config import Config, ConfigError, RobotConfig
 from .core import (
     CostAccumulator,
     FigureEight,
@@ -65,9 +65,8 @@ from .messages import (
 )
 from . import checkpoint
 from .pose_streams import TOLERANCE_FRAMES, CaptureStreams
-from .runtime import Counters, EventLog, RejectLog, event_publisher, stop_on_signals, write_json_atomic
 
-__all__ = ["RobotLoop", "StreamConflict", "intake_pose", "check_capture_time", "make_reference",
+__all__ = ["Controller", "RobotLoop", "StreamConflict", "intake_pose", "check_capture_time", "make_reference",
            "run_controller", "main"]
 
 NODE = "controller"
@@ -282,226 +281,291 @@ class LatencyStats:
         return {"p50": _pct(self._kept, 50), "p99": _pct(self._kept, 99), "max": self.max, "n": self.n}
 
 
-def run_controller(cfg: Config, run_dir: Path, stop: threading.Event, duration: float | None = None) -> int:
-    """Serve every robot in ``cfg`` until the trajectory ends or ``stop`` is set."""
-    import zenoh
+class Controller:
+    """The controller node: one owner of the loop, with named steps.
 
-    from .transport import open_session
+    In the spirit of nav2's controller server (``computeControl``,
+    ``computeAndPublishVelocity``, ``publishZeroVelocity``): :meth:`run`
+    owns the session, the wait loop and the order of shutdown, on the
+    shared :class:`~adp_service.runtime.Node` shell; each thing it does is
+    one method:
 
-    adp, bc = cfg.gains()
-    law = make_law(cfg.controller.law, adp, bc, cfg.controller.nh)
-    reference = make_reference(cfg)
-    duration = duration if duration is not None else cfg.duration()
-    keys = Keys(cfg.prefix)
-    counters = Counters()
-    run_dir.mkdir(parents=True, exist_ok=True)
-    loops = {r.id: RobotLoop(r, law, reference, duration, cfg, adp.R, adp.Q) for r in cfg.robots}
-    locks = {r: threading.Lock() for r in loops}
-    latencies = {r: LatencyStats() for r in loops}
-    done = threading.Event()
+    * :meth:`resume_from_checkpoint`, :meth:`save_checkpoints`: the learned
+      weights across restarts;
+    * :meth:`check_rate`: the start-up rate check (the core's
+      :func:`~adp_service.core.sim.rate_check`, a pure simulation);
+    * :meth:`intake`: one pose sample in (decode, check, :meth:`step`,
+      :meth:`publish`), or a rejection counted and logged;
+    * :meth:`step`: the robot's loop for one pose (:func:`intake_pose`,
+      :meth:`RobotLoop.on_pose`);
+    * :meth:`publish`: the command at once, the state and reference at
+      ``state_rate_hz``;
+    * :meth:`publish_stop`: the one place a stop goes out (stale pose, two
+      pose streams, shutdown);
+    * :meth:`tick`: the wait loop's period: checkpoints and the stale-pose
+      watchdog;
+    * :meth:`answer_state`: the state queryable;
+    * :meth:`summary`: what ``controller-stats.json`` holds.
 
-    with open_session(cfg, NODE) as session:
-        log = EventLog(run_dir, NODE, event_publisher(session, keys.event(NODE), NODE))
-        rejects = RejectLog(log, counters)
-        ckpt_dir = Path(cfg.controller.checkpoint_dir) if cfg.controller.checkpoint_dir else run_dir
-        law_gains = bc if law.name == "bc" else adp
-        for r, loop in loops.items():
-            if not (cfg.controller.resume and law.n_weights):
-                continue
+    ``wall`` and ``mono`` are the clocks (Unix s, monotonic s), injectable
+    for tests: wall time only judges stamps; every timeout runs on ``mono``.
+    """
+
+    def __init__(self, cfg: Config, run_dir: Path, stop: threading.Event, duration: float | None = None, *,
+                 wall=time.time, mono=time.monotonic):
+        from .runtime import Node
+
+        self.cfg = cfg
+        self.wall, self.mono = wall, mono
+        adp, bc = cfg.gains()
+        self.law = make_law(cfg.controller.law, adp, bc, cfg.controller.nh)
+        self.law_gains = bc if self.law.name == "bc" else adp
+        self.reference = make_reference(cfg)
+        self.duration = duration if duration is not None else cfg.duration()
+        self.loops = {r.id: RobotLoop(r, self.law, self.reference, self.duration, cfg, adp.R, adp.Q)
+                      for r in cfg.robots}
+        self.locks = {r: threading.Lock() for r in self.loops}
+        self.latencies = {r: LatencyStats() for r in self.loops}
+        self.done = threading.Event()
+        self.node = Node(NODE, cfg, run_dir, stop)
+        self.log = self.node.log
+        self.ckpt_dir = Path(cfg.controller.checkpoint_dir) if cfg.controller.checkpoint_dir else Path(run_dir)
+        self.state_period = 1.0 / cfg.controller.state_rate_hz
+        self.last_state = {r: -math.inf for r in self.loops}  # monotonic s of the last state published
+        self.pubs: dict[str, tuple] = {}  # robot -> (command, state, reference) publishers
+        self._next_ckpt = math.inf
+
+    # --- the weights across restarts ----------------------------------------------------------
+
+    def resume_from_checkpoint(self) -> None:
+        """Start each robot from its checkpointed weights, when ``resume`` is on and one is valid."""
+        if not (self.cfg.controller.resume and self.law.n_weights):
+            return
+        for r, loop in self.loops.items():
             try:
-                got = checkpoint.load(ckpt_dir, r, law.name, law_gains, law.n_weights)
+                got = checkpoint.load(self.ckpt_dir, r, self.law.name, self.law_gains, self.law.n_weights)
             except checkpoint.CheckpointRefused as e:
-                log.log("checkpoint_refused", f"{e}; starting from the configured initial weights", level="warn", robot=r)
+                self.log.log("checkpoint_refused", f"{e}; starting from the configured initial weights",
+                             level="warn", robot=r)
                 continue
             if got is not None:
                 loop.W = tuple(got[0])
-                log.log("checkpoint_resume", f"resuming from {checkpoint.path_for(ckpt_dir, r)} "
-                        f"(saved at trajectory t = {got[1]['t']:.2f} s)", robot=r, W=list(loop.W))
+                self.log.log("checkpoint_resume", f"resuming from {checkpoint.path_for(self.ckpt_dir, r)} "
+                             f"(saved at trajectory t = {got[1]['t']:.2f} s)", robot=r, W=list(loop.W))
 
-        def save_checkpoints():
-            if not law.n_weights:
-                return
-            for r, loop in loops.items():
-                with locks[r]:
-                    W, t = loop.W, loop.t
-                try:
-                    checkpoint.save(ckpt_dir, r, law.name, law_gains, W, t, time.time())
-                except OSError as e:
-                    log.log("checkpoint_error", f"cannot write checkpoint: {e.strerror}", level="error", robot=r)
-
-        if cfg.controller.rate_check:
-            _startup_rate_check(cfg, law.name, log)
-        pubs = {
-            r: (
-                session.declare_publisher(keys.cmd(r), priority=zenoh.Priority.REAL_TIME, express=True,
-                                          congestion_control=zenoh.CongestionControl.DROP),
-                session.declare_publisher(keys.state(r)),
-                session.declare_publisher(keys.reference(r)),
-            )
-            for r in loops
-        }
-        state_period = 1.0 / cfg.controller.state_rate_hz
-        last_state = {r: -math.inf for r in loops}  # monotonic s of the last state published
-
-        def cmd_msg(loop: RobotLoop, v, w, wl, wr, stop_flag, pose_time):
-            return encode(WheelCommand(schema=SCHEMA_VERSION, robot=loop.robot.id, seq=loop.next_seq(), stamp=time.time(),
-                                       w_left=wl, w_right=wr, v=v, w=w, stop=stop_flag, pose_time=pose_time))
-
-        def state_msg(loop: RobotLoop, latency_ms: float):
-            return ControllerState(schema=SCHEMA_VERSION, robot=loop.robot.id, seq=loop.seq, stamp=time.time(), t=loop.t,
-                                   law=law.name, mode=loop.mode, z=loop.last_z, u=loop.last_cmd, W=list(loop.W),
-                                   Jc=loop.cost.Jc, Je=loop.cost.Je, latency_ms=latency_ms)
-
-        def reject(key, robot, e: MessageRejected):
-            # counted every time; logged at most once a second per key and reason
-            rejects.reject(key, e.reason, e.detail, robot=robot)
-
-        def publish_stop(r: str, loop: RobotLoop) -> None:
-            pubs[r][0].put(cmd_msg(loop, 0.0, 0.0, 0.0, 0.0, True, 0.0))
-            pubs[r][1].put(encode(state_msg(loop, 0.0)))
-
-        def on_pose(sample):
-            rx, rx_mono = time.time(), time.monotonic()
-            key = str(sample.key_expr)
-            parts = robot_of(key, cfg.prefix)
-            robot = parts[0] if parts else ""
-            loop = loops.get(robot)
-            if loop is None:
-                reject(key, robot, MessageRejected("robot", f"no robot {robot!r} in the config"))
-                return
+    def save_checkpoints(self) -> None:
+        """Write every robot's weights and trajectory time (a write error is logged, not raised)."""
+        if not self.law.n_weights:
+            return
+        for r, loop in self.loops.items():
+            with self.locks[r]:
+                W, t = loop.W, loop.t
             try:
-                with locks[robot]:
-                    was_stale = loop.mode == "stale"
-                    try:
-                        p, (v, w, wl, wr, stop_flag) = intake_pose(loop, sample.payload.to_bytes(), robot, rx,
-                                                                   rx_mono, cfg.controller.max_pose_age)
-                    except StreamConflict as e:
-                        if e.stopped:
-                            publish_stop(robot, loop)
-                            log.log("two_streams", "two pose streams claim this robot: stopped, weights "
-                                    "frozen, until one is left", level="warn", robot=robot)
-                        raise
-                    cmd_pub, state_pub, ref_pub = pubs[robot]
-                    cmd_pub.put(cmd_msg(loop, v, w, wl, wr, stop_flag, p.capture_time))
-                    lat = (time.monotonic() - rx_mono) * 1e3
-                    latencies[robot].add(lat)
-                    if was_stale:
-                        log.log("resume", "poses are back: tracking resumes", robot=robot)
-                    if rx_mono - last_state[robot] >= state_period:
-                        last_state[robot] = rx_mono
-                        state_pub.put(encode(state_msg(loop, lat)))
-                        if loop.mode == "tracking":
-                            r = loop.ref
-                            ref_pub.put(encode(Reference(schema=SCHEMA_VERSION, robot=robot, seq=loop.seq, stamp=rx, t=loop.t,
-                                                         x=r.x, y=r.y, theta=r.theta, v=r.v, w=r.w)))
-                    if loop.mode == "done" and all(lp.mode == "done" for lp in loops.values()):
-                        done.set()
-                counters.ok(key)
-            except MessageRejected as e:
-                reject(key, robot, e)
+                checkpoint.save(self.ckpt_dir, r, self.law.name, self.law_gains, W, t, self.wall())
+            except OSError as e:
+                self.log.log("checkpoint_error", f"cannot write checkpoint: {e.strerror}", level="error", robot=r)
 
-        state_keys = {r: zenoh.KeyExpr(keys.state(r)) for r in loops}
+    def check_rate(self) -> None:
+        """Warn, with the numbers, when the configured loop rate is too low for the law and gains."""
+        import warnings
 
-        def on_query(query):
-            with query:  # no reply for robots the query does not name (or names none of ours)
-                for r, ke in state_keys.items():
-                    if ke.intersects(query.key_expr):
-                        with locks[r]:
-                            payload = encode(state_msg(loops[r], 0.0))
-                        query.reply(ke, payload)
+        import msgspec
 
-        def on_alive(sample):
-            node = str(sample.key_expr).rsplit("/", 1)[-1]
-            if node == NODE:
-                return
-            if sample.kind == zenoh.SampleKind.PUT:
-                log.log("peer_joined", f"{node} is up")
-            else:
-                log.log("peer_left", f"{node} went away", level="warn")
+        from .core import SCENARIOS
+        from .core.sim import rate_check
 
-        subs = [session.declare_subscriber(keys.pose(r), on_pose) for r in loops]
-        subs.append(session.liveliness().declare_subscriber(keys.all_alive, on_alive, history=True))
-        qbl = session.declare_queryable(f"{cfg.prefix}/robots/*/state", on_query)
-        token = session.liveliness().declare_token(keys.alive(NODE))
-        log.log("start", f"law {law.name}, trajectory {cfg.controller.trajectory} ({duration:g} s), robots {', '.join(loops)}")
-        next_ckpt = time.monotonic() + cfg.controller.checkpoint_interval
+        cfg = self.cfg
+        adp, bc = cfg.gains()
+        sc = msgspec.structs.replace(SCENARIOS[cfg.controller.scenario], adp=adp, bc=bc, nh=cfg.controller.nh)
+        law = make_law(self.law.name, sc.adp, sc.bc, sc.nh)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            r = rate_check(law, sc.make_reference(), sc.x0, sc.duration, cfg.controller.rate_hz, R=sc.adp.R,
+                           Q=sc.adp.Q, limits=cfg.robots[0].limits)
+        msg = r.describe(self.law.name, sc.name)
+        if r.ok:
+            self.log.log("rate_check", f"loop rate ok: {msg}")
+        else:
+            self.log.log("rate_check", f"loop rate too low for these gains: {msg}", level="warn")
+
+    # --- messages -------------------------------------------------------------------------------
+
+    def cmd_msg(self, loop: RobotLoop, v, w, wl, wr, stop_flag, pose_time) -> bytes:
+        return encode(WheelCommand(schema=SCHEMA_VERSION, robot=loop.robot.id, seq=loop.next_seq(),
+                                   stamp=self.wall(), w_left=wl, w_right=wr, v=v, w=w, stop=stop_flag,
+                                   pose_time=pose_time))
+
+    def state_msg(self, loop: RobotLoop, latency_ms: float) -> ControllerState:
+        return ControllerState(schema=SCHEMA_VERSION, robot=loop.robot.id, seq=loop.seq, stamp=self.wall(),
+                               t=loop.t, law=self.law.name, mode=loop.mode, z=loop.last_z, u=loop.last_cmd,
+                               W=list(loop.W), Jc=loop.cost.Jc, Je=loop.cost.Je, latency_ms=latency_ms)
+
+    # --- the named steps ------------------------------------------------------------------------
+
+    def intake(self, key: str, payload: bytes) -> None:
+        """One pose sample in: step and publish, or count and log why it was refused (changes nothing)."""
+        rx, rx_mono = self.wall(), self.mono()
+        parts = robot_of(key, self.cfg.prefix)
+        robot = parts[0] if parts else ""
+        loop = self.loops.get(robot)
         try:
-            while not stop.is_set() and not done.is_set():
-                stop.wait(0.01)
-                if time.monotonic() >= next_ckpt:
-                    save_checkpoints()
-                    next_ckpt = time.monotonic() + cfg.controller.checkpoint_interval
-                now = time.monotonic()  # never the wall clock: a clock step must not fake or delay a stop
-                for r, loop in loops.items():
-                    with locks[r]:
-                        if loop.check_stale(now):
-                            publish_stop(r, loop)
-                            log.log("stale_pose", f"no pose for {now - loop.last_rx:.3f} s: robot stopped, weights frozen",
-                                    level="warn", robot=r)
-            why = "trajectory finished" if done.is_set() else "stop signal"
-        except BaseException as e:  # stop the robots whatever happened
-            why = f"error: {e!r}"
+            if loop is None:
+                raise MessageRejected("robot", f"no robot {robot!r} in the config")
+            with self.locks[robot]:
+                was_stale = loop.mode == "stale"
+                p, out = self.step(robot, loop, payload, rx, rx_mono)
+                self.publish(robot, loop, out, p, rx, rx_mono)
+                if was_stale:
+                    self.log.log("resume", "poses are back: tracking resumes", robot=robot)
+                if loop.mode == "done" and all(lp.mode == "done" for lp in self.loops.values()):
+                    self.done.set()
+            self.node.counters.ok(key)
+        except MessageRejected as e:
+            # counted every time; logged at most once a second per key and reason
+            self.node.rejects.reject(key, e.reason, e.detail, robot=robot)
+
+    def step(self, robot: str, loop: RobotLoop, payload: bytes, rx: float, rx_mono: float):
+        """The robot's loop for one pose payload: (pose, (v, w, w_left, w_right, stop)); raises MessageRejected.
+
+        Two pose streams claiming the robot stop it here (once, with a ``two_streams`` event).
+        """
+        try:
+            return intake_pose(loop, payload, robot, rx, rx_mono, self.cfg.controller.max_pose_age)
+        except StreamConflict as e:
+            if e.stopped:
+                self.publish_stop(robot, loop)
+                self.log.log("two_streams", "two pose streams claim this robot: stopped, weights frozen, "
+                             "until one is left", level="warn", robot=robot)
             raise
-        finally:
-            for r, loop in loops.items():
-                with locks[r]:
-                    if loop.mode != "done":
+
+    def publish(self, robot: str, loop: RobotLoop, out, p: Pose, rx: float, rx_mono: float) -> None:
+        """The command now; the state and the reference at ``state_rate_hz``."""
+        v, w, wl, wr, stop_flag = out
+        cmd_pub, state_pub, ref_pub = self.pubs[robot]
+        cmd_pub.put(self.cmd_msg(loop, v, w, wl, wr, stop_flag, p.capture_time))
+        lat = (self.mono() - rx_mono) * 1e3
+        self.latencies[robot].add(lat)
+        if rx_mono - self.last_state[robot] >= self.state_period:
+            self.last_state[robot] = rx_mono
+            state_pub.put(encode(self.state_msg(loop, lat)))
+            if loop.mode == "tracking":
+                r = loop.ref
+                ref_pub.put(encode(Reference(schema=SCHEMA_VERSION, robot=robot, seq=loop.seq, stamp=rx, t=loop.t,
+                                             x=r.x, y=r.y, theta=r.theta, v=r.v, w=r.w)))
+
+    def publish_stop(self, robot: str, loop: RobotLoop, times: int = 1) -> None:
+        """Zero speed, ``times`` times, then the state: written once for every stop (call under the lock)."""
+        cmd_pub, state_pub, _ = self.pubs[robot]
+        for _ in range(times):
+            cmd_pub.put(self.cmd_msg(loop, 0.0, 0.0, 0.0, 0.0, True, 0.0))
+        state_pub.put(encode(self.state_msg(loop, 0.0)))
+
+    def tick(self) -> None:
+        """The wait loop's period: checkpoints when due, and the stale-pose watchdog (monotonic clock)."""
+        now = self.mono()
+        if now >= self._next_ckpt:
+            self.save_checkpoints()
+            self._next_ckpt = self.mono() + self.cfg.controller.checkpoint_interval
+        for r, loop in self.loops.items():
+            with self.locks[r]:
+                if loop.check_stale(now):
+                    self.publish_stop(r, loop)
+                    self.log.log("stale_pose", f"no pose for {now - loop.last_rx:.3f} s: robot stopped, "
+                                 "weights frozen", level="warn", robot=r)
+
+    def answer_state(self, query, state_keys) -> None:
+        """Reply with the state of every robot whose state key the query names (none for others)."""
+        with query:
+            for r, ke in state_keys.items():
+                if ke.intersects(query.key_expr):
+                    with self.locks[r]:
+                        payload = encode(self.state_msg(self.loops[r], 0.0))
+                    query.reply(ke, payload)
+
+    def summary(self) -> dict:
+        """``controller-stats.json`` beyond the node's own fields: law, duration and each robot's figures."""
+        robots = {}
+        for r, loop in self.loops.items():
+            s = loop.summary()
+            s["latency_ms"] = self.latencies[r].summary()
+            robots[r] = s
+        return {"law": self.law.name, "duration": self.duration, "robots": robots}
+
+    # --- the loop owner -------------------------------------------------------------------------
+
+    def run(self) -> int:
+        """Serve every robot until the trajectory ends or ``stop`` is set; stop commands on the way out."""
+        import zenoh
+
+        cfg, node, keys = self.cfg, self.node, self.node.keys
+        with node:
+            session = node.open_session(token=False)  # the token once the subscribers are declared
+            self.resume_from_checkpoint()
+            if cfg.controller.rate_check:
+                self.check_rate()
+            self.pubs = {
+                r: (session.declare_publisher(keys.cmd(r), priority=zenoh.Priority.REAL_TIME, express=True,
+                                              congestion_control=zenoh.CongestionControl.DROP),
+                    session.declare_publisher(keys.state(r)),
+                    session.declare_publisher(keys.reference(r)))
+                for r in self.loops
+            }
+            state_keys = {r: zenoh.KeyExpr(keys.state(r)) for r in self.loops}
+            subs = [session.declare_subscriber(keys.pose(r), lambda s: self.intake(str(s.key_expr),
+                                                                                   s.payload.to_bytes()))
+                    for r in self.loops]
+            subs.append(session.liveliness().declare_subscriber(keys.all_alive, self._on_alive, history=True))
+            subs.append(session.declare_queryable(f"{cfg.prefix}/robots/*/state",
+                                                  lambda q: self.answer_state(q, state_keys)))
+            subs.append(session.liveliness().declare_token(keys.alive(NODE)))
+            self.log.log("start", f"law {self.law.name}, trajectory {cfg.controller.trajectory} "
+                         f"({self.duration:g} s), robots {', '.join(self.loops)}")
+            self._next_ckpt = self.mono() + cfg.controller.checkpoint_interval
+            why = "stop signal"
+            try:
+                if node.wait(0.01, until=self.done.is_set, every=self.tick) == "until":
+                    why = "trajectory finished"
+            except BaseException as e:  # stop the robots whatever happened
+                why = f"error: {e!r}"
+                raise
+            finally:
+                for r, loop in self.loops.items():
+                    with self.locks[r]:
                         loop.mode = "done"
-                    for _ in range(3):
-                        pubs[r][0].put(cmd_msg(loop, 0.0, 0.0, 0.0, 0.0, True, 0.0))
-                    pubs[r][1].put(encode(state_msg(loop, 0.0)))
-            save_checkpoints()
-            log.log("stop", f"controller stopping ({why}); stop commands sent, weights checkpointed")
-            for s in subs:
-                s.undeclare()
-            qbl.undeclare()
-            token.undeclare()
-            stats = {"law": law.name, "duration": duration, "robots": {}, "counters": counters.snapshot()}
-            for r, loop in loops.items():
-                s = loop.summary()
-                s["latency_ms"] = latencies[r].summary()
-                stats["robots"][r] = s
-            write_json_atomic(run_dir / "controller-stats.json", stats)
-            log.close()
-    return 0
+                        self.publish_stop(r, loop, times=3)
+                self.save_checkpoints()
+                self.log.log("stop", f"controller stopping ({why}); stop commands sent, weights checkpointed")
+                for s in subs:
+                    s.undeclare()
+                node.write_stats(**self.summary())
+        return node.exit_code
+
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        node = str(sample.key_expr).rsplit("/", 1)[-1]
+        if node == NODE:
+            return
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.log.log("peer_joined", f"{node} is up")
+        else:
+            self.log.log("peer_left", f"{node} went away", level="warn")
 
 
-def _startup_rate_check(cfg: Config, law_name: str, log: EventLog) -> None:
-    """Warn, with the numbers, when the configured loop rate is too low for the law and gains."""
-    from .core import SCENARIOS
-    from .study import rate_check
-
-    sc = SCENARIOS[cfg.controller.scenario]
-    adp, bc = cfg.gains()
-    import msgspec
-
-    sc = msgspec.structs.replace(sc, adp=adp, bc=bc, nh=cfg.controller.nh)
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        ok, msg = rate_check(law_name, sc, cfg.controller.rate_hz, cfg.robots[0].limits)
-    if ok:
-        log.log("rate_check", f"loop rate ok: {msg}")
-    else:
-        log.log("rate_check", f"loop rate too low for these gains: {msg}", level="warn")
+def run_controller(cfg: Config, run_dir: Path, stop: threading.Event, duration: float | None = None) -> int:
+    """Serve every robot in ``cfg`` until the trajectory ends or ``stop`` is set (:class:`Controller`)."""
+    return Controller(cfg, Path(run_dir), stop, duration).run()
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="adp-service controller", description="The controller node alone (adp-service starts it for you).")
-    p.add_argument("--config", metavar="FILE", help="lab config TOML (default: the embedded sim config)")
-    p.add_argument("--run-dir", metavar="DIR", required=True, help="folder for stats and the event log")
-    p.add_argument("--duration", type=float, metavar="S", help="trajectory length override, seconds")
-    a = p.parse_args(argv)
-    from .transport import TransportError
+    """``python -m adp_service.controller --config FILE --run-dir DIR [--duration S]``; exit 0, or 2."""
+    from .runtime import run_cli
 
-    stop = stop_on_signals()
-    try:
-        cfg = load_config(a.config)
-        return run_controller(cfg, Path(a.run_dir), stop, a.duration)
-    except (ConfigError, TransportError) as e:
-        print(f"adp-service controller: error: {e}", file=sys.stderr)
-        return 2
+    def add(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--duration", type=float, metavar="S", help="trajectory length override, seconds")
+
+    return run_cli("adp-service controller", NODE, "The controller node alone (adp-service starts it for you).",
+                   run_controller, argv, add_arguments=add, run_dir_required=True)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """The controller's per-robot loop, driven without a network: closed loop, stale poses, ordering."""
 
 import math
+import threading
 
 import pytest
 
@@ -236,3 +237,48 @@ def test_running_summary_equals_the_figures_from_the_whole_history():
         assert s["Je"] == [period_integral(h[0], h[2], p) for p in PAPER_PERIODS.values()], trial
         assert s["settle_s"] == settle_time(h[0], h[3], 0.05), trial
         assert (s["final_err"], s["t_end"]) == (hist[-1][3], hist[-1][0])
+
+
+class Pub:
+    """A publisher stand-in that keeps what was put (unit level: no network)."""
+
+    def __init__(self):
+        self.items = []
+
+    def put(self, payload):
+        self.items.append(payload)
+
+
+def controller_with_clocks(tmp_path):
+    from adp_service.controller import Controller
+
+    cfg = load_config(None)
+    clocks = Clocks()
+    ctl = Controller(cfg, tmp_path, threading.Event(), 30.0, wall=lambda: clocks.wall, mono=lambda: clocks.mono)
+    ctl.pubs = {r: (Pub(), Pub(), Pub()) for r in ctl.loops}
+    return ctl, cfg, clocks
+
+
+@pytest.mark.parametrize("step", [-3600.0, +3600.0])
+def test_the_controllers_watchdog_runs_on_its_monotonic_clock(tmp_path, step):
+    # the node's own wiring, clocks injected: poses in through intake, the watchdog through tick
+    from adp_service.messages import WheelCommand, decode
+
+    ctl, cfg, clocks = controller_with_clocks(tmp_path)
+    cmd = ctl.pubs["qbot1"][0]
+    for _ in range(120):
+        clocks.tick(1 / 120)
+        c = clocks.wall
+        ctl.intake("adp/robots/qbot1/pose", encode(Pose(schema=1, robot="qbot1", seq=1, stamp=c, x=0.5, y=0.0,
+                                                         theta=1.5, capture_time=c)))
+        ctl.tick()
+    assert len(cmd.items) == 120 and not any(decode(b).stop for b in cmd.items)
+    clocks.wall += step  # the wall clock steps as the poses stop
+    clocks.mono += cfg.controller.pose_timeout - 0.01
+    ctl.tick()
+    assert len(cmd.items) == 120  # not faked
+    clocks.mono += 0.02
+    ctl.tick()
+    stops = [decode(b) for b in cmd.items[120:]]
+    assert len(stops) == 1 and isinstance(stops[0], WheelCommand) and stops[0].stop  # not delayed
+    ctl.node.close()
