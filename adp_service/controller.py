@@ -51,7 +51,7 @@ from .core import (
 )
 from .core.metrics import PAPER_PERIODS, RunningSummary
 from .core.step import control_step
-from .keys import Keys, robot_of
+from .keys import robot_of
 from .messages import (
     SCHEMA_VERSION,
     ControllerState,
@@ -66,8 +66,8 @@ from .messages import (
 from . import checkpoint
 from .pose_streams import TOLERANCE_FRAMES, CaptureStreams
 
-__all__ = ["Controller", "RobotLoop", "StreamConflict", "intake_pose", "check_capture_time", "make_reference",
-           "run_controller", "main"]
+__all__ = ["Controller", "RobotLoop", "StreamConflict", "intake_pose", "check_capture_time",
+           "make_reference", "run_controller", "main"]
 
 NODE = "controller"
 SETTLE_THRESHOLD = 0.05
@@ -132,7 +132,7 @@ class RobotLoop:
         self.last_z = (0.0, 0.0, 0.0)
         self.t = 0.0
         self.seq = 0
-        # The summary's figures, kept running (no per-pose history: memory stays flat however long the run).
+        # The summary's figures, kept running: no per-pose history, memory flat however long.
         self.metrics = RunningSummary(PAPER_PERIODS, SETTLE_THRESHOLD)
         self.stale_events = 0
         self.streams = CaptureStreams(TOLERANCE_FRAMES / cfg.controller.rate_hz)
@@ -143,7 +143,7 @@ class RobotLoop:
         return self.seq
 
     def on_pose(self, p: Pose, now: float):
-        """Run one step for a pose received at ``now`` (monotonic s); returns (v, w, w_left, w_right, stop).
+        """Step for a pose received at ``now`` (monotonic s); returns (v, w, w_left, w_right, stop).
 
         Raises :class:`MessageRejected` (nothing changes) for a pose not after the last one
         (``order``) or outside the robot's pose stream (``outlier``, see
@@ -159,11 +159,11 @@ class RobotLoop:
             self.conflicts += stopped
             raise StreamConflict(stopped)
         if not verdict.take:
-            raise MessageRejected("outlier", f"capture time {verdict.ahead_s:+.3f} s ahead of the robot's "
-                                             "pose stream")
+            raise MessageRejected("outlier", f"capture time {verdict.ahead_s:+.3f} s ahead of the "
+                                             "robot's pose stream")
         self.streams.taken(p.capture_time, now)
         if self.last_capture is not None and p.capture_time <= self.last_capture:
-            # the last pose taken was an outlier (taken while the window filled): start again from here
+            # the last pose taken was an outlier (taken while the window filled): go on from here
             self.stale_since = self.stale_since if self.stale_since is not None else now
         if self.mode == "done":
             self.last_capture, self.last_rx = p.capture_time, now
@@ -205,7 +205,7 @@ class RobotLoop:
         return False
 
     def hold(self, now: float) -> bool:
-        """Stop the robot: mode ``stale``, weights frozen, the trajectory clock paused until poses return."""
+        """Stop the robot: mode ``stale``, weights frozen, trajectory clock paused; True."""
         self.mode = "stale"
         self.stale_since = now
         self.last_cmd = (0.0, 0.0)
@@ -278,7 +278,12 @@ class LatencyStats:
                 self._every *= 2
 
     def summary(self) -> dict:
-        return {"p50": _pct(self._kept, 50), "p99": _pct(self._kept, 99), "max": self.max, "n": self.n}
+        return {
+            "p50": _pct(self._kept, 50),
+            "p99": _pct(self._kept, 99),
+            "max": self.max,
+            "n": self.n,
+        }
 
 
 class Controller:
@@ -311,8 +316,16 @@ class Controller:
     for tests: wall time only judges stamps; every timeout runs on ``mono``.
     """
 
-    def __init__(self, cfg: Config, run_dir: Path, stop: threading.Event, duration: float | None = None, *,
-                 wall=time.time, mono=time.monotonic):
+    def __init__(
+        self,
+        cfg: Config,
+        run_dir: Path,
+        stop: threading.Event,
+        duration: float | None = None,
+        *,
+        wall=time.time,
+        mono=time.monotonic,
+    ):
         from .runtime import Node
 
         self.cfg = cfg
@@ -322,36 +335,53 @@ class Controller:
         self.law_gains = bc if self.law.name == "bc" else adp
         self.reference = make_reference(cfg)
         self.duration = duration if duration is not None else cfg.duration()
-        self.loops = {r.id: RobotLoop(r, self.law, self.reference, self.duration, cfg, adp.R, adp.Q)
-                      for r in cfg.robots}
+        self.loops = {
+            r.id: RobotLoop(r, self.law, self.reference, self.duration, cfg, adp.R, adp.Q)
+            for r in cfg.robots
+        }
         self.locks = {r: threading.Lock() for r in self.loops}
         self.latencies = {r: LatencyStats() for r in self.loops}
         self.done = threading.Event()
         self.node = Node(NODE, cfg, run_dir, stop)
         self.log = self.node.log
-        self.ckpt_dir = Path(cfg.controller.checkpoint_dir) if cfg.controller.checkpoint_dir else Path(run_dir)
+        self.ckpt_dir = (
+            Path(cfg.controller.checkpoint_dir) if cfg.controller.checkpoint_dir else Path(run_dir)
+        )
         self.state_period = 1.0 / cfg.controller.state_rate_hz
-        self.last_state = {r: -math.inf for r in self.loops}  # monotonic s of the last state published
+        self.last_state = {
+            r: -math.inf for r in self.loops
+        }  # monotonic s of the last state published
         self.pubs: dict[str, tuple] = {}  # robot -> (command, state, reference) publishers
         self._next_ckpt = math.inf
 
     # --- the weights across restarts ----------------------------------------------------------
 
     def resume_from_checkpoint(self) -> None:
-        """Start each robot from its checkpointed weights, when ``resume`` is on and one is valid."""
+        """Start each robot from its checkpointed weights when ``resume`` is on and one is valid."""
         if not (self.cfg.controller.resume and self.law.n_weights):
             return
         for r, loop in self.loops.items():
             try:
-                got = checkpoint.load(self.ckpt_dir, r, self.law.name, self.law_gains, self.law.n_weights)
+                got = checkpoint.load(
+                    self.ckpt_dir, r, self.law.name, self.law_gains, self.law.n_weights
+                )
             except checkpoint.CheckpointRefused as e:
-                self.log.log("checkpoint_refused", f"{e}; starting from the configured initial weights",
-                             level="warn", robot=r)
+                self.log.log(
+                    "checkpoint_refused",
+                    f"{e}; starting from the configured initial weights",
+                    level="warn",
+                    robot=r,
+                )
                 continue
             if got is not None:
                 loop.W = tuple(got[0])
-                self.log.log("checkpoint_resume", f"resuming from {checkpoint.path_for(self.ckpt_dir, r)} "
-                             f"(saved at trajectory t = {got[1]['t']:.2f} s)", robot=r, W=list(loop.W))
+                self.log.log(
+                    "checkpoint_resume",
+                    f"resuming from {checkpoint.path_for(self.ckpt_dir, r)} "
+                    f"(saved at trajectory t = {got[1]['t']:.2f} s)",
+                    robot=r,
+                    W=list(loop.W),
+                )
 
     def save_checkpoints(self) -> None:
         """Write every robot's weights and trajectory time (a write error is logged, not raised)."""
@@ -363,10 +393,15 @@ class Controller:
             try:
                 checkpoint.save(self.ckpt_dir, r, self.law.name, self.law_gains, W, t, self.wall())
             except OSError as e:
-                self.log.log("checkpoint_error", f"cannot write checkpoint: {e.strerror}", level="error", robot=r)
+                self.log.log(
+                    "checkpoint_error",
+                    f"cannot write checkpoint: {e.strerror}",
+                    level="error",
+                    robot=r,
+                )
 
     def check_rate(self) -> None:
-        """Warn, with the numbers, when the configured loop rate is too low for the law and gains."""
+        """Warn, with the numbers, when the configured loop rate is too low for the law, gains."""
         import warnings
 
         import msgspec
@@ -376,12 +411,22 @@ class Controller:
 
         cfg = self.cfg
         adp, bc = cfg.gains()
-        sc = msgspec.structs.replace(SCENARIOS[cfg.controller.scenario], adp=adp, bc=bc, nh=cfg.controller.nh)
+        sc = msgspec.structs.replace(
+            SCENARIOS[cfg.controller.scenario], adp=adp, bc=bc, nh=cfg.controller.nh
+        )
         law = make_law(self.law.name, sc.adp, sc.bc, sc.nh)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            r = rate_check(law, sc.make_reference(), sc.x0, sc.duration, cfg.controller.rate_hz, R=sc.adp.R,
-                           Q=sc.adp.Q, limits=cfg.robots[0].limits)
+            r = rate_check(
+                law,
+                sc.make_reference(),
+                sc.x0,
+                sc.duration,
+                cfg.controller.rate_hz,
+                R=sc.adp.R,
+                Q=sc.adp.Q,
+                limits=cfg.robots[0].limits,
+            )
         msg = r.describe(self.law.name, sc.name)
         if r.ok:
             self.log.log("rate_check", f"loop rate ok: {msg}")
@@ -391,19 +436,42 @@ class Controller:
     # --- messages -------------------------------------------------------------------------------
 
     def cmd_msg(self, loop: RobotLoop, v, w, wl, wr, stop_flag, pose_time) -> bytes:
-        return encode(WheelCommand(schema=SCHEMA_VERSION, robot=loop.robot.id, seq=loop.next_seq(),
-                                   stamp=self.wall(), w_left=wl, w_right=wr, v=v, w=w, stop=stop_flag,
-                                   pose_time=pose_time))
+        return encode(
+            WheelCommand(
+                schema=SCHEMA_VERSION,
+                robot=loop.robot.id,
+                seq=loop.next_seq(),
+                stamp=self.wall(),
+                w_left=wl,
+                w_right=wr,
+                v=v,
+                w=w,
+                stop=stop_flag,
+                pose_time=pose_time,
+            )
+        )
 
     def state_msg(self, loop: RobotLoop, latency_ms: float) -> ControllerState:
-        return ControllerState(schema=SCHEMA_VERSION, robot=loop.robot.id, seq=loop.seq, stamp=self.wall(),
-                               t=loop.t, law=self.law.name, mode=loop.mode, z=loop.last_z, u=loop.last_cmd,
-                               W=list(loop.W), Jc=loop.cost.Jc, Je=loop.cost.Je, latency_ms=latency_ms)
+        return ControllerState(
+            schema=SCHEMA_VERSION,
+            robot=loop.robot.id,
+            seq=loop.seq,
+            stamp=self.wall(),
+            t=loop.t,
+            law=self.law.name,
+            mode=loop.mode,
+            z=loop.last_z,
+            u=loop.last_cmd,
+            W=list(loop.W),
+            Jc=loop.cost.Jc,
+            Je=loop.cost.Je,
+            latency_ms=latency_ms,
+        )
 
     # --- the named steps ------------------------------------------------------------------------
 
     def intake(self, key: str, payload: bytes) -> None:
-        """One pose sample in: step and publish, or count and log why it was refused (changes nothing)."""
+        """One pose sample in: step and publish, or count and log why it was refused (no change)."""
         rx, rx_mono = self.wall(), self.mono()
         parts = robot_of(key, self.cfg.prefix)
         robot = parts[0] if parts else ""
@@ -425,7 +493,9 @@ class Controller:
             self.node.rejects.reject(key, e.reason, e.detail, robot=robot)
 
     def step(self, robot: str, loop: RobotLoop, payload: bytes, rx: float, rx_mono: float):
-        """The robot's loop for one pose payload: (pose, (v, w, w_left, w_right, stop)); raises MessageRejected.
+        """The robot's loop for one pose payload: (pose, (v, w, w_left, w_right, stop)).
+
+        Raises MessageRejected.
 
         Two pose streams claiming the robot stop it here (once, with a ``two_streams`` event).
         """
@@ -434,8 +504,12 @@ class Controller:
         except StreamConflict as e:
             if e.stopped:
                 self.publish_stop(robot, loop)
-                self.log.log("two_streams", "two pose streams claim this robot: stopped, weights frozen, "
-                             "until one is left", level="warn", robot=robot)
+                self.log.log(
+                    "two_streams",
+                    "two pose streams claim this robot: stopped, weights frozen, until one is left",
+                    level="warn",
+                    robot=robot,
+                )
             raise
 
     def publish(self, robot: str, loop: RobotLoop, out, p: Pose, rx: float, rx_mono: float) -> None:
@@ -450,18 +524,32 @@ class Controller:
             state_pub.put(encode(self.state_msg(loop, lat)))
             if loop.mode == "tracking":
                 r = loop.ref
-                ref_pub.put(encode(Reference(schema=SCHEMA_VERSION, robot=robot, seq=loop.seq, stamp=rx, t=loop.t,
-                                             x=r.x, y=r.y, theta=r.theta, v=r.v, w=r.w)))
+                ref_pub.put(
+                    encode(
+                        Reference(
+                            schema=SCHEMA_VERSION,
+                            robot=robot,
+                            seq=loop.seq,
+                            stamp=rx,
+                            t=loop.t,
+                            x=r.x,
+                            y=r.y,
+                            theta=r.theta,
+                            v=r.v,
+                            w=r.w,
+                        )
+                    )
+                )
 
     def publish_stop(self, robot: str, loop: RobotLoop, times: int = 1) -> None:
-        """Zero speed, ``times`` times, then the state: written once for every stop (call under the lock)."""
+        """Zero speed ``times`` times, then the state: the stop for every cause (under the lock)."""
         cmd_pub, state_pub, _ = self.pubs[robot]
         for _ in range(times):
             cmd_pub.put(self.cmd_msg(loop, 0.0, 0.0, 0.0, 0.0, True, 0.0))
         state_pub.put(encode(self.state_msg(loop, 0.0)))
 
     def tick(self) -> None:
-        """The wait loop's period: checkpoints when due, and the stale-pose watchdog (monotonic clock)."""
+        """The wait loop's period: checkpoints when due, the stale-pose watchdog (monotonic)."""
         now = self.mono()
         if now >= self._next_ckpt:
             self.save_checkpoints()
@@ -470,8 +558,12 @@ class Controller:
             with self.locks[r]:
                 if loop.check_stale(now):
                     self.publish_stop(r, loop)
-                    self.log.log("stale_pose", f"no pose for {now - loop.last_rx:.3f} s: robot stopped, "
-                                 "weights frozen", level="warn", robot=r)
+                    self.log.log(
+                        "stale_pose",
+                        f"no pose for {now - loop.last_rx:.3f} s: robot stopped, weights frozen",
+                        level="warn",
+                        robot=r,
+                    )
 
     def answer_state(self, query, state_keys) -> None:
         """Reply with the state of every robot whose state key the query names (none for others)."""
@@ -483,7 +575,7 @@ class Controller:
                     query.reply(ke, payload)
 
     def summary(self) -> dict:
-        """``controller-stats.json`` beyond the node's own fields: law, duration and each robot's figures."""
+        """``controller-stats.json`` beyond the node's fields: law, duration, robots' figures."""
         robots = {}
         for r, loop in self.loops.items():
             s = loop.summary()
@@ -494,7 +586,7 @@ class Controller:
     # --- the loop owner -------------------------------------------------------------------------
 
     def run(self) -> int:
-        """Serve every robot until the trajectory ends or ``stop`` is set; stop commands on the way out."""
+        """Serve every robot until the trajectory ends or ``stop`` is set; stops on the way out."""
         import zenoh
 
         cfg, node, keys = self.cfg, self.node, self.node.keys
@@ -504,22 +596,41 @@ class Controller:
             if cfg.controller.rate_check:
                 self.check_rate()
             self.pubs = {
-                r: (session.declare_publisher(keys.cmd(r), priority=zenoh.Priority.REAL_TIME, express=True,
-                                              congestion_control=zenoh.CongestionControl.DROP),
+                r: (
+                    session.declare_publisher(
+                        keys.cmd(r),
+                        priority=zenoh.Priority.REAL_TIME,
+                        express=True,
+                        congestion_control=zenoh.CongestionControl.DROP,
+                    ),
                     session.declare_publisher(keys.state(r)),
-                    session.declare_publisher(keys.reference(r)))
+                    session.declare_publisher(keys.reference(r)),
+                )
                 for r in self.loops
             }
             state_keys = {r: zenoh.KeyExpr(keys.state(r)) for r in self.loops}
-            subs = [session.declare_subscriber(keys.pose(r), lambda s: self.intake(str(s.key_expr),
-                                                                                   s.payload.to_bytes()))
-                    for r in self.loops]
-            subs.append(session.liveliness().declare_subscriber(keys.all_alive, self._on_alive, history=True))
-            subs.append(session.declare_queryable(f"{cfg.prefix}/robots/*/state",
-                                                  lambda q: self.answer_state(q, state_keys)))
+            subs = [
+                session.declare_subscriber(
+                    keys.pose(r), lambda s: self.intake(str(s.key_expr), s.payload.to_bytes())
+                )
+                for r in self.loops
+            ]
+            subs.append(
+                session.liveliness().declare_subscriber(
+                    keys.all_alive, self._on_alive, history=True
+                )
+            )
+            subs.append(
+                session.declare_queryable(
+                    f"{cfg.prefix}/robots/*/state", lambda q: self.answer_state(q, state_keys)
+                )
+            )
             subs.append(session.liveliness().declare_token(keys.alive(NODE)))
-            self.log.log("start", f"law {self.law.name}, trajectory {cfg.controller.trajectory} "
-                         f"({self.duration:g} s), robots {', '.join(self.loops)}")
+            self.log.log(
+                "start",
+                f"law {self.law.name}, trajectory {cfg.controller.trajectory} "
+                f"({self.duration:g} s), robots {', '.join(self.loops)}",
+            )
             self._next_ckpt = self.mono() + cfg.controller.checkpoint_interval
             why = "stop signal"
             try:
@@ -534,7 +645,9 @@ class Controller:
                         loop.mode = "done"
                         self.publish_stop(r, loop, times=3)
                 self.save_checkpoints()
-                self.log.log("stop", f"controller stopping ({why}); stop commands sent, weights checkpointed")
+                self.log.log(
+                    "stop", f"controller stopping ({why}); stop commands sent, weights checkpointed"
+                )
                 for s in subs:
                     s.undeclare()
                 node.write_stats(**self.summary())
@@ -552,20 +665,31 @@ class Controller:
             self.log.log("peer_left", f"{node} went away", level="warn")
 
 
-def run_controller(cfg: Config, run_dir: Path, stop: threading.Event, duration: float | None = None) -> int:
-    """Serve every robot in ``cfg`` until the trajectory ends or ``stop`` is set (:class:`Controller`)."""
+def run_controller(
+    cfg: Config, run_dir: Path, stop: threading.Event, duration: float | None = None
+) -> int:
+    """Serve every robot in ``cfg`` until the trajectory ends or ``stop`` is set (a Controller)."""
     return Controller(cfg, Path(run_dir), stop, duration).run()
 
 
 def main(argv=None) -> int:
-    """``python -m adp_service.controller --config FILE --run-dir DIR [--duration S]``; exit 0, or 2."""
+    """``python -m adp_service.controller --config FILE --run-dir DIR [--duration S]``; 0 or 2."""
     from .runtime import run_cli
 
     def add(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--duration", type=float, metavar="S", help="trajectory length override, seconds")
+        p.add_argument(
+            "--duration", type=float, metavar="S", help="trajectory length override, seconds"
+        )
 
-    return run_cli("adp-service controller", NODE, "The controller node alone (adp-service starts it for you).",
-                   run_controller, argv, add_arguments=add, run_dir_required=True)
+    return run_cli(
+        "adp-service controller",
+        NODE,
+        "The controller node alone (adp-service starts it for you).",
+        run_controller,
+        argv,
+        add_arguments=add,
+        run_dir_required=True,
+    )
 
 
 if __name__ == "__main__":

@@ -202,7 +202,7 @@ MAX_FUTURE = 0.5
 
 
 def check_times(msg, now: float, max_age: float, max_future: float = MAX_FUTURE) -> None:
-    """Reject a message stamped, or (a Pose) captured, outside ``[now - max_age, now + max_future]``.
+    """Reject a message stamped (a Pose: or captured) outside ``[now - max_age, now + max_future]``.
 
     The window the controller applies (``max_pose_age``), for a reader of any message type;
     ``now`` and the stamps are Unix seconds.  Reasons ``future`` and ``stale``.

@@ -24,7 +24,8 @@ first :data:`MAX_KEYS` other keys, then all other keys together under
 ``(other keys)``; messages of more than :data:`MAX_EXTRA` robots or nodes
 beyond the config's are refused as ``too_many``, so a flood of new keys
 grows neither memory nor files) and logged as a text-log warning (the first
-:data:`REJECT_WARNINGS_PER_KEY` per key and :data:`REJECT_WARNINGS` in all in detail); the mirror never stops
+:data:`REJECT_WARNINGS_PER_KEY` per key and :data:`REJECT_WARNINGS` in all
+in detail); the mirror never stops
 for one.  The mirror's own events (started, rejects, stopped) go to
 ``{run_dir}/events.jsonl`` and out on ``{prefix}/events/mirror``; its
 subscriber takes remote samples only, so it never mirrors itself.
@@ -99,9 +100,11 @@ REJECT_WARNINGS_PER_KEY = 20
 REJECT_WARNINGS = 400
 """Rejects logged in detail per run, all keys together; later ones are only counted."""
 MAX_KEYS = 64
-"""Keys counted on their own besides the lab's own (its robots' and nodes'); the rest under one counter."""
+"""Keys counted on their own besides the lab's own (its robots' and nodes');
+the rest under one counter."""
 MAX_EXTRA = 8
-"""Robots (and nodes) not in the config the mirror still records; messages of further ones are refused."""
+"""Robots (and nodes) not in the config the mirror still records;
+messages of further ones are refused."""
 NODES = ("controller", "bridge", "sim", "mirror", "mocap", "launcher")
 STATS_FILE = "mirror-stats.json"
 NODE = "mirror"
@@ -334,13 +337,14 @@ class _Mirror:
         self.rec = rec
         self.events = events
         self.counters = Counters(max_keys=MAX_KEYS)
-        self.counters.reserve([*(f(r.id) for r in cfg.robots for f in (self.keys.pose, self.keys.cmd,
-                                                                         self.keys.reference, self.keys.state,
-                                                                         self.keys.link)),
-                               *(self.keys.event(n) for n in NODES), _TEXT_KEY])
-        self._robots = {r.id for r in cfg.robots}  # whose messages are recorded (plus MAX_EXTRA others)
+        k = self.keys
+        leaves = (k.pose, k.cmd, k.reference, k.state, k.link)
+        self.counters.reserve([*(f(r.id) for r in cfg.robots for f in leaves),
+                               *(k.event(n) for n in NODES), _TEXT_KEY])
+        self._robots = {r.id for r in cfg.robots}  # recorded, with up to MAX_EXTRA others
         self._nodes = set(NODES)
-        self._robot_cap, self._node_cap = len(self._robots) + MAX_EXTRA, len(self._nodes) + MAX_EXTRA
+        self._robot_cap = len(self._robots) + MAX_EXTRA
+        self._node_cap = len(self._nodes) + MAX_EXTRA
         self._warnings = 0
         self.logger = _Logger(rec, [r.id for r in cfg.robots])
         self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_SIZE)
@@ -382,7 +386,8 @@ class _Mirror:
         if name in known:
             return
         if len(known) >= cap:
-            raise m.MessageRejected("too_many", f"{what} {name!r}: already {len(known)} {what}s recorded")
+            raise m.MessageRejected("too_many",
+                                    f"{what} {name!r}: already {len(known)} {what}s recorded")
         known.add(name)
 
     def on_liveliness(self, sample) -> None:
@@ -421,7 +426,8 @@ class _Mirror:
         if n <= REJECT_WARNINGS_PER_KEY:
             text = f"rejected {err.reason} on {key}: {err.detail}"
         else:
-            text = f"more than {REJECT_WARNINGS_PER_KEY} rejects on {folded}: further ones are only counted"
+            text = (f"more than {REJECT_WARNINGS_PER_KEY} rejects on {folded}: "
+                    "further ones are only counted")
         self.logger_text(text, "WARN", now)
         self.events.log("reject", text[:512], level="warn", key=folded, reason=err.reason)
 

@@ -39,8 +39,16 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["CaptureStreams", "Verdict", "WINDOW", "GONE", "MAX_SAMPLES", "MIN_SAMPLES", "CONFLICT_SHARE",
-           "TOLERANCE_FRAMES"]
+__all__ = [
+    "CaptureStreams",
+    "Verdict",
+    "WINDOW",
+    "GONE",
+    "MAX_SAMPLES",
+    "MIN_SAMPLES",
+    "CONFLICT_SHARE",
+    "TOLERANCE_FRAMES",
+]
 
 WINDOW = 1.0
 """Seconds of receive time over which a robot's poses are judged."""
@@ -62,7 +70,7 @@ class Verdict(NamedTuple):
     conflict: bool
     """Two sources claim the robot: stop it."""
     last_ok: bool
-    """The last pose taken fits the envelope (False: it was an outlier taken before it was learned)."""
+    """The last pose taken fits the envelope (False: an outlier taken before it was learned)."""
     ahead_s: float
     """How far (s) the pose lies above the envelope (<= 0: not ahead)."""
 
@@ -79,8 +87,13 @@ class CaptureStreams:
         See :data:`WINDOW`, :data:`GONE`, :data:`MAX_SAMPLES`.
     """
 
-    def __init__(self, tolerance: float, window: float = WINDOW, gone: float = GONE,
-                 max_samples: int = MAX_SAMPLES):
+    def __init__(
+        self,
+        tolerance: float,
+        window: float = WINDOW,
+        gone: float = GONE,
+        max_samples: int = MAX_SAMPLES,
+    ):
         if not tolerance > 0.0:
             raise ValueError(f"tolerance must be > 0 s, got {tolerance}")
         self.tolerance = tolerance
@@ -98,7 +111,7 @@ class CaptureStreams:
         return len(self._off)
 
     def judge(self, capture_time: float, t_receive: float) -> Verdict:
-        """Add one pose (capture time on the source's clock, receive time on ours, s) and judge it."""
+        """Add one pose (capture time on the source's clock, receive time on ours, s); judge it."""
         while self._rx and self._rx[0] < t_receive - self.window:
             self._rx.popleft()
             self._off.popleft()
@@ -112,7 +125,9 @@ class CaptureStreams:
             env = self._learn(t_receive)
             if env is None:  # too few poses to judge by: take it
                 return Verdict(True, False, True, 0.0)
-            self._ahead = deque((o - env > self.tolerance for o in self._off), maxlen=self._ahead.maxlen)
+            self._ahead = deque(
+                (o - env > self.tolerance for o in self._off), maxlen=self._ahead.maxlen
+            )
         ahead = off - env
         is_out = ahead > self.tolerance
         self._ahead[-1] = is_out
@@ -133,11 +148,11 @@ class CaptureStreams:
             self.envelope = off
 
     def _relearn(self, t_receive: float) -> bool:
-        """No pose taken for ``gone`` s (the source stopped or its clock stepped), and no conflict."""
+        """No pose taken for ``gone`` s (the source stopped, or its clock stepped), no conflict."""
         return t_receive - self._last_taken_rx > self.gone and not self._conflict(t_receive)
 
     def _learn(self, t_receive: float) -> float | None:
-        """The top of the largest stream received in the last ``gone`` s, or None with too few poses."""
+        """The top of the largest stream received in the last ``gone`` s; None with too few."""
         rx = np.fromiter(self._rx, float, len(self._rx))
         offs = np.fromiter(self._off, float, len(self._off))[rx >= t_receive - self.gone]
         if offs.size < MIN_SAMPLES:
@@ -150,7 +165,9 @@ class CaptureStreams:
         return float(s[ends[big] - 1])
 
     def _conflict(self, t_receive: float) -> bool:
-        if t_receive - self._last_inside_rx > self.gone:  # the true source is not live: nothing to conflict with
+        if (
+            t_receive - self._last_inside_rx > self.gone
+        ):  # the true source is not live: nothing to conflict with
             return False
         rx = np.fromiter(self._rx, float, len(self._rx))
         recent = rx >= t_receive - self.gone  # a source that stopped is no claim

@@ -38,7 +38,8 @@ from typing import Callable
 from .messages import SCHEMA_VERSION, Event, encode
 
 __all__ = ["stop_on_signals", "EventLog", "Counters", "OTHER_KEYS", "write_json_atomic", "NO_ROBOT",
-           "event_publisher", "RejectLog", "spawn", "Stop", "STOP_SIGNALS", "PARENT_FD_ENV", "watch_parent", "new_run_dir", "run_cli",
+           "event_publisher", "RejectLog", "spawn", "Stop", "STOP_SIGNALS", "PARENT_FD_ENV",
+           "watch_parent", "new_run_dir", "run_cli",
            "Node"]
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -192,7 +193,7 @@ class Counters:
             self._reserved.update(keys)
 
     def fold(self, key: str) -> str:
-        """The key a message on ``key`` is counted (and throttled) under: itself, or :data:`OTHER_KEYS`."""
+        """The key a message on ``key`` is counted and throttled under: itself or OTHER_KEYS."""
         with self._lock:
             return self._fold(key)
 
@@ -300,7 +301,7 @@ class RejectLog:
         ``interval`` (s) overrides the log's own for this note.
         """
         now = time.monotonic()
-        k = (self.counters.fold(key), reason)  # bounded as the counters are: a flood of keys shares one
+        k = (self.counters.fold(key), reason)  # bounded as the counters are: a flood shares one
         gap = self.interval if interval is None else interval
         with self._lock:
             if now - self._last.get(k, -1e9) < gap:

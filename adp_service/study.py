@@ -690,6 +690,6 @@ def rate_check(name: str, sc: Scenario, rate: float, limits: Limits | None, tol:
     """
     from .core.sim import rate_check as _rate_check
 
-    r = _rate_check(_law(name, sc), sc.make_reference(), sc.x0, sc.duration, rate, R=sc.adp.R, Q=sc.adp.Q,
-                    limits=limits, tol=tol)
+    r = _rate_check(_law(name, sc), sc.make_reference(), sc.x0, sc.duration, rate,
+                    R=sc.adp.R, Q=sc.adp.Q, limits=limits, tol=tol)
     return r.ok, r.describe(name, sc.name)

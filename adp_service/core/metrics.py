@@ -133,8 +133,10 @@ class RunningSummary:
         if prev is not None:
             for b in self._bounds:
                 if b not in self._at and prev[0] <= b < t:  # np.interp's segment for b
-                    self._at[b] = tuple((c1 - c0) / (t - prev[0]) * (b - prev[0]) + c0
-                                        for c0, c1 in zip(prev[1:], cur[1:]))
+                    self._at[b] = tuple(
+                        (c1 - c0) / (t - prev[0]) * (b - prev[0]) + c0
+                        for c0, c1 in zip(prev[1:], cur[1:])
+                    )
         self._prev = cur
         self._err = err
         self.n += 1
@@ -157,8 +159,14 @@ class RunningSummary:
         """``Jc``, ``Je`` (one per period), ``settle_s``, ``final_err``, ``t_end``, ``periods``."""
         k = len(self.periods)
         if self.n < 2:
-            return {"Jc": [0.0] * k, "Je": [0.0] * k, "settle_s": None, "final_err": None, "t_end": 0.0,
-                    "periods": list(self.periods)}
+            return {
+                "Jc": [0.0] * k,
+                "Je": [0.0] * k,
+                "settle_s": None,
+                "final_err": None,
+                "t_end": 0.0,
+                "periods": list(self.periods),
+            }
         t_first, t_last = self._first[0], self._prev[0]
         jc, je = [], []
         for t0, t1 in self.periods.values():
@@ -176,5 +184,11 @@ class RunningSummary:
             settle = None
         else:
             settle = float(self._settle)
-        return {"Jc": jc, "Je": je, "settle_s": settle, "final_err": float(self._err), "t_end": float(t_last),
-                "periods": list(self.periods)}
+        return {
+            "Jc": jc,
+            "Je": je,
+            "settle_s": settle,
+            "final_err": float(self._err),
+            "t_end": float(t_last),
+            "periods": list(self.periods),
+        }

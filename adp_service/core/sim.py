@@ -28,7 +28,8 @@ from .plant import DiffDrive, Limits, saturate, unicycle_step
 from .reference import Reference, hold_sample
 from .step import euler
 
-__all__ = ["SimResult", "simulate_sampled", "simulate_continuous", "SimulationDiverged", "RateCheck", "rate_check"]
+__all__ = ["SimResult", "simulate_sampled", "simulate_continuous", "SimulationDiverged",
+           "RateCheck", "rate_check"]
 
 
 class SimulationDiverged(RuntimeError):
@@ -395,15 +396,28 @@ class RateCheck:
 
     def describe(self, law_name: str, scenario: str) -> str:
         """One line with the numbers, for a person."""
+        head = f"{law_name} at {self.rate_hz:g} Hz"
         if self.diverged:
-            return f"{law_name} at {self.rate_hz:g} Hz diverges on {scenario}; raise the rate or lower the gains"
-        return (f"{law_name} at {self.rate_hz:g} Hz on {scenario}: J_e {self.Je:.4g} vs {self.Je_continuous:.4g} "
-                f"in continuous time, J_c {self.Jc:.4g} vs {self.Jc_continuous:.4g} "
-                f"(tolerance {100 * self.tol:g} %)")
+            return f"{head} diverges on {scenario}; raise the rate or lower the gains"
+        return (
+            f"{head} on {scenario}: J_e {self.Je:.4g} vs {self.Je_continuous:.4g} "
+            f"in continuous time, J_c {self.Jc:.4g} vs {self.Jc_continuous:.4g} "
+            f"(tolerance {100 * self.tol:g} %)"
+        )
 
 
-def rate_check(law: Law, reference: Reference, x0, duration: float, rate_hz: float, *, R, Q,
-               limits: Limits | None = None, tol: float = 0.05) -> RateCheck:
+def rate_check(
+    law: Law,
+    reference: Reference,
+    x0,
+    duration: float,
+    rate_hz: float,
+    *,
+    R,
+    Q,
+    limits: Limits | None = None,
+    tol: float = 0.05,
+) -> RateCheck:
     """Does the loop sampled at ``rate_hz`` (Hz) stay within ``tol`` of continuous time?
 
     Simulates the start from ``x0`` over ``duration`` s once in continuous

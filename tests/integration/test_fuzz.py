@@ -423,7 +423,8 @@ def test_every_bad_payload_was_rejected_counted_and_logged_and_the_loop_kept_tra
              "bridge": read_json(run / "bridge-stats.json")["counters"],
              "mirror": read_json(run / "mirror-stats.json")["keys"]}
     # the mirror counts the first 64 unknown keys on their own and the rest under "(other keys)"
-    other_keys = [k for k in stats["mirror"] if k.startswith(f"{PREFIX}/fuzz/") or k == "(other keys)"]
+    other_keys = [k for k in stats["mirror"]
+                  if k.startswith(f"{PREFIX}/fuzz/") or k == "(other keys)"]
     assert len(other_keys) <= 65
     mirror_other = collections.Counter()
     for k in other_keys:

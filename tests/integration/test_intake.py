@@ -1,8 +1,9 @@
 """The controller's pose intake and every node's per-key state, attacked with real processes.
 
 * A burst of future-stamped poses for the real robot id (20/s, the true pose + 0.3 m, captured
-  0.45 s ahead), over the first 9 s of a 12 s run (the robot settles in about 7.6 s): every one is refused as ``outlier``, no real pose is refused,
-  and the robot settles within 5 % of a clean run beside it.
+  0.45 s ahead), over the first 9 s of a 12 s run (the robot settles in about 7.6 s): every one
+  is refused as ``outlier``, no real pose is refused, and the robot settles within 5 % of a
+  clean run beside it.
 * A flood of new keys (5 000/s for 4 s) leaves the nodes' memory and files within fixed bounds.
 """
 
@@ -24,7 +25,7 @@ DURATION = 12.0  # s of trajectory per run
 
 
 def _run_lab(tmp, attack: bool) -> dict:
-    """One launcher run; with ``attack``, the future-stamped burst from the test's peer all along."""
+    """One launcher run; with ``attack``, the future-stamped burst from the test's peer."""
     run = tmp / "run"
     run.mkdir(parents=True)
     cfg = write_config(tmp, mirror="off")
@@ -44,12 +45,20 @@ def _run_lab(tmp, attack: bool) -> dict:
 
     def burst():
         pub = w.session.declare_publisher(POSE_KEY)
-        end = time.monotonic() + DURATION - 3.0  # over the settling, and ended while the controller runs
+        end = (
+            time.monotonic() + DURATION - 3.0
+        )  # over the settling, and ended while the controller runs
         while not stop.wait(0.05) and time.monotonic() < end:  # 20 per second
             if not latest:
                 continue
             p, now = latest[0], time.time()
-            pub.put(encode(msgspec.structs.replace(p, seq=0, stamp=now, x=p.x + 0.3, capture_time=now + 0.45)))
+            pub.put(
+                encode(
+                    msgspec.structs.replace(
+                        p, seq=0, stamp=now, x=p.x + 0.3, capture_time=now + 0.45
+                    )
+                )
+            )
             sent[0] += 1
 
     w.session.declare_subscriber(POSE_KEY, on_pose)
@@ -75,9 +84,15 @@ def test_a_burst_of_future_stamped_poses_neither_locks_out_nor_slows_the_robot(t
     figures = {}
     for name, r in (("clean", clean), ("attack", hit)):
         rob = r["ctl"]["robots"][ROBOT]
-        figures[name] = {"settle_s": rob["settle_s"], "final_err": rob["final_err"], "t_end": rob["t_end"],
-                         "sent": r["sent"], "rejected": r["ctl"]["counters"][POSE_KEY]["rejected_by_reason"],
-                         "stale_events": rob["stale_events"], "conflicts": rob["stream_conflicts"]}
+        figures[name] = {
+            "settle_s": rob["settle_s"],
+            "final_err": rob["final_err"],
+            "t_end": rob["t_end"],
+            "sent": r["sent"],
+            "rejected": r["ctl"]["counters"][POSE_KEY]["rejected_by_reason"],
+            "stale_events": rob["stale_events"],
+            "conflicts": rob["stream_conflicts"],
+        }
     report("future_stamp_burst", **figures)
     for r in (clean, hit):
         assert r["rc"] == 0
@@ -126,13 +141,37 @@ def test_a_flood_of_new_keys_leaves_memory_and_files_within_fixed_bounds(tmp_pat
             for _ in range(FLOOD_RATE // 100):  # 50 every 10 ms
                 i, now = sent, time.time()
                 if i % 3 == 0:  # a valid pose of a robot nobody knows
-                    w.put(f"{PREFIX}/robots/r{i}/pose", encode(Pose(schema=SCHEMA_VERSION, robot=f"r{i}", seq=1,
-                                                                    stamp=now, x=0.1, y=0.2, theta=0.0,
-                                                                    capture_time=now)))
+                    w.put(
+                        f"{PREFIX}/robots/r{i}/pose",
+                        encode(
+                            Pose(
+                                schema=SCHEMA_VERSION,
+                                robot=f"r{i}",
+                                seq=1,
+                                stamp=now,
+                                x=0.1,
+                                y=0.2,
+                                theta=0.0,
+                                capture_time=now,
+                            )
+                        ),
+                    )
                 elif i % 3 == 1:  # a valid event of a node nobody knows
-                    w.put(f"{PREFIX}/events/n{i}", encode(Event(schema=SCHEMA_VERSION, robot=ROBOT, seq=1,
-                                                                stamp=now, node=f"n{i}", level="warn", kind="x",
-                                                                text="flood")))
+                    w.put(
+                        f"{PREFIX}/events/n{i}",
+                        encode(
+                            Event(
+                                schema=SCHEMA_VERSION,
+                                robot=ROBOT,
+                                seq=1,
+                                stamp=now,
+                                node=f"n{i}",
+                                level="warn",
+                                kind="x",
+                                text="flood",
+                            )
+                        ),
+                    )
                 else:  # garbage
                     w.put(f"{PREFIX}/junk/{i}", b"\xc1")
                 sent += 1
@@ -147,15 +186,25 @@ def test_a_flood_of_new_keys_leaves_memory_and_files_within_fixed_bounds(tmp_pat
     files = {f.name: f.stat().st_size for f in run.rglob("*") if f.is_file()}
     mstats = read_json(run / "mirror-stats.json")
     summary_lines = (tmp_path / "launcher.out").read_text().count("\n")
-    report("new_key_flood", keys_sent=sent, rate_per_s=round(rate), rss_mb_before=before, rss_mb_after=after,
-           files_bytes=files, mirror_keys=len(mstats["keys"]), mirror_totals=mstats["totals"],
-           launcher_out_lines=summary_lines)
+    report(
+        "new_key_flood",
+        keys_sent=sent,
+        rate_per_s=round(rate),
+        rss_mb_before=before,
+        rss_mb_after=after,
+        files_bytes=files,
+        mirror_keys=len(mstats["keys"]),
+        mirror_totals=mstats["totals"],
+        launcher_out_lines=summary_lines,
+    )
     assert rc == 0
     assert sent >= 0.9 * FLOOD_RATE * FLOOD_S and rate >= 0.9 * FLOOD_RATE
     # every key's message was counted, the unknown ones together
-    assert mstats["totals"]["received"] >= sent and len(mstats["keys"]) <= 64 + 5 + 6 + 2, len(mstats["keys"])
-    # bounds a regression breaks: unbounded, 20 000 keys grew the mirror by tens of MB and the event log
-    # by megabytes (issue 11: 155 -> 203 MB and 2.9 KB -> 10.8 MB for 50 000 keys)
+    # (64 other keys on their own, 5 robot keys, 6 node event keys, the text log, the rest together)
+    assert mstats["totals"]["received"] >= sent
+    assert len(mstats["keys"]) <= 64 + 5 + 6 + 2, len(mstats["keys"])
+    # bounds a regression breaks: unbounded, 20 000 keys grew the mirror by tens of MB and the event
+    # log by megabytes (issue 11: 155 -> 203 MB and 2.9 KB -> 10.8 MB for 50 000 keys)
     for n in NODES:
         assert after[n] - before[n] <= 15.0, (n, before[n], after[n])
     assert files["events.jsonl"] <= 300_000, files["events.jsonl"]

@@ -468,8 +468,14 @@ def test_messages_wrong_only_in_time_are_refused_counted_and_never_recorded(tmp_
     mirror = spawn(config, run_dir)
     with open_session(cfg, "controller") as session:
         wait_mirror_alive(session, keys)
-        pubs = {k: publisher(session, key) for k, key in (("pose", keys.pose(ROBOT)), ("cmd", keys.cmd(ROBOT)),
-                                                           ("event", keys.event("controller")))}
+        pubs = {
+            k: publisher(session, key)
+            for k, key in (
+                ("pose", keys.pose(ROBOT)),
+                ("cmd", keys.cmd(ROBOT)),
+                ("event", keys.event("controller")),
+            )
+        }
         t_first = time.time()
         sent = collections.Counter()
 
@@ -480,11 +486,31 @@ def test_messages_wrong_only_in_time_are_refused_counted_and_never_recorded(tmp_
         for i in range(10):
             now = time.time()
             put("pose", pose(i, now - 0.01 * i))  # fine: stamped now
-            put("pose", m.Pose(**{**msgspec_fields(pose(i, now)), "stamp": now - 3600.0 * (i + 1)}), "stale")
-            put("pose", m.Pose(**{**msgspec_fields(pose(i, now)), "stamp": now + 2.0 + 86400.0 * i}), "future")
-            put("pose", m.Pose(**{**msgspec_fields(pose(i, now)), "capture_time": now - 30.0}), "stale")
-            put("cmd", m.WheelCommand(**{**msgspec_fields(cmd(i, now)), "stamp": now + 5.0}), "future")
-            put("event", m.Event(**{**msgspec_fields(event(0, now)), "stamp": now - 7200.0}), "stale")
+            put(
+                "pose",
+                m.Pose(**{**msgspec_fields(pose(i, now)), "stamp": now - 3600.0 * (i + 1)}),
+                "stale",
+            )
+            put(
+                "pose",
+                m.Pose(**{**msgspec_fields(pose(i, now)), "stamp": now + 2.0 + 86400.0 * i}),
+                "future",
+            )
+            put(
+                "pose",
+                m.Pose(**{**msgspec_fields(pose(i, now)), "capture_time": now - 30.0}),
+                "stale",
+            )
+            put(
+                "cmd",
+                m.WheelCommand(**{**msgspec_fields(cmd(i, now)), "stamp": now + 5.0}),
+                "future",
+            )
+            put(
+                "event",
+                m.Event(**{**msgspec_fields(event(0, now)), "stamp": now - 7200.0}),
+                "stale",
+            )
             put("event", event(0, now))
             time.sleep(0.01)
         t_last = time.time()
@@ -492,7 +518,11 @@ def test_messages_wrong_only_in_time_are_refused_counted_and_never_recorded(tmp_
         rc, err = mirror.terminate()
     assert rc == 0, err
     stats = json.loads((run_dir / "mirror-stats.json").read_text())["keys"]
-    for kind, key in (("pose", keys.pose(ROBOT)), ("cmd", keys.cmd(ROBOT)), ("event", keys.event("controller"))):
+    for kind, key in (
+        ("pose", keys.pose(ROBOT)),
+        ("cmd", keys.cmd(ROBOT)),
+        ("event", keys.event("controller")),
+    ):
         want = {why: n for (k, why), n in sent.items() if k == kind and why}
         assert stats[key]["rejected_by_reason"] == want, (key, stats[key])
         assert stats[key]["logged"] == sent[(kind, None)], (key, stats[key])

@@ -314,7 +314,7 @@ def test_only_the_controllers_session_gets_a_command_to_the_bridge(secrets, rout
 
 
 USERS = ("controller", "bridge", "sim", "mirror", "mocap")
-# What each user may put, written from the lab's roles (docs/security.md), not read from router.json5:
+# What each user may put, from the lab's roles (docs/security.md), not read from router.json5:
 # poses from the motion capture and the sim standing in for it, the control keys and the state
 # queryable from the controller, link stats from the bridge, and each node's own events and token.
 MAY_PUT = {"pose": {"mocap", "sim"}, "wheels/cmd": {"controller"}, "reference": {"controller"},
@@ -322,21 +322,27 @@ MAY_PUT = {"pose": {"mocap", "sim"}, "wheels/cmd": {"controller"}, "reference": 
 
 
 def test_access_list_lets_each_user_put_only_its_own_keys(secrets, router):
-    """Poses, commands, state replies and liveliness tokens from the wrong users never pass the router."""
+    """Poses, commands, state replies and liveliness tokens from the wrong users never pass."""
     pw = passwords(secrets)
     ca = {"root_ca_certificate": str(secrets / "ca.pem")}
     seen, tokens = [], []
+    state_key = f"adp/robots/{ROBOT}/state"
+
+    def client(user):
+        return zenoh.open(zconf("client", connect=[router], tls=ca,
+                                usrpwd={"user": user, "password": pw[user]}))
+
     with contextlib.ExitStack() as st:
-        ses = {u: st.enter_context(zenoh.open(zconf("client", connect=[router], tls=ca,
-                                                    usrpwd={"user": u, "password": pw[u]}))) for u in USERS}
-        watch = st.enter_context(zenoh.open(zconf("client", connect=[router], tls=ca,
-                                                  usrpwd={"user": "mirror", "password": pw["mirror"]})))
-        watch.declare_subscriber("adp/**", lambda s: seen.append((str(s.key_expr), s.payload.to_bytes().decode())))
-        watch.liveliness().declare_subscriber("adp/alive/**", lambda s: tokens.append(str(s.key_expr)))
+        ses = {u: st.enter_context(client(u)) for u in USERS}
+        watch = st.enter_context(client("mirror"))
+        watch.declare_subscriber(
+            "adp/**", lambda s: seen.append((str(s.key_expr), s.payload.to_bytes().decode())))
+        watch.liveliness().declare_subscriber("adp/alive/**",
+                                              lambda s: tokens.append(str(s.key_expr)))
         # every user answers the state queryable, as the controller does
         for u, s in ses.items():
-            s.declare_queryable(f"adp/robots/{ROBOT}/state",
-                                lambda q, u=u: (q.reply(f"adp/robots/{ROBOT}/state", u.encode()), q.drop()))
+            s.declare_queryable(state_key,
+                                lambda q, u=u: (q.reply(state_key, u.encode()), q.drop()))
         time.sleep(0.5)
         for u, s in ses.items():
             for leaf in ("pose", "wheels/cmd", "reference", "state", "link"):
@@ -345,12 +351,14 @@ def test_access_list_lets_each_user_put_only_its_own_keys(secrets, router):
                 s.put(f"adp/events/{v}", u)
         replies = []
         for _ in range(5):
-            replies += [r.ok.payload.to_bytes().decode() for r in watch.get(f"adp/robots/{ROBOT}/state", timeout=2.0)
+            replies += [r.ok.payload.to_bytes().decode() for r in watch.get(state_key, timeout=2.0)
                         if r.ok is not None]
         # tokens: first every user declares every node's name but its own, then its own
-        wrong = [ses[u].liveliness().declare_token(f"adp/alive/{v}") for u in USERS for v in USERS if v != u]
+        wrong = [ses[u].liveliness().declare_token(f"adp/alive/{v}")
+                 for u in USERS for v in USERS if v != u]
         time.sleep(0.5)
-        forged = list(tokens) + [str(r.ok.key_expr) for r in watch.liveliness().get("adp/alive/**", timeout=2.0)
+        forged = list(tokens) + [str(r.ok.key_expr)
+                                 for r in watch.liveliness().get("adp/alive/**", timeout=2.0)
                                  if r.ok is not None]
         own = [ses[u].liveliness().declare_token(f"adp/alive/{u}") for u in USERS]
         wait_until(lambda: len(set(tokens)) >= len(USERS), 5.0, "the nodes' own tokens")
@@ -359,7 +367,8 @@ def test_access_list_lets_each_user_put_only_its_own_keys(secrets, router):
             t.undeclare()
     got: dict[str, set] = {}
     for key, user in seen:
-        got.setdefault(key.removeprefix(f"adp/robots/{ROBOT}/").removeprefix("adp/"), set()).add(user)
+        leaf = key.removeprefix(f"adp/robots/{ROBOT}/").removeprefix("adp/")
+        got.setdefault(leaf, set()).add(user)
     assert got == MAY_PUT
     assert len(replies) == 5 and set(replies) == {"controller"}
     assert forged == []

@@ -120,7 +120,9 @@ def feed(loop, clocks, seconds, source, rate=120.0, may_stop=False):
     for _ in range(int(seconds * rate)):
         clocks.tick(1 / rate)
         c = source()
-        data = encode(Pose(schema=1, robot="qbot1", seq=1, stamp=c, x=0.5, y=0.0, theta=1.5, capture_time=c))
+        data = encode(
+            Pose(schema=1, robot="qbot1", seq=1, stamp=c, x=0.5, y=0.0, theta=1.5, capture_time=c)
+        )
         try:
             intake_pose(loop, data, "qbot1", clocks.wall, clocks.mono, 1.0)
             taken += 1
@@ -174,10 +176,20 @@ def test_a_burst_of_future_stamps_does_not_lock_out_the_real_poses():
     real_taken = fake_taken = 0
     for k in range(600):
         clocks.tick(1 / 120)
-        for fake in ((False, True) if k % 6 == 3 else (False,)):
+        for fake in (False, True) if k % 6 == 3 else (False,):
             c = clocks.wall + (0.45 if fake else -0.002)
-            data = encode(Pose(schema=1, robot="qbot1", seq=1, stamp=clocks.wall, x=0.5 + 0.3 * fake, y=0.0,
-                               theta=1.5, capture_time=c))
+            data = encode(
+                Pose(
+                    schema=1,
+                    robot="qbot1",
+                    seq=1,
+                    stamp=clocks.wall,
+                    x=0.5 + 0.3 * fake,
+                    y=0.0,
+                    theta=1.5,
+                    capture_time=c,
+                )
+            )
             try:
                 intake_pose(loop, data, "qbot1", clocks.wall, clocks.mono, 1.0)
                 fake_taken += fake
@@ -198,8 +210,18 @@ def test_two_streams_claiming_the_robot_stop_it_until_one_is_left():
     for k in range(240):  # a second source 0.3 s ahead at the same rate, for 2 s
         clocks.tick(1 / 120)
         for c in (clocks.wall, clocks.wall + 0.3):
-            data = encode(Pose(schema=1, robot="qbot1", seq=1, stamp=clocks.wall, x=0.5, y=0.0, theta=1.5,
-                               capture_time=c))
+            data = encode(
+                Pose(
+                    schema=1,
+                    robot="qbot1",
+                    seq=1,
+                    stamp=clocks.wall,
+                    x=0.5,
+                    y=0.0,
+                    theta=1.5,
+                    capture_time=c,
+                )
+            )
             try:
                 intake_pose(loop, data, "qbot1", clocks.wall, clocks.mono, 1.0)
             except StreamConflict as e:
@@ -254,7 +276,9 @@ def controller_with_clocks(tmp_path):
 
     cfg = load_config(None)
     clocks = Clocks()
-    ctl = Controller(cfg, tmp_path, threading.Event(), 30.0, wall=lambda: clocks.wall, mono=lambda: clocks.mono)
+    ctl = Controller(
+        cfg, tmp_path, threading.Event(), 30.0, wall=lambda: clocks.wall, mono=lambda: clocks.mono
+    )
     ctl.pubs = {r: (Pub(), Pub(), Pub()) for r in ctl.loops}
     return ctl, cfg, clocks
 
@@ -269,8 +293,14 @@ def test_the_controllers_watchdog_runs_on_its_monotonic_clock(tmp_path, step):
     for _ in range(120):
         clocks.tick(1 / 120)
         c = clocks.wall
-        ctl.intake("adp/robots/qbot1/pose", encode(Pose(schema=1, robot="qbot1", seq=1, stamp=c, x=0.5, y=0.0,
-                                                         theta=1.5, capture_time=c)))
+        ctl.intake(
+            "adp/robots/qbot1/pose",
+            encode(
+                Pose(
+                    schema=1, robot="qbot1", seq=1, stamp=c, x=0.5, y=0.0, theta=1.5, capture_time=c
+                )
+            ),
+        )
         ctl.tick()
     assert len(cmd.items) == 120 and not any(decode(b).stop for b in cmd.items)
     clocks.wall += step  # the wall clock steps as the poses stop

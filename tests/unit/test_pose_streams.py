@@ -1,4 +1,4 @@
-"""A pose's capture time judged against its source's own stream: outliers, two sources, clock steps."""
+"""A pose's capture time judged against its source's stream: outliers, two sources, clock steps."""
 
 import random
 
@@ -12,7 +12,7 @@ OFFSET = 1_700_000_000.0  # the source's clock minus our monotonic clock
 
 
 def real(k, rng, latency=0.001):
-    """The k-th real frame: (capture time, receive time) with 0.5-3 ms of jitter on top of ``latency``."""
+    """The k-th real frame: (capture time, receive time), 0.5-3 ms jitter on top of ``latency``."""
     rx = 100.0 + k / RATE
     return rx + OFFSET - latency - rng.uniform(0.0005, 0.003), rx
 
@@ -38,7 +38,9 @@ def test_a_burst_of_future_stamps_is_refused_and_real_poses_are_taken():
             rx = 100.0 + k / RATE + 0.0001
             fake_v += run(cs, [(rx + OFFSET + 0.45, rx)])
     assert all(v.take and not v.conflict for v in real_v)
-    assert [v.take for v in fake_v[1:]] == [False] * (len(fake_v) - 1)  # the first came before 5 poses
+    assert [v.take for v in fake_v[1:]] == [False] * (
+        len(fake_v) - 1
+    )  # the first came before 5 poses
     assert not any(v.conflict for v in fake_v)
     assert fake_v[-1].ahead_s == pytest.approx(0.45, abs=0.005)
 
@@ -49,7 +51,10 @@ def test_late_poses_and_a_recovery_from_lag_stay_with_the_source():
     assert all(v.take for v in run(cs, [real(k, rng) for k in range(240)]))
     # a 300 ms stall of the receiver: 36 frames delivered at once, late by up to 0.3 s
     stall_end = 100.0 + 276 / RATE
-    assert all(v.take and not v.conflict for v in run(cs, [(real(k, rng)[0], stall_end) for k in range(240, 276)]))
+    assert all(
+        v.take and not v.conflict
+        for v in run(cs, [(real(k, rng)[0], stall_end) for k in range(240, 276)])
+    )
     # then 1.5 s of every pose 60 ms late, then back to 1 ms
     lagged = run(cs, [real(k, rng, latency=0.06) for k in range(276, 456)])
     back = run(cs, [real(k, rng) for k in range(456, 600)])
@@ -69,7 +74,7 @@ def test_a_second_source_ahead_at_a_like_rate_is_a_conflict():
     assert all(v.conflict for _, v in out[-80:])  # every pose, either source's, while both send
     assert not any(v.take for second, v in out[1:] if second)
     rest = run(cs, [real(k, rng) for k in range(240, 480)])  # the second source stopped
-    assert not any(v.conflict for v in rest[int(0.8 * RATE):])
+    assert not any(v.conflict for v in rest[int(0.8 * RATE) :])
 
 
 def test_a_forward_step_of_the_sources_clock_is_taken_once_the_old_envelope_is_gone():
@@ -89,7 +94,9 @@ def test_the_first_pose_an_outlier_is_let_go_in_hindsight():
     assert cs.judge(c0 + 0.45, rx0).take  # nothing to judge it against yet: taken
     cs.taken(c0 + 0.45, rx0)
     last, taken = c0 + 0.45, []
-    for k in range(1, 9):  # the caller's order check: not before the last pose taken, unless that one misfit
+    for k in range(
+        1, 9
+    ):  # the caller's order check: not before the last pose taken, unless that one misfit
         c, rx = real(k, rng)
         v = cs.judge(c, rx)
         if v.take and (c > last or not v.last_ok):

@@ -11,9 +11,16 @@ def test_counters_keep_reserved_and_the_first_keys_and_fold_the_rest():
     c.ok("lab/robots/r1/pose")  # reserved: counted on its own although it came after the flood
     c.drop("lab/junk/0")
     snap = c.snapshot()
-    assert sorted(snap) == sorted([OTHER_KEYS, "lab/junk/0", "lab/junk/1", "lab/junk/2", "lab/robots/r1/pose"])
+    assert sorted(snap) == sorted(
+        [OTHER_KEYS, "lab/junk/0", "lab/junk/1", "lab/junk/2", "lab/robots/r1/pose"]
+    )
     assert snap[OTHER_KEYS]["rejected_by_reason"] == {"malformed": 9_997}
-    assert snap["lab/junk/0"] == {"received": 1, "rejected": 1, "rejected_by_reason": {"malformed": 1}, "dropped": 1}
+    assert snap["lab/junk/0"] == {
+        "received": 1,
+        "rejected": 1,
+        "rejected_by_reason": {"malformed": 1},
+        "dropped": 1,
+    }
     assert snap["lab/robots/r1/pose"]["received"] == 1
     assert sum(v["received"] for v in snap.values()) == 10_001
 
