@@ -16,7 +16,7 @@ Safety, owned here and not in the core:
 * when the newest pose is older than ``pose_timeout`` the robot is stopped
   (stop command), its weights are frozen and the trajectory clock pauses, so
   tracking resumes where it left off when poses return;
-* at the end of the trajectory, on SIGINT/SIGTERM, or on an exception, stop
+* at the end of the trajectory, on SIGINT/SIGTERM/SIGHUP, or on an exception, stop
   commands are published before the node exits.
 
 The trajectory clock starts at the capture time of the first valid pose.
@@ -24,7 +24,6 @@ The trajectory clock starts at the capture time of the first valid pose.
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import threading
@@ -33,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import Config, ConfigError, RobotConfig, load_config
+from .config import Config, ConfigError, RobotConfig
 from .core import (
     CostAccumulator,
     FigureEight,
@@ -62,7 +61,7 @@ from .messages import (
     encode,
 )
 from . import checkpoint
-from .runtime import Counters, EventLog, RejectLog, event_publisher, stop_on_signals, write_json_atomic
+from .runtime import Counters, EventLog, RejectLog, event_publisher, write_json_atomic
 
 __all__ = ["RobotLoop", "make_reference", "run_controller", "main"]
 
@@ -403,20 +402,20 @@ def _startup_rate_check(cfg: Config, law_name: str, log: EventLog) -> None:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="adp-service controller", description="The controller node alone (adp-service starts it for you).")
-    p.add_argument("--config", metavar="FILE", help="lab config TOML (default: the embedded sim config)")
-    p.add_argument("--run-dir", metavar="DIR", required=True, help="folder for stats and the event log")
-    p.add_argument("--duration", type=float, metavar="S", help="trajectory length override, seconds")
-    a = p.parse_args(argv)
-    from .transport import TransportError
+    """``python -m adp_service.controller --config FILE --run-dir DIR [--duration S]``.
 
-    stop = stop_on_signals()
-    try:
-        cfg = load_config(a.config)
-        return run_controller(cfg, Path(a.run_dir), stop, a.duration)
-    except (ConfigError, TransportError) as e:
-        print(f"adp-service controller: error: {e}", file=sys.stderr)
-        return 2
+    The shared node entry (:func:`~adp_service.runtime.run_cli`): SIGINT, SIGTERM and SIGHUP stop
+    it, and so does the death of the launcher that started it.
+    """
+    from .runtime import run_cli
+
+    def add_arguments(p):
+        p.add_argument("--duration", type=float, metavar="S",
+                       help="trajectory length override, seconds")
+
+    return run_cli("adp-service controller", NODE,
+                   "The controller node alone (adp-service starts it for you).",
+                   run_controller, argv, add_arguments=add_arguments, run_dir_required=True)
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ Modes (``[mirror] mode``): ``record`` writes ``{run_dir}/{path}``;
 ``live`` also serves the stream over gRPC on ``bind:grpc_port`` and a web
 viewer on ``web_port`` (both through one ``set_sinks`` call with a
 ``FileSink`` and a ``GrpcServerSink``), printing both URLs; ``off`` does
-nothing.  On SIGINT/SIGTERM the queue is drained, the recording flushed and
+nothing.  On SIGINT/SIGTERM/SIGHUP the queue is drained, the recording flushed and
 closed with its footer (so ``rerun rrd verify`` accepts it) and
 ``{run_dir}/mirror-stats.json`` written.  Entity paths: see
 :mod:`adp_service.dashboard`.
@@ -36,9 +36,7 @@ Run it as ``python -m adp_service.mirror --config lab.toml --run-dir runs/x``.
 
 from __future__ import annotations
 
-import argparse
 import os
-import itertools
 import queue
 import socket
 import sys
@@ -51,7 +49,7 @@ from urllib.parse import quote
 import numpy as np
 
 from . import messages as m
-from .config import Config, ConfigError, load_config
+from .config import Config
 from .dashboard import (
     APP_ID,
     HEADING_LENGTH,
@@ -65,8 +63,7 @@ from .dashboard import (
     world_styles,
 )
 from .keys import Keys, robot_of
-from .runtime import Counters, EventLog, stop_on_signals, write_json_atomic
-from .transport import TransportError, open_session
+from .runtime import Counters, EventLog, Node, run_cli
 
 __all__ = [
     "MirrorError",
@@ -311,11 +308,11 @@ class _Logger:
 class _Mirror:
     """Zenoh callbacks, the bounded queue, the worker thread and the counters."""
 
-    def __init__(self, cfg: Config, rec, events: EventLog):
+    def __init__(self, cfg: Config, rec, events: EventLog, counters: Counters | None = None):
         self.keys = Keys(cfg.prefix)
         self.rec = rec
         self.events = events
-        self.counters = Counters()
+        self.counters = counters if counters is not None else Counters()
         self.logger = _Logger(rec, [r.id for r in cfg.robots])
         self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_SIZE)
         self.presence: dict[str, str] = {}
@@ -505,19 +502,6 @@ def _live_sinks(rec, mc, path: Path) -> list[str]:
     ]
 
 
-def _event_publisher(session, keys: Keys):
-    """A callback for EventLog that publishes the mirror's own events on ``{prefix}/events/mirror``."""
-    seq = itertools.count()
-    key = keys.event(NODE)
-
-    def publish(kind: str, text: str, level: str, robot: str) -> None:
-        ev = m.Event(schema=m.SCHEMA_VERSION, robot=robot or NODE, seq=next(seq), stamp=time.time(),
-                     node=NODE, level=level, kind=kind[:32], text=text[:512])
-        session.put(key, m.encode(ev))
-
-    return publish
-
-
 def _close_recording(rec, mirror: _Mirror) -> None:
     """Drain the worker, then flush and close the sinks (this writes the .rrd footer)."""
     mirror.stop()
@@ -542,7 +526,7 @@ def run_mirror(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
         The run's folder: the recording (id = the folder's name), the event
         log and ``mirror-stats.json`` go here.
     stop : threading.Event
-        Set it (SIGINT, SIGTERM) to drain, close the recording and return.
+        Set it (SIGINT, SIGTERM, SIGHUP) to drain, close the recording and return.
 
     Returns
     -------
@@ -566,33 +550,31 @@ def run_mirror(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
             folder.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise MirrorError(f"cannot create {folder}: {e.strerror}") from None
-    keys = Keys(cfg.prefix)
-    with open_session(cfg, NODE) as session:
-        events = EventLog(run_dir, NODE, publish=_event_publisher(session, keys))
+    with Node(NODE, cfg, run_dir, stop) as node:
+        node.open_session(token=False)  # the token follows the subscribers (_serve)
+        rec, lines = _open_recording(cfg, run_dir, path)
+        mirror = _Mirror(cfg, rec, node.log, node.counters)
         try:
-            rec, lines = _open_recording(cfg, run_dir, path)
-            mirror = _Mirror(cfg, rec, events)
-            try:
-                _serve(session, keys, mirror, stop, lines)
-            finally:
-                _close_recording(rec, mirror)
-                _finish(cfg, run_dir, path, mirror, events)
+            _serve(node, mirror, lines)
         finally:
-            events.close()
+            _close_recording(rec, mirror)
+            _finish(node, path, mirror)
     return 0
 
 
-def _finish(cfg: Config, run_dir: Path, path: Path, mirror: _Mirror, events: EventLog) -> None:
+def _finish(node: Node, path: Path, mirror: _Mirror) -> None:
     """Write ``mirror-stats.json`` and say what was recorded."""
-    stats = mirror.stats(cfg, path, run_dir.resolve().name)
-    write_json_atomic(run_dir / STATS_FILE, stats)
+    stats = node.write_stats(**mirror.stats(node.cfg, path, node.run_dir.resolve().name))
     t = stats["totals"]
-    events.log("stopped", f"recorded {path}: logged {t['logged']}, rejected {t['rejected']}, dropped {t['dropped']}")
+    node.log.log("stopped", f"recorded {path}: logged {t['logged']}, rejected {t['rejected']}, "
+                            f"dropped {t['dropped']}")
 
 
-def _serve(session, keys: Keys, mirror: _Mirror, stop: threading.Event, lines: list[str]) -> None:
-    """Declare the subscribers and the mirror's token, announce, and wait for ``stop``."""
+def _serve(node: Node, mirror: _Mirror, lines: list[str]) -> None:
+    """Declare the subscribers and the mirror's token, announce, and wait for ``node.stop``."""
     import zenoh
+
+    session, keys = node.session, node.keys
 
     mirror.start()
     # on_sample runs on Zenoh's default (indirect) callback thread, not its network thread, so a slow
@@ -608,8 +590,7 @@ def _serve(session, keys: Keys, mirror: _Mirror, stop: threading.Event, lines: l
         mirror.logger_text(f"mirror started: {'; '.join(line.removeprefix('mirror: ') for line in lines)}")
         for line in lines:
             print(line, flush=True)
-        while not stop.wait(0.2):
-            pass
+        node.wait()
     finally:
         alive.undeclare()
         sub.undeclare()
@@ -619,26 +600,14 @@ def _serve(session, keys: Keys, mirror: _Mirror, stop: threading.Event, lines: l
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m adp_service.mirror --config FILE --run-dir DIR``; exit 0, or 2 on a setup error."""
-    parser = argparse.ArgumentParser(prog="adp-service mirror", description="Mirror the lab's messages to Rerun.")
-    parser.add_argument("--config", metavar="FILE", help="lab config TOML (default: the embedded sim config)")
-    parser.add_argument("--run-dir", metavar="DIR", required=True, help="folder of this run")
-    args = parser.parse_args(argv)
-    stop = stop_on_signals()
     try:
         # Off the control path in CPU too: on a busy host the controller, bridge
         # and sim robot win the cores and the mirror's queue absorbs the delay.
         os.nice(10)
     except OSError:
         pass
-    try:
-        import zenoh
-
-        zenoh.init_log_from_env_or("error")
-        cfg = load_config(args.config)
-        return run_mirror(cfg, Path(args.run_dir), stop)
-    except (ConfigError, TransportError, MirrorError) as e:
-        print(f"adp-service mirror: error: {e}", file=sys.stderr, flush=True)
-        return 2
+    return run_cli("adp-service mirror", NODE, "Mirror the lab's messages to Rerun.", run_mirror,
+                   argv, errors=(MirrorError,), run_dir_required=True)
 
 
 if __name__ == "__main__":

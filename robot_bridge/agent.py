@@ -13,7 +13,7 @@ base:
 
 The agent stops the base itself when no valid frame arrived for
 ``agent.cmd_timeout`` seconds (its own watchdog; replies then carry the
-watchdog flag until frames return), and on SIGINT/SIGTERM, before writing
+watchdog flag until frames return), and on SIGINT/SIGTERM/SIGHUP, before writing
 ``{run_dir}/agent-stats.json``.  It needs no Zenoh: its events go to
 ``{run_dir}/events.jsonl`` and, for warnings, stderr.
 
@@ -23,17 +23,15 @@ watchdog with a simulated base behind them, plus a motion-capture feed.
 
 from __future__ import annotations
 
-import contextlib
 import threading
 import time
 from pathlib import Path
 
 from adp_service.config import Config, ConfigError, RobotConfig
 from adp_service.core.plant import DiffDrive
-from adp_service.runtime import Counters, EventLog, write_json_atomic
+from adp_service.runtime import Counters, EventLog, Node, RejectLog
 
 from .agent_link import Agent, bind_link_socket, serve
-from .common import RejectLog, spawn
 from .kobuki_driver import KobukiDriver
 from .link import Command, resolve_key
 
@@ -218,7 +216,7 @@ def run_agent(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
     run_dir : Path
         ``keys/{id}.key`` (unless the link names ``key_file``), ``events.jsonl``, ``agent-stats.json``.
     stop : threading.Event
-        Set it (SIGINT/SIGTERM) to stop the base and return.
+        Set it (SIGINT/SIGTERM/SIGHUP) to stop the base and return.
 
     Returns
     -------
@@ -235,41 +233,30 @@ def run_agent(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
     robot = agent_robot(cfg)
     run_dir = Path(run_dir)
     key = resolve_key(robot, run_dir)
-    counters = Counters()
-    log = EventLog(run_dir, "agent")
-    rejects = RejectLog(log, counters)
-    fault, halt = threading.Event(), threading.Event()
-    started = time.time()
     link_key = f"udp/{cfg.agent.listen}:{robot.link.port}"
-    with contextlib.ExitStack() as stack:
-        stack.callback(log.close)
-        base = _open_base(cfg, robot, log, rejects)
+    with Node("agent", cfg, run_dir, stop) as node:  # no Zenoh: events go to the file and stderr
+        log, halt = node.log, node.halt
+        base = _open_base(cfg, robot, log, node.rejects)
         if isinstance(base, KobukiBase):
-            stack.callback(base.driver.close)
+            node.on_close(base.driver.close)
         sock = bind_link_socket(robot.id, cfg.agent.listen, robot.link.port)
-        stack.callback(sock.close)
-        end = RobotEnd(robot.id, key, cfg.agent.cmd_timeout, base, link_key, log, counters, rejects)
-        threads = []
+        node.on_close(sock.close)
+        end = RobotEnd(robot.id, key, cfg.agent.cmd_timeout, base, link_key, log, node.counters,
+                       node.rejects)
         try:
-            threads.append(spawn("base", base.run, log, fault, stop, halt))
-            threads.append(spawn("link", end.serve, log, fault, stop, sock, halt))
-            threads.append(spawn("watchdog", run_watchdog, log, fault, stop, [end], halt))
+            node.spawn("base", base.run, halt)
+            node.spawn("link", end.serve, sock, halt)
+            node.spawn("watchdog", run_watchdog, [end], halt)
             where = base.driver.name if isinstance(base, KobukiBase) else "simulated"
             log.log("start", f"agent up: {robot.id} on udp {cfg.agent.listen}:{robot.link.port}, "
                              f"base {base.name} ({where}), watchdog {cfg.agent.cmd_timeout} s", run_dir=str(run_dir))
-            while not stop.wait(0.2):
-                pass
+            node.wait()
         finally:  # whatever happened: stop the base, more than once
-            halt.set()
-            for t in threads:
-                t.join(timeout=2.0)
+            node.join()
             for i in range(3):
                 base.halt()
                 if i < 2:
                     time.sleep(0.02)
-        stats = {"node": "agent", "started": started, "stopped": time.time(),
-                 "exit": "fault" if fault.is_set() else "ok", "counters": counters.snapshot(),
-                 "robots": {robot.id: end.summary()}}
-        write_json_atomic(run_dir / STATS_FILE, stats)
+        node.write_stats(robots={robot.id: end.summary()})
         log.log("shutdown", f"base stopped; stats in {STATS_FILE}")
-    return 1 if fault.is_set() else 0
+    return node.exit_code

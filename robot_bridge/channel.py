@@ -41,10 +41,10 @@ from adp_service.messages import (
     decode_as,
     encode,
 )
-from adp_service.runtime import Counters, EventLog
+from adp_service.core.geometry import wrap_angle as wrap_pi
+from adp_service.runtime import Counters, EventLog, RejectLog
 
 from .adapter import Frame, RobotLink
-from .common import RejectLog, wrap_pi
 from .udp_link import open_link_socket
 
 __all__ = ["Target", "STOP", "Mailbox", "RobotChannel", "open_link_socket"]

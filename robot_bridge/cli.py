@@ -6,7 +6,7 @@ Usage::
     robot-bridge agent --config FILE [--run-dir DIR]      # the robot end of the UDP link, on the robot
     robot-bridge check --config FILE [--run-dir DIR]      # look at every link, moving nothing
 
-Exit codes: 0 after SIGINT/SIGTERM (robots stopped, stats written), 1 if a
+Exit codes: 0 after SIGINT/SIGTERM/SIGHUP (robots stopped, stats written), 1 if a
 worker failed, 2 for a bad config, a missing key, or a Zenoh, socket or
 serial-port error (one line on stderr).  ``check``: 0 when every robot is
 healthy, 2 otherwise.
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import sys
 
-from .common import run_cli
+from adp_service.runtime import run_cli
 
 __all__ = ["main"]
 
@@ -26,7 +26,8 @@ DESCRIPTION = (
     "serial protocol over link.device or link.tcp; ros2, geometry_msgs/Twist in CDR on a Zenoh key): clip to "
     "the robot's limits, cap the send rate, send keepalives, send stop frames when commands stop for "
     "bridge.cmd_timeout, and publish LinkStats on {prefix}/robots/{id}/link.  A udp robot's key is "
-    "robots.link.key_file or {run_dir}/keys/{id}.key.  SIGINT/SIGTERM stop the robots and write "
+    "robots.link.key_file or {run_dir}/keys/{id}.key.  SIGINT/SIGTERM/SIGHUP, or the death of the "
+    "adp-service launcher that started it, stop the robots and write "
     "{run_dir}/bridge-stats.json.  Subcommands: 'robot-bridge agent --config FILE' runs the robot end of "
     "the UDP link on the robot's computer; 'robot-bridge check --config FILE' checks every link."
 )
@@ -35,7 +36,8 @@ AGENT_DESCRIPTION = (
     "The robot end of the UDP link, on the robot's onboard computer: serve agent.robot's link on "
     "agent.listen:<robots.link.port>, check every frame with the robot's key (robots.link.key_file or "
     "{run_dir}/keys/{id}.key), drive the base (agent.base: kobuki over agent.device or agent.tcp, or sim), "
-    "stop it after agent.cmd_timeout without a valid frame, and reply with its odometry.  SIGINT/SIGTERM stop "
+    "stop it after agent.cmd_timeout without a valid frame, and reply with its odometry.  "
+    "SIGINT/SIGTERM/SIGHUP stop "
     "the base and write {run_dir}/agent-stats.json."
 )
 

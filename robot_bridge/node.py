@@ -15,19 +15,14 @@ be reached stops the node at once (exit 2); ros2 links need the session.
 
 from __future__ import annotations
 
-import contextlib
 import threading
-import time
 from pathlib import Path
 
 from adp_service.config import Config
-from adp_service.keys import Keys
-from adp_service.runtime import Counters, EventLog, write_json_atomic
-from adp_service.transport import open_session
+from adp_service.runtime import Node
 
 from .adapter import open_link
 from .channel import RobotChannel
-from .common import RejectLog, event_publisher, spawn
 from .link import resolve_key
 
 __all__ = ["run_bridge", "STATS_FILE"]
@@ -65,30 +60,23 @@ def run_bridge(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
         A robot's UDP socket, serial port or serial-over-TCP bridge cannot be opened.
     """
     run_dir = Path(run_dir)
-    keys = Keys(cfg.prefix)
     for r in cfg.robots:  # a missing key stops the node before it writes anything
         if r.link.kind == "udp":
             resolve_key(r, run_dir)
-    counters = Counters()
-    log = EventLog(run_dir, "bridge")
-    rejects = RejectLog(log, counters)
-    fault, stopping = threading.Event(), threading.Event()
-    started = time.time()
-    with contextlib.ExitStack() as stack:
-        stack.callback(log.close)
+    with Node("bridge", cfg, run_dir, stop) as node:
+        keys, log, counters, rejects = node.keys, node.log, node.counters, node.rejects
         links = {}
         for r in cfg.robots:  # fail before touching Zenoh: keys, sockets, serial ports
             if r.link.kind != "ros2":
                 links[r.id] = open_link(r, cfg.bridge, run_dir, rejects)
-                stack.callback(links[r.id].close)
-        session = stack.enter_context(open_session(cfg, "bridge"))
-        log.publish = event_publisher(session, keys.event("bridge"), "bridge")
-        token = session.liveliness().declare_token(keys.alive("bridge"))  # keep a reference: undeclared when collected
+                node.on_close(links[r.id].close)
+        session = node.open_session()
         for r in cfg.robots:
             if r.link.kind == "ros2":
                 links[r.id] = open_link(r, cfg.bridge, run_dir, rejects, session)
-                stack.callback(links[r.id].close)
-        channels, subs, threads = [], [], []
+                node.on_close(links[r.id].close)
+        channels, subs = [], []
+        stopping = node.halt
         try:
             for r in cfg.robots:
                 ch = RobotChannel(cfg.bridge, r, links[r.id], keys.cmd(r.id), keys.link(r.id), log, counters,
@@ -96,34 +84,22 @@ def run_bridge(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
                 channels.append(ch)
                 sub = session.declare_subscriber(ch.cmd_key, ch.mailbox.put)
                 subs.append(sub)
-                threads.append(spawn(f"intake-{r.id}", ch.intake, log, fault, stop, ch.mailbox))
-                threads.append(spawn(f"link-{r.id}", ch.service, log, fault, stop, stopping))
+                node.spawn(f"intake-{r.id}", ch.intake, ch.mailbox)
+                node.spawn(f"link-{r.id}", ch.service, stopping)
             log.log("start", "bridge up: " + ", ".join(
                 f"{r.id} -> {links[r.id].describe()}" for r in cfg.robots), run_dir=str(run_dir))
-            while not stop.wait(0.2):
-                pass
+            node.wait()
         finally:  # whatever happened: quiet the intake, then stop every robot
             stopping.set()
             for sub in subs:
                 sub.undeclare()
             for ch in channels:
                 ch.mailbox.close()  # the intake threads return
-            for t in threads:
-                t.join(timeout=2.0)
+            node.join()
             for ch in channels:
                 ch.send_stops()
         for ch in channels:
             ch.publish_stats()
-        stats = {
-            "node": "bridge",
-            "started": started,
-            "stopped": time.time(),
-            "exit": "fault" if fault.is_set() else "ok",
-            "counters": counters.snapshot(),
-            "robots": {ch.id: ch.snapshot() for ch in channels},
-        }
-        write_json_atomic(run_dir / STATS_FILE, stats)
+        node.write_stats(robots={ch.id: ch.snapshot() for ch in channels})
         log.log("shutdown", f"stop frames sent to {len(channels)} robot(s); stats in {STATS_FILE}")
-        token.undeclare()
-        log.publish = None  # the session closes next
-    return 1 if fault.is_set() else 0
+    return node.exit_code

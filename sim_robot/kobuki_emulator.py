@@ -414,7 +414,7 @@ def main(argv: list[str] | None = None) -> int:
             from adp_service.keys import Keys
             from adp_service.transport import TransportError, open_session
 
-            from .mocap import MocapModel, MocapTrack, run_mocap
+            from .mocap import MocapModel, MocapTrack, run_capture
 
             import zenoh
 
@@ -428,7 +428,8 @@ def main(argv: list[str] | None = None) -> int:
             pub = session.declare_publisher(keys.pose(robot.id), priority=zenoh.Priority.REAL_TIME, express=True)
             token = session.liveliness().declare_token(keys.alive("sim"))  # noqa: F841 - kept until close
             track = MocapTrack(robot.id, emu.true_pose, MocapModel(cfg.sim, 0), pub)
-            threads.append(threading.Thread(target=run_mocap, args=([track], cfg.sim.mocap_rate_hz, halt),
+            threads.append(threading.Thread(target=run_capture,
+                                            args=([track], cfg.sim.mocap_rate_hz, halt),
                                             daemon=True, name="mocap"))
         for t in threads:
             t.start()

@@ -8,7 +8,7 @@ from ``numpy.random.default_rng([sim.seed, robot_index])``, so a run is
 reproducible per robot.  Headings are wrapped to (-pi, pi], as a
 motion-capture system reports them.
 
-:func:`run_mocap` is the loop: captures at ``sim.mocap_rate_hz`` on
+:func:`run_capture` is the loop: captures at ``sim.mocap_rate_hz`` on
 absolute deadlines and publishes each due capture as a
 :class:`~adp_service.messages.Pose` whose ``capture_time`` is the wall time
 of the capture and ``stamp`` the time of publication.  Sequence numbers
@@ -26,9 +26,9 @@ import numpy as np
 
 from adp_service.config import SimConfig
 from adp_service.messages import SCHEMA_VERSION, Pose, encode
-from robot_bridge.common import wrap_pi
+from adp_service.core.geometry import wrap_angle as wrap_pi
 
-__all__ = ["Capture", "MocapModel", "MocapTrack", "run_mocap"]
+__all__ = ["Capture", "MocapModel", "MocapTrack", "run_capture"]
 
 
 class Capture(NamedTuple):
@@ -97,7 +97,7 @@ class MocapTrack(NamedTuple):
     publisher: object
 
 
-def run_mocap(tracks: list[MocapTrack], rate_hz: float, stop: threading.Event) -> None:
+def run_capture(tracks: list[MocapTrack], rate_hz: float, stop: threading.Event) -> None:
     """Thread body: capture every track at ``rate_hz`` and publish due captures, until ``stop``.
 
     Captures happen on absolute deadlines; a late loop skips the missed

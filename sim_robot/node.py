@@ -21,23 +21,18 @@ before stepping), one link thread per robot, one mocap thread.  Liveliness token
 
 from __future__ import annotations
 
-import contextlib
 import math
 import threading
-import time
 from pathlib import Path
 
 from adp_service.config import Config, ConfigError
-from adp_service.keys import Keys
-from adp_service.runtime import Counters, EventLog, write_json_atomic
-from adp_service.transport import open_session
+from adp_service.runtime import Node
 from robot_bridge.agent import RobotEnd
 from robot_bridge.agent_link import bind_link_socket
-from robot_bridge.common import RejectLog, event_publisher, spawn
 from robot_bridge.link import resolve_key
 
 from .base import BaseParams
-from .mocap import MocapModel, MocapTrack, run_mocap
+from .mocap import MocapModel, MocapTrack, run_capture
 from .physics import Physics, SimulatedRobot
 
 __all__ = ["run_sim", "check_config", "STATS_FILE"]
@@ -147,71 +142,49 @@ def run_sim(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
 
     check_config(cfg)
     run_dir = Path(run_dir)
-    keys = Keys(cfg.prefix)
     udp = [(i, r) for i, r in enumerate(cfg.robots) if r.link.kind == "udp"]
     link_keys = {r.id: resolve_key(r, run_dir) for _, r in udp}
-    counters = Counters()
-    log = EventLog(run_dir, "sim")
-    rejects = RejectLog(log, counters)
-    fault, halt = threading.Event(), threading.Event()
-    sims = [SimulatedRobot(cfg, r, i) for i, r in udp]
-    ends = [RobotEnd(r.id, link_keys[r.id], cfg.sim.cmd_timeout, s, f"udp/{r.link.host}:{r.link.port}", log,
-                     counters, rejects) for s, (_, r) in zip(sims, udp)]
-    physics = Physics(sims, cfg.sim.physics_rate_hz, ends)
-    started = time.time()
-    with contextlib.ExitStack() as stack:
-        stack.callback(log.close)
+    with Node("sim", cfg, run_dir, stop) as node:
+        keys, log, halt = node.keys, node.log, node.halt
+        sims = [SimulatedRobot(cfg, r, i) for i, r in udp]
+        ends = [RobotEnd(r.id, link_keys[r.id], cfg.sim.cmd_timeout, s,
+                         f"udp/{r.link.host}:{r.link.port}", log, node.counters, node.rejects)
+                for s, (_, r) in zip(sims, udp)]
+        physics = Physics(sims, cfg.sim.physics_rate_hz, ends)
         socks = []
         for s in sims:
             socks.append(bind_link_socket(s.id, s.cfg.link.host, s.cfg.link.port))
-            stack.callback(socks[-1].close)
+            node.on_close(socks[-1].close)
         standins = []
         for i, r in enumerate(cfg.robots):  # the emulators' TCP ports are bound before the bridge can look
             if r.link.kind == "kobuki":
                 standins.append(_Standin(r, i, cfg, None, log))
-                stack.callback(standins[-1].close)
-        session = stack.enter_context(open_session(cfg, "sim"))
-        log.publish = event_publisher(session, keys.event("sim"), "sim")
-        token = session.liveliness().declare_token(keys.alive("sim"))  # keep a reference: undeclared when collected
+                node.on_close(standins[-1].close)
+        session = node.open_session()
         for i, r in enumerate(cfg.robots):  # the ROS-2-like peers need the session
             if r.link.kind == "ros2":
                 standins.append(_Standin(r, i, cfg, session, log))
-                stack.callback(standins[-1].close)
-        threads = []
+                node.on_close(standins[-1].close)
         try:
             tracks = [MocapTrack(s.id, s.true_pose, s.model, session.declare_publisher(
                 keys.pose(s.id), priority=zenoh.Priority.REAL_TIME, express=True)) for s in [*sims, *standins]]
-            threads.append(spawn("physics", physics.run, log, fault, stop, halt))
+            node.spawn("physics", physics.run, halt)
             for end, sock in zip(ends, socks):
-                threads.append(spawn(f"link-{end.id}", end.serve, log, fault, stop, sock, halt))
+                node.spawn(f"link-{end.id}", end.serve, sock, halt)
             for st in standins:
-                threads.append(spawn(f"link-{st.id}", st.body, log, fault, stop, halt))
-            threads.append(spawn("mocap", run_mocap, log, fault, stop, tracks, cfg.sim.mocap_rate_hz, halt))
+                node.spawn(f"link-{st.id}", st.body, halt)
+            node.spawn("mocap", run_capture, tracks, cfg.sim.mocap_rate_hz, halt)
             up = [f"{s.id} on udp {s.cfg.link.host}:{s.cfg.link.port} at "
                   f"{tuple(round(a, 3) for a in cfg.x0(s.cfg))}" for s in sims]
             up += [f"{st.id} as {st.where}" for st in standins]
             log.log("start", "sim up: " + ", ".join(up), run_dir=str(run_dir))
-            while not stop.wait(0.2):
-                pass
+            node.wait()
         finally:  # whatever happened: stop the threads, then the wheels
-            halt.set()
-            for t in threads:
-                t.join(timeout=2.0)
+            node.join()
             for s in [*sims, *standins]:
                 s.halt()
         robots = {end.id: end.summary() for end in ends}
         robots.update({st.id: st.summary() for st in standins})
-        stats = {
-            "node": "sim",
-            "started": started,
-            "stopped": time.time(),
-            "exit": "fault" if fault.is_set() else "ok",
-            "physics": physics.summary(),
-            "counters": counters.snapshot(),
-            "robots": robots,
-        }
-        write_json_atomic(run_dir / STATS_FILE, stats)
+        node.write_stats(physics=physics.summary(), robots=robots)
         log.log("shutdown", f"wheels zeroed on {len(robots)} robot(s); stats in {STATS_FILE}")
-        token.undeclare()
-        log.publish = None
-    return 1 if fault.is_set() else 0
+    return node.exit_code

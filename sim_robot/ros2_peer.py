@@ -189,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     from adp_service.runtime import stop_on_signals, write_json_atomic
     from adp_service.transport import TransportError, open_session
 
-    from .mocap import MocapModel, MocapTrack, run_mocap
+    from .mocap import MocapModel, MocapTrack, run_capture
 
     zenoh.init_log_from_env_or("error")
     try:
@@ -218,8 +218,8 @@ def main(argv: list[str] | None = None) -> int:
         token = session.liveliness().declare_token(keys.alive("sim"))  # noqa: F841 - kept until close
         track = MocapTrack(robot.id, peer.true_pose, MocapModel(cfg.sim, 0), pose_pub)
         threads = [threading.Thread(target=peer.run, args=(halt,), daemon=True, name="ros2"),
-                   threading.Thread(target=run_mocap, args=([track], cfg.sim.mocap_rate_hz, halt), daemon=True,
-                                    name="mocap")]
+                   threading.Thread(target=run_capture, args=([track], cfg.sim.mocap_rate_hz, halt),
+                                    daemon=True, name="mocap")]
         for t in threads:
             t.start()
         print(f"ros2-peer: {robot.id} on {peer.cmd_key}, odometry on {peer.odom_key}", flush=True)

@@ -18,16 +18,12 @@ z for ROS 2.
 
 from __future__ import annotations
 
-import contextlib
 import threading
 import time
 from pathlib import Path
 
 from adp_service.config import Config, ConfigError
-from adp_service.keys import Keys
-from adp_service.runtime import Counters, EventLog, write_json_atomic
-from adp_service.transport import open_session
-from adp_service.runtime import RejectLog, event_publisher, spawn
+from adp_service.runtime import Node
 
 from .frames import UpAxis, resolve_up_axis
 from .sink import PoseSink
@@ -111,7 +107,8 @@ def run_mocap(cfg: Config, run_dir: Path, stop: threading.Event, check: float | 
     Raises
     ------
     ConfigError
-        See :func:`check_config`; an address that does not resolve; rosbags missing.
+        ``check`` outside (0, 3600] s; see :func:`check_config`; an address
+        that does not resolve; rosbags missing.
     TransportError
         The Zenoh session cannot be opened.
     OSError
@@ -119,31 +116,25 @@ def run_mocap(cfg: Config, run_dir: Path, stop: threading.Event, check: float | 
     """
     import zenoh
 
+    if check is not None and not 0 < check <= 3600:
+        raise ConfigError(f"--check must be between 0 and 3600 s, got {check:g}")
     check_config(cfg)
-    run_dir = Path(run_dir)
-    keys = Keys(cfg.prefix)
     up = up_axis(cfg)
-    counters = Counters()
-    log = EventLog(run_dir, "mocap")
-    rejects = RejectLog(log, counters)
-    fault, halt = threading.Event(), threading.Event()
+    kind = cfg.mocap.kind
     pubs: dict = {}
     labels = {r.id: (r.mocap_body if r.mocap_body is not None else r.id) for r in cfg.robots}
-    if cfg.mocap.kind == "natnet":
+    if kind == "natnet":
         from .natnet_source import body_targets
 
         labels = body_targets(cfg.robots)[2]
-    sink = PoseSink(labels, lambda robot, payload: pubs[robot].put(payload), rejects)
-    started = time.time()
-    kind = cfg.mocap.kind
-    with contextlib.ExitStack() as stack:
-        stack.callback(log.close)
+    with Node("mocap", cfg, run_dir, stop) as node:
+        sink = PoseSink(labels, lambda robot, payload: pubs[robot].put(payload), node.rejects)
         if kind == "natnet":
             from .natnet_source import NatNetSource
 
-            source = NatNetSource(cfg.mocap, cfg.robots, up, sink, log)
+            source = NatNetSource(cfg.mocap, cfg.robots, up, sink, node.log)
             source.open()  # a bind error is the user's to fix: before anything else starts
-            stack.callback(source.close)
+            node.on_close(source.close)
         else:
             from .ros2_pose import RosbagsMissing, require_rosbags
 
@@ -151,15 +142,13 @@ def run_mocap(cfg: Config, run_dir: Path, stop: threading.Event, check: float | 
                 require_rosbags()
             except RosbagsMissing as e:
                 raise ConfigError(str(e)) from None
-        session = stack.enter_context(open_session(cfg, "mocap"))
-        log.publish = event_publisher(session, keys.event("mocap"), "mocap")
-        token = session.liveliness().declare_token(keys.alive("mocap"))  # keep a reference: undeclared when collected
+        session = node.open_session()
         for r in cfg.robots:
-            pubs[r.id] = session.declare_publisher(keys.pose(r.id), priority=zenoh.Priority.REAL_TIME, express=True)
-        threads = []
+            pubs[r.id] = session.declare_publisher(
+                node.keys.pose(r.id), priority=zenoh.Priority.REAL_TIME, express=True)
         try:
             if kind == "natnet":
-                threads.append(spawn("natnet", source.run, log, fault, stop, halt))
+                node.spawn("natnet", source.run, node.halt)
                 where = f"NatNet server {cfg.mocap.server}:{cfg.mocap.command_port} ({source.client.mode})"
             else:
                 from .ros2_source import Ros2Source
@@ -167,27 +156,18 @@ def run_mocap(cfg: Config, run_dir: Path, stop: threading.Event, check: float | 
                 source = Ros2Source(session, cfg.mocap.topic, cfg.robots, up, sink)
                 source.start()
                 where = "PoseStamped on " + ", ".join(source.keys.values())
-            log.log("start", f"mocap up: {where}, up axis {up}; tracking " + ", ".join(
+            node.log.log("start", f"mocap up: {where}, up axis {up}; tracking " + ", ".join(
                 f"{rid} as {b}" for rid, b in labels.items()), run_dir=str(run_dir))
             deadline = None if check is None else time.monotonic() + check
-            while not stop.wait(0.1):
-                if deadline is not None and time.monotonic() >= deadline:
-                    break
+            node.wait(0.1, until=None if deadline is None else lambda: time.monotonic() >= deadline)
         finally:
-            halt.set()
-            for t in threads:
-                t.join(timeout=2.0)
+            node.join()
             if kind == "ros2":
                 source.stop()
-        stats = {"node": "mocap", "kind": kind, "started": started, "stopped": time.time(),
-                 "exit": "fault" if fault.is_set() else "ok", "up_axis": up, **sink.stats(),
-                 "source": source.stats(), "counters": counters.snapshot()}
-        write_json_atomic(run_dir / STATS_FILE, stats)
-        log.log("shutdown", f"{stats['bodies_published']} poses published from {stats['frames']} frames; "
-                            f"stats in {STATS_FILE}")
-        token.undeclare()
-        log.publish = None
-    if fault.is_set():
+        stats = node.write_stats(kind=kind, up_axis=up, **sink.stats(), source=source.stats())
+        node.log.log("shutdown", f"{stats['bodies_published']} poses published from "
+                                 f"{stats['frames']} frames; stats in {STATS_FILE}")
+    if node.fault.is_set():
         return 1
     if check is not None:
         print(_report(stats, check), flush=True)

@@ -13,7 +13,7 @@ from adp_service.mocap.frames import FloorPose, body_quaternion, world_position
 from adp_service.mocap.natnet_source import NatNetSource, body_targets
 from adp_service.mocap.sink import PoseSink
 from adp_service.runtime import Counters, EventLog
-from robot_bridge.common import RejectLog
+from adp_service.runtime import RejectLog
 
 HZ = 10_000_000
 OFFSET = 1.7e9  # Unix time minus server time

@@ -1,4 +1,4 @@
-"""Shared node pieces: angle wrapping, throttled reject logging, run folders."""
+"""Shared node pieces (adp_service.runtime): angle wrapping, throttled reject logging, run folders."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from adp_service.runtime import Counters, EventLog
-from robot_bridge.common import RejectLog, new_run_dir, wrap_pi
+from adp_service.core.geometry import wrap_angle as wrap_pi
+from adp_service.runtime import Counters, EventLog, RejectLog, new_run_dir
 
 
 @given(st.floats(min_value=-1e4, max_value=1e4))
