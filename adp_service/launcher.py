@@ -4,9 +4,15 @@ It starts each node as its own process (``python -m`` the node's module with
 ``--config`` and ``--run-dir``), in the order mirror, sim robot, bridge,
 controller, so that nothing the controller says goes unrecorded; restarts a
 node that crashes (with backoff, at most ``MAX_RESTARTS`` times); and when the
-controller finishes the trajectory, or on SIGINT/SIGTERM, stops the nodes in
+controller finishes the trajectory, or on SIGINT/SIGTERM/SIGHUP (a repeated
+one, such as a second Ctrl-C, changes nothing: the stop and the summary go
+on, exit 0), stops the nodes in
 the order controller, bridge, sim, mirror (each stops its robot or flushes
 its recording on SIGTERM), reads their stats files and prints the summary.
+
+Each node holds the read end of a pipe whose write end only the launcher
+holds (``runtime.watch_parent``): if the launcher dies, even by SIGKILL, every
+node reads end-of-file, stops its robot, writes its stats and exits.
 
 A node that exits with code 2 has a problem the user must fix (config,
 port, endpoint); the launcher stops everything and passes its one-line
@@ -27,7 +33,7 @@ from datetime import datetime
 from pathlib import Path
 
 from .config import Config
-from .runtime import EventLog, write_json_atomic
+from .runtime import PARENT_FD_ENV, STOP_SIGNALS, EventLog, write_json_atomic
 
 __all__ = ["run_lab", "lab_nodes", "LaunchError", "build_summary", "format_summary"]
 
@@ -137,9 +143,11 @@ def _write_keys(cfg: Config, run_dir: Path) -> None:
                 f.write(secrets.token_hex(32) + "\n")
 
 
-def _start(child: Child, log: EventLog) -> None:
+def _start(child: Child, log: EventLog, lifeline: int | None = None) -> None:
     err = open(child.stderr_path, "ab")
-    child.proc = subprocess.Popen(child.argv, stdout=None, stderr=err, stdin=subprocess.DEVNULL)
+    env = None if lifeline is None else {**os.environ, PARENT_FD_ENV: str(lifeline)}
+    child.proc = subprocess.Popen(child.argv, stdout=None, stderr=err, stdin=subprocess.DEVNULL,
+                                  env=env, pass_fds=() if lifeline is None else (lifeline,))
     err.close()
     log.log("start", f"started {child.name} (pid {child.proc.pid})", node_name=child.name)
 
@@ -193,12 +201,31 @@ def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run
             argv += ["--duration", repr(float(duration))]
         children[n] = Child(n, argv, stderr_path=rd / f"{n}.stderr.log")
 
-    stopping = {"why": None}
+    stopping = {"why": None, "signals": 0}
 
     def on_signal(signum, frame):
-        stopping["why"] = signal.Signals(signum).name
+        # SIGINT, SIGTERM and SIGHUP stop the lab alike; a repeated one (a second Ctrl-C) is only
+        # counted: the ordered stop and the summary go on, and the exit code stays 0.
+        stopping["signals"] += 1
+        if stopping["why"] is None:
+            stopping["why"] = signal.Signals(signum).name
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    old = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS}
+    # The lifeline: each node holds the read end and stops when it reads end-of-file, which the
+    # kernel delivers when this process dies, even by SIGKILL (runtime.watch_parent).
+    lifeline, lifeline_w = os.pipe()
+    try:
+        return _supervise(cfg, nodes, children, rd, log, stopping, lifeline, duration, summary_path)
+    finally:
+        os.close(lifeline_w)
+        os.close(lifeline)
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _supervise(cfg: Config, nodes: list[str], children: dict, rd: Path, log: EventLog,
+               stopping: dict, lifeline: int, duration, summary_path) -> int:
+    """Start the nodes, restart crashed ones, stop them in order, and print the summary."""
     traj = duration if duration is not None else cfg.duration()
     print(f"adp-service: run folder {rd}", flush=True)
     print(f"adp-service: starting {', '.join(nodes)}; law {cfg.controller.law}, trajectory "
@@ -213,7 +240,7 @@ def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run
     fatal = None
     try:
         for n in nodes:
-            _start(children[n], log)
+            _start(children[n], log, lifeline)
             time.sleep(0.3 if n != "controller" else 0.0)
         deadline = time.time() + traj + 60.0  # generous: startup, first pose, wind-down
         while stopping["why"] is None:
@@ -242,7 +269,7 @@ def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run
                     c.proc = None
                     c.next_start = now + backoff
                 elif c.proc is None and now >= c.next_start:
-                    _start(c, log)
+                    _start(c, log, lifeline)
             if now > deadline and stopping["why"] is None:
                 stopping["why"] = "deadline"
     finally:
@@ -251,8 +278,6 @@ def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run
                 rc = _stop(children[n])
                 if rc not in (0, None, -signal.SIGTERM):
                     log.log("exit", f"{n} exited with {rc}", level="warn", node_name=n)
-        for s, h in old.items():
-            signal.signal(s, h)
     log.log("stop", f"lab stopped: {stopping['why']}")
     log.close()
     if fatal:
@@ -260,6 +285,8 @@ def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run
     summary = build_summary(rd, cfg)
     summary["stopped_by"] = stopping["why"]
     summary["restarts"] = {n: c.restarts for n, c in children.items()}
+    if stopping["signals"] > 1:
+        summary["signals"] = stopping["signals"]
     write_json_atomic(rd / "summary.json", summary)
     if summary_path is not None:
         write_json_atomic(summary_path, summary)

@@ -323,7 +323,8 @@ def run_cli(prog: str, node: str, description: str, runner: Callable[..., int], 
     ``runner(cfg, run_dir, stop, **extra)``, where ``extra`` holds the added
     arguments by their ``dest``.  ConfigError, TransportError, OSError and
     ``errors`` become one line on stderr (``{prog}: error: ...``) and exit
-    code 2.  Returns the runner's exit code.
+    code 2.  Returns the runner's exit code; when the launcher died, exits
+    with it at once (``os._exit``) once the runner has returned.
     """
     from .config import ConfigError, load_config
     from .transport import TransportError
@@ -351,10 +352,18 @@ def run_cli(prog: str, node: str, description: str, runner: Callable[..., int], 
     try:
         cfg = load_config(args.config)
         run_dir = Path(args.run_dir) if args.run_dir else new_run_dir(cfg.run_dir, node)
-        return runner(cfg, run_dir, stop, **extra)
+        code = runner(cfg, run_dir, stop, **extra)
     except (ConfigError, TransportError, OSError, *errors) as e:
         print(f"{prog}: error: {e}", file=sys.stderr, flush=True)
         return 2
+    if getattr(stop, "why", None) == "launcher gone":
+        # Everything is written (stats, fsynced events, the recording closed) and nobody waits for
+        # this process: skip the interpreter's teardown (0.2-0.6 s with rerun and numpy loaded,
+        # more on a loaded host), so that no node outlives its launcher by more than a moment.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 class Node:
