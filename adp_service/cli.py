@@ -367,7 +367,10 @@ def main(argv=None) -> int:
     except UsageError as e:
         print(f"adp-service: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # before the lab's own handlers (or outside the run command)
+        import signal
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut this line short
         print("adp-service: interrupted", file=sys.stderr)
         return 130
 

@@ -210,7 +210,11 @@ def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run
         if stopping["why"] is None:
             stopping["why"] = signal.Signals(signum).name
 
-    old = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS}
+    # The handler stays installed when run_lab returns: a Ctrl-C repeated after the summary (the
+    # nodes, in the terminal's process group, stop on the first one and the lab winds down fast)
+    # must not turn the exit code into a KeyboardInterrupt.
+    for s in STOP_SIGNALS:
+        signal.signal(s, on_signal)
     # The lifeline: each node holds the read end and stops when it reads end-of-file, which the
     # kernel delivers when this process dies, even by SIGKILL (runtime.watch_parent).
     lifeline, lifeline_w = os.pipe()
@@ -219,8 +223,6 @@ def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run
     finally:
         os.close(lifeline_w)
         os.close(lifeline)
-        for s, h in old.items():
-            signal.signal(s, h)
 
 
 def _supervise(cfg: Config, nodes: list[str], children: dict, rd: Path, log: EventLog,

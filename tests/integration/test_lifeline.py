@@ -15,6 +15,8 @@ import signal
 import time
 from pathlib import Path
 
+import pytest
+
 from .labkit import Lab, Watcher, report, write_config
 
 NODES = ("mirror", "sim", "bridge", "controller")
@@ -111,18 +113,25 @@ def test_sighup_to_the_launcher_stops_cleanly_with_a_summary(tmp_path):
         lab.close()
 
 
-def test_double_ctrl_c_exits_0_with_the_whole_summary(tmp_path):
+@pytest.mark.parametrize("second", ["during the stop", "after the summary"])
+def test_double_ctrl_c_exits_0_with_the_whole_summary(tmp_path, second):
     lab, w, _ = start_lab(tmp_path)
     try:
         t0 = time.time()
         os.killpg(lab.proc.pid, signal.SIGINT)  # a terminal's Ctrl-C: the whole foreground group
-        time.sleep(0.15)
+        if second == "during the stop":
+            time.sleep(0.15)
+        else:  # the nodes stopped on the first one, the launcher is printing or has printed
+            deadline = time.time() + 20
+            while not (lab.run_dir / "summary.json").exists() and time.time() < deadline:
+                time.sleep(0.005)
         os.killpg(lab.proc.pid, signal.SIGINT)
         assert lab.wait(30) == 0, lab.output()
-        report("launcher_double_sigint", exit_s=round(time.time() - t0, 3))
+        report("launcher_double_sigint", second=second, exit_s=round(time.time() - t0, 3))
         s = lab.summary()
         assert s["stopped_by"] == "SIGINT", s["stopped_by"]
-        assert s["signals"] == 2, s.get("signals")
+        if second == "during the stop":  # counted (a later one comes after summary.json)
+            assert s["signals"] == 2, s.get("signals")
         whole(s)
         out = lab.output()
         assert "run summary" in out and "Traceback" not in out, out
