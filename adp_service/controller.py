@@ -20,7 +20,7 @@ Safety, owned here and not in the core:
   clock: a wall-clock step neither fakes nor delays it) the robot is stopped
   (stop command), its weights are frozen and the trajectory clock pauses, so
   tracking resumes where it left off when poses return;
-* at the end of the trajectory, on SIGINT/SIGTERM, or on an exception, stop
+* at the end of the trajectory, on SIGINT/SIGTERM/SIGHUP, or on an exception, stop
   commands are published before the node exits.
 
 The trajectory clock starts at the capture time of the first valid pose.
@@ -28,7 +28,6 @@ The trajectory clock starts at the capture time of the first valid pose.
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import threading
@@ -673,23 +672,20 @@ def run_controller(
 
 
 def main(argv=None) -> int:
-    """``python -m adp_service.controller --config FILE --run-dir DIR [--duration S]``; 0 or 2."""
+    """``python -m adp_service.controller --config FILE --run-dir DIR [--duration S]``.
+
+    The shared node entry (:func:`~adp_service.runtime.run_cli`): SIGINT, SIGTERM and SIGHUP stop
+    it, and so does the death of the launcher that started it.
+    """
     from .runtime import run_cli
 
-    def add(p: argparse.ArgumentParser) -> None:
-        p.add_argument(
-            "--duration", type=float, metavar="S", help="trajectory length override, seconds"
-        )
+    def add_arguments(p):
+        p.add_argument("--duration", type=float, metavar="S",
+                       help="trajectory length override, seconds")
 
-    return run_cli(
-        "adp-service controller",
-        NODE,
-        "The controller node alone (adp-service starts it for you).",
-        run_controller,
-        argv,
-        add_arguments=add,
-        run_dir_required=True,
-    )
+    return run_cli("adp-service controller", NODE,
+                   "The controller node alone (adp-service starts it for you).",
+                   run_controller, argv, add_arguments=add_arguments, run_dir_required=True)
 
 
 if __name__ == "__main__":
