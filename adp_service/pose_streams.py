@@ -24,7 +24,9 @@ The envelope is learned from the largest stream of the window (offsets
 sorted, a gap wider than the tolerance starts a new stream) once
 :data:`MIN_SAMPLES` poses are in it, and learned again when no pose was taken
 for :data:`GONE` seconds without a conflict (the source stopped, restarted or
-its clock stepped).
+its clock stepped back); a stream lying *ahead* of the old envelope takes over
+only after :data:`AHEAD_GONE` seconds with no pose taken, so a stall of the
+true source does not hand the robot to a forger whose poses run ahead.
 Before it is learned every pose is taken; ``last_ok`` in the verdict tells the
 caller whether the last pose taken still fits the envelope, so a pose
 captured before an outlier taken then is not refused as out of order.
@@ -44,6 +46,7 @@ __all__ = [
     "Verdict",
     "WINDOW",
     "GONE",
+    "AHEAD_GONE",
     "MAX_SAMPLES",
     "MIN_SAMPLES",
     "CONFLICT_SHARE",
@@ -54,6 +57,8 @@ WINDOW = 1.0
 """Seconds of receive time over which a robot's poses are judged."""
 GONE = 0.5
 """Seconds with no pose taken after which the envelope is learned again."""
+AHEAD_GONE = 3.0
+"""Seconds with no pose taken before a stream *ahead* of the envelope may replace it."""
 MAX_SAMPLES = 512
 """Poses kept per robot at most (a flood keeps only the newest)."""
 MIN_SAMPLES = 5
@@ -122,12 +127,17 @@ class CaptureStreams:
         self._ahead.append(False)
         env = self.envelope
         if env is None or self._relearn(t_receive):
-            env = self._learn(t_receive)
-            if env is None:  # too few poses to judge by: take it
+            new = self._learn(t_receive)
+            if new is None and env is None:  # too few poses, nothing learned yet: take it
                 return Verdict(True, False, True, 0.0)
-            self._ahead = deque(
-                (o - env > self.tolerance for o in self._off), maxlen=self._ahead.maxlen
-            )
+            # A stream ahead of the source's clock replaces it only once nothing was taken for
+            # AHEAD_GONE s: a stall of the true source does not hand the robot to a forger.
+            if new is not None and (env is None or new <= env + self.tolerance
+                                    or t_receive - self._last_taken_rx > AHEAD_GONE):
+                env = self.envelope = new
+                self._ahead = deque(
+                    (o - env > self.tolerance for o in self._off), maxlen=self._ahead.maxlen
+                )
         ahead = off - env
         is_out = ahead > self.tolerance
         self._ahead[-1] = is_out
@@ -140,8 +150,6 @@ class CaptureStreams:
     def taken(self, capture_time: float, t_receive: float) -> None:
         """The caller took this pose: it may raise the envelope."""
         off = capture_time - t_receive
-        if self.envelope is None or self._relearn(t_receive):
-            self.envelope = self._learn(t_receive)
         self.last_taken = off
         self._last_taken_rx = t_receive
         if self.envelope is not None and off > self.envelope:

@@ -156,16 +156,18 @@ def test_a_wall_clock_step_with_poses_flowing_does_not_fake_a_stop():
 @pytest.mark.parametrize("step", [-3600.0, +3600.0])
 def test_a_step_of_the_sources_clock_stops_the_robot_at_most_briefly(step):
     # the source shares the host's clock, so its capture times step too: a new stream, taken once
-    # the old one is gone (GONE = 0.5 s); the robot may stop meanwhile, and tracks again after
-    from adp_service.pose_streams import GONE
+    # the old one is gone: GONE (0.5 s) for a step back, AHEAD_GONE (3 s) for a step ahead (a
+    # forger's poses run ahead); the robot stops meanwhile, and tracks again after
+    from adp_service.pose_streams import AHEAD_GONE, GONE
 
     loop, cfg = make_loop("bc")
     clocks = Clocks()
     feed(loop, clocks, 1.0, lambda: clocks.wall)
     clocks.wall += step
-    taken = feed(loop, clocks, 1.5, lambda: clocks.wall, may_stop=True)
+    gap = GONE if step < 0 else AHEAD_GONE
+    taken = feed(loop, clocks, gap + 1.0, lambda: clocks.wall, may_stop=True)
     assert loop.mode == "tracking"
-    assert taken >= (1.5 - GONE - 0.05) * 120
+    assert taken >= (1.0 - 0.05) * 120
 
 
 def test_a_burst_of_future_stamps_does_not_lock_out_the_real_poses():

@@ -4,7 +4,7 @@ import random
 
 import pytest
 
-from adp_service.pose_streams import GONE, CaptureStreams
+from adp_service.pose_streams import AHEAD_GONE, CaptureStreams
 
 RATE = 120.0
 TOL = 4 / RATE
@@ -77,14 +77,30 @@ def test_a_second_source_ahead_at_a_like_rate_is_a_conflict():
     assert not any(v.conflict for v in rest[int(0.8 * RATE) :])
 
 
-def test_a_forward_step_of_the_sources_clock_is_taken_once_the_old_envelope_is_gone():
+def test_a_forward_step_of_the_sources_clock_is_taken_only_after_a_long_gap():
     rng = random.Random(4)
     cs = CaptureStreams(TOL)
     run(cs, [real(k, rng) for k in range(240)])
-    after = run(cs, [(real(k, rng)[0] + 3600.0, real(k, rng)[1]) for k in range(240, 480)])
+    frames = [real(k, rng) for k in range(240, 240 + int(4 * RATE))]
+    after = run(cs, [(c + 3600.0, rx) for c, rx in frames])
     first = next(i for i, v in enumerate(after) if v.take)
-    assert GONE * RATE <= first <= GONE * RATE + 2
+    assert AHEAD_GONE * RATE <= first <= AHEAD_GONE * RATE + 2
     assert all(v.take and not v.conflict for v in after[first:])
+
+
+def test_a_stall_of_the_true_source_does_not_hand_the_robot_to_a_forger():
+    # the forger sends 20/s, 0.45 s ahead, all along; the true source stalls for 1.5 s
+    rng = random.Random(6)
+    cs = CaptureStreams(TOL)
+    real_v, fake_v = [], []
+    for k in range(int(6 * RATE)):
+        rx = 100.0 + k / RATE
+        if not 2 * RATE <= k < 3.5 * RATE:
+            real_v += run(cs, [real(k, rng)])
+        if k % 6 == 3:
+            fake_v += run(cs, [(rx + OFFSET + 0.45, rx + 0.0001)])
+    assert not any(v.take for v in fake_v[1:])
+    assert all(v.take for v in real_v)
 
 
 def test_the_first_pose_an_outlier_is_let_go_in_hindsight():
