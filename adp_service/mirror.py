@@ -15,9 +15,17 @@ counted, never waited for.  The worker gathers rows for
 
 Liveliness tokens appearing and vanishing become text-log lines
 ("bridge joined", "controller left") stamped with the mirror's clock.  A
-payload that is not a valid message, or a message on the wrong key, is
-counted by reason and logged as a text-log warning (the first
-:data:`REJECT_WARNINGS_PER_KEY` per key in detail); the mirror never stops
+payload that is not a valid message, a message on the wrong key, or one
+stamped (a pose: captured) outside the controller's time window
+(:func:`messages.check_times` with ``max_pose_age``: reasons ``stale`` and
+``future``, so nothing lands far away on the timelines) is
+counted by reason (on its own key for the lab's robots and nodes and the
+first :data:`MAX_KEYS` other keys, then all other keys together under
+``(other keys)``; messages of more than :data:`MAX_EXTRA` robots or nodes
+beyond the config's are refused as ``too_many``, so a flood of new keys
+grows neither memory nor files) and logged as a text-log warning (the first
+:data:`REJECT_WARNINGS_PER_KEY` per key and :data:`REJECT_WARNINGS` in all
+in detail); the mirror never stops
 for one.  The mirror's own events (started, rejects, stopped) go to
 ``{run_dir}/events.jsonl`` and out on ``{prefix}/events/mirror``; its
 subscriber takes remote samples only, so it never mirrors itself.
@@ -26,7 +34,7 @@ Modes (``[mirror] mode``): ``record`` writes ``{run_dir}/{path}``;
 ``live`` also serves the stream over gRPC on ``bind:grpc_port`` and a web
 viewer on ``web_port`` (both through one ``set_sinks`` call with a
 ``FileSink`` and a ``GrpcServerSink``), printing both URLs; ``off`` does
-nothing.  On SIGINT/SIGTERM the queue is drained, the recording flushed and
+nothing.  On SIGINT/SIGTERM/SIGHUP the queue is drained, the recording flushed and
 closed with its footer (so ``rerun rrd verify`` accepts it) and
 ``{run_dir}/mirror-stats.json`` written.  Entity paths: see
 :mod:`adp_service.dashboard`.
@@ -36,9 +44,7 @@ Run it as ``python -m adp_service.mirror --config lab.toml --run-dir runs/x``.
 
 from __future__ import annotations
 
-import argparse
 import os
-import itertools
 import queue
 import socket
 import sys
@@ -51,7 +57,7 @@ from urllib.parse import quote
 import numpy as np
 
 from . import messages as m
-from .config import Config, ConfigError, load_config
+from .config import Config
 from .dashboard import (
     APP_ID,
     HEADING_LENGTH,
@@ -65,8 +71,7 @@ from .dashboard import (
     world_styles,
 )
 from .keys import Keys, robot_of
-from .runtime import Counters, EventLog, stop_on_signals, write_json_atomic
-from .transport import TransportError, open_session
+from .runtime import Counters, EventLog, Node, run_cli
 
 __all__ = [
     "MirrorError",
@@ -74,6 +79,9 @@ __all__ = [
     "QUEUE_SIZE",
     "FLUSH_INTERVAL",
     "REJECT_WARNINGS_PER_KEY",
+    "REJECT_WARNINGS",
+    "MAX_KEYS",
+    "MAX_EXTRA",
     "STATS_FILE",
     "run_mirror",
     "main",
@@ -86,6 +94,15 @@ FLUSH_INTERVAL = 0.05
 """Seconds of rows gathered before they are sent to Rerun."""
 REJECT_WARNINGS_PER_KEY = 20
 """Rejects logged in detail per key; later ones are only counted."""
+REJECT_WARNINGS = 400
+"""Rejects logged in detail per run, all keys together; later ones are only counted."""
+MAX_KEYS = 64
+"""Keys counted on their own besides the lab's own (its robots' and nodes');
+the rest under one counter."""
+MAX_EXTRA = 8
+"""Robots (and nodes) not in the config the mirror still records;
+messages of further ones are refused."""
+NODES = ("controller", "bridge", "sim", "mirror", "mocap", "launcher")
 STATS_FILE = "mirror-stats.json"
 NODE = "mirror"
 
@@ -311,11 +328,21 @@ class _Logger:
 class _Mirror:
     """Zenoh callbacks, the bounded queue, the worker thread and the counters."""
 
-    def __init__(self, cfg: Config, rec, events: EventLog):
+    def __init__(self, cfg: Config, rec, events: EventLog, counters: Counters | None = None):
         self.keys = Keys(cfg.prefix)
+        self.max_age = cfg.controller.max_pose_age
         self.rec = rec
         self.events = events
-        self.counters = Counters()
+        self.counters = counters if counters is not None else Counters(max_keys=MAX_KEYS)
+        k = self.keys
+        leaves = (k.pose, k.cmd, k.reference, k.state, k.link)
+        self.counters.reserve([*(f(r.id) for r in cfg.robots for f in leaves),
+                               *(k.event(n) for n in NODES), _TEXT_KEY])
+        self._robots = {r.id for r in cfg.robots}  # recorded, with up to MAX_EXTRA others
+        self._nodes = set(NODES)
+        self._robot_cap = len(self._robots) + MAX_EXTRA
+        self._node_cap = len(self._nodes) + MAX_EXTRA
+        self._warnings = 0
         self.logger = _Logger(rec, [r.id for r in cfg.robots])
         self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_SIZE)
         self.presence: dict[str, str] = {}
@@ -338,12 +365,27 @@ class _Mirror:
         try:
             msg = m.decode(sample.payload.to_bytes())
             check_key(self.keys, key, msg)
+            m.check_times(msg, now, self.max_age)
+            self._check_owner(msg)
         except m.MessageRejected as e:
             self.counters.reject(key, e.reason)
             self._warn_reject(key, e, now)
             return
         self.counters.ok(key)
-        self._put(("msg", key, msg, now), key)
+        self._put(("msg", self.counters.fold(key), msg, now), key)
+
+    def _check_owner(self, msg) -> None:
+        """Refuse a message of one robot (an event: one node) too many: entities stay bounded."""
+        if isinstance(msg, m.Event):
+            known, name, what, cap = self._nodes, msg.node, "node", self._node_cap
+        else:
+            known, name, what, cap = self._robots, msg.robot, "robot", self._robot_cap
+        if name in known:
+            return
+        if len(known) >= cap:
+            raise m.MessageRejected("too_many",
+                                    f"{what} {name!r}: already {len(known)} {what}s recorded")
+        known.add(name)
 
     def on_liveliness(self, sample) -> None:
         """A token appeared or vanished: a text-log line (Zenoh callback)."""
@@ -351,8 +393,8 @@ class _Mirror:
 
         key, head = str(sample.key_expr), self.keys.alive("")
         node = key[len(head):] if key.startswith(head) else key
-        if node == NODE:
-            return
+        if node == NODE or (node not in self.presence and len(self.presence) >= MAX_KEYS):
+            return  # presence of at most MAX_KEYS names is kept
         joined = sample.kind == zenoh.SampleKind.PUT
         self.presence[node] = "alive" if joined else "gone"
         text = f"{node} {'joined' if joined else 'left'}"
@@ -368,15 +410,23 @@ class _Mirror:
                 self.events.log("dropped", f"Rerun queue full ({QUEUE_SIZE}): dropping samples", level="warn")
 
     def _warn_reject(self, key: str, err: m.MessageRejected, now: float) -> None:
-        n = self._reject_warnings[key] = self._reject_warnings[key] + 1
-        if n > REJECT_WARNINGS_PER_KEY + 1:
+        folded = self.counters.fold(key)
+        n = self._reject_warnings[folded] = self._reject_warnings[folded] + 1
+        if n > REJECT_WARNINGS_PER_KEY + 1 or self._warnings > REJECT_WARNINGS:
+            return
+        self._warnings += 1
+        if self._warnings > REJECT_WARNINGS:
+            text = f"more than {REJECT_WARNINGS} rejects logged: further ones are only counted"
+            self.logger_text(text, "WARN", now)
+            self.events.log("reject", text, level="warn", key=folded, reason=err.reason)
             return
         if n <= REJECT_WARNINGS_PER_KEY:
             text = f"rejected {err.reason} on {key}: {err.detail}"
         else:
-            text = f"more than {REJECT_WARNINGS_PER_KEY} rejects on {key}: further ones are only counted"
+            text = (f"more than {REJECT_WARNINGS_PER_KEY} rejects on {folded}: "
+                    "further ones are only counted")
         self.logger_text(text, "WARN", now)
-        self.events.log("reject", text[:512], level="warn", key=key, reason=err.reason)
+        self.events.log("reject", text[:512], level="warn", key=folded, reason=err.reason)
 
     def logger_text(self, text: str, level: str = "INFO", t: float | None = None) -> None:
         """Queue one line of the mirror's own text log (``/log/mirror``), stamped ``t`` (default now)."""
@@ -505,19 +555,6 @@ def _live_sinks(rec, mc, path: Path) -> list[str]:
     ]
 
 
-def _event_publisher(session, keys: Keys):
-    """A callback for EventLog that publishes the mirror's own events on ``{prefix}/events/mirror``."""
-    seq = itertools.count()
-    key = keys.event(NODE)
-
-    def publish(kind: str, text: str, level: str, robot: str) -> None:
-        ev = m.Event(schema=m.SCHEMA_VERSION, robot=robot or NODE, seq=next(seq), stamp=time.time(),
-                     node=NODE, level=level, kind=kind[:32], text=text[:512])
-        session.put(key, m.encode(ev))
-
-    return publish
-
-
 def _close_recording(rec, mirror: _Mirror) -> None:
     """Drain the worker, then flush and close the sinks (this writes the .rrd footer)."""
     mirror.stop()
@@ -542,7 +579,7 @@ def run_mirror(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
         The run's folder: the recording (id = the folder's name), the event
         log and ``mirror-stats.json`` go here.
     stop : threading.Event
-        Set it (SIGINT, SIGTERM) to drain, close the recording and return.
+        Set it (SIGINT, SIGTERM, SIGHUP) to drain, close the recording and return.
 
     Returns
     -------
@@ -566,33 +603,31 @@ def run_mirror(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
             folder.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise MirrorError(f"cannot create {folder}: {e.strerror}") from None
-    keys = Keys(cfg.prefix)
-    with open_session(cfg, NODE) as session:
-        events = EventLog(run_dir, NODE, publish=_event_publisher(session, keys))
+    with Node(NODE, cfg, run_dir, stop) as node:
+        node.open_session(token=False)  # the token follows the subscribers (_serve)
+        rec, lines = _open_recording(cfg, run_dir, path)
+        mirror = _Mirror(cfg, rec, node.log, node.counters)
         try:
-            rec, lines = _open_recording(cfg, run_dir, path)
-            mirror = _Mirror(cfg, rec, events)
-            try:
-                _serve(session, keys, mirror, stop, lines)
-            finally:
-                _close_recording(rec, mirror)
-                _finish(cfg, run_dir, path, mirror, events)
+            _serve(node, mirror, lines)
         finally:
-            events.close()
+            _close_recording(rec, mirror)
+            _finish(node, path, mirror)
     return 0
 
 
-def _finish(cfg: Config, run_dir: Path, path: Path, mirror: _Mirror, events: EventLog) -> None:
+def _finish(node: Node, path: Path, mirror: _Mirror) -> None:
     """Write ``mirror-stats.json`` and say what was recorded."""
-    stats = mirror.stats(cfg, path, run_dir.resolve().name)
-    write_json_atomic(run_dir / STATS_FILE, stats)
+    stats = node.write_stats(**mirror.stats(node.cfg, path, node.run_dir.resolve().name))
     t = stats["totals"]
-    events.log("stopped", f"recorded {path}: logged {t['logged']}, rejected {t['rejected']}, dropped {t['dropped']}")
+    node.log.log("stopped", f"recorded {path}: logged {t['logged']}, rejected {t['rejected']}, "
+                            f"dropped {t['dropped']}")
 
 
-def _serve(session, keys: Keys, mirror: _Mirror, stop: threading.Event, lines: list[str]) -> None:
-    """Declare the subscribers and the mirror's token, announce, and wait for ``stop``."""
+def _serve(node: Node, mirror: _Mirror, lines: list[str]) -> None:
+    """Declare the subscribers and the mirror's token, announce, and wait for ``node.stop``."""
     import zenoh
+
+    session, keys = node.session, node.keys
 
     mirror.start()
     # on_sample runs on Zenoh's default (indirect) callback thread, not its network thread, so a slow
@@ -608,8 +643,7 @@ def _serve(session, keys: Keys, mirror: _Mirror, stop: threading.Event, lines: l
         mirror.logger_text(f"mirror started: {'; '.join(line.removeprefix('mirror: ') for line in lines)}")
         for line in lines:
             print(line, flush=True)
-        while not stop.wait(0.2):
-            pass
+        node.wait()
     finally:
         alive.undeclare()
         sub.undeclare()
@@ -619,26 +653,14 @@ def _serve(session, keys: Keys, mirror: _Mirror, stop: threading.Event, lines: l
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m adp_service.mirror --config FILE --run-dir DIR``; exit 0, or 2 on a setup error."""
-    parser = argparse.ArgumentParser(prog="adp-service mirror", description="Mirror the lab's messages to Rerun.")
-    parser.add_argument("--config", metavar="FILE", help="lab config TOML (default: the embedded sim config)")
-    parser.add_argument("--run-dir", metavar="DIR", required=True, help="folder of this run")
-    args = parser.parse_args(argv)
-    stop = stop_on_signals()
     try:
         # Off the control path in CPU too: on a busy host the controller, bridge
         # and sim robot win the cores and the mirror's queue absorbs the delay.
         os.nice(10)
     except OSError:
         pass
-    try:
-        import zenoh
-
-        zenoh.init_log_from_env_or("error")
-        cfg = load_config(args.config)
-        return run_mirror(cfg, Path(args.run_dir), stop)
-    except (ConfigError, TransportError, MirrorError) as e:
-        print(f"adp-service mirror: error: {e}", file=sys.stderr, flush=True)
-        return 2
+    return run_cli("adp-service mirror", NODE, "Mirror the lab's messages to Rerun.", run_mirror,
+                   argv, errors=(MirrorError,), run_dir_required=True)
 
 
 if __name__ == "__main__":

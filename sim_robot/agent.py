@@ -17,8 +17,8 @@ import threading
 from pathlib import Path
 
 from adp_service.config import Config, ConfigError, RobotConfig
+from adp_service.runtime import run_cli
 from robot_bridge.agent import run_agent
-from robot_bridge.common import run_cli
 
 from .physics import SimulatedRobot
 
