@@ -121,8 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--reference", default="line",
                    help="line (w_r = 0) or circle (the scenario's turn rate)")
     c.add_argument("--starts", type=int, default=8, metavar="N", help="initial errors (default 8)")
-    c.add_argument("--radius", type=_positive_float, default=0.05, metavar="R",
-                   help="|z(0)| of every start, m and rad (default 0.05)")
+    c.add_argument("--radius", type=_positive_float, default=0.02, metavar="R",
+                   help="|z(0)| of every start, m and rad (default 0.02: W* is the "
+                   "linearisation's)")
     c.add_argument("--duration", type=_positive_float, default=60.0, metavar="S",
                    help="simulated s (default 60)")
     c.add_argument("--rate", type=_positive_float, default=100.0, metavar="HZ",
@@ -133,10 +134,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--params", metavar="FILE",
                    help="gains TOML ([adp] critic_rate, vi_rate, probe_*) as for reproduce")
     c.add_argument("--probe-until", type=float, metavar="S",
-                   help="switch the probing off at S s (default: the gains' probe_until, 40 s)")
+                   help="switch the probing off at S s (default: probe for the whole run)")
     c.add_argument("--with-improvement", action="store_true",
-                   help="also run the named improvement hjb_vi (value iteration): "
-                   "hjb_vi and hjb_vi_probe")
+                   help="also run the named improvements hjb_vi (value iteration) and "
+                   "ls_vi (least-squares value iteration), each with and without probing")
     c.add_argument("--json", metavar="PATH", help="write reference, W_star and runs as JSON")
     c.add_argument("--out", metavar="DIR",
                    help="folder for the weights plot (default out/critic-<reference>)")

@@ -702,9 +702,9 @@ def rate_check(name: str, sc: Scenario, rate: float, limits: Limits | None, tol:
 
 CRITIC_RUNS = ("paper", "paper_probe", "hjb", "hjb_probe")
 """The four runs of the critic study: each critic tuning law, without and with probing."""
-CRITIC_IMPROVED = ("hjb_vi", "hjb_vi_probe")
+CRITIC_IMPROVED = ("hjb_vi", "hjb_vi_probe", "ls_vi", "ls_vi_probe")
 """The named improvement's runs (``--with-improvement``): value iteration on the HJB residual."""
-CRITIC_PROBE = (0.03, 0.06)
+CRITIC_PROBE = (0.01, 0.02)
 """Probing amplitude per sinusoid (m/s on v, rad/s on w) when the gains set none."""
 
 
@@ -754,7 +754,7 @@ def run_critic(
     sc: Scenario,
     reference: str = "line",
     starts: int = 8,
-    radius: float = 0.05,
+    radius: float = 0.02,
     duration: float = 60.0,
     rate: float = 100.0,
     saturate: bool = False,
@@ -770,7 +770,10 @@ def run_critic(
     start is a robot pose whose tracking error is one of :func:`critic_starts`.
     The gains are the scenario's, with ``critic`` set per run; the probing
     runs use the gains' probe, or ``probe_amp`` (default :data:`CRITIC_PROBE`
-    when the gains set none).
+    when the gains set none), for the whole run unless ``probe_until`` says
+    otherwise.  The starts (0.02) and the probe are small because the target
+    W* is the linearisation's: the best quadratic fit of the nonlinear HJB
+    equation is about 3 % from W* at |z| = 0.02, 14 % at 0.05.
     """
     from .core import PiecewiseReference, Segment
 
@@ -789,7 +792,7 @@ def run_critic(
             sc.adp,
             critic=critic,
             probe_amp=amp if probed else (0.0, 0.0),
-            probe_until=sc.adp.probe_until if probe_until is None else probe_until,
+            probe_until=duration if probe_until is None else probe_until,
         )
         gains[name] = g
         law = make_law("adp_fxt", g, sc.bc)
@@ -800,7 +803,7 @@ def run_critic(
             r = simulate_sampled(
                 law, ref, _pose_for_error(z), duration, rate, R=g.R, Q=g.Q, limits=limits
             )
-            W[name][i, : len(r.t)] = r.W
+            W[name][i, : len(r.t)] = np.asarray(r.W)[:, :6]  # ls_vi carries its moments after
             div[name][i] = r.diverged
             done += 1
             if progress:
@@ -908,6 +911,8 @@ def summarize_critic(st: CriticStudy, every: float = 1.0, cost_horizon: float = 
             "critic_nu": g0.critic_nu,
             "vi_rate": g0.vi_rate,
             "vi_nu": g0.vi_nu,
+            "ls_rate": g0.ls_rate,
+            "ls_forget": g0.ls_forget,
         },
     }
 
@@ -932,7 +937,8 @@ def format_critic(d: dict) -> str:
         f"probing: {s['probe_amp'][0]:g} m/s and {s['probe_amp'][1]:g} rad/s per sinusoid, off "
         f"after {s['probe_until_s']:g} s; hjb critic a = {s['critic_rate']:g}, "
         f"nu = {s['critic_nu']:g}"
-        + (f"; hjb_vi a = {s['vi_rate']:g}, nu = {s['vi_nu']:g}" if "hjb_vi" in d["runs"] else ""),
+        + (f"; hjb_vi a = {s['vi_rate']:g}, nu = {s['vi_nu']:g}" if "hjb_vi" in d["runs"] else "")
+        + (f"; ls_vi a = {s['ls_rate']:g}, f = {s['ls_forget']:g}" if "ls_vi" in d["runs"] else ""),
         "W* (LQR of the linearised error system, Q, R of the gains): "
         + ", ".join(f"{w:.4g}" for w in d["W_star"]),
         f"closed-loop LQR poles: {poles} 1/s; policy cost over {s['cost_horizon_s']:g} s, "

@@ -13,7 +13,8 @@ Rows
    gains (tracking error + law + forward-Euler weight update), us; and the
    same for the variant adp_fxt_nh, with its ratio to the faithful step;
    and with the HJB critic (``critic = "hjb"``), alone and with its probing
-   signal (the step given the time), with their ratios to the paper's critic.
+   signal (the step given the time), with their ratios to the paper's critic;
+   and the least-squares critic (``critic = "ls_vi"``, 33 weights) with probing.
 2. The naive numpy version of the same step (tracking error with numpy
    arrays, ``matrix_form.adp_matrix``, numpy weight update), us, and the
    ratio naive / fast.
@@ -172,10 +173,18 @@ def bench_single(batches: int, per_batch: int) -> list[Row]:
         for _ in range(per_batch):
             control_step(probed, pose, ref, W, DT, t=1.0)
 
+    ls = ADPFixedTime(msgspec.structs.replace(gains, critic="ls_vi", probe_amp=(0.01, 0.02)))
+    W_ls = tuple(W) + (0.1,) * (ls.n_weights - len(W))
+
+    def ls_batch():
+        for _ in range(per_batch):
+            control_step(ls, pose, ref, W_ls, DT, t=1.0)
+
     f = _timed(fast_batch, batches) / per_batch / 1e3
     nh = _timed(variant_batch, batches) / per_batch / 1e3
     hj = _timed(hjb_batch, batches) / per_batch / 1e3
     pr = _timed(probed_batch, batches) / per_batch / 1e3
+    lv = _timed(ls_batch, batches) / per_batch / 1e3
     n = _timed(naive_batch, max(batches // 2, 5)) / per_batch / 1e3
     ratio = float(np.median(n) / np.median(f))
     return [
@@ -186,6 +195,8 @@ def bench_single(batches: int, per_batch: int) -> list[Row]:
              f"hjb/paper critic = {np.median(hj) / np.median(f):.2f}x"),
         _row("  control_step, 1 robot (critic hjb + probe)", pr, "us", 15.0,
              f"hjb+probe/paper critic = {np.median(pr) / np.median(f):.2f}x"),
+        _row("  control_step, 1 robot (critic ls_vi + probe)", lv, "us", None,
+             f"ls_vi+probe/paper critic = {np.median(lv) / np.median(f):.2f}x"),
         _row("2 naive numpy step (baseline)", n, "us", None, f"naive/fast = {ratio:.1f}x"),
     ]
 
@@ -208,12 +219,17 @@ def bench_batch(batches: int, n_robots: int = 1000) -> list[Row]:
     hjb = ADPFixedTime(g)
     b = _timed(lambda: batch_step(law, pose, ref, W, DT), batches * 4) / n_robots / 1e3
     bh = _timed(lambda: batch_step(hjb, pose, ref, W, DT, t=1.0), batches * 4) / n_robots / 1e3
+    ls = ADPFixedTime(msgspec.structs.replace(g, critic="ls_vi", probe_amp=(0.01, 0.02)))
+    W_ls = np.vstack([W, np.full((ls.n_weights - W.shape[0], n_robots), 0.1)])
+    bl = _timed(lambda: batch_step(ls, pose, ref, W_ls, DT, t=1.0), batches * 4) / n_robots / 1e3
     sc = _timed(scalar_loop, max(batches // 2, 5)) / n_robots / 1e3
     ratio = float(np.median(sc) / np.median(b))
     return [
         _row(f"3 batch_step, N={n_robots} (per robot)", b, "us", 1.0),
         _row(f"  batch_step, N={n_robots}, critic hjb + probe", bh, "us", 1.0,
              f"hjb+probe/paper = {np.median(bh) / np.median(b):.2f}x"),
+        _row(f"  batch_step, N={n_robots}, critic ls_vi + probe", bl, "us", None,
+             f"ls_vi+probe/paper = {np.median(bl) / np.median(b):.2f}x"),
         _row(f"  scalar loop, N={n_robots} (baseline)", sc, "us", None, f"loop/batch = {ratio:.1f}x"),
     ]
 

@@ -56,7 +56,7 @@ class ADPGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=
         or ``W_i^3`` as the appendix's proof manipulates it ("elementwise").
     W0 : six floats
         Initial critic weights.
-    critic : "paper", "hjb" or "hjb_vi"
+    critic : "paper", "hjb", "hjb_vi" or "ls_vi"
         The critic's tuning law: the paper's (17) / (32) ("paper", default), or
         normalised gradient descent on the HJB residual in the manner of
         Vamvoudakis and Lewis (2010) ("hjb", not the paper's):
@@ -66,13 +66,23 @@ class ADPGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=
         same residual, ``W' = a phi e / (nu + phi^T phi)`` with ``a = vi_rate``,
         ``nu = vi_nu``: near z = 0 this is the Riccati differential equation
         seen through the basis, which climbs from W = 0 to the stabilising
-        solution (while the probing keeps every direction excited).
+        solution (while the probing keeps every direction excited);
+        or ("ls_vi", a second named improvement) least-squares value
+        iteration: the same residual fitted over the recent states, so that
+        ``W'`` is the Riccati differential equation itself (ls_* below).
     critic_rate : float
         ``a`` of the "hjb" critic, 1/s.
     critic_nu : float
         ``nu`` of its normaliser (Vamvoudakis and Lewis: 1).
     vi_rate, vi_nu : float
         ``a`` (1/s) and ``nu`` of the "hjb_vi" critic.
+    ls_rate, ls_forget, ls_nu, ls_reg : float
+        The "ls_vi" critic (least-squares value iteration, a named
+        improvement, see ``laws._ADP._ls_update``): its rate ``a`` (1/s), the
+        forgetting rate ``f`` of its data moments (1/s), the normaliser ``nu``
+        (below ``|phi|^2 ~ nu`` it stops learning: ``|z|`` of about 2e-3 for
+        1e-11) and the relative ridge of its solve.  With it the law carries
+        33 weights: the six critic weights, then the moments (zero at start).
     probe_amp : (float, float)
         Amplitude of each sinusoid of the probing signal added to v (m/s) and
         w (rad/s) for persistent excitation; (0, 0), the default, is no probing.
@@ -97,11 +107,15 @@ class ADPGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=
     q: OddInt = 19
     cube: Literal["norm", "elementwise"] = "norm"
     W0: tuple[Finite, Finite, Finite, Finite, Finite, Finite] = (0.0,) * 6
-    critic: Literal["paper", "hjb", "hjb_vi"] = "paper"
+    critic: Literal["paper", "hjb", "hjb_vi", "ls_vi"] = "paper"
     critic_rate: Positive = 100.0
     critic_nu: Positive = 1.0
     vi_rate: Positive = 1.0
     vi_nu: Positive = 1e-12
+    ls_rate: Positive = 0.5
+    ls_forget: Positive = 5.0
+    ls_nu: Positive = 1e-11
+    ls_reg: Positive = 1e-2
     probe_amp: tuple[NonNegative, NonNegative] = (0.0, 0.0)
     probe_freqs_v: tuple[Positive, Positive, Positive, Positive] = (1.0, 2.3, 4.1, 7.3)
     probe_freqs_w: tuple[Positive, Positive, Positive, Positive] = (1.3, 3.1, 5.3, 8.9)

@@ -139,6 +139,10 @@ class _ADP:
         self._norm_cube = gains.cube == "norm"
         self._hjb = gains.critic != "paper"
         self._vi = gains.critic == "hjb_vi"
+        self._ls = gains.critic == "ls_vi"
+        self.n_weights = 6 + LS_STATE if self._ls else 6
+        self._ls_rate, self._ls_forget = gains.ls_rate, gains.ls_forget
+        self._ls_nu, self._ls_reg = gains.ls_nu, gains.ls_reg
         self._a = gains.vi_rate if self._vi else gains.critic_rate
         self._nu = gains.vi_nu if self._vi else gains.critic_nu
         self._Q = gains.Q
@@ -146,7 +150,8 @@ class _ADP:
         self.probe = Probe.from_gains(gains)
 
     def initial_weights(self) -> tuple[float, ...]:
-        return tuple(self.gains.W0)
+        """W0, and for the "ls_vi" critic its data moments after it, zero."""
+        return tuple(self.gains.W0) + (0.0,) * (self.n_weights - 6)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.gains!r})"
@@ -154,7 +159,7 @@ class _ADP:
     def __call__(
         self, zx: Num, zy: Num, zt: Num, v_r: Num, w_r: Num, W: Weights, ops: Ops = SCALAR
     ) -> LawOutput:
-        W0, W1, W2, W3, W4, W5 = W
+        W0, W1, W2, W3, W4, W5 = W[:6]
         ir1, ir2 = self._ir1, self._ir2
         # Critic gradient g = nabla phi^T W (3-vector), then u_hat = -1/2 R^-1 B^T g  (16).
         gx = 2.0 * zx * W0 + zy * W3 + zt * W5
@@ -234,9 +239,11 @@ class _ADP:
         (zero for the optimal value).  ``W' = -a sigma e / (nu + sigma^T sigma)^2``
         is the gradient of ``e^2 / 2`` (u_hat minimises the Hamiltonian, so
         ``de/dW = sigma``), normalised.  It does not see the input applied,
-        which only chooses the states the critic learns from.
+        which only chooses the states the critic learns from: at W = 0 on a
+        line ``sigma_5 e = v_r z_theta sin(z_theta) z^T Q z >= 0`` whatever
+        the probe, so W5 starts downhill (README, "Why it falls short").
         """
-        W0, W1, W2, W3, W4, W5 = W
+        W0, W1, W2, W3, W4, W5 = W[:6]
         dx = w_r * zy - v_hat + zy * w_hat
         dy = v_r * ops.sin(zt) - w_r * zx - zx * w_hat
         dt = -w_hat
@@ -250,6 +257,8 @@ class _ADP:
         e = (s0 * W0 + s1 * W1 + s2 * W2 + s3 * W3 + s4 * W4 + s5 * W5
              + Q[0] * zx * zx + Q[1] * zy * zy + Q[2] * zt * zt
              + R[0] * v_hat * v_hat + R[1] * w_hat * w_hat)
+        if self._ls:
+            return self._ls_update(zx, zy, zt, e, W)
         if self._vi:  # "hjb_vi": W' = a phi e / (nu + |phi|^2)
             p0, p1, p2, p3, p4, p5 = zx * zx, zy * zy, zt * zt, zx * zy, zy * zt, zx * zt
             c = self._a * e / (self._nu + p0 * p0 + p1 * p1 + p2 * p2 + p3 * p3 + p4 * p4 + p5 * p5)
@@ -257,6 +266,89 @@ class _ADP:
         m = self._nu + s0 * s0 + s1 * s1 + s2 * s2 + s3 * s3 + s4 * s4 + s5 * s5
         c = -self._a * e / (m * m)
         return (c * s0, c * s1, c * s2, c * s3, c * s4, c * s5)
+
+
+    def _ls_update(self, zx: Num, zy: Num, zt: Num, e: Num, W: Weights) -> tuple[Num, ...]:
+        """Critic "ls_vi": least-squares value iteration on the HJB residual.
+
+        ``W`` carries, after the six critic weights, the data moments of the
+        recent states: ``M`` (the 21 entries i <= j of the 6 x 6 matrix) and
+        ``c`` (6), exponentially forgotten averages (rate f) of the normalised
+        ``phi phi^T / |phi|^2`` and ``phi e / |phi|^2``, all gated by
+        ``g = |phi|^2 / (nu + |phi|^2)`` (learning, and forgetting, stop once
+        the states are too small to say anything)::
+
+            M' = f g (phi phi^T / |phi|^2 - M),   c' = f g (phi e / |phi|^2 - c),
+            W' = a g (M + delta I)^-1 c,          delta = reg trace(M)
+
+        ``(M + delta I)^-1 c`` is the least-squares fit, over the recent states,
+        of the residual ``e(z) = z^T E z`` in the basis: the coefficients of
+        ``E``.  Near z = 0, ``E`` is the Riccati operator ``A^T P + P A - P B
+        R^-1 B^T P + Q`` at ``z^T P z = phi^T W``, so ``W' = a E`` is the Riccati
+        differential equation in the basis (time scaled by a), which climbs
+        from ``W = 0`` to the stabilising solution at the rate of the
+        closed-loop LQR poles, whatever the states, once they excite all six
+        directions (the probing).  No stabilising initial policy is needed,
+        the policy applied only chooses the states, and the model (5) gives
+        the residual (it is model-based, as are "hjb" and "hjb_vi").
+        """
+        p = (zx * zx, zy * zy, zt * zt, zx * zy, zy * zt, zx * zt)
+        pp = p[0] * p[0] + p[1] * p[1] + p[2] * p[2] + p[3] * p[3] + p[4] * p[4] + p[5] * p[5]
+        g = pp / (self._ls_nu + pp)  # 1 while the states excite, 0 once they are ~ sqrt(nu)
+        fg = self._ls_forget * g
+        inv = fg / (pp + 1e-300)
+        dM = []
+        k = 6
+        for i in range(6):
+            fpi = inv * p[i]
+            for j in range(i, 6):
+                dM.append(fpi * p[j] - fg * W[k])
+                k += 1
+        c = W[6 + _LS_TRI : 6 + LS_STATE]
+        dc = [inv * p[i] * e - fg * c[i] for i in range(6)]
+        x = _spd_solve(W[6 : 6 + _LS_TRI], c, self._ls_reg)
+        a = self._ls_rate * g
+        return tuple([a * xi for xi in x] + dM + dc)
+
+
+_LS_TRI = 21
+LS_STATE = _LS_TRI + 6
+"""Entries the "ls_vi" critic carries after its six weights: ``M`` (i <= j) and ``c``."""
+
+
+def _spd_solve(m: Any, c: Any, reg: float) -> list[Num]:
+    """``(M + delta I)^-1 c`` for a symmetric M given by its 21 entries i <= j, row by row.
+
+    ``delta = reg trace(M)`` (plus 1e-300 so that ``M = 0, c = 0`` gives 0).
+    Gaussian elimination without pivoting, fine for a positive semidefinite
+    M with the ridge; + - * / only, so it runs on floats and element-wise on
+    arrays (one system per robot).
+    """
+    a: list[list[Num]] = [[0.0] * 6 for _ in range(6)]
+    k = 0
+    for i in range(6):
+        for j in range(i, 6):
+            a[i][j] = a[j][i] = m[k]
+            k += 1
+    delta = reg * (a[0][0] + a[1][1] + a[2][2] + a[3][3] + a[4][4] + a[5][5]) + 1e-300
+    for i in range(6):
+        a[i][i] = a[i][i] + delta
+    b = [c[i] for i in range(6)]
+    for k in range(6):
+        piv = 1.0 / a[k][k]
+        for i in range(k + 1, 6):
+            lik = a[i][k] * piv
+            row_i, row_k = a[i], a[k]
+            for j in range(k + 1, 6):
+                row_i[j] = row_i[j] - lik * row_k[j]
+            b[i] = b[i] - lik * b[k]
+    x: list[Num] = [0.0] * 6
+    for i in range(5, -1, -1):
+        acc = b[i]
+        for j in range(i + 1, 6):
+            acc = acc - a[i][j] * x[j]
+        x[i] = acc / a[i][i]
+    return x
 
 
 class ADPFixedTime(_ADP):
@@ -309,6 +401,7 @@ class ADPFixedTimeNH:
         self.gains = gains
         self.nh = nh or NHGains()
         self._base = ADPFixedTime(gains)
+        self.n_weights = self._base.n_weights
         self.probe = self._base.probe
         self._kx = self.nh.kx
         self._kt = self.nh.ktheta

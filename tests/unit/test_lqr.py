@@ -169,6 +169,8 @@ def test_hjb_gradient_from_zero_weights_pushes_w5_negative():
     # Why the faithful gradient law cannot find W* from zero on a line: at W = 0 the residual is
     # e = z^T Q z > 0 and sigma_5 = z_theta v_r sin z_theta >= 0, so W_5 (= 2 P_23, +8.94 at W*)
     # can only fall; W_1, W_3, W_6 do not move at all (sigma_1 = sigma_3 = sigma_6 = 0).
+    # It holds whatever is applied (probe, robust term): sigma and e use the critic's own
+    # greedy input u_hat(W), zero at W = 0; and only at and near W = 0.
     law = ADPFixedTime(msgspec.structs.replace(get_scenario("paper-exp").adp, critic="hjb"))
     rng = np.random.default_rng(4)
     for z in rng.normal(0, 0.05, (50, 3)):
@@ -267,3 +269,60 @@ def test_hjb_vi_mean_flow_near_zero_is_the_riccati_ode():
     mean = np.mean([law(*z, 0.3, 0.0, (0.0,) * 6).dW for z in Z], axis=0)
     assert mean[0] > 0 and mean[1] > 0 and mean[2] > 0  # W = 0: Ric = Q > 0 on the diagonal
     assert np.dot(mean, s.W_star) > 0
+
+
+# --------------------------------------------------------------------------- ls_vi
+
+
+def test_ls_vi_carries_its_moments_and_is_the_same_scalar_and_batched():
+    g = msgspec.structs.replace(get_scenario("paper-exp").adp, critic="ls_vi")
+    law = make_law("adp_fxt", g, None)
+    assert law.n_weights == 33 and law.initial_weights() == (0.0,) * 33
+    assert make_law("adp_fxt_nh", g, None).n_weights == 33
+    rng = np.random.default_rng(8)
+    W = np.r_[rng.normal(0, 2.0, 6), np.zeros(27)]
+    # moments of a few states, so the solve has a non-trivial matrix
+    for z in rng.normal(0, 0.02, (40, 3)):
+        W = W + 0.01 * np.array(law(*z, 0.3, 0.2, tuple(W)).dW)
+    z = rng.normal(0, 0.02, 3)
+    out = law(*z, 0.3, 0.2, tuple(W))
+    arr = law(*(np.array([c]) for c in z), 0.3, 0.2, W[:, None], ops=NUMPY)
+    assert [float(d[0]) for d in arr.dW] == pytest.approx(list(out.dW), rel=1e-9, abs=1e-15)
+    # the command is the paper's (18) with u_hat of the six critic weights
+    paper = make_law("adp_fxt", msgspec.structs.replace(g, critic="paper"), None)
+    ref = paper(*z, 0.3, 0.2, tuple(W[:6]))
+    assert (out.v, out.w) == (ref.v, ref.w)
+    # the weights' rate is a (M + delta I)^-1 c, the ridge relative to trace M
+    iu = np.triu_indices(6)
+    M = np.zeros((6, 6))
+    M[iu] = W[6:27]
+    M = M + np.triu(M, 1).T
+    pp = np.sum(basis(z) ** 2)
+    gate = pp / (g.ls_nu + pp)
+    want = g.ls_rate * gate * np.linalg.solve(M + g.ls_reg * np.trace(M) * np.eye(6), W[27:])
+    assert out.dW[:6] == pytest.approx(want, rel=1e-8)
+    P = np.array([[0.0], [0.0], [0.0]])
+    Rf = np.array([[z[0]], [z[1]], [-z[2]], [0.3], [0.2]])
+    _, _, Wn, _ = batch_step(law, P, Rf, W[:, None], 0.01)
+    assert Wn.shape == (33, 1)
+
+
+def test_ls_vi_with_probing_learns_w_star_and_the_lqr_cost_on_the_line():
+    # The issue's target, against the Riccati solution: from W = 0, with probing, 60 s at
+    # 100 Hz, the six weights within 5 % of W* and the frozen greedy policy within 5 % of
+    # the LQR cost from the same starts.
+    from adp_service import study as sd
+
+    sc = get_scenario("paper-exp")
+    st = sd.run_critic(sc, "line", starts=2, radius=0.02, runs=("ls_vi_probe",), seed=1)
+    assert st.gains["ls_vi_probe"].critic == "ls_vi" and not st.diverged["ls_vi_probe"].any()
+    s = lqr_benchmark(0.3, 0.0, sc.adp.Q, sc.adp.R)
+    W = st.W["ls_vi_probe"][:, -1]
+    rel = np.linalg.norm(W - s.W_star, axis=1) / np.linalg.norm(s.W_star)
+    assert np.all(rel < 0.05), rel
+    from adp_service.core.lqr import policy_cost
+
+    for z0, w in zip(st.z0, W):
+        lqr = policy_cost("lqr", z0, 0.3, 0.0, sc.adp.Q, sc.adp.R, K=s.K)
+        got = policy_cost("critic", z0, 0.3, 0.0, sc.adp.Q, sc.adp.R, W=w)
+        assert lqr <= got < 1.05 * lqr
