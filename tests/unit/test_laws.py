@@ -67,32 +67,19 @@ def _close(a, b, what, rtol=1e-11):
     np.testing.assert_allclose(a, b, rtol=rtol, atol=rtol * scale, err_msg=what)
 
 
+@pytest.mark.parametrize("law_cls,fixed_time", [(ADPFixedTime, True), (ADPUUB, False)],
+                         ids=["fixed_time", "uub"])
 @pytest.mark.parametrize("cube", ["norm", "elementwise"])
 @pytest.mark.parametrize("gname", list(GAIN_SETS))
 @pytest.mark.parametrize("seed", SEEDS)
-def test_adp_fixed_time_equals_matrix_form(seed, gname, cube):
+def test_adp_law_equals_matrix_form(seed, gname, cube, law_cls, fixed_time):
     g = msgspec.structs.replace(GAIN_SETS[gname], cube=cube)
-    law = ADPFixedTime(g)
+    law = law_cls(g)
     rng = np.random.default_rng(seed)
     for z, vr, wr, W in _inputs(rng, 60):
         out = law(*z, vr, wr, W)
-        u, dW = adp_matrix(g, z, vr, wr, W, fixed_time=True)
+        u, dW = adp_matrix(g, z, vr, wr, W, fixed_time=fixed_time)
         msg = f"seed={seed} gains={gname} cube={cube} z={z} vr={vr} wr={wr} W={W}"
-        _close([out.v, out.w], u, msg)
-        _close(out.dW, dW, msg)
-
-
-@pytest.mark.parametrize("cube", ["norm", "elementwise"])
-@pytest.mark.parametrize("gname", list(GAIN_SETS))
-@pytest.mark.parametrize("seed", SEEDS)
-def test_adp_uub_equals_matrix_form(seed, gname, cube):
-    g = msgspec.structs.replace(GAIN_SETS[gname], cube=cube)
-    law = ADPUUB(g)
-    rng = np.random.default_rng(seed)
-    for z, vr, wr, W in _inputs(rng, 60):
-        out = law(*z, vr, wr, W)
-        u, dW = adp_matrix(g, z, vr, wr, W, fixed_time=False)
-        msg = f"seed={seed} gains={gname} cube={cube} z={z}"
         _close([out.v, out.w], u, msg)
         _close(out.dW, dW, msg)
 
