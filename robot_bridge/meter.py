@@ -20,16 +20,61 @@ Both snapshots have the same keys, plus ``measure``: ``rtt`` or
 
 from __future__ import annotations
 
+import threading
 from collections import defaultdict, deque
 
 import numpy as np
 
 from .links.udp.codec import LinkError
 
-__all__ = ["LinkMeter", "FeedbackMeter"]
+__all__ = ["LinkMeter", "FeedbackMeter", "MeterUnderLock"]
 
 
-class LinkMeter:
+class _Meter:
+    """What both meters count alike: frames sent, messages acked, rejects by reason; and the
+    snapshot they share."""
+
+    def __init__(self) -> None:
+        self.sent = 0
+        self.acked = 0
+        self.lost = 0
+        self.rejected_by_reason: dict[str, int] = defaultdict(int)
+
+    def on_reject(self, reason: str) -> None:
+        """Count a reply (or feedback message) rejected for ``reason``."""
+        self.rejected_by_reason[reason] += 1
+
+    @property
+    def rejected(self) -> int:
+        """Replies (or feedback messages) rejected, all reasons."""
+        return sum(self.rejected_by_reason.values())
+
+    def _snapshot(self, measure: str, lost: int, late: int, pending: int, times: deque[float],
+                  last: float | None, peak: float, first_seq: int | None,
+                  last_seq: int | None) -> dict:
+        """The snapshot's keys; ``rtt_ms_*`` from ``times`` (s), their ``last`` and ``peak``."""
+        r = np.asarray(times) * 1e3
+        ms = (lambda v: None if v is None else round(float(v), 4))
+        return {
+            "measure": measure,
+            "sent": self.sent,
+            "acked": self.acked,
+            "lost": lost,
+            "late": late,
+            "pending": pending,
+            "rejected": self.rejected,
+            "rejected_by_reason": dict(self.rejected_by_reason),
+            "loss": self.loss,
+            "rtt_ms_last": ms(None if last is None else last * 1e3),
+            "rtt_ms_p50": ms(np.percentile(r, 50) if r.size else None),
+            "rtt_ms_p99": ms(np.percentile(r, 99) if r.size else None),
+            "rtt_ms_max": ms(peak * 1e3 if r.size else None),
+            "first_seq": first_seq,
+            "last_seq": last_seq,
+        }
+
+
+class LinkMeter(_Meter):
     """Sent, acked, lost, late and rejected frames and RTT of one link.  Not thread-safe.
 
     Parameters
@@ -41,12 +86,9 @@ class LinkMeter:
     """
 
     def __init__(self, reply_timeout: float, window: int = 1000):
+        super().__init__()
         self.reply_timeout = float(reply_timeout)
-        self.sent = 0
-        self.acked = 0
-        self.lost = 0
         self.late = 0
-        self.rejected_by_reason: dict[str, int] = defaultdict(int)
         self.rtt_last: float | None = None
         self.rtt_max = 0.0
         self._rtts: deque[float] = deque(maxlen=window)
@@ -88,10 +130,6 @@ class LinkMeter:
             return None
         raise LinkError("replay", f"reply echoes sequence {seq}, which this bridge run never sent")
 
-    def on_reject(self, reason: str) -> None:
-        """Count a reply rejected for ``reason``."""
-        self.rejected_by_reason[reason] += 1
-
     def expire(self, t: float) -> int:
         """Count frames unanswered for longer than ``reply_timeout`` at ``t`` (s) as lost; returns how many."""
         n = 0
@@ -106,11 +144,6 @@ class LinkMeter:
         return n
 
     @property
-    def rejected(self) -> int:
-        """Replies rejected, all reasons."""
-        return sum(self.rejected_by_reason.values())
-
-    @property
     def loss(self) -> float:
         """Fraction of resolved frames that were lost: lost / (acked + lost), 0 before any."""
         done = self.acked + self.lost
@@ -118,28 +151,11 @@ class LinkMeter:
 
     def snapshot(self) -> dict:
         """Counts and RTT in milliseconds (``None`` before the first reply), JSON-ready."""
-        r = np.asarray(self._rtts) * 1e3
-        ms = (lambda v: None if v is None else round(float(v), 4))
-        return {
-            "measure": "rtt",
-            "sent": self.sent,
-            "acked": self.acked,
-            "lost": self.lost,
-            "late": self.late,
-            "pending": len(self._pending),
-            "rejected": self.rejected,
-            "rejected_by_reason": dict(self.rejected_by_reason),
-            "loss": self.loss,
-            "rtt_ms_last": ms(None if self.rtt_last is None else self.rtt_last * 1e3),
-            "rtt_ms_p50": ms(np.percentile(r, 50) if r.size else None),
-            "rtt_ms_p99": ms(np.percentile(r, 99) if r.size else None),
-            "rtt_ms_max": ms(self.rtt_max * 1e3 if r.size else None),
-            "first_seq": self._first,
-            "last_seq": self._last,
-        }
+        return self._snapshot("rtt", self.lost, self.late, len(self._pending), self._rtts,
+                              self.rtt_last, self.rtt_max, self._first, self._last)
 
 
-class FeedbackMeter:
+class FeedbackMeter(_Meter):
     """Frames sent, feedback seen and missed, and the feedback period of a streaming link.  Not thread-safe.
 
     Feedback is expected every ``period`` seconds.  With ``stamp`` (the
@@ -163,13 +179,10 @@ class FeedbackMeter:
 
     def __init__(self, period: float, stamp_modulus: int | None = None, stamp_unit: float = 1.0,
                  window: int = 1000):
+        super().__init__()
         self.period = None if period is None else float(period)
         self.stamp_modulus = stamp_modulus
         self.stamp_unit = float(stamp_unit)
-        self.sent = 0
-        self.acked = 0
-        self.lost = 0
-        self.rejected_by_reason: dict[str, int] = defaultdict(int)
         self.period_last: float | None = None
         self.period_max = 0.0
         self._periods: deque[float] = deque(maxlen=window)
@@ -199,10 +212,6 @@ class FeedbackMeter:
         self._last_t, self._last_stamp = t, stamp
         self._silent = 0
 
-    def on_reject(self, reason: str) -> None:
-        """Count a feedback message rejected for ``reason``."""
-        self.rejected_by_reason[reason] += 1
-
     def expire(self, t: float) -> None:
         """Count the periods of silence up to ``t`` (s) as lost, provisionally."""
         if self._last_t is not None and self.period is not None:
@@ -213,11 +222,6 @@ class FeedbackMeter:
         return None if self._last_t is None else t - self._last_t
 
     @property
-    def rejected(self) -> int:
-        """Feedback messages rejected, all reasons."""
-        return sum(self.rejected_by_reason.values())
-
-    @property
     def loss(self) -> float:
         """Fraction of expected feedback that was missed: lost / (acked + lost), 0 before any."""
         lost = self.lost + self._silent
@@ -226,22 +230,24 @@ class FeedbackMeter:
 
     def snapshot(self) -> dict:
         """The same keys as :meth:`LinkMeter.snapshot`; ``rtt_ms_*`` hold the feedback period (ms)."""
-        r = np.asarray(self._periods) * 1e3
-        ms = (lambda v: None if v is None else round(float(v), 4))
-        return {
-            "measure": "feedback_period",
-            "sent": self.sent,
-            "acked": self.acked,
-            "lost": self.lost + self._silent,
-            "late": 0,
-            "pending": 0,
-            "rejected": self.rejected,
-            "rejected_by_reason": dict(self.rejected_by_reason),
-            "loss": self.loss,
-            "rtt_ms_last": ms(None if self.period_last is None else self.period_last * 1e3),
-            "rtt_ms_p50": ms(np.percentile(r, 50) if r.size else None),
-            "rtt_ms_p99": ms(np.percentile(r, 99) if r.size else None),
-            "rtt_ms_max": ms(self.period_max * 1e3 if r.size else None),
-            "first_seq": None,
-            "last_seq": None,
-        }
+        return self._snapshot("feedback_period", self.lost + self._silent, 0, 0, self._periods,
+                              self.period_last, self.period_max, None, None)
+
+
+class MeterUnderLock:
+    """``expire`` and ``snapshot`` of an object's ``meter``, taken under its ``lock``: for the
+    links and the Kobuki driver, whose meter a sending and a receiving thread share."""
+
+    lock: threading.Lock
+    meter: LinkMeter | FeedbackMeter
+
+    def expire(self, now: float) -> None:
+        """Count what should have come back by monotonic ``now`` (s) and did not (feedback:
+        provisionally)."""
+        with self.lock:
+            self.meter.expire(now)
+
+    def snapshot(self) -> dict:
+        """The meter's counts and timing (ms), JSON-ready: :meth:`LinkMeter.snapshot`'s keys."""
+        with self.lock:
+            return self.meter.snapshot()

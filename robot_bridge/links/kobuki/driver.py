@@ -31,7 +31,7 @@ from typing import Callable, NamedTuple
 
 from adp_service.core.plant import DiffDrive, Limits, saturate
 
-from ...meter import FeedbackMeter
+from ...meter import FeedbackMeter, MeterUnderLock
 from .byte_stream import ByteStream, describe, open_stream
 from .codec import (
     BASIC_SENSOR_DATA,
@@ -71,7 +71,7 @@ class KobukiOdometry(NamedTuple):
     pos_right: float
 
 
-class KobukiDriver:
+class KobukiDriver(MeterUnderLock):
     """Commands and feedback of one Kobuki base.  Thread-safe.
 
     Parameters
@@ -279,16 +279,6 @@ class KobukiDriver:
         with self.lock:
             o = self.odometry
             return KobukiOdometry(o.x, o.y, o.theta, o.pos_left, o.pos_right)
-
-    def expire(self, now: float) -> None:
-        """Count feedback missing up to monotonic ``now`` as lost (provisionally)."""
-        with self.lock:
-            self.meter.expire(now)
-
-    def snapshot(self) -> dict:
-        """The feedback meter's counts and period (ms), JSON-ready."""
-        with self.lock:
-            return self.meter.snapshot()
 
     def sensor_summary(self) -> dict | None:
         """The last Basic Sensor Data as plain numbers (battery in V), or None before any."""

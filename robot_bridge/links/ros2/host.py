@@ -35,7 +35,7 @@ import time
 from adp_service.config import RobotConfig
 from adp_service.transport import undeclare_all
 
-from ...meter import FeedbackMeter
+from ...meter import FeedbackMeter, MeterUnderLock
 from ..base import Frame, RobotLink
 from . import codec as ros2
 from .graph import RmwGraph
@@ -43,7 +43,7 @@ from .graph import RmwGraph
 __all__ = ["Ros2Link", "open_link"]
 
 
-class Ros2Link(RobotLink):
+class Ros2Link(MeterUnderLock, RobotLink):
     """The bridge's end of one robot's ROS 2 command topic.
 
     Parameters
@@ -127,8 +127,7 @@ class Ros2Link(RobotLink):
         self._arrived.clear()
 
     def snapshot(self) -> dict:
-        with self.lock:
-            out = self.meter.snapshot()
+        out = super().snapshot()
         try:
             out["subscribers"] = bool(self.pub.matching_status.matching)
         except Exception:

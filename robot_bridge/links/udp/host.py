@@ -16,7 +16,7 @@ import time
 
 from adp_service.config import RobotConfig
 
-from ...meter import LinkMeter
+from ...meter import LinkMeter, MeterUnderLock
 from ..base import Frame, RobotLink
 from .codec import Command, LinkError, Reply, SequenceCounter, decode_reply, encode_command
 from .keys import resolve_key
@@ -49,7 +49,7 @@ def open_link_socket(robot: RobotConfig) -> socket.socket:
     return sock
 
 
-class UdpLink(RobotLink):
+class UdpLink(MeterUnderLock, RobotLink):
     """The bridge's end of one robot's UDP link.
 
     Parameters
@@ -120,14 +120,6 @@ class UdpLink(RobotLink):
                 self.rejects.reject(self.key, e.reason, e.detail, robot=self.id)
                 continue
             self.rejects.counters.ok(self.key)
-
-    def expire(self, now: float) -> None:
-        with self.lock:
-            self.meter.expire(now)
-
-    def snapshot(self) -> dict:
-        with self.lock:
-            return self.meter.snapshot()
 
     def odometry(self) -> dict | None:
         with self.lock:
