@@ -20,6 +20,7 @@ from ...meter import LinkMeter, MeterUnderLock
 from ..base import Frame, RobotLink
 from .codec import Command, LinkError, Reply, SequenceCounter, decode_reply, encode_command
 from .keys import resolve_key
+from .sockets import udp_socket
 
 __all__ = ["UdpLink", "open_link_socket", "open_link"]
 
@@ -34,19 +35,7 @@ def open_link_socket(robot: RobotConfig) -> socket.socket:
     OSError
         With a one-line message naming the robot and address.
     """
-    host, port = robot.link.host, robot.link.port
-    try:
-        family, kind, proto, _, addr = socket.getaddrinfo(host, port, 0, socket.SOCK_DGRAM)[0]
-        sock = socket.socket(family, kind, proto)
-    except OSError as e:
-        raise OSError(f"robot {robot.id}: cannot open UDP link to {host}:{port}: {e.strerror or e}") from None
-    try:
-        sock.connect(addr)
-        sock.setblocking(False)
-    except OSError as e:
-        sock.close()
-        raise OSError(f"robot {robot.id}: cannot open UDP link to {host}:{port}: {e.strerror or e}") from None
-    return sock
+    return udp_socket(robot.id, robot.link.host, robot.link.port, bind=False)
 
 
 class UdpLink(MeterUnderLock, RobotLink):

@@ -35,6 +35,7 @@ import numpy as np
 from adp_service.runtime import Counters, EventLog, RejectLog
 
 from .codec import Command, LinkError, ReplayGuard, Reply, decode_command, encode_reply
+from .sockets import udp_socket
 
 __all__ = ["LatencyStats", "Accepted", "CommandGate", "RobotEnd", "bind_link_socket", "serve",
            "run_watchdog"]
@@ -285,16 +286,7 @@ def bind_link_socket(robot_id: str, host: str, port: int) -> socket.socket:
     OSError
         One line naming the robot and the address.
     """
-    try:
-        family, kind, proto, _, addr = socket.getaddrinfo(host, port, 0, socket.SOCK_DGRAM)[0]
-        sock = socket.socket(family, kind, proto)
-    except OSError as e:
-        raise OSError(f"robot {robot_id}: cannot bind UDP {host}:{port}: {e.strerror or e}") from None
-    try:
-        sock.bind(addr)
-    except OSError as e:
-        sock.close()
-        raise OSError(f"robot {robot_id}: cannot bind UDP {host}:{port}: {e.strerror or e}") from None
+    sock = udp_socket(robot_id, host, port, bind=True)
     sock.settimeout(0.1)
     return sock
 
