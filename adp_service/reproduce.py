@@ -155,6 +155,13 @@ def claims(rep: Reproduction) -> list[Claim]:
         ev = ", ".join(f"{LABELS[k]} {_fmt_s(s[k])}" for k in [a, *others])
         return Claim(cid, text, ok, "settle time " + ev)
 
+    def error_cost_claims(cid, text, holds):
+        """One claim ``{cid}.{j}`` on the error cost J_e per period: ``holds(je)`` by law."""
+        for j, p in enumerate(per):
+            je = {k: ix[k][p][1] for k in LAW_NAMES}
+            ev = ", ".join(f"{LABELS[k]} {je[k]:.4g}" for k in LAW_NAMES)
+            out.append(Claim(f"{cid}.{j + 1}", text.format(p=p), holds(je), f"J_e {p}: " + ev))
+
     if rep.scenario.name == "paper-sim":
         out.append(settle_claim("S1", "the proposed law converges faster than BC and ADP-UUB", "adp_fxt", ["bc", "adp_uub"]))
         te = {k: tail_err(r) for k, r in res.items()}
@@ -175,16 +182,8 @@ def claims(rep: Reproduction) -> list[Claim]:
                 f"J_c {per[0]}: " + ", ".join(f"{LABELS[k]} {jc0[k]:.4g}" for k in LAW_NAMES),
             )
         )
-        for j, p in enumerate(per):
-            je = {k: ix[k][p][1] for k in LAW_NAMES}
-            out.append(
-                Claim(
-                    f"S4.{j + 1}",
-                    f"the proposed law has the lowest error cost J_e in {p}",
-                    je["adp_fxt"] < min(je["bc"], je["adp_uub"]),
-                    f"J_e {p}: " + ", ".join(f"{LABELS[k]} {je[k]:.4g}" for k in LAW_NAMES),
-                )
-            )
+        error_cost_claims("S4", "the proposed law has the lowest error cost J_e in {p}",
+                          lambda je: je["adp_fxt"] < min(je["bc"], je["adp_uub"]))
         out.append(_weights_claim("S5", "all critic weights converge to constants", [uub, fxt]))
     else:
         out.append(
@@ -205,16 +204,8 @@ def claims(rep: Reproduction) -> list[Claim]:
                 "J_c over 0-60 s: " + ", ".join(f"{LABELS[k]} {jc[k]:.4g}" for k in ("adp_uub", "adp_fxt")),
             )
         )
-        for j, p in enumerate(per):
-            je = {k: ix[k][p][1] for k in LAW_NAMES}
-            out.append(
-                Claim(
-                    f"E4.{j + 1}",
-                    f"both ADP laws have a lower error cost J_e than BC in {p}",
-                    max(je["adp_fxt"], je["adp_uub"]) < je["bc"],
-                    f"J_e {p}: " + ", ".join(f"{LABELS[k]} {je[k]:.4g}" for k in LAW_NAMES),
-                )
-            )
+        error_cost_claims("E4", "both ADP laws have a lower error cost J_e than BC in {p}",
+                          lambda je: max(je["adp_fxt"], je["adp_uub"]) < je["bc"])
         out.append(_weights_claim("E5", "the critic weights converge to a stable state", [uub, fxt]))
     return out
 
