@@ -19,8 +19,10 @@ def make_loop(law="bc", duration=60.0):
     return RobotLoop(cfg.robots[0], make_law(law, adp, bc), make_reference(cfg), duration, cfg, adp.R, adp.Q), cfg
 
 
-def pose(x, y, th, t):
-    return Pose(schema=1, robot="qbot1", seq=1, stamp=t, x=x, y=y, theta=th, capture_time=t)
+def pose(x, y, th, t, stamp=None):
+    """qbot1 at (x, y, th) captured at ``t``, stamped ``stamp`` (default: ``t``)."""
+    return Pose(schema=1, robot="qbot1", seq=1, stamp=t if stamp is None else stamp, x=x, y=y,
+                theta=th, capture_time=t)
 
 
 def drive(loop, cfg, seconds, rate=120.0, t0=T0, state=None):
@@ -161,9 +163,7 @@ def feed(loop, clocks, seconds, source, rate=120.0, may_stop=False):
     for _ in range(int(seconds * rate)):
         clocks.tick(1 / rate)
         c = source()
-        data = encode(
-            Pose(schema=1, robot="qbot1", seq=1, stamp=c, x=0.5, y=0.0, theta=1.5, capture_time=c)
-        )
+        data = encode(pose(0.5, 0.0, 1.5, c))
         try:
             intake_pose(loop, data, "qbot1", clocks.wall, clocks.mono, 1.0)
             taken += 1
@@ -221,18 +221,7 @@ def test_a_burst_of_future_stamps_does_not_lock_out_the_real_poses():
         clocks.tick(1 / 120)
         for fake in (False, True) if k % 6 == 3 else (False,):
             c = clocks.wall + (0.45 if fake else -0.002)
-            data = encode(
-                Pose(
-                    schema=1,
-                    robot="qbot1",
-                    seq=1,
-                    stamp=clocks.wall,
-                    x=0.5 + 0.3 * fake,
-                    y=0.0,
-                    theta=1.5,
-                    capture_time=c,
-                )
-            )
+            data = encode(pose(0.5 + 0.3 * fake, 0.0, 1.5, c, stamp=clocks.wall))
             try:
                 intake_pose(loop, data, "qbot1", clocks.wall, clocks.mono, 1.0)
                 fake_taken += fake
@@ -253,18 +242,7 @@ def test_two_streams_claiming_the_robot_stop_it_until_one_is_left():
     for k in range(240):  # a second source 0.3 s ahead at the same rate, for 2 s
         clocks.tick(1 / 120)
         for c in (clocks.wall, clocks.wall + 0.3):
-            data = encode(
-                Pose(
-                    schema=1,
-                    robot="qbot1",
-                    seq=1,
-                    stamp=clocks.wall,
-                    x=0.5,
-                    y=0.0,
-                    theta=1.5,
-                    capture_time=c,
-                )
-            )
+            data = encode(pose(0.5, 0.0, 1.5, c, stamp=clocks.wall))
             try:
                 intake_pose(loop, data, "qbot1", clocks.wall, clocks.mono, 1.0)
             except StreamConflict as e:
@@ -336,14 +314,7 @@ def test_the_controllers_watchdog_runs_on_its_monotonic_clock(tmp_path, step):
     for _ in range(120):
         clocks.tick(1 / 120)
         c = clocks.wall
-        ctl.intake(
-            "adp/robots/qbot1/pose",
-            encode(
-                Pose(
-                    schema=1, robot="qbot1", seq=1, stamp=c, x=0.5, y=0.0, theta=1.5, capture_time=c
-                )
-            ),
-        )
+        ctl.intake("adp/robots/qbot1/pose", encode(pose(0.5, 0.0, 1.5, c)))
         ctl.tick()
     assert len(cmd.items) == 120 and not any(decode(b).stop for b in cmd.items)
     clocks.wall += step  # the wall clock steps as the poses stop
