@@ -10,6 +10,7 @@ which ends it.
 from __future__ import annotations
 
 import collections
+import contextlib
 import json
 import math
 import shutil
@@ -103,6 +104,17 @@ def wait_mirror_alive(session, keys: Keys, timeout: float = START_TIMEOUT) -> No
             return
         time.sleep(0.1)
     raise AssertionError("the mirror's liveliness token never appeared")
+
+
+@contextlib.contextmanager
+def as_controller(config: Path):
+    """``(cfg, keys, session)``: a session on ``config`` as the controller node, once the mirror
+    started on it is alive."""
+    cfg = load_config(config)
+    keys = Keys(cfg.prefix)
+    with open_session(cfg, "controller") as session:
+        wait_mirror_alive(session, keys)
+        yield cfg, keys, session
 
 
 def publisher(session, key: str):
@@ -230,12 +242,9 @@ N_REJECTS = len(GARBAGE) + 2
 
 def test_record_mode_logs_every_message_on_its_own_clock(tmp_path, spawn):
     config = mirror_config(tmp_path)
-    cfg = load_config(config)
-    keys = Keys(cfg.prefix)
     run_dir = tmp_path / "runs" / "run-0001"
     mirror = spawn(config, run_dir)
-    with open_session(cfg, "controller") as session:
-        wait_mirror_alive(session, keys)
+    with as_controller(config) as (cfg, keys, session):
         watch = RejectWatch(session, keys)
         token = session.liveliness().declare_token(keys.alive("controller"))
         time.sleep(0.3)
@@ -302,14 +311,11 @@ def test_record_mode_logs_every_message_on_its_own_clock(tmp_path, spawn):
 
 def test_sigterm_mid_stream_leaves_a_complete_recording(tmp_path, spawn):
     config = mirror_config(tmp_path)
-    cfg = load_config(config)
-    keys = Keys(cfg.prefix)
     run_dir = tmp_path / "runs" / "mid"
     mirror = spawn(config, run_dir)
     stop = threading.Event()
     sent = [0]
-    with open_session(cfg, "controller") as session:
-        wait_mirror_alive(session, keys)
+    with as_controller(config) as (cfg, keys, session):
         pub = publisher(session, keys.pose(ROBOT))
 
         def stream():
@@ -421,12 +427,9 @@ def test_messages_wrong_only_in_time_are_refused_counted_and_never_recorded(tmp_
     pose's capture time: far-past and future ones are counted as stale/future, and the recording's
     timelines hold only times within the window of when they were sent."""
     config = write_config(tmp_path)
-    cfg = load_config(config)
-    keys = Keys(cfg.prefix)
     run_dir = tmp_path / "runs" / "run-time"
     mirror = spawn(config, run_dir)
-    with open_session(cfg, "controller") as session:
-        wait_mirror_alive(session, keys)
+    with as_controller(config) as (cfg, keys, session):
         pubs = {
             k: publisher(session, key)
             for k, key in (
