@@ -18,28 +18,12 @@ from hypothesis import strategies as st
 from adp_service.mocap import natnet as nn
 
 
-def i16(*v):
-    return struct.pack(f"<{len(v)}h", *v)
+def _packer(code: str):
+    """``pack(*v)``: the values ``v`` little-endian, each as struct ``code``."""
+    return lambda *v: struct.pack(f"<{len(v)}{code}", *v)
 
 
-def i32(*v):
-    return struct.pack(f"<{len(v)}i", *v)
-
-
-def u32(*v):
-    return struct.pack(f"<{len(v)}I", *v)
-
-
-def u64(*v):
-    return struct.pack(f"<{len(v)}Q", *v)
-
-
-def f32(*v):
-    return struct.pack(f"<{len(v)}f", *v)
-
-
-def f64(*v):
-    return struct.pack(f"<{len(v)}d", *v)
+i16, i32, u32, u64, f32, f64 = (_packer(code) for code in "hiIQfd")
 
 
 def cstr(s: str) -> bytes:
