@@ -564,6 +564,22 @@ def run_controller(nodes: Nodes, config: Path, duration: float = 15.0) -> dict:
     return json.loads((nodes.run_dir / "controller-stats.json").read_text())
 
 
+def settle_through_the_bridge(nodes: Nodes, config: Path) -> dict:
+    """The bridge started on ``config`` (its robot's stand-in already up), then the real controller
+    for 15 s of trajectory: asserts the robot settled (settle < 12 s, final error < 5 cm) and
+    returns the bridge's link stats."""
+    run_dir = nodes.run_dir
+    nodes.start("bridge", config)
+    wait_for(lambda: any(e["kind"] == "start" for e in events_of(run_dir)), 20,
+             "the bridge's start")
+    stats = run_controller(nodes, config, 15.0)
+    assert nodes.stop("bridge") == 0, nodes.output("bridge")
+    s = stats["robots"][ROBOT]
+    assert s["settle_s"] is not None and s["settle_s"] < 12, s
+    assert s["final_err"] < 0.05
+    return json.loads((run_dir / "bridge-stats.json").read_text())["robots"][ROBOT]["link"]
+
+
 def rate(samples, value):
     """Least-squares slope of value(pose) over capture time."""
     t = [p.capture_time for p in samples]

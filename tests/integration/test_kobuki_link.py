@@ -13,8 +13,8 @@ import pytest
 from adp_service.config import load_config
 from adp_service.transport import open_session
 
-from .labkit import (LINK_TESTS, ROBOT, Driver, events_of, free_ports, rate, run_controller,
-                     run_module, wait_for, write_config)
+from .labkit import (LINK_TESTS, ROBOT, Driver, events_of, free_ports, rate, run_module,
+                     settle_through_the_bridge, wait_for, write_config)
 
 
 # tests --------------------------------------------------------------------------------------------
@@ -93,17 +93,8 @@ def test_controller_settles_through_the_kobuki_link(tmp_path, nodes):
     (emu_port,) = free_ports(1)
     config = write_config(tmp_path, link=f'{{ kind = "kobuki", tcp = "127.0.0.1:{emu_port}" }}',
                           **LINK_TESTS)
-    run_dir = nodes.run_dir
     nodes.spawn("emulator", "sim_robot.kobuki_emulator", "--tcp", f"127.0.0.1:{emu_port}",
                 "--config", str(config))
     nodes.wait_output("emulator", "listening on tcp")
-    nodes.start("bridge", config)
-    wait_for(lambda: any(e["kind"] == "start" for e in events_of(run_dir)), 20,
-             "the bridge's start")
-    stats = run_controller(nodes, config, 15.0)
-    assert nodes.stop("bridge") == 0, nodes.output("bridge")
-    s = stats["robots"][ROBOT]
-    assert s["settle_s"] is not None and s["settle_s"] < 12, s
-    assert s["final_err"] < 0.05
-    link = json.loads((run_dir / "bridge-stats.json").read_text())["robots"][ROBOT]["link"]
+    link = settle_through_the_bridge(nodes, config)
     assert link["acked"] > 500 and link["loss"] < 0.05

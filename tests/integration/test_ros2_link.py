@@ -16,8 +16,8 @@ from adp_service.config import load_config
 from adp_service.transport import open_session
 from robot_bridge.links.ros2 import codec as ros2
 
-from .labkit import (LINK_TESTS, ROBOT, Driver, events_of, rate, run_controller, wait_for,
-                     write_config)
+from .labkit import (LINK_TESTS, ROBOT, Driver, events_of, rate, settle_through_the_bridge,
+                     wait_for, write_config)
 
 
 @pytest.fixture(params=["bridge", "rmw_zenoh"])
@@ -180,16 +180,7 @@ def test_the_peer_refuses_truncated_twists_and_rmw_samples_without_attachment(tm
 
 def test_controller_settles_through_the_ros2_link(tmp_path, nodes):
     config = write_config(tmp_path, link='{ kind = "ros2", namespace = "/bot1" }', **LINK_TESTS)
-    run_dir = nodes.run_dir
     nodes.spawn("peer", "sim_robot.ros2_peer", "--config", str(config))
     nodes.wait_output("peer", "ros2-peer:")
-    nodes.start("bridge", config)
-    wait_for(lambda: any(e["kind"] == "start" for e in events_of(run_dir)), 20,
-             "the bridge's start")
-    stats = run_controller(nodes, config, 15.0)
-    assert nodes.stop("bridge") == 0, nodes.output("bridge")
-    s = stats["robots"][ROBOT]
-    assert s["settle_s"] is not None and s["settle_s"] < 12, s
-    assert s["final_err"] < 0.05
-    link = json.loads((run_dir / "bridge-stats.json").read_text())["robots"][ROBOT]["link"]
+    link = settle_through_the_bridge(nodes, config)
     assert link["sent"] > 500 and link["acked"] > 300
