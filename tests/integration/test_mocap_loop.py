@@ -89,6 +89,15 @@ def assert_rejects(mocap: dict) -> None:
     assert set(others) <= {"order"} and sum(others.values()) <= 3, rejected
 
 
+def assert_loop_closed(ctl: dict, mocap: dict, kind: str, up_axis: str) -> None:
+    """The controller settled on the poses of a mocap node of ``kind`` (axes ``up_axis`` up), which
+    refused every injected packet (:func:`assert_rejects`)."""
+    r = ctl["robots"]["qbot1"]
+    assert r["settle_s"] is not None and r["final_err"] < 0.05, r
+    assert mocap["kind"] == kind and mocap["up_axis"] == up_axis
+    assert_rejects(mocap)
+
+
 def _frame_header(n: int) -> bytes:
     return struct.pack("<HH", 7, n)
 
@@ -124,10 +133,7 @@ def test_loop_closes_through_natnet_multicast(tmp_path):
         return counts
 
     ctl, mocap = run_loop(tmp_path, "natnet", "natnet_emulator", inject)
-    r = ctl["robots"]["qbot1"]
-    assert r["settle_s"] is not None and r["final_err"] < 0.05, r
-    assert mocap["kind"] == "natnet" and mocap["up_axis"] == "y"
-    assert_rejects(mocap)
+    assert_loop_closed(ctl, mocap, "natnet", "y")
     assert mocap["bodies_published"] > 100 * DURATION and mocap["untracked_skipped"] == 0
     src = mocap["source"]
     assert src["natnet_version"] == "4.1.0.0" and src["time_mode"] == "mid_exposure" and src["clock_resets"] == 0
@@ -153,9 +159,6 @@ def test_loop_closes_through_ros2_posestamped(tmp_path):
         return counts
 
     ctl, mocap = run_loop(tmp_path, "ros2", "ros2_pose_emulator", inject)
-    r = ctl["robots"]["qbot1"]
-    assert r["settle_s"] is not None and r["final_err"] < 0.05, r
-    assert mocap["kind"] == "ros2" and mocap["up_axis"] == "z"
-    assert_rejects(mocap)
+    assert_loop_closed(ctl, mocap, "ros2", "z")
     assert mocap["bodies_published"] > 100 * DURATION
     assert mocap["counters"]["vrpn_client_node/qbot1/pose"]["rejected"] == sum(mocap["_injected"].values())
