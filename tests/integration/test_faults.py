@@ -542,12 +542,17 @@ def test_corrupt_and_foreign_checkpoints_are_refused_and_the_robots_track(crash_
            robots=figures)
 
 
-def test_bridge_sigkill_robot_stops_itself_and_the_restarted_bridge_takes_over(crash_lab):
+@pytest.fixture
+def bridge_killed(crash_lab):
+    """``(observations, the bridge_kill phase, events)`` of the crash lab, whose bridge was
+    SIGKILLed and restarted, its run ended (the test fails if a phase did not run)."""
+    need(crash_lab, "start", "bridge_kill", "sigterm")
+    return crash_lab, crash_lab["bridge_kill"], crash_lab["events"]
+
+
+def test_bridge_sigkill_robot_stops_itself_and_the_restarted_bridge_takes_over(bridge_killed):
     """Fault: SIGKILL to the bridge; the robot's own watchdog must stop it, the launcher restarts the bridge."""
-    o = crash_lab
-    need(o, "start", "bridge_kill", "sigterm")
-    k = o["bridge_kill"]
-    ev = o["events"]
+    o, k, ev = bridge_killed
     sim = read_json(o["run"] / "sim-stats.json")
     figures = {}
     for r in ROBOTS:
@@ -569,12 +574,9 @@ def test_bridge_sigkill_robot_stops_itself_and_the_restarted_bridge_takes_over(c
            robots=figures)
 
 
-def test_peers_notice_the_bridge_leave_and_come_back_and_nobody_else_restarts(crash_lab):
+def test_peers_notice_the_bridge_leave_and_come_back_and_nobody_else_restarts(bridge_killed):
     """Fault: a Zenoh peer (the bridge) goes away and comes back; the others see it through liveliness."""
-    o = crash_lab
-    need(o, "start", "bridge_kill", "sigterm")
-    k = o["bridge_kill"]
-    ev = o["events"]
+    o, k, ev = bridge_killed
     assert k["pids_after"] == {n: k["pids_before"][n] for n in ("controller", "sim", "mirror")}
     s = read_json(o["run"] / "summary.json")
     assert s["restarts"] == {"mirror": 0, "sim": 0, "bridge": 1, "controller": 1}, s["restarts"]
