@@ -267,6 +267,17 @@ class Watcher:
 # --- additions for the fault-injection and fuzz suites (test_faults.py, test_fuzz.py) ---------------
 
 
+def launch_watched(tmp: Path, duration: float, **config) -> tuple[Path, Lab, Watcher]:
+    """The lab launched for ``duration`` s on ``write_config(tmp, **config)`` with run dir
+    ``tmp/run``, and a :class:`Watcher` on it retrying every 100 ms: ``(run dir, lab, watcher)``.
+    The caller closes both, the watcher first."""
+    run = tmp / "run"
+    run.mkdir(parents=True)
+    cfg = write_config(tmp, **config)
+    lab = Lab(cfg, run, duration=duration)
+    return run, lab, Watcher(cfg, retry_ms=100)
+
+
 def report(name: str, **figures) -> dict:
     """Print one measured figure set as ``RELIABILITY {json}`` (see it with ``pytest -s``) and, when the
     environment names a file in ``ADP_RELIABILITY_JSON``, append it there as one JSON line."""

@@ -51,10 +51,10 @@ from adp_service.messages import (
 )
 
 from .labkit import (
-    Lab,
     Nodes,
     Watcher,
     events_of,
+    launch_watched,
     read_json,
     record,
     report,
@@ -279,12 +279,7 @@ class Injector:
 
 @pytest.fixture(scope="module")
 def fuzz_lab(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("fuzz")
-    run = tmp / "run"
-    run.mkdir()
-    cfg = write_config(tmp)
-    lab = Lab(cfg, run, duration=FUZZ_DURATION)
-    w = Watcher(cfg, retry_ms=100)
+    run, lab, w = launch_watched(tmp_path_factory.mktemp("fuzz"), FUZZ_DURATION)
     cmds = record(w, f"{PREFIX}/robots/{ROBOT}/wheels/cmd", WheelCommand)
     try:
         w.wait_for_poses(120, timeout=30)
@@ -556,11 +551,7 @@ def test_a_pose_captured_in_the_future_is_rejected_and_tracking_goes_on(tmp_path
     it (counted), keep the trajectory clock where it was, and keep driving
     the robot to the end of the trajectory.
     """
-    run = tmp_path / "run"
-    run.mkdir()
-    cfg = write_config(tmp_path)
-    lab = Lab(cfg, run, duration=ATTACK_DURATION)
-    w = Watcher(cfg, retry_ms=100)
+    run, lab, w = launch_watched(tmp_path, ATTACK_DURATION)
     states = record(w, f"{PREFIX}/robots/{ROBOT}/state", ControllerState)
     poses = record(w, _pose_key(), Pose)
     try:

@@ -16,7 +16,7 @@ import msgspec
 
 from adp_service.messages import SCHEMA_VERSION, Pose, encode
 
-from .labkit import Lab, Watcher, read_json, report, write_config
+from .labkit import launch_watched, read_json, report
 
 ROBOT = "qbot1"
 PREFIX = "e2e"
@@ -26,11 +26,7 @@ DURATION = 12.0  # s of trajectory per run
 
 def _run_lab(tmp, attack: bool) -> dict:
     """One launcher run; with ``attack``, the future-stamped burst from the test's peer."""
-    run = tmp / "run"
-    run.mkdir(parents=True)
-    cfg = write_config(tmp, mirror="off")
-    lab = Lab(cfg, run, duration=DURATION)
-    w = Watcher(cfg, retry_ms=100)
+    run, lab, w = launch_watched(tmp, DURATION, mirror="off")
     sent = [0]
     stop = threading.Event()
     latest: list[Pose] = []
@@ -125,11 +121,7 @@ NODES = ("controller", "bridge", "sim", "mirror")
 def test_a_flood_of_new_keys_leaves_memory_and_files_within_fixed_bounds(tmp_path):
     from adp_service.messages import Event
 
-    run = tmp_path / "run"
-    run.mkdir()
-    cfg = write_config(tmp_path)  # the mirror records
-    lab = Lab(cfg, run, duration=DURATION)
-    w = Watcher(cfg, retry_ms=100)
+    run, lab, w = launch_watched(tmp_path, DURATION)  # the mirror records
     try:
         w.wait_for_node("mirror")
         w.wait_for_node("controller")
