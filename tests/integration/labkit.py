@@ -267,6 +267,17 @@ class Watcher:
 # --- additions for the fault-injection and fuzz suites (test_faults.py, test_fuzz.py) ---------------
 
 
+def launch_watched(tmp: Path, duration: float, **config) -> tuple[Path, Lab, Watcher]:
+    """The lab launched for ``duration`` s on ``write_config(tmp, **config)`` with run dir
+    ``tmp/run``, and a :class:`Watcher` on it retrying every 100 ms: ``(run dir, lab, watcher)``.
+    The caller closes both, the watcher first."""
+    run = tmp / "run"
+    run.mkdir(parents=True)
+    cfg = write_config(tmp, **config)
+    lab = Lab(cfg, run, duration=duration)
+    return run, lab, Watcher(cfg, retry_ms=100)
+
+
 def report(name: str, **figures) -> dict:
     """Print one measured figure set as ``RELIABILITY {json}`` (see it with ``pytest -s``) and, when the
     environment names a file in ``ADP_RELIABILITY_JSON``, append it there as one JSON line."""
@@ -562,6 +573,22 @@ def run_controller(nodes: Nodes, config: Path, duration: float = 15.0) -> dict:
     rc = p.wait(duration + 40)
     assert rc == 0, nodes.output("controller")
     return json.loads((nodes.run_dir / "controller-stats.json").read_text())
+
+
+def settle_through_the_bridge(nodes: Nodes, config: Path) -> dict:
+    """The bridge started on ``config`` (its robot's stand-in already up), then the real controller
+    for 15 s of trajectory: asserts the robot settled (settle < 12 s, final error < 5 cm) and
+    returns the bridge's link stats."""
+    run_dir = nodes.run_dir
+    nodes.start("bridge", config)
+    wait_for(lambda: any(e["kind"] == "start" for e in events_of(run_dir)), 20,
+             "the bridge's start")
+    stats = run_controller(nodes, config, 15.0)
+    assert nodes.stop("bridge") == 0, nodes.output("bridge")
+    s = stats["robots"][ROBOT]
+    assert s["settle_s"] is not None and s["settle_s"] < 12, s
+    assert s["final_err"] < 0.05
+    return json.loads((run_dir / "bridge-stats.json").read_text())["robots"][ROBOT]["link"]
 
 
 def rate(samples, value):
