@@ -172,12 +172,12 @@ def test_a_flood_of_new_keys_leaves_memory_and_files_within_fixed_bounds(tmp_pat
         time.sleep(1.5)  # let the mirror's queue drain
         after = {n: _rss_mb(p) for n, p in pids.items()}
         rc = lab.wait(DURATION + 60)
+        summary_lines = lab.output().count("\n")  # what the launcher printed, summary included
     finally:
         w.close()
         lab.close()
     files = {f.name: f.stat().st_size for f in run.rglob("*") if f.is_file()}
     mstats = read_json(run / "mirror-stats.json")
-    summary_lines = (tmp_path / "launcher.out").read_text().count("\n")
     report(
         "new_key_flood",
         keys_sent=sent,
