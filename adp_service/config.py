@@ -65,7 +65,7 @@ class _Base(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=Tru
 
 
 def _port_of(address: str) -> int:
-    """The port number at the end of an endpoint or ``host:port`` string (the patterns ensure digits)."""
+    """The port at the end of an endpoint or ``host:port`` string (the patterns ensure digits)."""
     return int(address.rsplit(":", 1)[1])
 
 
@@ -120,7 +120,8 @@ class ZenohConfig(_Base):
             "`{node}`: the node's name")] = None
     open_peer: Annotated[bool, _m(
         "", "allow a peer endpoint on a non-loopback address: anyone on that network can then "
-            "join the mesh and put poses and commands (docs/security.md); every node warns at start")
+            "join the mesh and put poses and commands (docs/security.md); every node warns at "
+            "start")
     ] = False
 
     def __post_init__(self):
@@ -574,7 +575,8 @@ def config_reference() -> str:
         ("[bridge]", BridgeConfig),
         ("[sim]", SimConfig), ("[mirror]", MirrorConfig), ("[mocap]", MocapConfig), ("[agent]", AgentConfig),
         ("[[robots]]", RobotConfig), ('[robots.link] kind = "udp"', UdpLinkConfig),
-        ('[robots.link] kind = "kobuki"', KobukiLinkConfig), ('[robots.link] kind = "ros2"', Ros2LinkConfig),
+        ('[robots.link] kind = "kobuki"', KobukiLinkConfig),
+        ('[robots.link] kind = "ros2"', Ros2LinkConfig),
         ("[robots.limits]", Limits), ("[robots.drive]", DiffDrive),
     ]
     out = ["# Configuration reference", "",

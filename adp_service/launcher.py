@@ -80,7 +80,7 @@ def _check_port_free(host: str, port: int, kind: int, what: str) -> None:
         s.bind((host, port))
     except OSError as e:
         raise LaunchError(f"{what}: {host}:{port} is not available ({e.strerror})") from None
-    except OverflowError:  # the config refuses such ports; this keeps the check one line whatever its caller
+    except OverflowError:  # the config refuses such ports; one line here too, whatever the caller
         raise LaunchError(f"{what}: port {port} is not in 1..65535") from None
     finally:
         s.close()
@@ -234,8 +234,9 @@ def _supervise(cfg: Config, nodes: list[str], children: dict, rd: Path, log: Eve
           f"{cfg.controller.trajectory} for {traj:g} s", flush=True)
     for n, ep in cfg.zenoh.open_endpoints().items():
         if n in nodes:
-            text = (f"{n} listens on {ep} (zenoh.open_peer = true): anyone on that network can join "
-                    "and put poses and commands; the lab's default is the secure router (docs/security.md)")
+            text = (f"{n} listens on {ep} (zenoh.open_peer = true): anyone on that network can "
+                    "join and put poses and commands; the lab's default is the secure router "
+                    "(docs/security.md)")
             print(f"adp-service: warning: {text}", file=sys.stderr, flush=True)
             log.log("open_peer", text, level="warn")
     code = 0

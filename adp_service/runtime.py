@@ -38,8 +38,8 @@ from typing import Callable
 from .messages import SCHEMA_VERSION, Event, encode
 
 __all__ = ["stop_on_signals", "EventLog", "Counters", "write_json_atomic", "NO_ROBOT", "event_publisher", "RejectLog",
-           "spawn", "Stop", "STOP_SIGNALS", "PARENT_FD_ENV", "watch_parent", "new_run_dir", "run_cli",
-           "Node"]
+           "spawn", "Stop", "STOP_SIGNALS", "PARENT_FD_ENV", "watch_parent", "new_run_dir",
+           "run_cli", "Node"]
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 """Signals that stop a node or the launcher cleanly (robots stopped, stats written, exit 0)."""
@@ -313,10 +313,10 @@ def new_run_dir(base: str | Path, node: str) -> Path:
     raise AssertionError("unreachable")
 
 
-def run_cli(prog: str, node: str, description: str, runner: Callable[..., int], argv: list[str] | None, *,
-            add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+def run_cli(prog: str, node: str, description: str, runner: Callable[..., int],
+            argv: list[str] | None, *, add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
             errors: tuple[type[BaseException], ...] = (), run_dir_required: bool = False) -> int:
-    """The command-line entry of a node: parse, install the stops, call the runner, map errors to exit 2.
+    """The command-line entry of a node: parse, install the stops, run, map errors to exit 2.
 
     Parses ``--config`` and ``--run-dir`` (plus what ``add_arguments`` adds),
     installs :func:`stop_on_signals` and :func:`watch_parent`, and calls
@@ -337,7 +337,8 @@ def run_cli(prog: str, node: str, description: str, runner: Callable[..., int], 
     else:
         p.add_argument("--run-dir", metavar="DIR",
                        help="run folder for keys/, events.jsonl and the stats file "
-                            f"(default: a new {{run_dir}}/<time>-{node} folder, run_dir from the config; "
+                            f"(default: a new {{run_dir}}/<time>-{node} folder, run_dir from the "
+                            "config; "
                             "it holds no keys, so each robot then needs robots.link.key_file)")
     if add_arguments is not None:
         add_arguments(p)
@@ -367,7 +368,7 @@ def run_cli(prog: str, node: str, description: str, runner: Callable[..., int], 
 
 
 class Node:
-    """The shell of one node process: what every node repeats, so that its body only does its own work.
+    """The shell of one node process: what every node repeats, so its body does only its own work.
 
     Use it as a context manager around the node's body::
 
@@ -379,7 +380,7 @@ class Node:
                 node.spawn("link-qbot1", channel.service, node.halt)
                 node.log.log("start", "bridge up: ...")
                 try:
-                    node.wait()                       # until SIGINT/SIGTERM/SIGHUP, launcher gone, fault
+                    node.wait()                       # SIGINT/SIGTERM/SIGHUP, launcher gone, fault
                 finally:
                     node.join()                       # halt set, workers joined
                     ...stop the robots...
@@ -448,7 +449,7 @@ class Node:
         self._stack.callback(fn, *args)
 
     def enter(self, cm):
-        """Enter the context manager ``cm`` now and exit it on the way out (like :meth:`on_close`)."""
+        """Enter the context manager ``cm`` now; exit it on the way out (as :meth:`on_close`)."""
         return self._stack.enter_context(cm)
 
     def open_session(self, token: bool = True):
@@ -470,14 +471,14 @@ class Node:
         self.log.publish = None  # the session closes next
 
     def spawn(self, name: str, target: Callable, *args) -> threading.Thread:
-        """Start a worker thread running ``target(*args)``; an exception in it sets ``fault`` and ``stop``."""
+        """Start a worker thread running ``target(*args)``; an exception sets ``fault`` and ``stop``."""
         t = spawn(name, target, self.log, self.fault, self.stop, *args)
         self.threads.append(t)
         return t
 
     def wait(self, period: float = 0.2, until: Callable[[], bool] | None = None,
              every: Callable[[], None] | None = None) -> str:
-        """Block until ``stop`` is set or ``until()`` is true, calling ``every()`` each ``period`` s.
+        """Block until ``stop`` is set or ``until()`` is true, calling ``every()`` every ``period``.
 
         Returns why it returned (``stop.why``, ``"stop"`` without one, or ``"until"``) and logs
         a ``stopping`` event naming it.
@@ -505,9 +506,10 @@ class Node:
         return f"{self.name}-stats.json"
 
     def write_stats(self, **fields) -> dict:
-        """Write ``{run_dir}/{name}-stats.json`` atomically: node, times, exit, counters and ``fields``."""
+        """Write ``{run_dir}/{name}-stats.json`` atomically: node, times, exit, counters, ``fields``."""
         stats = {"node": self.name, "started": self.started, "stopped": time.time(),
-                 "exit": "fault" if self.fault.is_set() else "ok", "counters": self.counters.snapshot()}
+                 "exit": "fault" if self.fault.is_set() else "ok",
+                 "counters": self.counters.snapshot()}
         stats.update(fields)
         write_json_atomic(self.run_dir / self.stats_file, stats)
         return stats
@@ -518,7 +520,7 @@ class Node:
         return 1 if self.fault.is_set() else 0
 
     def close(self) -> None:
-        """Undo the set-up in reverse order (token, event mirror, session, on_close callbacks, log)."""
+        """Undo the set-up in reverse order (token, event mirror, session, on_close calls, log)."""
         self.halt.set()
         self._stack.close()
 

@@ -41,7 +41,8 @@ from adp_service.config import Config, ConfigError, RobotConfig, load_config
 from .link import Command, LinkError, SequenceCounter, decode_reply, encode_command, resolve_key
 from .meter import LinkMeter
 
-__all__ = ["Health", "check_secrets", "check_udp", "check_kobuki", "check_ros2", "run_check", "main"]
+__all__ = ["Health", "check_secrets", "check_udp", "check_kobuki", "check_ros2", "run_check",
+           "main"]
 
 
 class Health(NamedTuple):
@@ -230,7 +231,9 @@ MKSECRETS = "deploy/zenoh/mksecrets.sh"
 
 
 def check_secrets(cfg: Config) -> Health | None:
-    """Do the Zenoh files the lab's nodes load exist, and the certificates they name? None without any.
+    """Do the Zenoh files the lab's nodes load exist, and the certificates they name?
+
+    None when the config names no such file.
 
     ``zenoh.config_file`` (with ``{node}``) names one client file per node the
     launcher starts (:func:`adp_service.launcher.lab_nodes`); each must exist,
@@ -246,8 +249,8 @@ def check_secrets(cfg: Config) -> Health | None:
     files = {n: node_config_file(cfg, n) for n in nodes}
     missing = [f for f in files.values() if not Path(f).is_file()]
     if missing:
-        return Health(False, [f"zenoh: secrets missing: {', '.join(missing)}; make them with {MKSECRETS} "
-                              "(docs/security.md)"])
+        return Health(False, [f"zenoh: secrets missing: {', '.join(missing)}; make them with "
+                              f"{MKSECRETS} (docs/security.md)"])
     for n in nodes:
         try:
             zenoh_config(cfg, n)
@@ -255,8 +258,9 @@ def check_secrets(cfg: Config) -> Health | None:
             return Health(False, [f"zenoh: {e}; {MKSECRETS} makes what is missing"])
     folder = Path(cfg.zenoh.config_file).parent
     router = [f for f in ("server.pem", "server.key", "users.txt") if (folder / f).is_file()]
-    return Health(True, [f"zenoh: secrets present: {', '.join(files.values())} and the files they name; "
-                         f"router files in {folder}: {', '.join(router) or 'none (the router runs elsewhere?)'}"])
+    found = ", ".join(router) or "none (the router runs elsewhere?)"
+    return Health(True, [f"zenoh: secrets present: {', '.join(files.values())} and the files they "
+                         f"name; router files in {folder}: {found}"])
 
 
 def run_check(cfg: Config, run_dir: Path | None, duration: float = 1.0, out=sys.stdout, err=sys.stderr) -> int:
@@ -274,8 +278,8 @@ def run_check(cfg: Config, run_dir: Path | None, duration: float = 1.0, out=sys.
         for line in secrets.lines:
             print(line, file=out if secrets.ok else err, flush=True)
     for n, ep in cfg.zenoh.open_endpoints().items():
-        print(f"zenoh: warning: {n} listens on {ep} (open_peer = true): anyone on that network can put "
-              "poses and commands", file=err, flush=True)
+        print(f"zenoh: warning: {n} listens on {ep} (open_peer = true): anyone on that network "
+              "can put poses and commands", file=err, flush=True)
     keys = {}
     for r in cfg.robots:
         if r.link.kind == "udp":
@@ -287,7 +291,7 @@ def run_check(cfg: Config, run_dir: Path | None, duration: float = 1.0, out=sys.
     if any(r.link.kind == "ros2" for r in cfg.robots):
         from adp_service.transport import open_session
 
-        # a client uses the bridge's credentials (check runs before the bridge); a peer only connects
+        # a client uses the bridge's credentials (check runs before the bridge); a peer connects
         session = open_session(cfg, "bridge" if cfg.zenoh.mode == "client" else "check")
     healthy = 0
     try:
@@ -316,9 +320,10 @@ def main(argv: list[str] | None = None) -> int:
         "Look at every robot's link before driving, moving nothing: udp robots get stop frames only (replies, "
         "RTT, authentication, odometry), kobuki robots zero speed only (feedback rate, battery, bumper/cliff/"
         "wheel-drop flags, encoders), ros2 robots nothing at all (a subscriber on the command key, odometry). "
-        "With zenoh.config_file set (the secure router), first whether every node's client file and the "
-        "certificates it names exist (made by deploy/zenoh/mksecrets.sh).  "
-        "Exit 0 when every robot is healthy and the secrets exist; 2 with the fault in one line otherwise.  Run it before starting "
+        "With zenoh.config_file set (the secure router), first whether every node's client file "
+        "and the certificates it names exist (made by deploy/zenoh/mksecrets.sh).  "
+        "Exit 0 when every robot is healthy and the secrets exist; 2 with the fault in one line "
+        "otherwise.  Run it before starting "
         "the bridge: a udp robot would refuse a running bridge's frames afterwards."))
     p.add_argument("--config", metavar="FILE", required=True, help="lab config TOML")
     p.add_argument("--run-dir", metavar="DIR", help="folder holding keys/{id}.key for udp robots without key_file")

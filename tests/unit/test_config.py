@@ -95,8 +95,8 @@ def test_every_config_field_has_a_description_and_numbers_a_unit():
     from adp_service import config as c
 
     for cls in (c.Config, c.ZenohConfig, c.ControllerConfig, c.BridgeConfig, c.SimConfig,
-                c.MirrorConfig, c.MocapConfig, c.AgentConfig, c.RobotConfig, c.UdpLinkConfig, c.KobukiLinkConfig,
-                c.Ros2LinkConfig):
+                c.MirrorConfig, c.MocapConfig, c.AgentConfig, c.RobotConfig, c.UdpLinkConfig,
+                c.KobukiLinkConfig, c.Ros2LinkConfig):
         for name, t in typing.get_type_hints(cls, include_extras=True).items():
             if name == "kind" or (isinstance(t, type) and issubclass(t, c.msgspec.Struct)):
                 continue
@@ -120,8 +120,8 @@ def test_lab_configs_default_to_the_secure_router(name):
 
 def test_open_peer_endpoints_are_opt_in():
     wide = b'[zenoh]\nendpoints = { controller = "tcp/0.0.0.0:7447" }\n'
-    with pytest.raises(ConfigError, match=r"controller listens on tcp/0.0.0.0:7447, open to the network.*"
-                                          r"open_peer = true"):
+    with pytest.raises(ConfigError, match=r"controller listens on tcp/0.0.0.0:7447, open to the "
+                                          r"network.*open_peer = true"):
         decode_config(wide, "x.toml")
     for host in ("192.0.2.1", "[::]", "labhost"):  # a name is not resolved: it counts as open
         with pytest.raises(ConfigError, match="open_peer"):
@@ -131,5 +131,6 @@ def test_open_peer_endpoints_are_opt_in():
     for host in ("127.0.0.1", "127.0.0.2", "localhost", "[::1]"):
         cfg = decode_config(f'[zenoh]\nendpoints = {{ bridge = "tcp/{host}:7448" }}\n'.encode())
         assert cfg.zenoh.open_endpoints() == {}
-    client = decode_config(b'[zenoh]\nmode = "client"\nendpoints = { controller = "tcp/0.0.0.0:7447" }\n')
+    client = decode_config(b'[zenoh]\nmode = "client"\n'
+                           b'endpoints = { controller = "tcp/0.0.0.0:7447" }\n')
     assert client.zenoh.open_endpoints() == {}  # a client listens on nothing

@@ -1,4 +1,5 @@
-"""Bad configs through the real ``adp-service`` command: one line, exit 2, the field named, nothing made."""
+"""Bad configs through the real ``adp-service`` command: one line, exit 2, the field named,
+nothing made."""
 
 import subprocess
 import sys
@@ -11,8 +12,8 @@ def run_lab(tmp_path: Path, toml: str) -> subprocess.CompletedProcess:
     """Run ``adp-service --config`` on ``toml`` (with run_dir under tmp_path) in a subprocess."""
     cfg = tmp_path / "lab.toml"
     cfg.write_text(f'run_dir = "{tmp_path / "runs"}"\n' + toml)
-    return subprocess.run([sys.executable, "-m", "adp_service.cli", "--config", str(cfg), "--duration", "1"],
-                          capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    argv = [sys.executable, "-m", "adp_service.cli", "--config", str(cfg), "--duration", "1"]
+    return subprocess.run(argv, capture_output=True, text=True, timeout=60, cwd=tmp_path)
 
 
 def assert_one_line(r: subprocess.CompletedProcess, tmp_path: Path, *needles: str) -> str:
@@ -33,7 +34,8 @@ def test_endpoint_port_out_of_range(tmp_path, field, value):
 
 
 def test_link_tcp_port_out_of_range(tmp_path):
-    r = run_lab(tmp_path, '[[robots]]\nid = "k1"\nlink = { kind = "kobuki", tcp = "127.0.0.1:70000" }\n')
+    r = run_lab(tmp_path,
+                '[[robots]]\nid = "k1"\nlink = { kind = "kobuki", tcp = "127.0.0.1:70000" }\n')
     assert_one_line(r, tmp_path, "tcp: port 70000", "$.robots[0].link")
 
 
@@ -112,4 +114,5 @@ def test_link_field_of_another_kind_refused(tmp_path, link, needle):
 
 def test_open_peer_endpoint_needs_the_explicit_field(tmp_path):
     r = run_lab(tmp_path, '[zenoh]\nendpoints = { controller = "tcp/0.0.0.0:7447" }\n')
-    assert_one_line(r, tmp_path, "controller listens on tcp/0.0.0.0:7447", "open_peer = true", "$.zenoh")
+    assert_one_line(r, tmp_path, "controller listens on tcp/0.0.0.0:7447", "open_peer = true",
+                    "$.zenoh")

@@ -1,4 +1,4 @@
-"""Shared node pieces (adp_service.runtime): angle wrapping, throttled reject logging, run folders."""
+"""Shared node pieces (adp_service.runtime): angle wrap, throttled reject logs, run folders."""
 
 from __future__ import annotations
 
