@@ -351,6 +351,22 @@ def cmd_run(a) -> int:
         return run_lab(cfg, config_path=a.config, duration=a.duration, summary_path=summary_path, run_dir=a.run_dir)
     except LaunchError as e:
         raise UsageError(str(e)) from None
+    finally:
+        _ignore_stop_signals()
+
+
+def _ignore_stop_signals() -> None:
+    """The run is over: a late Ctrl-C (or SIGTERM, SIGHUP) must not change the exit code.
+
+    Python's own handlers would not do: at finalization CPython puts back the default action
+    (death by the signal, exit -2) for every signal with a Python handler, but leaves SIG_IGN.
+    """
+    import signal
+
+    from .runtime import STOP_SIGNALS
+
+    for s in STOP_SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
 
 
 def main(argv=None) -> int:

@@ -357,6 +357,11 @@ def run_cli(prog: str, node: str, description: str, runner: Callable[..., int],
     except (ConfigError, TransportError, OSError, *errors) as e:
         print(f"{prog}: error: {e}", file=sys.stderr, flush=True)
         return 2
+    finally:
+        # Stopped and written: a late signal must not kill the process during Python's teardown
+        # (which puts back the default action of every signal with a Python handler, not SIG_IGN).
+        for s in STOP_SIGNALS:
+            signal.signal(s, signal.SIG_IGN)
     if getattr(stop, "why", None) == "launcher gone":
         # Everything is written (stats, fsynced events, the recording closed) and nobody waits for
         # this process: skip the interpreter's teardown (0.2-0.6 s with rerun and numpy loaded,

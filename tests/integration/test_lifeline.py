@@ -3,8 +3,8 @@
 * SIGKILL to the launcher: every node sees its lifeline pipe close, stops its robot, writes its
   stats and exits; none is left after 1 s.
 * SIGHUP to the launcher is a stop like SIGTERM: ordered, summary printed, exit 0.
-* Ctrl-C twice, as a terminal sends it (SIGINT to the whole process group, twice): exit 0 with
-  the whole summary.
+* Ctrl-C twice, as a terminal sends it (SIGINT to the whole process group): the second during
+  the stop, or held down from the summary to the launcher's exit: exit 0 with the whole summary.
 """
 
 from __future__ import annotations
@@ -121,11 +121,17 @@ def test_double_ctrl_c_exits_0_with_the_whole_summary(tmp_path, second):
         os.killpg(lab.proc.pid, signal.SIGINT)  # a terminal's Ctrl-C: the whole foreground group
         if second == "during the stop":
             time.sleep(0.15)
-        else:  # the nodes stopped on the first one, the launcher is printing or has printed
-            deadline = time.time() + 20
+            os.killpg(lab.proc.pid, signal.SIGINT)
+        else:  # the nodes stopped on the first one; once the summary is written, Ctrl-C held
+            deadline = time.time() + 20  # down: a SIGINT every 5 ms until the launcher is gone,
             while not (lab.run_dir / "summary.json").exists() and time.time() < deadline:
+                time.sleep(0.005)  # through its printing and Python's own teardown
+            while lab.proc.poll() is None and time.time() < deadline:
+                try:
+                    os.killpg(lab.proc.pid, signal.SIGINT)
+                except ProcessLookupError:
+                    break
                 time.sleep(0.005)
-        os.killpg(lab.proc.pid, signal.SIGINT)
         assert lab.wait(30) == 0, lab.output()
         report("launcher_double_sigint", second=second, exit_s=round(time.time() - t0, 3))
         s = lab.summary()
