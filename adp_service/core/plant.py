@@ -13,9 +13,10 @@ import msgspec
 import numpy as np
 
 from .gains import Positive
+from .ops import SCALAR, Num, Ops
 
 __all__ = [
-    "Pose",
+    "Pose2D",
     "unicycle_step",
     "DiffDrive",
     "Limits",
@@ -24,15 +25,15 @@ __all__ = [
 ]
 
 
-class Pose(NamedTuple):
-    """Planar pose: x, y in metres, theta in radians (not wrapped)."""
+class Pose2D(NamedTuple):
+    """Planar pose: x, y in metres, theta in radians (not wrapped); not the ``Pose`` message."""
 
     x: float
     y: float
     theta: float
 
 
-def _sinc(a):
+def _sinc(a: Num) -> Num:
     if isinstance(a, np.ndarray):
         return np.sinc(a / math.pi)
     if abs(a) < 1e-4:
@@ -40,7 +41,7 @@ def _sinc(a):
     return math.sin(a) / a
 
 
-def unicycle_step(x, y, theta, v, w, dt):
+def unicycle_step(x: Num, y: Num, theta: Num, v: Num, w: Num, dt: Num) -> tuple[Num, Num, Num]:
     """Exact zero-order-hold step of the unicycle (1) over ``dt`` seconds.
 
     With v and w held constant the robot moves on an arc:
@@ -75,12 +76,12 @@ class DiffDrive(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only
     track_width: Positive = 0.230
     wheel_radius: Positive = 0.035
 
-    def to_wheels(self, v, w):
+    def to_wheels(self, v: Num, w: Num) -> tuple[Num, Num]:
         """Wheel speeds (left, right) in rad/s for body velocities v (m/s), w (rad/s)."""
         half = 0.5 * w * self.track_width
         return (v - half) / self.wheel_radius, (v + half) / self.wheel_radius
 
-    def from_wheels(self, w_left, w_right):
+    def from_wheels(self, w_left: Num, w_right: Num) -> tuple[Num, Num]:
         """Body velocities (v, w) for wheel speeds in rad/s."""
         r = self.wheel_radius
         return 0.5 * r * (w_right + w_left), r * (w_right - w_left) / self.track_width
@@ -111,53 +112,99 @@ class Limits(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=Tr
 
 
 class Saturated(NamedTuple):
-    """A limited command: body velocities, wheel speeds, and whether anything was cut."""
+    """A limited command: body velocities, wheel speeds, and whether anything was cut.
 
-    v: float
-    w: float
-    w_left: float
-    w_right: float
-    clipped: bool
+    Floats from a scalar call, arrays of the input's shape from ``ops=NUMPY``.
+    """
+
+    v: Num
+    w: Num
+    w_left: Num
+    w_right: Num
+    clipped: Num
 
 
-def _clip(a: float, lim: float) -> float:
-    return lim if a > lim else (-lim if a < -lim else a)
+_new = tuple.__new__  # builds a NamedTuple without its generated __new__ (faster, same object)
 
 
 def saturate(
-    v: float,
-    w: float,
+    v: Num,
+    w: Num,
     limits: Limits,
     drive: DiffDrive,
-    prev: tuple[float, float] | None = None,
+    prev: tuple[Num, Num] | None = None,
     dt: float | None = None,
+    *,
+    keep_arc: bool = False,
+    ops: Ops = SCALAR,
 ) -> Saturated:
     """Limit a body-velocity command, in the order acceleration, value, wheel speed.
 
-    Acceleration limits apply only when ``prev`` (the last command sent) and
-    ``dt`` (seconds since it) are given.  Wheel-speed saturation scales both
-    wheels by the same factor, so the commanded curvature is kept.
-    A non-finite input becomes a stop (0, 0), flagged as clipped.
+    The one limiter of the tree: the live loop, both simulators, the batch,
+    the bridge's channel and the Kobuki driver all call it.
+
+    Parameters
+    ----------
+    v, w : float, or arrays with ``ops=NUMPY``
+        The command, m/s and rad/s.
+    limits, drive : Limits, DiffDrive
+        The base's limits and geometry (the wheel speeds are reported for ``drive``).
+    prev : (v, w) or None
+        The last command sent; with ``dt`` (seconds since it) the acceleration
+        limits apply, otherwise they are skipped.
+    keep_arc : bool
+        False (default): ``v`` and ``w`` are clipped to ``v_max`` and
+        ``w_max`` each on its own.  True: both are scaled down by one factor
+        until both fit, which keeps the commanded curvature ``w / v``.
+        Wheel-speed saturation always scales both wheels by one factor.
+    ops : Ops
+        :data:`~adp_service.core.ops.SCALAR` for floats,
+        :data:`~adp_service.core.ops.NUMPY` for arrays (element-wise).
+
+    A non-finite entry becomes a stop (0, 0), flagged as clipped, whatever
+    ``prev`` was.
     """
-    if not (math.isfinite(v) and math.isfinite(w)):
-        return Saturated(0.0, 0.0, 0.0, 0.0, True)
+    ok = ops.isfinite(v) & ops.isfinite(w)
+    stop = None
+    if ok is not True and not ops.all(ok):  # (``is True``: the scalar case, without a call)
+        if ops is SCALAR:
+            return _new(Saturated, (0.0, 0.0, 0.0, 0.0, True))
+        stop = ops.where(ok, False, True)
+        v = ops.where(ok, v, 0.0)
+        w = ops.where(ok, w, 0.0)
     v0, w0 = v, w
     if prev is not None and dt is not None and dt > 0.0:
         if limits.a_max is not None:
-            v = prev[0] + _clip(v - prev[0], limits.a_max * dt)
+            c = limits.a_max * dt
+            v = prev[0] + ops.clip(v - prev[0], -c, c)
         if limits.alpha_max is not None:
-            w = prev[1] + _clip(w - prev[1], limits.alpha_max * dt)
+            c = limits.alpha_max * dt
+            w = prev[1] + ops.clip(w - prev[1], -c, c)
     vm, wm = limits.v_max, limits.w_max
-    v = vm if v > vm else (-vm if v < -vm else v)
-    w = wm if w > wm else (-wm if w < -wm else w)
+    if keep_arc:
+        av, aw = abs(v), abs(w)
+        k = ops.where(av > vm, vm / ops.maximum(av, 1e-300), 1.0)
+        over = aw > wm
+        if ops.any(over):
+            kw = wm / ops.maximum(aw, 1e-300)
+            k = ops.where(over & (kw < k), kw, k)
+        v, w = v * k, w * k
+    else:
+        v = ops.clip(v, -vm, vm)
+        w = ops.clip(w, -wm, wm)
     half = 0.5 * w * drive.track_width
     ir = 1.0 / drive.wheel_radius
     wl, wr = (v - half) * ir, (v + half) * ir
     lim = limits.wheel_max
     if lim is not None:
-        peak = abs(wl) if abs(wl) > abs(wr) else abs(wr)
-        if peak > lim:
-            k = lim / peak
+        peak = ops.maximum(abs(wl), abs(wr))
+        over = peak > lim
+        if over is not False and ops.any(over):
+            k = ops.where(over, lim / ops.maximum(peak, 1e-300), 1.0)
             wl, wr = wl * k, wr * k
             v, w = v * k, w * k
-    return Saturated(v, w, wl, wr, v != v0 or w != w0)
+    clipped = (v != v0) | (w != w0)
+    if stop is not None:
+        v, w, wl, wr = (ops.where(stop, 0.0, a) for a in (v, w, wl, wr))
+        clipped = clipped | stop
+    return _new(Saturated, (v, w, wl, wr, clipped))

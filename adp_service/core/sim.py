@@ -6,9 +6,10 @@
   BDF where the loop is stiff), stopping at every
   jump of the reference and every period boundary.
 * :func:`simulate_sampled` is the live loop: the controller runs at a fixed
-  rate with zero-order hold, the weights are integrated at that rate, the
-  plant is integrated exactly between ticks, and saturation, pose noise and
-  latency are options.
+  rate with zero-order hold (one :func:`~adp_service.core.step.control_step`
+  and one :func:`~adp_service.core.plant.saturate` a tick, as in the node),
+  the weights are integrated at that rate, the plant is integrated exactly
+  between ticks, and saturation, pose noise and latency are options.
 
 Both return a :class:`SimResult`.  Pure computation, no I/O.
 """
@@ -17,18 +18,20 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .geometry import tracking_error
+from .geometry import Error, tracking_error
 from .laws import Law
 from .metrics import PAPER_PERIODS, error_cost_rate, period_integral, settle_time
 from .plant import DiffDrive, Limits, saturate, unicycle_step
-from .reference import Reference, hold_sample
-from .step import euler
+from .ops import FloatArray
+from .reference import RefSample, Trajectory, hold_sample
+from .step import control_step
 
-__all__ = ["SimResult", "simulate_sampled", "simulate_continuous", "SimulationDiverged"]
+__all__ = ["SimResult", "simulate_sampled", "simulate_continuous", "SimulationDiverged",
+           "RateCheck", "rate_check"]
 
 
 class SimulationDiverged(RuntimeError):
@@ -71,17 +74,20 @@ class SimResult:
     W: np.ndarray
     Jc: np.ndarray
     Je: np.ndarray
-    R: tuple
-    Q: tuple
+    R: tuple[float, ...]
+    Q: tuple[float, ...]
     diverged: bool = False
-    info: dict = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
 
     @property
-    def err_norm(self) -> np.ndarray:
+    def err_norm(self) -> FloatArray:
         """Euclidean norm of z at every sample (mixes metres and radians, as the paper's |z|)."""
-        return np.linalg.norm(self.z, axis=1)
+        n: FloatArray = np.linalg.norm(self.z, axis=1)
+        return n
 
-    def indexes(self, periods: Mapping[str, tuple[float, float]] = PAPER_PERIODS) -> dict:
+    def indexes(
+        self, periods: Mapping[str, tuple[float, float]] = PAPER_PERIODS
+    ) -> dict[str, tuple[float, float]]:
         """``{period: (J_c, J_e)}`` over the named periods."""
         return {
             k: (period_integral(self.t, self.Jc, p), period_integral(self.t, self.Je, p))
@@ -108,17 +114,17 @@ _HUGE = 1e6
 
 def simulate_sampled(
     law: Law,
-    reference: Reference,
-    x0,
+    reference: Trajectory,
+    x0: Sequence[float],
     duration: float,
     rate: float = 100.0,
     *,
-    R=(2.0, 2.0),
-    Q=(10.0, 10.0, 10.0),
-    W0=None,
+    R: Sequence[float] = (2.0, 2.0),
+    Q: Sequence[float] = (10.0, 10.0, 10.0),
+    W0: Sequence[float] | None = None,
     limits: Limits | None = None,
     drive: DiffDrive | None = None,
-    noise_std=(0.0, 0.0, 0.0),
+    noise_std: Sequence[float] = (0.0, 0.0, 0.0),
     latency: float = 0.0,
     seed: int = 0,
 ) -> SimResult:
@@ -155,18 +161,19 @@ def simulate_sampled(
     drive = drive or DiffDrive()
     rng = np.random.default_rng(seed)
     noisy = any(s > 0 for s in noise_std)
-    noise = rng.normal(0.0, 1.0, size=(n, 3)) * np.asarray(noise_std) if noisy else None
+    noise_rows: list[list[float]] = (
+        (rng.normal(0.0, 1.0, size=(n, 3)) * np.asarray(noise_std)).tolist() if noisy else []
+    )
     W = tuple(law.initial_weights() if W0 is None else W0)
     nw = len(W)
 
-    noise_rows = noise.tolist() if noisy else None
     # History as Python lists of floats (the law then runs on floats, not
     # numpy scalars, which is twice as fast); arrays are built once at the end.
-    poses: list[tuple] = []
-    refs: list[tuple] = []
-    zs: list[tuple] = []
-    us: list[tuple] = []
-    Ws: list[tuple] = []
+    poses: list[tuple[float, float, float]] = []
+    refs: list[tuple[float, float, float]] = []
+    zs: list[tuple[float, float, float]] = []
+    us: list[tuple[float, float]] = []
+    Ws: list[tuple[float, ...]] = []
     Jcs: list[float] = []
     Jes: list[float] = []
     x, y, th = (float(c) for c in x0)
@@ -181,10 +188,23 @@ def simulate_sampled(
     sample = reference.sample
     for k in range(n):
         tk = k * dt
-        poses.append((x, y, th))
+        p = (x, y, th)
+        poses.append(p)
         r = hold_sample(reference, tk) if k in jumps else sample(tk)
-        refs.append((r[0], r[1], r[2]))
-        zx, zy, zt = tracking_error(x, y, th, r[0], r[1], r[2])
+        refs.append((r[0], r[1], r[2]))  # plain tuples: numpy converts them 3x faster
+        last = k == n - 1
+        if last:
+            z = tracking_error(x, y, th, r[0], r[1], r[2])
+        elif delay or noisy:
+            z = tracking_error(x, y, th, r[0], r[1], r[2])
+            mx, my, mt = poses[max(k - delay, 0)]
+            if noisy:
+                nx, ny, nt = noise_rows[k]
+                mx, my, mt = mx + nx, my + ny, mt + nt
+            v, w, W_next, _ = control_step(law, (mx, my, mt), r, W, dt, t=tk)
+        else:  # the pose measured is the true one: the step's error is the true error
+            v, w, W_next, z = control_step(law, p, r, W, dt, t=tk)
+        zx, zy, zt = z
         zs.append((zx, zy, zt))
         Ws.append(W)
         e = Q0 * zx * zx + Q1 * zy * zy + Q2 * zt * zt
@@ -193,23 +213,17 @@ def simulate_sampled(
         last_e = e
         Jcs.append(jc)
         Jes.append(je)
-        if k == n - 1:
+        if last:
             us.append(prev)
             break
-        if delay or noisy:
-            mx, my, mt = poses[max(k - delay, 0)]
-            if noisy:
-                nx, ny, nt = noise_rows[k]
-                mx, my, mt = mx + nx, my + ny, mt + nt
-            zx, zy, zt = tracking_error(mx, my, mt, r[0], r[1], r[2])
-        v, w, dW = law(zx, zy, zt, r[3], r[4], W)
+        W = W_next
         if limits is not None:
             sat = saturate(v, w, limits, drive, prev, dt)
             v, w = sat.v, sat.w
-        if dW:
-            W = euler(W, dW, dt)
         # v and w each tick; the weights (which feed v and w) every 32 ticks.
-        if not (abs(v) < _HUGE and abs(w) < _HUGE) or (k & 31 == 0 and W and not max(map(abs, W)) < _HUGE):
+        if not (abs(v) < _HUGE and abs(w) < _HUGE) or (
+            k & 31 == 0 and W and not max(map(abs, W)) < _HUGE
+        ):
             diverged = True
             us.append((v, w))
             break
@@ -247,13 +261,13 @@ def simulate_sampled(
 
 def simulate_continuous(
     law: Law,
-    reference: Reference,
-    x0,
+    reference: Trajectory,
+    x0: Sequence[float],
     duration: float,
     *,
-    R=(2.0, 2.0),
-    Q=(10.0, 10.0, 10.0),
-    W0=None,
+    R: Sequence[float] = (2.0, 2.0),
+    Q: Sequence[float] = (10.0, 10.0, 10.0),
+    W0: Sequence[float] | None = None,
     limits: Limits | None = None,
     drive: DiffDrive | None = None,
     periods: Mapping[str, tuple[float, float]] = PAPER_PERIODS,
@@ -285,17 +299,22 @@ def simulate_continuous(
     R0, R1 = R
     iw = slice(6, 6 + nw)
 
-    def control(s, tt):
+    def control(
+        s: FloatArray, tt: float
+    ) -> tuple[RefSample, Error, float, float, tuple[float, ...]]:
         x, y, th, xr, yr, thr = s[:6]
         r = reference.sample(tt)
         z = tracking_error(x, y, th, xr, yr, thr)
         v, w, dW = law(z[0], z[1], z[2], r.v, r.w, tuple(s[iw]))
+        if law.probe is not None:
+            dv, dw = law.probe(tt)
+            v, w = v + dv, w + dw
         if limits is not None:
             sat = saturate(v, w, limits, drive)
             v, w = sat.v, sat.w
         return r, z, v, w, dW
 
-    def rhs(tt, s):
+    def rhs(tt: float, s: FloatArray) -> FloatArray:
         r, z, v, w, dW = control(s, tt)
         th, thr = s[2], s[5]
         out = np.empty_like(s)
@@ -314,6 +333,7 @@ def simulate_continuous(
         {0.0, duration}
         | {b for b in reference.breakpoints if 0 < b < duration}
         | {p for per in periods.values() for p in per if 0 < p < duration}
+        | ({law.probe.until} if law.probe is not None and 0 < law.probe.until < duration else set())
     )
     n = int(round(duration * out_rate)) + 1
     t_grid = np.linspace(0.0, duration, n)
@@ -361,3 +381,77 @@ def simulate_continuous(
         diverged,
         {"method": method, "rtol": rtol, "atol": atol, "nfev": nfev},
     )
+
+
+# --- the start-up rate check (kept self-contained at the end of the module) ----------------------
+
+
+@dataclass(frozen=True)
+class RateCheck:
+    """The sampled loop at one rate against continuous time, from :func:`rate_check`.
+
+    Attributes
+    ----------
+    ok : bool
+        Not diverged, and both costs within ``tol`` of continuous time.
+    diverged : bool
+        The sampled loop blew up.
+    rate_hz, tol : float
+        The rate checked (Hz) and the relative tolerance.
+    Jc, Je : float
+        The sampled loop's costs over the horizon.
+    Jc_continuous, Je_continuous : float
+        The same in continuous time.
+    """
+
+    ok: bool
+    diverged: bool
+    rate_hz: float
+    tol: float
+    Jc: float
+    Je: float
+    Jc_continuous: float
+    Je_continuous: float
+
+    def describe(self, law_name: str, scenario: str) -> str:
+        """One line with the numbers, for a person."""
+        head = f"{law_name} at {self.rate_hz:g} Hz"
+        if self.diverged:
+            return f"{head} diverges on {scenario}; raise the rate or lower the gains"
+        return (
+            f"{head} on {scenario}: J_e {self.Je:.4g} vs {self.Je_continuous:.4g} "
+            f"in continuous time, J_c {self.Jc:.4g} vs {self.Jc_continuous:.4g} "
+            f"(tolerance {100 * self.tol:g} %)"
+        )
+
+
+def rate_check(
+    law: Law,
+    reference: Trajectory,
+    x0: Sequence[float],
+    duration: float,
+    rate_hz: float,
+    *,
+    R: Sequence[float],
+    Q: Sequence[float],
+    limits: Limits | None = None,
+    tol: float = 0.05,
+) -> RateCheck:
+    """Does the loop sampled at ``rate_hz`` (Hz) stay within ``tol`` of continuous time?
+
+    Simulates the start from ``x0`` over ``duration`` s once in continuous
+    time and once sampled at ``rate_hz`` with zero-order hold, both with
+    ``limits`` (None: unsaturated), and compares J_c and J_e over the whole
+    horizon (relative, ``tol``).  A pure function: the live node warns with
+    the numbers; the study tool's ``rate_check`` is this one.
+    """
+
+    def close(a: float, b: float) -> bool:
+        return abs(a - b) <= tol * max(abs(b), 1e-9)
+
+    cont = simulate_continuous(law, reference, x0, duration, R=R, Q=Q, limits=limits)
+    samp = simulate_sampled(law, reference, x0, duration, rate_hz, R=R, Q=Q, limits=limits)
+    jc, je = float(samp.Jc[-1]), float(samp.Je[-1])
+    jc0, je0 = float(cont.Jc[-1]), float(cont.Je[-1])
+    ok = (not samp.diverged) and close(jc, jc0) and close(je, je0)
+    return RateCheck(ok, bool(samp.diverged), float(rate_hz), float(tol), jc, je, jc0, je0)

@@ -6,8 +6,6 @@ from __future__ import annotations
 import json
 import os
 import socket
-import subprocess
-import sys
 import threading
 import time
 
@@ -16,7 +14,8 @@ import pytest
 from adp_service.config import load_config
 from adp_service.transport import open_session
 
-from .test_kobuki_link import ROBOT, Controller, Procs, events, free_ports, rate, stop_time, wait_for, write_config
+from .labkit import (LINK_TESTS, ROBOT, Driver, events_of, free_ports, rate, run_module, wait_for,
+                     write_config)
 
 
 def agent_config(tmp_path, base: str, emu_port: int | None = None, extra_agent: str = ""):
@@ -25,35 +24,33 @@ def agent_config(tmp_path, base: str, emu_port: int | None = None, extra_agent: 
     key.write_text(os.urandom(32).hex())
     where = f'tcp = "127.0.0.1:{emu_port}"' if emu_port else ""
     agent = f'[agent]\nrobot = "{ROBOT}"\nlisten = "127.0.0.1"\nbase = "{base}"\n{where}\ncmd_timeout = 0.4\n{extra_agent}'
-    return write_config(tmp_path, f'{{ kind = "udp", host = "127.0.0.1", port = {udp}, key_file = "{key}" }}',
-                        extra=agent, x0="x0 = [0.0, 0.0, 0.0]"), udp
+    link = f'{{ kind = "udp", host = "127.0.0.1", port = {udp}, key_file = "{key}" }}'
+    return write_config(tmp_path, link=link, extra=agent, x0="x0 = [0.0, 0.0, 0.0]",
+                        **LINK_TESTS), udp
 
 
 @pytest.fixture
-def robot(tmp_path):
+def robot(tmp_path, nodes):
     """The emulated Kobuki (publishing the true pose) and the agent driving it."""
     (emu_port,) = free_ports(1)
     config, udp = agent_config(tmp_path, "kobuki", emu_port)
-    procs = Procs(tmp_path)
-    try:
-        procs.start("emulator", "-m", "sim_robot.kobuki_emulator", "--tcp", f"127.0.0.1:{emu_port}", "--config",
-                    str(config), "--stats", str(tmp_path / "emulator.json"))
-        procs.wait_output("emulator", "listening on tcp")
-        agent_dir = tmp_path / "agent"
-        procs.start("agent", "-m", "robot_bridge", "agent", "--config", str(config), "--run-dir", str(agent_dir))
-        wait_for(lambda: any(e["kind"] == "start" for e in events(agent_dir)), 20, "the agent's start")
-        yield config, agent_dir, procs
-    finally:
-        procs.close()
+    nodes.spawn("emulator", "sim_robot.kobuki_emulator", "--tcp", f"127.0.0.1:{emu_port}",
+                "--config", str(config), "--stats", str(tmp_path / "emulator.json"))
+    nodes.wait_output("emulator", "listening on tcp")
+    agent_dir = tmp_path / "agent"
+    nodes.start("agent", config, run_dir=agent_dir)
+    wait_for(lambda: any(e["kind"] == "start" for e in events_of(agent_dir)), 20,
+             "the agent's start")
+    return config, agent_dir, nodes
 
 
 def test_agent_drives_the_kobuki_replies_with_encoder_odometry_and_stops_on_its_watchdog(robot, tmp_path):
-    config, agent_dir, procs = robot
+    config, agent_dir, nodes = robot
     cfg = load_config(config)
     bridge_dir = tmp_path / "bridge"
-    procs.start("bridge", "-m", "robot_bridge", "--config", str(config), "--run-dir", str(bridge_dir))
+    nodes.start("bridge", config, run_dir=bridge_dir)
     with open_session(cfg, "controller") as session:
-        ctl = Controller(cfg, session)
+        ctl = Driver(cfg, session)
         wait_for(lambda: ctl.latest() and any(m.acked > 0 for m in ctl.links), 20, "poses and agent replies")
         ctl.wait_still()
         t0, t1 = ctl.drive(0.2, 0.5, 1.2)
@@ -80,42 +77,79 @@ def test_agent_drives_the_kobuki_replies_with_encoder_odometry_and_stops_on_its_
         driver = threading.Thread(target=ctl.drive, args=(0.2, 0.0, 1.0))
         driver.start()
         time.sleep(0.4)
-        procs.procs["bridge"].kill()
+        nodes.procs["bridge"].kill()
         t_kill = time.time()
-        procs.procs["bridge"].wait(5)
+        nodes.procs["bridge"].wait(5)
         driver.join()
-        assert stop_time(ctl, t_kill) - t_kill <= 0.4 + 0.15
-    assert procs.stop("agent") == 0, procs.output("agent")
+        assert ctl.stop_time(t_kill) - t_kill <= 0.4 + 0.15
+    assert nodes.stop("agent") == 0, nodes.output("agent")
     stats = json.loads((agent_dir / "agent-stats.json").read_text())
     r = stats["robots"][ROBOT]
     assert r["frames_accepted"] > 50 and r["frames_rejected"] == 0 and r["watchdog_stops"] == 1
     assert r["base"] == "kobuki" and r["feedback"]["acked"] > 100 and r["feedback"]["rejected"] == 0
     assert r["sensors"]["battery_v"] == pytest.approx(16.7) and r["latency_ms"]["n"] == 0  # no pose_time sent
-    assert ("agent", "watchdog") in {(e["node"], e["kind"]) for e in events(agent_dir)}
-    assert procs.stop("emulator") == 0
+    assert ("agent", "watchdog") in {(e["node"], e["kind"]) for e in events_of(agent_dir)}
+    assert nodes.stop("emulator") == 0
     emu = json.loads((tmp_path / "emulator.json").read_text())
     assert emu["last_command"] == {"speed_mm_s": 0, "radius_mm": 0} and emu["rejected"] == 0
 
 
-def test_agent_with_the_simulated_base_answers_the_bridge(tmp_path):
+def test_agent_with_the_simulated_base_answers_the_bridge(tmp_path, nodes):
     config, _ = agent_config(tmp_path, "sim")
     cfg = load_config(config)
-    procs = Procs(tmp_path)
-    try:
-        procs.start("agent", "-m", "robot_bridge", "agent", "--config", str(config), "--run-dir",
-                    str(tmp_path / "agent"))
-        wait_for(lambda: any(e["kind"] == "start" for e in events(tmp_path / "agent")), 20, "the agent's start")
-        procs.start("bridge", "-m", "robot_bridge", "--config", str(config), "--run-dir", str(tmp_path / "bridge"))
-        with open_session(cfg, "controller") as session:
-            ctl = Controller(cfg, session)
-            wait_for(lambda: any(m.acked > 0 for m in ctl.links), 20, "agent replies")
-            ctl.drive(0.3, 0.0, 1.0)
-            wait_for(lambda: ctl.links[-1].odom_x > 0.25, 5, "the simulated base's odometry")
-        assert procs.stop("bridge") == 0 and procs.stop("agent") == 0, procs.output("agent")
-    finally:
-        procs.close()
+    nodes.start("sim_agent", config, run_dir=tmp_path / "agent", name="agent")
+    wait_for(lambda: any(e["kind"] == "start" for e in events_of(tmp_path / "agent")), 20,
+             "the agent's start")
+    nodes.start("bridge", config, run_dir=tmp_path / "bridge")
+    with open_session(cfg, "controller") as session:
+        ctl = Driver(cfg, session)
+        wait_for(lambda: any(m.acked > 0 for m in ctl.links), 20, "agent replies")
+        ctl.drive(0.3, 0.0, 1.0)
+        wait_for(lambda: ctl.links[-1].odom_x > 0.25, 5, "the simulated base's odometry")
+    assert nodes.stop("bridge") == 0 and nodes.stop("agent") == 0, nodes.output("agent")
     r = json.loads((tmp_path / "agent" / "agent-stats.json").read_text())["robots"][ROBOT]
     assert r["frames_accepted"] > 20 and r["final_odometry"]["x"] > 0.25 and "sim_time" in r
+
+
+def test_a_frame_held_back_past_the_watchdog_is_refused_and_the_wheels_stay_stopped(tmp_path,
+                                                                                    nodes):
+    """Issue 11 item 6, over real UDP: the test is the relay that holds a command 0.8 s, past the
+    agent's 0.4 s watchdog; the agent refuses it (stale_time) and the base does not move again."""
+    from robot_bridge.links.udp.codec import Command, decode_reply, encode_command
+    from robot_bridge.links.udp.keys import load_key
+
+    config, udp = agent_config(tmp_path, "sim")
+    cfg = load_config(config)
+    key = load_key(cfg.robots[0].link.key_file)
+    wl, wr = cfg.robots[0].drive.to_wheels(0.3, 0.0)
+    nodes.start("sim_agent", config, run_dir=tmp_path / "agent", name="agent")
+    wait_for(lambda: any(e["kind"] == "start" for e in events_of(tmp_path / "agent")), 20,
+             "the agent's start")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.settimeout(0.3)
+
+        def send(seq, sent, stop=False):
+            sock.sendto(encode_command(Command(ROBOT, seq, sent, 0.0, 0.0 if stop else wl,
+                                               0.0 if stop else wr, stop=stop), key),
+                        ("127.0.0.1", udp))
+            try:
+                return decode_reply(sock.recv(2048), key, ROBOT)
+            except TimeoutError:
+                return None
+
+        t0 = time.time()
+        assert send(1, t0) is not None  # drive at 0.3 m/s
+        held = t0  # the second frame, sent now, reaches the robot 0.8 s later
+        time.sleep(0.8)  # the watchdog stops the base after 0.4 s
+        assert send(2, held) is None  # refused: no reply
+        time.sleep(0.3)  # had it been accepted, the base would be driving now
+        stopped = send(3, time.time(), stop=True)
+    assert stopped is not None and stopped.x == pytest.approx(0.3 * 0.4, abs=0.02), stopped
+    assert nodes.stop("agent") == 0, nodes.output("agent")
+    r = json.loads((tmp_path / "agent" / "agent-stats.json").read_text())["robots"][ROBOT]
+    assert r["rejected_by_reason"] == {"stale_time": 1} and r["frames_accepted"] == 2
+    assert r["watchdog_stops"] == 1
+    assert r["final_odometry"]["x"] == pytest.approx(stopped.x, abs=1e-9)
 
 
 @pytest.mark.parametrize("agent,needle", [
@@ -127,10 +161,11 @@ def test_agent_with_the_simulated_base_answers_the_bridge(tmp_path):
 def test_agent_config_faults_are_one_line_exit_2(tmp_path, agent, needle):
     key = tmp_path / "k.key"
     key.write_text(os.urandom(16).hex())
-    config = write_config(tmp_path, f'{{ kind = "udp", port = {free_ports(1, socket.SOCK_DGRAM)[0]}, '
-                                    f'key_file = "{key}" }}', extra=agent)
-    r = subprocess.run([sys.executable, "-m", "robot_bridge", "agent", "--config", str(config), "--run-dir",
-                        str(tmp_path / "a")], capture_output=True, text=True, timeout=30)
+    port = free_ports(1, socket.SOCK_DGRAM)[0]
+    config = write_config(tmp_path, link=f'{{ kind = "udp", port = {port}, key_file = "{key}" }}',
+                          extra=agent, **LINK_TESTS)
+    r = run_module("robot_bridge", "agent", "--config", str(config), "--run-dir",
+                   str(tmp_path / "a"))
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
     assert r.stderr.startswith("robot-bridge agent: error: ") and needle in r.stderr, r.stderr
 
@@ -139,6 +174,18 @@ def test_agent_port_in_use_exits_2(tmp_path):
     config, udp = agent_config(tmp_path, "sim")
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
         busy.bind(("127.0.0.1", udp))
-        r = subprocess.run([sys.executable, "-m", "robot_bridge", "agent", "--config", str(config), "--run-dir",
-                            str(tmp_path / "a")], capture_output=True, text=True, timeout=30)
-    assert r.returncode == 2 and r.stderr.startswith(f"robot-bridge agent: error: robot {ROBOT}: cannot bind UDP")
+        r = run_module("sim_robot.agent", "--config", str(config), "--run-dir",
+                       str(tmp_path / "a"))
+    assert r.returncode == 2 and r.stderr.startswith(
+        f"python -m sim_robot.agent: error: robot {ROBOT}: cannot bind UDP"), r.stderr
+
+
+@pytest.mark.parametrize("module,base,needle", [
+    (("robot_bridge", "agent"), "sim", "simulated base's agent is python -m sim_robot.agent"),
+    (("sim_robot.agent",), "kobuki", "a Kobuki is robot-bridge agent's"),
+])
+def test_each_agent_refuses_the_other_base_in_one_line(tmp_path, module, base, needle):
+    config, _ = agent_config(tmp_path, base, emu_port=1 if base == "kobuki" else None)
+    r = run_module(*module, "--config", str(config), "--run-dir", str(tmp_path / "a"))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and needle in r.stderr, r.stderr
+    assert "`$.agent.base`" in r.stderr and not (tmp_path / "a" / "agent-stats.json").exists()

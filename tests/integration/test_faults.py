@@ -56,6 +56,7 @@ from .labkit import (
     write_config,
     write_key,
 )
+from .labkit import wait_for as wait_until
 from .relay import Relay
 
 ROBOTS = ("qbot1", "qbot2")
@@ -67,16 +68,6 @@ FOREIGN_W = 5.0  # every weight of the foreign checkpoint
 MIN_GAPS, MAX_GAPS = 2, 4  # pose gaps per run: at least 2; more until the sim robot misbehaves in one (it is a race)
 SPIKE_FLOOR = 0.02  # m/s or rad/s, see test_pose_gap_resumes_without_a_command_spike
 JITTER_M = 0.035  # what 50 ms of scheduling delay between stamping and sampling a capture adds at v_max
-
-
-def wait_until(pred, timeout: float, what: str, step: float = 0.05):
-    end = time.time() + timeout
-    while time.time() < end:
-        got = pred()
-        if got:
-            return got
-        time.sleep(step)
-    raise TimeoutError(f"{what}: not within {timeout} s")
 
 
 def moving(track_of, robot: str, window: float = 0.3, above: float = 0.05) -> bool:
@@ -565,8 +556,9 @@ def test_bridge_sigkill_robot_stops_itself_and_the_restarted_bridge_takes_over(c
         wd = [e for e in ev if e["node"] == "sim" and e["kind"] == "watchdog" and e["robot"] == r and e["t"] > k["t_kill"]]
         assert wd, r
         rs = sim["robots"][r]
-        # No replay: the new bridge's sequence numbers start above the old one's.  (Frames that sat in the
-        # robot's socket through the pose-gap stall more than 1 s may be refused as stale_time, rightly.)
+        # No replay: the new bridge's sequence numbers start above the old one's.  (Frames that sat
+        # in the robot's socket through the pose-gap stall past the frame window may be refused as
+        # stale_time.)
         assert rs["rejected_by_reason"].get("replay", 0) == 0, rs["rejected_by_reason"]
         assert set(rs["rejected_by_reason"]) <= {"stale_time"}, rs["rejected_by_reason"]
         assert rs["watchdog_stops"] >= 1
