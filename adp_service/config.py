@@ -34,6 +34,8 @@ __all__ = [
     "MirrorConfig",
     "MocapConfig",
     "AgentConfig",
+    "NodeRealtime",
+    "RealtimeConfig",
     "Config",
     "NODES",
     "load_config",
@@ -379,6 +381,68 @@ class MirrorConfig(_Base):
     web_port: Annotated[Port, _m("", "port of the web viewer")] = 9090
 
 
+
+class NodeRealtime(_Base):
+    """How one node's process and every one of its threads are scheduled (docs/realtime.md).
+
+    ``fifo`` and ``rr`` are the kernel's real-time policies: a runnable thread under them runs
+    before every normal one; they need CAP_SYS_NICE or RLIMIT_RTPRIO >= ``priority``, and
+    without it the node warns once and runs at normal priority.  A field left out keeps the
+    node's default: ``[realtime.controller] priority = 30`` stays ``fifo``.
+    """
+
+    policy: Annotated[Literal["fifo", "rr", "other"] | None, _m(
+        "", "SCHED_FIFO, SCHED_RR (real time) or SCHED_OTHER (normal, with `nice`); default: "
+            "fifo on the control path, other for the mirror")] = None
+    priority: Annotated[int, _m("", "real-time priority, 1 (lowest) .. 99; ignored under other",
+                                ge=1, le=99)] = 20
+    nice: Annotated[Annotated[int, Meta(ge=-20, le=19)] | None, _m(
+        "", "nice value: -20 (first) .. 19 (last), counts under other only; default: 0, the "
+            "mirror 10")] = None
+    cpus: Annotated[list[Annotated[int, Meta(ge=0, le=1023)]] | None, _m(
+        "", "the CPUs the node may run on; default: all")] = None
+    lock_memory: Annotated[bool, _m(
+        "", "mlockall: every page resident, no page fault on the hot path (needs "
+            "RLIMIT_MEMLOCK)")] = False
+
+
+_RT_DEFAULTS = {"controller": ("fifo", 0), "bridge": ("fifo", 0), "sim": ("fifo", 0),
+                "mocap": ("fifo", 0), "agent": ("fifo", 0), "mirror": ("other", 10)}
+
+
+def _rt(node: str):
+    policy, nice = _RT_DEFAULTS[node]
+    return Annotated[NodeRealtime, _m("", f"the {node}: {policy}"
+                                      + (" 20" if policy != "other" else f", nice {nice}"))]
+
+
+class RealtimeConfig(_Base):
+    """Scheduling per node, applied by each node before it opens its Zenoh session.
+
+    The control path (controller, bridge, the sim robot where it stands in for hardware, the
+    motion-capture node, the robot's agent) is real time by default; the mirror runs last.
+    Each node's table has the fields of `[realtime.<node>]`.
+    """
+
+    enabled: Annotated[bool, _m(
+        "", "false: every node runs as started (normal priority), nothing applied")] = True
+    controller: _rt("controller") = msgspec.field(default_factory=NodeRealtime)
+    bridge: _rt("bridge") = msgspec.field(default_factory=NodeRealtime)
+    sim: _rt("sim") = msgspec.field(default_factory=NodeRealtime)
+    mocap: _rt("mocap") = msgspec.field(default_factory=NodeRealtime)
+    agent: _rt("agent") = msgspec.field(default_factory=NodeRealtime)
+    mirror: _rt("mirror") = msgspec.field(default_factory=NodeRealtime)
+
+    def of(self, node: str) -> NodeRealtime | None:
+        """``node``'s settings with its defaults filled in; None when disabled or for another
+        process (the launcher, a tool)."""
+        if not self.enabled or node not in _RT_DEFAULTS:
+            return None
+        rt, (policy, nice) = getattr(self, node), _RT_DEFAULTS[node]
+        return msgspec.structs.replace(rt, policy=rt.policy or policy,
+                                       nice=nice if rt.nice is None else rt.nice)
+
+
 class Config(_Base):
     """The whole lab."""
 
@@ -393,6 +457,7 @@ class Config(_Base):
     mirror: MirrorConfig = msgspec.field(default_factory=MirrorConfig)
     mocap: MocapConfig = msgspec.field(default_factory=MocapConfig)
     agent: AgentConfig = msgspec.field(default_factory=AgentConfig)
+    realtime: RealtimeConfig = msgspec.field(default_factory=RealtimeConfig)
     robots: Annotated[list[RobotConfig], _m("", "the robots: see "
         "[[robots]]", min_length=1, max_length=64)] = (
         msgspec.field(
@@ -576,6 +641,7 @@ def config_reference() -> str:
         ("[[robots]]", RobotConfig), ('[robots.link] kind = "udp"', UdpLinkConfig),
         ('[robots.link] kind = "kobuki"', KobukiLinkConfig), ('[robots.link] kind = "ros2"', Ros2LinkConfig),
         ("[robots.limits]", Limits), ("[robots.drive]", DiffDrive),
+        ("[realtime]", RealtimeConfig), ("[realtime.<node>]", NodeRealtime),
     ]
     out = ["# Configuration reference", "",
            "Generated from `adp_service/config.py` by `python -m adp_service.config`; "

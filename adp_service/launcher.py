@@ -238,6 +238,7 @@ def _supervise(cfg: Config, nodes: list[str], children: dict, rd: Path, log: Eve
                     "and put poses and commands; the lab's default is the secure router (docs/security.md)")
             print(f"adp-service: warning: {text}", file=sys.stderr, flush=True)
             log.log("open_peer", text, level="warn")
+    _warn_realtime(cfg, nodes, log)
     code = 0
     fatal = None
     try:
@@ -294,6 +295,18 @@ def _supervise(cfg: Config, nodes: list[str], children: dict, rd: Path, log: Eve
         write_json_atomic(summary_path, summary)
     print(format_summary(summary), flush=True)
     return code
+
+
+def _warn_realtime(cfg: Config, nodes: list[str], log: EventLog) -> None:
+    """One line when the nodes will not get the real-time scheduling ``[realtime]`` asks for."""
+    from .realtime import GRANT_HINT, probe
+
+    asked = {(rt.policy, rt.priority) for rt in map(cfg.realtime.of, nodes) if rt is not None}
+    refused = next((why for why in (probe(p, prio) for p, prio in sorted(asked)) if why), None)
+    if refused:
+        text = f"real-time scheduling not allowed ({refused}): the nodes run at normal priority; {GRANT_HINT}"
+        print(f"adp-service: warning: {text}", file=sys.stderr, flush=True)
+        log.log("realtime", text, level="warn")
 
 
 def _read(path: Path) -> dict:

@@ -352,7 +352,13 @@ def run_cli(prog: str, node: str, description: str, runner: Callable[..., int], 
     try:
         cfg = load_config(args.config)
         run_dir = Path(args.run_dir) if args.run_dir else new_run_dir(cfg.run_dir, node)
-        code = runner(cfg, run_dir, stop, **extra)
+        from . import realtime
+
+        sched = realtime.start(cfg, node, run_dir)  # before the session: Zenoh's threads inherit it
+        try:
+            code = runner(cfg, run_dir, stop, **extra)
+        finally:
+            sched.finish()
     except (ConfigError, TransportError, OSError, *errors) as e:
         print(f"{prog}: error: {e}", file=sys.stderr, flush=True)
         return 2
@@ -482,6 +488,9 @@ class Node:
         Returns why it returned (``stop.why``, ``"stop"`` without one, or ``"until"``) and logs
         a ``stopping`` event naming it.
         """
+        from .realtime import settled
+
+        settled()  # set up: what that allocated leaves the collector's reach too
         while not self.stop.wait(period):
             if every is not None:
                 every()
