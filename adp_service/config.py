@@ -379,6 +379,11 @@ class MirrorConfig(_Base):
     bind: Annotated[str, _m("", "address the live viewer serves on")] = "127.0.0.1"
     grpc_port: Annotated[Port, _m("", "gRPC port of the live stream")] = 9876
     web_port: Annotated[Port, _m("", "port of the web viewer")] = 9090
+    live_rate_hz: Annotated[float, _rate(
+        "rows per second per entity in the live stream (the recording keeps every "
+        "message)", 1.0, 1000.0)] = 30.0
+    live_flush_interval: Annotated[float, _m(
+        "s", "the live stream is sent this often, one chunk per entity", ge=0.01, le=5.0)] = 0.5
 
 
 

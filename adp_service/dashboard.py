@@ -64,6 +64,8 @@ __all__ = [
     "log_path",
     "robot_color",
     "series_styles",
+    "live_series_styles",
+    "LIVE_GROUPS",
     "world_styles",
     "lab_blueprint",
     "reproduction_blueprint",
@@ -226,6 +228,31 @@ def series_styles(robot: str, n_weights: int = 6) -> list[tuple[str, object]]:
     out.append((p.latency_controller, _lines("pose to command, controller (ms)", _AXIS_COLORS[0])))
     out.append((p.latency_pose_to_cmd, _lines("capture to command (ms)", _AXIS_COLORS[1])))
     return out
+
+
+LIVE_GROUPS: tuple[str, ...] = ("error", "weights", "cmd", "wheels", "cost", "link/rtt_ms")
+"""Series groups the live stream sends as one entity each, ``/plots/{robot}/{group}``, one
+scalar instance per series: a chunk per group and send instead of one per series, which is
+what the web viewer's ingestion is limited by (some 10 ms of chunks per frame)."""
+
+
+def live_series_styles(robot: str, n_weights: int = 6) -> list[tuple[str, object]]:
+    """Static ``SeriesLines`` of the live stream's grouped entities (see :data:`LIVE_GROUPS`):
+    one archetype per group with a name and colour per instance."""
+    import rerun as rr
+
+    p = RobotPaths(robot)
+    groups = {
+        "error": [(_LABELS[n], _AXIS_COLORS[i]) for i, n in enumerate(ERROR_NAMES)],
+        "weights": [(f"W{i + 1}", _WEIGHT_COLORS[i % len(_WEIGHT_COLORS)]) for i in range(n_weights)],
+        "cmd": [(_LABELS[n], _AXIS_COLORS[i]) for i, n in enumerate(CMD_NAMES)],
+        "wheels": [(_LABELS[n], _AXIS_COLORS[i]) for i, n in enumerate(WHEEL_NAMES)],
+        "cost": [(_LABELS[n], _AXIS_COLORS[i]) for i, n in enumerate(COST_NAMES)],
+        "link/rtt_ms": [(f"RTT {n} (ms)", _AXIS_COLORS[i]) for i, n in enumerate(RTT_NAMES)],
+    }
+    return [(p.group(g), rr.SeriesLines(names=[n for n, _ in v], colors=[c for _, c in v],
+                                        widths=[1.5] * len(v)))
+            for g, v in groups.items() if v]
 
 
 def world_styles(robot: str, index: int) -> list[tuple[str, object]]:

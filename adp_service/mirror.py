@@ -23,10 +23,18 @@ for one.  The mirror's own events (started, rejects, stopped) go to
 subscriber takes remote samples only, so it never mirrors itself.
 
 Modes (``[mirror] mode``): ``record`` writes ``{run_dir}/{path}``;
-``live`` also serves the stream over gRPC on ``bind:grpc_port`` and a web
-viewer on ``web_port`` (both through one ``set_sinks`` call with a
-``FileSink`` and a ``GrpcServerSink``), printing both URLs; ``off`` does
-nothing.  On SIGINT/SIGTERM/SIGHUP the queue is drained, the recording flushed and
+``live`` also serves a second stream, with the same recording id, over gRPC
+on ``bind:grpc_port`` and a web viewer on ``web_port``, printing both URLs;
+``off`` does nothing.  The file keeps every message; the viewer's stream
+carries what a person can see: rows decimated per entity to
+``live_rate_hz`` (30 Hz), each group of series (errors, weights, commands,
+wheels, costs, round trips) as one entity of several instances, sent every
+``live_flush_interval`` (0.5 s) as one chunk per entity.  The web viewer
+ingests some 10 ms of chunks per frame, so the number of chunks a second,
+not of rows, decides whether it keeps up.  ``mirror-stats.json`` says how
+many rows went live, how many were left out, and the mirror's part of the
+viewer's lag (a row's stamp to its hand-off to the gRPC server;
+:mod:`adp_service.viewer` measures the whole lag from the browser).  On SIGINT/SIGTERM/SIGHUP the queue is drained, the recording flushed and
 closed with its footer (so ``rerun rrd verify`` accepts it) and
 ``{run_dir}/mirror-stats.json`` written.  Entity paths: see
 :mod:`adp_service.dashboard`.
@@ -57,7 +65,9 @@ from .dashboard import (
     TIMELINE_STAMP,
     TIMELINE_TRAJECTORY,
     RobotPaths,
+    LIVE_GROUPS,
     lab_blueprint,
+    live_series_styles,
     log_path,
     series_styles,
     world_styles,
@@ -152,12 +162,31 @@ class _Columns:
     (entity path, archetype, timeline names).
     """
 
-    def __init__(self):
+    def __init__(self, rate_hz: float | None = None):
         self._groups: dict[tuple, tuple[dict[str, list], list]] = {}
         self.pending = 0
+        self._gap = 1.0 / rate_hz if rate_hz else 0.0
+        self._next: dict[str, float] = {}  # per entity: the stamp from which the next row passes
+        self.skipped = 0  # rows left out by the decimation
+        self.sent = 0
+        self.oldest: float | None = None  # stamp of the oldest row waiting (s)
 
     def add(self, path: str, kind: str, times: dict[str, float], value) -> None:
-        """Gather one row: ``kind`` is scalar, point, arrow or text; ``times`` maps timeline to s."""
+        """Gather one row: ``kind`` is scalar, point, arrow or text; ``times`` maps timeline to s.
+
+        With a rate, a row of an entity comes less than 1/rate after the last one kept (on
+        the ``stamp`` timeline) is left out; text rows are always kept.
+        """
+        stamp = times.get(TIMELINE_STAMP)
+        if self._gap and kind != "text" and stamp is not None:
+            nxt = self._next.get(path)
+            if nxt is not None and stamp < nxt:
+                self.skipped += 1
+                return
+            # keep to the grid (120 Hz in, 30 Hz out, not 24), restart it after a gap
+            self._next[path] = stamp + self._gap if nxt is None or stamp - nxt >= self._gap else nxt + self._gap
+        if stamp is not None and (self.oldest is None or stamp < self.oldest):
+            self.oldest = stamp
         gkey = (path, kind, tuple(times))
         group = self._groups.get(gkey)
         if group is None:
@@ -171,7 +200,8 @@ class _Columns:
         """Send every gathered group and forget it."""
         import rerun as rr
 
-        groups, self._groups, self.pending = self._groups, {}, 0
+        groups, self._groups, self.sent = self._groups, {}, self.sent + self.pending
+        self.pending, self.oldest = 0, None
         for (path, kind, _), (times, values) in groups.items():
             indexes = [_time_column(rr, t, v) for t, v in times.items()]
             rec.send_columns(path, indexes=indexes, columns=_component_columns(rr, kind, values))
@@ -194,7 +224,15 @@ def _component_columns(rr, kind: str, values: list):
         return rr.Arrows2D.columns(origins=a[:, :2], vectors=a[:, 2:])
     if kind == "text":
         return rr.TextLog.columns(text=[t for t, _ in values], level=[lv for _, lv in values])
+    if kind == "scalars":  # one row of several instances (a group of series)
+        flat = np.asarray(values, dtype=np.float64)
+        return rr.Scalars.columns(scalars=flat.reshape(-1)).partition([flat.shape[1]] * flat.shape[0])
     raise ValueError(f"unknown row kind {kind!r}")
+
+
+def _pct(a, q) -> float | None:
+    v = float(np.nanpercentile(a, q)) if np.isfinite(a).any() else None
+    return None if v is None else round(v, 3)
 
 
 # --- messages to rows -------------------------------------------------------------------------
@@ -203,9 +241,12 @@ def _component_columns(rr, kind: str, values: list):
 class _Logger:
     """Turns queue items into rows, logs static styling once per entity, counts what it logged."""
 
-    def __init__(self, rec, robots: list[str]):
+    def __init__(self, rec, robots: list[str], live=None, live_rate_hz: float = 30.0):
         self.rec = rec
         self.cols = _Columns()
+        self.live = live  # the viewer's stream (live mode): decimated per entity, its own flushes
+        self.live_cols = _Columns(live_rate_hz) if live is not None else None
+        self.live_lag_ms: list[float] = []  # per live send: now - the oldest row's stamp
         self.logged: dict[str, int] = defaultdict(int)
         self._index = {r: i for i, r in enumerate(robots)}
         self._styled: set[str] = set()
@@ -215,13 +256,61 @@ class _Logger:
         """Add one queue item: ("msg", key, message, t), ("text", path, (text, level), t)."""
         what, key, payload, t_recv = item
         if what == "text":
-            self.cols.add(key, "text", {TIMELINE_STAMP: t_recv}, payload)
+            self._row(key, "text", {TIMELINE_STAMP: t_recv}, payload)
             return
         self._message(payload)
         self.logged[key] += 1
 
+    def _row(self, path: str, kind: str, times: dict[str, float], value) -> None:
+        self.cols.add(path, kind, times, value)
+        if self.live_cols is not None:
+            self.live_cols.add(path, kind, times, value)
+
+    def _static(self, path: str, arch, live: bool = True) -> None:
+        self.rec.log(path, arch, static=True)
+        if live and self.live is not None:
+            self.live.log(path, arch, static=True)
+
+    def _series_styles(self, robot: str, n_weights: int, which) -> None:
+        """Series styles: per series in the file; per group live (:data:`LIVE_GROUPS`), and
+        the ungrouped series (loss, latency) the same in both."""
+        grouped = tuple(RobotPaths(robot).group(g) + "/" for g in LIVE_GROUPS)
+        for path, arch in series_styles(robot, n_weights):
+            if which(path):
+                self._static(path, arch, live=not path.startswith(grouped))
+        if self.live is not None:
+            for path, arch in live_series_styles(robot, n_weights):
+                if which(path):
+                    self.live.log(path, arch, static=True)
+
+    def _group(self, robot: str, group: str, paths: list[str], times: dict[str, float], values) -> None:
+        """A group of series: one entity per series in the file, one entity of them all live."""
+        for path, v in zip(paths, values):
+            self.cols.add(path, "scalar", times, v)
+        if self.live_cols is not None:
+            self.live_cols.add(RobotPaths(robot).group(group), "scalars", times, tuple(values))
+
     def flush(self) -> None:
         self.cols.flush(self.rec)
+
+    def flush_live(self) -> None:
+        """Send the live stream's gathered rows (one chunk per entity), noting how late they go."""
+        lc = self.live_cols
+        if lc is None or not lc.pending:
+            return
+        oldest = lc.oldest
+        lc.flush(self.live)
+        if oldest is not None and len(self.live_lag_ms) < 100_000:
+            self.live_lag_ms.append(1000.0 * (time.time() - oldest))
+
+    def live_stats(self) -> dict | None:
+        """Rows sent to and left out of the live stream, and the mirror's part of its lag (ms)."""
+        lc = self.live_cols
+        if lc is None:
+            return None
+        lags = np.asarray(self.live_lag_ms or [np.nan])
+        return {"rows_sent": lc.sent, "rows_decimated": lc.skipped, "sends": len(self.live_lag_ms),
+                "send_lag_ms": {"p50": _pct(lags, 50), "p99": _pct(lags, 99), "max": _pct(lags, 100)}}
 
     # styling
 
@@ -229,12 +318,11 @@ class _Logger:
         if robot not in self._styled:
             self._styled.add(robot)
             index = self._index.setdefault(robot, len(self._index))
-            for path, arch in world_styles(robot, index) + series_styles(robot, 0):
-                self.rec.log(path, arch, static=True)
+            for path, arch in world_styles(robot, index):
+                self._static(path, arch)
+            self._series_styles(robot, 0, lambda path: True)
         if n_weights > self._weights.get(robot, 0):
-            for path, arch in series_styles(robot, n_weights):
-                if "/weights/" in path:
-                    self.rec.log(path, arch, static=True)
+            self._series_styles(robot, n_weights, lambda path: "/weights" in path)
             self._weights[robot] = n_weights
         return RobotPaths(robot)
 
@@ -258,48 +346,44 @@ class _Logger:
         p = self._style(msg.robot)
         times = {TIMELINE_STAMP: msg.stamp, TIMELINE_CAPTURE: msg.capture_time}
         xy = (msg.x, msg.y)
-        self.cols.add(p.robot_point, "point", times, xy)
-        self.cols.add(p.trail, "point", times, xy)
+        self._row(p.robot_point, "point", times, xy)
+        self._row(p.trail, "point", times, xy)
         heading = (HEADING_LENGTH * np.cos(msg.theta), HEADING_LENGTH * np.sin(msg.theta))
-        self.cols.add(p.heading, "arrow", times, (*xy, *heading))
+        self._row(p.heading, "arrow", times, (*xy, *heading))
 
     def _reference(self, msg: m.Reference) -> None:
         p = self._style(msg.robot)
         times = {TIMELINE_STAMP: msg.stamp, TIMELINE_TRAJECTORY: msg.t}
-        self.cols.add(p.reference, "point", times, (msg.x, msg.y))
-        self.cols.add(p.reference_path, "point", times, (msg.x, msg.y))
+        self._row(p.reference, "point", times, (msg.x, msg.y))
+        self._row(p.reference_path, "point", times, (msg.x, msg.y))
 
     def _cmd(self, msg: m.WheelCommand) -> None:
         p = self._style(msg.robot)
         times = {TIMELINE_STAMP: msg.stamp}
-        for i, value in enumerate((msg.v, msg.w)):
-            self.cols.add(p.cmd(i), "scalar", times, value)
-        for i, value in enumerate((msg.w_left, msg.w_right)):
-            self.cols.add(p.wheel(i), "scalar", times, value)
+        self._group(msg.robot, "cmd", [p.cmd(0), p.cmd(1)], times, (msg.v, msg.w))
+        self._group(msg.robot, "wheels", [p.wheel(0), p.wheel(1)], times, (msg.w_left, msg.w_right))
         if msg.pose_time > 0:
-            self.cols.add(p.latency_pose_to_cmd, "scalar", times, 1000.0 * (msg.stamp - msg.pose_time))
+            self._row(p.latency_pose_to_cmd, "scalar", times, 1000.0 * (msg.stamp - msg.pose_time))
 
     def _state(self, msg: m.ControllerState) -> None:
         p = self._style(msg.robot, len(msg.W))
         times = {TIMELINE_STAMP: msg.stamp, TIMELINE_TRAJECTORY: msg.t}
-        for i, value in enumerate(msg.z):
-            self.cols.add(p.error(i), "scalar", times, value)
-        for i, value in enumerate(msg.W):
-            self.cols.add(p.weight(i), "scalar", times, value)
-        self.cols.add(p.cost(0), "scalar", times, msg.Jc)
-        self.cols.add(p.cost(1), "scalar", times, msg.Je)
-        self.cols.add(p.latency_controller, "scalar", times, msg.latency_ms)
+        self._group(msg.robot, "error", [p.error(i) for i in range(len(msg.z))], times, msg.z)
+        if len(msg.W):
+            self._group(msg.robot, "weights", [p.weight(i) for i in range(len(msg.W))], times, msg.W)
+        self._group(msg.robot, "cost", [p.cost(0), p.cost(1)], times, (msg.Jc, msg.Je))
+        self._row(p.latency_controller, "scalar", times, msg.latency_ms)
 
     def _link(self, msg: m.LinkStats) -> None:
         p = self._style(msg.robot)
         times = {TIMELINE_STAMP: msg.stamp}
-        for i, value in enumerate((msg.rtt_ms_last, msg.rtt_ms_p50, msg.rtt_ms_p99)):
-            self.cols.add(p.rtt(i), "scalar", times, value)
-        self.cols.add(p.loss, "scalar", times, msg.loss)
+        self._group(msg.robot, "link/rtt_ms", [p.rtt(i) for i in range(3)], times,
+                    (msg.rtt_ms_last, msg.rtt_ms_p50, msg.rtt_ms_p99))
+        self._row(p.loss, "scalar", times, msg.loss)
 
     def _event(self, msg: m.Event) -> None:
         text = f"{msg.robot}: [{msg.kind}] {msg.text}"
-        self.cols.add(log_path(msg.node), "text", {TIMELINE_STAMP: msg.stamp}, (text, _LEVELS[msg.level]))
+        self._row(log_path(msg.node), "text", {TIMELINE_STAMP: msg.stamp}, (text, _LEVELS[msg.level]))
 
 
 # --- the mirror -------------------------------------------------------------------------------
@@ -308,12 +392,14 @@ class _Logger:
 class _Mirror:
     """Zenoh callbacks, the bounded queue, the worker thread and the counters."""
 
-    def __init__(self, cfg: Config, rec, events: EventLog, counters: Counters | None = None):
+    def __init__(self, cfg: Config, rec, events: EventLog, counters: Counters | None = None, live=None):
         self.keys = Keys(cfg.prefix)
         self.rec = rec
+        self.live = live
         self.events = events
         self.counters = counters if counters is not None else Counters()
-        self.logger = _Logger(rec, [r.id for r in cfg.robots])
+        self.logger = _Logger(rec, [r.id for r in cfg.robots], live, cfg.mirror.live_rate_hz)
+        self.live_flush_interval = cfg.mirror.live_flush_interval
         self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_SIZE)
         self.presence: dict[str, str] = {}
         self.worker_errors = 0
@@ -399,6 +485,7 @@ class _Mirror:
         # Wake up every DRAIN_INTERVAL and take everything queued, rather than
         # waking on every sample: fewer thread switches on a busy 2-core host.
         next_flush = time.monotonic() + FLUSH_INTERVAL
+        next_live = time.monotonic() + self.live_flush_interval
         while True:
             closing = self._closing.wait(DRAIN_INTERVAL)
             while True:
@@ -412,8 +499,12 @@ class _Mirror:
             if time.monotonic() >= next_flush:
                 self._flush()
                 next_flush = time.monotonic() + FLUSH_INTERVAL
+            if time.monotonic() >= next_live:
+                self._flush(live=True)
+                next_live = time.monotonic() + self.live_flush_interval
             if closing and self.queue.empty():
                 self._flush()
+                self._flush(live=True)
                 return
 
     def _add(self, item: tuple) -> None:
@@ -422,9 +513,9 @@ class _Mirror:
         except Exception as e:  # a logging bug must not stop the mirror
             self._worker_error(e)
 
-    def _flush(self) -> None:
+    def _flush(self, live: bool = False) -> None:
         try:
-            self.logger.flush()
+            self.logger.flush_live() if live else self.logger.flush()
         except Exception as e:
             self._worker_error(e)
 
@@ -444,7 +535,7 @@ class _Mirror:
             v.setdefault("logged", 0)
         totals = {f: sum(v[f] for v in keys.values()) for f in ("received", "rejected", "dropped", "logged")}
         return {"mode": cfg.mirror.mode, "recording": str(path), "recording_id": recording_id,
-                "totals": totals, "worker_errors": self.worker_errors, "presence": dict(self.presence), "keys": keys}
+                "live": self.logger.live_stats(), "totals": totals, "worker_errors": self.worker_errors, "presence": dict(self.presence), "keys": keys}
 
 
 # --- recording sinks --------------------------------------------------------------------------
@@ -465,34 +556,47 @@ def _public_host(bind: str) -> str:
 
 
 def _open_recording(cfg: Config, run_dir: Path, path: Path):
-    """A RecordingStream with its sinks and blueprint; returns (rec, lines to print)."""
+    """The file's RecordingStream and, in live mode, the viewer's, with their sinks and
+    blueprint; returns (rec, live or None, lines to print).
+
+    Both streams carry the same recording id: the file gets every message, the viewer's
+    stream rows decimated per entity to ``live_rate_hz`` and sent every ``live_flush_interval``.
+    """
     import rerun as rr
 
-    rec = rr.RecordingStream(APP_ID, recording_id=run_dir.resolve().name)
+    rid = run_dir.resolve().name
+    rec = rr.RecordingStream(APP_ID, recording_id=rid)
+    live = rr.RecordingStream(APP_ID, recording_id=rid) if cfg.mirror.mode == "live" else None
     lines = [f"mirror: recording {path}"]
     try:
-        if cfg.mirror.mode == "live":
-            lines += _live_sinks(rec, cfg.mirror, path)
-        else:
-            rec.save(path)
-        rec.send_blueprint(lab_blueprint([r.id for r in cfg.robots]))
-        rec.flush(timeout_sec=10.0)  # surfaces a gRPC server that failed to listen
+        rec.save(path)
+        if live is not None:
+            lines += _live_sinks(live, cfg.mirror)
+        for stream in (rec, live) if live is not None else (rec,):
+            stream.send_blueprint(lab_blueprint([r.id for r in cfg.robots]))
+            stream.flush(timeout_sec=10.0)  # surfaces a gRPC server that failed to listen
     except MirrorError:
-        rec.disconnect()
+        _disconnect(rec, live)
         raise
     except RuntimeError as e:  # rerun raises RuntimeError for files, ports and servers alike
-        rec.disconnect()
+        _disconnect(rec, live)
         raise MirrorError(f"cannot start the recording: {e}") from None
-    return rec, lines
+    return rec, live, lines
 
 
-def _live_sinks(rec, mc, path: Path) -> list[str]:
-    """Tee the stream to the file and a gRPC server, serve the web viewer; the URL lines."""
+def _disconnect(*streams) -> None:
+    for s in streams:
+        if s is not None:
+            s.disconnect()
+
+
+def _live_sinks(rec, mc) -> list[str]:
+    """Serve the viewer's stream over gRPC and the web viewer; the URL lines."""
     import rerun as rr
 
     _check_port_free(mc.bind, mc.grpc_port, "gRPC stream")
     _check_port_free("0.0.0.0", mc.web_port, "web viewer")  # rerun 0.41 binds the viewer to all interfaces
-    rec.set_sinks(rr.FileSink(path), rr.GrpcServerSink(mc.bind, mc.grpc_port))
+    rec.set_sinks(rr.GrpcServerSink(mc.bind, mc.grpc_port))
     host = _public_host(mc.bind)
     uri = f"rerun+http://{host}:{mc.grpc_port}/proxy"
     rr.serve_web_viewer(web_port=mc.web_port, open_browser=False, connect_to=uri)
@@ -505,11 +609,12 @@ def _live_sinks(rec, mc, path: Path) -> list[str]:
 def _close_recording(rec, mirror: _Mirror) -> None:
     """Drain the worker, then flush and close the sinks (this writes the .rrd footer)."""
     mirror.stop()
-    try:
-        rec.flush(timeout_sec=10.0)
-    except RuntimeError:  # a gRPC viewer gone mid-flush must not cost the file
-        pass
-    rec.disconnect()
+    for stream in (rec, mirror.live) if mirror.live is not None else (rec,):
+        try:
+            stream.flush(timeout_sec=10.0)
+        except RuntimeError:  # a gRPC viewer gone mid-flush must not cost the file
+            pass
+        stream.disconnect()
 
 
 # --- the node ---------------------------------------------------------------------------------
@@ -552,8 +657,8 @@ def run_mirror(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
             raise MirrorError(f"cannot create {folder}: {e.strerror}") from None
     with Node(NODE, cfg, run_dir, stop) as node:
         node.open_session(token=False)  # the token follows the subscribers (_serve)
-        rec, lines = _open_recording(cfg, run_dir, path)
-        mirror = _Mirror(cfg, rec, node.log, node.counters)
+        rec, live, lines = _open_recording(cfg, run_dir, path)
+        mirror = _Mirror(cfg, rec, node.log, node.counters, live)
         try:
             _serve(node, mirror, lines)
         finally:

@@ -375,7 +375,25 @@ def test_live_mode_serves_viewer_and_grpc_and_still_records(tmp_path, spawn, nod
     assert dl.returncode == 0, dl_err
     streamed = dl_dir / "output.rrd"
     verify(streamed)
-    assert read_rows(streamed) == rows
+    # the viewer's stream: every text row; the rest decimated per entity to live_rate_hz (the
+    # poses were published within a few ms: a few rows each), the series groups one entity each
+    live = read_rows(streamed)
+    for entity, n in rows.items():
+        if entity.startswith("/log/"):
+            assert live[entity] == n, entity
+        elif entity.rsplit("/", 1)[0].endswith(("/error", "/weights", "/cmd", "/wheels", "/cost", "/rtt_ms")):
+            assert entity not in live, entity
+            assert 1 <= live[entity.rsplit("/", 1)[0]] <= n, entity
+        else:
+            assert 1 <= live[entity] <= n, entity
+    assert live["/world/qbot1/robot"] < 30
+    assert set(live) - set(rows) == {"/plots/qbot1/error", "/plots/qbot1/weights", "/plots/qbot1/cost"}
+    err = next(c for c in rerun_chunk.RrdReader(streamed).stream()
+               if c.entity_path == "/plots/qbot1/error" and not c.is_static)
+    assert [len(v) for v in err.to_record_batch().column("Scalars:scalars").to_pylist()] == [3] * err.num_rows
+    stats = json.loads((run_dir / "mirror-stats.json").read_text())["live"]
+    assert stats["rows_sent"] == sum(live.values()) and stats["rows_decimated"] > 0
+    assert stats["send_lag_ms"]["max"] is not None
 
 
 def test_busy_grpc_port_is_a_clear_error(tmp_path, spawn):
