@@ -1,0 +1,188 @@
+"""The live dashboard as a person sees it: the served Rerun web viewer in a headless browser.
+
+:class:`Viewer` opens the mirror's web-viewer URL in headless Chromium (the system's
+``chromium``, driven through Playwright's Python API; ``pip install playwright``, no browser
+download), takes screenshots, and measures the viewer's lag behind real time from what the
+viewer itself holds: :meth:`Viewer.lag` asks the page's viewer handle for its recording
+(``save_recording()``, the .rrd bytes of what it has ingested), reads it back with
+``rerun.chunk.RrdReader`` and returns now minus the newest ``stamp`` in it.  That is the
+delay from a message's send time to the moment the viewer has it in its store, the network
+and the viewer's ingestion included (not the time to draw it, one frame more).
+
+:func:`rendered` judges a screenshot by its pixels: a dashboard shows the series colours of
+:mod:`adp_service.dashboard` on the viewer's dark panels; a blank or loading page does not.
+Used by the browser test and ``bench/loop_under_load.py``.
+"""
+
+from __future__ import annotations
+
+import base64
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = ["Viewer", "Rendered", "rendered", "chromium_path", "BROWSER_ARGS"]
+
+BROWSER_ARGS = ["--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                "--ignore-gpu-blocklist"]
+"""Software WebGL: the viewer renders without a GPU (it shows a "Software rasterizer" badge)."""
+
+_SAVE_JS = """() => {
+  const h = window._handle;
+  if (!h) return null;
+  let b;
+  try { b = h.save_recording(); } catch (e) { return "error: " + e; }
+  let s = "";
+  for (let i = 0; i < b.length; i += 0x8000) s += String.fromCharCode.apply(null, b.subarray(i, i + 0x8000));
+  return btoa(s);
+}"""
+
+
+def chromium_path() -> str | None:
+    """The system Chromium (Debian's ``chromium``), or None."""
+    return shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+class Viewer:
+    """The web viewer at ``url`` in headless Chromium; close it (or use ``with``) to end the browser."""
+
+    def __init__(self, url: str, width: int = 1600, height: int = 1000):
+        try:
+            from playwright.sync_api import sync_playwright
+        except ImportError:
+            raise RuntimeError("the browser check needs playwright: pip install playwright "
+                               "(and the system's chromium: apt-get install chromium)") from None
+        exe = chromium_path()
+        if exe is None:
+            raise RuntimeError("no chromium on PATH: apt-get install chromium")
+        self.console: list[str] = []
+        self._pw = sync_playwright().start()
+        try:
+            self.browser = self._pw.chromium.launch(executable_path=exe, args=BROWSER_ARGS)
+            self.page = self.browser.new_page(viewport={"width": width, "height": height})
+            self.page.on("console", lambda m: self.console.append(f"{m.type}: {m.text[:200]}"))
+            self.opened = time.time()
+            self.page.goto(url, timeout=60_000)
+        except BaseException:
+            self.close()
+            raise
+
+    def __enter__(self) -> "Viewer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def pid(self) -> int | None:
+        """The browser process's pid (Playwright's launched Chromium), for scheduling checks."""
+        proc = getattr(getattr(self.browser, "_impl_obj", None), "_browser_process", None)
+        return getattr(proc, "pid", None)
+
+    def wait(self, seconds: float) -> None:
+        self.page.wait_for_timeout(seconds * 1000.0)
+
+    def ready(self) -> bool:
+        """Whether the viewer's handle exists (its wasm has loaded and started)."""
+        return bool(self.page.evaluate("() => !!window._handle"))
+
+    def screenshot(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.page.screenshot(path=str(path))
+        return path
+
+    def recording(self) -> bytes | None:
+        """The .rrd bytes of the viewer's active recording, or None before it has one."""
+        got = self.page.evaluate(_SAVE_JS)
+        if not got or got.startswith("error: "):
+            return None
+        return base64.b64decode(got)
+
+    def lag(self, timeline: str = "stamp") -> tuple[float, int] | None:
+        """(now - the newest ``timeline`` time the viewer holds (s), rows it holds), or None.
+
+        ``now`` is taken when the page is asked, before the recording is encoded.
+        """
+        t_ask = time.time()
+        data = self.recording()
+        if not data:
+            return None
+        try:
+            newest, rows = _newest(data, timeline)
+        except ValueError:  # "No recording store found": the viewer has no recording yet
+            return None
+        return (None, rows) if newest is None else (t_ask - newest, rows)
+
+    def close(self) -> None:
+        """End the browser and Playwright's driver (every process they started)."""
+        for fn in (getattr(getattr(self, "browser", None), "close", None), getattr(self._pw, "stop", None)):
+            if fn is not None:
+                try:
+                    fn()
+                except Exception:  # already gone
+                    pass
+
+
+def _newest(data: bytes, timeline: str) -> tuple[float | None, int]:
+    """The newest time on ``timeline`` (s) in an .rrd held in memory, and the rows it has."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    from rerun.chunk import RrdReader
+
+    newest, rows = None, 0
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "viewer.rrd"
+        p.write_bytes(data)
+        for ch in RrdReader(p).stream():
+            if ch.is_static or timeline not in ch.timeline_names:
+                continue
+            rows += ch.num_rows
+            col = ch.to_record_batch().column(timeline)
+            ns = pc.max(col.cast(pa.int64())).as_py()  # timestamps and durations both in ns
+            if ns is not None:
+                newest = ns / 1e9 if newest is None or ns / 1e9 > newest else newest
+    return newest, rows
+
+
+@dataclass(frozen=True)
+class Rendered:
+    """What a screenshot shows: ``ok`` when it is a drawn dashboard.
+
+    ``colored``: fraction of pixels in a strong colour (plot lines, points: the series colours);
+    ``distinct``: coarse colours (4 bits a channel) covering at least 0.05 % of the image;
+    ``background``: fraction of the most common coarse colour (the panels' background: a
+    blank page is nearly all of it, a drawn dashboard well under).
+    """
+
+    ok: bool
+    colored: float
+    distinct: int
+    background: float
+    why: str
+
+
+def rendered(png: str | Path, min_colored: float = 0.002, min_distinct: int = 12,
+             max_background: float = 0.97) -> Rendered:
+    """Judge a screenshot of the viewer by its pixels (see :class:`Rendered`)."""
+    import numpy as np
+    from PIL import Image
+
+    a = np.asarray(Image.open(png).convert("RGB"), dtype=np.int16)
+    px = a.reshape(-1, 3)
+    chroma = px.max(axis=1) - px.min(axis=1)
+    colored = float(np.mean((chroma > 80) & (px.max(axis=1) > 100)))
+    coarse = (px[:, 0] >> 4) * 256 + (px[:, 1] >> 4) * 16 + (px[:, 2] >> 4)
+    counts = np.bincount(coarse, minlength=4096)
+    distinct = int(np.sum(counts >= 0.0005 * len(px)))
+    background = float(counts.max() / len(px))
+    why = []
+    if colored < min_colored:
+        why.append(f"colored {colored:.4f} < {min_colored}")
+    if distinct < min_distinct:
+        why.append(f"{distinct} distinct colours < {min_distinct}")
+    if background > max_background:
+        why.append(f"background {background:.3f} > {max_background}: a nearly blank page")
+    return Rendered(not why, colored, distinct, background, "; ".join(why) or "a drawn dashboard")
