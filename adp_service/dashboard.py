@@ -244,7 +244,8 @@ def live_series_styles(robot: str, n_weights: int = 6) -> list[tuple[str, object
     p = RobotPaths(robot)
     groups = {
         "error": [(_LABELS[n], _AXIS_COLORS[i]) for i, n in enumerate(ERROR_NAMES)],
-        "weights": [(f"W{i + 1}", _WEIGHT_COLORS[i % len(_WEIGHT_COLORS)]) for i in range(n_weights)],
+        "weights": [(f"W{i + 1}", _WEIGHT_COLORS[i % len(_WEIGHT_COLORS)])
+                    for i in range(n_weights)],
         "cmd": [(_LABELS[n], _AXIS_COLORS[i]) for i, n in enumerate(CMD_NAMES)],
         "wheels": [(_LABELS[n], _AXIS_COLORS[i]) for i, n in enumerate(WHEEL_NAMES)],
         "cost": [(_LABELS[n], _AXIS_COLORS[i]) for i, n in enumerate(COST_NAMES)],

@@ -305,7 +305,8 @@ def _warn_realtime(cfg: Config, nodes: list[str], log: EventLog) -> None:
     asked = {(rt.policy, rt.priority) for rt in map(cfg.realtime.of, nodes) if rt is not None}
     refused = next((why for why in (probe(p, prio) for p, prio in sorted(asked)) if why), None)
     if refused:
-        text = f"real-time scheduling not allowed ({refused}): the nodes run at normal priority; {GRANT_HINT}"
+        text = (f"real-time scheduling not allowed ({refused}): the nodes run at normal priority; "
+                f"{GRANT_HINT}")
         print(f"adp-service: warning: {text}", file=sys.stderr, flush=True)
         log.log("realtime", text, level="warn")
 

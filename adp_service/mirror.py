@@ -34,7 +34,9 @@ ingests some 10 ms of chunks per frame, so the number of chunks a second,
 not of rows, decides whether it keeps up.  ``mirror-stats.json`` says how
 many rows went live, how many were left out, and the mirror's part of the
 viewer's lag (a row's stamp to its hand-off to the gRPC server;
-:mod:`adp_service.viewer` measures the whole lag from the browser).  On SIGINT/SIGTERM/SIGHUP the queue is drained, the recording flushed and
+:mod:`adp_service.viewer` measures the whole lag from the browser).
+
+On SIGINT/SIGTERM/SIGHUP the queue is drained, the recording flushed and
 closed with its footer (so ``rerun rrd verify`` accepts it) and
 ``{run_dir}/mirror-stats.json`` written.  Entity paths: see
 :mod:`adp_service.dashboard`.
@@ -184,7 +186,8 @@ class _Columns:
                 self.skipped += 1
                 return
             # keep to the grid (120 Hz in, 30 Hz out, not 24), restart it after a gap
-            self._next[path] = stamp + self._gap if nxt is None or stamp - nxt >= self._gap else nxt + self._gap
+            restart = nxt is None or stamp - nxt >= self._gap
+            self._next[path] = stamp + self._gap if restart else nxt + self._gap
         if stamp is not None and (self.oldest is None or stamp < self.oldest):
             self.oldest = stamp
         gkey = (path, kind, tuple(times))
@@ -226,7 +229,8 @@ def _component_columns(rr, kind: str, values: list):
         return rr.TextLog.columns(text=[t for t, _ in values], level=[lv for _, lv in values])
     if kind == "scalars":  # one row of several instances (a group of series)
         flat = np.asarray(values, dtype=np.float64)
-        return rr.Scalars.columns(scalars=flat.reshape(-1)).partition([flat.shape[1]] * flat.shape[0])
+        cols = rr.Scalars.columns(scalars=flat.reshape(-1))
+        return cols.partition([flat.shape[1]] * flat.shape[0])
     raise ValueError(f"unknown row kind {kind!r}")
 
 
@@ -283,7 +287,8 @@ class _Logger:
                 if which(path):
                     self.live.log(path, arch, static=True)
 
-    def _group(self, robot: str, group: str, paths: list[str], times: dict[str, float], values) -> None:
+    def _group(self, robot: str, group: str, paths: list[str], times: dict[str, float],
+               values) -> None:
         """A group of series: one entity per series in the file, one entity of them all live."""
         for path, v in zip(paths, values):
             self.cols.add(path, "scalar", times, v)
@@ -310,7 +315,8 @@ class _Logger:
             return None
         lags = np.asarray(self.live_lag_ms or [np.nan])
         return {"rows_sent": lc.sent, "rows_decimated": lc.skipped, "sends": len(self.live_lag_ms),
-                "send_lag_ms": {"p50": _pct(lags, 50), "p99": _pct(lags, 99), "max": _pct(lags, 100)}}
+                "send_lag_ms": {"p50": _pct(lags, 50), "p99": _pct(lags, 99),
+                                "max": _pct(lags, 100)}}
 
     # styling
 
@@ -370,7 +376,8 @@ class _Logger:
         times = {TIMELINE_STAMP: msg.stamp, TIMELINE_TRAJECTORY: msg.t}
         self._group(msg.robot, "error", [p.error(i) for i in range(len(msg.z))], times, msg.z)
         if len(msg.W):
-            self._group(msg.robot, "weights", [p.weight(i) for i in range(len(msg.W))], times, msg.W)
+            weights = [p.weight(i) for i in range(len(msg.W))]
+            self._group(msg.robot, "weights", weights, times, msg.W)
         self._group(msg.robot, "cost", [p.cost(0), p.cost(1)], times, (msg.Jc, msg.Je))
         self._row(p.latency_controller, "scalar", times, msg.latency_ms)
 
@@ -383,7 +390,8 @@ class _Logger:
 
     def _event(self, msg: m.Event) -> None:
         text = f"{msg.robot}: [{msg.kind}] {msg.text}"
-        self._row(log_path(msg.node), "text", {TIMELINE_STAMP: msg.stamp}, (text, _LEVELS[msg.level]))
+        self._row(log_path(msg.node), "text", {TIMELINE_STAMP: msg.stamp},
+                  (text, _LEVELS[msg.level]))
 
 
 # --- the mirror -------------------------------------------------------------------------------
@@ -392,7 +400,8 @@ class _Logger:
 class _Mirror:
     """Zenoh callbacks, the bounded queue, the worker thread and the counters."""
 
-    def __init__(self, cfg: Config, rec, events: EventLog, counters: Counters | None = None, live=None):
+    def __init__(self, cfg: Config, rec, events: EventLog, counters: Counters | None = None,
+                 live=None):
         self.keys = Keys(cfg.prefix)
         self.rec = rec
         self.live = live
@@ -535,7 +544,8 @@ class _Mirror:
             v.setdefault("logged", 0)
         totals = {f: sum(v[f] for v in keys.values()) for f in ("received", "rejected", "dropped", "logged")}
         return {"mode": cfg.mirror.mode, "recording": str(path), "recording_id": recording_id,
-                "live": self.logger.live_stats(), "totals": totals, "worker_errors": self.worker_errors, "presence": dict(self.presence), "keys": keys}
+                "live": self.logger.live_stats(), "totals": totals,
+                "worker_errors": self.worker_errors, "presence": dict(self.presence), "keys": keys}
 
 
 # --- recording sinks --------------------------------------------------------------------------

@@ -30,8 +30,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-__all__ = ["Applied", "OsLayer", "apply", "probe", "freeze_gc", "GcWatch", "GRANT_HINT", "NodeScheduling",
-           "start", "settled"]
+__all__ = ["Applied", "OsLayer", "apply", "probe", "freeze_gc", "GcWatch", "GRANT_HINT",
+           "NodeScheduling", "start", "settled"]
 
 GRANT_HINT = ("grant it with LimitRTPRIO=99 (and CPUSchedulingPolicy=fifo) in the systemd unit, "
               "`setcap cap_sys_nice+ep <python>`, or run with real-time disabled: "
@@ -55,7 +55,8 @@ class OsLayer:
             return [threading.get_native_id()]
 
     def set_scheduler(self, tid: int, policy: str, priority: int) -> None:
-        os.sched_setscheduler(tid, self.POLICIES[policy], os.sched_param(priority if policy != "other" else 0))
+        param = os.sched_param(priority if policy != "other" else 0)
+        os.sched_setscheduler(tid, self.POLICIES[policy], param)
 
     def set_nice(self, tid: int, nice: int) -> None:
         os.setpriority(os.PRIO_PROCESS, tid, nice)  # per thread on Linux
@@ -111,15 +112,17 @@ class Applied:
     @property
     def realtime(self) -> bool:
         """Whether the process now runs under the real-time policy it asked for."""
-        return self.policy in ("fifo", "rr") and not any(d.startswith("SCHED_") for d in self.denied)
+        refused = any(d.startswith("SCHED_") for d in self.denied)
+        return self.policy in ("fifo", "rr") and not refused
 
     @property
     def warning(self) -> str | None:
         """One line for stderr when something was refused, else None."""
         if not self.denied:
             return None
-        return (f"{self.node}: warning: scheduling not allowed ({'; '.join(self.denied)}"
-                f"{', ' + self.why_denied if self.why_denied else ''}): running without it; {GRANT_HINT}")
+        why = f", {self.why_denied}" if self.why_denied else ""
+        return (f"{self.node}: warning: scheduling not allowed ({'; '.join(self.denied)}{why}): "
+                f"running without it; {GRANT_HINT}")
 
     def describe(self) -> str:
         """One line for the event log: what the node runs under."""
@@ -128,8 +131,8 @@ class Applied:
         if self.denied:
             what += f" (refused: {'; '.join(self.denied)})"
         cpus = "all CPUs" if self.cpus is None else f"CPUs {self.cpus}"
-        return f"{self.node} scheduling: {what}, {cpus}, memory {'locked' if self.lock_memory else 'not locked'}" \
-               f", {self.threads} thread(s)"
+        memory = "locked" if self.lock_memory else "not locked"
+        return f"{self.node} scheduling: {what}, {cpus}, memory {memory}, {self.threads} thread(s)"
 
 
 def _why(osl: OsLayer, priority: int) -> str:
@@ -161,8 +164,8 @@ def apply(rt, node: str, osl: OsLayer | None = None) -> Applied:
     """
     osl = osl or OsLayer()
     t0 = time.perf_counter()
-    out = Applied(node, rt.policy, rt.priority, rt.nice, list(rt.cpus) if rt.cpus is not None else None,
-                  rt.lock_memory)
+    cpus = list(rt.cpus) if rt.cpus is not None else None
+    out = Applied(node, rt.policy, rt.priority, rt.nice, cpus, rt.lock_memory)
     denied: dict[str, OSError] = {}
     tids = osl.threads()
     for tid in tids:
@@ -217,7 +220,8 @@ def probe(policy: str, priority: int, osl: OsLayer | None = None) -> str | None:
             result.append(None)
         except OSError as e:
             why = _why(osl, priority)
-            result.append(f"SCHED_{policy.upper()} priority {priority}: {e.strerror}" + (f", {why}" if why else ""))
+            tail = f", {why}" if why else ""
+            result.append(f"SCHED_{policy.upper()} priority {priority}: {e.strerror}{tail}")
 
     t = threading.Thread(target=run, name="rt-probe", daemon=True)
     t.start()

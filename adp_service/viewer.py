@@ -25,8 +25,8 @@ from pathlib import Path
 
 __all__ = ["Viewer", "Rendered", "rendered", "chromium_path", "BROWSER_ARGS"]
 
-BROWSER_ARGS = ["--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-                "--ignore-gpu-blocklist"]
+BROWSER_ARGS = ["--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader",
+                "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"]
 """Software WebGL: the viewer renders without a GPU (it shows a "Software rasterizer" badge)."""
 
 _SAVE_JS = """() => {
@@ -35,7 +35,8 @@ _SAVE_JS = """() => {
   let b;
   try { b = h.save_recording(); } catch (e) { return "error: " + e; }
   let s = "";
-  for (let i = 0; i < b.length; i += 0x8000) s += String.fromCharCode.apply(null, b.subarray(i, i + 0x8000));
+  for (let i = 0; i < b.length; i += 0x8000)
+    s += String.fromCharCode.apply(null, b.subarray(i, i + 0x8000));
   return btoa(s);
 }"""
 
@@ -46,7 +47,8 @@ def chromium_path() -> str | None:
 
 
 class Viewer:
-    """The web viewer at ``url`` in headless Chromium; close it (or use ``with``) to end the browser."""
+    """The web viewer at ``url`` in headless Chromium; close it (or use ``with``) to end the
+    browser."""
 
     def __init__(self, url: str, width: int = 1600, height: int = 1000):
         try:
@@ -118,7 +120,8 @@ class Viewer:
 
     def close(self) -> None:
         """End the browser and Playwright's driver (every process they started)."""
-        for fn in (getattr(getattr(self, "browser", None), "close", None), getattr(self._pw, "stop", None)):
+        browser = getattr(self, "browser", None)
+        for fn in (getattr(browser, "close", None), getattr(self._pw, "stop", None)):
             if fn is not None:
                 try:
                     fn()

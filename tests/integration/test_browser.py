@@ -61,7 +61,8 @@ def test_live_dashboard_renders_in_headless_chromium_and_the_loop_keeps_its_timi
                 lags.append((round(time.time() - t_open, 1), round(got[0], 2), got[1]))
         shot = viewer.screenshot(tmp_path / "dashboard.png")
         pid = viewer.pid
-    assert pid is None or not Path(f"/proc/{pid}").exists() or _zombie(pid), "the browser outlived the test"
+    gone = pid is None or not Path(f"/proc/{pid}").exists() or _zombie(pid)
+    assert gone, "the browser outlived the test"
     assert lab.wait(90.0) == 0, lab.output()[-2000:]
 
     looks = rendered(shot)
@@ -76,7 +77,8 @@ def test_live_dashboard_renders_in_headless_chromium_and_the_loop_keeps_its_timi
     figures = report("browser", settle_s=s["settle_s"], p50_ms=lat["p50"], p99_ms=lat["p99"],
                      max_ms=lat["max"], dropped=s["dropped"], stale_stops=len(stale),
                      viewer_load_s=round(t_ready - t_open, 1), viewer_lag_s=lags,
-                     live=mirror["live"], controller_realtime=rt.get("realtime"), rendered=looks.why,
+                     live=mirror["live"], controller_realtime=rt.get("realtime"),
+                     rendered=looks.why,
                      colored=looks.colored, distinct=looks.distinct, background=looks.background)
     (ARTIFACTS / "browser-figures.json").write_text(json.dumps(figures, indent=2, default=str))
 

@@ -342,6 +342,9 @@ def test_sigterm_mid_stream_leaves_a_complete_recording(tmp_path, spawn):
 # --- live mode --------------------------------------------------------------------------------
 
 
+GROUPS = ("/error", "/weights", "/cmd", "/wheels", "/cost", "/rtt_ms")  # one entity each, live
+
+
 def test_live_mode_serves_viewer_and_grpc_and_still_records(tmp_path, spawn, nodes):
     config = mirror_config(tmp_path, mode="live")
     cfg = load_config(config)
@@ -381,16 +384,17 @@ def test_live_mode_serves_viewer_and_grpc_and_still_records(tmp_path, spawn, nod
     for entity, n in rows.items():
         if entity.startswith("/log/"):
             assert live[entity] == n, entity
-        elif entity.rsplit("/", 1)[0].endswith(("/error", "/weights", "/cmd", "/wheels", "/cost", "/rtt_ms")):
+        elif entity.rsplit("/", 1)[0].endswith(GROUPS):
             assert entity not in live, entity
             assert 1 <= live[entity.rsplit("/", 1)[0]] <= n, entity
         else:
             assert 1 <= live[entity] <= n, entity
     assert live["/world/qbot1/robot"] < 30
-    assert set(live) - set(rows) == {"/plots/qbot1/error", "/plots/qbot1/weights", "/plots/qbot1/cost"}
+    assert set(live) - set(rows) == {f"/plots/qbot1/{g}" for g in ("error", "weights", "cost")}
     err = next(c for c in rerun_chunk.RrdReader(streamed).stream()
                if c.entity_path == "/plots/qbot1/error" and not c.is_static)
-    assert [len(v) for v in err.to_record_batch().column("Scalars:scalars").to_pylist()] == [3] * err.num_rows
+    values = err.to_record_batch().column("Scalars:scalars").to_pylist()
+    assert [len(v) for v in values] == [3] * err.num_rows
     stats = json.loads((run_dir / "mirror-stats.json").read_text())["live"]
     assert stats["rows_sent"] == sum(live.values()) and stats["rows_decimated"] > 0
     assert stats["send_lag_ms"]["max"] is not None

@@ -64,12 +64,14 @@ def test_defaults_real_time_on_the_control_path_low_for_the_mirror():
 
 
 def test_a_partial_table_keeps_the_nodes_defaults():
-    rt = decode_config(b"[realtime.controller]\npriority = 40\ncpus = [1]\n[realtime.mirror]\nnice = 5\n").realtime
+    rt = decode_config(b"[realtime.controller]\npriority = 40\ncpus = [1]\n"
+                       b"[realtime.mirror]\nnice = 5\n").realtime
     assert rt.of("controller") == NodeRealtime(policy="fifo", priority=40, nice=0, cpus=[1])
     assert rt.of("mirror").policy == "other" and rt.of("mirror").nice == 5
 
 
-@pytest.mark.parametrize("bad, where", [(b"priority = 0", "priority"), (b"priority = 100", "priority"),
+@pytest.mark.parametrize("bad, where", [(b"priority = 0", "priority"),
+                                         (b"priority = 100", "priority"),
                                          (b"nice = -21", "nice"), (b'policy = "batch"', "policy"),
                                          (b"cpus = [-1]", "cpus")])
 def test_bounds_name_the_field(bad, where):
@@ -81,8 +83,8 @@ def test_bounds_name_the_field(bad, where):
 
 def test_refused_real_time_is_one_warning_line_and_the_rest_still_applies():
     osl = FakeOs()
-    a = realtime.apply(NodeRealtime(policy="fifo", priority=20, nice=0, cpus=[0, 1], lock_memory=True),
-                       "controller", osl)
+    ask = NodeRealtime(policy="fifo", priority=20, nice=0, cpus=[0, 1], lock_memory=True)
+    a = realtime.apply(ask, "controller", osl)
     # the scheduler is tried once (not once per thread), nice and CPUs go to every thread
     assert [c for c in osl.calls if c[0] == "sched"] == [("sched", 101, "fifo", 20)]
     assert [c[1] for c in osl.calls if c[0] == "cpus"] == [101, 102, 103]
@@ -91,13 +93,15 @@ def test_refused_real_time_is_one_warning_line_and_the_rest_still_applies():
     line = a.warning
     assert "\n" not in line
     assert line.startswith("controller: warning: scheduling not allowed (SCHED_FIFO priority 20: "
-                           "Operation not permitted; mlockall: Cannot allocate memory, RLIMIT_RTPRIO is 0 "
-                           "and no CAP_SYS_NICE)")
-    assert "LimitRTPRIO=" in line and "setcap cap_sys_nice+ep" in line and "docs/realtime.md" in line
+                           "Operation not permitted; mlockall: Cannot allocate memory, "
+                           "RLIMIT_RTPRIO is 0 and no CAP_SYS_NICE)")
+    assert "LimitRTPRIO=" in line and "setcap cap_sys_nice+ep" in line
+    assert "docs/realtime.md" in line
 
 
 def test_refused_with_the_capability_blames_the_kernel_not_the_limit():
-    a = realtime.apply(NodeRealtime(policy="rr", priority=50, nice=0), "bridge", FakeOs(rtprio=0, cap=True))
+    a = realtime.apply(NodeRealtime(policy="rr", priority=50, nice=0), "bridge",
+                       FakeOs(rtprio=0, cap=True))
     assert "SCHED_RR priority 50" in a.warning and "cgroup" in a.warning
 
 
@@ -123,10 +127,12 @@ def test_a_thread_ending_meanwhile_is_skipped():
 def test_probe_refused_says_why():
     assert realtime.probe("other", 1, FakeOs()) is None
     why = realtime.probe("fifo", 20, FakeOs(rtprio=10))
-    assert why == "SCHED_FIFO priority 20: Operation not permitted, RLIMIT_RTPRIO is 10 and no CAP_SYS_NICE"
+    assert why == ("SCHED_FIFO priority 20: Operation not permitted, RLIMIT_RTPRIO is 10 and no "
+                   "CAP_SYS_NICE")
 
 
-needs_rt = pytest.mark.skipif(realtime.probe("fifo", 10) is not None, reason="no real-time scheduling here")
+needs_rt = pytest.mark.skipif(realtime.probe("fifo", 10) is not None,
+                              reason="no real-time scheduling here")
 
 
 @needs_rt
@@ -145,9 +151,11 @@ t = threading.Thread(target=ev.wait, args=(5,)); t.start()
 a = realtime.apply(NodeRealtime(policy="fifo", priority=10, nice=0, cpus=[0]), "test")
 got = []
 def later():
-    got.append((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, os.sched_getaffinity(0)))
+    got.append((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority,
+                os.sched_getaffinity(0)))
 l = threading.Thread(target=later); l.start(); l.join()
-print(a.threads == len(os.listdir("/proc/self/task")) >= 2, a.denied, a.realtime, os.sched_getscheduler(t.native_id) == os.SCHED_FIFO,
+print(a.threads == len(os.listdir("/proc/self/task")) >= 2, a.denied, a.realtime,
+      os.sched_getscheduler(t.native_id) == os.SCHED_FIFO,
       got[0] == (os.SCHED_FIFO, 10, {0}), os.sched_getscheduler(0) == os.SCHED_FIFO)
 ev.set(); t.join()
 """
@@ -186,6 +194,7 @@ def test_start_logs_writes_and_warns_once(tmp_path, capsys, monkeypatch):
     ev = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
     assert [(e["kind"], e["level"], e["realtime"]) for e in ev] == [("realtime", "warn", False)]
     saved = json.loads((tmp_path / "controller-realtime.json").read_text())
-    assert saved == json.loads(json.dumps(out)) and saved["policy"] == "fifo" and not saved["realtime"]
+    assert saved == json.loads(json.dumps(out))
+    assert saved["policy"] == "fifo" and not saved["realtime"]
     assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the fake changed nothing here
     assert threading.active_count() >= 1
