@@ -152,7 +152,8 @@ def _newest(data: bytes, timeline: str) -> tuple[float | None, int]:
 
 @dataclass(frozen=True)
 class Rendered:
-    """What a screenshot shows: ``ok`` when it is a drawn dashboard.
+    """What a screenshot shows: ``ok`` when it is the drawn dashboard (its panels, not a blank
+    or loading page), ``data`` when the panels also show the run's series and points.
 
     ``colored``: fraction of pixels in a strong colour (plot lines, points: the series colours);
     ``distinct``: coarse colours (4 bits a channel) covering at least 0.05 % of the image;
@@ -161,6 +162,7 @@ class Rendered:
     """
 
     ok: bool
+    data: bool
     colored: float
     distinct: int
     background: float
@@ -182,10 +184,13 @@ def rendered(png: str | Path, min_colored: float = 0.002, min_distinct: int = 12
     distinct = int(np.sum(counts >= 0.0005 * len(px)))
     background = float(counts.max() / len(px))
     why = []
-    if colored < min_colored:
-        why.append(f"colored {colored:.4f} < {min_colored}")
     if distinct < min_distinct:
         why.append(f"{distinct} distinct colours < {min_distinct}")
     if background > max_background:
         why.append(f"background {background:.3f} > {max_background}: a nearly blank page")
-    return Rendered(not why, colored, distinct, background, "; ".join(why) or "a drawn dashboard")
+    data = not why and colored >= min_colored
+    if not why and not data:
+        text = f"the dashboard's panels without data (colored {colored:.4f} < {min_colored})"
+    else:
+        text = "; ".join(why) or "the dashboard with data"
+    return Rendered(not why, data, colored, distinct, background, text)

@@ -24,6 +24,7 @@ ROOT = Path(__file__).resolve().parents[2]
 ARTIFACTS = ROOT / "out" / "ci"
 DURATION = 40.0  # s of trajectory: the wasm loads in 10-30 s here, then 10 s or more of live view
 LOAD_TIMEOUT = 60.0  # s for the viewer's wasm to start
+DRAW_TIMEOUT = 60.0  # s after the lab ended for the viewer to draw the run's data
 SETTLE_QUIET = 7.57  # s: the sim lab's settle time on a quiet host (README)
 
 
@@ -54,12 +55,21 @@ def test_live_dashboard_renders_in_headless_chromium_and_the_loop_keeps_its_timi
         viewer.screenshot(tmp_path / "loading.png")
         wait_for(viewer.ready, LOAD_TIMEOUT, "the web viewer's wasm", step=0.5)
         t_ready = time.time()
-        while lab.proc.poll() is None and time.time() - t_open < DURATION + 5:
+        shot = tmp_path / "dashboard.png"
+        # while the lab runs, then (the viewer keeps what it received) until the run's data is
+        # drawn, for DRAW_TIMEOUT s at most: a viewer behind real time draws it late
+        t_end = None
+        while True:
             viewer.wait(5.0)
             got = viewer.lag()
             if got is not None and got[0] is not None:
                 lags.append((round(time.time() - t_open, 1), round(got[0], 2), got[1]))
-        shot = viewer.screenshot(tmp_path / "dashboard.png")
+            if lab.proc.poll() is None:
+                continue
+            t_end = t_end or time.time()
+            if rendered(viewer.screenshot(shot)).data or time.time() - t_end > DRAW_TIMEOUT:
+                t_drawn = time.time()
+                break
         pid = viewer.pid
     gone = pid is None or not Path(f"/proc/{pid}").exists() or _zombie(pid)
     assert gone, "the browser outlived the test"
@@ -78,12 +88,12 @@ def test_live_dashboard_renders_in_headless_chromium_and_the_loop_keeps_its_timi
                      max_ms=lat["max"], dropped=s["dropped"], stale_stops=len(stale),
                      viewer_load_s=round(t_ready - t_open, 1), viewer_lag_s=lags,
                      live=mirror["live"], controller_realtime=rt.get("realtime"),
-                     rendered=looks.why,
+                     rendered=looks.why, drawn_s=round(t_drawn - t_open, 1),
                      colored=looks.colored, distinct=looks.distinct, background=looks.background)
     (ARTIFACTS / "browser-figures.json").write_text(json.dumps(figures, indent=2, default=str))
 
-    # the viewer drew the dashboard (the loading page did not), and held the run's data
-    assert looks.ok, looks
+    # the viewer drew the dashboard (the loading page did not), and the run's data in it
+    assert looks.ok and looks.data, figures
     assert not rendered(tmp_path / "loading.png").ok
     assert lags and lags[-1][2] > 0, lags
     # the control loop, with the browser open on the same host
