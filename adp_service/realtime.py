@@ -229,11 +229,12 @@ def probe(policy: str, priority: int, osl: OsLayer | None = None) -> str | None:
     return result[0] if result else "the probe did not return"
 
 
-_settled = False
+_settled = True  # until start() runs: a test calling Node.wait must not freeze the runner's heap
 
 
 def settled() -> None:
-    """The node is set up and takes traffic: freeze what its set-up allocated too (once)."""
+    """The node is set up and takes traffic: freeze what its set-up allocated too (once, and
+    only in a process :func:`start` set up)."""
     global _settled
     if not _settled:
         _settled = True
@@ -363,4 +364,6 @@ def start(cfg, node: str, run_dir) -> NodeScheduling:
             log.close()
     except OSError:
         pass
+    global _settled
+    _settled = False
     return NodeScheduling(node, run_dir, applied, freeze_gc())

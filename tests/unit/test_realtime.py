@@ -184,11 +184,15 @@ def test_start_logs_writes_and_warns_once(tmp_path, capsys, monkeypatch):
 
     monkeypatch.setattr(realtime, "OsLayer", FakeOs)
     cfg = load_config(None)
+    realtime.settled()
+    assert gc.get_freeze_count() == 0  # not a node: Node.wait in a test freezes nothing
     try:
         sched = realtime.start(cfg, "controller", tmp_path)
+        realtime.settled()
         out = sched.finish()
     finally:
         gc.unfreeze()
+        realtime._settled = True
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("controller: warning: scheduling not allowed")
     ev = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
