@@ -11,9 +11,13 @@ A queryable on ``{prefix}/robots/*/state`` answers with the current state.
 Safety, owned here and not in the core:
 
 * a pose that does not decode, is for another robot, is stamped too far in
-  the past or future, or is older than the last one is rejected, counted and
-  logged, and changes nothing;
-* when the newest pose is older than ``pose_timeout`` the robot is stopped
+  the past or future, is older than the last one, or is captured ahead of
+  the robot's own pose stream (:mod:`adp_service.pose_streams`) is
+  rejected, counted and logged, and changes nothing;
+* when two pose streams claim one robot it is stopped (``two_streams``
+  event) until one is left;
+* when the newest pose is older than ``pose_timeout`` (on the monotonic
+  clock: a wall-clock step neither fakes nor delays it) the robot is stopped
   (stop command), its weights are frozen and the trajectory clock pauses, so
   tracking resumes where it left off when poses return;
 * at the end of the trajectory, on SIGINT/SIGTERM/SIGHUP, or on an exception, stop
@@ -42,13 +46,11 @@ from .core import (
     paper_sim_reference,
     hold_sample,
     parse_profile_csv,
-    period_integral,
     saturate,
-    settle_time,
 )
-from .core.metrics import PAPER_PERIODS
+from .core.metrics import PAPER_PERIODS, RunningSummary
 from .core.step import control_step
-from .keys import Keys, robot_of
+from .keys import robot_of
 from .messages import (
     SCHEMA_VERSION,
     ControllerState,
@@ -61,11 +63,22 @@ from .messages import (
     encode,
 )
 from . import checkpoint
-from .runtime import Counters, EventLog, RejectLog, event_publisher, write_json_atomic
+from .pose_streams import TOLERANCE_FRAMES, CaptureStreams
 
-__all__ = ["RobotLoop", "make_reference", "run_controller", "main"]
+__all__ = ["Controller", "RobotLoop", "StreamConflict", "intake_pose", "check_capture_time",
+           "make_reference", "run_controller", "main"]
 
 NODE = "controller"
+SETTLE_THRESHOLD = 0.05
+"""Error norm (m) below which the summary counts the robot as settled."""
+
+
+class StreamConflict(MessageRejected):
+    """Two pose streams claim one robot (reason ``conflict``); ``stopped``: this pose stopped it."""
+
+    def __init__(self, stopped: bool):
+        super().__init__("conflict", "two pose streams claim this robot: stopped until one is left")
+        self.stopped = stopped
 
 
 def make_reference(cfg: Config):
@@ -118,18 +131,39 @@ class RobotLoop:
         self.last_z = (0.0, 0.0, 0.0)
         self.t = 0.0
         self.seq = 0
-        # Per-step history for the summary (t, Jc, Je, |z|): 60 s at 120 Hz is 7200 rows.
-        self.hist: list[tuple[float, float, float, float]] = []
+        # The summary's figures, kept running: no per-pose history, memory flat however long.
+        self.metrics = RunningSummary(PAPER_PERIODS, SETTLE_THRESHOLD)
         self.stale_events = 0
+        self.streams = CaptureStreams(TOLERANCE_FRAMES / cfg.controller.rate_hz)
+        self.conflicts = 0  # times two pose streams claimed this robot and it was stopped
 
     def next_seq(self) -> int:
         self.seq += 1
         return self.seq
 
     def on_pose(self, p: Pose, now: float):
-        """Run one step for an accepted pose; returns (v, w, w_left, w_right, stop)."""
-        if self.last_capture is not None and p.capture_time <= self.last_capture:
+        """Step for a pose received at ``now`` (monotonic s); returns (v, w, w_left, w_right, stop).
+
+        Raises :class:`MessageRejected` (nothing changes) for a pose not after the last one
+        (``order``) or outside the robot's pose stream (``outlier``, see
+        :mod:`adp_service.pose_streams`), and :class:`StreamConflict` when two streams claim
+        the robot (``stopped`` tells whether this pose stopped it).
+        """
+        verdict = self.streams.judge(p.capture_time, now)
+        if (self.last_capture is not None and p.capture_time <= self.last_capture
+                and verdict.last_ok):
             raise MessageRejected("order", f"capture time {p.capture_time:.6f} not after the last one")
+        if verdict.conflict:
+            stopped = self.hold(now) if self.mode == "tracking" else False
+            self.conflicts += stopped
+            raise StreamConflict(stopped)
+        if not verdict.take:
+            raise MessageRejected("outlier", f"capture time {verdict.ahead_s:+.3f} s ahead of the "
+                                             "robot's pose stream")
+        self.streams.taken(p.capture_time, now)
+        if self.last_capture is not None and p.capture_time <= self.last_capture:
+            # the last pose taken was an outlier (taken while the window filled): go on from here
+            self.stale_since = self.stale_since if self.stale_since is not None else now
         if self.mode == "done":
             self.last_capture, self.last_rx = p.capture_time, now
             return (0.0, 0.0, 0.0, 0.0, True)
@@ -159,31 +193,32 @@ class RobotLoop:
         self.last_cmd = (sat.v, sat.w)
         self.last_z = tuple(step.z)
         self.ref = ref
-        self.hist.append((self.t, self.cost.Jc, self.cost.Je, math.sqrt(sum(c * c for c in step.z))))
+        self.metrics.add(self.t, self.cost.Jc, self.cost.Je, math.sqrt(sum(c * c for c in step.z)))
         return (sat.v, sat.w, sat.w_left, sat.w_right, False)
 
     def check_stale(self, now: float) -> bool:
-        """True once when the pose goes stale (the caller publishes a stop)."""
+        """True once when the pose goes stale (the caller publishes a stop); ``now`` monotonic s."""
         if self.mode == "tracking" and self.last_rx is not None and now - self.last_rx > self.pose_timeout:
-            self.mode = "stale"
-            self.stale_since = now
-            self.last_cmd = (0.0, 0.0)
             self.stale_events += 1
-            return True
+            return self.hold(now)
         return False
 
-    def summary(self, periods=PAPER_PERIODS, threshold: float = 0.05) -> dict:
-        h = np.array(self.hist) if self.hist else np.zeros((0, 4))
-        out = {"mode": self.mode, "steps": len(self.hist), "W_final": list(self.W), "stale_events": self.stale_events}
-        if len(h) >= 2:
-            out["Jc"] = [period_integral(h[:, 0], h[:, 1], p) for p in periods.values()]
-            out["Je"] = [period_integral(h[:, 0], h[:, 2], p) for p in periods.values()]
-            out["settle_s"] = settle_time(h[:, 0], h[:, 3], threshold)
-            out["final_err"] = float(h[-1, 3])
-            out["t_end"] = float(h[-1, 0])
-        else:
-            out.update(Jc=[0.0] * len(periods), Je=[0.0] * len(periods), settle_s=None, final_err=None, t_end=0.0)
-        out["periods"] = list(periods)
+    def hold(self, now: float) -> bool:
+        """Stop the robot: mode ``stale``, weights frozen, trajectory clock paused; True."""
+        self.mode = "stale"
+        self.stale_since = now
+        self.last_cmd = (0.0, 0.0)
+        return True
+
+    @property
+    def steps(self) -> int:
+        """Control steps taken."""
+        return self.metrics.n
+
+    def summary(self) -> dict:
+        out = {"mode": self.mode, "steps": self.metrics.n, "W_final": list(self.W),
+               "stale_events": self.stale_events, "stream_conflicts": self.conflicts}
+        out.update(self.metrics.summary())
         return out
 
 
@@ -191,7 +226,9 @@ def check_capture_time(p: Pose, now: float, max_age: float, max_future: float = 
     """Reject a pose whose capture time is in the future or older than ``max_age`` (s).
 
     The header's ``stamp`` is checked by :func:`check_header`; the capture
-    time drives the trajectory clock, so it gets the same window.
+    time drives the trajectory clock, so it gets the same coarse window
+    (``now`` is wall time).  The fine check is the robot's own pose stream
+    (:mod:`adp_service.pose_streams`), in :meth:`RobotLoop.on_pose`.
     """
     if p.capture_time > now + max_future:
         raise MessageRejected("future", f"captured {p.capture_time - now:.3f} s in the future")
@@ -199,206 +236,439 @@ def check_capture_time(p: Pose, now: float, max_age: float, max_future: float = 
         raise MessageRejected("stale", f"captured {now - p.capture_time:.3f} s ago (limit {max_age} s)")
 
 
+def intake_pose(loop: RobotLoop, data: bytes, robot: str, wall: float, mono: float, max_age: float):
+    """Decode, check and step one pose payload for ``robot``; returns (pose, loop.on_pose's tuple).
+
+    ``wall`` (Unix s) judges the stamps' coarse window; ``mono`` (monotonic s) is the receive
+    time every timeout runs on.  Raises :class:`MessageRejected`; a rejected pose changes nothing.
+    """
+    p = decode_as(Pose, data)
+    check_header(p, robot, wall, max_age)
+    check_capture_time(p, wall, max_age)
+    return p, loop.on_pose(p, mono)
+
+
 def _pct(a, q):
     return float(np.percentile(a, q)) if len(a) else None
 
 
-def run_controller(cfg: Config, run_dir: Path, stop: threading.Event, duration: float | None = None) -> int:
-    """Serve every robot in ``cfg`` until the trajectory ends or ``stop`` is set."""
-    import zenoh
+class LatencyStats:
+    """Pose-to-command latencies (ms) of one robot: exact max and count, percentiles over a sample.
 
-    from .transport import open_session
+    The sample is the first :attr:`KEEP` values and then every ``2**k``-th one
+    (halved whenever full), so memory stays fixed however long the run.
+    """
 
-    adp, bc = cfg.gains()
-    law = make_law(cfg.controller.law, adp, bc, cfg.controller.nh)
-    reference = make_reference(cfg)
-    duration = duration if duration is not None else cfg.duration()
-    keys = Keys(cfg.prefix)
-    counters = Counters()
-    run_dir.mkdir(parents=True, exist_ok=True)
-    loops = {r.id: RobotLoop(r, law, reference, duration, cfg, adp.R, adp.Q) for r in cfg.robots}
-    locks = {r: threading.Lock() for r in loops}
-    latencies: dict[str, list[float]] = {r: [] for r in loops}
-    done = threading.Event()
+    KEEP = 8192
 
-    with open_session(cfg, NODE) as session:
-        log = EventLog(run_dir, NODE, event_publisher(session, keys.event(NODE), NODE))
-        rejects = RejectLog(log, counters)
-        ckpt_dir = Path(cfg.controller.checkpoint_dir) if cfg.controller.checkpoint_dir else run_dir
-        law_gains = bc if law.name == "bc" else adp
-        for r, loop in loops.items():
-            if not (cfg.controller.resume and law.n_weights):
-                continue
+    def __init__(self):
+        self.n = 0
+        self.max: float | None = None
+        self._kept: list[float] = []
+        self._every = 1
+
+    def add(self, ms: float) -> None:
+        self.n += 1
+        self.max = ms if self.max is None or ms > self.max else self.max
+        if (self.n - 1) % self._every == 0:
+            self._kept.append(ms)
+            if len(self._kept) >= self.KEEP:
+                self._kept = self._kept[::2]
+                self._every *= 2
+
+    def summary(self) -> dict:
+        return {
+            "p50": _pct(self._kept, 50),
+            "p99": _pct(self._kept, 99),
+            "max": self.max,
+            "n": self.n,
+        }
+
+
+class Controller:
+    """The controller node: one owner of the loop, with named steps.
+
+    In the spirit of nav2's controller server (``computeControl``,
+    ``computeAndPublishVelocity``, ``publishZeroVelocity``): :meth:`run`
+    owns the session, the wait loop and the order of shutdown, on the
+    shared :class:`~adp_service.runtime.Node` shell; each thing it does is
+    one method:
+
+    * :meth:`resume_from_checkpoint`, :meth:`save_checkpoints`: the learned
+      weights across restarts;
+    * :meth:`check_rate`: the start-up rate check (the core's
+      :func:`~adp_service.core.sim.rate_check`, a pure simulation);
+    * :meth:`intake`: one pose sample in (decode, check, :meth:`step`,
+      :meth:`publish`), or a rejection counted and logged;
+    * :meth:`step`: the robot's loop for one pose (:func:`intake_pose`,
+      :meth:`RobotLoop.on_pose`);
+    * :meth:`publish`: the command at once, the state and reference at
+      ``state_rate_hz``;
+    * :meth:`publish_stop`: the one place a stop goes out (stale pose, two
+      pose streams, shutdown);
+    * :meth:`tick`: the wait loop's period: checkpoints and the stale-pose
+      watchdog;
+    * :meth:`answer_state`: the state queryable;
+    * :meth:`summary`: what ``controller-stats.json`` holds.
+
+    ``wall`` and ``mono`` are the clocks (Unix s, monotonic s), injectable
+    for tests: wall time only judges stamps; every timeout runs on ``mono``.
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        run_dir: Path,
+        stop: threading.Event,
+        duration: float | None = None,
+        *,
+        wall=time.time,
+        mono=time.monotonic,
+    ):
+        from .runtime import Node
+
+        self.cfg = cfg
+        self.wall, self.mono = wall, mono
+        adp, bc = cfg.gains()
+        self.law = make_law(cfg.controller.law, adp, bc, cfg.controller.nh)
+        self.law_gains = bc if self.law.name == "bc" else adp
+        self.reference = make_reference(cfg)
+        self.duration = duration if duration is not None else cfg.duration()
+        self.loops = {
+            r.id: RobotLoop(r, self.law, self.reference, self.duration, cfg, adp.R, adp.Q)
+            for r in cfg.robots
+        }
+        self.locks = {r: threading.Lock() for r in self.loops}
+        self.latencies = {r: LatencyStats() for r in self.loops}
+        self.done = threading.Event()
+        self.node = Node(NODE, cfg, run_dir, stop)
+        self.log = self.node.log
+        self.ckpt_dir = (
+            Path(cfg.controller.checkpoint_dir) if cfg.controller.checkpoint_dir else Path(run_dir)
+        )
+        self.state_period = 1.0 / cfg.controller.state_rate_hz
+        self.last_state = {
+            r: -math.inf for r in self.loops
+        }  # monotonic s of the last state published
+        self.pubs: dict[str, tuple] = {}  # robot -> (command, state, reference) publishers
+        self._next_ckpt = math.inf
+
+    # --- the weights across restarts ----------------------------------------------------------
+
+    def resume_from_checkpoint(self) -> None:
+        """Start each robot from its checkpointed weights when ``resume`` is on and one is valid."""
+        if not (self.cfg.controller.resume and self.law.n_weights):
+            return
+        for r, loop in self.loops.items():
             try:
-                got = checkpoint.load(ckpt_dir, r, law.name, law_gains, law.n_weights)
+                got = checkpoint.load(
+                    self.ckpt_dir, r, self.law.name, self.law_gains, self.law.n_weights
+                )
             except checkpoint.CheckpointRefused as e:
-                log.log("checkpoint_refused", f"{e}; starting from the configured initial weights", level="warn", robot=r)
+                self.log.log(
+                    "checkpoint_refused",
+                    f"{e}; starting from the configured initial weights",
+                    level="warn",
+                    robot=r,
+                )
                 continue
             if got is not None:
                 loop.W = tuple(got[0])
-                log.log("checkpoint_resume", f"resuming from {checkpoint.path_for(ckpt_dir, r)} "
-                        f"(saved at trajectory t = {got[1]['t']:.2f} s)", robot=r, W=list(loop.W))
+                self.log.log(
+                    "checkpoint_resume",
+                    f"resuming from {checkpoint.path_for(self.ckpt_dir, r)} "
+                    f"(saved at trajectory t = {got[1]['t']:.2f} s)",
+                    robot=r,
+                    W=list(loop.W),
+                )
 
-        def save_checkpoints():
-            if not law.n_weights:
-                return
-            for r, loop in loops.items():
-                with locks[r]:
-                    W, t = loop.W, loop.t
-                try:
-                    checkpoint.save(ckpt_dir, r, law.name, law_gains, W, t, time.time())
-                except OSError as e:
-                    log.log("checkpoint_error", f"cannot write checkpoint: {e.strerror}", level="error", robot=r)
-
-        if cfg.controller.rate_check:
-            _startup_rate_check(cfg, law.name, log)
-        pubs = {
-            r: (
-                session.declare_publisher(keys.cmd(r), priority=zenoh.Priority.REAL_TIME, express=True,
-                                          congestion_control=zenoh.CongestionControl.DROP),
-                session.declare_publisher(keys.state(r)),
-                session.declare_publisher(keys.reference(r)),
-            )
-            for r in loops
-        }
-        state_period = 1.0 / cfg.controller.state_rate_hz
-        last_state = {r: 0.0 for r in loops}
-
-        def cmd_msg(loop: RobotLoop, v, w, wl, wr, stop_flag, pose_time):
-            return encode(WheelCommand(schema=SCHEMA_VERSION, robot=loop.robot.id, seq=loop.next_seq(), stamp=time.time(),
-                                       w_left=wl, w_right=wr, v=v, w=w, stop=stop_flag, pose_time=pose_time))
-
-        def state_msg(loop: RobotLoop, latency_ms: float):
-            return ControllerState(schema=SCHEMA_VERSION, robot=loop.robot.id, seq=loop.seq, stamp=time.time(), t=loop.t,
-                                   law=law.name, mode=loop.mode, z=loop.last_z, u=loop.last_cmd, W=list(loop.W),
-                                   Jc=loop.cost.Jc, Je=loop.cost.Je, latency_ms=latency_ms)
-
-        def reject(key, robot, e: MessageRejected):
-            # counted every time; logged at most once a second per key and reason
-            rejects.reject(key, e.reason, e.detail, robot=robot)
-
-        def on_pose(sample):
-            rx = time.time()
-            key = str(sample.key_expr)
-            parts = robot_of(key, cfg.prefix)
-            robot = parts[0] if parts else ""
-            loop = loops.get(robot)
-            if loop is None:
-                reject(key, robot, MessageRejected("robot", f"no robot {robot!r} in the config"))
-                return
+    def save_checkpoints(self) -> None:
+        """Write every robot's weights and trajectory time (a write error is logged, not raised)."""
+        if not self.law.n_weights:
+            return
+        for r, loop in self.loops.items():
+            with self.locks[r]:
+                W, t = loop.W, loop.t
             try:
-                p = decode_as(Pose, sample.payload.to_bytes())
-                check_header(p, robot, rx, cfg.controller.max_pose_age)
-                check_capture_time(p, rx, cfg.controller.max_pose_age)
-                with locks[robot]:
-                    was_stale = loop.mode == "stale"
-                    v, w, wl, wr, stop_flag = loop.on_pose(p, rx)
-                    cmd_pub, state_pub, ref_pub = pubs[robot]
-                    cmd_pub.put(cmd_msg(loop, v, w, wl, wr, stop_flag, p.capture_time))
-                    lat = (time.time() - rx) * 1e3
-                    latencies[robot].append(lat)
-                    if was_stale:
-                        log.log("resume", "poses are back: tracking resumes", robot=robot)
-                    if rx - last_state[robot] >= state_period:
-                        last_state[robot] = rx
-                        state_pub.put(encode(state_msg(loop, lat)))
-                        if loop.mode == "tracking":
-                            r = loop.ref
-                            ref_pub.put(encode(Reference(schema=SCHEMA_VERSION, robot=robot, seq=loop.seq, stamp=rx, t=loop.t,
-                                                         x=r.x, y=r.y, theta=r.theta, v=r.v, w=r.w)))
-                    if loop.mode == "done" and all(lp.mode == "done" for lp in loops.values()):
-                        done.set()
-                counters.ok(key)
-            except MessageRejected as e:
-                reject(key, robot, e)
+                checkpoint.save(self.ckpt_dir, r, self.law.name, self.law_gains, W, t, self.wall())
+            except OSError as e:
+                self.log.log(
+                    "checkpoint_error",
+                    f"cannot write checkpoint: {e.strerror}",
+                    level="error",
+                    robot=r,
+                )
 
-        state_keys = {r: zenoh.KeyExpr(keys.state(r)) for r in loops}
+    def check_rate(self) -> None:
+        """Warn, with the numbers, when the configured loop rate is too low for the law, gains."""
+        import warnings
 
-        def on_query(query):
-            with query:  # no reply for robots the query does not name (or names none of ours)
-                for r, ke in state_keys.items():
-                    if ke.intersects(query.key_expr):
-                        with locks[r]:
-                            payload = encode(state_msg(loops[r], 0.0))
-                        query.reply(ke, payload)
+        import msgspec
 
-        def on_alive(sample):
-            node = str(sample.key_expr).rsplit("/", 1)[-1]
-            if node == NODE:
-                return
-            if sample.kind == zenoh.SampleKind.PUT:
-                log.log("peer_joined", f"{node} is up")
-            else:
-                log.log("peer_left", f"{node} went away", level="warn")
+        from .core import SCENARIOS
+        from .core.sim import rate_check
 
-        subs = [session.declare_subscriber(keys.pose(r), on_pose) for r in loops]
-        subs.append(session.liveliness().declare_subscriber(keys.all_alive, on_alive, history=True))
-        qbl = session.declare_queryable(f"{cfg.prefix}/robots/*/state", on_query)
-        token = session.liveliness().declare_token(keys.alive(NODE))
-        log.log("start", f"law {law.name}, trajectory {cfg.controller.trajectory} ({duration:g} s), robots {', '.join(loops)}")
-        next_ckpt = time.monotonic() + cfg.controller.checkpoint_interval
+        cfg = self.cfg
+        adp, bc = cfg.gains()
+        sc = msgspec.structs.replace(
+            SCENARIOS[cfg.controller.scenario], adp=adp, bc=bc, nh=cfg.controller.nh
+        )
+        law = make_law(self.law.name, sc.adp, sc.bc, sc.nh)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            r = rate_check(
+                law,
+                sc.make_reference(),
+                sc.x0,
+                sc.duration,
+                cfg.controller.rate_hz,
+                R=sc.adp.R,
+                Q=sc.adp.Q,
+                limits=cfg.robots[0].limits,
+            )
+        msg = r.describe(self.law.name, sc.name)
+        if r.ok:
+            self.log.log("rate_check", f"loop rate ok: {msg}")
+        else:
+            self.log.log("rate_check", f"loop rate too low for these gains: {msg}", level="warn")
+
+    # --- messages -------------------------------------------------------------------------------
+
+    def cmd_msg(self, loop: RobotLoop, v, w, wl, wr, stop_flag, pose_time) -> bytes:
+        return encode(
+            WheelCommand(
+                schema=SCHEMA_VERSION,
+                robot=loop.robot.id,
+                seq=loop.next_seq(),
+                stamp=self.wall(),
+                w_left=wl,
+                w_right=wr,
+                v=v,
+                w=w,
+                stop=stop_flag,
+                pose_time=pose_time,
+            )
+        )
+
+    def state_msg(self, loop: RobotLoop, latency_ms: float) -> ControllerState:
+        return ControllerState(
+            schema=SCHEMA_VERSION,
+            robot=loop.robot.id,
+            seq=loop.seq,
+            stamp=self.wall(),
+            t=loop.t,
+            law=self.law.name,
+            mode=loop.mode,
+            z=loop.last_z,
+            u=loop.last_cmd,
+            W=list(loop.W),
+            Jc=loop.cost.Jc,
+            Je=loop.cost.Je,
+            latency_ms=latency_ms,
+        )
+
+    # --- the named steps ------------------------------------------------------------------------
+
+    def intake(self, key: str, payload: bytes) -> None:
+        """One pose sample in: step and publish, or count and log why it was refused (no change)."""
+        rx, rx_mono = self.wall(), self.mono()
+        parts = robot_of(key, self.cfg.prefix)
+        robot = parts[0] if parts else ""
+        loop = self.loops.get(robot)
         try:
-            while not stop.is_set() and not done.is_set():
-                stop.wait(0.01)
-                if time.monotonic() >= next_ckpt:
-                    save_checkpoints()
-                    next_ckpt = time.monotonic() + cfg.controller.checkpoint_interval
-                now = time.time()
-                for r, loop in loops.items():
-                    with locks[r]:
-                        if loop.check_stale(now):
-                            pubs[r][0].put(cmd_msg(loop, 0.0, 0.0, 0.0, 0.0, True, 0.0))
-                            pubs[r][1].put(encode(state_msg(loop, 0.0)))
-                            log.log("stale_pose", f"no pose for {now - loop.last_rx:.3f} s: robot stopped, weights frozen",
-                                    level="warn", robot=r)
-            why = "trajectory finished" if done.is_set() else "stop signal"
-        except BaseException as e:  # stop the robots whatever happened
-            why = f"error: {e!r}"
+            if loop is None:
+                raise MessageRejected("robot", f"no robot {robot!r} in the config")
+            with self.locks[robot]:
+                was_stale = loop.mode == "stale"
+                p, out = self.step(robot, loop, payload, rx, rx_mono)
+                self.publish(robot, loop, out, p, rx, rx_mono)
+                if was_stale:
+                    self.log.log("resume", "poses are back: tracking resumes", robot=robot)
+                if loop.mode == "done" and all(lp.mode == "done" for lp in self.loops.values()):
+                    self.done.set()
+            self.node.counters.ok(key)
+        except MessageRejected as e:
+            # counted every time; logged at most once a second per key and reason
+            self.node.rejects.reject(key, e.reason, e.detail, robot=robot)
+
+    def step(self, robot: str, loop: RobotLoop, payload: bytes, rx: float, rx_mono: float):
+        """The robot's loop for one pose payload: (pose, (v, w, w_left, w_right, stop)).
+
+        Raises MessageRejected.
+
+        Two pose streams claiming the robot stop it here (once, with a ``two_streams`` event).
+        """
+        try:
+            return intake_pose(loop, payload, robot, rx, rx_mono, self.cfg.controller.max_pose_age)
+        except StreamConflict as e:
+            if e.stopped:
+                self.publish_stop(robot, loop)
+                self.log.log(
+                    "two_streams",
+                    "two pose streams claim this robot: stopped, weights frozen, until one is left",
+                    level="warn",
+                    robot=robot,
+                )
             raise
-        finally:
-            for r, loop in loops.items():
-                with locks[r]:
-                    if loop.mode != "done":
+
+    def publish(self, robot: str, loop: RobotLoop, out, p: Pose, rx: float, rx_mono: float) -> None:
+        """The command now; the state and the reference at ``state_rate_hz``."""
+        v, w, wl, wr, stop_flag = out
+        cmd_pub, state_pub, ref_pub = self.pubs[robot]
+        cmd_pub.put(self.cmd_msg(loop, v, w, wl, wr, stop_flag, p.capture_time))
+        lat = (self.mono() - rx_mono) * 1e3
+        self.latencies[robot].add(lat)
+        if rx_mono - self.last_state[robot] >= self.state_period:
+            self.last_state[robot] = rx_mono
+            state_pub.put(encode(self.state_msg(loop, lat)))
+            if loop.mode == "tracking":
+                r = loop.ref
+                ref_pub.put(
+                    encode(
+                        Reference(
+                            schema=SCHEMA_VERSION,
+                            robot=robot,
+                            seq=loop.seq,
+                            stamp=rx,
+                            t=loop.t,
+                            x=r.x,
+                            y=r.y,
+                            theta=r.theta,
+                            v=r.v,
+                            w=r.w,
+                        )
+                    )
+                )
+
+    def publish_stop(self, robot: str, loop: RobotLoop, times: int = 1) -> None:
+        """Zero speed ``times`` times, then the state: the stop for every cause (under the lock)."""
+        cmd_pub, state_pub, _ = self.pubs[robot]
+        for _ in range(times):
+            cmd_pub.put(self.cmd_msg(loop, 0.0, 0.0, 0.0, 0.0, True, 0.0))
+        state_pub.put(encode(self.state_msg(loop, 0.0)))
+
+    def tick(self) -> None:
+        """The wait loop's period: checkpoints when due, the stale-pose watchdog (monotonic)."""
+        now = self.mono()
+        if now >= self._next_ckpt:
+            self.save_checkpoints()
+            self._next_ckpt = self.mono() + self.cfg.controller.checkpoint_interval
+        for r, loop in self.loops.items():
+            with self.locks[r]:
+                if loop.check_stale(now):
+                    self.publish_stop(r, loop)
+                    self.log.log(
+                        "stale_pose",
+                        f"no pose for {now - loop.last_rx:.3f} s: robot stopped, weights frozen",
+                        level="warn",
+                        robot=r,
+                    )
+
+    def answer_state(self, query, state_keys) -> None:
+        """Reply with the state of every robot whose state key the query names (none for others)."""
+        with query:
+            for r, ke in state_keys.items():
+                if ke.intersects(query.key_expr):
+                    with self.locks[r]:
+                        payload = encode(self.state_msg(self.loops[r], 0.0))
+                    query.reply(ke, payload)
+
+    def summary(self) -> dict:
+        """``controller-stats.json`` beyond the node's fields: law, duration, robots' figures."""
+        robots = {}
+        for r, loop in self.loops.items():
+            s = loop.summary()
+            s["latency_ms"] = self.latencies[r].summary()
+            robots[r] = s
+        return {"law": self.law.name, "duration": self.duration, "robots": robots}
+
+    # --- the loop owner -------------------------------------------------------------------------
+
+    def run(self) -> int:
+        """Serve every robot until the trajectory ends or ``stop`` is set; stops on the way out."""
+        import zenoh
+
+        cfg, node, keys = self.cfg, self.node, self.node.keys
+        with node:
+            session = node.open_session(token=False)  # the token once the subscribers are declared
+            self.resume_from_checkpoint()
+            if cfg.controller.rate_check:
+                self.check_rate()
+            self.pubs = {
+                r: (
+                    session.declare_publisher(
+                        keys.cmd(r),
+                        priority=zenoh.Priority.REAL_TIME,
+                        express=True,
+                        congestion_control=zenoh.CongestionControl.DROP,
+                    ),
+                    session.declare_publisher(keys.state(r)),
+                    session.declare_publisher(keys.reference(r)),
+                )
+                for r in self.loops
+            }
+            state_keys = {r: zenoh.KeyExpr(keys.state(r)) for r in self.loops}
+            subs = [
+                session.declare_subscriber(
+                    keys.pose(r), lambda s: self.intake(str(s.key_expr), s.payload.to_bytes())
+                )
+                for r in self.loops
+            ]
+            subs.append(
+                session.liveliness().declare_subscriber(
+                    keys.all_alive, self._on_alive, history=True
+                )
+            )
+            subs.append(
+                session.declare_queryable(
+                    f"{cfg.prefix}/robots/*/state", lambda q: self.answer_state(q, state_keys)
+                )
+            )
+            subs.append(session.liveliness().declare_token(keys.alive(NODE)))
+            self.log.log(
+                "start",
+                f"law {self.law.name}, trajectory {cfg.controller.trajectory} "
+                f"({self.duration:g} s), robots {', '.join(self.loops)}",
+            )
+            self._next_ckpt = self.mono() + cfg.controller.checkpoint_interval
+            why = "stop signal"
+            try:
+                if node.wait(0.01, until=self.done.is_set, every=self.tick) == "until":
+                    why = "trajectory finished"
+            except BaseException as e:  # stop the robots whatever happened
+                why = f"error: {e!r}"
+                raise
+            finally:
+                for r, loop in self.loops.items():
+                    with self.locks[r]:
                         loop.mode = "done"
-                    for _ in range(3):
-                        pubs[r][0].put(cmd_msg(loop, 0.0, 0.0, 0.0, 0.0, True, 0.0))
-                    pubs[r][1].put(encode(state_msg(loop, 0.0)))
-            save_checkpoints()
-            log.log("stop", f"controller stopping ({why}); stop commands sent, weights checkpointed")
-            for s in subs:
-                s.undeclare()
-            qbl.undeclare()
-            token.undeclare()
-            stats = {"law": law.name, "duration": duration, "robots": {}, "counters": counters.snapshot()}
-            for r, loop in loops.items():
-                lat = latencies[r]
-                s = loop.summary()
-                s["latency_ms"] = {"p50": _pct(lat, 50), "p99": _pct(lat, 99), "max": max(lat) if lat else None, "n": len(lat)}
-                stats["robots"][r] = s
-            write_json_atomic(run_dir / "controller-stats.json", stats)
-            log.close()
-    return 0
+                        self.publish_stop(r, loop, times=3)
+                self.save_checkpoints()
+                self.log.log(
+                    "stop", f"controller stopping ({why}); stop commands sent, weights checkpointed"
+                )
+                for s in subs:
+                    s.undeclare()
+                node.write_stats(**self.summary())
+        return node.exit_code
+
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        node = str(sample.key_expr).rsplit("/", 1)[-1]
+        if node == NODE:
+            return
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.log.log("peer_joined", f"{node} is up")
+        else:
+            self.log.log("peer_left", f"{node} went away", level="warn")
 
 
-def _startup_rate_check(cfg: Config, law_name: str, log: EventLog) -> None:
-    """Warn, with the numbers, when the configured loop rate is too low for the law and gains."""
-    from .core import SCENARIOS
-    from .study import rate_check
-
-    sc = SCENARIOS[cfg.controller.scenario]
-    adp, bc = cfg.gains()
-    import msgspec
-
-    sc = msgspec.structs.replace(sc, adp=adp, bc=bc, nh=cfg.controller.nh)
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        ok, msg = rate_check(law_name, sc, cfg.controller.rate_hz, cfg.robots[0].limits)
-    if ok:
-        log.log("rate_check", f"loop rate ok: {msg}")
-    else:
-        log.log("rate_check", f"loop rate too low for these gains: {msg}", level="warn")
+def run_controller(
+    cfg: Config, run_dir: Path, stop: threading.Event, duration: float | None = None
+) -> int:
+    """Serve every robot in ``cfg`` until the trajectory ends or ``stop`` is set (a Controller)."""
+    return Controller(cfg, Path(run_dir), stop, duration).run()
 
 
 def main(argv=None) -> int:

@@ -3,14 +3,19 @@
 :class:`Ros2Peer` stands where a ROS 2 base driver sits behind
 zenoh-bridge-ros2dds (``key_style = "bridge"``) or rmw_zenoh: it subscribes
 to the robot's command key, decodes each ``geometry_msgs/msg/Twist`` from
-CDR with :mod:`robot_bridge.ros2` (a truncated or malformed sample is
+CDR with :mod:`robot_bridge.links.ros2.codec` (a truncated or malformed sample is
 rejected and counted, never applied), drives the simulated base of
 :mod:`sim_robot.base` at (``linear.x``, ``angular.z``), and publishes
-``nav_msgs/msg/Odometry`` in CDR on the ``odom`` key at 50 Hz.  Like a ROS 2
+``nav_msgs/msg/Odometry`` in CDR on the ``odom_topic`` key at 50 Hz (with
+rmw_zenoh's attachment under ``rmw_zenoh`` keys).  The keys honour every
+setting of the link (namespace, topics, key style, ``domain_id``,
+``type_hash``), so the peer sits where a base configured like the link would.  Like a ROS 2
 base driver (kobuki_ros: ``cmd_vel_timeout_sec: 0.6``; ros2_controllers'
 diff_drive_controller: ``cmd_vel_timeout``) it stops the base when no
 Twist came for ``cmd_timeout`` seconds.  With ``rmw_zenoh`` keys, Twists
-without rmw_zenoh's attachment are dropped, as rmw_zenoh_cpp drops them.
+without rmw_zenoh's attachment are dropped, as rmw_zenoh_cpp drops them, and
+the peer is in the ROS graph as node ``adp_sim_base_<id>`` (its subscription
+and publisher declared by liveliness tokens).
 
 Command line (true poses published as Pose on ``{prefix}/robots/{id}/pose``
 at ``sim.mocap_rate_hz``, from the ``sim`` node's Zenoh endpoint)::
@@ -29,7 +34,8 @@ import time
 from collections import Counter
 
 from adp_service.transport import undeclare_all
-from robot_bridge import ros2
+from robot_bridge.links.ros2 import codec as ros2
+from robot_bridge.links.ros2.graph import RmwGraph
 
 from .base import BaseParams, SimBase
 
@@ -42,7 +48,9 @@ class Ros2Peer:
     Parameters
     ----------
     robot : RobotConfig
-        ``link.namespace``, ``link.topic``, ``link.key_style``; geometry.
+        ``link.namespace``, ``link.topic``, ``link.odom_topic``,
+        ``link.key_style``, ``link.domain_id``, ``link.type_hash`` (the keys
+        of :func:`robot_bridge.links.ros2.codec.link_keys`); geometry.
     params : BaseParams
         The simulated base (geometry, wheel limit, slip).
     x0 : (float, float, float)
@@ -63,8 +71,9 @@ class Ros2Peer:
         self.id = robot.id
         self.params = params
         self.style = lk.key_style
-        self.cmd_key = ros2.topic_key(lk.namespace, lk.topic, lk.key_style, ros2.TWIST)
-        self.odom_key = ros2.topic_key(lk.namespace, ros2.ODOM_TOPIC, lk.key_style, ros2.ODOMETRY)
+        keys = ros2.link_keys(lk)
+        self.cmd_key = keys.cmd
+        self.odom_key = keys.odom
         self.log = log
         self.cmd_timeout = cmd_timeout
         self.period = 1.0 / odom_hz
@@ -82,6 +91,12 @@ class Ros2Peer:
         ros2.encode_twist(0.0, 0.0)  # load the type store before the first sample
         self.pub = session.declare_publisher(self.odom_key)
         self.sub = session.declare_subscriber(self.cmd_key, self._on_twist)
+        self.graph = None
+        if self.style == "rmw_zenoh":  # in the ROS graph as a base driver is: MS on cmd, MP on odom
+            self.graph = RmwGraph(session, lk.domain_id, lk.namespace,
+                                  ros2.node_name("adp_sim_base", robot.id), lk.type_hash)
+            self.graph.entity(ros2.SUBSCRIPTION, lk.topic, ros2.TWIST)
+            self.graph.entity(ros2.PUBLISHER, lk.odom_topic, ros2.ODOMETRY)
 
     def _reject(self, reason: str, detail: str) -> None:
         with self.lock:
@@ -135,8 +150,14 @@ class Ros2Peer:
                 v, w = self.params.drive.from_wheels(*self.base.wheels)
             # the odometry frame starts at the start pose, as a base driver's does
             x, y, th = self._odom_frame(s.odom_x, s.odom_y, s.odom_theta)
-            self.pub.put(ros2.encode_odometry(time.time(), x, y, th, v, w))
+            stamp_ns = time.time_ns()
+            odom = ros2.encode_odometry(stamp_ns * 1e-9, x, y, th, v, w)
             self.odom_sent += 1
+            if self.style == "rmw_zenoh":  # as an rmw_zenoh publisher sends every sample
+                att = ros2.rmw_attachment(self.odom_sent, stamp_ns, self._gid)
+                self.pub.put(odom, attachment=att)
+            else:
+                self.pub.put(odom)
             next_t += self.period
             if next_t <= mono:
                 next_t = mono + self.period
@@ -170,7 +191,9 @@ class Ros2Peer:
                     "final_pose": {"x": s.x, "y": s.y, "theta": s.theta}, "sim_time": self.base.time}
 
     def close(self) -> None:
-        """Undeclare the subscriber and publisher."""
+        """Undeclare the subscriber, the publisher and the graph tokens."""
+        if self.graph is not None:
+            self.graph.close()
         undeclare_all(self.sub, self.pub)
 
 

@@ -15,12 +15,13 @@ import math
 from typing import NamedTuple, Protocol, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .plant import unicycle_step
 
 __all__ = [
     "RefSample",
-    "Reference",
+    "Trajectory",
     "Segment",
     "PiecewiseReference",
     "FigureEight",
@@ -43,8 +44,11 @@ class RefSample(NamedTuple):
     w: float
 
 
-class Reference(Protocol):
-    """What every reference offers.
+_new = tuple.__new__  # builds a NamedTuple without its generated __new__ (faster, same object)
+
+
+class Trajectory(Protocol):
+    """What every reference trajectory offers (not the ``Reference`` message, one sample of it).
 
     ``sample(t)`` at a jump of the velocities returns the value before the
     jump (0 <= t <= 15 has w_r = 0 in (34)); a loop that holds the reference
@@ -80,7 +84,8 @@ class PiecewiseReference:
             raise ValueError("segment end times must be positive and increasing")
         self.segments = tuple(Segment(*s) for s in segments)
         self.breakpoints = tuple(ends[:-1])
-        starts = [tuple(float(c) for c in x0)]
+        x, y, th = (float(c) for c in x0)
+        starts: list[tuple[float, float, float]] = [(x, y, th)]
         t0 = 0.0
         for s in self.segments[:-1]:
             starts.append(unicycle_step(*starts[-1], s.v, s.w, s.t_end - t0))
@@ -102,10 +107,12 @@ class PiecewiseReference:
         half = 0.5 * s.w * tau
         ds = s.v * tau * (math.sin(half) / half if abs(half) > 1e-4 else 1.0 - half * half / 6.0)
         mid = th0 + half
-        return RefSample(x0 + ds * math.cos(mid), y0 + ds * math.sin(mid), th0 + s.w * tau, s.v, s.w)
+        return _new(
+            RefSample, (x0 + ds * math.cos(mid), y0 + ds * math.sin(mid), th0 + s.w * tau, s.v, s.w)
+        )
 
 
-def hold_sample(reference: "Reference", t: float) -> RefSample:
+def hold_sample(reference: "Trajectory", t: float) -> RefSample:
     """The reference to hold over [t, t + dt): pose at t, velocities just after t.
 
     Identical to ``sample(t)`` except at a jump of the velocities, where it
@@ -178,9 +185,12 @@ class ProfileReference:
 
     breakpoints: tuple[float, ...] = ()
 
-    def __init__(self, t, x, y, theta, v, w):
+    def __init__(
+        self, t: ArrayLike, x: ArrayLike, y: ArrayLike, theta: ArrayLike, v: ArrayLike, w: ArrayLike
+    ) -> None:
         self.t = np.asarray(t, float)
-        self._cols = [np.asarray(c, float) for c in (x, y, np.unwrap(theta), v, w)]
+        th = np.unwrap(np.asarray(theta, float))
+        self._cols = [np.asarray(c, float) for c in (x, y, th, v, w)]
 
     def sample(self, t: float) -> RefSample:
         if t >= self.t[-1]:
@@ -253,11 +263,10 @@ def parse_profile_csv(text: str) -> ProfileReference:
     else:
         w = np.append(np.diff(np.unwrap(theta)) / dt, 0.0)
     # v and w derived from the path when not given: the rows must be followable
-    for h, c in (("v", v), ("w", w)):
-        fast = np.nonzero(np.abs(c) > PROFILE_BOUNDS[h])[0]
+    for h, series in (("v", v), ("w", w)):
+        fast = np.nonzero(np.abs(series) > PROFILE_BOUNDS[h])[0]
         if fast.size:
             i = min(int(fast[0]) + 1, len(line_of) - 1)
-            raise ProfileError(f"line {line_of[i]}: the path needs {h} = {c[fast[0]]:g} "
-                f"{_UNITS[h]}, beyond "
-                               f"±{PROFILE_BOUNDS[h]:g} {_UNITS[h]}")
+            raise ProfileError(f"line {line_of[i]}: the path needs {h} = {series[fast[0]]:g} "
+                               f"{_UNITS[h]}, beyond ±{PROFILE_BOUNDS[h]:g} {_UNITS[h]}")
     return ProfileReference(t, x, y, theta, v, w)

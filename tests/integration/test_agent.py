@@ -97,7 +97,7 @@ def test_agent_drives_the_kobuki_replies_with_encoder_odometry_and_stops_on_its_
 def test_agent_with_the_simulated_base_answers_the_bridge(tmp_path, nodes):
     config, _ = agent_config(tmp_path, "sim")
     cfg = load_config(config)
-    nodes.start("agent", config, run_dir=tmp_path / "agent")
+    nodes.start("sim_agent", config, run_dir=tmp_path / "agent", name="agent")
     wait_for(lambda: any(e["kind"] == "start" for e in events_of(tmp_path / "agent")), 20,
              "the agent's start")
     nodes.start("bridge", config, run_dir=tmp_path / "bridge")
@@ -109,6 +109,47 @@ def test_agent_with_the_simulated_base_answers_the_bridge(tmp_path, nodes):
     assert nodes.stop("bridge") == 0 and nodes.stop("agent") == 0, nodes.output("agent")
     r = json.loads((tmp_path / "agent" / "agent-stats.json").read_text())["robots"][ROBOT]
     assert r["frames_accepted"] > 20 and r["final_odometry"]["x"] > 0.25 and "sim_time" in r
+
+
+def test_a_frame_held_back_past_the_watchdog_is_refused_and_the_wheels_stay_stopped(tmp_path,
+                                                                                    nodes):
+    """Issue 11 item 6, over real UDP: the test is the relay that holds a command 0.8 s, past the
+    agent's 0.4 s watchdog; the agent refuses it (stale_time) and the base does not move again."""
+    from robot_bridge.links.udp.codec import Command, decode_reply, encode_command
+    from robot_bridge.links.udp.keys import load_key
+
+    config, udp = agent_config(tmp_path, "sim")
+    cfg = load_config(config)
+    key = load_key(cfg.robots[0].link.key_file)
+    wl, wr = cfg.robots[0].drive.to_wheels(0.3, 0.0)
+    nodes.start("sim_agent", config, run_dir=tmp_path / "agent", name="agent")
+    wait_for(lambda: any(e["kind"] == "start" for e in events_of(tmp_path / "agent")), 20,
+             "the agent's start")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.settimeout(0.3)
+
+        def send(seq, sent, stop=False):
+            sock.sendto(encode_command(Command(ROBOT, seq, sent, 0.0, 0.0 if stop else wl,
+                                               0.0 if stop else wr, stop=stop), key),
+                        ("127.0.0.1", udp))
+            try:
+                return decode_reply(sock.recv(2048), key, ROBOT)
+            except TimeoutError:
+                return None
+
+        t0 = time.time()
+        assert send(1, t0) is not None  # drive at 0.3 m/s
+        held = t0  # the second frame, sent now, reaches the robot 0.8 s later
+        time.sleep(0.8)  # the watchdog stops the base after 0.4 s
+        assert send(2, held) is None  # refused: no reply
+        time.sleep(0.3)  # had it been accepted, the base would be driving now
+        stopped = send(3, time.time(), stop=True)
+    assert stopped is not None and stopped.x == pytest.approx(0.3 * 0.4, abs=0.02), stopped
+    assert nodes.stop("agent") == 0, nodes.output("agent")
+    r = json.loads((tmp_path / "agent" / "agent-stats.json").read_text())["robots"][ROBOT]
+    assert r["rejected_by_reason"] == {"stale_time": 1} and r["frames_accepted"] == 2
+    assert r["watchdog_stops"] == 1
+    assert r["final_odometry"]["x"] == pytest.approx(stopped.x, abs=1e-9)
 
 
 @pytest.mark.parametrize("agent,needle", [
@@ -133,6 +174,18 @@ def test_agent_port_in_use_exits_2(tmp_path):
     config, udp = agent_config(tmp_path, "sim")
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
         busy.bind(("127.0.0.1", udp))
-        r = run_module("robot_bridge", "agent", "--config", str(config), "--run-dir",
+        r = run_module("sim_robot.agent", "--config", str(config), "--run-dir",
                        str(tmp_path / "a"))
-    assert r.returncode == 2 and r.stderr.startswith(f"robot-bridge agent: error: robot {ROBOT}: cannot bind UDP")
+    assert r.returncode == 2 and r.stderr.startswith(
+        f"python -m sim_robot.agent: error: robot {ROBOT}: cannot bind UDP"), r.stderr
+
+
+@pytest.mark.parametrize("module,base,needle", [
+    (("robot_bridge", "agent"), "sim", "simulated base's agent is python -m sim_robot.agent"),
+    (("sim_robot.agent",), "kobuki", "a Kobuki is robot-bridge agent's"),
+])
+def test_each_agent_refuses_the_other_base_in_one_line(tmp_path, module, base, needle):
+    config, _ = agent_config(tmp_path, base, emu_port=1 if base == "kobuki" else None)
+    r = run_module(*module, "--config", str(config), "--run-dir", str(tmp_path / "a"))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and needle in r.stderr, r.stderr
+    assert "`$.agent.base`" in r.stderr and not (tmp_path / "a" / "agent-stats.json").exists()

@@ -62,7 +62,7 @@ def run_loop(tmp: Path, kind: str, emulator: str, inject) -> tuple[dict, dict]:
     run = tmp / "run"
     with Nodes(run, logs=tmp) as nodes:
         nodes.start("sim", truth)
-        nodes.spawn("emulator", f"adp_service.mocap.{emulator}", "--config", str(real),
+        nodes.spawn("emulator", f"sim_robot.{emulator}", "--config", str(real),
                     "--follow", "truth")
         nodes.start("mocap", real)
         nodes.start("bridge", real)
@@ -152,7 +152,7 @@ def test_loop_closes_through_ros2_posestamped(tmp_path):
             time.sleep(0.5)
         return counts
 
-    ctl, mocap = run_loop(tmp_path, "ros2", "ros2_emulator", inject)
+    ctl, mocap = run_loop(tmp_path, "ros2", "ros2_pose_emulator", inject)
     r = ctl["robots"]["qbot1"]
     assert r["settle_s"] is not None and r["final_err"] < 0.05, r
     assert mocap["kind"] == "ros2" and mocap["up_axis"] == "z"

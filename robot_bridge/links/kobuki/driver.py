@@ -1,6 +1,6 @@
 """The host end of a Kobuki base's serial link: velocity commands out, sensor feedback in.
 
-:class:`KobukiDriver` owns one :class:`~robot_bridge.byte_stream.ByteStream`
+:class:`KobukiDriver` owns one :class:`~robot_bridge.links.kobuki.byte_stream.ByteStream`
 (serial port or serial-over-TCP).  It is used by the bridge's ``kobuki``
 link (the host drives the base directly) and by ``robot-bridge agent`` (the
 robot's own computer drives it).  Two threads meet here, under one lock:
@@ -29,8 +29,11 @@ import threading
 import time
 from typing import Callable, NamedTuple
 
-from .byte_stream import ByteStream
-from .kobuki import (
+from adp_service.core.plant import DiffDrive, Limits, saturate
+
+from ...meter import FeedbackMeter
+from .byte_stream import ByteStream, describe, open_stream
+from .codec import (
     BASIC_SENSOR_DATA,
     BIAS,
     FEEDBACK_HZ,
@@ -45,9 +48,8 @@ from .kobuki import (
     decode_basic_sensor_data,
     speed_radius,
 )
-from .meter import FeedbackMeter
 
-__all__ = ["KobukiDriver", "KobukiOdometry", "clip_to_base"]
+__all__ = ["KobukiDriver", "KobukiOdometry", "kobuki_driver_for"]
 
 _RECONNECT_PERIOD = 1.0  # s between reconnection attempts
 ALIVE_TIMEOUT = 0.1
@@ -67,21 +69,6 @@ class KobukiOdometry(NamedTuple):
     odom_theta: float
     pos_left: float
     pos_right: float
-
-
-def clip_to_base(v: float, w: float, v_max: float = V_MAX, w_max: float = W_MAX) -> tuple[float, float, bool]:
-    """Scale (v m/s, w rad/s) down together until ``|v| <= v_max`` and ``|w| <= w_max``; NaN becomes a stop.
-
-    Returns ``(v, w, clipped)``.
-    """
-    if not (math.isfinite(v) and math.isfinite(w)):
-        return 0.0, 0.0, True
-    k = 1.0
-    if abs(v) > v_max:
-        k = min(k, v_max / abs(v))
-    if abs(w) > w_max:
-        k = min(k, w_max / abs(w))
-    return v * k, w * k, k < 1.0
 
 
 class KobukiDriver:
@@ -187,7 +174,8 @@ class KobukiDriver:
             Not connected, or the write failed (the connection is then
             dropped and re-opened by :meth:`poll`); the command is still kept.
         """
-        v, w, clipped = clip_to_base(v, w, self.v_max, self.w_max)
+        lim = Limits(v_max=self.v_max, w_max=self.w_max, wheel_max=None)
+        v, w, _, _, clipped = saturate(v, w, lim, DiffDrive(), keep_arc=True)
         sr = speed_radius(v, w, self.bias)
         with self.lock:
             self.target = sr
@@ -312,3 +300,27 @@ class KobukiDriver:
                 "left_encoder": s.left_encoder, "right_encoder": s.right_encoder, "left_pwm": s.left_pwm,
                 "right_pwm": s.right_pwm, "buttons": s.buttons, "charger": s.charger, "battery_v": s.battery_v,
                 "overcurrent": s.overcurrent}
+
+
+def kobuki_driver_for(name: str, device: str | None, tcp: str | None, baud: int, drive, limits=None,
+                      on_reject=None, on_event=None) -> KobukiDriver:
+    """A connected :class:`KobukiDriver` for a serial ``device`` or a ``tcp`` serial bridge.
+
+    ``drive`` gives the geometry; ``limits`` (optional) lowers the base's
+    own 0.7 m/s and pi rad/s.  ``name`` prefixes the error message.
+
+    Raises
+    ------
+    OSError
+        ``{name}: cannot open the Kobuki on {address}: {why}``.
+    """
+    addr = describe(device, tcp)
+    v_max = min(V_MAX, limits.v_max) if limits is not None else V_MAX
+    w_max = min(W_MAX, limits.w_max) if limits is not None else W_MAX
+    drv = KobukiDriver(lambda: open_stream(device=device, tcp=tcp, baud=baud), addr, drive.track_width,
+                       drive.wheel_radius, v_max, w_max, on_reject=on_reject, on_event=on_event)
+    try:
+        drv.connect()
+    except OSError as e:
+        raise OSError(f"{name}: cannot open the Kobuki on {e}") from None
+    return drv
