@@ -25,7 +25,7 @@ from collections import defaultdict, deque
 
 import numpy as np
 
-from .links.udp.codec import LinkError
+from .links.base import LinkError
 
 __all__ = ["LinkMeter", "FeedbackMeter", "MeterUnderLock"]
 

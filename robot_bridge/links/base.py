@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 from adp_service.config import BridgeConfig, RobotConfig
 
-__all__ = ["Frame", "RobotLink", "KINDS", "open_link"]
+__all__ = ["Frame", "RobotLink", "LinkError", "KINDS", "open_link"]
 
 KINDS = {
     "udp": "robot_bridge.links.udp.host",
@@ -35,6 +35,23 @@ KINDS = {
 }
 """``robots.link.kind`` -> the module whose ``open_link(robot, bridge, run_dir, rejects, session)``
 opens that kind's :class:`RobotLink`."""
+
+
+class LinkError(ValueError):
+    """A frame that cannot be accepted, on any link kind.
+
+    Attributes
+    ----------
+    reason : str
+        A short reason, fit for a counter name (the UDP codec's are its ``REASONS``).
+    detail : str
+        One line for a person; never contains key material.
+    """
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
 
 
 class Frame(NamedTuple):

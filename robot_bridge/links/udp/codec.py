@@ -33,6 +33,8 @@ import threading
 import time
 from typing import NamedTuple
 
+from ..base import LinkError
+
 __all__ = [
     "VERSION",
     "COMMAND_MAGIC",
@@ -93,23 +95,6 @@ _REPLY = struct.Struct("!4sBBH32sQdddddd")
 COMMAND_SIZE = _CMD.size + TAG_SIZE
 REPLY_SIZE = _REPLY.size + TAG_SIZE
 _U64_MAX = 2**64 - 1
-
-
-class LinkError(ValueError):
-    """A frame that cannot be accepted.
-
-    Attributes
-    ----------
-    reason : str
-        One of :data:`REASONS`, short enough for a counter name.
-    detail : str
-        One line for a person; never contains key material.
-    """
-
-    def __init__(self, reason: str, detail: str):
-        super().__init__(f"{reason}: {detail}")
-        self.reason = reason
-        self.detail = detail
 
 
 class Command(NamedTuple):
