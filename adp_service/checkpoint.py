@@ -48,8 +48,17 @@ def save(folder: str | Path, robot: str, law: str, gains, W, t: float, saved_at:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     path = path_for(folder, robot)
-    doc = {"format": FORMAT, "schema": SCHEMA, "robot": robot, "law": law, "n_weights": len(W),
-           "gains": gains_fingerprint(gains), "W": [float(w) for w in W], "t": float(t), "saved_at": float(saved_at)}
+    doc = {
+        "format": FORMAT,
+        "schema": SCHEMA,
+        "robot": robot,
+        "law": law,
+        "n_weights": len(W),
+        "gains": gains_fingerprint(gains),
+        "W": [float(w) for w in W],
+        "t": float(t),
+        "saved_at": float(saved_at),
+    }
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "w") as f:
         json.dump(doc, f)
@@ -64,7 +73,9 @@ def save(folder: str | Path, robot: str, law: str, gains, W, t: float, saved_at:
     return path
 
 
-def load(folder: str | Path, robot: str, law: str, gains, n_weights: int) -> tuple[list[float], dict] | None:
+def load(
+    folder: str | Path, robot: str, law: str, gains, n_weights: int
+) -> tuple[list[float], dict] | None:
     """The saved weights of ``robot``, or None when there is no checkpoint.
 
     Raises
@@ -90,10 +101,14 @@ def load(folder: str | Path, robot: str, law: str, gains, n_weights: int) -> tup
         raise CheckpointRefused(f"{path}: schema {doc.get('schema')!r}, expected {SCHEMA}")
     for field, want in (("robot", robot), ("law", law), ("gains", gains_fingerprint(gains))):
         if doc.get(field) != want:
-            raise CheckpointRefused(f"{path}: foreign checkpoint ({field} {doc.get(field)!r}, expected {want!r})")
+            raise CheckpointRefused(
+                f"{path}: foreign checkpoint ({field} {doc.get(field)!r}, expected {want!r})"
+            )
     W = doc.get("W")
     if not isinstance(W, list) or len(W) != n_weights:
-        raise CheckpointRefused(f"{path}: {len(W) if isinstance(W, list) else 'no'} weights, expected {n_weights}")
+        raise CheckpointRefused(
+            f"{path}: {len(W) if isinstance(W, list) else 'no'} weights, expected {n_weights}"
+        )
     if not all(isinstance(w, (int, float)) and math.isfinite(w) and abs(w) < 1e6 for w in W):
         raise CheckpointRefused(f"{path}: non-finite or absurd weights")
     return [float(w) for w in W], doc

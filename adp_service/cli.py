@@ -51,10 +51,23 @@ def build_parser() -> argparse.ArgumentParser:
             "controller + bridge + sim robot + Rerun recording, all on loopback)."
         ),
     )
-    p.add_argument("--config", metavar="FILE", help="lab config TOML (default: the embedded deploy/sim.toml)")
-    p.add_argument("--duration", type=_positive_float, metavar="S", help="run for S seconds (default: the trajectory's length, 60 s)")
-    p.add_argument("--summary-json", metavar="PATH", help="also write the run summary as JSON to PATH")
-    p.add_argument("--run-dir", metavar="DIR", help="folder for this run's recording, events and stats (default: a new folder under the config's run_dir)")
+    p.add_argument(
+        "--config", metavar="FILE", help="lab config TOML (default: the embedded deploy/sim.toml)"
+    )
+    p.add_argument(
+        "--duration",
+        type=_positive_float,
+        metavar="S",
+        help="run for S seconds (default: the trajectory's length, 60 s)",
+    )
+    p.add_argument(
+        "--summary-json", metavar="PATH", help="also write the run summary as JSON to PATH"
+    )
+    p.add_argument(
+        "--run-dir",
+        metavar="DIR",
+        help="folder for this run's recording, events and stats (default: a new folder under the config's run_dir)",
+    )
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     r = sub.add_parser(
@@ -67,84 +80,217 @@ def build_parser() -> argparse.ArgumentParser:
             "and the runs as a Rerun .rrd to --out."
         ),
     )
-    r.add_argument("--scenario", required=True, help="paper-sim (Section IV-A) or paper-exp (Section IV-B)")
-    r.add_argument("--mode", default="continuous", help="continuous (adaptive stiff ODE solver, the paper's reading; default) or sampled (the live loop: zero-order hold at --rate)")
-    r.add_argument("--rate", type=_positive_float, default=100.0, metavar="HZ", help="controller rate of the sampled mode (default 100)")
-    r.add_argument("--saturate", action="store_true", help="saturate inputs to a Kobuki/QBot 3 base (0.7 m/s, pi rad/s, 20 rad/s per wheel)")
-    r.add_argument("--params", metavar="FILE", help="TOML file overriding gains: [adp], [bc] and [nh] (the variant) tables, as in the README")
+    r.add_argument(
+        "--scenario", required=True, help="paper-sim (Section IV-A) or paper-exp (Section IV-B)"
+    )
+    r.add_argument(
+        "--mode",
+        default="continuous",
+        help="continuous (adaptive stiff ODE solver, the paper's reading; default) or sampled (the live loop: zero-order hold at --rate)",
+    )
+    r.add_argument(
+        "--rate",
+        type=_positive_float,
+        default=100.0,
+        metavar="HZ",
+        help="controller rate of the sampled mode (default 100)",
+    )
+    r.add_argument(
+        "--saturate",
+        action="store_true",
+        help="saturate inputs to a Kobuki/QBot 3 base (0.7 m/s, pi rad/s, 20 rad/s per wheel)",
+    )
+    r.add_argument(
+        "--params",
+        metavar="FILE",
+        help="TOML file overriding gains: [adp], [bc] and [nh] (the variant) tables, as in the README",
+    )
     r.add_argument("--json", metavar="PATH", help="write the results as JSON to PATH")
-    r.add_argument("--out", metavar="DIR", help="folder for the PNG panels and the .rrd (default: out/<scenario>-<mode>)")
+    r.add_argument(
+        "--out",
+        metavar="DIR",
+        help="folder for the PNG panels and the .rrd (default: out/<scenario>-<mode>)",
+    )
     r.add_argument("--no-plots", action="store_true", help="skip the PNG panels and the .rrd")
-    r.add_argument("--with-variant", action="store_true", help="also run the named variant adp_fxt_nh (docs/variant.md) as a fourth row; the claims still judge the paper's three")
+    r.add_argument(
+        "--with-variant",
+        action="store_true",
+        help="also run the named variant adp_fxt_nh (docs/variant.md) as a fourth row; the claims still judge the paper's three",
+    )
 
-    ro = sub.add_parser("router", help="run the lab's Zenoh router (TLS, user/password, access control) until Ctrl-C",
-                        description="Run a Zenoh router from a JSON5 file (deploy/zenoh/router.json5); it refuses a "
-                                    "file that listens without TLS, has no user dictionary or does not deny by default. "
-                                    "See docs/security.md.")
+    ro = sub.add_parser(
+        "router",
+        help="run the lab's Zenoh router (TLS, user/password, access control) until Ctrl-C",
+        description="Run a Zenoh router from a JSON5 file (deploy/zenoh/router.json5); it refuses a "
+        "file that listens without TLS, has no user dictionary or does not deny by default. "
+        "See docs/security.md.",
+    )
     ro.add_argument("router_config", metavar="FILE", help="router JSON5 file")
 
-    st = sub.add_parser("study",
-                        help="studies of the fixed-time claim and of the critic: "
-                        "fixed-time, gains, rate, critic",
-                        description="Monte Carlo, gain and loop-rate studies of the three laws and the variant adp_fxt_nh.")
+    st = sub.add_parser(
+        "study",
+        help="studies of the fixed-time claim and of the critic: fixed-time, gains, rate, critic",
+        description="Monte Carlo, gain and loop-rate studies of the three laws and the variant adp_fxt_nh.",
+    )
     ss = st.add_subparsers(dest="study", metavar="STUDY", required=True)
-    f = ss.add_parser("fixed-time", help="settle time over random initial poses, per bin of initial error",
-                      description="Monte Carlo over initial robot poses around the reference's start; reports, per bin of "
-                                  "|z(0)|, the settle time (median, p95, max) and the fraction that never settles.")
-    f.add_argument("--scenario", default="paper-exp", help="paper-sim or paper-exp (default paper-exp)")
-    f.add_argument("--samples", type=int, default=1000, metavar="N", help="initial poses (default 1000)")
-    f.add_argument("--max-offset", type=_positive_float, default=1.0, metavar="METRES", help="largest position offset, any direction (default 1)")
-    f.add_argument("--max-heading", type=_positive_float, default=1.5707963267948966, metavar="RAD", help="largest heading offset (default pi/2)")
-    f.add_argument("--mode", default="sampled", help="sampled (default, fast: all runs vectorised) or continuous (slow)")
-    f.add_argument("--rate", type=_positive_float, default=100.0, metavar="HZ", help="controller rate of the sampled mode (default 100)")
-    f.add_argument("--saturate", action="store_true", help="saturate inputs to a Kobuki/QBot 3 base")
-    f.add_argument("--horizon", type=_positive_float, default=30.0, metavar="S", help="simulated seconds per run (default 30)")
+    f = ss.add_parser(
+        "fixed-time",
+        help="settle time over random initial poses, per bin of initial error",
+        description="Monte Carlo over initial robot poses around the reference's start; reports, per bin of "
+        "|z(0)|, the settle time (median, p95, max) and the fraction that never settles.",
+    )
+    f.add_argument(
+        "--scenario", default="paper-exp", help="paper-sim or paper-exp (default paper-exp)"
+    )
+    f.add_argument(
+        "--samples", type=int, default=1000, metavar="N", help="initial poses (default 1000)"
+    )
+    f.add_argument(
+        "--max-offset",
+        type=_positive_float,
+        default=1.0,
+        metavar="METRES",
+        help="largest position offset, any direction (default 1)",
+    )
+    f.add_argument(
+        "--max-heading",
+        type=_positive_float,
+        default=1.5707963267948966,
+        metavar="RAD",
+        help="largest heading offset (default pi/2)",
+    )
+    f.add_argument(
+        "--mode",
+        default="sampled",
+        help="sampled (default, fast: all runs vectorised) or continuous (slow)",
+    )
+    f.add_argument(
+        "--rate",
+        type=_positive_float,
+        default=100.0,
+        metavar="HZ",
+        help="controller rate of the sampled mode (default 100)",
+    )
+    f.add_argument(
+        "--saturate", action="store_true", help="saturate inputs to a Kobuki/QBot 3 base"
+    )
+    f.add_argument(
+        "--horizon",
+        type=_positive_float,
+        default=30.0,
+        metavar="S",
+        help="simulated seconds per run (default 30)",
+    )
     f.add_argument("--seed", type=int, default=0, help="seed of the initial poses (default 0)")
-    f.add_argument("--controllers", default=",".join(("bc", "adp_uub", "adp_fxt", "adp_fxt_nh")), help="comma-separated (default: all four)")
-    f.add_argument("--search-rounds", type=int, default=4, metavar="N",
-                   help="rounds of the worst-case search per bin, for controllers that always settled "
-                        "(sampled mode; default 4, 0: off)")
-    f.add_argument("--min-time", type=int, default=0, metavar="K",
-                   help="also estimate, for the first K starts, the shortest time any controller within the base's "
-                        "limits needs to reach |z| < 0.05 (optimal control, 3-4 s per start and core; "
-                        "needs --saturate; default 0: off)")
-    f.add_argument("--json", metavar="PATH", help="write the results as JSON (also on Ctrl-C, with what was done)")
-    f.add_argument("--out", metavar="DIR", help="folder for the settle-time plot (default out/study-<scenario>)")
+    f.add_argument(
+        "--controllers",
+        default=",".join(("bc", "adp_uub", "adp_fxt", "adp_fxt_nh")),
+        help="comma-separated (default: all four)",
+    )
+    f.add_argument(
+        "--search-rounds",
+        type=int,
+        default=4,
+        metavar="N",
+        help="rounds of the worst-case search per bin, for controllers that always settled "
+        "(sampled mode; default 4, 0: off)",
+    )
+    f.add_argument(
+        "--min-time",
+        type=int,
+        default=0,
+        metavar="K",
+        help="also estimate, for the first K starts, the shortest time any controller within the base's "
+        "limits needs to reach |z| < 0.05 (optimal control, 3-4 s per start and core; "
+        "needs --saturate; default 0: off)",
+    )
+    f.add_argument(
+        "--json",
+        metavar="PATH",
+        help="write the results as JSON (also on Ctrl-C, with what was done)",
+    )
+    f.add_argument(
+        "--out",
+        metavar="DIR",
+        help="folder for the settle-time plot (default out/study-<scenario>)",
+    )
     g = ss.add_parser("gains", help="Table III style sweep of gains from a TOML grid")
-    g.add_argument("--grid", required=True, metavar="FILE", help="TOML: scenario, controller, mode, rate, saturate, and [grid] name = [values]")
+    g.add_argument(
+        "--grid",
+        required=True,
+        metavar="FILE",
+        help="TOML: scenario, controller, mode, rate, saturate, and [grid] name = [values]",
+    )
     g.add_argument("--json", metavar="PATH", help="write the results as JSON")
     g.add_argument("--out", metavar="DIR", help="folder for the heat map (default out/gains)")
-    c = ss.add_parser("critic", help="what the critic learns: the paper's update and the HJB law "
-                      "against the Riccati solution W*")
-    c.add_argument("--scenario", default="paper-exp",
-                   help="whose gains: paper-sim or paper-exp (default paper-exp)")
-    c.add_argument("--reference", default="line",
-                   help="line (w_r = 0) or circle (the scenario's turn rate)")
+    c = ss.add_parser(
+        "critic",
+        help="what the critic learns: the paper's update and the HJB law "
+        "against the Riccati solution W*",
+    )
+    c.add_argument(
+        "--scenario",
+        default="paper-exp",
+        help="whose gains: paper-sim or paper-exp (default paper-exp)",
+    )
+    c.add_argument(
+        "--reference", default="line", help="line (w_r = 0) or circle (the scenario's turn rate)"
+    )
     c.add_argument("--starts", type=int, default=8, metavar="N", help="initial errors (default 8)")
-    c.add_argument("--radius", type=_positive_float, default=0.02, metavar="R",
-                   help="|z(0)| of every start, m and rad (default 0.02: W* is the "
-                   "linearisation's)")
-    c.add_argument("--duration", type=_positive_float, default=60.0, metavar="S",
-                   help="simulated s (default 60)")
-    c.add_argument("--rate", type=_positive_float, default=100.0, metavar="HZ",
-                   help="loop rate (default 100)")
-    c.add_argument("--saturate", action="store_true",
-                   help="saturate inputs to a Kobuki/QBot 3 base")
+    c.add_argument(
+        "--radius",
+        type=_positive_float,
+        default=0.02,
+        metavar="R",
+        help="|z(0)| of every start, m and rad (default 0.02: W* is the linearisation's)",
+    )
+    c.add_argument(
+        "--duration",
+        type=_positive_float,
+        default=60.0,
+        metavar="S",
+        help="simulated s (default 60)",
+    )
+    c.add_argument(
+        "--rate", type=_positive_float, default=100.0, metavar="HZ", help="loop rate (default 100)"
+    )
+    c.add_argument(
+        "--saturate", action="store_true", help="saturate inputs to a Kobuki/QBot 3 base"
+    )
     c.add_argument("--seed", type=int, default=0, help="seed of the initial errors (default 0)")
-    c.add_argument("--params", metavar="FILE",
-                   help="gains TOML ([adp] critic_rate, vi_rate, probe_*) as for reproduce")
-    c.add_argument("--probe-until", type=float, metavar="S",
-                   help="switch the probing off at S s (default: probe for the whole run)")
-    c.add_argument("--with-improvement", action="store_true",
-                   help="also run the named improvements hjb_vi (value iteration) and "
-                   "ls_vi (least-squares value iteration), each with and without probing")
+    c.add_argument(
+        "--params",
+        metavar="FILE",
+        help="gains TOML ([adp] critic_rate, vi_rate, probe_*) as for reproduce",
+    )
+    c.add_argument(
+        "--probe-until",
+        type=float,
+        metavar="S",
+        help="switch the probing off at S s (default: probe for the whole run)",
+    )
+    c.add_argument(
+        "--with-improvement",
+        action="store_true",
+        help="also run the named improvements hjb_vi (value iteration) and "
+        "ls_vi (least-squares value iteration), each with and without probing",
+    )
     c.add_argument("--json", metavar="PATH", help="write reference, W_star and runs as JSON")
-    c.add_argument("--out", metavar="DIR",
-                   help="folder for the weights plot (default out/critic-<reference>)")
-    ra = ss.add_parser("rate", help="lowest loop rate that stays stable and within 5%% of continuous time")
-    ra.add_argument("--scenario", default="paper-exp", help="paper-sim or paper-exp (default paper-exp)")
-    ra.add_argument("--saturate", action="store_true", help="saturate inputs to a Kobuki/QBot 3 base")
-    ra.add_argument("--params", metavar="FILE", help="gains TOML ([adp], [bc], [nh]) as for reproduce")
+    c.add_argument(
+        "--out", metavar="DIR", help="folder for the weights plot (default out/critic-<reference>)"
+    )
+    ra = ss.add_parser(
+        "rate", help="lowest loop rate that stays stable and within 5%% of continuous time"
+    )
+    ra.add_argument(
+        "--scenario", default="paper-exp", help="paper-sim or paper-exp (default paper-exp)"
+    )
+    ra.add_argument(
+        "--saturate", action="store_true", help="saturate inputs to a Kobuki/QBot 3 base"
+    )
+    ra.add_argument(
+        "--params", metavar="FILE", help="gains TOML ([adp], [bc], [nh]) as for reproduce"
+    )
     ra.add_argument("--json", metavar="PATH", help="write the results as JSON")
     return p
 
@@ -202,7 +348,9 @@ def cmd_reproduce(a) -> int:
     summary = rp.summarize(rep)
     summary["elapsed_s"] = round(elapsed, 3)
     how = a.mode + (f" at {a.rate:g} Hz" if a.mode == "sampled" else ", LSODA rtol 1e-8")
-    print(f"{sc.description}\n{sc.name}, {how}{', saturated' if a.saturate else ''} ({elapsed:.1f} s)\n")
+    print(
+        f"{sc.description}\n{sc.name}, {how}{', saturated' if a.saturate else ''} ({elapsed:.1f} s)\n"
+    )
     print(rp.format_table(summary))
     print("\nThe paper's claims, checked against this run:")
     print(rp.format_claims(summary))
@@ -240,7 +388,12 @@ class _Progress:
         self.last = pct
         bar = "#" * (pct // 4) + "." * (25 - pct // 4)
         end = "\n" if done == total or not self.tty else ""
-        print(f"\r{self.label} [{bar}] {pct:3d}% {done}/{total}, {el:.0f} s, about {left:.0f} s left", end=end, file=sys.stderr, flush=True)
+        print(
+            f"\r{self.label} [{bar}] {pct:3d}% {done}/{total}, {el:.0f} s, about {left:.0f} s left",
+            end=end,
+            file=sys.stderr,
+            flush=True,
+        )
 
 
 def _scenario_with_params(name: str, params: str | None):
@@ -263,9 +416,8 @@ def _scenario_with_params(name: str, params: str | None):
 
 
 def cmd_study(a) -> int:
-    import warnings
-
     import signal
+    import warnings
 
     from . import study as sd
 
@@ -287,7 +439,9 @@ def cmd_study(a) -> int:
         names = [c.strip() for c in a.controllers.split(",") if c.strip()]
         bad = [c for c in names if c not in sd.STUDY_LAWS]
         if bad:
-            raise UsageError(f"unknown controller(s) {', '.join(bad)}; expected {', '.join(sd.STUDY_LAWS)}")
+            raise UsageError(
+                f"unknown controller(s) {', '.join(bad)}; expected {', '.join(sd.STUDY_LAWS)}"
+            )
         json_path = _check_writable_file(a.json, "--json") if a.json else None
         out = _make_dir(a.out or f"out/study-{sc.name}", "--out folder")
         if a.search_rounds < 0:
@@ -295,18 +449,38 @@ def cmd_study(a) -> int:
         if a.min_time < 0:
             raise UsageError("--min-time must be 0 or more")
         if a.min_time and not a.saturate:
-            raise UsageError("--min-time needs --saturate: without the base's limits any time can be beaten")
-        res = sd.run_fixed_time(sc, a.samples, a.max_offset, a.max_heading, a.mode, a.rate, a.saturate, a.seed,
-                                a.horizon, names, progress=_Progress("fixed-time"))
+            raise UsageError(
+                "--min-time needs --saturate: without the base's limits any time can be beaten"
+            )
+        res = sd.run_fixed_time(
+            sc,
+            a.samples,
+            a.max_offset,
+            a.max_heading,
+            a.mode,
+            a.rate,
+            a.saturate,
+            a.seed,
+            a.horizon,
+            names,
+            progress=_Progress("fixed-time"),
+        )
         searched, minimum = {}, {}
         try:
             if res.complete and a.search_rounds:
-                searched = sd.search_worst(res, sc, a.search_rounds, progress=_Progress("worst-case search"))
+                searched = sd.search_worst(
+                    res, sc, a.search_rounds, progress=_Progress("worst-case search")
+                )
             if res.complete and a.min_time:
-                minimum = sd.physical_minimum(res, sc, a.min_time, progress=_Progress("minimum time"))
+                minimum = sd.physical_minimum(
+                    res, sc, a.min_time, progress=_Progress("minimum time")
+                )
         except KeyboardInterrupt:  # the Monte Carlo is whole: write it with what was added so far
-            print("adp-service: interrupted after the Monte Carlo; reporting it "
-                  f"{'with' if searched else 'without'} the worst-case search", file=sys.stderr)
+            print(
+                "adp-service: interrupted after the Monte Carlo; reporting it "
+                f"{'with' if searched else 'without'} the worst-case search",
+                file=sys.stderr,
+            )
             res = res._replace(complete=False)
         d = sd.summarize_fixed_time(res, sc, searched, minimum)
         print(sd.format_fixed_time(d))
@@ -350,9 +524,19 @@ def cmd_study(a) -> int:
         json_path = _check_writable_file(a.json, "--json") if a.json else None
         out = _make_dir(a.out or f"out/critic-{a.reference}", "--out folder")
         runs = sd.CRITIC_RUNS + (sd.CRITIC_IMPROVED if a.with_improvement else ())
-        st = sd.run_critic(sc, a.reference, a.starts, a.radius, a.duration, a.rate, a.saturate,
-                           a.seed, progress=_Progress("critic"), runs=runs,
-                           probe_until=a.probe_until)
+        st = sd.run_critic(
+            sc,
+            a.reference,
+            a.starts,
+            a.radius,
+            a.duration,
+            a.rate,
+            a.saturate,
+            a.seed,
+            progress=_Progress("critic"),
+            runs=runs,
+            probe_until=a.probe_until,
+        )
         d = sd.summarize_critic(st)
         print(sd.format_critic(d))
         sd.plot_critic(st, d, out / "critic_weights.png")
@@ -368,9 +552,13 @@ def cmd_study(a) -> int:
         r = sd.min_stable_rate(name, sc, a.saturate)
         rows.append(r)
         lo = r["min_rate_hz"]
-        fails = [f"{x['rate_hz']:g}{'(div)' if x['diverged'] else ''}" for x in r["rates"] if not x["ok"]]
-        print(f"{name:<12} lowest rate within 5% of continuous time: {'none tried' if lo is None else f'{lo:g} Hz':>10}"
-              f"   failing rates: {', '.join(fails) or '-'}")
+        fails = [
+            f"{x['rate_hz']:g}{'(div)' if x['diverged'] else ''}" for x in r["rates"] if not x["ok"]
+        ]
+        print(
+            f"{name:<12} lowest rate within 5% of continuous time: {'none tried' if lo is None else f'{lo:g} Hz':>10}"
+            f"   failing rates: {', '.join(fails) or '-'}"
+        )
     if json_path:
         _write_json(json_path, {"scenario": sc.name, "saturate": a.saturate, "controllers": rows})
     return 0
@@ -395,9 +583,17 @@ def cmd_run(a) -> int:
         cfg = load_config(a.config)
     except ConfigError as e:
         raise UsageError(str(e)) from None
-    summary_path = _check_writable_file(a.summary_json, "--summary-json") if a.summary_json else None
+    summary_path = (
+        _check_writable_file(a.summary_json, "--summary-json") if a.summary_json else None
+    )
     try:
-        return run_lab(cfg, config_path=a.config, duration=a.duration, summary_path=summary_path, run_dir=a.run_dir)
+        return run_lab(
+            cfg,
+            config_path=a.config,
+            duration=a.duration,
+            summary_path=summary_path,
+            run_dir=a.run_dir,
+        )
     except LaunchError as e:
         raise UsageError(str(e)) from None
     finally:

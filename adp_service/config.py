@@ -107,23 +107,41 @@ class ZenohConfig(_Base):
     node's name, so that each node loads its own credentials.
     """
 
-    mode: Annotated[Literal["peer", "client"], _m(
-        "", "peer: a full mesh on `endpoints`; client: every node a client of the router in "
-            "`connect`")] = "peer"
-    endpoints: Annotated[dict[NodeName, Endpoint], _m("", "each node's listening endpoint (peer "
-        "mode)")] = (
-        msgspec.field(default_factory=lambda: {
-            n: f"tcp/127.0.0.1:{7447 + i}" for i, n in enumerate(NODES[:4])}))
-    connect: Annotated[list[Endpoint], _m(
-        "", "endpoints every node also connects to: the router (client mode), a motion-capture "
-            "bridge")] = []
-    config_file: Annotated[str | None, _m(
-        "", "Zenoh JSON5 file applied first (TLS, user and password); "
-            "`{node}`: the node's name")] = None
-    open_peer: Annotated[bool, _m(
-        "", "allow a peer endpoint on a non-loopback address: anyone on that network can then "
+    mode: Annotated[
+        Literal["peer", "client"],
+        _m(
+            "",
+            "peer: a full mesh on `endpoints`; client: every node a client of the router in "
+            "`connect`",
+        ),
+    ] = "peer"
+    endpoints: Annotated[
+        dict[NodeName, Endpoint], _m("", "each node's listening endpoint (peer mode)")
+    ] = msgspec.field(
+        default_factory=lambda: {n: f"tcp/127.0.0.1:{7447 + i}" for i, n in enumerate(NODES[:4])}
+    )
+    connect: Annotated[
+        list[Endpoint],
+        _m(
+            "",
+            "endpoints every node also connects to: the router (client mode), a motion-capture "
+            "bridge",
+        ),
+    ] = []
+    config_file: Annotated[
+        str | None,
+        _m(
+            "", "Zenoh JSON5 file applied first (TLS, user and password); `{node}`: the node's name"
+        ),
+    ] = None
+    open_peer: Annotated[
+        bool,
+        _m(
+            "",
+            "allow a peer endpoint on a non-loopback address: anyone on that network can then "
             "join the mesh and put poses and commands (docs/security.md); every node warns at "
-            "start")
+            "start",
+        ),
     ] = False
 
     def __post_init__(self):
@@ -133,7 +151,8 @@ class ZenohConfig(_Base):
             n, ep = next(iter(self.open_endpoints().items()))
             raise ValueError(
                 f"endpoints: {n} listens on {ep}, open to the network: use the secure router "
-                "(mode = \"client\", docs/security.md) or set open_peer = true to accept it")
+                '(mode = "client", docs/security.md) or set open_peer = true to accept it'
+            )
 
     def open_endpoints(self) -> dict[str, str]:
         """The peer endpoints that listen beyond loopback (none in client mode)."""
@@ -158,9 +177,12 @@ def _is_loopback_endpoint(ep: str) -> bool:
         return False
 
 
-_KEY_FILE = _m("", "file holding the robot's HMAC-SHA256 key (hex or raw, >= 16 bytes); unset in a "
+_KEY_FILE = _m(
+    "",
+    "file holding the robot's HMAC-SHA256 key (hex or raw, >= 16 bytes); unset in a "
     "sim run: "
-                   "a fresh key per run in {run_dir}/keys/{id}.key")
+    "a fresh key per run in {run_dir}/keys/{id}.key",
+)
 _TOPIC = Annotated[str, Meta(pattern=r"^[A-Za-z][A-Za-z0-9_/]*$")]
 
 
@@ -173,8 +195,9 @@ class UdpLinkConfig(_Link, tag="udp"):
     the sim robot."""
 
     kind: ClassVar[str] = "udp"
-    host: Annotated[str, _m("", "address of the robot end (robot-bridge agent, or the sim "
-        "robot)")] = "127.0.0.1"
+    host: Annotated[
+        str, _m("", "address of the robot end (robot-bridge agent, or the sim robot)")
+    ] = "127.0.0.1"
     port: Annotated[Port, _m("", "UDP port of the robot end")] = 9100
     key_file: Annotated[str | None, _KEY_FILE] = None
 
@@ -191,8 +214,9 @@ class KobukiLinkConfig(_Link, tag="kobuki"):
     def __post_init__(self):
         _check_ports([self.tcp], "tcp")
         if (self.device is None) == (self.tcp is None):
-            raise ValueError("a kobuki link needs exactly one of device (serial port) or tcp "
-                "(host:port)")
+            raise ValueError(
+                "a kobuki link needs exactly one of device (serial port) or tcp (host:port)"
+            )
 
 
 class Ros2LinkConfig(_Link, tag="ros2"):
@@ -202,13 +226,15 @@ class Ros2LinkConfig(_Link, tag="ros2"):
     kind: ClassVar[str] = "ros2"
     namespace: Annotated[Namespace, _m("", "ROS 2 namespace of the robot's topics")] = ""
     topic: Annotated[_TOPIC, _m("", "the Twist command topic")] = "cmd_vel"
-    key_style: Annotated[Literal["bridge", "rmw_zenoh"], _m(
-        "", "bridge: zenoh-bridge-ros2dds keys; rmw_zenoh: "
-            "<domain_id>/<topic>/<type>/<hash>")] = "bridge"
+    key_style: Annotated[
+        Literal["bridge", "rmw_zenoh"],
+        _m("", "bridge: zenoh-bridge-ros2dds keys; rmw_zenoh: <domain_id>/<topic>/<type>/<hash>"),
+    ] = "bridge"
     domain_id: Annotated[int, _m("", "ROS_DOMAIN_ID (rmw_zenoh keys)", ge=0, le=232)] = 0
-    type_hash: Annotated[Literal["rihs01", "unsupported"], _m(
-        "", "rihs01: Jazzy and later; unsupported: Humble's TypeHashNotSupported "
-            "(rmw_zenoh)")] = "rihs01"
+    type_hash: Annotated[
+        Literal["rihs01", "unsupported"],
+        _m("", "rihs01: Jazzy and later; unsupported: Humble's TypeHashNotSupported (rmw_zenoh)"),
+    ] = "rihs01"
     odom_topic: Annotated[_TOPIC, _m("", "the nav_msgs/Odometry topic read back")] = "odom"
 
 
@@ -224,13 +250,17 @@ class RobotConfig(_Base):
     """One robot: its id (the key chunk), link, limits and geometry."""
 
     id: Annotated[RobotId, _m("", "the robot's id, a chunk of its keys")]
-    x0: Annotated[tuple[_XY, _XY, _HEADING] | None, _m(
-        "m, m, rad", "where the sim robot starts; ignored on hardware; default: the "
-            "scenario's")] = None
-    mocap_body: Annotated[Annotated[str, Meta(min_length=1, max_length=64)] | None, _m(
-        "", "its motion-capture body (NatNet rigid-body name or id); default: the id")] = None
+    x0: Annotated[
+        tuple[_XY, _XY, _HEADING] | None,
+        _m("m, m, rad", "where the sim robot starts; ignored on hardware; default: the scenario's"),
+    ] = None
+    mocap_body: Annotated[
+        Annotated[str, Meta(min_length=1, max_length=64)] | None,
+        _m("", "its motion-capture body (NatNet rigid-body name or id); default: the id"),
+    ] = None
     link: Annotated[LinkConfig, _m("", "the robot's link: see [robots.link]")] = msgspec.field(
-        default_factory=UdpLinkConfig)
+        default_factory=UdpLinkConfig
+    )
     limits: Limits = msgspec.field(default_factory=Limits)
     drive: DiffDrive = msgspec.field(default_factory=DiffDrive)
 
@@ -250,67 +280,96 @@ class ControllerConfig(_Base):
     the gains of the variant adp_fxt_nh (docs/variant.md).
     """
 
-    law: Annotated[Literal["bc", "adp_uub", "adp_fxt", "adp_fxt_nh"], _m(
-        "", "bc, adp_uub, adp_fxt (the paper's law) or adp_fxt_nh (the named variant)")] = "adp_fxt"
-    scenario: Annotated[Literal["paper-sim", "paper-exp"], _m(
-        "", "the paper scenario whose gains, reference and start pose are the "
-            "defaults")] = "paper-exp"
-    trajectory: Annotated[Literal["paper-sim", "paper-exp", "figure-eight", "csv"], _m(
-        "", "the reference to track: a scenario's, figure-eight, or csv "
-            "(trajectory_file)")] = "paper-exp"
-    trajectory_file: Annotated[str | None, _m(
-        "", "CSV with header t,x,y[,theta,v,w] (s, m, m, rad, m/s, rad/s), UTF-8")] = None
-    duration: Annotated[Annotated[float, Meta(ge=0.1, le=MAX_DURATION)] | None, _m(
-        "s", "trajectory length; default: the scenario's (60 s)")] = None
+    law: Annotated[
+        Literal["bc", "adp_uub", "adp_fxt", "adp_fxt_nh"],
+        _m("", "bc, adp_uub, adp_fxt (the paper's law) or adp_fxt_nh (the named variant)"),
+    ] = "adp_fxt"
+    scenario: Annotated[
+        Literal["paper-sim", "paper-exp"],
+        _m("", "the paper scenario whose gains, reference and start pose are the defaults"),
+    ] = "paper-exp"
+    trajectory: Annotated[
+        Literal["paper-sim", "paper-exp", "figure-eight", "csv"],
+        _m("", "the reference to track: a scenario's, figure-eight, or csv (trajectory_file)"),
+    ] = "paper-exp"
+    trajectory_file: Annotated[
+        str | None, _m("", "CSV with header t,x,y[,theta,v,w] (s, m, m, rad, m/s, rad/s), UTF-8")
+    ] = None
+    duration: Annotated[
+        Annotated[float, Meta(ge=0.1, le=MAX_DURATION)] | None,
+        _m("s", "trajectory length; default: the scenario's (60 s)"),
+    ] = None
     adp: Annotated[dict, _m("", "overrides of the scenario's ADP gains: see [controller.adp]")] = {}
     bc: Annotated[dict, _m("", "overrides of the scenario's BC gains: see [controller.bc]")] = {}
     nh: NHGains = msgspec.field(default_factory=NHGains)
-    pose_timeout: Annotated[float, _timeout("a pose older than this stops the robot and freezes "
-        "the weights")] = 0.2
+    pose_timeout: Annotated[
+        float, _timeout("a pose older than this stops the robot and freezes the weights")
+    ] = 0.2
     max_pose_age: Annotated[float, _timeout("older poses are rejected outright")] = 1.0
-    rate_hz: Annotated[float, _rate("the nominal pose rate the gains are checked "
-        "against", 1.0, 1000.0)] = 120.0
+    rate_hz: Annotated[
+        float, _rate("the nominal pose rate the gains are checked against", 1.0, 1000.0)
+    ] = 120.0
     state_rate_hz: Annotated[float, _rate("ControllerState messages per robot", 0.1, 1000.0)] = 50.0
-    checkpoint_interval: Annotated[float, _timeout("time between weight "
-        "checkpoints", 0.1, 3600.0)] = 5.0
-    checkpoint_dir: Annotated[str | None, _m(
-        "", "where checkpoints go; default: the run folder (name a fixed folder to carry learning "
+    checkpoint_interval: Annotated[
+        float, _timeout("time between weight checkpoints", 0.1, 3600.0)
+    ] = 5.0
+    checkpoint_dir: Annotated[
+        str | None,
+        _m(
+            "",
+            "where checkpoints go; default: the run folder (name a fixed folder to carry learning "
             "from run to "
-            "run)")] = None
-    resume: Annotated[bool, _m("", "start from a valid checkpoint rather than the initial "
-        "weights")] = True
-    rate_check: Annotated[bool, _m(
-        "", "at start-up, simulate the law at rate_hz and 4x that; warn when they differ by more "
-            "than 5 %")] = True
+            "run)",
+        ),
+    ] = None
+    resume: Annotated[
+        bool, _m("", "start from a valid checkpoint rather than the initial weights")
+    ] = True
+    rate_check: Annotated[
+        bool,
+        _m(
+            "",
+            "at start-up, simulate the law at rate_hz and 4x that; warn when they differ by more "
+            "than 5 %",
+        ),
+    ] = True
 
 
 class BridgeConfig(_Base):
     """The bridge node: commands in, frames to each robot's link out."""
 
-    cmd_timeout: Annotated[float, _timeout("without a command for this long, stop frames are "
-        "sent")] = 0.5
-    send_rate_hz: Annotated[float, _rate("cap on frames per second per "
-        "robot", 1.0, 10000.0)] = 250.0
-    reply_timeout: Annotated[float, _timeout("an unanswered frame counts as lost after "
-        "this", 0.001)] = 0.25
+    cmd_timeout: Annotated[
+        float, _timeout("without a command for this long, stop frames are sent")
+    ] = 0.5
+    send_rate_hz: Annotated[float, _rate("cap on frames per second per robot", 1.0, 10000.0)] = (
+        250.0
+    )
+    reply_timeout: Annotated[
+        float, _timeout("an unanswered frame counts as lost after this", 0.001)
+    ] = 0.25
     stats_rate_hz: Annotated[float, _rate("LinkStats messages per robot", 0.1, 100.0)] = 2.0
-    keepalive_hz: Annotated[float, _rate("keepalive frames per second while "
-        "idle", 0.1, 1000.0)] = 20.0
+    keepalive_hz: Annotated[float, _rate("keepalive frames per second while idle", 0.1, 1000.0)] = (
+        20.0
+    )
 
 
 _NOISE = Annotated[float, _m("m or rad", "standard deviation", ge=0.0, le=1.0)]
 
 
-_FRAME_WINDOW = ("a udp frame sent further than this from the robot's clock is refused "
-                 "(stale_time); at most cmd_timeout, unset: cmd_timeout")
+_FRAME_WINDOW = (
+    "a udp frame sent further than this from the robot's clock is refused "
+    "(stale_time); at most cmd_timeout, unset: cmd_timeout"
+)
 
 
 def _check_frame_window(table: str, window: float | None, cmd_timeout: float) -> None:
     """A frame older than the watchdog would restart the wheels it stopped: refuse the config."""
     if window is not None and window > cmd_timeout:
-        raise ValueError(f"{table}.frame_window ({window:g} s) exceeds {table}.cmd_timeout "
-                         f"({cmd_timeout:g} s): a frame held back longer than the watchdog would "
-                         "restart the wheels it stopped")
+        raise ValueError(
+            f"{table}.frame_window ({window:g} s) exceeds {table}.cmd_timeout "
+            f"({cmd_timeout:g} s): a frame held back longer than the watchdog would "
+            "restart the wheels it stopped"
+        )
 
 
 class SimConfig(_Base):
@@ -319,18 +378,25 @@ class SimConfig(_Base):
     enabled: Annotated[bool, _m("", "run the sim robot (false on real equipment)")] = True
     physics_rate_hz: Annotated[float, _rate("plant integration rate", 10.0, 2000.0)] = 500.0
     mocap_rate_hz: Annotated[float, _rate("poses per second per robot", 1.0, 1000.0)] = 120.0
-    noise: Annotated[tuple[_NOISE, _NOISE, _NOISE], _m(
-        "m, m, rad", "standard deviations of the pose noise in x, y, theta")] = (0.0, 0.0, 0.0)
-    latency: Annotated[float, _m("s", "capture-to-publish delay of the "
-        "poses", ge=0.0, le=1.0)] = 0.0
+    noise: Annotated[
+        tuple[_NOISE, _NOISE, _NOISE],
+        _m("m, m, rad", "standard deviations of the pose noise in x, y, theta"),
+    ] = (0.0, 0.0, 0.0)
+    latency: Annotated[float, _m("s", "capture-to-publish delay of the poses", ge=0.0, le=1.0)] = (
+        0.0
+    )
     dropout: Annotated[float, _m("", "probability a pose is not published", ge=0.0, le=1.0)] = 0.0
     slip: Annotated[float, _m("", "fraction of wheel speed lost", ge=0.0, lt=1.0)] = 0.0
-    disturbance: Annotated[tuple[
-        Annotated[float, Meta(ge=-MAX_SPEED, le=MAX_SPEED)],
-        Annotated[float, Meta(ge=-MAX_TURN, le=MAX_TURN)],
-    ], _m("m/s, rad/s", "a constant extra (v, w)")] = (0.0, 0.0)
-    cmd_timeout: Annotated[float, _timeout("without a valid frame for this long the robot stops "
-        "itself")] = 0.5
+    disturbance: Annotated[
+        tuple[
+            Annotated[float, Meta(ge=-MAX_SPEED, le=MAX_SPEED)],
+            Annotated[float, Meta(ge=-MAX_TURN, le=MAX_TURN)],
+        ],
+        _m("m/s, rad/s", "a constant extra (v, w)"),
+    ] = (0.0, 0.0)
+    cmd_timeout: Annotated[
+        float, _timeout("without a valid frame for this long the robot stops itself")
+    ] = 0.5
     frame_window: Annotated[float, _timeout(_FRAME_WINDOW)] | None = None
     seed: Annotated[int, _m("", "seed of the noise and dropout", ge=0, le=2**32 - 1)] = 0
 
@@ -347,22 +413,35 @@ class MocapConfig(_Base):
     vrpn_mocap publishes ``vrpn_mocap/{body}/pose``.
     """
 
-    kind: Annotated[Literal["none", "natnet", "ros2"], _m(
-        "", "none: something else publishes the poses; natnet: OptiTrack Motive; ros2: PoseStamped "
-            "on Zenoh")
+    kind: Annotated[
+        Literal["none", "natnet", "ros2"],
+        _m(
+            "",
+            "none: something else publishes the poses; natnet: OptiTrack Motive; ros2: PoseStamped "
+            "on Zenoh",
+        ),
     ] = "none"
-    up_axis: Annotated[Literal["auto", "y", "z"], _m(
-        "", "the source's up axis: y (Motive's default), z (Z-up; ROS REP 103), auto (y natnet, z "
-            "ros2)")
+    up_axis: Annotated[
+        Literal["auto", "y", "z"],
+        _m(
+            "",
+            "the source's up axis: y (Motive's default), z (Z-up; ROS REP 103), auto (y natnet, z "
+            "ros2)",
+        ),
     ] = "auto"
     server: Annotated[str, _m("", "the Motive server's address (natnet)")] = "127.0.0.1"
     local: Annotated[str, _m("", "this host's interface address (natnet)")] = "0.0.0.0"
     multicast: Annotated[str, _m("", "NatNet multicast group; empty for unicast")] = "239.255.42.99"
     command_port: Annotated[Port, _m("", "NatNet command port")] = 1510
     data_port: Annotated[Port, _m("", "NatNet data port")] = 1511
-    topic: Annotated[str, _m(
-        "", "Zenoh key of the PoseStamped (ros2); {body}: the robot's mocap_body",
-        pattern=r"^[A-Za-z0-9_/{}]+$")] = "vrpn_client_node/{body}/pose"
+    topic: Annotated[
+        str,
+        _m(
+            "",
+            "Zenoh key of the PoseStamped (ros2); {body}: the robot's mocap_body",
+            pattern=r"^[A-Za-z0-9_/{}]+$",
+        ),
+    ] = "vrpn_client_node/{body}/pose"
 
 
 class AgentConfig(_Base):
@@ -370,17 +449,21 @@ class AgentConfig(_Base):
     ``listen`` with the port of ``robot``'s link, checks every frame with the
     robot's key, and drives ``base``."""
 
-    robot: Annotated[RobotId | None, _m("", "the robot it serves (one of [[robots]], with a udp "
-        "link)")] = None
+    robot: Annotated[
+        RobotId | None, _m("", "the robot it serves (one of [[robots]], with a udp link)")
+    ] = None
     listen: Annotated[str, _m("", "address to listen on")] = "0.0.0.0"
-    base: Annotated[Literal["kobuki", "sim"], _m(
-        "", "kobuki over device or tcp, or sim (a simulated base)")] = "kobuki"
+    base: Annotated[
+        Literal["kobuki", "sim"], _m("", "kobuki over device or tcp, or sim (a simulated base)")
+    ] = "kobuki"
     device: Annotated[str | None, _m("", "the Kobuki's serial port")] = None
-    tcp: Annotated[HostPort | None, _m("", "host:port of a serial-over-TCP bridge to the "
-        "Kobuki")] = None
+    tcp: Annotated[
+        HostPort | None, _m("", "host:port of a serial-over-TCP bridge to the Kobuki")
+    ] = None
     baud: Annotated[int, _m("baud", "serial line rate", ge=1200, le=4_000_000)] = 115200
-    cmd_timeout: Annotated[float, _timeout("without a valid frame for this long the base is "
-        "stopped")] = 0.5
+    cmd_timeout: Annotated[
+        float, _timeout("without a valid frame for this long the base is stopped")
+    ] = 0.5
     frame_window: Annotated[float, _timeout(_FRAME_WINDOW)] | None = None
 
     def __post_init__(self):
@@ -391,19 +474,25 @@ class AgentConfig(_Base):
 class MirrorConfig(_Base):
     """The Rerun mirror."""
 
-    mode: Annotated[Literal["record", "live", "off"], _m(
-        "", "record: write path; live: serve gRPC and a web viewer, and record; off: no "
-            "mirror")] = "record"
+    mode: Annotated[
+        Literal["record", "live", "off"],
+        _m("", "record: write path; live: serve gRPC and a web viewer, and record; off: no mirror"),
+    ] = "record"
     path: Annotated[str, _m("", "the recording, relative to the run folder")] = "recording.rrd"
     bind: Annotated[str, _m("", "address the live viewer serves on")] = "127.0.0.1"
     grpc_port: Annotated[Port, _m("", "gRPC port of the live stream")] = 9876
     web_port: Annotated[Port, _m("", "port of the web viewer")] = 9090
-    live_rate_hz: Annotated[float, _rate(
-        "rows per second per entity in the live stream (the recording keeps every "
-        "message)", 1.0, 1000.0)] = 30.0
-    live_flush_interval: Annotated[float, _m(
-        "s", "the live stream is sent this often, one chunk per entity", ge=0.01, le=5.0)] = 0.5
-
+    live_rate_hz: Annotated[
+        float,
+        _rate(
+            "rows per second per entity in the live stream (the recording keeps every message)",
+            1.0,
+            1000.0,
+        ),
+    ] = 30.0
+    live_flush_interval: Annotated[
+        float, _m("s", "the live stream is sent this often, one chunk per entity", ge=0.01, le=5.0)
+    ] = 0.5
 
 
 class NodeRealtime(_Base):
@@ -415,29 +504,54 @@ class NodeRealtime(_Base):
     node's default: ``[realtime.controller] priority = 30`` stays ``fifo``.
     """
 
-    policy: Annotated[Literal["fifo", "rr", "other"] | None, _m(
-        "", "SCHED_FIFO, SCHED_RR (real time) or SCHED_OTHER (normal, with `nice`); default: "
-            "fifo on the control path, other for the mirror")] = None
-    priority: Annotated[int, _m("", "real-time priority, 1 (lowest) .. 99; ignored under other",
-                                ge=1, le=99)] = 20
-    nice: Annotated[Annotated[int, Meta(ge=-20, le=19)] | None, _m(
-        "", "nice value: -20 (first) .. 19 (last), counts under other only; default: 0, the "
-            "mirror 10")] = None
-    cpus: Annotated[list[Annotated[int, Meta(ge=0, le=1023)]] | None, _m(
-        "", "the CPUs the node may run on; default: all")] = None
-    lock_memory: Annotated[bool, _m(
-        "", "mlockall: every page resident, no page fault on the hot path (needs "
-            "RLIMIT_MEMLOCK)")] = False
+    policy: Annotated[
+        Literal["fifo", "rr", "other"] | None,
+        _m(
+            "",
+            "SCHED_FIFO, SCHED_RR (real time) or SCHED_OTHER (normal, with `nice`); default: "
+            "fifo on the control path, other for the mirror",
+        ),
+    ] = None
+    priority: Annotated[
+        int, _m("", "real-time priority, 1 (lowest) .. 99; ignored under other", ge=1, le=99)
+    ] = 20
+    nice: Annotated[
+        Annotated[int, Meta(ge=-20, le=19)] | None,
+        _m(
+            "",
+            "nice value: -20 (first) .. 19 (last), counts under other only; default: 0, the "
+            "mirror 10",
+        ),
+    ] = None
+    cpus: Annotated[
+        list[Annotated[int, Meta(ge=0, le=1023)]] | None,
+        _m("", "the CPUs the node may run on; default: all"),
+    ] = None
+    lock_memory: Annotated[
+        bool,
+        _m(
+            "",
+            "mlockall: every page resident, no page fault on the hot path (needs RLIMIT_MEMLOCK)",
+        ),
+    ] = False
 
 
-_RT_DEFAULTS = {"controller": ("fifo", 0), "bridge": ("fifo", 0), "sim": ("fifo", 0),
-                "mocap": ("fifo", 0), "agent": ("fifo", 0), "mirror": ("other", 10)}
+_RT_DEFAULTS = {
+    "controller": ("fifo", 0),
+    "bridge": ("fifo", 0),
+    "sim": ("fifo", 0),
+    "mocap": ("fifo", 0),
+    "agent": ("fifo", 0),
+    "mirror": ("other", 10),
+}
 
 
 def _rt(node: str):
     policy, nice = _RT_DEFAULTS[node]
-    return Annotated[NodeRealtime, _m("", f"the {node}: {policy}"
-                                      + (" 20" if policy != "other" else f", nice {nice}"))]
+    return Annotated[
+        NodeRealtime,
+        _m("", f"the {node}: {policy}" + (" 20" if policy != "other" else f", nice {nice}")),
+    ]
 
 
 class RealtimeConfig(_Base):
@@ -448,8 +562,9 @@ class RealtimeConfig(_Base):
     Each node's table has the fields of `[realtime.<node>]`.
     """
 
-    enabled: Annotated[bool, _m(
-        "", "false: every node runs as started (normal priority), nothing applied")] = True
+    enabled: Annotated[
+        bool, _m("", "false: every node runs as started (normal priority), nothing applied")
+    ] = True
     controller: _rt("controller") = msgspec.field(default_factory=NodeRealtime)
     bridge: _rt("bridge") = msgspec.field(default_factory=NodeRealtime)
     sim: _rt("sim") = msgspec.field(default_factory=NodeRealtime)
@@ -463,17 +578,23 @@ class RealtimeConfig(_Base):
         if not self.enabled or node not in _RT_DEFAULTS:
             return None
         rt, (policy, nice) = getattr(self, node), _RT_DEFAULTS[node]
-        return msgspec.structs.replace(rt, policy=rt.policy or policy,
-                                       nice=nice if rt.nice is None else rt.nice)
+        return msgspec.structs.replace(
+            rt, policy=rt.policy or policy, nice=nice if rt.nice is None else rt.nice
+        )
 
 
 class Config(_Base):
     """The whole lab."""
 
     prefix: Annotated[Prefix, _m("", "first chunks of every key")] = "adp"
-    run_dir: Annotated[str, _m(
-        "", "where recordings, checkpoints, event logs and summaries go (a fresh sub-folder per "
-            "run)")] = "runs"
+    run_dir: Annotated[
+        str,
+        _m(
+            "",
+            "where recordings, checkpoints, event logs and summaries go (a fresh sub-folder per "
+            "run)",
+        ),
+    ] = "runs"
     zenoh: ZenohConfig = msgspec.field(default_factory=ZenohConfig)
     controller: ControllerConfig = msgspec.field(default_factory=ControllerConfig)
     bridge: BridgeConfig = msgspec.field(default_factory=BridgeConfig)
@@ -482,10 +603,9 @@ class Config(_Base):
     mocap: MocapConfig = msgspec.field(default_factory=MocapConfig)
     agent: AgentConfig = msgspec.field(default_factory=AgentConfig)
     realtime: RealtimeConfig = msgspec.field(default_factory=RealtimeConfig)
-    robots: Annotated[list[RobotConfig], _m("", "the robots: see "
-        "[[robots]]", min_length=1, max_length=64)] = (
-        msgspec.field(
-        default_factory=lambda: [RobotConfig(id="qbot1")]))
+    robots: Annotated[
+        list[RobotConfig], _m("", "the robots: see [[robots]]", min_length=1, max_length=64)
+    ] = msgspec.field(default_factory=lambda: [RobotConfig(id="qbot1")])
 
     def __post_init__(self):
         ids = [r.id for r in self.robots]
@@ -497,11 +617,14 @@ class Config(_Base):
         if self.controller.trajectory == "csv" and not self.controller.trajectory_file:
             raise ValueError("trajectory = 'csv' needs trajectory_file - at `$.controller`")
         if self.sim.enabled and self.mocap.kind != "none":
-            raise ValueError("the sim robot publishes the poses: set sim.enabled = false to use "
-                "mocap - at `$.mocap`")
+            raise ValueError(
+                "the sim robot publishes the poses: set sim.enabled = false to use "
+                "mocap - at `$.mocap`"
+            )
         if self.agent.robot is not None and self.agent.robot not in ids:
-            raise ValueError(f"agent.robot {self.agent.robot!r} is not one of the robots {ids} - "
-                f"at `$.agent`")
+            raise ValueError(
+                f"agent.robot {self.agent.robot!r} is not one of the robots {ids} - at `$.agent`"
+            )
 
     # Derived, validated pieces -------------------------------------------------
 
@@ -552,8 +675,9 @@ def _check_links(raw) -> None:
             if other:
                 raise msgspec.ValidationError(
                     f"`{f}` is a field of a {' or '.join(other)} link, not of a {link['kind']} "
-                        f"link "
-                    f"- at `$.robots[{i}].link`")
+                    f"link "
+                    f"- at `$.robots[{i}].link`"
+                )
 
 
 def decode_config(text: bytes | str, source: str = "<config>") -> Config:
@@ -591,7 +715,6 @@ def load_config(path: str | Path | None) -> Config:
     return decode_config(text, str(p))
 
 
-
 def _metas(t) -> list:
     """Every msgspec.Meta on ``t``, outer ones first, through ``| None``."""
     import typing
@@ -617,8 +740,14 @@ def _type_name(t) -> str:
         bounds = []
         for m in meta:
             if isinstance(m, msgspec.Meta):
-                for attr, sym in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<="),
-                                  ("min_length", "len >="), ("max_length", "len <=")):
+                for attr, sym in (
+                    ("gt", ">"),
+                    ("ge", ">="),
+                    ("lt", "<"),
+                    ("le", "<="),
+                    ("min_length", "len >="),
+                    ("max_length", "len <="),
+                ):
                     v = getattr(m, attr)
                     if v is not None:
                         bounds.append(f"{sym} {v:g}" if isinstance(v, float) else f"{sym} {v}")
@@ -658,36 +787,56 @@ def config_reference() -> str:
     import typing
 
     tables = [
-        ("(top level)", Config), ("[zenoh]", ZenohConfig), ("[controller]", ControllerConfig),
-        ("[controller.adp]", ADPGains), ("[controller.bc]", BCGains), ("[controller.nh]", NHGains),
+        ("(top level)", Config),
+        ("[zenoh]", ZenohConfig),
+        ("[controller]", ControllerConfig),
+        ("[controller.adp]", ADPGains),
+        ("[controller.bc]", BCGains),
+        ("[controller.nh]", NHGains),
         ("[bridge]", BridgeConfig),
-        ("[sim]", SimConfig), ("[mirror]", MirrorConfig), ("[mocap]", MocapConfig), ("[agent]", AgentConfig),
-        ("[[robots]]", RobotConfig), ('[robots.link] kind = "udp"', UdpLinkConfig),
+        ("[sim]", SimConfig),
+        ("[mirror]", MirrorConfig),
+        ("[mocap]", MocapConfig),
+        ("[agent]", AgentConfig),
+        ("[[robots]]", RobotConfig),
+        ('[robots.link] kind = "udp"', UdpLinkConfig),
         ('[robots.link] kind = "kobuki"', KobukiLinkConfig),
         ('[robots.link] kind = "ros2"', Ros2LinkConfig),
-        ("[robots.limits]", Limits), ("[robots.drive]", DiffDrive),
-        ("[realtime]", RealtimeConfig), ("[realtime.<node>]", NodeRealtime),
+        ("[robots.limits]", Limits),
+        ("[robots.drive]", DiffDrive),
+        ("[realtime]", RealtimeConfig),
+        ("[realtime.<node>]", NodeRealtime),
     ]
-    out = ["# Configuration reference", "",
-           "Generated from `adp_service/config.py` by `python -m adp_service.config`; "
-           "the tests check it is current.",
-           "Every field is optional unless marked required; unknown fields are refused, and so is "
-               "a number "
-           "outside its bounds.",
-           "`[controller.adp]` and `[controller.bc]` override the gains of `controller.scenario` "
-               "field by "
-           "field; `[controller.nh]` sets",
-           "the variant's (the same for both scenarios). `[robots.link]` has the fields of its "
-               "`kind` only "
-           "(default `udp`).", ""]
+    out = [
+        "# Configuration reference",
+        "",
+        "Generated from `adp_service/config.py` by `python -m adp_service.config`; "
+        "the tests check it is current.",
+        "Every field is optional unless marked required; unknown fields are refused, and so is "
+        "a number "
+        "outside its bounds.",
+        "`[controller.adp]` and `[controller.bc]` override the gains of `controller.scenario` "
+        "field by "
+        "field; `[controller.nh]` sets",
+        "the variant's (the same for both scenarios). `[robots.link]` has the fields of its "
+        "`kind` only "
+        "(default `udp`).",
+        "",
+    ]
     for title, cls in tables:
-        out += [f"## {title}", "", inspect.cleandoc(cls.__doc__ or ""), "",
-                "| field | type | unit | default | description |", "|---|---|---|---|---|"]
+        out += [
+            f"## {title}",
+            "",
+            inspect.cleandoc(cls.__doc__ or ""),
+            "",
+            "| field | type | unit | default | description |",
+            "|---|---|---|---|---|",
+        ]
         info = msgspec.inspect.type_info(cls)
         hints = typing.get_type_hints(cls, include_extras=True)
         if issubclass(cls, _Link):
             default = '`"udp"`' if info.tag == "udp" else "**required**"
-            out.append(f"| `kind` | \"{info.tag}\" |  | {default} | the tag: picks this table |")
+            out.append(f'| `kind` | "{info.tag}" |  | {default} | the tag: picks this table |')
         for f in info.fields:
             if f.name in ("adp", "bc") and cls is ControllerConfig:
                 default = "the scenario's gains"

@@ -36,15 +36,16 @@ from pathlib import Path
 
 import numpy as np
 
+from . import checkpoint
 from .config import Config, ConfigError, RobotConfig
 from .core import (
     CostAccumulator,
     FigureEight,
     Limits,
+    hold_sample,
     make_law,
     paper_exp_reference,
     paper_sim_reference,
-    hold_sample,
     parse_profile_csv,
     saturate,
 )
@@ -62,11 +63,18 @@ from .messages import (
     decode_as,
     encode,
 )
-from . import checkpoint
 from .pose_streams import TOLERANCE_FRAMES, CaptureStreams
 
-__all__ = ["Controller", "RobotLoop", "StreamConflict", "intake_pose", "check_capture_time",
-           "make_reference", "run_controller", "main"]
+__all__ = [
+    "Controller",
+    "RobotLoop",
+    "StreamConflict",
+    "intake_pose",
+    "check_capture_time",
+    "make_reference",
+    "run_controller",
+    "main",
+]
 
 NODE = "controller"
 SETTLE_THRESHOLD = 0.05
@@ -95,8 +103,10 @@ def make_reference(cfg: Config):
     except OSError as e:
         raise ConfigError(f"trajectory_file {c.trajectory_file}: {e.strerror}") from None
     except UnicodeDecodeError as e:
-        raise ConfigError(f"trajectory_file {c.trajectory_file}: not UTF-8 text (byte {e.start}): "
-                          "expected a CSV with header t,x,y") from None
+        raise ConfigError(
+            f"trajectory_file {c.trajectory_file}: not UTF-8 text (byte {e.start}): "
+            "expected a CSV with header t,x,y"
+        ) from None
     try:
         return parse_profile_csv(text)
     except ValueError as e:
@@ -150,16 +160,22 @@ class RobotLoop:
         the robot (``stopped`` tells whether this pose stopped it).
         """
         verdict = self.streams.judge(p.capture_time, now)
-        if (self.last_capture is not None and p.capture_time <= self.last_capture
-                and verdict.last_ok):
-            raise MessageRejected("order", f"capture time {p.capture_time:.6f} not after the last one")
+        if (
+            self.last_capture is not None
+            and p.capture_time <= self.last_capture
+            and verdict.last_ok
+        ):
+            raise MessageRejected(
+                "order", f"capture time {p.capture_time:.6f} not after the last one"
+            )
         if verdict.conflict:
             stopped = self.hold(now) if self.mode == "tracking" else False
             self.conflicts += stopped
             raise StreamConflict(stopped)
         if not verdict.take:
-            raise MessageRejected("outlier", f"capture time {verdict.ahead_s:+.3f} s ahead of the "
-                                             "robot's pose stream")
+            raise MessageRejected(
+                "outlier", f"capture time {verdict.ahead_s:+.3f} s ahead of the robot's pose stream"
+            )
         self.streams.taken(p.capture_time, now)
         if self.last_capture is not None and p.capture_time <= self.last_capture:
             # the last pose taken was an outlier (taken while the window filled): go on from here
@@ -174,7 +190,9 @@ class RobotLoop:
         else:
             dt = p.capture_time - self.last_capture
         if self.stale_since is not None:
-            self.paused += p.capture_time - self.last_capture  # the gap does not advance the trajectory
+            self.paused += (
+                p.capture_time - self.last_capture
+            )  # the gap does not advance the trajectory
             self.stale_since = None
             dt = self.nominal_dt
             resumed = True
@@ -198,7 +216,11 @@ class RobotLoop:
 
     def check_stale(self, now: float) -> bool:
         """True once when the pose goes stale (the caller publishes a stop); ``now`` monotonic s."""
-        if self.mode == "tracking" and self.last_rx is not None and now - self.last_rx > self.pose_timeout:
+        if (
+            self.mode == "tracking"
+            and self.last_rx is not None
+            and now - self.last_rx > self.pose_timeout
+        ):
             self.stale_events += 1
             return self.hold(now)
         return False
@@ -216,8 +238,13 @@ class RobotLoop:
         return self.metrics.n
 
     def summary(self) -> dict:
-        out = {"mode": self.mode, "steps": self.metrics.n, "W_final": list(self.W),
-               "stale_events": self.stale_events, "stream_conflicts": self.conflicts}
+        out = {
+            "mode": self.mode,
+            "steps": self.metrics.n,
+            "W_final": list(self.W),
+            "stale_events": self.stale_events,
+            "stream_conflicts": self.conflicts,
+        }
         out.update(self.metrics.summary())
         return out
 
@@ -233,7 +260,9 @@ def check_capture_time(p: Pose, now: float, max_age: float, max_future: float = 
     if p.capture_time > now + max_future:
         raise MessageRejected("future", f"captured {p.capture_time - now:.3f} s in the future")
     if p.capture_time < now - max_age:
-        raise MessageRejected("stale", f"captured {now - p.capture_time:.3f} s ago (limit {max_age} s)")
+        raise MessageRejected(
+            "stale", f"captured {now - p.capture_time:.3f} s ago (limit {max_age} s)"
+        )
 
 
 def intake_pose(loop: RobotLoop, data: bytes, robot: str, wall: float, mono: float, max_age: float):
@@ -680,12 +709,19 @@ def main(argv=None) -> int:
     from .runtime import run_cli
 
     def add_arguments(p):
-        p.add_argument("--duration", type=float, metavar="S",
-                       help="trajectory length override, seconds")
+        p.add_argument(
+            "--duration", type=float, metavar="S", help="trajectory length override, seconds"
+        )
 
-    return run_cli("adp-service controller", NODE,
-                   "The controller node alone (adp-service starts it for you).",
-                   run_controller, argv, add_arguments=add_arguments, run_dir_required=True)
+    return run_cli(
+        "adp-service controller",
+        NODE,
+        "The controller node alone (adp-service starts it for you).",
+        run_controller,
+        argv,
+        add_arguments=add_arguments,
+        run_dir_required=True,
+    )
 
 
 if __name__ == "__main__":

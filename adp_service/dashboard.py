@@ -43,8 +43,8 @@ in the lab; ``sim_time`` (s) in a reproduction.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 __all__ = [
     "APP_ID",
@@ -91,13 +91,39 @@ HEADING_LENGTH = 0.15
 """Length of the heading arrow, m."""
 LOG_ROOT = "/log"
 
-_ROBOT_COLORS = ((31, 119, 180), (214, 39, 40), (44, 160, 44), (255, 127, 14), (148, 103, 189), (140, 86, 75))
+_ROBOT_COLORS = (
+    (31, 119, 180),
+    (214, 39, 40),
+    (44, 160, 44),
+    (255, 127, 14),
+    (148, 103, 189),
+    (140, 86, 75),
+)
 _AXIS_COLORS = ((220, 50, 47), (38, 139, 210), (133, 153, 0))
-_WEIGHT_COLORS = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
-                  (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207))
+_WEIGHT_COLORS = (
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (127, 127, 127),
+    (188, 189, 34),
+    (23, 190, 207),
+)
 _REFERENCE_COLOR = (120, 120, 120)
-_LABELS = {"z_x": "z_x (m)", "z_y": "z_y (m)", "z_theta": "z_θ (rad)", "v": "v (m/s)", "w": "ω (rad/s)",
-           "left": "wheel left (rad/s)", "right": "wheel right (rad/s)", "Jc": "J_c", "Je": "J_e"}
+_LABELS = {
+    "z_x": "z_x (m)",
+    "z_y": "z_y (m)",
+    "z_theta": "z_θ (rad)",
+    "v": "v (m/s)",
+    "w": "ω (rad/s)",
+    "left": "wheel left (rad/s)",
+    "right": "wheel right (rad/s)",
+    "Jc": "J_c",
+    "Je": "J_e",
+}
 
 
 @dataclass(frozen=True)
@@ -219,7 +245,10 @@ def series_styles(robot: str, n_weights: int = 6) -> list[tuple[str, object]]:
     p = RobotPaths(robot)
     out: list[tuple[str, object]] = []
     out += [(p.error(i), _lines(_LABELS[n], _AXIS_COLORS[i])) for i, n in enumerate(ERROR_NAMES)]
-    out += [(p.weight(i), _lines(f"W{i + 1}", _WEIGHT_COLORS[i % len(_WEIGHT_COLORS)])) for i in range(n_weights)]
+    out += [
+        (p.weight(i), _lines(f"W{i + 1}", _WEIGHT_COLORS[i % len(_WEIGHT_COLORS)]))
+        for i in range(n_weights)
+    ]
     out += [(p.cmd(i), _lines(_LABELS[n], _AXIS_COLORS[i])) for i, n in enumerate(CMD_NAMES)]
     out += [(p.wheel(i), _lines(_LABELS[n], _AXIS_COLORS[i])) for i, n in enumerate(WHEEL_NAMES)]
     out += [(p.cost(i), _lines(_LABELS[n], _AXIS_COLORS[i])) for i, n in enumerate(COST_NAMES)]
@@ -244,16 +273,24 @@ def live_series_styles(robot: str, n_weights: int = 6) -> list[tuple[str, object
     p = RobotPaths(robot)
     groups = {
         "error": [(_LABELS[n], _AXIS_COLORS[i]) for i, n in enumerate(ERROR_NAMES)],
-        "weights": [(f"W{i + 1}", _WEIGHT_COLORS[i % len(_WEIGHT_COLORS)])
-                    for i in range(n_weights)],
+        "weights": [
+            (f"W{i + 1}", _WEIGHT_COLORS[i % len(_WEIGHT_COLORS)]) for i in range(n_weights)
+        ],
         "cmd": [(_LABELS[n], _AXIS_COLORS[i]) for i, n in enumerate(CMD_NAMES)],
         "wheels": [(_LABELS[n], _AXIS_COLORS[i]) for i, n in enumerate(WHEEL_NAMES)],
         "cost": [(_LABELS[n], _AXIS_COLORS[i]) for i, n in enumerate(COST_NAMES)],
         "link/rtt_ms": [(f"RTT {n} (ms)", _AXIS_COLORS[i]) for i, n in enumerate(RTT_NAMES)],
     }
-    return [(p.group(g), rr.SeriesLines(names=[n for n, _ in v], colors=[c for _, c in v],
-                                        widths=[1.5] * len(v)))
-            for g, v in groups.items() if v]
+    return [
+        (
+            p.group(g),
+            rr.SeriesLines(
+                names=[n for n, _ in v], colors=[c for _, c in v], widths=[1.5] * len(v)
+            ),
+        )
+        for g, v in groups.items()
+        if v
+    ]
 
 
 def world_styles(robot: str, index: int) -> list[tuple[str, object]]:
@@ -277,7 +314,10 @@ def world_styles(robot: str, index: int) -> list[tuple[str, object]]:
     c = robot_color(index)
     faded = tuple(int(0.5 * v + 0.5 * r) for v, r in zip(c, _REFERENCE_COLOR))
     return [
-        (p.robot_point, rr.Points2D.from_fields(radii=0.04, colors=[c], labels=[robot], show_labels=True)),
+        (
+            p.robot_point,
+            rr.Points2D.from_fields(radii=0.04, colors=[c], labels=[robot], show_labels=True),
+        ),
         (p.heading, rr.Arrows2D.from_fields(radii=0.01, colors=[c])),
         (p.trail, rr.Points2D.from_fields(radii=0.006, colors=[c])),
         (p.reference, rr.Points2D.from_fields(radii=0.03, colors=[faded])),
@@ -289,10 +329,16 @@ def _history_ranges(timelines: Sequence[str]):
     """Visible time ranges that show everything up to the time cursor."""
     import rerun.blueprint as rrb
 
-    return rrb.VisibleTimeRanges([
-        rrb.VisibleTimeRange(t, start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.cursor_relative())
-        for t in timelines
-    ])
+    return rrb.VisibleTimeRanges(
+        [
+            rrb.VisibleTimeRange(
+                t,
+                start=rrb.TimeRangeBoundary.infinite(),
+                end=rrb.TimeRangeBoundary.cursor_relative(),
+            )
+            for t in timelines
+        ]
+    )
 
 
 def _xy_view(robots: Sequence[str], timelines: Sequence[str]):
@@ -372,7 +418,9 @@ def lab_blueprint(robots: list[str]):
     )
 
 
-def reproduction_blueprint(controllers: Sequence[str] = CONTROLLERS, weighted: Sequence[str] | None = None):
+def reproduction_blueprint(
+    controllers: Sequence[str] = CONTROLLERS, weighted: Sequence[str] | None = None
+):
     """The dashboard of an offline reproduction: one column of panels per controller.
 
     Parameters
@@ -397,7 +445,9 @@ def reproduction_blueprint(controllers: Sequence[str] = CONTROLLERS, weighted: S
     weighted = [c for c in controllers if c != "bc"] if weighted is None else list(weighted)
 
     def row(label, group, names):
-        return rrb.Horizontal(*[_series(f"{label} — {c}", RobotPaths(c).group(group)) for c in names])
+        return rrb.Horizontal(
+            *[_series(f"{label} — {c}", RobotPaths(c).group(group)) for c in names]
+        )
 
     rows = [row("(b) tracking error z", "error", controllers)]
     if weighted:

@@ -58,6 +58,6 @@ def robot_of(key: str, prefix: str) -> tuple[str, str] | None:
     head = prefix.strip("/") + "/robots/"
     if not key.startswith(head):
         return None
-    rest = key[len(head):]
+    rest = key[len(head) :]
     robot, _, leaf = rest.partition("/")
     return (robot, leaf) if robot and leaf else None

@@ -95,7 +95,12 @@ def _preflight(cfg: Config, nodes: list[str]) -> None:
     if "sim" in nodes:
         for r in cfg.robots:
             if r.link.kind == "udp":
-                _check_port_free(r.link.host, r.link.port, socket.SOCK_DGRAM, f"UDP link port of sim robot {r.id}")
+                _check_port_free(
+                    r.link.host,
+                    r.link.port,
+                    socket.SOCK_DGRAM,
+                    f"UDP link port of sim robot {r.id}",
+                )
 
 
 def _check_files(cfg: Config, nodes: list[str]) -> None:
@@ -107,7 +112,9 @@ def _check_files(cfg: Config, nodes: list[str]) -> None:
     try:
         make_reference(cfg)
         for n in nodes:
-            zenoh_config(cfg, n)  # checks a config_file and the certificates and dictionaries it names
+            zenoh_config(
+                cfg, n
+            )  # checks a config_file and the certificates and dictionaries it names
         from robot_bridge.links.udp.keys import load_key
 
         for r in cfg.robots:
@@ -146,8 +153,14 @@ def _write_keys(cfg: Config, run_dir: Path) -> None:
 def _start(child: Child, log: EventLog, lifeline: int | None = None) -> None:
     err = open(child.stderr_path, "ab")
     env = None if lifeline is None else {**os.environ, PARENT_FD_ENV: str(lifeline)}
-    child.proc = subprocess.Popen(child.argv, stdout=None, stderr=err, stdin=subprocess.DEVNULL,
-                                  env=env, pass_fds=() if lifeline is None else (lifeline,))
+    child.proc = subprocess.Popen(
+        child.argv,
+        stdout=None,
+        stderr=err,
+        stdin=subprocess.DEVNULL,
+        env=env,
+        pass_fds=() if lifeline is None else (lifeline,),
+    )
     err.close()
     log.log("start", f"started {child.name} (pid {child.proc.pid})", node_name=child.name)
 
@@ -191,7 +204,9 @@ def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run
     _check_files(cfg, nodes)
     rd = _make_run_dir(cfg, run_dir)
     _write_keys(cfg, rd)
-    log = EventLog(rd, "launcher", echo=False)  # the launcher prints its own lines; the log keeps everything
+    log = EventLog(
+        rd, "launcher", echo=False
+    )  # the launcher prints its own lines; the log keeps everything
     base = [sys.executable, "-m"]
     common = (["--config", str(config_path)] if config_path else []) + ["--run-dir", str(rd)]
     children = {}
@@ -225,18 +240,32 @@ def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run
         os.close(lifeline)
 
 
-def _supervise(cfg: Config, nodes: list[str], children: dict, rd: Path, log: EventLog,
-               stopping: dict, lifeline: int, duration, summary_path) -> int:
+def _supervise(
+    cfg: Config,
+    nodes: list[str],
+    children: dict,
+    rd: Path,
+    log: EventLog,
+    stopping: dict,
+    lifeline: int,
+    duration,
+    summary_path,
+) -> int:
     """Start the nodes, restart crashed ones, stop them in order, and print the summary."""
     traj = duration if duration is not None else cfg.duration()
     print(f"adp-service: run folder {rd}", flush=True)
-    print(f"adp-service: starting {', '.join(nodes)}; law {cfg.controller.law}, trajectory "
-          f"{cfg.controller.trajectory} for {traj:g} s", flush=True)
+    print(
+        f"adp-service: starting {', '.join(nodes)}; law {cfg.controller.law}, trajectory "
+        f"{cfg.controller.trajectory} for {traj:g} s",
+        flush=True,
+    )
     for n, ep in cfg.zenoh.open_endpoints().items():
         if n in nodes:
-            text = (f"{n} listens on {ep} (zenoh.open_peer = true): anyone on that network can "
-                    "join and put poses and commands; the lab's default is the secure router "
-                    "(docs/security.md)")
+            text = (
+                f"{n} listens on {ep} (zenoh.open_peer = true): anyone on that network can "
+                "join and put poses and commands; the lab's default is the secure router "
+                "(docs/security.md)"
+            )
             print(f"adp-service: warning: {text}", file=sys.stderr, flush=True)
             log.log("open_peer", text, level="warn")
     _warn_realtime(cfg, nodes, log)
@@ -268,8 +297,12 @@ def _supervise(cfg: Config, nodes: list[str], children: dict, rd: Path, log: Eve
                         break
                     c.restarts += 1
                     backoff = 0.5 * 2 ** (c.restarts - 1)
-                    log.log("crash", f"{c.name} exited with {rc} ({line}); restart {c.restarts} in {backoff:.1f} s",
-                            level="warn", node_name=c.name)
+                    log.log(
+                        "crash",
+                        f"{c.name} exited with {rc} ({line}); restart {c.restarts} in {backoff:.1f} s",
+                        level="warn",
+                        node_name=c.name,
+                    )
                     c.proc = None
                     c.next_start = now + backoff
                 elif c.proc is None and now >= c.next_start:
@@ -305,8 +338,10 @@ def _warn_realtime(cfg: Config, nodes: list[str], log: EventLog) -> None:
     asked = {(rt.policy, rt.priority) for rt in map(cfg.realtime.of, nodes) if rt is not None}
     refused = next((why for why in (probe(p, prio) for p, prio in sorted(asked)) if why), None)
     if refused:
-        text = (f"real-time scheduling not allowed ({refused}): the nodes run at normal priority; "
-                f"{GRANT_HINT}")
+        text = (
+            f"real-time scheduling not allowed ({refused}): the nodes run at normal priority; "
+            f"{GRANT_HINT}"
+        )
         print(f"adp-service: warning: {text}", file=sys.stderr, flush=True)
         log.log("realtime", text, level="warn")
 
@@ -345,16 +380,26 @@ def build_summary(rd: Path, cfg: Config) -> dict:
     # controller and by the mirror; the totals count the control path only
     # (controller, bridge, sim), the mirror's own counts are kept beside them.
     per_node: dict[str, dict] = {}
-    for name, st in (("controller", ctl), ("bridge", bridge), ("sim", sim), ("mocap", mocap), ("mirror", mirror)):
+    for name, st in (
+        ("controller", ctl),
+        ("bridge", bridge),
+        ("sim", sim),
+        ("mocap", mocap),
+        ("mirror", mirror),
+    ):
         for k, v in (st.get("counters") or st.get("keys") or {}).items():
-            per_node.setdefault(name, {})[k] = {f: int(v.get(f, 0) or 0) for f in ("received", "rejected", "dropped")}
+            per_node.setdefault(name, {})[k] = {
+                f: int(v.get(f, 0) or 0) for f in ("received", "rejected", "dropped")
+            }
     control = [d for n, ks in per_node.items() if n != "mirror" for d in ks.values()]
     first = robots[cfg.robots[0].id]
     rec = rd / cfg.mirror.path
     return {
         "run_dir": str(rd),
         "law": ctl.get("law"),
-        "periods": ctl.get("robots", {}).get(cfg.robots[0].id, {}).get("periods", ["0-30s", "30-60s"]),
+        "periods": ctl.get("robots", {})
+        .get(cfg.robots[0].id, {})
+        .get("periods", ["0-30s", "30-60s"]),
         "Jc": first["Jc"],
         "Je": first["Je"],
         "settle_s": first["settle_s"],
@@ -364,8 +409,13 @@ def build_summary(rd: Path, cfg: Config) -> dict:
         "recording": str(rec) if rec.exists() else None,
         "keys": per_node,
         "robots": robots,
-        "nodes": {"controller": bool(ctl), "bridge": bool(bridge), "sim": bool(sim), "mocap": bool(mocap),
-                  "mirror": bool(mirror)},
+        "nodes": {
+            "controller": bool(ctl),
+            "bridge": bool(bridge),
+            "sim": bool(sim),
+            "mocap": bool(mocap),
+            "mirror": bool(mirror),
+        },
     }
 
 
@@ -374,7 +424,9 @@ def _n(x, fmt="{:.4g}"):
 
 
 def format_summary(s: dict) -> str:
-    lines = [f"\nrun summary ({s['run_dir']}), law {s.get('law')}, stopped by: {s.get('stopped_by')}"]
+    lines = [
+        f"\nrun summary ({s['run_dir']}), law {s.get('law')}, stopped by: {s.get('stopped_by')}"
+    ]
     for rid, r in s["robots"].items():
         per = s.get("periods") or []
         jc = r.get("Jc") or []
@@ -383,19 +435,27 @@ def format_summary(s: dict) -> str:
         lines.append("    J_c  " + "  ".join(f"{p}: {_n(v)}" for p, v in zip(per, jc)))
         lines.append("    J_e  " + "  ".join(f"{p}: {_n(v)}" for p, v in zip(per, je)))
         st = r.get("settle_s")
-        lines.append(f"    settle time (|z| < 0.05 to the end): {'never' if st is None else f'{st:.2f} s'}"
-                     f"   final |z|: {_n(r.get('final_err'))}")
+        lines.append(
+            f"    settle time (|z| < 0.05 to the end): {'never' if st is None else f'{st:.2f} s'}"
+            f"   final |z|: {_n(r.get('final_err'))}"
+        )
         lat = r.get("latency_ms") or {}
-        lines.append(f"    pose-to-command latency: p50 {_n(lat.get('p50'), '{:.3f}')} ms, p99 {_n(lat.get('p99'), '{:.3f}')} ms,"
-                     f" max {_n(lat.get('max'), '{:.3f}')} ms (n={lat.get('n', 0)})")
+        lines.append(
+            f"    pose-to-command latency: p50 {_n(lat.get('p50'), '{:.3f}')} ms, p99 {_n(lat.get('p99'), '{:.3f}')} ms,"
+            f" max {_n(lat.get('max'), '{:.3f}')} ms (n={lat.get('n', 0)})"
+        )
         link = r.get("link") or {}
         if link:
-            lines.append(f"    link: sent {link.get('sent')}, acked {link.get('acked')}, lost {link.get('lost')},"
-                         f" rtt p50 {_n(link.get('rtt_ms_p50'), '{:.3f}')} ms")
+            lines.append(
+                f"    link: sent {link.get('sent')}, acked {link.get('acked')}, lost {link.get('lost')},"
+                f" rtt p50 {_n(link.get('rtt_ms_p50'), '{:.3f}')} ms"
+            )
     lines.append("  messages per node and key (received / rejected / dropped):")
     for node, ks in s["keys"].items():
         for k, d in sorted(ks.items()):
-            lines.append(f"    {node:<10} {k:<36} {d['received']:>7} / {d['rejected']:>5} / {d['dropped']:>5}")
+            lines.append(
+                f"    {node:<10} {k:<36} {d['received']:>7} / {d['rejected']:>5} / {d['dropped']:>5}"
+            )
     lines.append(f"  totals on the control path: rejected {s['rejected']}, dropped {s['dropped']}")
     lines.append(f"  recording: {s.get('recording') or 'none'}")
     return "\n".join(lines)

@@ -52,7 +52,14 @@ NonNeg = Annotated[float, Meta(ge=0.0, le=1e12)]
 Text = Annotated[str, Meta(max_length=512)]
 
 
-class _Header(msgspec.Struct, array_like=True, frozen=True, gc=False, tag_field="type", forbid_unknown_fields=True):
+class _Header(
+    msgspec.Struct,
+    array_like=True,
+    frozen=True,
+    gc=False,
+    tag_field="type",
+    forbid_unknown_fields=True,
+):
     schema: Annotated[int, Meta(ge=0, le=255)]
     robot: RobotId
     seq: Seq
@@ -205,9 +212,7 @@ MAX_FUTURE = 0.5
 """Seconds a stamp may lie ahead of the receiver's clock (clock skew between hosts)."""
 
 
-def check_times(
-    msg: Message, now: float, max_age: float, max_future: float = MAX_FUTURE
-) -> None:
+def check_times(msg: Message, now: float, max_age: float, max_future: float = MAX_FUTURE) -> None:
     """Reject a message stamped (a Pose: or captured) outside ``[now - max_age, now + max_future]``.
 
     The window the controller applies (``max_pose_age``), for a reader of any message type;

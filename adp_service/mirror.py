@@ -71,11 +71,11 @@ from .config import Config
 from .dashboard import (
     APP_ID,
     HEADING_LENGTH,
+    LIVE_GROUPS,
     TIMELINE_CAPTURE,
     TIMELINE_STAMP,
     TIMELINE_TRAJECTORY,
     RobotPaths,
-    LIVE_GROUPS,
     lab_blueprint,
     live_series_styles,
     log_path,
@@ -162,7 +162,9 @@ def check_key(keys: Keys, key: str, msg) -> None:
         robot, leaf = split
         want = _LEAF_TYPES.get(leaf)
         if want is not None and type(msg) is not want:
-            raise m.MessageRejected("key", f"{type(msg).__name__} on {key}, expected {want.__name__}")
+            raise m.MessageRejected(
+                "key", f"{type(msg).__name__} on {key}, expected {want.__name__}"
+            )
         if msg.robot != robot:
             raise m.MessageRejected("robot", f"robot id {msg.robot!r} on the key of {robot!r}")
         return
@@ -170,8 +172,8 @@ def check_key(keys: Keys, key: str, msg) -> None:
     if key.startswith(head):
         if not isinstance(msg, m.Event):
             raise m.MessageRejected("key", f"{type(msg).__name__} on {key}, expected Event")
-        if msg.node != key[len(head):]:
-            raise m.MessageRejected("node", f"node {msg.node!r} on the key of {key[len(head):]!r}")
+        if msg.node != key[len(head) :]:
+            raise m.MessageRejected("node", f"node {msg.node!r} on the key of {key[len(head) :]!r}")
 
 
 # --- rows for send_columns --------------------------------------------------------------------
@@ -307,8 +309,9 @@ class _Logger:
                 if which(path):
                     self.live.log(path, arch, static=True)
 
-    def _group(self, robot: str, group: str, paths: list[str], times: dict[str, float],
-               values) -> None:
+    def _group(
+        self, robot: str, group: str, paths: list[str], times: dict[str, float], values
+    ) -> None:
         """A group of series: one entity per series in the file, one entity of them all live."""
         for path, v in zip(paths, values):
             self.cols.add(path, "scalar", times, v)
@@ -334,9 +337,12 @@ class _Logger:
         if lc is None:
             return None
         lags = np.asarray(self.live_lag_ms or [np.nan])
-        return {"rows_sent": lc.sent, "rows_decimated": lc.skipped, "sends": len(self.live_lag_ms),
-                "send_lag_ms": {"p50": _pct(lags, 50), "p99": _pct(lags, 99),
-                                "max": _pct(lags, 100)}}
+        return {
+            "rows_sent": lc.sent,
+            "rows_decimated": lc.skipped,
+            "sends": len(self.live_lag_ms),
+            "send_lag_ms": {"p50": _pct(lags, 50), "p99": _pct(lags, 99), "max": _pct(lags, 100)},
+        }
 
     # styling
 
@@ -404,14 +410,20 @@ class _Logger:
     def _link(self, msg: m.LinkStats) -> None:
         p = self._style(msg.robot)
         times = {TIMELINE_STAMP: msg.stamp}
-        self._group(msg.robot, "link/rtt_ms", [p.rtt(i) for i in range(3)], times,
-                    (msg.rtt_ms_last, msg.rtt_ms_p50, msg.rtt_ms_p99))
+        self._group(
+            msg.robot,
+            "link/rtt_ms",
+            [p.rtt(i) for i in range(3)],
+            times,
+            (msg.rtt_ms_last, msg.rtt_ms_p50, msg.rtt_ms_p99),
+        )
         self._row(p.loss, "scalar", times, msg.loss)
 
     def _event(self, msg: m.Event) -> None:
         text = f"{msg.robot}: [{msg.kind}] {msg.text}"
-        self._row(log_path(msg.node), "text", {TIMELINE_STAMP: msg.stamp},
-                  (text, _LEVELS[msg.level]))
+        self._row(
+            log_path(msg.node), "text", {TIMELINE_STAMP: msg.stamp}, (text, _LEVELS[msg.level])
+        )
 
 
 # --- the mirror -------------------------------------------------------------------------------
@@ -420,8 +432,9 @@ class _Logger:
 class _Mirror:
     """Zenoh callbacks, the bounded queue, the worker thread and the counters."""
 
-    def __init__(self, cfg: Config, rec, events: EventLog, counters: Counters | None = None,
-                 live=None):
+    def __init__(
+        self, cfg: Config, rec, events: EventLog, counters: Counters | None = None, live=None
+    ):
         self.keys = Keys(cfg.prefix)
         self.max_age = cfg.controller.max_pose_age
         self.rec = rec
@@ -430,8 +443,13 @@ class _Mirror:
         self.counters = counters if counters is not None else Counters(max_keys=MAX_KEYS)
         k = self.keys
         leaves = (k.pose, k.cmd, k.reference, k.state, k.link)
-        self.counters.reserve([*(f(r.id) for r in cfg.robots for f in leaves),
-                               *(k.event(n) for n in NODES), _TEXT_KEY])
+        self.counters.reserve(
+            [
+                *(f(r.id) for r in cfg.robots for f in leaves),
+                *(k.event(n) for n in NODES),
+                _TEXT_KEY,
+            ]
+        )
         self._robots = {r.id for r in cfg.robots}  # recorded, with up to MAX_EXTRA others
         self._nodes = set(NODES)
         self._robot_cap = len(self._robots) + MAX_EXTRA
@@ -478,8 +496,9 @@ class _Mirror:
         if name in known:
             return
         if len(known) >= cap:
-            raise m.MessageRejected("too_many",
-                                    f"{what} {name!r}: already {len(known)} {what}s recorded")
+            raise m.MessageRejected(
+                "too_many", f"{what} {name!r}: already {len(known)} {what}s recorded"
+            )
         known.add(name)
 
     def on_liveliness(self, sample) -> None:
@@ -487,13 +506,16 @@ class _Mirror:
         import zenoh
 
         key, head = str(sample.key_expr), self.keys.alive("")
-        node = key[len(head):] if key.startswith(head) else key
+        node = key[len(head) :] if key.startswith(head) else key
         if node == NODE or (node not in self.presence and len(self.presence) >= MAX_KEYS):
             return  # presence of at most MAX_KEYS names is kept
         joined = sample.kind == zenoh.SampleKind.PUT
         self.presence[node] = "alive" if joined else "gone"
         text = f"{node} {'joined' if joined else 'left'}"
-        self._put(("text", log_path("presence"), (text, "INFO" if joined else "WARN"), time.time()), _TEXT_KEY)
+        self._put(
+            ("text", log_path("presence"), (text, "INFO" if joined else "WARN"), time.time()),
+            _TEXT_KEY,
+        )
 
     def _put(self, item: tuple, key: str) -> None:
         try:
@@ -502,7 +524,9 @@ class _Mirror:
             self.counters.drop(key)
             if not self._drop_warned:
                 self._drop_warned = True
-                self.events.log("dropped", f"Rerun queue full ({QUEUE_SIZE}): dropping samples", level="warn")
+                self.events.log(
+                    "dropped", f"Rerun queue full ({QUEUE_SIZE}): dropping samples", level="warn"
+                )
 
     def _warn_reject(self, key: str, err: m.MessageRejected, now: float) -> None:
         folded = self.counters.fold(key)
@@ -518,14 +542,18 @@ class _Mirror:
         if n <= REJECT_WARNINGS_PER_KEY:
             text = f"rejected {err.reason} on {key}: {err.detail}"
         else:
-            text = (f"more than {REJECT_WARNINGS_PER_KEY} rejects on {folded}: "
-                    "further ones are only counted")
+            text = (
+                f"more than {REJECT_WARNINGS_PER_KEY} rejects on {folded}: "
+                "further ones are only counted"
+            )
         self.logger_text(text, "WARN", now)
         self.events.log("reject", text[:512], level="warn", key=folded, reason=err.reason)
 
     def logger_text(self, text: str, level: str = "INFO", t: float | None = None) -> None:
         """Queue one line of the mirror's own text log (``/log/mirror``), stamped ``t`` (default now)."""
-        self._put(("text", log_path(NODE), (text, level), time.time() if t is None else t), _TEXT_KEY)
+        self._put(
+            ("text", log_path(NODE), (text, level), time.time() if t is None else t), _TEXT_KEY
+        )
 
     # worker side: the only thread that logs to Rerun while running
 
@@ -584,7 +612,11 @@ class _Mirror:
     def _worker_error(self, e: Exception) -> None:
         self.worker_errors += 1
         if self.worker_errors == 1:
-            self.events.log("worker_error", f"Rerun logging failed: {type(e).__name__}: {e}"[:512], level="error")
+            self.events.log(
+                "worker_error",
+                f"Rerun logging failed: {type(e).__name__}: {e}"[:512],
+                level="error",
+            )
 
     # summary
 
@@ -592,13 +624,25 @@ class _Mirror:
         """What was received, rejected, dropped and logged, per key and in total."""
         keys = self.counters.snapshot()
         for k, n in self.logger.logged.items():
-            keys.setdefault(k, {"received": 0, "rejected": 0, "rejected_by_reason": {}, "dropped": 0})["logged"] = n
+            keys.setdefault(
+                k, {"received": 0, "rejected": 0, "rejected_by_reason": {}, "dropped": 0}
+            )["logged"] = n
         for v in keys.values():
             v.setdefault("logged", 0)
-        totals = {f: sum(v[f] for v in keys.values()) for f in ("received", "rejected", "dropped", "logged")}
-        return {"mode": cfg.mirror.mode, "recording": str(path), "recording_id": recording_id,
-                "live": self.logger.live_stats(), "totals": totals,
-                "worker_errors": self.worker_errors, "presence": dict(self.presence), "keys": keys}
+        totals = {
+            f: sum(v[f] for v in keys.values())
+            for f in ("received", "rejected", "dropped", "logged")
+        }
+        return {
+            "mode": cfg.mirror.mode,
+            "recording": str(path),
+            "recording_id": recording_id,
+            "live": self.logger.live_stats(),
+            "totals": totals,
+            "worker_errors": self.worker_errors,
+            "presence": dict(self.presence),
+            "keys": keys,
+        }
 
 
 # --- recording sinks --------------------------------------------------------------------------
@@ -658,7 +702,9 @@ def _live_sinks(rec, mc) -> list[str]:
     import rerun as rr
 
     _check_port_free(mc.bind, mc.grpc_port, "gRPC stream")
-    _check_port_free("0.0.0.0", mc.web_port, "web viewer")  # rerun 0.41 binds the viewer to all interfaces
+    _check_port_free(
+        "0.0.0.0", mc.web_port, "web viewer"
+    )  # rerun 0.41 binds the viewer to all interfaces
     rec.set_sinks(rr.GrpcServerSink(mc.bind, mc.grpc_port))
     host = _public_host(mc.bind)
     uri = f"rerun+http://{host}:{mc.grpc_port}/proxy"
@@ -734,8 +780,10 @@ def _finish(node: Node, path: Path, mirror: _Mirror) -> None:
     """Write ``mirror-stats.json`` and say what was recorded."""
     stats = node.write_stats(**mirror.stats(node.cfg, path, node.run_dir.resolve().name))
     t = stats["totals"]
-    node.log.log("stopped", f"recorded {path}: logged {t['logged']}, rejected {t['rejected']}, "
-                            f"dropped {t['dropped']}")
+    node.log.log(
+        "stopped",
+        f"recorded {path}: logged {t['logged']}, rejected {t['rejected']}, dropped {t['dropped']}",
+    )
 
 
 def _serve(node: Node, mirror: _Mirror, lines: list[str]) -> None:
@@ -751,18 +799,24 @@ def _serve(node: Node, mirror: _Mirror, lines: list[str]) -> None:
     undeclared = threading.Event()
     handler = zenoh.handlers.Callback(mirror.on_sample, undeclared.set)
     sub = session.declare_subscriber(keys.all, handler, allowed_origin=zenoh.Locality.REMOTE)
-    alive = session.liveliness().declare_subscriber(keys.all_alive, mirror.on_liveliness, history=True)
+    alive = session.liveliness().declare_subscriber(
+        keys.all_alive, mirror.on_liveliness, history=True
+    )
     token = session.liveliness().declare_token(keys.alive(NODE))
     try:
         mirror.events.log("started", "; ".join(lines))
-        mirror.logger_text(f"mirror started: {'; '.join(line.removeprefix('mirror: ') for line in lines)}")
+        mirror.logger_text(
+            f"mirror started: {'; '.join(line.removeprefix('mirror: ') for line in lines)}"
+        )
         for line in lines:
             print(line, flush=True)
         node.wait()
     finally:
         alive.undeclare()
         sub.undeclare()
-        undeclared.wait(5.0)  # Zenoh calls drop once its callback thread is done: nothing enqueues after
+        undeclared.wait(
+            5.0
+        )  # Zenoh calls drop once its callback thread is done: nothing enqueues after
         token.undeclare()
 
 
@@ -774,8 +828,15 @@ def main(argv: list[str] | None = None) -> int:
         os.nice(10)
     except OSError:
         pass
-    return run_cli("adp-service mirror", NODE, "Mirror the lab's messages to Rerun.", run_mirror,
-                   argv, errors=(MirrorError,), run_dir_required=True)
+    return run_cli(
+        "adp-service mirror",
+        NODE,
+        "Mirror the lab's messages to Rerun.",
+        run_mirror,
+        argv,
+        errors=(MirrorError,),
+        run_dir_required=True,
+    )
 
 
 if __name__ == "__main__":

@@ -132,8 +132,11 @@ class CaptureStreams:
                 return Verdict(True, False, True, 0.0)
             # A stream ahead of the source's clock replaces it only once nothing was taken for
             # AHEAD_GONE s: a stall of the true source does not hand the robot to a forger.
-            if new is not None and (env is None or new <= env + self.tolerance
-                                    or t_receive - self._last_taken_rx > AHEAD_GONE):
+            if new is not None and (
+                env is None
+                or new <= env + self.tolerance
+                or t_receive - self._last_taken_rx > AHEAD_GONE
+            ):
                 env = self.envelope = new
                 self._ahead = deque(
                     (o - env > self.tolerance for o in self._off), maxlen=self._ahead.maxlen

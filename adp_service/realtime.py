@@ -30,12 +30,24 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-__all__ = ["Applied", "OsLayer", "apply", "probe", "freeze_gc", "GcWatch", "GRANT_HINT",
-           "NodeScheduling", "start", "settled"]
+__all__ = [
+    "Applied",
+    "OsLayer",
+    "apply",
+    "probe",
+    "freeze_gc",
+    "GcWatch",
+    "GRANT_HINT",
+    "NodeScheduling",
+    "start",
+    "settled",
+]
 
-GRANT_HINT = ("grant it with LimitRTPRIO=99 (and CPUSchedulingPolicy=fifo) in the systemd unit, "
-              "`setcap cap_sys_nice+ep <python>`, or run with real-time disabled: "
-              "[realtime] enabled = false (docs/realtime.md)")
+GRANT_HINT = (
+    "grant it with LimitRTPRIO=99 (and CPUSchedulingPolicy=fifo) in the systemd unit, "
+    "`setcap cap_sys_nice+ep <python>`, or run with real-time disabled: "
+    "[realtime] enabled = false (docs/realtime.md)"
+)
 """How to grant real-time scheduling, in the warning line."""
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
@@ -121,13 +133,18 @@ class Applied:
         if not self.denied:
             return None
         why = f", {self.why_denied}" if self.why_denied else ""
-        return (f"{self.node}: warning: scheduling not allowed ({'; '.join(self.denied)}{why}): "
-                f"running without it; {GRANT_HINT}")
+        return (
+            f"{self.node}: warning: scheduling not allowed ({'; '.join(self.denied)}{why}): "
+            f"running without it; {GRANT_HINT}"
+        )
 
     def describe(self) -> str:
         """One line for the event log: what the node runs under."""
-        what = (f"SCHED_{self.policy.upper()} {self.priority}" if self.policy != "other"
-                else f"SCHED_OTHER nice {self.nice}")
+        what = (
+            f"SCHED_{self.policy.upper()} {self.priority}"
+            if self.policy != "other"
+            else f"SCHED_OTHER nice {self.nice}"
+        )
         if self.denied:
             what += f" (refused: {'; '.join(self.denied)})"
         cpus = "all CPUs" if self.cpus is None else f"CPUs {self.cpus}"
@@ -284,8 +301,12 @@ class GcWatch:
             gc.callbacks.remove(self._on)
 
     def summary(self) -> dict:
-        return {"count": list(self.count), "total_ms": [round(x, 3) for x in self.total_ms],
-                "max_ms": [round(x, 3) for x in self.max_ms], "long": list(self.long)}
+        return {
+            "count": list(self.count),
+            "total_ms": [round(x, 3) for x in self.total_ms],
+            "max_ms": [round(x, 3) for x in self.max_ms],
+            "long": list(self.long),
+        }
 
 
 class NodeScheduling:
@@ -309,12 +330,25 @@ class NodeScheduling:
 
         self.gc.close()
         a = self.applied
-        out = {"node": self.node, "enabled": a is not None, "frozen_objects": self.frozen,
-               "gc_pauses": self.gc.summary(), "threads": _thread_policies()}
+        out = {
+            "node": self.node,
+            "enabled": a is not None,
+            "frozen_objects": self.frozen,
+            "gc_pauses": self.gc.summary(),
+            "threads": _thread_policies(),
+        }
         if a is not None:
-            out.update(policy=a.policy, priority=a.priority, nice=a.nice, cpus=a.cpus,
-                       lock_memory=a.lock_memory, realtime=a.realtime, denied=a.denied,
-                       applied_threads=a.threads, apply_ms=round(a.seconds * 1e3, 3))
+            out.update(
+                policy=a.policy,
+                priority=a.priority,
+                nice=a.nice,
+                cpus=a.cpus,
+                lock_memory=a.lock_memory,
+                realtime=a.realtime,
+                denied=a.denied,
+                applied_threads=a.threads,
+                apply_ms=round(a.seconds * 1e3, 3),
+            )
         try:
             write_json_atomic(Path(self.run_dir) / f"{self.node}-realtime.json", out)
         except OSError:
@@ -358,8 +392,12 @@ def start(cfg, node: str, run_dir) -> NodeScheduling:
             if applied is None:
                 log.log("realtime", f"{node} scheduling: as started ([realtime] disabled)")
             else:
-                log.log("realtime", applied.describe(), level="warn" if applied.denied else "info",
-                        realtime=applied.realtime)
+                log.log(
+                    "realtime",
+                    applied.describe(),
+                    level="warn" if applied.denied else "info",
+                    realtime=applied.realtime,
+                )
         finally:
             log.close()
     except OSError:

@@ -10,8 +10,8 @@ take a few tens of milliseconds.  Entity paths are listed in
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -76,7 +76,11 @@ def write_reproduction(
     try:
         weighted = [r.controller for r in results if r.W.shape[1] > 0]
         rec.send_blueprint(reproduction_blueprint(controllers, weighted))
-        rec.log("/info", rr.TextDocument(_summary(scenario, results), media_type="text/markdown"), static=True)
+        rec.log(
+            "/info",
+            rr.TextDocument(_summary(scenario, results), media_type="text/markdown"),
+            static=True,
+        )
         for i, r in enumerate(results):
             _log_run(rec, r, i)
         rec.flush()
@@ -98,13 +102,19 @@ def _check_shapes(r: SimResult) -> None:
 
 def _summary(scenario: str, results: Sequence[SimResult]) -> str:
     """A markdown table of the runs: samples, horizon, final costs."""
-    lines = [f"# Reproduction: {scenario}", "", "| controller | mode | samples | t_end (s) | J_c | J_e | diverged |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# Reproduction: {scenario}",
+        "",
+        "| controller | mode | samples | t_end (s) | J_c | J_e | diverged |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for r in results:
         t_end = float(r.t[-1]) if len(r.t) else 0.0
         jc = float(r.Jc[-1]) if len(r.Jc) else 0.0
         je = float(r.Je[-1]) if len(r.Je) else 0.0
-        lines.append(f"| {r.controller} | {r.mode} | {len(r.t)} | {t_end:.2f} | {jc:.4g} | {je:.4g} | {r.diverged} |")
+        lines.append(
+            f"| {r.controller} | {r.mode} | {len(r.t)} | {t_end:.2f} | {jc:.4g} | {je:.4g} | {r.diverged} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -114,24 +124,52 @@ def _log_run(rec, r: SimResult, index: int) -> None:
 
     p = RobotPaths(r.controller)
     styles = series_styles(r.controller, r.W.shape[1]) + world_styles(r.controller, index)
-    live_only = {p.trail, p.reference_path, p.rtt(0), p.rtt(1), p.rtt(2), p.loss, p.latency_controller,
-                 p.latency_pose_to_cmd} | {p.wheel(i) for i in range(2)}
+    live_only = {
+        p.trail,
+        p.reference_path,
+        p.rtt(0),
+        p.rtt(1),
+        p.rtt(2),
+        p.loss,
+        p.latency_controller,
+        p.latency_pose_to_cmd,
+    } | {p.wheel(i) for i in range(2)}
     for entity, arch in styles:
         if entity not in live_only:
             rec.log(entity, arch, static=True)
-    rec.log(p.path_strip, rr.LineStrips2D([r.pose[:, :2]], radii=0.005, colors=[robot_color(index)]), static=True)
-    rec.log(p.reference_strip, rr.LineStrips2D([r.ref[:, :2]], radii=0.003, colors=[(120, 120, 120)]), static=True)
+    rec.log(
+        p.path_strip,
+        rr.LineStrips2D([r.pose[:, :2]], radii=0.005, colors=[robot_color(index)]),
+        static=True,
+    )
+    rec.log(
+        p.reference_strip,
+        rr.LineStrips2D([r.ref[:, :2]], radii=0.003, colors=[(120, 120, 120)]),
+        static=True,
+    )
     if not len(r.t):
         return
     times = [rr.TimeColumn(TIMELINE_SIM, duration=np.asarray(r.t, dtype=np.float64))]
 
     def scalars(entity: str, values) -> None:
-        rec.send_columns(entity, indexes=times, columns=rr.Scalars.columns(scalars=np.asarray(values, np.float64)))
+        rec.send_columns(
+            entity,
+            indexes=times,
+            columns=rr.Scalars.columns(scalars=np.asarray(values, np.float64)),
+        )
 
-    rec.send_columns(p.robot_point, indexes=times, columns=rr.Points2D.columns(positions=r.pose[:, :2]))
+    rec.send_columns(
+        p.robot_point, indexes=times, columns=rr.Points2D.columns(positions=r.pose[:, :2])
+    )
     heading = HEADING_LENGTH * np.column_stack((np.cos(r.pose[:, 2]), np.sin(r.pose[:, 2])))
-    rec.send_columns(p.heading, indexes=times, columns=rr.Arrows2D.columns(origins=r.pose[:, :2], vectors=heading))
-    rec.send_columns(p.reference, indexes=times, columns=rr.Points2D.columns(positions=r.ref[:, :2]))
+    rec.send_columns(
+        p.heading,
+        indexes=times,
+        columns=rr.Arrows2D.columns(origins=r.pose[:, :2], vectors=heading),
+    )
+    rec.send_columns(
+        p.reference, indexes=times, columns=rr.Points2D.columns(positions=r.ref[:, :2])
+    )
     for i in range(3):
         scalars(p.error(i), r.z[:, i])
     for i in range(r.W.shape[1]):

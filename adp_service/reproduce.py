@@ -14,7 +14,15 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .core import LAW_NAMES, Limits, Scenario, SimResult, make_law, simulate_continuous, simulate_sampled
+from .core import (
+    LAW_NAMES,
+    Limits,
+    Scenario,
+    SimResult,
+    make_law,
+    simulate_continuous,
+    simulate_sampled,
+)
 
 __all__ = [
     "LABELS",
@@ -28,7 +36,12 @@ __all__ = [
     "write_plots",
 ]
 
-LABELS = {"bc": "BC", "adp_uub": "ADP-UUB", "adp_fxt": "ADP-FxT (proposed)", "adp_fxt_nh": "ADP-FxT-NH (variant)"}
+LABELS = {
+    "bc": "BC",
+    "adp_uub": "ADP-UUB",
+    "adp_fxt": "ADP-FxT (proposed)",
+    "adp_fxt_nh": "ADP-FxT-NH (variant)",
+}
 SETTLE_THRESHOLD = 0.05
 
 
@@ -68,7 +81,9 @@ def run_reproduction(
         common = dict(R=scenario.adp.R, Q=scenario.adp.Q, limits=limits)
         ref = scenario.make_reference()
         if mode == "continuous":
-            r = simulate_continuous(law, ref, scenario.x0, scenario.duration, periods=scenario.periods, **common)
+            r = simulate_continuous(
+                law, ref, scenario.x0, scenario.duration, periods=scenario.periods, **common
+            )
         else:
             r = simulate_sampled(law, ref, scenario.x0, scenario.duration, rate, **common)
         results[name] = r
@@ -163,14 +178,22 @@ def claims(rep: Reproduction) -> list[Claim]:
             out.append(Claim(f"{cid}.{j + 1}", text.format(p=p), holds(je), f"J_e {p}: " + ev))
 
     if rep.scenario.name == "paper-sim":
-        out.append(settle_claim("S1", "the proposed law converges faster than BC and ADP-UUB", "adp_fxt", ["bc", "adp_uub"]))
+        out.append(
+            settle_claim(
+                "S1",
+                "the proposed law converges faster than BC and ADP-UUB",
+                "adp_fxt",
+                ["bc", "adp_uub"],
+            )
+        )
         te = {k: tail_err(r) for k, r in res.items()}
         out.append(
             Claim(
                 "S2",
                 "the proposed law tracks more accurately than BC and ADP-UUB (steady state)",
                 te["adp_fxt"] < min(te["bc"], te["adp_uub"]),
-                "mean |z| over the last 10 s: " + ", ".join(f"{LABELS[k]} {te[k]:.2e}" for k in LAW_NAMES),
+                "mean |z| over the last 10 s: "
+                + ", ".join(f"{LABELS[k]} {te[k]:.2e}" for k in LAW_NAMES),
             )
         )
         jc0 = {k: ix[k][per[0]][0] for k in LAW_NAMES}
@@ -182,8 +205,11 @@ def claims(rep: Reproduction) -> list[Claim]:
                 f"J_c {per[0]}: " + ", ".join(f"{LABELS[k]} {jc0[k]:.4g}" for k in LAW_NAMES),
             )
         )
-        error_cost_claims("S4", "the proposed law has the lowest error cost J_e in {p}",
-                          lambda je: je["adp_fxt"] < min(je["bc"], je["adp_uub"]))
+        error_cost_claims(
+            "S4",
+            "the proposed law has the lowest error cost J_e in {p}",
+            lambda je: je["adp_fxt"] < min(je["bc"], je["adp_uub"]),
+        )
         out.append(_weights_claim("S5", "all critic weights converge to constants", [uub, fxt]))
     else:
         out.append(
@@ -194,19 +220,29 @@ def claims(rep: Reproduction) -> list[Claim]:
                 "settle time " + ", ".join(f"{LABELS[k]} {_fmt_s(s[k])}" for k in LAW_NAMES),
             )
         )
-        out.append(settle_claim("E2", "the proposed law converges faster than ADP-UUB", "adp_fxt", ["adp_uub"]))
+        out.append(
+            settle_claim(
+                "E2", "the proposed law converges faster than ADP-UUB", "adp_fxt", ["adp_uub"]
+            )
+        )
         jc = {k: sum(ix[k][p][0] for p in per) for k in LAW_NAMES}
         out.append(
             Claim(
                 "E3",
                 "the proposed law spends more control cost than ADP-UUB",
                 jc["adp_fxt"] > jc["adp_uub"],
-                "J_c over 0-60 s: " + ", ".join(f"{LABELS[k]} {jc[k]:.4g}" for k in ("adp_uub", "adp_fxt")),
+                "J_c over 0-60 s: "
+                + ", ".join(f"{LABELS[k]} {jc[k]:.4g}" for k in ("adp_uub", "adp_fxt")),
             )
         )
-        error_cost_claims("E4", "both ADP laws have a lower error cost J_e than BC in {p}",
-                          lambda je: max(je["adp_fxt"], je["adp_uub"]) < je["bc"])
-        out.append(_weights_claim("E5", "the critic weights converge to a stable state", [uub, fxt]))
+        error_cost_claims(
+            "E4",
+            "both ADP laws have a lower error cost J_e than BC in {p}",
+            lambda je: max(je["adp_fxt"], je["adp_uub"]) < je["bc"],
+        )
+        out.append(
+            _weights_claim("E5", "the critic weights converge to a stable state", [uub, fxt])
+        )
     return out
 
 
@@ -224,7 +260,9 @@ def _weights_claim(cid: str, text: str, runs: list[SimResult]) -> Claim:
         good = drift <= max(0.01 * scale, 1e-6)
         ok &= good
         note = " (the critic barely leaves its zero start)" if scale < 1e-3 else ""
-        parts.append(f"{LABELS[r.controller]} |W| = {scale:.3g}, drift over last 10 s {drift:.2g}{note}")
+        parts.append(
+            f"{LABELS[r.controller]} |W| = {scale:.3g}, drift over last 10 s {drift:.2g}{note}"
+        )
     return Claim(cid, text, ok, "; ".join(parts))
 
 
@@ -278,11 +316,17 @@ def write_plots(rep: Reproduction, out_dir) -> list:
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from pathlib import Path
 
+    import matplotlib.pyplot as plt
+
     out_dir = Path(out_dir)
-    colors = {"bc": "tab:green", "adp_uub": "tab:blue", "adp_fxt": "tab:red", "adp_fxt_nh": "tab:purple"}
+    colors = {
+        "bc": "tab:green",
+        "adp_uub": "tab:blue",
+        "adp_fxt": "tab:red",
+        "adp_fxt_nh": "tab:purple",
+    }
     title = f"{rep.scenario.name} ({rep.mode}{', %g Hz' % rep.rate if rep.rate else ''}{', saturated' if rep.saturate else ''})"
     files = []
 
@@ -316,7 +360,9 @@ def write_plots(rep: Reproduction, out_dir) -> list:
     save(fig, "b_errors.png")
 
     adp = [(k, r) for k, r in rep.results.items() if r.W.size]
-    fig, axs = plt.subplots(max(len(adp), 1), 1, figsize=(8, 3 + 2 * len(adp)), sharex=True, squeeze=False)
+    fig, axs = plt.subplots(
+        max(len(adp), 1), 1, figsize=(8, 3 + 2 * len(adp)), sharex=True, squeeze=False
+    )
     for ax, (k, r) in zip(axs[:, 0], adp):
         for i in range(r.W.shape[1]):
             ax.plot(r.t, r.W[:, i], lw=1, label=f"W{i + 1}")
@@ -333,7 +379,9 @@ def write_plots(rep: Reproduction, out_dir) -> list:
             axs[i].plot(r.t, r.u[:, i], color=colors.get(k), lw=1, label=LABELS.get(k, k))
         axs[i].set_ylabel(lab)
         axs[i].grid(alpha=0.3)
-        lo, hi = np.percentile(np.concatenate([r.u[:, i] for r in rep.results.values()]), [0.5, 99.5])
+        lo, hi = np.percentile(
+            np.concatenate([r.u[:, i] for r in rep.results.values()]), [0.5, 99.5]
+        )
         pad = 0.1 * (hi - lo + 1e-9)
         axs[i].set_ylim(lo - pad, hi + pad)
     axs[0].legend(fontsize=8)

@@ -32,15 +32,29 @@ import threading
 import time
 import traceback
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from .messages import SCHEMA_VERSION, Event, encode
 
-__all__ = ["stop_on_signals", "EventLog", "Counters", "OTHER_KEYS", "write_json_atomic", "NO_ROBOT",
-           "event_publisher", "RejectLog", "spawn", "Stop", "STOP_SIGNALS", "PARENT_FD_ENV",
-           "watch_parent", "new_run_dir", "run_cli",
-           "Node"]
+__all__ = [
+    "stop_on_signals",
+    "EventLog",
+    "Counters",
+    "OTHER_KEYS",
+    "write_json_atomic",
+    "NO_ROBOT",
+    "event_publisher",
+    "RejectLog",
+    "spawn",
+    "Stop",
+    "STOP_SIGNALS",
+    "PARENT_FD_ENV",
+    "watch_parent",
+    "new_run_dir",
+    "run_cli",
+    "Node",
+]
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 """Signals that stop a node or the launcher cleanly (robots stopped, stats written, exit 0)."""
@@ -131,7 +145,13 @@ class EventLog:
     Also prints warnings and errors to stderr, one line each.
     """
 
-    def __init__(self, run_dir: str | Path | None, node: str, publish: Callable | None = None, echo: bool = True):
+    def __init__(
+        self,
+        run_dir: str | Path | None,
+        node: str,
+        publish: Callable | None = None,
+        echo: bool = True,
+    ):
         self.node = node
         self.publish = publish
         self.echo = echo
@@ -139,17 +159,30 @@ class EventLog:
         self._fd = None
         if run_dir is not None:
             Path(run_dir).mkdir(parents=True, exist_ok=True)
-            self._fd = os.open(Path(run_dir) / "events.jsonl", os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+            self._fd = os.open(
+                Path(run_dir) / "events.jsonl", os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644
+            )
 
     def log(self, kind: str, text: str, level: str = "info", robot: str = "", **fields) -> None:
-        rec = {"t": time.time(), "node": self.node, "level": level, "kind": kind, "robot": robot, "text": text}
+        rec = {
+            "t": time.time(),
+            "node": self.node,
+            "level": level,
+            "kind": kind,
+            "robot": robot,
+            "text": text,
+        }
         rec.update(fields)
         line = (json.dumps(rec, default=str) + "\n").encode()
         with self._lock:
             if self._fd is not None:
                 os.write(self._fd, line)
         if self.echo and level in ("warn", "error"):
-            print(f"{self.node}: {level}: {robot + ': ' if robot else ''}{text}", file=sys.stderr, flush=True)
+            print(
+                f"{self.node}: {level}: {robot + ': ' if robot else ''}{text}",
+                file=sys.stderr,
+                flush=True,
+            )
         if self.publish is not None:
             try:
                 self.publish(kind=kind, text=text, level=level, robot=robot)
@@ -258,8 +291,16 @@ def event_publisher(session, key: str, node: str) -> Callable:
     seq = itertools.count()
 
     def publish(kind: str, text: str, level: str, robot: str) -> None:
-        ev = Event(schema=SCHEMA_VERSION, robot=robot or NO_ROBOT, seq=next(seq), stamp=time.time(),
-                   node=node, level=level, kind=kind[:32], text=text[:512])
+        ev = Event(
+            schema=SCHEMA_VERSION,
+            robot=robot or NO_ROBOT,
+            seq=next(seq),
+            stamp=time.time(),
+            node=node,
+            level=level,
+            kind=kind[:32],
+            text=text[:512],
+        )
         pub.put(encode(ev))
 
     return publish
@@ -292,8 +333,15 @@ class RejectLog:
         self.counters.reject(key, reason)
         self.note("reject", key, reason, detail, robot)
 
-    def note(self, kind: str, key: str, reason: str, detail: str, robot: str = "",
-             interval: float | None = None) -> None:
+    def note(
+        self,
+        kind: str,
+        key: str,
+        reason: str,
+        detail: str,
+        robot: str = "",
+        interval: float | None = None,
+    ) -> None:
         """Log a ``kind`` event (level ``warn``) about ``key``, throttled per (key, reason); counts nothing.
 
         Keys are throttled as :meth:`Counters.fold` folds them: past its ``max_keys``, all together.
@@ -313,8 +361,9 @@ class RejectLog:
         self.log.log(kind, f"{key}: {detail}{more}", level="warn", robot=robot, reason=reason)
 
 
-def spawn(name: str, target: Callable, log: EventLog, fault: threading.Event, stop: threading.Event,
-          *args) -> threading.Thread:
+def spawn(
+    name: str, target: Callable, log: EventLog, fault: threading.Event, stop: threading.Event, *args
+) -> threading.Thread:
     """Start a daemon thread running ``target(*args)``.
 
     An exception escaping ``target`` is logged as an ``error`` event with its
@@ -326,8 +375,12 @@ def spawn(name: str, target: Callable, log: EventLog, fault: threading.Event, st
         try:
             target(*args)
         except BaseException as e:  # noqa: BLE001 - a worker must never die silently
-            log.log("fault", f"thread {name} failed: {type(e).__name__}: {e}", level="error",
-                    traceback=traceback.format_exc())
+            log.log(
+                "fault",
+                f"thread {name} failed: {type(e).__name__}: {e}",
+                level="error",
+                traceback=traceback.format_exc(),
+            )
             fault.set()
             stop.set()
 
@@ -349,9 +402,17 @@ def new_run_dir(base: str | Path, node: str) -> Path:
     raise AssertionError("unreachable")
 
 
-def run_cli(prog: str, node: str, description: str, runner: Callable[..., int],
-            argv: list[str] | None, *, add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
-            errors: tuple[type[BaseException], ...] = (), run_dir_required: bool = False) -> int:
+def run_cli(
+    prog: str,
+    node: str,
+    description: str,
+    runner: Callable[..., int],
+    argv: list[str] | None,
+    *,
+    add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+    errors: tuple[type[BaseException], ...] = (),
+    run_dir_required: bool = False,
+) -> int:
     """The command-line entry of a node: parse, install the stops, run, map errors to exit 2.
 
     Parses ``--config`` and ``--run-dir`` (plus what ``add_arguments`` adds),
@@ -366,16 +427,22 @@ def run_cli(prog: str, node: str, description: str, runner: Callable[..., int],
     from .transport import TransportError
 
     p = argparse.ArgumentParser(prog=prog, description=description)
-    p.add_argument("--config", metavar="FILE",
-                   help="config TOML (default: the embedded simulated-lab config, deploy/sim.toml)")
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="config TOML (default: the embedded simulated-lab config, deploy/sim.toml)",
+    )
     if run_dir_required:
         p.add_argument("--run-dir", metavar="DIR", required=True, help="folder of this run")
     else:
-        p.add_argument("--run-dir", metavar="DIR",
-                       help="run folder for keys/, events.jsonl and the stats file "
-                            f"(default: a new {{run_dir}}/<time>-{node} folder, run_dir from the "
-                            "config; "
-                            "it holds no keys, so each robot then needs robots.link.key_file)")
+        p.add_argument(
+            "--run-dir",
+            metavar="DIR",
+            help="run folder for keys/, events.jsonl and the stats file "
+            f"(default: a new {{run_dir}}/<time>-{node} folder, run_dir from the "
+            "config; "
+            "it holds no keys, so each robot then needs robots.link.key_file)",
+        )
     if add_arguments is not None:
         add_arguments(p)
     args = p.parse_args(argv)
@@ -485,7 +552,7 @@ class Node:
         self._stack = contextlib.ExitStack()
         self._stack.callback(self.log.close)
 
-    def __enter__(self) -> "Node":
+    def __enter__(self) -> Node:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -523,8 +590,12 @@ class Node:
         self.threads.append(t)
         return t
 
-    def wait(self, period: float = 0.2, until: Callable[[], bool] | None = None,
-             every: Callable[[], None] | None = None) -> str:
+    def wait(
+        self,
+        period: float = 0.2,
+        until: Callable[[], bool] | None = None,
+        every: Callable[[], None] | None = None,
+    ) -> str:
         """Block until ``stop`` is set or ``until()`` is true, calling ``every()`` every ``period``.
 
         Returns why it returned (``stop.why``, ``"stop"`` without one, or ``"until"``) and logs
@@ -557,9 +628,13 @@ class Node:
 
     def write_stats(self, **fields) -> dict:
         """Write ``{run_dir}/{name}-stats.json`` atomically: node, times, exit, counters, ``fields``."""
-        stats = {"node": self.name, "started": self.started, "stopped": time.time(),
-                 "exit": "fault" if self.fault.is_set() else "ok",
-                 "counters": self.counters.snapshot()}
+        stats = {
+            "node": self.name,
+            "started": self.started,
+            "stopped": time.time(),
+            "exit": "fault" if self.fault.is_set() else "ok",
+            "counters": self.counters.snapshot(),
+        }
         stats.update(fields)
         write_json_atomic(self.run_dir / self.stats_file, stats)
         return stats

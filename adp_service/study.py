@@ -10,9 +10,10 @@ from __future__ import annotations
 import itertools
 import math
 import os
-from contextlib import contextmanager
+from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor
-from typing import Callable, Iterable, NamedTuple
+from contextlib import contextmanager
+from typing import NamedTuple
 
 import msgspec
 import numpy as np
@@ -63,7 +64,9 @@ bins below them (relative) and still count as a flat bound: a margin for what is
 the sampling noise after the worst-case search (docs/variant.md)."""
 
 
-def sample_initial_poses(scenario: Scenario, n: int, max_offset: float, max_heading: float, seed: int) -> np.ndarray:
+def sample_initial_poses(
+    scenario: Scenario, n: int, max_offset: float, max_heading: float, seed: int
+) -> np.ndarray:
     """``n`` robot start poses around the reference's start, shape (n, 3).
 
     Position offsets uniform over the disc of radius ``max_offset`` (m), in
@@ -126,14 +129,31 @@ def _run_chunk(args):
     law = _law(name, sc)
     limits = Limits() if saturate else None
     if mode == "sampled":
-        b = simulate_batch(law, sc.make_reference(), x0, horizon, rate, R=sc.adp.R, Q=sc.adp.Q, limits=limits,
-                           periods={"all": (0.0, horizon)})
+        b = simulate_batch(
+            law,
+            sc.make_reference(),
+            x0,
+            horizon,
+            rate,
+            R=sc.adp.R,
+            Q=sc.adp.Q,
+            limits=limits,
+            periods={"all": (0.0, horizon)},
+        )
         return b.z0, b.settle_s
     z0 = np.empty(len(x0))
     settle = np.empty(len(x0))
     for i, p in enumerate(x0):
-        r = simulate_continuous(law, sc.make_reference(), p, horizon, R=sc.adp.R, Q=sc.adp.Q, limits=limits,
-                                periods={"all": (0.0, horizon)})
+        r = simulate_continuous(
+            law,
+            sc.make_reference(),
+            p,
+            horizon,
+            R=sc.adp.R,
+            Q=sc.adp.Q,
+            limits=limits,
+            periods={"all": (0.0, horizon)},
+        )
         z0[i] = r.err_norm[0]
         s = r.settle_time()
         settle[i] = np.nan if s is None else s
@@ -206,15 +226,31 @@ def run_fixed_time(
     for n in controllers:
         m = done_mask[n]
         z0[n], settle[n] = z0[n][m], settle[n][m]
-    return FixedTimeStudy(sc.name, mode, rate if mode == "sampled" else None, saturate, horizon, samples,
-                          max_offset, max_heading, seed, z0, settle, complete)
+    return FixedTimeStudy(
+        sc.name,
+        mode,
+        rate if mode == "sampled" else None,
+        saturate,
+        horizon,
+        samples,
+        max_offset,
+        max_heading,
+        seed,
+        z0,
+        settle,
+        complete,
+    )
 
 
 def _stats(s: np.ndarray) -> dict:
     ok = s[~np.isnan(s)]
     if ok.size == 0:
         return {"median": None, "p95": None, "max": None}
-    return {"median": float(np.median(ok)), "p95": float(np.percentile(ok, 95)), "max": float(np.max(ok))}
+    return {
+        "median": float(np.median(ok)),
+        "p95": float(np.percentile(ok, 95)),
+        "max": float(np.max(ok)),
+    }
 
 
 def envelope(bins: list[dict], tol: float = ENVELOPE_TOL, key: str = "max") -> dict:
@@ -232,10 +268,21 @@ def envelope(bins: list[dict], tol: float = ENVELOPE_TOL, key: str = "max") -> d
     never = any(b["never"] or b.get("searched_never") for b in bins if b["n"])
     basis = "searched" if key == "max_searched" else "sampled"
     if never or not lower or not upper or None in lower or None in upper:
-        return {"basis": basis, "lower_max_s": None, "upper_max_s": None, "growth_s": None, "flat": None}
+        return {
+            "basis": basis,
+            "lower_max_s": None,
+            "upper_max_s": None,
+            "growth_s": None,
+            "flat": None,
+        }
     lo, up = max(lower), max(upper)
-    return {"basis": basis, "lower_max_s": lo, "upper_max_s": up, "growth_s": up - lo,
-            "flat": bool(up <= (1.0 + tol) * lo)}
+    return {
+        "basis": basis,
+        "lower_max_s": lo,
+        "upper_max_s": up,
+        "growth_s": up - lo,
+        "flat": bool(up <= (1.0 + tol) * lo),
+    }
 
 
 def bin_edges(st: FixedTimeStudy) -> np.ndarray:
@@ -294,14 +341,21 @@ def search_worst(
                 B = np.concatenate([np.full(len(b[0]) * per, j) for j, b in enumerate(best)])
                 P = P + rng.normal(size=P.shape) * step
                 inside = (np.hypot(P[:, 0] - r0.x, P[:, 1] - r0.y) <= st.max_offset) & (
-                    np.abs(P[:, 2] - r0.theta) <= st.max_heading)
+                    np.abs(P[:, 2] - r0.theta) <= st.max_heading
+                )
                 P, B = P[inside], B[inside]
                 parts = np.array_split(np.arange(len(P)), workers)
-                args = [(name, sc, P[i], st.horizon, st.mode, st.rate, st.saturate) for i in parts if i.size]
+                args = [
+                    (name, sc, P[i], st.horizon, st.mode, st.rate, st.saturate)
+                    for i in parts
+                    if i.size
+                ]
                 res = list(ex.map(_run_chunk, args) if ex else map(_run_chunk, args))
                 z = np.concatenate([a for a, _ in res])
                 s = np.concatenate([b for _, b in res])
-                s = np.where(np.isnan(s), np.inf, s)  # a start that never settles is the worst there is
+                s = np.where(
+                    np.isnan(s), np.inf, s
+                )  # a start that never settles is the worst there is
                 ok = (z >= edges[B]) & ((z < edges[B + 1]) | ((B == N_BINS - 1) & (z <= edges[-1])))
                 for j in range(N_BINS):
                     m = ok & (B == j)
@@ -312,9 +366,13 @@ def search_worst(
                 if progress:
                     progress(ni * rounds + r + 1, len(names) * rounds)
             out[name] = [
-                {"max": None, "never": False, "x0": None} if not b[1].size
-                else {"max": None if math.isinf(b[1][0]) else float(b[1][0]), "never": bool(math.isinf(b[1][0])),
-                      "x0": [float(v) for v in b[0][0]]}
+                {"max": None, "never": False, "x0": None}
+                if not b[1].size
+                else {
+                    "max": None if math.isinf(b[1][0]) else float(b[1][0]),
+                    "never": bool(math.isinf(b[1][0])),
+                    "x0": [float(v) for v in b[0][0]],
+                }
                 for b in best
             ]
     return out
@@ -327,8 +385,16 @@ def _min_time_one(args):
     limits = Limits()
     guesses = []
     for name in (VARIANT, "bc"):  # real laws' first entries are feasible, good starting points
-        r = simulate_sampled(_law(name, sc), sc.make_reference(), tuple(x0), horizon, 100.0, R=sc.adp.R, Q=sc.adp.Q,
-                             limits=limits)
+        r = simulate_sampled(
+            _law(name, sc),
+            sc.make_reference(),
+            tuple(x0),
+            horizon,
+            100.0,
+            R=sc.adp.R,
+            Q=sc.adp.Q,
+            limits=limits,
+        )
         inside = np.flatnonzero(r.err_norm < 0.05)
         if inside.size:
             guesses.append(guess_from_run(r.t, r.u, max(float(r.t[inside[0]]), 0.05), 40, limits))
@@ -354,7 +420,9 @@ def physical_minimum(
     k = min(k, st.samples)
     x0 = sample_initial_poses(sc, st.samples, st.max_offset, st.max_heading, st.seed)[:k]
     r0 = sc.make_reference().sample(0.0)
-    z0 = np.array([math.sqrt(sum(c * c for c in tracking_error(*p, r0.x, r0.y, r0.theta))) for p in x0])
+    z0 = np.array(
+        [math.sqrt(sum(c * c for c in tracking_error(*p, r0.x, r0.y, r0.theta))) for p in x0]
+    )
     T = np.full(k, np.nan)
     workers = workers or min(2, os.cpu_count() or 1)
     args = [(sc, p, st.horizon) for p in x0]
@@ -368,15 +436,30 @@ def physical_minimum(
     for j, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
         m = (z0 >= a) & ((z0 < b) if j < N_BINS - 1 else (z0 <= b))
         ok = T[m][~np.isnan(T[m])]
-        bins.append({"n": int(m.sum()), "never": 0.0,
-                     "max": float(ok.max()) if ok.size else None,
-                     "median": float(np.median(ok)) if ok.size else None})
-    return {"samples": k, "unsolved": int(np.isnan(T).sum()), "steps": 40, "bins": bins, "envelope": envelope(bins),
-            "starts": [{"z0_norm": float(z), "time_s": None if np.isnan(t) else float(t)} for z, t in zip(z0, T)]}
+        bins.append(
+            {
+                "n": int(m.sum()),
+                "never": 0.0,
+                "max": float(ok.max()) if ok.size else None,
+                "median": float(np.median(ok)) if ok.size else None,
+            }
+        )
+    return {
+        "samples": k,
+        "unsolved": int(np.isnan(T).sum()),
+        "steps": 40,
+        "bins": bins,
+        "envelope": envelope(bins),
+        "starts": [
+            {"z0_norm": float(z), "time_s": None if np.isnan(t) else float(t)}
+            for z, t in zip(z0, T)
+        ],
+    }
 
 
-def summarize_fixed_time(st: FixedTimeStudy, sc: Scenario, searched: dict | None = None,
-                         minimum: dict | None = None) -> dict:
+def summarize_fixed_time(
+    st: FixedTimeStudy, sc: Scenario, searched: dict | None = None, minimum: dict | None = None
+) -> dict:
     """The study's JSON document: per controller and per bin of |z(0)|.
 
     ``searched`` (from :func:`search_worst`) adds each bin's ``max_searched``,
@@ -408,7 +491,13 @@ def summarize_fixed_time(st: FixedTimeStudy, sc: Scenario, searched: dict | None
         bins = []
         for j, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
             m = (z0 >= a) & ((z0 < b) if j < N_BINS - 1 else (z0 <= b))
-            bins.append({"n": int(m.sum()), "never": float(np.mean(np.isnan(s[m]))) if m.any() else None, **_stats(s[m])})
+            bins.append(
+                {
+                    "n": int(m.sum()),
+                    "never": float(np.mean(np.isnan(s[m]))) if m.any() else None,
+                    **_stats(s[m]),
+                }
+            )
             if name in searched:
                 bins[-1]["max_searched"] = searched[name][j]["max"]
                 bins[-1]["searched_never"] = searched[name][j]["never"]
@@ -453,31 +542,49 @@ def format_fixed_time(d: dict) -> str:
     for name, c in d["controllers"].items():
         s = c["settle_s"]
         per = "  ".join(
-            (f"{_n(b['max'], 5)} ({100 * b['never']:.0f}%)" if b["n"] else "   n/a    ").ljust(13) for b in c["bins"]
+            (f"{_n(b['max'], 5)} ({100 * b['never']:.0f}%)" if b["n"] else "   n/a    ").ljust(13)
+            for b in c["bins"]
         )
         env = c["envelope"]
-        bound = ("n/a (never)" if env["flat"] is None
-                 else f"{'flat' if env['flat'] else 'grows'} {env['growth_s']:+.2f} s")
+        bound = (
+            "n/a (never)"
+            if env["flat"] is None
+            else f"{'flat' if env['flat'] else 'grows'} {env['growth_s']:+.2f} s"
+        )
         lines.append(
             f"{labels.get(name, name):<22}{c['runs']:>6}{100 * c['settled_fraction']:>8.1f}%"
             f"{_n(s['median'], 8)}{_n(s['p95'], 8)}{_n(s['max'], 8)}  {bound:<14}   {per}"
         )
         if c["bins"] and "max_searched" in c["bins"][0]:
-            per = "  ".join(("never" if b.get("searched_never") else _n(b.get("max_searched"), 5)).rjust(5).ljust(13)
-                            for b in c["bins"])
+            per = "  ".join(
+                ("never" if b.get("searched_never") else _n(b.get("max_searched"), 5))
+                .rjust(5)
+                .ljust(13)
+                for b in c["bins"]
+            )
             lines.append(f"{'  worst-case search':<85}{per}")
     m = d.get("minimum_time")
     if m:
         env = m["envelope"]
-        bound = "n/a" if env["flat"] is None else f"{'flat' if env['flat'] else 'grows'} {env['growth_s']:+.2f} s"
+        bound = (
+            "n/a"
+            if env["flat"] is None
+            else f"{'flat' if env['flat'] else 'grows'} {env['growth_s']:+.2f} s"
+        )
         per = "  ".join(_n(b["max"], 5).ljust(13) for b in m["bins"])
-        lines.append(f"{'any law (minimum)':<22}{m['samples']:>6}{'':>9}{'':>24}  {bound:<14}   {per}")
-        lines.append(f"  the shortest time to first reach |z| < 0.05 within the base's limits, by optimal control, "
-                     f"for the first {m['samples']} starts ({m['unsolved']} unsolved)")
+        lines.append(
+            f"{'any law (minimum)':<22}{m['samples']:>6}{'':>9}{'':>24}  {bound:<14}   {per}"
+        )
+        lines.append(
+            f"  the shortest time to first reach |z| < 0.05 within the base's limits, by optimal control, "
+            f"for the first {m['samples']} starts ({m['unsolved']} unsolved)"
+        )
     return "\n".join(lines)
 
 
-def plot_fixed_time(st: FixedTimeStudy, path, searched: dict | None = None, minimum: dict | None = None) -> None:
+def plot_fixed_time(
+    st: FixedTimeStudy, path, searched: dict | None = None, minimum: dict | None = None
+) -> None:
     """Settle time against |z(0)|, one panel per controller; never-settled runs drawn at the horizon.
 
     With ``searched``, each bin's worst case found by :func:`search_worst` is drawn as a step;
@@ -492,26 +599,45 @@ def plot_fixed_time(st: FixedTimeStudy, path, searched: dict | None = None, mini
 
     labels = {**LABELS, VARIANT: "ADP-FxT-NH (variant)"}
     names = list(st.z0)
-    fig, axs = plt.subplots(1, len(names), figsize=(4 * len(names), 3.8), sharey=True, squeeze=False)
+    fig, axs = plt.subplots(
+        1, len(names), figsize=(4 * len(names), 3.8), sharey=True, squeeze=False
+    )
     for ax, n in zip(axs[0], names):
         z0, s = st.z0[n], st.settle[n]
         ok = ~np.isnan(s)
         ax.scatter(z0[ok], s[ok], s=4, alpha=0.5, label="settled")
-        ax.scatter(z0[~ok], np.full((~ok).sum(), st.horizon), s=8, marker="x", color="tab:red", label="never")
+        ax.scatter(
+            z0[~ok],
+            np.full((~ok).sum(), st.horizon),
+            s=8,
+            marker="x",
+            color="tab:red",
+            label="never",
+        )
         ax.axhline(st.horizon, color="0.6", lw=0.8, ls=":")
         top = [b["max"] for b in (searched or {}).get(n, [])]
         if top and None not in top:
             ax.stairs(top, bin_edges(st), color="black", lw=1.0, label="worst found, per bin")
         low = [b["max"] for b in (minimum or {}).get("bins", [])]
         if low and None not in low:
-            ax.stairs(low, bin_edges(st), color="tab:red", lw=1.0, ls="--", label="fastest possible worst, per bin")
+            ax.stairs(
+                low,
+                bin_edges(st),
+                color="tab:red",
+                lw=1.0,
+                ls="--",
+                label="fastest possible worst, per bin",
+            )
         ax.set_title(labels.get(n, n), fontsize=10)
         ax.set_xlabel("|z(0)|")
         ax.grid(alpha=0.3)
     axs[0, 0].set_ylabel("settle time (s)")
     axs[0, 0].legend(fontsize=7, loc="upper left")
-    fig.suptitle(f"{st.scenario}: settle time vs initial error ({st.mode}"
-                 f"{', %g Hz' % st.rate if st.rate else ''}{', saturated' if st.saturate else ''})", fontsize=10)
+    fig.suptitle(
+        f"{st.scenario}: settle time vs initial error ({st.mode}"
+        f"{', %g Hz' % st.rate if st.rate else ''}{', saturated' if st.saturate else ''})",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -569,7 +695,14 @@ def _cells(sc: Scenario, g: GridSpec):
                 v = [v] * len(cur)
             over[n] = v
         gains = merge_gains(base, over, cls, "grid")
-        yield dict(zip(names, combo)), (msgspec.structs.replace(sc, bc=gains) if is_bc else msgspec.structs.replace(sc, adp=gains))
+        yield (
+            dict(zip(names, combo)),
+            (
+                msgspec.structs.replace(sc, bc=gains)
+                if is_bc
+                else msgspec.structs.replace(sc, adp=gains)
+            ),
+        )
 
 
 def run_gains(g: GridSpec, scenario: Scenario, progress=None) -> dict:
@@ -580,30 +713,68 @@ def run_gains(g: GridSpec, scenario: Scenario, progress=None) -> dict:
     for i, (vals, sc) in enumerate(cells):
         law = _law(g.controller, sc)
         if g.mode == "sampled":
-            r = simulate_sampled(law, sc.make_reference(), sc.x0, sc.duration, g.rate, R=sc.adp.R, Q=sc.adp.Q, limits=limits)
+            r = simulate_sampled(
+                law,
+                sc.make_reference(),
+                sc.x0,
+                sc.duration,
+                g.rate,
+                R=sc.adp.R,
+                Q=sc.adp.Q,
+                limits=limits,
+            )
         else:
-            r = simulate_continuous(law, sc.make_reference(), sc.x0, sc.duration, R=sc.adp.R, Q=sc.adp.Q, limits=limits)
+            r = simulate_continuous(
+                law, sc.make_reference(), sc.x0, sc.duration, R=sc.adp.R, Q=sc.adp.Q, limits=limits
+            )
         ix = r.indexes(sc.periods)
-        rows.append({"gains": vals, "Jc": [ix[k][0] for k in sc.periods], "Je": [ix[k][1] for k in sc.periods],
-                     "settle_s": r.settle_time(), "diverged": r.diverged})
+        rows.append(
+            {
+                "gains": vals,
+                "Jc": [ix[k][0] for k in sc.periods],
+                "Je": [ix[k][1] for k in sc.periods],
+                "settle_s": r.settle_time(),
+                "diverged": r.diverged,
+            }
+        )
         if progress:
             progress(i + 1, len(cells))
-    return {"scenario": scenario.name, "controller": g.controller, "mode": g.mode, "rate_hz": g.rate if g.mode == "sampled" else None,
-            "saturate": g.saturate, "periods": list(scenario.periods), "axes": {k: v for k, v in g.grid.items()}, "cells": rows}
+    return {
+        "scenario": scenario.name,
+        "controller": g.controller,
+        "mode": g.mode,
+        "rate_hz": g.rate if g.mode == "sampled" else None,
+        "saturate": g.saturate,
+        "periods": list(scenario.periods),
+        "axes": {k: v for k, v in g.grid.items()},
+        "cells": rows,
+    }
 
 
 def format_gains(d: dict) -> str:
     names = list(d["axes"])
     per = d["periods"]
-    head = "".join(f"{n:>18}" for n in names) + "".join(f"{'Jc ' + p:>12}" for p in per) + "".join(
-        f"{'Je ' + p:>12}" for p in per) + f"{'settle':>9}"
-    lines = [f"{d['scenario']}, {d['controller']}, {d['mode']}{' at %g Hz' % d['rate_hz'] if d['rate_hz'] else ''}"
-             f"{', saturated' if d['saturate'] else ''}", head, "-" * len(head)]
+    head = (
+        "".join(f"{n:>18}" for n in names)
+        + "".join(f"{'Jc ' + p:>12}" for p in per)
+        + "".join(f"{'Je ' + p:>12}" for p in per)
+        + f"{'settle':>9}"
+    )
+    lines = [
+        f"{d['scenario']}, {d['controller']}, {d['mode']}{' at %g Hz' % d['rate_hz'] if d['rate_hz'] else ''}"
+        f"{', saturated' if d['saturate'] else ''}",
+        head,
+        "-" * len(head),
+    ]
     for c in d["cells"]:
         st = c["settle_s"]
-        lines.append("".join(f"{str(c['gains'][n]):>18}" for n in names) + "".join(f"{x:>12.4g}" for x in c["Jc"])
-                     + "".join(f"{x:>12.4g}" for x in c["Je"]) + ("    never" if st is None else f"{st:>9.2f}")
-                     + ("  DIVERGED" if c["diverged"] else ""))
+        lines.append(
+            "".join(f"{str(c['gains'][n]):>18}" for n in names)
+            + "".join(f"{x:>12.4g}" for x in c["Jc"])
+            + "".join(f"{x:>12.4g}" for x in c["Je"])
+            + ("    never" if st is None else f"{st:>9.2f}")
+            + ("  DIVERGED" if c["diverged"] else "")
+        )
     return "\n".join(lines)
 
 
@@ -652,8 +823,15 @@ def _close(a: float, b: float, tol: float) -> bool:
     return abs(a - b) <= tol * max(abs(b), 1e-9)
 
 
-def min_stable_rate(name: str, sc: Scenario, saturate: bool = False, tol: float = 0.05, rates=RATES,
-                    reference_result=None, limits: Limits | None = None) -> dict:
+def min_stable_rate(
+    name: str,
+    sc: Scenario,
+    saturate: bool = False,
+    tol: float = 0.05,
+    rates=RATES,
+    reference_result=None,
+    limits: Limits | None = None,
+) -> dict:
     """Lowest rate at which the sampled loop stays bounded and within ``tol`` of the continuous indexes.
 
     The comparison is on J_c and J_e over the whole horizon (per-period
@@ -666,23 +844,55 @@ def min_stable_rate(name: str, sc: Scenario, saturate: bool = False, tol: float 
         limits = Limits()
     elif not saturate:
         limits = None
-    cont = reference_result or simulate_continuous(law, sc.make_reference(), sc.x0, sc.duration, R=sc.adp.R, Q=sc.adp.Q, limits=limits)
+    cont = reference_result or simulate_continuous(
+        law, sc.make_reference(), sc.x0, sc.duration, R=sc.adp.R, Q=sc.adp.Q, limits=limits
+    )
     J = (float(cont.Jc[-1]), float(cont.Je[-1]))
     rows = []
     for rate in rates:
-        r = simulate_sampled(law, sc.make_reference(), sc.x0, sc.duration, rate, R=sc.adp.R, Q=sc.adp.Q, limits=limits)
-        ok = (not r.diverged) and _close(float(r.Jc[-1]), J[0], tol) and _close(float(r.Je[-1]), J[1], tol)
-        rows.append({"rate_hz": rate, "ok": ok, "diverged": r.diverged, "Jc": float(r.Jc[-1]), "Je": float(r.Je[-1])})
+        r = simulate_sampled(
+            law,
+            sc.make_reference(),
+            sc.x0,
+            sc.duration,
+            rate,
+            R=sc.adp.R,
+            Q=sc.adp.Q,
+            limits=limits,
+        )
+        ok = (
+            (not r.diverged)
+            and _close(float(r.Jc[-1]), J[0], tol)
+            and _close(float(r.Je[-1]), J[1], tol)
+        )
+        rows.append(
+            {
+                "rate_hz": rate,
+                "ok": ok,
+                "diverged": r.diverged,
+                "Jc": float(r.Jc[-1]),
+                "Je": float(r.Je[-1]),
+            }
+        )
     lowest = None
     for row in reversed(rows):
         if not row["ok"]:
             break
         lowest = row["rate_hz"]
-    return {"controller": name, "scenario": sc.name, "saturate": saturate, "continuous": {"Jc": J[0], "Je": J[1]},
-            "min_rate_hz": lowest, "rates": rows, "tol": tol}
+    return {
+        "controller": name,
+        "scenario": sc.name,
+        "saturate": saturate,
+        "continuous": {"Jc": J[0], "Je": J[1]},
+        "min_rate_hz": lowest,
+        "rates": rows,
+        "tol": tol,
+    }
 
 
-def rate_check(name: str, sc: Scenario, rate: float, limits: Limits | None, tol: float = 0.05) -> tuple[bool, str]:
+def rate_check(
+    name: str, sc: Scenario, rate: float, limits: Limits | None, tol: float = 0.05
+) -> tuple[bool, str]:
     """The start-up form of :func:`min_stable_rate`: does the loop at ``rate`` stay within ``tol`` of continuous time?
 
     Runs the scenario's nominal start once continuous and once sampled at
@@ -691,8 +901,17 @@ def rate_check(name: str, sc: Scenario, rate: float, limits: Limits | None, tol:
     """
     from .core.sim import rate_check as _rate_check
 
-    r = _rate_check(_law(name, sc), sc.make_reference(), sc.x0, sc.duration, rate,
-                    R=sc.adp.R, Q=sc.adp.Q, limits=limits, tol=tol)
+    r = _rate_check(
+        _law(name, sc),
+        sc.make_reference(),
+        sc.x0,
+        sc.duration,
+        rate,
+        R=sc.adp.R,
+        Q=sc.adp.Q,
+        limits=limits,
+        tol=tol,
+    )
     return r.ok, r.describe(name, sc.name)
 
 

@@ -93,8 +93,10 @@ def _load(path: str, what: str):
     for key in _FILE_KEYS:
         name = _get(zc, key)
         if name and not Path(name).is_file():
-            raise ConfigError(f"{what} {path}: {key} names {name}, which is not a file "
-                              f"(relative paths are from the working directory {Path.cwd()})")
+            raise ConfigError(
+                f"{what} {path}: {key} names {name}, which is not a file "
+                f"(relative paths are from the working directory {Path.cwd()})"
+            )
     return zc
 
 
@@ -139,9 +141,11 @@ def warn_open_peer(cfg: Config, node: str, out=None) -> str | None:
     ep = cfg.zenoh.open_endpoints().get(node)
     if ep is None:
         return None
-    line = (f"{node}: warning: zenoh listens on {ep} (open_peer = true): anyone on that network "
-            "can join and put poses and commands; the lab's default is the secure router "
-            "(docs/security.md)")
+    line = (
+        f"{node}: warning: zenoh listens on {ep} (open_peer = true): anyone on that network "
+        "can join and put poses and commands; the lab's default is the secure router "
+        "(docs/security.md)"
+    )
     print(line, file=out if out is not None else sys.stderr, flush=True)
     return line
 
@@ -164,8 +168,10 @@ def open_session(cfg: Config, node: str):
         if cfg.zenoh.mode == "client":
             where = f"connect {', '.join(connect) or 'nothing'}"
             if "Unable to connect" in detail:
-                detail += (" (is the router up, its certificate trusted by root_ca_certificate, and this node's "
-                           f"user and password in its dictionary? config_file {node_config_file(cfg, node)})")
+                detail += (
+                    " (is the router up, its certificate trusted by root_ca_certificate, and this node's "
+                    f"user and password in its dictionary? config_file {node_config_file(cfg, node)})"
+                )
         else:
             where = f"listen {listen[0] if listen else None}"
         raise TransportError(f"cannot open Zenoh session for {node} ({where}): {detail}") from None
@@ -195,8 +201,11 @@ def router_config(path: str | Path):
         listen = listen.get("router") or []
     if not listen:
         problems.append("listen/endpoints is empty")
-    problems += [f"listen endpoint {ep} is not TLS (use tls/ or quic/)" for ep in listen
-                 if not str(ep).startswith(SECURE_LISTEN)]
+    problems += [
+        f"listen endpoint {ep} is not TLS (use tls/ or quic/)"
+        for ep in listen
+        if not str(ep).startswith(SECURE_LISTEN)
+    ]
     if not _get(zc, "transport/auth/usrpwd/dictionary_file"):
         problems.append("no transport/auth/usrpwd/dictionary_file: any client could connect")
     acl = _get(zc, "access_control") or {}
@@ -204,15 +213,23 @@ def router_config(path: str | Path):
         problems.append("access_control is not enabled")
     else:
         if acl.get("default_permission", "deny") != "deny":
-            problems.append("access_control/default_permission must be \"deny\": a deny rule does not stop "
-                            "a put on a wildcard key covering the denied key")
+            problems.append(
+                'access_control/default_permission must be "deny": a deny rule does not stop '
+                "a put on a wildcard key covering the denied key"
+            )
         rules = {r.get("id") for r in acl.get("rules") or []}
         subjects = {s.get("id") for s in acl.get("subjects") or []}
         for i, p in enumerate(acl.get("policies") or []):
-            problems += [f"access_control/policies[{i}] names undefined rule {r!r}"
-                         for r in p.get("rules") or [] if r not in rules]
-            problems += [f"access_control/policies[{i}] names undefined subject {s!r}"
-                         for s in p.get("subjects") or [] if s not in subjects]
+            problems += [
+                f"access_control/policies[{i}] names undefined rule {r!r}"
+                for r in p.get("rules") or []
+                if r not in rules
+            ]
+            problems += [
+                f"access_control/policies[{i}] names undefined subject {s!r}"
+                for s in p.get("subjects") or []
+                if s not in subjects
+            ]
     if problems:
         raise ConfigError(f"router config {path}: " + "; ".join(problems))
     zc.insert_json5("mode", '"router"')
@@ -248,7 +265,10 @@ def serve_router(path: str | Path, stop) -> int:
     zc = router_config(path)
     listen = _get(zc, "listen/endpoints")
     with _open_router(zc, path) as router:
-        print(f"adp-service router: {router.zid()} listening on {', '.join(map(str, listen))} ({path})", flush=True)
+        print(
+            f"adp-service router: {router.zid()} listening on {', '.join(map(str, listen))} ({path})",
+            flush=True,
+        )
         while not stop.wait(0.5):
             pass
     return 0
@@ -265,8 +285,13 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m adp_service.transport",
         description="Run the lab's Zenoh router (TLS, user/password, access control) until SIGINT/SIGTERM; "
-                    "see docs/security.md.")
-    p.add_argument("config", metavar="ROUTER_JSON5", help="the router's Zenoh config, e.g. deploy/zenoh/router.json5")
+        "see docs/security.md.",
+    )
+    p.add_argument(
+        "config",
+        metavar="ROUTER_JSON5",
+        help="the router's Zenoh config, e.g. deploy/zenoh/router.json5",
+    )
     a = p.parse_args(argv)
     zenoh.init_log_from_env_or("error")
     try:

@@ -25,8 +25,13 @@ from pathlib import Path
 
 __all__ = ["Viewer", "Rendered", "rendered", "chromium_path", "BROWSER_ARGS"]
 
-BROWSER_ARGS = ["--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader",
-                "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"]
+BROWSER_ARGS = [
+    "--no-sandbox",
+    "--use-gl=angle",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--ignore-gpu-blocklist",
+]
 """Software WebGL: the viewer renders without a GPU (it shows a "Software rasterizer" badge)."""
 
 _SAVE_JS = """() => {
@@ -54,8 +59,10 @@ class Viewer:
         try:
             from playwright.sync_api import sync_playwright
         except ImportError:
-            raise RuntimeError("the browser check needs playwright: pip install playwright "
-                               "(and the system's chromium: apt-get install chromium)") from None
+            raise RuntimeError(
+                "the browser check needs playwright: pip install playwright "
+                "(and the system's chromium: apt-get install chromium)"
+            ) from None
         exe = chromium_path()
         if exe is None:
             raise RuntimeError("no chromium on PATH: apt-get install chromium")
@@ -71,7 +78,7 @@ class Viewer:
             self.close()
             raise
 
-    def __enter__(self) -> "Viewer":
+    def __enter__(self) -> Viewer:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -169,8 +176,12 @@ class Rendered:
     why: str
 
 
-def rendered(png: str | Path, min_colored: float = 0.002, min_distinct: int = 12,
-             max_background: float = 0.97) -> Rendered:
+def rendered(
+    png: str | Path,
+    min_colored: float = 0.002,
+    min_distinct: int = 12,
+    max_background: float = 0.97,
+) -> Rendered:
     """Judge a screenshot of the viewer by its pixels (see :class:`Rendered`)."""
     import numpy as np
     from PIL import Image

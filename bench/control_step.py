@@ -35,7 +35,8 @@ import gc
 import math
 import sys
 import time
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import msgspec
 import numpy as np
@@ -121,7 +122,9 @@ def naive_step(gains, pose, ref, W, dt):
 def _robots(n: int, seed: int = 0):
     """n robots near a reference: poses (3, n), references (5, n), weights (6, n)."""
     rng = np.random.default_rng(seed)
-    pose = np.vstack([rng.uniform(-2, 2, n), rng.uniform(-2, 2, n), rng.uniform(-math.pi, math.pi, n)])
+    pose = np.vstack(
+        [rng.uniform(-2, 2, n), rng.uniform(-2, 2, n), rng.uniform(-math.pi, math.pi, n)]
+    )
     ref = np.vstack(
         [
             pose[0] + rng.normal(0, 0.1, n),
@@ -145,7 +148,9 @@ def bench_single(batches: int, per_batch: int) -> list[Row]:
     # Both paths must compute the same thing, or the comparison is meaningless.
     fast = control_step(law, pose, ref, W, DT)
     u, Wn, _ = naive_step(gains, pose, ref, W, DT)
-    assert np.allclose([fast.v, fast.w], u, rtol=1e-9, atol=1e-9) and np.allclose(fast.W, Wn, rtol=1e-9, atol=1e-12)
+    assert np.allclose([fast.v, fast.w], u, rtol=1e-9, atol=1e-9) and np.allclose(
+        fast.W, Wn, rtol=1e-9, atol=1e-12
+    )
 
     def fast_batch():
         for _ in range(per_batch):
@@ -189,14 +194,34 @@ def bench_single(batches: int, per_batch: int) -> list[Row]:
     ratio = float(np.median(n) / np.median(f))
     return [
         _row("1 control_step, 1 robot (adp_fxt)", f, "us", 15.0),
-        _row(f"  control_step, 1 robot ({VARIANT})", nh, "us", 15.0,
-             f"variant/faithful = {np.median(nh) / np.median(f):.2f}x"),
-        _row("  control_step, 1 robot (adp_fxt, critic hjb)", hj, "us", 15.0,
-             f"hjb/paper critic = {np.median(hj) / np.median(f):.2f}x"),
-        _row("  control_step, 1 robot (critic hjb + probe)", pr, "us", 15.0,
-             f"hjb+probe/paper critic = {np.median(pr) / np.median(f):.2f}x"),
-        _row("  control_step, 1 robot (critic ls_vi + probe)", lv, "us", None,
-             f"ls_vi+probe/paper critic = {np.median(lv) / np.median(f):.2f}x"),
+        _row(
+            f"  control_step, 1 robot ({VARIANT})",
+            nh,
+            "us",
+            15.0,
+            f"variant/faithful = {np.median(nh) / np.median(f):.2f}x",
+        ),
+        _row(
+            "  control_step, 1 robot (adp_fxt, critic hjb)",
+            hj,
+            "us",
+            15.0,
+            f"hjb/paper critic = {np.median(hj) / np.median(f):.2f}x",
+        ),
+        _row(
+            "  control_step, 1 robot (critic hjb + probe)",
+            pr,
+            "us",
+            15.0,
+            f"hjb+probe/paper critic = {np.median(pr) / np.median(f):.2f}x",
+        ),
+        _row(
+            "  control_step, 1 robot (critic ls_vi + probe)",
+            lv,
+            "us",
+            None,
+            f"ls_vi+probe/paper critic = {np.median(lv) / np.median(f):.2f}x",
+        ),
         _row("2 naive numpy step (baseline)", n, "us", None, f"naive/fast = {ratio:.1f}x"),
     ]
 
@@ -209,7 +234,9 @@ def bench_batch(batches: int, n_robots: int = 1000) -> list[Row]:
     Ws = [tuple(map(float, W[:, k])) for k in range(n_robots)]
     v, _, Wn, _ = batch_step(law, pose, ref, W, DT)
     s = control_step(law, poses[7], refs[7], Ws[7], DT)
-    assert math.isclose(v[7], s.v, rel_tol=1e-9, abs_tol=1e-12) and np.allclose(Wn[:, 7], s.W, rtol=1e-9, atol=1e-12)
+    assert math.isclose(v[7], s.v, rel_tol=1e-9, abs_tol=1e-12) and np.allclose(
+        Wn[:, 7], s.W, rtol=1e-9, atol=1e-12
+    )
 
     def scalar_loop():
         for k in range(n_robots):
@@ -226,11 +253,23 @@ def bench_batch(batches: int, n_robots: int = 1000) -> list[Row]:
     ratio = float(np.median(sc) / np.median(b))
     return [
         _row(f"3 batch_step, N={n_robots} (per robot)", b, "us", 1.0),
-        _row(f"  batch_step, N={n_robots}, critic hjb + probe", bh, "us", 1.0,
-             f"hjb+probe/paper = {np.median(bh) / np.median(b):.2f}x"),
-        _row(f"  batch_step, N={n_robots}, critic ls_vi + probe", bl, "us", None,
-             f"ls_vi+probe/paper = {np.median(bl) / np.median(b):.2f}x"),
-        _row(f"  scalar loop, N={n_robots} (baseline)", sc, "us", None, f"loop/batch = {ratio:.1f}x"),
+        _row(
+            f"  batch_step, N={n_robots}, critic hjb + probe",
+            bh,
+            "us",
+            1.0,
+            f"hjb+probe/paper = {np.median(bh) / np.median(b):.2f}x",
+        ),
+        _row(
+            f"  batch_step, N={n_robots}, critic ls_vi + probe",
+            bl,
+            "us",
+            None,
+            f"ls_vi+probe/paper = {np.median(bl) / np.median(b):.2f}x",
+        ),
+        _row(
+            f"  scalar loop, N={n_robots} (baseline)", sc, "us", None, f"loop/batch = {ratio:.1f}x"
+        ),
     ]
 
 
@@ -242,13 +281,30 @@ def bench_sampled(repeats: int) -> list[Row]:
         limits = Limits() if name in ("adp_fxt", VARIANT) else None
 
         def run():
-            return simulate_sampled(law, sc.make_reference(), sc.x0, sc.duration, 100.0, R=sc.adp.R, Q=sc.adp.Q, limits=limits)
+            return simulate_sampled(
+                law,
+                sc.make_reference(),
+                sc.x0,
+                sc.duration,
+                100.0,
+                R=sc.adp.R,
+                Q=sc.adp.Q,
+                limits=limits,
+            )
 
         res = run()
         note = "diverged!" if res.diverged else f"settle {res.settle_time()} s"
         if limits is not None:
             note += ", Limits()"
-        rows.append(_row(f"4 sampled 100 Hz paper-sim {name}", _timed(run, repeats, warmup=0) / 1e9, "s", 0.1, note))
+        rows.append(
+            _row(
+                f"4 sampled 100 Hz paper-sim {name}",
+                _timed(run, repeats, warmup=0) / 1e9,
+                "s",
+                0.1,
+                note,
+            )
+        )
     return rows
 
 
@@ -258,20 +314,28 @@ def bench_continuous(repeats: int) -> list[Row]:
         sc = get_scenario(scn)
         for name in LAW_NAMES:
             runs.append((scn, name, sc, make_law(name, sc.adp, sc.bc)))
-    simulate_continuous(runs[0][3], runs[0][2].make_reference(), runs[0][2].x0, 1.0)  # import scipy, warm up
+    simulate_continuous(
+        runs[0][3], runs[0][2].make_reference(), runs[0][2].x0, 1.0
+    )  # import scipy, warm up
     per_run = {(scn, name): [] for scn, name, _, _ in runs}
     totals = []
     for _ in range(repeats):
         total = 0.0
         for scn, name, sc, law in runs:
             t0 = time.perf_counter_ns()
-            simulate_continuous(law, sc.make_reference(), sc.x0, sc.duration, R=sc.adp.R, Q=sc.adp.Q)
+            simulate_continuous(
+                law, sc.make_reference(), sc.x0, sc.duration, R=sc.adp.R, Q=sc.adp.Q
+            )
             dt = (time.perf_counter_ns() - t0) / 1e9
             per_run[(scn, name)].append(dt)
             total += dt
         totals.append(total)
-    rows = [_row(f"  continuous {scn} {name}", np.array(v), "s") for (scn, name), v in per_run.items()]
-    rows.append(_row("5 continuous, 6 runs total", np.array(totals), "s", 10.0, f"{repeats} repeat(s)"))
+    rows = [
+        _row(f"  continuous {scn} {name}", np.array(v), "s") for (scn, name), v in per_run.items()
+    ]
+    rows.append(
+        _row("5 continuous, 6 runs total", np.array(totals), "s", 10.0, f"{repeats} repeat(s)")
+    )
     return rows
 
 
@@ -284,17 +348,29 @@ def _fmt(x: float) -> str:
 
 def print_table(rows: list[Row]) -> None:
     w = max(len(r.name) for r in rows)
-    print(f"{'item':<{w}}  {'median':>8}  {'IQR (p25-p75)':>17}  {'unit':<4}  {'target':>7}  {'':4}  note")
+    print(
+        f"{'item':<{w}}  {'median':>8}  {'IQR (p25-p75)':>17}  {'unit':<4}  {'target':>7}  {'':4}  note"
+    )
     print("-" * (w + 62))
     for r in rows:
         spread = f"{_fmt(r.p25)}-{_fmt(r.p75)}" if r.p75 > r.p25 else "-"
         target = f"<= {_fmt(r.target)}" if r.target is not None else ""
-        print(f"{r.name:<{w}}  {_fmt(r.median):>8}  {spread:>17}  {r.unit:<4}  {target:>7}  {r.status:4}  {r.note}")
+        print(
+            f"{r.name:<{w}}  {_fmt(r.median):>8}  {spread:>17}  {r.unit:<4}  {target:>7}  {r.status:4}  {r.note}"
+        )
 
 
-def main(quick: bool = False, check: bool = False, batches: int = 25, per_batch: int = 2000, cont_repeats: int = 1) -> int:
+def main(
+    quick: bool = False,
+    check: bool = False,
+    batches: int = 25,
+    per_batch: int = 2000,
+    cont_repeats: int = 1,
+) -> int:
     """Run the benchmark, print the table and a summary; return the exit code."""
-    print(f"adp-service control core benchmark  (python {sys.version.split()[0]}, numpy {np.__version__})")
+    print(
+        f"adp-service control core benchmark  (python {sys.version.split()[0]}, numpy {np.__version__})"
+    )
     rows = bench_single(batches, per_batch)
     rows += bench_batch(batches)
     rows += bench_sampled(max(batches // 5, 3))
@@ -316,10 +392,18 @@ def main(quick: bool = False, check: bool = False, batches: int = 25, per_batch:
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="skip the continuous reproductions (item 5)")
+    ap.add_argument(
+        "--quick", action="store_true", help="skip the continuous reproductions (item 5)"
+    )
     ap.add_argument("--check", action="store_true", help="exit 1 if any target is missed")
-    ap.add_argument("--batches", type=int, default=25, help="timed batches per micro-benchmark (default 25)")
-    ap.add_argument("--per-batch", type=int, default=2000, help="single steps per batch (default 2000)")
-    ap.add_argument("--cont-repeats", type=int, default=1, help="repeats of the continuous runs (default 1)")
+    ap.add_argument(
+        "--batches", type=int, default=25, help="timed batches per micro-benchmark (default 25)"
+    )
+    ap.add_argument(
+        "--per-batch", type=int, default=2000, help="single steps per batch (default 2000)"
+    )
+    ap.add_argument(
+        "--cont-repeats", type=int, default=1, help="repeats of the continuous runs (default 1)"
+    )
     a = ap.parse_args()
     sys.exit(main(a.quick, a.check, a.batches, a.per_batch, a.cont_repeats))

@@ -48,19 +48,37 @@ def run_lab(tmp: Path, mirror: str, duration: float, law: str) -> dict:
         f'[[robots]]\nid = "qbot1"\nlink = {{ kind = "udp", host = "127.0.0.1", port = {udp} }}\n'
     )
     run_dir = tmp / f"run-{mirror}-{time.time_ns()}"
-    r = subprocess.run([sys.executable, "-m", "adp_service.cli", "--config", str(cfg), "--duration", str(duration),
-                        "--run-dir", str(run_dir)], capture_output=True, text=True, timeout=duration + 120)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "adp_service.cli",
+            "--config",
+            str(cfg),
+            "--duration",
+            str(duration),
+            "--run-dir",
+            str(run_dir),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=duration + 120,
+    )
     if r.returncode != 0:
         raise SystemExit(f"lab run failed ({r.returncode}):\n{r.stdout}\n{r.stderr}")
     sim = json.loads((run_dir / "sim-stats.json").read_text())["robots"]["qbot1"]["latency_ms"]
-    ctl = json.loads((run_dir / "controller-stats.json").read_text())["robots"]["qbot1"]["latency_ms"]
+    ctl = json.loads((run_dir / "controller-stats.json").read_text())["robots"]["qbot1"][
+        "latency_ms"
+    ]
     return {"e2e": sim, "controller": ctl}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--duration", type=float, default=30.0, help="seconds per run (default 30)")
-    ap.add_argument("--repeat", type=int, default=1, help="runs per mirror setting, interleaved (default 1)")
+    ap.add_argument(
+        "--repeat", type=int, default=1, help="runs per mirror setting, interleaved (default 1)"
+    )
     ap.add_argument("--law", default="adp_fxt", help="controller law (default adp_fxt)")
     ap.add_argument("--check", action="store_true", help="exit 1 when a target is missed")
     a = ap.parse_args(argv)
@@ -69,16 +87,22 @@ def main(argv=None) -> int:
         for _ in range(a.repeat):
             for m in ("off", "record"):  # interleaved, so drift in machine load hits both
                 res[m].append(run_lab(Path(d), m, a.duration, a.law))
-    print(f"loop latency, pose capture -> command applied at the robot end; {a.duration:g} s at 120 Hz, "
-          f"law {a.law}, {a.repeat} run(s) per setting\n")
-    print(f"{'mirror':<8}{'n':>7}{'p50 ms':>9}{'IQR ms':>16}{'p99 ms':>9}{'max ms':>9}{'ctl p50':>9}")
+    print(
+        f"loop latency, pose capture -> command applied at the robot end; {a.duration:g} s at 120 Hz, "
+        f"law {a.law}, {a.repeat} run(s) per setting\n"
+    )
+    print(
+        f"{'mirror':<8}{'n':>7}{'p50 ms':>9}{'IQR ms':>16}{'p99 ms':>9}{'max ms':>9}{'ctl p50':>9}"
+    )
     p50 = {}
     p99 = {}
     for m, runs in res.items():
         for r in runs:
             e = r["e2e"]
-            print(f"{m:<8}{e['n']:>7}{e['p50']:>9.3f}{'%.3f-%.3f' % (e['p25'], e['p75']):>16}{e['p99']:>9.3f}"
-                  f"{e['max']:>9.3f}{r['controller']['p50']:>9.3f}")
+            print(
+                f"{m:<8}{e['n']:>7}{e['p50']:>9.3f}{'%.3f-%.3f' % (e['p25'], e['p75']):>16}{e['p99']:>9.3f}"
+                f"{e['max']:>9.3f}{r['controller']['p50']:>9.3f}"
+            )
         p50[m] = sorted(r["e2e"]["p50"] for r in runs)[len(runs) // 2]
         p99[m] = sorted(r["e2e"]["p99"] for r in runs)[len(runs) // 2]
     ratio50 = p50["record"] / p50["off"]

@@ -53,13 +53,14 @@ def write_config(tmp: Path, name: str, live: bool, realtime: bool) -> Path:
     tcp = free_ports(6)
     (udp,) = free_ports(1, socket.SOCK_DGRAM)
     eps = ", ".join(f'{n} = "tcp/127.0.0.1:{p}"' for n, p in zip(NODES, tcp))
-    mirror = (f'mode = "live"\ngrpc_port = {tcp[4]}\nweb_port = {tcp[5]}' if live
-              else 'mode = "record"')
+    mirror = (
+        f'mode = "live"\ngrpc_port = {tcp[4]}\nweb_port = {tcp[5]}' if live else 'mode = "record"'
+    )
     cfg = tmp / f"{name}.toml"
     cfg.write_text(
         f'prefix = "bench"\nrun_dir = "{tmp}"\n[zenoh]\nendpoints = {{ {eps} }}\n'
         f'[controller]\nlaw = "adp_fxt"\n[mirror]\n{mirror}\n'
-        f'[realtime]\nenabled = {"true" if realtime else "false"}\n'
+        f"[realtime]\nenabled = {'true' if realtime else 'false'}\n"
         f'[[robots]]\nid = "qbot1"\nlink = {{ kind = "udp", host = "127.0.0.1", port = {udp} }}\n'
     )
     return cfg
@@ -67,8 +68,10 @@ def write_config(tmp: Path, name: str, live: bool, realtime: bool) -> Path:
 
 def spin_processes(n: int) -> list[subprocess.Popen]:
     """``n`` processes that spin at normal priority (a compile, a ROS tool...)."""
-    return [subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True)
-            for _ in range(n)]
+    return [
+        subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True)
+        for _ in range(n)
+    ]
 
 
 def end(p: subprocess.Popen, timeout: float = 20.0) -> None:
@@ -92,10 +95,22 @@ def run_row(tmp: Path, load: str, realtime: bool, duration: float) -> dict:
     busy = spin_processes(2) if load == "busy" else []
     lags: list[float] = []
     viewer_error = None
-    argv = [sys.executable, "-m", "adp_service.cli", "--config", str(cfg), "--duration",
-            str(duration), "--run-dir", str(run_dir), "--summary-json", str(summary)]
-    lab = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                           start_new_session=True)
+    argv = [
+        sys.executable,
+        "-m",
+        "adp_service.cli",
+        "--config",
+        str(cfg),
+        "--duration",
+        str(duration),
+        "--run-dir",
+        str(run_dir),
+        "--summary-json",
+        str(summary),
+    ]
+    lab = subprocess.Popen(
+        argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    )
     lines: list[str] = []
     url = threading.Event()
     reader = threading.Thread(target=_read_lines, args=(lab, lines, url), daemon=True)
@@ -116,13 +131,21 @@ def run_row(tmp: Path, load: str, realtime: bool, duration: float) -> dict:
     s = json.loads(summary.read_text())
     lat = s.get("latency_ms") or {}
     events = [json.loads(x) for x in (run_dir / "events.jsonl").read_text().splitlines()]
-    return {"load": load, "realtime": realtime, "settle_s": s.get("settle_s"),
-            "p50": lat.get("p50"), "p99": lat.get("p99"), "max": lat.get("max"), "n": lat.get("n"),
-            "dropped": s.get("dropped"),
-            "stale_stops": sum(1 for e in events if e.get("kind") == "stale_pose"),
-            "viewer_lag_last": lags[-1] if lags else None,
-            "viewer_lag_max": max(lags) if lags else None,
-            "viewer_samples": len(lags), "viewer_error": viewer_error}
+    return {
+        "load": load,
+        "realtime": realtime,
+        "settle_s": s.get("settle_s"),
+        "p50": lat.get("p50"),
+        "p99": lat.get("p99"),
+        "max": lat.get("max"),
+        "n": lat.get("n"),
+        "dropped": s.get("dropped"),
+        "stale_stops": sum(1 for e in events if e.get("kind") == "stale_pose"),
+        "viewer_lag_last": lags[-1] if lags else None,
+        "viewer_lag_max": max(lags) if lags else None,
+        "viewer_samples": len(lags),
+        "viewer_error": viewer_error,
+    }
 
 
 def _read_lines(p: subprocess.Popen, lines: list[str], url: threading.Event) -> None:
@@ -160,17 +183,21 @@ def _f(x, fmt="{:.2f}"):
 
 def table(rows: list[dict]) -> str:
     quiet = {r["realtime"]: r for r in rows if r["load"] == "quiet"}
-    out = [f"{'load':<9}{'rt':<5}{'settle s':>9}{'x quiet':>8}{'p50 ms':>8}{'p99 ms':>8}"
-           f"{'x quiet':>8}{'max ms':>8}{'dropped':>8}{'stale':>6}{'lag s':>7}{'lag max':>8}"]
+    out = [
+        f"{'load':<9}{'rt':<5}{'settle s':>9}{'x quiet':>8}{'p50 ms':>8}{'p99 ms':>8}"
+        f"{'x quiet':>8}{'max ms':>8}{'dropped':>8}{'stale':>6}{'lag s':>7}{'lag max':>8}"
+    ]
     for r in rows:
         q = quiet.get(r["realtime"])
         rs = r["settle_s"] / q["settle_s"] if q and q["settle_s"] and r["settle_s"] else None
         r99 = r["p99"] / q["p99"] if q and q["p99"] and r["p99"] else None
         on = "on" if r["realtime"] else "off"
-        out.append(f"{r['load']:<9}{on:<5}{_f(r['settle_s']):>9}{_f(rs):>8}"
-                   f"{_f(r['p50'], '{:.3f}'):>8}{_f(r['p99'], '{:.3f}'):>8}{_f(r99):>8}"
-                   f"{_f(r['max'], '{:.1f}'):>8}{_f(r['dropped'], '{:d}'):>8}{r['stale_stops']:>6}"
-                   f"{_f(r['viewer_lag_last'], '{:.1f}'):>7}{_f(r['viewer_lag_max'], '{:.1f}'):>8}")
+        out.append(
+            f"{r['load']:<9}{on:<5}{_f(r['settle_s']):>9}{_f(rs):>8}"
+            f"{_f(r['p50'], '{:.3f}'):>8}{_f(r['p99'], '{:.3f}'):>8}{_f(r99):>8}"
+            f"{_f(r['max'], '{:.1f}'):>8}{_f(r['dropped'], '{:d}'):>8}{r['stale_stops']:>6}"
+            f"{_f(r['viewer_lag_last'], '{:.1f}'):>7}{_f(r['viewer_lag_max'], '{:.1f}'):>8}"
+        )
     return "\n".join(out)
 
 
@@ -183,27 +210,37 @@ def checks(rows: list[dict]) -> list[tuple[str, bool]]:
             continue
         L = r["load"]
         out += [
-            (f"{L}: settle within 5 % of quiet",
-             r["settle_s"] is not None and q["settle_s"] is not None
-             and r["settle_s"] <= 1.05 * q["settle_s"]),
+            (
+                f"{L}: settle within 5 % of quiet",
+                r["settle_s"] is not None
+                and q["settle_s"] is not None
+                and r["settle_s"] <= 1.05 * q["settle_s"],
+            ),
             (f"{L}: no stale-pose stop", r["stale_stops"] == 0),
             (f"{L}: p99 <= 2x quiet", r["p99"] is not None and r["p99"] <= 2 * q["p99"]),
             (f"{L}: max < 100 ms", r["max"] is not None and r["max"] < 100.0),
         ]
         if L == "browser":
-            out.append((f"{L}: viewer lag < 1 s (worst sample)",
-                         r["viewer_lag_max"] is not None and r["viewer_lag_max"] < 1.0))
+            out.append(
+                (
+                    f"{L}: viewer lag < 1 s (worst sample)",
+                    r["viewer_lag_max"] is not None and r["viewer_lag_max"] < 1.0,
+                )
+            )
     return out
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--duration", type=float, default=60.0,
-                    help="trajectory seconds per row (default 60)")
-    ap.add_argument("--quick", action="store_true",
-                    help="20 s rows, to try the bench (figures are rough)")
-    ap.add_argument("--loads", default=",".join(LOADS),
-                    help=f"comma-separated subset of {','.join(LOADS)}")
+    ap.add_argument(
+        "--duration", type=float, default=60.0, help="trajectory seconds per row (default 60)"
+    )
+    ap.add_argument(
+        "--quick", action="store_true", help="20 s rows, to try the bench (figures are rough)"
+    )
+    ap.add_argument(
+        "--loads", default=",".join(LOADS), help=f"comma-separated subset of {','.join(LOADS)}"
+    )
     ap.add_argument("--json", metavar="PATH", help="write the rows as JSON")
     ap.add_argument("--check", action="store_true", help="exit 1 when a target is missed")
     a = ap.parse_args(argv)
@@ -216,15 +253,23 @@ def main(argv=None) -> int:
         for load in loads:
             for realtime in (True, False):  # side by side: drift in machine load hits both
                 on = "on" if realtime else "off"
-                print(f"  running {load}, real time {on} ({duration:g} s)...", file=sys.stderr,
-                      flush=True)
+                print(
+                    f"  running {load}, real time {on} ({duration:g} s)...",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 rows.append(run_row(Path(d), load, realtime, duration))
-    print(f"loop under load: sim lab, adp_fxt, paper-exp, {duration:g} s per row, "
-          f"host load average {load_avg[0]:.1f} at the start, "
-          f"{time.time() - t_start:.0f} s in all\n")
+    print(
+        f"loop under load: sim lab, adp_fxt, paper-exp, {duration:g} s per row, "
+        f"host load average {load_avg[0]:.1f} at the start, "
+        f"{time.time() - t_start:.0f} s in all\n"
+    )
     print(table(rows))
-    errs = [f"{r['load']}/{'on' if r['realtime'] else 'off'}: {r['viewer_error']}"
-            for r in rows if r["viewer_error"]]
+    errs = [
+        f"{r['load']}/{'on' if r['realtime'] else 'off'}: {r['viewer_error']}"
+        for r in rows
+        if r["viewer_error"]
+    ]
     if errs:
         print("\nviewer: " + "; ".join(errs))
     res = checks(rows)

@@ -41,13 +41,21 @@ def main(argv=None) -> int:
     for name in LAW_NAMES:
         law = make_law(name, sc.adp, sc.bc)
         for p in x0:
-            simulate_sampled(law, sc.make_reference(), p, 30.0, 100.0, R=sc.adp.R, Q=sc.adp.Q, limits=Limits())
+            simulate_sampled(
+                law, sc.make_reference(), p, 30.0, 100.0, R=sc.adp.R, Q=sc.adp.Q, limits=Limits()
+            )
     scalar = (time.perf_counter() - t0) * a.samples / a.baseline_samples
     med = statistics.median(times)
     ok = med < 30.0
-    print(f"fixed-time study, paper-exp, {a.samples} initial poses x 3 controllers, 30 s at 100 Hz, saturated")
-    print(f"  batch (run_fixed_time)   median {med:6.2f} s   range {min(times):.2f}-{max(times):.2f} s over {a.repeat} runs")
-    print(f"  scalar loop (baseline)   {scalar:6.2f} s   (measured on {a.baseline_samples} samples, scaled)")
+    print(
+        f"fixed-time study, paper-exp, {a.samples} initial poses x 3 controllers, 30 s at 100 Hz, saturated"
+    )
+    print(
+        f"  batch (run_fixed_time)   median {med:6.2f} s   range {min(times):.2f}-{max(times):.2f} s over {a.repeat} runs"
+    )
+    print(
+        f"  scalar loop (baseline)   {scalar:6.2f} s   (measured on {a.baseline_samples} samples, scaled)"
+    )
     print(f"  scalar / batch           x{scalar / med:.1f}")
     print(f"  {'PASS' if ok else 'MISS'}  under 30 s")
     return 1 if a.check and not ok else 0

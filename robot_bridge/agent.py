@@ -28,8 +28,8 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from adp_service.config import Config, ConfigError, RobotConfig
 from adp_service.runtime import EventLog, Node, RejectLog
@@ -55,14 +55,20 @@ def agent_robot(cfg: Config) -> RobotConfig:
     a = cfg.agent
     if a.robot is None:
         ids = [r.id for r in cfg.robots]
-        raise ConfigError(f"agent.robot is not set: name the robot this agent serves, one of {ids} - at `$.agent`")
+        raise ConfigError(
+            f"agent.robot is not set: name the robot this agent serves, one of {ids} - at `$.agent`"
+        )
     robot = next(r for r in cfg.robots if r.id == a.robot)
     if robot.link.kind != "udp":
-        raise ConfigError(f"agent.robot {robot.id!r} has a {robot.link.kind} link: the agent serves the udp link "
-                          "- at `$.robots.link.kind`")
+        raise ConfigError(
+            f"agent.robot {robot.id!r} has a {robot.link.kind} link: the agent serves the udp link "
+            "- at `$.robots.link.kind`"
+        )
     if a.base == "kobuki" and (a.device is None) == (a.tcp is None):
-        raise ConfigError("agent.base = 'kobuki' needs exactly one of agent.device (serial port) or agent.tcp "
-                          "(host:port) - at `$.agent`")
+        raise ConfigError(
+            "agent.base = 'kobuki' needs exactly one of agent.device (serial port) or agent.tcp "
+            "(host:port) - at `$.agent`"
+        )
     return robot
 
 
@@ -81,9 +87,11 @@ def run_kobuki_agent(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
         ``agent.base`` is ``sim``: that agent is the sim package's (``python -m sim_robot.agent``).
     """
     if cfg.agent.base != "kobuki":
-        raise ConfigError(f"agent.base = {cfg.agent.base!r}: robot-bridge agent drives a Kobuki; "
-                          "the simulated base's agent is python -m sim_robot.agent "
-                          "- at `$.agent.base`")
+        raise ConfigError(
+            f"agent.base = {cfg.agent.base!r}: robot-bridge agent drives a Kobuki; "
+            "the simulated base's agent is python -m sim_robot.agent "
+            "- at `$.agent.base`"
+        )
     return run_agent(cfg, run_dir, stop, open_kobuki_base)
 
 
@@ -126,15 +134,28 @@ def run_agent(cfg: Config, run_dir: Path, stop: threading.Event, open_base: Base
             node.on_close(base.close)
         sock = bind_link_socket(robot.id, cfg.agent.listen, robot.link.port)
         node.on_close(sock.close)
-        end = RobotEnd(robot.id, key, cfg.agent.cmd_timeout, base, link_key, log, node.counters,
-                       node.rejects, cfg.agent.frame_window)
+        end = RobotEnd(
+            robot.id,
+            key,
+            cfg.agent.cmd_timeout,
+            base,
+            link_key,
+            log,
+            node.counters,
+            node.rejects,
+            cfg.agent.frame_window,
+        )
         try:
             node.spawn("base", base.run, halt)
             node.spawn("link", end.serve, sock, halt)
             node.spawn("watchdog", run_watchdog, [end], halt)
             where = getattr(base, "where", "simulated")
-            log.log("start", f"agent up: {robot.id} on udp {cfg.agent.listen}:{robot.link.port}, "
-                             f"base {base.name} ({where}), watchdog {cfg.agent.cmd_timeout} s", run_dir=str(run_dir))
+            log.log(
+                "start",
+                f"agent up: {robot.id} on udp {cfg.agent.listen}:{robot.link.port}, "
+                f"base {base.name} ({where}), watchdog {cfg.agent.cmd_timeout} s",
+                run_dir=str(run_dir),
+            )
             node.wait()
         finally:  # whatever happened: stop the base, more than once
             node.join()

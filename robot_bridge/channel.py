@@ -31,6 +31,7 @@ import time
 from typing import NamedTuple
 
 from adp_service.config import BridgeConfig, RobotConfig
+from adp_service.core.geometry import wrap_angle as wrap_pi
 from adp_service.core.plant import saturate
 from adp_service.messages import (
     SCHEMA_VERSION,
@@ -41,7 +42,6 @@ from adp_service.messages import (
     decode_as,
     encode,
 )
-from adp_service.core.geometry import wrap_angle as wrap_pi
 from adp_service.runtime import Counters, EventLog, RejectLog
 
 from .links.base import Frame, RobotLink
@@ -50,7 +50,9 @@ from .links.udp.host import open_link_socket
 __all__ = ["Target", "STOP", "Mailbox", "RobotChannel", "open_link_socket"]
 
 _COORD_MAX = 1e4  # LinkStats coordinate bound, m
-_LINK_NOTE_INTERVAL = 10.0  # s between link-error events of one kind: a robot switched off must not flood the log
+_LINK_NOTE_INTERVAL = (
+    10.0  # s between link-error events of one kind: a robot switched off must not flood the log
+)
 
 
 class Target(NamedTuple):
@@ -141,8 +143,18 @@ class RobotChannel:
         Zenoh publisher for LinkStats (``put(bytes)``).
     """
 
-    def __init__(self, bridge: BridgeConfig, robot: RobotConfig, link: RobotLink, cmd_key: str, link_key: str,
-                 log: EventLog, counters: Counters, rejects: RejectLog, stats_pub):
+    def __init__(
+        self,
+        bridge: BridgeConfig,
+        robot: RobotConfig,
+        link: RobotLink,
+        cmd_key: str,
+        link_key: str,
+        log: EventLog,
+        counters: Counters,
+        rejects: RejectLog,
+        stats_pub,
+    ):
         self.robot = robot
         self.id = robot.id
         self.link = link
@@ -165,8 +177,14 @@ class RobotChannel:
         self.target = STOP  # what keepalives repeat
         self.sent_vw = (0.0, 0.0)  # body velocity of the last frame sent, m/s, rad/s
         self.sent_wheels = (0.0, 0.0)  # wheel speeds of the last frame sent, rad/s
-        self.counts = {"commands": 0, "clipped": 0, "stop_transitions": 0, "send_errors": 0,
-                       "keepalives": 0, "stop_frames": 0}
+        self.counts = {
+            "commands": 0,
+            "clipped": 0,
+            "stop_transitions": 0,
+            "send_errors": 0,
+            "keepalives": 0,
+            "stop_frames": 0,
+        }
         self._stats_seq = 0
         self.mailbox = Mailbox(self.accept, lambda: counters.drop(cmd_key))
 
@@ -181,7 +199,9 @@ class RobotChannel:
             wait = self.last_send + self.min_interval - time.monotonic()
             if wait > 0 and not target.stop:
                 time.sleep(wait)
-                target = mailbox.take() or target  # anything newer that arrived meanwhile replaces it
+                target = (
+                    mailbox.take() or target
+                )  # anything newer that arrived meanwhile replaces it
             self.send(target)
 
     def accept(self, payload: bytes) -> Target | None:
@@ -227,7 +247,14 @@ class RobotChannel:
                 wl, wr = self.sent_wheels
             else:
                 dt = now - self.last_send if math.isfinite(self.last_send) else None
-                sat = saturate(target.v, target.w, self.robot.limits, self.robot.drive, prev=self.sent_vw, dt=dt)
+                sat = saturate(
+                    target.v,
+                    target.w,
+                    self.robot.limits,
+                    self.robot.drive,
+                    prev=self.sent_vw,
+                    dt=dt,
+                )
                 wl, wr = sat.w_left, sat.w_right
                 self.sent_vw = (sat.v, sat.w)
                 self.counts["clipped"] += sat.clipped
@@ -236,7 +263,9 @@ class RobotChannel:
             self.sent_wheels = (wl, wr)
             self.target = target
             self.last_send = now
-            frame = Frame(wl, wr, self.sent_vw[0], self.sent_vw[1], target.pose_time, target.stop, keepalive)
+            frame = Frame(
+                wl, wr, self.sent_vw[0], self.sent_vw[1], target.pose_time, target.stop, keepalive
+            )
             try:
                 self.link.send(frame)
             except OSError as e:
@@ -244,8 +273,14 @@ class RobotChannel:
                 err = e
             else:
                 return
-        self.rejects.note("link_error", self.link.key, "send", f"send failed: {err.strerror or err}", self.id,
-                          interval=_LINK_NOTE_INTERVAL)
+        self.rejects.note(
+            "link_error",
+            self.link.key,
+            "send",
+            f"send failed: {err.strerror or err}",
+            self.id,
+            interval=_LINK_NOTE_INTERVAL,
+        )
 
     def send_stops(self, n: int = 3, spacing: float = 0.02, listen: float = 0.1) -> None:
         """Send ``n`` stop frames ``spacing`` s apart, then take what comes back for ``listen`` s."""
@@ -282,8 +317,12 @@ class RobotChannel:
             target = self.target if self.active else STOP
         if timed_out:
             self.send(STOP)
-            self.log.log("stop", f"no valid command for {self.cmd_timeout} s: sending stop frames",
-                         level="warn", robot=self.id)
+            self.log.log(
+                "stop",
+                f"no valid command for {self.cmd_timeout} s: sending stop frames",
+                level="warn",
+                robot=self.id,
+            )
         elif keep:
             self.send(target, keepalive=True)
         self.link.expire(now)
@@ -304,22 +343,40 @@ class RobotChannel:
         with self.lock:
             counts = dict(self.counts)
             active = self.active
-        return {"kind": self.link.kind, "address": self.link.describe(), "link": link, "frames": counts,
-                "active": active, "odometry": odom}
+        return {
+            "kind": self.link.kind,
+            "address": self.link.describe(),
+            "link": link,
+            "frames": counts,
+            "active": active,
+            "odometry": odom,
+        }
 
     def stats_message(self) -> LinkStats:
         """The LinkStats to publish now; odometry theta wrapped to (-pi, pi], x and y held within 10 km."""
         snap = self.snapshot()
         s = snap["link"]
         o = snap["odometry"] or {"x": 0.0, "y": 0.0, "theta": 0.0}
-        clamp = (lambda a: max(-_COORD_MAX, min(_COORD_MAX, a)))
+        clamp = lambda a: max(-_COORD_MAX, min(_COORD_MAX, a))
         theta = wrap_pi(o["theta"])
         self._stats_seq += 1
-        return LinkStats(schema=SCHEMA_VERSION, robot=self.id, seq=self._stats_seq, stamp=time.time(),
-                         sent=s["sent"], acked=s["acked"], lost=s["lost"], rejected=s["rejected"], loss=s["loss"],
-                         rtt_ms_last=s["rtt_ms_last"] or 0.0, rtt_ms_p50=s["rtt_ms_p50"] or 0.0,
-                         rtt_ms_p99=s["rtt_ms_p99"] or 0.0, odom_x=clamp(o["x"]), odom_y=clamp(o["y"]),
-                         odom_theta=theta)
+        return LinkStats(
+            schema=SCHEMA_VERSION,
+            robot=self.id,
+            seq=self._stats_seq,
+            stamp=time.time(),
+            sent=s["sent"],
+            acked=s["acked"],
+            lost=s["lost"],
+            rejected=s["rejected"],
+            loss=s["loss"],
+            rtt_ms_last=s["rtt_ms_last"] or 0.0,
+            rtt_ms_p50=s["rtt_ms_p50"] or 0.0,
+            rtt_ms_p99=s["rtt_ms_p99"] or 0.0,
+            odom_x=clamp(o["x"]),
+            odom_y=clamp(o["y"]),
+            odom_theta=theta,
+        )
 
     def publish_stats(self) -> None:
         """Publish one LinkStats on ``link_key``."""

@@ -42,8 +42,15 @@ from .links.udp.codec import Command, LinkError, SequenceCounter, decode_reply, 
 from .links.udp.keys import resolve_key
 from .meter import LinkMeter
 
-__all__ = ["Health", "check_secrets", "check_udp", "check_kobuki", "check_ros2", "run_check",
-           "main"]
+__all__ = [
+    "Health",
+    "check_secrets",
+    "check_udp",
+    "check_kobuki",
+    "check_ros2",
+    "run_check",
+    "main",
+]
 
 
 class Health(NamedTuple):
@@ -81,7 +88,11 @@ def check_udp(robot: RobotConfig, key: bytes, duration: float = 1.0, frames: int
             if sent < frames and now >= next_send:
                 s = seq.next()
                 try:
-                    sock.send(encode_command(Command(robot.id, s, time.time(), 0.0, 0.0, 0.0, True, True), key))
+                    sock.send(
+                        encode_command(
+                            Command(robot.id, s, time.time(), 0.0, 0.0, 0.0, True, True), key
+                        )
+                    )
                     meter.on_sent(s, now)
                 except OSError as e:
                     if not isinstance(e, ConnectionRefusedError):
@@ -110,20 +121,34 @@ def check_udp(robot: RobotConfig, key: bytes, duration: float = 1.0, frames: int
     snap = meter.snapshot()
     if snap["acked"] == 0:
         if rejected.get("bad_tag"):
-            return _fault(robot, where, f"{rejected['bad_tag']} replies do not authenticate: the robot's key differs "
-                                        "from the bridge's")
+            return _fault(
+                robot,
+                where,
+                f"{rejected['bad_tag']} replies do not authenticate: the robot's key differs "
+                "from the bridge's",
+            )
         if rejected:
             return _fault(robot, where, f"replies refused: {dict(rejected)}")
         if refused:
             return _fault(robot, where, "nothing listens there (connection refused)")
-        return _fault(robot, where, f"no reply in {duration:g} s (robot off, wrong address or port, or its key "
-                                    "differs: the agent ignores frames that do not authenticate)")
-    lines = [f"{robot.id}: {where}: reachable, {snap['acked']}/{snap['sent']} replies, "
-             f"rtt p50 {snap['rtt_ms_p50']:.2f} ms (max {snap['rtt_ms_max']:.2f} ms), auth ok"
-             + (f", {sum(rejected.values())} replies refused {dict(rejected)}" if rejected else "")]
-    state = "stopped by its watchdog" if last.watchdog else ("stopped" if last.stopped else "moving")
-    lines.append(f"{robot.id}: odometry x={last.x:.3f} m y={last.y:.3f} m theta={last.theta:.3f} rad, "
-                 f"wheels {last.pos_left:.2f}/{last.pos_right:.2f} rad; robot {state}")
+        return _fault(
+            robot,
+            where,
+            f"no reply in {duration:g} s (robot off, wrong address or port, or its key "
+            "differs: the agent ignores frames that do not authenticate)",
+        )
+    lines = [
+        f"{robot.id}: {where}: reachable, {snap['acked']}/{snap['sent']} replies, "
+        f"rtt p50 {snap['rtt_ms_p50']:.2f} ms (max {snap['rtt_ms_max']:.2f} ms), auth ok"
+        + (f", {sum(rejected.values())} replies refused {dict(rejected)}" if rejected else "")
+    ]
+    state = (
+        "stopped by its watchdog" if last.watchdog else ("stopped" if last.stopped else "moving")
+    )
+    lines.append(
+        f"{robot.id}: odometry x={last.x:.3f} m y={last.y:.3f} m theta={last.theta:.3f} rad, "
+        f"wheels {last.pos_left:.2f}/{last.pos_right:.2f} rad; robot {state}"
+    )
     return Health(True, lines)
 
 
@@ -143,8 +168,16 @@ def check_kobuki(robot: RobotConfig, duration: float = 1.0) -> Health:
             drops.append(text)
 
     try:
-        drv = kobuki_driver_for(robot.id, lk.device, lk.tcp, lk.baud, robot.drive, robot.limits,
-                                on_reject=lambda reason, detail: rejects.update([reason]), on_event=on_event)
+        drv = kobuki_driver_for(
+            robot.id,
+            lk.device,
+            lk.tcp,
+            lk.baud,
+            robot.drive,
+            robot.limits,
+            on_reject=lambda reason, detail: rejects.update([reason]),
+            on_event=on_event,
+        )
     except OSError as e:
         return Health(False, [str(e)])
     try:
@@ -160,26 +193,50 @@ def check_kobuki(robot: RobotConfig, duration: float = 1.0) -> Health:
     snap = drv.snapshot()
     rate = snap["acked"] / duration
     if snap["acked"] == 0 and drops:
-        return _fault(robot, where, f"the connection was closed at once ({len(drops)} times): is another program "
-                                    "(a running bridge or agent) using the base?")
+        return _fault(
+            robot,
+            where,
+            f"the connection was closed at once ({len(drops)} times): is another program "
+            "(a running bridge or agent) using the base?",
+        )
     if snap["acked"] == 0:
-        why = f"no feedback in {duration:g} s (base switched off, wrong port, or not {lk.baud} baud)"
+        why = (
+            f"no feedback in {duration:g} s (base switched off, wrong port, or not {lk.baud} baud)"
+        )
         if rejects:
             why += f"; {sum(rejects.values())} packets refused {dict(rejects)}"
         return _fault(robot, where, why)
     if rate < 0.5 * FEEDBACK_HZ:
-        return _fault(robot, where, f"feedback at {rate:.0f} Hz, expected {FEEDBACK_HZ:.0f} Hz "
-                                    f"({sum(rejects.values())} packets refused {dict(rejects)})")
+        return _fault(
+            robot,
+            where,
+            f"feedback at {rate:.0f} Hz, expected {FEEDBACK_HZ:.0f} Hz "
+            f"({sum(rejects.values())} packets refused {dict(rejects)})",
+        )
     s = drv.sensor_summary()
     o = drv.state()
-    flags = [name for name, v in (("bumper", s["bumper"]), ("cliff", s["cliff"]), ("wheel drop", s["wheel_drop"]),
-                                  ("overcurrent", s["overcurrent"])) if v]
-    lines = [f"{robot.id}: {where}: reachable, feedback {rate:.0f} Hz (period p50 {snap['rtt_ms_p50']:.1f} ms, "
-             f"max {snap['rtt_ms_max']:.1f} ms), {snap['lost']} lost, {snap['rejected']} refused, zero speed sent",
-             f"{robot.id}: battery {s['battery_v']:.1f} V, charger {s['charger']}, "
-             + (f"ALERT: {', '.join(flags)}" if flags else "no bumper, cliff, wheel-drop or overcurrent flag"),
-             f"{robot.id}: encoders {s['left_encoder']}/{s['right_encoder']} ticks, odometry "
-             f"x={o.odom_x:.3f} m y={o.odom_y:.3f} m theta={o.odom_theta:.3f} rad"]
+    flags = [
+        name
+        for name, v in (
+            ("bumper", s["bumper"]),
+            ("cliff", s["cliff"]),
+            ("wheel drop", s["wheel_drop"]),
+            ("overcurrent", s["overcurrent"]),
+        )
+        if v
+    ]
+    lines = [
+        f"{robot.id}: {where}: reachable, feedback {rate:.0f} Hz (period p50 {snap['rtt_ms_p50']:.1f} ms, "
+        f"max {snap['rtt_ms_max']:.1f} ms), {snap['lost']} lost, {snap['rejected']} refused, zero speed sent",
+        f"{robot.id}: battery {s['battery_v']:.1f} V, charger {s['charger']}, "
+        + (
+            f"ALERT: {', '.join(flags)}"
+            if flags
+            else "no bumper, cliff, wheel-drop or overcurrent flag"
+        ),
+        f"{robot.id}: encoders {s['left_encoder']}/{s['right_encoder']} ticks, odometry "
+        f"x={o.odom_x:.3f} m y={o.odom_y:.3f} m theta={o.odom_theta:.3f} rad",
+    ]
     return Health(True, lines)
 
 
@@ -212,19 +269,31 @@ def check_ros2(robot: RobotConfig, session, duration: float = 1.0) -> Health:
         pub.undeclare()
     where = f"ros2 {cmd_key}"
     if not matched:
-        return _fault(robot, where, f"nothing subscribes to the command key in {max(duration, 0.5):g} s "
-                                    f"(is the robot's zenoh-bridge-ros2dds or rmw_zenoh router reachable, and the "
-                                    f"namespace and key_style '{lk.key_style}' right?)")
+        return _fault(
+            robot,
+            where,
+            f"nothing subscribes to the command key in {max(duration, 0.5):g} s "
+            f"(is the robot's zenoh-bridge-ros2dds or rmw_zenoh router reachable, and the "
+            f"namespace and key_style '{lk.key_style}' right?)",
+        )
     lines = [f"{robot.id}: {where}: a subscriber is there (nothing published)"]
     if got:
-        rate = (len(got) - 1) / (got[-1][0] - got[0][0]) if len(got) > 1 and got[-1][0] > got[0][0] else 0.0
+        rate = (
+            (len(got) - 1) / (got[-1][0] - got[0][0])
+            if len(got) > 1 and got[-1][0] > got[0][0]
+            else 0.0
+        )
         o = got[-1][1]
-        lines.append(f"{robot.id}: odometry on {odom_key}: {len(got)} samples ({rate:.0f} Hz), "
-                     f"x={o.x:.3f} m y={o.y:.3f} m theta={o.theta:.3f} rad"
-                     + (f", {sum(bad.values())} refused {dict(bad)}" if bad else ""))
+        lines.append(
+            f"{robot.id}: odometry on {odom_key}: {len(got)} samples ({rate:.0f} Hz), "
+            f"x={o.x:.3f} m y={o.y:.3f} m theta={o.theta:.3f} rad"
+            + (f", {sum(bad.values())} refused {dict(bad)}" if bad else "")
+        )
     else:
-        lines.append(f"{robot.id}: no odometry on {odom_key}"
-                     + (f" ({sum(bad.values())} samples refused {dict(bad)})" if bad else " (optional)"))
+        lines.append(
+            f"{robot.id}: no odometry on {odom_key}"
+            + (f" ({sum(bad.values())} samples refused {dict(bad)})" if bad else " (optional)")
+        )
     return Health(True, lines)
 
 
@@ -250,8 +319,13 @@ def check_secrets(cfg: Config) -> Health | None:
     files = {n: node_config_file(cfg, n) for n in nodes}
     missing = [f for f in files.values() if not Path(f).is_file()]
     if missing:
-        return Health(False, [f"zenoh: secrets missing: {', '.join(missing)}; make them with "
-                              f"{MKSECRETS} (docs/security.md)"])
+        return Health(
+            False,
+            [
+                f"zenoh: secrets missing: {', '.join(missing)}; make them with "
+                f"{MKSECRETS} (docs/security.md)"
+            ],
+        )
     for n in nodes:
         try:
             zenoh_config(cfg, n)
@@ -260,11 +334,18 @@ def check_secrets(cfg: Config) -> Health | None:
     folder = Path(cfg.zenoh.config_file).parent
     router = [f for f in ("server.pem", "server.key", "users.txt") if (folder / f).is_file()]
     found = ", ".join(router) or "none (the router runs elsewhere?)"
-    return Health(True, [f"zenoh: secrets present: {', '.join(files.values())} and the files they "
-                         f"name; router files in {folder}: {found}"])
+    return Health(
+        True,
+        [
+            f"zenoh: secrets present: {', '.join(files.values())} and the files they "
+            f"name; router files in {folder}: {found}"
+        ],
+    )
 
 
-def run_check(cfg: Config, run_dir: Path | None, duration: float = 1.0, out=sys.stdout, err=sys.stderr) -> int:
+def run_check(
+    cfg: Config, run_dir: Path | None, duration: float = 1.0, out=sys.stdout, err=sys.stderr
+) -> int:
     """Check every robot of ``cfg``; write the report to ``out``/``err``; returns 0 if all are healthy, else 2.
 
     Raises
@@ -279,14 +360,20 @@ def run_check(cfg: Config, run_dir: Path | None, duration: float = 1.0, out=sys.
         for line in secrets.lines:
             print(line, file=out if secrets.ok else err, flush=True)
     for n, ep in cfg.zenoh.open_endpoints().items():
-        print(f"zenoh: warning: {n} listens on {ep} (open_peer = true): anyone on that network "
-              "can put poses and commands", file=err, flush=True)
+        print(
+            f"zenoh: warning: {n} listens on {ep} (open_peer = true): anyone on that network "
+            "can put poses and commands",
+            file=err,
+            flush=True,
+        )
     keys = {}
     for r in cfg.robots:
         if r.link.kind == "udp":
             if r.link.key_file is None and run_dir is None:
-                raise ConfigError(f"robot {r.id}: no key: set robots.link.key_file or pass --run-dir with "
-                                  f"keys/{r.id}.key")
+                raise ConfigError(
+                    f"robot {r.id}: no key: set robots.link.key_file or pass --run-dir with "
+                    f"keys/{r.id}.key"
+                )
             keys[r.id] = resolve_key(r, run_dir or ".")
     session = None
     if any(r.link.kind == "ros2" for r in cfg.robots):
@@ -317,18 +404,32 @@ def run_check(cfg: Config, run_dir: Path | None, duration: float = 1.0, out=sys.
 
 def main(argv: list[str] | None = None) -> int:
     """``robot-bridge check --config FILE [--run-dir DIR] [--time S]``; returns the exit code."""
-    p = argparse.ArgumentParser(prog="robot-bridge check", description=(
-        "Look at every robot's link before driving, moving nothing: udp robots get stop frames only (replies, "
-        "RTT, authentication, odometry), kobuki robots zero speed only (feedback rate, battery, bumper/cliff/"
-        "wheel-drop flags, encoders), ros2 robots nothing at all (a subscriber on the command key, odometry). "
-        "With zenoh.config_file set (the secure router), first whether every node's client file "
-        "and the certificates it names exist (made by deploy/zenoh/mksecrets.sh).  "
-        "Exit 0 when every robot is healthy and the secrets exist; 2 with the fault in one line "
-        "otherwise.  Run it before starting "
-        "the bridge: a udp robot would refuse a running bridge's frames afterwards."))
+    p = argparse.ArgumentParser(
+        prog="robot-bridge check",
+        description=(
+            "Look at every robot's link before driving, moving nothing: udp robots get stop frames only (replies, "
+            "RTT, authentication, odometry), kobuki robots zero speed only (feedback rate, battery, bumper/cliff/"
+            "wheel-drop flags, encoders), ros2 robots nothing at all (a subscriber on the command key, odometry). "
+            "With zenoh.config_file set (the secure router), first whether every node's client file "
+            "and the certificates it names exist (made by deploy/zenoh/mksecrets.sh).  "
+            "Exit 0 when every robot is healthy and the secrets exist; 2 with the fault in one line "
+            "otherwise.  Run it before starting "
+            "the bridge: a udp robot would refuse a running bridge's frames afterwards."
+        ),
+    )
     p.add_argument("--config", metavar="FILE", required=True, help="lab config TOML")
-    p.add_argument("--run-dir", metavar="DIR", help="folder holding keys/{id}.key for udp robots without key_file")
-    p.add_argument("--time", type=float, default=1.0, metavar="S", help="seconds to look at each robot (default 1)")
+    p.add_argument(
+        "--run-dir",
+        metavar="DIR",
+        help="folder holding keys/{id}.key for udp robots without key_file",
+    )
+    p.add_argument(
+        "--time",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="seconds to look at each robot (default 1)",
+    )
     a = p.parse_args(argv)
     import zenoh
 

@@ -49,12 +49,21 @@ class _Meter:
         """Replies (or feedback messages) rejected, all reasons."""
         return sum(self.rejected_by_reason.values())
 
-    def _snapshot(self, measure: str, lost: int, late: int, pending: int, times: deque[float],
-                  last: float | None, peak: float, first_seq: int | None,
-                  last_seq: int | None) -> dict:
+    def _snapshot(
+        self,
+        measure: str,
+        lost: int,
+        late: int,
+        pending: int,
+        times: deque[float],
+        last: float | None,
+        peak: float,
+        first_seq: int | None,
+        last_seq: int | None,
+    ) -> dict:
         """The snapshot's keys; ``rtt_ms_*`` from ``times`` (s), their ``last`` and ``peak``."""
         r = np.asarray(times) * 1e3
-        ms = (lambda v: None if v is None else round(float(v), 4))
+        ms = lambda v: None if v is None else round(float(v), 4)
         return {
             "measure": measure,
             "sent": self.sent,
@@ -151,8 +160,17 @@ class LinkMeter(_Meter):
 
     def snapshot(self) -> dict:
         """Counts and RTT in milliseconds (``None`` before the first reply), JSON-ready."""
-        return self._snapshot("rtt", self.lost, self.late, len(self._pending), self._rtts,
-                              self.rtt_last, self.rtt_max, self._first, self._last)
+        return self._snapshot(
+            "rtt",
+            self.lost,
+            self.late,
+            len(self._pending),
+            self._rtts,
+            self.rtt_last,
+            self.rtt_max,
+            self._first,
+            self._last,
+        )
 
 
 class FeedbackMeter(_Meter):
@@ -177,8 +195,13 @@ class FeedbackMeter(_Meter):
         Period percentiles are over the last ``window`` intervals.
     """
 
-    def __init__(self, period: float, stamp_modulus: int | None = None, stamp_unit: float = 1.0,
-                 window: int = 1000):
+    def __init__(
+        self,
+        period: float,
+        stamp_modulus: int | None = None,
+        stamp_unit: float = 1.0,
+        window: int = 1000,
+    ):
         super().__init__()
         self.period = None if period is None else float(period)
         self.stamp_modulus = stamp_modulus
@@ -201,7 +224,11 @@ class FeedbackMeter(_Meter):
             gap = t - self._last_t
             gap_sender = gap
             wrap = None if self.stamp_modulus is None else self.stamp_modulus * self.stamp_unit
-            if stamp is not None and self._last_stamp is not None and (wrap is None or gap < 0.5 * wrap):
+            if (
+                stamp is not None
+                and self._last_stamp is not None
+                and (wrap is None or gap < 0.5 * wrap)
+            ):
                 d = stamp - self._last_stamp
                 gap_sender = (d % self.stamp_modulus if self.stamp_modulus else d) * self.stamp_unit
             if self.period is not None:
@@ -230,8 +257,17 @@ class FeedbackMeter(_Meter):
 
     def snapshot(self) -> dict:
         """The same keys as :meth:`LinkMeter.snapshot`; ``rtt_ms_*`` hold the feedback period (ms)."""
-        return self._snapshot("feedback_period", self.lost + self._silent, 0, 0, self._periods,
-                              self.period_last, self.period_max, None, None)
+        return self._snapshot(
+            "feedback_period",
+            self.lost + self._silent,
+            0,
+            0,
+            self._periods,
+            self.period_last,
+            self.period_max,
+            None,
+            None,
+        )
 
 
 class MeterUnderLock:

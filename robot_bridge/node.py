@@ -21,8 +21,8 @@ from pathlib import Path
 from adp_service.config import Config
 from adp_service.runtime import Node
 
-from .links.base import open_link
 from .channel import RobotChannel
+from .links.base import open_link
 from .links.udp.keys import resolve_key
 
 __all__ = ["run_bridge", "STATS_FILE"]
@@ -79,15 +79,28 @@ def run_bridge(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
         stopping = node.halt
         try:
             for r in cfg.robots:
-                ch = RobotChannel(cfg.bridge, r, links[r.id], keys.cmd(r.id), keys.link(r.id), log, counters,
-                                  rejects, session.declare_publisher(keys.link(r.id)))
+                ch = RobotChannel(
+                    cfg.bridge,
+                    r,
+                    links[r.id],
+                    keys.cmd(r.id),
+                    keys.link(r.id),
+                    log,
+                    counters,
+                    rejects,
+                    session.declare_publisher(keys.link(r.id)),
+                )
                 channels.append(ch)
                 sub = session.declare_subscriber(ch.cmd_key, ch.mailbox.put)
                 subs.append(sub)
                 node.spawn(f"intake-{r.id}", ch.intake, ch.mailbox)
                 node.spawn(f"link-{r.id}", ch.service, stopping)
-            log.log("start", "bridge up: " + ", ".join(
-                f"{r.id} -> {links[r.id].describe()}" for r in cfg.robots), run_dir=str(run_dir))
+            log.log(
+                "start",
+                "bridge up: "
+                + ", ".join(f"{r.id} -> {links[r.id].describe()}" for r in cfg.robots),
+                run_dir=str(run_dir),
+            )
             node.wait()
         finally:  # whatever happened: quiet the intake, then stop every robot
             stopping.set()

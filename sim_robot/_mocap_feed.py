@@ -15,11 +15,19 @@ import argparse
 import math
 import threading
 import time
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 from adp_service.messages import MessageRejected, Pose, decode_as
 
-__all__ = ["BodyPose", "circle_pose", "run_synthetic", "follow", "add_motion_args", "emulator_bodies"]
+__all__ = [
+    "BodyPose",
+    "circle_pose",
+    "run_synthetic",
+    "follow",
+    "add_motion_args",
+    "emulator_bodies",
+]
 
 
 class BodyPose(NamedTuple):
@@ -32,14 +40,25 @@ class BodyPose(NamedTuple):
     capture_time: float
 
 
-def circle_pose(index: int, t: float, radius: float = 0.5, omega: float = 0.5) -> tuple[float, float, float]:
+def circle_pose(
+    index: int, t: float, radius: float = 0.5, omega: float = 0.5
+) -> tuple[float, float, float]:
     """Pose (m, m, rad) at time ``t`` (s) of robot ``index`` on its circle, heading along the path."""
     a = omega * t
-    return (1.5 * index + radius * math.cos(a), radius * math.sin(a), math.remainder(a + math.pi / 2, math.tau))
+    return (
+        1.5 * index + radius * math.cos(a),
+        radius * math.sin(a),
+        math.remainder(a + math.pi / 2, math.tau),
+    )
 
 
-def run_synthetic(robots: list[str], motion: str, rate_hz: float, emit: Callable[[list[BodyPose]], None],
-                  stop: threading.Event) -> None:
+def run_synthetic(
+    robots: list[str],
+    motion: str,
+    rate_hz: float,
+    emit: Callable[[list[BodyPose]], None],
+    stop: threading.Event,
+) -> None:
     """Emit every robot's pose at ``rate_hz`` on absolute deadlines until ``stop`` (``motion``: circle or static)."""
     period = 1.0 / rate_hz
     t0 = time.time()
@@ -62,7 +81,7 @@ def follow(session, prefix: str, robots: set[str], emit: Callable[[BodyPose], No
 
     def on_sample(sample):
         key = str(sample.key_expr)
-        rid = key[len(head):].split("/", 1)[0]
+        rid = key[len(head) :].split("/", 1)[0]
         if rid not in robots:
             return
         try:
@@ -77,12 +96,27 @@ def follow(session, prefix: str, robots: set[str], emit: Callable[[BodyPose], No
 
 def add_motion_args(p: argparse.ArgumentParser, default_up: str) -> None:
     """The options both emulators share."""
-    p.add_argument("--config", metavar="FILE", help="lab config: [mocap] addresses, robots, Zenoh endpoints")
-    p.add_argument("--follow", metavar="PREFIX", help="present the poses published under PREFIX (e.g. a sim robot "
-                                                      "run with prefix = 'truth') instead of synthetic motion")
-    p.add_argument("--motion", choices=("circle", "static"), default="circle", help="synthetic motion (default circle)")
-    p.add_argument("--rate", type=float, default=120.0, metavar="HZ", help="synthetic frame rate (default 120)")
-    p.add_argument("--up-axis", choices=("y", "z"), default=default_up, help=f"up axis (default {default_up})")
+    p.add_argument(
+        "--config", metavar="FILE", help="lab config: [mocap] addresses, robots, Zenoh endpoints"
+    )
+    p.add_argument(
+        "--follow",
+        metavar="PREFIX",
+        help="present the poses published under PREFIX (e.g. a sim robot "
+        "run with prefix = 'truth') instead of synthetic motion",
+    )
+    p.add_argument(
+        "--motion",
+        choices=("circle", "static"),
+        default="circle",
+        help="synthetic motion (default circle)",
+    )
+    p.add_argument(
+        "--rate", type=float, default=120.0, metavar="HZ", help="synthetic frame rate (default 120)"
+    )
+    p.add_argument(
+        "--up-axis", choices=("y", "z"), default=default_up, help=f"up axis (default {default_up})"
+    )
 
 
 def emulator_bodies(robots) -> list[tuple[str, int, str]]:
@@ -92,7 +126,9 @@ def emulator_bodies(robots) -> list[tuple[str, int, str]]:
     otherwise it, or the robot id, is the name and the ID is the robot's
     position in the config from 1 (skipping IDs taken by numeric bodies).
     """
-    taken = {int(r.mocap_body) for r in robots if r.mocap_body is not None and r.mocap_body.isdigit()}
+    taken = {
+        int(r.mocap_body) for r in robots if r.mocap_body is not None and r.mocap_body.isdigit()
+    }
     out, nxt = [], 1
     for r in robots:
         body = r.mocap_body if r.mocap_body is not None else r.id

@@ -46,9 +46,11 @@ def run_sim_agent(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
         ``agent.base`` is not ``sim`` (a Kobuki is ``robot-bridge agent``'s).
     """
     if cfg.agent.base != "sim":
-        raise ConfigError(f"agent.base = {cfg.agent.base!r}: this agent drives the simulated base "
-                          "(agent.base = 'sim'); a Kobuki is robot-bridge agent's "
-                          "- at `$.agent.base`")
+        raise ConfigError(
+            f"agent.base = {cfg.agent.base!r}: this agent drives the simulated base "
+            "(agent.base = 'sim'); a Kobuki is robot-bridge agent's "
+            "- at `$.agent.base`"
+        )
     return run_agent(cfg, run_dir, stop, open_sim_base)
 
 

@@ -40,8 +40,12 @@ class BaseParams(msgspec.Struct, frozen=True, kw_only=True):
     @classmethod
     def from_config(cls, robot: RobotConfig, sim: SimConfig) -> BaseParams:
         """The robot's geometry and wheel limit with the sim's slip and disturbance."""
-        return cls(drive=robot.drive, wheel_max=robot.limits.wheel_max, slip=sim.slip,
-                   disturbance=tuple(sim.disturbance))
+        return cls(
+            drive=robot.drive,
+            wheel_max=robot.limits.wheel_max,
+            slip=sim.slip,
+            disturbance=tuple(sim.disturbance),
+        )
 
 
 class BaseState(NamedTuple):
@@ -79,7 +83,9 @@ def clip_wheels(w_left: float, w_right: float, wheel_max: float | None) -> tuple
     return max(-wheel_max, min(wheel_max, w_left)), max(-wheel_max, min(wheel_max, w_right))
 
 
-def base_step(state: BaseState, w_left: float, w_right: float, params: BaseParams, dt: float) -> BaseState:
+def base_step(
+    state: BaseState, w_left: float, w_right: float, params: BaseParams, dt: float
+) -> BaseState:
     """Advance the base by ``dt`` seconds with wheel speeds held (rad/s, clipped here).
 
     Returns

@@ -66,7 +66,9 @@ from .base import BaseParams, SimBase
 
 __all__ = ["KobukiEmulator", "TcpPort", "PtyPort", "serve", "main"]
 
-_INERTIA = 4  # Inertial Sensor sub-payload id: angle, angle rate (0.01 deg, 0.01 deg/s), 3 unused bytes
+_INERTIA = (
+    4  # Inertial Sensor sub-payload id: angle, angle rate (0.01 deg, 0.01 deg/s), 3 unused bytes
+)
 _CURRENT = 6  # Current sub-payload id: left, right motor current (10 mA units)
 _COMMAND_IDS = {1, 3, 4, 9, 10, 11, 12, 13, 14}  # command sub-payloads the firmware knows [spec]
 
@@ -89,8 +91,14 @@ class KobukiEmulator:
         packet (its checksum then fails); 0 for none.
     """
 
-    def __init__(self, params: BaseParams, x0=(0.0, 0.0, 0.0), watchdog: float | None = None,
-                 feedback_hz: float = FEEDBACK_HZ, corrupt_every: int = 0):
+    def __init__(
+        self,
+        params: BaseParams,
+        x0=(0.0, 0.0, 0.0),
+        watchdog: float | None = None,
+        feedback_hz: float = FEEDBACK_HZ,
+        corrupt_every: int = 0,
+    ):
         self.params = params
         self.base = SimBase(params, x0)
         self.watchdog = watchdog
@@ -147,8 +155,12 @@ class KobukiEmulator:
         if dt > 0.0:
             self.base.step(dt)
             self.step_mono = mono
-        if (self.watchdog is not None and self.last_command_mono is not None and self.base.wheels != (0.0, 0.0)
-                and mono - self.last_command_mono > self.watchdog):
+        if (
+            self.watchdog is not None
+            and self.last_command_mono is not None
+            and self.base.wheels != (0.0, 0.0)
+            and mono - self.last_command_mono > self.watchdog
+        ):
             self.base.set_wheels(0.0, 0.0)
             self.command = (0, 0)
             self.watchdog_stops += 1
@@ -167,15 +179,24 @@ class KobukiEmulator:
             wl, wr = self.base.wheels
             self.feedback_sent += 1
         wmax = self.params.wheel_max or 20.0
-        pwm = (lambda w: max(-100, min(100, round(100.0 * w / wmax))))
-        bsd = BasicSensorData(timestamp=int((mono - self.t0) * 1000.0) & 0xFFFF,
-                              left_encoder=encoder_ticks(s.pos_left), right_encoder=encoder_ticks(s.pos_right),
-                              left_pwm=pwm(wl), right_pwm=pwm(wr), battery=167)
+        pwm = lambda w: max(-100, min(100, round(100.0 * w / wmax)))
+        bsd = BasicSensorData(
+            timestamp=int((mono - self.t0) * 1000.0) & 0xFFFF,
+            left_encoder=encoder_ticks(s.pos_left),
+            right_encoder=encoder_ticks(s.pos_right),
+            left_pwm=pwm(wl),
+            right_pwm=pwm(wr),
+            battery=167,
+        )
         heading = round(math.degrees(math.remainder(s.theta, math.tau)) * 100.0)
         _, wz = self.params.drive.from_wheels(wl, wr)
         rate = max(-32768, min(32767, round(math.degrees(wz) * 100.0)))
-        inertia = subpayload(_INERTIA, heading.to_bytes(2, "little", signed=True)
-                             + rate.to_bytes(2, "little", signed=True) + b"\0\0\0")
+        inertia = subpayload(
+            _INERTIA,
+            heading.to_bytes(2, "little", signed=True)
+            + rate.to_bytes(2, "little", signed=True)
+            + b"\0\0\0",
+        )
         current = subpayload(_CURRENT, bytes((min(255, round(abs(wl))), min(255, round(abs(wr))))))
         packet = encode_packet(bsd.encode() + inertia + current)
         if self.corrupt_every and self.feedback_sent % self.corrupt_every == 0:
@@ -203,16 +224,26 @@ class KobukiEmulator:
         """Counts, the last command and the final pose, JSON-ready."""
         with self.lock:
             s = self.base.state
-            return {"commands": self.commands, "other_commands": self.other_commands,
-                    "rejected": sum(self.rejected.values()), "rejected_by_reason": dict(self.rejected),
-                    "watchdog_stops": self.watchdog_stops, "feedback_sent": self.feedback_sent,
-                    "corrupted": self.corrupted,
-                    "last_command": {"speed_mm_s": self.command[0], "radius_mm": self.command[1]},
-                    "skipped_bytes": self.parser.skipped,
-                    "final_pose": {"x": s.x, "y": s.y, "theta": s.theta},
-                    "final_odometry": {"x": s.odom_x, "y": s.odom_y, "theta": s.odom_theta,
-                                       "pos_left": s.pos_left, "pos_right": s.pos_right},
-                    "sim_time": self.base.time}
+            return {
+                "commands": self.commands,
+                "other_commands": self.other_commands,
+                "rejected": sum(self.rejected.values()),
+                "rejected_by_reason": dict(self.rejected),
+                "watchdog_stops": self.watchdog_stops,
+                "feedback_sent": self.feedback_sent,
+                "corrupted": self.corrupted,
+                "last_command": {"speed_mm_s": self.command[0], "radius_mm": self.command[1]},
+                "skipped_bytes": self.parser.skipped,
+                "final_pose": {"x": s.x, "y": s.y, "theta": s.theta},
+                "final_odometry": {
+                    "x": s.odom_x,
+                    "y": s.odom_y,
+                    "theta": s.odom_theta,
+                    "pos_left": s.pos_left,
+                    "pos_right": s.pos_right,
+                },
+                "sim_time": self.base.time,
+            }
 
 
 class TcpPort:
@@ -364,20 +395,46 @@ def _robot(cfg, robot_id: str | None):
 
 def main(argv: list[str] | None = None) -> int:
     """Run the emulator until SIGINT/SIGTERM; returns the exit code (2 for a bad address or config)."""
-    p = argparse.ArgumentParser(prog="python -m sim_robot.kobuki_emulator", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m sim_robot.kobuki_emulator", description=__doc__.split("\n\n")[0]
+    )
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--tcp", metavar="HOST:PORT", help="listen as a serial-over-TCP bridge")
-    where.add_argument("--pty", action="store_true", help="open a pseudo-terminal and print its device path")
-    p.add_argument("--config", metavar="FILE", help="lab config: the robot's geometry, limits, start pose, "
-                   "[sim] noise; with it the true pose is published on the pose key")
-    p.add_argument("--robot", metavar="ID", help="which robot of the config (default: the first with a kobuki link)")
-    p.add_argument("--x0", nargs=3, type=float, metavar=("X", "Y", "THETA"), help="start pose, m m rad")
-    p.add_argument("--watchdog", type=float, metavar="S", default=0.0,
-                   help="zero the wheels after S s without a Base Control packet (default 0: no watchdog, "
-                        "as the real firmware documents none)")
-    p.add_argument("--corrupt-every", type=int, default=0, metavar="N",
-                   help="fault injection: flip a bit in every N-th feedback packet (default 0: never)")
-    p.add_argument("--stats", metavar="FILE", help="write the emulator's counts and final pose here on exit")
+    where.add_argument(
+        "--pty", action="store_true", help="open a pseudo-terminal and print its device path"
+    )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="lab config: the robot's geometry, limits, start pose, "
+        "[sim] noise; with it the true pose is published on the pose key",
+    )
+    p.add_argument(
+        "--robot",
+        metavar="ID",
+        help="which robot of the config (default: the first with a kobuki link)",
+    )
+    p.add_argument(
+        "--x0", nargs=3, type=float, metavar=("X", "Y", "THETA"), help="start pose, m m rad"
+    )
+    p.add_argument(
+        "--watchdog",
+        type=float,
+        metavar="S",
+        default=0.0,
+        help="zero the wheels after S s without a Base Control packet (default 0: no watchdog, "
+        "as the real firmware documents none)",
+    )
+    p.add_argument(
+        "--corrupt-every",
+        type=int,
+        default=0,
+        metavar="N",
+        help="fault injection: flip a bit in every N-th feedback packet (default 0: never)",
+    )
+    p.add_argument(
+        "--stats", metavar="FILE", help="write the emulator's counts and final pose here on exit"
+    )
     a = p.parse_args(argv)
 
     from adp_service.config import ConfigError, load_config
@@ -391,9 +448,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"kobuki-emulator: error: {e}", file=sys.stderr)
             return 2
         robot = _robot(cfg, a.robot)
-    params = BaseParams.from_config(robot, cfg.sim) if robot is not None else BaseParams(wheel_max=20.0)
+    params = (
+        BaseParams.from_config(robot, cfg.sim) if robot is not None else BaseParams(wheel_max=20.0)
+    )
     x0 = tuple(a.x0) if a.x0 else (cfg.x0(robot) if robot is not None else (0.0, 0.0, 0.0))
-    emu = KobukiEmulator(params, x0, watchdog=a.watchdog or None, corrupt_every=max(0, a.corrupt_every))
+    emu = KobukiEmulator(
+        params, x0, watchdog=a.watchdog or None, corrupt_every=max(0, a.corrupt_every)
+    )
     try:
         if a.tcp:
             host, _, port = a.tcp.rpartition(":")
@@ -403,8 +464,10 @@ def main(argv: list[str] | None = None) -> int:
             sport = PtyPort()
             print(f"kobuki-emulator: pty {sport.path}", flush=True)
     except (OSError, ValueError) as e:
-        print(f"kobuki-emulator: error: cannot listen on {a.tcp}: {getattr(e, 'strerror', None) or e}",
-              file=sys.stderr)
+        print(
+            f"kobuki-emulator: error: cannot listen on {a.tcp}: {getattr(e, 'strerror', None) or e}",
+            file=sys.stderr,
+        )
         return 2
     stop = stop_on_signals()
     halt = threading.Event()
@@ -412,12 +475,12 @@ def main(argv: list[str] | None = None) -> int:
     session = None
     try:
         if cfg is not None:
+            import zenoh
+
             from adp_service.keys import Keys
             from adp_service.transport import TransportError, open_session
 
             from .mocap import MocapModel, MocapTrack, run_capture
-
-            import zenoh
 
             zenoh.init_log_from_env_or("error")
             try:
@@ -426,12 +489,19 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"kobuki-emulator: error: {e}", file=sys.stderr)
                 return 2
             keys = Keys(cfg.prefix)
-            pub = session.declare_publisher(keys.pose(robot.id), priority=zenoh.Priority.REAL_TIME, express=True)
+            pub = session.declare_publisher(
+                keys.pose(robot.id), priority=zenoh.Priority.REAL_TIME, express=True
+            )
             token = session.liveliness().declare_token(keys.alive("sim"))  # noqa: F841 - kept until close
             track = MocapTrack(robot.id, emu.true_pose, MocapModel(cfg.sim, 0), pub)
-            threads.append(threading.Thread(target=run_capture,
-                                            args=([track], cfg.sim.mocap_rate_hz, halt),
-                                            daemon=True, name="mocap"))
+            threads.append(
+                threading.Thread(
+                    target=run_capture,
+                    args=([track], cfg.sim.mocap_rate_hz, halt),
+                    daemon=True,
+                    name="mocap",
+                )
+            )
         for t in threads:
             t.start()
         while not stop.wait(0.2):

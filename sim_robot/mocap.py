@@ -20,13 +20,14 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 
 from adp_service.config import SimConfig
-from adp_service.messages import SCHEMA_VERSION, Pose, encode
 from adp_service.core.geometry import wrap_angle as wrap_pi
+from adp_service.messages import SCHEMA_VERSION, Pose, encode
 
 __all__ = ["Capture", "MocapModel", "MocapTrack", "run_capture"]
 
@@ -119,8 +120,16 @@ def run_capture(tracks: list[MocapTrack], rate_hz: float, stop: threading.Event)
         now = time.time()
         for tr in tracks:
             for cap in tr.model.due(now):
-                msg = Pose(schema=SCHEMA_VERSION, robot=tr.robot, seq=cap.seq, stamp=time.time(),
-                           x=cap.x, y=cap.y, theta=cap.theta, capture_time=cap.time)
+                msg = Pose(
+                    schema=SCHEMA_VERSION,
+                    robot=tr.robot,
+                    seq=cap.seq,
+                    stamp=time.time(),
+                    x=cap.x,
+                    y=cap.y,
+                    theta=cap.theta,
+                    capture_time=cap.time,
+                )
                 tr.publisher.put(encode(msg))
         delay = next_cap - time.monotonic()
         for tr in tracks:

@@ -36,13 +36,16 @@ import socket
 import sys
 import threading
 import time
-from typing import Sequence
+from collections.abc import Sequence
 
 from adp_service.mocap import natnet as nn
 
 __all__ = ["NatNetEmulator", "main"]
 
-_APP_VERSION = {3: (2, 3, 0, 0), 4: (3, 1, 0, 0)}  # the Motive release that streams each NatNet major
+_APP_VERSION = {
+    3: (2, 3, 0, 0),
+    4: (3, 1, 0, 0),
+}  # the Motive release that streams each NatNet major
 
 
 class NatNetEmulator:
@@ -70,10 +73,20 @@ class NatNetEmulator:
         Unicast clients not heard from for this long get no more frames, s.
     """
 
-    def __init__(self, bodies: Sequence[tuple[int, str]], *, host: str = "127.0.0.1", command_port: int = 0,
-                 data_port: int = 1511, multicast: str | None = None, version: nn.Version = (4, 1),
-                 clock_hz: int = 10_000_000, ttl: int = 1, client_timeout: float = 5.0,
-                 app: str = "adp-service NatNet emulator"):
+    def __init__(
+        self,
+        bodies: Sequence[tuple[int, str]],
+        *,
+        host: str = "127.0.0.1",
+        command_port: int = 0,
+        data_port: int = 1511,
+        multicast: str | None = None,
+        version: nn.Version = (4, 1),
+        clock_hz: int = 10_000_000,
+        ttl: int = 1,
+        client_timeout: float = 5.0,
+        app: str = "adp-service NatNet emulator",
+    ):
         nn.check_version(version)
         self.bodies = [(int(i), str(n)) for i, n in bodies]
         self.host = host
@@ -83,17 +96,24 @@ class NatNetEmulator:
         self.clock_hz = int(clock_hz)
         self.ttl = ttl
         self.client_timeout = client_timeout
-        self.info = nn.ServerInfo(app=app, app_version=_APP_VERSION.get(version[0], (0, 0, 0, 0)),
-                                  natnet_version=(version[0], version[1], 0, 0), clock_hz=self.clock_hz,
-                                  data_port=data_port, multicast=multicast is not None,
-                                  multicast_group=multicast or "0.0.0.0")
+        self.info = nn.ServerInfo(
+            app=app,
+            app_version=_APP_VERSION.get(version[0], (0, 0, 0, 0)),
+            natnet_version=(version[0], version[1], 0, 0),
+            clock_hz=self.clock_hz,
+            data_port=data_port,
+            multicast=multicast is not None,
+            multicast_group=multicast or "0.0.0.0",
+        )
         self._cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
         try:
             self._cmd.bind((host, command_port))
         except OSError as e:
             self._cmd.close()
-            raise OSError(e.errno, f"cannot bind the emulator's command port {host}:{command_port}: {e.strerror}") \
-                from None
+            raise OSError(
+                e.errno,
+                f"cannot bind the emulator's command port {host}:{command_port}: {e.strerror}",
+            ) from None
         self._cmd.settimeout(0.1)
         self._mc: socket.socket | None = None
         if multicast is not None:
@@ -108,14 +128,21 @@ class NatNetEmulator:
         self._unix0 = time.time()
         self._host0 = 1000.0  # host clock reads 1000 s when the emulator starts
         self._frame = 0
-        self.stats = {"connects": 0, "keepalives": 0, "modeldef_requests": 0, "requests": 0, "unrecognized": 0,
-                      "frames_sent": 0, "datagrams_sent": 0}
+        self.stats = {
+            "connects": 0,
+            "keepalives": 0,
+            "modeldef_requests": 0,
+            "requests": 0,
+            "unrecognized": 0,
+            "frames_sent": 0,
+            "datagrams_sent": 0,
+        }
 
     @property
     def command_address(self) -> tuple[str, int]:
         return self._cmd.getsockname()
 
-    def start(self) -> "NatNetEmulator":
+    def start(self) -> NatNetEmulator:
         self._thread = threading.Thread(target=self._serve, name="natnet-emulator", daemon=True)
         self._thread.start()
         return self
@@ -150,7 +177,7 @@ class NatNetEmulator:
         while not self._stop.is_set():
             try:
                 data, addr = self._cmd.recvfrom(65536)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 return
@@ -214,7 +241,9 @@ class NatNetEmulator:
         self.stats["datagrams_sent"] += n
         return n
 
-    def send_frame(self, bodies: Sequence[nn.RigidBody], capture_time: float | None = None, params: int = 0) -> int:
+    def send_frame(
+        self, bodies: Sequence[nn.RigidBody], capture_time: float | None = None, params: int = 0
+    ) -> int:
         """Send one frame of data holding ``bodies``, captured at ``capture_time`` (Unix s, default now).
 
         Returns the number of datagrams sent (0 in unicast with no client yet).
@@ -225,8 +254,15 @@ class NatNetEmulator:
         tx = self.ticks(time.time())
         rcv = min(mid + self.clock_hz // 1000, tx)
         self._frame += 1
-        frame = nn.Frame(frame=self._frame, bodies=tuple(bodies), timestamp=self.host_seconds(cap) - self._host0,
-                         mid_exposure=mid, data_received=rcv, transmit=tx, params=params)
+        frame = nn.Frame(
+            frame=self._frame,
+            bodies=tuple(bodies),
+            timestamp=self.host_seconds(cap) - self._host0,
+            mid_exposure=mid,
+            data_received=rcv,
+            transmit=tx,
+            params=params,
+        )
         n = self.send_raw(nn.encode_frame(frame, self.version))
         self.stats["frames_sent"] += 1
         return n
@@ -235,12 +271,21 @@ class NatNetEmulator:
 def _parse(argv):
     from ._mocap_feed import add_motion_args
 
-    p = argparse.ArgumentParser(prog="natnet-emulator", description=(
-        "Stand in for an OptiTrack Motive server: answer NatNet connect and model-definition requests on "
-        "mocap.server:command_port and stream the config's robots as rigid bodies (multicast to "
-        "mocap.multicast:data_port, or unicast when mocap.multicast is empty) until SIGINT/SIGTERM."))
+    p = argparse.ArgumentParser(
+        prog="natnet-emulator",
+        description=(
+            "Stand in for an OptiTrack Motive server: answer NatNet connect and model-definition requests on "
+            "mocap.server:command_port and stream the config's robots as rigid bodies (multicast to "
+            "mocap.multicast:data_port, or unicast when mocap.multicast is empty) until SIGINT/SIGTERM."
+        ),
+    )
     add_motion_args(p, "y")
-    p.add_argument("--natnet-version", default="4.1", metavar="M.N", help="NatNet version to stream (default 4.1)")
+    p.add_argument(
+        "--natnet-version",
+        default="4.1",
+        metavar="M.N",
+        help="NatNet version to stream (default 4.1)",
+    )
     return p.parse_args(argv)
 
 
@@ -248,10 +293,9 @@ def main(argv: list[str] | None = None) -> int:
     """Run the emulator from the command line; returns the exit code."""
     args = _parse(argv)
     from adp_service.config import ConfigError, load_config
+    from adp_service.mocap.frames import body_quaternion, world_position
     from adp_service.runtime import stop_on_signals
     from adp_service.transport import TransportError, open_session
-
-    from adp_service.mocap.frames import body_quaternion, world_position
 
     from ._mocap_feed import emulator_bodies, follow, run_synthetic
 
@@ -270,24 +314,45 @@ def main(argv: list[str] | None = None) -> int:
         ids = {rid: sid for rid, sid, _ in table}
         up = args.up_axis
         stop = stop_on_signals()
-        with NatNetEmulator([(sid, name) for _, sid, name in table], host=m.server, command_port=m.command_port,
-                            data_port=m.data_port, multicast=m.multicast or None, version=version) as emu:
+        with NatNetEmulator(
+            [(sid, name) for _, sid, name in table],
+            host=m.server,
+            command_port=m.command_port,
+            data_port=m.data_port,
+            multicast=m.multicast or None,
+            version=version,
+        ) as emu:
 
             def body(p) -> nn.RigidBody:
-                return nn.RigidBody(ids[p.robot], *world_position(p.x, p.y, up), *body_quaternion(p.theta, up))
+                return nn.RigidBody(
+                    ids[p.robot], *world_position(p.x, p.y, up), *body_quaternion(p.theta, up)
+                )
 
             where = f"multicast {m.multicast}:{m.data_port}" if m.multicast else "unicast"
-            print(f"natnet-emulator: NatNet {version[0]}.{version[1]} on udp {m.server}:{emu.command_address[1]} "
-                  f"({where}), up axis {up}; rigid bodies "
-                  + ", ".join(f"{name}={sid}" for _, sid, name in table), flush=True)
+            print(
+                f"natnet-emulator: NatNet {version[0]}.{version[1]} on udp {m.server}:{emu.command_address[1]} "
+                f"({where}), up axis {up}; rigid bodies "
+                + ", ".join(f"{name}={sid}" for _, sid, name in table),
+                flush=True,
+            )
             if args.follow:
                 with open_session(cfg, "natnet-emulator") as session:
-                    _sub = follow(session, args.follow, set(ids), lambda p: emu.send_frame([body(p)], p.capture_time))
+                    _sub = follow(
+                        session,
+                        args.follow,
+                        set(ids),
+                        lambda p: emu.send_frame([body(p)], p.capture_time),
+                    )
                     while not stop.wait(0.2):
                         pass
             else:
-                run_synthetic(list(ids), args.motion, args.rate,
-                              lambda ps: emu.send_frame([body(p) for p in ps], ps[0].capture_time), stop)
+                run_synthetic(
+                    list(ids),
+                    args.motion,
+                    args.rate,
+                    lambda ps: emu.send_frame([body(p) for p in ps], ps[0].capture_time),
+                    stop,
+                )
         return 0
     except (ConfigError, TransportError, OSError) as e:
         print(f"natnet-emulator: error: {e}", file=sys.stderr, flush=True)

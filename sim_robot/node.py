@@ -50,17 +50,23 @@ def check_config(cfg: Config) -> None:
         serial ``device`` (the simulator can only stand in on ``tcp``).
     """
     if not cfg.sim.enabled:
-        raise ConfigError("sim.enabled is false in this config: the sim robot will not stand in for real robots")
+        raise ConfigError(
+            "sim.enabled is false in this config: the sim robot will not stand in for real robots"
+        )
     if cfg.sim.seed < 0:
         raise ConfigError(f"sim.seed must be >= 0, got {cfg.sim.seed} - at `$.sim.seed`")
     if not all(math.isfinite(a) for a in cfg.sim.disturbance):
-        raise ConfigError(f"sim.disturbance must be finite, got {cfg.sim.disturbance} - at `$.sim.disturbance`")
+        raise ConfigError(
+            f"sim.disturbance must be finite, got {cfg.sim.disturbance} - at `$.sim.disturbance`"
+        )
     for r in cfg.robots:
         if not all(math.isfinite(a) for a in cfg.x0(r)):
             raise ConfigError(f"robot {r.id}: start pose x0 must be finite, got {cfg.x0(r)}")
         if r.link.kind == "kobuki" and r.link.tcp is None:
-            raise ConfigError(f"robot {r.id}: the sim robot emulates a Kobuki on link.tcp only, not on the serial "
-                              f"device {r.link.device} - at `$.robots.link`")
+            raise ConfigError(
+                f"robot {r.id}: the sim robot emulates a Kobuki on link.tcp only, not on the serial "
+                f"device {r.link.device} - at `$.robots.link`"
+            )
 
 
 class _Standin:
@@ -77,7 +83,9 @@ class _Standin:
             try:
                 self.port = TcpPort(host, int(port))
             except OSError as e:
-                raise OSError(f"robot {robot.id}: cannot listen on tcp {robot.link.tcp}: {e.strerror or e}") from None
+                raise OSError(
+                    f"robot {robot.id}: cannot listen on tcp {robot.link.tcp}: {e.strerror or e}"
+                ) from None
             self.sim = KobukiEmulator(params, cfg.x0(robot))
             self.body = lambda halt: serve(self.sim, self.port, halt)
             self.where = f"kobuki emulator on tcp {robot.link.tcp}"
@@ -146,17 +154,29 @@ def run_sim(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
     with Node("sim", cfg, run_dir, stop) as node:
         keys, log, halt = node.keys, node.log, node.halt
         sims = [SimulatedRobot(cfg, r, i) for i, r in udp]
-        ends = [RobotEnd(r.id, link_keys[r.id], cfg.sim.cmd_timeout, s,
-                         f"udp/{r.link.host}:{r.link.port}", log, node.counters, node.rejects,
-                         cfg.sim.frame_window)
-                for s, (_, r) in zip(sims, udp)]
+        ends = [
+            RobotEnd(
+                r.id,
+                link_keys[r.id],
+                cfg.sim.cmd_timeout,
+                s,
+                f"udp/{r.link.host}:{r.link.port}",
+                log,
+                node.counters,
+                node.rejects,
+                cfg.sim.frame_window,
+            )
+            for s, (_, r) in zip(sims, udp)
+        ]
         physics = Physics(sims, cfg.sim.physics_rate_hz, ends)
         socks = []
         for s in sims:
             socks.append(bind_link_socket(s.id, s.cfg.link.host, s.cfg.link.port))
             node.on_close(socks[-1].close)
         standins = []
-        for i, r in enumerate(cfg.robots):  # the emulators' TCP ports are bound before the bridge can look
+        for i, r in enumerate(
+            cfg.robots
+        ):  # the emulators' TCP ports are bound before the bridge can look
             if r.link.kind == "kobuki":
                 standins.append(_Standin(r, i, cfg, None, log))
                 node.on_close(standins[-1].close)
@@ -166,16 +186,28 @@ def run_sim(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
                 standins.append(_Standin(r, i, cfg, session, log))
                 node.on_close(standins[-1].close)
         try:
-            tracks = [MocapTrack(s.id, s.true_pose, s.model, session.declare_publisher(
-                keys.pose(s.id), priority=zenoh.Priority.REAL_TIME, express=True)) for s in [*sims, *standins]]
+            tracks = [
+                MocapTrack(
+                    s.id,
+                    s.true_pose,
+                    s.model,
+                    session.declare_publisher(
+                        keys.pose(s.id), priority=zenoh.Priority.REAL_TIME, express=True
+                    ),
+                )
+                for s in [*sims, *standins]
+            ]
             node.spawn("physics", physics.run, halt)
             for end, sock in zip(ends, socks):
                 node.spawn(f"link-{end.id}", end.serve, sock, halt)
             for st in standins:
                 node.spawn(f"link-{st.id}", st.body, halt)
             node.spawn("mocap", run_capture, tracks, cfg.sim.mocap_rate_hz, halt)
-            up = [f"{s.id} on udp {s.cfg.link.host}:{s.cfg.link.port} at "
-                  f"{tuple(round(a, 3) for a in cfg.x0(s.cfg))}" for s in sims]
+            up = [
+                f"{s.id} on udp {s.cfg.link.host}:{s.cfg.link.port} at "
+                f"{tuple(round(a, 3) for a in cfg.x0(s.cfg))}"
+                for s in sims
+            ]
             up += [f"{st.id} as {st.where}" for st in standins]
             log.log("start", "sim up: " + ", ".join(up), run_dir=str(run_dir))
             node.wait()

@@ -86,8 +86,13 @@ class SimulatedRobot:
         with self.lock:
             s = self.base.state
             out["final_pose"] = {"x": s.x, "y": s.y, "theta": s.theta}
-            out["final_odometry"] = {"x": s.odom_x, "y": s.odom_y, "theta": s.odom_theta,
-                                     "pos_left": s.pos_left, "pos_right": s.pos_right}
+            out["final_odometry"] = {
+                "x": s.odom_x,
+                "y": s.odom_y,
+                "theta": s.odom_theta,
+                "pos_left": s.pos_left,
+                "pos_right": s.pos_right,
+            }
             out["sim_time"] = self.base.time
         out["poses_captured"] = self.model.captured
         out["poses_dropped"] = self.model.dropped
@@ -119,7 +124,9 @@ class Physics:
         self.ends = list(ends)
         if self.ends and len(self.ends) != len(robots):
             raise ValueError("Physics needs one robot end per robot, or none")
-        self._seen = [None] * len(self.ends)  # each end's last valid arrival, as of the previous tick
+        self._seen = [None] * len(
+            self.ends
+        )  # each end's last valid arrival, as of the previous tick
         self.period = 1.0 / rate_hz
         self.ticks = 0
         self.late_ticks = 0
@@ -156,9 +163,13 @@ class Physics:
                         r.base.step(period)
                     r.step_mono = next_t + (k - 1) * period
                 if stalled:
-                    end.log.log("watchdog", f"no valid frame for {end.gate.cmd_timeout} s across a "
-                                "stall of this process: robot stopped itself", level="warn",
-                                robot=end.id)
+                    end.log.log(
+                        "watchdog",
+                        f"no valid frame for {end.gate.cmd_timeout} s across a "
+                        "stall of this process: robot stopped itself",
+                        level="warn",
+                        robot=end.id,
+                    )
                 if end is not None:
                     self._seen[i] = end.last_valid()
             self.ticks += k
@@ -166,5 +177,10 @@ class Physics:
 
     def summary(self) -> dict:
         """``{"rate_hz", "ticks", "late_ticks", "skipped_ticks", "max_late_ms"}``."""
-        return {"rate_hz": 1.0 / self.period, "ticks": self.ticks, "late_ticks": self.late_ticks,
-                "skipped_ticks": self.skipped, "max_late_ms": round(self.max_late_ms, 3)}
+        return {
+            "rate_hz": 1.0 / self.period,
+            "ticks": self.ticks,
+            "late_ticks": self.late_ticks,
+            "skipped_ticks": self.skipped,
+            "max_late_ms": round(self.max_late_ms, 3),
+        }

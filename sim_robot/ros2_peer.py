@@ -65,8 +65,16 @@ class Ros2Peer:
         Odometry publication rate, Hz.
     """
 
-    def __init__(self, robot, params: BaseParams, x0, session, log=None, cmd_timeout: float = 0.5,
-                 odom_hz: float = 50.0):
+    def __init__(
+        self,
+        robot,
+        params: BaseParams,
+        x0,
+        session,
+        log=None,
+        cmd_timeout: float = 0.5,
+        odom_hz: float = 50.0,
+    ):
         lk = robot.link
         self.id = robot.id
         self.params = params
@@ -93,8 +101,13 @@ class Ros2Peer:
         self.sub = session.declare_subscriber(self.cmd_key, self._on_twist)
         self.graph = None
         if self.style == "rmw_zenoh":  # in the ROS graph as a base driver is: MS on cmd, MP on odom
-            self.graph = RmwGraph(session, lk.domain_id, lk.namespace,
-                                  ros2.node_name("adp_sim_base", robot.id), lk.type_hash)
+            self.graph = RmwGraph(
+                session,
+                lk.domain_id,
+                lk.namespace,
+                ros2.node_name("adp_sim_base", robot.id),
+                lk.type_hash,
+            )
             self.graph.entity(ros2.SUBSCRIPTION, lk.topic, ros2.TWIST)
             self.graph.entity(ros2.PUBLISHER, lk.odom_topic, ros2.ODOMETRY)
 
@@ -104,7 +117,9 @@ class Ros2Peer:
         now = time.monotonic()
         if self.log is not None and now - self._last_note.get(reason, -1e9) >= 1.0:
             self._last_note[reason] = now
-            self.log.log("reject", f"{self.cmd_key}: {detail}", level="warn", robot=self.id, reason=reason)
+            self.log.log(
+                "reject", f"{self.cmd_key}: {detail}", level="warn", robot=self.id, reason=reason
+            )
 
     def _on_twist(self, sample) -> None:
         if self.style == "rmw_zenoh":
@@ -134,8 +149,11 @@ class Ros2Peer:
         if dt > 0.0:
             self.base.step(dt)
             self.step_mono = mono
-        if (self.last_cmd_mono is not None and self.base.wheels != (0.0, 0.0)
-                and mono - self.last_cmd_mono > self.cmd_timeout):
+        if (
+            self.last_cmd_mono is not None
+            and self.base.wheels != (0.0, 0.0)
+            and mono - self.last_cmd_mono > self.cmd_timeout
+        ):
             self.base.set_wheels(0.0, 0.0)
             self.timeouts += 1
 
@@ -185,10 +203,17 @@ class Ros2Peer:
         """Counts and the final pose, JSON-ready."""
         with self.lock:
             s = self.base.state
-            return {"twists": self.twists, "rejected": sum(self.rejected.values()),
-                    "rejected_by_reason": dict(self.rejected), "cmd_timeouts": self.timeouts,
-                    "odom_sent": self.odom_sent, "cmd_key": self.cmd_key, "odom_key": self.odom_key,
-                    "final_pose": {"x": s.x, "y": s.y, "theta": s.theta}, "sim_time": self.base.time}
+            return {
+                "twists": self.twists,
+                "rejected": sum(self.rejected.values()),
+                "rejected_by_reason": dict(self.rejected),
+                "cmd_timeouts": self.timeouts,
+                "odom_sent": self.odom_sent,
+                "cmd_key": self.cmd_key,
+                "odom_key": self.odom_key,
+                "final_pose": {"x": s.x, "y": s.y, "theta": s.theta},
+                "sim_time": self.base.time,
+            }
 
     def close(self) -> None:
         """Undeclare the subscriber, the publisher and the graph tokens."""
@@ -199,10 +224,18 @@ class Ros2Peer:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the peer for one robot of the config until SIGINT/SIGTERM; 2 for a bad config or Zenoh error."""
-    p = argparse.ArgumentParser(prog="python -m sim_robot.ros2_peer", description=__doc__.split("\n\n")[0])
-    p.add_argument("--config", metavar="FILE", required=True, help="lab config (robot, [sim], Zenoh endpoints)")
-    p.add_argument("--robot", metavar="ID", help="which robot (default: the first with a ros2 link)")
-    p.add_argument("--stats", metavar="FILE", help="write the peer's counts and final pose here on exit")
+    p = argparse.ArgumentParser(
+        prog="python -m sim_robot.ros2_peer", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument(
+        "--config", metavar="FILE", required=True, help="lab config (robot, [sim], Zenoh endpoints)"
+    )
+    p.add_argument(
+        "--robot", metavar="ID", help="which robot (default: the first with a ros2 link)"
+    )
+    p.add_argument(
+        "--stats", metavar="FILE", help="write the peer's counts and final pose here on exit"
+    )
     a = p.parse_args(argv)
 
     import zenoh
@@ -222,7 +255,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     robots = [r for r in cfg.robots if (r.id == a.robot if a.robot else r.link.kind == "ros2")]
     if not robots:
-        print(f"ros2-peer: error: no robot {a.robot or 'with a ros2 link'} in {a.config}", file=sys.stderr)
+        print(
+            f"ros2-peer: error: no robot {a.robot or 'with a ros2 link'} in {a.config}",
+            file=sys.stderr,
+        )
         return 2
     robot = robots[0]
     stop = stop_on_signals()
@@ -237,12 +273,20 @@ def main(argv: list[str] | None = None) -> int:
     try:
         keys = Keys(cfg.prefix)
         peer = Ros2Peer(robot, BaseParams.from_config(robot, cfg.sim), cfg.x0(robot), session)
-        pose_pub = session.declare_publisher(keys.pose(robot.id), priority=zenoh.Priority.REAL_TIME, express=True)
+        pose_pub = session.declare_publisher(
+            keys.pose(robot.id), priority=zenoh.Priority.REAL_TIME, express=True
+        )
         token = session.liveliness().declare_token(keys.alive("sim"))  # noqa: F841 - kept until close
         track = MocapTrack(robot.id, peer.true_pose, MocapModel(cfg.sim, 0), pose_pub)
-        threads = [threading.Thread(target=peer.run, args=(halt,), daemon=True, name="ros2"),
-                   threading.Thread(target=run_capture, args=([track], cfg.sim.mocap_rate_hz, halt),
-                                    daemon=True, name="mocap")]
+        threads = [
+            threading.Thread(target=peer.run, args=(halt,), daemon=True, name="ros2"),
+            threading.Thread(
+                target=run_capture,
+                args=([track], cfg.sim.mocap_rate_hz, halt),
+                daemon=True,
+                name="mocap",
+            ),
+        ]
         for t in threads:
             t.start()
         print(f"ros2-peer: {robot.id} on {peer.cmd_key}, odometry on {peer.odom_key}", flush=True)

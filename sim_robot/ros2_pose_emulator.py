@@ -45,8 +45,15 @@ class Ros2Emulator:
 
     def publish(self, robot: str, x: float, y: float, theta: float, capture_time: float) -> None:
         """Publish robot ``robot`` at (x m, y m, theta rad), stamped ``capture_time`` (Unix s)."""
-        self.put_raw(robot, encode_pose_stamped(capture_time, world_position(x, y, self.up),
-                                                body_quaternion(theta, self.up), self.frame_id))
+        self.put_raw(
+            robot,
+            encode_pose_stamped(
+                capture_time,
+                world_position(x, y, self.up),
+                body_quaternion(theta, self.up),
+                self.frame_id,
+            ),
+        )
 
     def put_raw(self, robot: str, payload: bytes) -> None:
         """Publish any payload on the robot's key."""
@@ -58,17 +65,20 @@ def main(argv: list[str] | None = None) -> int:
     """Run the emulator from the command line; returns the exit code."""
     from ._mocap_feed import add_motion_args, follow, run_synthetic
 
-    p = argparse.ArgumentParser(prog="ros2-emulator", description=(
-        "Publish geometry_msgs/PoseStamped (CDR) for the config's robots on the Zenoh keys of mocap.topic, "
-        "as zenoh-bridge-ros2dds would for a ROS 2 tracker, until SIGINT/SIGTERM."))
+    p = argparse.ArgumentParser(
+        prog="ros2-emulator",
+        description=(
+            "Publish geometry_msgs/PoseStamped (CDR) for the config's robots on the Zenoh keys of mocap.topic, "
+            "as zenoh-bridge-ros2dds would for a ROS 2 tracker, until SIGINT/SIGTERM."
+        ),
+    )
     add_motion_args(p, "z")
     args = p.parse_args(argv)
     from adp_service.config import ConfigError, load_config
-    from adp_service.runtime import stop_on_signals
-    from adp_service.transport import TransportError, open_session
-
     from adp_service.mocap.ros2_pose import RosbagsMissing
     from adp_service.mocap.ros2_source import topic_keys
+    from adp_service.runtime import stop_on_signals
+    from adp_service.transport import TransportError, open_session
 
     try:
         if not 0 < args.rate <= 1000:
@@ -78,16 +88,31 @@ def main(argv: list[str] | None = None) -> int:
         stop = stop_on_signals()
         with open_session(cfg, "ros2-emulator") as session:
             emu = Ros2Emulator(session, keys, args.up_axis)
-            print("ros2-emulator: PoseStamped on " + ", ".join(keys.values()) + f", up axis {args.up_axis}",
-                  flush=True)
+            print(
+                "ros2-emulator: PoseStamped on "
+                + ", ".join(keys.values())
+                + f", up axis {args.up_axis}",
+                flush=True,
+            )
             if args.follow:
-                _sub = follow(session, args.follow, set(keys), lambda b: emu.publish(b.robot, b.x, b.y, b.theta,
-                                                                                     b.capture_time))
+                _sub = follow(
+                    session,
+                    args.follow,
+                    set(keys),
+                    lambda b: emu.publish(b.robot, b.x, b.y, b.theta, b.capture_time),
+                )
                 while not stop.wait(0.2):
                     pass
             else:
-                run_synthetic(list(keys), args.motion, args.rate,
-                              lambda ps: [emu.publish(b.robot, b.x, b.y, b.theta, b.capture_time) for b in ps], stop)
+                run_synthetic(
+                    list(keys),
+                    args.motion,
+                    args.rate,
+                    lambda ps: [
+                        emu.publish(b.robot, b.x, b.y, b.theta, b.capture_time) for b in ps
+                    ],
+                    stop,
+                )
         return 0
     except (ConfigError, TransportError, OSError, RosbagsMissing) as e:
         print(f"ros2-emulator: error: {e}", file=sys.stderr, flush=True)

@@ -14,7 +14,17 @@ from typing import Annotated, Literal
 
 import msgspec
 
-__all__ = ["Positive", "NonNegative", "Finite", "Diag2", "Diag3", "Diag6", "ADPGains", "BCGains", "NHGains"]
+__all__ = [
+    "Positive",
+    "NonNegative",
+    "Finite",
+    "Diag2",
+    "Diag3",
+    "Diag6",
+    "ADPGains",
+    "BCGains",
+    "NHGains",
+]
 
 _BIG = 1e12
 Finite = Annotated[float, msgspec.Meta(ge=-sys.float_info.max, le=sys.float_info.max)]

@@ -11,7 +11,8 @@ Units: positions in metres, angles in radians, velocities in m/s and rad/s.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple, Sequence, Union
+from collections.abc import Sequence
+from typing import NamedTuple, Union
 
 import numpy as np
 

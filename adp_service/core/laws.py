@@ -64,8 +64,6 @@ class LawOutput(NamedTuple):
 _new = tuple.__new__  # builds a NamedTuple without its generated __new__ (faster, same object)
 
 
-
-
 class Probe:
     """A probing signal for persistent excitation: sums of sinusoids added to v and w.
 
@@ -75,8 +73,13 @@ class Probe:
 
     __slots__ = ("amp", "freqs_v", "freqs_w", "until")
 
-    def __init__(self, amp: tuple[float, float], freqs_v: tuple[float, ...],
-                 freqs_w: tuple[float, ...], until: float) -> None:
+    def __init__(
+        self,
+        amp: tuple[float, float],
+        freqs_v: tuple[float, ...],
+        freqs_w: tuple[float, ...],
+        until: float,
+    ) -> None:
         self.amp, self.freqs_v, self.freqs_w, self.until = amp, freqs_v, freqs_w, until
 
     @classmethod
@@ -90,8 +93,10 @@ class Probe:
         if not t < self.until:
             return 0.0, 0.0
         sin = math.sin
-        return (self.amp[0] * sum([sin(f * t) for f in self.freqs_v]),
-                self.amp[1] * sum([sin(f * t) for f in self.freqs_w]))
+        return (
+            self.amp[0] * sum([sin(f * t) for f in self.freqs_v]),
+            self.amp[1] * sum([sin(f * t) for f in self.freqs_w]),
+        )
 
     def __repr__(self) -> str:
         return f"Probe({self.amp!r}, {self.freqs_v!r}, {self.freqs_w!r}, {self.until!r})"
@@ -228,7 +233,15 @@ class _ADP:
         return _new(LawOutput, (v, w, dW))
 
     def _hjb_update(
-        self, zx: Num, zy: Num, zt: Num, v_r: Num, w_r: Num, W: Weights, v_hat: Num, w_hat: Num,
+        self,
+        zx: Num,
+        zy: Num,
+        zt: Num,
+        v_r: Num,
+        w_r: Num,
+        W: Weights,
+        v_hat: Num,
+        w_hat: Num,
         ops: Ops,
     ) -> tuple[Num, ...]:
         """Critic "hjb": normalised gradient descent on the HJB residual (Vamvoudakis-Lewis 2010).
@@ -254,9 +267,19 @@ class _ADP:
         s4 = zt * dy + zy * dt
         s5 = zt * dx + zx * dt
         Q, R = self._Q, self._R
-        e = (s0 * W0 + s1 * W1 + s2 * W2 + s3 * W3 + s4 * W4 + s5 * W5
-             + Q[0] * zx * zx + Q[1] * zy * zy + Q[2] * zt * zt
-             + R[0] * v_hat * v_hat + R[1] * w_hat * w_hat)
+        e = (
+            s0 * W0
+            + s1 * W1
+            + s2 * W2
+            + s3 * W3
+            + s4 * W4
+            + s5 * W5
+            + Q[0] * zx * zx
+            + Q[1] * zy * zy
+            + Q[2] * zt * zt
+            + R[0] * v_hat * v_hat
+            + R[1] * w_hat * w_hat
+        )
         if self._ls:
             return self._ls_update(zx, zy, zt, e, W)
         if self._vi:  # "hjb_vi": W' = a phi e / (nu + |phi|^2)
@@ -266,7 +289,6 @@ class _ADP:
         m = self._nu + s0 * s0 + s1 * s1 + s2 * s2 + s3 * s3 + s4 * s4 + s5 * s5
         c = -self._a * e / (m * m)
         return (c * s0, c * s1, c * s2, c * s3, c * s4, c * s5)
-
 
     def _ls_update(self, zx: Num, zy: Num, zt: Num, e: Num, W: Weights) -> tuple[Num, ...]:
         """Critic "ls_vi": least-squares value iteration on the HJB residual.
@@ -445,11 +467,14 @@ class Backstepping:
         self, zx: Num, zy: Num, zt: Num, v_r: Num, w_r: Num, W: Weights = (), ops: Ops = SCALAR
     ) -> LawOutput:
         xi1, xi2, xi3 = self._xi
-        return _new(LawOutput, (
-            xi1 * zx + v_r * ops.cos(zt),
-            w_r + xi2 * v_r * zy + xi3 * v_r * ops.sin(zt),
-            (),
-        ))
+        return _new(
+            LawOutput,
+            (
+                xi1 * zx + v_r * ops.cos(zt),
+                w_r + xi2 * v_r * zy + xi3 * v_r * ops.sin(zt),
+                (),
+            ),
+        )
 
 
 class FeedForward:
@@ -491,4 +516,6 @@ def make_law(name: str, adp: ADPGains, bc: BCGains, nh: NHGains | None = None) -
         return Backstepping(bc)
     if name == "feedforward":
         return FeedForward()
-    raise ValueError(f"unknown controller {name!r}; expected one of {', '.join(LAW_NAMES)}, {VARIANT}, feedforward")
+    raise ValueError(
+        f"unknown controller {name!r}; expected one of {', '.join(LAW_NAMES)}, {VARIANT}, feedforward"
+    )

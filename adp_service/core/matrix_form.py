@@ -8,7 +8,7 @@ which ``bench/control_step.py`` prints as its baseline.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -56,5 +56,8 @@ def bc_matrix(gains: BCGains, z: Sequence[float], v_r: float, w_r: float) -> Flo
     """Backstepping (31), returning the input [v, w] as an array."""
     zx, zy, zt = z
     return np.array(
-        [gains.xi1 * zx + v_r * np.cos(zt), w_r + gains.xi2 * v_r * zy + gains.xi3 * v_r * np.sin(zt)]
+        [
+            gains.xi1 * zx + v_r * np.cos(zt),
+            w_r + gains.xi2 * v_r * zy + gains.xi3 * v_r * np.sin(zt),
+        ]
     )

@@ -10,7 +10,7 @@ same incrementally for the live loop.
 from __future__ import annotations
 
 import math
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -140,8 +140,10 @@ class RunningSummary:
                 if b not in self._at and prev[0] <= b < t:  # np.interp's segment for b
                     # in np.interp's order of operations, so the figures are the same to the bit
                     dt, db = t - prev[0], b - prev[0]
-                    self._at[b] = ((jc - prev[1]) / dt * db + prev[1],
-                                   (je - prev[2]) / dt * db + prev[2])
+                    self._at[b] = (
+                        (jc - prev[1]) / dt * db + prev[1],
+                        (je - prev[2]) / dt * db + prev[2],
+                    )
         self._prev = cur
         self._err = err
         self.n += 1

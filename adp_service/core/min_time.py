@@ -19,8 +19,7 @@ computation, no I/O.
 from __future__ import annotations
 
 import math
-
-from typing import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -32,13 +31,18 @@ from .reference import Trajectory
 __all__ = ["min_reach_time", "guess_from_run"]
 
 
-def guess_from_run(t: np.ndarray, u: np.ndarray, T: float, steps: int, limits: Limits | None = None) -> np.ndarray:
+def guess_from_run(
+    t: np.ndarray, u: np.ndarray, T: float, steps: int, limits: Limits | None = None
+) -> np.ndarray:
     """A starting point ``[T, v_0..v_{n-1}, w_0..w_{n-1}]`` from a run's inputs ``u`` at times ``t`` over [0, T]."""
     limits = limits or Limits()
     ts = np.linspace(0.0, T, steps, endpoint=False)
     k = np.clip(np.searchsorted(t, ts, side="right") - 1, 0, len(u) - 1)
-    p: FloatArray = np.r_[T, np.clip(u[k, 0], -limits.v_max, limits.v_max),
-                          np.clip(u[k, 1], -limits.w_max, limits.w_max)]
+    p: FloatArray = np.r_[
+        T,
+        np.clip(u[k, 0], -limits.v_max, limits.v_max),
+        np.clip(u[k, 1], -limits.w_max, limits.w_max),
+    ]
     return p
 
 
@@ -105,7 +109,9 @@ def min_reach_time(
         return d
 
     cons = [{"type": "ineq", "fun": g, "jac": g_jac}]
-    if limits.wheel_max is not None:  # wheel_max r - (+-v +- w b/2) >= 0 for each step and sign pair
+    if (
+        limits.wheel_max is not None
+    ):  # wheel_max r - (+-v +- w b/2) >= 0 for each step and sign pair
         rows = []
         for i in range(steps):
             for sv in (1.0, -1.0):
@@ -116,18 +122,31 @@ def min_reach_time(
         A = np.array(rows)
         cap = limits.wheel_max * drive.wheel_radius
         cons.append({"type": "ineq", "fun": lambda p: cap + A @ p, "jac": lambda p: A})
-    bounds = [(0.02, None)] + [(-limits.v_max, limits.v_max)] * steps + [(-limits.w_max, limits.w_max)] * steps
+    bounds = (
+        [(0.02, None)]
+        + [(-limits.v_max, limits.v_max)] * steps
+        + [(-limits.w_max, limits.w_max)] * steps
+    )
     obj_jac = np.r_[1.0, np.zeros(n - 1)]
     best = None
     for p0 in guesses:
-        res = minimize(lambda p: p[0], np.asarray(p0, float), jac=lambda p: obj_jac, method="SLSQP",
-                       bounds=bounds, constraints=cons, options={"maxiter": max_iter, "ftol": 1e-7})
+        res = minimize(
+            lambda p: p[0],
+            np.asarray(p0, float),
+            jac=lambda p: obj_jac,
+            method="SLSQP",
+            bounds=bounds,
+            constraints=cons,
+            options={"maxiter": max_iter, "ftol": 1e-7},
+        )
         p = res.x
         z = _final_error(p[None, :], x0, ref_at, steps)[0]
-        feasible = (float(z @ z) <= tol * tol * (1 + 1e-6)
-                    and np.all(np.abs(p[1 : steps + 1]) <= limits.v_max + 1e-9)
-                    and np.all(np.abs(p[steps + 1 :]) <= limits.w_max + 1e-9)
-                    and (limits.wheel_max is None or np.all(cap + A @ p >= -1e-9)))
+        feasible = (
+            float(z @ z) <= tol * tol * (1 + 1e-6)
+            and np.all(np.abs(p[1 : steps + 1]) <= limits.v_max + 1e-9)
+            and np.all(np.abs(p[steps + 1 :]) <= limits.w_max + 1e-9)
+            and (limits.wheel_max is None or np.all(cap + A @ p >= -1e-9))
+        )
         if feasible and math.isfinite(p[0]) and (best is None or p[0] < best):
             best = float(p[0])
     return best

@@ -10,7 +10,8 @@ flow, and they skip work that would change nothing.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, NamedTuple, Union
+from collections.abc import Callable
+from typing import Any, NamedTuple, Union
 
 import numpy as np
 from numpy.typing import NDArray
@@ -66,7 +67,27 @@ def _where_scalar(c: bool, a: Any, b: Any) -> Any:
     return a if c else b
 
 
-SCALAR = Ops(math.sin, math.cos, math.tanh, _sroot_scalar, math.isfinite, _clip_scalar, _max_scalar,
-             _where_scalar, bool, bool)
-NUMPY = Ops(np.sin, np.cos, np.tanh, _sroot_array, np.isfinite, np.clip, np.maximum, np.where,
-            np.any, np.all)
+SCALAR = Ops(
+    math.sin,
+    math.cos,
+    math.tanh,
+    _sroot_scalar,
+    math.isfinite,
+    _clip_scalar,
+    _max_scalar,
+    _where_scalar,
+    bool,
+    bool,
+)
+NUMPY = Ops(
+    np.sin,
+    np.cos,
+    np.tanh,
+    _sroot_array,
+    np.isfinite,
+    np.clip,
+    np.maximum,
+    np.where,
+    np.any,
+    np.all,
+)

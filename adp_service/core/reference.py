@@ -12,7 +12,8 @@ import bisect
 import csv
 import io
 import math
-from typing import NamedTuple, Protocol, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -112,7 +113,7 @@ class PiecewiseReference:
         )
 
 
-def hold_sample(reference: "Trajectory", t: float) -> RefSample:
+def hold_sample(reference: Trajectory, t: float) -> RefSample:
     """The reference to hold over [t, t + dt): pose at t, velocities just after t.
 
     Identical to ``sample(t)`` except at a jump of the velocities, where it
@@ -131,7 +132,12 @@ def paper_sim_reference() -> PiecewiseReference:
     a, b = 5 * math.pi + 15, 5 * math.pi + 30
     return PiecewiseReference(
         (-2.0, -1.5, 0.0),
-        [Segment(15.0, 0.3, 0.0), Segment(a, 0.3, 0.2), Segment(b, 0.3, 0.0), Segment(60.0, 0.3, 0.2)],
+        [
+            Segment(15.0, 0.3, 0.0),
+            Segment(a, 0.3, 0.2),
+            Segment(b, 0.3, 0.0),
+            Segment(60.0, 0.3, 0.2),
+        ],
     )
 
 
@@ -149,7 +155,9 @@ class FigureEight:
 
     breakpoints: tuple[float, ...] = ()
 
-    def __init__(self, a: float = 1.0, period: float = 40.0, center: tuple[float, float] = (0.0, 0.0)):
+    def __init__(
+        self, a: float = 1.0, period: float = 40.0, center: tuple[float, float] = (0.0, 0.0)
+    ):
         if not (a > 0 and period > 0):
             raise ValueError("figure-eight size and period must be positive")
         self.a, self.period, self.center = a, period, center
@@ -214,7 +222,11 @@ def parse_profile_csv(text: str) -> ProfileReference:
     """
     reader = csv.reader(io.StringIO(text))
     numbered = [(reader.line_num, r) for r in reader]  # line numbers of the file, comments included
-    numbered = [(n, r) for n, r in numbered if r and any(c.strip() for c in r) and not r[0].lstrip().startswith("#")]
+    numbered = [
+        (n, r)
+        for n, r in numbered
+        if r and any(c.strip() for c in r) and not r[0].lstrip().startswith("#")
+    ]
     if not numbered:
         raise ProfileError("profile is empty")
     header = [h.strip() for h in numbered[0][1]]
@@ -237,8 +249,9 @@ def parse_profile_csv(text: str) -> ProfileReference:
             raise ProfileError(f"line {n}: non-finite value")
         for h, c in zip(header, vals):
             if abs(c) > PROFILE_BOUNDS[h]:
-                raise ProfileError(f"line {n}: {h} = {c:g} is beyond ±{PROFILE_BOUNDS[h]:g} "
-                    f"{_UNITS[h]}")
+                raise ProfileError(
+                    f"line {n}: {h} = {c:g} is beyond ±{PROFILE_BOUNDS[h]:g} {_UNITS[h]}"
+                )
         data.append(vals)
         line_of.append(n)
     if len(data) < 2:
@@ -267,6 +280,8 @@ def parse_profile_csv(text: str) -> ProfileReference:
         fast = np.nonzero(np.abs(series) > PROFILE_BOUNDS[h])[0]
         if fast.size:
             i = min(int(fast[0]) + 1, len(line_of) - 1)
-            raise ProfileError(f"line {line_of[i]}: the path needs {h} = {series[fast[0]]:g} "
-                               f"{_UNITS[h]}, beyond ±{PROFILE_BOUNDS[h]:g} {_UNITS[h]}")
+            raise ProfileError(
+                f"line {line_of[i]}: the path needs {h} = {series[fast[0]]:g} "
+                f"{_UNITS[h]}, beyond ±{PROFILE_BOUNDS[h]:g} {_UNITS[h]}"
+            )
     return ProfileReference(t, x, y, theta, v, w)

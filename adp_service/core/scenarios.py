@@ -9,7 +9,8 @@ path to the field.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, TypeVar
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import msgspec
 
@@ -46,7 +47,11 @@ SCENARIOS: dict[str, Scenario] = {
         x0=(-2.1, -1.6, math.pi / 20),
         duration=60.0,
         adp=ADPGains(
-            lam=(1.0, 1.0, 0.4), mu=(1.0, 1.0, 0.4), alpha=(1.0, 1.0, 0.4), beta=(1e5, 1e5, 1.0), rho=10.0
+            lam=(1.0, 1.0, 0.4),
+            mu=(1.0, 1.0, 0.4),
+            alpha=(1.0, 1.0, 0.4),
+            beta=(1e5, 1e5, 1.0),
+            rho=10.0,
         ),
         bc=BCGains(xi1=3.0, xi2=8.0, xi3=8.0),
         make_reference=paper_sim_reference,
@@ -57,7 +62,11 @@ SCENARIOS: dict[str, Scenario] = {
         x0=(0.5, 0.0, math.pi / 2),
         duration=60.0,
         adp=ADPGains(
-            lam=(0.1, 0.1, 0.2), mu=(0.1, 0.1, 0.2), alpha=(0.1, 0.1, 0.2), beta=(200.0, 200.0, 0.3), rho=1.0
+            lam=(0.1, 0.1, 0.2),
+            mu=(0.1, 0.1, 0.2),
+            alpha=(0.1, 0.1, 0.2),
+            beta=(200.0, 200.0, 0.3),
+            rho=1.0,
         ),
         bc=BCGains(xi1=1.5, xi2=1.5, xi3=1.5),
         make_reference=paper_exp_reference,
@@ -70,7 +79,9 @@ def get_scenario(name: str) -> Scenario:
     try:
         return SCENARIOS[name]
     except KeyError:
-        raise ValueError(f"unknown scenario {name!r}; expected one of {', '.join(SCENARIOS)}") from None
+        raise ValueError(
+            f"unknown scenario {name!r}; expected one of {', '.join(SCENARIOS)}"
+        ) from None
 
 
 class ParamsError(ValueError):
@@ -90,7 +101,9 @@ def merge_gains(base: msgspec.Struct, override: dict[str, Any], cls: type[_G], t
     except msgspec.ValidationError as e:
         # convert() reports paths from the table's root (`$.lam[2]`): name the table.
         msg = str(e)
-        msg = msg.replace("`$", f"`$.{table}", 1) if " - at `$" in msg else f"{msg} - at `$.{table}`"
+        msg = (
+            msg.replace("`$", f"`$.{table}", 1) if " - at `$" in msg else f"{msg} - at `$.{table}`"
+        )
         raise ParamsError(msg) from None
 
 

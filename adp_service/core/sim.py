@@ -17,21 +17,28 @@ Both return a :class:`SimResult`.  Pure computation, no I/O.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
 from .geometry import Error, tracking_error
 from .laws import Law
 from .metrics import PAPER_PERIODS, error_cost_rate, period_integral, settle_time
-from .plant import DiffDrive, Limits, saturate, unicycle_step
 from .ops import FloatArray
+from .plant import DiffDrive, Limits, saturate, unicycle_step
 from .reference import RefSample, Trajectory, hold_sample
 from .step import control_step
 
-__all__ = ["SimResult", "simulate_sampled", "simulate_continuous", "SimulationDiverged",
-           "RateCheck", "rate_check"]
+__all__ = [
+    "SimResult",
+    "simulate_sampled",
+    "simulate_continuous",
+    "SimulationDiverged",
+    "RateCheck",
+    "rate_check",
+]
 
 
 class SimulationDiverged(RuntimeError):
@@ -184,7 +191,11 @@ def simulate_sampled(
     R0, R1 = R
     Q0, Q1, Q2 = Q
     # Ticks that land on a jump of the reference velocities (hold_sample is needed only there).
-    jumps = {int(round(b * rate)) for b in reference.breakpoints if abs(b * rate - round(b * rate)) < 1e-6}
+    jumps = {
+        int(round(b * rate))
+        for b in reference.breakpoints
+        if abs(b * rate - round(b * rate)) < 1e-6
+    }
     sample = reference.sample
     for k in range(n):
         tk = k * dt
@@ -347,7 +358,9 @@ def simulate_continuous(
         if filled:
             mask[:filled] = False
         idx = np.nonzero(mask)[0]
-        t_eval = np.append(t_grid[idx], b) if not (idx.size and t_grid[idx[-1]] == b) else t_grid[idx]
+        t_eval = (
+            np.append(t_grid[idx], b) if not (idx.size and t_grid[idx[-1]] == b) else t_grid[idx]
+        )
         sol = solve_ivp(rhs, (a, b), s, method=method, rtol=rtol, atol=atol, t_eval=t_eval)
         nfev += sol.nfev
         if sol.status < 0 or sol.t.size != t_eval.size or not np.all(np.isfinite(sol.y)):

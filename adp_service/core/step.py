@@ -7,7 +7,8 @@ and the new weights come out.
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -95,7 +96,11 @@ def control_step(
 
 
 def batch_step(
-    law: Law, pose: Sequence[Num], ref: Sequence[Num], W: FloatArray, dt: float,
+    law: Law,
+    pose: Sequence[Num],
+    ref: Sequence[Num],
+    W: FloatArray,
+    dt: float,
     t: float | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """The same step for N robots at once.

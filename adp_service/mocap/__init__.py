@@ -15,7 +15,14 @@ tracker are the sim's: :mod:`sim_robot.natnet_emulator`,
 """
 
 from .clock import ServerClock
-from .frames import FloorPose, Rejected, body_quaternion, floor_pose, resolve_up_axis, world_position
+from .frames import (
+    FloorPose,
+    Rejected,
+    body_quaternion,
+    floor_pose,
+    resolve_up_axis,
+    world_position,
+)
 from .node import STATS_FILE, check_config, run_mocap
 
 __all__ = [

@@ -24,8 +24,12 @@ DESCRIPTION = (
 
 
 def _add_arguments(p) -> None:
-    p.add_argument("--check", type=float, metavar="S",
-                   help="run S seconds, print what arrived per robot, exit 0 only if every robot got a pose")
+    p.add_argument(
+        "--check",
+        type=float,
+        metavar="S",
+        help="run S seconds, print what arrived per robot, exit 0 only if every robot got a pose",
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

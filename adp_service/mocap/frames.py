@@ -89,7 +89,9 @@ def resolve_up_axis(setting: str, kind: str) -> UpAxis:
     return setting  # type: ignore[return-value]
 
 
-def floor_pose(pos: tuple[float, float, float], quat: tuple[float, float, float, float], up: UpAxis) -> FloorPose:
+def floor_pose(
+    pos: tuple[float, float, float], quat: tuple[float, float, float, float], up: UpAxis
+) -> FloorPose:
     """Project a 3-D body pose on the floor.
 
     Parameters
@@ -119,7 +121,9 @@ def floor_pose(pos: tuple[float, float, float], quat: tuple[float, float, float,
         raise Rejected("nonfinite", f"position {pos} or orientation {quat} is not finite")
     n2 = qx * qx + qy * qy + qz * qz + qw * qw
     if abs(n2 - 1.0) > _QUAT_TOL:
-        raise Rejected("quaternion", f"orientation {quat} is not a unit quaternion (|q|² = {n2:.3g})")
+        raise Rejected(
+            "quaternion", f"orientation {quat} is not a unit quaternion (|q|² = {n2:.3g})"
+        )
     # The body's +x axis in the world frame: first column of the rotation matrix
     # (homogeneous of degree 2 in q, so divided by |q|² it is exact for any norm).
     fx = (qw * qw + qx * qx - qy * qy - qz * qz) / n2
@@ -136,7 +140,9 @@ def floor_pose(pos: tuple[float, float, float], quat: tuple[float, float, float,
     level = math.hypot(hx, hy)
     if level < MIN_LEVEL:
         tilt = math.degrees(math.acos(min(1.0, level)))
-        raise Rejected("tilt", f"body tilted {tilt:.0f}° out of the floor plane (limit 60°): heading undefined")
+        raise Rejected(
+            "tilt", f"body tilted {tilt:.0f}° out of the floor plane (limit 60°): heading undefined"
+        )
     return FloorPose(float(x), float(y), math.atan2(hy, hx))
 
 
@@ -150,7 +156,9 @@ def body_quaternion(theta: float, up: UpAxis) -> tuple[float, float, float, floa
     raise ValueError(f"up axis must be y or z, got {up!r}")
 
 
-def world_position(x: float, y: float, up: UpAxis, height: float = 0.0) -> tuple[float, float, float]:
+def world_position(
+    x: float, y: float, up: UpAxis, height: float = 0.0
+) -> tuple[float, float, float]:
     """The world position (X, Y, Z) of floor point (x, y) m at ``height`` m above the floor."""
     if up == "y":
         return (x, height, -y)

@@ -129,7 +129,9 @@ _F32 = struct.Struct("<f")
 _F64 = struct.Struct("<d")
 _RB = struct.Struct("<i3f4f")  # ID, x y z, qx qy qz qw
 _RB_TAIL = struct.Struct("<fh")  # MeanError, params
-_SUFFIX = struct.Struct("<IIdQQQ")  # timecode, subframe, fTimestamp, mid-exposure, data received, transmit
+_SUFFIX = struct.Struct(
+    "<IIdQQQ"
+)  # timecode, subframe, fTimestamp, mid-exposure, data received, transmit
 _PREC = struct.Struct("<II")
 _SENDER = struct.Struct("<256s4B4B")
 _SERVER_EXTRA = struct.Struct("<QHB4B")
@@ -244,8 +246,11 @@ class _Reader:
 
     def _need(self, n: int, what: str) -> None:
         if self.pos + n > self.end:
-            raise NatNetError("truncated", f"{what} needs {n} bytes at offset {self.base + self.pos}, "
-                                           f"{self.end - self.pos} left")
+            raise NatNetError(
+                "truncated",
+                f"{what} needs {n} bytes at offset {self.base + self.pos}, "
+                f"{self.end - self.pos} left",
+            )
 
     def take(self, st: struct.Struct, what: str) -> tuple:
         self._need(st.size, what)
@@ -271,12 +276,17 @@ class _Reader:
 
     def string(self, what: str) -> str:
         stop = min(self.end, self.pos + MAX_NAMELENGTH)
-        i = bytes(self.buf[self.pos:stop]).find(b"\0")
+        i = bytes(self.buf[self.pos : stop]).find(b"\0")
         if i < 0:
             if stop == self.end:
-                raise NatNetError("truncated", f"{what} at offset {self.base + self.pos} runs past the packet")
-            raise NatNetError("size", f"{what} at offset {self.base + self.pos} longer than {MAX_NAMELENGTH} bytes")
-        s = bytes(self.buf[self.pos:self.pos + i]).decode("utf-8", errors="replace")
+                raise NatNetError(
+                    "truncated", f"{what} at offset {self.base + self.pos} runs past the packet"
+                )
+            raise NatNetError(
+                "size",
+                f"{what} at offset {self.base + self.pos} longer than {MAX_NAMELENGTH} bytes",
+            )
+        s = bytes(self.buf[self.pos : self.pos + i]).decode("utf-8", errors="replace")
         self.pos += i + 1
         return s
 
@@ -296,14 +306,19 @@ def split_packet(data: bytes | bytearray | memoryview) -> tuple[int, memoryview]
         raise NatNetError("truncated", f"datagram of {len(mv)} bytes has no 4-byte header")
     mid, n = _HDR.unpack_from(mv, 0)
     if n > len(mv) - 4:
-        raise NatNetError("size", f"header of message {mid} announces {n} payload bytes, the datagram has {len(mv) - 4}")
-    return mid, mv[4:4 + n]
+        raise NatNetError(
+            "size",
+            f"header of message {mid} announces {n} payload bytes, the datagram has {len(mv) - 4}",
+        )
+    return mid, mv[4 : 4 + n]
 
 
 def check_version(v: Version) -> None:
     """Refuse a NatNet version this module does not parse (``version``)."""
     if not ((3, 0) <= tuple(v) < (5, 0)):
-        raise NatNetError("version", f"NatNet {v[0]}.{v[1]} is not supported (3.0 to 4.x: Motive 2.x or 3.x)")
+        raise NatNetError(
+            "version", f"NatNet {v[0]}.{v[1]} is not supported (3.0 to 4.x: Motive 2.x or 3.x)"
+        )
 
 
 def parse_server_info(payload: memoryview | bytes) -> ServerInfo:
@@ -314,7 +329,12 @@ def parse_server_info(payload: memoryview | bytes) -> ServerInfo:
     info = dict(app=app, app_version=tuple(v[:4]), natnet_version=tuple(v[4:8]))
     if r.left >= _SERVER_EXTRA.size:
         hz, port, mc, *g = r.take(_SERVER_EXTRA, "server info connection fields")
-        info.update(clock_hz=hz or None, data_port=port, multicast=bool(mc), multicast_group=".".join(map(str, g)))
+        info.update(
+            clock_hz=hz or None,
+            data_port=port,
+            multicast=bool(mc),
+            multicast_group=".".join(map(str, g)),
+        )
     return ServerInfo(**info)
 
 
@@ -352,7 +372,9 @@ def parse_model_defs(payload: memoryview | bytes, v: Version) -> ModelDefs:
             r.i32(f"skeleton description {i} ID")
             for j in range(r.count("skeleton bones", MAX_SKELRIGIDBODIES)):
                 _rigid_body_description(r, v, f"skeleton {i} bone {j}")
-        elif kind == 3:  # force plate: ID, serial, w, l, origin, cal matrix 12x12, corners 4x3, type, channel type, names
+        elif (
+            kind == 3
+        ):  # force plate: ID, serial, w, l, origin, cal matrix 12x12, corners 4x3, type, channel type, names
             r.i32(f"force plate description {i} ID")
             r.string(f"force plate description {i} serial")
             r.skip(4 * (2 + 3 + 144 + 12) + 8, f"force plate description {i}")
@@ -389,7 +411,9 @@ def _section(r: _Reader, v: Version, what: str, limit: int) -> tuple[int, int | 
     n = r.count(what, limit)
     size = r.i32(f"{what} size") if v >= (4, 1) else None
     if size is not None and (size < 0 or size > r.left):
-        raise NatNetError("size", f"{what} size {size} at offset {r.base + r.pos - 4}, {r.left} bytes left")
+        raise NatNetError(
+            "size", f"{what} size {size} at offset {r.base + r.pos - 4}, {r.left} bytes left"
+        )
     return n, size
 
 
@@ -422,9 +446,13 @@ def parse_frame(payload: memoryview | bytes, v: Version) -> Frame:
     for i in range(n):
         rid, x, y, z, qx, qy, qz, qw = r.take(_RB, f"rigid body {i}")
         err, params = r.take(_RB_TAIL, f"rigid body {i} error and flags")
-        bodies.append(RigidBody(rid, x, y, z, qx, qy, qz, qw, tracked=bool(params & 0x01), mean_error=err))
+        bodies.append(
+            RigidBody(rid, x, y, z, qx, qy, qz, qw, tracked=bool(params & 0x01), mean_error=err)
+        )
     if size is not None and r.pos - start != size:
-        raise NatNetError("size", f"rigid bodies section says {size} bytes, {n} bodies take {r.pos - start}")
+        raise NatNetError(
+            "size", f"rigid bodies section says {size} bytes, {n} bodies take {r.pos - start}"
+        )
 
     n, size = _section(r, v, "skeletons", MAX_SKELETONS)
     if not _skip_sized(r, size, "skeletons"):
@@ -447,24 +475,38 @@ def parse_frame(payload: memoryview | bytes, v: Version) -> Frame:
             for i in range(n):
                 r.i32(f"{what} {i} ID")
                 for j in range(r.count(f"{what} {i} channels", MAX_ANALOG_CHANNELS)):
-                    r.skip(4 * r.count(f"{what} {i} channel {j} frames", MAX_ANALOG_SUBFRAMES),
-                           f"{what} {i} channel {j}")
+                    r.skip(
+                        4 * r.count(f"{what} {i} channel {j} frames", MAX_ANALOG_SUBFRAMES),
+                        f"{what} {i} channel {j}",
+                    )
 
     left = r.left
-    if v >= (4, 1):  # PacketClient.cpp: precision timestamps from 4.1; newer versions may append more
+    if v >= (
+        4,
+        1,
+    ):  # PacketClient.cpp: precision timestamps from 4.1; newer versions may append more
         want = (_SUFFIX_PREC_LEN,)
     elif v == (4, 0):  # the sources disagree for 4.0 (see the module docstring): the length decides
         want = (_SUFFIX_LEN, _SUFFIX_PREC_LEN)
     else:
         want = (_SUFFIX_LEN,)
     if left < min(want):
-        raise NatNetError("truncated", f"frame suffix needs {min(want)} bytes at offset {r.base + r.pos}, "
-                                       f"{left} left")
+        raise NatNetError(
+            "truncated",
+            f"frame suffix needs {min(want)} bytes at offset {r.base + r.pos}, {left} left",
+        )
     if left not in want and not (v > LATEST_KNOWN and left > max(want)):
-        raise NatNetError("size", f"{left} bytes for the frame suffix at offset {r.base + r.pos}: the layout does "
-                                  f"not match NatNet {v[0]}.{v[1]} (expected {' or '.join(map(str, want))})")
+        raise NatNetError(
+            "size",
+            f"{left} bytes for the frame suffix at offset {r.base + r.pos}: the layout does "
+            f"not match NatNet {v[0]}.{v[1]} (expected {' or '.join(map(str, want))})",
+        )
     tc, sub, ts, mid, rcv, tx = r.take(_SUFFIX, "frame suffix")
-    prec = r.take(_PREC, "precision timestamp") if left >= _SUFFIX_PREC_LEN and _SUFFIX_PREC_LEN in want else (0, 0)
+    prec = (
+        r.take(_PREC, "precision timestamp")
+        if left >= _SUFFIX_PREC_LEN and _SUFFIX_PREC_LEN in want
+        else (0, 0)
+    )
     (params,) = r.take(_I16, "frame params")
     return Frame(frame, tuple(bodies), ts, mid, rcv, tx, tc, sub, prec[0], prec[1], params & 0xFFFF)
 
@@ -479,7 +521,9 @@ def encode_packet(message_id: int, payload: bytes = b"") -> bytes:
     return _HDR.pack(message_id, len(payload)) + payload
 
 
-def encode_connect(app: str = "adp-service", requested: tuple[int, int, int, int] = (0, 0, 0, 0)) -> bytes:
+def encode_connect(
+    app: str = "adp-service", requested: tuple[int, int, int, int] = (0, 0, 0, 0)
+) -> bytes:
     """``NAT_CONNECT`` as the SDK's PacketClient sends it: an ``sSender`` (name, versions) followed by
     ``sConnectionOptions`` (``bool subscribedDataOnly``, ``uint8 BitstreamVersion[4]``) and 4 spare bytes.
 
@@ -501,7 +545,9 @@ def encode_server_info(info: ServerInfo) -> bytes:
     body = _SENDER.pack(info.app.encode()[:255], *info.app_version, *info.natnet_version)
     if info.clock_hz is not None:
         g = [int(p) for p in (info.multicast_group or "0.0.0.0").split(".")]
-        body += _SERVER_EXTRA.pack(info.clock_hz, info.data_port or 0, int(bool(info.multicast)), *g)
+        body += _SERVER_EXTRA.pack(
+            info.clock_hz, info.data_port or 0, int(bool(info.multicast)), *g
+        )
     return encode_packet(NAT_SERVERINFO, body)
 
 
@@ -526,16 +572,32 @@ def encode_frame(frame: Frame, v: Version) -> bytes:
     def section(n: int, data: bytes = b"") -> bytes:
         return _I32.pack(n) + (_I32.pack(len(data)) if sized else b"") + data
 
-    rbs = b"".join(_RB.pack(b.id, b.x, b.y, b.z, b.qx, b.qy, b.qz, b.qw) + _RB_TAIL.pack(b.mean_error, int(b.tracked))
-                   for b in frame.bodies)
-    parts = [_I32.pack(frame.frame), section(0), section(0), section(len(frame.bodies), rbs), section(0)]
+    rbs = b"".join(
+        _RB.pack(b.id, b.x, b.y, b.z, b.qx, b.qy, b.qz, b.qw)
+        + _RB_TAIL.pack(b.mean_error, int(b.tracked))
+        for b in frame.bodies
+    )
+    parts = [
+        _I32.pack(frame.frame),
+        section(0),
+        section(0),
+        section(len(frame.bodies), rbs),
+        section(0),
+    ]
     if sized:
         parts.append(section(0))  # assets
     parts += [section(0), section(0), section(0)]  # labeled markers, force plates, devices
-    parts.append(_SUFFIX.pack(frame.timecode, frame.timecode_sub, frame.timestamp, frame.mid_exposure,
-                              frame.data_received, frame.transmit))
+    parts.append(
+        _SUFFIX.pack(
+            frame.timecode,
+            frame.timecode_sub,
+            frame.timestamp,
+            frame.mid_exposure,
+            frame.data_received,
+            frame.transmit,
+        )
+    )
     if v >= (4, 1):
         parts.append(_PREC.pack(frame.precision_s, frame.precision_frac))
     parts.append(_I16.pack(frame.params if frame.params < 0x8000 else frame.params - 0x10000))
     return encode_packet(NAT_FRAMEOFDATA, b"".join(parts))
-

@@ -38,7 +38,7 @@ import select
 import socket
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 from adp_service.config import ConfigError, MocapConfig, RobotConfig
 
@@ -102,25 +102,50 @@ class NatNetClient:
         ``on_models(defs)`` when new model definitions arrive.
     """
 
-    def __init__(self, server: str, command_port: int, data_port: int, multicast: str | None, local: str,
-                 on_frame: Callable, on_reject: Callable, on_event: Callable, on_models: Callable | None = None):
+    def __init__(
+        self,
+        server: str,
+        command_port: int,
+        data_port: int,
+        multicast: str | None,
+        local: str,
+        on_frame: Callable,
+        on_reject: Callable,
+        on_event: Callable,
+        on_models: Callable | None = None,
+    ):
         self.server = _resolve(server, "mocap.server")
         self.local = _resolve(local, "mocap.local")
         if multicast is not None and not _is_multicast(multicast):
-            raise ConfigError(f"mocap.multicast {multicast!r} is not an IPv4 multicast group (224.0.0.0 to "
-                              "239.255.255.255); leave it empty for unicast")
+            raise ConfigError(
+                f"mocap.multicast {multicast!r} is not an IPv4 multicast group (224.0.0.0 to "
+                "239.255.255.255); leave it empty for unicast"
+            )
         self.command_port = command_port
         self.data_port = data_port
         self.multicast = multicast
-        self.on_frame, self.on_reject, self.on_event, self.on_models = on_frame, on_reject, on_event, on_models
+        self.on_frame, self.on_reject, self.on_event, self.on_models = (
+            on_frame,
+            on_reject,
+            on_event,
+            on_models,
+        )
         self.cmd: socket.socket | None = None
         self.data: socket.socket | None = None
         self.info: nn.ServerInfo | None = None
         self.version: nn.Version | None = None
         self.models: nn.ModelDefs | None = None
-        self.stats = {"connects_sent": 0, "keepalives_sent": 0, "modeldef_requests": 0, "datagrams": 0,
-                      "server_infos": 0, "model_defs": 0, "other_messages": 0, "discarded_at_start": 0,
-                      "frames_before_server_info": 0}
+        self.stats = {
+            "connects_sent": 0,
+            "keepalives_sent": 0,
+            "modeldef_requests": 0,
+            "datagrams": 0,
+            "server_infos": 0,
+            "model_defs": 0,
+            "other_messages": 0,
+            "discarded_at_start": 0,
+            "frames_before_server_info": 0,
+        }
         self._want_models = True
         self._next_connect = 0.0
         self._next_keepalive = 0.0
@@ -145,7 +170,9 @@ class NatNetClient:
             cmd.bind((self.local, 0))
         except OSError as e:
             cmd.close()
-            raise OSError(e.errno, f"cannot bind the NatNet command socket on {self.local}: {e.strerror}") from None
+            raise OSError(
+                e.errno, f"cannot bind the NatNet command socket on {self.local}: {e.strerror}"
+            ) from None
         self.cmd = cmd
         if self.multicast:
             data = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
@@ -153,13 +180,19 @@ class NatNetClient:
                 data.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
                 data.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
                 data.bind(("", self.data_port))
-                data.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
-                                socket.inet_aton(self.multicast) + socket.inet_aton(self.local))
+                data.setsockopt(
+                    socket.IPPROTO_IP,
+                    socket.IP_ADD_MEMBERSHIP,
+                    socket.inet_aton(self.multicast) + socket.inet_aton(self.local),
+                )
             except OSError as e:
                 data.close()
                 self.close()
-                raise OSError(e.errno, f"cannot receive NatNet multicast {self.multicast}:{self.data_port} on "
-                                       f"interface {self.local}: {e.strerror}") from None
+                raise OSError(
+                    e.errno,
+                    f"cannot receive NatNet multicast {self.multicast}:{self.data_port} on "
+                    f"interface {self.local}: {e.strerror}",
+                ) from None
             self.data = data
 
     def close(self) -> None:
@@ -173,7 +206,9 @@ class NatNetClient:
             if message_id == nn.NAT_CONNECT:
                 self.cmd.sendto(nn.encode_connect(), (self.server, self.command_port))
             else:
-                self.cmd.sendto(nn.encode_packet(message_id, payload), (self.server, self.command_port))
+                self.cmd.sendto(
+                    nn.encode_packet(message_id, payload), (self.server, self.command_port)
+                )
         except OSError as e:  # e.g. no route yet: try again on the next tick
             self._warn("send", f"cannot send to {self.server}:{self.command_port}: {e.strerror}")
 
@@ -194,9 +229,13 @@ class NatNetClient:
             self.stats["connects_sent"] += 1
             self._next_connect = now + CONNECT_RETRY
         if self.info is None and now >= self._next_nag and now - self._started > 3.0:
-            self.on_event("no_server", f"no answer from the NatNet server at {self.server}:{self.command_port} "
-                                       f"after {now - self._started:.0f} s: is Motive running with streaming on, "
-                                       "and UDP 1510/1511 open in its firewall?", "warn")
+            self.on_event(
+                "no_server",
+                f"no answer from the NatNet server at {self.server}:{self.command_port} "
+                f"after {now - self._started:.0f} s: is Motive running with streaming on, "
+                "and UDP 1510/1511 open in its firewall?",
+                "warn",
+            )
             self._next_nag = now + 10.0
         if self.info is not None and not self.multicast and now >= self._next_keepalive:
             self._send(nn.NAT_KEEPALIVE)
@@ -207,14 +246,25 @@ class NatNetClient:
             self.stats["modeldef_requests"] += 1
             self._next_modeldef = now + MODELDEF_RETRY
         if self.info is not None and self._last_frame is None and now - self._info_time > SILENCE:
-            self._warn("no_frames", f"{self.info.app} answers but no frame arrived in {now - self._info_time:.0f} s "
-                                    f"({self.mode}): is streaming enabled in Motive, with the same transmission "
-                                    "type (multicast or unicast), group and ports as mocap.*?")
-        if self.info is not None and self._last_frame is not None and now - self._last_frame > SILENCE \
-                and not self._silent:
+            self._warn(
+                "no_frames",
+                f"{self.info.app} answers but no frame arrived in {now - self._info_time:.0f} s "
+                f"({self.mode}): is streaming enabled in Motive, with the same transmission "
+                "type (multicast or unicast), group and ports as mocap.*?",
+            )
+        if (
+            self.info is not None
+            and self._last_frame is not None
+            and now - self._last_frame > SILENCE
+            and not self._silent
+        ):
             self._silent = True
-            self.on_event("silence", f"no NatNet frame for {SILENCE:g} s from {self.server} ({self.mode}); "
-                                     "connecting again", "warn")
+            self.on_event(
+                "silence",
+                f"no NatNet frame for {SILENCE:g} s from {self.server} ({self.mode}); "
+                "connecting again",
+                "warn",
+            )
 
     def run(self, stop: threading.Event) -> None:
         """Receive until ``stop`` is set (the sockets must be :meth:`open`)."""
@@ -250,15 +300,23 @@ class NatNetClient:
     def _handle(self, data: bytes, addr, t_rx: float) -> None:
         self.stats["datagrams"] += 1
         if addr[0] != self.server:
-            self.on_reject("source", f"{len(data)}-byte datagram from {addr[0]}:{addr[1]}, not from the server "
-                                     f"{self.server}")
+            self.on_reject(
+                "source",
+                f"{len(data)}-byte datagram from {addr[0]}:{addr[1]}, not from the server "
+                f"{self.server}",
+            )
             return
         try:
             mid, payload = nn.split_packet(data)
             if mid == nn.NAT_FRAMEOFDATA:
                 if self.version is None:
-                    if self.info is not None:  # a version we do not parse: said once, counted every time
-                        self.on_reject("version", f"frame in NatNet {self.info.version[0]}.{self.info.version[1]}")
+                    if (
+                        self.info is not None
+                    ):  # a version we do not parse: said once, counted every time
+                        self.on_reject(
+                            "version",
+                            f"frame in NatNet {self.info.version[0]}.{self.info.version[1]}",
+                        )
                     else:  # multicast frames flow before our connect is answered: not an error
                         self.stats["frames_before_server_info"] += 1
                     return
@@ -267,7 +325,11 @@ class NatNetClient:
                 self._last_frame = time.monotonic()
                 if first:
                     self._silent = False
-                    self.on_event("frames", f"receiving NatNet frames from {self.server} ({self.mode})", "info")
+                    self.on_event(
+                        "frames",
+                        f"receiving NatNet frames from {self.server} ({self.mode})",
+                        "info",
+                    )
                 self.on_frame(frame, t_rx)
             elif mid == nn.NAT_SERVERINFO:
                 self._server_info(nn.parse_server_info(payload))
@@ -301,14 +363,24 @@ class NatNetClient:
         self.version = info.version
         if changed:
             v = ".".join(map(str, info.natnet_version))
-            clock = f"{info.clock_hz} Hz host clock" if info.clock_hz else "no host clock (software timestamps)"
-            self.on_event("server", f"{info.app} {'.'.join(map(str, info.app_version))}, NatNet {v}, {clock}, "
-                                    f"{self.mode}", "info")
+            clock = (
+                f"{info.clock_hz} Hz host clock"
+                if info.clock_hz
+                else "no host clock (software timestamps)"
+            )
+            self.on_event(
+                "server",
+                f"{info.app} {'.'.join(map(str, info.app_version))}, NatNet {v}, {clock}, "
+                f"{self.mode}",
+                "info",
+            )
             self._want_models = True
             self._next_modeldef = 0.0
 
 
-def body_targets(robots: list[RobotConfig]) -> tuple[dict[int, str], dict[str, str], dict[str, str]]:
+def body_targets(
+    robots: list[RobotConfig],
+) -> tuple[dict[int, str], dict[str, str], dict[str, str]]:
     """(streaming ID -> robot, rigid-body name -> robot, robot -> body label) from ``robots.mocap_body``.
 
     Raises
@@ -352,8 +424,17 @@ class NatNetSource:
         self.sink = sink
         self.log = log
         self.key = f"natnet/{mocap.server}:{mocap.command_port}"
-        self.client = NatNetClient(mocap.server, mocap.command_port, mocap.data_port, mocap.multicast or None,
-                                   mocap.local, self._on_frame, self._on_reject, self._on_event, self._on_models)
+        self.client = NatNetClient(
+            mocap.server,
+            mocap.command_port,
+            mocap.data_port,
+            mocap.multicast or None,
+            mocap.local,
+            self._on_frame,
+            self._on_reject,
+            self._on_event,
+            self._on_models,
+        )
         self.clock: ServerClock | None = None
         self.time_mode: str | None = None
         self._by_stream: dict[int, str] = dict(self.by_id)  # streaming ID -> robot, names resolved
@@ -384,11 +465,19 @@ class NatNetSource:
         found = {robot: i for i, robot in self._by_stream.items() if i in defs.bodies}
         missing = [r for r in self.labels if r not in found]
         known = ", ".join(f"{n!r}={i}" for i, n in sorted(defs.bodies.items())) or "none"
-        text = "; ".join(f"{r} = rigid body {i}" for r, i in sorted(found.items())) or "no robot's body"
+        text = (
+            "; ".join(f"{r} = rigid body {i}" for r, i in sorted(found.items()))
+            or "no robot's body"
+        )
         self.log.log("models", f"Motive rigid bodies: {known}; tracking {text}")
         if missing and defs.complete:
-            self.log.log("models", "not among Motive's rigid bodies: " + ", ".join(
-                f"{r} ({self.labels[r]})" for r in missing) + ": check robots.mocap_body", level="warn")
+            self.log.log(
+                "models",
+                "not among Motive's rigid bodies: "
+                + ", ".join(f"{r} ({self.labels[r]})" for r in missing)
+                + ": check robots.mocap_body",
+                level="warn",
+            )
 
     def _capture_time(self, f: nn.Frame, t_rx: float) -> float:
         hz = self.client.info.clock_hz if self.client.info is not None else None
@@ -400,7 +489,9 @@ class NatNetSource:
             mode, t_cap, t_tx = "software", f.timestamp, f.timestamp
         if mode != self.time_mode:
             if self.time_mode is not None:
-                self.log.log("time", f"capture times now from {mode} (were {self.time_mode})", level="warn")
+                self.log.log(
+                    "time", f"capture times now from {mode} (were {self.time_mode})", level="warn"
+                )
             self.time_mode = mode
             self.clock = ServerClock()
         self.clock.update(t_tx, t_rx)
@@ -425,7 +516,9 @@ class NatNetSource:
             try:
                 pose = floor_pose((b.x, b.y, b.z), (b.qx, b.qy, b.qz, b.qw), self.up)
             except Rejected as e:
-                self.sink.reject(self.key, e.reason, f"{self.labels[robot]}: {e.detail}", robot, packet=False)
+                self.sink.reject(
+                    self.key, e.reason, f"{self.labels[robot]}: {e.detail}", robot, packet=False
+                )
                 continue
             self.sink.publish(self.key, robot, pose, capture)
 
@@ -439,8 +532,12 @@ class NatNetSource:
             "natnet_version": None if info is None else ".".join(map(str, info.natnet_version)),
             "clock_hz": None if info is None else info.clock_hz,
             "time_mode": self.time_mode,
-            "clock_offset_s": self.clock.offset if self.clock is not None and self.clock.ready else None,
+            "clock_offset_s": self.clock.offset
+            if self.clock is not None and self.clock.ready
+            else None,
             "clock_resets": 0 if self.clock is None else self.clock.resets,
-            "rigid_bodies": None if c.models is None else {str(i): n for i, n in sorted(c.models.bodies.items())},
+            "rigid_bodies": None
+            if c.models is None
+            else {str(i): n for i, n in sorted(c.models.bodies.items())},
             **c.stats,
         }

@@ -51,8 +51,10 @@ def check_config(cfg: Config) -> None:
         key; a topic key is not a plain Zenoh key; the up axis is unknown.
     """
     if cfg.mocap.kind == "none":
-        raise ConfigError("mocap.kind is 'none' in this config: there is no pose source to run "
-                          "(set mocap.kind = 'natnet' or 'ros2')")
+        raise ConfigError(
+            "mocap.kind is 'none' in this config: there is no pose source to run "
+            "(set mocap.kind = 'natnet' or 'ros2')"
+        )
     up_axis(cfg)
     if cfg.mocap.kind == "natnet":
         from .natnet_source import body_targets
@@ -65,21 +67,27 @@ def check_config(cfg: Config) -> None:
 
 
 def _report(stats: dict, seconds: float) -> str:
-    lines = [f"mocap check ({stats['kind']}, {seconds:g} s): {stats['frames']} frames, "
-             f"{stats['bodies_published']} poses published, {stats['untracked_skipped']} untracked, "
-             f"{stats['unmatched_bodies']} bodies of no robot, rejected {stats['rejected'] or 'none'}"]
+    lines = [
+        f"mocap check ({stats['kind']}, {seconds:g} s): {stats['frames']} frames, "
+        f"{stats['bodies_published']} poses published, {stats['untracked_skipped']} untracked, "
+        f"{stats['unmatched_bodies']} bodies of no robot, rejected {stats['rejected'] or 'none'}"
+    ]
     src = stats.get("source", {})
     if stats["kind"] == "natnet":
-        lines.append(f"  server: {src.get('app') or 'no answer'}, NatNet {src.get('natnet_version')}, "
-                     f"{src.get('mode')}, capture times from {src.get('time_mode')}, "
-                     f"rigid bodies {src.get('rigid_bodies')}")
+        lines.append(
+            f"  server: {src.get('app') or 'no answer'}, NatNet {src.get('natnet_version')}, "
+            f"{src.get('mode')}, capture times from {src.get('time_mode')}, "
+            f"rigid bodies {src.get('rigid_bodies')}"
+        )
     for rid, r in stats["robots"].items():
         age = r["capture_to_publish_ms"]
         rate = r["published"] / seconds if seconds > 0 else 0.0
-        lines.append(f"  {rid} ({r['body']}): {r['published']} poses ({rate:.1f}/s), untracked "
-                     f"{r['untracked_skipped']}, rejected {r['rejected'] or 'none'}, capture-to-publish "
-                     f"p50 {age['p50'] if age['p50'] is None else round(age['p50'], 3)} ms"
-                     + ("" if r["published"] else "  <- NO POSES"))
+        lines.append(
+            f"  {rid} ({r['body']}): {r['published']} poses ({rate:.1f}/s), untracked "
+            f"{r['untracked_skipped']}, rejected {r['rejected'] or 'none'}, capture-to-publish "
+            f"p50 {age['p50'] if age['p50'] is None else round(age['p50'], 3)} ms"
+            + ("" if r["published"] else "  <- NO POSES")
+        )
     return "\n".join(lines)
 
 
@@ -145,7 +153,8 @@ def run_mocap(cfg: Config, run_dir: Path, stop: threading.Event, check: float | 
         session = node.open_session()
         for r in cfg.robots:
             pubs[r.id] = session.declare_publisher(
-                node.keys.pose(r.id), priority=zenoh.Priority.REAL_TIME, express=True)
+                node.keys.pose(r.id), priority=zenoh.Priority.REAL_TIME, express=True
+            )
         try:
             if kind == "natnet":
                 node.spawn("natnet", source.run, node.halt)
@@ -156,8 +165,12 @@ def run_mocap(cfg: Config, run_dir: Path, stop: threading.Event, check: float | 
                 source = Ros2Source(session, cfg.mocap.topic, cfg.robots, up, sink)
                 source.start()
                 where = "PoseStamped on " + ", ".join(source.keys.values())
-            node.log.log("start", f"mocap up: {where}, up axis {up}; tracking " + ", ".join(
-                f"{rid} as {b}" for rid, b in labels.items()), run_dir=str(run_dir))
+            node.log.log(
+                "start",
+                f"mocap up: {where}, up axis {up}; tracking "
+                + ", ".join(f"{rid} as {b}" for rid, b in labels.items()),
+                run_dir=str(run_dir),
+            )
             deadline = None if check is None else time.monotonic() + check
             node.wait(0.1, until=None if deadline is None else lambda: time.monotonic() >= deadline)
         finally:
@@ -165,8 +178,11 @@ def run_mocap(cfg: Config, run_dir: Path, stop: threading.Event, check: float | 
             if kind == "ros2":
                 source.stop()
         stats = node.write_stats(kind=kind, up_axis=up, **sink.stats(), source=source.stats())
-        node.log.log("shutdown", f"{stats['bodies_published']} poses published from "
-                                 f"{stats['frames']} frames; stats in {STATS_FILE}")
+        node.log.log(
+            "shutdown",
+            f"{stats['bodies_published']} poses published from "
+            f"{stats['frames']} frames; stats in {STATS_FILE}",
+        )
     if node.fault.is_set():
         return 1
     if check is not None:

@@ -39,8 +39,15 @@ from typing import NamedTuple
 
 from .frames import Rejected
 
-__all__ = ["POSE_STAMPED", "PoseStamped", "decode_pose_stamped", "encode_pose_stamped", "RosbagsMissing",
-           "cdr_length", "require_rosbags"]
+__all__ = [
+    "POSE_STAMPED",
+    "PoseStamped",
+    "decode_pose_stamped",
+    "encode_pose_stamped",
+    "RosbagsMissing",
+    "cdr_length",
+    "require_rosbags",
+]
 
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 
@@ -57,7 +64,9 @@ def _typestore():
         try:
             from rosbags.typesys import Stores, get_typestore
         except ImportError:
-            raise RosbagsMissing("the ros2 mocap source needs the rosbags package: pip install rosbags") from None
+            raise RosbagsMissing(
+                "the ros2 mocap source needs the rosbags package: pip install rosbags"
+            ) from None
         _store = get_typestore(Stores.ROS2_HUMBLE)
     return _store
 
@@ -91,9 +100,15 @@ def cdr_length(payload: bytes | memoryview) -> int:
         raise Rejected("truncated", f"{len(payload)} bytes: no 4-byte CDR encapsulation header")
     kind = (payload[0] << 8) | payload[1]
     if kind not in (0x0000, 0x0001):
-        raise Rejected("encoding", f"encapsulation 0x{kind:04x} is not plain CDR (0x0000 big-, 0x0001 little-endian)")
+        raise Rejected(
+            "encoding",
+            f"encapsulation 0x{kind:04x} is not plain CDR (0x0000 big-, 0x0001 little-endian)",
+        )
     if len(payload) < 16:
-        raise Rejected("truncated", f"{len(payload)} bytes: a PoseStamped needs at least 16 to name its frame_id length")
+        raise Rejected(
+            "truncated",
+            f"{len(payload)} bytes: a PoseStamped needs at least 16 to name its frame_id length",
+        )
     (n,) = struct.unpack_from("<I" if kind == 1 else ">I", payload, 12)
     body = 12 + n
     body = (body + 7) & ~7
@@ -112,23 +127,37 @@ def decode_pose_stamped(payload: bytes | memoryview) -> PoseStamped:
     """
     need = cdr_length(payload)
     if len(payload) < need:
-        raise Rejected("truncated", f"{len(payload)} bytes, a PoseStamped with this frame_id needs {need}")
+        raise Rejected(
+            "truncated", f"{len(payload)} bytes, a PoseStamped with this frame_id needs {need}"
+        )
     ts = _typestore()
     try:
         m = ts.deserialize_cdr(bytes(payload), POSE_STAMPED)
-    except Exception as e:  # rosbags raises SerdeError (and, for some inputs, ValueError/UnicodeError)
+    except (
+        Exception
+    ) as e:  # rosbags raises SerdeError (and, for some inputs, ValueError/UnicodeError)
         raise Rejected("malformed", f"not a CDR PoseStamped: {e}") from None
     sec, nsec = int(m.header.stamp.sec), int(m.header.stamp.nanosec)
     if sec < 0 or not 0 <= nsec < 1_000_000_000:
         raise Rejected("stamp", f"header.stamp sec={sec} nanosec={nsec} is not a valid time")
     p, q = m.pose.position, m.pose.orientation
-    return PoseStamped(sec + nsec * 1e-9, sec, nsec, m.header.frame_id, (float(p.x), float(p.y), float(p.z)),
-                       (float(q.x), float(q.y), float(q.z), float(q.w)))
+    return PoseStamped(
+        sec + nsec * 1e-9,
+        sec,
+        nsec,
+        m.header.frame_id,
+        (float(p.x), float(p.y), float(p.z)),
+        (float(q.x), float(q.y), float(q.z), float(q.w)),
+    )
 
 
-def encode_pose_stamped(stamp: float, position: tuple[float, float, float],
-                        orientation: tuple[float, float, float, float], frame_id: str = "world",
-                        little_endian: bool = True) -> bytes:
+def encode_pose_stamped(
+    stamp: float,
+    position: tuple[float, float, float],
+    orientation: tuple[float, float, float, float],
+    frame_id: str = "world",
+    little_endian: bool = True,
+) -> bytes:
     """One CDR PoseStamped sample (with its encapsulation header) stamped ``stamp`` (Unix s)."""
     ts = _typestore()
     T = ts.types
@@ -137,11 +166,14 @@ def encode_pose_stamped(stamp: float, position: tuple[float, float, float],
     if nsec >= 1_000_000_000:
         sec, nsec = sec + 1, nsec - 1_000_000_000
     msg = T[POSE_STAMPED](
-        header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec),
-                                         frame_id=frame_id),
-        pose=T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=position[0], y=position[1],
-                                                                               z=position[2]),
-                                         orientation=T["geometry_msgs/msg/Quaternion"](
-                                             x=orientation[0], y=orientation[1], z=orientation[2],
-                                             w=orientation[3])))
+        header=T["std_msgs/msg/Header"](
+            stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec), frame_id=frame_id
+        ),
+        pose=T["geometry_msgs/msg/Pose"](
+            position=T["geometry_msgs/msg/Point"](x=position[0], y=position[1], z=position[2]),
+            orientation=T["geometry_msgs/msg/Quaternion"](
+                x=orientation[0], y=orientation[1], z=orientation[2], w=orientation[3]
+            ),
+        ),
+    )
     return bytes(ts.serialize_cdr(msg, POSE_STAMPED, little_endian=little_endian))

@@ -40,12 +40,16 @@ def topic_keys(template: str, robots: list[RobotConfig]) -> dict[str, str]:
         body = r.mocap_body if r.mocap_body is not None else r.id
         key = template.replace("{body}", body).strip("/")
         if not key or _BAD_KEY.search(key) or "{" in key or "}" in key:
-            raise ConfigError(f"mocap.topic {template!r} gives the key {key!r} for robot {r.id}: not a plain "
-                              "Zenoh key (no '//', '*', '$', '?', '#', spaces or braces other than {body})")
+            raise ConfigError(
+                f"mocap.topic {template!r} gives the key {key!r} for robot {r.id}: not a plain "
+                "Zenoh key (no '//', '*', '$', '?', '#', spaces or braces other than {body})"
+            )
         if key in keys.values():
             other = next(k for k, v in keys.items() if v == key)
-            raise ConfigError(f"robots {other!r} and {r.id!r} share the mocap key {key!r}: put {{body}} in "
-                              "mocap.topic or give them different mocap_body")
+            raise ConfigError(
+                f"robots {other!r} and {r.id!r} share the mocap key {key!r}: put {{body}} in "
+                "mocap.topic or give them different mocap_body"
+            )
         keys[r.id] = key
     return keys
 
@@ -78,7 +82,11 @@ class Ros2Source:
     def start(self) -> None:
         """Declare the subscribers (samples are handled as they arrive, in Zenoh's threads)."""
         for robot, key in self.keys.items():
-            self._subs.append(self.session.declare_subscriber(key, lambda s, r=robot, k=key: self._on_sample(s, r, k)))
+            self._subs.append(
+                self.session.declare_subscriber(
+                    key, lambda s, r=robot, k=key: self._on_sample(s, r, k)
+                )
+            )
 
     def stop(self) -> None:
         undeclare_all(*self._subs)
@@ -94,7 +102,9 @@ class Ros2Source:
         try:
             pose = floor_pose(p.position, p.orientation, self.up)
         except Rejected as e:
-            self.sink.reject(key, e.reason, f"{self.labels[robot]}: {e.detail}", robot, packet=False)
+            self.sink.reject(
+                key, e.reason, f"{self.labels[robot]}: {e.detail}", robot, packet=False
+            )
             return
         self.sink.publish(key, robot, pose, p.stamp)
 

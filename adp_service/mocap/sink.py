@@ -19,7 +19,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import defaultdict, deque
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -68,8 +68,15 @@ class PoseSink:
         At most one "tracking lost" and one "tracked" event per robot per this many seconds.
     """
 
-    def __init__(self, bodies: dict[str, str], put: Callable[[str, bytes], None], rejects, clock=time.time,
-                 max_skew: float = MAX_SKEW, event_interval: float = 1.0):
+    def __init__(
+        self,
+        bodies: dict[str, str],
+        put: Callable[[str, bytes], None],
+        rejects,
+        clock=time.time,
+        max_skew: float = MAX_SKEW,
+        event_interval: float = 1.0,
+    ):
         self._robots = {rid: _Robot(rid, body) for rid, body in bodies.items()}
         self._put = put
         self._rejects = rejects
@@ -102,7 +109,9 @@ class PoseSink:
         with self._lock:
             self.unmatched_bodies += n
 
-    def reject(self, key: str, reason: str, detail: str, robot: str = "", packet: bool = True) -> None:
+    def reject(
+        self, key: str, reason: str, detail: str, robot: str = "", packet: bool = True
+    ) -> None:
         """Count a refused packet (``packet``) or body pose of a decoded frame, by ``reason``; maybe log it.
 
         Packets are also counted per key in the node's Counters (received and
@@ -125,21 +134,32 @@ class PoseSink:
             lost = r.tracking is not False
             r.tracking = False
         if lost and self._due(("lost", robot)):
-            self._rejects.log.log("tracking", f"{r.name}: tracking lost; poses withheld until it is back",
-                                  level="warn", robot=robot)
+            self._rejects.log.log(
+                "tracking",
+                f"{r.name}: tracking lost; poses withheld until it is back",
+                level="warn",
+                robot=robot,
+            )
 
     def publish(self, key: str, robot: str, pose: FloorPose, capture_time: float) -> bool:
         """Publish one pose (x, y m; theta rad) captured at ``capture_time`` (Unix s); False if refused."""
         now = self._clock()
         if not (abs(capture_time - now) <= self.max_skew):
-            self.reject(key, "clock", f"capture time {capture_time:.6f} is {capture_time - now:+.3f} s from this "
-                                      f"host's clock (limit ±{self.max_skew:g} s): are the clocks synchronised?",
-                        robot, packet=False)
+            self.reject(
+                key,
+                "clock",
+                f"capture time {capture_time:.6f} is {capture_time - now:+.3f} s from this "
+                f"host's clock (limit ±{self.max_skew:g} s): are the clocks synchronised?",
+                robot,
+                packet=False,
+            )
             return False
         with self._lock:
             r = self._robots[robot]
             if r.last_capture is not None and capture_time <= r.last_capture:
-                order = f"capture time {capture_time:.6f} not after the last one ({r.last_capture:.6f})"
+                order = (
+                    f"capture time {capture_time:.6f} not after the last one ({r.last_capture:.6f})"
+                )
             else:
                 order = None
                 r.last_capture = capture_time
@@ -151,8 +171,21 @@ class PoseSink:
             self.reject(key, "order", order, robot, packet=False)
             return False
         stamp = self._clock()
-        self._put(robot, encode(Pose(schema=SCHEMA_VERSION, robot=robot, seq=seq, stamp=stamp,
-                                     x=pose.x, y=pose.y, theta=pose.theta, capture_time=capture_time)))
+        self._put(
+            robot,
+            encode(
+                Pose(
+                    schema=SCHEMA_VERSION,
+                    robot=robot,
+                    seq=seq,
+                    stamp=stamp,
+                    x=pose.x,
+                    y=pose.y,
+                    theta=pose.theta,
+                    capture_time=capture_time,
+                )
+            ),
+        )
         with self._lock:
             r.published += 1
             r.ages.append((stamp - capture_time) * 1e3)

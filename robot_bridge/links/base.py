@@ -121,7 +121,9 @@ class RobotLink:
         """Release the socket, port or publisher."""
 
 
-def open_link(robot: RobotConfig, bridge: BridgeConfig, run_dir: str | Path, rejects, session=None) -> RobotLink:
+def open_link(
+    robot: RobotConfig, bridge: BridgeConfig, run_dir: str | Path, rejects, session=None
+) -> RobotLink:
     """The adapter for ``robot.link.kind``, opened and ready to send.
 
     Parameters

@@ -33,7 +33,9 @@ class Cert(NamedTuple):
 def _openssl(*args: str) -> None:
     exe = shutil.which("openssl")
     if exe is None:
-        raise RuntimeError("the openssl command is not installed: the TLS tests need it to make certificates")
+        raise RuntimeError(
+            "the openssl command is not installed: the TLS tests need it to make certificates"
+        )
     r = subprocess.run([exe, *args], capture_output=True, text=True, timeout=30)
     if r.returncode != 0:
         raise RuntimeError(f"openssl {args[0]} failed ({r.returncode}): {r.stderr.strip()}")
@@ -44,22 +46,67 @@ def make_ca(directory: Path, name: str = "ca") -> CA:
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     ca = CA(d / f"{name}.pem", d / f"{name}.key")
-    _openssl("req", "-x509", *_EC, "-keyout", str(ca.key), "-out", str(ca.cert), "-days", "2",
-             "-subj", "/CN=adp-test-ca", "-addext", "basicConstraints=critical,CA:TRUE",
-             "-addext", "keyUsage=critical,keyCertSign,cRLSign")
+    _openssl(
+        "req",
+        "-x509",
+        *_EC,
+        "-keyout",
+        str(ca.key),
+        "-out",
+        str(ca.cert),
+        "-days",
+        "2",
+        "-subj",
+        "/CN=adp-test-ca",
+        "-addext",
+        "basicConstraints=critical,CA:TRUE",
+        "-addext",
+        "keyUsage=critical,keyCertSign,cRLSign",
+    )
     return ca
 
 
-def make_cert(directory: Path, name: str, ca: CA, common_name: str | None = None, san: str = SAN) -> Cert:
+def make_cert(
+    directory: Path, name: str, ca: CA, common_name: str | None = None, san: str = SAN
+) -> Cert:
     """``{name}.pem``/``{name}.key`` signed by ``ca``; subject CN ``common_name`` (default ``name``)."""
     d = Path(directory)
     out = Cert(d / f"{name}.pem", d / f"{name}.key")
     csr, ext, serial = d / f"{name}.csr", d / f"{name}.ext", d / f"{name}.srl"
-    ext.write_text("basicConstraints=critical,CA:FALSE\nkeyUsage=critical,digitalSignature\n"
-                   f"extendedKeyUsage=serverAuth,clientAuth\nsubjectAltName={san}\n")
-    _openssl("req", "-new", *_EC, "-keyout", str(out.key), "-out", str(csr), "-subj", f"/CN={common_name or name}")
-    _openssl("x509", "-req", "-in", str(csr), "-CA", str(ca.cert), "-CAkey", str(ca.key), "-CAcreateserial",
-             "-CAserial", str(serial), "-out", str(out.cert), "-days", "2", "-extfile", str(ext))
+    ext.write_text(
+        "basicConstraints=critical,CA:FALSE\nkeyUsage=critical,digitalSignature\n"
+        f"extendedKeyUsage=serverAuth,clientAuth\nsubjectAltName={san}\n"
+    )
+    _openssl(
+        "req",
+        "-new",
+        *_EC,
+        "-keyout",
+        str(out.key),
+        "-out",
+        str(csr),
+        "-subj",
+        f"/CN={common_name or name}",
+    )
+    _openssl(
+        "x509",
+        "-req",
+        "-in",
+        str(csr),
+        "-CA",
+        str(ca.cert),
+        "-CAkey",
+        str(ca.key),
+        "-CAcreateserial",
+        "-CAserial",
+        str(serial),
+        "-out",
+        str(out.cert),
+        "-days",
+        "2",
+        "-extfile",
+        str(ext),
+    )
     for p in (csr, ext, serial):
         p.unlink()
     return out

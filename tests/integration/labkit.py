@@ -22,8 +22,12 @@ NODES = ("controller", "bridge", "sim", "mirror")
 ROBOT = "qbot1"
 LIMITS = "{ v_max = 0.7, w_max = 3.14159, wheel_max = 20.0 }"  # the base's limits in the link tests
 # write_config's options for the link tests (kobuki, ros2, agent, check: the test as controller)
-LINK_TESTS = dict(prefix="kit", bridge="cmd_timeout = 0.5\nstats_rate_hz = 5.0",
-                  sim="mocap_rate_hz = 120.0\ncmd_timeout = 0.5", limits=LIMITS)
+LINK_TESTS = dict(
+    prefix="kit",
+    bridge="cmd_timeout = 0.5\nstats_rate_hz = 5.0",
+    sim="mocap_rate_hz = 120.0\ncmd_timeout = 0.5",
+    limits=LIMITS,
+)
 
 
 def free_ports(n: int, kind: int = socket.SOCK_STREAM) -> list[int]:
@@ -38,8 +42,9 @@ def free_ports(n: int, kind: int = socket.SOCK_STREAM) -> list[int]:
             s.close()
 
 
-def end(p: subprocess.Popen, timeout: float = 10.0, group: bool = False,
-        signalled: bool = False) -> int:
+def end(
+    p: subprocess.Popen, timeout: float = 10.0, group: bool = False, signalled: bool = False
+) -> int:
     """SIGTERM ``p`` (its whole process group if ``group``; not again if ``signalled``: a node
     may not survive a second one while it shuts down) and wait; SIGKILL its process group after
     ``timeout`` s.  Its exit code."""
@@ -89,12 +94,25 @@ def _table(body) -> str:
     return f"{body}\n"
 
 
-def write_config(tmp: Path, extra: str = "", law: str | None = "adp_fxt", robots=("qbot1",),
-                 mirror: str | dict | None = "record", controller: str | dict = "", *,
-                 prefix: str = "e2e", nodes=NODES, endpoints: dict[str, str] | None = None,
-                 zenoh: dict | None = None, bridge: str | dict = "", sim: str | dict = "",
-                 link: str | None = None, x0: str = "", limits: str = "",
-                 name: str = "lab.toml") -> Path:
+def write_config(
+    tmp: Path,
+    extra: str = "",
+    law: str | None = "adp_fxt",
+    robots=("qbot1",),
+    mirror: str | dict | None = "record",
+    controller: str | dict = "",
+    *,
+    prefix: str = "e2e",
+    nodes=NODES,
+    endpoints: dict[str, str] | None = None,
+    zenoh: dict | None = None,
+    bridge: str | dict = "",
+    sim: str | dict = "",
+    link: str | None = None,
+    x0: str = "",
+    limits: str = "",
+    name: str = "lab.toml",
+) -> Path:
     """A lab config ``{tmp}/{name}`` on fresh loopback ports; returns its path.
 
     Zenoh: peers, one TCP endpoint per name in ``nodes`` (or the given ``endpoints``, to share
@@ -114,8 +132,13 @@ def write_config(tmp: Path, extra: str = "", law: str | None = "adp_fxt", robots
     ctl = (f'law = "{law}"\n' if law is not None else "") + _table(controller).strip("\n")
     if isinstance(mirror, str):
         mirror = {"mode": mirror}
-    tables = [("zenoh", z), ("controller", ctl), ("bridge", bridge), ("sim", sim),
-              ("mirror", mirror or "")]
+    tables = [
+        ("zenoh", z),
+        ("controller", ctl),
+        ("bridge", bridge),
+        ("sim", sim),
+        ("mirror", mirror or ""),
+    ]
     text = f'prefix = "{prefix}"\nrun_dir = "{tmp / "runs"}"\n'
     for t, body in tables:
         body = _table(body).strip("\n")
@@ -124,8 +147,12 @@ def write_config(tmp: Path, extra: str = "", law: str | None = "adp_fxt", robots
     text += f"{extra}\n"
     for r, port in zip(robots, udp):
         ln = link if port is None else f'{{ kind = "udp", host = "127.0.0.1", port = {port} }}'
-        text += (f'\n[[robots]]\nid = "{r}"\n' + (f"{x0}\n" if x0 else "")
-                 + (f"link = {ln}\n" if ln else "") + (f"limits = {limits}\n" if limits else ""))
+        text += (
+            f'\n[[robots]]\nid = "{r}"\n'
+            + (f"{x0}\n" if x0 else "")
+            + (f"link = {ln}\n" if ln else "")
+            + (f"limits = {limits}\n" if limits else "")
+        )
     path = tmp / name
     path.write_text(text)
     return path
@@ -142,16 +169,32 @@ class Lab:
     none is given) under the name ``launcher``; stopped on close with SIGTERM to its process group
     (the launcher and the nodes it started), then SIGKILL."""
 
-    def __init__(self, config: Path, run_dir: Path, duration: float, summary: Path | None = None,
-                 nodes: "Nodes | None" = None):
+    def __init__(
+        self,
+        config: Path,
+        run_dir: Path,
+        duration: float,
+        summary: Path | None = None,
+        nodes: Nodes | None = None,
+    ):
         self.run_dir = run_dir
         self.summary_path = summary or run_dir.parent / "summary.json"
         self.nodes = nodes if nodes is not None else Nodes(run_dir, logs=run_dir.parent)
         self._own = nodes is None
         self.proc = self.nodes.spawn(
-            "launcher", "adp_service.cli", "--config", str(config), "--duration", str(duration),
-            "--run-dir", str(run_dir), "--summary-json", str(self.summary_path), group=True,
-            timeout=15.0)
+            "launcher",
+            "adp_service.cli",
+            "--config",
+            str(config),
+            "--duration",
+            str(duration),
+            "--run-dir",
+            str(run_dir),
+            "--summary-json",
+            str(self.summary_path),
+            group=True,
+            timeout=15.0,
+        )
 
     def wait(self, timeout: float) -> int:
         return self.proc.wait(timeout)
@@ -170,8 +213,11 @@ class Lab:
         """The pid of the newest ``node`` process the launcher started (from its event log)."""
         end = time.time() + timeout
         while time.time() < end:
-            pids = [e["text"] for e in self.events() if e["node"] == "launcher" and e["kind"] == "start"
-                    and e.get("node_name") == node]
+            pids = [
+                e["text"]
+                for e in self.events()
+                if e["node"] == "launcher" and e["kind"] == "start" and e.get("node_name") == node
+            ]
             if pids:
                 return int(pids[-1].split("pid ")[1].rstrip(")"))
             time.sleep(0.1)
@@ -192,19 +238,35 @@ def open_peer(connect: list[str], retry_ms: int | None = None):
 
     conn: dict = {"endpoints": list(connect)}
     if retry_ms is not None:
-        conn["retry"] = {"period_init_ms": retry_ms, "period_max_ms": 2 * retry_ms,
-                         "period_increase_factor": 1.5}
-    return zenoh.open(zenoh.Config.from_json5(json.dumps({
-        "mode": "peer", "scouting": {"multicast": {"enabled": False}},
-        "listen": {"endpoints": []}, "connect": conn,
-    })))
+        conn["retry"] = {
+            "period_init_ms": retry_ms,
+            "period_max_ms": 2 * retry_ms,
+            "period_increase_factor": 1.5,
+        }
+    return zenoh.open(
+        zenoh.Config.from_json5(
+            json.dumps(
+                {
+                    "mode": "peer",
+                    "scouting": {"multicast": {"enabled": False}},
+                    "listen": {"endpoints": []},
+                    "connect": conn,
+                }
+            )
+        )
+    )
 
 
 class Watcher:
     """A Zenoh peer in the test process: records poses and states, and can publish anything."""
 
-    def __init__(self, config: Path, prefix: str = "e2e", retry_ms: int | None = None,
-                 connect: list[str] | None = None):
+    def __init__(
+        self,
+        config: Path,
+        prefix: str = "e2e",
+        retry_ms: int | None = None,
+        connect: list[str] | None = None,
+    ):
         import zenoh
 
         self.zenoh = zenoh
@@ -228,7 +290,9 @@ class Watcher:
         """Until this peer is connected to ``node`` (its liveliness token is visible here)."""
         end = time.time() + timeout
         while time.time() < end:
-            replies = list(self.session.liveliness().get(f"{self.prefix}/alive/{node}", timeout=1.0))
+            replies = list(
+                self.session.liveliness().get(f"{self.prefix}/alive/{node}", timeout=1.0)
+            )
             if any(r.ok is not None for r in replies):
                 return
             time.sleep(0.2)
@@ -327,16 +391,20 @@ def events_of(run_dir: Path) -> list[dict]:
     return [json.loads(ln) for ln in p.read_text().splitlines()] if p.exists() else []
 
 
-def first_still(speeds: list[tuple[float, float]], below: float = 0.01, hold: int = 12) -> float | None:
+def first_still(
+    speeds: list[tuple[float, float]], below: float = 0.01, hold: int = 12
+) -> float | None:
     """The first time from which the speed (``Watcher.speed_after``) stays below ``below`` m/s for ``hold`` samples."""
     for i, (t, _) in enumerate(speeds):
-        window = speeds[i:i + hold]
+        window = speeds[i : i + hold]
         if len(window) == hold and all(v < below for _, v in window):
             return t
     return None
 
 
-def speeds(track: list[tuple[float, float, float]], t0: float = 0.0, span: float = 0.05) -> list[tuple[float, float]]:
+def speeds(
+    track: list[tuple[float, float, float]], t0: float = 0.0, span: float = 0.05
+) -> list[tuple[float, float]]:
     """(time, speed m/s) from (capture time, x, y) samples after ``t0``, differentiated over ``span`` s
     (the method of :meth:`Watcher.speed_after`, for one robot's track)."""
     ps = [p for p in track if p[0] >= t0 - 2 * span]
@@ -351,7 +419,9 @@ def speeds(track: list[tuple[float, float, float]], t0: float = 0.0, span: float
     return out
 
 
-def stopped_at(track: list[tuple[float, float, float]], t0: float, tol: float = 0.001, hold: float = 0.2) -> float | None:
+def stopped_at(
+    track: list[tuple[float, float, float]], t0: float, tol: float = 0.001, hold: float = 0.2
+) -> float | None:
     """When the robot came to rest after ``t0``: the capture time of the first pose (after ``t0``) from which every
     pose of the next ``hold`` s stays within ``tol`` m of it; None if it never rests.
 
@@ -359,7 +429,9 @@ def stopped_at(track: list[tuple[float, float, float]], t0: float, tol: float = 
     ps = [p for p in track if p[0] >= t0]
     for i, p in enumerate(ps):
         window = [q for q in ps[i:] if q[0] <= p[0] + hold]
-        if window[-1][0] - p[0] >= 0.9 * hold and all(math.hypot(q[1] - p[1], q[2] - p[2]) < tol for q in window):
+        if window[-1][0] - p[0] >= 0.9 * hold and all(
+            math.hypot(q[1] - p[1], q[2] - p[2]) < tol for q in window
+        ):
             return p[0]
     return None
 
@@ -414,12 +486,12 @@ class Recorder:
             return [(m.capture_time, m.x, m.y) for _, m in self.items if m.capture_time >= t0]
 
 
-def record(watcher: "Watcher", key: str, cls) -> Recorder:
+def record(watcher: Watcher, key: str, cls) -> Recorder:
     """Record every ``cls`` message on ``key`` seen by the watcher's session (see :class:`Recorder`)."""
     return Recorder(watcher.session, key, cls)
 
 
-def query_state(watcher: "Watcher", key: str, timeout: float = 2.0) -> list:
+def query_state(watcher: Watcher, key: str, timeout: float = 2.0) -> list:
     """``get`` the controller's state queryable; the decoded ControllerState replies (errors skipped)."""
     from adp_service.messages import ControllerState, decode_as
 
@@ -441,8 +513,14 @@ def child_env() -> dict:
 def run_module(module: str, *args: str, timeout: float = 30.0, **kw) -> subprocess.CompletedProcess:
     """``python -m module *args`` run to its end (killed after ``timeout`` s), its output as text:
     for a command that exits by itself (an error, a check)."""
-    return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True,
-                          timeout=timeout, env=child_env(), **kw)
+    return subprocess.run(
+        [sys.executable, "-m", module, *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=child_env(),
+        **kw,
+    )
 
 
 class Nodes:
@@ -457,10 +535,15 @@ class Nodes:
     test.
     """
 
-    MODULES = {"controller": ("adp_service.controller",), "bridge": ("robot_bridge",),
-               "sim": ("sim_robot",), "mirror": ("adp_service.mirror",),
-               "mocap": ("adp_service.mocap",), "agent": ("robot_bridge", "agent"),
-               "sim_agent": ("sim_robot.agent",)}
+    MODULES = {
+        "controller": ("adp_service.controller",),
+        "bridge": ("robot_bridge",),
+        "sim": ("sim_robot",),
+        "mirror": ("adp_service.mirror",),
+        "mocap": ("adp_service.mocap",),
+        "agent": ("robot_bridge", "agent"),
+        "sim_agent": ("sim_robot.agent",),
+    }
     ORDER = ("controller", "bridge", "sim", "mirror")
 
     def __init__(self, run_dir: Path, logs: Path | None = None):
@@ -472,7 +555,7 @@ class Nodes:
         self._how: dict[str, tuple[bool, float]] = {}  # name -> (SIGTERM the group, timeout s)
         self._all: list[subprocess.Popen] = []  # every process started, restarted ones too
 
-    def __enter__(self) -> "Nodes":
+    def __enter__(self) -> Nodes:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -485,17 +568,30 @@ class Nodes:
         """``python -m module *args`` as ``name``: see :meth:`popen`."""
         return self.popen(name, [sys.executable, "-m", module, *args], **how)
 
-    def popen(self, name: str, argv: list[str], split: bool = False, group: bool = False,
-              timeout: float = 10.0, cwd: Path | None = None) -> subprocess.Popen:
+    def popen(
+        self,
+        name: str,
+        argv: list[str],
+        split: bool = False,
+        group: bool = False,
+        timeout: float = 10.0,
+        cwd: Path | None = None,
+    ) -> subprocess.Popen:
         """``argv`` as ``name`` (a name started again is the new process).  ``split``: stdout to
         ``{name}.stdout.log``, stderr alone in ``{name}.stderr.log``; ``group``, ``timeout``: how
         :meth:`stop` ends it (SIGTERM to the whole group, SIGKILL after ``timeout`` s)."""
         err = open(self.log(name), "ab")
         out = open(self.log(name, "stdout"), "ab") if split else err
         try:
-            p = subprocess.Popen(argv, stdout=out, stderr=err if split else subprocess.STDOUT,
-                                 stdin=subprocess.DEVNULL, env=child_env(), cwd=cwd,
-                                 start_new_session=True)
+            p = subprocess.Popen(
+                argv,
+                stdout=out,
+                stderr=err if split else subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=child_env(),
+                cwd=cwd,
+                start_new_session=True,
+            )
         finally:
             err.close()
             out.close()
@@ -504,21 +600,38 @@ class Nodes:
         self._all.append(p)
         return p
 
-    def start(self, node: str, config: Path, *extra: str, run_dir: Path | None = None,
-              name: str | None = None, **how) -> subprocess.Popen:
+    def start(
+        self,
+        node: str,
+        config: Path,
+        *extra: str,
+        run_dir: Path | None = None,
+        name: str | None = None,
+        **how,
+    ) -> subprocess.Popen:
         """Lab node ``node`` (a key of :attr:`MODULES`) with ``--config config --run-dir run_dir``
         (the harness's run folder unless given), then ``extra``."""
         module, *sub = self.MODULES[node]
-        return self.spawn(name or node, module, *sub, "--config", str(config), "--run-dir",
-                          str(run_dir or self.run_dir), *extra, **how)
+        return self.spawn(
+            name or node,
+            module,
+            *sub,
+            "--config",
+            str(config),
+            "--run-dir",
+            str(run_dir or self.run_dir),
+            *extra,
+            **how,
+        )
 
     def output(self, name: str, stream: str = "stderr") -> str:
         """What ``name`` wrote so far (stdout and stderr, or one of them if started ``split``)."""
         p = self.log(name, stream)
         return p.read_text(errors="replace") if p.exists() else ""
 
-    def wait_output(self, name: str, text: str, timeout: float = 15.0,
-                    stream: str = "stderr") -> str:
+    def wait_output(
+        self, name: str, text: str, timeout: float = 15.0, stream: str = "stderr"
+    ) -> str:
         """Until ``name`` has written ``text``; fails the test if it exits first or after
         ``timeout`` s.  The output so far."""
         import pytest
@@ -537,8 +650,9 @@ class Nodes:
         """SIGTERM ``name`` (unless ``signalled`` already) and wait; its exit code (after SIGKILL
         if it would not stop)."""
         group, t = self._how[name]
-        return end(self.procs[name], t if timeout is None else timeout, group=group,
-                   signalled=signalled)
+        return end(
+            self.procs[name], t if timeout is None else timeout, group=group, signalled=signalled
+        )
 
     def stop_all(self, names, timeout: float | None = None) -> dict[str, int]:
         """SIGTERM to all of ``names`` at once, then wait for each as :meth:`stop` does; their
@@ -581,8 +695,9 @@ def settle_through_the_bridge(nodes: Nodes, config: Path) -> dict:
     returns the bridge's link stats."""
     run_dir = nodes.run_dir
     nodes.start("bridge", config)
-    wait_for(lambda: any(e["kind"] == "start" for e in events_of(run_dir)), 20,
-             "the bridge's start")
+    wait_for(
+        lambda: any(e["kind"] == "start" for e in events_of(run_dir)), 20, "the bridge's start"
+    )
     stats = run_controller(nodes, config, 15.0)
     assert nodes.stop("bridge") == 0, nodes.output("bridge")
     s = stats["robots"][ROBOT]
@@ -654,9 +769,22 @@ class Driver:
             now = time.time()
             p = self.latest() if self.pose_time else None
             self.seq += 1
-            self.pub.put(encode(WheelCommand(
-                schema=SCHEMA_VERSION, robot=self.robot.id, seq=self.seq, stamp=now, w_left=wl,
-                w_right=wr, v=v, w=w, stop=False, pose_time=p.capture_time if p else 0.0)))
+            self.pub.put(
+                encode(
+                    WheelCommand(
+                        schema=SCHEMA_VERSION,
+                        robot=self.robot.id,
+                        seq=self.seq,
+                        stamp=now,
+                        w_left=wl,
+                        w_right=wr,
+                        v=v,
+                        w=w,
+                        stop=False,
+                        pose_time=p.capture_time if p else 0.0,
+                    )
+                )
+            )
             if now >= first + duration:
                 return first, now
             time.sleep(1.0 / rate)
@@ -678,5 +806,8 @@ class Driver:
         """Capture time of the first pose after ``t_last`` from which the robot never moved
         again."""
         still = self.wait_still()
-        return next(p.capture_time for p in self.poses_between(t_last)
-                    if (p.x, p.y, p.theta) == (still.x, still.y, still.theta))
+        return next(
+            p.capture_time
+            for p in self.poses_between(t_last)
+            if (p.x, p.y, p.theta) == (still.x, still.y, still.theta)
+        )

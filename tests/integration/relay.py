@@ -57,12 +57,19 @@ class DirectionStats:
     duplicated: int = 0
     delivered: int = 0
     max_delay_ms: float = 0.0
-    seqs: set = field(default_factory=set)  # sequence numbers received (commands) or delivered (replies)
+    seqs: set = field(
+        default_factory=set
+    )  # sequence numbers received (commands) or delivered (replies)
 
     def as_dict(self) -> dict:
-        return {"received": self.received, "dropped": self.dropped, "duplicated": self.duplicated,
-                "delivered": self.delivered, "loss": self.dropped / self.received if self.received else 0.0,
-                "max_delay_ms": round(self.max_delay_ms, 3)}
+        return {
+            "received": self.received,
+            "dropped": self.dropped,
+            "duplicated": self.duplicated,
+            "delivered": self.delivered,
+            "loss": self.dropped / self.received if self.received else 0.0,
+            "max_delay_ms": round(self.max_delay_ms, 3),
+        }
 
 
 class Relay:
@@ -86,8 +93,16 @@ class Relay:
         Port to listen on for the bridge (0: any free port; read :attr:`port`).
     """
 
-    def __init__(self, target: int, loss: float = 0.2, jitter: float = 0.05, duplicate: float = 0.1,
-                 seed: int = 0, max_run: float = 120.0, port: int = 0):
+    def __init__(
+        self,
+        target: int,
+        loss: float = 0.2,
+        jitter: float = 0.05,
+        duplicate: float = 0.1,
+        seed: int = 0,
+        max_run: float = 120.0,
+        port: int = 0,
+    ):
         self.target = ("127.0.0.1", int(target))
         self.loss, self.jitter, self.duplicate = float(loss), float(jitter), float(duplicate)
         self.seed = seed
@@ -110,7 +125,7 @@ class Relay:
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name="udp-relay", daemon=True)
 
-    def start(self) -> "Relay":
+    def start(self) -> Relay:
         self._thread.start()
         return self
 
@@ -130,7 +145,9 @@ class Relay:
 
     # the relay thread -------------------------------------------------------
 
-    def _impair(self, stats: DirectionStats, sock: socket.socket, data: bytes, addr, now: float) -> int:
+    def _impair(
+        self, stats: DirectionStats, sock: socket.socket, data: bytes, addr, now: float
+    ) -> int:
         """Decide the fate of one datagram; returns the number of copies scheduled."""
         stats.received += 1
         if self.rng.random() < self.loss:
@@ -205,9 +222,14 @@ class Relay:
             sent = len(self.commands.seqs)
             answered = len(self.commands.seqs & self.replies.seqs)
             return {
-                "seed": self.seed, "loss_setting": self.loss, "jitter_s": self.jitter, "duplicate": self.duplicate,
-                "commands": self.commands.as_dict(), "replies": self.replies.as_dict(),
-                "command_frames": sent, "answered_frames": answered,
+                "seed": self.seed,
+                "loss_setting": self.loss,
+                "jitter_s": self.jitter,
+                "duplicate": self.duplicate,
+                "commands": self.commands.as_dict(),
+                "replies": self.replies.as_dict(),
+                "command_frames": sent,
+                "answered_frames": answered,
                 "expected_loss": 1.0 - answered / sent if sent else 0.0,
                 "independent_loss": 1.0 - (1.0 - self.loss) ** 2,
             }

@@ -22,14 +22,23 @@ from adp_service.config import load_config
 from adp_service.messages import SCHEMA_VERSION, Pose, WheelCommand, encode
 from adp_service.transport import open_session
 from robot_bridge.links.udp.codec import Command, encode_command
+
 from .labkit import LIMITS, ROBOT, Driver, Nodes, rate, run_module, write_config
 
 CMD_TIMEOUT = 0.5
 # write_config's options for this module's lab
-LAB = dict(prefix="itest", x0="x0 = [0.0, 0.0, 0.0]", limits=LIMITS,
-           bridge={"cmd_timeout": CMD_TIMEOUT, "send_rate_hz": 100.0, "keepalive_hz": 20.0,
-                   "stats_rate_hz": 5.0},
-           sim="mocap_rate_hz = 120.0\nphysics_rate_hz = 500.0\ncmd_timeout = 0.5")
+LAB = dict(
+    prefix="itest",
+    x0="x0 = [0.0, 0.0, 0.0]",
+    limits=LIMITS,
+    bridge={
+        "cmd_timeout": CMD_TIMEOUT,
+        "send_rate_hz": 100.0,
+        "keepalive_hz": 20.0,
+        "stats_rate_hz": 5.0,
+    },
+    sim="mocap_rate_hz = 120.0\nphysics_rate_hz = 500.0\ncmd_timeout = 0.5",
+)
 
 
 class Bench(Driver):
@@ -59,11 +68,16 @@ def lab(tmp_path_factory):
             lab = Bench(cfg, session, nodes, config)
             end = time.time() + 15.0
             alive = set()
-            while time.time() < end and not (alive >= {"bridge", "sim"} and lab.latest() and lab.links):
+            while time.time() < end and not (
+                alive >= {"bridge", "sim"} and lab.latest() and lab.links
+            ):
                 for name, p in nodes.procs.items():
                     assert p.poll() is None, f"{name} exited {p.returncode}: {nodes.output(name)}"
-                alive = {str(r.ok.key_expr).rsplit("/", 1)[-1]
-                         for r in session.liveliness().get(lab.keys.all_alive, timeout=1.0) if r.ok}
+                alive = {
+                    str(r.ok.key_expr).rsplit("/", 1)[-1]
+                    for r in session.liveliness().get(lab.keys.all_alive, timeout=1.0)
+                    if r.ok
+                }
                 time.sleep(0.1)
             assert alive >= {"bridge", "sim"}, f"liveliness tokens seen: {alive}"
             assert lab.latest() is not None, "no pose from the sim robot"
@@ -85,7 +99,12 @@ def test_robot_moves_as_commanded(lab):
         seqs = [p.seq for p in lab.poses]
         stats = lab.links[-1]
     assert seqs == sorted(seqs)
-    assert stats.acked > 0 and stats.sent >= stats.acked and stats.loss < 0.05 and stats.rtt_ms_p50 > 0.0
+    assert (
+        stats.acked > 0
+        and stats.sent >= stats.acked
+        and stats.loss < 0.05
+        and stats.rtt_ms_p50 > 0.0
+    )
     assert not lab.bad
 
 
@@ -97,9 +116,13 @@ def test_robot_stops_within_cmd_timeout(lab):
     still = lab.wait_still()
     after = lab.poses_between(t_last)
     # the first pose from which the robot never moved again
-    t_stop = next(p.capture_time for p in after if (p.x, p.y, p.theta) == (still.x, still.y, still.theta))
+    t_stop = next(
+        p.capture_time for p in after if (p.x, p.y, p.theta) == (still.x, still.y, still.theta)
+    )
     assert t_stop - t_last <= CMD_TIMEOUT + 0.1
-    assert t_stop - t_last >= CMD_TIMEOUT - 0.1  # kept alive by keepalives until the bridge's timeout
+    assert (
+        t_stop - t_last >= CMD_TIMEOUT - 0.1
+    )  # kept alive by keepalives until the bridge's timeout
     time.sleep(0.1)
     with lab.lock:
         kinds = [(e.node, e.kind) for e in lab.events[n_events:]]
@@ -133,8 +156,11 @@ def test_robot_stops_itself_when_the_bridge_dies_and_a_new_bridge_is_accepted(la
     finally:
         driver.join()
     still = lab.wait_still()
-    t_stop = next(p.capture_time for p in lab.poses_between(t_kill)
-                  if (p.x, p.y, p.theta) == (still.x, still.y, still.theta))
+    t_stop = next(
+        p.capture_time
+        for p in lab.poses_between(t_kill)
+        if (p.x, p.y, p.theta) == (still.x, still.y, still.theta)
+    )
     assert t_stop - t_kill <= lab.cfg.sim.cmd_timeout + 0.1
 
     lab.nodes.start("bridge", lab.config, timeout=5.0)
@@ -156,20 +182,49 @@ def test_robot_stops_itself_when_the_bridge_dies_and_a_new_bridge_is_accepted(la
 def test_bad_commands_are_rejected_and_fast_ones_clipped(lab):
     before = lab.wait_still()
     now = time.time()
-    good = dict(schema=SCHEMA_VERSION, robot=ROBOT, seq=1, stamp=now, w_left=10.0, w_right=10.0, v=0.35, w=0.0,
-                stop=False, pose_time=0.0)
-    bad = [b"\xc1", encode(WheelCommand(**{**good, "robot": "qbot2"})), encode(WheelCommand(**{**good, "stamp": now - 2})),
-           encode(WheelCommand(**{**good, "w_left": math.nan})), encode(Pose(schema=SCHEMA_VERSION, robot=ROBOT, seq=1,
-                                                                          stamp=now, x=0, y=0, theta=0, capture_time=now))]
+    good = dict(
+        schema=SCHEMA_VERSION,
+        robot=ROBOT,
+        seq=1,
+        stamp=now,
+        w_left=10.0,
+        w_right=10.0,
+        v=0.35,
+        w=0.0,
+        stop=False,
+        pose_time=0.0,
+    )
+    bad = [
+        b"\xc1",
+        encode(WheelCommand(**{**good, "robot": "qbot2"})),
+        encode(WheelCommand(**{**good, "stamp": now - 2})),
+        encode(WheelCommand(**{**good, "w_left": math.nan})),
+        encode(
+            Pose(
+                schema=SCHEMA_VERSION,
+                robot=ROBOT,
+                seq=1,
+                stamp=now,
+                x=0,
+                y=0,
+                theta=0,
+                capture_time=now,
+            )
+        ),
+    ]
     for payload in bad:
         lab.pub.put(payload)
         time.sleep(0.05)
     time.sleep(0.3)
     after = lab.latest()
     assert (after.x, after.y, after.theta) == (before.x, before.y, before.theta)
-    t0, t1 = lab.drive(3.0, 0.0, 0.8)  # far above v_max = 0.7 m/s and wheel_max = 20 rad/s (0.7 m/s)
+    t0, t1 = lab.drive(
+        3.0, 0.0, 0.8
+    )  # far above v_max = 0.7 m/s and wheel_max = 20 rad/s (0.7 m/s)
     mid = lab.poses_between(t0 + 0.3, t1)
-    assert math.hypot(rate(mid, lambda p: p.x), rate(mid, lambda p: p.y)) == pytest.approx(0.7, rel=0.03)
+    assert math.hypot(rate(mid, lambda p: p.x), rate(mid, lambda p: p.y)) == pytest.approx(
+        0.7, rel=0.03
+    )
     lab.wait_still()
     lab.bad_commands = len(bad)
 
@@ -189,7 +244,9 @@ def test_sigterm_stops_both_and_writes_stats(lab):
     assert "replay" not in sim["rejected_by_reason"]
     lat = sim["latency_ms"]
     assert lat["n"] > 50 and 0.0 < lat["p50"] <= lat["p99"] <= lat["max"]
-    assert lat["p50"] < 50.0  # ~5 ms idle: half a mocap period plus transit; the tail depends on machine load
+    assert (
+        lat["p50"] < 50.0
+    )  # ~5 ms idle: half a mocap period plus transit; the tail depends on machine load
     assert set(sim["final_pose"]) == {"x", "y", "theta"} and sim["last_command_time"] is not None
     link_key = f"udp/{lab.robot.link.host}:{lab.robot.link.port}"
     sim_counts = json.loads((lab.run_dir / "sim-stats.json").read_text())["counters"][link_key]
@@ -197,32 +254,54 @@ def test_sigterm_stops_both_and_writes_stats(lab):
 
     bridge = json.loads((lab.run_dir / "bridge-stats.json").read_text())
     link, frames = bridge["robots"][ROBOT]["link"], bridge["robots"][ROBOT]["frames"]
-    assert link["sent"] > 100 and link["acked"] > 100 and link["loss"] < 0.05 and link["rtt_ms_p50"] > 0.0
-    assert frames["commands"] > 20 and frames["stop_transitions"] >= 1 and frames["stop_frames"] >= 3
+    assert (
+        link["sent"] > 100
+        and link["acked"] > 100
+        and link["loss"] < 0.05
+        and link["rtt_ms_p50"] > 0.0
+    )
+    assert (
+        frames["commands"] > 20 and frames["stop_transitions"] >= 1 and frames["stop_frames"] >= 3
+    )
     assert bridge["robots"][ROBOT]["odometry"]["stopped"] is True
     assert bridge["counters"][lab.keys.cmd(ROBOT)]["rejected"] == lab.bad_commands
     if lab.bad_commands:
         assert bridge["counters"][lab.keys.cmd(ROBOT)]["rejected_by_reason"] == {
-            "malformed": 1, "robot": 1, "stale": 1, "invalid": 2}
+            "malformed": 1,
+            "robot": 1,
+            "stale": 1,
+            "invalid": 2,
+        }
         assert frames["clipped"] > 10
     events = [json.loads(line) for line in (lab.run_dir / "events.jsonl").read_text().splitlines()]
-    assert {("bridge", "shutdown"), ("sim", "shutdown"), ("sim", "reject")} <= {(e["node"], e["kind"]) for e in events}
+    assert {("bridge", "shutdown"), ("sim", "shutdown"), ("sim", "reject")} <= {
+        (e["node"], e["kind"]) for e in events
+    }
 
 
 # command-line errors: one line, exit 2 -------------------------------------
+
 
 def run_cli(module: str, *args: str) -> subprocess.CompletedProcess:
     return run_module(module, *args, timeout=20)
 
 
-@pytest.mark.parametrize("module,prog", [("robot_bridge", "robot-bridge"), ("sim_robot", "sim-robot")])
+@pytest.mark.parametrize(
+    "module,prog", [("robot_bridge", "robot-bridge"), ("sim_robot", "sim-robot")]
+)
 def test_missing_config_and_key_exit_2(tmp_path, module, prog):
     r = run_cli(module, "--config", str(tmp_path / "nope.toml"), "--run-dir", str(tmp_path))
-    assert r.returncode == 2 and r.stderr.strip() == f"{prog}: error: config file not found: {tmp_path / 'nope.toml'}"
+    assert (
+        r.returncode == 2
+        and r.stderr.strip() == f"{prog}: error: config file not found: {tmp_path / 'nope.toml'}"
+    )
     config = write_config(tmp_path, **LAB)
     r = run_cli(module, "--config", str(config), "--run-dir", str(tmp_path / "run"))
     assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert r.stderr.count("\n") == 1 and f"{prog}: error: robot {ROBOT}: link key file not found" in r.stderr
+    assert (
+        r.stderr.count("\n") == 1
+        and f"{prog}: error: robot {ROBOT}: link key file not found" in r.stderr
+    )
 
 
 def test_sim_link_port_in_use_exits_2(tmp_path):

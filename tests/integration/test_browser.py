@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from adp_service.viewer import Viewer, chromium_path, rendered
+
 from .labkit import Lab, events_of, free_ports, report, wait_for, write_config
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -47,8 +48,13 @@ def test_live_dashboard_renders_in_headless_chromium_and_the_loop_keeps_its_timi
     config = write_config(tmp_path, mirror={"mode": "live", "grpc_port": grpc, "web_port": web})
     lab = Lab(config, tmp_path / "run", DURATION, nodes=nodes)
     out = nodes.wait_output("launcher", "mirror: web viewer http", timeout=60.0)
-    url = next(w for ln in out.splitlines() if "mirror: web viewer" in ln for w in ln.split()
-               if w.startswith("http://"))
+    url = next(
+        w
+        for ln in out.splitlines()
+        if "mirror: web viewer" in ln
+        for w in ln.split()
+        if w.startswith("http://")
+    )
     t_open = time.time()
     lags = []
     with Viewer(url) as viewer:
@@ -84,12 +90,24 @@ def test_live_dashboard_renders_in_headless_chromium_and_the_loop_keeps_its_timi
     stale = [e for e in events_of(lab.run_dir) if e.get("kind") == "stale_pose"]
     mirror = json.loads((lab.run_dir / "mirror-stats.json").read_text())
     rt = json.loads((lab.run_dir / "controller-realtime.json").read_text())
-    figures = report("browser", settle_s=s["settle_s"], p50_ms=lat["p50"], p99_ms=lat["p99"],
-                     max_ms=lat["max"], dropped=s["dropped"], stale_stops=len(stale),
-                     viewer_load_s=round(t_ready - t_open, 1), viewer_lag_s=lags,
-                     live=mirror["live"], controller_realtime=rt.get("realtime"),
-                     rendered=looks.why, drawn_s=round(t_drawn - t_open, 1),
-                     colored=looks.colored, distinct=looks.distinct, background=looks.background)
+    figures = report(
+        "browser",
+        settle_s=s["settle_s"],
+        p50_ms=lat["p50"],
+        p99_ms=lat["p99"],
+        max_ms=lat["max"],
+        dropped=s["dropped"],
+        stale_stops=len(stale),
+        viewer_load_s=round(t_ready - t_open, 1),
+        viewer_lag_s=lags,
+        live=mirror["live"],
+        controller_realtime=rt.get("realtime"),
+        rendered=looks.why,
+        drawn_s=round(t_drawn - t_open, 1),
+        colored=looks.colored,
+        distinct=looks.distinct,
+        background=looks.background,
+    )
     (ARTIFACTS / "browser-figures.json").write_text(json.dumps(figures, indent=2, default=str))
 
     # the viewer drew the dashboard (the loading page did not), and the run's data in it

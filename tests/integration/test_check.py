@@ -21,8 +21,12 @@ def check(config: Path, *extra: str) -> subprocess.CompletedProcess:
 
 def udp_config(tmp_path: Path, port: int | None = None) -> Path:
     port = port or free_ports(1, socket.SOCK_DGRAM)[0]
-    return write_config(tmp_path, link=f'{{ kind = "udp", host = "127.0.0.1", port = {port} }}',
-                        x0="x0 = [0.0, 0.0, 0.0]", **LINK_TESTS)
+    return write_config(
+        tmp_path,
+        link=f'{{ kind = "udp", host = "127.0.0.1", port = {port} }}',
+        x0="x0 = [0.0, 0.0, 0.0]",
+        **LINK_TESTS,
+    )
 
 
 def keyed_run_dir(tmp_path: Path, name: str = "run") -> Path:
@@ -40,8 +44,11 @@ def test_udp_check_against_the_sim_robot_reports_and_moves_nothing(tmp_path, nod
     r = check(config, "--run-dir", str(run))
     assert r.returncode == 0, r.stdout + r.stderr
     lines = r.stdout.splitlines()
-    assert re.match(rf"{ROBOT}: udp 127\.0\.0\.1:\d+: reachable, 5/5 replies, rtt p50 [\d.]+ ms "
-                    rf"\(max [\d.]+ ms\), auth ok$", lines[0]), lines
+    assert re.match(
+        rf"{ROBOT}: udp 127\.0\.0\.1:\d+: reachable, 5/5 replies, rtt p50 [\d.]+ ms "
+        rf"\(max [\d.]+ ms\), auth ok$",
+        lines[0],
+    ), lines
     assert lines[1].startswith(f"{ROBOT}: odometry x=0.000 m y=0.000 m theta=0.000 rad")
     assert "stopped" in lines[1]
     assert lines[-1] == "check: 1 robot(s) healthy" and r.stderr == ""
@@ -60,7 +67,9 @@ def test_udp_check_on_a_closed_port_is_one_line(tmp_path):
     config = udp_config(tmp_path)
     r = check(config, "--run-dir", str(keyed_run_dir(tmp_path)))
     assert r.returncode == 2 and r.stdout == "", r.stdout
-    assert r.stderr.count("\n") == 1 and r.stderr.endswith("nothing listens there (connection refused)\n"), r.stderr
+    assert r.stderr.count("\n") == 1 and r.stderr.endswith(
+        "nothing listens there (connection refused)\n"
+    ), r.stderr
 
 
 def test_udp_check_without_a_key_is_one_line(tmp_path):
@@ -71,19 +80,37 @@ def test_udp_check_without_a_key_is_one_line(tmp_path):
 
 def test_kobuki_check_over_tcp_reads_feedback_and_sends_only_zero_speed(tmp_path, nodes):
     (port,) = free_ports(1)
-    config = write_config(tmp_path, link=f'{{ kind = "kobuki", tcp = "127.0.0.1:{port}" }}',
-                          x0="x0 = [0.0, 0.0, 0.0]", **LINK_TESTS)
-    nodes.spawn("emulator", "sim_robot.kobuki_emulator", "--tcp", f"127.0.0.1:{port}",
-                "--x0", "0", "0", "0", "--stats", str(tmp_path / "emu.json"))
+    config = write_config(
+        tmp_path,
+        link=f'{{ kind = "kobuki", tcp = "127.0.0.1:{port}" }}',
+        x0="x0 = [0.0, 0.0, 0.0]",
+        **LINK_TESTS,
+    )
+    nodes.spawn(
+        "emulator",
+        "sim_robot.kobuki_emulator",
+        "--tcp",
+        f"127.0.0.1:{port}",
+        "--x0",
+        "0",
+        "0",
+        "0",
+        "--stats",
+        str(tmp_path / "emu.json"),
+    )
     nodes.wait_output("emulator", "listening")
     r = check(config)
     assert r.returncode == 0, r.stdout + r.stderr
     lines = r.stdout.splitlines()
-    assert re.match(rf"{ROBOT}: kobuki tcp 127\.0\.0\.1:{port}: reachable, feedback (4\d|5\d) Hz "
-                    r"\(period p50 (19|20|21)\.\d ms, max [\d.]+ ms\), \d+ lost, 0 refused, "
-                    r"zero speed sent$", lines[0]), lines
-    assert lines[1] == (f"{ROBOT}: battery 16.7 V, charger 0, no bumper, cliff, wheel-drop or "
-                        "overcurrent flag")
+    assert re.match(
+        rf"{ROBOT}: kobuki tcp 127\.0\.0\.1:{port}: reachable, feedback (4\d|5\d) Hz "
+        r"\(period p50 (19|20|21)\.\d ms, max [\d.]+ ms\), \d+ lost, 0 refused, "
+        r"zero speed sent$",
+        lines[0],
+    ), lines
+    assert lines[1] == (
+        f"{ROBOT}: battery 16.7 V, charger 0, no bumper, cliff, wheel-drop or overcurrent flag"
+    )
     assert lines[2].startswith(f"{ROBOT}: encoders ") and lines[-1] == "check: 1 robot(s) healthy"
     assert nodes.stop("emulator") == 0
     emu = json.loads((tmp_path / "emu.json").read_text())
@@ -95,49 +122,76 @@ def test_kobuki_check_on_a_pty_device(tmp_path, nodes):
     nodes.spawn("emulator", "sim_robot.kobuki_emulator", "--pty")
     nodes.wait_output("emulator", "pty /dev/")
     device = nodes.output("emulator").split("pty ", 1)[1].split()[0]
-    config = write_config(tmp_path, link=f'{{ kind = "kobuki", device = "{device}" }}',
-                          **LINK_TESTS)
+    config = write_config(
+        tmp_path, link=f'{{ kind = "kobuki", device = "{device}" }}', **LINK_TESTS
+    )
     r = check(config)
     assert r.returncode == 0, r.stdout + r.stderr
     assert f"{ROBOT}: kobuki serial {device}: reachable" in r.stdout, r.stdout + r.stderr
 
 
-@pytest.mark.parametrize("link,needle", [
-    ('{ kind = "kobuki", tcp = "127.0.0.1:PORT" }', ": cannot open the Kobuki on tcp 127.0.0.1:PORT: Connection refused"),
-    ('{ kind = "kobuki", device = "/dev/nonexistent-kobuki" }',
-     ": cannot open the Kobuki on serial /dev/nonexistent-kobuki: No such file or directory"),
-])
+@pytest.mark.parametrize(
+    "link,needle",
+    [
+        (
+            '{ kind = "kobuki", tcp = "127.0.0.1:PORT" }',
+            ": cannot open the Kobuki on tcp 127.0.0.1:PORT: Connection refused",
+        ),
+        (
+            '{ kind = "kobuki", device = "/dev/nonexistent-kobuki" }',
+            ": cannot open the Kobuki on serial /dev/nonexistent-kobuki: No such file or directory",
+        ),
+    ],
+)
 def test_kobuki_check_faults_are_one_line(tmp_path, link, needle):
     (port,) = free_ports(1)
     r = check(write_config(tmp_path, link=link.replace("PORT", str(port)), **LINK_TESTS))
-    assert r.returncode == 2 and r.stdout == "" and r.stderr == f"{ROBOT}{needle.replace('PORT', str(port))}\n"
+    assert (
+        r.returncode == 2
+        and r.stdout == ""
+        and r.stderr == f"{ROBOT}{needle.replace('PORT', str(port))}\n"
+    )
 
 
 def test_kobuki_check_of_a_silent_port_says_no_feedback(tmp_path):
-    srv = socket.create_server(("127.0.0.1", 0))  # accepts, never speaks: a bridge with the base off
+    srv = socket.create_server(
+        ("127.0.0.1", 0)
+    )  # accepts, never speaks: a bridge with the base off
     try:
         port = srv.getsockname()[1]
         link = f'{{ kind = "kobuki", tcp = "127.0.0.1:{port}" }}'
         r = check(write_config(tmp_path, link=link, **LINK_TESTS), "--time", "0.5")
     finally:
         srv.close()
-    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no feedback in 0.5 s" in r.stderr, r.stderr
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no feedback in 0.5 s" in r.stderr, (
+        r.stderr
+    )
 
 
 def test_ros2_check_needs_a_subscriber_and_reports_odometry(tmp_path, nodes):
-    config = write_config(tmp_path, link='{ kind = "ros2", namespace = "/bot1" }',
-                          x0="x0 = [0.0, 0.0, 0.0]", **LINK_TESTS)
+    config = write_config(
+        tmp_path,
+        link='{ kind = "ros2", namespace = "/bot1" }',
+        x0="x0 = [0.0, 0.0, 0.0]",
+        **LINK_TESTS,
+    )
     r = check(config, "--time", "0.5")
-    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "nothing subscribes to the command key" in r.stderr
-    nodes.spawn("peer", "sim_robot.ros2_peer", "--config", str(config), "--stats",
-                str(tmp_path / "p.json"))
+    assert (
+        r.returncode == 2
+        and r.stderr.count("\n") == 1
+        and "nothing subscribes to the command key" in r.stderr
+    )
+    nodes.spawn(
+        "peer", "sim_robot.ros2_peer", "--config", str(config), "--stats", str(tmp_path / "p.json")
+    )
     nodes.wait_output("peer", "ros2-peer:")
     r = check(config)
     assert r.returncode == 0, r.stdout + r.stderr
     lines = r.stdout.splitlines()
     assert lines[0] == f"{ROBOT}: ros2 bot1/cmd_vel: a subscriber is there (nothing published)"
-    assert re.match(rf"{ROBOT}: odometry on bot1/odom: \d+ samples \((4\d|5\d) Hz\), x=0.000 m",
-                    lines[1]), lines
+    assert re.match(
+        rf"{ROBOT}: odometry on bot1/odom: \d+ samples \((4\d|5\d) Hz\), x=0.000 m", lines[1]
+    ), lines
     assert nodes.stop("peer") == 0
     assert json.loads((tmp_path / "p.json").read_text())["twists"] == 0
 
@@ -154,9 +208,13 @@ def test_ros2_check_against_the_sim_base_on_domain_2_is_healthy(tmp_path, nodes)
     assert lines[0] == (
         f"{ROBOT}: ros2 2/bot1/cmd_vel/geometry_msgs::msg::dds_::Twist_/"
         "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a: "
-        "a subscriber is there (nothing published)")
-    assert re.match(rf"{ROBOT}: odometry on 2/bot1/odom/nav_msgs::msg::dds_::Odometry_/\*: "
-                    r"\d+ samples \((4\d|5\d) Hz\), x=0.000 m", lines[1]), lines
+        "a subscriber is there (nothing published)"
+    )
+    assert re.match(
+        rf"{ROBOT}: odometry on 2/bot1/odom/nav_msgs::msg::dds_::Odometry_/\*: "
+        r"\d+ samples \((4\d|5\d) Hz\), x=0.000 m",
+        lines[1],
+    ), lines
     assert lines[-1] == "check: 1 robot(s) healthy" and r.stderr == ""
     assert nodes.stop("peer") == 0
 
@@ -165,8 +223,10 @@ def test_the_sim_robot_stands_in_for_kobuki_and_ros2_robots(tmp_path, nodes):
     """The sim robot runs the Kobuki emulator for a kobuki robot on link.tcp and the ROS-2-like peer for a
     ros2 robot, each with its mocap feed; check sees both healthy."""
     (kport,) = free_ports(1)
-    two = (f'[[robots]]\nid = "kb"\nlink = {{ kind = "kobuki", tcp = "127.0.0.1:{kport}" }}\n'
-           f'[[robots]]\nid = "r2"\nlink = {{ kind = "ros2", namespace = "/r2" }}\n')
+    two = (
+        f'[[robots]]\nid = "kb"\nlink = {{ kind = "kobuki", tcp = "127.0.0.1:{kport}" }}\n'
+        f'[[robots]]\nid = "r2"\nlink = {{ kind = "ros2", namespace = "/r2" }}\n'
+    )
     config = write_config(tmp_path, prefix="kit", robots=(), name="two.toml", extra=two)
     run = nodes.run_dir
     nodes.start("sim", config)

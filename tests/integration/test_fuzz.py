@@ -66,8 +66,13 @@ from .labkit import (
 ROBOT = "qbot1"
 PREFIX = "e2e"
 EXAMPLES = 200
-FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,
-                suppress_health_check=list(HealthCheck))
+FUZZ = settings(
+    max_examples=EXAMPLES,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=list(HealthCheck),
+)
 MAX_POSE_AGE = 1.0  # controller.max_pose_age, s
 CMD_TIMEOUT = 0.5  # bridge.cmd_timeout: the bridge's max command age, s
 FUZZ_DURATION = 22.0  # s of trajectory in the fuzz lab
@@ -88,11 +93,30 @@ def valid(kind: str, now: float, robot: str = ROBOT):
     if kind == "reference":
         return Reference(**h, t=1.0, x=0.5, y=0.0, theta=1.57, v=0.3, w=0.4)
     if kind == "state":
-        return ControllerState(**h, t=1.0, law="adp_fxt", mode="tracking", z=(0.1, 0.0, 0.0), u=(0.3, 0.1),
-                               W=[0.1] * 6, Jc=1.0, Je=2.0, latency_ms=0.3)
+        return ControllerState(
+            **h,
+            t=1.0,
+            law="adp_fxt",
+            mode="tracking",
+            z=(0.1, 0.0, 0.0),
+            u=(0.3, 0.1),
+            W=[0.1] * 6,
+            Jc=1.0,
+            Je=2.0,
+            latency_ms=0.3,
+        )
     if kind == "link":
-        return LinkStats(**h, sent=10, acked=9, lost=1, rejected=0, loss=0.1, rtt_ms_last=0.2, rtt_ms_p50=0.2,
-                         rtt_ms_p99=0.4)
+        return LinkStats(
+            **h,
+            sent=10,
+            acked=9,
+            lost=1,
+            rejected=0,
+            loss=0.1,
+            rtt_ms_last=0.2,
+            rtt_ms_p50=0.2,
+            rtt_ms_p99=0.4,
+        )
     if kind == "event":
         return Event(**h, node="controller", level="info", kind="start", text="hello")
     raise ValueError(kind)
@@ -101,10 +125,23 @@ def valid(kind: str, now: float, robot: str = ROBOT):
 KINDS = ("pose", "cmd", "reference", "state", "link", "event")
 # Array positions of the float fields (bounded, so NaN, infinities and 1e308 are refused) and of
 # one field of each other type, per message kind (docs/protocol.md).
-FLOATS = {"pose": [4, 5, 6, 7, 8], "cmd": [4, 5, 6, 7, 8, 10], "reference": [4, 5, 6, 7, 8, 9, 10],
-          "state": [4, 5, 11, 12, 13], "link": [4, 9, 10, 11, 12, 13, 14, 15], "event": [4]}
+FLOATS = {
+    "pose": [4, 5, 6, 7, 8],
+    "cmd": [4, 5, 6, 7, 8, 10],
+    "reference": [4, 5, 6, 7, 8, 9, 10],
+    "state": [4, 5, 11, 12, 13],
+    "link": [4, 9, 10, 11, 12, 13, 14, 15],
+    "event": [4],
+}
 NESTED = {"state": [8, 9, 10]}  # z, u, W: one element made bad
-OTHER_FIELDS = {"pose": [2, 3], "cmd": [3, 9], "reference": [3], "state": [6, 7], "link": [5, 6], "event": [5, 6, 7]}
+OTHER_FIELDS = {
+    "pose": [2, 3],
+    "cmd": [3, 9],
+    "reference": [3],
+    "state": [6, 7],
+    "link": [5, 6],
+    "event": [5, 6, 7],
+}
 BAD_FLOATS = [math.nan, math.inf, -math.inf, 1e308, -1e308]
 raw = msgspec.msgpack.encode
 
@@ -123,13 +160,24 @@ def as_list(msg) -> list:
 @st.composite
 def defects(draw, kind: str, robot_key: bool, event_key: bool = False, typed: bool = True):
     """(defect name, payload builder(now) -> bytes, {reader: expected reason or None})."""
-    choices = ["bytes", "truncated", "schema", "schema_range", "robot_invalid", "float", "type", "tag"]
+    choices = [
+        "bytes",
+        "truncated",
+        "schema",
+        "schema_range",
+        "robot_invalid",
+        "float",
+        "type",
+        "tag",
+    ]
     if robot_key:
         choices += ["robot", "wrong_type"]
     if event_key:
         choices += ["wrong_type", "event_node"]
     if typed:
-        choices += ["stale", "future"] + (["capture_past", "capture_reordered"] if kind == "pose" else [])
+        choices += ["stale", "future"] + (
+            ["capture_past", "capture_reordered"] if kind == "pose" else []
+        )
     name = draw(st.sampled_from(choices))
     both = lambda r: {"typed": r, "mirror": r}  # noqa: E731
     if name == "bytes":
@@ -137,18 +185,35 @@ def defects(draw, kind: str, robot_key: bool, event_key: bool = False, typed: bo
         return name, (lambda now: data), both(ANY_BAD)
     if name == "truncated":
         cut = draw(st.floats(0.0, 1.0, exclude_max=True))
-        return name, (lambda now: (b := encode(valid(kind, now)))[: int(cut * len(b))]), both("malformed")
+        return (
+            name,
+            (lambda now: (b := encode(valid(kind, now)))[: int(cut * len(b))]),
+            both("malformed"),
+        )
     if name in ("schema", "schema_range"):
-        s = draw(st.integers(0, 255).filter(lambda x: x != SCHEMA_VERSION) if name == "schema"
-                 else st.one_of(st.integers(-2**63, -1), st.integers(256, 2**63)))
+        s = draw(
+            st.integers(0, 255).filter(lambda x: x != SCHEMA_VERSION)
+            if name == "schema"
+            else st.one_of(st.integers(-(2**63), -1), st.integers(256, 2**63))
+        )
         return name, _set(kind, 1, s), both("schema" if name == "schema" else "invalid")
     if name == "robot":
-        rid = draw(st.from_regex(r"[A-Za-z0-9_-]{1,32}", fullmatch=True).filter(lambda x: x != ROBOT))
+        rid = draw(
+            st.from_regex(r"[A-Za-z0-9_-]{1,32}", fullmatch=True).filter(lambda x: x != ROBOT)
+        )
         return name, _set(kind, 2, rid), both("robot")
     if name == "robot_invalid":
-        rid = draw(st.one_of(st.just(""), st.text(min_size=33, max_size=40, alphabet="ab"),
-                             st.text(min_size=1, max_size=10).filter(lambda x: not all(c.isascii() and (c.isalnum() or c in "_-") for c in x)),
-                             st.integers(-2**63, 2**64 - 1), st.none()))
+        rid = draw(
+            st.one_of(
+                st.just(""),
+                st.text(min_size=33, max_size=40, alphabet="ab"),
+                st.text(min_size=1, max_size=10).filter(
+                    lambda x: not all(c.isascii() and (c.isalnum() or c in "_-") for c in x)
+                ),
+                st.integers(-(2**63), 2**64 - 1),
+                st.none(),
+            )
+        )
         return name, _set(kind, 2, rid), both("invalid")
     if name == "float":
         pos = draw(st.sampled_from(FLOATS[kind] + NESTED.get(kind, [])))
@@ -166,7 +231,13 @@ def defects(draw, kind: str, robot_key: bool, event_key: bool = False, typed: bo
         return name, _set(kind, pos, bad), both("invalid")
     if name == "type":  # a value of another type (an int would do for a float, a str for a str)
         pos = draw(st.sampled_from(FLOATS[kind] + OTHER_FIELDS[kind]))
-        bad = draw(st.sampled_from(["x", None, [1.0], {"a": 1}] if pos in FLOATS[kind] else [None, [1.0], {"a": 1}, 1.5]))
+        bad = draw(
+            st.sampled_from(
+                ["x", None, [1.0], {"a": 1}]
+                if pos in FLOATS[kind]
+                else [None, [1.0], {"a": 1}, 1.5]
+            )
+        )
         return name, _set(kind, pos, bad), both("invalid")
     if name == "tag":
         how = draw(st.sampled_from(["unknown", "missing", "map", "no_tag", "extra"]))
@@ -191,13 +262,19 @@ def defects(draw, kind: str, robot_key: bool, event_key: bool = False, typed: bo
         return name, (lambda now: encode(valid(other, now))), {"typed": "invalid", "mirror": "key"}
     if name == "event_node":
         node = draw(st.sampled_from(["bridge", "sim", "mirror", "x"]))
-        return name, (lambda now: encode(msgspec.structs.replace(valid("event", now), node=node))), {"mirror": "node"}
+        return (
+            name,
+            (lambda now: encode(msgspec.structs.replace(valid("event", now), node=node))),
+            {"mirror": "node"},
+        )
     age = draw(st.floats(10.0, 1e6))
     if name == "stale":
         return name, _set(kind, 4, None, lambda now: now - age), both("stale")
     if name == "future":
         return name, _set(kind, 4, None, lambda now: now + age), both("future")
-    if name == "capture_past":  # stamped now, captured long ago: the capture time gets the stamp's window
+    if (
+        name == "capture_past"
+    ):  # stamped now, captured long ago: the capture time gets the stamp's window
         return name, _set(kind, 8, None, lambda now: now - age), both("stale")
     # capture_reordered: stamped now, captured within the window but before the last pose taken (the
     # sim's poses come every 8 ms): out of order
@@ -222,7 +299,9 @@ class Ledger:
     (``queries``) and which of them ran (``ran``, filled by each as it sends)."""
 
     def __init__(self):
-        self.expected: dict[tuple[str, str], collections.Counter] = collections.defaultdict(collections.Counter)
+        self.expected: dict[tuple[str, str], collections.Counter] = collections.defaultdict(
+            collections.Counter
+        )
         self.accepted: dict[tuple[str, str], int] = collections.Counter()
         self.sent: collections.Counter = collections.Counter()
         self.defects: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
@@ -273,7 +352,9 @@ class Injector:
     def put(self, key: str, payload: bytes) -> None:
         pub = self.pubs.get(key)
         if pub is None:
-            pub = self.pubs[key] = self.w.session.declare_publisher(key, congestion_control=self.block)
+            pub = self.pubs[key] = self.w.session.declare_publisher(
+                key, congestion_control=self.block
+            )
         pub.put(payload)
 
 
@@ -286,7 +367,14 @@ def fuzz_lab(tmp_path_factory):
         for n in ("controller", "bridge", "mirror"):
             w.wait_for_node(n)
         time.sleep(0.5)  # the controller has taken its first poses (the `order` check needs one)
-        yield {"lab": lab, "watcher": w, "inject": Injector(w), "cmds": cmds, "run": run, "t0": time.time()}
+        yield {
+            "lab": lab,
+            "watcher": w,
+            "inject": Injector(w),
+            "cmds": cmds,
+            "run": run,
+            "t0": time.time(),
+        }
         lab.wait(FUZZ_DURATION + 60)
     finally:
         w.close()
@@ -325,7 +413,9 @@ def test_fuzz_wheel_command_key(fuzz_lab, ledger, d):
     name, build, expected = d
     rec = fuzz_lab["cmds"]
     end = time.time() + 1.0
-    while time.time() < end:  # 2 ms after one of the controller's commands left it, 6 ms before the next
+    while (
+        time.time() < end
+    ):  # 2 ms after one of the controller's commands left it, 6 ms before the next
         items = rec.all()
         if items and 0.0 <= time.time() - items[-1][1].stamp < 0.003:
             time.sleep(max(0.0, items[-1][1].stamp + 0.002 - time.time()))
@@ -390,7 +480,10 @@ def test_fuzz_any_key_under_the_prefix(fuzz_lab, ledger, chunk, d):
 
 
 @FUZZ
-@given(chunk=st.one_of(st.just(ROBOT), st.just("*"), st.just("**"), CHUNK), payload=st.one_of(st.none(), st.binary(max_size=64)))
+@given(
+    chunk=st.one_of(st.just(ROBOT), st.just("*"), st.just("**"), CHUNK),
+    payload=st.one_of(st.none(), st.binary(max_size=64)),
+)
 def test_fuzz_state_queryable(fuzz_lab, ledger, chunk, payload):
     """Queries on the controller's state queryable, for any robot, with any payload.
 
@@ -404,10 +497,19 @@ def test_fuzz_state_queryable(fuzz_lab, ledger, chunk, payload):
     got = []
     for r in w.session.get(key, payload=payload, timeout=2.0):
         assert r.ok is not None, r.err.payload.to_bytes()
-        got.append((str(r.ok.key_expr), msgspec.msgpack.Decoder(ControllerState).decode(r.ok.payload.to_bytes())))
+        got.append(
+            (
+                str(r.ok.key_expr),
+                msgspec.msgpack.Decoder(ControllerState).decode(r.ok.payload.to_bytes()),
+            )
+        )
     if chunk in (ROBOT, "*", "**"):
         ledger.queries["served"] += 1
-        assert len(got) == 1 and got[0][0] == f"{PREFIX}/robots/{ROBOT}/state" and got[0][1].robot == ROBOT, got
+        assert (
+            len(got) == 1
+            and got[0][0] == f"{PREFIX}/robots/{ROBOT}/state"
+            and got[0][1].robot == ROBOT
+        ), got
     else:
         ledger.queries["unknown robot"] += 1
         assert got == [], got
@@ -418,8 +520,14 @@ FILLERS = {
     "pose": lambda lab, led: test_fuzz_pose_key(fuzz_lab=lab, ledger=led),
     "cmd": lambda lab, led: test_fuzz_wheel_command_key(fuzz_lab=lab, ledger=led),
     "burst": lambda lab, led: test_fuzz_wheel_command_key_burst(fuzz_lab=lab, ledger=led),
-    **{f"mirror:{kind}": (lambda lab, led, kind=kind: test_fuzz_keys_only_the_mirror_reads(
-        fuzz_lab=lab, ledger=led, kind=kind)) for kind in MIRROR_KEYS},
+    **{
+        f"mirror:{kind}": (
+            lambda lab, led, kind=kind: test_fuzz_keys_only_the_mirror_reads(
+                fuzz_lab=lab, ledger=led, kind=kind
+            )
+        )
+        for kind in MIRROR_KEYS
+    },
     "other keys": lambda lab, led: test_fuzz_any_key_under_the_prefix(fuzz_lab=lab, ledger=led),
     "queries": lambda lab, led: test_fuzz_state_queryable(fuzz_lab=lab, ledger=led),
 }
@@ -445,32 +553,42 @@ def _reject_events(ev, node):
 
 
 def test_every_bad_payload_was_rejected_counted_and_logged_and_the_loop_kept_tracking(
-        fuzz_lab, fuzzed):
+    fuzz_lab, fuzzed
+):
     """The lab ran to the end of its trajectory; compare the stats files with the ledger."""
     lab, run, ledger = fuzz_lab["lab"], fuzz_lab["run"], fuzzed
     assert lab.wait(FUZZ_DURATION + 60) == 0, lab.output()[-3000:]
     s = lab.summary()
-    stats = {"controller": read_json(run / "controller-stats.json")["counters"],
-             "bridge": read_json(run / "bridge-stats.json")["counters"],
-             "mirror": read_json(run / "mirror-stats.json")["keys"]}
+    stats = {
+        "controller": read_json(run / "controller-stats.json")["counters"],
+        "bridge": read_json(run / "bridge-stats.json")["counters"],
+        "mirror": read_json(run / "mirror-stats.json")["keys"],
+    }
     # the mirror counts the first 64 unknown keys on their own and the rest under "(other keys)"
-    other_keys = [k for k in stats["mirror"]
-                  if k.startswith(f"{PREFIX}/fuzz/") or k == "(other keys)"]
+    other_keys = [
+        k for k in stats["mirror"] if k.startswith(f"{PREFIX}/fuzz/") or k == "(other keys)"
+    ]
     assert len(other_keys) <= 65
     mirror_other = collections.Counter()
     for k in other_keys:
         mirror_other.update(stats["mirror"][k]["rejected_by_reason"])
     table = {}
     for (node, key), want in sorted(ledger.expected.items()):
-        got = collections.Counter(mirror_other if key == "(other keys)" else
-                                  stats[node].get(key, {}).get("rejected_by_reason", {}))
+        got = collections.Counter(
+            mirror_other
+            if key == "(other keys)"
+            else stats[node].get(key, {}).get("rejected_by_reason", {})
+        )
         got_grouped = collections.Counter(got)
         got_grouped[ANY_BAD] = got_grouped.pop("malformed", 0) + got_grouped.pop("invalid", 0)
         want_grouped = collections.Counter(want)
         want_grouped[ANY_BAD] += want_grouped.pop("malformed", 0) + want_grouped.pop("invalid", 0)
-        table[f"{node} {key}"] = {"sent_rejectable": sum(want.values()), "expected": dict(want_grouped),
-                                  "counted": dict(got),
-                                  "accepted_by_design": ledger.accepted.get((node, key), 0)}
+        table[f"{node} {key}"] = {
+            "sent_rejectable": sum(want.values()),
+            "expected": dict(want_grouped),
+            "counted": dict(got),
+            "accepted_by_design": ledger.accepted.get((node, key), 0),
+        }
         if node == "bridge":
             # Newest-only intake: it cannot read a command superseded before it looked (see the
             # test below); what it read it rejected for the reason it had.
@@ -481,7 +599,12 @@ def test_every_bad_payload_was_rejected_counted_and_logged_and_the_loop_kept_tra
         else:
             assert +got_grouped == +want_grouped, (node, key, dict(got), dict(want))
             # and random bytes aside, the exact reason too
-            assert got["malformed"] >= want["malformed"] and got["invalid"] >= want["invalid"], (node, key, got, want)
+            assert got["malformed"] >= want["malformed"] and got["invalid"] >= want["invalid"], (
+                node,
+                key,
+                got,
+                want,
+            )
     ev = events_of(run)
     # Logged, and throttled: every node that rejected something on a key says so in the event log, and
     # never with one event per reject: at most its first 20 in detail plus one per reason per second.
@@ -493,16 +616,37 @@ def test_every_bad_payload_was_rejected_counted_and_logged_and_the_loop_kept_tra
             n = by["rejected"]
             if not n:
                 continue
-            m = len([e for e in events if e.get("key") == key or e["text"].startswith(key + ":") or f" on {key}:" in e["text"]])
+            m = len(
+                [
+                    e
+                    for e in events
+                    if e.get("key") == key
+                    or e["text"].startswith(key + ":")
+                    or f" on {key}:" in e["text"]
+                ]
+            )
             t0, t1 = ledger.times.get(key, ledger.times.get("(other keys)"))
             logged[f"{node} {key}"] = (n, m)
             assert m >= 1, (node, key, n)
-            assert m <= 21 + len(by["rejected_by_reason"]) * (t1 - t0 + 2), (node, key, n, m, t1 - t0)
-    report("fuzz_zenoh", examples_per_key=EXAMPLES, sent=dict(ledger.sent),
-           defects={k: dict(v) for k, v in ledger.defects.items()}, readers=table,
-           logged_events=logged, queries=dict(ledger.queries), settle_s=s["settle_s"],
-           final_err=s["robots"][ROBOT]["final_err"],
-           fuzz_span_s=round(span, 2))
+            assert m <= 21 + len(by["rejected_by_reason"]) * (t1 - t0 + 2), (
+                node,
+                key,
+                n,
+                m,
+                t1 - t0,
+            )
+    report(
+        "fuzz_zenoh",
+        examples_per_key=EXAMPLES,
+        sent=dict(ledger.sent),
+        defects={k: dict(v) for k, v in ledger.defects.items()},
+        readers=table,
+        logged_events=logged,
+        queries=dict(ledger.queries),
+        settle_s=s["settle_s"],
+        final_err=s["robots"][ROBOT]["final_err"],
+        fuzz_span_s=round(span, 2),
+    )
     # And the loop kept tracking through all of it.
     assert s["stopped_by"] == "trajectory finished"
     assert s["settle_s"] is not None and s["robots"][ROBOT]["final_err"] < 0.05, s["robots"][ROBOT]
@@ -516,8 +660,12 @@ def test_state_queries_for_unknown_robots_leave_no_errors_behind(fuzz_lab, fuzze
     assert fuzz_lab["lab"].proc.poll() is not None
     err = (fuzz_lab["run"] / "controller.stderr.log").read_text(errors="replace")
     tracebacks = err.count("Traceback")
-    report("fuzz_queryable", queries=dict(fuzzed.queries), controller_stderr_tracebacks=tracebacks,
-           sample=[ln for ln in err.splitlines() if "Error" in ln][:1])
+    report(
+        "fuzz_queryable",
+        queries=dict(fuzzed.queries),
+        controller_stderr_tracebacks=tracebacks,
+        sample=[ln for ln in err.splitlines() if "Error" in ln][:1],
+    )
     assert fuzzed.queries["unknown robot"] > 0
     assert tracebacks == 0, err[-1500:]
 
@@ -533,8 +681,13 @@ def test_the_bridge_accounts_for_every_command_it_did_not_forward(fuzz_lab, fuzz
     assert fuzz_lab["lab"].proc.poll() is not None
     c = read_json(fuzz_lab["run"] / "bridge-stats.json")["counters"].get(_cmd_key(), {})
     sent = fuzzed.sent[_cmd_key()]
-    report("fuzz_bridge_accounting", sent=sent, burst=fuzzed.burst, rejected=c.get("rejected"),
-           dropped=c.get("dropped"))
+    report(
+        "fuzz_bridge_accounting",
+        sent=sent,
+        burst=fuzzed.burst,
+        rejected=c.get("rejected"),
+        dropped=c.get("dropped"),
+    )
     assert c.get("rejected", 0) <= sent <= c.get("rejected", 0) + c.get("dropped", 0), (sent, c)
 
 
@@ -560,8 +713,14 @@ def test_a_pose_captured_in_the_future_is_rejected_and_tracking_goes_on(tmp_path
         time.sleep(2.0)
         now = time.time()
         t_before = states.all()[-1][1].t
-        Injector(w).put(_pose_key(), encode(msgspec.structs.replace(valid("pose", now), capture_time=now + 3600.0,
-                                                                     x=0.5, y=0.0, theta=1.57)))
+        Injector(w).put(
+            _pose_key(),
+            encode(
+                msgspec.structs.replace(
+                    valid("pose", now), capture_time=now + 3600.0, x=0.5, y=0.0, theta=1.57
+                )
+            ),
+        )
         t_attack = time.time()
         time.sleep(1.5)
         after = states.since(t_attack + 0.2)
@@ -572,15 +731,25 @@ def test_a_pose_captured_in_the_future_is_rejected_and_tracking_goes_on(tmp_path
         lab.close()
     s = lab.summary()
     ctl = read_json(run / "controller-stats.json")
-    track = [p for p in poses.track(t_attack) if p[0] < t_attack + 60.0]  # not the injected pose itself
+    track = [
+        p for p in poses.track(t_attack) if p[0] < t_attack + 60.0
+    ]  # not the injected pose itself
     still = stopped_at(track, t_attack)
     by_reason = ctl["counters"][_pose_key()]["rejected_by_reason"]
-    report("capture_time_attack", t_traj_before=t_before, states_after=[(round(m.t, 3), m.mode) for _, m in after[:3]],
-           lab_ended_after_attack_s=round(t_end - t_attack, 2), t_end=ctl["robots"][ROBOT].get("t_end"),
-           rejected_by_reason=by_reason, robot_stopped_after_attack_s=None if still is None else round(still - t_attack, 3),
-           stopped_by=s["stopped_by"])
+    report(
+        "capture_time_attack",
+        t_traj_before=t_before,
+        states_after=[(round(m.t, 3), m.mode) for _, m in after[:3]],
+        lab_ended_after_attack_s=round(t_end - t_attack, 2),
+        t_end=ctl["robots"][ROBOT].get("t_end"),
+        rejected_by_reason=by_reason,
+        robot_stopped_after_attack_s=None if still is None else round(still - t_attack, 3),
+        stopped_by=s["stopped_by"],
+    )
     assert rc == 0
-    assert ctl["robots"][ROBOT]["t_end"] > ATTACK_DURATION - 0.5, ctl["robots"][ROBOT]  # ran to the end
+    assert ctl["robots"][ROBOT]["t_end"] > ATTACK_DURATION - 0.5, ctl["robots"][
+        ROBOT
+    ]  # ran to the end
     assert sum(by_reason.values()) == 1, by_reason  # the forged pose, and no real pose after it
     assert after and all(m.mode == "tracking" and m.t < t_before + 5.0 for _, m in after), after[:3]
     assert s["settle_s"] is not None
@@ -593,9 +762,21 @@ _CMD = struct.Struct("!4sBBH32sQdddd")
 MOVE = (10.0, 10.0)  # wheel speeds of the forged frames, rad/s: 0.35 m/s straight ahead
 
 
-def frame(key: bytes, seq: int, send_time: float, wl: float = MOVE[0], wr: float = MOVE[1], flags: int = 0,
-          robot: str = ROBOT, magic: bytes = b"ADPC", version: int = 1, pose_time: float = 0.0) -> bytes:
-    body = _CMD.pack(magic, version, flags, 0, robot.encode().ljust(32, b"\0"), seq, send_time, pose_time, wl, wr)
+def frame(
+    key: bytes,
+    seq: int,
+    send_time: float,
+    wl: float = MOVE[0],
+    wr: float = MOVE[1],
+    flags: int = 0,
+    robot: str = ROBOT,
+    magic: bytes = b"ADPC",
+    version: int = 1,
+    pose_time: float = 0.0,
+) -> bytes:
+    body = _CMD.pack(
+        magic, version, flags, 0, robot.encode().ljust(32, b"\0"), seq, send_time, pose_time, wl, wr
+    )
     return body + hmac.new(key, body, hashlib.sha256).digest()
 
 
@@ -613,12 +794,33 @@ def garbage_reason(b: bytes) -> str:
 @st.composite
 def forged(draw, key: bytes, s0: int):
     """(defect, frame builder(now) -> bytes, expected reason); s0 is the last sequence number accepted."""
-    name = draw(st.sampled_from(["garbage", "truncated", "long", "unsigned", "tampered", "wrong_robot",
-                                 "non_finite", "replay_exact", "replay_old", "stale_time"]))
-    newer = s0 + draw(st.integers(1, 10**9))  # above the last accepted: only its other defect can refuse it
+    name = draw(
+        st.sampled_from(
+            [
+                "garbage",
+                "truncated",
+                "long",
+                "unsigned",
+                "tampered",
+                "wrong_robot",
+                "non_finite",
+                "replay_exact",
+                "replay_old",
+                "stale_time",
+            ]
+        )
+    )
+    newer = s0 + draw(
+        st.integers(1, 10**9)
+    )  # above the last accepted: only its other defect can refuse it
     if name == "garbage":
-        b = draw(st.one_of(st.binary(max_size=200), st.binary(min_size=112, max_size=112),
-                           st.binary(max_size=120).map(lambda x: b"ADPC\x01" + x)))
+        b = draw(
+            st.one_of(
+                st.binary(max_size=200),
+                st.binary(min_size=112, max_size=112),
+                st.binary(max_size=120).map(lambda x: b"ADPC\x01" + x),
+            )
+        )
         return name, (lambda now: b), garbage_reason(b)
     if name == "truncated":
         k = draw(st.integers(0, 111))
@@ -646,7 +848,9 @@ def forged(draw, key: bytes, s0: int):
 
         return name, build, "bad_magic" if i < 4 else "bad_version" if i == 4 else "bad_tag"
     if name == "wrong_robot":
-        rid = draw(st.from_regex(r"[A-Za-z0-9_-]{1,32}", fullmatch=True).filter(lambda r: r != ROBOT))
+        rid = draw(
+            st.from_regex(r"[A-Za-z0-9_-]{1,32}", fullmatch=True).filter(lambda r: r != ROBOT)
+        )
         return name, (lambda now: frame(key, newer, now, robot=rid)), "wrong_robot"
     if name == "non_finite":
         field = draw(st.sampled_from(["send_time", "pose_time", "wl", "wr"]))
@@ -698,8 +902,17 @@ def robot_alone(tmp_path_factory):
         first = frame(key, s0, time.time(), 0.0, 0.0, flags=0x01)  # a stop: accepted, moves nothing
         sock.sendto(first, addr)
         time.sleep(0.2)
-        yield {"nodes": nodes, "poses": poses, "sock": sock, "addr": addr, "key": key, "s0": s0, "first": first,
-               "run": run, "t0": time.time()}
+        yield {
+            "nodes": nodes,
+            "poses": poses,
+            "sock": sock,
+            "addr": addr,
+            "key": key,
+            "s0": s0,
+            "first": first,
+            "run": run,
+            "t0": time.time(),
+        }
     finally:
         sock.close()
         w.close()
@@ -748,13 +961,24 @@ def test_no_forged_frame_moved_the_robot_and_each_was_counted_by_reason(robot_al
     assert o["nodes"].stop("sim") == 0
     sim = read_json(o["run"] / "sim-stats.json")
     r = sim["robots"][ROBOT]
-    report("fuzz_udp", frames=sum(UDP["sent"].values()), defects=dict(UDP["defects"]), expected=dict(UDP["sent"]),
-           counted=r["rejected_by_reason"], accepted=r["frames_accepted"], drift_during_fuzz_m=drift,
-           poses_during_fuzz=len(still), control_moved_m=round(gone, 4))
+    report(
+        "fuzz_udp",
+        frames=sum(UDP["sent"].values()),
+        defects=dict(UDP["defects"]),
+        expected=dict(UDP["sent"]),
+        counted=r["rejected_by_reason"],
+        accepted=r["frames_accepted"],
+        drift_during_fuzz_m=drift,
+        poses_during_fuzz=len(still),
+        control_moved_m=round(gone, 4),
+    )
     assert len(still) > 100 and drift == 0.0, drift
     assert gone > 0.05, gone
     assert r["frames_accepted"] == 3  # the first stop, the control and its stop
-    assert r["rejected_by_reason"] == dict(UDP["sent"]), (r["rejected_by_reason"], dict(UDP["sent"]))
+    assert r["rejected_by_reason"] == dict(UDP["sent"]), (
+        r["rejected_by_reason"],
+        dict(UDP["sent"]),
+    )
     assert sim["counters"][f"udp/127.0.0.1:{o['addr'][1]}"]["rejected"] == sum(UDP["sent"].values())
 
 
@@ -762,13 +986,20 @@ def test_no_forged_frame_moved_the_robot_and_each_was_counted_by_reason(robot_al
 
 BAD_CONFIGS = {  # case: what the file gets, and what the one line must name
     "bad_toml": ("append", "[bridge\ncmd_timeout = 0.5\n", "not valid TOML"),
-    "wrong_type": ("append", "[bridge]\ncmd_timeout = \"fast\"\n", "$.bridge.cmd_timeout"),
+    "wrong_type": ("append", '[bridge]\ncmd_timeout = "fast"\n', "$.bridge.cmd_timeout"),
     "unknown_field": ("append", "[bridge]\ncmd_timout = 0.5\n", "cmd_timout"),
     "out_of_range": ("append", "[sim]\ndropout = 1.5\n", "$.sim.dropout"),
     "wrong_enum": ("mirror", "loud", "$.mirror.mode"),
-    "missing_trajectory_file": ("controller", 'trajectory = "csv"\ntrajectory_file = "/nonexistent/ref.csv"',
-                                "/nonexistent/ref.csv"),
-    "missing_zenoh_config_file": ("zenoh", 'config_file = "/nonexistent/zenoh.json5"', "/nonexistent/zenoh.json5"),
+    "missing_trajectory_file": (
+        "controller",
+        'trajectory = "csv"\ntrajectory_file = "/nonexistent/ref.csv"',
+        "/nonexistent/ref.csv",
+    ),
+    "missing_zenoh_config_file": (
+        "zenoh",
+        'config_file = "/nonexistent/zenoh.json5"',
+        "/nonexistent/zenoh.json5",
+    ),
     "missing_key_file": ("key", "/nonexistent/qbot1.key", "link key file not found"),
     "short_key_file": ("key", "short.key", "need at least 16"),
     "missing_config": ("none", None, "config file not found"),
@@ -805,8 +1036,18 @@ def bad_config_runs(tmp_path_factory):
         for case in BAD_CONFIGS:
             tmp = tmp_path_factory.mktemp(f"cfg-{case}")
             path = _bad_config(tmp, case)
-            nodes.spawn(case, "adp_service.cli", "--config", str(path), "--duration", "5",
-                        "--run-dir", str(tmp / "run"), split=True, cwd=tmp)
+            nodes.spawn(
+                case,
+                "adp_service.cli",
+                "--config",
+                str(path),
+                "--duration",
+                "5",
+                "--run-dir",
+                str(tmp / "run"),
+                split=True,
+                cwd=tmp,
+            )
         out = {}
         for case in BAD_CONFIGS:
             rc = nodes.procs[case].wait(timeout=90)

@@ -17,8 +17,13 @@ def test_no_test_module_imports_another():
     borrowed = {}
     for path in sorted(HERE.glob("test_*.py")):
         for node in ast.walk(ast.parse(path.read_text())):
-            names = ([node.module or ""] if isinstance(node, ast.ImportFrom)
-                     else [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+            names = (
+                [node.module or ""]
+                if isinstance(node, ast.ImportFrom)
+                else [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else []
+            )
             if any(n.split(".")[-1].startswith("test_") for n in names):
                 borrowed.setdefault(path.name, []).extend(names)
     assert borrowed == {}, f"take helpers from labkit.py: {borrowed}"
@@ -37,9 +42,17 @@ def test_write_config_options_load(tmp_path):
     assert cfg.robots[0].link.tcp == "127.0.0.1:9" and cfg.robots[0].x0 == (1.0, 0.0, 0.0)
     assert LIMITS.startswith("{ v_max = 0.7") and cfg.robots[0].limits.v_max == 0.7
     eps = dict(cfg.zenoh.endpoints)
-    path = write_config(tmp_path, prefix="truth", law=None, link="", endpoints=eps, name="t.toml",
-                        zenoh={"mode": "client", "connect": ["tcp/127.0.0.1:7447"]},
-                        mirror={"mode": "off", "bind": "127.0.0.1"}, sim={"enabled": False})
+    path = write_config(
+        tmp_path,
+        prefix="truth",
+        law=None,
+        link="",
+        endpoints=eps,
+        name="t.toml",
+        zenoh={"mode": "client", "connect": ["tcp/127.0.0.1:7447"]},
+        mirror={"mode": "off", "bind": "127.0.0.1"},
+        sim={"enabled": False},
+    )
     cfg = load_config(path)
     assert cfg.zenoh.endpoints == eps and cfg.zenoh.mode == "client"
     assert list(cfg.zenoh.connect) == ["tcp/127.0.0.1:7447"]

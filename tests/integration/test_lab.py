@@ -18,7 +18,6 @@ from adp_service.messages import SCHEMA_VERSION, Pose, encode
 from .labkit import Lab, Watcher, run_module, stopped_at, write_config
 
 
-
 @pytest.fixture
 def lab_dir(tmp_path):
     (tmp_path / "run").mkdir()
@@ -26,7 +25,16 @@ def lab_dir(tmp_path):
 
 
 def bad_payloads(now: float):
-    good = Pose(schema=SCHEMA_VERSION, robot="qbot1", seq=1, stamp=now, x=0.0, y=0.0, theta=0.0, capture_time=now)
+    good = Pose(
+        schema=SCHEMA_VERSION,
+        robot="qbot1",
+        seq=1,
+        stamp=now,
+        x=0.0,
+        y=0.0,
+        theta=0.0,
+        capture_time=now,
+    )
     raw = msgspec.msgpack.encode
     return [
         b"\x00\xff garbage",
@@ -34,8 +42,8 @@ def bad_payloads(now: float):
         raw(["pose", 1, "qbot1", 7, now, math.nan, 0.0, 0.0, now]),
         raw(["pose", 1, "qbot1", 8, now, 0.0, math.inf, 0.0, now]),
         raw(["pose", 1, "qbot1", 9, now, 1e308, 0.0, 0.0, now]),
-        raw(["pose", 2, "qbot1", 10, now, 0.0, 0.0, 0.0, now]),          # wrong schema
-        raw(["pose", 1, "intruder", 11, now, 0.0, 0.0, 0.0, now]),       # wrong robot id for the key
+        raw(["pose", 2, "qbot1", 10, now, 0.0, 0.0, 0.0, now]),  # wrong schema
+        raw(["pose", 1, "intruder", 11, now, 0.0, 0.0, 0.0, now]),  # wrong robot id for the key
         raw(["pose", 1, "qbot1", 12, now - 3600, 0.0, 0.0, 0.0, now - 3600]),  # an hour old
         raw(["pose", 1, "qbot1", 13, now + 3600, 0.0, 0.0, 0.0, now + 3600]),  # an hour ahead
     ]
@@ -117,7 +125,7 @@ def test_controller_sigkill_stops_the_robot_within_cmd_timeout(lab_dir):
         stopped = stopped_at(track, t_kill)  # rest to within 1 mm, to one mocap period
         assert stopped is not None, track[-20:]
         # bridge cmd_timeout is 0.5 s; the robot must be still within 0.6 s of the kill
-        assert stopped - t_kill < 0.5 + 0.1, (stopped - t_kill)
+        assert stopped - t_kill < 0.5 + 0.1, stopped - t_kill
         # The launcher restarts the controller, which drives again.
         lab.pid_of("controller")
         deadline = time.time() + 10

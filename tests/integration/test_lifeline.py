@@ -71,15 +71,21 @@ def test_sigkill_to_the_launcher_stops_every_node_and_robot(tmp_path):
         wheels_zeroed = at("sim", "shutdown")
         stop_frames = at("bridge", "shutdown")
         controller_stop = at("controller", "stop")
-        report("launcher_sigkill", last_node_gone_s=round(last, 3),
-               gone_s={n: round(v, 3) for n, v in gone.items()},
-               sim_wheels_zeroed_s=round(wheels_zeroed, 3),
-               bridge_stop_frames_s=round(stop_frames, 3), controller_stop_s=round(controller_stop, 3))
+        report(
+            "launcher_sigkill",
+            last_node_gone_s=round(last, 3),
+            gone_s={n: round(v, 3) for n, v in gone.items()},
+            sim_wheels_zeroed_s=round(wheels_zeroed, 3),
+            bridge_stop_frames_s=round(stop_frames, 3),
+            controller_stop_s=round(controller_stop, 3),
+        )
         assert last <= 1.0, gone
         assert wheels_zeroed <= 1.0 and stop_frames <= 1.0 and controller_stop <= 1.0
         for n in ("sim", "bridge", "mirror"):  # each says why it stopped
-            assert any(e["node"] == n and e["kind"] == "stopping"
-                       and e.get("why") == "launcher gone" for e in after), n
+            assert any(
+                e["node"] == n and e["kind"] == "stopping" and e.get("why") == "launcher gone"
+                for e in after
+            ), n
         for n in NODES:  # nothing recorded is lost
             stats = json.loads((lab.run_dir / f"{n}-stats.json").read_text())
             assert stats, n

@@ -29,6 +29,7 @@ from adp_service.config import load_config
 from adp_service.keys import Keys
 from adp_service.mirror import check_key
 from adp_service.transport import open_session
+
 from .labkit import NODES, Nodes, child_env, free_ports, write_config
 
 rerun_chunk = pytest.importorskip("rerun.chunk")
@@ -45,10 +46,20 @@ EXIT_TIMEOUT = 30.0
 def mirror_config(tmp_path: Path, mode: str = "record") -> Path:
     """The lab config for the mirror alone: its gRPC and web ports free too."""
     zp = free_ports(6)
-    return write_config(tmp_path, prefix="adp", law=None, link="",
-                        endpoints={n: f"tcp/127.0.0.1:{p}" for n, p in zip(NODES, zp)},
-                        mirror={"mode": mode, "path": "recording.rrd", "bind": "127.0.0.1",
-                                "grpc_port": zp[4], "web_port": zp[5]})
+    return write_config(
+        tmp_path,
+        prefix="adp",
+        law=None,
+        link="",
+        endpoints={n: f"tcp/127.0.0.1:{p}" for n, p in zip(NODES, zp)},
+        mirror={
+            "mode": mode,
+            "path": "recording.rrd",
+            "bind": "127.0.0.1",
+            "grpc_port": zp[4],
+            "web_port": zp[5],
+        },
+    )
 
 
 def rerun_cli() -> str:
@@ -123,25 +134,63 @@ def publisher(session, key: str):
 
 def pose(i: int, t0: float, x: float | None = None) -> m.Pose:
     st = t0 + 0.01 * i
-    return m.Pose(schema=1, robot=ROBOT, seq=i, stamp=st, x=math.cos(0.1 * i) if x is None else x,
-                  y=math.sin(0.1 * i), theta=0.1 * i, capture_time=st - 0.002)
+    return m.Pose(
+        schema=1,
+        robot=ROBOT,
+        seq=i,
+        stamp=st,
+        x=math.cos(0.1 * i) if x is None else x,
+        y=math.sin(0.1 * i),
+        theta=0.1 * i,
+        capture_time=st - 0.002,
+    )
 
 
 def state(i: int, t0: float) -> m.ControllerState:
-    return m.ControllerState(schema=1, robot=ROBOT, seq=i, stamp=t0 + 0.02 * i, t=0.02 * i, law="adp_fxt",
-                             mode="tracking", z=(0.1 * i, -0.2, 0.3), u=(0.2, 0.1),
-                             W=[1.0 + i, 2.0, 3.0, 4.0, 5.0, 6.0 - i], Jc=0.5 * i, Je=0.25 * i, latency_ms=0.4)
+    return m.ControllerState(
+        schema=1,
+        robot=ROBOT,
+        seq=i,
+        stamp=t0 + 0.02 * i,
+        t=0.02 * i,
+        law="adp_fxt",
+        mode="tracking",
+        z=(0.1 * i, -0.2, 0.3),
+        u=(0.2, 0.1),
+        W=[1.0 + i, 2.0, 3.0, 4.0, 5.0, 6.0 - i],
+        Jc=0.5 * i,
+        Je=0.25 * i,
+        latency_ms=0.4,
+    )
 
 
 def cmd(i: int, t0: float) -> m.WheelCommand:
     st = t0 + 0.01 * i
-    return m.WheelCommand(schema=1, robot=ROBOT, seq=i, stamp=st, w_left=1.0 + i, w_right=2.0, v=0.3, w=0.1 * i,
-                          stop=False, pose_time=st - 0.005 if i % 2 == 0 else 0.0)
+    return m.WheelCommand(
+        schema=1,
+        robot=ROBOT,
+        seq=i,
+        stamp=st,
+        w_left=1.0 + i,
+        w_right=2.0,
+        v=0.3,
+        w=0.1 * i,
+        stop=False,
+        pose_time=st - 0.005 if i % 2 == 0 else 0.0,
+    )
 
 
 def event(i: int, t0: float) -> m.Event:
-    return m.Event(schema=1, robot=ROBOT, seq=i, stamp=t0 + 0.1 * i, node="controller", level="info",
-                   kind="test", text=f"event {i}")
+    return m.Event(
+        schema=1,
+        robot=ROBOT,
+        seq=i,
+        stamp=t0 + 0.1 * i,
+        node="controller",
+        level="info",
+        kind="test",
+        text=f"event {i}",
+    )
 
 
 class RejectWatch:
@@ -174,8 +223,15 @@ def texts(path: Path, entity: str) -> list[tuple[str, str]]:
     for ch in rerun_chunk.RrdReader(path).stream():
         if ch.entity_path == entity and not ch.is_static:
             rb = ch.to_record_batch()
-            lv = rb.column("TextLog:level").to_pylist() if "TextLog:level" in rb.schema.names else [None] * rb.num_rows
-            out += [(t[0], lvl[0] if lvl else None) for t, lvl in zip(rb.column("TextLog:text").to_pylist(), lv)]
+            lv = (
+                rb.column("TextLog:level").to_pylist()
+                if "TextLog:level" in rb.schema.names
+                else [None] * rb.num_rows
+            )
+            out += [
+                (t[0], lvl[0] if lvl else None)
+                for t, lvl in zip(rb.column("TextLog:text").to_pylist(), lv)
+            ]
     return out
 
 
@@ -185,15 +241,24 @@ def columns(path: Path, entity: str, names: list[str]) -> list[tuple]:
     for ch in rerun_chunk.RrdReader(path).stream():
         if ch.entity_path == entity and not ch.is_static:
             rb = ch.to_record_batch()
-            cols = [rb.column(n).cast("int64").to_pylist() if n in ch.timeline_names else rb.column(n).to_pylist()
-                    for n in ["stamp", *names]]
+            cols = [
+                rb.column(n).cast("int64").to_pylist()
+                if n in ch.timeline_names
+                else rb.column(n).to_pylist()
+                for n in ["stamp", *names]
+            ]
             rows += list(zip(*cols))
     return [r[1:] for r in sorted(rows)]
 
 
 def verify(path: Path) -> None:
-    r = subprocess.run([rerun_cli(), "rrd", "verify", str(path)], capture_output=True, text=True,
-                       env=child_env(), timeout=60)
+    r = subprocess.run(
+        [rerun_cli(), "rrd", "verify", str(path)],
+        capture_output=True,
+        text=True,
+        env=child_env(),
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
 
 
@@ -202,8 +267,15 @@ GARBAGE = [b"\xc1", b"hello world", m.encode(["pose", 1, ROBOT])]
 
 def publish_known(session, keys: Keys, t0: float, counts: dict[str, int]) -> None:
     """Publish counts['pose'] poses etc., then garbage, a NaN pose and a command on the pose key."""
-    pubs = {k: publisher(session, key) for k, key in (("pose", keys.pose(ROBOT)), ("state", keys.state(ROBOT)),
-                                                       ("cmd", keys.cmd(ROBOT)), ("event", keys.event("controller")))}
+    pubs = {
+        k: publisher(session, key)
+        for k, key in (
+            ("pose", keys.pose(ROBOT)),
+            ("state", keys.state(ROBOT)),
+            ("cmd", keys.cmd(ROBOT)),
+            ("event", keys.event("controller")),
+        )
+    }
     make = {"pose": pose, "state": state, "cmd": cmd, "event": event}
     try:
         for kind, n in counts.items():
@@ -226,8 +298,12 @@ def test_check_key_accepts_and_rejects():
     check_key(keys, keys.pose(ROBOT), pose(0, t0))
     check_key(keys, keys.event("controller"), event(0, t0))
     check_key(keys, "adp/somewhere/else", pose(0, t0))
-    for key, msg, reason in [(keys.pose(ROBOT), cmd(0, t0), "key"), (keys.pose("other"), pose(0, t0), "robot"),
-                             (keys.event("bridge"), event(0, t0), "node"), (keys.event("bridge"), pose(0, t0), "key")]:
+    for key, msg, reason in [
+        (keys.pose(ROBOT), cmd(0, t0), "key"),
+        (keys.pose("other"), pose(0, t0), "robot"),
+        (keys.event("bridge"), event(0, t0), "node"),
+        (keys.event("bridge"), pose(0, t0), "key"),
+    ]:
         with pytest.raises(m.MessageRejected) as e:
             check_key(keys, key, msg)
         assert e.value.reason == reason
@@ -266,11 +342,18 @@ def test_record_mode_logs_every_message_on_its_own_clock(tmp_path, spawn):
     rows = read_rows(rrd)
     w, p = "/world/qbot1", "/plots/qbot1"
     expected = {
-        f"{w}/robot": 60, f"{w}/trail": 60, f"{w}/heading": 60,
+        f"{w}/robot": 60,
+        f"{w}/trail": 60,
+        f"{w}/heading": 60,
         **{f"{p}/error/{n}": 25 for n in ("z_x", "z_y", "z_theta")},
         **{f"{p}/weights/W{i}": 25 for i in range(1, 7)},
-        f"{p}/cost/Jc": 25, f"{p}/cost/Je": 25, f"{p}/latency/controller_ms": 25,
-        f"{p}/cmd/v": 40, f"{p}/cmd/w": 40, f"{p}/wheels/left": 40, f"{p}/wheels/right": 40,
+        f"{p}/cost/Jc": 25,
+        f"{p}/cost/Je": 25,
+        f"{p}/latency/controller_ms": 25,
+        f"{p}/cmd/v": 40,
+        f"{p}/cmd/w": 40,
+        f"{p}/wheels/left": 40,
+        f"{p}/wheels/right": 40,
         f"{p}/latency/pose_to_cmd_ms": 20,
         "/log/controller": 5,
     }
@@ -278,7 +361,9 @@ def test_record_mode_logs_every_message_on_its_own_clock(tmp_path, spawn):
         assert rows[entity] == n, entity
 
     # the samples' own clocks: stamp, capture_time, trajectory_time
-    (stamp, capture, xy), *_ = columns(rrd, f"{w}/robot", ["stamp", "capture_time", "Points2D:positions"])
+    (stamp, capture, xy), *_ = columns(
+        rrd, f"{w}/robot", ["stamp", "capture_time", "Points2D:positions"]
+    )
     assert abs(stamp - t0 * 1e9) < 1000 and abs(capture - (t0 - 0.002) * 1e9) < 1000
     assert xy[0] == pytest.approx((1.0, 0.0))
     traj, z = columns(rrd, f"{p}/error/z_x", ["trajectory_time", "Scalars:scalars"])[4]
@@ -287,7 +372,9 @@ def test_record_mode_logs_every_message_on_its_own_clock(tmp_path, spawn):
 
     warnings = texts(rrd, "/log/mirror")
     rejects = [t for t, lvl in warnings if t.startswith("rejected")]
-    assert len(rejects) == N_REJECTS and all(lvl == "WARN" for t, lvl in warnings if t.startswith("rejected"))
+    assert len(rejects) == N_REJECTS and all(
+        lvl == "WARN" for t, lvl in warnings if t.startswith("rejected")
+    )
     assert any("rejected malformed" in t for t in rejects)
     assert any("rejected invalid" in t and "$[5]" in t for t in rejects)  # the NaN x, located
     assert any("rejected key" in t for t in rejects)
@@ -396,8 +483,11 @@ def test_live_mode_serves_viewer_and_grpc_and_still_records(tmp_path, spawn, nod
             assert 1 <= live[entity] <= n, entity
     assert live["/world/qbot1/robot"] < 30
     assert set(live) - set(rows) == {f"/plots/qbot1/{g}" for g in ("error", "weights", "cost")}
-    err = next(c for c in rerun_chunk.RrdReader(streamed).stream()
-               if c.entity_path == "/plots/qbot1/error" and not c.is_static)
+    err = next(
+        c
+        for c in rerun_chunk.RrdReader(streamed).stream()
+        if c.entity_path == "/plots/qbot1/error" and not c.is_static
+    )
     values = err.to_record_batch().column("Scalars:scalars").to_pylist()
     assert [len(v) for v in values] == [3] * err.num_rows
     stats = json.loads((run_dir / "mirror-stats.json").read_text())["live"]

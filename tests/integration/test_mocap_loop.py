@@ -20,8 +20,6 @@ import struct
 import time
 from pathlib import Path
 
-import pytest
-
 from adp_service.config import load_config
 
 from .labkit import NODES, Nodes, free_ports, open_peer, write_config
@@ -41,11 +39,26 @@ def write_configs(tmp: Path, mocap: str, nodes=NODES) -> tuple[Path, Path, list[
     key = tmp / "qbot1.key"
     key.write_text(os.urandom(32).hex() + "\n")
     link = f'{{ kind = "udp", host = "127.0.0.1", port = {port}, key_file = "{key}" }}'
-    real = write_config(tmp, extra=mocap, controller="rate_check = false", mirror="off",
-                        sim="enabled = false", link=link, nodes=nodes)
+    real = write_config(
+        tmp,
+        extra=mocap,
+        controller="rate_check = false",
+        mirror="off",
+        sim="enabled = false",
+        link=link,
+        nodes=nodes,
+    )
     eps = load_config(real).zenoh.endpoints
-    truth = write_config(tmp, law=None, prefix="truth", mirror="off", sim="enabled = true",
-                         link=link, endpoints=eps, name="truth.toml")
+    truth = write_config(
+        tmp,
+        law=None,
+        prefix="truth",
+        mirror="off",
+        sim="enabled = true",
+        link=link,
+        endpoints=eps,
+        name="truth.toml",
+    )
     return real, truth, list(eps.values())
 
 
@@ -53,17 +66,20 @@ def run_loop(tmp: Path, kind: str, emulator: str, inject) -> tuple[dict, dict]:
     """Start the plant, the emulator, the mocap node, the bridge and the controller; inject; return stats."""
     if kind == "natnet":
         cmd, data = free_ports(1, socket.SOCK_DGRAM)[0], free_ports(1, socket.SOCK_DGRAM)[0]
-        mocap = (f'[mocap]\nkind = "natnet"\nserver = "127.0.0.1"\nlocal = "127.0.0.1"\n'
-                 f'multicast = "239.255.42.99"\ncommand_port = {cmd}\ndata_port = {data}\n')
+        mocap = (
+            f'[mocap]\nkind = "natnet"\nserver = "127.0.0.1"\nlocal = "127.0.0.1"\n'
+            f'multicast = "239.255.42.99"\ncommand_port = {cmd}\ndata_port = {data}\n'
+        )
         real, truth, eps = write_configs(tmp, mocap)
     else:
         mocap = '[mocap]\nkind = "ros2"\ntopic = "vrpn_client_node/{body}/pose"\n'
-        real, truth, eps = write_configs(tmp, mocap, ("controller", "bridge", "sim", "mirror", "mocap"))
+        real, truth, eps = write_configs(
+            tmp, mocap, ("controller", "bridge", "sim", "mirror", "mocap")
+        )
     run = tmp / "run"
     with Nodes(run, logs=tmp) as nodes:
         nodes.start("sim", truth)
-        nodes.spawn("emulator", f"sim_robot.{emulator}", "--config", str(real),
-                    "--follow", "truth")
+        nodes.spawn("emulator", f"sim_robot.{emulator}", "--config", str(real), "--follow", "truth")
         nodes.start("mocap", real)
         nodes.start("bridge", real)
         ctl = nodes.start("controller", real, "--duration", str(DURATION))
@@ -74,7 +90,10 @@ def run_loop(tmp: Path, kind: str, emulator: str, inject) -> tuple[dict, dict]:
         codes = nodes.stop_all(("bridge", "mocap", "emulator", "sim"))
         # the plant and the bridge have tests of their own; this one answers for the mocap pieces
         assert codes["mocap"] == 0 and codes["emulator"] == 0, (
-            codes, nodes.output("mocap"), nodes.output("emulator"))
+            codes,
+            nodes.output("mocap"),
+            nodes.output("emulator"),
+        )
     ctl_stats = json.loads((run / "controller-stats.json").read_text())
     mocap_stats = json.loads((run / "mocap-stats.json").read_text())
     mocap_stats["_injected"] = injected
@@ -104,12 +123,17 @@ def _frame_header(n: int) -> bytes:
 
 def bad_natnet() -> list[tuple[bytes, str]]:
     """Malformed NAT_FRAMEOFDATA datagrams (NatNet 4.1) and the reason each must be refused with."""
-    body = struct.pack("<i", 1) + struct.pack("<ii", 0, 0) * 2 + struct.pack("<ii", 5000, 0)  # 5000 rigid bodies
+    body = (
+        struct.pack("<i", 1) + struct.pack("<ii", 0, 0) * 2 + struct.pack("<ii", 5000, 0)
+    )  # 5000 rigid bodies
     return [
-        (b"\x07\x00", "truncated"),                                      # no header
-        (_frame_header(400) + bytes(20), "size"),                        # header longer than the datagram
-        (_frame_header(len(body)) + body, "count"),                      # absurd rigid-body count
-        (_frame_header(12) + struct.pack("<iii", 9, 1, 0), "truncated"),  # cut inside the marker sets
+        (b"\x07\x00", "truncated"),  # no header
+        (_frame_header(400) + bytes(20), "size"),  # header longer than the datagram
+        (_frame_header(len(body)) + body, "count"),  # absurd rigid-body count
+        (
+            _frame_header(12) + struct.pack("<iii", 9, 1, 0),
+            "truncated",
+        ),  # cut inside the marker sets
     ]
 
 
@@ -136,7 +160,11 @@ def test_loop_closes_through_natnet_multicast(tmp_path):
     assert_loop_closed(ctl, mocap, "natnet", "y")
     assert mocap["bodies_published"] > 100 * DURATION and mocap["untracked_skipped"] == 0
     src = mocap["source"]
-    assert src["natnet_version"] == "4.1.0.0" and src["time_mode"] == "mid_exposure" and src["clock_resets"] == 0
+    assert (
+        src["natnet_version"] == "4.1.0.0"
+        and src["time_mode"] == "mid_exposure"
+        and src["clock_resets"] == 0
+    )
     assert src["rigid_bodies"] == {"1": "qbot1"}
     assert 0 < mocap["robots"]["qbot1"]["capture_to_publish_ms"]["p50"] < 20
 
@@ -146,7 +174,11 @@ def test_loop_closes_through_ros2_posestamped(tmp_path):
         from adp_service.mocap.ros2_pose import encode_pose_stamped
 
         good = encode_pose_stamped(time.time(), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
-        bad = [(good[:40], "truncated"), (good[:3], "truncated"), (b"\x00\x07\x00\x00" + good[4:], "encoding")]
+        bad = [
+            (good[:40], "truncated"),
+            (good[:3], "truncated"),
+            (b"\x00\x07\x00\x00" + good[4:], "encoding"),
+        ]
         counts: dict[str, int] = {}
         with open_peer(eps[-1:]) as z:  # the mocap node's endpoint
             time.sleep(1.0)  # let the declarations reach the mocap node
@@ -161,4 +193,6 @@ def test_loop_closes_through_ros2_posestamped(tmp_path):
     ctl, mocap = run_loop(tmp_path, "ros2", "ros2_pose_emulator", inject)
     assert_loop_closed(ctl, mocap, "ros2", "z")
     assert mocap["bodies_published"] > 100 * DURATION
-    assert mocap["counters"]["vrpn_client_node/qbot1/pose"]["rejected"] == sum(mocap["_injected"].values())
+    assert mocap["counters"]["vrpn_client_node/qbot1/pose"]["rejected"] == sum(
+        mocap["_injected"].values()
+    )

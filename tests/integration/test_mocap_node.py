@@ -20,6 +20,7 @@ from adp_service.messages import Pose
 from adp_service.mocap import natnet as nn
 from adp_service.mocap.frames import body_quaternion, world_position
 from sim_robot.natnet_emulator import NatNetEmulator
+
 from .labkit import NODES, Watcher, free_ports, record, run_module, wait_for, write_config
 
 
@@ -27,27 +28,44 @@ def config(tmp: Path, mocap: str, robots: str = '[[robots]]\nid = "qbot1"\n') ->
     """A config whose mocap node listens on its own endpoint (returned), so the test's peer can reach it."""
     names = NODES + ("mocap",)
     eps = {n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, free_ports(5, socket.SOCK_STREAM))}
-    path = write_config(tmp, prefix="mnode", law=None, mirror=None, endpoints=eps,
-                        sim="enabled = false", robots=(), extra=f"{mocap}\n{robots}")
+    path = write_config(
+        tmp,
+        prefix="mnode",
+        law=None,
+        mirror=None,
+        endpoints=eps,
+        sim="enabled = false",
+        robots=(),
+        extra=f"{mocap}\n{robots}",
+    )
     return path, eps["mocap"]
 
 
 def rb(rid, x, y, theta, tracked=True):
-    return nn.RigidBody(rid, *world_position(x, y, "y", 0.08), *body_quaternion(theta, "y"), tracked=tracked)
+    return nn.RigidBody(
+        rid, *world_position(x, y, "y", 0.08), *body_quaternion(theta, "y"), tracked=tracked
+    )
 
 
 def test_unicast_node_publishes_skips_and_refuses(tmp_path, nodes):
     (cmd,) = free_ports(1, socket.SOCK_DGRAM)
     with NatNetEmulator([(3, "qbot1"), (5, "wand")], command_port=cmd, version=(3, 1)) as emu:
-        path, ep = config(tmp_path, f'[mocap]\nkind = "natnet"\nserver = "127.0.0.1"\nlocal = "127.0.0.1"\n'
-                                    f'multicast = ""\ncommand_port = {cmd}\n',
-                          '[[robots]]\nid = "qbot1"\n[[robots]]\nid = "qbot2"\nmocap_body = "9"\nlink = { port = 9101 }\n')
+        path, ep = config(
+            tmp_path,
+            f'[mocap]\nkind = "natnet"\nserver = "127.0.0.1"\nlocal = "127.0.0.1"\n'
+            f'multicast = ""\ncommand_port = {cmd}\n',
+            '[[robots]]\nid = "qbot1"\n[[robots]]\nid = "qbot2"\nmocap_body = "9"\nlink = { port = 9101 }\n',
+        )
         run = nodes.run_dir
         nodes.start("mocap", path)
         w = Watcher(path, prefix="mnode", connect=[ep])
         poses = record(w, "mnode/robots/*/pose", Pose)
         try:
-            wait_for(lambda: emu.clients and emu.stats["modeldef_requests"], 20, "the node never connected")
+            wait_for(
+                lambda: emu.clients and emu.stats["modeldef_requests"],
+                20,
+                "the node never connected",
+            )
             w.wait_for_node("mocap", timeout=10)
             time.sleep(0.3)  # the model definitions are on their way back
             sent = []
@@ -59,7 +77,12 @@ def test_unicast_node_publishes_skips_and_refuses(tmp_path, nodes):
             for _ in range(20):
                 emu.send_frame([rb(3, 0, 0, 0, tracked=False)])
                 time.sleep(0.005)
-            tilted = (0.0, 0.0, math.sin(math.radians(40)), math.cos(math.radians(40)))  # nose 80° up
+            tilted = (
+                0.0,
+                0.0,
+                math.sin(math.radians(40)),
+                math.cos(math.radians(40)),
+            )  # nose 80° up
             for _ in range(10):
                 emu.send_frame([nn.RigidBody(3, 0, 0, 0, *tilted)])
                 time.sleep(0.005)
@@ -75,15 +98,26 @@ def test_unicast_node_publishes_skips_and_refuses(tmp_path, nodes):
     assert [p.seq for p in got] == list(range(1, 101))
     for i, (p, cap) in enumerate(zip(got, sent)):
         assert (p.x, p.y, p.theta) == pytest.approx((0.5 + 0.001 * i, -0.25, 1.0), abs=1e-5)
-        assert abs(p.capture_time - cap) < 0.002, (i, p.capture_time - cap)  # the host clock mapped back
+        assert abs(p.capture_time - cap) < 0.002, (
+            i,
+            p.capture_time - cap,
+        )  # the host clock mapped back
         assert p.stamp >= p.capture_time
     st = json.loads((run / "mocap-stats.json").read_text())
     assert st["exit"] == "ok" and st["frames"] == 130
-    assert st["bodies_published"] == 100 and st["untracked_skipped"] == 20 and st["unmatched_bodies"] == 100
+    assert (
+        st["bodies_published"] == 100
+        and st["untracked_skipped"] == 20
+        and st["unmatched_bodies"] == 100
+    )
     assert st["rejected"] == {"tilt": 10, "truncated": 1}
     assert st["robots"]["qbot2"]["published"] == 0
     src = st["source"]
-    assert src["natnet_version"] == "3.1.0.0" and src["mode"] == "unicast" and src["time_mode"] == "mid_exposure"
+    assert (
+        src["natnet_version"] == "3.1.0.0"
+        and src["mode"] == "unicast"
+        and src["time_mode"] == "mid_exposure"
+    )
     assert src["rigid_bodies"] == {"3": "qbot1", "5": "wand"} and src["keepalives_sent"] > 5
     events = [json.loads(ln) for ln in (run / "events.jsonl").read_text().splitlines()]
     texts = [e["text"] for e in events if e["node"] == "mocap"]
@@ -100,16 +134,32 @@ def run_node(*args, timeout=60):
     return run_module("adp_service.mocap", *args, timeout=timeout)
 
 
-@pytest.mark.parametrize("mocap, robots, needle", [
-    ("", '[[robots]]\nid = "qbot1"\n', "mocap.kind is 'none'"),
-    ('[mocap]\nkind = "natnet"\nmulticast = "10.1.2.3"\n', '[[robots]]\nid = "qbot1"\n', "not an IPv4 multicast group"),
-    ('[mocap]\nkind = "natnet"\nlocal = "192.0.2.1"\n', '[[robots]]\nid = "qbot1"\n',
-     "cannot bind the NatNet command socket on 192.0.2.1"),
-    ('[mocap]\nkind = "natnet"\n', '[[robots]]\nid = "a"\nmocap_body = "x"\n[[robots]]\nid = "b"\nmocap_body = "x"\nlink = { port = 9101 }\n',
-     "both track mocap body 'x'"),
-    ('[mocap]\nkind = "ros2"\ntopic = "mocap/pose"\n', '[[robots]]\nid = "a"\n[[robots]]\nid = "b"\nlink = { port = 9101 }\n',
-     "share the mocap key"),
-])
+@pytest.mark.parametrize(
+    "mocap, robots, needle",
+    [
+        ("", '[[robots]]\nid = "qbot1"\n', "mocap.kind is 'none'"),
+        (
+            '[mocap]\nkind = "natnet"\nmulticast = "10.1.2.3"\n',
+            '[[robots]]\nid = "qbot1"\n',
+            "not an IPv4 multicast group",
+        ),
+        (
+            '[mocap]\nkind = "natnet"\nlocal = "192.0.2.1"\n',
+            '[[robots]]\nid = "qbot1"\n',
+            "cannot bind the NatNet command socket on 192.0.2.1",
+        ),
+        (
+            '[mocap]\nkind = "natnet"\n',
+            '[[robots]]\nid = "a"\nmocap_body = "x"\n[[robots]]\nid = "b"\nmocap_body = "x"\nlink = { port = 9101 }\n',
+            "both track mocap body 'x'",
+        ),
+        (
+            '[mocap]\nkind = "ros2"\ntopic = "mocap/pose"\n',
+            '[[robots]]\nid = "a"\n[[robots]]\nid = "b"\nlink = { port = 9101 }\n',
+            "share the mocap key",
+        ),
+    ],
+)
 def test_errors_are_one_line_exit_2(tmp_path, mocap, robots, needle):
     path, _ = config(tmp_path, mocap, robots)
     r = run_node("--config", str(path), "--run-dir", str(tmp_path / "run"))
@@ -120,13 +170,20 @@ def test_errors_are_one_line_exit_2(tmp_path, mocap, robots, needle):
 
 def test_missing_config_file(tmp_path):
     r = run_node("--config", str(tmp_path / "nope.toml"))
-    assert r.returncode == 2 and r.stderr.strip() == f"adp-service mocap: error: config file not found: {tmp_path / 'nope.toml'}"
+    assert (
+        r.returncode == 2
+        and r.stderr.strip()
+        == f"adp-service mocap: error: config file not found: {tmp_path / 'nope.toml'}"
+    )
 
 
 def test_check_mode_against_the_emulator_command(tmp_path, nodes):
     cmd, data = free_ports(2, socket.SOCK_DGRAM)
-    path, _ = config(tmp_path, f'[mocap]\nkind = "natnet"\nserver = "127.0.0.1"\nlocal = "127.0.0.1"\n'
-                               f'multicast = "239.255.42.99"\ncommand_port = {cmd}\ndata_port = {data}\n')
+    path, _ = config(
+        tmp_path,
+        f'[mocap]\nkind = "natnet"\nserver = "127.0.0.1"\nlocal = "127.0.0.1"\n'
+        f'multicast = "239.255.42.99"\ncommand_port = {cmd}\ndata_port = {data}\n',
+    )
     nodes.spawn("emulator", "sim_robot.natnet_emulator", "--config", str(path))
     nodes.wait_output("emulator", "natnet-emulator: NatNet 4.1", 20)
     r = run_node("--config", str(path), "--run-dir", str(tmp_path / "run"), "--check", "2")
@@ -135,4 +192,6 @@ def test_check_mode_against_the_emulator_command(tmp_path, nodes):
     assert "NO POSES" not in r.stdout
     assert nodes.stop("emulator") == 0, nodes.output("emulator")
     r = run_node("--config", str(path), "--run-dir", str(tmp_path / "run2"), "--check", "1")
-    assert r.returncode == 1 and "NO POSES" in r.stdout and "server: no answer" in r.stdout, r.stdout
+    assert r.returncode == 1 and "NO POSES" in r.stdout and "server: no answer" in r.stdout, (
+        r.stdout
+    )

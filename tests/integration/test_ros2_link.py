@@ -16,8 +16,16 @@ from adp_service.config import load_config
 from adp_service.transport import open_session
 from robot_bridge.links.ros2 import codec as ros2
 
-from .labkit import (LINK_TESTS, ROBOT, Driver, events_of, rate, settle_through_the_bridge,
-                     wait_for, write_config)
+from .labkit import (
+    LINK_TESTS,
+    ROBOT,
+    Driver,
+    events_of,
+    rate,
+    settle_through_the_bridge,
+    wait_for,
+    write_config,
+)
 
 
 @pytest.fixture(params=["bridge", "rmw_zenoh"])
@@ -25,8 +33,14 @@ def ros2_lab(tmp_path, request, nodes):
     style = request.param
     link = f'{{ kind = "ros2", namespace = "/bot1", key_style = "{style}" }}'
     config = write_config(tmp_path, link=link, x0="x0 = [0.0, 0.0, 0.0]", **LINK_TESTS)
-    nodes.spawn("peer", "sim_robot.ros2_peer", "--config", str(config), "--stats",
-                str(tmp_path / "peer.json"))
+    nodes.spawn(
+        "peer",
+        "sim_robot.ros2_peer",
+        "--config",
+        str(config),
+        "--stats",
+        str(tmp_path / "peer.json"),
+    )
     nodes.wait_output("peer", "ros2-peer: qbot1 on")
     return style, config, nodes
 
@@ -38,15 +52,22 @@ def test_bridge_drives_the_ros2_peer_and_reads_its_odometry(ros2_lab, tmp_path):
     cmd_key = ros2.topic_key("/bot1", "cmd_vel", style)
     odom_key = ros2.topic_key("/bot1", "odom", style, ros2.ODOMETRY)
     assert nodes.output("peer").startswith(
-        f"ros2-peer: {ROBOT} on {cmd_key}, odometry on {odom_key}")
+        f"ros2-peer: {ROBOT} on {cmd_key}, odometry on {odom_key}"
+    )
     nodes.start("bridge", config)
     with open_session(cfg, "controller") as session:
         ctl = Driver(cfg, session)
-        wait_for(lambda: ctl.latest() and any(m.acked > 0 for m in ctl.links), 20, "poses and odometry feedback")
+        wait_for(
+            lambda: ctl.latest() and any(m.acked > 0 for m in ctl.links),
+            20,
+            "poses and odometry feedback",
+        )
         ctl.wait_still()
         t0, t1 = ctl.drive(0.2, -0.5, 1.2)
         mid = ctl.poses_between(t0 + 0.3, t1)
-        assert math.hypot(rate(mid, lambda p: p.x), rate(mid, lambda p: p.y)) == pytest.approx(0.2, rel=0.03)
+        assert math.hypot(rate(mid, lambda p: p.x), rate(mid, lambda p: p.y)) == pytest.approx(
+            0.2, rel=0.03
+        )
         assert rate(mid, lambda p: p.theta) == pytest.approx(-0.5, rel=0.03)
         # the bridge's stop comes first (0.5 s); the peer's own cmd_vel timeout is the same 0.5 s
         assert ctl.stop_time(t1) - t1 <= 0.5 + 0.15
@@ -56,12 +77,17 @@ def test_bridge_drives_the_ros2_peer_and_reads_its_odometry(ros2_lab, tmp_path):
             session.put(odom_key, bad)
         with ctl.lock:
             n = len(ctl.links)
-        wait_for(lambda: len(ctl.links) > n + 1 and ctl.links[-1].rejected >= 3, 5, "the rejects in LinkStats")
+        wait_for(
+            lambda: len(ctl.links) > n + 1 and ctl.links[-1].rejected >= 3,
+            5,
+            "the rejects in LinkStats",
+        )
         with ctl.lock:
             link = ctl.links[-1]
         still = ctl.latest()  # odometry frame = world frame here (start pose 0, 0, 0)
         assert link.acked > 50 and (link.odom_x, link.odom_y, link.odom_theta) == pytest.approx(
-            (still.x, still.y, still.theta), abs=0.01)
+            (still.x, still.y, still.theta), abs=0.01
+        )
     assert nodes.stop("bridge") == 0, nodes.output("bridge")
     stats = json.loads((run_dir / "bridge-stats.json").read_text())
     r = stats["robots"][ROBOT]
@@ -69,8 +95,12 @@ def test_bridge_drives_the_ros2_peer_and_reads_its_odometry(ros2_lab, tmp_path):
     assert r["link"]["measure"] == "feedback_period" and r["link"]["subscribers"] is True
     assert r["link"]["rejected_by_reason"] == {"truncated": 2, "bad_header": 1}
     assert r["odometry"]["stopped"] is True and r["frames"]["stop_frames"] >= 3
-    assert stats["counters"][f"ros2/{ros2.topic_key('/bot1', 'odom', style, ros2.ODOMETRY, type_hash='*')}"][
-        "rejected"] == 3
+    assert (
+        stats["counters"][
+            f"ros2/{ros2.topic_key('/bot1', 'odom', style, ros2.ODOMETRY, type_hash='*')}"
+        ]["rejected"]
+        == 3
+    )
     assert ("bridge", "reject") in {(e["node"], e["kind"]) for e in events_of(run_dir)}
     assert nodes.stop("peer") == 0
     peer = json.loads((tmp_path / "peer.json").read_text())
@@ -85,20 +115,31 @@ def test_bridge_drives_the_ros2_peer_and_reads_its_odometry(ros2_lab, tmp_path):
 _TW, _OD = "geometry_msgs::msg::dds_::Twist_", "nav_msgs::msg::dds_::Odometry_"
 _NH = "TypeHashNotSupported"
 RMW_TOKENS = {
-    "bridge": {"NN/%/%bot1/adp_bridge_qbot1",
-               f"MP/%/%bot1/adp_bridge_qbot1/%bot1%cmd_vel/{_TW}/{_NH}/::,10:,:,:,,",
-               f"MS/%/%bot1/adp_bridge_qbot1/%bot1%wheel_odom/{_OD}/{_NH}/2::,10:,:,:,,"},
-    "peer": {"NN/%/%bot1/adp_sim_base_qbot1",
-             f"MS/%/%bot1/adp_sim_base_qbot1/%bot1%cmd_vel/{_TW}/{_NH}/::,10:,:,:,,",
-             f"MP/%/%bot1/adp_sim_base_qbot1/%bot1%wheel_odom/{_OD}/{_NH}/::,10:,:,:,,"},
+    "bridge": {
+        "NN/%/%bot1/adp_bridge_qbot1",
+        f"MP/%/%bot1/adp_bridge_qbot1/%bot1%cmd_vel/{_TW}/{_NH}/::,10:,:,:,,",
+        f"MS/%/%bot1/adp_bridge_qbot1/%bot1%wheel_odom/{_OD}/{_NH}/2::,10:,:,:,,",
+    },
+    "peer": {
+        "NN/%/%bot1/adp_sim_base_qbot1",
+        f"MS/%/%bot1/adp_sim_base_qbot1/%bot1%cmd_vel/{_TW}/{_NH}/::,10:,:,:,,",
+        f"MP/%/%bot1/adp_sim_base_qbot1/%bot1%wheel_odom/{_OD}/{_NH}/::,10:,:,:,,",
+    },
 }
 ODD_LINKS = [
-    ('{ kind = "ros2", namespace = "/bot1", key_style = "rmw_zenoh", domain_id = 2, '
-     'type_hash = "unsupported", odom_topic = "wheel_odom" }',
-     "2/bot1/cmd_vel/geometry_msgs::msg::dds_::Twist_/TypeHashNotSupported",
-     "2/bot1/wheel_odom/nav_msgs::msg::dds_::Odometry_/TypeHashNotSupported", RMW_TOKENS),
-    ('{ kind = "ros2", namespace = "/bot1", topic = "base/cmd", odom_topic = "base/odom" }',
-     "bot1/base/cmd", "bot1/base/odom", {}),  # zenoh-bridge-ros2dds makes its own DDS entities
+    (
+        '{ kind = "ros2", namespace = "/bot1", key_style = "rmw_zenoh", domain_id = 2, '
+        'type_hash = "unsupported", odom_topic = "wheel_odom" }',
+        "2/bot1/cmd_vel/geometry_msgs::msg::dds_::Twist_/TypeHashNotSupported",
+        "2/bot1/wheel_odom/nav_msgs::msg::dds_::Odometry_/TypeHashNotSupported",
+        RMW_TOKENS,
+    ),
+    (
+        '{ kind = "ros2", namespace = "/bot1", topic = "base/cmd", odom_topic = "base/odom" }',
+        "bot1/base/cmd",
+        "bot1/base/odom",
+        {},
+    ),  # zenoh-bridge-ros2dds makes its own DDS entities
 ]
 
 
@@ -121,12 +162,19 @@ def graph(session) -> list[set[str]]:
 
 
 @pytest.mark.parametrize("link,cmd_key,odom_key,tokens", ODD_LINKS)
-def test_peer_and_link_meet_on_the_keys_of_non_default_settings(tmp_path, nodes, link, cmd_key,
-                                                                 odom_key, tokens):
+def test_peer_and_link_meet_on_the_keys_of_non_default_settings(
+    tmp_path, nodes, link, cmd_key, odom_key, tokens
+):
     config = write_config(tmp_path, link=link, x0="x0 = [0.0, 0.0, 0.0]", **LINK_TESTS)
     cfg = load_config(config)
-    nodes.spawn("peer", "sim_robot.ros2_peer", "--config", str(config), "--stats",
-                str(tmp_path / "peer.json"))
+    nodes.spawn(
+        "peer",
+        "sim_robot.ros2_peer",
+        "--config",
+        str(config),
+        "--stats",
+        str(tmp_path / "peer.json"),
+    )
     nodes.wait_output("peer", "ros2-peer: qbot1 on")
     out = nodes.output("peer")
     assert out.startswith(f"ros2-peer: {ROBOT} on {cmd_key}, odometry on {odom_key}"), out
@@ -136,8 +184,11 @@ def test_peer_and_link_meet_on_the_keys_of_non_default_settings(tmp_path, nodes,
         for what, key in (("cmd", cmd_key), ("odom", odom_key)):
             session.declare_subscriber(key, lambda s, w=what: seen.__setitem__(w, seen[w] + 1))
         ctl = Driver(cfg, session)
-        wait_for(lambda: ctl.latest() and any(m.acked > 0 for m in ctl.links), 20,
-                 "poses and odometry feedback")
+        wait_for(
+            lambda: ctl.latest() and any(m.acked > 0 for m in ctl.links),
+            20,
+            "poses and odometry feedback",
+        )
         ctl.wait_still()
         t0, t1 = ctl.drive(0.2, 0.0, 0.8)
         moved = ctl.wait_still()
@@ -157,11 +208,16 @@ def test_peer_and_link_meet_on_the_keys_of_non_default_settings(tmp_path, nodes,
 
 
 def test_the_peer_refuses_truncated_twists_and_rmw_samples_without_attachment(tmp_path, nodes):
-    config = write_config(tmp_path, link='{ kind = "ros2", key_style = "rmw_zenoh" }',
-                          x0="x0 = [0.0, 0.0, 0.0]", **LINK_TESTS)
+    config = write_config(
+        tmp_path,
+        link='{ kind = "ros2", key_style = "rmw_zenoh" }',
+        x0="x0 = [0.0, 0.0, 0.0]",
+        **LINK_TESTS,
+    )
     cfg = load_config(config)
-    nodes.spawn("peer", "sim_robot.ros2_peer", "--config", str(config), "--stats",
-                str(tmp_path / "p.json"))
+    nodes.spawn(
+        "peer", "sim_robot.ros2_peer", "--config", str(config), "--stats", str(tmp_path / "p.json")
+    )
     nodes.wait_output("peer", "ros2-peer:")
     key = ros2.topic_key("", "cmd_vel", "rmw_zenoh")
     att = ros2.rmw_attachment(1, 0, bytes(16))
@@ -174,7 +230,9 @@ def test_the_peer_refuses_truncated_twists_and_rmw_samples_without_attachment(tm
         time.sleep(0.5)
     assert nodes.stop("peer") == 0
     peer = json.loads((tmp_path / "p.json").read_text())
-    assert peer["rejected_by_reason"] == {"truncated": 1, "no_attachment": 1} and peer["twists"] == 1
+    assert (
+        peer["rejected_by_reason"] == {"truncated": 1, "no_attachment": 1} and peer["twists"] == 1
+    )
     assert peer["final_pose"]["x"] == pytest.approx(0.0, abs=1e-9)  # nothing moved it
 
 

@@ -27,10 +27,12 @@ def secure_config(tmp_path: Path, secrets: Path) -> Path:
     key = tmp_path / "qbot1.key"
     key.write_text("ab" * 32)
     cfg = tmp_path / "secure.toml"
-    cfg.write_text(f'[zenoh]\nmode = "client"\nconnect = ["tls/localhost:7446"]\n'
-                   f'config_file = "{secrets}/{{node}}.json5"\n[mirror]\nmode = "off"\n'
-                   f'[[robots]]\nid = "qbot1"\n'
-                   f'link = {{ host = "127.0.0.1", port = {udp}, key_file = "{key}" }}\n')
+    cfg.write_text(
+        f'[zenoh]\nmode = "client"\nconnect = ["tls/localhost:7446"]\n'
+        f'config_file = "{secrets}/{{node}}.json5"\n[mirror]\nmode = "off"\n'
+        f'[[robots]]\nid = "qbot1"\n'
+        f'link = {{ host = "127.0.0.1", port = {udp}, key_file = "{key}" }}\n'
+    )
     return cfg
 
 
@@ -49,15 +51,22 @@ def test_check_names_missing_secrets_and_the_command_that_makes_them(tmp_path):
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="mksecrets.sh needs openssl")
 def test_check_reports_secrets_made_by_mksecrets(tmp_path):
     secrets = tmp_path / "secrets"
-    subprocess.run(["bash", str(ROOT / "deploy" / "zenoh" / "mksecrets.sh"), "-d", str(secrets)],
-                   check=True, capture_output=True, timeout=60, cwd=ROOT)
+    subprocess.run(
+        ["bash", str(ROOT / "deploy" / "zenoh" / "mksecrets.sh"), "-d", str(secrets)],
+        check=True,
+        capture_output=True,
+        timeout=60,
+        cwd=ROOT,
+    )
     cfg = secure_config(tmp_path, secrets)
     r = check(cfg, tmp_path)
-    assert r.stdout.startswith(f"zenoh: secrets present: {secrets}/sim.json5, "
+    assert r.stdout.startswith(
+        f"zenoh: secrets present: {secrets}/sim.json5, "
         f"{secrets}/bridge.json5, "
-                               f"{secrets}/controller.json5 and the files they name; router files "
-                                   f"in "
-                               f"{secrets}: server.pem, server.key, users.txt"), r.stdout
+        f"{secrets}/controller.json5 and the files they name; router files "
+        f"in "
+        f"{secrets}: server.pem, server.key, users.txt"
+    ), r.stdout
     assert "secrets" not in r.stderr  # the robot (nothing listens on its port) is the only fault
     assert r.returncode == 2 and "connection refused" in r.stderr
     (secrets / "ca.pem").unlink()  # a client file naming a CA that is gone
@@ -70,9 +79,11 @@ def test_open_peer_endpoint_warns_at_start(tmp_path):
     cfg = write_config(tmp_path, mirror="off")
     text = cfg.read_text()
     port = text.split('controller = "tcp/127.0.0.1:')[1].split('"')[0]
-    cfg.write_text(text.replace('mode = "peer"\n', 'mode = "peer"\nopen_peer = true\n', 1)
-                   .replace(f'controller = "tcp/127.0.0.1:{port}"',
-                            f'controller = "tcp/0.0.0.0:{port}"'))
+    cfg.write_text(
+        text.replace('mode = "peer"\n', 'mode = "peer"\nopen_peer = true\n', 1).replace(
+            f'controller = "tcp/127.0.0.1:{port}"', f'controller = "tcp/0.0.0.0:{port}"'
+        )
+    )
     run = tmp_path / "run"
     lab = Lab(cfg, run, duration=1.0)
     try:
@@ -80,9 +91,11 @@ def test_open_peer_endpoint_warns_at_start(tmp_path):
     finally:
         lab.close()
     out = lab.output()
-    assert (f"adp-service: warning: controller listens on tcp/0.0.0.0:{port} (zenoh.open_peer = "
+    assert (
+        f"adp-service: warning: controller listens on tcp/0.0.0.0:{port} (zenoh.open_peer = "
         f"true): "
-            "anyone on that network can join") in out, out
+        "anyone on that network can join"
+    ) in out, out
     ctl = (run / "controller.stderr.log").read_text()
     assert f"controller: warning: zenoh listens on tcp/0.0.0.0:{port}" in ctl, ctl
     assert "warning" not in (run / "bridge.stderr.log").read_text()  # on loopback: no warning

@@ -33,8 +33,22 @@ import pytest
 import zenoh
 
 from adp_service.config import ConfigError, load_config
-from adp_service.messages import SCHEMA_VERSION, Event, LinkStats, MessageRejected, WheelCommand, decode, encode
-from adp_service.transport import TransportError, open_router, open_session, router_config, zenoh_config
+from adp_service.messages import (
+    SCHEMA_VERSION,
+    Event,
+    LinkStats,
+    MessageRejected,
+    WheelCommand,
+    decode,
+    encode,
+)
+from adp_service.transport import (
+    TransportError,
+    open_router,
+    open_session,
+    router_config,
+    zenoh_config,
+)
 from robot_bridge.links.udp.codec import LinkError, decode_command
 
 from .certs import make_ca, make_cert, make_server_certs
@@ -45,18 +59,38 @@ ROUTER_JSON5 = REPO / "deploy" / "zenoh" / "router.json5"
 MKSECRETS = REPO / "deploy" / "zenoh" / "mksecrets.sh"
 ROBOT = "qbot1"
 CMD_KEY = f"adp/robots/{ROBOT}/wheels/cmd"
-CTL_TAG, ATTACK_TAG = 2222.0, 1111.0  # pose_time of the controller's / the intruders' commands: the bridge copies it into its frames
+CTL_TAG, ATTACK_TAG = (
+    2222.0,
+    1111.0,
+)  # pose_time of the controller's / the intruders' commands: the bridge copies it into its frames
 LINK_KEY = bytes(range(32))
 
 
 def command(tag: float) -> bytes:
-    return encode(WheelCommand(schema=SCHEMA_VERSION, robot=ROBOT, seq=1, stamp=time.time(), w_left=1.0, w_right=1.0,
-                               v=0.035, w=0.0, stop=False, pose_time=tag))
+    return encode(
+        WheelCommand(
+            schema=SCHEMA_VERSION,
+            robot=ROBOT,
+            seq=1,
+            stamp=time.time(),
+            w_left=1.0,
+            w_right=1.0,
+            v=0.035,
+            w=0.0,
+            stop=False,
+            pose_time=tag,
+        )
+    )
 
 
 def zconf(mode: str, listen=(), connect=(), tls=None, usrpwd=None, acl=None) -> zenoh.Config:
-    d = {"mode": mode, "scouting": {"multicast": {"enabled": False}},
-         "listen": {"endpoints": list(listen)}, "connect": {"endpoints": list(connect)}, "transport": {}}
+    d = {
+        "mode": mode,
+        "scouting": {"multicast": {"enabled": False}},
+        "listen": {"endpoints": list(listen)},
+        "connect": {"endpoints": list(connect)},
+        "transport": {},
+    }
     if tls:
         d["transport"]["link"] = {"tls": tls}
     if usrpwd:
@@ -79,7 +113,9 @@ def secrets(tmp_path_factory) -> Path:
     """A secrets folder as deploy/zenoh/mksecrets.sh makes it, with the certificates from certs.py."""
     d = tmp_path_factory.mktemp("secrets")
     make_server_certs(d)
-    r = subprocess.run(["bash", str(MKSECRETS), "-d", str(d)], capture_output=True, text=True, timeout=30)
+    r = subprocess.run(
+        ["bash", str(MKSECRETS), "-d", str(d)], capture_output=True, text=True, timeout=30
+    )
     assert r.returncode == 0, r.stderr
     assert "server.pem" not in r.stdout and "ca.pem" not in r.stdout  # kept, not re-made
     return d
@@ -109,16 +145,27 @@ def router(secrets, tmp_path_factory):
         yield f"tls/localhost:{port}"
 
 
-def write_lab(tmp: Path, secrets: Path, router_ep: str, udp_port: int, config_file: str | None = None) -> Path:
+def write_lab(
+    tmp: Path, secrets: Path, router_ep: str, udp_port: int, config_file: str | None = None
+) -> Path:
     """A lab TOML whose nodes are clients of the router, each with secrets/{node}.json5."""
     key = tmp / "qbot1.key"
     key.write_text(LINK_KEY.hex())
-    zenoh_table = {"mode": "client", "connect": [router_ep],
-                   "config_file": str(config_file or secrets / "{node}.json5")}
-    return write_config(tmp, prefix="adp", law=None, mirror="off", zenoh=zenoh_table,
-                        bridge={"cmd_timeout": 0.5, "keepalive_hz": 20.0, "stats_rate_hz": 5.0},
-                        sim="enabled = false", link=f'{{ kind = "udp", host = "127.0.0.1", '
-                                                    f'port = {udp_port}, key_file = "{key}" }}')
+    zenoh_table = {
+        "mode": "client",
+        "connect": [router_ep],
+        "config_file": str(config_file or secrets / "{node}.json5"),
+    }
+    return write_config(
+        tmp,
+        prefix="adp",
+        law=None,
+        mirror="off",
+        zenoh=zenoh_table,
+        bridge={"cmd_timeout": 0.5, "keepalive_hz": 20.0, "stats_rate_hz": 5.0},
+        sim="enabled = false",
+        link=f'{{ kind = "udp", host = "127.0.0.1", port = {udp_port}, key_file = "{key}" }}',
+    )
 
 
 # Router mode: the shipped setup -------------------------------------------------
@@ -127,24 +174,38 @@ def write_lab(tmp: Path, secrets: Path, router_ep: str, udp_port: int, config_fi
 def test_mksecrets_keeps_what_exists_and_files_are_private(secrets):
     before = (secrets / "users.txt").read_text()
     (secrets / "sim.json5").unlink()
-    r = subprocess.run(["bash", str(MKSECRETS), "-d", str(secrets), "-u", "viewer"], capture_output=True, text=True,
-                       timeout=30)
+    r = subprocess.run(
+        ["bash", str(MKSECRETS), "-d", str(secrets), "-u", "viewer"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert r.returncode == 0, r.stderr
-    assert r.stdout.splitlines() == [f"made {secrets}/sim.json5", f"added user viewer to {secrets}/users.txt",
-                                     f"made {secrets}/viewer.json5"]
+    assert r.stdout.splitlines() == [
+        f"made {secrets}/sim.json5",
+        f"added user viewer to {secrets}/users.txt",
+        f"made {secrets}/viewer.json5",
+    ]
     pw = passwords(secrets)
     assert (secrets / "users.txt").read_text().startswith(before)  # existing passwords untouched
     assert sorted(pw) == ["bridge", "controller", "mirror", "mocap", "sim", "viewer"]
     assert all(re.fullmatch(r"[0-9a-f]{48}", p) for p in pw.values())
     sim = zenoh.Config.from_file(str(secrets / "sim.json5"))
-    assert json.loads(sim.get_json("transport/auth/usrpwd/password")) == pw["sim"]  # re-made with the same password
-    assert json.loads(sim.get_json("transport/link/tls/root_ca_certificate")) == str(secrets / "ca.pem")
+    assert (
+        json.loads(sim.get_json("transport/auth/usrpwd/password")) == pw["sim"]
+    )  # re-made with the same password
+    assert json.loads(sim.get_json("transport/link/tls/root_ca_certificate")) == str(
+        secrets / "ca.pem"
+    )
     assert oct(secrets.stat().st_mode & 0o777) == "0o700"
     assert {oct(p.stat().st_mode & 0o777) for p in secrets.glob("*.json5")} | {
-        oct((secrets / "users.txt").stat().st_mode & 0o777)} == {"0o600"}
+        oct((secrets / "users.txt").stat().st_mode & 0o777)
+    } == {"0o600"}
 
 
-@pytest.mark.parametrize("case", ["no user", "wrong password", "unknown user", "untrusted certificate", "plain tcp"])
+@pytest.mark.parametrize(
+    "case", ["no user", "wrong password", "unknown user", "untrusted certificate", "plain tcp"]
+)
 def test_router_refuses_the_session(secrets, router, case):
     ca = {"root_ca_certificate": str(secrets / "ca.pem")}
     good = {"user": "controller", "password": passwords(secrets)["controller"]}
@@ -152,7 +213,11 @@ def test_router_refuses_the_session(secrets, router, case):
         "no user": (ca, None, router),
         "wrong password": (ca, {**good, "password": "guess"}, router),
         "unknown user": (ca, {"user": "eve", "password": "guess"}, router),
-        "untrusted certificate": (None, good, router),  # the right password, but the router's CA is not trusted
+        "untrusted certificate": (
+            None,
+            good,
+            router,
+        ),  # the right password, but the router's CA is not trusted
         "plain tcp": (None, good, router.replace("tls/localhost", "tcp/127.0.0.1")),
     }[case]
     with pytest.raises(zenoh.ZError, match="Unable to connect"):
@@ -162,17 +227,25 @@ def test_router_refuses_the_session(secrets, router, case):
 def test_open_session_says_why_a_client_was_refused(secrets, router, tmp_path):
     bad = tmp_path / "bad"
     bad.mkdir()
-    (bad / "controller.json5").write_text((secrets / "controller.json5").read_text().replace(
-        passwords(secrets)["controller"], "guess"))
-    cfg = load_config(write_lab(tmp_path, secrets, router, 9, config_file=str(bad / "{node}.json5")))
+    (bad / "controller.json5").write_text(
+        (secrets / "controller.json5")
+        .read_text()
+        .replace(passwords(secrets)["controller"], "guess")
+    )
+    cfg = load_config(
+        write_lab(tmp_path, secrets, router, 9, config_file=str(bad / "{node}.json5"))
+    )
     with pytest.raises(TransportError) as e:
         open_session(cfg, "controller")
-    assert str(e.value).startswith(f"cannot open Zenoh session for controller (connect {router}): Unable to connect")
+    assert str(e.value).startswith(
+        f"cannot open Zenoh session for controller (connect {router}): Unable to connect"
+    )
     assert "user and password" in str(e.value) and "guess" not in str(e.value)
 
 
-def test_only_the_controllers_session_gets_a_command_to_the_bridge(secrets, router, tmp_path,
-                                                                    nodes):
+def test_only_the_controllers_session_gets_a_command_to_the_bridge(
+    secrets, router, tmp_path, nodes
+):
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     udp.bind(("127.0.0.1", 0))
     udp.setblocking(False)
@@ -180,16 +253,26 @@ def test_only_the_controllers_session_gets_a_command_to_the_bridge(secrets, rout
     cfg = load_config(config)
     pw = passwords(secrets)
     seen = []  # (key, payload) as a valid non-controller user subscribed to adp/** sees them
-    wildcards = [f"adp/robots/{ROBOT}/wheels/*", "adp/robots/*/wheels/cmd", f"adp/robots/{ROBOT}/**", "adp/**", "**"]
+    wildcards = [
+        f"adp/robots/{ROBOT}/wheels/*",
+        "adp/robots/*/wheels/cmd",
+        f"adp/robots/{ROBOT}/**",
+        "adp/**",
+        "**",
+    ]
     with contextlib.ExitStack() as stack:
         stack.callback(udp.close)
         watch = stack.enter_context(open_session(cfg, "mirror"))
-        watch.declare_subscriber("adp/**", lambda s: seen.append((str(s.key_expr), s.payload.to_bytes())))
+        watch.declare_subscriber(
+            "adp/**", lambda s: seen.append((str(s.key_expr), s.payload.to_bytes()))
+        )
         bridge = nodes.start("bridge", config)
 
         def started():
             assert bridge.poll() is None, nodes.output("bridge")
-            return any(k == "adp/events/bridge" and decode(p).kind == "start" for k, p in list(seen))
+            return any(
+                k == "adp/events/bridge" and decode(p).kind == "start" for k, p in list(seen)
+            )
 
         # published after its subscribers are declared
         wait_for(started, 15.0, "the bridge's start event", step=0.02)
@@ -198,33 +281,63 @@ def test_only_the_controllers_session_gets_a_command_to_the_bridge(secrets, rout
         # peers can (they retry), with no link at all: one with no user, one with the controller's name.
         ca = {"root_ca_certificate": str(secrets / "ca.pem")}
         anon = stack.enter_context(zenoh.open(zconf("peer", connect=[router], tls=ca)))
-        lost = stack.enter_context(zenoh.open(zconf("peer", connect=[router], tls=ca,
-                                                    usrpwd={"user": "controller", "password": "guess"})))
+        lost = stack.enter_context(
+            zenoh.open(
+                zconf(
+                    "peer",
+                    connect=[router],
+                    tls=ca,
+                    usrpwd={"user": "controller", "password": "guess"},
+                )
+            )
+        )
         for s in (anon, lost):
             assert list(s.info.routers_zid()) == [] and list(s.info.peers_zid()) == []
         # A valid user that is not the controller: as a client (through transport.py, mocap.json5) and as a peer.
         mocap = stack.enter_context(open_session(cfg, "mocap"))
-        mocap_peer = stack.enter_context(zenoh.open(zconf("peer", connect=[router], tls=ca,
-                                                          usrpwd={"user": "mocap", "password": pw["mocap"]})))
-        wait_for(lambda: list(mocap_peer.info.routers_zid()), 5.0,
-                 "the mocap peer's link to the router", step=0.02)
-        intruders = [(s, s.declare_publisher(CMD_KEY, priority=zenoh.Priority.REAL_TIME, express=True))
-                     for s in (anon, lost, mocap, mocap_peer)]
+        mocap_peer = stack.enter_context(
+            zenoh.open(
+                zconf(
+                    "peer",
+                    connect=[router],
+                    tls=ca,
+                    usrpwd={"user": "mocap", "password": pw["mocap"]},
+                )
+            )
+        )
+        wait_for(
+            lambda: list(mocap_peer.info.routers_zid()),
+            5.0,
+            "the mocap peer's link to the router",
+            step=0.02,
+        )
+        intruders = [
+            (s, s.declare_publisher(CMD_KEY, priority=zenoh.Priority.REAL_TIME, express=True))
+            for s in (anon, lost, mocap, mocap_peer)
+        ]
 
         def intrude(rounds: int = 10):
             for _ in range(rounds):
                 for s, pub in intruders:
                     for key in [CMD_KEY, *wildcards]:
                         s.put(key, command(ATTACK_TAG))
-                    s.delete(CMD_KEY)  # would reach the bridge as an empty sample, counted as rejected
+                    s.delete(
+                        CMD_KEY
+                    )  # would reach the bridge as an empty sample, counted as rejected
                     pub.put(command(ATTACK_TAG))
                 time.sleep(0.03)
 
         intrude()
-        mocap.put(f"adp/robots/{ROBOT}/pose", b"not a pose")  # everyone may put poses: the watcher sees it
+        mocap.put(
+            f"adp/robots/{ROBOT}/pose", b"not a pose"
+        )  # everyone may put poses: the watcher sees it
         ctl = stack.enter_context(open_session(cfg, "controller"))
-        pub = ctl.declare_publisher(CMD_KEY, priority=zenoh.Priority.REAL_TIME, express=True,
-                                    congestion_control=zenoh.CongestionControl.DROP)
+        pub = ctl.declare_publisher(
+            CMD_KEY,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+            congestion_control=zenoh.CongestionControl.DROP,
+        )
         frames = []
 
         def drain() -> bool:
@@ -240,8 +353,9 @@ def test_only_the_controllers_session_gets_a_command_to_the_bridge(secrets, rout
             pub.put(command(CTL_TAG))
             return drain()
 
-        wait_for(controller_reached, 5.0, "the controller's command on the robot's UDP link",
-                 step=0.02)
+        wait_for(
+            controller_reached, 5.0, "the controller's command on the robot's UDP link", step=0.02
+        )
         intrude()  # again, now that the path to the bridge demonstrably works
         time.sleep(0.3)  # anything still in flight
         drain()
@@ -253,7 +367,9 @@ def test_only_the_controllers_session_gets_a_command_to_the_bridge(secrets, rout
     assert any(f.pose_time == CTL_TAG and f.w_left > 0 for f in frames)
     stats = json.loads((tmp_path / "run" / "bridge-stats.json").read_text())
     c = stats["counters"][CMD_KEY]
-    assert c["received"] >= 1 and c["rejected"] == 0, c  # no intruder's put or delete arrived, not even to be rejected
+    assert c["received"] >= 1 and c["rejected"] == 0, (
+        c
+    )  # no intruder's put or delete arrived, not even to be rejected
 
     def tag(payload):
         try:
@@ -264,7 +380,9 @@ def test_only_the_controllers_session_gets_a_command_to_the_bridge(secrets, rout
     assert {k for k, p in seen if tag(p) == ATTACK_TAG} == set()
     assert {k for k, p in seen if tag(p) == CTL_TAG} == {CMD_KEY}
     assert (f"adp/robots/{ROBOT}/pose", b"not a pose") in seen
-    assert any(k == f"adp/robots/{ROBOT}/link" and isinstance(decode(p), LinkStats) for k, p in seen)
+    assert any(
+        k == f"adp/robots/{ROBOT}/link" and isinstance(decode(p), LinkStats) for k, p in seen
+    )
     assert any(k == "adp/events/bridge" and isinstance(decode(p), Event) for k, p in seen)
 
 
@@ -272,8 +390,14 @@ USERS = ("controller", "bridge", "sim", "mirror", "mocap")
 # What each user may put, from the lab's roles (docs/security.md), not read from router.json5:
 # poses from the motion capture and the sim standing in for it, the control keys and the state
 # queryable from the controller, link stats from the bridge, and each node's own events and token.
-MAY_PUT = {"pose": {"mocap", "sim"}, "wheels/cmd": {"controller"}, "reference": {"controller"},
-           "state": {"controller"}, "link": {"bridge"}, **{f"events/{u}": {u} for u in USERS}}
+MAY_PUT = {
+    "pose": {"mocap", "sim"},
+    "wheels/cmd": {"controller"},
+    "reference": {"controller"},
+    "state": {"controller"},
+    "link": {"bridge"},
+    **{f"events/{u}": {u} for u in USERS},
+}
 
 
 def test_access_list_lets_each_user_put_only_its_own_keys(secrets, router):
@@ -284,20 +408,24 @@ def test_access_list_lets_each_user_put_only_its_own_keys(secrets, router):
     state_key = f"adp/robots/{ROBOT}/state"
 
     def client(user):
-        return zenoh.open(zconf("client", connect=[router], tls=ca,
-                                usrpwd={"user": user, "password": pw[user]}))
+        return zenoh.open(
+            zconf("client", connect=[router], tls=ca, usrpwd={"user": user, "password": pw[user]})
+        )
 
     with contextlib.ExitStack() as st:
         ses = {u: st.enter_context(client(u)) for u in USERS}
         watch = st.enter_context(client("mirror"))
         watch.declare_subscriber(
-            "adp/**", lambda s: seen.append((str(s.key_expr), s.payload.to_bytes().decode())))
-        watch.liveliness().declare_subscriber("adp/alive/**",
-                                              lambda s: tokens.append(str(s.key_expr)))
+            "adp/**", lambda s: seen.append((str(s.key_expr), s.payload.to_bytes().decode()))
+        )
+        watch.liveliness().declare_subscriber(
+            "adp/alive/**", lambda s: tokens.append(str(s.key_expr))
+        )
         # every user answers the state queryable, as the controller does
         for u, s in ses.items():
-            s.declare_queryable(state_key,
-                                lambda q, u=u: (q.reply(state_key, u.encode()), q.drop()))
+            s.declare_queryable(
+                state_key, lambda q, u=u: (q.reply(state_key, u.encode()), q.drop())
+            )
         time.sleep(0.5)
         for u, s in ses.items():
             for leaf in ("pose", "wheels/cmd", "reference", "state", "link"):
@@ -306,15 +434,24 @@ def test_access_list_lets_each_user_put_only_its_own_keys(secrets, router):
                 s.put(f"adp/events/{v}", u)
         replies = []
         for _ in range(5):
-            replies += [r.ok.payload.to_bytes().decode() for r in watch.get(state_key, timeout=2.0)
-                        if r.ok is not None]
+            replies += [
+                r.ok.payload.to_bytes().decode()
+                for r in watch.get(state_key, timeout=2.0)
+                if r.ok is not None
+            ]
         # tokens: first every user declares every node's name but its own, then its own
-        wrong = [ses[u].liveliness().declare_token(f"adp/alive/{v}")
-                 for u in USERS for v in USERS if v != u]
+        wrong = [
+            ses[u].liveliness().declare_token(f"adp/alive/{v}")
+            for u in USERS
+            for v in USERS
+            if v != u
+        ]
         time.sleep(0.5)
-        forged = list(tokens) + [str(r.ok.key_expr)
-                                 for r in watch.liveliness().get("adp/alive/**", timeout=2.0)
-                                 if r.ok is not None]
+        forged = list(tokens) + [
+            str(r.ok.key_expr)
+            for r in watch.liveliness().get("adp/alive/**", timeout=2.0)
+            if r.ok is not None
+        ]
         own = [ses[u].liveliness().declare_token(f"adp/alive/{u}") for u in USERS]
         wait_for(lambda: len(set(tokens)) >= len(USERS), 5.0, "the nodes' own tokens")
         time.sleep(0.3)
@@ -336,26 +473,52 @@ def test_router_entry_point_runs_until_sigterm(secrets, tmp_path, nodes):
     nodes.spawn("router", "adp_service.transport", str(path), split=True)
     out = nodes.wait_output("router", "\n", timeout=30, stream="stdout")
     line = out.splitlines(keepends=True)[0]
-    assert re.fullmatch(rf"adp-service router: [0-9a-f]+ listening on tls/127\.0\.0\.1:{port} "
-                        rf"\({re.escape(str(path))}\)\n", line), line
+    assert re.fullmatch(
+        rf"adp-service router: [0-9a-f]+ listening on tls/127\.0\.0\.1:{port} "
+        rf"\({re.escape(str(path))}\)\n",
+        line,
+    ), line
     ca = {"root_ca_certificate": str(secrets / "ca.pem")}
-    zenoh.open(zconf("client", connect=[f"tls/localhost:{port}"], tls=ca,
-                     usrpwd={"user": "controller",
-                             "password": passwords(secrets)["controller"]})).close()
+    zenoh.open(
+        zconf(
+            "client",
+            connect=[f"tls/localhost:{port}"],
+            tls=ca,
+            usrpwd={"user": "controller", "password": passwords(secrets)["controller"]},
+        )
+    ).close()
     assert nodes.stop("router") == 0, nodes.output("router")
-    bad = shipped_router(secrets, port, tmp_path / "bad.json5", edits=[('default_permission: "deny"', 'default_permission: "allow"')])
+    bad = shipped_router(
+        secrets,
+        port,
+        tmp_path / "bad.json5",
+        edits=[('default_permission: "deny"', 'default_permission: "allow"')],
+    )
     r = run_module("adp_service.transport", str(bad))
-    assert r.returncode == 2 and r.stderr.startswith("adp-service router: error: router config ") and r.stderr.count("\n") == 1
+    assert (
+        r.returncode == 2
+        and r.stderr.startswith("adp-service router: error: router config ")
+        and r.stderr.count("\n") == 1
+    )
 
 
-@pytest.mark.parametrize("edit,problem", [
-    (("tls/0.0.0.0", "tcp/0.0.0.0"), "is not TLS"),
-    (('dictionary_file: "deploy/zenoh/secrets/users.txt"', 'user: "x", password: "y"'), "no transport/auth/usrpwd/dictionary_file"),
-    (("enabled: true", "enabled: false"), "access_control is not enabled"),
-    (('default_permission: "deny"', 'default_permission: "allow"'), 'default_permission must be "deny"'),
-    (('rules: ["put_pose"]', 'rules: ["put_pos"]'), "names undefined rule 'put_pos'"),
-    (('subjects: ["pose_sources"]', 'subjects: ["poses"]'), "names undefined subject 'poses'"),
-])
+@pytest.mark.parametrize(
+    "edit,problem",
+    [
+        (("tls/0.0.0.0", "tcp/0.0.0.0"), "is not TLS"),
+        (
+            ('dictionary_file: "deploy/zenoh/secrets/users.txt"', 'user: "x", password: "y"'),
+            "no transport/auth/usrpwd/dictionary_file",
+        ),
+        (("enabled: true", "enabled: false"), "access_control is not enabled"),
+        (
+            ('default_permission: "deny"', 'default_permission: "allow"'),
+            'default_permission must be "deny"',
+        ),
+        (('rules: ["put_pose"]', 'rules: ["put_pos"]'), "names undefined rule 'put_pos'"),
+        (('subjects: ["pose_sources"]', 'subjects: ["poses"]'), "names undefined subject 'poses'"),
+    ],
+)
 def test_router_config_refuses_an_insecure_file(secrets, tmp_path, edit, problem):
     path = shipped_router(secrets, 7446, tmp_path / "router.json5", edits=[edit])
     with pytest.raises(ConfigError, match=re.escape(problem)):
@@ -371,9 +534,22 @@ def test_zenoh_config_names_each_nodes_file_and_checks_the_files_it_names(secret
         assert json.loads(zc.get_json("listen/endpoints")) == []
         assert json.loads(zc.get_json("connect/endpoints")) == ["tls/localhost:7446"]
     (tmp_path / "nofile").mkdir()
-    (tmp_path / "nofile" / "bridge.json5").write_text('{transport: {link: {tls: {root_ca_certificate: "no/ca.pem"}}}}')
-    cfg = load_config(write_lab(tmp_path, secrets, "tls/localhost:7446", 9, config_file=str(tmp_path / "nofile" / "{node}.json5")))
-    with pytest.raises(ConfigError, match=r"transport/link/tls/root_ca_certificate names no/ca\.pem, which is not a file"):
+    (tmp_path / "nofile" / "bridge.json5").write_text(
+        '{transport: {link: {tls: {root_ca_certificate: "no/ca.pem"}}}}'
+    )
+    cfg = load_config(
+        write_lab(
+            tmp_path,
+            secrets,
+            "tls/localhost:7446",
+            9,
+            config_file=str(tmp_path / "nofile" / "{node}.json5"),
+        )
+    )
+    with pytest.raises(
+        ConfigError,
+        match=r"transport/link/tls/root_ca_certificate names no/ca\.pem, which is not a file",
+    ):
         zenoh_config(cfg, "bridge")
 
 
@@ -381,8 +557,11 @@ def test_zenoh_config_names_each_nodes_file_and_checks_the_files_it_names(secret
 
 
 def peer_tls(secrets: Path, cert: str = "server") -> dict:
-    return {"listen_certificate": str(secrets / f"{cert}.pem"), "listen_private_key": str(secrets / f"{cert}.key"),
-            "root_ca_certificate": str(secrets / "ca.pem")}
+    return {
+        "listen_certificate": str(secrets / f"{cert}.pem"),
+        "listen_private_key": str(secrets / f"{cert}.key"),
+        "root_ca_certificate": str(secrets / "ca.pem"),
+    }
 
 
 def peer_auth(secrets: Path, user: str | None, password: str | None = None) -> dict:
@@ -394,12 +573,35 @@ def peer_auth(secrets: Path, user: str | None, password: str | None = None) -> d
 
 def allow_list(subject: dict) -> dict:
     """The shipped list's shape, for a peer: observe and poses for everyone, commands for ``subject`` only."""
-    return {"enabled": True, "default_permission": "deny",
-            "rules": [{"id": "observe", "permission": "allow", "messages": ["declare_subscriber"], "key_exprs": ["adp/**"]},
-                      {"id": "poses", "permission": "allow", "messages": ["put"], "key_exprs": ["adp/robots/*/pose"]},
-                      {"id": "cmd", "permission": "allow", "messages": ["put"], "key_exprs": ["adp/robots/*/wheels/cmd"]}],
-            "subjects": [{"id": "everyone"}, {"id": "controller", **subject}],
-            "policies": [{"rules": ["observe", "poses"], "subjects": ["everyone"]}, {"rules": ["cmd"], "subjects": ["controller"]}]}
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": [
+            {
+                "id": "observe",
+                "permission": "allow",
+                "messages": ["declare_subscriber"],
+                "key_exprs": ["adp/**"],
+            },
+            {
+                "id": "poses",
+                "permission": "allow",
+                "messages": ["put"],
+                "key_exprs": ["adp/robots/*/pose"],
+            },
+            {
+                "id": "cmd",
+                "permission": "allow",
+                "messages": ["put"],
+                "key_exprs": ["adp/robots/*/wheels/cmd"],
+            },
+        ],
+        "subjects": [{"id": "everyone"}, {"id": "controller", **subject}],
+        "policies": [
+            {"rules": ["observe", "poses"], "subjects": ["everyone"]},
+            {"rules": ["cmd"], "subjects": ["controller"]},
+        ],
+    }
 
 
 def delivered(receiver, senders: dict, linked: int, expect: set[str]) -> set[str]:
@@ -409,8 +611,12 @@ def delivered(receiver, senders: dict, linked: int, expect: set[str]) -> set[str
     """
     got = set()
     receiver.declare_subscriber(CMD_KEY, lambda s: got.add(s.payload.to_bytes().decode()))
-    wait_for(lambda: len(list(receiver.info.peers_zid())) >= linked, 5.0, f"{linked} peer link(s)",
-             step=0.02)
+    wait_for(
+        lambda: len(list(receiver.info.peers_zid())) >= linked,
+        5.0,
+        f"{linked} peer link(s)",
+        step=0.02,
+    )
     now = time.monotonic()
     quiet, deadline = now + 0.6, now + 5.0
     while time.monotonic() < deadline and not (got >= expect and time.monotonic() >= quiet):
@@ -424,15 +630,44 @@ def test_peer_mode_enforces_tls_and_password_but_a_refused_peer_still_opens(secr
     (port,) = free_ports(1, socket.SOCK_STREAM)
     ep = f"tls/localhost:{port}"
     with contextlib.ExitStack() as st:
-        bridge = st.enter_context(zenoh.open(zconf("peer", listen=[ep], tls=peer_tls(secrets), usrpwd=peer_auth(secrets, "bridge"))))
-        ok = st.enter_context(zenoh.open(zconf("peer", connect=[ep], tls=peer_tls(secrets), usrpwd=peer_auth(secrets, "mocap"))))
+        bridge = st.enter_context(
+            zenoh.open(
+                zconf(
+                    "peer", listen=[ep], tls=peer_tls(secrets), usrpwd=peer_auth(secrets, "bridge")
+                )
+            )
+        )
+        ok = st.enter_context(
+            zenoh.open(
+                zconf(
+                    "peer", connect=[ep], tls=peer_tls(secrets), usrpwd=peer_auth(secrets, "mocap")
+                )
+            )
+        )
         # zenoh.open succeeds for all of these (a peer keeps retrying; a client would raise): they just have no link
-        wrong = st.enter_context(zenoh.open(zconf("peer", connect=[ep], tls=peer_tls(secrets),
-                                                  usrpwd=peer_auth(secrets, "controller", "guess"))))
+        wrong = st.enter_context(
+            zenoh.open(
+                zconf(
+                    "peer",
+                    connect=[ep],
+                    tls=peer_tls(secrets),
+                    usrpwd=peer_auth(secrets, "controller", "guess"),
+                )
+            )
+        )
         nouser = st.enter_context(zenoh.open(zconf("peer", connect=[ep], tls=peer_tls(secrets))))
-        tcp = st.enter_context(zenoh.open(zconf("peer", connect=[ep.replace("tls/localhost", "tcp/127.0.0.1")],
-                                                usrpwd=peer_auth(secrets, "mocap"))))
-        assert delivered(bridge, {"ok": ok, "wrong": wrong, "nouser": nouser, "tcp": tcp}, 1, {"ok"}) == {"ok"}
+        tcp = st.enter_context(
+            zenoh.open(
+                zconf(
+                    "peer",
+                    connect=[ep.replace("tls/localhost", "tcp/127.0.0.1")],
+                    usrpwd=peer_auth(secrets, "mocap"),
+                )
+            )
+        )
+        assert delivered(
+            bridge, {"ok": ok, "wrong": wrong, "nouser": nouser, "tcp": tcp}, 1, {"ok"}
+        ) == {"ok"}
         assert [len(list(s.info.peers_zid())) for s in (ok, wrong, nouser, tcp)] == [1, 0, 0, 0]
 
 
@@ -446,18 +681,56 @@ def test_peer_mode_acl_by_user_name_only_knows_peers_that_opened_the_link(secret
     p1, p2, p3 = free_ports(3, socket.SOCK_STREAM)
     tls = peer_tls(secrets)
     with contextlib.ExitStack() as st:  # the controller and mocap open the links to the bridge
-        bridge = st.enter_context(zenoh.open(zconf("peer", listen=[f"tls/localhost:{p1}"], tls=tls,
-                                                   usrpwd=peer_auth(secrets, "bridge"), acl=acl)))
-        senders = {u: st.enter_context(zenoh.open(zconf("peer", connect=[f"tls/localhost:{p1}"], tls=tls,
-                                                        usrpwd=peer_auth(secrets, u)))) for u in ("controller", "mocap")}
+        bridge = st.enter_context(
+            zenoh.open(
+                zconf(
+                    "peer",
+                    listen=[f"tls/localhost:{p1}"],
+                    tls=tls,
+                    usrpwd=peer_auth(secrets, "bridge"),
+                    acl=acl,
+                )
+            )
+        )
+        senders = {
+            u: st.enter_context(
+                zenoh.open(
+                    zconf(
+                        "peer",
+                        connect=[f"tls/localhost:{p1}"],
+                        tls=tls,
+                        usrpwd=peer_auth(secrets, u),
+                    )
+                )
+            )
+            for u in ("controller", "mocap")
+        }
         assert delivered(bridge, senders, 2, {"controller"}) == {"controller"}
     with contextlib.ExitStack() as st:  # the bridge opens the links
-        senders = {u: st.enter_context(zenoh.open(zconf("peer", listen=[f"tls/localhost:{p}"], tls=tls,
-                                                        usrpwd=peer_auth(secrets, u))))
-                   for u, p in (("controller", p2), ("mocap", p3))}
-        bridge = st.enter_context(zenoh.open(zconf("peer", connect=[f"tls/localhost:{p2}", f"tls/localhost:{p3}"], tls=tls,
-                                                   usrpwd=peer_auth(secrets, "bridge"), acl=acl)))
-        assert delivered(bridge, senders, 2, set()) == set()  # the controller too: its user name is unknown here
+        senders = {
+            u: st.enter_context(
+                zenoh.open(
+                    zconf(
+                        "peer", listen=[f"tls/localhost:{p}"], tls=tls, usrpwd=peer_auth(secrets, u)
+                    )
+                )
+            )
+            for u, p in (("controller", p2), ("mocap", p3))
+        }
+        bridge = st.enter_context(
+            zenoh.open(
+                zconf(
+                    "peer",
+                    connect=[f"tls/localhost:{p2}", f"tls/localhost:{p3}"],
+                    tls=tls,
+                    usrpwd=peer_auth(secrets, "bridge"),
+                    acl=acl,
+                )
+            )
+        )
+        assert (
+            delivered(bridge, senders, 2, set()) == set()
+        )  # the controller too: its user name is unknown here
 
 
 def test_peer_mode_acl_by_certificate_name_works_both_ways(secrets, tmp_path):
@@ -468,21 +741,43 @@ def test_peer_mode_acl_by_certificate_name_works_both_ways(secrets, tmp_path):
         make_cert(tmp_path, n, ca)
 
     def mtls(n):
-        return {**peer_tls(tmp_path, n), "enable_mtls": True, "connect_certificate": str(tmp_path / f"{n}.pem"),
-                "connect_private_key": str(tmp_path / f"{n}.key")}
+        return {
+            **peer_tls(tmp_path, n),
+            "enable_mtls": True,
+            "connect_certificate": str(tmp_path / f"{n}.pem"),
+            "connect_private_key": str(tmp_path / f"{n}.key"),
+        }
 
     acl = allow_list({"cert_common_names": ["controller"]})
     p1, p2, p3 = free_ports(3, socket.SOCK_STREAM)
     with contextlib.ExitStack() as st:
-        bridge = st.enter_context(zenoh.open(zconf("peer", listen=[f"tls/localhost:{p1}"], tls=mtls("bridge"), acl=acl)))
-        senders = {n: st.enter_context(zenoh.open(zconf("peer", connect=[f"tls/localhost:{p1}"], tls=mtls(n))))
-                   for n in ("controller", "mocap")}
+        bridge = st.enter_context(
+            zenoh.open(zconf("peer", listen=[f"tls/localhost:{p1}"], tls=mtls("bridge"), acl=acl))
+        )
+        senders = {
+            n: st.enter_context(
+                zenoh.open(zconf("peer", connect=[f"tls/localhost:{p1}"], tls=mtls(n)))
+            )
+            for n in ("controller", "mocap")
+        }
         assert delivered(bridge, senders, 2, {"controller"}) == {"controller"}
     with contextlib.ExitStack() as st:
-        senders = {n: st.enter_context(zenoh.open(zconf("peer", listen=[f"tls/localhost:{p}"], tls=mtls(n))))
-                   for n, p in (("controller", p2), ("mocap", p3))}
-        bridge = st.enter_context(zenoh.open(zconf("peer", connect=[f"tls/localhost:{p2}", f"tls/localhost:{p3}"],
-                                                   tls=mtls("bridge"), acl=acl)))
+        senders = {
+            n: st.enter_context(
+                zenoh.open(zconf("peer", listen=[f"tls/localhost:{p}"], tls=mtls(n)))
+            )
+            for n, p in (("controller", p2), ("mocap", p3))
+        }
+        bridge = st.enter_context(
+            zenoh.open(
+                zconf(
+                    "peer",
+                    connect=[f"tls/localhost:{p2}", f"tls/localhost:{p3}"],
+                    tls=mtls("bridge"),
+                    acl=acl,
+                )
+            )
+        )
         assert delivered(bridge, senders, 2, {"controller"}) == {"controller"}
 
 
@@ -492,27 +787,62 @@ def test_default_allow_list_with_a_deny_rule_lets_a_wildcard_put_through(secrets
     # default "allow" passes it, and Zenoh delivers it to the bridge's subscriber on the exact key.
     # Hence the shipped router is an allow-list (default "deny"), and router_config refuses "allow".
     (port,) = free_ports(1, socket.SOCK_STREAM)
-    path = shipped_router(secrets, port, tmp_path / "router.json5",
-                          edits=[('default_permission: "deny"', 'default_permission: "allow"')])
+    path = shipped_router(
+        secrets,
+        port,
+        tmp_path / "router.json5",
+        edits=[('default_permission: "deny"', 'default_permission: "allow"')],
+    )
     with pytest.raises(ConfigError, match="default_permission"):
         router_config(path)
-    acl = {"enabled": True, "default_permission": "allow",
-           "rules": [{"id": "no_cmd", "permission": "deny", "flows": ["ingress"], "messages": ["put", "delete"],
-                      "key_exprs": ["adp/robots/*/wheels/cmd"]}],
-           "subjects": [{"id": "not_controller", "usernames": ["mocap"]}],
-           "policies": [{"rules": ["no_cmd"], "subjects": ["not_controller"]}]}
+    acl = {
+        "enabled": True,
+        "default_permission": "allow",
+        "rules": [
+            {
+                "id": "no_cmd",
+                "permission": "deny",
+                "flows": ["ingress"],
+                "messages": ["put", "delete"],
+                "key_exprs": ["adp/robots/*/wheels/cmd"],
+            }
+        ],
+        "subjects": [{"id": "not_controller", "usernames": ["mocap"]}],
+        "policies": [{"rules": ["no_cmd"], "subjects": ["not_controller"]}],
+    }
     ep = f"tls/localhost:{port}"
     ca = {"root_ca_certificate": str(secrets / "ca.pem")}
     pw = passwords(secrets)
     with contextlib.ExitStack() as st:
-        st.enter_context(zenoh.open(zconf("router", listen=[ep], tls=peer_tls(secrets), usrpwd=peer_auth(secrets, None), acl=acl)))
-        bridge, mocap = (st.enter_context(zenoh.open(zconf("client", connect=[ep], tls=ca, usrpwd={"user": u, "password": pw[u]})))
-                         for u in ("bridge", "mocap"))
+        st.enter_context(
+            zenoh.open(
+                zconf(
+                    "router",
+                    listen=[ep],
+                    tls=peer_tls(secrets),
+                    usrpwd=peer_auth(secrets, None),
+                    acl=acl,
+                )
+            )
+        )
+        bridge, mocap = (
+            st.enter_context(
+                zenoh.open(
+                    zconf("client", connect=[ep], tls=ca, usrpwd={"user": u, "password": pw[u]})
+                )
+            )
+            for u in ("bridge", "mocap")
+        )
         got = []
-        bridge.declare_subscriber(CMD_KEY, lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
+        bridge.declare_subscriber(
+            CMD_KEY, lambda s: got.append((str(s.key_expr), s.payload.to_bytes()))
+        )
         time.sleep(0.3)
         for key in (CMD_KEY, f"adp/robots/{ROBOT}/wheels/*", "adp/**"):
             mocap.put(key, key.encode())
         wait_for(lambda: len(got) >= 2, 3.0, "the wildcard puts", step=0.02)
         time.sleep(0.2)
-        assert sorted(got) == [("adp/**", b"adp/**"), (f"adp/robots/{ROBOT}/wheels/*", f"adp/robots/{ROBOT}/wheels/*".encode())]
+        assert sorted(got) == [
+            ("adp/**", b"adp/**"),
+            (f"adp/robots/{ROBOT}/wheels/*", f"adp/robots/{ROBOT}/wheels/*".encode()),
+        ]

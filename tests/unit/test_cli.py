@@ -10,7 +10,12 @@ from adp_service.cli import main
 
 
 def run(*args):
-    return subprocess.run([sys.executable, "-m", "adp_service.cli", *args], capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "adp_service.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 @pytest.mark.parametrize(
@@ -19,9 +24,15 @@ def run(*args):
         (["reproduce", "--scenario", "paper-moon"], "unknown scenario"),
         (["reproduce", "--scenario", "paper-sim", "--mode", "discrete"], "unknown mode"),
         (["reproduce", "--scenario", "paper-sim", "--rate", "-5"], "--rate"),
-        (["reproduce", "--scenario", "paper-sim", "--json", "/nonexistent-dir/x.json"], "does not exist"),
+        (
+            ["reproduce", "--scenario", "paper-sim", "--json", "/nonexistent-dir/x.json"],
+            "does not exist",
+        ),
         (["reproduce", "--scenario", "paper-sim", "--out", "/proc/forbidden"], "cannot create"),
-        (["reproduce", "--scenario", "paper-sim", "--params", "/nonexistent.toml"], "cannot read params"),
+        (
+            ["reproduce", "--scenario", "paper-sim", "--params", "/nonexistent.toml"],
+            "cannot read params",
+        ),
         (["reproduce"], "--scenario"),
         (["--config", "/nonexistent.toml"], "not found"),
         (["--bogus"], "unrecognized"),
@@ -31,7 +42,9 @@ def test_errors_are_one_line_exit_2(args, needle):
     r = run(*args)
     assert r.returncode == 2, r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("adp-service: error:") and needle in lines[0], r.stderr
+    assert len(lines) == 1 and lines[0].startswith("adp-service: error:") and needle in lines[0], (
+        r.stderr
+    )
     assert "Traceback" not in r.stderr
 
 
@@ -45,7 +58,19 @@ def test_bad_params_file_names_the_field(tmp_path, capsys):
 
 def test_sampled_reproduction_json_shape(tmp_path, capsys):
     out = tmp_path / "r.json"
-    rc = main(["reproduce", "--scenario", "paper-exp", "--mode", "sampled", "--saturate", "--json", str(out), "--no-plots"])
+    rc = main(
+        [
+            "reproduce",
+            "--scenario",
+            "paper-exp",
+            "--mode",
+            "sampled",
+            "--saturate",
+            "--json",
+            str(out),
+            "--no-plots",
+        ]
+    )
     assert rc == 0
     d = json.loads(out.read_text())
     assert d["scenario"] == "paper-exp" and d["mode"] == "sampled"
@@ -63,9 +88,42 @@ def test_params_change_the_result(tmp_path):
     base, tuned = tmp_path / "a.json", tmp_path / "b.json"
     g = tmp_path / "g.toml"
     g.write_text("[bc]\nxi1 = 0.5\nxi2 = 0.5\nxi3 = 0.5\n")
-    assert main(["reproduce", "--scenario", "paper-exp", "--mode", "sampled", "--json", str(base), "--no-plots"]) == 0
-    assert main(["reproduce", "--scenario", "paper-exp", "--mode", "sampled", "--json", str(tuned), "--no-plots", "--params", str(g)]) == 0
+    assert (
+        main(
+            [
+                "reproduce",
+                "--scenario",
+                "paper-exp",
+                "--mode",
+                "sampled",
+                "--json",
+                str(base),
+                "--no-plots",
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "reproduce",
+                "--scenario",
+                "paper-exp",
+                "--mode",
+                "sampled",
+                "--json",
+                str(tuned),
+                "--no-plots",
+                "--params",
+                str(g),
+            ]
+        )
+        == 0
+    )
     a, b = (json.loads(p.read_text())["controllers"]["bc"] for p in (base, tuned))
     assert a["Je"][0] != b["Je"][0]
     # ADP gains untouched by a [bc]-only file
-    assert json.loads(base.read_text())["controllers"]["adp_uub"]["Je"] == json.loads(tuned.read_text())["controllers"]["adp_uub"]["Je"]
+    assert (
+        json.loads(base.read_text())["controllers"]["adp_uub"]["Je"]
+        == json.loads(tuned.read_text())["controllers"]["adp_uub"]["Je"]
+    )

@@ -73,16 +73,19 @@ def test_configuration_reference_is_current():
     from adp_service.config import config_reference
 
     assert (ROOT / "docs" / "configuration.md").read_text() == config_reference() + "\n", (
-        "docs/configuration.md is stale: run python -m adp_service.config > docs/configuration.md")
+        "docs/configuration.md is stale: run python -m adp_service.config > docs/configuration.md"
+    )
 
 
 def test_link_kinds_decode_to_their_own_structs():
     from adp_service.config import KobukiLinkConfig, Ros2LinkConfig, UdpLinkConfig
 
-    cfg = decode_config(b'[[robots]]\nid = "a"\nlink = { port = 9101 }\n'
-                        b'[[robots]]\nid = "b"\n'
-                        b'link = { kind = "kobuki", tcp = "127.0.0.1:9200" }\n'
-                        b'[[robots]]\nid = "c"\nlink = { kind = "ros2", topic = "cmd" }\n')
+    cfg = decode_config(
+        b'[[robots]]\nid = "a"\nlink = { port = 9101 }\n'
+        b'[[robots]]\nid = "b"\n'
+        b'link = { kind = "kobuki", tcp = "127.0.0.1:9200" }\n'
+        b'[[robots]]\nid = "c"\nlink = { kind = "ros2", topic = "cmd" }\n'
+    )
     a, b, c = (r.link for r in cfg.robots)
     assert isinstance(a, UdpLinkConfig) and a.kind == "udp" and a.port == 9101
     assert isinstance(b, KobukiLinkConfig) and b.kind == "kobuki" and not hasattr(b, "host")
@@ -94,9 +97,20 @@ def test_every_config_field_has_a_description_and_numbers_a_unit():
 
     from adp_service import config as c
 
-    for cls in (c.Config, c.ZenohConfig, c.ControllerConfig, c.BridgeConfig, c.SimConfig,
-                c.MirrorConfig, c.MocapConfig, c.AgentConfig, c.RobotConfig, c.UdpLinkConfig,
-                c.KobukiLinkConfig, c.Ros2LinkConfig):
+    for cls in (
+        c.Config,
+        c.ZenohConfig,
+        c.ControllerConfig,
+        c.BridgeConfig,
+        c.SimConfig,
+        c.MirrorConfig,
+        c.MocapConfig,
+        c.AgentConfig,
+        c.RobotConfig,
+        c.UdpLinkConfig,
+        c.KobukiLinkConfig,
+        c.Ros2LinkConfig,
+    ):
         for name, t in typing.get_type_hints(cls, include_extras=True).items():
             if name == "kind" or (isinstance(t, type) and issubclass(t, c.msgspec.Struct)):
                 continue
@@ -113,15 +127,21 @@ def test_lab_configs_default_to_the_secure_router(name):
     assert z.mode == "client" and z.connect == ["tls/localhost:7446"], z
     assert z.config_file == "deploy/zenoh/secrets/{node}.json5" and not z.open_peer
     assert z.open_endpoints() == {}
-    for needle in ("deploy/zenoh/mksecrets.sh", "adp-service router deploy/zenoh/router.json5",
-                   "robot-bridge check"):
+    for needle in (
+        "deploy/zenoh/mksecrets.sh",
+        "adp-service router deploy/zenoh/router.json5",
+        "robot-bridge check",
+    ):
         assert needle in text, needle
 
 
 def test_open_peer_endpoints_are_opt_in():
     wide = b'[zenoh]\nendpoints = { controller = "tcp/0.0.0.0:7447" }\n'
-    with pytest.raises(ConfigError, match=r"controller listens on tcp/0.0.0.0:7447, open to the "
-                                          r"network.*open_peer = true"):
+    with pytest.raises(
+        ConfigError,
+        match=r"controller listens on tcp/0.0.0.0:7447, open to the "
+        r"network.*open_peer = true",
+    ):
         decode_config(wide, "x.toml")
     for host in ("192.0.2.1", "[::]", "labhost"):  # a name is not resolved: it counts as open
         with pytest.raises(ConfigError, match="open_peer"):
@@ -131,6 +151,7 @@ def test_open_peer_endpoints_are_opt_in():
     for host in ("127.0.0.1", "127.0.0.2", "localhost", "[::1]"):
         cfg = decode_config(f'[zenoh]\nendpoints = {{ bridge = "tcp/{host}:7448" }}\n'.encode())
         assert cfg.zenoh.open_endpoints() == {}
-    client = decode_config(b'[zenoh]\nmode = "client"\n'
-                           b'endpoints = { controller = "tcp/0.0.0.0:7447" }\n')
+    client = decode_config(
+        b'[zenoh]\nmode = "client"\nendpoints = { controller = "tcp/0.0.0.0:7447" }\n'
+    )
     assert client.zenoh.open_endpoints() == {}  # a client listens on nothing

@@ -26,16 +26,22 @@ def assert_one_line(r: subprocess.CompletedProcess, tmp_path: Path, *needles: st
     return lines[0]
 
 
-@pytest.mark.parametrize("field, value", [("endpoints", '{ controller = "tcp/127.0.0.1:99999" }'),
-                                          ("connect", '["tls/localhost:99999"]')])
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("endpoints", '{ controller = "tcp/127.0.0.1:99999" }'),
+        ("connect", '["tls/localhost:99999"]'),
+    ],
+)
 def test_endpoint_port_out_of_range(tmp_path, field, value):
     r = run_lab(tmp_path, f"[zenoh]\n{field} = {value}\n")
     assert_one_line(r, tmp_path, f"{field}: port 99999", "1..65535", "$.zenoh")
 
 
 def test_link_tcp_port_out_of_range(tmp_path):
-    r = run_lab(tmp_path,
-                '[[robots]]\nid = "k1"\nlink = { kind = "kobuki", tcp = "127.0.0.1:70000" }\n')
+    r = run_lab(
+        tmp_path, '[[robots]]\nid = "k1"\nlink = { kind = "kobuki", tcp = "127.0.0.1:70000" }\n'
+    )
     assert_one_line(r, tmp_path, "tcp: port 70000", "$.robots[0].link")
 
 
@@ -84,12 +90,16 @@ def test_absurd_values_refused(tmp_path, toml, where):
     assert_one_line(run_lab(tmp_path, toml), tmp_path, where)
 
 
-@pytest.mark.parametrize("rows, needle", [
-    ("0,0,0\n1,1e300,0\n", "line 3: x = 1e+300"),
-    ("0,0,0\n1,0,-5000\n", "line 3: y = -5000"),
-    ("0,0,0\n1e12,1,0\n", "line 3: t = 1e+12"),
-    ("0,0,0\n0.000001,1,0\n", "line 3: the path needs v"),
-], ids=["x", "y", "t", "derived-v"])
+@pytest.mark.parametrize(
+    "rows, needle",
+    [
+        ("0,0,0\n1,1e300,0\n", "line 3: x = 1e+300"),
+        ("0,0,0\n1,0,-5000\n", "line 3: y = -5000"),
+        ("0,0,0\n1e12,1,0\n", "line 3: t = 1e+12"),
+        ("0,0,0\n0.000001,1,0\n", "line 3: the path needs v"),
+    ],
+    ids=["x", "y", "t", "derived-v"],
+)
 def test_absurd_trajectory_csv_refused(tmp_path, rows, needle):
     csv = tmp_path / "path.csv"
     csv.write_text("t,x,y\n" + rows)
@@ -98,15 +108,29 @@ def test_absurd_trajectory_csv_refused(tmp_path, rows, needle):
 
 
 # Issue 12 item 3, config part: a link has the fields of its kind only.
-@pytest.mark.parametrize("link, needle", [
-    ('{ kind = "udp", device = "/dev/ttyUSB0" }', "`device` is a field of a kobuki link, not of a "
-        "udp link"),
-    ('{ port = 9101, topic = "cmd_vel" }', "`topic` is a field of a ros2 link, not of a udp link"),
-    ('{ kind = "ros2", host = "10.0.0.1" }', "`host` is a field of a udp link, not of a ros2 link"),
-    ('{ kind = "kobuki", tcp = "127.0.0.1:9200", key_file = "k" }', "`key_file` is a field of a "
-        "udp link"),
-    ('{ kind = "serial" }', "$.robots[0].link.kind"),
-], ids=["udp-device", "default-udp-topic", "ros2-host", "kobuki-key_file", "unknown-kind"])
+@pytest.mark.parametrize(
+    "link, needle",
+    [
+        (
+            '{ kind = "udp", device = "/dev/ttyUSB0" }',
+            "`device` is a field of a kobuki link, not of a udp link",
+        ),
+        (
+            '{ port = 9101, topic = "cmd_vel" }',
+            "`topic` is a field of a ros2 link, not of a udp link",
+        ),
+        (
+            '{ kind = "ros2", host = "10.0.0.1" }',
+            "`host` is a field of a udp link, not of a ros2 link",
+        ),
+        (
+            '{ kind = "kobuki", tcp = "127.0.0.1:9200", key_file = "k" }',
+            "`key_file` is a field of a udp link",
+        ),
+        ('{ kind = "serial" }', "$.robots[0].link.kind"),
+    ],
+    ids=["udp-device", "default-udp-topic", "ros2-host", "kobuki-key_file", "unknown-kind"],
+)
 def test_link_field_of_another_kind_refused(tmp_path, link, needle):
     r = run_lab(tmp_path, f'[[robots]]\nid = "r1"\nlink = {link}\n')
     assert_one_line(r, tmp_path, needle, "$.robots[0].link")
@@ -114,5 +138,6 @@ def test_link_field_of_another_kind_refused(tmp_path, link, needle):
 
 def test_open_peer_endpoint_needs_the_explicit_field(tmp_path):
     r = run_lab(tmp_path, '[zenoh]\nendpoints = { controller = "tcp/0.0.0.0:7447" }\n')
-    assert_one_line(r, tmp_path, "controller listens on tcp/0.0.0.0:7447", "open_peer = true",
-                    "$.zenoh")
+    assert_one_line(
+        r, tmp_path, "controller listens on tcp/0.0.0.0:7447", "open_peer = true", "$.zenoh"
+    )

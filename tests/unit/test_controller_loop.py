@@ -16,13 +16,23 @@ T0 = 1_700_000_000.0
 def make_loop(law="bc", duration=60.0):
     cfg = load_config(None)
     adp, bc = cfg.gains()
-    return RobotLoop(cfg.robots[0], make_law(law, adp, bc), make_reference(cfg), duration, cfg, adp.R, adp.Q), cfg
+    return RobotLoop(
+        cfg.robots[0], make_law(law, adp, bc), make_reference(cfg), duration, cfg, adp.R, adp.Q
+    ), cfg
 
 
 def pose(x, y, th, t, stamp=None):
     """qbot1 at (x, y, th) captured at ``t``, stamped ``stamp`` (default: ``t``)."""
-    return Pose(schema=1, robot="qbot1", seq=1, stamp=t if stamp is None else stamp, x=x, y=y,
-                theta=th, capture_time=t)
+    return Pose(
+        schema=1,
+        robot="qbot1",
+        seq=1,
+        stamp=t if stamp is None else stamp,
+        x=x,
+        y=y,
+        theta=th,
+        capture_time=t,
+    )
 
 
 def drive(loop, cfg, seconds, rate=120.0, t0=T0, state=None):
@@ -125,8 +135,17 @@ def test_loop_under_an_exact_unicycle_is_simulate_sampled(law, accel):
     duration = 20.0  # on paper-sim's reference: the start, its jump at 15 s
     loop = RobotLoop(robot, law_, paper_sim_reference(), duration, cfg, adp.R, adp.Q)
     x0 = (-2.1, -1.6, math.pi / 20)
-    sim = simulate_sampled(law_, paper_sim_reference(), x0, duration, rate, R=adp.R, Q=adp.Q,
-                           limits=robot.limits, drive=robot.drive)
+    sim = simulate_sampled(
+        law_,
+        paper_sim_reference(),
+        x0,
+        duration,
+        rate,
+        R=adp.R,
+        Q=adp.Q,
+        limits=robot.limits,
+        drive=robot.drive,
+    )
     assert not sim.diverged
     x, y, th = x0
     dt = 1.0 / rate

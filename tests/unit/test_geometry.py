@@ -11,7 +11,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from adp_service.core import B_matrix, B_pinv, basis, basis_jacobian, sroot, tracking_error, wrap_angle
+from adp_service.core import (
+    B_matrix,
+    B_pinv,
+    basis,
+    basis_jacobian,
+    sroot,
+    tracking_error,
+    wrap_angle,
+)
 
 PI = math.pi
 SEEDS = [0, 1, 2]
@@ -128,7 +136,17 @@ _angle = st.floats(-20.0, 20.0, allow_nan=False, allow_infinity=False)
 
 
 @settings(max_examples=300, deadline=None)
-@given(x=_coord, y=_coord, th=_angle, xr=_coord, yr=_coord, thr=_angle, phi=_angle, tx=_coord, ty=_coord)
+@given(
+    x=_coord,
+    y=_coord,
+    th=_angle,
+    xr=_coord,
+    yr=_coord,
+    thr=_angle,
+    phi=_angle,
+    tx=_coord,
+    ty=_coord,
+)
 def test_tracking_error_invariant_to_common_rigid_motion(x, y, th, xr, yr, thr, phi, tx, ty):
     c, s = math.cos(phi), math.sin(phi)
 
@@ -162,7 +180,9 @@ def test_sroot_zero_and_sign():
 def test_sroot_against_closed_forms():
     for x in (-27.0, -0.125, -1e-9, 1e-9, 0.5, 64.0):
         assert sroot(x, 1, 3) == pytest.approx(float(np.cbrt(x)), rel=1e-14)
-        assert sroot(x, 3, 5) == pytest.approx(math.copysign(math.exp(0.6 * math.log(abs(x))), x), rel=1e-14)
+        assert sroot(x, 3, 5) == pytest.approx(
+            math.copysign(math.exp(0.6 * math.log(abs(x))), x), rel=1e-14
+        )
     # p/q = 17/19 round trip: (x^(17/19))^(19/17) = x.
     for x in (-3.0, -1e-4, 2e-3, 7.0):
         y = sroot(x, 17, 19)

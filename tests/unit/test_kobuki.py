@@ -55,8 +55,10 @@ def test_hand_built_frames_have_valid_checksums():
         assert xor(f[2:]) == 0, f.hex()  # the XOR over length, payload and checksum is zero
 
 
-@pytest.mark.parametrize("v,w,frame", [(0.1, 0.0, STRAIGHT_100), (0.0, 1.0, SPIN_1), (0.2, 0.5, ARC_LEFT),
-                                       (-0.2, 0.5, ARC_BACK)])
+@pytest.mark.parametrize(
+    "v,w,frame",
+    [(0.1, 0.0, STRAIGHT_100), (0.0, 1.0, SPIN_1), (0.2, 0.5, ARC_LEFT), (-0.2, 0.5, ARC_BACK)],
+)
 def test_base_control_bytes_match_the_spec(v, w, frame):
     assert base_control_packet(*speed_radius(v, w)) == frame
 
@@ -103,7 +105,9 @@ def test_velocity_of_reads_every_radius_but_0_and_1_as_the_protocols_arc():
     assert w == pytest.approx(0.1 / -0.117) and v == pytest.approx(-0.002 * 0.1 / -0.117)
 
 
-@pytest.mark.parametrize("v,w", [(0.3, 0.4), (-0.3, 0.4), (0.2, -1.0), (0.0, 2.0), (0.5, 0.0), (0.05, 3.0)])
+@pytest.mark.parametrize(
+    "v,w", [(0.3, 0.4), (-0.3, 0.4), (0.2, -1.0), (0.0, 2.0), (0.5, 0.0), (0.05, 3.0)]
+)
 def test_velocity_of_inverts_speed_radius(v, w):
     # within the protocol's resolution: 1 mm/s of speed, 1 mm of radius (17 mm here at most: 6 %)
     vv, ww = velocity_of(*speed_radius(v, w))
@@ -123,8 +127,14 @@ def test_basic_sensor_data_decodes_and_reencodes_exactly():
     (pkt,) = PacketParser().feed(SENSORS)
     assert isinstance(pkt, Packet)
     bsd = decode_basic_sensor_data(pkt.find(kobuki.BASIC_SENSOR_DATA))
-    assert bsd == BasicSensorData(timestamp=0x1234, left_encoder=0x0102, right_encoder=0xFFFE, left_pwm=5,
-                                  right_pwm=-5, battery=167)
+    assert bsd == BasicSensorData(
+        timestamp=0x1234,
+        left_encoder=0x0102,
+        right_encoder=0xFFFE,
+        left_pwm=5,
+        right_pwm=-5,
+        battery=167,
+    )
     assert bsd.battery_v == pytest.approx(16.7)
     assert kobuki.encode_packet(bsd.encode()) == SENSORS
 
@@ -144,8 +154,10 @@ def test_parser_resyncs_on_noise_split_reads_and_bad_checksums():
     bad[-1] ^= 0xFF
     stream = b"\x00\x55\xaa" + bytes(bad) + SENSORS + STRAIGHT_100
     out = []
-    for i in range(0, len(stream), 3):  # three bytes per read: headers and fields split across reads
-        out += parser.feed(stream[i:i + 3])
+    for i in range(
+        0, len(stream), 3
+    ):  # three bytes per read: headers and fields split across reads
+        out += parser.feed(stream[i : i + 3])
     kinds = [o.reason if isinstance(o, FrameReject) else "packet" for o in out]
     assert kinds == ["bad_checksum", "packet", "packet"]
     assert parser.skipped >= 3
@@ -165,7 +177,9 @@ def test_parser_rejects_short_length_and_overrunning_subpayloads():
     (r,) = PacketParser().feed(overrun)
     assert r.reason == "malformed"
     (p,) = PacketParser().feed(kobuki.encode_packet(bytes.fromhex("0104 0000 0000")))
-    assert decode_basic_sensor_data(p.find(1)).reason == "malformed"  # id 1 but 4 bytes: not sensor data
+    assert (
+        decode_basic_sensor_data(p.find(1)).reason == "malformed"
+    )  # id 1 but 4 bytes: not sensor data
 
 
 def test_ticks_per_revolution_is_the_drivers_constant():

@@ -3,7 +3,6 @@ and the feedback meter's bookkeeping."""
 
 from __future__ import annotations
 
-import math
 import os
 import threading
 import time
@@ -36,8 +35,12 @@ def base():
 
 def driver(port, **kw):
     rejects = []
-    d = KobukiDriver(lambda: open_stream(device=port.path), f"serial {port.path}",
-                     on_reject=lambda r, detail: rejects.append(r), **kw)
+    d = KobukiDriver(
+        lambda: open_stream(device=port.path),
+        f"serial {port.path}",
+        on_reject=lambda r, detail: rejects.append(r),
+        **kw,
+    )
     d.connect()
     return d, rejects
 
@@ -64,9 +67,13 @@ def test_driving_an_arc_moves_the_base_and_the_encoder_odometry(base):
     assert s["commands"] >= 10  # repeated every 0.1 s at least, on top of the two explicit ones
     true = s["final_pose"]
     o = d.state()
-    assert true["theta"] == pytest.approx(0.5, abs=0.06)  # 1 s at 0.5 rad/s, give or take the timing
+    assert true["theta"] == pytest.approx(
+        0.5, abs=0.06
+    )  # 1 s at 0.5 rad/s, give or take the timing
     # the encoder odometry matches the emulator's own wheel odometry within a few ticks
-    assert (o.odom_x, o.odom_y, o.odom_theta) == pytest.approx((true["x"], true["y"], true["theta"]), abs=0.01)
+    assert (o.odom_x, o.odom_y, o.odom_theta) == pytest.approx(
+        (true["x"], true["y"], true["theta"]), abs=0.01
+    )
     snap = d.snapshot()
     assert snap["measure"] == "feedback_period" and snap["acked"] >= 60 and snap["lost"] <= 2
     assert snap["rtt_ms_p50"] == pytest.approx(20.0, abs=2.0)
@@ -153,8 +160,11 @@ def test_encoders_wrap_in_the_feedback_and_the_odometry_unwraps_them():
     emu = KobukiEmulator(BaseParams(wheel_max=20.0))
     t0 = time.monotonic()
     emu.receive(base_control_packet(700, 0), t0)  # 0.7 m/s: 20 rad/s per wheel, 8200 ticks/s
-    from robot_bridge.links.kobuki.codec import (EncoderOdometry, PacketParser,
-                                                 decode_basic_sensor_data)
+    from robot_bridge.links.kobuki.codec import (
+        EncoderOdometry,
+        PacketParser,
+        decode_basic_sensor_data,
+    )
 
     odo = EncoderOdometry()
     parser = PacketParser()
@@ -168,7 +178,9 @@ def test_encoders_wrap_in_the_feedback_and_the_odometry_unwraps_them():
 
 
 def test_a_missing_device_is_one_clear_line():
-    with pytest.raises(OSError, match=r"^serial /dev/nonexistent-kobuki: No such file or directory$"):
+    with pytest.raises(
+        OSError, match=r"^serial /dev/nonexistent-kobuki: No such file or directory$"
+    ):
         open_stream(device="/dev/nonexistent-kobuki")
 
 

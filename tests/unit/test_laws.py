@@ -67,8 +67,9 @@ def _close(a, b, what, rtol=1e-11):
     np.testing.assert_allclose(a, b, rtol=rtol, atol=rtol * scale, err_msg=what)
 
 
-@pytest.mark.parametrize("law_cls,fixed_time", [(ADPFixedTime, True), (ADPUUB, False)],
-                         ids=["fixed_time", "uub"])
+@pytest.mark.parametrize(
+    "law_cls,fixed_time", [(ADPFixedTime, True), (ADPUUB, False)], ids=["fixed_time", "uub"]
+)
 @pytest.mark.parametrize("cube", ["norm", "elementwise"])
 @pytest.mark.parametrize("gname", list(GAIN_SETS))
 @pytest.mark.parametrize("seed", SEEDS)
@@ -114,7 +115,9 @@ def test_backstepping_equals_matrix_form_and_31(seed):
         _close([out.v, out.w], bc_matrix(g, z, vr, wr), f"seed={seed} z={z}")
         # (31) written out once more, independently of both.
         assert out.v == pytest.approx(1.3 * z[0] + vr * math.cos(z[2]), rel=1e-14, abs=1e-15)
-        assert out.w == pytest.approx(wr + 2.7 * vr * z[1] + 5.1 * vr * math.sin(z[2]), rel=1e-14, abs=1e-15)
+        assert out.w == pytest.approx(
+            wr + 2.7 * vr * z[1] + 5.1 * vr * math.sin(z[2]), rel=1e-14, abs=1e-15
+        )
         assert out.dW == ()
 
 
@@ -191,12 +194,19 @@ def test_numpy_ops_on_scalars_equal_scalar_ops():
     for z in [(0.1, -0.2, 0.3), (-0.7, 0.0, -2.0), (0.0, 0.0, 0.0)]:
         a = law(*z, 0.3, 0.2, W, ops=SCALAR)
         b = law(*(np.array([c]) for c in z), 0.3, 0.2, W, ops=NUMPY)
-        _close([a.v, a.w, *a.dW], [float(b.v[0]), float(b.w[0]), *(float(d[0]) for d in b.dW)], str(z))
+        _close(
+            [a.v, a.w, *a.dW], [float(b.v[0]), float(b.w[0]), *(float(d[0]) for d in b.dW)], str(z)
+        )
 
 
 def test_control_step_integrates_weights_by_forward_euler_and_learn_flag():
     law = ADPFixedTime(ASYM)
-    pose, ref, W, dt = (0.1, -0.2, 0.3), (0.5, 0.1, 0.0, 0.3, 0.2), (0.1, -0.2, 0.3, 0.4, -0.5, 0.6), 0.02
+    pose, ref, W, dt = (
+        (0.1, -0.2, 0.3),
+        (0.5, 0.1, 0.0, 0.3, 0.2),
+        (0.1, -0.2, 0.3, 0.4, -0.5, 0.6),
+        0.02,
+    )
     z = tracking_error(*pose, *ref[:3])
     out = law(*z, ref[3], ref[4], W)
     s = control_step(law, pose, ref, W, dt)

@@ -52,8 +52,16 @@ def signed(body: bytes, key: bytes = KEY) -> bytes:
 
 
 def test_public_names():
-    assert set(link.__all__) >= {"Command", "Reply", "LinkError", "ReplayGuard", "encode_command",
-                                 "decode_command", "encode_reply", "decode_reply"}
+    assert set(link.__all__) >= {
+        "Command",
+        "Reply",
+        "LinkError",
+        "ReplayGuard",
+        "encode_command",
+        "decode_command",
+        "encode_reply",
+        "decode_reply",
+    }
 
 
 def test_sizes_match_the_documented_layout():
@@ -61,7 +69,9 @@ def test_sizes_match_the_documented_layout():
     assert len(encode_command(cmd(), KEY)) == COMMAND_SIZE
 
 
-@pytest.mark.parametrize("stop,keepalive", [(False, False), (True, False), (False, True), (True, True)])
+@pytest.mark.parametrize(
+    "stop,keepalive", [(False, False), (True, False), (False, True), (True, True)]
+)
 def test_command_round_trip(stop, keepalive):
     c = cmd(seq=2**64 - 1, stop=stop, keepalive=keepalive)
     assert decode_command(encode_command(c, KEY), KEY, "qbot1", ReplayGuard(), NOW) == c
@@ -103,12 +113,23 @@ def test_reject_bad_magic_and_version():
 
 def test_reject_bad_tag_under_another_key():
     assert reason(decode_command, encode_command(cmd(), OTHER), KEY, "qbot1") == "bad_tag"
-    assert reason(decode_reply, encode_reply(Reply("qbot1", 1, NOW, 0, 0, 0, 0, 0), OTHER), KEY, "qbot1") == "bad_tag"
+    assert (
+        reason(
+            decode_reply, encode_reply(Reply("qbot1", 1, NOW, 0, 0, 0, 0, 0), OTHER), KEY, "qbot1"
+        )
+        == "bad_tag"
+    )
 
 
 def test_reject_wrong_robot():
-    assert reason(decode_command, encode_command(cmd(robot="qbot2"), KEY), KEY, "qbot1") == "wrong_robot"
-    assert reason(decode_reply, encode_reply(Reply("qbot2", 1, NOW, 0, 0, 0, 0, 0), KEY), KEY, "qbot1") == "wrong_robot"
+    assert (
+        reason(decode_command, encode_command(cmd(robot="qbot2"), KEY), KEY, "qbot1")
+        == "wrong_robot"
+    )
+    assert (
+        reason(decode_reply, encode_reply(Reply("qbot2", 1, NOW, 0, 0, 0, 0, 0), KEY), KEY, "qbot1")
+        == "wrong_robot"
+    )
 
 
 @pytest.mark.parametrize("field", range(4))
@@ -120,8 +141,21 @@ def test_reject_non_finite_even_when_signed(field):
 
 
 def test_reply_non_finite_even_when_signed():
-    body = struct.pack("!4sBBH32sQdddddd", b"ADPR", 1, 0, 0, b"qbot1".ljust(32, b"\0"), 5,
-                       NOW, 0.0, math.nan, 0.0, 0.0, 0.0)
+    body = struct.pack(
+        "!4sBBH32sQdddddd",
+        b"ADPR",
+        1,
+        0,
+        0,
+        b"qbot1".ljust(32, b"\0"),
+        5,
+        NOW,
+        0.0,
+        math.nan,
+        0.0,
+        0.0,
+        0.0,
+    )
     assert reason(decode_reply, signed(body), KEY, "qbot1") == "non_finite"
 
 
@@ -140,14 +174,22 @@ def test_replayed_frame_is_rejected():
     f = encode_command(cmd(seq=100), KEY)
     decode_command(f, KEY, "qbot1", g, NOW)
     assert reason(decode_command, f, KEY, "qbot1", g, NOW) == "replay"
-    assert reason(decode_command, encode_command(cmd(seq=99), KEY), KEY, "qbot1", g, NOW) == "replay"
+    assert (
+        reason(decode_command, encode_command(cmd(seq=99), KEY), KEY, "qbot1", g, NOW) == "replay"
+    )
     assert decode_command(encode_command(cmd(seq=101), KEY), KEY, "qbot1", g, NOW).seq == 101
 
 
 def test_stale_and_future_send_time():
     g = ReplayGuard(window=1.0)
-    assert reason(decode_command, encode_command(cmd(seq=1, t=NOW - 1.01), KEY), KEY, "qbot1", g, NOW) == "stale_time"
-    assert reason(decode_command, encode_command(cmd(seq=2, t=NOW + 1.01), KEY), KEY, "qbot1", g, NOW) == "stale_time"
+    assert (
+        reason(decode_command, encode_command(cmd(seq=1, t=NOW - 1.01), KEY), KEY, "qbot1", g, NOW)
+        == "stale_time"
+    )
+    assert (
+        reason(decode_command, encode_command(cmd(seq=2, t=NOW + 1.01), KEY), KEY, "qbot1", g, NOW)
+        == "stale_time"
+    )
     assert g.last_seq is None  # rejected frames do not move the guard
     decode_command(encode_command(cmd(seq=1, t=NOW - 0.99), KEY), KEY, "qbot1", g, NOW)
     assert g.last_seq == 1
@@ -155,7 +197,10 @@ def test_stale_and_future_send_time():
 
 def test_replay_window_is_configurable():
     g = ReplayGuard(window=0.05)
-    assert reason(decode_command, encode_command(cmd(t=NOW - 0.06), KEY), KEY, "qbot1", g, NOW) == "stale_time"
+    assert (
+        reason(decode_command, encode_command(cmd(t=NOW - 0.06), KEY), KEY, "qbot1", g, NOW)
+        == "stale_time"
+    )
     with pytest.raises(ValueError):
         ReplayGuard(window=0.0)
 
@@ -182,7 +227,10 @@ def test_tampering_with_any_reply_byte_is_rejected():
 @settings(max_examples=500, deadline=None)
 @given(st.binary(max_size=200))
 def test_random_bytes_only_raise_link_error(data):
-    for fn in (lambda: decode_command(data, KEY, "qbot1", ReplayGuard(), NOW), lambda: decode_reply(data, KEY, "qbot1")):
+    for fn in (
+        lambda: decode_command(data, KEY, "qbot1", ReplayGuard(), NOW),
+        lambda: decode_reply(data, KEY, "qbot1"),
+    ):
         try:
             fn()
         except LinkError as e:
@@ -210,6 +258,7 @@ def test_sequence_counter_increases_across_restarts():
 
 # key files ----------------------------------------------------------------
 
+
 def test_load_key_hex_and_raw(tmp_path):
     (tmp_path / "hex.key").write_text(KEY.hex() + "\n")
     assert load_key(tmp_path / "hex.key") == KEY
@@ -220,12 +269,15 @@ def test_load_key_hex_and_raw(tmp_path):
     assert load_key(tmp_path / "raw.key") == raw
 
 
-@pytest.mark.parametrize("content,msg", [
-    (b"00" * 15, "15 bytes, need at least 16"),
-    (b"abc" * 11, "odd number of hex digits"),
-    (b"\xff" * 15, "15 bytes"),
-    (b"", "0 bytes"),
-])
+@pytest.mark.parametrize(
+    "content,msg",
+    [
+        (b"00" * 15, "15 bytes, need at least 16"),
+        (b"abc" * 11, "odd number of hex digits"),
+        (b"\xff" * 15, "15 bytes"),
+        (b"", "0 bytes"),
+    ],
+)
 def test_load_key_refuses_short_or_odd(tmp_path, content, msg):
     p = tmp_path / "bad.key"
     p.write_bytes(content)

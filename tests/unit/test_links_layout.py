@@ -42,6 +42,9 @@ def test_the_links_base_imports_no_kind():
 def test_no_kind_imports_another(kind):
     allowed = {("kobuki", "robot.py"): {"udp"}}
     for path in (LINKS / kind).glob("*.py"):
-        others = {m.split(".")[2] for m in imported(path) if m.startswith("robot_bridge.links.")
-                  and m.split(".")[2] not in (kind, "base")}
+        others = {
+            m.split(".")[2]
+            for m in imported(path)
+            if m.startswith("robot_bridge.links.") and m.split(".")[2] not in (kind, "base")
+        }
         assert others <= allowed.get((kind, path.name), set()), (path.name, others)

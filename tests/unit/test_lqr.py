@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from adp_service.core import (
-    ADPFixedTime,
-    ADPGains,
     NUMPY,
     SCALAR,
+    ADPFixedTime,
+    ADPGains,
     batch_step,
     control_step,
     make_law,

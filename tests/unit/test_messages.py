@@ -22,7 +22,16 @@ from adp_service.messages import (
 
 
 def pose(**kw):
-    d = dict(schema=SCHEMA_VERSION, robot="qbot1", seq=1, stamp=time.time(), x=1.0, y=-2.0, theta=0.5, capture_time=time.time())
+    d = dict(
+        schema=SCHEMA_VERSION,
+        robot="qbot1",
+        seq=1,
+        stamp=time.time(),
+        x=1.0,
+        y=-2.0,
+        theta=0.5,
+        capture_time=time.time(),
+    )
     d.update(kw)
     return Pose(**d)
 
@@ -30,10 +39,34 @@ def pose(**kw):
 def test_round_trip_every_type():
     p = pose()
     assert decode(encode(p)) == p
-    c = WheelCommand(schema=1, robot="r", seq=2, stamp=1.0, w_left=1.0, w_right=-1.0, v=0.0, w=0.6, stop=False, pose_time=0.5)
+    c = WheelCommand(
+        schema=1,
+        robot="r",
+        seq=2,
+        stamp=1.0,
+        w_left=1.0,
+        w_right=-1.0,
+        v=0.0,
+        w=0.6,
+        stop=False,
+        pose_time=0.5,
+    )
     assert decode_as(WheelCommand, encode(c)) == c
-    s = ControllerState(schema=1, robot="r", seq=3, stamp=1.0, t=2.0, law="adp_fxt", mode="tracking", z=(0.1, 0.2, 0.3),
-                        u=(0.3, 0.4), W=[0.0] * 6, Jc=1.0, Je=2.0, latency_ms=0.1)
+    s = ControllerState(
+        schema=1,
+        robot="r",
+        seq=3,
+        stamp=1.0,
+        t=2.0,
+        law="adp_fxt",
+        mode="tracking",
+        z=(0.1, 0.2, 0.3),
+        u=(0.3, 0.4),
+        W=[0.0] * 6,
+        Jc=1.0,
+        Je=2.0,
+        latency_ms=0.1,
+    )
     assert decode(encode(s)) == s
 
 
@@ -53,7 +86,10 @@ def raw(*fields):
         (raw("pose", 1, "bad id!", 1, 1.0, 0.0, 0.0, 0.0, 1.0), "invalid"),
         (raw("nope", 1, "qbot1", 1, 1.0, 0.0, 0.0, 0.0, 1.0), "invalid"),
         (raw("pose", 1, "qbot1", -1, 1.0, 0.0, 0.0, 0.0, 1.0), "invalid"),
-        (raw("pose", 1, "qbot1", 1, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0), "invalid"),  # an extra trailing field
+        (
+            raw("pose", 1, "qbot1", 1, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0),
+            "invalid",
+        ),  # an extra trailing field
         (raw("pose", 1, "qbot1", 1, 1.0, 0.0, 0.0, 0.0), "invalid"),  # one missing
     ],
 )
@@ -71,7 +107,11 @@ def test_decode_as_rejects_other_type():
 def test_check_header_robot_and_time_window():
     now = time.time()
     check_header(pose(stamp=now), "qbot1", now, max_age=1.0)
-    for p, why in ((pose(robot="other"), "robot"), (pose(stamp=now + 5), "future"), (pose(stamp=now - 5), "stale")):
+    for p, why in (
+        (pose(robot="other"), "robot"),
+        (pose(stamp=now + 5), "future"),
+        (pose(stamp=now - 5), "stale"),
+    ):
         with pytest.raises(MessageRejected) as e:
             check_header(p, "qbot1", now, max_age=1.0)
         assert e.value.reason == why

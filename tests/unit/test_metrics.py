@@ -41,7 +41,9 @@ def test_period_integral_of_a_known_cumulative_function():
     # Between samples: linear interpolation of C, exact for a linear C ...
     assert period_integral(t, 3.0 * t, (2.05, 7.33)) == pytest.approx(3.0 * 5.28, abs=1e-12)
     # ... and within the chord error h^2/4 * max|C''| / 2 per end for t^2 (h = 0.1, C'' = 2).
-    assert period_integral(t, C, (2.05, 5.0)) == pytest.approx(25.0 - 2.05**2, abs=0.1**2 / 4 * 1.001)
+    assert period_integral(t, C, (2.05, 5.0)) == pytest.approx(
+        25.0 - 2.05**2, abs=0.1**2 / 4 * 1.001
+    )
 
 
 def test_period_integral_on_paper_periods_of_a_uniform_grid():
@@ -60,8 +62,12 @@ def test_settle_time_hand_made_signals():
     assert settle_time(t, [1, 1, 0.5, 0.01, 0.2, 0.01, 0.01, 0.3], 0.05) is None  # never settles
     assert settle_time(t, [0.01] * 8, 0.05) == 3.0  # below from the start: t0
     assert settle_time(t, [1.0] * 7 + [0.0], 0.05) == t[7]  # settles on the last sample
-    assert settle_time(t, [0.01, 0.05, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01], 0.05) == t[2]  # equal is not below
-    assert settle_time(t, [0.01, math.nan, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01], 0.05) == t[2]  # NaN is not below
+    assert (
+        settle_time(t, [0.01, 0.05, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01], 0.05) == t[2]
+    )  # equal is not below
+    assert (
+        settle_time(t, [0.01, math.nan, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01], 0.05) == t[2]
+    )  # NaN is not below
     # Default threshold 0.05.
     assert settle_time(t, [0.06, 0.04, 0.04, 0.04, 0.04, 0.04, 0.04, 0.04]) == t[1]
 
@@ -118,7 +124,9 @@ def test_sampled_bc_with_zero_error_costs_the_reference_input_only():
     and J_c = (R0 v_r^2 + R1 w_r^2) T per period, J_e = 0.  Custom R, Q check they are used.
     """
     R, Q = (1.0, 3.0), (2.0, 4.0, 6.0)
-    res = simulate_sampled(Backstepping(BCGains()), paper_exp_reference(), (1.5, 0.0, PI / 2), 60.0, 100.0, R=R, Q=Q)
+    res = simulate_sampled(
+        Backstepping(BCGains()), paper_exp_reference(), (1.5, 0.0, PI / 2), 60.0, 100.0, R=R, Q=Q
+    )
     assert not res.diverged
     assert np.max(res.err_norm) < 1e-9
     idx = res.indexes()

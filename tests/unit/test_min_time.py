@@ -35,7 +35,11 @@ def test_catching_a_moving_reference_closes_at_the_speed_difference():
 
 def test_wheel_limit_binds_when_turning_and_driving():
     """With no wheel limit the robot can turn at pi and drive at 0.7 together; with it, it cannot."""
-    x0 = (-0.6, -0.6, 0.0)  # to the right and behind a still target, heading along x: must turn and drive
+    x0 = (
+        -0.6,
+        -0.6,
+        0.0,
+    )  # to the right and behind a still target, heading along x: must turn and drive
     g = [_const(2.0, 0.4, 1.0)]
     free = min_reach_time(STILL, x0, g, Limits(wheel_max=None))
     wheels = min_reach_time(STILL, x0, g, Limits())

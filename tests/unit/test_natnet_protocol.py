@@ -41,11 +41,45 @@ def sections(v: tuple[int, int]) -> list[tuple[int, bytes]]:
     """(count, data) of every section of one frame, in wire order, for NatNet ``v``."""
     marker_sets = (1, cstr("all") + i32(2) + f32(0.1, 0.2, 0.3, 0.4, 0.5, 0.6))
     other = (1, f32(9.0, 9.0, 9.0))
-    rbs = (2, i32(1) + f32(1.0, 0.25, -2.0) + f32(*Q45Y) + f32(0.0005) + i16(1)
-           + i32(2) + f32(0.0, 0.0, 0.0) + f32(0.0, 0.0, 0.0, 1.0) + f32(0.0) + i16(0))
-    skel = (1, i32(5) + i32(1) + i32(0x50001) + f32(3.0, 3.0, 3.0) + f32(0.0, 0.0, 0.0, 1.0) + f32(0.0) + i16(1))
-    assets = (1, i32(9) + i32(1) + i32(11) + f32(1, 2, 3) + f32(0, 0, 0, 1) + f32(0) + i16(1)  # asset, 1 rb
-              + i32(1) + i32(12) + f32(1, 2, 3) + f32(0.01) + i16(0) + f32(0.0))              # 1 marker
+    rbs = (
+        2,
+        i32(1)
+        + f32(1.0, 0.25, -2.0)
+        + f32(*Q45Y)
+        + f32(0.0005)
+        + i16(1)
+        + i32(2)
+        + f32(0.0, 0.0, 0.0)
+        + f32(0.0, 0.0, 0.0, 1.0)
+        + f32(0.0)
+        + i16(0),
+    )
+    skel = (
+        1,
+        i32(5)
+        + i32(1)
+        + i32(0x50001)
+        + f32(3.0, 3.0, 3.0)
+        + f32(0.0, 0.0, 0.0, 1.0)
+        + f32(0.0)
+        + i16(1),
+    )
+    assets = (
+        1,
+        i32(9)
+        + i32(1)
+        + i32(11)
+        + f32(1, 2, 3)
+        + f32(0, 0, 0, 1)
+        + f32(0)
+        + i16(1)  # asset, 1 rb
+        + i32(1)
+        + i32(12)
+        + f32(1, 2, 3)
+        + f32(0.01)
+        + i16(0)
+        + f32(0.0),
+    )  # 1 marker
     labeled = (1, i32(7) + f32(1.0, 2.0, 3.0) + f32(0.01) + i16(0) + f32(0.0002))
     plates = (1, i32(1) + i32(1) + i32(2) + f32(5.0, 6.0))  # plate 1: 1 channel of 2 frames
     devices = (0, b"")
@@ -81,7 +115,9 @@ def test_frame_by_hand(v):
     assert (f.timecode, f.timecode_sub, f.timestamp) == (123, 4, 12.5)
     assert (f.mid_exposure, f.data_received, f.transmit) == (10_000_000, 10_020_000, 10_050_000)
     assert f.models_changed and f.params == 0x02
-    assert (f.precision_s, f.precision_frac) == ((1_700_000_000, 2_147_483_648) if v >= (4, 1) else (0, 0))
+    assert (f.precision_s, f.precision_frac) == (
+        (1_700_000_000, 2_147_483_648) if v >= (4, 1) else (0, 0)
+    )
 
 
 def test_natnet_4_0_suffix_with_or_without_precision_timestamp():
@@ -89,7 +125,9 @@ def test_natnet_4_0_suffix_with_or_without_precision_timestamp():
     with_prec = nn.parse_frame(frame_payload((4, 0), precision=True), (4, 0))
     without = nn.parse_frame(frame_payload((4, 0), precision=False), (4, 0))
     assert with_prec.precision_s == 1_700_000_000 and without.precision_s == 0
-    assert with_prec.bodies == without.bodies and with_prec.models_changed and without.models_changed
+    assert (
+        with_prec.bodies == without.bodies and with_prec.models_changed and without.models_changed
+    )
     with pytest.raises(nn.NatNetError) as e:  # from 4.1 they are always there (PacketClient.cpp)
         nn.parse_frame(frame_payload((4, 1), precision=False), (4, 1))
     assert e.value.reason == "truncated"
@@ -116,16 +154,33 @@ def test_untracked_flag_is_bit_0_of_params():
 
 def test_server_info_by_hand():
     name = b"Motive".ljust(256, b"\0")
-    full = name + bytes([3, 1, 0, 0]) + bytes([4, 1, 0, 0]) + u64(10_000_000) + struct.pack("<H", 1511) \
-        + bytes([1]) + bytes([239, 255, 42, 99])
+    full = (
+        name
+        + bytes([3, 1, 0, 0])
+        + bytes([4, 1, 0, 0])
+        + u64(10_000_000)
+        + struct.pack("<H", 1511)
+        + bytes([1])
+        + bytes([239, 255, 42, 99])
+    )
     mid, payload = nn.split_packet(packet(1, full))
     info = nn.parse_server_info(payload)
     assert mid == nn.NAT_SERVERINFO
-    assert (info.app, info.app_version, info.natnet_version, info.version) == ("Motive", (3, 1, 0, 0), (4, 1, 0, 0),
-                                                                               (4, 1))
-    assert (info.clock_hz, info.data_port, info.multicast, info.multicast_group) == (10_000_000, 1511, True,
-                                                                                     "239.255.42.99")
-    old = nn.parse_server_info(name + bytes([1, 10, 0, 0]) + bytes([2, 10, 0, 0]))  # pre-3.0: no clock
+    assert (info.app, info.app_version, info.natnet_version, info.version) == (
+        "Motive",
+        (3, 1, 0, 0),
+        (4, 1, 0, 0),
+        (4, 1),
+    )
+    assert (info.clock_hz, info.data_port, info.multicast, info.multicast_group) == (
+        10_000_000,
+        1511,
+        True,
+        "239.255.42.99",
+    )
+    old = nn.parse_server_info(
+        name + bytes([1, 10, 0, 0]) + bytes([2, 10, 0, 0])
+    )  # pre-3.0: no clock
     assert old.clock_hz is None and old.version == (2, 10)
     assert nn.encode_server_info(info) == packet(1, full)
 
@@ -140,20 +195,51 @@ def test_connect_request_layout():
 def test_model_defs_3_0_by_hand():
     v = (3, 0)
     ms = i32(0) + cstr("all") + i32(2) + cstr("m1") + cstr("m2")
-    rb = i32(1) + cstr("qbot1") + i32(7) + i32(-1) + f32(0, 0, 0) + i32(2) + f32(0, 0, 0, 1, 1, 1) + i32(0, 0)
-    sk = i32(2) + cstr("skel") + i32(3) + i32(1) + cstr("bone") + i32(0x30001) + i32(-1) + f32(0, 0, 0) + i32(0)
+    rb = (
+        i32(1)
+        + cstr("qbot1")
+        + i32(7)
+        + i32(-1)
+        + f32(0, 0, 0)
+        + i32(2)
+        + f32(0, 0, 0, 1, 1, 1)
+        + i32(0, 0)
+    )
+    sk = (
+        i32(2)
+        + cstr("skel")
+        + i32(3)
+        + i32(1)
+        + cstr("bone")
+        + i32(0x30001)
+        + i32(-1)
+        + f32(0, 0, 0)
+        + i32(0)
+    )
     cam = i32(5) + cstr("cam1") + f32(0, 0, 0) + f32(0, 0, 0, 1)
     rb2 = i32(1) + cstr("qbot 2") + i32(8) + i32(-1) + f32(0, 0, 0) + i32(0)
     defs = nn.parse_model_defs(i32(5) + ms + rb + sk + cam + rb2, v)
-    assert defs.bodies == {7: "qbot1", 8: "qbot 2"} and defs.complete  # skeleton bones are not rigid bodies
+    assert (
+        defs.bodies == {7: "qbot1", 8: "qbot 2"} and defs.complete
+    )  # skeleton bones are not rigid bodies
     assert defs.ids_by_name() == {"qbot1": 7, "qbot 2": 8}
     partial = nn.parse_model_defs(i32(3) + rb + i32(9) + b"????" + rb2, v)
     assert partial.bodies == {7: "qbot1"} and not partial.complete
 
 
 def test_model_defs_4_0_has_marker_names():
-    rb = i32(1) + cstr("qbot1") + i32(7) + i32(-1) + f32(0, 0, 0) + i32(2) + f32(0, 0, 0, 1, 1, 1) + i32(0, 0) \
-        + cstr("qbot1_1") + cstr("qbot1_2")
+    rb = (
+        i32(1)
+        + cstr("qbot1")
+        + i32(7)
+        + i32(-1)
+        + f32(0, 0, 0)
+        + i32(2)
+        + f32(0, 0, 0, 1, 1, 1)
+        + i32(0, 0)
+        + cstr("qbot1_1")
+        + cstr("qbot1_2")
+    )
     rb2 = i32(1) + cstr("b") + i32(8) + i32(-1) + f32(0, 0, 0) + i32(0)
     assert nn.parse_model_defs(i32(2) + rb + rb2, (4, 0)).bodies == {7: "qbot1", 8: "b"}
 
@@ -163,8 +249,17 @@ def test_model_defs_4_1_skips_by_size(v):
     def ds(kind: int, desc: bytes) -> bytes:
         return i32(kind) + i32(len(desc)) + desc
 
-    rb = cstr("qbot1") + i32(7) + i32(-1) + f32(0, 0, 0) + (f32(0, 0, 0, 1) if v >= (4, 2) else b"") + i32(0)
-    defs = nn.parse_model_defs(i32(3) + ds(1, rb) + ds(42, b"whatever it is") + ds(6, b"asset..."), v)
+    rb = (
+        cstr("qbot1")
+        + i32(7)
+        + i32(-1)
+        + f32(0, 0, 0)
+        + (f32(0, 0, 0, 1) if v >= (4, 2) else b"")
+        + i32(0)
+    )
+    defs = nn.parse_model_defs(
+        i32(3) + ds(1, rb) + ds(42, b"whatever it is") + ds(6, b"asset..."), v
+    )
     assert defs.bodies == {7: "qbot1"} and defs.complete
 
 
@@ -230,13 +325,26 @@ def test_unterminated_name_is_refused():
 
 @pytest.mark.parametrize("v", [(3, 0), (3, 1), (4, 0), (4, 1), (4, 2)])
 def test_encoders_match_the_parser(v):
-    bodies = (nn.RigidBody(3, 1.5, 0.0, -0.5, *Q45Y, tracked=True, mean_error=0.25),
-              nn.RigidBody(4, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, tracked=False))
-    fr = nn.Frame(frame=9, bodies=bodies, timestamp=3.25, mid_exposure=11, data_received=12, transmit=13,
-                  params=0x02)
+    bodies = (
+        nn.RigidBody(3, 1.5, 0.0, -0.5, *Q45Y, tracked=True, mean_error=0.25),
+        nn.RigidBody(4, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, tracked=False),
+    )
+    fr = nn.Frame(
+        frame=9,
+        bodies=bodies,
+        timestamp=3.25,
+        mid_exposure=11,
+        data_received=12,
+        transmit=13,
+        params=0x02,
+    )
     mid, payload = nn.split_packet(nn.encode_frame(fr, v))
     got = nn.parse_frame(payload, v)
-    assert mid == 7 and got.frame == 9 and (got.mid_exposure, got.data_received, got.transmit) == (11, 12, 13)
+    assert (
+        mid == 7
+        and got.frame == 9
+        and (got.mid_exposure, got.data_received, got.transmit) == (11, 12, 13)
+    )
     assert [(b.id, b.tracked) for b in got.bodies] == [(3, True), (4, False)] and got.models_changed
     assert got.bodies[0].qy == pytest.approx(Q45Y[1])
     mid, payload = nn.split_packet(nn.encode_model_defs([(3, "qbot1"), (4, "RigidBody 4")], v))
@@ -252,8 +360,12 @@ def payload_of(fr, v):
 @settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=300), st.sampled_from([(3, 0), (4, 0), (4, 1)]))
 def test_random_bytes_never_escape_as_another_exception(data, v):
-    for parse in (lambda: nn.parse_frame(data, v), lambda: nn.parse_model_defs(data, v),
-                  lambda: nn.parse_server_info(data), lambda: nn.split_packet(data)):
+    for parse in (
+        lambda: nn.parse_frame(data, v),
+        lambda: nn.parse_model_defs(data, v),
+        lambda: nn.parse_server_info(data),
+        lambda: nn.split_packet(data),
+    ):
         try:
             parse()
         except nn.NatNetError:

@@ -18,9 +18,21 @@ def test_the_two_scenarios_carry_the_papers_values():
     assert exp.adp.beta == (200.0, 200.0, 0.3) and exp.adp.rho == 1.0
     assert (sim.bc.xi1, sim.bc.xi2, sim.bc.xi3) == (3.0, 8.0, 8.0)
     assert (exp.bc.xi1, exp.bc.xi2, exp.bc.xi3) == (1.5, 1.5, 1.5)
-    for sc in (sim, exp):  # shared values: p = 17, q = 19, R = 2 I_2, Q = 10 I_3, Gamma = 2 I_6, k1 = k2 = 0.1
+    for sc in (
+        sim,
+        exp,
+    ):  # shared values: p = 17, q = 19, R = 2 I_2, Q = 10 I_3, Gamma = 2 I_6, k1 = k2 = 0.1
         g = sc.adp
-        assert (g.p, g.q, g.R, g.Q, g.Gamma, g.k1, g.k2, g.W0) == (17, 19, (2.0, 2.0), (10.0,) * 3, (2.0,) * 6, 0.1, 0.1, (0.0,) * 6)
+        assert (g.p, g.q, g.R, g.Q, g.Gamma, g.k1, g.k2, g.W0) == (
+            17,
+            19,
+            (2.0, 2.0),
+            (10.0,) * 3,
+            (2.0,) * 6,
+            0.1,
+            0.1,
+            (0.0,) * 6,
+        )
     assert set(SCENARIOS) == {"paper-sim", "paper-exp"}
     with pytest.raises(ValueError, match="paper-sim"):
         get_scenario("nope")
@@ -28,7 +40,9 @@ def test_the_two_scenarios_carry_the_papers_values():
 
 def test_overrides_apply_and_the_rest_is_kept():
     base = get_scenario("paper-sim")
-    sc = apply_params(base, '[adp]\nlam = [0.5, 0.6, 0.7]\nrho = 2.0\ncube = "elementwise"\n[bc]\nxi1 = 4.5\n')
+    sc = apply_params(
+        base, '[adp]\nlam = [0.5, 0.6, 0.7]\nrho = 2.0\ncube = "elementwise"\n[bc]\nxi1 = 4.5\n'
+    )
     assert sc.adp.lam == (0.5, 0.6, 0.7) and sc.adp.rho == 2.0 and sc.adp.cube == "elementwise"
     assert sc.bc.xi1 == 4.5 and sc.bc.xi2 == base.bc.xi2
     assert sc.adp.beta == base.adp.beta and sc.adp.p == 17
@@ -91,7 +105,9 @@ def test_p_and_q_cross_checks(toml, words):
         assert w in msg
 
 
-@pytest.mark.parametrize("toml", ["[adp\nlam = 1\n", "adp = [\n", "[adp]\nlam = [1.0, 1.0,, 1.0]\n", "= 3\n"])
+@pytest.mark.parametrize(
+    "toml", ["[adp\nlam = 1\n", "adp = [\n", "[adp]\nlam = [1.0, 1.0,, 1.0]\n", "= 3\n"]
+)
 def test_bad_toml_is_a_params_error(toml):
     with pytest.raises(ParamsError, match="not valid TOML"):
         apply_params(get_scenario("paper-sim"), toml)

@@ -53,10 +53,14 @@ def test_two_half_steps_equal_one_full_step(seed):
         one = unicycle_step(*s0, v, w, dt)
         two = unicycle_step(*unicycle_step(*s0, v, w, dt / 2), v, w, dt / 2)
         np.testing.assert_allclose(one, two, atol=1e-12, err_msg=f"seed={seed}")
-        np.testing.assert_allclose(one, _arc_closed_form(*s0, v, w, dt), atol=1e-12, err_msg=f"seed={seed}")
+        np.testing.assert_allclose(
+            one, _arc_closed_form(*s0, v, w, dt), atol=1e-12, err_msg=f"seed={seed}"
+        )
 
 
-@pytest.mark.parametrize("v, w, dt", [(0.3, 0.0, 2.0), (0.3, 0.4, 3.0), (-0.5, 2.5, 1.0), (0.7, -3.1, 0.7)])
+@pytest.mark.parametrize(
+    "v, w, dt", [(0.3, 0.0, 2.0), (0.3, 0.4, 3.0), (-0.5, 2.5, 1.0), (0.7, -3.1, 0.7)]
+)
 def test_matches_solve_ivp_with_constant_inputs(v, w, dt):
     s0 = (0.2, -0.4, 1.1)
 
@@ -69,8 +73,14 @@ def test_matches_solve_ivp_with_constant_inputs(v, w, dt):
 
 def _arc_series(x, y, th, v, w, dt, terms=12):
     """x(t) = x0 + v sum_n w^n t^(n+1)/(n+1)! cos(th + n pi/2) (and sin): no cancellation for small w."""
-    cx = [w**n * dt ** (n + 1) / math.factorial(n + 1) * math.cos(th + n * PI / 2) for n in range(terms)]
-    sy = [w**n * dt ** (n + 1) / math.factorial(n + 1) * math.sin(th + n * PI / 2) for n in range(terms)]
+    cx = [
+        w**n * dt ** (n + 1) / math.factorial(n + 1) * math.cos(th + n * PI / 2)
+        for n in range(terms)
+    ]
+    sy = [
+        w**n * dt ** (n + 1) / math.factorial(n + 1) * math.sin(th + n * PI / 2)
+        for n in range(terms)
+    ]
     return x + v * math.fsum(cx), y + v * math.fsum(sy), th + w * dt
 
 
@@ -81,7 +91,9 @@ def test_small_turn_rate_branch_is_continuous():
         w = 2 * half / dt
         for wi in (w, -w):
             got = unicycle_step(0.0, 0.0, 0.7, 1.0, wi, dt)
-            np.testing.assert_allclose(got, _arc_series(0.0, 0.0, 0.7, 1.0, wi, dt), atol=2e-16, rtol=0)
+            np.testing.assert_allclose(
+                got, _arc_series(0.0, 0.0, 0.7, 1.0, wi, dt), atol=2e-16, rtol=0
+            )
 
 
 def test_arrays_equal_scalars_including_zero_turn_rate():
@@ -94,7 +106,8 @@ def test_arrays_equal_scalars_including_zero_turn_rate():
     out = unicycle_step(x, y, th, v, w, 0.1)
     for k in range(20):
         np.testing.assert_allclose(
-            [o[k] for o in out], unicycle_step(float(x[k]), float(y[k]), float(th[k]), float(v[k]), float(w[k]), 0.1),
+            [o[k] for o in out],
+            unicycle_step(float(x[k]), float(y[k]), float(th[k]), float(v[k]), float(w[k]), 0.1),
             atol=1e-14,
         )
 
@@ -126,7 +139,15 @@ def test_saturate_passes_a_feasible_command_untouched():
     assert (s.w_left, s.w_right) == pytest.approx(DRIVE.to_wheels(0.2, 0.5))
 
 
-@pytest.mark.parametrize("v, w, want", [(2.0, 0.0, (0.7, 0.0)), (-2.0, 0.0, (-0.7, 0.0)), (0.1, 10.0, (0.1, PI)), (0.1, -10.0, (0.1, -PI))])
+@pytest.mark.parametrize(
+    "v, w, want",
+    [
+        (2.0, 0.0, (0.7, 0.0)),
+        (-2.0, 0.0, (-0.7, 0.0)),
+        (0.1, 10.0, (0.1, PI)),
+        (0.1, -10.0, (0.1, -PI)),
+    ],
+)
 def test_saturate_value_clip(v, w, want):
     s = saturate(v, w, NO_WHEEL, DRIVE)
     assert (s.v, s.w) == want
@@ -159,7 +180,9 @@ def test_saturate_acceleration_limits():
     assert (s.v, s.w) == (0.5, 2.0)
 
 
-@pytest.mark.parametrize("v, w", [(math.nan, 0.1), (0.1, math.nan), (math.inf, 0.0), (0.0, -math.inf)])
+@pytest.mark.parametrize(
+    "v, w", [(math.nan, 0.1), (0.1, math.nan), (math.inf, 0.0), (0.0, -math.inf)]
+)
 def test_saturate_nonfinite_becomes_stop(v, w):
     s = saturate(v, w, Limits(), DRIVE, prev=(0.3, 0.2), dt=0.01)
     assert tuple(s) == (0.0, 0.0, 0.0, 0.0, True)

@@ -64,16 +64,23 @@ def test_defaults_real_time_on_the_control_path_low_for_the_mirror():
 
 
 def test_a_partial_table_keeps_the_nodes_defaults():
-    rt = decode_config(b"[realtime.controller]\npriority = 40\ncpus = [1]\n"
-                       b"[realtime.mirror]\nnice = 5\n").realtime
+    rt = decode_config(
+        b"[realtime.controller]\npriority = 40\ncpus = [1]\n[realtime.mirror]\nnice = 5\n"
+    ).realtime
     assert rt.of("controller") == NodeRealtime(policy="fifo", priority=40, nice=0, cpus=[1])
     assert rt.of("mirror").policy == "other" and rt.of("mirror").nice == 5
 
 
-@pytest.mark.parametrize("bad, where", [(b"priority = 0", "priority"),
-                                         (b"priority = 100", "priority"),
-                                         (b"nice = -21", "nice"), (b'policy = "batch"', "policy"),
-                                         (b"cpus = [-1]", "cpus")])
+@pytest.mark.parametrize(
+    "bad, where",
+    [
+        (b"priority = 0", "priority"),
+        (b"priority = 100", "priority"),
+        (b"nice = -21", "nice"),
+        (b'policy = "batch"', "policy"),
+        (b"cpus = [-1]", "cpus"),
+    ],
+)
 def test_bounds_name_the_field(bad, where):
     from adp_service.config import ConfigError
 
@@ -92,24 +99,30 @@ def test_refused_real_time_is_one_warning_line_and_the_rest_still_applies():
     assert a.threads == 3 and not a.realtime
     line = a.warning
     assert "\n" not in line
-    assert line.startswith("controller: warning: scheduling not allowed (SCHED_FIFO priority 20: "
-                           "Operation not permitted; mlockall: Cannot allocate memory, "
-                           "RLIMIT_RTPRIO is 0 and no CAP_SYS_NICE)")
+    assert line.startswith(
+        "controller: warning: scheduling not allowed (SCHED_FIFO priority 20: "
+        "Operation not permitted; mlockall: Cannot allocate memory, "
+        "RLIMIT_RTPRIO is 0 and no CAP_SYS_NICE)"
+    )
     assert "LimitRTPRIO=" in line and "setcap cap_sys_nice+ep" in line
     assert "docs/realtime.md" in line
 
 
 def test_refused_with_the_capability_blames_the_kernel_not_the_limit():
-    a = realtime.apply(NodeRealtime(policy="rr", priority=50, nice=0), "bridge",
-                       FakeOs(rtprio=0, cap=True))
+    a = realtime.apply(
+        NodeRealtime(policy="rr", priority=50, nice=0), "bridge", FakeOs(rtprio=0, cap=True)
+    )
     assert "SCHED_RR priority 50" in a.warning and "cgroup" in a.warning
 
 
 def test_a_negative_nice_refused_and_allowed_settings_silent():
     a = realtime.apply(NodeRealtime(policy="other", nice=-5), "mirror", FakeOs())
     assert a.denied == ["nice -5: Permission denied"] and a.warning.startswith("mirror: warning:")
-    ok = realtime.apply(NodeRealtime(policy="fifo", priority=20, nice=0, lock_memory=True), "sim",
-                        FakeOs(allow=True))
+    ok = realtime.apply(
+        NodeRealtime(policy="fifo", priority=20, nice=0, lock_memory=True),
+        "sim",
+        FakeOs(allow=True),
+    )
     assert ok.denied == [] and ok.warning is None and ok.realtime
     assert "SCHED_FIFO 20" in ok.describe() and "memory locked" in ok.describe()
 
@@ -127,12 +140,14 @@ def test_a_thread_ending_meanwhile_is_skipped():
 def test_probe_refused_says_why():
     assert realtime.probe("other", 1, FakeOs()) is None
     why = realtime.probe("fifo", 20, FakeOs(rtprio=10))
-    assert why == ("SCHED_FIFO priority 20: Operation not permitted, RLIMIT_RTPRIO is 10 and no "
-                   "CAP_SYS_NICE")
+    assert why == (
+        "SCHED_FIFO priority 20: Operation not permitted, RLIMIT_RTPRIO is 10 and no CAP_SYS_NICE"
+    )
 
 
-needs_rt = pytest.mark.skipif(realtime.probe("fifo", 10) is not None,
-                              reason="no real-time scheduling here")
+needs_rt = pytest.mark.skipif(
+    realtime.probe("fifo", 10) is not None, reason="no real-time scheduling here"
+)
 
 
 @needs_rt

@@ -60,16 +60,25 @@ def _first_chunk(reader, path: str):
 
 
 def test_recording_id_blueprint_and_rows(tmp_path, runs):
-    out = write_reproduction(tmp_path / "sub" / "repro.rrd", "paper-sim", runs, recording_id="repro-1")
+    out = write_reproduction(
+        tmp_path / "sub" / "repro.rrd", "paper-sim", runs, recording_id="repro-1"
+    )
     rd = rerun_chunk.RrdReader(out)
     assert [r.recording_id for r in rd.recordings()] == ["repro-1"]
     assert len(rd.blueprints()) == 1
     rows = _rows(rd)
     for r in runs:
         p = dashboard.RobotPaths(r.controller)
-        expected = [p.robot_point, p.heading, p.reference, *(p.error(i) for i in range(3)),
-                    *(p.cmd(i) for i in range(2)), p.cost(0), p.cost(1),
-                    *(p.weight(i) for i in range(r.W.shape[1]))]
+        expected = [
+            p.robot_point,
+            p.heading,
+            p.reference,
+            *(p.error(i) for i in range(3)),
+            *(p.cmd(i) for i in range(2)),
+            p.cost(0),
+            p.cost(1),
+            *(p.weight(i) for i in range(r.W.shape[1])),
+        ]
         for path in expected:
             assert rows[path] == N, path
         assert p.path_strip in _static_paths(rd)
@@ -112,7 +121,10 @@ def test_static_series_names(tmp_path, runs):
 def test_three_long_runs_are_fast(tmp_path):
     import rerun  # noqa: F401  (exclude the one-off import from the timing)
 
-    runs = [_result(c, nw, n=6000, seed=i) for i, (c, nw) in enumerate((("bc", 0), ("adp_uub", 6), ("adp_fxt", 6)))]
+    runs = [
+        _result(c, nw, n=6000, seed=i)
+        for i, (c, nw) in enumerate((("bc", 0), ("adp_uub", 6), ("adp_fxt", 6)))
+    ]
     t0 = time.perf_counter()
     out = write_reproduction(tmp_path / "long.rrd", "paper-sim", runs)
     elapsed = time.perf_counter() - t0
@@ -176,7 +188,13 @@ def test_lab_blueprint_has_a_tab_per_robot_and_trail_overrides(tmp_path):
     names = _blueprint_strings(rd, "display_name")
     for robot in ("qbot1", "qbot2"):
         assert robot in names  # the tab
-        for panel in ("(b) tracking error z", "(c) critic weights W", "(d) commands v, ω", "link RTT", "latency"):
+        for panel in (
+            "(b) tracking error z",
+            "(c) critic weights W",
+            "(d) commands v, ω",
+            "link RTT",
+            "latency",
+        ):
             assert f"{panel} — {robot}" in names
         overrides = [p for p in _blueprint_paths(rd) if "/overrides/world/" + robot in p]
         assert any(p.endswith("trail/visualizers") for p in overrides)

@@ -63,7 +63,9 @@ def test_paper_sim_pose_matches_hand_integration():
     ref = paper_sim_reference()
     for t in np.concatenate([np.linspace(0, 60, 241), [15.0, A, B, 60.0]]):
         r = ref.sample(float(t))
-        np.testing.assert_allclose(r[:3], _paper_sim_by_hand(float(t)), atol=1e-12, err_msg=f"t={t}")
+        np.testing.assert_allclose(
+            r[:3], _paper_sim_by_hand(float(t)), atol=1e-12, err_msg=f"t={t}"
+        )
     # Landmarks by hand: end of the first straight, top of the half circle, end of the second straight.
     assert ref.sample(15.0)[:3] == pytest.approx((2.5, -1.5, 0.0), abs=1e-12)
     assert ref.sample(A)[:3] == pytest.approx((2.5, 1.5, PI), abs=1e-12)
@@ -90,7 +92,9 @@ def test_paper_exp_reference_is_the_075m_circle():
         assert math.hypot(r.x - 0.75, r.y) == pytest.approx(0.75, abs=1e-12), t
         assert r.theta == pytest.approx(PI / 2 + 0.4 * t, abs=1e-12)
         # Heading is tangent, counter-clockwise: position = centre + R (sin th, -cos th).
-        assert (r.x, r.y) == pytest.approx((0.75 + 0.75 * math.sin(r.theta), -0.75 * math.cos(r.theta)), abs=1e-12)
+        assert (r.x, r.y) == pytest.approx(
+            (0.75 + 0.75 * math.sin(r.theta), -0.75 * math.cos(r.theta)), abs=1e-12
+        )
         assert (r.v, r.w) == (0.3, 0.4)
     assert ref.sample(0.0)[:3] == (1.5, 0.0, PI / 2)
 
@@ -205,11 +209,26 @@ def test_profile_holds_first_row_before_and_stops_after():
         ("t,x,y\n0,0,0\n1,nan,0\n", "^line 3: non-finite"),
         ("t,x,y\n0,0,0\n1,1,0\n2,inf,0\n", "^line 4: non-finite"),
         ("t,x,y\n0,0,0\n1,1,0\n1,2,0\n", "^line 4: time stamps must be strictly increasing"),
-        ("t,x,y\n0,0,0\n1,1,0\n0.5,2,0\n3,3,0\n", "^line 4: time stamps must be strictly increasing"),
+        (
+            "t,x,y\n0,0,0\n1,1,0\n0.5,2,0\n3,3,0\n",
+            "^line 4: time stamps must be strictly increasing",
+        ),
         ("t,x,y\n0,0,0\n1,1,0\n2,2,0\n3,3,0\n3,4,0\n", "^line 6: time stamps"),
     ],
-    ids=["empty", "no-y", "no-t", "unknown-col", "one-row", "short-row", "not-number", "nan", "inf",
-         "equal-t", "decreasing-t", "equal-t-late"],
+    ids=[
+        "empty",
+        "no-y",
+        "no-t",
+        "unknown-col",
+        "one-row",
+        "short-row",
+        "not-number",
+        "nan",
+        "inf",
+        "equal-t",
+        "decreasing-t",
+        "equal-t-late",
+    ],
 )
 def test_profile_rejects_bad_input_naming_the_line(text, pattern):
     with pytest.raises(ProfileError, match=pattern):
@@ -221,7 +240,10 @@ def test_profile_rejects_bad_input_naming_the_line(text, pattern):
     [
         ("# exported by a tool\nt,x,y\n0,0,0\n1,abc,0\n", "^line 4: not a number"),
         ("t,x,y\n0,0,0\n\n1,nan,0\n", "^line 4: non-finite"),
-        ("# comment\nt,x,y\n0,0,0\n1,1,0\n1,2,0\n", "^line 5: time stamps must be strictly increasing"),
+        (
+            "# comment\nt,x,y\n0,0,0\n1,1,0\n1,2,0\n",
+            "^line 5: time stamps must be strictly increasing",
+        ),
         ("t,x,y\n0,0,0\n# a comment between rows\n1,1,0\n0.5,2,0\n", "^line 5: time stamps"),
     ],
     ids=["comment-first", "blank-line", "comment-then-bad-t", "comment-between-rows"],

@@ -16,7 +16,9 @@ from adp_service.runtime import Counters, EventLog, RejectLog, new_run_dir
 def test_wrap_pi_range_and_equivalence(a):
     r = wrap_pi(a)
     assert -math.pi < r <= math.pi
-    assert math.cos(r) == pytest.approx(math.cos(a), abs=1e-9) and math.sin(r) == pytest.approx(math.sin(a), abs=1e-9)
+    assert math.cos(r) == pytest.approx(math.cos(a), abs=1e-9) and math.sin(r) == pytest.approx(
+        math.sin(a), abs=1e-9
+    )
 
 
 def test_wrap_pi_keeps_values_inside_exactly():

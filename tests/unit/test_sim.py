@@ -1,7 +1,6 @@
 """Both simulators: invariants, convergence, agreement, solver stability, the ADP stall."""
 
 import math
-import os
 
 import numpy as np
 import pytest
@@ -53,7 +52,11 @@ def bc_continuous():
 
 # --------------------------------------------------------------------------- feed-forward on the reference
 
-REFS = {"paper-sim": paper_sim_reference, "paper-exp": paper_exp_reference, "figure-eight": FigureEight}
+REFS = {
+    "paper-sim": paper_sim_reference,
+    "paper-exp": paper_exp_reference,
+    "figure-eight": FigureEight,
+}
 
 
 @pytest.mark.parametrize("name", list(REFS))
@@ -104,7 +107,10 @@ def test_feedforward_sampled_figure_eight_drifts_at_first_order():
     z = 0 (the held input is the left end-point value): the drift is O(dt), so halving
     the period halves it.  (This is why |z| < 1e-9 is checked on the continuous run.)"""
     ref = FigureEight()
-    e = [np.max(simulate_sampled(FeedForward(), ref, _start_on(ref), 40.0, r).err_norm) for r in (100.0, 200.0)]
+    e = [
+        np.max(simulate_sampled(FeedForward(), ref, _start_on(ref), 40.0, r).err_norm)
+        for r in (100.0, 200.0)
+    ]
     assert 1.9 < e[0] / e[1] < 2.1, e
     assert e[0] < 0.05
 
@@ -135,7 +141,9 @@ def test_continuous_and_sampled_agree_for_bc_at_1khz(scn, bc_continuous):
     for period in cont:
         for what, a, b in zip(("Jc", "Je"), samp[period], cont[period]):
             # 0.5 % relative, or 1e-8 absolute where the index is near zero (Je once settled).
-            assert abs(a - b) <= 5e-3 * abs(b) + 1e-8, f"{scn} {period} {what}: sampled {a} continuous {b}"
+            assert abs(a - b) <= 5e-3 * abs(b) + 1e-8, (
+                f"{scn} {period} {what}: sampled {a} continuous {b}"
+            )
 
 
 # --------------------------------------------------------------------------- solver stability
@@ -165,7 +173,11 @@ def test_continuous_indexes_stable_to_3_figures_paper_exp(name):
     about 40 s and makes scipy's numerical Jacobian overflow (RuntimeWarning); it is
     checked against LSODA at rtol 1e-10, atol 1e-12 instead."""
     default = _run("paper-exp", name, "continuous")
-    kw = dict(rtol=1e-10, atol=1e-12) if name == "adp_fxt" else dict(method="Radau", rtol=1e-9, atol=1e-11)
+    kw = (
+        dict(rtol=1e-10, atol=1e-12)
+        if name == "adp_fxt"
+        else dict(method="Radau", rtol=1e-9, atol=1e-11)
+    )
     tight = _run("paper-exp", name, "continuous", **kw)
     _indexes_agree_to_3_figures(default, tight, f"paper-exp {name}")
 
@@ -182,7 +194,9 @@ def test_adp_laws_stall_on_a_pure_lateral_offset(scn, name, d):
     J_e = Q1 d^2 T; BC closes the same gap."""
     line = PiecewiseReference((0.0, 0.0, 0.0), [Segment(20.0, 0.3, 0.0)])
     law = _law(scn, name)
-    res = simulate_sampled(law, line, (0.0, -d, 0.0), 20.0, 100.0, Q=(10.0, 10.0, 10.0), limits=Limits())
+    res = simulate_sampled(
+        law, line, (0.0, -d, 0.0), 20.0, 100.0, Q=(10.0, 10.0, 10.0), limits=Limits()
+    )
     np.testing.assert_allclose(res.z, np.tile([0.0, d, 0.0], (res.t.size, 1)), atol=1e-9)
     np.testing.assert_allclose(res.W, 0.0, atol=1e-9)
     assert res.Je[-1] == pytest.approx(10.0 * d * d * 20.0, rel=1e-9)
@@ -249,7 +263,9 @@ def test_continuous_saturation_respects_limits():
     res = _run("paper-sim", "adp_fxt", "continuous", limits=Limits())
     assert not res.diverged
     assert res.peak_v <= 0.7 + 1e-12 and res.peak_w <= PI + 1e-12
-    wl, wr = (np.abs(a) for a in (res.u[:, 0] - res.u[:, 1] * 0.115, res.u[:, 0] + res.u[:, 1] * 0.115))
+    wl, wr = (
+        np.abs(a) for a in (res.u[:, 0] - res.u[:, 1] * 0.115, res.u[:, 0] + res.u[:, 1] * 0.115)
+    )
     assert np.max(np.maximum(wl, wr)) / 0.035 <= 20.0 + 1e-9
 
 
@@ -282,10 +298,19 @@ def test_simulate_batch_with_one_robot_is_simulate_sampled(scn, name, sat):
     sc = get_scenario(scn)
     law = make_law(name, sc.adp, sc.bc, sc.nh)
     limits = Limits() if sat else None
-    s = simulate_sampled(law, sc.make_reference(), sc.x0, sc.duration, R=sc.adp.R, Q=sc.adp.Q,
-                         limits=limits)
-    b = simulate_batch(law, sc.make_reference(), np.array([sc.x0]), sc.duration, R=sc.adp.R,
-                       Q=sc.adp.Q, limits=limits, periods=sc.periods)
+    s = simulate_sampled(
+        law, sc.make_reference(), sc.x0, sc.duration, R=sc.adp.R, Q=sc.adp.Q, limits=limits
+    )
+    b = simulate_batch(
+        law,
+        sc.make_reference(),
+        np.array([sc.x0]),
+        sc.duration,
+        R=sc.adp.R,
+        Q=sc.adp.Q,
+        limits=limits,
+        periods=sc.periods,
+    )
     assert not s.diverged and not b.diverged[0]
     ix = s.indexes(sc.periods)
     tiny = 1e-12 * max(s.Jc[-1], s.Je[-1])  # a period's index is a difference of running sums
@@ -303,8 +328,9 @@ def test_simulate_batch_robots_are_independent():
     sc = get_scenario("paper-exp")
     law = make_law("adp_fxt", sc.adp, sc.bc)
     x0 = np.array([sc.x0, (1.0, 0.4, 2.0), (0.2, -0.5, 0.3)])
-    b = simulate_batch(law, sc.make_reference(), x0, 20.0, limits=Limits(),
-                       periods={"all": (0, 20)})
+    b = simulate_batch(
+        law, sc.make_reference(), x0, 20.0, limits=Limits(), periods={"all": (0, 20)}
+    )
     for i in range(3):
         s = simulate_sampled(law, sc.make_reference(), tuple(x0[i]), 20.0, limits=Limits())
         assert b.Je[i, 0] == pytest.approx(s.Je[-1], rel=1e-12), i

@@ -28,7 +28,9 @@ def test_accepts_replies_and_records_latency():
     assert res.command.w_right == 2.0
     rep = decode_reply(res.reply, KEY, "qbot1")
     assert rep.seq == 1 and (rep.x, rep.y, rep.theta) == (1.0, 2.0, 0.5) and not rep.stopped
-    a.handle(frame(2, keepalive=True), STATE, NOW + 0.01, 100.01)  # keepalives carry no new decision
+    a.handle(
+        frame(2, keepalive=True), STATE, NOW + 0.01, 100.01
+    )  # keepalives carry no new decision
     a.handle(frame(3, pose_time=0.0), STATE, NOW + 0.01, 100.01)  # not made from a pose
     s = a.summary()
     assert s["frames_accepted"] == 3
@@ -42,7 +44,12 @@ def test_rejects_are_counted_by_reason():
     a.handle(frame(5), STATE, NOW, 0.0)
     assert isinstance(a.handle(frame(5), STATE, NOW, 0.0), LinkError)
     assert isinstance(a.handle(frame(6, t=NOW - 5), STATE, NOW, 0.0), LinkError)
-    assert a.summary()["rejected_by_reason"] == {"bad_tag": 1, "truncated": 1, "replay": 1, "stale_time": 1}
+    assert a.summary()["rejected_by_reason"] == {
+        "bad_tag": 1,
+        "truncated": 1,
+        "replay": 1,
+        "stale_time": 1,
+    }
     assert a.summary()["frames_accepted"] == 1
 
 
@@ -70,8 +77,11 @@ def test_a_frame_window_wider_than_the_watchdog_is_refused_at_load(tmp_path, tab
     path = tmp_path / "lab.toml"
     base = '[[robots]]\nid = "qbot1"\n'
     path.write_text(f"[{table}]\ncmd_timeout = 0.4\nframe_window = 0.8\n" + base)
-    with pytest.raises(ConfigError, match=rf"{table}\.frame_window \(0.8 s\) exceeds "
-                                          rf"{table}\.cmd_timeout \(0.4 s\)"):
+    with pytest.raises(
+        ConfigError,
+        match=rf"{table}\.frame_window \(0.8 s\) exceeds "
+        rf"{table}\.cmd_timeout \(0.4 s\)",
+    ):
         load_config(path)
     path.write_text(f"[{table}]\ncmd_timeout = 0.4\nframe_window = 0.4\n" + base)
     assert getattr(load_config(path), table).frame_window == 0.4
@@ -114,7 +124,9 @@ def test_mocap_noise_is_seeded_and_theta_wrapped():
 
     a, b = take(7), take(7)
     assert np.array_equal(a, b) and not np.array_equal(a, take(8))
-    assert np.std(a[:, 0]) == pytest.approx(0.01, rel=0.1) and np.std(a[:, 1]) == pytest.approx(0.02, rel=0.1)
+    assert np.std(a[:, 0]) == pytest.approx(0.01, rel=0.1) and np.std(a[:, 1]) == pytest.approx(
+        0.02, rel=0.1
+    )
     assert np.all(np.abs(a[:, 2]) <= np.pi)
 
 
@@ -129,13 +141,16 @@ def test_mocap_dropout_rate():
     assert seqs == sorted(seqs) and seqs[-1] >= len(published)  # dropouts show as gaps
 
 
-@pytest.mark.parametrize("toml,msg", [
-    (b"[sim]\nenabled = false\n", "sim.enabled is false"),
-    # Refused by the typed config itself, with the field's path:
-    (b"[sim]\nseed = -1\n", r"Expected `int` >= 0 - at `\$.sim.seed`"),
-    (b"[sim]\ndisturbance = [nan, 0.0]\n", r"at `\$.sim.disturbance\[0\]`"),
-    (b'[[robots]]\nid = "r1"\nx0 = [inf, 0.0, 0.0]\n', r"at `\$.robots\[0\].x0\[0\]`"),
-])
+@pytest.mark.parametrize(
+    "toml,msg",
+    [
+        (b"[sim]\nenabled = false\n", "sim.enabled is false"),
+        # Refused by the typed config itself, with the field's path:
+        (b"[sim]\nseed = -1\n", r"Expected `int` >= 0 - at `\$.sim.seed`"),
+        (b"[sim]\ndisturbance = [nan, 0.0]\n", r"at `\$.sim.disturbance\[0\]`"),
+        (b'[[robots]]\nid = "r1"\nx0 = [inf, 0.0, 0.0]\n', r"at `\$.robots\[0\].x0\[0\]`"),
+    ],
+)
 def test_sim_refuses_configs_it_cannot_run(toml, msg):
     from adp_service.config import ConfigError, decode_config
     from sim_robot.node import check_config

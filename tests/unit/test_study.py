@@ -6,27 +6,40 @@ import numpy as np
 import pytest
 
 from adp_service.core import get_scenario
+from adp_service.core.scenarios import ParamsError
 from adp_service.study import (
+    FixedTimeStudy,
+    envelope,
     parse_grid,
+    physical_minimum,
     rate_check,
     run_fixed_time,
     run_gains,
     sample_initial_poses,
+    search_worst,
     summarize_fixed_time,
     t_max_bound,
-    envelope,
-    FixedTimeStudy,
-    search_worst,
-    physical_minimum,
 )
-from adp_service.core.scenarios import ParamsError
 
 SC = get_scenario("paper-exp")
 
 
 def study(controllers, n=60, seed=3, **kw):
     kw.setdefault("horizon", 30.0)
-    return run_fixed_time(SC, n, 1.0, math.pi / 2, "sampled", 100.0, True, seed, controllers=controllers, workers=1, chunk=n, **kw)
+    return run_fixed_time(
+        SC,
+        n,
+        1.0,
+        math.pi / 2,
+        "sampled",
+        100.0,
+        True,
+        seed,
+        controllers=controllers,
+        workers=1,
+        chunk=n,
+        **kw,
+    )
 
 
 def test_initial_poses_lie_in_the_requested_set():
@@ -51,7 +64,9 @@ def test_feedforward_only_never_settles():
     d = summarize_fixed_time(study(["feedforward"]), SC)
     c = d["controllers"]["feedforward"]
     assert c["settled_fraction"] == 0.0 and c["settle_s"]["median"] is None
-    assert sum(b["n"] for b in c["bins"]) == 60 and all(b["never"] in (1.0, None) for b in c["bins"])
+    assert sum(b["n"] for b in c["bins"]) == 60 and all(
+        b["never"] in (1.0, None) for b in c["bins"]
+    )
 
 
 def test_same_seed_same_table_other_seed_other_table():
@@ -64,7 +79,22 @@ def test_same_seed_same_table_other_seed_other_table():
 
 def test_parallel_equals_serial():
     s = summarize_fixed_time(study(["bc"], n=40), SC)
-    p = summarize_fixed_time(run_fixed_time(SC, 40, 1.0, math.pi / 2, "sampled", 100.0, True, 3, controllers=["bc"], workers=2, chunk=10), SC)
+    p = summarize_fixed_time(
+        run_fixed_time(
+            SC,
+            40,
+            1.0,
+            math.pi / 2,
+            "sampled",
+            100.0,
+            True,
+            3,
+            controllers=["bc"],
+            workers=2,
+            chunk=10,
+        ),
+        SC,
+    )
     assert s["controllers"] == p["controllers"]
 
 
@@ -72,30 +102,56 @@ def test_variant_beats_baselines_on_a_sample():
     res = study(["bc", "adp_fxt", "adp_fxt_nh"], n=100, seed=11)
     d = summarize_fixed_time(res, SC)["controllers"]
     assert d["adp_fxt_nh"]["settled_fraction"] == 1.0
-    assert d["adp_fxt_nh"]["settle_s"]["p95"] < min(d["bc"]["settle_s"]["p95"], d["adp_fxt"]["settle_s"]["p95"])
+    assert d["adp_fxt_nh"]["settle_s"]["p95"] < min(
+        d["bc"]["settle_s"]["p95"], d["adp_fxt"]["settle_s"]["p95"]
+    )
 
 
 def _synthetic(z0, settle):
     z0, settle = np.asarray(z0, float), np.asarray(settle, float)
-    return FixedTimeStudy("paper-exp", "sampled", 100.0, True, 30.0, z0.size, 1.0, math.pi / 2, 0,
-                          {"x": z0}, {"x": settle}, True)
+    return FixedTimeStudy(
+        "paper-exp",
+        "sampled",
+        100.0,
+        True,
+        30.0,
+        z0.size,
+        1.0,
+        math.pi / 2,
+        0,
+        {"x": z0},
+        {"x": settle},
+        True,
+    )
 
 
 def test_envelope_tells_a_plateau_from_a_growing_bound():
     z0 = np.linspace(0.01, 1.8, 400)
-    growing = summarize_fixed_time(_synthetic(z0, 1.0 + 3.0 * z0), SC)["controllers"]["x"]["envelope"]
-    assert growing["flat"] is False and growing["growth_s"] == pytest.approx(3.0 * (1.8 - 1.08), abs=0.05)
-    plateau = summarize_fixed_time(_synthetic(z0, np.minimum(4.0 * z0, 4.0)), SC)["controllers"]["x"]["envelope"]
+    growing = summarize_fixed_time(_synthetic(z0, 1.0 + 3.0 * z0), SC)["controllers"]["x"][
+        "envelope"
+    ]
+    assert growing["flat"] is False and growing["growth_s"] == pytest.approx(
+        3.0 * (1.8 - 1.08), abs=0.05
+    )
+    plateau = summarize_fixed_time(_synthetic(z0, np.minimum(4.0 * z0, 4.0)), SC)["controllers"][
+        "x"
+    ]["envelope"]
     assert plateau["flat"] is True and plateau["growth_s"] == pytest.approx(0.0)
     never = 1.0 + 0.0 * z0
     never[-1] = np.nan
-    assert summarize_fixed_time(_synthetic(z0, never), SC)["controllers"]["x"]["envelope"]["flat"] is None
+    assert (
+        summarize_fixed_time(_synthetic(z0, never), SC)["controllers"]["x"]["envelope"]["flat"]
+        is None
+    )
     # the tolerance: 5 % above the lower bins is still flat, 6 % is not
     b = [{"n": 1, "never": 0.0, "max": m} for m in (1.0, 2.0, 4.0)]
     assert envelope(b + [{"n": 1, "never": 0.0, "max": 4.2}] * 2)["flat"] is True
     assert envelope(b + [{"n": 1, "never": 0.0, "max": 4.24}] * 2)["flat"] is False
     # a start the worst-case search found that never settles: no bound to judge
-    s = [{**x, "max_searched": x["max"], "searched_never": False} for x in b + [{"n": 1, "never": 0.0, "max": 4.0}] * 2]
+    s = [
+        {**x, "max_searched": x["max"], "searched_never": False}
+        for x in b + [{"n": 1, "never": 0.0, "max": 4.0}] * 2
+    ]
     assert envelope(s, key="max_searched")["flat"] is True
     s[1] = {**s[1], "max_searched": None, "searched_never": True}
     assert envelope(s, key="max_searched")["flat"] is None
@@ -104,11 +160,15 @@ def test_envelope_tells_a_plateau_from_a_growing_bound():
 def test_worst_case_search_only_raises_bin_maxima_and_is_deterministic():
     st = study(["bc", "feedforward"], n=80, seed=4)
     a = search_worst(st, SC, rounds=2, keep=3, per=8, workers=1)
-    assert set(a) == {"bc"}  # feed-forward never settles: its bound is the horizon, nothing to search
+    assert set(a) == {
+        "bc"
+    }  # feed-forward never settles: its bound is the horizon, nothing to search
     d = summarize_fixed_time(st, SC, a)["controllers"]["bc"]
     sampled = [b["max"] for b in d["bins"] if b["n"]]
     found = [b["max_searched"] for b in d["bins"] if b["n"]]
-    assert all(f >= m for f, m in zip(found, sampled)) and any(f > m for f, m in zip(found, sampled))
+    assert all(f >= m for f, m in zip(found, sampled)) and any(
+        f > m for f, m in zip(found, sampled)
+    )
     assert d["envelope"]["basis"] == "searched"
     assert search_worst(st, SC, rounds=2, keep=3, per=8, workers=1) == a
 
@@ -117,8 +177,12 @@ def test_worst_case_search_only_raises_bin_maxima_and_is_deterministic():
 def test_variant_worst_case_found_is_under_five_seconds(scn):
     """The first design's worst cases were 8.7 s (sim) and 7.9 s (exp); searched, the variant's stay under 5 s."""
     sc = get_scenario(scn)
-    st = run_fixed_time(sc, 300, 1.0, math.pi / 2, "sampled", 100.0, True, 5, controllers=["adp_fxt_nh"], workers=2)
-    c = summarize_fixed_time(st, sc, search_worst(st, sc, rounds=3, keep=4, per=20))["controllers"]["adp_fxt_nh"]
+    st = run_fixed_time(
+        sc, 300, 1.0, math.pi / 2, "sampled", 100.0, True, 5, controllers=["adp_fxt_nh"], workers=2
+    )
+    c = summarize_fixed_time(st, sc, search_worst(st, sc, rounds=3, keep=4, per=20))["controllers"][
+        "adp_fxt_nh"
+    ]
     assert c["settled_fraction"] == 1.0
     assert max(b["max_searched"] for b in c["bins"]) < 5.0, c["bins"]
 
@@ -135,8 +199,12 @@ def test_no_law_settles_before_the_physical_minimum():
 
 def test_bc_bound_grows_on_the_experiment():
     """The envelope test can say no: BC's worst case rises bin after bin on paper-exp."""
-    st = run_fixed_time(SC, 300, 1.0, math.pi / 2, "sampled", 100.0, True, 5, controllers=["bc"], workers=2)
-    c = summarize_fixed_time(st, SC, search_worst(st, SC, rounds=3, keep=4, per=20))["controllers"]["bc"]
+    st = run_fixed_time(
+        SC, 300, 1.0, math.pi / 2, "sampled", 100.0, True, 5, controllers=["bc"], workers=2
+    )
+    c = summarize_fixed_time(st, SC, search_worst(st, SC, rounds=3, keep=4, per=20))["controllers"][
+        "bc"
+    ]
     assert c["envelope"]["flat"] is False and c["envelope"]["growth_s"] > 0.5
 
 
@@ -147,7 +215,9 @@ def test_t_max_bound_formula():
 
 
 def test_gain_grid_runs_each_cell_and_rejects_bad_fields():
-    g = parse_grid(b'controller = "adp_uub"\n[grid]\nmu = [0.1, 1.0]\nlam = [0.1, [0.2, 0.2, 0.5]]\n')
+    g = parse_grid(
+        b'controller = "adp_uub"\n[grid]\nmu = [0.1, 1.0]\nlam = [0.1, [0.2, 0.2, 0.5]]\n'
+    )
     d = run_gains(g, SC)
     assert len(d["cells"]) == 4
     je = [sum(c["Je"]) for c in d["cells"]]
@@ -181,9 +251,24 @@ def _interrupted_study(tmp_path, args, wait):
     import time
 
     out = tmp_path / "part.json"
-    p = subprocess.Popen([sys.executable, "-m", "adp_service.cli", "study", "fixed-time", *args, "--json", str(out),
-                          "--out", str(tmp_path)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, text=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "adp_service.cli",
+            "study",
+            "fixed-time",
+            *args,
+            "--json",
+            str(out),
+            "--out",
+            str(tmp_path),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+        text=True,
+    )
     try:
         wait(p)
         assert p.poll() is None, "the study finished before it could be interrupted"
@@ -193,7 +278,9 @@ def _interrupted_study(tmp_path, args, wait):
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
     time.sleep(0.5)
-    alive = subprocess.run(["pgrep", "-g", str(p.pid)], capture_output=True, text=True).stdout.split()
+    alive = subprocess.run(
+        ["pgrep", "-g", str(p.pid)], capture_output=True, text=True
+    ).stdout.split()
     assert alive == []
     return p.returncode, err, json.loads(out.read_text())
 
@@ -203,7 +290,9 @@ def test_ctrl_c_leaves_partial_results_written(tmp_path):
     import time
 
     # start-up and the first chunks; the whole study takes far longer
-    rc, err, d = _interrupted_study(tmp_path, ["--samples", "4000", "--saturate"], lambda p: time.sleep(5.0))
+    rc, err, d = _interrupted_study(
+        tmp_path, ["--samples", "4000", "--saturate"], lambda p: time.sleep(5.0)
+    )
     assert rc == 130, err
     assert d["complete"] is False and d["samples"] == 4000
     assert sum(c["runs"] for c in d["controllers"].values()) < 4 * 4000
@@ -218,7 +307,10 @@ def test_ctrl_c_in_the_worst_case_search_keeps_the_monte_carlo(tmp_path):
                 return
 
     rc, err, d = _interrupted_study(
-        tmp_path, ["--samples", "200", "--saturate", "--controllers", "bc", "--search-rounds", "50"], in_search)
+        tmp_path,
+        ["--samples", "200", "--saturate", "--controllers", "bc", "--search-rounds", "50"],
+        in_search,
+    )
     assert rc == 130, err
     assert "interrupted after the Monte Carlo" in err
     c = d["controllers"]["bc"]
@@ -258,8 +350,9 @@ def test_a_study_interrupted_before_its_first_chunk_still_summarizes():
     from adp_service.study import bin_edges
 
     empty = {"bc": np.zeros(0), "adp_fxt": np.zeros(0)}
-    st = FixedTimeStudy("paper-exp", "sampled", 100.0, True, 30.0, 10, 1.0, 1.0, 0, empty,
-                        dict(empty), False)
+    st = FixedTimeStudy(
+        "paper-exp", "sampled", 100.0, True, 30.0, 10, 1.0, 1.0, 0, empty, dict(empty), False
+    )
     assert list(bin_edges(st)) == pytest.approx(list(np.linspace(0.0, 1.0, 6)))
     d = summarize_fixed_time(st, SC)
     assert d["complete"] is False and all(c["runs"] == 0 for c in d["controllers"].values())

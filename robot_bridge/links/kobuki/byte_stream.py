@@ -75,7 +75,7 @@ class ByteStream:
         if self._sock is not None:
             try:
                 self._sock.sendall(data)
-            except socket.timeout:
+            except TimeoutError:
                 raise OSError(f"{self.name}: write timed out (the peer is not reading)") from None
             return
         import serial
@@ -109,8 +109,12 @@ def _host_port(tcp: str) -> tuple[str, int]:
     return host.strip("[]"), p
 
 
-def open_stream(device: str | None = None, tcp: str | None = None, baud: int = 115200,
-                connect_timeout: float = 2.0) -> ByteStream:
+def open_stream(
+    device: str | None = None,
+    tcp: str | None = None,
+    baud: int = 115200,
+    connect_timeout: float = 2.0,
+) -> ByteStream:
     """Open a serial port (8N1 at ``baud``, exclusive) or a TCP connection to a serial bridge.
 
     Parameters
@@ -139,7 +143,7 @@ def open_stream(device: str | None = None, tcp: str | None = None, baud: int = 1
         host, port = _host_port(tcp)
         try:
             sock = socket.create_connection((host, port), timeout=connect_timeout)
-        except socket.timeout:
+        except TimeoutError:
             raise OSError(f"{name}: connection timed out after {connect_timeout:g} s") from None
         except OSError as e:
             raise OSError(f"{name}: {e.strerror or e}") from None
@@ -151,8 +155,16 @@ def open_stream(device: str | None = None, tcp: str | None = None, baud: int = 1
     except ImportError:
         raise OSError(f"{name}: pyserial is not installed (pip install pyserial)") from None
     try:
-        port = serial.Serial(device, baudrate=baud, bytesize=serial.EIGHTBITS, parity=serial.PARITY_NONE,
-                             stopbits=serial.STOPBITS_ONE, timeout=0, write_timeout=_WRITE_TIMEOUT, exclusive=True)
+        port = serial.Serial(
+            device,
+            baudrate=baud,
+            bytesize=serial.EIGHTBITS,
+            parity=serial.PARITY_NONE,
+            stopbits=serial.STOPBITS_ONE,
+            timeout=0,
+            write_timeout=_WRITE_TIMEOUT,
+            exclusive=True,
+        )
     except serial.SerialException as e:
         if "exclusively lock" in str(e):
             err = "busy: another program has the port open"

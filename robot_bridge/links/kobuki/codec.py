@@ -296,8 +296,12 @@ class PacketParser:
             body = bytes(buf[2 : 3 + n])
             cs = buf[3 + n]
             if checksum(body) != cs:
-                out.append(FrameReject("bad_checksum", f"checksum {cs:#04x}, computed {checksum(body):#04x} "
-                                                       f"({n}-byte payload)"))
+                out.append(
+                    FrameReject(
+                        "bad_checksum",
+                        f"checksum {cs:#04x}, computed {checksum(body):#04x} ({n}-byte payload)",
+                    )
+                )
                 del buf[:2]  # resync: search again from the byte after this header
                 continue
             del buf[: 4 + n]
@@ -313,7 +317,9 @@ def _split(payload: bytes) -> Packet | FrameReject:
             return FrameReject("malformed", f"sub-payload header cut at byte {i} of {len(payload)}")
         ident, n = payload[i], payload[i + 1]
         if i + 2 + n > len(payload):
-            return FrameReject("malformed", f"sub-payload {ident} claims {n} bytes, {len(payload) - i - 2} remain")
+            return FrameReject(
+                "malformed", f"sub-payload {ident} claims {n} bytes, {len(payload) - i - 2} remain"
+            )
         subs.append(SubPayload(ident, bytes(payload[i + 2 : i + 2 + n])))
         i += 2 + n
     return Packet(tuple(subs))
@@ -374,7 +380,10 @@ def decode_basic_sensor_data(sub: SubPayload) -> BasicSensorData | FrameReject:
     if sub.ident != BASIC_SENSOR_DATA:
         return FrameReject("malformed", f"sub-payload {sub.ident} is not Basic Sensor Data")
     if len(sub.data) != BASIC_SENSOR_DATA_LEN:
-        return FrameReject("malformed", f"Basic Sensor Data of {len(sub.data)} bytes, expected {BASIC_SENSOR_DATA_LEN}")
+        return FrameReject(
+            "malformed",
+            f"Basic Sensor Data of {len(sub.data)} bytes, expected {BASIC_SENSOR_DATA_LEN}",
+        )
     return BasicSensorData(*_SENSORS.unpack(sub.data))
 
 

@@ -27,7 +27,8 @@ from __future__ import annotations
 import math
 import threading
 import time
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 from adp_service.core.plant import DiffDrive, Limits, saturate
 
@@ -94,9 +95,18 @@ class KobukiDriver(MeterUnderLock):
         ``on_event(kind, text, level)`` for connection changes.
     """
 
-    def __init__(self, opener: Callable[[], ByteStream], name: str, track_width: float = BIAS,
-                 wheel_radius: float = WHEEL_RADIUS, v_max: float = V_MAX, w_max: float = W_MAX,
-                 resend_period: float = 0.1, on_reject: Callable | None = None, on_event: Callable | None = None):
+    def __init__(
+        self,
+        opener: Callable[[], ByteStream],
+        name: str,
+        track_width: float = BIAS,
+        wheel_radius: float = WHEEL_RADIUS,
+        v_max: float = V_MAX,
+        w_max: float = W_MAX,
+        resend_period: float = 0.1,
+        on_reject: Callable | None = None,
+        on_event: Callable | None = None,
+    ):
         self.opener = opener
         self.name = name
         self.bias = float(track_width)
@@ -147,7 +157,11 @@ class KobukiDriver(MeterUnderLock):
             self._next_connect = time.monotonic() + _RECONNECT_PERIOD
         if s is not None:
             s.close()
-            self._event("disconnect", f"{self.name}: {why}; reconnecting every {_RECONNECT_PERIOD:g} s", "warn")
+            self._event(
+                "disconnect",
+                f"{self.name}: {why}; reconnecting every {_RECONNECT_PERIOD:g} s",
+                "warn",
+            )
 
     def _event(self, kind: str, text: str, level: str = "info") -> None:
         if self.on_event is not None:
@@ -286,14 +300,32 @@ class KobukiDriver(MeterUnderLock):
             s = self.sensors
         if s is None:
             return None
-        return {"timestamp_ms": s.timestamp, "bumper": s.bumper, "wheel_drop": s.wheel_drop, "cliff": s.cliff,
-                "left_encoder": s.left_encoder, "right_encoder": s.right_encoder, "left_pwm": s.left_pwm,
-                "right_pwm": s.right_pwm, "buttons": s.buttons, "charger": s.charger, "battery_v": s.battery_v,
-                "overcurrent": s.overcurrent}
+        return {
+            "timestamp_ms": s.timestamp,
+            "bumper": s.bumper,
+            "wheel_drop": s.wheel_drop,
+            "cliff": s.cliff,
+            "left_encoder": s.left_encoder,
+            "right_encoder": s.right_encoder,
+            "left_pwm": s.left_pwm,
+            "right_pwm": s.right_pwm,
+            "buttons": s.buttons,
+            "charger": s.charger,
+            "battery_v": s.battery_v,
+            "overcurrent": s.overcurrent,
+        }
 
 
-def kobuki_driver_for(name: str, device: str | None, tcp: str | None, baud: int, drive, limits=None,
-                      on_reject=None, on_event=None) -> KobukiDriver:
+def kobuki_driver_for(
+    name: str,
+    device: str | None,
+    tcp: str | None,
+    baud: int,
+    drive,
+    limits=None,
+    on_reject=None,
+    on_event=None,
+) -> KobukiDriver:
     """A connected :class:`KobukiDriver` for a serial ``device`` or a ``tcp`` serial bridge.
 
     ``drive`` gives the geometry; ``limits`` (optional) lowers the base's
@@ -307,8 +339,16 @@ def kobuki_driver_for(name: str, device: str | None, tcp: str | None, baud: int,
     addr = describe(device, tcp)
     v_max = min(V_MAX, limits.v_max) if limits is not None else V_MAX
     w_max = min(W_MAX, limits.w_max) if limits is not None else W_MAX
-    drv = KobukiDriver(lambda: open_stream(device=device, tcp=tcp, baud=baud), addr, drive.track_width,
-                       drive.wheel_radius, v_max, w_max, on_reject=on_reject, on_event=on_event)
+    drv = KobukiDriver(
+        lambda: open_stream(device=device, tcp=tcp, baud=baud),
+        addr,
+        drive.track_width,
+        drive.wheel_radius,
+        v_max,
+        w_max,
+        on_reject=on_reject,
+        on_event=on_event,
+    )
     try:
         drv.connect()
     except OSError as e:

@@ -64,8 +64,16 @@ class KobukiLink(RobotLink):
             else:
                 rejects.note(kind, self.key, kind, text, robot.id, interval=_NOTE_INTERVAL)
 
-        self.driver = kobuki_driver_for(f"robot {robot.id}", lk.device, lk.tcp, lk.baud, robot.drive, robot.limits,
-                                        on_reject, on_event)
+        self.driver = kobuki_driver_for(
+            f"robot {robot.id}",
+            lk.device,
+            lk.tcp,
+            lk.baud,
+            robot.drive,
+            robot.limits,
+            on_reject,
+            on_event,
+        )
         self._acked = 0
 
     def describe(self) -> str:
@@ -99,9 +107,17 @@ class KobukiLink(RobotLink):
         if sensors is None:
             return None
         s = d.state()
-        return {"robot_time": d.sensors_time, "x": s.odom_x, "y": s.odom_y, "theta": s.odom_theta,
-                "pos_left": s.pos_left, "pos_right": s.pos_right, "watchdog": False, "stopped": d.stopped,
-                "sensors": sensors}
+        return {
+            "robot_time": d.sensors_time,
+            "x": s.odom_x,
+            "y": s.odom_y,
+            "theta": s.odom_theta,
+            "pos_left": s.pos_left,
+            "pos_right": s.pos_right,
+            "watchdog": False,
+            "stopped": d.stopped,
+            "sensors": sensors,
+        }
 
     def close(self) -> None:
         self.driver.close()

@@ -78,14 +78,25 @@ class KobukiBase:
 
     def summary(self) -> dict:
         s = self.driver.state()
-        return {"base": self.name, "address": self.driver.name, "feedback": self.driver.snapshot(),
-                "sensors": self.driver.sensor_summary(), "write_errors": self.write_errors,
-                "final_odometry": {"x": s.odom_x, "y": s.odom_y, "theta": s.odom_theta, "pos_left": s.pos_left,
-                                   "pos_right": s.pos_right}}
+        return {
+            "base": self.name,
+            "address": self.driver.name,
+            "feedback": self.driver.snapshot(),
+            "sensors": self.driver.sensor_summary(),
+            "write_errors": self.write_errors,
+            "final_odometry": {
+                "x": s.odom_x,
+                "y": s.odom_y,
+                "theta": s.odom_theta,
+                "pos_left": s.pos_left,
+                "pos_right": s.pos_right,
+            },
+        }
 
 
-def open_kobuki_base(cfg: Config, robot: RobotConfig, log: EventLog,
-                     rejects: RejectLog) -> KobukiBase:
+def open_kobuki_base(
+    cfg: Config, robot: RobotConfig, log: EventLog, rejects: RejectLog
+) -> KobukiBase:
     """The agent's Kobuki on ``agent.device`` or ``agent.tcp``, connected.
 
     Raises
@@ -93,7 +104,11 @@ def open_kobuki_base(cfg: Config, robot: RobotConfig, log: EventLog,
     OSError
         The serial port or TCP bridge cannot be opened (one line naming the robot).
     """
-    key = f"kobuki/{cfg.agent.device}" if cfg.agent.device is not None else f"kobuki/tcp/{cfg.agent.tcp}"
+    key = (
+        f"kobuki/{cfg.agent.device}"
+        if cfg.agent.device is not None
+        else f"kobuki/tcp/{cfg.agent.tcp}"
+    )
 
     def on_reject(reason, detail):
         rejects.reject(key, reason, detail, robot=robot.id)
@@ -101,6 +116,14 @@ def open_kobuki_base(cfg: Config, robot: RobotConfig, log: EventLog,
     def on_event(kind, text, level):
         log.log(kind, text, level=level, robot=robot.id)
 
-    drv = kobuki_driver_for(f"robot {robot.id}", cfg.agent.device, cfg.agent.tcp, cfg.agent.baud, robot.drive,
-                            robot.limits, on_reject, on_event)
+    drv = kobuki_driver_for(
+        f"robot {robot.id}",
+        cfg.agent.device,
+        cfg.agent.tcp,
+        cfg.agent.baud,
+        robot.drive,
+        robot.limits,
+        on_reject,
+        on_event,
+    )
     return KobukiBase(drv, robot.drive, log)

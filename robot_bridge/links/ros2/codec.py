@@ -80,12 +80,21 @@ class _Type(NamedTuple):
     rihs: str  # REP-2011 type hash (Jazzy and later)
 
 
-TWIST = _Type("geometry_msgs/msg/Twist", "geometry_msgs::msg::dds_::Twist_",
-              "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a")
-ODOMETRY = _Type("nav_msgs/msg/Odometry", "nav_msgs::msg::dds_::Odometry_",
-                 "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0")
-POSE_STAMPED = _Type("geometry_msgs/msg/PoseStamped", "geometry_msgs::msg::dds_::PoseStamped_",
-                     "RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8")
+TWIST = _Type(
+    "geometry_msgs/msg/Twist",
+    "geometry_msgs::msg::dds_::Twist_",
+    "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a",
+)
+ODOMETRY = _Type(
+    "nav_msgs/msg/Odometry",
+    "nav_msgs::msg::dds_::Odometry_",
+    "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0",
+)
+POSE_STAMPED = _Type(
+    "geometry_msgs/msg/PoseStamped",
+    "geometry_msgs::msg::dds_::PoseStamped_",
+    "RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8",
+)
 """What a motion-capture driver (vrpn_mocap) publishes; read by the ``ros2`` mocap source."""
 
 _ATTACHMENT = struct.Struct("<qqB16s")
@@ -118,14 +127,19 @@ def _check_header(data: bytes, what: str) -> None:
     if len(data) < 4:
         raise CdrError("truncated", f"{what}: {len(data)} bytes, shorter than the CDR header")
     if data[0] != 0 or data[1] not in (0, 1):
-        raise CdrError("bad_header", f"{what}: encapsulation {data[:2].hex()}, expected 0000 or 0001 (plain CDR)")
+        raise CdrError(
+            "bad_header",
+            f"{what}: encapsulation {data[:2].hex()}, expected 0000 or 0001 (plain CDR)",
+        )
 
 
 def encode_twist(v: float, w: float) -> bytes:
     """A ``geometry_msgs/msg/Twist`` with ``linear.x = v`` (m/s), ``angular.z = w`` (rad/s), in CDR."""
     ts = _store()
     vec = ts.types["geometry_msgs/msg/Vector3"]
-    msg = ts.types[TWIST.name](linear=vec(x=float(v), y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=float(w)))
+    msg = ts.types[TWIST.name](
+        linear=vec(x=float(v), y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=float(w))
+    )
     return bytes(ts.serialize_cdr(msg, TWIST.name))
 
 
@@ -159,25 +173,43 @@ class Odometry(NamedTuple):
     w: float
 
 
-def encode_odometry(stamp: float, x: float, y: float, theta: float, v: float, w: float,
-                    frame_id: str = "odom", child_frame_id: str = "base_footprint") -> bytes:
+def encode_odometry(
+    stamp: float,
+    x: float,
+    y: float,
+    theta: float,
+    v: float,
+    w: float,
+    frame_id: str = "odom",
+    child_frame_id: str = "base_footprint",
+) -> bytes:
     """A ``nav_msgs/msg/Odometry`` (pose from x m, y m, yaw theta rad; twist v m/s, w rad/s) in CDR."""
     ts = _store()
     T = ts.types
     import numpy as np
 
     sec = math.floor(stamp)
-    header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=int(sec),
-                                      nanosec=int((stamp - sec) * 1e9)), frame_id=frame_id)
-    q = T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(theta / 2.0), w=math.cos(theta / 2.0))
-    pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=0.0),
-                                       orientation=q)
+    header = T["std_msgs/msg/Header"](
+        stamp=T["builtin_interfaces/msg/Time"](sec=int(sec), nanosec=int((stamp - sec) * 1e9)),
+        frame_id=frame_id,
+    )
+    q = T["geometry_msgs/msg/Quaternion"](
+        x=0.0, y=0.0, z=math.sin(theta / 2.0), w=math.cos(theta / 2.0)
+    )
+    pose = T["geometry_msgs/msg/Pose"](
+        position=T["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=0.0), orientation=q
+    )
     vec = T["geometry_msgs/msg/Vector3"]
-    twist = T["geometry_msgs/msg/Twist"](linear=vec(x=float(v), y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=float(w)))
+    twist = T["geometry_msgs/msg/Twist"](
+        linear=vec(x=float(v), y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=float(w))
+    )
     cov = np.zeros(36, dtype=np.float64)
-    msg = T[ODOMETRY.name](header=header, child_frame_id=child_frame_id,
-                           pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov),
-                           twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=cov.copy()))
+    msg = T[ODOMETRY.name](
+        header=header,
+        child_frame_id=child_frame_id,
+        pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov),
+        twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=cov.copy()),
+    )
     return bytes(ts.serialize_cdr(msg, ODOMETRY.name))
 
 
@@ -186,9 +218,13 @@ def decode_odometry(data: bytes) -> Odometry:
     _check_header(data, "Odometry")
     try:
         msg = _store().deserialize_cdr(bytes(data), ODOMETRY.name)
-    except Exception as e:  # rosbags raises SerdeError (and struct/index errors inside it) on short input
-        raise CdrError("truncated", f"Odometry of {len(data)} bytes does not deserialise: "
-                                    f"{str(e).splitlines()[0][:120]}") from None
+    except (
+        Exception
+    ) as e:  # rosbags raises SerdeError (and struct/index errors inside it) on short input
+        raise CdrError(
+            "truncated",
+            f"Odometry of {len(data)} bytes does not deserialise: {str(e).splitlines()[0][:120]}",
+        ) from None
     p, q, t = msg.pose.pose.position, msg.pose.pose.orientation, msg.twist.twist
     vals = (p.x, p.y, q.x, q.y, q.z, q.w, t.linear.x, t.angular.z)
     if not all(math.isfinite(a) for a in vals):
@@ -204,8 +240,14 @@ def ros_name(namespace: str, topic: str) -> str:
     return "/".join(parts)
 
 
-def topic_key(namespace: str, topic: str, style: str, msg_type: _Type = TWIST, domain: int = DOMAIN_ID,
-              type_hash: str | None = None) -> str:
+def topic_key(
+    namespace: str,
+    topic: str,
+    style: str,
+    msg_type: _Type = TWIST,
+    domain: int = DOMAIN_ID,
+    type_hash: str | None = None,
+) -> str:
     """The Zenoh key of a ROS 2 topic.
 
     Parameters
@@ -264,13 +306,17 @@ def link_keys(link) -> LinkKeys:
     ``domain_id`` and ``type_hash``; the bridge's link, the simulated base
     and ``robot-bridge check`` all take their keys from here.
     """
-    def key(topic: str, msg_type: _Type, hash_: str) -> str:
-        return topic_key(link.namespace, topic, link.key_style, msg_type, domain=link.domain_id,
-                         type_hash=hash_)
 
-    return LinkKeys(cmd=key(link.topic, TWIST, type_hash_chunk(TWIST, link.type_hash)),
-                    odom=key(link.odom_topic, ODOMETRY, type_hash_chunk(ODOMETRY, link.type_hash)),
-                    odom_any=key(link.odom_topic, ODOMETRY, "*"))
+    def key(topic: str, msg_type: _Type, hash_: str) -> str:
+        return topic_key(
+            link.namespace, topic, link.key_style, msg_type, domain=link.domain_id, type_hash=hash_
+        )
+
+    return LinkKeys(
+        cmd=key(link.topic, TWIST, type_hash_chunk(TWIST, link.type_hash)),
+        odom=key(link.odom_topic, ODOMETRY, type_hash_chunk(ODOMETRY, link.type_hash)),
+        odom_any=key(link.odom_topic, ODOMETRY, "*"),
+    )
 
 
 def rmw_attachment(seq: int, stamp_ns: int, gid: bytes) -> bytes:
@@ -287,7 +333,9 @@ def rmw_attachment(seq: int, stamp_ns: int, gid: bytes) -> bytes:
 def decode_rmw_attachment(data: bytes) -> tuple[int, int, bytes]:
     """``(seq, stamp_ns, gid)`` of an rmw_zenoh attachment; raises :class:`CdrError` when malformed."""
     if len(data) != _ATTACHMENT.size:
-        raise CdrError("bad_length", f"rmw attachment of {len(data)} bytes, expected {_ATTACHMENT.size}")
+        raise CdrError(
+            "bad_length", f"rmw attachment of {len(data)} bytes, expected {_ATTACHMENT.size}"
+        )
     seq, stamp, n, gid = _ATTACHMENT.unpack(data)
     if n != 16:
         raise CdrError("bad_header", f"rmw attachment GID length {n}, expected 16")
@@ -327,8 +375,9 @@ def node_name(prefix: str, robot_id: str) -> str:
     return f"{prefix}_{robot_id}".replace("-", "_")
 
 
-def node_token(domain: int, zid: str, node_id: int, namespace: str, name: str,
-               enclave: str = "/") -> str:
+def node_token(
+    domain: int, zid: str, node_id: int, namespace: str, name: str, enclave: str = "/"
+) -> str:
     """The liveliness key announcing a node.
 
     ``@ros2_lv/<domain>/<zid>/<id>/<id>/NN/<enclave>/<namespace>/<name>``.
@@ -338,15 +387,34 @@ def node_token(domain: int, zid: str, node_id: int, namespace: str, name: str,
     return _token(domain, zid, node_id, node_id, NODE, enclave, namespace, name)
 
 
-def _token(domain: int, zid: str, node_id: int, entity_id: int, kind: str, enclave: str,
-           namespace: str, name: str) -> str:
+def _token(
+    domain: int,
+    zid: str,
+    node_id: int,
+    entity_id: int,
+    kind: str,
+    enclave: str,
+    namespace: str,
+    name: str,
+) -> str:
     ns, enc = mangle("/" + namespace.strip("/")), mangle(enclave)
     return f"{GRAPH_PREFIX}/{domain}/{zid}/{node_id}/{entity_id}/{kind}/{enc}/{ns}/{name}"
 
 
-def entity_token(domain: int, zid: str, node_id: int, entity_id: int, kind: str, namespace: str,
-                 name: str, topic: str, msg_type: _Type, type_hash: str, qos: str = QOS_DEFAULT,
-                 enclave: str = "/") -> str:
+def entity_token(
+    domain: int,
+    zid: str,
+    node_id: int,
+    entity_id: int,
+    kind: str,
+    namespace: str,
+    name: str,
+    topic: str,
+    msg_type: _Type,
+    type_hash: str,
+    qos: str = QOS_DEFAULT,
+    enclave: str = "/",
+) -> str:
     """The liveliness key announcing a publisher (``MP``) or subscription (``MS``) of node ``name``.
 
     ``topic`` is relative to the node's ``namespace`` (or absolute with a
@@ -358,4 +426,3 @@ def entity_token(domain: int, zid: str, node_id: int, entity_id: int, kind: str,
     fqn = "/" + (topic.strip("/") if topic.startswith("/") else ros_name(namespace, topic))
     node = _token(domain, zid, node_id, entity_id, kind, enclave, namespace, name)
     return f"{node}/{mangle(fqn)}/{msg_type.dds}/{type_hash}/{qos}"
-

@@ -63,8 +63,19 @@ class RmwGraph:
     def entity(self, kind: str, topic: str, msg_type, qos: str = ros2.QOS_DEFAULT) -> str:
         """Declare a publisher (``MP``) or subscription (``MS``) on ``topic``; returns its key."""
         hash_ = ros2.type_hash_chunk(msg_type, self.type_hash)
-        key = ros2.entity_token(self.domain, self.zid, self.node_id, _next_id(), kind,
-                                self.namespace, self.name, topic, msg_type, hash_, qos)
+        key = ros2.entity_token(
+            self.domain,
+            self.zid,
+            self.node_id,
+            _next_id(),
+            kind,
+            self.namespace,
+            self.name,
+            topic,
+            msg_type,
+            hash_,
+            qos,
+        )
         self._declare(key)
         return key
 

@@ -78,13 +78,22 @@ class Ros2Link(MeterUnderLock, RobotLink):
         self._seq = 0
         self._arrived = threading.Event()
         ros2.encode_twist(0.0, 0.0)  # load the type store now, not on the first command
-        self.pub = session.declare_publisher(self.cmd_key, priority=zenoh.Priority.REAL_TIME, express=True,
-                                             congestion_control=zenoh.CongestionControl.DROP)
+        self.pub = session.declare_publisher(
+            self.cmd_key,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+            congestion_control=zenoh.CongestionControl.DROP,
+        )
         self.sub = session.declare_subscriber(self.odom_key, self._on_odom)
         self.graph = None
         if self.style == "rmw_zenoh":  # in the ROS graph: node adp_bridge_<id>, MP cmd, MS odom
-            self.graph = RmwGraph(session, lk.domain_id, lk.namespace,
-                                  ros2.node_name("adp_bridge", robot.id), lk.type_hash)
+            self.graph = RmwGraph(
+                session,
+                lk.domain_id,
+                lk.namespace,
+                ros2.node_name("adp_bridge", robot.id),
+                lk.type_hash,
+            )
             self.graph.entity(ros2.PUBLISHER, lk.topic, ros2.TWIST)
             self.graph.entity(ros2.SUBSCRIPTION, lk.odom_topic, ros2.ODOMETRY, ros2.QOS_BEST_EFFORT)
 
@@ -99,7 +108,9 @@ class Ros2Link(MeterUnderLock, RobotLink):
             self.stopped = frame.stop
         try:
             if self.style == "rmw_zenoh":
-                self.pub.put(payload, attachment=ros2.rmw_attachment(seq, time.time_ns(), self._gid))
+                self.pub.put(
+                    payload, attachment=ros2.rmw_attachment(seq, time.time_ns(), self._gid)
+                )
             else:
                 self.pub.put(payload)
         except Exception as e:  # zenoh.ZError after the session closed
@@ -140,8 +151,19 @@ class Ros2Link(MeterUnderLock, RobotLink):
             o, t, stopped = self.odom, self.odom_time, self.stopped
         if o is None:
             return None
-        return {"robot_time": t, "x": o.x, "y": o.y, "theta": o.theta, "pos_left": None, "pos_right": None,
-                "watchdog": False, "stopped": stopped, "stamp": o.stamp, "v": o.v, "w": o.w}
+        return {
+            "robot_time": t,
+            "x": o.x,
+            "y": o.y,
+            "theta": o.theta,
+            "pos_left": None,
+            "pos_right": None,
+            "watchdog": False,
+            "stopped": stopped,
+            "stamp": o.stamp,
+            "v": o.v,
+            "w": o.w,
+        }
 
     def close(self) -> None:
         if self.graph is not None:

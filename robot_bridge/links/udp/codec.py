@@ -238,13 +238,24 @@ def encode_command(cmd: Command, key: bytes) -> bytes:
         raise ValueError(f"sequence number {cmd.seq} outside uint64")
     _check_finite(cmd[2:6], Command._fields[2:6])
     flags = (FLAG_STOP if cmd.stop else 0) | (FLAG_KEEPALIVE if cmd.keepalive else 0)
-    body = _CMD.pack(COMMAND_MAGIC, VERSION, flags, 0, _id_bytes(cmd.robot), cmd.seq,
-                     cmd.send_time, cmd.pose_time, cmd.w_left, cmd.w_right)
+    body = _CMD.pack(
+        COMMAND_MAGIC,
+        VERSION,
+        flags,
+        0,
+        _id_bytes(cmd.robot),
+        cmd.seq,
+        cmd.send_time,
+        cmd.pose_time,
+        cmd.w_left,
+        cmd.w_right,
+    )
     return body + _tag(key, body)
 
 
-def decode_command(data: bytes, key: bytes, robot: str, guard: ReplayGuard | None = None,
-                   now: float | None = None) -> Command:
+def decode_command(
+    data: bytes, key: bytes, robot: str, guard: ReplayGuard | None = None, now: float | None = None
+) -> Command:
     """Verify and decode a command frame for ``robot``.
 
     Checks, in order: length, magic, version, tag, robot id, finite fields,
@@ -275,7 +286,16 @@ def decode_command(data: bytes, key: bytes, robot: str, guard: ReplayGuard | Non
     _check_finite((send_time, pose_time, wl, wr), Command._fields[2:6])
     if guard is not None:
         guard.check(seq, send_time, time.time() if now is None else now)
-    return Command(robot, seq, send_time, pose_time, wl, wr, bool(flags & FLAG_STOP), bool(flags & FLAG_KEEPALIVE))
+    return Command(
+        robot,
+        seq,
+        send_time,
+        pose_time,
+        wl,
+        wr,
+        bool(flags & FLAG_STOP),
+        bool(flags & FLAG_KEEPALIVE),
+    )
 
 
 def encode_reply(reply: Reply, key: bytes) -> bytes:
@@ -285,7 +305,9 @@ def encode_reply(reply: Reply, key: bytes) -> bytes:
         raise ValueError(f"sequence number {reply.seq} outside uint64")
     _check_finite(reply[2:8], Reply._fields[2:8])
     flags = (FLAG_WATCHDOG if reply.watchdog else 0) | (FLAG_STOPPED if reply.stopped else 0)
-    body = _REPLY.pack(REPLY_MAGIC, VERSION, flags, 0, _id_bytes(reply.robot), reply.seq, *reply[2:8])
+    body = _REPLY.pack(
+        REPLY_MAGIC, VERSION, flags, 0, _id_bytes(reply.robot), reply.seq, *reply[2:8]
+    )
     return body + _tag(key, body)
 
 
@@ -334,10 +356,15 @@ class ReplayGuard:
         """Accept ``seq`` sent at ``send_time`` (Unix s) seen at ``now`` (Unix s), or raise LinkError."""
         with self._lock:
             if self.last_seq is not None and seq <= self.last_seq:
-                raise LinkError("replay", f"sequence {seq} not above the last accepted {self.last_seq}")
+                raise LinkError(
+                    "replay", f"sequence {seq} not above the last accepted {self.last_seq}"
+                )
             skew = send_time - now
             if abs(skew) > self.window:
-                raise LinkError("stale_time", f"sent {skew:+.3f} s from the receiver's clock (window {self.window} s)")
+                raise LinkError(
+                    "stale_time",
+                    f"sent {skew:+.3f} s from the receiver's clock (window {self.window} s)",
+                )
             self.last_seq = seq
 
 

@@ -24,7 +24,9 @@ from .sockets import udp_socket
 
 __all__ = ["UdpLink", "open_link_socket", "open_link"]
 
-_NOTE_INTERVAL = 10.0  # s between link-error events of one kind: a robot switched off must not flood the log
+_NOTE_INTERVAL = (
+    10.0  # s between link-error events of one kind: a robot switched off must not flood the log
+)
 
 
 def open_link_socket(robot: RobotConfig) -> socket.socket:
@@ -72,8 +74,19 @@ class UdpLink(MeterUnderLock, RobotLink):
     def send(self, frame: Frame) -> None:
         with self.lock:
             seq = self.seq.next()
-            data = encode_command(Command(self.id, seq, time.time(), frame.pose_time, frame.w_left, frame.w_right,
-                                          frame.stop, frame.keepalive), self._key)
+            data = encode_command(
+                Command(
+                    self.id,
+                    seq,
+                    time.time(),
+                    frame.pose_time,
+                    frame.w_left,
+                    frame.w_right,
+                    frame.stop,
+                    frame.keepalive,
+                ),
+                self._key,
+            )
             self.sock.send(data)  # OSError to the caller, which counts it
             self.meter.on_sent(seq, time.monotonic())
 
@@ -88,13 +101,27 @@ class UdpLink(MeterUnderLock, RobotLink):
                 data = self.sock.recv(2048)
             except BlockingIOError:
                 return
-            except ConnectionRefusedError:  # ICMP port unreachable: nothing listens on the robot port
-                self.rejects.note("link_error", self.key, "unreachable", "robot port unreachable", self.id,
-                                  interval=_NOTE_INTERVAL)
+            except (
+                ConnectionRefusedError
+            ):  # ICMP port unreachable: nothing listens on the robot port
+                self.rejects.note(
+                    "link_error",
+                    self.key,
+                    "unreachable",
+                    "robot port unreachable",
+                    self.id,
+                    interval=_NOTE_INTERVAL,
+                )
                 continue
             except OSError as e:
-                self.rejects.note("link_error", self.key, "recv", f"receive failed: {e.strerror or e}", self.id,
-                                  interval=_NOTE_INTERVAL)
+                self.rejects.note(
+                    "link_error",
+                    self.key,
+                    "recv",
+                    f"receive failed: {e.strerror or e}",
+                    self.id,
+                    interval=_NOTE_INTERVAL,
+                )
                 return
             now = time.monotonic()
             try:
@@ -115,8 +142,16 @@ class UdpLink(MeterUnderLock, RobotLink):
             o = self.odom
         if o is None:
             return None
-        return {"robot_time": o.robot_time, "x": o.x, "y": o.y, "theta": o.theta, "pos_left": o.pos_left,
-                "pos_right": o.pos_right, "watchdog": o.watchdog, "stopped": o.stopped}
+        return {
+            "robot_time": o.robot_time,
+            "x": o.x,
+            "y": o.y,
+            "theta": o.theta,
+            "pos_left": o.pos_left,
+            "pos_right": o.pos_right,
+            "watchdog": o.watchdog,
+            "stopped": o.stopped,
+        }
 
     def close(self) -> None:
         self.sock.close()

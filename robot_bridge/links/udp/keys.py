@@ -59,7 +59,9 @@ def load_key(path: str | Path) -> bytes:
     else:
         key = data
     if len(key) < MIN_KEY_BYTES:
-        raise ConfigError(f"link key file {p}: key is {len(key)} bytes, need at least {MIN_KEY_BYTES}")
+        raise ConfigError(
+            f"link key file {p}: key is {len(key)} bytes, need at least {MIN_KEY_BYTES}"
+        )
     return key
 
 
@@ -71,7 +73,11 @@ def resolve_key(robot: RobotConfig, run_dir: str | Path) -> bytes:
     ConfigError
         One line naming the robot and the file.
     """
-    path = Path(robot.link.key_file) if robot.link.key_file else Path(run_dir) / "keys" / f"{robot.id}.key"
+    path = (
+        Path(robot.link.key_file)
+        if robot.link.key_file
+        else Path(run_dir) / "keys" / f"{robot.id}.key"
+    )
     try:
         return load_key(path)
     except ConfigError as e:

@@ -28,7 +28,8 @@ import socket
 import threading
 import time
 from collections import Counter
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 
@@ -37,8 +38,15 @@ from adp_service.runtime import Counters, EventLog, RejectLog
 from .codec import Command, LinkError, ReplayGuard, Reply, decode_command, encode_reply
 from .sockets import udp_socket
 
-__all__ = ["LatencyStats", "Accepted", "CommandGate", "RobotEnd", "bind_link_socket", "serve",
-           "run_watchdog"]
+__all__ = [
+    "LatencyStats",
+    "Accepted",
+    "CommandGate",
+    "RobotEnd",
+    "bind_link_socket",
+    "serve",
+    "run_watchdog",
+]
 
 _WATCHDOG_PERIOD = 0.01  # s between watchdog checks
 
@@ -81,7 +89,14 @@ class LatencyStats:
             return {"p50": None, "p99": None, "max": None, "n": 0, "p25": None, "p75": None}
         a = np.asarray(self._sample)
         p25, p50, p75, p99 = (round(float(x), 4) for x in np.percentile(a, [25, 50, 75, 99]))
-        return {"p50": p50, "p99": p99, "max": round(float(self.max), 4), "n": self.n, "p25": p25, "p75": p75}
+        return {
+            "p50": p50,
+            "p99": p99,
+            "max": round(float(self.max), 4),
+            "n": self.n,
+            "p25": p25,
+            "p75": p75,
+        }
 
 
 class Accepted(NamedTuple):
@@ -119,8 +134,10 @@ class CommandGate:
     def __init__(self, robot_id: str, key: bytes, cmd_timeout: float, window: float | None = None):
         window = cmd_timeout if window is None else window
         if window > cmd_timeout:
-            raise ValueError(f"robot {robot_id}: frame window {window:g} s exceeds the watchdog's "
-                             f"cmd_timeout {cmd_timeout:g} s")
+            raise ValueError(
+                f"robot {robot_id}: frame window {window:g} s exceeds the watchdog's "
+                f"cmd_timeout {cmd_timeout:g} s"
+            )
         self.id = robot_id
         self._key = key
         self.cmd_timeout = cmd_timeout
@@ -158,8 +175,18 @@ class CommandGate:
                     self.latency.add((now - cmd.pose_time) * 1e3)
             self.self_stopped = False
             self.stopped = cmd.stop
-        rep = Reply(self.id, cmd.seq, time.time(), state.odom_x, state.odom_y, state.odom_theta,
-                    state.pos_left, state.pos_right, watchdog=False, stopped=cmd.stop)
+        rep = Reply(
+            self.id,
+            cmd.seq,
+            time.time(),
+            state.odom_x,
+            state.odom_y,
+            state.odom_theta,
+            state.pos_left,
+            state.pos_right,
+            watchdog=False,
+            stopped=cmd.stop,
+        )
         return Accepted(cmd, encode_reply(rep, self._key))
 
     def watchdog(self, mono: float) -> bool:
@@ -230,8 +257,18 @@ class RobotEnd:
         The node's event log, counters and throttled reject log.
     """
 
-    def __init__(self, robot_id: str, key: bytes, cmd_timeout: float, base, link_key: str, log: EventLog,
-                 counters: Counters, rejects: RejectLog, window: float | None = None):
+    def __init__(
+        self,
+        robot_id: str,
+        key: bytes,
+        cmd_timeout: float,
+        base,
+        link_key: str,
+        log: EventLog,
+        counters: Counters,
+        rejects: RejectLog,
+        window: float | None = None,
+    ):
         self.id = robot_id
         self.gate = CommandGate(robot_id, key, cmd_timeout, window)
         self.base = base
@@ -243,7 +280,9 @@ class RobotEnd:
         self.base.apply(cmd)
 
     def _on_reject(self, e, addr) -> None:
-        self.rejects.reject(self.link_key, e.reason, f"{e.detail} (from {addr[0]}:{addr[1]})", robot=self.id)
+        self.rejects.reject(
+            self.link_key, e.reason, f"{e.detail} (from {addr[0]}:{addr[1]})", robot=self.id
+        )
 
     def serve(self, sock, halt: threading.Event) -> None:
         """Thread body: frames from ``sock`` to the base, replies back, until ``halt``."""
@@ -254,8 +293,12 @@ class RobotEnd:
         if not self.gate.watchdog(mono):
             return False
         self.base.halt()
-        self.log.log("watchdog", f"no valid frame for {self.gate.cmd_timeout} s: robot stopped itself",
-                     level="warn", robot=self.id)
+        self.log.log(
+            "watchdog",
+            f"no valid frame for {self.gate.cmd_timeout} s: robot stopped itself",
+            level="warn",
+            robot=self.id,
+        )
         return True
 
     def last_valid(self) -> float | None:
@@ -270,7 +313,9 @@ class RobotEnd:
         return out
 
 
-def run_watchdog(ends: list[RobotEnd], halt: threading.Event, period: float = _WATCHDOG_PERIOD) -> None:
+def run_watchdog(
+    ends: list[RobotEnd], halt: threading.Event, period: float = _WATCHDOG_PERIOD
+) -> None:
     """Thread body: check every end's watchdog each ``period`` s until ``halt``."""
     while not halt.wait(period):
         now = time.monotonic()
@@ -291,9 +336,14 @@ def bind_link_socket(robot_id: str, host: str, port: int) -> socket.socket:
     return sock
 
 
-def serve(gate: CommandGate, sock: socket.socket, read_state: Callable[[], object],
-          apply: Callable[[Command], None], stop: threading.Event,
-          on_reject: Callable[[LinkError, tuple], None] | None = None) -> None:
+def serve(
+    gate: CommandGate,
+    sock: socket.socket,
+    read_state: Callable[[], object],
+    apply: Callable[[Command], None],
+    stop: threading.Event,
+    on_reject: Callable[[LinkError, tuple], None] | None = None,
+) -> None:
     """Thread body: receive frames on ``sock`` until ``stop``; apply accepted ones and reply.
 
     Parameters
@@ -314,7 +364,7 @@ def serve(gate: CommandGate, sock: socket.socket, read_state: Callable[[], objec
     while not stop.is_set():
         try:
             data, addr = sock.recvfrom(2048)
-        except (TimeoutError, socket.timeout):
+        except TimeoutError:
             continue
         except OSError:
             if stop.is_set():
