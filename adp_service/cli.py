@@ -46,9 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="adp-service",
         description=(
-            "ADP fixed-time trajectory tracking for differential-drive robots (Wang et al., RA-L 2025). "
-            "With no command: run the lab from --config (default: the simulated lab on this machine, "
-            "controller + bridge + sim robot + Rerun recording, all on loopback)."
+            "ADP fixed-time trajectory tracking for differential-drive robots (Wang et al., RA-L "
+            "2025). With no command: run the lab from --config (default: the simulated lab on this "
+            "machine, controller + bridge + sim robot + Rerun recording, all on loopback)."
         ),
     )
     p.add_argument(
@@ -66,18 +66,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--run-dir",
         metavar="DIR",
-        help="folder for this run's recording, events and stats (default: a new folder under the config's run_dir)",
+        help=(
+            "folder for this run's recording, events and stats (default: a new folder under the "
+            "config's run_dir)"
+        ),
     )
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     r = sub.add_parser(
         "reproduce",
-        help="reproduce the paper's simulation or experiment offline (Table I/II, claims, Fig. 3/5)",
+        help=(
+            "reproduce the paper's simulation or experiment offline (Table I/II, claims, Fig. 3/5)"
+        ),
         description=(
-            "Run BC, ADP-UUB and the proposed ADP fixed-time law on one of the paper's scenarios with its "
-            "parameters; print Table I/II (J_c, J_e per period, settle time, peak inputs, final weights) and "
-            "each of the paper's claims with whether this run supports it; write the Fig. 3/5 panels as PNG "
-            "and the runs as a Rerun .rrd to --out."
+            "Run BC, ADP-UUB and the proposed ADP fixed-time law on one of the paper's scenarios "
+            "with its parameters; print Table I/II (J_c, J_e per period, settle time, peak inputs, "
+            "final weights) and each of the paper's claims with whether this run supports it; "
+            "write the Fig. 3/5 panels as PNG and the runs as a Rerun .rrd to --out."
         ),
     )
     r.add_argument(
@@ -86,7 +91,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--mode",
         default="continuous",
-        help="continuous (adaptive stiff ODE solver, the paper's reading; default) or sampled (the live loop: zero-order hold at --rate)",
+        help=(
+            "continuous (adaptive stiff ODE solver, the paper's reading; default) or sampled (the "
+            "live loop: zero-order hold at --rate)"
+        ),
     )
     r.add_argument(
         "--rate",
@@ -103,7 +111,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--params",
         metavar="FILE",
-        help="TOML file overriding gains: [adp], [bc] and [nh] (the variant) tables, as in the README",
+        help=(
+            "TOML file overriding gains: [adp], [bc] and [nh] (the variant) tables, as in the "
+            "README"
+        ),
     )
     r.add_argument("--json", metavar="PATH", help="write the results as JSON to PATH")
     r.add_argument(
@@ -115,29 +126,38 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--with-variant",
         action="store_true",
-        help="also run the named variant adp_fxt_nh (docs/variant.md) as a fourth row; the claims still judge the paper's three",
+        help=(
+            "also run the named variant adp_fxt_nh (docs/variant.md) as a fourth row; the claims "
+            "still judge the paper's three"
+        ),
     )
 
     ro = sub.add_parser(
         "router",
         help="run the lab's Zenoh router (TLS, user/password, access control) until Ctrl-C",
-        description="Run a Zenoh router from a JSON5 file (deploy/zenoh/router.json5); it refuses a "
-        "file that listens without TLS, has no user dictionary or does not deny by default. "
-        "See docs/security.md.",
+        description=(
+            "Run a Zenoh router from a JSON5 file (deploy/zenoh/router.json5); it refuses a file "
+            "that listens without TLS, has no user dictionary or does not deny by default. See "
+            "docs/security.md."
+        ),
     )
     ro.add_argument("router_config", metavar="FILE", help="router JSON5 file")
 
     st = sub.add_parser(
         "study",
         help="studies of the fixed-time claim and of the critic: fixed-time, gains, rate, critic",
-        description="Monte Carlo, gain and loop-rate studies of the three laws and the variant adp_fxt_nh.",
+        description=(
+            "Monte Carlo, gain and loop-rate studies of the three laws and the variant adp_fxt_nh."
+        ),
     )
     ss = st.add_subparsers(dest="study", metavar="STUDY", required=True)
     f = ss.add_parser(
         "fixed-time",
         help="settle time over random initial poses, per bin of initial error",
-        description="Monte Carlo over initial robot poses around the reference's start; reports, per bin of "
-        "|z(0)|, the settle time (median, p95, max) and the fraction that never settles.",
+        description=(
+            "Monte Carlo over initial robot poses around the reference's start; reports, per bin "
+            "of |z(0)|, the settle time (median, p95, max) and the fraction that never settles."
+        ),
     )
     f.add_argument(
         "--scenario", default="paper-exp", help="paper-sim or paper-exp (default paper-exp)"
@@ -200,9 +220,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=0,
         metavar="K",
-        help="also estimate, for the first K starts, the shortest time any controller within the base's "
-        "limits needs to reach |z| < 0.05 (optimal control, 3-4 s per start and core; "
-        "needs --saturate; default 0: off)",
+        help=(
+            "also estimate, for the first K starts, the shortest time any controller within the "
+            "base's limits needs to reach |z| < 0.05 (optimal control, 3-4 s per start and core; "
+            "needs --saturate; default 0: off)"
+        ),
     )
     f.add_argument(
         "--json",
@@ -349,7 +371,8 @@ def cmd_reproduce(a) -> int:
     summary["elapsed_s"] = round(elapsed, 3)
     how = a.mode + (f" at {a.rate:g} Hz" if a.mode == "sampled" else ", LSODA rtol 1e-8")
     print(
-        f"{sc.description}\n{sc.name}, {how}{', saturated' if a.saturate else ''} ({elapsed:.1f} s)\n"
+        f"{sc.description}\n{sc.name}, {how}{', saturated' if a.saturate else ''} "
+        f"({elapsed:.1f} s)\n"
     )
     print(rp.format_table(summary))
     print("\nThe paper's claims, checked against this run:")
@@ -373,7 +396,8 @@ def cmd_reproduce(a) -> int:
 
 
 class _Progress:
-    """A one-line progress bar with the time left, on stderr (only on a terminal or in CI logs every 10 %)."""
+    """A one-line progress bar with the time left, on stderr (only on a terminal or in CI logs every
+    10 %)."""
 
     def __init__(self, label: str):
         self.label, self.t0, self.last = label, time.perf_counter(), -1
@@ -556,8 +580,9 @@ def cmd_study(a) -> int:
             f"{x['rate_hz']:g}{'(div)' if x['diverged'] else ''}" for x in r["rates"] if not x["ok"]
         ]
         print(
-            f"{name:<12} lowest rate within 5% of continuous time: {'none tried' if lo is None else f'{lo:g} Hz':>10}"
-            f"   failing rates: {', '.join(fails) or '-'}"
+            f"{name:<12} lowest rate within 5% of continuous time: "
+            f"{'none tried' if lo is None else f'{lo:g} Hz':>10}   failing rates: "
+            f"{', '.join(fails) or '-'}"
         )
     if json_path:
         _write_json(json_path, {"scenario": sc.name, "saturate": a.saturate, "controllers": rows})

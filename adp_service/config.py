@@ -238,7 +238,7 @@ class Ros2LinkConfig(_Link, tag="ros2"):
     odom_topic: Annotated[_TOPIC, _m("", "the nav_msgs/Odometry topic read back")] = "odom"
 
 
-LinkConfig = Union[UdpLinkConfig, KobukiLinkConfig, Ros2LinkConfig]
+LinkConfig = UdpLinkConfig | KobukiLinkConfig | Ros2LinkConfig
 """The robot's link, as the bridge sees it: ``kind`` (udp, the default; kobuki; ros2) picks
 the struct, and each kind has only its own fields."""
 

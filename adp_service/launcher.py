@@ -299,7 +299,8 @@ def _supervise(
                     backoff = 0.5 * 2 ** (c.restarts - 1)
                     log.log(
                         "crash",
-                        f"{c.name} exited with {rc} ({line}); restart {c.restarts} in {backoff:.1f} s",
+                        f"{c.name} exited with {rc} ({line}); restart {c.restarts} in "
+                        f"{backoff:.1f} s",
                         level="warn",
                         node_name=c.name,
                     )
@@ -441,20 +442,22 @@ def format_summary(s: dict) -> str:
         )
         lat = r.get("latency_ms") or {}
         lines.append(
-            f"    pose-to-command latency: p50 {_n(lat.get('p50'), '{:.3f}')} ms, p99 {_n(lat.get('p99'), '{:.3f}')} ms,"
-            f" max {_n(lat.get('max'), '{:.3f}')} ms (n={lat.get('n', 0)})"
+            f"    pose-to-command latency: p50 {_n(lat.get('p50'), '{:.3f}')} ms, p99 "
+            f"{_n(lat.get('p99'), '{:.3f}')} ms, max {_n(lat.get('max'), '{:.3f}')} ms "
+            f"(n={lat.get('n', 0)})"
         )
         link = r.get("link") or {}
         if link:
             lines.append(
-                f"    link: sent {link.get('sent')}, acked {link.get('acked')}, lost {link.get('lost')},"
-                f" rtt p50 {_n(link.get('rtt_ms_p50'), '{:.3f}')} ms"
+                f"    link: sent {link.get('sent')}, acked {link.get('acked')}, lost "
+                f"{link.get('lost')}, rtt p50 {_n(link.get('rtt_ms_p50'), '{:.3f}')} ms"
             )
     lines.append("  messages per node and key (received / rejected / dropped):")
     for node, ks in s["keys"].items():
         for k, d in sorted(ks.items()):
             lines.append(
-                f"    {node:<10} {k:<36} {d['received']:>7} / {d['rejected']:>5} / {d['dropped']:>5}"
+                f"    {node:<10} {k:<36} {d['received']:>7} / {d['rejected']:>5} / "
+                f"{d['dropped']:>5}"
             )
     lines.append(f"  totals on the control path: rejected {s['rejected']}, dropped {s['dropped']}")
     lines.append(f"  recording: {s.get('recording') or 'none'}")

@@ -11,7 +11,7 @@ Use :func:`encode` and :func:`decode`; the encoder and decoder are built once.
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal, TypeVar, Union
+from typing import Annotated, Any, Literal, TypeVar
 
 import msgspec
 
@@ -155,7 +155,7 @@ class Event(_Header, tag="event", frozen=True):
     text: Text
 
 
-Message = Union[Pose, Reference, WheelCommand, ControllerState, LinkStats, Event]
+Message = Pose | Reference | WheelCommand | ControllerState | LinkStats | Event
 
 _enc = msgspec.msgpack.Encoder()
 _dec = msgspec.msgpack.Decoder(Message)
@@ -187,7 +187,8 @@ def _check_schema(msg: _M) -> _M:
 
 
 def decode(data: bytes) -> Message:
-    """Decode any message; raises :class:`MessageRejected` with the reason and msgspec's located detail."""
+    """Decode any message; raises :class:`MessageRejected` with the reason and msgspec's located
+    detail."""
     try:
         msg: Message = _dec.decode(data)
     except msgspec.ValidationError as e:

@@ -16,9 +16,11 @@ counted, never waited for.  The worker gathers rows for
 Liveliness tokens appearing and vanishing become text-log lines
 ("bridge joined", "controller left") stamped with the mirror's clock.  A
 payload that is not a valid message, a message on the wrong key, or one
-stamped (a pose: captured) outside the controller's time window
-(:func:`messages.check_times` with ``max_pose_age``: reasons ``stale`` and
-``future``, so nothing lands far away on the timelines) is
+stamped (a pose: captured) outside the recorder's time window
+(:func:`messages.check_times`, back the larger of ``max_pose_age`` and
+:data:`MAX_LAG`, ahead 0.5 s: reasons ``stale`` and ``future``, so nothing
+lands far away on the timelines, while a message the mirror itself received
+late is still recorded) is
 counted by reason (on its own key for the lab's robots and nodes and the
 first :data:`MAX_KEYS` other keys, then all other keys together under
 ``(other keys)``; messages of more than :data:`MAX_EXTRA` robots or nodes
@@ -102,6 +104,9 @@ __all__ = [
 QUEUE_SIZE = 20_000
 """Samples waiting for the worker before new ones are dropped (some 45 s of one robot's traffic)."""
 DRAIN_INTERVAL = 0.02  # s between worker passes over the queue
+MAX_LAG = 5.0
+"""Seconds a message may be stamped before the mirror's callback sees it and still be recorded
+(at least the controller's ``max_pose_age``); older and future ones are refused."""
 FLUSH_INTERVAL = 0.05
 """Seconds of rows gathered before they are sent to Rerun."""
 REJECT_WARNINGS_PER_KEY = 20
@@ -436,7 +441,10 @@ class _Mirror:
         self, cfg: Config, rec, events: EventLog, counters: Counters | None = None, live=None
     ):
         self.keys = Keys(cfg.prefix)
-        self.max_age = cfg.controller.max_pose_age
+        # The controller's window looks back max_pose_age; a recorder must not drop real messages
+        # that its own callback queue delivers late under load (seen: 2.4 s behind while the host
+        # ran a test suite), so it looks back at least MAX_LAG.
+        self.max_age = max(cfg.controller.max_pose_age, MAX_LAG)
         self.rec = rec
         self.live = live
         self.events = events
@@ -550,7 +558,8 @@ class _Mirror:
         self.events.log("reject", text[:512], level="warn", key=folded, reason=err.reason)
 
     def logger_text(self, text: str, level: str = "INFO", t: float | None = None) -> None:
-        """Queue one line of the mirror's own text log (``/log/mirror``), stamped ``t`` (default now)."""
+        """Queue one line of the mirror's own text log (``/log/mirror``), stamped ``t`` (default
+        now)."""
         self._put(
             ("text", log_path(NODE), (text, level), time.time() if t is None else t), _TEXT_KEY
         )
@@ -561,7 +570,8 @@ class _Mirror:
         self._worker.start()
 
     def stop(self, timeout: float = 30.0) -> None:
-        """Let the worker drain the queue and wait for it; anything enqueued later counts as dropped."""
+        """Let the worker drain the queue and wait for it; anything enqueued later counts as
+        dropped."""
         self._closing.set()
         self._worker.join(timeout)
         while True:
@@ -793,9 +803,9 @@ def _serve(node: Node, mirror: _Mirror, lines: list[str]) -> None:
     session, keys = node.session, node.keys
 
     mirror.start()
-    # on_sample runs on Zenoh's default (indirect) callback thread, not its network thread, so a slow
-    # mirror never pushes back on the controller's publishers (a direct callback, tried, halved the
-    # intake and stalled a BLOCK publisher).  ``drop`` is called once that thread is done.
+    # on_sample runs on Zenoh's default (indirect) callback thread, not its network thread, so a
+    # slow mirror never pushes back on the controller's publishers (a direct callback, tried, halved
+    # the intake and stalled a BLOCK publisher).  ``drop`` is called once that thread is done.
     undeclared = threading.Event()
     handler = zenoh.handlers.Callback(mirror.on_sample, undeclared.set)
     sub = session.declare_subscriber(keys.all, handler, allowed_origin=zenoh.Locality.REMOTE)
@@ -821,7 +831,8 @@ def _serve(node: Node, mirror: _Mirror, lines: list[str]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m adp_service.mirror --config FILE --run-dir DIR``; exit 0, or 2 on a setup error."""
+    """``python -m adp_service.mirror --config FILE --run-dir DIR``; exit 0, or 2 on a setup
+    error."""
     try:
         # Off the control path in CPU too: on a busy host the controller, bridge
         # and sim robot win the cores and the mirror's queue absorbs the delay.

@@ -186,10 +186,10 @@ def apply(rt, node: str, osl: OsLayer | None = None) -> Applied:
     denied: dict[str, OSError] = {}
     tids = osl.threads()
     for tid in tids:
-        steps = [("scheduler", lambda: osl.set_scheduler(tid, rt.policy, rt.priority))]
-        steps.append(("nice", lambda: osl.set_nice(tid, rt.nice)))
+        steps = [("scheduler", lambda tid=tid: osl.set_scheduler(tid, rt.policy, rt.priority))]
+        steps.append(("nice", lambda tid=tid: osl.set_nice(tid, rt.nice)))
         if rt.cpus is not None:
-            steps.append(("cpus", lambda: osl.set_affinity(tid, list(rt.cpus))))
+            steps.append(("cpus", lambda tid=tid: osl.set_affinity(tid, list(rt.cpus))))
         for what, fn in steps:
             if what in denied:
                 continue

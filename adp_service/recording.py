@@ -113,7 +113,8 @@ def _summary(scenario: str, results: Sequence[SimResult]) -> str:
         jc = float(r.Jc[-1]) if len(r.Jc) else 0.0
         je = float(r.Je[-1]) if len(r.Je) else 0.0
         lines.append(
-            f"| {r.controller} | {r.mode} | {len(r.t)} | {t_end:.2f} | {jc:.4g} | {je:.4g} | {r.diverged} |"
+            f"| {r.controller} | {r.mode} | {len(r.t)} | {t_end:.2f} | {jc:.4g} | {je:.4g} | "
+            f"{r.diverged} |"
         )
     return "\n".join(lines) + "\n"
 

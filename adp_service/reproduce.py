@@ -296,7 +296,7 @@ def format_table(summary: dict) -> str:
             + _num(c["peak_w"])
             + "  "
             + w
-            + ("  DIVERGED at %.2f s" % c["t_end"] if c["diverged"] else "")
+            + (f"  DIVERGED at {c['t_end']:.2f} s" if c["diverged"] else "")
         )
         lines.append(row)
     return "\n".join(lines)
@@ -327,7 +327,9 @@ def write_plots(rep: Reproduction, out_dir) -> list:
         "adp_fxt": "tab:red",
         "adp_fxt_nh": "tab:purple",
     }
-    title = f"{rep.scenario.name} ({rep.mode}{', %g Hz' % rep.rate if rep.rate else ''}{', saturated' if rep.saturate else ''})"
+    rate = f", {rep.rate:g} Hz" if rep.rate else ""
+    saturated = ", saturated" if rep.saturate else ""
+    title = f"{rep.scenario.name} ({rep.mode}{rate}{saturated})"
     files = []
 
     def save(fig, name):

@@ -283,7 +283,8 @@ NO_ROBOT = "-"
 
 
 def event_publisher(session, key: str, node: str) -> Callable:
-    """An :class:`~adp_service.runtime.EventLog` ``publish`` callback putting Event messages on ``key``.
+    """An :class:`~adp_service.runtime.EventLog` ``publish`` callback putting Event messages on
+    ``key``.
 
     Kind and text are cut to the message's bounds (32 and 512 characters).
     """
@@ -342,7 +343,8 @@ class RejectLog:
         robot: str = "",
         interval: float | None = None,
     ) -> None:
-        """Log a ``kind`` event (level ``warn``) about ``key``, throttled per (key, reason); counts nothing.
+        """Log a ``kind`` event (level ``warn``) about ``key``, throttled per (key, reason); counts
+        nothing.
 
         Keys are throttled as :meth:`Counters.fold` folds them: past its ``max_keys``, all together.
 
@@ -585,7 +587,8 @@ class Node:
         self.log.publish = None  # the session closes next
 
     def spawn(self, name: str, target: Callable, *args) -> threading.Thread:
-        """Start a worker thread running ``target(*args)``; an exception sets ``fault`` and ``stop``."""
+        """Start a worker thread running ``target(*args)``; an exception sets ``fault`` and
+        ``stop``."""
         t = spawn(name, target, self.log, self.fault, self.stop, *args)
         self.threads.append(t)
         return t
@@ -627,7 +630,8 @@ class Node:
         return f"{self.name}-stats.json"
 
     def write_stats(self, **fields) -> dict:
-        """Write ``{run_dir}/{name}-stats.json`` atomically: node, times, exit, counters, ``fields``."""
+        """Write ``{run_dir}/{name}-stats.json`` atomically: node, times, exit, counters,
+        ``fields``."""
         stats = {
             "node": self.name,
             "started": self.started,

@@ -81,7 +81,8 @@ def sample_initial_poses(
 
 
 def t_max_bound(g: ADPGains, eps: float = 0.5) -> float:
-    """The bound (27), T_max = 2q/(delta eps (q-p)) + 1/(phi eps), as optimistically as the paper allows.
+    """The bound (27), T_max = 2q/(delta eps (q-p)) + 1/(phi eps), as optimistically as the paper
+    allows.
 
     delta2 = 2^((p+q)/2q) min(alpha) and phi2 = 4 min(beta) come from (25);
     delta1 and phi1 depend on the unknown ideal weights and the Young
@@ -107,7 +108,8 @@ def _worker_init() -> None:
 
 @contextmanager
 def _pool(workers: int):
-    """A process pool (None for one worker) whose workers are ended, not waited for, on KeyboardInterrupt."""
+    """A process pool (None for one worker) whose workers are ended, not waited for, on
+    KeyboardInterrupt."""
     ex = ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) if workers > 1 else None
     try:
         yield ex
@@ -286,7 +288,8 @@ def envelope(bins: list[dict], tol: float = ENVELOPE_TOL, key: str = "max") -> d
 
 
 def bin_edges(st: FixedTimeStudy) -> np.ndarray:
-    """The N_BINS + 1 edges of the |z(0)| bins: equal widths from 0 to the largest |z(0)| of any controller."""
+    """The N_BINS + 1 edges of the |z(0)| bins: equal widths from 0 to the largest |z(0)| of any
+    controller."""
     done = [z for z in st.z0.values() if z.size]  # none when interrupted before the first chunk
     allz = np.concatenate(done) if done else np.zeros(0)
     return np.linspace(0.0, float(allz.max()) if allz.size else 1.0, N_BINS + 1)
@@ -301,7 +304,8 @@ def search_worst(
     workers: int | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict:
-    """Per controller and |z(0)| bin, the largest settle time found by a local search from the worst samples.
+    """Per controller and |z(0)| bin, the largest settle time found by a local search from the worst
+    samples.
 
     Returns ``{name: [{"max": seconds, "never": bool, "x0": [x, y, theta]}, ...]}``,
     one entry per bin, ``x0`` the start pose that took longest (None: an
@@ -408,7 +412,8 @@ def physical_minimum(
     workers: int | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict:
-    """Per |z(0)| bin, the shortest time any controller within the base's limits needs to first reach |z| < 0.05.
+    """Per |z(0)| bin, the shortest time any controller within the base's limits needs to first
+    reach |z| < 0.05.
 
     Computed by direct optimal control (:mod:`adp_service.core.min_time`)
     for the first ``k`` starts of the Monte Carlo; no settle time can be
@@ -523,19 +528,22 @@ def format_fixed_time(d: dict) -> str:
     from .reproduce import LABELS
 
     labels = {**LABELS, VARIANT: "ADP-FxT-NH (variant)"}
+    rate = f" at {d['rate_hz']:g} Hz" if d["rate_hz"] else ""
+    saturated = ", saturated" if d["saturate"] else ""
     lines = [
-        f"{d['scenario']}, {d['mode']}{' at %g Hz' % d['rate_hz'] if d['rate_hz'] else ''}"
-        f"{', saturated' if d['saturate'] else ''}: {d['samples']} initial poses (offset <= {d['max_offset_m']:g} m, "
-        f"heading <= {d['max_heading_rad']:.3g} rad), horizon {d['horizon_s']:g} s, seed {d['seed']}"
+        f"{d['scenario']}, {d['mode']}{rate}{saturated}: "
+        f"{d['samples']} initial poses (offset <= {d['max_offset_m']:g} m, heading <= "
+        f"{d['max_heading_rad']:.3g} rad), horizon {d['horizon_s']:g} s, seed {d['seed']}"
         + ("" if d["complete"] else "  [PARTIAL: interrupted]"),
-        f"settle: |z| < {d['settle_threshold']} to the end of the horizon.  Bound (27), optimistic: "
-        f"T_max >= {d['T_max_bound_s']:.1f} s",
+        f"settle: |z| < {d['settle_threshold']} to the end of the horizon.  Bound (27), "
+        f"optimistic: T_max >= {d['T_max_bound_s']:.1f} s",
         "",
-        f"bound: the largest settle time of the two largest-|z(0)| bins against the bins below "
-        f"(flat: at most {100 * d['envelope_tol']:g} % more), on the worst-case search where it ran",
+        "bound: the largest settle time of the two largest-|z(0)| bins against the bins below "
+        f"(flat: at most {100 * d['envelope_tol']:g} % more), on the worst-case search where it "
+        "ran",
         "",
-        f"{'controller':<22}{'runs':>6}{'settled':>9}{'median':>8}{'p95':>8}{'max':>8}  {'bound':<14}"
-        "   per |z(0)| bin: max settle (never %)",
+        f"{'controller':<22}{'runs':>6}{'settled':>9}{'median':>8}{'p95':>8}{'max':>8}  "
+        f"{'bound':<14}   per |z(0)| bin: max settle (never %)",
     ]
     bins = "  ".join(f"[{a:.2f},{b:.2f})" for a, b in d["bins"])
     lines.append(" " * 85 + bins)
@@ -576,8 +584,8 @@ def format_fixed_time(d: dict) -> str:
             f"{'any law (minimum)':<22}{m['samples']:>6}{'':>9}{'':>24}  {bound:<14}   {per}"
         )
         lines.append(
-            f"  the shortest time to first reach |z| < 0.05 within the base's limits, by optimal control, "
-            f"for the first {m['samples']} starts ({m['unsolved']} unsolved)"
+            "  the shortest time to first reach |z| < 0.05 within the base's limits, by optimal "
+            f"control, for the first {m['samples']} starts ({m['unsolved']} unsolved)"
         )
     return "\n".join(lines)
 
@@ -585,7 +593,8 @@ def format_fixed_time(d: dict) -> str:
 def plot_fixed_time(
     st: FixedTimeStudy, path, searched: dict | None = None, minimum: dict | None = None
 ) -> None:
-    """Settle time against |z(0)|, one panel per controller; never-settled runs drawn at the horizon.
+    """Settle time against |z(0)|, one panel per controller; never-settled runs drawn at the
+    horizon.
 
     With ``searched``, each bin's worst case found by :func:`search_worst` is drawn as a step;
     with ``minimum`` (:func:`physical_minimum`), the shortest possible worst case per bin, dashed.
@@ -635,7 +644,7 @@ def plot_fixed_time(
     axs[0, 0].legend(fontsize=7, loc="upper left")
     fig.suptitle(
         f"{st.scenario}: settle time vs initial error ({st.mode}"
-        f"{', %g Hz' % st.rate if st.rate else ''}{', saturated' if st.saturate else ''})",
+        f"{f', {st.rate:g} Hz' if st.rate else ''}{', saturated' if st.saturate else ''})",
         fontsize=10,
     )
     fig.tight_layout()
@@ -760,9 +769,10 @@ def format_gains(d: dict) -> str:
         + "".join(f"{'Je ' + p:>12}" for p in per)
         + f"{'settle':>9}"
     )
+    rate = f" at {d['rate_hz']:g} Hz" if d["rate_hz"] else ""
+    saturated = ", saturated" if d["saturate"] else ""
     lines = [
-        f"{d['scenario']}, {d['controller']}, {d['mode']}{' at %g Hz' % d['rate_hz'] if d['rate_hz'] else ''}"
-        f"{', saturated' if d['saturate'] else ''}",
+        f"{d['scenario']}, {d['controller']}, {d['mode']}{rate}{saturated}",
         head,
         "-" * len(head),
     ]
@@ -832,7 +842,8 @@ def min_stable_rate(
     reference_result=None,
     limits: Limits | None = None,
 ) -> dict:
-    """Lowest rate at which the sampled loop stays bounded and within ``tol`` of the continuous indexes.
+    """Lowest rate at which the sampled loop stays bounded and within ``tol`` of the continuous
+    indexes.
 
     The comparison is on J_c and J_e over the whole horizon (per-period
     values near zero make relative tolerances meaningless).  Every rate of
@@ -893,7 +904,8 @@ def min_stable_rate(
 def rate_check(
     name: str, sc: Scenario, rate: float, limits: Limits | None, tol: float = 0.05
 ) -> tuple[bool, str]:
-    """The start-up form of :func:`min_stable_rate`: does the loop at ``rate`` stay within ``tol`` of continuous time?
+    """The start-up form of :func:`min_stable_rate`: does the loop at ``rate`` stay within ``tol``
+    of continuous time?
 
     Runs the scenario's nominal start once continuous and once sampled at
     ``rate`` (with ``limits`` as the live loop saturates); about a second.

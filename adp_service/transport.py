@@ -70,7 +70,8 @@ class TransportError(RuntimeError):
 
 
 def node_config_file(cfg: Config, node: str) -> str | None:
-    """The Zenoh JSON5 file ``node`` loads: ``zenoh.config_file`` with ``{node}`` replaced, or None."""
+    """The Zenoh JSON5 file ``node`` loads: ``zenoh.config_file`` with ``{node}`` replaced, or
+    None."""
     path = cfg.zenoh.config_file
     return None if path is None else path.replace("{node}", node)
 
@@ -125,7 +126,8 @@ def _endpoints(cfg: Config, node: str) -> tuple[list[str], list[str]]:
 
 
 def undeclare_all(*handles) -> None:
-    """Undeclare Zenoh subscribers, publishers and tokens, best effort: the session may be closing already."""
+    """Undeclare Zenoh subscribers, publishers and tokens, best effort: the session may be closing
+    already."""
     for h in handles:
         try:
             h.undeclare()
@@ -169,8 +171,9 @@ def open_session(cfg: Config, node: str):
             where = f"connect {', '.join(connect) or 'nothing'}"
             if "Unable to connect" in detail:
                 detail += (
-                    " (is the router up, its certificate trusted by root_ca_certificate, and this node's "
-                    f"user and password in its dictionary? config_file {node_config_file(cfg, node)})"
+                    " (is the router up, its certificate trusted by root_ca_certificate, and this "
+                    "node's user and password in its dictionary? config_file "
+                    f"{node_config_file(cfg, node)})"
                 )
         else:
             where = f"listen {listen[0] if listen else None}"
@@ -266,7 +269,8 @@ def serve_router(path: str | Path, stop) -> int:
     listen = _get(zc, "listen/endpoints")
     with _open_router(zc, path) as router:
         print(
-            f"adp-service router: {router.zid()} listening on {', '.join(map(str, listen))} ({path})",
+            f"adp-service router: {router.zid()} listening on {', '.join(map(str, listen))} "
+            f"({path})",
             flush=True,
         )
         while not stop.wait(0.5):
@@ -275,7 +279,8 @@ def serve_router(path: str | Path, stop) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m adp_service.transport ROUTER_JSON5``: run the lab's router; exit 2 on a config error."""
+    """``python -m adp_service.transport ROUTER_JSON5``: run the lab's router; exit 2 on a config
+    error."""
     import argparse
 
     import zenoh
@@ -284,8 +289,10 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(
         prog="python -m adp_service.transport",
-        description="Run the lab's Zenoh router (TLS, user/password, access control) until SIGINT/SIGTERM; "
-        "see docs/security.md.",
+        description=(
+            "Run the lab's Zenoh router (TLS, user/password, access control) until SIGINT/SIGTERM; "
+            "see docs/security.md."
+        ),
     )
     p.add_argument(
         "config",

@@ -280,7 +280,7 @@ def bench_sampled(repeats: int) -> list[Row]:
         law = make_law(name, sc.adp, sc.bc)
         limits = Limits() if name in ("adp_fxt", VARIANT) else None
 
-        def run():
+        def run(law=law, limits=limits):
             return simulate_sampled(
                 law,
                 sc.make_reference(),
@@ -349,14 +349,16 @@ def _fmt(x: float) -> str:
 def print_table(rows: list[Row]) -> None:
     w = max(len(r.name) for r in rows)
     print(
-        f"{'item':<{w}}  {'median':>8}  {'IQR (p25-p75)':>17}  {'unit':<4}  {'target':>7}  {'':4}  note"
+        f"{'item':<{w}}  {'median':>8}  {'IQR (p25-p75)':>17}  "
+        f"{'unit':<4}  {'target':>7}  {'':4}  note"
     )
     print("-" * (w + 62))
     for r in rows:
         spread = f"{_fmt(r.p25)}-{_fmt(r.p75)}" if r.p75 > r.p25 else "-"
         target = f"<= {_fmt(r.target)}" if r.target is not None else ""
         print(
-            f"{r.name:<{w}}  {_fmt(r.median):>8}  {spread:>17}  {r.unit:<4}  {target:>7}  {r.status:4}  {r.note}"
+            f"{r.name:<{w}}  {_fmt(r.median):>8}  {spread:>17}  "
+            f"{r.unit:<4}  {target:>7}  {r.status:4}  {r.note}"
         )
 
 
@@ -369,7 +371,8 @@ def main(
 ) -> int:
     """Run the benchmark, print the table and a summary; return the exit code."""
     print(
-        f"adp-service control core benchmark  (python {sys.version.split()[0]}, numpy {np.__version__})"
+        f"adp-service control core benchmark  "
+        f"(python {sys.version.split()[0]}, numpy {np.__version__})"
     )
     rows = bench_single(batches, per_batch)
     rows += bench_batch(batches)

@@ -88,7 +88,8 @@ def main(argv=None) -> int:
             for m in ("off", "record"):  # interleaved, so drift in machine load hits both
                 res[m].append(run_lab(Path(d), m, a.duration, a.law))
     print(
-        f"loop latency, pose capture -> command applied at the robot end; {a.duration:g} s at 120 Hz, "
+        "loop latency, pose capture -> command applied at the robot end; "
+        f"{a.duration:g} s at 120 Hz, "
         f"law {a.law}, {a.repeat} run(s) per setting\n"
     )
     print(
@@ -99,8 +100,9 @@ def main(argv=None) -> int:
     for m, runs in res.items():
         for r in runs:
             e = r["e2e"]
+            iqr = f"{e['p25']:.3f}-{e['p75']:.3f}"
             print(
-                f"{m:<8}{e['n']:>7}{e['p50']:>9.3f}{'%.3f-%.3f' % (e['p25'], e['p75']):>16}{e['p99']:>9.3f}"
+                f"{m:<8}{e['n']:>7}{e['p50']:>9.3f}{iqr:>16}{e['p99']:>9.3f}"
                 f"{e['max']:>9.3f}{r['controller']['p50']:>9.3f}"
             )
         p50[m] = sorted(r["e2e"]["p50"] for r in runs)[len(runs) // 2]

@@ -48,13 +48,16 @@ def main(argv=None) -> int:
     med = statistics.median(times)
     ok = med < 30.0
     print(
-        f"fixed-time study, paper-exp, {a.samples} initial poses x 3 controllers, 30 s at 100 Hz, saturated"
+        f"fixed-time study, paper-exp, {a.samples} initial poses x 3 controllers, "
+        "30 s at 100 Hz, saturated"
     )
     print(
-        f"  batch (run_fixed_time)   median {med:6.2f} s   range {min(times):.2f}-{max(times):.2f} s over {a.repeat} runs"
+        f"  batch (run_fixed_time)   median {med:6.2f} s   "
+        f"range {min(times):.2f}-{max(times):.2f} s over {a.repeat} runs"
     )
     print(
-        f"  scalar loop (baseline)   {scalar:6.2f} s   (measured on {a.baseline_samples} samples, scaled)"
+        f"  scalar loop (baseline)   {scalar:6.2f} s   "
+        f"(measured on {a.baseline_samples} samples, scaled)"
     )
     print(f"  scalar / batch           x{scalar / med:.1f}")
     print(f"  {'PASS' if ok else 'MISS'}  under 30 s")

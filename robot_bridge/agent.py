@@ -103,7 +103,8 @@ def run_agent(cfg: Config, run_dir: Path, stop: threading.Event, open_base: Base
     cfg : Config
         ``[agent]`` and the robot's ``link`` (port, key file), geometry and limits.
     run_dir : Path
-        ``keys/{id}.key`` (unless the link names ``key_file``), ``events.jsonl``, ``agent-stats.json``.
+        ``keys/{id}.key`` (unless the link names ``key_file``), ``events.jsonl``,
+        ``agent-stats.json``.
     stop : threading.Event
         Set it (SIGINT/SIGTERM/SIGHUP) to stop the base and return.
     open_base : callable

@@ -56,7 +56,8 @@ _LINK_NOTE_INTERVAL = (
 
 
 class Target(NamedTuple):
-    """What the controller asked for: body velocity (m/s, rad/s), or stop; the pose capture time (Unix s)."""
+    """What the controller asked for: body velocity (m/s, rad/s), or stop; the pose capture time
+    (Unix s)."""
 
     v: float
     w: float
@@ -68,7 +69,8 @@ STOP = Target(0.0, 0.0, 0.0, True)
 
 
 class Mailbox:
-    """The newest valid command from a Zenoh subscriber's callback, for one sending thread.  Thread-safe.
+    """The newest valid command from a Zenoh subscriber's callback, for one sending thread.
+    Thread-safe.
 
     ``put`` (the subscriber's callback) validates each payload at once
     (``accept``: a bad one is counted rejected there, so every command is
@@ -191,7 +193,8 @@ class RobotChannel:
     # command intake --------------------------------------------------------
 
     def intake(self, mailbox: Mailbox) -> None:
-        """Thread body: the newest valid command from ``mailbox`` to the link, until the mailbox closes."""
+        """Thread body: the newest valid command from ``mailbox`` to the link, until the mailbox
+        closes."""
         while True:
             target = mailbox.get()
             if target is None:
@@ -283,7 +286,8 @@ class RobotChannel:
         )
 
     def send_stops(self, n: int = 3, spacing: float = 0.02, listen: float = 0.1) -> None:
-        """Send ``n`` stop frames ``spacing`` s apart, then take what comes back for ``listen`` s."""
+        """Send ``n`` stop frames ``spacing`` s apart, then take what comes back for
+        ``listen`` s."""
         for i in range(n):
             self.send(STOP)
             if i < n - 1:
@@ -295,7 +299,8 @@ class RobotChannel:
     # timers and replies -----------------------------------------------------
 
     def service(self, stopping: threading.Event) -> None:
-        """Thread body: keepalives, the command timeout, what comes back and LinkStats, until ``stopping``."""
+        """Thread body: keepalives, the command timeout, what comes back and LinkStats, until
+        ``stopping``."""
         next_stats = time.monotonic() + self.stats_period
         while not stopping.is_set():
             now = time.monotonic()
@@ -337,7 +342,8 @@ class RobotChannel:
     # reporting --------------------------------------------------------------
 
     def snapshot(self) -> dict:
-        """``{"kind", "address", "link": meter, "frames": counts, "active", "odometry"}``, JSON-ready."""
+        """``{"kind", "address", "link": meter, "frames": counts, "active", "odometry"}``,
+        JSON-ready."""
         link = self.link.snapshot()
         odom = self.link.odometry()
         with self.lock:
@@ -353,11 +359,15 @@ class RobotChannel:
         }
 
     def stats_message(self) -> LinkStats:
-        """The LinkStats to publish now; odometry theta wrapped to (-pi, pi], x and y held within 10 km."""
+        """The LinkStats to publish now; odometry theta wrapped to (-pi, pi], x and y held within
+        10 km."""
         snap = self.snapshot()
         s = snap["link"]
         o = snap["odometry"] or {"x": 0.0, "y": 0.0, "theta": 0.0}
-        clamp = lambda a: max(-_COORD_MAX, min(_COORD_MAX, a))
+
+        def clamp(a):
+            return max(-_COORD_MAX, min(_COORD_MAX, a))
+
         theta = wrap_pi(o["theta"])
         self._stats_seq += 1
         return LinkStats(

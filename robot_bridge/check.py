@@ -65,7 +65,8 @@ def _fault(robot: RobotConfig, where: str, why: str) -> Health:
 
 
 def check_udp(robot: RobotConfig, key: bytes, duration: float = 1.0, frames: int = 5) -> Health:
-    """Send ``frames`` stop+keepalive frames over ``duration`` s to the robot's agent and judge the replies."""
+    """Send ``frames`` stop+keepalive frames over ``duration`` s to the robot's agent and judge the
+    replies."""
     from .links.udp.host import open_link_socket
 
     where = f"udp {robot.link.host}:{robot.link.port}"
@@ -153,7 +154,8 @@ def check_udp(robot: RobotConfig, key: bytes, duration: float = 1.0, frames: int
 
 
 def check_kobuki(robot: RobotConfig, duration: float = 1.0) -> Health:
-    """Open the Kobuki's port or bridge, send zero speed, and judge ``duration`` s of its feedback."""
+    """Open the Kobuki's port or bridge, send zero speed, and judge ``duration`` s of its
+    feedback."""
     from .links.kobuki.byte_stream import describe
     from .links.kobuki.codec import FEEDBACK_HZ
     from .links.kobuki.driver import kobuki_driver_for
@@ -226,8 +228,10 @@ def check_kobuki(robot: RobotConfig, duration: float = 1.0) -> Health:
         if v
     ]
     lines = [
-        f"{robot.id}: {where}: reachable, feedback {rate:.0f} Hz (period p50 {snap['rtt_ms_p50']:.1f} ms, "
-        f"max {snap['rtt_ms_max']:.1f} ms), {snap['lost']} lost, {snap['rejected']} refused, zero speed sent",
+        f"{robot.id}: {where}: reachable, feedback {rate:.0f} Hz "
+        f"(period p50 {snap['rtt_ms_p50']:.1f} ms, "
+        f"max {snap['rtt_ms_max']:.1f} ms), {snap['lost']} lost, "
+        f"{snap['rejected']} refused, zero speed sent",
         f"{robot.id}: battery {s['battery_v']:.1f} V, charger {s['charger']}, "
         + (
             f"ALERT: {', '.join(flags)}"
@@ -346,7 +350,8 @@ def check_secrets(cfg: Config) -> Health | None:
 def run_check(
     cfg: Config, run_dir: Path | None, duration: float = 1.0, out=sys.stdout, err=sys.stderr
 ) -> int:
-    """Check every robot of ``cfg``; write the report to ``out``/``err``; returns 0 if all are healthy, else 2.
+    """Check every robot of ``cfg``; write the report to ``out``/``err``; returns 0 if all are
+    healthy, else 2.
 
     Raises
     ------
@@ -407,14 +412,14 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="robot-bridge check",
         description=(
-            "Look at every robot's link before driving, moving nothing: udp robots get stop frames only (replies, "
-            "RTT, authentication, odometry), kobuki robots zero speed only (feedback rate, battery, bumper/cliff/"
-            "wheel-drop flags, encoders), ros2 robots nothing at all (a subscriber on the command key, odometry). "
-            "With zenoh.config_file set (the secure router), first whether every node's client file "
-            "and the certificates it names exist (made by deploy/zenoh/mksecrets.sh).  "
-            "Exit 0 when every robot is healthy and the secrets exist; 2 with the fault in one line "
-            "otherwise.  Run it before starting "
-            "the bridge: a udp robot would refuse a running bridge's frames afterwards."
+            "Look at every robot's link before driving, moving nothing: udp robots get stop frames "
+            "only (replies, RTT, authentication, odometry), kobuki robots zero speed only "
+            "(feedback rate, battery, bumper/cliff/wheel-drop flags, encoders), ros2 robots "
+            "nothing at all (a subscriber on the command key, odometry). With zenoh.config_file "
+            "set (the secure router), first whether every node's client file and the certificates "
+            "it names exist (made by deploy/zenoh/mksecrets.sh).  Exit 0 when every robot is "
+            "healthy and the secrets exist; 2 with the fault in one line otherwise.  Run it before "
+            "starting the bridge: a udp robot would refuse a running bridge's frames afterwards."
         ),
     )
     p.add_argument("--config", metavar="FILE", required=True, help="lab config TOML")

@@ -63,7 +63,10 @@ class _Meter:
     ) -> dict:
         """The snapshot's keys; ``rtt_ms_*`` from ``times`` (s), their ``last`` and ``peak``."""
         r = np.asarray(times) * 1e3
-        ms = lambda v: None if v is None else round(float(v), 4)
+
+        def ms(v):
+            return None if v is None else round(float(v), 4)
+
         return {
             "measure": measure,
             "sent": self.sent,
@@ -140,7 +143,8 @@ class LinkMeter(_Meter):
         raise LinkError("replay", f"reply echoes sequence {seq}, which this bridge run never sent")
 
     def expire(self, t: float) -> int:
-        """Count frames unanswered for longer than ``reply_timeout`` at ``t`` (s) as lost; returns how many."""
+        """Count frames unanswered for longer than ``reply_timeout`` at ``t`` (s) as lost; returns
+        how many."""
         n = 0
         limit = t - self.reply_timeout
         while self._pending:
@@ -174,7 +178,8 @@ class LinkMeter(_Meter):
 
 
 class FeedbackMeter(_Meter):
-    """Frames sent, feedback seen and missed, and the feedback period of a streaming link.  Not thread-safe.
+    """Frames sent, feedback seen and missed, and the feedback period of a streaming link.  Not
+    thread-safe.
 
     Feedback is expected every ``period`` seconds.  With ``stamp`` (the
     sender's own clock) given, a gap of ``k`` periods between two messages
@@ -218,7 +223,8 @@ class FeedbackMeter(_Meter):
         self.sent += 1
 
     def on_feedback(self, t: float, stamp=None) -> None:
-        """Record one valid feedback message received at ``t`` (s), with the sender's ``stamp`` if it has one."""
+        """Record one valid feedback message received at ``t`` (s), with the sender's ``stamp`` if
+        it has one."""
         self.acked += 1
         if self._last_t is not None:
             gap = t - self._last_t
@@ -256,7 +262,8 @@ class FeedbackMeter(_Meter):
         return lost / done if done else 0.0
 
     def snapshot(self) -> dict:
-        """The same keys as :meth:`LinkMeter.snapshot`; ``rtt_ms_*`` hold the feedback period (ms)."""
+        """The same keys as :meth:`LinkMeter.snapshot`; ``rtt_ms_*`` hold the feedback period
+        (ms)."""
         return self._snapshot(
             "feedback_period",
             self.lost + self._silent,

@@ -1,9 +1,9 @@
 """The bridge process: Zenoh wheel commands in, commands on each robot's own link out.
 
 For every robot of the config: a subscriber on its WheelCommand key
-(newest command only; replaced ones are counted ``dropped``), the link adapter its ``robots.link.kind`` asks for (see
-:mod:`robot_bridge.links`: authenticated UDP frames, Kobuki serial
-packets, or ROS 2 Twists on Zenoh) and a
+(newest command only; replaced ones are counted ``dropped``), the link adapter
+its ``robots.link.kind`` asks for (see :mod:`robot_bridge.links`: authenticated
+UDP frames, Kobuki serial packets, or ROS 2 Twists on Zenoh) and a
 :class:`~robot_bridge.channel.RobotChannel` with its two threads.  The node
 declares the liveliness token ``{prefix}/alive/bridge``, mirrors its events
 on ``{prefix}/events/bridge`` and, on stop, sends stop frames to every robot

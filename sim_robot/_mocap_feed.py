@@ -31,7 +31,8 @@ __all__ = [
 
 
 class BodyPose(NamedTuple):
-    """A robot's true pose for an emulator: x, y (m), theta (rad), captured at ``capture_time`` (Unix s)."""
+    """A robot's true pose for an emulator: x, y (m), theta (rad), captured at ``capture_time``
+    (Unix s)."""
 
     robot: str
     x: float
@@ -43,7 +44,8 @@ class BodyPose(NamedTuple):
 def circle_pose(
     index: int, t: float, radius: float = 0.5, omega: float = 0.5
 ) -> tuple[float, float, float]:
-    """Pose (m, m, rad) at time ``t`` (s) of robot ``index`` on its circle, heading along the path."""
+    """Pose (m, m, rad) at time ``t`` (s) of robot ``index`` on its circle, heading along the
+    path."""
     a = omega * t
     return (
         1.5 * index + radius * math.cos(a),
@@ -59,7 +61,8 @@ def run_synthetic(
     emit: Callable[[list[BodyPose]], None],
     stop: threading.Event,
 ) -> None:
-    """Emit every robot's pose at ``rate_hz`` on absolute deadlines until ``stop`` (``motion``: circle or static)."""
+    """Emit every robot's pose at ``rate_hz`` on absolute deadlines until ``stop`` (``motion``:
+    circle or static)."""
     period = 1.0 / rate_hz
     t0 = time.time()
     nxt = time.monotonic()
@@ -76,7 +79,8 @@ def run_synthetic(
 
 
 def follow(session, prefix: str, robots: set[str], emit: Callable[[BodyPose], None]):
-    """Subscribe to the Pose messages under ``prefix`` for ``robots``; returns the subscriber (keep it)."""
+    """Subscribe to the Pose messages under ``prefix`` for ``robots``; returns the subscriber (keep
+    it)."""
     head = prefix.strip("/") + "/robots/"
 
     def on_sample(sample):

@@ -14,13 +14,13 @@ from .node import run_sim
 __all__ = ["main"]
 
 DESCRIPTION = (
-    "Stand in for the robots of the config: each one listens for authenticated command frames on its "
-    "robots.link UDP address (key robots.link.key_file or {run_dir}/keys/{id}.key), drives a simulated "
-    "differential-drive base (sim.physics_rate_hz, slip, disturbance), stops itself after sim.cmd_timeout "
-    "without a valid frame, and is tracked by a simulated motion-capture feed publishing Pose on "
-    "{prefix}/robots/{id}/pose (sim.mocap_rate_hz, noise, latency, dropout, seed).  "
-    "SIGINT/SIGTERM/SIGHUP, or the death of the adp-service launcher that started it, zero the "
-    "wheels and write {run_dir}/sim-stats.json."
+    "Stand in for the robots of the config: each one listens for authenticated command frames on "
+    "its robots.link UDP address (key robots.link.key_file or {run_dir}/keys/{id}.key), drives a "
+    "simulated differential-drive base (sim.physics_rate_hz, slip, disturbance), stops itself "
+    "after sim.cmd_timeout without a valid frame, and is tracked by a simulated motion-capture "
+    "feed publishing Pose on {prefix}/robots/{id}/pose (sim.mocap_rate_hz, noise, latency, "
+    "dropout, seed).  SIGINT/SIGTERM/SIGHUP, or the death of the adp-service launcher that started "
+    "it, zero the wheels and write {run_dir}/sim-stats.json."
 )
 
 

@@ -171,7 +171,8 @@ class KobukiEmulator:
             self._advance(time.monotonic() if mono is None else mono)
 
     def feedback(self, mono: float | None = None) -> bytes:
-        """The feedback packet at monotonic ``mono``: Basic Sensor Data, Inertial Sensor, Current."""
+        """The feedback packet at monotonic ``mono``: Basic Sensor Data, Inertial Sensor,
+        Current."""
         mono = time.monotonic() if mono is None else mono
         with self.lock:
             self._advance(mono)
@@ -179,7 +180,10 @@ class KobukiEmulator:
             wl, wr = self.base.wheels
             self.feedback_sent += 1
         wmax = self.params.wheel_max or 20.0
-        pwm = lambda w: max(-100, min(100, round(100.0 * w / wmax)))
+
+        def pwm(w):
+            return max(-100, min(100, round(100.0 * w / wmax)))
+
         bsd = BasicSensorData(
             timestamp=int((mono - self.t0) * 1000.0) & 0xFFFF,
             left_encoder=encoder_ticks(s.pos_left),
@@ -357,7 +361,8 @@ class PtyPort:
 
 
 def serve(emu: KobukiEmulator, port, stop: threading.Event) -> None:
-    """Thread body: pass bytes from ``port`` to ``emu`` and send feedback every period, until ``stop``.
+    """Thread body: pass bytes from ``port`` to ``emu`` and send feedback every period, until
+    ``stop``.
 
     Feedback goes out on absolute deadlines (a late loop skips rather than
     bunches), and only while a host is connected.
@@ -394,7 +399,8 @@ def _robot(cfg, robot_id: str | None):
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the emulator until SIGINT/SIGTERM; returns the exit code (2 for a bad address or config)."""
+    """Run the emulator until SIGINT/SIGTERM; returns the exit code (2 for a bad address or
+    config)."""
     p = argparse.ArgumentParser(
         prog="python -m sim_robot.kobuki_emulator", description=__doc__.split("\n\n")[0]
     )
@@ -465,7 +471,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"kobuki-emulator: pty {sport.path}", flush=True)
     except (OSError, ValueError) as e:
         print(
-            f"kobuki-emulator: error: cannot listen on {a.tcp}: {getattr(e, 'strerror', None) or e}",
+            f"kobuki-emulator: error: cannot listen on {a.tcp}: "
+            f"{getattr(e, 'strerror', None) or e}",
             file=sys.stderr,
         )
         return 2

@@ -33,7 +33,8 @@ __all__ = ["Capture", "MocapModel", "MocapTrack", "run_capture"]
 
 
 class Capture(NamedTuple):
-    """One capture: sequence number, wall time (Unix s), measured pose (m, m, rad), dropped or not."""
+    """One capture: sequence number, wall time (Unix s), measured pose (m, m, rad), dropped or
+    not."""
 
     seq: int
     time: float
@@ -90,7 +91,8 @@ class MocapModel:
 
 
 class MocapTrack(NamedTuple):
-    """One tracked robot: its id, a function giving its true pose now (m, m, rad), its model and publisher."""
+    """One tracked robot: its id, a function giving its true pose now (m, m, rad), its model and
+    publisher."""
 
     robot: str
     true_pose: Callable[[], tuple[float, float, float]]

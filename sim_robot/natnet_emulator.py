@@ -226,7 +226,8 @@ class NatNetEmulator:
     # the data channel ----------------------------------------------------------------------
 
     def send_raw(self, datagram: bytes) -> int:
-        """Send any datagram where frames go (the multicast group, or every unicast client); returns the count."""
+        """Send any datagram where frames go (the multicast group, or every unicast client); returns
+        the count."""
         n = 0
         try:
             if self._mc is not None:
@@ -244,7 +245,8 @@ class NatNetEmulator:
     def send_frame(
         self, bodies: Sequence[nn.RigidBody], capture_time: float | None = None, params: int = 0
     ) -> int:
-        """Send one frame of data holding ``bodies``, captured at ``capture_time`` (Unix s, default now).
+        """Send one frame of data holding ``bodies``, captured at ``capture_time`` (Unix s, default
+        now).
 
         Returns the number of datagrams sent (0 in unicast with no client yet).
         """
@@ -274,9 +276,10 @@ def _parse(argv):
     p = argparse.ArgumentParser(
         prog="natnet-emulator",
         description=(
-            "Stand in for an OptiTrack Motive server: answer NatNet connect and model-definition requests on "
-            "mocap.server:command_port and stream the config's robots as rigid bodies (multicast to "
-            "mocap.multicast:data_port, or unicast when mocap.multicast is empty) until SIGINT/SIGTERM."
+            "Stand in for an OptiTrack Motive server: answer NatNet connect and model-definition "
+            "requests on mocap.server:command_port and stream the config's robots as rigid bodies "
+            "(multicast to mocap.multicast:data_port, or unicast when mocap.multicast is empty) "
+            "until SIGINT/SIGTERM."
         ),
     )
     add_motion_args(p, "y")
@@ -330,7 +333,8 @@ def main(argv: list[str] | None = None) -> int:
 
             where = f"multicast {m.multicast}:{m.data_port}" if m.multicast else "unicast"
             print(
-                f"natnet-emulator: NatNet {version[0]}.{version[1]} on udp {m.server}:{emu.command_address[1]} "
+                f"natnet-emulator: NatNet {version[0]}.{version[1]} "
+                f"on udp {m.server}:{emu.command_address[1]} "
                 f"({where}), up axis {up}; rigid bodies "
                 + ", ".join(f"{name}={sid}" for _, sid, name in table),
                 flush=True,

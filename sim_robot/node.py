@@ -14,9 +14,9 @@ Every robot's true pose is published as Pose by the simulated motion capture
 (:mod:`sim_robot.mocap`).  Threads: one physics thread for the UDP robots
 (``sim.physics_rate_hz`` on absolute monotonic deadlines; late ticks are
 caught up and counted; the robot ends' watchdogs are checked each tick,
-before stepping), one link thread per robot, one mocap thread.  Liveliness token ``{prefix}/alive/sim``; events on
-``{prefix}/events/sim``.  On stop the wheels are zeroed and
-``{run_dir}/sim-stats.json`` is written.
+before stepping), one link thread per robot, one mocap thread.  Liveliness
+token ``{prefix}/alive/sim``; events on ``{prefix}/events/sim``.  On stop the
+wheels are zeroed and ``{run_dir}/sim-stats.json`` is written.
 """
 
 from __future__ import annotations
@@ -64,8 +64,8 @@ def check_config(cfg: Config) -> None:
             raise ConfigError(f"robot {r.id}: start pose x0 must be finite, got {cfg.x0(r)}")
         if r.link.kind == "kobuki" and r.link.tcp is None:
             raise ConfigError(
-                f"robot {r.id}: the sim robot emulates a Kobuki on link.tcp only, not on the serial "
-                f"device {r.link.device} - at `$.robots.link`"
+                f"robot {r.id}: the sim robot emulates a Kobuki on link.tcp only, "
+                f"not on the serial device {r.link.device} - at `$.robots.link`"
             )
 
 

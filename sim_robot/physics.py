@@ -1,4 +1,5 @@
-"""Simulated robots in real time: a base integrated on absolute deadlines, and its motion-capture model.
+"""Simulated robots in real time: a base integrated on absolute deadlines, and its motion-capture
+model.
 
 :class:`SimulatedRobot` is a base as the robot end of a link drives it
 (``state``, ``apply``, ``halt``, ``summary``: see
@@ -77,7 +78,8 @@ class SimulatedRobot:
             self.base.set_wheels(0.0, 0.0)
 
     def run(self, halt: threading.Event) -> None:
-        """Thread body: this robot's own physics loop (``robot-bridge agent`` with ``base = "sim"``)."""
+        """Thread body: this robot's own physics loop (``robot-bridge agent`` with
+        ``base = "sim"``)."""
         Physics([self], self.physics_rate_hz).run(halt)
 
     def summary(self) -> dict:

@@ -1,4 +1,5 @@
-"""A ROS-2-like robot on Zenoh: Twist in, the base moves, Odometry out; for the ``ros2`` link's tests.
+"""A ROS-2-like robot on Zenoh: Twist in, the base moves, Odometry out; for the ``ros2`` link's
+tests.
 
 :class:`Ros2Peer` stands where a ROS 2 base driver sits behind
 zenoh-bridge-ros2dds (``key_style = "bridge"``) or rmw_zenoh: it subscribes
@@ -158,7 +159,8 @@ class Ros2Peer:
             self.timeouts += 1
 
     def run(self, halt: threading.Event) -> None:
-        """Thread body: integrate, enforce the command timeout, publish Odometry at its rate, until ``halt``."""
+        """Thread body: integrate, enforce the command timeout, publish Odometry at its rate, until
+        ``halt``."""
         next_t = time.monotonic()
         while not halt.is_set():
             mono = time.monotonic()
@@ -223,7 +225,8 @@ class Ros2Peer:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the peer for one robot of the config until SIGINT/SIGTERM; 2 for a bad config or Zenoh error."""
+    """Run the peer for one robot of the config until SIGINT/SIGTERM; 2 for a bad config or Zenoh
+    error."""
     p = argparse.ArgumentParser(
         prog="python -m sim_robot.ros2_peer", description=__doc__.split("\n\n")[0]
     )

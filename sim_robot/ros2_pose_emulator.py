@@ -68,8 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="ros2-emulator",
         description=(
-            "Publish geometry_msgs/PoseStamped (CDR) for the config's robots on the Zenoh keys of mocap.topic, "
-            "as zenoh-bridge-ros2dds would for a ROS 2 tracker, until SIGINT/SIGTERM."
+            "Publish geometry_msgs/PoseStamped (CDR) for the config's robots on the Zenoh keys of "
+            "mocap.topic, as zenoh-bridge-ros2dds would for a ROS 2 tracker, until SIGINT/SIGTERM."
         ),
     )
     add_motion_args(p, "z")

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import NamedTuple, Union
+from typing import NamedTuple
 
 import numpy as np
 
@@ -32,7 +32,7 @@ __all__ = [
 ]
 
 TWO_PI = 2.0 * math.pi
-ZLike = Union[Sequence[float], FloatArray]
+ZLike = Sequence[float] | FloatArray
 """A tracking error (z_x, z_y, z_theta) as a sequence of floats or an array of 3."""
 
 

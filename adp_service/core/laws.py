@@ -388,7 +388,8 @@ class ADPUUB(_ADP):
 
 
 class ADPFixedTimeNH:
-    """Variant ``adp_fxt_nh``: the proposed law (17)-(18) with its turn bounded, plus a nonholonomic completion.
+    """Variant ``adp_fxt_nh``: the proposed law (17)-(18) with its turn bounded, plus a nonholonomic
+    completion.
 
     Not the paper's law, and never used in its place.  Three things stop the
     faithful law on a saturated base (docs/variant.md derives each):
@@ -517,5 +518,6 @@ def make_law(name: str, adp: ADPGains, bc: BCGains, nh: NHGains | None = None) -
     if name == "feedforward":
         return FeedForward()
     raise ValueError(
-        f"unknown controller {name!r}; expected one of {', '.join(LAW_NAMES)}, {VARIANT}, feedforward"
+        f"unknown controller {name!r}; expected one of {', '.join(LAW_NAMES)}, {VARIANT}, "
+        "feedforward"
     )

@@ -34,7 +34,8 @@ __all__ = ["min_reach_time", "guess_from_run"]
 def guess_from_run(
     t: np.ndarray, u: np.ndarray, T: float, steps: int, limits: Limits | None = None
 ) -> np.ndarray:
-    """A starting point ``[T, v_0..v_{n-1}, w_0..w_{n-1}]`` from a run's inputs ``u`` at times ``t`` over [0, T]."""
+    """A starting point ``[T, v_0..v_{n-1}, w_0..w_{n-1}]`` from a run's inputs ``u`` at times ``t``
+    over [0, T]."""
     limits = limits or Limits()
     ts = np.linspace(0.0, T, steps, endpoint=False)
     k = np.clip(np.searchsorted(t, ts, side="right") - 1, 0, len(u) - 1)
@@ -75,7 +76,8 @@ def min_reach_time(
     steps: int = 40,
     max_iter: int = 300,
 ) -> float | None:
-    """Earliest T at which a robot starting at ``x0`` can have |z(T)| <= ``tol``; None if no guess converged.
+    """Earliest T at which a robot starting at ``x0`` can have |z(T)| <= ``tol``; None if no guess
+    converged.
 
     ``guesses`` are parameter vectors as made by :func:`guess_from_run`.
     """

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any, NamedTuple, Union
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,7 +25,7 @@ Num = Any
 
 Typed ``Any`` because a union would make every ``+`` and ``math.cos`` an error; the
 tests hold the scalar and the array paths equal."""
-Weights = Union[tuple[float, ...], FloatArray]
+Weights = tuple[float, ...] | FloatArray
 """Critic weights: a tuple of floats for one robot, an array (n_weights, N) for a batch."""
 
 

@@ -1,7 +1,7 @@
 """The paper's two scenarios (Section IV) as data, and the gains file they take.
 
-A gains file is TOML with optional ``[adp]``, ``[bc]`` and ``[nh]`` (the variant's) tables whose fields
-override the scenario's values; :func:`apply_params` validates the merged
+A gains file is TOML with optional ``[adp]``, ``[bc]`` and ``[nh]`` (the variant's) tables whose
+fields override the scenario's values; :func:`apply_params` validates the merged
 result whole, so a misspelt field or a non-positive gain is refused with the
 path to the field.
 """

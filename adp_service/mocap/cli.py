@@ -15,11 +15,12 @@ __all__ = ["main", "PROG"]
 PROG = "adp-service mocap"
 
 DESCRIPTION = (
-    "Publish the robots' poses from motion capture on {prefix}/robots/{id}/pose.  mocap.kind = 'natnet': "
-    "rigid bodies from an OptiTrack Motive server (mocap.server, command_port 1510, data_port 1511, "
-    "multicast group or unicast); 'ros2': geometry_msgs/PoseStamped in CDR on the Zenoh key mocap.topic "
-    "(zenoh-bridge-ros2dds).  Robots are matched by robots.mocap_body (default the robot id).  "
-    "SIGINT/SIGTERM/SIGHUP stop it and write {run_dir}/mocap-stats.json.  See docs/mocap.md."
+    "Publish the robots' poses from motion capture on {prefix}/robots/{id}/pose.  mocap.kind = "
+    "'natnet': rigid bodies from an OptiTrack Motive server (mocap.server, command_port 1510, "
+    "data_port 1511, multicast group or unicast); 'ros2': geometry_msgs/PoseStamped in CDR on the "
+    "Zenoh key mocap.topic (zenoh-bridge-ros2dds).  Robots are matched by robots.mocap_body "
+    "(default the robot id).  SIGINT/SIGTERM/SIGHUP stop it and write "
+    "{run_dir}/mocap-stats.json.  See docs/mocap.md."
 )
 
 

@@ -53,7 +53,8 @@ class ServerClock:
         self.resets = 0
 
     def update(self, t_tx: float, t_rx: float) -> None:
-        """Add one arrival: ``t_tx`` when the frame left the server (server s), ``t_rx`` when it arrived (Unix s)."""
+        """Add one arrival: ``t_tx`` when the frame left the server (server s), ``t_rx`` when it
+        arrived (Unix s)."""
         o = t_rx - t_tx
         q = self._q
         if q and o > q[0][1] + self.reset_jump:

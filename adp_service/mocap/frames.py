@@ -147,7 +147,8 @@ def floor_pose(
 
 
 def body_quaternion(theta: float, up: UpAxis) -> tuple[float, float, float, float]:
-    """The quaternion (qx, qy, qz, qw) of a level body with heading ``theta`` (rad) about the up axis."""
+    """The quaternion (qx, qy, qz, qw) of a level body with heading ``theta`` (rad) about the up
+    axis."""
     s, c = math.sin(theta / 2.0), math.cos(theta / 2.0)
     if up == "y":
         return (0.0, s, 0.0, c)

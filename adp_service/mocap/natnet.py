@@ -103,7 +103,8 @@ Version = tuple[int, int]
 """(major, minor) of the NatNet bitstream."""
 
 LATEST_KNOWN: Version = (4, 1)
-"""Newest layout this module knows; newer 4.x frames may carry extra suffix bytes, which are ignored."""
+"""Newest layout this module knows; newer 4.x frames may carry extra suffix bytes, which are
+ignored."""
 
 # Limits from NatNetTypes.h: a count beyond them is a corrupt packet.
 MAX_MODELS = 200
@@ -214,7 +215,8 @@ class Frame:
 
     @property
     def models_changed(self) -> bool:
-        """The server's tracked-model list changed: the model definitions should be fetched again."""
+        """The server's tracked-model list changed: the model definitions should be fetched
+        again."""
         return bool(self.params & 0x02)
 
 
@@ -234,7 +236,8 @@ class ModelDefs:
 
 
 class _Reader:
-    """Bounds-checked little-endian reads; offsets in errors count from the start of the datagram."""
+    """Bounds-checked little-endian reads; offsets in errors count from the start of the
+    datagram."""
 
     __slots__ = ("buf", "pos", "end", "base")
 
@@ -372,9 +375,9 @@ def parse_model_defs(payload: memoryview | bytes, v: Version) -> ModelDefs:
             r.i32(f"skeleton description {i} ID")
             for j in range(r.count("skeleton bones", MAX_SKELRIGIDBODIES)):
                 _rigid_body_description(r, v, f"skeleton {i} bone {j}")
-        elif (
-            kind == 3
-        ):  # force plate: ID, serial, w, l, origin, cal matrix 12x12, corners 4x3, type, channel type, names
+        elif kind == 3:
+            # force plate: ID, serial, w, l, origin, cal matrix 12x12, corners 4x3, type, channel
+            # type, names
             r.i32(f"force plate description {i} ID")
             r.string(f"force plate description {i} serial")
             r.skip(4 * (2 + 3 + 144 + 12) + 8, f"force plate description {i}")
@@ -524,8 +527,9 @@ def encode_packet(message_id: int, payload: bytes = b"") -> bytes:
 def encode_connect(
     app: str = "adp-service", requested: tuple[int, int, int, int] = (0, 0, 0, 0)
 ) -> bytes:
-    """``NAT_CONNECT`` as the SDK's PacketClient sends it: an ``sSender`` (name, versions) followed by
-    ``sConnectionOptions`` (``bool subscribedDataOnly``, ``uint8 BitstreamVersion[4]``) and 4 spare bytes.
+    """``NAT_CONNECT`` as the SDK's PacketClient sends it: an ``sSender`` (name, versions) followed
+    by ``sConnectionOptions`` (``bool subscribedDataOnly``, ``uint8 BitstreamVersion[4]``) and 4
+    spare bytes.
 
     ``requested`` (0.0.0.0: the server's own version) is the bitstream version asked for.
     """
@@ -541,7 +545,8 @@ def _name(s: str) -> bytes:
 
 
 def encode_server_info(info: ServerInfo) -> bytes:
-    """``NAT_SERVERINFO``: ``sSender_Server`` (with the connection fields when ``clock_hz`` is set)."""
+    """``NAT_SERVERINFO``: ``sSender_Server`` (with the connection fields when ``clock_hz`` is
+    set)."""
     body = _SENDER.pack(info.app.encode()[:255], *info.app_version, *info.natnet_version)
     if info.clock_hz is not None:
         g = [int(p) for p in (info.multicast_group or "0.0.0.0").split(".")]
@@ -552,7 +557,8 @@ def encode_server_info(info: ServerInfo) -> bytes:
 
 
 def encode_model_defs(bodies: list[tuple[int, str]], v: Version) -> bytes:
-    """``NAT_MODELDEF`` listing rigid bodies (ID, name) with no markers, laid out for version ``v``."""
+    """``NAT_MODELDEF`` listing rigid bodies (ID, name) with no markers, laid out for version
+    ``v``."""
     check_version(v)
     out = [_I32.pack(len(bodies))]
     for rid, name in bodies:
@@ -565,7 +571,8 @@ def encode_model_defs(bodies: list[tuple[int, str]], v: Version) -> bytes:
 
 
 def encode_frame(frame: Frame, v: Version) -> bytes:
-    """``NAT_FRAMEOFDATA`` holding ``frame.bodies`` (every other section empty), laid out for version ``v``."""
+    """``NAT_FRAMEOFDATA`` holding ``frame.bodies`` (every other section empty), laid out for
+    version ``v``."""
     check_version(v)
     sized = v >= (4, 1)
 

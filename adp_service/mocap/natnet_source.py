@@ -271,8 +271,8 @@ class NatNetClient:
         socks = [s for s in (self.cmd, self.data) if s is not None]
         for s in socks:
             s.setblocking(False)
-            # Frames multicast while the node was starting are stale; read as if fresh they would also
-            # seed the clock offset with their queueing delay.  Start from an empty queue.
+            # Frames multicast while the node was starting are stale; read as if fresh they would
+            # also seed the clock offset with their queueing delay.  Start from an empty queue.
             while True:
                 try:
                     s.recvfrom(_RECV)
@@ -381,7 +381,8 @@ class NatNetClient:
 def body_targets(
     robots: list[RobotConfig],
 ) -> tuple[dict[int, str], dict[str, str], dict[str, str]]:
-    """(streaming ID -> robot, rigid-body name -> robot, robot -> body label) from ``robots.mocap_body``.
+    """(streaming ID -> robot, rigid-body name -> robot, robot -> body label) from
+    ``robots.mocap_body``.
 
     Raises
     ------

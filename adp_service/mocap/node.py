@@ -158,7 +158,10 @@ def run_mocap(cfg: Config, run_dir: Path, stop: threading.Event, check: float | 
         try:
             if kind == "natnet":
                 node.spawn("natnet", source.run, node.halt)
-                where = f"NatNet server {cfg.mocap.server}:{cfg.mocap.command_port} ({source.client.mode})"
+                where = (
+                    f"NatNet server {cfg.mocap.server}:{cfg.mocap.command_port} "
+                    f"({source.client.mode})"
+                )
             else:
                 from .ros2_source import Ros2Source
 

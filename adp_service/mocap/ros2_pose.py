@@ -72,12 +72,14 @@ def _typestore():
 
 
 def require_rosbags() -> None:
-    """Load the rosbags typestore now; RosbagsMissing with the install hint if it is not installed."""
+    """Load the rosbags typestore now; RosbagsMissing with the install hint if it is not
+    installed."""
     _typestore()
 
 
 class PoseStamped(NamedTuple):
-    """A decoded PoseStamped: ``stamp`` in Unix s, position (m), orientation quaternion (x, y, z, w)."""
+    """A decoded PoseStamped: ``stamp`` in Unix s, position (m), orientation quaternion (x, y, z,
+    w)."""
 
     stamp: float
     sec: int

@@ -90,7 +90,8 @@ class PoseSink:
         self.event_interval = event_interval
 
     def _due(self, what: tuple) -> bool:
-        """At most one tracking event of a kind per robot per ``event_interval`` (a flickering body must not flood)."""
+        """At most one tracking event of a kind per robot per ``event_interval`` (a flickering body
+        must not flood)."""
         now = time.monotonic()
         with self._lock:
             if now - self._said.get(what, -1e9) < self.event_interval:
@@ -112,7 +113,8 @@ class PoseSink:
     def reject(
         self, key: str, reason: str, detail: str, robot: str = "", packet: bool = True
     ) -> None:
-        """Count a refused packet (``packet``) or body pose of a decoded frame, by ``reason``; maybe log it.
+        """Count a refused packet (``packet``) or body pose of a decoded frame, by ``reason``; maybe
+        log it.
 
         Packets are also counted per key in the node's Counters (received and
         rejected); body poses only here, so a frame is received once.
@@ -142,7 +144,8 @@ class PoseSink:
             )
 
     def publish(self, key: str, robot: str, pose: FloorPose, capture_time: float) -> bool:
-        """Publish one pose (x, y m; theta rad) captured at ``capture_time`` (Unix s); False if refused."""
+        """Publish one pose (x, y m; theta rad) captured at ``capture_time`` (Unix s); False if
+        refused."""
         now = self._clock()
         if not (abs(capture_time - now) <= self.max_skew):
             self.reject(

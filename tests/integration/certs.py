@@ -69,7 +69,8 @@ def make_ca(directory: Path, name: str = "ca") -> CA:
 def make_cert(
     directory: Path, name: str, ca: CA, common_name: str | None = None, san: str = SAN
 ) -> Cert:
-    """``{name}.pem``/``{name}.key`` signed by ``ca``; subject CN ``common_name`` (default ``name``)."""
+    """``{name}.pem``/``{name}.key`` signed by ``ca``; subject CN ``common_name`` (default
+    ``name``)."""
     d = Path(directory)
     out = Cert(d / f"{name}.pem", d / f"{name}.key")
     csr, ext, serial = d / f"{name}.csr", d / f"{name}.ext", d / f"{name}.srl"
@@ -113,7 +114,7 @@ def make_cert(
 
 
 def make_server_certs(directory: Path) -> tuple[CA, Cert]:
-    """A CA (``ca.pem``, ``ca.key``) and a server certificate (``server.pem``, ``server.key``) in ``directory``:
-    the file names ``deploy/zenoh/mksecrets.sh`` uses, which keeps them."""
+    """A CA (``ca.pem``, ``ca.key``) and a server certificate (``server.pem``, ``server.key``) in
+    ``directory``: the file names ``deploy/zenoh/mksecrets.sh`` uses, which keeps them."""
     ca = make_ca(directory)
     return ca, make_cert(directory, "server", ca, common_name="adp-router")

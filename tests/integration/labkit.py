@@ -62,7 +62,8 @@ def end(
 
 
 def wait_for(pred, timeout: float, what: str, step: float = 0.05):
-    """Poll ``pred`` every ``step`` s until it returns something true (returned); fail the test after ``timeout``."""
+    """Poll ``pred`` every ``step`` s until it returns something true (returned); fail the test
+    after ``timeout``."""
     import pytest
 
     end_t = time.time() + timeout
@@ -311,7 +312,8 @@ class Watcher:
         raise TimeoutError(f"fewer than {n} poses in {timeout} s")
 
     def speed_after(self, t0: float) -> list[tuple[float, float]]:
-        """(time, speed m/s) from the pose stream after wall time ``t0``, differentiated over 50 ms."""
+        """(time, speed m/s) from the pose stream after wall time ``t0``, differentiated
+        over 50 ms."""
         with self.lock:
             ps = [p for p in self.poses if p[0] >= t0 - 0.1]
         out = []
@@ -328,7 +330,7 @@ class Watcher:
         self.session.close()
 
 
-# --- additions for the fault-injection and fuzz suites (test_faults.py, test_fuzz.py) ---------------
+# --- additions for the fault-injection and fuzz suites (test_faults.py, test_fuzz.py) -------------
 
 
 def launch_watched(tmp: Path, duration: float, **config) -> tuple[Path, Lab, Watcher]:
@@ -343,8 +345,8 @@ def launch_watched(tmp: Path, duration: float, **config) -> tuple[Path, Lab, Wat
 
 
 def report(name: str, **figures) -> dict:
-    """Print one measured figure set as ``RELIABILITY {json}`` (see it with ``pytest -s``) and, when the
-    environment names a file in ``ADP_RELIABILITY_JSON``, append it there as one JSON line."""
+    """Print one measured figure set as ``RELIABILITY {json}`` (see it with ``pytest -s``) and, when
+    the environment names a file in ``ADP_RELIABILITY_JSON``, append it there as one JSON line."""
     rec = {"test": name, **figures}
     line = json.dumps(rec, default=str, sort_keys=True)
     print(f"RELIABILITY {line}", flush=True)
@@ -356,7 +358,8 @@ def report(name: str, **figures) -> dict:
 
 
 def write_key(run_dir: Path, robot: str = "qbot1") -> bytes:
-    """A fresh HMAC link key in ``{run_dir}/keys/{robot}.key``, as the launcher writes it; returns the key."""
+    """A fresh HMAC link key in ``{run_dir}/keys/{robot}.key``, as the launcher writes it; returns
+    the key."""
     import secrets
 
     (run_dir / "keys").mkdir(parents=True, exist_ok=True)
@@ -394,7 +397,8 @@ def events_of(run_dir: Path) -> list[dict]:
 def first_still(
     speeds: list[tuple[float, float]], below: float = 0.01, hold: int = 12
 ) -> float | None:
-    """The first time from which the speed (``Watcher.speed_after``) stays below ``below`` m/s for ``hold`` samples."""
+    """The first time from which the speed (``Watcher.speed_after``) stays below ``below`` m/s for
+    ``hold`` samples."""
     for i, (t, _) in enumerate(speeds):
         window = speeds[i : i + hold]
         if len(window) == hold and all(v < below for _, v in window):
@@ -405,8 +409,8 @@ def first_still(
 def speeds(
     track: list[tuple[float, float, float]], t0: float = 0.0, span: float = 0.05
 ) -> list[tuple[float, float]]:
-    """(time, speed m/s) from (capture time, x, y) samples after ``t0``, differentiated over ``span`` s
-    (the method of :meth:`Watcher.speed_after`, for one robot's track)."""
+    """(time, speed m/s) from (capture time, x, y) samples after ``t0``, differentiated over
+    ``span`` s (the method of :meth:`Watcher.speed_after`, for one robot's track)."""
     ps = [p for p in track if p[0] >= t0 - 2 * span]
     out, j = [], 0
     for i, p in enumerate(ps):
@@ -422,8 +426,9 @@ def speeds(
 def stopped_at(
     track: list[tuple[float, float, float]], t0: float, tol: float = 0.001, hold: float = 0.2
 ) -> float | None:
-    """When the robot came to rest after ``t0``: the capture time of the first pose (after ``t0``) from which every
-    pose of the next ``hold`` s stays within ``tol`` m of it; None if it never rests.
+    """When the robot came to rest after ``t0``: the capture time of the first pose (after ``t0``)
+    from which every pose of the next ``hold`` s stays within ``tol`` m of it; None if it never
+    rests.
 
     The sim robot stops dead (no deceleration), so this is the stop to within one mocap period."""
     ps = [p for p in track if p[0] >= t0]
@@ -451,7 +456,8 @@ def text_rows(rrd: Path, entity: str) -> list[str]:
 
 
 class Recorder:
-    """Messages of one type on one key expression, recorded by a Zenoh callback as (receive wall time, message)."""
+    """Messages of one type on one key expression, recorded by a Zenoh callback as (receive wall
+    time, message)."""
 
     def __init__(self, session, key: str, cls):
         from adp_service.messages import decode_as
@@ -487,12 +493,14 @@ class Recorder:
 
 
 def record(watcher: Watcher, key: str, cls) -> Recorder:
-    """Record every ``cls`` message on ``key`` seen by the watcher's session (see :class:`Recorder`)."""
+    """Record every ``cls`` message on ``key`` seen by the watcher's session (see
+    :class:`Recorder`)."""
     return Recorder(watcher.session, key, cls)
 
 
 def query_state(watcher: Watcher, key: str, timeout: float = 2.0) -> list:
-    """``get`` the controller's state queryable; the decoded ControllerState replies (errors skipped)."""
+    """``get`` the controller's state queryable; the decoded ControllerState replies (errors
+    skipped)."""
     from adp_service.messages import ControllerState, decode_as
 
     out = []

@@ -1,5 +1,6 @@
-"""``robot-bridge agent`` as the robot's onboard program: the bridge's UDP link in, a Kobuki (the emulator,
-over TCP) or the simulated base out; real processes on loopback, this test as the controller."""
+"""``robot-bridge agent`` as the robot's onboard program: the bridge's UDP link in, a Kobuki (the
+emulator, over TCP) or the simulated base out; real processes on loopback, this test as the
+controller."""
 
 from __future__ import annotations
 
@@ -32,7 +33,10 @@ def agent_config(tmp_path, base: str, emu_port: int | None = None, extra_agent: 
     key = tmp_path / "qbot1.key"
     key.write_text(os.urandom(32).hex())
     where = f'tcp = "127.0.0.1:{emu_port}"' if emu_port else ""
-    agent = f'[agent]\nrobot = "{ROBOT}"\nlisten = "127.0.0.1"\nbase = "{base}"\n{where}\ncmd_timeout = 0.4\n{extra_agent}'
+    agent = (
+        f'[agent]\nrobot = "{ROBOT}"\nlisten = "127.0.0.1"\nbase = "{base}"\n'
+        f"{where}\ncmd_timeout = 0.4\n{extra_agent}"
+    )
     link = f'{{ kind = "udp", host = "127.0.0.1", port = {udp}, key_file = "{key}" }}'
     return write_config(
         tmp_path, link=link, extra=agent, x0="x0 = [0.0, 0.0, 0.0]", **LINK_TESTS
@@ -84,9 +88,10 @@ def test_agent_drives_the_kobuki_replies_with_encoder_odometry_and_stops_on_its_
         still = ctl.latest()
         ctl.wait_still()
 
-        # the replies carry the Kobuki's encoder odometry (start pose 0, 0, 0: the same frame as the poses).
-        # Compare once two LinkStats in a row carry the same odometry: a LinkStats published while the
-        # base was still finishing the turn (5 Hz stats) can be 0.01 rad short, the tolerance itself.
+        # the replies carry the Kobuki's encoder odometry (start pose 0, 0, 0: the same frame as the
+        # poses). Compare once two LinkStats in a row carry the same odometry: a LinkStats published
+        # while the base was still finishing the turn (5 Hz stats) can be 0.01 rad short, the
+        # tolerance itself.
         def odometry_settled():
             last = ctl.links[-2:]
             return (
@@ -103,8 +108,8 @@ def test_agent_drives_the_kobuki_replies_with_encoder_odometry_and_stops_on_its_
             (end.x, end.y, end.theta), abs=0.01
         )
         assert link.acked > 20 and link.loss < 0.05 and link.rtt_ms_p50 > 0
-        # SIGKILL the bridge mid-drive: no stop frames; only the agent's own watchdog (0.4 s) can stop the base,
-        # since the base itself (like a real Kobuki) keeps its last command
+        # SIGKILL the bridge mid-drive: no stop frames; only the agent's own watchdog (0.4 s) can
+        # stop the base, since the base itself (like a real Kobuki) keeps its last command
         driver = threading.Thread(target=ctl.drive, args=(0.2, 0.0, 1.0))
         driver.start()
         time.sleep(0.4)
@@ -205,7 +210,10 @@ def test_a_frame_held_back_past_the_watchdog_is_refused_and_the_wheels_stay_stop
         ('[agent]\nrobot = "qbot1"\nbase = "kobuki"\n', "needs exactly one of agent.device"),
         (
             '[agent]\nrobot = "qbot1"\nbase = "kobuki"\ndevice = "/dev/nonexistent-kobuki"\n',
-            "robot qbot1: cannot open the Kobuki on serial /dev/nonexistent-kobuki: No such file or directory",
+            (
+                "robot qbot1: cannot open the Kobuki on serial /dev/nonexistent-kobuki: "
+                "No such file or directory"
+            ),
         ),
     ],
 )

@@ -1,5 +1,6 @@
-"""``robot-bridge check`` against real robot ends on loopback: healthy links report in a few lines and exit 0;
-a closed port, a missing device, a wrong key or a missing subscriber is one line and exit 2.  Nothing moves."""
+"""``robot-bridge check`` against real robot ends on loopback: healthy links report in a few lines
+and exit 0; a closed port, a missing device, a wrong key or a missing subscriber is one line and
+exit 2.  Nothing moves."""
 
 from __future__ import annotations
 
@@ -220,8 +221,8 @@ def test_ros2_check_against_the_sim_base_on_domain_2_is_healthy(tmp_path, nodes)
 
 
 def test_the_sim_robot_stands_in_for_kobuki_and_ros2_robots(tmp_path, nodes):
-    """The sim robot runs the Kobuki emulator for a kobuki robot on link.tcp and the ROS-2-like peer for a
-    ros2 robot, each with its mocap feed; check sees both healthy."""
+    """The sim robot runs the Kobuki emulator for a kobuki robot on link.tcp and the ROS-2-like peer
+    for a ros2 robot, each with its mocap feed; check sees both healthy."""
     (kport,) = free_ports(1)
     two = (
         f'[[robots]]\nid = "kb"\nlink = {{ kind = "kobuki", tcp = "127.0.0.1:{kport}" }}\n'

@@ -88,9 +88,9 @@ def vw_step(a: WheelCommand, b: WheelCommand) -> float:
 def first_checkable_state(
     o: dict, robot: str, t0: float, t1: float = math.inf
 ) -> tuple[float, ControllerState]:
-    """The first state received in [t0, t1) whose command (same sequence number, published just before it)
-    was received in [t0, t1) too: a link that has just come up may carry one and not yet the other.
-    [t0, t1) must lie within one controller's life (its sequence numbers start at 1)."""
+    """The first state received in [t0, t1) whose command (same sequence number, published just
+    before it) was received in [t0, t1) too: a link that has just come up may carry one and not yet
+    the other. [t0, t1) must lie within one controller's life (its sequence numbers start at 1)."""
     seqs = {m.seq for t, m in o["cmds"][robot].all() if t0 <= t < t1}
     for t, s in o["states"][robot].all():
         if t0 <= t < t1 and s.seq in seqs:
@@ -99,7 +99,8 @@ def first_checkable_state(
 
 
 def replay_weights(o: dict, robot: str, t_rx: float, state: ControllerState, W_start) -> tuple:
-    """The weights a controller that started from ``W_start`` must report in ``state`` (received at ``t_rx``).
+    """The weights a controller that started from ``W_start`` must report in ``state`` (received at
+    ``t_rx``).
 
     The command published just before the state (same sequence number)
     names the pose of the controller's ``state.seq``-th step; its trajectory
@@ -437,7 +438,7 @@ def test_pose_gap_resumes_without_a_command_spike(crash_lab):
     need(o, "start", "pose_gap")
     limits = o["cfg"].robots[0].limits
     figures = {}
-    for name, r, d in _each_gap(o):
+    for name, _r, d in _each_gap(o):
         before, after, steady = d["before"], d["after"], d["steady"]
         bound = 2 * max(vw_step(a, b) for a, b in zip(steady, steady[1:])) + SPIKE_FLOOR
         steps = [vw_step(before[-1], after[0])] + [
@@ -626,7 +627,8 @@ def test_controller_sigkill_stops_the_robot_and_the_restart_resumes_from_the_che
 
 
 def test_corrupt_and_foreign_checkpoints_are_refused_and_the_robots_track(crash_lab):
-    """Fault: a truncated checkpoint for qbot1 and one of another law for qbot2 in the run folder before start."""
+    """Fault: a truncated checkpoint for qbot1 and one of another law for qbot2 in the run folder
+    before start."""
     o = crash_lab
     need(o, "start", "pose_gap", "bridge_kill", "settle", "sigterm")
     ev = o["events"]
@@ -641,8 +643,8 @@ def test_corrupt_and_foreign_checkpoints_are_refused_and_the_robots_track(crash_
     figures = {}
     for r in ROBOTS:
         t_first, first = first_checkable_state(o, r, 0.0, o["pose_gap"]["gaps"][0]["t_stop"])
-        # Replayed from the initial weights over the same poses, the law gives exactly the weights of
-        # the first state received: the controller started from the initial weights.
+        # Replayed from the initial weights over the same poses, the law gives exactly the weights
+        # of the first state received: the controller started from the initial weights.
         W_replayed, steps = replay_weights(o, r, t_first, first, o["W0"])
         assert list(W_replayed) == first.W, (W_replayed, first.W)
         # Tracks: the error of the last state before the first fault is well below the first one.
@@ -679,7 +681,8 @@ def bridge_killed(crash_lab):
 
 
 def test_bridge_sigkill_robot_stops_itself_and_the_restarted_bridge_takes_over(bridge_killed):
-    """Fault: SIGKILL to the bridge; the robot's own watchdog must stop it, the launcher restarts the bridge."""
+    """Fault: SIGKILL to the bridge; the robot's own watchdog must stop it, the launcher restarts
+    the bridge."""
     o, k, ev = bridge_killed
     sim = read_json(o["run"] / "sim-stats.json")
     figures = {}
@@ -719,7 +722,8 @@ def test_bridge_sigkill_robot_stops_itself_and_the_restarted_bridge_takes_over(b
 
 
 def test_peers_notice_the_bridge_leave_and_come_back_and_nobody_else_restarts(bridge_killed):
-    """Fault: a Zenoh peer (the bridge) goes away and comes back; the others see it through liveliness."""
+    """Fault: a Zenoh peer (the bridge) goes away and comes back; the others see it through
+    liveliness."""
     o, k, ev = bridge_killed
     assert k["pids_after"] == {n: k["pids_before"][n] for n in ("controller", "sim", "mirror")}
     s = read_json(o["run"] / "summary.json")
@@ -841,7 +845,8 @@ RELAY = {"loss": 0.2, "jitter": 0.05, "duplicate": 0.1, "seed": 20251213}
 
 @pytest.fixture(scope="module")
 def lossy_lab(tmp_path_factory):
-    """The nodes started by the test; the bridge reaches the sim robot only through the impairing relay."""
+    """The nodes started by the test; the bridge reaches the sim robot only through the impairing
+    relay."""
     from adp_service.launcher import build_summary
 
     tmp = tmp_path_factory.mktemp("lossy")
@@ -908,10 +913,11 @@ def test_lossy_link_rejects_replays_reports_its_loss_and_still_settles(lossy_lab
     assert set(robot["rejected_by_reason"]) <= {"replay", "stale_time"}, (
         robot
     )  # nothing else was wrong with them
-    # The bridge's loss is what the relay made of the link: no reply delivered, both directions counted.
+    # The bridge's loss is what the relay made of the link: no reply delivered, both directions
+    # counted.
     assert link["sent"] == truth["command_frames"]
-    # The two can only disagree on frames the bridge had not resolved when it stopped (pending) and on
-    # replies that came after its reply_timeout (late, beyond the duplicated replies).
+    # The two can only disagree on frames the bridge had not resolved when it stopped (pending) and
+    # on replies that came after its reply_timeout (late, beyond the duplicated replies).
     slack = (link["pending"] + max(0, link["late"] - truth["replies"]["duplicated"])) / link[
         "sent"
     ] + 0.005

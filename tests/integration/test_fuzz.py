@@ -291,7 +291,7 @@ def _set(kind: str, pos: int, value, fn=None):
     return build
 
 
-# --- the ledger: what was sent, per reader and key --------------------------------------------------
+# --- the ledger: what was sent, per reader and key ------------------------------------------------
 
 
 class Ledger:
@@ -340,7 +340,8 @@ def ledger():
 
 
 class Injector:
-    """Publishes from the test's peer with congestion control BLOCK: nothing is dropped on the way out."""
+    """Publishes from the test's peer with congestion control BLOCK: nothing is dropped on the way
+    out."""
 
     def __init__(self, watcher: Watcher):
         import zenoh
@@ -606,8 +607,9 @@ def test_every_bad_payload_was_rejected_counted_and_logged_and_the_loop_kept_tra
                 want,
             )
     ev = events_of(run)
-    # Logged, and throttled: every node that rejected something on a key says so in the event log, and
-    # never with one event per reject: at most its first 20 in detail plus one per reason per second.
+    # Logged, and throttled: every node that rejected something on a key says so in the event log,
+    # and never with one event per reject: at most its first 20 in detail plus one per reason per
+    # second.
     span = max(1.0, ledger.t_last - ledger.t_first)
     logged = {}
     for node in ("controller", "bridge", "mirror"):
@@ -672,8 +674,8 @@ def test_state_queries_for_unknown_robots_leave_no_errors_behind(fuzz_lab, fuzze
 
 def test_the_bridge_accounts_for_every_command_it_did_not_forward(fuzz_lab, fuzzed):
     """Every bad command sent on the command key is counted by the bridge: rejected, or dropped
-    unread (superseded before its intake read it, as the burst of 200 makes it).  The controller's own
-    commands are never rejected, but one of them can be superseded (dropped) too, so:
+    unread (superseded before its intake read it, as the burst of 200 makes it).  The controller's
+    own commands are never rejected, but one of them can be superseded (dropped) too, so:
     rejected <= sent <= rejected + dropped.
 
     (Runs after the lab has stopped, so the stats files are complete.)
@@ -691,7 +693,7 @@ def test_the_bridge_accounts_for_every_command_it_did_not_forward(fuzz_lab, fuzz
     assert c.get("rejected", 0) <= sent <= c.get("rejected", 0) + c.get("dropped", 0), (sent, c)
 
 
-# --- a pose captured in the future ------------------------------------------------------------------
+# --- a pose captured in the future ----------------------------------------------------------------
 
 ATTACK_DURATION = 10.0
 
@@ -755,7 +757,7 @@ def test_a_pose_captured_in_the_future_is_rejected_and_tracking_goes_on(tmp_path
     assert s["settle_s"] is not None
 
 
-# --- UDP frames straight at the robot ---------------------------------------------------------------
+# --- UDP frames straight at the robot -------------------------------------------------------------
 
 # The command frame, written here from docs/link-protocol.md (not with the codec under test).
 _CMD = struct.Struct("!4sBBH32sQdddd")
@@ -793,7 +795,8 @@ def garbage_reason(b: bytes) -> str:
 
 @st.composite
 def forged(draw, key: bytes, s0: int):
-    """(defect, frame builder(now) -> bytes, expected reason); s0 is the last sequence number accepted."""
+    """(defect, frame builder(now) -> bytes, expected reason); s0 is the last sequence number
+    accepted."""
     name = draw(
         st.sampled_from(
             [
@@ -879,7 +882,8 @@ def udp_ledger():
 
 @pytest.fixture(scope="module")
 def robot_alone(tmp_path_factory):
-    """The sim robot alone, never driven: one valid stop frame accepted, so replays have something to replay."""
+    """The sim robot alone, never driven: one valid stop frame accepted, so replays have something
+    to replay."""
     import socket
 
     tmp = tmp_path_factory.mktemp("udp")
@@ -922,7 +926,8 @@ def robot_alone(tmp_path_factory):
 @settings(FUZZ, max_examples=2 * EXAMPLES)
 @given(data=st.data())
 def test_fuzz_udp_frames_at_the_robot(robot_alone, udp_ledger, data):
-    """Garbage, truncated, over-long, unsigned, tampered, foreign, non-finite, replayed and stale frames."""
+    """Garbage, truncated, over-long, unsigned, tampered, foreign, non-finite, replayed and stale
+    frames."""
     o, UDP = robot_alone, udp_ledger
     name, build, reason = data.draw(forged(o["key"], o["s0"]))
     o["sock"].sendto(o["first"] if build is None else build(time.time()), o["addr"])
@@ -982,7 +987,7 @@ def test_no_forged_frame_moved_the_robot_and_each_was_counted_by_reason(robot_al
     assert sim["counters"][f"udp/127.0.0.1:{o['addr'][1]}"]["rejected"] == sum(UDP["sent"].values())
 
 
-# --- malformed configs -------------------------------------------------------------------------------
+# --- malformed configs ----------------------------------------------------------------------------
 
 BAD_CONFIGS = {  # case: what the file gets, and what the one line must name
     "bad_toml": ("append", "[bridge\ncmd_timeout = 0.5\n", "not valid TOML"),

@@ -1,6 +1,6 @@
-"""The bridge's kobuki link as real processes on loopback: the Kobuki emulator plays the base (its serial
-protocol over TCP, as a ser2net bridge would carry it) and publishes the true pose; this test plays the
-controller, then the real controller closes the loop.
+"""The bridge's kobuki link as real processes on loopback: the Kobuki emulator plays the base (its
+serial protocol over TCP, as a ser2net bridge would carry it) and publishes the true pose; this test
+plays the controller, then the real controller closes the loop.
 """
 
 from __future__ import annotations
@@ -75,7 +75,8 @@ def test_bridge_drives_the_emulated_kobuki_stops_it_and_counts_bad_packets(kobuk
             0.2, rel=0.03
         )
         assert rate(mid, lambda p: p.theta) == pytest.approx(0.5, rel=0.03)
-        # no firmware watchdog in the emulator (the Kobuki documents none): only the bridge can stop it
+        # no firmware watchdog in the emulator (the Kobuki documents none): only the bridge can stop
+        # it
         assert ctl.stop_time(t1) - t1 <= 0.5 + 0.15
         # far above the base's 0.7 m/s: clipped
         t0, t1 = ctl.drive(3.0, 0.0, 0.8)

@@ -69,7 +69,8 @@ def test_sim_lab_tracks_rejects_garbage_and_records(lab_dir):
     s = lab.summary()
     out = lab.output()
     assert "run summary" in out and "pose-to-command latency" in out
-    # Tracks and settles (the saturated faithful law on the experiment circle settles in about 5-8 s).
+    # Tracks and settles (the saturated faithful law on the experiment circle settles in
+    # about 5-8 s).
     assert s["settle_s"] is not None and s["settle_s"] < 12, s
     assert s["robots"]["qbot1"]["final_err"] < 0.05
     # Every bad payload was rejected by the controller, and nothing else was.

@@ -107,7 +107,8 @@ def spawn(nodes):
 
 
 def wait_mirror_alive(session, keys: Keys, timeout: float = START_TIMEOUT) -> None:
-    """Block until the mirror's liveliness token is visible (its subscribers are declared before it)."""
+    """Block until the mirror's liveliness token is visible (its subscribers are declared before
+    it)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if any(r.ok for r in session.liveliness().get(keys.alive("mirror"), timeout=1.0)):
@@ -324,7 +325,7 @@ def test_record_mode_logs_every_message_on_its_own_clock(tmp_path, spawn):
         watch = RejectWatch(session, keys)
         token = session.liveliness().declare_token(keys.alive("controller"))
         time.sleep(0.3)
-        t0 = time.time() - 0.3  # within the time window the mirror applies (max_pose_age, 1 s)
+        t0 = time.time() - 0.3  # within the time window the mirror applies (5 s back)
         publish_known(session, keys, t0, COUNTS)
         watch.wait(N_REJECTS)
         token.undeclare()
@@ -535,8 +536,9 @@ def test_unwritable_recording_path_is_a_clear_error(tmp_path, spawn):
 
 
 def test_messages_wrong_only_in_time_are_refused_counted_and_never_recorded(tmp_path, spawn):
-    """The controller's window (max_pose_age 1 s back, 0.5 s ahead) on every message's stamp and a
-    pose's capture time: far-past and future ones are counted as stale/future, and the recording's
+    """The recorder's window (5 s back, at least max_pose_age; 0.5 s ahead) on every message's
+    stamp and a pose's capture time: far-past and future ones are counted as stale/future, one the
+    mirror gets 2 s late (past the controller's 1 s) is still recorded, and the recording's
     timelines hold only times within the window of when they were sent."""
     config = write_config(tmp_path)
     run_dir = tmp_path / "runs" / "run-time"
@@ -560,6 +562,8 @@ def test_messages_wrong_only_in_time_are_refused_counted_and_never_recorded(tmp_
         for i in range(10):
             now = time.time()
             put("pose", pose(i, now - 0.01 * i))  # fine: stamped now
+            # late, as a busy host's callback queue delivers it: recorded, not refused
+            put("pose", m.Pose(**{**msgspec_fields(pose(i, now)), "stamp": now - 2.0}))
             put(
                 "pose",
                 m.Pose(**{**msgspec_fields(pose(i, now)), "stamp": now - 3600.0 * (i + 1)}),
@@ -602,7 +606,7 @@ def test_messages_wrong_only_in_time_are_refused_counted_and_never_recorded(tmp_
         assert stats[key]["logged"] == sent[(kind, None)], (key, stats[key])
     rrd = run_dir / "recording.rrd"
     verify(rrd)
-    lo, hi = (t_first - 1.0) * 1e9, (t_last + 0.5) * 1e9
+    lo, hi = (t_first - 5.0) * 1e9, (t_last + 0.5) * 1e9  # 5 s back: docs/protocol.md
     n_rows = 0
     for ch in rerun_chunk.RrdReader(rrd).stream():
         if ch.is_static:
@@ -613,7 +617,7 @@ def test_messages_wrong_only_in_time_are_refused_counted_and_never_recorded(tmp_
                 ts = [v for v in rb.column(tl).cast("int64").to_pylist() if v is not None]
                 assert all(lo <= v <= hi for v in ts), (ch.entity_path, tl, min(ts), max(ts))
                 n_rows += len(ts)
-    assert read_rows(rrd)[f"/world/{ROBOT}/robot"] == 10
+    assert read_rows(rrd)[f"/world/{ROBOT}/robot"] == 20
     assert n_rows > 0
 
 

@@ -63,7 +63,8 @@ def write_configs(tmp: Path, mocap: str, nodes=NODES) -> tuple[Path, Path, list[
 
 
 def run_loop(tmp: Path, kind: str, emulator: str, inject) -> tuple[dict, dict]:
-    """Start the plant, the emulator, the mocap node, the bridge and the controller; inject; return stats."""
+    """Start the plant, the emulator, the mocap node, the bridge and the controller; inject; return
+    stats."""
     if kind == "natnet":
         cmd, data = free_ports(1, socket.SOCK_DGRAM)[0], free_ports(1, socket.SOCK_DGRAM)[0]
         mocap = (

@@ -1,4 +1,5 @@
-"""The emulator against an independent NatNet client (the ``natnet`` package, if installed), on loopback.
+"""The emulator against an independent NatNet client (the ``natnet`` package, if installed), on
+loopback.
 
 Our parser and our emulator's encoder come from the same reading of the
 SDK; a client written by someone else that reads the emulator's server info

@@ -25,7 +25,8 @@ from .labkit import NODES, Watcher, free_ports, record, run_module, wait_for, wr
 
 
 def config(tmp: Path, mocap: str, robots: str = '[[robots]]\nid = "qbot1"\n') -> tuple[Path, str]:
-    """A config whose mocap node listens on its own endpoint (returned), so the test's peer can reach it."""
+    """A config whose mocap node listens on its own endpoint (returned), so the test's peer can
+    reach it."""
     names = NODES + ("mocap",)
     eps = {n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, free_ports(5, socket.SOCK_STREAM))}
     path = write_config(
@@ -54,7 +55,10 @@ def test_unicast_node_publishes_skips_and_refuses(tmp_path, nodes):
             tmp_path,
             f'[mocap]\nkind = "natnet"\nserver = "127.0.0.1"\nlocal = "127.0.0.1"\n'
             f'multicast = ""\ncommand_port = {cmd}\n',
-            '[[robots]]\nid = "qbot1"\n[[robots]]\nid = "qbot2"\nmocap_body = "9"\nlink = { port = 9101 }\n',
+            (
+                '[[robots]]\nid = "qbot1"\n[[robots]]\nid = "qbot2"\nmocap_body = "9"\n'
+                "link = { port = 9101 }\n"
+            ),
         )
         run = nodes.run_dir
         nodes.start("mocap", path)
@@ -150,7 +154,10 @@ def run_node(*args, timeout=60):
         ),
         (
             '[mocap]\nkind = "natnet"\n',
-            '[[robots]]\nid = "a"\nmocap_body = "x"\n[[robots]]\nid = "b"\nmocap_body = "x"\nlink = { port = 9101 }\n',
+            (
+                '[[robots]]\nid = "a"\nmocap_body = "x"\n[[robots]]\nid = "b"\nmocap_body = "x"\n'
+                "link = { port = 9101 }\n"
+            ),
             "both track mocap body 'x'",
         ),
         (

@@ -1,6 +1,7 @@
-"""The bridge's ros2 link as real processes: a ROS-2-like peer (sim_robot.ros2_peer) subscribes to the
-robot's Twist key, moves a simulated base, publishes Odometry in CDR and the true pose; this test plays the
-controller and then the real controller closes the loop.  Both key forms: zenoh-bridge-ros2dds and rmw_zenoh.
+"""The bridge's ros2 link as real processes: a ROS-2-like peer (sim_robot.ros2_peer) subscribes to
+the robot's Twist key, moves a simulated base, publishes Odometry in CDR and the true pose; this
+test plays the controller and then the real controller closes the loop.  Both key forms:
+zenoh-bridge-ros2dds and rmw_zenoh.
 """
 
 from __future__ import annotations
@@ -71,7 +72,8 @@ def test_bridge_drives_the_ros2_peer_and_reads_its_odometry(ros2_lab, tmp_path):
         assert rate(mid, lambda p: p.theta) == pytest.approx(-0.5, rel=0.03)
         # the bridge's stop comes first (0.5 s); the peer's own cmd_vel timeout is the same 0.5 s
         assert ctl.stop_time(t1) - t1 <= 0.5 + 0.15
-        # truncated and garbled Odometry samples on the odom key are refused and counted by the bridge
+        # truncated and garbled Odometry samples on the odom key are refused and counted by the
+        # bridge
         good = ros2.encode_odometry(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         for bad in (good[:40], good[:3], b"\x07\x07" + good[2:]):
             session.put(odom_key, bad)

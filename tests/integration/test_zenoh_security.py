@@ -110,7 +110,8 @@ def edited(text: str, old: str, new: str) -> str:
 
 @pytest.fixture(scope="module")
 def secrets(tmp_path_factory) -> Path:
-    """A secrets folder as deploy/zenoh/mksecrets.sh makes it, with the certificates from certs.py."""
+    """A secrets folder as deploy/zenoh/mksecrets.sh makes it, with the certificates from
+    certs.py."""
     d = tmp_path_factory.mktemp("secrets")
     make_server_certs(d)
     r = subprocess.run(
@@ -126,7 +127,8 @@ def passwords(secrets: Path) -> dict[str, str]:
 
 
 def shipped_router(secrets: Path, port: int, out: Path, edits=()) -> Path:
-    """deploy/zenoh/router.json5, after ``edits`` (old, new), with its files in ``secrets``, on loopback ``port``."""
+    """deploy/zenoh/router.json5, after ``edits`` (old, new), with its files in ``secrets``, on
+    loopback ``port``."""
     text = ROUTER_JSON5.read_text()
     for old, new in edits:
         text = edited(text, old, new)
@@ -277,8 +279,9 @@ def test_only_the_controllers_session_gets_a_command_to_the_bridge(
         # published after its subscribers are declared
         wait_for(started, 15.0, "the bridge's start event", step=0.02)
 
-        # Intruders. Clients without a valid user and password cannot open (test_router_refuses_the_session);
-        # peers can (they retry), with no link at all: one with no user, one with the controller's name.
+        # Intruders. Clients without a valid user and password cannot open
+        # (test_router_refuses_the_session); peers can (they retry), with no link at all: one with
+        # no user, one with the controller's name.
         ca = {"root_ca_certificate": str(secrets / "ca.pem")}
         anon = stack.enter_context(zenoh.open(zconf("peer", connect=[router], tls=ca)))
         lost = stack.enter_context(
@@ -293,7 +296,8 @@ def test_only_the_controllers_session_gets_a_command_to_the_bridge(
         )
         for s in (anon, lost):
             assert list(s.info.routers_zid()) == [] and list(s.info.peers_zid()) == []
-        # A valid user that is not the controller: as a client (through transport.py, mocap.json5) and as a peer.
+        # A valid user that is not the controller: as a client (through transport.py, mocap.json5)
+        # and as a peer.
         mocap = stack.enter_context(open_session(cfg, "mocap"))
         mocap_peer = stack.enter_context(
             zenoh.open(
@@ -362,7 +366,8 @@ def test_only_the_controllers_session_gets_a_command_to_the_bridge(
         bridge.send_signal(signal.SIGTERM)
         assert bridge.wait(10) == 0
 
-    # the robot's link carried the controller's commands and stop/keepalive frames, never an intruder's
+    # the robot's link carried the controller's commands and stop/keepalive frames, never an
+    # intruder's
     assert {f.pose_time for f in frames} <= {0.0, CTL_TAG}
     assert any(f.pose_time == CTL_TAG and f.w_left > 0 for f in frames)
     stats = json.loads((tmp_path / "run" / "bridge-stats.json").read_text())
@@ -572,7 +577,8 @@ def peer_auth(secrets: Path, user: str | None, password: str | None = None) -> d
 
 
 def allow_list(subject: dict) -> dict:
-    """The shipped list's shape, for a peer: observe and poses for everyone, commands for ``subject`` only."""
+    """The shipped list's shape, for a peer: observe and poses for everyone, commands for
+    ``subject`` only."""
     return {
         "enabled": True,
         "default_permission": "deny",
@@ -644,7 +650,8 @@ def test_peer_mode_enforces_tls_and_password_but_a_refused_peer_still_opens(secr
                 )
             )
         )
-        # zenoh.open succeeds for all of these (a peer keeps retrying; a client would raise): they just have no link
+        # zenoh.open succeeds for all of these (a peer keeps retrying; a client would raise): they
+        # just have no link
         wrong = st.enter_context(
             zenoh.open(
                 zconf(
@@ -673,10 +680,11 @@ def test_peer_mode_enforces_tls_and_password_but_a_refused_peer_still_opens(secr
 
 def test_peer_mode_acl_by_user_name_only_knows_peers_that_opened_the_link(secrets):
     # usrpwd authenticates the side that opens a link to the side that listens, never the reverse
-    # (measured: a listener with a user and password but no dictionary refuses everyone). So a peer's
-    # access-control list sees the user name of a peer that connected to it, and no user name for a
-    # peer it connected to: the bridge then drops the real controller's commands. In the lab's full
-    # mesh both sides connect and either link may win, so a user-name list in peers is unreliable.
+    # (measured: a listener with a user and password but no dictionary refuses everyone). So a
+    # peer's access-control list sees the user name of a peer that connected to it, and no user name
+    # for a peer it connected to: the bridge then drops the real controller's commands. In the lab's
+    # full mesh both sides connect and either link may win, so a user-name list in peers is
+    # unreliable.
     acl = allow_list({"usernames": ["controller"]})
     p1, p2, p3 = free_ports(3, socket.SOCK_STREAM)
     tls = peer_tls(secrets)

@@ -1,6 +1,7 @@
 """Bad configs through the real ``adp-service`` command: one line, exit 2, the field named,
 nothing made."""
 
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -8,9 +9,30 @@ from pathlib import Path
 import pytest
 
 
+def _free_ports(n: int) -> list[int]:
+    socks = [socket.socket() for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
 def run_lab(tmp_path: Path, toml: str) -> subprocess.CompletedProcess:
-    """Run ``adp-service --config`` on ``toml`` (with run_dir under tmp_path) in a subprocess."""
+    """Run ``adp-service --config`` on ``toml`` (with run_dir under tmp_path) in a subprocess.
+
+    Unless ``toml`` sets ``[zenoh]``, the nodes get free loopback ports: a config that gets past
+    its own check must not meet the embedded default's fixed ports taken by another run."""
     cfg = tmp_path / "lab.toml"
+    if "[zenoh]" not in toml:
+        ports = _free_ports(4)
+        eps = ", ".join(
+            f'{n} = "tcp/127.0.0.1:{p}"'
+            for n, p in zip(("controller", "bridge", "sim", "mirror"), ports)
+        )
+        toml += f"[zenoh]\nendpoints = {{ {eps} }}\n"
     cfg.write_text(f'run_dir = "{tmp_path / "runs"}"\n' + toml)
     argv = [sys.executable, "-m", "adp_service.cli", "--config", str(cfg), "--duration", "1"]
     return subprocess.run(argv, capture_output=True, text=True, timeout=60, cwd=tmp_path)

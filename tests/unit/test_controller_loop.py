@@ -258,7 +258,7 @@ def test_two_streams_claiming_the_robot_stop_it_until_one_is_left():
     clocks = Clocks()
     feed(loop, clocks, 1.0, lambda: clocks.wall)
     stops = []
-    for k in range(240):  # a second source 0.3 s ahead at the same rate, for 2 s
+    for _ in range(240):  # a second source 0.3 s ahead at the same rate, for 2 s
         clocks.tick(1 / 120)
         for c in (clocks.wall, clocks.wall + 0.3):
             data = encode(pose(0.5, 0.0, 1.5, c, stamp=clocks.wall))

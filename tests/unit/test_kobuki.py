@@ -1,4 +1,5 @@
-"""The Kobuki serial protocol codec, byte by byte against frames built by hand from the specification.
+"""The Kobuki serial protocol codec, byte by byte against frames built by hand from the
+specification.
 
 The specification (kobuki_documentation ``doc/protocol.rst``) gives the
 field tables but no example frames, so the frames below were assembled by
@@ -28,9 +29,11 @@ from robot_bridge.links.kobuki.codec import (
 
 # Base Control, speed 100 mm/s, radius 0: AA 55 | 06 | 01 04 64 00 00 00 | 06^01^04^64 = 67
 STRAIGHT_100 = bytes.fromhex("AA55 06 0104 6400 0000 67")
-# A turn on the spot at 1 rad/s: speed 1000*0.23*1/2 = 115 (0x73), radius 1: checksum 06^01^04^73^01 = 71
+# A turn on the spot at 1 rad/s: speed 1000*0.23*1/2 = 115 (0x73), radius 1:
+# checksum 06^01^04^73^01 = 71
 SPIN_1 = bytes.fromhex("AA55 06 0104 7300 0100 71")
-# v = 0.2 m/s, w = 0.5 rad/s: radius 400 mm (0x0190), speed (400 + 115) * 0.5 = 257.5 -> 257 (0x0101)
+# v = 0.2 m/s, w = 0.5 rad/s: radius 400 mm (0x0190),
+# speed (400 + 115) * 0.5 = 257.5 -> 257 (0x0101)
 ARC_LEFT = bytes.fromhex("AA55 06 0104 0101 9001 92")
 # v = -0.2, w = 0.5: radius -400 (0xFE70), speed (-400 - 115) * 0.5 = -257.5 -> -257 (0xFEFF), cs 8C
 ARC_BACK = bytes.fromhex("AA55 06 0104 FFFE 70FE 8C")
@@ -38,8 +41,9 @@ ARC_BACK = bytes.fromhex("AA55 06 0104 FFFE 70FE 8C")
 # truncates to the undefined radius -1; sent as pure rotation instead: speed 1000*0.23*(-1)/2 = -115
 # (0xFF8D), radius 1, checksum 06^01^04^8D^FF^01^00 = 70
 SPIN_BACK_1 = bytes.fromhex("AA55 06 0104 8DFF 0100 70")
-# Basic Sensor Data: timestamp 0x1234, no bumper/drop/cliff, encoders 0x0102 and 0xFFFE, PWM +5 and -5,
-# buttons 0, charger 0 (discharging), battery 167 (16.7 V), no overcurrent; length 17; checksum 62.
+# Basic Sensor Data: timestamp 0x1234, no bumper/drop/cliff, encoders 0x0102 and 0xFFFE,
+# PWM +5 and -5, buttons 0, charger 0 (discharging), battery 167 (16.7 V), no overcurrent;
+# length 17; checksum 62.
 SENSORS = bytes.fromhex("AA55 11 010F 3412 00 00 00 0201 FEFF 05 FB 00 00 A7 00 62")
 
 

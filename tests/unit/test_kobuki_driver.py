@@ -1,5 +1,5 @@
-"""The Kobuki driver against the emulator over a pseudo-terminal (pyserial on the slave, as on /dev/ttyUSB0),
-and the feedback meter's bookkeeping."""
+"""The Kobuki driver against the emulator over a pseudo-terminal (pyserial on the slave, as on
+/dev/ttyUSB0), and the feedback meter's bookkeeping."""
 
 from __future__ import annotations
 

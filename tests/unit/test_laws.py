@@ -217,7 +217,7 @@ def test_control_step_integrates_weights_by_forward_euler_and_learn_flag():
     assert frozen.W == W and (frozen.v, frozen.w) == (s.v, s.w)
 
 
-# --------------------------------------------------------------------------- the lateral-offset stall
+# ------------------------------------------------------------------------- the lateral-offset stall
 
 
 @pytest.mark.parametrize("gname", list(GAIN_SETS))
@@ -231,7 +231,8 @@ def test_pure_lateral_offset_gives_no_adp_feedback(cls, gname, d, v_r):
     -B^+ h = (z_x z_y h_y, z_x h_y)/(1 + z_x^2) = 0 because z_x = 0 (e_y is the
     null direction of B^T, see test_geometry); and the learning signal
     B R^-1 B^T z = (z_x/r1 - z_y z_t/r2, z_x z_t/r2, z_t/r2) vanishes with
-    z_x = z_t = 0, so with W = 0 also dW = 0.  The error dynamics (4) then give z' = 0: the law stalls.
+    z_x = z_t = 0, so with W = 0 also dW = 0.  The error dynamics (4) then give z' = 0:
+    the law stalls.
     """
     law = cls(GAIN_SETS[gname])
     out = law(0.0, d, 0.0, v_r, 0.0, (0.0,) * 6)

@@ -1,4 +1,5 @@
-"""The minimum-reach-time yardstick finds the analytic optimum where there is one, and no law beats it."""
+"""The minimum-reach-time yardstick finds the analytic optimum where there is one, and no law beats
+it."""
 
 import math
 
@@ -18,7 +19,8 @@ def _const(T, v, w):
 
 
 def test_straight_ahead_at_full_speed():
-    # 1 m behind a still target, facing it: drive at v_max until 0.05 m (less a 2 % margin on |z|^2) is left.
+    # 1 m behind a still target, facing it: drive at v_max until 0.05 m (less a 2 % margin on |z|^2)
+    # is left.
     T = min_reach_time(STILL, (-1.0, 0.0, 0.0), [_const(3.0, 0.3, 0.0)])
     assert T == pytest.approx((1.0 - 0.05 * math.sqrt(0.98)) / 0.7, rel=2e-3)
 
@@ -34,7 +36,8 @@ def test_catching_a_moving_reference_closes_at_the_speed_difference():
 
 
 def test_wheel_limit_binds_when_turning_and_driving():
-    """With no wheel limit the robot can turn at pi and drive at 0.7 together; with it, it cannot."""
+    """With no wheel limit the robot can turn at pi and drive at 0.7 together; with it, it
+    cannot."""
     x0 = (
         -0.6,
         -0.6,

@@ -80,7 +80,8 @@ def test_round_trip(x, y, theta, up):
     st.sampled_from(["y", "z"]),
 )
 def test_roll_and_pitch_below_60_degrees_keep_the_heading_sign_and_quadrant(theta, roll, pitch, up):
-    # heading about the up axis, then a small pitch about the body's lateral axis: the heading is unchanged
+    # heading about the up axis, then a small pitch about the body's lateral axis: the heading is
+    # unchanged
     lateral = (0, 0, 1) if up == "y" else (0, 1, 0)
     q = qmul(body_quaternion(theta, up), axis_angle(lateral, pitch))
     assert math.remainder(floor_pose((0, 0, 0), q, up).theta - theta, math.tau) == pytest.approx(

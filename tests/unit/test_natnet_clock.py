@@ -1,4 +1,5 @@
-"""Server clock to Unix time from frame arrivals: the sliding-window minimum of arrival minus transmit."""
+"""Server clock to Unix time from frame arrivals: the sliding-window minimum of arrival minus
+transmit."""
 
 from __future__ import annotations
 
@@ -49,6 +50,6 @@ def test_needs_an_arrival_and_valid_parameters():
     c = ServerClock()
     assert not c.ready
     with pytest.raises(RuntimeError):
-        c.offset
+        _ = c.offset
     with pytest.raises(ValueError):
         ServerClock(window=0)

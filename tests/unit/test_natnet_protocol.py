@@ -121,7 +121,8 @@ def test_frame_by_hand(v):
 
 
 def test_natnet_4_0_suffix_with_or_without_precision_timestamp():
-    # The 4.0-era Python sample reads the precision timestamp from 4.0, PacketClient.cpp from 4.1: both parse.
+    # The 4.0-era Python sample reads the precision timestamp from 4.0, PacketClient.cpp from 4.1:
+    # both parse.
     with_prec = nn.parse_frame(frame_payload((4, 0), precision=True), (4, 0))
     without = nn.parse_frame(frame_payload((4, 0), precision=False), (4, 0))
     assert with_prec.precision_s == 1_700_000_000 and without.precision_s == 0
@@ -284,7 +285,8 @@ def test_every_truncation_is_refused(v):
 
 def test_size_field_that_disagrees_is_refused():
     body = bytearray(frame_payload((4, 1)))
-    # the rigid bodies' size field: after frame, marker sets (count, size, data), others (count, size, data), count
+    # the rigid bodies' size field: after frame, marker sets (count, size, data), others (count,
+    # size, data), count
     off = 4 + 8 + len(sections((4, 1))[0][1]) + 8 + len(sections((4, 1))[1][1]) + 4
     (size,) = struct.unpack_from("<i", body, off)
     struct.pack_into("<i", body, off, size - 2)

@@ -1,4 +1,5 @@
-"""NatNet frames to poses without sockets: body matching, tracking, capture times; and the pose sink."""
+"""NatNet frames to poses without sockets: body matching, tracking, capture times; and the pose
+sink."""
 
 from __future__ import annotations
 
@@ -49,7 +50,8 @@ class Rig:
         )
 
     def frame(self, *bodies, latency=0.004, delay=0.0002, params=0, hires=True):
-        """A frame captured at server time self.t, sent ``latency`` later, arriving ``delay`` after that."""
+        """A frame captured at server time self.t, sent ``latency`` later, arriving ``delay`` after
+        that."""
         tx = self.t + latency
         f = nn.Frame(
             frame=1,
@@ -91,7 +93,8 @@ def test_pose_values_seq_and_capture_time():
     (p,) = rig.sent
     assert (p.x, p.y, p.theta) == pytest.approx((1.25, -0.5, 2.0), abs=1e-6)
     assert p.seq == 1 and p.schema == 1
-    # mid-exposure on the server clock, mapped with the offset seen on arrival (which includes the 0.2 ms delay)
+    # mid-exposure on the server clock, mapped with the offset seen on arrival (which includes the
+    # 0.2 ms delay)
     assert p.capture_time == pytest.approx(OFFSET + 1000.0 + 0.0002, abs=1e-6)
     rig.frame(rig.body(3, 1.25, -0.5, 2.0), delay=0.00005)  # a faster arrival tightens the offset
     assert rig.sent[1].seq == 2 and rig.sent[1].capture_time == pytest.approx(

@@ -72,7 +72,8 @@ def test_matches_solve_ivp_with_constant_inputs(v, w, dt):
 
 
 def _arc_series(x, y, th, v, w, dt, terms=12):
-    """x(t) = x0 + v sum_n w^n t^(n+1)/(n+1)! cos(th + n pi/2) (and sin): no cancellation for small w."""
+    """x(t) = x0 + v sum_n w^n t^(n+1)/(n+1)! cos(th + n pi/2) (and sin): no cancellation for small
+    w."""
     cx = [
         w**n * dt ** (n + 1) / math.factorial(n + 1) * math.cos(th + n * PI / 2)
         for n in range(terms)

@@ -153,7 +153,8 @@ def test_bad_input_is_refused(tmp_path, runs, bad, match):
 
 
 def _blueprint_strings(reader, suffix: str) -> set[str]:
-    """Every string in blueprint columns whose name ends with ``suffix`` (display names, timeline)."""
+    """Every string in blueprint columns whose name ends with ``suffix`` (display names,
+    timeline)."""
     out: set[str] = set()
     for ch in reader.stream(store=reader.blueprints()[0]):
         rb = ch.to_record_batch()

@@ -1,4 +1,5 @@
-"""References: the paper's schedule (34), the experiment's circle, the figure-eight, CSV profiles."""
+"""References: the paper's schedule (34), the experiment's circle, the figure-eight, CSV
+profiles."""
 
 import math
 
@@ -22,7 +23,8 @@ UP = math.inf
 
 
 def _paper_sim_by_hand(t):
-    """Section IV-A's reference integrated by hand: straight, half circle, straight, turn (R = 1.5 m)."""
+    """Section IV-A's reference integrated by hand: straight, half circle, straight, turn
+    (R = 1.5 m)."""
     if t <= 15:
         return -2.0 + 0.3 * t, -1.5, 0.0
     if t <= A:
@@ -66,7 +68,8 @@ def test_paper_sim_pose_matches_hand_integration():
         np.testing.assert_allclose(
             r[:3], _paper_sim_by_hand(float(t)), atol=1e-12, err_msg=f"t={t}"
         )
-    # Landmarks by hand: end of the first straight, top of the half circle, end of the second straight.
+    # Landmarks by hand: end of the first straight, top of the half circle, end of the second
+    # straight.
     assert ref.sample(15.0)[:3] == pytest.approx((2.5, -1.5, 0.0), abs=1e-12)
     assert ref.sample(A)[:3] == pytest.approx((2.5, 1.5, PI), abs=1e-12)
     assert ref.sample(B)[:3] == pytest.approx((-2.0, 1.5, PI), abs=1e-12)

@@ -1,4 +1,5 @@
-"""ROS 2 messages and keys of the ros2 link: CDR bytes against a hand-computed Twist, rejects, key forms."""
+"""ROS 2 messages and keys of the ros2 link: CDR bytes against a hand-computed Twist, rejects, key
+forms."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""geometry_msgs/msg/PoseStamped in CDR, checked against bytes computed by hand; and the topic keys."""
+"""geometry_msgs/msg/PoseStamped in CDR, checked against bytes computed by hand; and the topic
+keys."""
 
 from __future__ import annotations
 
@@ -33,7 +34,8 @@ def by_hand(sec=1_700_000_000, nanosec=250_000_000, frame_id=b"world", le=True) 
 def test_hand_computed_bytes():
     b = by_hand()
     assert len(b) == 84 and b[:4] == b"\x00\x01\x00\x00"
-    # sec 1700000000, nanosec 250000000, length 6, "world\0", 6 bytes of padding to offset 24 of the body
+    # sec 1700000000, nanosec 250000000, length 6, "world\0", 6 bytes of padding to offset 24 of the
+    # body
     assert b[4:28].hex() == "00f1536580b2e60e06000000776f726c6400000000000000"
     assert struct.unpack_from("<7d", b, 28) == (1.0, 2.0, 0.1, *Q)
     assert cdr_length(b) == 84

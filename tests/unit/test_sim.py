@@ -50,7 +50,7 @@ def bc_continuous():
     return {scn: _run(scn, "bc", "continuous") for scn in ("paper-sim", "paper-exp")}
 
 
-# --------------------------------------------------------------------------- feed-forward on the reference
+# -------------------------------------------------------------------- feed-forward on the reference
 
 REFS = {
     "paper-sim": paper_sim_reference,
@@ -182,7 +182,7 @@ def test_continuous_indexes_stable_to_3_figures_paper_exp(name):
     _indexes_agree_to_3_figures(default, tight, f"paper-exp {name}")
 
 
-# --------------------------------------------------------------------------- the ADP stall in closed loop
+# --------------------------------------------------------------------- the ADP stall in closed loop
 
 
 @pytest.mark.parametrize("scn", ["paper-sim", "paper-exp"])

@@ -175,7 +175,8 @@ def test_worst_case_search_only_raises_bin_maxima_and_is_deterministic():
 
 @pytest.mark.parametrize("scn", ["paper-sim", "paper-exp"])
 def test_variant_worst_case_found_is_under_five_seconds(scn):
-    """The first design's worst cases were 8.7 s (sim) and 7.9 s (exp); searched, the variant's stay under 5 s."""
+    """The first design's worst cases were 8.7 s (sim) and 7.9 s (exp); searched, the variant's stay
+    under 5 s."""
     sc = get_scenario(scn)
     st = run_fixed_time(
         sc, 300, 1.0, math.pi / 2, "sampled", 100.0, True, 5, controllers=["adp_fxt_nh"], workers=2
@@ -286,7 +287,8 @@ def _interrupted_study(tmp_path, args, wait):
 
 
 def test_ctrl_c_leaves_partial_results_written(tmp_path):
-    """SIGINT to the whole process group mid-study: exit 130, partial JSON marked incomplete, no worker left."""
+    """SIGINT to the whole process group mid-study: exit 130, partial JSON marked incomplete, no
+    worker left."""
     import time
 
     # start-up and the first chunks; the whole study takes far longer
@@ -299,7 +301,8 @@ def test_ctrl_c_leaves_partial_results_written(tmp_path):
 
 
 def test_ctrl_c_in_the_worst_case_search_keeps_the_monte_carlo(tmp_path):
-    """Interrupted after the Monte Carlo, during the search: exit 130, every sample reported, no searched maxima."""
+    """Interrupted after the Monte Carlo, during the search: exit 130, every sample reported, no
+    searched maxima."""
 
     def in_search(p):
         for line in p.stderr:

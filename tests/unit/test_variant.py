@@ -1,4 +1,5 @@
-"""The faithful law stalls on a lateral offset; the named variant corrects it and keeps its promises."""
+"""The faithful law stalls on a lateral offset; the named variant corrects it and keeps its
+promises."""
 
 import math
 
@@ -56,7 +57,8 @@ def test_variant_is_the_faithful_law_bounded_in_w_plus_the_completion():
             assert b.w - w_r - bounded == pytest.approx(
                 v_r * (lateral + nh.ktheta * math.sin(z[2]))
             )
-    # Near the path both bounds are the identity to third order: variant = faithful + Kanayama's terms.
+    # Near the path both bounds are the identity to third order: variant = faithful + Kanayama's
+    # terms.
     a, b = faithful(0.001, 0.0002, 0.001, 0.3, 0.0, W), variant(0.001, 0.0002, 0.001, 0.3, 0.0, W)
     assert b.w - a.w == pytest.approx(
         0.3 * (nh.ky * 0.0002 + nh.ktheta * math.sin(0.001)), rel=1e-4
@@ -65,10 +67,11 @@ def test_variant_is_the_faithful_law_bounded_in_w_plus_the_completion():
 
 
 def test_bounding_the_faithful_turn_removes_the_backwards_run():
-    """The start that took the first design 8.7 s: the faithful w_o's sign (that of z_x = -0.05) turned
-    the robot away, to z_theta = pi, where it reversed for 5 s.  Bounded, it settles in under 5 s.
-    (The first design's lateral term was linear, 8 z_y; the 3 tanh(8 z_y / 3) here is smaller far from
-    the path, and the unbounded faithful turn still takes the robot round on its own.)"""
+    """The start that took the first design 8.7 s: the faithful w_o's sign (that of z_x = -0.05)
+    turned the robot away, to z_theta = pi, where it reversed for 5 s.  Bounded, it settles in
+    under 5 s. (The first design's lateral term was linear, 8 z_y; the 3 tanh(8 z_y / 3) here is
+    smaller far from the path, and the unbounded faithful turn still takes the robot round on its
+    own.)"""
     sc = get_scenario("paper-sim")
     r0 = sc.make_reference().sample(0.0)
     zx, zy, zt = -0.05, 0.99, 1.40
@@ -133,9 +136,9 @@ def test_variant_is_not_one_of_the_paper_laws():
 
 
 def test_bounded_lateral_term_keeps_the_robot_from_turning_around():
-    """paper-exp start found by the worst-case search: with a lateral term linear in z_y (ky = 100) no
-    heading balances it beyond |z_y| = ktheta/ky = 0.2 m, and that design turned to z_theta = pi and
-    reversed (6.8 s).  Bounded by ktheta tanh, the heading error stays well short of pi."""
+    """paper-exp start found by the worst-case search: with a lateral term linear in z_y (ky = 100)
+    no heading balances it beyond |z_y| = ktheta/ky = 0.2 m, and that design turned to z_theta = pi
+    and reversed (6.8 s).  Bounded by ktheta tanh, the heading error stays well short of pi."""
     sc = get_scenario("paper-exp")
     r0 = sc.make_reference().sample(0.0)
     zx, zy, zt = -0.186, -0.914, 0.814

@@ -207,7 +207,8 @@ def speed_radius(v: float, w: float, bias: float = BIAS) -> tuple[int, int]:
 
 
 def velocity_of(speed: int, radius: int, bias: float = BIAS) -> tuple[float, float]:
-    """Body velocities (m/s, rad/s) a base executes for Base Control ``speed`` (mm/s), ``radius`` (mm).
+    """Body velocities (m/s, rad/s) a base executes for Base Control ``speed`` (mm/s),
+    ``radius`` (mm).
 
     The inverse of :func:`speed_radius`, as the protocol defines the fields
     [spec, "Base Control"]: radius 0 is a straight line at ``speed``; radius
@@ -245,7 +246,8 @@ class Packet(NamedTuple):
 
 
 class FrameReject(NamedTuple):
-    """A packet the parser refused: ``reason`` in :data:`REJECT_REASONS` and one line for a person."""
+    """A packet the parser refused: ``reason`` in :data:`REJECT_REASONS` and one line for a
+    person."""
 
     reason: str
     detail: str
@@ -326,7 +328,8 @@ def _split(payload: bytes) -> Packet | FrameReject:
 
 
 class BasicSensorData(NamedTuple):
-    """The Basic Sensor Data sub-payload (id 1, 15 bytes) [spec; field order: driver core_sensors.cpp].
+    """The Basic Sensor Data sub-payload (id 1, 15 bytes) [spec; field order: driver
+    core_sensors.cpp].
 
     Attributes
     ----------
@@ -345,7 +348,8 @@ class BasicSensorData(NamedTuple):
     buttons : int
         Flags: 0x01 B0, 0x02 B1, 0x04 B2.
     charger : int
-        0 discharging, 2 docking charged, 6 docking charging, 18 adapter charged, 22 adapter charging.
+        0 discharging, 2 docking charged, 6 docking charging, 18 adapter charged,
+        22 adapter charging.
     battery : int
         Battery voltage, 0.1 V units (about 167 when full).
     overcurrent : int
@@ -376,7 +380,8 @@ class BasicSensorData(NamedTuple):
 
 
 def decode_basic_sensor_data(sub: SubPayload) -> BasicSensorData | FrameReject:
-    """Read a Basic Sensor Data sub-payload; a wrong length is ``malformed`` (the driver refuses it too)."""
+    """Read a Basic Sensor Data sub-payload; a wrong length is ``malformed`` (the driver refuses it
+    too)."""
     if sub.ident != BASIC_SENSOR_DATA:
         return FrameReject("malformed", f"sub-payload {sub.ident} is not Basic Sensor Data")
     if len(sub.data) != BASIC_SENSOR_DATA_LEN:
@@ -393,7 +398,8 @@ def encoder_ticks(angle: float) -> int:
 
 
 def _tick_diff(cur: int, last: int) -> int:
-    """``(short)((cur - last) & 0xffff)`` [driver diff_drive.cpp]: the wrapped difference, signed."""
+    """``(short)((cur - last) & 0xffff)`` [driver diff_drive.cpp]: the wrapped difference,
+    signed."""
     d = (cur - last) & 0xFFFF
     return d - 0x10000 if d >= 0x8000 else d
 
@@ -434,7 +440,8 @@ class EncoderOdometry:
         return self._last is not None
 
     def update(self, left: int, right: int) -> tuple[float, float]:
-        """Take one encoder reading (uint16 ticks each); returns the wheel turns since the last one (rad)."""
+        """Take one encoder reading (uint16 ticks each); returns the wheel turns since the last one
+        (rad)."""
         if self._last is None:
             self._last = (left, right)
             return 0.0, 0.0

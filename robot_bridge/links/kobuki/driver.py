@@ -54,7 +54,8 @@ __all__ = ["KobukiDriver", "KobukiOdometry", "kobuki_driver_for"]
 
 _RECONNECT_PERIOD = 1.0  # s between reconnection attempts
 ALIVE_TIMEOUT = 0.1
-"""No byte from the base for this long (s) and it counts as not alive (the official driver's 0.1 s)."""
+"""No byte from the base for this long (s) and it counts as not alive (the official driver's
+0.1 s)."""
 
 
 class KobukiOdometry(NamedTuple):

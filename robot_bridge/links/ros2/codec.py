@@ -134,7 +134,8 @@ def _check_header(data: bytes, what: str) -> None:
 
 
 def encode_twist(v: float, w: float) -> bytes:
-    """A ``geometry_msgs/msg/Twist`` with ``linear.x = v`` (m/s), ``angular.z = w`` (rad/s), in CDR."""
+    """A ``geometry_msgs/msg/Twist`` with ``linear.x = v`` (m/s), ``angular.z = w`` (rad/s), in
+    CDR."""
     ts = _store()
     vec = ts.types["geometry_msgs/msg/Vector3"]
     msg = ts.types[TWIST.name](
@@ -183,7 +184,8 @@ def encode_odometry(
     frame_id: str = "odom",
     child_frame_id: str = "base_footprint",
 ) -> bytes:
-    """A ``nav_msgs/msg/Odometry`` (pose from x m, y m, yaw theta rad; twist v m/s, w rad/s) in CDR."""
+    """A ``nav_msgs/msg/Odometry`` (pose from x m, y m, yaw theta rad; twist v m/s, w rad/s) in
+    CDR."""
     ts = _store()
     T = ts.types
     import numpy as np
@@ -214,7 +216,8 @@ def encode_odometry(
 
 
 def decode_odometry(data: bytes) -> Odometry:
-    """The pose and velocity of an Odometry sample; raises :class:`CdrError` (``truncated`` when cut short)."""
+    """The pose and velocity of an Odometry sample; raises :class:`CdrError` (``truncated`` when cut
+    short)."""
     _check_header(data, "Odometry")
     try:
         msg = _store().deserialize_cdr(bytes(data), ODOMETRY.name)
@@ -235,7 +238,8 @@ def decode_odometry(data: bytes) -> Odometry:
 
 
 def ros_name(namespace: str, topic: str) -> str:
-    """The fully qualified topic name without its leading ``/``: ``("/bot1", "cmd_vel")`` -> ``bot1/cmd_vel``."""
+    """The fully qualified topic name without its leading ``/``: ``("/bot1", "cmd_vel")`` ->
+    ``bot1/cmd_vel``."""
     parts = [p for p in (namespace.strip("/"), topic.strip("/")) if p]
     return "/".join(parts)
 
@@ -320,7 +324,8 @@ def link_keys(link) -> LinkKeys:
 
 
 def rmw_attachment(seq: int, stamp_ns: int, gid: bytes) -> bytes:
-    """The attachment rmw_zenoh expects on every sample (33 bytes) [rmw_zenoh ``docs/design.md``, "Publishers"].
+    """The attachment rmw_zenoh expects on every sample (33 bytes) [rmw_zenoh ``docs/design.md``,
+    "Publishers"].
 
     8 bytes sequence number (int64 LE), 8 bytes source timestamp (ns since
     the Unix epoch, int64 LE), 1 byte GID length (16), 16 bytes publisher GID.
@@ -331,7 +336,8 @@ def rmw_attachment(seq: int, stamp_ns: int, gid: bytes) -> bytes:
 
 
 def decode_rmw_attachment(data: bytes) -> tuple[int, int, bytes]:
-    """``(seq, stamp_ns, gid)`` of an rmw_zenoh attachment; raises :class:`CdrError` when malformed."""
+    """``(seq, stamp_ns, gid)`` of an rmw_zenoh attachment; raises :class:`CdrError` when
+    malformed."""
     if len(data) != _ATTACHMENT.size:
         raise CdrError(
             "bad_length", f"rmw attachment of {len(data)} bytes, expected {_ATTACHMENT.size}"

@@ -299,7 +299,8 @@ def decode_command(
 
 
 def encode_reply(reply: Reply, key: bytes) -> bytes:
-    """Encode and sign a reply frame (:data:`REPLY_SIZE` bytes); raises like :func:`encode_command`."""
+    """Encode and sign a reply frame (:data:`REPLY_SIZE` bytes); raises like
+    :func:`encode_command`."""
     _check_key(key)
     if not 0 <= reply.seq <= _U64_MAX:
         raise ValueError(f"sequence number {reply.seq} outside uint64")
@@ -353,7 +354,8 @@ class ReplayGuard:
         self._lock = threading.Lock()
 
     def check(self, seq: int, send_time: float, now: float) -> None:
-        """Accept ``seq`` sent at ``send_time`` (Unix s) seen at ``now`` (Unix s), or raise LinkError."""
+        """Accept ``seq`` sent at ``send_time`` (Unix s) seen at ``now`` (Unix s), or raise
+        LinkError."""
         with self._lock:
             if self.last_seq is not None and seq <= self.last_seq:
                 raise LinkError(

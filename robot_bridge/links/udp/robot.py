@@ -52,7 +52,8 @@ _WATCHDOG_PERIOD = 0.01  # s between watchdog checks
 
 
 class LatencyStats:
-    """Percentiles of a stream of values: exact count and max, a uniform reservoir sample for p50/p99.
+    """Percentiles of a stream of values: exact count and max, a uniform reservoir sample for
+    p50/p99.
 
     Exact while fewer than ``capacity`` values were added (16 minutes at
     100 Hz with the default), a uniform random sample of all of them after.
@@ -205,7 +206,8 @@ class CommandGate:
             return True
 
     def watchdog_since(self, mono: float, last_valid: float | None) -> bool:
-        """:meth:`watchdog` judged on ``last_valid`` (monotonic s), the last valid arrival as seen earlier.
+        """:meth:`watchdog` judged on ``last_valid`` (monotonic s), the last valid arrival as seen
+        earlier.
 
         For a process that was stalled: frames read after the stall must not
         make up for the time it could not read them.  Trips (once) when
@@ -289,7 +291,8 @@ class RobotEnd:
         serve(self.gate, sock, self.base.state, self._apply, halt, self._on_reject)
 
     def watchdog(self, mono: float) -> bool:
-        """Halt the base once when no valid frame came within the timeout at monotonic ``mono`` (s)."""
+        """Halt the base once when no valid frame came within the timeout at monotonic
+        ``mono`` (s)."""
         if not self.gate.watchdog(mono):
             return False
         self.base.halt()
