@@ -26,7 +26,11 @@ DURATION = 12.0  # s of trajectory per run
 
 def _run_lab(tmp, attack: bool) -> dict:
     """One launcher run; with ``attack``, the future-stamped burst from the test's peer."""
-    run, lab, w = launch_watched(tmp, DURATION, mirror="off")
+    # Off the knife-edge of paper-exp's start z = (0, -1, 0): there the faithful law's turn takes
+    # the sign of the first, tiny z_x, which a few ms of start-up timing decide, and the robot
+    # settles in 7.6 s or in 4.5 s (README). 10 cm along the path fixes z_x = +0.1 for both runs.
+    x0 = "x0 = [0.5, -0.1, 1.5707963267948966]"
+    run, lab, w = launch_watched(tmp, DURATION, mirror="off", x0=x0)
     sent = [0]
     stop = threading.Event()
     latest: list[Pose] = []
