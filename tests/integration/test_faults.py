@@ -590,7 +590,9 @@ def test_controller_sigkill_stops_the_robot_and_the_restart_resumes_from_the_che
         assert len(resumes) == 1 and resumes[0]["t"] > k["t_kill"], resumes
         assert resumes[0]["W"] == k["ckpt"][r]  # exactly the weights on disk when it was killed
         W_ck = np.array(k["ckpt"][r])
-        t_first, first = first_checkable_state(o, r, k["t_kill"])
+        # From the new controller's resume on: a state and command of the killed one still in
+        # flight just after t_kill (seen once: seq 1179 at t = 9.98 s) are not the new one's.
+        t_first, first = first_checkable_state(o, r, resumes[0]["t"])
         assert first.mode == "tracking"
         W_first = np.array(first.W)
         # The first state this test received from the new controller is after `seq` control steps;
