@@ -662,7 +662,8 @@ class Controller:
             self._next_ckpt = self.mono() + cfg.controller.checkpoint_interval
             why = "stop signal"
             try:
-                if node.wait(0.01, until=self.done.is_set, every=self.tick) == "until":
+                why = node.wait(0.01, until=self.done.is_set, every=self.tick)
+                if why == "until":
                     why = "trajectory finished"
             except BaseException as e:  # stop the robots whatever happened
                 why = f"error: {e!r}"
@@ -678,7 +679,7 @@ class Controller:
                 )
                 for s in subs:
                     s.undeclare()
-                node.write_stats(**self.summary())
+                node.write_stats(stopped_by=why, **self.summary())
         return node.exit_code
 
     def _on_alive(self, sample) -> None:

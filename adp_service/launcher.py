@@ -21,6 +21,7 @@ message on, with exit code 2.
 
 from __future__ import annotations
 
+import json
 import os
 import secrets
 import signal
@@ -173,6 +174,16 @@ def _last_line(path: Path) -> str:
     return lines[-1] if lines else ""
 
 
+def _stopped_by(stats: Path) -> str:
+    """Why a controller that exited 0 stopped, from its stats file (``"trajectory finished"``,
+    ``"SIGINT"``, ...); a file that cannot be read counts as the former."""
+    try:
+        why = json.loads(stats.read_text()).get("stopped_by")
+    except (OSError, ValueError, AttributeError):
+        why = None
+    return why if isinstance(why, str) and why else "trajectory finished"
+
+
 def _stop(child: Child, timeout: float = 8.0) -> int | None:
     p = child.proc
     if p is None or p.poll() is not None:
@@ -281,7 +292,11 @@ def _supervise(
             now = time.time()
             ctl = children["controller"].proc
             if ctl is not None and ctl.poll() == 0:
-                stopping["why"] = "trajectory finished"
+                # The controller's own word for why it stopped: a terminal's Ctrl-C reaches it and
+                # this process together, and it may exit before this process's handler has run.
+                why = _stopped_by(rd / "controller-stats.json")
+                if stopping["why"] is None:
+                    stopping["why"] = why
                 break
             for c in children.values():
                 rc = c.proc.poll() if c.proc is not None else None
