@@ -5,6 +5,8 @@
 ``{prefix}/robots/{id}/wheels/cmd`` WheelCommand, from the controller
 ``{prefix}/robots/{id}/state``      ControllerState, from the controller (also a queryable)
 ``{prefix}/robots/{id}/link``       LinkStats, from the bridge
+``{prefix}/mocap/frame``            PoseFrame, every body of one capture (fleet)
+``{prefix}/bridges/{bridge}/cmd``   CommandFrame, the commands for one bridge's robots (fleet)
 ``{prefix}/events/{node}``          Event, from any node
 ``{prefix}/alive/{node}``           liveliness token of each node
 """
@@ -37,6 +39,13 @@ class Keys:
 
     def link(self, robot: str) -> str:
         return self.robot(robot, "link")
+
+    @property
+    def pose_frame(self) -> str:
+        return f"{self.prefix}/mocap/frame"
+
+    def bridge_cmd(self, bridge: str) -> str:
+        return f"{self.prefix}/bridges/{bridge}/cmd"
 
     def event(self, node: str) -> str:
         return f"{self.prefix}/events/{node}"

@@ -20,6 +20,9 @@ __all__ = [
     "Pose",
     "Reference",
     "WheelCommand",
+    "PoseFrame",
+    "CommandFrame",
+    "check_frame",
     "ControllerState",
     "LinkStats",
     "Event",
@@ -104,6 +107,75 @@ class WheelCommand(_Header, tag="cmd", frozen=True):
     w: Speed
     stop: bool
     pose_time: Stamp
+    owner: Annotated[str, Meta(max_length=32)] = ""
+    epoch: Annotated[int, Meta(ge=0, le=2**62)] = 0
+
+
+MAX_BODIES = 4096
+"""Bodies one frame may carry."""
+Ids = Annotated[list[RobotId], Meta(max_length=MAX_BODIES)]
+Coords = Annotated[list[Coord], Meta(max_length=MAX_BODIES)]
+Angles = Annotated[list[Angle], Meta(max_length=MAX_BODIES)]
+Speeds = Annotated[list[Speed], Meta(max_length=MAX_BODIES)]
+Flags = Annotated[list[bool], Meta(max_length=MAX_BODIES)]
+
+
+class PoseFrame(_Header, tag="pose_frame", frozen=True):
+    """One motion-capture frame: every body the source tracks, captured together.
+
+    Columnar: ``ids[i]`` is at (``x[i]``, ``y[i]``, ``theta[i]``) when ``valid[i]`` (a body the
+    system lost this frame is sent with ``valid`` false and its last coordinates). ``robot`` in
+    the header names the source (``mocap``, ``sim``); ``frame`` is the source's frame number and
+    ``capture_time`` (Unix s) is when the frame was captured. Published on
+    ``{prefix}/mocap/frame``. Every column has one entry per id (:func:`check_frame`).
+    """
+
+    frame: Seq
+    capture_time: Stamp
+    ids: Ids
+    x: Coords
+    y: Coords
+    theta: Angles
+    valid: Flags
+
+
+class CommandFrame(_Header, tag="cmd_frame", frozen=True):
+    """Wheel commands for the robots one bridge serves, answering one pose frame.
+
+    Columnar like :class:`PoseFrame`: robot ``ids[i]`` gets ``w_left[i]``, ``w_right[i]`` (wheel
+    rad/s) from (``v[i]`` m/s, ``w[i]`` rad/s), or zero speed when ``stop[i]``. ``robot`` in the
+    header names the bridge; ``pose_frame`` and ``pose_time`` are the frame number and capture
+    time of the frame answered (0 for commands not made from a frame); ``owner`` and ``epoch``
+    name the controller that sent it and its ownership epoch. Published on
+    ``{prefix}/bridges/{bridge}/cmd``.
+    """
+
+    pose_frame: Seq
+    pose_time: Stamp
+    ids: Ids
+    w_left: Speeds
+    w_right: Speeds
+    v: Speeds
+    w: Speeds
+    stop: Flags
+    owner: Annotated[str, Meta(max_length=32)] = ""
+    epoch: Annotated[int, Meta(ge=0, le=2**62)] = 0
+
+
+def check_frame(msg: PoseFrame | CommandFrame) -> None:
+    """Reject a frame whose columns are not all as long as ``ids``, or that names a body twice
+    (reason ``frame``)."""
+    cols = (
+        ("x", "y", "theta", "valid")
+        if isinstance(msg, PoseFrame)
+        else ("w_left", "w_right", "v", "w", "stop")
+    )
+    n = len(msg.ids)
+    for c in cols:
+        if len(getattr(msg, c)) != n:
+            raise MessageRejected("frame", f"{c} has {len(getattr(msg, c))} entries for {n} ids")
+    if len(set(msg.ids)) != n:
+        raise MessageRejected("frame", "an id appears twice in the frame")
 
 
 class ControllerState(_Header, tag="state", frozen=True):
@@ -155,13 +227,24 @@ class Event(_Header, tag="event", frozen=True):
     text: Text
 
 
-Message = Pose | Reference | WheelCommand | ControllerState | LinkStats | Event
+Message = (
+    Pose | Reference | WheelCommand | PoseFrame | CommandFrame | ControllerState | LinkStats | Event
+)
 
 _enc = msgspec.msgpack.Encoder()
 _dec = msgspec.msgpack.Decoder(Message)
 _typed: dict[type, msgspec.msgpack.Decoder[Any]] = {
     cls: msgspec.msgpack.Decoder(cls)
-    for cls in (Pose, Reference, WheelCommand, ControllerState, LinkStats, Event)
+    for cls in (
+        Pose,
+        Reference,
+        WheelCommand,
+        PoseFrame,
+        CommandFrame,
+        ControllerState,
+        LinkStats,
+        Event,
+    )
 }
 _M = TypeVar("_M", bound=_Header)
 
