@@ -42,6 +42,16 @@ def _positive_float(s: str) -> float:
     return v
 
 
+def _count(s: str) -> int:
+    try:
+        n = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {s}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {s}")
+    return n
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="adp-service",
@@ -62,6 +72,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--summary-json", metavar="PATH", help="also write the run summary as JSON to PATH"
+    )
+    p.add_argument(
+        "--robots",
+        type=_count,
+        metavar="N",
+        help="run N robots: overrides fleet.count (the config needs a [fleet] table)",
     )
     p.add_argument(
         "--run-dir",
@@ -605,7 +621,7 @@ def cmd_run(a) -> int:
     from .launcher import LaunchError, run_lab
 
     try:
-        cfg = load_config(a.config)
+        cfg = load_config(a.config, robots=a.robots)
     except ConfigError as e:
         raise UsageError(str(e)) from None
     summary_path = (
@@ -618,6 +634,7 @@ def cmd_run(a) -> int:
             duration=a.duration,
             summary_path=summary_path,
             run_dir=a.run_dir,
+            robots=a.robots,
         )
     except LaunchError as e:
         raise UsageError(str(e)) from None

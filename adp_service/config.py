@@ -11,6 +11,8 @@ the path to the field (``Expected `float` >= 0.01 - at `$.bridge.cmd_timeout```)
 
 from __future__ import annotations
 
+import math
+import re
 from pathlib import Path
 from typing import Annotated, ClassVar, Literal, Union
 
@@ -28,6 +30,8 @@ __all__ = [
     "KobukiLinkConfig",
     "Ros2LinkConfig",
     "RobotConfig",
+    "FleetConfig",
+    "MAX_ROBOTS",
     "ControllerConfig",
     "BridgeConfig",
     "SimConfig",
@@ -263,6 +267,143 @@ class RobotConfig(_Base):
     )
     limits: Limits = msgspec.field(default_factory=Limits)
     drive: DiffDrive = msgspec.field(default_factory=DiffDrive)
+    offset: Annotated[
+        tuple[_XY, _XY],
+        _m(
+            "m, m",
+            "where the robot works: its reference is the trajectory moved by this, and so is the "
+            "sim robot's start pose",
+        ),
+    ] = (0.0, 0.0)
+
+
+MAX_ROBOTS = 1000
+"""Robots one config may hold, the explicit ones and the fleet's together."""
+
+_Switch = Literal["auto", "on", "off"]
+
+
+class FleetConfig(_Base):
+    """Many robots from one table: ``count`` robots appended to the explicit ``[[robots]]``.
+
+    Robot ``i`` (1 .. ``count``) is named ``id_pattern.format(i=i)``, placed at its offset on
+    a grid (rows of ceil(sqrt(count)), ``spacing`` apart, robot 1 at (0, 0)) or a ring
+    (neighbours ``spacing`` apart around the origin), and gets the ``link`` template: a udp link
+    at ``port + i - 1`` (``{id}`` in ``key_file`` is its id), a ros2 link in namespace
+    ``{namespace}/{id}``.  With a ``[fleet]`` of ``count`` >= 1 and no ``[[robots]]``, the fleet
+    is every robot.  ``frames`` and ``per_robot_keys`` choose the pose and command keys for any
+    number of robots (``auto``: frames for more than one robot, per-robot keys for one).
+    """
+
+    count: Annotated[int, _m("", "robots generated (0: none)", ge=0, le=MAX_ROBOTS)] = 0
+    id_pattern: Annotated[
+        str,
+        _m("", "the robots' ids, Python format with i = 1 .. count", min_length=1, max_length=64),
+    ] = "bot{i:03d}"
+    layout: Annotated[
+        Literal["grid", "ring"], _m("", "grid: rows of ceil(sqrt(count)); ring: a circle")
+    ] = "grid"
+    spacing: Annotated[float, _m("m", "distance between neighbouring robots", gt=0.0, le=100.0)] = (
+        3.0
+    )
+    link: Annotated[
+        LinkConfig, _m("", "the link template: udp (port + i - 1) or ros2 (namespace/id)")
+    ] = msgspec.field(default_factory=UdpLinkConfig)
+    limits: Limits = msgspec.field(default_factory=Limits)
+    drive: DiffDrive = msgspec.field(default_factory=DiffDrive)
+    frames: Annotated[
+        _Switch,
+        _m(
+            "",
+            "PoseFrame / CommandFrame on {prefix}/mocap/frame and {prefix}/bridges/{name}/cmd; "
+            "auto: when the lab has more than one robot or per_robot_keys is off",
+        ),
+    ] = "auto"
+    per_robot_keys: Annotated[
+        _Switch,
+        _m(
+            "",
+            "per-robot pose and wheels/cmd keys (single-robot tools, ROS 2 interop); auto: when "
+            "the lab has one robot or frames are off",
+        ),
+    ] = "auto"
+
+    def __post_init__(self):
+        if self.frames == "off" and self.per_robot_keys == "off":
+            raise ValueError(
+                "frames = off and per_robot_keys = off leave no key for poses and commands"
+            )
+        if self.count == 0:
+            return
+        ids = [self.robot_id(1), self.robot_id(self.count)]
+        if self.count > 1 and ids[0] == ids[1]:
+            raise ValueError(
+                f"id_pattern {self.id_pattern!r} gives every robot the id {ids[0]!r}: "
+                "put {i} in it"
+            )
+        if isinstance(self.link, KobukiLinkConfig):
+            raise ValueError(
+                "a kobuki link is one serial port per robot: give each its own [[robots]] table"
+            )
+        if isinstance(self.link, UdpLinkConfig) and self.link.port + self.count - 1 > 65535:
+            raise ValueError(
+                f"link.port {self.link.port} + {self.count} robots goes beyond port 65535"
+            )
+        reach = max(abs(c) for xy in self.offsets() for c in xy)
+        if reach > MAX_COORD:
+            raise ValueError(
+                f"{self.count} robots {self.spacing:g} m apart on a {self.layout} reach "
+                f"{reach:.0f} m, beyond {MAX_COORD:g} m: lower spacing"
+            )
+
+    def robot_id(self, i: int) -> str:
+        """Robot ``i``'s id (1-based); ValueError naming the pattern when it is not a valid id."""
+        try:
+            rid = self.id_pattern.format(i=i)
+        except (KeyError, IndexError, ValueError) as e:
+            raise ValueError(
+                f"id_pattern {self.id_pattern!r} is not a format of i alone (e.g. 'bot{{i:03d}}'): "
+                f"{e}"
+            ) from None
+        if not re.fullmatch(r"[A-Za-z0-9_-]{1,32}", rid):
+            raise ValueError(
+                f"id_pattern {self.id_pattern!r} gives {rid!r} for robot {i}: an id is 1 to 32 of "
+                "A-Z a-z 0-9 _ -"
+            )
+        return rid
+
+    def offsets(self) -> list[tuple[float, float]]:
+        """Each generated robot's offset (m), robot 1 first."""
+        n, s = self.count, self.spacing
+        if self.layout == "ring" and n > 1:
+            radius = s / (2.0 * math.sin(math.pi / n))
+            return [
+                (radius * math.cos(2 * math.pi * k / n), radius * math.sin(2 * math.pi * k / n))
+                for k in range(n)
+            ]
+        cols = math.isqrt(n - 1) + 1  # ceil(sqrt(n))
+        return [((k % cols) * s, (k // cols) * s) for k in range(n)]
+
+    def robots(self) -> list[dict]:
+        """The generated ``[[robots]]`` tables (plain dicts, validated as RobotConfig by the
+        caller)."""
+        link = msgspec.to_builtins(self.link)
+        link["kind"] = self.link.kind
+        limits, drive = msgspec.to_builtins(self.limits), msgspec.to_builtins(self.drive)
+        out = []
+        for i, off in enumerate(self.offsets(), start=1):
+            rid = self.robot_id(i)
+            lk = dict(link)
+            if lk["kind"] == "udp":
+                lk["port"] = self.link.port + i - 1  # type: ignore[union-attr]
+                if lk.get("key_file"):
+                    lk["key_file"] = lk["key_file"].replace("{id}", rid)
+            elif lk["kind"] == "ros2":
+                lk["namespace"] = f"{lk.get('namespace', '')}/{rid}"
+            out.append(
+                {"id": rid, "offset": list(off), "link": lk, "limits": limits, "drive": drive}
+            )
+        return out
 
 
 def _timeout(description: str, lo: float = 0.01, hi: float = 10.0):
@@ -338,6 +479,9 @@ class ControllerConfig(_Base):
 class BridgeConfig(_Base):
     """The bridge node: commands in, frames to each robot's link out."""
 
+    name: Annotated[
+        RobotId, _m("", "the bridge's name: its CommandFrames come on {prefix}/bridges/{name}/cmd")
+    ] = "bridge"
     cmd_timeout: Annotated[
         float, _timeout("without a command for this long, stop frames are sent")
     ] = 0.5
@@ -603,8 +747,15 @@ class Config(_Base):
     mocap: MocapConfig = msgspec.field(default_factory=MocapConfig)
     agent: AgentConfig = msgspec.field(default_factory=AgentConfig)
     realtime: RealtimeConfig = msgspec.field(default_factory=RealtimeConfig)
+    fleet: FleetConfig = msgspec.field(default_factory=FleetConfig)
     robots: Annotated[
-        list[RobotConfig], _m("", "the robots: see [[robots]]", min_length=1, max_length=64)
+        list[RobotConfig],
+        _m(
+            "",
+            "the robots: see [[robots]]; a [fleet] appends its own",
+            min_length=1,
+            max_length=MAX_ROBOTS,
+        ),
     ] = msgspec.field(default_factory=lambda: [RobotConfig(id="qbot1")])
 
     def __post_init__(self):
@@ -640,8 +791,25 @@ class Config(_Base):
             raise ConfigError(str(e)) from None
 
     def x0(self, robot: RobotConfig) -> tuple[float, float, float]:
-        """The sim robot's start pose: its own ``x0`` or the scenario's."""
-        return robot.x0 if robot.x0 is not None else SCENARIOS[self.controller.scenario].x0
+        """The sim robot's start pose: its own ``x0`` or the scenario's, moved by its offset."""
+        x, y, th = robot.x0 if robot.x0 is not None else SCENARIOS[self.controller.scenario].x0
+        return (x + robot.offset[0], y + robot.offset[1], th)
+
+    def use_frames(self) -> bool:
+        """Whether poses and commands go as PoseFrame / CommandFrame (``fleet.frames``).
+
+        ``auto``: for more than one robot, or when ``per_robot_keys`` is off."""
+        f = self.fleet.frames
+        return f == "on" or (
+            f == "auto" and (len(self.robots) > 1 or self.fleet.per_robot_keys == "off")
+        )
+
+    def per_robot_keys(self) -> bool:
+        """Whether the per-robot pose and wheels/cmd keys are used (``fleet.per_robot_keys``).
+
+        ``auto``: for one robot, or when frames are off."""
+        f = self.fleet.per_robot_keys
+        return f == "on" or (f == "auto" and (len(self.robots) == 1 or not self.use_frames()))
 
     def duration(self) -> float:
         """Trajectory length, s: the configured one or the scenario's (60 s)."""
@@ -680,14 +848,65 @@ def _check_links(raw) -> None:
                 )
 
 
-def decode_config(text: bytes | str, source: str = "<config>") -> Config:
-    """Decode and validate a config; ConfigError names ``source`` and the field."""
+def _at(e: msgspec.ValidationError, where: str) -> str:
+    """msgspec's message for a value decoded alone, with its path put under ``where``."""
+    msg = str(e)
+    if "- at `$" in msg:
+        return msg.replace("- at `$", f"- at `{where}", 1)
+    return f"{msg} - at `{where}`"
+
+
+def _expand_fleet(raw, robots: int | None) -> None:
+    """Append the ``[fleet]``'s robots to ``raw["robots"]`` (in place); ``robots`` overrides
+    ``fleet.count``.
+
+    Raises msgspec.ValidationError (a bad ``[fleet]`` field, path under ``$.fleet``) or
+    ConfigError (``robots`` without a ``[fleet]``).
+    """
+    fleet = raw.get("fleet") if isinstance(raw, dict) else None
+    if robots is not None:
+        if not isinstance(fleet, dict):
+            raise ConfigError(
+                "--robots needs a [fleet] table in the config (see deploy/fleet-sim.toml)"
+            )
+        fleet["count"] = robots
+    if not isinstance(fleet, dict):
+        return
+    if isinstance(fleet.get("link"), dict):
+        fleet["link"].setdefault("kind", "udp")
+    try:
+        fc = msgspec.convert(fleet, type=FleetConfig)
+    except msgspec.ValidationError as e:
+        raise msgspec.ValidationError(_at(e, "$.fleet")) from None
+    if fc.count == 0:
+        return
+    explicit = raw.get("robots", [])
+    if not isinstance(explicit, list):
+        return  # msgspec names the bad type
+    if len(explicit) + fc.count > MAX_ROBOTS:
+        raise msgspec.ValidationError(
+            f"{len(explicit)} [[robots]] and fleet.count = {fc.count} make "
+            f"{len(explicit) + fc.count} robots, more than {MAX_ROBOTS} - at `$.fleet.count`"
+        )
+    raw["robots"] = explicit + fc.robots()
+
+
+def decode_config(text: bytes | str, source: str = "<config>", robots: int | None = None) -> Config:
+    """Decode and validate a config; ConfigError names ``source`` and the field.
+
+    ``robots`` overrides ``fleet.count`` (``adp-service --robots N``); the config must then have
+    a ``[fleet]`` table.
+    """
     try:
         raw = msgspec.toml.decode(text)
     except msgspec.DecodeError as e:
         raise ConfigError(f"{source}: not valid TOML: {e}") from None
     try:
         _check_links(raw)
+        try:
+            _expand_fleet(raw, robots)
+        except ConfigError as e:
+            raise ConfigError(f"{source}: {e}") from None
         cfg = msgspec.convert(raw, type=Config)
     except msgspec.ValidationError as e:
         raise ConfigError(f"{source}: {e}") from None
@@ -703,8 +922,9 @@ def default_config_path() -> Path:
     return Path(__file__).with_name("sim_default.toml")
 
 
-def load_config(path: str | Path | None) -> Config:
-    """Load ``path``, or the embedded sim default when ``path`` is None."""
+def load_config(path: str | Path | None, robots: int | None = None) -> Config:
+    """Load ``path``, or the embedded sim default when ``path`` is None; ``robots`` overrides
+    ``fleet.count`` (see :func:`decode_config`)."""
     p = Path(path) if path is not None else default_config_path()
     try:
         text = p.read_bytes()
@@ -712,7 +932,7 @@ def load_config(path: str | Path | None) -> Config:
         raise ConfigError(f"config file not found: {p}") from None
     except OSError as e:
         raise ConfigError(f"cannot read config {p}: {e.strerror}") from None
-    return decode_config(text, str(p))
+    return decode_config(text, str(p), robots)
 
 
 def _metas(t) -> list:
@@ -798,6 +1018,7 @@ def config_reference() -> str:
         ("[mirror]", MirrorConfig),
         ("[mocap]", MocapConfig),
         ("[agent]", AgentConfig),
+        ("[fleet]", FleetConfig),
         ("[[robots]]", RobotConfig),
         ('[robots.link] kind = "udp"', UdpLinkConfig),
         ('[robots.link] kind = "kobuki"', KobukiLinkConfig),

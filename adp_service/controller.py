@@ -50,6 +50,7 @@ from .core import (
     saturate,
 )
 from .core.metrics import PAPER_PERIODS, RunningSummary
+from .core.reference import shifted
 from .core.step import control_step
 from .keys import robot_of
 from .messages import (
@@ -363,8 +364,10 @@ class Controller:
         self.law_gains = bc if self.law.name == "bc" else adp
         self.reference = make_reference(cfg)
         self.duration = duration if duration is not None else cfg.duration()
-        self.loops = {
-            r.id: RobotLoop(r, self.law, self.reference, self.duration, cfg, adp.R, adp.Q)
+        self.loops = {  # each robot tracks the trajectory moved by its offset
+            r.id: RobotLoop(
+                r, self.law, shifted(self.reference, r.offset), self.duration, cfg, adp.R, adp.Q
+            )
             for r in cfg.robots
         }
         self.locks = {r: threading.Lock() for r in self.loops}

@@ -208,8 +208,13 @@ def lab_nodes(cfg: Config) -> list[str]:
     return nodes + ["bridge", "controller"]
 
 
-def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run_dir=None) -> int:
-    """Run the lab described by ``cfg``; returns the process exit code."""
+def run_lab(
+    cfg: Config, config_path=None, duration=None, summary_path=None, run_dir=None, robots=None
+) -> int:
+    """Run the lab described by ``cfg``; returns the process exit code.
+
+    ``robots`` (``--robots N``, already applied to ``cfg``) is passed on to every node, which
+    loads the config itself."""
     nodes = lab_nodes(cfg)
     _preflight(cfg, nodes)
     _check_files(cfg, nodes)
@@ -220,6 +225,8 @@ def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run
     )  # the launcher prints its own lines; the log keeps everything
     base = [sys.executable, "-m"]
     common = (["--config", str(config_path)] if config_path else []) + ["--run-dir", str(rd)]
+    if robots is not None:
+        common += ["--robots", str(int(robots))]
     children = {}
     for n in nodes:
         argv = base + [MODULES[n]] + common

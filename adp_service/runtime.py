@@ -445,10 +445,13 @@ def run_cli(
             "config; "
             "it holds no keys, so each robot then needs robots.link.key_file)",
         )
+    p.add_argument(
+        "--robots", type=int, metavar="N", help="overrides fleet.count (the config needs [fleet])"
+    )
     if add_arguments is not None:
         add_arguments(p)
     args = p.parse_args(argv)
-    extra = {k: v for k, v in vars(args).items() if k not in ("config", "run_dir")}
+    extra = {k: v for k, v in vars(args).items() if k not in ("config", "run_dir", "robots")}
     import zenoh
 
     zenoh.init_log_from_env_or("error")
@@ -456,7 +459,7 @@ def run_cli(
     stop = stop_on_signals()
     watch_parent(stop)
     try:
-        cfg = load_config(args.config)
+        cfg = load_config(args.config, robots=args.robots)
         run_dir = Path(args.run_dir) if args.run_dir else new_run_dir(cfg.run_dir, node)
         from . import realtime
 

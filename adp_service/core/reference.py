@@ -32,6 +32,8 @@ __all__ = [
     "paper_exp_reference",
     "parse_profile_csv",
     "hold_sample",
+    "ShiftedReference",
+    "shifted",
 ]
 
 
@@ -285,3 +287,24 @@ def parse_profile_csv(text: str) -> ProfileReference:
                 f"{_UNITS[h]}, beyond ±{PROFILE_BOUNDS[h]:g} {_UNITS[h]}"
             )
     return ProfileReference(t, x, y, theta, v, w)
+
+
+class ShiftedReference:
+    """Another reference moved by ``(dx, dy)`` metres: a fleet robot's own copy of the trajectory.
+
+    Same breakpoints and velocities; x and y plus the offset, heading unchanged.
+    """
+
+    def __init__(self, reference: Trajectory, dx: float, dy: float):
+        self.reference, self.dx, self.dy = reference, float(dx), float(dy)
+        self.breakpoints = reference.breakpoints
+
+    def sample(self, t: float) -> RefSample:
+        r = self.reference.sample(t)
+        return _new(RefSample, (r.x + self.dx, r.y + self.dy, r.theta, r.v, r.w))
+
+
+def shifted(reference: Trajectory, offset: Sequence[float]) -> Trajectory:
+    """``reference`` moved by ``offset`` (m, m); the reference itself when the offset is zero."""
+    dx, dy = offset
+    return reference if dx == 0.0 and dy == 0.0 else ShiftedReference(reference, dx, dy)
