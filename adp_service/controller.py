@@ -315,6 +315,26 @@ class LatencyStats:
         }
 
 
+def pooled_latency(stats) -> dict:
+    """Every robot's latencies together, ``{p50, p99, max, n}``, from their LatencyStats (each
+    kept value weighted by the decimation it stands for)."""
+    stats = list(stats)
+    kept = [np.asarray(s._kept, float) for s in stats]
+    weights = [np.full(len(k), s._every, float) for k, s in zip(kept, stats)]
+    n = sum(s.n for s in stats)
+    maxes = [s.max for s in stats if s.max is not None]
+    if not n or not sum(len(k) for k in kept):
+        return {"p50": None, "p99": None, "max": None, "n": n}
+    v, w = np.concatenate(kept), np.concatenate(weights)
+    order = np.argsort(v)
+    cum = np.cumsum(w[order]) / w.sum()
+
+    def pct(q):
+        return float(v[order][min(int(np.searchsorted(cum, q / 100.0)), len(v) - 1)])
+
+    return {"p50": pct(50), "p99": pct(99), "max": max(maxes), "n": n}
+
+
 class Controller:
     """The controller node: one owner of the loop, with named steps.
 
@@ -384,6 +404,11 @@ class Controller:
         }  # monotonic s of the last state published
         self.pubs: dict[str, tuple] = {}  # robot -> (command, state, reference) publishers
         self._next_ckpt = math.inf
+        self.fleet = None  # the frame path (adp_service.fleet), when the lab uses pose frames
+        if cfg.use_frames():
+            from .fleet import FleetNode
+
+            self.fleet = FleetNode(self)
 
     # --- the weights across restarts ----------------------------------------------------------
 
@@ -582,6 +607,9 @@ class Controller:
     def tick(self) -> None:
         """The wait loop's period: checkpoints when due, the stale-pose watchdog (monotonic)."""
         now = self.mono()
+        if self.fleet is not None:  # checkpoints from its worker thread
+            self.fleet.tick()
+            return
         if now >= self._next_ckpt:
             self.save_checkpoints()
             self._next_ckpt = self.mono() + self.cfg.controller.checkpoint_interval
@@ -601,18 +629,27 @@ class Controller:
         with query:
             for r, ke in state_keys.items():
                 if ke.intersects(query.key_expr):
+                    if self.fleet is not None:
+                        self.fleet.sync(r)
                     with self.locks[r]:
                         payload = encode(self.state_msg(self.loops[r], 0.0))
                     query.reply(ke, payload)
 
     def summary(self) -> dict:
         """``controller-stats.json`` beyond the node's fields: law, duration, robots' figures."""
+        if self.fleet is not None:
+            self.fleet.sync()
         robots = {}
         for r, loop in self.loops.items():
             s = loop.summary()
             s["latency_ms"] = self.latencies[r].summary()
             robots[r] = s
-        return {"law": self.law.name, "duration": self.duration, "robots": robots}
+        out = {"law": self.law.name, "duration": self.duration, "robots": robots}
+        if self.fleet is not None:
+            out.update(self.fleet.summary_into(robots))
+        else:
+            out["latency_ms"] = pooled_latency(self.latencies.values())
+        return out
 
     # --- the loop owner -------------------------------------------------------------------------
 
@@ -626,26 +663,39 @@ class Controller:
             self.resume_from_checkpoint()
             if cfg.controller.rate_check:
                 self.check_rate()
-            self.pubs = {
-                r: (
-                    session.declare_publisher(
-                        keys.cmd(r),
-                        priority=zenoh.Priority.REAL_TIME,
-                        express=True,
-                        congestion_control=zenoh.CongestionControl.DROP,
-                    ),
-                    session.declare_publisher(keys.state(r)),
-                    session.declare_publisher(keys.reference(r)),
-                )
-                for r in self.loops
-            }
+            self.pubs = (
+                {}
+                if self.fleet is not None
+                else {
+                    r: (
+                        session.declare_publisher(
+                            keys.cmd(r),
+                            priority=zenoh.Priority.REAL_TIME,
+                            express=True,
+                            congestion_control=zenoh.CongestionControl.DROP,
+                        ),
+                        session.declare_publisher(keys.state(r)),
+                        session.declare_publisher(keys.reference(r)),
+                    )
+                    for r in self.loops
+                }
+            )
             state_keys = {r: zenoh.KeyExpr(keys.state(r)) for r in self.loops}
-            subs = [
-                session.declare_subscriber(
-                    keys.pose(r), lambda s: self.intake(str(s.key_expr), s.payload.to_bytes())
+            if self.fleet is not None:  # every robot from the pose frames
+                subs = self.fleet.open(session)
+                node.spawn(
+                    "checkpoints",
+                    self.fleet.save_checkpoints,
+                    node.halt,
+                    cfg.controller.checkpoint_interval,
                 )
-                for r in self.loops
-            ]
+            else:
+                subs = [
+                    session.declare_subscriber(
+                        keys.pose(r), lambda s: self.intake(str(s.key_expr), s.payload.to_bytes())
+                    )
+                    for r in self.loops
+                ]
             subs.append(
                 session.liveliness().declare_subscriber(
                     keys.all_alive, self._on_alive, history=True
@@ -672,7 +722,11 @@ class Controller:
                 why = f"error: {e!r}"
                 raise
             finally:
-                for r, loop in self.loops.items():
+                if self.fleet is not None:
+                    self.fleet.stop_all(times=3)
+                    node.join()  # the checkpoint worker
+                    self.fleet.sync()
+                for r, loop in self.loops.items() if self.fleet is None else ():
                     with self.locks[r]:
                         loop.mode = "done"
                         self.publish_stop(r, loop, times=3)

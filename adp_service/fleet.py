@@ -1,0 +1,883 @@
+"""The controller on pose frames: every robot of one capture stepped together.
+
+When ``cfg.use_frames()`` the controller node (:class:`~adp_service.controller.Controller`)
+takes its poses from :class:`~adp_service.messages.PoseFrame` on ``{prefix}/mocap/frame`` and
+answers each frame with one :class:`~adp_service.messages.CommandFrame` on
+``{prefix}/bridges/{bridge.name}/cmd``.  Two layers:
+
+* :class:`FleetLoop`: the per-robot state of the whole fleet in numpy arrays (critic weights,
+  trajectory clocks, cost integrals, stale timers, last commands, modes, the running summary
+  figures) and the step of one frame over every robot in it with
+  :func:`~adp_service.core.step.batch_step`.  Pure bookkeeping, no I/O: the same decisions,
+  robot by robot, as :class:`~adp_service.controller.RobotLoop` (a test holds the commands
+  equal to 1e-12).
+* :class:`FleetNode`: the node's side: decode and check the frame, step it, publish the
+  CommandFrame, a budget of ControllerState / Reference messages, events, the stale-pose
+  watchdog, checkpoints in a worker thread, the summary.
+
+Robots stay independent.  A robot absent from a frame or sent with ``valid`` false is not
+stepped (an invalid body is a reject counted for that robot); its own timer makes it stale
+after ``pose_timeout``: stop, weights frozen, trajectory clock paused, as for one robot.  A
+robot that finished its trajectory gets stop commands.  Robots stale, finished, or never seen
+(reported ``absent`` once the first frame is ``pose_timeout`` old) are sent ``stop`` in every
+CommandFrame.  Whole-frame checks (decode, columns, stamps, order, the capture stream of
+:mod:`adp_service.pose_streams`) refuse a frame and change nothing; two sources of frames
+stop every robot that was tracking.
+
+Memory is fixed by the number of robots: no per-frame history is kept (the summary figures are
+kept running, latencies in a fixed histogram per robot).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+
+from .controller import SETTLE_THRESHOLD, LatencyStats
+from .core import hold_sample, saturate
+from .core.metrics import PAPER_PERIODS, RunningSummary
+from .core.ops import NUMPY
+from .core.reference import RefSample, Trajectory
+from .core.step import batch_step
+from .messages import (
+    SCHEMA_VERSION,
+    CommandFrame,
+    MessageRejected,
+    PoseFrame,
+    Reference,
+    WheelCommand,
+    check_frame,
+    check_times,
+    decode_as,
+    encode,
+)
+from .pose_streams import TOLERANCE_FRAMES, CaptureStreams
+
+if TYPE_CHECKING:
+    from .config import Config, RobotConfig
+    from .controller import Controller, RobotLoop
+
+__all__ = [
+    "MODES",
+    "IDLE",
+    "TRACKING",
+    "STALE",
+    "DONE",
+    "FrameOut",
+    "FleetLoop",
+    "LatencyHistogram",
+    "FleetNode",
+    "STATE_BUDGET_HZ",
+]
+
+MODES = ("idle", "tracking", "stale", "done")
+IDLE, TRACKING, STALE, DONE = range(4)
+STATE_BUDGET_HZ = 600.0
+"""ControllerState (and Reference) messages per second for the whole fleet: each robot gets
+``min(state_rate_hz, STATE_BUDGET_HZ / robots)`` of them."""
+_NAN = math.nan
+
+
+class FrameOut(NamedTuple):
+    """The commands of one frame: robot indices and their columns (arrays of one length).
+
+    ``resumed``: robots whose poses came back after they went stale; ``conflict``: two frame
+    sources were seen and the robots in ``idx`` were stopped."""
+
+    idx: np.ndarray
+    v: np.ndarray
+    w: np.ndarray
+    w_left: np.ndarray
+    w_right: np.ndarray
+    stop: np.ndarray
+    resumed: np.ndarray
+    conflict: bool = False
+
+
+def _empty_out() -> FrameOut:
+    e = np.zeros(0)
+    i = np.zeros(0, dtype=np.intp)
+    return FrameOut(i, e, e, e, e, np.zeros(0, bool), i)
+
+
+class LatencyHistogram:
+    """Latencies (ms) per robot in fixed log bins (100 a decade from 1 us to 100 s): the
+    percentiles to within 2.3 %, the count and the maximum exact; memory fixed."""
+
+    LO = 1e-3
+    PER_DECADE = 100
+    BINS = 800
+
+    def __init__(self, n: int):
+        self.counts = np.zeros((n, self.BINS), dtype=np.int64)
+        self.n = np.zeros(n, dtype=np.int64)
+        self.max = np.full(n, -np.inf)
+
+    def add(self, idx: np.ndarray, ms: float) -> None:
+        """One latency ``ms`` for each robot in ``idx`` (unique indices)."""
+        b = int(
+            min(
+                max(math.floor(math.log10(max(ms, 1e-12) / self.LO) * self.PER_DECADE), 0),
+                self.BINS - 1,
+            )
+        )
+        self.counts[idx, b] += 1
+        self.n[idx] += 1
+        self.max[idx] = np.maximum(self.max[idx], ms)
+
+    @classmethod
+    def _summary(cls, counts: np.ndarray, n: int, mx: float) -> dict:
+        if n == 0:
+            return {"p50": None, "p99": None, "max": None, "n": 0}
+        cum = np.cumsum(counts)
+
+        def pct(q: float) -> float:
+            b = int(np.searchsorted(cum, q / 100.0 * n, side="left"))
+            return min(cls.LO * 10 ** ((b + 0.5) / cls.PER_DECADE), mx)
+
+        return {"p50": pct(50), "p99": pct(99), "max": float(mx), "n": int(n)}
+
+    def robot(self, i: int) -> dict:
+        """Robot ``i``'s ``{p50, p99, max, n}``."""
+        return self._summary(self.counts[i], int(self.n[i]), float(self.max[i]))
+
+    def pooled(self) -> dict:
+        """Every robot's latencies together: ``{p50, p99, max, n}``."""
+        n = int(self.n.sum())
+        mx = float(self.max.max()) if n else 0.0
+        return self._summary(self.counts.sum(axis=0), n, mx)
+
+
+class FleetLoop:
+    """The control loops of every robot in the config, held in arrays; no I/O.
+
+    :meth:`on_frame` takes one frame's columns (robot indices from :meth:`index`),
+    :meth:`check_stale` is the watchdog, :meth:`hold` the stop; :meth:`export` writes one
+    robot's state into its :class:`~adp_service.controller.RobotLoop` (off the hot path: for
+    its state message, a query, checkpoints and the summary).
+    """
+
+    def __init__(
+        self,
+        robots: Sequence[RobotConfig],
+        law,
+        reference: Trajectory,
+        duration: float,
+        cfg: Config,
+        R: Sequence[float],
+        Q: Sequence[float],
+        W0: np.ndarray | None = None,
+    ):
+        n = len(robots)
+        self.ids = [r.id for r in robots]
+        self.pos = {r: i for i, r in enumerate(self.ids)}
+        self.n = n
+        self.law = law
+        self.reference = reference
+        self.duration = duration
+        self.pose_timeout = cfg.controller.pose_timeout
+        self.nominal_dt = 1.0 / cfg.controller.rate_hz
+        self.R, self.Q = tuple(R), tuple(Q)
+        self.off = np.array([r.offset for r in robots], float).reshape(n, 2).T.copy()
+        # robots with the same limits and geometry saturate together
+        classes: dict[tuple, int] = {}
+        self.cls = np.array([classes.setdefault((r.limits, r.drive), len(classes)) for r in robots])
+        self.classes = list(classes)
+        self.one_class = len(self.classes) == 1
+        nw = law.n_weights
+        if W0 is None:
+            w0 = np.asarray(law.initial_weights(), float)
+            W0 = np.repeat(w0[:, None], n, axis=1) if nw else np.zeros((0, n))
+        self.W = np.array(W0, float).reshape(nw, n)
+        self.mode = np.zeros(n, np.int8)
+        self.t_start = np.full(n, _NAN)
+        self.paused = np.zeros(n)
+        self.stale_since = np.full(n, _NAN)
+        self.last_capture = np.full(n, _NAN)
+        self.last_rx = np.full(n, _NAN)
+        self.last_v = np.zeros(n)
+        self.last_w = np.zeros(n)
+        self.last_z = np.zeros((3, n))
+        self.ref = np.zeros((5, n))  # the reference of the last step
+        self.t = np.zeros(n)
+        self.seq = np.zeros(n, np.int64)  # commands sent per robot
+        self.Jc = np.zeros(n)
+        self.Je = np.zeros(n)
+        self.last_e = np.full(n, _NAN)
+        self.stale_events = np.zeros(n, np.int64)
+        self.conflicts = np.zeros(n, np.int64)
+        self.rejected = np.zeros(n, np.int64)  # invalid bodies and refused frames, per robot
+        self.seen = np.zeros(n, bool)
+        self.absent = np.zeros(n, bool)  # reported absent: never in a frame
+        # the running summary (RunningSummary's fields, one column per robot)
+        self.periods = dict(PAPER_PERIODS)
+        self.bounds = sorted({b for p in self.periods.values() for b in p})
+        self.m_n = np.zeros(n, np.int64)
+        self.m_first = np.full((3, n), _NAN)
+        self.m_prev = np.full((3, n), _NAN)
+        self.m_err = np.full(n, _NAN)
+        self.m_at = np.zeros((len(self.bounds), 2, n))
+        self.m_have = np.zeros((len(self.bounds), n), bool)
+        self.m_never_above = np.ones(n, bool)
+        self.m_pending = np.zeros(n, bool)
+        self.m_settle = np.full(n, _NAN)
+        self.streams = CaptureStreams(TOLERANCE_FRAMES / cfg.controller.rate_hz)
+        self.last_frame_capture: float | None = None
+        self.first_frame_rx: float | None = None
+        self._ids_cache: tuple[list[str], np.ndarray, list[str]] | None = None
+        self._ident: np.ndarray | None = None
+
+    # --- frames in ------------------------------------------------------------------------
+
+    def index(self, ids: list[str]) -> tuple[np.ndarray, list[str]]:
+        """Each id's robot index (-1: not a robot of the config) and the unknown ids; the last
+        frame's answer is reused when its ids are the same list."""
+        c = self._ids_cache
+        if c is not None and c[0] == ids:
+            return c[1], c[2]
+        pos = self.pos
+        idx = np.array([pos.get(i, -1) for i in ids], dtype=np.intp)
+        unknown = [i for i in ids if i not in pos]
+        self._ids_cache = (list(ids), idx, unknown)
+        if idx.size == self.n and (idx == np.arange(self.n)).all():
+            self._ident = idx  # the config's robots in its order
+        return idx, unknown
+
+    def on_frame(
+        self,
+        capture_time: float,
+        idx: np.ndarray,
+        x: np.ndarray,
+        y: np.ndarray,
+        theta: np.ndarray,
+        valid: np.ndarray,
+        now: float,
+    ) -> FrameOut:
+        """Step every robot of one frame (``idx`` robot indices, -1 for an unknown id; columns
+        of the same length; ``now`` monotonic s).
+
+        Raises :class:`MessageRejected` (nothing changes) for a frame not after the last one
+        (``order``) or ahead of the frames' capture stream (``outlier``).  Two frame sources
+        stop every tracking robot (``FrameOut.conflict``).
+        """
+        cap = capture_time
+        verdict = self.streams.judge(cap, now)
+        last = self.last_frame_capture
+        known = idx >= 0
+        if last is not None and cap <= last and verdict.last_ok:
+            self.rejected[idx[known]] += 1
+            raise MessageRejected("order", f"capture time {cap:.6f} not after the last one")
+        if verdict.conflict:
+            tr = np.flatnonzero(self.mode == TRACKING)
+            self.hold(tr, now)
+            self.conflicts[tr] += 1
+            z = np.zeros(tr.size)
+            return FrameOut(tr, z, z, z, z, np.ones(tr.size, bool), tr[:0], True)
+        if not verdict.take:
+            self.rejected[idx[known]] += 1
+            raise MessageRejected(
+                "outlier", f"capture time {verdict.ahead_s:+.3f} s ahead of the frames' stream"
+            )
+        self.streams.taken(cap, now)
+        self.last_frame_capture = cap
+        if self.first_frame_rx is None:
+            self.first_frame_rx = now
+        # every robot of the config, in its order: slices, not gathers (the common frame)
+        full = idx.size == self.n and idx is self._ident
+        ok = known & valid
+        if not ok.all():
+            self.rejected[idx[known & ~valid]] += 1
+            sel = np.flatnonzero(ok)
+            idx, x, y, theta = idx[sel], x[sel], y[sel], theta[sel]
+            full = False
+        self.seen[idx] = True
+        mode = self.mode[idx]
+        lc = self.last_capture[idx]
+        # the last pose taken was an outlier (taken while the window filled): go on from here
+        back = lc >= cap
+        if back.any():
+            b = idx[back & np.isnan(self.stale_since[idx])]
+            self.stale_since[b] = now
+        done = mode == DONE
+        if done.any():
+            d = idx[done]
+            self.last_capture[d] = cap
+            self.last_rx[d] = now
+            live = ~done
+            idx, x, y, theta, lc = idx[live], x[live], y[live], theta[live], lc[live]
+            mode = mode[live]
+            full = False
+        else:
+            d = idx[:0]
+        I = slice(None) if full else idx  # noqa: E741 - the robots' index, as in the arrays
+        # trajectory clocks
+        ts = self.t_start[I]
+        first = np.isnan(ts)
+        if first.any():
+            ts = np.where(first, cap, ts)
+            self.t_start[I] = ts
+            dt = np.where(first, self.nominal_dt, cap - lc)
+        else:
+            dt = cap - lc
+        ss = self.stale_since[I]
+        resumed = ~np.isnan(ss)
+        paused = self.paused[I]
+        any_resumed = bool(resumed.any())
+        if any_resumed:
+            paused = np.where(resumed, paused + (cap - lc), paused)
+            self.paused[I] = paused
+            self.stale_since[idx[resumed]] = _NAN
+            dt = np.where(resumed, self.nominal_dt, dt)
+        was_stale = idx[mode == STALE]
+        self.last_capture[I] = cap
+        self.last_rx[I] = now
+        t = cap - ts - paused
+        self.t[I] = t
+        fin = t > self.duration
+        if fin.any():
+            f = idx[fin]
+            self.mode[f] = DONE
+            run = ~fin
+            idx, x, y, theta, dt, t, resumed = (a[run] for a in (idx, x, y, theta, dt, t, resumed))
+            I = idx  # noqa: E741
+        else:
+            f = idx[:0]
+        n_tr = idx.size
+        if n_tr:
+            v, w, wl, wr = self._step(I, idx, x, y, theta, dt, t, resumed, any_resumed)
+        else:
+            v = w = wl = wr = np.zeros(0)
+        # done and finished robots get stops, the others their commands
+        stops = np.concatenate((d, f)) if d.size or f.size else d
+        if stops.size:
+            zs = np.zeros(stops.size)
+            out_idx = np.concatenate((idx, stops))
+            v, w, wl, wr = (np.concatenate((a, zs)) for a in (v, w, wl, wr))
+            stop = np.concatenate((np.zeros(n_tr, bool), np.ones(stops.size, bool)))
+        else:
+            out_idx, stop = idx, np.zeros(n_tr, bool)
+        self.seq[out_idx] += 1
+        return FrameOut(out_idx, v, w, wl, wr, stop, was_stale)
+
+    def _step(self, I, idx, x, y, theta, dt, t, resumed, any_resumed):  # noqa: E741
+        """The law, the limits, the costs and the summary figures for the tracking robots
+        (``I``: their index into the arrays, a slice for all of them in order)."""
+        self.mode[I] = TRACKING
+        t0, t1 = t.min(), t.max()
+        if t0 == t1:  # one trajectory clock for all (robots that started together)
+            r = hold_sample(self.reference, float(t0))
+            k = idx.size
+            ref = [
+                r.x + self.off[0, I],
+                r.y + self.off[1, I],
+                np.full(k, r.theta),
+                np.full(k, r.v),
+                np.full(k, r.w),
+            ]
+        else:  # robots on different trajectory clocks: one sample per clock
+            u, inv = np.unique(t, return_inverse=True)
+            s = np.array([hold_sample(self.reference, float(ti)) for ti in u])[inv].T
+            ref = [s[0] + self.off[0, I], s[1] + self.off[1, I], s[2], s[3], s[4]]
+        W = self.W[:, I]
+        v, w, W_new, z = batch_step(self.law, (x, y, theta), ref, W, dt)
+        pv, pw = self.last_v[I].copy(), self.last_w[I].copy()
+        if self.one_class:
+            v, w, wl, wr = self._saturate(0, v, w, pv, pw, dt)
+        else:
+            wl, wr = np.empty_like(v), np.empty_like(v)
+            v, w = v.copy(), w.copy()
+            cls = self.cls[I]
+            for c in np.unique(cls):
+                m = cls == c
+                v[m], w[m], wl[m], wr[m] = self._saturate(int(c), v[m], w[m], pv[m], pw[m], dt[m])
+        # costs: the interval that just ended, under the command held over it (not on resume)
+        Q, R = self.Q, self.R
+        zx, zy, zt = z
+        e = Q[0] * zx * zx + Q[1] * zy * zy + Q[2] * zt * zt
+        Jc, Je, le = self.Jc[I], self.Je[I], self.last_e[I]
+        jc_new = Jc + (R[0] * pv * pv + R[1] * pw * pw) * dt
+        je_new = Je + 0.5 * (le + e) * dt
+        has = ~np.isnan(le)
+        if any_resumed:
+            add = ~resumed
+            Jc = np.where(add, jc_new, Jc)
+            Je = np.where(add & has, je_new, Je)
+            e = np.where(add, e, le)
+        else:
+            Jc = jc_new
+            Je = je_new if has.all() else np.where(has, je_new, Je)
+        self.Jc[I], self.Je[I] = Jc, Je
+        self.last_e[I] = e
+        self.W[:, I] = W_new
+        self.last_v[I], self.last_w[I] = v, w
+        self.last_z[:, I] = z
+        self.ref[:, I] = ref
+        self._metrics(I, idx, t, Jc, Je, np.sqrt(zx * zx + zy * zy + zt * zt))
+        return v, w, wl, wr
+
+    def _saturate(self, c, v, w, pv, pw, dt):
+        limits, drive = self.classes[c]
+        if limits.a_max is None and limits.alpha_max is None:  # no rate limit: dt unused
+            s = saturate(v, w, limits, drive, ops=NUMPY)
+            return s.v, s.w, s.w_left, s.w_right
+        out = [np.empty_like(v) for _ in range(4)]
+        for d in np.unique(dt):  # rate limits need one dt per call
+            m = dt == d
+            s = saturate(v[m], w[m], limits, drive, (pv[m], pw[m]), float(d), ops=NUMPY)
+            for o, a in zip(out, (s.v, s.w, s.w_left, s.w_right)):
+                o[m] = a
+        return tuple(out)
+
+    def _metrics(self, I, idx, t, jc, je, err):  # noqa: E741
+        """RunningSummary.add for each robot in ``idx``, in its order of operations."""
+        n0 = self.m_n[I]
+        new = n0 == 0
+        if new.any():
+            self.m_first[:, idx[new]] = np.stack((t[new], jc[new], je[new]))
+        has = ~new
+        prev = self.m_prev[:, I]
+        if self.bounds and has.any():
+            lo, hi = np.nanmin(prev[0]), t.max()
+            for j, b in enumerate(self.bounds):
+                if not lo <= b < hi:  # no robot crosses this boundary in this frame
+                    continue
+                cond = has & ~self.m_have[j, I] & (prev[0] <= b) & (b < t)
+                if cond.any():
+                    sel = idx[cond]
+                    p0, p1, p2 = prev[0, cond], prev[1, cond], prev[2, cond]
+                    dtt, db = t[cond] - p0, b - p0
+                    self.m_at[j, 0, sel] = (jc[cond] - p1) / dtt * db + p1
+                    self.m_at[j, 1, sel] = (je[cond] - p2) / dtt * db + p2
+                    self.m_have[j, sel] = True
+        self.m_prev[0, I], self.m_prev[1, I], self.m_prev[2, I] = t, jc, je
+        self.m_err[I] = err
+        self.m_n[I] = n0 + 1
+        above = ~(err < SETTLE_THRESHOLD)
+        pend = self.m_pending[I].copy()
+        if above.any():
+            a = idx[above]
+            self.m_never_above[a] = False
+            self.m_pending[a] = True
+        fell = ~above & pend
+        if fell.any():
+            f = idx[fell]
+            self.m_pending[f] = False
+            self.m_settle[f] = t[fell]
+
+    # --- the watchdog -------------------------------------------------------------------------
+
+    def check_stale(self, now: float) -> np.ndarray:
+        """Robots whose pose just went stale (``now`` monotonic s): held; their indices."""
+        late = (self.mode == TRACKING) & (now - self.last_rx > self.pose_timeout)
+        if not late.any():
+            return np.zeros(0, np.intp)
+        i = np.flatnonzero(late)
+        self.stale_events[i] += 1
+        self.hold(i, now)
+        return i
+
+    def check_absent(self, now: float) -> np.ndarray:
+        """Robots never seen in a frame ``pose_timeout`` after the first one: marked absent
+        (reported once); their indices."""
+        if self.first_frame_rx is None or now - self.first_frame_rx <= self.pose_timeout:
+            return np.zeros(0, np.intp)
+        new = ~self.seen & ~self.absent
+        if not new.any():
+            return np.zeros(0, np.intp)
+        self.absent |= new
+        return np.flatnonzero(new)
+
+    def hold(self, idx: np.ndarray, now: float) -> None:
+        """Stop these robots: mode stale, weights frozen, trajectory clock paused."""
+        self.mode[idx] = STALE
+        self.stale_since[idx] = now
+        self.last_v[idx] = 0.0
+        self.last_w[idx] = 0.0
+
+    def held(self) -> np.ndarray:
+        """Robots to send ``stop`` in every frame: stale, or absent and never seen since."""
+        return np.flatnonzero((self.mode == STALE) | (self.absent & ~self.seen))
+
+    def all_done(self) -> bool:
+        """No robot tracking or stale, and at least one finished (absent robots do not hold
+        the run)."""
+        m = self.mode
+        return bool((m == DONE).any() and not ((m == TRACKING) | (m == STALE)).any())
+
+    # --- the cold side ------------------------------------------------------------------------
+
+    def export(self, i: int, loop: RobotLoop) -> None:
+        """Write robot ``i``'s state into ``loop`` (its RobotLoop: state message, summary)."""
+        loop.W = tuple(self.W[:, i].tolist())
+        loop.mode = MODES[int(self.mode[i])]
+        loop.t = float(self.t[i])
+        loop.seq = int(self.seq[i])
+        loop.last_cmd = (float(self.last_v[i]), float(self.last_w[i]))
+        loop.last_z = tuple(self.last_z[:, i].tolist())
+        loop.ref = RefSample(*self.ref[:, i].tolist())
+        loop.cost.Jc, loop.cost.Je = float(self.Jc[i]), float(self.Je[i])
+        loop.cost._last_e = None if math.isnan(self.last_e[i]) else float(self.last_e[i])
+        loop.stale_events = int(self.stale_events[i])
+        loop.conflicts = int(self.conflicts[i])
+        loop.last_capture = _opt(self.last_capture[i])
+        loop.last_rx = _opt(self.last_rx[i])
+        loop.t_start = _opt(self.t_start[i])
+        loop.stale_since = _opt(self.stale_since[i])
+        loop.paused = float(self.paused[i])
+        self._export_metrics(i, loop.metrics)
+
+    def _export_metrics(self, i: int, m: RunningSummary) -> None:
+        m.n = int(self.m_n[i])
+        m._first = None if m.n == 0 else tuple(self.m_first[:, i].tolist())
+        m._prev = None if m.n == 0 else tuple(self.m_prev[:, i].tolist())
+        m._err = float(self.m_err[i])
+        m._at = {
+            b: (float(self.m_at[j, 0, i]), float(self.m_at[j, 1, i]))
+            for j, b in enumerate(self.bounds)
+            if self.m_have[j, i]
+        }
+        m._never_above = bool(self.m_never_above[i])
+        m._pending = bool(self.m_pending[i])
+        m._settle = _opt(self.m_settle[i])
+
+
+def _opt(v) -> float | None:
+    return None if math.isnan(v) else float(v)
+
+
+class FleetNode:
+    """The controller node's frame path: around a :class:`FleetLoop`, the I/O of the fleet.
+
+    Driven by the :class:`~adp_service.controller.Controller` (its law, reference, loops,
+    node shell and clocks): :meth:`open` declares the keys, :meth:`intake` takes one frame
+    payload, :meth:`tick` is the watchdog, :meth:`stop_all` the way out, :meth:`summary_into`
+    adds the fleet's figures to the stats.  One lock guards the arrays (the frame callback, the
+    wait loop, the state queryable and the checkpoint worker).
+    """
+
+    def __init__(self, ctl: Controller):
+        cfg = ctl.cfg
+        self.ctl = ctl
+        self.cfg = cfg
+        robots = cfg.robots
+        adp, _ = cfg.gains()
+        self.fleet = FleetLoop(robots, ctl.law, ctl.reference, ctl.duration, cfg, adp.R, adp.Q)
+        self.lock = threading.Lock()
+        self.latency = LatencyHistogram(self.fleet.n)
+        self.frames_ms = LatencyStats()
+        self.frames = 0  # frames stepped
+        self.frame_gaps = 0  # frame numbers never seen (lost before us, or skipped)
+        self._last_frame_no: int | None = None
+        self.ids_arr = np.array(self.fleet.ids, dtype=object)
+        n = self.fleet.n
+        per = max(1.0 / cfg.controller.state_rate_hz, n / STATE_BUDGET_HZ)
+        self.state_period = per
+        self.state_per_frame = max(1, math.ceil(STATE_BUDGET_HZ / cfg.controller.rate_hz))
+        self.last_state = np.full(n, -np.inf)
+        self.per_robot = cfg.per_robot_keys()
+        self.session = None
+        self.cmd_pub = None
+        self.robot_cmd_pubs: list = []
+        self._seq = 0
+        self._key = ""
+
+    # --- set-up -------------------------------------------------------------------------------
+
+    def load_weights(self) -> None:
+        """Take each robot's starting weights from its RobotLoop (resumed from a checkpoint)."""
+        f = self.fleet
+        if f.W.shape[0]:
+            f.W[:, :] = np.array([self.ctl.loops[r].W for r in f.ids], float).T
+
+    def open(self, session) -> list:
+        """Declare the CommandFrame publisher (and per-robot command keys when they are on) and
+        the frame subscriber; returns the handles to undeclare."""
+        import zenoh
+
+        keys = self.ctl.node.keys
+        self.session = session
+        self._key = keys.pose_frame
+        self.cmd_pub = session.declare_publisher(
+            keys.bridge_cmd(self.cfg.bridge.name),
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+            congestion_control=zenoh.CongestionControl.DROP,
+        )
+        if self.per_robot:
+            self.robot_cmd_pubs = [
+                session.declare_publisher(
+                    keys.cmd(r),
+                    priority=zenoh.Priority.REAL_TIME,
+                    express=True,
+                    congestion_control=zenoh.CongestionControl.DROP,
+                )
+                for r in self.fleet.ids
+            ]
+        self.ctl.node.counters.reserve([self._key])
+        self.load_weights()
+        sub = session.declare_subscriber(self._key, lambda s: self.intake(s.payload.to_bytes()))
+        return [sub, self.cmd_pub, *self.robot_cmd_pubs]
+
+    # --- frames in, commands out ---------------------------------------------------------------
+
+    def intake(self, payload: bytes) -> None:
+        """One PoseFrame payload: step and publish, or count and log why it was refused."""
+        ctl = self.ctl
+        rx, now = ctl.wall(), ctl.mono()
+        key = self._key
+        try:
+            f = decode_as(PoseFrame, payload)
+            check_frame(f)
+            check_times(f, rx, ctl.cfg.controller.max_pose_age)
+            fleet = self.fleet
+            valid = np.array(f.valid, bool)
+            x, y, th = (np.array(c, float) for c in (f.x, f.y, f.theta))
+            with self.lock:
+                idx, unknown = fleet.index(f.ids)
+                out = fleet.on_frame(f.capture_time, idx, x, y, th, valid, now)
+                self._publish(out, f.frame, f.capture_time, rx)
+                lat = (ctl.mono() - now) * 1e3
+                if out.idx.size:
+                    self.latency.add(out.idx, lat)
+                self.frames_ms.add(lat)
+                self._count_gap(f.frame)
+                self.frames += 1
+                if not out.conflict:
+                    self._states(out.idx, now, rx, lat)
+                done = fleet.all_done()
+            if out.conflict:
+                ctl.node.rejects.reject(key, "conflict", "two frame sources: robots stopped")
+                self._event(
+                    "two_streams",
+                    "two pose frame sources: stopped, weights frozen, until one is left",
+                    out.idx,
+                )
+                return
+            if out.resumed.size:
+                self._event("resume", "poses are back: tracking resumes", out.resumed, "info")
+            if unknown:
+                ctl.node.rejects.note(
+                    "reject", key, "robot", f"ids not in the config: {', '.join(unknown[:5])}"
+                )
+            if not valid.all():
+                ctl.node.rejects.note("reject", key, "invalid", "bodies sent invalid")
+            if done:
+                ctl.done.set()
+            ctl.node.counters.ok(key)
+        except MessageRejected as e:
+            ctl.node.rejects.reject(key, e.reason, e.detail)
+
+    def _count_gap(self, frame: int) -> None:
+        last = self._last_frame_no
+        if last is not None and frame > last + 1:
+            self.frame_gaps += frame - last - 1
+        self._last_frame_no = frame if last is None or frame > last else last
+
+    def _publish(self, out: FrameOut, frame: int, pose_time: float, stamp: float) -> None:
+        """The CommandFrame: the frame's commands, and stop for every held robot."""
+        fleet = self.fleet
+        held = fleet.held()
+        if held.size:
+            held = held[~np.isin(held, out.idx)]
+        idx = out.idx
+        if held.size:
+            z = np.zeros(held.size)
+            idx = np.concatenate((idx, held))
+            cols = [np.concatenate((a, z)) for a in (out.w_left, out.w_right, out.v, out.w)]
+            stop = np.concatenate((out.stop, np.ones(held.size, bool)))
+        else:
+            cols = [out.w_left, out.w_right, out.v, out.w]
+            stop = out.stop
+        self._put_frame(idx, cols, stop, frame, pose_time, stamp)
+        if self.per_robot:
+            self._put_robot_cmds(out, pose_time, stamp)
+
+    def _put_frame(self, idx, cols, stop, frame, pose_time, stamp) -> None:
+        self._seq += 1
+        wl, wr, v, w = cols
+        msg = CommandFrame(
+            schema=SCHEMA_VERSION,
+            robot=self.cfg.bridge.name,
+            seq=self._seq,
+            stamp=stamp,
+            pose_frame=frame,
+            pose_time=pose_time,
+            ids=self.ids_arr[idx].tolist(),
+            w_left=wl.tolist(),
+            w_right=wr.tolist(),
+            v=v.tolist(),
+            w=w.tolist(),
+            stop=stop.tolist(),
+        )
+        assert self.cmd_pub is not None
+        self.cmd_pub.put(encode(msg))
+
+    def _put_robot_cmds(self, out: FrameOut, pose_time: float, stamp: float) -> None:
+        ids, seq = self.fleet.ids, self.fleet.seq
+        for k, i in enumerate(out.idx.tolist()):
+            self.robot_cmd_pubs[i].put(
+                encode(
+                    WheelCommand(
+                        schema=SCHEMA_VERSION,
+                        robot=ids[i],
+                        seq=int(seq[i]),
+                        stamp=stamp,
+                        w_left=float(out.w_left[k]),
+                        w_right=float(out.w_right[k]),
+                        v=float(out.v[k]),
+                        w=float(out.w[k]),
+                        stop=bool(out.stop[k]),
+                        pose_time=pose_time,
+                    )
+                )
+            )
+
+    def _states(self, idx: np.ndarray, now: float, stamp: float, lat: float) -> None:
+        """ControllerState and Reference of the few robots due, within the fleet's budget."""
+        if not idx.size:
+            return
+        due = idx[now - self.last_state[idx] >= self.state_period]
+        if not due.size:
+            return
+        due = due[: self.state_per_frame]
+        self.last_state[due] = now
+        ctl, keys, session = self.ctl, self.ctl.node.keys, self.session
+        assert session is not None
+        for i in due.tolist():
+            r = self.fleet.ids[i]
+            loop = ctl.loops[r]
+            self.fleet.export(i, loop)
+            session.put(keys.state(r), encode(ctl.state_msg(loop, lat)))
+            if loop.mode == "tracking":
+                rf = loop.ref
+                session.put(
+                    keys.reference(r),
+                    encode(
+                        Reference(
+                            schema=SCHEMA_VERSION,
+                            robot=r,
+                            seq=loop.seq,
+                            stamp=stamp,
+                            t=loop.t,
+                            x=rf.x,
+                            y=rf.y,
+                            theta=rf.theta,
+                            v=rf.v,
+                            w=rf.w,
+                        )
+                    ),
+                )
+
+    def _event(self, kind: str, text: str, idx: np.ndarray, level: str = "warn") -> None:
+        """One event per robot for a few robots; one event naming them all for many."""
+        ids = self.ids_arr[idx].tolist()
+        log = self.ctl.log
+        if len(ids) <= 10:
+            for r in ids:
+                log.log(kind, text, level=level, robot=r)
+        else:
+            log.log(kind, f"{len(ids)} robots: {text}", level=level, robots=ids)
+
+    # --- the wait loop's period, the way out ---------------------------------------------------
+
+    def tick(self) -> None:
+        """The stale-pose watchdog and the absent robots: stops sent at once, events logged."""
+        now = self.ctl.mono()
+        with self.lock:
+            stale = self.fleet.check_stale(now)
+            absent = self.fleet.check_absent(now)
+            gone = np.concatenate((stale, absent))
+            if gone.size:
+                z = np.zeros(gone.size)
+                self._put_frame(
+                    gone, [z, z, z, z], np.ones(gone.size, bool), 0, 0.0, self.ctl.wall()
+                )
+                ages = now - self.fleet.last_rx[stale]
+        if stale.size:
+            self._event(
+                "stale_pose",
+                f"no pose for {float(np.min(ages)):.3f} s: robot stopped, weights frozen",
+                stale,
+            )
+        if absent.size:
+            self._event(
+                "absent",
+                f"not in any pose frame {self.fleet.pose_timeout:g} s after the first one: stopped",
+                absent,
+            )
+
+    def stop_all(self, times: int = 3) -> None:
+        """Every robot done, and ``times`` CommandFrames of stops for all of them."""
+        with self.lock:
+            f = self.fleet
+            f.mode[:] = DONE
+            f.last_v[:] = 0.0
+            f.last_w[:] = 0.0
+            idx = np.arange(f.n)
+            z = np.zeros(f.n)
+            for _ in range(times):
+                self._put_frame(idx, [z, z, z, z], np.ones(f.n, bool), 0, 0.0, self.ctl.wall())
+
+    def sync(self, robot: str | None = None) -> None:
+        """Write the arrays into the RobotLoops (one robot, or all): for queries, checkpoints
+        and the summary."""
+        f = self.fleet
+        with self.lock:
+            if robot is not None:
+                f.export(f.pos[robot], self.ctl.loops[robot])
+                return
+            for i, r in enumerate(f.ids):
+                f.export(i, self.ctl.loops[r])
+
+    def save_checkpoints(self, halt: threading.Event, interval: float) -> None:
+        """The checkpoint worker: every ``interval`` s, each robot's weights written one by
+        one, spread over half the interval (file writes stay off the frame path)."""
+        from . import checkpoint
+
+        ctl, f = self.ctl, self.fleet
+        if not ctl.law.n_weights:
+            return
+        while not halt.wait(interval):
+            with self.lock:
+                W, t = f.W.copy(), f.t.copy()
+            pace = 0.5 * interval / max(f.n, 1)
+            for i, r in enumerate(f.ids):
+                try:
+                    checkpoint.save(
+                        ctl.ckpt_dir,
+                        r,
+                        ctl.law.name,
+                        ctl.law_gains,
+                        W[:, i].tolist(),
+                        float(t[i]),
+                        ctl.wall(),
+                    )
+                except OSError as e:
+                    ctl.log.log(
+                        "checkpoint_error",
+                        f"cannot write checkpoint: {e.strerror}",
+                        level="error",
+                        robot=r,
+                    )
+                if halt.wait(pace):
+                    return
+
+    def summary_into(self, robots: dict) -> dict:
+        """Add the fleet's figures to the controller's summary ``robots`` (per robot: latency,
+        rejects, absent); returns the fleet-wide ones."""
+        f = self.fleet
+        for i, r in enumerate(f.ids):
+            s = robots[r]
+            s["latency_ms"] = self.latency.robot(i)
+            s["rejected"] = int(f.rejected[i])
+            s["absent"] = bool(f.absent[i] and not f.seen[i])
+        return {
+            "frames": self.frames,
+            "frame_gaps": self.frame_gaps,
+            "frame_latency_ms": self.frames_ms.summary(),
+            "latency_ms": self.latency.pooled(),
+        }
