@@ -22,6 +22,7 @@ message on, with exit code 2.
 from __future__ import annotations
 
 import json
+import math
 import os
 import secrets
 import signal
@@ -417,7 +418,9 @@ def build_summary(rd: Path, cfg: Config) -> dict:
     control = [d for n, ks in per_node.items() if n != "mirror" for d in ks.values()]
     first = robots[cfg.robots[0].id]
     rec = rd / cfg.mirror.path
+    fleet = _fleet_figures(robots, sim, ctl)
     return {
+        **fleet,
         "run_dir": str(rd),
         "law": ctl.get("law"),
         "periods": ctl.get("robots", {})
@@ -426,7 +429,7 @@ def build_summary(rd: Path, cfg: Config) -> dict:
         "Jc": first["Jc"],
         "Je": first["Je"],
         "settle_s": first["settle_s"],
-        "latency_ms": first["latency_ms"],
+        "latency_ms": fleet["latency_ms"],
         "rejected": sum(d["rejected"] for d in control),
         "dropped": sum(d["dropped"] for d in control),
         "recording": str(rec) if rec.exists() else None,
@@ -442,6 +445,77 @@ def build_summary(rd: Path, cfg: Config) -> dict:
     }
 
 
+def _pooled(lats: list[dict]) -> dict:
+    """Latencies of many robots together from their ``{p50, p99, max, n}`` alone: ``n`` and
+    ``max`` exact, ``p50`` the n-weighted median of the robots' medians, ``p99`` the worst
+    robot's (an upper bound); marked ``approx``."""
+    lats = [d for d in lats if d and d.get("n")]
+    if not lats:
+        return {"p50": None, "p99": None, "max": None, "n": 0}
+    med = sorted((d["p50"], d["n"]) for d in lats if d.get("p50") is not None)
+    half, acc, p50 = sum(n for _, n in med) / 2.0, 0, None
+    for v, n in med:
+        acc += n
+        if acc >= half:
+            p50 = v
+            break
+    p99s = [d["p99"] for d in lats if d.get("p99") is not None]
+    maxes = [d["max"] for d in lats if d.get("max") is not None]
+    return {
+        "p50": p50,
+        "p99": max(p99s) if p99s else None,
+        "max": max(maxes) if maxes else None,
+        "n": sum(d["n"] for d in lats),
+        "approx": True,
+    }
+
+
+def _fleet_figures(robots: dict, sim: dict, ctl: dict) -> dict:
+    """``robots_count``, ``settled_count`` and the pooled ``latency_ms`` with
+    ``p99_worst_robot`` (and ``worst_robot``): the sim's own pooled pose-to-robot figures when
+    it reports them, one robot's as today, the controller's pooled ones when they are what the
+    robots show, else pooled from the robots' figures (``approx``)."""
+    lats = {r: v.get("latency_ms") or {} for r, v in robots.items()}
+    if isinstance(sim.get("latency_ms"), dict) and sim["latency_ms"].get("n") is not None:
+        pooled = dict(sim["latency_ms"])
+    elif len(robots) == 1:
+        pooled = dict(next(iter(lats.values())) or {})
+    elif isinstance(ctl.get("latency_ms"), dict) and not any(
+        (sim.get("robots") or {}).get(r, {}).get("latency_ms") for r in robots
+    ):
+        pooled = dict(ctl["latency_ms"])
+    else:
+        pooled = _pooled(list(lats.values()))
+    worst = max(
+        (r for r in lats if lats[r].get("p99") is not None),
+        key=lambda r: lats[r]["p99"],
+        default=None,
+    )
+    pooled["p99_worst_robot"] = lats[worst]["p99"] if worst is not None else None
+    pooled["worst_robot"] = worst
+    return {
+        "robots_count": len(robots),
+        "settled_count": sum(1 for v in robots.values() if v.get("settle_s") is not None),
+        "latency_ms": pooled,
+    }
+
+
+WORST_SHOWN = 5
+"""Robots the printed summary lists: all of them up to this many, else the worst this many."""
+
+
+def _worst_first(robots: dict) -> list[str]:
+    """Robot ids, the worst tracking first: never settled (largest final error first), then
+    the latest to settle."""
+
+    def badness(r):
+        v = robots[r]
+        st, fe = v.get("settle_s"), v.get("final_err")
+        return (0 if st is None else 1, -(fe if fe is not None else math.inf), -(st or 0.0))
+
+    return sorted(robots, key=badness)
+
+
 def _n(x, fmt="{:.4g}"):
     return "n/a" if x is None else fmt.format(x)
 
@@ -450,7 +524,20 @@ def format_summary(s: dict) -> str:
     lines = [
         f"\nrun summary ({s['run_dir']}), law {s.get('law')}, stopped by: {s.get('stopped_by')}"
     ]
-    for rid, r in s["robots"].items():
+    shown = list(s["robots"])
+    if len(shown) > WORST_SHOWN:
+        lat = s.get("latency_ms") or {}
+        lines.append(
+            f"  {s.get('robots_count', len(shown))} robots, {s.get('settled_count')} settled; "
+            f"latency over all: p50 {_n(lat.get('p50'), '{:.3f}')} ms, p99 "
+            f"{_n(lat.get('p99'), '{:.3f}')} ms, max {_n(lat.get('max'), '{:.3f}')} ms "
+            f"(n={lat.get('n', 0)}); worst robot's p99 {_n(lat.get('p99_worst_robot'), '{:.3f}')}"
+            f" ms ({lat.get('worst_robot')})"
+        )
+        shown = _worst_first(s["robots"])[:WORST_SHOWN]
+        lines.append(f"  the {WORST_SHOWN} worst robots (all of them in summary.json):")
+    for rid in shown:
+        r = s["robots"][rid]
         per = s.get("periods") or []
         jc = r.get("Jc") or []
         je = r.get("Je") or []
