@@ -524,6 +524,24 @@ class Controller:
             latency_ms=latency_ms,
         )
 
+    def reference_msg(self, loop: RobotLoop, stamp: float) -> bytes:
+        """The reference ``loop`` tracked at its last step, encoded."""
+        r = loop.ref
+        return encode(
+            Reference(
+                schema=SCHEMA_VERSION,
+                robot=loop.robot.id,
+                seq=loop.seq,
+                stamp=stamp,
+                t=loop.t,
+                x=r.x,
+                y=r.y,
+                theta=r.theta,
+                v=r.v,
+                w=r.w,
+            )
+        )
+
     # --- the named steps ------------------------------------------------------------------------
 
     def intake(self, key: str, payload: bytes) -> None:
@@ -579,23 +597,7 @@ class Controller:
             self.last_state[robot] = rx_mono
             state_pub.put(encode(self.state_msg(loop, lat)))
             if loop.mode == "tracking":
-                r = loop.ref
-                ref_pub.put(
-                    encode(
-                        Reference(
-                            schema=SCHEMA_VERSION,
-                            robot=robot,
-                            seq=loop.seq,
-                            stamp=rx,
-                            t=loop.t,
-                            x=r.x,
-                            y=r.y,
-                            theta=r.theta,
-                            v=r.v,
-                            w=r.w,
-                        )
-                    )
-                )
+                ref_pub.put(self.reference_msg(loop, rx))
 
     def publish_stop(self, robot: str, loop: RobotLoop, times: int = 1) -> None:
         """Zero speed ``times`` times, then the state: the stop for every cause (under the lock)."""

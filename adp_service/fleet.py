@@ -31,10 +31,12 @@ kept running, latencies in a fixed histogram per robot).
 from __future__ import annotations
 
 import math
+import re
 import threading
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Annotated, NamedTuple
 
+import msgspec
 import numpy as np
 
 from .controller import SETTLE_THRESHOLD, LatencyStats
@@ -44,15 +46,12 @@ from .core.ops import NUMPY
 from .core.reference import RefSample, Trajectory
 from .core.step import batch_step
 from .messages import (
+    MAX_BODIES,
+    MAX_FUTURE,
     SCHEMA_VERSION,
     CommandFrame,
     MessageRejected,
-    PoseFrame,
-    Reference,
     WheelCommand,
-    check_frame,
-    check_times,
-    decode_as,
     encode,
 )
 from .pose_streams import TOLERANCE_FRAMES, CaptureStreams
@@ -76,10 +75,108 @@ __all__ = [
 
 MODES = ("idle", "tracking", "stale", "done")
 IDLE, TRACKING, STALE, DONE = range(4)
-STATE_BUDGET_HZ = 600.0
+STATE_BUDGET_HZ = 240.0
 """ControllerState (and Reference) messages per second for the whole fleet: each robot gets
 ``min(state_rate_hz, STATE_BUDGET_HZ / robots)`` of them."""
 _NAN = math.nan
+
+
+class _FrameIn(
+    msgspec.Struct,
+    array_like=True,
+    frozen=True,
+    gc=False,
+    tag_field="type",
+    tag="pose_frame",
+    forbid_unknown_fields=True,
+):
+    """PoseFrame's layout with the per-body checks left to :func:`decode_frame` (vectorised,
+    and the ids only when they change): msgspec's per-id pattern costs 1.3 ms a frame of 1000."""
+
+    schema: Annotated[int, msgspec.Meta(ge=0, le=255)]
+    robot: Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]{1,32}$")]
+    seq: Annotated[int, msgspec.Meta(ge=0, le=2**62)]
+    stamp: Annotated[float, msgspec.Meta(ge=0.0, le=1e10)]
+    frame: Annotated[int, msgspec.Meta(ge=0, le=2**62)]
+    capture_time: Annotated[float, msgspec.Meta(ge=0.0, le=1e10)]
+    ids: Annotated[list[str], msgspec.Meta(max_length=MAX_BODIES)]
+    x: Annotated[list[float], msgspec.Meta(max_length=MAX_BODIES)]
+    y: Annotated[list[float], msgspec.Meta(max_length=MAX_BODIES)]
+    theta: Annotated[list[float], msgspec.Meta(max_length=MAX_BODIES)]
+    valid: Annotated[list[bool], msgspec.Meta(max_length=MAX_BODIES)]
+
+
+_frame_decoder = msgspec.msgpack.Decoder(_FrameIn)
+_ID = re.compile(r"[A-Za-z0-9_-]{1,32}")
+_COORD_MAX = 1e4  # messages.Coord and Angle: |value| <= 1e4
+
+
+class FrameIn(NamedTuple):
+    """A decoded, checked PoseFrame: its header fields and its columns as arrays."""
+
+    robot: str
+    stamp: float
+    frame: int
+    capture_time: float
+    ids: list[str]
+    x: np.ndarray
+    y: np.ndarray
+    theta: np.ndarray
+    valid: np.ndarray
+
+
+class FrameDecoder:
+    """Decode a PoseFrame payload and check it exactly as ``decode_as(PoseFrame, ...)`` and
+    :func:`~adp_service.messages.check_frame` do (reasons ``malformed``, ``invalid``,
+    ``schema``, ``frame``), faster: coordinates checked as arrays, ids (pattern, duplicates)
+    only when the list differs from the last frame's."""
+
+    def __init__(self):
+        self._ids: list[str] | None = None
+
+    def __call__(self, payload: bytes) -> FrameIn:
+        try:
+            f = _frame_decoder.decode(payload)
+        except msgspec.ValidationError as e:
+            raise MessageRejected("invalid", str(e)) from None
+        except msgspec.DecodeError as e:
+            raise MessageRejected("malformed", str(e)) from None
+        if f.schema != SCHEMA_VERSION:
+            raise MessageRejected("schema", f"schema version {f.schema}, expected {SCHEMA_VERSION}")
+        n = len(f.ids)
+        for c in ("x", "y", "theta", "valid"):
+            if len(getattr(f, c)) != n:
+                raise MessageRejected("frame", f"{c} has {len(getattr(f, c))} entries for {n} ids")
+        cols = []
+        for c in ("x", "y", "theta"):
+            a = np.array(getattr(f, c), float)
+            if not (np.abs(a) <= _COORD_MAX).all():  # NaN fails too
+                k = int(np.flatnonzero(~(np.abs(a) <= _COORD_MAX))[0])
+                raise MessageRejected(
+                    "invalid", f"Expected `float` within ±{_COORD_MAX:g} - at `$[{c}][{k}]`"
+                )
+            cols.append(a)
+        if f.ids != self._ids:
+            for k, i in enumerate(f.ids):
+                if not _ID.fullmatch(i):
+                    raise MessageRejected(
+                        "invalid",
+                        f"Expected `str` matching the robot id pattern - at `$[ids][{k}]`",
+                    )
+            if len(set(f.ids)) != n:
+                raise MessageRejected("frame", "an id appears twice in the frame")
+            self._ids = f.ids
+        return FrameIn(
+            f.robot,
+            f.stamp,
+            f.frame,
+            f.capture_time,
+            f.ids,
+            cols[0],
+            cols[1],
+            cols[2],
+            np.array(f.valid, bool),
+        )
 
 
 class FrameOut(NamedTuple):
@@ -125,6 +222,8 @@ class LatencyHistogram:
                 self.BINS - 1,
             )
         )
+        if idx.size == self.n.size:  # every robot (indices are unique): no gathers
+            idx = slice(None)
         self.counts[idx, b] += 1
         self.n[idx] += 1
         self.max[idx] = np.maximum(self.max[idx], ms)
@@ -370,14 +469,7 @@ class FleetLoop:
         t0, t1 = t.min(), t.max()
         if t0 == t1:  # one trajectory clock for all (robots that started together)
             r = hold_sample(self.reference, float(t0))
-            k = idx.size
-            ref = [
-                r.x + self.off[0, I],
-                r.y + self.off[1, I],
-                np.full(k, r.theta),
-                np.full(k, r.v),
-                np.full(k, r.w),
-            ]
+            ref = [r.x + self.off[0, I], r.y + self.off[1, I], r.theta, r.v, r.w]
         else:  # robots on different trajectory clocks: one sample per clock
             u, inv = np.unique(t, return_inverse=True)
             s = np.array([hold_sample(self.reference, float(ti)) for ti in u])[inv].T
@@ -415,7 +507,8 @@ class FleetLoop:
         self.W[:, I] = W_new
         self.last_v[I], self.last_w[I] = v, w
         self.last_z[:, I] = z
-        self.ref[:, I] = ref
+        for row, val in enumerate(ref):
+            self.ref[row, I] = val
         self._metrics(I, idx, t, Jc, Je, np.sqrt(zx * zx + zy * zy + zt * zt))
         return v, w, wl, wr
 
@@ -545,6 +638,15 @@ class FleetLoop:
         m._settle = _opt(self.m_settle[i])
 
 
+def _check_times(f: FrameIn, now: float, max_age: float) -> None:
+    """messages.check_times for a frame: stamp and capture time within the window."""
+    for what, t in (("stamped", f.stamp), ("captured", f.capture_time)):
+        if t > now + MAX_FUTURE:
+            raise MessageRejected("future", f"{what} {t - now:.3f} s in the future")
+        if t < now - max_age:
+            raise MessageRejected("stale", f"{what} {now - t:.3f} s ago (limit {max_age} s)")
+
+
 def _opt(v) -> float | None:
     return None if math.isnan(v) else float(v)
 
@@ -573,12 +675,14 @@ class FleetNode:
         self.frame_gaps = 0  # frame numbers never seen (lost before us, or skipped)
         self._last_frame_no: int | None = None
         self.ids_arr = np.array(self.fleet.ids, dtype=object)
+        self._no_stops = [False] * self.fleet.n
         n = self.fleet.n
         per = max(1.0 / cfg.controller.state_rate_hz, n / STATE_BUDGET_HZ)
         self.state_period = per
         self.state_per_frame = max(1, math.ceil(STATE_BUDGET_HZ / cfg.controller.rate_hz))
         self.last_state = np.full(n, -np.inf)
         self.per_robot = cfg.per_robot_keys()
+        self.decode = FrameDecoder()
         self.session = None
         self.cmd_pub = None
         self.robot_cmd_pubs: list = []
@@ -630,15 +734,13 @@ class FleetNode:
         rx, now = ctl.wall(), ctl.mono()
         key = self._key
         try:
-            f = decode_as(PoseFrame, payload)
-            check_frame(f)
-            check_times(f, rx, ctl.cfg.controller.max_pose_age)
+            f = self.decode(payload)
+            _check_times(f, rx, ctl.cfg.controller.max_pose_age)
             fleet = self.fleet
-            valid = np.array(f.valid, bool)
-            x, y, th = (np.array(c, float) for c in (f.x, f.y, f.theta))
+            valid = f.valid
             with self.lock:
                 idx, unknown = fleet.index(f.ids)
-                out = fleet.on_frame(f.capture_time, idx, x, y, th, valid, now)
+                out = fleet.on_frame(f.capture_time, idx, f.x, f.y, f.theta, valid, now)
                 self._publish(out, f.frame, f.capture_time, rx)
                 lat = (ctl.mono() - now) * 1e3
                 if out.idx.size:
@@ -699,6 +801,12 @@ class FleetNode:
     def _put_frame(self, idx, cols, stop, frame, pose_time, stamp) -> None:
         self._seq += 1
         wl, wr, v, w = cols
+        f = self.fleet
+        if idx is f._ident:  # every robot in the config's order, none held: the lists at hand
+            ids = f.ids
+            stops = self._no_stops if not stop.any() else stop.tolist()
+        else:
+            ids, stops = self.ids_arr[idx].tolist(), stop.tolist()
         msg = CommandFrame(
             schema=SCHEMA_VERSION,
             robot=self.cfg.bridge.name,
@@ -706,12 +814,12 @@ class FleetNode:
             stamp=stamp,
             pose_frame=frame,
             pose_time=pose_time,
-            ids=self.ids_arr[idx].tolist(),
+            ids=ids,
             w_left=wl.tolist(),
             w_right=wr.tolist(),
             v=v.tolist(),
             w=w.tolist(),
-            stop=stop.tolist(),
+            stop=stops,
         )
         assert self.cmd_pub is not None
         self.cmd_pub.put(encode(msg))
@@ -753,24 +861,7 @@ class FleetNode:
             self.fleet.export(i, loop)
             session.put(keys.state(r), encode(ctl.state_msg(loop, lat)))
             if loop.mode == "tracking":
-                rf = loop.ref
-                session.put(
-                    keys.reference(r),
-                    encode(
-                        Reference(
-                            schema=SCHEMA_VERSION,
-                            robot=r,
-                            seq=loop.seq,
-                            stamp=stamp,
-                            t=loop.t,
-                            x=rf.x,
-                            y=rf.y,
-                            theta=rf.theta,
-                            v=rf.v,
-                            w=rf.w,
-                        )
-                    ),
-                )
+                session.put(keys.reference(r), ctl.reference_msg(loop, stamp))
 
     def _event(self, kind: str, text: str, idx: np.ndarray, level: str = "warn") -> None:
         """One event per robot for a few robots; one event naming them all for many."""

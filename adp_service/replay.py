@@ -113,7 +113,12 @@ class FrameDriver:
         self._sent_robot = np.full((_RING, len(self.ids)), np.nan)
         self._cap_tick: dict[float, int] = {}
         self._ids_cache: tuple[list[str], np.ndarray] | None = None
-        rt = dict(priority=zenoh.Priority.REAL_TIME, express=True)
+        # BLOCK, as a motion-capture source that must not lose a frame to its own queue
+        rt = dict(
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
         self._subs = []
         if per_robot:
             self._pubs = [session.declare_publisher(self.keys.pose(r), **rt) for r in self.ids]
@@ -126,6 +131,8 @@ class FrameDriver:
                 session.declare_subscriber(self.keys.bridge_cmd(bridge), self._on_frame)
             )
         self._thread: threading.Thread | None = None
+        self.frame = 0  # the last frame number sent
+        self._counted_from = 1  # answers to earlier frames are not counted (a warm-up's)
 
     # --- commands in ----------------------------------------------------------------------
 
@@ -150,7 +157,11 @@ class FrameDriver:
         w = np.where(stop, 0.0, np.array(f.w, float))
         with self._lock:
             k = f.pose_frame
-            if k > 0 and not self._answered[k % _RING] and not np.isnan(self._sent_at[k % _RING]):
+            if (
+                k >= self._counted_from
+                and not self._answered[k % _RING]
+                and not np.isnan(self._sent_at[k % _RING])
+            ):
                 self._answered[k % _RING] = True
                 self.stats.answered += 1
                 self.stats.latency_ms.append((t_rx - self._sent_at[k % _RING]) * 1e3)
@@ -176,7 +187,7 @@ class FrameDriver:
             self.stats.commands[c.robot] += 1
             self.stats.stops[c.robot] += c.stop
             k = self._cap_tick.get(c.pose_time)
-            if k is not None:
+            if k is not None and k >= self._counted_from:
                 t0 = self._sent_robot[k % _RING, i]
                 if not np.isnan(t0):
                     self._sent_robot[k % _RING, i] = np.nan
@@ -266,10 +277,11 @@ class FrameDriver:
         stop = stop or threading.Event()
         t0 = time.perf_counter()
         last = t0
-        k = 0
+        k0 = k = self.frame  # frame numbers go on from the last run
         while not stop.is_set():
             k += 1
-            due = t0 + k * self.period
+            self.frame = k
+            due = t0 + (k - k0) * self.period
             now = time.perf_counter()
             if due - now > 0:
                 time.sleep(due - now)
@@ -290,9 +302,12 @@ class FrameDriver:
         self._thread.start()
         return self._thread
 
-    def wait_answered(self, timeout: float = 1.0) -> None:
-        """Give the last frames' answers ``timeout`` s to arrive."""
-        time.sleep(timeout)
+    def reset_stats(self) -> DriverStats:
+        """Start the figures afresh (after a warm-up); the old ones are returned."""
+        with self._lock:
+            old, self.stats = self.stats, DriverStats(self.ids)
+            self._counted_from = self.frame + 1
+        return old
 
     def close(self) -> None:
         for s in self._subs:
