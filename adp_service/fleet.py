@@ -99,7 +99,7 @@ class _FrameIn(
     stamp: Annotated[float, msgspec.Meta(ge=0.0, le=1e10)]
     frame: Annotated[int, msgspec.Meta(ge=0, le=2**62)]
     capture_time: Annotated[float, msgspec.Meta(ge=0.0, le=1e10)]
-    ids: Annotated[list[str], msgspec.Meta(max_length=MAX_BODIES)]
+    ids: msgspec.Raw  # decoded only when the bytes differ from the last frame's
     x: Annotated[list[float], msgspec.Meta(max_length=MAX_BODIES)]
     y: Annotated[list[float], msgspec.Meta(max_length=MAX_BODIES)]
     theta: Annotated[list[float], msgspec.Meta(max_length=MAX_BODIES)]
@@ -107,6 +107,7 @@ class _FrameIn(
 
 
 _frame_decoder = msgspec.msgpack.Decoder(_FrameIn)
+_ids_decoder = msgspec.msgpack.Decoder(Annotated[list[str], msgspec.Meta(max_length=MAX_BODIES)])
 _ID = re.compile(r"[A-Za-z0-9_-]{1,32}")
 _COORD_MAX = 1e4  # messages.Coord and Angle: |value| <= 1e4
 
@@ -132,7 +133,8 @@ class FrameDecoder:
     only when the list differs from the last frame's."""
 
     def __init__(self):
-        self._ids: list[str] | None = None
+        self._raw: bytes | None = None
+        self._ids: list[str] = []
 
     def __call__(self, payload: bytes) -> FrameIn:
         try:
@@ -143,7 +145,12 @@ class FrameDecoder:
             raise MessageRejected("malformed", str(e)) from None
         if f.schema != SCHEMA_VERSION:
             raise MessageRejected("schema", f"schema version {f.schema}, expected {SCHEMA_VERSION}")
-        n = len(f.ids)
+        raw = bytes(f.ids)
+        if raw != self._raw:
+            ids = self._check_ids(raw)
+            self._raw, self._ids = raw, ids
+        ids = self._ids
+        n = len(ids)
         for c in ("x", "y", "theta", "valid"):
             if len(getattr(f, c)) != n:
                 raise MessageRejected("frame", f"{c} has {len(getattr(f, c))} entries for {n} ids")
@@ -156,27 +163,33 @@ class FrameDecoder:
                     "invalid", f"Expected `float` within ±{_COORD_MAX:g} - at `$[{c}][{k}]`"
                 )
             cols.append(a)
-        if f.ids != self._ids:
-            for k, i in enumerate(f.ids):
-                if not _ID.fullmatch(i):
-                    raise MessageRejected(
-                        "invalid",
-                        f"Expected `str` matching the robot id pattern - at `$[ids][{k}]`",
-                    )
-            if len(set(f.ids)) != n:
-                raise MessageRejected("frame", "an id appears twice in the frame")
-            self._ids = f.ids
         return FrameIn(
             f.robot,
             f.stamp,
             f.frame,
             f.capture_time,
-            f.ids,
+            ids,
             cols[0],
             cols[1],
             cols[2],
             np.array(f.valid, bool),
         )
+
+    @staticmethod
+    def _check_ids(raw: bytes) -> list[str]:
+        """The ids column decoded and checked (pattern, no duplicates)."""
+        try:
+            ids = _ids_decoder.decode(raw)
+        except msgspec.ValidationError as e:
+            raise MessageRejected("invalid", f"{e} (ids)") from None
+        for k, i in enumerate(ids):
+            if not _ID.fullmatch(i):
+                raise MessageRejected(
+                    "invalid", f"Expected `str` matching the robot id pattern - at `$[ids][{k}]`"
+                )
+        if len(set(ids)) != len(ids):
+            raise MessageRejected("frame", "an id appears twice in the frame")
+        return ids
 
 
 class FrameOut(NamedTuple):
@@ -329,6 +342,9 @@ class FleetLoop:
         self.first_frame_rx: float | None = None
         self._ids_cache: tuple[list[str], np.ndarray, list[str]] | None = None
         self._ident: np.ndarray | None = None
+        # every robot tracking, none stale or new: full frames take the short way (_steady_frame)
+        self._steady = False
+        self._no_stop = np.zeros(n, bool)
 
     # --- frames in ------------------------------------------------------------------------
 
@@ -387,6 +403,10 @@ class FleetLoop:
             self.first_frame_rx = now
         # every robot of the config, in its order: slices, not gathers (the common frame)
         full = idx.size == self.n and idx is self._ident
+        if full and self._steady and valid.all():
+            out = self._steady_frame(cap, idx, x, y, theta, now)
+            if out is not None:
+                return out
         ok = known & valid
         if not ok.all():
             self.rejected[idx[known & ~valid]] += 1
@@ -399,6 +419,7 @@ class FleetLoop:
         # the last pose taken was an outlier (taken while the window filled): go on from here
         back = lc >= cap
         if back.any():
+            self._steady = False
             b = idx[back & np.isnan(self.stale_since[idx])]
             self.stale_since[b] = now
         done = mode == DONE
@@ -438,6 +459,7 @@ class FleetLoop:
         self.t[I] = t
         fin = t > self.duration
         if fin.any():
+            self._steady = False
             f = idx[fin]
             self.mode[f] = DONE
             run = ~fin
@@ -460,12 +482,36 @@ class FleetLoop:
         else:
             out_idx, stop = idx, np.zeros(n_tr, bool)
         self.seq[out_idx] += 1
+        if full and not self._steady:
+            self._steady = bool(
+                (self.mode == TRACKING).all()
+                and np.isnan(self.stale_since).all()
+                and (self.m_n > 0).all()
+            )
         return FrameOut(out_idx, v, w, wl, wr, stop, was_stale)
+
+    def _steady_frame(self, cap, idx, x, y, theta, now) -> FrameOut | None:
+        """:meth:`on_frame` when every robot is in the frame, valid and tracking with nothing
+        pending (no first pose, no resume, none finished): the same step without the checks
+        that cannot apply; None (nothing changed) when a robot would finish its trajectory."""
+        t = cap - self.t_start - self.paused
+        if t.max() > self.duration:
+            self._steady = False
+            return None
+        dt = cap - self.last_capture
+        self.last_capture[:] = cap
+        self.last_rx[:] = now
+        self.t[:] = t
+        I = slice(None)  # noqa: E741
+        v, w, wl, wr = self._step(I, idx, x, y, theta, dt, t, None, False)
+        self.seq += 1
+        return FrameOut(idx, v, w, wl, wr, self._no_stop, idx[:0])
 
     def _step(self, I, idx, x, y, theta, dt, t, resumed, any_resumed):  # noqa: E741
         """The law, the limits, the costs and the summary figures for the tracking robots
         (``I``: their index into the arrays, a slice for all of them in order)."""
-        self.mode[I] = TRACKING
+        if not self._steady:
+            self.mode[I] = TRACKING
         t0, t1 = t.min(), t.max()
         if t0 == t1:  # one trajectory clock for all (robots that started together)
             r = hold_sample(self.reference, float(t0))
@@ -528,12 +574,15 @@ class FleetLoop:
     def _metrics(self, I, idx, t, jc, je, err):  # noqa: E741
         """RunningSummary.add for each robot in ``idx``, in its order of operations."""
         n0 = self.m_n[I]
-        new = n0 == 0
-        if new.any():
-            self.m_first[:, idx[new]] = np.stack((t[new], jc[new], je[new]))
-        has = ~new
+        if self._steady:  # every robot has its first sample
+            has = True
+        else:
+            new = n0 == 0
+            if new.any():
+                self.m_first[:, idx[new]] = np.stack((t[new], jc[new], je[new]))
+            has = ~new
         prev = self.m_prev[:, I]
-        if self.bounds and has.any():
+        if self.bounds and np.any(has):
             lo, hi = np.nanmin(prev[0]), t.max()
             for j, b in enumerate(self.bounds):
                 if not lo <= b < hi:  # no robot crosses this boundary in this frame
@@ -586,6 +635,7 @@ class FleetLoop:
 
     def hold(self, idx: np.ndarray, now: float) -> None:
         """Stop these robots: mode stale, weights frozen, trajectory clock paused."""
+        self._steady = False
         self.mode[idx] = STALE
         self.stale_since[idx] = now
         self.last_v[idx] = 0.0
@@ -906,6 +956,7 @@ class FleetNode:
         with self.lock:
             f = self.fleet
             f.mode[:] = DONE
+            f._steady = False
             f.last_v[:] = 0.0
             f.last_w[:] = 0.0
             idx = np.arange(f.n)

@@ -91,7 +91,7 @@ def _run(cfg, loops, fleet, frames=700, seed=3, absent=_absent, invalid=_invalid
             )
             per[i] = lp.on_pose(p, now)
         # batched path
-        idx = np.array(ids, dtype=np.intp)
+        idx, _ = fleet.index([loops[i].robot.id for i in ids])
         out = fleet.on_frame(cap, idx, meas[idx, 0], meas[idx, 1], meas[idx, 2], valid[idx], now)
         got = {int(i): tuple(c[j] for c in out[1:6]) for j, i in enumerate(out.idx)}
         for i, c in got.items():
