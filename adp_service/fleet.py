@@ -345,6 +345,7 @@ class FleetLoop:
         # every robot tracking, none stale or new: full frames take the short way (_steady_frame)
         self._steady = False
         self._no_stop = np.zeros(n, bool)
+        self._pending: tuple | None = None  # the last step's accounting, until finish()
 
     # --- frames in ------------------------------------------------------------------------
 
@@ -371,14 +372,23 @@ class FleetLoop:
         theta: np.ndarray,
         valid: np.ndarray,
         now: float,
+        defer: bool = False,
     ) -> FrameOut:
         """Step every robot of one frame (``idx`` robot indices, -1 for an unknown id; columns
-        of the same length; ``now`` monotonic s).
+        of the same length; ``now`` monotonic s).  ``defer``: leave the accounting to the
+        caller's :meth:`finish`, once the commands are published.
 
         Raises :class:`MessageRejected` (nothing changes) for a frame not after the last one
         (``order``) or ahead of the frames' capture stream (``outlier``).  Two frame sources
         stop every tracking robot (``FrameOut.conflict``).
         """
+        self.finish()  # a deferred accounting not done yet
+        out = self._frame(capture_time, idx, x, y, theta, valid, now)
+        if not defer:
+            self.finish()
+        return out
+
+    def _frame(self, capture_time, idx, x, y, theta, valid, now) -> FrameOut:
         cap = capture_time
         verdict = self.streams.judge(cap, now)
         last = self.last_frame_capture
@@ -532,7 +542,20 @@ class FleetLoop:
             for c in np.unique(cls):
                 m = cls == c
                 v[m], w[m], wl[m], wr[m] = self._saturate(int(c), v[m], w[m], pv[m], pw[m], dt[m])
-        # costs: the interval that just ended, under the command held over it (not on resume)
+        self.W[:, I] = W_new
+        self.last_v[I], self.last_w[I] = v, w
+        # the accounting waits until the commands are out (finish)
+        self._pending = (I, idx, t, dt, z, ref, pv, pw, resumed, any_resumed)
+        return v, w, wl, wr
+
+    def finish(self) -> None:
+        """The accounting of the last frame stepped: costs over the interval that just ended
+        (under the command held over it; not on resume), error, reference, summary figures.
+        :meth:`on_frame` calls it itself unless asked to ``defer`` it past the publication."""
+        if self._pending is None:
+            return
+        I, idx, t, dt, z, ref, pv, pw, resumed, any_resumed = self._pending  # noqa: E741
+        self._pending = None
         Q, R = self.Q, self.R
         zx, zy, zt = z
         e = Q[0] * zx * zx + Q[1] * zy * zy + Q[2] * zt * zt
@@ -550,13 +573,10 @@ class FleetLoop:
             Je = je_new if has.all() else np.where(has, je_new, Je)
         self.Jc[I], self.Je[I] = Jc, Je
         self.last_e[I] = e
-        self.W[:, I] = W_new
-        self.last_v[I], self.last_w[I] = v, w
         self.last_z[:, I] = z
         for row, val in enumerate(ref):
             self.ref[row, I] = val
         self._metrics(I, idx, t, Jc, Je, np.sqrt(zx * zx + zy * zy + zt * zt))
-        return v, w, wl, wr
 
     def _saturate(self, c, v, w, pv, pw, dt):
         limits, drive = self.classes[c]
@@ -790,9 +810,12 @@ class FleetNode:
             valid = f.valid
             with self.lock:
                 idx, unknown = fleet.index(f.ids)
-                out = fleet.on_frame(f.capture_time, idx, f.x, f.y, f.theta, valid, now)
-                self._publish(out, f.frame, f.capture_time, rx)
-                lat = (ctl.mono() - now) * 1e3
+                out = fleet.on_frame(f.capture_time, idx, f.x, f.y, f.theta, valid, now, True)
+                try:
+                    self._publish(out, f.frame, f.capture_time, rx)
+                    lat = (ctl.mono() - now) * 1e3
+                finally:
+                    fleet.finish()  # the accounting, once the commands are out
                 if out.idx.size:
                     self.latency.add(out.idx, lat)
                 self.frames_ms.add(lat)

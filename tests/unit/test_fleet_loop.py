@@ -234,3 +234,22 @@ def test_the_controller_uses_frames_for_a_fleet(tmp_path):
     many = Controller(decode_config("[fleet]\ncount = 3\n"), tmp_path / "b", threading.Event())
     assert one.fleet is None and many.fleet is not None
     assert many.fleet.fleet.n == 3
+
+
+def test_deferred_accounting_gives_the_same_state():
+    _, _, a = _pair()
+    cfg, _, b = _pair()
+    idx, _ = a.index([r.id for r in cfg.robots])
+    idx_b, _ = b.index([r.id for r in cfg.robots])
+    xs = np.array([cfg.x0(r) for r in cfg.robots]).T
+    ok = np.ones(len(cfg.robots), bool)
+    for k in range(300):
+        cap, now = 1000.0 + k / 120, 5.0 + k / 120
+        oa = a.on_frame(cap, idx, xs[0], xs[1], xs[2], ok, now)
+        ob = b.on_frame(cap, idx_b, xs[0], xs[1], xs[2], ok, now, defer=True)
+        assert (oa.v == ob.v).all() and (oa.w == ob.w).all()
+        if k % 2:
+            b.finish()  # or left to the next frame
+    b.finish()
+    for name in ("Jc", "Je", "last_e", "last_z", "ref", "m_prev", "m_err", "m_n", "W"):
+        assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
