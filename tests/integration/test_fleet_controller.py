@@ -11,7 +11,7 @@ from adp_service import checkpoint
 from adp_service.config import load_config
 from adp_service.replay import FrameDriver
 
-from .labkit import Watcher, events_of, report, write_config
+from .labkit import Watcher, events_of, report, run_module, write_config
 
 FLEET = """
 [fleet]
@@ -97,3 +97,12 @@ def test_every_robot_of_the_frames_is_driven_and_an_absent_one_is_stopped(tmp_pa
     assert lat["n"] > 0 and lat["p50"] is not None and lat["p50"] < 50.0, lat
     # the weights of every robot were checkpointed
     assert all(checkpoint.path_for(nodes.run_dir, r.id).exists() for r in cfg.robots)
+
+
+def test_every_node_takes_the_robots_override_and_refuses_it_without_a_fleet(tmp_path):
+    plain = write_config(tmp_path, mirror=None, nodes=("controller",), name="plain.toml")
+    for module in ("adp_service.controller", "sim_robot", "robot_bridge", "adp_service.mirror"):
+        r = run_module(module, "--config", str(plain), "--robots", "3", "--run-dir", str(tmp_path))
+        assert r.returncode == 2, (module, r.stdout, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and "[fleet]" in lines[0], (module, r.stderr)
