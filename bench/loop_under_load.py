@@ -185,7 +185,7 @@ def checks(rows: list[dict]) -> list[tuple[str, bool]]:
         out += [
             (f"{L}: settle within 5 % of quiet",
              r["settle_s"] is not None and q["settle_s"] is not None
-             and r["settle_s"] <= 1.05 * q["settle_s"]),
+             and abs(r["settle_s"] / q["settle_s"] - 1.0) <= 0.05),
             (f"{L}: no stale-pose stop", r["stale_stops"] == 0),
             (f"{L}: p99 <= 2x quiet", r["p99"] is not None and r["p99"] <= 2 * q["p99"]),
             (f"{L}: max < 100 ms", r["max"] is not None and r["max"] < 100.0),
