@@ -493,6 +493,14 @@ class MirrorConfig(_Base):
     live_flush_interval: Annotated[
         float, _m("s", "the live stream is sent this often, one chunk per entity", ge=0.01, le=5.0)
     ] = 0.5
+    panels: Annotated[
+        Annotated[list[RobotId], Meta(max_length=64)] | None,
+        _m(
+            "",
+            "robots that get a tab of per-robot panels on the dashboard (default: every robot "
+            "of up to 4, else the first; the x-y plane shows them all)",
+        ),
+    ] = None
 
 
 class NodeRealtime(_Base):
@@ -620,6 +628,10 @@ class Config(_Base):
             raise ValueError(
                 "the sim robot publishes the poses: set sim.enabled = false to use "
                 "mocap - at `$.mocap`"
+            )
+        if self.mirror.panels is not None and not set(self.mirror.panels) <= set(ids):
+            raise ValueError(
+                f"mirror.panels {self.mirror.panels} names robots not in {ids} - at `$.mirror`"
             )
         if self.agent.robot is not None and self.agent.robot not in ids:
             raise ValueError(

@@ -30,11 +30,23 @@ Entity path                                    Archetype     Source
 ``/plots/{robot}/link/loss``                   Scalars       LinkStats loss, fraction 0..1
 ``/plots/{robot}/latency/controller_ms``       Scalars       ControllerState.latency_ms
 ``/plots/{robot}/latency/pose_to_cmd_ms``      Scalars       WheelCommand stamp - pose_time, ms
+``/world/fleet/{robots,heading,trail}``        Points2D ...  PoseFrame: a row per frame, an instance
+                                                             per valid body (labels, colours: id)
+``/world/fleet/{reference,reference_path}``    Points2D      each framed robot's newest Reference,
+                                                             one row per PoseFrame
+``/plots/fleet/{v,w}/{bridge}``                Scalars       CommandFrame v, w: instance per robot
+``/plots/fleet/latency_ms/{bridge}``           Scalars       CommandFrame stamp - pose_time, ms
+``/plots/fleet/stopped/{bridge}``              Scalars       CommandFrame: robots told to stop
 ``/log/{node}``                                TextLog       Event messages of each node
 ``/log/presence``                              TextLog       liveliness: "bridge joined", ...
 ``/log/mirror``                                TextLog       the mirror's own lines: start, rejects
 ``/info``                                      TextDocument  reproduction summary (offline only)
 =============================================  ============  =======================================
+
+A fleet's frames go to the ``fleet`` entities as one row per frame (columnar), whatever the
+number of robots; the lab blueprint gives per-robot panels (tabs) only to the robots picked
+(``mirror.panels``; by default all of up to :data:`MAX_PANEL_ROBOTS` robots, else the first),
+and the x-y plane shows every robot and its reference.
 
 Timelines: ``stamp`` (every message's send time, Unix s), ``capture_time``
 (Pose capture time), ``trajectory_time`` (Reference.t, ControllerState.t, s)
@@ -61,6 +73,13 @@ __all__ = [
     "HEADING_LENGTH",
     "LOG_ROOT",
     "RobotPaths",
+    "FleetPaths",
+    "FLEET",
+    "MAX_PANEL_ROBOTS",
+    "panel_robots",
+    "fleet_styles",
+    "fleet_reference_styles",
+    "fleet_cmd_styles",
     "log_path",
     "robot_color",
     "series_styles",
@@ -209,6 +228,65 @@ class RobotPaths:
         return self.plot("latency", "pose_to_cmd_ms")
 
 
+FLEET = "fleet"
+"""The path part of a fleet's columnar entities (``/world/fleet/..``, ``/plots/fleet/..``)."""
+
+MAX_PANEL_ROBOTS = 4
+"""Robots that get a tab of panels by default; a larger fleet gets one (its first robot)."""
+
+
+@dataclass(frozen=True)
+class FleetPaths:
+    """The columnar entities of a fleet: one row per frame, one instance per robot."""
+
+    @property
+    def robots(self) -> str:
+        return f"/world/{FLEET}/robots"
+
+    @property
+    def heading(self) -> str:
+        return f"/world/{FLEET}/heading"
+
+    @property
+    def trail(self) -> str:
+        return f"/world/{FLEET}/trail"
+
+    @property
+    def reference(self) -> str:
+        return f"/world/{FLEET}/reference"
+
+    @property
+    def reference_path(self) -> str:
+        return f"/world/{FLEET}/reference_path"
+
+    def plot(self, quantity: str, bridge: str | None = None) -> str:
+        """``/plots/fleet/{quantity}[/{bridge}]``: the bridges' command frames, a view's origin
+        without ``bridge``."""
+        base = f"/plots/{FLEET}/{quantity}"
+        return base if bridge is None else f"{base}/{bridge}"
+
+    def cmd(self, i: int, bridge: str | None = None) -> str:
+        """v (i = 0) or w (i = 1) of every robot of one bridge, an instance per robot."""
+        return self.plot(CMD_NAMES[i], bridge)
+
+    def latency(self, bridge: str | None = None) -> str:
+        return self.plot("latency_ms", bridge)
+
+    def stopped(self, bridge: str | None = None) -> str:
+        return self.plot("stopped", bridge)
+
+
+def panel_robots(robots: Sequence[str], panels: Sequence[str] | None = None) -> list[str]:
+    """The robots that get a tab of per-robot panels: ``panels`` (those of them in ``robots``,
+    in their order) or, by default, every robot of up to :data:`MAX_PANEL_ROBOTS`, else the
+    first."""
+    if panels is not None:
+        want = set(panels)
+        return [r for r in robots if r in want]
+    robots = list(robots)
+    return robots if len(robots) <= MAX_PANEL_ROBOTS else robots[:1]
+
+
 def log_path(node: str) -> str:
     """Text-log entity of a node's events, ``/log/{node}`` (the name is escaped)."""
     import rerun as rr
@@ -325,6 +403,65 @@ def world_styles(robot: str, index: int) -> list[tuple[str, object]]:
     ]
 
 
+MAX_FLEET_LABELS = 20
+"""A fleet's robots are labelled in the x-y plane up to this many."""
+
+
+def _faded(c):
+    return tuple(int(0.5 * v + 0.5 * r) for v, r in zip(c, _REFERENCE_COLOR))
+
+
+def fleet_styles(ids: Sequence[str], indexes: Sequence[int]) -> list[tuple[str, object]]:
+    """Static labels, colours and sizes of a fleet's pose entities, an instance per id in frame
+    order (``indexes``: each robot's place in the lab, which picks its colour)."""
+    import rerun as rr
+
+    f = FleetPaths()
+    c = [robot_color(i) for i in indexes]
+    return [
+        (
+            f.robots,
+            rr.Points2D.from_fields(
+                radii=0.04, colors=c, labels=list(ids), show_labels=len(ids) <= MAX_FLEET_LABELS
+            ),
+        ),
+        (f.heading, rr.Arrows2D.from_fields(radii=0.01, colors=c)),
+        (f.trail, rr.Points2D.from_fields(radii=0.006, colors=c)),
+    ]
+
+
+def fleet_reference_styles(indexes: Sequence[int]) -> list[tuple[str, object]]:
+    """Static colours of a fleet's reference entities, an instance per robot."""
+    import rerun as rr
+
+    f = FleetPaths()
+    c = [_faded(robot_color(i)) for i in indexes]
+    return [
+        (f.reference, rr.Points2D.from_fields(radii=0.03, colors=c)),
+        (f.reference_path, rr.Points2D.from_fields(radii=0.004, colors=c)),
+    ]
+
+
+def fleet_cmd_styles(bridge: str, ids: Sequence[str], indexes: Sequence[int]):
+    """Static series names (robot ids) and colours of one bridge's v and w, and its latency and
+    stop count."""
+    f = FleetPaths()
+    c = [robot_color(i) for i in indexes]
+    out = [
+        (f.cmd(i, bridge), _named_lines([f"{r} {n}" for r in ids], c))
+        for i, n in enumerate(CMD_NAMES)
+    ]
+    out.append((f.latency(bridge), _lines(f"{bridge} (ms)", _AXIS_COLORS[0])))
+    out.append((f.stopped(bridge), _lines(f"{bridge} stopped", _AXIS_COLORS[1])))
+    return out
+
+
+def _named_lines(names: list[str], colors):
+    import rerun as rr
+
+    return rr.SeriesLines(names=names, colors=colors, widths=[1.0] * len(names))
+
+
 def _history_ranges(timelines: Sequence[str]):
     """Visible time ranges that show everything up to the time cursor."""
     import rerun.blueprint as rrb
@@ -350,6 +487,8 @@ def _xy_view(robots: Sequence[str], timelines: Sequence[str]):
         p = RobotPaths(r)
         overrides[p.trail] = history
         overrides[p.reference_path] = history
+    overrides[FleetPaths().trail] = history
+    overrides[FleetPaths().reference_path] = history
     return rrb.Spatial2DView(name="(a) x-y plane (m)", origin="/world", overrides=overrides)
 
 
@@ -383,18 +522,38 @@ def _robot_panels(robot: str):
     )
 
 
-def lab_blueprint(robots: list[str]):
+def _fleet_panels():
+    """One tab of every bridge's command frames: v and w of every robot, latency, stops."""
+    import rerun.blueprint as rrb
+
+    f = FleetPaths()
+    return rrb.Vertical(
+        _series("v, every robot (m/s)", f.cmd(0)),
+        _series("ω, every robot (rad/s)", f.cmd(1)),
+        rrb.Horizontal(
+            _series("pose to command, per frame (ms)", f.latency()),
+            _series("robots told to stop", f.stopped()),
+        ),
+        name="fleet",
+    )
+
+
+def lab_blueprint(robots: list[str], panels: Sequence[str] | None = None):
     """The live lab dashboard for the given robot ids.
 
     Left: (a) the x-y plane with every robot, and the event log below it.
-    Right: one tab per robot with (b) errors, (c) weights, (d) commands and
-    wheel speeds, and a row with link round trip, loss, latency and costs.
-    The time panel starts on the ``stamp`` timeline.
+    Right: one tab per picked robot (:func:`panel_robots`) with (b) errors,
+    (c) weights, (d) commands and wheel speeds, and a row with link round
+    trip, loss, latency and costs; for more than one robot a ``fleet`` tab
+    of the bridges' command frames.  The time panel starts on the ``stamp``
+    timeline.
 
     Parameters
     ----------
     robots : list of str
         Robot ids, in the order of the config (which sets their colours).
+    panels : sequence of str, optional
+        The robots that get a tab (default: see :func:`panel_robots`).
 
     Returns
     -------
@@ -409,7 +568,10 @@ def lab_blueprint(robots: list[str]):
         rrb.TextLogView(name="events", origin=LOG_ROOT),
         row_shares=[3, 1],
     )
-    right = rrb.Tabs(*[_robot_panels(r) for r in robots], active_tab=0)
+    tabs = [_robot_panels(r) for r in panel_robots(robots, panels)]
+    if len(robots) > 1:
+        tabs.append(_fleet_panels())
+    right = rrb.Tabs(*tabs, active_tab=0) if tabs else rrb.TextLogView(name="no panels")
     return rrb.Blueprint(
         rrb.Horizontal(left, right, column_shares=[2, 3]),
         rrb.BlueprintPanel(state="collapsed"),

@@ -77,10 +77,15 @@ from .dashboard import (
     TIMELINE_CAPTURE,
     TIMELINE_STAMP,
     TIMELINE_TRAJECTORY,
+    FleetPaths,
     RobotPaths,
+    fleet_cmd_styles,
+    fleet_reference_styles,
+    fleet_styles,
     lab_blueprint,
     live_series_styles,
     log_path,
+    panel_robots,
     series_styles,
     world_styles,
 )
@@ -130,6 +135,7 @@ _LEAF_TYPES = {
     "state": m.ControllerState,
     "link": m.LinkStats,
 }
+_FRAMES = (m.PoseFrame, m.CommandFrame)
 _TIMESTAMP_TIMELINES = frozenset({TIMELINE_STAMP, TIMELINE_CAPTURE})
 _TEXT_KEY = "(text log)"
 """Counter key of the mirror's own text-log lines (presence, reject warnings)."""
@@ -160,8 +166,22 @@ def check_key(keys: Keys, key: str, msg) -> None:
     ------
     MessageRejected
         ``reason`` is ``key`` (wrong type for the key), ``robot`` (robot id
-        differs from the key's) or ``node`` (event node differs from the key's).
+        differs from the key's; a CommandFrame: bridge), ``node`` (event node
+        differs from the key's) or ``frame`` (a frame's columns differ in length,
+        :func:`messages.check_frame`).
     """
+    if key == keys.pose_frame:
+        if type(msg) is not m.PoseFrame:
+            raise m.MessageRejected("key", f"{type(msg).__name__} on {key}, expected PoseFrame")
+    bridges = f"{keys.prefix}/bridges/"
+    if key.startswith(bridges) and key.endswith("/cmd"):
+        bridge = key[len(bridges) : -len("/cmd")]
+        if type(msg) is not m.CommandFrame:
+            raise m.MessageRejected("key", f"{type(msg).__name__} on {key}, expected CommandFrame")
+        if msg.robot != bridge:
+            raise m.MessageRejected("robot", f"bridge {msg.robot!r} on the key of {bridge!r}")
+    if isinstance(msg, _FRAMES):
+        m.check_frame(msg)
     split = robot_of(key, keys.prefix)
     if split is not None:
         robot, leaf = split
@@ -254,10 +274,17 @@ def _component_columns(rr, kind: str, values: list):
         return rr.Arrows2D.columns(origins=a[:, :2], vectors=a[:, 2:])
     if kind == "text":
         return rr.TextLog.columns(text=[t for t, _ in values], level=[lv for _, lv in values])
-    if kind == "scalars":  # one row of several instances (a group of series)
-        flat = np.asarray(values, dtype=np.float64)
-        cols = rr.Scalars.columns(scalars=flat.reshape(-1))
-        return cols.partition([flat.shape[1]] * flat.shape[0])
+    # rows of several instances each: a group of series, a fleet's frame
+    lengths = [len(v) for v in values]
+    if kind == "scalars":
+        flat = np.concatenate([np.asarray(v, dtype=np.float64) for v in values])
+        return rr.Scalars.columns(scalars=flat).partition(lengths)
+    if kind == "points":
+        flat = np.concatenate([np.asarray(v, dtype=np.float64).reshape(-1, 2) for v in values])
+        return rr.Points2D.columns(positions=flat).partition(lengths)
+    if kind == "arrows":
+        flat = np.concatenate([np.asarray(v, dtype=np.float64).reshape(-1, 4) for v in values])
+        return rr.Arrows2D.columns(origins=flat[:, :2], vectors=flat[:, 2:]).partition(lengths)
     raise ValueError(f"unknown row kind {kind!r}")
 
 
@@ -272,7 +299,14 @@ def _pct(a, q) -> float | None:
 class _Logger:
     """Turns queue items into rows, logs static styling once per entity, counts what it logged."""
 
-    def __init__(self, rec, robots: list[str], live=None, live_rate_hz: float = 30.0):
+    def __init__(
+        self,
+        rec,
+        robots: list[str],
+        live=None,
+        live_rate_hz: float = 30.0,
+        panels: list[str] | None = None,
+    ):
         self.rec = rec
         self.cols = _Columns()
         self.live = live  # the viewer's stream (live mode): decimated per entity, its own flushes
@@ -282,6 +316,14 @@ class _Logger:
         self._index = {r: i for i, r in enumerate(robots)}
         self._styled: set[str] = set()
         self._weights: dict[str, int] = {}
+        # live: per-robot plots only for the robots with panels; a robot seen in pose frames is
+        # drawn by the fleet's entities, not its own
+        self._panels = set(panel_robots(robots, panels))
+        self._framed: set[str] = set()
+        self._frame_ids: tuple[str, ...] | None = None
+        self._ref_ids: tuple[str, ...] | None = None
+        self._refs: dict[str, tuple[float, float]] = {}  # each robot's newest reference x, y
+        self._cmd_ids: dict[str, tuple[str, ...]] = {}  # per bridge
 
     def add(self, item: tuple) -> None:
         """Add one queue item: ("msg", key, message, t), ("text", path, (text, level), t)."""
@@ -292,10 +334,16 @@ class _Logger:
         self._message(payload)
         self.logged[key] += 1
 
-    def _row(self, path: str, kind: str, times: dict[str, float], value) -> None:
+    def _row(self, path: str, kind: str, times: dict[str, float], value, live=True) -> None:
         self.cols.add(path, kind, times, value)
-        if self.live_cols is not None:
+        if live and self.live_cols is not None:
             self.live_cols.add(path, kind, times, value)
+
+    def _live_world(self, robot: str) -> bool:
+        return robot not in self._framed
+
+    def _live_plots(self, robot: str) -> bool:
+        return robot in self._panels
 
     def _static(self, path: str, arch, live: bool = True) -> None:
         self.rec.log(path, arch, static=True)
@@ -320,7 +368,7 @@ class _Logger:
         """A group of series: one entity per series in the file, one entity of them all live."""
         for path, v in zip(paths, values):
             self.cols.add(path, "scalar", times, v)
-        if self.live_cols is not None:
+        if self.live_cols is not None and self._live_plots(robot):
             self.live_cols.add(RobotPaths(robot).group(group), "scalars", times, tuple(values))
 
     def flush(self) -> None:
@@ -378,21 +426,78 @@ class _Logger:
             self._link(msg)
         elif isinstance(msg, m.Event):
             self._event(msg)
+        elif isinstance(msg, m.PoseFrame):
+            self._pose_frame(msg)
+        elif isinstance(msg, m.CommandFrame):
+            self._cmd_frame(msg)
 
     def _pose(self, msg: m.Pose) -> None:
         p = self._style(msg.robot)
         times = {TIMELINE_STAMP: msg.stamp, TIMELINE_CAPTURE: msg.capture_time}
         xy = (msg.x, msg.y)
-        self._row(p.robot_point, "point", times, xy)
-        self._row(p.trail, "point", times, xy)
+        live = self._live_world(msg.robot)
+        self._row(p.robot_point, "point", times, xy, live)
+        self._row(p.trail, "point", times, xy, live)
         heading = (HEADING_LENGTH * np.cos(msg.theta), HEADING_LENGTH * np.sin(msg.theta))
-        self._row(p.heading, "arrow", times, (*xy, *heading))
+        self._row(p.heading, "arrow", times, (*xy, *heading), live)
 
     def _reference(self, msg: m.Reference) -> None:
         p = self._style(msg.robot)
         times = {TIMELINE_STAMP: msg.stamp, TIMELINE_TRAJECTORY: msg.t}
-        self._row(p.reference, "point", times, (msg.x, msg.y))
-        self._row(p.reference_path, "point", times, (msg.x, msg.y))
+        live = self._live_world(msg.robot)
+        self._row(p.reference, "point", times, (msg.x, msg.y), live)
+        self._row(p.reference_path, "point", times, (msg.x, msg.y), live)
+        self._refs[msg.robot] = (msg.x, msg.y)
+
+    def _indexes(self, ids) -> list[int]:
+        return [self._index.setdefault(r, len(self._index)) for r in ids]
+
+    def _pose_frame(self, msg: m.PoseFrame) -> None:
+        """A capture of every body: one row of an instance per valid body on each fleet entity,
+        and one of each framed robot's newest reference."""
+        f = FleetPaths()
+        keep = [i for i, ok in enumerate(msg.valid) if ok]
+        ids = tuple(msg.ids[i] for i in keep)
+        if not ids:
+            return
+        self._framed.update(ids)
+        if ids != self._frame_ids:  # labels and colours follow the frame's bodies
+            self._frame_ids = ids
+            for path, arch in fleet_styles(ids, self._indexes(ids)):
+                self._static(path, arch)
+        times = {TIMELINE_STAMP: msg.stamp, TIMELINE_CAPTURE: msg.capture_time}
+        x, y, th = (np.asarray(c, dtype=np.float64)[keep] for c in (msg.x, msg.y, msg.theta))
+        xy = np.stack((x, y), axis=1)
+        self._row(f.robots, "points", times, xy)
+        self._row(f.trail, "points", times, xy)
+        arrows = np.stack((x, y, HEADING_LENGTH * np.cos(th), HEADING_LENGTH * np.sin(th)), 1)
+        self._row(f.heading, "arrows", times, arrows)
+        refs = tuple(r for r in ids if r in self._refs)
+        if not refs:
+            return
+        if refs != self._ref_ids:
+            self._ref_ids = refs
+            for path, arch in fleet_reference_styles(self._indexes(refs)):
+                self._static(path, arch)
+        rxy = np.array([self._refs[r] for r in refs], dtype=np.float64)
+        self._row(f.reference, "points", times, rxy)
+        self._row(f.reference_path, "points", times, rxy)
+
+    def _cmd_frame(self, msg: m.CommandFrame) -> None:
+        """One bridge's commands: v and w a row of an instance per robot, the frame's latency
+        and how many robots were told to stop."""
+        f, bridge, ids = FleetPaths(), msg.robot, tuple(msg.ids)
+        if self._cmd_ids.get(bridge) != ids:
+            self._cmd_ids[bridge] = ids
+            for path, arch in fleet_cmd_styles(bridge, ids, self._indexes(ids)):
+                self._static(path, arch)
+        times = {TIMELINE_STAMP: msg.stamp}
+        if ids:
+            self._row(f.cmd(0, bridge), "scalars", times, msg.v)
+            self._row(f.cmd(1, bridge), "scalars", times, msg.w)
+        if msg.pose_time > 0:
+            self._row(f.latency(bridge), "scalar", times, 1000.0 * (msg.stamp - msg.pose_time))
+        self._row(f.stopped(bridge), "scalar", times, float(sum(msg.stop)))
 
     def _cmd(self, msg: m.WheelCommand) -> None:
         p = self._style(msg.robot)
@@ -400,7 +505,8 @@ class _Logger:
         self._group(msg.robot, "cmd", [p.cmd(0), p.cmd(1)], times, (msg.v, msg.w))
         self._group(msg.robot, "wheels", [p.wheel(0), p.wheel(1)], times, (msg.w_left, msg.w_right))
         if msg.pose_time > 0:
-            self._row(p.latency_pose_to_cmd, "scalar", times, 1000.0 * (msg.stamp - msg.pose_time))
+            latency = 1000.0 * (msg.stamp - msg.pose_time)
+            self._row(p.latency_pose_to_cmd, "scalar", times, latency, self._live_plots(msg.robot))
 
     def _state(self, msg: m.ControllerState) -> None:
         p = self._style(msg.robot, len(msg.W))
@@ -410,7 +516,9 @@ class _Logger:
             weights = [p.weight(i) for i in range(len(msg.W))]
             self._group(msg.robot, "weights", weights, times, msg.W)
         self._group(msg.robot, "cost", [p.cost(0), p.cost(1)], times, (msg.Jc, msg.Je))
-        self._row(p.latency_controller, "scalar", times, msg.latency_ms)
+        self._row(
+            p.latency_controller, "scalar", times, msg.latency_ms, self._live_plots(msg.robot)
+        )
 
     def _link(self, msg: m.LinkStats) -> None:
         p = self._style(msg.robot)
@@ -422,7 +530,7 @@ class _Logger:
             times,
             (msg.rtt_ms_last, msg.rtt_ms_p50, msg.rtt_ms_p99),
         )
-        self._row(p.loss, "scalar", times, msg.loss)
+        self._row(p.loss, "scalar", times, msg.loss, self._live_plots(msg.robot))
 
     def _event(self, msg: m.Event) -> None:
         text = f"{msg.robot}: [{msg.kind}] {msg.text}"
@@ -455,6 +563,7 @@ class _Mirror:
             [
                 *(f(r.id) for r in cfg.robots for f in leaves),
                 *(k.event(n) for n in NODES),
+                k.pose_frame,
                 _TEXT_KEY,
             ]
         )
@@ -463,7 +572,9 @@ class _Mirror:
         self._robot_cap = len(self._robots) + MAX_EXTRA
         self._node_cap = len(self._nodes) + MAX_EXTRA
         self._warnings = 0
-        self.logger = _Logger(rec, [r.id for r in cfg.robots], live, cfg.mirror.live_rate_hz)
+        self.logger = _Logger(
+            rec, [r.id for r in cfg.robots], live, cfg.mirror.live_rate_hz, cfg.mirror.panels
+        )
         self.live_flush_interval = cfg.mirror.live_flush_interval
         self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_SIZE)
         self.presence: dict[str, str] = {}
@@ -496,11 +607,28 @@ class _Mirror:
         self._put(("msg", self.counters.fold(key), msg, now), key)
 
     def _check_owner(self, msg) -> None:
-        """Refuse a message of one robot (an event: one node) too many: entities stay bounded."""
+        """Refuse a message of one robot (an event: one node) too many: entities stay bounded.
+
+        A frame's source (the mocap, the bridge) counts as a node, and its bodies as robots: a
+        frame that would bring in more robots than the cap leaves is refused whole."""
+        if isinstance(msg, _FRAMES):
+            self._check_name(self._nodes, msg.robot, "node", self._node_cap)
+            new = {r for r in msg.ids if r not in self._robots}
+            if new and len(self._robots) + len(new) > self._robot_cap:
+                raise m.MessageRejected(
+                    "too_many",
+                    f"{len(new)} new robots in a frame: already {len(self._robots)} recorded",
+                )
+            self._robots.update(new)
+            return
         if isinstance(msg, m.Event):
             known, name, what, cap = self._nodes, msg.node, "node", self._node_cap
         else:
             known, name, what, cap = self._robots, msg.robot, "robot", self._robot_cap
+        self._check_name(known, name, what, cap)
+
+    @staticmethod
+    def _check_name(known: set, name: str, what: str, cap: int) -> None:
         if name in known:
             return
         if len(known) >= cap:
@@ -690,7 +818,7 @@ def _open_recording(cfg: Config, run_dir: Path, path: Path):
         if live is not None:
             lines += _live_sinks(live, cfg.mirror)
         for stream in (rec, live) if live is not None else (rec,):
-            stream.send_blueprint(lab_blueprint([r.id for r in cfg.robots]))
+            stream.send_blueprint(lab_blueprint([r.id for r in cfg.robots], cfg.mirror.panels))
             stream.flush(timeout_sec=10.0)  # surfaces a gRPC server that failed to listen
     except MirrorError:
         _disconnect(rec, live)

@@ -397,6 +397,73 @@ def test_record_mode_logs_every_message_on_its_own_clock(tmp_path, spawn):
     assert events[-1]["kind"] == "stopped"
 
 
+def _frames(t0: float, i: int, ids: list[str], valid=None):
+    t = t0 + 0.01 * i
+    n = len(ids)
+    pose_frame = m.PoseFrame(
+        schema=1, robot="sim", seq=i, stamp=t, frame=i, capture_time=t - 0.001, ids=ids,
+        x=[float(k) for k in range(n)], y=[0.01 * i] * n, theta=[0.0] * n,
+        valid=valid or [True] * n,
+    )  # fmt: skip
+    cmd_frame = m.CommandFrame(
+        schema=1, robot="bridge", seq=i, stamp=t + 0.001, pose_frame=i, pose_time=t - 0.001,
+        ids=ids, w_left=[0.0] * n, w_right=[0.0] * n, v=[0.1 * k for k in range(n)],
+        w=[0.0] * n, stop=[False] * n,
+    )  # fmt: skip
+    return pose_frame, cmd_frame
+
+
+def test_frames_are_recorded_one_row_each_and_bad_ones_refused(tmp_path, spawn):
+    """A fleet's PoseFrame and CommandFrame: one row of every robot per frame in the .rrd; a
+    frame on the wrong key, of unequal columns or bringing in too many robots is refused."""
+    config = mirror_config(tmp_path)
+    run_dir = tmp_path / "runs" / "run-frames"
+    mirror = spawn(config, run_dir)
+    ids = [ROBOT, "qbot2", "qbot3", "qbot4", "qbot5"]
+    with as_controller(config) as (cfg, keys, session):
+        watch = RejectWatch(session, keys)
+        pf, cf = publisher(session, keys.pose_frame), publisher(session, keys.bridge_cmd("bridge"))
+        t0 = time.time() - 0.3
+        for i in range(30):
+            p, c = _frames(t0, i, ids)
+            pf.put(m.encode(p))
+            cf.put(m.encode(c))
+        p, c = _frames(t0, 30, ids)
+        bad = [
+            (keys.pose_frame, m.encode(c)),  # a CommandFrame on the frame key
+            (keys.bridge_cmd("other"), m.encode(c)),  # bridge differs from the key's
+            (keys.pose_frame, m.encode(msgspec_replace(p, x=p.x[:3]))),  # columns of 3 and 5
+            (keys.pose_frame, m.encode(_frames(t0, 31, [f"x{k}" for k in range(20)])[0])),
+        ]
+        for key, data in bad:
+            session.put(key, data)
+        watch.wait(len(bad))
+        time.sleep(0.3)
+        rc, err = mirror.terminate()
+    assert rc == 0, err
+    rrd = run_dir / "recording.rrd"
+    verify(rrd)
+    rows = read_rows(rrd)
+    for entity in ("robots", "trail", "heading"):
+        assert rows[f"/world/fleet/{entity}"] == 30, entity
+    assert rows["/plots/fleet/v/bridge"] == 30 and rows["/plots/fleet/latency_ms/bridge"] == 30
+    (xy,) = columns(rrd, "/world/fleet/robots", ["Points2D:positions"])[3]
+    assert len(xy) == 5 and xy[4] == pytest.approx((4.0, 0.03))
+    (v,) = columns(rrd, "/plots/fleet/v/bridge", ["Scalars:scalars"])[0]
+    assert v == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4])
+    stats = json.loads((run_dir / "mirror-stats.json").read_text())
+    fk = stats["keys"][keys.pose_frame]
+    assert fk["logged"] == 30 and fk["rejected"] == 3
+    assert fk["rejected_by_reason"] == {"key": 1, "frame": 1, "too_many": 1}
+    assert sum(v["rejected_by_reason"].get("robot", 0) for v in stats["keys"].values()) == 1
+
+
+def msgspec_replace(msg, **changes):
+    import msgspec
+
+    return msgspec.structs.replace(msg, **changes)
+
+
 def test_sigterm_mid_stream_leaves_a_complete_recording(tmp_path, spawn):
     config = mirror_config(tmp_path)
     run_dir = tmp_path / "runs" / "mid"
