@@ -10,67 +10,82 @@ ratio mirror-on / mirror-off, against the targets p50 < 1 ms, p99 < 3 ms,
 mirror cost <= 20 %.
 
     python bench/loop_latency.py [--duration 30] [--repeat 1] [--check]
+    python bench/loop_latency.py --gc [--duration 30] [--repeat 3]
+
+``--gc`` instead compares the nodes' garbage collection in idle time (``ADP_GC_IDLE=1``, see
+:mod:`adp_service.runtime`) with the automatic collector, mirror recording, interleaved; the
+controller's collector pauses (count and max per generation) are printed beside each run.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import socket
-import subprocess
+import os
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-NODES = ("controller", "bridge", "sim", "mirror")
+from benchkit import ROBOT, run_lab, write_config
 
 
-def free_ports(n, kind):
-    socks = [socket.socket(socket.AF_INET, kind) for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
-def run_lab(tmp: Path, mirror: str, duration: float, law: str) -> dict:
-    tcp = free_ports(4, socket.SOCK_STREAM)
-    (udp,) = free_ports(1, socket.SOCK_DGRAM)
-    eps = ", ".join(f'{n} = "tcp/127.0.0.1:{p}"' for n, p in zip(NODES, tcp))
-    cfg = tmp / f"bench-{mirror}.toml"
-    cfg.write_text(
-        f'prefix = "bench"\nrun_dir = "{tmp}"\n[zenoh]\nendpoints = {{ {eps} }}\n'
-        f'[controller]\nlaw = "{law}"\n[mirror]\nmode = "{mirror}"\n'
-        f'[[robots]]\nid = "qbot1"\nlink = {{ kind = "udp", host = "127.0.0.1", port = {udp} }}\n'
-    )
+def lab_latency(tmp: Path, mirror: str, duration: float, law: str, gc_idle: bool = False) -> dict:
+    """One lab run: the robot end's and the controller's latency figures, and the controller's
+    garbage-collector pauses."""
+    cfg = write_config(tmp, f"bench-{mirror}", mirror=mirror, law=law)
     run_dir = tmp / f"run-{mirror}-{time.time_ns()}"
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "adp_service.cli",
-            "--config",
-            str(cfg),
-            "--duration",
-            str(duration),
-            "--run-dir",
-            str(run_dir),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=duration + 120,
+    env = {**os.environ, "ADP_GC_IDLE": "1" if gc_idle else "0"}
+    run_lab(cfg, duration, run_dir, env=env)
+    sim = json.loads((run_dir / "sim-stats.json").read_text())["robots"][ROBOT]["latency_ms"]
+    ctl = json.loads((run_dir / "controller-stats.json").read_text())["robots"][ROBOT]
+    rt = run_dir / "controller-realtime.json"
+    gc_pauses = json.loads(rt.read_text()).get("gc_pauses") if rt.exists() else None
+    return {"e2e": sim, "controller": ctl["latency_ms"], "gc": gc_pauses}
+
+
+def _row(name: str, r: dict) -> str:
+    e = r["e2e"]
+    iqr = f"{e['p25']:.3f}-{e['p75']:.3f}"
+    g = r.get("gc") or {}
+    gcs = "/".join(str(c) for c in g.get("count", [])) or "n/a"
+    gmax = "/".join(f"{x:.1f}" for x in g.get("max_ms", [])) or "n/a"
+    return (
+        f"{name:<8}{e['n']:>7}{e['p50']:>9.3f}{iqr:>16}{e['p99']:>9.3f}"
+        f"{e['max']:>9.3f}{r['controller']['p50']:>9.3f}  {gcs:>12} {gmax:>14}"
     )
-    if r.returncode != 0:
-        raise SystemExit(f"lab run failed ({r.returncode}):\n{r.stdout}\n{r.stderr}")
-    sim = json.loads((run_dir / "sim-stats.json").read_text())["robots"]["qbot1"]["latency_ms"]
-    ctl = json.loads((run_dir / "controller-stats.json").read_text())["robots"]["qbot1"][
-        "latency_ms"
-    ]
-    return {"e2e": sim, "controller": ctl}
+
+
+HEADER = (
+    f"{'run':<8}{'n':>7}{'p50 ms':>9}{'IQR ms':>16}{'p99 ms':>9}{'max ms':>9}{'ctl p50':>9}"
+    f"  {'gc count 0/1/2':>12} {'gc max ms':>14}"
+)
+
+
+def _median(runs: list[dict], key: str) -> float:
+    return sorted(r["e2e"][key] for r in runs)[len(runs) // 2]
+
+
+def gc_main(a) -> int:
+    """Garbage collection in idle time (ADP_GC_IDLE=1) against the automatic collector, mirror
+    recording, interleaved."""
+    res: dict[str, list] = {"auto": [], "idle": []}
+    with tempfile.TemporaryDirectory() as d:
+        for _ in range(a.repeat):
+            for g in res:
+                res[g].append(lab_latency(Path(d), "record", a.duration, a.law, g == "idle"))
+    print(
+        "loop latency, garbage collection automatic vs in idle time (ADP_GC_IDLE=1); "
+        f"{a.duration:g} s at 120 Hz, law {a.law}, mirror recording, {a.repeat} run(s) each, "
+        f"host load average {os.getloadavg()[0]:.1f}\n"
+    )
+    print(HEADER)
+    for g, runs in res.items():
+        for r in runs:
+            print(_row(g, r))
+    for k in ("p50", "p99", "max"):
+        print(f"idle / auto, median {k}: x{_median(res['idle'], k) / _median(res['auto'], k):.2f}")
+    return 0
 
 
 def main(argv=None) -> int:
@@ -81,32 +96,32 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--law", default="adp_fxt", help="controller law (default adp_fxt)")
     ap.add_argument("--check", action="store_true", help="exit 1 when a target is missed")
+    ap.add_argument(
+        "--gc",
+        action="store_true",
+        help="compare garbage collection in idle time (ADP_GC_IDLE=1) with the automatic one",
+    )
     a = ap.parse_args(argv)
-    res = {"off": [], "record": []}
+    if a.gc:
+        return gc_main(a)
+    res: dict[str, list] = {"off": [], "record": []}
     with tempfile.TemporaryDirectory() as d:
         for _ in range(a.repeat):
             for m in ("off", "record"):  # interleaved, so drift in machine load hits both
-                res[m].append(run_lab(Path(d), m, a.duration, a.law))
+                res[m].append(lab_latency(Path(d), m, a.duration, a.law))
     print(
         "loop latency, pose capture -> command applied at the robot end; "
         f"{a.duration:g} s at 120 Hz, "
         f"law {a.law}, {a.repeat} run(s) per setting\n"
     )
-    print(
-        f"{'mirror':<8}{'n':>7}{'p50 ms':>9}{'IQR ms':>16}{'p99 ms':>9}{'max ms':>9}{'ctl p50':>9}"
-    )
+    print(HEADER)
     p50 = {}
     p99 = {}
     for m, runs in res.items():
         for r in runs:
-            e = r["e2e"]
-            iqr = f"{e['p25']:.3f}-{e['p75']:.3f}"
-            print(
-                f"{m:<8}{e['n']:>7}{e['p50']:>9.3f}{iqr:>16}{e['p99']:>9.3f}"
-                f"{e['max']:>9.3f}{r['controller']['p50']:>9.3f}"
-            )
-        p50[m] = sorted(r["e2e"]["p50"] for r in runs)[len(runs) // 2]
-        p99[m] = sorted(r["e2e"]["p99"] for r in runs)[len(runs) // 2]
+            print(_row(m, r))
+        p50[m] = _median(runs, "p50")
+        p99[m] = _median(runs, "p99")
     ratio50 = p50["record"] / p50["off"]
     ratio99 = p99["record"] / p99["off"]
     checks = [

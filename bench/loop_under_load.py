@@ -25,8 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -34,82 +32,31 @@ import threading
 import time
 from pathlib import Path
 
-NODES = ("controller", "bridge", "sim", "mirror")
+from benchkit import end, lab_argv, start, write_config
+
 LOADS = ("quiet", "busy", "browser")
-
-
-def free_ports(n, kind=socket.SOCK_STREAM):
-    socks = [socket.socket(socket.AF_INET, kind) for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
-def write_config(tmp: Path, name: str, live: bool, realtime: bool) -> Path:
-    tcp = free_ports(6)
-    (udp,) = free_ports(1, socket.SOCK_DGRAM)
-    eps = ", ".join(f'{n} = "tcp/127.0.0.1:{p}"' for n, p in zip(NODES, tcp))
-    mirror = (
-        f'mode = "live"\ngrpc_port = {tcp[4]}\nweb_port = {tcp[5]}' if live else 'mode = "record"'
-    )
-    cfg = tmp / f"{name}.toml"
-    cfg.write_text(
-        f'prefix = "bench"\nrun_dir = "{tmp}"\n[zenoh]\nendpoints = {{ {eps} }}\n'
-        f'[controller]\nlaw = "adp_fxt"\n[mirror]\n{mirror}\n'
-        f"[realtime]\nenabled = {'true' if realtime else 'false'}\n"
-        f'[[robots]]\nid = "qbot1"\nlink = {{ kind = "udp", host = "127.0.0.1", port = {udp} }}\n'
-    )
-    return cfg
 
 
 def spin_processes(n: int) -> list[subprocess.Popen]:
     """``n`` processes that spin at normal priority (a compile, a ROS tool...)."""
-    return [
-        subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True)
-        for _ in range(n)
-    ]
-
-
-def end(p: subprocess.Popen, timeout: float = 20.0) -> None:
-    if p.poll() is None:
-        try:
-            os.killpg(p.pid, signal.SIGTERM)
-        except ProcessLookupError:
-            return
-        try:
-            p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(5)
+    return [start([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
 
 
 def run_row(tmp: Path, load: str, realtime: bool, duration: float) -> dict:
     name = f"{load}-{'rt' if realtime else 'nort'}"
-    cfg = write_config(tmp, name, live=load == "browser", realtime=realtime)
+    cfg = write_config(
+        tmp, name, mirror="live" if load == "browser" else "record", realtime=realtime
+    )
     run_dir = tmp / f"run-{name}-{time.time_ns()}"
     summary = run_dir.with_suffix(".json")
     busy = spin_processes(2) if load == "busy" else []
     lags: list[float] = []
     viewer_error = None
-    argv = [
-        sys.executable,
-        "-m",
-        "adp_service.cli",
-        "--config",
-        str(cfg),
-        "--duration",
-        str(duration),
-        "--run-dir",
-        str(run_dir),
-        "--summary-json",
-        str(summary),
-    ]
-    lab = subprocess.Popen(
-        argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    lab = start(
+        lab_argv(cfg, duration, run_dir, summary),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
     lines: list[str] = []
     url = threading.Event()
