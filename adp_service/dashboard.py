@@ -84,6 +84,8 @@ __all__ = [
     "robot_color",
     "series_styles",
     "live_series_styles",
+    "live_slow",
+    "SECONDARY_GROUPS",
     "LIVE_GROUPS",
     "world_styles",
     "lab_blueprint",
@@ -498,28 +500,54 @@ def _series(name: str, origin: str):
     return rrb.TimeSeriesView(name=name, origin=origin)
 
 
+SECONDARY_GROUPS: tuple[str, ...] = ("wheels", "link", "latency", "cost")
+"""A robot's series groups on its second tab (:func:`_robot_panels`), sent to the live viewer
+less often (:func:`live_slow`)."""
+
+
+def live_slow(path: str) -> bool:
+    """Whether the live stream may send ``path`` less often: histories (trails, reference paths),
+    the series of a robot's second tab and the fleet's command plots, none of which a person
+    reads to the half second.  The web viewer's cost is per chunk taken in (one per entity and
+    send), and redrawing a plot whose data changed grows with its history."""
+    if path.startswith("/world/"):
+        return path.endswith(("/trail", "/reference_path"))
+    if path.startswith(f"/plots/{FLEET}/"):
+        return True
+    if path.startswith("/plots/"):
+        parts = path.split("/", 4)
+        return len(parts) > 3 and parts[3] in SECONDARY_GROUPS
+    return False
+
+
 def _robot_panels(robot: str):
-    """Panels (b), (c), (d) and the link/latency row of one robot."""
+    """Two tabs of one robot: the paper's panels (b), (c), (d); and wheel speeds, the link's
+    round trip and loss, latencies and costs.
+
+    Only the tab shown is drawn, and the web viewer without a GPU draws a few frames a second
+    at best: three plots beside the x-y plane keep it live where eight did not."""
     import rerun.blueprint as rrb
 
     p = RobotPaths(robot)
-    return rrb.Vertical(
+    main = rrb.Vertical(
         _series(f"(b) tracking error z — {robot}", p.group("error")),
         _series(f"(c) critic weights W — {robot}", p.group("weights")),
+        _series(f"(d) commands v, ω — {robot}", p.group("cmd")),
+        name=robot,
+    )
+    more = rrb.Vertical(
         rrb.Horizontal(
-            _series(f"(d) commands v, ω — {robot}", p.group("cmd")),
             _series(f"wheel speeds — {robot}", p.group("wheels")),
-            column_shares=[3, 2],
+            _series(f"cost J_c, J_e — {robot}", p.group("cost")),
         ),
         rrb.Horizontal(
             _series(f"link RTT — {robot}", p.group("link/rtt_ms")),
             _series(f"link loss — {robot}", p.loss),
             _series(f"latency — {robot}", p.group("latency")),
-            _series(f"cost J_c, J_e — {robot}", p.group("cost")),
         ),
-        row_shares=[2, 2, 2, 1.5],
-        name=robot,
+        name=f"{robot}: wheels, link, costs",
     )
+    return [main, more]
 
 
 def _fleet_panels():
@@ -542,9 +570,9 @@ def lab_blueprint(robots: list[str], panels: Sequence[str] | None = None):
     """The live lab dashboard for the given robot ids.
 
     Left: (a) the x-y plane with every robot, and the event log below it.
-    Right: one tab per picked robot (:func:`panel_robots`) with (b) errors,
-    (c) weights, (d) commands and wheel speeds, and a row with link round
-    trip, loss, latency and costs; for more than one robot a ``fleet`` tab
+    Right: per picked robot (:func:`panel_robots`) a tab with (b) errors,
+    (c) weights and (d) commands, and a tab with wheel speeds, costs, link
+    round trip and loss and latencies; for more than one robot a ``fleet`` tab
     of the bridges' command frames.  The time panel starts on the ``stamp``
     timeline.
 
@@ -568,7 +596,7 @@ def lab_blueprint(robots: list[str], panels: Sequence[str] | None = None):
         rrb.TextLogView(name="events", origin=LOG_ROOT),
         row_shares=[3, 1],
     )
-    tabs = [_robot_panels(r) for r in panel_robots(robots, panels)]
+    tabs = [tab for r in panel_robots(robots, panels) for tab in _robot_panels(r)]
     if len(robots) > 1:
         tabs.append(_fleet_panels())
     right = rrb.Tabs(*tabs, active_tab=0) if tabs else rrb.TextLogView(name="no panels")

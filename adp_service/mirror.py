@@ -84,6 +84,7 @@ from .dashboard import (
     fleet_styles,
     lab_blueprint,
     live_series_styles,
+    live_slow,
     log_path,
     panel_robots,
     series_styles,
@@ -114,6 +115,9 @@ MAX_LAG = 5.0
 (at least the controller's ``max_pose_age``); older and future ones are refused."""
 FLUSH_INTERVAL = 0.05
 """Seconds of rows gathered before they are sent to Rerun."""
+LIVE_SLOW_FACTOR = 4
+"""The live stream's histories and the panels not drawn at first (:func:`dashboard.live_slow`)
+are sent every this many ``live_flush_interval``: fewer chunks for the web viewer to take in."""
 REJECT_WARNINGS_PER_KEY = 20
 """Rejects logged in detail per key; later ones are only counted."""
 REJECT_WARNINGS = 400
@@ -246,15 +250,30 @@ class _Columns:
         group[1].append(value)
         self.pending += 1
 
-    def flush(self, rec) -> None:
-        """Send every gathered group and forget it."""
+    def flush(self, rec, keep=None) -> float | None:
+        """Send every gathered group (with ``keep``, those whose path it does not keep) and
+        forget it; the oldest stamp sent (s), or None."""
         import rerun as rr
 
-        groups, self._groups, self.sent = self._groups, {}, self.sent + self.pending
-        self.pending, self.oldest = 0, None
+        groups = self._groups
+        if keep is None:
+            self._groups = {}
+        else:
+            self._groups = {k: g for k, g in groups.items() if keep(k[0])}
+            groups = {k: g for k, g in groups.items() if not keep(k[0])}
+        n = sum(len(values) for _, values in groups.values())
+        self.sent, self.pending = self.sent + n, self.pending - n
+        sent_oldest = _oldest(groups)
+        self.oldest = _oldest(self._groups)
         for (path, kind, _), (times, values) in groups.items():
             indexes = [_time_column(rr, t, v) for t, v in times.items()]
             rec.send_columns(path, indexes=indexes, columns=_component_columns(rr, kind, values))
+        return sent_oldest
+
+
+def _oldest(groups: dict) -> float | None:
+    stamps = [min(times[TIMELINE_STAMP]) for times, _ in groups.values() if TIMELINE_STAMP in times]
+    return min(stamps) if stamps else None
 
 
 def _time_column(rr, timeline: str, values: list[float]):
@@ -374,14 +393,15 @@ class _Logger:
     def flush(self) -> None:
         self.cols.flush(self.rec)
 
-    def flush_live(self) -> None:
-        """Send the live stream's gathered rows (one chunk per entity), noting how late they go."""
+    def flush_live(self, slow: bool = True) -> None:
+        """Send the live stream's gathered rows (one chunk per entity), noting how late they go;
+        without ``slow``, only those of the entities drawn now (:func:`dashboard.live_slow`:
+        histories and other tabs wait for the next slow flush)."""
         lc = self.live_cols
         if lc is None or not lc.pending:
             return
-        oldest = lc.oldest
-        lc.flush(self.live)
-        if oldest is not None and len(self.live_lag_ms) < 100_000:
+        oldest = lc.flush(self.live, None if slow else live_slow)
+        if oldest is not None and not slow and len(self.live_lag_ms) < 100_000:
             self.live_lag_ms.append(1000.0 * (time.time() - oldest))
 
     def live_stats(self) -> dict | None:
@@ -714,6 +734,7 @@ class _Mirror:
         # waking on every sample: fewer thread switches on a busy 2-core host.
         next_flush = time.monotonic() + FLUSH_INTERVAL
         next_live = time.monotonic() + self.live_flush_interval
+        next_slow = time.monotonic() + LIVE_SLOW_FACTOR * self.live_flush_interval
         while True:
             closing = self._closing.wait(DRAIN_INTERVAL)
             while True:
@@ -727,8 +748,12 @@ class _Mirror:
             if time.monotonic() >= next_flush:
                 self._flush()
                 next_flush = time.monotonic() + FLUSH_INTERVAL
-            if time.monotonic() >= next_live:
+            if time.monotonic() >= next_slow:
                 self._flush(live=True)
+                next_slow = time.monotonic() + LIVE_SLOW_FACTOR * self.live_flush_interval
+                next_live = time.monotonic() + self.live_flush_interval
+            elif time.monotonic() >= next_live:
+                self._flush(live=True, slow=False)
                 next_live = time.monotonic() + self.live_flush_interval
             if closing and self.queue.empty():
                 self._flush()
@@ -741,9 +766,9 @@ class _Mirror:
         except Exception as e:  # a logging bug must not stop the mirror
             self._worker_error(e)
 
-    def _flush(self, live: bool = False) -> None:
+    def _flush(self, live: bool = False, slow: bool = True) -> None:
         try:
-            self.logger.flush_live() if live else self.logger.flush()
+            self.logger.flush_live(slow) if live else self.logger.flush()
         except Exception as e:
             self._worker_error(e)
 

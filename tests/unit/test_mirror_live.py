@@ -182,3 +182,60 @@ def test_panel_robots_default_and_pick():
     assert panel_robots(many, ["r50", "r7", "zz"]) == ["r7", "r50"]
     lab_blueprint(many)  # builds: one tab of panels and the fleet tab, not 100
     lab_blueprint(["a"], panels=[])
+
+
+# --- what the live stream sends less often ----------------------------------------------------
+
+
+def test_live_slow_is_the_histories_and_the_second_tab():
+    from adp_service.dashboard import live_slow
+
+    slow = [
+        "/world/q/trail",
+        "/world/q/reference_path",
+        "/world/fleet/trail",
+        "/plots/q/wheels",
+        "/plots/q/link/rtt_ms",
+        "/plots/q/link/loss",
+        "/plots/q/latency/controller_ms",
+        "/plots/q/cost",
+        "/plots/fleet/v/bridge",
+    ]
+    fast = [
+        "/world/q/robot",
+        "/world/q/heading",
+        "/world/q/reference",
+        "/world/fleet/robots",
+        "/plots/q/error",
+        "/plots/q/weights",
+        "/plots/q/cmd",
+        "/log/controller",
+    ]
+    assert [p for p in slow if not live_slow(p)] == []
+    assert [p for p in fast if live_slow(p)] == []
+
+
+class _Sink:
+    """Stands in for a RecordingStream: the entity of each send_columns call."""
+
+    def __init__(self):
+        self.sent: list[str] = []
+
+    def send_columns(self, path, indexes, columns):
+        self.sent.append(path)
+
+
+def test_a_fast_flush_keeps_the_slow_entities_for_the_next_slow_one():
+    from adp_service.dashboard import live_slow
+
+    cols, sink = _Columns(30.0), _Sink()
+    for i in range(60):
+        t = T0 + i / 120
+        cols.add("/world/r/robot", "point", {"stamp": t}, (0.0, 0.0))
+        cols.add("/world/r/trail", "point", {"stamp": t - 1.0}, (0.0, 0.0))
+    assert cols.oldest == T0 - 1.0
+    oldest = cols.flush(sink, live_slow)
+    assert sink.sent == ["/world/r/robot"] and oldest == T0
+    assert cols.pending == 15 and cols.oldest == T0 - 1.0  # the trail's rows wait
+    assert cols.flush(sink) == T0 - 1.0 and sink.sent[-1] == "/world/r/trail"
+    assert cols.pending == 0 and cols.oldest is None and cols.sent == 30
