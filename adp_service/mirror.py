@@ -39,9 +39,20 @@ on ``bind:grpc_port`` and a web viewer on ``web_port``, printing both URLs;
 carries what a person can see: rows decimated per entity to
 ``live_rate_hz`` (30 Hz), each group of series (errors, weights, commands,
 wheels, costs, round trips) as one entity of several instances, sent every
-``live_flush_interval`` (0.5 s) as one chunk per entity.  The web viewer
-ingests some 10 ms of chunks per frame, so the number of chunks a second,
-not of rows, decides whether it keeps up.  ``mirror-stats.json`` says how
+``live_flush_interval`` (0.5 s) as one chunk per entity, and the entities
+nobody reads to the half second (histories, a robot's second tab, the
+fleet's plots: :func:`dashboard.live_slow`) every :data:`LIVE_SLOW_FACTOR`
+flushes.  Per-robot plots go live only for the robots with panels
+(``mirror.panels``), and a robot seen in pose frames is drawn by the
+fleet's entities, not its own.  The web viewer ingests some 10 ms of chunks
+per frame, so the number of chunks a second, not of rows, decides whether it
+keeps up (docs/realtime.md).
+
+A fleet's ``PoseFrame`` (``{prefix}/mocap/frame``) and ``CommandFrame``
+(``{prefix}/bridges/{bridge}/cmd``) are logged as one row each, an instance
+per robot, on the ``fleet`` entities of :mod:`adp_service.dashboard`: the
+cost per frame does not grow with the entities, and the mirror stays a
+process of its own at nice 10, off the control path.  ``mirror-stats.json`` says how
 many rows went live, how many were left out, and the mirror's part of the
 viewer's lag (a row's stamp to its hand-off to the gRPC server;
 :mod:`adp_service.viewer` measures the whole lag from the browser).

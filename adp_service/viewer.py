@@ -46,6 +46,20 @@ _SAVE_JS = """() => {
 }"""
 
 
+PAGE_TIMEOUT = 180.0
+"""Seconds a screenshot or a question to the page may take (Playwright's default is 30)."""
+
+
+_FRAMES_JS = """() => {
+  if (window.__adp_frames === undefined) {
+    window.__adp_frames = 0;
+    const f = () => { window.__adp_frames++; requestAnimationFrame(f); };
+    requestAnimationFrame(f);
+  }
+  return window.__adp_frames;
+}"""
+
+
 def chromium_path() -> str | None:
     """The system Chromium (Debian's ``chromium``), or None."""
     return shutil.which("chromium") or shutil.which("chromium-browser")
@@ -71,6 +85,8 @@ class Viewer:
         try:
             self.browser = self._pw.chromium.launch(executable_path=exe, args=BROWSER_ARGS)
             self.page = self.browser.new_page(viewport={"width": width, "height": height})
+            # a viewer drawing a frame a second on a loaded host answers late, not never
+            self.page.set_default_timeout(PAGE_TIMEOUT * 1000.0)
             self.page.on("console", lambda m: self.console.append(f"{m.type}: {m.text[:200]}"))
             self.opened = time.time()
             self.page.goto(url, timeout=60_000)
@@ -96,6 +112,12 @@ class Viewer:
     def ready(self) -> bool:
         """Whether the viewer's handle exists (its wasm has loaded and started)."""
         return bool(self.page.evaluate("() => !!window._handle"))
+
+    def frames(self) -> int:
+        """Animation frames the page has had since the first call (requestAnimationFrame
+        callbacks): their rate is how often the page's main thread, where the viewer takes in
+        data and draws, comes free."""
+        return int(self.page.evaluate(_FRAMES_JS))
 
     def screenshot(self, path: str | Path) -> Path:
         path = Path(path)

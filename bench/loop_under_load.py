@@ -13,9 +13,10 @@ controller, bridge and sim at SCHED_FIFO 20, the mirror at nice 10) and off
 
 Per row: settle time, pose-to-robot latency p50/p99/max (capture to command applied at the
 robot end), commands dropped on the control path, stale-pose stops, the viewer's lag (last and
-worst sample), and the ratios of settle time and p99 to the quiet run with the same scheduling
-in this invocation (figures from different machines or loads do not compare).  Then the issue's
-targets for real-time on.  Every process it starts it ends (the busy ones, the browser, the lab).
+worst sample) and frames a second (median sample), and the ratios of settle time and p99 to
+the quiet run with the same scheduling in this invocation (figures from different machines or
+loads do not compare).  Then the issue's targets for real-time on.  Every process it starts it
+ends (the busy ones, the browser, the lab).
 
     python bench/loop_under_load.py [--duration 60] [--quick] [--json out.json]
 """
@@ -51,6 +52,7 @@ def run_row(tmp: Path, load: str, realtime: bool, duration: float) -> dict:
     summary = run_dir.with_suffix(".json")
     busy = spin_processes(2) if load == "busy" else []
     lags: list[float] = []
+    fps: list[float] = []
     viewer_error = None
     lab = start(
         lab_argv(cfg, duration, run_dir, summary),
@@ -66,7 +68,7 @@ def run_row(tmp: Path, load: str, realtime: bool, duration: float) -> dict:
         if load == "browser":
             if not url.wait(60.0):
                 raise SystemExit(f"{name}: no web viewer URL:\n{''.join(lines)}")
-            viewer_error = _watch(_url_of(lines), lab, lags, duration)
+            viewer_error = _watch(_url_of(lines), lab, lags, fps, duration)
         lab.wait(duration + 120)
     finally:
         end(lab)
@@ -91,6 +93,7 @@ def run_row(tmp: Path, load: str, realtime: bool, duration: float) -> dict:
         "viewer_lag_last": lags[-1] if lags else None,
         "viewer_lag_max": max(lags) if lags else None,
         "viewer_samples": len(lags),
+        "viewer_fps": round(sorted(fps)[len(fps) // 2], 2) if fps else None,
         "viewer_error": viewer_error,
     }
 
@@ -107,18 +110,24 @@ def _url_of(lines: list[str]) -> str:
     return next(w for w in line.split() if w.startswith("http://"))
 
 
-def _watch(url: str, lab: subprocess.Popen, lags: list[float], duration: float) -> str | None:
-    """Hold the viewer open until the lab ends, sampling its lag every 5 s; an error, or None."""
+def _watch(
+    url: str, lab: subprocess.Popen, lags: list[float], fps: list[float], duration: float
+) -> str | None:
+    """Hold the viewer open until the lab ends, sampling its lag and frame rate every 5 s; an
+    error, or None."""
     from adp_service.viewer import Viewer
 
     try:
         with Viewer(url) as v:
             t0 = time.time()
+            f0, tf0 = v.frames(), time.time()
             while lab.poll() is None and time.time() - t0 < duration + 60:
                 v.wait(5.0)
+                fps.append((v.frames() - f0) / (time.time() - tf0))
                 got = v.lag()
                 if got is not None and got[0] is not None:
                     lags.append(round(got[0], 2))
+                f0, tf0 = v.frames(), time.time()
     except Exception as e:  # the loop's figures still count; say why the lag is missing
         return f"{type(e).__name__}: {e}"[:200]
     return None
@@ -133,6 +142,7 @@ def table(rows: list[dict]) -> str:
     out = [
         f"{'load':<9}{'rt':<5}{'settle s':>9}{'x quiet':>8}{'p50 ms':>8}{'p99 ms':>8}"
         f"{'x quiet':>8}{'max ms':>8}{'dropped':>8}{'stale':>6}{'lag s':>7}{'lag max':>8}"
+        f"{'fps':>6}"
     ]
     for r in rows:
         q = quiet.get(r["realtime"])
@@ -144,6 +154,7 @@ def table(rows: list[dict]) -> str:
             f"{_f(r['p50'], '{:.3f}'):>8}{_f(r['p99'], '{:.3f}'):>8}{_f(r99):>8}"
             f"{_f(r['max'], '{:.1f}'):>8}{_f(r['dropped'], '{:d}'):>8}{r['stale_stops']:>6}"
             f"{_f(r['viewer_lag_last'], '{:.1f}'):>7}{_f(r['viewer_lag_max'], '{:.1f}'):>8}"
+            f"{_f(r.get('viewer_fps'), '{:.1f}'):>6}"
         )
     return "\n".join(out)
 

@@ -65,11 +65,15 @@ def test_live_dashboard_renders_in_headless_chromium_and_the_loop_keeps_its_timi
         # while the lab runs, then (the viewer keeps what it received) until the run's data is
         # drawn, for DRAW_TIMEOUT s at most: a viewer behind real time draws it late
         t_end = None
+        f0, tf0 = viewer.frames(), time.time()
         while True:
             viewer.wait(5.0)
+            f1, tf1 = viewer.frames(), time.time()
+            fps = round((f1 - f0) / (tf1 - tf0), 2)
             got = viewer.lag()
             if got is not None and got[0] is not None:
-                lags.append((round(time.time() - t_open, 1), round(got[0], 2), got[1]))
+                lags.append((round(time.time() - t_open, 1), round(got[0], 2), got[1], fps))
+            f0, tf0 = viewer.frames(), time.time()
             if lab.proc.poll() is None:
                 continue
             t_end = t_end or time.time()
@@ -99,7 +103,7 @@ def test_live_dashboard_renders_in_headless_chromium_and_the_loop_keeps_its_timi
         dropped=s["dropped"],
         stale_stops=len(stale),
         viewer_load_s=round(t_ready - t_open, 1),
-        viewer_lag_s=lags,
+        viewer_lag_s=lags,  # (s since opened, lag s, rows held, frames a second)
         live=mirror["live"],
         controller_realtime=rt.get("realtime"),
         rendered=looks.why,
