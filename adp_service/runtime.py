@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import gc
 import itertools
 import json
 import os
@@ -608,23 +607,14 @@ class Node:
         from .realtime import settled
 
         settled()  # set up: what that allocated leaves the collector's reach too
-        idle = _IdleGc() if os.environ.get(IDLE_GC_ENV) == "1" else None
-        try:
-            while not self.stop.wait(period):
-                if every is not None:
-                    every()
-                if until is not None and until():
-                    why = "until"
-                    break
-                if idle is not None:
-                    idle.tick()
-            else:
-                why = getattr(self.stop, "why", None) or (
-                    "fault" if self.fault.is_set() else "stop"
-                )
-        finally:
-            if idle is not None:
-                idle.close()
+        while not self.stop.wait(period):
+            if every is not None:
+                every()
+            if until is not None and until():
+                why = "until"
+                break
+        else:
+            why = getattr(self.stop, "why", None) or ("fault" if self.fault.is_set() else "stop")
         if why != "until":
             self.log.log("stopping", f"{self.name} stopping: {why}", why=why)
         return why
@@ -662,34 +652,6 @@ class Node:
         """Undo the set-up in reverse order (token, event mirror, session, on_close calls, log)."""
         self.halt.set()
         self._stack.close()
-
-
-IDLE_GC_ENV = "ADP_GC_IDLE"
-"""Set to 1, :meth:`Node.wait` turns the automatic collector off and collects in its own loop
-instead (young generations every :attr:`_IdleGc.YOUNG` s, all every :attr:`_IdleGc.FULL` s), so
-no collection is triggered by an allocation inside a message callback.  Off by default: it did
-not pay in ``bench/loop_latency.py --gc`` (docs/realtime.md)."""
-
-
-class _IdleGc:
-    YOUNG = 0.25
-    FULL = 30.0
-
-    def __init__(self):
-        gc.disable()
-        self._young = self._full = time.monotonic()
-
-    def tick(self) -> None:
-        now = time.monotonic()
-        if now - self._full >= self.FULL:
-            gc.collect()
-            self._full = self._young = now
-        elif now - self._young >= self.YOUNG:
-            gc.collect(1)
-            self._young = now
-
-    def close(self) -> None:
-        gc.enable()
 
 
 def _undeclare(handle) -> None:

@@ -10,18 +10,15 @@ ratio mirror-on / mirror-off, against the targets p50 < 1 ms, p99 < 3 ms,
 mirror cost <= 20 %.
 
     python bench/loop_latency.py [--duration 30] [--repeat 1] [--check]
-    python bench/loop_latency.py --gc [--duration 30] [--repeat 3]
 
-``--gc`` instead compares the nodes' garbage collection in idle time (``ADP_GC_IDLE=1``, see
-:mod:`adp_service.runtime`) with the automatic collector, mirror recording, interleaved; the
-controller's collector pauses (count and max per generation) are printed beside each run.
+The controller's collector pauses (count and max per generation, start-up included) are printed
+beside each run.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import tempfile
 import time
@@ -30,13 +27,12 @@ from pathlib import Path
 from benchkit import ROBOT, run_lab, write_config
 
 
-def lab_latency(tmp: Path, mirror: str, duration: float, law: str, gc_idle: bool = False) -> dict:
+def lab_latency(tmp: Path, mirror: str, duration: float, law: str) -> dict:
     """One lab run: the robot end's and the controller's latency figures, and the controller's
     garbage-collector pauses."""
     cfg = write_config(tmp, f"bench-{mirror}", mirror=mirror, law=law)
     run_dir = tmp / f"run-{mirror}-{time.time_ns()}"
-    env = {**os.environ, "ADP_GC_IDLE": "1" if gc_idle else "0"}
-    run_lab(cfg, duration, run_dir, env=env)
+    run_lab(cfg, duration, run_dir)
     sim = json.loads((run_dir / "sim-stats.json").read_text())["robots"][ROBOT]["latency_ms"]
     ctl = json.loads((run_dir / "controller-stats.json").read_text())["robots"][ROBOT]
     rt = run_dir / "controller-realtime.json"
@@ -66,28 +62,6 @@ def _median(runs: list[dict], key: str) -> float:
     return sorted(r["e2e"][key] for r in runs)[len(runs) // 2]
 
 
-def gc_main(a) -> int:
-    """Garbage collection in idle time (ADP_GC_IDLE=1) against the automatic collector, mirror
-    recording, interleaved."""
-    res: dict[str, list] = {"auto": [], "idle": []}
-    with tempfile.TemporaryDirectory() as d:
-        for _ in range(a.repeat):
-            for g in res:
-                res[g].append(lab_latency(Path(d), "record", a.duration, a.law, g == "idle"))
-    print(
-        "loop latency, garbage collection automatic vs in idle time (ADP_GC_IDLE=1); "
-        f"{a.duration:g} s at 120 Hz, law {a.law}, mirror recording, {a.repeat} run(s) each, "
-        f"host load average {os.getloadavg()[0]:.1f}\n"
-    )
-    print(HEADER)
-    for g, runs in res.items():
-        for r in runs:
-            print(_row(g, r))
-    for k in ("p50", "p99", "max"):
-        print(f"idle / auto, median {k}: x{_median(res['idle'], k) / _median(res['auto'], k):.2f}")
-    return 0
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--duration", type=float, default=30.0, help="seconds per run (default 30)")
@@ -96,14 +70,7 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--law", default="adp_fxt", help="controller law (default adp_fxt)")
     ap.add_argument("--check", action="store_true", help="exit 1 when a target is missed")
-    ap.add_argument(
-        "--gc",
-        action="store_true",
-        help="compare garbage collection in idle time (ADP_GC_IDLE=1) with the automatic one",
-    )
     a = ap.parse_args(argv)
-    if a.gc:
-        return gc_main(a)
     res: dict[str, list] = {"off": [], "record": []}
     with tempfile.TemporaryDirectory() as d:
         for _ in range(a.repeat):
