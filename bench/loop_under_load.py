@@ -13,9 +13,10 @@ controller, bridge and sim at SCHED_FIFO 20, the mirror at nice 10) and off
 
 Per row: settle time, pose-to-robot latency p50/p99/max (capture to command applied at the
 robot end), commands dropped on the control path, stale-pose stops, the viewer's lag (last and
-worst sample), and the ratios of settle time and p99 to the quiet run with the same scheduling
-in this invocation (figures from different machines or loads do not compare).  Then the issue's
-targets for real-time on.  Every process it starts it ends (the busy ones, the browser, the lab).
+worst sample) and frames a second (median sample), and the ratios of settle time and p99 to
+the quiet run with the same scheduling in this invocation (figures from different machines or
+loads do not compare).  Then the issue's targets for real-time on.  Every process it starts it
+ends (the busy ones, the browser, the lab).
 
     python bench/loop_under_load.py [--duration 60] [--quick] [--json out.json]
 """
@@ -25,8 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -34,82 +33,32 @@ import threading
 import time
 from pathlib import Path
 
-NODES = ("controller", "bridge", "sim", "mirror")
+from benchkit import end, lab_argv, start, write_config
+
 LOADS = ("quiet", "busy", "browser")
-
-
-def free_ports(n, kind=socket.SOCK_STREAM):
-    socks = [socket.socket(socket.AF_INET, kind) for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
-def write_config(tmp: Path, name: str, live: bool, realtime: bool) -> Path:
-    tcp = free_ports(6)
-    (udp,) = free_ports(1, socket.SOCK_DGRAM)
-    eps = ", ".join(f'{n} = "tcp/127.0.0.1:{p}"' for n, p in zip(NODES, tcp))
-    mirror = (
-        f'mode = "live"\ngrpc_port = {tcp[4]}\nweb_port = {tcp[5]}' if live else 'mode = "record"'
-    )
-    cfg = tmp / f"{name}.toml"
-    cfg.write_text(
-        f'prefix = "bench"\nrun_dir = "{tmp}"\n[zenoh]\nendpoints = {{ {eps} }}\n'
-        f'[controller]\nlaw = "adp_fxt"\n[mirror]\n{mirror}\n'
-        f"[realtime]\nenabled = {'true' if realtime else 'false'}\n"
-        f'[[robots]]\nid = "qbot1"\nlink = {{ kind = "udp", host = "127.0.0.1", port = {udp} }}\n'
-    )
-    return cfg
 
 
 def spin_processes(n: int) -> list[subprocess.Popen]:
     """``n`` processes that spin at normal priority (a compile, a ROS tool...)."""
-    return [
-        subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True)
-        for _ in range(n)
-    ]
-
-
-def end(p: subprocess.Popen, timeout: float = 20.0) -> None:
-    if p.poll() is None:
-        try:
-            os.killpg(p.pid, signal.SIGTERM)
-        except ProcessLookupError:
-            return
-        try:
-            p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(5)
+    return [start([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
 
 
 def run_row(tmp: Path, load: str, realtime: bool, duration: float) -> dict:
     name = f"{load}-{'rt' if realtime else 'nort'}"
-    cfg = write_config(tmp, name, live=load == "browser", realtime=realtime)
+    cfg = write_config(
+        tmp, name, mirror="live" if load == "browser" else "record", realtime=realtime
+    )
     run_dir = tmp / f"run-{name}-{time.time_ns()}"
     summary = run_dir.with_suffix(".json")
     busy = spin_processes(2) if load == "busy" else []
     lags: list[float] = []
+    fps: list[float] = []
     viewer_error = None
-    argv = [
-        sys.executable,
-        "-m",
-        "adp_service.cli",
-        "--config",
-        str(cfg),
-        "--duration",
-        str(duration),
-        "--run-dir",
-        str(run_dir),
-        "--summary-json",
-        str(summary),
-    ]
-    lab = subprocess.Popen(
-        argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    lab = start(
+        lab_argv(cfg, duration, run_dir, summary),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
     lines: list[str] = []
     url = threading.Event()
@@ -119,7 +68,7 @@ def run_row(tmp: Path, load: str, realtime: bool, duration: float) -> dict:
         if load == "browser":
             if not url.wait(60.0):
                 raise SystemExit(f"{name}: no web viewer URL:\n{''.join(lines)}")
-            viewer_error = _watch(_url_of(lines), lab, lags, duration)
+            viewer_error = _watch(_url_of(lines), lab, lags, fps, duration)
         lab.wait(duration + 120)
     finally:
         end(lab)
@@ -144,6 +93,7 @@ def run_row(tmp: Path, load: str, realtime: bool, duration: float) -> dict:
         "viewer_lag_last": lags[-1] if lags else None,
         "viewer_lag_max": max(lags) if lags else None,
         "viewer_samples": len(lags),
+        "viewer_fps": round(sorted(fps)[len(fps) // 2], 2) if fps else None,
         "viewer_error": viewer_error,
     }
 
@@ -160,18 +110,24 @@ def _url_of(lines: list[str]) -> str:
     return next(w for w in line.split() if w.startswith("http://"))
 
 
-def _watch(url: str, lab: subprocess.Popen, lags: list[float], duration: float) -> str | None:
-    """Hold the viewer open until the lab ends, sampling its lag every 5 s; an error, or None."""
+def _watch(
+    url: str, lab: subprocess.Popen, lags: list[float], fps: list[float], duration: float
+) -> str | None:
+    """Hold the viewer open until the lab ends, sampling its lag and frame rate every 5 s; an
+    error, or None."""
     from adp_service.viewer import Viewer
 
     try:
         with Viewer(url) as v:
             t0 = time.time()
+            f0, tf0 = v.frames(), time.time()
             while lab.poll() is None and time.time() - t0 < duration + 60:
                 v.wait(5.0)
+                fps.append((v.frames() - f0) / (time.time() - tf0))
                 got = v.lag()
                 if got is not None and got[0] is not None:
                     lags.append(round(got[0], 2))
+                f0, tf0 = v.frames(), time.time()
     except Exception as e:  # the loop's figures still count; say why the lag is missing
         return f"{type(e).__name__}: {e}"[:200]
     return None
@@ -186,6 +142,7 @@ def table(rows: list[dict]) -> str:
     out = [
         f"{'load':<9}{'rt':<5}{'settle s':>9}{'x quiet':>8}{'p50 ms':>8}{'p99 ms':>8}"
         f"{'x quiet':>8}{'max ms':>8}{'dropped':>8}{'stale':>6}{'lag s':>7}{'lag max':>8}"
+        f"{'fps':>6}"
     ]
     for r in rows:
         q = quiet.get(r["realtime"])
@@ -197,6 +154,7 @@ def table(rows: list[dict]) -> str:
             f"{_f(r['p50'], '{:.3f}'):>8}{_f(r['p99'], '{:.3f}'):>8}{_f(r99):>8}"
             f"{_f(r['max'], '{:.1f}'):>8}{_f(r['dropped'], '{:d}'):>8}{r['stale_stops']:>6}"
             f"{_f(r['viewer_lag_last'], '{:.1f}'):>7}{_f(r['viewer_lag_max'], '{:.1f}'):>8}"
+            f"{_f(r.get('viewer_fps'), '{:.1f}'):>6}"
         )
     return "\n".join(out)
 
@@ -214,7 +172,7 @@ def checks(rows: list[dict]) -> list[tuple[str, bool]]:
                 f"{L}: settle within 5 % of quiet",
                 r["settle_s"] is not None
                 and q["settle_s"] is not None
-                and r["settle_s"] <= 1.05 * q["settle_s"],
+                and abs(r["settle_s"] / q["settle_s"] - 1.0) <= 0.05,
             ),
             (f"{L}: no stale-pose stop", r["stale_stops"] == 0),
             (f"{L}: p99 <= 2x quiet", r["p99"] is not None and r["p99"] <= 2 * q["p99"]),
