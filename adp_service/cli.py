@@ -42,6 +42,28 @@ def _positive_float(s: str) -> float:
     return v
 
 
+def _add_scenario(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--scenario", default="paper-exp", help="paper-sim or paper-exp (default paper-exp)"
+    )
+
+
+def _add_rate(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--rate",
+        type=_positive_float,
+        default=100.0,
+        metavar="HZ",
+        help="controller rate of the sampled mode (default 100)",
+    )
+
+
+def _add_saturate(p: argparse.ArgumentParser, detail: str = "") -> None:
+    p.add_argument(
+        "--saturate", action="store_true", help=f"saturate inputs to a Kobuki/QBot 3 base{detail}"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="adp-service",
@@ -96,18 +118,8 @@ def build_parser() -> argparse.ArgumentParser:
             "live loop: zero-order hold at --rate)"
         ),
     )
-    r.add_argument(
-        "--rate",
-        type=_positive_float,
-        default=100.0,
-        metavar="HZ",
-        help="controller rate of the sampled mode (default 100)",
-    )
-    r.add_argument(
-        "--saturate",
-        action="store_true",
-        help="saturate inputs to a Kobuki/QBot 3 base (0.7 m/s, pi rad/s, 20 rad/s per wheel)",
-    )
+    _add_rate(r)
+    _add_saturate(r, " (0.7 m/s, pi rad/s, 20 rad/s per wheel)")
     r.add_argument(
         "--params",
         metavar="FILE",
@@ -159,9 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
             "of |z(0)|, the settle time (median, p95, max) and the fraction that never settles."
         ),
     )
-    f.add_argument(
-        "--scenario", default="paper-exp", help="paper-sim or paper-exp (default paper-exp)"
-    )
+    _add_scenario(f)
     f.add_argument(
         "--samples", type=int, default=1000, metavar="N", help="initial poses (default 1000)"
     )
@@ -184,16 +194,8 @@ def build_parser() -> argparse.ArgumentParser:
         default="sampled",
         help="sampled (default, fast: all runs vectorised) or continuous (slow)",
     )
-    f.add_argument(
-        "--rate",
-        type=_positive_float,
-        default=100.0,
-        metavar="HZ",
-        help="controller rate of the sampled mode (default 100)",
-    )
-    f.add_argument(
-        "--saturate", action="store_true", help="saturate inputs to a Kobuki/QBot 3 base"
-    )
+    _add_rate(f)
+    _add_saturate(f)
     f.add_argument(
         "--horizon",
         type=_positive_float,
@@ -276,9 +278,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument(
         "--rate", type=_positive_float, default=100.0, metavar="HZ", help="loop rate (default 100)"
     )
-    c.add_argument(
-        "--saturate", action="store_true", help="saturate inputs to a Kobuki/QBot 3 base"
-    )
+    _add_saturate(c)
     c.add_argument("--seed", type=int, default=0, help="seed of the initial errors (default 0)")
     c.add_argument(
         "--params",
@@ -304,12 +304,8 @@ def build_parser() -> argparse.ArgumentParser:
     ra = ss.add_parser(
         "rate", help="lowest loop rate that stays stable and within 5%% of continuous time"
     )
-    ra.add_argument(
-        "--scenario", default="paper-exp", help="paper-sim or paper-exp (default paper-exp)"
-    )
-    ra.add_argument(
-        "--saturate", action="store_true", help="saturate inputs to a Kobuki/QBot 3 base"
-    )
+    _add_scenario(ra)
+    _add_saturate(ra)
     ra.add_argument(
         "--params", metavar="FILE", help="gains TOML ([adp], [bc], [nh]) as for reproduce"
     )

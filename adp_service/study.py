@@ -31,7 +31,7 @@ from .core import (
     tracking_error,
 )
 from .core.batch import simulate_batch
-from .core.scenarios import ParamsError, merge_gains
+from .core.scenarios import ParamsError, decode_toml, merge_gains
 
 __all__ = [
     "STUDY_LAWS",
@@ -97,6 +97,12 @@ def t_max_bound(g: ADPGains, eps: float = 0.5) -> float:
 
 def _law(name: str, sc: Scenario):
     return make_law(name, sc.adp, sc.bc, sc.nh)
+
+
+def _nominal(sim, law, sc: Scenario, *rate: float, **kw):
+    """``sim(law, reference, x0, duration, *rate, R=..., Q=..., **kw)`` on the scenario's reference,
+    nominal start, horizon and weights (``rate`` for the sampled simulators only)."""
+    return sim(law, sc.make_reference(), sc.x0, sc.duration, *rate, R=sc.adp.R, Q=sc.adp.Q, **kw)
 
 
 def _worker_init() -> None:
@@ -590,6 +596,25 @@ def format_fixed_time(d: dict) -> str:
     return "\n".join(lines)
 
 
+def _pyplot():
+    """matplotlib's pyplot on the Agg backend (imported here: plotting is optional)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path) -> None:
+    """Lay ``fig`` out, write it to ``path`` (110 dpi) and close it."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def plot_fixed_time(
     st: FixedTimeStudy, path, searched: dict | None = None, minimum: dict | None = None
 ) -> None:
@@ -599,10 +624,7 @@ def plot_fixed_time(
     With ``searched``, each bin's worst case found by :func:`search_worst` is drawn as a step;
     with ``minimum`` (:func:`physical_minimum`), the shortest possible worst case per bin, dashed.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     from .reproduce import LABELS
 
@@ -647,9 +669,7 @@ def plot_fixed_time(
         f"{f', {st.rate:g} Hz' if st.rate else ''}{', saturated' if st.saturate else ''})",
         fontsize=10,
     )
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
 # ---------------------------------------------------------------- gain sweeps
@@ -673,12 +693,7 @@ class GridSpec(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 
 def parse_grid(text: bytes | str) -> GridSpec:
     """Decode a grid file; ParamsError naming the field otherwise."""
-    try:
-        g = msgspec.toml.decode(text, type=GridSpec)
-    except msgspec.ValidationError as e:
-        raise ParamsError(str(e)) from None
-    except msgspec.DecodeError as e:
-        raise ParamsError(f"not valid TOML: {e}") from None
+    g = decode_toml(text, GridSpec)
     if g.controller not in STUDY_LAWS:
         raise ParamsError(f"unknown controller {g.controller!r} - at `$.controller`")
     if g.mode not in ("sampled", "continuous"):
@@ -722,20 +737,9 @@ def run_gains(g: GridSpec, scenario: Scenario, progress=None) -> dict:
     for i, (vals, sc) in enumerate(cells):
         law = _law(g.controller, sc)
         if g.mode == "sampled":
-            r = simulate_sampled(
-                law,
-                sc.make_reference(),
-                sc.x0,
-                sc.duration,
-                g.rate,
-                R=sc.adp.R,
-                Q=sc.adp.Q,
-                limits=limits,
-            )
+            r = _nominal(simulate_sampled, law, sc, g.rate, limits=limits)
         else:
-            r = simulate_continuous(
-                law, sc.make_reference(), sc.x0, sc.duration, R=sc.adp.R, Q=sc.adp.Q, limits=limits
-            )
+            r = _nominal(simulate_continuous, law, sc, limits=limits)
         ix = r.indexes(sc.periods)
         rows.append(
             {
@@ -790,10 +794,7 @@ def format_gains(d: dict) -> str:
 
 def plot_gains(d: dict, path) -> None:
     """Heat map of total J_e over the first two swept gains (other gains at their first value)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     names = list(d["axes"])
     a = names[0]
@@ -819,9 +820,7 @@ def plot_gains(d: dict, path) -> None:
             ax.text(j, i, f"{M[i, j]:.3g}", ha="center", va="center", color="w", fontsize=7)
     fig.colorbar(im, label="log10 J_e (0-60 s)")
     ax.set_title(f"{d['scenario']} {d['controller']}: total J_e", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
 # ---------------------------------------------------------------- loop rates
@@ -855,22 +854,11 @@ def min_stable_rate(
         limits = Limits()
     elif not saturate:
         limits = None
-    cont = reference_result or simulate_continuous(
-        law, sc.make_reference(), sc.x0, sc.duration, R=sc.adp.R, Q=sc.adp.Q, limits=limits
-    )
+    cont = reference_result or _nominal(simulate_continuous, law, sc, limits=limits)
     J = (float(cont.Jc[-1]), float(cont.Je[-1]))
     rows = []
     for rate in rates:
-        r = simulate_sampled(
-            law,
-            sc.make_reference(),
-            sc.x0,
-            sc.duration,
-            rate,
-            R=sc.adp.R,
-            Q=sc.adp.Q,
-            limits=limits,
-        )
+        r = _nominal(simulate_sampled, law, sc, rate, limits=limits)
         ok = (
             (not r.diverged)
             and _close(float(r.Jc[-1]), J[0], tol)
@@ -913,17 +901,7 @@ def rate_check(
     """
     from .core.sim import rate_check as _rate_check
 
-    r = _rate_check(
-        _law(name, sc),
-        sc.make_reference(),
-        sc.x0,
-        sc.duration,
-        rate,
-        R=sc.adp.R,
-        Q=sc.adp.Q,
-        limits=limits,
-        tol=tol,
-    )
+    r = _nominal(_rate_check, _law(name, sc), sc, rate, limits=limits, tol=tol)
     return r.ok, r.describe(name, sc.name)
 
 
@@ -1202,10 +1180,7 @@ def format_critic(d: dict) -> str:
 
 def plot_critic(st: CriticStudy, d: dict, path) -> None:
     """The six weights over time, mean over the starts, one line per run, W* dashed."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     names = [
         "W1 (z_x^2)",
@@ -1230,6 +1205,4 @@ def plot_critic(st: CriticStudy, d: dict, path) -> None:
         f"against W*",
         fontsize=10,
     )
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)

@@ -18,9 +18,18 @@ from .gains import ADPGains, BCGains, NHGains
 from .metrics import PAPER_PERIODS
 from .reference import Trajectory, paper_exp_reference, paper_sim_reference
 
-__all__ = ["Scenario", "SCENARIOS", "get_scenario", "ParamsError", "apply_params", "merge_gains"]
+__all__ = [
+    "Scenario",
+    "SCENARIOS",
+    "get_scenario",
+    "ParamsError",
+    "apply_params",
+    "decode_toml",
+    "merge_gains",
+]
 
 _G = TypeVar("_G", bound=msgspec.Struct)
+_T = TypeVar("_T")
 
 
 class Scenario(msgspec.Struct, frozen=True, kw_only=True):
@@ -94,6 +103,17 @@ class _Params(msgspec.Struct, forbid_unknown_fields=True):
     nh: dict[str, Any] = {}
 
 
+def decode_toml(text: bytes | str, cls: type[_T]) -> _T:
+    """``text`` decoded as TOML into ``cls``; :class:`ParamsError` with msgspec's located message
+    (or "not valid TOML: ...") otherwise."""
+    try:
+        return msgspec.toml.decode(text, type=cls)
+    except msgspec.ValidationError as e:
+        raise ParamsError(str(e)) from None
+    except msgspec.DecodeError as e:
+        raise ParamsError(f"not valid TOML: {e}") from None
+
+
 def merge_gains(base: msgspec.Struct, override: dict[str, Any], cls: type[_G], table: str) -> _G:
     """``base`` with the fields of ``override`` replaced, validated whole as ``cls``."""
     try:
@@ -113,12 +133,7 @@ def apply_params(scenario: Scenario, toml_text: bytes | str) -> Scenario:
     Raises :class:`ParamsError` with msgspec's located message
     (e.g. ``Expected `float` > 0.0 - at `$.adp.lam[2]```).
     """
-    try:
-        p = msgspec.toml.decode(toml_text, type=_Params)
-    except msgspec.ValidationError as e:
-        raise ParamsError(str(e)) from None
-    except msgspec.DecodeError as e:
-        raise ParamsError(f"not valid TOML: {e}") from None
+    p = decode_toml(toml_text, _Params)
     adp = merge_gains(scenario.adp, p.adp, ADPGains, "adp")
     bc = merge_gains(scenario.bc, p.bc, BCGains, "bc")
     nh = merge_gains(scenario.nh, p.nh, NHGains, "nh")
