@@ -4,6 +4,7 @@ and in the node."""
 
 from __future__ import annotations
 
+import io
 import shutil
 import socket
 import subprocess
@@ -11,6 +12,9 @@ import sys
 from pathlib import Path
 
 import pytest
+
+from adp_service.config import load_config
+from adp_service.transport import warn_open_peer
 
 from .labkit import Lab, free_ports, write_config
 
@@ -75,28 +79,58 @@ def test_check_reports_secrets_made_by_mksecrets(tmp_path):
     assert "mksecrets.sh" in r.stderr, r.stderr
 
 
-def test_open_peer_endpoint_warns_at_start(tmp_path):
+# An address no host has (TEST-NET-1, RFC 5737): not loopback, so the config calls an endpoint on it
+# open, and nothing can bind it, so the run that warns ends at the controller's bind, having
+# listened on nothing beyond loopback. On UDP, because the launcher's port check binds the TCP
+# endpoints it is given before any node starts.
+UNASSIGNED = "192.0.2.1"
+
+
+def open_peer_config(tmp_path: Path) -> tuple[Path, str]:
+    """A lab config whose controller listens on ``udp/{UNASSIGNED}:port`` with ``open_peer``."""
     cfg = write_config(tmp_path, mirror="off")
     text = cfg.read_text()
     port = text.split('controller = "tcp/127.0.0.1:')[1].split('"')[0]
+    ep = f"udp/{UNASSIGNED}:{port}"
     cfg.write_text(
         text.replace('mode = "peer"\n', 'mode = "peer"\nopen_peer = true\n', 1).replace(
-            f'controller = "tcp/127.0.0.1:{port}"', f'controller = "tcp/0.0.0.0:{port}"'
+            f'controller = "tcp/127.0.0.1:{port}"', f'controller = "{ep}"'
         )
     )
+    return cfg, ep
+
+
+def test_the_open_peer_warning_names_only_the_endpoints_beyond_loopback(tmp_path):
+    cfg = load_config(open_peer_config(tmp_path)[0])
+    (ep,) = cfg.zenoh.open_endpoints().values()
+    assert cfg.zenoh.open_endpoints() == {"controller": ep}
+    out = io.StringIO()
+    line = warn_open_peer(cfg, "controller", out)
+    assert line == out.getvalue().rstrip("\n")
+    assert line.startswith(f"controller: warning: zenoh listens on {ep} (open_peer = true)"), line
+    assert warn_open_peer(cfg, "bridge", out) is None  # on loopback
+    assert out.getvalue().count("warning") == 1
+
+
+def test_open_peer_endpoint_warns_at_start(tmp_path):
+    cfg, ep = open_peer_config(tmp_path)
     run = tmp_path / "run"
     lab = Lab(cfg, run, duration=1.0)
     try:
-        assert lab.wait(60) == 0, lab.output()
+        code = lab.wait(60)
     finally:
         lab.close()
     out = lab.output()
     assert (
-        f"adp-service: warning: controller listens on tcp/0.0.0.0:{port} (zenoh.open_peer = "
-        f"true): "
+        f"adp-service: warning: controller listens on {ep} (zenoh.open_peer = true): "
         "anyone on that network can join"
     ) in out, out
     ctl = (run / "controller.stderr.log").read_text()
-    assert f"controller: warning: zenoh listens on tcp/0.0.0.0:{port}" in ctl, ctl
+    assert f"controller: warning: zenoh listens on {ep}" in ctl, ctl
+    # ... and then the bind fails: the address is on no interface, so nothing listened beyond
+    # loopback (on a host that has it, this fails rather than passing after opening it).
+    assert code == 2, out
+    assert f"cannot open Zenoh session for controller (listen {ep})" in ctl, ctl
+    assert "Cannot assign requested address" in ctl, ctl
     assert "warning" not in (run / "bridge.stderr.log").read_text()  # on loopback: no warning
     assert any(e["kind"] == "open_peer" and e["level"] == "warn" for e in lab.events())
