@@ -38,7 +38,14 @@ from .links.kobuki.robot import open_kobuki_base
 from .links.udp.keys import resolve_key
 from .links.udp.robot import RobotEnd, bind_link_socket, run_watchdog
 
-__all__ = ["agent_robot", "run_agent", "run_kobuki_agent", "BaseOpener", "STATS_FILE"]
+__all__ = [
+    "agent_robot",
+    "check_base",
+    "run_agent",
+    "run_kobuki_agent",
+    "BaseOpener",
+    "STATS_FILE",
+]
 
 STATS_FILE = "agent-stats.json"
 
@@ -78,6 +85,13 @@ BaseOpener = Callable[[Config, RobotConfig, EventLog, RejectLog], object]
 optionally ``where`` (for the start line) and ``close()`` (called last)."""
 
 
+def check_base(cfg: Config, base: str, which: str) -> None:
+    """ConfigError (``agent.base = ...: {which} - at `$.agent.base```) unless ``agent.base`` is
+    ``base``: each agent program drives one kind of base, and ``which`` says whose the other is."""
+    if cfg.agent.base != base:
+        raise ConfigError(f"agent.base = {cfg.agent.base!r}: {which} - at `$.agent.base`")
+
+
 def run_kobuki_agent(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
     """``robot-bridge agent``: :func:`run_agent` with the Kobuki of ``agent.device``/``agent.tcp``.
 
@@ -86,12 +100,12 @@ def run_kobuki_agent(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
     ConfigError
         ``agent.base`` is ``sim``: that agent is the sim package's (``python -m sim_robot.agent``).
     """
-    if cfg.agent.base != "kobuki":
-        raise ConfigError(
-            f"agent.base = {cfg.agent.base!r}: robot-bridge agent drives a Kobuki; "
-            "the simulated base's agent is python -m sim_robot.agent "
-            "- at `$.agent.base`"
-        )
+    check_base(
+        cfg,
+        "kobuki",
+        "robot-bridge agent drives a Kobuki; "
+        "the simulated base's agent is python -m sim_robot.agent",
+    )
     return run_agent(cfg, run_dir, stop, open_kobuki_base)
 
 

@@ -16,9 +16,9 @@ import sys
 import threading
 from pathlib import Path
 
-from adp_service.config import Config, ConfigError, RobotConfig
+from adp_service.config import Config, RobotConfig
 from adp_service.runtime import run_cli
-from robot_bridge.agent import run_agent
+from robot_bridge.agent import check_base, run_agent
 
 from .physics import SimulatedRobot
 
@@ -45,12 +45,12 @@ def run_sim_agent(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
     ConfigError
         ``agent.base`` is not ``sim`` (a Kobuki is ``robot-bridge agent``'s).
     """
-    if cfg.agent.base != "sim":
-        raise ConfigError(
-            f"agent.base = {cfg.agent.base!r}: this agent drives the simulated base "
-            "(agent.base = 'sim'); a Kobuki is robot-bridge agent's "
-            "- at `$.agent.base`"
-        )
+    check_base(
+        cfg,
+        "sim",
+        "this agent drives the simulated base (agent.base = 'sim'); "
+        "a Kobuki is robot-bridge agent's",
+    )
     return run_agent(cfg, run_dir, stop, open_sim_base)
 
 

@@ -26,7 +26,7 @@ import msgspec
 from adp_service.config import RobotConfig, SimConfig
 from adp_service.core.plant import DiffDrive, unicycle_step
 
-__all__ = ["BaseParams", "BaseState", "clip_wheels", "base_step", "SimBase"]
+__all__ = ["BaseParams", "BaseState", "clip_wheels", "base_step", "SimBase", "advance_to"]
 
 
 class BaseParams(msgspec.Struct, frozen=True, kw_only=True):
@@ -139,3 +139,27 @@ class SimBase:
             return self.state.x, self.state.y, self.state.theta
         s = base_step(self.state, *self.wheels, self.params, dt)
         return s.x, s.y, s.theta
+
+
+def advance_to(
+    base: SimBase, since: float, now: float, last_command: float | None, timeout: float | None
+) -> tuple[float, bool]:
+    """Step ``base`` from time ``since`` to ``now`` (s, one clock), then apply a command timeout as
+    a base's firmware or driver does: wheels still turning more than ``timeout`` s after the last
+    command (``last_command``, None before any; ``timeout`` None: no timeout) are stopped.
+
+    Returns (the time the base state now stands for, whether the timeout stopped the wheels).
+    """
+    dt = now - since
+    if dt > 0.0:
+        base.step(dt)
+        since = now
+    stopped = (
+        timeout is not None
+        and last_command is not None
+        and base.wheels != (0.0, 0.0)
+        and now - last_command > timeout
+    )
+    if stopped:
+        base.set_wheels(0.0, 0.0)
+    return since, stopped

@@ -49,6 +49,7 @@ import time
 import tty
 from collections import Counter
 
+from robot_bridge.links.base import odometry_fields
 from robot_bridge.links.kobuki.codec import (
     BASE_CONTROL,
     BASE_CONTROL_LEN,
@@ -62,7 +63,7 @@ from robot_bridge.links.kobuki.codec import (
     velocity_of,
 )
 
-from .base import BaseParams, SimBase
+from .base import BaseParams, SimBase, advance_to
 
 __all__ = ["KobukiEmulator", "TcpPort", "PtyPort", "serve", "main"]
 
@@ -151,17 +152,10 @@ class KobukiEmulator:
     # time ---------------------------------------------------------------------
 
     def _advance(self, mono: float) -> None:
-        dt = mono - self.step_mono
-        if dt > 0.0:
-            self.base.step(dt)
-            self.step_mono = mono
-        if (
-            self.watchdog is not None
-            and self.last_command_mono is not None
-            and self.base.wheels != (0.0, 0.0)
-            and mono - self.last_command_mono > self.watchdog
-        ):
-            self.base.set_wheels(0.0, 0.0)
+        self.step_mono, stopped = advance_to(
+            self.base, self.step_mono, mono, self.last_command_mono, self.watchdog
+        )
+        if stopped:
             self.command = (0, 0)
             self.watchdog_stops += 1
 
@@ -239,13 +233,7 @@ class KobukiEmulator:
                 "last_command": {"speed_mm_s": self.command[0], "radius_mm": self.command[1]},
                 "skipped_bytes": self.parser.skipped,
                 "final_pose": {"x": s.x, "y": s.y, "theta": s.theta},
-                "final_odometry": {
-                    "x": s.odom_x,
-                    "y": s.odom_y,
-                    "theta": s.odom_theta,
-                    "pos_left": s.pos_left,
-                    "pos_right": s.pos_right,
-                },
+                "final_odometry": odometry_fields(s),
                 "sim_time": self.base.time,
             }
 
@@ -484,10 +472,9 @@ def main(argv: list[str] | None = None) -> int:
         if cfg is not None:
             import zenoh
 
-            from adp_service.keys import Keys
             from adp_service.transport import TransportError, open_session
 
-            from .mocap import MocapModel, MocapTrack, run_capture
+            from .mocap import truth_capture
 
             zenoh.init_log_from_env_or("error")
             try:
@@ -495,20 +482,8 @@ def main(argv: list[str] | None = None) -> int:
             except TransportError as e:
                 print(f"kobuki-emulator: error: {e}", file=sys.stderr)
                 return 2
-            keys = Keys(cfg.prefix)
-            pub = session.declare_publisher(
-                keys.pose(robot.id), priority=zenoh.Priority.REAL_TIME, express=True
-            )
-            token = session.liveliness().declare_token(keys.alive("sim"))  # noqa: F841 - kept until close
-            track = MocapTrack(robot.id, emu.true_pose, MocapModel(cfg.sim, 0), pub)
-            threads.append(
-                threading.Thread(
-                    target=run_capture,
-                    args=([track], cfg.sim.mocap_rate_hz, halt),
-                    daemon=True,
-                    name="mocap",
-                )
-            )
+            capture, token = truth_capture(session, cfg, robot.id, emu.true_pose, halt)  # noqa: F841 - token kept until close
+            threads.append(capture)
         for t in threads:
             t.start()
         while not stop.wait(0.2):

@@ -25,11 +25,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from adp_service.config import SimConfig
+from adp_service.config import Config, SimConfig
 from adp_service.core.geometry import wrap_angle as wrap_pi
 from adp_service.messages import SCHEMA_VERSION, Pose, encode
 
-__all__ = ["Capture", "MocapModel", "MocapTrack", "run_capture"]
+__all__ = ["Capture", "MocapModel", "MocapTrack", "run_capture", "truth_capture"]
 
 
 class Capture(NamedTuple):
@@ -139,3 +139,32 @@ def run_capture(tracks: list[MocapTrack], rate_hz: float, stop: threading.Event)
                 delay = min(delay, d - time.time())
         if delay > 0:
             stop.wait(min(delay, 0.1))
+
+
+def truth_capture(
+    session, cfg: Config, robot: str, true_pose: Callable[[], tuple[float, float, float]], stop
+) -> tuple[threading.Thread, object]:
+    """The sim's motion capture of one stand-in robot on ``session``: ``true_pose`` captured with
+    the ``[sim]`` model (the first robot's noise stream) at ``sim.mocap_rate_hz`` and published on
+    the robot's pose key, as ``sim`` (its liveliness token declared).
+
+    Returns the capture thread, not started (it ends when ``stop`` is set), and the token, to be
+    kept until the session closes.
+    """
+    import zenoh
+
+    from adp_service.keys import Keys
+
+    keys = Keys(cfg.prefix)
+    pub = session.declare_publisher(
+        keys.pose(robot), priority=zenoh.Priority.REAL_TIME, express=True
+    )
+    token = session.liveliness().declare_token(keys.alive("sim"))
+    track = MocapTrack(robot, true_pose, MocapModel(cfg.sim, 0), pub)
+    thread = threading.Thread(
+        target=run_capture,
+        args=([track], cfg.sim.mocap_rate_hz, stop),
+        daemon=True,
+        name="mocap",
+    )
+    return thread, token

@@ -38,7 +38,7 @@ from adp_service.transport import undeclare_all
 from robot_bridge.links.ros2 import codec as ros2
 from robot_bridge.links.ros2.graph import RmwGraph
 
-from .base import BaseParams, SimBase
+from .base import BaseParams, SimBase, advance_to
 
 __all__ = ["Ros2Peer", "main"]
 
@@ -102,13 +102,7 @@ class Ros2Peer:
         self.sub = session.declare_subscriber(self.cmd_key, self._on_twist)
         self.graph = None
         if self.style == "rmw_zenoh":  # in the ROS graph as a base driver is: MS on cmd, MP on odom
-            self.graph = RmwGraph(
-                session,
-                lk.domain_id,
-                lk.namespace,
-                ros2.node_name("adp_sim_base", robot.id),
-                lk.type_hash,
-            )
+            self.graph = RmwGraph.for_link(session, lk, "adp_sim_base", robot.id)
             self.graph.entity(ros2.SUBSCRIPTION, lk.topic, ros2.TWIST)
             self.graph.entity(ros2.PUBLISHER, lk.odom_topic, ros2.ODOMETRY)
 
@@ -146,16 +140,10 @@ class Ros2Peer:
             self.twists += 1
 
     def _advance(self, mono: float) -> None:
-        dt = mono - self.step_mono
-        if dt > 0.0:
-            self.base.step(dt)
-            self.step_mono = mono
-        if (
-            self.last_cmd_mono is not None
-            and self.base.wheels != (0.0, 0.0)
-            and mono - self.last_cmd_mono > self.cmd_timeout
-        ):
-            self.base.set_wheels(0.0, 0.0)
+        self.step_mono, stopped = advance_to(
+            self.base, self.step_mono, mono, self.last_cmd_mono, self.cmd_timeout
+        )
+        if stopped:
             self.timeouts += 1
 
     def run(self, halt: threading.Event) -> None:
@@ -244,11 +232,10 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from adp_service.config import ConfigError, load_config
-    from adp_service.keys import Keys
     from adp_service.runtime import stop_on_signals, write_json_atomic
     from adp_service.transport import TransportError, open_session
 
-    from .mocap import MocapModel, MocapTrack, run_capture
+    from .mocap import truth_capture
 
     zenoh.init_log_from_env_or("error")
     try:
@@ -274,21 +261,11 @@ def main(argv: list[str] | None = None) -> int:
     peer = None
     threads = []
     try:
-        keys = Keys(cfg.prefix)
         peer = Ros2Peer(robot, BaseParams.from_config(robot, cfg.sim), cfg.x0(robot), session)
-        pose_pub = session.declare_publisher(
-            keys.pose(robot.id), priority=zenoh.Priority.REAL_TIME, express=True
-        )
-        token = session.liveliness().declare_token(keys.alive("sim"))  # noqa: F841 - kept until close
-        track = MocapTrack(robot.id, peer.true_pose, MocapModel(cfg.sim, 0), pose_pub)
+        capture, token = truth_capture(session, cfg, robot.id, peer.true_pose, halt)  # noqa: F841 - token kept until close
         threads = [
             threading.Thread(target=peer.run, args=(halt,), daemon=True, name="ros2"),
-            threading.Thread(
-                target=run_capture,
-                args=([track], cfg.sim.mocap_rate_hz, halt),
-                daemon=True,
-                name="mocap",
-            ),
+            capture,
         ]
         for t in threads:
             t.start()

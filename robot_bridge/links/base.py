@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 from adp_service.config import BridgeConfig, RobotConfig
 
-__all__ = ["Frame", "RobotLink", "LinkError", "KINDS", "open_link"]
+__all__ = ["Frame", "RobotLink", "LinkError", "KINDS", "open_link", "odometry_fields"]
 
 KINDS = {
     "udp": "robot_bridge.links.udp.host",
@@ -119,6 +119,20 @@ class RobotLink:
 
     def close(self) -> None:
         """Release the socket, port or publisher."""
+
+
+def odometry_fields(state) -> dict:
+    """``x``, ``y`` (m), ``theta`` (rad), ``pos_left``, ``pos_right`` (rad), the keys of
+    :meth:`RobotLink.odometry`, from a base's odometry state (the fields ``odom_x``, ``odom_y``,
+    ``odom_theta``, ``pos_left``, ``pos_right``, as the UDP reply and the Kobuki driver name
+    them)."""
+    return {
+        "x": state.odom_x,
+        "y": state.odom_y,
+        "theta": state.odom_theta,
+        "pos_left": state.pos_left,
+        "pos_right": state.pos_right,
+    }
 
 
 def open_link(

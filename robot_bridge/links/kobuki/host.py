@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from adp_service.config import RobotConfig
 
-from ..base import Frame, RobotLink
+from ..base import Frame, RobotLink, odometry_fields
 from .byte_stream import describe
 from .driver import kobuki_driver_for
 
@@ -109,11 +109,7 @@ class KobukiLink(RobotLink):
         s = d.state()
         return {
             "robot_time": d.sensors_time,
-            "x": s.odom_x,
-            "y": s.odom_y,
-            "theta": s.odom_theta,
-            "pos_left": s.pos_left,
-            "pos_right": s.pos_right,
+            **odometry_fields(s),
             "watchdog": False,
             "stopped": d.stopped,
             "sensors": sensors,

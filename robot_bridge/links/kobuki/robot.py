@@ -16,6 +16,7 @@ from adp_service.config import Config, RobotConfig
 from adp_service.core.plant import DiffDrive
 from adp_service.runtime import EventLog, RejectLog
 
+from ..base import odometry_fields
 from ..udp.codec import Command
 from .driver import KobukiDriver, kobuki_driver_for
 
@@ -84,13 +85,7 @@ class KobukiBase:
             "feedback": self.driver.snapshot(),
             "sensors": self.driver.sensor_summary(),
             "write_errors": self.write_errors,
-            "final_odometry": {
-                "x": s.odom_x,
-                "y": s.odom_y,
-                "theta": s.odom_theta,
-                "pos_left": s.pos_left,
-                "pos_right": s.pos_right,
-            },
+            "final_odometry": odometry_fields(s),
         }
 
 

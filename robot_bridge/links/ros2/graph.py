@@ -56,6 +56,14 @@ class RmwGraph:
         self._tokens: list = []
         self._declare(ros2.node_token(domain, self.zid, self.node_id, namespace, name))
 
+    @classmethod
+    def for_link(cls, session, link, base: str, robot: str) -> RmwGraph:
+        """The node ``{base}_{robot}`` (:func:`robot_bridge.links.ros2.codec.node_name`) in a ros2
+        link's domain and namespace, with the link's ``type_hash`` setting."""
+        return cls(
+            session, link.domain_id, link.namespace, ros2.node_name(base, robot), link.type_hash
+        )
+
     def _declare(self, key: str) -> None:
         self._tokens.append(self.session.liveliness().declare_token(key))
         self.keys.append(key)

@@ -87,13 +87,7 @@ class Ros2Link(MeterUnderLock, RobotLink):
         self.sub = session.declare_subscriber(self.odom_key, self._on_odom)
         self.graph = None
         if self.style == "rmw_zenoh":  # in the ROS graph: node adp_bridge_<id>, MP cmd, MS odom
-            self.graph = RmwGraph(
-                session,
-                lk.domain_id,
-                lk.namespace,
-                ros2.node_name("adp_bridge", robot.id),
-                lk.type_hash,
-            )
+            self.graph = RmwGraph.for_link(session, lk, "adp_bridge", robot.id)
             self.graph.entity(ros2.PUBLISHER, lk.topic, ros2.TWIST)
             self.graph.entity(ros2.SUBSCRIPTION, lk.odom_topic, ros2.ODOMETRY, ros2.QOS_BEST_EFFORT)
 
