@@ -202,17 +202,13 @@ class _ADP:
         e3 = 0.5 * (zy * s0 + zx * s1)
         e4 = 0.5 * (zt * s1 + zy * s2)
         e5 = 0.5 * (zt * s0 + zx * s2)
-        if not self.fixed_time:  # (32)
-            dW = (
-                G[0] * (e0 - k1 * W0),
-                G[1] * (e1 - k1 * W1),
-                G[2] * (e2 - k1 * W2),
-                G[3] * (e3 - k1 * W3),
-                G[4] * (e4 - k1 * W4),
-                G[5] * (e5 - k1 * W5),
+        if not self.fixed_time or self._norm_cube:
+            # (32): G (e - k1 W); (17) as printed, W W^T W = |W|^2 W: G (e - (k1 + k2 |W|^2) W)
+            c = (
+                k1 + k2 * (W0 * W0 + W1 * W1 + W2 * W2 + W3 * W3 + W4 * W4 + W5 * W5)
+                if self.fixed_time
+                else k1
             )
-        elif self._norm_cube:  # (17) as printed: W W^T W = |W|^2 W
-            c = k1 + k2 * (W0 * W0 + W1 * W1 + W2 * W2 + W3 * W3 + W4 * W4 + W5 * W5)
             dW = (
                 G[0] * (e0 - c * W0),
                 G[1] * (e1 - c * W1),
