@@ -19,10 +19,11 @@ from pathlib import Path
 import pytest
 
 from adp_service.config import load_config
-from adp_service.messages import SCHEMA_VERSION, Pose, WheelCommand, encode
+from adp_service.messages import encode
 from adp_service.transport import open_session
 from robot_bridge.links.udp.codec import Command, encode_command
 
+from .. import samples
 from .labkit import LIMITS, ROBOT, Driver, Nodes, rate, run_module, write_config
 
 CMD_TIMEOUT = 0.5
@@ -182,35 +183,13 @@ def test_robot_stops_itself_when_the_bridge_dies_and_a_new_bridge_is_accepted(la
 def test_bad_commands_are_rejected_and_fast_ones_clipped(lab):
     before = lab.wait_still()
     now = time.time()
-    good = dict(
-        schema=SCHEMA_VERSION,
-        robot=ROBOT,
-        seq=1,
-        stamp=now,
-        w_left=10.0,
-        w_right=10.0,
-        v=0.35,
-        w=0.0,
-        stop=False,
-        pose_time=0.0,
-    )
+    good = dict(w_left=10.0, w_right=10.0, v=0.35)
     bad = [
         b"\xc1",
-        encode(WheelCommand(**{**good, "robot": "qbot2"})),
-        encode(WheelCommand(**{**good, "stamp": now - 2})),
-        encode(WheelCommand(**{**good, "w_left": math.nan})),
-        encode(
-            Pose(
-                schema=SCHEMA_VERSION,
-                robot=ROBOT,
-                seq=1,
-                stamp=now,
-                x=0,
-                y=0,
-                theta=0,
-                capture_time=now,
-            )
-        ),
+        encode(samples.command(now, "qbot2", **good)),
+        encode(samples.command(now - 2, ROBOT, **good)),
+        encode(samples.command(now, ROBOT, **{**good, "w_left": math.nan})),
+        encode(samples.pose(now, ROBOT, x=0, y=0, theta=0)),
     ]
     for payload in bad:
         lab.pub.put(payload)

@@ -42,7 +42,6 @@ from hypothesis import strategies as st
 from adp_service.messages import (
     SCHEMA_VERSION,
     ControllerState,
-    Event,
     LinkStats,
     Pose,
     Reference,
@@ -50,6 +49,7 @@ from adp_service.messages import (
     encode,
 )
 
+from .. import samples
 from .labkit import (
     Nodes,
     Watcher,
@@ -85,26 +85,15 @@ ANY_BAD = "malformed|invalid"  # random bytes: which of the two depends on the b
 
 def valid(kind: str, now: float, robot: str = ROBOT):
     """A valid message of ``kind`` for ``robot``, stamped ``now``."""
-    h = dict(schema=SCHEMA_VERSION, robot=robot, seq=7, stamp=now)
+    h = samples.header(robot, 7, now)
     if kind == "pose":
-        return Pose(**h, x=0.5, y=0.1, theta=1.0, capture_time=now)
+        return samples.pose(now, robot, 7, x=0.5, y=0.1, theta=1.0)
     if kind == "cmd":
-        return WheelCommand(**h, w_left=3.0, w_right=4.0, v=0.12, w=0.1, stop=False, pose_time=now)
+        return samples.command(now, robot, 7, w_left=3.0, w_right=4.0, v=0.12, w=0.1, pose_time=now)
     if kind == "reference":
         return Reference(**h, t=1.0, x=0.5, y=0.0, theta=1.57, v=0.3, w=0.4)
     if kind == "state":
-        return ControllerState(
-            **h,
-            t=1.0,
-            law="adp_fxt",
-            mode="tracking",
-            z=(0.1, 0.0, 0.0),
-            u=(0.3, 0.1),
-            W=[0.1] * 6,
-            Jc=1.0,
-            Je=2.0,
-            latency_ms=0.3,
-        )
+        return samples.controller_state(now, robot, 7)
     if kind == "link":
         return LinkStats(
             **h,
@@ -118,7 +107,7 @@ def valid(kind: str, now: float, robot: str = ROBOT):
             rtt_ms_p99=0.4,
         )
     if kind == "event":
-        return Event(**h, node="controller", level="info", kind="start", text="hello")
+        return samples.event(now, robot, 7)
     raise ValueError(kind)
 
 

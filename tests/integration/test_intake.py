@@ -14,8 +14,9 @@ import time
 
 import msgspec
 
-from adp_service.messages import SCHEMA_VERSION, Pose, encode
+from adp_service.messages import Pose, encode
 
+from .. import samples
 from .labkit import launch_watched, read_json, report
 
 ROBOT = "qbot1"
@@ -123,7 +124,6 @@ NODES = ("controller", "bridge", "sim", "mirror")
 
 
 def test_a_flood_of_new_keys_leaves_memory_and_files_within_fixed_bounds(tmp_path):
-    from adp_service.messages import Event
 
     run, lab, w = launch_watched(tmp_path, DURATION)  # the mirror records
     try:
@@ -139,32 +139,14 @@ def test_a_flood_of_new_keys_leaves_memory_and_files_within_fixed_bounds(tmp_pat
                 if i % 3 == 0:  # a valid pose of a robot nobody knows
                     w.put(
                         f"{PREFIX}/robots/r{i}/pose",
-                        encode(
-                            Pose(
-                                schema=SCHEMA_VERSION,
-                                robot=f"r{i}",
-                                seq=1,
-                                stamp=now,
-                                x=0.1,
-                                y=0.2,
-                                theta=0.0,
-                                capture_time=now,
-                            )
-                        ),
+                        encode(samples.pose(now, f"r{i}", x=0.1, y=0.2)),
                     )
                 elif i % 3 == 1:  # a valid event of a node nobody knows
                     w.put(
                         f"{PREFIX}/events/n{i}",
                         encode(
-                            Event(
-                                schema=SCHEMA_VERSION,
-                                robot=ROBOT,
-                                seq=1,
-                                stamp=now,
-                                node=f"n{i}",
-                                level="warn",
-                                kind="x",
-                                text="flood",
+                            samples.event(
+                                now, ROBOT, node=f"n{i}", level="warn", kind="x", text="flood"
                             )
                         ),
                     )

@@ -13,8 +13,9 @@ import time
 import msgspec
 import pytest
 
-from adp_service.messages import SCHEMA_VERSION, Pose, encode
+from adp_service.messages import encode
 
+from .. import samples
 from .labkit import Lab, Watcher, run_module, stopped_at, write_config
 
 
@@ -25,16 +26,7 @@ def lab_dir(tmp_path):
 
 
 def bad_payloads(now: float):
-    good = Pose(
-        schema=SCHEMA_VERSION,
-        robot="qbot1",
-        seq=1,
-        stamp=now,
-        x=0.0,
-        y=0.0,
-        theta=0.0,
-        capture_time=now,
-    )
+    good = samples.pose(now, "qbot1")
     raw = msgspec.msgpack.encode
     return [
         b"\x00\xff garbage",

@@ -9,10 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from adp_service.messages import (
-    SCHEMA_VERSION,
-    ControllerState,
     MessageRejected,
-    Pose,
     WheelCommand,
     check_header,
     decode,
@@ -20,52 +17,20 @@ from adp_service.messages import (
     encode,
 )
 
+from .. import samples
+
 
 def pose(**kw):
-    d = dict(
-        schema=SCHEMA_VERSION,
-        robot="qbot1",
-        seq=1,
-        stamp=time.time(),
-        x=1.0,
-        y=-2.0,
-        theta=0.5,
-        capture_time=time.time(),
-    )
-    d.update(kw)
-    return Pose(**d)
+    return samples.pose(time.time(), **{"x": 1.0, "y": -2.0, "theta": 0.5, **kw})
 
 
 def test_round_trip_every_type():
     p = pose()
     assert decode(encode(p)) == p
-    c = WheelCommand(
-        schema=1,
-        robot="r",
-        seq=2,
-        stamp=1.0,
-        w_left=1.0,
-        w_right=-1.0,
-        v=0.0,
-        w=0.6,
-        stop=False,
-        pose_time=0.5,
-    )
+    c = samples.command(1.0, "r", 2, w_left=1.0, w_right=-1.0, w=0.6, pose_time=0.5)
     assert decode_as(WheelCommand, encode(c)) == c
-    s = ControllerState(
-        schema=1,
-        robot="r",
-        seq=3,
-        stamp=1.0,
-        t=2.0,
-        law="adp_fxt",
-        mode="tracking",
-        z=(0.1, 0.2, 0.3),
-        u=(0.3, 0.4),
-        W=[0.0] * 6,
-        Jc=1.0,
-        Je=2.0,
-        latency_ms=0.1,
+    s = samples.controller_state(
+        1.0, "r", 3, t=2.0, z=(0.1, 0.2, 0.3), u=(0.3, 0.4), W=[0.0] * 6, latency_ms=0.1
     )
     assert decode(encode(s)) == s
 

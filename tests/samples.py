@@ -1,0 +1,57 @@
+"""Valid messages for the tests, one builder per message type: every field set, any of them
+replaced by keyword (``pose(now, x=0.5)``), so a test names only what it is about."""
+
+from __future__ import annotations
+
+import time
+
+from adp_service.messages import (
+    SCHEMA_VERSION,
+    ControllerState,
+    Event,
+    Pose,
+    WheelCommand,
+)
+
+__all__ = ["header", "pose", "command", "controller_state", "event"]
+
+
+def header(robot: str = "qbot1", seq: int = 1, stamp: float | None = None) -> dict:
+    """The fields every message starts with: schema, robot, seq, stamp (default: now, Unix s)."""
+    return dict(
+        schema=SCHEMA_VERSION, robot=robot, seq=seq, stamp=time.time() if stamp is None else stamp
+    )
+
+
+def pose(now: float, robot: str = "qbot1", seq: int = 1, **fields) -> Pose:
+    """A pose of ``robot`` at the origin, captured and stamped ``now``."""
+    defaults = dict(x=0.0, y=0.0, theta=0.0, capture_time=now)
+    return Pose(**header(robot, seq, now) | defaults | fields)
+
+
+def command(now: float, robot: str = "qbot1", seq: int = 1, **fields) -> WheelCommand:
+    """A wheel command to ``robot`` stamped ``now``: wheels still, not a stop, no pose time."""
+    defaults = dict(w_left=0.0, w_right=0.0, v=0.0, w=0.0, stop=False, pose_time=0.0)
+    return WheelCommand(**header(robot, seq, now) | defaults | fields)
+
+
+def controller_state(now: float, robot: str = "qbot1", seq: int = 1, **fields) -> ControllerState:
+    """The controller's state for ``robot`` stamped ``now``: tracking under adp_fxt at t = 1 s."""
+    defaults = dict(
+        t=1.0,
+        law="adp_fxt",
+        mode="tracking",
+        z=(0.1, 0.0, 0.0),
+        u=(0.3, 0.1),
+        W=[0.1] * 6,
+        Jc=1.0,
+        Je=2.0,
+        latency_ms=0.3,
+    )
+    return ControllerState(**header(robot, seq, now) | defaults | fields)
+
+
+def event(now: float, robot: str = "qbot1", seq: int = 1, **fields) -> Event:
+    """The controller's ``start`` event (info) stamped ``now``."""
+    defaults = dict(node="controller", level="info", kind="start", text="hello")
+    return Event(**header(robot, seq, now) | defaults | fields)
