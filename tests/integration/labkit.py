@@ -697,15 +697,38 @@ def run_controller(nodes: Nodes, config: Path, duration: float = 15.0) -> dict:
     return json.loads((nodes.run_dir / "controller-stats.json").read_text())
 
 
+def link_config(tmp: Path, link: str, **kw) -> Path:
+    """A link test's config: :data:`LINK_TESTS`, the robot starting at the origin, ``link`` (an
+    inline table) as its link; ``kw`` as for :func:`write_config`."""
+    return write_config(tmp, link=link, x0="x0 = [0.0, 0.0, 0.0]", **LINK_TESTS, **kw)
+
+
+def start_kobuki_emulator(nodes: Nodes, port: int, *args: str) -> None:
+    """The Kobuki emulator as ``emulator``, a serial-over-TCP base on 127.0.0.1:``port`` (``args``:
+    its other options); returns once it listens."""
+    nodes.spawn("emulator", "sim_robot.kobuki_emulator", "--tcp", f"127.0.0.1:{port}", *args)
+    nodes.wait_output("emulator", "listening on tcp")
+
+
+def start_ros2_peer(nodes: Nodes, config: Path, *args: str) -> str:
+    """The ROS 2 stand-in (``sim_robot.ros2_peer``) as ``peer`` on ``config``; returns its output
+    once it has printed its start line (its keys)."""
+    nodes.spawn("peer", "sim_robot.ros2_peer", "--config", str(config), *args)
+    return nodes.wait_output("peer", f"ros2-peer: {ROBOT} on")
+
+
+def wait_started(run_dir: Path, what: str, timeout: float = 20.0) -> None:
+    """Until a node has logged its ``start`` event in ``{run_dir}/events.jsonl``."""
+    wait_for(lambda: any(e["kind"] == "start" for e in events_of(run_dir)), timeout, what)
+
+
 def settle_through_the_bridge(nodes: Nodes, config: Path) -> dict:
     """The bridge started on ``config`` (its robot's stand-in already up), then the real controller
     for 15 s of trajectory: asserts the robot settled (settle < 12 s, final error < 5 cm) and
     returns the bridge's link stats."""
     run_dir = nodes.run_dir
     nodes.start("bridge", config)
-    wait_for(
-        lambda: any(e["kind"] == "start" for e in events_of(run_dir)), 20, "the bridge's start"
-    )
+    wait_started(run_dir, "the bridge's start")
     stats = run_controller(nodes, config, 15.0)
     assert nodes.stop("bridge") == 0, nodes.output("bridge")
     s = stats["robots"][ROBOT]
@@ -769,7 +792,9 @@ class Driver:
 
     def drive(self, v: float, w: float, duration: float, rate: float = 50.0) -> tuple[float, float]:
         """Publish (v, w) as wheel commands for ``duration`` s; (first, last) publish wall times."""
-        from adp_service.messages import SCHEMA_VERSION, WheelCommand, encode
+        from adp_service.messages import encode
+
+        from .. import samples
 
         wl, wr = self.robot.drive.to_wheels(v, w)
         first = time.time()
@@ -777,25 +802,22 @@ class Driver:
             now = time.time()
             p = self.latest() if self.pose_time else None
             self.seq += 1
-            self.pub.put(
-                encode(
-                    WheelCommand(
-                        schema=SCHEMA_VERSION,
-                        robot=self.robot.id,
-                        seq=self.seq,
-                        stamp=now,
-                        w_left=wl,
-                        w_right=wr,
-                        v=v,
-                        w=w,
-                        stop=False,
-                        pose_time=p.capture_time if p else 0.0,
-                    )
-                )
+            pose_time = p.capture_time if p else 0.0
+            cmd = samples.command(
+                now, self.robot.id, self.seq, w_left=wl, w_right=wr, v=v, w=w, pose_time=pose_time
             )
+            self.pub.put(encode(cmd))
             if now >= first + duration:
                 return first, now
             time.sleep(1.0 / rate)
+
+    def wait_replies(self, what: str, poses: bool = True, timeout: float = 20.0) -> None:
+        """Until a LinkStats counts a reply from the robot (and, with ``poses``, a pose came)."""
+        wait_for(
+            lambda: (self.latest() or not poses) and any(m.acked > 0 for m in self.links),
+            timeout,
+            what,
+        )
 
     def wait_still(self, timeout: float = 3.0):
         """Until the robot has not moved for 0.2 s; the latest pose."""

@@ -16,15 +16,16 @@ from adp_service.config import load_config
 from adp_service.transport import open_session
 
 from .labkit import (
-    LINK_TESTS,
     ROBOT,
     Driver,
     events_of,
     free_ports,
+    link_config,
     rate,
     run_module,
+    start_kobuki_emulator,
     wait_for,
-    write_config,
+    wait_started,
 )
 
 
@@ -38,9 +39,7 @@ def agent_config(tmp_path, base: str, emu_port: int | None = None, extra_agent: 
         f"{where}\ncmd_timeout = 0.4\n{extra_agent}"
     )
     link = f'{{ kind = "udp", host = "127.0.0.1", port = {udp}, key_file = "{key}" }}'
-    return write_config(
-        tmp_path, link=link, extra=agent, x0="x0 = [0.0, 0.0, 0.0]", **LINK_TESTS
-    ), udp
+    return link_config(tmp_path, link, extra=agent), udp
 
 
 @pytest.fixture
@@ -48,22 +47,12 @@ def robot(tmp_path, nodes):
     """The emulated Kobuki (publishing the true pose) and the agent driving it."""
     (emu_port,) = free_ports(1)
     config, udp = agent_config(tmp_path, "kobuki", emu_port)
-    nodes.spawn(
-        "emulator",
-        "sim_robot.kobuki_emulator",
-        "--tcp",
-        f"127.0.0.1:{emu_port}",
-        "--config",
-        str(config),
-        "--stats",
-        str(tmp_path / "emulator.json"),
+    start_kobuki_emulator(
+        nodes, emu_port, "--config", str(config), "--stats", str(tmp_path / "emulator.json")
     )
-    nodes.wait_output("emulator", "listening on tcp")
     agent_dir = tmp_path / "agent"
     nodes.start("agent", config, run_dir=agent_dir)
-    wait_for(
-        lambda: any(e["kind"] == "start" for e in events_of(agent_dir)), 20, "the agent's start"
-    )
+    wait_started(agent_dir, "the agent's start")
     return config, agent_dir, nodes
 
 
@@ -76,11 +65,7 @@ def test_agent_drives_the_kobuki_replies_with_encoder_odometry_and_stops_on_its_
     nodes.start("bridge", config, run_dir=bridge_dir)
     with open_session(cfg, "controller") as session:
         ctl = Driver(cfg, session)
-        wait_for(
-            lambda: ctl.latest() and any(m.acked > 0 for m in ctl.links),
-            20,
-            "poses and agent replies",
-        )
+        ctl.wait_replies("poses and agent replies")
         ctl.wait_still()
         t0, t1 = ctl.drive(0.2, 0.5, 1.2)
         mid = ctl.poses_between(t0 + 0.3, t1)
@@ -136,15 +121,11 @@ def test_agent_with_the_simulated_base_answers_the_bridge(tmp_path, nodes):
     config, _ = agent_config(tmp_path, "sim")
     cfg = load_config(config)
     nodes.start("sim_agent", config, run_dir=tmp_path / "agent", name="agent")
-    wait_for(
-        lambda: any(e["kind"] == "start" for e in events_of(tmp_path / "agent")),
-        20,
-        "the agent's start",
-    )
+    wait_started(tmp_path / "agent", "the agent's start")
     nodes.start("bridge", config, run_dir=tmp_path / "bridge")
     with open_session(cfg, "controller") as session:
         ctl = Driver(cfg, session)
-        wait_for(lambda: any(m.acked > 0 for m in ctl.links), 20, "agent replies")
+        ctl.wait_replies("agent replies", poses=False)
         ctl.drive(0.3, 0.0, 1.0)
         wait_for(lambda: ctl.links[-1].odom_x > 0.25, 5, "the simulated base's odometry")
     assert nodes.stop("bridge") == 0 and nodes.stop("agent") == 0, nodes.output("agent")
@@ -165,11 +146,7 @@ def test_a_frame_held_back_past_the_watchdog_is_refused_and_the_wheels_stay_stop
     key = load_key(cfg.robots[0].link.key_file)
     wl, wr = cfg.robots[0].drive.to_wheels(0.3, 0.0)
     nodes.start("sim_agent", config, run_dir=tmp_path / "agent", name="agent")
-    wait_for(
-        lambda: any(e["kind"] == "start" for e in events_of(tmp_path / "agent")),
-        20,
-        "the agent's start",
-    )
+    wait_started(tmp_path / "agent", "the agent's start")
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.settimeout(0.3)
 
@@ -221,12 +198,8 @@ def test_agent_config_faults_are_one_line_exit_2(tmp_path, agent, needle):
     key = tmp_path / "k.key"
     key.write_text(os.urandom(16).hex())
     port = free_ports(1, socket.SOCK_DGRAM)[0]
-    config = write_config(
-        tmp_path,
-        link=f'{{ kind = "udp", port = {port}, key_file = "{key}" }}',
-        extra=agent,
-        **LINK_TESTS,
-    )
+    link = f'{{ kind = "udp", port = {port}, key_file = "{key}" }}'
+    config = link_config(tmp_path, link, extra=agent)  # the start pose plays no part here
     r = run_module(
         "robot_bridge", "agent", "--config", str(config), "--run-dir", str(tmp_path / "a")
     )

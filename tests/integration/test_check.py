@@ -13,7 +13,18 @@ from pathlib import Path
 
 import pytest
 
-from .labkit import LINK_TESTS, ROBOT, events_of, free_ports, run_module, wait_for, write_config
+from .labkit import (
+    LINK_TESTS,
+    ROBOT,
+    events_of,
+    free_ports,
+    link_config,
+    run_module,
+    start_kobuki_emulator,
+    start_ros2_peer,
+    wait_started,
+    write_config,
+)
 
 
 def check(config: Path, *extra: str) -> subprocess.CompletedProcess:
@@ -22,12 +33,7 @@ def check(config: Path, *extra: str) -> subprocess.CompletedProcess:
 
 def udp_config(tmp_path: Path, port: int | None = None) -> Path:
     port = port or free_ports(1, socket.SOCK_DGRAM)[0]
-    return write_config(
-        tmp_path,
-        link=f'{{ kind = "udp", host = "127.0.0.1", port = {port} }}',
-        x0="x0 = [0.0, 0.0, 0.0]",
-        **LINK_TESTS,
-    )
+    return link_config(tmp_path, f'{{ kind = "udp", host = "127.0.0.1", port = {port} }}')
 
 
 def keyed_run_dir(tmp_path: Path, name: str = "run") -> Path:
@@ -41,7 +47,7 @@ def test_udp_check_against_the_sim_robot_reports_and_moves_nothing(tmp_path, nod
     config = udp_config(tmp_path)
     run = keyed_run_dir(tmp_path)
     nodes.start("sim", config, run_dir=run)
-    wait_for(lambda: any(e["kind"] == "start" for e in events_of(run)), 20, "the sim's start")
+    wait_started(run, "the sim's start")
     r = check(config, "--run-dir", str(run))
     assert r.returncode == 0, r.stdout + r.stderr
     lines = r.stdout.splitlines()
@@ -81,25 +87,8 @@ def test_udp_check_without_a_key_is_one_line(tmp_path):
 
 def test_kobuki_check_over_tcp_reads_feedback_and_sends_only_zero_speed(tmp_path, nodes):
     (port,) = free_ports(1)
-    config = write_config(
-        tmp_path,
-        link=f'{{ kind = "kobuki", tcp = "127.0.0.1:{port}" }}',
-        x0="x0 = [0.0, 0.0, 0.0]",
-        **LINK_TESTS,
-    )
-    nodes.spawn(
-        "emulator",
-        "sim_robot.kobuki_emulator",
-        "--tcp",
-        f"127.0.0.1:{port}",
-        "--x0",
-        "0",
-        "0",
-        "0",
-        "--stats",
-        str(tmp_path / "emu.json"),
-    )
-    nodes.wait_output("emulator", "listening")
+    config = link_config(tmp_path, f'{{ kind = "kobuki", tcp = "127.0.0.1:{port}" }}')
+    start_kobuki_emulator(nodes, port, "--x0", "0", "0", "0", "--stats", str(tmp_path / "emu.json"))
     r = check(config)
     assert r.returncode == 0, r.stdout + r.stderr
     lines = r.stdout.splitlines()
@@ -170,22 +159,14 @@ def test_kobuki_check_of_a_silent_port_says_no_feedback(tmp_path):
 
 
 def test_ros2_check_needs_a_subscriber_and_reports_odometry(tmp_path, nodes):
-    config = write_config(
-        tmp_path,
-        link='{ kind = "ros2", namespace = "/bot1" }',
-        x0="x0 = [0.0, 0.0, 0.0]",
-        **LINK_TESTS,
-    )
+    config = link_config(tmp_path, '{ kind = "ros2", namespace = "/bot1" }')
     r = check(config, "--time", "0.5")
     assert (
         r.returncode == 2
         and r.stderr.count("\n") == 1
         and "nothing subscribes to the command key" in r.stderr
     )
-    nodes.spawn(
-        "peer", "sim_robot.ros2_peer", "--config", str(config), "--stats", str(tmp_path / "p.json")
-    )
-    nodes.wait_output("peer", "ros2-peer:")
+    start_ros2_peer(nodes, config, "--stats", str(tmp_path / "p.json"))
     r = check(config)
     assert r.returncode == 0, r.stdout + r.stderr
     lines = r.stdout.splitlines()
@@ -199,9 +180,8 @@ def test_ros2_check_needs_a_subscriber_and_reports_odometry(tmp_path, nodes):
 
 def test_ros2_check_against_the_sim_base_on_domain_2_is_healthy(tmp_path, nodes):
     link = '{ kind = "ros2", namespace = "/bot1", key_style = "rmw_zenoh", domain_id = 2 }'
-    config = write_config(tmp_path, link=link, x0="x0 = [0.0, 0.0, 0.0]", **LINK_TESTS)
-    nodes.spawn("peer", "sim_robot.ros2_peer", "--config", str(config))
-    nodes.wait_output("peer", "ros2-peer:")
+    config = link_config(tmp_path, link)
+    start_ros2_peer(nodes, config)
     r = check(config)
     assert r.returncode == 0, r.stdout + r.stderr
     lines = r.stdout.splitlines()
@@ -231,7 +211,7 @@ def test_the_sim_robot_stands_in_for_kobuki_and_ros2_robots(tmp_path, nodes):
     config = write_config(tmp_path, prefix="kit", robots=(), name="two.toml", extra=two)
     run = nodes.run_dir
     nodes.start("sim", config)
-    wait_for(lambda: any(e["kind"] == "start" for e in events_of(run)), 20, "the sim's start")
+    wait_started(run, "the sim's start")
     start = next(e for e in events_of(run) if e["kind"] == "start")["text"]
     assert f"kb as kobuki emulator on tcp 127.0.0.1:{kport}" in start
     assert "r2 as ros2 peer on r2/cmd_vel" in start

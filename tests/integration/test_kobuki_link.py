@@ -19,9 +19,11 @@ from .labkit import (
     Driver,
     events_of,
     free_ports,
+    link_config,
     rate,
     run_module,
     settle_through_the_bridge,
+    start_kobuki_emulator,
     wait_for,
     write_config,
 )
@@ -32,17 +34,10 @@ from .labkit import (
 @pytest.fixture
 def kobuki_lab(tmp_path, nodes):
     (emu_port,) = free_ports(1)
-    config = write_config(
-        tmp_path,
-        link=f'{{ kind = "kobuki", tcp = "127.0.0.1:{emu_port}" }}',
-        x0="x0 = [0.0, 0.0, 0.0]",
-        **LINK_TESTS,
-    )
-    nodes.spawn(
-        "emulator",
-        "sim_robot.kobuki_emulator",
-        "--tcp",
-        f"127.0.0.1:{emu_port}",
+    config = link_config(tmp_path, f'{{ kind = "kobuki", tcp = "127.0.0.1:{emu_port}" }}')
+    start_kobuki_emulator(
+        nodes,
+        emu_port,
         "--config",
         str(config),
         "--corrupt-every",
@@ -50,7 +45,6 @@ def kobuki_lab(tmp_path, nodes):
         "--stats",
         str(tmp_path / "emulator-stats.json"),
     )
-    nodes.wait_output("emulator", "listening on tcp")
     return config, nodes, emu_port
 
 
@@ -148,14 +142,6 @@ def test_controller_settles_through_the_kobuki_link(tmp_path, nodes):
     config = write_config(
         tmp_path, link=f'{{ kind = "kobuki", tcp = "127.0.0.1:{emu_port}" }}', **LINK_TESTS
     )
-    nodes.spawn(
-        "emulator",
-        "sim_robot.kobuki_emulator",
-        "--tcp",
-        f"127.0.0.1:{emu_port}",
-        "--config",
-        str(config),
-    )
-    nodes.wait_output("emulator", "listening on tcp")
+    start_kobuki_emulator(nodes, emu_port, "--config", str(config))
     link = settle_through_the_bridge(nodes, config)
     assert link["acked"] > 500 and link["loss"] < 0.05

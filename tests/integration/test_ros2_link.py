@@ -22,8 +22,10 @@ from .labkit import (
     ROBOT,
     Driver,
     events_of,
+    link_config,
     rate,
     settle_through_the_bridge,
+    start_ros2_peer,
     wait_for,
     write_config,
 )
@@ -33,16 +35,8 @@ from .labkit import (
 def ros2_lab(tmp_path, request, nodes):
     style = request.param
     link = f'{{ kind = "ros2", namespace = "/bot1", key_style = "{style}" }}'
-    config = write_config(tmp_path, link=link, x0="x0 = [0.0, 0.0, 0.0]", **LINK_TESTS)
-    nodes.spawn(
-        "peer",
-        "sim_robot.ros2_peer",
-        "--config",
-        str(config),
-        "--stats",
-        str(tmp_path / "peer.json"),
-    )
-    nodes.wait_output("peer", "ros2-peer: qbot1 on")
+    config = link_config(tmp_path, link)
+    start_ros2_peer(nodes, config, "--stats", str(tmp_path / "peer.json"))
     return style, config, nodes
 
 
@@ -58,11 +52,7 @@ def test_bridge_drives_the_ros2_peer_and_reads_its_odometry(ros2_lab, tmp_path):
     nodes.start("bridge", config)
     with open_session(cfg, "controller") as session:
         ctl = Driver(cfg, session)
-        wait_for(
-            lambda: ctl.latest() and any(m.acked > 0 for m in ctl.links),
-            20,
-            "poses and odometry feedback",
-        )
+        ctl.wait_replies("poses and odometry feedback")
         ctl.wait_still()
         t0, t1 = ctl.drive(0.2, -0.5, 1.2)
         mid = ctl.poses_between(t0 + 0.3, t1)
@@ -167,18 +157,9 @@ def graph(session) -> list[set[str]]:
 def test_peer_and_link_meet_on_the_keys_of_non_default_settings(
     tmp_path, nodes, link, cmd_key, odom_key, tokens
 ):
-    config = write_config(tmp_path, link=link, x0="x0 = [0.0, 0.0, 0.0]", **LINK_TESTS)
+    config = link_config(tmp_path, link)
     cfg = load_config(config)
-    nodes.spawn(
-        "peer",
-        "sim_robot.ros2_peer",
-        "--config",
-        str(config),
-        "--stats",
-        str(tmp_path / "peer.json"),
-    )
-    nodes.wait_output("peer", "ros2-peer: qbot1 on")
-    out = nodes.output("peer")
+    out = start_ros2_peer(nodes, config, "--stats", str(tmp_path / "peer.json"))
     assert out.startswith(f"ros2-peer: {ROBOT} on {cmd_key}, odometry on {odom_key}"), out
     nodes.start("bridge", config)
     with open_session(cfg, "controller") as session:
@@ -186,11 +167,7 @@ def test_peer_and_link_meet_on_the_keys_of_non_default_settings(
         for what, key in (("cmd", cmd_key), ("odom", odom_key)):
             session.declare_subscriber(key, lambda s, w=what: seen.__setitem__(w, seen[w] + 1))
         ctl = Driver(cfg, session)
-        wait_for(
-            lambda: ctl.latest() and any(m.acked > 0 for m in ctl.links),
-            20,
-            "poses and odometry feedback",
-        )
+        ctl.wait_replies("poses and odometry feedback")
         ctl.wait_still()
         t0, t1 = ctl.drive(0.2, 0.0, 0.8)
         moved = ctl.wait_still()
@@ -210,17 +187,9 @@ def test_peer_and_link_meet_on_the_keys_of_non_default_settings(
 
 
 def test_the_peer_refuses_truncated_twists_and_rmw_samples_without_attachment(tmp_path, nodes):
-    config = write_config(
-        tmp_path,
-        link='{ kind = "ros2", key_style = "rmw_zenoh" }',
-        x0="x0 = [0.0, 0.0, 0.0]",
-        **LINK_TESTS,
-    )
+    config = link_config(tmp_path, '{ kind = "ros2", key_style = "rmw_zenoh" }')
     cfg = load_config(config)
-    nodes.spawn(
-        "peer", "sim_robot.ros2_peer", "--config", str(config), "--stats", str(tmp_path / "p.json")
-    )
-    nodes.wait_output("peer", "ros2-peer:")
+    start_ros2_peer(nodes, config, "--stats", str(tmp_path / "p.json"))
     key = ros2.topic_key("", "cmd_vel", "rmw_zenoh")
     att = ros2.rmw_attachment(1, 0, bytes(16))
     with open_session(cfg, "controller") as session:
@@ -240,7 +209,6 @@ def test_the_peer_refuses_truncated_twists_and_rmw_samples_without_attachment(tm
 
 def test_controller_settles_through_the_ros2_link(tmp_path, nodes):
     config = write_config(tmp_path, link='{ kind = "ros2", namespace = "/bot1" }', **LINK_TESTS)
-    nodes.spawn("peer", "sim_robot.ros2_peer", "--config", str(config))
-    nodes.wait_output("peer", "ros2-peer:")
+    start_ros2_peer(nodes, config)
     link = settle_through_the_bridge(nodes, config)
     assert link["sent"] > 500 and link["acked"] > 300
