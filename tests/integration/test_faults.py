@@ -734,22 +734,17 @@ def test_peers_notice_the_bridge_leave_and_come_back_and_nobody_else_restarts(br
     seen = [(t, kind) for t, n, kind in o["alive"] if n == "bridge" and t > k["t_kill"] - 0.01]
     assert [kind for _, kind in seen][:2] == ["SampleKind.DELETE", "SampleKind.PUT"], seen
     # The controller (its event log).
-    left = [
-        e
-        for e in ev
-        if e["node"] == "controller"
-        and e["kind"] == "peer_left"
-        and "bridge" in e["text"]
-        and e["t"] > k["t_kill"]
-    ]
-    joined = [
-        e
-        for e in ev
-        if e["node"] == "controller"
-        and e["kind"] == "peer_joined"
-        and "bridge" in e["text"]
-        and e["t"] > k["t_kill"]
-    ]
+    left, joined = (
+        [
+            e
+            for e in ev
+            if e["node"] == "controller"
+            and e["kind"] == kind
+            and "bridge" in e["text"]
+            and e["t"] > k["t_kill"]
+        ]
+        for kind in ("peer_left", "peer_joined")
+    )
     assert left and joined and left[0]["t"] < joined[0]["t"], (left, joined)
     # The mirror (its text log in the recording, and its stats).
     rows = text_rows(o["run"] / "recording.rrd", "/log/presence")

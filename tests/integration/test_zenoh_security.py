@@ -34,11 +34,9 @@ import zenoh
 
 from adp_service.config import ConfigError, load_config
 from adp_service.messages import (
-    SCHEMA_VERSION,
     Event,
     LinkStats,
     MessageRejected,
-    WheelCommand,
     decode,
     encode,
 )
@@ -51,6 +49,7 @@ from adp_service.transport import (
 )
 from robot_bridge.links.udp.codec import LinkError, decode_command
 
+from .. import samples
 from .certs import make_ca, make_cert, make_server_certs
 from .labkit import free_ports, run_module, wait_for, write_config
 
@@ -68,18 +67,7 @@ LINK_KEY = bytes(range(32))
 
 def command(tag: float) -> bytes:
     return encode(
-        WheelCommand(
-            schema=SCHEMA_VERSION,
-            robot=ROBOT,
-            seq=1,
-            stamp=time.time(),
-            w_left=1.0,
-            w_right=1.0,
-            v=0.035,
-            w=0.0,
-            stop=False,
-            pose_time=tag,
-        )
+        samples.command(time.time(), ROBOT, w_left=1.0, w_right=1.0, v=0.035, pose_time=tag)
     )
 
 
@@ -283,32 +271,20 @@ def test_only_the_controllers_session_gets_a_command_to_the_bridge(
         # (test_router_refuses_the_session); peers can (they retry), with no link at all: one with
         # no user, one with the controller's name.
         ca = {"root_ca_certificate": str(secrets / "ca.pem")}
-        anon = stack.enter_context(zenoh.open(zconf("peer", connect=[router], tls=ca)))
-        lost = stack.enter_context(
-            zenoh.open(
-                zconf(
-                    "peer",
-                    connect=[router],
-                    tls=ca,
-                    usrpwd={"user": "controller", "password": "guess"},
-                )
+
+        def peer(usrpwd=None):
+            return stack.enter_context(
+                zenoh.open(zconf("peer", connect=[router], tls=ca, usrpwd=usrpwd))
             )
-        )
+
+        anon = peer()
+        lost = peer({"user": "controller", "password": "guess"})
         for s in (anon, lost):
             assert list(s.info.routers_zid()) == [] and list(s.info.peers_zid()) == []
         # A valid user that is not the controller: as a client (through transport.py, mocap.json5)
         # and as a peer.
         mocap = stack.enter_context(open_session(cfg, "mocap"))
-        mocap_peer = stack.enter_context(
-            zenoh.open(
-                zconf(
-                    "peer",
-                    connect=[router],
-                    tls=ca,
-                    usrpwd={"user": "mocap", "password": pw["mocap"]},
-                )
-            )
-        )
+        mocap_peer = peer({"user": "mocap", "password": pw["mocap"]})
         wait_for(
             lambda: list(mocap_peer.info.routers_zid()),
             5.0,
@@ -632,6 +608,45 @@ def delivered(receiver, senders: dict, linked: int, expect: set[str]) -> set[str
     return set(got)
 
 
+def deliveries_both_ways(security, acl: dict, expect: tuple[set[str], set[str]]):
+    """The bridge (with ``acl``) and the senders ``controller`` and ``mocap``, each peer with
+    ``security(name)`` (zconf's ``tls``/``usrpwd`` keywords), linked the two ways a link can open:
+    the senders connect to the listening bridge, then the bridge connects to the listening senders.
+    Which senders' commands reached the bridge, each way (:func:`delivered`, ``expect`` each)."""
+    p1, p2, p3 = free_ports(3, socket.SOCK_STREAM)
+    senders_of = ("controller", "mocap")
+    with contextlib.ExitStack() as st:
+        bridge = st.enter_context(
+            zenoh.open(zconf("peer", listen=[f"tls/localhost:{p1}"], acl=acl, **security("bridge")))
+        )
+        senders = {
+            n: st.enter_context(
+                zenoh.open(zconf("peer", connect=[f"tls/localhost:{p1}"], **security(n)))
+            )
+            for n in senders_of
+        }
+        connecting = delivered(bridge, senders, 2, expect[0])
+    with contextlib.ExitStack() as st:
+        senders = {
+            n: st.enter_context(
+                zenoh.open(zconf("peer", listen=[f"tls/localhost:{p}"], **security(n)))
+            )
+            for n, p in zip(senders_of, (p2, p3))
+        }
+        bridge = st.enter_context(
+            zenoh.open(
+                zconf(
+                    "peer",
+                    connect=[f"tls/localhost:{p2}", f"tls/localhost:{p3}"],
+                    acl=acl,
+                    **security("bridge"),
+                )
+            )
+        )
+        listening = delivered(bridge, senders, 2, expect[1])
+    return connecting, listening
+
+
 def test_peer_mode_enforces_tls_and_password_but_a_refused_peer_still_opens(secrets):
     (port,) = free_ports(1, socket.SOCK_STREAM)
     ep = f"tls/localhost:{port}"
@@ -686,59 +701,12 @@ def test_peer_mode_acl_by_user_name_only_knows_peers_that_opened_the_link(secret
     # full mesh both sides connect and either link may win, so a user-name list in peers is
     # unreliable.
     acl = allow_list({"usernames": ["controller"]})
-    p1, p2, p3 = free_ports(3, socket.SOCK_STREAM)
     tls = peer_tls(secrets)
-    with contextlib.ExitStack() as st:  # the controller and mocap open the links to the bridge
-        bridge = st.enter_context(
-            zenoh.open(
-                zconf(
-                    "peer",
-                    listen=[f"tls/localhost:{p1}"],
-                    tls=tls,
-                    usrpwd=peer_auth(secrets, "bridge"),
-                    acl=acl,
-                )
-            )
-        )
-        senders = {
-            u: st.enter_context(
-                zenoh.open(
-                    zconf(
-                        "peer",
-                        connect=[f"tls/localhost:{p1}"],
-                        tls=tls,
-                        usrpwd=peer_auth(secrets, u),
-                    )
-                )
-            )
-            for u in ("controller", "mocap")
-        }
-        assert delivered(bridge, senders, 2, {"controller"}) == {"controller"}
-    with contextlib.ExitStack() as st:  # the bridge opens the links
-        senders = {
-            u: st.enter_context(
-                zenoh.open(
-                    zconf(
-                        "peer", listen=[f"tls/localhost:{p}"], tls=tls, usrpwd=peer_auth(secrets, u)
-                    )
-                )
-            )
-            for u, p in (("controller", p2), ("mocap", p3))
-        }
-        bridge = st.enter_context(
-            zenoh.open(
-                zconf(
-                    "peer",
-                    connect=[f"tls/localhost:{p2}", f"tls/localhost:{p3}"],
-                    tls=tls,
-                    usrpwd=peer_auth(secrets, "bridge"),
-                    acl=acl,
-                )
-            )
-        )
-        assert (
-            delivered(bridge, senders, 2, set()) == set()
-        )  # the controller too: its user name is unknown here
+    connecting, listening = deliveries_both_ways(
+        lambda n: dict(tls=tls, usrpwd=peer_auth(secrets, n)), acl, ({"controller"}, set())
+    )
+    assert connecting == {"controller"}  # the controller and mocap opened the links to the bridge
+    assert listening == set()  # the bridge opened them: the controller's user name is unknown here
 
 
 def test_peer_mode_acl_by_certificate_name_works_both_ways(secrets, tmp_path):
@@ -757,36 +725,8 @@ def test_peer_mode_acl_by_certificate_name_works_both_ways(secrets, tmp_path):
         }
 
     acl = allow_list({"cert_common_names": ["controller"]})
-    p1, p2, p3 = free_ports(3, socket.SOCK_STREAM)
-    with contextlib.ExitStack() as st:
-        bridge = st.enter_context(
-            zenoh.open(zconf("peer", listen=[f"tls/localhost:{p1}"], tls=mtls("bridge"), acl=acl))
-        )
-        senders = {
-            n: st.enter_context(
-                zenoh.open(zconf("peer", connect=[f"tls/localhost:{p1}"], tls=mtls(n)))
-            )
-            for n in ("controller", "mocap")
-        }
-        assert delivered(bridge, senders, 2, {"controller"}) == {"controller"}
-    with contextlib.ExitStack() as st:
-        senders = {
-            n: st.enter_context(
-                zenoh.open(zconf("peer", listen=[f"tls/localhost:{p}"], tls=mtls(n)))
-            )
-            for n, p in (("controller", p2), ("mocap", p3))
-        }
-        bridge = st.enter_context(
-            zenoh.open(
-                zconf(
-                    "peer",
-                    connect=[f"tls/localhost:{p2}", f"tls/localhost:{p3}"],
-                    tls=mtls("bridge"),
-                    acl=acl,
-                )
-            )
-        )
-        assert delivered(bridge, senders, 2, {"controller"}) == {"controller"}
+    got = deliveries_both_ways(lambda n: dict(tls=mtls(n)), acl, ({"controller"}, {"controller"}))
+    assert got == ({"controller"}, {"controller"})
 
 
 def test_default_allow_list_with_a_deny_rule_lets_a_wildcard_put_through(secrets, tmp_path):

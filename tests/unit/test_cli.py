@@ -88,38 +88,9 @@ def test_params_change_the_result(tmp_path):
     base, tuned = tmp_path / "a.json", tmp_path / "b.json"
     g = tmp_path / "g.toml"
     g.write_text("[bc]\nxi1 = 0.5\nxi2 = 0.5\nxi3 = 0.5\n")
-    assert (
-        main(
-            [
-                "reproduce",
-                "--scenario",
-                "paper-exp",
-                "--mode",
-                "sampled",
-                "--json",
-                str(base),
-                "--no-plots",
-            ]
-        )
-        == 0
-    )
-    assert (
-        main(
-            [
-                "reproduce",
-                "--scenario",
-                "paper-exp",
-                "--mode",
-                "sampled",
-                "--json",
-                str(tuned),
-                "--no-plots",
-                "--params",
-                str(g),
-            ]
-        )
-        == 0
-    )
+    for out, extra in ((base, []), (tuned, ["--params", str(g)])):
+        argv = ["reproduce", "--scenario", "paper-exp", "--mode", "sampled", "--json", str(out)]
+        assert main([*argv, "--no-plots", *extra]) == 0
     a, b = (json.loads(p.read_text())["controllers"]["bc"] for p in (base, tuned))
     assert a["Je"][0] != b["Je"][0]
     # ADP gains untouched by a [bc]-only file

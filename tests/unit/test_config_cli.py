@@ -8,16 +8,7 @@ from pathlib import Path
 
 import pytest
 
-
-def _free_ports(n: int) -> list[int]:
-    socks = [socket.socket() for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
+from ..integration.labkit import free_ports
 
 
 def run_lab(tmp_path: Path, toml: str) -> subprocess.CompletedProcess:
@@ -27,7 +18,7 @@ def run_lab(tmp_path: Path, toml: str) -> subprocess.CompletedProcess:
     its own check must not meet the embedded default's fixed ports taken by another run."""
     cfg = tmp_path / "lab.toml"
     if "[zenoh]" not in toml:
-        ports = _free_ports(4)
+        ports = free_ports(4)
         eps = ", ".join(
             f'{n} = "tcp/127.0.0.1:{p}"'
             for n, p in zip(("controller", "bridge", "sim", "mirror"), ports)
@@ -75,7 +66,6 @@ def test_trajectory_csv_not_utf8(tmp_path):
 
 
 def test_launcher_port_check_is_one_line_whatever_the_port():
-    import socket
 
     from adp_service.launcher import LaunchError, _check_port_free
 

@@ -35,6 +35,13 @@ def packet(message_id: int, payload: bytes) -> bytes:
 
 
 Q45Y = (0.0, math.sin(math.pi / 8), 0.0, math.cos(math.pi / 8))  # 45° about +Y
+IDENTITY = (0.0, 0.0, 0.0, 1.0)
+
+
+def rigid_body(ident: int, pos: tuple, quat: tuple, mean_error: float, params: int) -> bytes:
+    """One rigid body as a frame carries it (NatNet 3+): ID, x y z, qx qy qz qw, mean error,
+    params (bit 0: tracked)."""
+    return i32(ident) + f32(*pos) + f32(*quat) + f32(mean_error) + i16(params)
 
 
 def sections(v: tuple[int, int]) -> list[tuple[int, bytes]]:
@@ -43,36 +50,15 @@ def sections(v: tuple[int, int]) -> list[tuple[int, bytes]]:
     other = (1, f32(9.0, 9.0, 9.0))
     rbs = (
         2,
-        i32(1)
-        + f32(1.0, 0.25, -2.0)
-        + f32(*Q45Y)
-        + f32(0.0005)
-        + i16(1)
-        + i32(2)
-        + f32(0.0, 0.0, 0.0)
-        + f32(0.0, 0.0, 0.0, 1.0)
-        + f32(0.0)
-        + i16(0),
+        rigid_body(1, (1.0, 0.25, -2.0), Q45Y, 0.0005, 1)
+        + rigid_body(2, (0.0, 0.0, 0.0), IDENTITY, 0.0, 0),
     )
-    skel = (
-        1,
-        i32(5)
-        + i32(1)
-        + i32(0x50001)
-        + f32(3.0, 3.0, 3.0)
-        + f32(0.0, 0.0, 0.0, 1.0)
-        + f32(0.0)
-        + i16(1),
-    )
+    skel = (1, i32(5) + i32(1) + rigid_body(0x50001, (3.0, 3.0, 3.0), IDENTITY, 0.0, 1))
     assets = (
         1,
         i32(9)
         + i32(1)
-        + i32(11)
-        + f32(1, 2, 3)
-        + f32(0, 0, 0, 1)
-        + f32(0)
-        + i16(1)  # asset, 1 rb
+        + rigid_body(11, (1, 2, 3), (0, 0, 0, 1), 0, 1)  # asset, 1 rb
         + i32(1)
         + i32(12)
         + f32(1, 2, 3)
@@ -193,19 +179,21 @@ def test_connect_request_layout():
     assert pkt[4:11] == b"client\0"
 
 
+def body_description(
+    name: str, ident: int, markers: int = 0, marker_names: tuple[str, ...] = ()
+) -> bytes:
+    """A rigid body's description (data set type 1) as NatNet 3.0 and 4.0 send it: name, ID,
+    parent -1, offset 0, ``markers`` markers (the k-th at (k, k, k), active label 0), then the
+    marker names (4.0)."""
+    positions = [float(k) for k in range(markers) for _ in range(3)]
+    head = i32(1) + cstr(name) + i32(ident) + i32(-1) + f32(0, 0, 0) + i32(markers)
+    return head + f32(*positions) + i32(*[0] * markers) + b"".join(map(cstr, marker_names))
+
+
 def test_model_defs_3_0_by_hand():
     v = (3, 0)
     ms = i32(0) + cstr("all") + i32(2) + cstr("m1") + cstr("m2")
-    rb = (
-        i32(1)
-        + cstr("qbot1")
-        + i32(7)
-        + i32(-1)
-        + f32(0, 0, 0)
-        + i32(2)
-        + f32(0, 0, 0, 1, 1, 1)
-        + i32(0, 0)
-    )
+    rb = body_description("qbot1", 7, markers=2)
     sk = (
         i32(2)
         + cstr("skel")
@@ -218,7 +206,7 @@ def test_model_defs_3_0_by_hand():
         + i32(0)
     )
     cam = i32(5) + cstr("cam1") + f32(0, 0, 0) + f32(0, 0, 0, 1)
-    rb2 = i32(1) + cstr("qbot 2") + i32(8) + i32(-1) + f32(0, 0, 0) + i32(0)
+    rb2 = body_description("qbot 2", 8)
     defs = nn.parse_model_defs(i32(5) + ms + rb + sk + cam + rb2, v)
     assert (
         defs.bodies == {7: "qbot1", 8: "qbot 2"} and defs.complete
@@ -229,19 +217,8 @@ def test_model_defs_3_0_by_hand():
 
 
 def test_model_defs_4_0_has_marker_names():
-    rb = (
-        i32(1)
-        + cstr("qbot1")
-        + i32(7)
-        + i32(-1)
-        + f32(0, 0, 0)
-        + i32(2)
-        + f32(0, 0, 0, 1, 1, 1)
-        + i32(0, 0)
-        + cstr("qbot1_1")
-        + cstr("qbot1_2")
-    )
-    rb2 = i32(1) + cstr("b") + i32(8) + i32(-1) + f32(0, 0, 0) + i32(0)
+    rb = body_description("qbot1", 7, markers=2, marker_names=("qbot1_1", "qbot1_2"))
+    rb2 = body_description("b", 8)
     assert nn.parse_model_defs(i32(2) + rb + rb2, (4, 0)).bodies == {7: "qbot1", 8: "b"}
 
 

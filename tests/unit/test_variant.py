@@ -20,6 +20,25 @@ from adp_service.core import (
 STRAIGHT = PiecewiseReference((0.0, 0.0, 0.0), [Segment(60.0, 0.3, 0.0)])
 
 
+def start_with_error(sc, z: tuple[float, float, float]) -> tuple[float, float, float]:
+    """The robot pose whose tracking error to the scenario's reference at t = 0 is ``z``."""
+    zx, zy, zt = z
+    r0 = sc.make_reference().sample(0.0)
+    th = r0.theta - zt
+    return (
+        r0.x - (math.cos(th) * zx - math.sin(th) * zy),
+        r0.y - (math.sin(th) * zx + math.cos(th) * zy),
+        th,
+    )
+
+
+def saturated_run(sc, law, x0, horizon: float):
+    """``law`` on the scenario's reference from ``x0`` at 100 Hz, saturated to the base's limits."""
+    return simulate_sampled(
+        law, sc.make_reference(), x0, horizon, 100.0, R=sc.adp.R, Q=sc.adp.Q, limits=Limits()
+    )
+
+
 @pytest.mark.parametrize("name", ["adp_uub", "adp_fxt"])
 @pytest.mark.parametrize("scn", ["paper-sim", "paper-exp"])
 def test_faithful_adp_laws_never_correct_a_lateral_offset(name, scn):
@@ -73,29 +92,14 @@ def test_bounding_the_faithful_turn_removes_the_backwards_run():
     smaller far from the path, and the unbounded faithful turn still takes the robot round on its
     own.)"""
     sc = get_scenario("paper-sim")
-    r0 = sc.make_reference().sample(0.0)
     zx, zy, zt = -0.05, 0.99, 1.40
-    th = r0.theta - zt
-    x0 = (
-        r0.x - (math.cos(th) * zx - math.sin(th) * zy),
-        r0.y - (math.sin(th) * zx + math.cos(th) * zy),
-        th,
-    )
+    x0 = start_with_error(sc, (zx, zy, zt))
     runs = {}
     first = NHGains(
         kx=0.0, ky=8.0, ktheta=3.0, w_bound=1e12
     )  # the first design: no kx, w_o unbounded
     for label, nh in (("bounded", NHGains()), ("unbounded", first)):
-        r = simulate_sampled(
-            make_law("adp_fxt_nh", sc.adp, sc.bc, nh),
-            sc.make_reference(),
-            x0,
-            30.0,
-            100.0,
-            R=sc.adp.R,
-            Q=sc.adp.Q,
-            limits=Limits(),
-        )
+        r = saturated_run(sc, make_law("adp_fxt_nh", sc.adp, sc.bc, nh), x0, 30.0)
         assert r.z[0] == pytest.approx([zx, zy, zt], abs=1e-9)
         runs[label] = r
     unb = runs["unbounded"]
@@ -114,16 +118,7 @@ def test_variant_error_cost_no_worse_than_faithful_on_the_nominal_run(scn):
     sc = get_scenario(scn)
     je = {}
     for name in ("adp_fxt", "adp_fxt_nh"):
-        r = simulate_sampled(
-            make_law(name, sc.adp, sc.bc),
-            sc.make_reference(),
-            sc.x0,
-            60.0,
-            100.0,
-            R=sc.adp.R,
-            Q=sc.adp.Q,
-            limits=Limits(),
-        )
+        r = saturated_run(sc, make_law(name, sc.adp, sc.bc), sc.x0, 60.0)
         je[name] = sum(j for _, j in r.indexes().values())
     assert je["adp_fxt_nh"] <= je["adp_fxt"]
 
@@ -140,23 +135,8 @@ def test_bounded_lateral_term_keeps_the_robot_from_turning_around():
     no heading balances it beyond |z_y| = ktheta/ky = 0.2 m, and that design turned to z_theta = pi
     and reversed (6.8 s).  Bounded by ktheta tanh, the heading error stays well short of pi."""
     sc = get_scenario("paper-exp")
-    r0 = sc.make_reference().sample(0.0)
     zx, zy, zt = -0.186, -0.914, 0.814
-    th = r0.theta - zt
-    x0 = (
-        r0.x - (math.cos(th) * zx - math.sin(th) * zy),
-        r0.y - (math.sin(th) * zx + math.cos(th) * zy),
-        th,
-    )
-    r = simulate_sampled(
-        make_law("adp_fxt_nh", sc.adp, sc.bc),
-        sc.make_reference(),
-        x0,
-        30.0,
-        100.0,
-        R=sc.adp.R,
-        Q=sc.adp.Q,
-        limits=Limits(),
-    )
+    x0 = start_with_error(sc, (zx, zy, zt))
+    r = saturated_run(sc, make_law("adp_fxt_nh", sc.adp, sc.bc), x0, 30.0)
     assert np.max(np.abs(r.z[:, 2])) < 2.0
     assert r.settle_time() < 4.0
