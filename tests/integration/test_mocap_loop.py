@@ -39,25 +39,24 @@ def write_configs(tmp: Path, mocap: str, nodes=NODES) -> tuple[Path, Path, list[
     key = tmp / "qbot1.key"
     key.write_text(os.urandom(32).hex() + "\n")
     link = f'{{ kind = "udp", host = "127.0.0.1", port = {port}, key_file = "{key}" }}'
+    both = dict(mirror="off", link=link)  # the one robot link, no mirror
     real = write_config(
         tmp,
         extra=mocap,
         controller="rate_check = false",
-        mirror="off",
         sim="enabled = false",
-        link=link,
         nodes=nodes,
+        **both,
     )
     eps = load_config(real).zenoh.endpoints
     truth = write_config(
         tmp,
         law=None,
         prefix="truth",
-        mirror="off",
         sim="enabled = true",
-        link=link,
         endpoints=eps,
         name="truth.toml",
+        **both,
     )
     return real, truth, list(eps.values())
 
