@@ -333,6 +333,26 @@ class ControllerConfig(_Base):
             "than 5 %",
         ),
     ] = True
+    mode: Annotated[
+        Literal["run", "service"],
+        _m(
+            "",
+            "run: track `trajectory` once for `duration`, then exit; service: run until "
+            "SIGINT/SIGTERM, each robot idle until a mission request (adp-service ctl, "
+            "docs/protocol.md)",
+        ),
+    ] = "run"
+    mission_max_error: Annotated[
+        float,
+        _m("m", "service: a mission fails when the error norm |z| exceeds this", gt=0.0, le=100.0),
+    ] = 1.0
+    mission_stale_limit: Annotated[
+        float,
+        _timeout("service: a mission fails when the robot's poses stay stale longer", 0.1, 60.0),
+    ] = 2.0
+    feedback_rate_hz: Annotated[
+        float, _rate("service: MissionFeedback messages per robot", 0.1, 100.0)
+    ] = 5.0
 
 
 class BridgeConfig(_Base):

@@ -121,6 +121,9 @@ class RobotLoop:
     returns a stop command when the pose went stale.
     """
 
+    holding_modes: tuple[str, ...] = ("done",)
+    """Modes in which a pose is taken (clock, streams) but answered with a stop, no step."""
+
     def __init__(self, robot: RobotConfig, law, reference, duration: float, cfg: Config, R, Q):
         self.robot = robot
         self.law = law
@@ -180,7 +183,7 @@ class RobotLoop:
         if self.last_capture is not None and p.capture_time <= self.last_capture:
             # the last pose taken was an outlier (taken while the window filled): go on from here
             self.stale_since = self.stale_since if self.stale_since is not None else now
-        if self.mode == "done":
+        if self.mode in self.holding_modes:
             self.last_capture, self.last_rx = p.capture_time, now
             return (0.0, 0.0, 0.0, 0.0, True)
         resumed = False
@@ -367,6 +370,11 @@ class Controller:
             r.id: RobotLoop(r, self.law, self.reference, self.duration, cfg, adp.R, adp.Q)
             for r in cfg.robots
         }
+        self.service = None  # service mode: missions at run time (adp_service/service.py)
+        if cfg.controller.mode == "service":
+            from .service import MissionService
+
+            self.service = MissionService(self, adp.R, adp.Q)  # replaces the loops
         self.locks = {r: threading.Lock() for r in self.loops}
         self.latencies = {r: LatencyStats() for r in self.loops}
         self.done = threading.Event()
@@ -511,6 +519,8 @@ class Controller:
                 was_stale = loop.mode == "stale"
                 p, out = self.step(robot, loop, payload, rx, rx_mono)
                 self.publish(robot, loop, out, p, rx, rx_mono)
+                if self.service is not None:
+                    self.service.after_pose(robot, loop)
                 if was_stale:
                     self.log.log("resume", "poses are back: tracking resumes", robot=robot)
                 if loop.mode == "done" and all(lp.mode == "done" for lp in self.loops.values()):
@@ -592,6 +602,8 @@ class Controller:
                         level="warn",
                         robot=r,
                     )
+        if self.service is not None:
+            self.service.tick(now)
 
     def answer_state(self, query, state_keys) -> None:
         """Reply with the state of every robot whose state key the query names (none for others)."""
@@ -653,6 +665,8 @@ class Controller:
                     f"{cfg.prefix}/robots/*/state", lambda q: self.answer_state(q, state_keys)
                 )
             )
+            if self.service is not None:
+                subs += self.service.declare(session)
             subs.append(session.liveliness().declare_token(keys.alive(NODE)))
             self.log.log(
                 "start",
@@ -669,6 +683,8 @@ class Controller:
                 why = f"error: {e!r}"
                 raise
             finally:
+                if self.service is not None:
+                    self.service.close(why)
                 for r, loop in self.loops.items():
                     with self.locks[r]:
                         loop.mode = "done"

@@ -5,6 +5,9 @@
 ``{prefix}/robots/{id}/wheels/cmd`` WheelCommand, from the controller
 ``{prefix}/robots/{id}/state``      ControllerState, from the controller (also a queryable)
 ``{prefix}/robots/{id}/link``       LinkStats, from the bridge
+``{prefix}/robots/{id}/mission``    queryable of the controller in service mode: mission requests
+``{prefix}/robots/{id}/mission/state``  MissionFeedback, from the controller (service mode)
+``{prefix}/robots/{id}/mission/result`` MissionResult, from the controller, once per mission
 ``{prefix}/mocap/frame``            PoseFrame, every body of one capture (fleet)
 ``{prefix}/bridges/{bridge}/cmd``   CommandFrame, the commands for one bridge's robots (fleet)
 ``{prefix}/events/{node}``          Event, from any node
@@ -39,6 +42,15 @@ class Keys:
 
     def link(self, robot: str) -> str:
         return self.robot(robot, "link")
+
+    def mission(self, robot: str) -> str:
+        return self.robot(robot, "mission")
+
+    def mission_state(self, robot: str) -> str:
+        return self.robot(robot, "mission/state")
+
+    def mission_result(self, robot: str) -> str:
+        return self.robot(robot, "mission/result")
 
     @property
     def pose_frame(self) -> str:

@@ -22,6 +22,7 @@ message on, with exit code 2.
 from __future__ import annotations
 
 import json
+import math
 import os
 import secrets
 import signal
@@ -264,10 +265,15 @@ def _supervise(
 ) -> int:
     """Start the nodes, restart crashed ones, stop them in order, and print the summary."""
     traj = duration if duration is not None else cfg.duration()
+    service = cfg.controller.mode == "service"
     print(f"adp-service: run folder {rd}", flush=True)
+    what = (
+        "service mode, until SIGINT/SIGTERM: missions with adp-service ctl"
+        if service
+        else f"trajectory {cfg.controller.trajectory} for {traj:g} s"
+    )
     print(
-        f"adp-service: starting {', '.join(nodes)}; law {cfg.controller.law}, trajectory "
-        f"{cfg.controller.trajectory} for {traj:g} s",
+        f"adp-service: starting {', '.join(nodes)}; law {cfg.controller.law}, {what}",
         flush=True,
     )
     for n, ep in cfg.zenoh.open_endpoints().items():
@@ -286,7 +292,8 @@ def _supervise(
         for n in nodes:
             _start(children[n], log, lifeline)
             time.sleep(0.3 if n != "controller" else 0.0)
-        deadline = time.time() + traj + 60.0  # generous: startup, first pose, wind-down
+        # generous: startup, first pose, wind-down; a service has no end of its own
+        deadline = math.inf if service else time.time() + traj + 60.0
         while stopping["why"] is None:
             time.sleep(0.05)
             now = time.time()

@@ -26,6 +26,17 @@ __all__ = [
     "ControllerState",
     "LinkStats",
     "Event",
+    "MissionFollow",
+    "MissionPause",
+    "MissionResume",
+    "MissionStop",
+    "MissionStatus",
+    "MissionRequest",
+    "MissionReply",
+    "MissionFeedback",
+    "MissionResult",
+    "MISSION_STATES",
+    "decode_request",
     "Message",
     "MessageRejected",
     "encode",
@@ -227,8 +238,133 @@ class Event(_Header, tag="event", frozen=True):
     text: Text
 
 
+# --- missions: requests on the queryable {prefix}/robots/{id}/mission, its replies, feedback and
+# results (docs/protocol.md, "Missions"); the header's ``robot`` is the robot the mission is for.
+
+MissionId = Annotated[str, Meta(pattern=r"^[A-Za-z0-9_.:-]{1,64}$")]
+"""A mission's name, chosen by the client (``ctl`` makes one from the time)."""
+MissionIdOrNone = Annotated[str, Meta(pattern=r"^[A-Za-z0-9_.:-]{0,64}$")]
+MAX_CSV = 262_144
+"""Characters of an inline CSV profile (about 5000 rows)."""
+MAX_WAYPOINTS = 1000
+Duration = Annotated[float, Meta(ge=0.0, le=86400.0)]
+"""A time span or trajectory time, s (one day at most)."""
+MissionStateName = Literal["idle", "following", "paused", "done", "failed"]
+MISSION_STATES: tuple[str, ...] = ("idle", "following", "paused", "done", "failed")
+Reason = Annotated[str, Meta(max_length=32)]
+
+
+class MissionFollow(_Header, tag="follow", frozen=True):
+    """Follow a trajectory: exactly one of ``trajectory`` (a name), ``csv`` (a profile's text,
+    header ``t,x,y[,theta,v,w]``) and ``waypoints`` ((x m, y m, speed m/s) each, driven in
+    straight legs from the robot's pose, turning in place between legs).
+
+    ``start``: ``lead_in`` (default: a short turn-drive-turn from the robot's pose to the
+    trajectory's pose at ``t_offset``), ``here`` (the trajectory moved rigidly so that its pose at
+    ``t_offset`` is the robot's) or ``absolute`` (as given). ``t_offset`` (s): begin at this
+    trajectory time. ``duration`` (s): 0 for the trajectory's own length. ``start_at`` (Unix s):
+    hold still until then, 0 for at once. ``law``: "" for the configured law (the only one served).
+    ``replace``: take over from a running or paused mission, which ends as ``replaced``.
+    """
+
+    mission: MissionId
+    trajectory: Literal["", "paper-sim", "paper-exp", "figure-eight"] = ""
+    csv: Annotated[str, Meta(max_length=MAX_CSV)] = ""
+    waypoints: Annotated[list[tuple[Coord, Coord, Speed]], Meta(max_length=MAX_WAYPOINTS)] = []
+    start: Literal["lead_in", "here", "absolute"] = "lead_in"
+    t_offset: Duration = 0.0
+    duration: Duration = 0.0
+    start_at: Stamp = 0.0
+    law: Annotated[str, Meta(max_length=32)] = ""
+    replace: bool = False
+
+
+class MissionPause(_Header, tag="pause", frozen=True):
+    """Pause the running mission: zero command, weights frozen, trajectory clock held."""
+
+
+class MissionResume(_Header, tag="resume", frozen=True):
+    """Resume a paused mission where it was."""
+
+
+class MissionStop(_Header, tag="stop", frozen=True):
+    """End the running or paused mission (result ``stopped``) and hold still."""
+
+
+class MissionStatus(_Header, tag="status", frozen=True):
+    """Ask for the robot's mission state; changes nothing."""
+
+
+MissionRequest = MissionFollow | MissionPause | MissionResume | MissionStop | MissionStatus
+
+
+class MissionReply(_Header, tag="mission_reply", frozen=True):
+    """The answer to one request: ``accepted``, or ``reason`` (a short code, e.g. ``busy``,
+    ``bad_trajectory``, ``unknown_robot``) and ``detail`` (one line for a person); then the robot's
+    mission state after the request (as in :class:`MissionFeedback`)."""
+
+    accepted: bool
+    reason: Reason
+    detail: Text
+    mission: MissionIdOrNone
+    state: MissionStateName
+    progress: Annotated[float, Meta(ge=0.0, le=1.0)]
+    error: NonNeg
+
+
+class MissionFeedback(_Header, tag="mission_state", frozen=True):
+    """A robot's mission state, at a few Hz on ``{prefix}/robots/{id}/mission/state``.
+
+    ``t`` trajectory time (s) of ``length`` (s), ``progress`` = t / length; ``error`` |z| (m, rad
+    mixed, as the paper's norm); ``Jc``, ``Je`` the mission's costs so far; ``why`` says why a
+    mission failed or how it ended.
+    """
+
+    mission: MissionIdOrNone
+    state: MissionStateName
+    why: Text
+    t: Duration
+    length: Duration
+    progress: Annotated[float, Meta(ge=0.0, le=1.0)]
+    error: NonNeg
+    Jc: NonNeg
+    Je: NonNeg
+
+
+class MissionResult(_Header, tag="mission_result", frozen=True):
+    """A mission's end, once, on ``{prefix}/robots/{id}/mission/result``.
+
+    ``outcome``: ``completed``, ``stopped``, ``replaced`` or ``failed`` (``why`` says why).
+    ``t_end`` the trajectory time reached (s), ``lead_in`` the lead-in's length within it (s),
+    ``Jc``, ``Je`` the indexes over the whole mission, ``settle_s`` the settle time (s, |z| below
+    0.05 from then on; None: never), ``final_err`` the last |z|, ``W`` the final weights.
+    """
+
+    mission: MissionId
+    outcome: Literal["completed", "stopped", "replaced", "failed"]
+    why: Text
+    t_end: Duration
+    length: Duration
+    lead_in: Duration
+    Jc: NonNeg
+    Je: NonNeg
+    settle_s: Duration | None
+    final_err: NonNeg
+    steps: Annotated[int, Meta(ge=0, le=2**62)]
+    W: Annotated[list[Value], Meta(max_length=64)]
+
+
 Message = (
-    Pose | Reference | WheelCommand | PoseFrame | CommandFrame | ControllerState | LinkStats | Event
+    Pose
+    | Reference
+    | WheelCommand
+    | PoseFrame
+    | CommandFrame
+    | ControllerState
+    | LinkStats
+    | Event
+    | MissionFeedback
+    | MissionResult
 )
 
 _enc = msgspec.msgpack.Encoder()
@@ -244,8 +380,12 @@ _typed: dict[type, msgspec.msgpack.Decoder[Any]] = {
         ControllerState,
         LinkStats,
         Event,
+        MissionReply,
+        MissionFeedback,
+        MissionResult,
     )
 }
+_req_dec = msgspec.msgpack.Decoder(MissionRequest)
 _M = TypeVar("_M", bound=_Header)
 
 
@@ -324,3 +464,15 @@ def check_header(
         raise MessageRejected("future", f"stamped {msg.stamp - now:.3f} s in the future")
     if msg.stamp < now - max_age:
         raise MessageRejected("stale", f"stamped {now - msg.stamp:.3f} s ago (limit {max_age} s)")
+
+
+def decode_request(data: bytes) -> MissionRequest:
+    """Decode a mission request (any of :data:`MissionRequest`); raises :class:`MessageRejected`
+    (``malformed``, ``invalid``, ``schema``) naming what is wrong."""
+    try:
+        msg: MissionRequest = _req_dec.decode(data)
+    except msgspec.ValidationError as e:
+        raise MessageRejected("invalid", str(e)) from None
+    except msgspec.DecodeError as e:
+        raise MessageRejected("malformed", str(e)) from None
+    return _check_schema(msg)

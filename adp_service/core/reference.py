@@ -188,17 +188,27 @@ class ProfileReference:
 
     Before the first stamp the first row holds; after the last the robot is
     asked to stand still at the last pose.  Heading is interpolated on the
-    unwrapped angle.
+    unwrapped angle.  ``lines`` (optional) is the line of the source file each row came from,
+    for messages that name a row (:func:`parse_profile_csv` sets it).
     """
 
     breakpoints: tuple[float, ...] = ()
 
     def __init__(
-        self, t: ArrayLike, x: ArrayLike, y: ArrayLike, theta: ArrayLike, v: ArrayLike, w: ArrayLike
+        self,
+        t: ArrayLike,
+        x: ArrayLike,
+        y: ArrayLike,
+        theta: ArrayLike,
+        v: ArrayLike,
+        w: ArrayLike,
+        lines: Sequence[int] | None = None,
     ) -> None:
         self.t = np.asarray(t, float)
+        self.lines = tuple(lines) if lines is not None else tuple(range(1, len(self.t) + 1))
         th = np.unwrap(np.asarray(theta, float))
         self._cols = [np.asarray(c, float) for c in (x, y, th, v, w)]
+        self.v, self.w = self._cols[3], self._cols[4]  # per row, m/s and rad/s
 
     def sample(self, t: float) -> RefSample:
         if t >= self.t[-1]:
@@ -284,4 +294,4 @@ def parse_profile_csv(text: str) -> ProfileReference:
                 f"line {line_of[i]}: the path needs {h} = {series[fast[0]]:g} "
                 f"{_UNITS[h]}, beyond ±{PROFILE_BOUNDS[h]:g} {_UNITS[h]}"
             )
-    return ProfileReference(t, x, y, theta, v, w)
+    return ProfileReference(t, x, y, theta, v, w, lines=line_of)
