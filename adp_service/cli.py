@@ -6,6 +6,8 @@
     live dashboard for a real robot.
 ``adp-service reproduce --scenario {paper-sim,paper-exp} ...``
     reproduces the paper's Section IV offline.
+``adp-service ctl {follow,pause,resume,stop,status,watch} ...``
+    mission requests to a running service (:mod:`adp_service.ctl`).
 
 Errors a user can fix (bad arguments, config, paths, ports) print one line
 ``adp-service: error: ...`` and exit with code 2.
@@ -314,6 +316,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--params", metavar="FILE", help="gains TOML ([adp], [bc], [nh]) as for reproduce"
     )
     ra.add_argument("--json", metavar="PATH", help="write the results as JSON")
+
+    sub.add_parser(
+        "ctl",
+        help="mission requests to a running service: follow, pause, resume, stop, status, watch "
+        "(adp-service ctl --help)",
+        add_help=False,
+    )
     return p
 
 
@@ -640,6 +649,11 @@ def _ignore_stop_signals() -> None:
 
 
 def main(argv=None) -> int:
+    args = sys.argv[1:] if argv is None else list(argv)
+    if args[:1] == ["ctl"]:  # its own parser and exit codes (0 accepted, 1 refused, 2 usage)
+        from .ctl import main as ctl_main
+
+        return ctl_main(args[1:])
     parser = build_parser()
     try:
         a = parser.parse_args(argv)

@@ -345,7 +345,7 @@ class ControllerConfig(_Base):
     mission_max_error: Annotated[
         float,
         _m("m", "service: a mission fails when the error norm |z| exceeds this", gt=0.0, le=100.0),
-    ] = 1.0
+    ] = 3.0
     mission_stale_limit: Annotated[
         float,
         _timeout("service: a mission fails when the robot's poses stay stale longer", 0.1, 60.0),

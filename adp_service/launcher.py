@@ -399,6 +399,8 @@ def build_summary(rd: Path, cfg: Config) -> dict:
             "controller_latency_ms": c.get("latency_ms"),
             "link": bridge.get("robots", {}).get(r.id, {}).get("link") if bridge else None,
         }
+        if "missions" in c:  # service mode: every mission's result
+            robots[r.id]["missions"] = c["missions"]
     # Counters per node and key: a message on the pose key is received by the
     # controller and by the mirror; the totals count the control path only
     # (controller, bridge, sim), the mirror's own counts are kept beside them.
@@ -468,6 +470,13 @@ def format_summary(s: dict) -> str:
             f"{_n(lat.get('p99'), '{:.3f}')} ms, max {_n(lat.get('max'), '{:.3f}')} ms "
             f"(n={lat.get('n', 0)})"
         )
+        for ms in r.get("missions") or ():
+            st = ms.get("settle_s")
+            lines.append(
+                f"    mission {ms['mission']}: {ms['outcome']} ({ms['why']}), t {ms['t_end']:.2f} "
+                f"of {ms['length']:.2f} s, J_c {_n(ms['Jc'])}, J_e {_n(ms['Je'])}, settle "
+                f"{'never' if st is None else f'{st:.2f} s'}"
+            )
         link = r.get("link") or {}
         if link:
             lines.append(

@@ -24,6 +24,8 @@ import math
 import re
 import time
 
+import msgspec
+
 from .controller import SETTLE_THRESHOLD, RobotLoop
 from .core import CostAccumulator
 from .core.metrics import PAPER_PERIODS, RunningSummary
@@ -196,11 +198,11 @@ class MissionLoop(RobotLoop):
             W=list(self.W),
         )
         self.results.append(res)
-        import msgspec
-
-        self.history.append(msgspec.to_builtins(res))
-        level = "warn" if outcome == "failed" else "info"
-        self._transition(old_new, f"{outcome}: {why}", level)
+        self.history.append(msgspec.structs.asdict(res))
+        if outcome == "failed":
+            self._transition(old_new, why, "warn")
+        else:
+            self._transition(old_new, f"{outcome}: {why}")
 
     # --- what the robot's mission looks like ----------------------------------------------------
 

@@ -1,0 +1,384 @@
+"""``adp-service ctl``: missions for a running service, from the command line.
+
+::
+
+    adp-service ctl follow qbot1 --trajectory figure-eight      # or --csv PATH, --waypoints ...
+    adp-service ctl pause qbot1 | resume qbot1 | stop qbot1 | stop --all
+    adp-service ctl status [--json]
+    adp-service ctl watch qbot1
+
+Each command sends one typed request (:mod:`adp_service.messages`, ``Mission*``) to the
+controller's queryable ``{prefix}/robots/{id}/mission`` over the same Zenoh config as the nodes
+(``--config``; as the node ``ctl``: in client mode with ``deploy/zenoh/secrets/ctl.json5``, the
+user the router lets send mission requests).
+
+Exit codes: 0 the request was accepted (``watch``: the mission completed), 1 it was refused (the
+reason on one line; ``watch``: the mission ended otherwise), 2 a usage or connection error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+__all__ = ["main", "CtlError", "Client"]
+
+NODE = "ctl"
+
+
+class CtlError(Exception):
+    """A usage or connection problem: one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise CtlError(message)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="the service's config TOML (default: the embedded deploy/sim.toml)",
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="seconds to wait for the service's reply (default 5)",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog="adp-service ctl",
+        description='Send mission requests to a running adp-service (mode = "service").',
+    )
+    sub = p.add_subparsers(dest="cmd", metavar="COMMAND", required=True, parser_class=_Parser)
+    f = sub.add_parser("follow", help="start a mission: a named trajectory, a CSV or waypoints")
+    f.add_argument("robot")
+    src = f.add_mutually_exclusive_group(required=True)
+    src.add_argument("--trajectory", choices=("paper-sim", "paper-exp", "figure-eight"))
+    src.add_argument("--csv", metavar="PATH", help="CSV profile, header t,x,y[,theta,v,w]")
+    src.add_argument(
+        "--waypoints",
+        metavar="X,Y,V;...",
+        help="waypoints (m, m, m/s) separated by ';', driven from where the robot is",
+    )
+    f.add_argument(
+        "--start",
+        choices=("lead_in", "here", "absolute"),
+        default="lead_in",
+        help="lead_in (default): a short lead-in from the robot's pose; here: the trajectory "
+        "moved to start at the robot; absolute: as given",
+    )
+    f.add_argument("--t-offset", type=float, default=0.0, metavar="S", help="begin at this time")
+    f.add_argument(
+        "--duration", type=float, default=0.0, metavar="S", help="length (default: its own)"
+    )
+    f.add_argument("--start-at", type=float, default=0.0, metavar="UNIX_S", help="start then")
+    f.add_argument("--law", default="", help="must be the configured law (default: it)")
+    f.add_argument("--replace", action="store_true", help="take over from a running mission")
+    f.add_argument("--mission", metavar="ID", help="the mission's id (default: from the time)")
+    for name, what in (
+        ("pause", "pause the robot's mission (clock held, weights frozen)"),
+        ("resume", "resume a paused mission"),
+    ):
+        sp = sub.add_parser(name, help=what)
+        sp.add_argument("robot")
+        _common(sp)
+    s = sub.add_parser("stop", help="stop a robot's mission (or every robot's with --all)")
+    s.add_argument("robot", nargs="?")
+    s.add_argument("--all", action="store_true", help="every robot the service serves")
+    st = sub.add_parser("status", help="every robot's mission state, as a table or JSON")
+    st.add_argument("robot", nargs="?")
+    st.add_argument("--json", action="store_true", help='{"robots": {id: {...}}} on stdout')
+    w = sub.add_parser("watch", help="print the robot's feedback until its mission ends")
+    w.add_argument("robot")
+    for sp in (f, s, st):
+        _common(sp)
+    w.add_argument("--config", metavar="FILE", help="the service's config TOML")
+    w.add_argument(
+        "--timeout",
+        type=float,
+        default=3600.0,
+        metavar="S",
+        help="give up after S s (default 3600)",
+    )
+    return p
+
+
+class Client:
+    """A Zenoh session as the node ``ctl`` and the requests it sends (use it as a context
+    manager)."""
+
+    def __init__(self, cfg, timeout: float):
+        from .config import ConfigError
+        from .keys import Keys
+        from .transport import TransportError, open_session
+
+        self.cfg, self.timeout, self.keys = cfg, timeout, Keys(cfg.prefix)
+        self.seq = 0
+        try:
+            self._cm = open_session(cfg, NODE)
+            self.session = self._cm.__enter__()
+        except (TransportError, ConfigError) as e:
+            raise CtlError(str(e)) from None
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._cm.__exit__(*exc)
+
+    def wait_for_service(self) -> None:
+        """Until the controller's liveliness token is seen (peer links take a moment)."""
+        end = time.time() + self.timeout
+        while time.time() < end:
+            got = self.session.liveliness().get(self.keys.alive("controller"), timeout=0.5)
+            if any(r.ok is not None for r in got):
+                return
+            time.sleep(0.1)
+        raise CtlError(
+            f"no controller reachable on prefix {self.cfg.prefix!r} within {self.timeout:g} s "
+            "(is the service running, with this --config?)"
+        )
+
+    def request(self, robot: str, msg_cls, **fields) -> list:
+        """Send one request (the key of ``robot``, or every robot for ``"*"``); the replies."""
+        import msgspec
+
+        from .messages import SCHEMA_VERSION, MessageRejected, MissionReply, decode_as
+        from .service import WILDCARD_ROBOT
+
+        self.seq += 1
+        head = WILDCARD_ROBOT if robot == "*" else robot
+        msg = msg_cls(schema=SCHEMA_VERSION, robot=head, seq=self.seq, stamp=time.time(), **fields)
+        payload = msgspec.msgpack.encode(msg)
+        try:  # construction does not check the bounds: decoding does
+            msgspec.msgpack.decode(payload, type=msg_cls)
+        except msgspec.ValidationError as e:
+            raise CtlError(f"bad request: {e}") from None
+        key = self.keys.robot(robot, "mission")
+        out = []
+        for r in self.session.get(key, payload=payload, timeout=self.timeout):
+            if r.ok is None:
+                continue
+            try:
+                out.append(decode_as(MissionReply, r.ok.payload.to_bytes()))
+            except MessageRejected as e:
+                raise CtlError(f"a reply that does not decode: {e}") from None
+        if not out:
+            raise CtlError(f"no reply from the service on {key} within {self.timeout:g} s")
+        return out
+
+
+def _load(a):
+    from .config import ConfigError, load_config
+
+    try:
+        return load_config(a.config)
+    except ConfigError as e:
+        raise CtlError(str(e)) from None
+
+
+def _waypoints(text: str) -> list[tuple[float, float, float]]:
+    out = []
+    for i, part in enumerate(p for p in text.split(";") if p.strip()):
+        try:
+            x, y, v = (float(c) for c in part.split(","))
+        except ValueError:
+            raise CtlError(f"--waypoints: waypoint {i} {part.strip()!r} is not x,y,v") from None
+        out.append((x, y, v))
+    if not out:
+        raise CtlError("--waypoints: no waypoint given")
+    return out
+
+
+def _follow_fields(a) -> dict:
+    fields: dict = dict(
+        mission=a.mission or time.strftime("m%Y%m%d-%H%M%S-") + f"{time.time() % 1:.3f}"[2:],
+        start=a.start,
+        t_offset=a.t_offset,
+        duration=a.duration,
+        start_at=a.start_at,
+        law=a.law,
+        replace=a.replace,
+    )
+    if a.trajectory:
+        fields["trajectory"] = a.trajectory
+    elif a.csv:
+        try:
+            fields["csv"] = Path(a.csv).read_text(encoding="utf-8")
+        except OSError as e:
+            raise CtlError(f"--csv {a.csv}: {e.strerror}") from None
+        except UnicodeDecodeError:
+            raise CtlError(f"--csv {a.csv}: not UTF-8 text") from None
+    else:
+        fields["waypoints"] = _waypoints(a.waypoints)
+    return fields
+
+
+def _row(r) -> dict:
+    return {"state": r.state, "mission": r.mission, "progress": r.progress, "error": r.error}
+
+
+def _verdict(replies, out) -> int:
+    """Print one line per reply; 0 if every one was accepted, else 1."""
+    code = 0
+    for r in replies:
+        if r.accepted:
+            print(
+                f"{r.robot}: accepted: {r.state}"
+                + (f" (mission {r.mission}, {100 * r.progress:.0f} %)" if r.mission else ""),
+                file=out,
+            )
+        else:
+            print(f"{r.robot}: refused: {r.reason}: {r.detail}", file=sys.stderr)
+            code = 1
+    return code
+
+
+def run(a, out=sys.stdout) -> int:
+    from .messages import (
+        MissionFollow,
+        MissionPause,
+        MissionResume,
+        MissionStatus,
+        MissionStop,
+    )
+
+    cfg = _load(a)
+    if a.cmd == "stop" and bool(a.all) == bool(a.robot):
+        raise CtlError("stop: name a robot or --all (not both)")
+    fields = _follow_fields(a) if a.cmd == "follow" else {}
+    if a.cmd == "watch":
+        return watch(cfg, a.robot, a.timeout, out)
+    with Client(cfg, a.timeout) as c:
+        c.wait_for_service()
+        if a.cmd == "status":
+            replies = c.request(a.robot or "*", MissionStatus)
+            if a.json:
+                print(json.dumps({"robots": {r.robot: _row(r) for r in replies}}), file=out)
+                return 0 if all(r.accepted for r in replies) else 1
+            print(
+                f"{'robot':<12} {'state':<10} {'mission':<24} {'progress':>8} {'error':>8}",
+                file=out,
+            )
+            for r in sorted(replies, key=lambda r: r.robot):
+                if not r.accepted:
+                    print(f"{r.robot}: refused: {r.reason}: {r.detail}", file=sys.stderr)
+                    return 1
+                print(
+                    f"{r.robot:<12} {r.state:<10} {r.mission or '-':<24} "
+                    f"{100 * r.progress:>7.1f}% {r.error:>8.4f}",
+                    file=out,
+                )
+            return 0
+        if a.cmd == "stop" and a.all:
+            robots = [
+                r.robot for r in c.request("*", MissionStatus) if r.state in ("following", "paused")
+            ]
+            if not robots:
+                print("no mission is running", file=out)
+                return 0
+            replies = [rep for r in robots for rep in c.request(r, MissionStop)]
+            return _verdict(replies, out)
+        cls = {
+            "follow": MissionFollow,
+            "pause": MissionPause,
+            "resume": MissionResume,
+            "stop": MissionStop,
+        }[a.cmd]
+        return _verdict(c.request(a.robot, cls, **fields), out)
+
+
+def watch(cfg, robot: str, timeout: float, out=sys.stdout) -> int:
+    """Print the robot's feedback (one line a second at most) until its mission ends: 0 when it
+    completed, 1 otherwise (the outcome on one line), 2 when nothing ended within ``timeout``."""
+    from .messages import (
+        MessageRejected,
+        MissionFeedback,
+        MissionResult,
+        MissionStatus,
+        decode_as,
+    )
+
+    done = threading.Event()
+    ended: list = []
+    last = [0.0]
+
+    with Client(cfg, min(timeout, 5.0)) as c:
+
+        def on_state(sample):
+            try:
+                fb = decode_as(MissionFeedback, sample.payload.to_bytes())
+            except MessageRejected:
+                return
+            now = time.time()
+            if now - last[0] >= 1.0:
+                last[0] = now
+                print(
+                    f"{robot}: {fb.state} {fb.mission or '-'} t {fb.t:.1f}/{fb.length:.1f} s "
+                    f"({100 * fb.progress:.0f} %) |z| {fb.error:.4f} Jc {fb.Jc:.3g} Je {fb.Je:.3g}",
+                    file=out,
+                    flush=True,
+                )
+
+        def on_result(sample):
+            try:
+                ended.append(decode_as(MissionResult, sample.payload.to_bytes()))
+            except MessageRejected:
+                return
+            done.set()
+
+        subs = [
+            c.session.declare_subscriber(c.keys.mission_state(robot), on_state),
+            c.session.declare_subscriber(c.keys.mission_result(robot), on_result),
+        ]
+        try:
+            c.wait_for_service()
+            (st,) = c.request(robot, MissionStatus)
+            if not st.accepted:
+                print(f"{robot}: refused: {st.reason}: {st.detail}", file=sys.stderr)
+                return 1
+            if st.state not in ("following", "paused"):
+                print(f"{robot}: {st.state}, no mission running", file=out)
+                return 0
+            if not done.wait(timeout):
+                raise CtlError(f"the mission did not end within {timeout:g} s")
+        finally:
+            for s in subs:
+                s.undeclare()
+    r = ended[0]
+    settle = "never" if r.settle_s is None else f"{r.settle_s:.2f} s"
+    line = (
+        f"{robot}: {r.mission} {r.outcome}: {r.why}; t {r.t_end:.2f}/{r.length:.2f} s, "
+        f"Jc {r.Jc:.4g}, Je {r.Je:.4g}, settle {settle}, final |z| {r.final_err:.4g}"
+    )
+    print(line, file=out if r.outcome == "completed" else sys.stderr)
+    return 0 if r.outcome == "completed" else 1
+
+
+def main(argv=None) -> int:
+    """``adp-service ctl ...``; the exit code."""
+    import zenoh
+
+    zenoh.init_log_from_env_or("error")
+    try:
+        a = build_parser().parse_args(argv)
+        return run(a)
+    except CtlError as e:
+        print(f"adp-service ctl: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
