@@ -11,7 +11,8 @@
 #   users.txt               the router's dictionary, one "user:password" line each
 #   USER.json5              each user's client settings (from node.json5.in):
 #                           the CA to trust, its user and password
-# Users: controller bridge sim mirror mocap, plus each -u USER (a dashboard,
+# Users: controller bridge sim mirror mocap ctl (adp-service ctl: the only user
+# the router lets send mission requests), plus each -u USER (a dashboard,
 # a second motion-capture machine...).
 #
 # Only what is missing is made; nothing is ever overwritten, so running it
@@ -22,12 +23,12 @@ set -euo pipefail
 
 here=$(cd "$(dirname "$0")" && pwd)
 dir=deploy/zenoh/secrets
-users=(controller bridge sim mirror mocap)
+users=(controller bridge sim mirror mocap ctl)
 while getopts "d:u:h" opt; do
   case $opt in
     d) dir=$OPTARG ;;
     u) users+=("$OPTARG") ;;
-    *) sed -n '2,22p' "$0" | sed 's/^# \{0,1\}//'; exit 2 ;;
+    *) sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'; exit 2 ;;
   esac
 done
 shift $((OPTIND - 1))

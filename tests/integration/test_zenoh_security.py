@@ -190,7 +190,7 @@ def test_mksecrets_keeps_what_exists_and_files_are_private(secrets):
     ]
     pw = passwords(secrets)
     assert (secrets / "users.txt").read_text().startswith(before)  # existing passwords untouched
-    assert sorted(pw) == ["bridge", "controller", "mirror", "mocap", "sim", "viewer"]
+    assert sorted(pw) == ["bridge", "controller", "ctl", "mirror", "mocap", "sim", "viewer"]
     assert all(re.fullmatch(r"[0-9a-f]{48}", p) for p in pw.values())
     sim = zenoh.Config.from_file(str(secrets / "sim.json5"))
     assert (
@@ -470,6 +470,58 @@ def test_access_list_lets_each_user_put_only_its_own_keys(secrets, router):
     assert len(replies) == 5 and set(replies) == {"controller"}
     assert forged == []
     assert sorted(set(tokens)) == sorted(f"adp/alive/{u}" for u in USERS)
+
+
+def test_only_ctl_may_send_mission_requests_and_only_the_controller_serves_them(secrets, router):
+    """Every user serves the mission queryable and sends a request on it: only the request of
+    ``ctl`` gets through the router, to the controller alone; every user may still query the
+    state."""
+    pw = passwords(secrets)
+    ca = {"root_ca_certificate": str(secrets / "ca.pem")}
+    key, state_key = f"adp/robots/{ROBOT}/mission", f"adp/robots/{ROBOT}/state"
+    users = (*USERS, "ctl")
+    served: dict[str, list[str]] = {u: [] for u in users}
+
+    def client(user):
+        return zenoh.open(
+            zconf("client", connect=[router], tls=ca, usrpwd={"user": user, "password": pw[user]})
+        )
+
+    def serve(u):
+        def on_query(q):
+            with q:
+                served[u].append(q.payload.to_bytes().decode() if q.payload else "")
+                q.reply(q.key_expr, u.encode())
+
+        return on_query
+
+    with contextlib.ExitStack() as st:
+        ses = {u: st.enter_context(client(u)) for u in users}
+        for u, s in ses.items():
+            s.declare_queryable(key, serve(u))
+            s.declare_queryable(
+                state_key, lambda q, u=u: (q.reply(state_key, u.encode()), q.drop())
+            )
+        time.sleep(0.5)
+        answers = {
+            u: sorted(
+                r.ok.payload.to_bytes().decode()
+                for r in s.get(key, payload=u.encode(), timeout=2.0)
+                if r.ok is not None
+            )
+            for u, s in ses.items()
+        }
+        states = {
+            u: [r.ok.payload.to_bytes().decode() for r in s.get(state_key, timeout=2.0) if r.ok]
+            for u, s in ses.items()
+        }
+    # (a session's own queryable answers its own query inside the session: not the router's)
+    answers = {u: [a for a in got if a != u] for u, got in answers.items()}
+    served = {u: [q for q in got if q != u] for u, got in served.items()}
+    states = {u: [a for a in got if a != u] for u, got in states.items()}
+    assert answers == {u: (["controller"] if u == "ctl" else []) for u in users}, answers
+    assert served == {u: (["ctl"] if u == "controller" else []) for u in users}, served
+    assert states == {u: ([] if u == "controller" else ["controller"]) for u in users}, states
 
 
 def test_router_entry_point_runs_until_sigterm(secrets, tmp_path, nodes):
