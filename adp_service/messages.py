@@ -403,6 +403,16 @@ def encode(msg: Message) -> bytes:
     return _enc.encode(msg)
 
 
+def _decoded(dec: msgspec.msgpack.Decoder[Any], data: bytes) -> Any:
+    """``dec.decode(data)``, its errors as :class:`MessageRejected` (``invalid``, ``malformed``)."""
+    try:
+        return dec.decode(data)
+    except msgspec.ValidationError as e:
+        raise MessageRejected("invalid", str(e)) from None
+    except msgspec.DecodeError as e:
+        raise MessageRejected("malformed", str(e)) from None
+
+
 def _check_schema(msg: _M) -> _M:
     if msg.schema != SCHEMA_VERSION:
         raise MessageRejected("schema", f"schema version {msg.schema}, expected {SCHEMA_VERSION}")
@@ -412,23 +422,13 @@ def _check_schema(msg: _M) -> _M:
 def decode(data: bytes) -> Message:
     """Decode any message; raises :class:`MessageRejected` with the reason and msgspec's located
     detail."""
-    try:
-        msg: Message = _dec.decode(data)
-    except msgspec.ValidationError as e:
-        raise MessageRejected("invalid", str(e)) from None
-    except msgspec.DecodeError as e:
-        raise MessageRejected("malformed", str(e)) from None
+    msg: Message = _decoded(_dec, data)
     return _check_schema(msg)
 
 
 def decode_as(cls: type[_M], data: bytes) -> _M:
     """Decode a message that must be of type ``cls`` (a wrong type is rejected)."""
-    try:
-        msg: _M = _typed[cls].decode(data)
-    except msgspec.ValidationError as e:
-        raise MessageRejected("invalid", str(e)) from None
-    except msgspec.DecodeError as e:
-        raise MessageRejected("malformed", str(e)) from None
+    msg: _M = _decoded(_typed[cls], data)
     return _check_schema(msg)
 
 
@@ -469,10 +469,5 @@ def check_header(
 def decode_request(data: bytes) -> MissionRequest:
     """Decode a mission request (any of :data:`MissionRequest`); raises :class:`MessageRejected`
     (``malformed``, ``invalid``, ``schema``) naming what is wrong."""
-    try:
-        msg: MissionRequest = _req_dec.decode(data)
-    except msgspec.ValidationError as e:
-        raise MessageRejected("invalid", str(e)) from None
-    except msgspec.DecodeError as e:
-        raise MessageRejected("malformed", str(e)) from None
+    msg: MissionRequest = _decoded(_req_dec, data)
     return _check_schema(msg)

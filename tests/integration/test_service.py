@@ -58,7 +58,7 @@ FUZZ = settings(
 )
 
 
-def arc_csv(x0=0.3, r=0.8, v=0.2, seconds=12.0, step=0.2) -> str:
+def arc_csv(x0=0.3, r=0.8, v=0.2, seconds=30.0, step=0.2) -> str:
     """A CSV arc (t, x, y, theta, v, w) of radius ``r`` at ``v`` from (x0, 0) heading 0."""
     w = v / r
     rows = ["t,x,y,theta,v,w"]
@@ -73,6 +73,16 @@ def arc_csv(x0=0.3, r=0.8, v=0.2, seconds=12.0, step=0.2) -> str:
 
 def ctl(config, *args, timeout=60.0):
     return run_module("adp_service.cli", "ctl", *args, "--config", str(config), timeout=timeout)
+
+
+def follow_args(robot, fields):
+    """``ctl follow`` arguments for a request's ``fields`` (mission, trajectory, start, t_offset,
+    duration)."""
+    args = ["follow", robot, "--mission", fields["mission"], "--trajectory", fields["trajectory"]]
+    for f in ("start", "t_offset", "duration"):
+        if f in fields:
+            args += [f"--{f.replace('_', '-')}", str(fields[f])]
+    return args
 
 
 def last_pose(poses, robot):
@@ -238,19 +248,7 @@ def test_a_session_of_missions(service):
     # qbot1: the figure-eight from where it is; qbot2: the CSV arc with a lead-in.
     f1 = dict(mission="fig1", trajectory="figure-eight", start="here", duration=16.0)
     pose1 = last_pose(poses, "qbot1")
-    r = ctl(
-        cfg_path,
-        "follow",
-        "qbot1",
-        "--trajectory",
-        "figure-eight",
-        "--start",
-        "here",
-        "--duration",
-        "16",
-        "--mission",
-        "fig1",
-    )
+    r = ctl(cfg_path, *follow_args("qbot1", f1))
     assert r.returncode == 0 and "accepted" in r.stdout, r.stderr
     t_follow1 = time.time()
     r = ctl(cfg_path, "follow", "qbot2", "--csv", str(csv), "--mission", "arc1")
@@ -306,21 +304,7 @@ def test_a_session_of_missions(service):
     time.sleep(0.3)
     pose2 = last_pose(poses, "qbot1")
     f2 = dict(mission="fig2", trajectory="figure-eight", start="here", t_offset=10.0, duration=12.0)
-    r = ctl(
-        cfg_path,
-        "follow",
-        "qbot1",
-        "--trajectory",
-        "figure-eight",
-        "--start",
-        "here",
-        "--t-offset",
-        "10",
-        "--duration",
-        "12",
-        "--mission",
-        "fig2",
-    )
+    r = ctl(cfg_path, *follow_args("qbot1", f2))
     assert r.returncode == 0, r.stderr
     t_follow2 = time.time()
 

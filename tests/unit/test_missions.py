@@ -249,20 +249,26 @@ def test_idle_holds_still_and_a_mission_completes_like_its_sampled_simulation():
     assert loop.machine.state == "following" and loop.machine.mission == "m2"
 
 
-def test_pause_holds_the_clock_and_the_weights_and_resume_goes_on_without_a_jump():
+def following(seconds):
+    """A loop and its plant, ``seconds`` into a 10 s figure-eight started where the robot is."""
     loop, _ = make_loop()
     plant = Plant(loop)
     plant.run(0.2)
     loop.follow(follow(trajectory="figure-eight", start="here", duration=10.0), T0)
-    plant.run(3.0)
-    t_pause, W_pause = loop.t, loop.W
+    plant.run(seconds)
+    return loop, plant
+
+
+def test_pause_holds_the_clock_and_the_weights_and_resume_goes_on_without_a_jump():
+    loop, plant = following(3.0)
+    t_pause, W_pause, Jc_pause = loop.t, loop.W, loop.cost.Jc
     v_before = plant.cmds[-1][1]
     loop.pause()
     assert loop.machine.state == "paused"
     n = len(plant.cmds)
     plant.run(2.0)
     assert all((v, w) == (0, 0) for _, v, w in plant.cmds[n:])
-    assert loop.t == t_pause and loop.W == W_pause and loop.cost.Jc == loop.cost.Jc
+    assert loop.t == t_pause and loop.W == W_pause and loop.cost.Jc == Jc_pause
     loop.resume(plant.t)
     n = len(plant.cmds)
     plant.run(0.5)
@@ -276,11 +282,7 @@ def test_pause_holds_the_clock_and_the_weights_and_resume_goes_on_without_a_jump
 
 
 def test_stop_ends_the_mission_and_stale_poses_fail_it():
-    loop, _ = make_loop()
-    plant = Plant(loop)
-    plant.run(0.2)
-    loop.follow(follow(trajectory="figure-eight", start="here", duration=10.0), T0)
-    plant.run(1.0)
+    loop, plant = following(1.0)
     loop.stop()
     assert loop.machine.state == "done" and loop.results[-1].outcome == "stopped"
     loop.follow(follow(mission="m2", trajectory="figure-eight", start="here"), T0)
