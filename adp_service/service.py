@@ -11,7 +11,8 @@
   states and their transitions are :class:`~adp_service.missions.MissionMachine`'s; the plan of
   a follow request is :func:`~adp_service.missions.plan_follow`'s.  No I/O: what happened is
   queued in ``events`` and ``results`` for the service to log and publish.
-* :class:`MissionService` is the controller's side: the queryable, the feedback
+* :class:`MissionService` is the controller's side: the queryable, the bridge's liveliness
+  (when it goes, running missions fail: link lost), the feedback
   (``.../mission/state`` at ``feedback_rate_hz`` and on every transition), the results
   (``.../mission/result``, once per mission), and the event log.  A request that does not
   decode, is for another robot, or does not apply is refused with a reason, counted under the
@@ -270,7 +271,7 @@ class MissionService:
         self.next_feedback = -math.inf
         self.seq = 0
         self.pubs: dict[str, tuple] = {}  # robot -> (feedback, result) publishers
-        self.refused = 0
+        self.bridge_up: bool | None = None  # None: not known yet
 
     def _seq(self) -> int:
         self.seq += 1
@@ -288,7 +289,24 @@ class MissionService:
         }
         self.ctl.node.counters.reserve(keys.mission(r) for r in self.ctl.loops)
         q = session.declare_queryable(keys.robot("*", "mission"), self.answer)
-        return [q, *(p for pair in self.pubs.values() for p in pair)]
+        alive = session.liveliness().declare_subscriber(
+            keys.alive("bridge"), self._on_bridge, history=True
+        )
+        return [q, alive, *(p for pair in self.pubs.values() for p in pair)]
+
+    def _on_bridge(self, sample) -> None:
+        """The bridge's liveliness token: when it goes, every running mission fails (link lost),
+        and no mission starts until it is back."""
+        import zenoh
+
+        self.bridge_up = sample.kind == zenoh.SampleKind.PUT
+        if self.bridge_up or self.ctl.node.stop.is_set():  # (a Ctrl-C reaches every node at once)
+            return
+        for r, loop in self.ctl.loops.items():
+            with self.ctl.locks[r]:
+                if loop.machine.active:
+                    loop._end("failed", "link lost: the bridge went away")
+                self._flush(r, loop)
 
     # --- requests ---------------------------------------------------------------------------------
 
@@ -371,6 +389,8 @@ class MissionService:
 
     def _apply(self, robot: str, loop: MissionLoop, req, wall: float, mono: float) -> None:
         if isinstance(req, MissionFollow):
+            if self.bridge_up is False:
+                raise MissionRefused("no_link", "the bridge is down: no link to the robot")
             loop.follow(req, wall)
         elif isinstance(req, MissionPause):
             loop.pause()

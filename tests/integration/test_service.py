@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import signal
 import time
 
 import msgspec
@@ -367,3 +369,100 @@ def test_a_session_of_missions(service):
         stopped_arc_t=res2.t_end,
         held_t=held_t,
     )
+
+
+def test_a_lost_link_fails_the_mission_and_a_new_one_starts_once_it_is_back(tmp_path, nodes):
+    """SIGKILL the bridge mid-mission: the mission fails (link lost) and the robot stops; follow
+    is refused (no_link) until the launcher has restarted the bridge, then accepted."""
+    cfg_path = write_config(
+        tmp_path,
+        controller='mode = "service"\nrate_check = false',
+        x0="x0 = [0.0, 0.0, 0.0]",
+        mirror="off",
+    )
+    run = tmp_path / "run"
+    nodes.spawn(
+        "launcher",
+        "adp_service.cli",
+        "--config",
+        str(cfg_path),
+        "--run-dir",
+        str(run),
+        group=True,
+        timeout=20.0,
+    )
+    w = Watcher(cfg_path, retry_ms=100)
+    try:
+        results = record(w, f"{PREFIX}/robots/qbot1/mission/result", MissionResult)
+        w.wait_for_node("controller", timeout=40)
+        w.wait_for_node("bridge", timeout=20)
+        r = ctl(
+            cfg_path,
+            "follow",
+            "qbot1",
+            "--trajectory",
+            "figure-eight",
+            "--start",
+            "here",
+            "--duration",
+            "30",
+            "--mission",
+            "long",
+        )
+        assert r.returncode == 0, r.stderr
+        fb = record(w, f"{PREFIX}/robots/qbot1/mission/state", MissionFeedback)
+        wait_for(lambda: any(m.t > 2.0 for _, m in fb.all()), 20, "2 s into the mission")
+        starts = [
+            e for e in events_of(run) if e["kind"] == "start" and e.get("node_name") == "bridge"
+        ]
+        pid = int(starts[-1]["text"].split("pid ")[1].rstrip(")"))
+        os.kill(pid, signal.SIGKILL)
+        wait_for(lambda: results.all(), 10, "the mission's result")
+        (res,) = [m for _, m in results.all()]
+        assert res.outcome == "failed" and "link lost" in res.why, res
+        assert 0 < res.t_end < res.length
+        # refused while the bridge is away (at once: its restart takes a backoff and a start-up),
+        # accepted once it is back (the launcher restarts it)
+        req = MissionFollow(
+            schema=SCHEMA_VERSION,
+            robot="qbot1",
+            seq=1,
+            stamp=time.time(),
+            mission="early",
+            trajectory="figure-eight",
+        )
+        got = [
+            rp.ok
+            for rp in w.session.get(
+                f"{PREFIX}/robots/qbot1/mission", payload=msgspec.msgpack.encode(req), timeout=5.0
+            )
+            if rp.ok
+        ]
+        early = decode_as(MissionReply, got[0].payload.to_bytes())
+        assert not early.accepted and early.reason == "no_link", early
+        codes = []
+
+        def again():
+            r = ctl(
+                cfg_path,
+                "follow",
+                "qbot1",
+                "--trajectory",
+                "figure-eight",
+                "--start",
+                "here",
+                "--duration",
+                "5",
+                "--mission",
+                "again",
+            )
+            codes.append((r.returncode, r.stderr.strip()))
+            return r.returncode == 0
+
+        wait_for(again, 40, "a follow accepted after the bridge's restart", step=0.2)
+        assert all(c == 1 and "no_link" in e for c, e in codes[:-1]), codes
+        wait_for(lambda: len(results.all()) == 2, 30, "the second mission's result")
+        assert results.all()[1][1].outcome == "completed"
+    finally:
+        w.close()
+    report("service_link_lost", refused_while_down=len(codes) - 1, failed_at_t=res.t_end)
