@@ -473,9 +473,9 @@ def test_access_list_lets_each_user_put_only_its_own_keys(secrets, router):
 
 
 def test_only_ctl_may_send_mission_requests_and_only_the_controller_serves_them(secrets, router):
-    """Every user serves the mission queryable and sends a request on it: only the request of
-    ``ctl`` gets through the router, to the controller alone; every user may still query the
-    state."""
+    """Every user serves the mission queryable and (from a second session) sends a request on
+    it: only the request of ``ctl`` gets through the router, to the controller alone; every user
+    may still query the state."""
     pw = passwords(secrets)
     ca = {"root_ca_certificate": str(secrets / "ca.pem")}
     key, state_key = f"adp/robots/{ROBOT}/mission", f"adp/robots/{ROBOT}/state"
@@ -496,8 +496,11 @@ def test_only_ctl_may_send_mission_requests_and_only_the_controller_serves_them(
         return on_query
 
     with contextlib.ExitStack() as st:
-        ses = {u: st.enter_context(client(u)) for u in users}
-        for u, s in ses.items():
+        # a session's own queryable would answer its query inside the session, without the
+        # router: each user serves from one session and asks from another
+        servers = {u: st.enter_context(client(u)) for u in users}
+        askers = {u: st.enter_context(client(u)) for u in users}
+        for u, s in servers.items():
             s.declare_queryable(key, serve(u))
             s.declare_queryable(
                 state_key, lambda q, u=u: (q.reply(state_key, u.encode()), q.drop())
@@ -509,19 +512,67 @@ def test_only_ctl_may_send_mission_requests_and_only_the_controller_serves_them(
                 for r in s.get(key, payload=u.encode(), timeout=2.0)
                 if r.ok is not None
             )
-            for u, s in ses.items()
+            for u, s in askers.items()
         }
         states = {
             u: [r.ok.payload.to_bytes().decode() for r in s.get(state_key, timeout=2.0) if r.ok]
-            for u, s in ses.items()
+            for u, s in askers.items()
         }
-    # (a session's own queryable answers its own query inside the session: not the router's)
-    answers = {u: [a for a in got if a != u] for u, got in answers.items()}
-    served = {u: [q for q in got if q != u] for u, got in served.items()}
-    states = {u: [a for a in got if a != u] for u, got in states.items()}
     assert answers == {u: (["controller"] if u == "ctl" else []) for u in users}, answers
     assert served == {u: (["ctl"] if u == "controller" else []) for u in users}, served
-    assert states == {u: ([] if u == "controller" else ["controller"]) for u in users}, states
+    assert states == {u: ["controller"] for u in users}, states
+
+
+def test_ctl_reaches_the_service_through_the_router_with_its_own_user_only(
+    secrets, router, tmp_path, nodes
+):
+    """The controller in service mode and ``adp-service ctl`` as clients of the shipped router:
+    ctl (secrets/ctl.json5) gets its answers; the same command with the mirror's credentials
+    gets none (exit 2)."""
+
+    def lab(name, config_file):
+        return write_config(
+            tmp_path,
+            prefix="adp",
+            mirror="off",
+            zenoh={"mode": "client", "connect": [router], "config_file": config_file},
+            controller='mode = "service"\nrate_check = false',
+            sim="enabled = false",
+            link="",
+            name=name,
+        )
+
+    cfg = lab("lab.toml", str(secrets / "{node}.json5"))
+    as_mirror = lab("as-mirror.toml", str(secrets / "mirror.json5"))
+    nodes.start("controller", cfg)
+    r = run_module(
+        "adp_service.cli",
+        "ctl",
+        "status",
+        "--json",
+        "--config",
+        str(cfg),
+        "--timeout",
+        "20",
+        timeout=60,
+    )
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["robots"][ROBOT]["state"] == "idle"
+    r = run_module(
+        "adp_service.cli",
+        "ctl",
+        "follow",
+        ROBOT,
+        "--trajectory",
+        "figure-eight",
+        "--config",
+        str(cfg),
+        timeout=60,
+    )
+    assert r.returncode == 1 and "no_pose" in r.stderr, r.stderr  # no pose source in this lab
+    r = run_module("adp_service.cli", "ctl", "stop", ROBOT, "--config", str(as_mirror), timeout=60)
+    assert r.returncode == 2 and "no reply" in r.stderr, r.stderr
+    assert r.stderr.count("\n") == 1, r.stderr
 
 
 def test_router_entry_point_runs_until_sigterm(secrets, tmp_path, nodes):
