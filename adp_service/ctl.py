@@ -19,6 +19,7 @@ reason on one line; ``watch``: the mission ended otherwise), 2 a usage or connec
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import threading
@@ -123,7 +124,6 @@ class Client:
         from .transport import TransportError, open_session
 
         self.cfg, self.timeout, self.keys = cfg, timeout, Keys(cfg.prefix)
-        self.seq = 0
         try:
             self._cm = open_session(cfg, NODE)
             self.session = self._cm.__enter__()
@@ -151,19 +151,13 @@ class Client:
 
     def request(self, robot: str, msg_cls, **fields) -> list:
         """Send one request (the key of ``robot``, or every robot for ``"*"``); the replies."""
-        import msgspec
+        return self.send(robot, make_request(robot, msg_cls, **fields))
 
-        from .messages import SCHEMA_VERSION, MessageRejected, MissionReply, decode_as
-        from .service import WILDCARD_ROBOT
+    def send(self, robot: str, payload: bytes) -> list:
+        """Send one request payload on ``robot``'s mission key (``"*"``: every robot's); the
+        decoded replies (none: CtlError)."""
+        from .messages import MessageRejected, MissionReply, decode_as
 
-        self.seq += 1
-        head = WILDCARD_ROBOT if robot == "*" else robot
-        msg = msg_cls(schema=SCHEMA_VERSION, robot=head, seq=self.seq, stamp=time.time(), **fields)
-        payload = msgspec.msgpack.encode(msg)
-        try:  # construction does not check the bounds: decoding does
-            msgspec.msgpack.decode(payload, type=msg_cls)
-        except msgspec.ValidationError as e:
-            raise CtlError(f"bad request: {e}") from None
         key = self.keys.robot(robot, "mission")
         out = []
         for r in self.session.get(key, payload=payload, timeout=self.timeout):
@@ -176,6 +170,27 @@ class Client:
         if not out:
             raise CtlError(f"no reply from the service on {key} within {self.timeout:g} s")
         return out
+
+
+_seqs = itertools.count(1)
+
+
+def make_request(robot: str, msg_cls, **fields) -> bytes:
+    """A request for ``robot`` (``"*"``: every robot, status only), checked against the message's
+    bounds (CtlError naming the field), encoded."""
+    import msgspec
+
+    from .messages import SCHEMA_VERSION
+    from .service import WILDCARD_ROBOT
+
+    head = WILDCARD_ROBOT if robot == "*" else robot
+    msg = msg_cls(schema=SCHEMA_VERSION, robot=head, seq=next(_seqs), stamp=time.time(), **fields)
+    payload = msgspec.msgpack.encode(msg)
+    try:  # construction does not check the bounds: decoding does
+        msgspec.msgpack.decode(payload, type=msg_cls)
+    except msgspec.ValidationError as e:
+        raise CtlError(f"bad request: {e}") from None
+    return payload
 
 
 def _load(a):
@@ -259,6 +274,13 @@ def run(a, out=sys.stdout) -> int:
     fields = _follow_fields(a) if a.cmd == "follow" else {}
     if a.cmd == "watch":
         return watch(cfg, a.robot, a.timeout, out)
+    cls = {
+        "follow": MissionFollow,
+        "pause": MissionPause,
+        "resume": MissionResume,
+        "stop": MissionStop,
+    }.get(a.cmd)
+    payload = make_request(a.robot, cls, **fields) if cls and a.robot else b""  # checked first
     with Client(cfg, a.timeout) as c:
         c.wait_for_service()
         if a.cmd == "status":
@@ -289,13 +311,7 @@ def run(a, out=sys.stdout) -> int:
                 return 0
             replies = [rep for r in robots for rep in c.request(r, MissionStop)]
             return _verdict(replies, out)
-        cls = {
-            "follow": MissionFollow,
-            "pause": MissionPause,
-            "resume": MissionResume,
-            "stop": MissionStop,
-        }[a.cmd]
-        return _verdict(c.request(a.robot, cls, **fields), out)
+        return _verdict(c.send(a.robot, payload), out)
 
 
 def watch(cfg, robot: str, timeout: float, out=sys.stdout) -> int:

@@ -21,6 +21,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
 import time
@@ -269,13 +270,12 @@ class MissionService:
         ctl.loops = {r.id: MissionLoop(r, ctl.law, cfg, R, Q) for r in cfg.robots}
         self.period = 1.0 / cfg.controller.feedback_rate_hz
         self.next_feedback = -math.inf
-        self.seq = 0
+        self._seqs = itertools.count(1)  # one sequence for every message the service sends
         self.pubs: dict[str, tuple] = {}  # robot -> (feedback, result) publishers
         self.bridge_up: bool | None = None  # None: not known yet
 
     def _seq(self) -> int:
-        self.seq += 1
-        return self.seq
+        return next(self._seqs)  # atomic: the query, pose and wait-loop threads all send
 
     def declare(self, session) -> list:
         """The publishers and the queryable; returns what to undeclare on the way out."""
@@ -412,8 +412,8 @@ class MissionService:
         for r in loop.results:
             if res is not None:
                 res.put(encode(r))
-        if loop.results and self.ctl.pubs:
-            self.ctl.publish_stop(robot, loop)
+        if loop.results and loop.machine.state != "following" and self.ctl.pubs:
+            self.ctl.publish_stop(robot, loop)  # (not when a mission replaced the one that ended)
         loop.results.clear()
         if (moved or force) and fb is not None:
             fb.put(encode(loop.feedback(self.ctl.wall(), self._seq())))
