@@ -342,6 +342,14 @@ class ControllerConfig(_Base):
             "docs/protocol.md)",
         ),
     ] = "run"
+    mission_laws: Annotated[
+        list[Literal["bc", "adp_uub", "adp_fxt", "adp_fxt_nh"]],
+        _m(
+            "",
+            "service: the laws a mission may ask for besides `law`, each with the configured "
+            "gains ([controller.adp], [controller.bc], [controller.nh]) and its own weights",
+        ),
+    ] = []
     mission_max_error: Annotated[
         float,
         _m("m", "service: a mission fails when the error norm |z| exceeds this", gt=0.0, le=100.0),

@@ -235,6 +235,10 @@ class RobotLoop:
         self.last_cmd = (0.0, 0.0)
         return True
 
+    def weights_of(self, law: str) -> tuple:
+        """The weights this loop holds for ``law`` (the checkpoint's): its own law's."""
+        return self.W
+
     @property
     def steps(self) -> int:
         """Control steps taken."""
@@ -425,7 +429,7 @@ class Controller:
             return
         for r, loop in self.loops.items():
             with self.locks[r]:
-                W, t = loop.W, loop.t
+                W, t = loop.weights_of(self.law.name), loop.t
             try:
                 checkpoint.save(self.ckpt_dir, r, self.law.name, self.law_gains, W, t, self.wall())
             except OSError as e:
@@ -494,7 +498,7 @@ class Controller:
             seq=loop.seq,
             stamp=self.wall(),
             t=loop.t,
-            law=self.law.name,
+            law=loop.law.name,
             mode=loop.mode,
             z=loop.last_z,
             u=loop.last_cmd,

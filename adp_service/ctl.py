@@ -83,7 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--duration", type=float, default=0.0, metavar="S", help="length (default: its own)"
     )
     f.add_argument("--start-at", type=float, default=0.0, metavar="UNIX_S", help="start then")
-    f.add_argument("--law", default="", help="must be the configured law (default: it)")
+    f.add_argument(
+        "--law", default="", help="the configured law (default) or one of its mission_laws"
+    )
     f.add_argument("--replace", action="store_true", help="take over from a running mission")
     f.add_argument("--mission", metavar="ID", help="the mission's id (default: from the time)")
     for name, what in (

@@ -263,7 +263,8 @@ class MissionFollow(_Header, tag="follow", frozen=True):
     trajectory's pose at ``t_offset``), ``here`` (the trajectory moved rigidly so that its pose at
     ``t_offset`` is the robot's) or ``absolute`` (as given). ``t_offset`` (s): begin at this
     trajectory time. ``duration`` (s): 0 for the trajectory's own length. ``start_at`` (Unix s):
-    hold still until then, 0 for at once. ``law``: "" for the configured law (the only one served).
+    hold still until then, 0 for at once. ``law``: "" for the configured law, or one of
+    ``[controller] mission_laws`` (with the configured gains; each law keeps its own weights).
     ``replace``: take over from a running or paused mission, which ends as ``replaced``.
     """
 
@@ -337,7 +338,8 @@ class MissionResult(_Header, tag="mission_result", frozen=True):
     ``outcome``: ``completed``, ``stopped``, ``replaced`` or ``failed`` (``why`` says why).
     ``t_end`` the trajectory time reached (s), ``lead_in`` the lead-in's length within it (s),
     ``Jc``, ``Je`` the indexes over the whole mission, ``settle_s`` the settle time (s, |z| below
-    0.05 from then on; None: never), ``final_err`` the last |z|, ``W`` the final weights.
+    0.05 from then on; None: never), ``final_err`` the last |z|, ``W`` the final weights and
+    ``law`` the law that followed it.
     """
 
     mission: MissionId
@@ -352,6 +354,7 @@ class MissionResult(_Header, tag="mission_result", frozen=True):
     final_err: NonNeg
     steps: Annotated[int, Meta(ge=0, le=2**62)]
     W: Annotated[list[Value], Meta(max_length=64)]
+    law: Annotated[str, Meta(max_length=32)] = ""
 
 
 Message = (

@@ -341,13 +341,14 @@ def plan_follow(
     pose: Sequence[float] | None,
     limits: Limits,
     drive: DiffDrive,
-    configured_law: str,
+    laws: Sequence[str],
     now: float,
 ) -> Plan:
     """Check a follow request whole and build its :class:`Plan`, or raise :class:`MissionRefused`.
 
     ``pose`` is the robot's last pose (x, y, theta; None: none yet), ``limits`` and ``drive``
-    the robot's, ``configured_law`` the law the controller serves, ``now`` Unix s (for
+    the robot's, ``laws`` the laws a mission may ask for (the configured one first), ``now`` Unix
+    s (for
     ``start_at``).  A CSV with a bad row is refused naming its line; a waypoint by its index.
     """
     given = [n for n, v in (("trajectory", req.trajectory), ("csv", req.csv)) if v]
@@ -359,9 +360,9 @@ def plan_follow(
             "name exactly one of trajectory, csv, waypoints"
             + (f" (got {', '.join(given)})" if given else ""),
         )
-    if req.law and req.law != configured_law:
+    if req.law and req.law not in laws:
         raise MissionRefused(
-            "bad_request", f"law {req.law!r} is not served here (configured: {configured_law})"
+            "bad_request", f"law {req.law!r} is not served here (served: {', '.join(laws)})"
         )
     if req.start_at > now + MAX_START_AHEAD:
         raise MissionRefused(

@@ -29,7 +29,7 @@ import time
 import msgspec
 
 from .controller import SETTLE_THRESHOLD, RobotLoop
-from .core import CostAccumulator
+from .core import CostAccumulator, make_law
 from .core.metrics import PAPER_PERIODS, RunningSummary
 from .keys import robot_of
 from .messages import (
@@ -73,7 +73,11 @@ class MissionLoop(RobotLoop):
         super().__init__(robot, law, None, 0.0, cfg, R, Q)
         self.R, self.Q = R, Q
         self.machine = MissionMachine()
-        self.law_name = law.name
+        self.configured = law.name
+        adp, bc = cfg.gains()
+        others = [n for n in cfg.controller.mission_laws if n != law.name]
+        self.laws = {law.name: law, **{n: make_law(n, adp, bc, cfg.controller.nh) for n in others}}
+        self.weights: dict[str, tuple] = {}  # law name -> weights, for the laws not running now
         self.max_error = cfg.controller.mission_max_error
         self.stale_limit = cfg.controller.mission_stale_limit
         self.plan: Plan | None = None
@@ -93,9 +97,16 @@ class MissionLoop(RobotLoop):
     def follow(self, req: MissionFollow, wall: float) -> None:
         """Start the mission ``req`` (ending a running one as ``replaced`` when it says so)."""
         self.machine.check("follow", req.replace)
-        plan = plan_follow(req, self.last_pose, self.limits, self.robot.drive, self.law_name, wall)
+        plan = plan_follow(
+            req, self.last_pose, self.limits, self.robot.drive, list(self.laws), wall
+        )
         if self.machine.active:
             self._end("replaced", f"replaced by {req.mission}")
+        name = req.law or self.configured
+        if name != self.law.name:  # each law keeps its own weights from mission to mission
+            self.weights[self.law.name] = self.W
+            self.law = self.laws[name]
+            self.W = self.weights.pop(name, tuple(self.law.initial_weights()))
         old_new = self.machine.follow(req.mission, req.replace)
         self.plan, self.reference, self.duration = plan, plan.reference, plan.length
         self.start_at = req.start_at
@@ -105,7 +116,7 @@ class MissionLoop(RobotLoop):
         self.metrics = RunningSummary(PAPER_PERIODS, SETTLE_THRESHOLD)
         self.mode = "idle"  # until the first pose at or after start_at
         wait = f", starts at {req.start_at:.3f}" if req.start_at > wall else ""
-        self._transition(old_new, f"{plan.source}, {plan.length:.2f} s{wait}")
+        self._transition(old_new, f"{plan.source}, {plan.length:.2f} s, law {name}{wait}")
 
     def pause(self) -> None:
         old_new = self.machine.pause()
@@ -198,6 +209,7 @@ class MissionLoop(RobotLoop):
             final_err=math.sqrt(sum(c * c for c in self.last_z)),
             steps=self.metrics.n,
             W=list(self.W),
+            law=self.law.name,
         )
         self.results.append(res)
         self.history.append(msgspec.structs.asdict(res))
@@ -247,6 +259,11 @@ class MissionLoop(RobotLoop):
             progress=self.progress(),
             error=self.error(),
         )
+
+    def weights_of(self, law: str) -> tuple:
+        if law == self.law.name:
+            return self.W
+        return self.weights.get(law, tuple(self.laws[law].initial_weights()))
 
     def summary(self) -> dict:
         out = super().summary()

@@ -98,7 +98,7 @@ def sampled(cfg, robot_id, fields, pose, W0=None):
     configured law and gains, the robot's limits, at the pose rate."""
     robot = next(r for r in cfg.robots if r.id == robot_id)
     req = MissionFollow(schema=SCHEMA_VERSION, robot=robot_id, seq=1, stamp=time.time(), **fields)
-    plan = plan_follow(req, pose, robot.limits, robot.drive, cfg.controller.law, time.time())
+    plan = plan_follow(req, pose, robot.limits, robot.drive, [cfg.controller.law], time.time())
     adp, bc = cfg.gains()
     law = make_law(cfg.controller.law, adp, bc)
     return simulate_sampled(

@@ -32,8 +32,8 @@ def follow(**kw) -> MissionFollow:
     return MissionFollow(schema=1, robot="qbot1", seq=1, stamp=T0, **kw)
 
 
-def plan(req, pose=HERE, law="adp_fxt"):
-    return plan_follow(req, pose, LIMITS, DRIVE, law, T0)
+def plan(req, pose=HERE, laws=("adp_fxt",)):
+    return plan_follow(req, pose, LIMITS, DRIVE, laws, T0)
 
 
 # --- the state machine ----------------------------------------------------------------------------
@@ -108,14 +108,16 @@ def test_bad_follow_requests_are_refused_naming_what_is_wrong(kw, reason, words)
 
 def test_no_pose_yet_is_refused():
     with pytest.raises(MissionRefused) as e:
-        plan_follow(follow(trajectory="figure-eight"), None, LIMITS, DRIVE, "adp_fxt", T0)
+        plan_follow(follow(trajectory="figure-eight"), None, LIMITS, DRIVE, ("adp_fxt",), T0)
     assert e.value.reason == "no_pose"
 
 
 def test_a_named_trajectory_beyond_a_small_robots_limits_is_refused_with_its_time():
     slow = Limits(v_max=0.1, w_max=3.0, wheel_max=20.0)
     with pytest.raises(MissionRefused) as e:
-        plan_follow(follow(trajectory="paper-exp", start="here"), HERE, slow, DRIVE, "adp_fxt", T0)
+        plan_follow(
+            follow(trajectory="paper-exp", start="here"), HERE, slow, DRIVE, ("adp_fxt",), T0
+        )
     assert e.value.reason == "bad_trajectory" and "at trajectory time 0.00 s" in e.value.detail
 
 
@@ -331,3 +333,71 @@ def test_requests_are_msgpack_arrays_with_defaults_and_bounds():
         with pytest.raises(MessageRejected) as e:
             decode_request(bad)
         assert e.value.reason == reason
+
+
+def test_replace_ends_the_running_mission_as_replaced_and_starts_the_new_one():
+    loop, plant = following(2.0)
+    with pytest.raises(MissionRefused):
+        loop.follow(follow(mission="m2", trajectory="paper-exp"), T0)
+    assert loop.machine.mission == "m1" and not loop.results
+    t_before = loop.t
+    loop.follow(follow(mission="m2", trajectory="figure-eight", start="here", replace=True), T0)
+    (old,) = loop.results
+    assert old.outcome == "replaced" and old.mission == "m1" and old.t_end == t_before
+    assert loop.machine.state == "following" and loop.machine.mission == "m2"
+    plant.run(1.0)
+    assert 0.9 < loop.t < 1.1 and loop.error() < 0.02
+
+
+def test_a_bad_replacing_request_leaves_the_running_mission_alone():
+    loop, plant = following(1.0)
+    with pytest.raises(MissionRefused) as e:
+        loop.follow(follow(mission="m2", csv="t,x,y\n0,0,0\n1,nan,0\n", replace=True), T0)
+    assert e.value.reason == "bad_trajectory"
+    assert loop.machine.state == "following" and loop.machine.mission == "m1" and not loop.results
+    t = loop.t
+    plant.run(0.5)
+    assert loop.t == pytest.approx(t + 0.5, abs=0.02)
+
+
+def test_a_mission_may_run_another_configured_law_and_each_law_keeps_its_weights():
+    cfg = decode_config(
+        b'[controller]\nmode = "service"\nlaw = "adp_fxt"\nmission_laws = ["bc", "adp_uub"]\n'
+    )
+    adp, bc = cfg.gains()
+    loop = MissionLoop(cfg.robots[0], make_law("adp_fxt", adp, bc), cfg, adp.R, adp.Q)
+    plant = Plant(loop)
+    plant.run(0.2)
+    loop.follow(follow(trajectory="figure-eight", start="here", duration=3.0), T0)
+    plant.run(3.5)
+    W_fxt = loop.W
+    assert loop.results[-1].law == "adp_fxt" and any(W_fxt)
+    loop.follow(
+        follow(mission="m2", trajectory="figure-eight", start="here", duration=5.0, law="adp_uub"),
+        T0,
+    )
+    x0, ref = loop.last_pose, loop.plan.reference
+    assert loop.law.name == "adp_uub" and loop.W == tuple(loop.law.initial_weights())
+    assert loop.weights_of("adp_fxt") == W_fxt  # the checkpoint keeps the configured law's
+    plant.run(5.5)
+    res = loop.results[-1]
+    assert res.law == "adp_uub" and res.outcome == "completed"
+    sim = simulate_sampled(
+        make_law("adp_uub", adp, bc),
+        ref,
+        x0,
+        5.0,
+        100.0,
+        R=adp.R,
+        Q=adp.Q,
+        limits=cfg.robots[0].limits,
+        drive=cfg.robots[0].drive,
+    )
+    assert res.Jc == pytest.approx(sim.Jc[-1], rel=0.01)
+    loop.follow(follow(mission="m3", trajectory="figure-eight", start="here"), T0)
+    assert loop.law.name == "adp_fxt" and loop.W == W_fxt  # back, with its own weights
+    with pytest.raises(MissionRefused) as e:
+        loop.follow(
+            follow(mission="m4", trajectory="paper-exp", law="adp_fxt_nh", replace=True), T0
+        )
+    assert e.value.reason == "bad_request" and "served: adp_fxt, bc, adp_uub" in e.value.detail
