@@ -188,6 +188,23 @@ def bad_requests():
     )
 
 
+def start_service(cfg_path, tmp_path, nodes):
+    """``adp-service --config cfg_path`` in service mode (no duration: it runs until the test
+    ends it), and a Watcher on it: (run folder, watcher)."""
+    run = tmp_path / "run"
+    nodes.spawn(
+        "launcher",
+        "adp_service.cli",
+        "--config",
+        str(cfg_path),
+        "--run-dir",
+        str(run),
+        group=True,
+        timeout=20.0,
+    )
+    return run, Watcher(cfg_path, retry_ms=100)
+
+
 @pytest.fixture
 def service(tmp_path, nodes):
     csv = tmp_path / "arc.csv"
@@ -200,18 +217,7 @@ def service(tmp_path, nodes):
         controller='mode = "service"\nrate_check = false',
         x0="x0 = [0.0, 0.0, 0.0]",
     )
-    run = tmp_path / "run"
-    nodes.spawn(
-        "launcher",
-        "adp_service.cli",
-        "--config",
-        str(cfg_path),
-        "--run-dir",
-        str(run),
-        group=True,
-        timeout=20.0,
-    )
-    w = Watcher(cfg_path, retry_ms=100)
+    run, w = start_service(cfg_path, tmp_path, nodes)
     try:
         yield cfg_path, run, w, csv, bad, nodes
     finally:
@@ -380,35 +386,13 @@ def test_a_lost_link_fails_the_mission_and_a_new_one_starts_once_it_is_back(tmp_
         x0="x0 = [0.0, 0.0, 0.0]",
         mirror="off",
     )
-    run = tmp_path / "run"
-    nodes.spawn(
-        "launcher",
-        "adp_service.cli",
-        "--config",
-        str(cfg_path),
-        "--run-dir",
-        str(run),
-        group=True,
-        timeout=20.0,
-    )
-    w = Watcher(cfg_path, retry_ms=100)
+    run, w = start_service(cfg_path, tmp_path, nodes)
     try:
         results = record(w, f"{PREFIX}/robots/qbot1/mission/result", MissionResult)
         w.wait_for_node("controller", timeout=40)
         w.wait_for_node("bridge", timeout=20)
-        r = ctl(
-            cfg_path,
-            "follow",
-            "qbot1",
-            "--trajectory",
-            "figure-eight",
-            "--start",
-            "here",
-            "--duration",
-            "30",
-            "--mission",
-            "long",
-        )
+        long = dict(mission="long", trajectory="figure-eight", start="here", duration=30.0)
+        r = ctl(cfg_path, *follow_args("qbot1", long))
         assert r.returncode == 0, r.stderr
         fb = record(w, f"{PREFIX}/robots/qbot1/mission/state", MissionFeedback)
         wait_for(lambda: any(m.t > 2.0 for _, m in fb.all()), 20, "2 s into the mission")
@@ -443,19 +427,7 @@ def test_a_lost_link_fails_the_mission_and_a_new_one_starts_once_it_is_back(tmp_
         codes = []
 
         def again():
-            r = ctl(
-                cfg_path,
-                "follow",
-                "qbot1",
-                "--trajectory",
-                "figure-eight",
-                "--start",
-                "here",
-                "--duration",
-                "5",
-                "--mission",
-                "again",
-            )
+            r = ctl(cfg_path, *follow_args("qbot1", {**long, "mission": "again", "duration": 5}))
             codes.append((r.returncode, r.stderr.strip()))
             return r.returncode == 0
 
