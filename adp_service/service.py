@@ -309,6 +309,12 @@ class MissionService:
         alive = session.liveliness().declare_subscriber(
             keys.alive("bridge"), self._on_bridge, history=True
         )
+        self.ctl.log.log(
+            "service",
+            f"service mode: robots {', '.join(self.ctl.loops)} idle until a mission request on "
+            f"{keys.robot('*', 'mission')} (adp-service ctl); laws "
+            f"{', '.join(next(iter(self.ctl.loops.values())).laws)}",
+        )
         return [q, alive, *(p for pair in self.pubs.values() for p in pair)]
 
     def _on_bridge(self, sample) -> None:

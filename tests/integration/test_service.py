@@ -365,13 +365,19 @@ def test_a_session_of_missions(service):
     assert counts["rejected"] == 2 + len(replies), counts
     rrd = run / "recording.rrd"
     texts = text_rows(rrd, "/log/controller")
-    assert sum("[mission]" in t for t in texts) == len(ev), texts[-5:]
+    recorded = sum("[mission]" in t for t in texts)
+    # every one, but for those the mirror refused as late (its callback queue delivers late on a
+    # loaded host: docs/protocol.md, "Time window"), which it counts
+    late = read_json(run / "mirror-stats.json")["keys"][f"{PREFIX}/events/controller"]["rejected"]
+    assert len(ev) - late <= recorded <= len(ev), (recorded, late, texts[-5:])
     report(
         "service_session",
         missions=figs,
         fuzzed=len(replies),
         fuzz_s=round(fuzz_s, 2),
         reasons=sorted(set(replies)),
+        mission_events=len(ev),
+        recorded=recorded,
         stopped_arc_t=res2.t_end,
         held_t=held_t,
     )
