@@ -122,6 +122,9 @@ class RobotLoop:
     returns a stop command when the pose went stale.
     """
 
+    holding_modes: tuple[str, ...] = ("done",)
+    """Modes in which a pose is taken (clock, streams) but answered with a stop, no step."""
+
     def __init__(self, robot: RobotConfig, law, reference, duration: float, cfg: Config, R, Q):
         self.robot = robot
         self.law = law
@@ -181,7 +184,7 @@ class RobotLoop:
         if self.last_capture is not None and p.capture_time <= self.last_capture:
             # the last pose taken was an outlier (taken while the window filled): go on from here
             self.stale_since = self.stale_since if self.stale_since is not None else now
-        if self.mode == "done":
+        if self.mode in self.holding_modes:
             self.last_capture, self.last_rx = p.capture_time, now
             return (0.0, 0.0, 0.0, 0.0, True)
         resumed = False
@@ -232,6 +235,10 @@ class RobotLoop:
         self.stale_since = now
         self.last_cmd = (0.0, 0.0)
         return True
+
+    def weights_of(self, law: str) -> tuple:
+        """The weights this loop holds for ``law`` (the checkpoint's): its own law's."""
+        return self.W
 
     @property
     def steps(self) -> int:
@@ -390,6 +397,11 @@ class Controller:
             )
             for r in cfg.robots
         }
+        self.service = None  # service mode: missions at run time (adp_service/service.py)
+        if cfg.controller.mode == "service":
+            from .service import MissionService
+
+            self.service = MissionService(self, adp.R, adp.Q)  # replaces the loops
         self.locks = {r: threading.Lock() for r in self.loops}
         self.latencies = {r: LatencyStats() for r in self.loops}
         self.done = threading.Event()
@@ -445,7 +457,7 @@ class Controller:
             return
         for r, loop in self.loops.items():
             with self.locks[r]:
-                W, t = loop.W, loop.t
+                W, t = loop.weights_of(self.law.name), loop.t
             try:
                 checkpoint.save(self.ckpt_dir, r, self.law.name, self.law_gains, W, t, self.wall())
             except OSError as e:
@@ -514,7 +526,7 @@ class Controller:
             seq=loop.seq,
             stamp=self.wall(),
             t=loop.t,
-            law=self.law.name,
+            law=loop.law.name,
             mode=loop.mode,
             z=loop.last_z,
             u=loop.last_cmd,
@@ -557,6 +569,8 @@ class Controller:
                 was_stale = loop.mode == "stale"
                 p, out = self.step(robot, loop, payload, rx, rx_mono)
                 self.publish(robot, loop, out, p, rx, rx_mono)
+                if self.service is not None:
+                    self.service.after_pose(robot, loop)
                 if was_stale:
                     self.log.log("resume", "poses are back: tracking resumes", robot=robot)
                 if loop.mode == "done" and all(lp.mode == "done" for lp in self.loops.values()):
@@ -625,6 +639,8 @@ class Controller:
                         level="warn",
                         robot=r,
                     )
+        if self.service is not None:
+            self.service.tick(now)
 
     def answer_state(self, query, state_keys) -> None:
         """Reply with the state of every robot whose state key the query names (none for others)."""
@@ -708,6 +724,8 @@ class Controller:
                     f"{cfg.prefix}/robots/*/state", lambda q: self.answer_state(q, state_keys)
                 )
             )
+            if self.service is not None:
+                subs += self.service.declare(session)
             subs.append(session.liveliness().declare_token(keys.alive(NODE)))
             self.log.log(
                 "start",
@@ -724,6 +742,8 @@ class Controller:
                 why = f"error: {e!r}"
                 raise
             finally:
+                if self.service is not None:
+                    self.service.close(why)
                 if self.fleet is not None:
                     self.fleet.stop_all(times=3)
                     node.join()  # the checkpoint worker

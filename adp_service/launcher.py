@@ -272,10 +272,15 @@ def _supervise(
 ) -> int:
     """Start the nodes, restart crashed ones, stop them in order, and print the summary."""
     traj = duration if duration is not None else cfg.duration()
+    service = cfg.controller.mode == "service"
     print(f"adp-service: run folder {rd}", flush=True)
+    what = (
+        "service mode, until SIGINT/SIGTERM: missions with adp-service ctl"
+        if service
+        else f"trajectory {cfg.controller.trajectory} for {traj:g} s"
+    )
     print(
-        f"adp-service: starting {', '.join(nodes)}; law {cfg.controller.law}, trajectory "
-        f"{cfg.controller.trajectory} for {traj:g} s",
+        f"adp-service: starting {', '.join(nodes)}; law {cfg.controller.law}, {what}",
         flush=True,
     )
     for n, ep in cfg.zenoh.open_endpoints().items():
@@ -294,7 +299,8 @@ def _supervise(
         for n in nodes:
             _start(children[n], log, lifeline)
             time.sleep(0.3 if n != "controller" else 0.0)
-        deadline = time.time() + traj + 60.0  # generous: startup, first pose, wind-down
+        # generous: startup, first pose, wind-down; a service has no end of its own
+        deadline = math.inf if service else time.time() + traj + 60.0
         while stopping["why"] is None:
             time.sleep(0.05)
             now = time.time()
@@ -400,6 +406,8 @@ def build_summary(rd: Path, cfg: Config) -> dict:
             "controller_latency_ms": c.get("latency_ms"),
             "link": bridge.get("robots", {}).get(r.id, {}).get("link") if bridge else None,
         }
+        if "missions" in c:  # service mode: every mission's result
+            robots[r.id]["missions"] = c["missions"]
     # Counters per node and key: a message on the pose key is received by the
     # controller and by the mirror; the totals count the control path only
     # (controller, bridge, sim), the mirror's own counts are kept beside them.
@@ -555,6 +563,13 @@ def format_summary(s: dict) -> str:
             f"{_n(lat.get('p99'), '{:.3f}')} ms, max {_n(lat.get('max'), '{:.3f}')} ms "
             f"(n={lat.get('n', 0)})"
         )
+        for ms in r.get("missions") or ():
+            st = ms.get("settle_s")
+            lines.append(
+                f"    mission {ms['mission']}: {ms['outcome']} ({ms['why']}), t {ms['t_end']:.2f} "
+                f"of {ms['length']:.2f} s, J_c {_n(ms['Jc'])}, J_e {_n(ms['Je'])}, settle "
+                f"{'never' if st is None else f'{st:.2f} s'}"
+            )
         link = r.get("link") or {}
         if link:
             lines.append(

@@ -178,7 +178,7 @@ def test_mksecrets_keeps_what_exists_and_files_are_private(secrets):
     ]
     pw = passwords(secrets)
     assert (secrets / "users.txt").read_text().startswith(before)  # existing passwords untouched
-    assert sorted(pw) == ["bridge", "controller", "mirror", "mocap", "sim", "viewer"]
+    assert sorted(pw) == ["bridge", "controller", "ctl", "mirror", "mocap", "sim", "viewer"]
     assert all(re.fullmatch(r"[0-9a-f]{48}", p) for p in pw.values())
     sim = zenoh.Config.from_file(str(secrets / "sim.json5"))
     assert (
@@ -446,6 +446,109 @@ def test_access_list_lets_each_user_put_only_its_own_keys(secrets, router):
     assert len(replies) == 5 and set(replies) == {"controller"}
     assert forged == []
     assert sorted(set(tokens)) == sorted(f"adp/alive/{u}" for u in USERS)
+
+
+def test_only_ctl_may_send_mission_requests_and_only_the_controller_serves_them(secrets, router):
+    """Every user serves the mission queryable and (from a second session) sends a request on
+    it: only the request of ``ctl`` gets through the router, to the controller alone; every user
+    may still query the state."""
+    pw = passwords(secrets)
+    ca = {"root_ca_certificate": str(secrets / "ca.pem")}
+    key, state_key = f"adp/robots/{ROBOT}/mission", f"adp/robots/{ROBOT}/state"
+    users = (*USERS, "ctl")
+    served: dict[str, list[str]] = {u: [] for u in users}
+
+    def client(user):
+        return zenoh.open(
+            zconf("client", connect=[router], tls=ca, usrpwd={"user": user, "password": pw[user]})
+        )
+
+    def serve(u):
+        def on_query(q):
+            with q:
+                served[u].append(q.payload.to_bytes().decode() if q.payload else "")
+                q.reply(q.key_expr, u.encode())
+
+        return on_query
+
+    with contextlib.ExitStack() as st:
+        # a session's own queryable would answer its query inside the session, without the
+        # router: each user serves from one session and asks from another
+        servers = {u: st.enter_context(client(u)) for u in users}
+        askers = {u: st.enter_context(client(u)) for u in users}
+        for u, s in servers.items():
+            s.declare_queryable(key, serve(u))
+            s.declare_queryable(
+                state_key, lambda q, u=u: (q.reply(state_key, u.encode()), q.drop())
+            )
+        time.sleep(0.5)
+        answers = {
+            u: sorted(
+                r.ok.payload.to_bytes().decode()
+                for r in s.get(key, payload=u.encode(), timeout=2.0)
+                if r.ok is not None
+            )
+            for u, s in askers.items()
+        }
+        states = {
+            u: [r.ok.payload.to_bytes().decode() for r in s.get(state_key, timeout=2.0) if r.ok]
+            for u, s in askers.items()
+        }
+    assert answers == {u: (["controller"] if u == "ctl" else []) for u in users}, answers
+    assert served == {u: (["ctl"] if u == "controller" else []) for u in users}, served
+    assert states == {u: ["controller"] for u in users}, states
+
+
+def test_ctl_reaches_the_service_through_the_router_with_its_own_user_only(
+    secrets, router, tmp_path, nodes
+):
+    """The controller in service mode and ``adp-service ctl`` as clients of the shipped router:
+    ctl (secrets/ctl.json5) gets its answers; the same command with the mirror's credentials
+    gets none (exit 2)."""
+
+    def lab(name, config_file):
+        return write_config(
+            tmp_path,
+            prefix="adp",
+            mirror="off",
+            zenoh={"mode": "client", "connect": [router], "config_file": config_file},
+            controller='mode = "service"\nrate_check = false',
+            sim="enabled = false",
+            link="",
+            name=name,
+        )
+
+    cfg = lab("lab.toml", str(secrets / "{node}.json5"))
+    as_mirror = lab("as-mirror.toml", str(secrets / "mirror.json5"))
+    nodes.start("controller", cfg)
+    r = run_module(
+        "adp_service.cli",
+        "ctl",
+        "status",
+        "--json",
+        "--config",
+        str(cfg),
+        "--timeout",
+        "20",
+        timeout=60,
+    )
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["robots"][ROBOT]["state"] == "idle"
+    r = run_module(
+        "adp_service.cli",
+        "ctl",
+        "follow",
+        ROBOT,
+        "--trajectory",
+        "figure-eight",
+        "--config",
+        str(cfg),
+        timeout=60,
+    )
+    assert r.returncode == 1 and "no_pose" in r.stderr, r.stderr  # no pose source in this lab
+    r = run_module("adp_service.cli", "ctl", "stop", ROBOT, "--config", str(as_mirror), timeout=60)
+    assert r.returncode == 2 and "no reply" in r.stderr, r.stderr
+    assert r.stderr.count("\n") == 1, r.stderr
 
 
 def test_router_entry_point_runs_until_sigterm(secrets, tmp_path, nodes):
