@@ -316,7 +316,8 @@ class FleetConfig(_Base):
         _m(
             "",
             "PoseFrame / CommandFrame on {prefix}/mocap/frame and {prefix}/bridges/{name}/cmd; "
-            "auto: when the lab has more than one robot or per_robot_keys is off",
+            "auto: when the lab has more than one robot or per_robot_keys is off, and the "
+            "controller runs one trajectory (missions, mode = service, use the per-robot keys)",
         ),
     ] = "auto"
     per_robot_keys: Annotated[
@@ -795,6 +796,14 @@ class Config(_Base):
     ] = msgspec.field(default_factory=lambda: [RobotConfig(id="qbot1")])
 
     def __post_init__(self):
+        if self.controller.mode == "service" and (
+            self.fleet.frames == "on" or self.fleet.per_robot_keys == "off"
+        ):
+            raise ValueError(
+                "missions (controller.mode = 'service') run on the per-robot keys: set "
+                "fleet.frames = 'off' or 'auto' and fleet.per_robot_keys 'on' or 'auto' - at "
+                "`$.fleet`"
+            )
         ids = [r.id for r in self.robots]
         if len(set(ids)) != len(ids):
             raise ValueError(f"robot ids must be unique, got {ids}")
@@ -841,7 +850,9 @@ class Config(_Base):
         ``auto``: for more than one robot, or when ``per_robot_keys`` is off."""
         f = self.fleet.frames
         return f == "on" or (
-            f == "auto" and (len(self.robots) > 1 or self.fleet.per_robot_keys == "off")
+            f == "auto"
+            and self.controller.mode == "run"  # missions run on the per-robot keys
+            and (len(self.robots) > 1 or self.fleet.per_robot_keys == "off")
         )
 
     def per_robot_keys(self) -> bool:

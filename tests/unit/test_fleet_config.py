@@ -130,3 +130,18 @@ def test_every_fleet_field_has_a_description():
         if isinstance(t, type) and issubclass(t, c.msgspec.Struct):
             continue
         assert c._unit_and_description(t)[1], name
+
+
+def test_missions_keep_the_per_robot_keys_and_refuse_frames():
+    """Missions (service mode) run on the per-robot path: frames stay off on auto, and a config
+    that forces them is refused in one line."""
+    from adp_service.config import ConfigError, decode_config
+
+    two = '[[robots]]\nid = "a"\n[[robots]]\nid = "b"\nlink = { port = 9200 }\n'
+    run = decode_config(two)
+    service = decode_config('[controller]\nmode = "service"\n' + two)
+    assert run.use_frames() and not run.per_robot_keys()
+    assert not service.use_frames() and service.per_robot_keys()
+    for bad in ('frames = "on"', 'per_robot_keys = "off"'):
+        with pytest.raises(ConfigError, match="per-robot keys"):
+            decode_config(f'[controller]\nmode = "service"\n[fleet]\n{bad}\n')
