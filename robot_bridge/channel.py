@@ -96,8 +96,12 @@ class Mailbox:
     def put(self, sample) -> None:
         """Subscriber callback: judge ``sample`` and keep it when it is the newest valid command."""
         target = self._accept(sample.payload.to_bytes())
-        if target is None:
-            return
+        if target is not None:
+            self.offer(target)
+
+    def offer(self, target: Target) -> None:
+        """Keep ``target``, a command already judged valid (an entry of a CommandFrame), as the
+        newest."""
         with self._cond:
             dropped = self._value is not None
             self._value = target
@@ -221,12 +225,32 @@ class RobotChannel:
         except MessageRejected as e:
             self.rejects.reject(self.cmd_key, e.reason, e.detail, robot=self.id)
             return None
+        if self.fenced(msg.owner, msg.epoch, self.cmd_key):
+            return None
         self.counters.ok(self.cmd_key)
-        if msg.stop:
-            target = Target(0.0, 0.0, msg.pose_time, True)
-        else:
-            v, w = self.robot.drive.from_wheels(msg.w_left, msg.w_right)
-            target = Target(v, w, msg.pose_time, False)
+        return self.admit(self.target_of(msg.w_left, msg.w_right, msg.stop, msg.pose_time))
+
+    def target_of(self, w_left: float, w_right: float, stop: bool, pose_time: float) -> Target:
+        """The target of a command for wheel speeds (rad/s) or stop, answering the pose
+        captured at ``pose_time`` (Unix s)."""
+        if stop:
+            return Target(0.0, 0.0, pose_time, True)
+        v, w = self.robot.drive.from_wheels(w_left, w_right)
+        return Target(v, w, pose_time, False)
+
+    def fenced(self, owner: str, epoch: int, key: str) -> bool:
+        """Whether a command from controller ``owner`` in ownership ``epoch``, on ``key``, must
+        be refused for this robot (the refusal counted and logged by the check).
+
+        The one place where a command, a WheelCommand or an entry of a CommandFrame, is
+        judged by who sent it, before :meth:`admit`; every command is let through here (the
+        fencing of ``robot_bridge/fence.py`` hooks in at this point).
+        """
+        return False
+
+    def admit(self, target: Target) -> Target:
+        """Take a valid, unfenced command as arriving now: counted, the command timer restarted
+        (a resume logged); returns it."""
         with self.lock:
             self.counts["commands"] += 1
             self.cmd_mono = time.monotonic()

@@ -22,10 +22,13 @@ from adp_service.config import Config
 from adp_service.runtime import Node
 
 from .channel import RobotChannel
+from .fleet import FleetBridge
 from .links.base import open_link
+from .links.udp.host import SharedSocket
+from .links.udp.host import open_link as open_udp_link
 from .links.udp.keys import resolve_key
 
-__all__ = ["run_bridge", "STATS_FILE"]
+__all__ = ["run_bridge", "run_fleet_bridge", "STATS_FILE"]
 
 STATS_FILE = "bridge-stats.json"
 
@@ -63,6 +66,8 @@ def run_bridge(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
     for r in cfg.robots:  # a missing key stops the node before it writes anything
         if r.link.kind == "udp":
             resolve_key(r, run_dir)
+    if cfg.use_frames():
+        return run_fleet_bridge(cfg, run_dir, stop)
     with Node("bridge", cfg, run_dir, stop) as node:
         keys, log, counters, rejects = node.keys, node.log, node.counters, node.rejects
         links = {}
@@ -114,5 +119,101 @@ def run_bridge(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
         for ch in channels:
             ch.publish_stats()
         node.write_stats(robots={ch.id: ch.snapshot() for ch in channels})
+        log.log("shutdown", f"stop frames sent to {len(channels)} robot(s); stats in {STATS_FILE}")
+    return node.exit_code
+
+
+def run_fleet_bridge(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
+    """:func:`run_bridge` with frames on: every robot served from the CommandFrames on
+    ``{prefix}/bridges/{bridge.name}/cmd`` (and from its own WheelCommand key when
+    ``cfg.per_robot_keys()``), every ``udp`` robot on one socket (:class:`FleetBridge`).
+
+    Returns, raises and writes what :func:`run_bridge` does; the stats file adds ``fleet``.
+    """
+    with Node("bridge", cfg, run_dir, stop) as node:
+        keys, log, counters, rejects = node.keys, node.log, node.counters, node.rejects
+        shared = SharedSocket(rejects)
+        node.on_close(shared.close)
+        links = {}
+        for r in cfg.robots:  # fail before touching Zenoh: keys, sockets, serial ports
+            if r.link.kind == "udp":
+                links[r.id] = open_udp_link(r, cfg.bridge, run_dir, rejects, shared=shared)
+            elif r.link.kind != "ros2":
+                links[r.id] = open_link(r, cfg.bridge, run_dir, rejects)
+                node.on_close(links[r.id].close)
+        session = node.open_session()
+        for r in cfg.robots:
+            if r.link.kind == "ros2":
+                links[r.id] = open_link(r, cfg.bridge, run_dir, rejects, session)
+                node.on_close(links[r.id].close)
+        frame_key = keys.bridge_cmd(cfg.bridge.name)
+        counters.reserve([frame_key])
+        channels = [
+            RobotChannel(
+                cfg.bridge,
+                r,
+                links[r.id],
+                keys.cmd(r.id),
+                keys.link(r.id),
+                log,
+                counters,
+                rejects,
+                session.declare_publisher(keys.link(r.id)),
+            )
+            for r in cfg.robots
+        ]
+        fleet = FleetBridge(
+            cfg.bridge.name,
+            frame_key,
+            channels,
+            shared,
+            counters,
+            rejects,
+            log,
+            cfg.bridge.cmd_timeout,
+            cfg.bridge.stats_rate_hz,
+        )
+        subs = []
+        stopping = node.halt
+        try:
+            subs.append(session.declare_subscriber(frame_key, fleet.on_frame))
+            for i, ch in enumerate(channels):
+                if fleet.served[i]:
+                    if cfg.per_robot_keys():
+                        subs.append(session.declare_subscriber(ch.cmd_key, fleet.on_command(i)))
+                    continue
+                if cfg.per_robot_keys():
+                    subs.append(session.declare_subscriber(ch.cmd_key, ch.mailbox.put))
+                node.spawn(f"intake-{ch.id}", ch.intake, ch.mailbox)
+                node.spawn(f"link-{ch.id}", ch.service, stopping)
+            node.spawn("fleet-send", fleet.send_loop)
+            node.spawn("fleet-link", fleet.service, stopping)
+            others = [
+                f"{ch.id} -> {ch.link.describe()}" for ch, s in zip(channels, fleet.served) if not s
+            ]
+            log.log(
+                "start",
+                f"bridge up: {len(fleet.udp)} udp robot(s) on one socket"
+                + (f" ({fleet.udp[0].id} .. {fleet.udp[-1].id})" if fleet.udp else "")
+                + (", " + ", ".join(others) if others else "")
+                + f"; commands from {frame_key}",
+                run_dir=str(run_dir),
+            )
+            node.wait()
+        finally:  # whatever happened: quiet the intake, then stop every robot
+            stopping.set()
+            for sub in subs:
+                sub.undeclare()
+            fleet.close()
+            for ch in channels:
+                ch.mailbox.close()
+            node.join()
+            fleet.send_stops()
+            for ch, served in zip(channels, fleet.served):
+                if not served:
+                    ch.send_stops()
+        for ch in channels:
+            ch.publish_stats()
+        node.write_stats(robots={ch.id: ch.snapshot() for ch in channels}, fleet=fleet.summary())
         log.log("shutdown", f"stop frames sent to {len(channels)} robot(s); stats in {STATS_FILE}")
     return node.exit_code

@@ -22,11 +22,12 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import msgspec
+import numpy as np
 
 from adp_service.config import RobotConfig, SimConfig
 from adp_service.core.plant import DiffDrive, unicycle_step
 
-__all__ = ["BaseParams", "BaseState", "clip_wheels", "base_step", "SimBase"]
+__all__ = ["BaseParams", "BaseState", "clip_wheels", "base_step", "SimBase", "FleetBase"]
 
 
 class BaseParams(msgspec.Struct, frozen=True, kw_only=True):
@@ -139,3 +140,96 @@ class SimBase:
             return self.state.x, self.state.y, self.state.theta
         s = base_step(self.state, *self.wheels, self.params, dt)
         return s.x, s.y, s.theta
+
+
+class FleetBase:
+    """N bases stepped together: the arrays of :class:`SimBase`, one entry per robot.
+
+    Pure (no clock, no I/O) and not thread-safe, like :class:`SimBase`; each
+    robot behaves exactly as a :class:`SimBase` with the same parameters (the
+    same exact-arc step, on numpy arrays over the robots).
+
+    Parameters
+    ----------
+    params : list of BaseParams
+        One per robot: geometry, wheel limit, slip, disturbance.
+    x0 : list of (float, float, float)
+        Start poses, m, m, rad.
+
+    Attributes
+    ----------
+    x, y, theta : ndarray
+        True poses (m, m, rad, not wrapped).
+    odom : ndarray, shape (N, 3)
+        Wheel-odometry poses.
+    pos : ndarray, shape (N, 2)
+        Accumulated wheel angles (left, right), rad.
+    wheels : ndarray, shape (N, 2)
+        Commanded wheel speeds after clipping, rad/s.
+    time : float
+        Simulated seconds since start.
+    """
+
+    def __init__(self, params: list[BaseParams], x0: list[tuple[float, float, float]]):
+        if len(params) != len(x0):
+            raise ValueError("FleetBase needs one start pose per robot")
+        n = len(params)
+        self.n = n
+        self.params = list(params)
+        p0 = np.asarray(x0, dtype=float).reshape(n, 3)
+        self.x, self.y, self.theta = p0[:, 0].copy(), p0[:, 1].copy(), p0[:, 2].copy()
+        self.odom = p0.copy()
+        self.pos = np.zeros((n, 2))
+        self.wheels = np.zeros((n, 2))
+        self.time = 0.0
+        self._r = np.array([p.drive.wheel_radius for p in params], dtype=float)
+        self._b = np.array([p.drive.track_width for p in params], dtype=float)
+        self._wmax = np.array(
+            [np.inf if p.wheel_max is None else p.wheel_max for p in params], dtype=float
+        )
+        self._keep = np.array([1.0 - p.slip for p in params], dtype=float)
+        self._dist = np.array([p.disturbance for p in params], dtype=float).reshape(n, 2)
+
+    def set_wheels(self, i: int, w_left: float, w_right: float) -> None:
+        """Command robot ``i``'s wheel speeds (rad/s), clipped to its ``wheel_max``."""
+        self.wheels[i] = clip_wheels(w_left, w_right, self.params[i].wheel_max)
+
+    def halt(self) -> None:
+        """Zero every robot's wheels."""
+        self.wheels[:] = 0.0
+
+    def _velocities(self):
+        wl, wr = self.wheels[:, 0], self.wheels[:, 1]
+        vo = 0.5 * self._r * (wr + wl)
+        wo = self._r * (wr - wl) / self._b
+        return vo, wo, self._keep * vo + self._dist[:, 0], self._keep * wo + self._dist[:, 1]
+
+    def step(self, dt: float) -> None:
+        """Advance every robot ``dt`` seconds with its wheels held."""
+        vo, wo, v, w = self._velocities()
+        self.x, self.y, self.theta = unicycle_step(self.x, self.y, self.theta, v, w, dt)
+        o = self.odom
+        o[:, 0], o[:, 1], o[:, 2] = unicycle_step(o[:, 0], o[:, 1], o[:, 2], vo, wo, dt)
+        self.pos += self.wheels * dt
+        self.time += dt
+
+    def pose_ahead(self, dt: float):
+        """True poses ``dt`` seconds after the last step, the wheels held: arrays (x, y, theta)."""
+        if dt <= 0.0:
+            return self.x.copy(), self.y.copy(), self.theta.copy()
+        _, _, v, w = self._velocities()
+        return unicycle_step(self.x, self.y, self.theta, v, w, dt)
+
+    def state(self, i: int) -> BaseState:
+        """Robot ``i``'s state as a :class:`BaseState`."""
+        o, p = self.odom[i], self.pos[i]
+        return BaseState(
+            float(self.x[i]),
+            float(self.y[i]),
+            float(self.theta[i]),
+            float(o[0]),
+            float(o[1]),
+            float(o[2]),
+            float(p[0]),
+            float(p[1]),
+        )

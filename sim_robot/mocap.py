@@ -27,9 +27,18 @@ import numpy as np
 
 from adp_service.config import SimConfig
 from adp_service.core.geometry import wrap_angle as wrap_pi
-from adp_service.messages import SCHEMA_VERSION, Pose, encode
+from adp_service.messages import SCHEMA_VERSION, Pose, PoseFrame, encode
 
-__all__ = ["Capture", "MocapModel", "MocapTrack", "run_capture"]
+__all__ = [
+    "Capture",
+    "MocapModel",
+    "MocapTrack",
+    "run_capture",
+    "FrameCapture",
+    "FrameMocapModel",
+    "frame_message",
+    "run_frame_capture",
+]
 
 
 class Capture(NamedTuple):
@@ -137,5 +146,152 @@ def run_capture(tracks: list[MocapTrack], rate_hz: float, stop: threading.Event)
         for tr in tracks:
             if (d := tr.model.next_due()) is not None:
                 delay = min(delay, d - time.time())
+        if delay > 0:
+            stop.wait(min(delay, 0.1))
+
+
+class FrameCapture(NamedTuple):
+    """One capture of every body: frame number, wall time (Unix s), measured poses (m, m, rad,
+    arrays) and which bodies were seen (``valid``; a lost body keeps its last coordinates)."""
+
+    frame: int
+    time: float
+    x: np.ndarray
+    y: np.ndarray
+    theta: np.ndarray
+    valid: np.ndarray
+
+
+class FrameMocapModel:
+    """Noise, dropout and latency of N bodies captured together, as one frame.  Not thread-safe.
+
+    The same model as :class:`MocapModel` (``sim.noise``, ``sim.latency``,
+    ``sim.dropout``), drawn for every body at once from one random stream
+    (``numpy.random.default_rng([sim.seed, n])``): a body dropped from a
+    capture is sent with ``valid`` false and the coordinates of its last
+    valid capture (its true start pose before any).
+
+    Parameters
+    ----------
+    sim : SimConfig
+        ``noise``, ``latency``, ``dropout`` and ``seed``.
+    n : int
+        Number of bodies.
+    """
+
+    def __init__(self, sim: SimConfig, n: int):
+        self.n = n
+        self.noise = np.asarray(sim.noise, dtype=float)
+        self.latency = float(sim.latency)
+        self.dropout = float(sim.dropout)
+        self.rng = np.random.default_rng([sim.seed, n])
+        self._held: deque[FrameCapture] = deque()
+        self._last: np.ndarray | None = None  # (3, n): last valid coordinates
+        self.frames = 0
+        self.captured = np.zeros(n, dtype=np.int64)
+        self.dropped = np.zeros(n, dtype=np.int64)
+
+    def capture(self, t: float, x: np.ndarray, y: np.ndarray, theta: np.ndarray) -> FrameCapture:
+        """Capture every body's true pose (arrays, m, m, rad) at wall time ``t`` (Unix s), and
+        hold it."""
+        x, y, theta = (np.asarray(a, dtype=float) for a in (x, y, theta))
+        if self.noise.any():
+            d = self.rng.normal(0.0, 1.0, (3, self.n)) * self.noise[:, None]
+            x, y, theta = x + d[0], y + d[1], theta + d[2]
+        theta = wrap_pi(theta)
+        if self.dropout > 0.0:
+            valid = self.rng.random(self.n) >= self.dropout
+        else:
+            valid = np.ones(self.n, dtype=bool)
+        if self._last is None:
+            self._last = np.vstack([x, y, theta])
+        if not valid.all():
+            self._last[:, valid] = np.vstack([x, y, theta])[:, valid]
+            x, y, theta = self._last[0].copy(), self._last[1].copy(), self._last[2].copy()
+        else:
+            self._last = np.vstack([x, y, theta])
+        cap = FrameCapture(self.frames, t, x, y, theta, valid)
+        self.frames += 1
+        self.captured += 1
+        self.dropped += ~valid
+        self._held.append(cap)
+        return cap
+
+    def due(self, now: float) -> list[FrameCapture]:
+        """Pop the captures at least ``latency`` old at ``now`` (Unix s)."""
+        out = []
+        while self._held and self._held[0].time + self.latency <= now:
+            out.append(self._held.popleft())
+        return out
+
+    def next_due(self) -> float | None:
+        """Wall time (Unix s) when the oldest held capture becomes due, or None."""
+        return self._held[0].time + self.latency if self._held else None
+
+
+def frame_message(cap: FrameCapture, ids: list[str], source: str = "sim") -> PoseFrame:
+    """The :class:`~adp_service.messages.PoseFrame` of one capture, stamped now."""
+    return PoseFrame(
+        schema=SCHEMA_VERSION,
+        robot=source,
+        seq=cap.frame,
+        stamp=time.time(),
+        frame=cap.frame,
+        capture_time=cap.time,
+        ids=ids,
+        x=cap.x.tolist(),
+        y=cap.y.tolist(),
+        theta=cap.theta.tolist(),
+        valid=cap.valid.tolist(),
+    )
+
+
+def run_frame_capture(
+    ids: list[str],
+    true_poses: Callable[[], tuple[np.ndarray, np.ndarray, np.ndarray]],
+    model: FrameMocapModel,
+    frame_pub,
+    rate_hz: float,
+    stop: threading.Event,
+    pose_pubs: list | None = None,
+) -> None:
+    """Thread body: capture every body at ``rate_hz``, publish each due capture as one PoseFrame
+    on ``frame_pub`` (and, with ``pose_pubs``, one Pose per valid body on its own publisher),
+    until ``stop``.
+
+    The timing of :func:`run_capture`: absolute deadlines, missed captures skipped rather than
+    bunched, a capture published as soon as it is due.
+    """
+    period = 1.0 / rate_hz
+    next_cap = time.monotonic()
+    while not stop.is_set():
+        mono = time.monotonic()
+        if mono >= next_cap:
+            model.capture(time.time(), *true_poses())
+            next_cap += period
+            if next_cap <= mono:
+                next_cap = mono + period
+        for cap in model.due(time.time()):
+            frame_pub.put(encode(frame_message(cap, ids)))
+            if pose_pubs is not None:
+                stamp = time.time()
+                for i in np.flatnonzero(cap.valid):
+                    pose_pubs[i].put(
+                        encode(
+                            Pose(
+                                schema=SCHEMA_VERSION,
+                                robot=ids[i],
+                                seq=cap.frame,
+                                stamp=stamp,
+                                x=float(cap.x[i]),
+                                y=float(cap.y[i]),
+                                theta=float(cap.theta[i]),
+                                capture_time=cap.time,
+                            )
+                        )
+                    )
+        delay = next_cap - time.monotonic()
+        if (d := model.next_due()) is not None:
+            delay = min(delay, d - time.time())
         if delay > 0:
             stop.wait(min(delay, 0.1))

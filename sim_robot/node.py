@@ -25,16 +25,19 @@ import math
 import threading
 from pathlib import Path
 
+import numpy as np
+
 from adp_service.config import Config, ConfigError
 from adp_service.runtime import Node
 from robot_bridge.links.udp.keys import resolve_key
 from robot_bridge.links.udp.robot import RobotEnd, bind_link_socket
 
 from .base import BaseParams
-from .mocap import MocapModel, MocapTrack, run_capture
+from .fleet import FleetPhysics, FleetRobots, serve_ends
+from .mocap import FrameMocapModel, MocapModel, MocapTrack, run_capture, run_frame_capture
 from .physics import Physics, SimulatedRobot
 
-__all__ = ["run_sim", "check_config", "STATS_FILE"]
+__all__ = ["run_sim", "run_fleet", "check_config", "STATS_FILE"]
 
 STATS_FILE = "sim-stats.json"
 
@@ -149,6 +152,8 @@ def run_sim(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
 
     check_config(cfg)
     run_dir = Path(run_dir)
+    if cfg.use_frames():
+        return run_fleet(cfg, run_dir, stop)
     udp = [(i, r) for i, r in enumerate(cfg.robots) if r.link.kind == "udp"]
     link_keys = {r.id: resolve_key(r, run_dir) for _, r in udp}
     with Node("sim", cfg, run_dir, stop) as node:
@@ -218,5 +223,111 @@ def run_sim(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
         robots = {end.id: end.summary() for end in ends}
         robots.update({st.id: st.summary() for st in standins})
         node.write_stats(physics=physics.summary(), robots=robots)
+        log.log("shutdown", f"wheels zeroed on {len(robots)} robot(s); stats in {STATS_FILE}")
+    return node.exit_code
+
+
+def run_fleet(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
+    """:func:`run_sim` with frames on: every ``udp`` robot in one :class:`FleetRobots`, its
+    robot ends served by one thread, one PoseFrame per capture on ``{prefix}/mocap/frame``
+    (and each robot's Pose on its own key when ``cfg.per_robot_keys()``).
+
+    The Kobuki and ROS 2 stand-ins run as in :func:`run_sim`; their true poses go into the same
+    frames.  Returns, raises and writes what :func:`run_sim` does.
+    """
+    import zenoh
+
+    udp = [r for r in cfg.robots if r.link.kind == "udp"]
+    link_keys = {r.id: resolve_key(r, run_dir) for r in udp}
+    with Node("sim", cfg, run_dir, stop) as node:
+        keys, log, halt = node.keys, node.log, node.halt
+        fleet = FleetRobots(cfg, udp)
+        ends = [
+            RobotEnd(
+                r.id,
+                link_keys[r.id],
+                cfg.sim.cmd_timeout,
+                view,
+                f"udp/{r.link.host}:{r.link.port}",
+                log,
+                node.counters,
+                node.rejects,
+                cfg.sim.frame_window,
+            )
+            for view, r in zip(fleet.views, udp)
+        ]
+        physics = FleetPhysics(fleet, cfg.sim.physics_rate_hz, ends)
+        socks = []
+        for r in udp:
+            socks.append(bind_link_socket(r.id, r.link.host, r.link.port))
+            node.on_close(socks[-1].close)
+        index = {r.id: i for i, r in enumerate(cfg.robots)}
+        standins = []
+        for r in cfg.robots:  # the emulators' TCP ports are bound before the bridge can look
+            if r.link.kind == "kobuki":
+                standins.append(_Standin(r, index[r.id], cfg, None, log))
+                node.on_close(standins[-1].close)
+        session = node.open_session()
+        for r in cfg.robots:
+            if r.link.kind == "ros2":
+                standins.append(_Standin(r, index[r.id], cfg, session, log))
+                node.on_close(standins[-1].close)
+        ids = fleet.ids + [st.id for st in standins]
+        model = FrameMocapModel(cfg.sim, len(ids))
+
+        def true_poses():
+            x, y, th = fleet.true_poses()
+            if not standins:
+                return x, y, th
+            more = np.array([st.true_pose() for st in standins], dtype=float).reshape(-1, 3)
+            return np.r_[x, more[:, 0]], np.r_[y, more[:, 1]], np.r_[th, more[:, 2]]
+
+        try:
+            rt = dict(priority=zenoh.Priority.REAL_TIME, express=True)
+            frame_pub = session.declare_publisher(keys.pose_frame, **rt)
+            pose_pubs = (
+                [session.declare_publisher(keys.pose(i), **rt) for i in ids]
+                if cfg.per_robot_keys()
+                else None
+            )
+            node.spawn("physics", physics.run, halt)
+            node.spawn("links", serve_ends, ends, socks, physics, halt)
+            for st in standins:
+                node.spawn(f"link-{st.id}", st.body, halt)
+            node.spawn(
+                "mocap",
+                run_frame_capture,
+                ids,
+                true_poses,
+                model,
+                frame_pub,
+                cfg.sim.mocap_rate_hz,
+                halt,
+                pose_pubs,
+            )
+            where = f"udp {udp[0].link.host}:{udp[0].link.port}" if udp else ""
+            if len(udp) > 1:
+                where += f" .. {udp[-1].link.host}:{udp[-1].link.port}"
+            up = [f"{len(udp)} udp robot(s) on {where}"] if udp else []
+            up += [f"{st.id} as {st.where}" for st in standins]
+            log.log(
+                "start",
+                f"sim fleet up ({len(ids)} bodies, one frame per capture on "
+                f"{keys.pose_frame}): " + ", ".join(up),
+                run_dir=str(run_dir),
+            )
+            node.wait()
+        finally:  # whatever happened: stop the threads, then the wheels
+            node.join()
+            fleet.halt()
+            for st in standins:
+                st.halt()
+        for i, v in enumerate(fleet.views):
+            v.captured, v.dropped = int(model.captured[i]), int(model.dropped[i])
+        robots = {end.id: end.summary() for end in ends}
+        for j, st in enumerate(standins, start=len(udp)):
+            st.model.captured, st.model.dropped = int(model.captured[j]), int(model.dropped[j])
+            robots[st.id] = st.summary()
+        node.write_stats(physics=physics.summary(), frames=model.frames, robots=robots)
         log.log("shutdown", f"wheels zeroed on {len(robots)} robot(s); stats in {STATS_FILE}")
     return node.exit_code

@@ -22,7 +22,7 @@ from .codec import Command, LinkError, Reply, SequenceCounter, decode_reply, enc
 from .keys import resolve_key
 from .sockets import udp_socket
 
-__all__ = ["UdpLink", "open_link_socket", "open_link"]
+__all__ = ["UdpLink", "SharedSocket", "open_link_socket", "open_link"]
 
 _NOTE_INTERVAL = (
     10.0  # s between link-error events of one kind: a robot switched off must not flood the log
@@ -57,12 +57,25 @@ class UdpLink(MeterUnderLock, RobotLink):
 
     kind = "udp"
 
-    def __init__(self, robot: RobotConfig, key: bytes, reply_timeout: float, rejects):
+    def __init__(
+        self,
+        robot: RobotConfig,
+        key: bytes,
+        reply_timeout: float,
+        rejects,
+        shared: SharedSocket | None = None,
+    ):
         self.id = robot.id
         self.key = f"udp/{robot.link.host}:{robot.link.port}"
         self._key = key
         self.rejects = rejects
-        self.sock = open_link_socket(robot)
+        self.shared = shared
+        if shared is None:
+            self.sock = open_link_socket(robot)
+            self._out = self.sock.send
+        else:
+            self.sock, addr = shared.add(self, robot)
+            self._out = lambda data: self.sock.sendto(data, addr)
         self.seq = SequenceCounter()
         self.meter = LinkMeter(reply_timeout)
         self.lock = threading.Lock()
@@ -87,11 +100,13 @@ class UdpLink(MeterUnderLock, RobotLink):
                 ),
                 self._key,
             )
-            self.sock.send(data)  # OSError to the caller, which counts it
+            self._out(data)  # OSError to the caller, which counts it
             self.meter.on_sent(seq, time.monotonic())
 
     def poll(self, timeout: float) -> None:
-        if select.select([self.sock], [], [], max(0.0, timeout))[0]:
+        if self.shared is not None:
+            self.shared.poll(timeout)
+        elif select.select([self.sock], [], [], max(0.0, timeout))[0]:
             self.read_replies()
 
     def read_replies(self) -> None:
@@ -123,19 +138,23 @@ class UdpLink(MeterUnderLock, RobotLink):
                     interval=_NOTE_INTERVAL,
                 )
                 return
-            now = time.monotonic()
-            try:
-                rep = decode_reply(data, self._key, self.id)
-                with self.lock:
-                    self.meter.on_reply(rep.seq, now)
-                    if self.odom is None or rep.seq > self.odom.seq:
-                        self.odom = rep
-            except LinkError as e:
-                with self.lock:
-                    self.meter.on_reject(e.reason)
-                self.rejects.reject(self.key, e.reason, e.detail, robot=self.id)
-                continue
-            self.rejects.counters.ok(self.key)
+            self.take_reply(data, time.monotonic())
+
+    def take_reply(self, data: bytes, now: float) -> None:
+        """One datagram from the robot, received at monotonic ``now`` (s): match its RTT and
+        keep the newest odometry, or count the reject."""
+        try:
+            rep = decode_reply(data, self._key, self.id)
+            with self.lock:
+                self.meter.on_reply(rep.seq, now)
+                if self.odom is None or rep.seq > self.odom.seq:
+                    self.odom = rep
+        except LinkError as e:
+            with self.lock:
+                self.meter.on_reject(e.reason)
+            self.rejects.reject(self.key, e.reason, e.detail, robot=self.id)
+            return
+        self.rejects.counters.ok(self.key)
 
     def odometry(self) -> dict | None:
         with self.lock:
@@ -154,9 +173,96 @@ class UdpLink(MeterUnderLock, RobotLink):
         }
 
     def close(self) -> None:
-        self.sock.close()
+        if self.shared is None:
+            self.sock.close()
 
 
-def open_link(robot: RobotConfig, bridge, run_dir, rejects, session=None) -> UdpLink:
-    """The registry's opener (:data:`robot_bridge.links.base.KINDS`): key, then link."""
-    return UdpLink(robot, resolve_key(robot, run_dir), bridge.reply_timeout, rejects)
+def open_link(
+    robot: RobotConfig, bridge, run_dir, rejects, session=None, shared: SharedSocket | None = None
+) -> UdpLink:
+    """The registry's opener (:data:`robot_bridge.links.base.KINDS`): key, then link (on the
+    bridge's ``shared`` socket when given)."""
+    return UdpLink(robot, resolve_key(robot, run_dir), bridge.reply_timeout, rejects, shared)
+
+
+class SharedSocket:
+    """One UDP socket for the links to many robots (one per address family in use): frames go
+    out with ``sendto`` to each robot's own address, replies are handed to the link of the
+    address they come from.
+
+    Parameters
+    ----------
+    rejects : RejectLog
+        Counts a datagram from an address no link is for (``udp/shared``, ``unknown_sender``)
+        and receive errors.
+    """
+
+    key = "udp/shared"
+
+    def __init__(self, rejects):
+        self.rejects = rejects
+        self.socks: dict[int, socket.socket] = {}
+        self.links: dict[tuple, UdpLink] = {}
+
+    def add(self, link: UdpLink, robot: RobotConfig) -> tuple[socket.socket, tuple]:
+        """Serve ``link`` (robot ``robot``) on this socket: the socket and the robot's address.
+
+        Raises
+        ------
+        OSError
+            One line naming the robot and the address (it cannot be resolved, or the socket
+            cannot be opened).
+        """
+        host, port = robot.link.host, robot.link.port
+        try:
+            family, kind, proto, _, addr = socket.getaddrinfo(host, port, 0, socket.SOCK_DGRAM)[0]
+            sock = self.socks.get(family)
+            if sock is None:
+                sock = socket.socket(family, kind, proto)
+                sock.setblocking(False)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+                self.socks[family] = sock
+        except OSError as e:
+            raise OSError(
+                f"robot {robot.id}: cannot open UDP link to {host}:{port}: {e.strerror or e}"
+            ) from None
+        self.links[addr[:2]] = link
+        return sock, addr
+
+    def poll(self, timeout: float) -> int:
+        """Wait up to ``timeout`` s for replies and hand every queued one to its link; how many
+        datagrams were read."""
+        ready = select.select(list(self.socks.values()), [], [], max(0.0, timeout))[0]
+        return sum(self.read(s) for s in ready)
+
+    def read(self, sock: socket.socket) -> int:
+        n = 0
+        while True:
+            try:
+                data, addr = sock.recvfrom(2048)
+            except BlockingIOError:
+                return n
+            except ConnectionRefusedError:
+                continue  # an ICMP error queued on the socket: the links count their losses
+            except OSError as e:
+                self.rejects.note(
+                    "link_error",
+                    self.key,
+                    "recv",
+                    f"receive failed: {e.strerror or e}",
+                    interval=_NOTE_INTERVAL,
+                )
+                return n
+            n += 1
+            link = self.links.get(addr[:2])
+            if link is None:
+                self.rejects.reject(
+                    self.key, "unknown_sender", f"a datagram from {addr[0]}:{addr[1]}"
+                )
+                continue
+            link.take_reply(data, time.monotonic())
+
+    def close(self) -> None:
+        for s in self.socks.values():
+            s.close()
+        self.socks.clear()

@@ -290,6 +290,17 @@ class RobotEnd:
         """Thread body: frames from ``sock`` to the base, replies back, until ``halt``."""
         serve(self.gate, sock, self.base.state, self._apply, halt, self._on_reject)
 
+    def receive(self, data: bytes, addr, now: float, mono: float) -> bytes | None:
+        """One datagram from ``addr`` received at ``now`` (Unix s) / ``mono`` (monotonic s), for
+        a caller that owns the socket (the sim's fleet): the base driven by an accepted command,
+        whose reply frame is returned; None (counted, logged) for a reject."""
+        res = self.gate.handle(data, self.base.state(), now, mono)
+        if isinstance(res, LinkError):
+            self._on_reject(res, addr)
+            return None
+        self._apply(res.command)
+        return res.reply
+
     def watchdog(self, mono: float) -> bool:
         """Halt the base once when no valid frame came within the timeout at monotonic
         ``mono`` (s)."""

@@ -1,0 +1,257 @@
+"""The bridge for a fleet: one CommandFrame in, a frame out to every robot, on one socket.
+
+With frames on (:meth:`adp_service.config.Config.use_frames`) the bridge serves every robot of
+its config from ``{prefix}/bridges/{bridge.name}/cmd``.  Every robot keeps its own
+:class:`~robot_bridge.channel.RobotChannel` (limits, rate cap, keepalives, command timeout,
+link meter and LinkStats, as today); what changes is who runs them:
+
+* :meth:`FleetBridge.on_frame`, the subscriber's callback, judges each CommandFrame whole
+  (decodes, :func:`~adp_service.messages.check_frame`, addressed to this bridge, not stale),
+  then each entry for its robot (:meth:`RobotChannel.fenced`, :meth:`RobotChannel.admit`) and
+  hands the entries on at once: a ``udp`` robot's to the fleet's sender, a Kobuki's or ROS 2
+  robot's to its own channel's mailbox (those keep their two threads);
+* :meth:`FleetBridge.send_loop`, one thread, sends the newest target of every ``udp`` robot
+  through its channel (a target replaced unsent is counted dropped under the key it came on;
+  a robot within its rate cap is sent when the cap allows);
+* :meth:`FleetBridge.service`, one thread, reads every reply from the one shared socket
+  (:class:`~robot_bridge.links.udp.host.SharedSocket`), runs every ``udp`` channel's timers
+  (command timeout, keepalive, lost frames) every ``tick`` s, and publishes LinkStats per robot
+  within a total budget (:data:`STATS_BUDGET_HZ`).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from adp_service.messages import CommandFrame, MessageRejected, check_frame, check_header, decode_as
+
+from .channel import STOP, RobotChannel, Target
+
+__all__ = ["FleetBridge", "STATS_BUDGET_HZ"]
+
+STATS_BUDGET_HZ = 200.0
+"""LinkStats messages per second from one bridge, all robots together: with many robots each
+one's rate is cut to fit (``bridge.stats_rate_hz`` is the most any robot gets)."""
+
+_TICK = 0.005  # s between two passes over the udp channels' timers
+
+
+class FleetBridge:
+    """Every robot of one bridge, fed by CommandFrames.
+
+    Parameters
+    ----------
+    name : str
+        The bridge's name: a CommandFrame must carry it in its header.
+    frame_key : str
+        The CommandFrame key (counters, rejects).
+    channels : list of RobotChannel
+        Every robot's channel.
+    shared : robot_bridge.links.udp.host.SharedSocket
+        The socket of the channels whose link is on it (the ``udp`` robots).
+    counters, rejects, log
+        The node's.
+    cmd_timeout : float
+        Oldest CommandFrame accepted (by its stamp), s.
+    stats_rate_hz : float
+        The most LinkStats per robot per second.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        frame_key: str,
+        channels: list[RobotChannel],
+        shared,
+        counters,
+        rejects,
+        log,
+        cmd_timeout: float,
+        stats_rate_hz: float,
+    ):
+        self.name = name
+        self.frame_key = frame_key
+        self.channels = list(channels)
+        self.by_id = {ch.id: i for i, ch in enumerate(self.channels)}
+        self.shared = shared
+        self.served = [getattr(ch.link, "shared", None) is shared for ch in self.channels]
+        self.udp = [ch for ch, s in zip(self.channels, self.served) if s]
+        self.counters, self.rejects, self.log = counters, rejects, log
+        self.cmd_timeout = cmd_timeout
+        self._cond = threading.Condition()
+        self._pending: dict[int, tuple[Target, str]] = {}
+        self._closed = False
+        self.frames = 0  # CommandFrames accepted
+        self.entries = 0  # their entries admitted
+        n = max(1, len(self.udp))
+        self.stats_period = max(1.0 / stats_rate_hz, n / STATS_BUDGET_HZ)
+        t0 = time.monotonic()
+        self._next_stats = [t0 + self.stats_period * (k + 1) / n for k in range(len(self.udp))]
+
+    # intake -----------------------------------------------------------------
+
+    def on_frame(self, sample) -> None:
+        """Subscriber callback on the CommandFrame key."""
+        self.take_frame(sample.payload.to_bytes())
+
+    def take_frame(self, payload: bytes) -> int:
+        """Judge one CommandFrame and hand its admitted entries on; how many were admitted.
+
+        A frame that does not decode, whose columns disagree, that is for another bridge, or
+        stamped more than ``cmd_timeout`` ago (or 0.5 s ahead) is rejected whole, counted under
+        the frame key.  An entry for a robot this bridge does not serve is counted
+        ``unknown_robot`` (once per frame); an entry its robot's fence refuses is left out.
+        """
+        now = time.time()
+        key = self.frame_key
+        try:
+            msg = decode_as(CommandFrame, payload)
+            check_frame(msg)
+            check_header(msg, self.name, now, max_age=self.cmd_timeout)
+        except MessageRejected as e:
+            self.rejects.reject(key, e.reason, e.detail)
+            return 0
+        self.counters.ok(key)
+        out: list[tuple[int, Target]] = []
+        unknown = []
+        for j, rid in enumerate(msg.ids):
+            i = self.by_id.get(rid)
+            if i is None:
+                unknown.append(rid)
+                continue
+            ch = self.channels[i]
+            if ch.fenced(msg.owner, msg.epoch, key):
+                continue
+            target = ch.admit(
+                ch.target_of(msg.w_left[j], msg.w_right[j], msg.stop[j], msg.pose_time)
+            )
+            if self.served[i]:
+                out.append((i, target))
+            else:
+                ch.mailbox.offer(target)
+        if unknown:
+            self.rejects.reject(
+                key,
+                "unknown_robot",
+                f"{len(unknown)} entries for robots this bridge does not serve: "
+                + ", ".join(unknown[:3])
+                + (", ..." if len(unknown) > 3 else ""),
+            )
+        self.offer(out, key)
+        with self._cond:
+            self.frames += 1
+            self.entries += len(out)
+        return len(out)
+
+    def offer(self, targets: list[tuple[int, Target]], key: str) -> None:
+        """Hand targets (channel index, target) to the sender; each replaces that robot's unsent
+        one, which is counted dropped under the key it came on."""
+        if not targets:
+            return
+        dropped: dict[str, int] = {}
+        with self._cond:
+            for i, t in targets:
+                old = self._pending.get(i)
+                if old is not None:
+                    dropped[old[1]] = dropped.get(old[1], 0) + 1
+                self._pending[i] = (t, key)
+            self._cond.notify()
+        for k, n in dropped.items():
+            self.counters.drop(k, n)
+
+    def on_command(self, i: int):
+        """A per-robot WheelCommand subscriber's callback for ``udp`` channel ``i``."""
+        ch = self.channels[i]
+
+        def put(sample) -> None:
+            target = ch.accept(sample.payload.to_bytes())
+            if target is not None:
+                self.offer([(i, target)], ch.cmd_key)
+
+        return put
+
+    def close(self) -> None:
+        """Wake the sender: it returns."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    # sending ----------------------------------------------------------------
+
+    def send_loop(self) -> None:
+        """Thread body: send each ``udp`` robot's newest target, within its rate cap, until
+        :meth:`close`."""
+        deferred: dict[int, tuple[Target, str, float]] = {}  # within the rate cap: until when
+        while True:
+            with self._cond:
+                while not self._pending and not self._closed:
+                    wait = None
+                    if deferred:
+                        wait = min(d[2] for d in deferred.values()) - time.monotonic()
+                        if wait <= 0:
+                            break
+                    self._cond.wait(wait)
+                if self._closed:
+                    return
+                batch, self._pending = self._pending, {}
+            now = time.monotonic()
+            for i, (target, key) in batch.items():
+                ch = self.channels[i]
+                old = deferred.pop(i, None)
+                if old is not None:
+                    self.counters.drop(old[1])
+                ready = ch.last_send + ch.min_interval
+                if target.stop or ready <= now:
+                    ch.send(target)
+                else:
+                    deferred[i] = (target, key, ready)
+            if deferred:
+                now = time.monotonic()
+                for i in [i for i, d in deferred.items() if d[2] <= now]:
+                    self.channels[i].send(deferred.pop(i)[0])
+
+    # timers, replies, stats -------------------------------------------------
+
+    def service(self, stopping: threading.Event) -> None:
+        """Thread body: replies from the shared socket, the ``udp`` channels' timers every
+        :data:`_TICK` s, LinkStats within the budget, until ``stopping``."""
+        next_tick = time.monotonic()
+        while not stopping.is_set():
+            now = time.monotonic()
+            if now >= next_tick:
+                self.tick(now)
+                next_tick = max(next_tick + _TICK, now)
+            self.shared.poll(min(max(next_tick - time.monotonic(), 0.0), 0.05))
+
+    def tick(self, now: float) -> None:
+        """One pass at monotonic ``now`` (s): every ``udp`` channel's timers, the LinkStats
+        due."""
+        for ch in self.udp:
+            ch.tick(now)
+        for k, ch in enumerate(self.udp):
+            if now >= self._next_stats[k]:
+                ch.publish_stats()
+                self._next_stats[k] = max(self._next_stats[k] + self.stats_period, now)
+
+    def send_stops(self, n: int = 3, spacing: float = 0.02, listen: float = 0.1) -> None:
+        """:meth:`RobotChannel.send_stops` for every ``udp`` robot at once: ``n`` rounds of stop
+        frames ``spacing`` s apart, then the replies for ``listen`` s."""
+        for k in range(n):
+            for ch in self.udp:
+                ch.send(STOP)
+            if k < n - 1:
+                time.sleep(spacing)
+        end = time.monotonic() + listen
+        while (left := end - time.monotonic()) > 0:
+            self.shared.poll(left)
+
+    def summary(self) -> dict:
+        """``{"frames", "entries", "stats_period_s", "udp_robots"}``."""
+        with self._cond:
+            return {
+                "frames": self.frames,
+                "entries": self.entries,
+                "stats_period_s": round(self.stats_period, 4),
+                "udp_robots": len(self.udp),
+            }

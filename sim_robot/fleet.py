@@ -1,0 +1,276 @@
+"""A fleet of simulated robots in one process: bases integrated together, robot ends read by one
+thread, one pose frame per capture.
+
+With frames on (:meth:`adp_service.config.Config.use_frames`), the sim robot stands in for
+every ``udp`` robot of the config through these pieces rather than one object and one thread
+per robot:
+
+* :class:`FleetRobots`: a :class:`~sim_robot.base.FleetBase` (numpy over the robots) under one
+  lock, and one thin :class:`RobotView` per robot, the base a
+  :class:`~robot_bridge.links.udp.robot.RobotEnd` drives (``state``, ``apply``, ``halt``,
+  ``summary``);
+* :class:`FleetPhysics`: the physics loop of :class:`~sim_robot.physics.Physics` (absolute
+  deadlines, late ticks caught up and counted) stepping every robot in one array step, and the
+  robot ends' watchdogs judged on arrays, so the per-robot work is done only for a robot whose
+  watchdog may trip;
+* :func:`serve_ends`: one thread serving every robot end: each robot keeps its own link address
+  (a UDP port is bound by one socket, and the config gives each robot its own), key, replay
+  guard and watchdog, and one selector waits on all of them.
+
+The motion capture is :func:`sim_robot.mocap.run_frame_capture` over every body.
+"""
+
+from __future__ import annotations
+
+import selectors
+import socket
+import threading
+import time
+
+import numpy as np
+
+from adp_service.config import Config, RobotConfig
+
+from .base import BaseParams, FleetBase
+
+__all__ = ["FleetRobots", "RobotView", "FleetPhysics", "serve_ends"]
+
+_MAX_CATCHUP = 5000  # physics ticks integrated at once after a stall; beyond, time is skipped
+
+
+class FleetRobots:
+    """Every simulated ``udp`` robot of a fleet: one :class:`FleetBase` under one lock.
+
+    Parameters
+    ----------
+    cfg : Config
+        ``[sim]`` (slip, disturbance, physics rate) and each robot's start pose
+        (:meth:`Config.x0`, its offset included).
+    robots : list of RobotConfig
+        The robots simulated here, in this order.
+    """
+
+    def __init__(self, cfg: Config, robots: list[RobotConfig]):
+        self.robots = list(robots)
+        self.ids = [r.id for r in robots]
+        self.lock = threading.Lock()
+        self.base = FleetBase(
+            [BaseParams.from_config(r, cfg.sim) for r in robots], [cfg.x0(r) for r in robots]
+        )
+        self.step_mono = time.monotonic()  # monotonic time the arrays stand for, s
+        self._ahead_max = 2.0 / cfg.sim.physics_rate_hz  # s
+        self.views = [RobotView(self, i) for i in range(len(robots))]
+
+    def true_poses(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every robot's true pose now (arrays x m, y m, theta rad), extrapolated at most two
+        physics periods (see :meth:`sim_robot.physics.SimulatedRobot.true_pose`)."""
+        with self.lock:
+            dt = min(time.monotonic() - self.step_mono, self._ahead_max)
+            return self.base.pose_ahead(dt)
+
+    def halt(self) -> None:
+        """Zero every robot's wheels."""
+        with self.lock:
+            self.base.halt()
+
+
+class RobotView:
+    """Robot ``index`` of a :class:`FleetRobots`, as the base its robot end drives."""
+
+    name = "sim"
+
+    def __init__(self, fleet: FleetRobots, index: int):
+        self.fleet = fleet
+        self.index = index
+        self.id = fleet.ids[index]
+        self.cfg = fleet.robots[index]
+        self.captured = 0  # set by the node from the mocap model, for the summary
+        self.dropped = 0
+
+    def state(self):
+        """The base's state (true pose, odometry, wheel angles)."""
+        with self.fleet.lock:
+            return self.fleet.base.state(self.index)
+
+    def apply(self, cmd) -> None:
+        """Set the wheels from an accepted command (zero for a stop)."""
+        with self.fleet.lock:
+            if cmd.stop:
+                self.fleet.base.set_wheels(self.index, 0.0, 0.0)
+            else:
+                self.fleet.base.set_wheels(self.index, cmd.w_left, cmd.w_right)
+
+    def halt(self) -> None:
+        """Zero the wheels."""
+        with self.fleet.lock:
+            self.fleet.base.set_wheels(self.index, 0.0, 0.0)
+
+    def summary(self) -> dict:
+        """Final true pose and odometry, simulated time, poses captured and dropped."""
+        with self.fleet.lock:
+            s = self.fleet.base.state(self.index)
+            t = self.fleet.base.time
+        return {
+            "final_pose": {"x": s.x, "y": s.y, "theta": s.theta},
+            "final_odometry": {
+                "x": s.odom_x,
+                "y": s.odom_y,
+                "theta": s.odom_theta,
+                "pos_left": s.pos_left,
+                "pos_right": s.pos_right,
+            },
+            "sim_time": t,
+            "poses_captured": self.captured,
+            "poses_dropped": self.dropped,
+        }
+
+
+class FleetPhysics:
+    """The physics loop over a fleet, with its timing statistics and the robot ends' watchdogs.
+
+    Each tick, as :class:`sim_robot.physics.Physics` does per robot: the watchdogs are checked
+    (a robot whose last valid frame is older than its ``cmd_timeout`` is stopped, once), then
+    every robot is stepped; after a stall (ticks to catch up) a robot whose watchdog would have
+    tripped during it, judged on the last valid frame seen before the stall, is stopped before
+    the missed ticks are integrated.  The arrival times are kept in arrays (:meth:`arrived`,
+    called by the link thread for every accepted frame), so a tick costs a few array operations
+    and only a robot that may trip is looked at on its own.
+
+    Parameters
+    ----------
+    fleet : FleetRobots
+        The robots.
+    rate_hz : float
+        Integration rate, Hz.
+    ends : list of RobotEnd
+        One per robot, in the fleet's order.
+    """
+
+    def __init__(self, fleet: FleetRobots, rate_hz: float, ends):
+        self.fleet = fleet
+        self.ends = list(ends)
+        if len(self.ends) != len(fleet.ids):
+            raise ValueError("FleetPhysics needs one robot end per robot")
+        n = len(self.ends)
+        self.timeout = np.array([e.gate.cmd_timeout for e in self.ends], dtype=float)
+        self.last_valid = np.full(n, -np.inf)  # monotonic arrival of the last valid frame, s
+        self.armed = np.zeros(n, dtype=bool)  # commanded since its watchdog last tripped
+        self._seen = self.last_valid.copy()  # last_valid as of the previous tick
+        self.period = 1.0 / rate_hz
+        self.ticks = 0
+        self.late_ticks = 0
+        self.skipped = 0
+        self.max_late_ms = 0.0
+
+    def arrived(self, i: int, mono: float) -> None:
+        """Robot ``i``'s end accepted a frame at monotonic ``mono`` (s) (after the gate did)."""
+        self.last_valid[i] = mono
+        self.armed[i] = True
+
+    def _disarm(self, i: int) -> None:
+        gate = self.ends[i].gate
+        with gate.lock:  # under the gate's lock: a frame accepted meanwhile re-arms after it
+            if gate.self_stopped:
+                self.armed[i] = False
+
+    def check_watchdogs(self, now: float, k: int) -> list[int]:
+        """Trip the watchdogs due at monotonic ``now`` (s); with ``k`` > 1 ticks to catch up, the
+        robots stopped by :meth:`RobotEnd.watchdog`'s rule across a stall.  The indices of the
+        robots stalled (to be logged once stepped)."""
+        stalled = []
+        if k > 1:
+            for i in np.flatnonzero(self.armed & (now - self._seen > self.timeout)):
+                if self.ends[i].gate.watchdog_since(now, self._seen[i]):
+                    stalled.append(int(i))
+                self._disarm(int(i))
+        for i in np.flatnonzero(self.armed & (now - self.last_valid > self.timeout)):
+            self.ends[i].watchdog(now)
+            self._disarm(int(i))
+        return stalled
+
+    def run(self, halt: threading.Event) -> None:
+        """Thread body: step every robot each period until ``halt``."""
+        period = self.period
+        next_t = time.monotonic() + period
+        self.fleet.step_mono = next_t - period
+        base = self.fleet.base
+        while not halt.is_set():
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            now = time.monotonic()
+            late = now - next_t
+            k = 1 + max(0, int(late // period))
+            if k > 1:
+                self.late_ticks += k - 1
+                self.max_late_ms = max(self.max_late_ms, late * 1e3)
+            n = min(k, _MAX_CATCHUP)
+            self.skipped += k - n
+            stalled = self.check_watchdogs(now, k)
+            with self.fleet.lock:
+                for i in stalled:
+                    base.set_wheels(i, 0.0, 0.0)
+                for _ in range(n):
+                    base.step(period)
+                self.fleet.step_mono = next_t + (k - 1) * period
+            for i in stalled:
+                end = self.ends[i]
+                end.log.log(
+                    "watchdog",
+                    f"no valid frame for {end.gate.cmd_timeout} s across a "
+                    "stall of this process: robot stopped itself",
+                    level="warn",
+                    robot=end.id,
+                )
+            self._seen = self.last_valid.copy()
+            self.ticks += k
+            next_t += k * period
+
+    def summary(self) -> dict:
+        """``{"rate_hz", "ticks", "late_ticks", "skipped_ticks", "max_late_ms", "robots"}``."""
+        return {
+            "rate_hz": 1.0 / self.period,
+            "ticks": self.ticks,
+            "late_ticks": self.late_ticks,
+            "skipped_ticks": self.skipped,
+            "max_late_ms": round(self.max_late_ms, 3),
+            "robots": len(self.ends),
+        }
+
+
+def serve_ends(ends, socks: list[socket.socket], physics: FleetPhysics, halt) -> None:
+    """Thread body: every robot end's frames, from its own socket, until ``halt``.
+
+    One selector waits on all the sockets; each readable socket is read until empty, every
+    datagram judged by its robot's end (:meth:`RobotEnd.receive`: key, replay guard, counts),
+    an accepted one applied to the base and answered at once.
+    """
+    sel = selectors.DefaultSelector()
+    try:
+        for i, s in enumerate(socks):
+            s.setblocking(False)
+            sel.register(s, selectors.EVENT_READ, i)
+        while not halt.is_set():
+            for key, _ in sel.select(0.1):
+                sock, i = key.fileobj, key.data
+                end = ends[i]
+                while True:
+                    try:
+                        data, addr = sock.recvfrom(2048)  # type: ignore[union-attr]
+                    except BlockingIOError:
+                        break
+                    except OSError:
+                        if halt.is_set():
+                            return
+                        break  # a transient socket error: the selector wakes us again
+                    now, mono = time.time(), time.monotonic()
+                    reply = end.receive(data, addr, now, mono)
+                    if reply is None:
+                        continue
+                    physics.arrived(i, mono)
+                    try:
+                        sock.sendto(reply, addr)  # type: ignore[union-attr]
+                    except OSError:
+                        pass  # the bridge's socket is gone; its next frame gets the next reply
+    finally:
+        sel.close()

@@ -1,0 +1,274 @@
+"""A fleet of 20 simulated robots as real processes: the sim fleet (one PoseFrame per capture)
+and the bridge (one CommandFrame in, every robot on one UDP socket).  The first test plays the
+controller itself; the second runs the real one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import socket
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from adp_service.config import load_config
+from adp_service.keys import Keys
+from adp_service.messages import (
+    SCHEMA_VERSION,
+    CommandFrame,
+    LinkStats,
+    PoseFrame,
+    decode_as,
+    encode,
+)
+
+from .labkit import endpoints, open_peer, wait_for, write_config, write_key
+
+N = 20
+CMD_TIMEOUT = 0.5
+
+
+def free_udp_run(n: int, tries: int = 50) -> int:
+    """The first of ``n`` consecutive free UDP ports on 127.0.0.1 (the fleet's port + i - 1)."""
+    for _ in range(tries):
+        base = random.randrange(20000, 60000 - n)
+        socks = []
+        try:
+            for p in range(base, base + n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", p))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError(f"no run of {n} free UDP ports")
+
+
+def fleet_config(tmp: Path, n: int = N, **kw) -> Path:
+    port = free_udp_run(n)
+    fleet = (
+        f"[fleet]\ncount = {n}\nspacing = 3.0\n"
+        f'link = {{ kind = "udp", host = "127.0.0.1", port = {port} }}\n'
+        "limits = { v_max = 0.7, w_max = 3.14159, wheel_max = 20.0 }\n"
+    )
+    return write_config(
+        tmp,
+        extra=fleet,
+        robots=(),
+        prefix="fleet",
+        bridge={"cmd_timeout": CMD_TIMEOUT, "stats_rate_hz": 2.0},
+        sim="mocap_rate_hz = 120.0\nphysics_rate_hz = 500.0\ncmd_timeout = 0.5",
+        **kw,
+    )
+
+
+def udp_sockets(pid: int) -> int:
+    """How many UDP sockets process ``pid`` holds (its socket inodes found in /proc/net/udp*)."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            link = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if link.startswith("socket:["):
+            inodes.add(link[8:-1])
+    udp = set()
+    for table in ("/proc/net/udp", "/proc/net/udp6"):
+        with open(table) as f:
+            udp.update(line.split()[9] for line in f.readlines()[1:])
+    return len(inodes & udp)
+
+
+class FleetPeer:
+    """The test's own Zenoh peer on the fleet: records PoseFrames and LinkStats, and can play the
+    controller by answering each PoseFrame with a CommandFrame."""
+
+    def __init__(self, config: Path):
+        self.cfg = load_config(config)
+        self.keys = Keys(self.cfg.prefix)
+        self.session = open_peer(endpoints(config), retry_ms=100)
+        self.lock = threading.Lock()
+        self.frames: list[PoseFrame] = []
+        self.links: list[tuple[float, LinkStats]] = []
+        self.session.declare_subscriber(self.keys.pose_frame, self._on_frame)
+        self.session.declare_subscriber(self.keys.link("*"), self._on_link)
+        self.pub = self.session.declare_publisher(self.keys.bridge_cmd(self.cfg.bridge.name))
+        self.seq = 0
+
+    def _on_frame(self, sample):
+        f = decode_as(PoseFrame, sample.payload.to_bytes())
+        with self.lock:
+            self.frames.append(f)
+
+    def _on_link(self, sample):
+        m = decode_as(LinkStats, sample.payload.to_bytes())
+        with self.lock:
+            self.links.append((time.time(), m))
+
+    def latest(self) -> PoseFrame | None:
+        with self.lock:
+            return self.frames[-1] if self.frames else None
+
+    def command(self, speeds: dict[str, float]) -> None:
+        """One CommandFrame: robot id -> forward speed (m/s), answering the newest PoseFrame."""
+        f = self.latest()
+        drive = self.cfg.robots[0].drive
+        ids = list(speeds)
+        wheels = [drive.to_wheels(v, 0.0) for v in speeds.values()]
+        self.seq += 1
+        self.pub.put(
+            encode(
+                CommandFrame(
+                    schema=SCHEMA_VERSION,
+                    robot=self.cfg.bridge.name,
+                    seq=self.seq,
+                    stamp=time.time(),
+                    pose_frame=f.frame if f else 0,
+                    pose_time=f.capture_time if f else 0.0,
+                    ids=ids,
+                    w_left=[w[0] for w in wheels],
+                    w_right=[w[1] for w in wheels],
+                    v=list(speeds.values()),
+                    w=[0.0] * len(ids),
+                    stop=[False] * len(ids),
+                )
+            )
+        )
+
+    def track(self, rid: str, t0: float, t1: float = math.inf) -> list[tuple[float, float, float]]:
+        """(capture time, x, y) of robot ``rid`` in every frame captured in [t0, t1] where it was
+        valid."""
+        with self.lock:
+            frames = [f for f in self.frames if t0 <= f.capture_time <= t1]
+        out = []
+        for f in frames:
+            i = f.ids.index(rid)
+            if f.valid[i]:
+                out.append((f.capture_time, f.x[i], f.y[i]))
+        return out
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def speed(track) -> float:
+    """Least-squares speed (m/s) over a straight track of (t, x, y)."""
+    t = [p[0] for p in track]
+    tm = sum(t) / len(t)
+    den = sum((a - tm) ** 2 for a in t)
+    vx = sum((a - tm) * p[1] for a, p in zip(t, track)) / den
+    vy = sum((a - tm) * p[2] for a, p in zip(t, track)) / den
+    return math.hypot(vx, vy)
+
+
+def still_since(track, tol: float = 1e-6) -> float | None:
+    """Capture time from which the robot never moved again (within ``tol`` m)."""
+    if not track:
+        return None
+    last = track[-1]
+    t = None
+    for p in reversed(track):
+        if math.hypot(p[1] - last[1], p[2] - last[2]) > tol:
+            break
+        t = p[0]
+    return t
+
+
+def start_fleet(nodes, config: Path) -> FleetPeer:
+    cfg = load_config(config)
+    for r in cfg.robots:
+        write_key(nodes.run_dir, r.id)
+    nodes.start("sim", config, timeout=10.0)
+    nodes.start("bridge", config, timeout=10.0)
+    peer = FleetPeer(config)
+    wait_for(
+        lambda: any(e["kind"] == "start" and e["node"] == "bridge" for e in _events(nodes)),
+        30,
+        "the bridge's start",
+    )
+    wait_for(lambda: peer.latest() is not None, 30, "a pose frame from the sim")
+    return peer
+
+
+def _events(nodes) -> list[dict]:
+    p = nodes.run_dir / "events.jsonl"
+    return [json.loads(ln) for ln in p.read_text().splitlines()] if p.exists() else []
+
+
+def test_twenty_robots_on_one_socket_each_driven_and_one_left_out_stops(nodes, tmp_path):
+    config = fleet_config(tmp_path)
+    cfg = load_config(config)
+    assert cfg.use_frames() and not cfg.per_robot_keys() and len(cfg.robots) == N
+    peer = start_fleet(nodes, config)
+    try:
+        f = peer.latest()
+        assert f.ids == [r.id for r in cfg.robots] and all(f.valid)
+        for r in cfg.robots:  # each at the scenario's start moved by its own offset
+            i = f.ids.index(r.id)
+            assert (f.x[i], f.y[i]) == pytest.approx(cfg.x0(r)[:2], abs=1e-9)
+        assert len({(round(x, 6), round(y, 6)) for x, y in zip(f.x, f.y)}) == N
+
+        v = {r.id: 0.05 + 0.01 * k for k, r in enumerate(cfg.robots)}
+        left_out = cfg.robots[7].id
+        t0 = time.time()
+        t_last = None
+        while time.time() < t0 + 3.0:
+            now = time.time()
+            if now < t0 + 1.0:
+                peer.command(v)
+            else:
+                if t_last is None:
+                    t_last = now
+                peer.command({k: s for k, s in v.items() if k != left_out})
+            time.sleep(1 / 120)
+        t_end = time.time()
+        time.sleep(0.3)
+
+        for r in cfg.robots:
+            if r.id == left_out:
+                continue
+            tr = peer.track(r.id, t0 + 0.5, t_end - 0.05)
+            assert len(tr) > 200, r.id  # 120 Hz over 2.45 s, a few lost to load at most
+            assert speed(tr) == pytest.approx(v[r.id], rel=0.05), r.id
+        tr = peer.track(left_out, t0, t_end)
+        assert speed(peer.track(left_out, t0 + 0.3, t0 + 0.95)) == pytest.approx(
+            v[left_out], rel=0.1
+        )
+        stopped = still_since(tr)
+        assert stopped is not None and stopped < t_end - 1.0
+        # kept alive, then stopped by the bridge's command timeout
+        assert CMD_TIMEOUT - 0.15 <= stopped - t_last <= CMD_TIMEOUT + 0.3
+
+        bridge_pid = nodes.procs["bridge"].pid
+        assert udp_sockets(bridge_pid) == 1
+        with peer.lock:
+            links = list(peer.links)
+        seen = {m.robot for _, m in links}
+        assert seen == set(v)  # every robot's LinkStats
+        window = [m for t, m in links if t0 <= t <= t_end]
+        assert len(window) <= 2.0 * N * (t_end - t0) + 2 * N  # at most stats_rate_hz each
+        assert max(m.acked for _, m in links) > 200
+    finally:
+        peer.close()
+    codes = nodes.stop_all(["bridge", "sim"])
+    assert codes == {"bridge": 0, "sim": 0}, (nodes.output("bridge"), nodes.output("sim"))
+    sim = json.loads((nodes.run_dir / "sim-stats.json").read_text())
+    bridge = json.loads((nodes.run_dir / "bridge-stats.json").read_text())
+    assert set(sim["robots"]) == set(v) and sim["frames"] > 300
+    for rid, s in sim["robots"].items():
+        assert s["frames_accepted"] > 100 and s["frames_rejected"] == 0, rid
+        assert s["latency_ms"]["n"] > (50 if rid == left_out else 200), rid
+        assert s["watchdog_stops"] == 0, rid  # the bridge's keepalives and stops reach them all
+        assert s["poses_captured"] == sim["frames"]
+    assert bridge["fleet"]["udp_robots"] == N and bridge["fleet"]["frames"] > 300
+    assert bridge["robots"][left_out]["frames"]["stop_transitions"] == 1
+    key = Keys(cfg.prefix).bridge_cmd(cfg.bridge.name)
+    assert bridge["counters"][key]["rejected"] == 0

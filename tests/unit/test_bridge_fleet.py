@@ -1,0 +1,225 @@
+"""The fleet bridge without a network: CommandFrames judged whole and per entry, entries handed
+to the right channel, unsent ones counted dropped, the rate cap kept, LinkStats within the
+budget."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from adp_service.config import BridgeConfig, RobotConfig
+from adp_service.messages import SCHEMA_VERSION, CommandFrame, encode
+from adp_service.runtime import Counters, EventLog, RejectLog
+from robot_bridge.channel import RobotChannel
+from robot_bridge.fleet import STATS_BUDGET_HZ, FleetBridge
+from robot_bridge.links.base import RobotLink
+
+KEY = "t/bridges/bridge/cmd"
+
+
+class _Shared:
+    def __init__(self):
+        self.polls = 0
+
+    def poll(self, timeout):
+        self.polls += 1
+        time.sleep(min(timeout, 0.001))
+        return 0
+
+
+class _Link(RobotLink):
+    kind = "stub"
+
+    def __init__(self, shared=None):
+        self.shared = shared
+        self.frames = []
+        self.key = "stub"
+
+    def send(self, frame):
+        self.frames.append((time.monotonic(), frame))
+
+    def poll(self, timeout):
+        pass
+
+    def snapshot(self):
+        return {
+            "sent": len(self.frames),
+            "acked": 0,
+            "lost": 0,
+            "rejected": 0,
+            "loss": 0.0,
+            "rtt_ms_last": None,
+            "rtt_ms_p50": None,
+            "rtt_ms_p99": None,
+        }
+
+
+class _Pub:
+    def __init__(self):
+        self.n = 0
+
+    def put(self, data):
+        self.n += 1
+
+
+class _Fenced(RobotChannel):
+    def fenced(self, owner, epoch, key):
+        return owner == "intruder"
+
+
+def make(n=4, others=1, bridge=None, fenced=()):
+    bridge = bridge or BridgeConfig(send_rate_hz=250.0)
+    log = EventLog(None, "bridge", echo=False)
+    counters = Counters()
+    rejects = RejectLog(log, counters)
+    shared = _Shared()
+    chans = []
+    for i in range(n + others):
+        rid = f"bot{i:03d}"
+        cls = _Fenced if rid in fenced else RobotChannel
+        link = _Link(shared if i < n else None)
+        chans.append(
+            cls(
+                bridge,
+                RobotConfig(id=rid),
+                link,
+                f"t/robots/{rid}/wheels/cmd",
+                f"t/robots/{rid}/link",
+                log,
+                counters,
+                rejects,
+                _Pub(),
+            )
+        )
+    fb = FleetBridge(
+        "bridge",
+        KEY,
+        chans,
+        shared,
+        counters,
+        rejects,
+        log,
+        bridge.cmd_timeout,
+        bridge.stats_rate_hz,
+    )
+    return fb, chans, counters
+
+
+def frame(ids, stamp=None, robot="bridge", wheels=2.0, stop=None, owner="", **kw):
+    n = len(ids)
+    f = dict(
+        schema=SCHEMA_VERSION,
+        robot=robot,
+        seq=1,
+        stamp=time.time() if stamp is None else stamp,
+        pose_frame=7,
+        pose_time=time.time() - 0.002,
+        ids=list(ids),
+        w_left=[wheels] * n,
+        w_right=[wheels] * n,
+        v=[0.07] * n,
+        w=[0.0] * n,
+        stop=stop if stop is not None else [False] * n,
+        owner=owner,
+    )
+    f.update(kw)
+    return encode(CommandFrame(**f))
+
+
+def rejected(counters):
+    return counters.snapshot().get(KEY, {}).get("rejected_by_reason", {})
+
+
+def test_a_bad_frame_is_rejected_whole():
+    fb, chans, counters = make()
+    ids = [c.id for c in chans]
+    assert fb.take_frame(b"\xc1") == 0
+    assert fb.take_frame(frame(ids, robot="other")) == 0
+    assert fb.take_frame(frame(ids, stamp=time.time() - 5.0)) == 0
+    assert fb.take_frame(frame(ids, stamp=time.time() + 5.0)) == 0
+    assert fb.take_frame(frame(ids, v=[0.0])) == 0  # a short column
+    assert fb.take_frame(frame(["bot000", "bot000"])) == 0  # an id twice
+    assert rejected(counters) == {
+        "malformed": 1,
+        "robot": 1,
+        "stale": 1,
+        "future": 1,
+        "frame": 2,
+    }
+    assert not fb._pending and all(c.counts["commands"] == 0 for c in chans)
+    assert all(c.mailbox.take() is None for c in chans)
+
+
+def test_entries_go_to_their_robots():
+    fb, chans, counters = make(n=4, others=1)
+    ids = [c.id for c in chans] + ["ghost", "spook"]
+    stop = [False, True, False, False, False, False, False]
+    assert fb.take_frame(frame(ids, stop=stop)) == 4  # the udp robots; bot004 has its own
+    assert set(fb._pending) == {0, 1, 2, 3}
+    t0 = fb._pending[0][0]
+    assert t0.stop is False and t0.v == pytest.approx(2.0 * 0.035) and t0.w == pytest.approx(0.0)
+    assert fb._pending[1][0].stop is True
+    own = chans[4].mailbox.take()
+    assert own is not None and own.v == pytest.approx(0.07)
+    assert all(c.counts["commands"] == 1 and c.active for c in chans)
+    assert rejected(counters) == {"unknown_robot": 1}  # once per frame, for both
+    assert counters.snapshot()[KEY]["received"] == 2
+
+
+def test_a_fenced_entry_is_left_out_and_the_others_go():
+    fb, chans, _ = make(n=3, others=0, fenced=("bot001",))
+    assert fb.take_frame(frame([c.id for c in chans], owner="intruder")) == 2
+    assert set(fb._pending) == {0, 2}
+    assert chans[1].counts["commands"] == 0 and not chans[1].active
+
+
+def test_an_unsent_entry_is_counted_dropped_and_replaced():
+    fb, chans, counters = make(n=3, others=0)
+    ids = [c.id for c in chans]
+    fb.take_frame(frame(ids, wheels=1.0))
+    fb.take_frame(frame(ids[:2], wheels=3.0))
+    assert counters.snapshot()[KEY]["dropped"] == 2
+    assert fb._pending[0][0].v == pytest.approx(3.0 * 0.035)
+    assert fb._pending[2][0].v == pytest.approx(1.0 * 0.035)
+
+
+def test_the_sender_sends_every_robot_once_within_its_rate_cap():
+    fb, chans, counters = make(n=3, others=0, bridge=BridgeConfig(send_rate_hz=20.0))
+    t = threading.Thread(target=fb.send_loop)
+    t.start()
+    try:
+        ids = [c.id for c in chans]
+        fb.take_frame(frame(ids, wheels=1.0))
+        time.sleep(0.01)
+        fb.take_frame(frame(ids, wheels=2.0))  # within the 50 ms cap: held, then sent
+        fb.take_frame(frame(ids[:1], stop=[True]))  # a stop is never held
+        time.sleep(0.15)
+    finally:
+        fb.close()
+        t.join(2)
+    assert not t.is_alive()
+    f0 = [f for _, f in chans[0].link.frames]
+    assert [f.stop for f in f0] == [False, True]  # the held 2.0 replaced by the stop: dropped
+    f1 = chans[1].link.frames
+    assert [f.w_left for _, f in f1] == pytest.approx([1.0, 2.0])
+    assert f1[1][0] - f1[0][0] >= 0.045  # the cap: 20 Hz
+    assert counters.snapshot()[KEY]["dropped"] == 1
+
+
+def test_linkstats_stay_within_the_budget():
+    n = 300
+    fb, chans, _ = make(n=n, others=0, bridge=BridgeConfig(stats_rate_hz=5.0))
+    assert fb.stats_period == pytest.approx(n / STATS_BUDGET_HZ)
+    t0 = time.monotonic()
+    for k in range(1001):  # 5 s in 5 ms ticks
+        fb.tick(t0 + 0.005 * k)
+    total = sum(c.stats_pub.n for c in chans)
+    assert total <= STATS_BUDGET_HZ * 5.0 + n * 0.01
+    assert all(c.stats_pub.n >= 1 for c in chans)
+    few, chans2, _ = make(n=3, others=0, bridge=BridgeConfig(stats_rate_hz=5.0))
+    t1 = time.monotonic()
+    for k in range(201):  # 1 s: each robot at its own rate
+        few.tick(t1 + 0.005 * k)
+    assert [c.stats_pub.n for c in chans2] == [5, 5, 5]

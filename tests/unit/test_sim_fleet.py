@@ -1,0 +1,181 @@
+"""The sim's fleet pieces without a network: the array base against one SimBase per robot, the
+frame mocap model, the fleet's watchdogs."""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+import pytest
+
+from adp_service.config import SimConfig
+from adp_service.core.plant import DiffDrive
+from sim_robot.base import BaseParams, FleetBase, SimBase
+from sim_robot.mocap import FrameMocapModel, MocapModel, frame_message
+
+
+def _params():
+    return [
+        BaseParams(),
+        BaseParams(wheel_max=5.0, slip=0.1),
+        BaseParams(drive=DiffDrive(track_width=0.4, wheel_radius=0.05), disturbance=(0.02, -0.1)),
+        BaseParams(wheel_max=None, slip=0.3, disturbance=(-0.05, 0.2)),
+    ]
+
+
+def test_fleet_base_steps_each_robot_as_its_own_sim_base():
+    params = _params()
+    x0 = [(0.0, 0.0, 0.0), (1.0, -2.0, 0.5), (-3.0, 4.0, -2.9), (10.0, 10.0, 7.0)]
+    fleet = FleetBase(params, x0)
+    bases = [SimBase(p, x) for p, x in zip(params, x0)]
+    rng = np.random.default_rng(7)
+    for k in range(400):
+        if k % 50 == 0:
+            for i, b in enumerate(bases):
+                wl, wr = rng.uniform(-25, 25, 2)
+                if k == 100 and i == 2:
+                    wl = wr = 3.0  # straight ahead: w = 0 exactly
+                b.set_wheels(wl, wr)
+                fleet.set_wheels(i, wl, wr)
+        dt = 0.002 if k % 7 else 0.013
+        fleet.step(dt)
+        for b in bases:
+            b.step(dt)
+    for i, b in enumerate(bases):
+        assert fleet.state(i) == pytest.approx(tuple(b.state), abs=1e-12)
+        ahead = tuple(float(a[i]) for a in fleet.pose_ahead(0.004))
+        assert ahead == pytest.approx(b.pose_ahead(0.004), abs=1e-12)
+    assert fleet.time == pytest.approx(bases[0].time, abs=1e-12)
+    fleet.halt()
+    before = [fleet.state(i)[:3] for i in range(4)]
+    fleet.step(0.1)
+    after = [fleet.state(i)[:3] for i in range(4)]
+    assert after[:2] == before[:2]  # halted: still, slip or not
+    assert after[2] != before[2] and after[3] != before[3]  # the disturbance still pushes
+
+
+def test_fleet_base_clips_each_wheel_to_its_own_limit():
+    fleet = FleetBase(_params(), [(0.0, 0.0, 0.0)] * 4)
+    for i in range(4):
+        fleet.set_wheels(i, 100.0, -100.0)
+    assert fleet.wheels.tolist() == [[100.0, -100.0], [5.0, -5.0], [100.0, -100.0], [100.0, -100.0]]
+
+
+def test_frame_model_noise_dropout_and_latency():
+    sim = SimConfig(noise=(0.01, 0.02, 0.03), dropout=0.3, latency=0.05, seed=3)
+    n = 200
+    model = FrameMocapModel(sim, n)
+    truth = np.linspace(-1, 1, n)
+    caps = [model.capture(100.0 + 0.01 * k, truth, -truth, 0.5 * truth) for k in range(300)]
+    assert [c.frame for c in caps] == list(range(300))
+    valid = np.array([c.valid for c in caps])
+    assert 0.25 < 1 - valid.mean() < 0.35  # dropout 0.3
+    assert (model.dropped == (~valid).sum(0)).all() and (model.captured == 300).all()
+    seen = [(c.x - truth)[c.valid] for c in caps]
+    dx = np.concatenate(seen)
+    assert np.std(dx) == pytest.approx(0.01, rel=0.1)
+    # a lost body keeps the coordinates of its last valid capture
+    i = int(np.flatnonzero(~caps[10].valid)[0])
+    last = max(k for k in range(10) if caps[k].valid[i]) if caps[0].valid[i] else None
+    if last is not None:
+        assert caps[10].x[i] == caps[last].x[i]
+    # held until latency old, in order
+    assert model.due(100.0 + 0.049) == []
+    out = model.due(100.0 + 0.0501 + 0.01)
+    assert [c.frame for c in out] == [0, 1]
+    assert model.next_due() == pytest.approx(100.02 + 0.05)
+
+
+def test_frame_model_without_noise_is_the_truth_wrapped():
+    model = FrameMocapModel(SimConfig(), 3)
+    cap = model.capture(5.0, np.array([1.0, 2.0, 3.0]), np.zeros(3), np.array([0.0, 4.0, -4.0]))
+    assert cap.x.tolist() == [1.0, 2.0, 3.0] and cap.valid.all()
+    assert cap.theta.tolist() == pytest.approx([0.0, 4.0 - 2 * math.pi, -4.0 + 2 * math.pi])
+    msg = frame_message(cap, ["a", "b", "c"])
+    assert msg.ids == ["a", "b", "c"] and msg.frame == 0 and msg.capture_time == 5.0
+    assert msg.valid == [True, True, True] and msg.x == [1.0, 2.0, 3.0]
+
+
+def test_frame_model_noise_matches_the_per_robot_model_in_size():
+    """Both models draw N(0, noise) per body and axis: same spread, whichever stream."""
+    sim = SimConfig(noise=(0.05, 0.05, 0.0))
+    per = MocapModel(sim, 0)
+    xs = [per.capture(0.0, 0.0, 0.0, 0.0).x for _ in range(4000)]
+    fm = FrameMocapModel(sim, 4000)
+    fx = fm.capture(0.0, np.zeros(4000), np.zeros(4000), np.zeros(4000)).x
+    assert np.std(xs) == pytest.approx(np.std(fx), rel=0.1)
+
+
+class _Gate:
+    def __init__(self, timeout):
+        self.cmd_timeout = timeout
+        self.lock = threading.Lock()
+        self.self_stopped = True
+        self.last_valid_mono = None
+        self.trips = 0
+
+    def accept(self, mono):
+        with self.lock:
+            self.self_stopped = False
+            self.last_valid_mono = mono
+
+    def watchdog(self, mono):
+        with self.lock:
+            if self.self_stopped or mono - self.last_valid_mono <= self.cmd_timeout:
+                return False
+            self.self_stopped = True
+            self.trips += 1
+            return True
+
+    def watchdog_since(self, mono, last):
+        with self.lock:
+            if self.self_stopped or mono - last <= self.cmd_timeout:
+                return False
+            self.self_stopped = True
+            self.trips += 1
+            return True
+
+
+class _End:
+    def __init__(self, i, timeout):
+        self.id = f"r{i}"
+        self.gate = _Gate(timeout)
+        self.halted = 0
+
+    def watchdog(self, mono):
+        if self.gate.watchdog(mono):
+            self.halted += 1
+            return True
+        return False
+
+
+def test_fleet_watchdogs_trip_once_per_silent_robot_only():
+    from sim_robot.fleet import FleetPhysics
+
+    class _Fleet:
+        ids = ["r0", "r1", "r2"]
+
+    ends = [_End(i, 0.5) for i in range(3)]
+    ph = FleetPhysics(_Fleet(), 500.0, ends)
+    for i in range(2):  # r2 never commanded
+        ends[i].gate.accept(10.0)
+        ph.arrived(i, 10.0)
+    ph.check_watchdogs(10.4, 1)
+    assert [e.halted for e in ends] == [0, 0, 0]
+    ends[1].gate.accept(10.45)
+    ph.arrived(1, 10.45)
+    ph.check_watchdogs(10.6, 1)
+    assert [e.halted for e in ends] == [1, 0, 0]
+    ph.check_watchdogs(10.7, 1)  # once, not every tick
+    assert [e.halted for e in ends] == [1, 0, 0] and not ph.armed[0] and ph.armed[1]
+    ph.check_watchdogs(11.0, 1)
+    assert [e.halted for e in ends] == [1, 1, 0]
+    assert [e.gate.trips for e in ends] == [1, 1, 0]
+    ends[0].gate.accept(12.0)  # commanded again: armed again
+    ph.arrived(0, 12.0)
+    ph._seen = ph.last_valid.copy()
+    # a stall: judged on what was seen before it, even if a frame came meanwhile
+    ends[0].gate.accept(12.7)
+    ph.arrived(0, 12.7)
+    assert ph.check_watchdogs(12.8, 300) == [0]
