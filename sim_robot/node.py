@@ -30,7 +30,7 @@ import numpy as np
 from adp_service.config import Config, ConfigError
 from adp_service.runtime import Node
 from robot_bridge.links.udp.keys import resolve_key
-from robot_bridge.links.udp.robot import RobotEnd, bind_link_socket
+from robot_bridge.links.udp.robot import LatencyStats, RobotEnd, bind_link_socket
 
 from .base import BaseParams
 from .fleet import FleetPhysics, FleetRobots, serve_ends
@@ -222,7 +222,8 @@ def run_sim(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
                 s.halt()
         robots = {end.id: end.summary() for end in ends}
         robots.update({st.id: st.summary() for st in standins})
-        node.write_stats(physics=physics.summary(), robots=robots)
+        pooled = LatencyStats.pooled([end.gate.latency for end in ends]).summary()
+        node.write_stats(physics=physics.summary(), latency_ms=pooled, robots=robots)
         log.log("shutdown", f"wheels zeroed on {len(robots)} robot(s); stats in {STATS_FILE}")
     return node.exit_code
 
@@ -328,6 +329,9 @@ def run_fleet(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
         for j, st in enumerate(standins, start=len(udp)):
             st.model.captured, st.model.dropped = int(model.captured[j]), int(model.dropped[j])
             robots[st.id] = st.summary()
-        node.write_stats(physics=physics.summary(), frames=model.frames, robots=robots)
+        pooled = LatencyStats.pooled([end.gate.latency for end in ends]).summary()
+        node.write_stats(
+            physics=physics.summary(), frames=model.frames, latency_ms=pooled, robots=robots
+        )
         log.log("shutdown", f"wheels zeroed on {len(robots)} robot(s); stats in {STATS_FILE}")
     return node.exit_code

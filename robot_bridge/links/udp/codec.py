@@ -25,6 +25,7 @@ the key files are read by :mod:`robot_bridge.links.udp.keys`.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import hmac
 import math
@@ -165,6 +166,7 @@ def _tag(key: bytes, body: bytes) -> bytes:
     return hmac.new(key, body, hashlib.sha256).digest()
 
 
+@functools.lru_cache(maxsize=4096)  # the ids of a fleet, each encoded once
 def _id_bytes(robot: str) -> bytes:
     try:
         raw = robot.encode("ascii")

@@ -84,6 +84,18 @@ class LatencyStats:
             if j < self.capacity:
                 self._sample[j] = value
 
+    @classmethod
+    def pooled(cls, stats: list[LatencyStats]) -> LatencyStats:
+        """One stream of every value of ``stats`` (the robots of a fleet): exact count and max,
+        percentiles over their samples together (exact while each was)."""
+        out = cls(capacity=max([1] + [len(s._sample) for s in stats]) * max(1, len(stats)))
+        for s in stats:
+            out.n += s.n
+            if s.max is not None:
+                out.max = s.max if out.max is None else max(out.max, s.max)
+            out._sample.extend(s._sample)
+        return out
+
     def summary(self) -> dict:
         """``{"p50", "p99", "max", "n", "p25", "p75"}``; all but n are None before any value."""
         if not self._sample:
