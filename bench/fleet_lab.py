@@ -68,19 +68,34 @@ def _free_udp_run(n: int) -> int:
     raise RuntimeError(f"no run of {n} free UDP ports")
 
 
+X0 = (0.5, -0.1, 1.5707963267948966)
+"""Every robot's start pose before its offset: paper-exp's, 10 cm off the edge where the faithful
+law's first turn is decided by start-up timing (README), so every run takes the same branch and
+settle times compare."""
+
+
 def write_config(tmp: Path, name: str, n: int, frames: bool, mirror: str = "record") -> Path:
     """A fleet lab of ``n`` robots on fresh loopback ports (frames on, or today's per-robot
-    keys)."""
+    keys): ``[[robots]]`` tables with the offsets ``[fleet]`` gives a 3 m grid, each starting
+    at :data:`X0` moved by its offset."""
+    from adp_service.config import FleetConfig
+
     eps = ", ".join(f'{k} = "tcp/127.0.0.1:{p}"' for k, p in zip(NODES, _free_tcp(len(NODES))))
     keys = '"on"' if frames else '"off"'
     per = '"off"' if frames else '"on"'
-    cfg = tmp / f"{name}.toml"
-    cfg.write_text(
+    port = _free_udp_run(n)
+    text = (
         f'prefix = "flb"\nrun_dir = "{tmp}"\n[zenoh]\nendpoints = {{ {eps} }}\n'
         f'[controller]\nlaw = "adp_fxt"\nscenario = "paper-exp"\n[mirror]\nmode = "{mirror}"\n'
-        f"[fleet]\ncount = {n}\nspacing = 3.0\nframes = {keys}\nper_robot_keys = {per}\n"
-        f'link = {{ kind = "udp", host = "127.0.0.1", port = {_free_udp_run(n)} }}\n'
+        f"[fleet]\nframes = {keys}\nper_robot_keys = {per}\n"
     )
+    for i, (ox, oy) in enumerate(FleetConfig(count=n, spacing=3.0).offsets()):
+        text += (
+            f'[[robots]]\nid = "bot{i + 1:03d}"\nx0 = {list(X0)}\noffset = [{ox!r}, {oy!r}]\n'
+            f'link = {{ kind = "udp", host = "127.0.0.1", port = {port + i} }}\n'
+        )
+    cfg = tmp / f"{name}.toml"
+    cfg.write_text(text)
     return cfg
 
 

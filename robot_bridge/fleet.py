@@ -84,6 +84,8 @@ class FleetBridge:
         self._closed = False
         self.frames = 0  # CommandFrames accepted
         self.entries = 0  # their entries admitted
+        self.dropped_unsent = 0  # entries replaced before the sender took them
+        self.dropped_capped = 0  # entries replaced while held by the rate cap
         n = max(1, len(self.udp))
         self.stats_period = max(1.0 / stats_rate_hz, n / STATS_BUDGET_HZ)
         t0 = time.monotonic()
@@ -146,15 +148,17 @@ class FleetBridge:
 
     def offer(self, targets: list[tuple[int, Target]], key: str) -> None:
         """Hand targets (channel index, target) to the sender; each replaces that robot's unsent
-        one, which is counted dropped under the key it came on."""
+        one, which is counted dropped under the key it came on (unless both are stops: the
+        controller's repeated stops at its end lose nothing)."""
         if not targets:
             return
         dropped: dict[str, int] = {}
         with self._cond:
             for i, t in targets:
                 old = self._pending.get(i)
-                if old is not None:
+                if old is not None and not (old[0].stop and t.stop):  # a stop for a stop: none lost
                     dropped[old[1]] = dropped.get(old[1], 0) + 1
+                    self.dropped_unsent += 1
                 self._pending[i] = (t, key)
             self._cond.notify()
         for k, n in dropped.items():
@@ -201,6 +205,7 @@ class FleetBridge:
                 old = deferred.pop(i, None)
                 if old is not None:
                     self.counters.drop(old[1])
+                    self.dropped_capped += 1
                 ready = ch.last_send + ch.min_interval
                 if target.stop or ready <= now:
                     ch.send(target)
@@ -247,11 +252,14 @@ class FleetBridge:
             self.shared.poll(left)
 
     def summary(self) -> dict:
-        """``{"frames", "entries", "stats_period_s", "udp_robots"}``."""
+        """``{"frames", "entries", "dropped_unsent", "dropped_capped", "stats_period_s",
+        "udp_robots"}``."""
         with self._cond:
             return {
                 "frames": self.frames,
                 "entries": self.entries,
+                "dropped_unsent": self.dropped_unsent,
+                "dropped_capped": self.dropped_capped,
                 "stats_period_s": round(self.stats_period, 4),
                 "udp_robots": len(self.udp),
             }

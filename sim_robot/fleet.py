@@ -178,8 +178,9 @@ class FleetPhysics:
         robots stopped by :meth:`RobotEnd.watchdog`'s rule across a stall.  The indices of the
         robots stalled (to be logged once stepped)."""
         stalled = []
-        if k > 1:
-            for i in np.flatnonzero(self.armed & (now - self._seen > self.timeout)):
+        if k > 1:  # judged on what was seen before the stall: a robot seen then, at least
+            seen = np.isfinite(self._seen)
+            for i in np.flatnonzero(self.armed & seen & (now - self._seen > self.timeout)):
                 if self.ends[i].gate.watchdog_since(now, self._seen[i]):
                     stalled.append(int(i))
                 self._disarm(int(i))

@@ -183,6 +183,11 @@ def test_an_unsent_entry_is_counted_dropped_and_replaced():
     assert counters.snapshot()[KEY]["dropped"] == 2
     assert fb._pending[0][0].v == pytest.approx(3.0 * 0.035)
     assert fb._pending[2][0].v == pytest.approx(1.0 * 0.035)
+    stops = [True] * 3
+    fb.take_frame(frame(ids, stop=stops))  # a stop replacing a command: that command is lost
+    fb.take_frame(frame(ids, stop=stops))  # a stop replacing a stop: nothing is
+    assert counters.snapshot()[KEY]["dropped"] == 5
+    assert all(t.stop for t, _ in fb._pending.values())
 
 
 def test_the_sender_sends_every_robot_once_within_its_rate_cap():

@@ -158,7 +158,12 @@ def test_fleet_watchdogs_trip_once_per_silent_robot_only():
 
     ends = [_End(i, 0.5) for i in range(3)]
     ph = FleetPhysics(_Fleet(), 500.0, ends)
-    for i in range(2):  # r2 never commanded
+    ends[2].gate.accept(9.0)  # the first frame comes just before a stall: not judged on it
+    ph.arrived(2, 9.0)
+    assert ph.check_watchdogs(9.1, 300) == [] and ends[2].gate.trips == 0
+    ends[2].gate.self_stopped = True  # (and back to never commanded)
+    ph.armed[2] = False
+    for i in range(2):  # r2 not commanded
         ends[i].gate.accept(10.0)
         ph.arrived(i, 10.0)
     ph.check_watchdogs(10.4, 1)
