@@ -36,7 +36,10 @@ from pathlib import Path
 
 NODES = ("controller", "bridge", "sim", "mirror")
 SIZES = (1, 10, 30, 100)
-PER_ROBOT_SIZES = (1, 10, 30)  # today's path at the sizes it can hold on 2 cores
+PER_ROBOT_SIZES = (
+    1,
+    10,
+)  # today's path at the sizes it can hold on 2 cores (the issue: 25 breaks it)
 _WARMUP = 5.0  # s after the start before the CPU is counted
 
 
@@ -177,12 +180,19 @@ def lab_row(tmp: Path, n: int, frames: bool, duration: float, mirror: str = "rec
     if lab.returncode != 0 or not s:
         tail = (tmp / f"{name}.log").read_text()[-3000:]
         raise SystemExit(f"{name}: lab run failed ({lab.returncode}):\n{tail}")
+    bridge_fleet = _read(run_dir / "bridge-stats.json").get("fleet")
     lat = sim.get("latency_ms") or {}
     robots = sim.get("robots", {})
     p99s = [r["latency_ms"]["p99"] for r in robots.values() if r["latency_ms"]["p99"] is not None]
     settles = [r.get("settle_s") for r in ctl.get("robots", {}).values()]
     span = (t_cpu1 - t_cpu0) if t_cpu0 and t_cpu1 else None
     cpu = sum(cpu1.get(p, 0.0) - cpu0.get(p, 0.0) for p in cpu1) if span else None
+    names = _node_pids(run_dir)
+    by_node = (
+        {names.get(p, str(p)): round((cpu1[p] - cpu0.get(p, 0.0)) / span, 3) for p in cpu1}
+        if span
+        else {}
+    )
     return {
         "n": n,
         "path": "frames" if frames else "per-robot keys",
@@ -198,7 +208,22 @@ def lab_row(tmp: Path, n: int, frames: bool, duration: float, mirror: str = "rec
         "settle_max": max((x for x in settles if x is not None), default=None),
         "settle_min": min((x for x in settles if x is not None), default=None),
         "physics_late_ticks": (sim.get("physics") or {}).get("late_ticks"),
+        "cpu_by_node": by_node,  # CPU s per s of each node
+        "bridge": bridge_fleet,
     }
+
+
+def _node_pids(run_dir: Path) -> dict[int, str]:
+    """pid -> node name, from the launcher's start events."""
+    out = {}
+    try:
+        for ln in (run_dir / "events.jsonl").read_text().splitlines():
+            e = json.loads(ln)
+            if e.get("node") == "launcher" and e.get("kind") == "start" and e.get("node_name"):
+                out[int(e["text"].split("pid ")[1].rstrip(")"))] = e["node_name"]
+    except (OSError, ValueError, IndexError):
+        pass
+    return out
 
 
 def _trajectory_running(run_dir: Path, warmup: float) -> bool:
@@ -276,10 +301,15 @@ def checks(rows: list[dict]) -> list[tuple[str, bool]]:
     return out
 
 
-def run(sizes, per_robot_sizes, duration: float, mirror: str = "record", log=sys.stderr):
-    """Every row, frames and per-robot keys side by side at each N (the one-robot run first)."""
+def run(sizes, per_robot_sizes, duration: float, mirror: str = "record", log=sys.stderr, keep=None):
+    """Every row, frames and per-robot keys side by side at each N (the one-robot run first);
+    the run folders are kept under ``keep`` when given."""
     rows = []
-    with tempfile.TemporaryDirectory(prefix="fleet-lab-") as d:
+    if keep is not None:
+        Path(keep).mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="fleet-lab-", dir=keep) as d:
+        if keep is not None:
+            d = tempfile.mkdtemp(prefix="fleet-lab-", dir=keep)
         for n in sizes:
             for frames in (True, False):
                 if not frames and n not in per_robot_sizes:
@@ -297,12 +327,13 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=20.0, help="trajectory seconds per row")
     ap.add_argument("--json", metavar="PATH", help="write the rows as JSON")
     ap.add_argument("--check", action="store_true", help="exit 1 when a target is missed")
+    ap.add_argument("--keep", metavar="DIR", help="keep every run folder under DIR")
     a = ap.parse_args(argv)
     sizes = [int(x) for x in a.sizes.split(",") if x]
     per = [int(x) for x in a.per_robot.split(",") if x]
     load = os.getloadavg()
     t0 = time.time()
-    rows = run(sizes, per, a.duration)
+    rows = run(sizes, per, a.duration, keep=a.keep)
     print(
         f"whole simulated lab (sim fleet, controller, bridge, mirror recording), adp_fxt, "
         f"paper-exp, {a.duration:g} s per row, host load average {load[0]:.1f} at the start, "

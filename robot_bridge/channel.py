@@ -248,12 +248,12 @@ class RobotChannel:
         """
         return False
 
-    def admit(self, target: Target) -> Target:
-        """Take a valid, unfenced command as arriving now: counted, the command timer restarted
-        (a resume logged); returns it."""
+    def admit(self, target: Target, mono: float | None = None) -> Target:
+        """Take a valid, unfenced command as arriving now (or at monotonic ``mono``, s): counted,
+        the command timer restarted (a resume logged); returns it."""
         with self.lock:
             self.counts["commands"] += 1
-            self.cmd_mono = time.monotonic()
+            self.cmd_mono = time.monotonic() if mono is None else mono
             resumed = not self.active
             self.active = True
         if resumed:
@@ -355,6 +355,14 @@ class RobotChannel:
         elif keep:
             self.send(target, keepalive=True)
         self.link.expire(now)
+
+    def due(self, now: float) -> bool:
+        """Whether :meth:`tick` has something to do at monotonic ``now`` (s): a keepalive or the
+        command timeout.  Read without the lock, for a caller that ticks many channels often (a
+        change it misses is seen on its next pass)."""
+        if now - self.last_send >= self.keepalive_period:
+            return True
+        return self.active and now - self.cmd_mono > self.cmd_timeout
 
     def _next_due(self) -> float:
         with self.lock:

@@ -30,11 +30,12 @@ from .channel import STOP, RobotChannel, Target
 
 __all__ = ["FleetBridge", "STATS_BUDGET_HZ"]
 
-STATS_BUDGET_HZ = 200.0
+STATS_BUDGET_HZ = 50.0
 """LinkStats messages per second from one bridge, all robots together: with many robots each
 one's rate is cut to fit (``bridge.stats_rate_hz`` is the most any robot gets)."""
 
 _TICK = 0.005  # s between two passes over the udp channels' timers
+_EXPIRE = 0.05  # s between two counts of the frames lost (unanswered within reply_timeout)
 
 
 class FleetBridge:
@@ -89,6 +90,7 @@ class FleetBridge:
         n = max(1, len(self.udp))
         self.stats_period = max(1.0 / stats_rate_hz, n / STATS_BUDGET_HZ)
         t0 = time.monotonic()
+        self._next_expire = t0
         self._next_stats = [t0 + self.stats_period * (k + 1) / n for k in range(len(self.udp))]
 
     # intake -----------------------------------------------------------------
@@ -117,6 +119,7 @@ class FleetBridge:
         self.counters.ok(key)
         out: list[tuple[int, Target]] = []
         unknown = []
+        mono = time.monotonic()
         for j, rid in enumerate(msg.ids):
             i = self.by_id.get(rid)
             if i is None:
@@ -126,7 +129,7 @@ class FleetBridge:
             if ch.fenced(msg.owner, msg.epoch, key):
                 continue
             target = ch.admit(
-                ch.target_of(msg.w_left[j], msg.w_right[j], msg.stop[j], msg.pose_time)
+                ch.target_of(msg.w_left[j], msg.w_right[j], msg.stop[j], msg.pose_time), mono
             )
             if self.served[i]:
                 out.append((i, target))
@@ -219,21 +222,30 @@ class FleetBridge:
     # timers, replies, stats -------------------------------------------------
 
     def service(self, stopping: threading.Event) -> None:
-        """Thread body: replies from the shared socket, the ``udp`` channels' timers every
-        :data:`_TICK` s, LinkStats within the budget, until ``stopping``."""
+        """Thread body, every :data:`_TICK` s until ``stopping``: the replies queued on the
+        shared socket (in one batch, each matched at its kernel arrival time), the ``udp``
+        channels' timers, LinkStats within the budget.  Batches, not a wake-up per reply: a
+        hundred robots answer 12 000 times a second."""
         next_tick = time.monotonic()
         while not stopping.is_set():
+            self.shared.drain()
             now = time.monotonic()
             if now >= next_tick:
                 self.tick(now)
                 next_tick = max(next_tick + _TICK, now)
-            self.shared.poll(min(max(next_tick - time.monotonic(), 0.0), 0.05))
+            stopping.wait(max(next_tick - time.monotonic(), 0.0))
 
     def tick(self, now: float) -> None:
-        """One pass at monotonic ``now`` (s): every ``udp`` channel's timers, the LinkStats
-        due."""
+        """One pass at monotonic ``now`` (s): the ``udp`` channels whose keepalive or command
+        timeout is due (:meth:`RobotChannel.due`), the frames lost every :data:`_EXPIRE` s, the
+        LinkStats due."""
         for ch in self.udp:
-            ch.tick(now)
+            if ch.due(now):
+                ch.tick(now)
+        if now >= self._next_expire:
+            for ch in self.udp:
+                ch.link.expire(now)
+            self._next_expire = now + _EXPIRE
         for k, ch in enumerate(self.udp):
             if now >= self._next_stats[k]:
                 ch.publish_stats()

@@ -214,7 +214,7 @@ def test_the_sender_sends_every_robot_once_within_its_rate_cap():
 
 
 def test_linkstats_stay_within_the_budget():
-    n = 300
+    n = 100
     fb, chans, _ = make(n=n, others=0, bridge=BridgeConfig(stats_rate_hz=5.0))
     assert fb.stats_period == pytest.approx(n / STATS_BUDGET_HZ)
     t0 = time.monotonic()
@@ -222,7 +222,7 @@ def test_linkstats_stay_within_the_budget():
         fb.tick(t0 + 0.005 * k)
     total = sum(c.stats_pub.n for c in chans)
     assert total <= STATS_BUDGET_HZ * 5.0 + n * 0.01
-    assert all(c.stats_pub.n >= 1 for c in chans)
+    assert all(c.stats_pub.n >= 2 for c in chans)  # every 2 s each
     few, chans2, _ = make(n=3, others=0, bridge=BridgeConfig(stats_rate_hz=5.0))
     t1 = time.monotonic()
     for k in range(201):  # 1 s: each robot at its own rate

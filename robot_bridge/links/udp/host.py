@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import select
 import socket
+import struct
 import threading
 import time
 
@@ -185,6 +186,20 @@ def open_link(
     return UdpLink(robot, resolve_key(robot, run_dir), bridge.reply_timeout, rejects, shared)
 
 
+_SO_TIMESTAMP = getattr(socket, "SO_TIMESTAMP", 29)  # Linux's number where Python has none
+_TIMEVAL = struct.Struct("@qq")  # struct timeval: s, us
+_CMSG_SIZE = socket.CMSG_SPACE(_TIMEVAL.size)
+_SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+
+
+def _big_buffer(sock: socket.socket, size: int = 4 << 20) -> None:
+    """A receive buffer for a fleet's replies read in batches (beyond rmem_max when allowed)."""
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_RCVBUFFORCE, size)
+    except OSError:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
+
+
 class SharedSocket:
     """One UDP socket for the links to many robots (one per address family in use): frames go
     out with ``sendto`` to each robot's own address, replies are handed to the link of the
@@ -220,7 +235,8 @@ class SharedSocket:
             if sock is None:
                 sock = socket.socket(family, kind, proto)
                 sock.setblocking(False)
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+                _big_buffer(sock)
+                sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMP, 1)
                 self.socks[family] = sock
         except OSError as e:
             raise OSError(
@@ -235,11 +251,17 @@ class SharedSocket:
         ready = select.select(list(self.socks.values()), [], [], max(0.0, timeout))[0]
         return sum(self.read(s) for s in ready)
 
+    def drain(self) -> int:
+        """Hand every reply queued now to its link, without waiting; how many were read."""
+        return sum(self.read(s) for s in list(self.socks.values()))
+
     def read(self, sock: socket.socket) -> int:
+        """Read ``sock`` until empty.  Each reply is matched at its arrival in the kernel (its
+        receive timestamp), not when it is read: reading in batches keeps the RTT exact."""
         n = 0
         while True:
             try:
-                data, addr = sock.recvfrom(2048)
+                data, anc, _, addr = sock.recvmsg(2048, _CMSG_SIZE)
             except BlockingIOError:
                 return n
             except ConnectionRefusedError:
@@ -260,7 +282,12 @@ class SharedSocket:
                     self.key, "unknown_sender", f"a datagram from {addr[0]}:{addr[1]}"
                 )
                 continue
-            link.take_reply(data, time.monotonic())
+            now = time.monotonic()
+            for level, kind, stamp in anc:
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMP and len(stamp) >= 16:
+                    sec, usec = _TIMEVAL.unpack_from(stamp)
+                    now -= max(0.0, time.time() - (sec + usec * 1e-6))
+            link.take_reply(data, now)
 
     def close(self) -> None:
         for s in self.socks.values():
