@@ -15,14 +15,14 @@ per robot:
   watchdog may trip;
 * :func:`serve_ends`: one thread serving every robot end: each robot keeps its own link address
   (a UDP port is bound by one socket, and the config gives each robot its own), key, replay
-  guard and watchdog, and one selector waits on all of them.
+  guard and watchdog, and one epoll set waits on all of them.
 
 The motion capture is :func:`sim_robot.mocap.run_frame_capture` over every body.
 """
 
 from __future__ import annotations
 
-import selectors
+import select
 import socket
 import threading
 import time
@@ -242,36 +242,41 @@ class FleetPhysics:
 def serve_ends(ends, socks: list[socket.socket], physics: FleetPhysics, halt) -> None:
     """Thread body: every robot end's frames, from its own socket, until ``halt``.
 
-    One selector waits on all the sockets; each readable socket is read until empty, every
+    One epoll set waits on all the sockets; each readable socket is read until empty, every
     datagram judged by its robot's end (:meth:`RobotEnd.receive`: key, replay guard, counts),
     an accepted one applied to the base and answered at once.
     """
-    sel = selectors.DefaultSelector()
+    if hasattr(select, "epoll"):
+        ep, ready, wait = select.epoll(), select.EPOLLIN, 0.1  # s
+    else:  # POSIX poll elsewhere
+        ep, ready, wait = select.poll(), select.POLLIN, 100  # ms
+    by_fd = {}
     try:
         for i, s in enumerate(socks):
             s.setblocking(False)
-            sel.register(s, selectors.EVENT_READ, i)
+            ep.register(s.fileno(), ready)
+            by_fd[s.fileno()] = (i, s, ends[i])
         while not halt.is_set():
-            for key, _ in sel.select(0.1):
-                sock, i = key.fileobj, key.data
-                end = ends[i]
+            for fd, _ in ep.poll(wait):
+                i, sock, end = by_fd[fd]
                 while True:
                     try:
-                        data, addr = sock.recvfrom(2048)  # type: ignore[union-attr]
+                        data, addr = sock.recvfrom(2048)
                     except BlockingIOError:
                         break
                     except OSError:
                         if halt.is_set():
                             return
-                        break  # a transient socket error: the selector wakes us again
+                        break  # a transient socket error: epoll wakes us again
                     now, mono = time.time(), time.monotonic()
                     reply = end.receive(data, addr, now, mono)
                     if reply is None:
                         continue
                     physics.arrived(i, mono)
                     try:
-                        sock.sendto(reply, addr)  # type: ignore[union-attr]
+                        sock.sendto(reply, addr)
                     except OSError:
                         pass  # the bridge's socket is gone; its next frame gets the next reply
     finally:
-        sel.close()
+        if hasattr(ep, "close"):
+            ep.close()
