@@ -31,10 +31,12 @@ kept running, latencies in a fixed histogram per robot).
 from __future__ import annotations
 
 import math
+import re
 import threading
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Annotated, NamedTuple
 
+import msgspec
 import numpy as np
 
 from .controller import SETTLE_THRESHOLD, LatencyStats
@@ -44,15 +46,12 @@ from .core.ops import NUMPY
 from .core.reference import RefSample, Trajectory
 from .core.step import batch_step
 from .messages import (
+    MAX_BODIES,
+    MAX_FUTURE,
     SCHEMA_VERSION,
     CommandFrame,
     MessageRejected,
-    PoseFrame,
-    Reference,
     WheelCommand,
-    check_frame,
-    check_times,
-    decode_as,
     encode,
 )
 from .pose_streams import TOLERANCE_FRAMES, CaptureStreams
@@ -76,10 +75,121 @@ __all__ = [
 
 MODES = ("idle", "tracking", "stale", "done")
 IDLE, TRACKING, STALE, DONE = range(4)
-STATE_BUDGET_HZ = 600.0
+STATE_BUDGET_HZ = 240.0
 """ControllerState (and Reference) messages per second for the whole fleet: each robot gets
 ``min(state_rate_hz, STATE_BUDGET_HZ / robots)`` of them."""
 _NAN = math.nan
+
+
+class _FrameIn(
+    msgspec.Struct,
+    array_like=True,
+    frozen=True,
+    gc=False,
+    tag_field="type",
+    tag="pose_frame",
+    forbid_unknown_fields=True,
+):
+    """PoseFrame's layout with the per-body checks left to :func:`decode_frame` (vectorised,
+    and the ids only when they change): msgspec's per-id pattern costs 1.3 ms a frame of 1000."""
+
+    schema: Annotated[int, msgspec.Meta(ge=0, le=255)]
+    robot: Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]{1,32}$")]
+    seq: Annotated[int, msgspec.Meta(ge=0, le=2**62)]
+    stamp: Annotated[float, msgspec.Meta(ge=0.0, le=1e10)]
+    frame: Annotated[int, msgspec.Meta(ge=0, le=2**62)]
+    capture_time: Annotated[float, msgspec.Meta(ge=0.0, le=1e10)]
+    ids: msgspec.Raw  # decoded only when the bytes differ from the last frame's
+    x: Annotated[list[float], msgspec.Meta(max_length=MAX_BODIES)]
+    y: Annotated[list[float], msgspec.Meta(max_length=MAX_BODIES)]
+    theta: Annotated[list[float], msgspec.Meta(max_length=MAX_BODIES)]
+    valid: Annotated[list[bool], msgspec.Meta(max_length=MAX_BODIES)]
+
+
+_frame_decoder = msgspec.msgpack.Decoder(_FrameIn)
+_ids_decoder = msgspec.msgpack.Decoder(Annotated[list[str], msgspec.Meta(max_length=MAX_BODIES)])
+_ID = re.compile(r"[A-Za-z0-9_-]{1,32}")
+_COORD_MAX = 1e4  # messages.Coord and Angle: |value| <= 1e4
+
+
+class FrameIn(NamedTuple):
+    """A decoded, checked PoseFrame: its header fields and its columns as arrays."""
+
+    robot: str
+    stamp: float
+    frame: int
+    capture_time: float
+    ids: list[str]
+    x: np.ndarray
+    y: np.ndarray
+    theta: np.ndarray
+    valid: np.ndarray
+
+
+class FrameDecoder:
+    """Decode a PoseFrame payload and check it exactly as ``decode_as(PoseFrame, ...)`` and
+    :func:`~adp_service.messages.check_frame` do (reasons ``malformed``, ``invalid``,
+    ``schema``, ``frame``), faster: coordinates checked as arrays, ids (pattern, duplicates)
+    only when the list differs from the last frame's."""
+
+    def __init__(self):
+        self._raw: bytes | None = None
+        self._ids: list[str] = []
+
+    def __call__(self, payload: bytes) -> FrameIn:
+        try:
+            f = _frame_decoder.decode(payload)
+        except msgspec.ValidationError as e:
+            raise MessageRejected("invalid", str(e)) from None
+        except msgspec.DecodeError as e:
+            raise MessageRejected("malformed", str(e)) from None
+        if f.schema != SCHEMA_VERSION:
+            raise MessageRejected("schema", f"schema version {f.schema}, expected {SCHEMA_VERSION}")
+        raw = bytes(f.ids)
+        if raw != self._raw:
+            ids = self._check_ids(raw)
+            self._raw, self._ids = raw, ids
+        ids = self._ids
+        n = len(ids)
+        for c in ("x", "y", "theta", "valid"):
+            if len(getattr(f, c)) != n:
+                raise MessageRejected("frame", f"{c} has {len(getattr(f, c))} entries for {n} ids")
+        cols = []
+        for c in ("x", "y", "theta"):
+            a = np.array(getattr(f, c), float)
+            if not (np.abs(a) <= _COORD_MAX).all():  # NaN fails too
+                k = int(np.flatnonzero(~(np.abs(a) <= _COORD_MAX))[0])
+                raise MessageRejected(
+                    "invalid", f"Expected `float` within ±{_COORD_MAX:g} - at `$[{c}][{k}]`"
+                )
+            cols.append(a)
+        return FrameIn(
+            f.robot,
+            f.stamp,
+            f.frame,
+            f.capture_time,
+            ids,
+            cols[0],
+            cols[1],
+            cols[2],
+            np.array(f.valid, bool),
+        )
+
+    @staticmethod
+    def _check_ids(raw: bytes) -> list[str]:
+        """The ids column decoded and checked (pattern, no duplicates)."""
+        try:
+            ids = _ids_decoder.decode(raw)
+        except msgspec.ValidationError as e:
+            raise MessageRejected("invalid", f"{e} (ids)") from None
+        for k, i in enumerate(ids):
+            if not _ID.fullmatch(i):
+                raise MessageRejected(
+                    "invalid", f"Expected `str` matching the robot id pattern - at `$[ids][{k}]`"
+                )
+        if len(set(ids)) != len(ids):
+            raise MessageRejected("frame", "an id appears twice in the frame")
+        return ids
 
 
 class FrameOut(NamedTuple):
@@ -125,6 +235,8 @@ class LatencyHistogram:
                 self.BINS - 1,
             )
         )
+        if idx.size == self.n.size:  # every robot (indices are unique): no gathers
+            idx = slice(None)
         self.counts[idx, b] += 1
         self.n[idx] += 1
         self.max[idx] = np.maximum(self.max[idx], ms)
@@ -230,6 +342,10 @@ class FleetLoop:
         self.first_frame_rx: float | None = None
         self._ids_cache: tuple[list[str], np.ndarray, list[str]] | None = None
         self._ident: np.ndarray | None = None
+        # every robot tracking, none stale or new: full frames take the short way (_steady_frame)
+        self._steady = False
+        self._no_stop = np.zeros(n, bool)
+        self._pending: tuple | None = None  # the last step's accounting, until finish()
 
     # --- frames in ------------------------------------------------------------------------
 
@@ -256,14 +372,23 @@ class FleetLoop:
         theta: np.ndarray,
         valid: np.ndarray,
         now: float,
+        defer: bool = False,
     ) -> FrameOut:
         """Step every robot of one frame (``idx`` robot indices, -1 for an unknown id; columns
-        of the same length; ``now`` monotonic s).
+        of the same length; ``now`` monotonic s).  ``defer``: leave the accounting to the
+        caller's :meth:`finish`, once the commands are published.
 
         Raises :class:`MessageRejected` (nothing changes) for a frame not after the last one
         (``order``) or ahead of the frames' capture stream (``outlier``).  Two frame sources
         stop every tracking robot (``FrameOut.conflict``).
         """
+        self.finish()  # a deferred accounting not done yet
+        out = self._frame(capture_time, idx, x, y, theta, valid, now)
+        if not defer:
+            self.finish()
+        return out
+
+    def _frame(self, capture_time, idx, x, y, theta, valid, now) -> FrameOut:
         cap = capture_time
         verdict = self.streams.judge(cap, now)
         last = self.last_frame_capture
@@ -288,6 +413,10 @@ class FleetLoop:
             self.first_frame_rx = now
         # every robot of the config, in its order: slices, not gathers (the common frame)
         full = idx.size == self.n and idx is self._ident
+        if full and self._steady and valid.all():
+            out = self._steady_frame(cap, idx, x, y, theta, now)
+            if out is not None:
+                return out
         ok = known & valid
         if not ok.all():
             self.rejected[idx[known & ~valid]] += 1
@@ -300,6 +429,7 @@ class FleetLoop:
         # the last pose taken was an outlier (taken while the window filled): go on from here
         back = lc >= cap
         if back.any():
+            self._steady = False
             b = idx[back & np.isnan(self.stale_since[idx])]
             self.stale_since[b] = now
         done = mode == DONE
@@ -339,6 +469,7 @@ class FleetLoop:
         self.t[I] = t
         fin = t > self.duration
         if fin.any():
+            self._steady = False
             f = idx[fin]
             self.mode[f] = DONE
             run = ~fin
@@ -361,23 +492,40 @@ class FleetLoop:
         else:
             out_idx, stop = idx, np.zeros(n_tr, bool)
         self.seq[out_idx] += 1
+        if full and not self._steady:
+            self._steady = bool(
+                (self.mode == TRACKING).all()
+                and np.isnan(self.stale_since).all()
+                and (self.m_n > 0).all()
+            )
         return FrameOut(out_idx, v, w, wl, wr, stop, was_stale)
+
+    def _steady_frame(self, cap, idx, x, y, theta, now) -> FrameOut | None:
+        """:meth:`on_frame` when every robot is in the frame, valid and tracking with nothing
+        pending (no first pose, no resume, none finished): the same step without the checks
+        that cannot apply; None (nothing changed) when a robot would finish its trajectory."""
+        t = cap - self.t_start - self.paused
+        if t.max() > self.duration:
+            self._steady = False
+            return None
+        dt = cap - self.last_capture
+        self.last_capture[:] = cap
+        self.last_rx[:] = now
+        self.t[:] = t
+        I = slice(None)  # noqa: E741
+        v, w, wl, wr = self._step(I, idx, x, y, theta, dt, t, None, False)
+        self.seq += 1
+        return FrameOut(idx, v, w, wl, wr, self._no_stop, idx[:0])
 
     def _step(self, I, idx, x, y, theta, dt, t, resumed, any_resumed):  # noqa: E741
         """The law, the limits, the costs and the summary figures for the tracking robots
         (``I``: their index into the arrays, a slice for all of them in order)."""
-        self.mode[I] = TRACKING
+        if not self._steady:
+            self.mode[I] = TRACKING
         t0, t1 = t.min(), t.max()
         if t0 == t1:  # one trajectory clock for all (robots that started together)
             r = hold_sample(self.reference, float(t0))
-            k = idx.size
-            ref = [
-                r.x + self.off[0, I],
-                r.y + self.off[1, I],
-                np.full(k, r.theta),
-                np.full(k, r.v),
-                np.full(k, r.w),
-            ]
+            ref = [r.x + self.off[0, I], r.y + self.off[1, I], r.theta, r.v, r.w]
         else:  # robots on different trajectory clocks: one sample per clock
             u, inv = np.unique(t, return_inverse=True)
             s = np.array([hold_sample(self.reference, float(ti)) for ti in u])[inv].T
@@ -394,7 +542,20 @@ class FleetLoop:
             for c in np.unique(cls):
                 m = cls == c
                 v[m], w[m], wl[m], wr[m] = self._saturate(int(c), v[m], w[m], pv[m], pw[m], dt[m])
-        # costs: the interval that just ended, under the command held over it (not on resume)
+        self.W[:, I] = W_new
+        self.last_v[I], self.last_w[I] = v, w
+        # the accounting waits until the commands are out (finish)
+        self._pending = (I, idx, t, dt, z, ref, pv, pw, resumed, any_resumed)
+        return v, w, wl, wr
+
+    def finish(self) -> None:
+        """The accounting of the last frame stepped: costs over the interval that just ended
+        (under the command held over it; not on resume), error, reference, summary figures.
+        :meth:`on_frame` calls it itself unless asked to ``defer`` it past the publication."""
+        if self._pending is None:
+            return
+        I, idx, t, dt, z, ref, pv, pw, resumed, any_resumed = self._pending  # noqa: E741
+        self._pending = None
         Q, R = self.Q, self.R
         zx, zy, zt = z
         e = Q[0] * zx * zx + Q[1] * zy * zy + Q[2] * zt * zt
@@ -412,12 +573,10 @@ class FleetLoop:
             Je = je_new if has.all() else np.where(has, je_new, Je)
         self.Jc[I], self.Je[I] = Jc, Je
         self.last_e[I] = e
-        self.W[:, I] = W_new
-        self.last_v[I], self.last_w[I] = v, w
         self.last_z[:, I] = z
-        self.ref[:, I] = ref
+        for row, val in enumerate(ref):
+            self.ref[row, I] = val
         self._metrics(I, idx, t, Jc, Je, np.sqrt(zx * zx + zy * zy + zt * zt))
-        return v, w, wl, wr
 
     def _saturate(self, c, v, w, pv, pw, dt):
         limits, drive = self.classes[c]
@@ -435,12 +594,15 @@ class FleetLoop:
     def _metrics(self, I, idx, t, jc, je, err):  # noqa: E741
         """RunningSummary.add for each robot in ``idx``, in its order of operations."""
         n0 = self.m_n[I]
-        new = n0 == 0
-        if new.any():
-            self.m_first[:, idx[new]] = np.stack((t[new], jc[new], je[new]))
-        has = ~new
+        if self._steady:  # every robot has its first sample
+            has = True
+        else:
+            new = n0 == 0
+            if new.any():
+                self.m_first[:, idx[new]] = np.stack((t[new], jc[new], je[new]))
+            has = ~new
         prev = self.m_prev[:, I]
-        if self.bounds and has.any():
+        if self.bounds and np.any(has):
             lo, hi = np.nanmin(prev[0]), t.max()
             for j, b in enumerate(self.bounds):
                 if not lo <= b < hi:  # no robot crosses this boundary in this frame
@@ -493,6 +655,7 @@ class FleetLoop:
 
     def hold(self, idx: np.ndarray, now: float) -> None:
         """Stop these robots: mode stale, weights frozen, trajectory clock paused."""
+        self._steady = False
         self.mode[idx] = STALE
         self.stale_since[idx] = now
         self.last_v[idx] = 0.0
@@ -545,6 +708,15 @@ class FleetLoop:
         m._settle = _opt(self.m_settle[i])
 
 
+def _check_times(f: FrameIn, now: float, max_age: float) -> None:
+    """messages.check_times for a frame: stamp and capture time within the window."""
+    for what, t in (("stamped", f.stamp), ("captured", f.capture_time)):
+        if t > now + MAX_FUTURE:
+            raise MessageRejected("future", f"{what} {t - now:.3f} s in the future")
+        if t < now - max_age:
+            raise MessageRejected("stale", f"{what} {now - t:.3f} s ago (limit {max_age} s)")
+
+
 def _opt(v) -> float | None:
     return None if math.isnan(v) else float(v)
 
@@ -573,12 +745,14 @@ class FleetNode:
         self.frame_gaps = 0  # frame numbers never seen (lost before us, or skipped)
         self._last_frame_no: int | None = None
         self.ids_arr = np.array(self.fleet.ids, dtype=object)
+        self._no_stops = [False] * self.fleet.n
         n = self.fleet.n
         per = max(1.0 / cfg.controller.state_rate_hz, n / STATE_BUDGET_HZ)
         self.state_period = per
         self.state_per_frame = max(1, math.ceil(STATE_BUDGET_HZ / cfg.controller.rate_hz))
         self.last_state = np.full(n, -np.inf)
         self.per_robot = cfg.per_robot_keys()
+        self.decode = FrameDecoder()
         self.session = None
         self.cmd_pub = None
         self.robot_cmd_pubs: list = []
@@ -630,17 +804,18 @@ class FleetNode:
         rx, now = ctl.wall(), ctl.mono()
         key = self._key
         try:
-            f = decode_as(PoseFrame, payload)
-            check_frame(f)
-            check_times(f, rx, ctl.cfg.controller.max_pose_age)
+            f = self.decode(payload)
+            _check_times(f, rx, ctl.cfg.controller.max_pose_age)
             fleet = self.fleet
-            valid = np.array(f.valid, bool)
-            x, y, th = (np.array(c, float) for c in (f.x, f.y, f.theta))
+            valid = f.valid
             with self.lock:
                 idx, unknown = fleet.index(f.ids)
-                out = fleet.on_frame(f.capture_time, idx, x, y, th, valid, now)
-                self._publish(out, f.frame, f.capture_time, rx)
-                lat = (ctl.mono() - now) * 1e3
+                out = fleet.on_frame(f.capture_time, idx, f.x, f.y, f.theta, valid, now, True)
+                try:
+                    self._publish(out, f.frame, f.capture_time, rx)
+                    lat = (ctl.mono() - now) * 1e3
+                finally:
+                    fleet.finish()  # the accounting, once the commands are out
                 if out.idx.size:
                     self.latency.add(out.idx, lat)
                 self.frames_ms.add(lat)
@@ -699,6 +874,12 @@ class FleetNode:
     def _put_frame(self, idx, cols, stop, frame, pose_time, stamp) -> None:
         self._seq += 1
         wl, wr, v, w = cols
+        f = self.fleet
+        if idx is f._ident:  # every robot in the config's order, none held: the lists at hand
+            ids = f.ids
+            stops = self._no_stops if not stop.any() else stop.tolist()
+        else:
+            ids, stops = self.ids_arr[idx].tolist(), stop.tolist()
         msg = CommandFrame(
             schema=SCHEMA_VERSION,
             robot=self.cfg.bridge.name,
@@ -706,12 +887,12 @@ class FleetNode:
             stamp=stamp,
             pose_frame=frame,
             pose_time=pose_time,
-            ids=self.ids_arr[idx].tolist(),
+            ids=ids,
             w_left=wl.tolist(),
             w_right=wr.tolist(),
             v=v.tolist(),
             w=w.tolist(),
-            stop=stop.tolist(),
+            stop=stops,
         )
         assert self.cmd_pub is not None
         self.cmd_pub.put(encode(msg))
@@ -753,24 +934,7 @@ class FleetNode:
             self.fleet.export(i, loop)
             session.put(keys.state(r), encode(ctl.state_msg(loop, lat)))
             if loop.mode == "tracking":
-                rf = loop.ref
-                session.put(
-                    keys.reference(r),
-                    encode(
-                        Reference(
-                            schema=SCHEMA_VERSION,
-                            robot=r,
-                            seq=loop.seq,
-                            stamp=stamp,
-                            t=loop.t,
-                            x=rf.x,
-                            y=rf.y,
-                            theta=rf.theta,
-                            v=rf.v,
-                            w=rf.w,
-                        )
-                    ),
-                )
+                session.put(keys.reference(r), ctl.reference_msg(loop, stamp))
 
     def _event(self, kind: str, text: str, idx: np.ndarray, level: str = "warn") -> None:
         """One event per robot for a few robots; one event naming them all for many."""
@@ -815,6 +979,7 @@ class FleetNode:
         with self.lock:
             f = self.fleet
             f.mode[:] = DONE
+            f._steady = False
             f.last_v[:] = 0.0
             f.last_w[:] = 0.0
             idx = np.arange(f.n)
