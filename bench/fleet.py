@@ -185,12 +185,24 @@ def _driver_realtime() -> None:
 
 
 def lab_rows(args, tmp: Path) -> list[Row]:
-    """The whole simulated lab (sim fleet, controller, bridge, mirror recording) at N in 1, 10,
-    30, 100: the hook for the lab's rows.  Each returned Row has ``kind`` (e.g. ``"lab"``), ``n``
-    and one dict per repeat with at least ``p50``, ``p99``, ``max`` (ms, pose to robot),
-    ``skipped`` (commands dropped on the control path) and ``cpu_per_robot_s``; the table
-    prints them with the controller rows."""
-    return []
+    """The whole simulated lab (sim fleet, controller, bridge, mirror recording) at N in
+    ``--lab-sizes`` (1, 10, 30, 100), today's per-robot keys beside it at ``--lab-per-robot-sizes``
+    (1, 10), each ``--lab-seconds`` of trajectory: :mod:`fleet_lab` runs them and prints its own
+    table (settling against the one-robot run, ratios) and the issue's targets; the rows come
+    back as ``lab`` / ``lab keys`` Rows (``skipped``: commands dropped on the control path)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import fleet_lab
+
+    found = fleet_lab.run(
+        args.lab_sizes, args.lab_per_robot_sizes, args.lab_seconds, keep=str(tmp / "lab")
+    )
+    print(fleet_lab.table(found))
+    for name, ok in fleet_lab.checks(found):
+        print(f"  {'PASS' if ok else 'MISS'}  {name}")
+    return [
+        Row("lab" if r["path"] == "frames" else "lab keys", r["n"], [dict(r, skipped=r["dropped"])])
+        for r in found
+    ]
 
 
 ROWS: dict[str, Callable[..., list[Row]]] = {}
@@ -299,6 +311,13 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--rows", default="controller,per-robot", help=f"which rows: {', '.join(ROWS)}")
     ap.add_argument("--repeat", type=int, default=1, help="runs per row, interleaved (default 1)")
+    ap.add_argument("--lab-sizes", default="1,10,30,100", help="robots of the lab rows")
+    ap.add_argument(
+        "--lab-per-robot-sizes", default="1,10", help="robots of the lab rows on per-robot keys"
+    )
+    ap.add_argument(
+        "--lab-seconds", type=float, default=20.0, help="trajectory s per lab row (default 20)"
+    )
     ap.add_argument("--json", metavar="PATH", help="also write the rows as JSON")
     ap.add_argument(
         "--no-driver-rt",
@@ -312,6 +331,8 @@ def main(argv=None) -> int:
     a.warm = a.warm if a.warm is not None else (2.0 if a.quick else 3.0)
     a.sizes = [int(x) for x in a.sizes.split(",") if x]
     a.per_robot_sizes = [int(x) for x in a.per_robot_sizes.split(",") if x]
+    a.lab_sizes = [int(x) for x in a.lab_sizes.split(",") if x]
+    a.lab_per_robot_sizes = [int(x) for x in a.lab_per_robot_sizes.split(",") if x]
     kinds = [k for k in a.rows.split(",") if k]
     for k in kinds:
         if k not in ROWS:
