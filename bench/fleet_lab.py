@@ -25,14 +25,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import random
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tests.integration.labkit import end, free_ports, free_udp_run  # noqa: E402
 
 NODES = ("controller", "bridge", "sim", "mirror")
 SIZES = (1, 10, 30, 100)
@@ -41,34 +42,6 @@ PER_ROBOT_SIZES = (
     10,
 )  # today's path at the sizes it can hold on 2 cores (the issue: 25 breaks it)
 _WARMUP = 5.0  # s after the start before the CPU is counted
-
-
-def _free_tcp(n: int) -> list[int]:
-    socks = [socket.socket() for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
-def _free_udp_run(n: int) -> int:
-    for _ in range(100):
-        base = random.randrange(20000, 60000 - n)
-        socks = []
-        try:
-            for p in range(base, base + n):
-                socks.append(socket.socket(socket.AF_INET, socket.SOCK_DGRAM))
-                socks[-1].bind(("127.0.0.1", p))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError(f"no run of {n} free UDP ports")
 
 
 X0 = (0.5, -0.1, 1.5707963267948966)
@@ -83,10 +56,10 @@ def write_config(tmp: Path, name: str, n: int, frames: bool, mirror: str = "reco
     at :data:`X0` moved by its offset."""
     from adp_service.config import FleetConfig
 
-    eps = ", ".join(f'{k} = "tcp/127.0.0.1:{p}"' for k, p in zip(NODES, _free_tcp(len(NODES))))
+    eps = ", ".join(f'{k} = "tcp/127.0.0.1:{p}"' for k, p in zip(NODES, free_ports(len(NODES))))
     keys = '"on"' if frames else '"off"'
     per = '"off"' if frames else '"on"'
-    port = _free_udp_run(n)
+    port = free_udp_run(n)
     text = (
         f'prefix = "flb"\nrun_dir = "{tmp}"\n[zenoh]\nendpoints = {{ {eps} }}\n'
         f'[controller]\nlaw = "adp_fxt"\nscenario = "paper-exp"\n[mirror]\nmode = "{mirror}"\n'
@@ -121,19 +94,6 @@ def _cpu(pid: int) -> float | None:
     except OSError:
         return None
     return (int(st[11]) + int(st[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def _end(p: subprocess.Popen, timeout: float = 30.0) -> None:
-    if p.poll() is None:
-        try:
-            os.killpg(p.pid, signal.SIGTERM)
-            p.wait(timeout)
-        except (ProcessLookupError, subprocess.TimeoutExpired):
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            p.wait(5)
 
 
 def _read(path: Path) -> dict:
@@ -172,7 +132,7 @@ def lab_row(tmp: Path, n: int, frames: bool, duration: float, mirror: str = "rec
                 t_cpu1, cpu1 = time.time(), dict(last)
         lab.wait(max(1.0, t_start + duration + 180 - time.time()))
     finally:
-        _end(lab)
+        end(lab, 30.0, group=True)
         log.close()
     s = _read(summary)
     sim = _read(run_dir / "sim-stats.json")

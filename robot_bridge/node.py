@@ -69,32 +69,13 @@ def run_bridge(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
     if cfg.use_frames():
         return run_fleet_bridge(cfg, run_dir, stop)
     with Node("bridge", cfg, run_dir, stop) as node:
-        keys, log, counters, rejects = node.keys, node.log, node.counters, node.rejects
-        links = {}
-        for r in cfg.robots:  # fail before touching Zenoh: keys, sockets, serial ports
-            if r.link.kind != "ros2":
-                links[r.id] = open_link(r, cfg.bridge, run_dir, rejects)
-                node.on_close(links[r.id].close)
-        session = node.open_session()
-        for r in cfg.robots:
-            if r.link.kind == "ros2":
-                links[r.id] = open_link(r, cfg.bridge, run_dir, rejects, session)
-                node.on_close(links[r.id].close)
+        log = node.log
+        links, session = _open_links(cfg, run_dir, node)
         channels, subs = [], []
         stopping = node.halt
         try:
             for r in cfg.robots:
-                ch = RobotChannel(
-                    cfg.bridge,
-                    r,
-                    links[r.id],
-                    keys.cmd(r.id),
-                    keys.link(r.id),
-                    log,
-                    counters,
-                    rejects,
-                    session.declare_publisher(keys.link(r.id)),
-                )
+                ch = _channel(cfg, node, session, r, links[r.id])
                 channels.append(ch)
                 sub = session.declare_subscriber(ch.cmd_key, ch.mailbox.put)
                 subs.append(sub)
@@ -108,11 +89,7 @@ def run_bridge(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
             )
             node.wait()
         finally:  # whatever happened: quiet the intake, then stop every robot
-            stopping.set()
-            for sub in subs:
-                sub.undeclare()
-            for ch in channels:
-                ch.mailbox.close()  # the intake threads return
+            _quiet(stopping, subs, channels)
             node.join()
             for ch in channels:
                 ch.send_stops()
@@ -121,6 +98,51 @@ def run_bridge(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
         node.write_stats(robots={ch.id: ch.snapshot() for ch in channels})
         log.log("shutdown", f"stop frames sent to {len(channels)} robot(s); stats in {STATS_FILE}")
     return node.exit_code
+
+
+def _quiet(stopping: threading.Event, subs, channels) -> None:
+    """Take no more commands: ``stopping`` set, the subscribers undeclared, every mailbox
+    closed (the intake threads return)."""
+    stopping.set()
+    for sub in subs:
+        sub.undeclare()
+    for ch in channels:
+        ch.mailbox.close()
+
+
+def _open_links(cfg: Config, run_dir: Path, node: Node, shared: SharedSocket | None = None):
+    """Every robot's link, and the node's session: what can fail first (keys, sockets, serial
+    ports, the ``udp`` robots on ``shared`` when given), then Zenoh, then the ros2 links that
+    need it.  ``(links by robot id, session)``."""
+    links = {}
+    for r in cfg.robots:
+        if r.link.kind == "udp" and shared is not None:
+            links[r.id] = open_udp_link(r, cfg.bridge, run_dir, node.rejects, shared=shared)
+        elif r.link.kind != "ros2":
+            links[r.id] = open_link(r, cfg.bridge, run_dir, node.rejects)
+            node.on_close(links[r.id].close)
+    session = node.open_session()
+    for r in cfg.robots:
+        if r.link.kind == "ros2":
+            links[r.id] = open_link(r, cfg.bridge, run_dir, node.rejects, session)
+            node.on_close(links[r.id].close)
+    return links, session
+
+
+def _channel(cfg: Config, node: Node, session, robot, link) -> RobotChannel:
+    """The robot's channel over ``link``, its LinkStats publisher declared."""
+    keys = node.keys
+    return RobotChannel(
+        cfg.bridge,
+        robot,
+        link,
+        keys.cmd(robot.id),
+        keys.link(robot.id),
+        node.log,
+        node.counters,
+        node.rejects,
+        session.declare_publisher(keys.link(robot.id)),
+    )
 
 
 def run_fleet_bridge(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
@@ -134,34 +156,10 @@ def run_fleet_bridge(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
         keys, log, counters, rejects = node.keys, node.log, node.counters, node.rejects
         shared = SharedSocket(rejects)
         node.on_close(shared.close)
-        links = {}
-        for r in cfg.robots:  # fail before touching Zenoh: keys, sockets, serial ports
-            if r.link.kind == "udp":
-                links[r.id] = open_udp_link(r, cfg.bridge, run_dir, rejects, shared=shared)
-            elif r.link.kind != "ros2":
-                links[r.id] = open_link(r, cfg.bridge, run_dir, rejects)
-                node.on_close(links[r.id].close)
-        session = node.open_session()
-        for r in cfg.robots:
-            if r.link.kind == "ros2":
-                links[r.id] = open_link(r, cfg.bridge, run_dir, rejects, session)
-                node.on_close(links[r.id].close)
+        links, session = _open_links(cfg, run_dir, node, shared)
         frame_key = keys.bridge_cmd(cfg.bridge.name)
         counters.reserve([frame_key])
-        channels = [
-            RobotChannel(
-                cfg.bridge,
-                r,
-                links[r.id],
-                keys.cmd(r.id),
-                keys.link(r.id),
-                log,
-                counters,
-                rejects,
-                session.declare_publisher(keys.link(r.id)),
-            )
-            for r in cfg.robots
-        ]
+        channels = [_channel(cfg, node, session, r, links[r.id]) for r in cfg.robots]
         fleet = FleetBridge(
             cfg.bridge.name,
             frame_key,
@@ -201,12 +199,8 @@ def run_fleet_bridge(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
             )
             node.wait()
         finally:  # whatever happened: quiet the intake, then stop every robot
-            stopping.set()
-            for sub in subs:
-                sub.undeclare()
             fleet.close()
-            for ch in channels:
-                ch.mailbox.close()
+            _quiet(stopping, subs, channels)
             node.join()
             fleet.send_stops()
             for ch, served in zip(channels, fleet.served):

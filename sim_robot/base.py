@@ -27,7 +27,15 @@ import numpy as np
 from adp_service.config import RobotConfig, SimConfig
 from adp_service.core.plant import DiffDrive, unicycle_step
 
-__all__ = ["BaseParams", "BaseState", "clip_wheels", "base_step", "SimBase", "FleetBase"]
+__all__ = [
+    "BaseParams",
+    "BaseState",
+    "clip_wheels",
+    "base_step",
+    "SimBase",
+    "FleetBase",
+    "final_summary",
+]
 
 
 class BaseParams(msgspec.Struct, frozen=True, kw_only=True):
@@ -103,6 +111,22 @@ def base_step(
     x, y, th = unicycle_step(state.x, state.y, state.theta, v, w, dt)
     ox, oy, oth = unicycle_step(state.odom_x, state.odom_y, state.odom_theta, vo, wo, dt)
     return BaseState(x, y, th, ox, oy, oth, state.pos_left + wl * dt, state.pos_right + wr * dt)
+
+
+def final_summary(state: BaseState, sim_time: float) -> dict:
+    """``{"final_pose", "final_odometry", "sim_time"}`` of a base in ``state`` after
+    ``sim_time`` simulated seconds, JSON-ready."""
+    return {
+        "final_pose": {"x": state.x, "y": state.y, "theta": state.theta},
+        "final_odometry": {
+            "x": state.odom_x,
+            "y": state.odom_y,
+            "theta": state.odom_theta,
+            "pos_left": state.pos_left,
+            "pos_right": state.pos_right,
+        },
+        "sim_time": sim_time,
+    }
 
 
 class SimBase:

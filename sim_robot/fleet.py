@@ -31,11 +31,10 @@ import numpy as np
 
 from adp_service.config import Config, RobotConfig
 
-from .base import BaseParams, FleetBase
+from .base import BaseParams, FleetBase, final_summary
+from .physics import PhysicsClock, log_stalled
 
 __all__ = ["FleetRobots", "RobotView", "FleetPhysics", "serve_ends"]
-
-_MAX_CATCHUP = 5000  # physics ticks integrated at once after a stall; beyond, time is skipped
 
 
 class FleetRobots:
@@ -108,24 +107,12 @@ class RobotView:
     def summary(self) -> dict:
         """Final true pose and odometry, simulated time, poses captured and dropped."""
         with self.fleet.lock:
-            s = self.fleet.base.state(self.index)
-            t = self.fleet.base.time
-        return {
-            "final_pose": {"x": s.x, "y": s.y, "theta": s.theta},
-            "final_odometry": {
-                "x": s.odom_x,
-                "y": s.odom_y,
-                "theta": s.odom_theta,
-                "pos_left": s.pos_left,
-                "pos_right": s.pos_right,
-            },
-            "sim_time": t,
-            "poses_captured": self.captured,
-            "poses_dropped": self.dropped,
-        }
+            out = final_summary(self.fleet.base.state(self.index), self.fleet.base.time)
+        out.update(poses_captured=self.captured, poses_dropped=self.dropped)
+        return out
 
 
-class FleetPhysics:
+class FleetPhysics(PhysicsClock):
     """The physics loop over a fleet, with its timing statistics and the robot ends' watchdogs.
 
     Each tick, as :class:`sim_robot.physics.Physics` does per robot: the watchdogs are checked
@@ -147,6 +134,7 @@ class FleetPhysics:
     """
 
     def __init__(self, fleet: FleetRobots, rate_hz: float, ends):
+        super().__init__(rate_hz)
         self.fleet = fleet
         self.ends = list(ends)
         if len(self.ends) != len(fleet.ids):
@@ -156,11 +144,6 @@ class FleetPhysics:
         self.last_valid = np.full(n, -np.inf)  # monotonic arrival of the last valid frame, s
         self.armed = np.zeros(n, dtype=bool)  # commanded since its watchdog last tripped
         self._seen = self.last_valid.copy()  # last_valid as of the previous tick
-        self.period = 1.0 / rate_hz
-        self.ticks = 0
-        self.late_ticks = 0
-        self.skipped = 0
-        self.max_late_ms = 0.0
 
     def arrived(self, i: int, mono: float) -> None:
         """Robot ``i``'s end accepted a frame at monotonic ``mono`` (s) (after the gate did)."""
@@ -192,51 +175,25 @@ class FleetPhysics:
     def run(self, halt: threading.Event) -> None:
         """Thread body: step every robot each period until ``halt``."""
         period = self.period
-        next_t = time.monotonic() + period
-        self.fleet.step_mono = next_t - period
+        self.fleet.step_mono = self.start()
         base = self.fleet.base
         while not halt.is_set():
-            delay = next_t - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            now = time.monotonic()
-            late = now - next_t
-            k = 1 + max(0, int(late // period))
-            if k > 1:
-                self.late_ticks += k - 1
-                self.max_late_ms = max(self.max_late_ms, late * 1e3)
-            n = min(k, _MAX_CATCHUP)
-            self.skipped += k - n
+            now, k, n = self.wait()
             stalled = self.check_watchdogs(now, k)
             with self.fleet.lock:
                 for i in stalled:
                     base.set_wheels(i, 0.0, 0.0)
                 for _ in range(n):
                     base.step(period)
-                self.fleet.step_mono = next_t + (k - 1) * period
+                self.fleet.step_mono = self.stands_for(k)
             for i in stalled:
-                end = self.ends[i]
-                end.log.log(
-                    "watchdog",
-                    f"no valid frame for {end.gate.cmd_timeout} s across a "
-                    "stall of this process: robot stopped itself",
-                    level="warn",
-                    robot=end.id,
-                )
+                log_stalled(self.ends[i])
             self._seen = self.last_valid.copy()
-            self.ticks += k
-            next_t += k * period
+            self.advance(k)
 
     def summary(self) -> dict:
-        """``{"rate_hz", "ticks", "late_ticks", "skipped_ticks", "max_late_ms", "robots"}``."""
-        return {
-            "rate_hz": 1.0 / self.period,
-            "ticks": self.ticks,
-            "late_ticks": self.late_ticks,
-            "skipped_ticks": self.skipped,
-            "max_late_ms": round(self.max_late_ms, 3),
-            "robots": len(self.ends),
-        }
+        """:meth:`PhysicsClock.summary` and ``robots``."""
+        return {**super().summary(), "robots": len(self.ends)}
 
 
 def serve_ends(ends, socks: list[socket.socket], physics: FleetPhysics, halt) -> None:

@@ -16,10 +16,10 @@ import time
 
 from adp_service.config import Config, RobotConfig
 
-from .base import BaseParams, SimBase
+from .base import BaseParams, SimBase, final_summary
 from .mocap import MocapModel
 
-__all__ = ["SimulatedRobot", "Physics"]
+__all__ = ["SimulatedRobot", "PhysicsClock", "Physics", "log_stalled"]
 
 _MAX_CATCHUP = 5000  # physics ticks integrated at once after a stall; beyond, time is skipped
 
@@ -84,24 +84,76 @@ class SimulatedRobot:
 
     def summary(self) -> dict:
         """Final true pose and odometry, simulated time, poses captured and dropped."""
-        out = {}
         with self.lock:
-            s = self.base.state
-            out["final_pose"] = {"x": s.x, "y": s.y, "theta": s.theta}
-            out["final_odometry"] = {
-                "x": s.odom_x,
-                "y": s.odom_y,
-                "theta": s.odom_theta,
-                "pos_left": s.pos_left,
-                "pos_right": s.pos_right,
-            }
-            out["sim_time"] = self.base.time
+            out = final_summary(self.base.state, self.base.time)
         out["poses_captured"] = self.model.captured
         out["poses_dropped"] = self.model.dropped
         return out
 
 
-class Physics:
+class PhysicsClock:
+    """The absolute deadlines of a physics loop, and its timing statistics.
+
+    :meth:`wait` sleeps to the next deadline and says how many have passed (``k``; more than
+    one after a stall) and how many to integrate (``n``: at most :data:`_MAX_CATCHUP`, the rest
+    skipped); :meth:`advance` moves past them.  Late ticks are counted, so simulated time
+    follows the wall clock.
+
+    Parameters
+    ----------
+    rate_hz : float
+        Integration rate, Hz.
+    """
+
+    def __init__(self, rate_hz: float):
+        self.period = 1.0 / rate_hz
+        self.next_t = time.monotonic() + self.period
+        self.ticks = 0
+        self.late_ticks = 0
+        self.skipped = 0
+        self.max_late_ms = 0.0
+
+    def start(self) -> float:
+        """Start now: the monotonic time (s) the robots' state stands for."""
+        self.next_t = time.monotonic() + self.period
+        return self.next_t - self.period
+
+    def wait(self) -> tuple[float, int, int]:
+        """Sleep to the next deadline: (monotonic now s, deadlines passed k, ticks to step n)."""
+        delay = self.next_t - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        now = time.monotonic()
+        late = now - self.next_t
+        k = 1 + max(0, int(late // self.period))  # deadlines passed
+        if k > 1:
+            self.late_ticks += k - 1
+            self.max_late_ms = max(self.max_late_ms, late * 1e3)
+        n = min(k, _MAX_CATCHUP)
+        self.skipped += k - n
+        return now, k, n
+
+    def stands_for(self, k: int) -> float:
+        """The monotonic time (s) the state stands for once the ``k`` deadlines are stepped."""
+        return self.next_t + (k - 1) * self.period
+
+    def advance(self, k: int) -> None:
+        """Past the ``k`` deadlines :meth:`wait` returned."""
+        self.ticks += k
+        self.next_t += k * self.period
+
+    def summary(self) -> dict:
+        """``{"rate_hz", "ticks", "late_ticks", "skipped_ticks", "max_late_ms"}``."""
+        return {
+            "rate_hz": 1.0 / self.period,
+            "ticks": self.ticks,
+            "late_ticks": self.late_ticks,
+            "skipped_ticks": self.skipped,
+            "max_late_ms": round(self.max_late_ms, 3),
+        }
+
+
+class Physics(PhysicsClock):
     """The physics loop over simulated robots, with its timing statistics.
 
     Parameters
@@ -122,6 +174,7 @@ class Physics:
     """
 
     def __init__(self, robots: list[SimulatedRobot], rate_hz: float, ends=()):
+        super().__init__(rate_hz)
         self.robots = robots
         self.ends = list(ends)
         if self.ends and len(self.ends) != len(robots):
@@ -129,30 +182,15 @@ class Physics:
         self._seen = [None] * len(
             self.ends
         )  # each end's last valid arrival, as of the previous tick
-        self.period = 1.0 / rate_hz
-        self.ticks = 0
-        self.late_ticks = 0
-        self.skipped = 0
-        self.max_late_ms = 0.0
 
     def run(self, halt: threading.Event) -> None:
         """Thread body: step every robot each period until ``halt``."""
         period = self.period
-        next_t = time.monotonic() + period
+        t0 = self.start()
         for r in self.robots:
-            r.step_mono = next_t - period
+            r.step_mono = t0
         while not halt.is_set():
-            delay = next_t - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            now = time.monotonic()
-            late = now - next_t
-            k = 1 + max(0, int(late // period))  # deadlines passed
-            if k > 1:
-                self.late_ticks += k - 1
-                self.max_late_ms = max(self.max_late_ms, late * 1e3)
-            n = min(k, _MAX_CATCHUP)
-            self.skipped += k - n
+            now, k, n = self.wait()
             for end in self.ends:
                 end.watchdog(now)
             for i, r in enumerate(self.robots):
@@ -163,26 +201,20 @@ class Physics:
                         r.base.set_wheels(0.0, 0.0)
                     for _ in range(n):
                         r.base.step(period)
-                    r.step_mono = next_t + (k - 1) * period
+                    r.step_mono = self.stands_for(k)
                 if stalled:
-                    end.log.log(
-                        "watchdog",
-                        f"no valid frame for {end.gate.cmd_timeout} s across a "
-                        "stall of this process: robot stopped itself",
-                        level="warn",
-                        robot=end.id,
-                    )
+                    log_stalled(end)
                 if end is not None:
                     self._seen[i] = end.last_valid()
-            self.ticks += k
-            next_t += k * period
+            self.advance(k)
 
-    def summary(self) -> dict:
-        """``{"rate_hz", "ticks", "late_ticks", "skipped_ticks", "max_late_ms"}``."""
-        return {
-            "rate_hz": 1.0 / self.period,
-            "ticks": self.ticks,
-            "late_ticks": self.late_ticks,
-            "skipped_ticks": self.skipped,
-            "max_late_ms": round(self.max_late_ms, 3),
-        }
+
+def log_stalled(end) -> None:
+    """The event of a robot end whose watchdog tripped across a stall of this process."""
+    end.log.log(
+        "watchdog",
+        f"no valid frame for {end.gate.cmd_timeout} s across a "
+        "stall of this process: robot stopped itself",
+        level="warn",
+        robot=end.id,
+    )

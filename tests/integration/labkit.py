@@ -42,6 +42,27 @@ def free_ports(n: int, kind: int = socket.SOCK_STREAM) -> list[int]:
             s.close()
 
 
+def free_udp_run(n: int, tries: int = 100) -> int:
+    """The first of ``n`` consecutive free UDP ports on 127.0.0.1 (a ``[fleet]`` link's
+    ``port + i - 1``)."""
+    import random
+
+    for _ in range(tries):
+        base = random.randrange(20000, 60000 - n)
+        socks: list[socket.socket] = []
+        try:
+            for p in range(base, base + n):
+                socks.append(socket.socket(socket.AF_INET, socket.SOCK_DGRAM))
+                socks[-1].bind(("127.0.0.1", p))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError(f"no run of {n} free UDP ports")
+
+
 def end(
     p: subprocess.Popen, timeout: float = 10.0, group: bool = False, signalled: bool = False
 ) -> int:

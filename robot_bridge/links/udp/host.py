@@ -30,6 +30,13 @@ _NOTE_INTERVAL = (
 )
 
 
+def _recv_failed(rejects, key: str, e: OSError, robot: str = "") -> None:
+    """A receive error on ``key``, logged throttled."""
+    rejects.note(
+        "link_error", key, "recv", f"receive failed: {e.strerror or e}", robot, _NOTE_INTERVAL
+    )
+
+
 def open_link_socket(robot: RobotConfig) -> socket.socket:
     """A non-blocking UDP socket connected to the robot's (host, port).
 
@@ -130,14 +137,7 @@ class UdpLink(MeterUnderLock, RobotLink):
                 )
                 continue
             except OSError as e:
-                self.rejects.note(
-                    "link_error",
-                    self.key,
-                    "recv",
-                    f"receive failed: {e.strerror or e}",
-                    self.id,
-                    interval=_NOTE_INTERVAL,
-                )
+                _recv_failed(self.rejects, self.key, e, self.id)
                 return
             self.take_reply(data, time.monotonic())
 
@@ -267,13 +267,7 @@ class SharedSocket:
             except ConnectionRefusedError:
                 continue  # an ICMP error queued on the socket: the links count their losses
             except OSError as e:
-                self.rejects.note(
-                    "link_error",
-                    self.key,
-                    "recv",
-                    f"receive failed: {e.strerror or e}",
-                    interval=_NOTE_INTERVAL,
-                )
+                _recv_failed(self.rejects, self.key, e)
                 return n
             n += 1
             link = self.links.get(addr[:2])
