@@ -262,8 +262,12 @@ class RobotChannel:
 
     # sending ----------------------------------------------------------------
 
-    def send(self, target: Target, keepalive: bool = False) -> None:
-        """Limit ``target`` and send it as one frame (a keepalive repeats the last wheel speeds)."""
+    def send(self, target: Target, keepalive: bool = False, limited: tuple | None = None) -> None:
+        """Limit ``target`` and send it as one frame (a keepalive repeats the last wheel speeds).
+
+        ``limited``: the :class:`~adp_service.core.plant.Saturated` fields ``(v, w, w_left,
+        w_right, clipped)`` of ``target`` already computed (by the fleet, for many robots at
+        once, when no acceleration limit makes them depend on this robot's last frame)."""
         with self.lock:
             now = time.monotonic()
             if target.stop:
@@ -272,6 +276,10 @@ class RobotChannel:
                 self.counts["stop_frames"] += 1
             elif keepalive:
                 wl, wr = self.sent_wheels
+            elif limited is not None:
+                v, w, wl, wr, clipped = limited
+                self.sent_vw = (v, w)
+                self.counts["clipped"] += clipped
             else:
                 dt = now - self.last_send if math.isfinite(self.last_send) else None
                 sat = saturate(

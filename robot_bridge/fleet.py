@@ -24,6 +24,10 @@ from __future__ import annotations
 import threading
 import time
 
+import numpy as np
+
+from adp_service.core.ops import NUMPY
+from adp_service.core.plant import saturate
 from adp_service.messages import CommandFrame, MessageRejected, check_frame, check_header, decode_as
 
 from .channel import STOP, RobotChannel, Target
@@ -203,6 +207,7 @@ class FleetBridge:
                     return
                 batch, self._pending = self._pending, {}
             now = time.monotonic()
+            go: list[tuple[int, Target]] = []
             for i, (target, key) in batch.items():
                 ch = self.channels[i]
                 old = deferred.pop(i, None)
@@ -211,13 +216,35 @@ class FleetBridge:
                     self.dropped_capped += 1
                 ready = ch.last_send + ch.min_interval
                 if target.stop or ready <= now:
-                    ch.send(target)
+                    go.append((i, target))
                 else:
                     deferred[i] = (target, key, ready)
             if deferred:
                 now = time.monotonic()
-                for i in [i for i, d in deferred.items() if d[2] <= now]:
-                    self.channels[i].send(deferred.pop(i)[0])
+                go += [
+                    (i, deferred.pop(i)[0]) for i in [i for i, d in deferred.items() if d[2] <= now]
+                ]
+            self.send_batch(go)
+
+    def send_batch(self, go: list[tuple[int, Target]]) -> None:
+        """Send each (channel index, target): the robots with the same limits and geometry
+        and no acceleration limit limited in one array call
+        (:func:`~adp_service.core.plant.saturate` with ``ops=NUMPY``, element for element
+        the scalar call), then one frame each."""
+        groups: dict[tuple, list[tuple[int, Target]]] = {}
+        for i, t in go:
+            lim = self.channels[i].robot.limits
+            if t.stop or lim.a_max is not None or lim.alpha_max is not None:
+                self.channels[i].send(t)
+            else:
+                groups.setdefault((lim, self.channels[i].robot.drive), []).append((i, t))
+        for (lim, drive), items in groups.items():
+            v = np.array([t.v for _, t in items])
+            w = np.array([t.w for _, t in items])
+            sat = saturate(v, w, lim, drive, ops=NUMPY)
+            cols = [np.broadcast_to(np.asarray(c), v.shape).tolist() for c in sat]
+            for k, (i, t) in enumerate(items):
+                self.channels[i].send(t, limited=tuple(c[k] for c in cols))
 
     # timers, replies, stats -------------------------------------------------
 

@@ -12,7 +12,7 @@ import pytest
 from adp_service.config import BridgeConfig, RobotConfig
 from adp_service.messages import SCHEMA_VERSION, CommandFrame, encode
 from adp_service.runtime import Counters, EventLog, RejectLog
-from robot_bridge.channel import RobotChannel
+from robot_bridge.channel import RobotChannel, Target
 from robot_bridge.fleet import STATS_BUDGET_HZ, FleetBridge
 from robot_bridge.links.base import RobotLink
 
@@ -228,3 +228,29 @@ def test_linkstats_stay_within_the_budget():
     for k in range(201):  # 1 s: each robot at its own rate
         few.tick(t1 + 0.005 * k)
     assert [c.stats_pub.n for c in chans2] == [5, 5, 5]
+
+
+def test_the_batch_limits_every_robot_as_its_own_channel_would():
+    from adp_service.core.plant import Limits
+
+    rng = __import__("random").Random(5)
+    fb, chans, _ = make(n=40, others=0)
+    solo, chans2, _ = make(n=40, others=0)
+    with_acc = Limits(a_max=0.5)  # acceleration limits: each robot on its own (needs its dt)
+    for c in (chans[3], chans2[3]):
+        c.robot = RobotConfig(id=c.id, limits=with_acc)
+    targets = []
+    for k in range(40):
+        v, w = rng.uniform(-2, 2), rng.uniform(-8, 8)
+        if k == 7:
+            v = float("nan")  # a stop, flagged clipped
+        targets.append((k, Target(v, w, 1.0, k == 9)))
+    fb.send_batch(targets)
+    for i, t in targets:
+        chans2[i].send(t)
+    for a, b in zip(chans, chans2):
+        fa, fb_ = a.link.frames[0][1], b.link.frames[0][1]
+        assert fa == pytest.approx(fb_, abs=1e-12, nan_ok=False), a.id
+        assert a.sent_vw == pytest.approx(b.sent_vw, abs=1e-12)
+        assert a.counts == b.counts
+    assert sum(c.counts["clipped"] for c in chans) > 10
