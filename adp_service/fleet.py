@@ -353,12 +353,12 @@ class FleetLoop:
         """Each id's robot index (-1: not a robot of the config) and the unknown ids; the last
         frame's answer is reused when its ids are the same list."""
         c = self._ids_cache
-        if c is not None and c[0] == ids:
+        if c is not None and (c[0] is ids or c[0] == ids):
             return c[1], c[2]
         pos = self.pos
         idx = np.array([pos.get(i, -1) for i in ids], dtype=np.intp)
         unknown = [i for i in ids if i not in pos]
-        self._ids_cache = (list(ids), idx, unknown)
+        self._ids_cache = (ids, idx, unknown)  # the decoder hands the same list while it lasts
         if idx.size == self.n and (idx == np.arange(self.n)).all():
             self._ident = idx  # the config's robots in its order
         return idx, unknown
