@@ -49,7 +49,6 @@ from .messages import (
     MAX_BODIES,
     MAX_FUTURE,
     SCHEMA_VERSION,
-    CommandFrame,
     MessageRejected,
     WheelCommand,
     encode,
@@ -100,15 +99,100 @@ class _FrameIn(
     frame: Annotated[int, msgspec.Meta(ge=0, le=2**62)]
     capture_time: Annotated[float, msgspec.Meta(ge=0.0, le=1e10)]
     ids: msgspec.Raw  # decoded only when the bytes differ from the last frame's
-    x: Annotated[list[float], msgspec.Meta(max_length=MAX_BODIES)]
-    y: Annotated[list[float], msgspec.Meta(max_length=MAX_BODIES)]
-    theta: Annotated[list[float], msgspec.Meta(max_length=MAX_BODIES)]
+    x: msgspec.Raw  # float64 columns read straight into arrays (_floats)
+    y: msgspec.Raw
+    theta: msgspec.Raw
     valid: Annotated[list[bool], msgspec.Meta(max_length=MAX_BODIES)]
 
 
 _frame_decoder = msgspec.msgpack.Decoder(_FrameIn)
 _ids_decoder = msgspec.msgpack.Decoder(Annotated[list[str], msgspec.Meta(max_length=MAX_BODIES)])
 _ID = re.compile(r"[A-Za-z0-9_-]{1,32}")
+_F8 = np.dtype([("tag", "u1"), ("value", ">f8")])  # one msgpack float64: 0xcb, big-endian
+_float_list = msgspec.msgpack.Decoder(list[float])
+
+
+def _array_header(b: memoryview) -> tuple[int, int] | None:
+    """(length, header bytes) of a msgpack array at the start of ``b``; None for another type."""
+    t = b[0] if len(b) else 0
+    if 0x90 <= t <= 0x9F:
+        return t & 0x0F, 1
+    if t == 0xDC and len(b) >= 3:
+        return int.from_bytes(b[1:3], "big"), 3
+    if t == 0xDD and len(b) >= 5:
+        return int.from_bytes(b[1:5], "big"), 5
+    return None
+
+
+def _floats(raw: msgspec.Raw, name: str) -> np.ndarray:
+    """A msgpack array of numbers as a float array: float64 items read in one go (as msgspec
+    writes them), anything else through msgspec (ints taken as floats, the rest refused)."""
+    b = memoryview(raw)
+    h = _array_header(b)
+    if h is not None and len(b) == h[1] + 9 * h[0]:
+        a = np.frombuffer(b, _F8, count=h[0], offset=h[1])
+        if (a["tag"] == 0xCB).all():
+            return a["value"].astype(float)
+    try:
+        return np.array(_float_list.decode(b), float)
+    except msgspec.ValidationError as e:
+        raise MessageRejected("invalid", f"{e} ({name})") from None
+    except msgspec.DecodeError as e:
+        raise MessageRejected("malformed", f"{e} ({name})") from None
+
+
+def _packed_floats(a: np.ndarray) -> msgspec.Raw:
+    """``a`` as the msgpack array of float64 msgspec would write for ``a.tolist()``."""
+    n = a.size
+    head = bytes([0x90 | n]) if n < 16 else b"\xdc" + n.to_bytes(2, "big")
+    out = np.empty(n, _F8)
+    out["tag"] = 0xCB
+    out["value"] = a
+    return msgspec.Raw(head + out.tobytes())
+
+
+class _CmdOut(
+    msgspec.Struct, array_like=True, frozen=True, gc=False, tag_field="type", tag="cmd_frame"
+):
+    """CommandFrame's layout with the float columns packed by numpy (:func:`_packed_floats`):
+    the same bytes as ``encode(CommandFrame(...))``, a test holds them equal."""
+
+    schema: int
+    robot: str
+    seq: int
+    stamp: float
+    pose_frame: int
+    pose_time: float
+    ids: list[str]
+    w_left: msgspec.Raw
+    w_right: msgspec.Raw
+    v: msgspec.Raw
+    w: msgspec.Raw
+    stop: list[bool]
+    owner: str = ""
+    epoch: int = 0
+
+
+_cmd_encoder = msgspec.msgpack.Encoder()
+
+
+def encode_command_frame(
+    robot: str,
+    seq: int,
+    stamp: float,
+    pose_frame: int,
+    pose_time: float,
+    ids: list[str],
+    cols: Sequence[np.ndarray],
+    stop: list[bool],
+) -> bytes:
+    """A CommandFrame's bytes from arrays (``cols``: w_left, w_right, v, w)."""
+    wl, wr, v, w = (_packed_floats(np.asarray(c, float)) for c in cols)
+    return _cmd_encoder.encode(
+        _CmdOut(SCHEMA_VERSION, robot, seq, stamp, pose_frame, pose_time, ids, wl, wr, v, w, stop)
+    )
+
+
 _COORD_MAX = 1e4  # messages.Coord and Angle: |value| <= 1e4
 
 
@@ -137,32 +221,39 @@ class FrameDecoder:
         self._ids: list[str] = []
 
     def __call__(self, payload: bytes) -> FrameIn:
+        # in decode_as + check_frame's order: structure and values (invalid), schema, columns
         try:
             f = _frame_decoder.decode(payload)
         except msgspec.ValidationError as e:
             raise MessageRejected("invalid", str(e)) from None
         except msgspec.DecodeError as e:
             raise MessageRejected("malformed", str(e)) from None
-        if f.schema != SCHEMA_VERSION:
-            raise MessageRejected("schema", f"schema version {f.schema}, expected {SCHEMA_VERSION}")
-        raw = bytes(f.ids)
-        if raw != self._raw:
-            ids = self._check_ids(raw)
-            self._raw, self._ids = raw, ids
-        ids = self._ids
-        n = len(ids)
-        for c in ("x", "y", "theta", "valid"):
-            if len(getattr(f, c)) != n:
-                raise MessageRejected("frame", f"{c} has {len(getattr(f, c))} entries for {n} ids")
         cols = []
         for c in ("x", "y", "theta"):
-            a = np.array(getattr(f, c), float)
+            a = _floats(getattr(f, c), c)
+            if a.size > MAX_BODIES:
+                raise MessageRejected("invalid", f"{c} has more than {MAX_BODIES} entries")
             if not (np.abs(a) <= _COORD_MAX).all():  # NaN fails too
                 k = int(np.flatnonzero(~(np.abs(a) <= _COORD_MAX))[0])
                 raise MessageRejected(
                     "invalid", f"Expected `float` within ±{_COORD_MAX:g} - at `$[{c}][{k}]`"
                 )
             cols.append(a)
+        raw = bytes(f.ids)
+        fresh = raw != self._raw
+        ids = self._decode_ids(raw) if fresh else self._ids
+        if f.schema != SCHEMA_VERSION:
+            raise MessageRejected("schema", f"schema version {f.schema}, expected {SCHEMA_VERSION}")
+        n = len(ids)
+        for c, a in zip(("x", "y", "theta"), cols):
+            if a.size != n:
+                raise MessageRejected("frame", f"{c} has {a.size} entries for {n} ids")
+        if len(f.valid) != n:
+            raise MessageRejected("frame", f"valid has {len(f.valid)} entries for {n} ids")
+        if fresh:
+            if len(set(ids)) != n:
+                raise MessageRejected("frame", "an id appears twice in the frame")
+            self._raw, self._ids = raw, ids
         return FrameIn(
             f.robot,
             f.stamp,
@@ -176,8 +267,8 @@ class FrameDecoder:
         )
 
     @staticmethod
-    def _check_ids(raw: bytes) -> list[str]:
-        """The ids column decoded and checked (pattern, no duplicates)."""
+    def _decode_ids(raw: bytes) -> list[str]:
+        """The ids column decoded, every id checked against the pattern."""
         try:
             ids = _ids_decoder.decode(raw)
         except msgspec.ValidationError as e:
@@ -187,8 +278,6 @@ class FrameDecoder:
                 raise MessageRejected(
                     "invalid", f"Expected `str` matching the robot id pattern - at `$[ids][{k}]`"
                 )
-        if len(set(ids)) != len(ids):
-            raise MessageRejected("frame", "an id appears twice in the frame")
         return ids
 
 
@@ -880,22 +969,11 @@ class FleetNode:
             stops = self._no_stops if not stop.any() else stop.tolist()
         else:
             ids, stops = self.ids_arr[idx].tolist(), stop.tolist()
-        msg = CommandFrame(
-            schema=SCHEMA_VERSION,
-            robot=self.cfg.bridge.name,
-            seq=self._seq,
-            stamp=stamp,
-            pose_frame=frame,
-            pose_time=pose_time,
-            ids=ids,
-            w_left=wl.tolist(),
-            w_right=wr.tolist(),
-            v=v.tolist(),
-            w=w.tolist(),
-            stop=stops,
+        payload = encode_command_frame(
+            self.cfg.bridge.name, self._seq, stamp, frame, pose_time, ids, (wl, wr, v, w), stops
         )
         assert self.cmd_pub is not None
-        self.cmd_pub.put(encode(msg))
+        self.cmd_pub.put(payload)
 
     def _put_robot_cmds(self, out: FrameOut, pose_time: float, stamp: float) -> None:
         ids, seq = self.fleet.ids, self.fleet.seq

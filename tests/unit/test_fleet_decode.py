@@ -5,10 +5,18 @@ from __future__ import annotations
 import math
 
 import msgspec
+import numpy as np
 import pytest
 
-from adp_service.fleet import FrameDecoder
-from adp_service.messages import MessageRejected, PoseFrame, check_frame, decode_as, encode
+from adp_service.fleet import FrameDecoder, encode_command_frame
+from adp_service.messages import (
+    CommandFrame,
+    MessageRejected,
+    PoseFrame,
+    check_frame,
+    decode_as,
+    encode,
+)
 
 T = 1.7e9
 
@@ -19,6 +27,43 @@ def _raw(ids=("a", "b"), x=(0.0, 1.0), y=(0.0, 1.0), th=(0.0, 1.0), valid=(True,
     return msgspec.msgpack.encode(
         ["pose_frame", *head.values(), list(ids), list(x), list(y), list(th), list(valid)]
     )
+
+
+def test_x_not_an_array_is_invalid():
+    bad = msgspec.msgpack.encode(
+        ["pose_frame", 1, "sim", 3, T, 3, T, ["a"], 5.0, [0.0], [0.0], [True]]
+    )
+    assert _reference(bad)[0] == "invalid"
+    with pytest.raises(MessageRejected) as e:
+        FrameDecoder()(bad)
+    assert e.value.reason == "invalid"
+
+
+@pytest.mark.parametrize("n", [0, 1, 15, 16, 300, 1000])
+def test_command_frames_are_the_bytes_msgspec_writes(n):
+    rng = np.random.default_rng(n)
+    cols = [rng.normal(0, 5, n) for _ in range(4)]
+    if n:
+        cols[2][0] = -0.0
+    ids = [f"bot{i:04d}" for i in range(n)]
+    stop = (rng.random(n) < 0.2).tolist()
+    want = encode(
+        CommandFrame(
+            schema=1,
+            robot="bridge",
+            seq=7,
+            stamp=T,
+            pose_frame=9,
+            pose_time=T - 0.01,
+            ids=ids,
+            w_left=cols[0].tolist(),
+            w_right=cols[1].tolist(),
+            v=cols[2].tolist(),
+            w=cols[3].tolist(),
+            stop=stop,
+        )
+    )
+    assert encode_command_frame("bridge", 7, T, 9, T - 0.01, ids, cols, stop) == want
 
 
 CASES = [
@@ -47,6 +92,19 @@ CASES = [
     _raw(valid=(True,)),
     _raw(ids=["a"] * 4097, x=[0.0] * 4097, y=[0.0] * 4097, th=[0.0] * 4097, valid=[True] * 4097),
     msgspec.msgpack.encode(["pose", 1, "a", 1, T, 0.0, 0.0, 0.0, T]),
+    _raw(x=(0, 1)),  # integers are numbers too
+    _raw(x=(0.5, 1), th=(-3, 2.5)),
+    _raw(y=("a", 1.0)),
+    _raw(schema=2, x=(math.nan, 0.0)),  # the value first, as msgspec does
+    _raw(ids=("a",), x=(math.nan,), y=(0.0,), th=(0.0,)),
+    _raw(ids=("a", "a"), valid=(True,)),
+    _raw(
+        ids=[f"r{i}" for i in range(20)],
+        x=[0.0] * 20,
+        y=[0.0] * 20,
+        th=[0.0] * 20,
+        valid=[True] * 20,
+    ),
 ]
 
 
