@@ -47,7 +47,7 @@ from adp_service.runtime import Counters, EventLog, RejectLog
 from .links.base import Frame, RobotLink
 from .links.udp.host import open_link_socket
 
-__all__ = ["Target", "STOP", "Mailbox", "RobotChannel", "open_link_socket"]
+__all__ = ["Target", "STOP", "Mailbox", "RobotChannel", "send_stops", "open_link_socket"]
 
 _COORD_MAX = 1e4  # LinkStats coordinate bound, m
 _LINK_NOTE_INTERVAL = (
@@ -128,6 +128,19 @@ class Mailbox:
         with self._cond:
             self._closed = True
             self._cond.notify_all()
+
+
+def send_stops(channels, poll, n: int = 3, spacing: float = 0.02, listen: float = 0.1) -> None:
+    """``n`` rounds of stop frames to every channel, ``spacing`` s apart, then ``poll(timeout)``
+    takes what comes back for ``listen`` s."""
+    for i in range(n):
+        for ch in channels:
+            ch.send(STOP)
+        if i < n - 1:
+            time.sleep(spacing)
+    end = time.monotonic() + listen
+    while (left := end - time.monotonic()) > 0:
+        poll(left)
 
 
 class RobotChannel:
@@ -320,13 +333,7 @@ class RobotChannel:
     def send_stops(self, n: int = 3, spacing: float = 0.02, listen: float = 0.1) -> None:
         """Send ``n`` stop frames ``spacing`` s apart, then take what comes back for
         ``listen`` s."""
-        for i in range(n):
-            self.send(STOP)
-            if i < n - 1:
-                time.sleep(spacing)
-        end = time.monotonic() + listen
-        while (left := end - time.monotonic()) > 0:
-            self.link.poll(left)
+        send_stops([self], self.link.poll, n, spacing, listen)
 
     # timers and replies -----------------------------------------------------
 

@@ -30,7 +30,7 @@ from adp_service.core.ops import NUMPY
 from adp_service.core.plant import saturate
 from adp_service.messages import CommandFrame, MessageRejected, check_frame, check_header, decode_as
 
-from .channel import STOP, RobotChannel, Target
+from .channel import RobotChannel, Target, send_stops
 
 __all__ = ["FleetBridge", "STATS_BUDGET_HZ"]
 
@@ -281,14 +281,7 @@ class FleetBridge:
     def send_stops(self, n: int = 3, spacing: float = 0.02, listen: float = 0.1) -> None:
         """:meth:`RobotChannel.send_stops` for every ``udp`` robot at once: ``n`` rounds of stop
         frames ``spacing`` s apart, then the replies for ``listen`` s."""
-        for k in range(n):
-            for ch in self.udp:
-                ch.send(STOP)
-            if k < n - 1:
-                time.sleep(spacing)
-        end = time.monotonic() + listen
-        while (left := end - time.monotonic()) > 0:
-            self.shared.poll(left)
+        send_stops(self.udp, self.shared.poll, n, spacing, listen)
 
     def summary(self) -> dict:
         """``{"frames", "entries", "dropped_unsent", "dropped_capped", "stats_period_s",
