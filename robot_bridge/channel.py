@@ -47,7 +47,7 @@ from adp_service.runtime import Counters, EventLog, RejectLog
 from .links.base import Frame, RobotLink
 from .links.udp.host import open_link_socket
 
-__all__ = ["Target", "STOP", "Mailbox", "RobotChannel", "open_link_socket"]
+__all__ = ["Target", "STOP", "Mailbox", "RobotChannel", "send_stops", "open_link_socket"]
 
 _COORD_MAX = 1e4  # LinkStats coordinate bound, m
 _LINK_NOTE_INTERVAL = (
@@ -96,8 +96,12 @@ class Mailbox:
     def put(self, sample) -> None:
         """Subscriber callback: judge ``sample`` and keep it when it is the newest valid command."""
         target = self._accept(sample.payload.to_bytes())
-        if target is None:
-            return
+        if target is not None:
+            self.offer(target)
+
+    def offer(self, target: Target) -> None:
+        """Keep ``target``, a command already judged valid (an entry of a CommandFrame), as the
+        newest."""
         with self._cond:
             dropped = self._value is not None
             self._value = target
@@ -124,6 +128,19 @@ class Mailbox:
         with self._cond:
             self._closed = True
             self._cond.notify_all()
+
+
+def send_stops(channels, poll, n: int = 3, spacing: float = 0.02, listen: float = 0.1) -> None:
+    """``n`` rounds of stop frames to every channel, ``spacing`` s apart, then ``poll(timeout)``
+    takes what comes back for ``listen`` s."""
+    for i in range(n):
+        for ch in channels:
+            ch.send(STOP)
+        if i < n - 1:
+            time.sleep(spacing)
+    end = time.monotonic() + listen
+    while (left := end - time.monotonic()) > 0:
+        poll(left)
 
 
 class RobotChannel:
@@ -221,15 +238,35 @@ class RobotChannel:
         except MessageRejected as e:
             self.rejects.reject(self.cmd_key, e.reason, e.detail, robot=self.id)
             return None
+        if self.fenced(msg.owner, msg.epoch, self.cmd_key):
+            return None
         self.counters.ok(self.cmd_key)
-        if msg.stop:
-            target = Target(0.0, 0.0, msg.pose_time, True)
-        else:
-            v, w = self.robot.drive.from_wheels(msg.w_left, msg.w_right)
-            target = Target(v, w, msg.pose_time, False)
+        return self.admit(self.target_of(msg.w_left, msg.w_right, msg.stop, msg.pose_time))
+
+    def target_of(self, w_left: float, w_right: float, stop: bool, pose_time: float) -> Target:
+        """The target of a command for wheel speeds (rad/s) or stop, answering the pose
+        captured at ``pose_time`` (Unix s)."""
+        if stop:
+            return Target(0.0, 0.0, pose_time, True)
+        v, w = self.robot.drive.from_wheels(w_left, w_right)
+        return Target(v, w, pose_time, False)
+
+    def fenced(self, owner: str, epoch: int, key: str) -> bool:
+        """Whether a command from controller ``owner`` in ownership ``epoch``, on ``key``, must
+        be refused for this robot (the refusal counted and logged by the check).
+
+        The one place where a command, a WheelCommand or an entry of a CommandFrame, is
+        judged by who sent it, before :meth:`admit`; every command is let through here (the
+        fencing of ``robot_bridge/fence.py`` hooks in at this point).
+        """
+        return False
+
+    def admit(self, target: Target, mono: float | None = None) -> Target:
+        """Take a valid, unfenced command as arriving now (or at monotonic ``mono``, s): counted,
+        the command timer restarted (a resume logged); returns it."""
         with self.lock:
             self.counts["commands"] += 1
-            self.cmd_mono = time.monotonic()
+            self.cmd_mono = time.monotonic() if mono is None else mono
             resumed = not self.active
             self.active = True
         if resumed:
@@ -238,8 +275,12 @@ class RobotChannel:
 
     # sending ----------------------------------------------------------------
 
-    def send(self, target: Target, keepalive: bool = False) -> None:
-        """Limit ``target`` and send it as one frame (a keepalive repeats the last wheel speeds)."""
+    def send(self, target: Target, keepalive: bool = False, limited: tuple | None = None) -> None:
+        """Limit ``target`` and send it as one frame (a keepalive repeats the last wheel speeds).
+
+        ``limited``: the :class:`~adp_service.core.plant.Saturated` fields ``(v, w, w_left,
+        w_right, clipped)`` of ``target`` already computed (by the fleet, for many robots at
+        once, when no acceleration limit makes them depend on this robot's last frame)."""
         with self.lock:
             now = time.monotonic()
             if target.stop:
@@ -248,6 +289,10 @@ class RobotChannel:
                 self.counts["stop_frames"] += 1
             elif keepalive:
                 wl, wr = self.sent_wheels
+            elif limited is not None:
+                v, w, wl, wr, clipped = limited
+                self.sent_vw = (v, w)
+                self.counts["clipped"] += clipped
             else:
                 dt = now - self.last_send if math.isfinite(self.last_send) else None
                 sat = saturate(
@@ -288,13 +333,7 @@ class RobotChannel:
     def send_stops(self, n: int = 3, spacing: float = 0.02, listen: float = 0.1) -> None:
         """Send ``n`` stop frames ``spacing`` s apart, then take what comes back for
         ``listen`` s."""
-        for i in range(n):
-            self.send(STOP)
-            if i < n - 1:
-                time.sleep(spacing)
-        end = time.monotonic() + listen
-        while (left := end - time.monotonic()) > 0:
-            self.link.poll(left)
+        send_stops([self], self.link.poll, n, spacing, listen)
 
     # timers and replies -----------------------------------------------------
 
@@ -331,6 +370,14 @@ class RobotChannel:
         elif keep:
             self.send(target, keepalive=True)
         self.link.expire(now)
+
+    def due(self, now: float) -> bool:
+        """Whether :meth:`tick` has something to do at monotonic ``now`` (s): a keepalive or the
+        command timeout.  Read without the lock, for a caller that ticks many channels often (a
+        change it misses is seen on its next pass)."""
+        if now - self.last_send >= self.keepalive_period:
+            return True
+        return self.active and now - self.cmd_mono > self.cmd_timeout
 
     def _next_due(self) -> float:
         with self.lock:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import select
 import socket
+import struct
 import threading
 import time
 
@@ -22,11 +23,18 @@ from .codec import Command, LinkError, Reply, SequenceCounter, decode_reply, enc
 from .keys import resolve_key
 from .sockets import udp_socket
 
-__all__ = ["UdpLink", "open_link_socket", "open_link"]
+__all__ = ["UdpLink", "SharedSocket", "open_link_socket", "open_link"]
 
 _NOTE_INTERVAL = (
     10.0  # s between link-error events of one kind: a robot switched off must not flood the log
 )
+
+
+def _recv_failed(rejects, key: str, e: OSError, robot: str = "") -> None:
+    """A receive error on ``key``, logged throttled."""
+    rejects.note(
+        "link_error", key, "recv", f"receive failed: {e.strerror or e}", robot, _NOTE_INTERVAL
+    )
 
 
 def open_link_socket(robot: RobotConfig) -> socket.socket:
@@ -57,12 +65,25 @@ class UdpLink(MeterUnderLock, RobotLink):
 
     kind = "udp"
 
-    def __init__(self, robot: RobotConfig, key: bytes, reply_timeout: float, rejects):
+    def __init__(
+        self,
+        robot: RobotConfig,
+        key: bytes,
+        reply_timeout: float,
+        rejects,
+        shared: SharedSocket | None = None,
+    ):
         self.id = robot.id
         self.key = f"udp/{robot.link.host}:{robot.link.port}"
         self._key = key
         self.rejects = rejects
-        self.sock = open_link_socket(robot)
+        self.shared = shared
+        if shared is None:
+            self.sock = open_link_socket(robot)
+            self._out = self.sock.send
+        else:
+            self.sock, addr = shared.add(self, robot)
+            self._out = lambda data: self.sock.sendto(data, addr)
         self.seq = SequenceCounter()
         self.meter = LinkMeter(reply_timeout)
         self.lock = threading.Lock()
@@ -87,11 +108,13 @@ class UdpLink(MeterUnderLock, RobotLink):
                 ),
                 self._key,
             )
-            self.sock.send(data)  # OSError to the caller, which counts it
+            self._out(data)  # OSError to the caller, which counts it
             self.meter.on_sent(seq, time.monotonic())
 
     def poll(self, timeout: float) -> None:
-        if select.select([self.sock], [], [], max(0.0, timeout))[0]:
+        if self.shared is not None:
+            self.shared.poll(timeout)
+        elif select.select([self.sock], [], [], max(0.0, timeout))[0]:
             self.read_replies()
 
     def read_replies(self) -> None:
@@ -114,28 +137,25 @@ class UdpLink(MeterUnderLock, RobotLink):
                 )
                 continue
             except OSError as e:
-                self.rejects.note(
-                    "link_error",
-                    self.key,
-                    "recv",
-                    f"receive failed: {e.strerror or e}",
-                    self.id,
-                    interval=_NOTE_INTERVAL,
-                )
+                _recv_failed(self.rejects, self.key, e, self.id)
                 return
-            now = time.monotonic()
-            try:
-                rep = decode_reply(data, self._key, self.id)
-                with self.lock:
-                    self.meter.on_reply(rep.seq, now)
-                    if self.odom is None or rep.seq > self.odom.seq:
-                        self.odom = rep
-            except LinkError as e:
-                with self.lock:
-                    self.meter.on_reject(e.reason)
-                self.rejects.reject(self.key, e.reason, e.detail, robot=self.id)
-                continue
-            self.rejects.counters.ok(self.key)
+            self.take_reply(data, time.monotonic())
+
+    def take_reply(self, data: bytes, now: float) -> None:
+        """One datagram from the robot, received at monotonic ``now`` (s): match its RTT and
+        keep the newest odometry, or count the reject."""
+        try:
+            rep = decode_reply(data, self._key, self.id)
+            with self.lock:
+                self.meter.on_reply(rep.seq, now)
+                if self.odom is None or rep.seq > self.odom.seq:
+                    self.odom = rep
+        except LinkError as e:
+            with self.lock:
+                self.meter.on_reject(e.reason)
+            self.rejects.reject(self.key, e.reason, e.detail, robot=self.id)
+            return
+        self.rejects.counters.ok(self.key)
 
     def odometry(self) -> dict | None:
         with self.lock:
@@ -154,9 +174,116 @@ class UdpLink(MeterUnderLock, RobotLink):
         }
 
     def close(self) -> None:
-        self.sock.close()
+        if self.shared is None:
+            self.sock.close()
 
 
-def open_link(robot: RobotConfig, bridge, run_dir, rejects, session=None) -> UdpLink:
-    """The registry's opener (:data:`robot_bridge.links.base.KINDS`): key, then link."""
-    return UdpLink(robot, resolve_key(robot, run_dir), bridge.reply_timeout, rejects)
+def open_link(
+    robot: RobotConfig, bridge, run_dir, rejects, session=None, shared: SharedSocket | None = None
+) -> UdpLink:
+    """The registry's opener (:data:`robot_bridge.links.base.KINDS`): key, then link (on the
+    bridge's ``shared`` socket when given)."""
+    return UdpLink(robot, resolve_key(robot, run_dir), bridge.reply_timeout, rejects, shared)
+
+
+_SO_TIMESTAMP = getattr(socket, "SO_TIMESTAMP", 29)  # Linux's number where Python has none
+_TIMEVAL = struct.Struct("@qq")  # struct timeval: s, us
+_CMSG_SIZE = socket.CMSG_SPACE(_TIMEVAL.size)
+_SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+
+
+def _big_buffer(sock: socket.socket, size: int = 4 << 20) -> None:
+    """A receive buffer for a fleet's replies read in batches (beyond rmem_max when allowed)."""
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_RCVBUFFORCE, size)
+    except OSError:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
+
+
+class SharedSocket:
+    """One UDP socket for the links to many robots (one per address family in use): frames go
+    out with ``sendto`` to each robot's own address, replies are handed to the link of the
+    address they come from.
+
+    Parameters
+    ----------
+    rejects : RejectLog
+        Counts a datagram from an address no link is for (``udp/shared``, ``unknown_sender``)
+        and receive errors.
+    """
+
+    key = "udp/shared"
+
+    def __init__(self, rejects):
+        self.rejects = rejects
+        self.socks: dict[int, socket.socket] = {}
+        self.links: dict[tuple, UdpLink] = {}
+
+    def add(self, link: UdpLink, robot: RobotConfig) -> tuple[socket.socket, tuple]:
+        """Serve ``link`` (robot ``robot``) on this socket: the socket and the robot's address.
+
+        Raises
+        ------
+        OSError
+            One line naming the robot and the address (it cannot be resolved, or the socket
+            cannot be opened).
+        """
+        host, port = robot.link.host, robot.link.port
+        try:
+            family, kind, proto, _, addr = socket.getaddrinfo(host, port, 0, socket.SOCK_DGRAM)[0]
+            sock = self.socks.get(family)
+            if sock is None:
+                sock = socket.socket(family, kind, proto)
+                sock.setblocking(False)
+                _big_buffer(sock)
+                sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMP, 1)
+                self.socks[family] = sock
+        except OSError as e:
+            raise OSError(
+                f"robot {robot.id}: cannot open UDP link to {host}:{port}: {e.strerror or e}"
+            ) from None
+        self.links[addr[:2]] = link
+        return sock, addr
+
+    def poll(self, timeout: float) -> int:
+        """Wait up to ``timeout`` s for replies and hand every queued one to its link; how many
+        datagrams were read."""
+        ready = select.select(list(self.socks.values()), [], [], max(0.0, timeout))[0]
+        return sum(self.read(s) for s in ready)
+
+    def drain(self) -> int:
+        """Hand every reply queued now to its link, without waiting; how many were read."""
+        return sum(self.read(s) for s in list(self.socks.values()))
+
+    def read(self, sock: socket.socket) -> int:
+        """Read ``sock`` until empty.  Each reply is matched at its arrival in the kernel (its
+        receive timestamp), not when it is read: reading in batches keeps the RTT exact."""
+        n = 0
+        while True:
+            try:
+                data, anc, _, addr = sock.recvmsg(2048, _CMSG_SIZE)
+            except BlockingIOError:
+                return n
+            except ConnectionRefusedError:
+                continue  # an ICMP error queued on the socket: the links count their losses
+            except OSError as e:
+                _recv_failed(self.rejects, self.key, e)
+                return n
+            n += 1
+            link = self.links.get(addr[:2])
+            if link is None:
+                self.rejects.reject(
+                    self.key, "unknown_sender", f"a datagram from {addr[0]}:{addr[1]}"
+                )
+                continue
+            now = time.monotonic()
+            for level, kind, stamp in anc:
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMP and len(stamp) >= 16:
+                    sec, usec = _TIMEVAL.unpack_from(stamp)
+                    now -= max(0.0, time.time() - (sec + usec * 1e-6))
+            link.take_reply(data, now)
+
+    def close(self) -> None:
+        for s in self.socks.values():
+            s.close()
+        self.socks.clear()

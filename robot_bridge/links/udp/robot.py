@@ -84,6 +84,18 @@ class LatencyStats:
             if j < self.capacity:
                 self._sample[j] = value
 
+    @classmethod
+    def pooled(cls, stats: list[LatencyStats]) -> LatencyStats:
+        """One stream of every value of ``stats`` (the robots of a fleet): exact count and max,
+        percentiles over their samples together (exact while each was)."""
+        out = cls(capacity=max([1] + [len(s._sample) for s in stats]) * max(1, len(stats)))
+        for s in stats:
+            out.n += s.n
+            if s.max is not None:
+                out.max = s.max if out.max is None else max(out.max, s.max)
+            out._sample.extend(s._sample)
+        return out
+
     def summary(self) -> dict:
         """``{"p50", "p99", "max", "n", "p25", "p75"}``; all but n are None before any value."""
         if not self._sample:
@@ -289,6 +301,17 @@ class RobotEnd:
     def serve(self, sock, halt: threading.Event) -> None:
         """Thread body: frames from ``sock`` to the base, replies back, until ``halt``."""
         serve(self.gate, sock, self.base.state, self._apply, halt, self._on_reject)
+
+    def receive(self, data: bytes, addr, now: float, mono: float) -> bytes | None:
+        """One datagram from ``addr`` received at ``now`` (Unix s) / ``mono`` (monotonic s), for
+        a caller that owns the socket (the sim's fleet): the base driven by an accepted command,
+        whose reply frame is returned; None (counted, logged) for a reject."""
+        res = self.gate.handle(data, self.base.state(), now, mono)
+        if isinstance(res, LinkError):
+            self._on_reject(res, addr)
+            return None
+        self._apply(res.command)
+        return res.reply
 
     def watchdog(self, mono: float) -> bool:
         """Halt the base once when no valid frame came within the timeout at monotonic
