@@ -493,6 +493,18 @@ class MirrorConfig(_Base):
     live_flush_interval: Annotated[
         float, _m("s", "the live stream is sent this often, one chunk per entity", ge=0.01, le=5.0)
     ] = 0.5
+    live_backlog_kib: Annotated[
+        int,
+        _m(
+            "KiB",
+            "of the live stream the gRPC server keeps for a viewer that connects late (some 30 "
+            "KiB a second for one robot: the default is a minute of it); a viewer replays it "
+            "before it is live, so a slow one needs it small; the blueprint and static data "
+            "are always kept, the recording keeps everything",
+            ge=16,
+            le=1048576,
+        ),
+    ] = 2048
     panels: Annotated[
         Annotated[list[RobotId], Meta(max_length=64)] | None,
         _m(

@@ -879,7 +879,10 @@ def _live_sinks(rec, mc) -> list[str]:
     _check_port_free(
         "0.0.0.0", mc.web_port, "web viewer"
     )  # rerun 0.41 binds the viewer to all interfaces
-    rec.set_sinks(rr.GrpcServerSink(mc.bind, mc.grpc_port))
+    # the server replays its backlog to a viewer that connects: bounded (an hour's backlog is
+    # never caught up with by a viewer taking in one chunk a frame)
+    limit = f"{mc.live_backlog_kib}KiB"
+    rec.set_sinks(rr.GrpcServerSink(mc.bind, mc.grpc_port, server_memory_limit=limit))
     host = _public_host(mc.bind)
     uri = f"rerun+http://{host}:{mc.grpc_port}/proxy"
     rr.serve_web_viewer(web_port=mc.web_port, open_browser=False, connect_to=uri)
