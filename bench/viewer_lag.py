@@ -14,7 +14,8 @@ after another, on the same host load, and compare within one invocation:
 
 Variants: ``default`` (the lab dashboard, 1600x1000, flush 0.5 s); ``small`` (800x500);
 ``xy`` (the x-y plane alone); ``plots`` (one robot's plots alone); ``flush1`` / ``flush025``
-(flush every 1 s / 0.25 s).
+(flush every 1 s / 0.25 s); ``notime`` (the time panel collapsed: no difference measured at
+load 12-16).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ VARIANTS = {
     "plots": {"layout": "plots"},
     "flush1": {"flush": 1.0},
     "flush025": {"flush": 0.25},
+    "notime": {"layout": "notime"},
 }
 
 
@@ -49,6 +51,10 @@ def _blueprint(layout: str, robots: list[str]):
 
     if layout == "lab":
         return db.lab_blueprint(robots)
+    if layout == "notime":  # the lab dashboard with the time panel collapsed
+        bp = db.lab_blueprint(robots)
+        bp.time_panel = rrb.TimePanel(timeline=db.TIMELINE_STAMP, state="collapsed")
+        return bp
     panels = (rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))
     time_panel = rrb.TimePanel(timeline=db.TIMELINE_STAMP)
     if layout == "xy":
