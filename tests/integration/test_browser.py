@@ -63,7 +63,7 @@ def test_live_dashboard_renders_in_headless_chromium_and_the_loop_keeps_its_timi
         t_ready = time.time()
         shot = tmp_path / "dashboard.png"
         # while the lab runs, then (the viewer keeps what it received) until the run's data is
-        # drawn, for DRAW_TIMEOUT s at most: a viewer behind real time draws it late
+        # drawn and sampled, for DRAW_TIMEOUT s at most: a viewer behind real time draws it late
         t_end = None
         f0, tf0 = viewer.frames(), time.time()
         while True:
@@ -77,7 +77,9 @@ def test_live_dashboard_renders_in_headless_chromium_and_the_loop_keeps_its_timi
             if lab.proc.poll() is None:
                 continue
             t_end = t_end or time.time()
-            if rendered(viewer.screenshot(shot)).data or time.time() - t_end > DRAW_TIMEOUT:
+            drawn = rendered(viewer.screenshot(shot)).data
+            # and one sample of what it holds (its wasm may have taken most of the run to load)
+            if (drawn and lags) or time.time() - t_end > DRAW_TIMEOUT:
                 t_drawn = time.time()
                 break
         pid = viewer.pid
