@@ -6,6 +6,8 @@
     live dashboard for a real robot.
 ``adp-service reproduce --scenario {paper-sim,paper-exp} ...``
     reproduces the paper's Section IV offline.
+``adp-service ctl {follow,pause,resume,stop,status,watch} ...``
+    mission requests to a running service (:mod:`adp_service.ctl`).
 
 Errors a user can fix (bad arguments, config, paths, ports) print one line
 ``adp-service: error: ...`` and exit with code 2.
@@ -42,6 +44,38 @@ def _positive_float(s: str) -> float:
     return v
 
 
+def _count(s: str) -> int:
+    try:
+        n = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {s}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {s}")
+    return n
+
+
+def _add_scenario(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--scenario", default="paper-exp", help="paper-sim or paper-exp (default paper-exp)"
+    )
+
+
+def _add_rate(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--rate",
+        type=_positive_float,
+        default=100.0,
+        metavar="HZ",
+        help="controller rate of the sampled mode (default 100)",
+    )
+
+
+def _add_saturate(p: argparse.ArgumentParser, detail: str = "") -> None:
+    p.add_argument(
+        "--saturate", action="store_true", help=f"saturate inputs to a Kobuki/QBot 3 base{detail}"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="adp-service",
@@ -62,6 +96,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--summary-json", metavar="PATH", help="also write the run summary as JSON to PATH"
+    )
+    p.add_argument(
+        "--robots",
+        type=_count,
+        metavar="N",
+        help="run N robots: overrides fleet.count (the config needs a [fleet] table)",
     )
     p.add_argument(
         "--run-dir",
@@ -96,18 +136,8 @@ def build_parser() -> argparse.ArgumentParser:
             "live loop: zero-order hold at --rate)"
         ),
     )
-    r.add_argument(
-        "--rate",
-        type=_positive_float,
-        default=100.0,
-        metavar="HZ",
-        help="controller rate of the sampled mode (default 100)",
-    )
-    r.add_argument(
-        "--saturate",
-        action="store_true",
-        help="saturate inputs to a Kobuki/QBot 3 base (0.7 m/s, pi rad/s, 20 rad/s per wheel)",
-    )
+    _add_rate(r)
+    _add_saturate(r, " (0.7 m/s, pi rad/s, 20 rad/s per wheel)")
     r.add_argument(
         "--params",
         metavar="FILE",
@@ -159,9 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
             "of |z(0)|, the settle time (median, p95, max) and the fraction that never settles."
         ),
     )
-    f.add_argument(
-        "--scenario", default="paper-exp", help="paper-sim or paper-exp (default paper-exp)"
-    )
+    _add_scenario(f)
     f.add_argument(
         "--samples", type=int, default=1000, metavar="N", help="initial poses (default 1000)"
     )
@@ -184,16 +212,8 @@ def build_parser() -> argparse.ArgumentParser:
         default="sampled",
         help="sampled (default, fast: all runs vectorised) or continuous (slow)",
     )
-    f.add_argument(
-        "--rate",
-        type=_positive_float,
-        default=100.0,
-        metavar="HZ",
-        help="controller rate of the sampled mode (default 100)",
-    )
-    f.add_argument(
-        "--saturate", action="store_true", help="saturate inputs to a Kobuki/QBot 3 base"
-    )
+    _add_rate(f)
+    _add_saturate(f)
     f.add_argument(
         "--horizon",
         type=_positive_float,
@@ -276,9 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument(
         "--rate", type=_positive_float, default=100.0, metavar="HZ", help="loop rate (default 100)"
     )
-    c.add_argument(
-        "--saturate", action="store_true", help="saturate inputs to a Kobuki/QBot 3 base"
-    )
+    _add_saturate(c)
     c.add_argument("--seed", type=int, default=0, help="seed of the initial errors (default 0)")
     c.add_argument(
         "--params",
@@ -304,16 +322,19 @@ def build_parser() -> argparse.ArgumentParser:
     ra = ss.add_parser(
         "rate", help="lowest loop rate that stays stable and within 5%% of continuous time"
     )
-    ra.add_argument(
-        "--scenario", default="paper-exp", help="paper-sim or paper-exp (default paper-exp)"
-    )
-    ra.add_argument(
-        "--saturate", action="store_true", help="saturate inputs to a Kobuki/QBot 3 base"
-    )
+    _add_scenario(ra)
+    _add_saturate(ra)
     ra.add_argument(
         "--params", metavar="FILE", help="gains TOML ([adp], [bc], [nh]) as for reproduce"
     )
     ra.add_argument("--json", metavar="PATH", help="write the results as JSON")
+
+    sub.add_parser(
+        "ctl",
+        help="mission requests to a running service: follow, pause, resume, stop, status, watch "
+        "(adp-service ctl --help)",
+        add_help=False,
+    )
     return p
 
 
@@ -605,7 +626,7 @@ def cmd_run(a) -> int:
     from .launcher import LaunchError, run_lab
 
     try:
-        cfg = load_config(a.config)
+        cfg = load_config(a.config, robots=a.robots)
     except ConfigError as e:
         raise UsageError(str(e)) from None
     summary_path = (
@@ -618,6 +639,7 @@ def cmd_run(a) -> int:
             duration=a.duration,
             summary_path=summary_path,
             run_dir=a.run_dir,
+            robots=a.robots,
         )
     except LaunchError as e:
         raise UsageError(str(e)) from None
@@ -640,6 +662,11 @@ def _ignore_stop_signals() -> None:
 
 
 def main(argv=None) -> int:
+    args = sys.argv[1:] if argv is None else list(argv)
+    if args[:1] == ["ctl"]:  # its own parser and exit codes (0 accepted, 1 refused, 2 usage)
+        from .ctl import main as ctl_main
+
+        return ctl_main(args[1:])
     parser = build_parser()
     try:
         a = parser.parse_args(argv)

@@ -50,6 +50,7 @@ from .core import (
     saturate,
 )
 from .core.metrics import PAPER_PERIODS, RunningSummary
+from .core.reference import shifted
 from .core.step import control_step
 from .keys import robot_of
 from .messages import (
@@ -121,6 +122,9 @@ class RobotLoop:
     returns a stop command when the pose went stale.
     """
 
+    holding_modes: tuple[str, ...] = ("done",)
+    """Modes in which a pose is taken (clock, streams) but answered with a stop, no step."""
+
     def __init__(self, robot: RobotConfig, law, reference, duration: float, cfg: Config, R, Q):
         self.robot = robot
         self.law = law
@@ -180,7 +184,7 @@ class RobotLoop:
         if self.last_capture is not None and p.capture_time <= self.last_capture:
             # the last pose taken was an outlier (taken while the window filled): go on from here
             self.stale_since = self.stale_since if self.stale_since is not None else now
-        if self.mode == "done":
+        if self.mode in self.holding_modes:
             self.last_capture, self.last_rx = p.capture_time, now
             return (0.0, 0.0, 0.0, 0.0, True)
         resumed = False
@@ -231,6 +235,10 @@ class RobotLoop:
         self.stale_since = now
         self.last_cmd = (0.0, 0.0)
         return True
+
+    def weights_of(self, law: str) -> tuple:
+        """The weights this loop holds for ``law`` (the checkpoint's): its own law's."""
+        return self.W
 
     @property
     def steps(self) -> int:
@@ -314,6 +322,26 @@ class LatencyStats:
         }
 
 
+def pooled_latency(stats) -> dict:
+    """Every robot's latencies together, ``{p50, p99, max, n}``, from their LatencyStats (each
+    kept value weighted by the decimation it stands for)."""
+    stats = list(stats)
+    kept = [np.asarray(s._kept, float) for s in stats]
+    weights = [np.full(len(k), s._every, float) for k, s in zip(kept, stats)]
+    n = sum(s.n for s in stats)
+    maxes = [s.max for s in stats if s.max is not None]
+    if not n or not sum(len(k) for k in kept):
+        return {"p50": None, "p99": None, "max": None, "n": n}
+    v, w = np.concatenate(kept), np.concatenate(weights)
+    order = np.argsort(v)
+    cum = np.cumsum(w[order]) / w.sum()
+
+    def pct(q):
+        return float(v[order][min(int(np.searchsorted(cum, q / 100.0)), len(v) - 1)])
+
+    return {"p50": pct(50), "p99": pct(99), "max": max(maxes), "n": n}
+
+
 class Controller:
     """The controller node: one owner of the loop, with named steps.
 
@@ -363,10 +391,17 @@ class Controller:
         self.law_gains = bc if self.law.name == "bc" else adp
         self.reference = make_reference(cfg)
         self.duration = duration if duration is not None else cfg.duration()
-        self.loops = {
-            r.id: RobotLoop(r, self.law, self.reference, self.duration, cfg, adp.R, adp.Q)
+        self.loops = {  # each robot tracks the trajectory moved by its offset
+            r.id: RobotLoop(
+                r, self.law, shifted(self.reference, r.offset), self.duration, cfg, adp.R, adp.Q
+            )
             for r in cfg.robots
         }
+        self.service = None  # service mode: missions at run time (adp_service/service.py)
+        if cfg.controller.mode == "service":
+            from .service import MissionService
+
+            self.service = MissionService(self, adp.R, adp.Q)  # replaces the loops
         self.locks = {r: threading.Lock() for r in self.loops}
         self.latencies = {r: LatencyStats() for r in self.loops}
         self.done = threading.Event()
@@ -381,6 +416,11 @@ class Controller:
         }  # monotonic s of the last state published
         self.pubs: dict[str, tuple] = {}  # robot -> (command, state, reference) publishers
         self._next_ckpt = math.inf
+        self.fleet = None  # the frame path (adp_service.fleet), when the lab uses pose frames
+        if cfg.use_frames():
+            from .fleet import FleetNode
+
+            self.fleet = FleetNode(self)
 
     # --- the weights across restarts ----------------------------------------------------------
 
@@ -417,7 +457,7 @@ class Controller:
             return
         for r, loop in self.loops.items():
             with self.locks[r]:
-                W, t = loop.W, loop.t
+                W, t = loop.weights_of(self.law.name), loop.t
             try:
                 checkpoint.save(self.ckpt_dir, r, self.law.name, self.law_gains, W, t, self.wall())
             except OSError as e:
@@ -486,7 +526,7 @@ class Controller:
             seq=loop.seq,
             stamp=self.wall(),
             t=loop.t,
-            law=self.law.name,
+            law=loop.law.name,
             mode=loop.mode,
             z=loop.last_z,
             u=loop.last_cmd,
@@ -494,6 +534,24 @@ class Controller:
             Jc=loop.cost.Jc,
             Je=loop.cost.Je,
             latency_ms=latency_ms,
+        )
+
+    def reference_msg(self, loop: RobotLoop, stamp: float) -> bytes:
+        """The reference ``loop`` tracked at its last step, encoded."""
+        r = loop.ref
+        return encode(
+            Reference(
+                schema=SCHEMA_VERSION,
+                robot=loop.robot.id,
+                seq=loop.seq,
+                stamp=stamp,
+                t=loop.t,
+                x=r.x,
+                y=r.y,
+                theta=r.theta,
+                v=r.v,
+                w=r.w,
+            )
         )
 
     # --- the named steps ------------------------------------------------------------------------
@@ -511,6 +569,8 @@ class Controller:
                 was_stale = loop.mode == "stale"
                 p, out = self.step(robot, loop, payload, rx, rx_mono)
                 self.publish(robot, loop, out, p, rx, rx_mono)
+                if self.service is not None:
+                    self.service.after_pose(robot, loop)
                 if was_stale:
                     self.log.log("resume", "poses are back: tracking resumes", robot=robot)
                 if loop.mode == "done" and all(lp.mode == "done" for lp in self.loops.values()):
@@ -551,23 +611,7 @@ class Controller:
             self.last_state[robot] = rx_mono
             state_pub.put(encode(self.state_msg(loop, lat)))
             if loop.mode == "tracking":
-                r = loop.ref
-                ref_pub.put(
-                    encode(
-                        Reference(
-                            schema=SCHEMA_VERSION,
-                            robot=robot,
-                            seq=loop.seq,
-                            stamp=rx,
-                            t=loop.t,
-                            x=r.x,
-                            y=r.y,
-                            theta=r.theta,
-                            v=r.v,
-                            w=r.w,
-                        )
-                    )
-                )
+                ref_pub.put(self.reference_msg(loop, rx))
 
     def publish_stop(self, robot: str, loop: RobotLoop, times: int = 1) -> None:
         """Zero speed ``times`` times, then the state: the stop for every cause (under the lock)."""
@@ -579,6 +623,9 @@ class Controller:
     def tick(self) -> None:
         """The wait loop's period: checkpoints when due, the stale-pose watchdog (monotonic)."""
         now = self.mono()
+        if self.fleet is not None:  # checkpoints from its worker thread
+            self.fleet.tick()
+            return
         if now >= self._next_ckpt:
             self.save_checkpoints()
             self._next_ckpt = self.mono() + self.cfg.controller.checkpoint_interval
@@ -592,24 +639,35 @@ class Controller:
                         level="warn",
                         robot=r,
                     )
+        if self.service is not None:
+            self.service.tick(now)
 
     def answer_state(self, query, state_keys) -> None:
         """Reply with the state of every robot whose state key the query names (none for others)."""
         with query:
             for r, ke in state_keys.items():
                 if ke.intersects(query.key_expr):
+                    if self.fleet is not None:
+                        self.fleet.sync(r)
                     with self.locks[r]:
                         payload = encode(self.state_msg(self.loops[r], 0.0))
                     query.reply(ke, payload)
 
     def summary(self) -> dict:
         """``controller-stats.json`` beyond the node's fields: law, duration, robots' figures."""
+        if self.fleet is not None:
+            self.fleet.sync()
         robots = {}
         for r, loop in self.loops.items():
             s = loop.summary()
             s["latency_ms"] = self.latencies[r].summary()
             robots[r] = s
-        return {"law": self.law.name, "duration": self.duration, "robots": robots}
+        out = {"law": self.law.name, "duration": self.duration, "robots": robots}
+        if self.fleet is not None:
+            out.update(self.fleet.summary_into(robots))
+        else:
+            out["latency_ms"] = pooled_latency(self.latencies.values())
+        return out
 
     # --- the loop owner -------------------------------------------------------------------------
 
@@ -623,26 +681,39 @@ class Controller:
             self.resume_from_checkpoint()
             if cfg.controller.rate_check:
                 self.check_rate()
-            self.pubs = {
-                r: (
-                    session.declare_publisher(
-                        keys.cmd(r),
-                        priority=zenoh.Priority.REAL_TIME,
-                        express=True,
-                        congestion_control=zenoh.CongestionControl.DROP,
-                    ),
-                    session.declare_publisher(keys.state(r)),
-                    session.declare_publisher(keys.reference(r)),
-                )
-                for r in self.loops
-            }
+            self.pubs = (
+                {}
+                if self.fleet is not None
+                else {
+                    r: (
+                        session.declare_publisher(
+                            keys.cmd(r),
+                            priority=zenoh.Priority.REAL_TIME,
+                            express=True,
+                            congestion_control=zenoh.CongestionControl.DROP,
+                        ),
+                        session.declare_publisher(keys.state(r)),
+                        session.declare_publisher(keys.reference(r)),
+                    )
+                    for r in self.loops
+                }
+            )
             state_keys = {r: zenoh.KeyExpr(keys.state(r)) for r in self.loops}
-            subs = [
-                session.declare_subscriber(
-                    keys.pose(r), lambda s: self.intake(str(s.key_expr), s.payload.to_bytes())
+            if self.fleet is not None:  # every robot from the pose frames
+                subs = self.fleet.open(session)
+                node.spawn(
+                    "checkpoints",
+                    self.fleet.save_checkpoints,
+                    node.halt,
+                    cfg.controller.checkpoint_interval,
                 )
-                for r in self.loops
-            ]
+            else:
+                subs = [
+                    session.declare_subscriber(
+                        keys.pose(r), lambda s: self.intake(str(s.key_expr), s.payload.to_bytes())
+                    )
+                    for r in self.loops
+                ]
             subs.append(
                 session.liveliness().declare_subscriber(
                     keys.all_alive, self._on_alive, history=True
@@ -653,6 +724,8 @@ class Controller:
                     f"{cfg.prefix}/robots/*/state", lambda q: self.answer_state(q, state_keys)
                 )
             )
+            if self.service is not None:
+                subs += self.service.declare(session)
             subs.append(session.liveliness().declare_token(keys.alive(NODE)))
             self.log.log(
                 "start",
@@ -669,7 +742,13 @@ class Controller:
                 why = f"error: {e!r}"
                 raise
             finally:
-                for r, loop in self.loops.items():
+                if self.service is not None:
+                    self.service.close(why)
+                if self.fleet is not None:
+                    self.fleet.stop_all(times=3)
+                    node.join()  # the checkpoint worker
+                    self.fleet.sync()
+                for r, loop in self.loops.items() if self.fleet is None else ():
                     with self.locks[r]:
                         loop.mode = "done"
                         self.publish_stop(r, loop, times=3)

@@ -34,11 +34,9 @@ import zenoh
 
 from adp_service.config import ConfigError, load_config
 from adp_service.messages import (
-    SCHEMA_VERSION,
     Event,
     LinkStats,
     MessageRejected,
-    WheelCommand,
     decode,
     encode,
 )
@@ -51,6 +49,7 @@ from adp_service.transport import (
 )
 from robot_bridge.links.udp.codec import LinkError, decode_command
 
+from .. import samples
 from .certs import make_ca, make_cert, make_server_certs
 from .labkit import free_ports, run_module, wait_for, write_config
 
@@ -68,18 +67,7 @@ LINK_KEY = bytes(range(32))
 
 def command(tag: float) -> bytes:
     return encode(
-        WheelCommand(
-            schema=SCHEMA_VERSION,
-            robot=ROBOT,
-            seq=1,
-            stamp=time.time(),
-            w_left=1.0,
-            w_right=1.0,
-            v=0.035,
-            w=0.0,
-            stop=False,
-            pose_time=tag,
-        )
+        samples.command(time.time(), ROBOT, w_left=1.0, w_right=1.0, v=0.035, pose_time=tag)
     )
 
 
@@ -190,7 +178,7 @@ def test_mksecrets_keeps_what_exists_and_files_are_private(secrets):
     ]
     pw = passwords(secrets)
     assert (secrets / "users.txt").read_text().startswith(before)  # existing passwords untouched
-    assert sorted(pw) == ["bridge", "controller", "mirror", "mocap", "sim", "viewer"]
+    assert sorted(pw) == ["bridge", "controller", "ctl", "mirror", "mocap", "sim", "viewer"]
     assert all(re.fullmatch(r"[0-9a-f]{48}", p) for p in pw.values())
     sim = zenoh.Config.from_file(str(secrets / "sim.json5"))
     assert (
@@ -283,32 +271,20 @@ def test_only_the_controllers_session_gets_a_command_to_the_bridge(
         # (test_router_refuses_the_session); peers can (they retry), with no link at all: one with
         # no user, one with the controller's name.
         ca = {"root_ca_certificate": str(secrets / "ca.pem")}
-        anon = stack.enter_context(zenoh.open(zconf("peer", connect=[router], tls=ca)))
-        lost = stack.enter_context(
-            zenoh.open(
-                zconf(
-                    "peer",
-                    connect=[router],
-                    tls=ca,
-                    usrpwd={"user": "controller", "password": "guess"},
-                )
+
+        def peer(usrpwd=None):
+            return stack.enter_context(
+                zenoh.open(zconf("peer", connect=[router], tls=ca, usrpwd=usrpwd))
             )
-        )
+
+        anon = peer()
+        lost = peer({"user": "controller", "password": "guess"})
         for s in (anon, lost):
             assert list(s.info.routers_zid()) == [] and list(s.info.peers_zid()) == []
         # A valid user that is not the controller: as a client (through transport.py, mocap.json5)
         # and as a peer.
         mocap = stack.enter_context(open_session(cfg, "mocap"))
-        mocap_peer = stack.enter_context(
-            zenoh.open(
-                zconf(
-                    "peer",
-                    connect=[router],
-                    tls=ca,
-                    usrpwd={"user": "mocap", "password": pw["mocap"]},
-                )
-            )
-        )
+        mocap_peer = peer({"user": "mocap", "password": pw["mocap"]})
         wait_for(
             lambda: list(mocap_peer.info.routers_zid()),
             5.0,
@@ -472,6 +448,109 @@ def test_access_list_lets_each_user_put_only_its_own_keys(secrets, router):
     assert sorted(set(tokens)) == sorted(f"adp/alive/{u}" for u in USERS)
 
 
+def test_only_ctl_may_send_mission_requests_and_only_the_controller_serves_them(secrets, router):
+    """Every user serves the mission queryable and (from a second session) sends a request on
+    it: only the request of ``ctl`` gets through the router, to the controller alone; every user
+    may still query the state."""
+    pw = passwords(secrets)
+    ca = {"root_ca_certificate": str(secrets / "ca.pem")}
+    key, state_key = f"adp/robots/{ROBOT}/mission", f"adp/robots/{ROBOT}/state"
+    users = (*USERS, "ctl")
+    served: dict[str, list[str]] = {u: [] for u in users}
+
+    def client(user):
+        return zenoh.open(
+            zconf("client", connect=[router], tls=ca, usrpwd={"user": user, "password": pw[user]})
+        )
+
+    def serve(u):
+        def on_query(q):
+            with q:
+                served[u].append(q.payload.to_bytes().decode() if q.payload else "")
+                q.reply(q.key_expr, u.encode())
+
+        return on_query
+
+    with contextlib.ExitStack() as st:
+        # a session's own queryable would answer its query inside the session, without the
+        # router: each user serves from one session and asks from another
+        servers = {u: st.enter_context(client(u)) for u in users}
+        askers = {u: st.enter_context(client(u)) for u in users}
+        for u, s in servers.items():
+            s.declare_queryable(key, serve(u))
+            s.declare_queryable(
+                state_key, lambda q, u=u: (q.reply(state_key, u.encode()), q.drop())
+            )
+        time.sleep(0.5)
+        answers = {
+            u: sorted(
+                r.ok.payload.to_bytes().decode()
+                for r in s.get(key, payload=u.encode(), timeout=2.0)
+                if r.ok is not None
+            )
+            for u, s in askers.items()
+        }
+        states = {
+            u: [r.ok.payload.to_bytes().decode() for r in s.get(state_key, timeout=2.0) if r.ok]
+            for u, s in askers.items()
+        }
+    assert answers == {u: (["controller"] if u == "ctl" else []) for u in users}, answers
+    assert served == {u: (["ctl"] if u == "controller" else []) for u in users}, served
+    assert states == {u: ["controller"] for u in users}, states
+
+
+def test_ctl_reaches_the_service_through_the_router_with_its_own_user_only(
+    secrets, router, tmp_path, nodes
+):
+    """The controller in service mode and ``adp-service ctl`` as clients of the shipped router:
+    ctl (secrets/ctl.json5) gets its answers; the same command with the mirror's credentials
+    gets none (exit 2)."""
+
+    def lab(name, config_file):
+        return write_config(
+            tmp_path,
+            prefix="adp",
+            mirror="off",
+            zenoh={"mode": "client", "connect": [router], "config_file": config_file},
+            controller='mode = "service"\nrate_check = false',
+            sim="enabled = false",
+            link="",
+            name=name,
+        )
+
+    cfg = lab("lab.toml", str(secrets / "{node}.json5"))
+    as_mirror = lab("as-mirror.toml", str(secrets / "mirror.json5"))
+    nodes.start("controller", cfg)
+    r = run_module(
+        "adp_service.cli",
+        "ctl",
+        "status",
+        "--json",
+        "--config",
+        str(cfg),
+        "--timeout",
+        "20",
+        timeout=60,
+    )
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["robots"][ROBOT]["state"] == "idle"
+    r = run_module(
+        "adp_service.cli",
+        "ctl",
+        "follow",
+        ROBOT,
+        "--trajectory",
+        "figure-eight",
+        "--config",
+        str(cfg),
+        timeout=60,
+    )
+    assert r.returncode == 1 and "no_pose" in r.stderr, r.stderr  # no pose source in this lab
+    r = run_module("adp_service.cli", "ctl", "stop", ROBOT, "--config", str(as_mirror), timeout=60)
+    assert r.returncode == 2 and "no reply" in r.stderr, r.stderr
+    assert r.stderr.count("\n") == 1, r.stderr
+
+
 def test_router_entry_point_runs_until_sigterm(secrets, tmp_path, nodes):
     (port,) = free_ports(1, socket.SOCK_STREAM)
     path = shipped_router(secrets, port, tmp_path / "router.json5")
@@ -632,6 +711,45 @@ def delivered(receiver, senders: dict, linked: int, expect: set[str]) -> set[str
     return set(got)
 
 
+def deliveries_both_ways(security, acl: dict, expect: tuple[set[str], set[str]]):
+    """The bridge (with ``acl``) and the senders ``controller`` and ``mocap``, each peer with
+    ``security(name)`` (zconf's ``tls``/``usrpwd`` keywords), linked the two ways a link can open:
+    the senders connect to the listening bridge, then the bridge connects to the listening senders.
+    Which senders' commands reached the bridge, each way (:func:`delivered`, ``expect`` each)."""
+    p1, p2, p3 = free_ports(3, socket.SOCK_STREAM)
+    senders_of = ("controller", "mocap")
+    with contextlib.ExitStack() as st:
+        bridge = st.enter_context(
+            zenoh.open(zconf("peer", listen=[f"tls/localhost:{p1}"], acl=acl, **security("bridge")))
+        )
+        senders = {
+            n: st.enter_context(
+                zenoh.open(zconf("peer", connect=[f"tls/localhost:{p1}"], **security(n)))
+            )
+            for n in senders_of
+        }
+        connecting = delivered(bridge, senders, 2, expect[0])
+    with contextlib.ExitStack() as st:
+        senders = {
+            n: st.enter_context(
+                zenoh.open(zconf("peer", listen=[f"tls/localhost:{p}"], **security(n)))
+            )
+            for n, p in zip(senders_of, (p2, p3))
+        }
+        bridge = st.enter_context(
+            zenoh.open(
+                zconf(
+                    "peer",
+                    connect=[f"tls/localhost:{p2}", f"tls/localhost:{p3}"],
+                    acl=acl,
+                    **security("bridge"),
+                )
+            )
+        )
+        listening = delivered(bridge, senders, 2, expect[1])
+    return connecting, listening
+
+
 def test_peer_mode_enforces_tls_and_password_but_a_refused_peer_still_opens(secrets):
     (port,) = free_ports(1, socket.SOCK_STREAM)
     ep = f"tls/localhost:{port}"
@@ -686,59 +804,12 @@ def test_peer_mode_acl_by_user_name_only_knows_peers_that_opened_the_link(secret
     # full mesh both sides connect and either link may win, so a user-name list in peers is
     # unreliable.
     acl = allow_list({"usernames": ["controller"]})
-    p1, p2, p3 = free_ports(3, socket.SOCK_STREAM)
     tls = peer_tls(secrets)
-    with contextlib.ExitStack() as st:  # the controller and mocap open the links to the bridge
-        bridge = st.enter_context(
-            zenoh.open(
-                zconf(
-                    "peer",
-                    listen=[f"tls/localhost:{p1}"],
-                    tls=tls,
-                    usrpwd=peer_auth(secrets, "bridge"),
-                    acl=acl,
-                )
-            )
-        )
-        senders = {
-            u: st.enter_context(
-                zenoh.open(
-                    zconf(
-                        "peer",
-                        connect=[f"tls/localhost:{p1}"],
-                        tls=tls,
-                        usrpwd=peer_auth(secrets, u),
-                    )
-                )
-            )
-            for u in ("controller", "mocap")
-        }
-        assert delivered(bridge, senders, 2, {"controller"}) == {"controller"}
-    with contextlib.ExitStack() as st:  # the bridge opens the links
-        senders = {
-            u: st.enter_context(
-                zenoh.open(
-                    zconf(
-                        "peer", listen=[f"tls/localhost:{p}"], tls=tls, usrpwd=peer_auth(secrets, u)
-                    )
-                )
-            )
-            for u, p in (("controller", p2), ("mocap", p3))
-        }
-        bridge = st.enter_context(
-            zenoh.open(
-                zconf(
-                    "peer",
-                    connect=[f"tls/localhost:{p2}", f"tls/localhost:{p3}"],
-                    tls=tls,
-                    usrpwd=peer_auth(secrets, "bridge"),
-                    acl=acl,
-                )
-            )
-        )
-        assert (
-            delivered(bridge, senders, 2, set()) == set()
-        )  # the controller too: its user name is unknown here
+    connecting, listening = deliveries_both_ways(
+        lambda n: dict(tls=tls, usrpwd=peer_auth(secrets, n)), acl, ({"controller"}, set())
+    )
+    assert connecting == {"controller"}  # the controller and mocap opened the links to the bridge
+    assert listening == set()  # the bridge opened them: the controller's user name is unknown here
 
 
 def test_peer_mode_acl_by_certificate_name_works_both_ways(secrets, tmp_path):
@@ -757,36 +828,8 @@ def test_peer_mode_acl_by_certificate_name_works_both_ways(secrets, tmp_path):
         }
 
     acl = allow_list({"cert_common_names": ["controller"]})
-    p1, p2, p3 = free_ports(3, socket.SOCK_STREAM)
-    with contextlib.ExitStack() as st:
-        bridge = st.enter_context(
-            zenoh.open(zconf("peer", listen=[f"tls/localhost:{p1}"], tls=mtls("bridge"), acl=acl))
-        )
-        senders = {
-            n: st.enter_context(
-                zenoh.open(zconf("peer", connect=[f"tls/localhost:{p1}"], tls=mtls(n)))
-            )
-            for n in ("controller", "mocap")
-        }
-        assert delivered(bridge, senders, 2, {"controller"}) == {"controller"}
-    with contextlib.ExitStack() as st:
-        senders = {
-            n: st.enter_context(
-                zenoh.open(zconf("peer", listen=[f"tls/localhost:{p}"], tls=mtls(n)))
-            )
-            for n, p in (("controller", p2), ("mocap", p3))
-        }
-        bridge = st.enter_context(
-            zenoh.open(
-                zconf(
-                    "peer",
-                    connect=[f"tls/localhost:{p2}", f"tls/localhost:{p3}"],
-                    tls=mtls("bridge"),
-                    acl=acl,
-                )
-            )
-        )
-        assert delivered(bridge, senders, 2, {"controller"}) == {"controller"}
+    got = deliveries_both_ways(lambda n: dict(tls=mtls(n)), acl, ({"controller"}, {"controller"}))
+    assert got == ({"controller"}, {"controller"})
 
 
 def test_default_allow_list_with_a_deny_rule_lets_a_wildcard_put_through(secrets, tmp_path):
