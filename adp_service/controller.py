@@ -665,39 +665,35 @@ class Controller:
             self.resume_from_checkpoint()
             if cfg.controller.rate_check:
                 self.check_rate()
-            self.pubs = (
-                {}
-                if self.fleet is not None
-                else {
-                    r: (
-                        session.declare_publisher(
-                            keys.cmd(r),
-                            priority=zenoh.Priority.REAL_TIME,
-                            express=True,
-                            congestion_control=zenoh.CongestionControl.DROP,
-                        ),
-                        session.declare_publisher(keys.state(r)),
-                        session.declare_publisher(keys.reference(r)),
-                    )
-                    for r in self.loops
-                }
-            )
+            per_robot = self.loops if self.fleet is None else {}  # frames: the fleet's own keys
+            self.pubs = {
+                r: (
+                    session.declare_publisher(
+                        keys.cmd(r),
+                        priority=zenoh.Priority.REAL_TIME,
+                        express=True,
+                        congestion_control=zenoh.CongestionControl.DROP,
+                    ),
+                    session.declare_publisher(keys.state(r)),
+                    session.declare_publisher(keys.reference(r)),
+                )
+                for r in per_robot
+            }
             state_keys = {r: zenoh.KeyExpr(keys.state(r)) for r in self.loops}
+            subs = [
+                session.declare_subscriber(
+                    keys.pose(r), lambda s: self.intake(str(s.key_expr), s.payload.to_bytes())
+                )
+                for r in per_robot
+            ]
             if self.fleet is not None:  # every robot from the pose frames
-                subs = self.fleet.open(session)
+                subs += self.fleet.open(session)
                 node.spawn(
                     "checkpoints",
                     self.fleet.save_checkpoints,
                     node.halt,
                     cfg.controller.checkpoint_interval,
                 )
-            else:
-                subs = [
-                    session.declare_subscriber(
-                        keys.pose(r), lambda s: self.intake(str(s.key_expr), s.payload.to_bytes())
-                    )
-                    for r in self.loops
-                ]
             subs.append(
                 session.liveliness().declare_subscriber(
                     keys.all_alive, self._on_alive, history=True
@@ -728,7 +724,7 @@ class Controller:
                     self.fleet.stop_all(times=3)
                     node.join()  # the checkpoint worker
                     self.fleet.sync()
-                for r, loop in self.loops.items() if self.fleet is None else ():
+                for r, loop in per_robot.items():
                     with self.locks[r]:
                         loop.mode = "done"
                         self.publish_stop(r, loop, times=3)
