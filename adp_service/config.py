@@ -29,6 +29,7 @@ __all__ = [
     "Ros2LinkConfig",
     "RobotConfig",
     "ControllerConfig",
+    "ControllerRole",
     "BridgeConfig",
     "SimConfig",
     "MirrorConfig",
@@ -128,6 +129,22 @@ class ZenohConfig(_Base):
             "bridge",
         ),
     ] = []
+    connect_of: Annotated[
+        dict[Annotated[str, Meta(pattern=r"^[A-Za-z0-9_-]{1,32}$")], list[Endpoint]],
+        _m(
+            "",
+            "a node's own endpoints to connect to, by node name, in place of `connect`: on a lab "
+            "of several hosts, each node is a client of its own host's router",
+        ),
+    ] = {}
+    routers: Annotated[
+        dict[Annotated[str, Meta(pattern=r"^[A-Za-z0-9_-]{1,32}$")], str],
+        _m(
+            "",
+            "router JSON5 files by name, which the launcher starts before the nodes "
+            "(`adp-service router`): the simulated lab of several hosts on one machine",
+        ),
+    ] = {}
     config_file: Annotated[
         str | None,
         _m(
@@ -147,6 +164,8 @@ class ZenohConfig(_Base):
     def __post_init__(self):
         _check_ports(self.endpoints.values(), "endpoints")
         _check_ports(self.connect, "connect")
+        for eps in self.connect_of.values():
+            _check_ports(eps, "connect_of")
         if self.mode == "peer" and not self.open_peer and self.open_endpoints():
             n, ep = next(iter(self.open_endpoints().items()))
             raise ValueError(
@@ -273,6 +292,32 @@ def _rate(description: str, lo: float, hi: float):
     return _m("Hz", description, ge=lo, le=hi)
 
 
+ControllerName = Annotated[str, Meta(pattern=r"^[A-Za-z0-9_-]{1,32}$")]
+RobotPick = Annotated[str, Meta(pattern=r"^(\*|[A-Za-z0-9_-]{1,32})$")]
+"""A robot id, or ``*``: every robot of the config."""
+Priority = Annotated[int, Meta(ge=0, le=1000)]
+
+
+class ControllerRole(_Base):
+    """One controller process of a lab with more than one (`[[controller.roles]]`).
+
+    The launcher starts one controller per role, each as its own node named ``name``
+    (`--node NAME`); the role's ``owns``, ``standby_for`` and ``priority`` replace those of
+    `[controller]`, every other setting is shared (docs/reliability.md, failover).
+    """
+
+    name: Annotated[ControllerName, _m("", "the controller's name: node, owner and stats file")]
+    owns: Annotated[
+        list[RobotPick], _m("", "robots it drives from the start (`*`: every robot)")
+    ] = []
+    standby_for: Annotated[
+        list[RobotPick], _m("", "robots it takes over when their owner dies (`*`: every robot)")
+    ] = []
+    priority: Annotated[
+        Priority, _m("", "among live standbys of a robot, the highest takes it over")
+    ] = 0
+
+
 class ControllerConfig(_Base):
     """The controller node: the law, the reference, and how it treats poses.
 
@@ -333,6 +378,69 @@ class ControllerConfig(_Base):
             "than 5 %",
         ),
     ] = True
+    name: Annotated[
+        ControllerName,
+        _m("", "this controller's name: its node, the owner its commands name, its stats file"),
+    ] = "controller"
+    owns: Annotated[
+        list[RobotPick], _m("", "robots it drives from the start (`*`: every robot)")
+    ] = msgspec.field(default_factory=lambda: ["*"])
+    standby_for: Annotated[
+        list[RobotPick],
+        _m("", "robots it takes over when their owner dies or falls silent (`*`: every robot)"),
+    ] = []
+    priority: Annotated[
+        Priority, _m("", "among live standbys of a robot, the highest takes it over")
+    ] = 0
+    takeover_timeout: Annotated[
+        float,
+        _timeout(
+            "a standby takes the robot when the owner's handover stream is silent this long "
+            "(or its owner token is gone)"
+        ),
+    ] = 0.3
+    handover_rate_hz: Annotated[
+        float,
+        _rate(
+            "Handover messages per owned robot (the state a standby continues from)", 0.5, 1000.0
+        ),
+    ] = 10.0
+    roles: Annotated[
+        list[ControllerRole],
+        _m(
+            "",
+            "the lab's controllers when there is more than one: see [[controller.roles]]; empty: "
+            "one, named `name`",
+            max_length=16,
+        ),
+    ] = []
+
+    def __post_init__(self):
+        names = [r.name for r in self.roles]
+        if len(set(names)) != len(names):
+            raise ValueError(f"controller.roles: names must be unique, got {names}")
+        for r in [self, *self.roles]:
+            both = set(r.owns) & set(r.standby_for)
+            if both:
+                raise ValueError(
+                    f"controller {r.name}: {sorted(both)} both in owns and standby_for"
+                )
+
+    def role(self, name: str) -> ControllerRole:
+        """The role of controller ``name``: its entry in ``roles``, or this table's own fields."""
+        for r in self.roles:
+            if r.name == name:
+                return r
+        if not self.roles and name == self.name:
+            return ControllerRole(
+                name=name, owns=self.owns, standby_for=self.standby_for, priority=self.priority
+            )
+        known = ", ".join(self.names())
+        raise ConfigError(f"no controller named {name!r} in the config (controllers: {known})")
+
+    def names(self) -> list[str]:
+        """The lab's controllers, in start order."""
+        return [r.name for r in self.roles] or [self.name]
 
 
 class BridgeConfig(_Base):
@@ -621,6 +729,21 @@ class Config(_Base):
                 "the sim robot publishes the poses: set sim.enabled = false to use "
                 "mocap - at `$.mocap`"
             )
+        for r in [self.controller, *self.controller.roles]:
+            bad = [x for x in (*r.owns, *r.standby_for) if x != "*" and x not in ids]
+            if bad:
+                raise ValueError(
+                    f"controller {r.name}: robots {bad} are not in the config's robots {ids} "
+                    "- at `$.controller`"
+                )
+        if self.controller.roles:
+            for rid in ids:
+                owners = [r.name for r in self.controller.roles if rid in r.owns or "*" in r.owns]
+                if len(owners) > 1:
+                    raise ValueError(
+                        f"robot {rid} is owned by {owners} at start: one owner per robot "
+                        "- at `$.controller.roles`"
+                    )
         if self.agent.robot is not None and self.agent.robot not in ids:
             raise ValueError(
                 f"agent.robot {self.agent.robot!r} is not one of the robots {ids} - at `$.agent`"
@@ -793,6 +916,7 @@ def config_reference() -> str:
         ("[controller.adp]", ADPGains),
         ("[controller.bc]", BCGains),
         ("[controller.nh]", NHGains),
+        ("[[controller.roles]]", ControllerRole),
         ("[bridge]", BridgeConfig),
         ("[sim]", SimConfig),
         ("[mirror]", MirrorConfig),

@@ -63,6 +63,7 @@ from .messages import (
     decode_as,
     encode,
 )
+from .ownership import Ownership
 from .pose_streams import TOLERANCE_FRAMES, CaptureStreams
 
 __all__ = [
@@ -186,6 +187,8 @@ class RobotLoop:
         resumed = False
         if self.t_start is None:
             self.t_start = p.capture_time
+            dt = self.nominal_dt
+        elif self.last_capture is None:  # the first pose after a takeover (ownership.adopt)
             dt = self.nominal_dt
         else:
             dt = p.capture_time - self.last_capture
@@ -353,9 +356,12 @@ class Controller:
         *,
         wall=time.time,
         mono=time.monotonic,
+        name: str | None = None,
     ):
         from .runtime import Node
 
+        self.name = name or cfg.controller.name  # the node's name and its commands' owner
+        cfg.controller.role(self.name)  # ConfigError for a name the config does not know
         self.cfg = cfg
         self.wall, self.mono = wall, mono
         adp, bc = cfg.gains()
@@ -370,7 +376,7 @@ class Controller:
         self.locks = {r: threading.Lock() for r in self.loops}
         self.latencies = {r: LatencyStats() for r in self.loops}
         self.done = threading.Event()
-        self.node = Node(NODE, cfg, run_dir, stop)
+        self.node = Node(self.name, cfg, run_dir, stop)
         self.log = self.node.log
         self.ckpt_dir = (
             Path(cfg.controller.checkpoint_dir) if cfg.controller.checkpoint_dir else Path(run_dir)
@@ -381,6 +387,7 @@ class Controller:
         }  # monotonic s of the last state published
         self.pubs: dict[str, tuple] = {}  # robot -> (command, state, reference) publishers
         self._next_ckpt = math.inf
+        self.own = Ownership(self, self.name)  # which robots this controller drives now
 
     # --- the weights across restarts ----------------------------------------------------------
 
@@ -416,6 +423,8 @@ class Controller:
         if not self.law.n_weights:
             return
         for r, loop in self.loops.items():
+            if not self.own.drives(r):  # the owner's checkpoint, not a standby's idle weights
+                continue
             with self.locks[r]:
                 W, t = loop.W, loop.t
             try:
@@ -476,6 +485,8 @@ class Controller:
                 w=w,
                 stop=stop_flag,
                 pose_time=pose_time,
+                owner=self.name,
+                epoch=self.own.epoch(loop.robot.id),
             )
         )
 
@@ -507,6 +518,9 @@ class Controller:
         try:
             if loop is None:
                 raise MessageRejected("robot", f"no robot {robot!r} in the config")
+            if not self.own.drives(robot):  # standing by: another controller drives it
+                self.node.counters.ok(key)
+                return
             with self.locks[robot]:
                 was_stale = loop.mode == "stale"
                 p, out = self.step(robot, loop, payload, rx, rx_mono)
@@ -542,8 +556,11 @@ class Controller:
 
     def publish(self, robot: str, loop: RobotLoop, out, p: Pose, rx: float, rx_mono: float) -> None:
         """The command now; the state and the reference at ``state_rate_hz``."""
+        if not self.own.drives(robot):
+            return
         v, w, wl, wr, stop_flag = out
         cmd_pub, state_pub, ref_pub = self.pubs[robot]
+        self.own.note_done(robot, loop.mode)
         cmd_pub.put(self.cmd_msg(loop, v, w, wl, wr, stop_flag, p.capture_time))
         lat = (self.mono() - rx_mono) * 1e3
         self.latencies[robot].add(lat)
@@ -571,7 +588,10 @@ class Controller:
 
     def publish_stop(self, robot: str, loop: RobotLoop, times: int = 1) -> None:
         """Zero speed ``times`` times, then the state: the stop for every cause (under the lock)."""
+        if not self.own.drives(robot):  # only the owner commands the robot, stops included
+            return
         cmd_pub, state_pub, _ = self.pubs[robot]
+        self.own.note_done(robot, loop.mode)
         for _ in range(times):
             cmd_pub.put(self.cmd_msg(loop, 0.0, 0.0, 0.0, 0.0, True, 0.0))
         state_pub.put(encode(self.state_msg(loop, 0.0)))
@@ -592,6 +612,7 @@ class Controller:
                         level="warn",
                         robot=r,
                     )
+        self.own.tick(now)
 
     def answer_state(self, query, state_keys) -> None:
         """Reply with the state of every robot whose state key the query names (none for others)."""
@@ -609,7 +630,15 @@ class Controller:
             s = loop.summary()
             s["latency_ms"] = self.latencies[r].summary()
             robots[r] = s
-        return {"law": self.law.name, "duration": self.duration, "robots": robots}
+        own = self.own.summary()
+        for r, s in robots.items():
+            s.update(own["roles"][r])  # role, epoch, finished_at
+        return {
+            "law": self.law.name,
+            "duration": self.duration,
+            "robots": robots,
+            "ownership": own,
+        }
 
     # --- the loop owner -------------------------------------------------------------------------
 
@@ -636,8 +665,9 @@ class Controller:
                 )
                 for r in self.loops
             }
+            subs = self.own.start(session)  # owner or standby for each robot (ownership.py)
             state_keys = {r: zenoh.KeyExpr(keys.state(r)) for r in self.loops}
-            subs = [
+            subs += [
                 session.declare_subscriber(
                     keys.pose(r), lambda s: self.intake(str(s.key_expr), s.payload.to_bytes())
                 )
@@ -653,7 +683,7 @@ class Controller:
                     f"{cfg.prefix}/robots/*/state", lambda q: self.answer_state(q, state_keys)
                 )
             )
-            subs.append(session.liveliness().declare_token(keys.alive(NODE)))
+            subs.append(session.liveliness().declare_token(keys.alive(self.name)))
             self.log.log(
                 "start",
                 f"law {self.law.name}, trajectory {cfg.controller.trajectory} "
@@ -673,6 +703,9 @@ class Controller:
                     with self.locks[r]:
                         loop.mode = "done"
                         self.publish_stop(r, loop, times=3)
+                if not why.startswith("error"):  # finished: no standby takes over (mode done)
+                    self.own.publish_all()
+                    time.sleep(0.05)  # the last handover before the tokens go
                 self.save_checkpoints()
                 self.log.log(
                     "stop", f"controller stopping ({why}); stop commands sent, weights checkpointed"
@@ -686,7 +719,7 @@ class Controller:
         import zenoh
 
         node = str(sample.key_expr).rsplit("/", 1)[-1]
-        if node == NODE:
+        if node == self.name:
             return
         if sample.kind == zenoh.SampleKind.PUT:
             self.log.log("peer_joined", f"{node} is up")
@@ -695,10 +728,15 @@ class Controller:
 
 
 def run_controller(
-    cfg: Config, run_dir: Path, stop: threading.Event, duration: float | None = None
+    cfg: Config,
+    run_dir: Path,
+    stop: threading.Event,
+    duration: float | None = None,
+    node: str | None = None,
 ) -> int:
-    """Serve every robot in ``cfg`` until the trajectory ends or ``stop`` is set (a Controller)."""
-    return Controller(cfg, Path(run_dir), stop, duration).run()
+    """Serve every robot in ``cfg`` until the trajectory ends or ``stop`` is set (a Controller);
+    ``node``: which of the config's controllers this is (default ``controller.name``)."""
+    return Controller(cfg, Path(run_dir), stop, duration, name=node).run()
 
 
 def main(argv=None) -> int:
@@ -722,6 +760,7 @@ def main(argv=None) -> int:
         argv,
         add_arguments=add_arguments,
         run_dir_required=True,
+        named=True,
     )
 
 

@@ -22,6 +22,7 @@ message on, with exit code 2.
 from __future__ import annotations
 
 import json
+import math
 import os
 import secrets
 import signal
@@ -36,7 +37,15 @@ from pathlib import Path
 from .config import Config
 from .runtime import PARENT_FD_ENV, STOP_SIGNALS, EventLog, write_json_atomic
 
-__all__ = ["run_lab", "lab_nodes", "LaunchError", "build_summary", "format_summary"]
+__all__ = [
+    "run_lab",
+    "lab_nodes",
+    "node_module",
+    "LaunchError",
+    "build_summary",
+    "format_summary",
+    "NODES_FILE",
+]
 
 MAX_RESTARTS = 3
 MODULES = {
@@ -46,6 +55,31 @@ MODULES = {
     "controller": "adp_service.controller",
     "mocap": "adp_service.mocap",
 }
+
+
+NODES_FILE = "nodes.json"
+"""In the run folder: each node's name, module and current pid (rewritten on every start)."""
+
+
+def node_module(cfg: Config, name: str) -> str:
+    """The module that runs node ``name``: a router, one of the controllers, or a node kind."""
+    if name in cfg.zenoh.routers:
+        return "adp_service.transport"
+    if name in cfg.controller.names():
+        return MODULES["controller"]
+    return MODULES[name]
+
+
+def _write_nodes(rd: Path, children: dict) -> None:
+    nodes = {
+        n: {
+            "module": c.argv[2],
+            "pid": c.proc.pid if c.proc is not None else None,
+            "restarts": c.restarts,
+        }
+        for n, c in children.items()
+    }
+    write_json_atomic(rd / NODES_FILE, nodes)
 
 
 class LaunchError(Exception):
@@ -108,11 +142,14 @@ def _check_files(cfg: Config, nodes: list[str]) -> None:
     """Everything the config names on disk, checked before any node starts (one clear line each)."""
     from .config import ConfigError
     from .controller import make_reference
-    from .transport import zenoh_config
+    from .transport import router_config, zenoh_config
 
     try:
         make_reference(cfg)
         for n in nodes:
+            if n in cfg.zenoh.routers:
+                router_config(cfg.zenoh.routers[n])  # secure, and every file it names there
+                continue
             zenoh_config(
                 cfg, n
             )  # checks a config_file and the certificates and dictionaries it names
@@ -151,7 +188,9 @@ def _write_keys(cfg: Config, run_dir: Path) -> None:
                 f.write(secrets.token_hex(32) + "\n")
 
 
-def _start(child: Child, log: EventLog, lifeline: int | None = None) -> None:
+def _start(
+    child: Child, log: EventLog, lifeline: int | None = None, children: dict | None = None
+) -> None:
     err = open(child.stderr_path, "ab")
     env = None if lifeline is None else {**os.environ, PARENT_FD_ENV: str(lifeline)}
     child.proc = subprocess.Popen(
@@ -164,6 +203,35 @@ def _start(child: Child, log: EventLog, lifeline: int | None = None) -> None:
     )
     err.close()
     log.log("start", f"started {child.name} (pid {child.proc.pid})", node_name=child.name)
+    if children is not None and child.stderr_path is not None:
+        _write_nodes(child.stderr_path.parent, children)
+
+
+def _wait_listening(router_file: str, child: Child, timeout: float) -> None:
+    """Until the router started as ``child`` accepts connections on its listen endpoints (its
+    clients fail at once otherwise); LaunchError if it exits or is not up in ``timeout`` s."""
+    from .transport import router_config
+
+    eps = json.loads(router_config(router_file).get_json("listen/endpoints"))
+    if isinstance(eps, dict):
+        eps = eps.get("router") or []
+    ports = [hp for hp in map(_endpoint_port, eps) if hp is not None]
+    end = time.time() + timeout
+    while ports:
+        host, port = ports[0]
+        host = "127.0.0.1" if host in ("0.0.0.0", "") else ("::1" if host == "::" else host)
+        try:
+            socket.create_connection((host, port), timeout=0.5).close()
+            ports.pop(0)
+            continue
+        except OSError:
+            pass
+        if child.proc is not None and child.proc.poll() is not None:
+            line = _last_line(child.stderr_path) if child.stderr_path else ""
+            raise LaunchError(f"{child.name}: {line or f'exit code {child.proc.returncode}'}")
+        if time.time() > end:
+            raise LaunchError(f"{child.name}: not listening on {host}:{port} in {timeout:g} s")
+        time.sleep(0.1)
 
 
 def _last_line(path: Path) -> str:
@@ -197,15 +265,15 @@ def _stop(child: Child, timeout: float = 8.0) -> int | None:
 
 
 def lab_nodes(cfg: Config) -> list[str]:
-    """The nodes ``cfg`` runs, in start order."""
-    nodes = []
+    """The nodes ``cfg`` runs, in start order: routers first, controllers last."""
+    nodes = list(cfg.zenoh.routers)
     if cfg.mirror.mode != "off":
         nodes.append("mirror")
     if cfg.sim.enabled:
         nodes.append("sim")
     if cfg.mocap.kind != "none":
         nodes.append("mocap")
-    return nodes + ["bridge", "controller"]
+    return nodes + ["bridge", *cfg.controller.names()]
 
 
 def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run_dir=None) -> int:
@@ -221,9 +289,13 @@ def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run
     base = [sys.executable, "-m"]
     common = (["--config", str(config_path)] if config_path else []) + ["--run-dir", str(rd)]
     children = {}
+    controllers = cfg.controller.names()
     for n in nodes:
-        argv = base + [MODULES[n]] + common
-        if n == "controller" and duration is not None:
+        if n in cfg.zenoh.routers:
+            argv = base + [node_module(cfg, n), cfg.zenoh.routers[n], "--node", n]
+        else:
+            argv = base + [node_module(cfg, n)] + common + ["--node", n]
+        if n in controllers and duration is not None:
             argv += ["--duration", repr(float(duration))]
         children[n] = Child(n, argv, stderr_path=rd / f"{n}.stderr.log")
 
@@ -270,6 +342,7 @@ def _supervise(
         f"{cfg.controller.trajectory} for {traj:g} s",
         flush=True,
     )
+    controllers = cfg.controller.names()
     for n, ep in cfg.zenoh.open_endpoints().items():
         if n in nodes:
             text = (
@@ -284,22 +357,26 @@ def _supervise(
     fatal = None
     try:
         for n in nodes:
-            _start(children[n], log, lifeline)
-            time.sleep(0.3 if n != "controller" else 0.0)
+            _start(children[n], log, lifeline, children)
+            if n in cfg.zenoh.routers:
+                _wait_listening(cfg.zenoh.routers[n], children[n], 20.0)
+            time.sleep(0.3 if n != controllers[-1] else 0.0)
         deadline = time.time() + traj + 60.0  # generous: startup, first pose, wind-down
         while stopping["why"] is None:
             time.sleep(0.05)
             now = time.time()
-            ctl = children["controller"].proc
-            if ctl is not None and ctl.poll() == 0:
+            ctls = [children[n].proc for n in controllers]
+            if all(p is not None and p.poll() == 0 for p in ctls):
                 # The controller's own word for why it stopped: a terminal's Ctrl-C reaches it and
                 # this process together, and it may exit before this process's handler has run.
-                why = _stopped_by(rd / "controller-stats.json")
+                why = _stopped_by(rd / f"{controllers[0]}-stats.json")
                 if stopping["why"] is None:
                     stopping["why"] = why
                 break
             for c in children.values():
                 rc = c.proc.poll() if c.proc is not None else None
+                if rc == 0 and c.name in controllers:
+                    continue  # finished (the others finish when they hear it)
                 if c.proc is not None and rc is not None:
                     line = _last_line(c.stderr_path)
                     if rc == 2:
@@ -322,11 +399,11 @@ def _supervise(
                     c.proc = None
                     c.next_start = now + backoff
                 elif c.proc is None and now >= c.next_start:
-                    _start(c, log, lifeline)
+                    _start(c, log, lifeline, children)
             if now > deadline and stopping["why"] is None:
                 stopping["why"] = "deadline"
     finally:
-        for n in ("controller", "bridge", "mocap", "sim", "mirror"):
+        for n in (*controllers, "bridge", "mocap", "sim", "mirror", *cfg.zenoh.routers):
             if n in children:
                 rc = _stop(children[n])
                 if rc not in (0, None, -signal.SIGTERM):
@@ -372,15 +449,29 @@ def _read(path: Path) -> dict:
 
 
 def build_summary(rd: Path, cfg: Config) -> dict:
-    """Combine the nodes' stats files into the run summary."""
-    ctl = _read(rd / "controller-stats.json")
+    """Combine the nodes' stats files into the run summary.
+
+    With several controllers, each robot's figures come from the one that drove it last (the
+    owner at the highest epoch); ``handovers`` lists every change of owner the bridge saw and
+    ``stops_at_robot`` per robot counts the stops (stop commands, the bridge's watchdog) applied
+    to it while it was moving, before its mission ended.
+    """
+    ctls = {n: _read(rd / f"{n}-stats.json") for n in cfg.controller.names()}
+    ctl = ctls[cfg.controller.names()[0]]
     sim = _read(rd / "sim-stats.json")
     bridge = _read(rd / "bridge-stats.json")
     mirror = _read(rd / "mirror-stats.json")
     mocap = _read(rd / "mocap-stats.json")
     robots = {}
+    handovers: list[dict] = []
     for r in cfg.robots:
-        c = ctl.get("robots", {}).get(r.id, {})
+        c = _last_owner(ctls, r.id)
+        fence = (bridge.get("robots", {}).get(r.id, {}) if bridge else {}).get("fence") or {}
+        handovers += [
+            {k: h.get(k) for k in ("robot", "from", "to", "t", "gap_s")}
+            for h in fence.get("handovers", [])
+        ]
+        end = c.get("finished_at") or math.inf
         s = sim.get("robots", {}).get(r.id, {})
         robots[r.id] = {
             "Jc": c.get("Jc"),
@@ -391,13 +482,17 @@ def build_summary(rd: Path, cfg: Config) -> dict:
             "latency_ms": s.get("latency_ms") or c.get("latency_ms"),
             "controller_latency_ms": c.get("latency_ms"),
             "link": bridge.get("robots", {}).get(r.id, {}).get("link") if bridge else None,
+            "owner": c.get("owner"),
+            "stops_at_robot": sum(1 for st in fence.get("stops", []) if st["t"] < end)
+            if fence
+            else None,
         }
     # Counters per node and key: a message on the pose key is received by the
     # controller and by the mirror; the totals count the control path only
     # (controller, bridge, sim), the mirror's own counts are kept beside them.
     per_node: dict[str, dict] = {}
     for name, st in (
-        ("controller", ctl),
+        *ctls.items(),
         ("bridge", bridge),
         ("sim", sim),
         ("mocap", mocap),
@@ -425,14 +520,31 @@ def build_summary(rd: Path, cfg: Config) -> dict:
         "recording": str(rec) if rec.exists() else None,
         "keys": per_node,
         "robots": robots,
+        "controllers": list(ctls),
+        "handovers": sorted(handovers, key=lambda h: h["t"] or 0.0),
         "nodes": {
-            "controller": bool(ctl),
+            **{n: bool(st) for n, st in ctls.items()},
             "bridge": bool(bridge),
             "sim": bool(sim),
             "mocap": bool(mocap),
             "mirror": bool(mirror),
         },
     }
+
+
+def _last_owner(ctls: dict[str, dict], robot: str) -> dict:
+    """``robot``'s figures from the controller that drove it last (owner at the highest epoch),
+    with ``owner`` naming it; the first controller's when none owned it."""
+    best, name = None, None
+    for n, st in ctls.items():
+        c = st.get("robots", {}).get(robot)
+        if c and c.get("role", "owner") == "owner":
+            if best is None or c.get("epoch", 0) > best.get("epoch", 0):
+                best, name = c, n
+    if best is None:
+        name = next(iter(ctls))
+        best = ctls[name].get("robots", {}).get(robot, {})
+    return {**best, "owner": name}
 
 
 def _n(x, fmt="{:.4g}"):
@@ -461,12 +573,23 @@ def format_summary(s: dict) -> str:
             f"{_n(lat.get('p99'), '{:.3f}')} ms, max {_n(lat.get('max'), '{:.3f}')} ms "
             f"(n={lat.get('n', 0)})"
         )
+        if r.get("stops_at_robot") is not None and len(s.get("controllers") or ()) > 1:
+            lines.append(
+                f"    driven last by {r.get('owner')}; stops at the robot during the mission: "
+                f"{r['stops_at_robot']}"
+            )
         link = r.get("link") or {}
         if link:
             lines.append(
                 f"    link: sent {link.get('sent')}, acked {link.get('acked')}, lost "
                 f"{link.get('lost')}, rtt p50 {_n(link.get('rtt_ms_p50'), '{:.3f}')} ms"
             )
+    for h in s.get("handovers") or []:
+        gap = h.get("gap_s")
+        lines.append(
+            f"  handover: {h['robot']} from {h['from']} to {h['to']}, gap at the robot "
+            f"{'n/a' if gap is None else f'{gap * 1e3:.0f} ms'}"
+        )
     lines.append("  messages per node and key (received / rejected / dropped):")
     for node, ks in s["keys"].items():
         for k, d in sorted(ks.items()):

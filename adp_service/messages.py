@@ -24,6 +24,7 @@ __all__ = [
     "CommandFrame",
     "check_frame",
     "ControllerState",
+    "Handover",
     "LinkStats",
     "Event",
     "Message",
@@ -198,6 +199,47 @@ class ControllerState(_Header, tag="state", frozen=True):
     latency_ms: NonNeg
 
 
+Name = Annotated[str, Meta(pattern=r"^[A-Za-z0-9_-]{1,32}$")]
+"""A controller's name (the ``owner`` of a robot)."""
+Triple = tuple[Value, Value, Value]
+
+
+class Handover(_Header, tag="handover", frozen=True):
+    """What a robot's owner publishes so that a standby can continue where it stops.
+
+    Published by the owner ``owner`` (priority ``priority``) at ``controller.handover_rate_hz``
+    on ``{prefix}/robots/{id}/handover`` and answered by its queryable there. ``epoch`` is the
+    ownership epoch its commands carry. ``t`` is the trajectory time (s) reached at the pose
+    captured at ``pose_time`` (Unix s); ``W`` the critic weights, ``u`` the last command (v
+    m/s, w rad/s); ``Jc``, ``Je`` the cost integrals and ``e_last`` the last error cost rate
+    (None before the first step). The ``m_*`` fields carry the running summary (settle time
+    and the period costs), so the standby's figures cover the whole run: ``m_n`` steps,
+    ``m_first`` and ``m_prev`` (t, Jc, Je) samples, ``m_err`` the last error norm, ``m_at``
+    (boundary, Jc, Je) for the period boundaries passed, ``m_flags`` (never above the
+    threshold, above at the last step) and ``m_settle``.
+    """
+
+    owner: Name
+    priority: Annotated[int, Meta(ge=0, le=1000)]
+    epoch: Annotated[int, Meta(ge=1, le=2**62)]
+    law: Annotated[str, Meta(max_length=32)]
+    mode: Literal["tracking", "stale", "idle", "done"]
+    t: NonNeg
+    pose_time: Stamp
+    W: Annotated[list[Value], Meta(max_length=64)]
+    u: tuple[Speed, Speed]
+    Jc: NonNeg
+    Je: NonNeg
+    e_last: NonNeg | None
+    m_n: Annotated[int, Meta(ge=0, le=2**62)]
+    m_first: Triple | None
+    m_prev: Triple | None
+    m_err: NonNeg | None
+    m_at: Annotated[list[Triple], Meta(max_length=16)]
+    m_flags: tuple[bool, bool]
+    m_settle: NonNeg | None
+
+
 class LinkStats(_Header, tag="link", frozen=True):
     """What the bridge saw on the robot's wireless link since it started.
 
@@ -228,7 +270,15 @@ class Event(_Header, tag="event", frozen=True):
 
 
 Message = (
-    Pose | Reference | WheelCommand | PoseFrame | CommandFrame | ControllerState | LinkStats | Event
+    Pose
+    | Reference
+    | WheelCommand
+    | PoseFrame
+    | CommandFrame
+    | ControllerState
+    | Handover
+    | LinkStats
+    | Event
 )
 
 _enc = msgspec.msgpack.Encoder()
@@ -242,6 +292,7 @@ _typed: dict[type, msgspec.msgpack.Decoder[Any]] = {
         PoseFrame,
         CommandFrame,
         ControllerState,
+        Handover,
         LinkStats,
         Event,
     )

@@ -414,6 +414,7 @@ def run_cli(
     add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
     errors: tuple[type[BaseException], ...] = (),
     run_dir_required: bool = False,
+    named: bool = False,
 ) -> int:
     """The command-line entry of a node: parse, install the stops, run, map errors to exit 2.
 
@@ -424,6 +425,10 @@ def run_cli(
     ``errors`` become one line on stderr (``{prog}: error: ...``) and exit
     code 2.  Returns the runner's exit code; when the launcher died, exits
     with it at once (``os._exit``) once the runner has returned.
+
+    ``--node NAME`` names the process (the launcher passes it to every node, so that a process
+    list says which node is which): a ``named`` node (a controller, one of several) gets it as
+    ``runner(..., node=NAME)``; any other must be given its own name (else exit 2).
     """
     from .config import ConfigError, load_config
     from .transport import TransportError
@@ -445,10 +450,21 @@ def run_cli(
             "config; "
             "it holds no keys, so each robot then needs robots.link.key_file)",
         )
+    p.add_argument(
+        "--node",
+        metavar="NAME",
+        help=f"this node's name (default {node})"
+        + ("; one of the config's controllers" if named else ""),
+    )
     if add_arguments is not None:
         add_arguments(p)
     args = p.parse_args(argv)
-    extra = {k: v for k, v in vars(args).items() if k not in ("config", "run_dir")}
+    if not named and args.node not in (None, node):
+        print(f"{prog}: error: --node {args.node}: this node is named {node}", file=sys.stderr)
+        return 2
+    extra = {k: v for k, v in vars(args).items() if k not in ("config", "run_dir", "node")}
+    if named:
+        extra["node"] = args.node
     import zenoh
 
     zenoh.init_log_from_env_or("error")

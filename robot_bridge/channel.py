@@ -44,6 +44,7 @@ from adp_service.messages import (
 )
 from adp_service.runtime import Counters, EventLog, RejectLog
 
+from .fence import Fence
 from .links.base import Frame, RobotLink
 from .links.udp.host import open_link_socket
 
@@ -189,6 +190,7 @@ class RobotChannel:
         }
         self._stats_seq = 0
         self.mailbox = Mailbox(self.accept, lambda: counters.drop(cmd_key))
+        self.fence = Fence()  # commands from the robot's current owner only (fence.py)
 
     # command intake --------------------------------------------------------
 
@@ -218,6 +220,10 @@ class RobotChannel:
         try:
             msg = decode_as(WheelCommand, payload)
             check_header(msg, self.id, now, max_age=self.cmd_timeout)
+            with self.lock:
+                refused = self.fence.accept(self.id, msg.owner, msg.epoch, now, msg.stop)
+            if refused:
+                raise MessageRejected(*refused)
         except MessageRejected as e:
             self.rejects.reject(self.cmd_key, e.reason, e.detail, robot=self.id)
             return None
@@ -318,6 +324,7 @@ class RobotChannel:
             if timed_out:
                 self.active = False
                 self.counts["stop_transitions"] += 1
+                self.fence.watchdog(self.id, time.time())
             keep = now - self.last_send >= self.keepalive_period
             target = self.target if self.active else STOP
         if timed_out:
@@ -349,7 +356,9 @@ class RobotChannel:
         with self.lock:
             counts = dict(self.counts)
             active = self.active
+            fence = self.fence.snapshot(self.id)
         return {
+            "fence": fence,
             "kind": self.link.kind,
             "address": self.link.describe(),
             "link": link,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -154,6 +155,30 @@ class RunningSummary:
             self._pending = False
             self._settle = t
 
+    def state(self) -> dict[str, object]:
+        """Everything :meth:`restore` needs to go on from here, as plain values (a handover)."""
+        return {
+            "n": self.n,
+            "first": self._first,
+            "prev": self._prev,
+            "err": None if math.isnan(self._err) else self._err,
+            "at": [(b, jc, je) for b, (jc, je) in sorted(self._at.items())],
+            "flags": (self._never_above, self._pending),
+            "settle": self._settle,
+        }
+
+    def restore(self, state: Mapping[str, object]) -> None:
+        """Go on from a :meth:`state` of a summary with the same periods and threshold."""
+        self.n = int(state["n"])  # type: ignore[call-overload]
+        self._first = _triple(state["first"])
+        self._prev = _triple(state["prev"])
+        err = state["err"]
+        self._err = math.nan if err is None else float(err)  # type: ignore[arg-type]
+        self._at = {float(b): (float(jc), float(je)) for b, jc, je in state["at"]}  # type: ignore[attr-defined]
+        self._never_above, self._pending = (bool(f) for f in state["flags"])  # type: ignore[attr-defined]
+        settle = state["settle"]
+        self._settle = None if settle is None else float(settle)  # type: ignore[arg-type]
+
     def _value(self, b: float) -> tuple[float, float]:
         first, last = self._first, self._prev
         assert first is not None and last is not None  # summary() asks only after two samples
@@ -202,3 +227,7 @@ class RunningSummary:
             "t_end": float(t_last),
             "periods": list(self.periods),
         }
+
+
+def _triple(v: Any) -> tuple[float, float, float] | None:
+    return None if v is None else (float(v[0]), float(v[1]), float(v[2]))

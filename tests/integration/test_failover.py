@@ -1,0 +1,186 @@
+"""Failover with real processes: two routers on loopback (the two hosts of a lab), the launcher's
+nodes as their clients, two controllers (``primary`` owning the robot, ``standby`` standing by)
+each a client of a different router.
+
+* SIGKILL the owner mid-run: the standby takes the robot over from the handed-over state (the
+  weights it goes on from are bit for bit the last ones the primary handed over), the robot
+  never stops (no stop command, no watchdog stop at the bridge or at the robot end), the
+  restarted primary stands by, and the run settles.
+* SIGSTOP the owner past the takeover timeout, then SIGCONT it: the standby takes over on the
+  silent handover stream; none of the woken primary's commands reaches the robot (the bridge
+  refuses its stale epoch and counts it), and the primary stands by.
+
+Bounds are generous (the machine is loaded); the handover time is measured in
+``bench/failover.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from adp_service.messages import Handover, WheelCommand
+
+from .labkit import Lab, Watcher, events_of, free_ports, read_json, record, wait_for, write_config
+
+ROBOT = "qbot1"
+PREFIX = "e2e"
+DURATION = 20.0  # s of trajectory
+
+
+def start_routers(nodes, a: int, b: int) -> tuple[str, str]:
+    """Router A on port ``a``, router B on ``b`` connected to A: their endpoints."""
+    ea, eb = f"tcp/127.0.0.1:{a}", f"tcp/127.0.0.1:{b}"
+    nodes.spawn("router-a", "tests.integration.plain_router", ea, timeout=5.0)
+    nodes.spawn("router-b", "tests.integration.plain_router", eb, ea, timeout=5.0)
+    nodes.wait_output("router-a", "listening", 30)
+    nodes.wait_output("router-b", "listening", 30)
+    return ea, eb
+
+
+def failover_config(tmp: Path, ea: str, eb: str, **controller) -> Path:
+    roles = (
+        '[[controller.roles]]\nname = "primary"\nowns = ["*"]\npriority = 10\n'
+        '[[controller.roles]]\nname = "standby"\nstandby_for = ["*"]\npriority = 5\n'
+    )
+    return write_config(
+        tmp,
+        extra=roles,
+        mirror="off",
+        prefix=PREFIX,
+        # generous for this loaded machine: a stall of a few hundred ms must not stop the robot
+        # (pose_timeout, cmd_timeout) nor make a standby take a live owner's robot
+        controller={
+            "rate_check": False,
+            "pose_timeout": 0.4,
+            "takeover_timeout": 1.0,
+            **controller,
+        },
+        bridge={"cmd_timeout": 1.0},
+        sim={"cmd_timeout": 1.0},
+        zenoh={"mode": "client", "connect": [ea], "connect_of": {"standby": [eb]}},
+        x0="x0 = [0.0, -0.9, 0.0]",
+    )
+
+
+def pid_of(run: Path, node: str) -> int:
+    return read_json(run / "nodes.json", 10)[node]["pid"]
+
+
+def owner_events(run: Path, kind: str) -> list[dict]:
+    return [e for e in events_of(run) if e["kind"] == kind]
+
+
+@pytest.fixture
+def lab(tmp_path, nodes):
+    a, b = free_ports(2)
+    ea, eb = start_routers(nodes, a, b)
+    run = nodes.run_dir  # the harness made it
+    made = {}
+
+    def make(**controller):
+        cfg = failover_config(tmp_path, ea, eb, **controller)
+        made["lab"] = Lab(cfg, run, duration=DURATION, nodes=nodes)
+        made["watcher"] = w = Watcher(cfg, prefix=PREFIX, connect=[ea])
+        return run, made["lab"], w
+
+    yield make
+    if "watcher" in made:
+        made["watcher"].close()
+
+
+def driving(cmds, owner: str, since: float = 0.0) -> bool:
+    return any(m.owner == owner and not m.stop for t, m in cmds.since(since))
+
+
+def test_sigkill_of_the_owner_hands_the_robot_to_the_standby_without_a_stop(lab):
+    run, lab_, w = lab()
+    cmds = record(w, f"{PREFIX}/robots/{ROBOT}/wheels/cmd", WheelCommand)
+    hos = record(w, f"{PREFIX}/robots/{ROBOT}/handover", Handover)
+    wait_for(lambda: driving(cmds, "primary"), 60, "the primary's commands")
+    wait_for(lambda: owner_events(run, "standby"), 30, "the standby standing by")
+    time.sleep(6.0)  # mid-run, the weights learning
+    pid = pid_of(run, "primary")
+    os.kill(pid, signal.SIGKILL)
+    t_kill = time.time()
+    wait_for(lambda: driving(cmds, "standby", t_kill), 20, "the standby's commands")
+    assert lab_.wait(DURATION + 60) == 0, lab_.output()
+    s = lab_.summary()
+
+    # the standby took over at epoch 2 from the last handover the primary published
+    take = owner_events(run, "takeover")
+    assert len(take) == 1 and take[0]["node"] == "standby" and take[0]["epoch"] == 2, take
+    last = [m for t, m in hos.all() if m.owner == "primary" and t < t_kill + 0.05][-1]
+    assert take[0]["handover_seq"] == last.seq
+    assert take[0]["W"] == list(last.W)  # bit for bit: JSON floats round-trip exactly
+    assert last.W != hos.all()[0][1].W  # it had learned something by then
+
+    # the robot never stopped: no stop command, no watchdog stop at the bridge or the robot end
+    assert [h["from"] for h in s["handovers"]] == ["primary"], s["handovers"]
+    assert [h["to"] for h in s["handovers"]] == ["standby"]
+    gap = s["handovers"][0]["gap_s"]
+    assert gap is not None and 0 < gap < 0.9, gap  # under the bridge's timeout
+    r = s["robots"][ROBOT]
+    assert r["stops_at_robot"] == 0, r
+    bridge = json.loads((run / "bridge-stats.json").read_text())["robots"][ROBOT]
+    assert bridge["frames"]["stop_transitions"] == 0, bridge["frames"]
+    sim = json.loads((run / "sim-stats.json").read_text())["robots"][ROBOT]
+    assert sim["watchdog_stops"] == 0, sim
+    stops_mid_run = [
+        m for t, m in cmds.all() if m.stop and t < t_kill + 1.0
+    ]  # the trajectory's end is far later
+    assert stops_mid_run == [], stops_mid_run
+
+    # the restarted primary stood by: none of its commands reached the robot after the kill
+    fence = bridge["fence"]
+    assert fence["owner"] == "standby" and fence["epoch"] == 2
+    assert fence["last_accepted_by_owner"]["primary"] < t_kill + 0.05
+    assert s["restarts"]["primary"] == 1
+    assert any(e["node"] == "primary" for e in owner_events(run, "standby"))
+    assert pid_of(run, "primary") != pid  # nodes.json names the restarted one
+
+    # the run still settles, from the standby's figures
+    assert r["owner"] == "standby"
+    assert r["settle_s"] is not None and r["final_err"] < 0.05, r
+
+
+def test_a_frozen_owner_that_wakes_after_the_takeover_is_fenced(lab):
+    run, lab_, w = lab()
+    cmds = record(w, f"{PREFIX}/robots/{ROBOT}/wheels/cmd", WheelCommand)
+    wait_for(lambda: driving(cmds, "primary"), 60, "the primary's commands")
+    wait_for(lambda: owner_events(run, "standby"), 30, "the standby standing by")
+    time.sleep(3.0)
+    pid = pid_of(run, "primary")
+    os.kill(pid, signal.SIGSTOP)
+    t_stop = time.time()
+    try:
+        wait_for(lambda: driving(cmds, "standby", t_stop), 20, "the standby's commands")
+        time.sleep(1.0)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    t_cont = time.time()
+    wait_for(
+        lambda: any(e["node"] == "primary" for e in owner_events(run, "lost_robot")),
+        20,
+        "the primary standing by",
+    )
+    assert lab_.wait(DURATION + 60) == 0, lab_.output()
+    s = lab_.summary()
+    bridge = json.loads((run / "bridge-stats.json").read_text())["robots"][ROBOT]
+    fence = bridge["fence"]
+    # it did send after waking (stale-epoch commands), and every one of them was refused
+    woke = [m for t, m in cmds.since(t_cont) if m.owner == "primary"]
+    assert woke and all(m.epoch == 1 for m in woke), woke
+    assert fence["refused_by_owner"].get("primary", 0) >= 1, fence
+    assert fence["refused_by_reason"].get("fenced_epoch", 0) >= 1, fence
+    assert fence["last_accepted_by_owner"]["primary"] < t_cont, fence
+    assert fence["owner"] == "standby" and fence["epoch"] == 2
+    assert [(h["from"], h["to"]) for h in s["handovers"]] == [("primary", "standby")]
+    assert s["restarts"]["primary"] == 0
+    r = s["robots"][ROBOT]
+    assert r["owner"] == "standby" and r["settle_s"] is not None, r
