@@ -142,6 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     ro.add_argument("router_config", metavar="FILE", help="router JSON5 file")
+    from .transport import add_router_arguments
+
+    add_router_arguments(ro)
 
     st = sub.add_parser(
         "study",
@@ -592,10 +595,10 @@ def cmd_study(a) -> int:
 def cmd_router(a) -> int:
     from .config import ConfigError
     from .runtime import stop_on_signals
-    from .transport import TransportError, serve_router
+    from .transport import TransportError, router_overrides, serve_router
 
     try:
-        return serve_router(a.router_config, stop_on_signals())
+        return serve_router(a.router_config, stop_on_signals(), **router_overrides(a))
     except (ConfigError, TransportError) as e:
         raise UsageError(str(e)) from None
 

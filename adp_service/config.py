@@ -23,6 +23,7 @@ from .core.scenarios import SCENARIOS, ParamsError, merge_gains
 __all__ = [
     "ConfigError",
     "ZenohConfig",
+    "RouterSpec",
     "LinkConfig",
     "UdpLinkConfig",
     "KobukiLinkConfig",
@@ -96,6 +97,21 @@ MAX_TURN = 100.0  # rad/s: |w| of a reference or a disturbance
 MAX_DURATION = 86400.0  # s: one day
 
 
+class RouterSpec(_Base):
+    """One router the launcher starts (`[zenoh.routers.<name>]`), as `adp-service router FILE
+    --listen ... --connect ... --node NAME`; its user and password for the routers it connects to
+    come from `zenoh.config_file` with `{node}` = its name."""
+
+    file: Annotated[str, _m("", "the router's Zenoh JSON5 file (TLS, users, access list)")]
+    listen: Annotated[
+        list[Endpoint], _m("", "its listen endpoints, in place of the file's (TLS only)")
+    ] = []
+    connect: Annotated[list[Endpoint], _m("", "the other routers it connects to")] = []
+
+    def __post_init__(self):
+        _check_ports([*self.listen, *self.connect], "routers")
+
+
 class ZenohConfig(_Base):
     """How the processes find each other.
 
@@ -138,11 +154,12 @@ class ZenohConfig(_Base):
         ),
     ] = {}
     routers: Annotated[
-        dict[Annotated[str, Meta(pattern=r"^[A-Za-z0-9_-]{1,32}$")], str],
+        dict[Annotated[str, Meta(pattern=r"^[A-Za-z0-9_-]{1,32}$")], RouterSpec],
         _m(
             "",
-            "router JSON5 files by name, which the launcher starts before the nodes "
-            "(`adp-service router`): the simulated lab of several hosts on one machine",
+            "routers by name, which the launcher starts before the nodes (`adp-service "
+            "router`): the simulated lab of several hosts on one machine; see "
+            "[zenoh.routers.<name>]",
         ),
     ] = {}
     config_file: Annotated[
@@ -912,6 +929,7 @@ def config_reference() -> str:
     tables = [
         ("(top level)", Config),
         ("[zenoh]", ZenohConfig),
+        ("[zenoh.routers.<name>]", RouterSpec),
         ("[controller]", ControllerConfig),
         ("[controller.adp]", ADPGains),
         ("[controller.bc]", BCGains),

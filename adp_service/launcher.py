@@ -148,7 +148,7 @@ def _check_files(cfg: Config, nodes: list[str]) -> None:
         make_reference(cfg)
         for n in nodes:
             if n in cfg.zenoh.routers:
-                router_config(cfg.zenoh.routers[n])  # secure, and every file it names there
+                router_config(**_router_args(cfg, n))  # secure, and every file it names there
                 continue
             zenoh_config(
                 cfg, n
@@ -207,12 +207,26 @@ def _start(
         _write_nodes(child.stderr_path.parent, children)
 
 
-def _wait_listening(router_file: str, child: Child, timeout: float) -> None:
+def _router_args(cfg: Config, name: str) -> dict:
+    """:func:`~adp_service.transport.router_config`'s arguments for router ``name``."""
+    from .transport import node_config_file
+
+    spec = cfg.zenoh.routers[name]
+    cred = node_config_file(cfg, name) if spec.connect else None
+    return {
+        "path": spec.file,
+        "listen": list(spec.listen),
+        "connect": list(spec.connect),
+        "credentials": cred,
+    }
+
+
+def _wait_listening(args: dict, child: Child, timeout: float) -> None:
     """Until the router started as ``child`` accepts connections on its listen endpoints (its
     clients fail at once otherwise); LaunchError if it exits or is not up in ``timeout`` s."""
     from .transport import router_config
 
-    eps = json.loads(router_config(router_file).get_json("listen/endpoints"))
+    eps = json.loads(router_config(**args).get_json("listen/endpoints"))
     if isinstance(eps, dict):
         eps = eps.get("router") or []
     ports = [hp for hp in map(_endpoint_port, eps) if hp is not None]
@@ -292,7 +306,12 @@ def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run
     controllers = cfg.controller.names()
     for n in nodes:
         if n in cfg.zenoh.routers:
-            argv = base + [node_module(cfg, n), cfg.zenoh.routers[n], "--node", n]
+            ra = _router_args(cfg, n)
+            argv = base + [node_module(cfg, n), ra["path"], "--node", n]
+            argv += [f"--listen={ep}" for ep in ra["listen"]]
+            argv += [f"--connect={ep}" for ep in ra["connect"]]
+            if ra["credentials"]:
+                argv += ["--credentials", ra["credentials"]]
         else:
             argv = base + [node_module(cfg, n)] + common + ["--node", n]
         if n in controllers and duration is not None:
@@ -359,7 +378,7 @@ def _supervise(
         for n in nodes:
             _start(children[n], log, lifeline, children)
             if n in cfg.zenoh.routers:
-                _wait_listening(cfg.zenoh.routers[n], children[n], 20.0)
+                _wait_listening(_router_args(cfg, n), children[n], 20.0)
             time.sleep(0.3 if n != controllers[-1] else 0.0)
         deadline = time.time() + traj + 60.0  # generous: startup, first pose, wind-down
         while stopping["why"] is None:

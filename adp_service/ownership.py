@@ -30,12 +30,18 @@ epoch any handover reply names.
 
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass, field
 
 from .messages import SCHEMA_VERSION, Handover, MessageRejected, decode_as, encode
 
-__all__ = ["Claim", "Claims", "Ownership", "handover_of", "adopt", "matches"]
+__all__ = ["Claim", "Claims", "Ownership", "handover_of", "adopt", "matches", "GRACE"]
+
+GRACE = 0.05
+"""Seconds a standby waits after the owner's token went before it takes over: when a link
+between hosts breaks, every token behind it goes at once, the bridge's among them, in no set
+order; within this grace the standby learns it is cut off and takes nothing."""
 
 
 def matches(picks, robot: str) -> bool:
@@ -54,7 +60,7 @@ class Claim:
     latest: Handover | None = None  # the newest handover of the current owner
     heard: float | None = None  # when it arrived (monotonic s)
     owners: set[str] = field(default_factory=set)  # live owner tokens
-    gone: set[str] = field(default_factory=set)  # owners whose token went away
+    gone: dict[str, float] = field(default_factory=dict)  # owners whose token went: when
     standbys: dict[str, int] = field(default_factory=dict)  # live standby tokens: priority
     done: bool = False  # the owner finished: no takeover
 
@@ -73,6 +79,7 @@ class Claims:
     ):
         self.name, self.priority, self.timeout = name, priority, takeover_timeout
         self.owns, self.standby_for = list(owns), list(standby_for)
+        self.reachable = True  # a bridge is in sight: a standby cut off from it takes nothing
         # until begin() decides from what the network says: a lone controller owns what it owns
         self.claims = {r: Claim(r) for r in robots}
         for r, c in self.claims.items():
@@ -93,7 +100,8 @@ class Claims:
         """
         taken: dict[str, Handover | None] = {}
         for r, c in self.claims.items():
-            c.owners = {o for o in owners.get(r, set()) if o != self.name}
+            # what the token subscriber's history brought already counts too
+            c.owners |= {o for o in owners.get(r, set()) if o != self.name}
             h = latest.get(r)
             c.role, c.owner, c.epoch, c.latest = "none", "", 0, None
             if h is not None:
@@ -111,18 +119,19 @@ class Claims:
 
     # --- what is heard ----------------------------------------------------------------------
 
-    def on_owner_token(self, robot: str, controller: str, alive: bool) -> None:
+    def on_owner_token(self, robot: str, controller: str, alive: bool, now: float = 0.0) -> None:
+        """An owner token of ``controller`` for ``robot`` appeared or went (at ``now``)."""
         c = self.claims.get(robot)
         if c is None or controller == self.name:
             return
         if alive:
             c.owners.add(controller)
-            c.gone.discard(controller)
+            c.gone.pop(controller, None)
             if not c.owner or c.role == "standby" and c.owner not in c.owners:
                 c.owner = controller
         else:
             c.owners.discard(controller)
-            c.gone.add(controller)
+            c.gone[controller] = now
 
     def on_standby_token(self, robot: str, controller: str, priority: int, alive: bool) -> None:
         c = self.claims.get(robot)
@@ -153,6 +162,21 @@ class Claims:
         c.done = h.mode == "done"
         return verdict
 
+    def set_reachable(self, reachable: bool, now: float) -> None:
+        """Whether a bridge is in sight (its liveliness token) at ``now``.
+
+        A standby cut off from the bridges (its router died, a link between hosts broke) takes
+        no robot: its commands could not reach them.  When it sees a bridge again it judges
+        afresh: what went away while it was cut off is forgotten and the silence rule counts
+        from now, so a partition that heals hands nothing over by itself.
+        """
+        if reachable and not self.reachable:
+            for c in self.claims.values():
+                c.gone.clear()
+                if c.heard is not None:
+                    c.heard = now
+        self.reachable = reachable
+
     def _stands_by(self, robot: str) -> bool:
         return matches(self.owns, robot) or matches(self.standby_for, robot)
 
@@ -162,10 +186,12 @@ class Claims:
         """The robots to take over at ``now`` (monotonic s), each with the handover to go on
         from; their claims are this controller's from here, at one more epoch."""
         out: dict[str, Handover | None] = {}
+        if not self.reachable:
+            return out
         for r, c in self.claims.items():
             if c.role != "standby" or c.done or not c.owner or c.owner == self.name:
                 continue
-            dead = c.owner in c.gone and c.owner not in c.owners
+            dead = c.owner not in c.owners and now - c.gone.get(c.owner, math.inf) >= GRACE
             silent = c.heard is not None and now - c.heard > self.timeout
             if not (dead or silent):
                 continue
@@ -277,6 +303,7 @@ class Ownership:
         self.takeovers: list[dict] = []  # {"robot", "from", "to", "epoch", "t", "handover_age_s"}
         self.lost: list[dict] = []
         self.finished: dict[str, float] = {}  # robot -> wall time its mission ended here
+        self.bridges: set[str] = set()  # bridges whose liveliness token is in sight
 
     # --- the hooks the controller calls -------------------------------------------------------
 
@@ -300,7 +327,12 @@ class Ownership:
 
         self.session = session
         prefix = self.ctl.cfg.prefix
+        with self.lock:
+            self.claims.set_reachable(False, self.ctl.mono())  # until a bridge's token is seen
         handles = [
+            session.liveliness().declare_subscriber(
+                f"{prefix}/alive/*", self._on_alive, history=True
+            ),
             session.liveliness().declare_subscriber(
                 f"{prefix}/robots/*/owner/*", self._on_owner, history=True
             ),
@@ -332,6 +364,9 @@ class Ownership:
                 continue
             if h.robot not in latest or h.epoch > latest[h.robot].epoch:
                 latest[h.robot] = h
+        for r, h in latest.items():  # an owner that answered with a fresh state is alive
+            if h.mode != "done" and self.ctl.wall() - h.stamp < self.claims.timeout:
+                owners.setdefault(r, set()).add(h.owner)
         with self.lock:
             taken = self.claims.begin(owners, latest)
         # answered from here on: our own provisional state must not answer our own question
@@ -453,12 +488,27 @@ class Ownership:
         if old is not None:
             _undeclare(old)
 
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        if not name.startswith("bridge"):
+            return
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.bridges.add(name)
+            else:
+                self.bridges.discard(name)
+            self.claims.set_reachable(bool(self.bridges), self.ctl.mono())
+
     def _on_owner(self, sample) -> None:
         import zenoh
 
         parts = str(sample.key_expr).split("/")
         with self.lock:
-            self.claims.on_owner_token(parts[-3], parts[-1], sample.kind == zenoh.SampleKind.PUT)
+            self.claims.on_owner_token(
+                parts[-3], parts[-1], sample.kind == zenoh.SampleKind.PUT, self.ctl.mono()
+            )
 
     def _on_standby(self, sample) -> None:
         import zenoh

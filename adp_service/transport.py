@@ -45,6 +45,8 @@ __all__ = [
     "router_config",
     "open_router",
     "serve_router",
+    "add_router_arguments",
+    "router_overrides",
     "main",
     "TransportError",
     "SECURE_LISTEN",
@@ -183,8 +185,18 @@ def open_session(cfg: Config, node: str):
 # The lab's router -------------------------------------------------------------
 
 
-def router_config(path: str | Path):
+def router_config(
+    path: str | Path,
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    credentials: str | Path | None = None,
+):
     """Load a router's Zenoh JSON5 file and check that it is secure.
+
+    ``listen`` and ``connect`` replace the file's endpoints when given (one file serves every
+    router of a lab of several hosts); ``credentials`` names a client file (a
+    ``deploy/zenoh/secrets/{name}.json5``) whose user, password and root CA the router uses on
+    the links it opens to other routers.
 
     Mode is set to ``router`` and multicast scouting off.  Refused with
     :class:`ConfigError` (every problem listed): a listen endpoint other than
@@ -198,6 +210,20 @@ def router_config(path: str | Path):
     """
     path = str(path)
     zc = _load(path, "router config")
+    if listen:
+        zc.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect:
+        zc.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if credentials is not None:
+        cz = _load(str(credentials), "router credentials")
+        for key in (
+            "transport/auth/usrpwd/user",
+            "transport/auth/usrpwd/password",
+            "transport/link/tls/root_ca_certificate",
+        ):
+            value = _get(cz, key)
+            if value:
+                zc.insert_json5(key, json.dumps(value))
     problems = []
     listen = _get(zc, "listen/endpoints") or []
     if isinstance(listen, dict):  # per-mode form {router: [...], peer: [...]}
@@ -240,14 +266,14 @@ def router_config(path: str | Path):
     return zc
 
 
-def open_router(path: str | Path):
+def open_router(path: str | Path, **overrides):
     """Open the lab's router in this process from ``path`` (see :func:`router_config`).
 
     Returns the router's ``zenoh.Session``; close it (or use ``with``) to
     stop routing.  Raises ConfigError for an insecure or unreadable file and
     TransportError when Zenoh cannot listen (port in use, bad certificate).
     """
-    return _open_router(router_config(path), path)
+    return _open_router(router_config(path, **overrides), path)
 
 
 def _open_router(zc, path):
@@ -260,12 +286,13 @@ def _open_router(zc, path):
         raise TransportError(f"cannot open the Zenoh router from {path}: {detail}") from None
 
 
-def serve_router(path: str | Path, stop) -> int:
+def serve_router(path: str | Path, stop, **overrides) -> int:
     """Run the router from ``path`` until ``stop`` (a ``threading.Event``) is set; returns 0.
 
-    Prints one line when it listens.  Raises as :func:`open_router`.
+    ``overrides``: ``listen``, ``connect``, ``credentials`` of :func:`router_config`.  Prints
+    one line when it listens.  Raises as :func:`open_router`.
     """
-    zc = router_config(path)
+    zc = router_config(path, **overrides)
     listen = _get(zc, "listen/endpoints")
     with _open_router(zc, path) as router:
         print(
@@ -276,6 +303,31 @@ def serve_router(path: str | Path, stop) -> int:
         while not stop.wait(0.5):
             pass
     return 0
+
+
+def add_router_arguments(p) -> None:
+    """The options of ``adp-service router`` beyond its file: endpoints, credentials, name."""
+    p.add_argument(
+        "--listen", action="append", metavar="EP", help="listen here instead (repeatable)"
+    )
+    p.add_argument(
+        "--connect",
+        action="append",
+        metavar="EP",
+        help="connect to this router of another host (repeatable)",
+    )
+    p.add_argument(
+        "--credentials",
+        metavar="FILE",
+        help="client JSON5 file (deploy/zenoh/secrets/NAME.json5): user, password and CA for "
+        "the links this router opens",
+    )
+    p.add_argument("--node", metavar="NAME", help="this router's name (for process lists)")
+
+
+def router_overrides(a) -> dict:
+    """:func:`serve_router`'s overrides from the parsed :func:`add_router_arguments`."""
+    return {"listen": a.listen, "connect": a.connect, "credentials": a.credentials}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -299,10 +351,11 @@ def main(argv: list[str] | None = None) -> int:
         metavar="ROUTER_JSON5",
         help="the router's Zenoh config, e.g. deploy/zenoh/router.json5",
     )
+    add_router_arguments(p)
     a = p.parse_args(argv)
     zenoh.init_log_from_env_or("error")
     try:
-        return serve_router(a.config, stop_on_signals())
+        return serve_router(a.config, stop_on_signals(), **router_overrides(a))
     except (ConfigError, TransportError) as e:
         print(f"adp-service router: error: {e}", file=sys.stderr, flush=True)
         return 2

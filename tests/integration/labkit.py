@@ -267,11 +267,15 @@ class Watcher:
         prefix: str = "e2e",
         retry_ms: int | None = None,
         connect: list[str] | None = None,
+        session=None,
     ):
+        """``session``: one of the test's own (a client of a secure router) instead of a peer."""
         import zenoh
 
         self.zenoh = zenoh
-        self.session = open_peer(endpoints(config) if connect is None else connect, retry_ms)
+        if session is None:
+            session = open_peer(endpoints(config) if connect is None else connect, retry_ms)
+        self.session = session
         self.prefix = prefix
         self.poses: list[tuple[float, float, float, float]] = []  # (capture wall time, x, y, theta)
         self.lock = threading.Lock()

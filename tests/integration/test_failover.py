@@ -1,6 +1,7 @@
-"""Failover with real processes: two routers on loopback (the two hosts of a lab), the launcher's
-nodes as their clients, two controllers (``primary`` owning the robot, ``standby`` standing by)
-each a client of a different router.
+"""Failover with real processes: the launcher runs two secure routers on loopback (the two hosts
+of a lab: ``deploy/zenoh/router.json5`` with test certificates, TLS, users and the access list,
+joined to each other) and the lab's nodes as their clients, two controllers (``primary`` owning
+the robot, ``standby`` standing by) each a client of a different router.
 
 * SIGKILL the owner mid-run: the standby takes the robot over from the handed-over state (the
   weights it goes on from are bit for bit the last ones the primary handed over), the robot
@@ -19,6 +20,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
 import time
 from pathlib import Path
 
@@ -26,31 +28,48 @@ import pytest
 
 from adp_service.messages import Handover, WheelCommand
 
+from .certs import make_server_certs
 from .labkit import Lab, Watcher, events_of, free_ports, read_json, record, wait_for, write_config
 
 ROBOT = "qbot1"
-PREFIX = "e2e"
+PREFIX = "adp"  # the access list's
 DURATION = 20.0  # s of trajectory
+REPO = Path(__file__).resolve().parents[2]
+USERS = ("primary", "standby", "router-a", "router-b")
 
 
-def start_routers(nodes, a: int, b: int) -> tuple[str, str]:
-    """Router A on port ``a``, router B on ``b`` connected to A: their endpoints."""
-    ea, eb = f"tcp/127.0.0.1:{a}", f"tcp/127.0.0.1:{b}"
-    nodes.spawn("router-a", "tests.integration.plain_router", ea, timeout=5.0)
-    nodes.spawn("router-b", "tests.integration.plain_router", eb, ea, timeout=5.0)
-    nodes.wait_output("router-a", "listening", 30)
-    nodes.wait_output("router-b", "listening", 30)
-    return ea, eb
+@pytest.fixture(scope="module")
+def secrets(tmp_path_factory) -> Path:
+    """The lab's secrets as deploy/zenoh/mksecrets.sh makes them, with the users of two hosts and
+    a standby, the certificates from certs.py, and the shipped router file pointing there."""
+    d = tmp_path_factory.mktemp("secrets")
+    make_server_certs(d)
+    users = [a for u in USERS for a in ("-u", u)]
+    r = subprocess.run(
+        ["bash", str(REPO / "deploy/zenoh/mksecrets.sh"), "-d", str(d), *users],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert r.returncode == 0, r.stderr
+    text = (REPO / "deploy/zenoh/router.json5").read_text()
+    (d / "router.json5").write_text(text.replace("deploy/zenoh/secrets", str(d)))
+    return d
 
 
-def failover_config(tmp: Path, ea: str, eb: str, **controller) -> Path:
-    roles = (
+def failover_config(tmp: Path, secrets: Path, a: int, b: int, **controller) -> Path:
+    ea, eb = f"tls/localhost:{a}", f"tls/localhost:{b}"
+    router = str(secrets / "router.json5")
+    extra = (
+        f'[zenoh.routers.router-a]\nfile = "{router}"\nlisten = ["tls/127.0.0.1:{a}"]\n'
+        f'[zenoh.routers.router-b]\nfile = "{router}"\nlisten = ["tls/127.0.0.1:{b}"]\n'
+        f'connect = ["{ea}"]\n'
         '[[controller.roles]]\nname = "primary"\nowns = ["*"]\npriority = 10\n'
         '[[controller.roles]]\nname = "standby"\nstandby_for = ["*"]\npriority = 5\n'
     )
     return write_config(
         tmp,
-        extra=roles,
+        extra=extra,
         mirror="off",
         prefix=PREFIX,
         # generous for this loaded machine: a stall of a few hundred ms must not stop the robot
@@ -63,7 +82,12 @@ def failover_config(tmp: Path, ea: str, eb: str, **controller) -> Path:
         },
         bridge={"cmd_timeout": 1.0},
         sim={"cmd_timeout": 1.0},
-        zenoh={"mode": "client", "connect": [ea], "connect_of": {"standby": [eb]}},
+        zenoh={
+            "mode": "client",
+            "connect": [ea],
+            "connect_of": {"standby": [eb]},
+            "config_file": f"{secrets}/{{node}}.json5",
+        },
         x0="x0 = [0.0, -0.9, 0.0]",
     )
 
@@ -77,21 +101,40 @@ def owner_events(run: Path, kind: str) -> list[dict]:
 
 
 @pytest.fixture
-def lab(tmp_path, nodes):
+def lab(tmp_path, nodes, secrets):
     a, b = free_ports(2)
-    ea, eb = start_routers(nodes, a, b)
     run = nodes.run_dir  # the harness made it
     made = {}
 
     def make(**controller):
-        cfg = failover_config(tmp_path, ea, eb, **controller)
+        cfg = failover_config(tmp_path, secrets, a, b, **controller)
         made["lab"] = Lab(cfg, run, duration=DURATION, nodes=nodes)
-        made["watcher"] = w = Watcher(cfg, prefix=PREFIX, connect=[ea])
+        wait_for(lambda: (run / "nodes.json").exists(), 30, "the routers")
+        made["watcher"] = w = Watcher(cfg, prefix=PREFIX, session=observer(secrets, a))
         return run, made["lab"], w
 
     yield make
     if "watcher" in made:
         made["watcher"].close()
+
+
+def observer(secrets: Path, port: int):
+    """A client session of router A as the mirror's user (which may observe everything); it
+    retries until the router is up."""
+    import zenoh
+
+    zc = zenoh.Config.from_file(str(secrets / "mirror.json5"))
+    zc.insert_json5("mode", '"client"')
+    zc.insert_json5("scouting/multicast/enabled", "false")
+    zc.insert_json5("connect/endpoints", json.dumps([f"tls/localhost:{port}"]))
+    end = time.time() + 30
+    while True:
+        try:
+            return zenoh.open(zc)
+        except zenoh.ZError:
+            if time.time() > end:
+                raise
+            time.sleep(0.2)
 
 
 def driving(cmds, owner: str, since: float = 0.0) -> bool:
@@ -150,7 +193,9 @@ def test_sigkill_of_the_owner_hands_the_robot_to_the_standby_without_a_stop(lab)
 
 
 def test_a_frozen_owner_that_wakes_after_the_takeover_is_fenced(lab):
-    run, lab_, w = lab()
+    # poses up to 3 s old are taken: the woken primary steps on its backlog and commands (at its
+    # old epoch) before it hears the standby's handover
+    run, lab_, w = lab(max_pose_age=3.0)
     cmds = record(w, f"{PREFIX}/robots/{ROBOT}/wheels/cmd", WheelCommand)
     wait_for(lambda: driving(cmds, "primary"), 60, "the primary's commands")
     wait_for(lambda: owner_events(run, "standby"), 30, "the standby standing by")

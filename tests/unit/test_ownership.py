@@ -108,8 +108,8 @@ def test_a_restarted_owner_stands_by_while_another_controller_owns_its_robot():
     c = claims("primary", 10, owns=("*",), standby_for=())
     assert c.begin({ROBOT: {"standby"}}, {ROBOT: handover("standby", 2)}) == {}
     assert not c.owns_now(ROBOT) and c.claims[ROBOT].role == "standby"
-    c.on_owner_token(ROBOT, "standby", False)  # and takes it back only as a standby would
-    assert c.due(0.0) == {ROBOT: c.claims[ROBOT].latest} and c.epoch(ROBOT) == 3
+    c.on_owner_token(ROBOT, "standby", False, 1.0)  # and takes it back only as a standby would
+    assert c.due(1.1) == {ROBOT: c.claims[ROBOT].latest} and c.epoch(ROBOT) == 3
 
 
 def test_the_standby_takes_over_when_the_owner_token_goes_or_its_handovers_fall_silent():
@@ -125,8 +125,9 @@ def test_the_standby_takes_over_when_the_owner_token_goes_or_its_handovers_fall_
     c = claims()
     c.begin({ROBOT: {"primary"}}, {})
     c.on_handover(h, 10.0)
-    c.on_owner_token(ROBOT, "primary", False)  # died
-    assert c.due(10.01) == {ROBOT: h}
+    c.on_owner_token(ROBOT, "primary", False, 10.0)  # died
+    assert c.due(10.01) == {}  # the grace: a broken link takes the bridge's token too
+    assert c.due(10.06) == {ROBOT: h}
 
 
 def test_only_the_highest_priority_live_standby_takes_over_and_never_a_finished_robot():
@@ -134,10 +135,10 @@ def test_only_the_highest_priority_live_standby_takes_over_and_never_a_finished_
     c.begin({ROBOT: {"primary"}}, {})
     c.on_handover(handover(), 10.0)
     c.on_standby_token(ROBOT, "a", 7, True)
-    c.on_owner_token(ROBOT, "primary", False)
-    assert c.due(10.01) == {}  # "a" outranks us
+    c.on_owner_token(ROBOT, "primary", False, 10.0)
+    assert c.due(10.1) == {}  # "a" outranks us
     c.on_standby_token(ROBOT, "a", 7, False)
-    assert list(c.due(10.02)) == [ROBOT]
+    assert list(c.due(10.11)) == [ROBOT]
 
     c = claims("b", 5)
     c.begin({ROBOT: {"primary"}}, {})
@@ -150,6 +151,23 @@ def test_only_the_highest_priority_live_standby_takes_over_and_never_a_finished_
     c.on_handover(handover(mode="done"), 10.0)
     c.on_owner_token(ROBOT, "primary", False)
     assert c.due(11.0) == {}
+
+
+def test_a_standby_cut_off_from_the_bridges_takes_nothing_and_judges_afresh_when_back():
+    c = claims()
+    c.begin({ROBOT: {"primary"}}, {})
+    c.on_handover(handover(), 10.0)
+    c.set_reachable(False, 10.1)  # its router died: the owner's token goes, silence follows
+    c.on_owner_token(ROBOT, "primary", False)
+    assert c.due(12.0) == {}
+    c.set_reachable(True, 12.0)  # back: the bridge's token came before the owner's
+    assert c.due(12.01) == {}
+    c.on_owner_token(ROBOT, "primary", True)
+    c.on_handover(handover(seq=2), 12.05)
+    assert c.due(12.2) == {}
+    c.set_reachable(False, 13.0)
+    c.set_reachable(True, 13.1)  # the owner died meanwhile: the silence rule, from now
+    assert c.due(13.3) == {} and list(c.due(13.41)) == [ROBOT]
 
 
 def test_an_owner_that_hears_a_higher_epoch_stands_by_and_ignores_a_lower_one():
