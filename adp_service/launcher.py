@@ -312,6 +312,8 @@ def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run
             argv += [f"--connect={ep}" for ep in ra["connect"]]
             if ra["credentials"]:
                 argv += ["--credentials", ra["credentials"]]
+            if cfg.realtime.enabled:
+                argv.append("--realtime")
         else:
             argv = base + [node_module(cfg, n)] + common + ["--node", n]
         if n in controllers and duration is not None:

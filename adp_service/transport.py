@@ -286,13 +286,22 @@ def _open_router(zc, path):
         raise TransportError(f"cannot open the Zenoh router from {path}: {detail}") from None
 
 
-def serve_router(path: str | Path, stop, **overrides) -> int:
+def serve_router(path: str | Path, stop, realtime: bool = False, **overrides) -> int:
     """Run the router from ``path`` until ``stop`` (a ``threading.Event``) is set; returns 0.
 
-    ``overrides``: ``listen``, ``connect``, ``credentials`` of :func:`router_config`.  Prints
-    one line when it listens.  Raises as :func:`open_router`.
+    ``overrides``: ``listen``, ``connect``, ``credentials`` of :func:`router_config`.
+    ``realtime``: SCHED_FIFO 20 for its threads, as the other nodes of the control path (a
+    router starved by other work delays every pose and command through it; a refusal is one
+    warning line).  Prints one line when it listens.  Raises as :func:`open_router`.
     """
     zc = router_config(path, **overrides)
+    if realtime:
+        from .config import NodeRealtime
+        from .realtime import apply
+
+        applied = apply(NodeRealtime(policy="fifo", nice=0), "router")
+        if applied.warning:
+            print(applied.warning, file=sys.stderr, flush=True)
     listen = _get(zc, "listen/endpoints")
     with _open_router(zc, path) as router:
         print(
@@ -323,11 +332,21 @@ def add_router_arguments(p) -> None:
         "the links this router opens",
     )
     p.add_argument("--node", metavar="NAME", help="this router's name (for process lists)")
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="run its threads at SCHED_FIFO 20, as the control path's nodes (docs/realtime.md)",
+    )
 
 
 def router_overrides(a) -> dict:
     """:func:`serve_router`'s overrides from the parsed :func:`add_router_arguments`."""
-    return {"listen": a.listen, "connect": a.connect, "credentials": a.credentials}
+    return {
+        "listen": a.listen,
+        "connect": a.connect,
+        "credentials": a.credentials,
+        "realtime": a.realtime,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
