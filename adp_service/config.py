@@ -333,6 +333,14 @@ class ControllerRole(_Base):
     priority: Annotated[
         Priority, _m("", "among live standbys of a robot, the highest takes it over")
     ] = 0
+    elsewhere: Annotated[
+        bool,
+        _m(
+            "",
+            "it runs on another host: the launcher here does not start it (there: `python -m "
+            "adp_service.controller --config FILE --node NAME --run-dir DIR`)",
+        ),
+    ] = False
 
 
 class ControllerConfig(_Base):
@@ -455,9 +463,9 @@ class ControllerConfig(_Base):
         known = ", ".join(self.names())
         raise ConfigError(f"no controller named {name!r} in the config (controllers: {known})")
 
-    def names(self) -> list[str]:
-        """The lab's controllers, in start order."""
-        return [r.name for r in self.roles] or [self.name]
+    def names(self, here: bool = False) -> list[str]:
+        """The lab's controllers, in start order (``here``: those the launcher here starts)."""
+        return [r.name for r in self.roles if not (here and r.elsewhere)] or [self.name]
 
 
 class BridgeConfig(_Base):

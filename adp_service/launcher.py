@@ -287,7 +287,7 @@ def lab_nodes(cfg: Config) -> list[str]:
         nodes.append("sim")
     if cfg.mocap.kind != "none":
         nodes.append("mocap")
-    return nodes + ["bridge", *cfg.controller.names()]
+    return nodes + ["bridge", *cfg.controller.names(here=True)]
 
 
 def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run_dir=None) -> int:
@@ -303,7 +303,7 @@ def run_lab(cfg: Config, config_path=None, duration=None, summary_path=None, run
     base = [sys.executable, "-m"]
     common = (["--config", str(config_path)] if config_path else []) + ["--run-dir", str(rd)]
     children = {}
-    controllers = cfg.controller.names()
+    controllers = cfg.controller.names(here=True)
     for n in nodes:
         if n in cfg.zenoh.routers:
             ra = _router_args(cfg, n)
@@ -363,7 +363,7 @@ def _supervise(
         f"{cfg.controller.trajectory} for {traj:g} s",
         flush=True,
     )
-    controllers = cfg.controller.names()
+    controllers = cfg.controller.names(here=True)
     for n, ep in cfg.zenoh.open_endpoints().items():
         if n in nodes:
             text = (

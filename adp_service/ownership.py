@@ -299,11 +299,16 @@ class Ownership:
         self.tokens: dict[str, object] = {}  # robot -> our owner or standby token
         self.pubs: dict[str, object] = {}
         self.session = None
+        self.client = False
+        self.started = False  # start() has decided the roles
         self._next = 0.0
         self.takeovers: list[dict] = []  # {"robot", "from", "to", "epoch", "t", "handover_age_s"}
         self.lost: list[dict] = []
         self.finished: dict[str, float] = {}  # robot -> wall time its mission ended here
         self.bridges: set[str] = set()  # bridges whose liveliness token is in sight
+        self.linked = True  # a client: its router is connected (no DELETEs come when it dies)
+        self.in_sight = True  # what the claims were last told
+        self.was_cut = False
 
     # --- the hooks the controller calls -------------------------------------------------------
 
@@ -327,8 +332,10 @@ class Ownership:
 
         self.session = session
         prefix = self.ctl.cfg.prefix
+        self.client = self.ctl.cfg.zenoh.mode == "client"
         with self.lock:
             self.claims.set_reachable(False, self.ctl.mono())  # until a bridge's token is seen
+            self.in_sight = False
         handles = [
             session.liveliness().declare_subscriber(
                 f"{prefix}/alive/*", self._on_alive, history=True
@@ -371,6 +378,7 @@ class Ownership:
             taken = self.claims.begin(owners, latest)
         # answered from here on: our own provisional state must not answer our own question
         handles.append(session.declare_queryable(f"{prefix}/robots/*/handover", self._answer))
+        self.started = True
         for r in self.ctl.loops:
             if r in taken:
                 self._take(r, taken[r], "start")
@@ -386,6 +394,14 @@ class Ownership:
 
     def tick(self, now: float) -> None:
         """Publish handovers when due; take over the robots whose owner died or fell silent."""
+        if self.client and self.session is not None:
+            try:
+                linked = bool(list(self.session.info.routers_zid()))
+            except Exception:  # a closing session
+                linked = False
+            if linked != self.linked:
+                self.linked = linked
+                self._reach(now)
         with self.lock:
             due = self.claims.due(now)
         for r, h in due.items():
@@ -499,7 +515,24 @@ class Ownership:
                 self.bridges.add(name)
             else:
                 self.bridges.discard(name)
-            self.claims.set_reachable(bool(self.bridges), self.ctl.mono())
+        self._reach(self.ctl.mono())
+
+    def _reach(self, now: float) -> None:
+        """Tell the claims whether a bridge is in sight (and our router linked); log a change."""
+        with self.lock:
+            sight = bool(self.bridges) and self.linked
+            self.claims.set_reachable(sight, now)
+            changed, self.in_sight = sight != self.in_sight, sight
+        stands_by = any(c.role == "standby" for c in self.claims.claims.values())
+        if changed and self.started and stands_by:
+            if sight and self.was_cut:
+                self.ctl.log.log("in_sight", "a bridge is in sight again: standing by as before")
+            elif not sight:
+                self.was_cut = True
+                why = "no router" if not self.linked else "no bridge in sight"
+                self.ctl.log.log(
+                    "cut_off", f"{why}: taking no robot over until one is", level="warn"
+                )
 
     def _on_owner(self, sample) -> None:
         import zenoh

@@ -50,6 +50,7 @@ __all__ = [
     "main",
     "TransportError",
     "SECURE_LISTEN",
+    "RETRY",
 ]
 
 SECURE_LISTEN = ("tls/", "quic/")
@@ -65,6 +66,11 @@ _FILE_KEYS = (
     "transport/link/tls/connect_private_key",
     "transport/auth/usrpwd/dictionary_file",
 )
+
+
+RETRY = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 1.5}
+"""How often a client retries its router, and a router the router of another host, once the
+link broke (ms): a standby cut off from the bridge takes nothing until it is back."""
 
 
 class TransportError(RuntimeError):
@@ -115,6 +121,8 @@ def zenoh_config(cfg: Config, node: str):
     zc.insert_json5("scouting/multicast/enabled", "false")
     zc.insert_json5("listen/endpoints", json.dumps(listen))
     zc.insert_json5("connect/endpoints", json.dumps(connect))
+    if z.mode == "client":  # back at its router soon after the router is (Zenoh's: up to 4 s)
+        zc.insert_json5("connect/retry", json.dumps(RETRY))
     return zc
 
 
@@ -122,9 +130,10 @@ def _endpoints(cfg: Config, node: str) -> tuple[list[str], list[str]]:
     z = cfg.zenoh
     own = z.endpoints.get(node)
     others = [ep for n, ep in z.endpoints.items() if n != node]
+    connect = list(z.connect_of.get(node, z.connect))  # a node on another host: its own router
     if z.mode == "client":
-        return [], list(z.connect) or others
-    return ([own] if own else []), others + list(z.connect)
+        return [], connect or others
+    return ([own] if own else []), others + connect
 
 
 def undeclare_all(*handles) -> None:
@@ -214,6 +223,7 @@ def router_config(
         zc.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:
         zc.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        zc.insert_json5("connect/retry", json.dumps(RETRY))  # the other host's router, soon
     if credentials is not None:
         cz = _load(str(credentials), "router credentials")
         for key in (

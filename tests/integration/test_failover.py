@@ -171,9 +171,13 @@ def test_sigkill_of_the_owner_hands_the_robot_to_the_standby_without_a_stop(lab)
     r = s["robots"][ROBOT]
     assert r["stops_at_robot"] == 0, r
     bridge = json.loads((run / "bridge-stats.json").read_text())["robots"][ROBOT]
-    assert bridge["frames"]["stop_transitions"] == 0, bridge["frames"]
-    sim = json.loads((run / "sim-stats.json").read_text())["robots"][ROBOT]
-    assert sim["watchdog_stops"] == 0, sim
+    end = read_json(run / "standby-stats.json")["robots"][ROBOT]["finished_at"]
+    watchdogs = [
+        e
+        for e in events_of(run)
+        if e["kind"] in ("stop", "watchdog") and e["node"] in ("bridge", "sim") and e["t"] < end
+    ]
+    assert watchdogs == [], watchdogs  # the bridge's and the robot end's, before the end
     stops_mid_run = [
         m for t, m in cmds.all() if m.stop and t < t_kill + 1.0
     ]  # the trajectory's end is far later
@@ -229,3 +233,64 @@ def test_a_frozen_owner_that_wakes_after_the_takeover_is_fenced(lab):
     assert s["restarts"]["primary"] == 0
     r = s["robots"][ROBOT]
     assert r["owner"] == "standby" and r["settle_s"] is not None, r
+
+
+def test_a_dead_router_cuts_off_only_its_own_host(lab):
+    # router-b (the standby's host) dies: the robot keeps its owner and never stops; router-a
+    # (the robot's host) dies: the bridge's timeout stops the robot, and the standby, cut off
+    # from the bridge, takes nothing; the launcher restarts each router and the owner drives on
+    run, lab_, w = lab()
+    cmds = record(w, f"{PREFIX}/robots/{ROBOT}/wheels/cmd", WheelCommand)
+    wait_for(lambda: driving(cmds, "primary"), 60, "the primary's commands")
+    wait_for(lambda: owner_events(run, "standby"), 30, "the standby standing by")
+    time.sleep(2.0)
+
+    t_b = time.time()
+    os.kill(pid_of(run, "router-b"), signal.SIGKILL)
+    cut = wait_for(
+        lambda: [e for e in owner_events(run, "cut_off") if e["t"] > t_b], 30, "the cut-off"
+    )
+    assert cut[0]["node"] == "standby"
+    wait_for(lambda: _restarted(run, "router-b"), 30, "router-b back")
+    wait_for(
+        lambda: [e for e in owner_events(run, "in_sight") if e["t"] > cut[0]["t"]],
+        30,
+        "the standby seeing the bridge again",
+    )
+    time.sleep(2.0)
+    bridge_stops = [e for e in events_of(run) if e["node"] == "bridge" and e["kind"] == "stop"]
+    assert bridge_stops == [], bridge_stops  # the robot never stopped
+    assert owner_events(run, "takeover") == []
+    assert driving(cmds, "primary", time.time() - 1.0)
+
+    t_a = time.time()
+    os.kill(pid_of(run, "router-a"), signal.SIGKILL)
+    stop = wait_for(
+        lambda: [e for e in events_of(run) if e["node"] == "bridge" and e["kind"] == "stop"],
+        15,
+        "the bridge stopping the robot",
+    )
+    assert stop[0]["t"] - t_a < 1.0 + 1.0, stop  # cmd_timeout, and generous
+    wait_for(lambda: _restarted(run, "router-a"), 30, "router-a back")
+    wait_for(
+        lambda: [
+            e
+            for e in events_of(run)
+            if e["node"] == "bridge" and e["kind"] == "resume" and e["t"] > stop[0]["t"]
+        ],
+        40,
+        "the owner driving again",
+    )
+    assert lab_.wait(DURATION + 90) == 0, lab_.output()
+    s = lab_.summary()
+    assert owner_events(run, "takeover") == [], owner_events(run, "takeover")
+    assert s["handovers"] == []
+    fence = json.loads((run / "bridge-stats.json").read_text())["robots"][ROBOT]["fence"]
+    assert (fence["owner"], fence["epoch"]) == ("primary", 1)
+    assert fence["accepted_by_owner"].get("standby", 0) == 0
+    assert s["restarts"]["router-a"] == 1 and s["restarts"]["router-b"] == 1
+    assert s["restarts"]["primary"] == 0 and s["restarts"]["standby"] == 0
+
+
+def _restarted(run: Path, node: str) -> bool:
+    return read_json(run / "nodes.json", 10)[node]["restarts"] >= 1
