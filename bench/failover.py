@@ -37,19 +37,11 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+from tests.integration.labkit import free_ports  # noqa: E402 - the tests' one port picker
+
 SIM = REPO / "deploy" / "failover-sim.toml"
 USERS = ("primary", "standby", "router-a", "router-b")
-
-
-def free_ports(n, kind=socket.SOCK_STREAM):
-    socks = [socket.socket(socket.AF_INET, kind) for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def make_secrets(d: Path) -> Path:
