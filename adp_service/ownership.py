@@ -414,8 +414,9 @@ class Ownership:
             if c.role != "owner" and c.done and loop.mode != "done":
                 with self.ctl.locks[r]:
                     loop.mode = "done"
-        if all(lp.mode == "done" for lp in self.ctl.loops.values()):
-            self.ctl.done.set()
+        roles = {r: c.role for r, c in self.claims.claims.items()}
+        if all(lp.mode == "done" or roles[r] == "none" for r, lp in self.ctl.loops.items()):
+            self.ctl.done.set()  # nothing left to drive or to stand by for
 
     def publish_all(self) -> None:
         """One handover for every robot this controller owns."""

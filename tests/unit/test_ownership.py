@@ -245,3 +245,28 @@ def test_roles_in_the_config_are_checked_and_each_controller_finds_its_own():
         decode_config(base + roles.replace('["qbot1"]', '["qbot9"]'))
     with pytest.raises(ConfigError, match="both in owns and standby_for"):
         decode_config(base + '[controller]\nowns = ["qbot1"]\nstandby_for = ["qbot1"]\n')
+
+
+def test_node_names_on_the_command_line(capsys, tmp_path):
+    import signal
+
+    from adp_service.runtime import STOP_SIGNALS, run_cli
+
+    saved = {sg: signal.getsignal(sg) for sg in STOP_SIGNALS}
+    got = {}
+
+    def runner(cfg, run_dir, stop, **extra):
+        got.update(extra)
+        return 0
+
+    try:
+        assert run_cli("prog", "bridge", "d", runner, ["--node", "other"]) == 2
+        assert "--node other: this node is named bridge" in capsys.readouterr().err
+        assert got == {}
+        # a controller is one of several: its name goes to the runner (and picks its role)
+        argv = ["--node", "standby", "--run-dir", str(tmp_path)]
+        assert run_cli("prog", "controller", "d", runner, argv, named=True) == 0
+        assert got == {"node": "standby"}
+    finally:
+        for sg, h in saved.items():
+            signal.signal(sg, h)
