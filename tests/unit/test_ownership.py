@@ -270,3 +270,32 @@ def test_node_names_on_the_command_line(capsys, tmp_path):
     finally:
         for sg, h in saved.items():
             signal.signal(sg, h)
+
+
+def test_the_shipped_layouts_of_two_hosts():
+    from pathlib import Path
+
+    from adp_service.launcher import lab_nodes
+    from adp_service.transport import _endpoints
+
+    deploy = Path(__file__).resolve().parents[2] / "deploy"
+    sim = load_config(deploy / "failover-sim.toml")
+    assert lab_nodes(sim) == [
+        "router-a",
+        "router-b",
+        "mirror",
+        "sim",
+        "bridge",
+        "primary",
+        "standby",
+    ]
+    assert sim.controller.role("primary").owns == ["*"]
+    assert sim.controller.role("standby").standby_for == ["*"]
+    # each controller a client of a different router, router-b joined to router-a
+    a, b = (sim.zenoh.routers[n] for n in ("router-a", "router-b"))
+    assert _endpoints(sim, "primary")[1] == [a.listen[0].replace("127.0.0.1", "localhost")]
+    assert _endpoints(sim, "standby")[1] == [b.listen[0].replace("127.0.0.1", "localhost")]
+    assert b.connect == _endpoints(sim, "primary")[1]
+    two = load_config(deploy / "lab-two-hosts.toml")
+    assert lab_nodes(two) == ["router-a", "mirror", "mocap", "bridge", "primary"]  # not standby
+    assert two.controller.names() == ["primary", "standby"]
