@@ -312,7 +312,14 @@ def _rate(description: str, lo: float, hi: float):
 ControllerName = Annotated[str, Meta(pattern=r"^[A-Za-z0-9_-]{1,32}$")]
 RobotPick = Annotated[str, Meta(pattern=r"^(\*|[A-Za-z0-9_-]{1,32})$")]
 """A robot id, or ``*``: every robot of the config."""
-Priority = Annotated[int, Meta(ge=0, le=1000)]
+Owns = Annotated[list[RobotPick], _m("", "robots it drives from the start (`*`: every robot)")]
+StandbyFor = Annotated[
+    list[RobotPick],
+    _m("", "robots it takes over when their owner dies or falls silent (`*`: every robot)"),
+]
+Priority = Annotated[
+    int, _m("", "among live standbys of a robot, the highest takes it over", ge=0, le=1000)
+]
 
 
 class ControllerRole(_Base):
@@ -324,15 +331,9 @@ class ControllerRole(_Base):
     """
 
     name: Annotated[ControllerName, _m("", "the controller's name: node, owner and stats file")]
-    owns: Annotated[
-        list[RobotPick], _m("", "robots it drives from the start (`*`: every robot)")
-    ] = []
-    standby_for: Annotated[
-        list[RobotPick], _m("", "robots it takes over when their owner dies (`*`: every robot)")
-    ] = []
-    priority: Annotated[
-        Priority, _m("", "among live standbys of a robot, the highest takes it over")
-    ] = 0
+    owns: Owns = []
+    standby_for: StandbyFor = []
+    priority: Priority = 0
     elsewhere: Annotated[
         bool,
         _m(
@@ -407,16 +408,9 @@ class ControllerConfig(_Base):
         ControllerName,
         _m("", "this controller's name: its node, the owner its commands name, its stats file"),
     ] = "controller"
-    owns: Annotated[
-        list[RobotPick], _m("", "robots it drives from the start (`*`: every robot)")
-    ] = msgspec.field(default_factory=lambda: ["*"])
-    standby_for: Annotated[
-        list[RobotPick],
-        _m("", "robots it takes over when their owner dies or falls silent (`*`: every robot)"),
-    ] = []
-    priority: Annotated[
-        Priority, _m("", "among live standbys of a robot, the highest takes it over")
-    ] = 0
+    owns: Owns = msgspec.field(default_factory=lambda: ["*"])
+    standby_for: StandbyFor = []
+    priority: Priority = 0
     takeover_timeout: Annotated[
         float,
         _timeout(
