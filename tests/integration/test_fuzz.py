@@ -43,6 +43,7 @@ from adp_service.messages import (
     SCHEMA_VERSION,
     ControllerState,
     Event,
+    Handover,
     LinkStats,
     Pose,
     Reference,
@@ -495,9 +496,12 @@ def test_fuzz_state_queryable(fuzz_lab, ledger, chunk, payload):
     w = fuzz_lab["watcher"]
     ledger.ran.add("queries")
     key = f"{PREFIX}/robots/{chunk}/state" if chunk != "**" else f"{PREFIX}/robots/**"
-    got = []
+    got, handovers = [], []
     for r in w.session.get(key, payload=payload, timeout=2.0):
         assert r.ok is not None, r.err.payload.to_bytes()
+        if str(r.ok.key_expr).endswith("/handover"):  # `**` reaches the ownership queryable too
+            handovers.append(msgspec.msgpack.Decoder(Handover).decode(r.ok.payload.to_bytes()))
+            continue
         got.append(
             (
                 str(r.ok.key_expr),
@@ -511,6 +515,7 @@ def test_fuzz_state_queryable(fuzz_lab, ledger, chunk, payload):
             and got[0][0] == f"{PREFIX}/robots/{ROBOT}/state"
             and got[0][1].robot == ROBOT
         ), got
+        assert [h.robot for h in handovers] == ([ROBOT] if chunk == "**" else [])
     else:
         ledger.queries["unknown robot"] += 1
         assert got == [], got
