@@ -25,6 +25,7 @@ from .core.scenarios import SCENARIOS, ParamsError, merge_gains
 __all__ = [
     "ConfigError",
     "ZenohConfig",
+    "RouterSpec",
     "LinkConfig",
     "UdpLinkConfig",
     "KobukiLinkConfig",
@@ -33,6 +34,7 @@ __all__ = [
     "FleetConfig",
     "MAX_ROBOTS",
     "ControllerConfig",
+    "ControllerRole",
     "BridgeConfig",
     "SimConfig",
     "MirrorConfig",
@@ -99,6 +101,21 @@ MAX_TURN = 100.0  # rad/s: |w| of a reference or a disturbance
 MAX_DURATION = 86400.0  # s: one day
 
 
+class RouterSpec(_Base):
+    """One router the launcher starts (`[zenoh.routers.<name>]`), as `adp-service router FILE
+    --listen ... --connect ... --node NAME`; its user and password for the routers it connects to
+    come from `zenoh.config_file` with `{node}` = its name."""
+
+    file: Annotated[str, _m("", "the router's Zenoh JSON5 file (TLS, users, access list)")]
+    listen: Annotated[
+        list[Endpoint], _m("", "its listen endpoints, in place of the file's (TLS only)")
+    ] = []
+    connect: Annotated[list[Endpoint], _m("", "the other routers it connects to")] = []
+
+    def __post_init__(self):
+        _check_ports([*self.listen, *self.connect], "routers")
+
+
 class ZenohConfig(_Base):
     """How the processes find each other.
 
@@ -132,6 +149,23 @@ class ZenohConfig(_Base):
             "bridge",
         ),
     ] = []
+    connect_of: Annotated[
+        dict[Annotated[str, Meta(pattern=r"^[A-Za-z0-9_-]{1,32}$")], list[Endpoint]],
+        _m(
+            "",
+            "a node's own endpoints to connect to, by node name, in place of `connect`: on a lab "
+            "of several hosts, each node is a client of its own host's router",
+        ),
+    ] = {}
+    routers: Annotated[
+        dict[Annotated[str, Meta(pattern=r"^[A-Za-z0-9_-]{1,32}$")], RouterSpec],
+        _m(
+            "",
+            "routers by name, which the launcher starts before the nodes (`adp-service "
+            "router`): the simulated lab of several hosts on one machine; see "
+            "[zenoh.routers.<name>]",
+        ),
+    ] = {}
     config_file: Annotated[
         str | None,
         _m(
@@ -151,6 +185,8 @@ class ZenohConfig(_Base):
     def __post_init__(self):
         _check_ports(self.endpoints.values(), "endpoints")
         _check_ports(self.connect, "connect")
+        for eps in self.connect_of.values():
+            _check_ports(eps, "connect_of")
         if self.mode == "peer" and not self.open_peer and self.open_endpoints():
             n, ep = next(iter(self.open_endpoints().items()))
             raise ValueError(
@@ -415,6 +451,41 @@ def _rate(description: str, lo: float, hi: float):
     return _m("Hz", description, ge=lo, le=hi)
 
 
+ControllerName = Annotated[str, Meta(pattern=r"^[A-Za-z0-9_-]{1,32}$")]
+RobotPick = Annotated[str, Meta(pattern=r"^(\*|[A-Za-z0-9_-]{1,32})$")]
+"""A robot id, or ``*``: every robot of the config."""
+Owns = Annotated[list[RobotPick], _m("", "robots it drives from the start (`*`: every robot)")]
+StandbyFor = Annotated[
+    list[RobotPick],
+    _m("", "robots it takes over when their owner dies or falls silent (`*`: every robot)"),
+]
+Priority = Annotated[
+    int, _m("", "among live standbys of a robot, the highest takes it over", ge=0, le=1000)
+]
+
+
+class ControllerRole(_Base):
+    """One controller process of a lab with more than one (`[[controller.roles]]`).
+
+    The launcher starts one controller per role, each as its own node named ``name``
+    (`--node NAME`); the role's ``owns``, ``standby_for`` and ``priority`` replace those of
+    `[controller]`, every other setting is shared (docs/reliability.md, failover).
+    """
+
+    name: Annotated[ControllerName, _m("", "the controller's name: node, owner and stats file")]
+    owns: Owns = []
+    standby_for: StandbyFor = []
+    priority: Priority = 0
+    elsewhere: Annotated[
+        bool,
+        _m(
+            "",
+            "it runs on another host: the launcher here does not start it (there: `python -m "
+            "adp_service.controller --config FILE --node NAME --run-dir DIR`)",
+        ),
+    ] = False
+
+
 class ControllerConfig(_Base):
     """The controller node: the law, the reference, and how it treats poses.
 
@@ -503,6 +574,62 @@ class ControllerConfig(_Base):
     feedback_rate_hz: Annotated[
         float, _rate("service: MissionFeedback messages per robot", 0.1, 100.0)
     ] = 5.0
+    name: Annotated[
+        ControllerName,
+        _m("", "this controller's name: its node, the owner its commands name, its stats file"),
+    ] = "controller"
+    owns: Owns = msgspec.field(default_factory=lambda: ["*"])
+    standby_for: StandbyFor = []
+    priority: Priority = 0
+    takeover_timeout: Annotated[
+        float,
+        _timeout(
+            "a standby takes the robot when the owner's handover stream is silent this long "
+            "(or its owner token is gone)"
+        ),
+    ] = 0.3
+    handover_rate_hz: Annotated[
+        float,
+        _rate(
+            "Handover messages per owned robot (the state a standby continues from)", 0.5, 1000.0
+        ),
+    ] = 10.0
+    roles: Annotated[
+        list[ControllerRole],
+        _m(
+            "",
+            "the lab's controllers when there is more than one: see [[controller.roles]]; empty: "
+            "one, named `name`",
+            max_length=16,
+        ),
+    ] = []
+
+    def __post_init__(self):
+        names = [r.name for r in self.roles]
+        if len(set(names)) != len(names):
+            raise ValueError(f"controller.roles: names must be unique, got {names}")
+        for r in [self, *self.roles]:
+            both = set(r.owns) & set(r.standby_for)
+            if both:
+                raise ValueError(
+                    f"controller {r.name}: {sorted(both)} both in owns and standby_for"
+                )
+
+    def role(self, name: str) -> ControllerRole:
+        """The role of controller ``name``: its entry in ``roles``, or this table's own fields."""
+        for r in self.roles:
+            if r.name == name:
+                return r
+        if not self.roles and name == self.name:
+            return ControllerRole(
+                name=name, owns=self.owns, standby_for=self.standby_for, priority=self.priority
+            )
+        known = ", ".join(self.names())
+        raise ConfigError(f"no controller named {name!r} in the config (controllers: {known})")
+
+    def names(self, here: bool = False) -> list[str]:
+        """The lab's controllers, in start order (``here``: those the launcher here starts)."""
+        return [r.name for r in self.roles if not (here and r.elsewhere)] or [self.name]
 
 
 class BridgeConfig(_Base):
@@ -833,6 +960,21 @@ class Config(_Base):
             raise ValueError(
                 f"mirror.panels {self.mirror.panels} names robots not in {ids} - at `$.mirror`"
             )
+        for r in [self.controller, *self.controller.roles]:
+            bad = [x for x in (*r.owns, *r.standby_for) if x != "*" and x not in ids]
+            if bad:
+                raise ValueError(
+                    f"controller {r.name}: robots {bad} are not in the config's robots {ids} "
+                    "- at `$.controller`"
+                )
+        if self.controller.roles:
+            for rid in ids:
+                owners = [r.name for r in self.controller.roles if rid in r.owns or "*" in r.owns]
+                if len(owners) > 1:
+                    raise ValueError(
+                        f"robot {rid} is owned by {owners} at start: one owner per robot "
+                        "- at `$.controller.roles`"
+                    )
         if self.agent.robot is not None and self.agent.robot not in ids:
             raise ValueError(
                 f"agent.robot {self.agent.robot!r} is not one of the robots {ids} - at `$.agent`"
@@ -1072,10 +1214,12 @@ def config_reference() -> str:
     tables = [
         ("(top level)", Config),
         ("[zenoh]", ZenohConfig),
+        ("[zenoh.routers.<name>]", RouterSpec),
         ("[controller]", ControllerConfig),
         ("[controller.adp]", ADPGains),
         ("[controller.bc]", BCGains),
         ("[controller.nh]", NHGains),
+        ("[[controller.roles]]", ControllerRole),
         ("[bridge]", BridgeConfig),
         ("[sim]", SimConfig),
         ("[mirror]", MirrorConfig),

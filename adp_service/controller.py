@@ -64,6 +64,7 @@ from .messages import (
     decode_as,
     encode,
 )
+from .ownership import Ownership, SoleOwner
 from .pose_streams import TOLERANCE_FRAMES, CaptureStreams
 
 __all__ = [
@@ -190,6 +191,8 @@ class RobotLoop:
         resumed = False
         if self.t_start is None:
             self.t_start = p.capture_time
+            dt = self.nominal_dt
+        elif self.last_capture is None:  # the first pose after a takeover (ownership.adopt)
             dt = self.nominal_dt
         else:
             dt = p.capture_time - self.last_capture
@@ -381,9 +384,12 @@ class Controller:
         *,
         wall=time.time,
         mono=time.monotonic,
+        name: str | None = None,
     ):
         from .runtime import Node
 
+        self.name = name or cfg.controller.name  # the node's name and its commands' owner
+        cfg.controller.role(self.name)  # ConfigError for a name the config does not know
         self.cfg = cfg
         self.wall, self.mono = wall, mono
         adp, bc = cfg.gains()
@@ -405,7 +411,7 @@ class Controller:
         self.locks = {r: threading.Lock() for r in self.loops}
         self.latencies = {r: LatencyStats() for r in self.loops}
         self.done = threading.Event()
-        self.node = Node(NODE, cfg, run_dir, stop)
+        self.node = Node(self.name, cfg, run_dir, stop)
         self.log = self.node.log
         self.ckpt_dir = (
             Path(cfg.controller.checkpoint_dir) if cfg.controller.checkpoint_dir else Path(run_dir)
@@ -421,6 +427,8 @@ class Controller:
             from .fleet import FleetNode
 
             self.fleet = FleetNode(self)
+        # which robots this controller drives now; on frames, the one controller drives them all
+        self.own = Ownership(self, self.name) if self.fleet is None else SoleOwner(self.name)
 
     # --- the weights across restarts ----------------------------------------------------------
 
@@ -456,6 +464,8 @@ class Controller:
         if not self.law.n_weights:
             return
         for r, loop in self.loops.items():
+            if not self.own.drives(r):  # the owner's checkpoint, not a standby's idle weights
+                continue
             with self.locks[r]:
                 W, t = loop.weights_of(self.law.name), loop.t
             try:
@@ -516,6 +526,8 @@ class Controller:
                 w=w,
                 stop=stop_flag,
                 pose_time=pose_time,
+                owner=self.name,
+                epoch=self.own.epoch(loop.robot.id),
             )
         )
 
@@ -565,6 +577,9 @@ class Controller:
         try:
             if loop is None:
                 raise MessageRejected("robot", f"no robot {robot!r} in the config")
+            if not self.own.drives(robot):  # standing by: another controller drives it
+                self.node.counters.ok(key)
+                return
             with self.locks[robot]:
                 was_stale = loop.mode == "stale"
                 p, out = self.step(robot, loop, payload, rx, rx_mono)
@@ -602,8 +617,11 @@ class Controller:
 
     def publish(self, robot: str, loop: RobotLoop, out, p: Pose, rx: float, rx_mono: float) -> None:
         """The command now; the state and the reference at ``state_rate_hz``."""
+        if not self.own.drives(robot):
+            return
         v, w, wl, wr, stop_flag = out
         cmd_pub, state_pub, ref_pub = self.pubs[robot]
+        self.own.note_done(robot, loop.mode)
         cmd_pub.put(self.cmd_msg(loop, v, w, wl, wr, stop_flag, p.capture_time))
         lat = (self.mono() - rx_mono) * 1e3
         self.latencies[robot].add(lat)
@@ -615,7 +633,10 @@ class Controller:
 
     def publish_stop(self, robot: str, loop: RobotLoop, times: int = 1) -> None:
         """Zero speed ``times`` times, then the state: the stop for every cause (under the lock)."""
+        if not self.own.drives(robot):  # only the owner commands the robot, stops included
+            return
         cmd_pub, state_pub, _ = self.pubs[robot]
+        self.own.note_done(robot, loop.mode)
         for _ in range(times):
             cmd_pub.put(self.cmd_msg(loop, 0.0, 0.0, 0.0, 0.0, True, 0.0))
         state_pub.put(encode(self.state_msg(loop, 0.0)))
@@ -641,6 +662,7 @@ class Controller:
                     )
         if self.service is not None:
             self.service.tick(now)
+        self.own.tick(now)
 
     def answer_state(self, query, state_keys) -> None:
         """Reply with the state of every robot whose state key the query names (none for others)."""
@@ -662,7 +684,10 @@ class Controller:
             s = loop.summary()
             s["latency_ms"] = self.latencies[r].summary()
             robots[r] = s
-        out = {"law": self.law.name, "duration": self.duration, "robots": robots}
+        own = self.own.summary()
+        for r, s in robots.items():
+            s.update(own["roles"].get(r, {}))  # role, epoch, finished_at
+        out = {"law": self.law.name, "duration": self.duration, "robots": robots, "ownership": own}
         if self.fleet is not None:
             out.update(self.fleet.summary_into(robots))
         else:
@@ -695,8 +720,9 @@ class Controller:
                 )
                 for r in per_robot
             }
+            subs = self.own.start(session)  # owner or standby for each robot (ownership.py)
             state_keys = {r: zenoh.KeyExpr(keys.state(r)) for r in self.loops}
-            subs = [
+            subs += [
                 session.declare_subscriber(
                     keys.pose(r), lambda s: self.intake(str(s.key_expr), s.payload.to_bytes())
                 )
@@ -722,7 +748,7 @@ class Controller:
             )
             if self.service is not None:
                 subs += self.service.declare(session)
-            subs.append(session.liveliness().declare_token(keys.alive(NODE)))
+            subs.append(session.liveliness().declare_token(keys.alive(self.name)))
             self.log.log(
                 "start",
                 f"law {self.law.name}, trajectory {cfg.controller.trajectory} "
@@ -748,6 +774,9 @@ class Controller:
                     with self.locks[r]:
                         loop.mode = "done"
                         self.publish_stop(r, loop, times=3)
+                if not why.startswith("error"):  # finished: no standby takes over (mode done)
+                    self.own.publish_all()
+                    time.sleep(0.05)  # the last handover before the tokens go
                 self.save_checkpoints()
                 self.log.log(
                     "stop", f"controller stopping ({why}); stop commands sent, weights checkpointed"
@@ -761,7 +790,7 @@ class Controller:
         import zenoh
 
         node = str(sample.key_expr).rsplit("/", 1)[-1]
-        if node == NODE:
+        if node == self.name:
             return
         if sample.kind == zenoh.SampleKind.PUT:
             self.log.log("peer_joined", f"{node} is up")
@@ -770,10 +799,15 @@ class Controller:
 
 
 def run_controller(
-    cfg: Config, run_dir: Path, stop: threading.Event, duration: float | None = None
+    cfg: Config,
+    run_dir: Path,
+    stop: threading.Event,
+    duration: float | None = None,
+    node: str | None = None,
 ) -> int:
-    """Serve every robot in ``cfg`` until the trajectory ends or ``stop`` is set (a Controller)."""
-    return Controller(cfg, Path(run_dir), stop, duration).run()
+    """Serve every robot in ``cfg`` until the trajectory ends or ``stop`` is set (a Controller);
+    ``node``: which of the config's controllers this is (default ``controller.name``)."""
+    return Controller(cfg, Path(run_dir), stop, duration, name=node).run()
 
 
 def main(argv=None) -> int:
@@ -797,6 +831,7 @@ def main(argv=None) -> int:
         argv,
         add_arguments=add_arguments,
         run_dir_required=True,
+        named=True,
     )
 
 

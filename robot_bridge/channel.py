@@ -44,6 +44,7 @@ from adp_service.messages import (
 )
 from adp_service.runtime import Counters, EventLog, RejectLog
 
+from .fence import Fence
 from .links.base import Frame, RobotLink
 from .links.udp.host import open_link_socket
 
@@ -206,6 +207,7 @@ class RobotChannel:
         }
         self._stats_seq = 0
         self.mailbox = Mailbox(self.accept, lambda: counters.drop(cmd_key))
+        self.fence = Fence()  # commands from the robot's current owner only (fence.py)
 
     # command intake --------------------------------------------------------
 
@@ -238,7 +240,7 @@ class RobotChannel:
         except MessageRejected as e:
             self.rejects.reject(self.cmd_key, e.reason, e.detail, robot=self.id)
             return None
-        if self.fenced(msg.owner, msg.epoch, self.cmd_key):
+        if self.fenced(msg.owner, msg.epoch, self.cmd_key, msg.stop, now):
             return None
         self.counters.ok(self.cmd_key)
         return self.admit(self.target_of(msg.w_left, msg.w_right, msg.stop, msg.pose_time))
@@ -251,14 +253,24 @@ class RobotChannel:
         v, w = self.robot.drive.from_wheels(w_left, w_right)
         return Target(v, w, pose_time, False)
 
-    def fenced(self, owner: str, epoch: int, key: str) -> bool:
+    def fenced(
+        self, owner: str, epoch: int, key: str, stop: bool = False, now: float | None = None
+    ) -> bool:
         """Whether a command from controller ``owner`` in ownership ``epoch``, on ``key``, must
-        be refused for this robot (the refusal counted and logged by the check).
+        be refused for this robot (the refusal counted and logged under ``key``).
 
         The one place where a command, a WheelCommand or an entry of a CommandFrame, is
-        judged by who sent it, before :meth:`admit`; every command is let through here (the
-        fencing of ``robot_bridge/fence.py`` hooks in at this point).
+        judged by who sent it, before :meth:`admit`: the robot's :class:`~.fence.Fence` lets
+        through only its current owner at the highest epoch seen. ``stop``: the command is a
+        stop; ``now``: when it arrived (Unix s; default now).
         """
+        with self.lock:
+            refused = self.fence.accept(
+                self.id, owner, epoch, time.time() if now is None else now, stop
+            )
+        if refused:
+            self.rejects.reject(key, refused[0], refused[1], robot=self.id)
+            return True
         return False
 
     def admit(self, target: Target, mono: float | None = None) -> Target:
@@ -357,6 +369,7 @@ class RobotChannel:
             if timed_out:
                 self.active = False
                 self.counts["stop_transitions"] += 1
+                self.fence.watchdog(self.id, time.time())
             keep = now - self.last_send >= self.keepalive_period
             target = self.target if self.active else STOP
         if timed_out:
@@ -396,7 +409,9 @@ class RobotChannel:
         with self.lock:
             counts = dict(self.counts)
             active = self.active
+            fence = self.fence.snapshot(self.id)
         return {
+            "fence": fence,
             "kind": self.link.kind,
             "address": self.link.describe(),
             "link": link,

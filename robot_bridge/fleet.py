@@ -130,7 +130,7 @@ class FleetBridge:
                 unknown.append(rid)
                 continue
             ch = self.channels[i]
-            if ch.fenced(msg.owner, msg.epoch, key):
+            if ch.fenced(msg.owner, msg.epoch, key, msg.stop[j]):
                 continue
             target = ch.admit(
                 ch.target_of(msg.w_left[j], msg.w_right[j], msg.stop[j], msg.pose_time), mono
