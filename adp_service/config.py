@@ -943,6 +943,11 @@ class Config(_Base):
                 "fleet.frames = 'off' or 'auto' and fleet.per_robot_keys 'on' or 'auto' - at "
                 "`$.fleet`"
             )
+        if self.use_frames() and (self.controller.roles or self.controller.standby_for):
+            raise ValueError(
+                "failover (controller.roles, standby_for) runs on the per-robot keys: set "
+                "fleet.frames = 'off' for a lab with standbys - at `$.fleet`"
+            )
         ids = [r.id for r in self.robots]
         if len(set(ids)) != len(ids):
             raise ValueError(f"robot ids must be unique, got {ids}")

@@ -145,3 +145,15 @@ def test_missions_keep_the_per_robot_keys_and_refuse_frames():
     for bad in ('frames = "on"', 'per_robot_keys = "off"'):
         with pytest.raises(ConfigError, match="per-robot keys"):
             decode_config(f'[controller]\nmode = "service"\n[fleet]\n{bad}\n')
+
+
+def test_standbys_keep_the_per_robot_keys():
+    """Failover runs on the per-robot path: a fleet on frames with a standby is refused in one
+    line; with frames off it loads."""
+    from adp_service.config import ConfigError, decode_config
+
+    two = '[[robots]]\nid = "a"\n[[robots]]\nid = "b"\nlink = { port = 9200 }\n'
+    with pytest.raises(ConfigError, match="failover"):
+        decode_config('[controller]\nstandby_for = ["a"]\n' + two)
+    cfg = decode_config('[controller]\nstandby_for = ["a"]\n[fleet]\nframes = "off"\n' + two)
+    assert not cfg.use_frames() and cfg.controller.standby_for == ["a"]
