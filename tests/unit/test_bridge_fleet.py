@@ -64,12 +64,7 @@ class _Pub:
         self.n += 1
 
 
-class _Fenced(RobotChannel):
-    def fenced(self, owner, epoch, key):
-        return owner == "intruder"
-
-
-def make(n=4, others=1, bridge=None, fenced=()):
+def make(n=4, others=1, bridge=None):
     bridge = bridge or BridgeConfig(send_rate_hz=250.0)
     log = EventLog(None, "bridge", echo=False)
     counters = Counters()
@@ -78,7 +73,7 @@ def make(n=4, others=1, bridge=None, fenced=()):
     chans = []
     for i in range(n + others):
         rid = f"bot{i:03d}"
-        cls = _Fenced if rid in fenced else RobotChannel
+        cls = RobotChannel
         link = _Link(shared if i < n else None)
         chans.append(
             cls(
@@ -169,10 +164,15 @@ def test_entries_go_to_their_robots():
 
 
 def test_a_fenced_entry_is_left_out_and_the_others_go():
-    fb, chans, _ = make(n=3, others=0, fenced=("bot001",))
-    assert fb.take_frame(frame([c.id for c in chans], owner="intruder")) == 2
+    """Each entry goes through its robot's own fence: bot001 has heard an owner at epoch 5, so a
+    frame at epoch 1 moves the other two robots and not it (refused, counted as fenced_epoch)."""
+    fb, chans, counters = make(n=3, others=0)
+    assert not chans[1].fenced("new-owner", 5, KEY)  # bot001 alone is taken over
+    assert fb.take_frame(frame([c.id for c in chans], owner="old-owner", epoch=1)) == 2
     assert set(fb._pending) == {0, 2}
     assert chans[1].counts["commands"] == 0 and not chans[1].active
+    assert rejected(counters) == {"fenced_epoch": 1}
+    assert chans[1].fence.snapshot("bot001")["refused_by_reason"] == {"fenced_epoch": 1}
 
 
 def test_an_unsent_entry_is_counted_dropped_and_replaced():
