@@ -248,8 +248,10 @@ def test_roles_in_the_config_are_checked_and_each_controller_finds_its_own():
 
 
 def test_node_names_on_the_command_line(capsys, tmp_path):
+    import gc
     import signal
 
+    from adp_service import realtime
     from adp_service.runtime import STOP_SIGNALS, run_cli
 
     saved = {sg: signal.getsignal(sg) for sg in STOP_SIGNALS}
@@ -264,12 +266,17 @@ def test_node_names_on_the_command_line(capsys, tmp_path):
         assert "--node other: this node is named bridge" in capsys.readouterr().err
         assert got == {}
         # a controller is one of several: its name goes to the runner (and picks its role)
-        argv = ["--node", "standby", "--run-dir", str(tmp_path)]
+        # (real-time scheduling off: run_cli would otherwise move this test process to it)
+        cfg = tmp_path / "lab.toml"
+        cfg.write_text("[realtime]\nenabled = false\n")
+        argv = ["--node", "standby", "--run-dir", str(tmp_path), "--config", str(cfg)]
         assert run_cli("prog", "controller", "d", runner, argv, named=True) == 0
         assert got == {"node": "standby"}
     finally:
         for sg, h in saved.items():
             signal.signal(sg, h)
+        gc.unfreeze()  # run_cli froze the heap as a node does; the tests after it expect none
+        realtime._settled = True
 
 
 def test_the_shipped_layouts_of_two_hosts():
