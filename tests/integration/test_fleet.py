@@ -168,6 +168,11 @@ def start_fleet(nodes, config: Path) -> FleetPeer:
     for r in cfg.robots:
         write_key(nodes.run_dir, r.id)
     nodes.start("sim", config, timeout=10.0)
+    wait_for(  # its stand-ins listening (a Kobuki emulator's TCP port) before the bridge looks
+        lambda: any(e["kind"] == "start" and e["node"] == "sim" for e in _events(nodes)),
+        30,
+        "the sim's start",
+    )
     nodes.start("bridge", config, timeout=10.0)
     peer = FleetPeer(config)
     wait_for(
@@ -378,3 +383,56 @@ def test_twenty_robots_settle_under_the_real_controller_and_stale_or_absent_ones
         e["kind"] in ("stale_pose", "absent") and e["robot"] not in (lost, absent)
         for e in ctl_events
     )
+
+
+def test_a_kobuki_and_a_ros2_robot_beside_a_udp_one_are_driven_from_the_frames(nodes, tmp_path):
+    """Frames on, three kinds of link in one lab: the sim stands in for each (a udp robot end, a
+    Kobuki emulator on TCP, a ROS-2-like peer) and puts all three in its frames; the bridge
+    drives each through its own link from the same CommandFrames."""
+    from .labkit import free_ports
+
+    (kport,) = free_ports(1)
+    extra = (
+        f'[[robots]]\nid = "k1"\nx0 = [3.0, 0.0, 0.0]\n'
+        f'link = {{ kind = "kobuki", tcp = "127.0.0.1:{kport}" }}\n'
+        "limits = { v_max = 0.7, w_max = 3.14159, wheel_max = 20.0 }\n"
+        '[[robots]]\nid = "r1"\nx0 = [6.0, 0.0, 0.0]\n'
+        'link = { kind = "ros2", namespace = "/r1" }\n'
+        "limits = { v_max = 0.7, w_max = 3.14159, wheel_max = 20.0 }\n"
+    )
+    config = write_config(
+        tmp_path,
+        extra=extra,
+        robots=("u1",),
+        x0="x0 = [0.0, 0.0, 0.0]",
+        prefix="fleet",
+        bridge={"cmd_timeout": CMD_TIMEOUT, "stats_rate_hz": 2.0},
+        sim="mocap_rate_hz = 120.0\nphysics_rate_hz = 500.0\ncmd_timeout = 0.5",
+    )
+    cfg = load_config(config)
+    assert cfg.use_frames() and [r.link.kind for r in cfg.robots] == ["kobuki", "ros2", "udp"]
+    peer = start_fleet(nodes, config)
+    try:
+        assert sorted(peer.latest().ids) == ["k1", "r1", "u1"]
+        v = {"u1": 0.1, "k1": 0.15, "r1": 0.2}
+        t0 = time.time()
+        while time.time() < t0 + 2.5:
+            peer.command(v)
+            time.sleep(1 / 100)
+        t_end = time.time()
+        for rid, s in v.items():
+            tr = peer.track(rid, t0 + 0.6, t_end - 0.05)
+            assert len(tr) > 100, rid
+            assert speed(tr) == pytest.approx(s, rel=0.1), rid
+    finally:
+        peer.close()
+    codes = nodes.stop_all(["bridge", "sim"])
+    assert codes == {"bridge": 0, "sim": 0}, (nodes.output("bridge"), nodes.output("sim"))
+    bridge = json.loads((nodes.run_dir / "bridge-stats.json").read_text())
+    assert bridge["fleet"]["udp_robots"] == 1
+    assert {k: r["kind"] for k, r in bridge["robots"].items()} == {
+        "u1": "udp",
+        "k1": "kobuki",
+        "r1": "ros2",
+    }
+    assert all(r["frames"]["commands"] > 50 for r in bridge["robots"].values())  # 100 Hz, loaded
