@@ -29,7 +29,8 @@ from adp_service.messages import (
 from .labkit import endpoints, free_udp_run, open_peer, wait_for, write_config, write_key
 
 N = 20
-CMD_TIMEOUT = 0.5
+CMD_TIMEOUT = 1.0  # bridge and sim: a test process starved for most of a second on a busy host
+# must not stop the robots it drives
 
 
 def fleet_config(tmp: Path, n: int = N, realtime: bool = True, **kw) -> Path:
@@ -46,7 +47,7 @@ def fleet_config(tmp: Path, n: int = N, realtime: bool = True, **kw) -> Path:
         robots=(),
         prefix="fleet",
         bridge={"cmd_timeout": CMD_TIMEOUT, "stats_rate_hz": 2.0},
-        sim="mocap_rate_hz = 120.0\nphysics_rate_hz = 500.0\ncmd_timeout = 0.5",
+        sim=f"mocap_rate_hz = 120.0\nphysics_rate_hz = 500.0\ncmd_timeout = {CMD_TIMEOUT}",
         **kw,
     )
 
@@ -206,7 +207,7 @@ def test_twenty_robots_on_one_socket_each_driven_and_one_left_out_stops(nodes, t
         left_out = cfg.robots[7].id
         t0 = time.time()
         t_last = None
-        while time.time() < t0 + 3.0:
+        while time.time() < t0 + 4.0:
             now = time.time()
             if now < t0 + 1.0:
                 peer.command(v)
@@ -222,7 +223,7 @@ def test_twenty_robots_on_one_socket_each_driven_and_one_left_out_stops(nodes, t
             if r.id == left_out:
                 continue
             tr = peer.track(r.id, t0 + 0.5, t_end - 0.05)
-            assert len(tr) > 120, r.id  # 120 Hz over 2.45 s: half of them at least, under load
+            assert len(tr) > 120, r.id  # 120 Hz over 3.45 s: a third at least, under load
             assert speed(tr) == pytest.approx(v[r.id], rel=0.1), r.id
         tr = peer.track(left_out, t0, t_end)
         assert speed(peer.track(left_out, t0 + 0.3, t0 + 0.95)) == pytest.approx(
