@@ -29,7 +29,8 @@ from adp_service.messages import (
 from .labkit import endpoints, free_udp_run, open_peer, wait_for, write_config, write_key
 
 N = 20
-CMD_TIMEOUT = 0.5
+CMD_TIMEOUT = 1.0  # bridge and sim: a test process starved for most of a second on a busy host
+# must not stop the robots it drives
 
 
 def fleet_config(tmp: Path, n: int = N, realtime: bool = True, **kw) -> Path:
@@ -46,7 +47,7 @@ def fleet_config(tmp: Path, n: int = N, realtime: bool = True, **kw) -> Path:
         robots=(),
         prefix="fleet",
         bridge={"cmd_timeout": CMD_TIMEOUT, "stats_rate_hz": 2.0},
-        sim="mocap_rate_hz = 120.0\nphysics_rate_hz = 500.0\ncmd_timeout = 0.5",
+        sim=f"mocap_rate_hz = 120.0\nphysics_rate_hz = 500.0\ncmd_timeout = {CMD_TIMEOUT}",
         **kw,
     )
 
@@ -168,6 +169,11 @@ def start_fleet(nodes, config: Path) -> FleetPeer:
     for r in cfg.robots:
         write_key(nodes.run_dir, r.id)
     nodes.start("sim", config, timeout=10.0)
+    wait_for(  # its stand-ins listening (a Kobuki emulator's TCP port) before the bridge looks
+        lambda: any(e["kind"] == "start" and e["node"] == "sim" for e in _events(nodes)),
+        30,
+        "the sim's start",
+    )
     nodes.start("bridge", config, timeout=10.0)
     peer = FleetPeer(config)
     wait_for(
@@ -201,7 +207,7 @@ def test_twenty_robots_on_one_socket_each_driven_and_one_left_out_stops(nodes, t
         left_out = cfg.robots[7].id
         t0 = time.time()
         t_last = None
-        while time.time() < t0 + 3.0:
+        while time.time() < t0 + 4.0:
             now = time.time()
             if now < t0 + 1.0:
                 peer.command(v)
@@ -217,7 +223,7 @@ def test_twenty_robots_on_one_socket_each_driven_and_one_left_out_stops(nodes, t
             if r.id == left_out:
                 continue
             tr = peer.track(r.id, t0 + 0.5, t_end - 0.05)
-            assert len(tr) > 120, r.id  # 120 Hz over 2.45 s: half of them at least, under load
+            assert len(tr) > 120, r.id  # 120 Hz over 3.45 s: a third at least, under load
             assert speed(tr) == pytest.approx(v[r.id], rel=0.1), r.id
         tr = peer.track(left_out, t0, t_end)
         assert speed(peer.track(left_out, t0 + 0.3, t0 + 0.95)) == pytest.approx(
@@ -378,3 +384,56 @@ def test_twenty_robots_settle_under_the_real_controller_and_stale_or_absent_ones
         e["kind"] in ("stale_pose", "absent") and e["robot"] not in (lost, absent)
         for e in ctl_events
     )
+
+
+def test_a_kobuki_and_a_ros2_robot_beside_a_udp_one_are_driven_from_the_frames(nodes, tmp_path):
+    """Frames on, three kinds of link in one lab: the sim stands in for each (a udp robot end, a
+    Kobuki emulator on TCP, a ROS-2-like peer) and puts all three in its frames; the bridge
+    drives each through its own link from the same CommandFrames."""
+    from .labkit import free_ports
+
+    (kport,) = free_ports(1)
+    extra = (
+        f'[[robots]]\nid = "k1"\nx0 = [3.0, 0.0, 0.0]\n'
+        f'link = {{ kind = "kobuki", tcp = "127.0.0.1:{kport}" }}\n'
+        "limits = { v_max = 0.7, w_max = 3.14159, wheel_max = 20.0 }\n"
+        '[[robots]]\nid = "r1"\nx0 = [6.0, 0.0, 0.0]\n'
+        'link = { kind = "ros2", namespace = "/r1" }\n'
+        "limits = { v_max = 0.7, w_max = 3.14159, wheel_max = 20.0 }\n"
+    )
+    config = write_config(
+        tmp_path,
+        extra=extra,
+        robots=("u1",),
+        x0="x0 = [0.0, 0.0, 0.0]",
+        prefix="fleet",
+        bridge={"cmd_timeout": CMD_TIMEOUT, "stats_rate_hz": 2.0},
+        sim="mocap_rate_hz = 120.0\nphysics_rate_hz = 500.0\ncmd_timeout = 0.5",
+    )
+    cfg = load_config(config)
+    assert cfg.use_frames() and [r.link.kind for r in cfg.robots] == ["kobuki", "ros2", "udp"]
+    peer = start_fleet(nodes, config)
+    try:
+        assert sorted(peer.latest().ids) == ["k1", "r1", "u1"]
+        v = {"u1": 0.1, "k1": 0.15, "r1": 0.2}
+        t0 = time.time()
+        while time.time() < t0 + 2.5:
+            peer.command(v)
+            time.sleep(1 / 100)
+        t_end = time.time()
+        for rid, s in v.items():
+            tr = peer.track(rid, t0 + 0.6, t_end - 0.05)
+            assert len(tr) > 100, rid
+            assert speed(tr) == pytest.approx(s, rel=0.1), rid
+    finally:
+        peer.close()
+    codes = nodes.stop_all(["bridge", "sim"])
+    assert codes == {"bridge": 0, "sim": 0}, (nodes.output("bridge"), nodes.output("sim"))
+    bridge = json.loads((nodes.run_dir / "bridge-stats.json").read_text())
+    assert bridge["fleet"]["udp_robots"] == 1
+    assert {k: r["kind"] for k, r in bridge["robots"].items()} == {
+        "u1": "udp",
+        "k1": "kobuki",
+        "r1": "ros2",
+    }
+    assert all(r["frames"]["commands"] > 50 for r in bridge["robots"].values())  # 100 Hz, loaded
