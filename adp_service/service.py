@@ -34,6 +34,7 @@ from .core.metrics import PAPER_PERIODS, RunningSummary
 from .keys import robot_of
 from .messages import (
     SCHEMA_VERSION,
+    LinkStats,
     MessageRejected,
     MissionFeedback,
     MissionFollow,
@@ -44,18 +45,30 @@ from .messages import (
     MissionStatus,
     MissionStop,
     check_header,
+    decode_as,
     decode_request,
     encode,
 )
 from .missions import MissionMachine, MissionRefused, Plan, plan_follow
 
-__all__ = ["MissionLoop", "MissionService", "REQUEST_MAX_AGE", "WILDCARD_ROBOT"]
+__all__ = [
+    "MissionLoop",
+    "MissionService",
+    "LinkWatch",
+    "LINK_LOST_LIMIT",
+    "REQUEST_MAX_AGE",
+    "WILDCARD_ROBOT",
+]
 
 REQUEST_MAX_AGE = 30.0
 """s: a request stamped longer ago than this (or more than 0.5 s ahead) is refused."""
 WILDCARD_ROBOT = "-"
 """The header's robot of a status request sent to every robot at once (key
 ``{prefix}/robots/*/mission``)."""
+LINK_LOST_LIMIT = 1.5
+"""s: a robot whose link (the bridge's LinkStats) acknowledges no frame while frames are sent
+for longer than this has lost its link: a following or paused mission fails, and follow is
+refused (``no_link``) until a frame is acknowledged again."""
 _ROBOT_ID = re.compile(r"[A-Za-z0-9_-]{1,32}")
 
 
@@ -272,6 +285,35 @@ class MissionLoop(RobotLoop):
         return out
 
 
+class LinkWatch:
+    """One robot's UDP link as its bridge's LinkStats tell it; no I/O, no clock of its own.
+
+    The counts are the bridge's since it started; the link is *silent* from the first LinkStats
+    that shows frames sent (or lost) but none acknowledged since the one before, until one that
+    shows an acknowledged frame.  A bridge that restarts (counts going down) starts afresh.
+    """
+
+    def __init__(self) -> None:
+        self.sent = self.acked = self.lost = -1
+        self.silent_since: float | None = None
+
+    def update(self, sent: int, acked: int, lost: int, now: float) -> None:
+        """One LinkStats at ``now`` (monotonic s)."""
+        if sent < self.sent or acked < self.acked or lost < self.lost:  # a new bridge
+            self.sent = self.acked = self.lost = -1
+            self.silent_since = None
+        if self.acked >= 0:
+            if acked > self.acked:
+                self.silent_since = None
+            elif (sent > self.sent or lost > self.lost) and self.silent_since is None:
+                self.silent_since = now
+        self.sent, self.acked, self.lost = sent, acked, lost
+
+    def lost_for(self, now: float) -> float:
+        """How long the link has been silent at ``now`` (0: it is not)."""
+        return 0.0 if self.silent_since is None else max(0.0, now - self.silent_since)
+
+
 class MissionService:
     """The controller's mission side in service mode (see the module's docstring).
 
@@ -290,6 +332,13 @@ class MissionService:
         self._seqs = itertools.count(1)  # one sequence for every message the service sends
         self.pubs: dict[str, tuple] = {}  # robot -> (feedback, result) publishers
         self.bridge_up: bool | None = None  # None: not known yet
+        self.links = {r: LinkWatch() for r in ctl.loops}  # each robot's UDP link (LinkStats)
+        self.link_limit = LINK_LOST_LIMIT
+        self.closing = False  # set by close(): requests are refused from then on
+        self.owns = None
+        """None, or a callable ``owns(robot) -> bool``: False refuses follow, pause, resume and
+        stop with ``not_owned`` (status still answers).  The hook for a controller that shares
+        its robots with another (ownership is decided elsewhere)."""
 
     def _seq(self) -> int:
         return next(self._seqs)  # atomic: the query, pose and wait-loop threads all send
@@ -309,13 +358,28 @@ class MissionService:
         alive = session.liveliness().declare_subscriber(
             keys.alive("bridge"), self._on_bridge, history=True
         )
+        links = [
+            session.declare_subscriber(
+                keys.link(r), lambda s, r=r: self.on_link(r, s.payload.to_bytes())
+            )
+            for r in self.ctl.loops
+        ]
         self.ctl.log.log(
             "service",
             f"service mode: robots {', '.join(self.ctl.loops)} idle until a mission request on "
             f"{keys.robot('*', 'mission')} (adp-service ctl); laws "
             f"{', '.join(next(iter(self.ctl.loops.values())).laws)}",
         )
-        return [q, alive, *(p for pair in self.pubs.values() for p in pair)]
+        return [q, alive, *links, *(p for pair in self.pubs.values() for p in pair)]
+
+    def on_link(self, robot: str, payload: bytes) -> None:
+        """A LinkStats of ``robot`` (one that does not decode is ignored: the mirror counts it)."""
+        try:
+            st = decode_as(LinkStats, payload)
+        except MessageRejected:
+            return
+        with self.ctl.locks[robot]:
+            self.links[robot].update(st.sent, st.acked, st.lost, self.ctl.mono())
 
     def _on_bridge(self, sample) -> None:
         """The bridge's liveliness token: when it goes, every running mission fails (link lost),
@@ -380,6 +444,8 @@ class MissionService:
                 raise MissionRefused(e.reason, e.detail) from None
             with ctl.locks[robot]:
                 try:
+                    if not isinstance(req, MissionStatus):
+                        self._admit(robot)
                     self._apply(robot, loop, req, wall, mono)
                 except MissionRefused as e:
                     ctl.node.rejects.reject(key, e.reason, e.detail, robot=robot)
@@ -410,10 +476,23 @@ class MissionService:
             error=0.0,
         )
 
+    def _admit(self, robot: str) -> None:
+        """Refuse a request that would change ``robot``'s mission when the service is stopping or
+        the robot is not this controller's (under the robot's lock)."""
+        if self.closing:
+            raise MissionRefused("shutting_down", "the controller is stopping: no new requests")
+        if self.owns is not None and not self.owns(robot):
+            raise MissionRefused("not_owned", f"robot {robot!r} is not owned by this controller")
+
     def _apply(self, robot: str, loop: MissionLoop, req, wall: float, mono: float) -> None:
         if isinstance(req, MissionFollow):
             if self.bridge_up is False:
                 raise MissionRefused("no_link", "the bridge is down: no link to the robot")
+            silent = self.links[robot].lost_for(mono)
+            if silent > self.link_limit:
+                raise MissionRefused(
+                    "no_link", f"the robot's link acknowledged no frame for {silent:.1f} s"
+                )
             loop.follow(req, wall)
         elif isinstance(req, MissionPause):
             loop.pause()
@@ -456,13 +535,18 @@ class MissionService:
         for r, loop in self.ctl.loops.items():
             with self.ctl.locks[r]:
                 loop.check_mission(now)
+                silent = self.links[r].lost_for(now)
+                if loop.machine.active and silent > self.link_limit:
+                    loop._end("failed", f"link lost: no frame acknowledged for {silent:.1f} s")
                 if loop.events or loop.results:
                     self._flush(r, loop)
                 elif due and r in self.pubs:
                     self.pubs[r][0].put(encode(loop.feedback(self.ctl.wall(), self._seq())))
 
     def close(self, why: str) -> None:
-        """The controller stops: every running mission ends ``stopped``, its result published."""
+        """The controller stops: every running mission ends ``stopped``, its result published;
+        requests from now on are refused (``shutting_down``)."""
+        self.closing = True
         for r, loop in self.ctl.loops.items():
             with self.ctl.locks[r]:
                 if loop.machine.active:
