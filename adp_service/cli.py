@@ -92,7 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--duration",
         type=_positive_float,
         metavar="S",
-        help="run for S seconds (default: the trajectory's length, 60 s)",
+        help="run for S seconds (default: the trajectory's length, 60 s); run mode only: refused "
+        'with [controller] mode = "service", which runs until Ctrl-C',
     )
     p.add_argument(
         "--summary-json", metavar="PATH", help="also write the run summary as JSON to PATH"
@@ -629,6 +630,11 @@ def cmd_run(a) -> int:
         cfg = load_config(a.config, robots=a.robots)
     except ConfigError as e:
         raise UsageError(str(e)) from None
+    if a.duration is not None and cfg.controller.mode == "service":
+        raise UsageError(
+            '--duration does not apply in service mode ([controller] mode = "service" runs until '
+            "SIGINT/SIGTERM; a mission's length is ctl follow --duration)"
+        )
     summary_path = (
         _check_writable_file(a.summary_json, "--summary-json") if a.summary_json else None
     )

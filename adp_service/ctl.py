@@ -55,16 +55,34 @@ def _common(p: argparse.ArgumentParser) -> None:
     )
 
 
+EXIT_CODES = (
+    "exit codes: 0 the request was accepted (watch: the mission completed; stop --all: also when "
+    "nothing was running), 1 it was refused, the reason on one line (watch: the mission ended "
+    "otherwise), 2 a usage or connection error (watch: nothing ended within --timeout)."
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="adp-service ctl",
-        description='Send mission requests to a running adp-service (mode = "service").',
+        description='Send mission requests to a running adp-service (mode = "service"), over the '
+        "same Zenoh config as its nodes (--config, the same file as the service's).",
+        epilog=EXIT_CODES,
     )
     sub = p.add_subparsers(dest="cmd", metavar="COMMAND", required=True, parser_class=_Parser)
-    f = sub.add_parser("follow", help="start a mission: a named trajectory, a CSV or waypoints")
-    f.add_argument("robot")
+    f = sub.add_parser(
+        "follow",
+        help="start a mission: a named trajectory, a CSV or waypoints",
+        description="Start a mission on ROBOT (refused while one runs, unless --replace).",
+        epilog=EXIT_CODES,
+    )
+    f.add_argument("robot", help="the robot's id in the config")
     src = f.add_mutually_exclusive_group(required=True)
-    src.add_argument("--trajectory", choices=("paper-sim", "paper-exp", "figure-eight"))
+    src.add_argument(
+        "--trajectory",
+        choices=("paper-sim", "paper-exp", "figure-eight"),
+        help="a named trajectory (60 s, 60 s, 40 s)",
+    )
     src.add_argument("--csv", metavar="PATH", help="CSV profile, header t,x,y[,theta,v,w]")
     src.add_argument(
         "--waypoints",
@@ -78,11 +96,27 @@ def build_parser() -> argparse.ArgumentParser:
         help="lead_in (default): a short lead-in from the robot's pose; here: the trajectory "
         "moved to start at the robot; absolute: as given",
     )
-    f.add_argument("--t-offset", type=float, default=0.0, metavar="S", help="begin at this time")
     f.add_argument(
-        "--duration", type=float, default=0.0, metavar="S", help="length (default: its own)"
+        "--t-offset",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="begin at this trajectory time (default 0)",
     )
-    f.add_argument("--start-at", type=float, default=0.0, metavar="UNIX_S", help="start then")
+    f.add_argument(
+        "--duration",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="seconds of the trajectory to follow, the lead-in not counted (default: its own)",
+    )
+    f.add_argument(
+        "--start-at",
+        type=float,
+        default=0.0,
+        metavar="UNIX_S",
+        help="start at this Unix time, at most an hour ahead (default: at once)",
+    )
     f.add_argument(
         "--law", default="", help="the configured law (default) or one of its mission_laws"
     )
@@ -92,20 +126,33 @@ def build_parser() -> argparse.ArgumentParser:
         ("pause", "pause the robot's mission (clock held, weights frozen)"),
         ("resume", "resume a paused mission"),
     ):
-        sp = sub.add_parser(name, help=what)
-        sp.add_argument("robot")
+        sp = sub.add_parser(name, help=what, description=what, epilog=EXIT_CODES)
+        sp.add_argument("robot", help="the robot's id in the config")
         _common(sp)
-    s = sub.add_parser("stop", help="stop a robot's mission (or every robot's with --all)")
-    s.add_argument("robot", nargs="?")
-    s.add_argument("--all", action="store_true", help="every robot the service serves")
-    st = sub.add_parser("status", help="every robot's mission state, as a table or JSON")
-    st.add_argument("robot", nargs="?")
-    st.add_argument("--json", action="store_true", help='{"robots": {id: {...}}} on stdout')
-    w = sub.add_parser("watch", help="print the robot's feedback until its mission ends")
-    w.add_argument("robot")
+    what = "stop a robot's mission (or every robot's with --all); the robot holds still"
+    s = sub.add_parser("stop", help=what, description=what, epilog=EXIT_CODES)
+    s.add_argument("robot", nargs="?", help="the robot's id in the config")
+    s.add_argument(
+        "--all", action="store_true", help="every robot with a mission following or paused"
+    )
+    what = "every robot's mission state (or one robot's), as a table or JSON"
+    st = sub.add_parser("status", help=what, description=what, epilog=EXIT_CODES)
+    st.add_argument("robot", nargs="?", help="only this robot")
+    st.add_argument(
+        "--json",
+        action="store_true",
+        help='{"robots": {id: {"state", "mission", "progress", "error"}}} on stdout',
+    )
+    what = "print the robot's feedback (a line a second) until its mission ends, then its result"
+    w = sub.add_parser("watch", help=what, description=what, epilog=EXIT_CODES)
+    w.add_argument("robot", help="the robot's id in the config")
     for sp in (f, s, st):
         _common(sp)
-    w.add_argument("--config", metavar="FILE", help="the service's config TOML")
+    w.add_argument(
+        "--config",
+        metavar="FILE",
+        help="the service's config TOML (default: the embedded deploy/sim.toml)",
+    )
     w.add_argument(
         "--timeout",
         type=float,
@@ -191,8 +238,23 @@ def make_request(robot: str, msg_cls, **fields) -> bytes:
     try:  # construction does not check the bounds: decoding does
         msgspec.msgpack.decode(payload, type=msg_cls)
     except msgspec.ValidationError as e:
-        raise CtlError(f"bad request: {e}") from None
+        raise CtlError(f"bad request: {_named(msg_cls, str(e))}") from None
     return payload
+
+
+def _named(msg_cls, text: str) -> str:
+    """msgspec's message with the field it names by array index (``$[11]``) named as the option
+    (``--duration``); the message's tag is element 0."""
+    import re
+
+    import msgspec
+
+    m = re.search(r" - at `\$\[(\d+)\]`", text)
+    names = [f.name for f in msgspec.structs.fields(msg_cls)]
+    if not m or not 0 < int(m.group(1)) <= len(names):
+        return text
+    name = names[int(m.group(1)) - 1]
+    return f"--{name.replace('_', '-')}: {text[: m.start()]}"
 
 
 def _load(a):
@@ -256,7 +318,8 @@ def _verdict(replies, out) -> int:
                 file=out,
             )
         else:
-            print(f"{r.robot}: refused: {r.reason}: {r.detail}", file=sys.stderr)
+            hint = " (ctl follow --replace)" if r.reason == "busy" else ""
+            print(f"{r.robot}: refused: {r.reason}: {r.detail}{hint}", file=sys.stderr)
             code = 1
     return code
 
