@@ -550,11 +550,14 @@ def format_summary(s: dict) -> str:
         jc = r.get("Jc") or []
         je = r.get("Je") or []
         lines.append(f"  robot {rid}:")
-        lines.append("    J_c  " + "  ".join(f"{p}: {_n(v)}" for p, v in zip(per, jc)))
-        lines.append("    J_e  " + "  ".join(f"{p}: {_n(v)}" for p, v in zip(per, je)))
+        # service mode: the robot's figures are its last mission's (each mission's line below)
+        last = f" (mission {r['missions'][-1]['mission']})" if r.get("missions") else ""
+        lines.append(f"    J_c{last}  " + "  ".join(f"{p}: {_n(v)}" for p, v in zip(per, jc)))
+        lines.append(f"    J_e{last}  " + "  ".join(f"{p}: {_n(v)}" for p, v in zip(per, je)))
         st = r.get("settle_s")
         lines.append(
-            f"    settle time (|z| < 0.05 to the end): {'never' if st is None else f'{st:.2f} s'}"
+            f"    settle time{last} (|z| < 0.05 to the end): "
+            f"{'never' if st is None else f'{st:.2f} s'}"
             f"   final |z|: {_n(r.get('final_err'))}"
         )
         lat = r.get("latency_ms") or {}

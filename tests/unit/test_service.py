@@ -263,3 +263,32 @@ def test_fuzzed_requests_never_raise_and_leave_a_running_mission_alone(tmp_path)
     check()
     assert len(changed) < 20, changed
     assert sum(v for k, v in seen.items() if k) > 200, seen  # mostly refused
+
+
+def test_the_summary_says_whose_figures_the_robot_lines_are_and_lists_every_mission(tmp_path):
+    from adp_service.launcher import format_summary
+
+    ctl, svc, loop, clock = make(tmp_path)
+    pose(svc, loop, clock)
+    for m in ("trial1", "trial2"):
+        assert one(svc, follow(clock, m, duration=1.0)).accepted
+        run(svc, loop, clock, 1.5)
+    assert one(svc, follow(clock, "trial3")).accepted
+    run(svc, loop, clock, 0.5)
+    svc.close("SIGTERM")
+    robot = ctl.summary()["robots"]["qbot1"]
+    robot.update(Jc=[1.0, 0.0], Je=[0.1, 0.0])
+    text = format_summary(
+        {
+            "run_dir": "r",
+            "robots": {"qbot1": robot},
+            "periods": ["0-30s", "30-60s"],
+            "keys": {},
+            "rejected": 0,
+            "dropped": 0,
+        }
+    )
+    assert "J_c (mission trial3)" in text and "settle time (mission trial3)" in text, text
+    got = [ln.split(":")[0].strip() for ln in text.splitlines() if "    mission " in ln]
+    assert got == ["mission trial1", "mission trial2", "mission trial3"], text
+    assert "trial1: completed" in text and "trial3: stopped (controller stopping (SIGTERM))" in text
