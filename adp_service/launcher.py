@@ -551,12 +551,13 @@ def format_summary(s: dict) -> str:
         je = r.get("Je") or []
         lines.append(f"  robot {rid}:")
         # service mode: the robot's figures are its last mission's (each mission's line below)
-        last = f" (mission {r['missions'][-1]['mission']})" if r.get("missions") else ""
-        lines.append(f"    J_c{last}  " + "  ".join(f"{p}: {_n(v)}" for p, v in zip(per, jc)))
-        lines.append(f"    J_e{last}  " + "  ".join(f"{p}: {_n(v)}" for p, v in zip(per, je)))
+        last = f"mission {r['missions'][-1]['mission']}" if r.get("missions") else ""
+        tag = f" ({last})" if last else ""
+        lines.append(f"    J_c{tag}  " + "  ".join(f"{p}: {_n(v)}" for p, v in zip(per, jc)))
+        lines.append(f"    J_e{tag}  " + "  ".join(f"{p}: {_n(v)}" for p, v in zip(per, je)))
         st = r.get("settle_s")
         lines.append(
-            f"    settle time{last} (|z| < 0.05 to the end): "
+            f"    settle time ({last + ', ' if last else ''}|z| < 0.05 to the end): "
             f"{'never' if st is None else f'{st:.2f} s'}"
             f"   final |z|: {_n(r.get('final_err'))}"
         )

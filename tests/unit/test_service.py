@@ -288,7 +288,9 @@ def test_the_summary_says_whose_figures_the_robot_lines_are_and_lists_every_miss
             "dropped": 0,
         }
     )
-    assert "J_c (mission trial3)" in text and "settle time (mission trial3)" in text, text
+    assert "J_c (mission trial3)" in text and "settle time (mission trial3, |z| < 0.05" in text, (
+        text
+    )
     got = [ln.split(":")[0].strip() for ln in text.splitlines() if "    mission " in ln]
     assert got == ["mission trial1", "mission trial2", "mission trial3"], text
     assert "trial1: completed" in text and "trial3: stopped (controller stopping (SIGTERM))" in text
