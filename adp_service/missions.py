@@ -72,7 +72,8 @@ class MissionRefused(ValueError):
     """A request that cannot be carried out; nothing changed.
 
     ``reason`` is a short code for counters and clients (``busy``, ``no_mission``,
-    ``not_paused``, ``bad_trajectory``, ``bad_request``, ``no_pose``); the message is one line.
+    ``not_paused``, ``bad_trajectory``, ``bad_request``, ``no_pose``; the service adds
+    ``no_link``, ``shutting_down``, ``not_owned``); the message is one line.
     """
 
     def __init__(self, reason: str, detail: str) -> None:

@@ -12,7 +12,8 @@
   a follow request is :func:`~adp_service.missions.plan_follow`'s.  No I/O: what happened is
   queued in ``events`` and ``results`` for the service to log and publish.
 * :class:`MissionService` is the controller's side: the queryable, the bridge's liveliness
-  (when it goes, running missions fail: link lost), the feedback
+  and its robots' LinkStats (when the bridge goes, or a robot's link acknowledges nothing for
+  :data:`LINK_LOST_LIMIT`, running missions fail: link lost), the feedback
   (``.../mission/state`` at ``feedback_rate_hz`` and on every transition), the results
   (``.../mission/result``, once per mission), and the event log.  A request that does not
   decode, is for another robot, or does not apply is refused with a reason, counted under the

@@ -44,6 +44,7 @@ from .labkit import (
     record,
     report,
     run_module,
+    stopped_at,
     text_rows,
     wait_for,
     write_config,
@@ -444,3 +445,53 @@ def test_a_lost_link_fails_the_mission_and_a_new_one_starts_once_it_is_back(tmp_
     finally:
         w.close()
     report("service_link_lost", refused_while_down=len(codes) - 1, failed_at_t=res.t_end)
+
+
+def test_sigterm_mid_mission_stops_the_robot_and_the_summary_lists_each_mission(tmp_path, nodes):
+    """SIGTERM the service while a mission follows (after one completed): the controller sends
+    stop commands, the robot comes to rest, the running mission's result says it was stopped by
+    the controller stopping, and the summary has a line per mission."""
+    cfg_path = write_config(
+        tmp_path,
+        controller='mode = "service"\nrate_check = false',
+        x0="x0 = [0.0, 0.0, 0.0]",
+        mirror="off",
+    )
+    run, w = start_service(cfg_path, tmp_path, nodes)
+    try:
+        results = record(w, f"{PREFIX}/robots/qbot1/mission/result", MissionResult)
+        cmds = record(w, f"{PREFIX}/robots/qbot1/wheels/cmd", WheelCommand)
+        poses = record(w, f"{PREFIX}/robots/qbot1/pose", Pose)
+        w.wait_for_node("controller", timeout=40)
+        w.wait_for_node("bridge", timeout=20)
+        short = dict(mission="short", trajectory="figure-eight", start="here", duration=2.0)
+        assert ctl(cfg_path, *follow_args("qbot1", short)).returncode == 0
+        wait_for(lambda: results.all(), 30, "the short mission's result")
+        long = dict(mission="long", trajectory="figure-eight", start="here", duration=60.0)
+        r = ctl(cfg_path, *follow_args("qbot1", long))
+        assert r.returncode == 0, r.stderr
+        wait_for(
+            lambda: any(not m.stop and abs(m.v) > 0.05 for _, m in cmds.since(time.time() - 0.5)),
+            20,
+            "the long mission driving",
+        )
+        t_term = time.time()
+        assert nodes.stop("launcher") == 0, nodes.output("launcher")
+        stops = [m for t, m in cmds.since(t_term) if m.stop and m.v == 0 and m.w == 0]
+        assert stops, "no stop command after SIGTERM"
+        track = [(m.capture_time, m.x, m.y) for _, m in poses.since(t_term)]
+        rest = stopped_at(track, t_term, tol=0.002, hold=0.1) if len(track) > 20 else None
+        out = nodes.output("launcher")
+    finally:
+        w.close()
+    assert "mission short: completed" in out, out
+    assert "mission long: stopped (controller stopping (SIGTERM))" in out, out
+    stats = read_json(run / "controller-stats.json")
+    ms = stats["robots"]["qbot1"]["missions"]
+    assert [m["mission"] for m in ms] == ["short", "long"], ms
+    assert ms[1]["outcome"] == "stopped" and 0 < ms[1]["t_end"] < ms[1]["length"], ms[1]
+    report(
+        "service_sigterm",
+        stop_commands=len(stops),
+        rested_after_s=None if rest is None else round(rest - t_term, 3),
+    )
