@@ -498,7 +498,12 @@ class ControllerConfig(_Base):
     ] = 3.0
     mission_stale_limit: Annotated[
         float,
-        _timeout("service: a mission fails when the robot's poses stay stale longer", 0.1, 60.0),
+        _timeout(
+            "service: a mission fails when the robot's poses stay stale, or its link acknowledges "
+            "no frame (LinkStats), longer",
+            0.1,
+            60.0,
+        ),
     ] = 2.0
     feedback_rate_hz: Annotated[
         float, _rate("service: MissionFeedback messages per robot", 0.1, 100.0)

@@ -13,7 +13,7 @@
   queued in ``events`` and ``results`` for the service to log and publish.
 * :class:`MissionService` is the controller's side: the queryable, the bridge's liveliness
   and its robots' LinkStats (when the bridge goes, or a robot's link acknowledges nothing for
-  :data:`LINK_LOST_LIMIT`, running missions fail: link lost), the feedback
+  ``mission_stale_limit``, running missions fail: link lost), the feedback
   (``.../mission/state`` at ``feedback_rate_hz`` and on every transition), the results
   (``.../mission/result``, once per mission), and the event log.  A request that does not
   decode, is for another robot, or does not apply is refused with a reason, counted under the
@@ -56,7 +56,6 @@ __all__ = [
     "MissionLoop",
     "MissionService",
     "LinkWatch",
-    "LINK_LOST_LIMIT",
     "REQUEST_MAX_AGE",
     "WILDCARD_ROBOT",
 ]
@@ -66,10 +65,6 @@ REQUEST_MAX_AGE = 30.0
 WILDCARD_ROBOT = "-"
 """The header's robot of a status request sent to every robot at once (key
 ``{prefix}/robots/*/mission``)."""
-LINK_LOST_LIMIT = 1.5
-"""s: a robot whose link (the bridge's LinkStats) acknowledges no frame while frames are sent
-for longer than this has lost its link: a following or paused mission fails, and follow is
-refused (``no_link``) until a frame is acknowledged again."""
 _ROBOT_ID = re.compile(r"[A-Za-z0-9_-]{1,32}")
 
 
@@ -334,7 +329,8 @@ class MissionService:
         self.pubs: dict[str, tuple] = {}  # robot -> (feedback, result) publishers
         self.bridge_up: bool | None = None  # None: not known yet
         self.links = {r: LinkWatch() for r in ctl.loops}  # each robot's UDP link (LinkStats)
-        self.link_limit = LINK_LOST_LIMIT
+        # a link that acknowledges nothing for as long as poses may stay stale: link lost
+        self.link_limit = cfg.controller.mission_stale_limit
         self.closing = False  # set by close(): requests are refused from then on
         self.owns = None
         """None, or a callable ``owns(robot) -> bool``: False refuses follow, pause, resume and

@@ -31,6 +31,7 @@ from adp_service.messages import (
     MissionFollow,
     MissionReply,
     MissionResult,
+    MissionStop,
     Pose,
     WheelCommand,
     decode_as,
@@ -76,6 +77,23 @@ def arc_csv(x0=0.3, r=0.8, v=0.2, seconds=30.0, step=0.2) -> str:
 
 def ctl(config, *args, timeout=60.0):
     return run_module("adp_service.cli", "ctl", *args, "--config", str(config), timeout=timeout)
+
+
+def direct(w, robot, cls, **fields) -> MissionReply:
+    """One request from the watcher's own session (what ctl sends, without its start-up)."""
+    from adp_service.ctl import make_request
+
+    got = [
+        rp.ok
+        for rp in w.session.get(
+            f"{PREFIX}/robots/{robot}/mission",
+            payload=make_request(robot, cls, **fields),
+            timeout=10.0,
+        )
+        if rp.ok
+    ]
+    assert len(got) == 1, got
+    return decode_as(MissionReply, got[0].payload.to_bytes())
 
 
 def follow_args(robot, fields):
@@ -206,16 +224,36 @@ def start_service(cfg_path, tmp_path, nodes):
     return run, Watcher(cfg_path, retry_ms=100)
 
 
+def one_robot_service(tmp_path, nodes):
+    """One robot at the origin, no mirror: (config, run folder, watcher), the controller and the
+    bridge up."""
+    cfg_path = write_config(
+        tmp_path,
+        controller='mode = "service"\nrate_check = false',
+        x0="x0 = [0.0, 0.0, 0.0]",
+        mirror="off",
+    )
+    run, w = start_service(cfg_path, tmp_path, nodes)
+    try:
+        w.wait_for_node("controller", timeout=40)
+        w.wait_for_node("bridge", timeout=20)
+    except BaseException:
+        w.close()
+        raise
+    return cfg_path, run, w
+
+
 @pytest.fixture
 def service(tmp_path, nodes):
     csv = tmp_path / "arc.csv"
-    csv.write_text(arc_csv())
+    csv.write_text(arc_csv(seconds=50.0))  # long enough to be running when it is stopped
     bad = tmp_path / "bad.csv"
     bad.write_text("t,x,y\n0,0,0\n2,0.2,0\n1,0.3,0\n")
     cfg_path = write_config(
         tmp_path,
         robots=("qbot1", "qbot2"),
-        controller='mode = "service"\nrate_check = false',
+        # a loaded host (load 30 seen) starves the sim for 2 s: no mission fails of that here
+        controller='mode = "service"\nrate_check = false\nmission_stale_limit = 15.0',
         x0="x0 = [0.0, 0.0, 0.0]",
     )
     run, w = start_service(cfg_path, tmp_path, nodes)
@@ -255,15 +293,17 @@ def test_a_session_of_missions(service):
     assert r.returncode == 1 and "not_paused" in r.stderr, r.stderr
 
     # qbot1: the figure-eight from where it is; qbot2: the CSV arc with a lead-in.
-    f1 = dict(mission="fig1", trajectory="figure-eight", start="here", duration=16.0)
+    # 40 s: long enough for three ctl processes, a 2.5 s pause and a stop on a loaded host
+    f1 = dict(mission="fig1", trajectory="figure-eight", start="here", duration=40.0)
     pose1 = last_pose(poses, "qbot1")
     r = ctl(cfg_path, *follow_args("qbot1", f1))
     assert r.returncode == 0 and "accepted" in r.stdout, r.stderr
     t_follow1 = time.time()
     r = ctl(cfg_path, "follow", "qbot2", "--csv", str(csv), "--mission", "arc1")
     assert r.returncode == 0, r.stderr
-    r = ctl(cfg_path, "follow", "qbot1", "--trajectory", "paper-exp")
-    assert r.returncode == 1 and "busy" in r.stderr, r.stderr
+    # (from the test's own session: a ctl process can take 10 s to start at load 20+)
+    busy = direct(w, "qbot1", MissionFollow, mission="fig9", trajectory="paper-exp")
+    assert not busy.accepted and busy.reason == "busy", busy
 
     # Pause qbot1 mid-way, for 2 s; then resume.
     wait_for(
@@ -295,8 +335,8 @@ def test_a_session_of_missions(service):
     assert math.sqrt(sum(z * z for z in resumed[0].z)) < 0.05
 
     # Stop qbot2 while qbot1 goes on.
-    r = ctl(cfg_path, "stop", "qbot2")
-    assert r.returncode == 0, r.stderr
+    stop2 = direct(w, "qbot2", MissionStop)
+    assert stop2.accepted and stop2.state == "done", stop2
     t_stop2 = time.time()
     wait_for(lambda: [m for _, m in results.all() if m.robot == "qbot2"], 10, "qbot2's result")
     (res2,) = [m for _, m in results.all() if m.robot == "qbot2"]
@@ -308,7 +348,7 @@ def test_a_session_of_missions(service):
     assert fb2 and all(m.state == "done" and m.why == "stopped" for m in fb2)
 
     # qbot1's first mission ends; a second one at once (the figure-eight from t = 10 s on).
-    wait_for(lambda: [m for _, m in results.all() if m.robot == "qbot1"], 40, "qbot1's result")
+    wait_for(lambda: [m for _, m in results.all() if m.robot == "qbot1"], 80, "qbot1's result")
     (res1,) = [m for _, m in results.all() if m.robot == "qbot1"]
     time.sleep(0.3)
     pose2 = last_pose(poses, "qbot1")
@@ -387,17 +427,9 @@ def test_a_session_of_missions(service):
 def test_a_lost_link_fails_the_mission_and_a_new_one_starts_once_it_is_back(tmp_path, nodes):
     """SIGKILL the bridge mid-mission: the mission fails (link lost) and the robot stops; follow
     is refused (no_link) until the launcher has restarted the bridge, then accepted."""
-    cfg_path = write_config(
-        tmp_path,
-        controller='mode = "service"\nrate_check = false',
-        x0="x0 = [0.0, 0.0, 0.0]",
-        mirror="off",
-    )
-    run, w = start_service(cfg_path, tmp_path, nodes)
+    cfg_path, run, w = one_robot_service(tmp_path, nodes)
     try:
         results = record(w, f"{PREFIX}/robots/qbot1/mission/result", MissionResult)
-        w.wait_for_node("controller", timeout=40)
-        w.wait_for_node("bridge", timeout=20)
         long = dict(mission="long", trajectory="figure-eight", start="here", duration=30.0)
         r = ctl(cfg_path, *follow_args("qbot1", long))
         assert r.returncode == 0, r.stderr
@@ -451,19 +483,11 @@ def test_sigterm_mid_mission_stops_the_robot_and_the_summary_lists_each_mission(
     """SIGTERM the service while a mission follows (after one completed): the controller sends
     stop commands, the robot comes to rest, the running mission's result says it was stopped by
     the controller stopping, and the summary has a line per mission."""
-    cfg_path = write_config(
-        tmp_path,
-        controller='mode = "service"\nrate_check = false',
-        x0="x0 = [0.0, 0.0, 0.0]",
-        mirror="off",
-    )
-    run, w = start_service(cfg_path, tmp_path, nodes)
+    cfg_path, run, w = one_robot_service(tmp_path, nodes)
     try:
         results = record(w, f"{PREFIX}/robots/qbot1/mission/result", MissionResult)
         cmds = record(w, f"{PREFIX}/robots/qbot1/wheels/cmd", WheelCommand)
         poses = record(w, f"{PREFIX}/robots/qbot1/pose", Pose)
-        w.wait_for_node("controller", timeout=40)
-        w.wait_for_node("bridge", timeout=20)
         short = dict(mission="short", trajectory="figure-eight", start="here", duration=2.0)
         assert ctl(cfg_path, *follow_args("qbot1", short)).returncode == 0
         wait_for(lambda: results.all(), 30, "the short mission's result")

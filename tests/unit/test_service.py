@@ -24,7 +24,7 @@ from adp_service.messages import (
     Pose,
     decode_request,
 )
-from adp_service.service import LINK_LOST_LIMIT, WILDCARD_ROBOT, LinkWatch
+from adp_service.service import WILDCARD_ROBOT, LinkWatch
 
 T0 = 1_700_000_000.0
 KEY = "adp/robots/qbot1/mission"
@@ -167,7 +167,8 @@ def test_a_silent_udp_link_fails_the_mission_and_refuses_follow_until_it_is_back
         sent += 25
         link(svc, clock, sent, 350, lost=sent - 350)  # nothing acknowledged any more
     assert loop.machine.state == "failed" and "link lost" in loop.machine.why
-    assert LINK_LOST_LIMIT < clock.t - start < LINK_LOST_LIMIT + 1.5
+    limit = svc.link_limit  # mission_stale_limit, 2 s by default
+    assert limit == 2.0 and limit < clock.t - start < limit + 1.5
     (res,) = loop.history
     assert res["outcome"] == "failed" and "link lost" in res["why"]
     r = one(svc, follow(clock, "m2"))
