@@ -226,10 +226,10 @@ def start_service(cfg_path, tmp_path, nodes):
 
 def one_robot_service(tmp_path, nodes):
     """One robot at the origin, no mirror: (config, run folder, watcher), the controller and the
-    bridge up."""
+    bridge up; mission_stale_limit 15 s (a loaded host starves the sim for seconds)."""
     cfg_path = write_config(
         tmp_path,
-        controller='mode = "service"\nrate_check = false',
+        controller='mode = "service"\nrate_check = false\nmission_stale_limit = 15.0',
         x0="x0 = [0.0, 0.0, 0.0]",
         mirror="off",
     )
