@@ -40,6 +40,19 @@ class _Parser(argparse.ArgumentParser):
         raise CtlError(message)
 
 
+def _seconds(text: str) -> float:
+    """A --timeout: a positive, finite number of seconds."""
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text}")
+    return v
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--config",
@@ -48,7 +61,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--timeout",
-        type=float,
+        type=_seconds,
         default=5.0,
         metavar="S",
         help="seconds to wait for the service's reply (default 5)",
@@ -155,7 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     w.add_argument(
         "--timeout",
-        type=float,
+        type=_seconds,
         default=3600.0,
         metavar="S",
         help="give up after S s (default 3600)",

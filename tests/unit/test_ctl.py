@@ -28,6 +28,8 @@ from adp_service.cli import main
         (["ctl", "stop"], "name a robot or --all"),
         (["ctl", "stop", "qbot1", "--all"], "name a robot or --all"),
         (["ctl", "status", "--config", "/nonexistent.toml"], "config file not found"),
+        (["ctl", "status", "--timeout", "-1"], "must be a positive number of seconds"),
+        (["ctl", "watch", "qbot1", "--timeout", "nan"], "must be a positive number of seconds"),
     ],
 )
 def test_usage_errors_are_one_line_and_exit_2(argv, words, capsys):
