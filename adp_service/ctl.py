@@ -366,14 +366,14 @@ def run(a, out=sys.stdout) -> int:
             if a.json:
                 print(json.dumps({"robots": {r.robot: _row(r) for r in replies}}), file=out)
                 return 0 if all(r.accepted for r in replies) else 1
+            refused = [r for r in replies if not r.accepted]
+            if refused:  # (an unknown robot): its reason, no table
+                return _verdict(refused, out)
             print(
                 f"{'robot':<12} {'state':<10} {'mission':<24} {'progress':>8} {'error':>8}",
                 file=out,
             )
             for r in sorted(replies, key=lambda r: r.robot):
-                if not r.accepted:
-                    print(f"{r.robot}: refused: {r.reason}: {r.detail}", file=sys.stderr)
-                    return 1
                 print(
                     f"{r.robot:<12} {r.state:<10} {r.mission or '-':<24} "
                     f"{100 * r.progress:>7.1f}% {r.error:>8.4f}",
