@@ -20,6 +20,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable, Sequence
+from typing import TypeVar
 
 import numpy as np
 
@@ -37,6 +38,8 @@ from .messages import (
 )
 
 __all__ = ["FrameDriver", "DriverStats"]
+
+_M = TypeVar("_M")
 
 _RING = 4096  # frames whose send time is kept (about 34 s at 120 Hz)
 
@@ -144,11 +147,18 @@ class FrameDriver:
         self._ids_cache = (list(ids), idx)
         return idx
 
+    @staticmethod
+    def _decoded(kind: type[_M], sample) -> _M | None:
+        """The sample's ``kind`` of message; None for one the schema rejects (not counted)."""
+        try:
+            return decode_as(kind, sample.payload.to_bytes())
+        except MessageRejected:
+            return None
+
     def _on_frame(self, sample) -> None:
         t_rx = time.perf_counter()
-        try:
-            f = decode_as(CommandFrame, sample.payload.to_bytes())
-        except MessageRejected:
+        f = self._decoded(CommandFrame, sample)
+        if f is None:
             return
         idx = self._index(f.ids)
         known = idx >= 0
@@ -175,9 +185,8 @@ class FrameDriver:
 
     def _on_cmd(self, sample) -> None:
         t_rx = time.perf_counter()
-        try:
-            c = decode_as(WheelCommand, sample.payload.to_bytes())
-        except MessageRejected:
+        c = self._decoded(WheelCommand, sample)
+        if c is None:
             return
         i = self.pos.get(c.robot)
         if i is None:

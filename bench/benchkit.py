@@ -14,20 +14,29 @@ import subprocess
 import sys
 from pathlib import Path
 
+# free ports come from the integration tests' kit, as in fleet.py and fleet_lab.py
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tests.integration.labkit import free_ports  # noqa: E402
+
+__all__ = [
+    "ROBOT",
+    "end",
+    "fmt_or_na",
+    "free_ports",
+    "lab_argv",
+    "run_lab",
+    "start",
+    "write_config",
+]
+
 NODES = ("controller", "bridge", "sim", "mirror")
 ROBOT = "qbot1"
 
 
-def free_ports(n: int, kind: int = socket.SOCK_STREAM) -> list[int]:
-    """``n`` distinct ports free on 127.0.0.1 (TCP by default, ``socket.SOCK_DGRAM`` for UDP)."""
-    socks = [socket.socket(socket.AF_INET, kind) for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
+def fmt_or_na(x, fmt: str = "{:.2f}") -> str:
+    """``x`` in ``fmt``, or ``n/a`` for None: a bench table's cell."""
+    return "n/a" if x is None else fmt.format(x)
 
 
 def write_config(

@@ -40,6 +40,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchkit import fmt_or_na as _f  # noqa: E402
+
 from adp_service.config import load_config  # noqa: E402
 from adp_service.replay import FrameDriver  # noqa: E402
 from tests.integration.labkit import free_ports, open_peer  # noqa: E402
@@ -238,10 +240,6 @@ def _brief(d: dict) -> str:
         f"p50 {_f(d['p50'])} p99 {_f(d['p99'])} max {_f(d['max'])} ms, skipped {d['skipped']}, "
         f"cpu {d['cpu_per_robot_s'] * 1e3:.3f} ms/robot-s"
     )
-
-
-def _f(x, fmt="{:.2f}") -> str:
-    return "n/a" if x is None else fmt.format(x)
 
 
 def _ms(row: Row, key: str, scale: float = 1.0, fmt: str = "{:.2f}") -> str:

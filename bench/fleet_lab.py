@@ -33,6 +33,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchkit import fmt_or_na as _f  # noqa: E402
+
 from tests.integration.labkit import end, free_ports, free_udp_run  # noqa: E402
 
 NODES = ("controller", "bridge", "sim", "mirror")
@@ -197,10 +199,6 @@ def _trajectory_running(run_dir: Path, warmup: float) -> bool:
     except (OSError, ValueError):
         pass
     return False
-
-
-def _f(x, fmt="{:.2f}") -> str:
-    return "n/a" if x is None else fmt.format(x)
 
 
 def table(rows: list[dict]) -> str:

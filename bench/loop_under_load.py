@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 from benchkit import end, lab_argv, start, write_config
+from benchkit import fmt_or_na as _f
 
 LOADS = ("quiet", "busy", "browser")
 
@@ -131,10 +132,6 @@ def _watch(
     except Exception as e:  # the loop's figures still count; say why the lag is missing
         return f"{type(e).__name__}: {e}"[:200]
     return None
-
-
-def _f(x, fmt="{:.2f}"):
-    return "n/a" if x is None else fmt.format(x)
 
 
 def table(rows: list[dict]) -> str:

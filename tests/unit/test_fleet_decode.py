@@ -29,6 +29,12 @@ def _raw(ids=("a", "b"), x=(0.0, 1.0), y=(0.0, 1.0), th=(0.0, 1.0), valid=(True,
     )
 
 
+def _all_valid(ids, x=0.0, y=0.0, th=0.0):
+    """A frame of ``ids``, every robot valid at the same pose."""
+    n = len(ids)
+    return _raw(ids=ids, x=[x] * n, y=[y] * n, th=[th] * n, valid=[True] * n)
+
+
 def test_x_not_an_array_is_invalid():
     bad = msgspec.msgpack.encode(
         ["pose_frame", 1, "sim", 3, T, 3, T, ["a"], 5.0, [0.0], [0.0], [True]]
@@ -68,13 +74,7 @@ def test_command_frames_are_the_bytes_msgspec_writes(n):
 
 CASES = [
     _raw(),
-    _raw(
-        ids=[f"bot{i:03d}" for i in range(50)],
-        x=[0.1] * 50,
-        y=[0.2] * 50,
-        th=[3.0] * 50,
-        valid=[True] * 50,
-    ),
+    _all_valid([f"bot{i:03d}" for i in range(50)], 0.1, 0.2, 3.0),
     b"\x00\xff garbage",
     _raw()[:-3],
     _raw(x=(math.nan, 0.0)),
@@ -90,7 +90,7 @@ CASES = [
     _raw(ids=("a", "a")),
     _raw(ids=("a",)),
     _raw(valid=(True,)),
-    _raw(ids=["a"] * 4097, x=[0.0] * 4097, y=[0.0] * 4097, th=[0.0] * 4097, valid=[True] * 4097),
+    _all_valid(["a"] * 4097),
     msgspec.msgpack.encode(["pose", 1, "a", 1, T, 0.0, 0.0, 0.0, T]),
     _raw(x=(0, 1)),  # integers are numbers too
     _raw(x=(0.5, 1), th=(-3, 2.5)),
@@ -98,13 +98,7 @@ CASES = [
     _raw(schema=2, x=(math.nan, 0.0)),  # the value first, as msgspec does
     _raw(ids=("a",), x=(math.nan,), y=(0.0,), th=(0.0,)),
     _raw(ids=("a", "a"), valid=(True,)),
-    _raw(
-        ids=[f"r{i}" for i in range(20)],
-        x=[0.0] * 20,
-        y=[0.0] * 20,
-        th=[0.0] * 20,
-        valid=[True] * 20,
-    ),
+    _all_valid([f"r{i}" for i in range(20)]),
 ]
 
 
