@@ -188,6 +188,15 @@ def _check_finite(values, names) -> None:
             raise LinkError("non_finite", f"{name} is {v}")
 
 
+def _check_encodable(key: bytes, seq: int, values, names) -> None:
+    """What both encoders refuse: a short key, a sequence number outside uint64, a value that is
+    not finite."""
+    _check_key(key)
+    if not 0 <= seq <= _U64_MAX:
+        raise ValueError(f"sequence number {seq} outside uint64")
+    _check_finite(values, names)
+
+
 def _open(data: bytes, magic: bytes, size: int, key: bytes, robot: str, what: str) -> tuple:
     """Common checks, cheapest first; returns the unpacked body fields."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
@@ -235,10 +244,7 @@ def encode_command(cmd: Command, key: bytes) -> bytes:
     ValueError
         For a short key or a sequence number outside uint64.
     """
-    _check_key(key)
-    if not 0 <= cmd.seq <= _U64_MAX:
-        raise ValueError(f"sequence number {cmd.seq} outside uint64")
-    _check_finite(cmd[2:6], Command._fields[2:6])
+    _check_encodable(key, cmd.seq, cmd[2:6], Command._fields[2:6])
     flags = (FLAG_STOP if cmd.stop else 0) | (FLAG_KEEPALIVE if cmd.keepalive else 0)
     body = _CMD.pack(
         COMMAND_MAGIC,
@@ -303,10 +309,7 @@ def decode_command(
 def encode_reply(reply: Reply, key: bytes) -> bytes:
     """Encode and sign a reply frame (:data:`REPLY_SIZE` bytes); raises like
     :func:`encode_command`."""
-    _check_key(key)
-    if not 0 <= reply.seq <= _U64_MAX:
-        raise ValueError(f"sequence number {reply.seq} outside uint64")
-    _check_finite(reply[2:8], Reply._fields[2:8])
+    _check_encodable(key, reply.seq, reply[2:8], Reply._fields[2:8])
     flags = (FLAG_WATCHDOG if reply.watchdog else 0) | (FLAG_STOPPED if reply.stopped else 0)
     body = _REPLY.pack(
         REPLY_MAGIC, VERSION, flags, 0, _id_bytes(reply.robot), reply.seq, *reply[2:8]
