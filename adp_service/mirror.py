@@ -74,6 +74,7 @@ import sys
 import threading
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 from urllib.parse import quote
 
@@ -354,6 +355,17 @@ class _Logger:
         self._ref_ids: tuple[str, ...] | None = None
         self._refs: dict[str, tuple[float, float]] = {}  # each robot's newest reference x, y
         self._cmd_ids: dict[str, tuple[str, ...]] = {}  # per bridge
+        # the method that logs each type of message (any other type is not logged)
+        self._log_by_type: dict[type, Callable] = {
+            m.Pose: self._pose,
+            m.Reference: self._reference,
+            m.WheelCommand: self._cmd,
+            m.ControllerState: self._state,
+            m.LinkStats: self._link,
+            m.Event: self._event,
+            m.PoseFrame: self._pose_frame,
+            m.CommandFrame: self._cmd_frame,
+        }
 
     def add(self, item: tuple) -> None:
         """Add one queue item: ("msg", key, message, t), ("text", path, (text, level), t)."""
@@ -445,22 +457,9 @@ class _Logger:
     # one method per message type
 
     def _message(self, msg) -> None:
-        if isinstance(msg, m.Pose):
-            self._pose(msg)
-        elif isinstance(msg, m.Reference):
-            self._reference(msg)
-        elif isinstance(msg, m.WheelCommand):
-            self._cmd(msg)
-        elif isinstance(msg, m.ControllerState):
-            self._state(msg)
-        elif isinstance(msg, m.LinkStats):
-            self._link(msg)
-        elif isinstance(msg, m.Event):
-            self._event(msg)
-        elif isinstance(msg, m.PoseFrame):
-            self._pose_frame(msg)
-        elif isinstance(msg, m.CommandFrame):
-            self._cmd_frame(msg)
+        log = self._log_by_type.get(type(msg))
+        if log is not None:
+            log(msg)
 
     def _pose(self, msg: m.Pose) -> None:
         p = self._style(msg.robot)
