@@ -1,0 +1,117 @@
+"""A picture of the fleet's live dashboard: the README's ``docs/fleet-dashboard.png``.
+
+Runs ``deploy/fleet-sim.toml`` (``--robots`` N, 20) with ``mirror.mode = "live"`` on fresh
+loopback ports for ``--seconds`` (60), opens the mirror's served web viewer in headless Chromium
+(:class:`adp_service.viewer.Viewer`, the system's ``chromium`` through Playwright, as
+``tests/integration/test_browser.py`` does) and screenshots it every 5 s; the last screenshot
+that :func:`adp_service.viewer.rendered` judges to show the run's data is written to ``--out``
+(a PNG, palette-quantised with Pillow when it is installed, to stay small).
+
+    python bench/fleet_dashboard.py [--robots 20] [--seconds 60] [--out docs/fleet-dashboard.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from fleet_soak import write_config  # noqa: E402
+
+from adp_service.viewer import Viewer, rendered  # noqa: E402
+from tests.integration.labkit import end, free_ports  # noqa: E402
+
+
+def live_config(tmp: Path, n: int) -> Path:
+    p = write_config(tmp, n)
+    grpc, web = free_ports(2)
+    text, k = re.subn(
+        r'^mode = "record".*$',
+        f'mode = "live"\ngrpc_port = {grpc}\nweb_port = {web}',
+        p.read_text(),
+        flags=re.M,
+    )
+    if k != 1:
+        raise SystemExit("fleet-sim.toml: no [mirror] mode line")
+    p.write_text(text)
+    return p
+
+
+def compress(src: Path, dst: Path) -> None:
+    try:
+        from PIL import Image
+    except ImportError:
+        shutil.copy(src, dst)
+        return
+    im = Image.open(src).convert("RGB").quantize(colors=128, method=Image.Quantize.MEDIANCUT)
+    im.save(dst, optimize=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--robots", type=int, default=20)
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--out", default=str(ROOT / "docs" / "fleet-dashboard.png"))
+    a = ap.parse_args(argv)
+    tmp = Path(tempfile.mkdtemp(prefix="fleet-dash-"))
+    cfg = live_config(tmp, a.robots)
+    argv_ = [sys.executable, "-m", "adp_service.cli", "--config", str(cfg)]
+    argv_ += ["--robots", str(a.robots), "--duration", str(a.seconds)]
+    argv_ += ["--run-dir", str(tmp / "run")]
+    log_path = tmp / "lab.log"
+    log = open(log_path, "w")
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}  # the viewer's URL line as it is printed
+    lab = subprocess.Popen(
+        argv_, stdout=log, stderr=subprocess.STDOUT, start_new_session=True, env=env
+    )
+    best = None
+    try:
+        url = None
+        t0 = time.time()
+        while url is None and time.time() < t0 + 90:
+            time.sleep(0.5)
+            m = re.search(r"mirror: web viewer (http://\S+)", log_path.read_text())
+            url = m.group(1) if m else None
+            if lab.poll() is not None:
+                raise SystemExit(f"lab ended early:\n{log_path.read_text()[-2000:]}")
+        if url is None:
+            raise SystemExit("no web viewer URL in 90 s")
+        print(f"viewer {url}", flush=True)
+        with Viewer(url) as v:
+            t_end = None
+            i = 0
+            while True:
+                v.wait(5.0)
+                shot = v.screenshot(tmp / f"shot-{i:02d}.png")
+                look = rendered(shot)
+                print(f"{time.time() - t0:5.1f} s: {look.why}", flush=True)
+                if look.ok and look.data:
+                    best = shot
+                i += 1
+                if lab.poll() is not None:
+                    t_end = t_end or time.time()
+                    if best is not None or time.time() - t_end > 60:
+                        break
+    finally:
+        end(lab, 30.0, group=True)
+        log.close()
+    if best is None:
+        print("the web viewer drew no data; see", tmp)
+        return 1
+    compress(best, Path(a.out))
+    print(f"{a.out}: {Path(a.out).stat().st_size // 1024} KB (from {best})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

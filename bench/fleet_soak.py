@@ -1,0 +1,184 @@
+"""The fleet's memory over a long run: is every node's resident memory flat after the first minute?
+
+Runs the whole simulated lab of ``deploy/fleet-sim.toml`` (sim fleet, controller, bridge,
+mirror recording) with ``--robots N`` (100) for ``--seconds`` (600) on fresh loopback ports and
+a temporary run folder, and samples every node's resident memory (``VmRSS`` of
+``/proc/<pid>/status``; the pids are the launcher's children, named from its start events in
+``events.jsonl``) every ``--every`` s (5).  Prints per node: the RSS at 60 s, at the end, the
+maximum, and the change after the first minute (end against 60 s, and the largest departure
+from the 60 s figure at any later sample), with the verdict against the issue's target (issue
+13: "ten minutes at N = 100: every node's resident memory flat within 10 % after the first
+minute").
+
+    python bench/fleet_soak.py [--robots 100] [--seconds 600] [--every 5] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from fleet_lab import NODES, _children, _node_pids  # noqa: E402
+
+from tests.integration.labkit import end, free_ports, free_udp_run  # noqa: E402
+
+CONFIG = ROOT / "deploy" / "fleet-sim.toml"
+FIRST_MINUTE = 60.0
+TARGET = 10.0  # %
+
+
+def write_config(tmp: Path, n: int) -> Path:
+    """``deploy/fleet-sim.toml`` with fresh loopback ports and its run folder under ``tmp``."""
+    text = CONFIG.read_text()
+    eps = ", ".join(f'{k} = "tcp/127.0.0.1:{p}"' for k, p in zip(NODES, free_ports(len(NODES))))
+    text, k1 = re.subn(r"^endpoints = \{.*\}$", f"endpoints = {{ {eps} }}", text, flags=re.M)
+    text, k2 = re.subn(r"port = 9100\b", f"port = {free_udp_run(n)}", text)
+    text, k3 = re.subn(r'^run_dir = ".*"$', f'run_dir = "{tmp}"', text, flags=re.M)
+    if (k1, k2, k3) != (1, 1, 1):
+        raise SystemExit(f"{CONFIG}: cannot find its endpoints, link port or run_dir line")
+    p = tmp / "fleet-soak.toml"
+    p.write_text(text)
+    return p
+
+
+def rss_kib(pid: int) -> int | None:
+    """``VmRSS`` of ``pid`` in KiB, or None once it is gone."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for ln in f:
+                if ln.startswith("VmRSS:"):
+                    return int(ln.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def soak(n: int, seconds: float, every: float) -> dict:
+    """One run; ``{"samples": {node: [[t, kib], ...]}, "summary": {...}, ...}``."""
+    tmp = Path(tempfile.mkdtemp(prefix="fleet-soak-"))
+    cfg = write_config(tmp, n)
+    run_dir = tmp / "run"
+    summary = tmp / "summary.json"
+    argv = [sys.executable, "-m", "adp_service.cli", "--config", str(cfg), "--robots", str(n)]
+    argv += ["--duration", str(seconds), "--run-dir", str(run_dir), "--summary-json", str(summary)]
+    log_path = tmp / "lab.log"
+    log = open(log_path, "w")
+    t0 = time.time()
+    lab = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    samples: dict[str, list[list[float]]] = {}
+    load: list[float] = []
+    try:
+        next_t = t0
+        while lab.poll() is None and time.time() < t0 + seconds + 240:
+            next_t += every
+            time.sleep(max(0.0, next_t - time.time()))
+            names = _node_pids(run_dir)
+            names[lab.pid] = "launcher"
+            t = round(time.time() - t0, 1)
+            for pid in [lab.pid, *_children(lab.pid)]:
+                kib = rss_kib(pid)
+                if kib is not None:
+                    samples.setdefault(names.get(pid, f"pid {pid}"), []).append([t, kib])
+            load.append(os.getloadavg()[0])
+        lab.wait(max(1.0, t0 + seconds + 240 - time.time()))
+    finally:
+        end(lab, 30.0, group=True)
+        log.close()
+    try:
+        s = json.loads(summary.read_text())
+    except (OSError, ValueError):
+        s = {}
+    if lab.returncode != 0 or not s:
+        raise SystemExit(f"lab failed ({lab.returncode}):\n{log_path.read_text()[-3000:]}")
+    return {
+        "robots": n,
+        "seconds": seconds,
+        "every": every,
+        "run_dir": str(run_dir),
+        "samples": samples,
+        "load_avg_1min": {"min": min(load), "max": max(load)} if load else None,
+        "lab": {
+            k: s.get(k)
+            for k in ("robots_count", "settled_count", "dropped", "latency_ms", "stopped_by")
+        },
+    }
+
+
+def figures(samples: list[list[float]]) -> dict:
+    """RSS (MiB) at the first minute, at the end and its max; the changes after the minute."""
+    after = [kib for t, kib in samples if t >= FIRST_MINUTE]
+    if not after:
+        return {"at_60s": None}
+    base = after[0]
+    end_ = after[-1]
+    dev = max(abs(k - base) for k in after) / base * 100.0
+    return {
+        "at_60s": base / 1024,
+        "end": end_ / 1024,
+        "max": max(kib for _, kib in samples) / 1024,
+        "change_end_pct": (end_ - base) / base * 100.0,
+        "max_departure_pct": dev,
+        "flat": dev <= TARGET,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--robots", type=int, default=100, help="fleet size (100)")
+    ap.add_argument("--seconds", type=float, default=600.0, help="run length, s (600)")
+    ap.add_argument("--every", type=float, default=5.0, help="sampling period, s (5)")
+    ap.add_argument("--json", metavar="FILE", help="write the samples and figures here")
+    a = ap.parse_args(argv)
+    if a.seconds <= FIRST_MINUTE:
+        ap.error("--seconds must be longer than the first minute (60 s)")
+    r = soak(a.robots, a.seconds, a.every)
+    r["figures"] = {node: figures(s) for node, s in r["samples"].items()}
+    lab = r["lab"]
+    print(
+        f"fleet soak: {a.robots} robots, {a.seconds:g} s, RSS every {a.every:g} s "
+        f"(run folder {r['run_dir']})"
+    )
+    la = r["load_avg_1min"]
+    if la:
+        print(f"load average (1 min) during the run: {la['min']:.1f} .. {la['max']:.1f}")
+    lat = lab.get("latency_ms") or {}
+    print(
+        f"lab: {lab.get('settled_count')}/{lab.get('robots_count')} settled, dropped "
+        f"{lab.get('dropped')}, pose-to-robot p50 {lat.get('p50')} p99 {lat.get('p99')} ms, "
+        f"stopped by {lab.get('stopped_by')}"
+    )
+    print(
+        f"{'node':<11} {'RSS@60s MiB':>11} {'end MiB':>8} {'max MiB':>8} "
+        f"{'end vs 60s':>10} {'max dev':>8}  verdict (<= {TARGET:g} %)"
+    )
+    ok = True
+    for node, f in sorted(r["figures"].items()):
+        if f["at_60s"] is None:
+            print(f"{node:<11} {'(gone before 60 s)':>40}")
+            continue
+        verdict = "flat" if f["flat"] else "NOT flat"
+        if node != "launcher":
+            ok &= f["flat"]
+        print(
+            f"{node:<11} {f['at_60s']:>11.1f} {f['end']:>8.1f} {f['max']:>8.1f} "
+            f"{f['change_end_pct']:>+9.1f}% {f['max_departure_pct']:>7.1f}%  {verdict}"
+        )
+    print(f"target (every node flat within {TARGET:g} % after 60 s): {'met' if ok else 'NOT met'}")
+    if a.json:
+        Path(a.json).write_text(json.dumps(r, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
