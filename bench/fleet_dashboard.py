@@ -57,12 +57,59 @@ def compress(src: Path, dst: Path) -> None:
     im.save(dst, optimize=True)
 
 
+def picture_recording(rrd: Path, out: Path, timeout: float = 400.0) -> int:
+    """The recording ``rrd`` served by ``rerun --serve-web`` and opened in the same headless
+    Chromium: the first screenshot showing its data (then one more, 10 s later, if it still
+    does) goes to ``out``."""
+    tmp = Path(tempfile.mkdtemp(prefix="fleet-dash-rrd-"))
+    grpc, web = free_ports(2)
+    rerun = Path(sys.executable).with_name("rerun")
+    argv = [str(rerun), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc)]
+    argv += ["--web-viewer-port", str(web), str(rrd)]
+    log = open(tmp / "rerun.log", "w")
+    srv = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    url = f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+    best = None
+    try:
+        time.sleep(3.0)
+        t0 = time.time()
+        with Viewer(url) as v:
+            i = 0
+            while time.time() < t0 + timeout:
+                v.wait(10.0)
+                shot = v.screenshot(tmp / f"shot-{i:02d}.png")
+                look = rendered(shot)
+                print(f"{time.time() - t0:5.1f} s: {look.why}", flush=True)
+                i += 1
+                if look.ok and look.data:
+                    if best is not None:
+                        best = shot
+                        break
+                    best = shot
+    finally:
+        end(srv, 10.0, group=True)
+        log.close()
+    if best is None:
+        print("the web viewer drew no data; see", tmp)
+        return 1
+    compress(best, out)
+    print(f"{out}: {out.stat().st_size // 1024} KB (from {best})")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--robots", type=int, default=20)
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--out", default=str(ROOT / "docs" / "fleet-dashboard.png"))
+    ap.add_argument(
+        "--recording",
+        metavar="RRD",
+        help="instead of a live run: serve this recording (rerun --serve-web) and picture it",
+    )
     a = ap.parse_args(argv)
+    if a.recording:
+        return picture_recording(Path(a.recording), Path(a.out))
     tmp = Path(tempfile.mkdtemp(prefix="fleet-dash-"))
     cfg = live_config(tmp, a.robots)
     argv_ = [sys.executable, "-m", "adp_service.cli", "--config", str(cfg)]
