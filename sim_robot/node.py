@@ -257,6 +257,11 @@ def run_fleet(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
             )
             for view, r in zip(fleet.views, udp)
         ]
+        # The fleet's latency samples stay within one robot's default reservoir in all, so the
+        # sim's memory is flat after the first minute whatever the fleet's size.
+        share = max(2048, LatencyStats().capacity // max(1, len(ends)))
+        for end in ends:
+            end.gate.latency = LatencyStats(capacity=share)
         physics = FleetPhysics(fleet, cfg.sim.physics_rate_hz, ends)
         socks = []
         for r in udp:

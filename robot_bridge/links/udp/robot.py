@@ -27,6 +27,7 @@ import random
 import socket
 import threading
 import time
+from array import array
 from collections import Counter
 from collections.abc import Callable
 from typing import NamedTuple
@@ -70,7 +71,7 @@ class LatencyStats:
         self.capacity = capacity
         self.n = 0
         self.max: float | None = None
-        self._sample: list[float] = []
+        self._sample = array("d")  # 8 bytes a value (a list of floats takes 32)
         self._rng = random.Random(seed)
 
     def add(self, value: float) -> None:
