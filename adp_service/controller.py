@@ -429,6 +429,10 @@ class Controller:
             self.fleet = FleetNode(self)
         # which robots this controller drives now; on frames, the one controller drives them all
         self.own = Ownership(self, self.name) if self.fleet is None else SoleOwner(self.name)
+        c = cfg.controller
+        if self.service is not None and (c.roles or c.standby_for):
+            # several controllers share the robots: a mission goes to the robot's owner only
+            self.service.owns = self.own.drives
 
     # --- the weights across restarts ----------------------------------------------------------
 

@@ -295,3 +295,28 @@ def test_the_summary_says_whose_figures_the_robot_lines_are_and_lists_every_miss
     got = [ln.split(":")[0].strip() for ln in text.splitlines() if "    mission " in ln]
     assert got == ["mission trial1", "mission trial2", "mission trial3"], text
     assert "trial1: completed" in text and "trial3: stopped (controller stopping (SIGTERM))" in text
+
+
+def test_with_a_standby_in_the_lab_only_the_owner_takes_missions(tmp_path):
+    """A service that stands by for a robot refuses missions for it (not_owned) until it owns
+    it: the hook is the controller's ownership, not a stand-in."""
+    clock = Clock()
+    cfg = decode_config(
+        b'[controller]\nmode = "service"\nrate_check = false\nname = "standby"\n'
+        b'owns = []\nstandby_for = ["qbot1"]\n'
+    )
+    ctl = Controller(cfg, tmp_path, threading.Event(), wall=clock.wall, mono=clock.mono)
+    svc, loop = ctl.service, ctl.loops["qbot1"]
+    assert svc.owns is not None and not ctl.own.drives("qbot1")
+    pose(svc, loop, clock)
+    r = one(svc, follow(clock))
+    assert not r.accepted and r.reason == "not_owned", r
+    assert loop.machine.state == "idle"
+    single = Controller(
+        decode_config(b'[controller]\nmode = "service"\nrate_check = false\n'),
+        tmp_path / "one",
+        threading.Event(),
+        wall=clock.wall,
+        mono=clock.mono,
+    )
+    assert single.service.owns is None  # one controller: every robot it serves is its own
