@@ -237,8 +237,9 @@ def test_a_frozen_owner_that_wakes_after_the_takeover_is_fenced(lab):
 
 def test_a_dead_router_cuts_off_only_its_own_host(lab):
     # router-b (the standby's host) dies: the robot keeps its owner and never stops; router-a
-    # (the robot's host) dies: the bridge's timeout stops the robot, and the standby, cut off
-    # from the bridge, takes nothing; the launcher restarts each router and the owner drives on
+    # (the robot's host) dies for longer than cmd_timeout: the bridge's timeout stops the robot,
+    # and the standby, cut off from the bridge, takes nothing; the launcher restarts each router
+    # and the owner drives on
     run, lab_, w = lab()
     cmds = record(w, f"{PREFIX}/robots/{ROBOT}/wheels/cmd", WheelCommand)
     wait_for(lambda: driving(cmds, "primary"), 60, "the primary's commands")
@@ -263,15 +264,21 @@ def test_a_dead_router_cuts_off_only_its_own_host(lab):
     assert owner_events(run, "takeover") == []
     assert driving(cmds, "primary", time.time() - 1.0)
 
+    # router-a down for longer than the bridge's cmd_timeout (1 s): killed, and killed again as
+    # soon as the launcher restarts it (its second restart waits 1 s); one kill alone leaves a
+    # gap of about the timeout (0.5 s restart, then the clients' reconnect), stopped or not
     t_a = time.time()
-    os.kill(pid_of(run, "router-a"), signal.SIGKILL)
+    first = pid_of(run, "router-a")
+    os.kill(first, signal.SIGKILL)
+    again = wait_for(lambda: (p := pid_of(run, "router-a")) != first and p, 30, "router-a back")
+    os.kill(again, signal.SIGKILL)
     stop = wait_for(
         lambda: [e for e in events_of(run) if e["node"] == "bridge" and e["kind"] == "stop"],
         15,
         "the bridge stopping the robot",
     )
-    assert stop[0]["t"] - t_a < 1.0 + 1.0, stop  # cmd_timeout, and generous
-    wait_for(lambda: _restarted(run, "router-a"), 30, "router-a back")
+    assert stop[0]["t"] - t_a < 1.0 + 2.0, stop  # cmd_timeout after the first kill, generous
+    wait_for(lambda: _restarted(run, "router-a", 2), 30, "router-a back again")
     wait_for(
         lambda: [
             e
@@ -288,9 +295,9 @@ def test_a_dead_router_cuts_off_only_its_own_host(lab):
     fence = json.loads((run / "bridge-stats.json").read_text())["robots"][ROBOT]["fence"]
     assert (fence["owner"], fence["epoch"]) == ("primary", 1)
     assert fence["accepted_by_owner"].get("standby", 0) == 0
-    assert s["restarts"]["router-a"] == 1 and s["restarts"]["router-b"] == 1
+    assert s["restarts"]["router-a"] == 2 and s["restarts"]["router-b"] == 1
     assert s["restarts"]["primary"] == 0 and s["restarts"]["standby"] == 0
 
 
-def _restarted(run: Path, node: str) -> bool:
-    return read_json(run / "nodes.json", 10)[node]["restarts"] >= 1
+def _restarted(run: Path, node: str, times: int = 1) -> bool:
+    return read_json(run / "nodes.json", 10)[node]["restarts"] >= times
