@@ -134,6 +134,7 @@ def write_config(
     x0: str = "",
     limits: str = "",
     name: str = "lab.toml",
+    frames: str | None = None,
 ) -> Path:
     """A lab config ``{tmp}/{name}`` on fresh loopback ports; returns its path.
 
@@ -145,6 +146,9 @@ def write_config(
     ``extra`` is appended verbatim, before the robots.  One ``[[robots]]`` table per id in
     ``robots``: its ``x0`` and ``limits`` lines if given, and ``link``: the inline table given,
     none if ``""``, or by default a UDP link to 127.0.0.1 on a free port of its own.
+    ``frames``: ``fleet.frames``; by default ``"off"`` for several ``robots`` when ``extra`` has no
+    ``[fleet]`` table (these tests watch the per-robot keys, which ``"auto"`` turns off for more
+    than one robot), else the config's default.
     """
     if endpoints is None:
         tcp = free_ports(len(nodes), socket.SOCK_STREAM)
@@ -166,7 +170,9 @@ def write_config(
         body = _table(body).strip("\n")
         if body:
             text += f"[{t}]\n{body}\n"
-    text += f"{extra}\n"
+    if frames is None and len(robots) > 1 and "[fleet]" not in extra:
+        frames = "off"
+    text += f"{extra}\n" + (f'[fleet]\nframes = "{frames}"\n' if frames is not None else "")
     for r, port in zip(robots, udp):
         ln = link if port is None else f'{{ kind = "udp", host = "127.0.0.1", port = {port} }}'
         text += (

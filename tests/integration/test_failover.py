@@ -222,11 +222,15 @@ def test_a_frozen_owner_that_wakes_after_the_takeover_is_fenced(lab):
     s = lab_.summary()
     bridge = json.loads((run / "bridge-stats.json").read_text())["robots"][ROBOT]
     fence = bridge["fence"]
-    # it did send after waking (stale-epoch commands), and every one of them was refused
+    # none of its commands after waking reached the robot. Under load it steps on its backlog
+    # and commands at its old epoch before it hears the standby's handover, and each such command
+    # is refused; on a quiet host it often hears the higher epoch first and stands by silently
     woke = [m for t, m in cmds.since(t_cont) if m.owner == "primary"]
-    assert woke and all(m.epoch == 1 for m in woke), woke
-    assert fence["refused_by_owner"].get("primary", 0) >= 1, fence
-    assert fence["refused_by_reason"].get("fenced_epoch", 0) >= 1, fence
+    assert all(m.epoch == 1 for m in woke), woke
+    if woke:
+        assert fence["refused_by_owner"].get("primary", 0) >= 1, fence
+        assert fence["refused_by_reason"].get("fenced_epoch", 0) >= 1, fence
+    print(f"woken owner sent {len(woke)} stale-epoch commands, all refused")
     assert fence["last_accepted_by_owner"]["primary"] < t_cont, fence
     assert fence["owner"] == "standby" and fence["epoch"] == 2
     assert [(h["from"], h["to"]) for h in s["handovers"]] == [("primary", "standby")]
