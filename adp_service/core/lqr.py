@@ -5,7 +5,7 @@ error system (5) is linear, the optimal value of the cost (9) is ``z^T P z``
 with P the stabilising solution of the algebraic Riccati equation, and the
 weights a critic should learn are::
 
-    W* = (P11, P22, P33, 2 P12, 2 P23, 2 P13)      (SPEC.md's basis order)
+    W* = (P11, P22, P33, 2 P12, 2 P23, 2 P13)      (the basis order of docs/paper.md, (14))
 
 Linearised about ``z = 0, u_o = 0`` for constant ``v_r, w_r``::
 
@@ -93,7 +93,7 @@ class LQRSolution(NamedTuple):
 
 
 def error_dynamics(z: ZLike, u_o: ZLike, v_r: float, w_r: float) -> FloatArray:
-    """The nonlinear error dynamics (5): ``z' = A(z) + B(z) u_o``, a 3-vector (SPEC.md)."""
+    """The nonlinear error dynamics (5) of docs/paper.md: ``z' = A(z) + B(z) u_o``, a 3-vector."""
     zx, zy, zt = z
     vo, wo = u_o
     return np.array([w_r * zy - vo + zy * wo, v_r * math.sin(zt) - w_r * zx - zx * wo, -wo])
