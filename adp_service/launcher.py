@@ -266,7 +266,18 @@ def _stopped_by(stats: Path) -> str:
     return why if isinstance(why, str) and why else "trajectory finished"
 
 
-def _stop(child: Child, timeout: float = 8.0) -> int | None:
+STOP_TIMEOUT = 8.0
+"""Seconds a node has, after SIGTERM, to exit before it is killed."""
+STOP_TIMEOUTS = {"mirror": 30.0}
+"""Nodes that may take longer: the mirror drains its queue for up to
+``mirror.DRAIN_BUDGET`` (15 s) and flushes each stream for up to 10 s; it stops after the
+control path, so waiting for it costs the robots nothing, and a killed mirror loses the
+recording's tail and footer."""
+
+
+def _stop(child: Child, timeout: float | None = None) -> int | None:
+    if timeout is None:
+        timeout = STOP_TIMEOUTS.get(child.name, STOP_TIMEOUT)
     p = child.proc
     if p is None or p.poll() is not None:
         return None if p is None else p.returncode

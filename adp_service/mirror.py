@@ -67,6 +67,7 @@ Run it as ``python -m adp_service.mirror --config lab.toml --run-dir runs/x``.
 
 from __future__ import annotations
 
+import math
 import os
 import queue
 import socket
@@ -121,6 +122,14 @@ __all__ = [
 
 QUEUE_SIZE = 20_000
 """Samples waiting for the worker before new ones are dropped (some 45 s of one robot's traffic)."""
+QUEUE_BYTES = 32 * 1024 * 1024
+"""Payload bytes waiting for the worker before new samples are dropped: a fleet's frames are
+large (a PoseFrame of 100 bodies is some 3 KB), so the count alone would let the backlog of a
+mirror starved of CPU grow to hundreds of MB."""
+DRAIN_BUDGET = 15.0
+"""Seconds the worker may take at the end to log what is still queued; the rest is counted as
+dropped, so the recording is always closed (its footer written) well inside the launcher's
+stop timeout for the mirror (:data:`adp_service.launcher.STOP_TIMEOUTS`)."""
 DRAIN_INTERVAL = 0.02  # s between worker passes over the queue
 MAX_LAG = 5.0
 """Seconds a message may be stamped before the mirror's callback sees it and still be recorded
@@ -607,25 +616,45 @@ class _Mirror:
         )
         self.live_flush_interval = cfg.mirror.live_flush_interval
         self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_SIZE)
+        self._in_bytes = 0  # payload bytes queued by on_sample, and taken by the worker
+        self._out_bytes = 0
         self.presence: dict[str, str] = {}
         self.worker_errors = 0
         self._reject_warnings: dict[str, int] = defaultdict(int)
         self._drop_warned = False
         self._closing = threading.Event()
+        self._drain_until = math.inf
         self._worker = threading.Thread(target=self._run_worker, name="rerun-mirror", daemon=True)
 
     # Zenoh side: fast, never blocks
 
     def on_sample(self, sample) -> None:
-        """Decode, check against the key and enqueue one sample (Zenoh callback)."""
+        """Enqueue one sample's key, payload and arrival time (Zenoh callback).
+
+        Nothing else happens here: Zenoh hands samples to this callback through an unbounded
+        queue of its own, so a callback that decoded on a host short of CPU (the mirror runs
+        at nice 10 beside a real-time control path) let that queue grow without bound (a
+        10-minute run of 100 robots: 10 s behind and +41 % memory).  The worker decodes and
+        checks; the arrival time it judges staleness by is taken here.
+        """
         import zenoh
 
         if sample.kind == zenoh.SampleKind.DELETE:
             return
+        payload = sample.payload.to_bytes()
         key = str(sample.key_expr)
-        now = time.time()
+        if self._in_bytes - self._out_bytes + len(payload) > QUEUE_BYTES:
+            self.counters.ok(key)  # received (as every sample is), and dropped
+            self._dropped(key)
+            return
+        self._in_bytes += len(payload)  # written by this callback's thread only
+        self._put(("raw", key, payload, time.time()), key)
+
+    def _intake(self, key: str, payload: bytes, now: float) -> None:
+        """Decode and check one sample against its key (worker side); queue it for logging."""
+        self._out_bytes += len(payload)  # written by the worker only
         try:
-            msg = m.decode(sample.payload.to_bytes())
+            msg = m.decode(payload)
             check_key(self.keys, key, msg)
             m.check_times(msg, now, self.max_age)
             self._check_owner(msg)
@@ -634,7 +663,7 @@ class _Mirror:
             self._warn_reject(key, e, now)
             return
         self.counters.ok(key)
-        self._put(("msg", self.counters.fold(key), msg, now), key)
+        self._add(("msg", self.counters.fold(key), msg, now))
 
     def _check_owner(self, msg) -> None:
         """Refuse a message of one robot (an event: one node) too many: entities stay bounded.
@@ -687,12 +716,20 @@ class _Mirror:
         try:
             self.queue.put_nowait(item)
         except queue.Full:
-            self.counters.drop(key)
-            if not self._drop_warned:
-                self._drop_warned = True
-                self.events.log(
-                    "dropped", f"Rerun queue full ({QUEUE_SIZE}): dropping samples", level="warn"
-                )
+            if item[0] == "raw":
+                self.counters.ok(key)
+            self._dropped(key)
+
+    def _dropped(self, key: str) -> None:
+        self.counters.drop(key)
+        if not self._drop_warned:
+            self._drop_warned = True
+            self.events.log(
+                "dropped",
+                f"Rerun queue full ({QUEUE_SIZE} samples or {QUEUE_BYTES >> 20} MiB): "
+                "dropping samples",
+                level="warn",
+            )
 
     def _warn_reject(self, key: str, err: m.MessageRejected, now: float) -> None:
         folded = self.counters.fold(key)
@@ -727,17 +764,24 @@ class _Mirror:
     def start(self) -> None:
         self._worker.start()
 
-    def stop(self, timeout: float = 30.0) -> None:
-        """Let the worker drain the queue and wait for it; anything enqueued later counts as
-        dropped."""
+    def stop(self, timeout: float = DRAIN_BUDGET + 5.0) -> None:
+        """Let the worker drain the queue (for at most :data:`DRAIN_BUDGET` s) and wait for it;
+        anything still queued then, or enqueued later, counts as dropped."""
+        self._drain_until = time.monotonic() + DRAIN_BUDGET
         self._closing.set()
         self._worker.join(timeout)
+        self._drop_queued()
+
+    def _drop_queued(self) -> None:
         while True:
             try:
-                what, key, _, _ = self.queue.get_nowait()
+                what, key, payload, _ = self.queue.get_nowait()
             except queue.Empty:
                 return
-            self.counters.drop(key if what == "msg" else _TEXT_KEY)
+            if what == "raw":
+                self._out_bytes += len(payload)
+                self.counters.ok(key)
+            self.counters.drop(_TEXT_KEY if what == "text" else key)
 
     def _run_worker(self) -> None:
         # Wake up every DRAIN_INTERVAL and take everything queued, rather than
@@ -752,9 +796,15 @@ class _Mirror:
                     item = self.queue.get_nowait()
                 except queue.Empty:
                     break
-                self._add(item)
+                if item[0] == "raw":
+                    self._intake(*item[1:])
+                else:
+                    self._add(item)
                 if self.logger.cols.pending >= 4096:
                     self._flush()
+                if closing and time.monotonic() > self._drain_until:
+                    self._drop_queued()  # out of time: close the recording with what it has
+                    break
             if time.monotonic() >= next_flush:
                 self._flush()
                 next_flush = time.monotonic() + FLUSH_INTERVAL
