@@ -22,6 +22,8 @@ import sys
 import time
 from pathlib import Path
 
+from .argtypes import add_config, positive_float
+
 __all__ = ["main", "UsageError"]
 
 
@@ -32,16 +34,6 @@ class UsageError(Exception):
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, not usage + traceback
         raise UsageError(message)
-
-
-def _positive_float(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {s!r}") from None
-    if not (v > 0 and v < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {s}")
-    return v
 
 
 def _count(s: str) -> int:
@@ -63,7 +55,7 @@ def _add_scenario(p: argparse.ArgumentParser) -> None:
 def _add_rate(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--rate",
-        type=_positive_float,
+        type=positive_float,
         default=100.0,
         metavar="HZ",
         help="controller rate of the sampled mode (default 100)",
@@ -76,6 +68,13 @@ def _add_saturate(p: argparse.ArgumentParser, detail: str = "") -> None:
     )
 
 
+def _add_outputs(p: argparse.ArgumentParser, results: str, folder: str | None = None) -> None:
+    """``--json PATH`` (help: ``results``) and, with ``folder`` (its help), ``--out DIR``."""
+    p.add_argument("--json", metavar="PATH", help=results)
+    if folder is not None:
+        p.add_argument("--out", metavar="DIR", help=folder)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="adp-service",
@@ -85,12 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
             "machine, controller + bridge + sim robot + Rerun recording, all on loopback)."
         ),
     )
-    p.add_argument(
-        "--config", metavar="FILE", help="lab config TOML (default: the embedded deploy/sim.toml)"
-    )
+    add_config(p, "lab config TOML")
     p.add_argument(
         "--duration",
-        type=_positive_float,
+        type=positive_float,
         metavar="S",
         help="run for S seconds (default: the trajectory's length, 60 s); run mode only: refused "
         'with [controller] mode = "service", which runs until Ctrl-C',
@@ -147,11 +144,10 @@ def build_parser() -> argparse.ArgumentParser:
             "README"
         ),
     )
-    r.add_argument("--json", metavar="PATH", help="write the results as JSON to PATH")
-    r.add_argument(
-        "--out",
-        metavar="DIR",
-        help="folder for the PNG panels and the .rrd (default: out/<scenario>-<mode>)",
+    _add_outputs(
+        r,
+        "write the results as JSON to PATH",
+        "folder for the PNG panels and the .rrd (default: out/<scenario>-<mode>)",
     )
     r.add_argument("--no-plots", action="store_true", help="skip the PNG panels and the .rrd")
     r.add_argument(
@@ -199,14 +195,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     f.add_argument(
         "--max-offset",
-        type=_positive_float,
+        type=positive_float,
         default=1.0,
         metavar="METRES",
         help="largest position offset, any direction (default 1)",
     )
     f.add_argument(
         "--max-heading",
-        type=_positive_float,
+        type=positive_float,
         default=1.5707963267948966,
         metavar="RAD",
         help="largest heading offset (default pi/2)",
@@ -220,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_saturate(f)
     f.add_argument(
         "--horizon",
-        type=_positive_float,
+        type=positive_float,
         default=30.0,
         metavar="S",
         help="simulated seconds per run (default 30)",
@@ -250,15 +246,10 @@ def build_parser() -> argparse.ArgumentParser:
             "needs --saturate; default 0: off)"
         ),
     )
-    f.add_argument(
-        "--json",
-        metavar="PATH",
-        help="write the results as JSON (also on Ctrl-C, with what was done)",
-    )
-    f.add_argument(
-        "--out",
-        metavar="DIR",
-        help="folder for the settle-time plot (default out/study-<scenario>)",
+    _add_outputs(
+        f,
+        "write the results as JSON (also on Ctrl-C, with what was done)",
+        "folder for the settle-time plot (default out/study-<scenario>)",
     )
     g = ss.add_parser("gains", help="Table III style sweep of gains from a TOML grid")
     g.add_argument(
@@ -267,8 +258,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="TOML: scenario, controller, mode, rate, saturate, and [grid] name = [values]",
     )
-    g.add_argument("--json", metavar="PATH", help="write the results as JSON")
-    g.add_argument("--out", metavar="DIR", help="folder for the heat map (default out/gains)")
+    _add_outputs(g, "write the results as JSON", "folder for the heat map (default out/gains)")
     c = ss.add_parser(
         "critic",
         help="what the critic learns: the paper's update and the HJB law "
@@ -285,20 +275,20 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--starts", type=int, default=8, metavar="N", help="initial errors (default 8)")
     c.add_argument(
         "--radius",
-        type=_positive_float,
+        type=positive_float,
         default=0.02,
         metavar="R",
         help="|z(0)| of every start, m and rad (default 0.02: W* is the linearisation's)",
     )
     c.add_argument(
         "--duration",
-        type=_positive_float,
+        type=positive_float,
         default=60.0,
         metavar="S",
         help="simulated s (default 60)",
     )
     c.add_argument(
-        "--rate", type=_positive_float, default=100.0, metavar="HZ", help="loop rate (default 100)"
+        "--rate", type=positive_float, default=100.0, metavar="HZ", help="loop rate (default 100)"
     )
     _add_saturate(c)
     c.add_argument("--seed", type=int, default=0, help="seed of the initial errors (default 0)")
@@ -319,9 +309,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="also run the named improvements hjb_vi (value iteration) and "
         "ls_vi (least-squares value iteration), each with and without probing",
     )
-    c.add_argument("--json", metavar="PATH", help="write reference, W_star and runs as JSON")
-    c.add_argument(
-        "--out", metavar="DIR", help="folder for the weights plot (default out/critic-<reference>)"
+    _add_outputs(
+        c,
+        "write reference, W_star and runs as JSON",
+        "folder for the weights plot (default out/critic-<reference>)",
     )
     ra = ss.add_parser(
         "rate", help="lowest loop rate that stays stable and within 5%% of continuous time"
@@ -331,7 +322,7 @@ def build_parser() -> argparse.ArgumentParser:
     ra.add_argument(
         "--params", metavar="FILE", help="gains TOML ([adp], [bc], [nh]) as for reproduce"
     )
-    ra.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    _add_outputs(ra, "write the results as JSON")
 
     sub.add_parser(
         "ctl",

@@ -26,6 +26,8 @@ import threading
 import time
 from pathlib import Path
 
+from .argtypes import add_config, positive_float
+
 __all__ = ["main", "CtlError", "Client"]
 
 NODE = "ctl"
@@ -42,30 +44,17 @@ class _Parser(argparse.ArgumentParser):
 
 def _seconds(text: str) -> float:
     """A --timeout: a positive, finite number of seconds."""
-    import math
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text}")
-    return v
+    return positive_float(text, "number of seconds")
 
 
-def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--config",
-        metavar="FILE",
-        help="the service's config TOML (default: the embedded deploy/sim.toml)",
-    )
-    p.add_argument(
-        "--timeout",
-        type=_seconds,
-        default=5.0,
-        metavar="S",
-        help="seconds to wait for the service's reply (default 5)",
-    )
+def _common(
+    p: argparse.ArgumentParser,
+    timeout: float = 5.0,
+    what: str = "seconds to wait for the service's reply (default 5)",
+) -> None:
+    """``--config`` and ``--timeout`` (``timeout`` s by default, explained by ``what``)."""
+    add_config(p, "the service's config TOML")
+    p.add_argument("--timeout", type=_seconds, default=timeout, metavar="S", help=what)
 
 
 EXIT_CODES = (
@@ -161,18 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("robot", help="the robot's id in the config")
     for sp in (f, s, st):
         _common(sp)
-    w.add_argument(
-        "--config",
-        metavar="FILE",
-        help="the service's config TOML (default: the embedded deploy/sim.toml)",
-    )
-    w.add_argument(
-        "--timeout",
-        type=_seconds,
-        default=3600.0,
-        metavar="S",
-        help="give up after S s (default 3600)",
-    )
+    _common(w, 3600.0, "give up after S s (default 3600)")
     return p
 
 
