@@ -45,6 +45,7 @@ __all__ = [
     "Config",
     "NODES",
     "load_config",
+    "read_file",
     "decode_config",
     "default_config_path",
 ]
@@ -1141,13 +1142,18 @@ def load_config(path: str | Path | None, robots: int | None = None) -> Config:
     """Load ``path``, or the embedded sim default when ``path`` is None; ``robots`` overrides
     ``fleet.count`` (see :func:`decode_config`)."""
     p = Path(path) if path is not None else default_config_path()
+    return decode_config(read_file(p, "config file"), str(p), robots)
+
+
+def read_file(path: str | Path, what: str) -> bytes:
+    """The bytes of ``path``; a :class:`ConfigError` naming ``what`` and the path when it is
+    missing (``{what} not found: {path}``) or unreadable (``cannot read {what} {path}: why``)."""
     try:
-        text = p.read_bytes()
+        return Path(path).read_bytes()
     except FileNotFoundError:
-        raise ConfigError(f"config file not found: {p}") from None
+        raise ConfigError(f"{what} not found: {path}") from None
     except OSError as e:
-        raise ConfigError(f"cannot read config {p}: {e.strerror}") from None
-    return decode_config(text, str(p), robots)
+        raise ConfigError(f"cannot read {what} {path}: {e.strerror}") from None
 
 
 def _metas(t) -> list:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from adp_service.config import ConfigError, RobotConfig
+from adp_service.config import ConfigError, RobotConfig, read_file
 
 from .codec import MIN_KEY_BYTES
 
@@ -45,12 +45,7 @@ def load_key(path: str | Path) -> bytes:
         The message names the file, never its contents.
     """
     p = Path(path)
-    try:
-        data = p.read_bytes()
-    except FileNotFoundError:
-        raise ConfigError(f"link key file not found: {p}") from None
-    except OSError as e:
-        raise ConfigError(f"cannot read link key file {p}: {e.strerror}") from None
+    data = read_file(p, "link key file")
     compact = re.sub(rb"\s+", b"", data)
     if compact and _HEX.fullmatch(compact):
         if len(compact) % 2:
