@@ -16,7 +16,21 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from functools import partial
+
 __all__ = ["Keys", "robot_of"]
+
+
+class _RobotKey:
+    """A per-robot key of :class:`Keys`, by its leaf: ``Keys.pose = _RobotKey("pose")`` makes
+    ``keys.pose(robot)`` the key ``{prefix}/robots/{robot}/pose``."""
+
+    def __init__(self, leaf: str):
+        self.leaf = leaf
+
+    def __get__(self, keys: Keys, owner: type | None = None) -> Callable[[str], str]:
+        return partial(keys.robot, leaf=self.leaf)
 
 
 class Keys:
@@ -24,37 +38,21 @@ class Keys:
 
     def __init__(self, prefix: str):
         self.prefix = prefix.strip("/")
+        self.pose_frame = f"{self.prefix}/mocap/frame"
+        self.all = f"{self.prefix}/**"
+        self.all_alive = f"{self.prefix}/alive/**"
 
     def robot(self, robot: str, leaf: str) -> str:
         return f"{self.prefix}/robots/{robot}/{leaf}"
 
-    def pose(self, robot: str) -> str:
-        return self.robot(robot, "pose")
-
-    def reference(self, robot: str) -> str:
-        return self.robot(robot, "reference")
-
-    def cmd(self, robot: str) -> str:
-        return self.robot(robot, "wheels/cmd")
-
-    def state(self, robot: str) -> str:
-        return self.robot(robot, "state")
-
-    def link(self, robot: str) -> str:
-        return self.robot(robot, "link")
-
-    def mission(self, robot: str) -> str:
-        return self.robot(robot, "mission")
-
-    def mission_state(self, robot: str) -> str:
-        return self.robot(robot, "mission/state")
-
-    def mission_result(self, robot: str) -> str:
-        return self.robot(robot, "mission/result")
-
-    @property
-    def pose_frame(self) -> str:
-        return f"{self.prefix}/mocap/frame"
+    pose = _RobotKey("pose")
+    reference = _RobotKey("reference")
+    cmd = _RobotKey("wheels/cmd")
+    state = _RobotKey("state")
+    link = _RobotKey("link")
+    mission = _RobotKey("mission")
+    mission_state = _RobotKey("mission/state")
+    mission_result = _RobotKey("mission/result")
 
     def bridge_cmd(self, bridge: str) -> str:
         return f"{self.prefix}/bridges/{bridge}/cmd"
@@ -64,14 +62,6 @@ class Keys:
 
     def alive(self, node: str) -> str:
         return f"{self.prefix}/alive/{node}"
-
-    @property
-    def all(self) -> str:
-        return f"{self.prefix}/**"
-
-    @property
-    def all_alive(self) -> str:
-        return f"{self.prefix}/alive/**"
 
 
 def robot_of(key: str, prefix: str) -> tuple[str, str] | None:
