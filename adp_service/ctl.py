@@ -98,27 +98,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="lead_in (default): a short lead-in from the robot's pose; here: the trajectory "
         "moved to start at the robot; absolute: as given",
     )
-    f.add_argument(
-        "--t-offset",
-        type=float,
-        default=0.0,
-        metavar="S",
-        help="begin at this trajectory time (default 0)",
-    )
-    f.add_argument(
-        "--duration",
-        type=float,
-        default=0.0,
-        metavar="S",
-        help="seconds of the trajectory to follow, the lead-in not counted (default: its own)",
-    )
-    f.add_argument(
-        "--start-at",
-        type=float,
-        default=0.0,
-        metavar="UNIX_S",
-        help="start at this Unix time, at most an hour ahead (default: at once)",
-    )
+    for option, metavar, what in (  # the request's times, 0 (the default) where not given
+        ("--t-offset", "S", "begin at this trajectory time (default 0)"),
+        (
+            "--duration",
+            "S",
+            "seconds of the trajectory to follow, the lead-in not counted (default: its own)",
+        ),
+        (
+            "--start-at",
+            "UNIX_S",
+            "start at this Unix time, at most an hour ahead (default: at once)",
+        ),
+    ):
+        f.add_argument(option, type=float, default=0.0, metavar=metavar, help=what)
     f.add_argument(
         "--law", default="", help="the configured law (default) or one of its mission_laws"
     )
@@ -270,16 +263,14 @@ def _waypoints(text: str) -> list[tuple[float, float, float]]:
     return out
 
 
+_FOLLOW_FIELDS = ("start", "t_offset", "duration", "start_at", "law", "replace")
+"""The options of ``follow`` that are :class:`~adp_service.messages.MissionFollow` fields of the
+same name (``--t-offset``: ``t_offset``), sent as given."""
+
+
 def _follow_fields(a) -> dict:
-    fields: dict = dict(
-        mission=a.mission or time.strftime("m%Y%m%d-%H%M%S-") + f"{time.time() % 1:.3f}"[2:],
-        start=a.start,
-        t_offset=a.t_offset,
-        duration=a.duration,
-        start_at=a.start_at,
-        law=a.law,
-        replace=a.replace,
-    )
+    fields: dict = {name: getattr(a, name) for name in _FOLLOW_FIELDS}
+    fields["mission"] = a.mission or time.strftime("m%Y%m%d-%H%M%S-") + f"{time.time() % 1:.3f}"[2:]
     if a.trajectory:
         fields["trajectory"] = a.trajectory
     elif a.csv:
