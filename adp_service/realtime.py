@@ -29,6 +29,7 @@ import os
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 __all__ = [
     "Applied",
@@ -109,6 +110,9 @@ class Applied:
     process was not allowed (empty when everything applied); ``seconds``: the time
     it took.
     """
+
+    ASKED: ClassVar[tuple[str, ...]] = ("policy", "priority", "nice", "cpus", "lock_memory")
+    """The fields that say what was asked."""
 
     node: str
     policy: str
@@ -339,11 +343,7 @@ class NodeScheduling:
         }
         if a is not None:
             out.update(
-                policy=a.policy,
-                priority=a.priority,
-                nice=a.nice,
-                cpus=a.cpus,
-                lock_memory=a.lock_memory,
+                {k: getattr(a, k) for k in Applied.ASKED},
                 realtime=a.realtime,
                 denied=a.denied,
                 applied_threads=a.threads,
