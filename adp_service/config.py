@@ -747,6 +747,14 @@ class MocapConfig(_Base):
             pattern=r"^[A-Za-z0-9_/{}]+$",
         ),
     ] = "vrpn_client_node/{body}/pose"
+    frame_rate_hz: Annotated[
+        Annotated[float, Meta(ge=1.0, le=1000.0)] | None,
+        _m(
+            "Hz",
+            "PoseFrames per second the ros2 source assembles from its topics when frames are on "
+            "(the tracker's capture rate); default: controller.rate_hz",
+        ),
+    ] = None
 
 
 class AgentConfig(_Base):

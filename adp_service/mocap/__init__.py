@@ -8,7 +8,8 @@ Modules: :mod:`.frames` (floor projection and heading, the up axis),
 :mod:`.clock` (server clock to Unix time), :mod:`.natnet` (the NatNet wire
 format), :mod:`.natnet_source` (the UDP client), :mod:`.ros2_pose` (CDR
 PoseStamped via rosbags), :mod:`.ros2_source` (the Zenoh subscriber),
-:mod:`.sink` (ordering, publication, counters), :mod:`.node` and
+:mod:`.sink` (ordering, publication, counters), :mod:`.assemble` (one
+PoseFrame per capture, when frames are on), :mod:`.node` and
 :mod:`.cli` (the process).  The stand-ins for Motive and for a ROS 2
 tracker are the sim's: :mod:`sim_robot.natnet_emulator`,
 :mod:`sim_robot.ros2_pose_emulator`.

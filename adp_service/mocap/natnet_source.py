@@ -18,7 +18,8 @@ promptly; :meth:`NatNetClient.close` closes the sockets.
 (``robots.mocap_body`` all digits: the streaming ID; otherwise the rigid
 body's name in Motive, default the robot id), skips untracked bodies,
 projects the others on the floor (:func:`~adp_service.mocap.frames.floor_pose`
-with the configured up axis) and maps the frame's capture time to Unix time:
+with the configured up axis) and maps the frame's capture time to Unix time
+(with frames on, it also publishes the frame as one PoseFrame: see :class:`NatNetSource`):
 
 * ``mid_exposure`` (NatNet 3.0+, when the server measures it):
   ``CameraMidExposureTimestamp / HighResClockFrequency`` on the server's
@@ -417,13 +418,19 @@ class NatNetSource:
         Where poses, skips and rejects go.
     log : EventLog
         For events.
+    frames : FrameSink, optional
+        With frames on: one PoseFrame per NatNet frame, with its capture time and number; a
+        body the frame does not bring tracked and admitted is ``valid = false``.
     """
 
-    def __init__(self, mocap: MocapConfig, robots: list[RobotConfig], up: UpAxis, sink, log):
+    def __init__(
+        self, mocap: MocapConfig, robots: list[RobotConfig], up: UpAxis, sink, log, frames=None
+    ):
         self.by_id, self.by_name, self.labels = body_targets(robots)
         self.up = up
         self.sink = sink
         self.log = log
+        self.frames = frames
         self.key = f"natnet/{mocap.server}:{mocap.command_port}"
         self.client = NatNetClient(
             mocap.server,
@@ -521,7 +528,10 @@ class NatNetSource:
                     self.key, e.reason, f"{self.labels[robot]}: {e.detail}", robot, packet=False
                 )
                 continue
-            self.sink.publish(self.key, robot, pose, capture)
+            if self.sink.publish(self.key, robot, pose, capture) and self.frames is not None:
+                self.frames.update(robot, pose, capture)
+        if self.frames is not None and self.sink.in_window(capture):
+            self.frames.emit(capture, f.frame)
 
     def stats(self) -> dict:
         c = self.client

@@ -9,11 +9,21 @@ REP 103) and published with ``header.stamp`` as the capture time.  A
 PoseStamped has no tracking flag: when the tracker loses a body, its
 driver stops publishing and the controller's ``pose_timeout`` stops the
 robot.  The callbacks run in Zenoh's threads; the sink is thread-safe.
+
+With frames on (``cfg.use_frames()``) every admitted pose also goes to a
+:class:`~adp_service.mocap.sink.FrameSink`, and a thread assembles one
+PoseFrame per period of ``mocap.frame_rate_hz`` (default
+``controller.rate_hz``): the latest pose of every robot, ``valid = false``
+for a robot with no new pose since the last frame or one more than
+``controller.pose_timeout`` older than the frame
+(:class:`~adp_service.mocap.assemble.FrameAssembler`).
 """
 
 from __future__ import annotations
 
 import re
+import threading
+import time
 
 from adp_service.config import ConfigError, RobotConfig
 from adp_service.transport import undeclare_all
@@ -69,13 +79,19 @@ class Ros2Source:
         The up axis of the published poses.
     sink : PoseSink
         Where poses and rejects go.
+    frames : FrameSink, optional
+        With frames on: every admitted pose goes there too, and :meth:`run_frames` publishes
+        one PoseFrame per period.
     """
 
-    def __init__(self, session, template: str, robots: list[RobotConfig], up: UpAxis, sink):
+    def __init__(
+        self, session, template: str, robots: list[RobotConfig], up: UpAxis, sink, frames=None
+    ):
         self.keys = topic_keys(template, robots)
         self.session = session
         self.up = up
         self.sink = sink
+        self.frames = frames
         self.labels = {r.id: (r.mocap_body if r.mocap_body is not None else r.id) for r in robots}
         self._subs = []
 
@@ -106,7 +122,22 @@ class Ros2Source:
                 key, e.reason, f"{self.labels[robot]}: {e.detail}", robot, packet=False
             )
             return
-        self.sink.publish(key, robot, pose, p.stamp)
+        if self.sink.publish(key, robot, pose, p.stamp) and self.frames is not None:
+            self.frames.update(robot, pose, p.stamp)
+
+    def run_frames(self, rate_hz: float, stop: threading.Event) -> None:
+        """Thread body: one PoseFrame every ``1 / rate_hz`` s (absolute deadlines, a missed tick
+        skipped rather than bunched) until ``stop``; a tick with no new pose sends none."""
+        period = 1.0 / rate_hz
+        nxt = time.monotonic() + period
+        while not stop.is_set():
+            delay = nxt - time.monotonic()
+            if delay > 0 and stop.wait(delay):
+                return
+            self.frames.emit()
+            nxt += period
+            if nxt <= time.monotonic():
+                nxt = time.monotonic() + period
 
     def stats(self) -> dict:
         return {"keys": dict(self.keys), "up_axis": self.up}

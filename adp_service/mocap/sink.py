@@ -10,8 +10,11 @@ it could not decode), then for each body of a robot either
 not after the robot's previous one (``order``: the controller would refuse
 it too) or more than ``max_skew`` seconds away from this host's clock
 (``clock``: the source's clock is not synchronised with ours), numbers each
-robot's poses from 1, stamps them with the send time and publishes them.
-Thread-safe: the ROS 2 source calls it from Zenoh's callback threads.
+robot's poses from 1, stamps them with the send time and publishes them
+(with the per-robot keys on).  With frames on, the source also hands every
+pose the sink admitted to a :class:`FrameSink`, which publishes one
+PoseFrame per capture (:mod:`~adp_service.mocap.assemble`).  Thread-safe:
+the ROS 2 source calls them from Zenoh's callback threads.
 """
 
 from __future__ import annotations
@@ -23,16 +26,28 @@ from collections.abc import Callable
 
 import numpy as np
 
-from adp_service.messages import SCHEMA_VERSION, Pose, encode
+from adp_service.messages import SCHEMA_VERSION, Pose, PoseFrame, encode
 
+from .assemble import FrameAssembler
 from .frames import FloorPose
 
-__all__ = ["PoseSink", "MAX_SKEW"]
+__all__ = ["PoseSink", "FrameSink", "MAX_SKEW"]
 
 MAX_SKEW = 1.0
 """A capture time further than this from the host's clock is refused, s."""
 
 _AGE_SAMPLES = 20000
+
+
+def _age_figures(ages) -> dict:
+    """n, p50, p99 and max of capture-to-publish ages, ms (None without any)."""
+    a = np.asarray(ages, dtype=float)
+    return {
+        "n": int(a.size),
+        "p50": float(np.percentile(a, 50)) if a.size else None,
+        "p99": float(np.percentile(a, 99)) if a.size else None,
+        "max": float(a.max()) if a.size else None,
+    }
 
 
 class _Robot:
@@ -56,8 +71,9 @@ class PoseSink:
     ----------
     bodies : dict
         Robot id -> the body name or ID it is tracked as (for the stats).
-    put : callable
-        ``put(robot_id, payload)`` publishes an encoded Pose on the robot's pose key.
+    put : callable or None
+        ``put(robot_id, payload)`` publishes an encoded Pose on the robot's pose key; None when
+        the per-robot keys are off (poses are then only admitted, for the frames).
     rejects : RejectLog
         Counts every reject by key and reason and writes throttled ``reject`` events.
     clock : callable
@@ -71,7 +87,7 @@ class PoseSink:
     def __init__(
         self,
         bodies: dict[str, str],
-        put: Callable[[str, bytes], None],
+        put: Callable[[str, bytes], None] | None,
         rejects,
         clock=time.time,
         max_skew: float = MAX_SKEW,
@@ -143,11 +159,16 @@ class PoseSink:
                 robot=robot,
             )
 
-    def publish(self, key: str, robot: str, pose: FloorPose, capture_time: float) -> bool:
-        """Publish one pose (x, y m; theta rad) captured at ``capture_time`` (Unix s); False if
-        refused."""
+    def in_window(self, capture_time: float, now: float | None = None) -> bool:
+        """Whether ``capture_time`` (Unix s) is within ``max_skew`` of this host's clock (or of
+        ``now``)."""
+        return abs(capture_time - (self._clock() if now is None else now)) <= self.max_skew
+
+    def admit(self, key: str, robot: str, capture_time: float) -> int | None:
+        """Judge a pose of ``robot`` captured at ``capture_time`` (Unix s): its sequence number,
+        or None when it is refused (``clock``, ``order``: counted and maybe logged here)."""
         now = self._clock()
-        if not (abs(capture_time - now) <= self.max_skew):
+        if not self.in_window(capture_time, now):
             self.reject(
                 key,
                 "clock",
@@ -156,7 +177,7 @@ class PoseSink:
                 robot,
                 packet=False,
             )
-            return False
+            return None
         with self._lock:
             r = self._robots[robot]
             if r.last_capture is not None and capture_time <= r.last_capture:
@@ -172,7 +193,21 @@ class PoseSink:
                 r.tracking = True
         if order is not None:
             self.reject(key, "order", order, robot, packet=False)
+            return None
+        if found and self._due(("found", robot)):
+            self._rejects.log.log("tracking", f"{r.name}: tracked, publishing poses", robot=robot)
+        return seq
+
+    def publish(self, key: str, robot: str, pose: FloorPose, capture_time: float) -> bool:
+        """Publish one pose (x, y m; theta rad) captured at ``capture_time`` (Unix s); False if
+        refused (:meth:`admit`).  Without a ``put`` (no per-robot keys) the pose is only
+        admitted."""
+        seq = self.admit(key, robot, capture_time)
+        if seq is None:
             return False
+        if self._put is None:
+            return True
+        r = self._robots[robot]
         stamp = self._clock()
         self._put(
             robot,
@@ -192,8 +227,6 @@ class PoseSink:
         with self._lock:
             r.published += 1
             r.ages.append((stamp - capture_time) * 1e3)
-        if found and self._due(("found", robot)):
-            self._rejects.log.log("tracking", f"{r.name}: tracked, publishing poses", robot=robot)
         return True
 
     def stats(self) -> dict:
@@ -201,19 +234,13 @@ class PoseSink:
         with self._lock:
             robots = {}
             for r in self._robots.values():
-                a = np.asarray(r.ages, dtype=float)
                 robots[r.id] = {
                     "body": r.body,
                     "published": r.published,
                     "untracked_skipped": r.untracked,
                     "rejected": dict(r.rejected),
                     "last_capture_time": r.last_capture,
-                    "capture_to_publish_ms": {
-                        "n": int(a.size),
-                        "p50": float(np.percentile(a, 50)) if a.size else None,
-                        "p99": float(np.percentile(a, 99)) if a.size else None,
-                        "max": float(a.max()) if a.size else None,
-                    },
+                    "capture_to_publish_ms": _age_figures(r.ages),
                 }
             return {
                 "frames": self.frames,
@@ -224,3 +251,73 @@ class PoseSink:
                 "rejected_total": sum(self.rejected.values()),
                 "robots": robots,
             }
+
+
+class FrameSink:
+    """Publish one PoseFrame per capture on ``{prefix}/mocap/frame``.  Thread-safe.
+
+    The source hands each pose :meth:`PoseSink.admit` took to :meth:`update` and calls
+    :meth:`emit` once per capture (NatNet: after each frame, with its capture time and number;
+    ROS 2: from a timer at the capture rate, without).  The columns come from a
+    :class:`~adp_service.mocap.assemble.FrameAssembler` over every robot of the config.
+
+    Parameters
+    ----------
+    ids : list of str
+        The robots, in the config's order.
+    pose_timeout : float
+        ``controller.pose_timeout``, s (see :class:`FrameAssembler`).
+    put : callable
+        ``put(payload)`` publishes an encoded PoseFrame.
+    source : str
+        The frames' ``robot`` header field: who sends them.
+    clock : callable
+        Unix time, s.
+    """
+
+    def __init__(
+        self,
+        ids: list[str],
+        pose_timeout: float,
+        put: Callable[[bytes], None],
+        source: str = "mocap",
+        clock=time.time,
+    ):
+        self._asm = FrameAssembler(ids, pose_timeout)
+        self._put = put
+        self._source = source
+        self._clock = clock
+        self._lock = threading.Lock()
+        self.published = 0
+        self._ages: deque[float] = deque(maxlen=_AGE_SAMPLES)
+
+    def update(self, robot: str, pose: FloorPose, capture_time: float) -> None:
+        """An admitted pose of ``robot`` (x, y m; theta rad) captured at ``capture_time``
+        (Unix s)."""
+        with self._lock:
+            self._asm.update(robot, pose.x, pose.y, pose.theta, capture_time)
+
+    def emit(self, capture_time: float | None = None, frame: int | None = None) -> bool:
+        """Take the next frame and publish it; False when there is none
+        (:meth:`FrameAssembler.take`)."""
+        with self._lock:
+            cols = self._asm.take(capture_time, frame if frame is None or frame >= 0 else None)
+            if cols is None:
+                return False
+            self.published += 1
+            seq = self.published
+        stamp = self._clock()
+        # FrameColumns holds PoseFrame's fields after the header, in its order
+        self._put(encode(PoseFrame(SCHEMA_VERSION, self._source, seq, stamp, *cols)))
+        with self._lock:
+            self._ages.append((stamp - cols.capture_time) * 1e3)
+        return True
+
+    def stats(self) -> dict:
+        """``frames_out`` of ``mocap-stats.json``: frames published, ticks without one, bodies
+        sent stale, valid entries per robot, capture-to-publish age."""
+        with self._lock:
+            out = self._asm.stats()
+            out["published"] = out.pop("frames")
+            out["capture_to_publish_ms"] = _age_figures(self._ages)
+        return out

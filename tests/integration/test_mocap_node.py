@@ -24,9 +24,11 @@ from sim_robot.natnet_emulator import NatNetEmulator
 from .labkit import NODES, Watcher, free_ports, record, run_module, wait_for, write_config
 
 
-def config(tmp: Path, mocap: str, robots: str = '[[robots]]\nid = "qbot1"\n') -> tuple[Path, str]:
+def config(
+    tmp: Path, mocap: str, robots: str = '[[robots]]\nid = "qbot1"\n', frames: str = "off"
+) -> tuple[Path, str]:
     """A config whose mocap node listens on its own endpoint (returned), so the test's peer can
-    reach it."""
+    reach it; ``frames``: ``fleet.frames`` (off: the per-robot keys these tests watch)."""
     names = NODES + ("mocap",)
     eps = {n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, free_ports(5, socket.SOCK_STREAM))}
     path = write_config(
@@ -38,6 +40,7 @@ def config(tmp: Path, mocap: str, robots: str = '[[robots]]\nid = "qbot1"\n') ->
         sim="enabled = false",
         robots=(),
         extra=f"{mocap}\n{robots}",
+        frames=frames,
     )
     return path, eps["mocap"]
 

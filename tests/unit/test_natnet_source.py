@@ -22,7 +22,7 @@ OFFSET = 1.7e9  # Unix time minus server time
 class Rig:
     """A NatNetSource on a fake clock, publishing into a list."""
 
-    def __init__(self, robots, clock_hz=HZ, event_interval=0.0):
+    def __init__(self, robots, clock_hz=HZ, event_interval=0.0, frames=None, per_robot=True):
         self.events = []
         self.log = EventLog(None, "mocap", publish=lambda **e: self.events.append(e), echo=False)
         self.counters = Counters()
@@ -30,13 +30,15 @@ class Rig:
         self.sent = []
         self.sink = PoseSink(
             {r.id: r.mocap_body or r.id for r in robots},
-            lambda robot, payload: self.sent.append(decode_as(Pose, payload)),
+            (lambda robot, payload: self.sent.append(decode_as(Pose, payload)))
+            if per_robot
+            else None,
             RejectLog(self.log, self.counters, interval=0.0),
             clock=lambda: self.now,
             event_interval=event_interval,
         )
         self.src = NatNetSource(
-            MocapConfig(kind="natnet", multicast=""), robots, "y", self.sink, self.log
+            MocapConfig(kind="natnet", multicast=""), robots, "y", self.sink, self.log, frames
         )
         self.src.client.info = nn.ServerInfo(
             "Motive", (3, 1, 0, 0), (4, 1, 0, 0), clock_hz=clock_hz
@@ -49,12 +51,12 @@ class Rig:
             rid, *world_position(x, y, "y", 0.1), *body_quaternion(theta, "y"), tracked=tracked
         )
 
-    def frame(self, *bodies, latency=0.004, delay=0.0002, params=0, hires=True):
+    def frame(self, *bodies, latency=0.004, delay=0.0002, params=0, hires=True, number=1):
         """A frame captured at server time self.t, sent ``latency`` later, arriving ``delay`` after
         that."""
         tx = self.t + latency
         f = nn.Frame(
-            frame=1,
+            frame=number,
             bodies=bodies,
             timestamp=self.t - 1000.0,
             mid_exposure=round(self.t * HZ) if hires else 0,
