@@ -4,9 +4,11 @@
 robot run under the prefix ``truth``) and hands each valid Pose to
 ``emit``: the emulator then presents the sim robot's true pose as a motion-
 capture system would, and the real pipeline (mocap node, controller,
-bridge) closes the loop through it.  ``run_synthetic`` moves each robot on
-a circle (radius 0.5 m, 0.5 rad/s, centres 1.5 m apart) or holds it still,
-at a fixed rate, until ``stop``.
+bridge) closes the loop through it.  ``follow_frames`` does the same with
+the PoseFrames on ``{prefix}/mocap/frame`` (a simulated fleet), handing the
+valid bodies of each frame to ``emit`` together, as one capture.
+``run_synthetic`` moves each robot on a circle (radius 0.5 m, 0.5 rad/s,
+centres 1.5 m apart) or holds it still, at a fixed rate, until ``stop``.
 """
 
 from __future__ import annotations
@@ -18,13 +20,14 @@ import time
 from collections.abc import Callable
 from typing import NamedTuple
 
-from adp_service.messages import MessageRejected, Pose, decode_as
+from adp_service.messages import MessageRejected, Pose, PoseFrame, check_frame, decode_as
 
 __all__ = [
     "BodyPose",
     "circle_pose",
     "run_synthetic",
     "follow",
+    "follow_frames",
     "add_motion_args",
     "emulator_bodies",
 ]
@@ -98,6 +101,27 @@ def follow(session, prefix: str, robots: set[str], emit: Callable[[BodyPose], No
     return session.declare_subscriber(f"{head}*/pose", on_sample)
 
 
+def follow_frames(session, prefix: str, robots: set[str], emit: Callable[[list[BodyPose]], None]):
+    """Subscribe to the PoseFrames on ``{prefix}/mocap/frame``; each frame's valid bodies of
+    ``robots`` go to ``emit`` as one list (none: no call).  Returns the subscriber (keep it)."""
+
+    def on_sample(sample):
+        try:
+            f = decode_as(PoseFrame, sample.payload.to_bytes())
+            check_frame(f)
+        except MessageRejected:
+            return
+        got = [
+            BodyPose(r, x, y, t, f.capture_time)
+            for r, x, y, t, ok in zip(f.ids, f.x, f.y, f.theta, f.valid)
+            if ok and r in robots
+        ]
+        if got:
+            emit(got)
+
+    return session.declare_subscriber(f"{prefix.strip('/')}/mocap/frame", on_sample)
+
+
 def add_motion_args(p: argparse.ArgumentParser, default_up: str) -> None:
     """The options both emulators share."""
     p.add_argument(
@@ -107,7 +131,8 @@ def add_motion_args(p: argparse.ArgumentParser, default_up: str) -> None:
         "--follow",
         metavar="PREFIX",
         help="present the poses published under PREFIX (e.g. a sim robot "
-        "run with prefix = 'truth') instead of synthetic motion",
+        "run with prefix = 'truth') instead of synthetic motion: its PoseFrames when the "
+        "config has frames on, else its per-robot Poses",
     )
     p.add_argument(
         "--motion",

@@ -26,7 +26,8 @@ Run as ``python -m sim_robot.natnet_emulator --config F`` it binds
 streams the config's robots as rigid bodies (``robots.mocap_body``:
 digits are the streaming ID, anything else the name) moving on circles,
 or with ``--follow PREFIX`` the poses published under ``PREFIX`` (a sim
-robot run with another prefix), until SIGINT/SIGTERM.
+robot run with another prefix; with frames on in the config, one NatNet frame
+per PoseFrame of a simulated fleet), until SIGINT/SIGTERM.
 """
 
 from __future__ import annotations
@@ -300,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
     from adp_service.runtime import stop_on_signals
     from adp_service.transport import TransportError, open_session
 
-    from ._mocap_feed import emulator_bodies, follow, run_synthetic
+    from ._mocap_feed import emulator_bodies, follow, follow_frames, run_synthetic
 
     try:
         try:
@@ -341,12 +342,20 @@ def main(argv: list[str] | None = None) -> int:
             )
             if args.follow:
                 with open_session(cfg, "natnet-emulator") as session:
-                    _sub = follow(
-                        session,
-                        args.follow,
-                        set(ids),
-                        lambda p: emu.send_frame([body(p)], p.capture_time),
-                    )
+                    if cfg.use_frames():  # one NatNet frame per PoseFrame, every body in it
+                        _sub = follow_frames(
+                            session,
+                            args.follow,
+                            set(ids),
+                            lambda ps: emu.send_frame([body(p) for p in ps], ps[0].capture_time),
+                        )
+                    else:
+                        _sub = follow(
+                            session,
+                            args.follow,
+                            set(ids),
+                            lambda p: emu.send_frame([body(p)], p.capture_time),
+                        )
                     while not stop.wait(0.2):
                         pass
             else:

@@ -9,7 +9,8 @@ REP 103, by default).
 Run as ``python -m sim_robot.ros2_pose_emulator --config F`` it
 publishes the config's robots moving on circles, or with ``--follow
 PREFIX`` the poses published under ``PREFIX`` (a sim robot run with another
-prefix), until SIGINT/SIGTERM.
+prefix; with frames on in the config, every body of its PoseFrames), until
+SIGINT/SIGTERM.
 """
 
 from __future__ import annotations
@@ -63,7 +64,7 @@ class Ros2Emulator:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the emulator from the command line; returns the exit code."""
-    from ._mocap_feed import add_motion_args, follow, run_synthetic
+    from ._mocap_feed import add_motion_args, follow, follow_frames, run_synthetic
 
     p = argparse.ArgumentParser(
         prog="ros2-emulator",
@@ -95,12 +96,16 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
             if args.follow:
-                _sub = follow(
-                    session,
-                    args.follow,
-                    set(keys),
-                    lambda b: emu.publish(b.robot, b.x, b.y, b.theta, b.capture_time),
-                )
+
+                def one(b) -> None:
+                    emu.publish(b.robot, b.x, b.y, b.theta, b.capture_time)
+
+                if cfg.use_frames():  # a simulated fleet: every body of each PoseFrame
+                    _sub = follow_frames(
+                        session, args.follow, set(keys), lambda bs: [one(b) for b in bs]
+                    )
+                else:
+                    _sub = follow(session, args.follow, set(keys), one)
                 while not stop.wait(0.2):
                     pass
             else:

@@ -9,6 +9,9 @@ mocap node turns them back into poses on ``e2e/robots/qbot1/pose``, and the
 controller and the bridge close the loop on the real prefix, driving the
 sim robot over its UDP link.  While it runs, the test injects malformed
 packets into the source and checks that each was refused and counted.
+With three robots (frames on) the plant is the sim fleet, the NatNet emulator
+turns each of its PoseFrames into one NatNet frame, and the fleet controller
+steps on the mocap node's PoseFrames.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from pathlib import Path
 
 from adp_service.config import load_config
 
-from .labkit import NODES, Nodes, free_ports, open_peer, write_config
+from .labkit import NODES, Nodes, free_ports, free_udp_run, open_peer, write_config, write_key
 
 DURATION = 15.0
 
@@ -76,24 +79,31 @@ def run_loop(tmp: Path, kind: str, emulator: str, inject) -> tuple[dict, dict]:
         real, truth, eps = write_configs(
             tmp, mocap, ("controller", "bridge", "sim", "mirror", "mocap")
         )
-    run = tmp / "run"
-    with Nodes(run, logs=tmp) as nodes:
-        nodes.start("sim", truth)
-        nodes.spawn("emulator", f"sim_robot.{emulator}", "--config", str(real), "--follow", "truth")
-        nodes.start("mocap", real)
-        nodes.start("bridge", real)
-        ctl = nodes.start("controller", real, "--duration", str(DURATION))
-        time.sleep(4.0)  # started, tracking
-        injected = inject(real, eps)
-        assert ctl.wait(DURATION + 30) == 0, nodes.output("controller")
-        # all at once: each stops its own part within a second
-        codes = nodes.stop_all(("bridge", "mocap", "emulator", "sim"))
-        # the plant and the bridge have tests of their own; this one answers for the mocap pieces
-        assert codes["mocap"] == 0 and codes["emulator"] == 0, (
-            codes,
-            nodes.output("mocap"),
-            nodes.output("emulator"),
-        )
+    with Nodes(tmp / "run", logs=tmp) as nodes:
+        return run_lab(nodes, real, truth, emulator, lambda: inject(real, eps))
+
+
+def run_lab(nodes: Nodes, real: Path, truth: Path, emulator: str, inject) -> tuple[dict, dict]:
+    """In ``nodes``: the plant on ``truth``, the emulator following it, the mocap node, the bridge
+    and the controller on ``real``; ``inject()`` while they track; the stats of the controller
+    and of the mocap node (with ``_injected``: what ``inject`` returned)."""
+    run = nodes.run_dir
+    nodes.start("sim", truth)
+    nodes.spawn("emulator", f"sim_robot.{emulator}", "--config", str(real), "--follow", "truth")
+    nodes.start("mocap", real)
+    nodes.start("bridge", real)
+    ctl = nodes.start("controller", real, "--duration", str(DURATION))
+    time.sleep(4.0)  # started, tracking
+    injected = inject()
+    assert ctl.wait(DURATION + 30) == 0, nodes.output("controller")
+    # all at once: each stops its own part within a second
+    codes = nodes.stop_all(("bridge", "mocap", "emulator", "sim"))
+    # the plant and the bridge have tests of their own; this one answers for the mocap pieces
+    assert codes["mocap"] == 0 and codes["emulator"] == 0, (
+        codes,
+        nodes.output("mocap"),
+        nodes.output("emulator"),
+    )
     ctl_stats = json.loads((run / "controller-stats.json").read_text())
     mocap_stats = json.loads((run / "mocap-stats.json").read_text())
     mocap_stats["_injected"] = injected
@@ -138,25 +148,9 @@ def bad_natnet() -> list[tuple[bytes, str]]:
 
 
 def test_loop_closes_through_natnet_multicast(tmp_path):
-    def inject(real, eps):
-        from adp_service.config import load_config
-
-        m = load_config(real).mocap
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
-        s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
-        counts: dict[str, int] = {}
-        try:
-            for _ in range(3):
-                for data, reason in bad_natnet():
-                    s.sendto(data, (m.multicast, m.data_port))
-                    counts[reason] = counts.get(reason, 0) + 1
-                time.sleep(0.2)
-        finally:
-            s.close()
-        return counts
-
-    ctl, mocap = run_loop(tmp_path, "natnet", "natnet_emulator", inject)
+    ctl, mocap = run_loop(
+        tmp_path, "natnet", "natnet_emulator", lambda real, eps: multicast_garbage(real)
+    )
     assert_loop_closed(ctl, mocap, "natnet", "y")
     assert mocap["bodies_published"] > 100 * DURATION and mocap["untracked_skipped"] == 0
     src = mocap["source"]
@@ -196,3 +190,79 @@ def test_loop_closes_through_ros2_posestamped(tmp_path):
     assert mocap["counters"]["vrpn_client_node/qbot1/pose"]["rejected"] == sum(
         mocap["_injected"].values()
     )
+
+
+def multicast_garbage(real: Path) -> dict[str, int]:
+    """:func:`bad_natnet`'s datagrams, three times, to the config's NatNet multicast group; the
+    count of each reason sent."""
+    m = load_config(real).mocap
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
+    s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+    counts: dict[str, int] = {}
+    try:
+        for _ in range(3):
+            for data, reason in bad_natnet():
+                s.sendto(data, (m.multicast, m.data_port))
+                counts[reason] = counts.get(reason, 0) + 1
+            time.sleep(0.2)
+    finally:
+        s.close()
+    return counts
+
+
+def test_fleet_controller_on_frames_through_natnet(tmp_path, nodes):
+    """Three robots, frames on (fleet.frames auto: more than one robot): the sim fleet under the
+    prefix ``truth`` is the plant, the NatNet emulator presents each of its PoseFrames as one
+    NatNet frame of three rigid bodies, and the mocap node turns each back into one PoseFrame on
+    the real prefix; the fleet controller steps all three on it and the bridge drives them with
+    CommandFrames.  Every robot settles; no per-robot Pose is published; bad packets are
+    refused and counted."""
+    n = 3
+    port = free_udp_run(n)
+    cmd, data = free_ports(2, socket.SOCK_DGRAM)
+    fleet = (
+        f"[fleet]\ncount = {n}\nspacing = 3.0\n"
+        f'link = {{ kind = "udp", host = "127.0.0.1", port = {port} }}\n'
+        "limits = { v_max = 0.7, w_max = 3.14159, wheel_max = 20.0 }\n"
+    )
+    mocap = (
+        f'[mocap]\nkind = "natnet"\nserver = "127.0.0.1"\nlocal = "127.0.0.1"\n'
+        f'multicast = "239.255.42.99"\ncommand_port = {cmd}\ndata_port = {data}\n'
+    )
+    real = write_config(
+        tmp_path,
+        extra=mocap + fleet,
+        robots=(),
+        mirror="off",
+        controller="rate_check = false",
+        sim="enabled = false",
+    )
+    truth = write_config(
+        tmp_path,
+        extra=fleet,
+        robots=(),
+        law=None,
+        prefix="truth",
+        mirror="off",
+        sim="enabled = true",
+        endpoints=load_config(real).zenoh.endpoints,
+        name="truth.toml",
+    )
+    cfg = load_config(real)
+    assert cfg.use_frames() and not cfg.per_robot_keys() and len(cfg.robots) == n
+    for r in cfg.robots:
+        write_key(nodes.run_dir, r.id)
+    ctl_stats, mocap = run_lab(
+        nodes, real, truth, "natnet_emulator", lambda: multicast_garbage(real)
+    )
+    for r in cfg.robots:  # each settles on its own offset trajectory, as one robot does
+        s = ctl_stats["robots"][r.id]
+        assert s["settle_s"] is not None and s["final_err"] < 0.05, (r.id, s)
+    assert ctl_stats["frames"] > 50 * DURATION, ctl_stats["frames"]
+    assert mocap["kind"] == "natnet" and mocap["up_axis"] == "y"
+    assert_rejects(mocap)
+    fo = mocap["frames_out"]
+    assert fo["published"] > 50 * DURATION and mocap["bodies_published"] == 0
+    assert all(fo["valid"][r.id] > 0.9 * fo["published"] for r in cfg.robots), fo
+    assert mocap["source"]["rigid_bodies"] == {"1": "bot001", "2": "bot002", "3": "bot003"}

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from adp_service.messages import Pose
+from adp_service.messages import Pose, PoseFrame
 from adp_service.mocap import natnet as nn
 from adp_service.mocap.frames import body_quaternion, world_position
 from sim_robot.natnet_emulator import NatNetEmulator
@@ -130,6 +130,154 @@ def test_unicast_node_publishes_skips_and_refuses(tmp_path, nodes):
     texts = [e["text"] for e in events if e["node"] == "mocap"]
     assert any("qbot2 (rigid body 9)" in t and "mocap_body" in t for t in texts)
     assert any("tracking lost" in t for t in texts) and any("NatNet 3.1.0.0" in t for t in texts)
+
+
+def test_multi_body_stream_gives_frames_whose_columns_are_the_poses(tmp_path, nodes):
+    """Frames and per-robot keys both on: one PoseFrame per NatNet frame, its columns the same
+    numbers as the per-body Poses; a lost body is invalid while the others stay valid; bad
+    packets are refused and counted as on the per-body path."""
+    (cmd,) = free_ports(1, socket.SOCK_DGRAM)
+    ids = ("qbot1", "qbot2", "qbot3")
+    bodies = [(1, "qbot1"), (2, "qbot2"), (3, "qbot3")]
+    with NatNetEmulator(bodies, command_port=cmd, version=(3, 1)) as emu:
+        path, ep = config(
+            tmp_path,
+            f'[mocap]\nkind = "natnet"\nserver = "127.0.0.1"\nlocal = "127.0.0.1"\n'
+            f'multicast = ""\ncommand_port = {cmd}\n',
+            "".join(
+                f'[[robots]]\nid = "{r}"\nlink = {{ port = {9100 + i} }}\n'
+                for i, r in enumerate(ids)
+            ),
+            frames="on",
+        )
+        path.write_text(path.read_text().replace("[fleet]\n", '[fleet]\nper_robot_keys = "on"\n'))
+        run = nodes.run_dir
+        nodes.start("mocap", path)
+        w = Watcher(path, prefix="mnode", connect=[ep])
+        poses = record(w, "mnode/robots/*/pose", Pose)
+        frames = record(w, "mnode/mocap/frame", PoseFrame)
+        try:
+            wait_for(lambda: emu.clients, 20, "the node never connected")
+            w.wait_for_node("mocap", timeout=10)
+            time.sleep(0.3)
+            for i in range(60):
+                lost = 20 <= i < 30  # qbot2 untracked for 10 frames
+                emu.send_frame(
+                    [
+                        rb(1, 0.5 + 0.001 * i, -0.25, 1.0),
+                        rb(2, 1.5, 0.25 + 0.002 * i, -2.0, tracked=not lost),
+                        rb(3, -0.5, 0.75, 0.5 + 0.01 * i),
+                    ],
+                    time.time() - 0.003,
+                )
+                time.sleep(0.01)
+            emu.send_raw(struct_frame_cut())
+            emu.send_raw(b"\x07\x00")
+            time.sleep(0.5)
+            assert nodes.stop("mocap") == 0, nodes.output("mocap")
+        finally:
+            w.close()
+            nodes.stop("mocap")
+    got = [f for _, f in frames.all()]
+    assert len(got) == 60, len(got)
+    assert [f.seq for f in got] == list(range(1, 61)) and all(f.robot == "mocap" for f in got)
+    numbers = [f.frame for f in got]
+    assert numbers == list(range(numbers[0], numbers[0] + 60))  # the NatNet frame numbers
+    by_capture = {}
+    for _, p in poses.all():
+        by_capture.setdefault(p.capture_time, {})[p.robot] = p
+    for i, f in enumerate(got):
+        assert f.ids == list(ids)
+        lost = 20 <= i < 30
+        assert f.valid == [True, not lost, True], (i, f.valid)
+        per_body = by_capture[f.capture_time]  # the same capture time as the per-body path
+        assert set(per_body) == ({"qbot1", "qbot3"} if lost else set(ids))
+        for j, r in enumerate(ids):
+            if r in per_body:
+                p = per_body[r]
+                assert (f.x[j], f.y[j], f.theta[j]) == (p.x, p.y, p.theta)
+        if lost:  # the last coordinates it had
+            assert f.y[1] == pytest.approx(0.25 + 0.002 * 19, abs=1e-5)
+    st = json.loads((run / "mocap-stats.json").read_text())
+    assert st["frames"] == 60 and st["bodies_published"] == 170
+    assert st["untracked_skipped"] == 10 and st["rejected"] == {"truncated": 2}
+    fo = st["frames_out"]
+    assert fo["published"] == 60 and fo["valid"] == {"qbot1": 60, "qbot2": 50, "qbot3": 60}
+    assert st["counters"]["natnet/127.0.0.1:" + str(cmd)]["rejected"] == 2
+
+
+def test_ros2_topics_are_assembled_into_frames_at_the_frame_rate(tmp_path, nodes):
+    """One PoseStamped topic per body, frames only: PoseFrames at ``mocap.frame_rate_hz`` with
+    the latest pose of each body; a body whose topic falls silent is invalid in every later frame
+    while the others stay valid; undecodable samples are refused and counted per key."""
+    from adp_service.mocap.ros2_pose import encode_pose_stamped
+    from sim_robot.ros2_pose_emulator import Ros2Emulator
+
+    ids = ("qbot1", "qbot2", "qbot3")
+    path, ep = config(
+        tmp_path,
+        '[mocap]\nkind = "ros2"\ntopic = "vrpn_client_node/{body}/pose"\nframe_rate_hz = 50.0\n',
+        "".join(
+            f'[[robots]]\nid = "{r}"\nlink = {{ port = {9100 + i} }}\n' for i, r in enumerate(ids)
+        ),
+        frames="on",
+    )
+    run = nodes.run_dir
+    nodes.start("mocap", path)
+    w = Watcher(path, prefix="mnode", connect=[ep])
+    frames = record(w, "mnode/mocap/frame", PoseFrame)
+    poses = record(w, "mnode/robots/*/pose", Pose)
+    keys = {r: f"vrpn_client_node/{r}/pose" for r in ids}
+    t0 = time.time()
+    silent_from = None
+    try:
+        w.wait_for_node("mocap", timeout=20)
+        emu = Ros2Emulator(w.session, keys)
+        time.sleep(1.0)  # the subscribers' declarations reach this peer
+        start = time.time()
+        while time.time() - start < 3.0:
+            cap = time.time() - 0.002
+            for j, r in enumerate(ids):
+                if r == "qbot2" and cap - start > 1.5:
+                    silent_from = silent_from or cap
+                    continue
+                # x tells the capture time back; y and theta which body it is
+                emu.publish(r, 0.1 * (cap - t0), float(j), 0.1 * j, cap)
+            time.sleep(0.01)
+        good = encode_pose_stamped(time.time(), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+        for _ in range(3):
+            emu.put_raw("qbot1", good[:40])
+        time.sleep(0.5)
+        assert nodes.stop("mocap") == 0, nodes.output("mocap")
+    finally:
+        w.close()
+        nodes.stop("mocap")
+    assert not poses.all()  # per-robot keys off for three robots
+    got = [f for _, f in frames.all()]
+    # 3 s at 50 Hz: at least half of them under any load, never more than the rate allows
+    assert 75 <= len(got) <= 3.5 * 50 + 5, len(got)
+    caps = [f.capture_time for f in got]
+    assert all(b > a for a, b in zip(caps, caps[1:]))
+    after = 0
+    for f in got:
+        assert f.ids == list(ids)
+        for j in range(3):
+            if f.valid[j]:
+                stamp = f.x[j] / 0.1 + t0  # the capture time of the pose it holds
+                assert f.y[j] == float(j) and f.theta[j] == pytest.approx(0.1 * j)
+                assert f.capture_time - 0.2 - 1e-3 <= stamp <= f.capture_time + 1e-3
+        if f.capture_time > silent_from + 0.25:
+            after += 1
+            assert not f.valid[1], f  # nothing new from qbot2, or older than pose_timeout
+    assert after >= 20, after
+    later = [f for f in got if f.capture_time > silent_from + 0.25]
+    assert sum(f.valid[0] and f.valid[2] for f in later) >= 0.5 * len(later)
+    st = json.loads((run / "mocap-stats.json").read_text())
+    fo = st["frames_out"]
+    assert fo["published"] == len(got) and fo["valid"]["qbot2"] < fo["valid"]["qbot1"]
+    assert st["rejected"] == {"truncated": 3}
+    assert st["counters"][keys["qbot1"]]["rejected"] == 3
+    assert st["source"]["keys"] == keys
 
 
 def struct_frame_cut() -> bytes:
