@@ -213,3 +213,50 @@ def test_a_frame_outside_the_clock_window_is_not_published():
     rig.frame(rig.body(1, 0, 0, 0))
     rig.frame(rig.body(1, 0, 0, 0, tracked=False))  # no tracked body: still not published
     assert len(nf.frames) == 2 and rig.sink.stats()["rejected"] == {"clock": 1}
+
+
+def test_ros2_samples_feed_the_frames_after_the_per_body_checks():
+    pytest.importorskip("rosbags")
+    from adp_service.config import RobotConfig
+    from adp_service.mocap.frames import body_quaternion, world_position
+    from adp_service.mocap.ros2_pose import encode_pose_stamped
+    from adp_service.mocap.ros2_source import Ros2Source
+    from adp_service.mocap.sink import PoseSink
+    from adp_service.runtime import Counters, EventLog, RejectLog
+
+    class Sample:
+        def __init__(self, data: bytes):
+            self.payload = self
+            self._data = data
+
+        def to_bytes(self) -> bytes:
+            return self._data
+
+    now = [T0]
+    log = EventLog(None, "mocap", echo=False)
+    sink = PoseSink({"a": "a", "b": "b"}, None, RejectLog(log, Counters()), clock=lambda: now[0])
+    got: list[PoseFrame] = []
+    frames = FrameSink(
+        ["a", "b"], 0.2, lambda p: got.append(decode_as(PoseFrame, p)), clock=lambda: now[0]
+    )
+    src = Ros2Source(
+        None, "vrpn/{body}/pose", [RobotConfig(id="a"), RobotConfig(id="b")], "z", sink, frames
+    )
+
+    def put(robot, x, stamp):
+        data = encode_pose_stamped(stamp, world_position(x, 0.0, "z"), body_quaternion(0.0, "z"))
+        src._on_sample(Sample(data), robot, src.keys[robot])
+
+    put("a", 1.0, T0 - 0.002)
+    put("b", 2.0, T0 - 0.001)
+    assert frames.emit()
+    put("a", 1.5, T0 - 0.003)  # not after a's last pose: refused (order), not framed
+    put("b", 2.5, T0 + 0.007)
+    put("a", 9.0, T0 - 5.0)  # 5 s from this host's clock: refused (clock)
+    assert frames.emit()
+    assert not frames.emit()  # nothing new
+    assert [f.valid for f in got] == [[True, True], [False, True]]
+    assert [f.capture_time for f in got] == [T0 - 0.001, T0 + 0.007]
+    assert got[1].x == pytest.approx([1.0, 2.5])
+    assert sink.stats()["rejected"] == {"order": 1, "clock": 1}
+    assert frames.stats()["empty_ticks"] == 1
