@@ -163,26 +163,32 @@ def test_loop_closes_through_natnet_multicast(tmp_path):
     assert 0 < mocap["robots"]["qbot1"]["capture_to_publish_ms"]["p50"] < 20
 
 
+def ros2_garbage(endpoint: str, key: str) -> dict[str, int]:
+    """Undecodable PoseStamped samples, three times, on ``key`` through the mocap node's
+    ``endpoint``; the count of each reason sent."""
+    from adp_service.mocap.ros2_pose import encode_pose_stamped
+
+    good = encode_pose_stamped(time.time(), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+    bad = [
+        (good[:40], "truncated"),
+        (good[:3], "truncated"),
+        (b"\x00\x07\x00\x00" + good[4:], "encoding"),
+    ]
+    counts: dict[str, int] = {}
+    with open_peer([endpoint]) as z:
+        time.sleep(1.0)  # let the declarations reach the mocap node
+        for _ in range(3):
+            for data, reason in bad:
+                z.put(key, data)
+                counts[reason] = counts.get(reason, 0) + 1
+            time.sleep(0.2)
+        time.sleep(0.5)
+    return counts
+
+
 def test_loop_closes_through_ros2_posestamped(tmp_path):
     def inject(real, eps):
-        from adp_service.mocap.ros2_pose import encode_pose_stamped
-
-        good = encode_pose_stamped(time.time(), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
-        bad = [
-            (good[:40], "truncated"),
-            (good[:3], "truncated"),
-            (b"\x00\x07\x00\x00" + good[4:], "encoding"),
-        ]
-        counts: dict[str, int] = {}
-        with open_peer(eps[-1:]) as z:  # the mocap node's endpoint
-            time.sleep(1.0)  # let the declarations reach the mocap node
-            for _ in range(3):
-                for data, reason in bad:
-                    z.put("vrpn_client_node/qbot1/pose", data)
-                    counts[reason] = counts.get(reason, 0) + 1
-                time.sleep(0.2)
-            time.sleep(0.5)
-        return counts
+        return ros2_garbage(eps[-1], "vrpn_client_node/qbot1/pose")  # the mocap node's endpoint
 
     ctl, mocap = run_loop(tmp_path, "ros2", "ros2_pose_emulator", inject)
     assert_loop_closed(ctl, mocap, "ros2", "z")
@@ -211,58 +217,81 @@ def multicast_garbage(real: Path) -> dict[str, int]:
     return counts
 
 
-def test_fleet_controller_on_frames_through_natnet(tmp_path, nodes):
-    """Three robots, frames on (fleet.frames auto: more than one robot): the sim fleet under the
-    prefix ``truth`` is the plant, the NatNet emulator presents each of its PoseFrames as one
-    NatNet frame of three rigid bodies, and the mocap node turns each back into one PoseFrame on
-    the real prefix; the fleet controller steps all three on it and the bridge drives them with
-    CommandFrames.  Every robot settles; no per-robot Pose is published; bad packets are
-    refused and counted."""
-    n = 3
-    port = free_udp_run(n)
-    cmd, data = free_ports(2, socket.SOCK_DGRAM)
+N_FLEET = 3
+FLEET_NODES = NODES + ("mocap",)  # the mocap node listens too (the ROS 2 emulator only connects)
+
+
+def fleet_configs(tmp: Path, nodes: Nodes, mocap: str) -> tuple[Path, Path]:
+    """(real config, truth config) of a three-robot fleet (fleet.frames auto: on): the real one
+    with ``mocap`` and no sim, the truth one with the sim fleet on the same links and mesh; the
+    link keys written in the run folder."""
+    port = free_udp_run(N_FLEET)
     fleet = (
-        f"[fleet]\ncount = {n}\nspacing = 3.0\n"
+        f"[fleet]\ncount = {N_FLEET}\nspacing = 3.0\n"
         f'link = {{ kind = "udp", host = "127.0.0.1", port = {port} }}\n'
         "limits = { v_max = 0.7, w_max = 3.14159, wheel_max = 20.0 }\n"
     )
-    mocap = (
-        f'[mocap]\nkind = "natnet"\nserver = "127.0.0.1"\nlocal = "127.0.0.1"\n'
-        f'multicast = "239.255.42.99"\ncommand_port = {cmd}\ndata_port = {data}\n'
-    )
+    common = dict(robots=(), mirror="off", nodes=FLEET_NODES)
     real = write_config(
-        tmp_path,
-        extra=mocap + fleet,
-        robots=(),
-        mirror="off",
-        controller="rate_check = false",
-        sim="enabled = false",
-    )
-    truth = write_config(
-        tmp_path,
-        extra=fleet,
-        robots=(),
-        law=None,
-        prefix="truth",
-        mirror="off",
-        sim="enabled = true",
-        endpoints=load_config(real).zenoh.endpoints,
-        name="truth.toml",
+        tmp, extra=mocap + fleet, controller="rate_check = false", sim="enabled = false", **common
     )
     cfg = load_config(real)
-    assert cfg.use_frames() and not cfg.per_robot_keys() and len(cfg.robots) == n
+    truth = write_config(
+        tmp,
+        extra=fleet,
+        law=None,
+        prefix="truth",
+        sim="enabled = true",
+        endpoints=cfg.zenoh.endpoints,
+        name="truth.toml",
+        **common,
+    )
+    assert cfg.use_frames() and not cfg.per_robot_keys() and len(cfg.robots) == N_FLEET
     for r in cfg.robots:
         write_key(nodes.run_dir, r.id)
-    ctl_stats, mocap = run_lab(
-        nodes, real, truth, "natnet_emulator", lambda: multicast_garbage(real)
-    )
+    return real, truth
+
+
+def assert_fleet_on_frames(real: Path, ctl: dict, mocap: dict) -> None:
+    """Every robot of the fleet settled on the mocap node's frames, valid in nearly all of
+    them; no per-robot Pose went out; the injected packets were refused."""
+    cfg = load_config(real)
     for r in cfg.robots:  # each settles on its own offset trajectory, as one robot does
-        s = ctl_stats["robots"][r.id]
+        s = ctl["robots"][r.id]
         assert s["settle_s"] is not None and s["final_err"] < 0.05, (r.id, s)
-    assert ctl_stats["frames"] > 50 * DURATION, ctl_stats["frames"]
-    assert mocap["kind"] == "natnet" and mocap["up_axis"] == "y"
+    assert ctl["frames"] > 50 * DURATION, ctl["frames"]
     assert_rejects(mocap)
     fo = mocap["frames_out"]
     assert fo["published"] > 50 * DURATION and mocap["bodies_published"] == 0
     assert all(fo["valid"][r.id] > 0.9 * fo["published"] for r in cfg.robots), fo
-    assert mocap["source"]["rigid_bodies"] == {"1": "bot001", "2": "bot002", "3": "bot003"}
+
+
+def test_fleet_controller_on_frames_through_natnet(tmp_path, nodes):
+    """Three robots, frames on: the sim fleet under the prefix ``truth`` is the plant, the NatNet
+    emulator presents each of its PoseFrames as one NatNet frame of three rigid bodies, and the
+    mocap node turns each back into one PoseFrame on the real prefix; the fleet controller steps
+    all three on it and the bridge drives them with CommandFrames.  Every robot settles; no
+    per-robot Pose is published; bad packets are refused and counted."""
+    cmd, data = free_ports(2, socket.SOCK_DGRAM)
+    mocap = (
+        f'[mocap]\nkind = "natnet"\nserver = "127.0.0.1"\nlocal = "127.0.0.1"\n'
+        f'multicast = "239.255.42.99"\ncommand_port = {cmd}\ndata_port = {data}\n'
+    )
+    real, truth = fleet_configs(tmp_path, nodes, mocap)
+    ctl, st = run_lab(nodes, real, truth, "natnet_emulator", lambda: multicast_garbage(real))
+    assert_fleet_on_frames(real, ctl, st)
+    assert st["kind"] == "natnet" and st["up_axis"] == "y"
+    assert st["source"]["rigid_bodies"] == {"1": "bot001", "2": "bot002", "3": "bot003"}
+
+
+def test_fleet_controller_on_frames_assembled_from_ros2_topics(tmp_path, nodes):
+    """The same fleet through the ROS 2 source: the emulator publishes each body of the sim's
+    PoseFrames on its own PoseStamped topic, and the mocap node assembles them back into frames
+    at controller.rate_hz; every robot settles."""
+    real, truth = fleet_configs(tmp_path, nodes, '[mocap]\nkind = "ros2"\n')
+    ep = load_config(real).zenoh.endpoints["mocap"]
+    key = "vrpn_client_node/bot002/pose"
+    ctl, st = run_lab(nodes, real, truth, "ros2_pose_emulator", lambda: ros2_garbage(ep, key))
+    assert_fleet_on_frames(real, ctl, st)
+    assert st["kind"] == "ros2" and st["up_axis"] == "z"
+    assert st["counters"][key]["rejected"] == sum(st["_injected"].values())
