@@ -11,11 +11,12 @@ the next frame:
   bring (untracked, refused, or missing) is ``valid = false``.
 * ROS 2 (one topic per body): samples update their body as they arrive, and a timer takes a
   frame at the capture rate with no capture time given.  The frame's capture time is then the
-  newest capture time among the poses new since the last frame; a body with no new pose, or
-  whose new pose is more than ``pose_timeout`` older than that, is ``valid = false``.  No frame
-  is taken when no pose is new, or when the newest is not after the last frame's capture time
-  (the new poses then wait for the next tick): the controller refuses a frame not after the
-  last one.
+  newest capture time among the poses new since the last frame (one stamped far ahead of the
+  frames' clock while others are not is left out: :meth:`~FrameAssembler.take`); a body with no
+  new pose, or whose new pose is more than ``pose_timeout`` older than that, is
+  ``valid = false``.  No frame is taken when no pose is new, or when the newest is not after
+  the last frame's capture time (the new poses then wait for the next tick): the controller
+  refuses a frame not after the last one.
 
 An invalid body keeps the coordinates of its last admitted pose (0, 0, 0 before any), as the
 sim's frames keep their last valid ones.  The order and clock checks of each pose stay the sink's
@@ -73,6 +74,8 @@ class FrameAssembler:
         self.empty = 0  # takes with no new pose
         self.held = 0  # takes whose capture time was not after the last frame's
         self.stale = 0  # new poses sent invalid: older than pose_timeout at the frame's time
+        self.ahead = 0  # new poses dropped: ahead of the frames' clock (see take)
+        self._last_now = 0.0  # the caller's clock at the last frame taken
         self.valid = np.zeros(n, np.int64)  # per robot: frames it was valid in
 
     def update(self, robot: str, x: float, y: float, theta: float, capture_time: float) -> None:
@@ -84,7 +87,7 @@ class FrameAssembler:
         self._fresh[i] = True
 
     def take(
-        self, capture_time: float | None = None, frame: int | None = None
+        self, capture_time: float | None = None, frame: int | None = None, now: float = 0.0
     ) -> FrameColumns | None:
         """The next frame, or None.
 
@@ -92,9 +95,12 @@ class FrameAssembler:
         ----------
         capture_time : float, optional
             The frame's capture time (Unix s): the NatNet frame's.  None: the newest capture
-            time among the new poses (ROS 2).
+            time among the new poses (ROS 2), leaving out a pose ahead of the others.
         frame : int, optional
             The frame number (NatNet's own); default one more than the frames taken.
+        now : float
+            The caller's clock (s, any origin) when capture_time is None: how far the frames'
+            clock has moved since the last frame.
 
         Returns
         -------
@@ -102,12 +108,28 @@ class FrameAssembler:
             None when no pose is new (``capture_time`` None) or the capture time is not after
             the last frame's.  With ``capture_time`` given the new poses are used up either
             way (they belong to that capture); without, they wait for the next take.
+
+        Notes
+        -----
+        Without ``capture_time``, a new pose stamped more than ``pose_timeout`` after the last
+        frame's capture time moved on by the time elapsed since (``now``) is *ahead*: one
+        body's glitched stamp would otherwise become the frame's time and hold back every later
+        frame until the other bodies' stamps pass it.  It is sent invalid and dropped (counted
+        ``ahead``), unless every new pose is ahead: then the source's clock moved, and the
+        frame follows it.
         """
         fresh = self._fresh
         if capture_time is None:
             if not fresh.any():
                 self.empty += 1
                 return None
+            if self.last_capture is not None:
+                ahead = fresh & (
+                    self._stamp > self.last_capture + (now - self._last_now) + self.pose_timeout
+                )
+                if ahead.any() and (fresh & ~ahead).any():
+                    self.ahead += int(ahead.sum())
+                    fresh &= ~ahead
             cap = float(self._stamp[fresh].max())
         else:
             cap = float(capture_time)
@@ -116,6 +138,7 @@ class FrameAssembler:
             if capture_time is not None:
                 fresh[:] = False
             return None
+        self._last_now = now
         valid = fresh.copy()
         old = valid & (cap - self._stamp > self.pose_timeout)
         if old.any():
@@ -138,7 +161,7 @@ class FrameAssembler:
 
     def stats(self) -> dict:
         """Counters for ``mocap-stats.json``."""
-        names = ("frames", "empty_ticks", "held", "stale_bodies")
-        out: dict = dict(zip(names, (self.frames, self.empty, self.held, self.stale)))
+        names = ("frames", "empty_ticks", "held", "stale_bodies", "ahead_bodies")
+        out: dict = dict(zip(names, (self.frames, self.empty, self.held, self.stale, self.ahead)))
         out["valid"] = dict(zip(self.ids, self.valid.tolist()))
         return out

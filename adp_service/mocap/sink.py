@@ -301,7 +301,9 @@ class FrameSink:
         """Take the next frame and publish it; False when there is none
         (:meth:`FrameAssembler.take`)."""
         with self._lock:
-            cols = self._asm.take(capture_time, frame if frame is None or frame >= 0 else None)
+            cols = self._asm.take(
+                capture_time, frame if frame is None or frame >= 0 else None, self._clock()
+            )
             if cols is None:
                 return False
             self.published += 1
@@ -315,7 +317,7 @@ class FrameSink:
 
     def stats(self) -> dict:
         """``frames_out`` of ``mocap-stats.json``: frames published, ticks without one, bodies
-        sent stale, valid entries per robot, capture-to-publish age."""
+        sent stale or dropped as ahead, valid entries per robot, capture-to-publish age."""
         with self._lock:
             out = self._asm.stats()
             out["published"] = out.pop("frames")

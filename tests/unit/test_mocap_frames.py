@@ -95,6 +95,32 @@ class TestAssemblerOnTicks:
         f = a.take()
         assert f.capture_time == T0 + 1 / 120 and f.valid == [True, True]
 
+    def test_a_pose_stamped_ahead_of_the_others_is_dropped_not_followed(self):
+        a = FrameAssembler(["a", "b", "c"], 0.2)
+        for r in "abc":
+            a.update(r, 0.0, 0.0, 0.0, T0)
+        assert a.take(now=100.0).valid == [True, True, True]
+        a.update("a", 1.0, 0.0, 0.0, T0 + 0.01)
+        a.update("b", 9.0, 0.0, 0.0, T0 + 0.9)  # a glitched stamp, 0.9 s ahead
+        a.update("c", 3.0, 0.0, 0.0, T0 + 0.01)
+        f = a.take(now=100.01)
+        assert f.capture_time == T0 + 0.01 and f.valid == [True, False, True] and a.ahead == 1
+        for r in "ac":  # the frames go on at the others' pace
+            a.update(r, 0.0, 0.0, 0.0, T0 + 0.02)
+        assert a.take(now=100.02).capture_time == T0 + 0.02
+        assert a.stats()["ahead_bodies"] == 1
+
+    def test_the_frames_follow_when_every_new_pose_is_ahead_or_time_has_passed(self):
+        a = FrameAssembler(["a", "b"], 0.2)
+        a.update("a", 0.0, 0.0, 0.0, T0)
+        a.take(now=100.0)
+        a.update("a", 0.0, 0.0, 0.0, T0 + 2.0)  # two seconds later by the caller's clock too
+        assert a.take(now=102.0).valid == [True, False]
+        a.update("a", 0.0, 0.0, 0.0, T0 + 3.0)  # the source's clock stepped: every pose agrees
+        a.update("b", 0.0, 0.0, 0.0, T0 + 3.0)
+        f = a.take(now=102.01)
+        assert f.capture_time == T0 + 3.0 and f.valid == [True, True] and a.ahead == 0
+
     def test_capture_times_strictly_increase_over_any_arrival_order(self):
         import random
 
