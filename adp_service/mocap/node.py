@@ -206,9 +206,8 @@ def run_mocap(cfg: Config, run_dir: Path, stop: threading.Event, check: float | 
                     rate = frame_rate(cfg)
                     node.spawn("frames", source.run_frames, rate, node.halt)
                     where += f", assembled into frames at {rate:g} Hz"
-            keys = ["per-robot Pose"] * per_robot + [f"PoseFrame on {node.keys.pose_frame}"] * (
-                use_frames
-            )
+            outs = (("per-robot Pose", per_robot), (f"PoseFrame on {node.keys.pose_frame}", frames))
+            keys = [what for what, on in outs if on]
             node.log.log(
                 "start",
                 f"mocap up: {where}, up axis {up}; publishing {' and '.join(keys)}; tracking "
