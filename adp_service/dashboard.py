@@ -89,6 +89,7 @@ __all__ = [
     "LIVE_GROUPS",
     "world_styles",
     "lab_blueprint",
+    "LIVE_WINDOW_S",
     "reproduction_blueprint",
 ]
 
@@ -147,8 +148,27 @@ _LABELS = {
 }
 
 
+def _world_leaf(leaf: str) -> property:
+    """A read-only attribute: the object's ``world(leaf)`` path (``/world/{robot}/{leaf}``)."""
+    return property(lambda self: self.world(leaf), doc=f"The ``{leaf}`` entity of the x-y plane.")
+
+
+def _plot_leaf(group: str, name: str) -> property:
+    """A read-only attribute: the object's ``plot(group, name)`` path."""
+    return property(lambda self: self.plot(group, name), doc=f"The ``{group}/{name}`` series.")
+
+
+class _WorldLeaves:
+    """The x-y plane's entities a robot and a fleet both have; ``world(leaf)`` gives a path."""
+
+    heading = _world_leaf("heading")
+    trail = _world_leaf("trail")
+    reference = _world_leaf("reference")
+    reference_path = _world_leaf("reference_path")
+
+
 @dataclass(frozen=True)
-class RobotPaths:
+class RobotPaths(_WorldLeaves):
     """Every entity path of one robot (or one controller in a reproduction)."""
 
     robot: str
@@ -165,33 +185,9 @@ class RobotPaths:
         """``/plots/{robot}/{group}``, the origin of one time-series view."""
         return f"/plots/{self.robot}/{group}"
 
-    @property
-    def robot_point(self) -> str:
-        return self.world("robot")
-
-    @property
-    def heading(self) -> str:
-        return self.world("heading")
-
-    @property
-    def trail(self) -> str:
-        return self.world("trail")
-
-    @property
-    def reference(self) -> str:
-        return self.world("reference")
-
-    @property
-    def reference_path(self) -> str:
-        return self.world("reference_path")
-
-    @property
-    def path_strip(self) -> str:
-        return self.world("path")
-
-    @property
-    def reference_strip(self) -> str:
-        return self.world("reference_strip")
+    robot_point = _world_leaf("robot")
+    path_strip = _world_leaf("path")
+    reference_strip = _world_leaf("reference_strip")
 
     def error(self, i: int) -> str:
         """Path of z_x, z_y or z_theta (i = 0, 1, 2)."""
@@ -217,17 +213,9 @@ class RobotPaths:
         """Path of the last, median or 99th-percentile round trip (i = 0, 1, 2)."""
         return self.plot("link", f"rtt_ms/{RTT_NAMES[i]}")
 
-    @property
-    def loss(self) -> str:
-        return self.plot("link", "loss")
-
-    @property
-    def latency_controller(self) -> str:
-        return self.plot("latency", "controller_ms")
-
-    @property
-    def latency_pose_to_cmd(self) -> str:
-        return self.plot("latency", "pose_to_cmd_ms")
+    loss = _plot_leaf("link", "loss")
+    latency_controller = _plot_leaf("latency", "controller_ms")
+    latency_pose_to_cmd = _plot_leaf("latency", "pose_to_cmd_ms")
 
 
 FLEET = "fleet"
@@ -238,28 +226,14 @@ MAX_PANEL_ROBOTS = 4
 
 
 @dataclass(frozen=True)
-class FleetPaths:
+class FleetPaths(_WorldLeaves):
     """The columnar entities of a fleet: one row per frame, one instance per robot."""
 
-    @property
-    def robots(self) -> str:
-        return f"/world/{FLEET}/robots"
+    def world(self, leaf: str) -> str:
+        """``/world/fleet/{leaf}``."""
+        return f"/world/{FLEET}/{leaf}"
 
-    @property
-    def heading(self) -> str:
-        return f"/world/{FLEET}/heading"
-
-    @property
-    def trail(self) -> str:
-        return f"/world/{FLEET}/trail"
-
-    @property
-    def reference(self) -> str:
-        return f"/world/{FLEET}/reference"
-
-    @property
-    def reference_path(self) -> str:
-        return f"/world/{FLEET}/reference_path"
+    robots = _world_leaf("robots")
 
     def plot(self, quantity: str, bridge: str | None = None) -> str:
         """``/plots/fleet/{quantity}[/{bridge}]``: the bridges' command frames, a view's origin
@@ -464,26 +438,35 @@ def _named_lines(names: list[str], colors):
     return rr.SeriesLines(names=names, colors=colors, widths=[1.0] * len(names))
 
 
-def _history_ranges(timelines: Sequence[str]):
-    """Visible time ranges that show everything up to the time cursor."""
+LAB_TIMELINES: tuple[str, ...] = (TIMELINE_STAMP, TIMELINE_CAPTURE, TIMELINE_TRAJECTORY)
+"""The lab's timelines, the ones a view's visible time range is given for."""
+
+LIVE_WINDOW_S = 20.0
+"""Seconds of history the live dashboard draws: its plots show the last 20 s before the time
+cursor, the x-y plane's trails the same (a lap of the paper's circle takes 15.7 s).  The web
+viewer without a GPU redraws every plot each frame, so a plot of the whole run costs more
+every second; a bounded window keeps a frame's cost flat.  The ``.rrd`` keeps the full
+views."""
+
+
+def _ranges(timelines: Sequence[str], window_s: float | None = None) -> list:
+    """Visible time ranges, one per timeline, up to the time cursor: everything (``window_s``
+    None) or the last ``window_s`` seconds."""
     import rerun.blueprint as rrb
 
-    return rrb.VisibleTimeRanges(
-        [
-            rrb.VisibleTimeRange(
-                t,
-                start=rrb.TimeRangeBoundary.infinite(),
-                end=rrb.TimeRangeBoundary.cursor_relative(),
-            )
-            for t in timelines
-        ]
+    start = (
+        rrb.TimeRangeBoundary.infinite()
+        if window_s is None
+        else rrb.TimeRangeBoundary.cursor_relative(seconds=-window_s)
     )
+    end = rrb.TimeRangeBoundary.cursor_relative()
+    return [rrb.VisibleTimeRange(t, start=start, end=end) for t in timelines]
 
 
-def _xy_view(robots: Sequence[str], timelines: Sequence[str]):
+def _xy_view(robots: Sequence[str], timelines: Sequence[str], window_s: float | None = None):
     import rerun.blueprint as rrb
 
-    history = _history_ranges(timelines)
+    history = rrb.VisibleTimeRanges(_ranges(timelines, window_s))
     overrides = {}
     for r in robots:
         p = RobotPaths(r)
@@ -494,10 +477,15 @@ def _xy_view(robots: Sequence[str], timelines: Sequence[str]):
     return rrb.Spatial2DView(name="(a) x-y plane (m)", origin="/world", overrides=overrides)
 
 
-def _series(name: str, origin: str):
+def _series(name: str, origin: str, window_s: float | None = None):
+    """A time-series view of ``origin``: the whole timeline, or the last ``window_s`` s."""
     import rerun.blueprint as rrb
 
-    return rrb.TimeSeriesView(name=name, origin=origin)
+    if window_s is None:
+        return rrb.TimeSeriesView(name=name, origin=origin)
+    return rrb.TimeSeriesView(
+        name=name, origin=origin, time_ranges=_ranges(LAB_TIMELINES, window_s)
+    )
 
 
 SECONDARY_GROUPS: tuple[str, ...] = ("wheels", "link", "latency", "cost")
@@ -520,7 +508,7 @@ def live_slow(path: str) -> bool:
     return False
 
 
-def _robot_panels(robot: str):
+def _robot_panels(robot: str, window_s: float | None = None):
     """Two tabs of one robot: the paper's panels (b), (c), (d); and wheel speeds, the link's
     round trip and loss, latencies and costs.
 
@@ -530,43 +518,45 @@ def _robot_panels(robot: str):
 
     p = RobotPaths(robot)
     main = rrb.Vertical(
-        _series(f"(b) tracking error z — {robot}", p.group("error")),
-        _series(f"(c) critic weights W — {robot}", p.group("weights")),
-        _series(f"(d) commands v, ω — {robot}", p.group("cmd")),
+        _series(f"(b) tracking error z — {robot}", p.group("error"), window_s),
+        _series(f"(c) critic weights W — {robot}", p.group("weights"), window_s),
+        _series(f"(d) commands v, ω — {robot}", p.group("cmd"), window_s),
         name=robot,
     )
     more = rrb.Vertical(
         rrb.Horizontal(
-            _series(f"wheel speeds — {robot}", p.group("wheels")),
-            _series(f"cost J_c, J_e — {robot}", p.group("cost")),
+            _series(f"wheel speeds — {robot}", p.group("wheels"), window_s),
+            _series(f"cost J_c, J_e — {robot}", p.group("cost"), window_s),
         ),
         rrb.Horizontal(
-            _series(f"link RTT — {robot}", p.group("link/rtt_ms")),
-            _series(f"link loss — {robot}", p.loss),
-            _series(f"latency — {robot}", p.group("latency")),
+            _series(f"link RTT — {robot}", p.group("link/rtt_ms"), window_s),
+            _series(f"link loss — {robot}", p.loss, window_s),
+            _series(f"latency — {robot}", p.group("latency"), window_s),
         ),
         name=f"{robot}: wheels, link, costs",
     )
     return [main, more]
 
 
-def _fleet_panels():
+def _fleet_panels(window_s: float | None = None):
     """One tab of every bridge's command frames: v and w of every robot, latency, stops."""
     import rerun.blueprint as rrb
 
     f = FleetPaths()
     return rrb.Vertical(
-        _series("v, every robot (m/s)", f.cmd(0)),
-        _series("ω, every robot (rad/s)", f.cmd(1)),
+        _series("v, every robot (m/s)", f.cmd(0), window_s),
+        _series("ω, every robot (rad/s)", f.cmd(1), window_s),
         rrb.Horizontal(
-            _series("pose to command, per frame (ms)", f.latency()),
-            _series("robots told to stop", f.stopped()),
+            _series("pose to command, per frame (ms)", f.latency(), window_s),
+            _series("robots told to stop", f.stopped(), window_s),
         ),
         name="fleet",
     )
 
 
-def lab_blueprint(robots: list[str], panels: Sequence[str] | None = None):
+def lab_blueprint(
+    robots: list[str], panels: Sequence[str] | None = None, window_s: float | None = None
+):
     """The live lab dashboard for the given robot ids.
 
     Left: (a) the x-y plane with every robot, and the event log below it.
@@ -574,7 +564,8 @@ def lab_blueprint(robots: list[str], panels: Sequence[str] | None = None):
     (c) weights and (d) commands, and a tab with wheel speeds, costs, link
     round trip and loss and latencies; for more than one robot a ``fleet`` tab
     of the bridges' command frames.  The time panel starts on the ``stamp``
-    timeline.
+    timeline.  With ``window_s`` (the live stream's: :data:`LIVE_WINDOW_S`) the plots and
+    trails show the last ``window_s`` seconds before the time cursor, else the whole run.
 
     Parameters
     ----------
@@ -582,6 +573,8 @@ def lab_blueprint(robots: list[str], panels: Sequence[str] | None = None):
         Robot ids, in the order of the config (which sets their colours).
     panels : sequence of str, optional
         The robots that get a tab (default: see :func:`panel_robots`).
+    window_s : float, optional
+        Seconds of history drawn (default: all of it).
 
     Returns
     -------
@@ -592,13 +585,13 @@ def lab_blueprint(robots: list[str], panels: Sequence[str] | None = None):
     if not robots:
         raise ValueError("lab_blueprint needs at least one robot")
     left = rrb.Vertical(
-        _xy_view(robots, (TIMELINE_STAMP, TIMELINE_CAPTURE, TIMELINE_TRAJECTORY)),
+        _xy_view(robots, LAB_TIMELINES, window_s),
         rrb.TextLogView(name="events", origin=LOG_ROOT),
         row_shares=[3, 1],
     )
-    tabs = [tab for r in panel_robots(robots, panels) for tab in _robot_panels(r)]
+    tabs = [tab for r in panel_robots(robots, panels) for tab in _robot_panels(r, window_s)]
     if len(robots) > 1:
-        tabs.append(_fleet_panels())
+        tabs.append(_fleet_panels(window_s))
     right = rrb.Tabs(*tabs, active_tab=0) if tabs else rrb.TextLogView(name="no panels")
     return rrb.Blueprint(
         rrb.Horizontal(left, right, column_shares=[2, 3]),

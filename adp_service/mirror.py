@@ -86,6 +86,7 @@ from .dashboard import (
     APP_ID,
     HEADING_LENGTH,
     LIVE_GROUPS,
+    LIVE_WINDOW_S,
     TIMELINE_CAPTURE,
     TIMELINE_STAMP,
     TIMELINE_TRAJECTORY,
@@ -852,8 +853,11 @@ def _open_recording(cfg: Config, run_dir: Path, path: Path):
         rec.save(path)
         if live is not None:
             lines += _live_sinks(live, cfg.mirror)
+        ids = [r.id for r in cfg.robots]
+        rec.send_blueprint(lab_blueprint(ids, cfg.mirror.panels))
+        if live is not None:  # the viewer draws a bounded history; the file keeps the whole run
+            live.send_blueprint(lab_blueprint(ids, cfg.mirror.panels, LIVE_WINDOW_S))
         for stream in (rec, live) if live is not None else (rec,):
-            stream.send_blueprint(lab_blueprint([r.id for r in cfg.robots], cfg.mirror.panels))
             stream.flush(timeout_sec=10.0)  # surfaces a gRPC server that failed to listen
     except MirrorError:
         _disconnect(rec, live)

@@ -41,6 +41,7 @@ __all__ = [
     "NodeScheduling",
     "start",
     "settled",
+    "reapply",
 ]
 
 GRANT_HINT = (
@@ -69,6 +70,12 @@ class OsLayer:
     def set_scheduler(self, tid: int, policy: str, priority: int) -> None:
         param = os.sched_param(priority if policy != "other" else 0)
         os.sched_setscheduler(tid, self.POLICIES[policy], param)
+
+    def get_scheduler(self, tid: int) -> tuple[str, int]:
+        """(policy name, priority) of thread ``tid``; ``"?"`` for a policy not in POLICIES."""
+        pol = os.sched_getscheduler(tid)
+        name = next((k for k, v in self.POLICIES.items() if v == pol), "?")
+        return name, os.sched_getparam(tid).sched_priority
 
     def set_nice(self, tid: int, nice: int) -> None:
         os.setpriority(os.PRIO_PROCESS, tid, nice)  # per thread on Linux
@@ -220,6 +227,31 @@ def apply(rt, node: str, osl: OsLayer | None = None) -> Applied:
     return out
 
 
+def reapply(rt, osl: OsLayer | None = None) -> list[int]:
+    """Give ``rt``'s policy and priority to every thread of the process not under them yet.
+
+    Threads inherit their creator's scheduling, so after :func:`apply` every later thread
+    should have it; this catches one that did not (a library that sets its threads' policy
+    itself, a thread started by one :func:`apply` had not reached).  Returns the ids of the
+    threads it moved; never raises (a refusal was reported by :func:`apply` already).
+    """
+    osl = osl or OsLayer()
+    want = (rt.policy, rt.priority if rt.policy != "other" else 0)
+    moved = []
+    for tid in osl.threads():
+        try:
+            if osl.get_scheduler(tid) == want:
+                continue
+            osl.set_scheduler(tid, rt.policy, rt.priority)
+            osl.set_nice(tid, rt.nice)
+            if rt.cpus is not None:
+                osl.set_affinity(tid, list(rt.cpus))
+        except OSError:  # ended meanwhile, or refused
+            continue
+        moved.append(tid)
+    return moved
+
+
 def probe(policy: str, priority: int, osl: OsLayer | None = None) -> str | None:
     """Whether this process may use ``policy`` at ``priority``: None if so, else why not.
 
@@ -247,15 +279,20 @@ def probe(policy: str, priority: int, osl: OsLayer | None = None) -> str | None:
 
 
 _settled = True  # until start() runs: a test calling Node.wait must not freeze the runner's heap
+_sched: NodeScheduling | None = None  # what start() set up, for settled()
 
 
 def settled() -> None:
-    """The node is set up and takes traffic: freeze what its set-up allocated too (once, and
-    only in a process :func:`start` set up)."""
+    """The node is set up and takes traffic: freeze what its set-up allocated too, and give the
+    node's policy to any thread that does not have it (:func:`reapply`; once, and only in a
+    process :func:`start` set up)."""
     global _settled
     if not _settled:
         _settled = True
         freeze_gc()
+        a = _sched.applied if _sched is not None else None
+        if a is not None and a.realtime and _sched is not None:
+            _sched.reapplied = len(reapply(_sched.rt))
 
 
 def freeze_gc() -> int:
@@ -316,11 +353,13 @@ class NodeScheduling:
     refused, the threads the process ended with and their policies, and the GC pauses.
     """
 
-    def __init__(self, node: str, run_dir, applied: Applied | None, frozen: int):
+    def __init__(self, node: str, run_dir, applied: Applied | None, frozen: int, rt=None):
         self.node = node
         self.run_dir = run_dir
         self.applied = applied
         self.frozen = frozen
+        self.rt = rt
+        self.reapplied = 0  # threads settled() found off the policy and moved
         self.gc = GcWatch()
 
     def finish(self) -> dict:
@@ -336,6 +375,7 @@ class NodeScheduling:
             "frozen_objects": self.frozen,
             "gc_pauses": self.gc.summary(),
             "threads": _thread_policies(),
+            "reapplied_threads": self.reapplied,
         }
         if a is not None:
             out.update(
@@ -402,6 +442,7 @@ def start(cfg, node: str, run_dir) -> NodeScheduling:
             log.close()
     except OSError:
         pass
-    global _settled
+    global _settled, _sched
     _settled = False
-    return NodeScheduling(node, run_dir, applied, freeze_gc())
+    _sched = NodeScheduling(node, run_dir, applied, freeze_gc(), rt)
+    return _sched

@@ -55,16 +55,7 @@ def run_row(tmp: Path, load: str, realtime: bool, duration: float) -> dict:
     lags: list[float] = []
     fps: list[float] = []
     viewer_error = None
-    lab = start(
-        lab_argv(cfg, duration, run_dir, summary),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    lines: list[str] = []
-    url = threading.Event()
-    reader = threading.Thread(target=_read_lines, args=(lab, lines, url), daemon=True)
-    reader.start()
+    lab, lines, url, reader = start_lab(cfg, duration, run_dir, summary)
     try:
         if load == "browser":
             if not url.wait(60.0):
@@ -97,6 +88,22 @@ def run_row(tmp: Path, load: str, realtime: bool, duration: float) -> dict:
         "viewer_fps": round(sorted(fps)[len(fps) // 2], 2) if fps else None,
         "viewer_error": viewer_error,
     }
+
+
+def start_lab(cfg: Path, duration: float, run_dir: Path, summary: Path):
+    """One lab run started, its output read by a thread: (process, the lines so far, an event
+    set once the web viewer's URL is printed, the reader thread)."""
+    lab = start(
+        lab_argv(cfg, duration, run_dir, summary),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    lines: list[str] = []
+    url = threading.Event()
+    reader = threading.Thread(target=_read_lines, args=(lab, lines, url), daemon=True)
+    reader.start()
+    return lab, lines, url, reader
 
 
 def _read_lines(p: subprocess.Popen, lines: list[str], url: threading.Event) -> None:

@@ -239,3 +239,41 @@ def test_a_fast_flush_keeps_the_slow_entities_for_the_next_slow_one():
     assert cols.pending == 15 and cols.oldest == T0 - 1.0  # the trail's rows wait
     assert cols.flush(sink) == T0 - 1.0 and sink.sent[-1] == "/world/r/trail"
     assert cols.pending == 0 and cols.oldest is None and cols.sent == 30
+
+
+def _time_ranges(tmp_path, bp) -> dict[str, set]:
+    """Per blueprint entity with a VisibleTimeRanges: the set of (timeline, start) it has."""
+    import rerun as rr
+    from rerun.chunk import RrdReader
+
+    rec = rr.RecordingStream("adp-service", recording_id="bp")
+    rec.save(tmp_path / "bp.rrd")
+    rec.send_blueprint(bp)
+    rec.disconnect()
+    rd = RrdReader(tmp_path / "bp.rrd")
+    out: dict[str, set] = {}
+    for ch in rd.stream(store=rd.blueprints()[0]):
+        rb = ch.to_record_batch()
+        for name in rb.schema.names:
+            if name.startswith("VisibleTimeRanges:"):
+                rows = rb.column(name).to_pylist()
+                out[ch.entity_path] = {
+                    (r["timeline"], r["range"]["start"]) for row in rows for r in row or []
+                }
+    return out
+
+
+def test_the_live_blueprint_draws_a_bounded_window_and_the_file_the_whole_run(tmp_path):
+    from adp_service.dashboard import LIVE_WINDOW_S, lab_blueprint
+
+    window = -int(LIVE_WINDOW_S * 1e9)
+    live = _time_ranges(tmp_path, lab_blueprint(["a", "b"], None, LIVE_WINDOW_S))
+    views = {p for p in live if p.endswith("/VisibleTimeRanges")}  # the time-series views
+    trails = {p for p in live if p.endswith(("/trail/visualizers", "/reference_path/visualizers"))}
+    assert len(views) == 2 * 8 + 4  # every plot of both robots' tabs and the fleet tab
+    assert len(trails) == 2 * 2 + 2
+    for p in views | trails:
+        assert live[p] == {(t, window) for t in ("stamp", "capture_time", "trajectory_time")}
+    whole = _time_ranges(tmp_path, lab_blueprint(["a", "b"]))
+    assert not any(p.endswith("/VisibleTimeRanges") for p in whole)  # plots: the whole run
+    assert all(s is None for p in whole for _, s in whole[p])  # trails: all history

@@ -217,3 +217,21 @@ def test_start_logs_writes_and_warns_once(tmp_path, capsys, monkeypatch):
     assert saved["policy"] == "fifo" and not saved["realtime"]
     assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the fake changed nothing here
     assert threading.active_count() >= 1
+
+
+def test_reapply_moves_only_the_threads_off_the_policy():
+    class Mixed(FakeOs):
+        def __init__(self):
+            super().__init__(allow=True)
+            self.now = {101: ("fifo", 20), 102: ("other", 0), 103: ("fifo", 20)}
+
+        def get_scheduler(self, tid):
+            return self.now[tid]
+
+    osl = Mixed()
+    moved = realtime.reapply(NodeRealtime(policy="fifo", priority=20, nice=0, cpus=[1]), osl)
+    assert moved == [102]
+    assert osl.calls == [("sched", 102, "fifo", 20), ("nice", 102, 0), ("cpus", 102, (1,))]
+    refused = FakeOs()  # refused: nothing moved, nothing raised
+    refused.get_scheduler = lambda tid: ("other", 0)  # type: ignore[method-assign]
+    assert realtime.reapply(NodeRealtime(policy="fifo", priority=20, nice=0), refused) == []
