@@ -23,7 +23,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["Viewer", "Rendered", "rendered", "chromium_path", "BROWSER_ARGS"]
+__all__ = ["Viewer", "Rendered", "rendered", "chromium_path", "BROWSER_ARGS", "LLVMPIPE_ARGS"]
 
 BROWSER_ARGS = [
     "--no-sandbox",
@@ -32,7 +32,19 @@ BROWSER_ARGS = [
     "--enable-unsafe-swiftshader",
     "--ignore-gpu-blocklist",
 ]
-"""Software WebGL: the viewer renders without a GPU (it shows a "Software rasterizer" badge)."""
+"""Software WebGL: the viewer renders without a GPU (it shows a "Software rasterizer" badge).
+WebGL2 through ANGLE on SwiftShader's Vulkan (headless Chromium has no WebGPU here)."""
+
+LLVMPIPE_ARGS = ["--no-sandbox", "--use-gl=angle", "--use-angle=gl-egl", "--ignore-gpu-blocklist"]
+"""WebGL2 through ANGLE on Mesa's llvmpipe (OpenGL ES 3.2, LLVM-compiled, threaded) instead."""
+
+_RENDERER_JS = """() => {
+  const g = document.createElement("canvas").getContext("webgl2");
+  if (!g) return "no WebGL2";
+  const e = g.getExtension("WEBGL_debug_renderer_info");
+  return (e ? g.getParameter(e.UNMASKED_RENDERER_WEBGL) : g.getParameter(g.RENDERER)) +
+    (navigator.gpu ? " (WebGPU available)" : " (no WebGPU)");
+}"""
 
 _SAVE_JS = """() => {
   const h = window._handle;
@@ -69,7 +81,16 @@ class Viewer:
     """The web viewer at ``url`` in headless Chromium; close it (or use ``with``) to end the
     browser."""
 
-    def __init__(self, url: str, width: int = 1600, height: int = 1000):
+    def __init__(
+        self,
+        url: str,
+        width: int = 1600,
+        height: int = 1000,
+        args: list[str] | None = None,
+        scale: float = 1.0,
+    ):
+        """``args``: Chromium's flags (default :data:`BROWSER_ARGS`); ``scale``: the device
+        pixel ratio (0.5 draws a quarter of the pixels in the same layout)."""
         try:
             from playwright.sync_api import sync_playwright
         except ImportError:
@@ -83,8 +104,11 @@ class Viewer:
         self.console: list[str] = []
         self._pw = sync_playwright().start()
         try:
-            self.browser = self._pw.chromium.launch(executable_path=exe, args=BROWSER_ARGS)
-            self.page = self.browser.new_page(viewport={"width": width, "height": height})
+            flags = BROWSER_ARGS if args is None else args
+            self.browser = self._pw.chromium.launch(executable_path=exe, args=flags)
+            self.page = self.browser.new_page(
+                viewport={"width": width, "height": height}, device_scale_factor=scale
+            )
             # a viewer drawing a frame a second on a loaded host answers late, not never
             self.page.set_default_timeout(PAGE_TIMEOUT * 1000.0)
             self.page.on("console", lambda m: self.console.append(f"{m.type}: {m.text[:200]}"))
@@ -112,6 +136,10 @@ class Viewer:
     def ready(self) -> bool:
         """Whether the viewer's handle exists (its wasm has loaded and started)."""
         return bool(self.page.evaluate("() => !!window._handle"))
+
+    def renderer(self) -> str:
+        """The page's WebGL2 renderer, e.g. ``ANGLE (Google, Vulkan 1.3.0 (SwiftShader ...``."""
+        return str(self.page.evaluate(_RENDERER_JS))
 
     def frames(self) -> int:
         """Animation frames the page has had since the first call (requestAnimationFrame

@@ -13,7 +13,7 @@ while it runs:
   time but commands late is the controller's.
 * **In the kernel** (``/proc``, every ``--every`` s, 0.05 by default, from a process of its
   own at normal priority): each node's threads with their policy and priority (any thread not
-  under the node's policy once poses flow is listed, with when it was seen so), the run-queue
+  under the node's policy once commands flow is listed, with when it was seen so), the run-queue
   wait of each thread in each interval (``schedstat``: runnable but not running, i.e. the CPU
   was taken by others), the page faults, and in the intervals
   where one of the control path's threads waited more than ``--wait-ms`` (20), which other
@@ -41,7 +41,7 @@ import threading
 import time
 from pathlib import Path
 
-from benchkit import ROBOT, end, write_config
+from benchkit import ROBOT, end, start, write_config
 from loop_under_load import _url_of, spin_processes, start_lab
 
 CONTROL_PATH = ("controller", "bridge", "sim")
@@ -311,9 +311,10 @@ class WireWatch:
 
 
 def _after(off_policy: dict[str, dict[str, dict]], wire: WireWatch) -> dict:
-    """The threads seen off their node's policy once the robot's poses flowed (a node's main
-    thread is under the normal policy during its imports, before it applies its own)."""
-    t0 = wire.poses[0][0] if wire.poses else float("inf")
+    """The threads seen off their node's policy once the controller's commands flowed (a
+    node's main thread is under the normal policy during its imports, before it applies its
+    own, and the sim sends poses before the controller has started)."""
+    t0 = wire.cmds[0][0] if wire.cmds else float("inf")
     return {n: {k: v for k, v in th.items() if v["last"] >= t0} for n, th in off_policy.items()}
 
 
@@ -339,9 +340,17 @@ def _throttled_lines() -> list[str]:
     return [ln for ln in out.splitlines() if "throttl" in ln.lower()][-3:]
 
 
-def run(load: str, realtime: bool, duration: float, every: float, wait_ms: float) -> dict:
-    from adp_service.viewer import Viewer
+_HOLD_VIEWER = """import sys
+from adp_service.viewer import Viewer
+with Viewer(sys.argv[1]) as v:
+    while True:
+        v.wait(2.0)
+"""
+"""The browser, held open by a process of its own: Playwright's sync API runs in its caller's
+thread at normal priority, and in this process it would hold the GIL the wire watch needs."""
 
+
+def run(load: str, realtime: bool, duration: float, every: float, wait_ms: float) -> dict:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         cfg = write_config(
@@ -363,14 +372,11 @@ def run(load: str, realtime: bool, duration: float, every: float, wait_ms: float
             if load == "browser":
                 if not url_said.wait(60.0):
                     raise SystemExit(f"no web viewer URL:\n{''.join(lines)}")
-                url = _url_of(lines)
-                viewer = Viewer(url)
-                while lab.poll() is None:
-                    viewer.wait(2.0)
+                viewer = start([sys.executable, "-c", _HOLD_VIEWER, _url_of(lines)])
             lab.wait(duration + 120)
         finally:
             if viewer is not None:
-                viewer.close()
+                end(viewer)
             wire.close()
             if watch is not None:
                 watch.join()
@@ -388,7 +394,7 @@ def run(load: str, realtime: bool, duration: float, every: float, wait_ms: float
             "latency_ms": s.get("latency_ms"),
             "wire": wire.summary(),
             "threads": watch.threads_seen if watch else {},
-            "off_policy_after_first_pose": _after(watch.off_policy, wire) if watch else {},
+            "off_policy_after_first_command": _after(watch.off_policy, wire) if watch else {},
             "worst_runqueue_wait": watch.worst_wait if watch else {},
             "faults": watch.faults if watch else {},
             "worst_waits_and_other_rt_cpu": watch.culprits if watch else [],

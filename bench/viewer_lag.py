@@ -12,7 +12,11 @@ after another, on the same host load, and compare within one invocation:
 
     python bench/viewer_lag.py [--duration 40] [--variants default,small,xy,plots,flush1]
 
-Variants: ``default`` (the lab dashboard, 1600x1000, flush 0.5 s); ``small`` (800x500);
+Variants: ``default`` (the live lab dashboard: plots and trails of the last 20 s, 1600x1000,
+flush 0.5 s, WebGL2 on SwiftShader); ``unbounded`` (every plot the whole run, as before);
+``dpr05`` (device pixel ratio 0.5: a quarter of the pixels, same layout); ``llvmpipe`` (WebGL2
+on Mesa's llvmpipe instead of SwiftShader); ``webgl`` / ``llvmpipe_webgl`` (the viewer told
+to draw with WebGL, ``&renderer=webgl``, not WebGPU); ``small`` (800x500);
 ``xy`` (the x-y plane alone); ``plots`` (one robot's plots alone); ``flush1`` / ``flush025``
 (flush every 1 s / 0.25 s); ``notime`` (the time panel collapsed: no difference measured at
 load 12-16).
@@ -24,6 +28,7 @@ import argparse
 import json
 import math
 import os
+import re
 import sys
 import tempfile
 import threading
@@ -33,8 +38,15 @@ from urllib.parse import quote
 
 from benchkit import free_ports
 
+_GPU_WORDS = re.compile(r"webgpu|webgl|wgpu|backend|adapter|renderer|software", re.I)
+
 VARIANTS = {
     "default": {},
+    "unbounded": {"layout": "unbounded"},
+    "dpr05": {"scale": 0.5},
+    "llvmpipe": {"gl": "llvmpipe"},
+    "webgl": {"renderer": "webgl"},
+    "llvmpipe_webgl": {"gl": "llvmpipe", "renderer": "webgl"},
     "small": {"width": 800, "height": 500},
     "xy": {"layout": "xy"},
     "plots": {"layout": "plots"},
@@ -49,10 +61,12 @@ def _blueprint(layout: str, robots: list[str]):
 
     from adp_service import dashboard as db
 
-    if layout == "lab":
+    if layout == "lab":  # the live stream's: plots and trails of the last LIVE_WINDOW_S
+        return db.lab_blueprint(robots, None, db.LIVE_WINDOW_S)
+    if layout == "unbounded":  # the whole run in every plot, as before the window
         return db.lab_blueprint(robots)
     if layout == "notime":  # the lab dashboard with the time panel collapsed
-        bp = db.lab_blueprint(robots)
+        bp = db.lab_blueprint(robots, None, db.LIVE_WINDOW_S)
         bp.time_panel = rrb.TimePanel(timeline=db.TIMELINE_STAMP, state="collapsed")
         return bp
     panels = (rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))
@@ -118,9 +132,18 @@ def run_variant(name: str, duration: float) -> dict:
     import rerun as rr
 
     from adp_service.mirror import _Logger
-    from adp_service.viewer import Viewer
+    from adp_service.viewer import LLVMPIPE_ARGS, Viewer
 
-    v = {"width": 1600, "height": 1000, "layout": "lab", "flush": 0.5, **VARIANTS[name]}
+    v = {
+        "width": 1600,
+        "height": 1000,
+        "layout": "lab",
+        "flush": 0.5,
+        "scale": 1.0,
+        "gl": "swiftshader",
+        "renderer": "auto",
+        **VARIANTS[name],
+    }
     grpc, web = free_ports(2)
     rid = f"viewer-lag-{name}-{time.time_ns()}"
     robots = ["qbot1"]
@@ -141,7 +164,11 @@ def run_variant(name: str, duration: float) -> dict:
         samples = []
         try:
             url = f"http://127.0.0.1:{web}/?url={quote(uri, safe='')}"
-            with Viewer(url, v["width"], v["height"]) as viewer:
+            if v["renderer"] != "auto":  # the viewer's own switch: WebGPU or WebGL
+                url += f"&renderer={v['renderer']}"
+            args = LLVMPIPE_ARGS if v["gl"] == "llvmpipe" else None
+            with Viewer(url, v["width"], v["height"], args, v["scale"]) as viewer:
+                renderer = viewer.renderer()
                 while not viewer.ready() and time.time() - t0 < 120:
                     viewer.wait(0.5)
                 ready = time.time() - t0
@@ -158,6 +185,7 @@ def run_variant(name: str, duration: float) -> dict:
                         }
                     )
                     fc0, tf0 = viewer.frames(), time.time()
+                said = [c for c in viewer.console if _GPU_WORDS.search(c)][:4]
         finally:
             stop.set()
             feeder.join(5)
@@ -168,6 +196,8 @@ def run_variant(name: str, duration: float) -> dict:
         "variant": name,
         **v,
         "ready_s": round(ready, 1),
+        "webgl_renderer": renderer,
+        "console": said,
         "samples": samples,
         "live_sends": sends,
         "load": round(os.getloadavg()[0], 1),
@@ -189,11 +219,19 @@ def main(argv=None) -> int:
         " per variant the lag (s) and frames a second sampled every 5 s, and the host load"
         " average at its end\n"
     )
-    print(f"{'variant':<10}{'size':>10}{'layout':>7}{'flush':>6}{'load':>6}  lag s / fps")
+    print(
+        f"{'variant':<10}{'size':>10}{'scale':>6}{'gl':>12}{'layout':>10}{'flush':>6}{'load':>6}"
+        "  lag s / fps"
+    )
     for r in rows:
         s = " ".join(f"{x['lag']}/{x['fps']}" for x in r["samples"])
         size = f"{r['width']}x{r['height']}"
-        print(f"{r['variant']:<10}{size:>10}{r['layout']:>7}{r['flush']:>6}{r['load']:>6}  {s}")
+        print(
+            f"{r['variant']:<10}{size:>10}{r['scale']:>6}{r['gl']:>12}{r['layout']:>10}"
+            f"{r['flush']:>6}{r['load']:>6}  {s}"
+        )
+    for r in rows:
+        print(f"  {r['variant']}: {r['webgl_renderer']}; the viewer said: {r['console']}")
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=2))
     return 0

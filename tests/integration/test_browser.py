@@ -58,6 +58,7 @@ def test_live_dashboard_renders_in_headless_chromium_and_the_loop_keeps_its_timi
     t_open = time.time()
     lags = []
     with Viewer(url) as viewer:
+        renderer = viewer.renderer()
         viewer.screenshot(tmp_path / "loading.png")
         wait_for(viewer.ready, LOAD_TIMEOUT, "the web viewer's wasm", step=0.5)
         t_ready = time.time()
@@ -95,7 +96,10 @@ def test_live_dashboard_renders_in_headless_chromium_and_the_loop_keeps_its_timi
     lat = s["latency_ms"]
     stale = [e for e in events_of(lab.run_dir) if e.get("kind") == "stale_pose"]
     mirror = json.loads((lab.run_dir / "mirror-stats.json").read_text())
-    rt = json.loads((lab.run_dir / "controller-realtime.json").read_text())
+    rt = {
+        n: json.loads((lab.run_dir / f"{n}-realtime.json").read_text())
+        for n in ("controller", "bridge", "sim")
+    }
     figures = report(
         "browser",
         settle_s=s["settle_s"],
@@ -107,7 +111,10 @@ def test_live_dashboard_renders_in_headless_chromium_and_the_loop_keeps_its_timi
         viewer_load_s=round(t_ready - t_open, 1),
         viewer_lag_s=lags,  # (s since opened, lag s, rows held, frames a second)
         live=mirror["live"],
-        controller_realtime=rt.get("realtime"),
+        realtime={
+            n: (r.get("realtime"), r["threads"], r["reapplied_threads"]) for n, r in rt.items()
+        },
+        renderer=renderer,
         rendered=looks.why,
         drawn_s=round(t_drawn - t_open, 1),
         colored=looks.colored,
@@ -127,6 +134,11 @@ def test_live_dashboard_renders_in_headless_chromium_and_the_loop_keeps_its_timi
     assert s["settle_s"] is not None and s["settle_s"] <= 3.0 * SETTLE_QUIET, figures
     assert not stale, stale[:3]
     assert lat["max"] < 250.0, figures  # past the 200 ms pose timeout a stall is a stale stop
+    # where real time is allowed, every thread of the control path ended under it: one thread
+    # at normal priority holding a node's GIL while the browser takes the CPU stalls the node
+    for n, r in rt.items():
+        if r.get("realtime"):
+            assert set(r["threads"]) == {f"{r['policy']} {r['priority']}"}, (n, r["threads"])
 
 
 def _zombie(pid: int) -> bool:
