@@ -55,6 +55,7 @@ def run_row(tmp: Path, load: str, realtime: bool, duration: float) -> dict:
     lags: list[float] = []
     fps: list[float] = []
     viewer_error = None
+    others = _other_rt()
     lab, lines, url, reader = start_lab(cfg, duration, run_dir, summary)
     try:
         if load == "browser":
@@ -67,6 +68,7 @@ def run_row(tmp: Path, load: str, realtime: bool, duration: float) -> dict:
         for p in busy:
             end(p)
         reader.join(5)
+    others |= _other_rt()
     if lab.returncode != 0:
         raise SystemExit(f"{name}: lab run failed ({lab.returncode}):\n{''.join(lines)[-3000:]}")
     s = json.loads(summary.read_text())
@@ -87,7 +89,27 @@ def run_row(tmp: Path, load: str, realtime: bool, duration: float) -> dict:
         "viewer_samples": len(lags),
         "viewer_fps": round(sorted(fps)[len(fps) // 2], 2) if fps else None,
         "viewer_error": viewer_error,
+        "other_rt": sorted(others),
     }
+
+
+def _other_rt() -> set[str]:
+    """Other processes on the host with a thread at real-time priority (kernel threads left
+    out), at one moment: another lab at SCHED_FIFO takes the CPU from this one's on equal
+    terms (docs/realtime.md, bench/rt_probe.py), so a row run beside one is not comparable.
+    (Taken before a row's lab starts and after it has ended.)"""
+    from rt_probe import rt_processes
+
+    out = set()
+    for pid, (cmd, _) in rt_processes({os.getpid()}).items():
+        words = cmd.split()
+        if not words:
+            continue
+        name = words[words.index("-m") + 1] if "-m" in words[:-1] else Path(words[-1]).name
+        if len(words) > 1 and "-m" not in words:
+            name = Path(words[1]).name
+        out.add(f"{name} ({pid})")
+    return out
 
 
 def start_lab(cfg: Path, duration: float, run_dir: Path, summary: Path):
@@ -227,6 +249,14 @@ def main(argv=None) -> int:
         f"{time.time() - t_start:.0f} s in all\n"
     )
     print(table(rows))
+    beside = [
+        f"{r['load']}/{'on' if r['realtime'] else 'off'}: {'; '.join(r['other_rt'])}"
+        for r in rows
+        if r["other_rt"]
+    ]
+    if beside:
+        print("\nother real-time processes on the host at a row's start or end:")
+        print("\n".join(f"  {b}" for b in beside))
     errs = [
         f"{r['load']}/{'on' if r['realtime'] else 'off'}: {r['viewer_error']}"
         for r in rows
