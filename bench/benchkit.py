@@ -1,12 +1,16 @@
-"""What the lab benches share: free loopback ports, a sim-lab config, a lab run and its ending.
+"""What the benches share: a command line (description and ``--json``), the JSON it writes,
+robot counts and targets as they are printed; for the lab benches free loopback
+ports, a sim-lab config, a lab run and its ending.
 
-``bench/loop_latency.py`` and ``bench/loop_under_load.py`` import it as ``benchkit`` (a
-script's own folder is on ``sys.path``).  Every process started here is started in its own
-session and ended by :func:`end`, its whole process group.
+The scripts of ``bench/`` import it as ``benchkit`` (a script's own folder is on
+``sys.path``).  Every process started here is started in its own session and ended by
+:func:`end`, its whole process group.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
 import signal
 import socket
@@ -21,17 +25,54 @@ from tests.integration.labkit import free_ports  # noqa: E402
 
 __all__ = [
     "ROBOT",
+    "counts",
     "end",
     "fmt_or_na",
     "free_ports",
     "lab_argv",
+    "parser",
+    "print_targets",
     "run_lab",
     "start",
     "write_config",
+    "write_json",
 ]
 
 NODES = ("controller", "bridge", "sim", "mirror")
 ROBOT = "qbot1"
+
+
+def parser(doc: str | None, json_help: str = "write the rows as JSON") -> argparse.ArgumentParser:
+    """A bench's command line: the first paragraph of ``doc`` (its module docstring) as the
+    description, and ``--json PATH`` (what goes there: ``json_help``; see :func:`write_json`)."""
+    ap = argparse.ArgumentParser(description=(doc or "").split("\n\n")[0])
+    ap.add_argument("--json", metavar="PATH", help=json_help)
+    return ap
+
+
+def write_json(path: str | None, data, indent: int = 2) -> None:
+    """``data`` as JSON to ``path`` (a bench's ``--json``); nothing when it is None or empty."""
+    if path:
+        Path(path).write_text(json.dumps(data, indent=indent))
+
+
+def counts(text: str) -> list[int]:
+    """Robot counts as an option gives them, comma-separated (``"1,10,100"``): an argparse
+    ``type``."""
+    try:
+        return [int(x) for x in text.split(",") if x]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not comma-separated whole numbers: {text!r}") from None
+
+
+def print_targets(results: list[tuple[str, bool]], heading: str | None = None) -> bool:
+    """A bench's targets, one ``PASS`` / ``MISS`` line each (under ``heading`` when given and
+    there are any); whether every one was met."""
+    if results and heading:
+        print(heading)
+    for name, ok in results:
+        print(f"  {'PASS' if ok else 'MISS'}  {name}")
+    return all(ok for _, ok in results)
 
 
 def fmt_or_na(x, fmt: str = "{:.2f}") -> str:
@@ -69,10 +110,13 @@ def write_config(
     return cfg
 
 
-def lab_argv(cfg: Path, duration: float, run_dir: Path, summary: Path | None = None) -> list:
-    """The command line of one lab run (``adp-service`` through this interpreter)."""
+def lab_argv(cfg: Path, duration: float | None, run_dir: Path, summary: Path | None = None) -> list:
+    """The command line of one lab run (``adp-service`` through this interpreter); ``duration``
+    None leaves the trajectory's length to the config."""
     argv = [sys.executable, "-m", "adp_service.cli", "--config", str(cfg)]
-    argv += ["--duration", str(duration), "--run-dir", str(run_dir)]
+    if duration is not None:
+        argv += ["--duration", str(duration)]
+    argv += ["--run-dir", str(run_dir)]
     if summary is not None:
         argv += ["--summary-json", str(summary)]
     return argv

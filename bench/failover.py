@@ -23,7 +23,6 @@ command at the bridge.  Printed: median and max of each, and the ratio of the me
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import re
@@ -36,9 +35,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from benchkit import end, free_ports, lab_argv, parser, start, write_json
+
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-from tests.integration.labkit import free_ports  # noqa: E402 - the tests' one port picker
 
 SIM = REPO / "deploy" / "failover-sim.toml"
 USERS = ("primary", "standby", "router-a", "router-b")
@@ -82,24 +81,8 @@ def one_kill(config: Path, run: Path, victim: str, warmup: float, duration: floa
     """One lab run with one SIGKILL of ``victim`` after ``warmup`` s of driving; its figures."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     summary = run.parent / f"{run.name}-summary.json"
-    lab = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "adp_service.cli",
-            "--config",
-            str(config),
-            "--run-dir",
-            str(run),
-            "--summary-json",
-            str(summary),
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
-        env=env,
-        cwd=REPO,
-    )
+    argv = lab_argv(config, None, run, summary)  # the config's own duration
+    lab = start(argv, env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, cwd=REPO)
     try:
         t0 = _wait(lambda: _driving_since(run), 90, "the robot driven")
         time.sleep(max(0.0, warmup - (time.time() - t0)))
@@ -108,9 +91,7 @@ def one_kill(config: Path, run: Path, victim: str, warmup: float, duration: floa
         os.kill(pid, signal.SIGKILL)
         lab.wait(duration + 90)
     finally:
-        if lab.poll() is None:
-            os.killpg(lab.pid, signal.SIGTERM)
-            lab.wait(30)
+        end(lab, 30.0)
     s = json.loads(summary.read_text())
     fence = json.loads((run / "bridge-stats.json").read_text())["robots"]["qbot1"]["fence"]
     early = [h for h in fence["handovers"] if h["t"] < t_kill]  # a live owner's robot taken
@@ -162,11 +143,10 @@ def _stats(xs) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = parser(__doc__, "write every figure here")
     p.add_argument("--kills", type=int, default=10, help="kills with a standby (default 10)")
     p.add_argument("--baseline", type=int, default=3, help="kills without a standby (default 3)")
     p.add_argument("--warmup", type=float, default=4.0, help="s of driving before the kill")
-    p.add_argument("--json", metavar="PATH", help="write every figure here")
     a = p.parse_args(argv)
     from adp_service.config import load_config
 
@@ -212,8 +192,7 @@ def main(argv=None) -> int:
             f"{'met' if ok else 'NOT met'}; over {hs['n']} kills: stops at the robot {stops}, "
             f"takeovers of a live owner's robot {early}"
         )
-    if a.json:
-        Path(a.json).write_text(json.dumps({"summary": out, "runs": rows}, indent=2))
+    write_json(a.json, {"summary": out, "runs": rows})
     return 0
 
 

@@ -23,7 +23,6 @@ issue: N = 1000 at 120 Hz, no frame skipped and p99 < 2 ms.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
@@ -40,6 +39,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchkit import counts, parser, print_targets, write_json  # noqa: E402
 from benchkit import fmt_or_na as _f  # noqa: E402
 
 from adp_service.config import load_config  # noqa: E402
@@ -199,8 +199,7 @@ def lab_rows(args, tmp: Path) -> list[Row]:
         args.lab_sizes, args.lab_per_robot_sizes, args.lab_seconds, keep=str(tmp / "lab")
     )
     print(fleet_lab.table(found))
-    for name, ok in fleet_lab.checks(found):
-        print(f"  {'PASS' if ok else 'MISS'}  {name}")
+    print_targets(fleet_lab.checks(found))
     return [
         Row("lab" if r["path"] == "frames" else "lab keys", r["n"], [dict(r, skipped=r["dropped"])])
         for r in found
@@ -294,29 +293,23 @@ def table(rows: list[Row], rate: float, seconds: float) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = parser(__doc__, "also write the rows as JSON")
     ap.add_argument("--seconds", type=float, default=None, help="measured s per run (default 60)")
     ap.add_argument("--quick", action="store_true", help="10 s per run, 2 s warm-up")
     ap.add_argument("--warm", type=float, default=None, help="warm-up s per run (default 3)")
     ap.add_argument("--rate", type=float, default=120.0, help="frames per second (default 120)")
-    ap.add_argument(
-        "--sizes",
-        default="100,300,1000",
-        help="robots of the controller rows (default 100,300,1000)",
-    )
-    ap.add_argument(
-        "--per-robot-sizes", default="10,25", help="robots of the per-robot rows (default 10,25)"
-    )
     ap.add_argument("--rows", default="controller,per-robot", help=f"which rows: {', '.join(ROWS)}")
     ap.add_argument("--repeat", type=int, default=1, help="runs per row, interleaved (default 1)")
-    ap.add_argument("--lab-sizes", default="1,10,30,100", help="robots of the lab rows")
-    ap.add_argument(
-        "--lab-per-robot-sizes", default="1,10", help="robots of the lab rows on per-robot keys"
-    )
+    for flag, default, what in (
+        ("--sizes", "100,300,1000", "robots of the controller rows"),
+        ("--per-robot-sizes", "10,25", "robots of the per-robot rows"),
+        ("--lab-sizes", "1,10,30,100", "robots of the lab rows"),
+        ("--lab-per-robot-sizes", "1,10", "robots of the lab rows on per-robot keys"),
+    ):
+        ap.add_argument(flag, type=counts, default=default, help=f"{what} (default {default})")
     ap.add_argument(
         "--lab-seconds", type=float, default=20.0, help="trajectory s per lab row (default 20)"
     )
-    ap.add_argument("--json", metavar="PATH", help="also write the rows as JSON")
     ap.add_argument(
         "--no-driver-rt",
         dest="driver_rt",
@@ -327,10 +320,6 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     a.seconds = a.seconds if a.seconds is not None else (10.0 if a.quick else 60.0)
     a.warm = a.warm if a.warm is not None else (2.0 if a.quick else 3.0)
-    a.sizes = [int(x) for x in a.sizes.split(",") if x]
-    a.per_robot_sizes = [int(x) for x in a.per_robot_sizes.split(",") if x]
-    a.lab_sizes = [int(x) for x in a.lab_sizes.split(",") if x]
-    a.lab_per_robot_sizes = [int(x) for x in a.lab_per_robot_sizes.split(",") if x]
     kinds = [k for k in a.rows.split(",") if k]
     for k in kinds:
         if k not in ROWS:
@@ -344,8 +333,7 @@ def main(argv=None) -> int:
             rows += ROWS[k](a, Path(d))
     print()
     print(table(rows, a.rate, a.seconds))
-    if a.json:
-        Path(a.json).write_text(json.dumps([asdict(r) for r in rows], indent=2))
+    write_json(a.json, [asdict(r) for r in rows])
     return 0
 
 

@@ -57,6 +57,17 @@ def compress(src: Path, dst: Path) -> None:
     im.save(dst, optimize=True)
 
 
+def save(best: Path | None, out: Path, tmp: Path) -> int:
+    """The screenshot ``best`` compressed to ``out``: exit code 0, or 1 when the viewer drew no
+    data (``best`` None; its screenshots stay in ``tmp``)."""
+    if best is None:
+        print("the web viewer drew no data; see", tmp)
+        return 1
+    compress(best, out)
+    print(f"{out}: {out.stat().st_size // 1024} KB (from {best})")
+    return 0
+
+
 def picture_recording(rrd: Path, out: Path, timeout: float = 400.0) -> int:
     """The recording ``rrd`` served by ``rerun --serve-web`` and opened in the same headless
     Chromium: the first screenshot showing its data (then one more, 10 s later, if it still
@@ -89,12 +100,7 @@ def picture_recording(rrd: Path, out: Path, timeout: float = 400.0) -> int:
     finally:
         end(srv, 10.0, group=True)
         log.close()
-    if best is None:
-        print("the web viewer drew no data; see", tmp)
-        return 1
-    compress(best, out)
-    print(f"{out}: {out.stat().st_size // 1024} KB (from {best})")
-    return 0
+    return save(best, out, tmp)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -152,12 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         end(lab, 30.0, group=True)
         log.close()
-    if best is None:
-        print("the web viewer drew no data; see", tmp)
-        return 1
-    compress(best, Path(a.out))
-    print(f"{a.out}: {Path(a.out).stat().st_size // 1024} KB (from {best})")
-    return 0
+    return save(best, Path(a.out), tmp)
 
 
 if __name__ == "__main__":

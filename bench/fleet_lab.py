@@ -22,7 +22,6 @@ side so that drift in the machine's load hits both.  Per row:
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -33,6 +32,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchkit import counts, parser, print_targets, write_json  # noqa: E402
 from benchkit import fmt_or_na as _f  # noqa: E402
 
 from tests.integration.labkit import end, free_ports, free_udp_run  # noqa: E402
@@ -279,33 +279,25 @@ def run(sizes, per_robot_sizes, duration: float, mirror: str = "record", log=sys
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sizes", default=",".join(map(str, SIZES)))
-    ap.add_argument("--per-robot", default=",".join(map(str, PER_ROBOT_SIZES)))
+    ap = parser(__doc__)
+    ap.add_argument("--sizes", type=counts, default=",".join(map(str, SIZES)))
+    ap.add_argument("--per-robot", type=counts, default=",".join(map(str, PER_ROBOT_SIZES)))
     ap.add_argument("--duration", type=float, default=20.0, help="trajectory seconds per row")
-    ap.add_argument("--json", metavar="PATH", help="write the rows as JSON")
     ap.add_argument("--check", action="store_true", help="exit 1 when a target is missed")
     ap.add_argument("--keep", metavar="DIR", help="keep every run folder under DIR")
     a = ap.parse_args(argv)
-    sizes = [int(x) for x in a.sizes.split(",") if x]
-    per = [int(x) for x in a.per_robot.split(",") if x]
     load = os.getloadavg()
     t0 = time.time()
-    rows = run(sizes, per, a.duration, keep=a.keep)
+    rows = run(a.sizes, a.per_robot, a.duration, keep=a.keep)
     print(
         f"whole simulated lab (sim fleet, controller, bridge, mirror recording), adp_fxt, "
         f"paper-exp, {a.duration:g} s per row, host load average {load[0]:.1f} at the start, "
         f"{time.time() - t0:.0f} s in all\n"
     )
     print(table(rows))
-    res = checks(rows)
-    if res:
-        print("\ntargets:")
-        for name, ok in res:
-            print(f"  {'PASS' if ok else 'MISS'}  {name}")
-    if a.json:
-        Path(a.json).write_text(json.dumps({"duration": a.duration, "rows": rows}, indent=2))
-    return 1 if a.check and not all(ok for _, ok in res) else 0
+    met = print_targets(checks(rows), "\ntargets:")
+    write_json(a.json, {"duration": a.duration, "rows": rows})
+    return 1 if a.check and not met else 0
 
 
 if __name__ == "__main__":

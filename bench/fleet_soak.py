@@ -15,7 +15,6 @@ minute").
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import re
@@ -29,6 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
+from benchkit import parser, write_json  # noqa: E402
 from fleet_lab import NODES, _children, _node_pids  # noqa: E402
 
 from tests.integration.labkit import end, free_ports, free_udp_run  # noqa: E402
@@ -134,11 +134,10 @@ def figures(samples: list[list[float]]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = parser(__doc__, "write the samples and figures here")
     ap.add_argument("--robots", type=int, default=100, help="fleet size (100)")
     ap.add_argument("--seconds", type=float, default=600.0, help="run length, s (600)")
     ap.add_argument("--every", type=float, default=5.0, help="sampling period, s (5)")
-    ap.add_argument("--json", metavar="FILE", help="write the samples and figures here")
     a = ap.parse_args(argv)
     if a.seconds <= FIRST_MINUTE:
         ap.error("--seconds must be longer than the first minute (60 s)")
@@ -175,8 +174,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{f['change_end_pct']:>+9.1f}% {f['max_departure_pct']:>7.1f}%  {verdict}"
         )
     print(f"target (every node flat within {TARGET:g} % after 60 s): {'met' if ok else 'NOT met'}")
-    if a.json:
-        Path(a.json).write_text(json.dumps(r, indent=1))
+    write_json(a.json, r, indent=1)
     return 0
 
 

@@ -23,7 +23,6 @@ ends (the busy ones, the browser, the lab).
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -33,7 +32,7 @@ import threading
 import time
 from pathlib import Path
 
-from benchkit import end, lab_argv, start, write_config
+from benchkit import end, lab_argv, parser, print_targets, start, write_config, write_json
 from benchkit import fmt_or_na as _f
 
 LOADS = ("quiet", "busy", "browser")
@@ -186,7 +185,7 @@ def checks(rows: list[dict]) -> list[tuple[str, bool]]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = parser(__doc__)
     ap.add_argument(
         "--duration", type=float, default=60.0, help="trajectory seconds per row (default 60)"
     )
@@ -196,7 +195,6 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--loads", default=",".join(LOADS), help=f"comma-separated subset of {','.join(LOADS)}"
     )
-    ap.add_argument("--json", metavar="PATH", help="write the rows as JSON")
     ap.add_argument("--check", action="store_true", help="exit 1 when a target is missed")
     a = ap.parse_args(argv)
     duration = 20.0 if a.quick else a.duration
@@ -227,15 +225,9 @@ def main(argv=None) -> int:
     ]
     if errs:
         print("\nviewer: " + "; ".join(errs))
-    res = checks(rows)
-    if res:
-        print("\ntargets, real-time on:")
-        for name, ok in res:
-            print(f"  {'PASS' if ok else 'MISS'}  {name}")
-    if a.json:
-        out = {"duration": duration, "load_avg": load_avg, "rows": rows}
-        Path(a.json).write_text(json.dumps(out, indent=2))
-    return 1 if a.check and not all(ok for _, ok in res) else 0
+    met = print_targets(checks(rows), "\ntargets, real-time on:")
+    write_json(a.json, {"duration": duration, "load_avg": load_avg, "rows": rows})
+    return 1 if a.check and not met else 0
 
 
 if __name__ == "__main__":

@@ -20,8 +20,6 @@ load 12-16).
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import os
 import sys
@@ -31,7 +29,7 @@ import time
 from pathlib import Path
 from urllib.parse import quote
 
-from benchkit import free_ports
+from benchkit import free_ports, parser, write_json
 
 VARIANTS = {
     "default": {},
@@ -175,10 +173,9 @@ def run_variant(name: str, duration: float) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = parser(__doc__, "write the samples as JSON")
     ap.add_argument("--duration", type=float, default=40.0, help="s per variant (default 40)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated variants")
-    ap.add_argument("--json", metavar="PATH", help="write the samples as JSON")
     a = ap.parse_args(argv)
     rows = []
     for name in [x for x in a.variants.split(",") if x]:
@@ -194,8 +191,7 @@ def main(argv=None) -> int:
         s = " ".join(f"{x['lag']}/{x['fps']}" for x in r["samples"])
         size = f"{r['width']}x{r['height']}"
         print(f"{r['variant']:<10}{size:>10}{r['layout']:>7}{r['flush']:>6}{r['load']:>6}  {s}")
-    if a.json:
-        Path(a.json).write_text(json.dumps(rows, indent=2))
+    write_json(a.json, rows)
     return 0
 
 
