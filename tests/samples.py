@@ -9,11 +9,12 @@ from adp_service.messages import (
     SCHEMA_VERSION,
     ControllerState,
     Event,
+    LinkStats,
     Pose,
     WheelCommand,
 )
 
-__all__ = ["header", "pose", "command", "controller_state", "event"]
+__all__ = ["header", "pose", "command", "controller_state", "link_stats", "event"]
 
 
 def header(robot: str = "qbot1", seq: int = 1, stamp: float | None = None) -> dict:
@@ -49,6 +50,26 @@ def controller_state(now: float, robot: str = "qbot1", seq: int = 1, **fields) -
         latency_ms=0.3,
     )
     return ControllerState(**header(robot, seq, now) | defaults | fields)
+
+
+def link_stats(now: float, robot: str = "qbot1", seq: int = 1, **fields) -> LinkStats:
+    """The bridge's link statistics for ``robot`` stamped ``now``: ``sent`` frames (default 10),
+    every one acknowledged unless ``acked`` / ``lost`` say otherwise; ``loss`` follows from them
+    unless given; round trips 0.3 ms (p99 0.5 ms)."""
+    sent = fields.pop("sent", 10)
+    acked = fields.pop("acked", sent)
+    lost = fields.pop("lost", 0)
+    defaults = dict(
+        sent=sent,
+        acked=acked,
+        lost=lost,
+        rejected=0,
+        loss=lost / (acked + lost) if acked + lost else 0.0,
+        rtt_ms_last=0.3,
+        rtt_ms_p50=0.3,
+        rtt_ms_p99=0.5,
+    )
+    return LinkStats(**header(robot, seq, now) | defaults | fields)
 
 
 def event(now: float, robot: str = "qbot1", seq: int = 1, **fields) -> Event:

@@ -43,7 +43,6 @@ from adp_service.messages import (
     SCHEMA_VERSION,
     ControllerState,
     Handover,
-    LinkStats,
     Pose,
     Reference,
     WheelCommand,
@@ -96,16 +95,8 @@ def valid(kind: str, now: float, robot: str = ROBOT):
     if kind == "state":
         return samples.controller_state(now, robot, 7)
     if kind == "link":
-        return LinkStats(
-            **h,
-            sent=10,
-            acked=9,
-            lost=1,
-            rejected=0,
-            loss=0.1,
-            rtt_ms_last=0.2,
-            rtt_ms_p50=0.2,
-            rtt_ms_p99=0.4,
+        return samples.link_stats(
+            now, robot, 7, acked=9, lost=1, rtt_ms_last=0.2, rtt_ms_p50=0.2, rtt_ms_p99=0.4
         )
     if kind == "event":
         return samples.event(now, robot, 7)

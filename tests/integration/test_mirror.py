@@ -30,6 +30,7 @@ from adp_service.keys import Keys
 from adp_service.mirror import check_key
 from adp_service.transport import open_session
 
+from .. import samples
 from .labkit import NODES, Nodes, child_env, free_ports, write_config
 
 rerun_chunk = pytest.importorskip("rerun.chunk")
@@ -135,27 +136,18 @@ def publisher(session, key: str):
 
 def pose(i: int, t0: float, x: float | None = None) -> m.Pose:
     st = t0 + 0.01 * i
-    return m.Pose(
-        schema=1,
-        robot=ROBOT,
-        seq=i,
-        stamp=st,
-        x=math.cos(0.1 * i) if x is None else x,
-        y=math.sin(0.1 * i),
-        theta=0.1 * i,
-        capture_time=st - 0.002,
+    x = math.cos(0.1 * i) if x is None else x
+    return samples.pose(
+        st, ROBOT, i, x=x, y=math.sin(0.1 * i), theta=0.1 * i, capture_time=st - 0.002
     )
 
 
 def state(i: int, t0: float) -> m.ControllerState:
-    return m.ControllerState(
-        schema=1,
-        robot=ROBOT,
-        seq=i,
-        stamp=t0 + 0.02 * i,
+    return samples.controller_state(
+        t0 + 0.02 * i,
+        ROBOT,
+        i,
         t=0.02 * i,
-        law="adp_fxt",
-        mode="tracking",
         z=(0.1 * i, -0.2, 0.3),
         u=(0.2, 0.1),
         W=[1.0 + i, 2.0, 3.0, 4.0, 5.0, 6.0 - i],
@@ -167,31 +159,14 @@ def state(i: int, t0: float) -> m.ControllerState:
 
 def cmd(i: int, t0: float) -> m.WheelCommand:
     st = t0 + 0.01 * i
-    return m.WheelCommand(
-        schema=1,
-        robot=ROBOT,
-        seq=i,
-        stamp=st,
-        w_left=1.0 + i,
-        w_right=2.0,
-        v=0.3,
-        w=0.1 * i,
-        stop=False,
-        pose_time=st - 0.005 if i % 2 == 0 else 0.0,
+    pose_time = st - 0.005 if i % 2 == 0 else 0.0
+    return samples.command(
+        st, ROBOT, i, w_left=1.0 + i, w_right=2.0, v=0.3, w=0.1 * i, pose_time=pose_time
     )
 
 
 def event(i: int, t0: float) -> m.Event:
-    return m.Event(
-        schema=1,
-        robot=ROBOT,
-        seq=i,
-        stamp=t0 + 0.1 * i,
-        node="controller",
-        level="info",
-        kind="test",
-        text=f"event {i}",
-    )
+    return samples.event(t0 + 0.1 * i, ROBOT, i, kind="test", text=f"event {i}")
 
 
 class RejectWatch:

@@ -21,10 +21,11 @@ from adp_service.messages import (
     MissionPause,
     MissionStatus,
     MissionStop,
-    Pose,
     decode_request,
 )
 from adp_service.service import WILDCARD_ROBOT, LinkWatch
+
+from .. import samples
 
 T0 = 1_700_000_000.0
 KEY = "adp/robots/qbot1/mission"
@@ -50,9 +51,7 @@ def make(tmp_path):
 
 
 def req(cls, clock, **kw) -> bytes:
-    return msgspec.msgpack.encode(
-        cls(schema=SCHEMA_VERSION, robot="qbot1", seq=1, stamp=clock.wall(), **kw)
-    )
+    return msgspec.msgpack.encode(cls(**samples.header(stamp=clock.wall()), **kw))
 
 
 def follow(clock, mission="m1", **kw) -> bytes:
@@ -65,16 +64,7 @@ def pose(svc, loop, clock, dt=0.0) -> None:
     """One pose of the robot (an exact unicycle driven by the loop's last command over ``dt``)."""
     x, y, th = unicycle_step(*loop_state.setdefault(id(loop), (0.0, 0.0, 0.0)), *loop.last_cmd, dt)
     loop_state[id(loop)] = (x, y, th)
-    p = Pose(
-        schema=1,
-        robot="qbot1",
-        seq=1,
-        stamp=clock.wall(),
-        x=x,
-        y=y,
-        theta=th,
-        capture_time=clock.wall(),
-    )
+    p = samples.pose(clock.wall(), x=x, y=y, theta=th)
     with svc.ctl.locks["qbot1"]:
         loop.on_pose(p, clock.mono())
         svc.after_pose("qbot1", loop)
@@ -131,22 +121,7 @@ def test_a_robot_not_owned_here_refuses_what_would_change_it(tmp_path):
 
 
 def link(svc, clock, sent, acked, lost=0) -> None:
-    from adp_service.messages import LinkStats
-
-    msg = LinkStats(
-        schema=SCHEMA_VERSION,
-        robot="qbot1",
-        seq=1,
-        stamp=clock.wall(),
-        sent=sent,
-        acked=acked,
-        lost=lost,
-        rejected=0,
-        loss=lost / (acked + lost) if acked + lost else 0.0,
-        rtt_ms_last=0.3,
-        rtt_ms_p50=0.3,
-        rtt_ms_p99=0.5,
-    )
+    msg = samples.link_stats(clock.wall(), sent=sent, acked=acked, lost=lost)
     svc.on_link("qbot1", msgspec.msgpack.encode(msg))
 
 
