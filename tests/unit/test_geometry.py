@@ -133,21 +133,13 @@ def test_tracking_error_arrays_equal_scalars():
 
 _coord = st.floats(-100.0, 100.0, allow_nan=False, allow_infinity=False)
 _angle = st.floats(-20.0, 20.0, allow_nan=False, allow_infinity=False)
+_pose = st.tuples(_coord, _coord, _angle)
 
 
 @settings(max_examples=300, deadline=None)
-@given(
-    x=_coord,
-    y=_coord,
-    th=_angle,
-    xr=_coord,
-    yr=_coord,
-    thr=_angle,
-    phi=_angle,
-    tx=_coord,
-    ty=_coord,
-)
-def test_tracking_error_invariant_to_common_rigid_motion(x, y, th, xr, yr, thr, phi, tx, ty):
+@given(robot=_pose, ref=_pose, phi=_angle, shift=st.tuples(_coord, _coord))
+def test_tracking_error_invariant_to_common_rigid_motion(robot, ref, phi, shift):
+    (x, y, th), (xr, yr, thr), (tx, ty) = robot, ref, shift
     c, s = math.cos(phi), math.sin(phi)
 
     def move(px, py, pth):
