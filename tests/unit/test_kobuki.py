@@ -27,20 +27,23 @@ from robot_bridge.links.kobuki.codec import (
     velocity_of,
 )
 
-# Base Control, speed 100 mm/s, radius 0: AA 55 | 06 | 01 04 64 00 00 00 | 06^01^04^64 = 67
-STRAIGHT_100 = bytes.fromhex("AA55 06 0104 6400 0000 67")
-# A turn on the spot at 1 rad/s: speed 1000*0.23*1/2 = 115 (0x73), radius 1:
-# checksum 06^01^04^73^01 = 71
-SPIN_1 = bytes.fromhex("AA55 06 0104 7300 0100 71")
-# v = 0.2 m/s, w = 0.5 rad/s: radius 400 mm (0x0190),
-# speed (400 + 115) * 0.5 = 257.5 -> 257 (0x0101)
-ARC_LEFT = bytes.fromhex("AA55 06 0104 0101 9001 92")
-# v = -0.2, w = 0.5: radius -400 (0xFE70), speed (-400 - 115) * 0.5 = -257.5 -> -257 (0xFEFF), cs 8C
-ARC_BACK = bytes.fromhex("AA55 06 0104 FFFE 70FE 8C")
-# v = 0.0015, w = -1.0 (a near-spin against the turn): 1000 v / w = -1.5 mm, which kobuki_core
-# truncates to the undefined radius -1; sent as pure rotation instead: speed 1000*0.23*(-1)/2 = -115
-# (0xFF8D), radius 1, checksum 06^01^04^8D^FF^01^00 = 70
-SPIN_BACK_1 = bytes.fromhex("AA55 06 0104 8DFF 0100 70")
+# Base Control frames, (v m/s, w rad/s): the frame speed_radius and base_control_packet must give.
+BASE_CONTROL = {
+    # speed 100 mm/s, radius 0: AA 55 | 06 | 01 04 64 00 00 00 | 06^01^04^64 = 67
+    (0.1, 0.0): bytes.fromhex("AA55 06 0104 6400 0000 67"),
+    # a turn on the spot at 1 rad/s: speed 1000*0.23*1/2 = 115 (0x73), radius 1:
+    # checksum 06^01^04^73^01 = 71
+    (0.0, 1.0): bytes.fromhex("AA55 06 0104 7300 0100 71"),
+    # an arc: radius 400 mm (0x0190), speed (400 + 115) * 0.5 = 257.5 -> 257 (0x0101)
+    (0.2, 0.5): bytes.fromhex("AA55 06 0104 0101 9001 92"),
+    # backwards: radius -400 (0xFE70), speed (-400 - 115) * 0.5 = -257.5 -> -257 (0xFEFF), cs 8C
+    (-0.2, 0.5): bytes.fromhex("AA55 06 0104 FFFE 70FE 8C"),
+    # a near-spin against the turn: 1000 v / w = -1.5 mm, which kobuki_core truncates to the
+    # undefined radius -1; sent as pure rotation instead: speed 1000*0.23*(-1)/2 = -115 (0xFF8D),
+    # radius 1, checksum 06^01^04^8D^FF^01^00 = 70
+    (0.0015, -1.0): bytes.fromhex("AA55 06 0104 8DFF 0100 70"),
+}
+STRAIGHT_100, SPIN_1 = BASE_CONTROL[0.1, 0.0], BASE_CONTROL[0.0, 1.0]
 # Basic Sensor Data: timestamp 0x1234, no bumper/drop/cliff, encoders 0x0102 and 0xFFFE,
 # PWM +5 and -5, buttons 0, charger 0 (discharging), battery 167 (16.7 V), no overcurrent;
 # length 17; checksum 62.
@@ -55,16 +58,13 @@ def xor(bs: bytes) -> int:
 
 
 def test_hand_built_frames_have_valid_checksums():
-    for f in (STRAIGHT_100, SPIN_1, ARC_LEFT, ARC_BACK, SPIN_BACK_1, SENSORS):
+    for f in (*BASE_CONTROL.values(), SENSORS):
         assert xor(f[2:]) == 0, f.hex()  # the XOR over length, payload and checksum is zero
 
 
-@pytest.mark.parametrize(
-    "v,w,frame",
-    [(0.1, 0.0, STRAIGHT_100), (0.0, 1.0, SPIN_1), (0.2, 0.5, ARC_LEFT), (-0.2, 0.5, ARC_BACK)],
-)
-def test_base_control_bytes_match_the_spec(v, w, frame):
-    assert base_control_packet(*speed_radius(v, w)) == frame
+@pytest.mark.parametrize("vw", BASE_CONTROL)
+def test_base_control_bytes_match_the_spec(vw):
+    assert base_control_packet(*speed_radius(*vw)) == BASE_CONTROL[vw]
 
 
 def test_speed_radius_follows_the_official_driver():
@@ -86,7 +86,7 @@ def test_speed_radius_follows_the_official_driver():
 
 def test_a_near_spin_is_sent_as_pure_rotation_never_as_radius_minus_one():
     # the case: kobuki_core would send (116, -1), which the protocol does not define
-    assert base_control_packet(*speed_radius(0.0015, -1.0)) == SPIN_BACK_1
+    assert base_control_packet(*speed_radius(0.0015, -1.0)) == BASE_CONTROL[0.0015, -1.0]
     # the mirror case: radius 1.5 mm is sent as the spin's own speed, not the arc's 116
     assert base_control_packet(*speed_radius(0.0015, 1.0)) == SPIN_1
     # across the band where 1000 v / w truncates to -1 or 1, the radius bytes are always 01 00
