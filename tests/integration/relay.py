@@ -35,7 +35,7 @@ import socket
 import struct
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 __all__ = ["Relay", "DirectionStats"]
 
@@ -62,14 +62,10 @@ class DirectionStats:
     )  # sequence numbers received (commands) or delivered (replies)
 
     def as_dict(self) -> dict:
-        return {
-            "received": self.received,
-            "dropped": self.dropped,
-            "duplicated": self.duplicated,
-            "delivered": self.delivered,
-            "loss": self.dropped / self.received if self.received else 0.0,
-            "max_delay_ms": round(self.max_delay_ms, 3),
-        }
+        """Every field but ``seqs`` (the delay rounded to 1 us), and ``loss``: dropped/received."""
+        d = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "seqs"}
+        loss = self.dropped / self.received if self.received else 0.0
+        return d | {"loss": loss, "max_delay_ms": round(self.max_delay_ms, 3)}
 
 
 class Relay:
