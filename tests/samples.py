@@ -1,10 +1,12 @@
 """Valid messages for the tests, one builder per message type: every field set, any of them
-replaced by keyword (``pose(now, x=0.5)``), so a test names only what it is about."""
+replaced by keyword (``pose(now, x=0.5)``), so a test names only what it is about; and
+:data:`ASYM`, the laws' gains with no two alike."""
 
 from __future__ import annotations
 
 import time
 
+from adp_service.core import ADPGains
 from adp_service.messages import (
     SCHEMA_VERSION,
     ControllerState,
@@ -14,7 +16,24 @@ from adp_service.messages import (
     WheelCommand,
 )
 
-__all__ = ["header", "pose", "command", "controller_state", "link_stats", "event"]
+__all__ = ["ASYM", "header", "pose", "command", "controller_state", "link_stats", "event"]
+
+ASYM = ADPGains(
+    R=(1.7, 2.9),
+    Q=(3.0, 5.0, 7.0),
+    Gamma=(0.5, 1.5, 2.5, 3.5, 4.5, 5.5),
+    k1=0.13,
+    k2=0.37,
+    lam=(0.3, 0.7, 1.1),
+    mu=(1.3, 0.2, 0.9),
+    alpha=(0.6, 1.4, 0.25),
+    beta=(11.0, 3.0, 0.5),
+    rho=2.5,
+    p=5,
+    q=7,
+)
+"""ADP gains with every weight, gain and exponent different across axes and from the paper's,
+so that a law mixing up two of them differs from its oracle."""
 
 
 def header(robot: str = "qbot1", seq: int = 1, stamp: float | None = None) -> dict:

@@ -16,7 +16,6 @@ from adp_service.core import (
     NUMPY,
     SCALAR,
     ADPFixedTime,
-    ADPGains,
     Backstepping,
     BCGains,
     FeedForward,
@@ -28,22 +27,10 @@ from adp_service.core import (
 )
 from adp_service.core.matrix_form import adp_matrix, bc_matrix
 
+from ..samples import ASYM
+
 PI = math.pi
 
-ASYM = ADPGains(
-    R=(1.7, 2.9),
-    Q=(3.0, 5.0, 7.0),
-    Gamma=(0.5, 1.5, 2.5, 3.5, 4.5, 5.5),
-    k1=0.13,
-    k2=0.37,
-    lam=(0.3, 0.7, 1.1),
-    mu=(1.3, 0.2, 0.9),
-    alpha=(0.6, 1.4, 0.25),
-    beta=(11.0, 3.0, 0.5),
-    rho=2.5,
-    p=5,
-    q=7,
-)
 GAIN_SETS = {
     "asym": ASYM,
     "paper-sim": get_scenario("paper-sim").adp,

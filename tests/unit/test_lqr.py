@@ -28,6 +28,8 @@ from adp_service.core.lqr import (
 )
 from adp_service.core.scenarios import ParamsError, apply_params, get_scenario
 
+from ..samples import ASYM
+
 REFS = [(0.3, 0.0), (0.3, 0.4), (0.3, 0.2), (-0.2, 0.5), (0.0, 0.4)]
 
 
@@ -125,17 +127,7 @@ def test_the_hjb_residual_of_w_star_vanishes_faster_than_the_cost():
 
 # ---------------------------------------------------------------------- the HJB critic in the law
 
-HJB = ADPGains(
-    R=(1.7, 2.9),
-    Q=(3.0, 5.0, 7.0),
-    critic="hjb",
-    critic_rate=7.0,
-    critic_nu=0.3,
-    lam=(0.3, 0.7, 1.1),
-    mu=(1.3, 0.2, 0.9),
-    alpha=(0.4, 0.8, 0.6),
-    beta=(2.0, 3.0, 5.0),
-)
+HJB = msgspec.structs.replace(ASYM, critic="hjb", critic_rate=7.0, critic_nu=0.3)
 
 
 def _hjb_oracle(g, z, v_r, w_r, W):
