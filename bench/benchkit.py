@@ -32,6 +32,7 @@ __all__ = [
     "lab_argv",
     "parser",
     "print_targets",
+    "ratio",
     "run_lab",
     "start",
     "write_config",
@@ -73,6 +74,12 @@ def print_targets(results: list[tuple[str, bool]], heading: str | None = None) -
     for name, ok in results:
         print(f"  {'PASS' if ok else 'MISS'}  {name}")
     return all(ok for _, ok in results)
+
+
+def ratio(row: dict, ref: dict | None, key: str) -> float | None:
+    """``row[key] / ref[key]``: a figure against a reference row's; None without the reference
+    row or either figure (or when either is zero)."""
+    return row[key] / ref[key] if ref and ref[key] and row[key] else None
 
 
 def fmt_or_na(x, fmt: str = "{:.2f}") -> str:

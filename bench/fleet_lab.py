@@ -32,7 +32,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchkit import counts, parser, print_targets, write_json  # noqa: E402
+from benchkit import counts, parser, print_targets, ratio, write_json  # noqa: E402
 from benchkit import fmt_or_na as _f  # noqa: E402
 
 from tests.integration.labkit import end, free_ports, free_udp_run  # noqa: E402
@@ -213,17 +213,8 @@ def table(rows: list[dict]) -> str:
     ]
     for r in rows:
         k = keys.get(r["n"]) if r["path"] == "frames" else None
-        r99 = r["p99"] / k["p99"] if k and k["p99"] and r["p99"] else None
-        rc = (
-            r["cpu_per_robot_s"] / k["cpu_per_robot_s"]
-            if k and k["cpu_per_robot_s"] and r["cpu_per_robot_s"]
-            else None
-        )
-        rs = (
-            r["settle_max"] / one["settle_max"]
-            if one and one["settle_max"] and r["settle_max"] and r["path"] == "frames"
-            else None
-        )
+        r99, rc = ratio(r, k, "p99"), ratio(r, k, "cpu_per_robot_s")
+        rs = ratio(r, one, "settle_max") if r["path"] == "frames" else None
         out.append(
             f"{r['n']:>4} {r['path']:<15}{_f(r['p50'], '{:.3f}'):>8}{_f(r['p99'], '{:.3f}'):>8}"
             f"{_f(r['max'], '{:.1f}'):>8}{_f(r['p99_worst_robot'], '{:.3f}'):>10}"

@@ -32,7 +32,7 @@ import threading
 import time
 from pathlib import Path
 
-from benchkit import end, lab_argv, parser, print_targets, start, write_config, write_json
+from benchkit import end, lab_argv, parser, print_targets, ratio, start, write_config, write_json
 from benchkit import fmt_or_na as _f
 
 LOADS = ("quiet", "busy", "browser")
@@ -142,8 +142,7 @@ def table(rows: list[dict]) -> str:
     ]
     for r in rows:
         q = quiet.get(r["realtime"])
-        rs = r["settle_s"] / q["settle_s"] if q and q["settle_s"] and r["settle_s"] else None
-        r99 = r["p99"] / q["p99"] if q and q["p99"] and r["p99"] else None
+        rs, r99 = ratio(r, q, "settle_s"), ratio(r, q, "p99")
         on = "on" if r["realtime"] else "off"
         out.append(
             f"{r['load']:<9}{on:<5}{_f(r['settle_s']):>9}{_f(rs):>8}"
