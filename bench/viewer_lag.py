@@ -24,8 +24,6 @@ load 12-16).
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import os
 import re
@@ -36,7 +34,7 @@ import time
 from pathlib import Path
 from urllib.parse import quote
 
-from benchkit import free_ports
+from benchkit import free_ports, parser, write_json
 
 _GPU_WORDS = re.compile(r"webgpu|webgl|wgpu|backend|adapter|renderer|software", re.I)
 
@@ -205,10 +203,9 @@ def run_variant(name: str, duration: float) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = parser(__doc__, "write the samples as JSON")
     ap.add_argument("--duration", type=float, default=40.0, help="s per variant (default 40)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated variants")
-    ap.add_argument("--json", metavar="PATH", help="write the samples as JSON")
     a = ap.parse_args(argv)
     rows = []
     for name in [x for x in a.variants.split(",") if x]:
@@ -232,8 +229,7 @@ def main(argv=None) -> int:
         )
     for r in rows:
         print(f"  {r['variant']}: {r['webgl_renderer']}; the viewer said: {r['console']}")
-    if a.json:
-        Path(a.json).write_text(json.dumps(rows, indent=2))
+    write_json(a.json, rows)
     return 0
 
 
