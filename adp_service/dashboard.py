@@ -113,16 +113,7 @@ HEADING_LENGTH = 0.15
 """Length of the heading arrow, m."""
 LOG_ROOT = "/log"
 
-_ROBOT_COLORS = (
-    (31, 119, 180),
-    (214, 39, 40),
-    (44, 160, 44),
-    (255, 127, 14),
-    (148, 103, 189),
-    (140, 86, 75),
-)
-_AXIS_COLORS = ((220, 50, 47), (38, 139, 210), (133, 153, 0))
-_WEIGHT_COLORS = (
+_TAB10 = (
     (31, 119, 180),
     (255, 127, 14),
     (44, 160, 44),
@@ -134,6 +125,10 @@ _WEIGHT_COLORS = (
     (188, 189, 34),
     (23, 190, 207),
 )
+"""matplotlib's ``tab10`` palette."""
+_ROBOT_COLORS = tuple(_TAB10[i] for i in (0, 3, 2, 1, 4, 5))  # blue, red, green first
+_WEIGHT_COLORS = _TAB10
+_AXIS_COLORS = ((220, 50, 47), (38, 139, 210), (133, 153, 0))
 _REFERENCE_COLOR = (120, 120, 120)
 _LABELS = {
     "z_x": "z_x (m)",

@@ -64,6 +64,18 @@ def _received(counters, key):
     return counters.snapshot().get(key, {"received": 0, "dropped": 0, "rejected_by_reason": {}})
 
 
+def _finish(mir, sub, rec, key):
+    """Start the worker if it is not running, stop the mirror, close the file; the key's
+    counters."""
+    if not mir._worker.is_alive():
+        mir.start()
+    sub.undeclare()
+    mir.stop()
+    rec.flush()
+    rec.disconnect()
+    return _received(mir.counters, key)
+
+
 def _poses_in(path):
     from rerun.chunk import RrdReader
 
@@ -81,12 +93,7 @@ def test_the_callback_only_queues_and_the_worker_decodes_and_logs(tmp_path, sess
     session.put(key, b"\x01garbage")  # refused by the worker, not by the callback
     assert mir.queue.qsize() == 21
     assert _received(mir.counters, key)["received"] == 0  # nothing decoded or counted yet
-    mir.start()
-    sub.undeclare()
-    mir.stop()
-    rec.flush()
-    rec.disconnect()
-    c = _received(mir.counters, key)
+    c = _finish(mir, sub, rec, key)
     assert c["received"] == 21 and c["dropped"] == 0
     assert sum(c["rejected_by_reason"].values()) == 1
     assert mir.logger.logged[key] == 20
@@ -105,11 +112,7 @@ def test_the_queue_is_bounded_in_bytes_and_what_it_drops_is_counted(tmp_path, se
     while mir.queue.qsize() and time.monotonic() < deadline:
         time.sleep(0.01)
     _put_poses(session, cfg, 3)
-    sub.undeclare()
-    mir.stop()
-    rec.flush()
-    rec.disconnect()
-    c = _received(mir.counters, key)
+    c = _finish(mir, sub, rec, key)
     assert c["received"] == 15 and c["dropped"] == 7
     assert mir.logger.logged[key] == 8
 
