@@ -9,14 +9,15 @@ the next frame:
 * NatNet (one datagram holds every body): the source updates the bodies of one NatNet frame,
   then takes the frame with that frame's capture time and number.  A body the frame does not
   bring (untracked, refused, or missing) is ``valid = false``.
-* ROS 2 (one topic per body): samples update their body as they arrive, and a timer takes a
-  frame at the capture rate with no capture time given.  The frame's capture time is then the
-  newest capture time among the poses new since the last frame (one stamped far ahead of the
-  frames' clock while others are not is left out: :meth:`~FrameAssembler.take`); a body with no
-  new pose, or whose new pose is more than ``pose_timeout`` older than that, is
-  ``valid = false``.  No frame is taken when no pose is new, or when the newest is not after
-  the last frame's capture time (the new poses then wait for the next tick): the controller
-  refuses a frame not after the last one.
+* ROS 2 (one topic per body): samples update their body as they arrive; a frame is taken,
+  with no capture time given, as soon as every body has a new pose (:meth:`complete`), or by
+  a timer once the first new pose has waited a capture period (a body lost or late).  The
+  frame's capture time is then the newest capture time among the poses new since the last
+  frame (one stamped far ahead of the frames' clock while others are not is left out:
+  :meth:`~FrameAssembler.take`); a body with no new pose, or whose new pose is more than
+  ``pose_timeout`` older than that, is ``valid = false``.  No frame is taken when no pose is
+  new, or when the newest is not after the last frame's capture time (the new poses then wait
+  for the next frame): the controller refuses a frame not after the last one.
 
 An invalid body keeps the coordinates of its last admitted pose (0, 0, 0 before any), as the
 sim's frames keep their last valid ones.  The order and clock checks of each pose stay the sink's
@@ -85,6 +86,14 @@ class FrameAssembler:
         self._xyt[:, i] = (x, y, theta)
         self._stamp[i] = capture_time
         self._fresh[i] = True
+
+    def complete(self) -> bool:
+        """Every robot has a new pose since the last frame: the capture is all in."""
+        return bool(self._fresh.all())
+
+    def pending(self) -> bool:
+        """Some robot has a new pose since the last frame."""
+        return bool(self._fresh.any())
 
     def take(
         self, capture_time: float | None = None, frame: int | None = None, now: float = 0.0

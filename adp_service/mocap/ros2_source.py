@@ -11,8 +11,9 @@ driver stops publishing and the controller's ``pose_timeout`` stops the
 robot.  The callbacks run in Zenoh's threads; the sink is thread-safe.
 
 With frames on (``cfg.use_frames()``) every admitted pose also goes to a
-:class:`~adp_service.mocap.sink.FrameSink`, and a thread assembles one
-PoseFrame per period of ``mocap.frame_rate_hz`` (default
+:class:`~adp_service.mocap.sink.FrameSink`: a PoseFrame goes out as soon as
+every robot has a new pose, or, for a capture some robot missed, once its
+first pose has waited a period of ``mocap.frame_rate_hz`` (default
 ``controller.rate_hz``): the latest pose of every robot, ``valid = false``
 for a robot with no new pose since the last frame or one more than
 ``controller.pose_timeout`` older than the frame
@@ -123,19 +124,26 @@ class Ros2Source:
             )
             return
         if self.sink.publish(key, robot, pose, p.stamp) and self.frames is not None:
-            self.frames.update(robot, pose, p.stamp)
+            self.frames.update(robot, pose, p.stamp, eager=True)
 
     def run_frames(self, rate_hz: float, stop: threading.Event) -> None:
-        """Thread body: one PoseFrame every ``1 / rate_hz`` s (absolute deadlines, a missed tick
-        skipped rather than bunched) until ``stop``; a tick with no new pose sends none."""
+        """Thread body until ``stop``: the frames of captures that did not complete.
+
+        A frame goes out from the callback that brings the last body of a capture
+        (:meth:`FrameSink.update` with ``eager``); this thread, every half period of
+        ``rate_hz``, sends the poses that have waited a whole period for bodies that did not
+        come (lost or late), so one silent topic does not hold back the others.  (A timer
+        alone, at the rate of the feed, beat against it: some 10 % of captures were merged
+        into the next tick, and bodies still in flight were sent invalid.)"""
         period = 1.0 / rate_hz
-        nxt = time.monotonic() + period
+        tick = period / 2
+        nxt = time.monotonic() + tick
         while not stop.is_set():
             delay = nxt - time.monotonic()
             if delay > 0 and stop.wait(delay):
                 return
-            self.frames.emit()
-            nxt += period
+            self.frames.emit_overdue(period)
+            nxt += tick
             if nxt <= time.monotonic():
                 nxt = time.monotonic() + period
 

@@ -290,12 +290,25 @@ class FrameSink:
         self._lock = threading.Lock()
         self.published = 0
         self._ages: deque[float] = deque(maxlen=_AGE_SAMPLES)
+        self._since = 0.0  # clock when the first pose since the last frame came
 
-    def update(self, robot: str, pose: FloorPose, capture_time: float) -> None:
+    def update(self, robot: str, pose: FloorPose, capture_time: float, eager: bool = False) -> bool:
         """An admitted pose of ``robot`` (x, y m; theta rad) captured at ``capture_time``
-        (Unix s)."""
+        (Unix s).  With ``eager`` (one sample per body: ROS 2), the frame is published as soon
+        as every body has a new pose; True when this update published one."""
         with self._lock:
+            if not self._asm.pending():
+                self._since = self._clock()
             self._asm.update(robot, pose.x, pose.y, pose.theta, capture_time)
+            complete = eager and self._asm.complete()
+        return self.emit() if complete else False
+
+    def emit_overdue(self, period: float) -> bool:
+        """Publish the frame of the poses waiting if the first of them came ``period`` s ago or
+        more (a body lost or late: the others are not held back); False otherwise."""
+        with self._lock:
+            due = self._asm.pending() and self._clock() - self._since >= period
+        return self.emit() if due else False
 
     def emit(self, capture_time: float | None = None, frame: int | None = None) -> bool:
         """Take the next frame and publish it; False when there is none

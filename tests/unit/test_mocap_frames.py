@@ -273,16 +273,19 @@ def test_ros2_samples_feed_the_frames_after_the_per_body_checks():
         data = encode_pose_stamped(stamp, world_position(x, 0.0, "z"), body_quaternion(0.0, "z"))
         src._on_sample(Sample(data), robot, src.keys[robot])
 
+    period = 1 / 120
     put("a", 1.0, T0 - 0.002)
+    assert not got and not frames.emit_overdue(period)  # waiting for b
     put("b", 2.0, T0 - 0.001)
-    assert frames.emit()
+    assert len(got) == 1  # the capture is complete: out from b's callback, no timer
     put("a", 1.5, T0 - 0.003)  # not after a's last pose: refused (order), not framed
     put("b", 2.5, T0 + 0.007)
     put("a", 9.0, T0 - 5.0)  # 5 s from this host's clock: refused (clock)
-    assert frames.emit()
-    assert not frames.emit()  # nothing new
+    assert len(got) == 1 and not frames.emit_overdue(period)  # b has not waited a period yet
+    now[0] += period
+    assert frames.emit_overdue(period)  # a is late: b goes out without it
+    assert not frames.emit_overdue(period)  # nothing new
     assert [f.valid for f in got] == [[True, True], [False, True]]
     assert [f.capture_time for f in got] == [T0 - 0.001, T0 + 0.007]
     assert got[1].x == pytest.approx([1.0, 2.5])
     assert sink.stats()["rejected"] == {"order": 1, "clock": 1}
-    assert frames.stats()["empty_ticks"] == 1
