@@ -34,8 +34,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-
 from . import checkpoint
 from .config import Config, ConfigError, RobotConfig
 from .core import (
@@ -53,6 +51,7 @@ from .core.metrics import PAPER_PERIODS, RunningSummary
 from .core.reference import shifted
 from .core.step import control_step
 from .keys import robot_of
+from .latency import LatencyStats
 from .messages import (
     SCHEMA_VERSION,
     ControllerState,
@@ -288,63 +287,6 @@ def intake_pose(loop: RobotLoop, data: bytes, robot: str, wall: float, mono: flo
     return p, loop.on_pose(p, mono)
 
 
-def _pct(a, q):
-    return float(np.percentile(a, q)) if len(a) else None
-
-
-class LatencyStats:
-    """Pose-to-command latencies (ms) of one robot: exact max and count, percentiles over a sample.
-
-    The sample is the first :attr:`KEEP` values and then every ``2**k``-th one
-    (halved whenever full), so memory stays fixed however long the run.
-    """
-
-    KEEP = 8192
-
-    def __init__(self):
-        self.n = 0
-        self.max: float | None = None
-        self._kept: list[float] = []
-        self._every = 1
-
-    def add(self, ms: float) -> None:
-        self.n += 1
-        self.max = ms if self.max is None or ms > self.max else self.max
-        if (self.n - 1) % self._every == 0:
-            self._kept.append(ms)
-            if len(self._kept) >= self.KEEP:
-                self._kept = self._kept[::2]
-                self._every *= 2
-
-    def summary(self) -> dict:
-        return {
-            "p50": _pct(self._kept, 50),
-            "p99": _pct(self._kept, 99),
-            "max": self.max,
-            "n": self.n,
-        }
-
-
-def pooled_latency(stats) -> dict:
-    """Every robot's latencies together, ``{p50, p99, max, n}``, from their LatencyStats (each
-    kept value weighted by the decimation it stands for)."""
-    stats = list(stats)
-    kept = [np.asarray(s._kept, float) for s in stats]
-    weights = [np.full(len(k), s._every, float) for k, s in zip(kept, stats)]
-    n = sum(s.n for s in stats)
-    maxes = [s.max for s in stats if s.max is not None]
-    if not n or not sum(len(k) for k in kept):
-        return {"p50": None, "p99": None, "max": None, "n": n}
-    v, w = np.concatenate(kept), np.concatenate(weights)
-    order = np.argsort(v)
-    cum = np.cumsum(w[order]) / w.sum()
-
-    def pct(q):
-        return float(v[order][min(int(np.searchsorted(cum, q / 100.0)), len(v) - 1)])
-
-    return {"p50": pct(50), "p99": pct(99), "max": max(maxes), "n": n}
-
-
 class Controller:
     """The controller node: one owner of the loop, with named steps.
 
@@ -409,7 +351,8 @@ class Controller:
 
             self.service = MissionService(self, adp.R, adp.Q)  # replaces the loops
         self.locks = {r: threading.Lock() for r in self.loops}
-        self.latencies = {r: LatencyStats() for r in self.loops}
+        # one robot's latencies: {p50, p99, max, n} over a sample of 8192 at most
+        self.latencies = {r: LatencyStats(capacity=8192, quartiles=False) for r in self.loops}
         self.done = threading.Event()
         self.node = Node(self.name, cfg, run_dir, stop)
         self.log = self.node.log
@@ -695,7 +638,7 @@ class Controller:
         if self.fleet is not None:
             out.update(self.fleet.summary_into(robots))
         else:
-            out["latency_ms"] = pooled_latency(self.latencies.values())
+            out["latency_ms"] = LatencyStats.pooled(self.latencies.values()).summary()
         return out
 
     # --- the loop owner -------------------------------------------------------------------------

@@ -39,12 +39,13 @@ from typing import TYPE_CHECKING, Annotated, NamedTuple
 import msgspec
 import numpy as np
 
-from .controller import SETTLE_THRESHOLD, LatencyStats
+from .controller import SETTLE_THRESHOLD
 from .core import hold_sample, saturate
 from .core.metrics import PAPER_PERIODS, RunningSummary
 from .core.ops import NUMPY
 from .core.reference import RefSample, Trajectory
 from .core.step import batch_step
+from .latency import LatencyStats
 from .messages import (
     MAX_BODIES,
     MAX_FUTURE,
@@ -829,7 +830,7 @@ class FleetNode:
         self.fleet = FleetLoop(robots, ctl.law, ctl.reference, ctl.duration, cfg, adp.R, adp.Q)
         self.lock = threading.Lock()
         self.latency = LatencyHistogram(self.fleet.n)
-        self.frames_ms = LatencyStats()
+        self.frames_ms = LatencyStats(quartiles=False)
         self.frames = 0  # frames stepped
         self.frame_gaps = 0  # frame numbers never seen (lost before us, or skipped)
         self._last_frame_no: int | None = None

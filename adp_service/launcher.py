@@ -35,6 +35,7 @@ from datetime import datetime
 from pathlib import Path
 
 from .config import Config
+from .latency import pool_summaries
 from .runtime import PARENT_FD_ENV, STOP_SIGNALS, EventLog, write_json_atomic
 
 __all__ = [
@@ -570,31 +571,6 @@ def build_summary(rd: Path, cfg: Config) -> dict:
     }
 
 
-def _pooled(lats: list[dict]) -> dict:
-    """Latencies of many robots together from their ``{p50, p99, max, n}`` alone: ``n`` and
-    ``max`` exact, ``p50`` the n-weighted median of the robots' medians, ``p99`` the worst
-    robot's (an upper bound); marked ``approx``."""
-    lats = [d for d in lats if d and d.get("n")]
-    if not lats:
-        return {"p50": None, "p99": None, "max": None, "n": 0}
-    med = sorted((d["p50"], d["n"]) for d in lats if d.get("p50") is not None)
-    half, acc, p50 = sum(n for _, n in med) / 2.0, 0, None
-    for v, n in med:
-        acc += n
-        if acc >= half:
-            p50 = v
-            break
-    p99s = [d["p99"] for d in lats if d.get("p99") is not None]
-    maxes = [d["max"] for d in lats if d.get("max") is not None]
-    return {
-        "p50": p50,
-        "p99": max(p99s) if p99s else None,
-        "max": max(maxes) if maxes else None,
-        "n": sum(d["n"] for d in lats),
-        "approx": True,
-    }
-
-
 def _fleet_figures(robots: dict, sim: dict, ctl: dict) -> dict:
     """``robots_count``, ``settled_count`` and the pooled ``latency_ms`` with
     ``p99_worst_robot`` (and ``worst_robot``): the sim's own pooled pose-to-robot figures when
@@ -610,7 +586,7 @@ def _fleet_figures(robots: dict, sim: dict, ctl: dict) -> dict:
     ):
         pooled = dict(ctl["latency_ms"])
     else:
-        pooled = _pooled(list(lats.values()))
+        pooled = pool_summaries(lats.values())
     worst = max(
         (r for r in lats if lats[r].get("p99") is not None),
         key=lambda r: lats[r]["p99"],

@@ -28,9 +28,10 @@ from pathlib import Path
 import numpy as np
 
 from adp_service.config import Config, ConfigError
+from adp_service.latency import LatencyStats
 from adp_service.runtime import Node
 from robot_bridge.links.udp.keys import resolve_key
-from robot_bridge.links.udp.robot import LatencyStats, RobotEnd, bind_link_socket
+from robot_bridge.links.udp.robot import RobotEnd, bind_link_socket
 
 from .base import BaseParams
 from .fleet import FleetPhysics, FleetRobots, serve_ends

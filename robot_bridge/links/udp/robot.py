@@ -23,17 +23,14 @@ system's pose-capture-to-command-arrival latency.
 
 from __future__ import annotations
 
-import random
 import socket
 import threading
 import time
-from array import array
 from collections import Counter
 from collections.abc import Callable
 from typing import NamedTuple
 
-import numpy as np
-
+from adp_service.latency import LatencyStats
 from adp_service.runtime import Counters, EventLog, RejectLog
 
 from .codec import Command, LinkError, ReplayGuard, Reply, decode_command, encode_reply
@@ -50,67 +47,6 @@ __all__ = [
 ]
 
 _WATCHDOG_PERIOD = 0.01  # s between watchdog checks
-
-
-class LatencyStats:
-    """Percentiles of a stream of values: exact count and max, a uniform reservoir sample for
-    p50/p99.
-
-    Exact while fewer than ``capacity`` values were added (16 minutes at
-    100 Hz with the default), a uniform random sample of all of them after.
-
-    Parameters
-    ----------
-    capacity : int
-        Reservoir size.
-    seed : int
-        Seed of the reservoir's replacement choices.
-    """
-
-    def __init__(self, capacity: int = 100_000, seed: int = 0):
-        self.capacity = capacity
-        self.n = 0
-        self.max: float | None = None
-        self._sample = array("d")  # 8 bytes a value (a list of floats takes 32)
-        self._rng = random.Random(seed)
-
-    def add(self, value: float) -> None:
-        """Add one value."""
-        self.n += 1
-        self.max = value if self.max is None else max(self.max, value)
-        if len(self._sample) < self.capacity:
-            self._sample.append(value)
-        else:
-            j = self._rng.randrange(self.n)
-            if j < self.capacity:
-                self._sample[j] = value
-
-    @classmethod
-    def pooled(cls, stats: list[LatencyStats]) -> LatencyStats:
-        """One stream of every value of ``stats`` (the robots of a fleet): exact count and max,
-        percentiles over their samples together (exact while each was)."""
-        out = cls(capacity=max([1] + [len(s._sample) for s in stats]) * max(1, len(stats)))
-        for s in stats:
-            out.n += s.n
-            if s.max is not None:
-                out.max = s.max if out.max is None else max(out.max, s.max)
-            out._sample.extend(s._sample)
-        return out
-
-    def summary(self) -> dict:
-        """``{"p50", "p99", "max", "n", "p25", "p75"}``; all but n are None before any value."""
-        if not self._sample:
-            return {"p50": None, "p99": None, "max": None, "n": 0, "p25": None, "p75": None}
-        a = np.asarray(self._sample)
-        p25, p50, p75, p99 = (round(float(x), 4) for x in np.percentile(a, [25, 50, 75, 99]))
-        return {
-            "p50": p50,
-            "p99": p99,
-            "max": round(float(self.max), 4),
-            "n": self.n,
-            "p25": p25,
-            "p75": p75,
-        }
 
 
 class Accepted(NamedTuple):
