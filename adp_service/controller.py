@@ -114,7 +114,22 @@ def make_reference(cfg: Config):
         raise ConfigError(f"trajectory_file {c.trajectory_file}: {e}") from None
 
 
-class RobotLoop:
+class ControlLoop:
+    """What every control loop takes from the config, one robot's (:class:`RobotLoop`) or a
+    fleet's (:class:`~adp_service.fleet.FleetLoop`): the law, the reference it tracks, the
+    run's ``duration`` (s), the ``pose_timeout`` (s), the ``nominal_dt`` (s: the step of a first
+    pose and of one after a pause) and the judge of the pose stream (``streams``)."""
+
+    def __init__(self, law, reference, duration: float, cfg: Config):
+        self.law = law
+        self.reference = reference
+        self.duration = duration
+        self.pose_timeout = cfg.controller.pose_timeout
+        self.nominal_dt = 1.0 / cfg.controller.rate_hz
+        self.streams = CaptureStreams(TOLERANCE_FRAMES / cfg.controller.rate_hz)
+
+
+class RobotLoop(ControlLoop):
     """The control loop of one robot: pure bookkeeping around the core, no I/O.
 
     ``on_pose(pose, now)`` returns the command to publish (or None when the
@@ -126,12 +141,8 @@ class RobotLoop:
     """Modes in which a pose is taken (clock, streams) but answered with a stop, no step."""
 
     def __init__(self, robot: RobotConfig, law, reference, duration: float, cfg: Config, R, Q):
+        super().__init__(law, reference, duration, cfg)
         self.robot = robot
-        self.law = law
-        self.reference = reference
-        self.duration = duration
-        self.pose_timeout = cfg.controller.pose_timeout
-        self.nominal_dt = 1.0 / cfg.controller.rate_hz
         self.limits: Limits = robot.limits
         self.W = tuple(law.initial_weights())
         self.cost = CostAccumulator(R, Q)
@@ -148,7 +159,6 @@ class RobotLoop:
         # The summary's figures, kept running: no per-pose history, memory flat however long.
         self.metrics = RunningSummary(PAPER_PERIODS, SETTLE_THRESHOLD)
         self.stale_events = 0
-        self.streams = CaptureStreams(TOLERANCE_FRAMES / cfg.controller.rate_hz)
         self.conflicts = 0  # times two pose streams claimed this robot and it was stopped
 
     def next_seq(self) -> int:
@@ -415,15 +425,20 @@ class Controller:
                 continue
             with self.locks[r]:
                 W, t = loop.weights_of(self.law.name), loop.t
-            try:
-                checkpoint.save(self.ckpt_dir, r, self.law.name, self.law_gains, W, t, self.wall())
-            except OSError as e:
-                self.log.log(
-                    "checkpoint_error",
-                    f"cannot write checkpoint: {e.strerror}",
-                    level="error",
-                    robot=r,
-                )
+            self.save_checkpoint(r, W, t)
+
+    def save_checkpoint(self, robot: str, W, t: float) -> None:
+        """Write one robot's weights ``W`` at trajectory time ``t`` (s); a write error is
+        logged, not raised (the fleet's checkpoint worker writes through this too)."""
+        try:
+            checkpoint.save(self.ckpt_dir, robot, self.law.name, self.law_gains, W, t, self.wall())
+        except OSError as e:
+            self.log.log(
+                "checkpoint_error",
+                f"cannot write checkpoint: {e.strerror}",
+                level="error",
+                robot=robot,
+            )
 
     def check_rate(self) -> None:
         """Warn, with the numbers, when the configured loop rate is too low for the law, gains."""

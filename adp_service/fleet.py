@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING, Annotated, NamedTuple
 import msgspec
 import numpy as np
 
-from .controller import SETTLE_THRESHOLD
+from .controller import SETTLE_THRESHOLD, ControlLoop
 from .core import hold_sample, saturate
 from .core.metrics import PAPER_PERIODS, RunningSummary
 from .core.ops import NUMPY
@@ -54,7 +54,6 @@ from .messages import (
     WheelCommand,
     encode,
 )
-from .pose_streams import TOLERANCE_FRAMES, CaptureStreams
 
 if TYPE_CHECKING:
     from .config import Config, RobotConfig
@@ -354,7 +353,7 @@ class LatencyHistogram:
         return self._summary(self.counts.sum(axis=0), n, mx)
 
 
-class FleetLoop:
+class FleetLoop(ControlLoop):
     """The control loops of every robot in the config, held in arrays; no I/O.
 
     :meth:`on_frame` takes one frame's columns (robot indices from :meth:`index`),
@@ -374,15 +373,11 @@ class FleetLoop:
         Q: Sequence[float],
         W0: np.ndarray | None = None,
     ):
+        super().__init__(law, reference, duration, cfg)
         n = len(robots)
         self.ids = [r.id for r in robots]
         self.pos = {r: i for i, r in enumerate(self.ids)}
         self.n = n
-        self.law = law
-        self.reference = reference
-        self.duration = duration
-        self.pose_timeout = cfg.controller.pose_timeout
-        self.nominal_dt = 1.0 / cfg.controller.rate_hz
         self.R, self.Q = tuple(R), tuple(Q)
         self.off = np.array([r.offset for r in robots], float).reshape(n, 2).T.copy()
         # robots with the same limits and geometry saturate together
@@ -427,7 +422,6 @@ class FleetLoop:
         self.m_never_above = np.ones(n, bool)
         self.m_pending = np.zeros(n, bool)
         self.m_settle = np.full(n, _NAN)
-        self.streams = CaptureStreams(TOLERANCE_FRAMES / cfg.controller.rate_hz)
         self.last_frame_capture: float | None = None
         self.first_frame_rx: float | None = None
         self._ids_cache: tuple[list[str], np.ndarray, list[str]] | None = None
@@ -1080,8 +1074,6 @@ class FleetNode:
     def save_checkpoints(self, halt: threading.Event, interval: float) -> None:
         """The checkpoint worker: every ``interval`` s, each robot's weights written one by
         one, spread over half the interval (file writes stay off the frame path)."""
-        from . import checkpoint
-
         ctl, f = self.ctl, self.fleet
         if not ctl.law.n_weights:
             return
@@ -1090,23 +1082,7 @@ class FleetNode:
                 W, t = f.W.copy(), f.t.copy()
             pace = 0.5 * interval / max(f.n, 1)
             for i, r in enumerate(f.ids):
-                try:
-                    checkpoint.save(
-                        ctl.ckpt_dir,
-                        r,
-                        ctl.law.name,
-                        ctl.law_gains,
-                        W[:, i].tolist(),
-                        float(t[i]),
-                        ctl.wall(),
-                    )
-                except OSError as e:
-                    ctl.log.log(
-                        "checkpoint_error",
-                        f"cannot write checkpoint: {e.strerror}",
-                        level="error",
-                        robot=r,
-                    )
+                ctl.save_checkpoint(r, W[:, i].tolist(), float(t[i]))
                 if halt.wait(pace):
                     return
 
