@@ -53,6 +53,7 @@ from .codec import (
 __all__ = ["KobukiDriver", "KobukiOdometry", "kobuki_driver_for"]
 
 _RECONNECT_PERIOD = 1.0  # s between reconnection attempts
+_SENSOR_NAMES = {"timestamp": "timestamp_ms", "battery": "battery_v"}  # the summary's, with units
 ALIVE_TIMEOUT = 0.1
 """No byte from the base for this long (s) and it counts as not alive (the official driver's
 0.1 s)."""
@@ -301,20 +302,9 @@ class KobukiDriver(MeterUnderLock):
             s = self.sensors
         if s is None:
             return None
-        return {
-            "timestamp_ms": s.timestamp,
-            "bumper": s.bumper,
-            "wheel_drop": s.wheel_drop,
-            "cliff": s.cliff,
-            "left_encoder": s.left_encoder,
-            "right_encoder": s.right_encoder,
-            "left_pwm": s.left_pwm,
-            "right_pwm": s.right_pwm,
-            "buttons": s.buttons,
-            "charger": s.charger,
-            "battery_v": s.battery_v,
-            "overcurrent": s.overcurrent,
-        }
+        out = {_SENSOR_NAMES.get(k, k): v for k, v in s._asdict().items()}
+        out["battery_v"] = s.battery_v
+        return out
 
 
 def kobuki_driver_for(

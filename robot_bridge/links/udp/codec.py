@@ -198,7 +198,9 @@ def _check_encodable(key: bytes, seq: int, values, names) -> None:
 
 
 def _open(data: bytes, magic: bytes, size: int, key: bytes, robot: str, what: str) -> tuple:
-    """Common checks, cheapest first; returns the unpacked body fields."""
+    """Common checks, cheapest first, after the key's (a ValueError: the caller's mistake, not
+    the frame's); returns the unpacked body fields."""
+    _check_key(key)
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise LinkError("truncated", f"{what}: not a byte string")
     data = bytes(data)
@@ -288,7 +290,6 @@ def decode_command(
     LinkError
         With ``reason`` in :data:`REASONS`.
     """
-    _check_key(key)
     f = _open(data, COMMAND_MAGIC, COMMAND_SIZE, key, robot, "command")
     _, _, flags, _, _, seq, send_time, pose_time, wl, wr = f
     _check_finite((send_time, pose_time, wl, wr), Command._fields[2:6])
@@ -320,17 +321,11 @@ def encode_reply(reply: Reply, key: bytes) -> bytes:
 def decode_reply(data: bytes, key: bytes, robot: str) -> Reply:
     """Verify and decode a reply frame from ``robot``.
 
-    The same checks as :func:`decode_command` up to finite fields.  Whether
+    The same checks as :func:`decode_command` up to finite fields, raising like it.  Whether
     the echoed sequence number answers a frame this sender actually sent
     (and is not a replayed old reply) is for the sender to check: see
     :class:`robot_bridge.meter.LinkMeter`.
-
-    Raises
-    ------
-    LinkError
-        With ``reason`` in :data:`REASONS`.
     """
-    _check_key(key)
     f = _open(data, REPLY_MAGIC, REPLY_SIZE, key, robot, "reply")
     flags, seq, vals = f[2], f[5], f[6:12]
     _check_finite(vals, Reply._fields[2:8])

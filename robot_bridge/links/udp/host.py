@@ -158,20 +158,12 @@ class UdpLink(MeterUnderLock, RobotLink):
         self.rejects.counters.ok(self.key)
 
     def odometry(self) -> dict | None:
+        """The newest reply's fields but its robot and seq, or None before any."""
         with self.lock:
             o = self.odom
         if o is None:
             return None
-        return {
-            "robot_time": o.robot_time,
-            "x": o.x,
-            "y": o.y,
-            "theta": o.theta,
-            "pos_left": o.pos_left,
-            "pos_right": o.pos_right,
-            "watchdog": o.watchdog,
-            "stopped": o.stopped,
-        }
+        return {k: v for k, v in o._asdict().items() if k not in ("robot", "seq")}
 
     def close(self) -> None:
         if self.shared is None:
