@@ -30,6 +30,7 @@ import time
 import numpy as np
 
 from adp_service.config import Config, RobotConfig
+from robot_bridge.links.udp.robot import recv_datagram
 
 from .base import BaseParams, FleetBase, final_summary
 from .physics import PhysicsClock, log_stalled
@@ -200,7 +201,7 @@ def serve_ends(ends, socks: list[socket.socket], physics: FleetPhysics, halt) ->
     """Thread body: every robot end's frames, from its own socket, until ``halt``.
 
     One epoll set waits on all the sockets; each readable socket is read until empty, every
-    datagram judged by its robot's end (:meth:`RobotEnd.receive`: key, replay guard, counts),
+    datagram judged by its robot's end (:meth:`RobotEnd.answer`: key, replay guard, counts),
     an accepted one applied to the base and answered at once.
     """
     if hasattr(select, "epoll"):
@@ -216,24 +217,11 @@ def serve_ends(ends, socks: list[socket.socket], physics: FleetPhysics, halt) ->
         while not halt.is_set():
             for fd, _ in ep.poll(wait):
                 i, sock, end = by_fd[fd]
-                while True:
-                    try:
-                        data, addr = sock.recvfrom(2048)
-                    except BlockingIOError:
-                        break
-                    except OSError:
-                        if halt.is_set():
-                            return
-                        break  # a transient socket error: epoll wakes us again
-                    now, mono = time.time(), time.monotonic()
-                    reply = end.receive(data, addr, now, mono)
-                    if reply is None:
-                        continue
-                    physics.arrived(i, mono)
-                    try:
-                        sock.sendto(reply, addr)
-                    except OSError:
-                        pass  # the bridge's socket is gone; its next frame gets the next reply
+                # until drained (or a socket error: epoll wakes us again)
+                while (got := recv_datagram(sock)) is not None:
+                    mono = end.answer(sock, *got)
+                    if mono is not None:
+                        physics.arrived(i, mono)
     finally:
         if hasattr(ep, "close"):
             ep.close()

@@ -8,7 +8,7 @@ and in the sim robot (:mod:`sim_robot.node`).  Two layers, named apart:
   window) and returns the accepted command and its reply frame, counting
   rejects by reason; :meth:`CommandGate.watchdog` decides the self-stop.
 * :class:`RobotEnd`: one robot's end of the link, a gate in front of a base,
-  served on a socket (:func:`serve`), with its log and counters;
+  served on a socket (:meth:`RobotEnd.serve`), with its log and counters;
   :func:`run_watchdog` checks the ends' watchdogs.
 
 The base's state (for the reply's odometry) is any object with the fields
@@ -27,7 +27,6 @@ import socket
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
 from typing import NamedTuple
 
 from adp_service.latency import LatencyStats
@@ -42,7 +41,7 @@ __all__ = [
     "CommandGate",
     "RobotEnd",
     "bind_link_socket",
-    "serve",
+    "recv_datagram",
     "run_watchdog",
 ]
 
@@ -235,14 +234,31 @@ class RobotEnd:
             self.link_key, e.reason, f"{e.detail} (from {addr[0]}:{addr[1]})", robot=self.id
         )
 
-    def serve(self, sock, halt: threading.Event) -> None:
-        """Thread body: frames from ``sock`` to the base, replies back, until ``halt``."""
-        serve(self.gate, sock, self.base.state, self._apply, halt, self._on_reject)
+    def serve(self, sock: socket.socket, halt: threading.Event) -> None:
+        """Thread body: frames from ``sock`` (from :func:`bind_link_socket`) answered
+        (:meth:`answer`) until ``halt`` (within the socket's 0.1 s timeout)."""
+        while not halt.is_set():
+            got = recv_datagram(sock, pause=0.01)
+            if got is not None:
+                self.answer(sock, *got)
+
+    def answer(self, sock: socket.socket, data: bytes, addr) -> float | None:
+        """Judge one datagram from ``addr`` just read from ``sock`` (:meth:`receive`) and send
+        an accepted frame's reply back; returns its monotonic arrival (s), None for a reject."""
+        mono = time.monotonic()
+        reply = self.receive(data, addr, time.time(), mono)
+        if reply is None:
+            return None
+        try:
+            sock.sendto(reply, addr)
+        except OSError:
+            pass  # the bridge's socket is gone; its next frame gets the next reply
+        return mono
 
     def receive(self, data: bytes, addr, now: float, mono: float) -> bytes | None:
-        """One datagram from ``addr`` received at ``now`` (Unix s) / ``mono`` (monotonic s), for
-        a caller that owns the socket (the sim's fleet): the base driven by an accepted command,
-        whose reply frame is returned; None (counted, logged) for a reject."""
+        """One datagram from ``addr`` received at ``now`` (Unix s) / ``mono`` (monotonic s): the
+        base driven by an accepted command, whose reply frame is returned; None (counted,
+        logged) for a reject."""
         res = self.gate.handle(data, self.base.state(), now, mono)
         if isinstance(res, LinkError):
             self._on_reject(res, addr)
@@ -299,49 +315,16 @@ def bind_link_socket(robot_id: str, host: str, port: int) -> socket.socket:
     return sock
 
 
-def serve(
-    gate: CommandGate,
-    sock: socket.socket,
-    read_state: Callable[[], object],
-    apply: Callable[[Command], None],
-    stop: threading.Event,
-    on_reject: Callable[[LinkError, tuple], None] | None = None,
-) -> None:
-    """Thread body: receive frames on ``sock`` until ``stop``; apply accepted ones and reply.
-
-    Parameters
-    ----------
-    gate : CommandGate
-        Verifies and counts.
-    sock : socket.socket
-        From :func:`bind_link_socket`.
-    read_state : callable
-        Returns the base's current state (for the reply's odometry).
-    apply : callable
-        Called with each accepted command, before the reply is sent.
-    stop : threading.Event
-        Ends the loop (within the socket's 0.1 s timeout).
-    on_reject : callable, optional
-        Called with the LinkError and the sender's address.
-    """
-    while not stop.is_set():
-        try:
-            data, addr = sock.recvfrom(2048)
-        except TimeoutError:
-            continue
-        except OSError:
-            if stop.is_set():
-                return
-            time.sleep(0.01)  # a transient socket error: do not spin
-            continue
-        now, mono = time.time(), time.monotonic()
-        res = gate.handle(data, read_state(), now, mono)
-        if isinstance(res, LinkError):
-            if on_reject is not None:
-                on_reject(res, addr)
-            continue
-        apply(res.command)
-        try:
-            sock.sendto(res.reply, addr)
-        except OSError:
-            pass  # the bridge's socket is gone; its next frame gets the next reply
+def recv_datagram(sock: socket.socket, pause: float = 0.0) -> tuple[bytes, tuple] | None:
+    """One datagram from ``sock`` and its sender's address, or None when there is none now:
+    the socket's timeout passed, a non-blocking socket is drained, or a socket error (a
+    refused earlier reply, a closed socket), after which it first waits ``pause`` s so that a
+    caller's loop does not spin on a lasting error."""
+    try:
+        return sock.recvfrom(2048)
+    except (TimeoutError, BlockingIOError):
+        return None
+    except OSError:
+        if pause:
+            time.sleep(pause)
+        return None
