@@ -63,6 +63,7 @@ from robot_bridge.links.kobuki.codec import (
     velocity_of,
 )
 
+from ._standin import add_standin_args, standin_robot
 from .base import BaseParams, SimBase, advance_to
 
 __all__ = ["KobukiEmulator", "TcpPort", "PtyPort", "serve", "main"]
@@ -377,15 +378,6 @@ def serve(emu: KobukiEmulator, port, stop: threading.Event) -> None:
             emu.advance(mono)
 
 
-def _robot(cfg, robot_id: str | None):
-    if robot_id is not None:
-        for r in cfg.robots:
-            if r.id == robot_id:
-                return r
-        raise SystemExit(f"kobuki-emulator: error: no robot {robot_id!r} in the config")
-    return next((r for r in cfg.robots if r.link.kind == "kobuki"), cfg.robots[0])
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run the emulator until SIGINT/SIGTERM; returns the exit code (2 for a bad address or
     config)."""
@@ -397,16 +389,11 @@ def main(argv: list[str] | None = None) -> int:
     where.add_argument(
         "--pty", action="store_true", help="open a pseudo-terminal and print its device path"
     )
-    p.add_argument(
-        "--config",
-        metavar="FILE",
-        help="lab config: the robot's geometry, limits, start pose, "
+    add_standin_args(
+        p,
+        "kobuki",
+        "lab config: the robot's geometry, limits, start pose, "
         "[sim] noise; with it the true pose is published on the pose key",
-    )
-    p.add_argument(
-        "--robot",
-        metavar="ID",
-        help="which robot of the config (default: the first with a kobuki link)",
     )
     p.add_argument(
         "--x0", nargs=3, type=float, metavar=("X", "Y", "THETA"), help="start pose, m m rad"
@@ -438,10 +425,10 @@ def main(argv: list[str] | None = None) -> int:
     if a.config:
         try:
             cfg = load_config(a.config)
+            robot = standin_robot(cfg, a.robot, "kobuki", any_kind=True)
         except ConfigError as e:
             print(f"kobuki-emulator: error: {e}", file=sys.stderr)
             return 2
-        robot = _robot(cfg, a.robot)
     params = (
         BaseParams.from_config(robot, cfg.sim) if robot is not None else BaseParams(wheel_max=20.0)
     )

@@ -38,6 +38,7 @@ from adp_service.transport import undeclare_all
 from robot_bridge.links.ros2 import codec as ros2
 from robot_bridge.links.ros2.graph import RmwGraph
 
+from ._standin import add_standin_args, standin_robot
 from .base import BaseParams, SimBase, advance_to
 
 __all__ = ["Ros2Peer", "main"]
@@ -218,12 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m sim_robot.ros2_peer", description=__doc__.split("\n\n")[0]
     )
-    p.add_argument(
-        "--config", metavar="FILE", required=True, help="lab config (robot, [sim], Zenoh endpoints)"
-    )
-    p.add_argument(
-        "--robot", metavar="ID", help="which robot (default: the first with a ros2 link)"
-    )
+    add_standin_args(p, "ros2", "lab config (robot, [sim], Zenoh endpoints)", required=True)
     p.add_argument(
         "--stats", metavar="FILE", help="write the peer's counts and final pose here on exit"
     )
@@ -240,17 +236,10 @@ def main(argv: list[str] | None = None) -> int:
     zenoh.init_log_from_env_or("error")
     try:
         cfg = load_config(a.config)
+        robot = standin_robot(cfg, a.robot, "ros2")
     except ConfigError as e:
         print(f"ros2-peer: error: {e}", file=sys.stderr)
         return 2
-    robots = [r for r in cfg.robots if (r.id == a.robot if a.robot else r.link.kind == "ros2")]
-    if not robots:
-        print(
-            f"ros2-peer: error: no robot {a.robot or 'with a ros2 link'} in {a.config}",
-            file=sys.stderr,
-        )
-        return 2
-    robot = robots[0]
     stop = stop_on_signals()
     halt = threading.Event()
     try:
