@@ -1,4 +1,5 @@
-"""A ROS 2 tracker as zenoh-bridge-ros2dds shows it: PoseStamped CDR samples on Zenoh keys.
+"""A ROS 2 tracker as zenoh-bridge-ros2dds shows it: geometry_msgs/PoseStamped (CDR) for the
+config's robots on the Zenoh keys of mocap.topic, until SIGINT/SIGTERM.
 
 :class:`Ros2Emulator` puts, for each robot, a ``geometry_msgs/msg/PoseStamped``
 in CDR (with its encapsulation header, as the bridge forwards a DDS sample)
@@ -65,13 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the emulator from the command line; returns the exit code."""
     from ._mocap_feed import add_motion_args, follow, run_synthetic
 
-    p = argparse.ArgumentParser(
-        prog="ros2-emulator",
-        description=(
-            "Publish geometry_msgs/PoseStamped (CDR) for the config's robots on the Zenoh keys of "
-            "mocap.topic, as zenoh-bridge-ros2dds would for a ROS 2 tracker, until SIGINT/SIGTERM."
-        ),
-    )
+    p = argparse.ArgumentParser(prog="ros2-emulator", description=__doc__.split("\n\n")[0])
     add_motion_args(p, "z")
     args = p.parse_args(argv)
     from adp_service.config import ConfigError, load_config
