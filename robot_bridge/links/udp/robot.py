@@ -29,7 +29,7 @@ import time
 from collections import Counter
 from typing import NamedTuple
 
-from adp_service.latency import LatencyStats
+from adp_service.latency import LatencyStats  # the gate's stats type, re-exported
 from adp_service.runtime import Counters, EventLog, RejectLog
 
 from .codec import Command, LinkError, ReplayGuard, Reply, decode_command, encode_reply
