@@ -34,8 +34,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-
 from . import checkpoint
 from .config import Config, ConfigError, RobotConfig
 from .core import (
@@ -53,6 +51,7 @@ from .core.metrics import PAPER_PERIODS, RunningSummary
 from .core.reference import shifted
 from .core.step import control_step
 from .keys import robot_of
+from .latency import LatencyStats
 from .messages import (
     SCHEMA_VERSION,
     ControllerState,
@@ -115,7 +114,22 @@ def make_reference(cfg: Config):
         raise ConfigError(f"trajectory_file {c.trajectory_file}: {e}") from None
 
 
-class RobotLoop:
+class ControlLoop:
+    """What every control loop takes from the config, one robot's (:class:`RobotLoop`) or a
+    fleet's (:class:`~adp_service.fleet.FleetLoop`): the law, the reference it tracks, the
+    run's ``duration`` (s), the ``pose_timeout`` (s), the ``nominal_dt`` (s: the step of a first
+    pose and of one after a pause) and the judge of the pose stream (``streams``)."""
+
+    def __init__(self, law, reference, duration: float, cfg: Config):
+        self.law = law
+        self.reference = reference
+        self.duration = duration
+        self.pose_timeout = cfg.controller.pose_timeout
+        self.nominal_dt = 1.0 / cfg.controller.rate_hz
+        self.streams = CaptureStreams(TOLERANCE_FRAMES / cfg.controller.rate_hz)
+
+
+class RobotLoop(ControlLoop):
     """The control loop of one robot: pure bookkeeping around the core, no I/O.
 
     ``on_pose(pose, now)`` returns the command to publish (or None when the
@@ -127,12 +141,8 @@ class RobotLoop:
     """Modes in which a pose is taken (clock, streams) but answered with a stop, no step."""
 
     def __init__(self, robot: RobotConfig, law, reference, duration: float, cfg: Config, R, Q):
+        super().__init__(law, reference, duration, cfg)
         self.robot = robot
-        self.law = law
-        self.reference = reference
-        self.duration = duration
-        self.pose_timeout = cfg.controller.pose_timeout
-        self.nominal_dt = 1.0 / cfg.controller.rate_hz
         self.limits: Limits = robot.limits
         self.W = tuple(law.initial_weights())
         self.cost = CostAccumulator(R, Q)
@@ -149,7 +159,6 @@ class RobotLoop:
         # The summary's figures, kept running: no per-pose history, memory flat however long.
         self.metrics = RunningSummary(PAPER_PERIODS, SETTLE_THRESHOLD)
         self.stale_events = 0
-        self.streams = CaptureStreams(TOLERANCE_FRAMES / cfg.controller.rate_hz)
         self.conflicts = 0  # times two pose streams claimed this robot and it was stopped
 
     def next_seq(self) -> int:
@@ -288,63 +297,6 @@ def intake_pose(loop: RobotLoop, data: bytes, robot: str, wall: float, mono: flo
     return p, loop.on_pose(p, mono)
 
 
-def _pct(a, q):
-    return float(np.percentile(a, q)) if len(a) else None
-
-
-class LatencyStats:
-    """Pose-to-command latencies (ms) of one robot: exact max and count, percentiles over a sample.
-
-    The sample is the first :attr:`KEEP` values and then every ``2**k``-th one
-    (halved whenever full), so memory stays fixed however long the run.
-    """
-
-    KEEP = 8192
-
-    def __init__(self):
-        self.n = 0
-        self.max: float | None = None
-        self._kept: list[float] = []
-        self._every = 1
-
-    def add(self, ms: float) -> None:
-        self.n += 1
-        self.max = ms if self.max is None or ms > self.max else self.max
-        if (self.n - 1) % self._every == 0:
-            self._kept.append(ms)
-            if len(self._kept) >= self.KEEP:
-                self._kept = self._kept[::2]
-                self._every *= 2
-
-    def summary(self) -> dict:
-        return {
-            "p50": _pct(self._kept, 50),
-            "p99": _pct(self._kept, 99),
-            "max": self.max,
-            "n": self.n,
-        }
-
-
-def pooled_latency(stats) -> dict:
-    """Every robot's latencies together, ``{p50, p99, max, n}``, from their LatencyStats (each
-    kept value weighted by the decimation it stands for)."""
-    stats = list(stats)
-    kept = [np.asarray(s._kept, float) for s in stats]
-    weights = [np.full(len(k), s._every, float) for k, s in zip(kept, stats)]
-    n = sum(s.n for s in stats)
-    maxes = [s.max for s in stats if s.max is not None]
-    if not n or not sum(len(k) for k in kept):
-        return {"p50": None, "p99": None, "max": None, "n": n}
-    v, w = np.concatenate(kept), np.concatenate(weights)
-    order = np.argsort(v)
-    cum = np.cumsum(w[order]) / w.sum()
-
-    def pct(q):
-        return float(v[order][min(int(np.searchsorted(cum, q / 100.0)), len(v) - 1)])
-
-    return {"p50": pct(50), "p99": pct(99), "max": max(maxes), "n": n}
-
-
 class Controller:
     """The controller node: one owner of the loop, with named steps.
 
@@ -409,7 +361,8 @@ class Controller:
 
             self.service = MissionService(self, adp.R, adp.Q)  # replaces the loops
         self.locks = {r: threading.Lock() for r in self.loops}
-        self.latencies = {r: LatencyStats() for r in self.loops}
+        # one robot's latencies: {p50, p99, max, n} over a sample of 8192 at most
+        self.latencies = {r: LatencyStats(capacity=8192, quartiles=False) for r in self.loops}
         self.done = threading.Event()
         self.node = Node(self.name, cfg, run_dir, stop)
         self.log = self.node.log
@@ -472,15 +425,20 @@ class Controller:
                 continue
             with self.locks[r]:
                 W, t = loop.weights_of(self.law.name), loop.t
-            try:
-                checkpoint.save(self.ckpt_dir, r, self.law.name, self.law_gains, W, t, self.wall())
-            except OSError as e:
-                self.log.log(
-                    "checkpoint_error",
-                    f"cannot write checkpoint: {e.strerror}",
-                    level="error",
-                    robot=r,
-                )
+            self.save_checkpoint(r, W, t)
+
+    def save_checkpoint(self, robot: str, W, t: float) -> None:
+        """Write one robot's weights ``W`` at trajectory time ``t`` (s); a write error is
+        logged, not raised (the fleet's checkpoint worker writes through this too)."""
+        try:
+            checkpoint.save(self.ckpt_dir, robot, self.law.name, self.law_gains, W, t, self.wall())
+        except OSError as e:
+            self.log.log(
+                "checkpoint_error",
+                f"cannot write checkpoint: {e.strerror}",
+                level="error",
+                robot=robot,
+            )
 
     def check_rate(self) -> None:
         """Warn, with the numbers, when the configured loop rate is too low for the law, gains."""
@@ -695,7 +653,7 @@ class Controller:
         if self.fleet is not None:
             out.update(self.fleet.summary_into(robots))
         else:
-            out["latency_ms"] = pooled_latency(self.latencies.values())
+            out["latency_ms"] = LatencyStats.pooled(self.latencies.values()).summary()
         return out
 
     # --- the loop owner -------------------------------------------------------------------------
