@@ -37,13 +37,12 @@ from pathlib import Path
 from . import checkpoint
 from .config import Config, ConfigError, RobotConfig
 from .core import (
+    TRAJECTORIES,
     CostAccumulator,
-    FigureEight,
     Limits,
     hold_sample,
     make_law,
-    paper_exp_reference,
-    paper_sim_reference,
+    named_trajectory,
     parse_profile_csv,
     saturate,
 )
@@ -93,12 +92,8 @@ class StreamConflict(MessageRejected):
 def make_reference(cfg: Config):
     """The reference the config asks for."""
     c = cfg.controller
-    if c.trajectory == "paper-sim":
-        return paper_sim_reference()
-    if c.trajectory == "paper-exp":
-        return paper_exp_reference()
-    if c.trajectory == "figure-eight":
-        return FigureEight()
+    if c.trajectory in TRAJECTORIES:
+        return named_trajectory(c.trajectory)
     try:
         text = Path(c.trajectory_file).read_text(encoding="utf-8")
     except OSError as e:

@@ -19,21 +19,8 @@ import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
-from .core import (
-    DiffDrive,
-    FigureEight,
-    Limits,
-    PiecewiseReference,
-    ProfileError,
-    ProfileReference,
-    RefSample,
-    Segment,
-    Trajectory,
-    paper_exp_reference,
-    paper_sim_reference,
-    parse_profile_csv,
-    wrap_angle,
-)
+from .core import DiffDrive, Limits, named_trajectory, wrap_angle
+from .core import reference as traj
 from .messages import MISSION_STATES, MissionFollow
 
 __all__ = [
@@ -171,7 +158,7 @@ class Moved:
     rad): every point rotated about the reference's point at ``t0`` by the heading difference,
     then translated.  Velocities are unchanged."""
 
-    def __init__(self, reference: Trajectory, t0: float, pose: Sequence[float]):
+    def __init__(self, reference: traj.Trajectory, t0: float, pose: Sequence[float]):
         self.reference = reference
         self.breakpoints = reference.breakpoints
         r0 = reference.sample(t0)
@@ -180,10 +167,10 @@ class Moved:
         self._dth = float(pose[2]) - r0.theta
         self._c, self._s = math.cos(self._dth), math.sin(self._dth)
 
-    def sample(self, t: float) -> RefSample:
+    def sample(self, t: float) -> traj.RefSample:
         r = self.reference.sample(t)
         dx, dy = r.x - self._r0[0], r.y - self._r0[1]
-        return RefSample(
+        return traj.RefSample(
             self._to[0] + self._c * dx - self._s * dy,
             self._to[1] + self._s * dx + self._c * dy,
             r.theta + self._dth,
@@ -198,9 +185,9 @@ class Chained:
 
     def __init__(
         self,
-        lead: Trajectory | None,
+        lead: traj.Trajectory | None,
         t_lead: float,
-        then: Trajectory | None,
+        then: traj.Trajectory | None,
         offset: float = 0.0,
     ):
         self.lead, self.t_lead, self.then, self.offset = lead, t_lead, then, offset
@@ -212,13 +199,13 @@ class Chained:
         self.breakpoints = tuple(bps)
         self._end = lead.sample(t_lead) if lead is not None else None
 
-    def sample(self, t: float) -> RefSample:
+    def sample(self, t: float) -> traj.RefSample:
         if self.lead is not None and t < self.t_lead:
             return self.lead.sample(t)
         if self.then is None:
             e = self._end
             assert e is not None
-            return RefSample(e.x, e.y, e.theta, 0.0, 0.0)
+            return traj.RefSample(e.x, e.y, e.theta, 0.0, 0.0)
         return self.then.sample(t - self.t_lead + self.offset)
 
 
@@ -227,7 +214,7 @@ def route(
     points: Sequence[Sequence[float]],
     turn: float,
     end_heading: float | None = None,
-) -> tuple[PiecewiseReference | None, float]:
+) -> tuple[traj.PiecewiseReference | None, float]:
     """From ``pose`` (x, y, theta) through ``points`` ((x m, y m, speed m/s) each): for each leg a
     turn in place at ``turn`` rad/s to face the point, then a straight drive at its speed; last,
     a turn to ``end_heading`` (rad) if given.  Legs shorter than :data:`MIN_LEG` are skipped.
@@ -235,7 +222,7 @@ def route(
     Returns the route (None when there is nothing to drive) and its length, s.
     """
     x, y, th = (float(c) for c in pose)
-    segs: list[Segment] = []
+    segs: list[traj.Segment] = []
     t = 0.0
 
     def turn_to(heading: float) -> None:
@@ -243,7 +230,7 @@ def route(
         d = float(wrap_angle(heading - th))
         if abs(d) > MIN_TURN:
             t += abs(d) / turn
-            segs.append(Segment(t, 0.0, math.copysign(turn, d)))
+            segs.append(traj.Segment(t, 0.0, math.copysign(turn, d)))
             th += d
 
     for px, py, v in points:
@@ -252,13 +239,13 @@ def route(
             continue
         turn_to(math.atan2(py - y, px - x))
         t += d / v
-        segs.append(Segment(t, float(v), 0.0))
+        segs.append(traj.Segment(t, float(v), 0.0))
         x, y = float(px), float(py)
     if end_heading is not None:
         turn_to(end_heading)
     if not segs:
         return None, 0.0
-    return PiecewiseReference(pose, segs), t
+    return traj.PiecewiseReference(pose, segs), t
 
 
 # --- validation ---------------------------------------------------------------------------------
@@ -289,7 +276,7 @@ def _over(v: float, w: float, limits: Limits, drive: DiffDrive) -> str | None:
     return None
 
 
-def check_profile_limits(profile: ProfileReference, limits: Limits, drive: DiffDrive) -> None:
+def check_profile_limits(profile: traj.ProfileReference, limits: Limits, drive: DiffDrive) -> None:
     """Refuse (``bad_trajectory``) a profile with a row whose v or w is above the robot's limits,
     naming the row's line."""
     for line, v, w in zip(profile.lines, profile.v, profile.w):
@@ -299,7 +286,7 @@ def check_profile_limits(profile: ProfileReference, limits: Limits, drive: DiffD
 
 
 def check_reference_limits(
-    reference: Trajectory,
+    reference: traj.Trajectory,
     t0: float,
     t1: float,
     limits: Limits,
@@ -317,21 +304,12 @@ def check_reference_limits(
             raise MissionRefused("bad_trajectory", f"at trajectory time {t:.2f} s: {why}")
 
 
-def named_trajectory(name: str) -> Trajectory:
-    """A named trajectory of :data:`NAMED`."""
-    if name == "paper-sim":
-        return paper_sim_reference()
-    if name == "paper-exp":
-        return paper_exp_reference()
-    return FigureEight()
-
-
 class Plan(NamedTuple):
     """What a follow request asks for, checked: ``reference`` to track from mission time 0,
     ``length`` (s) of the mission, ``lead_in`` (s) of it before the trajectory proper, and
     ``source`` in words (for the event log)."""
 
-    reference: Trajectory
+    reference: traj.Trajectory
     length: float
     lead_in: float
     source: str
@@ -389,10 +367,10 @@ def plan_follow(
         return Plan(Chained(lead, t_route, None), length, 0.0, f"{len(req.waypoints)} waypoint(s)")
     if req.csv:
         try:
-            ref: Trajectory = parse_profile_csv(req.csv)
-        except ProfileError as e:
+            ref: traj.Trajectory = traj.parse_profile_csv(req.csv)
+        except traj.ProfileError as e:
             raise MissionRefused("bad_trajectory", f"csv {e}") from None
-        assert isinstance(ref, ProfileReference)
+        assert isinstance(ref, traj.ProfileReference)
         check_profile_limits(ref, limits, drive)
         own = float(ref.t[-1])
         source = f"csv profile ({len(ref.t)} rows, {own:g} s)"

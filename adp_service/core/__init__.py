@@ -32,6 +32,7 @@ from .laws import (
 from .metrics import PAPER_PERIODS, CostAccumulator, period_integral, settle_time
 from .plant import DiffDrive, Limits, Pose2D, Saturated, saturate, unicycle_step
 from .reference import (
+    TRAJECTORIES,
     FigureEight,
     PiecewiseReference,
     ProfileError,
@@ -40,6 +41,7 @@ from .reference import (
     Segment,
     Trajectory,
     hold_sample,
+    named_trajectory,
     paper_exp_reference,
     paper_sim_reference,
     parse_profile_csv,
@@ -83,6 +85,8 @@ __all__ = [
     "saturate",
     "unicycle_step",
     "FigureEight",
+    "TRAJECTORIES",
+    "named_trajectory",
     "PiecewiseReference",
     "ProfileError",
     "ProfileReference",

@@ -12,7 +12,7 @@ import bisect
 import csv
 import io
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import NamedTuple, Protocol
 
 import numpy as np
@@ -21,6 +21,8 @@ from numpy.typing import ArrayLike
 from .plant import unicycle_step
 
 __all__ = [
+    "TRAJECTORIES",
+    "named_trajectory",
     "RefSample",
     "Trajectory",
     "Segment",
@@ -318,3 +320,16 @@ def shifted(reference: Trajectory, offset: Sequence[float]) -> Trajectory:
     """``reference`` moved by ``offset`` (m, m); the reference itself when the offset is zero."""
     dx, dy = offset
     return reference if dx == 0.0 and dy == 0.0 else ShiftedReference(reference, dx, dy)
+
+
+TRAJECTORIES: dict[str, Callable[[], Trajectory]] = {
+    "paper-sim": paper_sim_reference,
+    "paper-exp": paper_exp_reference,
+    "figure-eight": FigureEight,
+}
+"""The trajectories known by name (``controller.trajectory``, ``ctl follow``)."""
+
+
+def named_trajectory(name: str) -> Trajectory:
+    """A new trajectory of :data:`TRAJECTORIES` by name; KeyError for another name."""
+    return TRAJECTORIES[name]()

@@ -401,3 +401,10 @@ def test_a_mission_may_run_another_configured_law_and_each_law_keeps_its_weights
             follow(mission="m4", trajectory="paper-exp", law="adp_fxt_nh", replace=True), T0
         )
     assert e.value.reason == "bad_request" and "served: adp_fxt, bc, adp_uub" in e.value.detail
+
+
+def test_every_named_trajectory_has_a_mission_length_and_no_other():
+    from adp_service.core import TRAJECTORIES
+    from adp_service.missions import NAMED
+
+    assert set(NAMED) == set(TRAJECTORIES)
