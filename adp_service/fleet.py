@@ -31,7 +31,6 @@ kept running, latencies in a fixed histogram per robot).
 from __future__ import annotations
 
 import math
-import re
 import threading
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Annotated, NamedTuple
@@ -45,11 +44,15 @@ from .core.metrics import PAPER_PERIODS, RunningSummary
 from .core.ops import NUMPY
 from .core.reference import RefSample, Trajectory
 from .core.step import batch_step
+from .frames import CheckedHeader, ColumnsDecoder
+from .frames import packed_floats as _packed_floats
 from .messages import (
     MAX_BODIES,
     MAX_FUTURE,
     SCHEMA_VERSION,
     MessageRejected,
+    Seq,
+    Stamp,
     WheelCommand,
     encode,
 )
@@ -80,24 +83,12 @@ STATE_BUDGET_HZ = 240.0
 _NAN = math.nan
 
 
-class _FrameIn(
-    msgspec.Struct,
-    array_like=True,
-    frozen=True,
-    gc=False,
-    tag_field="type",
-    tag="pose_frame",
-    forbid_unknown_fields=True,
-):
-    """PoseFrame's layout with the per-body checks left to :func:`decode_frame` (vectorised,
+class _FrameIn(CheckedHeader, tag="pose_frame"):
+    """PoseFrame's layout with the per-body checks left to :class:`FrameDecoder` (vectorised,
     and the ids only when they change): msgspec's per-id pattern costs 1.3 ms a frame of 1000."""
 
-    schema: Annotated[int, msgspec.Meta(ge=0, le=255)]
-    robot: Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]{1,32}$")]
-    seq: Annotated[int, msgspec.Meta(ge=0, le=2**62)]
-    stamp: Annotated[float, msgspec.Meta(ge=0.0, le=1e10)]
-    frame: Annotated[int, msgspec.Meta(ge=0, le=2**62)]
-    capture_time: Annotated[float, msgspec.Meta(ge=0.0, le=1e10)]
+    frame: Seq
+    capture_time: Stamp
     ids: msgspec.Raw  # decoded only when the bytes differ from the last frame's
     x: msgspec.Raw  # float64 columns read straight into arrays (_floats)
     y: msgspec.Raw
@@ -106,49 +97,6 @@ class _FrameIn(
 
 
 _frame_decoder = msgspec.msgpack.Decoder(_FrameIn)
-_ids_decoder = msgspec.msgpack.Decoder(Annotated[list[str], msgspec.Meta(max_length=MAX_BODIES)])
-_ID = re.compile(r"[A-Za-z0-9_-]{1,32}")
-_F8 = np.dtype([("tag", "u1"), ("value", ">f8")])  # one msgpack float64: 0xcb, big-endian
-_float_list = msgspec.msgpack.Decoder(list[float])
-
-
-def _array_header(b: memoryview) -> tuple[int, int] | None:
-    """(length, header bytes) of a msgpack array at the start of ``b``; None for another type."""
-    t = b[0] if len(b) else 0
-    if 0x90 <= t <= 0x9F:
-        return t & 0x0F, 1
-    if t == 0xDC and len(b) >= 3:
-        return int.from_bytes(b[1:3], "big"), 3
-    if t == 0xDD and len(b) >= 5:
-        return int.from_bytes(b[1:5], "big"), 5
-    return None
-
-
-def _floats(raw: msgspec.Raw, name: str) -> np.ndarray:
-    """A msgpack array of numbers as a float array: float64 items read in one go (as msgspec
-    writes them), anything else through msgspec (ints taken as floats, the rest refused)."""
-    b = memoryview(raw)
-    h = _array_header(b)
-    if h is not None and len(b) == h[1] + 9 * h[0]:
-        a = np.frombuffer(b, _F8, count=h[0], offset=h[1])
-        if (a["tag"] == 0xCB).all():
-            return a["value"].astype(float)
-    try:
-        return np.array(_float_list.decode(b), float)
-    except msgspec.ValidationError as e:
-        raise MessageRejected("invalid", f"{e} ({name})") from None
-    except msgspec.DecodeError as e:
-        raise MessageRejected("malformed", f"{e} ({name})") from None
-
-
-def _packed_floats(a: np.ndarray) -> msgspec.Raw:
-    """``a`` as the msgpack array of float64 msgspec would write for ``a.tolist()``."""
-    n = a.size
-    head = bytes([0x90 | n]) if n < 16 else b"\xdc" + n.to_bytes(2, "big")
-    out = np.empty(n, _F8)
-    out["tag"] = 0xCB
-    out["value"] = a
-    return msgspec.Raw(head + out.tobytes())
 
 
 class _CmdOut(
@@ -217,68 +165,12 @@ class FrameDecoder:
     only when the list differs from the last frame's."""
 
     def __init__(self):
-        self._raw: bytes | None = None
-        self._ids: list[str] = []
+        self._check = ColumnsDecoder(_frame_decoder, ("x", "y", "theta"), _COORD_MAX, "valid")
 
     def __call__(self, payload: bytes) -> FrameIn:
-        # in decode_as + check_frame's order: structure and values (invalid), schema, columns
-        try:
-            f = _frame_decoder.decode(payload)
-        except msgspec.ValidationError as e:
-            raise MessageRejected("invalid", str(e)) from None
-        except msgspec.DecodeError as e:
-            raise MessageRejected("malformed", str(e)) from None
-        cols = []
-        for c in ("x", "y", "theta"):
-            a = _floats(getattr(f, c), c)
-            if a.size > MAX_BODIES:
-                raise MessageRejected("invalid", f"{c} has more than {MAX_BODIES} entries")
-            if not (np.abs(a) <= _COORD_MAX).all():  # NaN fails too
-                k = int(np.flatnonzero(~(np.abs(a) <= _COORD_MAX))[0])
-                raise MessageRejected(
-                    "invalid", f"Expected `float` within ±{_COORD_MAX:g} - at `$[{c}][{k}]`"
-                )
-            cols.append(a)
-        raw = bytes(f.ids)
-        fresh = raw != self._raw
-        ids = self._decode_ids(raw) if fresh else self._ids
-        if f.schema != SCHEMA_VERSION:
-            raise MessageRejected("schema", f"schema version {f.schema}, expected {SCHEMA_VERSION}")
-        n = len(ids)
-        for c, a in zip(("x", "y", "theta"), cols):
-            if a.size != n:
-                raise MessageRejected("frame", f"{c} has {a.size} entries for {n} ids")
-        if len(f.valid) != n:
-            raise MessageRejected("frame", f"valid has {len(f.valid)} entries for {n} ids")
-        if fresh:
-            if len(set(ids)) != n:
-                raise MessageRejected("frame", "an id appears twice in the frame")
-            self._raw, self._ids = raw, ids
-        return FrameIn(
-            f.robot,
-            f.stamp,
-            f.frame,
-            f.capture_time,
-            ids,
-            cols[0],
-            cols[1],
-            cols[2],
-            np.array(f.valid, bool),
-        )
-
-    @staticmethod
-    def _decode_ids(raw: bytes) -> list[str]:
-        """The ids column decoded, every id checked against the pattern."""
-        try:
-            ids = _ids_decoder.decode(raw)
-        except msgspec.ValidationError as e:
-            raise MessageRejected("invalid", f"{e} (ids)") from None
-        for k, i in enumerate(ids):
-            if not _ID.fullmatch(i):
-                raise MessageRejected(
-                    "invalid", f"Expected `str` matching the robot id pattern - at `$[ids][{k}]`"
-                )
-        return ids
+        f, ids, (x, y, theta) = self._check(payload)
+        valid = np.array(f.valid, bool)
+        return FrameIn(f.robot, f.stamp, f.frame, f.capture_time, ids, x, y, theta, valid)
 
 
 class FrameOut(NamedTuple):

@@ -25,13 +25,12 @@ from typing import TypeVar
 import numpy as np
 
 from .core.plant import unicycle_step
+from .frames import CommandFrameDecoder, encode_pose_frame
 from .keys import Keys
 from .messages import (
     SCHEMA_VERSION,
-    CommandFrame,
     MessageRejected,
     Pose,
-    PoseFrame,
     WheelCommand,
     decode_as,
     encode,
@@ -54,12 +53,23 @@ class DriverStats:
     """
 
     def __init__(self, ids: Sequence[str]):
+        self.ids = list(ids)
         self.latency_ms: list[float] = []
         self.sent = 0
         self.answered = 0
         self.late = 0
-        self.commands = dict.fromkeys(ids, 0)
-        self.stops = dict.fromkeys(ids, 0)
+        self.n_commands = np.zeros(len(self.ids), np.int64)  # per robot, in the ids' order
+        self.n_stops = np.zeros(len(self.ids), np.int64)
+
+    @property
+    def commands(self) -> dict[str, int]:
+        """Commands received, per robot id."""
+        return dict(zip(self.ids, self.n_commands.tolist()))
+
+    @property
+    def stops(self) -> dict[str, int]:
+        """Stop commands received, per robot id."""
+        return dict(zip(self.ids, self.n_stops.tolist()))
 
     def summary(self) -> dict:
         a = np.asarray(self.latency_ms)
@@ -116,6 +126,8 @@ class FrameDriver:
         self._sent_robot = np.full((_RING, len(self.ids)), np.nan)
         self._cap_tick: dict[float, int] = {}
         self._ids_cache: tuple[list[str], np.ndarray] | None = None
+        self._decode = CommandFrameDecoder()
+        self._all_valid = [True] * len(self.ids)
         # BLOCK, as a motion-capture source that must not lose a frame to its own queue
         rt = dict(
             priority=zenoh.Priority.REAL_TIME,
@@ -141,10 +153,10 @@ class FrameDriver:
 
     def _index(self, ids: list[str]) -> np.ndarray:
         c = self._ids_cache
-        if c is not None and c[0] == ids:
+        if c is not None and (c[0] is ids or c[0] == ids):  # the decoder keeps the same list
             return c[1]
         idx = np.array([self.pos.get(i, -1) for i in ids], dtype=np.intp)
-        self._ids_cache = (list(ids), idx)
+        self._ids_cache = (ids, idx)
         return idx
 
     @staticmethod
@@ -156,17 +168,22 @@ class FrameDriver:
             return None
 
     def _on_frame(self, sample) -> None:
+        """A CommandFrame: its latency (the first answer to a frame), the robots' commands.
+        Decoded on arrays (:class:`~adp_service.frames.CommandFrameDecoder`): this callback
+        shares the GIL with the thread that publishes the frames, so the replayer's own cost
+        stays well under the controller's."""
         t_rx = time.perf_counter()
-        f = self._decoded(CommandFrame, sample)
-        if f is None:
+        try:
+            f = self._decode.columns(sample.payload.to_bytes())
+        except MessageRejected:
             return
         idx = self._index(f.ids)
         known = idx >= 0
-        stop = np.array(f.stop, bool)
-        v = np.where(stop, 0.0, np.array(f.v, float))
-        w = np.where(stop, 0.0, np.array(f.w, float))
+        stop = np.array(f.head.stop, bool)
+        v = np.where(stop, 0.0, f.v)
+        w = np.where(stop, 0.0, f.w)
         with self._lock:
-            k = f.pose_frame
+            k = f.head.pose_frame
             if (
                 k >= self._counted_from
                 and not self._answered[k % _RING]
@@ -175,13 +192,11 @@ class FrameDriver:
                 self._answered[k % _RING] = True
                 self.stats.answered += 1
                 self.stats.latency_ms.append((t_rx - self._sent_at[k % _RING]) * 1e3)
-            i = idx[known]
+            i = idx[known]  # unique: a frame naming a robot twice is refused
             self.cmd[0, i] = v[known]
             self.cmd[1, i] = w[known]
-            for r, s in zip(f.ids, f.stop):
-                if r in self.stats.commands:
-                    self.stats.commands[r] += 1
-                    self.stats.stops[r] += s
+            self.stats.n_commands[i] += 1
+            self.stats.n_stops[i] += stop[known]
 
     def _on_cmd(self, sample) -> None:
         t_rx = time.perf_counter()
@@ -193,8 +208,8 @@ class FrameDriver:
             return
         with self._lock:
             self.cmd[:, i] = (0.0, 0.0) if c.stop else (c.v, c.w)
-            self.stats.commands[c.robot] += 1
-            self.stats.stops[c.robot] += c.stop
+            self.stats.n_commands[i] += 1
+            self.stats.n_stops[i] += c.stop
             k = self._cap_tick.get(c.pose_time)
             if k is not None and k >= self._counted_from:
                 t0 = self._sent_robot[k % _RING, i]
@@ -222,32 +237,22 @@ class FrameDriver:
         valid = (
             np.array([not self.invalid(k, r) for r in ids], bool)
             if self.invalid is not None
-            else np.ones(len(ids), bool)
+            else None
         )
         now = time.time()
         if self.per_robot:
             self._per_robot(k, now, keep, valid)
             return
+        # the columns packed by numpy, the ids and flags as lists: the bytes of encode(PoseFrame)
         if keep is not None:
             sel = np.flatnonzero(keep)
             fid = [ids[i] for i in sel]
-            cols = [self.pose[0, sel], self.pose[1, sel], self.pose[2, sel], valid[sel]]
+            x, y, th = self.pose[0, sel], self.pose[1, sel], self.pose[2, sel]
+            ok = valid[sel].tolist() if valid is not None else self._all_valid[: sel.size]
         else:
-            fid, cols = ids, [self.pose[0], self.pose[1], self.pose[2], valid]
-        msg = PoseFrame(
-            schema=SCHEMA_VERSION,
-            robot=self.source,
-            seq=k,
-            stamp=now,
-            frame=k,
-            capture_time=now,
-            ids=fid,
-            x=cols[0].tolist(),
-            y=cols[1].tolist(),
-            theta=cols[2].tolist(),
-            valid=cols[3].tolist(),
-        )
-        payload = encode(msg)
+            fid, (x, y, th) = ids, self.pose
+            ok = valid.tolist() if valid is not None else self._all_valid
+        payload = encode_pose_frame(self.source, k, now, k, now, fid, x, y, th, ok)
         with self._lock:
             self._sent_at[k % _RING] = time.perf_counter()
             self._answered[k % _RING] = False
@@ -263,7 +268,7 @@ class FrameDriver:
             self._sent_robot[k % _RING, :] = np.nan
             self.stats.sent += 1
         for i, r in enumerate(self.ids):
-            if (keep is not None and not keep[i]) or not valid[i]:
+            if (keep is not None and not keep[i]) or (valid is not None and not valid[i]):
                 continue
             payload = encode(
                 Pose(

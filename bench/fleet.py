@@ -97,24 +97,21 @@ def wait_alive(session, key: str, timeout: float = 30.0) -> None:
     raise SystemExit(f"controller not up in {timeout} s ({key})")
 
 
+ECHO = Path(__file__).resolve().parent / "fleet_echo.py"
+
+
 def controller_alone(
-    tmp: Path, n: int, frames: bool, seconds: float, rate: float, warm: float
+    tmp: Path, n: int, frames: bool, seconds: float, rate: float, warm: float, echo: bool = False
 ) -> dict:
-    """One run of the real controller process fed by the frame replayer; its figures."""
+    """One run of the real controller process fed by the frame replayer; its figures.  With
+    ``echo``, the zero-work stand-in (``bench/fleet_echo.py``) in its place: the baseline."""
     config = write_config(tmp, n, frames, rate, seconds + warm + 600.0)
     cfg = load_config(config)
     run_dir = tmp / f"run-{n}-{'frames' if frames else 'keys'}-{time.time_ns()}"
     log = open(tmp / f"controller-{n}.log", "ab")
+    node = [str(ECHO)] if echo else ["-m", "adp_service.controller"]
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "adp_service.controller",
-            "--config",
-            str(config),
-            "--run-dir",
-            str(run_dir),
-        ],
+        [sys.executable, *node, "--config", str(config), "--run-dir", str(run_dir)],
         stdout=log,
         stderr=subprocess.STDOUT,
         stdin=subprocess.DEVNULL,
@@ -151,7 +148,8 @@ def controller_alone(
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(5)
     s = st.summary()
-    ctl = json.loads((run_dir / "controller-stats.json").read_text())
+    stats = run_dir / "controller-stats.json"
+    ctl = json.loads(stats.read_text()) if not echo else {}
     wall = t1 - t0
     poses = s["sent"] * (n if not frames else 1)
     out = {
@@ -211,11 +209,18 @@ ROWS: dict[str, Callable[..., list[Row]]] = {}
 
 
 def controller_rows(args, tmp: Path) -> list[Row]:
-    rows = [Row("frames", n) for n in args.sizes]
+    """The controller on frames at each size, and beside each (``--echo``, the default) the
+    zero-work echo at the same size, interleaved: the transport's and the replayer's share."""
+    rows = []
+    for n in args.sizes:
+        rows += [Row("frames", n)] + ([Row("echo", n)] if args.echo else [])
     for _ in range(args.repeat):
         for r in rows:
-            r.runs.append(controller_alone(tmp, r.n, True, args.seconds, args.rate, args.warm))
-            print(f"  frames    N={r.n:<5} {_brief(r.runs[-1])}", flush=True)
+            echo = r.kind == "echo"
+            r.runs.append(
+                controller_alone(tmp, r.n, True, args.seconds, args.rate, args.warm, echo=echo)
+            )
+            print(f"  {r.kind:<9} N={r.n:<5} {_brief(r.runs[-1])}", flush=True)
     return rows
 
 
@@ -282,6 +287,16 @@ def table(rows: list[Row], rate: float, seconds: float) -> str:
             if a is not None and b:
                 ratios.append(f"{what} {a / b:.2f}x")
         lines.append(f"ratio per-robot keys / frames at N={n}: " + ", ".join(ratios))
+    for (kind, n), r in by.items():
+        e = by.get(("echo", n))
+        if kind != "frames" or e is None:
+            continue
+        parts = []
+        for key in ("p50", "p99"):
+            a, b = r.med(key), e.med(key)
+            if a is not None and b:
+                parts.append(f"{key} {a:.2f} / {b:.2f} ms = {a / b:.2f}x (+{a - b:.2f} ms)")
+        lines.append(f"controller / zero-work echo at N={n}: " + ", ".join(parts))
     big = by.get(("frames", 1000))
     if big is not None:
         ok = (big.med("skipped") or 0) == 0 and (big.med("p99") or 1e9) < 2.0
@@ -316,6 +331,12 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--lab-seconds", type=float, default=20.0, help="trajectory s per lab row (default 20)"
     )
+    ap.add_argument(
+        "--no-echo",
+        dest="echo",
+        action="store_false",
+        help="no zero-work echo row beside each controller row (the baseline)",
+    )
     ap.add_argument("--json", metavar="PATH", help="also write the rows as JSON")
     ap.add_argument(
         "--no-driver-rt",
@@ -335,6 +356,7 @@ def main(argv=None) -> int:
     for k in kinds:
         if k not in ROWS:
             ap.error(f"unknown row kind {k!r}: one of {', '.join(ROWS)}")
+    sys.setswitchinterval(5e-4)  # as the nodes: the answers' callback waits less for the GIL
     if a.driver_rt:
         _driver_realtime()
     rows: list[Row] = []
