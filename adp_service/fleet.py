@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Annotated, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import msgspec
 import numpy as np
@@ -47,7 +47,6 @@ from .core.step import batch_step
 from .frames import CheckedHeader, ColumnsDecoder
 from .frames import packed_floats as _packed_floats
 from .messages import (
-    MAX_BODIES,
     MAX_FUTURE,
     SCHEMA_VERSION,
     MessageRejected,
@@ -93,7 +92,7 @@ class _FrameIn(CheckedHeader, tag="pose_frame"):
     x: msgspec.Raw  # float64 columns read straight into arrays (_floats)
     y: msgspec.Raw
     theta: msgspec.Raw
-    valid: Annotated[list[bool], msgspec.Meta(max_length=MAX_BODIES)]
+    valid: msgspec.Raw  # a bool array in one go (frames.flag_column)
 
 
 _frame_decoder = msgspec.msgpack.Decoder(_FrameIn)
@@ -168,8 +167,7 @@ class FrameDecoder:
         self._check = ColumnsDecoder(_frame_decoder, ("x", "y", "theta"), _COORD_MAX, "valid")
 
     def __call__(self, payload: bytes) -> FrameIn:
-        f, ids, (x, y, theta) = self._check(payload)
-        valid = np.array(f.valid, bool)
+        f, ids, (x, y, theta), valid = self._check(payload)
         return FrameIn(f.robot, f.stamp, f.frame, f.capture_time, ids, x, y, theta, valid)
 
 

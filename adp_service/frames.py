@@ -35,6 +35,7 @@ from .messages import (
 __all__ = [
     "F8",
     "float_column",
+    "flag_column",
     "bounded",
     "packed_floats",
     "encode_pose_frame",
@@ -64,6 +65,16 @@ def _array_header(b: memoryview) -> tuple[int, int] | None:
     return None
 
 
+def _listed(decoder: msgspec.msgpack.Decoder, b: memoryview, name: str, dtype) -> np.ndarray:
+    """Column ``name`` through msgspec's ``decoder`` (its verdict as a MessageRejected)."""
+    try:
+        return np.array(decoder.decode(b), dtype)
+    except msgspec.ValidationError as e:
+        raise MessageRejected("invalid", f"{e} ({name})") from None
+    except msgspec.DecodeError as e:
+        raise MessageRejected("malformed", f"{e} ({name})") from None
+
+
 def float_column(raw: msgspec.Raw, name: str) -> np.ndarray:
     """A msgpack array of numbers as a float array: float64 items read in one go (as msgspec
     writes them), anything else through msgspec (ints taken as floats, the rest refused)."""
@@ -73,12 +84,22 @@ def float_column(raw: msgspec.Raw, name: str) -> np.ndarray:
         a = np.frombuffer(b, F8, count=h[0], offset=h[1])
         if (a["tag"] == 0xCB).all():
             return a["value"].astype(float)
-    try:
-        return np.array(_float_list.decode(b), float)
-    except msgspec.ValidationError as e:
-        raise MessageRejected("invalid", f"{e} ({name})") from None
-    except msgspec.DecodeError as e:
-        raise MessageRejected("malformed", f"{e} ({name})") from None
+    return _listed(_float_list, b, name, float)
+
+
+_flag_list = msgspec.msgpack.Decoder(Annotated[list[bool], msgspec.Meta(max_length=MAX_BODIES)])
+
+
+def flag_column(raw: msgspec.Raw, name: str) -> np.ndarray:
+    """A msgpack array of booleans as a bool array, read in one go (one byte each: 0xc2 false,
+    0xc3 true); anything else through msgspec (which refuses it: ``invalid``)."""
+    b = memoryview(raw)
+    h = _array_header(b)
+    if h is not None and len(b) == h[1] + h[0] and h[0] <= MAX_BODIES:
+        a = np.frombuffer(b, np.uint8, count=h[0], offset=h[1])
+        if ((a == 0xC2) | (a == 0xC3)).all():
+            return a == 0xC3
+    return _listed(_flag_list, b, name, bool)
 
 
 def bounded(a: np.ndarray, name: str, bound: float) -> np.ndarray:
@@ -215,14 +236,18 @@ class ColumnsDecoder:
         self._raw: bytes | None = None
         self._ids: list[str] = []
 
-    def __call__(self, payload: bytes) -> tuple[Any, list[str], list[np.ndarray]]:
-        """(the decoded struct, its ids, its float columns as arrays)."""
+    def __call__(self, payload: bytes) -> tuple[Any, list[str], list[np.ndarray], Any]:
+        """(the decoded struct, its ids, its float columns as arrays, its flags: a bool array
+        when the struct holds them raw, else the list)."""
         try:
             f = self.decoder.decode(payload)
         except msgspec.ValidationError as e:
             raise MessageRejected("invalid", str(e)) from None
         except msgspec.DecodeError as e:
             raise MessageRejected("malformed", str(e)) from None
+        flags = getattr(f, self.flags)
+        if isinstance(flags, msgspec.Raw):  # checked here, where msgspec would have
+            flags = flag_column(flags, self.flags)
         cols = [bounded(float_column(getattr(f, c), c), c, self.bound) for c in self.floats]
         raw = bytes(f.ids)
         fresh = raw != self._raw
@@ -231,14 +256,14 @@ class ColumnsDecoder:
             raise MessageRejected("schema", f"schema version {f.schema}, expected {SCHEMA_VERSION}")
         n = len(ids)
         lengths = [(c, a.size) for c, a in zip(self.floats, cols)]
-        for c, k in lengths + [(self.flags, len(getattr(f, self.flags)))]:
+        for c, k in lengths + [(self.flags, len(flags))]:
             if k != n:
                 raise MessageRejected("frame", f"{c} has {k} entries for {n} ids")
         if fresh:
             if len(set(ids)) != n:
                 raise MessageRejected("frame", "an id appears twice in the frame")
             self._raw, self._ids = raw, ids
-        return f, ids, cols
+        return f, ids, cols, flags
 
 
 class CommandFrameDecoder:
@@ -255,7 +280,7 @@ class CommandFrameDecoder:
     def columns(self, payload: bytes) -> CommandColumns:
         """The frame's columns; raises :class:`MessageRejected` as ``decode_as`` +
         ``check_frame`` would."""
-        f, ids, cols = self._check(payload)
+        f, ids, cols, _ = self._check(payload)
         return CommandColumns(f, ids, *cols)
 
     def __call__(self, payload: bytes) -> CommandFrame:

@@ -28,7 +28,8 @@ import numpy as np
 
 from adp_service.core.ops import NUMPY
 from adp_service.core.plant import saturate
-from adp_service.messages import CommandFrame, MessageRejected, check_frame, check_header, decode_as
+from adp_service.frames import CommandFrameDecoder
+from adp_service.messages import MessageRejected, check_header
 
 from .channel import RobotChannel, Target, send_stops
 
@@ -79,6 +80,11 @@ class FleetBridge:
         self.frame_key = frame_key
         self.channels = list(channels)
         self.by_id = {ch.id: i for i, ch in enumerate(self.channels)}
+        self.decode = CommandFrameDecoder()
+        self._ids_cache: tuple[list[str], list[int | None]] | None = None
+        # each robot's drive, for its entries' body velocities in one array call (from_wheels)
+        self._radius = np.array([ch.robot.drive.wheel_radius for ch in self.channels], float)
+        self._track = np.array([ch.robot.drive.track_width for ch in self.channels], float)
         self.shared = shared
         self.served = [getattr(ch.link, "shared", None) is shared for ch in self.channels]
         self.udp = [ch for ch, s in zip(self.channels, self.served) if s]
@@ -114,8 +120,8 @@ class FleetBridge:
         now = time.time()
         key = self.frame_key
         try:
-            msg = decode_as(CommandFrame, payload)
-            check_frame(msg)
+            cols = self.decode.columns(payload)  # decode_as + check_frame's verdicts, on arrays
+            msg = cols.head
             check_header(msg, self.name, now, max_age=self.cmd_timeout)
         except MessageRejected as e:
             self.rejects.reject(key, e.reason, e.detail)
@@ -124,16 +130,23 @@ class FleetBridge:
         out: list[tuple[int, Target]] = []
         unknown = []
         mono = time.monotonic()
-        for j, rid in enumerate(msg.ids):
-            i = self.by_id.get(rid)
+        where = self._where(cols.ids)
+        vs, ws = self._velocities(where, cols.w_left, cols.w_right)
+        stops, owner, epoch, pose_time = msg.stop, msg.owner, msg.epoch, msg.pose_time
+        for j, i in enumerate(where):
             if i is None:
-                unknown.append(rid)
+                unknown.append(cols.ids[j])
                 continue
             ch = self.channels[i]
-            if ch.fenced(msg.owner, msg.epoch, key, msg.stop[j]):
+            stop = stops[j]
+            if ch.fenced(owner, epoch, key, stop):
                 continue
+            # RobotChannel.target_of, its from_wheels done for every entry at once
             target = ch.admit(
-                ch.target_of(msg.w_left[j], msg.w_right[j], msg.stop[j], msg.pose_time), mono
+                Target(0.0, 0.0, pose_time, True)
+                if stop
+                else Target(vs[j], ws[j], pose_time, False),
+                mono,
             )
             if self.served[i]:
                 out.append((i, target))
@@ -152,6 +165,23 @@ class FleetBridge:
             self.frames += 1
             self.entries += len(out)
         return len(out)
+
+    def _where(self, ids: list[str]) -> list[int | None]:
+        """Each id's channel index (None: not served here); the last frame's answer while the
+        decoder hands out the same ids list."""
+        c = self._ids_cache
+        if c is not None and c[0] is ids:
+            return c[1]
+        where = [self.by_id.get(r) for r in ids]
+        self._ids_cache = (ids, where)
+        return where
+
+    def _velocities(self, where, w_left: np.ndarray, w_right: np.ndarray):
+        """Body velocities (v, w) of every entry from its wheel speeds, as each robot's
+        ``drive.from_wheels`` gives them (the same operations, element by element); lists."""
+        known = [0 if i is None else i for i in where]
+        r, tw = self._radius[known], self._track[known]
+        return (0.5 * r * (w_right + w_left)).tolist(), (r * (w_right - w_left) / tw).tolist()
 
     def offer(self, targets: list[tuple[int, Target]], key: str) -> None:
         """Hand targets (channel index, target) to the sender; each replaces that robot's unsent

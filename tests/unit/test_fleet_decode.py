@@ -90,6 +90,10 @@ CASES = [
     _raw(ids=("a", "a")),
     _raw(ids=("a",)),
     _raw(valid=(True,)),
+    _raw(valid=(1, 0)),  # the flags read as bytes: anything but true/false is refused
+    _raw(valid=(True, None)),
+    msgspec.msgpack.encode(["pose_frame", 1, "sim", 3, T, 3, T, ["a"], [0.0], [0.0], [0.0], True]),
+    _raw(schema=2, valid=(1, 0)),  # the flags' value first, as msgspec does
     _all_valid(["a"] * 4097),
     msgspec.msgpack.encode(["pose", 1, "a", 1, T, 0.0, 0.0, 0.0, T]),
     _raw(x=(0, 1)),  # integers are numbers too
