@@ -171,6 +171,12 @@ def lab_row(tmp: Path, n: int, frames: bool, duration: float, mirror: str = "rec
         "settle_min": min((x for x in settles if x is not None), default=None),
         "physics_late_ticks": (sim.get("physics") or {}).get("late_ticks"),
         "cpu_by_node": by_node,  # CPU s per s of each node
+        # where the commands were dropped: node -> key -> count (the control path's nodes)
+        "dropped_by": {
+            node: {k: v["dropped"] for k, v in ks.items() if v.get("dropped")}
+            for node, ks in (s.get("keys") or {}).items()
+            if node != "mirror" and any(v.get("dropped") for v in ks.values())
+        },
         "bridge": bridge_fleet,
     }
 
@@ -231,7 +237,30 @@ def table(rows: list[dict]) -> str:
             f"{r['settled']:>5}/{r['n']:<3}{_f(r['settle_max']):>11}{_f(rs):>10}"
             f"{_f(r99):>11}{_f(rc):>11}"
         )
+    for r in rows:
+        out += where(r)
     return "\n".join(out)
+
+
+def where(r: dict) -> list[str]:
+    """Where a row's time and drops went: each node's CPU (cores) and the drops by node, key
+    and (for the fleet bridge) cause."""
+    lines = []
+    cpu = r.get("cpu_by_node") or {}
+    if cpu:
+        parts = ", ".join(f"{k} {v:.2f}" for k, v in sorted(cpu.items(), key=lambda kv: -kv[1]))
+        lines.append(f"  N={r['n']} {r['path']}: CPU by node (cores) {parts}")
+    drops = [
+        f"{node} {k} {n}" for node, ks in (r.get("dropped_by") or {}).items() for k, n in ks.items()
+    ]
+    b = r.get("bridge") or {}
+    if drops or b.get("dropped_unsent") or b.get("dropped_capped"):
+        lines.append(
+            f"  N={r['n']} {r['path']}: dropped {', '.join(drops) or 0} (bridge: replaced unsent "
+            f"{b.get('dropped_unsent', 0)}, within the rate cap {b.get('dropped_capped', 0)}); "
+            f"sim physics late ticks {r.get('physics_late_ticks')}"
+        )
+    return lines
 
 
 def checks(rows: list[dict]) -> list[tuple[str, bool]]:
