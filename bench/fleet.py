@@ -295,7 +295,7 @@ def table(rows: list[Row], rate: float, seconds: float) -> str:
         for key in ("p50", "p99"):
             a, b = r.med(key), e.med(key)
             if a is not None and b:
-                parts.append(f"{key} {a:.2f} / {b:.2f} ms = {a / b:.2f}x (+{a - b:.2f} ms)")
+                parts.append(f"{key} {a:.2f} / {b:.2f} ms = {a / b:.2f}x ({a - b:+.2f} ms)")
         lines.append(f"controller / zero-work echo at N={n}: " + ", ".join(parts))
     big = by.get(("frames", 1000))
     if big is not None:
