@@ -168,6 +168,9 @@ def controller_alone(
         fl = ctl.get("frame_latency_ms") or {}
         out.update(ctl_p50=fl.get("p50"), ctl_p99=fl.get("p99"), ctl_max=fl.get("max"))
         out["frame_gaps"] = ctl.get("frame_gaps")
+        # why frames went unanswered, when the controller refused them (outlier, order, stale...)
+        keys = ctl.get("counters") or ctl.get("keys") or {}
+        out["refused"] = (keys.get(f"{PREFIX}/mocap/frame") or {}).get("rejected_by_reason") or {}
     else:
         pooled = ctl.get("latency_ms") or {}
         out.update(ctl_p50=pooled.get("p50"), ctl_p99=pooled.get("p99"), ctl_max=pooled.get("max"))
@@ -244,6 +247,7 @@ def _brief(d: dict) -> str:
     return (
         f"p50 {_f(d['p50'])} p99 {_f(d['p99'])} max {_f(d['max'])} ms, skipped {d['skipped']}, "
         f"cpu {d['cpu_per_robot_s'] * 1e3:.3f} ms/robot-s"
+        + (f", refused by the controller {d['refused']}" if d.get("refused") else "")
     )
 
 
