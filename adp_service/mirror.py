@@ -123,10 +123,11 @@ __all__ = [
 
 QUEUE_SIZE = 20_000
 """Samples waiting for the worker before new ones are dropped (some 45 s of one robot's traffic)."""
-QUEUE_BYTES = 32 * 1024 * 1024
+QUEUE_BYTES = 16 * 1024 * 1024
 """Payload bytes waiting for the worker before new samples are dropped: a fleet's frames are
 large (a PoseFrame of 100 bodies is some 3 KB), so the count alone would let the backlog of a
-mirror starved of CPU grow to hundreds of MB."""
+mirror starved of CPU grow to hundreds of MB.  16 MiB is some 20 s of a 100-robot fleet's
+traffic at 120 Hz."""
 DRAIN_BUDGET = 15.0
 """Seconds the worker may take at the end to log what is still queued; the rest is counted as
 dropped, so the recording is always closed (its footer written) well inside the launcher's
