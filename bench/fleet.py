@@ -130,7 +130,8 @@ def controller_alone(
             per_robot=not frames,
         )
         drv.run(warm)
-        time.sleep(0.2)
+        time.sleep(0.05)  # the warm-up's last answers; well inside pose_timeout (0.2 s), so the
+        # measured run does not start with every robot stale
         drv.reset_stats()
         c0, t0 = cpu_seconds(proc.pid), time.perf_counter()
         drv.run(seconds)
