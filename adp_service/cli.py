@@ -633,14 +633,7 @@ def cmd_run(a) -> int:
         _check_writable_file(a.summary_json, "--summary-json") if a.summary_json else None
     )
     try:
-        return run_lab(
-            cfg,
-            config_path=a.config,
-            duration=a.duration,
-            summary_path=summary_path,
-            run_dir=a.run_dir,
-            robots=a.robots,
-        )
+        return run_lab(cfg, a.config, a.duration, summary_path, a.run_dir, a.robots)
     except LaunchError as e:
         raise UsageError(str(e)) from None
     finally:
