@@ -134,9 +134,11 @@ class Ros2Source:
         ``rate_hz``, sends the poses that have waited a whole period for bodies that did not
         come (lost or late), so one silent topic does not hold back the others.  (A timer
         alone, at the rate of the feed, beat against it: some 10 % of captures were merged
-        into the next tick, and bodies still in flight were sent invalid.)"""
+        into the next tick, and bodies still in flight were sent invalid.)  Eager frames come at
+        most every half period: a feed faster than ``rate_hz`` gets at most twice that rate."""
         period = 1.0 / rate_hz
         tick = period / 2
+        self.frames.min_gap = tick  # at most twice the expected rate from a faster feed
         nxt = time.monotonic() + tick
         while not stop.is_set():
             delay = nxt - time.monotonic()

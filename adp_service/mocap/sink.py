@@ -19,6 +19,7 @@ the ROS 2 source calls them from Zenoh's callback threads.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import defaultdict, deque
@@ -291,16 +292,22 @@ class FrameSink:
         self.published = 0
         self._ages: deque[float] = deque(maxlen=_AGE_SAMPLES)
         self._since = 0.0  # clock when the first pose since the last frame came
+        self._last_emit = -math.inf  # clock when the last frame went out
+        self.min_gap = 0.0
+        """s: an eager frame comes at least this long after the last one (a feed faster than
+        expected is held to 1 / min_gap frames a second; the poses then wait for
+        :meth:`emit_overdue`)."""
 
     def update(self, robot: str, pose: FloorPose, capture_time: float, eager: bool = False) -> bool:
         """An admitted pose of ``robot`` (x, y m; theta rad) captured at ``capture_time``
         (Unix s).  With ``eager`` (one sample per body: ROS 2), the frame is published as soon
         as every body has a new pose; True when this update published one."""
         with self._lock:
+            now = self._clock()
             if not self._asm.pending():
-                self._since = self._clock()
+                self._since = now
             self._asm.update(robot, pose.x, pose.y, pose.theta, capture_time)
-            complete = eager and self._asm.complete()
+            complete = eager and self._asm.complete() and now - self._last_emit >= self.min_gap
         return self.emit() if complete else False
 
     def emit_overdue(self, period: float) -> bool:
@@ -321,6 +328,7 @@ class FrameSink:
                 return False
             self.published += 1
             seq = self.published
+            self._last_emit = self._clock()
         stamp = self._clock()
         # FrameColumns holds PoseFrame's fields after the header, in its order
         self._put(encode(PoseFrame(SCHEMA_VERSION, self._source, seq, stamp, *cols)))

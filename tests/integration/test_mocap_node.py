@@ -254,8 +254,10 @@ def test_ros2_topics_are_assembled_into_frames_at_the_frame_rate(tmp_path, nodes
         nodes.stop("mocap")
     assert not poses.all()  # per-robot keys off for three robots
     got = [f for _, f in frames.all()]
-    # 3 s at 50 Hz: at least half of them under any load, never more than the rate allows
-    assert 75 <= len(got) <= 3.5 * 50 + 5, len(got)
+    # one frame per complete capture (the emulator's ~100 Hz, held to at most twice the 50 Hz
+    # frame rate), then 50 Hz of overdue frames once qbot2 is silent: at least half of 50 Hz
+    # under any load, never more than twice it
+    assert 75 <= len(got) <= 3.5 * 2 * 50 + 5, len(got)
     caps = [f.capture_time for f in got]
     assert all(b > a for a, b in zip(caps, caps[1:]))
     after = 0

@@ -159,6 +159,21 @@ class TestFrameSink:
         assert st["published"] == 1 and st["held"] == 1 and st["valid"] == {"a": 0, "b": 1}
         assert st["capture_to_publish_ms"]["p50"] == pytest.approx(3.0, abs=1e-3)
 
+    def test_an_eager_frame_waits_out_the_minimum_gap_then_goes_overdue(self):
+        now = [T0]
+        got = []
+        s = FrameSink(["a", "b"], 0.2, got.append, clock=lambda: now[0])
+        s.min_gap = 0.005
+        for k in range(2):  # two complete captures 2 ms apart: a feed too fast
+            for r in ("a", "b"):
+                s.update(r, FloorPose(k, 0.0, 0.0), T0 + 0.002 * k, eager=True)
+            now[0] += 0.002
+        assert len(got) == 1  # the second waits: under the minimum gap
+        assert not s.emit_overdue(0.01)
+        now[0] += 0.01
+        assert s.emit_overdue(0.01) and len(got) == 2
+        assert decode_as(PoseFrame, got[1]).x == [1.0, 1.0]
+
     def test_a_negative_source_frame_number_is_replaced_by_the_count(self):
         got = []
         s = FrameSink(["a"], 0.2, got.append, clock=lambda: T0)
