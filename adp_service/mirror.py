@@ -2,10 +2,10 @@
 
 The mirror is its own process, so Rerun's cost never lands on the
 controller.  It subscribes to ``{prefix}/**`` and to the liveliness of
-``{prefix}/alive/**``, decodes each sample with :func:`messages.decode`
-inside the Zenoh callback (0.3 µs) and hands it to one worker thread
-through a bounded queue; when the queue is full the sample is dropped and
-counted, never waited for.  The worker gathers rows for
+``{prefix}/alive/**``; its Zenoh callback only hands each sample's payload
+to one worker thread through a queue bounded in samples and bytes; when the
+queue is full the sample is dropped and counted, never waited for.  The
+worker decodes (:func:`messages.decode`), checks, gathers rows for
 :data:`FLUSH_INTERVAL` seconds and sends each entity's rows with
 ``send_columns``, on the messages' own clocks:
 
@@ -136,8 +136,21 @@ DRAIN_INTERVAL = 0.02  # s between worker passes over the queue
 MAX_LAG = 5.0
 """Seconds a message may be stamped before the mirror's callback sees it and still be recorded
 (at least the controller's ``max_pose_age``); older and future ones are refused."""
-FLUSH_INTERVAL = 0.05
-"""Seconds of rows gathered before they are sent to Rerun."""
+FLUSH_INTERVAL = 5.0
+"""Seconds of rows gathered before they are sent to the recording, one chunk per entity.
+
+A recording file keeps an index entry of every chunk in memory until its footer is written at
+the end, and each chunk costs bytes in the file too: at 50 ms a 100-robot fleet's file grew
+the mirror by 1.3 MiB a second and wrote 1.2 GB in 10 minutes; at 10 s it held flat (a
+synthetic run of 48 000 ControllerStates: 476 MiB at 50 ms, 269 at 1 s, 147 at 10 s). A
+clean or signalled exit sends what is gathered; only a killed mirror loses up to this much.
+The live stream has its own, short, ``live_flush_interval``."""
+FLUSH_ROWS = 200_000
+"""Rows gathered that send the recording's chunks before :data:`FLUSH_INTERVAL` is up."""
+SYNC_INTERVAL = 1.0
+"""Seconds between waits for the recording's file writer to catch up (:meth:`_Mirror._sync`)."""
+SYNC_TIMEOUT = 5.0
+"""Seconds the worker waits for it at most each time."""
 LIVE_SLOW_FACTOR = 4
 """The live stream's histories and the panels not drawn at first (:func:`dashboard.live_slow`)
 are sent every this many ``live_flush_interval``: fewer chunks for the web viewer to take in."""
@@ -622,6 +635,7 @@ class _Mirror:
         self._out_bytes = 0
         self.presence: dict[str, str] = {}
         self.worker_errors = 0
+        self.sync_timeouts = 0
         self._reject_warnings: dict[str, int] = defaultdict(int)
         self._drop_warned = False
         self._closing = threading.Event()
@@ -789,6 +803,7 @@ class _Mirror:
         # Wake up every DRAIN_INTERVAL and take everything queued, rather than
         # waking on every sample: fewer thread switches on a busy 2-core host.
         next_flush = time.monotonic() + FLUSH_INTERVAL
+        next_sync = time.monotonic() + SYNC_INTERVAL
         next_live = time.monotonic() + self.live_flush_interval
         next_slow = time.monotonic() + LIVE_SLOW_FACTOR * self.live_flush_interval
         while True:
@@ -802,7 +817,7 @@ class _Mirror:
                     self._intake(*item[1:])
                 else:
                     self._add(item)
-                if self.logger.cols.pending >= 4096:
+                if self.logger.cols.pending >= FLUSH_ROWS:
                     self._flush()
                 if closing and time.monotonic() > self._drain_until:
                     self._drop_queued()  # out of time: close the recording with what it has
@@ -810,6 +825,9 @@ class _Mirror:
             if time.monotonic() >= next_flush:
                 self._flush()
                 next_flush = time.monotonic() + FLUSH_INTERVAL
+            if time.monotonic() >= next_sync:
+                self._sync()
+                next_sync = time.monotonic() + SYNC_INTERVAL
             if time.monotonic() >= next_slow:
                 self._flush(live=True)
                 next_slow = time.monotonic() + LIVE_SLOW_FACTOR * self.live_flush_interval
@@ -833,6 +851,25 @@ class _Mirror:
             self.logger.flush_live(slow) if live else self.logger.flush()
         except Exception as e:
             self._worker_error(e)
+
+    def _sync(self) -> None:
+        """Wait (at most :data:`SYNC_TIMEOUT` s) until what was sent has reached the file.
+
+        The SDK hands chunks to its file writer through an unbounded queue; a mirror short of
+        CPU (nice 10, beside a real-time fleet) sent faster than the writer wrote, and grew by
+        770 MiB in a 10-minute run of 100 robots.  Waiting here holds the backlog to about a
+        second of rows; meanwhile samples wait in the bounded queue, and what does not fit is
+        dropped and counted."""
+        try:
+            self.rec.flush(timeout_sec=SYNC_TIMEOUT)
+        except Exception as e:  # a timeout: the writer is slower still; go on, try again later
+            self.sync_timeouts += 1
+            if self.sync_timeouts == 1:
+                self.events.log(
+                    "slow_recording",
+                    f"the recording's writer did not catch up in {SYNC_TIMEOUT:g} s: {e}"[:512],
+                    level="warn",
+                )
 
     def _worker_error(self, e: Exception) -> None:
         self.worker_errors += 1
@@ -865,6 +902,7 @@ class _Mirror:
             "live": self.logger.live_stats(),
             "totals": totals,
             "worker_errors": self.worker_errors,
+            "sync_timeouts": self.sync_timeouts,
             "presence": dict(self.presence),
             "keys": keys,
         }
