@@ -84,7 +84,8 @@ _NAN = math.nan
 
 class _FrameIn(CheckedHeader, tag="pose_frame"):
     """PoseFrame's layout with the per-body checks left to :class:`FrameDecoder` (vectorised,
-    and the ids only when they change): msgspec's per-id pattern costs 1.3 ms a frame of 1000."""
+    and the ids only when they change): msgspec's per-id pattern check is the costly part of
+    a large frame."""
 
     frame: Seq
     capture_time: Stamp

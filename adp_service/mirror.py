@@ -125,9 +125,8 @@ QUEUE_SIZE = 20_000
 """Samples waiting for the worker before new ones are dropped (some 45 s of one robot's traffic)."""
 QUEUE_BYTES = 16 * 1024 * 1024
 """Payload bytes waiting for the worker before new samples are dropped: a fleet's frames are
-large (a PoseFrame of 100 bodies is some 3 KB), so the count alone would let the backlog of a
-mirror starved of CPU grow to hundreds of MB.  16 MiB is some 20 s of a 100-robot fleet's
-traffic at 120 Hz."""
+large, so the count alone would let the backlog of a mirror starved of CPU grow to hundreds
+of MB."""
 DRAIN_BUDGET = 15.0
 """Seconds the worker may take at the end to log what is still queued; the rest is counted as
 dropped, so the recording is always closed (its footer written) well inside the launcher's
@@ -140,10 +139,9 @@ FLUSH_INTERVAL = 5.0
 """Seconds of rows gathered before they are sent to the recording, one chunk per entity.
 
 A recording file keeps an index entry of every chunk in memory until its footer is written at
-the end, and each chunk costs bytes in the file too: at 50 ms a 100-robot fleet's file grew
-the mirror by 1.3 MiB a second and wrote 1.2 GB in 10 minutes; at 10 s it held flat (a
-synthetic run of 48 000 ControllerStates: 476 MiB at 50 ms, 269 at 1 s, 147 at 10 s). A
-clean or signalled exit sends what is gathered; only a killed mirror loses up to this much.
+the end, and each chunk costs bytes in the file and CPU in the mirror too, so a fleet's many
+entities want few, large chunks (the README's fleet section has the figures).  A clean or
+signalled exit sends what is gathered; only a killed mirror loses up to this much.
 The live stream has its own, short, ``live_flush_interval``."""
 FLUSH_ROWS = 200_000
 """Rows gathered that send the recording's chunks before :data:`FLUSH_INTERVAL` is up."""
@@ -649,9 +647,8 @@ class _Mirror:
 
         Nothing else happens here: Zenoh hands samples to this callback through an unbounded
         queue of its own, so a callback that decoded on a host short of CPU (the mirror runs
-        at nice 10 beside a real-time control path) let that queue grow without bound (a
-        10-minute run of 100 robots: 10 s behind and +41 % memory).  The worker decodes and
-        checks; the arrival time it judges staleness by is taken here.
+        at nice 10 beside a real-time control path) let that queue grow without bound.  The
+        worker decodes and checks; the arrival time it judges staleness by is taken here.
         """
         import zenoh
 
@@ -855,11 +852,10 @@ class _Mirror:
     def _sync(self) -> None:
         """Wait (at most :data:`SYNC_TIMEOUT` s) until what was sent has reached the file.
 
-        The SDK hands chunks to its file writer through an unbounded queue; a mirror short of
-        CPU (nice 10, beside a real-time fleet) sent faster than the writer wrote, and grew by
-        770 MiB in a 10-minute run of 100 robots.  Waiting here holds the backlog to about a
-        second of rows; meanwhile samples wait in the bounded queue, and what does not fit is
-        dropped and counted."""
+        The SDK hands chunks to its file writer through an unbounded queue, which a mirror
+        short of CPU could fill faster than the writer empties it.  Waiting here holds the
+        backlog to about a second of rows; meanwhile samples wait in the bounded queue, and
+        what does not fit is dropped and counted."""
         try:
             self.rec.flush(timeout_sec=SYNC_TIMEOUT)
         except Exception as e:  # a timeout: the writer is slower still; go on, try again later
