@@ -860,21 +860,23 @@ class _Mirror:
             self.rec.flush(timeout_sec=SYNC_TIMEOUT)
         except Exception as e:  # a timeout: the writer is slower still; go on, try again later
             self.sync_timeouts += 1
-            if self.sync_timeouts == 1:
-                self.events.log(
-                    "slow_recording",
-                    f"the recording's writer did not catch up in {SYNC_TIMEOUT:g} s: {e}"[:512],
-                    level="warn",
-                )
+            self._log_first(
+                self.sync_timeouts,
+                "slow_recording",
+                f"the recording's writer did not catch up in {SYNC_TIMEOUT:g} s: {e}",
+                "warn",
+            )
 
     def _worker_error(self, e: Exception) -> None:
         self.worker_errors += 1
-        if self.worker_errors == 1:
-            self.events.log(
-                "worker_error",
-                f"Rerun logging failed: {type(e).__name__}: {e}"[:512],
-                level="error",
-            )
+        self._log_first(
+            self.worker_errors, "worker_error", f"Rerun logging failed: {type(e).__name__}: {e}"
+        )
+
+    def _log_first(self, count: int, kind: str, text: str, level: str = "error") -> None:
+        """An event for the first of a kind of trouble (``count`` 1); the rest are counted."""
+        if count == 1:
+            self.events.log(kind, text[:512], level=level)
 
     # summary
 

@@ -144,3 +144,23 @@ def test_the_launcher_waits_for_the_mirror_longer_than_the_mirror_may_take():
 
     flush = 10.0  # per stream, in _close_recording
     assert STOP_TIMEOUTS["mirror"] > mirror_mod.DRAIN_BUDGET + flush > STOP_TIMEOUT
+
+
+def test_a_writer_that_does_not_catch_up_is_counted_and_logged_once(tmp_path, session):
+    import json
+
+    cfg, rec, mir, sub = _mirror(tmp_path, session)
+
+    class SlowFile:  # the recording's flush timing out, as the SDK raises it
+        def flush(self, timeout_sec):
+            raise RuntimeError(f"flush timed out after {timeout_sec} s")
+
+    mir.rec = SlowFile()
+    mir._sync()
+    mir._sync()
+    sub.undeclare()
+    rec.disconnect()
+    assert mir.sync_timeouts == 2
+    events = [json.loads(ln) for ln in (tmp_path / "events.jsonl").read_text().splitlines()]
+    slow = [e for e in events if e["kind"] == "slow_recording"]
+    assert len(slow) == 1 and slow[0]["level"] == "warn" and "timed out" in slow[0]["text"]
