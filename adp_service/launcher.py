@@ -269,11 +269,12 @@ def _stopped_by(stats: Path) -> str:
 
 STOP_TIMEOUT = 8.0
 """Seconds a node has, after SIGTERM, to exit before it is killed."""
-STOP_TIMEOUTS = {"mirror": 30.0}
+STOP_TIMEOUTS = {"mirror": 45.0}
 """Nodes that may take longer: the mirror drains its queue for up to
-``mirror.DRAIN_BUDGET`` (15 s) and flushes each stream for up to 10 s; it stops after the
-control path, so waiting for it costs the robots nothing, and a killed mirror loses the
-recording's tail and footer."""
+``mirror.DRAIN_BUDGET`` (15 s, its worker joined within 5 s more) and flushes each of its two
+streams (the file, and in live mode the viewer's) for up to 10 s; it stops after the control
+path, so waiting for it costs the robots nothing, and a killed mirror loses the recording's
+tail and footer."""
 
 
 def _stop(child: Child, timeout: float | None = None) -> int | None:

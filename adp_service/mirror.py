@@ -145,6 +145,8 @@ signalled exit sends what is gathered; only a killed mirror loses up to this muc
 The live stream has its own, short, ``live_flush_interval``."""
 FLUSH_ROWS = 200_000
 """Rows gathered that send the recording's chunks before :data:`FLUSH_INTERVAL` is up."""
+CLOSE_FLUSH = 10.0
+"""Seconds each stream may take to flush when the recording is closed."""
 SYNC_INTERVAL = 1.0
 """Seconds between waits for the recording's file writer to catch up (:meth:`_Mirror._sync`)."""
 SYNC_TIMEOUT = 5.0
@@ -987,7 +989,7 @@ def _close_recording(rec, mirror: _Mirror) -> None:
     mirror.stop()
     for stream in (rec, mirror.live) if mirror.live is not None else (rec,):
         try:
-            stream.flush(timeout_sec=10.0)
+            stream.flush(timeout_sec=CLOSE_FLUSH)
         except RuntimeError:  # a gRPC viewer gone mid-flush must not cost the file
             pass
         stream.disconnect()

@@ -142,8 +142,9 @@ def test_the_end_drains_for_at_most_the_budget_and_still_closes_the_file(
 def test_the_launcher_waits_for_the_mirror_longer_than_the_mirror_may_take():
     from adp_service.launcher import STOP_TIMEOUT, STOP_TIMEOUTS
 
-    flush = 10.0  # per stream, in _close_recording
-    assert STOP_TIMEOUTS["mirror"] > mirror_mod.DRAIN_BUDGET + flush > STOP_TIMEOUT
+    join = mirror_mod.DRAIN_BUDGET + 5.0  # _Mirror.stop's default timeout
+    flush = 2 * mirror_mod.CLOSE_FLUSH  # the file and the live stream
+    assert STOP_TIMEOUTS["mirror"] > join + flush > STOP_TIMEOUT
 
 
 def test_a_writer_that_does_not_catch_up_is_counted_and_logged_once(tmp_path, session):
