@@ -23,7 +23,11 @@ system's pose-capture-to-command-arrival latency.
 
 from __future__ import annotations
 
+import hashlib
+import hmac
+import math
 import socket
+import struct
 import threading
 import time
 from collections import Counter
@@ -32,8 +36,30 @@ from typing import NamedTuple
 from adp_service.latency import LatencyStats  # the gate's stats type, re-exported
 from adp_service.runtime import Counters, EventLog, RejectLog
 
-from .codec import Command, LinkError, ReplayGuard, Reply, decode_command, encode_reply
+from .codec import (
+    COMMAND_MAGIC,
+    COMMAND_SIZE,
+    FLAG_KEEPALIVE,
+    FLAG_STOP,
+    FLAG_STOPPED,
+    ID_SIZE,
+    MIN_KEY_BYTES,
+    REPLY_MAGIC,
+    TAG_SIZE,
+    VERSION,
+    Command,
+    LinkError,
+    ReplayGuard,
+    Reply,
+    decode_command,
+    encode_reply,
+)
 from .sockets import udp_socket
+
+try:  # OpenSSL's HMAC object: copied per frame, 0.8 us against 1.5 us for hmac.new
+    from _hashlib import hmac_new as _hmac_new
+except ImportError:  # pragma: no cover - a Python without OpenSSL
+    _hmac_new = None
 
 __all__ = [
     "LatencyStats",
@@ -46,6 +72,35 @@ __all__ = [
 ]
 
 _WATCHDOG_PERIOD = 0.01  # s between watchdog checks
+
+# The codec's frame layouts (docs/link-protocol.md), for the gate's fast path on a well-formed
+# frame; tests/unit/test_robot_end.py holds its frames byte-equal to the codec's.
+_CMD_BODY = struct.Struct("!4sBBH32sQdddd")
+_REPLY_BODY = struct.Struct("!4sBBH32sQdddddd")
+_CMD_HEAD = COMMAND_MAGIC + bytes([VERSION])
+_isfinite = math.isfinite
+
+
+def _mac(key: bytes):
+    """A keyed HMAC-SHA256 object to copy per frame, or None for a key the codec refuses (its
+    frames then take the codec's path, which raises as it always did)."""
+    if not isinstance(key, (bytes, bytearray)) or len(key) < MIN_KEY_BYTES:
+        return None
+    if _hmac_new is not None:
+        return _hmac_new(bytes(key), digestmod="sha256")
+    return hmac.new(bytes(key), digestmod=hashlib.sha256)  # pragma: no cover
+
+
+def _id_raw(robot_id: str) -> bytes | None:
+    """The id as the frames carry it (ASCII, NUL-padded to 32 bytes), or None for an id the codec
+    refuses."""
+    try:
+        raw = robot_id.encode("ascii")
+    except UnicodeEncodeError:
+        return None
+    if not 0 < len(raw) <= ID_SIZE or b"\0" in raw:
+        return None
+    return raw.ljust(ID_SIZE, b"\0")
 
 
 class Accepted(NamedTuple):
@@ -101,6 +156,10 @@ class CommandGate:
         self.self_stopped = True  # stopped by the watchdog (or never commanded)
         self.stopped = True  # the last accepted frame had the stop flag
         self.watchdog_stops = 0
+        self._mac = _mac(key)
+        self._raw_id = _id_raw(robot_id)
+        if self._raw_id is None:
+            self._mac = None
 
     def handle(self, data: bytes, state, now: float, mono: float) -> Accepted | LinkError:
         """Verify one datagram received at ``now`` (Unix s) / ``mono`` (monotonic s).
@@ -109,8 +168,25 @@ class CommandGate:
         docstring).  Returns the accepted command with its reply, or the
         LinkError (already counted).
         """
+        cmd = self.verify(data, now, mono)
+        if isinstance(cmd, LinkError):
+            return cmd
+        reply = self.reply(
+            cmd.seq,
+            cmd.stop,
+            state.odom_x,
+            state.odom_y,
+            state.odom_theta,
+            state.pos_left,
+            state.pos_right,
+        )
+        return Accepted(cmd, reply)
+
+    def verify(self, data: bytes, now: float, mono: float) -> Command | LinkError:
+        """:meth:`handle` without the reply: the accepted command (counted, the watchdog fed,
+        the latency recorded), or the LinkError (counted)."""
         try:
-            cmd = decode_command(data, self._key, self.id, self.guard, now)
+            cmd = self.decode(data, now)
         except LinkError as e:
             with self.lock:
                 self.rejected[e.reason] += 1
@@ -124,19 +200,92 @@ class CommandGate:
                     self.latency.add((now - cmd.pose_time) * 1e3)
             self.self_stopped = False
             self.stopped = cmd.stop
+        return cmd
+
+    def decode(self, data: bytes, now: float) -> Command:
+        """:func:`~robot_bridge.links.udp.codec.decode_command` under this gate's key, id and
+        replay guard at ``now`` (Unix s): the same command or the same LinkError.
+
+        A well-formed frame is checked here on the precomputed key and id (0.8 us of HMAC
+        rather than 1.5 us, no per-frame key or id checks); anything else goes to the codec,
+        which finds and names what is wrong.
+        """
+        mac = self._mac
+        if (
+            mac is not None
+            and type(data) is bytes
+            and len(data) == COMMAND_SIZE
+            and data[:5] == _CMD_HEAD
+        ):
+            h = mac.copy()
+            h.update(data[:-TAG_SIZE])
+            if hmac.compare_digest(h.digest(), data[-TAG_SIZE:]):
+                _, _, flags, _, rid, seq, st, pt, wl, wr = _CMD_BODY.unpack_from(data)
+                if (
+                    rid == self._raw_id
+                    and _isfinite(st)
+                    and _isfinite(pt)
+                    and _isfinite(wl)
+                    and _isfinite(wr)
+                ):
+                    self.guard.check(seq, st, now)  # raises as the codec's call does
+                    return Command(
+                        self.id,
+                        seq,
+                        st,
+                        pt,
+                        wl,
+                        wr,
+                        bool(flags & FLAG_STOP),
+                        bool(flags & FLAG_KEEPALIVE),
+                    )
+        return decode_command(data, self._key, self.id, self.guard, now)
+
+    def reply(
+        self,
+        seq: int,
+        stopped: bool,
+        odom_x: float,
+        odom_y: float,
+        odom_theta: float,
+        pos_left: float,
+        pos_right: float,
+    ) -> bytes:
+        """The signed reply frame to command ``seq``, stamped now: byte for byte
+        :func:`~robot_bridge.links.udp.codec.encode_reply` of ``Reply(id, seq, time.time(),
+        odometry (m, m, rad), wheel angles (rad), watchdog=False, stopped)``, and raising as it
+        does (a non-finite value)."""
+        t = time.time()
+        mac = self._mac
+        if (
+            mac is not None
+            and _isfinite(odom_x)
+            and _isfinite(odom_y)
+            and _isfinite(odom_theta)
+            and _isfinite(pos_left)
+            and _isfinite(pos_right)
+        ):
+            body = _REPLY_BODY.pack(
+                REPLY_MAGIC,
+                VERSION,
+                FLAG_STOPPED if stopped else 0,
+                0,
+                self._raw_id,
+                seq,
+                t,
+                odom_x,
+                odom_y,
+                odom_theta,
+                pos_left,
+                pos_right,
+            )
+            h = mac.copy()
+            h.update(body)
+            return body + h.digest()
         rep = Reply(
-            self.id,
-            cmd.seq,
-            time.time(),
-            state.odom_x,
-            state.odom_y,
-            state.odom_theta,
-            state.pos_left,
-            state.pos_right,
-            watchdog=False,
-            stopped=cmd.stop,
+            self.id, seq, t, odom_x, odom_y, odom_theta, pos_left, pos_right, False, stopped
         )
-        return Accepted(cmd, encode_reply(rep, self._key))
+        return encode_reply(rep, self._key)
 
     def watchdog(self, mono: float) -> bool:
         """True once when no valid frame arrived within ``cmd_timeout`` at monotonic ``mono`` (s).
