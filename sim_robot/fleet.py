@@ -13,9 +13,10 @@ per robot:
   deadlines, late ticks caught up and counted) stepping every robot in one array step, and the
   robot ends' watchdogs judged on arrays, so the per-robot work is done only for a robot whose
   watchdog may trip;
-* :func:`serve_ends`: one thread serving every robot end: each robot keeps its own link address
-  (a UDP port is bound by one socket, and the config gives each robot its own), key, replay
-  guard and watchdog, and one epoll set waits on all of them.
+* :func:`serve_fleet`: one thread for the physics and every robot end: each robot keeps its own
+  link address (a UDP port is bound by one socket, and the config gives each robot its own),
+  key, replay guard and watchdog; one epoll set waits on all of them until the next physics
+  deadline.
 
 The motion capture is :func:`sim_robot.mocap.run_frame_capture` over every body.
 """
@@ -30,12 +31,13 @@ import time
 import numpy as np
 
 from adp_service.config import Config, RobotConfig
+from robot_bridge.links.udp.codec import LinkError
 from robot_bridge.links.udp.robot import recv_datagram
 
 from .base import BaseParams, FleetBase, final_summary
 from .physics import PhysicsClock, log_stalled
 
-__all__ = ["FleetRobots", "RobotView", "FleetPhysics", "serve_ends"]
+__all__ = ["FleetRobots", "RobotView", "FleetPhysics", "serve_fleet"]
 
 
 class FleetRobots:
@@ -114,14 +116,15 @@ class RobotView:
 
 
 class FleetPhysics(PhysicsClock):
-    """The physics loop over a fleet, with its timing statistics and the robot ends' watchdogs.
+    """The physics ticks of a fleet (:meth:`tick`, run by :func:`serve_fleet`), with their timing
+    statistics and the robot ends' watchdogs.
 
     Each tick, as :class:`sim_robot.physics.Physics` does per robot: the watchdogs are checked
     (a robot whose last valid frame is older than its ``cmd_timeout`` is stopped, once), then
     every robot is stepped; after a stall (ticks to catch up) a robot whose watchdog would have
     tripped during it, judged on the last valid frame seen before the stall, is stopped before
     the missed ticks are integrated.  The arrival times are kept in arrays (:meth:`arrived`,
-    called by the link thread for every accepted frame), so a tick costs a few array operations
+    called for every accepted frame), so a tick costs a few array operations
     and only a robot that may trip is looked at on its own.
 
     Parameters
@@ -173,55 +176,98 @@ class FleetPhysics(PhysicsClock):
             self._disarm(int(i))
         return stalled
 
-    def run(self, halt: threading.Event) -> None:
-        """Thread body: step every robot each period until ``halt``."""
-        period = self.period
-        self.fleet.step_mono = self.start()
+    def tick(self, now: float) -> None:
+        """At monotonic ``now`` (s), on or after the next deadline: the watchdogs checked, then
+        every robot stepped over the deadlines passed (:meth:`PhysicsClock.due`)."""
+        k, n = self.due(now)
+        stalled = self.check_watchdogs(now, k)
         base = self.fleet.base
-        while not halt.is_set():
-            now, k, n = self.wait()
-            stalled = self.check_watchdogs(now, k)
-            with self.fleet.lock:
-                for i in stalled:
-                    base.set_wheels(i, 0.0, 0.0)
-                for _ in range(n):
-                    base.step(period)
-                self.fleet.step_mono = self.stands_for(k)
+        with self.fleet.lock:
             for i in stalled:
-                log_stalled(self.ends[i])
-            self._seen = self.last_valid.copy()
-            self.advance(k)
+                base.set_wheels(i, 0.0, 0.0)
+            for _ in range(n):
+                base.step(self.period)
+            self.fleet.step_mono = self.stands_for(k)
+        for i in stalled:
+            log_stalled(self.ends[i])
+        self._seen[:] = self.last_valid
+        self.advance(k)
 
     def summary(self) -> dict:
         """:meth:`PhysicsClock.summary` and ``robots``."""
         return {**super().summary(), "robots": len(self.ends)}
 
 
-def serve_ends(ends, socks: list[socket.socket], physics: FleetPhysics, halt) -> None:
-    """Thread body: every robot end's frames, from its own socket, until ``halt``.
+def serve_fleet(ends, socks: list[socket.socket], physics: FleetPhysics, halt) -> None:
+    """Thread body: the physics ticks and every robot end's frames, in one thread, until ``halt``.
 
-    One epoll set waits on all the sockets; each readable socket is read until empty, every
-    datagram judged by its robot's end (:meth:`RobotEnd.answer`: key, replay guard, counts),
-    an accepted one applied to the base and answered at once.
+    One epoll set waits on the robots' sockets until the next physics deadline (within a
+    millisecond: epoll's resolution); each readable socket is read until empty, every datagram
+    judged by its robot's end (:meth:`RobotEnd.answer`'s checks and counts: key, replay guard,
+    watchdog fed), an accepted one applied to the base and answered at once; a deadline passed
+    meanwhile is stepped between two datagrams.  One thread, so the physics never waits for the
+    link's turn at the interpreter lock, and the base's arrays are read for the replies without
+    a hand-off.
     """
     if hasattr(select, "epoll"):
-        ep, ready, wait = select.epoll(), select.EPOLLIN, 0.1  # s
+        ep, ready, scale = select.epoll(), select.EPOLLIN, 1.0  # timeout in s
     else:  # POSIX poll elsewhere
-        ep, ready, wait = select.poll(), select.POLLIN, 100  # ms
+        ep, ready, scale = select.poll(), select.POLLIN, 1e3  # ms
     by_fd = {}
+    fleet = physics.fleet
+    answer = _Answer(fleet, physics)
     try:
         for i, s in enumerate(socks):
             s.setblocking(False)
             ep.register(s.fileno(), ready)
             by_fd[s.fileno()] = (i, s, ends[i])
+        fleet.step_mono = physics.start()
+        clock = time.monotonic
         while not halt.is_set():
-            for fd, _ in ep.poll(wait):
+            now = clock()
+            if now >= physics.next_t:
+                physics.tick(now)
+                continue
+            for fd, _ in ep.poll((physics.next_t - now) * scale):
                 i, sock, end = by_fd[fd]
                 # until drained (or a socket error: epoll wakes us again)
                 while (got := recv_datagram(sock)) is not None:
-                    mono = end.answer(sock, *got)
-                    if mono is not None:
-                        physics.arrived(i, mono)
+                    answer(i, end, sock, *got)
+                    if clock() >= physics.next_t:
+                        physics.tick(clock())
     finally:
         if hasattr(ep, "close"):
             ep.close()
+
+
+class _Answer:
+    """:meth:`RobotEnd.answer` for robot ``i`` of a fleet, the base's arrays read and written in
+    place: the same checks, counts, reply bytes and wheel commands, fewer steps per datagram."""
+
+    def __init__(self, fleet: FleetRobots, physics: FleetPhysics):
+        self.fleet = fleet
+        self.physics = physics
+
+    def __call__(self, i: int, end, sock: socket.socket, data: bytes, addr) -> None:
+        mono = time.monotonic()
+        now = time.time()
+        gate = end.gate
+        cmd = gate.verify(data, now, mono)
+        if isinstance(cmd, LinkError):
+            end._on_reject(cmd, addr)
+            return
+        base = self.fleet.base
+        with self.fleet.lock:
+            ox, oy, oth = base.odom[i].tolist()
+            pl, pr = base.pos[i].tolist()
+            if cmd.stop:
+                base.set_wheels(i, 0.0, 0.0)
+            else:
+                base.set_wheels(i, cmd.w_left, cmd.w_right)
+        reply = gate.reply(cmd.seq, cmd.stop, ox, oy, oth, pl, pr)
+        end.counters.ok(end.link_key)
+        try:
+            sock.sendto(reply, addr)
+        except OSError:
+            pass  # the bridge's socket is gone; its next frame gets the next reply
+        self.physics.arrived(i, mono)

@@ -14,7 +14,8 @@ Every robot's true pose is published as Pose by the simulated motion capture
 (:mod:`sim_robot.mocap`).  Threads: one physics thread for the UDP robots
 (``sim.physics_rate_hz`` on absolute monotonic deadlines; late ticks are
 caught up and counted; the robot ends' watchdogs are checked each tick,
-before stepping), one link thread per robot, one mocap thread.  Liveliness
+before stepping), one link thread per robot, one mocap thread; with frames on
+(:func:`run_fleet`), the physics thread serves every robot's link too.  Liveliness
 token ``{prefix}/alive/sim``; events on ``{prefix}/events/sim``.  On stop the
 wheels are zeroed and ``{run_dir}/sim-stats.json`` is written.
 """
@@ -34,7 +35,7 @@ from robot_bridge.links.udp.keys import resolve_key
 from robot_bridge.links.udp.robot import RobotEnd, bind_link_socket
 
 from .base import BaseParams
-from .fleet import FleetPhysics, FleetRobots, serve_ends
+from .fleet import FleetPhysics, FleetRobots, serve_fleet
 from .mocap import FrameMocapModel, MocapModel, MocapTrack, run_capture, run_frame_capture
 from .physics import Physics, SimulatedRobot
 
@@ -231,8 +232,9 @@ def run_sim(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
 
 def run_fleet(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
     """:func:`run_sim` with frames on: every ``udp`` robot in one :class:`FleetRobots`, its
-    robot ends served by one thread, one PoseFrame per capture on ``{prefix}/mocap/frame``
-    (and each robot's Pose on its own key when ``cfg.per_robot_keys()``).
+    robot ends served by the physics thread (:func:`~sim_robot.fleet.serve_fleet`), one PoseFrame
+    per capture on ``{prefix}/mocap/frame`` (and each robot's Pose on its own key when
+    ``cfg.per_robot_keys()``).
 
     The Kobuki and ROS 2 stand-ins run as in :func:`run_sim`; their true poses go into the same
     frames.  Returns, raises and writes what :func:`run_sim` does.
@@ -297,8 +299,7 @@ def run_fleet(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
                 if cfg.per_robot_keys()
                 else None
             )
-            node.spawn("physics", physics.run, halt)
-            node.spawn("links", serve_ends, ends, socks, physics, halt)
+            node.spawn("physics", serve_fleet, ends, socks, physics, halt)  # and the links
             for st in standins:
                 node.spawn(f"link-{st.id}", st.body, halt)
             node.spawn(

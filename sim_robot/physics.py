@@ -124,6 +124,11 @@ class PhysicsClock:
         if delay > 0:
             time.sleep(delay)
         now = time.monotonic()
+        return (now, *self.due(now))
+
+    def due(self, now: float) -> tuple[int, int]:
+        """At monotonic ``now`` (s), on or after the next deadline: (deadlines passed k, ticks to
+        step n), the late ones counted; :meth:`wait` without the sleep."""
         late = now - self.next_t
         k = 1 + max(0, int(late // self.period))  # deadlines passed
         if k > 1:
@@ -131,7 +136,7 @@ class PhysicsClock:
             self.max_late_ms = max(self.max_late_ms, late * 1e3)
         n = min(k, _MAX_CATCHUP)
         self.skipped += k - n
-        return now, k, n
+        return k, n
 
     def stands_for(self, k: int) -> float:
         """The monotonic time (s) the state stands for once the ``k`` deadlines are stepped."""
