@@ -19,6 +19,7 @@ zero-order-hold arc of :func:`adp_service.core.plant.unicycle_step`.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import msgspec
@@ -226,48 +227,91 @@ class FleetBase:
         self.n = n
         self.params = list(params)
         p0 = np.asarray(x0, dtype=float).reshape(n, 3)
-        self.x, self.y, self.theta = p0[:, 0].copy(), p0[:, 1].copy(), p0[:, 2].copy()
-        self.odom = p0.copy()
+        # rows x, y, theta; the true poses in columns 0..n-1, the odometry in n..2n-1: one
+        # exact-arc step moves both
+        self._pose = np.concatenate([p0.T, p0.T], axis=1)
         self.pos = np.zeros((n, 2))
         self.wheels = np.zeros((n, 2))
         self.time = 0.0
         self._r = np.array([p.drive.wheel_radius for p in params], dtype=float)
         self._b = np.array([p.drive.track_width for p in params], dtype=float)
-        self._wmax = np.array(
-            [np.inf if p.wheel_max is None else p.wheel_max for p in params], dtype=float
-        )
         self._keep = np.array([1.0 - p.slip for p in params], dtype=float)
         self._dist = np.array([p.disturbance for p in params], dtype=float).reshape(n, 2)
+        self._vw: tuple | None = None  # the velocities, until the wheels change
+        self._arc: tuple | None = None  # (dt, a step's terms), until the wheels or dt change
+
+    @property
+    def x(self) -> np.ndarray:
+        """True x of every robot, m (a view: read only)."""
+        return self._pose[0, : self.n]
+
+    @property
+    def y(self) -> np.ndarray:
+        """True y of every robot, m (a view: read only)."""
+        return self._pose[1, : self.n]
+
+    @property
+    def theta(self) -> np.ndarray:
+        """True heading of every robot, rad, not wrapped (a view: read only)."""
+        return self._pose[2, : self.n]
+
+    @property
+    def odom(self) -> np.ndarray:
+        """Wheel-odometry poses, shape (N, 3) (a view: read only)."""
+        return self._pose[:, self.n :].T
 
     def set_wheels(self, i: int, w_left: float, w_right: float) -> None:
         """Command robot ``i``'s wheel speeds (rad/s), clipped to its ``wheel_max``."""
         self.wheels[i] = clip_wheels(w_left, w_right, self.params[i].wheel_max)
+        self._vw = self._arc = None
 
     def halt(self) -> None:
         """Zero every robot's wheels."""
         self.wheels[:] = 0.0
+        self._vw = self._arc = None
 
-    def _velocities(self):
-        wl, wr = self.wheels[:, 0], self.wheels[:, 1]
-        vo = 0.5 * self._r * (wr + wl)
-        wo = self._r * (wr - wl) / self._b
-        return vo, wo, self._keep * vo + self._dist[:, 0], self._keep * wo + self._dist[:, 1]
+    def _velocities(self) -> tuple[np.ndarray, np.ndarray]:
+        """(v, w) over the true poses then the odometry (2N each; m/s, rad/s), kept while the
+        wheels are."""
+        if self._vw is None:
+            wl, wr = self.wheels[:, 0], self.wheels[:, 1]
+            vo = 0.5 * self._r * (wr + wl)
+            wo = self._r * (wr - wl) / self._b
+            self._vw = (
+                np.concatenate([self._keep * vo + self._dist[:, 0], vo]),
+                np.concatenate([self._keep * wo + self._dist[:, 1], wo]),
+            )
+        return self._vw
+
+    def _terms(self, dt: float) -> tuple:
+        """(ds, half, dtheta, dpos) of a step of ``dt`` s: the terms of
+        :func:`~adp_service.core.plant.unicycle_step`, computed as it does, and the wheel angles'
+        increments; kept while the wheels and ``dt`` are."""
+        if self._arc is None or self._arc[0] != dt:
+            v, w = self._velocities()
+            half = 0.5 * w * dt
+            ds = v * dt * np.sinc(half / math.pi)
+            self._arc = (dt, ds, half, w * dt, self.wheels * dt)
+        return self._arc[1:]
 
     def step(self, dt: float) -> None:
         """Advance every robot ``dt`` seconds with its wheels held."""
-        vo, wo, v, w = self._velocities()
-        self.x, self.y, self.theta = unicycle_step(self.x, self.y, self.theta, v, w, dt)
-        o = self.odom
-        o[:, 0], o[:, 1], o[:, 2] = unicycle_step(o[:, 0], o[:, 1], o[:, 2], vo, wo, dt)
-        self.pos += self.wheels * dt
+        ds, half, dth, dpos = self._terms(dt)
+        p = self._pose
+        mid = p[2] + half
+        p[0] += ds * np.cos(mid)
+        p[1] += ds * np.sin(mid)
+        p[2] += dth
+        self.pos += dpos
         self.time += dt
 
     def pose_ahead(self, dt: float):
         """True poses ``dt`` seconds after the last step, the wheels held: arrays (x, y, theta)."""
         if dt <= 0.0:
             return self.x.copy(), self.y.copy(), self.theta.copy()
-        _, _, v, w = self._velocities()
-        return unicycle_step(self.x, self.y, self.theta, v, w, dt)
+        v, w = self._velocities()
+        n = self.n
+        return unicycle_step(self.x, self.y, self.theta, v[:n], w[:n], dt)
 
     def state(self, i: int) -> BaseState:
         """Robot ``i``'s state as a :class:`BaseState`."""
