@@ -23,8 +23,11 @@ The motion capture is :func:`sim_robot.mocap.run_frame_capture` over every body.
 
 from __future__ import annotations
 
+import ctypes
+import os
 import select
 import socket
+import sys
 import threading
 import time
 
@@ -201,13 +204,15 @@ class FleetPhysics(PhysicsClock):
 def serve_fleet(ends, socks: list[socket.socket], physics: FleetPhysics, halt) -> None:
     """Thread body: the physics ticks and every robot end's frames, in one thread, until ``halt``.
 
-    One epoll set waits on the robots' sockets until the next physics deadline (within a
-    millisecond: epoll's resolution); each readable socket is read until empty, every datagram
-    judged by its robot's end (:meth:`RobotEnd.answer`'s checks and counts: key, replay guard,
-    watchdog fed), an accepted one applied to the base and answered at once; a deadline passed
-    meanwhile is stepped between two datagrams.  One thread, so the physics never waits for the
-    link's turn at the interpreter lock, and the base's arrays are read for the replies without
-    a hand-off.
+    One epoll set waits on the robots' sockets and a timer armed at the next physics deadline
+    (:class:`_Deadline`; without one, epoll's own timeout, late by up to its millisecond).  Each
+    wake-up reads one datagram from every readable socket (a socket with more is readable again
+    at the next wake-up: no failing read per socket to find it empty), every datagram judged by
+    its robot's end (:meth:`RobotEnd.answer`'s checks and counts: key, replay guard, watchdog
+    fed), an accepted one applied to the base and answered at once; a deadline passed meanwhile
+    is stepped between two datagrams.  One thread, so the physics never waits for the link's
+    turn at the interpreter lock, and the base's arrays are read for the replies without a
+    hand-off.
     """
     if hasattr(select, "epoll"):
         ep, ready, scale = select.epoll(), select.EPOLLIN, 1.0  # timeout in s
@@ -216,28 +221,76 @@ def serve_fleet(ends, socks: list[socket.socket], physics: FleetPhysics, halt) -
     by_fd = {}
     fleet = physics.fleet
     answer = _Answer(fleet, physics)
+    timer = _Deadline.open()
     try:
         for i, s in enumerate(socks):
             s.setblocking(False)
             ep.register(s.fileno(), ready)
             by_fd[s.fileno()] = (i, s, ends[i])
+        if timer is not None:
+            ep.register(timer.fd, ready)
+        backstop = 0.0 if timer is None else 2.0 * physics.period  # s: the timer decides
         fleet.step_mono = physics.start()
         clock = time.monotonic
+        armed = None
         while not halt.is_set():
             now = clock()
             if now >= physics.next_t:
                 physics.tick(now)
                 continue
-            for fd, _ in ep.poll((physics.next_t - now) * scale):
-                i, sock, end = by_fd[fd]
-                # until drained (or a socket error: epoll wakes us again)
-                while (got := recv_datagram(sock)) is not None:
-                    answer(i, end, sock, *got)
-                    if clock() >= physics.next_t:
-                        physics.tick(clock())
+            if timer is not None and armed != physics.next_t:
+                armed = physics.next_t
+                timer.arm(armed)
+            for fd, _ in ep.poll((physics.next_t - now + backstop) * scale):
+                got = by_fd.get(fd)
+                if got is None:  # the timer
+                    continue
+                i, sock, end = got
+                datagram = recv_datagram(sock)  # None after a socket error: epoll wakes us again
+                if datagram is not None:
+                    answer(i, end, sock, *datagram)
+                if clock() >= physics.next_t:
+                    physics.tick(clock())
     finally:
         if hasattr(ep, "close"):
             ep.close()
+        if timer is not None:
+            timer.close()
+
+
+class _Deadline:
+    """A timer file descriptor (Linux ``timerfd``, on ``CLOCK_MONOTONIC``, the clock of
+    :func:`time.monotonic`) readable from an absolute deadline on, for an epoll set: it wakes the
+    physics within tens of microseconds where epoll's own timeout rounds up to the millisecond.
+    Re-arming clears it."""
+
+    class _Spec(ctypes.Structure):  # struct itimerspec: interval, then value (s, ns)
+        _fields_ = [(n, ctypes.c_long) for n in ("i_s", "i_ns", "v_s", "v_ns")]
+
+    def __init__(self, libc, fd: int):
+        self._libc, self.fd = libc, fd
+        self._spec = self._Spec()
+
+    @classmethod
+    def open(cls) -> _Deadline | None:
+        """A timer, or None where there is none (not Linux, no libc)."""
+        if not sys.platform.startswith("linux"):
+            return None
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            fd = libc.timerfd_create(1, os.O_NONBLOCK | os.O_CLOEXEC)  # CLOCK_MONOTONIC
+        except (OSError, AttributeError):
+            return None
+        return cls(libc, fd) if fd >= 0 else None
+
+    def arm(self, t: float) -> None:
+        """Readable from monotonic ``t`` (s) on."""
+        sec = int(t)
+        self._spec.v_s, self._spec.v_ns = sec, int((t - sec) * 1e9)
+        self._libc.timerfd_settime(self.fd, 1, ctypes.byref(self._spec), None)  # ABSTIME
+
+    def close(self) -> None:
+        os.close(self.fd)
 
 
 class _Answer:
