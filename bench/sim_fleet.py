@@ -15,11 +15,13 @@ machine's load hits both:
 * **live**: the fleet's threads as ``run_fleet`` starts them (physics and links, and a mocap
   thread encoding one PoseFrame per capture, published nowhere) for ``--live`` s, fed by a
   sender process at 120 Hz per robot: the child's CPU (cores, sender excluded), its physics
-  ticks late (the fraction of 500 Hz deadlines missed) and the replies the sender got back.
+  ticks late (the fraction of 500 Hz deadlines missed) and the replies the sender got back;
+  ``--fifo`` runs it at SCHED_FIFO 20 as the lab does (on a shared host, without it the figures
+  are mostly the other processes' load).
 
 Alone::
 
-    python bench/sim_fleet.py [--robots 100] [--repeats 2] [--live 8] [--baseline /work/main]
+    python bench/sim_fleet.py [--robots 100] [--repeats 2] [--live 8] [--fifo] [--baseline DIR]
 """
 
 from __future__ import annotations
@@ -173,8 +175,10 @@ def _tick_bench(n: int, ticks: int) -> dict:
     return _spread("tick", per)
 
 
-def _live_bench(n: int, seconds: float) -> dict:
-    """The fleet's threads for ``seconds`` under a sender process at :data:`RATE` per robot."""
+def _live_bench(n: int, seconds: float, fifo: bool = False) -> dict:
+    """The fleet's threads for ``seconds`` under a sender process at :data:`RATE` per robot; with
+    ``fifo``, both at SCHED_FIFO 20, as the lab runs its nodes (every thread sleeps between its
+    frames or ticks: none spins)."""
     import sim_robot.fleet as sf
     from sim_robot.mocap import FrameMocapModel, run_frame_capture
 
@@ -203,6 +207,8 @@ def _live_bench(n: int, seconds: float) -> dict:
         "ports": [s.getsockname()[1] for s in socks],
         "seconds": seconds,
     }
+    if fifo:  # this thread's policy: the threads started here and the sender inherit it
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))
     sender = subprocess.Popen(
         [sys.executable, str(HERE), "--sender"],
         stdin=subprocess.PIPE,
@@ -215,6 +221,7 @@ def _live_bench(n: int, seconds: float) -> dict:
     sender.stdin.close()
     time.sleep(1.0)  # warm-up: the sender starting, the first frames
     ticks0, late0 = physics.ticks, physics.late_ticks
+    physics.max_late_ms = 0.0  # the start-up's own lateness not counted
     c0, w0 = time.process_time(), time.monotonic()
     sender.wait(timeout=seconds + 60)
     c1, w1 = time.process_time(), time.monotonic()
@@ -262,17 +269,17 @@ def _sender() -> None:
     print(json.dumps({"sent": sent, "replies": replies}))
 
 
-def _child(n: int, live: float) -> None:
+def _child(n: int, live: float, fifo: bool) -> None:
     sys.setswitchinterval(5e-4)  # as every node sets it (adp_service.runtime)
     out = {**_answer_bench(n, 200), **_tick_bench(n, 3000)}
     if live > 0:
-        out.update(_live_bench(n, live))
+        out.update(_live_bench(n, live, fifo))
     print(json.dumps(out))
 
 
-def _run_child(tree: str, n: int, live: float) -> dict:
+def _run_child(tree: str, n: int, live: float, fifo: bool) -> dict:
     env = {**os.environ, "PYTHONPATH": tree}
-    cmd = [sys.executable, str(HERE), "--child", str(n), str(live)]
+    cmd = [sys.executable, str(HERE), "--child", str(n), str(live), "fifo" if fifo else "other"]
     p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=live + 300)
     if p.returncode != 0:
         raise SystemExit(f"child on {tree} failed:\n{p.stderr}")
@@ -288,11 +295,14 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--live", type=float, default=8.0, help="seconds of the live run (0: none)")
     ap.add_argument("--baseline", default="/work/main", help="the tree to compare against")
+    ap.add_argument(
+        "--fifo", action="store_true", help="the live run at SCHED_FIFO 20, as the lab's nodes"
+    )
     a = ap.parse_args()
     runs: dict[str, list[dict]] = {"baseline": [], "this": []}
     for _ in range(a.repeats):
-        runs["baseline"].append(_run_child(a.baseline, a.robots, a.live))
-        runs["this"].append(_run_child(str(TREE), a.robots, a.live))
+        runs["baseline"].append(_run_child(a.baseline, a.robots, a.live, a.fifo))
+        runs["this"].append(_run_child(str(TREE), a.robots, a.live, a.fifo))
     keys = list(runs["this"][0])
     med = {w: {k: statistics.median(r[k] for r in rs) for k in keys} for w, rs in runs.items()}
     print(f"sim fleet, N = {a.robots}, {a.repeats} interleaved runs each (medians)")
@@ -306,7 +316,7 @@ def main() -> None:
 
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
-        _child(int(sys.argv[2]), float(sys.argv[3]))
+        _child(int(sys.argv[2]), float(sys.argv[3]), sys.argv[4] == "fifo")
     elif len(sys.argv) > 1 and sys.argv[1] == "--sender":
         _sender()
     else:

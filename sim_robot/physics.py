@@ -96,8 +96,9 @@ class PhysicsClock:
 
     :meth:`wait` sleeps to the next deadline and says how many have passed (``k``; more than
     one after a stall) and how many to integrate (``n``: at most :data:`_MAX_CATCHUP`, the rest
-    skipped); :meth:`advance` moves past them.  Late ticks are counted, so simulated time
-    follows the wall clock.
+    skipped), :meth:`due` the same for a loop that waits on something else as well (the sim
+    fleet's sockets); :meth:`advance` moves past them.  Late ticks are counted, so simulated
+    time follows the wall clock.
 
     Parameters
     ----------

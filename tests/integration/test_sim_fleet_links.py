@@ -5,6 +5,7 @@ watchdog once."""
 
 from __future__ import annotations
 
+import select
 import socket
 import threading
 import time
@@ -15,14 +16,16 @@ from adp_service.config import decode_config
 from adp_service.runtime import Counters, EventLog, RejectLog
 from robot_bridge.links.udp.codec import Command, decode_reply, encode_command
 from robot_bridge.links.udp.robot import RobotEnd
-from sim_robot.fleet import FleetPhysics, FleetRobots, serve_fleet
+from sim_robot.fleet import FleetPhysics, FleetRobots, _Deadline, serve_fleet
 
 N = 3
 KEYS = [bytes([65 + i]) * 32 for i in range(N)]
 
 
-@pytest.fixture
-def fleet():
+@pytest.fixture(params=["timerfd", "epoll timeout"])
+def fleet(request, monkeypatch):
+    if request.param != "timerfd":
+        monkeypatch.setattr(_Deadline, "open", classmethod(lambda cls: None))
     text = '[fleet]\nframes = "on"\n'
     for i in range(N):
         text += (
@@ -104,3 +107,22 @@ def test_each_robot_is_answered_driven_and_stopped_by_its_own_watchdog(fleet):
     assert driven[0] == pytest.approx(driven[1], rel=1e-9)
     assert 0.5 - 0.01 <= driven[0] <= elapsed
     assert robots.base.pos[2].tolist() == [0.0, 0.0]  # the forged frame moved nothing
+
+
+def test_the_deadline_timer_is_readable_from_its_deadline_on_until_rearmed():
+    timer = _Deadline.open()
+    if timer is None:
+        pytest.skip("no timerfd here")
+    ep = select.epoll()
+    try:
+        ep.register(timer.fd, select.EPOLLIN)
+        t = time.monotonic() + 0.05
+        timer.arm(t)
+        assert ep.poll(0) == []  # not before its deadline
+        assert ep.poll(5.0) != [] and time.monotonic() >= t - 1e-6
+        assert ep.poll(0) != []  # stays readable ...
+        timer.arm(time.monotonic() + 10.0)
+        assert ep.poll(0) == []  # ... until armed again
+    finally:
+        ep.close()
+        timer.close()
