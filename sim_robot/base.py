@@ -235,6 +235,7 @@ class FleetBase:
         self.time = 0.0
         self._r = np.array([p.drive.wheel_radius for p in params], dtype=float)
         self._b = np.array([p.drive.track_width for p in params], dtype=float)
+        self._wmax = [p.wheel_max for p in params]
         self._keep = np.array([1.0 - p.slip for p in params], dtype=float)
         self._dist = np.array([p.disturbance for p in params], dtype=float).reshape(n, 2)
         self._vw: tuple | None = None  # the velocities, until the wheels change
@@ -261,9 +262,22 @@ class FleetBase:
         return self._pose[:, self.n :].T
 
     def set_wheels(self, i: int, w_left: float, w_right: float) -> None:
-        """Command robot ``i``'s wheel speeds (rad/s), clipped to its ``wheel_max``."""
-        self.wheels[i] = clip_wheels(w_left, w_right, self.params[i].wheel_max)
+        """Command robot ``i``'s wheel speeds (rad/s), clipped to its ``wheel_max``
+        (:func:`clip_wheels`, inline: once per command of every robot)."""
+        m = self._wmax[i]
+        if m is not None:
+            w_left, w_right = max(-m, min(m, w_left)), max(-m, min(m, w_right))
+        wheels = self.wheels
+        wheels[i, 0] = w_left
+        wheels[i, 1] = w_right
         self._vw = self._arc = None
+
+    def odometry(self, i: int) -> tuple[float, float, float, float, float]:
+        """Robot ``i``'s wheel odometry (x m, y m, theta rad) and wheel angles (left, right, rad),
+        as floats: what its reply carries."""
+        ox, oy, oth = self._pose[:, self.n + i].tolist()
+        pl, pr = self.pos[i].tolist()
+        return ox, oy, oth, pl, pr
 
     def halt(self) -> None:
         """Zero every robot's wheels."""

@@ -311,13 +311,12 @@ class _Answer:
             return
         base = self.fleet.base
         with self.fleet.lock:
-            ox, oy, oth = base.odom[i].tolist()
-            pl, pr = base.pos[i].tolist()
+            odometry = base.odometry(i)
             if cmd.stop:
                 base.set_wheels(i, 0.0, 0.0)
             else:
                 base.set_wheels(i, cmd.w_left, cmd.w_right)
-        reply = gate.reply(cmd.seq, cmd.stop, ox, oy, oth, pl, pr)
+        reply = gate.reply(cmd.seq, cmd.stop, *odometry)
         end.counters.ok(end.link_key)
         try:
             sock.sendto(reply, addr)

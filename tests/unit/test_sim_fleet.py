@@ -44,6 +44,7 @@ def test_fleet_base_steps_each_robot_as_its_own_sim_base():
             b.step(dt)
     for i, b in enumerate(bases):
         assert fleet.state(i) == pytest.approx(tuple(b.state), abs=1e-12)
+        assert fleet.odometry(i) == tuple(fleet.state(i))[3:]  # what a reply carries
         ahead = tuple(float(a[i]) for a in fleet.pose_ahead(0.004))
         assert ahead == pytest.approx(b.pose_ahead(0.004), abs=1e-12)
     assert fleet.time == pytest.approx(bases[0].time, abs=1e-12)
