@@ -273,17 +273,28 @@ class RobotChannel:
             return True
         return False
 
-    def admit(self, target: Target, mono: float | None = None) -> Target:
+    def admit(
+        self, target: Target, mono: float | None = None, resumed: list | None = None
+    ) -> Target:
         """Take a valid, unfenced command as arriving now (or at monotonic ``mono``, s): counted,
-        the command timer restarted (a resume logged); returns it."""
+        the command timer restarted (a resume logged); returns it.  ``resumed``: a resume is
+        not logged here but this channel appended to it, for the caller to log
+        (:meth:`log_resume`) once the command is on its way."""
         with self.lock:
             self.counts["commands"] += 1
             self.cmd_mono = time.monotonic() if mono is None else mono
-            resumed = not self.active
+            was_idle = not self.active
             self.active = True
-        if resumed:
-            self.log.log("resume", "commands arriving: forwarding to the robot", robot=self.id)
+        if was_idle:
+            if resumed is None:
+                self.log_resume()
+            else:
+                resumed.append(self)
         return target
+
+    def log_resume(self) -> None:
+        """The ``resume`` event: commands arrive again for this robot."""
+        self.log.log("resume", "commands arriving: forwarding to the robot", robot=self.id)
 
     # sending ----------------------------------------------------------------
 

@@ -41,6 +41,7 @@ one's rate is cut to fit (``bridge.stats_rate_hz`` is the most any robot gets)."
 
 _TICK = 0.005  # s between two passes over the udp channels' timers
 _EXPIRE = 0.05  # s between two counts of the frames lost (unanswered within reply_timeout)
+_DROP_NOTES = 20  # drops described in the summary (the first ones)
 
 
 class FleetBridge:
@@ -88,10 +89,25 @@ class FleetBridge:
         self.shared = shared
         self.served = [getattr(ch.link, "shared", None) is shared for ch in self.channels]
         self.udp = [ch for ch, s in zip(self.channels, self.served) if s]
+        # each robot's group for send_batch: robots with the same limits and geometry and no
+        # acceleration limit are limited in one array call (None: on its own, by its channel)
+        self._group: list[tuple | None] = [
+            None
+            if ch.robot.limits.a_max is not None or ch.robot.limits.alpha_max is not None
+            else (ch.robot.limits, ch.robot.drive)
+            for ch in self.channels
+        ]
+        for lim, drive in {g for g in self._group if g is not None}:
+            # once before the first frame: numpy's first calls cost a millisecond, and the
+            # first frame of a fleet must not hold the sender while the next ones come
+            saturate(np.zeros(2), np.zeros(2), lim, drive, ops=NUMPY)
         self.counters, self.rejects, self.log = counters, rejects, log
         self.cmd_timeout = cmd_timeout
         self._cond = threading.Condition()
         self._pending: dict[int, tuple[Target, str]] = {}
+        self._offered: float | None = None  # monotonic time of the oldest offer not yet taken
+        self.sender_wait_max = 0.0  # s, the longest an offer waited for the sender
+        self.drop_notes: list[dict] = []  # the first drops: when, and how long the target waited
         self._closed = False
         self.frames = 0  # CommandFrames accepted
         self.entries = 0  # their entries admitted
@@ -129,6 +145,7 @@ class FleetBridge:
         self.counters.ok(key)
         out: list[tuple[int, Target]] = []
         unknown = []
+        resumed: list[RobotChannel] = []  # logged once the entries are handed on
         mono = time.monotonic()
         where = self._where(cols.ids)
         vs, ws = self._velocities(where, cols.w_left, cols.w_right)
@@ -147,6 +164,7 @@ class FleetBridge:
                 if stop
                 else Target(vs[j], ws[j], pose_time, False),
                 mono,
+                resumed,
             )
             if self.served[i]:
                 out.append((i, target))
@@ -164,6 +182,8 @@ class FleetBridge:
         with self._cond:
             self.frames += 1
             self.entries += len(out)
+        for ch in resumed:  # after the hand-off: a fleet's first frame logs a resume per robot
+            ch.log_resume()
         return len(out)
 
     def _where(self, ids: list[str]) -> list[int | None]:
@@ -190,13 +210,28 @@ class FleetBridge:
         if not targets:
             return
         dropped: dict[str, int] = {}
+        now = time.monotonic()
+        gap = None  # pose time of a replacement minus that of the target it replaced, s
         with self._cond:
             for i, t in targets:
                 old = self._pending.get(i)
                 if old is not None and not (old[0].stop and t.stop):  # a stop for a stop: none lost
                     dropped[old[1]] = dropped.get(old[1], 0) + 1
                     self.dropped_unsent += 1
+                    if gap is None:
+                        gap = t.pose_time - old[0].pose_time
                 self._pending[i] = (t, key)
+            if self._offered is None:
+                self._offered = now
+            elif dropped and len(self.drop_notes) < _DROP_NOTES:
+                self.drop_notes.append(
+                    {
+                        "frame": self.frames,
+                        "entries": sum(dropped.values()),
+                        "waited_ms": round((now - self._offered) * 1e3, 3),
+                        "pose_gap_ms": None if gap is None else round(gap * 1e3, 3),
+                    }
+                )
             self._cond.notify()
         for k, n in dropped.items():
             self.counters.drop(k, n)
@@ -236,7 +271,10 @@ class FleetBridge:
                 if self._closed:
                     return
                 batch, self._pending = self._pending, {}
-            now = time.monotonic()
+                now = time.monotonic()
+                if self._offered is not None:
+                    self.sender_wait_max = max(self.sender_wait_max, now - self._offered)
+                    self._offered = None
             go: list[tuple[int, Target]] = []
             for i, (target, key) in batch.items():
                 ch = self.channels[i]
@@ -262,19 +300,22 @@ class FleetBridge:
         (:func:`~adp_service.core.plant.saturate` with ``ops=NUMPY``, element for element
         the scalar call), then one frame each."""
         groups: dict[tuple, list[tuple[int, Target]]] = {}
+        channels, group_of = self.channels, self._group
         for i, t in go:
-            lim = self.channels[i].robot.limits
-            if t.stop or lim.a_max is not None or lim.alpha_max is not None:
-                self.channels[i].send(t)
+            g = group_of[i]
+            if t.stop or g is None:
+                channels[i].send(t)
+            elif g in groups:
+                groups[g].append((i, t))
             else:
-                groups.setdefault((lim, self.channels[i].robot.drive), []).append((i, t))
+                groups[g] = [(i, t)]
         for (lim, drive), items in groups.items():
             v = np.array([t.v for _, t in items])
             w = np.array([t.w for _, t in items])
             sat = saturate(v, w, lim, drive, ops=NUMPY)
             cols = [np.broadcast_to(np.asarray(c), v.shape).tolist() for c in sat]
-            for k, (i, t) in enumerate(items):
-                self.channels[i].send(t, limited=tuple(c[k] for c in cols))
+            for (i, t), limited in zip(items, zip(*cols)):
+                channels[i].send(t, limited=limited)
 
     # timers, replies, stats -------------------------------------------------
 
@@ -315,7 +356,11 @@ class FleetBridge:
 
     def summary(self) -> dict:
         """``{"frames", "entries", "dropped_unsent", "dropped_capped", "stats_period_s",
-        "udp_robots"}``."""
+        "udp_robots", "sender_wait_ms_max", "drops"}``: ``sender_wait_ms_max`` is the longest
+        an offer waited for the sender to take it; ``drops`` the first drops of unsent targets
+        (the accepted frame's index, entries dropped, how long the replaced targets had waited,
+        and the pose-time gap between a replaced target and its replacement: one capture
+        period when the sender was late, about none when two frames came together)."""
         with self._cond:
             return {
                 "frames": self.frames,
@@ -324,4 +369,6 @@ class FleetBridge:
                 "dropped_capped": self.dropped_capped,
                 "stats_period_s": round(self.stats_period, 4),
                 "udp_robots": len(self.udp),
+                "sender_wait_ms_max": round(self.sender_wait_max * 1e3, 3),
+                "drops": list(self.drop_notes),
             }

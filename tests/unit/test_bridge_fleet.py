@@ -254,3 +254,41 @@ def test_the_batch_limits_every_robot_as_its_own_channel_would():
         assert a.sent_vw == pytest.approx(b.sent_vw, abs=1e-12)
         assert a.counts == b.counts
     assert sum(c.counts["clipped"] for c in chans) > 10
+
+
+def test_a_drop_is_described_by_how_long_the_target_waited():
+    """The summary says when targets were replaced unsent and why: how long the replaced ones had
+    waited for the sender and how far apart the two frames' poses were."""
+    fb, chans, counters = make(n=3, others=0)
+    ids = [c.id for c in chans]
+    now = time.time()
+    fb.take_frame(frame(ids, pose_time=now - 0.0183))
+    time.sleep(0.01)
+    fb.take_frame(frame(ids[:2], pose_time=now - 0.01))
+    s = fb.summary()
+    assert s["dropped_unsent"] == 2 and counters.snapshot()[KEY]["dropped"] == 2
+    (note,) = s["drops"]
+    assert note["frame"] == 1 and note["entries"] == 2
+    assert 9.0 <= note["waited_ms"] < 1000.0
+    assert note["pose_gap_ms"] == pytest.approx(8.3, abs=1e-6)
+    t = threading.Thread(target=fb.send_loop)
+    t.start()
+    try:
+        deadline = time.monotonic() + 5.0
+        while fb._pending and time.monotonic() < deadline:
+            time.sleep(0.001)
+    finally:
+        fb.close()
+        t.join(5.0)
+    assert not fb._pending and fb.summary()["sender_wait_ms_max"] >= note["waited_ms"]
+    assert all(len(c.link.frames) == 1 for c in chans)
+
+
+def test_a_first_frame_logs_every_robots_resume_after_handing_it_on():
+    fb, chans, counters = make(n=3, others=1)
+    seen = []
+    fb.log.log = lambda kind, text, **kw: seen.append((kind, kw.get("robot"), len(fb._pending)))
+    fb.take_frame(frame([c.id for c in chans]))
+    assert seen == [("resume", c.id, 3) for c in chans]  # the udp entries already pending
+    fb.take_frame(frame([c.id for c in chans]))
+    assert len(seen) == 4  # no resume while commands keep coming

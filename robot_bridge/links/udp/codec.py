@@ -162,8 +162,17 @@ class Reply(NamedTuple):
     stopped: bool = False
 
 
+@functools.lru_cache(maxsize=4096)  # a fleet's keys, each keyed once
+def _keyed(key: bytes):
+    """HMAC-SHA256 keyed with ``key`` and nothing fed yet: each tag is a copy of it (the key's
+    pads hashed once, not per datagram; the same tag as ``hmac.new(key, body, sha256)``)."""
+    return hmac.new(key, digestmod=hashlib.sha256)
+
+
 def _tag(key: bytes, body: bytes) -> bytes:
-    return hmac.new(key, body, hashlib.sha256).digest()
+    h = _keyed(bytes(key)).copy()
+    h.update(body)
+    return h.digest()
 
 
 @functools.lru_cache(maxsize=4096)  # the ids of a fleet, each encoded once
@@ -183,6 +192,8 @@ def _check_key(key: bytes) -> None:
 
 
 def _check_finite(values, names) -> None:
+    if all(map(math.isfinite, values)):
+        return
     for name, v in zip(names, values):
         if not math.isfinite(v):
             raise LinkError("non_finite", f"{name} is {v}")
