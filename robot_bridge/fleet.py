@@ -42,6 +42,11 @@ one's rate is cut to fit (``bridge.stats_rate_hz`` is the most any robot gets)."
 _TICK = 0.005  # s between two passes over the udp channels' timers
 _EXPIRE = 0.05  # s between two counts of the frames lost (unanswered within reply_timeout)
 _DROP_NOTES = 20  # drops described in the summary (the first ones)
+HANDOFF_WAIT = 0.002
+"""s the intake waits, at most, for the sender to take the entries it handed on (while a sender
+runs): two CommandFrames that come together (held on the way) are then both sent, where without
+the wait the intake, holding the GIL from one frame's hand-off through the next frame's decoding,
+replaced the first before the sender could take it."""
 
 
 class FleetBridge:
@@ -103,11 +108,16 @@ class FleetBridge:
             saturate(np.zeros(2), np.zeros(2), lim, drive, ops=NUMPY)
         self.counters, self.rejects, self.log = counters, rejects, log
         self.cmd_timeout = cmd_timeout
-        self._cond = threading.Condition()
+        lock = threading.Lock()
+        self._cond = threading.Condition(lock)  # the sender waits on it for targets
+        self._taken = threading.Condition(lock)  # the intake waits on it for the sender
+        self._sending = False  # a send_loop runs
         self._pending: dict[int, tuple[Target, str]] = {}
         self._offered: float | None = None  # monotonic time of the oldest offer not yet taken
         self.sender_wait_max = 0.0  # s, the longest an offer waited for the sender
         self.drop_notes: list[dict] = []  # the first drops: when, and how long the target waited
+        self._resumed: list[RobotChannel] = []  # resumes for the service thread to log
+        self._last_age: float | None = None  # s, the last offer's message age on arrival
         self._closed = False
         self.frames = 0  # CommandFrames accepted
         self.entries = 0  # their entries admitted
@@ -178,12 +188,14 @@ class FleetBridge:
                 + ", ".join(unknown[:3])
                 + (", ..." if len(unknown) > 3 else ""),
             )
-        self.offer(out, key)
+        self.offer(out, key, now - msg.stamp)
         with self._cond:
             self.frames += 1
             self.entries += len(out)
-        for ch in resumed:  # after the hand-off: a fleet's first frame logs a resume per robot
-            ch.log_resume()
+            self._resumed += resumed  # logged by the service thread: a fleet's first frame has
+            # a resume per robot, and the next frames must not wait behind their logging
+            if out and self._sending:  # let the sender take them before the next frame comes
+                self._taken.wait_for(lambda: not self._pending or self._closed, HANDOFF_WAIT)
         return len(out)
 
     def _where(self, ids: list[str]) -> list[int | None]:
@@ -203,10 +215,11 @@ class FleetBridge:
         r, tw = self._radius[known], self._track[known]
         return (0.5 * r * (w_right + w_left)).tolist(), (r * (w_right - w_left) / tw).tolist()
 
-    def offer(self, targets: list[tuple[int, Target]], key: str) -> None:
+    def offer(self, targets: list[tuple[int, Target]], key: str, age: float | None = None) -> None:
         """Hand targets (channel index, target) to the sender; each replaces that robot's unsent
         one, which is counted dropped under the key it came on (unless both are stops: the
-        controller's repeated stops at its end lose nothing)."""
+        controller's repeated stops at its end lose nothing).  ``age``: how old the message
+        they came in was on arrival (s), for the description of a drop."""
         if not targets:
             return
         dropped: dict[str, int] = {}
@@ -229,9 +242,14 @@ class FleetBridge:
                         "frame": self.frames,
                         "entries": sum(dropped.values()),
                         "waited_ms": round((now - self._offered) * 1e3, 3),
+                        "age_ms": None if age is None else round(age * 1e3, 3),
+                        "replaced_age_ms": None
+                        if self._last_age is None
+                        else round(self._last_age * 1e3, 3),
                         "pose_gap_ms": None if gap is None else round(gap * 1e3, 3),
                     }
                 )
+            self._last_age = age
             self._cond.notify()
         for k, n in dropped.items():
             self.counters.drop(k, n)
@@ -252,6 +270,7 @@ class FleetBridge:
         with self._cond:
             self._closed = True
             self._cond.notify_all()
+            self._taken.notify_all()
 
     # sending ----------------------------------------------------------------
 
@@ -259,6 +278,16 @@ class FleetBridge:
         """Thread body: send each ``udp`` robot's newest target, within its rate cap, until
         :meth:`close`."""
         deferred: dict[int, tuple[Target, str, float]] = {}  # within the rate cap: until when
+        with self._cond:
+            self._sending = True
+        try:
+            self._send_until_closed(deferred)
+        finally:
+            with self._cond:
+                self._sending = False
+                self._taken.notify_all()
+
+    def _send_until_closed(self, deferred: dict[int, tuple[Target, str, float]]) -> None:
         while True:
             with self._cond:
                 while not self._pending and not self._closed:
@@ -271,6 +300,7 @@ class FleetBridge:
                 if self._closed:
                     return
                 batch, self._pending = self._pending, {}
+                self._taken.notify_all()
                 now = time.monotonic()
                 if self._offered is not None:
                     self.sender_wait_max = max(self.sender_wait_max, now - self._offered)
@@ -336,7 +366,12 @@ class FleetBridge:
     def tick(self, now: float) -> None:
         """One pass at monotonic ``now`` (s): the ``udp`` channels whose keepalive or command
         timeout is due (:meth:`RobotChannel.due`), the frames lost every :data:`_EXPIRE` s, the
-        LinkStats due."""
+        LinkStats due; the resumes the intake left to log."""
+        if self._resumed:
+            with self._cond:
+                resumed, self._resumed = self._resumed, []
+            for ch in resumed:
+                ch.log_resume()
         for ch in self.udp:
             if ch.due(now):
                 ch.tick(now)
@@ -356,11 +391,17 @@ class FleetBridge:
 
     def summary(self) -> dict:
         """``{"frames", "entries", "dropped_unsent", "dropped_capped", "stats_period_s",
-        "udp_robots", "sender_wait_ms_max", "drops"}``: ``sender_wait_ms_max`` is the longest
-        an offer waited for the sender to take it; ``drops`` the first drops of unsent targets
-        (the accepted frame's index, entries dropped, how long the replaced targets had waited,
-        and the pose-time gap between a replaced target and its replacement: one capture
-        period when the sender was late, about none when two frames came together)."""
+        "udp_robots", "sender_wait_ms_max", "drops"}``.
+
+        ``sender_wait_ms_max``: the longest an offer waited for the sender to take it.
+        ``drops``: the first drops of unsent targets, each with the accepted frame's index,
+        the entries dropped, ``waited_ms`` (how long the replaced targets had waited: about a
+        capture period when the sender was late, far less when two frames came together),
+        ``age_ms`` and ``replaced_age_ms`` (the replacing message's age on arrival, by its
+        stamp, and that of the last one before it: the replaced one's large when the two were
+        held on the way or in the intake, both small when they were sent together), ``pose_gap_ms``
+        (its pose time minus the replaced target's).
+        """
         with self._cond:
             return {
                 "frames": self.frames,

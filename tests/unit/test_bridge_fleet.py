@@ -268,7 +268,7 @@ def test_a_drop_is_described_by_how_long_the_target_waited():
     s = fb.summary()
     assert s["dropped_unsent"] == 2 and counters.snapshot()[KEY]["dropped"] == 2
     (note,) = s["drops"]
-    assert note["frame"] == 1 and note["entries"] == 2
+    assert note["frame"] == 1 and note["entries"] == 2 and 0.0 <= note["age_ms"] < 1000.0
     assert 9.0 <= note["waited_ms"] < 1000.0
     assert note["pose_gap_ms"] == pytest.approx(8.3, abs=1e-6)
     t = threading.Thread(target=fb.send_loop)
@@ -284,11 +284,58 @@ def test_a_drop_is_described_by_how_long_the_target_waited():
     assert all(len(c.link.frames) == 1 for c in chans)
 
 
-def test_a_first_frame_logs_every_robots_resume_after_handing_it_on():
+def test_a_first_frame_leaves_every_robots_resume_to_the_service_thread():
+    """The intake hands the entries on and logs nothing: the next frames must not wait behind
+    a hundred events; the service thread's next pass logs one resume per robot."""
     fb, chans, counters = make(n=3, others=1)
     seen = []
-    fb.log.log = lambda kind, text, **kw: seen.append((kind, kw.get("robot"), len(fb._pending)))
+    fb.log.log = lambda kind, text, **kw: seen.append((kind, kw.get("robot")))
     fb.take_frame(frame([c.id for c in chans]))
-    assert seen == [("resume", c.id, 3) for c in chans]  # the udp entries already pending
+    assert seen == [] and len(fb._pending) == 3 and all(c.active for c in chans)
+    fb.tick(time.monotonic())
+    assert seen == [("resume", c.id) for c in chans]
     fb.take_frame(frame([c.id for c in chans]))
+    fb.tick(time.monotonic())
     assert len(seen) == 4  # no resume while commands keep coming
+
+
+def test_frames_that_come_together_are_all_sent_while_a_sender_runs(monkeypatch):
+    """Ten CommandFrames back to back, as a stall on the way delivers them: the intake waits for
+    the sender to take each one's entries (here up to 1 s, however loaded the host), so none is
+    replaced unsent; a robot's later ones wait out its rate cap and the newest is sent."""
+    import robot_bridge.fleet as fleet
+
+    monkeypatch.setattr(fleet, "HANDOFF_WAIT", 1.0)
+    fb, chans, counters = make(n=3, others=0, bridge=BridgeConfig(send_rate_hz=1000.0))
+    t = threading.Thread(target=fb.send_loop)
+    t.start()
+    try:
+        ids = [c.id for c in chans]
+        for k in range(10):
+            fb.take_frame(frame(ids, wheels=1.0 + k))
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and any(
+            not c.link.frames or c.link.frames[-1][1].w_left != 10.0 for c in chans
+        ):
+            time.sleep(0.002)
+    finally:
+        fb.close()
+        t.join(5)
+    assert not t.is_alive()
+    s = fb.summary()
+    assert s["dropped_unsent"] == 0 and s["drops"] == []
+    for c in chans:
+        wl = [f.w_left for _, f in c.link.frames]
+        assert wl[0] == 1.0 and wl[-1] == 10.0 and wl == sorted(wl)
+    assert counters.snapshot()[KEY].get("dropped", 0) == s["dropped_capped"]
+
+
+def test_without_a_sender_the_intake_never_waits(monkeypatch):
+    import robot_bridge.fleet as fleet
+
+    monkeypatch.setattr(fleet, "HANDOFF_WAIT", 5.0)
+    fb, chans, counters = make(n=3, others=0)
+    t0 = time.monotonic()
+    fb.take_frame(frame([c.id for c in chans]))
+    fb.take_frame(frame([c.id for c in chans]))
+    assert time.monotonic() - t0 < 2.0 and fb.summary()["dropped_unsent"] == 3
