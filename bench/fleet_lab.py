@@ -52,10 +52,12 @@ law's first turn is decided by start-up timing (README), so every run takes the 
 settle times compare."""
 
 
-def write_config(tmp: Path, name: str, n: int, frames: bool, mirror: str = "record") -> Path:
+def write_config(
+    tmp: Path, name: str, n: int, frames: bool, mirror: str = "record", extra: str = ""
+) -> Path:
     """A fleet lab of ``n`` robots on fresh loopback ports (frames on, or today's per-robot
     keys): ``[[robots]]`` tables with the offsets ``[fleet]`` gives a 3 m grid, each starting
-    at :data:`X0` moved by its offset."""
+    at :data:`X0` moved by its offset; ``extra``: TOML tables added at the end (``--extra``)."""
     from adp_service.config import FleetConfig
 
     eps = ", ".join(f'{k} = "tcp/127.0.0.1:{p}"' for k, p in zip(NODES, free_ports(len(NODES))))
@@ -73,7 +75,7 @@ def write_config(tmp: Path, name: str, n: int, frames: bool, mirror: str = "reco
             f'link = {{ kind = "udp", host = "127.0.0.1", port = {port + i} }}\n'
         )
     cfg = tmp / f"{name}.toml"
-    cfg.write_text(text)
+    cfg.write_text(text + (f"\n{extra}\n" if extra else ""))
     return cfg
 
 
@@ -105,10 +107,12 @@ def _read(path: Path) -> dict:
         return {}
 
 
-def lab_row(tmp: Path, n: int, frames: bool, duration: float, mirror: str = "record") -> dict:
+def lab_row(
+    tmp: Path, n: int, frames: bool, duration: float, mirror: str = "record", extra: str = ""
+) -> dict:
     """One whole-lab run of ``n`` robots; its figures (see the module docstring)."""
     name = f"n{n}-{'frames' if frames else 'keys'}"
-    cfg = write_config(tmp, name, n, frames, mirror)
+    cfg = write_config(tmp, name, n, frames, mirror, extra)
     run_dir = tmp / f"run-{name}-{time.time_ns()}"
     summary = run_dir.with_suffix(".json")
     argv = [sys.executable, "-m", "adp_service.cli", "--config", str(cfg)]
@@ -279,9 +283,18 @@ def checks(rows: list[dict]) -> list[tuple[str, bool]]:
     return out
 
 
-def run(sizes, per_robot_sizes, duration: float, mirror: str = "record", log=sys.stderr, keep=None):
+def run(
+    sizes,
+    per_robot_sizes,
+    duration: float,
+    mirror: str = "record",
+    log=sys.stderr,
+    keep=None,
+    extra: str = "",
+):
     """Every row, frames and per-robot keys side by side at each N (the one-robot run first);
-    the run folders are kept under ``keep`` when given."""
+    the run folders are kept under ``keep`` when given; ``extra`` TOML goes into every lab's
+    config."""
     rows = []
     if keep is not None:
         Path(keep).mkdir(parents=True, exist_ok=True)
@@ -294,7 +307,7 @@ def run(sizes, per_robot_sizes, duration: float, mirror: str = "record", log=sys
                     continue
                 what = "frames" if frames else "per-robot keys"
                 print(f"  whole lab, N={n}, {what} ({duration:g} s)...", file=log, flush=True)
-                rows.append(lab_row(Path(d), n, frames, duration, mirror))
+                rows.append(lab_row(Path(d), n, frames, duration, mirror, extra))
     return rows
 
 
@@ -305,10 +318,16 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=20.0, help="trajectory seconds per row")
     ap.add_argument("--check", action="store_true", help="exit 1 when a target is missed")
     ap.add_argument("--keep", metavar="DIR", help="keep every run folder under DIR")
+    ap.add_argument(
+        "--extra",
+        metavar="TOML",
+        default="",
+        help='TOML tables added to every lab\'s config, e.g. "[realtime.sim]\\npriority = 20"',
+    )
     a = ap.parse_args(argv)
     load = os.getloadavg()
     t0 = time.time()
-    rows = run(a.sizes, a.per_robot, a.duration, keep=a.keep)
+    rows = run(a.sizes, a.per_robot, a.duration, keep=a.keep, extra=a.extra.replace("\\n", "\n"))
     print(
         f"whole simulated lab (sim fleet, controller, bridge, mirror recording), adp_fxt, "
         f"paper-exp, {a.duration:g} s per row, host load average {load[0]:.1f} at the start, "
