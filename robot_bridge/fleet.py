@@ -239,6 +239,7 @@ class FleetBridge:
             elif dropped and len(self.drop_notes) < _DROP_NOTES:
                 self.drop_notes.append(
                     {
+                        "kind": "unsent",
                         "frame": self.frames,
                         "entries": sum(dropped.values()),
                         "waited_ms": round((now - self._offered) * 1e3, 3),
@@ -306,17 +307,25 @@ class FleetBridge:
                     self.sender_wait_max = max(self.sender_wait_max, now - self._offered)
                     self._offered = None
             go: list[tuple[int, Target]] = []
+            capped = 0
             for i, (target, key) in batch.items():
                 ch = self.channels[i]
                 old = deferred.pop(i, None)
                 if old is not None:
                     self.counters.drop(old[1])
-                    self.dropped_capped += 1
+                    capped += 1
                 ready = ch.last_send + ch.min_interval
                 if target.stop or ready <= now:
                     go.append((i, target))
                 else:
                     deferred[i] = (target, key, ready)
+            if capped:
+                with self._cond:
+                    self.dropped_capped += capped
+                    if len(self.drop_notes) < _DROP_NOTES:
+                        self.drop_notes.append(
+                            {"kind": "capped", "frame": self.frames, "entries": capped}
+                        )
             if deferred:
                 now = time.monotonic()
                 go += [
@@ -394,13 +403,14 @@ class FleetBridge:
         "udp_robots", "sender_wait_ms_max", "drops"}``.
 
         ``sender_wait_ms_max``: the longest an offer waited for the sender to take it.
-        ``drops``: the first drops of unsent targets, each with the accepted frame's index,
-        the entries dropped, ``waited_ms`` (how long the replaced targets had waited: about a
-        capture period when the sender was late, far less when two frames came together),
-        ``age_ms`` and ``replaced_age_ms`` (the replacing message's age on arrival, by its
-        stamp, and that of the last one before it: the replaced one's large when the two were
-        held on the way or in the intake, both small when they were sent together), ``pose_gap_ms``
-        (its pose time minus the replaced target's).
+        ``drops``: the first drops, each with its ``kind`` (``unsent``: replaced before the
+        sender took it; ``capped``: replaced while held by the rate cap), the accepted frames'
+        count then and the entries dropped.  An ``unsent`` one also has ``waited_ms`` (how long
+        the replaced targets had waited: about a capture period when the sender was late, far
+        less when two frames came together), ``age_ms`` and ``replaced_age_ms`` (the replacing
+        message's age on arrival, by its stamp, and that of the one before it: the replaced
+        one's large when the two were held on the way or in the intake, both small when they
+        were sent together) and ``pose_gap_ms`` (its pose time minus the replaced target's).
         """
         with self._cond:
             return {

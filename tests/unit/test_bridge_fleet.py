@@ -211,6 +211,8 @@ def test_the_sender_sends_every_robot_once_within_its_rate_cap():
     assert [f.w_left for _, f in f1] == pytest.approx([1.0, 2.0])
     assert f1[1][0] - f1[0][0] >= 0.045  # the cap: 20 Hz
     assert counters.snapshot()[KEY]["dropped"] == 1
+    assert fb.summary()["drops"] == [{"kind": "capped", "frame": 3, "entries": 1}]
+    assert fb.summary()["dropped_capped"] == 1
 
 
 def test_linkstats_stay_within_the_budget():
@@ -268,7 +270,8 @@ def test_a_drop_is_described_by_how_long_the_target_waited():
     s = fb.summary()
     assert s["dropped_unsent"] == 2 and counters.snapshot()[KEY]["dropped"] == 2
     (note,) = s["drops"]
-    assert note["frame"] == 1 and note["entries"] == 2 and 0.0 <= note["age_ms"] < 1000.0
+    assert note["kind"] == "unsent" and note["frame"] == 1 and note["entries"] == 2
+    assert 0.0 <= note["age_ms"] < 1000.0
     assert 9.0 <= note["waited_ms"] < 1000.0
     assert note["pose_gap_ms"] == pytest.approx(8.3, abs=1e-6)
     t = threading.Thread(target=fb.send_loop)
@@ -323,7 +326,7 @@ def test_frames_that_come_together_are_all_sent_while_a_sender_runs(monkeypatch)
         t.join(5)
     assert not t.is_alive()
     s = fb.summary()
-    assert s["dropped_unsent"] == 0 and s["drops"] == []
+    assert s["dropped_unsent"] == 0 and all(d["kind"] == "capped" for d in s["drops"])
     for c in chans:
         wl = [f.w_left for _, f in c.link.frames]
         assert wl[0] == 1.0 and wl[-1] == 10.0 and wl == sorted(wl)
