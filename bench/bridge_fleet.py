@@ -3,16 +3,19 @@
 A :class:`~robot_bridge.fleet.FleetBridge` of N ``udp`` robots on one
 :class:`~robot_bridge.links.udp.host.SharedSocket` (real :class:`UdpLink` and
 :class:`RobotChannel` objects, loopback), the robots' ends plain bound sockets that answer each
-command with a signed reply.  Timed, each ``--repeats`` times (median and spread, µs):
+command with a signed reply.  Timed, each ``--repeats`` times (median and spread, in µs of the
+bench thread's CPU time, so that other processes on a loaded host count less than in wall time):
 
 * ``take``: :meth:`FleetBridge.take_frame` on a recorded CommandFrame payload (decode, checks,
   fence, admit, hand-over to the sender);
 * ``send``: :meth:`FleetBridge.send_batch` of N targets (limits, encode, sign, sendto);
 * ``drain``: :meth:`SharedSocket.drain` of the N replies queued (recvmsg, verify, decode, RTT);
-* ``tick``: :meth:`FleetBridge.tick` with nothing due (timers of N channels at 200 Hz).
+* ``tick``: :meth:`FleetBridge.tick` (timers of N channels at 200 Hz, and the LinkStats due:
+  one robot's every 20 ms, as the budget spreads them).
 
-Run it with main's code and with this tree, interleaved, and compare (the code under test is
-whatever ``PYTHONPATH`` points at)::
+Run it with main's code and with this tree, interleaved, and compare: the code under test is
+whatever ``PYTHONPATH`` points at (this script puts no tree on the path, unlike the benches that
+use ``benchkit``; run it from a folder that holds no ``robot_bridge``)::
 
     PYTHONPATH=/work/main python bench/bridge_fleet.py --n 100
     PYTHONPATH=$PWD      python bench/bridge_fleet.py --n 100
@@ -20,11 +23,11 @@ whatever ``PYTHONPATH`` points at)::
 
 from __future__ import annotations
 
+import argparse
+import json
 import socket
 import statistics
 import time
-
-from benchkit import parser, write_json
 
 from adp_service.config import BridgeConfig, RobotConfig, UdpLinkConfig
 from adp_service.messages import SCHEMA_VERSION, CommandFrame, encode
@@ -124,14 +127,15 @@ def summarize(xs: list[float]) -> dict:
 
 
 def main() -> None:
-    ap = parser(__doc__)
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", metavar="PATH", help="write the figures as JSON")
     ap.add_argument("--n", type=int, default=100, help="robots")
     ap.add_argument("--repeats", type=int, default=400)
     args = ap.parse_args()
     fb, chans, ends, shared = build(args.n)
     ids = [ch.id for ch in chans]
     t_take, t_send, t_drain, t_tick = [], [], [], []
-    clock = time.perf_counter
+    clock = time.thread_time  # CPU time: what other processes take of the host is left out
     for r in range(args.repeats + 20):
         payload = frame_payload(ids, r + 1)
         t0 = clock()
@@ -175,7 +179,10 @@ def main() -> None:
         )
     total = sum(s["median_us"] for s in rows.values())
     print(f"total  {total:10.1f}")
-    write_json(args.json, {"n": args.n, "rows": rows, "total_us": total})
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"n": args.n, "rows": rows, "total_us": total}, f, indent=2)
+    print(f"code under test: {FleetBridge.__module__} from {__import__('robot_bridge').__file__}")
     shared.close()
     for end, _ in ends:
         end.close()

@@ -63,6 +63,8 @@ class _Meter:
     ) -> dict:
         """The snapshot's keys; ``rtt_ms_*`` from ``times`` (s), their ``last`` and ``peak``."""
         r = np.asarray(times) * 1e3
+        # both percentiles in one call (one sort): a fleet's bridge snapshots 50 links a second
+        p50, p99 = np.percentile(r, (50, 99)) if r.size else (None, None)
 
         def ms(v):
             return None if v is None else round(float(v), 4)
@@ -78,8 +80,8 @@ class _Meter:
             "rejected_by_reason": dict(self.rejected_by_reason),
             "loss": self.loss,
             "rtt_ms_last": ms(None if last is None else last * 1e3),
-            "rtt_ms_p50": ms(np.percentile(r, 50) if r.size else None),
-            "rtt_ms_p99": ms(np.percentile(r, 99) if r.size else None),
+            "rtt_ms_p50": ms(p50),
+            "rtt_ms_p99": ms(p99),
             "rtt_ms_max": ms(peak * 1e3 if r.size else None),
             "first_seq": first_seq,
             "last_seq": last_seq,

@@ -42,3 +42,65 @@ def test_the_finite_check_names_the_first_bad_field(bad):
         codec._check_finite((1.0, bad, bad), ("x", "y", "z"))
     assert e.value.reason == "non_finite" and e.value.detail == f"y is {bad}"
     codec._check_finite((1.0, -2.0, 1e308), ("x", "y", "z"))  # finite: nothing raised
+
+
+def _verdict(f, *a):
+    try:
+        return f(*a)
+    except LinkError as e:
+        return ("LinkError", e.reason, e.detail)
+    except (ValueError, TypeError) as e:
+        return (type(e).__name__, str(e))
+
+
+KEY = b"q" * 24
+CMDS = [
+    Command("bot001", 7, 1.7e9, 1.7e9 - 0.003, 2.5, -1.25),
+    Command("bot001", 8, 1.7e9, 0.0, 0.0, 0.0, stop=True),
+    Command("bot001", 2**64 - 1, 1.7e9, 1.7e9, 1.0, 1.0, keepalive=True),
+    Command("bot001", 2**64, 1.7e9, 1.7e9, 1.0, 1.0),  # outside uint64
+    Command("bot001", -1, 1.7e9, 1.7e9, 1.0, 1.0),
+    Command("bot001", 9, 1.7e9, 1.7e9, math.nan, 1.0),
+    Command("bot001", 9, math.inf, 1.7e9, 1.0, 1.0),
+]
+
+
+@pytest.mark.parametrize("cmd", CMDS)
+def test_the_host_codec_encodes_as_encode_command(cmd):
+    hc = codec.HostCodec(KEY, cmd.robot)
+    assert _verdict(hc.command, *cmd[1:]) == _verdict(codec.encode_command, cmd, KEY)
+
+
+def test_the_host_codec_of_a_bad_id_or_key_says_what_the_plain_functions_say():
+    bad = codec.HostCodec(KEY, "é" * 3)  # not ASCII: every frame refused as encode_command does
+    cmd = Command("é" * 3, 1, 1.7e9, 1.7e9, 1.0, 1.0)
+    assert _verdict(bad.command, *cmd[1:]) == _verdict(codec.encode_command, cmd, KEY)
+    assert _verdict(bad.command, *cmd[1:])[:2] == ("LinkError", "wrong_robot")
+    with pytest.raises(ValueError, match="at least 16 bytes"):
+        codec.HostCodec(b"short", "bot001")
+
+
+def _replies():
+    good = codec.encode_reply(
+        Reply("bot001", 5, 1.7e9, 0.1, -0.2, 3.0, 4.5, -5.5, True, False), KEY
+    )
+    other = codec.encode_reply(Reply("bot002", 5, 1.7e9, 0.1, -0.2, 3.0, 4.5, -5.5), KEY)
+    body = bytearray(good[: -codec.TAG_SIZE])
+    body[56:64] = bytes.fromhex("7ff8000000000000")  # x NaN, signed
+    nan = bytes(body) + codec._tag(KEY, bytes(body))
+    out = [good, other, nan, good[:-1], good + b"\0", b"", b"ADP", good[:4], bytes(128)]
+    out += [good[:k] + bytes([good[k] ^ 0x40]) + good[k + 1 :] for k in range(len(good))]
+    out += [bytearray(good), memoryview(good), "not bytes", None]
+    out.append(codec.encode_reply(Reply("bot001", 5, 1.7e9, 0, 0, 0, 0, 0), b"z" * 16))
+    return out
+
+
+def test_the_host_codec_decodes_as_decode_reply_whatever_the_bytes():
+    hc = codec.HostCodec(KEY, "bot001")
+    seen = set()
+    for data in _replies():
+        got = _verdict(hc.reply, data)
+        assert got == _verdict(codec.decode_reply, data, KEY, "bot001"), data
+        seen.add(got[1] if isinstance(got, tuple) and got[0] == "LinkError" else "ok")
+    assert {"ok", "bad_tag", "wrong_robot", "non_finite", "truncated", "bad_length"} <= seen
+    assert {"bad_magic", "bad_version"} <= seen

@@ -58,6 +58,7 @@ __all__ = [
     "decode_command",
     "encode_reply",
     "decode_reply",
+    "HostCodec",
 ]
 
 VERSION = 1
@@ -341,6 +342,77 @@ def decode_reply(data: bytes, key: bytes, robot: str) -> Reply:
     flags, seq, vals = f[2], f[5], f[6:12]
     _check_finite(vals, Reply._fields[2:8])
     return Reply(robot, seq, *vals, bool(flags & FLAG_WATCHDOG), bool(flags & FLAG_STOPPED))
+
+
+_REPLY_HEAD = REPLY_MAGIC + bytes([VERSION])
+
+
+class HostCodec:
+    """One robot's frames at the host, its key and id checked once: :meth:`command` is
+    :func:`encode_command` and :meth:`reply` is :func:`decode_reply`, byte for byte and error
+    for error (what the short path does not take, they handle).
+
+    Parameters
+    ----------
+    key : bytes
+        The robot's link key (a short one: ValueError).
+    robot : str
+        The robot's id.
+    """
+
+    def __init__(self, key: bytes, robot: str):
+        _check_key(key)
+        self.key, self.robot = key, robot
+        try:
+            self._idb: bytes | None = _id_bytes(robot)
+        except LinkError:
+            self._idb = None  # every frame through the plain functions, which say why
+        self._keyed = _keyed(bytes(key))
+
+    def command(
+        self,
+        seq: int,
+        send_time: float,
+        pose_time: float,
+        w_left: float,
+        w_right: float,
+        stop: bool = False,
+        keepalive: bool = False,
+    ) -> bytes:
+        """:func:`encode_command` of ``Command(robot, seq, ...)`` under the key."""
+        vals = (send_time, pose_time, w_left, w_right)
+        if self._idb is None or not 0 <= seq <= _U64_MAX or not all(map(math.isfinite, vals)):
+            cmd = Command(self.robot, seq, send_time, pose_time, w_left, w_right, stop, keepalive)
+            return encode_command(cmd, self.key)
+        flags = (FLAG_STOP if stop else 0) | (FLAG_KEEPALIVE if keepalive else 0)
+        body = _CMD.pack(COMMAND_MAGIC, VERSION, flags, 0, self._idb, seq, *vals)
+        h = self._keyed.copy()
+        h.update(body)
+        return body + h.digest()
+
+    def reply(self, data: bytes) -> Reply:
+        """:func:`decode_reply` of ``data`` from the robot."""
+        if (
+            type(data) is bytes
+            and len(data) == REPLY_SIZE
+            and data.startswith(_REPLY_HEAD)
+            and self._idb is not None
+        ):
+            h = self._keyed.copy()
+            h.update(memoryview(data)[:-TAG_SIZE])
+            if hmac.compare_digest(h.digest(), data[-TAG_SIZE:]):
+                f = _REPLY.unpack_from(data)
+                vals = f[6:12]
+                if f[4] == self._idb and all(map(math.isfinite, vals)):
+                    flags = f[2]
+                    return Reply(
+                        self.robot,
+                        f[5],
+                        *vals,
+                        bool(flags & FLAG_WATCHDOG),
+                        bool(flags & FLAG_STOPPED),
+                    )
+        return decode_reply(data, self.key, self.robot)
 
 
 class ReplayGuard:

@@ -19,7 +19,7 @@ from adp_service.config import RobotConfig
 
 from ...meter import LinkMeter, MeterUnderLock
 from ..base import Frame, RobotLink
-from .codec import Command, LinkError, Reply, SequenceCounter, decode_reply, encode_command
+from .codec import HostCodec, LinkError, Reply, SequenceCounter
 from .keys import resolve_key
 from .sockets import udp_socket
 
@@ -75,7 +75,7 @@ class UdpLink(MeterUnderLock, RobotLink):
     ):
         self.id = robot.id
         self.key = f"udp/{robot.link.host}:{robot.link.port}"
-        self._key = key
+        self.codec = HostCodec(key, robot.id)
         self.rejects = rejects
         self.shared = shared
         if shared is None:
@@ -95,18 +95,14 @@ class UdpLink(MeterUnderLock, RobotLink):
     def send(self, frame: Frame) -> None:
         with self.lock:
             seq = self.seq.next()
-            data = encode_command(
-                Command(
-                    self.id,
-                    seq,
-                    time.time(),
-                    frame.pose_time,
-                    frame.w_left,
-                    frame.w_right,
-                    frame.stop,
-                    frame.keepalive,
-                ),
-                self._key,
+            data = self.codec.command(
+                seq,
+                time.time(),
+                frame.pose_time,
+                frame.w_left,
+                frame.w_right,
+                frame.stop,
+                frame.keepalive,
             )
             self._out(data)  # OSError to the caller, which counts it
             self.meter.on_sent(seq, time.monotonic())
@@ -145,7 +141,7 @@ class UdpLink(MeterUnderLock, RobotLink):
         """One datagram from the robot, received at monotonic ``now`` (s): match its RTT and
         keep the newest odometry, or count the reject."""
         try:
-            rep = decode_reply(data, self._key, self.id)
+            rep = self.codec.reply(data)
             with self.lock:
                 self.meter.on_reply(rep.seq, now)
                 if self.odom is None or rep.seq > self.odom.seq:
