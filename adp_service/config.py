@@ -847,12 +847,8 @@ class NodeRealtime(_Base):
         ),
     ] = None
     priority: Annotated[
-        Annotated[int, Meta(ge=1, le=99)] | None,
-        _m(
-            "",
-            "real-time priority, 1 (lowest) .. 99; ignored under other; default: 20, the sim 10",
-        ),
-    ] = None
+        int, _m("", "real-time priority, 1 (lowest) .. 99; ignored under other", ge=1, le=99)
+    ] = 20
     nice: Annotated[
         Annotated[int, Meta(ge=-20, le=19)] | None,
         _m(
@@ -874,35 +870,29 @@ class NodeRealtime(_Base):
     ] = False
 
 
-_RT_DEFAULTS = {  # node: policy, real-time priority, nice
-    "controller": ("fifo", 20, 0),
-    "bridge": ("fifo", 20, 0),
-    # the stand-in for the robots and the motion capture, below the control path: a control-path
-    # thread woken while both cores run the sim's burst of a fleet's replies takes a core from it
-    "sim": ("fifo", 10, 0),
-    "mocap": ("fifo", 20, 0),
-    "agent": ("fifo", 20, 0),
-    "mirror": ("other", 20, 10),
+_RT_DEFAULTS = {
+    "controller": ("fifo", 0),
+    "bridge": ("fifo", 0),
+    "sim": ("fifo", 0),
+    "mocap": ("fifo", 0),
+    "agent": ("fifo", 0),
+    "mirror": ("other", 10),
 }
 
 
 def _rt(node: str):
-    policy, priority, nice = _RT_DEFAULTS[node]
+    policy, nice = _RT_DEFAULTS[node]
     return Annotated[
         NodeRealtime,
-        _m(
-            "",
-            f"the {node}: {policy}" + (f" {priority}" if policy != "other" else f", nice {nice}"),
-        ),
+        _m("", f"the {node}: {policy}" + (" 20" if policy != "other" else f", nice {nice}")),
     ]
 
 
 class RealtimeConfig(_Base):
     """Scheduling per node, applied by each node before it opens its Zenoh session.
 
-    The control path (controller, bridge, the motion-capture node, the robot's agent) is real
-    time by default; the sim, which stands in for the robots and the motion capture, is real
-    time below it; the mirror runs last.
+    The control path (controller, bridge, the sim robot where it stands in for hardware, the
+    motion-capture node, the robot's agent) is real time by default; the mirror runs last.
     Each node's table has the fields of `[realtime.<node>]`.
     """
 
@@ -921,12 +911,9 @@ class RealtimeConfig(_Base):
         process (the launcher, a tool)."""
         if not self.enabled or node not in _RT_DEFAULTS:
             return None
-        rt, (policy, priority, nice) = getattr(self, node), _RT_DEFAULTS[node]
+        rt, (policy, nice) = getattr(self, node), _RT_DEFAULTS[node]
         return msgspec.structs.replace(
-            rt,
-            policy=rt.policy or policy,
-            priority=priority if rt.priority is None else rt.priority,
-            nice=nice if rt.nice is None else rt.nice,
+            rt, policy=rt.policy or policy, nice=nice if rt.nice is None else rt.nice
         )
 
 

@@ -309,7 +309,7 @@ def serve_router(path: str | Path, stop, realtime: bool = False, **overrides) ->
         from .config import NodeRealtime
         from .realtime import apply
 
-        applied = apply(NodeRealtime(policy="fifo", priority=20, nice=0), "router")
+        applied = apply(NodeRealtime(policy="fifo", nice=0), "router")
         if applied.warning:
             print(applied.warning, file=sys.stderr, flush=True)
     listen = _get(zc, "listen/endpoints")

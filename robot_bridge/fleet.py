@@ -106,6 +106,9 @@ class FleetBridge:
             # once before the first frame: numpy's first calls cost a millisecond, and the
             # first frame of a fleet must not hold the sender while the next ones come
             saturate(np.zeros(2), np.zeros(2), lim, drive, ops=NUMPY)
+        # the same for the LinkStats' percentiles (LinkMeter), whose first call costs ~10 ms
+        # of the service thread's GIL while the first CommandFrames come
+        np.percentile(np.zeros(2), (50, 99))
         self.counters, self.rejects, self.log = counters, rejects, log
         self.cmd_timeout = cmd_timeout
         lock = threading.Lock()
@@ -155,7 +158,7 @@ class FleetBridge:
         self.counters.ok(key)
         out: list[tuple[int, Target]] = []
         unknown = []
-        resumed: list[RobotChannel] = []  # logged once the entries are handed on
+        resumed: list[RobotChannel] = []  # logged by the service thread (tick)
         mono = time.monotonic()
         where = self._where(cols.ids)
         vs, ws = self._velocities(where, cols.w_left, cols.w_right)

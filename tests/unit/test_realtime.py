@@ -55,12 +55,8 @@ class FakeOs(realtime.OsLayer):
 
 def test_defaults_real_time_on_the_control_path_low_for_the_mirror():
     rt = load_config(None).realtime
-    for n in ("controller", "bridge", "mocap", "agent"):
+    for n in ("controller", "bridge", "sim", "mocap", "agent"):
         assert (rt.of(n).policy, rt.of(n).priority) == ("fifo", 20), n
-    # the stand-in for the robots and the motion capture runs below the control path
-    assert (rt.of("sim").policy, rt.of("sim").priority) == ("fifo", 10)
-    mine = decode_config(b"[realtime.sim]\npriority = 20\n[realtime.bridge]\ncpus = [0]\n")
-    assert (mine.realtime.of("sim").priority, mine.realtime.of("bridge").priority) == (20, 20)
     assert (rt.of("mirror").policy, rt.of("mirror").nice) == ("other", 10)
     assert rt.of("launcher") is None
     off = decode_config(b"[realtime]\nenabled = false\n").realtime
