@@ -42,6 +42,7 @@ one's rate is cut to fit (``bridge.stats_rate_hz`` is the most any robot gets)."
 _TICK = 0.005  # s between two passes over the udp channels' timers
 _EXPIRE = 0.05  # s between two counts of the frames lost (unanswered within reply_timeout)
 _DROP_NOTES = 20  # drops described in the summary (the first ones)
+_RESUMES_PER_TICK = 8  # resume events logged per pass: ~70 us each (file and Zenoh), under the GIL
 HANDOFF_WAIT = 0.002
 """s the intake waits, at most, for the sender to take the entries it handed on (while a sender
 runs): two CommandFrames that come together (held on the way) are then both sent, where without
@@ -379,9 +380,10 @@ class FleetBridge:
         """One pass at monotonic ``now`` (s): the ``udp`` channels whose keepalive or command
         timeout is due (:meth:`RobotChannel.due`), the frames lost every :data:`_EXPIRE` s, the
         LinkStats due; the resumes the intake left to log."""
-        if self._resumed:
+        if self._resumed:  # a few a pass: a fleet's hundred at once held the GIL for 7 ms
             with self._cond:
-                resumed, self._resumed = self._resumed, []
+                resumed = self._resumed[:_RESUMES_PER_TICK]
+                del self._resumed[:_RESUMES_PER_TICK]
             for ch in resumed:
                 ch.log_resume()
         for ch in self.udp:

@@ -290,16 +290,17 @@ def test_a_drop_is_described_by_how_long_the_target_waited():
 def test_a_first_frame_leaves_every_robots_resume_to_the_service_thread():
     """The intake hands the entries on and logs nothing: the next frames must not wait behind
     a hundred events; the service thread's next pass logs one resume per robot."""
-    fb, chans, counters = make(n=3, others=1)
+    fb, chans, counters = make(n=12, others=1)
     seen = []
     fb.log.log = lambda kind, text, **kw: seen.append((kind, kw.get("robot")))
     fb.take_frame(frame([c.id for c in chans]))
-    assert seen == [] and len(fb._pending) == 3 and all(c.active for c in chans)
+    assert seen == [] and len(fb._pending) == 12 and all(c.active for c in chans)
     fb.tick(time.monotonic())
-    assert seen == [("resume", c.id) for c in chans]
+    assert seen == [("resume", c.id) for c in chans[:8]]  # a few a pass, not all at once
     fb.take_frame(frame([c.id for c in chans]))
     fb.tick(time.monotonic())
-    assert len(seen) == 4  # no resume while commands keep coming
+    fb.tick(time.monotonic())
+    assert seen == [("resume", c.id) for c in chans]  # none again while commands keep coming
 
 
 def test_frames_that_come_together_are_all_sent_while_a_sender_runs(monkeypatch):
