@@ -41,6 +41,13 @@ one's rate is cut to fit (``bridge.stats_rate_hz`` is the most any robot gets)."
 
 _TICK = 0.005  # s between two passes over the udp channels' timers
 _EXPIRE = 0.05  # s between two counts of the frames lost (unanswered within reply_timeout)
+_DROP_NOTES = 20  # drops described in the summary (the first ones)
+_RESUMES_PER_TICK = 8  # resume events logged per pass: ~70 us each (file and Zenoh), under the GIL
+HANDOFF_WAIT = 0.002
+"""s the intake waits, at most, for the sender to take the entries it handed on (while a sender
+runs): two CommandFrames that come together (held on the way) are then both sent, where without
+the wait the intake, holding the GIL from one frame's hand-off through the next frame's decoding,
+replaced the first before the sender could take it."""
 
 
 class FleetBridge:
@@ -88,10 +95,33 @@ class FleetBridge:
         self.shared = shared
         self.served = [getattr(ch.link, "shared", None) is shared for ch in self.channels]
         self.udp = [ch for ch, s in zip(self.channels, self.served) if s]
+        # each robot's group for send_batch: robots with the same limits and geometry and no
+        # acceleration limit are limited in one array call (None: on its own, by its channel)
+        self._group: list[tuple | None] = [
+            None
+            if ch.robot.limits.a_max is not None or ch.robot.limits.alpha_max is not None
+            else (ch.robot.limits, ch.robot.drive)
+            for ch in self.channels
+        ]
+        for lim, drive in {g for g in self._group if g is not None}:
+            # once before the first frame: numpy's first calls cost a millisecond, and the
+            # first frame of a fleet must not hold the sender while the next ones come
+            saturate(np.zeros(2), np.zeros(2), lim, drive, ops=NUMPY)
+        # the same for the LinkStats' percentiles (LinkMeter), whose first call costs ~10 ms
+        # of the service thread's GIL while the first CommandFrames come
+        np.percentile(np.zeros(2), (50, 99))
         self.counters, self.rejects, self.log = counters, rejects, log
         self.cmd_timeout = cmd_timeout
-        self._cond = threading.Condition()
+        lock = threading.Lock()
+        self._cond = threading.Condition(lock)  # the sender waits on it for targets
+        self._taken = threading.Condition(lock)  # the intake waits on it for the sender
+        self._sending = False  # a send_loop runs
         self._pending: dict[int, tuple[Target, str]] = {}
+        self._offered: float | None = None  # monotonic time of the oldest offer not yet taken
+        self.sender_wait_max = 0.0  # s, the longest an offer waited for the sender
+        self.drop_notes: list[dict] = []  # the first drops: when, and how long the target waited
+        self._resumed: list[RobotChannel] = []  # resumes for the service thread to log
+        self._last_age: float | None = None  # s, the last offer's message age on arrival
         self._closed = False
         self.frames = 0  # CommandFrames accepted
         self.entries = 0  # their entries admitted
@@ -129,6 +159,7 @@ class FleetBridge:
         self.counters.ok(key)
         out: list[tuple[int, Target]] = []
         unknown = []
+        resumed: list[RobotChannel] = []  # logged by the service thread (tick)
         mono = time.monotonic()
         where = self._where(cols.ids)
         vs, ws = self._velocities(where, cols.w_left, cols.w_right)
@@ -147,6 +178,7 @@ class FleetBridge:
                 if stop
                 else Target(vs[j], ws[j], pose_time, False),
                 mono,
+                resumed,
             )
             if self.served[i]:
                 out.append((i, target))
@@ -160,10 +192,14 @@ class FleetBridge:
                 + ", ".join(unknown[:3])
                 + (", ..." if len(unknown) > 3 else ""),
             )
-        self.offer(out, key)
+        self.offer(out, key, now - msg.stamp)
         with self._cond:
             self.frames += 1
             self.entries += len(out)
+            self._resumed += resumed  # logged by the service thread: a fleet's first frame has
+            # a resume per robot, and the next frames must not wait behind their logging
+            if out and self._sending:  # let the sender take them before the next frame comes
+                self._taken.wait_for(lambda: not self._pending or self._closed, HANDOFF_WAIT)
         return len(out)
 
     def _where(self, ids: list[str]) -> list[int | None]:
@@ -183,20 +219,42 @@ class FleetBridge:
         r, tw = self._radius[known], self._track[known]
         return (0.5 * r * (w_right + w_left)).tolist(), (r * (w_right - w_left) / tw).tolist()
 
-    def offer(self, targets: list[tuple[int, Target]], key: str) -> None:
+    def offer(self, targets: list[tuple[int, Target]], key: str, age: float | None = None) -> None:
         """Hand targets (channel index, target) to the sender; each replaces that robot's unsent
         one, which is counted dropped under the key it came on (unless both are stops: the
-        controller's repeated stops at its end lose nothing)."""
+        controller's repeated stops at its end lose nothing).  ``age``: how old the message
+        they came in was on arrival (s), for the description of a drop."""
         if not targets:
             return
         dropped: dict[str, int] = {}
+        now = time.monotonic()
+        gap = None  # pose time of a replacement minus that of the target it replaced, s
         with self._cond:
             for i, t in targets:
                 old = self._pending.get(i)
                 if old is not None and not (old[0].stop and t.stop):  # a stop for a stop: none lost
                     dropped[old[1]] = dropped.get(old[1], 0) + 1
                     self.dropped_unsent += 1
+                    if gap is None:
+                        gap = t.pose_time - old[0].pose_time
                 self._pending[i] = (t, key)
+            if self._offered is None:
+                self._offered = now
+            elif dropped and len(self.drop_notes) < _DROP_NOTES:
+                self.drop_notes.append(
+                    {
+                        "kind": "unsent",
+                        "frame": self.frames,
+                        "entries": sum(dropped.values()),
+                        "waited_ms": round((now - self._offered) * 1e3, 3),
+                        "age_ms": None if age is None else round(age * 1e3, 3),
+                        "replaced_age_ms": None
+                        if self._last_age is None
+                        else round(self._last_age * 1e3, 3),
+                        "pose_gap_ms": None if gap is None else round(gap * 1e3, 3),
+                    }
+                )
+            self._last_age = age
             self._cond.notify()
         for k, n in dropped.items():
             self.counters.drop(k, n)
@@ -217,6 +275,7 @@ class FleetBridge:
         with self._cond:
             self._closed = True
             self._cond.notify_all()
+            self._taken.notify_all()
 
     # sending ----------------------------------------------------------------
 
@@ -224,6 +283,16 @@ class FleetBridge:
         """Thread body: send each ``udp`` robot's newest target, within its rate cap, until
         :meth:`close`."""
         deferred: dict[int, tuple[Target, str, float]] = {}  # within the rate cap: until when
+        with self._cond:
+            self._sending = True
+        try:
+            self._send_until_closed(deferred)
+        finally:
+            with self._cond:
+                self._sending = False
+                self._taken.notify_all()
+
+    def _send_until_closed(self, deferred: dict[int, tuple[Target, str, float]]) -> None:
         while True:
             with self._cond:
                 while not self._pending and not self._closed:
@@ -236,19 +305,31 @@ class FleetBridge:
                 if self._closed:
                     return
                 batch, self._pending = self._pending, {}
-            now = time.monotonic()
+                self._taken.notify_all()
+                now = time.monotonic()
+                if self._offered is not None:
+                    self.sender_wait_max = max(self.sender_wait_max, now - self._offered)
+                    self._offered = None
             go: list[tuple[int, Target]] = []
+            capped = 0
             for i, (target, key) in batch.items():
                 ch = self.channels[i]
                 old = deferred.pop(i, None)
                 if old is not None:
                     self.counters.drop(old[1])
-                    self.dropped_capped += 1
+                    capped += 1
                 ready = ch.last_send + ch.min_interval
                 if target.stop or ready <= now:
                     go.append((i, target))
                 else:
                     deferred[i] = (target, key, ready)
+            if capped:
+                with self._cond:
+                    self.dropped_capped += capped
+                    if len(self.drop_notes) < _DROP_NOTES:
+                        self.drop_notes.append(
+                            {"kind": "capped", "frame": self.frames, "entries": capped}
+                        )
             if deferred:
                 now = time.monotonic()
                 go += [
@@ -262,19 +343,22 @@ class FleetBridge:
         (:func:`~adp_service.core.plant.saturate` with ``ops=NUMPY``, element for element
         the scalar call), then one frame each."""
         groups: dict[tuple, list[tuple[int, Target]]] = {}
+        channels, group_of = self.channels, self._group
         for i, t in go:
-            lim = self.channels[i].robot.limits
-            if t.stop or lim.a_max is not None or lim.alpha_max is not None:
-                self.channels[i].send(t)
+            g = group_of[i]
+            if t.stop or g is None:
+                channels[i].send(t)
+            elif g in groups:
+                groups[g].append((i, t))
             else:
-                groups.setdefault((lim, self.channels[i].robot.drive), []).append((i, t))
+                groups[g] = [(i, t)]
         for (lim, drive), items in groups.items():
             v = np.array([t.v for _, t in items])
             w = np.array([t.w for _, t in items])
             sat = saturate(v, w, lim, drive, ops=NUMPY)
             cols = [np.broadcast_to(np.asarray(c), v.shape).tolist() for c in sat]
-            for k, (i, t) in enumerate(items):
-                self.channels[i].send(t, limited=tuple(c[k] for c in cols))
+            for (i, t), limited in zip(items, zip(*cols)):
+                channels[i].send(t, limited=limited)
 
     # timers, replies, stats -------------------------------------------------
 
@@ -295,7 +379,13 @@ class FleetBridge:
     def tick(self, now: float) -> None:
         """One pass at monotonic ``now`` (s): the ``udp`` channels whose keepalive or command
         timeout is due (:meth:`RobotChannel.due`), the frames lost every :data:`_EXPIRE` s, the
-        LinkStats due."""
+        LinkStats due; the resumes the intake left to log."""
+        if self._resumed:  # a few a pass: a fleet's hundred at once held the GIL for 7 ms
+            with self._cond:
+                resumed = self._resumed[:_RESUMES_PER_TICK]
+                del self._resumed[:_RESUMES_PER_TICK]
+            for ch in resumed:
+                ch.log_resume()
         for ch in self.udp:
             if ch.due(now):
                 ch.tick(now)
@@ -315,7 +405,18 @@ class FleetBridge:
 
     def summary(self) -> dict:
         """``{"frames", "entries", "dropped_unsent", "dropped_capped", "stats_period_s",
-        "udp_robots"}``."""
+        "udp_robots", "sender_wait_ms_max", "drops"}``.
+
+        ``sender_wait_ms_max``: the longest an offer waited for the sender to take it.
+        ``drops``: the first drops, each with its ``kind`` (``unsent``: replaced before the
+        sender took it; ``capped``: replaced while held by the rate cap), the accepted frames'
+        count then and the entries dropped.  An ``unsent`` one also has ``waited_ms`` (how long
+        the replaced targets had waited: about a capture period when the sender was late, far
+        less when two frames came together), ``age_ms`` and ``replaced_age_ms`` (the replacing
+        message's age on arrival, by its stamp, and that of the one before it: the replaced
+        one's large when the two were held on the way or in the intake, both small when they
+        were sent together) and ``pose_gap_ms`` (its pose time minus the replaced target's).
+        """
         with self._cond:
             return {
                 "frames": self.frames,
@@ -324,4 +425,6 @@ class FleetBridge:
                 "dropped_capped": self.dropped_capped,
                 "stats_period_s": round(self.stats_period, 4),
                 "udp_robots": len(self.udp),
+                "sender_wait_ms_max": round(self.sender_wait_max * 1e3, 3),
+                "drops": list(self.drop_notes),
             }

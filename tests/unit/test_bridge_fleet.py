@@ -211,6 +211,8 @@ def test_the_sender_sends_every_robot_once_within_its_rate_cap():
     assert [f.w_left for _, f in f1] == pytest.approx([1.0, 2.0])
     assert f1[1][0] - f1[0][0] >= 0.045  # the cap: 20 Hz
     assert counters.snapshot()[KEY]["dropped"] == 1
+    assert fb.summary()["drops"] == [{"kind": "capped", "frame": 3, "entries": 1}]
+    assert fb.summary()["dropped_capped"] == 1
 
 
 def test_linkstats_stay_within_the_budget():
@@ -254,3 +256,90 @@ def test_the_batch_limits_every_robot_as_its_own_channel_would():
         assert a.sent_vw == pytest.approx(b.sent_vw, abs=1e-12)
         assert a.counts == b.counts
     assert sum(c.counts["clipped"] for c in chans) > 10
+
+
+def test_a_drop_is_described_by_how_long_the_target_waited():
+    """The summary says when targets were replaced unsent and why: how long the replaced ones had
+    waited for the sender and how far apart the two frames' poses were."""
+    fb, chans, counters = make(n=3, others=0)
+    ids = [c.id for c in chans]
+    now = time.time()
+    fb.take_frame(frame(ids, pose_time=now - 0.0183))
+    time.sleep(0.01)
+    fb.take_frame(frame(ids[:2], pose_time=now - 0.01))
+    s = fb.summary()
+    assert s["dropped_unsent"] == 2 and counters.snapshot()[KEY]["dropped"] == 2
+    (note,) = s["drops"]
+    assert note["kind"] == "unsent" and note["frame"] == 1 and note["entries"] == 2
+    assert 0.0 <= note["age_ms"] < 1000.0
+    assert 9.0 <= note["waited_ms"] < 1000.0
+    assert note["pose_gap_ms"] == pytest.approx(8.3, abs=1e-6)
+    t = threading.Thread(target=fb.send_loop)
+    t.start()
+    try:
+        deadline = time.monotonic() + 5.0
+        while fb._pending and time.monotonic() < deadline:
+            time.sleep(0.001)
+    finally:
+        fb.close()
+        t.join(5.0)
+    assert not fb._pending and fb.summary()["sender_wait_ms_max"] >= note["waited_ms"]
+    assert all(len(c.link.frames) == 1 for c in chans)
+
+
+def test_a_first_frame_leaves_every_robots_resume_to_the_service_thread():
+    """The intake hands the entries on and logs nothing: the next frames must not wait behind
+    a hundred events; the service thread's next pass logs one resume per robot."""
+    fb, chans, counters = make(n=12, others=1)
+    seen = []
+    fb.log.log = lambda kind, text, **kw: seen.append((kind, kw.get("robot")))
+    fb.take_frame(frame([c.id for c in chans]))
+    assert seen == [] and len(fb._pending) == 12 and all(c.active for c in chans)
+    fb.tick(time.monotonic())
+    assert seen == [("resume", c.id) for c in chans[:8]]  # a few a pass, not all at once
+    fb.take_frame(frame([c.id for c in chans]))
+    fb.tick(time.monotonic())
+    fb.tick(time.monotonic())
+    assert seen == [("resume", c.id) for c in chans]  # none again while commands keep coming
+
+
+def test_frames_that_come_together_are_all_sent_while_a_sender_runs(monkeypatch):
+    """Ten CommandFrames back to back, as a stall on the way delivers them: the intake waits for
+    the sender to take each one's entries (here up to 1 s, however loaded the host), so none is
+    replaced unsent; a robot's later ones wait out its rate cap and the newest is sent."""
+    import robot_bridge.fleet as fleet
+
+    monkeypatch.setattr(fleet, "HANDOFF_WAIT", 1.0)
+    fb, chans, counters = make(n=3, others=0, bridge=BridgeConfig(send_rate_hz=1000.0))
+    t = threading.Thread(target=fb.send_loop)
+    t.start()
+    try:
+        ids = [c.id for c in chans]
+        for k in range(10):
+            fb.take_frame(frame(ids, wheels=1.0 + k))
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and any(
+            not c.link.frames or c.link.frames[-1][1].w_left != 10.0 for c in chans
+        ):
+            time.sleep(0.002)
+    finally:
+        fb.close()
+        t.join(5)
+    assert not t.is_alive()
+    s = fb.summary()
+    assert s["dropped_unsent"] == 0 and all(d["kind"] == "capped" for d in s["drops"])
+    for c in chans:
+        wl = [f.w_left for _, f in c.link.frames]
+        assert wl[0] == 1.0 and wl[-1] == 10.0 and wl == sorted(wl)
+    assert counters.snapshot()[KEY].get("dropped", 0) == s["dropped_capped"]
+
+
+def test_without_a_sender_the_intake_never_waits(monkeypatch):
+    import robot_bridge.fleet as fleet
+
+    monkeypatch.setattr(fleet, "HANDOFF_WAIT", 5.0)
+    fb, chans, counters = make(n=3, others=0)
+    t0 = time.monotonic()
+    fb.take_frame(frame([c.id for c in chans]))
+    fb.take_frame(frame([c.id for c in chans]))
+    assert time.monotonic() - t0 < 2.0 and fb.summary()["dropped_unsent"] == 3
