@@ -40,6 +40,7 @@ import numpy as np
 
 from .controller import SETTLE_THRESHOLD, ControlLoop
 from .core import hold_sample, saturate
+from .core.fused import fused_step
 from .core.metrics import PAPER_PERIODS, RunningSummary
 from .core.ops import NUMPY
 from .core.reference import RefSample, Trajectory
@@ -321,6 +322,7 @@ class FleetLoop(ControlLoop):
         self._steady = False
         self._no_stop = np.zeros(n, bool)
         self._pending: tuple | None = None  # the last step's accounting, until finish()
+        self._fused = fused_step(law)  # batch_step's arithmetic in fewer numpy calls, or None
 
     # --- frames in ------------------------------------------------------------------------
 
@@ -506,7 +508,12 @@ class FleetLoop(ControlLoop):
             s = np.array([hold_sample(self.reference, float(ti)) for ti in u])[inv].T
             ref = [s[0] + self.off[0, I], s[1] + self.off[1, I], s[2], s[3], s[4]]
         W = self.W[:, I]
-        v, w, W_new, z = batch_step(self.law, (x, y, theta), ref, W, dt)
+        whole = isinstance(I, slice)  # W is a view of self.W: the fused step updates it in place
+        if self._fused is not None:
+            v, w, W_new, z = self._fused(x, y, theta, ref, W, dt, inplace=whole)
+        else:
+            v, w, W_new, z = batch_step(self.law, (x, y, theta), ref, W, dt)
+            whole = False
         pv, pw = self.last_v[I].copy(), self.last_w[I].copy()
         if self.one_class:
             v, w, wl, wr = self._saturate(0, v, w, pv, pw, dt)
@@ -517,7 +524,8 @@ class FleetLoop(ControlLoop):
             for c in np.unique(cls):
                 m = cls == c
                 v[m], w[m], wl[m], wr[m] = self._saturate(int(c), v[m], w[m], pv[m], pw[m], dt[m])
-        self.W[:, I] = W_new
+        if not whole:
+            self.W[:, I] = W_new
         self.last_v[I], self.last_w[I] = v, w
         # the accounting waits until the commands are out (finish)
         self._pending = (I, idx, t, dt, z, ref, pv, pw, resumed, any_resumed)

@@ -1,0 +1,137 @@
+"""The batch step of the paper's ADP laws written for numpy: fewer, larger array operations.
+
+:func:`~adp_service.core.step.batch_step` runs the generic law of :mod:`.laws` element-wise on
+arrays: some 150 numpy calls on arrays of N, each cheap but each paying numpy's dispatch, which
+is most of the step's cost for N in the thousands when the caches are cold (one frame every
+8 ms).  :class:`FusedADP` is the same arithmetic for the ADP laws with the paper's critic
+(:class:`~adp_service.core.laws.ADPFixedTime`, either cube, and
+:class:`~adp_service.core.laws.ADPUUB`), the three components of the robust term and the six
+weight derivatives each done as one operation on a (3, N) or (6, N) array, the heading wrap
+skipped when every heading is already in range, and the weights integrated in place.  Every
+element goes through the same operations in the same order as in the generic law, so the
+results are the same floats (a test holds them equal to batch_step's); pure, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from .geometry import wrap_angle
+from .laws import _ADP, Law
+from .ops import FloatArray, Num
+
+__all__ = ["FusedADP", "fused_step"]
+
+_PI = math.pi
+
+
+def _column(gains: Sequence[float]) -> FloatArray:
+    """One gain per error row, as a (3, 1) column that multiplies a (3, N) array row-wise."""
+    return np.array(gains, float).reshape(3, 1)
+
+
+class FusedADP:
+    """``batch_step(law, pose, ref, W, dt)`` without the probe, for an ADP law with the paper's
+    critic; call :func:`fused_step` for the law's kernel (None for the others)."""
+
+    def __init__(self, law: _ADP) -> None:
+        if law._hjb or law.n_weights != 6:
+            raise ValueError(f"{law.name}: the fused step needs the paper's critic")
+        self.law = law
+        self._ft = law.fixed_time
+        self._norm = law._norm_cube
+        self._lam = _column(law._lam)
+        self._mu = _column(law._mu)
+        self._al = _column(law._alpha)
+        self._be = _column(law._beta)
+        self._mu_al = _column([m + a for m, a in zip(law._mu, law._alpha)])
+        self._G = np.array(law._G, float).reshape(6, 1)
+
+    def __call__(
+        self,
+        x: FloatArray,
+        y: FloatArray,
+        theta: FloatArray,
+        ref: Sequence[Num],
+        W: FloatArray,
+        dt: Num,
+        inplace: bool = False,
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """(v, w, W_new, z) as batch_step gives them; ``ref`` rows x_r, y_r (arrays or floats),
+        theta_r, v_r, w_r (floats or arrays).  ``inplace``: W_new is ``W`` itself, updated."""
+        law = self.law
+        xr, yr, thr, v_r, w_r = ref
+        n = W.shape[1]
+        # tracking error (geometry.tracking_error), rows of one (3, N) array
+        Z = np.empty((3, n))
+        zx, zy, zt = Z
+        c, s = np.cos(theta), np.sin(theta)
+        dx, dy = xr - x, yr - y
+        np.multiply(c, dx, out=zx)
+        zx += s * dy
+        np.multiply(-s, dx, out=zy)
+        zy += c * dy
+        a = thr - theta
+        if (a > -_PI).all() and (a <= _PI).all():  # wrap_angle leaves it as it is
+            zt[:] = a
+        else:
+            zt[:] = wrap_angle(a)
+        W0, W1, W2, W3, W4, W5 = W
+        ir1, ir2 = law._ir1, law._ir2
+        gx = 2.0 * zx * W0 + zy * W3 + zt * W5
+        gy = 2.0 * zy * W1 + zx * W3 + zt * W4
+        gt = 2.0 * zt * W2 + zy * W4 + zx * W5
+        v_hat = 0.5 * ir1 * gx
+        w_hat = -0.5 * ir2 * (zy * gx - zx * gy - gt)
+        # the robust term h, its three components at once
+        h = self._lam * np.tanh(Z * law._irho)
+        if self._ft:
+            h += self._mu * Z
+            h += self._al * (np.sign(Z) * np.abs(Z) ** law._e)
+            h += self._be * Z * Z * Z
+        else:
+            h += self._mu_al * Z
+        h0, h1, h2 = h
+        d = 1.0 / (1.0 + zx * zx)
+        v = v_r * np.cos(zt) + v_hat + h0 + (zx * zy * h1 + zy * h2) * d
+        w = w_r + w_hat + (zx * h1 + h2) * d
+        # weight update: s = B R^-1 B^T z, e = dphi s (laws._ADP.__call__), six rows at once
+        S = np.empty((3, n))
+        s0, s1, s2 = S
+        np.multiply(zx, ir1, out=s0)
+        s0 -= zy * zt * ir2
+        np.multiply(zx * zt, ir2, out=s1)
+        np.multiply(zt, ir2, out=s2)
+        E = np.empty((6, n))
+        np.multiply(Z, S, out=E[:3])
+        np.multiply(zy * s0 + zx * s1, 0.5, out=E[3])
+        np.multiply(zt * s1 + zy * s2, 0.5, out=E[4])
+        np.multiply(zt * s0 + zx * s2, 0.5, out=E[5])
+        k1, k2 = law._k1, law._k2
+        if not self._ft or self._norm:
+            if self._ft:
+                q = W * W
+                cw = k1 + k2 * (q[0] + q[1] + q[2] + q[3] + q[4] + q[5])
+            else:
+                cw = k1
+            E -= cw * W
+        else:
+            E -= (k1 + k2 * W * W) * W
+        E *= self._G
+        E *= dt
+        if inplace:
+            W += E
+            W_new = W
+        else:
+            W_new = W + E
+        return v, w, W_new, Z
+
+
+def fused_step(law: Law) -> FusedADP | None:
+    """The fused kernel of ``law``, or None when it has none (other laws and critics)."""
+    if isinstance(law, _ADP) and not law._hjb and law.n_weights == 6:
+        return FusedADP(law)
+    return None
