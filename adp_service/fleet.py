@@ -40,7 +40,7 @@ import numpy as np
 
 from .controller import SETTLE_THRESHOLD, ControlLoop
 from .core import hold_sample, saturate
-from .core.fused import fused_step
+from .core.fused import fused_step, saturate_batch
 from .core.metrics import PAPER_PERIODS, RunningSummary
 from .core.ops import NUMPY
 from .core.reference import RefSample, Trajectory
@@ -564,8 +564,7 @@ class FleetLoop(ControlLoop):
     def _saturate(self, c, v, w, pv, pw, dt):
         limits, drive = self.classes[c]
         if limits.a_max is None and limits.alpha_max is None:  # no rate limit: dt unused
-            s = saturate(v, w, limits, drive, ops=NUMPY)
-            return s.v, s.w, s.w_left, s.w_right
+            return saturate_batch(v, w, limits, drive)
         out = [np.empty_like(v) for _ in range(4)]
         for d in np.unique(dt):  # rate limits need one dt per call
             m = dt == d

@@ -66,15 +66,19 @@ class Row:
         return (min(vals), max(vals)) if vals else None
 
 
-def write_config(tmp: Path, n: int, frames: bool, rate: float, duration: float) -> Path:
-    """The controller alone for ``n`` robots on a fresh loopback port."""
+def write_config(
+    tmp: Path, n: int, frames: bool, rate: float, duration: float, ckpt: float | None = None
+) -> Path:
+    """The controller alone for ``n`` robots on a fresh loopback port (``ckpt``: its
+    ``checkpoint_interval`` s, None for the default)."""
     p = tmp / f"fleet-{n}-{'frames' if frames else 'keys'}.toml"
     p.write_text(
         f'prefix = "{PREFIX}"\nrun_dir = "{tmp / "runs"}"\n'
         f'[zenoh]\nendpoints = {{ controller = "tcp/127.0.0.1:{free_ports(1)[0]}" }}\n'
         f'[controller]\nlaw = "adp_fxt"\nrate_check = false\nrate_hz = {rate}\n'
         f"duration = {duration}\n"
-        f'[sim]\nenabled = false\n[mirror]\nmode = "off"\n'
+        + (f"checkpoint_interval = {ckpt}\n" if ckpt is not None else "")
+        + f'[sim]\nenabled = false\n[mirror]\nmode = "off"\n'
         f'[fleet]\ncount = {n}\nframes = "{"on" if frames else "off"}"\n'
         f'per_robot_keys = "{"off" if frames else "on"}"\n'
         f"link = {{ port = {20000} }}\n"
@@ -101,11 +105,18 @@ ECHO = Path(__file__).resolve().parent / "fleet_echo.py"
 
 
 def controller_alone(
-    tmp: Path, n: int, frames: bool, seconds: float, rate: float, warm: float, echo: bool = False
+    tmp: Path,
+    n: int,
+    frames: bool,
+    seconds: float,
+    rate: float,
+    warm: float,
+    echo: bool = False,
+    ckpt: float | None = None,
 ) -> dict:
     """One run of the real controller process fed by the frame replayer; its figures.  With
     ``echo``, the zero-work stand-in (``bench/fleet_echo.py``) in its place: the baseline."""
-    config = write_config(tmp, n, frames, rate, seconds + warm + 600.0)
+    config = write_config(tmp, n, frames, rate, seconds + warm + 600.0, ckpt)
     cfg = load_config(config)
     run_dir = tmp / f"run-{n}-{'frames' if frames else 'keys'}-{time.time_ns()}"
     log = open(tmp / f"controller-{n}.log", "ab")
@@ -221,7 +232,16 @@ def controller_rows(args, tmp: Path) -> list[Row]:
         for r in rows:
             echo = r.kind == "echo"
             r.runs.append(
-                controller_alone(tmp, r.n, True, args.seconds, args.rate, args.warm, echo=echo)
+                controller_alone(
+                    tmp,
+                    r.n,
+                    True,
+                    args.seconds,
+                    args.rate,
+                    args.warm,
+                    echo=echo,
+                    ckpt=args.checkpoint_interval,
+                )
             )
             print(f"  {r.kind:<9} N={r.n:<5} {_brief(r.runs[-1])}", flush=True)
     return rows
@@ -329,6 +349,12 @@ def main(argv=None) -> int:
         ap.add_argument(flag, type=counts, default=default, help=f"{what} (default {default})")
     ap.add_argument(
         "--lab-seconds", type=float, default=20.0, help="trajectory s per lab row (default 20)"
+    )
+    ap.add_argument(
+        "--checkpoint-interval",
+        type=float,
+        default=None,
+        help="the controller's checkpoint_interval s (default: the config's default)",
     )
     ap.add_argument(
         "--no-echo",

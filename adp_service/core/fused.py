@@ -21,9 +21,10 @@ import numpy as np
 
 from .geometry import wrap_angle
 from .laws import _ADP, Law
-from .ops import FloatArray, Num
+from .ops import NUMPY, FloatArray, Num
+from .plant import DiffDrive, Limits, saturate
 
-__all__ = ["FusedADP", "fused_step"]
+__all__ = ["FusedADP", "fused_step", "saturate_batch"]
 
 _PI = math.pi
 
@@ -135,3 +136,29 @@ def fused_step(law: Law) -> FusedADP | None:
     if isinstance(law, _ADP) and not law._hjb and law.n_weights == 6:
         return FusedADP(law)
     return None
+
+
+def saturate_batch(
+    v: FloatArray, w: FloatArray, limits: Limits, drive: DiffDrive
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """``saturate(v, w, limits, drive, ops=NUMPY)`` without the rate limits (``prev`` None)
+    and without ``clipped``: (v, w, w_left, w_right), the same floats in fewer numpy calls.
+    Arrays with a non-finite entry take the generic limiter (which stops those robots)."""
+    if not (np.isfinite(v).all() and np.isfinite(w).all()):
+        s = saturate(v, w, limits, drive, ops=NUMPY)
+        return s.v, s.w, s.w_left, s.w_right
+    vm, wm = limits.v_max, limits.w_max
+    v = np.minimum(np.maximum(v, -vm), vm)  # np.clip's values, without its wrapper
+    w = np.minimum(np.maximum(w, -wm), wm)
+    half = 0.5 * w * drive.track_width
+    ir = 1.0 / drive.wheel_radius
+    wl, wr = (v - half) * ir, (v + half) * ir
+    lim = limits.wheel_max
+    if lim is not None:
+        peak = np.maximum(abs(wl), abs(wr))
+        over = peak > lim
+        if over.any():
+            k = np.where(over, lim / np.maximum(peak, 1e-300), 1.0)
+            wl, wr = wl * k, wr * k
+            v, w = v * k, w * k
+    return v, w, wl, wr

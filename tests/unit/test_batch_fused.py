@@ -8,8 +8,19 @@ import msgspec
 import numpy as np
 import pytest
 
-from adp_service.core import ADPUUB, ADPFixedTime, ADPGains, Backstepping, BCGains, make_law
-from adp_service.core.fused import FusedADP, fused_step
+from adp_service.core import (
+    ADPUUB,
+    NUMPY,
+    ADPFixedTime,
+    ADPGains,
+    Backstepping,
+    BCGains,
+    DiffDrive,
+    Limits,
+    make_law,
+    saturate,
+)
+from adp_service.core.fused import FusedADP, fused_step, saturate_batch
 from adp_service.core.scenarios import get_scenario
 from adp_service.core.step import batch_step
 
@@ -102,3 +113,33 @@ def test_laws_without_a_fused_step():
         FusedADP(hjb)
     nh = make_law("adp_fxt_nh", ASYM, BCGains(), None)
     assert fused_step(nh) is None
+
+
+@pytest.mark.parametrize(
+    "limits",
+    [
+        Limits(),
+        Limits(v_max=0.3, w_max=1.0, wheel_max=5.0),
+        Limits(v_max=2.0, w_max=6.0, wheel_max=None),
+    ],
+)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_saturate_batch_gives_saturates_floats(limits, seed):
+    rng = np.random.default_rng(seed)
+    v, w = rng.uniform(-3, 3, 300), rng.uniform(-10, 10, 300)
+    v[:20], w[:20] = 0.01 * v[:20], 0.01 * w[:20]  # some inside every limit
+    drive = DiffDrive()
+    s = saturate(v, w, limits, drive, ops=NUMPY)
+    got = saturate_batch(v, w, limits, drive)
+    for g, e in zip(got, (s.v, s.w, s.w_left, s.w_right)):
+        assert np.array_equal(g, e)
+    assert (np.abs(got[0]) < np.abs(v)).any()  # the limits did cut
+
+
+def test_saturate_batch_stops_non_finite_commands_as_saturate_does():
+    v, w = np.array([0.1, np.nan, 0.2, 1e308]), np.array([0.1, 0.0, np.inf, 1e308])
+    s = saturate(v, w, Limits(), DiffDrive(), ops=NUMPY)
+    got = saturate_batch(v, w, Limits(), DiffDrive())
+    for g, e in zip(got, (s.v, s.w, s.w_left, s.w_right)):
+        assert np.array_equal(g, e)
+    assert got[0][1] == 0.0 and got[1][2] == 0.0
