@@ -11,6 +11,17 @@ one and fsyncs the folder, so a crash at any instant leaves either the old
 or the new checkpoint whole.  :func:`load` returns the weights only if the
 file is ours, for this robot, this law and these gains, with finite weights
 of the right length; otherwise it raises :class:`CheckpointRefused` saying why.
+
+A fleet (the controller on pose frames) writes one file for all its robots instead,
+``{dir}/fleet-checkpoint.json`` (:func:`save_fleet`, as atomically)::
+
+    {"format": "adp-service-checkpoint", "schema": 1, "kind": "fleet", "law": "adp_fxt",
+     "n_weights": 6, "gains": "...", "saved_at": 1765000000.0,
+     "robots": {"qbot1": {"W": [...], "t": 12.3}, ...}}
+
+:func:`load` reads both: a robot's entry in the fleet file and its own file, the newer one
+(``saved_at``) when both are valid; a refused own file is superseded by a valid fleet entry.
+The fleet file is parsed once per version on disk (1000 robots resume from one read).
 """
 
 from __future__ import annotations
@@ -19,14 +30,24 @@ import hashlib
 import json
 import math
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import msgspec
 
-__all__ = ["CheckpointRefused", "path_for", "gains_fingerprint", "save", "load"]
+__all__ = [
+    "CheckpointRefused",
+    "path_for",
+    "fleet_path",
+    "gains_fingerprint",
+    "save",
+    "save_fleet",
+    "load",
+]
 
 FORMAT = "adp-service-checkpoint"
 SCHEMA = 1
+FLEET_NAME = "fleet-checkpoint.json"
 
 
 class CheckpointRefused(ValueError):
@@ -35,6 +56,11 @@ class CheckpointRefused(ValueError):
 
 def path_for(folder: str | Path, robot: str) -> Path:
     return Path(folder) / f"checkpoint-{robot}.json"
+
+
+def fleet_path(folder: str | Path) -> Path:
+    """The fleet's one checkpoint file (no robot's file can have this name)."""
+    return Path(folder) / FLEET_NAME
 
 
 def gains_fingerprint(gains) -> str:
@@ -59,24 +85,182 @@ def save(folder: str | Path, robot: str, law: str, gains, W, t: float, saved_at:
         "t": float(t),
         "saved_at": float(saved_at),
     }
+    _write_atomic(path, json.dumps(doc).encode())
+    return path
+
+
+def _write_atomic(path: Path, blob: bytes) -> None:
+    """``blob`` to ``path``: a temporary file written and fsynced, renamed over the old one, the
+    folder fsynced (a crash leaves the old file or the new one, whole)."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(doc, f)
+    with open(tmp, "wb") as f:
+        f.write(blob)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
-    fd = os.open(folder, os.O_RDONLY)
+    fd = os.open(path.parent, os.O_RDONLY)
     try:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def save_fleet(
+    folder: str | Path,
+    robots: Sequence[str],
+    law: str,
+    gains,
+    W: Sequence[Sequence[float]],
+    t: Sequence[float],
+    saved_at: float,
+) -> Path:
+    """Write every robot's weights (``W[k]`` for ``robots[k]``) and trajectory time in one
+    file, atomically: one write and two fsyncs for the whole fleet."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = fleet_path(folder)
+    n_w = len(W[0]) if len(W) else 0
+    doc = {
+        "format": FORMAT,
+        "schema": SCHEMA,
+        "kind": "fleet",
+        "law": law,
+        "n_weights": n_w,
+        "gains": gains_fingerprint(gains),
+        "saved_at": float(saved_at),
+        "robots": {
+            r: {"W": [float(w) for w in Wr], "t": float(tr)} for r, Wr, tr in zip(robots, W, t)
+        },
+    }
+    _write_atomic(path, msgspec.json.encode(doc))
     return path
 
 
 def load(
     folder: str | Path, robot: str, law: str, gains, n_weights: int
 ) -> tuple[list[float], dict] | None:
-    """The saved weights of ``robot``, or None when there is no checkpoint.
+    """The saved weights of ``robot`` and the checkpoint's fields, or None when there is no
+    checkpoint: its own file's or its entry in the fleet file (``doc["file"]`` names the fleet
+    file), the newer of the two valid ones.
+
+    Raises
+    ------
+    CheckpointRefused
+        As :func:`load_own` says, unless the fleet file has a valid entry for the robot; or the
+        fleet file's reason when it is refused and the robot has no file of its own.
+    """
+    try:
+        shared = _fleet_entry(Path(folder), robot, law, gains, n_weights)
+    except CheckpointRefused:
+        if not path_for(folder, robot).exists():
+            raise
+        shared = None  # the robot's own file decides
+    try:
+        own = load_own(folder, robot, law, gains, n_weights)
+    except CheckpointRefused:
+        if shared is None:
+            raise
+        return shared
+    if own is None or (shared is not None and shared[1]["saved_at"] >= _saved_at(own[1])):
+        return shared if shared is not None else own
+    return own
+
+
+def _saved_at(doc: dict) -> float:
+    t = doc.get("saved_at")
+    return float(t) if isinstance(t, (int, float)) else -math.inf
+
+
+_fleet_cache: dict[Path, tuple[tuple | None, dict | CheckpointRefused]] = {}
+
+
+def _read_fleet(path: Path) -> dict | None:
+    """The fleet file parsed and its header checked (format, schema, kind), once per version
+    on disk; None when there is none."""
+    try:
+        st = path.stat()
+        key: tuple | None = (st.st_ino, st.st_mtime_ns, st.st_size)
+    except OSError:
+        key = None  # _read says why
+    hit = _fleet_cache.get(path)
+    if key is None or hit is None or hit[0] != key:
+        got: dict | CheckpointRefused | None
+        try:
+            text = _read(path)
+            got = None if text is None else _parse_fleet(path, text)
+        except CheckpointRefused as e:
+            got = e
+        _fleet_cache.clear()  # one fleet file in use at a time
+        if got is None:
+            return None
+        _fleet_cache[path] = hit = (key, got)
+    if isinstance(hit[1], CheckpointRefused):
+        raise hit[1]
+    return hit[1]
+
+
+def _read(path: Path) -> bytes | None:
+    """The file's bytes; None when there is none; refused when it cannot be read."""
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        return None
+    except OSError as e:
+        raise CheckpointRefused(f"{path}: cannot read: {e.strerror}") from None
+
+
+def _parse_fleet(path: Path, text: bytes) -> dict:
+    try:
+        doc = json.loads(text)
+    except ValueError:
+        raise CheckpointRefused(f"{path}: corrupt (not JSON)") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT or doc.get("kind") != "fleet":
+        raise CheckpointRefused(f"{path}: not an adp-service fleet checkpoint")
+    if doc.get("schema") != SCHEMA:
+        raise CheckpointRefused(f"{path}: schema {doc.get('schema')!r}, expected {SCHEMA}")
+    if not isinstance(doc.get("robots"), dict) or not isinstance(doc.get("saved_at"), float):
+        raise CheckpointRefused(f"{path}: corrupt (no robots or no saved_at)")
+    return doc
+
+
+def _fleet_entry(
+    folder: Path, robot: str, law: str, gains, n_weights: int
+) -> tuple[list[float], dict] | None:
+    """``robot``'s weights and fields from the fleet file; None when it has no entry."""
+    path = fleet_path(folder)
+    doc = _read_fleet(path)
+    if doc is None:
+        return None
+    for field, want in (("law", law), ("gains", gains_fingerprint(gains))):
+        if doc.get(field) != want:
+            raise CheckpointRefused(
+                f"{path}: foreign checkpoint ({field} {doc.get(field)!r}, expected {want!r})"
+            )
+    e = doc["robots"].get(robot)
+    if e is None:
+        return None
+    W, t = (e.get("W"), e.get("t")) if isinstance(e, dict) else (None, None)
+    _check_weights(path, W, n_weights, f" for {robot}")
+    if not isinstance(t, (int, float)):
+        raise CheckpointRefused(f"{path}: no trajectory time for {robot}")
+    fields = {k: doc[k] for k in ("format", "schema", "law", "n_weights", "gains", "saved_at")}
+    return [float(w) for w in W], {**fields, "robot": robot, "t": float(t), "file": str(path)}
+
+
+def _check_weights(path: Path, W, n_weights: int, whose: str = "") -> None:
+    if not isinstance(W, list) or len(W) != n_weights:
+        raise CheckpointRefused(
+            f"{path}: {len(W) if isinstance(W, list) else 'no'} weights{whose}, "
+            f"expected {n_weights}"
+        )
+    if not all(isinstance(w, (int, float)) and math.isfinite(w) and abs(w) < 1e6 for w in W):
+        raise CheckpointRefused(f"{path}: non-finite or absurd weights{whose}")
+
+
+def load_own(
+    folder: str | Path, robot: str, law: str, gains, n_weights: int
+) -> tuple[list[float], dict] | None:
+    """The saved weights of ``robot`` in its own file, or None when there is none.
 
     Raises
     ------
@@ -85,12 +269,9 @@ def load(
         length or non-finite weights.
     """
     path = path_for(folder, robot)
-    try:
-        text = path.read_bytes()
-    except FileNotFoundError:
+    text = _read(path)
+    if text is None:
         return None
-    except OSError as e:
-        raise CheckpointRefused(f"{path}: cannot read: {e.strerror}") from None
     try:
         doc = json.loads(text)
     except ValueError:
@@ -105,10 +286,5 @@ def load(
                 f"{path}: foreign checkpoint ({field} {doc.get(field)!r}, expected {want!r})"
             )
     W = doc.get("W")
-    if not isinstance(W, list) or len(W) != n_weights:
-        raise CheckpointRefused(
-            f"{path}: {len(W) if isinstance(W, list) else 'no'} weights, expected {n_weights}"
-        )
-    if not all(isinstance(w, (int, float)) and math.isfinite(w) and abs(w) < 1e6 for w in W):
-        raise CheckpointRefused(f"{path}: non-finite or absurd weights")
+    _check_weights(path, W, n_weights)
     return [float(w) for w in W], doc

@@ -405,7 +405,7 @@ class Controller:
                 loop.W = tuple(got[0])
                 self.log.log(
                     "checkpoint_resume",
-                    f"resuming from {checkpoint.path_for(self.ckpt_dir, r)} "
+                    f"resuming from {got[1].get('file') or checkpoint.path_for(self.ckpt_dir, r)} "
                     f"(saved at trajectory t = {got[1]['t']:.2f} s)",
                     robot=r,
                     W=list(loop.W),
@@ -414,6 +414,11 @@ class Controller:
     def save_checkpoints(self) -> None:
         """Write every robot's weights and trajectory time (a write error is logged, not raised)."""
         if not self.law.n_weights:
+            return
+        if self.fleet is not None:  # one file for the whole fleet
+            loops = self.loops.values()
+            W, t = [loop.weights_of(self.law.name) for loop in loops], [loop.t for loop in loops]
+            self.save_fleet_checkpoint(list(self.loops), W, t)
             return
         for r, loop in self.loops.items():
             if not self.own.drives(r):  # the owner's checkpoint, not a standby's idle weights
@@ -433,6 +438,20 @@ class Controller:
                 f"cannot write checkpoint: {e.strerror}",
                 level="error",
                 robot=robot,
+            )
+
+    def save_fleet_checkpoint(self, robots: list[str], W, t) -> None:
+        """Write the fleet's one checkpoint file (``W[k]``, ``t[k]`` for ``robots[k]``); a write
+        error is logged, not raised."""
+        try:
+            checkpoint.save_fleet(
+                self.ckpt_dir, robots, self.law.name, self.law_gains, W, t, self.wall()
+            )
+        except OSError as e:
+            self.log.log(
+                "checkpoint_error",
+                f"cannot write the fleet checkpoint: {e.strerror}",
+                level="error",
             )
 
     def check_rate(self) -> None:

@@ -970,19 +970,16 @@ class FleetNode:
                 f.export(i, self.ctl.loops[r])
 
     def save_checkpoints(self, halt: threading.Event, interval: float) -> None:
-        """The checkpoint worker: every ``interval`` s, each robot's weights written one by
-        one, spread over half the interval (file writes stay off the frame path)."""
+        """The checkpoint worker: every ``interval`` s, every robot's weights in one file (one
+        write, two fsyncs: a file per robot was 1000 writes and 2000 fsyncs every interval, half
+        the controller's CPU at N = 1000); the writes stay off the frame path."""
         ctl, f = self.ctl, self.fleet
         if not ctl.law.n_weights:
             return
         while not halt.wait(interval):
             with self.lock:
-                W, t = f.W.copy(), f.t.copy()
-            pace = 0.5 * interval / max(f.n, 1)
-            for i, r in enumerate(f.ids):
-                ctl.save_checkpoint(r, W[:, i].tolist(), float(t[i]))
-                if halt.wait(pace):
-                    return
+                W, t = f.W.T.tolist(), f.t.tolist()
+            ctl.save_fleet_checkpoint(f.ids, W, t)
 
     def summary_into(self, robots: dict) -> dict:
         """Add the fleet's figures to the controller's summary ``robots`` (per robot: latency,

@@ -27,6 +27,7 @@ from .plant import DiffDrive, Limits, saturate
 __all__ = ["FusedADP", "fused_step", "saturate_batch"]
 
 _PI = math.pi
+_SIDES = np.array([[-1.0], [1.0]])  # left, right
 
 
 def _column(gains: Sequence[float]) -> FloatArray:
@@ -151,14 +152,13 @@ def saturate_batch(
     v = np.minimum(np.maximum(v, -vm), vm)  # np.clip's values, without its wrapper
     w = np.minimum(np.maximum(w, -wm), wm)
     half = 0.5 * w * drive.track_width
-    ir = 1.0 / drive.wheel_radius
-    wl, wr = (v - half) * ir, (v + half) * ir
+    # the wheels (v - half, v + half) / r as one (2, N) array: v + (-half) is v - half exactly
+    wheels = (v + _SIDES * half) * (1.0 / drive.wheel_radius)
     lim = limits.wheel_max
     if lim is not None:
-        peak = np.maximum(abs(wl), abs(wr))
-        over = peak > lim
-        if over.any():
-            k = np.where(over, lim / np.maximum(peak, 1e-300), 1.0)
-            wl, wr = wl * k, wr * k
+        peak = np.abs(wheels).max(axis=0)
+        if (peak > lim).any():
+            k = np.where(peak > lim, lim / np.maximum(peak, 1e-300), 1.0)
+            wheels *= k
             v, w = v * k, w * k
-    return v, w, wl, wr
+    return v, w, wheels[0], wheels[1]

@@ -96,8 +96,14 @@ def test_every_robot_of_the_frames_is_driven_and_an_absent_one_is_stopped(tmp_pa
     assert stats["frames"] >= s["answered"]  # one CommandFrame per frame stepped
     lat = stats["latency_ms"]
     assert lat["n"] > 0 and lat["p50"] is not None and lat["p50"] < 50.0, lat
-    # the weights of every robot were checkpointed
-    assert all(checkpoint.path_for(nodes.run_dir, r.id).exists() for r in cfg.robots)
+    # the weights of every robot were checkpointed, in the fleet's one file, and load back as
+    # the robots' final weights
+    assert checkpoint.fleet_path(nodes.run_dir).exists()
+    assert not any(checkpoint.path_for(nodes.run_dir, r.id).exists() for r in cfg.robots)
+    adp, _ = cfg.gains()
+    for r in cfg.robots:
+        got = checkpoint.load(nodes.run_dir, r.id, "adp_fxt", adp, 6)
+        assert got is not None and got[0] == robots[r.id]["W_final"], (r.id, got)
 
 
 def test_every_node_takes_the_robots_override_and_refuses_it_without_a_fleet(tmp_path):
