@@ -17,7 +17,9 @@ A fleet (the controller on pose frames) writes one file for all its robots inste
 
     {"format": "adp-service-checkpoint", "schema": 1, "kind": "fleet", "law": "adp_fxt",
      "n_weights": 6, "gains": "...", "saved_at": 1765000000.0,
-     "robots": {"qbot1": {"W": [...], "t": 12.3}, ...}}
+     "robots": ["qbot1", ...], "t": [12.3, ...], "W": [...]}
+
+(``W`` robot by robot, ``n_weights`` each.)
 
 :func:`load` reads both: a robot's entry in the fleet file and its own file, the newer one
 (``saved_at``) when both are valid; a refused own file is superseded by a valid fleet entry.
@@ -110,27 +112,32 @@ def save_fleet(
     robots: Sequence[str],
     law: str,
     gains,
-    W: Sequence[Sequence[float]],
+    n_weights: int,
+    W: Sequence[float],
     t: Sequence[float],
     saved_at: float,
 ) -> Path:
-    """Write every robot's weights (``W[k]`` for ``robots[k]``) and trajectory time in one
-    file, atomically: one write and two fsyncs for the whole fleet."""
+    """Write every robot's weights and trajectory time in one file, atomically: one write and
+    two fsyncs for the whole fleet.  ``W``: the weights robot by robot, ``n_weights`` each
+    (``W[k * n_weights:(k + 1) * n_weights]`` for ``robots[k]``), ``t[k]`` its time.  Flat
+    lists: no container per robot for the garbage collector to walk (a gen-0 collection over
+    a dict and a list per robot stalled the frame path ~1 ms every interval)."""
+    if len(W) != n_weights * len(robots) or len(t) != len(robots):
+        raise ValueError(f"{len(W)} weights and {len(t)} times for {len(robots)} robots")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     path = fleet_path(folder)
-    n_w = len(W[0]) if len(W) else 0
     doc = {
         "format": FORMAT,
         "schema": SCHEMA,
         "kind": "fleet",
         "law": law,
-        "n_weights": n_w,
+        "n_weights": n_weights,
         "gains": gains_fingerprint(gains),
         "saved_at": float(saved_at),
-        "robots": {
-            r: {"W": [float(w) for w in Wr], "t": float(tr)} for r, Wr, tr in zip(robots, W, t)
-        },
+        "robots": list(robots),
+        "t": [float(x) for x in t],
+        "W": [float(w) for w in W],
     }
     _write_atomic(path, msgspec.json.encode(doc))
     return path
@@ -218,8 +225,18 @@ def _parse_fleet(path: Path, text: bytes) -> dict:
         raise CheckpointRefused(f"{path}: not an adp-service fleet checkpoint")
     if doc.get("schema") != SCHEMA:
         raise CheckpointRefused(f"{path}: schema {doc.get('schema')!r}, expected {SCHEMA}")
-    if not isinstance(doc.get("robots"), dict) or not isinstance(doc.get("saved_at"), float):
-        raise CheckpointRefused(f"{path}: corrupt (no robots or no saved_at)")
+    robots, t, W, nw = (doc.get(k) for k in ("robots", "t", "W", "n_weights"))
+    if not (
+        isinstance(robots, list)
+        and isinstance(t, list)
+        and isinstance(W, list)
+        and isinstance(nw, int)
+        and isinstance(doc.get("saved_at"), float)
+        and len(t) == len(robots)
+        and len(W) == nw * len(robots)
+    ):
+        raise CheckpointRefused(f"{path}: corrupt (robots, t, W, n_weights or saved_at)")
+    doc["_index"] = {r: k for k, r in enumerate(robots) if isinstance(r, str)}
     return doc
 
 
@@ -236,12 +253,15 @@ def _fleet_entry(
             raise CheckpointRefused(
                 f"{path}: foreign checkpoint ({field} {doc.get(field)!r}, expected {want!r})"
             )
-    e = doc["robots"].get(robot)
-    if e is None:
+    k = doc["_index"].get(robot)
+    if k is None:
         return None
-    W, t = (e.get("W"), e.get("t")) if isinstance(e, dict) else (None, None)
+    nw = doc["n_weights"]
+    if nw != n_weights:
+        raise CheckpointRefused(f"{path}: {nw} weights, expected {n_weights}")
+    W, t = doc["W"][k * nw : (k + 1) * nw], doc["t"][k]
     _check_weights(path, W, n_weights, f" for {robot}")
-    if not isinstance(t, (int, float)):
+    if not isinstance(t, (int, float)) or not math.isfinite(t):
         raise CheckpointRefused(f"{path}: no trajectory time for {robot}")
     fields = {k: doc[k] for k in ("format", "schema", "law", "n_weights", "gains", "saved_at")}
     return [float(w) for w in W], {**fields, "robot": robot, "t": float(t), "file": str(path)}

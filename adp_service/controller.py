@@ -417,8 +417,8 @@ class Controller:
             return
         if self.fleet is not None:  # one file for the whole fleet
             loops = self.loops.values()
-            W, t = [loop.weights_of(self.law.name) for loop in loops], [loop.t for loop in loops]
-            self.save_fleet_checkpoint(list(self.loops), W, t)
+            W = [w for loop in loops for w in loop.weights_of(self.law.name)]
+            self.save_fleet_checkpoint(list(self.loops), W, [loop.t for loop in loops])
             return
         for r, loop in self.loops.items():
             if not self.own.drives(r):  # the owner's checkpoint, not a standby's idle weights
@@ -441,11 +441,19 @@ class Controller:
             )
 
     def save_fleet_checkpoint(self, robots: list[str], W, t) -> None:
-        """Write the fleet's one checkpoint file (``W[k]``, ``t[k]`` for ``robots[k]``); a write
-        error is logged, not raised."""
+        """Write the fleet's one checkpoint file (``W`` robot by robot, ``t[k]`` for
+        ``robots[k]``: :func:`~adp_service.checkpoint.save_fleet`); a write error is logged,
+        not raised."""
         try:
             checkpoint.save_fleet(
-                self.ckpt_dir, robots, self.law.name, self.law_gains, W, t, self.wall()
+                self.ckpt_dir,
+                robots,
+                self.law.name,
+                self.law_gains,
+                self.law.n_weights,
+                W,
+                t,
+                self.wall(),
             )
         except OSError as e:
             self.log.log(

@@ -978,7 +978,7 @@ class FleetNode:
             return
         while not halt.wait(interval):
             with self.lock:
-                W, t = f.W.T.tolist(), f.t.tolist()
+                W, t = f.W.T.ravel().tolist(), f.t.tolist()  # flat: robot by robot
             ctl.save_fleet_checkpoint(f.ids, W, t)
 
     def summary_into(self, robots: dict) -> dict:

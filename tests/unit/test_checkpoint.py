@@ -66,7 +66,10 @@ IDS = [f"r{k:03d}" for k in range(50)]
 
 def _fleet(tmp_path, saved_at=10.0, law="adp_fxt", gains=G, ids=IDS):
     W = [[0.01 * k + j for j in range(6)] for k in range(len(ids))]
-    p = ck.save_fleet(tmp_path, ids, law, gains, W, [0.5 * k for k in range(len(ids))], saved_at)
+    flat = [w for Wr in W for w in Wr]
+    p = ck.save_fleet(
+        tmp_path, ids, law, gains, 6, flat, [0.5 * k for k in range(len(ids))], saved_at
+    )
     return p, W
 
 
@@ -119,14 +122,39 @@ def test_a_refused_fleet_file_leaves_the_own_files_in_charge(tmp_path, write, wh
 def test_a_bad_fleet_entry_is_refused_with_the_robot_named(tmp_path):
     p, _ = _fleet(tmp_path)
     d = json.loads(p.read_text())
-    d["robots"][IDS[3]]["W"] = [float("nan")] * 6
-    d["robots"][IDS[4]]["W"] = [0.0] * 5
+    d["W"][3 * 6 + 2] = float("nan")
+    d["t"][4] = None
     p.write_text(json.dumps(d))
     with pytest.raises(ck.CheckpointRefused, match=f"non-finite or absurd weights for {IDS[3]}"):
         ck.load(tmp_path, IDS[3], "adp_fxt", G, 6)
-    with pytest.raises(ck.CheckpointRefused, match=f"5 weights for {IDS[4]}, expected 6"):
+    with pytest.raises(ck.CheckpointRefused, match=f"no trajectory time for {IDS[4]}"):
         ck.load(tmp_path, IDS[4], "adp_fxt", G, 6)
     assert ck.load(tmp_path, IDS[5], "adp_fxt", G, 6) is not None  # the others resume
+    with pytest.raises(ck.CheckpointRefused, match="6 weights, expected 5"):
+        ck.load(tmp_path, IDS[5], "adp_fxt", G, 5)
+    d["W"] = d["W"][:-1]  # not n_weights per robot: the whole file is corrupt
+    p.write_text(json.dumps(d))
+    with pytest.raises(ck.CheckpointRefused, match="corrupt"):
+        ck.load(tmp_path, IDS[5], "adp_fxt", G, 6)
+
+
+def test_save_fleet_refuses_columns_of_other_lengths(tmp_path):
+    with pytest.raises(ValueError):
+        ck.save_fleet(tmp_path, ["a", "b"], "adp_fxt", G, 6, [0.0] * 11, [0.0, 0.0], 1.0)
+    with pytest.raises(ValueError):
+        ck.save_fleet(tmp_path, ["a", "b"], "adp_fxt", G, 6, [0.0] * 12, [0.0], 1.0)
+    assert not ck.fleet_path(tmp_path).exists()
+
+
+def test_the_fleet_file_holds_no_container_per_robot(tmp_path):
+    p, _ = _fleet(tmp_path)
+    d = json.loads(p.read_text())
+    assert {k: type(v).__name__ for k, v in d.items() if isinstance(v, (list, dict))} == {
+        "robots": "list",
+        "t": "list",
+        "W": "list",
+    }
+    assert all(isinstance(w, float) for w in d["W"]) and len(d["W"]) == 6 * len(IDS)
 
 
 def test_the_fleet_file_is_parsed_once_per_version(tmp_path, monkeypatch):
