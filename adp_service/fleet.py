@@ -45,8 +45,7 @@ from .core.metrics import PAPER_PERIODS, RunningSummary
 from .core.ops import NUMPY
 from .core.reference import RefSample, Trajectory
 from .core.step import batch_step
-from .frames import CheckedHeader, ColumnsDecoder
-from .frames import packed_floats as _packed_floats
+from .frames import F8, CheckedHeader, ColumnsDecoder
 from .latency import LatencyStats
 from .messages import (
     MAX_FUTURE,
@@ -70,6 +69,7 @@ __all__ = [
     "DONE",
     "FrameOut",
     "FleetLoop",
+    "CommandFrameEncoder",
     "LatencyHistogram",
     "FleetNode",
     "STATE_BUDGET_HZ",
@@ -81,6 +81,7 @@ STATE_BUDGET_HZ = 240.0
 """ControllerState (and Reference) messages per second for the whole fleet: each robot gets
 ``min(state_rate_hz, STATE_BUDGET_HZ / robots)`` of them."""
 _NAN = math.nan
+_NO_ROBOTS = np.zeros(0, np.intp)
 
 
 class _FrameIn(CheckedHeader, tag="pose_frame"):
@@ -103,7 +104,7 @@ _frame_decoder = msgspec.msgpack.Decoder(_FrameIn)
 class _CmdOut(
     msgspec.Struct, array_like=True, frozen=True, gc=False, tag_field="type", tag="cmd_frame"
 ):
-    """CommandFrame's layout with the float columns packed by numpy (:func:`_packed_floats`):
+    """CommandFrame's layout with the columns packed beforehand (:class:`CommandFrameEncoder`):
     the same bytes as ``encode(CommandFrame(...))``, a test holds them equal."""
 
     schema: int
@@ -112,12 +113,12 @@ class _CmdOut(
     stamp: float
     pose_frame: int
     pose_time: float
-    ids: list[str]
+    ids: msgspec.Raw
     w_left: msgspec.Raw
     w_right: msgspec.Raw
     v: msgspec.Raw
     w: msgspec.Raw
-    stop: list[bool]
+    stop: msgspec.Raw
     owner: str = ""
     epoch: int = 0
 
@@ -125,21 +126,69 @@ class _CmdOut(
 _cmd_encoder = msgspec.msgpack.Encoder()
 
 
-def encode_command_frame(
-    robot: str,
-    seq: int,
-    stamp: float,
-    pose_frame: int,
-    pose_time: float,
-    ids: list[str],
-    cols: Sequence[np.ndarray],
-    stop: list[bool],
-) -> bytes:
-    """A CommandFrame's bytes from arrays (``cols``: w_left, w_right, v, w)."""
-    wl, wr, v, w = (_packed_floats(np.asarray(c, float)) for c in cols)
-    return _cmd_encoder.encode(
-        _CmdOut(SCHEMA_VERSION, robot, seq, stamp, pose_frame, pose_time, ids, wl, wr, v, w, stop)
-    )
+class CommandFrameEncoder:
+    """CommandFrame bytes from arrays, for one sender (not shared between threads): the float
+    columns packed in a buffer kept from frame to frame (tags written once), the ids and the
+    stop flags encoded once for as long as the caller hands the same list object."""
+
+    def __init__(self) -> None:
+        self._buf = np.empty((4, 0), F8)
+        self._lists: dict[int, tuple[list, msgspec.Raw]] = {}  # slot -> (list, its encoding)
+
+    def _raw_list(self, slot: int, items: list) -> msgspec.Raw:
+        hit = self._lists.get(slot)
+        if hit is not None and hit[0] is items:
+            return hit[1]
+        raw = msgspec.Raw(_cmd_encoder.encode(items))
+        self._lists[slot] = (items, raw)
+        return raw
+
+    def __call__(
+        self,
+        robot: str,
+        seq: int,
+        stamp: float,
+        pose_frame: int,
+        pose_time: float,
+        ids: list[str],
+        cols: Sequence[np.ndarray],
+        stop: list[bool],
+    ) -> bytes:
+        """A CommandFrame's bytes (``cols``: w_left, w_right, v, w, arrays as long as ``ids``);
+        ``ids`` and ``stop`` must not change while they are handed again."""
+        n = len(ids)
+        buf = self._buf
+        if buf.shape[1] != n:
+            self._buf = buf = np.empty((4, n), F8)
+            buf["tag"] = 0xCB
+        vals = buf["value"]
+        for k, c in enumerate(cols):
+            vals[k] = c
+        head = bytes([0x90 | n]) if n < 16 else b"\xdc" + n.to_bytes(2, "big")
+        wl, wr, v, w = (msgspec.Raw(head + buf[k].tobytes()) for k in range(4))
+        return _cmd_encoder.encode(
+            _CmdOut(
+                SCHEMA_VERSION,
+                robot,
+                seq,
+                stamp,
+                pose_frame,
+                pose_time,
+                self._raw_list(0, ids),
+                wl,
+                wr,
+                v,
+                w,
+                self._raw_list(1, stop),
+            )
+        )
+
+
+def encode_command_frame(*frame) -> bytes:
+    """A CommandFrame's bytes from arrays, the arguments of :meth:`CommandFrameEncoder.__call__`
+    (robot, seq, stamp, pose_frame, pose_time, ids, cols, stop); one frame, no state kept (a
+    sender of many keeps a :class:`CommandFrameEncoder`)."""
+    return CommandFrameEncoder()(*frame)
 
 
 _COORD_MAX = 1e4  # messages.Coord and Angle: |value| <= 1e4
@@ -735,6 +784,7 @@ class FleetNode:
         self.last_state = np.full(n, -np.inf)
         self.per_robot = cfg.per_robot_keys()
         self.decode = FrameDecoder()
+        self.encode = CommandFrameEncoder()  # used under self.lock only
         self.session = None
         self.cmd_pub = None
         self.robot_cmd_pubs: list = []
@@ -837,7 +887,8 @@ class FleetNode:
     def _publish(self, out: FrameOut, frame: int, pose_time: float, stamp: float) -> None:
         """The CommandFrame: the frame's commands, and stop for every held robot."""
         fleet = self.fleet
-        held = fleet.held()
+        # steady: every robot tracking and seen, none held (the common frame: no array pass)
+        held = _NO_ROBOTS if fleet._steady else fleet.held()
         if held.size:
             held = held[~np.isin(held, out.idx)]
         idx = out.idx
@@ -862,7 +913,7 @@ class FleetNode:
             stops = self._no_stops if not stop.any() else stop.tolist()
         else:
             ids, stops = self.ids_arr[idx].tolist(), stop.tolist()
-        payload = encode_command_frame(
+        payload = self.encode(
             self.cfg.bridge.name, self._seq, stamp, frame, pose_time, ids, (wl, wr, v, w), stops
         )
         assert self.cmd_pub is not None

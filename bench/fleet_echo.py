@@ -26,7 +26,7 @@ import msgspec  # noqa: E402
 import numpy as np  # noqa: E402
 
 from adp_service.config import load_config  # noqa: E402
-from adp_service.fleet import encode_command_frame  # noqa: E402
+from adp_service.fleet import CommandFrameEncoder  # noqa: E402
 from adp_service.frames import PoseFrameHead  # noqa: E402
 from adp_service.keys import Keys  # noqa: E402
 
@@ -53,6 +53,7 @@ def serve(cfg, run_dir: Path, stop: threading.Event) -> int:
         congestion_control=zenoh.CongestionControl.DROP,
     )
     seq = [0]
+    encode = CommandFrameEncoder()  # the controller's encoder, its caches included
 
     def answer(sample) -> None:
         try:
@@ -61,9 +62,7 @@ def serve(cfg, run_dir: Path, stop: threading.Event) -> int:
             return
         seq[0] += 1
         pub.put(
-            encode_command_frame(
-                bridge, seq[0], time.time(), h.frame, h.capture_time, ids, (z, z, z, z), stops
-            )
+            encode(bridge, seq[0], time.time(), h.frame, h.capture_time, ids, (z, z, z, z), stops)
         )
 
     sub = session.declare_subscriber(keys.pose_frame, answer)

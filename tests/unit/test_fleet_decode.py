@@ -8,7 +8,7 @@ import msgspec
 import numpy as np
 import pytest
 
-from adp_service.fleet import FrameDecoder, encode_command_frame
+from adp_service.fleet import CommandFrameEncoder, FrameDecoder, encode_command_frame
 from adp_service.messages import (
     CommandFrame,
     MessageRejected,
@@ -70,6 +70,31 @@ def test_command_frames_are_the_bytes_msgspec_writes(n):
         )
     )
     assert encode_command_frame("bridge", 7, T, 9, T - 0.01, ids, cols, stop) == want
+
+
+def _want(seq, ids, cols, stop):
+    lists = {k: c.tolist() for k, c in zip(("w_left", "w_right", "v", "w"), cols)}
+    head = dict(schema=1, robot="b", seq=seq, stamp=T, pose_frame=seq, pose_time=T)
+    return encode(CommandFrame(ids=ids, stop=stop, **head, **lists))
+
+
+def test_the_kept_encoder_gives_msgspecs_bytes_frame_after_frame():
+    """Its buffer and its encodings of the lists kept between frames: new columns every frame,
+    the same id and stop lists handed again, then other lists and another length."""
+    rng = np.random.default_rng(4)
+    enc = CommandFrameEncoder()
+    ids, stop = [f"bot{i:04d}" for i in range(300)], [False] * 300
+    for seq in range(5):
+        cols = [rng.normal(0, 5, 300) for _ in range(4)]
+        assert enc("b", seq, T, seq, T, ids, cols, stop) == _want(seq, ids, cols, stop)
+    stop2 = (rng.random(300) < 0.5).tolist()
+    cols = [rng.normal(0, 5, 300) for _ in range(4)]
+    assert enc("b", 5, T, 5, T, ids, cols, stop2) == _want(5, ids, cols, stop2)
+    few = ids[:7]
+    cols = [rng.normal(0, 5, 7) for _ in range(4)]
+    assert enc("b", 6, T, 6, T, few, cols, [True] * 7) == _want(6, few, cols, [True] * 7)
+    cols = [np.zeros(300) for _ in range(4)]
+    assert enc("b", 7, T, 7, T, ids, cols, stop) == _want(7, ids, cols, stop)
 
 
 CASES = [
