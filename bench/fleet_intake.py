@@ -6,7 +6,9 @@ and a session that keep nothing, fed fresh PoseFrames ``1 / --rate`` s apart (sl
 them, as the caches are between real frames) for ``--frames`` frames after ``--warm``.  Per
 frame: ``pre`` (intake's start to the CommandFrame's put: what the frame-to-command latency
 sees) and ``intake`` (the whole call, the accounting and state messages after the put
-included).  The robots move as unicycles under their own commands, so the law works as in a run.
+included), wall time p50 / p99 / max, and the thread's CPU time (``*_cpu``, median): the
+figure a loaded host disturbs least.  The robots move as unicycles under their own commands,
+so the law works as in a run.
 
 With ``--against PATH`` (a checkout, e.g. /work/main) each run is a fresh process, alternately
 with this tree's code and with PATH's, ``--repeat`` times each, and the table gives both and the
@@ -56,12 +58,12 @@ def worker(n: int, frames: int, warm: int, rate: float) -> dict:
     cfg = load_config(p)
     ctl = Controller(cfg, d / "run", threading.Event())
     fn = ctl.fleet
-    put_at: list[float] = []
+    put_at: list[tuple[float, float]] = []
     last: list[bytes] = []
 
     class Pub:
         def put(self, b: bytes) -> None:
-            put_at.append(time.perf_counter())
+            put_at.append((time.perf_counter(), time.thread_time()))
             last.append(b)
 
     class Sess:
@@ -75,18 +77,20 @@ def worker(n: int, frames: int, warm: int, rate: float) -> dict:
     valid = [True] * n
     dec = CommandFrameDecoder()
     dt = 1.0 / rate
-    pre, whole = [], []
+    pre, whole, pre_cpu, whole_cpu = [], [], [], []
     for k in range(1, warm + frames + 1):
         t = time.time()
         pl = encode_pose_frame("mocap", k, t, k, t, ids, x, y, th, valid)
         put_at.clear()
         last.clear()
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         fn.intake(pl)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.thread_time()
         if k > warm and put_at:
-            pre.append((put_at[0] - t0) * 1e3)
+            pre.append((put_at[0][0] - t0) * 1e3)
             whole.append((t1 - t0) * 1e3)
+            pre_cpu.append((put_at[0][1] - c0) * 1e3)
+            whole_cpu.append((c1 - c0) * 1e3)
         if last:
             c = dec.columns(last[0])
             v, w = np.asarray(c.v), np.asarray(c.w)
@@ -95,10 +99,20 @@ def worker(n: int, frames: int, warm: int, rate: float) -> dict:
     out = {"frames": len(pre)}
     for name, a in (("pre", pre), ("intake", whole)):
         out.update({f"{name}_p50": _pct(a, 50), f"{name}_p99": _pct(a, 99), f"{name}_max": max(a)})
+    out.update(pre_cpu=_pct(pre_cpu, 50), intake_cpu=_pct(whole_cpu, 50))
     return out
 
 
-KEYS = ("pre_p50", "pre_p99", "pre_max", "intake_p50", "intake_p99", "intake_max")
+KEYS = (
+    "pre_p50",
+    "pre_p99",
+    "pre_max",
+    "intake_p50",
+    "intake_p99",
+    "intake_max",
+    "pre_cpu",
+    "intake_cpu",
+)
 
 
 def run_one(path: Path, args) -> dict:
