@@ -28,6 +28,11 @@ __all__ = ["FusedADP", "fused_step", "saturate_batch"]
 
 _PI = math.pi
 _SIDES = np.array([[-1.0], [1.0]])  # left, right
+# rows gathered for the gradient's 2nd and 3rd products and for e3..e5 (see FusedADP.__call__)
+_G1, _GW1 = np.array([1, 0, 1]), np.array([3, 3, 4])
+_G2, _GW2 = np.array([2, 2, 0]), np.array([5, 4, 5])
+_E1, _ES1 = np.array([1, 2, 2]), np.array([0, 1, 0])
+_E2, _ES2 = np.array([0, 1, 0]), np.array([1, 2, 2])
 
 
 def _column(gains: Sequence[float]) -> FloatArray:
@@ -77,15 +82,17 @@ class FusedADP:
         np.multiply(-s, dx, out=zy)
         zy += c * dy
         a = thr - theta
-        if (a > -_PI).all() and (a <= _PI).all():  # wrap_angle leaves it as it is
+        if np.abs(a).max() < _PI:  # inside (-pi, pi]: wrap_angle leaves it as it is
             zt[:] = a
         else:
             zt[:] = wrap_angle(a)
-        W0, W1, W2, W3, W4, W5 = W
         ir1, ir2 = law._ir1, law._ir2
-        gx = 2.0 * zx * W0 + zy * W3 + zt * W5
-        gy = 2.0 * zy * W1 + zx * W3 + zt * W4
-        gt = 2.0 * zt * W2 + zy * W4 + zx * W5
+        # the critic's gradient, rows gx = 2 zx W0 + zy W3 + zt W5, gy = 2 zy W1 + zx W3 + zt W4,
+        # gt = 2 zt W2 + zy W4 + zx W5: each a sum of three products, in that order
+        g = 2.0 * Z * W[:3]
+        g += Z[_G1] * W[_GW1]
+        g += Z[_G2] * W[_GW2]
+        gx, gy, gt = g
         v_hat = 0.5 * ir1 * gx
         w_hat = -0.5 * ir2 * (zy * gx - zx * gy - gt)
         # the robust term h, its three components at once
@@ -109,14 +116,13 @@ class FusedADP:
         np.multiply(zt, ir2, out=s2)
         E = np.empty((6, n))
         np.multiply(Z, S, out=E[:3])
-        np.multiply(zy * s0 + zx * s1, 0.5, out=E[3])
-        np.multiply(zt * s1 + zy * s2, 0.5, out=E[4])
-        np.multiply(zt * s0 + zx * s2, 0.5, out=E[5])
+        # e3 = (zy s0 + zx s1) / 2, e4 = (zt s1 + zy s2) / 2, e5 = (zt s0 + zx s2) / 2
+        np.multiply(Z[_E1] * S[_ES1] + Z[_E2] * S[_ES2], 0.5, out=E[3:])
         k1, k2 = law._k1, law._k2
         if not self._ft or self._norm:
             if self._ft:
-                q = W * W
-                cw = k1 + k2 * (q[0] + q[1] + q[2] + q[3] + q[4] + q[5])
+                # |W|^2 row after row from W0 (a reduction across rows adds them in order)
+                cw = k1 + k2 * (W * W).sum(axis=0)
             else:
                 cw = k1
             E -= cw * W

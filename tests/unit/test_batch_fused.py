@@ -61,10 +61,10 @@ def _case(seed: int, n: int, scalar_ref: bool, wide: bool):
 @pytest.mark.parametrize("name", list(LAWS))
 @pytest.mark.parametrize("scalar_ref", [True, False])
 @pytest.mark.parametrize("wide", [True, False])
-@pytest.mark.parametrize("seed", [0, 1])
-def test_fused_step_gives_batch_steps_floats(name, scalar_ref, wide, seed):
+@pytest.mark.parametrize("seed, n", [(0, 257), (1, 1000), (2, 1), (3, 4)])
+def test_fused_step_gives_batch_steps_floats(name, scalar_ref, wide, seed, n):
     law = LAWS[name]
-    pose, ref, W, dt = _case(seed, 257, scalar_ref, wide)
+    pose, ref, W, dt = _case(seed, n, scalar_ref, wide)
     want = batch_step(law, pose, ref, W, dt)
     kern = fused_step(law)
     assert isinstance(kern, FusedADP)
