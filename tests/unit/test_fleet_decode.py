@@ -128,6 +128,16 @@ CASES = [
     _raw(ids=("a",), x=(math.nan,), y=(0.0,), th=(0.0,)),
     _raw(ids=("a", "a"), valid=(True,)),
     _all_valid([f"r{i}" for i in range(20)]),
+    _raw(x=(0.5, 1.0, 2.0)),  # columns of other lengths: the joined read does not apply
+    _raw(th=(0.5, 1e4 + 1)),  # the last column out of range
+    _raw(y=(0.5, -1e4)),  # on the bound: inside
+    _raw(
+        ids=[f"r{i}" for i in range(16)],
+        x=[0.1] * 16,
+        y=[0.2] * 16,
+        th=[0.3] * 16,
+        valid=[True] * 16,
+    ),  # 16 entries: the 3-byte array header
 ]
 
 
@@ -152,7 +162,8 @@ def test_same_verdict_as_the_message_decoder(i):
             reason = got = e.reason
         assert reason == want, (i, reason, want)
         if f is not None:
-            assert got.ids == f.ids and got.x.tolist() == f.x and got.valid.tolist() == f.valid
+            assert got.ids == f.ids and got.valid.tolist() == f.valid
+            assert [got.x.tolist(), got.y.tolist(), got.theta.tolist()] == [f.x, f.y, f.theta]
 
 
 def test_a_bad_id_after_good_frames_is_still_refused():
