@@ -246,14 +246,16 @@ def _empty_out() -> FrameOut:
 
 class LatencyHistogram:
     """Latencies (ms) per robot in fixed log bins (100 a decade from 1 us to 100 s): the
-    percentiles to within 2.3 %, the count and the maximum exact; memory fixed."""
+    percentiles to within 2.3 %, the count and the maximum exact; memory fixed.  ``counts`` is
+    (bins, robots): one frame's latency is one contiguous row (8 kB at N = 1000), not a column
+    over 1000 cache lines of a 6 MB table."""
 
     LO = 1e-3
     PER_DECADE = 100
     BINS = 800
 
     def __init__(self, n: int):
-        self.counts = np.zeros((n, self.BINS), dtype=np.int64)
+        self.counts = np.zeros((self.BINS, n), dtype=np.int64)
         self.n = np.zeros(n, dtype=np.int64)
         self.max = np.full(n, -np.inf)
 
@@ -267,7 +269,7 @@ class LatencyHistogram:
         )
         if idx.size == self.n.size:  # every robot (indices are unique): no gathers
             idx = slice(None)
-        self.counts[idx, b] += 1
+        self.counts[b, idx] += 1
         self.n[idx] += 1
         self.max[idx] = np.maximum(self.max[idx], ms)
 
@@ -285,13 +287,13 @@ class LatencyHistogram:
 
     def robot(self, i: int) -> dict:
         """Robot ``i``'s ``{p50, p99, max, n}``."""
-        return self._summary(self.counts[i], int(self.n[i]), float(self.max[i]))
+        return self._summary(self.counts[:, i], int(self.n[i]), float(self.max[i]))
 
     def pooled(self) -> dict:
         """Every robot's latencies together: ``{p50, p99, max, n}``."""
         n = int(self.n.sum())
         mx = float(self.max.max()) if n else 0.0
-        return self._summary(self.counts.sum(axis=0), n, mx)
+        return self._summary(self.counts.sum(axis=1), n, mx)
 
 
 class FleetLoop(ControlLoop):
