@@ -40,12 +40,12 @@ import numpy as np
 
 from .controller import SETTLE_THRESHOLD, ControlLoop
 from .core import hold_sample, saturate
+from .core.fused import fused_step, saturate_batch
 from .core.metrics import PAPER_PERIODS, RunningSummary
 from .core.ops import NUMPY
 from .core.reference import RefSample, Trajectory
 from .core.step import batch_step
-from .frames import CheckedHeader, ColumnsDecoder
-from .frames import packed_floats as _packed_floats
+from .frames import F8, CheckedHeader, ColumnsDecoder
 from .latency import LatencyStats
 from .messages import (
     MAX_FUTURE,
@@ -69,6 +69,7 @@ __all__ = [
     "DONE",
     "FrameOut",
     "FleetLoop",
+    "CommandFrameEncoder",
     "LatencyHistogram",
     "FleetNode",
     "STATE_BUDGET_HZ",
@@ -80,6 +81,7 @@ STATE_BUDGET_HZ = 240.0
 """ControllerState (and Reference) messages per second for the whole fleet: each robot gets
 ``min(state_rate_hz, STATE_BUDGET_HZ / robots)`` of them."""
 _NAN = math.nan
+_NO_ROBOTS = np.zeros(0, np.intp)
 
 
 class _FrameIn(CheckedHeader, tag="pose_frame"):
@@ -102,7 +104,7 @@ _frame_decoder = msgspec.msgpack.Decoder(_FrameIn)
 class _CmdOut(
     msgspec.Struct, array_like=True, frozen=True, gc=False, tag_field="type", tag="cmd_frame"
 ):
-    """CommandFrame's layout with the float columns packed by numpy (:func:`_packed_floats`):
+    """CommandFrame's layout with the columns packed beforehand (:class:`CommandFrameEncoder`):
     the same bytes as ``encode(CommandFrame(...))``, a test holds them equal."""
 
     schema: int
@@ -111,12 +113,12 @@ class _CmdOut(
     stamp: float
     pose_frame: int
     pose_time: float
-    ids: list[str]
+    ids: msgspec.Raw
     w_left: msgspec.Raw
     w_right: msgspec.Raw
     v: msgspec.Raw
     w: msgspec.Raw
-    stop: list[bool]
+    stop: msgspec.Raw
     owner: str = ""
     epoch: int = 0
 
@@ -124,21 +126,69 @@ class _CmdOut(
 _cmd_encoder = msgspec.msgpack.Encoder()
 
 
-def encode_command_frame(
-    robot: str,
-    seq: int,
-    stamp: float,
-    pose_frame: int,
-    pose_time: float,
-    ids: list[str],
-    cols: Sequence[np.ndarray],
-    stop: list[bool],
-) -> bytes:
-    """A CommandFrame's bytes from arrays (``cols``: w_left, w_right, v, w)."""
-    wl, wr, v, w = (_packed_floats(np.asarray(c, float)) for c in cols)
-    return _cmd_encoder.encode(
-        _CmdOut(SCHEMA_VERSION, robot, seq, stamp, pose_frame, pose_time, ids, wl, wr, v, w, stop)
-    )
+class CommandFrameEncoder:
+    """CommandFrame bytes from arrays, for one sender (not shared between threads): the float
+    columns packed in a buffer kept from frame to frame (tags written once), the ids and the
+    stop flags encoded once for as long as the caller hands the same list object."""
+
+    def __init__(self) -> None:
+        self._buf = np.empty((4, 0), F8)
+        self._lists: dict[int, tuple[list, msgspec.Raw]] = {}  # slot -> (list, its encoding)
+
+    def _raw_list(self, slot: int, items: list) -> msgspec.Raw:
+        hit = self._lists.get(slot)
+        if hit is not None and hit[0] is items:
+            return hit[1]
+        raw = msgspec.Raw(_cmd_encoder.encode(items))
+        self._lists[slot] = (items, raw)
+        return raw
+
+    def __call__(
+        self,
+        robot: str,
+        seq: int,
+        stamp: float,
+        pose_frame: int,
+        pose_time: float,
+        ids: list[str],
+        cols: Sequence[np.ndarray],
+        stop: list[bool],
+    ) -> bytes:
+        """A CommandFrame's bytes (``cols``: w_left, w_right, v, w, arrays as long as ``ids``);
+        ``ids`` and ``stop`` must not change while they are handed again."""
+        n = len(ids)
+        buf = self._buf
+        if buf.shape[1] != n:
+            self._buf = buf = np.empty((4, n), F8)
+            buf["tag"] = 0xCB
+        vals = buf["value"]
+        for k, c in enumerate(cols):
+            vals[k] = c
+        head = bytes([0x90 | n]) if n < 16 else b"\xdc" + n.to_bytes(2, "big")
+        wl, wr, v, w = (msgspec.Raw(head + buf[k].tobytes()) for k in range(4))
+        return _cmd_encoder.encode(
+            _CmdOut(
+                SCHEMA_VERSION,
+                robot,
+                seq,
+                stamp,
+                pose_frame,
+                pose_time,
+                self._raw_list(0, ids),
+                wl,
+                wr,
+                v,
+                w,
+                self._raw_list(1, stop),
+            )
+        )
+
+
+def encode_command_frame(*frame) -> bytes:
+    """A CommandFrame's bytes from arrays, the arguments of :meth:`CommandFrameEncoder.__call__`
+    (robot, seq, stamp, pose_frame, pose_time, ids, cols, stop); one frame, no state kept (a
+    sender of many keeps a :class:`CommandFrameEncoder`)."""
+    return CommandFrameEncoder()(*frame)
 
 
 _COORD_MAX = 1e4  # messages.Coord and Angle: |value| <= 1e4
@@ -196,14 +246,16 @@ def _empty_out() -> FrameOut:
 
 class LatencyHistogram:
     """Latencies (ms) per robot in fixed log bins (100 a decade from 1 us to 100 s): the
-    percentiles to within 2.3 %, the count and the maximum exact; memory fixed."""
+    percentiles to within 2.3 %, the count and the maximum exact; memory fixed.  ``counts`` is
+    (bins, robots): one frame's latency is one contiguous row (8 kB at N = 1000), not a column
+    over 1000 cache lines of a 6 MB table."""
 
     LO = 1e-3
     PER_DECADE = 100
     BINS = 800
 
     def __init__(self, n: int):
-        self.counts = np.zeros((n, self.BINS), dtype=np.int64)
+        self.counts = np.zeros((self.BINS, n), dtype=np.int64)
         self.n = np.zeros(n, dtype=np.int64)
         self.max = np.full(n, -np.inf)
 
@@ -217,7 +269,7 @@ class LatencyHistogram:
         )
         if idx.size == self.n.size:  # every robot (indices are unique): no gathers
             idx = slice(None)
-        self.counts[idx, b] += 1
+        self.counts[b, idx] += 1
         self.n[idx] += 1
         self.max[idx] = np.maximum(self.max[idx], ms)
 
@@ -235,13 +287,13 @@ class LatencyHistogram:
 
     def robot(self, i: int) -> dict:
         """Robot ``i``'s ``{p50, p99, max, n}``."""
-        return self._summary(self.counts[i], int(self.n[i]), float(self.max[i]))
+        return self._summary(self.counts[:, i], int(self.n[i]), float(self.max[i]))
 
     def pooled(self) -> dict:
         """Every robot's latencies together: ``{p50, p99, max, n}``."""
         n = int(self.n.sum())
         mx = float(self.max.max()) if n else 0.0
-        return self._summary(self.counts.sum(axis=0), n, mx)
+        return self._summary(self.counts.sum(axis=1), n, mx)
 
 
 class FleetLoop(ControlLoop):
@@ -321,6 +373,7 @@ class FleetLoop(ControlLoop):
         self._steady = False
         self._no_stop = np.zeros(n, bool)
         self._pending: tuple | None = None  # the last step's accounting, until finish()
+        self._fused = fused_step(law)  # batch_step's arithmetic in fewer numpy calls, or None
 
     # --- frames in ------------------------------------------------------------------------
 
@@ -506,7 +559,12 @@ class FleetLoop(ControlLoop):
             s = np.array([hold_sample(self.reference, float(ti)) for ti in u])[inv].T
             ref = [s[0] + self.off[0, I], s[1] + self.off[1, I], s[2], s[3], s[4]]
         W = self.W[:, I]
-        v, w, W_new, z = batch_step(self.law, (x, y, theta), ref, W, dt)
+        whole = isinstance(I, slice)  # W is a view of self.W: the fused step updates it in place
+        if self._fused is not None:
+            v, w, W_new, z = self._fused(x, y, theta, ref, W, dt, inplace=whole)
+        else:
+            v, w, W_new, z = batch_step(self.law, (x, y, theta), ref, W, dt)
+            whole = False
         pv, pw = self.last_v[I].copy(), self.last_w[I].copy()
         if self.one_class:
             v, w, wl, wr = self._saturate(0, v, w, pv, pw, dt)
@@ -517,7 +575,8 @@ class FleetLoop(ControlLoop):
             for c in np.unique(cls):
                 m = cls == c
                 v[m], w[m], wl[m], wr[m] = self._saturate(int(c), v[m], w[m], pv[m], pw[m], dt[m])
-        self.W[:, I] = W_new
+        if not whole:
+            self.W[:, I] = W_new
         self.last_v[I], self.last_w[I] = v, w
         # the accounting waits until the commands are out (finish)
         self._pending = (I, idx, t, dt, z, ref, pv, pw, resumed, any_resumed)
@@ -556,8 +615,7 @@ class FleetLoop(ControlLoop):
     def _saturate(self, c, v, w, pv, pw, dt):
         limits, drive = self.classes[c]
         if limits.a_max is None and limits.alpha_max is None:  # no rate limit: dt unused
-            s = saturate(v, w, limits, drive, ops=NUMPY)
-            return s.v, s.w, s.w_left, s.w_right
+            return saturate_batch(v, w, limits, drive)
         out = [np.empty_like(v) for _ in range(4)]
         for d in np.unique(dt):  # rate limits need one dt per call
             m = dt == d
@@ -728,6 +786,7 @@ class FleetNode:
         self.last_state = np.full(n, -np.inf)
         self.per_robot = cfg.per_robot_keys()
         self.decode = FrameDecoder()
+        self.encode = CommandFrameEncoder()  # used under self.lock only
         self.session = None
         self.cmd_pub = None
         self.robot_cmd_pubs: list = []
@@ -830,7 +889,8 @@ class FleetNode:
     def _publish(self, out: FrameOut, frame: int, pose_time: float, stamp: float) -> None:
         """The CommandFrame: the frame's commands, and stop for every held robot."""
         fleet = self.fleet
-        held = fleet.held()
+        # steady: every robot tracking and seen, none held (the common frame: no array pass)
+        held = _NO_ROBOTS if fleet._steady else fleet.held()
         if held.size:
             held = held[~np.isin(held, out.idx)]
         idx = out.idx
@@ -855,7 +915,7 @@ class FleetNode:
             stops = self._no_stops if not stop.any() else stop.tolist()
         else:
             ids, stops = self.ids_arr[idx].tolist(), stop.tolist()
-        payload = encode_command_frame(
+        payload = self.encode(
             self.cfg.bridge.name, self._seq, stamp, frame, pose_time, ids, (wl, wr, v, w), stops
         )
         assert self.cmd_pub is not None
@@ -963,19 +1023,16 @@ class FleetNode:
                 f.export(i, self.ctl.loops[r])
 
     def save_checkpoints(self, halt: threading.Event, interval: float) -> None:
-        """The checkpoint worker: every ``interval`` s, each robot's weights written one by
-        one, spread over half the interval (file writes stay off the frame path)."""
+        """The checkpoint worker: every ``interval`` s, every robot's weights in one file (one
+        write, two fsyncs: a file per robot was 1000 writes and 2000 fsyncs every interval, half
+        the controller's CPU at N = 1000); the writes stay off the frame path."""
         ctl, f = self.ctl, self.fleet
         if not ctl.law.n_weights:
             return
         while not halt.wait(interval):
             with self.lock:
-                W, t = f.W.copy(), f.t.copy()
-            pace = 0.5 * interval / max(f.n, 1)
-            for i, r in enumerate(f.ids):
-                ctl.save_checkpoint(r, W[:, i].tolist(), float(t[i]))
-                if halt.wait(pace):
-                    return
+                W, t = f.W.T.ravel().tolist(), f.t.tolist()  # flat: robot by robot
+            ctl.save_fleet_checkpoint(f.ids, W, t)
 
     def summary_into(self, robots: dict) -> dict:
         """Add the fleet's figures to the controller's summary ``robots`` (per robot: latency,
