@@ -21,12 +21,13 @@ Entity path                                    Archetype     Source
 ``/world/{robot}/reference_path``              Points2D      Reference x, y; all history (lab)
 ``/world/{robot}/path``                        LineStrips2D  whole robot path, static (reproduction)
 ``/world/{robot}/reference_strip``             LineStrips2D  whole reference, static (reproduction)
-``/plots/{robot}/error/{z_x,z_y,z_theta}``     Scalars       ControllerState.z (m, m, rad)
-``/plots/{robot}/weights/W{i}``                Scalars       ControllerState.W, i = 1..n
-``/plots/{robot}/cmd/{v,w}``                   Scalars       WheelCommand v (m/s), w (rad/s)
-``/plots/{robot}/wheels/{left,right}``         Scalars       WheelCommand w_left, w_right (rad/s)
-``/plots/{robot}/cost/{Jc,Je}``                Scalars       ControllerState Jc, Je
-``/plots/{robot}/link/rtt_ms/{last,p50,p99}``  Scalars       LinkStats round trip, ms
+``/plots/{robot}/error``                       Scalars       ControllerState.z: z_x, z_y, z_theta
+                                                             (m, m, rad)
+``/plots/{robot}/weights``                     Scalars       ControllerState.W: W1 .. Wn
+``/plots/{robot}/cmd``                         Scalars       WheelCommand v (m/s), w (rad/s)
+``/plots/{robot}/wheels``                      Scalars       WheelCommand w_left, w_right (rad/s)
+``/plots/{robot}/cost``                        Scalars       ControllerState Jc, Je
+``/plots/{robot}/link/rtt_ms``                 Scalars       LinkStats round trip last, p50, p99, ms
 ``/plots/{robot}/link/loss``                   Scalars       LinkStats loss, fraction 0..1
 ``/plots/{robot}/latency/controller_ms``       Scalars       ControllerState.latency_ms
 ``/plots/{robot}/latency/pose_to_cmd_ms``      Scalars       WheelCommand stamp - pose_time, ms
@@ -42,6 +43,12 @@ Entity path                                    Archetype     Source
 ``/log/mirror``                                TextLog       the mirror's own lines: start, rejects
 ``/info``                                      TextDocument  reproduction summary (offline only)
 =============================================  ============  =======================================
+
+The groups of series (:data:`LIVE_GROUPS`: errors, weights, commands, wheels, costs, round
+trips) are one entity each in the lab's recording and live stream, ``/plots/{robot}/{group}``,
+an instance per series in the order listed (named by its ``SeriesLines``); a reproduction
+writes one entity per series (``/plots/{controller}/error/z_x``, ``.../weights/W1``,
+``.../cmd/v``, ``.../cost/Jc``).  Either way a plot's origin is ``/plots/{robot}/{group}``.
 
 A fleet's frames go to the ``fleet`` entities as one row per frame (columnar), whatever the
 number of robots; the lab blueprint gives per-robot panels (tabs) only to the robots picked
@@ -309,14 +316,15 @@ def series_styles(robot: str, n_weights: int = 6) -> list[tuple[str, object]]:
 
 
 LIVE_GROUPS: tuple[str, ...] = ("error", "weights", "cmd", "wheels", "cost", "link/rtt_ms")
-"""Series groups the live stream sends as one entity each, ``/plots/{robot}/{group}``, one
-scalar instance per series: a chunk per group and send instead of one per series, which is
-what the web viewer's ingestion is limited by (some 10 ms of chunks per frame)."""
+"""Series groups the mirror logs as one entity each, ``/plots/{robot}/{group}``, one scalar
+instance per series, in the file and live: a chunk per group and send instead of one per
+series.  The web viewer's ingestion is limited by chunks (some 10 ms of them per frame), and
+the file's index keeps an entry per chunk in memory until its footer is written."""
 
 
 def live_series_styles(robot: str, n_weights: int = 6) -> list[tuple[str, object]]:
-    """Static ``SeriesLines`` of the live stream's grouped entities (see :data:`LIVE_GROUPS`):
-    one archetype per group with a name and colour per instance."""
+    """Static ``SeriesLines`` of the mirror's grouped entities (see :data:`LIVE_GROUPS`), in the
+    file and live: one archetype per group with a name and colour per instance."""
     import rerun as rr
 
     p = RobotPaths(robot)

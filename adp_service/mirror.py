@@ -5,9 +5,11 @@ controller.  It subscribes to ``{prefix}/**`` and to the liveliness of
 ``{prefix}/alive/**``; its Zenoh callback only hands each sample's payload
 to one worker thread through a queue bounded in samples and bytes; when the
 queue is full the sample is dropped and counted, never waited for.  The
-worker decodes (:func:`messages.decode`), checks, gathers rows for
-:data:`FLUSH_INTERVAL` seconds and sends each entity's rows with
-``send_columns``, on the messages' own clocks:
+worker decodes (:func:`messages.decode`), checks, gathers rows and sends each
+entity's rows with ``send_columns`` (every :data:`FLUSH_INTERVAL` seconds the
+entities that have :data:`ENTITY_ROWS` rows or whose rows have waited
+:data:`ENTITY_AGE`: few, large chunks, since the file keeps an index entry of
+every chunk in memory), on the messages' own clocks:
 
 * ``stamp`` (timestamp): every message's send time;
 * ``capture_time`` (timestamp): Pose.capture_time, on the pose entities;
@@ -38,7 +40,8 @@ on ``bind:grpc_port`` and a web viewer on ``web_port``, printing both URLs;
 ``off`` does nothing.  The file keeps every message; the viewer's stream
 carries what a person can see: rows decimated per entity to
 ``live_rate_hz`` (30 Hz), each group of series (errors, weights, commands,
-wheels, costs, round trips) as one entity of several instances, sent every
+wheels, costs, round trips) as one entity of several instances (as in the
+file), sent every
 ``live_flush_interval`` (0.5 s) as one chunk per entity, and the entities
 nobody reads to the half second (histories, a robot's second tab, the
 fleet's plots: :func:`dashboard.live_slow`) every :data:`LIVE_SLOW_FACTOR`
@@ -136,15 +139,31 @@ MAX_LAG = 5.0
 """Seconds a message may be stamped before the mirror's callback sees it and still be recorded
 (at least the controller's ``max_pose_age``); older and future ones are refused."""
 FLUSH_INTERVAL = 5.0
-"""Seconds of rows gathered before they are sent to the recording, one chunk per entity.
+"""Seconds between the worker's sends to the recording: of each entity that is due
+(:data:`ENTITY_ROWS`, :data:`ENTITY_AGE`), one chunk.
 
 A recording file keeps an index entry of every chunk in memory until its footer is written at
 the end, and each chunk costs bytes in the file and CPU in the mirror too, so a fleet's many
 entities want few, large chunks (the README's fleet section has the figures).  A clean or
-signalled exit sends what is gathered; only a killed mirror loses up to this much.
-The live stream has its own, short, ``live_flush_interval``."""
+signalled exit sends what is gathered.  The live stream has its own, short,
+``live_flush_interval``."""
 FLUSH_ROWS = 200_000
 """Rows gathered that send the recording's chunks before :data:`FLUSH_INTERVAL` is up."""
+ENTITY_ROWS = 600
+"""Rows of one entity that send its chunk to the file at the next flush (5 s of a 120 Hz
+stream: a fleet's frames, a robot's poses and commands go out every :data:`FLUSH_INTERVAL`)."""
+ENTITY_AGE = 60.0
+"""Seconds (on the ``stamp`` timeline) an entity's first gathered row may lag the newest row
+gathered before its chunk goes to the file anyway.
+
+The file's index keeps an entry per chunk in memory until the footer is written (some 1.4 KB
+each, measured by ``bench/mirror_file.py``): at 100 robots, one chunk per entity every
+:data:`FLUSH_INTERVAL` was 360 chunks/s, half a MiB of memory a second.  A robot's low-rate
+series (its ControllerState, Reference and LinkStats come a few times a second at that size)
+therefore wait for :data:`ENTITY_ROWS` rows or this age, whichever comes first; text logs go
+every flush.  A clean or signalled end sends everything; a killed mirror loses up to this
+much of the low-rate series (the events are in ``events.jsonl`` too) and up to two flush
+intervals of the others."""
 CLOSE_FLUSH = 10.0
 """Seconds each stream may take to flush when the recording is closed."""
 SYNC_INTERVAL = 1.0
@@ -259,6 +278,7 @@ class _Columns:
         self.skipped = 0  # rows left out by the decimation
         self.sent = 0
         self.oldest: float | None = None  # stamp of the oldest row waiting (s)
+        self.newest = -math.inf  # stamp of the newest row gathered (s): the age rule's clock
 
     def add(self, path: str, kind: str, times: dict[str, float], value) -> None:
         """Gather one row: ``kind`` is scalar, point, arrow or text; ``times`` maps timeline to s.
@@ -275,8 +295,11 @@ class _Columns:
             # keep to the grid (120 Hz in, 30 Hz out, not 24), restart it after a gap
             restart = nxt is None or stamp - nxt >= self._gap
             self._next[path] = stamp + self._gap if restart else nxt + self._gap
-        if stamp is not None and (self.oldest is None or stamp < self.oldest):
-            self.oldest = stamp
+        if stamp is not None:
+            if self.oldest is None or stamp < self.oldest:
+                self.oldest = stamp
+            if stamp > self.newest:
+                self.newest = stamp
         gkey = (path, kind, tuple(times))
         group = self._groups.get(gkey)
         if group is None:
@@ -289,14 +312,30 @@ class _Columns:
     def flush(self, rec, keep=None) -> float | None:
         """Send every gathered group (with ``keep``, those whose path it does not keep) and
         forget it; the oldest stamp sent (s), or None."""
+        return self._send(rec, None if keep is None else lambda k, g: keep(k[0]))
+
+    def flush_due(self, rec, rows: int = ENTITY_ROWS, age: float = ENTITY_AGE) -> float | None:
+        """Send the groups of at least ``rows`` rows, those whose first row is ``age`` s older
+        than the newest row gathered (``stamp``) and every text log; keep the rest gathering
+        (:data:`ENTITY_AGE`).  The oldest stamp sent (s), or None."""
+        since = self.newest - age
+
+        def hold(gkey, group) -> bool:
+            stamps = group[0].get(TIMELINE_STAMP)
+            return gkey[1] != "text" and len(group[1]) < rows and bool(stamps) and stamps[0] > since
+
+        return self._send(rec, hold)
+
+    def _send(self, rec, hold=None) -> float | None:
+        """Send and forget every group but those ``hold(key, group)`` keeps."""
         import rerun as rr
 
         groups = self._groups
-        if keep is None:
+        if hold is None:
             self._groups = {}
         else:
-            self._groups = {k: g for k, g in groups.items() if keep(k[0])}
-            groups = {k: g for k, g in groups.items() if not keep(k[0])}
+            self._groups = {k: g for k, g in groups.items() if hold(k, g)}
+            groups = {k: g for k, g in groups.items() if k not in self._groups}
         n = sum(len(values) for _, values in groups.values())
         self.sent, self.pending = self.sent + n, self.pending - n
         sent_oldest = _oldest(groups)
@@ -417,28 +456,32 @@ class _Logger:
             self.live.log(path, arch, static=True)
 
     def _series_styles(self, robot: str, n_weights: int, which) -> None:
-        """Series styles: per series in the file; per group live (:data:`LIVE_GROUPS`), and
-        the ungrouped series (loss, latency) the same in both."""
+        """Series styles, the same in the file and live: one per group (:data:`LIVE_GROUPS`,
+        a name and colour per instance) and one per ungrouped series (loss, latency)."""
         grouped = tuple(RobotPaths(robot).group(g) + "/" for g in LIVE_GROUPS)
         for path, arch in series_styles(robot, n_weights):
+            if which(path) and not path.startswith(grouped):
+                self._static(path, arch)
+        for path, arch in live_series_styles(robot, n_weights):
             if which(path):
-                self._static(path, arch, live=not path.startswith(grouped))
-        if self.live is not None:
-            for path, arch in live_series_styles(robot, n_weights):
-                if which(path):
-                    self.live.log(path, arch, static=True)
+                self._static(path, arch)
 
-    def _group(
-        self, robot: str, group: str, paths: list[str], times: dict[str, float], values
-    ) -> None:
-        """A group of series: one entity per series in the file, one entity of them all live."""
-        for path, v in zip(paths, values):
-            self.cols.add(path, "scalar", times, v)
+    def _group(self, robot: str, group: str, times: dict[str, float], values) -> None:
+        """A group of series (:data:`LIVE_GROUPS`): one entity of an instance per series,
+        ``/plots/{robot}/{group}``, in the file and live: a chunk per group and flush, not one
+        per series."""
+        path, row = RobotPaths(robot).group(group), tuple(values)
+        self.cols.add(path, "scalars", times, row)
         if self.live_cols is not None and self._live_plots(robot):
-            self.live_cols.add(RobotPaths(robot).group(group), "scalars", times, tuple(values))
+            self.live_cols.add(path, "scalars", times, row)
 
     def flush(self) -> None:
+        """Send every row gathered for the file (the end of a run, a full buffer)."""
         self.cols.flush(self.rec)
+
+    def flush_due(self) -> None:
+        """Send the file's entities that are due (:meth:`_Columns.flush_due`)."""
+        self.cols.flush_due(self.rec)
 
     def flush_live(self, slow: bool = True) -> None:
         """Send the live stream's gathered rows (one chunk per entity), noting how late they go;
@@ -556,8 +599,8 @@ class _Logger:
     def _cmd(self, msg: m.WheelCommand) -> None:
         p = self._style(msg.robot)
         times = {TIMELINE_STAMP: msg.stamp}
-        self._group(msg.robot, "cmd", [p.cmd(0), p.cmd(1)], times, (msg.v, msg.w))
-        self._group(msg.robot, "wheels", [p.wheel(0), p.wheel(1)], times, (msg.w_left, msg.w_right))
+        self._group(msg.robot, "cmd", times, (msg.v, msg.w))
+        self._group(msg.robot, "wheels", times, (msg.w_left, msg.w_right))
         if msg.pose_time > 0:
             latency = 1000.0 * (msg.stamp - msg.pose_time)
             self._row(p.latency_pose_to_cmd, "scalar", times, latency, self._live_plots(msg.robot))
@@ -565,11 +608,10 @@ class _Logger:
     def _state(self, msg: m.ControllerState) -> None:
         p = self._style(msg.robot, len(msg.W))
         times = {TIMELINE_STAMP: msg.stamp, TIMELINE_TRAJECTORY: msg.t}
-        self._group(msg.robot, "error", [p.error(i) for i in range(len(msg.z))], times, msg.z)
+        self._group(msg.robot, "error", times, msg.z)
         if len(msg.W):
-            weights = [p.weight(i) for i in range(len(msg.W))]
-            self._group(msg.robot, "weights", weights, times, msg.W)
-        self._group(msg.robot, "cost", [p.cost(0), p.cost(1)], times, (msg.Jc, msg.Je))
+            self._group(msg.robot, "weights", times, msg.W)
+        self._group(msg.robot, "cost", times, (msg.Jc, msg.Je))
         self._row(
             p.latency_controller, "scalar", times, msg.latency_ms, self._live_plots(msg.robot)
         )
@@ -577,13 +619,8 @@ class _Logger:
     def _link(self, msg: m.LinkStats) -> None:
         p = self._style(msg.robot)
         times = {TIMELINE_STAMP: msg.stamp}
-        self._group(
-            msg.robot,
-            "link/rtt_ms",
-            [p.rtt(i) for i in range(3)],
-            times,
-            (msg.rtt_ms_last, msg.rtt_ms_p50, msg.rtt_ms_p99),
-        )
+        rtt = (msg.rtt_ms_last, msg.rtt_ms_p50, msg.rtt_ms_p99)
+        self._group(msg.robot, "link/rtt_ms", times, rtt)
         self._row(p.loss, "scalar", times, msg.loss, self._live_plots(msg.robot))
 
     def _event(self, msg: m.Event) -> None:
@@ -822,7 +859,7 @@ class _Mirror:
                     self._drop_queued()  # out of time: close the recording with what it has
                     break
             if time.monotonic() >= next_flush:
-                self._flush()
+                self._flush(due=True)
                 next_flush = time.monotonic() + FLUSH_INTERVAL
             if time.monotonic() >= next_sync:
                 self._sync()
@@ -845,9 +882,16 @@ class _Mirror:
         except Exception as e:  # a logging bug must not stop the mirror
             self._worker_error(e)
 
-    def _flush(self, live: bool = False, slow: bool = True) -> None:
+    def _flush(self, live: bool = False, slow: bool = True, due: bool = False) -> None:
+        """Send the live stream's rows (``live``; without ``slow`` only those drawn now), the
+        file's entities that are due (``due``, :data:`ENTITY_AGE`) or all of the file's."""
         try:
-            self.logger.flush_live(slow) if live else self.logger.flush()
+            if live:
+                self.logger.flush_live(slow)
+            elif due:
+                self.logger.flush_due()
+            else:
+                self.logger.flush()
         except Exception as e:
             self._worker_error(e)
 

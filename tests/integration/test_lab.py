@@ -85,8 +85,8 @@ def test_sim_lab_tracks_rejects_garbage_and_records(lab_dir):
     mirror = json.loads((lab.run_dir / "mirror-stats.json").read_text())["keys"]
     assert rows["/world/qbot1/robot"] == mirror["e2e/robots/qbot1/pose"]["logged"] > 1000
     assert mirror["e2e/robots/qbot1/pose"]["rejected"] >= 5 * 5  # the undecodable ones
-    assert rows["/plots/qbot1/cmd/v"] == mirror["e2e/robots/qbot1/wheels/cmd"]["logged"] > 1000
-    assert rows["/plots/qbot1/error/z_x"] > 100 and rows["/plots/qbot1/weights/W1"] > 100
+    assert rows["/plots/qbot1/cmd"] == mirror["e2e/robots/qbot1/wheels/cmd"]["logged"] > 1000
+    assert rows["/plots/qbot1/error"] > 100 and rows["/plots/qbot1/weights"] > 100
     assert rows["/plots/qbot1/link/loss"] >= 10
     logs = [p for p in rows if p.startswith("/log/")]
     assert logs and sum(rows[p] for p in logs) >= 5

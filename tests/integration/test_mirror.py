@@ -321,15 +321,12 @@ def test_record_mode_logs_every_message_on_its_own_clock(tmp_path, spawn):
         f"{w}/robot": 60,
         f"{w}/trail": 60,
         f"{w}/heading": 60,
-        **{f"{p}/error/{n}": 25 for n in ("z_x", "z_y", "z_theta")},
-        **{f"{p}/weights/W{i}": 25 for i in range(1, 7)},
-        f"{p}/cost/Jc": 25,
-        f"{p}/cost/Je": 25,
+        f"{p}/error": 25,  # a group of series: one entity, an instance per series
+        f"{p}/weights": 25,
+        f"{p}/cost": 25,
         f"{p}/latency/controller_ms": 25,
-        f"{p}/cmd/v": 40,
-        f"{p}/cmd/w": 40,
-        f"{p}/wheels/left": 40,
-        f"{p}/wheels/right": 40,
+        f"{p}/cmd": 40,
+        f"{p}/wheels": 40,
         f"{p}/latency/pose_to_cmd_ms": 20,
         "/log/controller": 5,
     }
@@ -342,9 +339,11 @@ def test_record_mode_logs_every_message_on_its_own_clock(tmp_path, spawn):
     )
     assert abs(stamp - t0 * 1e9) < 1000 and abs(capture - (t0 - 0.002) * 1e9) < 1000
     assert xy[0] == pytest.approx((1.0, 0.0))
-    traj, z = columns(rrd, f"{p}/error/z_x", ["trajectory_time", "Scalars:scalars"])[4]
-    assert abs(traj - 0.08e9) <= 1 and z == [pytest.approx(0.4)]
-    assert columns(rrd, f"{p}/weights/W6", ["Scalars:scalars"])[3] == ([pytest.approx(3.0)],)
+    traj, z = columns(rrd, f"{p}/error", ["trajectory_time", "Scalars:scalars"])[4]
+    assert abs(traj - 0.08e9) <= 1 and len(z) == 3 and z[0] == pytest.approx(0.4)
+    (w,) = columns(rrd, f"{p}/weights", ["Scalars:scalars"])[3]
+    assert len(w) == 6 and w[5] == pytest.approx(3.0)
+    assert not any(e.startswith((f"{p}/error/", f"{p}/weights/")) for e in rows)
 
     warnings = texts(rrd, "/log/mirror")
     rejects = [t for t, lvl in warnings if t.startswith("rejected")]
@@ -477,9 +476,6 @@ def test_sigterm_mid_stream_leaves_a_complete_recording(tmp_path, spawn):
 # --- live mode --------------------------------------------------------------------------------
 
 
-GROUPS = ("/error", "/weights", "/cmd", "/wheels", "/cost", "/rtt_ms")  # one entity each, live
-
-
 def test_live_mode_serves_viewer_and_grpc_and_still_records(tmp_path, spawn, nodes):
     config = mirror_config(tmp_path, mode="live")
     cfg = load_config(config)
@@ -509,23 +505,22 @@ def test_live_mode_serves_viewer_and_grpc_and_still_records(tmp_path, spawn, nod
     rrd = run_dir / "recording.rrd"
     verify(rrd)
     rows = read_rows(rrd)
-    assert rows["/world/qbot1/robot"] == 30 and rows["/plots/qbot1/error/z_x"] == 10
+    assert rows["/world/qbot1/robot"] == 30 and rows["/plots/qbot1/error"] == 10
     assert dl.returncode == 0, dl_err
     streamed = dl_dir / "output.rrd"
     verify(streamed)
     # the viewer's stream: every text row; the rest decimated per entity to live_rate_hz (the
     # poses were published within a few ms: a few rows each), the series groups one entity each
+    # as in the file
     live = read_rows(streamed)
     for entity, n in rows.items():
         if entity.startswith("/log/"):
             assert live[entity] == n, entity
-        elif entity.rsplit("/", 1)[0].endswith(GROUPS):
-            assert entity not in live, entity
-            assert 1 <= live[entity.rsplit("/", 1)[0]] <= n, entity
         else:
             assert 1 <= live[entity] <= n, entity
     assert live["/world/qbot1/robot"] < 30
-    assert set(live) - set(rows) == {f"/plots/qbot1/{g}" for g in ("error", "weights", "cost")}
+    assert set(live) == set(rows)
+    assert {f"/plots/qbot1/{g}" for g in ("error", "weights", "cost")} <= set(live)
     err = next(
         c
         for c in rerun_chunk.RrdReader(streamed).stream()

@@ -1,0 +1,121 @@
+"""The mirror's file: few, large chunks (a chunk per entity when it is due, a robot's series
+groups one entity each), and nothing gathered lost at a clean end."""
+
+from __future__ import annotations
+
+import collections
+import time
+
+from adp_service import messages as m
+from adp_service import mirror as mirror_mod
+from adp_service.config import Config
+from adp_service.keys import Keys
+from adp_service.mirror import ENTITY_AGE, ENTITY_ROWS, _Columns, _Logger
+from adp_service.runtime import Counters, EventLog
+from tests.samples import command, controller_state, link_stats
+
+T0 = 1.8e9
+
+
+class _Sink:
+    """Stands in for a RecordingStream: the entity and row count of each send_columns call."""
+
+    def __init__(self):
+        self.sent: list[tuple[str, int]] = []
+
+    def send_columns(self, path, indexes, columns):
+        self.sent.append((path, len(indexes[0].as_arrow_array())))
+
+
+def test_an_entity_goes_out_when_it_has_its_rows_or_its_age_and_text_every_flush():
+    cols, sink = _Columns(), _Sink()
+    for i in range(ENTITY_ROWS):  # 5 s at 120 Hz: a fleet's frames
+        t = T0 + i / 120
+        cols.add("/world/fleet/robots", "points", {"stamp": t}, [(0.0, 0.0)] * 3)
+        if i % 50 == 0:  # 2.4 Hz: one robot's states
+            cols.add("/plots/r/error", "scalars", {"stamp": t}, (0.1, 0.2, 0.3))
+    cols.add("/log/controller", "text", {"stamp": T0 + 1.0}, ("line", "INFO"))
+    cols.flush_due(sink)
+    assert sink.sent == [("/world/fleet/robots", ENTITY_ROWS), ("/log/controller", 1)]
+    assert cols.pending == 12  # the states wait
+    # the newest row gathered is the clock: ENTITY_AGE s after the first state, it goes too
+    cols.add("/world/fleet/robots", "points", {"stamp": T0 + ENTITY_AGE - 0.01}, [(0.0, 0.0)])
+    cols.flush_due(sink)
+    assert len(sink.sent) == 2  # one row short of the age, and one fleet row only
+    cols.add("/world/fleet/robots", "points", {"stamp": T0 + ENTITY_AGE}, [(0.0, 0.0)])
+    cols.flush_due(sink)
+    assert sink.sent[2:] == [("/plots/r/error", 12)] and cols.pending == 2
+    cols.flush(sink)  # the end: everything
+    assert sink.sent[3:] == [("/world/fleet/robots", 2)] and cols.pending == 0
+    assert cols.sent == ENTITY_ROWS + 1 + 12 + 2
+
+
+def _read(path):
+    """(rows per entity, {entity: [row's instance list, ...]} of Scalars, static names)."""
+    from rerun.chunk import RrdReader
+
+    rows: collections.Counter = collections.Counter()
+    scalars: dict[str, list] = collections.defaultdict(list)
+    names: dict[str, list] = {}
+    for ch in RrdReader(path).stream():
+        rb = ch.to_record_batch()
+        if ch.is_static:
+            if "SeriesLines:names" in rb.schema.names:
+                names[ch.entity_path] = rb.column("SeriesLines:names").to_pylist()[-1]
+            continue
+        rows[ch.entity_path] += ch.num_rows
+        if "Scalars:scalars" in rb.schema.names:
+            scalars[ch.entity_path] += rb.column("Scalars:scalars").to_pylist()
+    return rows, scalars, names
+
+
+def test_a_robots_series_groups_are_one_entity_each_in_the_file(tmp_path):
+    import rerun as rr
+
+    rec = rr.RecordingStream("adp-service", recording_id="groups")
+    rec.save(tmp_path / "file.rrd")
+    lg = _Logger(rec, ["qbot1"])
+    now = time.time()
+    for i in range(5):
+        lg.add(("msg", "s", controller_state(now + i, seq=i + 1, z=(0.1 * i, 0.2, 0.3)), now))
+        lg.add(("msg", "c", command(now + i, seq=i + 1, v=0.5, w=-0.25), now))
+        lg.add(("msg", "l", link_stats(now + i, seq=i + 1), now))
+    lg.flush()
+    rec.flush()
+    rec.disconnect()
+    rows, scalars, names = _read(tmp_path / "file.rrd")
+    p = "/plots/qbot1"
+    for group, width in (("error", 3), ("weights", 6), ("cost", 2), ("cmd", 2), ("wheels", 2)):
+        assert rows[f"{p}/{group}"] == 5, group
+        assert [len(v) for v in scalars[f"{p}/{group}"]] == [width] * 5, group
+        assert len(names[f"{p}/{group}"]) == width, group
+    assert rows[f"{p}/link/rtt_ms"] == 5 and rows[f"{p}/link/loss"] == 5
+    assert [v[0] for v in scalars[f"{p}/error"]] == [0.0, 0.1, 0.2, 0.30000000000000004, 0.4]
+    assert scalars[f"{p}/cmd"][0] == [0.5, -0.25]
+    assert names[f"{p}/error"] == ["z_x (m)", "z_y (m)", "z_θ (rad)"]
+    # no entity per series any more: a chunk per group and flush
+    assert not [e for e in rows if e.startswith((f"{p}/error/", f"{p}/weights/", f"{p}/cmd/"))]
+
+
+def test_rows_still_held_at_a_clean_end_reach_the_file(tmp_path):
+    """A robot's low-rate series wait for ENTITY_AGE; the worker's end sends them."""
+    import rerun as rr
+
+    cfg = Config()
+    robot, key = cfg.robots[0].id, Keys(cfg.prefix).state(cfg.robots[0].id)
+    rec = rr.RecordingStream("adp-service", recording_id="held")
+    rec.save(tmp_path / "file.rrd")
+    mir = mirror_mod._Mirror(cfg, rec, EventLog(tmp_path, "mirror", echo=False), Counters())
+    now = time.time()
+    for i in range(7):
+        payload = m.encode(controller_state(now - 1.0 + 0.1 * i, robot=robot, seq=i + 1))
+        mir._intake(key, payload, now)
+    mir._flush(due=True)  # a periodic flush: 7 rows, 0.6 s apart, are not due
+    assert mir.logger.cols.pending >= 7
+    mir.start()
+    mir.stop()
+    rec.flush()
+    rec.disconnect()
+    rows, _, _ = _read(tmp_path / "file.rrd")
+    assert rows[f"/plots/{robot}/error"] == 7 and rows[f"/plots/{robot}/latency/controller_ms"] == 7
+    assert mir.logger.cols.pending == 0
