@@ -670,6 +670,9 @@ class _Mirror:
         self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_SIZE)
         self._in_bytes = 0  # payload bytes queued by on_sample, and taken by the worker
         self._out_bytes = 0
+        self.queue_peak = (0, 0)  # the most payload bytes and samples ever waiting
+        self._trim = _heap_trimmer()
+        self.trim_s = 0.0  # time spent giving freed heap back (s)
         self.presence: dict[str, str] = {}
         self.worker_errors = 0
         self.sync_timeouts = 0
@@ -700,6 +703,9 @@ class _Mirror:
             self._dropped(key)
             return
         self._in_bytes += len(payload)  # written by this callback's thread only
+        waiting = self._in_bytes - self._out_bytes
+        if waiting > self.queue_peak[0]:
+            self.queue_peak = (waiting, self.queue.qsize() + 1)
         self._put(("raw", key, payload, time.time()), key)
 
     def _intake(self, key: str, payload: bytes, now: float) -> None:
@@ -860,6 +866,7 @@ class _Mirror:
                     break
             if time.monotonic() >= next_flush:
                 self._flush(due=True)
+                self._give_back()
                 next_flush = time.monotonic() + FLUSH_INTERVAL
             if time.monotonic() >= next_sync:
                 self._sync()
@@ -894,6 +901,18 @@ class _Mirror:
                 self.logger.flush()
         except Exception as e:
             self._worker_error(e)
+
+    def _give_back(self) -> None:
+        """Return the freed heap to the system (glibc's ``malloc_trim``; elsewhere nothing).
+
+        Payloads, a backlog in the queue (or Zenoh's own, ahead of the callback, on a host
+        short of CPU) and the columns of a flush come and go in large blocks; glibc keeps what
+        is freed, so the resident memory of a mirror that once fell behind would stay at that
+        high-water mark and climb with the next one."""
+        if self._trim is not None:
+            t = time.perf_counter()
+            self._trim(0)
+            self.trim_s += time.perf_counter() - t
 
     def _sync(self) -> None:
         """Wait (at most :data:`SYNC_TIMEOUT` s) until what was sent has reached the file.
@@ -947,9 +966,25 @@ class _Mirror:
             "totals": totals,
             "worker_errors": self.worker_errors,
             "sync_timeouts": self.sync_timeouts,
+            "queue_peak": {"bytes": self.queue_peak[0], "samples": self.queue_peak[1]},
+            "heap_trim_s": round(self.trim_s, 3),
             "presence": dict(self.presence),
             "keys": keys,
         }
+
+
+def _heap_trimmer():
+    """glibc's ``malloc_trim`` (ctypes), or None on another C library."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):
+        return None
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    return trim
 
 
 # --- recording sinks --------------------------------------------------------------------------

@@ -6,9 +6,12 @@ a temporary run folder, and samples every node's resident memory (``VmRSS`` of
 ``/proc/<pid>/status``; the pids are the launcher's children, named from its start events in
 ``events.jsonl``) every ``--every`` s (5).  Prints per node: the RSS at 60 s, at the end, the
 maximum, and the change after the first minute (end against 60 s, and the largest departure
-from the 60 s figure at any later sample), with the verdict against the issue's target (issue
-13: "ten minutes at N = 100: every node's resident memory flat within 10 % after the first
-minute").
+from the 60 s figure at any later sample), the CPU cores it used after the first minute, and
+the recording's size, with the verdict against the issue's target (issue 13: "ten minutes at
+N = 100: every node's resident memory flat within 10 % after the first minute").  The lab runs
+the ``adp_service`` of ``PYTHONPATH`` (run it from outside a tree, as ``python -m`` puts the
+current folder first): ``cd /tmp && PYTHONPATH=/work/main python .../fleet_soak.py`` for a
+baseline.
 
     python bench/fleet_soak.py [--robots 100] [--seconds 600] [--every 5] [--json out.json]
 """
@@ -29,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from benchkit import parser, write_json  # noqa: E402
-from fleet_lab import NODES, _children, _node_pids  # noqa: E402
+from fleet_lab import NODES, _children, _cpu, _node_pids  # noqa: E402
 
 from tests.integration.labkit import end, free_ports, free_udp_run  # noqa: E402
 
@@ -77,6 +80,7 @@ def soak(n: int, seconds: float, every: float) -> dict:
     t0 = time.time()
     lab = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     samples: dict[str, list[list[float]]] = {}
+    cpu_s: dict[str, list[list[float]]] = {}  # per node: [t, CPU s so far]
     load: list[float] = []
     try:
         next_t = t0
@@ -87,9 +91,12 @@ def soak(n: int, seconds: float, every: float) -> dict:
             names[lab.pid] = "launcher"
             t = round(time.time() - t0, 1)
             for pid in [lab.pid, *_children(lab.pid)]:
-                kib = rss_kib(pid)
+                kib, cpu = rss_kib(pid), _cpu(pid)
                 if kib is not None:
-                    samples.setdefault(names.get(pid, f"pid {pid}"), []).append([t, kib])
+                    name = names.get(pid, f"pid {pid}")
+                    samples.setdefault(name, []).append([t, kib])
+                    if cpu is not None:
+                        cpu_s.setdefault(name, []).append([t, cpu])
             load.append(os.getloadavg()[0])
         lab.wait(max(1.0, t0 + seconds + 240 - time.time()))
     finally:
@@ -107,12 +114,40 @@ def soak(n: int, seconds: float, every: float) -> dict:
         "every": every,
         "run_dir": str(run_dir),
         "samples": samples,
+        "cpu_s": cpu_s,
+        "recording_mb": _size_mb(run_dir / "recording.rrd"),
+        "mirror": _mirror_stats(run_dir),
+        "pythonpath": os.environ.get("PYTHONPATH", ""),
         "load_avg_1min": {"min": min(load), "max": max(load)} if load else None,
         "lab": {
             k: s.get(k)
             for k in ("robots_count", "settled_count", "dropped", "latency_ms", "stopped_by")
         },
     }
+
+
+def _mirror_stats(run_dir: Path) -> dict:
+    """The mirror's totals, queue high-water mark and heap trims (``mirror-stats.json``)."""
+    try:
+        s = json.loads((run_dir / "mirror-stats.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return {k: s.get(k) for k in ("totals", "queue_peak", "heap_trim_s", "sync_timeouts")}
+
+
+def _size_mb(path: Path) -> float | None:
+    try:
+        return path.stat().st_size / 1e6
+    except OSError:
+        return None
+
+
+def cores(cpu: list[list[float]]) -> float | None:
+    """CPU cores a node used after the first minute (CPU s over wall s between samples)."""
+    after = [(t, c) for t, c in cpu if t >= FIRST_MINUTE]
+    if len(after) < 2 or after[-1][0] <= after[0][0]:
+        return None
+    return (after[-1][1] - after[0][1]) / (after[-1][0] - after[0][0])
 
 
 def figures(samples: list[list[float]]) -> dict:
@@ -143,6 +178,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--seconds must be longer than the first minute (60 s)")
     r = soak(a.robots, a.seconds, a.every)
     r["figures"] = {node: figures(s) for node, s in r["samples"].items()}
+    for node, f in r["figures"].items():
+        f["cores"] = cores(r["cpu_s"].get(node, []))
     lab = r["lab"]
     print(
         f"fleet soak: {a.robots} robots, {a.seconds:g} s, RSS every {a.every:g} s "
@@ -157,9 +194,21 @@ def main(argv: list[str] | None = None) -> int:
         f"{lab.get('dropped')}, pose-to-robot p50 {lat.get('p50')} p99 {lat.get('p99')} ms, "
         f"stopped by {lab.get('stopped_by')}"
     )
+    size = r["recording_mb"]
+    print(
+        f"code: PYTHONPATH={r['pythonpath'] or '(unset)'}; recording "
+        f"{'(none)' if size is None else f'{size:.0f} MB'}"
+    )
+    ms = r["mirror"]
+    if ms.get("queue_peak"):
+        print(
+            f"mirror: logged {ms['totals']['logged']}, dropped {ms['totals']['dropped']}; queue "
+            f"peak {ms['queue_peak']['bytes'] / 2**20:.1f} MiB ({ms['queue_peak']['samples']} "
+            f"samples); heap trims {ms.get('heap_trim_s')} s"
+        )
     print(
         f"{'node':<11} {'RSS@60s MiB':>11} {'end MiB':>8} {'max MiB':>8} "
-        f"{'end vs 60s':>10} {'max dev':>8}  verdict (<= {TARGET:g} %)"
+        f"{'end vs 60s':>10} {'max dev':>8} {'cores':>6}  verdict (<= {TARGET:g} %)"
     )
     ok = True
     for node, f in sorted(r["figures"].items()):
@@ -169,9 +218,10 @@ def main(argv: list[str] | None = None) -> int:
         verdict = "flat" if f["flat"] else "NOT flat"
         if node != "launcher":
             ok &= f["flat"]
+        c = "n/a" if f["cores"] is None else f"{f['cores']:.2f}"
         print(
             f"{node:<11} {f['at_60s']:>11.1f} {f['end']:>8.1f} {f['max']:>8.1f} "
-            f"{f['change_end_pct']:>+9.1f}% {f['max_departure_pct']:>7.1f}%  {verdict}"
+            f"{f['change_end_pct']:>+9.1f}% {f['max_departure_pct']:>7.1f}% {c:>6}  {verdict}"
         )
     print(f"target (every node flat within {TARGET:g} % after 60 s): {'met' if ok else 'NOT met'}")
     write_json(a.json, r, indent=1)

@@ -171,7 +171,11 @@ def run(robots: int, seconds: float, every: float, keep: bool = False) -> dict:
         mir._intake(key, payload, stamp)
         rows += 1
         if stamp >= next_flush:
-            mir._flush(due=True) if due else mir._flush()
+            if due:
+                mir._flush(due=True)
+                mir._give_back()
+            else:
+                mir._flush()
             next_flush += mm.FLUSH_INTERVAL
         if stamp >= next_sync:
             mir._sync()

@@ -165,3 +165,14 @@ def test_a_writer_that_does_not_catch_up_is_counted_and_logged_once(tmp_path, se
     events = [json.loads(ln) for ln in (tmp_path / "events.jsonl").read_text().splitlines()]
     slow = [e for e in events if e["kind"] == "slow_recording"]
     assert len(slow) == 1 and slow[0]["level"] == "warn" and "timed out" in slow[0]["text"]
+
+
+def test_the_queues_high_water_mark_is_in_the_stats(tmp_path, session):
+    cfg, rec, mir, sub = _mirror(tmp_path, session)
+    key = Keys(cfg.prefix).pose(cfg.robots[0].id)
+    size = _put_poses(session, cfg, 7)
+    assert mir.queue_peak == (7 * size, 7)
+    _finish(mir, sub, rec, key)
+    stats = mir.stats(cfg, tmp_path / "file.rrd", "intake")
+    assert stats["queue_peak"] == {"bytes": 7 * size, "samples": 7}  # a peak, not the level
+    assert stats["heap_trim_s"] >= 0.0
