@@ -34,7 +34,7 @@ Entity path                                    Archetype     Source
 ``/world/fleet/{robots,heading,trail}``        Points2D ...  PoseFrame: a row per frame, an instance
                                                              per valid body (labels, colours: id)
 ``/world/fleet/{reference,reference_path}``    Points2D      each framed robot's newest Reference,
-                                                             one row per PoseFrame
+                                                             one row per PoseFrame (live only)
 ``/plots/fleet/{v,w}/{bridge}``                Scalars       CommandFrame v, w: instance per robot
 ``/plots/fleet/latency_ms/{bridge}``           Scalars       CommandFrame stamp - pose_time, ms
 ``/plots/fleet/stopped/{bridge}``              Scalars       CommandFrame: robots told to stop

@@ -149,9 +149,11 @@ signalled exit sends what is gathered.  The live stream has its own, short,
 ``live_flush_interval``."""
 FLUSH_ROWS = 200_000
 """Rows gathered that send the recording's chunks before :data:`FLUSH_INTERVAL` is up."""
-ENTITY_ROWS = 600
-"""Rows of one entity that send its chunk to the file at the next flush (5 s of a 120 Hz
-stream: a fleet's frames, a robot's poses and commands go out every :data:`FLUSH_INTERVAL`)."""
+ENTITY_ROWS = 1800
+"""Rows of one entity that send its chunk to the file at the next flush (15 s of a 120 Hz
+stream: a fleet's frames, a robot's poses and commands).  A fleet's chunks of a hundred
+instances a row cost the file's index the most: 5 s chunks grew the mirror 3.7 MiB a lab
+minute in ``bench/mirror_file.py``, 15 s chunks 1.7."""
 ENTITY_AGE = 60.0
 """Seconds (on the ``stamp`` timeline) an entity's first gathered row may lag the newest row
 gathered before its chunk goes to the file anyway.
@@ -162,8 +164,8 @@ each, measured by ``bench/mirror_file.py``): at 100 robots, one chunk per entity
 series (its ControllerState, Reference and LinkStats come a few times a second at that size)
 therefore wait for :data:`ENTITY_ROWS` rows or this age, whichever comes first; text logs go
 every flush.  A clean or signalled end sends everything; a killed mirror loses up to this
-much of the low-rate series (the events are in ``events.jsonl`` too) and up to two flush
-intervals of the others."""
+much of the low-rate series (the events are in ``events.jsonl`` too) and up to
+:data:`ENTITY_ROWS` rows and a flush interval of the others (20 s at 120 Hz)."""
 CLOSE_FLUSH = 10.0
 """Seconds each stream may take to flush when the recording is closed."""
 SYNC_INTERVAL = 1.0
@@ -314,11 +316,12 @@ class _Columns:
         forget it; the oldest stamp sent (s), or None."""
         return self._send(rec, None if keep is None else lambda k, g: keep(k[0]))
 
-    def flush_due(self, rec, rows: int = ENTITY_ROWS, age: float = ENTITY_AGE) -> float | None:
-        """Send the groups of at least ``rows`` rows, those whose first row is ``age`` s older
-        than the newest row gathered (``stamp``) and every text log; keep the rest gathering
-        (:data:`ENTITY_AGE`).  The oldest stamp sent (s), or None."""
-        since = self.newest - age
+    def flush_due(self, rec, rows: int | None = None, age: float | None = None) -> float | None:
+        """Send the groups of at least ``rows`` rows (:data:`ENTITY_ROWS`), those whose first
+        row is ``age`` s (:data:`ENTITY_AGE`) older than the newest row gathered (``stamp``) and
+        every text log; keep the rest gathering.  The oldest stamp sent (s), or None."""
+        rows = ENTITY_ROWS if rows is None else rows
+        since = self.newest - (ENTITY_AGE if age is None else age)
 
         def hold(gkey, group) -> bool:
             stamps = group[0].get(TIMELINE_STAMP)
@@ -415,8 +418,12 @@ class _Logger:
         self._panels = set(panel_robots(robots, panels))
         self._framed: set[str] = set()
         self._frame_ids: tuple[str, ...] | None = None
+        self._frame_at = np.zeros(0, dtype=np.intp)  # the frame's bodies' places in _index
         self._ref_ids: tuple[str, ...] | None = None
-        self._refs: dict[str, tuple[float, float]] = {}  # each robot's newest reference x, y
+        self._ref_has = np.zeros(0, dtype=bool)  # which of the frame's bodies have a reference
+        # each robot's newest reference x, y by its place in _index (NaN: none yet)
+        self._ref_xy = np.full((max(len(robots), 1) + 16, 2), np.nan)
+        self._fleet = FleetPaths()
         self._cmd_ids: dict[str, tuple[str, ...]] = {}  # per bridge
         # the method that logs each type of message (any other type is not logged)
         self._log_by_type: dict[type, Callable] = {
@@ -544,54 +551,74 @@ class _Logger:
         live = self._live_world(msg.robot)
         self._row(p.reference, "point", times, (msg.x, msg.y), live)
         self._row(p.reference_path, "point", times, (msg.x, msg.y), live)
-        self._refs[msg.robot] = (msg.x, msg.y)
+        i = self._indexes((msg.robot,))[0]
+        if i >= len(self._ref_xy):
+            grown = np.full((2 * i + 1, 2), np.nan)
+            grown[: len(self._ref_xy)] = self._ref_xy
+            self._ref_xy = grown
+        self._ref_xy[i] = (msg.x, msg.y)
 
     def _indexes(self, ids) -> list[int]:
         return [self._index.setdefault(r, len(self._index)) for r in ids]
 
     def _pose_frame(self, msg: m.PoseFrame) -> None:
         """A capture of every body: one row of an instance per valid body on each fleet entity,
-        and one of each framed robot's newest reference."""
-        f = FleetPaths()
-        keep = [i for i, ok in enumerate(msg.valid) if ok]
-        ids = tuple(msg.ids[i] for i in keep)
+        and, live, one of each framed robot's newest reference (the file has each robot's
+        references as they came, ``/world/{robot}/reference``: a copy of them at the frame
+        rate would be the largest part of the file and of its index)."""
+        f = self._fleet
+        x, y, th = (np.array(c, dtype=np.float64) for c in (msg.x, msg.y, msg.theta))
+        if all(msg.valid):
+            ids = tuple(msg.ids)
+        else:
+            keep = np.flatnonzero(np.array(msg.valid, dtype=bool))
+            ids = tuple(msg.ids[i] for i in keep.tolist())
+            x, y, th = x[keep], y[keep], th[keep]
         if not ids:
             return
-        self._framed.update(ids)
         if ids != self._frame_ids:  # labels and colours follow the frame's bodies
             self._frame_ids = ids
-            for path, arch in fleet_styles(ids, self._indexes(ids)):
+            self._framed.update(ids)
+            at = self._indexes(ids)
+            self._frame_at = np.array(at, dtype=np.intp)
+            self._ref_ids = None  # the references' styles follow the bodies too
+            for path, arch in fleet_styles(ids, at):
                 self._static(path, arch)
         times = {TIMELINE_STAMP: msg.stamp, TIMELINE_CAPTURE: msg.capture_time}
-        x, y, th = (np.asarray(c, dtype=np.float64)[keep] for c in (msg.x, msg.y, msg.theta))
         xy = np.stack((x, y), axis=1)
         self._row(f.robots, "points", times, xy)
         self._row(f.trail, "points", times, xy)
         arrows = np.stack((x, y, HEADING_LENGTH * np.cos(th), HEADING_LENGTH * np.sin(th)), 1)
         self._row(f.heading, "arrows", times, arrows)
-        refs = tuple(r for r in ids if r in self._refs)
-        if not refs:
+        lc = self.live_cols
+        if lc is None:  # the file has each robot's own references (the samples themselves)
             return
-        if refs != self._ref_ids:
-            self._ref_ids = refs
-            for path, arch in fleet_reference_styles(self._indexes(refs)):
-                self._static(path, arch)
-        rxy = np.array([self._refs[r] for r in refs], dtype=np.float64)
-        self._row(f.reference, "points", times, rxy)
-        self._row(f.reference_path, "points", times, rxy)
+        rxy = self._ref_xy[self._frame_at]
+        has = ~np.isnan(rxy[:, 0])
+        if not has.any():
+            return
+        if not np.array_equal(has, self._ref_has) or self._ref_ids is None:
+            self._ref_has = has
+            self._ref_ids = tuple(ids[i] for i in np.flatnonzero(has).tolist())
+            for path, arch in fleet_reference_styles(self._frame_at[has].tolist()):
+                self.live.log(path, arch, static=True)
+        if not has.all():
+            rxy = rxy[has]
+        lc.add(f.reference, "points", times, rxy)
+        lc.add(f.reference_path, "points", times, rxy)
 
     def _cmd_frame(self, msg: m.CommandFrame) -> None:
         """One bridge's commands: v and w a row of an instance per robot, the frame's latency
         and how many robots were told to stop."""
-        f, bridge, ids = FleetPaths(), msg.robot, tuple(msg.ids)
+        f, bridge, ids = self._fleet, msg.robot, tuple(msg.ids)
         if self._cmd_ids.get(bridge) != ids:
             self._cmd_ids[bridge] = ids
             for path, arch in fleet_cmd_styles(bridge, ids, self._indexes(ids)):
                 self._static(path, arch)
         times = {TIMELINE_STAMP: msg.stamp}
-        if ids:
-            self._row(f.cmd(0, bridge), "scalars", times, msg.v)
-            self._row(f.cmd(1, bridge), "scalars", times, msg.w)
+        if ids:  # arrays: a row of a hundred floats waits up to ENTITY_ROWS frames
+            self._row(f.cmd(0, bridge), "scalars", times, np.array(msg.v, dtype=np.float64))
+            self._row(f.cmd(1, bridge), "scalars", times, np.array(msg.w, dtype=np.float64))
         if msg.pose_time > 0:
             self._row(f.latency(bridge), "scalar", times, 1000.0 * (msg.stamp - msg.pose_time))
         self._row(f.stopped(bridge), "scalar", times, float(sum(msg.stop)))

@@ -29,25 +29,39 @@ class _Sink:
 
 def test_an_entity_goes_out_when_it_has_its_rows_or_its_age_and_text_every_flush():
     cols, sink = _Columns(), _Sink()
-    for i in range(ENTITY_ROWS):  # 5 s at 120 Hz: a fleet's frames
+    rows, age = 120, 10.0  # 1 s of a 120 Hz stream; 10 s
+    for i in range(rows):
         t = T0 + i / 120
         cols.add("/world/fleet/robots", "points", {"stamp": t}, [(0.0, 0.0)] * 3)
-        if i % 50 == 0:  # 2.4 Hz: one robot's states
+        if i % 10 == 0:  # 12 Hz: one robot's states
             cols.add("/plots/r/error", "scalars", {"stamp": t}, (0.1, 0.2, 0.3))
-    cols.add("/log/controller", "text", {"stamp": T0 + 1.0}, ("line", "INFO"))
-    cols.flush_due(sink)
-    assert sink.sent == [("/world/fleet/robots", ENTITY_ROWS), ("/log/controller", 1)]
+    cols.add("/log/controller", "text", {"stamp": T0 + 0.5}, ("line", "INFO"))
+    cols.flush_due(sink, rows, age)
+    assert sink.sent == [("/world/fleet/robots", rows), ("/log/controller", 1)]
     assert cols.pending == 12  # the states wait
-    # the newest row gathered is the clock: ENTITY_AGE s after the first state, it goes too
-    cols.add("/world/fleet/robots", "points", {"stamp": T0 + ENTITY_AGE - 0.01}, [(0.0, 0.0)])
-    cols.flush_due(sink)
+    # the newest row gathered is the clock: `age` s after the first state, it goes too
+    cols.add("/world/fleet/robots", "points", {"stamp": T0 + age - 0.01}, [(0.0, 0.0)])
+    cols.flush_due(sink, rows, age)
     assert len(sink.sent) == 2  # one row short of the age, and one fleet row only
-    cols.add("/world/fleet/robots", "points", {"stamp": T0 + ENTITY_AGE}, [(0.0, 0.0)])
-    cols.flush_due(sink)
+    cols.add("/world/fleet/robots", "points", {"stamp": T0 + age}, [(0.0, 0.0)])
+    cols.flush_due(sink, rows, age)
     assert sink.sent[2:] == [("/plots/r/error", 12)] and cols.pending == 2
     cols.flush(sink)  # the end: everything
     assert sink.sent[3:] == [("/world/fleet/robots", 2)] and cols.pending == 0
-    assert cols.sent == ENTITY_ROWS + 1 + 12 + 2
+    assert cols.sent == rows + 1 + 12 + 2
+
+
+def test_the_rule_defaults_to_the_modules_rows_and_age():
+    cols, sink = _Columns(), _Sink()
+    for i in range(ENTITY_ROWS - 1):
+        cols.add("/world/fleet/robots", "point", {"stamp": T0 + i * 1e-3}, (0.0, 0.0))
+    cols.add("/plots/r/loss", "scalar", {"stamp": T0}, 0.0)
+    cols.add("/plots/r/loss", "scalar", {"stamp": T0 + ENTITY_AGE - 0.5}, 0.0)
+    cols.flush_due(sink)
+    assert sink.sent == []
+    cols.add("/world/fleet/robots", "point", {"stamp": T0 + ENTITY_AGE}, (0.0, 0.0))
+    cols.flush_due(sink)
+    assert sorted(sink.sent) == [("/plots/r/loss", 2), ("/world/fleet/robots", ENTITY_ROWS)]
 
 
 def _read(path):
@@ -119,3 +133,60 @@ def test_rows_still_held_at_a_clean_end_reach_the_file(tmp_path):
     rows, _, _ = _read(tmp_path / "file.rrd")
     assert rows[f"/plots/{robot}/error"] == 7 and rows[f"/plots/{robot}/latency/controller_ms"] == 7
     assert mir.logger.cols.pending == 0
+
+
+def _frame(t: float, ids: list[str], valid: list[bool] | None = None) -> m.PoseFrame:
+    n = len(ids)
+    return m.PoseFrame(
+        schema=1, robot="sim", seq=1, stamp=t, frame=1, capture_time=t, ids=ids,
+        x=[float(i) for i in range(n)], y=[0.0] * n, theta=[0.0] * n,
+        valid=[True] * n if valid is None else valid,
+    )  # fmt: skip
+
+
+def _ref(t: float, robot: str, x: float) -> m.Reference:
+    return m.Reference(
+        schema=1, robot=robot, seq=1, stamp=t, t=0.0, x=x, y=0.0, theta=0.0, v=0.0, w=0.0
+    )
+
+
+def test_a_frames_references_follow_its_bodies_and_their_newest_references(tmp_path):
+    """The fleet's reference row (live; the file has each robot's own): the framed robots that
+    have one, in frame order; restyled when the bodies or the robots with references change."""
+    import rerun as rr
+    from rerun.chunk import RrdReader
+
+    rec = rr.RecordingStream("adp-service", recording_id="refs")
+    rec.save(tmp_path / "file.rrd")
+    live = rr.RecordingStream("adp-service", recording_id="refs")
+    live.save(tmp_path / "live.rrd")
+    lg = _Logger(rec, ["a", "b", "c"], live, 1000.0)
+    t = time.time()
+    lg.add(("msg", "f", _frame(t, ["a", "b", "c"]), t))  # no references yet: no row
+    lg.add(("msg", "r", _ref(t, "c", 3.0), t))
+    lg.add(("msg", "f", _frame(t + 0.01, ["a", "b", "c"]), t))  # c only
+    lg.add(("msg", "r", _ref(t, "a", 1.0), t))
+    lg.add(("msg", "r", _ref(t, "c", 3.5), t))
+    lg.add(("msg", "f", _frame(t + 0.02, ["a", "b", "c"]), t))  # a and c, c's newest
+    lg.add(("msg", "f", _frame(t + 0.03, ["c", "b", "a"]), t))  # other order: c, a
+    lg.add(("msg", "f", _frame(t + 0.04, ["a", "b", "c"], [True, True, False]), t))  # a
+    lg.add(("msg", "r", _ref(t, "zz", 9.0), t))  # a robot not in the config: a place of its own
+    lg.add(("msg", "f", _frame(t + 0.05, ["zz", "a"]), t))
+    lg.flush()
+    lg.flush_live()
+    for stream in (rec, live):
+        stream.flush()
+        stream.disconnect()
+    assert "/world/fleet/reference" not in _read(tmp_path / "file.rrd")[0]
+    rows, styles = [], []
+    for ch in RrdReader(tmp_path / "live.rrd").stream():
+        if ch.entity_path != "/world/fleet/reference":
+            continue
+        rb = ch.to_record_batch()
+        if ch.is_static:
+            styles += rb.column("Points2D:colors").to_pylist()
+        else:
+            rows += [[p[0] for p in r] for r in rb.column("Points2D:positions").to_pylist()]
+    assert rows == [[3.0], [1.0, 3.5], [3.5, 1.0], [1.0], [9.0, 1.0]]
+    assert [len(c) for c in styles] == [1, 2, 2, 1, 2]  # one style per change of who has one
+    assert styles[1] == list(reversed(styles[2]))

@@ -126,7 +126,7 @@ def _rows(chunks, entity):
 
 
 def test_a_fleet_frame_is_one_row_of_every_robot_in_the_recording(tmp_path):
-    file, _ = _fleet_recording(tmp_path, live=False)
+    file, live = _fleet_recording(tmp_path)
     robots = _rows(file, "/world/fleet/robots")
     assert len(robots) == FRAMES  # one row per frame, not one per robot (references: from the
     # second frame on, the first came before any)
@@ -134,8 +134,10 @@ def test_a_fleet_frame_is_one_row_of_every_robot_in_the_recording(tmp_path):
     assert robots[0][5] == [5.0, 0.0]
     assert len(_rows(file, "/world/fleet/trail")) == FRAMES
     assert len(_rows(file, "/world/fleet/heading")) == FRAMES
-    refs = _rows(file, "/world/fleet/reference")
-    assert len(refs) == FRAMES - 1 and [p[0] for p in refs[-1]] == [0.5, 1.5, 2.5]
+    # the framed robots' newest references, live only: the file has each robot's own
+    assert not _rows(file, "/world/fleet/reference")
+    refs = _rows(live, "/world/fleet/reference")
+    assert 55 <= len(refs) <= 62 and [p[0] for p in refs[-1]] == [0.5, 1.5, 2.5]  # at 30 Hz
     v = _rows(file, "/plots/fleet/v/bridge")
     assert len(v) == FRAMES and len(v[0]) == N_ROBOTS and abs(v[0][50] - 0.5) < 1e-12
     stopped = _rows(file, "/plots/fleet/stopped/bridge")
@@ -145,7 +147,7 @@ def test_a_fleet_frame_is_one_row_of_every_robot_in_the_recording(tmp_path):
     # the fleet's entities stay few whatever the number of robots: no per-robot pose entities
     entities = {ch.entity_path for ch in file if not ch.is_static}
     assert not any(e.startswith("/world/r0") and "robot" in e for e in entities)
-    assert len([e for e in entities if e.startswith("/world/fleet")]) == 5
+    assert len([e for e in entities if e.startswith("/world/fleet")]) == 3
     # labels follow the bodies of the frame: logged again when r007 was lost
     labels = [
         row
