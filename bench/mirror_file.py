@@ -28,6 +28,7 @@ import json
 import math
 import os
 import resource
+import shutil
 import sys
 import tempfile
 import time
@@ -198,7 +199,7 @@ def run(robots: int, seconds: float, every: float, keep: bool = False) -> dict:
     cpu = cpu_s() - cpu0 - encoded_s
     size = path.stat().st_size
     if not keep:
-        path.unlink()
+        shutil.rmtree(tmp)
     after = [s for s in samples if s["t"] >= FIRST_MINUTE]
     growth = None
     if len(after) >= 2:
