@@ -5,9 +5,11 @@ controller.  It subscribes to ``{prefix}/**`` and to the liveliness of
 ``{prefix}/alive/**``; its Zenoh callback only hands each sample's payload
 to one worker thread through a queue bounded in samples and bytes; when the
 queue is full the sample is dropped and counted, never waited for.  The
-worker decodes (:func:`messages.decode`), checks, gathers rows for
-:data:`FLUSH_INTERVAL` seconds and sends each entity's rows with
-``send_columns``, on the messages' own clocks:
+worker decodes (:func:`messages.decode`), checks, gathers rows and sends each
+entity's rows with ``send_columns`` (every :data:`FLUSH_INTERVAL` seconds the
+entities that have :data:`ENTITY_ROWS` rows or whose rows have waited
+:data:`ENTITY_AGE`: few, large chunks, since the file keeps an index entry of
+every chunk in memory), on the messages' own clocks:
 
 * ``stamp`` (timestamp): every message's send time;
 * ``capture_time`` (timestamp): Pose.capture_time, on the pose entities;
@@ -38,7 +40,8 @@ on ``bind:grpc_port`` and a web viewer on ``web_port``, printing both URLs;
 ``off`` does nothing.  The file keeps every message; the viewer's stream
 carries what a person can see: rows decimated per entity to
 ``live_rate_hz`` (30 Hz), each group of series (errors, weights, commands,
-wheels, costs, round trips) as one entity of several instances, sent every
+wheels, costs, round trips) as one entity of several instances (as in the
+file), sent every
 ``live_flush_interval`` (0.5 s) as one chunk per entity, and the entities
 nobody reads to the half second (histories, a robot's second tab, the
 fleet's plots: :func:`dashboard.live_slow`) every :data:`LIVE_SLOW_FACTOR`
@@ -136,15 +139,33 @@ MAX_LAG = 5.0
 """Seconds a message may be stamped before the mirror's callback sees it and still be recorded
 (at least the controller's ``max_pose_age``); older and future ones are refused."""
 FLUSH_INTERVAL = 5.0
-"""Seconds of rows gathered before they are sent to the recording, one chunk per entity.
+"""Seconds between the worker's sends to the recording: of each entity that is due
+(:data:`ENTITY_ROWS`, :data:`ENTITY_AGE`), one chunk.
 
 A recording file keeps an index entry of every chunk in memory until its footer is written at
 the end, and each chunk costs bytes in the file and CPU in the mirror too, so a fleet's many
 entities want few, large chunks (the README's fleet section has the figures).  A clean or
-signalled exit sends what is gathered; only a killed mirror loses up to this much.
-The live stream has its own, short, ``live_flush_interval``."""
+signalled exit sends what is gathered.  The live stream has its own, short,
+``live_flush_interval``."""
 FLUSH_ROWS = 200_000
 """Rows gathered that send the recording's chunks before :data:`FLUSH_INTERVAL` is up."""
+ENTITY_ROWS = 1800
+"""Rows of one entity that send its chunk to the file at the next flush (15 s of a 120 Hz
+stream: a fleet's frames, a robot's poses and commands).  A fleet's chunks of a hundred
+instances a row cost the file's index the most: 5 s chunks grew the mirror 3.7 MiB a lab
+minute in ``bench/mirror_file.py``, 15 s chunks 1.7."""
+ENTITY_AGE = 60.0
+"""Seconds (on the ``stamp`` timeline) an entity's first gathered row may lag the newest row
+gathered before its chunk goes to the file anyway.
+
+The file's index keeps an entry per chunk in memory until the footer is written (some 1.4 KB
+each, measured by ``bench/mirror_file.py``): at 100 robots, one chunk per entity every
+:data:`FLUSH_INTERVAL` was 360 chunks/s, half a MiB of memory a second.  A robot's low-rate
+series (its ControllerState, Reference and LinkStats come a few times a second at that size)
+therefore wait for :data:`ENTITY_ROWS` rows or this age, whichever comes first; text logs go
+every flush.  A clean or signalled end sends everything; a killed mirror loses up to this
+much of the low-rate series (the events are in ``events.jsonl`` too) and up to
+:data:`ENTITY_ROWS` rows and a flush interval of the others (20 s at 120 Hz)."""
 CLOSE_FLUSH = 10.0
 """Seconds each stream may take to flush when the recording is closed."""
 SYNC_INTERVAL = 1.0
@@ -259,6 +280,7 @@ class _Columns:
         self.skipped = 0  # rows left out by the decimation
         self.sent = 0
         self.oldest: float | None = None  # stamp of the oldest row waiting (s)
+        self.newest = -math.inf  # stamp of the newest row gathered (s): the age rule's clock
 
     def add(self, path: str, kind: str, times: dict[str, float], value) -> None:
         """Gather one row: ``kind`` is scalar, point, arrow or text; ``times`` maps timeline to s.
@@ -275,8 +297,11 @@ class _Columns:
             # keep to the grid (120 Hz in, 30 Hz out, not 24), restart it after a gap
             restart = nxt is None or stamp - nxt >= self._gap
             self._next[path] = stamp + self._gap if restart else nxt + self._gap
-        if stamp is not None and (self.oldest is None or stamp < self.oldest):
-            self.oldest = stamp
+        if stamp is not None:
+            if self.oldest is None or stamp < self.oldest:
+                self.oldest = stamp
+            if stamp > self.newest:
+                self.newest = stamp
         gkey = (path, kind, tuple(times))
         group = self._groups.get(gkey)
         if group is None:
@@ -289,14 +314,31 @@ class _Columns:
     def flush(self, rec, keep=None) -> float | None:
         """Send every gathered group (with ``keep``, those whose path it does not keep) and
         forget it; the oldest stamp sent (s), or None."""
+        return self._send(rec, None if keep is None else lambda k, g: keep(k[0]))
+
+    def flush_due(self, rec, rows: int | None = None, age: float | None = None) -> float | None:
+        """Send the groups of at least ``rows`` rows (:data:`ENTITY_ROWS`), those whose first
+        row is ``age`` s (:data:`ENTITY_AGE`) older than the newest row gathered (``stamp``) and
+        every text log; keep the rest gathering.  The oldest stamp sent (s), or None."""
+        rows = ENTITY_ROWS if rows is None else rows
+        since = self.newest - (ENTITY_AGE if age is None else age)
+
+        def hold(gkey, group) -> bool:
+            stamps = group[0].get(TIMELINE_STAMP)
+            return gkey[1] != "text" and len(group[1]) < rows and bool(stamps) and stamps[0] > since
+
+        return self._send(rec, hold)
+
+    def _send(self, rec, hold=None) -> float | None:
+        """Send and forget every group but those ``hold(key, group)`` keeps."""
         import rerun as rr
 
         groups = self._groups
-        if keep is None:
+        if hold is None:
             self._groups = {}
         else:
-            self._groups = {k: g for k, g in groups.items() if keep(k[0])}
-            groups = {k: g for k, g in groups.items() if not keep(k[0])}
+            self._groups = {k: g for k, g in groups.items() if hold(k, g)}
+            groups = {k: g for k, g in groups.items() if k not in self._groups}
         n = sum(len(values) for _, values in groups.values())
         self.sent, self.pending = self.sent + n, self.pending - n
         sent_oldest = _oldest(groups)
@@ -376,8 +418,12 @@ class _Logger:
         self._panels = set(panel_robots(robots, panels))
         self._framed: set[str] = set()
         self._frame_ids: tuple[str, ...] | None = None
+        self._frame_at = np.zeros(0, dtype=np.intp)  # the frame's bodies' places in _index
         self._ref_ids: tuple[str, ...] | None = None
-        self._refs: dict[str, tuple[float, float]] = {}  # each robot's newest reference x, y
+        self._ref_has = np.zeros(0, dtype=bool)  # which of the frame's bodies have a reference
+        # each robot's newest reference x, y by its place in _index (NaN: none yet)
+        self._ref_xy = np.full((max(len(robots), 1) + 16, 2), np.nan)
+        self._fleet = FleetPaths()
         self._cmd_ids: dict[str, tuple[str, ...]] = {}  # per bridge
         # the method that logs each type of message (any other type is not logged)
         self._log_by_type: dict[type, Callable] = {
@@ -417,28 +463,32 @@ class _Logger:
             self.live.log(path, arch, static=True)
 
     def _series_styles(self, robot: str, n_weights: int, which) -> None:
-        """Series styles: per series in the file; per group live (:data:`LIVE_GROUPS`), and
-        the ungrouped series (loss, latency) the same in both."""
+        """Series styles, the same in the file and live: one per group (:data:`LIVE_GROUPS`,
+        a name and colour per instance) and one per ungrouped series (loss, latency)."""
         grouped = tuple(RobotPaths(robot).group(g) + "/" for g in LIVE_GROUPS)
         for path, arch in series_styles(robot, n_weights):
+            if which(path) and not path.startswith(grouped):
+                self._static(path, arch)
+        for path, arch in live_series_styles(robot, n_weights):
             if which(path):
-                self._static(path, arch, live=not path.startswith(grouped))
-        if self.live is not None:
-            for path, arch in live_series_styles(robot, n_weights):
-                if which(path):
-                    self.live.log(path, arch, static=True)
+                self._static(path, arch)
 
-    def _group(
-        self, robot: str, group: str, paths: list[str], times: dict[str, float], values
-    ) -> None:
-        """A group of series: one entity per series in the file, one entity of them all live."""
-        for path, v in zip(paths, values):
-            self.cols.add(path, "scalar", times, v)
+    def _group(self, robot: str, group: str, times: dict[str, float], values) -> None:
+        """A group of series (:data:`LIVE_GROUPS`): one entity of an instance per series,
+        ``/plots/{robot}/{group}``, in the file and live: a chunk per group and flush, not one
+        per series."""
+        path, row = RobotPaths(robot).group(group), tuple(values)
+        self.cols.add(path, "scalars", times, row)
         if self.live_cols is not None and self._live_plots(robot):
-            self.live_cols.add(RobotPaths(robot).group(group), "scalars", times, tuple(values))
+            self.live_cols.add(path, "scalars", times, row)
 
     def flush(self) -> None:
+        """Send every row gathered for the file (the end of a run, a full buffer)."""
         self.cols.flush(self.rec)
+
+    def flush_due(self) -> None:
+        """Send the file's entities that are due (:meth:`_Columns.flush_due`)."""
+        self.cols.flush_due(self.rec)
 
     def flush_live(self, slow: bool = True) -> None:
         """Send the live stream's gathered rows (one chunk per entity), noting how late they go;
@@ -501,54 +551,74 @@ class _Logger:
         live = self._live_world(msg.robot)
         self._row(p.reference, "point", times, (msg.x, msg.y), live)
         self._row(p.reference_path, "point", times, (msg.x, msg.y), live)
-        self._refs[msg.robot] = (msg.x, msg.y)
+        i = self._indexes((msg.robot,))[0]
+        if i >= len(self._ref_xy):
+            grown = np.full((2 * i + 1, 2), np.nan)
+            grown[: len(self._ref_xy)] = self._ref_xy
+            self._ref_xy = grown
+        self._ref_xy[i] = (msg.x, msg.y)
 
     def _indexes(self, ids) -> list[int]:
         return [self._index.setdefault(r, len(self._index)) for r in ids]
 
     def _pose_frame(self, msg: m.PoseFrame) -> None:
         """A capture of every body: one row of an instance per valid body on each fleet entity,
-        and one of each framed robot's newest reference."""
-        f = FleetPaths()
-        keep = [i for i, ok in enumerate(msg.valid) if ok]
-        ids = tuple(msg.ids[i] for i in keep)
+        and, live, one of each framed robot's newest reference (the file has each robot's
+        references as they came, ``/world/{robot}/reference``: a copy of them at the frame
+        rate would be the largest part of the file and of its index)."""
+        f = self._fleet
+        x, y, th = (np.array(c, dtype=np.float64) for c in (msg.x, msg.y, msg.theta))
+        if all(msg.valid):
+            ids = tuple(msg.ids)
+        else:
+            keep = np.flatnonzero(np.array(msg.valid, dtype=bool))
+            ids = tuple(msg.ids[i] for i in keep.tolist())
+            x, y, th = x[keep], y[keep], th[keep]
         if not ids:
             return
-        self._framed.update(ids)
         if ids != self._frame_ids:  # labels and colours follow the frame's bodies
             self._frame_ids = ids
-            for path, arch in fleet_styles(ids, self._indexes(ids)):
+            self._framed.update(ids)
+            at = self._indexes(ids)
+            self._frame_at = np.array(at, dtype=np.intp)
+            self._ref_ids = None  # the references' styles follow the bodies too
+            for path, arch in fleet_styles(ids, at):
                 self._static(path, arch)
         times = {TIMELINE_STAMP: msg.stamp, TIMELINE_CAPTURE: msg.capture_time}
-        x, y, th = (np.asarray(c, dtype=np.float64)[keep] for c in (msg.x, msg.y, msg.theta))
         xy = np.stack((x, y), axis=1)
         self._row(f.robots, "points", times, xy)
         self._row(f.trail, "points", times, xy)
         arrows = np.stack((x, y, HEADING_LENGTH * np.cos(th), HEADING_LENGTH * np.sin(th)), 1)
         self._row(f.heading, "arrows", times, arrows)
-        refs = tuple(r for r in ids if r in self._refs)
-        if not refs:
+        lc = self.live_cols
+        if lc is None:  # the file has each robot's own references (the samples themselves)
             return
-        if refs != self._ref_ids:
-            self._ref_ids = refs
-            for path, arch in fleet_reference_styles(self._indexes(refs)):
-                self._static(path, arch)
-        rxy = np.array([self._refs[r] for r in refs], dtype=np.float64)
-        self._row(f.reference, "points", times, rxy)
-        self._row(f.reference_path, "points", times, rxy)
+        rxy = self._ref_xy[self._frame_at]
+        has = ~np.isnan(rxy[:, 0])
+        if not has.any():
+            return
+        if not np.array_equal(has, self._ref_has) or self._ref_ids is None:
+            self._ref_has = has
+            self._ref_ids = tuple(ids[i] for i in np.flatnonzero(has).tolist())
+            for path, arch in fleet_reference_styles(self._frame_at[has].tolist()):
+                self.live.log(path, arch, static=True)
+        if not has.all():
+            rxy = rxy[has]
+        lc.add(f.reference, "points", times, rxy)
+        lc.add(f.reference_path, "points", times, rxy)
 
     def _cmd_frame(self, msg: m.CommandFrame) -> None:
         """One bridge's commands: v and w a row of an instance per robot, the frame's latency
         and how many robots were told to stop."""
-        f, bridge, ids = FleetPaths(), msg.robot, tuple(msg.ids)
+        f, bridge, ids = self._fleet, msg.robot, tuple(msg.ids)
         if self._cmd_ids.get(bridge) != ids:
             self._cmd_ids[bridge] = ids
             for path, arch in fleet_cmd_styles(bridge, ids, self._indexes(ids)):
                 self._static(path, arch)
         times = {TIMELINE_STAMP: msg.stamp}
-        if ids:
-            self._row(f.cmd(0, bridge), "scalars", times, msg.v)
-            self._row(f.cmd(1, bridge), "scalars", times, msg.w)
+        if ids:  # arrays: a row of a hundred floats waits up to ENTITY_ROWS frames
+            self._row(f.cmd(0, bridge), "scalars", times, np.array(msg.v, dtype=np.float64))
+            self._row(f.cmd(1, bridge), "scalars", times, np.array(msg.w, dtype=np.float64))
         if msg.pose_time > 0:
             self._row(f.latency(bridge), "scalar", times, 1000.0 * (msg.stamp - msg.pose_time))
         self._row(f.stopped(bridge), "scalar", times, float(sum(msg.stop)))
@@ -556,8 +626,8 @@ class _Logger:
     def _cmd(self, msg: m.WheelCommand) -> None:
         p = self._style(msg.robot)
         times = {TIMELINE_STAMP: msg.stamp}
-        self._group(msg.robot, "cmd", [p.cmd(0), p.cmd(1)], times, (msg.v, msg.w))
-        self._group(msg.robot, "wheels", [p.wheel(0), p.wheel(1)], times, (msg.w_left, msg.w_right))
+        self._group(msg.robot, "cmd", times, (msg.v, msg.w))
+        self._group(msg.robot, "wheels", times, (msg.w_left, msg.w_right))
         if msg.pose_time > 0:
             latency = 1000.0 * (msg.stamp - msg.pose_time)
             self._row(p.latency_pose_to_cmd, "scalar", times, latency, self._live_plots(msg.robot))
@@ -565,11 +635,10 @@ class _Logger:
     def _state(self, msg: m.ControllerState) -> None:
         p = self._style(msg.robot, len(msg.W))
         times = {TIMELINE_STAMP: msg.stamp, TIMELINE_TRAJECTORY: msg.t}
-        self._group(msg.robot, "error", [p.error(i) for i in range(len(msg.z))], times, msg.z)
+        self._group(msg.robot, "error", times, msg.z)
         if len(msg.W):
-            weights = [p.weight(i) for i in range(len(msg.W))]
-            self._group(msg.robot, "weights", weights, times, msg.W)
-        self._group(msg.robot, "cost", [p.cost(0), p.cost(1)], times, (msg.Jc, msg.Je))
+            self._group(msg.robot, "weights", times, msg.W)
+        self._group(msg.robot, "cost", times, (msg.Jc, msg.Je))
         self._row(
             p.latency_controller, "scalar", times, msg.latency_ms, self._live_plots(msg.robot)
         )
@@ -577,13 +646,8 @@ class _Logger:
     def _link(self, msg: m.LinkStats) -> None:
         p = self._style(msg.robot)
         times = {TIMELINE_STAMP: msg.stamp}
-        self._group(
-            msg.robot,
-            "link/rtt_ms",
-            [p.rtt(i) for i in range(3)],
-            times,
-            (msg.rtt_ms_last, msg.rtt_ms_p50, msg.rtt_ms_p99),
-        )
+        rtt = (msg.rtt_ms_last, msg.rtt_ms_p50, msg.rtt_ms_p99)
+        self._group(msg.robot, "link/rtt_ms", times, rtt)
         self._row(p.loss, "scalar", times, msg.loss, self._live_plots(msg.robot))
 
     def _event(self, msg: m.Event) -> None:
@@ -633,6 +697,9 @@ class _Mirror:
         self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_SIZE)
         self._in_bytes = 0  # payload bytes queued by on_sample, and taken by the worker
         self._out_bytes = 0
+        self.queue_peak = (0, 0)  # the most payload bytes and samples ever waiting
+        self._trim = _heap_trimmer()
+        self.trim_s = 0.0  # time spent giving freed heap back (s)
         self.presence: dict[str, str] = {}
         self.worker_errors = 0
         self.sync_timeouts = 0
@@ -663,6 +730,9 @@ class _Mirror:
             self._dropped(key)
             return
         self._in_bytes += len(payload)  # written by this callback's thread only
+        waiting = self._in_bytes - self._out_bytes
+        if waiting > self.queue_peak[0]:
+            self.queue_peak = (waiting, self.queue.qsize() + 1)
         self._put(("raw", key, payload, time.time()), key)
 
     def _intake(self, key: str, payload: bytes, now: float) -> None:
@@ -822,7 +892,8 @@ class _Mirror:
                     self._drop_queued()  # out of time: close the recording with what it has
                     break
             if time.monotonic() >= next_flush:
-                self._flush()
+                self._flush(due=True)
+                self._give_back()
                 next_flush = time.monotonic() + FLUSH_INTERVAL
             if time.monotonic() >= next_sync:
                 self._sync()
@@ -845,11 +916,30 @@ class _Mirror:
         except Exception as e:  # a logging bug must not stop the mirror
             self._worker_error(e)
 
-    def _flush(self, live: bool = False, slow: bool = True) -> None:
+    def _flush(self, live: bool = False, slow: bool = True, due: bool = False) -> None:
+        """Send the live stream's rows (``live``; without ``slow`` only those drawn now), the
+        file's entities that are due (``due``, :data:`ENTITY_AGE`) or all of the file's."""
         try:
-            self.logger.flush_live(slow) if live else self.logger.flush()
+            if live:
+                self.logger.flush_live(slow)
+            elif due:
+                self.logger.flush_due()
+            else:
+                self.logger.flush()
         except Exception as e:
             self._worker_error(e)
+
+    def _give_back(self) -> None:
+        """Return the freed heap to the system (glibc's ``malloc_trim``; elsewhere nothing).
+
+        Payloads, a backlog in the queue (or Zenoh's own, ahead of the callback, on a host
+        short of CPU) and the columns of a flush come and go in large blocks; glibc keeps what
+        is freed, so the resident memory of a mirror that once fell behind would stay at that
+        high-water mark and climb with the next one."""
+        if self._trim is not None:
+            t = time.perf_counter()
+            self._trim(0)
+            self.trim_s += time.perf_counter() - t
 
     def _sync(self) -> None:
         """Wait (at most :data:`SYNC_TIMEOUT` s) until what was sent has reached the file.
@@ -903,9 +993,25 @@ class _Mirror:
             "totals": totals,
             "worker_errors": self.worker_errors,
             "sync_timeouts": self.sync_timeouts,
+            "queue_peak": {"bytes": self.queue_peak[0], "samples": self.queue_peak[1]},
+            "heap_trim_s": round(self.trim_s, 3),
             "presence": dict(self.presence),
             "keys": keys,
         }
+
+
+def _heap_trimmer():
+    """glibc's ``malloc_trim`` (ctypes), or None on another C library."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):
+        return None
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    return trim
 
 
 # --- recording sinks --------------------------------------------------------------------------
