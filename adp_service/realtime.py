@@ -287,13 +287,18 @@ _sched: NodeScheduling | None = None  # what start() set up, for settled()
 
 
 def settled() -> None:
-    """The node is set up and takes traffic: freeze what its set-up allocated too, and give the
+    """The node is set up and takes traffic: freeze what its set-up allocated too (no
+    collection: that would pause the first frames), and give the
     node's policy to any thread that does not have it (:func:`reapply`; once, and only in a
     process :func:`start` set up)."""
     global _settled
     if not _settled:
         _settled = True
-        freeze_gc()
+        # freeze only: start() collected already, and a full collection here runs just as the
+        # first frames come (12-17 ms in the one-robot loop's GcWatch; at N = 100 the first
+        # CommandFrames then reached the bridge together and it replaced one unsent).  What
+        # the set-up left as garbage since start() stays, once.
+        gc.freeze()
         a = _sched.applied if _sched is not None else None
         if a is not None and a.realtime and _sched is not None:
             _sched.reapplied = len(reapply(_sched.rt))

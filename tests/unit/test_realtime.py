@@ -193,6 +193,23 @@ def test_freeze_gc_takes_start_up_objects_out_of_collections():
         gc.unfreeze()
 
 
+def test_settled_freezes_without_collecting():
+    """The first traffic must not wait for a full collection: settled() only freezes."""
+    junk = [[i] for i in range(5000)]  # tracked objects made after start-up
+    watch = realtime.GcWatch()
+    realtime._settled = False
+    try:
+        before = gc.get_freeze_count()
+        realtime.settled()
+        s = watch.summary()
+        assert gc.get_freeze_count() >= before + len(junk)
+        assert s["count"] == [0, 0, 0]  # no collection of any generation ran
+    finally:
+        watch.close()
+        gc.unfreeze()
+        realtime._settled = True
+
+
 def test_start_logs_writes_and_warns_once(tmp_path, capsys, monkeypatch):
     """The run_cli hook: an event, one stderr line on refusal, the stats file at the end."""
     import json
