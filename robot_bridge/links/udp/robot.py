@@ -23,11 +23,9 @@ system's pose-capture-to-command-arrival latency.
 
 from __future__ import annotations
 
-import hashlib
 import hmac
 import math
 import socket
-import struct
 import threading
 import time
 from collections import Counter
@@ -36,7 +34,9 @@ from typing import NamedTuple
 from adp_service.latency import LatencyStats  # the gate's stats type, re-exported
 from adp_service.runtime import Counters, EventLog, RejectLog
 
-from .codec import (
+from .codec import (  # with its layouts and keyed HMAC state (_CMD, _REPLY, _keyed)
+    _CMD,
+    _REPLY,
     COMMAND_MAGIC,
     COMMAND_SIZE,
     FLAG_KEEPALIVE,
@@ -51,15 +51,11 @@ from .codec import (
     LinkError,
     ReplayGuard,
     Reply,
+    _keyed,
     decode_command,
     encode_reply,
 )
 from .sockets import udp_socket
-
-try:  # OpenSSL's HMAC object: copied per frame, 0.8 us against 1.5 us for hmac.new
-    from _hashlib import hmac_new as _hmac_new
-except ImportError:  # pragma: no cover - a Python without OpenSSL
-    _hmac_new = None
 
 __all__ = [
     "LatencyStats",
@@ -73,10 +69,8 @@ __all__ = [
 
 _WATCHDOG_PERIOD = 0.01  # s between watchdog checks
 
-# The codec's frame layouts (docs/link-protocol.md), for the gate's fast path on a well-formed
-# frame; tests/unit/test_robot_end.py holds its frames byte-equal to the codec's.
-_CMD_BODY = struct.Struct("!4sBBH32sQdddd")
-_REPLY_BODY = struct.Struct("!4sBBH32sQdddddd")
+# The gate's fast path on a well-formed frame packs and unpacks the codec's own layouts
+# (docs/link-protocol.md); tests/unit/test_robot_end.py holds its frames byte-equal to the codec's.
 _CMD_HEAD = COMMAND_MAGIC + bytes([VERSION])
 _isfinite = math.isfinite
 
@@ -86,9 +80,7 @@ def _mac(key: bytes):
     frames then take the codec's path, which raises as it always did)."""
     if not isinstance(key, (bytes, bytearray)) or len(key) < MIN_KEY_BYTES:
         return None
-    if _hmac_new is not None:
-        return _hmac_new(bytes(key), digestmod="sha256")
-    return hmac.new(bytes(key), digestmod=hashlib.sha256)  # pragma: no cover
+    return _keyed(bytes(key))  # the codec's keyed state: copied per frame, never fed itself
 
 
 def _id_raw(robot_id: str) -> bytes | None:
@@ -220,7 +212,7 @@ class CommandGate:
             h = mac.copy()
             h.update(data[:-TAG_SIZE])
             if hmac.compare_digest(h.digest(), data[-TAG_SIZE:]):
-                _, _, flags, _, rid, seq, st, pt, wl, wr = _CMD_BODY.unpack_from(data)
+                _, _, flags, _, rid, seq, st, pt, wl, wr = _CMD.unpack_from(data)
                 if (
                     rid == self._raw_id
                     and _isfinite(st)
@@ -265,7 +257,7 @@ class CommandGate:
             and _isfinite(pos_left)
             and _isfinite(pos_right)
         ):
-            body = _REPLY_BODY.pack(
+            body = _REPLY.pack(
                 REPLY_MAGIC,
                 VERSION,
                 FLAG_STOPPED if stopped else 0,
