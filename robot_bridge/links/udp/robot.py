@@ -34,7 +34,7 @@ from typing import NamedTuple
 from adp_service.latency import LatencyStats  # the gate's stats type, re-exported
 from adp_service.runtime import Counters, EventLog, RejectLog
 
-from .codec import (  # with its layouts and keyed HMAC state (_CMD, _REPLY, _keyed)
+from .codec import (  # with its layouts, checks and keyed HMAC state (the _ names)
     _CMD,
     _REPLY,
     COMMAND_MAGIC,
@@ -42,8 +42,6 @@ from .codec import (  # with its layouts and keyed HMAC state (_CMD, _REPLY, _ke
     FLAG_KEEPALIVE,
     FLAG_STOP,
     FLAG_STOPPED,
-    ID_SIZE,
-    MIN_KEY_BYTES,
     REPLY_MAGIC,
     TAG_SIZE,
     VERSION,
@@ -51,6 +49,8 @@ from .codec import (  # with its layouts and keyed HMAC state (_CMD, _REPLY, _ke
     LinkError,
     ReplayGuard,
     Reply,
+    _check_key,
+    _id_bytes,
     _keyed,
     decode_command,
     encode_reply,
@@ -78,21 +78,20 @@ _isfinite = math.isfinite
 def _mac(key: bytes):
     """A keyed HMAC-SHA256 object to copy per frame, or None for a key the codec refuses (its
     frames then take the codec's path, which raises as it always did)."""
-    if not isinstance(key, (bytes, bytearray)) or len(key) < MIN_KEY_BYTES:
+    try:
+        _check_key(key)
+    except ValueError:
         return None
     return _keyed(bytes(key))  # the codec's keyed state: copied per frame, never fed itself
 
 
 def _id_raw(robot_id: str) -> bytes | None:
-    """The id as the frames carry it (ASCII, NUL-padded to 32 bytes), or None for an id the codec
+    """The id as the frames carry it (the codec's ``_id_bytes``), or None for an id the codec
     refuses."""
     try:
-        raw = robot_id.encode("ascii")
-    except UnicodeEncodeError:
+        return _id_bytes(robot_id)
+    except LinkError:
         return None
-    if not 0 < len(raw) <= ID_SIZE or b"\0" in raw:
-        return None
-    return raw.ljust(ID_SIZE, b"\0")
 
 
 class Accepted(NamedTuple):
