@@ -45,7 +45,7 @@ from .core.metrics import PAPER_PERIODS, RunningSummary
 from .core.ops import NUMPY
 from .core.reference import RefSample, Trajectory
 from .core.step import batch_step
-from .frames import F8, CheckedHeader, ColumnsDecoder
+from .frames import F8, CheckedHeader, ColumnsDecoder, array_head
 from .latency import LatencyStats
 from .messages import (
     MAX_FUTURE,
@@ -164,7 +164,7 @@ class CommandFrameEncoder:
         vals = buf["value"]
         for k, c in enumerate(cols):
             vals[k] = c
-        head = bytes([0x90 | n]) if n < 16 else b"\xdc" + n.to_bytes(2, "big")
+        head = array_head(n)
         wl, wr, v, w = (msgspec.Raw(head + buf[k].tobytes()) for k in range(4))
         return _cmd_encoder.encode(
             _CmdOut(

@@ -37,6 +37,7 @@ __all__ = [
     "float_column",
     "flag_column",
     "bounded",
+    "array_head",
     "packed_floats",
     "encode_pose_frame",
     "check_ids",
@@ -116,14 +117,17 @@ def bounded(a: np.ndarray, name: str, bound: float) -> np.ndarray:
     return a
 
 
+def array_head(n: int) -> bytes:
+    """The msgpack header of an array of ``n`` items (fixarray or array 16), as msgspec has it."""
+    return bytes([0x90 | n]) if n < 16 else b"\xdc" + n.to_bytes(2, "big")
+
+
 def packed_floats(a: np.ndarray) -> msgspec.Raw:
     """``a`` as the msgpack array of float64 msgspec would write for ``a.tolist()``."""
-    n = a.size
-    head = bytes([0x90 | n]) if n < 16 else b"\xdc" + n.to_bytes(2, "big")
-    out = np.empty(n, F8)
+    out = np.empty(a.size, F8)
     out["tag"] = 0xCB
     out["value"] = a
-    return msgspec.Raw(head + out.tobytes())
+    return msgspec.Raw(array_head(a.size) + out.tobytes())
 
 
 class PoseFrameHead(msgspec.Struct, array_like=True, tag_field="type", tag="pose_frame"):
