@@ -20,8 +20,10 @@ ratio ours / theirs of the medians: the figure that holds on a loaded host.
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -49,6 +51,7 @@ def worker(n: int, frames: int, warm: int, rate: float) -> dict:
     from adp_service.frames import CommandFrameDecoder, encode_pose_frame
 
     d = Path(tempfile.mkdtemp(prefix="bench-intake-"))
+    atexit.register(shutil.rmtree, d, True)  # the worker's process ends after one run
     p = d / "c.toml"
     p.write_text(
         f'prefix = "bench"\nrun_dir = "{d}/runs"\n[controller]\nlaw = "adp_fxt"\n'
