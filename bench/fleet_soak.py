@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -67,9 +68,19 @@ def rss_kib(pid: int) -> int | None:
     return None
 
 
-def soak(n: int, seconds: float, every: float) -> dict:
-    """One run; ``{"samples": {node: [[t, kib], ...]}, "summary": {...}, ...}``."""
+def soak(n: int, seconds: float, every: float, keep: bool = False) -> dict:
+    """One run; ``{"samples": {node: [[t, kib], ...]}, "summary": {...}, ...}``.  Its temporary
+    folder (config, run folder, recording: some 250 MB at N = 100 for 600 s) is removed at the
+    end unless ``keep``."""
     tmp = Path(tempfile.mkdtemp(prefix="fleet-soak-"))
+    try:
+        return _soak(tmp, n, seconds, every)
+    finally:
+        if not keep:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _soak(tmp: Path, n: int, seconds: float, every: float) -> dict:
     cfg = write_config(tmp, n)
     run_dir = tmp / "run"
     summary = tmp / "summary.json"
@@ -173,17 +184,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--robots", type=int, default=100, help="fleet size (100)")
     ap.add_argument("--seconds", type=float, default=600.0, help="run length, s (600)")
     ap.add_argument("--every", type=float, default=5.0, help="sampling period, s (5)")
+    ap.add_argument("--keep", action="store_true", help="keep the run folder (default: removed)")
     a = ap.parse_args(argv)
     if a.seconds <= FIRST_MINUTE:
         ap.error("--seconds must be longer than the first minute (60 s)")
-    r = soak(a.robots, a.seconds, a.every)
+    r = soak(a.robots, a.seconds, a.every, a.keep)
     r["figures"] = {node: figures(s) for node, s in r["samples"].items()}
     for node, f in r["figures"].items():
         f["cores"] = cores(r["cpu_s"].get(node, []))
     lab = r["lab"]
     print(
         f"fleet soak: {a.robots} robots, {a.seconds:g} s, RSS every {a.every:g} s "
-        f"(run folder {r['run_dir']})"
+        + (f"(run folder {r['run_dir']})" if a.keep else "(run folder removed; --keep keeps it)")
     )
     la = r["load_avg_1min"]
     if la:
