@@ -147,25 +147,37 @@ the end, and each chunk costs bytes in the file and CPU in the mirror too, so a 
 entities want few, large chunks (the README's fleet section has the figures).  A clean or
 signalled exit sends what is gathered.  The live stream has its own, short,
 ``live_flush_interval``."""
-FLUSH_ROWS = 200_000
-"""Rows gathered that send the recording's chunks before :data:`FLUSH_INTERVAL` is up."""
-ENTITY_ROWS = 1800
-"""Rows of one entity that send its chunk to the file at the next flush (15 s of a 120 Hz
-stream: a fleet's frames, a robot's poses and commands).  A fleet's chunks of a hundred
-instances a row cost the file's index the most: 5 s chunks grew the mirror 3.7 MiB a lab
-minute in ``bench/mirror_file.py``, 15 s chunks 1.7."""
+FLUSH_ROWS = 400_000
+"""Rows gathered that send all of the recording's chunks before :data:`FLUSH_INTERVAL` is up
+(a 100-robot lab holds some 100 000, in some 10 MB: :class:`_Rows`)."""
+ENTITY_ROWS = 600
+"""Rows of one entity that send its chunk to the file at the next flush (5 s of a 120 Hz
+stream: a fleet's frames, a robot's poses and commands).  The rows wait in memory until then
+(:class:`_Rows`): at 100 robots a fleet's frames are some 8 KB a capture, so 15 s chunks held
+up to 14 MB and swung the mirror's memory by 10 MiB on that period (``bench/mirror_file.py``:
+the RSS after the first minute 148 MiB at 1800 rows, 131 at 600); the file's index, which
+grows by an entry per chunk, hardly notices, as these entities are few."""
 ENTITY_AGE = 60.0
 """Seconds (on the ``stamp`` timeline) an entity's first gathered row may lag the newest row
-gathered before its chunk goes to the file anyway.
+gathered before its chunk goes to the file anyway, at the least (:data:`CHUNK_BUDGET`).
 
-The file's index keeps an entry per chunk in memory until the footer is written (some 1.4 KB
-each, measured by ``bench/mirror_file.py``): at 100 robots, one chunk per entity every
-:data:`FLUSH_INTERVAL` was 360 chunks/s, half a MiB of memory a second.  A robot's low-rate
-series (its ControllerState, Reference and LinkStats come a few times a second at that size)
-therefore wait for :data:`ENTITY_ROWS` rows or this age, whichever comes first; text logs go
-every flush.  A clean or signalled end sends everything; a killed mirror loses up to this
-much of the low-rate series (the events are in ``events.jsonl`` too) and up to
-:data:`ENTITY_ROWS` rows and a flush interval of the others (20 s at 120 Hz)."""
+The file's index keeps an entry per chunk in memory until the footer is written (some 1.4 to
+3 KB each: Rerun's manifest row pads every component and timeline the recording has), so its
+growth is the chunk rate: at 100 robots, one chunk per entity every :data:`FLUSH_INTERVAL` was
+360 chunks/s, half a MiB of memory a second.  A robot's low-rate series (its
+ControllerState, Reference and LinkStats come a few times a second at that size) therefore
+wait for :data:`ENTITY_ROWS` rows or this age, whichever comes first; text logs go every
+flush.  The file's entities start staggered (:class:`_Columns`), so the rows held stay level.
+A clean or signalled end sends everything; a killed mirror loses up to this much (at 100
+robots twice this, :data:`CHUNK_BUDGET`) of the low-rate series (the events are in
+``events.jsonl`` too) and up to :data:`ENTITY_ROWS` rows and a flush interval of the others
+(10 s at 120 Hz)."""
+CHUNK_BUDGET = 7.0
+"""Chunks a second the file's entities may take (each costs its index entry until the end):
+with more entities than :data:`ENTITY_AGE` times this (a fleet of more than some 50 robots,
+8 entities each), an entity's rows wait entities / budget s (at 100 robots some 115 s), so the
+index grows by about 1 MiB a minute rather than 2 (``bench/mirror_file.py``, 600 lab s: 14.9
+chunks/s and +2.8 MiB a lab minute without the budget, 9.4 and +1.7 with it)."""
 CLOSE_FLUSH = 10.0
 """Seconds each stream may take to flush when the recording is closed."""
 SYNC_INTERVAL = 1.0
@@ -264,19 +276,115 @@ def check_key(keys: Keys, key: str, msg) -> None:
 
 # --- rows for send_columns --------------------------------------------------------------------
 
+_WIDTH = {"scalar": 1, "point": 2, "arrow": 4, "scalars": 1, "points": 2, "arrows": 4}
+"""Floats per instance of each row kind (text rows have none)."""
+_MULTI = frozenset({"scalars", "points", "arrows"})
+"""The kinds whose rows hold several instances each (a group of series, a fleet's frame)."""
+_FIRST_ROWS = 16
+"""Rows an entity's buffers hold at first; they double as they fill."""
+_GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
+
+
+class _Rows:
+    """One entity's rows gathered until they are sent: numpy buffers, not Python objects.
+
+    A row's times (one float per timeline) and its floats go into arrays that double as they
+    fill (a multi-instance row's instance count into a third), so a hundred thousand rows
+    held for :data:`ENTITY_AGE` are a few large blocks, given back whole when sent, rather
+    than millions of small tuples and floats scattered over the heap.  Text rows keep their
+    (text, level) pairs in a list.  ``share`` (0 to 1] scales the entity's rows and age limits
+    (:meth:`_Columns.flush_due`): an entity's first chunk is cut short by its own share so that
+    entities started together do not all fill and go out together.
+    """
+
+    __slots__ = ("kind", "width", "times", "n", "vals", "nv", "lens", "text", "share")
+
+    def __init__(self, kind: str, n_times: int, share: float = 1.0):
+        self.kind = kind
+        self.width = _WIDTH.get(kind, 0)
+        self.times = np.empty((n_times, _FIRST_ROWS))
+        self.n = 0
+        self.vals = np.empty(_FIRST_ROWS * max(self.width, 1))
+        self.nv = 0
+        self.lens = np.empty(_FIRST_ROWS, dtype=np.int64) if kind in _MULTI else None
+        self.text: list | None = [] if kind == "text" else None
+        self.share = share
+
+    def add(self, times, value) -> None:
+        n = self.n
+        if n == self.times.shape[1]:
+            self.times = _grown(self.times, 2 * n)
+            if self.lens is not None:
+                self.lens = _grown(self.lens, 2 * n)
+        self.times[:, n] = times
+        self.n = n + 1
+        if self.text is not None:
+            self.text.append(value)
+            return
+        if self.lens is None:
+            k, v = self.width, value
+        else:
+            v = np.asarray(value, dtype=np.float64).reshape(-1)
+            k = v.size
+            self.lens[n] = k // self.width
+        nv = self.nv
+        if nv + k > self.vals.size:
+            self.vals = _grown(self.vals, max(2 * self.vals.size, nv + k))
+        if k == 1 and self.lens is None:  # a scalar
+            self.vals[nv] = v
+        else:
+            self.vals[nv : nv + k] = v
+        self.nv = nv + k
+
+    def stamp(self, at: int) -> np.ndarray:
+        """The times of timeline ``at`` (its place among the entity's timelines), row by row."""
+        return self.times[at, : self.n]
+
+    def columns(self, rr):
+        """The rows as ``send_columns`` takes them."""
+        if self.text is not None:
+            return rr.TextLog.columns(
+                text=[t for t, _ in self.text], level=[lv for _, lv in self.text]
+            )
+        v = self.vals[: self.nv]
+        kind = self.kind
+        if kind in ("scalar", "scalars"):
+            cols = rr.Scalars.columns(scalars=v)
+        elif kind in ("point", "points"):
+            cols = rr.Points2D.columns(positions=v.reshape(-1, 2))
+        elif kind in ("arrow", "arrows"):
+            a = v.reshape(-1, 4)
+            cols = rr.Arrows2D.columns(origins=a[:, :2], vectors=a[:, 2:])
+        else:
+            raise ValueError(f"unknown row kind {kind!r}")
+        return cols if self.lens is None else cols.partition(self.lens[: self.n])
+
+
+def _grown(a: np.ndarray, size: int) -> np.ndarray:
+    """``a`` copied into a buffer of ``size`` along its last axis."""
+    b = np.empty((*a.shape[:-1], size), dtype=a.dtype)
+    b[..., : a.shape[-1]] = a
+    return b
+
 
 class _Columns:
     """Rows gathered per entity until the next flush, then sent with ``send_columns``.
 
     An entity always gets the same timelines, so one group is keyed by
-    (entity path, archetype, timeline names).
+    (entity path, archetype, timeline names).  With ``stagger`` (the file's), each entity's
+    first chunk is cut short by a share of its own (spread evenly, in the order entities first
+    come), so the entities of a fleet started together go out spread over
+    :data:`ENTITY_AGE` rather than all in the same flush: the rows held, and the memory they
+    take, stay level instead of rising and falling by tens of MiB on that period.
     """
 
-    def __init__(self, rate_hz: float | None = None):
-        self._groups: dict[tuple, tuple[dict[str, list], list]] = {}
+    def __init__(self, rate_hz: float | None = None, stagger: bool = False):
+        self._groups: dict[tuple, _Rows] = {}
         self.pending = 0
         self._gap = 1.0 / rate_hz if rate_hz else 0.0
         self._next: dict[str, float] = {}  # per entity: the stamp from which the next row passes
+        self._stagger = stagger
+        self._started: set[str] = set()  # entities whose first chunk has begun
         self.skipped = 0  # rows left out by the decimation
         self.sent = 0
         self.oldest: float | None = None  # stamp of the oldest row waiting (s)
@@ -305,10 +413,12 @@ class _Columns:
         gkey = (path, kind, tuple(times))
         group = self._groups.get(gkey)
         if group is None:
-            group = self._groups[gkey] = ({t: [] for t in times}, [])
-        for t, v in times.items():
-            group[0][t].append(v)
-        group[1].append(value)
+            share = 1.0
+            if self._stagger and path not in self._started:
+                self._started.add(path)
+                share = 1.0 - (len(self._started) * _GOLDEN) % 1.0  # in (0, 1]
+            group = self._groups[gkey] = _Rows(kind, len(times), share)
+        group.add(tuple(times.values()), value)
         self.pending += 1
 
     def flush(self, rec, keep=None) -> float | None:
@@ -319,13 +429,19 @@ class _Columns:
     def flush_due(self, rec, rows: int | None = None, age: float | None = None) -> float | None:
         """Send the groups of at least ``rows`` rows (:data:`ENTITY_ROWS`), those whose first
         row is ``age`` s (:data:`ENTITY_AGE`) older than the newest row gathered (``stamp``) and
-        every text log; keep the rest gathering.  The oldest stamp sent (s), or None."""
+        every text log; keep the rest gathering.  An entity's first chunk (with ``stagger``)
+        goes at its share of ``rows`` and ``age``.  The oldest stamp sent (s), or None."""
         rows = ENTITY_ROWS if rows is None else rows
-        since = self.newest - (ENTITY_AGE if age is None else age)
+        age = ENTITY_AGE if age is None else age
+        if self._stagger:  # many entities: each waits longer, the file's chunks stay few
+            age = max(age, len(self._started) / CHUNK_BUDGET)
+        newest = self.newest
 
-        def hold(gkey, group) -> bool:
-            stamps = group[0].get(TIMELINE_STAMP)
-            return gkey[1] != "text" and len(group[1]) < rows and bool(stamps) and stamps[0] > since
+        def hold(gkey, g: _Rows) -> bool:
+            if g.kind == "text" or g.n >= rows * g.share:
+                return False
+            at = _stamp_at(gkey)
+            return at is not None and g.times[at, 0] > newest - age * g.share
 
         return self._send(rec, hold)
 
@@ -339,50 +455,35 @@ class _Columns:
         else:
             self._groups = {k: g for k, g in groups.items() if hold(k, g)}
             groups = {k: g for k, g in groups.items() if k not in self._groups}
-        n = sum(len(values) for _, values in groups.values())
+        n = sum(g.n for g in groups.values())
         self.sent, self.pending = self.sent + n, self.pending - n
         sent_oldest = _oldest(groups)
         self.oldest = _oldest(self._groups)
-        for (path, kind, _), (times, values) in groups.items():
-            indexes = [_time_column(rr, t, v) for t, v in times.items()]
-            rec.send_columns(path, indexes=indexes, columns=_component_columns(rr, kind, values))
+        for (path, _, names), g in groups.items():
+            indexes = [_time_column(rr, t, g.times[j, : g.n]) for j, t in enumerate(names)]
+            rec.send_columns(path, indexes=indexes, columns=g.columns(rr))
         return sent_oldest
 
 
+def _stamp_at(gkey: tuple) -> int | None:
+    """Where the ``stamp`` timeline is among a group's timelines (None: it has none)."""
+    names = gkey[2]
+    return names.index(TIMELINE_STAMP) if TIMELINE_STAMP in names else None
+
+
 def _oldest(groups: dict) -> float | None:
-    stamps = [min(times[TIMELINE_STAMP]) for times, _ in groups.values() if TIMELINE_STAMP in times]
+    stamps = []
+    for gkey, g in groups.items():
+        at = _stamp_at(gkey)
+        if at is not None and g.n:
+            stamps.append(float(g.stamp(at).min()))
     return min(stamps) if stamps else None
 
 
-def _time_column(rr, timeline: str, values: list[float]):
-    arr = np.asarray(values, dtype=np.float64)
+def _time_column(rr, timeline: str, values: np.ndarray):
     if timeline in _TIMESTAMP_TIMELINES:
-        return rr.TimeColumn(timeline, timestamp=arr)
-    return rr.TimeColumn(timeline, duration=arr)
-
-
-def _component_columns(rr, kind: str, values: list):
-    if kind == "scalar":
-        return rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64))
-    if kind == "point":
-        return rr.Points2D.columns(positions=np.asarray(values, dtype=np.float64).reshape(-1, 2))
-    if kind == "arrow":
-        a = np.asarray(values, dtype=np.float64).reshape(-1, 4)
-        return rr.Arrows2D.columns(origins=a[:, :2], vectors=a[:, 2:])
-    if kind == "text":
-        return rr.TextLog.columns(text=[t for t, _ in values], level=[lv for _, lv in values])
-    # rows of several instances each: a group of series, a fleet's frame
-    lengths = [len(v) for v in values]
-    if kind == "scalars":
-        flat = np.concatenate([np.asarray(v, dtype=np.float64) for v in values])
-        return rr.Scalars.columns(scalars=flat).partition(lengths)
-    if kind == "points":
-        flat = np.concatenate([np.asarray(v, dtype=np.float64).reshape(-1, 2) for v in values])
-        return rr.Points2D.columns(positions=flat).partition(lengths)
-    if kind == "arrows":
-        flat = np.concatenate([np.asarray(v, dtype=np.float64).reshape(-1, 4) for v in values])
-        return rr.Arrows2D.columns(origins=flat[:, :2], vectors=flat[:, 2:]).partition(lengths)
-    raise ValueError(f"unknown row kind {kind!r}")
+        return rr.TimeColumn(timeline, timestamp=values)
+    return rr.TimeColumn(timeline, duration=values)
 
 
 def _pct(a, q) -> float | None:
@@ -405,7 +506,7 @@ class _Logger:
         panels: list[str] | None = None,
     ):
         self.rec = rec
-        self.cols = _Columns()
+        self.cols = _Columns(stagger=True)
         self.live = live  # the viewer's stream (live mode): decimated per entity, its own flushes
         self.live_cols = _Columns(live_rate_hz) if live is not None else None
         self.live_lag_ms: list[float] = []  # per live send: now - the oldest row's stamp
@@ -1000,6 +1101,29 @@ class _Mirror:
         }
 
 
+MMAP_THRESHOLD = 256 * 1024
+"""Bytes from which glibc gives a block its own mapping (:func:`_fix_mmap_threshold`)."""
+
+
+def _fix_mmap_threshold() -> bool:
+    """Keep glibc's mmap threshold at :data:`MMAP_THRESHOLD` (``mallopt``); False elsewhere.
+
+    glibc raises the threshold to the size of each mapped block freed, up to 32 MiB, so the
+    mirror's large column buffers (a fleet entity's 15 s of rows: several MiB) would come from
+    the heap after the first flush, and the heap fragments; blocks with their own mapping go
+    back to the system whole when freed.  Called before the mirror starts any thread."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return mallopt(-3, MMAP_THRESHOLD) == 1  # M_MMAP_THRESHOLD
+
+
 def _heap_trimmer():
     """glibc's ``malloc_trim`` (ctypes), or None on another C library."""
     import ctypes
@@ -1134,6 +1258,7 @@ def run_mirror(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
         print("mirror: mode off, nothing to record", flush=True)
         return 0
     path = run_dir / cfg.mirror.path
+    _fix_mmap_threshold()
     for folder in (run_dir, path.parent):
         try:
             folder.mkdir(parents=True, exist_ok=True)

@@ -6,6 +6,9 @@ from __future__ import annotations
 import collections
 import time
 
+import numpy as np
+import pytest
+
 from adp_service import messages as m
 from adp_service import mirror as mirror_mod
 from adp_service.config import Config
@@ -190,3 +193,114 @@ def test_a_frames_references_follow_its_bodies_and_their_newest_references(tmp_p
     assert rows == [[3.0], [1.0, 3.5], [3.5, 1.0], [1.0], [9.0, 1.0]]
     assert [len(c) for c in styles] == [1, 2, 2, 1, 2]  # one style per change of who has one
     assert styles[1] == list(reversed(styles[2]))
+
+
+def test_rows_grown_past_their_first_buffers_come_out_as_they_went_in(tmp_path):
+    """Every kind of row, through buffers that double several times, read back from a file:
+    the times, values and instance counts as added, variable-width rows included."""
+    import rerun as rr
+    from rerun.chunk import RrdReader
+
+    rec = rr.RecordingStream("adp-service", recording_id="rows")
+    rec.save(tmp_path / "file.rrd")
+    cols = _Columns()
+    n = 100  # past _FIRST_ROWS (16): three doublings
+    want: dict[str, list] = collections.defaultdict(list)
+    for i in range(n):
+        t = T0 + i * 0.01
+        times = {"stamp": t, "trajectory_time": 0.5 * i}
+        cols.add("/a/scalar", "scalar", times, 0.25 * i)
+        cols.add("/a/point", "point", times, (i, -i))
+        cols.add("/a/arrow", "arrow", times, (i, 1.0, 2.0, 3.0))
+        width = 1 + i % 4  # a row of 1 to 4 instances
+        cols.add("/a/scalars", "scalars", times, tuple(float(i + k) for k in range(width)))
+        pts = [(float(i), float(k)) for k in range(width)]
+        cols.add("/a/points", "points", times, np.array(pts))
+        cols.add("/a/log", "text", {"stamp": t}, (f"line {i}", "WARN"))
+        want["/a/scalars"].append([float(i + k) for k in range(width)])
+        want["/a/points"].append([list(p) for p in pts])
+    assert cols.pending == 6 * n
+    cols.flush(rec)
+    rec.flush()
+    rec.disconnect()
+    got: dict[str, dict] = {}
+    for ch in RrdReader(tmp_path / "file.rrd").stream():
+        if ch.is_static or not ch.entity_path.startswith("/a/"):
+            continue
+        rb = ch.to_record_batch()
+        got[ch.entity_path] = {
+            c: rb.column(c).cast("int64").to_pylist()  # ns
+            if c in ("stamp", "trajectory_time")
+            else rb.column(c).to_pylist()
+            for c in rb.schema.names
+        }
+    stamps = [T0 + i * 0.01 for i in range(n)]
+    for path, cols_ in got.items():
+        assert [s / 1e9 for s in cols_["stamp"]] == pytest.approx(stamps, abs=1e-6), path
+    assert [v for (v,) in got["/a/scalar"]["Scalars:scalars"]] == [0.25 * i for i in range(n)]
+    assert got["/a/point"]["Points2D:positions"] == [[[float(i), float(-i)]] for i in range(n)]
+    assert got["/a/arrow"]["Arrows2D:origins"][7] == [[7.0, 1.0]]
+    assert got["/a/arrow"]["Arrows2D:vectors"][7] == [[2.0, 3.0]]
+    assert got["/a/scalars"]["Scalars:scalars"] == want["/a/scalars"]
+    assert got["/a/points"]["Points2D:positions"] == want["/a/points"]
+    assert got["/a/log"]["TextLog:text"] == [[f"line {i}"] for i in range(n)]
+    assert [d / 1e9 for d in got["/a/scalar"]["trajectory_time"]] == [0.5 * i for i in range(n)]
+
+
+def test_staggered_entities_go_out_spread_over_the_age_not_together():
+    """The file's entities of a fleet started together: their first chunks are cut short by
+    shares spread over (0, 1], so each flush sends a few of them, and the rows held stay level
+    after the first age; without the stagger they all go in one flush and the rows held swing
+    from nothing to everything."""
+    rate, entities, flush, seconds = 2.0, 120, 5.0, 4 * ENTITY_AGE
+
+    def run(stagger: bool) -> tuple[list[int], list[int]]:
+        cols, sink = _Columns(stagger=stagger), _Sink()
+        per_flush, held = [], []
+        t, next_flush = T0, T0 + flush
+        while t < T0 + seconds:
+            for e in range(entities):
+                cols.add(f"/plots/r{e}/error", "scalars", {"stamp": t}, (0.1, 0.2, 0.3))
+            t += 1.0 / rate
+            if t >= next_flush:
+                before = len(sink.sent)
+                cols.flush_due(sink)
+                per_flush.append(len(sink.sent) - before)
+                held.append(cols.pending)
+                next_flush += flush
+        return per_flush, held
+
+    sent, held = run(stagger=True)
+    steady = held[int(ENTITY_AGE / flush) :]
+    assert max(sent) <= entities * flush / ENTITY_AGE * 2  # some 10 a flush, not 120
+    assert sum(sent) >= entities * (seconds / ENTITY_AGE - 1)  # each still every ENTITY_AGE
+    assert max(steady) < 1.3 * min(steady)  # level
+    sent0, held0 = run(stagger=False)
+    assert max(sent0) == entities  # all in one flush
+    assert min(held0[int(ENTITY_AGE / flush) :]) < 0.1 * max(held0)  # and the swing
+
+
+def test_a_large_fleets_entities_wait_longer_so_the_file_keeps_to_its_chunk_budget():
+    """More entities than ENTITY_AGE x CHUNK_BUDGET: each waits entities / budget s, so the
+    chunks a second (each an index entry held until the end) stay near the budget."""
+    from adp_service.mirror import CHUNK_BUDGET
+
+    entities = int(3 * ENTITY_AGE * CHUNK_BUDGET)  # waits of 3 ENTITY_AGE
+    wait = entities / CHUNK_BUDGET
+    cols, sink = _Columns(stagger=True), _Sink()
+    t, flushes = T0, []
+    while t < T0 + 3 * wait:
+        for e in range(entities):
+            cols.add(f"/plots/r{e}/loss", "scalar", {"stamp": t}, 0.0)
+        t += 5.0  # a row each per flush
+        before = len(sink.sent)
+        cols.flush_due(sink)
+        flushes.append(len(sink.sent) - before)
+    later = flushes[int(wait / 5.0) :]  # every entity past its first, shortened chunk
+    assert sum(later) / (5.0 * len(later)) < 1.2 * CHUNK_BUDGET
+    assert sum(later) / (5.0 * len(later)) > 0.8 * CHUNK_BUDGET  # and still every entity
+    small = _Columns(stagger=True), _Sink()  # a small lab keeps ENTITY_AGE
+    small[0].add("/plots/r/loss", "scalar", {"stamp": T0}, 0.0)
+    small[0].add("/plots/r/loss", "scalar", {"stamp": T0 + ENTITY_AGE}, 0.0)
+    small[0].flush_due(small[1])
+    assert small[1].sent == [("/plots/r/loss", 2)]

@@ -9,7 +9,7 @@ T0 = 1.8e9
 
 
 def kept(cols: _Columns, path: str = "/world/r/robot") -> int:
-    return sum(len(v) for (p, _, _), (_, v) in cols._groups.items() if p == path)
+    return sum(g.n for (p, _, _), g in cols._groups.items() if p == path)
 
 
 def test_120_hz_in_30_hz_out_per_entity_on_the_stamp_grid():
