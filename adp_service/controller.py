@@ -415,7 +415,8 @@ class Controller:
         """Write every robot's weights and trajectory time (a write error is logged, not raised)."""
         if not self.law.n_weights:
             return
-        if self.fleet is not None:  # one file for the whole fleet
+        if self.fleet is not None:  # one file for the whole fleet, which this controller drives
+            # alone: the config refuses standbys on frames, so no robot's weights here are idle
             loops = self.loops.values()
             W = [w for loop in loops for w in loop.weights_of(self.law.name)]
             self.save_fleet_checkpoint(list(self.loops), W, [loop.t for loop in loops])

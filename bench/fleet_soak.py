@@ -6,7 +6,10 @@ a temporary run folder, and samples every node's resident memory (``VmRSS`` of
 ``/proc/<pid>/status``; the pids are the launcher's children, named from its start events in
 ``events.jsonl``) every ``--every`` s (5).  Prints per node: the RSS at 60 s, at the end, the
 maximum, and the change after the first minute (end against 60 s, and the largest departure
-from the 60 s figure at any later sample), the CPU cores it used after the first minute, and
+from the 60 s figure at any later sample; the verdict), the trend after the minute (a
+least-squares slope in MiB a minute, of the RSS and of its anonymous part, the heap, alone:
+a slope is a growth, where one late sample may land on the top of a cycle), the CPU cores it
+used after the first minute, and
 the recording's size, with the verdict against the issue's target (issue 13: "ten minutes at
 N = 100: every node's resident memory flat within 10 % after the first minute").  The lab runs
 the ``adp_service`` of ``PYTHONPATH`` (run it from outside a tree, as ``python -m`` puts the
@@ -58,14 +61,22 @@ def write_config(tmp: Path, n: int) -> Path:
 
 def rss_kib(pid: int) -> int | None:
     """``VmRSS`` of ``pid`` in KiB, or None once it is gone."""
+    return status_kib(pid).get("VmRSS")
+
+
+def status_kib(pid: int) -> dict[str, int]:
+    """``VmRSS``, ``RssAnon`` (the heap), ``RssFile`` and ``RssShmem`` of ``pid`` in KiB
+    (empty once it is gone)."""
+    out = {}
     try:
         with open(f"/proc/{pid}/status") as f:
             for ln in f:
-                if ln.startswith("VmRSS:"):
-                    return int(ln.split()[1])
+                if ln.startswith(("VmRSS:", "RssAnon:", "RssFile:", "RssShmem:")):
+                    name, kib = ln.split()[:2]
+                    out[name[:-1]] = int(kib)
     except OSError:
-        return None
-    return None
+        return {}
+    return out
 
 
 def soak(n: int, seconds: float, every: float, keep: bool = False) -> dict:
@@ -90,7 +101,8 @@ def _soak(tmp: Path, n: int, seconds: float, every: float) -> dict:
     log = open(log_path, "w")
     t0 = time.time()
     lab = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    samples: dict[str, list[list[float]]] = {}
+    samples: dict[str, list[list[float]]] = {}  # per node: [t, VmRSS KiB]
+    anon: dict[str, list[list[float]]] = {}  # per node: [t, RssAnon KiB]
     cpu_s: dict[str, list[list[float]]] = {}  # per node: [t, CPU s so far]
     load: list[float] = []
     try:
@@ -102,10 +114,11 @@ def _soak(tmp: Path, n: int, seconds: float, every: float) -> dict:
             names[lab.pid] = "launcher"
             t = round(time.time() - t0, 1)
             for pid in [lab.pid, *_children(lab.pid)]:
-                kib, cpu = rss_kib(pid), _cpu(pid)
-                if kib is not None:
+                st, cpu = status_kib(pid), _cpu(pid)
+                if "VmRSS" in st:
                     name = names.get(pid, f"pid {pid}")
-                    samples.setdefault(name, []).append([t, kib])
+                    samples.setdefault(name, []).append([t, st["VmRSS"]])
+                    anon.setdefault(name, []).append([t, st.get("RssAnon", 0)])
                     if cpu is not None:
                         cpu_s.setdefault(name, []).append([t, cpu])
             load.append(os.getloadavg()[0])
@@ -125,6 +138,7 @@ def _soak(tmp: Path, n: int, seconds: float, every: float) -> dict:
         "every": every,
         "run_dir": str(run_dir),
         "samples": samples,
+        "anon": anon,
         "cpu_s": cpu_s,
         "recording_mb": _size_mb(run_dir / "recording.rrd"),
         "mirror": _mirror_stats(run_dir),
@@ -170,6 +184,7 @@ def figures(samples: list[list[float]]) -> dict:
     end_ = after[-1]
     dev = max(abs(k - base) for k in after) / base * 100.0
     return {
+        "slope_mib_per_min": slope(samples),
         "at_60s": base / 1024,
         "end": end_ / 1024,
         "max": max(kib for _, kib in samples) / 1024,
@@ -177,6 +192,19 @@ def figures(samples: list[list[float]]) -> dict:
         "max_departure_pct": dev,
         "flat": dev <= TARGET,
     }
+
+
+def slope(samples: list[list[float]]) -> float | None:
+    """The least-squares trend after the first minute, MiB a minute: a growth, as against a
+    single late sample that lands on the top of a cycle."""
+    after = [(t, kib) for t, kib in samples if t >= FIRST_MINUTE]
+    if len(after) < 3:
+        return None
+    t, kib = zip(*after)
+    tm, km = sum(t) / len(t), sum(kib) / len(kib)
+    var = sum((x - tm) ** 2 for x in t)
+    cov = sum((x - tm) * (y - km) for x, y in zip(t, kib))
+    return cov / var / 1024 * 60 if var > 0 else None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -192,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     r["figures"] = {node: figures(s) for node, s in r["samples"].items()}
     for node, f in r["figures"].items():
         f["cores"] = cores(r["cpu_s"].get(node, []))
+        f["anon_slope_mib_per_min"] = slope(r["anon"].get(node, []))
     lab = r["lab"]
     print(
         f"fleet soak: {a.robots} robots, {a.seconds:g} s, RSS every {a.every:g} s "
@@ -220,7 +249,8 @@ def main(argv: list[str] | None = None) -> int:
         )
     print(
         f"{'node':<11} {'RSS@60s MiB':>11} {'end MiB':>8} {'max MiB':>8} "
-        f"{'end vs 60s':>10} {'max dev':>8} {'cores':>6}  verdict (<= {TARGET:g} %)"
+        f"{'end vs 60s':>10} {'max dev':>8} {'MiB/min':>7} {'anon':>6} {'cores':>6}  "
+        f"verdict (<= {TARGET:g} %)"
     )
     ok = True
     for node, f in sorted(r["figures"].items()):
@@ -231,13 +261,19 @@ def main(argv: list[str] | None = None) -> int:
         if node != "launcher":
             ok &= f["flat"]
         c = "n/a" if f["cores"] is None else f"{f['cores']:.2f}"
+        sl, sa = f["slope_mib_per_min"], f["anon_slope_mib_per_min"]
         print(
             f"{node:<11} {f['at_60s']:>11.1f} {f['end']:>8.1f} {f['max']:>8.1f} "
-            f"{f['change_end_pct']:>+9.1f}% {f['max_departure_pct']:>7.1f}% {c:>6}  {verdict}"
+            f"{f['change_end_pct']:>+9.1f}% {f['max_departure_pct']:>7.1f}% "
+            f"{_num(sl):>7} {_num(sa):>6} {c:>6}  {verdict}"
         )
     print(f"target (every node flat within {TARGET:g} % after 60 s): {'met' if ok else 'NOT met'}")
     write_json(a.json, r, indent=1)
     return 0
+
+
+def _num(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:+.2f}"
 
 
 if __name__ == "__main__":
