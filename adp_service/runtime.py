@@ -238,9 +238,10 @@ class Counters:
             return key
         return OTHER_KEYS
 
-    def ok(self, key: str) -> None:
+    def ok(self, key: str, n: int = 1) -> None:
+        """Count ``n`` messages received on ``key`` and accepted."""
         with self._lock:
-            self.received[self._fold(key)] += 1
+            self.received[self._fold(key)] += n
 
     def reject(self, key: str, reason: str) -> None:
         with self._lock:

@@ -36,6 +36,11 @@ from typing import NamedTuple
 
 from ..base import LinkError
 
+try:  # OpenSSL's HMAC object itself: hmac.HMAC wraps it in Python-level copy/update/digest
+    from _hashlib import hmac_new as _openssl_hmac
+except ImportError:  # pragma: no cover - a Python built without OpenSSL's hashlib
+    _openssl_hmac = None
+
 __all__ = [
     "VERSION",
     "COMMAND_MAGIC",
@@ -166,7 +171,16 @@ class Reply(NamedTuple):
 @functools.lru_cache(maxsize=4096)  # a fleet's keys, each keyed once
 def _keyed(key: bytes):
     """HMAC-SHA256 keyed with ``key`` and nothing fed yet: each tag is a copy of it (the key's
-    pads hashed once, not per datagram; the same tag as ``hmac.new(key, body, sha256)``)."""
+    pads hashed once, not per datagram; the same tag as ``hmac.new(key, body, sha256)``).
+
+    OpenSSL's own HMAC object where there is one: the same ``copy``, ``update`` and ``digest``
+    as :class:`hmac.HMAC`, without its Python layer (half a microsecond a datagram on a slow
+    host, both ways)."""
+    if _openssl_hmac is not None:
+        try:
+            return _openssl_hmac(key, digestmod="sha256")
+        except ValueError:  # pragma: no cover - an OpenSSL without sha256 (FIPS builds have it)
+            pass
     return hmac.new(key, digestmod=hashlib.sha256)
 
 
@@ -413,6 +427,28 @@ class HostCodec:
                         bool(flags & FLAG_STOPPED),
                     )
         return decode_reply(data, self.key, self.robot)
+
+    def reply_seq(self, data: bytes) -> int:
+        """The sequence number ``data``, a reply from the robot, echoes: :meth:`reply`'s checks
+        and errors, without building the :class:`Reply` (a bridge decodes the newest one only,
+        when it reports it)."""
+        if (
+            type(data) is bytes
+            and len(data) == REPLY_SIZE
+            and data.startswith(_REPLY_HEAD)
+            and self._idb is not None
+        ):
+            h = self._keyed.copy()
+            h.update(data[:-TAG_SIZE])
+            if _compare_digest(h.digest(), data[-TAG_SIZE:]):
+                f = _REPLY.unpack_from(data)
+                if f[4] == self._idb and all(map(_isfinite, f[6:12])):
+                    return f[5]
+        return decode_reply(data, self.key, self.robot).seq
+
+
+_compare_digest = hmac.compare_digest
+_isfinite = math.isfinite
 
 
 class ReplayGuard:

@@ -80,14 +80,15 @@ class UdpLink(MeterUnderLock, RobotLink):
         self.shared = shared
         if shared is None:
             self.sock = open_link_socket(robot)
-            self._out = self.sock.send
+            self._addr: tuple | None = None  # connected: send()
         else:
-            self.sock, addr = shared.add(self, robot)
-            self._out = lambda data: self.sock.sendto(data, addr)
+            self.sock, self._addr = shared.add(self, robot)
+        self._send, self._sendto = self.sock.send, self.sock.sendto
         self.seq = SequenceCounter()
         self.meter = LinkMeter(reply_timeout)
         self.lock = threading.Lock()
-        self.odom: Reply | None = None
+        self._odom: bytes | None = None  # the newest valid reply, decoded when reported
+        self._odom_seq = -1
 
     def describe(self) -> str:
         return self.key.replace("/", " ", 1)
@@ -104,7 +105,10 @@ class UdpLink(MeterUnderLock, RobotLink):
                 frame.stop,
                 frame.keepalive,
             )
-            self._out(data)  # OSError to the caller, which counts it
+            if self._addr is None:  # OSError to the caller, which counts it
+                self._send(data)
+            else:
+                self._sendto(data, self._addr)
             self.meter.on_sent(seq, time.monotonic())
 
     def poll(self, timeout: float) -> None:
@@ -140,23 +144,35 @@ class UdpLink(MeterUnderLock, RobotLink):
     def take_reply(self, data: bytes, now: float) -> None:
         """One datagram from the robot, received at monotonic ``now`` (s): match its RTT and
         keep the newest odometry, or count the reject."""
+        if self.accept_reply(data, now):
+            self.rejects.counters.ok(self.key)
+
+    def accept_reply(self, data: bytes, now: float) -> bool:
+        """:meth:`take_reply` but for counting a valid reply (``ok``): whether it was one (a
+        caller reading many counts them together)."""
         try:
-            rep = self.codec.reply(data)
+            seq = self.codec.reply_seq(data)
             with self.lock:
-                self.meter.on_reply(rep.seq, now)
-                if self.odom is None or rep.seq > self.odom.seq:
-                    self.odom = rep
+                self.meter.on_reply(seq, now)
+                if seq > self._odom_seq:
+                    self._odom, self._odom_seq = data, seq
         except LinkError as e:
             with self.lock:
                 self.meter.on_reject(e.reason)
             self.rejects.reject(self.key, e.reason, e.detail, robot=self.id)
-            return
-        self.rejects.counters.ok(self.key)
+            return False
+        return True
+
+    @property
+    def odom(self) -> Reply | None:
+        """The newest valid reply (the highest sequence number), or None before any."""
+        with self.lock:
+            data = self._odom
+        return None if data is None else self.codec.reply(data)
 
     def odometry(self) -> dict | None:
         """The newest reply's fields but its robot and seq, or None before any."""
-        with self.lock:
-            o = self.odom
+        o = self.odom
         if o is None:
             return None
         return {k: v for k, v in o._asdict().items() if k not in ("robot", "seq")}
@@ -176,6 +192,8 @@ def open_link(
 
 _SO_TIMESTAMP = getattr(socket, "SO_TIMESTAMP", 29)  # Linux's number where Python has none
 _TIMEVAL = struct.Struct("@qq")  # struct timeval: s, us
+_unpack_timeval = _TIMEVAL.unpack_from
+_SOL_SOCKET = socket.SOL_SOCKET
 _CMSG_SIZE = socket.CMSG_SPACE(_TIMEVAL.size)
 _SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 
@@ -245,11 +263,25 @@ class SharedSocket:
 
     def read(self, sock: socket.socket) -> int:
         """Read ``sock`` until empty.  Each reply is matched at its arrival in the kernel (its
-        receive timestamp), not when it is read: reading in batches keeps the RTT exact."""
+        receive timestamp), not when it is read: reading in batches keeps the RTT exact.  The
+        valid replies are counted (``ok``) once per link and batch."""
         n = 0
+        oks: dict[UdpLink, int] = {}
+        try:
+            n = self._read(sock, oks)
+        finally:
+            ok = self.rejects.counters.ok
+            for link, k in oks.items():
+                ok(link.key, k)
+        return n
+
+    def _read(self, sock: socket.socket, oks: dict) -> int:
+        n = 0
+        recvmsg, get = sock.recvmsg, self.links.get
+        monotonic, wall = time.monotonic, time.time
         while True:
             try:
-                data, anc, _, addr = sock.recvmsg(2048, _CMSG_SIZE)
+                data, anc, _, addr = recvmsg(2048, _CMSG_SIZE)
             except BlockingIOError:
                 return n
             except ConnectionRefusedError:
@@ -258,18 +290,19 @@ class SharedSocket:
                 _recv_failed(self.rejects, self.key, e)
                 return n
             n += 1
-            link = self.links.get(addr[:2])
+            link = get(addr) if len(addr) == 2 else get(addr[:2])
             if link is None:
                 self.rejects.reject(
                     self.key, "unknown_sender", f"a datagram from {addr[0]}:{addr[1]}"
                 )
                 continue
-            now = time.monotonic()
+            now = monotonic()
             for level, kind, stamp in anc:
-                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMP and len(stamp) >= 16:
-                    sec, usec = _TIMEVAL.unpack_from(stamp)
-                    now -= max(0.0, time.time() - (sec + usec * 1e-6))
-            link.take_reply(data, now)
+                if level == _SOL_SOCKET and kind == _SO_TIMESTAMP and len(stamp) >= 16:
+                    sec, usec = _unpack_timeval(stamp)
+                    now -= max(0.0, wall() - (sec + usec * 1e-6))
+            if link.accept_reply(data, now):
+                oks[link] = oks.get(link, 0) + 1
 
     def close(self) -> None:
         for s in self.socks.values():
