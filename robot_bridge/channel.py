@@ -292,6 +292,34 @@ class RobotChannel:
                 resumed.append(self)
         return target
 
+    def admit_entry(
+        self,
+        owner: str,
+        epoch: int,
+        key: str,
+        stop: bool,
+        now: float,
+        mono: float,
+        resumed: list,
+    ) -> bool:
+        """:meth:`fenced` then :meth:`admit` of one entry of a CommandFrame that arrived at
+        ``now`` (Unix s) and ``mono`` (monotonic s), in one hold of the lock: whether it was
+        admitted (a refusal counted and logged under ``key``, as :meth:`fenced` does; a resume
+        appended to ``resumed``, as :meth:`admit` does)."""
+        with self.lock:
+            refused = self.fence.accept(self.id, owner, epoch, now, stop)
+            if refused is None:
+                self.counts["commands"] += 1
+                self.cmd_mono = mono
+                was_idle = not self.active
+                self.active = True
+        if refused is not None:
+            self.rejects.reject(key, refused[0], refused[1], robot=self.id)
+            return False
+        if was_idle:
+            resumed.append(self)
+        return True
+
     def log_resume(self) -> None:
         """The ``resume`` event: commands arrive again for this robot."""
         self.log.log("resume", "commands arriving: forwarding to the robot", robot=self.id)
@@ -403,6 +431,15 @@ class RobotChannel:
             return True
         return self.active and now - self.cmd_mono > self.cmd_timeout
 
+    def due_after(self, now: float) -> float:
+        """A monotonic time (s) before which :meth:`due` stays false, seen at ``now``: the
+        keepalive's and the command timeout's (a channel idle now: not before ``now`` plus the
+        timeout).  Read without the lock, as :meth:`due`: the times it reads only move later
+        (a caller rescans when a channel goes active)."""
+        due = self.last_send + self.keepalive_period
+        timeout = (self.cmd_mono if self.active else now) + self.cmd_timeout
+        return due if due < timeout else timeout
+
     def _next_due(self) -> float:
         with self.lock:
             due = self.last_send + self.keepalive_period
@@ -434,9 +471,8 @@ class RobotChannel:
     def stats_message(self) -> LinkStats:
         """The LinkStats to publish now; odometry theta wrapped to (-pi, pi], x and y held within
         10 km."""
-        snap = self.snapshot()
-        s = snap["link"]
-        o = snap["odometry"] or {"x": 0.0, "y": 0.0, "theta": 0.0}
+        s = self.link.snapshot()  # what snapshot() holds of it, without the fence's and counts
+        o = self.link.odometry() or {"x": 0.0, "y": 0.0, "theta": 0.0}
 
         def clamp(a):
             return max(-_COORD_MAX, min(_COORD_MAX, a))

@@ -35,11 +35,14 @@ from .channel import RobotChannel, Target, send_stops
 
 __all__ = ["FleetBridge", "STATS_BUDGET_HZ"]
 
+_new = tuple.__new__  # a NamedTuple without its generated __new__ (faster, the same object)
+
 STATS_BUDGET_HZ = 50.0
 """LinkStats messages per second from one bridge, all robots together: with many robots each
 one's rate is cut to fit (``bridge.stats_rate_hz`` is the most any robot gets)."""
 
 _TICK = 0.005  # s between two passes over the udp channels' timers
+_SCAN_MAX = 0.1  # s: the longest between two passes over the channels' timers
 _EXPIRE = 0.05  # s between two counts of the frames lost (unanswered within reply_timeout)
 _DROP_NOTES = 20  # drops described in the summary (the first ones)
 _RESUMES_PER_TICK = 8  # resume events logged per pass: ~70 us each (file and Zenoh), under the GIL
@@ -131,6 +134,7 @@ class FleetBridge:
         self.stats_period = max(1.0 / stats_rate_hz, n / STATS_BUDGET_HZ)
         t0 = time.monotonic()
         self._next_expire = t0
+        self._scan_at = t0  # monotonic s: the next pass over the channels' timers
         self._next_stats = [t0 + self.stats_period * (k + 1) / n for k in range(len(self.udp))]
 
     # intake -----------------------------------------------------------------
@@ -164,23 +168,20 @@ class FleetBridge:
         where = self._where(cols.ids)
         vs, ws = self._velocities(where, cols.w_left, cols.w_right)
         stops, owner, epoch, pose_time = msg.stop, msg.owner, msg.epoch, msg.pose_time
+        channels, served = self.channels, self.served
         for j, i in enumerate(where):
             if i is None:
                 unknown.append(cols.ids[j])
                 continue
-            ch = self.channels[i]
+            ch = channels[i]
             stop = stops[j]
-            if ch.fenced(owner, epoch, key, stop):
-                continue
+            if not ch.admit_entry(owner, epoch, key, stop, now, mono, resumed):
+                continue  # fenced
             # RobotChannel.target_of, its from_wheels done for every entry at once
-            target = ch.admit(
-                Target(0.0, 0.0, pose_time, True)
-                if stop
-                else Target(vs[j], ws[j], pose_time, False),
-                mono,
-                resumed,
+            target = _new(
+                Target, (0.0, 0.0, pose_time, True) if stop else (vs[j], ws[j], pose_time, False)
             )
-            if self.served[i]:
+            if served[i]:
                 out.append((i, target))
             else:
                 ch.mailbox.offer(target)
@@ -264,7 +265,10 @@ class FleetBridge:
         ch = self.channels[i]
 
         def put(sample) -> None:
+            idle = not ch.active
             target = ch.accept(sample.payload.to_bytes())
+            if idle and ch.active:
+                self._scan_at = 0.0  # its command timeout starts: the next pass looks at it
             if target is not None:
                 self.offer([(i, target)], ch.cmd_key)
 
@@ -381,14 +385,21 @@ class FleetBridge:
         timeout is due (:meth:`RobotChannel.due`), the frames lost every :data:`_EXPIRE` s, the
         LinkStats due; the resumes the intake left to log."""
         if self._resumed:  # a few a pass: a fleet's hundred at once held the GIL for 7 ms
+            self._scan_at = now  # robots gone active: their command timeouts start
             with self._cond:
                 resumed = self._resumed[:_RESUMES_PER_TICK]
                 del self._resumed[:_RESUMES_PER_TICK]
             for ch in resumed:
                 ch.log_resume()
-        for ch in self.udp:
-            if ch.due(now):
-                ch.tick(now)
+        if now >= self._scan_at:  # not every channel every pass: only once one may be due
+            soonest = now + _SCAN_MAX
+            for ch in self.udp:
+                if ch.due(now):
+                    ch.tick(now)
+                due = ch.due_after(now)
+                if due < soonest:
+                    soonest = due
+            self._scan_at = soonest
         if now >= self._next_expire:
             for ch in self.udp:
                 ch.link.expire(now)

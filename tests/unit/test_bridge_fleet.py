@@ -343,3 +343,66 @@ def test_without_a_sender_the_intake_never_waits(monkeypatch):
     fb.take_frame(frame([c.id for c in chans]))
     fb.take_frame(frame([c.id for c in chans]))
     assert time.monotonic() - t0 < 2.0 and fb.summary()["dropped_unsent"] == 3
+
+
+def _logged(tick, rid, log):
+    def logged(now):
+        log.append((now, rid))
+        tick(now)
+
+    return logged
+
+
+def test_the_timers_are_looked_at_only_when_one_may_be_due(monkeypatch):
+    """The service pass looks at the channels' timers only once one may be due (a keepalive, a
+    command timeout): the same channels ticked at the same passes as a pass over every channel
+    every time, far fewer looks."""
+    import robot_bridge.channel as channel_mod
+    import robot_bridge.fleet as fleet_mod
+
+    clock = [time.monotonic()]
+
+    class _Clock:  # the passes' monotonic times, for the channels and the intake
+        monotonic = staticmethod(lambda: clock[0])
+        time = staticmethod(time.time)
+
+    monkeypatch.setattr(channel_mod, "time", _Clock)
+    monkeypatch.setattr(fleet_mod, "time", _Clock)
+    looks = [0]
+    due = RobotChannel.due
+
+    def counted(self, now):
+        looks[0] += 1
+        return due(self, now)
+
+    monkeypatch.setattr(RobotChannel, "due", counted)
+    t0 = clock[0]
+    runs = []
+    for every_pass in (True, False):
+        fb, chans, _ = make(n=5, others=0, bridge=BridgeConfig(keepalive_hz=10.0, cmd_timeout=0.3))
+        ticked = []
+        for c in chans:
+            c.tick = _logged(c.tick, c.id, ticked)
+        ids = [c.id for c in chans]
+        looks[0] = 0
+        for k in range(400):  # 2 s in 5 ms passes
+            clock[0] = t0 + 0.005 * k
+            if k in (0, 20, 21, 22):  # robots 0-2 driven, then silent: keepalives, then stop
+                fb.take_frame(frame(ids[:3]))
+            if k == 130:  # robot 3 driven once, later
+                fb.take_frame(frame(ids[3:4]))
+            if fb._pending:
+                batch, fb._pending = fb._pending, {}
+                fb.send_batch([(i, t) for i, (t, _) in batch.items()])
+            if every_pass:
+                fb._scan_at = 0.0
+            fb.tick(clock[0])
+        frames = [[(f.stop, f.keepalive) for _, f in c.link.frames] for c in chans]
+        runs.append((ticked, frames, looks[0]))
+    (ticked_all, frames_all, looks_all), (ticked, frames_, looks_) = runs
+    assert ticked == ticked_all and frames_ == frames_all
+    assert frames_all[0][:4] == [(False, False)] * 4 and (True, False) in frames_all[0]
+    k3 = frames_all[3].index((False, False))  # its keepalives stopped, driven, then stopped
+    assert set(frames_all[3][:k3]) == {(True, True)} and (True, False) in frames_all[3][k3:]
+    assert set(frames_all[4]) == {(True, True)} and len(frames_all[4]) >= 15  # idle throughout
+    assert looks_all == 400 * 5 and looks_ < looks_all / 4
