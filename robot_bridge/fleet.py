@@ -110,9 +110,6 @@ class FleetBridge:
             # once before the first frame: numpy's first calls cost a millisecond, and the
             # first frame of a fleet must not hold the sender while the next ones come
             saturate(np.zeros(2), np.zeros(2), lim, drive, ops=NUMPY)
-        # the same for the LinkStats' percentiles (LinkMeter), whose first call costs ~10 ms
-        # of the service thread's GIL while the first CommandFrames come
-        np.percentile(np.zeros(2), (50, 99))
         self.counters, self.rejects, self.log = counters, rejects, log
         self.cmd_timeout = cmd_timeout
         lock = threading.Lock()

@@ -20,6 +20,7 @@ Both snapshots have the same keys, plus ``measure``: ``rtt`` or
 
 from __future__ import annotations
 
+import math
 import threading
 from collections import defaultdict, deque
 
@@ -28,6 +29,21 @@ import numpy as np
 from .links.base import LinkError
 
 __all__ = ["LinkMeter", "FeedbackMeter", "MeterUnderLock"]
+
+
+def _percentile(s: list[float], q: float) -> float:
+    """``numpy.percentile(s, 100 * q)`` of the sorted values ``s`` (its default, linear
+    method, the same operations in the same order: the same float), without its Python
+    overhead (100 us a call on a slow host)."""
+    n = len(s)
+    v = (n - 1) * q
+    if v >= n - 1:
+        return s[-1]
+    lo = math.floor(v)
+    t = v - lo
+    a, b = s[lo], s[lo + 1]
+    d = b - a
+    return b - d * (1 - t) if t >= 0.5 else a + d * t
 
 
 class _Meter:
@@ -62,9 +78,9 @@ class _Meter:
         last_seq: int | None,
     ) -> dict:
         """The snapshot's keys; ``rtt_ms_*`` from ``times`` (s), their ``last`` and ``peak``."""
-        r = np.asarray(times) * 1e3
-        # both percentiles in one call (one sort): a fleet's bridge snapshots 50 links a second
-        p50, p99 = np.percentile(r, (50, 99)) if r.size else (None, None)
+        # one sort for both percentiles: a fleet's bridge snapshots 50 links a second
+        r = np.sort(np.asarray(times) * 1e3).tolist()
+        p50, p99 = (_percentile(r, 0.5), _percentile(r, 0.99)) if r else (None, None)
 
         def ms(v):
             return None if v is None else round(float(v), 4)
@@ -82,7 +98,7 @@ class _Meter:
             "rtt_ms_last": ms(None if last is None else last * 1e3),
             "rtt_ms_p50": ms(p50),
             "rtt_ms_p99": ms(p99),
-            "rtt_ms_max": ms(peak * 1e3 if r.size else None),
+            "rtt_ms_max": ms(peak * 1e3 if r else None),
             "first_seq": first_seq,
             "last_seq": last_seq,
         }

@@ -50,3 +50,32 @@ def test_reply_for_a_sequence_never_sent_is_a_replay():
 def test_empty_snapshot_has_no_rtt():
     s = LinkMeter(0.25).snapshot()
     assert s["loss"] == 0.0 and s["rtt_ms_p50"] is None and s["rtt_ms_max"] is None
+
+
+def test_rtt_percentiles_are_numpys_to_the_bit():
+    """The snapshot's percentiles, without numpy.percentile's overhead, are its floats exactly
+    (linear method), at any count, including the ties and the one-reply case."""
+    import random
+
+    import numpy as np
+
+    from robot_bridge.meter import _percentile
+
+    rng = random.Random(11)
+    for trial in range(3000):
+        n = rng.choice([1, 2, 3, rng.randint(1, 1000)])
+        scale = rng.choice([1e-4, 1e-3, 1e-2])
+        times = [round(rng.expovariate(1.0) * scale, rng.choice([3, 6, 12])) for _ in range(n)]
+        r = np.asarray(times) * 1e3
+        want = [float(x) for x in np.percentile(r, (50, 99))]
+        s = np.sort(r).tolist()
+        assert [_percentile(s, 0.5), _percentile(s, 0.99)] == want, (trial, n)
+    m = LinkMeter(1.0)
+    for k in range(7):
+        m.on_sent(k, 0.0)
+        m.on_reply(k, 0.001 * (k + 1))
+    snap = m.snapshot()
+    r = np.arange(1, 8) * 1e-3 * 1e3
+    assert snap["rtt_ms_p50"] == round(float(np.percentile(r, 50)), 4)
+    assert snap["rtt_ms_p99"] == round(float(np.percentile(r, 99)), 4)
+    assert snap["rtt_ms_max"] == 7.0
