@@ -357,7 +357,12 @@ class FleetBridge:
             v = np.array([t.v for _, t in items])
             w = np.array([t.w for _, t in items])
             sat = saturate(v, w, lim, drive, ops=NUMPY)
-            cols = [np.broadcast_to(np.asarray(c), v.shape).tolist() for c in sat]
+            cols = [
+                c.tolist()
+                if isinstance(c, np.ndarray) and c.shape == v.shape
+                else np.broadcast_to(np.asarray(c), v.shape).tolist()
+                for c in sat
+            ]
             for (i, t), limited in zip(items, zip(*cols)):
                 channels[i].send(t, limited=limited)
 
