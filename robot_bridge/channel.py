@@ -51,6 +51,7 @@ from .links.udp.host import open_link_socket
 __all__ = ["Target", "STOP", "Mailbox", "RobotChannel", "send_stops", "open_link_socket"]
 
 _COORD_MAX = 1e4  # LinkStats coordinate bound, m
+_new = tuple.__new__  # a NamedTuple without its generated __new__ (faster, the same object)
 _LINK_NOTE_INTERVAL = (
     10.0  # s between link-error events of one kind: a robot switched off must not flood the log
 )
@@ -362,9 +363,8 @@ class RobotChannel:
             self.sent_wheels = (wl, wr)
             self.target = target
             self.last_send = now
-            frame = Frame(
-                wl, wr, self.sent_vw[0], self.sent_vw[1], target.pose_time, target.stop, keepalive
-            )
+            vw = self.sent_vw
+            frame = _new(Frame, (wl, wr, vw[0], vw[1], target.pose_time, target.stop, keepalive))
             try:
                 self.link.send(frame)
             except OSError as e:
