@@ -7,6 +7,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import math
+import struct
 
 import pytest
 
@@ -104,3 +105,39 @@ def test_the_host_codec_decodes_as_decode_reply_whatever_the_bytes():
         seen.add(got[1] if isinstance(got, tuple) and got[0] == "LinkError" else "ok")
     assert {"ok", "bad_tag", "wrong_robot", "non_finite", "truncated", "bad_length"} <= seen
     assert {"bad_magic", "bad_version"} <= seen
+
+
+_NON_FINITE = (math.nan, math.inf, -math.inf)
+
+
+@pytest.mark.parametrize("bad", _NON_FINITE)
+@pytest.mark.parametrize("field", range(4))
+def test_the_host_codec_refuses_a_non_finite_field_as_encode_command(field, bad):
+    vals = [1.7e9, 1.7e9 - 0.003, 2.5, -1.25]
+    vals[field] = bad
+    cmd = Command("bot001", 7, *vals)
+    hc = codec.HostCodec(KEY, cmd.robot)
+    got = _verdict(hc.command, *cmd[1:])
+    assert got == _verdict(codec.encode_command, cmd, KEY) and got[:2] == (
+        "LinkError",
+        "non_finite",
+    )
+
+
+def _signed_non_finite_replies():
+    good = codec.encode_reply(Reply("bot001", 5, 1.7e9, 0.1, -0.2, 3.0, 4.5, -5.5), KEY)
+    out = []
+    for offset in range(48, 96, 8):  # robot_time, x, y, theta, pos_left, pos_right
+        for bad in _NON_FINITE:
+            body = bytearray(good[: -codec.TAG_SIZE])
+            body[offset : offset + 8] = struct.pack("!d", bad)
+            out.append(bytes(body) + codec._tag(KEY, bytes(body)))
+    return out
+
+
+def test_the_host_codec_reply_seq_is_decode_replys_seq_whatever_the_bytes():
+    hc = codec.HostCodec(KEY, "bot001")
+    for data in _replies() + _signed_non_finite_replies():
+        want = _verdict(codec.decode_reply, data, KEY, "bot001")
+        assert _verdict(hc.reply_seq, data) == (want.seq if isinstance(want, Reply) else want)
+    assert hc.reply_seq(_replies()[0]) == 5

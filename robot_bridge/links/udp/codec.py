@@ -394,12 +394,22 @@ class HostCodec:
         keepalive: bool = False,
     ) -> bytes:
         """:func:`encode_command` of ``Command(robot, seq, ...)`` under the key."""
-        vals = (send_time, pose_time, w_left, w_right)
-        if self._idb is None or not 0 <= seq <= _U64_MAX or not all(map(math.isfinite, vals)):
+        if (
+            self._idb is None
+            or not 0 <= seq <= _U64_MAX
+            # all four finite: x - x is 0 for a finite x, NaN for an infinite or NaN one
+            or (send_time - send_time)
+            + (pose_time - pose_time)
+            + (w_left - w_left)
+            + (w_right - w_right)
+            != 0.0
+        ):
             cmd = Command(self.robot, seq, send_time, pose_time, w_left, w_right, stop, keepalive)
             return encode_command(cmd, self.key)
         flags = (FLAG_STOP if stop else 0) | (FLAG_KEEPALIVE if keepalive else 0)
-        body = _CMD.pack(COMMAND_MAGIC, VERSION, flags, 0, self._idb, seq, *vals)
+        body = _pack_command(
+            COMMAND_MAGIC, VERSION, flags, 0, self._idb, seq, send_time, pose_time, w_left, w_right
+        )
         h = self._keyed.copy()
         h.update(body)
         return body + h.digest()
@@ -441,14 +451,18 @@ class HostCodec:
             h = self._keyed.copy()
             h.update(data[:-TAG_SIZE])
             if _compare_digest(h.digest(), data[-TAG_SIZE:]):
-                f = _REPLY.unpack_from(data)
-                if f[4] == self._idb and all(map(_isfinite, f[6:12])):
-                    return f[5]
+                _, _, _, _, idb, seq, a, b, c, d, e, g = _unpack_reply(data)
+                if (
+                    idb == self._idb
+                    and (a - a) + (b - b) + (c - c) + (d - d) + (e - e) + (g - g) == 0.0
+                ):  # all six finite: x - x is 0 for a finite x, NaN for inf or NaN
+                    return seq
         return decode_reply(data, self.key, self.robot).seq
 
 
 _compare_digest = hmac.compare_digest
-_isfinite = math.isfinite
+_pack_command = _CMD.pack
+_unpack_reply = _REPLY.unpack_from
 
 
 class ReplayGuard:
