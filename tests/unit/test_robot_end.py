@@ -22,7 +22,7 @@ from robot_bridge.links.udp.codec import (
     encode_command,
     encode_reply,
 )
-from robot_bridge.links.udp.robot import CommandGate
+from robot_bridge.links.udp.robot import ODOMETRY, CommandGate
 from sim_robot.base import BaseState
 
 KEY = bytes(range(40, 72))
@@ -152,3 +152,38 @@ def test_a_well_formed_frame_and_its_reply_take_the_fast_path(monkeypatch):
     assert not isinstance(got, LinkError) and got.command.seq == 4
     rep = decode_reply(got.reply, KEY, "bot007")
     assert (rep.seq, rep.x, rep.y, rep.theta, rep.pos_left, rep.pos_right) == (4, 1, 2, 3, 4, 5)
+
+
+@pytest.mark.parametrize("key", [KEY, bytes(range(16)), bytes(range(64)), bytes(range(100))])
+def test_the_key_pads_sign_as_the_codec_for_any_key_length(key):
+    gate = CommandGate("bot007", key, cmd_timeout=0.5)
+    assert gate.decode(frame(3, key=key), NOW).seq == 3  # the codec's tag verified
+    vals = (1.0, -2.0, 3.0, 4.0, -0.0)
+    for got in (gate.reply(3, True, *vals), gate.reply_packed(3, True, ODOMETRY.pack(*vals))):
+        robot_time = decode_reply(got, key, "bot007").robot_time
+        assert got == encode_reply(Reply("bot007", 3, robot_time, *vals, False, True), key)
+
+
+def test_handle_packed_is_handle_frame_for_frame(monkeypatch):
+    import robot_bridge.links.udp.robot as robot
+
+    monkeypatch.setattr(robot.time, "time", lambda: NOW + 0.5)  # the replies' stamp
+    odo = (1.5, -2.25, 0.125, 40.0, -41.0)
+    state = BaseState(0.0, 0.0, 0.0, *odo)
+    plain, packed = (CommandGate("bot007", KEY, cmd_timeout=0.5) for _ in range(2))
+    frames = [frame(5), frame(6, stop=True), frame(6), frame(4, keepalive=True)]
+    frames += [frame(9, pose_time=0.0), frame(10, keepalive=True), frame(11, t=NOW - 0.6)]
+    frames += list(_broken().values()) + [frame(30, t=NOW + 0.4)]
+    for k, data in enumerate(frames):
+        a = plain.handle(data, state, NOW, 100.0 + k)
+        b = packed.handle_packed(data, NOW, 100.0 + k, ODOMETRY.pack(*odo))
+        if isinstance(a, LinkError):
+            assert isinstance(b, LinkError) and (a.reason, a.detail) == (b.reason, b.detail)
+        else:
+            assert tuple(b) == tuple(a) and type(b.command) is Command
+    assert packed.summary() == plain.summary() and packed.accepted == 5
+    assert packed.latency.summary() == plain.latency.summary()
+    assert (packed.last_valid_mono, packed.stopped) == (plain.last_valid_mono, plain.stopped)
+    short = CommandGate("bot007", b"short", cmd_timeout=0.5)  # a refused key: the codec's error
+    with pytest.raises(ValueError, match="at least 16 bytes"):
+        short.handle_packed(frame(1), NOW, 1.0, ODOMETRY.pack(*odo))

@@ -23,9 +23,11 @@ system's pose-capture-to-command-arrival latency.
 
 from __future__ import annotations
 
+import hashlib
 import hmac
 import math
 import socket
+import struct
 import threading
 import time
 from collections import Counter
@@ -51,7 +53,6 @@ from .codec import (  # with its layouts, checks and keyed HMAC state (the _ nam
     Reply,
     _check_key,
     _id_bytes,
-    _keyed,
     decode_command,
     encode_reply,
 )
@@ -73,16 +74,33 @@ _WATCHDOG_PERIOD = 0.01  # s between watchdog checks
 # (docs/link-protocol.md); tests/unit/test_robot_end.py holds its frames byte-equal to the codec's.
 _CMD_HEAD = COMMAND_MAGIC + bytes([VERSION])
 _isfinite = math.isfinite
+_new_tuple = tuple.__new__  # a Command without its generated __new__'s Python frame
 
 
-def _mac(key: bytes):
-    """A keyed HMAC-SHA256 object to copy per frame, or None for a key the codec refuses (its
+_IPAD = bytes(x ^ 0x36 for x in range(256))  # translate tables: each key byte XOR the pad
+_OPAD = bytes(x ^ 0x5C for x in range(256))
+_REPLY_TAIL = struct.Struct("!Qd")  # a reply's seq and robot_time, after its 40-byte head
+ODOMETRY = struct.Struct("!5d")
+"""The packing of a reply's odometry (x, y, theta, pos_left, pos_right) that
+:meth:`CommandGate.reply_packed` takes: five big-endian IEEE doubles, 40 bytes."""
+
+
+def _pads(key: bytes) -> tuple | None:
+    """HMAC-SHA256 under ``key`` as its two hash states, the key's inner and outer pads hashed
+    once (RFC 2104: a key longer than the 64-byte block is hashed first); a tag is
+    ``outer.copy() fed inner.copy() fed the message's digest``: the codec's tag
+    (``hmac.new(key, body, sha256)``), with two plain hash copies per frame rather than a
+    copied HMAC object's three and its Python wrapper.  None for a key the codec refuses (its
     frames then take the codec's path, which raises as it always did)."""
     try:
         _check_key(key)
     except ValueError:
         return None
-    return _keyed(bytes(key))  # the codec's keyed state: copied per frame, never fed itself
+    k = bytes(key)
+    if len(k) > 64:
+        k = hashlib.sha256(k).digest()
+    k = k.ljust(64, b"\0")
+    return hashlib.sha256(k.translate(_IPAD)), hashlib.sha256(k.translate(_OPAD))
 
 
 def _id_raw(robot_id: str) -> bytes | None:
@@ -147,10 +165,13 @@ class CommandGate:
         self.self_stopped = True  # stopped by the watchdog (or never commanded)
         self.stopped = True  # the last accepted frame had the stop flag
         self.watchdog_stops = 0
-        self._mac = _mac(key)
         self._raw_id = _id_raw(robot_id)
-        if self._raw_id is None:
-            self._mac = None
+        self._pads = _pads(key) if self._raw_id is not None else None
+        if self._raw_id is not None:  # a reply's first 40 bytes, by its stopped flag
+            self._heads = tuple(
+                _REPLY.pack(REPLY_MAGIC, VERSION, f, 0, self._raw_id, 0, *[0.0] * 6)[:40]
+                for f in (0, FLAG_STOPPED)
+            )
 
     def handle(self, data: bytes, state, now: float, mono: float) -> Accepted | LinkError:
         """Verify one datagram received at ``now`` (Unix s) / ``mono`` (monotonic s).
@@ -172,6 +193,70 @@ class CommandGate:
             state.pos_right,
         )
         return Accepted(cmd, reply)
+
+    def handle_packed(
+        self, data: bytes, now: float, mono: float, odometry: bytes
+    ) -> Accepted | LinkError:
+        """:meth:`handle` with the reply's odometry packed (:data:`ODOMETRY`, five finite
+        values, as :meth:`sim_robot.base.FleetBase.odometry_packed` keeps them): the same
+        command, counts, latency and reply bytes, or the same LinkError (counted).
+
+        A well-formed frame is verified, counted and answered here in one piece, the steps of
+        :meth:`decode`, :meth:`verify` and :meth:`reply_packed` inline (the sim fleet answers
+        some 12 000 frames a second at N = 100); anything else takes :meth:`verify`'s path.
+        """
+        pads = self._pads
+        if (
+            pads is not None
+            and type(data) is bytes
+            and len(data) == COMMAND_SIZE
+            and data[:5] == _CMD_HEAD
+            and len(odometry) == 40
+        ):
+            h = pads[0].copy()
+            h.update(data[:-TAG_SIZE])
+            o = pads[1].copy()
+            o.update(h.digest())
+            if hmac.compare_digest(o.digest(), data[-TAG_SIZE:]):
+                _, _, flags, _, rid, seq, st, pt, wl, wr = _CMD.unpack_from(data)
+                if (
+                    rid == self._raw_id
+                    and _isfinite(st)
+                    and _isfinite(pt)
+                    and _isfinite(wl)
+                    and _isfinite(wr)
+                ):
+                    stop = bool(flags & FLAG_STOP)
+                    keepalive = bool(flags & FLAG_KEEPALIVE)
+                    with self.lock:
+                        try:
+                            self.guard.check(seq, st, now)  # raises as the codec's call does
+                        except LinkError as e:
+                            self.rejected[e.reason] += 1
+                            return e
+                        self.accepted += 1
+                        self.last_valid_mono, self.last_valid_time = mono, now
+                        if not keepalive:
+                            self.last_command_time = now
+                            if pt > 0.0:
+                                self.latency.add((now - pt) * 1e3)
+                        self.self_stopped = False
+                        self.stopped = stop
+                    body = (
+                        self._heads[1 if stop else 0]
+                        + _REPLY_TAIL.pack(seq, time.time())
+                        + odometry
+                    )
+                    h = pads[0].copy()
+                    h.update(body)
+                    o = pads[1].copy()
+                    o.update(h.digest())
+                    cmd = _new_tuple(Command, (self.id, seq, st, pt, wl, wr, stop, keepalive))
+                    return _new_tuple(Accepted, (cmd, body + o.digest()))
+        got = self.verify(data, now, mono)
+        if isinstance(got, LinkError):
+            return got
+        return Accepted(got, self.reply_packed(got.seq, got.stop, odometry))
 
     def verify(self, data: bytes, now: float, mono: float) -> Command | LinkError:
         """:meth:`handle` without the reply: the accepted command (counted, the watchdog fed,
@@ -197,20 +282,21 @@ class CommandGate:
         """:func:`~robot_bridge.links.udp.codec.decode_command` under this gate's key, id and
         replay guard at ``now`` (Unix s): the same command or the same LinkError.
 
-        A well-formed frame is checked here on the precomputed key and id (0.8 us of HMAC
-        rather than 1.5 us, no per-frame key or id checks); anything else goes to the codec,
-        which finds and names what is wrong.
+        A well-formed frame is checked here on the precomputed key pads and id (no per-frame key
+        or id checks); anything else goes to the codec, which finds and names what is wrong.
         """
-        mac = self._mac
+        pads = self._pads
         if (
-            mac is not None
+            pads is not None
             and type(data) is bytes
             and len(data) == COMMAND_SIZE
             and data[:5] == _CMD_HEAD
         ):
-            h = mac.copy()
+            h = pads[0].copy()
             h.update(data[:-TAG_SIZE])
-            if hmac.compare_digest(h.digest(), data[-TAG_SIZE:]):
+            o = pads[1].copy()
+            o.update(h.digest())
+            if hmac.compare_digest(o.digest(), data[-TAG_SIZE:]):
                 _, _, flags, _, rid, seq, st, pt, wl, wr = _CMD.unpack_from(data)
                 if (
                     rid == self._raw_id
@@ -220,15 +306,18 @@ class CommandGate:
                     and _isfinite(wr)
                 ):
                     self.guard.check(seq, st, now)  # raises as the codec's call does
-                    return Command(
-                        self.id,
-                        seq,
-                        st,
-                        pt,
-                        wl,
-                        wr,
-                        bool(flags & FLAG_STOP),
-                        bool(flags & FLAG_KEEPALIVE),
+                    return _new_tuple(
+                        Command,
+                        (
+                            self.id,
+                            seq,
+                            st,
+                            pt,
+                            wl,
+                            wr,
+                            bool(flags & FLAG_STOP),
+                            bool(flags & FLAG_KEEPALIVE),
+                        ),
                     )
         return decode_command(data, self._key, self.id, self.guard, now)
 
@@ -247,36 +336,37 @@ class CommandGate:
         odometry (m, m, rad), wheel angles (rad), watchdog=False, stopped)``, and raising as it
         does (a non-finite value)."""
         t = time.time()
-        mac = self._mac
         if (
-            mac is not None
+            self._pads is not None
             and _isfinite(odom_x)
             and _isfinite(odom_y)
             and _isfinite(odom_theta)
             and _isfinite(pos_left)
             and _isfinite(pos_right)
         ):
-            body = _REPLY.pack(
-                REPLY_MAGIC,
-                VERSION,
-                FLAG_STOPPED if stopped else 0,
-                0,
-                self._raw_id,
-                seq,
-                t,
-                odom_x,
-                odom_y,
-                odom_theta,
-                pos_left,
-                pos_right,
-            )
-            h = mac.copy()
-            h.update(body)
-            return body + h.digest()
+            odometry = ODOMETRY.pack(odom_x, odom_y, odom_theta, pos_left, pos_right)
+            return self._signed_reply(seq, stopped, t, odometry)
         rep = Reply(
             self.id, seq, t, odom_x, odom_y, odom_theta, pos_left, pos_right, False, stopped
         )
         return encode_reply(rep, self._key)
+
+    def reply_packed(self, seq: int, stopped: bool, odometry: bytes) -> bytes:
+        """:meth:`reply` with the odometry already packed (:data:`ODOMETRY`, five finite
+        values: a base that keeps them packed, as :meth:`sim_robot.base.FleetBase.odometry_packed`
+        does, saves their unpacking and packing per frame): the same bytes."""
+        if self._pads is None or len(odometry) != ODOMETRY.size:
+            return self.reply(seq, stopped, *ODOMETRY.unpack(odometry))
+        return self._signed_reply(seq, stopped, time.time(), odometry)
+
+    def _signed_reply(self, seq: int, stopped: bool, t: float, odometry: bytes) -> bytes:
+        body = self._heads[1 if stopped else 0] + _REPLY_TAIL.pack(seq, t) + odometry
+        pads = self._pads
+        h = pads[0].copy()
+        h.update(body)
+        o = pads[1].copy()
+        o.update(h.digest())
+        return body + o.digest()
 
     def watchdog(self, mono: float) -> bool:
         """True once when no valid frame arrived within ``cmd_timeout`` at monotonic ``mono`` (s).
