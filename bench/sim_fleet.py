@@ -7,11 +7,16 @@ machine's load hits both:
 
 * **answer**: N robot ends (:class:`~robot_bridge.links.udp.robot.RobotEnd` in front of a
   :class:`~sim_robot.fleet.FleetRobots`, ``sim`` defaults) on N real loopback UDP sockets; each
-  round one signed command per robot is queued on its socket (untimed), then every socket is
-  drained and each datagram answered as the fleet's link thread does (verify, drive the base,
-  sign and send the reply, feed the watchdog): us per datagram, median over the rounds and its
-  10-90 % spread;
+  round one signed command per robot is queued on its socket (untimed), then each socket's
+  datagram is read and answered as the fleet's link thread does on an epoll wake-up (read,
+  verify, drive the base, sign and send the reply, feed the watchdog): us per datagram, median
+  over the rounds and its 10-90 % spread;
 * **tick**: one physics tick of the N robots (watchdogs judged, every robot stepped), us;
+  each after a command to one robot (its wheels changed: the terms of every robot's step
+  recomputed, as in a live fleet, where some 24 commands arrive between two ticks);
+
+Both are the thread's CPU time (``time.thread_time``), not the wall clock: on a shared host
+the other processes' time slices stay out of them.
 * **live**: the fleet's threads as ``run_fleet`` starts them (physics and links, and a mocap
   thread encoding one PoseFrame per capture, published nowhere) for ``--live`` s, fed by a
   sender process at 120 Hz per robot: the child's CPU (cores, sender excluded), its physics
@@ -114,19 +119,19 @@ def _answer_bench(n: int, rounds: int) -> dict:
     tx.bind(("127.0.0.1", 0))
     tx.setblocking(False)
     addrs = [s.getsockname() for s in socks]
-    if hasattr(sf, "_Answer"):  # this tree: the fleet's own per-datagram path
+    if hasattr(sf._Answer, "handler"):  # this tree: the fleet's own per-robot answers
+        handlers = [
+            sf._Answer(fleet, physics).handler(i, e, s) for i, (e, s) in enumerate(zip(ends, socks))
+        ]
+
+        def serve(i, end, sock):
+            data, addr = sock.recvfrom(2048)
+            handlers[i](data, addr)
+    else:  # the baseline's _Answer, as its serve_fleet calls it
         fast = sf._Answer(fleet, physics)
 
         def serve(i, end, sock):
-            while (got := recv_datagram(sock)) is not None:
-                fast(i, end, sock, *got)
-    else:  # the baseline: serve_ends's inner loop
-
-        def serve(i, end, sock):
-            while (got := recv_datagram(sock)) is not None:
-                mono = end.answer(sock, *got)
-                if mono is not None:
-                    physics.arrived(i, mono)
+            fast(i, end, sock, *recv_datagram(sock))
 
     seq = 1000
     per = []
@@ -136,10 +141,10 @@ def _answer_bench(n: int, rounds: int) -> dict:
         for i, end in enumerate(ends):
             cmd = Command(end.id, seq, now, now - 0.005, 2.0 + 0.01 * i, 2.5, False, False)
             tx.sendto(encode_command(cmd, keys[i]), addrs[i])
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         for i, end in enumerate(ends):
             serve(i, end, socks[i])
-        per.append((time.perf_counter() - t0) / n * 1e6)
+        per.append((time.thread_time() - t0) / n * 1e6)
         _drain(tx)
     accepted = sum(e.gate.accepted for e in ends)
     if accepted != n * rounds:
@@ -156,9 +161,10 @@ def _tick_bench(n: int, ticks: int) -> dict:
     has_tick = hasattr(physics, "tick")
     per = []
     physics.start()
-    for _ in range(ticks):
+    for j in range(ticks):
+        fleet.base.set_wheels(j % n, 2.0 + 0.001 * j, 2.5)
         now = max(time.monotonic(), physics.next_t)
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         if has_tick:
             physics.tick(now)
         else:  # the baseline: the body of FleetPhysics.run
@@ -171,7 +177,7 @@ def _tick_bench(n: int, ticks: int) -> dict:
             physics._seen = physics.last_valid.copy()
             physics.advance(k)
             del stalled
-        per.append((time.perf_counter() - t0) * 1e6)
+        per.append((time.thread_time() - t0) * 1e6)
     return _spread("tick", per)
 
 

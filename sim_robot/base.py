@@ -227,19 +227,30 @@ class FleetBase:
         self.n = n
         self.params = list(params)
         p0 = np.asarray(x0, dtype=float).reshape(n, 3)
-        # rows x, y, theta; the true poses in columns 0..n-1, the odometry in n..2n-1: one
-        # exact-arc step moves both
-        self._pose = np.concatenate([p0.T, p0.T], axis=1)
-        self.pos = np.zeros((n, 2))
+        # One buffer for everything a step moves: rows x, y, theta, the true poses in columns
+        # 0..n-1 and the odometry in n..2n-1, then a row of the wheel angles (left and right of
+        # robot 0, of robot 1, ...): a step is five array operations whatever N.
+        self._state = np.zeros((4, 2 * n))
+        self._state[:3, :n] = p0.T
+        self._state[:3, n:] = p0.T
+        self._pose = self._state[:3]
+        self.pos = self._state[3].reshape(n, 2)  # a view of the buffer's last row
         self.wheels = np.zeros((n, 2))
         self.time = 0.0
         self._r = np.array([p.drive.wheel_radius for p in params], dtype=float)
+        self._half_r = 0.5 * self._r  # the first product of 0.5 * r * (wr + wl)
         self._b = np.array([p.drive.track_width for p in params], dtype=float)
         self._wmax = [p.wheel_max for p in params]
         self._keep = np.array([1.0 - p.slip for p in params], dtype=float)
         self._dist = np.array([p.disturbance for p in params], dtype=float).reshape(n, 2)
+        self._dist_v, self._dist_w = self._dist[:, 0].copy(), self._dist[:, 1].copy()
         self._vw: tuple | None = None  # the velocities, until the wheels change
         self._arc: tuple | None = None  # (dt, a step's terms), until the wheels or dt change
+        # the step's views and scratch, made once: (x, y), (theta, wheel angles), theta, and the
+        # headings mid-step with their (cos, sin)
+        self._xy, self._angles, self._heading = self._state[:2], self._state[2:], self._state[2]
+        self._mid, self._trig = np.empty(2 * n), np.empty((2, 2 * n))
+        self._packed: tuple[bytes, list[bool]] | None = None  # the odometry packed, until a step
 
     @property
     def x(self) -> np.ndarray:
@@ -279,6 +290,21 @@ class FleetBase:
         pl, pr = self.pos[i].tolist()
         return ox, oy, oth, pl, pr
 
+    def odometry_packed(self, i: int) -> bytes | None:
+        """:meth:`odometry` packed as a reply carries it
+        (:data:`robot_bridge.links.udp.robot.ODOMETRY`: five big-endian doubles, 40 bytes), or
+        None when one of them is not finite (for the caller's own checks).  Every robot's is
+        packed at once, at the first call after a step: the odometry only moves at a step,
+        while each robot's reply reads it several times a step."""
+        if self._packed is None:
+            n = self.n
+            odo = np.empty((n, 5), dtype=">f8")
+            odo[:, :3] = self._pose[:, n:].T
+            odo[:, 3:] = self.pos
+            self._packed = (odo.tobytes(), np.isfinite(odo).all(axis=1).tolist())
+        raw, finite = self._packed
+        return raw[40 * i : 40 * i + 40] if finite[i] else None
+
     def halt(self) -> None:
         """Zero every robot's wheels."""
         self.wheels[:] = 0.0
@@ -286,38 +312,50 @@ class FleetBase:
 
     def _velocities(self) -> tuple[np.ndarray, np.ndarray]:
         """(v, w) over the true poses then the odometry (2N each; m/s, rad/s), kept while the
-        wheels are."""
+        wheels are: the odometry's ``vo = 0.5 r (wr + wl)``, ``wo = r (wr - wl) / b``, the true
+        poses' ``keep vo + disturbance`` (the same operations in the same order as
+        :func:`base_step`, written into the halves of one array)."""
         if self._vw is None:
+            n = self.n
             wl, wr = self.wheels[:, 0], self.wheels[:, 1]
-            vo = 0.5 * self._r * (wr + wl)
-            wo = self._r * (wr - wl) / self._b
-            self._vw = (
-                np.concatenate([self._keep * vo + self._dist[:, 0], vo]),
-                np.concatenate([self._keep * wo + self._dist[:, 1], wo]),
-            )
+            v, w = np.empty(2 * n), np.empty(2 * n)
+            vo, wo = v[n:], w[n:]
+            np.multiply(self._half_r, wr + wl, out=vo)
+            np.add(np.multiply(self._keep, vo, out=v[:n]), self._dist_v, out=v[:n])
+            np.divide(np.multiply(self._r, np.subtract(wr, wl, out=wo), out=wo), self._b, out=wo)
+            np.add(np.multiply(self._keep, wo, out=w[:n]), self._dist_w, out=w[:n])
+            self._vw = (v, w)
         return self._vw
 
     def _terms(self, dt: float) -> tuple:
-        """(ds, half, dtheta, dpos) of a step of ``dt`` s: the terms of
-        :func:`~adp_service.core.plant.unicycle_step`, computed as it does, and the wheel angles'
-        increments; kept while the wheels and ``dt`` are."""
+        """(ds, half, increments) of a step of ``dt`` s: the terms of
+        :func:`~adp_service.core.plant.unicycle_step`, computed as it does, and the increments
+        of the headings (``w dt``) and the wheel angles (``wheels dt``), in the layout of the
+        state buffer's last two rows; kept while the wheels and ``dt`` are."""
         if self._arc is None or self._arc[0] != dt:
             v, w = self._velocities()
             half = 0.5 * w * dt
             ds = v * dt * np.sinc(half / math.pi)
-            self._arc = (dt, ds, half, w * dt, self.wheels * dt)
+            inc = np.empty((2, 2 * self.n))
+            np.multiply(w, dt, out=inc[0])
+            np.multiply(self.wheels.reshape(-1), dt, out=inc[1])
+            self._arc = (dt, ds, half, inc)
         return self._arc[1:]
 
     def step(self, dt: float) -> None:
-        """Advance every robot ``dt`` seconds with its wheels held."""
-        ds, half, dth, dpos = self._terms(dt)
-        p = self._pose
-        mid = p[2] + half
-        p[0] += ds * np.cos(mid)
-        p[1] += ds * np.sin(mid)
-        p[2] += dth
-        self.pos += dpos
+        """Advance every robot ``dt`` seconds with its wheels held: each position by
+        ``ds cos(mid)`` and ``ds sin(mid)`` (``mid`` the heading half a turn on), then each heading
+        and wheel angle by its increment, in one array operation each."""
+        ds, half, inc = self._terms(dt)
+        mid, trig = self._mid, self._trig
+        np.add(self._heading, half, out=mid)
+        np.cos(mid, out=trig[0])
+        np.sin(mid, out=trig[1])
+        trig *= ds
+        self._xy += trig
+        self._angles += inc
         self.time += dt
+        self._packed = None
 
     def pose_ahead(self, dt: float):
         """True poses ``dt`` seconds after the last step, the wheels held: arrays (x, y, theta)."""

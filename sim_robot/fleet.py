@@ -30,12 +30,12 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
 from adp_service.config import Config, RobotConfig
 from robot_bridge.links.udp.codec import LinkError
-from robot_bridge.links.udp.robot import recv_datagram
 
 from .base import BaseParams, FleetBase, final_summary
 from .physics import PhysicsClock, log_stalled
@@ -226,7 +226,7 @@ def serve_fleet(ends, socks: list[socket.socket], physics: FleetPhysics, halt) -
         for i, s in enumerate(socks):
             s.setblocking(False)
             ep.register(s.fileno(), ready)
-            by_fd[s.fileno()] = (i, s, ends[i])
+            by_fd[s.fileno()] = (s, answer.handler(i, ends[i], s))
         if timer is not None:
             ep.register(timer.fd, ready)
         backstop = 0.0 if timer is None else 2.0 * physics.period  # s: the timer decides
@@ -245,10 +245,12 @@ def serve_fleet(ends, socks: list[socket.socket], physics: FleetPhysics, halt) -
                 got = by_fd.get(fd)
                 if got is None:  # the timer
                     continue
-                i, sock, end = got
-                datagram = recv_datagram(sock)  # None after a socket error: epoll wakes us again
-                if datagram is not None:
-                    answer(i, end, sock, *datagram)
+                try:  # recv_datagram inline: nothing after a socket error, epoll wakes us again
+                    data, addr = got[0].recvfrom(2048)
+                except OSError:
+                    pass
+                else:
+                    got[1](data, addr)
                 if clock() >= physics.next_t:
                     physics.tick(clock())
     finally:
@@ -294,32 +296,56 @@ class _Deadline:
 
 
 class _Answer:
-    """:meth:`RobotEnd.answer` for robot ``i`` of a fleet, the base's arrays read and written in
-    place: the same checks, counts, reply bytes and wheel commands, fewer steps per datagram."""
+    """:meth:`RobotEnd.answer` for the robots of a fleet, the base's arrays read and written in
+    place: the same checks, counts, reply bytes and wheel commands, fewer steps per datagram.
+
+    :meth:`handler` is robot ``i``'s answer, everything it touches bound once; calling the
+    object itself (``answer(i, end, sock, data, addr)``) builds one per call, for a test."""
 
     def __init__(self, fleet: FleetRobots, physics: FleetPhysics):
         self.fleet = fleet
         self.physics = physics
 
     def __call__(self, i: int, end, sock: socket.socket, data: bytes, addr) -> None:
-        mono = time.monotonic()
-        now = time.time()
-        gate = end.gate
-        cmd = gate.verify(data, now, mono)
-        if isinstance(cmd, LinkError):
-            end._on_reject(cmd, addr)
-            return
-        base = self.fleet.base
-        with self.fleet.lock:
-            odometry = base.odometry(i)
-            if cmd.stop:
-                base.set_wheels(i, 0.0, 0.0)
+        self.handler(i, end, sock)(data, addr)
+
+    def handler(self, i: int, end, sock: socket.socket) -> Callable[[bytes, tuple], None]:
+        """Robot ``i``'s answer to one datagram ``data`` from ``addr`` read from ``sock`` (its
+        link socket): judged by its end's gate (:meth:`CommandGate.verify`: key, replay guard,
+        counts, latency), an accepted command applied to the base and answered at once with the
+        base's packed odometry (:meth:`FleetBase.odometry_packed`, read before the wheels
+        change), the watchdog fed."""
+        gate, base, lock = end.gate, self.fleet.base, self.fleet.lock
+        handle, handle_state = gate.handle_packed, gate.handle
+        set_wheels, packed, state = base.set_wheels, base.odometry_packed, base.state
+        ok, key, on_reject = end.counters.ok, end.link_key, end._on_reject
+        arrived, sendto = self.physics.arrived, sock.sendto
+        monotonic, wall = time.monotonic, time.time
+
+        def answer(data: bytes, addr) -> None:
+            mono = monotonic()
+            with lock:
+                odometry = packed(i)
+                if odometry is None:  # not finite: the reply raises as the codec does
+                    odometry = state(i)
+            if type(odometry) is bytes:
+                got = handle(data, wall(), mono, odometry)
             else:
-                base.set_wheels(i, cmd.w_left, cmd.w_right)
-        reply = gate.reply(cmd.seq, cmd.stop, *odometry)
-        end.counters.ok(end.link_key)
-        try:
-            sock.sendto(reply, addr)
-        except OSError:
-            pass  # the bridge's socket is gone; its next frame gets the next reply
-        self.physics.arrived(i, mono)
+                got = handle_state(data, odometry, wall(), mono)
+            if isinstance(got, LinkError):
+                on_reject(got, addr)
+                return
+            cmd = got[0]
+            with lock:
+                if cmd.stop:
+                    set_wheels(i, 0.0, 0.0)
+                else:
+                    set_wheels(i, cmd.w_left, cmd.w_right)
+            ok(key)
+            try:
+                sendto(got[1], addr)
+            except OSError:
+                pass  # the bridge's socket is gone; its next frame gets the next reply
+            arrived(i, mono)
+
+        return answer

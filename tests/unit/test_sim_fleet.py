@@ -56,6 +56,93 @@ def test_fleet_base_steps_each_robot_as_its_own_sim_base():
     assert after[2] != before[2] and after[3] != before[3]  # the disturbance still pushes
 
 
+class _Reference:
+    """main's FleetBase arithmetic at 784d6a3, verbatim (one array per quantity, the terms
+    recomputed after any wheel change): what the state buffer's step must match bit for bit."""
+
+    def __init__(self, params, x0):
+        n = self.n = len(params)
+        p0 = np.asarray(x0, dtype=float).reshape(n, 3)
+        self.pose = np.concatenate([p0.T, p0.T], axis=1)
+        self.pos = np.zeros((n, 2))
+        self.wheels = np.zeros((n, 2))
+        self.r = np.array([p.drive.wheel_radius for p in params], dtype=float)
+        self.b = np.array([p.drive.track_width for p in params], dtype=float)
+        self.wmax = [p.wheel_max for p in params]
+        self.keep = np.array([1.0 - p.slip for p in params], dtype=float)
+        self.dist = np.array([p.disturbance for p in params], dtype=float).reshape(n, 2)
+
+    def set_wheels(self, i, wl, wr):
+        m = self.wmax[i]
+        if m is not None:
+            wl, wr = max(-m, min(m, wl)), max(-m, min(m, wr))
+        self.wheels[i] = (wl, wr)
+
+    def velocities(self):
+        wl, wr = self.wheels[:, 0], self.wheels[:, 1]
+        vo = 0.5 * self.r * (wr + wl)
+        wo = self.r * (wr - wl) / self.b
+        return (
+            np.concatenate([self.keep * vo + self.dist[:, 0], vo]),
+            np.concatenate([self.keep * wo + self.dist[:, 1], wo]),
+        )
+
+    def step(self, dt):
+        v, w = self.velocities()
+        half = 0.5 * w * dt
+        ds = v * dt * np.sinc(half / math.pi)
+        p = self.pose
+        mid = p[2] + half
+        p[0] += ds * np.cos(mid)
+        p[1] += ds * np.sin(mid)
+        p[2] += w * dt
+        self.pos += self.wheels * dt
+
+    def pose_ahead(self, dt):
+        from adp_service.core.plant import unicycle_step
+
+        v, w = self.velocities()
+        n = self.n
+        return unicycle_step(self.pose[0, :n], self.pose[1, :n], self.pose[2, :n], v[:n], w[:n], dt)
+
+
+def test_fleet_base_steps_bit_for_bit_as_main_did():
+    import struct
+
+    rng = np.random.default_rng(11)
+    n = 37
+    params = [_params()[i % 4] for i in range(n)]
+    x0 = [tuple(a) for a in rng.uniform(-5, 5, (n, 3))]
+    x0[0] = (-0.0, 0.0, -0.0)  # signed zeros kept as they were
+    fleet, ref = FleetBase(params, x0), _Reference(params, x0)
+    for k in range(3000):
+        for i in rng.choice(n, int(rng.integers(0, 8)), replace=False):  # some robots, each tick
+            wl, wr = rng.uniform(-30, 30, 2)
+            if rng.random() < 0.1:
+                wl = wr = float(rng.choice([0.0, -0.0, 3.0]))  # still, or straight: w = 0
+            fleet.set_wheels(int(i), wl, wr)
+            ref.set_wheels(int(i), wl, wr)
+        if k % 500 == 250:
+            fleet.halt()
+            ref.wheels[:] = 0.0
+        dt = 0.002 if k % 11 else float(rng.choice([0.013, 0.002 * 7]))
+        fleet.step(dt)
+        ref.step(dt)
+        if k % 97 == 0:
+            assert fleet.pos.tobytes() == ref.pos.tobytes()
+            assert fleet.odom.tobytes() == ref.pose[:, n:].T.tobytes()
+            ahead = fleet.pose_ahead(0.003)
+            assert all(a.tobytes() == b.tobytes() for a, b in zip(ahead, ref.pose_ahead(0.003)))
+            for i in range(n):
+                assert fleet.odometry_packed(i) == struct.pack("!5d", *fleet.odometry(i))
+    assert fleet._pose.tobytes() == ref.pose.tobytes() and fleet.pos.tobytes() == ref.pos.tobytes()
+    assert fleet.wheels.tobytes() == ref.wheels.tobytes()
+    fleet._state[0, 3] = math.nan  # a non-finite odometry is not packed: the reply raises
+    fleet._state[1, n + 4] = math.inf
+    fleet.step(0.0)
+    assert fleet.odometry_packed(3) is not None and fleet.odometry_packed(4) is None
+
+
 def test_fleet_base_clips_each_wheel_to_its_own_limit():
     fleet = FleetBase(_params(), [(0.0, 0.0, 0.0)] * 4)
     for i in range(4):
@@ -185,3 +272,65 @@ def test_fleet_watchdogs_trip_once_per_silent_robot_only():
     ends[0].gate.accept(12.7)
     ph.arrived(0, 12.7)
     assert ph.check_watchdogs(12.8, 300) == [0]
+
+
+def test_the_fleet_answer_is_the_robot_end_answer(monkeypatch):
+    """A fleet robot's answer (:meth:`sim_robot.fleet._Answer.handler`) against the plain robot
+    end in front of a view of the same fleet: the same reply bytes, wheels, counts, watchdog feed
+    and rejects."""
+    import robot_bridge.links.udp.robot as robot
+    from adp_service.config import decode_config
+    from adp_service.runtime import Counters, EventLog, RejectLog
+    from robot_bridge.links.udp.codec import Command, encode_command
+    from sim_robot.fleet import FleetPhysics, FleetRobots, _Answer
+
+    text = '[fleet]\nframes = "on"\n' + "".join(
+        f'[[robots]]\nid = "bot{i}"\noffset = [{i}.0, 0.0]\n'
+        f'link = {{ kind = "udp", host = "127.0.0.1", port = {41000 + i} }}\n'
+        for i in range(3)
+    )
+    cfg = decode_config(text)
+    key = bytes(range(32))
+    sent: list[tuple[str, bytes]] = []
+
+    class _Sock:
+        def __init__(self, name):
+            self.name = name
+
+        def sendto(self, data, addr):
+            sent.append((self.name, data))
+
+    def lab():
+        fleet = FleetRobots(cfg, cfg.robots)
+        log = EventLog(None, "sim", echo=False)
+        counters = Counters()
+        ends = [
+            robot.RobotEnd(r.id, key, 0.5, v, f"udp/{i}", log, counters, RejectLog(log, counters))
+            for i, (r, v) in enumerate(zip(cfg.robots, fleet.views))
+        ]
+        return fleet, ends, FleetPhysics(fleet, 500.0, ends), counters
+
+    monkeypatch.setattr(robot.time, "time", lambda: 1_700_000_000.25)
+    a, b = lab(), lab()
+    handlers = [_Answer(a[0], a[2]).handler(i, e, _Sock("fleet")) for i, e in enumerate(a[1])]
+    for k in range(12):
+        i = k % 3
+        cmd = Command(f"bot{i}", 10 + k, 1_700_000_000.0, 1_699_999_999.99, 1.0 + k, -2.0, k == 7)
+        data = encode_command(cmd, key)
+        if k == 5:
+            data = data[:-1] + b"\0"  # a bad tag: refused by both, counted
+        if k == 9:
+            data = encode_command(cmd._replace(seq=3), key)  # a replay
+        handlers[i](data, ("127.0.0.1", 9))
+        mono = b[1][i].answer(_Sock("end"), data, ("127.0.0.1", 9))
+        if mono is not None:
+            b[2].arrived(i, mono)
+        for f in (a, b):
+            f[0].base.step(0.002)
+    assert [d for n, d in sent if n == "fleet"] == [d for n, d in sent if n == "end"]
+    assert len(sent) == 2 * 10
+    assert a[0].base.wheels.tobytes() == b[0].base.wheels.tobytes()
+    assert a[0].base._state.tobytes() == b[0].base._state.tobytes()
+    assert [e.gate.summary() for e in a[1]] == [e.gate.summary() for e in b[1]]
+    assert a[3].received == b[3].received and a[3].rejected == b[3].rejected
+    assert a[2].armed.tolist() == b[2].armed.tolist() == [True] * 3
