@@ -28,6 +28,8 @@ import numpy as np
 from adp_service.config import RobotConfig, SimConfig
 from adp_service.core.plant import DiffDrive, unicycle_step
 
+_EPS = float(np.finfo(float).eps)  # np.sinc's stand-in for a zero argument
+
 __all__ = [
     "BaseParams",
     "BaseState",
@@ -335,7 +337,11 @@ class FleetBase:
         if self._arc is None or self._arc[0] != dt:
             v, w = self._velocities()
             half = 0.5 * w * dt
-            ds = v * dt * np.sinc(half / math.pi)
+            # np.sinc(half / pi) as numpy computes it (sin(y) / y, y = pi x, x = 0 taken as eps),
+            # without its per-call dtype look-ups
+            y = math.pi * (half / math.pi)
+            y = np.where(y, y, _EPS)
+            ds = v * dt * (np.sin(y) / y)
             inc = np.empty((2, 2 * self.n))
             np.multiply(w, dt, out=inc[0])
             np.multiply(self.wheels.reshape(-1), dt, out=inc[1])

@@ -153,7 +153,8 @@ class FleetPhysics(PhysicsClock):
         self._seen = self.last_valid.copy()  # last_valid as of the previous tick
 
     def arrived(self, i: int, mono: float) -> None:
-        """Robot ``i``'s end accepted a frame at monotonic ``mono`` (s) (after the gate did)."""
+        """Robot ``i``'s end accepted a frame at monotonic ``mono`` (s) (after the gate did;
+        :meth:`_Answer.handler` writes the same two entries inline)."""
         self.last_valid[i] = mono
         self.armed[i] = True
 
@@ -319,18 +320,19 @@ class _Answer:
         handle, handle_state = gate.handle_packed, gate.handle
         set_wheels, packed, state = base.set_wheels, base.odometry_packed, base.state
         ok, key, on_reject = end.counters.ok, end.link_key, end._on_reject
-        arrived, sendto = self.physics.arrived, sock.sendto
-        monotonic, wall = time.monotonic, time.time
+        last_valid, armed = self.physics.last_valid, self.physics.armed  # arrived(), inline
+        sendto, monotonic, wall = sock.sendto, time.monotonic, time.time
 
         def answer(data: bytes, addr) -> None:
             mono = monotonic()
-            with lock:
-                odometry = packed(i)
-                if odometry is None:  # not finite: the reply raises as the codec does
-                    odometry = state(i)
-            if type(odometry) is bytes:
+            # The odometry moves only in this thread's ticks: read without the lock (which
+            # guards the wheels against the mocap thread's extrapolation).
+            odometry = packed(i)
+            if odometry is not None:
                 got = handle(data, wall(), mono, odometry)
-            else:
+            else:  # not finite: the reply raises as the codec does
+                with lock:
+                    odometry = state(i)
                 got = handle_state(data, odometry, wall(), mono)
             if isinstance(got, LinkError):
                 on_reject(got, addr)
@@ -346,6 +348,7 @@ class _Answer:
                 sendto(got[1], addr)
             except OSError:
                 pass  # the bridge's socket is gone; its next frame gets the next reply
-            arrived(i, mono)
+            last_valid[i] = mono
+            armed[i] = True
 
         return answer
