@@ -8,8 +8,8 @@ queue is full the sample is dropped and counted, never waited for.  The
 worker decodes (:func:`messages.decode`), checks, gathers rows and sends each
 entity's rows with ``send_columns`` (every :data:`FLUSH_INTERVAL` seconds the
 entities that have :data:`ENTITY_ROWS` rows or whose rows have waited
-:data:`ENTITY_AGE`: few, large chunks, since the file keeps an index entry of
-every chunk in memory), on the messages' own clocks:
+:data:`ENTITY_AGE`: few, large chunks, each costing CPU, file and an index
+entry), on the messages' own clocks:
 
 * ``stamp`` (timestamp): every message's send time;
 * ``capture_time`` (timestamp): Pose.capture_time, on the pose entities;
@@ -61,8 +61,11 @@ viewer's lag (a row's stamp to its hand-off to the gRPC server;
 :mod:`adp_service.viewer` measures the whole lag from the browser).
 
 On SIGINT/SIGTERM/SIGHUP the queue is drained, the recording flushed and
-closed with its footer (so ``rerun rrd verify`` accepts it) and
-``{run_dir}/mirror-stats.json`` written.  Entity paths: see
+closed, then rewritten with its footer by ``rerun rrd optimize`` (so ``rerun
+rrd verify`` accepts it; written while running, the footer's index would grow
+the mirror by an entry per chunk for as long as it runs: :func:`_write_footer`)
+and ``{run_dir}/mirror-stats.json`` written.  A killed mirror leaves the file
+whole up to its last chunk, without a footer.  Entity paths: see
 :mod:`adp_service.dashboard`.
 
 Run it as ``python -m adp_service.mirror --config lab.toml --run-dir runs/x``.
@@ -142,42 +145,32 @@ FLUSH_INTERVAL = 5.0
 """Seconds between the worker's sends to the recording: of each entity that is due
 (:data:`ENTITY_ROWS`, :data:`ENTITY_AGE`), one chunk.
 
-A recording file keeps an index entry of every chunk in memory until its footer is written at
-the end, and each chunk costs bytes in the file and CPU in the mirror too, so a fleet's many
-entities want few, large chunks (the README's fleet section has the figures).  A clean or
-signalled exit sends what is gathered.  The live stream has its own, short,
-``live_flush_interval``."""
+Each chunk costs bytes in the file and CPU in the mirror, and the viewer and the footer's index
+an entry, so a fleet's many entities want few, large chunks (the README's fleet section has
+the figures).  A clean or signalled exit sends what is gathered.  The live stream has its own,
+short, ``live_flush_interval``."""
 FLUSH_ROWS = 400_000
 """Rows gathered that send all of the recording's chunks before :data:`FLUSH_INTERVAL` is up
-(a 100-robot lab holds some 100 000, in some 10 MB: :class:`_Rows`)."""
+(a 100-robot lab holds some 50 000, in a few MB: :class:`_Rows`)."""
 ENTITY_ROWS = 600
 """Rows of one entity that send its chunk to the file at the next flush (5 s of a 120 Hz
 stream: a fleet's frames, a robot's poses and commands).  The rows wait in memory until then
 (:class:`_Rows`): at 100 robots a fleet's frames are some 8 KB a capture, so 15 s chunks held
 up to 14 MB and swung the mirror's memory by 10 MiB on that period (``bench/mirror_file.py``:
-the RSS after the first minute 148 MiB at 1800 rows, 131 at 600); the file's index, which
-grows by an entry per chunk, hardly notices, as these entities are few."""
+the RSS after the first minute 148 MiB at 1800 rows, 131 at 600)."""
 ENTITY_AGE = 60.0
 """Seconds (on the ``stamp`` timeline) an entity's first gathered row may lag the newest row
-gathered before its chunk goes to the file anyway, at the least (:data:`CHUNK_BUDGET`).
+gathered before its chunk goes to the file anyway.
 
-The file's index keeps an entry per chunk in memory until the footer is written (some 1.4 to
-3 KB each: Rerun's manifest row pads every component and timeline the recording has), so its
-growth is the chunk rate: at 100 robots, one chunk per entity every :data:`FLUSH_INTERVAL` was
-360 chunks/s, half a MiB of memory a second.  A robot's low-rate series (its
-ControllerState, Reference and LinkStats come a few times a second at that size) therefore
-wait for :data:`ENTITY_ROWS` rows or this age, whichever comes first; text logs go every
-flush.  The file's entities start staggered (:class:`_Columns`), so the rows held stay level.
-A clean or signalled end sends everything; a killed mirror loses up to this much (at 100
-robots twice this, :data:`CHUNK_BUDGET`) of the low-rate series (the events are in
+At 100 robots, one chunk per entity every :data:`FLUSH_INTERVAL` was 360 chunks/s: 0.14 CPU s
+per lab second and 64 MB of file a minute, against 0.04 and 34 at 14 chunks/s.  A robot's
+low-rate series (its ControllerState, Reference and LinkStats come a few times a second at
+that size) therefore wait for :data:`ENTITY_ROWS` rows or this age, whichever comes first;
+text logs go every flush.  The file's entities start staggered (:class:`_Columns`), so the
+rows held stay level from the first minute on.  A clean or signalled end sends everything; a
+killed mirror loses up to this much of the low-rate series (the events are in
 ``events.jsonl`` too) and up to :data:`ENTITY_ROWS` rows and a flush interval of the others
 (10 s at 120 Hz)."""
-CHUNK_BUDGET = 7.0
-"""Chunks a second the file's entities may take (each costs its index entry until the end):
-with more entities than :data:`ENTITY_AGE` times this (a fleet of more than some 50 robots,
-8 entities each), an entity's rows wait entities / budget s (at 100 robots some 115 s), so the
-index grows by about 1 MiB a minute rather than 2 (``bench/mirror_file.py``, 600 lab s: 14.9
-chunks/s and +2.8 MiB a lab minute without the budget, 9.4 and +1.7 with it)."""
 CLOSE_FLUSH = 10.0
 """Seconds each stream may take to flush when the recording is closed."""
 SYNC_INTERVAL = 1.0
@@ -433,8 +426,6 @@ class _Columns:
         goes at its share of ``rows`` and ``age``.  The oldest stamp sent (s), or None."""
         rows = ENTITY_ROWS if rows is None else rows
         age = ENTITY_AGE if age is None else age
-        if self._stagger:  # many entities: each waits longer, the file's chunks stay few
-            age = max(age, len(self._started) / CHUNK_BUDGET)
         newest = self.newest
 
         def hold(gkey, g: _Rows) -> bool:
@@ -801,6 +792,7 @@ class _Mirror:
         self.queue_peak = (0, 0)  # the most payload bytes and samples ever waiting
         self._trim = _heap_trimmer()
         self.trim_s = 0.0  # time spent giving freed heap back (s)
+        self.footer_s: float | None = None  # time the file's footer took at the end (s)
         self.presence: dict[str, str] = {}
         self.worker_errors = 0
         self.sync_timeouts = 0
@@ -1096,6 +1088,7 @@ class _Mirror:
             "sync_timeouts": self.sync_timeouts,
             "queue_peak": {"bytes": self.queue_peak[0], "samples": self.queue_peak[1]},
             "heap_trim_s": round(self.trim_s, 3),
+            "footer_s": self.footer_s,
             "presence": dict(self.presence),
             "keys": keys,
         }
@@ -1162,14 +1155,13 @@ def _open_recording(cfg: Config, run_dir: Path, path: Path):
     Both streams carry the same recording id: the file gets every message, the viewer's
     stream rows decimated per entity to ``live_rate_hz`` and sent every ``live_flush_interval``.
     """
-    import rerun as rr
-
+    rr = _import_rerun()
     rid = run_dir.resolve().name
     rec = rr.RecordingStream(APP_ID, recording_id=rid)
     live = rr.RecordingStream(APP_ID, recording_id=rid) if cfg.mirror.mode == "live" else None
     lines = [f"mirror: recording {path}"]
     try:
-        rec.save(path)
+        rec.save(path, write_footer=False)  # the footer is written at the end: _write_footer
         if live is not None:
             lines += _live_sinks(live, cfg.mirror)
         ids = [r.id for r in cfg.robots]
@@ -1185,6 +1177,25 @@ def _open_recording(cfg: Config, run_dir: Path, path: Path):
         _disconnect(rec, live)
         raise MirrorError(f"cannot start the recording: {e}") from None
     return rec, live, lines
+
+
+def _import_rerun():
+    """``rerun``, imported (if this process has not yet) with its file sink's warning about a
+    file opened without its footer turned off: the mirror writes it at the end
+    (:func:`_write_footer`).  ``RUST_LOG`` is read once, at the import, and put back after."""
+    if "rerun" not in sys.modules:
+        old = os.environ.get("RUST_LOG")
+        os.environ["RUST_LOG"] = f"{old or 'warn'},re_log_encoding::rrd::file_sink=error"
+        try:
+            import rerun  # noqa: F401
+        finally:
+            if old is None:
+                del os.environ["RUST_LOG"]
+            else:
+                os.environ["RUST_LOG"] = old
+    import rerun as rr
+
+    return rr
 
 
 def _disconnect(*streams) -> None:
@@ -1214,8 +1225,9 @@ def _live_sinks(rec, mc) -> list[str]:
     ]
 
 
-def _close_recording(rec, mirror: _Mirror) -> None:
-    """Drain the worker, then flush and close the sinks (this writes the .rrd footer)."""
+def _close_recording(rec, mirror: _Mirror, path: Path | None = None) -> None:
+    """Drain the worker, flush and close the sinks, then give the file at ``path`` its footer
+    (:func:`_write_footer`)."""
     mirror.stop()
     for stream in (rec, mirror.live) if mirror.live is not None else (rec,):
         try:
@@ -1223,6 +1235,65 @@ def _close_recording(rec, mirror: _Mirror) -> None:
         except RuntimeError:  # a gRPC viewer gone mid-flush must not cost the file
             pass
         stream.disconnect()
+    if path is not None:
+        t = time.monotonic()
+        why = _write_footer(path)
+        took = time.monotonic() - t
+        if why is None:
+            mirror.footer_s = round(took, 3)
+        else:
+            mirror.events.log(
+                "no_footer",
+                f"{path} is complete but has no footer ({why}): `rerun rrd optimize {path.name} "
+                f"-o out.rrd` writes one",
+                level="warn",
+            )
+
+
+FOOTER_TIMEOUT = 15.0
+"""Seconds the footer may take at the end (some 2 s for a 100-robot lab's 10 minutes, 330 MB):
+with :data:`DRAIN_BUDGET` and :data:`CLOSE_FLUSH`, within the launcher's stop timeout."""
+
+
+def _write_footer(path: Path) -> str | None:
+    """Rewrite the closed recording at ``path`` with its footer; None, or why not (the file is
+    then left as it was: whole, without a footer).
+
+    The file sink is opened without its footer because Rerun keeps the footer's index, an
+    entry of 1.4 to 3 KB per chunk, in memory until the end: at 100 robots that grew the mirror
+    by 1 to 2 MiB a minute for as long as it ran.  ``rerun rrd optimize`` (Rerun's own CLI,
+    beside this Python) reads the file back, compacts its chunks and writes it with the footer
+    that ``rerun rrd verify`` and random access want, into ``{path}.part``, which then replaces
+    the file: a mirror killed meanwhile leaves the recording as it was.  It runs in a process
+    of its own, after the mirror's work is done (some 550 MB for a 330 MB file)."""
+    import shutil
+    import subprocess
+
+    cli = Path(sys.executable).with_name("rerun")
+    exe = str(cli) if cli.exists() else shutil.which("rerun")
+    if exe is None:
+        return "no rerun command found"
+    part = path.with_name(path.name + ".part")
+    env = {**os.environ, "CI": os.environ.get("CI", "1")}  # Rerun sends no analytics under CI
+    try:
+        r = subprocess.run(
+            [exe, "rrd", "optimize", str(path), "-o", str(part)],
+            capture_output=True,
+            text=True,
+            timeout=FOOTER_TIMEOUT,
+            env=env,
+        )
+    except subprocess.TimeoutExpired:
+        part.unlink(missing_ok=True)
+        return f"rerun rrd optimize took more than {FOOTER_TIMEOUT:g} s"
+    except OSError as e:
+        return f"cannot run rerun rrd optimize: {e.strerror}"
+    if r.returncode != 0 or not part.exists():
+        part.unlink(missing_ok=True)
+        tail = (r.stderr or r.stdout).strip().splitlines()[-1:] or [f"exit {r.returncode}"]
+        return f"rerun rrd optimize failed: {tail[0][:300]}"
+    os.replace(part, path)
+    return None
 
 
 # --- the node ---------------------------------------------------------------------------------
@@ -1271,7 +1342,7 @@ def run_mirror(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
         try:
             _serve(node, mirror, lines)
         finally:
-            _close_recording(rec, mirror)
+            _close_recording(rec, mirror, path)
             _finish(node, path, mirror)
     return 0
 

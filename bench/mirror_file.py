@@ -7,7 +7,9 @@ ControllerState and Reference within its budget (``fleet.STATE_BUDGET_HZ``, roun
 bridge's LinkStats within its budget (``robot_bridge.fleet.STATS_BUDGET_HZ``).  The messages'
 clocks run at the lab's rate, the mirror as fast as it can: ``--seconds`` (120) of lab time,
 flushed every ``mirror.FLUSH_INTERVAL`` of it as the worker does.  A real ``.rrd`` is written
-to a temporary folder and closed with its footer.
+to a temporary folder and closed with its footer: as the mirror does, written at the end
+(``mirror._write_footer``: the time it took is printed), or, for main's older code, by the file
+sink as it went.
 
 Prints, every ``--every`` s of lab time: rows logged, chunks written (``rerun rrd stats``
 counts them after the run; here the chunks sent so far, from ``send_columns`` calls), the
@@ -148,7 +150,9 @@ def run(robots: int, seconds: float, every: float, keep: bool = False) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="mirror-file-"))
     path = tmp / "recording.rrd"
     rec = rr.RecordingStream("adp-service", recording_id="mirror-file")
-    rec.save(path, write_footer=os.environ.get("MIRROR_FILE_FOOTER", "1") == "1")
+    # as the mirror opens it: without the footer, written at the end (main's code: with it)
+    footer_at_end = hasattr(mm, "_write_footer")
+    rec.save(path, write_footer=not footer_at_end)
     counting = _CountingRec(rec)
     mir = mm._Mirror(cfg, counting, EventLog(tmp, "mirror", echo=False), Counters())
     mir.logger.rec = counting
@@ -195,6 +199,11 @@ def run(robots: int, seconds: float, every: float, keep: bool = False) -> dict:
     mir._flush()
     rec.flush(timeout_sec=60)
     rec.disconnect()
+    footer_s = None
+    if footer_at_end:
+        f0 = time.perf_counter()
+        why = mm._write_footer(path)
+        footer_s = round(time.perf_counter() - f0, 2) if why is None else why
     wall = time.perf_counter() - wall0 - encoded_s
     cpu = cpu_s() - cpu0 - encoded_s
     size = path.stat().st_size
@@ -228,6 +237,7 @@ def run(robots: int, seconds: float, every: float, keep: bool = False) -> dict:
         "cpu_per_lab_s": round(cpu / seconds, 4),
         "messages_per_s": round(rows / wall),
         "growth_after_60s": growth,
+        "footer_at_end_s": footer_s,
         "samples": samples,
         "file": str(path) if keep else None,
     }
@@ -252,6 +262,8 @@ def show(r: dict) -> None:
             f"RSS after the first minute: {g['rss_at_60s']} -> {g['rss_end']} MiB "
             f"({g['pct']:+.1f} %, {g['mib_per_lab_minute']} MiB per lab minute)"
         )
+    if r.get("footer_at_end_s") is not None:
+        print(f"footer written at the end: {r['footer_at_end_s']} s")
 
 
 def compare(old: dict, new: dict) -> None:

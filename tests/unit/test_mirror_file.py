@@ -280,27 +280,40 @@ def test_staggered_entities_go_out_spread_over_the_age_not_together():
     assert min(held0[int(ENTITY_AGE / flush) :]) < 0.1 * max(held0)  # and the swing
 
 
-def test_a_large_fleets_entities_wait_longer_so_the_file_keeps_to_its_chunk_budget():
-    """More entities than ENTITY_AGE x CHUNK_BUDGET: each waits entities / budget s, so the
-    chunks a second (each an index entry held until the end) stay near the budget."""
-    from adp_service.mirror import CHUNK_BUDGET
+def test_the_footer_is_written_at_the_end_and_a_failure_leaves_the_file_as_it_was(tmp_path):
+    """The file sink runs without its footer (whose index would grow with every chunk); at the
+    end ``rerun rrd optimize`` rewrites the file with it, the same rows, and ``rerun rrd
+    verify`` accepts it.  A file it cannot read is left untouched, with the reason."""
+    import subprocess
+    import sys
+    from pathlib import Path
 
-    entities = int(3 * ENTITY_AGE * CHUNK_BUDGET)  # waits of 3 ENTITY_AGE
-    wait = entities / CHUNK_BUDGET
-    cols, sink = _Columns(stagger=True), _Sink()
-    t, flushes = T0, []
-    while t < T0 + 3 * wait:
-        for e in range(entities):
-            cols.add(f"/plots/r{e}/loss", "scalar", {"stamp": t}, 0.0)
-        t += 5.0  # a row each per flush
-        before = len(sink.sent)
-        cols.flush_due(sink)
-        flushes.append(len(sink.sent) - before)
-    later = flushes[int(wait / 5.0) :]  # every entity past its first, shortened chunk
-    assert sum(later) / (5.0 * len(later)) < 1.2 * CHUNK_BUDGET
-    assert sum(later) / (5.0 * len(later)) > 0.8 * CHUNK_BUDGET  # and still every entity
-    small = _Columns(stagger=True), _Sink()  # a small lab keeps ENTITY_AGE
-    small[0].add("/plots/r/loss", "scalar", {"stamp": T0}, 0.0)
-    small[0].add("/plots/r/loss", "scalar", {"stamp": T0 + ENTITY_AGE}, 0.0)
-    small[0].flush_due(small[1])
-    assert small[1].sent == [("/plots/r/loss", 2)]
+    import rerun as rr
+
+    path = tmp_path / "recording.rrd"
+    rec = rr.RecordingStream("adp-service", recording_id="footer")
+    rec.save(path, write_footer=False)
+    cols = _Columns()
+    for i in range(50):
+        cols.add("/plots/r/loss", "scalar", {"stamp": T0 + i}, float(i))
+        cols.flush(rec)  # 50 chunks of a row each
+    rec.flush()
+    rec.disconnect()
+    cli = str(Path(sys.executable).with_name("rerun"))
+
+    def verify(p):
+        return subprocess.run([cli, "rrd", "verify", str(p)], capture_output=True, timeout=60)
+
+    assert verify(path).returncode != 0  # no footer yet
+    assert mirror_mod._write_footer(path) is None
+    assert verify(path).returncode == 0
+    assert not path.with_name("recording.rrd.part").exists()
+    rows, scalars, _ = _read(path)
+    assert rows["/plots/r/loss"] == 50
+    assert [v for (v,) in scalars["/plots/r/loss"]] == [float(i) for i in range(50)]
+    bad = tmp_path / "bad.rrd"
+    bad.write_bytes(b"not a recording")
+    why = mirror_mod._write_footer(bad)
+    assert why is not None and why.startswith("rerun rrd optimize failed")
+    assert bad.read_bytes() == b"not a recording"
+    assert not bad.with_name("bad.rrd.part").exists()
