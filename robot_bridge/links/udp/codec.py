@@ -416,48 +416,43 @@ class HostCodec:
 
     def reply(self, data: bytes) -> Reply:
         """:func:`decode_reply` of ``data`` from the robot."""
-        if (
-            type(data) is bytes
-            and len(data) == REPLY_SIZE
-            and data.startswith(_REPLY_HEAD)
-            and self._idb is not None
-        ):
-            h = self._keyed.copy()
-            h.update(memoryview(data)[:-TAG_SIZE])
-            if hmac.compare_digest(h.digest(), data[-TAG_SIZE:]):
-                f = _REPLY.unpack_from(data)
-                vals = f[6:12]
-                if f[4] == self._idb and all(map(math.isfinite, vals)):
-                    flags = f[2]
-                    return Reply(
-                        self.robot,
-                        f[5],
-                        *vals,
-                        bool(flags & FLAG_WATCHDOG),
-                        bool(flags & FLAG_STOPPED),
-                    )
-        return decode_reply(data, self.key, self.robot)
+        f = self._reply_fields(data)
+        if f is None:
+            return decode_reply(data, self.key, self.robot)
+        flags = f[2]
+        return Reply(
+            self.robot, f[5], *f[6:12], bool(flags & FLAG_WATCHDOG), bool(flags & FLAG_STOPPED)
+        )
 
     def reply_seq(self, data: bytes) -> int:
         """The sequence number ``data``, a reply from the robot, echoes: :meth:`reply`'s checks
         and errors, without building the :class:`Reply` (a bridge decodes the newest one only,
         when it reports it)."""
+        f = self._reply_fields(data)
+        if f is None:
+            return decode_reply(data, self.key, self.robot).seq
+        return f[5]
+
+    def _reply_fields(self, data) -> tuple | None:
+        """The unpacked fields of ``data`` when it is a reply of this codec's robot, well
+        formed, signed under its key and with its six floats finite; None for anything else
+        (:func:`decode_reply` then finds and names what is wrong)."""
         if (
-            type(data) is bytes
-            and len(data) == REPLY_SIZE
-            and data.startswith(_REPLY_HEAD)
-            and self._idb is not None
+            type(data) is not bytes
+            or len(data) != REPLY_SIZE
+            or not data.startswith(_REPLY_HEAD)
+            or self._idb is None
         ):
-            h = self._keyed.copy()
-            h.update(data[:-TAG_SIZE])
-            if _compare_digest(h.digest(), data[-TAG_SIZE:]):
-                _, _, _, _, idb, seq, a, b, c, d, e, g = _unpack_reply(data)
-                if (
-                    idb == self._idb
-                    and (a - a) + (b - b) + (c - c) + (d - d) + (e - e) + (g - g) == 0.0
-                ):  # all six finite: x - x is 0 for a finite x, NaN for inf or NaN
-                    return seq
-        return decode_reply(data, self.key, self.robot).seq
+            return None
+        h = self._keyed.copy()
+        h.update(data[:-TAG_SIZE])
+        if not _compare_digest(h.digest(), data[-TAG_SIZE:]):
+            return None
+        f = _unpack_reply(data)
+        _, _, _, _, idb, _, a, b, c, d, e, g = f
+        if idb != self._idb or (a - a) + (b - b) + (c - c) + (d - d) + (e - e) + (g - g) != 0.0:
+            return None  # all six finite: x - x is 0 for a finite x, NaN for inf or NaN
+        return f
 
 
 _compare_digest = hmac.compare_digest

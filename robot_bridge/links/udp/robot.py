@@ -205,54 +205,28 @@ class CommandGate:
         :meth:`decode`, :meth:`verify` and :meth:`reply_packed` inline (the sim fleet answers
         some 12 000 frames a second at N = 100); anything else takes :meth:`verify`'s path.
         """
-        pads = self._pads
-        if (
-            pads is not None
-            and type(data) is bytes
-            and len(data) == COMMAND_SIZE
-            and data[:5] == _CMD_HEAD
-            and len(odometry) == 40
-        ):
-            h = pads[0].copy()
-            h.update(data[:-TAG_SIZE])
-            o = pads[1].copy()
-            o.update(h.digest())
-            if hmac.compare_digest(o.digest(), data[-TAG_SIZE:]):
-                _, _, flags, _, rid, seq, st, pt, wl, wr = _CMD.unpack_from(data)
-                if (
-                    rid == self._raw_id
-                    and _isfinite(st)
-                    and _isfinite(pt)
-                    and _isfinite(wl)
-                    and _isfinite(wr)
-                ):
-                    stop = bool(flags & FLAG_STOP)
-                    keepalive = bool(flags & FLAG_KEEPALIVE)
-                    with self.lock:
-                        try:
-                            self.guard.check(seq, st, now)  # raises as the codec's call does
-                        except LinkError as e:
-                            self.rejected[e.reason] += 1
-                            return e
-                        self.accepted += 1
-                        self.last_valid_mono, self.last_valid_time = mono, now
-                        if not keepalive:
-                            self.last_command_time = now
-                            if pt > 0.0:
-                                self.latency.add((now - pt) * 1e3)
-                        self.self_stopped = False
-                        self.stopped = stop
-                    body = (
-                        self._heads[1 if stop else 0]
-                        + _REPLY_TAIL.pack(seq, time.time())
-                        + odometry
-                    )
-                    h = pads[0].copy()
-                    h.update(body)
-                    o = pads[1].copy()
-                    o.update(h.digest())
-                    cmd = _new_tuple(Command, (self.id, seq, st, pt, wl, wr, stop, keepalive))
-                    return _new_tuple(Accepted, (cmd, body + o.digest()))
+        fields = self._fields(data) if len(odometry) == ODOMETRY.size else None
+        if fields is not None:
+            flags, seq, st, pt, wl, wr = fields
+            stop = bool(flags & FLAG_STOP)
+            keepalive = bool(flags & FLAG_KEEPALIVE)
+            with self.lock:
+                try:
+                    self.guard.check(seq, st, now)  # raises as the codec's call does
+                except LinkError as e:
+                    self.rejected[e.reason] += 1
+                    return e
+                self.accepted += 1
+                self.last_valid_mono, self.last_valid_time = mono, now
+                if not keepalive:
+                    self.last_command_time = now
+                    if pt > 0.0:
+                        self.latency.add((now - pt) * 1e3)
+                self.self_stopped = False
+                self.stopped = stop
+            body = self._heads[1 if stop else 0] + _REPLY_TAIL.pack(seq, time.time()) + odometry
+            cmd = _new_tuple(Command, (self.id, seq, st, pt, wl, wr, stop, keepalive))
+            return _new_tuple(Accepted, (cmd, body + self._tag(body)))
         got = self.verify(data, now, mono)
         if isinstance(got, LinkError):
             return got
@@ -285,41 +259,41 @@ class CommandGate:
         A well-formed frame is checked here on the precomputed key pads and id (no per-frame key
         or id checks); anything else goes to the codec, which finds and names what is wrong.
         """
-        pads = self._pads
-        if (
-            pads is not None
-            and type(data) is bytes
-            and len(data) == COMMAND_SIZE
-            and data[:5] == _CMD_HEAD
-        ):
-            h = pads[0].copy()
-            h.update(data[:-TAG_SIZE])
-            o = pads[1].copy()
-            o.update(h.digest())
-            if hmac.compare_digest(o.digest(), data[-TAG_SIZE:]):
-                _, _, flags, _, rid, seq, st, pt, wl, wr = _CMD.unpack_from(data)
-                if (
-                    rid == self._raw_id
-                    and _isfinite(st)
-                    and _isfinite(pt)
-                    and _isfinite(wl)
-                    and _isfinite(wr)
-                ):
-                    self.guard.check(seq, st, now)  # raises as the codec's call does
-                    return _new_tuple(
-                        Command,
-                        (
-                            self.id,
-                            seq,
-                            st,
-                            pt,
-                            wl,
-                            wr,
-                            bool(flags & FLAG_STOP),
-                            bool(flags & FLAG_KEEPALIVE),
-                        ),
-                    )
+        fields = self._fields(data)
+        if fields is not None:
+            flags, seq, st, pt, wl, wr = fields
+            self.guard.check(seq, st, now)  # raises as the codec's call does
+            stop, keepalive = bool(flags & FLAG_STOP), bool(flags & FLAG_KEEPALIVE)
+            return _new_tuple(Command, (self.id, seq, st, pt, wl, wr, stop, keepalive))
         return decode_command(data, self._key, self.id, self.guard, now)
+
+    def _fields(self, data) -> tuple | None:
+        """(flags, seq, send_time, pose_time, w_left, w_right) of ``data`` when it is a command
+        frame of this gate's robot, well formed, signed under its key and with finite values;
+        None for anything else (the codec's path then finds and names what is wrong)."""
+        if (
+            self._pads is None
+            or type(data) is not bytes
+            or len(data) != COMMAND_SIZE
+            or data[:5] != _CMD_HEAD
+            or not hmac.compare_digest(self._tag(data[:-TAG_SIZE]), data[-TAG_SIZE:])
+        ):
+            return None
+        _, _, flags, _, rid, seq, st, pt, wl, wr = _CMD.unpack_from(data)
+        if rid != self._raw_id or not (
+            _isfinite(st) and _isfinite(pt) and _isfinite(wl) and _isfinite(wr)
+        ):
+            return None
+        return flags, seq, st, pt, wl, wr
+
+    def _tag(self, body: bytes) -> bytes:
+        """HMAC-SHA256 of ``body`` under this gate's key (its pads: :func:`_pads`)."""
+        inner, outer = self._pads  # type: ignore[misc]
+        h = inner.copy()
+        h.update(body)
+        o = outer.copy()
+        o.update(h.digest())
+        return o.digest()
 
     def reply(
         self,
@@ -361,12 +335,7 @@ class CommandGate:
 
     def _signed_reply(self, seq: int, stopped: bool, t: float, odometry: bytes) -> bytes:
         body = self._heads[1 if stopped else 0] + _REPLY_TAIL.pack(seq, t) + odometry
-        pads = self._pads
-        h = pads[0].copy()
-        h.update(body)
-        o = pads[1].copy()
-        o.update(h.digest())
-        return body + o.digest()
+        return body + self._tag(body)
 
     def watchdog(self, mono: float) -> bool:
         """True once when no valid frame arrived within ``cmd_timeout`` at monotonic ``mono`` (s).
