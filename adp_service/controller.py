@@ -64,6 +64,7 @@ from .messages import (
 )
 from .ownership import Ownership, SoleOwner
 from .pose_streams import TOLERANCE_FRAMES, CaptureStreams
+from .transport import undeclare_all
 
 __all__ = [
     "Controller",
@@ -766,8 +767,9 @@ class Controller:
                 self.log.log(
                     "stop", f"controller stopping ({why}); stop commands sent, weights checkpointed"
                 )
-                for s in subs:
-                    s.undeclare()
+                # best effort: a subscriber whose callback runs at this moment raises
+                # "Already borrowed" (seen once in CI), and the session's close undeclares it
+                undeclare_all(*subs)
                 node.write_stats(stopped_by=why, **self.summary())
         return node.exit_code
 

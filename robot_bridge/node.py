@@ -20,6 +20,7 @@ from pathlib import Path
 
 from adp_service.config import Config
 from adp_service.runtime import Node
+from adp_service.transport import undeclare_all
 
 from .channel import RobotChannel
 from .fleet import FleetBridge
@@ -104,8 +105,7 @@ def _quiet(stopping: threading.Event, subs, channels) -> None:
     """Take no more commands: ``stopping`` set, the subscribers undeclared, every mailbox
     closed (the intake threads return)."""
     stopping.set()
-    for sub in subs:
-        sub.undeclare()
+    undeclare_all(*subs)  # best effort: one whose callback runs now may raise "Already borrowed"
     for ch in channels:
         ch.mailbox.close()
 
