@@ -1102,33 +1102,33 @@ def _fix_mmap_threshold() -> bool:
     """Keep glibc's mmap threshold at :data:`MMAP_THRESHOLD` (``mallopt``); False elsewhere.
 
     glibc raises the threshold to the size of each mapped block freed, up to 32 MiB, so the
-    mirror's large column buffers (a fleet entity's 15 s of rows: several MiB) would come from
+    mirror's large column buffers (a fleet entity's 5 s of rows: a few MiB) would come from
     the heap after the first flush, and the heap fragments; blocks with their own mapping go
     back to the system whole when freed.  Called before the mirror starts any thread."""
     import ctypes
-    import ctypes.util
 
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
-        return False
-    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-    return mallopt(-3, MMAP_THRESHOLD) == 1  # M_MMAP_THRESHOLD
+    mallopt = _libc("mallopt", [ctypes.c_int, ctypes.c_int])
+    return mallopt is not None and mallopt(-3, MMAP_THRESHOLD) == 1  # M_MMAP_THRESHOLD
 
 
 def _heap_trimmer():
     """glibc's ``malloc_trim`` (ctypes), or None on another C library."""
     import ctypes
+
+    return _libc("malloc_trim", [ctypes.c_size_t])
+
+
+def _libc(name: str, argtypes: list):
+    """The C library's function ``name`` (ctypes, returning an int), or None without it."""
+    import ctypes
     import ctypes.util
 
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        trim = libc.malloc_trim
+        fn = getattr(ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6"), name)
     except (OSError, AttributeError):
         return None
-    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
-    return trim
+    fn.argtypes, fn.restype = argtypes, ctypes.c_int
+    return fn
 
 
 # --- recording sinks --------------------------------------------------------------------------
