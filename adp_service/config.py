@@ -182,6 +182,16 @@ class ZenohConfig(_Base):
             "start",
         ),
     ] = False
+    shared_memory: Annotated[
+        bool,
+        _m(
+            "",
+            "Zenoh's shared-memory transport for messages over 3 KiB between nodes of one host "
+            "(a fleet's frames). Off: Zenoh sets its pool up at a node's first such message, "
+            "an 8-11 ms stall of that node's control path, and each pool adds 16 MiB to the "
+            "memory of every node that maps it (docs/fleet.md)",
+        ),
+    ] = False
 
     def __post_init__(self):
         _check_ports(self.endpoints.values(), "endpoints")

@@ -10,6 +10,10 @@ config, with multicast scouting off:
   nothing and connecting to ``connect`` (the router), or to the other
   nodes' endpoints when ``connect`` is empty.
 
+Zenoh's shared-memory transport is off unless ``zenoh.shared_memory`` is true, whatever the
+file below says: left on, it sets a 16 MiB pool up at a node's first message over 3 KiB, an
+8-11 ms stall in the middle of a fleet's first frames (``bench/zenoh_shm.py``).
+
 A Zenoh JSON5 file named in ``zenoh.config_file`` is loaded first (TLS,
 user and password); ``{node}`` in its path is replaced by the node's name,
 so each node can have its own credentials
@@ -121,6 +125,7 @@ def zenoh_config(cfg: Config, node: str):
     zc.insert_json5("scouting/multicast/enabled", "false")
     zc.insert_json5("listen/endpoints", json.dumps(listen))
     zc.insert_json5("connect/endpoints", json.dumps(connect))
+    zc.insert_json5("transport/shared_memory/enabled", json.dumps(z.shared_memory))
     if z.mode == "client":  # back at its router soon after the router is (Zenoh's: up to 4 s)
         zc.insert_json5("connect/retry", json.dumps(RETRY))
     return zc

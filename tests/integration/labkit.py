@@ -279,6 +279,8 @@ def open_peer(connect: list[str], retry_ms: int | None = None):
                     "scouting": {"multicast": {"enabled": False}},
                     "listen": {"endpoints": []},
                     "connect": conn,
+                    # as the lab's nodes have it (adp_service.transport)
+                    "transport": {"shared_memory": {"enabled": False}},
                 }
             )
         )
