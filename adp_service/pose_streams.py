@@ -180,6 +180,8 @@ class CaptureStreams:
             t_receive - self._last_inside_rx > self.gone
         ):  # the true source is not live: nothing to conflict with
             return False
+        if self._ahead.count(True) < MIN_SAMPLES:  # too few outliers in the whole deque: the
+            return False  # common case, without the arrays (k below counts a subset of them)
         rx = np.fromiter(self._rx, float, len(self._rx))
         recent = rx >= t_receive - self.gone  # a source that stopped is no claim
         ahead = np.fromiter(self._ahead, bool, len(self._ahead)) & recent
