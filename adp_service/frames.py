@@ -82,9 +82,10 @@ def float_column(raw: msgspec.Raw, name: str) -> np.ndarray:
     b = memoryview(raw)
     h = _array_header(b)
     if h is not None and len(b) == h[1] + 9 * h[0]:
-        a = np.frombuffer(b, F8, count=h[0], offset=h[1])
-        if (a["tag"] == 0xCB).all():
-            return a["value"].astype(float)
+        n, at = h
+        # the tags every 9th byte, compared as bytes (a strided numpy compare costs 3x this)
+        if bytes(b)[at::9] == b"\xcb" * n:
+            return np.frombuffer(b, F8, count=n, offset=at)["value"].astype(float)
     return _listed(_float_list, b, name, float)
 
 
@@ -97,7 +98,10 @@ def flag_column(raw: msgspec.Raw, name: str) -> np.ndarray:
     b = memoryview(raw)
     h = _array_header(b)
     if h is not None and len(b) == h[1] + h[0] and h[0] <= MAX_BODIES:
-        a = np.frombuffer(b, np.uint8, count=h[0], offset=h[1])
+        n, at = h
+        if b[at:].tobytes() == b"\xc3" * n:  # every one true: the common frame
+            return np.ones(n, bool)
+        a = np.frombuffer(b, np.uint8, count=n, offset=at)
         if ((a == 0xC2) | (a == 0xC3)).all():
             return a == 0xC3
     return _listed(_flag_list, b, name, bool)
@@ -108,6 +112,8 @@ def bounded(a: np.ndarray, name: str, bound: float) -> np.ndarray:
     otherwise ``invalid``, naming the first entry out of range as msgspec does."""
     if a.size > MAX_BODIES:
         raise MessageRejected("invalid", f"{name} has more than {MAX_BODIES} entries")
+    if not a.size or np.abs(a).max() <= bound:  # NaN's maximum is NaN: not taken here
+        return a
     inside = np.abs(a) <= bound
     if not inside.all():
         k = int(np.flatnonzero(~inside)[0])
