@@ -127,13 +127,31 @@ _cmd_encoder = msgspec.msgpack.Encoder()
 
 
 class CommandFrameEncoder:
-    """CommandFrame bytes from arrays, for one sender (not shared between threads): the float
-    columns packed in a buffer kept from frame to frame (tags written once), the ids and the
-    stop flags encoded once for as long as the caller hands the same list object."""
+    """CommandFrame bytes from arrays, for one sender (not shared between threads): the four
+    float columns packed in one buffer kept from frame to frame (their array headers and tags
+    written once, the values written in place, handed to msgspec as views of it), the ids and
+    the stop flags encoded once for as long as the caller hands the same list object."""
 
     def __init__(self) -> None:
-        self._buf = np.empty((4, 0), F8)
+        self._n = -1
+        self._cols: list[msgspec.Raw] = []  # each column's msgpack array: a view of _buf
+        self._vals: list[np.ndarray] = []  # the float64 values inside them (big-endian)
         self._lists: dict[int, tuple[list, msgspec.Raw]] = {}  # slot -> (list, its encoding)
+
+    def _layout(self, n: int) -> None:
+        head = array_head(n)
+        k = len(head) + 9 * n  # one column's bytes: header, then (0xcb, value) per item
+        buf = np.empty(4 * k, np.uint8)
+        view = memoryview(buf)
+        self._cols, self._vals = [], []
+        for c in range(4):
+            col = buf[c * k : (c + 1) * k]
+            col[: len(head)] = np.frombuffer(head, np.uint8)
+            items = col[len(head) :].view(F8)
+            items["tag"] = 0xCB
+            self._vals.append(items["value"])
+            self._cols.append(msgspec.Raw(view[c * k : (c + 1) * k]))
+        self._n = n
 
     def _raw_list(self, slot: int, items: list) -> msgspec.Raw:
         hit = self._lists.get(slot)
@@ -157,15 +175,11 @@ class CommandFrameEncoder:
         """A CommandFrame's bytes (``cols``: w_left, w_right, v, w, arrays as long as ``ids``);
         ``ids`` and ``stop`` must not change while they are handed again."""
         n = len(ids)
-        buf = self._buf
-        if buf.shape[1] != n:
-            self._buf = buf = np.empty((4, n), F8)
-            buf["tag"] = 0xCB
-        vals = buf["value"]
-        for k, c in enumerate(cols):
-            vals[k] = c
-        head = array_head(n)
-        wl, wr, v, w = (msgspec.Raw(head + buf[k].tobytes()) for k in range(4))
+        if n != self._n:
+            self._layout(n)
+        for vals, c in zip(self._vals, cols):
+            vals[:] = c
+        wl, wr, v, w = self._cols
         return _cmd_encoder.encode(
             _CmdOut(
                 SCHEMA_VERSION,
