@@ -417,8 +417,9 @@ class FleetLoop(ControlLoop):
         defer: bool = False,
     ) -> FrameOut:
         """Step every robot of one frame (``idx`` robot indices, -1 for an unknown id; columns
-        of the same length; ``now`` monotonic s).  ``defer``: leave the accounting to the
-        caller's :meth:`finish`, once the commands are published.
+        of the same length; ``now`` monotonic s).  ``defer``: leave the accounting (and the fused
+        step's weight update: ``W`` is the weights the commands were made with until then) to
+        the caller's :meth:`finish`, once the commands are published.
 
         Raises :class:`MessageRejected` (nothing changes) for a frame not after the last one
         (``order``) or ahead of the frames' capture stream (``outlier``).  Two frame sources
@@ -573,12 +574,13 @@ class FleetLoop(ControlLoop):
             s = np.array([hold_sample(self.reference, float(ti)) for ti in u])[inv].T
             ref = [s[0] + self.off[0, I], s[1] + self.off[1, I], s[2], s[3], s[4]]
         W = self.W[:, I]
-        whole = isinstance(I, slice)  # W is a view of self.W: the fused step updates it in place
-        if self._fused is not None:
-            v, w, W_new, z = self._fused(x, y, theta, ref, W, dt, inplace=whole)
+        if self._fused is not None:  # the weights' update waits until the commands are out
+            v, w, z = self._fused.command(x, y, theta, ref, W)
+            learn = W
         else:
             v, w, W_new, z = batch_step(self.law, (x, y, theta), ref, W, dt)
-            whole = False
+            self.W[:, I] = W_new
+            learn = None
         pv, pw = self.last_v[I].copy(), self.last_w[I].copy()
         if self.one_class:
             v, w, wl, wr = self._saturate(0, v, w, pv, pw, dt)
@@ -589,21 +591,26 @@ class FleetLoop(ControlLoop):
             for c in np.unique(cls):
                 m = cls == c
                 v[m], w[m], wl[m], wr[m] = self._saturate(int(c), v[m], w[m], pv[m], pw[m], dt[m])
-        if not whole:
-            self.W[:, I] = W_new
         self.last_v[I], self.last_w[I] = v, w
-        # the accounting waits until the commands are out (finish)
-        self._pending = (I, idx, t, dt, z, ref, pv, pw, resumed, any_resumed)
+        # the accounting (and the fused step's weight update) waits until the commands are out
+        self._pending = (I, idx, t, dt, z, ref, pv, pw, resumed, any_resumed, learn)
         return v, w, wl, wr
 
     def finish(self) -> None:
-        """The accounting of the last frame stepped: costs over the interval that just ended
-        (under the command held over it; not on resume), error, reference, summary figures.
+        """The accounting of the last frame stepped: the fused step's weight update, costs over
+        the interval that just ended (under the command held over it; not on resume), error,
+        reference, summary figures.
         :meth:`on_frame` calls it itself unless asked to ``defer`` it past the publication."""
         if self._pending is None:
             return
-        I, idx, t, dt, z, ref, pv, pw, resumed, any_resumed = self._pending  # noqa: E741
+        I, idx, t, dt, z, ref, pv, pw, resumed, any_resumed, learn = self._pending  # noqa: E741
         self._pending = None
+        fused = self._fused
+        if learn is not None and fused is not None:  # the weights the commands were made with
+            whole = isinstance(I, slice)  # a view of self.W: updated in place
+            W_new = fused.weights(z, learn, dt, inplace=whole)
+            if not whole:
+                self.W[:, I] = W_new
         Q, R = self.Q, self.R
         zx, zy, zt = z
         e = Q[0] * zx * zx + Q[1] * zy * zy + Q[2] * zt * zt

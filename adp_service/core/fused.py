@@ -28,9 +28,7 @@ __all__ = ["FusedADP", "fused_step", "saturate_batch"]
 
 _PI = math.pi
 _SIDES = np.array([[-1.0], [1.0]])  # left, right
-# rows gathered for the gradient's 2nd and 3rd products and for e3..e5 (see FusedADP.__call__)
-_G1, _GW1 = np.array([1, 0, 1]), np.array([3, 3, 4])
-_G2, _GW2 = np.array([2, 2, 0]), np.array([5, 4, 5])
+# rows gathered for e3..e5 (see FusedADP.weights)
 _E1, _ES1 = np.array([1, 2, 2]), np.array([0, 1, 0])
 _E2, _ES2 = np.array([0, 1, 0]), np.array([1, 2, 2])
 
@@ -68,45 +66,105 @@ class FusedADP:
         inplace: bool = False,
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """(v, w, W_new, z) as batch_step gives them; ``ref`` rows x_r, y_r (arrays or floats),
-        theta_r, v_r, w_r (floats or arrays).  ``inplace``: W_new is ``W`` itself, updated."""
+        theta_r, v_r, w_r (floats or arrays).  ``inplace``: W_new is ``W`` itself, updated.
+
+        :meth:`command` then :meth:`weights`: a caller that needs the commands first (to send
+        them) may call the two itself, the weights later, with ``W`` unchanged between."""
+        v, w, Z = self.command(x, y, theta, ref, W)
+        return v, w, self.weights(Z, W, dt, inplace), Z
+
+    def command(
+        self, x: FloatArray, y: FloatArray, theta: FloatArray, ref: Sequence[Num], W: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(v, w, z) of :meth:`__call__`: the commands and the tracking error, without the
+        weight update (which needs only ``z``, ``W`` and ``dt``: :meth:`weights`)."""
         law = self.law
         xr, yr, thr, v_r, w_r = ref
         n = W.shape[1]
-        # tracking error (geometry.tracking_error), rows of one (3, N) array
+        # Every product and sum of the generic law in its order, written into a few buffers
+        # (the operands of a product or of a sum may swap: the same float); A a scratch one.
         Z = np.empty((3, n))
+        A = np.empty((3, n))
         zx, zy, zt = Z
+        a0, a1, a2 = A
+        # tracking error (geometry.tracking_error), rows of one (3, N) array
         c, s = np.cos(theta), np.sin(theta)
         dx, dy = xr - x, yr - y
         np.multiply(c, dx, out=zx)
-        zx += s * dy
-        np.multiply(-s, dx, out=zy)
-        zy += c * dy
-        a = thr - theta
-        if np.abs(a).max() < _PI:  # inside (-pi, pi]: wrap_angle leaves it as it is
-            zt[:] = a
-        else:
-            zt[:] = wrap_angle(a)
+        np.multiply(s, dy, out=a0)
+        zx += a0
+        np.multiply(c, dy, out=zy)  # -s dx + c dy: the same float as c dy - s dx
+        np.multiply(s, dx, out=a0)
+        zy -= a0
+        np.subtract(thr, theta, out=zt)
+        if not np.abs(zt).max() < _PI:  # inside (-pi, pi]: wrap_angle leaves it as it is
+            zt[:] = wrap_angle(zt.copy())
         ir1, ir2 = law._ir1, law._ir2
         # the critic's gradient, rows gx = 2 zx W0 + zy W3 + zt W5, gy = 2 zy W1 + zx W3 + zt W4,
         # gt = 2 zt W2 + zy W4 + zx W5: each a sum of three products, in that order
-        g = 2.0 * Z * W[:3]
-        g += Z[_G1] * W[_GW1]
-        g += Z[_G2] * W[_GW2]
+        g = 2.0 * Z
+        g *= W[:3]
+        np.multiply(Z[1::-1], W[3], out=A[:2])  # the 2nd products: zy W3, zx W3, zy W4
+        np.multiply(zy, W[4], out=a2)
+        g += A
+        np.multiply(zt, W[5:3:-1], out=A[:2])  # the 3rd ones: zt W5, zt W4, zx W5
+        np.multiply(zx, W[5], out=a2)
+        g += A
         gx, gy, gt = g
         v_hat = 0.5 * ir1 * gx
-        w_hat = -0.5 * ir2 * (zy * gx - zx * gy - gt)
+        w_hat = zy * gx  # -1/2 ir2 (zy gx - zx gy - gt)
+        np.multiply(zx, gy, out=a0)
+        w_hat -= a0
+        w_hat -= gt
+        w_hat *= -0.5 * ir2
         # the robust term h, its three components at once
-        h = self._lam * np.tanh(Z * law._irho)
+        np.multiply(Z, law._irho, out=A)
+        np.tanh(A, out=A)
+        h = self._lam * A
         if self._ft:
-            h += self._mu * Z
-            h += self._al * (np.sign(Z) * np.abs(Z) ** law._e)
-            h += self._be * Z * Z * Z
+            np.multiply(self._mu, Z, out=A)
+            h += A
+            np.abs(Z, out=A)  # sign(z) |z|^e
+            A **= law._e
+            A *= np.sign(Z)
+            A *= self._al
+            h += A
+            np.multiply(self._be, Z, out=A)
+            A *= Z
+            A *= Z
+            h += A
         else:
-            h += self._mu_al * Z
+            np.multiply(self._mu_al, Z, out=A)
+            h += A
         h0, h1, h2 = h
-        d = 1.0 / (1.0 + zx * zx)
-        v = v_r * np.cos(zt) + v_hat + h0 + (zx * zy * h1 + zy * h2) * d
-        w = w_r + w_hat + (zx * h1 + h2) * d
+        d = np.multiply(zx, zx)  # 1 / (1 + zx^2)
+        d += 1.0
+        np.divide(1.0, d, out=d)
+        v = np.cos(zt)  # v_r cos(zt) + v_hat + h0 + (zx zy h1 + zy h2) d
+        v *= v_r
+        v += v_hat
+        v += h0
+        np.multiply(zx, zy, out=a0)
+        a0 *= h1
+        np.multiply(zy, h2, out=a1)
+        a0 += a1
+        a0 *= d
+        v += a0
+        w = w_hat  # w_r + w_hat + (zx h1 + h2) d
+        w += w_r
+        np.multiply(zx, h1, out=a0)
+        a0 += h2
+        a0 *= d
+        w += a0
+        return v, w, Z
+
+    def weights(self, Z: FloatArray, W: FloatArray, dt: Num, inplace: bool = False) -> FloatArray:
+        """W_new of :meth:`__call__` from the tracking error ``Z`` that :meth:`command` gave
+        for these weights ``W``; ``inplace``: ``W`` itself, updated."""
+        law = self.law
+        ir1, ir2 = law._ir1, law._ir2
+        zx, zy, zt = Z
+        n = Z.shape[1]
         # weight update: s = B R^-1 B^T z, e = dphi s (laws._ADP.__call__), six rows at once
         S = np.empty((3, n))
         s0, s1, s2 = S
@@ -132,10 +190,8 @@ class FusedADP:
         E *= dt
         if inplace:
             W += E
-            W_new = W
-        else:
-            W_new = W + E
-        return v, w, W_new, Z
+            return W
+        return W + E
 
 
 def fused_step(law: Law) -> FusedADP | None:

@@ -246,10 +246,14 @@ def test_deferred_accounting_gives_the_same_state():
     for k in range(300):
         cap, now = 1000.0 + k / 120, 5.0 + k / 120
         oa = a.on_frame(cap, idx, xs[0], xs[1], xs[2], ok, now)
+        W_before = b.W.copy()  # k even: the last frame's accounting was done (k odd below)
         ob = b.on_frame(cap, idx_b, xs[0], xs[1], xs[2], ok, now, defer=True)
         assert (oa.v == ob.v).all() and (oa.w == ob.w).all()
+        if k % 2 == 0:  # the fused step's weight update waits for finish: W the commands used
+            assert np.array_equal(b.W, W_before)
         if k % 2:
             b.finish()  # or left to the next frame
+            assert np.array_equal(a.W, b.W)
     b.finish()
     for name in ("Jc", "Je", "last_e", "last_z", "ref", "m_prev", "m_err", "m_n", "W"):
         assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
