@@ -260,9 +260,11 @@ def _empty_out() -> FrameOut:
 
 class LatencyHistogram:
     """Latencies (ms) per robot in fixed log bins (100 a decade from 1 us to 100 s): the
-    percentiles to within 2.3 %, the count and the maximum exact; memory fixed.  ``counts`` is
-    (bins, robots): one frame's latency is one contiguous row (8 kB at N = 1000), not a column
-    over 1000 cache lines of a 6 MB table."""
+    percentiles to within 2.3 %, the count and the maximum exact; memory fixed.  A latency of
+    every robot at once (a full frame, the common case) goes into one shared row of bins, a
+    count and a maximum (``every_*``) that each robot's figures add to its own: three scalars
+    per frame, not a row of N counters (``counts`` is (bins, robots): the frames that had only
+    some of the robots)."""
 
     LO = 1e-3
     PER_DECADE = 100
@@ -272,6 +274,9 @@ class LatencyHistogram:
         self.counts = np.zeros((self.BINS, n), dtype=np.int64)
         self.n = np.zeros(n, dtype=np.int64)
         self.max = np.full(n, -np.inf)
+        self.every_counts = np.zeros(self.BINS, dtype=np.int64)  # latencies of every robot
+        self.every_n = 0
+        self.every_max = -math.inf
 
     def add(self, idx: np.ndarray, ms: float) -> None:
         """One latency ``ms`` for each robot in ``idx`` (unique indices)."""
@@ -281,8 +286,12 @@ class LatencyHistogram:
                 self.BINS - 1,
             )
         )
-        if idx.size == self.n.size:  # every robot (indices are unique): no gathers
-            idx = slice(None)
+        if idx.size == self.n.size:  # every robot (indices are unique): the shared row
+            self.every_counts[b] += 1
+            self.every_n += 1
+            if ms > self.every_max:
+                self.every_max = ms
+            return
         self.counts[b, idx] += 1
         self.n[idx] += 1
         self.max[idx] = np.maximum(self.max[idx], ms)
@@ -301,13 +310,18 @@ class LatencyHistogram:
 
     def robot(self, i: int) -> dict:
         """Robot ``i``'s ``{p50, p99, max, n}``."""
-        return self._summary(self.counts[:, i], int(self.n[i]), float(self.max[i]))
+        return self._summary(
+            self.counts[:, i] + self.every_counts,
+            int(self.n[i]) + self.every_n,
+            max(float(self.max[i]), self.every_max),
+        )
 
     def pooled(self) -> dict:
         """Every robot's latencies together: ``{p50, p99, max, n}``."""
-        n = int(self.n.sum())
-        mx = float(self.max.max()) if n else 0.0
-        return self._summary(self.counts.sum(axis=1), n, mx)
+        robots = self.n.size
+        n = int(self.n.sum()) + self.every_n * robots
+        mx = max(float(self.max.max()), self.every_max) if n else 0.0
+        return self._summary(self.counts.sum(axis=1) + self.every_counts * robots, n, mx)
 
 
 class FleetLoop(ControlLoop):
@@ -878,7 +892,7 @@ class FleetNode:
                 self.frames += 1
                 if not out.conflict:
                     self._states(out.idx, now, rx, lat)
-                done = fleet.all_done()
+                done = not fleet._steady and fleet.all_done()  # steady: every robot tracking
             if out.conflict:
                 ctl.node.rejects.reject(key, "conflict", "two frame sources: robots stopped")
                 self._event(

@@ -227,6 +227,21 @@ def test_latency_histogram_percentiles_and_pooling():
     assert math.isfinite(pooled["p50"])
 
 
+def test_latency_histogram_full_frames_in_the_shared_row_give_the_same_figures():
+    rng = np.random.default_rng(7)
+    h = LatencyHistogram(4)
+    per_robot = LatencyHistogram(5)  # a robot never in a frame: every add takes the robot path
+    for k in range(500):
+        ms = float(rng.lognormal(0.0, 1.0))
+        idx = np.arange(4) if k % 3 else np.flatnonzero(rng.random(4) < 0.5)
+        h.add(idx, ms)
+        per_robot.add(idx, ms)
+    assert h.every_n > 0 and h.n.sum() > 0
+    for i in range(4):
+        assert h.robot(i) == per_robot.robot(i), i
+    assert h.pooled() == per_robot.pooled()
+
+
 def test_the_controller_uses_frames_for_a_fleet(tmp_path):
     import threading
 
