@@ -28,9 +28,6 @@ __all__ = ["FusedADP", "fused_step", "saturate_batch"]
 
 _PI = math.pi
 _SIDES = np.array([[-1.0], [1.0]])  # left, right
-# rows gathered for e3..e5 (see FusedADP.weights)
-_E1, _ES1 = np.array([1, 2, 2]), np.array([0, 1, 0])
-_E2, _ES2 = np.array([0, 1, 0]), np.array([1, 2, 2])
 
 
 def _column(gains: Sequence[float]) -> FloatArray:
@@ -174,8 +171,15 @@ class FusedADP:
         np.multiply(zt, ir2, out=s2)
         E = np.empty((6, n))
         np.multiply(Z, S, out=E[:3])
-        # e3 = (zy s0 + zx s1) / 2, e4 = (zt s1 + zy s2) / 2, e5 = (zt s0 + zx s2) / 2
-        np.multiply(Z[_E1] * S[_ES1] + Z[_E2] * S[_ES2], 0.5, out=E[3:])
+        # e3 = (zy s0 + zx s1) / 2, e4 = (zt s1 + zy s2) / 2, e5 = (zt s0 + zx s2) / 2: the
+        # first products (zy s0, zt s1, zt s0) into E, the second (zx s1, zy s2, zx s2) into P
+        np.multiply(zy, s0, out=E[3])
+        np.multiply(zt, S[1::-1], out=E[4:])
+        P = np.empty((3, n))
+        np.multiply(zx, s1, out=P[0])
+        np.multiply(Z[1::-1], s2, out=P[1:])
+        E[3:] += P
+        E[3:] *= 0.5
         k1, k2 = law._k1, law._k2
         if not self._ft or self._norm:
             if self._ft:
