@@ -1065,9 +1065,9 @@ class FleetNode:
         if not ctl.law.n_weights:
             return
         while not halt.wait(interval):
-            with self.lock:
-                W, t = f.W.T.ravel().tolist(), f.t.tolist()  # flat: robot by robot
-            ctl.save_fleet_checkpoint(f.ids, W, t)
+            with self.lock:  # copies only: the lists are made once the frames may go on
+                W, t = f.W.T.copy(), f.t.copy()
+            ctl.save_fleet_checkpoint(f.ids, W.ravel().tolist(), t.tolist())  # robot by robot
 
     def summary_into(self, robots: dict) -> dict:
         """Add the fleet's figures to the controller's summary ``robots`` (per robot: latency,
