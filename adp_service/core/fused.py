@@ -8,8 +8,11 @@ is most of the step's cost for N in the thousands when the caches are cold (one 
 :class:`~adp_service.core.laws.ADPUUB`), the three components of the robust term and the six
 weight derivatives each done as one operation on a (3, N) or (6, N) array, the heading wrap
 skipped when every heading is already in range, and the weights integrated in place.  Every
-element goes through the same operations in the same order as in the generic law, so the
-results are the same floats (a test holds them equal to batch_step's); pure, no I/O.
+element goes through the same operations in the same order as in the generic law (at most the
+two operands of a product or a sum swapped), so the results are the same floats (a test holds
+them equal to batch_step's); pure, no I/O.  :meth:`FusedADP.command` gives the commands and the
+tracking error, :meth:`FusedADP.weights` the weights' update from them: a caller may send the
+commands before it spends the time on the weights.
 """
 
 from __future__ import annotations
