@@ -127,13 +127,31 @@ _cmd_encoder = msgspec.msgpack.Encoder()
 
 
 class CommandFrameEncoder:
-    """CommandFrame bytes from arrays, for one sender (not shared between threads): the float
-    columns packed in a buffer kept from frame to frame (tags written once), the ids and the
-    stop flags encoded once for as long as the caller hands the same list object."""
+    """CommandFrame bytes from arrays, for one sender (not shared between threads): the four
+    float columns packed in one buffer kept from frame to frame (their array headers and tags
+    written once, the values written in place, handed to msgspec as views of it), the ids and
+    the stop flags encoded once for as long as the caller hands the same list object."""
 
     def __init__(self) -> None:
-        self._buf = np.empty((4, 0), F8)
+        self._n = -1
+        self._cols: list[msgspec.Raw] = []  # each column's msgpack array: a view of _buf
+        self._vals: list[np.ndarray] = []  # the float64 values inside them (big-endian)
         self._lists: dict[int, tuple[list, msgspec.Raw]] = {}  # slot -> (list, its encoding)
+
+    def _layout(self, n: int) -> None:
+        head = array_head(n)
+        k = len(head) + 9 * n  # one column's bytes: header, then (0xcb, value) per item
+        buf = np.empty(4 * k, np.uint8)
+        view = memoryview(buf)
+        self._cols, self._vals = [], []
+        for c in range(4):
+            col = buf[c * k : (c + 1) * k]
+            col[: len(head)] = np.frombuffer(head, np.uint8)
+            items = col[len(head) :].view(F8)
+            items["tag"] = 0xCB
+            self._vals.append(items["value"])
+            self._cols.append(msgspec.Raw(view[c * k : (c + 1) * k]))
+        self._n = n
 
     def _raw_list(self, slot: int, items: list) -> msgspec.Raw:
         hit = self._lists.get(slot)
@@ -157,15 +175,11 @@ class CommandFrameEncoder:
         """A CommandFrame's bytes (``cols``: w_left, w_right, v, w, arrays as long as ``ids``);
         ``ids`` and ``stop`` must not change while they are handed again."""
         n = len(ids)
-        buf = self._buf
-        if buf.shape[1] != n:
-            self._buf = buf = np.empty((4, n), F8)
-            buf["tag"] = 0xCB
-        vals = buf["value"]
-        for k, c in enumerate(cols):
-            vals[k] = c
-        head = array_head(n)
-        wl, wr, v, w = (msgspec.Raw(head + buf[k].tobytes()) for k in range(4))
+        if n != self._n:
+            self._layout(n)
+        for vals, c in zip(self._vals, cols):
+            vals[:] = c
+        wl, wr, v, w = self._cols
         return _cmd_encoder.encode(
             _CmdOut(
                 SCHEMA_VERSION,
@@ -246,9 +260,11 @@ def _empty_out() -> FrameOut:
 
 class LatencyHistogram:
     """Latencies (ms) per robot in fixed log bins (100 a decade from 1 us to 100 s): the
-    percentiles to within 2.3 %, the count and the maximum exact; memory fixed.  ``counts`` is
-    (bins, robots): one frame's latency is one contiguous row (8 kB at N = 1000), not a column
-    over 1000 cache lines of a 6 MB table."""
+    percentiles to within 2.3 %, the count and the maximum exact; memory fixed.  A latency of
+    every robot at once (a full frame, the common case) goes into one shared row of bins, a
+    count and a maximum (``every_*``) that each robot's figures add to its own: three scalars
+    per frame, not a row of N counters (``counts`` is (bins, robots): the frames that had only
+    some of the robots)."""
 
     LO = 1e-3
     PER_DECADE = 100
@@ -258,6 +274,9 @@ class LatencyHistogram:
         self.counts = np.zeros((self.BINS, n), dtype=np.int64)
         self.n = np.zeros(n, dtype=np.int64)
         self.max = np.full(n, -np.inf)
+        self.every_counts = np.zeros(self.BINS, dtype=np.int64)  # latencies of every robot
+        self.every_n = 0
+        self.every_max = -math.inf
 
     def add(self, idx: np.ndarray, ms: float) -> None:
         """One latency ``ms`` for each robot in ``idx`` (unique indices)."""
@@ -267,8 +286,12 @@ class LatencyHistogram:
                 self.BINS - 1,
             )
         )
-        if idx.size == self.n.size:  # every robot (indices are unique): no gathers
-            idx = slice(None)
+        if idx.size == self.n.size:  # every robot (indices are unique): the shared row
+            self.every_counts[b] += 1
+            self.every_n += 1
+            if ms > self.every_max:
+                self.every_max = ms
+            return
         self.counts[b, idx] += 1
         self.n[idx] += 1
         self.max[idx] = np.maximum(self.max[idx], ms)
@@ -287,13 +310,18 @@ class LatencyHistogram:
 
     def robot(self, i: int) -> dict:
         """Robot ``i``'s ``{p50, p99, max, n}``."""
-        return self._summary(self.counts[:, i], int(self.n[i]), float(self.max[i]))
+        return self._summary(
+            self.counts[:, i] + self.every_counts,
+            int(self.n[i]) + self.every_n,
+            max(float(self.max[i]), self.every_max),
+        )
 
     def pooled(self) -> dict:
         """Every robot's latencies together: ``{p50, p99, max, n}``."""
-        n = int(self.n.sum())
-        mx = float(self.max.max()) if n else 0.0
-        return self._summary(self.counts.sum(axis=1), n, mx)
+        robots = self.n.size
+        n = int(self.n.sum()) + self.every_n * robots
+        mx = max(float(self.max.max()), self.every_max) if n else 0.0
+        return self._summary(self.counts.sum(axis=1) + self.every_counts * robots, n, mx)
 
 
 class FleetLoop(ControlLoop):
@@ -403,8 +431,9 @@ class FleetLoop(ControlLoop):
         defer: bool = False,
     ) -> FrameOut:
         """Step every robot of one frame (``idx`` robot indices, -1 for an unknown id; columns
-        of the same length; ``now`` monotonic s).  ``defer``: leave the accounting to the
-        caller's :meth:`finish`, once the commands are published.
+        of the same length; ``now`` monotonic s).  ``defer``: leave the accounting (and the fused
+        step's weight update: ``W`` is the weights the commands were made with until then) to
+        the caller's :meth:`finish`, once the commands are published.
 
         Raises :class:`MessageRejected` (nothing changes) for a frame not after the last one
         (``order``) or ahead of the frames' capture stream (``outlier``).  Two frame sources
@@ -559,12 +588,13 @@ class FleetLoop(ControlLoop):
             s = np.array([hold_sample(self.reference, float(ti)) for ti in u])[inv].T
             ref = [s[0] + self.off[0, I], s[1] + self.off[1, I], s[2], s[3], s[4]]
         W = self.W[:, I]
-        whole = isinstance(I, slice)  # W is a view of self.W: the fused step updates it in place
-        if self._fused is not None:
-            v, w, W_new, z = self._fused(x, y, theta, ref, W, dt, inplace=whole)
+        if self._fused is not None:  # the weights' update waits until the commands are out
+            v, w, z = self._fused.command(x, y, theta, ref, W)
+            learn = W
         else:
             v, w, W_new, z = batch_step(self.law, (x, y, theta), ref, W, dt)
-            whole = False
+            self.W[:, I] = W_new
+            learn = None
         pv, pw = self.last_v[I].copy(), self.last_w[I].copy()
         if self.one_class:
             v, w, wl, wr = self._saturate(0, v, w, pv, pw, dt)
@@ -575,21 +605,26 @@ class FleetLoop(ControlLoop):
             for c in np.unique(cls):
                 m = cls == c
                 v[m], w[m], wl[m], wr[m] = self._saturate(int(c), v[m], w[m], pv[m], pw[m], dt[m])
-        if not whole:
-            self.W[:, I] = W_new
         self.last_v[I], self.last_w[I] = v, w
-        # the accounting waits until the commands are out (finish)
-        self._pending = (I, idx, t, dt, z, ref, pv, pw, resumed, any_resumed)
+        # the accounting (and the fused step's weight update) waits until the commands are out
+        self._pending = (I, idx, t, dt, z, ref, pv, pw, resumed, any_resumed, learn)
         return v, w, wl, wr
 
     def finish(self) -> None:
-        """The accounting of the last frame stepped: costs over the interval that just ended
-        (under the command held over it; not on resume), error, reference, summary figures.
+        """The accounting of the last frame stepped: the fused step's weight update, costs over
+        the interval that just ended (under the command held over it; not on resume), error,
+        reference, summary figures.
         :meth:`on_frame` calls it itself unless asked to ``defer`` it past the publication."""
         if self._pending is None:
             return
-        I, idx, t, dt, z, ref, pv, pw, resumed, any_resumed = self._pending  # noqa: E741
+        I, idx, t, dt, z, ref, pv, pw, resumed, any_resumed, learn = self._pending  # noqa: E741
         self._pending = None
+        fused = self._fused
+        if learn is not None and fused is not None:  # the weights the commands were made with
+            whole = isinstance(I, slice)  # a view of self.W: updated in place
+            W_new = fused.weights(z, learn, dt, inplace=whole)
+            if not whole:
+                self.W[:, I] = W_new
         Q, R = self.Q, self.R
         zx, zy, zt = z
         e = Q[0] * zx * zx + Q[1] * zy * zy + Q[2] * zt * zt
@@ -857,7 +892,7 @@ class FleetNode:
                 self.frames += 1
                 if not out.conflict:
                     self._states(out.idx, now, rx, lat)
-                done = fleet.all_done()
+                done = not fleet._steady and fleet.all_done()  # steady: every robot tracking
             if out.conflict:
                 ctl.node.rejects.reject(key, "conflict", "two frame sources: robots stopped")
                 self._event(
@@ -1030,9 +1065,9 @@ class FleetNode:
         if not ctl.law.n_weights:
             return
         while not halt.wait(interval):
-            with self.lock:
-                W, t = f.W.T.ravel().tolist(), f.t.tolist()  # flat: robot by robot
-            ctl.save_fleet_checkpoint(f.ids, W, t)
+            with self.lock:  # copies only: the lists are made once the frames may go on
+                W, t = f.W.T.copy(), f.t.copy()
+            ctl.save_fleet_checkpoint(f.ids, W.ravel().tolist(), t.tolist())  # robot by robot
 
     def summary_into(self, robots: dict) -> dict:
         """Add the fleet's figures to the controller's summary ``robots`` (per robot: latency,

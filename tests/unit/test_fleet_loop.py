@@ -227,6 +227,21 @@ def test_latency_histogram_percentiles_and_pooling():
     assert math.isfinite(pooled["p50"])
 
 
+def test_latency_histogram_full_frames_in_the_shared_row_give_the_same_figures():
+    rng = np.random.default_rng(7)
+    h = LatencyHistogram(4)
+    per_robot = LatencyHistogram(5)  # a robot never in a frame: every add takes the robot path
+    for k in range(500):
+        ms = float(rng.lognormal(0.0, 1.0))
+        idx = np.arange(4) if k % 3 else np.flatnonzero(rng.random(4) < 0.5)
+        h.add(idx, ms)
+        per_robot.add(idx, ms)
+    assert h.every_n > 0 and h.n.sum() > 0
+    for i in range(4):
+        assert h.robot(i) == per_robot.robot(i), i
+    assert h.pooled() == per_robot.pooled()
+
+
 def test_the_controller_uses_frames_for_a_fleet(tmp_path):
     import threading
 
@@ -246,10 +261,14 @@ def test_deferred_accounting_gives_the_same_state():
     for k in range(300):
         cap, now = 1000.0 + k / 120, 5.0 + k / 120
         oa = a.on_frame(cap, idx, xs[0], xs[1], xs[2], ok, now)
+        W_before = b.W.copy()  # k even: the last frame's accounting was done (k odd below)
         ob = b.on_frame(cap, idx_b, xs[0], xs[1], xs[2], ok, now, defer=True)
         assert (oa.v == ob.v).all() and (oa.w == ob.w).all()
+        if k % 2 == 0:  # the fused step's weight update waits for finish: W the commands used
+            assert np.array_equal(b.W, W_before)
         if k % 2:
             b.finish()  # or left to the next frame
+            assert np.array_equal(a.W, b.W)
     b.finish()
     for name in ("Jc", "Je", "last_e", "last_z", "ref", "m_prev", "m_err", "m_n", "W"):
         assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
