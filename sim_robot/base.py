@@ -278,8 +278,11 @@ class FleetBase:
         """Command robot ``i``'s wheel speeds (rad/s), clipped to its ``wheel_max``
         (:func:`clip_wheels`, inline: once per command of every robot)."""
         m = self._wmax[i]
-        if m is not None:
-            w_left, w_right = max(-m, min(m, w_left)), max(-m, min(m, w_right))
+        if m is not None:  # max(-m, min(m, w)) as the two comparisons it makes, without the calls
+            w_left = w_left if w_left < m else m
+            w_left = w_left if w_left > -m else -m
+            w_right = w_right if w_right < m else m
+            w_right = w_right if w_right > -m else -m
         wheels = self.wheels
         wheels[i, 0] = w_left
         wheels[i, 1] = w_right

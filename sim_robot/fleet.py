@@ -219,7 +219,7 @@ def serve_fleet(ends, socks: list[socket.socket], physics: FleetPhysics, halt) -
         ep, ready, scale = select.epoll(), select.EPOLLIN, 1.0  # timeout in s
     else:  # POSIX poll elsewhere
         ep, ready, scale = select.poll(), select.POLLIN, 1e3  # ms
-    by_fd = {}
+    readers = {}
     fleet = physics.fleet
     answer = _Answer(fleet, physics)
     timer = _Deadline.open()
@@ -227,33 +227,30 @@ def serve_fleet(ends, socks: list[socket.socket], physics: FleetPhysics, halt) -
         for i, s in enumerate(socks):
             s.setblocking(False)
             ep.register(s.fileno(), ready)
-            by_fd[s.fileno()] = (s, answer.handler(i, ends[i], s))
+            readers[s.fileno()] = answer.reader(i, ends[i], s)
         if timer is not None:
             ep.register(timer.fd, ready)
         backstop = 0.0 if timer is None else 2.0 * physics.period  # s: the timer decides
         fleet.step_mono = physics.start()
-        clock = time.monotonic
+        clock, poll, reader = time.monotonic, ep.poll, readers.get
         armed = None
         while not halt.is_set():
             now = clock()
-            if now >= physics.next_t:
+            next_t = physics.next_t  # moved only by the ticks below
+            if now >= next_t:
                 physics.tick(now)
                 continue
-            if timer is not None and armed != physics.next_t:
-                armed = physics.next_t
+            if timer is not None and armed != next_t:
+                armed = next_t
                 timer.arm(armed)
-            for fd, _ in ep.poll((physics.next_t - now + backstop) * scale):
-                got = by_fd.get(fd)
-                if got is None:  # the timer
+            for fd, _ in poll((next_t - now + backstop) * scale):
+                read = reader(fd)
+                if read is None:  # the timer
                     continue
-                try:  # recv_datagram inline: nothing after a socket error, epoll wakes us again
-                    data, addr = got[0].recvfrom(2048)
-                except OSError:
-                    pass
-                else:
-                    got[1](data, addr)
-                if clock() >= physics.next_t:
+                read()
+                if clock() >= next_t:
                     physics.tick(clock())
+                    next_t = physics.next_t
     finally:
         if hasattr(ep, "close"):
             ep.close()
@@ -352,3 +349,18 @@ class _Answer:
             armed[i] = True
 
         return answer
+
+    def reader(self, i: int, end, sock: socket.socket) -> Callable[[], None]:
+        """Robot ``i``'s socket read once (:func:`~robot_bridge.links.udp.robot.recv_datagram`
+        inline: nothing after a socket error, epoll wakes the loop again) and the datagram
+        answered (:meth:`handler`)."""
+        answer, recvfrom = self.handler(i, end, sock), sock.recvfrom
+
+        def read() -> None:
+            try:
+                data, addr = recvfrom(2048)
+            except OSError:
+                return
+            answer(data, addr)
+
+        return read

@@ -83,6 +83,8 @@ _REPLY_TAIL = struct.Struct("!Qd")  # a reply's seq and robot_time, after its 40
 ODOMETRY = struct.Struct("!5d")
 """The packing of a reply's odometry (x, y, theta, pos_left, pos_right) that
 :meth:`CommandGate.reply_packed` takes: five big-endian IEEE doubles, 40 bytes."""
+_ODOMETRY_SIZE = ODOMETRY.size
+_compare_digest = hmac.compare_digest
 
 
 def _pads(key: bytes) -> tuple | None:
@@ -205,28 +207,55 @@ class CommandGate:
         :meth:`decode`, :meth:`verify` and :meth:`reply_packed` inline (the sim fleet answers
         some 12 000 frames a second at N = 100); anything else takes :meth:`verify`'s path.
         """
-        fields = self._fields(data) if len(odometry) == ODOMETRY.size else None
-        if fields is not None:
-            flags, seq, st, pt, wl, wr = fields
-            stop = bool(flags & FLAG_STOP)
-            keepalive = bool(flags & FLAG_KEEPALIVE)
-            with self.lock:
-                try:
-                    self.guard.check(seq, st, now)  # raises as the codec's call does
-                except LinkError as e:
-                    self.rejected[e.reason] += 1
-                    return e
-                self.accepted += 1
-                self.last_valid_mono, self.last_valid_time = mono, now
-                if not keepalive:
-                    self.last_command_time = now
-                    if pt > 0.0:
-                        self.latency.add((now - pt) * 1e3)
-                self.self_stopped = False
-                self.stopped = stop
-            body = self._heads[1 if stop else 0] + _REPLY_TAIL.pack(seq, time.time()) + odometry
-            cmd = _new_tuple(Command, (self.id, seq, st, pt, wl, wr, stop, keepalive))
-            return _new_tuple(Accepted, (cmd, body + self._tag(body)))
+        pads = self._pads
+        if (
+            pads is not None
+            and type(data) is bytes
+            and len(data) == COMMAND_SIZE
+            and len(odometry) == _ODOMETRY_SIZE
+            and data[:5] == _CMD_HEAD
+        ):  # _fields and _tag inline
+            inner, outer = pads
+            h = inner.copy()
+            h.update(data[:-TAG_SIZE])
+            o = outer.copy()
+            o.update(h.digest())
+            if _compare_digest(o.digest(), data[-TAG_SIZE:]):
+                _, _, flags, _, rid, seq, st, pt, wl, wr = _CMD.unpack_from(data)
+                if (
+                    rid == self._raw_id
+                    and _isfinite(st)
+                    and _isfinite(pt)
+                    and _isfinite(wl)
+                    and _isfinite(wr)
+                ):
+                    stop = (flags & FLAG_STOP) != 0
+                    keepalive = (flags & FLAG_KEEPALIVE) != 0
+                    with self.lock:
+                        try:
+                            self.guard.check(seq, st, now)  # raises as the codec's call does
+                        except LinkError as e:
+                            self.rejected[e.reason] += 1
+                            return e
+                        self.accepted += 1
+                        self.last_valid_mono, self.last_valid_time = mono, now
+                        if not keepalive:
+                            self.last_command_time = now
+                            if pt > 0.0:
+                                self.latency.add((now - pt) * 1e3)
+                        self.self_stopped = False
+                        self.stopped = stop
+                    body = (
+                        self._heads[1 if stop else 0]
+                        + _REPLY_TAIL.pack(seq, time.time())
+                        + odometry
+                    )
+                    h = inner.copy()
+                    h.update(body)
+                    o = outer.copy()
+                    o.update(h.digest())
+                    cmd = _new_tuple(Command, (self.id, seq, st, pt, wl, wr, stop, keepalive))
+                    return _new_tuple(Accepted, (cmd, body + o.digest()))
         got = self.verify(data, now, mono)
         if isinstance(got, LinkError):
             return got
