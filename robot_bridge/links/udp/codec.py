@@ -472,30 +472,35 @@ class ReplayGuard:
     ----------
     window : float
         Largest allowed difference between send time and receiver clock, s.
+    lock : threading.Lock, optional
+        The lock :meth:`check` takes (its own when None): a holder of a shared one (the robot
+        end's gate, which counts under it) calls :meth:`check_locked` with it held.
     """
 
-    def __init__(self, window: float = 1.0):
+    def __init__(self, window: float = 1.0, lock=None):
         if not (math.isfinite(window) and window > 0.0):
             raise ValueError(f"replay window must be a positive number of seconds, got {window}")
         self.window = float(window)
         self.last_seq: int | None = None
-        self._lock = threading.Lock()
+        self._lock = threading.Lock() if lock is None else lock
 
     def check(self, seq: int, send_time: float, now: float) -> None:
         """Accept ``seq`` sent at ``send_time`` (Unix s) seen at ``now`` (Unix s), or raise
         LinkError."""
         with self._lock:
-            if self.last_seq is not None and seq <= self.last_seq:
-                raise LinkError(
-                    "replay", f"sequence {seq} not above the last accepted {self.last_seq}"
-                )
-            skew = send_time - now
-            if abs(skew) > self.window:
-                raise LinkError(
-                    "stale_time",
-                    f"sent {skew:+.3f} s from the receiver's clock (window {self.window} s)",
-                )
-            self.last_seq = seq
+            self.check_locked(seq, send_time, now)
+
+    def check_locked(self, seq: int, send_time: float, now: float) -> None:
+        """:meth:`check` for a caller that holds the guard's lock."""
+        if self.last_seq is not None and seq <= self.last_seq:
+            raise LinkError("replay", f"sequence {seq} not above the last accepted {self.last_seq}")
+        skew = send_time - now
+        if abs(skew) > self.window:
+            raise LinkError(
+                "stale_time",
+                f"sent {skew:+.3f} s from the receiver's clock (window {self.window} s)",
+            )
+        self.last_seq = seq
 
 
 class SequenceCounter:

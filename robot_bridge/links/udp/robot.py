@@ -156,8 +156,8 @@ class CommandGate:
         self.id = robot_id
         self._key = key
         self.cmd_timeout = cmd_timeout
-        self.guard = ReplayGuard(window)
         self.lock = threading.Lock()
+        self.guard = ReplayGuard(window, self.lock)  # one lock: the fast path checks under it
         self.accepted = 0
         self.rejected: Counter[str] = Counter()
         self.latency = LatencyStats()
@@ -220,42 +220,38 @@ class CommandGate:
             h.update(data[:-TAG_SIZE])
             o = outer.copy()
             o.update(h.digest())
-            if _compare_digest(o.digest(), data[-TAG_SIZE:]):
-                _, _, flags, _, rid, seq, st, pt, wl, wr = _CMD.unpack_from(data)
-                if (
-                    rid == self._raw_id
-                    and _isfinite(st)
-                    and _isfinite(pt)
-                    and _isfinite(wl)
-                    and _isfinite(wr)
-                ):
-                    stop = (flags & FLAG_STOP) != 0
-                    keepalive = (flags & FLAG_KEEPALIVE) != 0
-                    with self.lock:
-                        try:
-                            self.guard.check(seq, st, now)  # raises as the codec's call does
-                        except LinkError as e:
-                            self.rejected[e.reason] += 1
-                            return e
-                        self.accepted += 1
-                        self.last_valid_mono, self.last_valid_time = mono, now
-                        if not keepalive:
-                            self.last_command_time = now
-                            if pt > 0.0:
-                                self.latency.add((now - pt) * 1e3)
-                        self.self_stopped = False
-                        self.stopped = stop
-                    body = (
-                        self._heads[1 if stop else 0]
-                        + _REPLY_TAIL.pack(seq, time.time())
-                        + odometry
-                    )
-                    h = inner.copy()
-                    h.update(body)
-                    o = outer.copy()
-                    o.update(h.digest())
-                    cmd = _new_tuple(Command, (self.id, seq, st, pt, wl, wr, stop, keepalive))
-                    return _new_tuple(Accepted, (cmd, body + o.digest()))
+            _, _, flags, _, rid, seq, st, pt, wl, wr = _CMD.unpack_from(data)
+            if (
+                _compare_digest(o.digest(), data[-TAG_SIZE:])
+                and rid == self._raw_id
+                and _isfinite(st)
+                and _isfinite(pt)
+                and _isfinite(wl)
+                and _isfinite(wr)
+            ):
+                stop = (flags & FLAG_STOP) != 0
+                keepalive = (flags & FLAG_KEEPALIVE) != 0
+                with self.lock:
+                    try:  # raises as the codec's call does
+                        self.guard.check_locked(seq, st, now)
+                    except LinkError as e:
+                        self.rejected[e.reason] += 1
+                        return e
+                    self.accepted += 1
+                    self.last_valid_mono, self.last_valid_time = mono, now
+                    if not keepalive:
+                        self.last_command_time = now
+                        if pt > 0.0:
+                            self.latency.add((now - pt) * 1e3)
+                    self.self_stopped = False
+                    self.stopped = stop
+                body = self._heads[1 if stop else 0] + _REPLY_TAIL.pack(seq, time.time()) + odometry
+                h = inner.copy()
+                h.update(body)
+                o = outer.copy()
+                o.update(h.digest())
+                cmd = _new_tuple(Command, (self.id, seq, st, pt, wl, wr, stop, keepalive))
+                return _new_tuple(Accepted, (cmd, body + o.digest()))
         got = self.verify(data, now, mono)
         if isinstance(got, LinkError):
             return got
