@@ -247,6 +247,14 @@ class FleetBase:
         self._dist = np.array([p.disturbance for p in params], dtype=float).reshape(n, 2)
         self._dist_v, self._dist_w = self._dist[:, 0].copy(), self._dist[:, 1].copy()
         self._vw: tuple | None = None  # the velocities, until the wheels change
+        # their buffers and the views they are computed through, made once (the wheels are
+        # written in place, never replaced): (v, w) over the true poses then the odometry, the
+        # halves of each, the wheels by side and flat, and the step's increments by row
+        v, w = np.empty(2 * n), np.empty(2 * n)
+        self._vw_buf = (v, w, v[:n], v[n:], w[:n], w[n:])
+        self._wl, self._wr, self._wflat = self.wheels[:, 0], self.wheels[:, 1], self.wheels.ravel()
+        self._inc = np.empty((2, 2 * n))
+        self._inc_rows = (self._inc[0], self._inc[1])
         self._arc: tuple | None = None  # (dt, a step's terms), until the wheels or dt change
         # the step's views and scratch, made once: (x, y), (theta, wheel angles), theta, and the
         # headings mid-step with their (cos, sin)
@@ -320,15 +328,13 @@ class FleetBase:
         wheels are: the odometry's ``vo = 0.5 r (wr + wl)``, ``wo = r (wr - wl) / b``, the true
         poses' ``keep vo + disturbance`` (the same operations in the same order as
         :func:`base_step`, written into the halves of one array)."""
-        if self._vw is None:
-            n = self.n
-            wl, wr = self.wheels[:, 0], self.wheels[:, 1]
-            v, w = np.empty(2 * n), np.empty(2 * n)
-            vo, wo = v[n:], w[n:]
+        if self._vw is None:  # into the buffers made once: read under the lock, used at once
+            wl, wr = self._wl, self._wr
+            v, w, vt, vo, wt, wo = self._vw_buf
             np.multiply(self._half_r, wr + wl, out=vo)
-            np.add(np.multiply(self._keep, vo, out=v[:n]), self._dist_v, out=v[:n])
+            np.add(np.multiply(self._keep, vo, out=vt), self._dist_v, out=vt)
             np.divide(np.multiply(self._r, np.subtract(wr, wl, out=wo), out=wo), self._b, out=wo)
-            np.add(np.multiply(self._keep, wo, out=w[:n]), self._dist_w, out=w[:n])
+            np.add(np.multiply(self._keep, wo, out=wt), self._dist_w, out=wt)
             self._vw = (v, w)
         return self._vw
 
@@ -345,10 +351,9 @@ class FleetBase:
             y = math.pi * (half / math.pi)
             y = np.where(y, y, _EPS)
             ds = v * dt * (np.sin(y) / y)
-            inc = np.empty((2, 2 * self.n))
-            np.multiply(w, dt, out=inc[0])
-            np.multiply(self.wheels.reshape(-1), dt, out=inc[1])
-            self._arc = (dt, ds, half, inc)
+            np.multiply(w, dt, out=self._inc_rows[0])
+            np.multiply(self._wflat, dt, out=self._inc_rows[1])
+            self._arc = (dt, ds, half, self._inc)
         return self._arc[1:]
 
     def step(self, dt: float) -> None:

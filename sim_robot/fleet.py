@@ -175,7 +175,7 @@ class FleetPhysics(PhysicsClock):
                 if self.ends[i].gate.watchdog_since(now, self._seen[i]):
                     stalled.append(int(i))
                 self._disarm(int(i))
-        for i in np.flatnonzero(self.armed & (now - self.last_valid > self.timeout)):
+        for i in (self.armed & (now - self.last_valid > self.timeout)).nonzero()[0]:
             self.ends[i].watchdog(now)
             self._disarm(int(i))
         return stalled
