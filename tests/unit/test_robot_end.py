@@ -7,6 +7,7 @@ import hashlib
 import hmac
 import math
 import struct
+import threading
 
 import pytest
 from hypothesis import given, settings
@@ -94,6 +95,24 @@ def test_accepted_frames_and_replays_match_the_codec_in_sequence():
         assert got == want
         assert gate.guard.last_seq == twin.last_seq
     assert gate.guard.last_seq == 10
+
+
+def test_the_gate_checks_a_frame_under_the_lock_it_counts_under():
+    gate = CommandGate("bot007", KEY, cmd_timeout=0.5)
+    assert gate.guard._lock is gate.lock  # the packed path's check_locked runs under it
+    done = threading.Event()
+    with gate.lock:  # the codec's path (decode -> check) waits for it
+        t = threading.Thread(target=lambda: (gate.decode(frame(5), NOW), done.set()))
+        t.start()
+        assert not done.wait(0.2) and gate.guard.last_seq is None
+    t.join(5)
+    assert done.is_set() and gate.guard.last_seq == 5
+    twin = ReplayGuard(0.5)
+    for seq, t_send in [(6, NOW), (6, NOW), (7, NOW - 2.0), (8, NOW + 0.1)]:
+        want = outcome(lambda s=seq, t=t_send: twin.check(s, t, NOW))
+        with gate.lock:
+            assert outcome(lambda s=seq, t=t_send: gate.guard.check_locked(s, t, NOW)) == want
+        assert gate.guard.last_seq == twin.last_seq
 
 
 def test_bytearray_and_memoryview_frames_are_decoded_as_the_codec_does():

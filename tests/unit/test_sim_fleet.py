@@ -150,6 +150,19 @@ def test_fleet_base_clips_each_wheel_to_its_own_limit():
     assert fleet.wheels.tolist() == [[100.0, -100.0], [5.0, -5.0], [100.0, -100.0], [100.0, -100.0]]
 
 
+def test_fleet_base_clips_as_clip_wheels_does_at_the_edges():
+    from sim_robot.base import clip_wheels
+
+    fleet = FleetBase(_params(), [(0.0, 0.0, 0.0)] * 4)
+    edges = [0.0, -0.0, 5.0, -5.0, 5.0000001, -7.5, 2.5, math.inf, -math.inf, math.nan]
+    for i in (1, 3):  # a 5 rad/s limit, none
+        for wl in edges:
+            for wr in edges:
+                fleet.set_wheels(i, wl, wr)
+                want = np.array(clip_wheels(wl, wr, fleet._wmax[i]), dtype=float)
+                assert fleet.wheels[i].tobytes() == want.tobytes()  # signed zeros and nan too
+
+
 def test_frame_model_noise_dropout_and_latency():
     sim = SimConfig(noise=(0.01, 0.02, 0.03), dropout=0.3, latency=0.05, seed=3)
     n = 200
