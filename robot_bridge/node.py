@@ -160,6 +160,10 @@ def run_fleet_bridge(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
         frame_key = keys.bridge_cmd(cfg.bridge.name)
         counters.reserve([frame_key])
         channels = [_channel(cfg, node, session, r, links[r.id]) for r in cfg.robots]
+        # each robot's replies counted on their own, however many robots (Counters' max_keys)
+        counters.reserve([link.key for link in links.values()])
+        if cfg.per_robot_keys():
+            counters.reserve([ch.cmd_key for ch in channels])
         fleet = FleetBridge(
             cfg.bridge.name,
             frame_key,

@@ -260,6 +260,8 @@ def run_fleet(cfg: Config, run_dir: Path, stop: threading.Event) -> int:
             )
             for view, r in zip(fleet.views, udp)
         ]
+        # each robot's frames counted on their own, however many robots (Counters' max_keys)
+        node.counters.reserve([e.link_key for e in ends])
         # The fleet's latency samples stay within one robot's default reservoir in all, so the
         # sim's memory is flat after the first minute whatever the fleet's size.
         share = max(2048, LatencyStats().capacity // max(1, len(ends)))

@@ -25,6 +25,7 @@ from adp_service.messages import (
     decode_as,
     encode,
 )
+from adp_service.runtime import OTHER_KEYS
 
 from .labkit import endpoints, free_udp_run, open_peer, wait_for, write_config, write_key
 
@@ -259,6 +260,28 @@ def test_twenty_robots_on_one_socket_each_driven_and_one_left_out_stops(nodes, t
     assert bridge["robots"][left_out]["frames"]["stop_transitions"] == 1
     key = Keys(cfg.prefix).bridge_cmd(cfg.bridge.name)
     assert bridge["counters"][key]["rejected"] == 0
+
+
+def test_every_robot_of_a_fleet_past_the_counters_key_limit_is_counted_on_its_own(nodes, tmp_path):
+    """70 robots, more than a node's 64 keys counted on their own (Counters.max_keys): the sim
+    and the bridge reserve every robot's link key, so none is lumped under the other keys."""
+    n = 70
+    config = fleet_config(tmp_path, n=n, realtime=False)
+    cfg = load_config(config)
+    peer = start_fleet(nodes, config)
+    try:  # idle robots get the bridge's keepalives, 20 a second each, and answer them
+        time.sleep(1.5)
+    finally:
+        peer.close()
+    assert nodes.stop_all(["bridge", "sim"]) == {"bridge": 0, "sim": 0}
+    sim = json.loads((nodes.run_dir / "sim-stats.json").read_text())["counters"]
+    bridge = json.loads((nodes.run_dir / "bridge-stats.json").read_text())["counters"]
+    link_keys = {f"udp/{r.link.host}:{r.link.port}" for r in cfg.robots}
+    assert len(link_keys) == n
+    for name, counters in (("sim", sim), ("bridge", bridge)):
+        assert OTHER_KEYS not in counters, (name, counters.get(OTHER_KEYS))
+        assert link_keys <= set(counters), (name, sorted(link_keys - set(counters))[:3])
+        assert all(counters[k]["received"] > 0 for k in link_keys), name
 
 
 class Truth:
