@@ -141,3 +141,51 @@ def test_the_host_codec_reply_seq_is_decode_replys_seq_whatever_the_bytes():
         want = _verdict(codec.decode_reply, data, KEY, "bot001")
         assert _verdict(hc.reply_seq, data) == (want.seq if isinstance(want, Reply) else want)
     assert hc.reply_seq(_replies()[0]) == 5
+
+
+@pytest.mark.parametrize(
+    "key", [b"a" * 16, KEY, b"b" * 63, b"c" * 64, b"d" * 65, bytes(range(200))]
+)
+def test_the_host_codec_signs_and_checks_as_the_plain_functions_for_any_key_length(key):
+    """Its precomputed key pads and command heads (one per flag value) against encode_command
+    and decode_reply: every flag, keys shorter and longer than SHA-256's 64-byte block."""
+    hc = codec.HostCodec(key, "bot001")
+    for stop in (False, True):
+        for keepalive in (False, True):
+            cmd = Command("bot001", 2**40 + 3, 1.7e9, 1.7e9 - 0.003, 2.5, -1.25, stop, keepalive)
+            assert hc.command(*cmd[1:]) == codec.encode_command(cmd, key)
+    for rep in (
+        Reply("bot001", 9, 1.7e9, 0.1, -0.2, 3.0, 4.5, -5.5, True, False),
+        Reply("bot001", 10, 1.7e9, 0.0, 0.0, 0.0, 0.0, 0.0, False, True),
+    ):
+        data = codec.encode_reply(rep, key)
+        assert hc.reply_seq(data) == rep.seq and hc.reply(data) == codec.decode_reply(
+            data, key, "bot001"
+        )
+    other = codec.encode_reply(Reply("bot001", 9, 1.7e9, 0, 0, 0, 0, 0), key[:-1] + b"\0")
+    assert _verdict(hc.reply_seq, other) == (
+        "LinkError",
+        "bad_tag",
+        _verdict(codec.decode_reply, other, key, "bot001")[2],
+    )
+
+
+def test_the_sequence_counter_hands_each_number_out_once_across_threads():
+    import threading
+
+    seq = codec.SequenceCounter(start=1000)
+    assert seq.last is None
+    got: list[list[int]] = [[] for _ in range(4)]
+
+    def take(out):
+        for _ in range(5000):
+            out.append(seq.next())
+
+    threads = [threading.Thread(target=take, args=(out,)) for out in got]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    every = sorted(n for out in got for n in out)
+    assert every == list(range(1000, 21000)) and seq.last == 20999
+    assert all(out == sorted(out) for out in got)  # increasing within each sender

@@ -28,10 +28,12 @@ from __future__ import annotations
 import functools
 import hashlib
 import hmac
+import itertools
 import math
 import struct
 import threading
 import time
+from collections.abc import Callable
 from typing import NamedTuple
 
 from ..base import LinkError
@@ -99,6 +101,9 @@ REASONS = (
 _CMD = struct.Struct("!4sBBH32sQdddd")
 # magic, version, flags, reserved, robot id, seq, robot_time, x, y, theta, pos_left, pos_right
 _REPLY = struct.Struct("!4sBBH32sQdddddd")
+# a command's body in two: its head (magic to robot id, 40 bytes) and the rest (seq to w_right)
+_CMD_HEAD = struct.Struct("!4sBBH32s")
+_CMD_TAIL = struct.Struct("!Qdddd")
 COMMAND_SIZE = _CMD.size + TAG_SIZE
 REPLY_SIZE = _REPLY.size + TAG_SIZE
 _U64_MAX = 2**64 - 1
@@ -182,6 +187,23 @@ def _keyed(key: bytes):
         except ValueError:  # pragma: no cover - an OpenSSL without sha256 (FIPS builds have it)
             pass
     return hmac.new(key, digestmod=hashlib.sha256)
+
+
+_IPAD = bytes(x ^ 0x36 for x in range(256))  # translate tables: each key byte XOR the pad
+_OPAD = bytes(x ^ 0x5C for x in range(256))
+
+
+def _key_pads(key: bytes) -> tuple:
+    """HMAC-SHA256 under ``key`` as two hash states, its inner and outer pads hashed once
+    (RFC 2104: a key longer than the 64-byte block is hashed first).  A tag is ``outer.copy()``
+    fed the digest of ``inner.copy()`` fed the message: :func:`_tag`'s bytes, with two plain
+    hash copies a datagram, cheaper than one copy of an HMAC object (OpenSSL's carries both
+    digests' contexts and its own)."""
+    k = bytes(key)
+    if len(k) > 64:
+        k = hashlib.sha256(k).digest()
+    k = k.ljust(64, b"\0")
+    return hashlib.sha256(k.translate(_IPAD)), hashlib.sha256(k.translate(_OPAD))
 
 
 def _tag(key: bytes, body: bytes) -> bytes:
@@ -381,7 +403,19 @@ class HostCodec:
             self._idb: bytes | None = _id_bytes(robot)
         except LinkError:
             self._idb = None  # every frame through the plain functions, which say why
-        self._keyed = _keyed(bytes(key))
+        self._inner, self._outer = _key_pads(bytes(key))
+        if self._idb is not None:
+            # a command's 40-byte head (magic, version, flags, reserved, id) for each of its
+            # four flag values, and the inner hash state fed it: a frame packs and hashes its
+            # 40 bytes of seq, times and wheel speeds only
+            self._heads = [
+                _pack_command_head(COMMAND_MAGIC, VERSION, f, 0, self._idb) for f in range(4)
+            ]
+            self._inner_heads = []
+            for head in self._heads:
+                h = self._inner.copy()
+                h.update(head)
+                self._inner_heads.append(h)
 
     def command(
         self,
@@ -407,12 +441,12 @@ class HostCodec:
             cmd = Command(self.robot, seq, send_time, pose_time, w_left, w_right, stop, keepalive)
             return encode_command(cmd, self.key)
         flags = (FLAG_STOP if stop else 0) | (FLAG_KEEPALIVE if keepalive else 0)
-        body = _pack_command(
-            COMMAND_MAGIC, VERSION, flags, 0, self._idb, seq, send_time, pose_time, w_left, w_right
-        )
-        h = self._keyed.copy()
-        h.update(body)
-        return body + h.digest()
+        tail = _pack_command_tail(seq, send_time, pose_time, w_left, w_right)
+        h = self._inner_heads[flags].copy()
+        h.update(tail)
+        o = self._outer.copy()
+        o.update(h.digest())
+        return self._heads[flags] + tail + o.digest()
 
     def reply(self, data: bytes) -> Reply:
         """:func:`decode_reply` of ``data`` from the robot."""
@@ -444,9 +478,11 @@ class HostCodec:
             or self._idb is None
         ):
             return None
-        h = self._keyed.copy()
+        h = self._inner.copy()
         h.update(data[:-TAG_SIZE])
-        if not _compare_digest(h.digest(), data[-TAG_SIZE:]):
+        o = self._outer.copy()
+        o.update(h.digest())
+        if not _compare_digest(o.digest(), data[-TAG_SIZE:]):
             return None
         f = _unpack_reply(data)
         _, _, _, _, idb, _, a, b, c, d, e, g = f
@@ -456,7 +492,8 @@ class HostCodec:
 
 
 _compare_digest = hmac.compare_digest
-_pack_command = _CMD.pack
+_pack_command_head = _CMD_HEAD.pack
+_pack_command_tail = _CMD_TAIL.pack
 _unpack_reply = _REPLY.unpack_from
 
 
@@ -517,18 +554,13 @@ class SequenceCounter:
         self.start = time.time_ns() if start is None else int(start)
         if not 0 <= self.start <= _U64_MAX:
             raise ValueError(f"sequence start {self.start} outside uint64")
-        self._next = self.start
-        self._lock = threading.Lock()
-
-    def next(self) -> int:
-        """The next sequence number."""
-        with self._lock:
-            n = self._next
-            self._next += 1
-        return n
+        self._count = itertools.count(self.start)
+        self.next: Callable[[], int] = self._count.__next__
+        """The next sequence number (itertools.count's own step: one C call, atomic under the
+        GIL, no lock to take for every frame)."""
 
     @property
     def last(self) -> int | None:
         """The last number handed out, or None before the first."""
-        with self._lock:
-            return self._next - 1 if self._next > self.start else None
+        n = int(repr(self._count)[6:-1])  # "count(N)": N, the next number, not consumed
+        return n - 1 if n > self.start else None
