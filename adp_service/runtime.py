@@ -243,6 +243,14 @@ class Counters:
         with self._lock:
             self.received[self._fold(key)] += n
 
+    def ok_each(self, counts: dict[str, int]) -> None:
+        """:meth:`ok` of ``n`` messages on each ``key`` of ``counts``, in its order, in one hold
+        of the lock (a fleet's bridge counts a hundred links' replies at once)."""
+        with self._lock:
+            received, fold = self.received, self._fold
+            for key, n in counts.items():
+                received[fold(key)] += n
+
     def reject(self, key: str, reason: str) -> None:
         with self._lock:
             key = self._fold(key)

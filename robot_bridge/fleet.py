@@ -364,7 +364,7 @@ class FleetBridge:
                 for c in sat
             ]
             for (i, t), limited in zip(items, zip(*cols)):
-                channels[i].send(t, limited=limited)
+                channels[i].send_limited(t, limited)
 
     # timers, replies, stats -------------------------------------------------
 

@@ -89,3 +89,18 @@ def test_a_link_before_any_reply_has_no_odometry(fleet):
     shared, links, _, _ = fleet
     assert links[0].odometry() is None and links[0].odom is None
     assert shared.drain() == 0
+
+
+def test_a_reply_read_late_is_timed_at_its_arrival(fleet):
+    """The RTT runs to the kernel's receive timestamp of the reply, not to its reading."""
+    shared, links, ends, _ = fleet
+    t0 = time.monotonic()
+    links[0].send(_frame(1.0))
+    data, addr = ends[0].recvfrom(2048)
+    cmd = decode_command(data, KEYS[0], "r0")
+    ends[0].sendto(encode_reply(Reply("r0", cmd.seq, time.time(), 0, 0, 0, 0, 0), KEYS[0]), addr)
+    answered = time.monotonic() - t0
+    time.sleep(0.5)
+    assert _drain_until(shared, 1) == 1
+    rtt = links[0].meter.rtt_last
+    assert rtt is not None and 0.0 <= rtt < answered + 0.25  # read 0.5 s after it came

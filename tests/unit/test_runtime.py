@@ -53,3 +53,19 @@ def test_reject_log_counts_all_logs_few():
 def test_new_run_dir_is_fresh(tmp_path):
     a, b = new_run_dir(tmp_path, "bridge"), new_run_dir(tmp_path, "bridge")
     assert a != b and a.is_dir() and b.is_dir() and a.name.endswith("-bridge")
+
+
+def test_counters_ok_each_counts_as_ok_key_by_key():
+    """Many keys counted in one call: the same counts, and the same keys folded into
+    OTHER_KEYS past max_keys (in the order given), as ok() one key at a time."""
+    keys = {f"udp/10.0.0.{k}:9000": 1 + k % 3 for k in range(8)}
+    one, each = Counters(max_keys=5), Counters(max_keys=5)
+    for c in (one, each):
+        c.reserve(["udp/10.0.0.7:9000"])
+        c.ok("udp/shared")
+    for key, n in keys.items():
+        one.ok(key, n)
+    each.ok_each(keys)
+    each.ok_each({})
+    assert each.snapshot() == one.snapshot()
+    assert "udp/10.0.0.7:9000" in each.snapshot() and len(each.snapshot()) == 7

@@ -86,6 +86,13 @@ class UdpLink(MeterUnderLock, RobotLink):
         self._send, self._sendto = self.sock.send, self.sock.sendto
         self.seq = SequenceCounter()
         self.meter = LinkMeter(reply_timeout)
+        # bound once: a fleet's sender calls them for every robot of every frame
+        self._next_seq, self._command, self._on_sent = (
+            self.seq.next,
+            self.codec.command,
+            self.meter.on_sent,
+        )
+        self._reply_seq, self._on_reply = self.codec.reply_seq, self.meter.on_reply
         self.lock = threading.Lock()
         self._odom: bytes | None = None  # the newest valid reply, decoded when reported
         self._odom_seq = -1
@@ -95,8 +102,8 @@ class UdpLink(MeterUnderLock, RobotLink):
 
     def send(self, frame: Frame) -> None:
         with self.lock:
-            seq = self.seq.next()
-            data = self.codec.command(
+            seq = self._next_seq()
+            data = self._command(
                 seq,
                 time.time(),
                 frame.pose_time,
@@ -109,7 +116,7 @@ class UdpLink(MeterUnderLock, RobotLink):
                 self._send(data)
             else:
                 self._sendto(data, self._addr)
-            self.meter.on_sent(seq, time.monotonic())
+            self._on_sent(seq, time.monotonic())
 
     def poll(self, timeout: float) -> None:
         if self.shared is not None:
@@ -151,9 +158,9 @@ class UdpLink(MeterUnderLock, RobotLink):
         """:meth:`take_reply` but for counting a valid reply (``ok``): whether it was one (a
         caller reading many counts them together)."""
         try:
-            seq = self.codec.reply_seq(data)
+            seq = self._reply_seq(data)
             with self.lock:
-                self.meter.on_reply(seq, now)
+                self._on_reply(seq, now)
                 if seq > self._odom_seq:
                     self._odom, self._odom_seq = data, seq
         except LinkError as e:
@@ -264,21 +271,23 @@ class SharedSocket:
     def read(self, sock: socket.socket) -> int:
         """Read ``sock`` until empty.  Each reply is matched at its arrival in the kernel (its
         receive timestamp), not when it is read: reading in batches keeps the RTT exact.  The
-        valid replies are counted (``ok``) once per link and batch."""
+        valid replies are counted (``ok``) once per link and batch, all links in one call."""
         n = 0
         oks: dict[UdpLink, int] = {}
         try:
             n = self._read(sock, oks)
         finally:
-            ok = self.rejects.counters.ok
-            for link, k in oks.items():
-                ok(link.key, k)
+            if oks:
+                self.rejects.counters.ok_each({link.key: k for link, k in oks.items()})
         return n
 
     def _read(self, sock: socket.socket, oks: dict) -> int:
         n = 0
         recvmsg, get = sock.recvmsg, self.links.get
-        monotonic, wall = time.monotonic, time.time
+        monotonic = time.monotonic
+        # monotonic minus wall clock, read once a batch: a kernel stamp (wall clock) is then
+        # a monotonic time in one addition; never later than the datagram's read
+        offset = monotonic() - time.time()
         while True:
             try:
                 data, anc, _, addr = recvmsg(2048, _CMSG_SIZE)
@@ -297,10 +306,13 @@ class SharedSocket:
                 )
                 continue
             now = monotonic()
-            for level, kind, stamp in anc:
+            if anc:  # the buffer holds one control message: the receive timestamp
+                level, kind, stamp = anc[0]
                 if level == _SOL_SOCKET and kind == _SO_TIMESTAMP and len(stamp) >= 16:
                     sec, usec = _unpack_timeval(stamp)
-                    now -= max(0.0, wall() - (sec + usec * 1e-6))
+                    at = offset + (sec + usec * 1e-6)
+                    if at < now:
+                        now = at
             if link.accept_reply(data, now):
                 oks[link] = oks.get(link, 0) + 1
 
