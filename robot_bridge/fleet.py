@@ -46,6 +46,7 @@ _SCAN_MAX = 0.1  # s: the longest between two passes over the channels' timers
 _EXPIRE = 0.05  # s between two counts of the frames lost (unanswered within reply_timeout)
 _DROP_NOTES = 20  # drops described in the summary (the first ones)
 _RESUMES_PER_TICK = 8  # resume events logged per pass: ~70 us each (file and Zenoh), under the GIL
+_YIELD_MAX = 0.02  # s the service thread waits, at most, for a batch to go out
 HANDOFF_WAIT = 0.002
 """s the intake waits, at most, for the sender to take the entries it handed on (while a sender
 runs): two CommandFrames that come together (held on the way) are then both sent, where without
@@ -116,6 +117,11 @@ class FleetBridge:
         self._cond = threading.Condition(lock)  # the sender waits on it for targets
         self._taken = threading.Condition(lock)  # the intake waits on it for the sender
         self._sending = False  # a send_loop runs
+        # set while no batch is going out: the service thread reads and ticks only then, so
+        # that it does not take the GIL from the sender between two of its sendto calls
+        # (the replies keep their kernel arrival times, so reading them later changes no RTT)
+        self._quiet = threading.Event()
+        self._quiet.set()
         self._pending: dict[int, tuple[Target, str]] = {}
         self._offered: float | None = None  # monotonic time of the oldest offer not yet taken
         self.sender_wait_max = 0.0  # s, the longest an offer waited for the sender
@@ -306,6 +312,7 @@ class FleetBridge:
                 if self._closed:
                     return
                 batch, self._pending = self._pending, {}
+                self._quiet.clear()
                 self._taken.notify_all()
                 now = time.monotonic()
                 if self._offered is not None:
@@ -336,7 +343,12 @@ class FleetBridge:
                 go += [
                     (i, deferred.pop(i)[0]) for i in [i for i, d in deferred.items() if d[2] <= now]
                 ]
-            self.send_batch(go)
+            if go:
+                self._quiet.clear()  # a deferred one's time came: a batch without a new frame
+            try:
+                self.send_batch(go)
+            finally:
+                self._quiet.set()
 
     def send_batch(self, go: list[tuple[int, Target]]) -> None:
         """Send each (channel index, target): the robots with the same limits and geometry
@@ -372,12 +384,21 @@ class FleetBridge:
         """Thread body, every :data:`_TICK` s until ``stopping``: the replies queued on the
         shared socket (in one batch, each matched at its kernel arrival time), the ``udp``
         channels' timers, LinkStats within the budget.  Batches, not a wake-up per reply: a
-        hundred robots answer 12 000 times a second."""
+        hundred robots answer 12 000 times a second.
+
+        Neither while the sender puts a batch on the wire: the pass waits for it (at most
+        :data:`_YIELD_MAX` s) and a drain stops when one starts, so that the sender, not this
+        thread, holds the GIL from one robot's sendto to the next (the last robot of a frame
+        waited behind the replies of the first ones)."""
         next_tick = time.monotonic()
+        quiet = self._quiet
         while not stopping.is_set():
-            self.shared.drain()
-            now = time.monotonic()
-            if now >= next_tick:
+            free = quiet.wait(_YIELD_MAX)  # False: one batch for 20 ms; read and tick anyway
+            self.shared.drain(quiet.is_set if free else None)
+            if time.monotonic() >= next_tick:
+                if free:
+                    quiet.wait(_YIELD_MAX)
+                now = time.monotonic()
                 self.tick(now)
                 next_tick = max(next_tick + _TICK, now)
             stopping.wait(max(next_tick - time.monotonic(), 0.0))

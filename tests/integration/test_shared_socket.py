@@ -104,3 +104,22 @@ def test_a_reply_read_late_is_timed_at_its_arrival(fleet):
     assert _drain_until(shared, 1) == 1
     rtt = links[0].meter.rtt_last
     assert rtt is not None and 0.0 <= rtt < answered + 0.25  # read 0.5 s after it came
+
+
+def test_a_drain_told_to_stop_leaves_the_rest_for_the_next(fleet):
+    """drain(go_on): asked after each datagram; what it leaves is read by the next drain, every
+    reply matched and counted once."""
+    shared, links, ends, counters = fleet
+    for link in links:
+        link.send(_frame(1.0))
+    for i, end in enumerate(ends):
+        data, addr = end.recvfrom(2048)
+        cmd = decode_command(data, KEYS[i], f"r{i}")
+        end.sendto(encode_reply(Reply(f"r{i}", cmd.seq, time.time(), 0, 0, 0, 0, 0), KEYS[i]), addr)
+    time.sleep(0.2)
+    asked = []
+    assert shared.drain(lambda: asked.append(1) and False) == 1 and len(asked) == 1
+    assert _drain_until(shared, N - 1) == N - 1
+    snap = counters.snapshot()
+    assert [link.meter.acked for link in links] == [1] * N
+    assert [snap[link.key]["received"] for link in links] == [1] * N

@@ -406,3 +406,70 @@ def test_the_timers_are_looked_at_only_when_one_may_be_due(monkeypatch):
     assert set(frames_all[3][:k3]) == {(True, True)} and (True, False) in frames_all[3][k3:]
     assert set(frames_all[4]) == {(True, True)} and len(frames_all[4]) >= 15  # idle throughout
     assert looks_all == 400 * 5 and looks_ < looks_all / 4
+
+
+def test_the_service_thread_keeps_off_while_a_batch_goes_out():
+    """While the sender puts a batch on the wire (every robot's link.send within it), the
+    service thread neither reads replies nor ticks; a drain under way stops when a batch
+    starts; once the batch is out the pass runs; a batch that never ends holds it 20 ms at
+    most."""
+
+    class _Drained(_Shared):
+        def __init__(self):
+            super().__init__()
+            self.drains: list[tuple[float, bool]] = []
+
+        def drain(self, go_on=None):
+            self.drains.append((time.monotonic(), go_on is not None))
+            return 0
+
+    fb, chans, _ = make(n=3, others=0)
+    seen = []
+    for c in chans:
+        c.link.send = lambda f, frames=c.link.frames: (
+            seen.append(fb._quiet.is_set()),
+            frames.append((time.monotonic(), f)),
+        )
+    sender = threading.Thread(target=fb.send_loop)
+    sender.start()
+    try:
+        fb.take_frame(frame([c.id for c in chans]))
+        deadline = time.monotonic() + 5.0
+        while len(seen) < 3 and time.monotonic() < deadline:
+            time.sleep(0.001)
+        assert seen == [False] * 3  # inside the batch: not quiet
+        deadline = time.monotonic() + 5.0
+        while not fb._quiet.is_set() and time.monotonic() < deadline:
+            time.sleep(0.001)
+        assert fb._quiet.is_set()  # the batch is out
+    finally:
+        fb.close()
+        sender.join(5)
+    shared = _Drained()
+    fb.shared = shared
+    stopping = threading.Event()
+    fb._quiet.clear()  # a batch going out
+    svc = threading.Thread(target=fb.service, args=(stopping,))
+    t0 = time.monotonic()
+    svc.start()
+    try:
+        time.sleep(0.005)
+        held = list(shared.drains)
+        fb._quiet.set()
+        deadline = time.monotonic() + 5.0
+        while not shared.drains and time.monotonic() < deadline:
+            time.sleep(0.001)
+        freed = time.monotonic()
+        fb._quiet.clear()  # a batch that does not end: the pass goes on 20 ms later
+        n = len(shared.drains)
+        deadline = time.monotonic() + 5.0
+        while len(shared.drains) == n and time.monotonic() < deadline:
+            time.sleep(0.001)
+    finally:
+        stopping.set()
+        fb._quiet.set()
+        svc.join(5)
+    assert held == [] and not svc.is_alive()
+    assert shared.drains[0][1]  # a drain told to stop when a batch starts
+    late = [t for t, bounded in shared.drains[n:] if not bounded]
+    assert late and late[0] - max(freed, t0) >= 0.015  # after the 20 ms wait, read anyway

@@ -14,6 +14,7 @@ import socket
 import struct
 import threading
 import time
+from collections.abc import Callable
 
 from adp_service.config import RobotConfig
 
@@ -264,24 +265,27 @@ class SharedSocket:
         ready = select.select(list(self.socks.values()), [], [], max(0.0, timeout))[0]
         return sum(self.read(s) for s in ready)
 
-    def drain(self) -> int:
-        """Hand every reply queued now to its link, without waiting; how many were read."""
-        return sum(self.read(s) for s in list(self.socks.values()))
+    def drain(self, go_on: Callable[[], bool] | None = None) -> int:
+        """Hand every reply queued now to its link, without waiting; how many were read.
+        ``go_on``: asked after each datagram, the drain stops when it says False (what is left
+        waits in the socket's buffer for the next drain, its arrival times kept)."""
+        return sum(self.read(s, go_on) for s in list(self.socks.values()))
 
-    def read(self, sock: socket.socket) -> int:
-        """Read ``sock`` until empty.  Each reply is matched at its arrival in the kernel (its
-        receive timestamp), not when it is read: reading in batches keeps the RTT exact.  The
-        valid replies are counted (``ok``) once per link and batch, all links in one call."""
+    def read(self, sock: socket.socket, go_on: Callable[[], bool] | None = None) -> int:
+        """Read ``sock`` until empty (or ``go_on()`` is False, asked after each datagram).  Each
+        reply is matched at its arrival in the kernel (its receive timestamp), not when it is
+        read: reading in batches keeps the RTT exact.  The valid replies are counted (``ok``)
+        once per link and batch, all links in one call."""
         n = 0
         oks: dict[UdpLink, int] = {}
         try:
-            n = self._read(sock, oks)
+            n = self._read(sock, oks, go_on)
         finally:
             if oks:
                 self.rejects.counters.ok_each({link.key: k for link, k in oks.items()})
         return n
 
-    def _read(self, sock: socket.socket, oks: dict) -> int:
+    def _read(self, sock: socket.socket, oks: dict, go_on: Callable[[], bool] | None) -> int:
         n = 0
         recvmsg, get = sock.recvmsg, self.links.get
         monotonic = time.monotonic
@@ -315,6 +319,8 @@ class SharedSocket:
                         now = at
             if link.accept_reply(data, now):
                 oks[link] = oks.get(link, 0) + 1
+            if go_on is not None and not go_on():
+                return n
 
     def close(self) -> None:
         for s in self.socks.values():
