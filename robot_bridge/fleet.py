@@ -396,8 +396,9 @@ class FleetBridge:
             free = quiet.wait(_YIELD_MAX)  # False: one batch for 20 ms; read and tick anyway
             self.shared.drain(quiet.is_set if free else None)
             if time.monotonic() >= next_tick:
-                if free:
+                if free and not quiet.is_set():  # a batch started: the drain may have stopped
                     quiet.wait(_YIELD_MAX)
+                    self.shared.drain()  # every reply queued, before the timers count losses
                 now = time.monotonic()
                 self.tick(now)
                 next_tick = max(next_tick + _TICK, now)
