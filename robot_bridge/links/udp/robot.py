@@ -23,7 +23,6 @@ system's pose-capture-to-command-arrival latency.
 
 from __future__ import annotations
 
-import hashlib
 import hmac
 import math
 import socket
@@ -53,6 +52,7 @@ from .codec import (  # with its layouts, checks and keyed HMAC state (the _ nam
     Reply,
     _check_key,
     _id_bytes,
+    _key_pads,
     decode_command,
     encode_reply,
 )
@@ -77,8 +77,6 @@ _isfinite = math.isfinite
 _new_tuple = tuple.__new__  # a Command without its generated __new__'s Python frame
 
 
-_IPAD = bytes(x ^ 0x36 for x in range(256))  # translate tables: each key byte XOR the pad
-_OPAD = bytes(x ^ 0x5C for x in range(256))
 _REPLY_TAIL = struct.Struct("!Qd")  # a reply's seq and robot_time, after its 40-byte head
 ODOMETRY = struct.Struct("!5d")
 """The packing of a reply's odometry (x, y, theta, pos_left, pos_right) that
@@ -88,21 +86,14 @@ _compare_digest = hmac.compare_digest
 
 
 def _pads(key: bytes) -> tuple | None:
-    """HMAC-SHA256 under ``key`` as its two hash states, the key's inner and outer pads hashed
-    once (RFC 2104: a key longer than the 64-byte block is hashed first); a tag is
-    ``outer.copy() fed inner.copy() fed the message's digest``: the codec's tag
-    (``hmac.new(key, body, sha256)``), with two plain hash copies per frame rather than a
-    copied HMAC object's three and its Python wrapper.  None for a key the codec refuses (its
-    frames then take the codec's path, which raises as it always did)."""
+    """HMAC-SHA256 under ``key`` as its two hashed pads (the codec's :func:`_key_pads`, which
+    the host end signs with too); None for a key the codec refuses (its frames then take the
+    codec's path, which raises as it always did)."""
     try:
         _check_key(key)
     except ValueError:
         return None
-    k = bytes(key)
-    if len(k) > 64:
-        k = hashlib.sha256(k).digest()
-    k = k.ljust(64, b"\0")
-    return hashlib.sha256(k.translate(_IPAD)), hashlib.sha256(k.translate(_OPAD))
+    return _key_pads(key)
 
 
 def _id_raw(robot_id: str) -> bytes | None:
