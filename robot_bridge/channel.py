@@ -384,26 +384,6 @@ class RobotChannel:
             interval=_LINK_NOTE_INTERVAL,
         )
 
-    def send_limited(self, target: Target, limited: tuple) -> None:
-        """:meth:`send` of a non-stop ``target`` with its ``limited`` fields (the same frame,
-        counts and state), for a fleet's sender: the branches ``send`` takes for it only."""
-        v, w, wl, wr, clipped = limited
-        with self.lock:
-            self.sent_vw = (v, w)
-            if clipped:
-                self.counts["clipped"] += clipped
-            self.sent_wheels = (wl, wr)
-            self.target = target
-            self.last_send = time.monotonic()
-            try:
-                self.link.send(_new(Frame, (wl, wr, v, w, target.pose_time, False, False)))
-            except OSError as e:
-                self.counts["send_errors"] += 1
-                err = e
-            else:
-                return
-        self._send_failed(err)
-
     def send_stops(self, n: int = 3, spacing: float = 0.02, listen: float = 0.1) -> None:
         """Send ``n`` stop frames ``spacing`` s apart, then take what comes back for
         ``listen`` s."""

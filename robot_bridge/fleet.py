@@ -376,7 +376,7 @@ class FleetBridge:
                 for c in sat
             ]
             for (i, t), limited in zip(items, zip(*cols)):
-                channels[i].send_limited(t, limited)
+                channels[i].send(t, limited=limited)
 
     # timers, replies, stats -------------------------------------------------
 
