@@ -461,9 +461,10 @@ class Ownership:
         with self.lock:
             c = self.claims.claims[r]
             epoch, old = c.epoch, (h.owner if h is not None else "")
-        if h is not None:
-            with self.ctl.locks[r]:
+        with self.ctl.locks[r]:
+            if h is not None:
                 adopt(loop, h, now)
+            W = list(loop.W)  # what it goes on from: its poses step the loop from here on
         self._declare(r)
         rec = {
             "robot": r,
@@ -483,7 +484,7 @@ class Ownership:
             robot=r,
             epoch=epoch,
             previous=old,
-            W=list(loop.W),
+            W=W,
             handover_seq=None if h is None else h.seq,
         )
         payload = self._handover(r)
