@@ -206,6 +206,15 @@ def _key_pads(key: bytes) -> tuple:
     return hashlib.sha256(k.translate(_IPAD)), hashlib.sha256(k.translate(_OPAD))
 
 
+def _pads_tag(pads: tuple, body) -> bytes:
+    """HMAC-SHA256 of ``body`` on a key's two hashed pads (:func:`_key_pads`)."""
+    h = pads[0].copy()
+    h.update(body)
+    o = pads[1].copy()
+    o.update(h.digest())
+    return o.digest()
+
+
 def _tag(key: bytes, body: bytes) -> bytes:
     h = _keyed(bytes(key)).copy()
     h.update(body)
@@ -403,7 +412,8 @@ class HostCodec:
             self._idb: bytes | None = _id_bytes(robot)
         except LinkError:
             self._idb = None  # every frame through the plain functions, which say why
-        self._inner, self._outer = _key_pads(bytes(key))
+        self._pads = _key_pads(bytes(key))
+        self._inner, self._outer = self._pads
         if self._idb is not None:
             # a command's 40-byte head (magic, version, flags, reserved, id) for each of its
             # four flag values, and the inner hash state fed it: a frame packs and hashes its
@@ -478,11 +488,7 @@ class HostCodec:
             or self._idb is None
         ):
             return None
-        h = self._inner.copy()
-        h.update(data[:-TAG_SIZE])
-        o = self._outer.copy()
-        o.update(h.digest())
-        if not _compare_digest(o.digest(), data[-TAG_SIZE:]):
+        if not _compare_digest(_pads_tag(self._pads, data[:-TAG_SIZE]), data[-TAG_SIZE:]):
             return None
         f = _unpack_reply(data)
         _, _, _, _, idb, _, a, b, c, d, e, g = f

@@ -53,6 +53,7 @@ from .codec import (  # with its layouts, checks and keyed HMAC state (the _ nam
     _check_key,
     _id_bytes,
     _key_pads,
+    _pads_tag,
     decode_command,
     encode_reply,
 )
@@ -194,55 +195,32 @@ class CommandGate:
         values, as :meth:`sim_robot.base.FleetBase.odometry_packed` keeps them): the same
         command, counts, latency and reply bytes, or the same LinkError (counted).
 
-        A well-formed frame is verified, counted and answered here in one piece, the steps of
-        :meth:`decode`, :meth:`verify` and :meth:`reply_packed` inline (the sim fleet answers
-        some 12 000 frames a second at N = 100); anything else takes :meth:`verify`'s path.
+        A well-formed frame (:meth:`_fields`) is counted and answered here in one piece, the
+        steps of :meth:`verify` and :meth:`reply_packed` inline (the sim fleet answers some
+        12 000 frames a second at N = 100); anything else takes :meth:`verify`'s path.
         """
-        pads = self._pads
-        if (
-            pads is not None
-            and type(data) is bytes
-            and len(data) == COMMAND_SIZE
-            and len(odometry) == _ODOMETRY_SIZE
-            and data[:5] == _CMD_HEAD
-        ):  # _fields and _tag inline
-            inner, outer = pads
-            h = inner.copy()
-            h.update(data[:-TAG_SIZE])
-            o = outer.copy()
-            o.update(h.digest())
-            _, _, flags, _, rid, seq, st, pt, wl, wr = _CMD.unpack_from(data)
-            if (
-                _compare_digest(o.digest(), data[-TAG_SIZE:])
-                and rid == self._raw_id
-                and _isfinite(st)
-                and _isfinite(pt)
-                and _isfinite(wl)
-                and _isfinite(wr)
-            ):
-                stop = (flags & FLAG_STOP) != 0
-                keepalive = (flags & FLAG_KEEPALIVE) != 0
-                with self.lock:
-                    try:  # raises as the codec's call does
-                        self.guard.check_locked(seq, st, now)
-                    except LinkError as e:
-                        self.rejected[e.reason] += 1
-                        return e
-                    self.accepted += 1
-                    self.last_valid_mono, self.last_valid_time = mono, now
-                    if not keepalive:
-                        self.last_command_time = now
-                        if pt > 0.0:
-                            self.latency.add((now - pt) * 1e3)
-                    self.self_stopped = False
-                    self.stopped = stop
-                body = self._heads[1 if stop else 0] + _REPLY_TAIL.pack(seq, time.time()) + odometry
-                h = inner.copy()
-                h.update(body)
-                o = outer.copy()
-                o.update(h.digest())
-                cmd = _new_tuple(Command, (self.id, seq, st, pt, wl, wr, stop, keepalive))
-                return _new_tuple(Accepted, (cmd, body + o.digest()))
+        fields = self._fields(data) if len(odometry) == _ODOMETRY_SIZE else None
+        if fields is not None:
+            flags, seq, st, pt, wl, wr = fields
+            stop = (flags & FLAG_STOP) != 0
+            keepalive = (flags & FLAG_KEEPALIVE) != 0
+            with self.lock:
+                try:  # raises as the codec's call does
+                    self.guard.check_locked(seq, st, now)
+                except LinkError as e:
+                    self.rejected[e.reason] += 1
+                    return e
+                self.accepted += 1
+                self.last_valid_mono, self.last_valid_time = mono, now
+                if not keepalive:
+                    self.last_command_time = now
+                    if pt > 0.0:
+                        self.latency.add((now - pt) * 1e3)
+                self.self_stopped = False
+                self.stopped = stop
+            body = self._heads[1 if stop else 0] + _REPLY_TAIL.pack(seq, time.time()) + odometry
+            cmd = _new_tuple(Command, (self.id, seq, st, pt, wl, wr, stop, keepalive))
+            return _new_tuple(Accepted, (cmd, body + self._tag(body)))
         got = self.verify(data, now, mono)
         if isinstance(got, LinkError):
             return got
@@ -292,7 +270,7 @@ class CommandGate:
             or type(data) is not bytes
             or len(data) != COMMAND_SIZE
             or data[:5] != _CMD_HEAD
-            or not hmac.compare_digest(self._tag(data[:-TAG_SIZE]), data[-TAG_SIZE:])
+            or not _compare_digest(self._tag(data[:-TAG_SIZE]), data[-TAG_SIZE:])
         ):
             return None
         _, _, flags, _, rid, seq, st, pt, wl, wr = _CMD.unpack_from(data)
@@ -304,12 +282,7 @@ class CommandGate:
 
     def _tag(self, body: bytes) -> bytes:
         """HMAC-SHA256 of ``body`` under this gate's key (its pads: :func:`_pads`)."""
-        inner, outer = self._pads  # type: ignore[misc]
-        h = inner.copy()
-        h.update(body)
-        o = outer.copy()
-        o.update(h.digest())
-        return o.digest()
+        return _pads_tag(self._pads, body)  # type: ignore[arg-type]
 
     def reply(
         self,
