@@ -33,6 +33,7 @@ __all__ = [
     "parser",
     "print_targets",
     "ratio",
+    "run_in_tree",
     "run_lab",
     "start",
     "write_config",
@@ -170,3 +171,14 @@ def run_lab(
     if p.returncode != 0:
         raise SystemExit(f"lab run failed ({p.returncode}):\n{out[-3000:]}")
     return subprocess.CompletedProcess(p.args, p.returncode, out, "")
+
+
+def run_in_tree(script: Path, tree: str, args: list[str], timeout: float) -> dict:
+    """Run ``script --child *args`` with ``tree``'s code first on the path (a paired bench's
+    baseline or its own tree) and return the JSON its last line of output holds."""
+    env = {**os.environ, "PYTHONPATH": tree}
+    cmd = [sys.executable, str(script), "--child", *args]
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+    if p.returncode != 0:
+        raise SystemExit(f"child on {tree} failed:\n{p.stderr}")
+    return json.loads(p.stdout.strip().splitlines()[-1])

@@ -284,12 +284,10 @@ def _child(n: int, live: float, fifo: bool) -> None:
 
 
 def _run_child(tree: str, n: int, live: float, fifo: bool) -> dict:
-    env = {**os.environ, "PYTHONPATH": tree}
-    cmd = [sys.executable, str(HERE), "--child", str(n), str(live), "fifo" if fifo else "other"]
-    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=live + 300)
-    if p.returncode != 0:
-        raise SystemExit(f"child on {tree} failed:\n{p.stderr}")
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    from benchkit import run_in_tree
+
+    args = [str(n), str(live), "fifo" if fifo else "other"]
+    return run_in_tree(HERE, tree, args, live + 300)
 
 
 def main() -> None:

@@ -207,12 +207,9 @@ def _sender() -> None:
 
 
 def _run_child(tree: str, a) -> dict:
-    env = {**os.environ, "PYTHONPATH": tree}
-    cmd = [sys.executable, str(HERE), "--child", json.dumps(vars(a))]
-    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=a.seconds + 120)
-    if p.returncode != 0:
-        raise SystemExit(f"child on {tree} failed:\n{p.stderr}")
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    from benchkit import run_in_tree
+
+    return run_in_tree(HERE, tree, [json.dumps(vars(a))], a.seconds + 120)
 
 
 def main() -> None:
